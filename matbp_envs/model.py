@@ -1,0 +1,304 @@
+"""Model parameters: agent types, the network, presets.
+
+Plain, validated, frozen data. Nothing here draws random numbers or imports an RL library.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+
+__all__ = ["AgentType", "Network", "paper_types", "PRESETS", "make_network"]
+
+
+def _matrix(name: str, value, shape: tuple[int, int] | None = None) -> np.ndarray:
+    """Promote a scalar or array to a finite float 2-D array, checking its shape."""
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise TypeError(f"{name} must be a number or a numeric array, got {value!r}") from None
+    if arr.ndim == 0:
+        arr = arr.reshape(1, 1)
+    elif arr.ndim == 1 and shape is not None and shape[1] == 1:
+        arr = arr.reshape(-1, 1)
+    if arr.ndim != 2:
+        raise ValueError(f"{name} must be a scalar or a 2-D array, got shape {arr.shape}")
+    if shape is not None and arr.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite, got {arr.tolist()}")
+    arr.setflags(write=False)
+    return arr
+
+
+def _check_symmetric(name: str, m: np.ndarray) -> None:
+    if not np.allclose(m, m.T, rtol=1e-10, atol=1e-12):
+        raise ValueError(f"{name} must be symmetric, got {m.tolist()}")
+
+
+def _is_positive_definite(m: np.ndarray) -> bool:
+    try:
+        np.linalg.cholesky(m)
+        return True
+    except np.linalg.LinAlgError:
+        return False
+
+
+@dataclass(frozen=True, eq=False)
+class AgentType:
+    """One agent type phi of the paper: plant x' = A x + B u + w, w ~ N(0, C_W).
+
+    Args:
+        A: state matrix (n x n); a scalar is promoted to 1 x 1.
+        B: input matrix (n x m).
+        C_W: noise covariance (n x n, symmetric positive definite).
+        Q: state weight of the consensus cost (n x n, symmetric positive semi-definite).
+        R: control weight (m x m, symmetric positive definite).
+        x0_mean: mean of the initial state (length n).
+        x0_cov: covariance of the initial state (n x n, symmetric positive semi-definite).
+        share: population share P(phi) in (0, 1].
+        name: label used in tables.
+    """
+
+    A: np.ndarray
+    B: np.ndarray = field(default=1.0)
+    C_W: np.ndarray = field(default=1.0)
+    Q: np.ndarray = field(default=1.0)
+    R: np.ndarray = field(default=1.0)
+    x0_mean: np.ndarray = field(default=0.0)
+    x0_cov: np.ndarray = field(default=1.0)
+    share: float = 1.0
+    name: str = ""
+
+    def __post_init__(self) -> None:
+        A = _matrix("A", self.A)
+        n = A.shape[0]
+        if A.shape != (n, n):
+            raise ValueError(f"A must be square, got shape {A.shape}")
+        B = _matrix("B", self.B)
+        if B.shape[0] != n:
+            raise ValueError(f"B must have {n} rows (the state dimension), got shape {B.shape}")
+        m = B.shape[1]
+        C_W = _matrix("C_W", self.C_W, (n, n))
+        Q = _matrix("Q", self.Q, (n, n))
+        R = _matrix("R", self.R, (m, m))
+        x0_mean = np.array(self.x0_mean, dtype=float).reshape(-1)
+        if x0_mean.size == 1 and n > 1:
+            x0_mean = np.full(n, x0_mean[0])
+        if x0_mean.shape != (n,) or not np.all(np.isfinite(x0_mean)):
+            raise ValueError(f"x0_mean must be a finite vector of length {n}, got {self.x0_mean!r}")
+        x0_mean.setflags(write=False)
+        x0_cov = _matrix("x0_cov", self.x0_cov, (n, n))
+        for name, mat in (("C_W", C_W), ("Q", Q), ("R", R), ("x0_cov", x0_cov)):
+            _check_symmetric(name, mat)
+        if not _is_positive_definite(C_W):
+            raise ValueError(f"C_W must be positive definite, got {C_W.tolist()}")
+        if not _is_positive_definite(R):
+            raise ValueError(f"R must be positive definite, got {R.tolist()}")
+        for name, mat in (("Q", Q), ("x0_cov", x0_cov)):
+            if np.linalg.eigvalsh(mat).min() < -1e-12 * max(1.0, np.abs(mat).max()):
+                raise ValueError(f"{name} must be positive semi-definite, got {mat.tolist()}")
+        share = self.share
+        if isinstance(share, bool) or not isinstance(share, (int, float, np.floating, np.integer)):
+            raise TypeError(f"share must be a number, got {share!r}")
+        if not (0.0 < float(share) <= 1.0):
+            raise ValueError(f"share must be in (0, 1], got {share}")
+        for key, value in (("A", A), ("B", B), ("C_W", C_W), ("Q", Q), ("R", R),
+                           ("x0_mean", x0_mean), ("x0_cov", x0_cov), ("share", float(share))):
+            object.__setattr__(self, key, value)
+
+    @property
+    def state_dim(self) -> int:
+        return self.A.shape[0]
+
+    @property
+    def control_dim(self) -> int:
+        return self.B.shape[1]
+
+    @property
+    def is_scalar(self) -> bool:
+        return self.A.shape == (1, 1)
+
+    @property
+    def spectral_radius(self) -> float:
+        return float(np.max(np.abs(np.linalg.eigvals(self.A))))
+
+    @property
+    def label(self) -> str:
+        if self.name:
+            return self.name
+        return f"A={self.A[0, 0]:g}" if self.is_scalar else f"n={self.state_dim}"
+
+    def replace(self, **changes) -> "AgentType":
+        fields = dict(A=self.A, B=self.B, C_W=self.C_W, Q=self.Q, R=self.R, x0_mean=self.x0_mean,
+                      x0_cov=self.x0_cov, share=self.share, name=self.name)
+        fields.update(changes)
+        return AgentType(**fields)
+
+    def __repr__(self) -> str:
+        return f"AgentType({self.label}, share={self.share:g})"
+
+
+def paper_types(x0_means: Sequence[float] = (5.0, 0.0, -5.0), x0_var: float = 1.0) -> tuple[AgentType, ...]:
+    """The three scalar types of the paper's Section VI, in equal shares.
+
+    A = 0.5, 1.0, 1.15; B = 0.1269; C_W = 5; Q = R = 2. The paper gives no initial means: the
+    default starts the types apart (5, 0, -5, unit variance) so that consensus has work to do.
+    """
+    if len(x0_means) != 3:
+        raise ValueError(f"x0_means must have 3 entries (one per paper type), got {len(x0_means)}")
+    return tuple(
+        AgentType(A=a, B=0.1269, C_W=5.0, Q=2.0, R=2.0, x0_mean=m, x0_cov=x0_var, share=1 / 3,
+                  name=f"A={a:g}")
+        for a, m in zip((0.5, 1.0, 1.15), x0_means)
+    )
+
+
+PRESETS = {"paper": paper_types}
+
+
+def _counts_from_shares(n: int, shares: Sequence[float]) -> tuple[int, ...]:
+    """Largest-remainder apportionment of n agents over the shares (ties: lower type index)."""
+    exact = np.array(shares, dtype=float) * n
+    counts = np.floor(exact).astype(int)
+    remainder = n - counts.sum()
+    order = np.argsort(-(exact - counts), kind="stable")
+    counts[order[:remainder]] += 1
+    return tuple(int(c) for c in counts)
+
+
+def _as_int(name: str, value) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        if isinstance(value, (float, np.floating)) and float(value).is_integer():
+            return int(value)
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    return int(value)
+
+
+@dataclass(frozen=True, eq=False)
+class Network:
+    """N agents of a few types behind a downlink of capacity C with erasure probability p.
+
+    Agents are ordered by type: the first ``counts[0]`` agents are of type 0, and so on.
+    Build one with :func:`make_network` (shares, capacity ratios, presets) or directly.
+    """
+
+    types: tuple[AgentType, ...]
+    counts: tuple[int, ...]
+    capacity: int
+    erasure_prob: float
+
+    def __post_init__(self) -> None:
+        types = tuple(self.types)
+        if not types or not all(isinstance(t, AgentType) for t in types):
+            raise TypeError(f"types must be a non-empty sequence of AgentType, got {self.types!r}")
+        counts = tuple(_as_int("counts", c) for c in self.counts)
+        if len(counts) != len(types):
+            raise ValueError(f"counts must have one entry per type ({len(types)}), got {counts}")
+        if any(c < 0 for c in counts):
+            raise ValueError(f"counts must be non-negative, got {counts}")
+        n = sum(counts)
+        if n < 1:
+            raise ValueError(f"n_agents must be >= 1, got {n}")
+        capacity = _as_int("capacity", self.capacity)
+        if not (1 <= capacity < n):
+            raise ValueError(f"capacity must satisfy 1 <= C < N = {n}, got C = {capacity}")
+        p = self.erasure_prob
+        if isinstance(p, bool) or not isinstance(p, (int, float, np.floating, np.integer)):
+            raise TypeError(f"erasure_prob must be a number, got {p!r}")
+        if not (0.0 <= float(p) < 1.0):
+            raise ValueError(f"erasure_prob must be in [0, 1), got {p}")
+        object.__setattr__(self, "types", types)
+        object.__setattr__(self, "counts", counts)
+        object.__setattr__(self, "capacity", capacity)
+        object.__setattr__(self, "erasure_prob", float(p))
+
+    @property
+    def n_agents(self) -> int:
+        return sum(self.counts)
+
+    @property
+    def n_types(self) -> int:
+        return len(self.types)
+
+    @property
+    def type_index(self) -> np.ndarray:
+        """Type of each agent, shape (N,)."""
+        return np.repeat(np.arange(self.n_types), self.counts)
+
+    def check_relaxed_finite(self) -> None:
+        """Raise ValueError if some type's relaxed cost is infinite (p * rho(A)^2 >= 1)."""
+        p = self.erasure_prob
+        for i, t in enumerate(self.types):
+            if self.counts[i] and p * t.spectral_radius ** 2 >= 1.0:
+                raise ValueError(
+                    f"type {i} ({t.label}) has p * rho(A)^2 = {p * t.spectral_radius ** 2:.4g} >= 1 "
+                    f"(p = {p}, rho(A) = {t.spectral_radius:.4g}): its expected AoI cost under any "
+                    "policy with a finite attempt rate diverges, so the relaxed cost is infinite")
+
+    def describe(self) -> str:
+        kinds = ", ".join(f"{c} x {t.label}" for t, c in zip(self.types, self.counts))
+        return f"N={self.n_agents} ({kinds}), C={self.capacity}, p={self.erasure_prob:g}"
+
+    def __repr__(self) -> str:
+        return f"Network({self.describe()})"
+
+
+def make_network(
+    n_agents: int = 100,
+    capacity: int | None = None,
+    capacity_ratio: float | None = None,
+    erasure_prob: float = 0.2,
+    agent_types: Sequence[AgentType] | None = None,
+    preset: str | None = None,
+    counts: Sequence[int] | None = None,
+) -> Network:
+    """Build a :class:`Network` from the keyword arguments every env and command accepts.
+
+    Args:
+        n_agents: N >= 2.
+        capacity: C, an integer in [1, N). Give this or ``capacity_ratio`` (default ratio 0.25).
+        capacity_ratio: alpha in (0, 1) with C = round-half-up(alpha * N).
+        erasure_prob: p in [0, 1).
+        agent_types: sequence of :class:`AgentType`; their shares split N by largest remainder.
+        preset: name of a preset type set (``"paper"``); the default when ``agent_types`` is None.
+        counts: explicit number of agents per type (overrides the shares; must sum to N).
+    """
+    n_agents = _as_int("n_agents", n_agents)
+    if n_agents < 1:
+        raise ValueError(f"n_agents must be >= 1, got {n_agents}")
+    if agent_types is not None and preset is not None:
+        raise ValueError("give agent_types or preset, not both")
+    if agent_types is None:
+        preset = "paper" if preset is None else preset
+        if preset not in PRESETS:
+            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
+        agent_types = PRESETS[preset]()
+    agent_types = tuple(agent_types)
+    if not agent_types or not all(isinstance(t, AgentType) for t in agent_types):
+        raise TypeError(f"agent_types must be a non-empty sequence of AgentType, got {agent_types!r}")
+    if counts is None:
+        shares = [t.share for t in agent_types]
+        if not math.isclose(sum(shares), 1.0, rel_tol=0, abs_tol=1e-9):
+            raise ValueError(f"type shares must sum to 1, got {shares} (sum {sum(shares):.12g})")
+        counts = _counts_from_shares(n_agents, shares)
+    else:
+        counts = tuple(_as_int("counts", c) for c in counts)
+        if sum(counts) != n_agents:
+            raise ValueError(f"counts must sum to n_agents = {n_agents}, got {counts}")
+    if capacity is not None and capacity_ratio is not None:
+        raise ValueError("give capacity or capacity_ratio, not both")
+    if capacity is None:
+        ratio = 0.25 if capacity_ratio is None else capacity_ratio
+        if isinstance(ratio, bool) or not isinstance(ratio, (int, float, np.floating)):
+            raise TypeError(f"capacity_ratio must be a number, got {ratio!r}")
+        if not (0.0 < float(ratio) < 1.0):
+            raise ValueError(f"capacity_ratio must be in (0, 1), got {ratio}")
+        capacity = int(math.floor(float(ratio) * n_agents + 0.5))
+        if not (1 <= capacity < n_agents):
+            raise ValueError(
+                f"capacity_ratio = {ratio} gives C = {capacity} for N = {n_agents}; need 1 <= C < N")
+    return Network(types=agent_types, counts=counts, capacity=capacity, erasure_prob=erasure_prob)

@@ -1,0 +1,175 @@
+"""The relaxed problem (average capacity constraint): thresholds, bisection, randomisation, bound.
+
+For a price lam on attempts each agent solves its own MDP; Theorem 1 makes the optimum a threshold,
+here the integer minimiser of J(kappa; lam). The total attempt rate sum_i R_i(kappa_i(lam)) is a
+non-increasing step function of lam; bisection finds the step lam* where it crosses C. At lam* the
+switching type is indifferent between kappa and kappa + 1, and we randomise *at the boundary
+state*: an agent with tau = kappa attempts with probability eta, one with tau > kappa always. eta is
+chosen so that the expected total attempt rate is exactly C (Proposition 1).
+
+Duality gives the bound LB = max_lam (1/N)[sum_i min_kappa J_i(kappa; lam) - lam C], attained at
+lam*, below the cost of every policy that respects the hard constraint, and equal to the relaxed
+optimum.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+
+from matbp_envs.model import AgentType, Network
+from matbp_envs.scheduling.aoi import CostTable
+
+__all__ = ["RelaxedSolution", "relaxed_solution", "optimal_threshold", "randomised_threshold_stats"]
+
+
+@lru_cache(maxsize=256)
+def _table(agent_type: AgentType, p: float, size: int) -> CostTable:
+    return CostTable.build(agent_type, p, size)
+
+
+def optimal_threshold(agent_type: AgentType, p: float, lam: float, size: int = 64) -> int:
+    """The integer minimiser of J(kappa; lam) (the smallest one on a tie)."""
+    if not (lam >= 0 and np.isfinite(lam)):
+        raise ValueError(f"lam must be finite and >= 0, got {lam}")
+    while True:
+        try:
+            table = _table(agent_type, p, size)
+        except OverflowError:
+            table = None
+        if table is not None:
+            J = table.lagrangian(lam)
+            k = int(np.argmin(J))
+            if J[k] <= table.floor_beyond():
+                return k
+        if table is None or size > 1 << 24:
+            raise RuntimeError(
+                f"no threshold found for type {agent_type.label} at lam = {lam:g} "
+                f"(cost tables overflow or exceed {size} entries)")
+        size *= 2
+
+
+def randomised_threshold_stats(agent_type: AgentType, p: float, kappa: int, eta: float):
+    """(attempt rate, average cost) of: attempt if tau > kappa, w.p. eta if tau == kappa.
+
+    Renewal: the cycle reaches age t with probability 1 for t <= kappa, (1 - eta(1-p)) p^(t-kappa-1)
+    beyond; its expected length is kappa + 1 + (1 - eta(1-p))/(1-p) and it holds 1/(1-p) attempts.
+    """
+    if not (0.0 <= eta <= 1.0):
+        raise ValueError(f"eta must be in [0, 1], got {eta}")
+    table = _table(agent_type, p, max(64, kappa + 2))
+    miss = 1.0 - eta * (1.0 - p)
+    length = kappa + 1 + miss / (1.0 - p)
+    # T(kappa + 1) = (S(kappa+1) - sum_{t<=kappa} c(t))
+    tail_next = table.S[kappa + 1] - table.prefix[kappa + 1]
+    cycle = table.prefix[kappa + 1] + miss * tail_next
+    return 1.0 / ((1.0 - p) * length), cycle / length
+
+
+@dataclass(frozen=True)
+class RelaxedSolution:
+    """Optimal policy of the relaxed problem and the lower bound, per type.
+
+    Attributes:
+        multiplier: lam*.
+        lower_bound: LB, cost per agent and slot.
+        thresholds: kappa per type (int array).
+        boundary_prob: eta per type: attempt probability at tau == kappa (1 = plain threshold).
+        attempt_rates: attempts per slot per agent of each type.
+        type_costs: average cost per agent of each type under the relaxed policy.
+        counts: agents per type.
+        capacity: C.
+    """
+
+    multiplier: float
+    lower_bound: float
+    thresholds: np.ndarray
+    boundary_prob: np.ndarray
+    attempt_rates: np.ndarray
+    type_costs: np.ndarray
+    counts: np.ndarray
+    capacity: int
+
+    @property
+    def expected_attempts(self) -> float:
+        """Expected attempts per slot in total: C."""
+        return float(self.counts @ self.attempt_rates)
+
+    @property
+    def relaxed_cost(self) -> float:
+        """Average cost per agent and slot of the relaxed policy (equals ``lower_bound``)."""
+        return float(self.counts @ self.type_costs / self.counts.sum())
+
+
+def _rates(types, counts, p, lam) -> tuple[np.ndarray, float]:
+    kappas = np.array([optimal_threshold(t, p, lam) if c else 0 for t, c in zip(types, counts)])
+    return kappas, float(np.dot(counts, 1.0 / (1.0 + kappas * (1.0 - p))))
+
+
+def relaxed_solution(network: Network) -> RelaxedSolution:
+    """Solve the relaxed problem for ``network`` (types, not agents, are the unit of work)."""
+    network.check_relaxed_finite()
+    return _solve(network.types, network.counts, network.capacity, network.erasure_prob)
+
+
+@lru_cache(maxsize=128)
+def _solve(types, counts, capacity, p) -> RelaxedSolution:
+    counts_arr = np.array(counts, dtype=float)
+    # lam = 0 makes every type attempt always (kappa = 0): N > C attempts; grow hi until <= C.
+    lo, hi = 0.0, 1.0
+    while _rates(types, counts, p, hi)[1] > capacity:
+        lo, hi = hi, hi * 2.0
+        if hi > 1e300:
+            raise RuntimeError("bisection on lam did not bracket the capacity")
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if mid in (lo, hi):
+            break
+        if _rates(types, counts, p, mid)[1] > capacity:
+            lo = mid
+        else:
+            hi = mid
+    k_lo, _ = _rates(types, counts, p, lo)
+    k_hi, rate_hi = _rates(types, counts, p, hi)
+    a = 1.0 / (1.0 - p)
+    switching = np.flatnonzero(k_lo != k_hi)
+    if switching.size:
+        i = switching[0]
+        t = _table(types[i], p, int(k_hi[i]) + 2)
+        kl, kh = int(k_lo[i]), int(k_hi[i])
+        al, ah = t.S[kl] / (kl + a), t.S[kh] / (kh + a)
+        bl, bh = a / (kl + a), a / (kh + a)
+        lam_star = (ah - al) / (bl - bh)  # where lines kl and kh of type i cross
+    else:
+        lam_star = hi
+    for i in switching:
+        if k_hi[i] != k_lo[i] + 1:
+            raise ValueError(
+                f"type {i} ({types[i].label}) jumps from threshold {k_lo[i]} to {k_hi[i]} at lam*: "
+                "boundary randomisation needs adjacent thresholds (the type is not indexable here)")
+    # Fill the missing attempts type by type at the boundary state of the switching types.
+    thresholds = k_hi.copy()
+    eta = np.ones(len(types))
+    rates = 1.0 / (1.0 + thresholds * (1.0 - p))
+    deficit = capacity - rate_hi
+    for i in switching:
+        thresholds[i] = k_lo[i]
+        r_full = 1.0 / (1.0 + k_lo[i] * (1.0 - p))
+        r_none = 1.0 / (1.0 + k_hi[i] * (1.0 - p))
+        target = min(r_full, r_none + deficit / counts_arr[i])
+        length = 1.0 / ((1.0 - p) * target)
+        eta[i] = float(np.clip(k_lo[i] + 1 + a - length, 0.0, 1.0))
+        deficit -= counts_arr[i] * (target - r_none)
+    type_costs = np.empty(len(types))
+    for i, t in enumerate(types):
+        rates[i], type_costs[i] = randomised_threshold_stats(t, p, int(thresholds[i]), eta[i])
+    J_min = np.array([_table(t, p, int(k) + 2).lagrangian(lam_star)[k]
+                      for t, k in zip(types, k_hi)])
+    n = counts_arr.sum()
+    lower_bound = float((counts_arr @ J_min - lam_star * capacity) / n)
+    return RelaxedSolution(
+        multiplier=float(lam_star), lower_bound=lower_bound, thresholds=thresholds.astype(int),
+        boundary_prob=eta, attempt_rates=rates, type_costs=type_costs, counts=counts_arr,
+        capacity=int(capacity))

@@ -1,0 +1,190 @@
+"""Reference schedulers, batched over runs and agents.
+
+A scheduler maps the ages an RL agent observes, shape (R, N), to priority scores in [-1, 1]
+(float32): score > 0 requests a slot, and if more than C request, the C highest scores are sent,
+ties to the larger AoI, then at random (:func:`matbp_envs.core.scheduling.select_attempts`). So
+every scheduler here is exactly an action of ``matbp/Scheduling-v0``, and the env enforces C.
+
+| name          | score                                                       |
+|---------------|-------------------------------------------------------------|
+| `matbp`       | 1 if the relaxed policy requests, else -1 (paper's MATB-P)  |
+| `matbp-wc`    | 1 if requested, else 0.5: idle slots go to the oldest       |
+| `relaxed`     | as `matbp`, run with the capacity *not* enforced            |
+| `whittle`     | increasing in the Whittle index W(tau) of the agent's type  |
+| `greedy-age`  | 1 for all: the C largest AoIs                               |
+| `greedy-cost` | increasing in c(tau): the C largest slot costs              |
+| `round-robin` | 1 for the next C agents in a fixed cyclic order             |
+| `random`      | uniform: C agents uniformly at random                       |
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import numpy as np
+
+from matbp_envs.model import Network
+from matbp_envs.scheduling.aoi import cost, default_max_age
+from matbp_envs.scheduling.relaxed import relaxed_solution
+from matbp_envs.scheduling.whittle import whittle_index
+
+__all__ = ["Scheduler", "SCHEDULERS", "make_scheduler", "monotone_score"]
+
+
+def monotone_score(values: np.ndarray) -> np.ndarray:
+    """An order-preserving map of reals into (0, 1) (float32) that keeps huge values apart."""
+    s = np.sign(values) * np.log1p(np.abs(values))
+    return (0.5 + 0.5 * s / (1.0 + np.abs(s))).astype(np.float32)
+
+
+class Scheduler:
+    """Base class: ``scores(age, rngs)`` for a batch; ``act(observation, rng)`` for one env.
+
+    Args:
+        network: the network the scheduler was built for (its types, C and p).
+        max_age: the AoI cap of the env it drives (default as the envs choose it).
+    """
+
+    name = ""
+    enforces_capacity = True
+
+    def __init__(self, network: Network, max_age: int | None = None):
+        self.network = network
+        self.max_age = default_max_age(network.types) if max_age is None else int(max_age)
+        self.type_index = network.type_index
+        self._offset = self.type_index * (self.max_age + 1)
+
+    def reset(self, n_runs: int = 1) -> None:
+        """Start of an episode; stateless schedulers ignore it."""
+
+    def scores(self, age: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
+        raise NotImplementedError
+
+    def act(self, observation: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The action for one ``matbp/Scheduling-v0`` observation (AoI in column 0)."""
+        age = np.asarray(observation)[:, 0].astype(np.int64)[None]
+        rng = np.random.default_rng() if rng is None else rng
+        return self.scores(age, [rng])[0]
+
+    def _table_scores(self, table: np.ndarray, age: np.ndarray) -> np.ndarray:
+        return table.reshape(-1)[self._offset + age]
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.network.describe()})"
+
+
+class MATBP(Scheduler):
+    """MATB-P: the relaxed policy's requests; above C, the C oldest (idle capacity stays idle)."""
+
+    name = "matbp"
+    idle_score = -1.0
+
+    def __init__(self, network: Network, max_age: int | None = None):
+        super().__init__(network, max_age)
+        self.solution = relaxed_solution(network)
+        self.kappa = self.solution.thresholds[self.type_index]
+        self.eta = self.solution.boundary_prob[self.type_index]
+        self._randomised = bool(np.any(self.eta < 1.0))
+
+    def requests(self, age: np.ndarray, rngs) -> np.ndarray:
+        req = age > self.kappa
+        at_boundary = age == self.kappa
+        if self._randomised:
+            u = np.stack([rng.random(age.shape[1]) for rng in rngs])
+            return req | (at_boundary & (u < self.eta))
+        return req | at_boundary
+
+    def scores(self, age, rngs):
+        return np.where(self.requests(age, rngs), np.float32(1.0), np.float32(self.idle_score))
+
+
+class WorkConservingMATBP(MATBP):
+    """Extension (not in the paper): MATB-P that fills idle slots, largest AoI first."""
+
+    name = "matbp-wc"
+    idle_score = 0.5
+
+
+class Relaxed(MATBP):
+    """The relaxed policy itself; it may exceed C in a slot, so it runs with C not enforced."""
+
+    name = "relaxed"
+    enforces_capacity = False
+
+
+class Whittle(Scheduler):
+    """The C agents with the largest Whittle index W(tau_i) of their type."""
+
+    name = "whittle"
+
+    def __init__(self, network: Network, max_age: int | None = None):
+        super().__init__(network, max_age)
+        network.check_relaxed_finite()
+        self.index = np.stack([whittle_index(t, network.erasure_prob, self.max_age)
+                               for t in network.types])
+        self._table = monotone_score(self.index)
+
+    def scores(self, age, rngs):
+        return self._table_scores(self._table, age)
+
+
+class GreedyAge(Scheduler):
+    """The C agents with the largest AoI."""
+
+    name = "greedy-age"
+
+    def scores(self, age, rngs):
+        return np.ones(age.shape, dtype=np.float32)
+
+
+class GreedyCost(Scheduler):
+    """The C agents with the largest slot cost c(tau) (myopic)."""
+
+    name = "greedy-cost"
+
+    def __init__(self, network: Network, max_age: int | None = None):
+        super().__init__(network, max_age)
+        self._table = monotone_score(
+            np.stack([cost(t, np.arange(self.max_age + 1)) for t in network.types]))
+
+    def scores(self, age, rngs):
+        return self._table_scores(self._table, age)
+
+
+class RoundRobin(Scheduler):
+    """C agents per slot in the fixed cyclic order 0, 1, ..., N-1, 0, ... (one pointer per run)."""
+
+    name = "round-robin"
+
+    def reset(self, n_runs: int = 1) -> None:
+        self._pointer = np.zeros((n_runs, 1), dtype=np.int64)
+
+    def scores(self, age, rngs):
+        if getattr(self, "_pointer", None) is None or self._pointer.shape[0] != age.shape[0]:
+            self.reset(age.shape[0])
+        n, c = age.shape[1], self.network.capacity
+        turn = (np.arange(n) - self._pointer) % n < c
+        self._pointer = (self._pointer + c) % n
+        return np.where(turn, np.float32(1.0), np.float32(-1.0))
+
+
+class Random(Scheduler):
+    """C agents uniformly at random."""
+
+    name = "random"
+
+    def scores(self, age, rngs):
+        return np.stack([1.0 - rng.random(age.shape[1], dtype=np.float32) for rng in rngs])
+
+
+SCHEDULERS: dict[str, Callable[..., Scheduler]] = {
+    cls.name: cls
+    for cls in (MATBP, WorkConservingMATBP, Whittle, GreedyAge, GreedyCost, RoundRobin, Random, Relaxed)
+}
+
+
+def make_scheduler(name: str, network: Network, max_age: int | None = None) -> Scheduler:
+    """Build a reference scheduler by its name (see the table in this module's docstring)."""
+    if name not in SCHEDULERS:
+        raise ValueError(f"unknown scheduler {name!r}; choose one of {sorted(SCHEDULERS)}")
+    return SCHEDULERS[name](network, max_age)
