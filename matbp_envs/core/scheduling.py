@@ -4,8 +4,9 @@ One slot (paper-notes section 1): the slot costs c(tau_k); the BS turns priority
 C attempts; each attempt is erased with probability p; tau_{k+1} = 0 after a delivery, else
 min(tau_k + 1, max_age). Every face (Gymnasium env, PettingZoo env, harness) steps through here.
 
-Randomness: run r draws only from its own generator ``rngs[r]``, and how much it draws depends only
-on its own state, so a run's trajectory does not depend on which other runs share its batch.
+Randomness: run r draws only from its own generator, a fixed amount per slot (one raw 64-bit value
+per agent: its low 32 bits decide the erasure, its top bits the tie-break), so its trajectory depends neither on which other runs share its
+batch nor on the block size of a :class:`~matbp_envs.core.streams.RawStream`.
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
+from matbp_envs.core.streams import RawStream, as_raw_stream
 from matbp_envs.model import Network
 from matbp_envs.scheduling.aoi import cost, default_max_age
 
@@ -23,26 +25,30 @@ __all__ = ["SchedulingModel", "SlotOutcome", "select_attempts"]
 _SCORE_BITS = 30  # bit patterns of float32 scores in (0, 1] are < 2**30
 
 
-def select_attempts(scores: np.ndarray, age: np.ndarray, capacity: int | None,
-                    rngs: Sequence[np.random.Generator], age_bits: int = 11) -> np.ndarray:
+def select_attempts(scores: np.ndarray, age: np.ndarray, capacity: int | None, rngs,
+                    age_bits: int = 11, tie_raw: np.ndarray | None = None) -> np.ndarray:
     """Agents with score > 0 request; if more than ``capacity`` do, send the C highest scores.
 
-    Ties go to the larger AoI, then to the run's RNG. ``scores`` is float32 in [-1, 1]; ``age`` is
-    an integer array below 2**age_bits. Returns the boolean (R, N) mask of attempts.
+    Ties go to the larger AoI, then at random: by the top bits of one raw 64-bit draw per agent
+    (``tie_raw``, drawn from ``rngs`` when not given) and, in the rare rows where those collide at
+    the boundary, by bits 32-40 of it (bits 0-31 are the erasure's), then by index: exact up
+    to events of probability ~ k / 2**32 for k tied agents. ``scores`` is float32 in [-1, 1]; ``age`` an integer array
+    below 2**age_bits. Returns the boolean (R, N) mask of attempts.
     """
     request = scores > 0
     if capacity is None:
         return request
+    if tie_raw is None:
+        tie_raw = as_raw_stream(rngs, scores.shape[1]).next()
     over = np.flatnonzero(request.sum(axis=1) > capacity)
     if over.size == 0:
         return request
     send = request.copy()
     n = scores.shape[1]
     rand_bits = 64 - _SCORE_BITS - age_bits
-    # One uint64 key orders (score, age, random bits) lexicographically; exact residual ties are
-    # resolved below, so the tie-break stays exactly uniform.
+    # One uint64 key orders (score, age, random bits) lexicographically.
     bits = scores[over].view(np.uint32).astype(np.uint64)
-    rand = np.stack([rngs[r].integers(0, 1 << rand_bits, size=n, dtype=np.uint64) for r in over])
+    rand = tie_raw[over] >> np.uint64(64 - rand_bits)
     key = (bits << np.uint64(64 - _SCORE_BITS)) | (age[over].astype(np.uint64) << np.uint64(rand_bits)) | rand
     key[~request[over]] = 0
     part = np.argpartition(key, n - capacity, axis=1)
@@ -53,8 +59,9 @@ def select_attempts(scores: np.ndarray, age: np.ndarray, capacity: int | None,
     for j in np.flatnonzero(sorted_key[:, : n - capacity].max(axis=1) == kth):
         tied = np.flatnonzero(key[j] == kth[j])
         need = capacity - int((key[j] > kth[j]).sum())
+        low = (tie_raw[over[j], tied] >> np.uint64(32)) & np.uint64((1 << (32 - rand_bits)) - 1)
         rows[j] = key[j] > kth[j]
-        rows[j, rngs[over[j]].choice(tied, size=need, replace=False)] = True
+        rows[j, tied[np.argsort(-low.astype(np.float64), kind="stable")[:need]]] = True
     send[over] = rows
     return send
 
@@ -102,6 +109,8 @@ class SchedulingModel:
         self._flat_cost = table.reshape(-1)
         self._offset = self.type_index * (self.max_age + 1)
         self._age_bits = max(1, self.max_age.bit_length())
+        # erased iff the low 32 bits of the agent's draw fall below p * 2**32 (p to 2**-32)
+        self._erasure_threshold = np.uint64(round(network.erasure_prob * 2.0 ** 32))
 
     def initial_age(self, n_runs: int = 1) -> np.ndarray:
         return np.zeros((n_runs, self.n_agents), dtype=np.int64)
@@ -110,13 +119,21 @@ class SchedulingModel:
         """c(tau) of every agent, shape of ``age``."""
         return self._flat_cost[self._offset + age]
 
-    def step(self, age: np.ndarray, scores: np.ndarray,
-             rngs: Sequence[np.random.Generator]) -> tuple[np.ndarray, SlotOutcome]:
-        """Advance every run one slot. Pure: returns the next ages and the outcome."""
+    def channel_stream(self, rngs: Sequence[np.random.Generator], block: int = 32) -> RawStream:
+        """The draws :meth:`step` consumes: one raw 64-bit value per agent and slot."""
+        return RawStream(rngs, self.n_agents, block)
+
+    def step(self, age: np.ndarray, scores: np.ndarray, rngs) -> tuple[np.ndarray, SlotOutcome]:
+        """Advance every run one slot; returns the next ages and the outcome.
+
+        ``rngs``: the runs' channel generators, or the :meth:`channel_stream` over them (faster;
+        the same draws).
+        """
         n = self.n_agents
+        raw = as_raw_stream(rngs, n).next()
         costs = self.slot_cost(age).mean(axis=1)
-        sent = select_attempts(scores, age, self.capacity, rngs, self._age_bits)
-        erased = np.stack([rng.random(n) for rng in rngs]) < self.network.erasure_prob
+        sent = select_attempts(scores, age, self.capacity, None, self._age_bits, raw)
+        erased = (raw & np.uint64(0xFFFFFFFF)) < self._erasure_threshold
         delivered = sent & ~erased
         next_age = np.minimum(age + 1, self.max_age)
         next_age[delivered] = 0

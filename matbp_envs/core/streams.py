@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["channel_rng", "scheduler_rng", "noise_rng", "run_streams"]
+__all__ = ["channel_rng", "scheduler_rng", "noise_rng", "run_streams", "RawStream", "as_raw_stream",
+           "uniform_from_raw"]
 
 
 def channel_rng(seed: int | None) -> np.random.Generator:
@@ -29,3 +30,50 @@ def noise_rng(seed: int) -> np.random.Generator:
 def run_streams(seed: int) -> tuple[np.random.Generator, np.random.Generator, np.random.Generator]:
     """(channel, scheduler, noise) generators of one run."""
     return channel_rng(seed), scheduler_rng(seed), noise_rng(seed)
+
+
+class RawStream:
+    """Per-run raw 64-bit draws, ``width`` per run and slot, fetched from each run's generator in
+    blocks of slots to amortise the per-call cost over R runs.
+
+    Drawing a block of (B, width) values and handing them out slot by slot yields exactly the
+    values of B separate draws of ``width``: a run's sequence does not depend on the block size or
+    on which runs share the batch.
+    """
+
+    def __init__(self, generators, width: int, block: int = 32):
+        self.generators = list(generators)
+        self.width = int(width)
+        self.block = int(block)
+        self._buf: np.ndarray | None = None
+        self._pos = self.block
+
+    @property
+    def n_runs(self) -> int:
+        return len(self.generators)
+
+    def next(self) -> np.ndarray:
+        """The next slot's draws, shape (R, width), uint64."""
+        if self._pos >= self.block:
+            if self._buf is None:
+                self._buf = np.empty((self.n_runs, self.block, self.width), dtype=np.uint64)
+            for r, g in enumerate(self.generators):
+                self._buf[r] = g.bit_generator.random_raw((self.block, self.width))
+            self._pos = 0
+        out = self._buf[:, self._pos]
+        self._pos += 1
+        return out
+
+
+def as_raw_stream(rngs, width: int) -> RawStream:
+    """A RawStream as given, or an unbuffered one over a sequence of generators."""
+    if isinstance(rngs, RawStream):
+        if rngs.width != width:
+            raise ValueError(f"stream gives {rngs.width} draws per run and slot, {width} needed")
+        return rngs
+    return RawStream(rngs, width, block=1)
+
+
+def uniform_from_raw(raw: np.ndarray) -> np.ndarray:
+    """Uniform floats in [0, 1) from raw 64-bit draws (53 bits kept)."""
+    return (raw >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)

@@ -130,6 +130,7 @@ class SchedulingEnv(gym.Env):
         self._age = self.model.initial_age()
         self._slot = 0
         self._last: dict[str, Any] = {}
+        self._stream = None
 
     def _observation(self) -> np.ndarray:
         obs = self._obs_template.copy()
@@ -143,6 +144,7 @@ class SchedulingEnv(gym.Env):
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
+        self._stream = self.model.channel_stream([self.np_random])
         self._age = self.model.initial_age()
         self._slot = 0
         self._last = {}
@@ -155,7 +157,9 @@ class SchedulingEnv(gym.Env):
         if not np.all(np.isfinite(scores)):
             raise ValueError("action must be finite; got NaN or inf in the scores")
         scores = np.clip(scores, -1.0, 1.0)
-        self._age, out = self.model.step(self._age, scores[None], [self.np_random])
+        if self._stream is None:
+            self._stream = self.model.channel_stream([self.np_random])
+        self._age, out = self.model.step(self._age, scores[None], self._stream)
         self._slot += 1
         info = {"cost": float(out.cost[0]), "requests": int(out.requests[0]),
                 "attempts": int(out.attempts[0]), "deliveries": int(out.deliveries[0]),

@@ -23,6 +23,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from matbp_envs.core.streams import as_raw_stream, uniform_from_raw
 from matbp_envs.model import Network
 from matbp_envs.scheduling.aoi import cost, default_max_age
 from matbp_envs.scheduling.relaxed import relaxed_solution
@@ -39,6 +40,9 @@ def monotone_score(values: np.ndarray) -> np.ndarray:
 
 class Scheduler:
     """Base class: ``scores(age, rngs)`` for a batch; ``act(observation, rng)`` for one env.
+
+    ``rngs`` is one generator per run (or a :class:`~matbp_envs.core.streams.RawStream` of width N
+    over them); a scheduler that randomises draws one raw value per agent and slot.
 
     Args:
         network: the network the scheduler was built for (its types, C and p).
@@ -90,7 +94,7 @@ class MATBP(Scheduler):
         req = age > self.kappa
         at_boundary = age == self.kappa
         if self._randomised:
-            u = np.stack([rng.random(age.shape[1]) for rng in rngs])
+            u = uniform_from_raw(as_raw_stream(rngs, age.shape[1]).next())
             return req | (at_boundary & (u < self.eta))
         return req | at_boundary
 
@@ -174,7 +178,9 @@ class Random(Scheduler):
     name = "random"
 
     def scores(self, age, rngs):
-        return np.stack([1.0 - rng.random(age.shape[1], dtype=np.float32) for rng in rngs])
+        raw = as_raw_stream(rngs, age.shape[1]).next()
+        # 24 random bits -> (0, 1] exactly representable in float32
+        return ((raw >> np.uint64(40)) + np.uint64(1)).astype(np.float32) * np.float32(2.0 ** -24)
 
 
 SCHEDULERS: dict[str, Callable[..., Scheduler]] = {

@@ -1,0 +1,169 @@
+"""The ``matbp`` command: bounds, evaluation, reproduction of the paper, epsilon-Nash."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Sequence
+
+import numpy as np
+
+from matbp_envs.model import PRESETS, make_network
+
+__all__ = ["main"]
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit status 2, no usage dump
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
+    return value
+
+
+def _non_negative_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
+    return value
+
+
+def _float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not np.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def _add_network_flags(p: argparse.ArgumentParser, n_agents: int = 100) -> None:
+    g = p.add_argument_group("network")
+    g.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="agent types")
+    g.add_argument("--n-agents", type=_positive_int, default=n_agents, help="N")
+    g.add_argument("--capacity", type=_positive_int, help="C (default: round(0.25 N))")
+    g.add_argument("--capacity-ratio", type=_float, help="alpha with C = round(alpha N)")
+    g.add_argument("--erasure", type=_float, default=0.2, help="erasure probability p")
+
+
+def _network(args, n_agents: int | None = None):
+    return make_network(n_agents=args.n_agents if n_agents is None else n_agents,
+                        capacity=args.capacity, capacity_ratio=args.capacity_ratio,
+                        erasure_prob=args.erasure, preset=args.preset)
+
+
+def _fmt(x: float | None, spec: str = ".4g") -> str:
+    return "n/a" if x is None else format(x, spec)
+
+
+def _cmd_bound(args) -> int:
+    from matbp_envs.scheduling.relaxed import relaxed_solution
+
+    net = _network(args)
+    sol = relaxed_solution(net)
+    if args.json:
+        print(json.dumps({
+            "network": net.describe(), "lower_bound": sol.lower_bound, "multiplier": sol.multiplier,
+            "types": [{"type": t.label, "agents": int(c), "threshold": int(k), "boundary_prob": float(e),
+                       "attempt_rate": float(r), "relaxed_cost": float(j)}
+                      for t, c, k, e, r, j in zip(net.types, net.counts, sol.thresholds,
+                                                  sol.boundary_prob, sol.attempt_rates, sol.type_costs)]}))
+        return 0
+    print(net.describe())
+    print(f"lower bound LB = {sol.lower_bound:.6g} (cost per agent and slot), lambda* = {sol.multiplier:.6g}")
+    print(f"{'type':>10} {'agents':>7} {'kappa':>6} {'eta':>8} {'rate':>8} {'cost':>10}")
+    for t, c, k, e, r, j in zip(net.types, net.counts, sol.thresholds, sol.boundary_prob,
+                                sol.attempt_rates, sol.type_costs):
+        print(f"{t.label:>10} {c:>7d} {k:>6d} {e:>8.4f} {r:>8.4f} {j:>10.4f}")
+    print("policy: attempt if tau > kappa; at tau == kappa attempt with probability eta")
+    return 0
+
+
+def _resolve_policy(name: str, net, max_age):
+    if name.startswith("sb3:"):
+        from matbp_envs.evaluation.sb3_policy import load_sb3_scheduler
+
+        return load_sb3_scheduler(name[4:], net, max_age)
+    from matbp_envs.scheduling.schedulers import make_scheduler
+
+    return make_scheduler(name, net, max_age)
+
+
+def _cmd_evaluate_scheduling(args) -> int:
+    from matbp_envs.evaluation.harness import evaluate_scheduling
+
+    net = _network(args)
+    names = [s.strip() for s in args.policies.split(",") if s.strip()]
+    if not names:
+        raise ValueError("--policies must name at least one policy")
+    policies = [_resolve_policy(n, net, None) for n in names]
+    seeds = list(range(args.seed, args.seed + args.seeds))
+    bound, rows = evaluate_scheduling(net, policies, seeds, args.horizon, args.burn_in)
+    if args.json:
+        print(json.dumps({"network": net.describe(), "lower_bound": bound,
+                          "seeds": args.seeds, "horizon": args.horizon, "burn_in": args.burn_in,
+                          "results": [r.as_dict() for r in rows]}))
+        return 0
+    print(f"{net.describe()}; {args.seeds} seeds x {args.horizon} slots after {args.burn_in} burn-in")
+    print(f"lower bound LB = {bound:.5g}")
+    print(f"{'policy':>14} {'mean cost':>11} {'95% CI':>9} {'gap to LB':>10} {'+/-':>7} {'attempts/slot':>14}")
+    for r in rows:
+        note = "" if r.feasible else "  infeasible: C not enforced"
+        print(f"{r.policy:>14} {r.cost.mean:>11.5g} {_fmt(r.cost.ci95):>9} {r.gap_to_bound:>9.2f}% "
+              f"{_fmt(r.gap_ci95, '.2f'):>7} {r.attempts_per_slot:>14.3f}{note}")
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    if args.env == "scheduling":
+        return _cmd_evaluate_scheduling(args)
+    raise ValueError(f"--env must be 'scheduling' or 'consensus', got {args.env!r}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="matbp", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    p = sub.add_parser("bound", help="lower bound, lambda* and thresholds of the relaxed problem")
+    _add_network_flags(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_bound)
+
+    p = sub.add_parser("evaluate", help="run policies and report cost, CI and gap to the bound")
+    p.add_argument("--env", choices=("scheduling", "consensus"), default="scheduling")
+    _add_network_flags(p)
+    p.add_argument("--policies", default="matbp,matbp-wc,whittle,greedy-age,greedy-cost,round-robin,random,relaxed",
+                   help="comma-separated scheduler names, or sb3:PATH")
+    p.add_argument("--seeds", type=_positive_int, default=10, help="independent runs")
+    p.add_argument("--seed", type=_non_negative_int, default=0, help="first seed")
+    p.add_argument("--horizon", type=_positive_int, default=2000, help="slots averaged per run")
+    p.add_argument("--burn-in", type=_non_negative_int, default=200, help="slots discarded first")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=_cmd_evaluate)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, TypeError) as exc:
+        print(f"matbp: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,101 @@
+"""Policy evaluation on the batched core: R independent runs at once, statistics streamed."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from matbp_envs.core.scheduling import SchedulingModel
+from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng
+from matbp_envs.model import Network
+from matbp_envs.scheduling.relaxed import relaxed_solution
+from matbp_envs.scheduling.schedulers import Scheduler, make_scheduler
+from matbp_envs.evaluation.stats import Summary, summarise
+
+__all__ = ["SchedulingRuns", "simulate_scheduling", "evaluate_scheduling", "PolicyResult"]
+
+
+def _check_counts(horizon, burn_in) -> tuple[int, int]:
+    for name, v, lo in (("horizon", horizon, 1), ("burn_in", burn_in, 0)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+            raise TypeError(f"{name} must be an integer, got {v!r}")
+        if v < lo:
+            raise ValueError(f"{name} must be >= {lo}, got {v}")
+    return int(horizon), int(burn_in)
+
+
+@dataclass(frozen=True)
+class SchedulingRuns:
+    """Per-run results of one scheduler: averages over the slots after the burn-in."""
+
+    policy: str
+    seeds: np.ndarray
+    mean_cost: np.ndarray          # cost per agent and slot
+    attempts_per_slot: np.ndarray
+    max_attempts: int              # largest number of attempts in any slot of any run
+    saturated: int                 # agent-slots spent at the AoI cap
+    enforces_capacity: bool
+
+
+def simulate_scheduling(network: Network, scheduler: Scheduler | str, seeds: Sequence[int],
+                        horizon: int, burn_in: int = 0, max_age: int | None = None) -> SchedulingRuns:
+    """Run ``scheduler`` on ``network`` for every seed (one run each, all batched)."""
+    horizon, burn_in = _check_counts(horizon, burn_in)
+    seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
+    if seeds.size == 0:
+        raise ValueError("seeds must not be empty")
+    if isinstance(scheduler, str):
+        scheduler = make_scheduler(scheduler, network, max_age)
+    model = SchedulingModel(network, max_age=max_age, enforce_capacity=scheduler.enforces_capacity)
+    channel = model.channel_stream([channel_rng(int(s)) for s in seeds])
+    sched = RawStream([scheduler_rng(int(s)) for s in seeds], network.n_agents)
+    scheduler.reset(seeds.size)
+    age = model.initial_age(seeds.size)
+    total_cost = np.zeros(seeds.size)
+    total_attempts = np.zeros(seeds.size)
+    max_attempts = saturated = 0
+    for k in range(burn_in + horizon):
+        scores = scheduler.scores(age, sched)
+        age, out = model.step(age, scores, channel)
+        if k >= burn_in:
+            total_cost += out.cost
+            total_attempts += out.attempts
+        max_attempts = max(max_attempts, int(out.attempts.max()))
+        saturated += int(out.saturated.sum())
+    return SchedulingRuns(scheduler.name or type(scheduler).__name__, seeds, total_cost / horizon,
+                          total_attempts / horizon, max_attempts, saturated,
+                          scheduler.enforces_capacity)
+
+
+@dataclass(frozen=True)
+class PolicyResult:
+    """One row of an evaluation table."""
+
+    policy: str
+    cost: Summary
+    attempts_per_slot: float
+    gap_to_bound: float
+    gap_ci95: float | None
+    feasible: bool
+
+    def as_dict(self) -> dict:
+        return {"policy": self.policy, "mean_cost": self.cost.mean, "ci95": self.cost.ci95,
+                "gap_to_bound": self.gap_to_bound, "gap_ci95": self.gap_ci95,
+                "attempts_per_slot": self.attempts_per_slot, "feasible": self.feasible,
+                "n_runs": self.cost.n_runs}
+
+
+def evaluate_scheduling(network: Network, policies: Sequence[Scheduler | str], seeds: Sequence[int],
+                        horizon: int, burn_in: int = 0, max_age: int | None = None):
+    """Evaluate schedulers; returns (lower bound, list of :class:`PolicyResult`)."""
+    bound = relaxed_solution(network).lower_bound
+    rows = []
+    for policy in policies:
+        runs = simulate_scheduling(network, policy, seeds, horizon, burn_in, max_age)
+        summary = summarise(runs.mean_cost)
+        gap, gap_ci = summary.gap(bound)
+        rows.append(PolicyResult(runs.policy, summary, float(runs.attempts_per_slot.mean()), gap,
+                                 gap_ci, runs.enforces_capacity and runs.max_attempts <= network.capacity))
+    return bound, rows
