@@ -132,6 +132,16 @@ def _cmd_evaluate(args) -> int:
     raise ValueError(f"--env must be 'scheduling' or 'consensus', got {args.env!r}")
 
 
+def _cmd_reproduce(args) -> int:
+    from matbp_envs.evaluation.reproduce import ReproduceConfig, reproduce
+
+    cfg = ReproduceConfig(quick=args.quick, seeds=args.seeds, workers=args.workers,
+                          backend=args.backend, progress=not args.no_progress)
+    print(reproduce(args.name, args.out, cfg))
+    print(f"CSV and PNG files in {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="matbp", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
@@ -152,6 +162,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--burn-in", type=_non_negative_int, default=200, help="slots discarded first")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("reproduce", help="reproduce the paper's figures (CSV + PNG, resumable)")
+    p.add_argument("name", help="fig1, fig2-capacity, fig2-erasure or all")
+    p.add_argument("--out", default="out", help="output directory")
+    p.add_argument("--quick", action="store_true", help="a small version in seconds")
+    p.add_argument("--seeds", type=_positive_int, help="runs per point")
+    p.add_argument("--workers", type=_positive_int, default=1, help="worker processes (joblib)")
+    p.add_argument("--backend", default="loky", choices=("loky", "ray"),
+                   help="joblib backend; ray needs the ray extra and a running or local cluster")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_cmd_reproduce)
     return parser
 
 

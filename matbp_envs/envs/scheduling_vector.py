@@ -1,0 +1,284 @@
+"""Native vector env for ``matbp/Scheduling-v0``: K copies of :class:`SchedulingEnv` as one batch.
+
+The K episodes are the R = K runs of the batched core :class:`~matbp_envs.core.scheduling.SchedulingModel`,
+so one ``step`` is one vectorised numpy slot for all of them (no Python loop over envs, no
+per-env objects).
+
+Registered (by ``matbp_envs``) as the ``vector_entry_point`` of ``matbp/Scheduling-v0``::
+
+    import gymnasium as gym, matbp_envs
+    envs = gym.make_vec("matbp/Scheduling-v0", num_envs=8, vectorization_mode="vector_entry_point",
+                        n_agents=10, capacity_ratio=0.25)
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from matbp_envs.core.scheduling import SchedulingModel
+from matbp_envs.core.streams import channel_rng
+from matbp_envs.envs.scheduling_env import SchedulingEnv, _check_horizon
+from matbp_envs.model import make_network
+
+__all__ = ["SchedulingVectorEnv"]
+
+_STEP_INFO_KEYS = ("cost", "requests", "attempts", "deliveries", "saturated", "slot")
+
+
+def _check_seed(seed) -> int | None:
+    if seed is None:
+        return None
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"seeds must be non-negative integers or None, got {seed!r}")
+    return int(seed)
+
+
+class SchedulingVectorEnv(VectorEnv):
+    """
+    ## Description
+
+    `num_envs` independent copies of `matbp/Scheduling-v0` (see :class:`SchedulingEnv`: the
+    dynamics, spaces, rewards and arguments are the same), stepped as one batch on the batched
+    core. Sub-env j reset with seed s_j draws its erasures and tie-breaks from
+    `matbp_envs.core.streams.channel_rng(s_j)`, exactly the `np_random` of a single
+    `SchedulingEnv` reset with s_j, so the vector env agrees bit for bit with K single envs (in a
+    `SyncVectorEnv` with the same autoreset mode) for the same seeds.
+
+    ## Spaces
+
+    `single_observation_space` / `single_action_space` equal those of `SchedulingEnv`;
+    `observation_space` is `Box(0, high, (K, N, 1 + n_types), float32)` and `action_space`
+    `Box(-1, 1, (K, N), float32)`.
+
+    ## Seeding
+
+    `reset(seed=s)` with an int seeds sub-env j with s + j (as Gymnasium's `SyncVectorEnv` does);
+    a list gives one seed per sub-env (`None` entries keep that sub-env's current stream, or draw a
+    fresh one on first use, as `Env.reset(seed=None)` does). `options={"reset_mask": mask}` resets
+    only the masked sub-envs.
+
+    ## Autoreset: `AutoresetMode.SAME_STEP`
+
+    All sub-envs share the horizon and never terminate, so they all truncate in the same step.
+    Under `NEXT_STEP` every (horizon + 1)-th step would be a dummy step (action ignored, reward 0)
+    for the whole batch, which a learner must mask out and which SB3, like most on-policy
+    learners, cannot. With `SAME_STEP` the truncating step returns the first observation of the
+    next episode, the last observation of the old one in `info["final_obs"]` (an object array,
+    mask `info["_final_obs"]`) and that step's info in `info["final_info"]`, Gymnasium's
+    convention, which is also what SB3's VecEnv API wants (see `matbp_envs.envs.sb3`).
+
+    ## Info
+
+    Gymnasium's vector convention (`key` plus boolean mask `_key`): `cost` (float64), `requests`,
+    `attempts`, `deliveries`, `saturated`, `slot` (int64), exactly as `SyncVectorEnv` would batch
+    the single envs' infos. In the truncating step the top level carries the reset info
+    (`slot` = 0) and the step's info is in `final_info`.
+
+    ## Arguments
+
+    `num_envs` (K, default 1) plus every argument of :class:`SchedulingEnv` (`n_agents`,
+    `capacity`, `capacity_ratio`, `erasure_prob`, `agent_types`, `preset`, `counts`, `horizon`,
+    `max_age`, `network`, `render_mode`). `max_episode_steps`, if given (e.g. by a registration
+    that sets it), truncates at min(`horizon`, `max_episode_steps`), as a `TimeLimit` around the
+    single env would.
+
+    ## Version History
+
+    * v0: initial version.
+    """
+
+    metadata = {"render_modes": ["ansi"], "render_fps": 4, "autoreset_mode": AutoresetMode.SAME_STEP}
+
+    def __init__(self, num_envs: int = 1, n_agents: int = 100, capacity: int | None = None,
+                 capacity_ratio: float | None = None, erasure_prob: float = 0.2,
+                 agent_types=None, preset: str | None = None, counts=None, horizon: int = 1000,
+                 max_age: int | None = None, network=None, render_mode: str | None = None,
+                 max_episode_steps: int | None = None):
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)):
+            raise TypeError(f"num_envs must be an integer, got {num_envs!r}")
+        if num_envs < 1:
+            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        if network is None:
+            network = make_network(n_agents=n_agents, capacity=capacity,
+                                   capacity_ratio=capacity_ratio, erasure_prob=erasure_prob,
+                                   agent_types=agent_types, preset=preset, counts=counts)
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                             f"got {render_mode!r}")
+        self.num_envs = int(num_envs)
+        self.network = network
+        self.model = SchedulingModel(network, max_age=max_age)
+        self.horizon = _check_horizon(horizon)
+        self._limit = self.horizon if max_episode_steps is None else min(
+            self.horizon, _check_horizon(max_episode_steps))
+        self.render_mode = render_mode
+        self.max_age = self.model.max_age
+
+        n, k = network.n_agents, network.n_types
+        self.single_action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
+        high = np.ones((n, 1 + k), dtype=np.float32)
+        high[:, 0] = self.max_age
+        self.single_observation_space = spaces.Box(np.zeros_like(high), high, dtype=np.float32)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+
+        template = np.zeros((n, 1 + k), dtype=np.float32)
+        template[np.arange(n), 1 + network.type_index] = 1.0
+        self._obs_template = np.broadcast_to(template, (self.num_envs, n, 1 + k))
+        self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
+        self._seeds: list[int | None] = [None] * self.num_envs
+        self._age = self.model.initial_age(self.num_envs)
+        self._slot = np.zeros(self.num_envs, dtype=np.int64)
+        self._needs_reset = True
+        self._last: dict[str, Any] = {}
+
+    # -- helpers ---------------------------------------------------------------------------------
+
+    def _observation(self, age: np.ndarray) -> np.ndarray:
+        obs = self._obs_template.copy()
+        obs[:, :, 0] = age
+        return obs
+
+    @property
+    def age(self) -> np.ndarray:
+        """Current AoI of every agent of every sub-env (a copy), shape (K, N)."""
+        return self._age.copy()
+
+    @property
+    def channel_rngs(self) -> tuple[np.random.Generator, ...]:
+        """The sub-envs' channel generators (each is what ``SchedulingEnv.np_random`` would be)."""
+        return tuple(self._rngs)
+
+    @property
+    def np_random_seeds(self) -> tuple[int | None, ...]:
+        """The seed each sub-env was last reset with (None: not seeded explicitly)."""
+        return tuple(self._seeds)
+
+    def _seed_list(self, seed) -> list[int | None]:
+        if seed is None:
+            return [None] * self.num_envs
+        if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+            base = _check_seed(seed)
+            return [base + j for j in range(self.num_envs)]
+        if isinstance(seed, (list, tuple, np.ndarray)):
+            seeds = [_check_seed(s) for s in seed]
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"a list of seeds must have num_envs = {self.num_envs} entries, "
+                                 f"got {len(seeds)}")
+            return seeds
+        raise ValueError(f"seed must be None, an int or a list of num_envs ints, got {seed!r}")
+
+    # -- Gymnasium API ---------------------------------------------------------------------------
+
+    def reset(self, *, seed: int | Sequence[int | None] | None = None,
+              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+        seeds = self._seed_list(seed)
+        mask = np.ones(self.num_envs, dtype=bool)
+        if options is not None:
+            if not isinstance(options, dict):
+                raise TypeError(f"options must be a dict or None, got {type(options).__name__}")
+            if "reset_mask" in options:
+                mask = options["reset_mask"]
+                if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ \
+                        or mask.shape != (self.num_envs,):
+                    raise ValueError(f"options['reset_mask'] must be a bool numpy array of shape "
+                                     f"({self.num_envs},), got {mask!r}")
+                if not mask.any():
+                    raise ValueError("options['reset_mask'] must select at least one sub-env")
+                if self._needs_reset and not mask.all():
+                    raise ValueError("the first reset must reset every sub-env")
+        if isinstance(seed, (int, np.integer)) and mask.all():
+            super().reset(seed=int(seed))
+        for j in np.flatnonzero(mask):
+            if seeds[j] is not None or self._rngs[j] is None:
+                self._rngs[j] = channel_rng(seeds[j])
+                self._seeds[j] = seeds[j]
+        self._age = self._age.copy()
+        self._age[mask] = 0
+        self._slot = self._slot.copy()
+        self._slot[mask] = 0
+        self._needs_reset = False
+        self._last = {}
+        info = {"slot": np.zeros(self.num_envs, dtype=np.int64), "_slot": mask.copy()}
+        return self._observation(self._age), info
+
+    def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
+        if self._needs_reset:
+            raise RuntimeError("call reset() before step()")
+        scores = np.asarray(actions, dtype=np.float32)
+        if scores.shape != self.action_space.shape:
+            raise ValueError(f"actions must have shape {self.action_space.shape}, got {scores.shape}")
+        if not np.all(np.isfinite(scores)):
+            raise ValueError("actions must be finite; got NaN or inf in the scores")
+        scores = np.clip(scores, -1.0, 1.0)
+        age, out = self.model.step(self._age, scores, self._rngs)
+        slot = self._slot + 1
+        truncated = slot >= self._limit
+        terminated = np.zeros(self.num_envs, dtype=bool)
+        rewards = -np.asarray(out.cost, dtype=np.float64)
+        obs = self._observation(age)
+        step_info = {"cost": np.asarray(out.cost, dtype=np.float64),
+                     "requests": np.asarray(out.requests, dtype=np.int64),
+                     "attempts": np.asarray(out.attempts, dtype=np.int64),
+                     "deliveries": np.asarray(out.deliveries, dtype=np.int64),
+                     "saturated": np.asarray(out.saturated, dtype=np.int64),
+                     "slot": slot.copy()}
+        self._last = {key: value.copy() for key, value in step_info.items()}
+        keep = ~truncated
+        info: dict[str, Any] = {}
+        if keep.any():
+            for key in _STEP_INFO_KEYS:
+                value = step_info[key].copy()
+                value[truncated] = 0
+                info[key], info[f"_{key}"] = value, keep.copy()
+        if truncated.any():
+            final_obs = np.full(self.num_envs, None, dtype=object)
+            for j in np.flatnonzero(truncated):
+                final_obs[j] = obs[j].copy()
+            final_info = {}
+            for key in _STEP_INFO_KEYS:
+                value = step_info[key].copy()
+                value[keep] = 0
+                final_info[key], final_info[f"_{key}"] = value, truncated.copy()
+            info["final_obs"], info["_final_obs"] = final_obs, truncated.copy()
+            info["final_info"], info["_final_info"] = final_info, truncated.copy()
+            # Same-step autoreset: the reset keeps each sub-env's channel stream, as
+            # ``Env.reset()`` without a seed does.
+            age[truncated] = 0
+            slot[truncated] = 0
+            obs[truncated] = self._obs_template[truncated]
+            reset_slot = info.get("slot", np.zeros(self.num_envs, dtype=np.int64))
+            reset_slot[truncated] = 0
+            info["slot"], info["_slot"] = reset_slot, np.ones(self.num_envs, dtype=bool)
+        self._age = age
+        self._slot = slot
+        return obs, rewards, terminated, truncated.copy(), info
+
+    def render(self) -> tuple[str, ...] | None:
+        if self.render_mode != "ansi":
+            return None
+        frames = []
+        for j in range(self.num_envs):
+            age = self._age[j]
+            last = {key: value[j] for key, value in self._last.items()}
+            frames.append(
+                f"slot {self._slot[j]}/{self.horizon}  {self.network.describe()}\n"
+                f"AoI mean {age.mean():.2f} max {age.max()}  last slot: cost "
+                f"{last.get('cost', 0):.3f}, attempts {last.get('attempts', 0)}, "
+                f"deliveries {last.get('deliveries', 0)}\n")
+        return tuple(frames)
+
+    def single_env(self, **overrides) -> SchedulingEnv:
+        """A single :class:`SchedulingEnv` with the same network, horizon and AoI cap."""
+        kwargs = dict(network=self.network, horizon=self.horizon, max_age=self.max_age,
+                      render_mode=self.render_mode)
+        kwargs.update(overrides)
+        return SchedulingEnv(**kwargs)
+
+    def __repr__(self) -> str:
+        return f"SchedulingVectorEnv(num_envs={self.num_envs}, {self.network.describe()})"

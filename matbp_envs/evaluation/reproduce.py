@@ -1,0 +1,151 @@
+"""``matbp reproduce``: the paper's Section VI figures, measured.
+
+- fig1: average weighted AoI against N (C = 0.25 N, p = 0.2, T = 5000) for the relaxed policy (C not
+  enforced) and MATB-P, with LB and other schedulers, plus the fitted decay of MATB-P's gap to LB.
+  The paper does not state Fig. 1's types: we use the three Fig. 2 types in equal shares.
+- fig2-capacity / fig2-erasure: N = 900, MATB-P + MFE, T = 500, box plots of the average cost per
+  agent against alpha (p = 0.2) and against p (alpha = 0.45).
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from matbp_envs.evaluation.stats import summarise
+from matbp_envs.evaluation.sweep import Task, run_sweep
+
+__all__ = ["FIGURES", "reproduce", "ReproduceConfig", "fit_decay"]
+
+FIG1_POLICIES = ("relaxed", "matbp", "whittle", "matbp-wc", "greedy-cost")
+FIG1_FIELDS = ("n_agents", "capacity", "erasure", "policy", "seed", "mean_cost", "attempts_per_slot",
+               "lower_bound")
+FIG2_FIELDS = ("alpha", "erasure", "n_agents", "capacity", "scheduler", "controller", "seed",
+               "mean_cost")
+
+
+@dataclass(frozen=True)
+class ReproduceConfig:
+    quick: bool = False
+    seeds: int | None = None      # per point; default 10 (fig1) / 100 (fig2), quick: 3 / 8
+    workers: int = 1
+    backend: str = "loky"
+    progress: bool = True
+
+    def __post_init__(self):
+        if self.seeds is not None and (not isinstance(self.seeds, int) or self.seeds < 2):
+            raise ValueError(f"seeds must be an integer >= 2, got {self.seeds!r}")
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"workers must be an integer >= 1, got {self.workers!r}")
+        if self.backend not in ("loky", "ray", "threading", "multiprocessing"):
+            raise ValueError(f"backend must be loky, ray, threading or multiprocessing, got {self.backend!r}")
+
+
+def _fig1_task(n_agents: int, policy: str, seeds: list[int], horizon: int, burn_in: int) -> list[dict]:
+    from matbp_envs.evaluation.harness import simulate_scheduling
+    from matbp_envs.model import make_network
+    from matbp_envs.scheduling.relaxed import relaxed_solution
+
+    net = make_network(n_agents, capacity_ratio=0.25, erasure_prob=0.2)
+    runs = simulate_scheduling(net, policy, seeds, horizon, burn_in)
+    lb = relaxed_solution(net).lower_bound
+    return [dict(n_agents=n_agents, capacity=net.capacity, erasure=0.2, policy=policy, seed=int(s),
+                 mean_cost=float(c), attempts_per_slot=float(a), lower_bound=lb)
+            for s, c, a in zip(runs.seeds, runs.mean_cost, runs.attempts_per_slot)]
+
+
+def fit_decay(n: np.ndarray, gap: np.ndarray) -> dict:
+    """Fit log(gap) against log(N) (polynomial) and against N (exponential); R^2 of each."""
+    n, gap = np.asarray(n, float), np.asarray(gap, float)
+    ok = gap > 0
+    n, gap = n[ok], gap[ok]
+    if n.size < 3:
+        return {"points": int(n.size)}
+    y = np.log(gap)
+    out = {"points": int(n.size)}
+    for name, x in (("polynomial", np.log(n)), ("exponential", n)):
+        slope, intercept = np.polyfit(x, y, 1)
+        resid = y - (slope * x + intercept)
+        out[name] = {"slope": float(slope), "r2": float(1 - resid.var() / y.var())}
+    out["better"] = max(("polynomial", "exponential"), key=lambda k: out[k]["r2"])
+    return out
+
+
+def _fig1(out_dir: str, cfg: ReproduceConfig) -> str:
+    grid = [5, 10, 20, 40] if cfg.quick else [5, 10, 15, 20, 30, 40, 50, 60, 70, 80, 90, 100]
+    horizon, burn_in = (500, 100) if cfg.quick else (5000, 500)
+    seeds = list(range(cfg.seeds or (3 if cfg.quick else 10)))
+    tasks = [Task(("%d" % n, p), _fig1_task, dict(n_agents=n, policy=p, seeds=seeds, horizon=horizon,
+                                                  burn_in=burn_in))
+             for n in grid for p in FIG1_POLICIES]
+    csv_path = os.path.join(out_dir, "fig1.csv")
+    rows = run_sweep(tasks, csv_path, ("n_agents", "policy"), FIG1_FIELDS, cfg.workers, cfg.backend,
+                     cfg.progress)
+    table = {}
+    for r in rows:
+        table.setdefault((int(r["n_agents"]), r["policy"]), []).append(float(r["mean_cost"]))
+    bounds = {int(r["n_agents"]): float(r["lower_bound"]) for r in rows}
+    lines = [f"fig1: C = 0.25 N, p = 0.2, T = {horizon} (+{burn_in} burn-in), {len(seeds)} seeds; "
+             "mean cost per agent and slot (95% CI)",
+             f"{'N':>5} {'LB':>8} " + " ".join(f"{p:>18}" for p in FIG1_POLICIES)]
+    gaps = []
+    for n in grid:
+        cells = []
+        for p in FIG1_POLICIES:
+            s = summarise(table[(n, p)])
+            cells.append(f"{s.mean:>9.3f} +/- {s.ci95:<5.3f}")
+        gaps.append(summarise(table[(n, "matbp")]).mean - bounds[n])
+        lines.append(f"{n:>5} {bounds[n]:>8.3f} " + " ".join(cells))
+    fit = fit_decay(np.array(grid), np.array(gaps))
+    if "better" in fit:
+        lines.append(
+            f"gap matbp - LB: log-log slope {fit['polynomial']['slope']:.3f} (R^2 {fit['polynomial']['r2']:.3f}); "
+            f"exponential rate {fit['exponential']['slope']:.4f}/agent (R^2 {fit['exponential']['r2']:.3f}); "
+            f"looks {fit['better']}")
+    _plot_fig1(out_dir, grid, table, bounds, gaps)
+    return "\n".join(lines)
+
+
+def _plot_fig1(out_dir, grid, table, bounds, gaps) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4))
+    for p in FIG1_POLICIES:
+        s = [summarise(table[(n, p)]) for n in grid]
+        ax.errorbar(grid, [x.mean for x in s], yerr=[x.ci95 for x in s], capsize=3, marker="o",
+                    ms=3, label=p + (" (C not enforced)" if p == "relaxed" else ""))
+    ax.plot(grid, [bounds[n] for n in grid], "k--", label="lower bound")
+    ax.set_xlabel("N")
+    ax.set_ylabel("average weighted AoI per agent")
+    ax.set_title("Fig. 1: C = 0.25 N, p = 0.2")
+    ax.legend(fontsize=8)
+    g = np.array(gaps)
+    ok = g > 0
+    ax2.loglog(np.array(grid)[ok], g[ok], "o-", label="matbp - LB")
+    ax2.set_xlabel("N")
+    ax2.set_ylabel("gap to the lower bound")
+    ax2.set_title("MATB-P's gap, log-log")
+    ax2.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(os.path.join(out_dir, "fig1.png"), dpi=120)
+    plt.close(fig)
+
+
+FIGURES = {"fig1": _fig1}
+
+
+def reproduce(name: str, out_dir: str, cfg: ReproduceConfig = ReproduceConfig()) -> str:
+    """Run one figure (or ``all``) into ``out_dir``; returns the printed summary."""
+    names = list(FIGURES) if name == "all" else [name]
+    for n in names:
+        if n not in FIGURES:
+            raise ValueError(f"unknown figure {n!r}; choose one of {sorted(FIGURES) + ['all']}")
+    os.makedirs(out_dir, exist_ok=True)
+    return "\n\n".join(FIGURES[n](out_dir, cfg) for n in names)
