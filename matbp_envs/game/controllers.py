@@ -1,0 +1,173 @@
+"""Controllers of the consensus game: batched maps from decoder estimates to controls.
+
+Interface (what the batched consensus core, the PettingZoo env and the harness drive)::
+
+    class Controller:
+        name: str
+        def reset(self, n_runs: int) -> None
+        def control(self, z, age, k) -> U
+            # z: (R, N, n) decoder estimates Z_k after slot k's delivery; age: (R, N) int AoI;
+            # k: slot index; returns U_k, shape (R, N, m)
+
+Agents are ordered by type (as in :class:`~matbp_envs.model.Network`). Every controller here is
+decentralised: agent i's U_k depends only on its own Z_k, its type and k, which is exactly what an
+RL agent of ``consensus_v0`` observes.
+
+| name   | control                                                        |
+|--------|----------------------------------------------------------------|
+| `mfe`  | U_k = -K_1 Z_k - K_2 g_{k+1} (the MFE policy, paper eq. (13))  |
+| `zero` | U_k = 0 (the obvious baseline)                                 |
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+import numpy as np
+
+from matbp_envs.game.mfe import MeanFieldEquilibrium, check_game_dims, mean_field_equilibrium
+from matbp_envs.model import Network
+
+__all__ = ["Controller", "MFEController", "ZeroController", "CONTROLLERS", "make_controller"]
+
+
+class Controller:
+    """Base class: ``control(z, age, k)`` for a batch of R runs of N agents."""
+
+    name = ""
+
+    def __init__(self, network: Network):
+        if not isinstance(network, Network):
+            raise TypeError(f"network must be a Network, got {network!r}")
+        self.network = network
+        self.state_dim, self.control_dim = check_game_dims(network)
+        self.type_index = network.type_index
+        bounds = np.concatenate(([0], np.cumsum(network.counts)))
+        self._slices = [slice(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:])]
+
+    def reset(self, n_runs: int) -> None:
+        """Start of an episode; the controllers here are stateless."""
+
+    def control(self, z: np.ndarray, age: np.ndarray, k: int) -> np.ndarray:
+        raise NotImplementedError
+
+    def act_one(self, z_agent, type_index: int, k: int) -> np.ndarray:
+        """U (m,) for one agent of type ``type_index`` with estimate ``z_agent`` (n,) at slot k."""
+        z_agent = np.asarray(z_agent, dtype=float).reshape(-1)
+        if z_agent.shape != (self.state_dim,):
+            raise ValueError(f"z_agent must have shape ({self.state_dim},), got {np.shape(z_agent)}")
+        if not (0 <= int(type_index) < self.network.n_types):
+            raise ValueError(f"type_index must be in [0, {self.network.n_types}), got {type_index}")
+        return self._control_type(z_agent[None, None, :], int(type_index), k)[0, 0]
+
+    def _control_type(self, z: np.ndarray, t: int, k: int) -> np.ndarray:
+        raise NotImplementedError
+
+    def _check(self, z: np.ndarray, age: np.ndarray | None, k) -> np.ndarray:
+        z = np.asarray(z, dtype=float)
+        N = self.network.n_agents
+        if z.ndim != 3 or z.shape[1:] != (N, self.state_dim):
+            raise ValueError(f"z must have shape (R, {N}, {self.state_dim}), got {z.shape}")
+        if age is not None and np.shape(age) != z.shape[:2]:
+            raise ValueError(f"age must have shape {z.shape[:2]}, got {np.shape(age)}")
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
+            raise ValueError(f"k must be a non-negative integer slot index, got {k!r}")
+        return z
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.network.describe()})"
+
+
+class MFEController(Controller):
+    """The MFE policy U_k = -K_1(phi) Z_k - K_2(phi) g^phi_{k+1}, batched per type.
+
+    Args:
+        network: the game (agents ordered by type; its types must be the equilibrium's).
+        equilibrium: a :class:`~matbp_envs.game.mfe.MeanFieldEquilibrium` of these types; it covers
+            slots k = 0..equilibrium.horizon.
+    """
+
+    name = "mfe"
+
+    def __init__(self, network: Network, equilibrium: MeanFieldEquilibrium):
+        super().__init__(network)
+        if not isinstance(equilibrium, MeanFieldEquilibrium):
+            raise TypeError(f"equilibrium must be a MeanFieldEquilibrium, got {equilibrium!r}")
+        if len(equilibrium.types) != network.n_types or any(
+                a is not b and not _same_type(a, b) for a, b in zip(equilibrium.types, network.types)):
+            raise ValueError("the equilibrium was solved for other types than the network's")
+        self.equilibrium = equilibrium
+        self.horizon = equilibrium.horizon
+        self._K1T = [g.K_1.T.copy() for g in equilibrium.gains]      # (n, m) per type
+        self._offsets = np.ascontiguousarray(equilibrium.offsets)    # (T+1, n_types, m)
+
+    def control(self, z, age, k):
+        z = self._check(z, age, k)
+        self._check_k(k)
+        U = np.empty(z.shape[:2] + (self.control_dim,))
+        for t, sl in enumerate(self._slices):
+            if sl.start == sl.stop:
+                continue
+            np.matmul(z[:, sl, :], self._K1T[t], out=U[:, sl, :])
+            U[:, sl, :] += self._offsets[k, t]
+        np.negative(U, out=U)
+        return U
+
+    def _control_type(self, z, t, k):
+        self._check_k(k)
+        return -(z @ self._K1T[t]) - self._offsets[k, t]
+
+    def _check_k(self, k):
+        if not (0 <= k <= self.horizon):
+            raise ValueError(f"slot k = {k} is beyond the equilibrium's horizon {self.horizon} "
+                             "(solve the MFE with a longer horizon)")
+
+
+class ZeroController(Controller):
+    """U = 0 for every agent."""
+
+    name = "zero"
+
+    def control(self, z, age, k):
+        z = self._check(z, age, k)
+        return np.zeros(z.shape[:2] + (self.control_dim,))
+
+    def _control_type(self, z, t, k):
+        return np.zeros(z.shape[:2] + (self.control_dim,))
+
+
+def _same_type(a, b) -> bool:
+    return all(np.array_equal(getattr(a, f), getattr(b, f))
+               for f in ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov"))
+
+
+def _make_mfe(network: Network, horizon: int, equilibrium: MeanFieldEquilibrium | None = None,
+              **kw) -> MFEController:
+    if equilibrium is None:
+        equilibrium = mean_field_equilibrium(network, horizon, **kw)
+    elif kw:
+        raise ValueError(f"give an equilibrium or solver options, not both (got {sorted(kw)})")
+    elif equilibrium.horizon < horizon:
+        raise ValueError(f"the equilibrium covers {equilibrium.horizon} slots, {horizon} needed")
+    return MFEController(network, equilibrium)
+
+
+def _make_zero(network: Network, horizon: int, **kw) -> ZeroController:
+    if kw:
+        raise ValueError(f"the zero controller takes no options, got {sorted(kw)}")
+    return ZeroController(network)
+
+
+CONTROLLERS: dict[str, Callable[..., Controller]] = {"mfe": _make_mfe, "zero": _make_zero}
+
+
+def make_controller(name: str, network: Network, horizon: int, **kw) -> Controller:
+    """Build a controller by name ("mfe", "zero") for ``network`` over slots 0..horizon.
+
+    For "mfe", ``kw`` goes to :func:`~matbp_envs.game.mfe.mean_field_equilibrium` (tol, method,
+    weights, tail), or pass ``equilibrium=`` to reuse a solved one. By default the MF trajectory
+    uses the network's own shares P(phi) = counts / N.
+    """
+    if name not in CONTROLLERS:
+        raise ValueError(f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)}")
+    return CONTROLLERS[name](network, horizon, **kw)

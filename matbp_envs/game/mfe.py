@@ -1,0 +1,561 @@
+"""The mean-field equilibrium (MFE) of the consensus game (paper Section V, paper-notes section 6).
+
+Per type phi (Proposition 2, with the paper's slips corrected):
+
+    K    = DARE(A, B, Q, R)                      (scipy.linalg.solve_discrete_are)
+    K_2  = (R + B^T K B)^-1 B^T                  (the paper's "K_1" inside the inverse is a slip)
+    K_1  = K_2 K A,        A_cl = A - B K_1
+    U_k  = -K_1 Z_k - K_2 g_{k+1},   g_k = A_cl^T g_{k+1} - Q mu_k = -sum_{j>=k} (A_cl^T)^{j-k} Q mu_j
+
+The decoder error e = X - Z has zero mean whatever the schedule (it is a sum of noises since the
+last delivery, and the scheduler looks at ages only), so the type means obey
+
+    xbar^phi_{k+1} = A_cl xbar^phi_k - B K_2 g^phi_{k+1},    xbar^phi_0 = x0_mean(phi),
+
+independent of the scheduler and of p. The MF operator maps a trajectory mu to
+MF(mu)_k = sum_phi P(phi) xbar^phi_k; the MFE trajectory mu* is its fixed point. MF is affine in mu.
+
+Stacked form. Stack the type means xbar_k (n_types * n) and co-states g_k. The pair obeys the pencil
+E s_{k+1} = M s_k with s = (xbar, g); the bounded (infinite-horizon) solution lies in its stable
+deflating subspace, g_k = G xbar_k, and the means follow xbar_{k+1} = F xbar_k for a constant F
+(:func:`stacked_form`, ordered QZ). mu*_k = W xbar_k alone follows no constant K_3 when there are
+several types (paper-notes section 6); the stacked xbar does.
+
+Finite horizon T (our choice, ``tail="stationary"``, the default): the finite-horizon MFE is the
+*restriction of the infinite-horizon one* to k = 0..T. The future beyond T enters only through
+g_{T+1}, taken from the stacked form (g_{T+1} = G F^{T+1} xbar_0); the MF operator on the horizon is
+then the paper's operator with that fixed tail, and its fixed point is xbar_k = F^k xbar_0.
+``tail="truncate"`` instead sets mu_j = 0 beyond T (g_{T+1} = 0, g_k = -sum_{j=k}^{T} ...); it agrees
+with the stacked form away from the horizon's end and differs within a few closed-loop time
+constants of T.
+
+Solvers: ``method="direct"`` eliminates the two-point boundary-value problem exactly (a backward
+sweep g_k = P_k xbar_k, P_{T+1} = G or 0; with the stationary tail P_k = G, i.e. the stacked form);
+``method="picard"`` iterates mu <- MF(mu) to ``tol``. Either way the reported ``residual`` is
+sup_k ||mu_k - MF(mu)_k||_inf with MF applied explicitly (backward sum, forward recursion).
+
+Assumption 3 (the paper's contraction condition) is only checked and warned about
+(:class:`AssumptionWarning`): it fails for the paper's own example (max ||A_cl|| = 0.881, sum term
+0.493), while the operator still contracts (:func:`mf_operator_norm`, about 0.49 on 500 slots).
+The operator's initial-condition part A_cl^k x0 does not depend on mu, so the ||A_cl|| term of the
+assumption is not needed for a contraction: for scalar types the induced inf-norm of MF's linear
+part tends (T -> infinity) to exactly the sum term sum_phi |Q| |B K_2| (1 - |A_cl|)^-2 P(phi)
+(0.492556 for the paper preset, both ways, tested).
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from dataclasses import dataclass
+from functools import lru_cache
+
+import numpy as np
+import scipy.linalg
+
+from matbp_envs.model import AgentType, Network
+
+__all__ = [
+    "AssumptionWarning", "LQGains", "lq_gains", "dare_gains", "Assumption3", "assumption3",
+    "StackedForm", "stacked_form", "MeanFieldEquilibrium", "mean_field_equilibrium",
+    "mf_operator_norm", "check_game_dims", "resolve_types",
+]
+
+
+class AssumptionWarning(UserWarning):
+    """A sufficient condition of the paper (Assumption 3) fails; the result is still computed."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Per-type LQ gains
+
+
+@dataclass(frozen=True, eq=False)
+class LQGains:
+    """Stationary LQ tracking gains of one type (paper Proposition 2, corrected).
+
+    Attributes:
+        K: stabilising DARE solution (n x n).
+        K_1: state feedback (m x n), K_2 K A.
+        K_2: co-state gain (m x n), (R + B^T K B)^-1 B^T.
+        A_cl: closed loop A - B K_1 (n x n), Schur stable.
+        H: R + B^T K B (m x m), the curvature of the Q-function in U.
+    """
+
+    K: np.ndarray
+    K_1: np.ndarray
+    K_2: np.ndarray
+    A_cl: np.ndarray
+    H: np.ndarray
+
+    @property
+    def spectral_radius(self) -> float:
+        """rho(A_cl) < 1."""
+        return float(np.max(np.abs(np.linalg.eigvals(self.A_cl))))
+
+
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a = np.array(a, dtype=float)
+    a.setflags(write=False)
+    return a
+
+
+def dare_gains(A, B, Q, R, label: str = "") -> LQGains:
+    """LQ gains for explicit matrices (used with the best response's weight (1-1/N)^2 Q).
+
+    Raises ValueError if (A, B) is not stabilisable (PBH test on the eigenvalues with |lambda| >= 1),
+    R is not positive definite, or the DARE has no stabilising solution.
+    """
+    A, B, Q, R = (np.atleast_2d(np.asarray(x, dtype=float)) for x in (A, B, Q, R))
+    n, m = B.shape
+    what = f"type {label}: " if label else ""
+    try:
+        np.linalg.cholesky(R)
+    except np.linalg.LinAlgError:
+        raise ValueError(f"{what}R must be positive definite, got {R.tolist()}") from None
+    scale = max(1.0, float(np.abs(A).max()), float(np.abs(B).max()))
+    for lam in np.linalg.eigvals(A):
+        if abs(lam) >= 1.0 - 1e-12:
+            pbh = np.hstack([A - lam * np.eye(n), B])
+            sv = np.linalg.svd(pbh, compute_uv=False)
+            if sv[n - 1] <= 1e-10 * scale:
+                raise ValueError(
+                    f"{what}(A, B) is not stabilisable: the mode lambda = {lam:.6g} "
+                    f"(|lambda| = {abs(lam):.6g} >= 1) is uncontrollable (PBH rank test), so no "
+                    "feedback stabilises it and the DARE has no stabilising solution")
+    try:
+        K = scipy.linalg.solve_discrete_are(A, B, Q, R)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        raise ValueError(
+            f"{what}the DARE has no stabilising solution ({exc}); check that (A, Q^(1/2)) has no "
+            "unobservable mode on the unit circle") from None
+    if not np.all(np.isfinite(K)):
+        raise ValueError(f"{what}the DARE returned a non-finite solution")
+    K = 0.5 * (K + K.T)
+    H = R + B.T @ K @ B
+    K_2 = np.linalg.solve(H, B.T)
+    K_1 = K_2 @ K @ A
+    A_cl = A - B @ K_1
+    rho = float(np.max(np.abs(np.linalg.eigvals(A_cl))))
+    riccati = A.T @ K @ A - A.T @ K @ B @ K_1 + Q - K
+    if rho >= 1.0 or np.abs(riccati).max() > 1e-8 * max(1.0, float(np.abs(K).max())):
+        raise ValueError(
+            f"{what}the DARE solution is not stabilising (rho(A_cl) = {rho:.6g}, Riccati residual "
+            f"{np.abs(riccati).max():.3g}); check that (A, Q^(1/2)) is detectable")
+    return LQGains(K=_frozen(K), K_1=_frozen(K_1), K_2=_frozen(K_2), A_cl=_frozen(A_cl), H=_frozen(H))
+
+
+@lru_cache(maxsize=256)
+def lq_gains(agent_type: AgentType) -> LQGains:
+    """DARE gains K, K_1, K_2, A_cl of one agent type (cached per type object)."""
+    if not isinstance(agent_type, AgentType):
+        raise TypeError(f"agent_type must be an AgentType, got {agent_type!r}")
+    return dare_gains(agent_type.A, agent_type.B, agent_type.Q, agent_type.R, agent_type.label)
+
+
+# ---------------------------------------------------------------------------------------------
+# Types, weights, dimensions
+
+
+def resolve_types(types, weights=None) -> tuple[tuple[AgentType, ...], np.ndarray]:
+    """(types, P(phi)) from a Network (P = counts / N), one AgentType, or a sequence of them.
+
+    For a sequence the weights default to the types' shares (which must then sum to 1); a single
+    type has weight 1. Explicit ``weights`` override both (non-negative, summing to 1).
+    """
+    if isinstance(types, Network):
+        net = types
+        types = net.types
+        default = np.array(net.counts, dtype=float) / net.n_agents
+    else:
+        if isinstance(types, AgentType):
+            types = (types,)
+        types = tuple(types)
+        if not types or not all(isinstance(t, AgentType) for t in types):
+            raise TypeError(f"types must be a Network, an AgentType or a sequence of them, got {types!r}")
+        default = np.ones(1) if len(types) == 1 else np.array([t.share for t in types], dtype=float)
+    w = default if weights is None else np.asarray(weights, dtype=float).reshape(-1)
+    if w.shape != (len(types),):
+        raise ValueError(f"weights must have one entry per type ({len(types)}), got {np.shape(weights)}")
+    if not np.all(np.isfinite(w)) or np.any(w < 0) or not math.isclose(w.sum(), 1.0, abs_tol=1e-9):
+        raise ValueError(f"weights (population shares P(phi)) must be >= 0 and sum to 1, got "
+                         f"{w.tolist()}; pass weights= explicitly for types whose shares do not")
+    return types, w / w.sum()
+
+
+def check_game_dims(network_or_types) -> tuple[int, int]:
+    """(n, m) shared by all types of a game; ValueError naming the types if they differ.
+
+    The consensus cost ||X_i - mu^N||_Q compares states of different types, so every type needs the
+    same state dimension n; the batched controllers also need one control dimension m.
+    """
+    types = network_or_types.types if isinstance(network_or_types, Network) else (
+        (network_or_types,) if isinstance(network_or_types, AgentType) else tuple(network_or_types))
+    dims = [(t.state_dim, t.control_dim) for t in types]
+    if len(set(dims)) > 1:
+        listing = ", ".join(f"type {i} ({t.label}): n={d[0]}, m={d[1]}"
+                            for i, (t, d) in enumerate(zip(types, dims)))
+        raise ValueError(f"all types of a game must share the state dimension n and the control "
+                         f"dimension m; got {listing}")
+    return dims[0]
+
+
+# ---------------------------------------------------------------------------------------------
+# Assumption 3
+
+
+@dataclass(frozen=True)
+class Assumption3:
+    """The paper's Assumption 3: ||A_cl(phi)|| + sum_phi' ||Q|| ||B K_2|| (1-||A_cl||)^-2 P(phi') < 1.
+
+    Norms are spectral norms. ``value`` = max_phi ||A_cl(phi)|| + ``sum_term``; ``holds`` iff < 1.
+    """
+
+    value: float
+    holds: bool
+    acl_norms: tuple[float, ...]
+    sum_term: float
+
+    @property
+    def max_acl_norm(self) -> float:
+        return max(self.acl_norms)
+
+
+def assumption3(types, weights=None) -> Assumption3:
+    """Evaluate Assumption 3 (Section V) for the types (and shares) of a game."""
+    types, w = resolve_types(types, weights)
+    norms, total = [], 0.0
+    for t, p in zip(types, w):
+        gains = lq_gains(t)
+        a = float(np.linalg.norm(gains.A_cl, 2))
+        norms.append(a)
+        if p > 0:
+            bk = float(np.linalg.norm(t.B @ gains.K_2, 2))
+            q = float(np.linalg.norm(t.Q, 2))
+            total += math.inf if a >= 1.0 else q * bk / (1.0 - a) ** 2 * p
+    value = max(norms) + total
+    return Assumption3(value=float(value), holds=bool(value < 1.0), acl_norms=tuple(norms),
+                       sum_term=float(total))
+
+
+# ---------------------------------------------------------------------------------------------
+# Stacked stationary form
+
+
+@dataclass(frozen=True, eq=False)
+class StackedForm:
+    """Infinite-horizon MFE in stacked form: xbar_{k+1} = F xbar_k, g_k = G xbar_k.
+
+    xbar stacks the type means (type-major, n_types * n); G stacks the co-states the same way.
+    ``eigenvalues`` are F's (the stable generalised eigenvalues of the pencil).
+    """
+
+    F: np.ndarray
+    G: np.ndarray
+    eigenvalues: np.ndarray
+
+
+def _blocks(types, gains):
+    n = types[0].state_dim
+    p = len(types)
+    Acl = np.zeros((p * n, p * n))
+    Hb = np.zeros((p * n, p * n))
+    for i, (t, g) in enumerate(zip(types, gains)):
+        sl = slice(i * n, (i + 1) * n)
+        Acl[sl, sl] = g.A_cl
+        Hb[sl, sl] = t.B @ g.K_2
+    return Acl, Hb
+
+
+def _qw(types, w) -> np.ndarray:
+    """Stacked Q(phi) W with W = [P(1) I, ..., P(p) I] (mu = W xbar)."""
+    n = types[0].state_dim
+    Wm = np.kron(w[None, :], np.eye(n))
+    return np.vstack([t.Q @ Wm for t in types])
+
+
+def stacked_form(types, weights=None) -> StackedForm:
+    """F and G of the infinite-horizon MFE by ordered QZ on E s_{k+1} = M s_k, s = (xbar, g).
+
+    E = [[I, blkdiag(B K_2)], [0, blkdiag(A_cl)^T]],  M = [[blkdiag(A_cl), 0], [Q W, I]].
+    Raises ValueError when the pencil has not exactly n_types * n eigenvalues strictly inside the
+    unit circle (no decaying stationary solution: e.g. a single type with A = 1, whose mean stays
+    put), or when the stable subspace is not a graph over xbar.
+    """
+    types, w = resolve_types(types, weights)
+    n, _ = check_game_dims(types)
+    gains = [lq_gains(t) for t in types]
+    d = len(types) * n
+    Acl, Hb = _blocks(types, gains)
+    I, Z0 = np.eye(d), np.zeros((d, d))
+    E = np.block([[I, Hb], [Z0, Acl.T]])
+    M = np.block([[Acl, Z0], [_qw(types, w), I]])
+    AA, BB, alpha, beta, _, Zq = scipy.linalg.ordqz(M, E, sort="iuc", output="real")
+    with np.errstate(divide="ignore", invalid="ignore"):
+        mod = np.where(np.abs(beta) > 0, np.abs(alpha) / np.abs(beta), np.inf)
+    n_stable = int(np.sum(mod < 1.0 - 1e-9))
+    n_unit = int(np.sum(np.abs(mod - 1.0) <= 1e-9))
+    if n_stable != d:
+        raise ValueError(
+            f"the MFE pencil has {n_stable} eigenvalues strictly inside the unit circle and {n_unit} "
+            f"on it, {d} needed: no decaying stationary stacked form exists for these types "
+            "(use tail='truncate' for a finite horizon)")
+    Z11, Z21 = Zq[:d, :d], Zq[d:, :d]
+    if np.linalg.cond(Z11) > 1e12:
+        raise ValueError("the stable deflating subspace of the MFE pencil is not a graph over the "
+                         "type means (Z11 singular): no stacked form g = G xbar")
+    Z11inv = np.linalg.inv(Z11)
+    F = Z11 @ np.linalg.solve(BB[:d, :d], AA[:d, :d]) @ Z11inv
+    G = Z21 @ Z11inv
+    # F from G through the forward equation (I + Hb G) F = Acl; check the backward one
+    F = np.linalg.solve(I + Hb @ G, Acl)
+    res = np.abs(Acl.T @ G @ F - _qw(types, w) - G).max()
+    if not np.isfinite(res) or res > 1e-8 * max(1.0, float(np.abs(G).max())):
+        raise ValueError(f"the stacked MFE form is inaccurate (residual {res:.3g})")
+    ev = np.linalg.eigvals(F)
+    ev = ev[np.argsort(-np.abs(ev))]
+    return StackedForm(F=_frozen(F), G=_frozen(G), eigenvalues=ev)
+
+
+# ---------------------------------------------------------------------------------------------
+# The MF operator on a finite horizon
+
+
+def _backward_g(AclT, Q, mu, g_tail):
+    """g_k = A_cl^T g_{k+1} - Q mu_k, k = T..0, from g_{T+1} = g_tail. Shapes (p,n,n),(p,n,n),(T+1,n)."""
+    T1 = mu.shape[0]
+    g = np.empty((T1 + 1,) + g_tail.shape)
+    g[T1] = g_tail
+    Qmu = np.einsum("pij,kj->kpi", Q, mu)
+    for k in range(T1 - 1, -1, -1):
+        g[k] = np.einsum("pij,pj->pi", AclT, g[k + 1]) - Qmu[k]
+    return g
+
+
+def _forward_x(Acl, Hb, x0, g):
+    """xbar_{k+1} = A_cl xbar_k - B K_2 g_{k+1}, k = 0..T-1."""
+    T1 = g.shape[0] - 1
+    x = np.empty((T1,) + x0.shape)
+    x[0] = x0
+    Hg = np.einsum("pij,kpj->kpi", Hb, g)
+    for k in range(T1 - 1):
+        x[k + 1] = np.einsum("pij,pj->pi", Acl, x[k]) - Hg[k + 1]
+    return x
+
+
+@dataclass(frozen=True, eq=False)
+class MeanFieldEquilibrium:
+    """The MFE restricted to slots k = 0..horizon (see the module docstring for the tail).
+
+    Attributes:
+        types, weights: the game's types and P(phi).
+        horizon: T; mu and xbar hold k = 0..T, g holds k = 0..T+1 (the controller uses g_{k+1}).
+        tail: "stationary" (restriction of the infinite-horizon MFE) or "truncate" (mu = 0 past T).
+        method: "direct" or "picard"; iterations: Picard iterations (0 for direct).
+        gains: LQGains per type.
+        mu: (T+1, n) MF trajectory mu*_k = sum_phi P(phi) xbar^phi_k.
+        xbar: (T+1, n_types, n) type means.
+        g: (T+2, n_types, n) co-states.
+        g_tail: (n_types, n) the fixed g_{T+1} of the tail (G F^{T+1} xbar_0, or 0 if truncated).
+        residual: sup_k ||mu_k - MF(mu)_k||_inf.
+        F, G: stacked form (None if it does not exist), eigenvalues: F's eigenvalues.
+        assumption: Assumption 3 evaluated for these types.
+    """
+
+    types: tuple[AgentType, ...]
+    weights: np.ndarray
+    horizon: int
+    tail: str
+    method: str
+    iterations: int
+    gains: tuple[LQGains, ...]
+    mu: np.ndarray
+    xbar: np.ndarray
+    g: np.ndarray
+    g_tail: np.ndarray
+    residual: float
+    F: np.ndarray | None
+    G: np.ndarray | None
+    eigenvalues: np.ndarray | None
+    assumption: Assumption3
+
+    @property
+    def n_types(self) -> int:
+        return len(self.types)
+
+    @property
+    def state_dim(self) -> int:
+        return self.mu.shape[1]
+
+    @property
+    def offsets(self) -> np.ndarray:
+        """K_2 g_{k+1} per slot and type, shape (T+1, n_types, m): U_k = -K_1 Z_k - offsets[k]."""
+        K2 = np.stack([gn.K_2 for gn in self.gains])
+        return np.einsum("pij,kpj->kpi", K2, self.g[1:])
+
+    def operator(self, mu: np.ndarray) -> np.ndarray:
+        """The MF operator on the horizon (same tail g_{T+1}): mu -> sum_phi P(phi) xbar^phi."""
+        mu = np.asarray(mu, dtype=float).reshape(self.horizon + 1, self.state_dim)
+        x, _ = _apply_operator(self.types, self.gains, mu, self.g_tail)
+        return np.einsum("p,kpi->ki", self.weights, x)
+
+
+def _apply_operator(types, gains, mu, g_tail):
+    AclT = np.stack([g.A_cl.T for g in gains])
+    Acl = np.stack([g.A_cl for g in gains])
+    Hb = np.stack([t.B @ g.K_2 for t, g in zip(types, gains)])
+    Q = np.stack([t.Q for t in types])
+    x0 = np.stack([t.x0_mean for t in types])
+    g = _backward_g(AclT, Q, mu, g_tail)
+    return _forward_x(Acl, Hb, x0, g), g
+
+
+def _check_horizon(horizon) -> int:
+    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)):
+        raise TypeError(f"horizon must be an integer, got {horizon!r}")
+    if horizon < 1:
+        raise ValueError(f"horizon must be >= 1, got {horizon}")
+    return int(horizon)
+
+
+def mean_field_equilibrium(types, horizon: int, tol: float = 1e-12, method: str = "direct",
+                           weights=None, tail: str = "stationary",
+                           max_iter: int = 100_000) -> MeanFieldEquilibrium:
+    """Solve the MFE on slots 0..horizon.
+
+    Args:
+        types: a Network (P(phi) = counts / N), an AgentType, or a sequence of AgentType (shares).
+        horizon: T >= 1.
+        tol: Picard stops when sup-norm change < tol (the residual is reported in any case).
+        method: "direct" (exact elimination) or "picard" (fixed-point iteration of MF).
+        weights: P(phi), overriding the default.
+        tail: "stationary" (default: restriction of the infinite-horizon MFE) or "truncate".
+        max_iter: Picard iteration cap (a RuntimeWarning if reached; never an error).
+
+    Warns AssumptionWarning when the paper's Assumption 3 fails (it does for the paper preset).
+    """
+    horizon = _check_horizon(horizon)
+    if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
+        raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+    if method not in ("direct", "picard"):
+        raise ValueError(f"method must be 'direct' or 'picard', got {method!r}")
+    if tail not in ("stationary", "truncate"):
+        raise ValueError(f"tail must be 'stationary' or 'truncate', got {tail!r}")
+    types, w = resolve_types(types, weights)
+    n, _ = check_game_dims(types)
+    gains = tuple(lq_gains(t) for t in types)
+    a3 = assumption3(types, w)
+    if not a3.holds:
+        warnings.warn(
+            f"Assumption 3 fails: max ||A_cl|| = {a3.max_acl_norm:.4g}, sum term "
+            f"{a3.sum_term:.4g}, total {a3.value:.4g} >= 1; the MFE is computed anyway and its "
+            "residual reported (the condition is sufficient, not necessary)",
+            AssumptionWarning, stacklevel=2)
+    p = len(types)
+    x0 = np.stack([t.x0_mean for t in types])
+    try:
+        sf = stacked_form(types, w)
+    except ValueError:
+        if tail == "stationary":
+            raise
+        sf = None
+    T1 = horizon + 1
+    if sf is not None:
+        x_stack = np.empty((T1 + 1, p * n))
+        x_stack[0] = x0.reshape(-1)
+        for k in range(T1):
+            x_stack[k + 1] = sf.F @ x_stack[k]
+    if tail == "stationary":
+        g_tail = (sf.G @ x_stack[T1]).reshape(p, n)
+    else:
+        g_tail = np.zeros((p, n))
+    iterations = 0
+    if method == "direct":
+        if tail == "stationary":
+            xbar = x_stack[:T1].reshape(T1, p, n)
+        else:
+            xbar = _sweep(types, gains, w, x0, horizon)
+        mu = np.einsum("p,kpi->ki", w, xbar)
+    else:
+        mu = np.broadcast_to(w @ x0, (T1, n)).copy()
+        for iterations in range(1, max_iter + 1):
+            x, _ = _apply_operator(types, gains, mu, g_tail)
+            new = np.einsum("p,kpi->ki", w, x)
+            step = float(np.abs(new - mu).max())
+            mu = new
+            if not np.isfinite(step):
+                warnings.warn("Picard iteration diverged (non-finite iterate); use method='direct'",
+                              RuntimeWarning, stacklevel=2)
+                break
+            if step < tol:
+                break
+        else:
+            warnings.warn(f"Picard iteration did not reach tol = {tol:g} in {max_iter} iterations "
+                          f"(last change {step:.3g})", RuntimeWarning, stacklevel=2)
+    # the equilibrium's own xbar, g, and residual through the explicit operator
+    x, g = _apply_operator(types, gains, mu, g_tail)
+    mf = np.einsum("p,kpi->ki", w, x)
+    residual = float(np.abs(mu - mf).max())
+    if method == "picard":
+        xbar = x
+    return MeanFieldEquilibrium(
+        types=types, weights=_frozen(w), horizon=horizon, tail=tail, method=method,
+        iterations=iterations, gains=gains, mu=_frozen(mu), xbar=_frozen(xbar), g=_frozen(g),
+        g_tail=_frozen(g_tail), residual=residual,
+        F=None if sf is None else sf.F, G=None if sf is None else sf.G,
+        eigenvalues=None if sf is None else sf.eigenvalues, assumption=a3)
+
+
+def _sweep(types, gains, w, x0, horizon):
+    """Exact elimination of the boundary-value problem with g_{T+1} = 0 (tail='truncate')."""
+    p, n = x0.shape
+    d = p * n
+    Acl, Hb = _blocks(types, gains)
+    Qw = _qw(types, w)
+    P = np.zeros((d, d))
+    Fk = np.empty((horizon, d, d))
+    I = np.eye(d)
+    # g_{k+1} = P_{k+1} xbar_{k+1}  =>  xbar_{k+1} = (I + Hb P_{k+1})^-1 Acl xbar_k = F_k xbar_k
+    for k in range(horizon, -1, -1):
+        F = np.linalg.solve(I + Hb @ P, Acl)
+        if k < horizon:
+            Fk[k] = F
+        P = Acl.T @ P @ F - Qw
+    x = np.empty((horizon + 1, d))
+    x[0] = x0.reshape(-1)
+    for k in range(horizon):
+        x[k + 1] = Fk[k] @ x[k]
+    return x.reshape(horizon + 1, p, n)
+
+
+def mf_operator_norm(eq: MeanFieldEquilibrium) -> float:
+    """Induced inf-norm of the linear part of the MF operator on eq's horizon (dense; small n*T).
+
+    The paper-notes report about 0.49 for the paper preset on 500 slots: the operator contracts
+    although Assumption 3 fails.
+    """
+    T1, n = eq.horizon + 1, eq.state_dim
+    if T1 * n > 4000:
+        raise ValueError(f"horizon * n = {T1 * n} too large for the dense operator (max 4000)")
+    L = np.zeros((T1 * n, T1 * n))
+    for t, gn, pw in zip(eq.types, eq.gains, eq.weights):
+        if pw == 0:
+            continue
+        # powers of A_cl: Pw[d] = A_cl^d
+        Pw = np.empty((T1 + 1, n, n))
+        Pw[0] = np.eye(n)
+        for d in range(1, T1 + 1):
+            Pw[d] = gn.A_cl @ Pw[d - 1]
+        # Gm[j, l]: g_j = -sum_{l>=j} (A_cl^T)^(l-j) Q mu_l, j = 1..T (g_{T+1} is the fixed tail)
+        j = np.arange(1, T1)[:, None]
+        l = np.arange(T1)[None, :]
+        dl = np.clip(l - j, 0, None)
+        Gm = -np.einsum("jlba,bc->jlac", Pw[dl], t.Q) * (l >= j)[..., None, None]
+        # Xm[k, j]: xbar_k = -sum_{j<k} A_cl^(k-1-j) B K_2 g_{j+1}, k = 0..T, j = 0..T-1
+        k = np.arange(T1)[:, None]
+        jj = np.arange(T1 - 1)[None, :]
+        dk = np.clip(k - 1 - jj, 0, None)
+        Xm = -np.einsum("kjab,bc->kjac", Pw[dk], t.B @ gn.K_2) * (jj < k)[..., None, None]
+        Lphi = np.einsum("kjab,jlbc->kalc", Xm, Gm, optimize=True).reshape(T1 * n, T1 * n)
+        L += pw * Lphi
+    return float(np.abs(L).sum(axis=1).max())

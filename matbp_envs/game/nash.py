@@ -1,0 +1,414 @@
+"""Epsilon-Nash, measured: exploitability of the MFE policy in the N-agent game (Section V, Thm 4).
+
+For each N and type phi: fix the N-1 others on the MFE policy; agent i (of type phi) plays either
+the MFE policy or its best response (BR). Exploitability eps = J_i(MFE) - J_i(BR) >= 0, computed
+from exact mean/covariance recursions (no Monte Carlo).
+
+Information structure. Agent i's BR is taken over policies adapted to its *own* decoder history
+(Z_i, its AoI, k): the decentralised structure of the MFG, and what an RL agent of consensus_v0
+observes (not the paper's centralised I^{C_i}, which would let it track the others' noise).
+The others' states are then independent of agent i's information, and with
+mu^N = (1/N) sum_j X_j,
+
+    ||X_i - mu^N||_Q^2 = ||X_i - r_k||^2_{Q'} + (others' fluctuation, policy-independent),
+    Q' = (1 - 1/N)^2 Q,   r_k = sum_{j != i} xbar^{phi_j}_k / (N - 1),
+
+so the BR is an LQ tracking problem with weight Q' and reference r (paper-notes section 6). The
+others' means xbar^phi_k are the MFE type means (their mean dynamics do not depend on the
+schedule); beyond the horizon they follow the stacked form xbar_{k+1} = F xbar_k.
+
+Decoder. The scheduler looks at ages only, so agent i's AoI process is exogenous to its control;
+the error e = X - Z is zero-mean, orthogonal to Z, with covariance a function of the AoI, and the
+innovation delta_k = Z_k - A Z_{k-1} - B U_{k-1} is a martingale difference. Certainty equivalence
+then makes the BR linear in Z with deterministic gains, and both costs depend on the schedule only
+through D_k = Cov(delta_k) and E_k = Cov(e_k) (:class:`DeliveryMoments`). ``information="full"``:
+Z = X (every slot delivers; D_0 = x0_cov, D_k = C_W, E_k = 0): exact LQ. ``"decoder"``: agent i's AoI
+follows the *relaxed* policy of Proposition 1 (randomised threshold, independent of the others),
+solved exactly as a Markov chain; this ignores the hard-capacity coupling of MATB-P, which
+vanishes as N grows (Section IV). Any other AoI law enters through ``moments=`` (e.g.
+:func:`delivery_moments_from_ages` on simulated MATB-P ages). Slot convention as in
+``matbp_envs.core.consensus``: the BS schedules from tau_k, a delivery in slot k sets Z_k = X_k,
+the age seen with Z_k is tau_{k+1}, and the decoder's prior is Z = x0_mean (``z_prior="mean"``).
+
+Horizon. The paper's game has an infinite horizon; on a window of T slots we value the future
+after T by the BR problem's own infinite-horizon value function V'(Z_T) = Z_T^T K' Z_T + 2 g'_T^T Z_T
+(``terminal="value"``, default). Then the BR is the stationary BR policy U = -K'_1 Z - K'_2 g'_{k+1},
+eps >= 0 exactly, eps = 0 at N = infinity, and no end-of-horizon effect enters.
+``terminal="none"`` is the literal T-slot game (BR by a time-varying Riccati sweep); there eps
+contains an O(1/T) horizon effect that does not vanish with N.
+
+eps is reported per slot: (total over the window, terminal included) / T.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Sequence
+
+import numpy as np
+
+from matbp_envs.game.mfe import (MeanFieldEquilibrium, check_game_dims, dare_gains,
+                                 mean_field_equilibrium, resolve_types)
+from matbp_envs.model import AgentType, Network, make_network
+
+__all__ = ["DeliveryMoments", "full_information_moments", "relaxed_delivery_moments",
+           "delivery_moments_from_ages", "Exploitability", "exploitability", "policy_cost",
+           "best_response"]
+
+
+@dataclass(frozen=True, eq=False)
+class DeliveryMoments:
+    """How the schedule enters agent i's costs, per slot k = 0..T.
+
+    D[k] = Cov(delta_k), the innovation Z_k - A Z_{k-1} - B U_{k-1} (D[0] = Cov(Z_0));
+    E[k] = Cov(e_k), e_k = X_k - Z_k. Shapes (T+1, n, n).
+    """
+
+    D: np.ndarray
+    E: np.ndarray
+
+
+def _error_covs(agent_type: AgentType, size: int) -> np.ndarray:
+    """P(a) = sum_{l=1..a} A^{l-1} C_W (A^{l-1})^T for a = 0..size-1."""
+    A, C = agent_type.A, agent_type.C_W
+    n = A.shape[0]
+    P = np.zeros((size, n, n))
+    for a in range(1, size):
+        P[a] = A @ P[a - 1] @ A.T + C
+    return P
+
+
+def full_information_moments(agent_type: AgentType, horizon: int) -> DeliveryMoments:
+    """Z = X at every slot: D_0 = x0_cov, D_k = C_W, E_k = 0."""
+    n = agent_type.state_dim
+    D = np.broadcast_to(agent_type.C_W, (horizon + 1, n, n)).copy()
+    D[0] = agent_type.x0_cov
+    return DeliveryMoments(D=D, E=np.zeros((horizon + 1, n, n)))
+
+
+def relaxed_delivery_moments(agent_type: AgentType, p: float, kappa: int, eta: float,
+                             horizon: int) -> DeliveryMoments:
+    """Exact moments under the randomised threshold policy (attempt if tau > kappa, w.p. eta at
+    tau == kappa), erasure p, tau_0 = 0, decoder prior x0_mean: a Markov chain on the age.
+
+    Ages beyond a cap M with (max(p, p rho(A)^2))^(M - kappa) < 1e-30 are lumped at M.
+    """
+    if not (0.0 <= p < 1.0):
+        raise ValueError(f"p must be in [0, 1), got {p}")
+    if p * agent_type.spectral_radius ** 2 >= 1.0:
+        raise ValueError(f"type {agent_type.label}: p * rho(A)^2 >= 1, the error covariance diverges")
+    decay = max(p, p * agent_type.spectral_radius ** 2)
+    extra = 2 if decay == 0.0 else int(math.ceil(30 * math.log(10) / -math.log(decay))) + 2
+    M = int(kappa) + extra
+    P = _error_covs(agent_type, M + 2)
+    ages = np.arange(M + 1)
+    attempt = np.where(ages > kappa, 1.0, np.where(ages == kappa, float(eta), 0.0))
+    succ = attempt * (1.0 - p)
+    n = agent_type.state_dim
+    A, S0 = agent_type.A, agent_type.x0_cov
+    D = np.empty((horizon + 1, n, n))
+    E = np.empty((horizon + 1, n, n))
+    ever = np.zeros(M + 1)      # P(tau_k = t, some delivery before slot k)
+    never = 1.0                 # P(no delivery before slot k); then tau_k = k
+    C0 = S0.copy()              # Cov of X_k - x0 propagated: A^k S0 A^k^T + P(k)
+    for k in range(horizon + 1):
+        s_never = succ[min(k, M)]
+        D[k] = np.einsum("t,tij->ij", ever * succ, P[1:M + 2]) + never * s_never * C0
+        E[k] = np.einsum("t,tij->ij", ever * (1.0 - succ), P[1:M + 2]) + never * (1 - s_never) * C0
+        new = np.zeros(M + 1)
+        new[0] = (ever * succ).sum() + never * s_never
+        stay = ever * (1.0 - succ)
+        new[1:] = stay[:-1]
+        new[M] += stay[M]
+        ever = new
+        never *= 1.0 - s_never
+        C0 = A @ C0 @ A.T + agent_type.C_W
+    return DeliveryMoments(D=D, E=E)
+
+
+def delivery_moments_from_ages(agent_type: AgentType, ages: np.ndarray) -> DeliveryMoments:
+    """Moments from simulated ages of agents of one type (any scheduler, e.g. MATB-P).
+
+    ``ages``: int array (..., T+1) of the age seen with Z_k, i.e. tau_{k+1} (0 if slot k delivered),
+    for agents of this type (leading axes: runs and agents, averaged over). Exact given the age
+    law, up to its sampling error; the decoder prior is x0_mean.
+    """
+    ages = np.asarray(ages)
+    if ages.ndim < 1 or not np.issubdtype(ages.dtype, np.integer) or np.any(ages < 0):
+        raise ValueError("ages must be a non-negative integer array (..., T+1)")
+    a = ages.reshape(-1, ages.shape[-1])
+    T1 = a.shape[1]
+    k = np.arange(T1)
+    prev = np.concatenate([np.zeros((a.shape[0], 1), dtype=a.dtype), a[:, :-1]], axis=1)
+    never_before = prev == k[None, :]      # tau_k = k: nothing delivered before slot k
+    delivered = a == 0
+    P = _error_covs(agent_type, int(a.max()) + 2)
+    A, n = agent_type.A, agent_type.state_dim
+    C0 = np.empty((T1, n, n))
+    C0[0] = agent_type.x0_cov
+    for j in range(1, T1):
+        C0[j] = A @ C0[j - 1] @ A.T + agent_type.C_W
+    # innovation covariance of a delivery at slot k: P(tau_k + 1), or C0_k if never delivered
+    inno_ever = P[prev + 1]
+    cov_k = np.where(never_before[..., None, None], C0[None], inno_ever)
+    D = (delivered[..., None, None] * cov_k).mean(axis=0)
+    # error covariance at slot k: 0 if delivered, else P(a_k) (or C0_k if never delivered by k)
+    err = np.where((never_before & ~delivered)[..., None, None], C0[None], P[a])
+    E = (~delivered[..., None, None] * err).mean(axis=0)
+    return DeliveryMoments(D=D, E=E)
+
+
+# ---------------------------------------------------------------------------------------------
+# Exact costs of linear policies and the best response (batched over a leading axis)
+
+
+def policy_cost(A, B, Qp, R, L, v, r, m0, moments: DeliveryMoments, terminal=None):
+    """Exact expected cost of U_k = -L_k Z_k - v_k, k = 0..T-1, for one agent tracking r.
+
+    Returns (running cost per slot (T,), terminal value E[Z_T^T P_T Z_T + 2 p_T^T Z_T]).
+    L: (T, m, n) or (m, n); v: (T, m); r: (T+1, n); terminal: (P_T, p_T) or None.
+    Running cost at k: E||X_k - r_k||^2_Q' + E||U_k||^2_R with X = Z + e, e orthogonal to Z.
+    """
+    T = v.shape[0]
+    L = np.broadcast_to(L, (T,) + np.shape(L)[-2:])
+    m, S = np.array(m0, dtype=float), moments.D[0].copy()
+    out = np.empty(T)
+    for k in range(T):
+        d = m - r[k]
+        u = L[k] @ m + v[k]
+        out[k] = (d @ Qp @ d + np.trace(Qp @ (S + moments.E[k])) + u @ R @ u
+                  + np.trace(L[k].T @ R @ L[k] @ S))
+        Acl = A - B @ L[k]
+        m = Acl @ m - B @ v[k]
+        S = Acl @ S @ Acl.T + moments.D[k + 1]
+    term = 0.0
+    if terminal is not None:
+        PT, pT = terminal
+        term = float(np.trace(PT @ (S + np.outer(m, m))) + 2 * pT @ m)
+    return out, term
+
+
+def best_response(A, B, Qp, R, r, terminal):
+    """The BR (L_k, v_k) of the tracking problem, terminal (P_T, p_T): backward Riccati sweep."""
+    T = r.shape[0] - 1
+    P, pv = terminal
+    n, mdim = B.shape
+    L = np.empty((T, mdim, n))
+    v = np.empty((T, mdim))
+    for k in range(T - 1, -1, -1):
+        H = R + B.T @ P @ B
+        L[k] = np.linalg.solve(H, B.T @ P @ A)
+        v[k] = np.linalg.solve(H, B.T @ pv)
+        Acl = A - B @ L[k]
+        P = Qp + A.T @ P @ Acl
+        P = 0.5 * (P + P.T)
+        pv = Acl.T @ pv - Qp @ r[k]
+    return L, v
+
+
+def _stein(AT, F, C):
+    """X = AT X F + C (X: n x d), by the Kronecker form (small)."""
+    n, d = C.shape
+    M = np.eye(n * d) - np.kron(F.T, AT)
+    return np.linalg.solve(M, C.reshape(-1, order="F")).reshape((n, d), order="F")
+
+
+# ---------------------------------------------------------------------------------------------
+# The measurement
+
+
+@dataclass(frozen=True, eq=False)
+class Exploitability:
+    """eps[N, phi] = J_i(MFE) - J_i(BR) per slot, and the costs, for agent i of type phi.
+
+    Attributes:
+        n_agents: the N's; type_labels: one per type; counts: (len N, n_types) N_phi.
+        epsilon: (len N, n_types), per slot, terminal value included (NaN where N_phi = 0).
+        cost_mfe, cost_br: true per-slot cost of agent i over the window (consensus cost with
+            mu^N, including the others' fluctuation), without the terminal value.
+        slopes: log-log slope of eps against N per type (least squares over the list);
+        slope_max: the slope of max_phi eps.
+        information, terminal, horizon: what was computed.
+    """
+
+    n_agents: tuple[int, ...]
+    type_labels: tuple[str, ...]
+    counts: np.ndarray
+    epsilon: np.ndarray
+    cost_mfe: np.ndarray
+    cost_br: np.ndarray
+    slopes: np.ndarray
+    slope_max: float
+    information: str
+    terminal: str
+    horizon: int
+
+    @property
+    def relative(self) -> np.ndarray:
+        return self.epsilon / self.cost_mfe
+
+    def table(self) -> str:
+        head = f"{'N':>6}  " + "  ".join(f"{'eps ' + l:>14}  {'eps/J':>9}" for l in self.type_labels)
+        lines = [f"exploitability of the MFE policy ({self.information} information, "
+                 f"terminal={self.terminal}, T={self.horizon}), per slot", head]
+        for i, n in enumerate(self.n_agents):
+            lines.append(f"{n:>6}  " + "  ".join(
+                f"{self.epsilon[i, j]:>14.4e}  {self.relative[i, j]:>9.2e}"
+                for j in range(len(self.type_labels))))
+        lines.append("slope  " + "  ".join(f"{s:>14.3f}  {'':>9}" for s in self.slopes)
+                     + f"   (max over types: {self.slope_max:.3f}; the paper's bound: -0.5)")
+        return "\n".join(lines)
+
+
+def _counts(shares: np.ndarray, n: int) -> np.ndarray:
+    exact = shares * n
+    counts = np.floor(exact).astype(int)
+    order = np.argsort(-(exact - counts), kind="stable")
+    counts[order[: n - counts.sum()]] += 1
+    return counts
+
+
+def _slope(ns, eps) -> float:
+    ok = np.isfinite(eps) & (eps > 0)
+    if ok.sum() < 2:
+        return float("nan")
+    return float(np.polyfit(np.log(np.asarray(ns, float)[ok]), np.log(eps[ok]), 1)[0])
+
+
+def _resolve(network_or_params, capacity_ratio, erasure_prob):
+    if isinstance(network_or_params, Network):
+        net = network_or_params
+        shares = np.array(net.counts, dtype=float) / net.n_agents
+        alpha = net.capacity / net.n_agents if capacity_ratio is None else capacity_ratio
+        p = net.erasure_prob if erasure_prob is None else erasure_prob
+        return net.types, shares, alpha, p
+    if isinstance(network_or_params, str):
+        network_or_params = {"preset": network_or_params}
+    if isinstance(network_or_params, dict):
+        kw = dict(network_or_params)
+        kw.setdefault("n_agents", 900)
+        if capacity_ratio is not None:
+            kw["capacity_ratio"] = capacity_ratio
+        if erasure_prob is not None:
+            kw["erasure_prob"] = erasure_prob
+        return _resolve(make_network(**kw), None, None)
+    types, shares = resolve_types(network_or_params)
+    return (types, shares, 0.25 if capacity_ratio is None else capacity_ratio,
+            0.2 if erasure_prob is None else erasure_prob)
+
+
+def exploitability(network_or_params, n_agents_list: Sequence[int] = (9, 30, 90, 300, 900),
+                   horizon: int = 500, information: str = "full", terminal: str = "value",
+                   equilibrium: MeanFieldEquilibrium | None = None,
+                   capacity_ratio: float | None = None, erasure_prob: float | None = None,
+                   moments: Callable[[Network], Sequence[DeliveryMoments]] | None = None
+                   ) -> Exploitability:
+    """Exploitability of the MFE policy for every N in ``n_agents_list`` and every type.
+
+    Args:
+        network_or_params: a Network (its types, shares counts/N, C/N and p), a dict of
+            :func:`~matbp_envs.model.make_network` keywords, a preset name, or a sequence of
+            AgentType (their shares; then ``capacity_ratio``/``erasure_prob``, default 0.25/0.2).
+        n_agents_list: the N's (agents split over types by largest remainder).
+        horizon: T, the window (slots 0..T-1).
+        information: "full" (Z = X) or "decoder" (AoI of the relaxed policy, exact chain; or
+            ``moments``).
+        terminal: "value" (default: infinite-horizon continuation after T) or "none".
+        equilibrium: a solved MFE (tail="stationary", horizon >= T); default: solved here with the
+            limiting shares P(phi).
+        moments: for "decoder", a function network -> one DeliveryMoments per type (horizon+1
+            slots), replacing the relaxed chain (e.g. from simulated MATB-P ages).
+    """
+    if information not in ("full", "decoder"):
+        raise ValueError(f"information must be 'full' or 'decoder', got {information!r}")
+    if terminal not in ("value", "none"):
+        raise ValueError(f"terminal must be 'value' or 'none', got {terminal!r}")
+    if moments is not None and information != "decoder":
+        raise ValueError("moments= applies to information='decoder'")
+    types, shares, alpha, p = _resolve(network_or_params, capacity_ratio, erasure_prob)
+    n, _ = check_game_dims(types)
+    ns = tuple(int(x) for x in n_agents_list)
+    if not ns or any(x < 2 for x in ns):
+        raise ValueError(f"n_agents_list must hold integers >= 2, got {n_agents_list!r}")
+    if equilibrium is None:
+        equilibrium = mean_field_equilibrium(types, horizon, weights=shares)
+    if equilibrium.tail != "stationary" or equilibrium.F is None:
+        raise ValueError("exploitability needs an equilibrium with tail='stationary' (the others' "
+                         "means beyond the window follow the stacked form)")
+    if equilibrium.horizon < horizon:
+        raise ValueError(f"the equilibrium covers {equilibrium.horizon} slots, {horizon} needed")
+    T = int(horizon)
+    p_types = len(types)
+    xbar = equilibrium.xbar[: T + 1]                       # (T+1, p, n)
+    xbar_T = xbar[T].reshape(-1)
+    offsets = equilibrium.offsets[:T]                      # K_2 g_{k+1}, k < T
+    eps = np.full((len(ns), p_types), np.nan)
+    cost_mfe = np.full_like(eps, np.nan)
+    cost_br = np.full_like(eps, np.nan)
+    counts_all = np.zeros((len(ns), p_types), dtype=int)
+    for a, N in enumerate(ns):
+        counts = _counts(shares, N)
+        counts_all[a] = counts
+        if information == "full":
+            mom = [full_information_moments(t, T) for t in types]
+        else:
+            C = int(math.floor(alpha * N + 0.5))
+            net = Network(types=types, counts=tuple(int(c) for c in counts), capacity=C,
+                          erasure_prob=p)
+            if moments is not None:
+                mom = list(moments(net))
+            else:
+                from matbp_envs.scheduling.relaxed import relaxed_solution
+                sol = relaxed_solution(net)
+                mom = [relaxed_delivery_moments(t, p, int(sol.thresholds[j]),
+                                                float(sol.boundary_prob[j]), T)
+                       if counts[j] else None for j, t in enumerate(types)]
+        # others' fluctuation under the MFE policy: Cov(X_j) per type
+        covx = []
+        for j, t in enumerate(types):
+            if counts[j] == 0 or mom[j] is None:
+                covx.append(np.zeros((T, n, n)))
+                continue
+            covx.append(_mfe_state_cov(t, equilibrium.gains[j], mom[j], T))
+        for j, t in enumerate(types):
+            if counts[j] == 0:
+                continue
+            others = counts.astype(float).copy()
+            others[j] -= 1
+            scale = (1.0 - 1.0 / N) ** 2
+            Qp = scale * t.Q
+            r = np.einsum("p,kpi->ki", others, xbar) / (N - 1)
+            gains_p = dare_gains(t.A, t.B, Qp, t.R, t.label)
+            Cw = np.kron(others[None, :] / (N - 1), np.eye(n))      # r = Cw xbar (stacked)
+            Gam = _stein(gains_p.A_cl.T, equilibrium.F, -Qp @ Cw)
+            term = (gains_p.K, Gam @ xbar_T)
+            L_br, v_br = best_response(t.A, t.B, Qp, t.R, r,
+                                       term if terminal == "value" else
+                                       (np.zeros((n, n)), np.zeros(n)))
+            term_eval = term if terminal == "value" else None
+            run_m, term_m = policy_cost(t.A, t.B, Qp, t.R, equilibrium.gains[j].K_1, offsets[:, j],
+                                        r, t.x0_mean, mom[j], term_eval)
+            run_b, term_b = policy_cost(t.A, t.B, Qp, t.R, L_br, v_br, r, t.x0_mean, mom[j],
+                                        term_eval)
+            var_s = sum(others[q] * covx[q] for q in range(p_types))   # (T, n, n)
+            fluct = np.einsum("ij,kji->k", t.Q, var_s).sum() / N ** 2
+            eps[a, j] = (run_m.sum() + term_m - run_b.sum() - term_b) / T
+            cost_mfe[a, j] = (run_m.sum() + fluct) / T
+            cost_br[a, j] = (run_b.sum() + fluct) / T
+    slopes = np.array([_slope(ns, eps[:, j]) for j in range(p_types)])
+    return Exploitability(
+        n_agents=ns, type_labels=tuple(t.label for t in types), counts=counts_all, epsilon=eps,
+        cost_mfe=cost_mfe, cost_br=cost_br, slopes=slopes,
+        slope_max=_slope(ns, np.nanmax(eps, axis=1)), information=information, terminal=terminal,
+        horizon=T)
+
+
+def _mfe_state_cov(t: AgentType, gains, mom: DeliveryMoments, T: int) -> np.ndarray:
+    """Cov(X_k) = Cov(Z_k) + E_k, k < T, of an agent on the MFE policy (means do not matter)."""
+    S = mom.D[0].copy()
+    out = np.empty((T,) + S.shape)
+    for k in range(T):
+        out[k] = S + mom.E[k]
+        S = gains.A_cl @ S @ gains.A_cl.T + mom.D[k + 1]
+    return out

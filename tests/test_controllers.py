@@ -1,0 +1,141 @@
+"""Controllers: the MFE policy batched per type, decentralised, and its mean dynamics."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from matbp_envs.model import AgentType, Network, make_network, paper_types
+from matbp_envs.game.controllers import MFEController, ZeroController, make_controller
+from matbp_envs.game.mfe import AssumptionWarning, mean_field_equilibrium
+
+
+@pytest.fixture(autouse=True)
+def _quiet_assumption():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)
+        yield
+
+
+def planar_network(N=12):
+    A1 = np.array([[1.05, 0.2], [0.0, 0.9]])
+    A2 = np.array([[0.6, -0.3], [0.4, 0.8]])
+    B = np.array([[0.2, 0.0], [0.5, 1.0]])
+    types = (AgentType(A=A1, B=B, C_W=np.eye(2), Q=np.eye(2), R=np.eye(2), x0_mean=[3.0, -1.0],
+                       x0_cov=np.eye(2), share=0.5),
+             AgentType(A=A2, B=B, C_W=np.eye(2), Q=np.eye(2), R=np.eye(2), x0_mean=[-2.0, 2.0],
+                       x0_cov=np.eye(2), share=0.5))
+    return make_network(N, capacity=3, agent_types=types, counts=(5, N - 5))
+
+
+@pytest.mark.parametrize("net", [make_network(30, capacity=9), planar_network()],
+                         ids=["paper", "planar"])
+def test_batched_equals_per_agent_and_formula(net):
+    T = 20
+    ctrl = make_controller("mfe", net, T)
+    eq = ctrl.equilibrium
+    rng = np.random.default_rng(1)
+    n, m = net.types[0].state_dim, net.types[0].control_dim
+    z = rng.normal(size=(3, net.n_agents, n))
+    age = rng.integers(0, 5, size=(3, net.n_agents))
+    ctrl.reset(3)
+    for k in (0, 7, T):
+        U = ctrl.control(z, age, k)
+        assert U.shape == (3, net.n_agents, m)
+        for i, phi in enumerate(net.type_index):
+            g = eq.gains[phi]
+            expect = -(g.K_1 @ z[:, i].T).T - g.K_2 @ eq.g[k + 1, phi]
+            np.testing.assert_allclose(U[:, i], expect, atol=1e-12)
+            np.testing.assert_allclose(ctrl.act_one(z[1, i], phi, k), U[1, i], atol=1e-12)
+
+
+def test_decentralised():
+    net = make_network(30, capacity=9)
+    ctrl = make_controller("mfe", net, 10)
+    rng = np.random.default_rng(2)
+    z = rng.normal(size=(2, 30, 1))
+    age = np.zeros((2, 30), dtype=int)
+    U = ctrl.control(z, age, 4)
+    z2 = z.copy()
+    z2[:, 1:] = rng.normal(size=(2, 29, 1)) * 100      # everyone else changes
+    age2 = rng.integers(0, 9, size=(2, 30))
+    U2 = ctrl.control(z2, age2, 4)
+    np.testing.assert_array_equal(U[:, 0], U2[:, 0])
+
+
+def test_zero_controller_and_factory():
+    net = planar_network()
+    z = np.ones((4, net.n_agents, 2))
+    U = make_controller("zero", net, 5).control(z, np.zeros((4, net.n_agents), int), 3)
+    assert U.shape == (4, net.n_agents, 2) and not U.any()
+    assert isinstance(make_controller("zero", net, 5), ZeroController)
+    assert ZeroController(net).act_one([1.0, 2.0], 1, 0).shape == (2,)
+    with pytest.raises(ValueError, match="unknown controller"):
+        make_controller("lqr", net, 5)
+    eq = mean_field_equilibrium(net, 8)
+    c = make_controller("mfe", net, 8, equilibrium=eq)
+    assert c.equilibrium is eq
+    with pytest.raises(ValueError, match="covers"):
+        make_controller("mfe", net, 9, equilibrium=eq)
+
+
+def test_bad_inputs_raise():
+    net = make_network(30, capacity=9)
+    ctrl = make_controller("mfe", net, 10)
+    age = np.zeros((1, 30), dtype=int)
+    with pytest.raises(ValueError, match="shape"):
+        ctrl.control(np.zeros((1, 29, 1)), age, 0)
+    with pytest.raises(ValueError, match="age must have shape"):
+        ctrl.control(np.zeros((1, 30, 1)), np.zeros((2, 30), int), 0)
+    with pytest.raises(ValueError, match="beyond the equilibrium's horizon"):
+        ctrl.control(np.zeros((1, 30, 1)), age, 11)
+    with pytest.raises(ValueError, match="non-negative"):
+        ctrl.control(np.zeros((1, 30, 1)), age, -1)
+    other = mean_field_equilibrium(planar_network(), 10)
+    with pytest.raises(ValueError, match="other types"):
+        MFEController(net, other)
+
+
+def test_mixed_dimensions_raise_naming_types():
+    a = AgentType(A=0.5, share=0.5, name="scalar")
+    b = AgentType(A=np.eye(2) * 0.5, B=np.ones((2, 1)), C_W=np.eye(2), Q=np.eye(2),
+                  x0_cov=np.eye(2), share=0.5, name="planar")
+    net = Network(types=(a, b), counts=(3, 3), capacity=2, erasure_prob=0.1)
+    with pytest.raises(ValueError, match="scalar.*planar"):
+        ZeroController(net)
+
+
+def test_mfe_means_follow_xbar_under_any_schedule():
+    """E[X_k] per type follows the MFE's xbar whatever the deliveries (zero-mean decoder error).
+
+    Simulation with random deliveries (probability 0.4 per slot), decoder Z = X on delivery else
+    A Z + B U, prior Z = x0_mean."""
+    net = make_network(6, capacity=2, agent_types=paper_types())
+    T, R = 25, 4000
+    ctrl = make_controller("mfe", net, T)
+    eq = ctrl.equilibrium
+    rng = np.random.default_rng(3)
+    ti = net.type_index
+    A = np.array([t.A[0, 0] for t in net.types])[ti]
+    B = np.array([t.B[0, 0] for t in net.types])[ti]
+    cw = np.array([t.C_W[0, 0] for t in net.types])[ti]
+    x0 = np.array([t.x0_mean[0] for t in net.types])[ti]
+    X = x0 + rng.normal(size=(R, 6))
+    Zprev = np.broadcast_to(x0, (R, 6)).copy()
+    Uprev = np.zeros((R, 6))
+    means = np.zeros((T + 1, 6))
+    se = np.zeros((T + 1, 6))
+    for k in range(T + 1):
+        means[k] = X.mean(axis=0)
+        se[k] = X.std(axis=0) / np.sqrt(R)
+        deliver = rng.random((R, 6)) < 0.4
+        Z = np.where(deliver, X, (A * Zprev + B * Uprev) if k else Zprev)
+        U = ctrl.control(Z[..., None], np.zeros((R, 6), int), k)[..., 0]
+        X = A * X + B * U + np.sqrt(cw) * rng.normal(size=(R, 6))
+        Zprev, Uprev = Z, U
+    expect = eq.xbar[:, ti, 0]
+    z = np.abs(means - expect) / se
+    assert z.max() < 5.0            # 156 correlated comparisons
+    assert se.max() < 0.15          # resolves the means (which start at +-5) to ~3 %
