@@ -40,28 +40,33 @@ def select_attempts(scores: np.ndarray, age: np.ndarray, capacity: int | None, r
         return request
     if tie_raw is None:
         tie_raw = as_raw_stream(rngs, scores.shape[1]).next()
-    over = np.flatnonzero(request.sum(axis=1) > capacity)
+    n_request = np.count_nonzero(request, axis=1)
+    over = np.flatnonzero(n_request > capacity)
     if over.size == 0:
         return request
-    send = request.copy()
     n = scores.shape[1]
     rand_bits = 64 - _SCORE_BITS - age_bits
+    whole = over.size == scores.shape[0]  # skip the row selections when every run overflows
+    s, a, t, q = ((scores, age, tie_raw, request) if whole else
+                  (scores[over], age[over], tie_raw[over], request[over]))
     # One uint64 key orders (score, age, random bits) lexicographically.
-    bits = scores[over].view(np.uint32).astype(np.uint64)
-    rand = tie_raw[over] >> np.uint64(64 - rand_bits)
-    key = (bits << np.uint64(64 - _SCORE_BITS)) | (age[over].astype(np.uint64) << np.uint64(rand_bits)) | rand
-    key[~request[over]] = 0
-    part = np.argpartition(key, n - capacity, axis=1)
-    sorted_key = np.take_along_axis(key, part, axis=1)
-    kth = sorted_key[:, n - capacity]
-    rows = np.zeros((over.size, n), dtype=bool)
-    np.put_along_axis(rows, part[:, n - capacity:], True, axis=1)
-    for j in np.flatnonzero(sorted_key[:, : n - capacity].max(axis=1) == kth):
+    key = np.ascontiguousarray(s).view(np.uint32).astype(np.uint64) << np.uint64(64 - _SCORE_BITS)
+    key |= a.astype(np.uint64) << np.uint64(rand_bits)
+    key |= t >> np.uint64(64 - rand_bits)
+    key[~q] = 0
+    kth = np.partition(key, n - capacity, axis=1)[:, n - capacity, None]
+    rows = key >= kth
+    for j in np.flatnonzero(np.count_nonzero(rows, axis=1) != capacity):
+        # the random bits collided at the boundary: order the tied agents by further bits
         tied = np.flatnonzero(key[j] == kth[j])
-        need = capacity - int((key[j] > kth[j]).sum())
-        low = (tie_raw[over[j], tied] >> np.uint64(32)) & np.uint64((1 << (32 - rand_bits)) - 1)
         rows[j] = key[j] > kth[j]
+        need = capacity - int(rows[j].sum())
+        width = max(0, 32 - rand_bits)
+        low = (t[j, tied] >> np.uint64(32)) & np.uint64((1 << width) - 1)
         rows[j, tied[np.argsort(-low.astype(np.float64), kind="stable")[:need]]] = True
+    if whole:
+        return rows
+    send = request.copy()
     send[over] = rows
     return send
 

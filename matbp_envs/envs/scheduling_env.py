@@ -154,7 +154,7 @@ class SchedulingEnv(gym.Env):
         scores = np.asarray(action, dtype=np.float32)
         if scores.shape != self.action_space.shape:
             raise ValueError(f"action must have shape {self.action_space.shape}, got {scores.shape}")
-        if not np.all(np.isfinite(scores)):
+        if not np.isfinite(scores).all():
             raise ValueError("action must be finite; got NaN or inf in the scores")
         scores = np.clip(scores, -1.0, 1.0)
         if self._stream is None:
@@ -177,7 +177,7 @@ class SchedulingEnv(gym.Env):
                 f"attempts {info.get('attempts', 0)}, deliveries {info.get('deliveries', 0)}\n")
 
 
-class MultiBinaryRequests(gym.ActionWrapper):
+class MultiBinaryRequests(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
     """Actions as `MultiBinary(N)` requests; above C requests, the largest AoIs are sent.
 
     A request becomes score 1, no request score -1, so the env's tie rule (larger AoI first, then
@@ -185,7 +185,8 @@ class MultiBinaryRequests(gym.ActionWrapper):
     """
 
     def __init__(self, env: gym.Env):
-        super().__init__(env)
+        gym.utils.RecordConstructorArgs.__init__(self)
+        gym.ActionWrapper.__init__(self, env)
         self.action_space = spaces.MultiBinary(env.action_space.shape[0])
 
     def action(self, action):

@@ -162,11 +162,13 @@ def _solve(types, counts, capacity, p) -> RelaxedSolution:
         length = 1.0 / ((1.0 - p) * target)
         eta[i] = float(np.clip(k_lo[i] + 1 + a - length, 0.0, 1.0))
         deficit -= counts_arr[i] * (target - r_none)
-    type_costs = np.empty(len(types))
+    # Types without agents (a share rounded to 0) cost nothing and may even have infinite cost.
+    type_costs = np.zeros(len(types))
+    J_min = np.zeros(len(types))
     for i, t in enumerate(types):
-        rates[i], type_costs[i] = randomised_threshold_stats(t, p, int(thresholds[i]), eta[i])
-    J_min = np.array([_table(t, p, int(k) + 2).lagrangian(lam_star)[k]
-                      for t, k in zip(types, k_hi)])
+        if counts[i]:
+            rates[i], type_costs[i] = randomised_threshold_stats(t, p, int(thresholds[i]), eta[i])
+            J_min[i] = _table(t, p, int(k_hi[i]) + 2).lagrangian(lam_star)[k_hi[i]]
     n = counts_arr.sum()
     lower_bound = float((counts_arr @ J_min - lam_star * capacity) / n)
     return RelaxedSolution(

@@ -124,8 +124,9 @@ class Whittle(Scheduler):
     def __init__(self, network: Network, max_age: int | None = None):
         super().__init__(network, max_age)
         network.check_relaxed_finite()
-        self.index = np.stack([whittle_index(t, network.erasure_prob, self.max_age)
-                               for t in network.types])
+        self.index = np.stack([whittle_index(t, network.erasure_prob, self.max_age) if c
+                               else np.zeros(self.max_age + 1)  # a type without agents
+                               for t, c in zip(network.types, network.counts)])
         self._table = monotone_score(self.index)
 
     def scores(self, age, rngs):

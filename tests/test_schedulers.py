@@ -1,0 +1,337 @@
+"""Reference schedulers and the selection rule that turns scores into attempts."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+from scipy import stats
+
+from matbp_envs import SCHEDULERS, make_network, make_scheduler, relaxed_solution, whittle_index
+from matbp_envs.core.scheduling import SchedulingModel, select_attempts
+from matbp_envs.scheduling.aoi import cost, default_max_age
+
+ALL = sorted(SCHEDULERS)
+
+
+@pytest.fixture(scope="module")
+def net():
+    return make_network(100, capacity=25, erasure_prob=0.2)
+
+
+def random_ages(rng, shape, high):
+    """Ages with plenty of small values (near the thresholds) and some large ones."""
+    small = rng.integers(0, 12, size=shape)
+    big = rng.integers(0, high + 1, size=shape)
+    return np.where(rng.random(shape) < 0.8, small, big)
+
+
+def rngs(seed, n):
+    return [np.random.default_rng([seed, r]) for r in range(n)]
+
+
+def check_selection_order(sent, request, scores, age):
+    """Every sent agent beats every unsent requester in (score, age) lexicographic order."""
+    for r in range(sent.shape[0]):
+        s, u = np.flatnonzero(sent[r]), np.flatnonzero(request[r] & ~sent[r])
+        if s.size == 0 or u.size == 0:
+            continue
+        # worst sent agent vs best unsent agent, lexicographically
+        worst = min(zip(scores[r, s], age[r, s]))
+        best = max(zip(scores[r, u], age[r, u]))
+        assert worst >= best, (r, worst, best)
+
+
+# --------------------------------------------------------------------------- all schedulers
+
+
+@pytest.mark.parametrize("name", ALL)
+def test_scores_float32_in_range(net, name):
+    sched = make_scheduler(name, net)
+    sched.reset(3)
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        age = random_ages(rng, (3, net.n_agents), sched.max_age)
+        sc = sched.scores(age, rngs(1, 3))
+        assert sc.dtype == np.float32 and sc.shape == (3, net.n_agents)
+        assert np.all(np.isfinite(sc)) and np.all(sc >= -1) and np.all(sc <= 1)
+    # the single-env entry point: observation rows (AoI, one-hot type)
+    obs = np.zeros((net.n_agents, 1 + net.n_types), np.float32)
+    obs[:, 0] = random_ages(rng, (net.n_agents,), sched.max_age)
+    a = sched.act(obs, np.random.default_rng(3))
+    assert a.dtype == np.float32 and a.shape == (net.n_agents,)
+    assert np.all((a >= -1) & (a <= 1))
+
+
+def test_unknown_scheduler():
+    with pytest.raises(ValueError, match="unknown scheduler"):
+        make_scheduler("nope", make_network(10, capacity=2))
+
+
+def test_max_age_default_matches_model(net):
+    assert make_scheduler("matbp", net).max_age == default_max_age(net.types)
+    assert SchedulingModel(net).max_age == default_max_age(net.types)
+    assert not make_scheduler("relaxed", net).enforces_capacity
+    assert make_scheduler("matbp", net).enforces_capacity
+
+
+# --------------------------------------------------------------------------- MATB-P
+
+
+def test_matbp_requests_follow_relaxed_policy(net):
+    sol = relaxed_solution(net)
+    kappa = sol.thresholds[net.type_index]
+    sched = make_scheduler("matbp", net)
+    rng = np.random.default_rng(5)
+    R = 200
+    age = rng.integers(0, 12, size=(R, net.n_agents))
+    sc = sched.scores(age, rngs(6, R))
+    req = sc > 0
+    assert set(np.unique(sc)) <= {np.float32(1), np.float32(-1)}
+    assert np.all(req[age > kappa]) and not np.any(req[age < kappa])
+    for i in range(net.n_types):
+        at = (age == sol.thresholds[i]) & (net.type_index == i)[None]
+        if sol.boundary_prob[i] == 1:
+            assert np.all(req[at])
+        else:  # randomised boundary: request frequency eta, binomial standard error
+            e, n = float(sol.boundary_prob[i]), int(at.sum())
+            assert n > 500
+            assert abs(req[at].mean() - e) <= 4 * math.sqrt(e * (1 - e) / n)
+
+
+@pytest.mark.parametrize("name", ["matbp", "matbp-wc"])
+def test_matbp_sending(net, name):
+    sched = make_scheduler(name, net)
+    rng = np.random.default_rng(11)
+    R = 64
+    base = make_scheduler("matbp", net)
+    regimes = set()
+    for trial in range(10):
+        # per-run age spreads from "just delivered" to "long overdue": both regimes occur
+        upper = rng.integers(1, 16, size=(R, 1))
+        age = (rng.random((R, net.n_agents)) * upper).astype(np.int64)
+        sc = sched.scores(age, rngs(100 + trial, R))
+        # matbp-wc requests exactly where matbp does (same RNG stream), idle agents score 0.5
+        req = base.scores(age, rngs(100 + trial, R)) > 0
+        sent = select_attempts(sc, age, net.capacity, rngs(200 + trial, R))
+        n_req, n_sent = req.sum(1), sent.sum(1)
+        regimes |= set(np.sign(n_req - net.capacity))
+        if name == "matbp":
+            assert not np.any(sent & ~req)                        # never a non-requester
+            assert np.array_equal(n_sent, np.minimum(n_req, net.capacity))
+            check_selection_order(sent, req, np.zeros_like(sc), age)  # largest AoI first
+        else:
+            assert np.all(n_sent == net.capacity)                 # fills C (always possible: N > C)
+            # requesters first: if fewer than C request, all of them are sent ...
+            few = n_req <= net.capacity
+            assert np.all((sent | ~req)[few])
+            # ... the others fill by largest AoI; if more than C request, it is MATB-P
+            idle = ~req & sent
+            check_selection_order(idle, ~req, np.zeros_like(sc), age)
+            assert not np.any((sent & ~req)[~few])
+            check_selection_order(sent, req, np.zeros_like(sc), age)
+    assert {-1, 1} <= regimes  # both fewer and more requests than C occurred
+
+
+def test_matbp_leaves_capacity_idle_when_few_request(net):
+    sched = make_scheduler("matbp", net)
+    age = np.zeros((1, net.n_agents), dtype=np.int64)
+    age[0, :5] = 50  # five type-0 agents far beyond their threshold; the rest just delivered
+    sent = select_attempts(sched.scores(age, rngs(0, 1)), age, net.capacity, rngs(1, 1))
+    assert sent.sum() == 5 and sent[0, :5].all()
+    wc = make_scheduler("matbp-wc", net)
+    sent = select_attempts(wc.scores(age, rngs(0, 1)), age, net.capacity, rngs(1, 1))
+    assert sent.sum() == net.capacity and sent[0, :5].all()
+
+
+# --------------------------------------------------------------------------- the others
+
+
+def test_greedy_age_picks_largest_ages(net):
+    sched = make_scheduler("greedy-age", net)
+    rng = np.random.default_rng(3)
+    R = 50
+    age = random_ages(rng, (R, net.n_agents), 100)
+    sent = select_attempts(sched.scores(age, rngs(0, R)), age, net.capacity, rngs(1, R))
+    assert np.all(sent.sum(1) == net.capacity)
+    for r in range(R):
+        assert age[r, sent[r]].min() >= age[r, ~sent[r]].max()
+        # the multiset of sent ages is the C largest ages
+        assert sorted(age[r, sent[r]]) == sorted(age[r])[-net.capacity:]
+
+
+@pytest.mark.parametrize("name, value", [
+    ("greedy-cost", lambda net, age: np.stack([cost(net.types[i], age[:, j])
+                                               for j, i in enumerate(net.type_index)], axis=1)),
+    ("whittle", lambda net, age: np.stack([
+        whittle_index(net.types[i], net.erasure_prob, 60)[age[:, j]]
+        for j, i in enumerate(net.type_index)], axis=1)),
+])
+def test_index_schedulers_pick_largest_value(net, name, value):
+    sched = make_scheduler(name, net)
+    rng = np.random.default_rng(8)
+    R = 40
+    age = rng.integers(0, 61, size=(R, net.n_agents))
+    v = value(net, age)
+    sc = sched.scores(age, rngs(0, R))
+    assert np.all(sc > 0)  # everyone requests
+    sent = select_attempts(sc, age, net.capacity, rngs(1, R))
+    assert np.all(sent.sum(1) == net.capacity)
+    for r in range(R):
+        # the C largest values (up to exact ties in value) are sent
+        assert v[r, sent[r]].min() >= v[r, ~sent[r]].max() * (1 - 1e-12)
+
+
+def test_whittle_scores_order_across_types_at_large_ages():
+    """The float32 score must keep the order of W across types, even at ages near the cap."""
+    net = make_network(100, capacity=25)
+    sched = make_scheduler("whittle", net)
+    cap = sched.max_age
+    W = [whittle_index(t, net.erasure_prob, cap) for t in net.types]
+    rng = np.random.default_rng(0)
+    age = rng.integers(0, cap + 1, size=(20, net.n_agents))
+    sc = sched.scores(age, rngs(0, 20))
+    w = np.stack([W[i][age[:, j]] for j, i in enumerate(net.type_index)], axis=1)
+    # wherever W differs by more than 1e-6 relative, the score order must agree (not invert)
+    for r in range(20):
+        i, j = np.triu_indices(net.n_agents, 1)
+        big = w[r, i] > w[r, j] * (1 + 1e-6)
+        assert np.all(sc[r, i][big] >= sc[r, j][big])
+
+
+def test_round_robin_cycles_through_all_agents():
+    for n, c in ((10, 3), (12, 4), (7, 6)):
+        net = make_network(n, capacity=c)
+        sched = make_scheduler("round-robin", net)
+        sched.reset(2)
+        age = np.zeros((2, n), dtype=np.int64)
+        chosen = []
+        for s in range(n):
+            sc = sched.scores(age, rngs(0, 2))
+            assert np.array_equal(sc[0], sc[1])  # runs share the cyclic order
+            req = np.flatnonzero(sc[0] > 0)
+            assert req.size == c
+            assert set(req) == {(s * c + j) % n for j in range(c)}
+            chosen.extend(req)
+        # over N slots, every agent gets exactly C turns
+        assert np.array_equal(np.bincount(chosen, minlength=n), np.full(n, c))
+        sched.reset(2)
+        assert set(np.flatnonzero(sched.scores(age, rngs(0, 2))[0] > 0)) == set(range(c))
+
+
+def test_random_scheduler_is_uniform():
+    n, c, T = 12, 4, 6000
+    net = make_network(n, capacity=c)
+    sched = make_scheduler("random", net)
+    rs, ch = [np.random.default_rng(21)], [np.random.default_rng(22)]
+    age = np.zeros((1, n), dtype=np.int64)
+    counts = np.zeros(n)
+    for _ in range(T):
+        sent = select_attempts(sched.scores(age, rs), age, c, ch)
+        assert sent.sum() == c
+        counts += sent[0]
+    p = c / n
+    z = (counts - T * p) / math.sqrt(T * p * (1 - p))
+    assert np.all(np.abs(z) < 4.5), z
+
+
+# --------------------------------------------------------------------------- select_attempts
+
+SCORE_VALUES = np.array([-1.0, -0.3, 0.0, 1e-30, 0.2, 0.5, 0.5000001, 1.0], dtype=np.float32)
+
+
+@st.composite
+def selection_case(draw):
+    R = draw(st.integers(1, 4))
+    N = draw(st.integers(2, 40))
+    C = draw(st.integers(1, N - 1))
+    age_bits = draw(st.integers(1, 16))
+    tie_heavy = draw(st.booleans())
+    if tie_heavy:
+        sc = draw(st.lists(st.sampled_from(list(SCORE_VALUES)), min_size=R * N, max_size=R * N))
+        ages = draw(st.lists(st.integers(0, min(3, (1 << age_bits) - 1)),
+                             min_size=R * N, max_size=R * N))
+    else:
+        sc = draw(st.lists(st.floats(-1, 1, width=32), min_size=R * N, max_size=R * N))
+        ages = draw(st.lists(st.integers(0, (1 << age_bits) - 1), min_size=R * N, max_size=R * N))
+    seed = draw(st.integers(0, 2 ** 32 - 1))
+    return (np.array(sc, np.float32).reshape(R, N), np.array(ages, np.int64).reshape(R, N), C,
+            age_bits, seed)
+
+
+@settings(max_examples=150, deadline=None)
+@given(selection_case())
+def test_select_attempts_properties(case):
+    scores, age, C, age_bits, seed = case
+    R = scores.shape[0]
+    sent = select_attempts(scores, age, C, rngs(seed, R), age_bits)
+    request = scores > 0
+    assert sent.dtype == bool and sent.shape == scores.shape
+    assert np.all(sent.sum(1) <= C)
+    assert np.array_equal(sent.sum(1), np.minimum(request.sum(1), C))
+    assert not np.any(sent & ~request)
+    check_selection_order(sent, request, scores, age)
+    # no capacity: every request is sent
+    assert np.array_equal(select_attempts(scores, age, None, rngs(seed, R), age_bits), request)
+
+
+def test_select_attempts_deterministic_given_rng():
+    rng = np.random.default_rng(0)
+    scores = rng.choice(SCORE_VALUES, size=(3, 30)).astype(np.float32)
+    age = rng.integers(0, 4, size=(3, 30))
+    a = select_attempts(scores, age, 5, rngs(9, 3))
+    b = select_attempts(scores, age, 5, rngs(9, 3))
+    assert np.array_equal(a, b)
+
+
+def test_select_attempts_run_independent_of_batch():
+    """A run's selection depends only on its own row and its own generator."""
+    rng = np.random.default_rng(1)
+    scores = rng.choice(SCORE_VALUES, size=(4, 30)).astype(np.float32)
+    age = rng.integers(0, 4, size=(4, 30))
+    batched = select_attempts(scores, age, 5, rngs(9, 4))
+    gens = rngs(9, 4)
+    for r in range(4):
+        alone = select_attempts(scores[r:r + 1], age[r:r + 1], 5, [gens[r]])
+        assert np.array_equal(alone[0], batched[r])
+
+
+@pytest.mark.parametrize("age_bits", [1, 11, 16])
+def test_ties_uniform_over_subsets(age_bits):
+    """All 4 agents tie in (score, age); C = 2: each of the 6 pairs equally likely (chi-square)."""
+    n, c, T = 4, 2, 12000
+    rng = [np.random.default_rng(123 + age_bits)]
+    scores = np.ones((1, n), np.float32)
+    age = np.full((1, n), 3)
+    pairs = {pair: 0 for pair in itertools.combinations(range(n), c)}
+    for _ in range(T):
+        sent = select_attempts(scores, age, c, rng, age_bits)
+        pairs[tuple(np.flatnonzero(sent[0]))] += 1
+    assert sum(pairs.values()) == T
+    assert stats.chisquare(list(pairs.values())).pvalue > 1e-4
+
+
+def test_ties_partial_uniform_and_priority_respected():
+    """Two clear winners; the remaining slot is shared uniformly among a tie of five."""
+    T = 10000
+    rng = [np.random.default_rng(7)]
+    scores = np.array([[1.0, 0.9, 0.5, 0.5, 0.5, 0.5, 0.5, 0.5, -1.0, 0.4]], np.float32)
+    age = np.array([[0, 0, 2, 2, 2, 2, 2, 1, 9, 9]])  # agent 7 ties in score but has lower AoI
+    counts = np.zeros(scores.shape[1])
+    for _ in range(T):
+        sent = select_attempts(scores, age, 3, rng)
+        assert sent[0, 0] and sent[0, 1] and not sent[0, 7:].any()
+        counts += sent[0]
+    tied = counts[2:7]
+    assert tied.sum() == T
+    assert stats.chisquare(tied).pvalue > 1e-4
+
+
+def test_ties_by_age_then_score_order():
+    scores = np.array([[0.5, 0.5, 0.5, 0.7, 0.1]], np.float32)
+    age = np.array([[5, 9, 7, 0, 100]])
+    sent = select_attempts(scores, age, 3, [np.random.default_rng(0)])
+    assert sent[0].tolist() == [False, True, True, True, False]
