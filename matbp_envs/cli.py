@@ -126,10 +126,87 @@ def _cmd_evaluate_scheduling(args) -> int:
     return 0
 
 
+def _float_list(text: str | None, name: str):
+    if text is None:
+        return None
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        raise ValueError(f"{name} must be a comma-separated list of numbers, got {text!r}") from None
+    if not all(np.isfinite(values)):
+        raise ValueError(f"{name} must be finite, got {text!r}")
+    return values[0] if len(values) == 1 else values
+
+
+def _cmd_evaluate_consensus(args) -> int:
+    import warnings
+
+    from matbp_envs.evaluation.harness import evaluate_consensus
+    from matbp_envs.game.mfe import AssumptionWarning
+
+    net = _network(args)
+    x0_mean = _float_list(args.x0_mean, "--x0-mean")
+    x0_std = _float_list(args.x0_std, "--x0-std")
+    controller = args.controller
+    if controller.startswith("sb3:"):
+        from matbp_envs.evaluation.sb3_policy import load_sb3_controller
+
+        controller = load_sb3_controller(controller[4:], net, args.horizon)
+    seeds = list(range(args.seed, args.seed + args.seeds))
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", AssumptionWarning)
+        result = evaluate_consensus(net, args.scheduler, controller, seeds, args.horizon, args.burn_in,
+                                    x0_mean, x0_std)
+    notes = [str(w.message) for w in caught if issubclass(w.category, AssumptionWarning)]
+    if args.json:
+        print(json.dumps({"network": net.describe(), "runs": args.seeds, "horizon": args.horizon,
+                          "burn_in": args.burn_in, "warnings": notes, "results": [result.as_dict()]}))
+        return 0
+    c = result.cost
+    print(f"{net.describe()}; {args.seeds} runs x {args.horizon} slots; scheduler {result.scheduler}, "
+          f"controller {result.controller}")
+    for n in notes:
+        print(f"note: {n}")
+    print("average cost per agent and slot over the horizon, across runs:")
+    print(f"  median {c.median:.6g}  quartiles [{c.q25:.6g}, {c.q75:.6g}]  mean {c.mean:.6g} "
+          f"+/- {_fmt(c.ci95)} (95% CI)  attempts/slot {result.attempts_per_slot:.2f}")
+    return 0
+
+
 def _cmd_evaluate(args) -> int:
+    horizon, burn_in = (2000, 200) if args.env == "scheduling" else (500, 0)
+    args.horizon = horizon if args.horizon is None else args.horizon
+    args.burn_in = burn_in if args.burn_in is None else args.burn_in
     if args.env == "scheduling":
         return _cmd_evaluate_scheduling(args)
-    raise ValueError(f"--env must be 'scheduling' or 'consensus', got {args.env!r}")
+    return _cmd_evaluate_consensus(args)
+
+
+def _cmd_nash(args) -> int:
+    from matbp_envs.game.nash import exploitability
+
+    ns = [int(v) for v in args.n_agents_list.split(",")] if args.n_agents_list else [9, 30, 90, 300, 900]
+    if any(n < 2 for n in ns):
+        raise ValueError(f"--n-agents values must be >= 2, got {ns}")
+    params = dict(capacity_ratio=args.capacity_ratio if args.capacity_ratio is not None else 0.45,
+                  erasure_prob=args.erasure, preset=args.preset)
+    import warnings
+
+    from matbp_envs.game.mfe import AssumptionWarning
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)  # the MFE's residual is what counts
+        res = exploitability(params, ns, horizon=args.horizon, information=args.information)
+    if args.json:
+        print(json.dumps({"n_agents": list(res.n_agents), "types": list(res.type_labels),
+                          "epsilon": res.epsilon.tolist(), "cost_mfe": res.cost_mfe.tolist(),
+                          "slopes": res.slopes.tolist(), "slope_max": res.slope_max,
+                          "information": res.information, "horizon": res.horizon}))
+        return 0
+    print(res.table())
+    verdict = "faster than" if res.slope_max < -0.5 else "no faster than"
+    print(f"measured decay ~ N^{res.slope_max:.2f}: {verdict} the paper's O(1/sqrt(min N_phi)) bound")
+    return 0
 
 
 def _cmd_reproduce(args) -> int:
@@ -154,14 +231,29 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="run policies and report cost, CI and gap to the bound")
     p.add_argument("--env", choices=("scheduling", "consensus"), default="scheduling")
     _add_network_flags(p)
+    p.add_argument("--scheduler", default="matbp", help="consensus: the BS scheduler")
+    p.add_argument("--controller", default="mfe", help="consensus: mfe, zero, or sb3:PATH")
+    p.add_argument("--x0-mean", help="consensus: initial mean, one value or one per type (comma-separated)")
+    p.add_argument("--x0-std", help="consensus: initial std, one value or one per type")
     p.add_argument("--policies", default="matbp,matbp-wc,whittle,greedy-age,greedy-cost,round-robin,random,relaxed",
                    help="comma-separated scheduler names, or sb3:PATH")
-    p.add_argument("--seeds", type=_positive_int, default=10, help="independent runs")
+    p.add_argument("--seeds", "--runs", dest="seeds", type=_positive_int, default=10,
+                   help="independent runs")
     p.add_argument("--seed", type=_non_negative_int, default=0, help="first seed")
-    p.add_argument("--horizon", type=_positive_int, default=2000, help="slots averaged per run")
-    p.add_argument("--burn-in", type=_non_negative_int, default=200, help="slots discarded first")
+    p.add_argument("--horizon", type=_positive_int,
+                   help="slots averaged per run (default: scheduling 2000, consensus 500)")
+    p.add_argument("--burn-in", type=_non_negative_int,
+                   help="slots discarded first (default: scheduling 200, consensus 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_evaluate)
+
+    p = sub.add_parser("nash", help="exploitability (epsilon-Nash) of the MFE policy against N")
+    _add_network_flags(p)
+    p.add_argument("--n-agents-list", "--ns", dest="n_agents_list", help="comma-separated N's")
+    p.add_argument("--horizon", type=_positive_int, default=500)
+    p.add_argument("--information", choices=("full", "decoder"), default="decoder")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_nash)
 
     p = sub.add_parser("reproduce", help="reproduce the paper's figures (CSV + PNG, resumable)")
     p.add_argument("name", help="fig1, fig2-capacity, fig2-erasure or all")

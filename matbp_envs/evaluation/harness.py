@@ -14,7 +14,8 @@ from matbp_envs.scheduling.relaxed import relaxed_solution
 from matbp_envs.scheduling.schedulers import Scheduler, make_scheduler
 from matbp_envs.evaluation.stats import Summary, summarise
 
-__all__ = ["SchedulingRuns", "simulate_scheduling", "evaluate_scheduling", "PolicyResult"]
+__all__ = ["SchedulingRuns", "simulate_scheduling", "evaluate_scheduling", "PolicyResult",
+           "simulate_consensus", "evaluate_consensus", "ConsensusResult"]
 
 
 def _check_counts(horizon, burn_in) -> tuple[int, int]:
@@ -99,3 +100,46 @@ def evaluate_scheduling(network: Network, policies: Sequence[Scheduler | str], s
         rows.append(PolicyResult(runs.policy, summary, float(runs.attempts_per_slot.mean()), gap,
                                  gap_ci, runs.enforces_capacity and runs.max_attempts <= network.capacity))
     return bound, rows
+
+
+def simulate_consensus(network: Network, scheduler="matbp", controller="mfe", seeds: Sequence[int] = (0,),
+                       horizon: int = 500, burn_in: int = 0, x0_mean=None, x0_std=None,
+                       max_age: int | None = None):
+    """Run the consensus game for every seed (batched); returns a ConsensusRuns.
+
+    ``scheduler``: a reference scheduler's name or object; ``controller``: "mfe", "zero" or an
+    object with ``control(z, age, k)`` (and optionally ``reset(n_runs)``).
+    """
+    from matbp_envs.core.consensus import ConsensusModel
+    from matbp_envs.game.controllers import make_controller
+
+    horizon, burn_in = _check_counts(horizon, burn_in)
+    model = ConsensusModel(network, scheduler, x0_mean=x0_mean, x0_std=x0_std, max_age=max_age)
+    if isinstance(controller, str):
+        controller = make_controller(controller, model.network, burn_in + horizon)
+    return model.rollout(controller, horizon, [int(s) for s in seeds], burn_in=burn_in)
+
+
+@dataclass(frozen=True)
+class ConsensusResult:
+    """One row of a consensus evaluation: box-plot statistics of the per-run average cost."""
+
+    scheduler: str
+    controller: str
+    cost: Summary
+    attempts_per_slot: float
+
+    def as_dict(self) -> dict:
+        c = self.cost
+        return {"scheduler": self.scheduler, "controller": self.controller, "median_cost": c.median,
+                "q25": c.q25, "q75": c.q75, "mean_cost": c.mean, "ci95": c.ci95, "n_runs": c.n_runs,
+                "attempts_per_slot": self.attempts_per_slot}
+
+
+def evaluate_consensus(network: Network, scheduler: str = "matbp", controller="mfe",
+                       seeds: Sequence[int] = range(10), horizon: int = 500, burn_in: int = 0,
+                       x0_mean=None, x0_std=None) -> ConsensusResult:
+    runs = simulate_consensus(network, scheduler, controller, seeds, horizon, burn_in, x0_mean, x0_std)
+    name = controller if isinstance(controller, str) else getattr(controller, "name", type(controller).__name__)
+    return ConsensusResult(scheduler if isinstance(scheduler, str) else scheduler.name, name,
+                           summarise(runs.mean_cost), float(runs.attempts_per_slot.mean()))

@@ -138,7 +138,77 @@ def _plot_fig1(out_dir, grid, table, bounds, gaps) -> None:
     plt.close(fig)
 
 
-FIGURES = {"fig1": _fig1}
+def _fig2_task(alpha: float, erasure: float, n_agents: int, seeds: list[int], horizon: int) -> list[dict]:
+    import warnings
+
+    from matbp_envs.evaluation.harness import simulate_consensus
+    from matbp_envs.game.mfe import AssumptionWarning
+    from matbp_envs.model import make_network
+
+    net = make_network(n_agents, capacity_ratio=alpha, erasure_prob=erasure)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)  # known to fail on this preset
+        runs = simulate_consensus(net, "matbp", "mfe", seeds, horizon)
+    return [dict(alpha=alpha, erasure=erasure, n_agents=n_agents, capacity=net.capacity,
+                 scheduler="matbp", controller="mfe", seed=int(s), mean_cost=float(c))
+            for s, c in zip(seeds, runs.mean_cost)]
+
+
+def _fig2(out_dir: str, cfg: ReproduceConfig, axis: str) -> str:
+    if cfg.quick:
+        n_agents, horizon, n_seeds = 90, 100, cfg.seeds or 8
+        grid = [0.2, 0.45, 0.7] if axis == "alpha" else [0.0, 0.2, 0.4]
+    else:
+        n_agents, horizon, n_seeds = 900, 500, cfg.seeds or 100
+        grid = ([round(a, 3) for a in np.linspace(0.1, 0.9, 9)] if axis == "alpha"
+                else [round(p, 3) for p in np.linspace(0.0, 0.6, 9)])
+    seeds = list(range(n_seeds))
+    name = "fig2-capacity" if axis == "alpha" else "fig2-erasure"
+    points = [(a, 0.2) if axis == "alpha" else (0.45, a) for a in grid]
+    tasks = [Task((repr(float(a)), repr(float(p))), _fig2_task,
+                  dict(alpha=float(a), erasure=float(p), n_agents=n_agents, seeds=seeds, horizon=horizon))
+             for a, p in points]
+    rows = run_sweep(tasks, os.path.join(out_dir, f"{name}.csv"), ("alpha", "erasure"), FIG2_FIELDS,
+                     cfg.workers, cfg.backend, cfg.progress)
+    by_point = {}
+    for r in rows:
+        by_point.setdefault((float(r["alpha"]), float(r["erasure"])), []).append(float(r["mean_cost"]))
+    label = "alpha" if axis == "alpha" else "p"
+    fixed = "p = 0.2" if axis == "alpha" else "alpha = 0.45"
+    lines = [f"{name}: N = {n_agents}, {fixed}, T = {horizon}, {n_seeds} runs per point, MATB-P + MFE; "
+             "average cost per agent and slot",
+             f"{label:>6} {'median':>10} {'q25':>10} {'q75':>10} {'mean':>10} {'95% CI':>8}"]
+    data = []
+    for (a, p), g in zip(points, grid):
+        s = summarise(by_point[(float(a), float(p))])
+        data.append(by_point[(float(a), float(p))])
+        lines.append(f"{g:>6.3f} {s.median:>10.4f} {s.q25:>10.4f} {s.q75:>10.4f} {s.mean:>10.4f} {s.ci95:>8.4f}")
+    _plot_box(os.path.join(out_dir, f"{name}.png"), grid, data, label, f"MATB-P + MFE, N = {n_agents}, {fixed}")
+    return "\n".join(lines)
+
+
+def _plot_box(path, grid, data, label, title) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.boxplot(data, medianprops={"color": "red"}, showfliers=True)
+    ax.set_xticks(range(1, len(grid) + 1), [f"{g:g}" for g in grid])
+    ax.set_xlabel(label)
+    ax.set_ylabel("average cost per agent")
+    ax.set_title(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+FIGURES = {"fig1": _fig1,
+           "fig2-capacity": lambda out, cfg: _fig2(out, cfg, "alpha"),
+           "fig2-erasure": lambda out, cfg: _fig2(out, cfg, "erasure")}
 
 
 def reproduce(name: str, out_dir: str, cfg: ReproduceConfig = ReproduceConfig()) -> str:

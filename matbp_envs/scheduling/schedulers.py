@@ -23,7 +23,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from matbp_envs.core.streams import as_raw_stream, uniform_from_raw
+from matbp_envs.core.streams import as_raw_stream
 from matbp_envs.model import Network
 from matbp_envs.scheduling.aoi import cost, default_max_age
 from matbp_envs.scheduling.relaxed import relaxed_solution
@@ -89,14 +89,14 @@ class MATBP(Scheduler):
         self.kappa = self.solution.thresholds[self.type_index]
         self.eta = self.solution.boundary_prob[self.type_index]
         self._randomised = bool(np.any(self.eta < 1.0))
+        # attempt at the boundary iff a 53-bit uniform integer falls below eta * 2**53
+        self._eta_int = np.round(self.eta * 2.0 ** 53).astype(np.uint64)
 
     def requests(self, age: np.ndarray, rngs) -> np.ndarray:
-        req = age > self.kappa
-        at_boundary = age == self.kappa
         if self._randomised:
-            u = uniform_from_raw(as_raw_stream(rngs, age.shape[1]).next())
-            return req | (at_boundary & (u < self.eta))
-        return req | at_boundary
+            raw = as_raw_stream(rngs, age.shape[1]).next()
+            return (age > self.kappa) | ((age == self.kappa) & ((raw >> np.uint64(11)) < self._eta_int))
+        return age >= self.kappa
 
     def scores(self, age, rngs):
         return np.where(self.requests(age, rngs), np.float32(1.0), np.float32(self.idle_score))

@@ -1,0 +1,220 @@
+"""Trained SB3 scheduling policies as reference-style schedulers (``matbp evaluate --policies sb3:PATH``).
+
+A policy trained by ``train/scheduling_ppo.py`` is saved as ``NAME.zip`` (SB3's format) with a JSON
+sidecar ``NAME.json`` that describes the network, the env (horizon, AoI cap) and the normalisation
+wrapper it was trained behind, so it can be rebuilt without the training script:
+
+```json
+{"format": "matbp-sb3-scheduling/1", "algorithm": "PPO", "env_id": "matbp/Scheduling-v0",
+ "network": {"types": [{"A": [[0.5]], "B": ..., "share": 0.333, "name": "A=0.5"}, ...],
+             "counts": [4, 3, 3], "capacity": 3, "erasure_prob": 0.2},
+ "env": {"horizon": 500, "max_age": 790},
+ "normalization": {"max_age": 790, "obs_mode": "log", "reward_mode": "bound",
+                   "scale": 16.09, "knee": 10.0},
+ "training": {...}, "evaluation": {...}, "versions": {...}}
+```
+
+:func:`load_sb3_scheduler` returns a :class:`~matbp_envs.scheduling.schedulers.Scheduler`: it runs
+the policy deterministically on the (normalised) observation the env would emit for the given
+ages, so the harness and the CLI evaluate it exactly like MATB-P or the Whittle index.
+:func:`make_env_from_sidecar` rebuilds the (wrapped) training env.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from matbp_envs.model import AgentType, Network
+from matbp_envs.scheduling.schedulers import Scheduler
+
+__all__ = ["SIDECAR_FORMAT", "network_to_dict", "network_from_dict", "sidecar_path", "write_sidecar",
+           "read_sidecar", "SB3Scheduler", "load_sb3_scheduler", "make_env_from_sidecar"]
+
+SIDECAR_FORMAT = "matbp-sb3-scheduling/1"
+_TYPE_FIELDS = ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov")
+
+
+def network_to_dict(network: Network) -> dict[str, Any]:
+    """A JSON-able description from which :func:`network_from_dict` rebuilds the network."""
+    types = []
+    for t in network.types:
+        d = {f: np.asarray(getattr(t, f)).tolist() for f in _TYPE_FIELDS}
+        d.update(share=float(t.share), name=t.name)
+        types.append(d)
+    return {"types": types, "counts": [int(c) for c in network.counts],
+            "capacity": int(network.capacity), "erasure_prob": float(network.erasure_prob),
+            "describe": network.describe()}
+
+
+def network_from_dict(data: dict[str, Any]) -> Network:
+    types = tuple(AgentType(**{k: v for k, v in t.items() if k in _TYPE_FIELDS + ("share", "name")})
+                  for t in data["types"])
+    return Network(types=types, counts=tuple(data["counts"]), capacity=data["capacity"],
+                   erasure_prob=data["erasure_prob"])
+
+
+def _same_network(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    if a["counts"] != b["counts"] or a["capacity"] != b["capacity"] \
+            or not np.isclose(a["erasure_prob"], b["erasure_prob"]) or len(a["types"]) != len(b["types"]):
+        return False
+    for ta, tb in zip(a["types"], b["types"]):
+        for f in _TYPE_FIELDS:
+            x, y = np.asarray(ta[f], dtype=float), np.asarray(tb[f], dtype=float)
+            if x.shape != y.shape or not np.allclose(x, y):
+                return False
+    return True
+
+
+def _model_path(path) -> Path:
+    p = Path(path)
+    return p if p.suffix == ".zip" else p.with_name(p.name + ".zip")
+
+
+def sidecar_path(path) -> Path:
+    """``NAME.json`` beside ``NAME.zip`` (``path`` with or without the ``.zip``)."""
+    return _model_path(path).with_suffix(".json")
+
+
+def write_sidecar(path, network: Network, max_age: int, horizon: int, normalization=None,
+                  algorithm: str = "PPO", **extra) -> Path:
+    """Write the sidecar of the model saved at ``path``; ``extra`` entries are stored as given."""
+    import gymnasium
+
+    versions = {"numpy": np.__version__, "gymnasium": gymnasium.__version__}
+    try:
+        import stable_baselines3
+        import torch
+
+        versions.update(stable_baselines3=stable_baselines3.__version__, torch=torch.__version__)
+    except ImportError:
+        pass
+    from matbp_envs import __version__
+
+    versions["matbp_envs"] = __version__
+    data = {"format": SIDECAR_FORMAT, "algorithm": algorithm, "env_id": "matbp/Scheduling-v0",
+            "network": network_to_dict(network), "env": {"horizon": int(horizon), "max_age": int(max_age)},
+            "normalization": None if normalization is None else normalization.as_dict(),
+            **extra, "versions": versions}
+    out = sidecar_path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    tmp.replace(out)
+    return out
+
+
+def read_sidecar(path) -> dict[str, Any]:
+    side = sidecar_path(path)
+    if not side.is_file():
+        raise ValueError(f"no sidecar {side} beside the model {_model_path(path)} (train/scheduling_ppo.py "
+                         "writes one; it describes the network and the normalisation)")
+    try:
+        data = json.loads(side.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"sidecar {side} is not valid JSON: {exc}") from None
+    if data.get("format") != SIDECAR_FORMAT:
+        raise ValueError(f"sidecar {side} has format {data.get('format')!r}, expected {SIDECAR_FORMAT!r}")
+    return data
+
+
+class SB3Scheduler(Scheduler):
+    """A trained SB3 policy behind the :class:`Scheduler` interface (deterministic actions).
+
+    ``scores(age, rngs)`` builds the observations the env emits for ``age`` (AoI column and type
+    one-hot; ages above the training AoI cap are clipped to it), applies the training
+    normalisation, and returns the policy's mean action clipped to [-1, 1] as float32 (R, N).
+    ``rngs`` is not used.
+    """
+
+    def __init__(self, model, network: Network, meta: dict[str, Any], max_age: int | None = None,
+                 name: str = "sb3"):
+        super().__init__(network, max_age)
+        from matbp_envs.envs.wrappers import SchedulingNormalization
+
+        self.model = model
+        self.meta = meta
+        self.name = name
+        self.train_max_age = int(meta["env"]["max_age"])
+        norm = meta.get("normalization")
+        self.normalization = None if norm is None else SchedulingNormalization.from_dict(norm)
+        n, k = network.n_agents, network.n_types
+        self._template = np.zeros((n, 1 + k), dtype=np.float32)
+        self._template[np.arange(n), 1 + network.type_index] = 1.0
+        expected = tuple(model.observation_space.shape)
+        if expected != self._template.shape:
+            raise ValueError(f"the policy expects observations of shape {expected}, the network gives "
+                             f"{self._template.shape} (N = {n}, {k} types)")
+
+    def observation(self, age: np.ndarray) -> np.ndarray:
+        age = np.asarray(age)
+        obs = np.repeat(self._template[None], age.shape[0], axis=0)
+        obs[:, :, 0] = np.minimum(age, self.train_max_age)
+        return obs if self.normalization is None else self.normalization.observation(obs)
+
+    def scores(self, age, rngs=None):
+        actions, _ = self.model.predict(self.observation(age), deterministic=True)
+        actions = np.asarray(actions, dtype=np.float32).reshape(np.shape(age))
+        return np.clip(np.nan_to_num(actions, nan=-1.0), -1.0, 1.0)
+
+
+def _algorithm(name: str):
+    try:
+        import stable_baselines3
+    except ImportError:
+        raise ValueError("loading an sb3: policy needs stable-baselines3: pip install 'matbp-envs[train]'"
+                         " (torch first: see DEVELOPERS.md)") from None
+    cls = getattr(stable_baselines3, name, None)
+    if cls is None:
+        raise ValueError(f"unknown SB3 algorithm {name!r} in the sidecar")
+    return cls
+
+
+def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None = None,
+                       device: str = "cpu") -> SB3Scheduler:
+    """Load ``PATH.zip`` (+ ``PATH.json``) as a scheduler for ``network`` (default: the training one).
+
+    A network other than the training one (same N and number of types) is allowed, with a warning:
+    the policy then generalises, or not. Errors (missing files, mismatched shapes, SB3 missing) are
+    ``ValueError`` s with one-line messages, so the CLI can report them.
+    """
+    model_path = _model_path(path)
+    if not model_path.is_file():
+        raise ValueError(f"no SB3 model at {model_path}")
+    meta = read_sidecar(model_path)
+    trained = meta["network"]
+    if network is None:
+        network = network_from_dict(trained)
+    elif (network.n_agents, network.n_types) != (sum(trained["counts"]), len(trained["types"])):
+        raise ValueError(f"the policy was trained on {trained.get('describe', 'another network')}: it "
+                         f"needs N = {sum(trained['counts'])} agents of {len(trained['types'])} types, got "
+                         f"{network.describe()} (observation shape mismatch)")
+    elif not _same_network(network_to_dict(network), trained):
+        warnings.warn(f"evaluating a policy trained on {trained.get('describe', 'another network')} on "
+                      f"{network.describe()}", stacklevel=2)
+    model = _algorithm(meta.get("algorithm", "PPO")).load(str(model_path), device=device)
+    return SB3Scheduler(model, network, meta, max_age, name=f"sb3:{model_path.stem}")
+
+
+def make_env_from_sidecar(path, num_envs: int | None = None, **overrides):
+    """Rebuild the training env: the single env (``num_envs=None``) or the native vector env,
+    behind the normalisation wrapper recorded in the sidecar."""
+    from matbp_envs.envs.scheduling_env import SchedulingEnv
+    from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
+    from matbp_envs.envs.wrappers import (NormalizeScheduling, NormalizeSchedulingVector,
+                                          SchedulingNormalization)
+
+    meta = read_sidecar(path)
+    kwargs = dict(network=network_from_dict(meta["network"]), horizon=meta["env"]["horizon"],
+                  max_age=meta["env"]["max_age"])
+    kwargs.update(overrides)
+    env = SchedulingEnv(**kwargs) if num_envs is None else SchedulingVectorEnv(num_envs=num_envs, **kwargs)
+    norm = meta.get("normalization")
+    if norm is None:
+        return env
+    norm = SchedulingNormalization.from_dict(norm)
+    return NormalizeScheduling(env, norm) if num_envs is None else NormalizeSchedulingVector(env, norm)
