@@ -11,7 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["AgentType", "Network", "paper_types", "PRESETS", "make_network"]
+__all__ = ["AgentType", "Network", "paper_types", "PRESETS", "make_network", "check_game_dims"]
 
 
 def _matrix(name: str, value, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -302,3 +302,20 @@ def make_network(
             raise ValueError(
                 f"capacity_ratio = {ratio} gives C = {capacity} for N = {n_agents}; need 1 <= C < N")
     return Network(types=agent_types, counts=counts, capacity=capacity, erasure_prob=erasure_prob)
+
+
+def check_game_dims(network_or_types) -> tuple[int, int]:
+    """(n, m) shared by all types of a game; ValueError naming the types if they differ.
+
+    The consensus cost ||X_i - mu^N||_Q compares states of different types, so every type needs the
+    same state dimension n; the batched controllers also need one control dimension m.
+    """
+    types = network_or_types.types if isinstance(network_or_types, Network) else (
+        (network_or_types,) if isinstance(network_or_types, AgentType) else tuple(network_or_types))
+    dims = [(t.state_dim, t.control_dim) for t in types]
+    if len(set(dims)) > 1:
+        listing = ", ".join(f"type {i} ({t.label}): n={d[0]}, m={d[1]}"
+                            for i, (t, d) in enumerate(zip(types, dims)))
+        raise ValueError(f"all types of a game must share the state dimension n and the control "
+                         f"dimension m; got {listing}")
+    return dims[0]

@@ -52,8 +52,10 @@ def select_attempts(scores: np.ndarray, age: np.ndarray, capacity: int | None, r
     # One uint64 key orders (score, age, random bits) lexicographically.
     key = np.ascontiguousarray(s).view(np.uint32).astype(np.uint64) << np.uint64(64 - _SCORE_BITS)
     key |= a.astype(np.uint64) << np.uint64(rand_bits)
+    # Non-requesters keep only their random bits: below every requester (whose score bits are
+    # set), and distinct, which keeps the partition fast.
+    key *= q
     key |= t >> np.uint64(64 - rand_bits)
-    key[~q] = 0
     kth = np.partition(key, n - capacity, axis=1)[:, n - capacity, None]
     rows = key >= kth
     for j in np.flatnonzero(np.count_nonzero(rows, axis=1) != capacity):
@@ -141,7 +143,7 @@ class SchedulingModel:
         erased = (raw & np.uint64(0xFFFFFFFF)) < self._erasure_threshold
         delivered = sent & ~erased
         next_age = np.minimum(age + 1, self.max_age)
-        next_age[delivered] = 0
+        next_age *= ~delivered
         outcome = SlotOutcome(
             cost=costs, requests=(scores > 0).sum(axis=1), attempts=sent.sum(axis=1),
             deliveries=delivered.sum(axis=1), saturated=(next_age == self.max_age).sum(axis=1),

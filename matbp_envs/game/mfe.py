@@ -53,7 +53,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.linalg
 
-from matbp_envs.model import AgentType, Network
+from matbp_envs.model import AgentType, Network, check_game_dims
 
 __all__ = [
     "AssumptionWarning", "LQGains", "lq_gains", "dare_gains", "Assumption3", "assumption3",
@@ -181,23 +181,6 @@ def resolve_types(types, weights=None) -> tuple[tuple[AgentType, ...], np.ndarra
         raise ValueError(f"weights (population shares P(phi)) must be >= 0 and sum to 1, got "
                          f"{w.tolist()}; pass weights= explicitly for types whose shares do not")
     return types, w / w.sum()
-
-
-def check_game_dims(network_or_types) -> tuple[int, int]:
-    """(n, m) shared by all types of a game; ValueError naming the types if they differ.
-
-    The consensus cost ||X_i - mu^N||_Q compares states of different types, so every type needs the
-    same state dimension n; the batched controllers also need one control dimension m.
-    """
-    types = network_or_types.types if isinstance(network_or_types, Network) else (
-        (network_or_types,) if isinstance(network_or_types, AgentType) else tuple(network_or_types))
-    dims = [(t.state_dim, t.control_dim) for t in types]
-    if len(set(dims)) > 1:
-        listing = ", ".join(f"type {i} ({t.label}): n={d[0]}, m={d[1]}"
-                            for i, (t, d) in enumerate(zip(types, dims)))
-        raise ValueError(f"all types of a game must share the state dimension n and the control "
-                         f"dimension m; got {listing}")
-    return dims[0]
 
 
 # ---------------------------------------------------------------------------------------------

@@ -99,7 +99,8 @@ class MATBP(Scheduler):
         return age >= self.kappa
 
     def scores(self, age, rngs):
-        return np.where(self.requests(age, rngs), np.float32(1.0), np.float32(self.idle_score))
+        request = self.requests(age, rngs).astype(np.float32)
+        return request * np.float32(1.0 - self.idle_score) + np.float32(self.idle_score)
 
 
 class WorkConservingMATBP(MATBP):

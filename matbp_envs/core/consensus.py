@@ -1,0 +1,523 @@
+"""The batched consensus-game core: R independent runs of N agents, one slot at a time.
+
+One slot k of the game (paper-notes section 6), for every run at once:
+
+1. the state is X_k (true plant states), the BS knows the ages tau_k;
+2. **observe**: the BS schedules from the ages (``scheduler.scores(age, scheduler_rngs)`` ->
+   :meth:`SchedulingModel.step <matbp_envs.core.scheduling.SchedulingModel.step>`, the one
+   scheduling implementation of the suite); a delivered packet makes Z_k = X_k, otherwise
+   Z_k = A Z_{k-1} + B U_{k-1}; the ages become tau_{k+1} (0 after a delivery);
+3. **apply**: the controllers apply U_k (computed from the observation of slot k); each agent pays
+   ||X_k - mu^N_k||^2_Q + ||U_k||^2_R, mu^N_k the mean of X_k over the N agents of its run; then
+   X_{k+1} = A X_k + B U_k + W_k, W_k ~ N(0, C_W), and k -> k + 1.
+
+The split into :meth:`ConsensusModel.observe` and :meth:`ConsensusModel.apply` serves both faces:
+the PettingZoo env gets U_k from outside between the two calls, the harness calls
+:meth:`ConsensusModel.step` (or :meth:`ConsensusModel.rollout`) with a controller inside.
+
+Conventions (choices the paper leaves open):
+
+- The decoder's estimate before any information, used as Z_0 when slot 0 delivers nothing, is
+  the type's initial mean x0_mean (``z_prior="mean"``: the MMS estimate, so E[Z_k] = E[X_k] at
+  every k), or 0 (``z_prior="zero"``: the paper's literal convention Z_{-1} = U_{-1} = 0).
+- The age an agent sees next to Z_k is the age *after* slot k's delivery, tau_{k+1} (what
+  ``SchedulingModel.step`` returns, and what the BS schedules from in slot k+1): 0 if Z_k = X_k,
+  else the number of slots since the last delivery; w(tau_{k+1}) is the variance of X_k - Z_k.
+- X and Z saturate at +-``STATE_BOUND`` = 1e100 per coordinate (as the AoI saturates at
+  ``max_age``), so a destabilising policy meets large finite numbers, never inf or NaN. No
+  stabilising controller comes near the bound.
+
+Randomness and batching: run r draws only from its own three generators
+(:func:`matbp_envs.core.streams.run_streams` of its seed: channel, scheduler, noise), and how much
+it draws depends only on its own state. The channel and a reference scheduler read them through
+block-drawn :class:`~matbp_envs.core.streams.RawStream` objects, exactly as
+``matbp/Scheduling-v0`` and the scheduling harness do (same values whatever the block size); a
+user scheduler gets the list of per-run generators. Process noise is drawn per run in blocks of
+``NOISE_BLOCK`` slots (one call per run and block); initial states come first from the same noise
+stream. All arithmetic is elementwise over agents, or a reduction over one run's agents, so R
+runs batched equal the same runs one by one, bit for bit.
+
+Speed: agents are ordered by type; per-agent coefficients (one entry per agent, built from the
+types) turn every matrix product into a few elementwise array operations (n^2 for n x n), with no
+Python loop over agents; for scalar types (n = m = 1) X and Z are updated in place.
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome
+from matbp_envs.core.streams import RawStream, run_streams
+from matbp_envs.model import AgentType, Network, check_game_dims
+from matbp_envs.scheduling.schedulers import SCHEDULERS, make_scheduler
+
+__all__ = ["ConsensusModel", "ConsensusState", "ConsensusRuns", "Controller", "STATE_BOUND",
+           "NOISE_BLOCK", "with_initial_state"]
+
+STATE_BOUND = 1e100
+NOISE_BLOCK = 32
+
+
+class Controller(Protocol):
+    """What :meth:`ConsensusModel.step` and :meth:`ConsensusModel.rollout` drive."""
+
+    def reset(self, n_runs: int) -> None: ...
+
+    def control(self, z: np.ndarray, age: np.ndarray, k: int) -> np.ndarray: ...
+
+
+# ----------------------------------------------------------------------------- parameters
+
+
+def _per_type(name: str, value, n_types: int) -> list:
+    """A scalar (applies to every type) or one entry per type."""
+    if value is None:
+        return [None] * n_types
+    if np.ndim(value) == 0:
+        return [value] * n_types
+    seq = list(value)
+    if len(seq) != n_types:
+        raise ValueError(f"{name} must be a scalar or have one entry per type ({n_types}), "
+                         f"got {len(seq)} entries")
+    return seq
+
+
+def with_initial_state(network: Network, x0_mean=None, x0_std=None, x0_cov=None) -> Network:
+    """``network`` with the initial-state law of some types replaced.
+
+    Args:
+        x0_mean: a scalar (every type, every coordinate) or one entry per type (a scalar or a
+            length-n vector; None keeps that type's ``x0_mean``).
+        x0_std: standard deviation, as ``x0_mean``; the covariance becomes std^2 I.
+        x0_cov: covariance, a scalar or one n x n matrix per type (give x0_std or x0_cov).
+    """
+    if x0_mean is None and x0_std is None and x0_cov is None:
+        return network
+    if x0_std is not None and x0_cov is not None:
+        raise ValueError("give x0_std or x0_cov, not both")
+    k = network.n_types
+    means = _per_type("x0_mean", x0_mean, k)
+    if x0_std is not None:
+        stds = _per_type("x0_std", x0_std, k)
+        covs = []
+        for i, s in enumerate(stds):
+            if s is None:
+                covs.append(None)
+                continue
+            s = np.asarray(s, dtype=float)
+            if not np.all(np.isfinite(s)) or np.any(s < 0):
+                raise ValueError(f"x0_std must be finite and >= 0, got {s.tolist()} for type {i}")
+            n = network.types[i].state_dim
+            covs.append(np.diag(np.broadcast_to(s ** 2, (n,)).astype(float)))
+    else:
+        covs = _per_type("x0_cov", x0_cov, k)
+    types = []
+    for t, mean, cov in zip(network.types, means, covs):
+        changes = {}
+        if mean is not None:
+            changes["x0_mean"] = mean
+        if cov is not None:
+            c = np.asarray(cov, dtype=float)
+            changes["x0_cov"] = c * np.eye(t.state_dim) if c.ndim == 0 else c
+        types.append(t.replace(**changes) if changes else t)
+    return Network(types=tuple(types), counts=network.counts, capacity=network.capacity,
+                   erasure_prob=network.erasure_prob)
+
+
+def _psd_sqrt(m: np.ndarray) -> np.ndarray:
+    """S with S S^T = m for a symmetric PSD m (symmetric square root; exact for scalars)."""
+    if m.shape == (1, 1):
+        return np.sqrt(np.maximum(m, 0.0))
+    w, v = np.linalg.eigh(m)
+    return (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
+
+
+class _AgentMatrix:
+    """A matrix per agent (built per type), applied as ``out[..., a] = sum_b M[a, b] V[..., b]``.
+
+    Each entry becomes a Python float when it is the same for every agent, else an (N,) vector
+    that broadcasts over the agent axis; entries zero for every agent are skipped.
+    """
+
+    def __init__(self, mats: Sequence[np.ndarray], counts: Sequence[int]):
+        full = np.concatenate([np.broadcast_to(np.asarray(m, float), (c,) + np.shape(m))
+                               for m, c in zip(mats, counts)])
+        self.shape = full.shape[1:]
+        self.terms: list[list[tuple[int, Any]]] = []
+        for a in range(self.shape[0]):
+            row = []
+            for b in range(self.shape[1]):
+                col = full[:, a, b]
+                if np.all(col == 0.0):
+                    continue
+                row.append((b, float(col[0]) if np.all(col == col[0]) else np.ascontiguousarray(col)))
+            self.terms.append(row)
+
+    def apply(self, v: np.ndarray) -> np.ndarray:
+        """M v for v of shape (..., N, q): a new array (..., N, p)."""
+        out = np.zeros(v.shape[:-1] + (self.shape[0],))
+        self.add_to(out, v)
+        return out
+
+    def add_to(self, out: np.ndarray, v: np.ndarray) -> None:
+        """out += M v (out must not alias v)."""
+        for a, row in enumerate(self.terms):
+            oa = out[..., a]
+            for b, c in row:
+                oa += c * v[..., b]
+
+    def quad(self, v: np.ndarray) -> np.ndarray:
+        """v^T M v per agent, shape v.shape[:-1] (M symmetric)."""
+        out = np.zeros(v.shape[:-1])
+        for a, row in enumerate(self.terms):
+            for b, c in row:
+                out += c * (v[..., a] * v[..., b])
+        return out
+
+
+# ----------------------------------------------------------------------------- state
+
+
+@dataclass(eq=False)
+class ConsensusState:
+    """Everything that evolves, for R runs (arrays over runs and agents; agents ordered by type).
+
+    The model updates these arrays in place: copy them (or the state, :meth:`copy`) to keep them.
+    """
+
+    X: np.ndarray              # (R, N, n) true states X_k
+    Z: np.ndarray              # (R, N, n) decoder estimates: Z_k once slot k is observed, else Z_{k-1}
+    U_prev: np.ndarray         # (R, N, m) U_{k-1} (zeros before the first control)
+    age: np.ndarray            # (R, N) int64 AoI: tau_k before slot k is observed, tau_{k+1} after
+    k: int                     # the current slot
+    observed: bool             # slot k scheduled (observe done), control pending
+    channel_rngs: list         # per run: erasures and tie-breaks (= Scheduling-v0's np_random)
+    scheduler_rngs: list       # per run: the scheduler's own randomness
+    noise_rngs: list           # per run: initial state, then process noise
+    channel_stream: RawStream  # block-drawn raw bits of channel_rngs (what SchedulingModel.step eats)
+    scheduler_stream: RawStream | None  # the same over scheduler_rngs, for reference schedulers
+    noise: np.ndarray          # (R, NOISE_BLOCK, N, n) process noise W of the current block
+    outcome: SlotOutcome | None = None   # scheduling outcome of the last observed slot
+    seeds: tuple | None = None
+
+    @property
+    def n_runs(self) -> int:
+        return self.X.shape[0]
+
+    def copy(self) -> "ConsensusState":
+        """A deep copy (arrays and generators): stepping one does not move the other."""
+        return copy.deepcopy(self)
+
+
+@dataclass(frozen=True)
+class ConsensusRuns:
+    """Per-run results of :meth:`ConsensusModel.rollout`, averaged over the slots after burn-in."""
+
+    seeds: tuple | None
+    mean_cost: np.ndarray          # (R,) cost per agent and slot
+    mean_cost_by_type: np.ndarray  # (R, n_types)
+    attempts_per_slot: np.ndarray  # (R,)
+    deliveries_per_slot: np.ndarray
+    max_attempts: int
+    horizon: int
+    burn_in: int
+
+
+# ----------------------------------------------------------------------------- model
+
+
+class _CallableScheduler:
+    """Adapter: a plain callable ``f(age, rngs) -> scores`` as a scheduler object."""
+
+    enforces_capacity = True
+
+    def __init__(self, fn: Callable):
+        self.fn = fn
+        self.name = getattr(fn, "__name__", "custom")
+
+    def reset(self, n_runs: int = 1) -> None:
+        pass
+
+    def scores(self, age, rngs):
+        return self.fn(age, rngs)
+
+
+class ConsensusModel:
+    """Precomputed per-agent arrays of one game and the batched slot.
+
+    Args:
+        network: the :class:`~matbp_envs.model.Network`; every type must share n and m.
+        scheduler: a reference scheduler's name (see :data:`~matbp_envs.SCHEDULERS`), a
+            :class:`~matbp_envs.scheduling.schedulers.Scheduler`, any object with
+            ``scores(age, rngs) -> (R, N) float32`` (and optionally ``reset(n_runs)``), or such a
+            callable ``f(age, rngs)``. Scores of anything but a reference scheduler are checked
+            (shape, finite) and clipped to [-1, 1], as ``matbp/Scheduling-v0`` does with actions.
+        x0_mean, x0_std, x0_cov: overrides of the types' initial-state law
+            (:func:`with_initial_state`); the model's ``network`` carries the result.
+        max_age: the AoI cap (default as the scheduling env chooses it).
+        enforce_capacity: default: unless the scheduler says otherwise (``relaxed``).
+        z_prior: ``"mean"`` (default) or ``"zero"``: the decoder's estimate before any packet.
+    """
+
+    def __init__(self, network: Network, scheduler: Any = "matbp", *, x0_mean=None, x0_std=None,
+                 x0_cov=None, max_age: int | None = None, enforce_capacity: bool | None = None,
+                 z_prior: str = "mean"):
+        network = with_initial_state(network, x0_mean=x0_mean, x0_std=x0_std, x0_cov=x0_cov)
+        self.n, self.m = check_game_dims(network)
+        if z_prior not in ("mean", "zero"):
+            raise ValueError(f"z_prior must be 'mean' or 'zero', got {z_prior!r}")
+        self.network = network
+        self.z_prior = z_prior
+        self.n_agents = network.n_agents
+        self.type_index = network.type_index
+        self.type_slices = []
+        start = 0
+        for c in network.counts:
+            self.type_slices.append(slice(start, start + c))
+            start += c
+        scheduling = SchedulingModel(network, max_age=max_age)  # validates max_age
+        if isinstance(scheduler, str):
+            scheduler = make_scheduler(scheduler, network, scheduling.max_age)
+        elif not hasattr(scheduler, "scores"):
+            if not callable(scheduler):
+                raise TypeError("scheduler must be a name, an object with scores(age, rngs), or a "
+                                f"callable f(age, rngs); got {scheduler!r}")
+            scheduler = _CallableScheduler(scheduler)
+        if getattr(getattr(scheduler, "network", None), "n_agents", network.n_agents) != network.n_agents:
+            raise ValueError(f"the scheduler was built for N = {scheduler.network.n_agents} agents, "
+                             f"the game has N = {network.n_agents}")
+        if getattr(scheduler, "max_age", scheduling.max_age) < scheduling.max_age:
+            raise ValueError(f"the scheduler was built for max_age = {scheduler.max_age}, below the "
+                             f"game's AoI cap {scheduling.max_age}: build it with max_age="
+                             f"{scheduling.max_age} or give the game max_age={scheduler.max_age}")
+        self.scheduler = scheduler
+        self._trusted_scores = type(scheduler) in SCHEDULERS.values()
+        if enforce_capacity is None:
+            enforce_capacity = bool(getattr(scheduler, "enforces_capacity", True))
+        if not enforce_capacity:
+            scheduling = SchedulingModel(network, max_age=scheduling.max_age, enforce_capacity=False)
+        self.scheduling = scheduling
+        self.max_age = scheduling.max_age
+        counts, types = network.counts, network.types
+        self.A = _AgentMatrix([t.A for t in types], counts)
+        self.B = _AgentMatrix([t.B for t in types], counts)
+        self.Q = _AgentMatrix([t.Q for t in types], counts)
+        self.R = _AgentMatrix([t.R for t in types], counts)
+        self.noise_sqrt = _AgentMatrix([_psd_sqrt(t.C_W) for t in types], counts)
+        self.x0_sqrt = _AgentMatrix([_psd_sqrt(t.x0_cov) for t in types], counts)
+        self.x0_mean = np.concatenate([np.broadcast_to(t.x0_mean, (c, self.n))
+                                       for t, c in zip(types, counts)])
+        self._scalar = self.n == 1 and self.m == 1
+        if self._scalar:  # coefficient vectors (or floats) of the scalar fast path
+            self._a = self._coef(self.A)
+            self._b = self._coef(self.B)
+            self._q = self._coef(self.Q)
+            self._r = self._coef(self.R)
+            self._sd = self._coef(self.noise_sqrt)
+        self._scratch: dict = {}
+
+    @staticmethod
+    def _coef(mat: _AgentMatrix):
+        return mat.terms[0][0][1] if mat.terms[0] else 0.0
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_scratch"] = {}
+        return state
+
+    def _buffer(self, name: str, shape: tuple) -> np.ndarray:
+        """A scratch array (never part of a state; overwritten by the next call)."""
+        buf = self._scratch.get(name)
+        if buf is None or buf.shape != shape:
+            buf = self._scratch[name] = np.empty(shape)
+        return buf
+
+    # -- episode start --------------------------------------------------------------------
+
+    def reset(self, seeds: Sequence[int] | None = None, *, streams: Sequence[tuple] | None = None
+              ) -> ConsensusState:
+        """A new state at slot 0: one run per seed (or per (channel, scheduler, noise) triple).
+
+        X_0 ~ N(x0_mean, x0_cov) per agent from the run's noise stream; ages 0; Z holds the
+        decoder's prior; the scheduler is reset for R runs.
+        """
+        if (seeds is None) == (streams is None):
+            raise ValueError("give seeds or streams (one entry per run)")
+        if seeds is not None:
+            seeds = tuple(int(s) for s in np.asarray(seeds, dtype=np.int64).reshape(-1))
+            streams = [run_streams(s) for s in seeds]
+        streams = [tuple(s) for s in streams]
+        if not streams or any(len(s) != 3 for s in streams):
+            raise ValueError("need at least one run; streams are (channel, scheduler, noise) triples")
+        r, N, n, m = len(streams), self.n_agents, self.n, self.m
+        channel = [s[0] for s in streams]
+        sched = [s[1] for s in streams]
+        noise = [s[2] for s in streams]
+        z0 = np.empty((r, N, n))
+        for i, rng in enumerate(noise):
+            rng.standard_normal(out=z0[i])
+        X = self.x0_sqrt.apply(z0)
+        X += self.x0_mean
+        Z = np.broadcast_to(self.x0_mean, (r, N, n)).copy() if self.z_prior == "mean" \
+            else np.zeros((r, N, n))
+        if hasattr(self.scheduler, "reset"):
+            self.scheduler.reset(r)
+        return ConsensusState(X=X, Z=Z, U_prev=np.zeros((r, N, m)),
+                              age=self.scheduling.initial_age(r), k=0, observed=False,
+                              channel_rngs=channel, scheduler_rngs=sched, noise_rngs=noise,
+                              channel_stream=self.scheduling.channel_stream(channel),
+                              scheduler_stream=RawStream(sched, N) if self._trusted_scores else None,
+                              noise=np.empty((r, NOISE_BLOCK, N, n)), seeds=seeds)
+
+    # -- the slot -------------------------------------------------------------------------
+
+    def scores(self, state: ConsensusState) -> np.ndarray:
+        """The scheduler's priority scores for slot k (float32 (R, N), checked for non-reference)."""
+        if self._trusted_scores:
+            return self.scheduler.scores(state.age, state.scheduler_stream)
+        scores = self.scheduler.scores(state.age, state.scheduler_rngs)
+        scores = np.asarray(scores, dtype=np.float32)
+        if scores.shape != state.age.shape:
+            raise ValueError(f"scheduler scores must have shape {state.age.shape}, got {scores.shape}")
+        if not np.all(np.isfinite(scores)):
+            raise ValueError("scheduler scores must be finite; got NaN or inf")
+        return np.clip(scores, -1.0, 1.0)
+
+    def observe(self, state: ConsensusState, scores: np.ndarray | None = None) -> SlotOutcome:
+        """Slot k's scheduling and decoding: ages -> schedule -> Z_k; ages become tau_{k+1}.
+
+        ``scores`` (float32 (R, N) in [-1, 1]) overrides the scheduler (an external BS policy).
+        """
+        if state.observed:
+            raise RuntimeError(f"slot {state.k} is already observed: apply a control first")
+        if scores is None:
+            scores = self.scores(state)
+        next_age, out = self.scheduling.step(state.age, scores, state.channel_stream)
+        Z = state.Z
+        if state.k > 0:  # Z_k = A Z_{k-1} + B U_{k-1}; at k = 0, Z holds the prior
+            if self._scalar:
+                z, u = Z[..., 0], state.U_prev[..., 0]
+                z *= self._a
+                if not (isinstance(self._b, float) and self._b == 0.0):
+                    tmp = self._buffer("tmp", z.shape)
+                    np.multiply(u, self._b, out=tmp)
+                    z += tmp
+            else:
+                Z = self.A.apply(Z)
+                self.B.add_to(Z, state.U_prev)
+            _saturate(Z)
+        idx = np.flatnonzero(out.delivered)
+        if idx.size:
+            zf = Z.reshape(-1, self.n)
+            zf[idx] = state.X.reshape(-1, self.n)[idx]
+        state.Z = Z
+        state.age = next_age
+        state.outcome = out
+        state.observed = True
+        return out
+
+    def check_control(self, state: ConsensusState, U) -> np.ndarray:
+        """U as a float64 (R, N, m) array; ValueError for a wrong shape or NaN/inf."""
+        U = np.asarray(U, dtype=np.float64)
+        shape = (state.n_runs, self.n_agents, self.m)
+        if U.shape != shape:
+            raise ValueError(f"U must have shape {shape}, got {U.shape}")
+        if not np.isfinite(U).all():
+            raise ValueError("U must be finite; got NaN or inf")
+        return U
+
+    def apply(self, state: ConsensusState, U, check: bool = True) -> np.ndarray:
+        """Apply U_k: returns each agent's slot cost (R, N); X -> X_{k+1}, k -> k + 1."""
+        if not state.observed:
+            raise RuntimeError(f"slot {state.k} is not observed yet: call observe first")
+        if check:
+            U = self.check_control(state, U)
+        slot = state.k % NOISE_BLOCK
+        if slot == 0:
+            self._draw_noise(state)
+        X = state.X
+        if self._scalar:
+            x, u = X[..., 0], U[..., 0]
+            cost = np.subtract(x, x.mean(axis=1, keepdims=True))
+            np.square(cost, out=cost)
+            if not isinstance(self._q, float) or self._q != 1.0:
+                cost *= self._q
+            tmp = self._buffer("tmp", x.shape)
+            np.square(u, out=tmp)
+            tmp *= self._r
+            cost += tmp
+            x *= self._a
+            np.multiply(u, self._b, out=tmp)
+            x += tmp
+            x += state.noise[:, slot, :, 0]
+        else:
+            d = X - X.mean(axis=1, keepdims=True)
+            cost = self.Q.quad(d)
+            cost += self.R.quad(U)
+            X = self.A.apply(X)
+            self.B.add_to(X, U)
+            X += state.noise[:, slot]
+        _saturate(X)
+        state.X = X
+        np.copyto(state.U_prev, U)
+        state.k += 1
+        state.observed = False
+        return cost
+
+    def _draw_noise(self, state: ConsensusState) -> None:
+        buf = state.noise
+        for i, rng in enumerate(state.noise_rngs):
+            rng.standard_normal(out=buf[i])
+        if self._scalar:
+            if not (isinstance(self._sd, float) and self._sd == 1.0):
+                buf[..., 0] *= self._sd
+        else:
+            state.noise = self.noise_sqrt.apply(buf)
+
+    def step(self, state: ConsensusState, controller: Controller | Callable) -> tuple[np.ndarray, SlotOutcome]:
+        """One whole slot with the controller inside: observe, U = control(Z, age, k), apply."""
+        out = self.observe(state)
+        control = getattr(controller, "control", controller)
+        cost = self.apply(state, control(state.Z, state.age, state.k))
+        return cost, out
+
+    def rollout(self, controller: Controller | Callable, horizon: int, seeds: Sequence[int] | None = None,
+                *, streams: Sequence[tuple] | None = None, burn_in: int = 0) -> ConsensusRuns:
+        """Run ``burn_in + horizon`` slots for every run; statistics streamed (no (R, N, T) arrays)."""
+        for name, v, lo in (("horizon", horizon, 1), ("burn_in", burn_in, 0)):
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+        state = self.reset(seeds, streams=streams)
+        if hasattr(controller, "reset"):
+            controller.reset(state.n_runs)
+        control = getattr(controller, "control", controller)
+        r = state.n_runs
+        by_type = np.zeros((r, self.network.n_types))
+        attempts = np.zeros(r)
+        deliveries = np.zeros(r)
+        max_attempts = 0
+        for k in range(burn_in + horizon):
+            out = self.observe(state)
+            cost = self.apply(state, control(state.Z, state.age, k))
+            if k >= burn_in:
+                for t, sl in enumerate(self.type_slices):
+                    by_type[:, t] += cost[:, sl].sum(axis=1)
+                attempts += out.attempts
+                deliveries += out.deliveries
+            max_attempts = max(max_attempts, int(out.attempts.max()))
+        counts = np.maximum(np.asarray(self.network.counts, dtype=float), 1.0)
+        return ConsensusRuns(seeds=state.seeds, mean_cost=by_type.sum(axis=1) / (self.n_agents * horizon),
+                             mean_cost_by_type=by_type / (counts * horizon),
+                             attempts_per_slot=attempts / horizon,
+                             deliveries_per_slot=deliveries / horizon, max_attempts=max_attempts,
+                             horizon=int(horizon), burn_in=int(burn_in))
+
+
+def _saturate(a: np.ndarray) -> None:
+    """Clip to +-STATE_BOUND in place, only when needed (a max/min check is cheaper than a clip)."""
+    if a.max() > STATE_BOUND or a.min() < -STATE_BOUND:
+        np.clip(a, -STATE_BOUND, STATE_BOUND, out=a)

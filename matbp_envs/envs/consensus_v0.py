@@ -1,0 +1,404 @@
+"""``consensus_v0``: the N-agent consensus game over the constrained unreliable downlink (PettingZoo).
+
+```python
+from matbp_envs.envs import consensus_v0
+env = consensus_v0.parallel_env(n_agents=900, capacity_ratio=0.45, erasure_prob=0.2)
+observations, infos = env.reset(seed=0)
+```
+
+| Import             | `from matbp_envs.envs import consensus_v0`                        |
+|--------------------|-------------------------------------------------------------------|
+| Actions            | Continuous                                                        |
+| Parallel API       | Yes                                                               |
+| Manual control     | No                                                                |
+| Agents             | `agents = ['agent_0', ..., 'agent_{N-1}']` (ordered by type)      |
+| Number of agents   | N (`n_agents`, default 100)                                       |
+| Action shape       | (m,)                                                              |
+| Action values      | [-u_max, u_max] (default 1e4)                                     |
+| Observation shape  | (n + 2 + n_types,)                                                |
+| Observation values | Z in [-z_max, z_max], AoI in [0, max_age], k/horizon in [0, 1], one-hot |
+
+See :class:`ConsensusEnv` for the full description.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+from pettingzoo.utils import parallel_to_aec, wrappers
+
+from matbp_envs.core.consensus import ConsensusModel
+from matbp_envs.model import make_network
+
+__all__ = ["ConsensusEnv", "parallel_env", "env", "raw_env", "U_MAX", "Z_MAX"]
+
+U_MAX = 1e4         # default action bound
+Z_MAX = 1e5         # default observation bound of Z (Z is clipped to it in the observation)
+REWARD_FLOOR = -1e300
+
+
+def _check_int(name: str, value, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise TypeError(f"{name} must be an integer, got {value!r}")
+    if value < lo:
+        raise ValueError(f"{name} must be >= {lo}, got {value}")
+    return int(value)
+
+
+def _check_bound(name: str, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a number, got {value!r}")
+    v = float(np.float32(value))  # representable in float32, so clipped float32 values stay inside
+    if not (np.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be a positive finite float32 number, got {value!r}")
+    return v
+
+
+class ConsensusEnv(ParallelEnv):
+    """
+    ## Description
+
+    N agents of a few types ("Large Population Games on Constrained Unreliable Networks",
+    Sections II and V) each control a linear plant X' = A X + B U + W, W ~ N(0, C_W), and want
+    to stay close to the population mean mu^N = (1/N) sum_j X_j at little control effort. An
+    agent does not see its state: its decoder receives X only when the base station (BS) sends
+    the agent's packet over a downlink of capacity C packets per slot that erases each packet
+    with probability p, and otherwise predicts Z_k = A Z_{k-1} + B U_{k-1}. The BS schedules with
+    a fixed reference policy (MATB-P by default) from the ages of information, exactly the MDP of
+    `matbp/Scheduling-v0`: with the same seed and scheduler, the ages and the schedule are the
+    same as there (the scheduler draws its randomness from `streams.scheduler_rng(seed)`).
+
+    One `step` is one slot k: the agents apply U_k (computed from the observation of slot k);
+    each pays ||X_k - mu^N_k||^2_Q + ||U_k||^2_R; X_{k+1} = A X_k + B U_k + W_k; then the BS
+    schedules slot k+1 and the decoders update, giving the observation of slot k+1. `reset`
+    schedules slot 0. The dynamics run on the batched core `matbp_envs.core.consensus` (R = 1),
+    the same code as the evaluation harness; dicts are built only at the API boundary.
+
+    ## Observation Space
+
+    Per agent, `Box(low, high, (n + 2 + n_types,), float32)` (the same object for every agent):
+
+    | Index          | Observation                                        | Min      | Max       |
+    |----------------|----------------------------------------------------|----------|-----------|
+    | 0 .. n-1       | decoder estimate Z_k (clipped to +-z_max)          | -z_max   | z_max     |
+    | n              | AoI after slot k's delivery (0 if Z_k = X_k)       | 0        | `max_age` |
+    | n + 1          | k / horizon                                        | 0        | 1         |
+    | n + 2 + phi    | 1 if the agent is of type phi, else 0              | 0        | 1         |
+
+    The AoI is tau_{k+1} of the scheduling MDP: slots since the decoder last received X, so
+    w(AoI) is the variance of X_k - Z_k; it saturates at `max_age`. Z is clipped *in the
+    observation only* to +-`z_max` (default 1e5; under the MFE controller the largest |Z| seen
+    was 40 at alpha = 0.45, p = 0.2 and 5e3 at alpha = 0.1, p = 0.6); the decoder itself is not
+    clipped. The types' matrices are in `env.network.types` (the one-hot says which applies).
+
+    ## Action Space
+
+    `Box(-u_max, u_max, (m,), float32)`: the control U_k. Finite values outside the box are
+    clipped to it. A missing or extra agent, a wrong shape, or NaN/inf raise `ValueError` and
+    leave the state unchanged.
+
+    Default `u_max` = 1e4, chosen so that the box practically never binds for the MFE controller
+    (`matbp_envs.game.controllers`, U = -K_1 Z - K_2 g) on the paper's settings, measured by
+    `benchmarks/bench_consensus.py`: at N = 900, alpha = 0.45, p = 0.2, T = 500 (100 runs) its
+    |U| has median 2.0, 99th percentile 25, 99.9th percentile 36 and maximum 100; at the harshest
+    point of the paper's Fig. 2 grid (alpha = 0.1, p = 0.6; 50 runs) the 99.9th percentile is 350
+    and the maximum 1.3e4 (one agent-slot in 10^7 above 1e4): the tail comes from the unstable
+    type (A = 1.15) meeting a long AoI. An RL agent needs an action rescaling wrapper anyway
+    (the typical |U| is ~2), which leaves the env's semantics alone; pass a smaller `u_max` to
+    restrict the agents.
+
+    ## Rewards
+
+    `-(||X_k - mu^N_k||^2_Q + ||U_k||^2_R)` for each agent (the clipped U), mu^N_k the mean of
+    X_k over all N agents; always finite (floored at -1e300).
+
+    ## Starting State
+
+    X_0 ~ N(x0_mean, x0_cov) of the agent's type (paper preset: means 5, 0, -5, unit variance;
+    override with `x0_mean`, `x0_std` or `x0_cov`); every AoI 0; the decoder's prior for slot 0
+    is the type's x0_mean (`z_prior="mean"`) or 0 (`z_prior="zero"`, the paper's convention);
+    then slot 0 is scheduled and delivered agents see Z_0 = X_0. `reset(seed=s)` uses the
+    streams `matbp_envs.core.streams.run_streams(s)` (channel, scheduler, noise) of the harness's
+    run s; without a seed, the episode seed is drawn from a generator seeded by the last seed
+    given (`env.episode_seed` tells which).
+
+    ## Episode End
+
+    No termination. Truncation of every agent after `horizon` steps; `agents` is then empty
+    (call `reset`). The last observation is that of slot `horizon` (scheduled as usual, so the
+    episode consumes `horizon + 1` scheduling slots). X and Z saturate at +-1e100 per coordinate
+    (never reached by a stabilising policy), so no output is ever NaN or inf.
+
+    ## Info
+
+    Per agent, for the slot of the returned observation: `sent`, `delivered` (this agent), and
+    the slot totals `slot`, `requests`, `attempts`, `deliveries`, `saturated` (AoIs at the cap).
+
+    ## Arguments
+
+    ```python
+    consensus_v0.parallel_env(n_agents=900, capacity_ratio=0.45, erasure_prob=0.2,
+                              scheduler="matbp", horizon=500)
+    ```
+
+    | Argument         | Default   | Meaning                                                    |
+    |------------------|-----------|------------------------------------------------------------|
+    | `n_agents`       | 100       | N                                                          |
+    | `capacity`       | None      | C, integer in [1, N)                                       |
+    | `capacity_ratio` | None      | alpha, C = round(alpha N) (default 0.25 if no capacity)    |
+    | `erasure_prob`   | 0.2       | p in [0, 1)                                                |
+    | `agent_types`    | None      | sequence of `AgentType` (all with the same n and m)        |
+    | `preset`         | "paper"   | named type set, used when `agent_types` is None            |
+    | `counts`         | None      | explicit agents per type                                   |
+    | `network`        | None      | a ready `Network` (instead of the network arguments)       |
+    | `horizon`        | 500       | steps per episode (truncation)                             |
+    | `x0_mean`        | None      | initial mean: a scalar or one entry per type               |
+    | `x0_std`         | None      | initial std (covariance std^2 I), scalar or per type       |
+    | `x0_cov`         | None      | initial covariance, scalar or one n x n matrix per type    |
+    | `scheduler`      | "matbp"   | a reference scheduler's name, or an object/callable with   |
+    |                  |           | `scores(age, rngs) -> float32 (R, N)` (R = 1 here)         |
+    | `u_max`          | 1e4       | action bound                                               |
+    | `z_max`          | 1e5       | observation bound of Z                                     |
+    | `max_age`        | None      | AoI cap (default as in `matbp/Scheduling-v0`)              |
+    | `z_prior`        | "mean"    | decoder prior before any packet: "mean" or "zero"          |
+    | `render_mode`    | None      | "ansi" (text summary) or "rgb_array" (matplotlib plot)     |
+
+    ## Version History
+
+    * v0: initial version.
+    """
+
+    metadata = {"name": "consensus_v0", "render_modes": ["ansi", "rgb_array"],
+                "is_parallelizable": True, "render_fps": 4}
+
+    def __init__(self, n_agents: int = 100, capacity: int | None = None,
+                 capacity_ratio: float | None = None, erasure_prob: float = 0.2, agent_types=None,
+                 preset: str | None = None, counts=None, network=None, horizon: int = 500,
+                 x0_mean=None, x0_std=None, x0_cov=None, scheduler: Any = "matbp",
+                 u_max: float = U_MAX, z_max: float = Z_MAX, max_age: int | None = None,
+                 z_prior: str = "mean", render_mode: str | None = None):
+        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
+            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
+                             f"got {render_mode!r}")
+        if network is None:
+            network = make_network(n_agents=n_agents, capacity=capacity,
+                                   capacity_ratio=capacity_ratio, erasure_prob=erasure_prob,
+                                   agent_types=agent_types, preset=preset, counts=counts)
+        self.horizon = _check_int("horizon", horizon, 1)
+        self.u_max = _check_bound("u_max", u_max)
+        self.z_max = _check_bound("z_max", z_max)
+        self.model = ConsensusModel(network, scheduler, x0_mean=x0_mean, x0_std=x0_std,
+                                    x0_cov=x0_cov, max_age=max_age, z_prior=z_prior)
+        self.network = self.model.network
+        self.scheduler = self.model.scheduler
+        self.render_mode = render_mode
+        self.max_age = self.model.max_age
+        N, n, m, K = self.network.n_agents, self.model.n, self.model.m, self.network.n_types
+        self.n, self.m = n, m
+        self.possible_agents = [f"agent_{i}" for i in range(N)]
+        self.agents: list[str] = []
+        low = np.zeros(n + 2 + K, dtype=np.float32)
+        high = np.ones(n + 2 + K, dtype=np.float32)
+        low[:n], high[:n], high[n] = -self.z_max, self.z_max, self.max_age
+        obs_space = spaces.Box(low, high, dtype=np.float32)
+        act_space = spaces.Box(-self.u_max, self.u_max, (m,), dtype=np.float32)
+        self.observation_spaces = dict.fromkeys(self.possible_agents, obs_space)
+        self.action_spaces = dict.fromkeys(self.possible_agents, act_space)
+        self._obs_template = np.zeros((N, n + 2 + K), dtype=np.float32)
+        self._obs_template[np.arange(N), n + 2 + self.network.type_index] = 1.0
+        self._state = None
+        self._seed_rng: np.random.Generator | None = None
+        self.episode_seed: int | None = None
+        self._last_cost: np.ndarray | None = None
+        self._last_u: np.ndarray | None = None
+
+    # -- PettingZoo API -------------------------------------------------------------------
+
+    def observation_space(self, agent):
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent):
+        return self.action_spaces[agent]
+
+    @property
+    def core_state(self):
+        """The core's :class:`~matbp_envs.core.consensus.ConsensusState` (R = 1; live, not a copy)."""
+        return self._state
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        """Start an episode. ``seed`` s gives the streams ``run_streams(s)`` of the harness's run s.
+
+        Without a seed, the episode seed comes from a generator seeded by the last seed given
+        (or from OS entropy if none was), so a seeded sequence of episodes is reproducible.
+        """
+        if seed is not None:
+            seed = int(seed)
+            self._seed_rng = np.random.default_rng(seed)
+        else:
+            if self._seed_rng is None:
+                self._seed_rng = np.random.default_rng()
+            seed = int(self._seed_rng.integers(0, 2 ** 63 - 1))
+        self.episode_seed = seed
+        self._state = self.model.reset([seed])
+        self.model.observe(self._state)
+        self.agents = self.possible_agents[:]
+        self._agent_set = frozenset(self.agents)
+        self._last_cost = self._last_u = None
+        return self._observations(), self._infos()
+
+    def step(self, actions: dict):
+        if self._state is None:
+            raise RuntimeError("call reset() before step()")
+        if not self.agents:
+            raise RuntimeError(f"the episode ended (truncated at horizon {self.horizon}); call reset()")
+        U = self._actions_to_array(actions)
+        cost = self.model.apply(self._state, U, check=False)[0]
+        self.model.observe(self._state)
+        rewards = -cost
+        if not np.isfinite(rewards).all():  # only if a cost overflowed: keep outputs finite
+            rewards = np.nan_to_num(rewards, nan=REWARD_FLOOR, neginf=REWARD_FLOOR)
+        np.maximum(rewards, REWARD_FLOOR, out=rewards)
+        self._last_cost, self._last_u = cost, U[0]
+        agents = self.agents
+        truncated = self._state.k >= self.horizon
+        obs, infos = self._observations(), self._infos()
+        rew = dict(zip(agents, rewards.tolist()))
+        terminations = dict.fromkeys(agents, False)
+        truncations = dict.fromkeys(agents, truncated)
+        if truncated:
+            self.agents = []
+        return obs, rew, terminations, truncations, infos
+
+    def _actions_to_array(self, actions) -> np.ndarray:
+        if not isinstance(actions, dict):
+            raise ValueError(f"actions must be a dict agent -> action, got {type(actions).__name__}")
+        agents = self.agents
+        if len(actions) != len(agents) or actions.keys() != self._agent_set:
+            missing = [a for a in agents if a not in actions]
+            extra = [a for a in actions if a not in self._agent_set]
+            raise ValueError(f"actions must have exactly one entry per live agent; missing "
+                             f"{missing[:5]}{'...' if len(missing) > 5 else ''}, unexpected "
+                             f"{extra[:5]}{'...' if len(extra) > 5 else ''}")
+        try:
+            U = np.array(list(map(actions.__getitem__, agents)), dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"every action must be a numeric array of shape ({self.m},): {exc}") from None
+        if U.shape != (len(agents), self.m):
+            bad = next((a for a in agents if np.shape(actions[a]) != (self.m,)), agents[0])
+            raise ValueError(f"every action must have shape ({self.m},); {bad} has shape "
+                             f"{np.shape(actions[bad])}")
+        if not np.isfinite(U).all():
+            bad = [agents[i] for i in np.flatnonzero(~np.isfinite(U).all(axis=1))[:5]]
+            raise ValueError(f"actions must be finite; NaN or inf for {bad}")
+        np.clip(U, -self.u_max, self.u_max, out=U)
+        return U[None]
+
+    def _observations(self) -> dict:
+        s, n = self._state, self.n
+        obs = self._obs_template.copy()
+        np.clip(s.Z[0], -self.z_max, self.z_max, out=obs[:, :n], casting="same_kind")
+        obs[:, n] = s.age[0]
+        obs[:, n + 1] = s.k / self.horizon
+        return dict(zip(self.agents, obs))
+
+    def _infos(self) -> dict:
+        out, k = self._state.outcome, self._state.k
+        base = {"sent": False, "delivered": False, "slot": k, "requests": int(out.requests[0]),
+                "attempts": int(out.attempts[0]), "deliveries": int(out.deliveries[0]),
+                "saturated": int(out.saturated[0])}
+        infos = {}
+        for a, s, d in zip(self.agents, out.sent[0].tolist(), out.delivered[0].tolist()):
+            info = infos[a] = base.copy()  # a copy per agent (cheaper than a dict display)
+            if s:
+                info["sent"] = True
+                info["delivered"] = d
+        return infos
+
+    # -- rendering ------------------------------------------------------------------------
+
+    def render(self):
+        if self.render_mode is None:
+            gymnasium.logger.warn("You are calling render method without specifying any render mode.")
+            return None
+        if self._state is None:
+            raise RuntimeError("call reset() before render()")
+        if self.render_mode == "ansi":
+            return self._render_ansi()
+        return self._render_rgb()
+
+    def _type_means(self):
+        s = self._state
+        return [(t.label, s.X[0, sl].mean(axis=0), s.Z[0, sl].mean(axis=0))
+                for t, sl in zip(self.network.types, self.model.type_slices) if sl.stop > sl.start]
+
+    def _render_ansi(self) -> str:
+        s, out = self._state, self._state.outcome
+        fmt = lambda v: np.array2string(np.asarray(v), precision=3, floatmode="fixed",
+                                        separator=", ", max_line_width=60)
+        lines = [f"consensus_v0  slot {s.k}/{self.horizon}  {self.network.describe()}  "
+                 f"scheduler {getattr(self.scheduler, 'name', '') or type(self.scheduler).__name__}",
+                 f"mu^N = {fmt(s.X[0].mean(axis=0))}"]
+        for label, xm, zm in self._type_means():
+            lines.append(f"  type {label:<10} mean X {fmt(xm)}  mean Z {fmt(zm)}")
+        if self._last_cost is not None:
+            lines.append(f"last step: mean cost {float(np.mean(self._last_cost)):.4g}, "
+                         f"mean |U| {float(np.abs(self._last_u).mean()):.4g}")
+        lines.append(f"slot {s.k} schedule: requests {int(out.requests[0])}, attempts "
+                     f"{int(out.attempts[0])}/{self.network.capacity}, deliveries "
+                     f"{int(out.deliveries[0])}; AoI mean {s.age[0].mean():.2f}, max {int(s.age[0].max())}")
+        return "\n".join(lines) + "\n"
+
+    def _render_rgb(self) -> np.ndarray:
+        try:
+            from matplotlib.backends.backend_agg import FigureCanvasAgg
+            from matplotlib.figure import Figure
+        except ImportError as exc:  # pragma: no cover - depends on the environment
+            raise ImportError("render_mode='rgb_array' needs matplotlib: pip install "
+                              "'matbp-envs[plot]'") from exc
+        s = self._state
+        fig = Figure(figsize=(8, 3.2), dpi=80)
+        canvas = FigureCanvasAgg(fig)
+        ax1, ax2 = fig.subplots(1, 2)
+        x = s.X[0, :, 0]
+        err = np.abs(s.X[0, :, 0] - s.Z[0, :, 0])
+        lo, hi = np.percentile(x, [0.5, 99.5]) if x.size > 1 else (x[0] - 1, x[0] + 1)
+        bins = np.linspace(lo, hi if hi > lo else lo + 1, 40)
+        for t, sl in zip(self.network.types, self.model.type_slices):
+            if sl.stop > sl.start:
+                ax1.hist(np.clip(x[sl], bins[0], bins[-1]), bins=bins, alpha=0.6, label=t.label)
+                ax2.scatter(s.age[0, sl], err[sl], s=6, alpha=0.6, label=t.label)
+        ax1.axvline(x.mean(), color="k", lw=1, label="mu^N")
+        ax1.set_title(f"X (coordinate 0), slot {s.k}/{self.horizon}", fontsize=9)
+        ax1.legend(fontsize=7)
+        ax2.set_xlabel("AoI", fontsize=8)
+        ax2.set_ylabel("|X - Z|", fontsize=8)
+        ax2.set_title(f"deliveries {int(s.outcome.deliveries[0])} of C = {self.network.capacity}",
+                      fontsize=9)
+        fig.tight_layout()
+        canvas.draw()
+        return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+
+    def close(self):
+        pass
+
+
+def parallel_env(**kwargs) -> ConsensusEnv:
+    """The PettingZoo parallel env (see :class:`ConsensusEnv` for the arguments)."""
+    return ConsensusEnv(**kwargs)
+
+
+def raw_env(**kwargs):
+    """The AEC version: ``parallel_to_aec(parallel_env(**kwargs))``."""
+    return parallel_to_aec(parallel_env(**kwargs))
+
+
+def env(**kwargs):
+    """The AEC version with PettingZoo's usual wrappers (clip out-of-bounds actions, order checks)."""
+    e = raw_env(**kwargs)
+    e = wrappers.ClipOutOfBoundsWrapper(e)
+    return wrappers.OrderEnforcingWrapper(e)
+

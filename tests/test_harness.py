@@ -1,0 +1,150 @@
+"""The evaluation harness: batching invariance, agreement with the envs, sweeps and resume."""
+
+import csv
+import os
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import matbp_envs
+from matbp_envs.core.streams import scheduler_rng
+from matbp_envs.evaluation.harness import evaluate_scheduling, simulate_consensus, simulate_scheduling
+from matbp_envs.evaluation.reproduce import ReproduceConfig, fit_decay, reproduce
+from matbp_envs.evaluation.stats import summarise
+from matbp_envs.model import make_network
+from matbp_envs.scheduling.schedulers import make_scheduler
+
+NET = make_network(30, capacity=7, erasure_prob=0.3)
+
+
+@pytest.mark.parametrize("policy", ["matbp", "whittle", "random", "round-robin", "relaxed"])
+def test_scheduling_runs_batched_equal_runs_one_by_one(policy):
+    seeds = [3, 11, 12, 40]
+    batched = simulate_scheduling(NET, policy, seeds, horizon=300, burn_in=20)
+    for i, s in enumerate(seeds):
+        single = simulate_scheduling(NET, policy, [s], horizon=300, burn_in=20)
+        assert single.mean_cost[0] == batched.mean_cost[i]
+        assert single.attempts_per_slot[0] == batched.attempts_per_slot[i]
+
+
+@pytest.mark.parametrize("policy", ["matbp", "random"])
+def test_harness_run_is_the_gym_env_driven_by_the_scheduler(policy):
+    seed, horizon = 5, 250
+    env = gym.make("matbp/Scheduling-v0", network=NET, horizon=horizon)
+    scheduler = make_scheduler(policy, NET)
+    scheduler.reset(1)
+    rng = scheduler_rng(seed)
+    obs, _ = env.reset(seed=seed)
+    total = 0.0
+    for _ in range(horizon):
+        obs, reward, _, _, _ = env.step(scheduler.act(obs, rng))
+        total -= reward
+    run = simulate_scheduling(NET, policy, [seed], horizon)
+    assert run.mean_cost[0] == pytest.approx(total / horizon, rel=1e-12)
+
+
+def test_hard_capacity_policies_are_feasible_and_bounded_below_by_lb():
+    bound, rows = evaluate_scheduling(NET, ["matbp", "whittle", "greedy-age", "relaxed"], range(6), 1500, 100)
+    by = {r.policy: r for r in rows}
+    for name in ("matbp", "whittle", "greedy-age"):
+        r = by[name]
+        assert r.feasible
+        # LB is below every hard-constrained policy (one-sided, with the run-to-run CI)
+        assert r.cost.mean + r.cost.ci95 > bound
+    assert not by["relaxed"].feasible
+
+
+def test_consensus_runs_batched_equal_runs_one_by_one():
+    net = make_network(24, capacity_ratio=0.4, erasure_prob=0.2)
+    batched = simulate_consensus(net, "matbp", "mfe", [1, 2, 3], horizon=60)
+    for i, s in enumerate([1, 2, 3]):
+        single = simulate_consensus(net, "matbp", "mfe", [s], horizon=60)
+        assert single.mean_cost[0] == batched.mean_cost[i]
+
+
+def test_mfe_beats_zero_control_and_more_capacity_helps():
+    net = make_network(60, capacity_ratio=0.45, erasure_prob=0.2)
+    mfe = simulate_consensus(net, "matbp", "mfe", range(4), horizon=100).mean_cost
+    zero = simulate_consensus(net, "matbp", "zero", range(4), horizon=100).mean_cost
+    assert np.all(mfe < zero)
+    small = simulate_consensus(make_network(60, capacity_ratio=0.15, erasure_prob=0.2), "matbp", "mfe",
+                               range(4), horizon=100).mean_cost
+    assert small.mean() > mfe.mean()
+
+
+def test_summary_statistics_against_numpy():
+    x = np.random.default_rng(0).normal(size=50)
+    s = summarise(x)
+    assert s.mean == pytest.approx(x.mean())
+    assert s.median == pytest.approx(np.median(x))
+    assert s.q25 < s.median < s.q75
+    # 95% t interval: 2.0096 = t_{49, 0.975}
+    assert s.ci95 == pytest.approx(2.0096 * x.std(ddof=1) / np.sqrt(50), rel=1e-3)
+    assert summarise([1.0]).ci95 is None
+    with pytest.raises(ValueError):
+        summarise([1.0, np.nan])
+
+
+def test_fit_decay_recognises_power_laws_and_exponentials():
+    n = np.arange(5, 100, 5)
+    assert fit_decay(n, 3.0 * n ** -0.7)["better"] == "polynomial"
+    assert fit_decay(n, 3.0 * n ** -0.7)["polynomial"]["slope"] == pytest.approx(-0.7)
+    assert fit_decay(n, np.exp(-0.05 * n))["better"] == "exponential"
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def test_reproduce_quick_writes_csv_png_and_resumes(tmp_path):
+    cfg = ReproduceConfig(quick=True, progress=False)
+    text = reproduce("fig2-capacity", str(tmp_path), cfg)
+    assert "median" in text
+    path = tmp_path / "fig2-capacity.csv"
+    rows = _rows(path)
+    assert len(rows) == 3 * 8 and {r["seed"] for r in rows} == {str(s) for s in range(8)}
+    assert (tmp_path / "fig2-capacity.png").exists()
+    # interrupt: drop the last point's rows, re-run: only that point is recomputed, same values
+    with open(path, newline="") as f:
+        lines = f.readlines()
+    with open(path, "w", newline="") as f:
+        f.writelines(lines[: 1 + 16])
+    reproduce("fig2-capacity", str(tmp_path), cfg)
+    again = _rows(path)
+    assert sorted(map(tuple, (r.values() for r in again))) == sorted(map(tuple, (r.values() for r in rows)))
+
+
+def test_workers_give_the_serial_results(tmp_path):
+    serial = reproduce("fig1", str(tmp_path / "a"), ReproduceConfig(quick=True, progress=False))
+    parallel = reproduce("fig1", str(tmp_path / "b"), ReproduceConfig(quick=True, workers=2, progress=False))
+    assert serial == parallel
+    key = lambda r: (r["n_agents"], r["policy"], r["seed"])
+    a = sorted(_rows(tmp_path / "a" / "fig1.csv"), key=key)
+    b = sorted(_rows(tmp_path / "b" / "fig1.csv"), key=key)
+    assert a == b
+
+
+def test_ray_backend_smoke(tmp_path):
+    ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'matbp-envs[ray]')")
+    ray.init(num_cpus=1, include_dashboard=False, ignore_reinit_error=True)
+    try:
+        out = reproduce("fig1", str(tmp_path), ReproduceConfig(quick=True, backend="ray", workers=1,
+                                                               progress=False))
+    finally:
+        ray.shutdown()
+    assert out == reproduce("fig1", str(tmp_path / "serial"), ReproduceConfig(quick=True, progress=False))
+
+
+def test_bad_configuration_is_refused():
+    with pytest.raises(ValueError, match="seeds"):
+        ReproduceConfig(seeds=1)
+    with pytest.raises(ValueError, match="backend"):
+        ReproduceConfig(backend="dask")
+    with pytest.raises(ValueError, match="unknown figure"):
+        reproduce("fig9", "unused")
+    with pytest.raises(ValueError, match="horizon"):
+        simulate_scheduling(NET, "matbp", [0], horizon=0)
+    with pytest.raises(ValueError, match="seeds"):
+        simulate_scheduling(NET, "matbp", [], horizon=5)
