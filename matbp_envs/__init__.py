@@ -19,7 +19,8 @@ def _register() -> None:
 
     if "matbp/Scheduling-v0" not in gymnasium.registry:
         gymnasium.register(id="matbp/Scheduling-v0",
-                           entry_point="matbp_envs.envs.scheduling_env:SchedulingEnv")
+                           entry_point="matbp_envs.envs.scheduling_env:SchedulingEnv",
+                           vector_entry_point="matbp_envs.envs.scheduling_vector:SchedulingVectorEnv")
 
 
 _register()

@@ -21,13 +21,47 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from matbp_envs.core.scheduling import SchedulingModel
-from matbp_envs.core.streams import channel_rng
+from matbp_envs.core.streams import RawStream, channel_rng
 from matbp_envs.envs.scheduling_env import SchedulingEnv, _check_horizon
 from matbp_envs.model import make_network
 
 __all__ = ["SchedulingVectorEnv"]
 
 _STEP_INFO_KEYS = ("cost", "requests", "attempts", "deliveries", "saturated", "slot")
+
+
+class _RunStreams(RawStream):
+    """K per-run :class:`RawStream` s (one per sub-env) in one buffer, each with its own position.
+
+    Run j yields exactly what ``RawStream([g_j], width, block)`` would: blocks of ``block`` slots
+    drawn from g_j, handed out slot by slot. ``restart(mask)`` drops the rest of the masked runs'
+    blocks, which is what :class:`SchedulingEnv` does on ``reset`` (it starts a new stream), so the
+    sub-envs stay bit-for-bit equal to single envs across autoresets. In the common case (every
+    run at the same position) a step costs one slice; refills happen once per block per run.
+    """
+
+    def __init__(self, generators, width: int, block: int):
+        super().__init__(generators, width, block)
+        self._buf = np.empty((self.n_runs, self.block, self.width), dtype=np.uint64)
+        self._positions = np.full(self.n_runs, self.block, dtype=np.int64)
+
+    def restart(self, mask: np.ndarray, generators=None) -> None:
+        if generators is not None:
+            self.generators = list(generators)
+        self._positions[mask] = self.block
+
+    def next(self) -> np.ndarray:
+        pos = self._positions
+        for r in np.flatnonzero(pos >= self.block):
+            self._buf[r] = self.generators[r].bit_generator.random_raw((self.block, self.width))
+            pos[r] = 0
+        first = pos[0]
+        if np.all(pos == first):
+            out = self._buf[:, first].copy()
+        else:
+            out = self._buf[np.arange(self.n_runs), pos]
+        pos += 1
+        return out
 
 
 def _check_seed(seed) -> int | None:
@@ -71,6 +105,15 @@ class SchedulingVectorEnv(VectorEnv):
     next episode, the last observation of the old one in `info["final_obs"]` (an object array,
     mask `info["_final_obs"]`) and that step's info in `info["final_info"]`, Gymnasium's
     convention, which is also what SB3's VecEnv API wants (see `matbp_envs.envs.sb3`).
+
+    Reproducibility detail: the core draws each run's channel bits in blocks of slots, and
+    `SchedulingEnv.reset` starts a new block; the vector env does the same per sub-env (at every
+    reset and autoreset), which is what keeps the two equal across episodes.
+
+    ## Speed
+
+    One `step` is one batched slot: ~2 x 10^5 sub-env steps/s at K = 256, N = 100 on this 2-core
+    machine (2 x 10^7 agent-slots/s), against ~2 x 10^4 for one `SchedulingEnv` through `gym.make`.
 
     ## Info
 
@@ -131,6 +174,9 @@ class SchedulingVectorEnv(VectorEnv):
         template[np.arange(n), 1 + network.type_index] = 1.0
         self._obs_template = np.broadcast_to(template, (self.num_envs, n, 1 + k))
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
+        # the single env's block size, so that leftover draws are dropped at the same points
+        self._block = self.model.channel_stream([]).block
+        self._stream: _RunStreams | None = None
         self._seeds: list[int | None] = [None] * self.num_envs
         self._age = self.model.initial_age(self.num_envs)
         self._slot = np.zeros(self.num_envs, dtype=np.int64)
@@ -198,6 +244,10 @@ class SchedulingVectorEnv(VectorEnv):
             if seeds[j] is not None or self._rngs[j] is None:
                 self._rngs[j] = channel_rng(seeds[j])
                 self._seeds[j] = seeds[j]
+        if self._stream is None:
+            self._stream = _RunStreams(self._rngs, self.network.n_agents, self._block)
+        # a reset starts a new stream for the reset sub-envs, as SchedulingEnv.reset does
+        self._stream.restart(mask, self._rngs)
         self._age = self._age.copy()
         self._age[mask] = 0
         self._slot = self._slot.copy()
@@ -216,7 +266,7 @@ class SchedulingVectorEnv(VectorEnv):
         if not np.all(np.isfinite(scores)):
             raise ValueError("actions must be finite; got NaN or inf in the scores")
         scores = np.clip(scores, -1.0, 1.0)
-        age, out = self.model.step(self._age, scores, self._rngs)
+        age, out = self.model.step(self._age, scores, self._stream)
         slot = self._slot + 1
         truncated = slot >= self._limit
         terminated = np.zeros(self.num_envs, dtype=bool)
@@ -247,10 +297,11 @@ class SchedulingVectorEnv(VectorEnv):
                 final_info[key], final_info[f"_{key}"] = value, truncated.copy()
             info["final_obs"], info["_final_obs"] = final_obs, truncated.copy()
             info["final_info"], info["_final_info"] = final_info, truncated.copy()
-            # Same-step autoreset: the reset keeps each sub-env's channel stream, as
-            # ``Env.reset()`` without a seed does.
+            # Same-step autoreset: the reset keeps each sub-env's channel generator, as
+            # ``Env.reset()`` without a seed does (and, like it, drops the rest of the block).
             age[truncated] = 0
             slot[truncated] = 0
+            self._stream.restart(truncated)
             obs[truncated] = self._obs_template[truncated]
             reset_slot = info.get("slot", np.zeros(self.num_envs, dtype=np.int64))
             reset_slot[truncated] = 0

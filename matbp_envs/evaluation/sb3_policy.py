@@ -197,7 +197,7 @@ def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None
         warnings.warn(f"evaluating a policy trained on {trained.get('describe', 'another network')} on "
                       f"{network.describe()}", stacklevel=2)
     model = _algorithm(meta.get("algorithm", "PPO")).load(str(model_path), device=device)
-    return SB3Scheduler(model, network, meta, max_age, name=f"sb3:{model_path.stem}")
+    return SB3Scheduler(model, network, meta, max_age, name=f"sb3:{path}")
 
 
 def make_env_from_sidecar(path, num_envs: int | None = None, **overrides):

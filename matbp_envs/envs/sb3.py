@@ -1,0 +1,182 @@
+"""Stable-Baselines3 adapter for the native scheduling vector env (imports SB3; the core never does).
+
+SB3 cannot consume a Gymnasium ``VectorEnv``: its ``VecEnv`` API has ``reset()`` return the
+observations only, ``step`` return ``(obs, rewards, dones, infos)`` with a *list* of per-env info
+dicts, and autoreset in the same step with the last observation in ``info["terminal_observation"]``
+and ``info["TimeLimit.truncated"]`` for value bootstrapping. :class:`SB3VecEnvAdapter` maps one onto
+the other for any Gymnasium vector env with ``AutoresetMode.SAME_STEP`` (as
+:class:`~matbp_envs.envs.scheduling_vector.SchedulingVectorEnv` and
+:class:`~matbp_envs.envs.wrappers.NormalizeSchedulingVector` over it are)::
+
+    from matbp_envs.envs.sb3 import make_sb3_vec_env
+    from stable_baselines3 import PPO
+    venv = make_sb3_vec_env(num_envs=8, normalize=True, n_agents=10, capacity_ratio=0.25)
+    PPO("MlpPolicy", venv).learn(10_000)
+
+Per-env info: the step's info of the native env (``cost``, ``requests``, ``attempts``,
+``deliveries``, ``saturated``, ``slot``); in a step that ends an episode it is that final step's
+info plus ``terminal_observation``, and the reset info goes to ``reset_infos``, as in SB3's
+``DummyVecEnv``.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Sequence
+
+import numpy as np
+
+try:
+    from stable_baselines3.common.vec_env import VecEnv
+except ImportError as exc:  # pragma: no cover - exercised only without the train extra
+    raise ImportError("matbp_envs.envs.sb3 needs stable-baselines3: "
+                      "pip install 'matbp-envs[train]' (torch first: see DEVELOPERS.md)") from exc
+
+from gymnasium.vector import AutoresetMode
+
+__all__ = ["SB3VecEnvAdapter", "make_sb3_vec_env"]
+
+
+def _split_info(info: dict[str, Any], num_envs: int) -> list[dict[str, Any]]:
+    """Gymnasium's dict of arrays (with ``_key`` masks) -> one dict per env."""
+    out: list[dict[str, Any]] = [{} for _ in range(num_envs)]
+    for key, value in info.items():
+        if key.startswith("_") or key in ("final_obs", "final_info"):
+            continue
+        mask = info.get(f"_{key}", np.ones(num_envs, dtype=bool))
+        if isinstance(value, dict):
+            for j, sub in enumerate(_split_info(value, num_envs)):
+                if mask[j]:
+                    out[j][key] = sub
+            continue
+        for j in np.flatnonzero(mask):
+            item = value[j]
+            out[j][key] = item.item() if isinstance(item, np.generic) else item
+    return out
+
+
+class SB3VecEnvAdapter(VecEnv):
+    """SB3 ``VecEnv`` over a Gymnasium vector env with same-step autoreset.
+
+    Args:
+        venv: a Gymnasium ``VectorEnv`` (typically ``SchedulingVectorEnv``, possibly wrapped in
+            ``NormalizeSchedulingVector``) whose ``metadata["autoreset_mode"]`` is ``SAME_STEP``.
+
+    ``seed(s)`` sets the seeds s, s + 1, ... used by the next ``reset()`` (SB3's convention, the
+    same sub-env seeds as ``venv.reset(seed=s)``). ``get_attr`` / ``set_attr`` / ``env_method`` act on
+    the one vector env (attributes are shared by all its sub-envs) and return one entry per
+    requested index. ``render()`` returns the vector env's frames (``render_mode="ansi"``).
+    """
+
+    def __init__(self, venv):
+        mode = venv.metadata.get("autoreset_mode")
+        if mode != AutoresetMode.SAME_STEP:
+            raise ValueError(f"SB3VecEnvAdapter needs a vector env with autoreset_mode SAME_STEP, got "
+                             f"{mode!r}")
+        self.venv = venv
+        self._actions: np.ndarray | None = None
+        super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
+
+    # -- core API --------------------------------------------------------------------------------
+
+    def reset(self) -> np.ndarray:
+        seeds = list(self._seeds)
+        seed = None if all(s is None for s in seeds) else seeds
+        options = self._options[0] if self._options else {}
+        if any(o != options for o in self._options):
+            raise ValueError("per-env reset options differ; the native vector env takes one dict")
+        obs, info = self.venv.reset(seed=seed, options=dict(options) or None)
+        self.reset_infos = _split_info(info, self.num_envs)
+        self._reset_seeds()
+        self._reset_options()
+        return np.asarray(obs)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions)
+
+    def step_wait(self):
+        if self._actions is None:
+            raise RuntimeError("step_wait() called without step_async()")
+        actions, self._actions = self._actions, None
+        obs, rewards, terminated, truncated, info = self.venv.step(actions)
+        dones = np.logical_or(terminated, truncated)
+        infos = _split_info(info, self.num_envs)
+        if dones.any():
+            final_infos = _split_info(info.get("final_info", {}), self.num_envs)
+            final_obs = info.get("final_obs")
+            for j in np.flatnonzero(dones):
+                self.reset_infos[j] = infos[j]
+                infos[j] = dict(final_infos[j])
+                infos[j]["terminal_observation"] = np.asarray(final_obs[j])
+        for j in range(self.num_envs):
+            infos[j]["TimeLimit.truncated"] = bool(truncated[j] and not terminated[j])
+        return np.asarray(obs), np.asarray(rewards, dtype=np.float32), dones, infos
+
+    def close(self) -> None:
+        self.venv.close()
+
+    # -- attributes and methods ------------------------------------------------------------------
+
+    def _indices(self, indices) -> list[int]:
+        if indices is None:
+            return list(range(self.num_envs))
+        if isinstance(indices, (int, np.integer)):
+            return [int(indices)]
+        return [int(i) for i in indices]
+
+    def _owner(self, attr_name: str):
+        """The outermost layer of the wrapper chain that has the attribute (Gymnasium's vector
+        wrappers do not forward attributes), else the unwrapped env."""
+        layer = self.venv
+        while True:
+            if hasattr(layer, attr_name):
+                return layer
+            inner = getattr(layer, "env", None)
+            if inner is None or inner is layer:
+                return None
+            layer = inner
+
+    def get_attr(self, attr_name: str, indices=None) -> list[Any]:
+        owner = self._owner(attr_name)
+        if owner is None:
+            raise AttributeError(f"{self.venv} has no attribute {attr_name!r}")
+        value = getattr(owner, attr_name)
+        return [value for _ in self._indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
+        if len(self._indices(indices)) != self.num_envs:
+            raise ValueError("attributes of the native vector env are shared by all sub-envs; "
+                             "set_attr only works for all indices")
+        setattr(self._owner(attr_name) or self.venv.unwrapped, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
+        owner = self._owner(method_name)
+        if owner is None:
+            raise AttributeError(f"{self.venv} has no method {method_name!r}")
+        result = getattr(owner, method_name)(*method_args, **method_kwargs)
+        return [result for _ in self._indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class, indices=None) -> list[bool]:
+        return [False for _ in self._indices(indices)]
+
+    def get_images(self) -> Sequence[np.ndarray | None]:
+        return [None for _ in range(self.num_envs)]
+
+    def render(self, mode: str | None = None):
+        if mode is not None and mode != self.render_mode:
+            return super().render(mode)
+        return self.venv.render()
+
+
+def make_sb3_vec_env(num_envs: int = 8, normalize: bool | dict = True, **env_kwargs) -> SB3VecEnvAdapter:
+    """``SchedulingVectorEnv(num_envs, **env_kwargs)``, optionally normalised, as an SB3 VecEnv.
+
+    ``normalize``: True for :class:`NormalizeSchedulingVector` with its defaults, a dict of its
+    keyword arguments (``obs_mode``, ``reward_mode``, ``knee``), or False for the raw env.
+    """
+    from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
+    from matbp_envs.envs.wrappers import NormalizeSchedulingVector
+
+    venv = SchedulingVectorEnv(num_envs=num_envs, **env_kwargs)
+    if normalize:
+        venv = NormalizeSchedulingVector(venv, **({} if normalize is True else dict(normalize)))
+    return SB3VecEnvAdapter(venv)

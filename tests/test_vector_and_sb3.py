@@ -1,0 +1,403 @@
+"""Native vector env, normalisation wrappers, SB3 adapter, tiny PPO and the sb3: policy loader."""
+
+from __future__ import annotations
+
+import importlib.util
+import pickle
+import warnings
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import data_equivalence
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
+from gymnasium.vector.utils import batch_space
+
+import matbp_envs
+from matbp_envs import make_network
+from matbp_envs.envs.scheduling_env import SchedulingEnv
+from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
+from matbp_envs.envs.wrappers import (NormalizeScheduling, NormalizeSchedulingVector,
+                                      SchedulingNormalization)
+from matbp_envs.scheduling.relaxed import relaxed_solution
+
+ROOT = Path(__file__).resolve().parents[1]
+NET = make_network(n_agents=10, capacity_ratio=0.25, erasure_prob=0.2)
+VEC_ID = "matbp/Scheduling-v0"
+
+
+def _actions(rng, k, n):
+    """Random scores with many exact ties (and non-requests), to exercise every tie-break path."""
+    return rng.choice(np.array([-1.0, -0.3, 0.5, 1.0], dtype=np.float32), size=(k, n))
+
+
+def _sync(k, horizon, **kw):
+    return SyncVectorEnv([lambda: SchedulingEnv(network=NET, horizon=horizon, **kw) for _ in range(k)],
+                         autoreset_mode=AutoresetMode.SAME_STEP)
+
+
+def _assert_same(a, b, what):
+    assert data_equivalence(a, b, exact=True), what
+
+
+# -- the native vector env -------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("seed", [7, [11, 3, 3, 0]])
+def test_vector_env_matches_sync_vector_env_bit_for_bit(seed):
+    """Obs, rewards, flags and infos (final_obs/final_info included) over 250 steps and 6 autoresets."""
+    k, horizon = 4, 37  # 37: autoresets fall mid-way through the core's blocks of draws
+    vec, sync = SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon), _sync(k, horizon)
+    _assert_same(vec.reset(seed=seed), sync.reset(seed=seed), "reset")
+    rng = np.random.default_rng(0)
+    for t in range(250):
+        a = _actions(rng, k, NET.n_agents)
+        for x, y, name in zip(vec.step(a), sync.step(a), ("obs", "reward", "term", "trunc", "info")):
+            _assert_same(x, y, f"{name} differs at step {t}")
+
+
+def test_vector_env_matches_independent_single_envs():
+    """Env j with seed s + j is the single env reset with s + j (no vector machinery on that side)."""
+    k, horizon, seed = 3, 1000, 42
+    vec = SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon)
+    singles = [SchedulingEnv(network=NET, horizon=horizon) for _ in range(k)]
+    obs, _ = vec.reset(seed=seed)
+    for j, env in enumerate(singles):
+        o, _ = env.reset(seed=seed + j)
+        np.testing.assert_array_equal(obs[j], o)
+    rng = np.random.default_rng(1)
+    for _ in range(220):
+        a = _actions(rng, k, NET.n_agents)
+        obs, rew, term, trunc, _ = vec.step(a)
+        for j, env in enumerate(singles):
+            o, r, te, tr, _ = env.step(a[j])
+            np.testing.assert_array_equal(obs[j], o)
+            assert rew[j] == r and term[j] == te and trunc[j] == tr
+
+
+def test_partial_reset_with_mask_matches_sync():
+    k = 3
+    vec, sync = SchedulingVectorEnv(num_envs=k, network=NET, horizon=50), _sync(k, 50)
+    vec.reset(seed=0), sync.reset(seed=0)
+    rng = np.random.default_rng(2)
+    for t in range(60):
+        if t == 20:
+            mask = np.array([True, False, True])
+            _assert_same(vec.reset(seed=[5, None, None], options={"reset_mask": mask}),
+                         sync.reset(seed=[5, None, None], options={"reset_mask": mask.copy()}), "reset")
+        a = _actions(rng, k, NET.n_agents)
+        _assert_same(vec.step(a), sync.step(a), f"step {t}")
+
+
+def test_spaces_metadata_and_observations_in_space():
+    k = 3
+    vec, single = SchedulingVectorEnv(num_envs=k, network=NET, horizon=30), SchedulingEnv(network=NET)
+    assert vec.single_observation_space == single.observation_space
+    assert vec.single_action_space == single.action_space
+    assert vec.observation_space == batch_space(single.observation_space, k)
+    assert vec.action_space == batch_space(single.action_space, k)
+    assert vec.metadata["autoreset_mode"] is AutoresetMode.SAME_STEP
+    obs, _ = vec.reset(seed=0)
+    assert obs.dtype == np.float32 and obs in vec.observation_space
+    never = np.full((k, NET.n_agents), -1.0, dtype=np.float32)  # the worst policy: AoI runs to the cap
+    for _ in range(1000):
+        obs, rew, _, _, info = vec.step(never)
+        assert obs in vec.observation_space and np.all(np.isfinite(rew))
+        if "final_obs" in info:
+            assert all(f in vec.single_observation_space for f in info["final_obs"][info["_final_obs"]])
+
+
+def test_returned_data_not_reused():
+    from gymnasium.utils import env_checker
+
+    check = getattr(env_checker, "check_returned_data_not_reused", None)  # gymnasium >= 1.4
+    if check is not None:  # written for single envs; with num_envs = 1 it applies as it is
+        check(SchedulingVectorEnv(num_envs=1, network=NET, horizon=1))
+        check(SchedulingVectorEnv(num_envs=1, network=NET, horizon=10))
+    vec = SchedulingVectorEnv(num_envs=3, network=NET, horizon=2)
+    o0, _ = vec.reset(seed=0)
+    o1, _, _, _, _ = vec.step(vec.action_space.sample())
+    o2, _, _, _, i2 = vec.step(vec.action_space.sample())
+    assert not np.shares_memory(o0, o1) and not np.shares_memory(o1, o2)
+    assert not any(np.shares_memory(f, o2) for f in i2["final_obs"])
+
+
+def test_bad_actions_raise_and_leave_state_unchanged():
+    vec = SchedulingVectorEnv(num_envs=2, network=NET, horizon=30)
+    with pytest.raises(RuntimeError):
+        vec.step(np.zeros((2, NET.n_agents), np.float32))
+    vec.reset(seed=3)
+    vec.step(np.ones((2, NET.n_agents), np.float32))
+    age, state = vec.age, vec.channel_rngs[0].bit_generator.state
+    bad = np.ones((2, NET.n_agents), np.float32)
+    bad[1, 4] = np.nan
+    for action in (np.ones((NET.n_agents,), np.float32), np.ones((3, NET.n_agents)), bad):
+        with pytest.raises(ValueError):
+            vec.step(action)
+    np.testing.assert_array_equal(vec.age, age)
+    assert vec.channel_rngs[0].bit_generator.state == state
+    with pytest.raises(ValueError):
+        vec.reset(seed=[1, 2, 3])
+    with pytest.raises(ValueError):
+        vec.reset(seed=-1)
+
+
+def test_pickle_round_trip_continues_identically():
+    vec = SchedulingVectorEnv(num_envs=2, network=NET, horizon=25)
+    vec.reset(seed=9)
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        vec.step(_actions(rng, 2, NET.n_agents))
+    clone = pickle.loads(pickle.dumps(vec))
+    for t in range(40):
+        a = _actions(rng, 2, NET.n_agents)
+        _assert_same(vec.step(a), clone.step(a), f"step {t}")
+
+
+def test_make_vec_through_vector_entry_point():
+    env_id = VEC_ID
+    if gym.spec(VEC_ID).vector_entry_point is None:  # registration not there yet: a test-local id
+        env_id = "matbp-test/Scheduling-v0"
+        if env_id not in gym.registry:
+            gym.register(id=env_id, entry_point="matbp_envs.envs.scheduling_env:SchedulingEnv",
+                         vector_entry_point="matbp_envs.envs.scheduling_vector:SchedulingVectorEnv")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        envs = gym.make_vec(env_id, num_envs=3, vectorization_mode="vector_entry_point",
+                            n_agents=10, capacity_ratio=0.25, horizon=20)
+    assert isinstance(envs.unwrapped, SchedulingVectorEnv) and envs.num_envs == 3
+    assert envs.spec.kwargs["n_agents"] == 10
+    obs, _ = envs.reset(seed=0)
+    assert obs.shape == (3, 10, 4)
+    envs.close()
+
+
+def test_render_ansi():
+    vec = SchedulingVectorEnv(num_envs=2, network=NET, horizon=5, render_mode="ansi")
+    vec.reset(seed=0)
+    vec.step(np.ones((2, NET.n_agents), np.float32))
+    frames = vec.render()
+    assert len(frames) == 2 and all("slot 1/5" in f for f in frames)
+
+
+# -- normalisation ---------------------------------------------------------------------------------
+
+
+def test_normalization_transforms():
+    lb = relaxed_solution(NET).lower_bound
+    norm = SchedulingNormalization.for_network(NET, max_age=790)
+    assert norm.scale == pytest.approx(lb)
+    obs = np.zeros((2, NET.n_agents, 4), np.float32)
+    obs[..., 0] = np.arange(NET.n_agents) * 80.0
+    obs[..., 1] = 1.0
+    out = norm.observation(obs)
+    np.testing.assert_allclose(out[..., 0], np.log1p(np.minimum(obs[..., 0], 790)) / np.log1p(790), rtol=1e-6)
+    np.testing.assert_array_equal(out[..., 1:], obs[..., 1:])
+    assert out.dtype == np.float32 and out.min() >= 0 and out.max() <= 1
+    # linear below the knee (objective preserved), continuous, increasing and compressed above it
+    x = np.array([0.0, 0.5, 1.0, 9.999, 10.0, 10.001, 100.0, 1e6, 1e300]) * lb
+    r = norm.reward(-x)
+    np.testing.assert_allclose(r[:5], -x[:5] / lb)
+    assert np.all(np.diff(r) < 0) and abs(r[5] - r[4]) < 1e-3 and np.all(np.isfinite(r)) and r[-1] > -1e4
+    exact = SchedulingNormalization.for_network(NET, max_age=790, knee=None)
+    assert exact.reward(-3 * lb) == pytest.approx(-3.0)
+    log = SchedulingNormalization.for_network(NET, max_age=790, reward_mode="log")
+    assert log.reward(-lb) == pytest.approx(-np.log(2.0))
+    assert SchedulingNormalization.from_dict(norm.as_dict()) == norm
+    with pytest.raises(ValueError):
+        SchedulingNormalization(max_age=10, obs_mode="sqrt")
+
+
+def test_normalize_single_env_check_env_and_worst_policy():
+    from gymnasium.utils.env_checker import check_env
+
+    env = NormalizeScheduling(SchedulingEnv(network=NET, horizon=50))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        warnings.filterwarnings("ignore", message=".*different from the unwrapped version.*")
+        check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    assert obs in env.observation_space
+    for _ in range(1000):  # never send: every AoI reaches the cap, rewards stay finite
+        obs, rew, _, trunc, info = env.step(-np.ones(NET.n_agents, np.float32))
+        assert obs in env.observation_space and np.isfinite(rew) and info["cost"] >= 0
+        if trunc:
+            env.reset()
+
+
+def test_normalize_vector_matches_normalized_single_envs():
+    k, horizon = 3, 17
+    vec = NormalizeSchedulingVector(SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon))
+    sync = SyncVectorEnv([lambda: NormalizeScheduling(SchedulingEnv(network=NET, horizon=horizon))
+                          for _ in range(k)], autoreset_mode=AutoresetMode.SAME_STEP)
+    assert vec.single_observation_space == sync.single_observation_space
+    _assert_same(vec.reset(seed=1), sync.reset(seed=1), "reset")
+    rng = np.random.default_rng(3)
+    for t in range(60):
+        a = _actions(rng, k, NET.n_agents)
+        _assert_same(vec.step(a), sync.step(a), f"step {t}")
+
+
+# -- Stable-Baselines3 -----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sb3():
+    return pytest.importorskip("stable_baselines3", reason="stable-baselines3 not installed (train extra)")
+
+
+def test_sb3_check_env_on_single_env(sb3):
+    from stable_baselines3.common.env_checker import check_env
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        # SB3 recommends flat observations; its MlpPolicy flattens the (N, 1 + n_types) Box itself
+        warnings.filterwarnings("ignore", message=".*unconventional shape.*")
+        check_env(SchedulingEnv(network=NET, horizon=30))
+        check_env(NormalizeScheduling(SchedulingEnv(network=NET, horizon=30)))
+
+
+def test_adapter_api_and_terminal_observation(sb3):
+    from matbp_envs.envs.sb3 import SB3VecEnvAdapter
+
+    k, horizon = 3, 5
+    inner = NormalizeSchedulingVector(SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon))
+    ref = NormalizeSchedulingVector(SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon))
+    venv = SB3VecEnvAdapter(inner)
+    assert venv.num_envs == k and venv.observation_space == inner.single_observation_space
+    assert venv.seed(21) == [21, 22, 23]
+    obs = venv.reset()
+    ref_obs, _ = ref.reset(seed=21)
+    np.testing.assert_array_equal(obs, ref_obs)
+    assert venv.reset_infos == [{"slot": 0}] * k
+    rng = np.random.default_rng(0)
+    for t in range(2 * horizon):
+        a = _actions(rng, k, NET.n_agents)
+        out = venv.step(a)
+        assert len(out) == 4
+        obs, rew, dones, infos = out
+        r_obs, r_rew, _, r_trunc, r_info = ref.step(a)
+        np.testing.assert_array_equal(obs, r_obs)
+        np.testing.assert_allclose(rew, r_rew.astype(np.float32))
+        assert rew.dtype == np.float32 and dones.dtype == bool and len(infos) == k
+        np.testing.assert_array_equal(dones, r_trunc)
+        for j in range(k):
+            assert infos[j]["TimeLimit.truncated"] == bool(r_trunc[j])
+            assert "cost" in infos[j]
+            if dones[j]:
+                np.testing.assert_array_equal(infos[j]["terminal_observation"], r_info["final_obs"][j])
+                assert infos[j]["slot"] == horizon and venv.reset_infos[j] == {"slot": 0}
+                assert not np.array_equal(infos[j]["terminal_observation"], obs[j])
+            else:
+                assert "terminal_observation" not in infos[j]
+        assert dones.all() == ((t + 1) % horizon == 0)
+    assert venv.get_attr("horizon") == [horizon] * k and venv.get_attr("max_age", [1]) == [inner.unwrapped.max_age]
+    venv.set_attr("tag", "x")
+    assert venv.get_attr("tag", 0) == ["x"]
+    assert venv.env_method("single_env")[0].horizon == horizon
+    assert venv.env_is_wrapped(gym.Wrapper) == [False] * k
+    with pytest.raises(ValueError):
+        SB3VecEnvAdapter(SyncVectorEnv([lambda: SchedulingEnv(network=NET)]))  # next-step autoreset
+    venv.close()
+
+
+def _ppo(venv, **kw):
+    from stable_baselines3 import PPO
+
+    return PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=2, seed=0, device="cpu",
+               verbose=0, policy_kwargs={"net_arch": [32, 32]}, **kw)
+
+
+def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
+    import torch
+
+    from matbp_envs.envs.sb3 import make_sb3_vec_env
+    from matbp_envs.evaluation.harness import evaluate_scheduling
+    from matbp_envs.evaluation.sb3_policy import (load_sb3_scheduler, make_env_from_sidecar,
+                                                  network_from_dict, network_to_dict, write_sidecar)
+
+    torch.set_num_threads(1)
+    venv = make_sb3_vec_env(num_envs=4, normalize=True, network=NET, horizon=40)
+    model = _ppo(venv)
+    model.learn(256)
+    assert model.num_timesteps == 256
+    path = tmp_path / "policy.zip"
+    model.save(path)
+    norm = venv.venv.normalization
+    write_sidecar(path, NET, venv.venv.unwrapped.max_age, 40, norm, training={"steps": 256})
+
+    sched = load_sb3_scheduler(path, NET)
+    assert network_to_dict(network_from_dict(network_to_dict(NET))) == network_to_dict(NET)
+    age = np.random.default_rng(0).integers(0, 30, size=(5, NET.n_agents))
+    scores = sched.scores(age, None)
+    env = SchedulingEnv(network=NET)
+    obs = np.stack([env._obs_template] * 5)
+    obs[:, :, 0] = age
+    expected, _ = model.predict(norm.observation(obs), deterministic=True)
+    assert scores.dtype == np.float32 and scores.shape == (5, NET.n_agents)
+    np.testing.assert_array_equal(scores, np.clip(expected, -1, 1).astype(np.float32))
+    o, _ = env.reset(seed=0)
+    np.testing.assert_array_equal(sched.act(o), sched.scores(np.zeros((1, NET.n_agents), int))[0])
+    _, rows = evaluate_scheduling(NET, [sched, "greedy-age"], [0, 1], 50)
+    assert rows[0].policy == f"sb3:{path}" and np.isfinite(rows[0].cost.mean)
+    # the training network by default; another one warns; wrong shapes are ValueErrors
+    assert load_sb3_scheduler(path).network.describe() == NET.describe()
+    with pytest.warns(UserWarning, match="trained on"):
+        load_sb3_scheduler(path, make_network(n_agents=10, capacity=4))
+    with pytest.raises(ValueError, match="shape mismatch"):
+        load_sb3_scheduler(path, make_network(n_agents=12))
+    with pytest.raises(ValueError, match="no SB3 model"):
+        load_sb3_scheduler(tmp_path / "missing.zip", NET)
+    rebuilt = make_env_from_sidecar(path)
+    assert isinstance(rebuilt, NormalizeScheduling)
+    assert rebuilt.observation_space == gym.spaces.Box(0.0, 1.0, env.observation_space.shape, np.float32)
+    assert make_env_from_sidecar(path, num_envs=2).num_envs == 2
+
+    from matbp_envs import cli
+
+    assert cli.main(["evaluate", "--n-agents", "10", "--policies", f"sb3:{path},greedy-age",
+                     "--seeds", "2", "--horizon", "50", "--burn-in", "0", "--json"]) == 0
+
+
+def _train_module():
+    spec = importlib.util.spec_from_file_location("scheduling_ppo", ROOT / "train" / "scheduling_ppo.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_train_script_end_to_end(sb3, tmp_path, capsys):
+    train = _train_module()
+    out = tmp_path / "run" / "model"
+    rc = train.main(["--n-agents", "10", "--capacity-ratio", "0.25", "--total-timesteps", "256",
+                     "--num-envs", "2", "--n-steps", "128", "--batch-size", "64", "--n-epochs", "1",
+                     "--horizon", "64", "--net-arch", "16", "--eval-seeds", "2", "--eval-horizon", "50",
+                     "--eval-burn-in", "0", "--eval-policies", "greedy-age", "--no-progress",
+                     "--checkpoint-dir", str(tmp_path / "ckpt"), "--checkpoint-freq", "128",
+                     "--out", str(out)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "lower bound" in text and "greedy-age" in text and "ppo" in text
+    assert (tmp_path / "run" / "model.zip").is_file() and (tmp_path / "run" / "model.json").is_file()
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == [
+        "ppo_scheduling_128_steps.json", "ppo_scheduling_128_steps.zip",
+        "ppo_scheduling_256_steps.json", "ppo_scheduling_256_steps.zip"]
+    from matbp_envs.evaluation.sb3_policy import load_sb3_scheduler, read_sidecar
+
+    meta = read_sidecar(out)
+    assert meta["evaluation"]["results"][0]["policy"] == "ppo" and meta["normalization"]["obs_mode"] == "log"
+    load_sb3_scheduler(tmp_path / "ckpt" / "ppo_scheduling_128_steps.zip")
+
+
+@pytest.mark.parametrize("argv", [["--n-agents", "0"], ["--capacity", "3", "--capacity-ratio", "0.3"],
+                                  ["--erasure", "1"], ["--n-agents", "10", "--capacity", "10"],
+                                  ["--total-timesteps", "x"], ["--obs-norm", "sqrt"],
+                                  ["--num-envs", "1", "--n-steps", "8", "--batch-size", "64"]])
+def test_train_script_rejects_bad_arguments(sb3, argv, capsys):
+    train = _train_module()
+    with pytest.raises(SystemExit) as exc:
+        train.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "error:" in err

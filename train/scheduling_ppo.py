@@ -1,0 +1,306 @@
+#!/usr/bin/env python
+"""PPO (Stable-Baselines3) on ``matbp/Scheduling-v0``, evaluated against the lower bound.
+
+The env is the native vector env (``SchedulingVectorEnv``, K sub-envs in one numpy batch) behind
+``NormalizeSchedulingVector`` (log-scaled AoI, reward -cost/LB with a soft knee: see
+``matbp_envs/envs/wrappers.py``) and the SB3 adapter. At the end the deterministic policy is
+evaluated on the batched core beside ``greedy-age``, ``matbp`` and ``whittle`` (same seeds, common
+random numbers) and the gap to LB is printed. The model is saved as ``OUT.zip`` with a sidecar
+``OUT.json``; ``matbp evaluate --policies sb3:OUT.zip`` (or ``load_sb3_scheduler``) reloads it.
+
+    python train/scheduling_ppo.py --n-agents 10 --capacity-ratio 0.25 --total-timesteps 2048
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit status 2
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def _int(lo: int):
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < lo:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {value}")
+        return value
+    return parse
+
+
+def _float(lo: float | None = None, hi: float | None = None, open_lo: bool = False):
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not np.isfinite(value):
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+        if lo is not None and (value < lo or (open_lo and value == lo)):
+            raise argparse.ArgumentTypeError(f"expected a number {'>' if open_lo else '>='} {lo}, got {value}")
+        if hi is not None and value > hi:
+            raise argparse.ArgumentTypeError(f"expected a number <= {hi}, got {value}")
+        return value
+    return parse
+
+
+def _net_arch(text: str) -> list[int]:
+    try:
+        sizes = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated layer sizes, got {text!r}") from None
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive layer sizes, got {text!r}")
+    return sizes
+
+
+def _knee(text: str) -> float | None:
+    if text.lower() in ("none", "off"):
+        return None
+    return _float(0.0, open_lo=True)(text)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from matbp_envs.envs.wrappers import OBS_MODES, REWARD_MODES
+    from matbp_envs.model import PRESETS
+
+    p = _Parser(prog="scheduling_ppo.py", description=__doc__.split("\n\n")[0],
+                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    g = p.add_argument_group("network (as in `matbp evaluate`)")
+    g.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="agent types")
+    g.add_argument("--n-agents", type=_int(2), default=10, help="N")
+    g.add_argument("--capacity", type=_int(1), help="C (default: round(0.25 N))")
+    g.add_argument("--capacity-ratio", type=_float(0.0, 1.0, open_lo=True), help="alpha, C = round(alpha N)")
+    g.add_argument("--erasure", type=_float(0.0, 1.0), default=0.2, help="erasure probability p")
+
+    g = p.add_argument_group("training")
+    g.add_argument("--seed", type=_int(0), default=0, help="seed of the policy and the training envs")
+    g.add_argument("--total-timesteps", type=_int(1), default=1_000_000, help="env steps (all sub-envs)")
+    g.add_argument("--num-envs", type=_int(1), default=16, help="sub-envs of the vector env")
+    g.add_argument("--horizon", type=_int(1), default=512, help="slots per training episode")
+    g.add_argument("--n-steps", type=_int(1), default=256, help="rollout length per sub-env")
+    g.add_argument("--batch-size", type=_int(1), default=512, help="minibatch size")
+    g.add_argument("--n-epochs", type=_int(1), default=10)
+    g.add_argument("--learning-rate", type=_float(0.0, open_lo=True), default=3e-4)
+    g.add_argument("--lr-schedule", choices=("constant", "linear"), default="linear",
+                   help="linear: decays to 0 over the run")
+    g.add_argument("--gamma", type=_float(0.0, 1.0), default=0.99)
+    g.add_argument("--gae-lambda", type=_float(0.0, 1.0), default=0.95)
+    g.add_argument("--clip-range", type=_float(0.0, open_lo=True), default=0.2)
+    g.add_argument("--ent-coef", type=_float(0.0), default=0.0)
+    g.add_argument("--vf-coef", type=_float(0.0), default=0.5)
+    g.add_argument("--max-grad-norm", type=_float(0.0, open_lo=True), default=0.5)
+    g.add_argument("--log-std-init", type=_float(), default=-0.5, help="initial log std of the scores")
+    g.add_argument("--net-arch", type=_net_arch, default=[128, 128], help="hidden layer sizes, e.g. 64,64")
+    g.add_argument("--threads", type=_int(1), default=1, help="torch CPU threads")
+
+    g = p.add_argument_group("normalisation (matbp_envs.envs.wrappers)")
+    g.add_argument("--obs-norm", choices=OBS_MODES, default="log", help="AoI transform")
+    g.add_argument("--reward-norm", choices=REWARD_MODES, default="bound", help="reward transform")
+    g.add_argument("--reward-knee", type=_knee, default=10.0, help="knee of the 'bound' reward (or none)")
+
+    g = p.add_argument_group("output")
+    g.add_argument("--out", default="runs/scheduling_ppo/model", help="model path (OUT.zip + OUT.json)")
+    g.add_argument("--checkpoint-dir", help="save checkpoints (zip + json) here")
+    g.add_argument("--checkpoint-freq", type=_int(1), default=100_000, help="env steps between checkpoints")
+    g.add_argument("--tensorboard", metavar="DIR", help="TensorBoard log directory (needs tensorboard)")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.add_argument("--verbose", action="store_true", help="print SB3's training tables")
+
+    g = p.add_argument_group("final evaluation (batched core, common random numbers)")
+    g.add_argument("--eval-seeds", type=_int(1), default=8, help="independent runs")
+    g.add_argument("--eval-seed", type=_int(0), default=10_000, help="first evaluation seed")
+    g.add_argument("--eval-horizon", type=_int(1), default=2000, help="slots averaged per run")
+    g.add_argument("--eval-burn-in", type=_int(0), default=200, help="slots discarded first")
+    g.add_argument("--eval-policies", default="greedy-age,matbp,whittle",
+                   help="reference schedulers evaluated beside the policy ('' for none)")
+    return p
+
+
+def _check_args(p: argparse.ArgumentParser, args) -> None:
+    if args.capacity is not None and args.capacity_ratio is not None:
+        p.error("give --capacity or --capacity-ratio, not both")
+    if args.erasure >= 1.0:
+        p.error(f"--erasure must be in [0, 1), got {args.erasure}")
+    if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
+        p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
+    for mod in ("stable_baselines3", "torch"):
+        if importlib.util.find_spec(mod) is None:
+            p.error(f"{mod} is not installed: pip install torch==2.13.0 && pip install 'matbp-envs[train]'")
+    rollout = args.n_steps * args.num_envs
+    if args.batch_size > rollout:
+        p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_envs = {rollout}")
+
+
+def _callbacks(args, network, max_age, normalization):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    from matbp_envs.evaluation.sb3_policy import write_sidecar
+
+    class Progress(BaseCallback):
+        """tqdm bar over env steps, with the raw cost per agent-slot of recent rollouts."""
+
+        def __init__(self, total: int, enabled: bool):
+            super().__init__()
+            self.total, self.enabled = total, enabled
+            self.costs: list[float] = []
+            self.rollout_cost = float("nan")
+            self.bar = None
+
+        def _on_training_start(self) -> None:
+            if self.enabled:
+                from tqdm.auto import tqdm
+
+                self.bar = tqdm(total=self.total, unit="step", dynamic_ncols=True, file=sys.stderr)
+
+        def _on_step(self) -> bool:
+            self.costs.extend(info["cost"] for info in self.locals["infos"] if "cost" in info)
+            if self.bar is not None:
+                self.bar.update(self.training_env.num_envs)
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if self.costs:
+                self.rollout_cost = float(np.mean(self.costs))
+                self.logger.record("rollout/cost_per_agent_slot", self.rollout_cost)
+                self.costs = []
+                if self.bar is not None:
+                    self.bar.set_postfix(cost=f"{self.rollout_cost:.3g}", refresh=False)
+
+        def _on_training_end(self) -> None:
+            if self.bar is not None:
+                self.bar.close()
+
+    class Checkpoint(BaseCallback):
+        """Model + sidecar every ``freq`` env steps."""
+
+        def __init__(self, directory: str, freq: int):
+            super().__init__()
+            self.directory, self.freq, self.next = Path(directory), freq, freq
+            self.directory.mkdir(parents=True, exist_ok=True)
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps >= self.next:
+                path = self.directory / f"ppo_scheduling_{self.num_timesteps}_steps.zip"
+                self.model.save(path)
+                write_sidecar(path, network, max_age, args.horizon, normalization,
+                              training={"num_timesteps": self.num_timesteps, "args": _jsonable(vars(args))})
+                self.next += self.freq
+            return True
+
+    rollout = args.n_steps * args.num_envs  # SB3 always finishes the rollout it started
+    progress = Progress(-(-args.total_timesteps // rollout) * rollout, not args.no_progress)
+    cbs = [progress]
+    if args.checkpoint_dir:
+        cbs.append(Checkpoint(args.checkpoint_dir, args.checkpoint_freq))
+    return progress, cbs
+
+
+def _jsonable(d: dict) -> dict:
+    return json.loads(json.dumps(d, default=str))
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    _check_args(parser, args)
+
+    from matbp_envs.model import make_network
+    from matbp_envs.scheduling.relaxed import relaxed_solution
+
+    try:
+        network = make_network(n_agents=args.n_agents, capacity=args.capacity,
+                               capacity_ratio=args.capacity_ratio, erasure_prob=args.erasure,
+                               preset=args.preset)
+        network.check_relaxed_finite()
+        bound = relaxed_solution(network).lower_bound
+    except (ValueError, TypeError) as exc:
+        parser.error(str(exc))
+
+    import torch
+    from stable_baselines3 import PPO
+
+    from matbp_envs.envs.sb3 import SB3VecEnvAdapter
+    from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
+    from matbp_envs.envs.wrappers import NormalizeSchedulingVector, SchedulingNormalization
+    from matbp_envs.evaluation.harness import evaluate_scheduling
+    from matbp_envs.evaluation.sb3_policy import SB3Scheduler, read_sidecar, write_sidecar
+
+    torch.set_num_threads(args.threads)
+    venv = SchedulingVectorEnv(num_envs=args.num_envs, network=network, horizon=args.horizon)
+    normalization = SchedulingNormalization.for_network(
+        network, venv.max_age, obs_mode=args.obs_norm, reward_mode=args.reward_norm, knee=args.reward_knee)
+    env = SB3VecEnvAdapter(NormalizeSchedulingVector(venv, normalization))
+
+    print(f"{network.describe()}; LB = {bound:.5g}; {args.num_envs} envs x horizon {args.horizon}; "
+          f"obs {args.obs_norm}, reward {args.reward_norm} (knee {args.reward_knee})", flush=True)
+    lr = args.learning_rate
+    schedule = (lambda f: f * lr) if args.lr_schedule == "linear" else lr
+    model = PPO("MlpPolicy", env, learning_rate=schedule, n_steps=args.n_steps,
+                batch_size=args.batch_size, n_epochs=args.n_epochs, gamma=args.gamma,
+                gae_lambda=args.gae_lambda, clip_range=args.clip_range, ent_coef=args.ent_coef,
+                vf_coef=args.vf_coef, max_grad_norm=args.max_grad_norm,
+                policy_kwargs={"net_arch": list(args.net_arch), "log_std_init": args.log_std_init},
+                tensorboard_log=args.tensorboard, seed=args.seed, device="cpu",
+                verbose=1 if args.verbose else 0)
+    progress, callbacks = _callbacks(args, network, venv.max_age, normalization)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=args.total_timesteps, callback=callbacks, tb_log_name="ppo_scheduling")
+    train_time = time.perf_counter() - t0
+
+    out = Path(args.out)
+    out = out if out.suffix == ".zip" else out.with_name(out.name + ".zip")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(out)
+    training = {"num_timesteps": int(model.num_timesteps), "wall_seconds": round(train_time, 2),
+                "cpu_seconds": round(time.process_time(), 2), "args": _jsonable(vars(args))}
+    write_sidecar(out, network, venv.max_age, args.horizon, normalization, training=training)
+
+    # Final evaluation: the deterministic policy and references on the same seeds.
+    t1 = time.perf_counter()
+    policy = SB3Scheduler(model, network, read_sidecar(out), venv.max_age, name="ppo")
+    refs = [s.strip() for s in args.eval_policies.split(",") if s.strip()]
+    seeds = list(range(args.eval_seed, args.eval_seed + args.eval_seeds))
+    try:
+        bound, rows = evaluate_scheduling(network, [policy, *refs], seeds, args.eval_horizon,
+                                          args.eval_burn_in, venv.max_age)
+    except ValueError as exc:
+        parser.error(str(exc))
+    eval_time = time.perf_counter() - t1
+    print(f"trained {model.num_timesteps} steps in {train_time:.1f} s "
+          f"({model.num_timesteps / train_time:.0f} steps/s); last rollout cost {progress.rollout_cost:.4g}")
+    print(f"evaluation: {len(seeds)} seeds x {args.eval_horizon} slots after {args.eval_burn_in} burn-in "
+          f"({eval_time:.1f} s); lower bound LB = {bound:.5g}")
+    print(f"{'policy':>12} {'mean cost':>11} {'95% CI':>9} {'gap to LB':>10}")
+    for r in rows:
+        ci = "n/a" if r.cost.ci95 is None else f"{r.cost.ci95:.4g}"
+        gap = f"{r.gap_to_bound:.2f}%" if abs(r.gap_to_bound) < 1e6 else f"{r.gap_to_bound:.3g}%"
+        note = "  (some agents starve at the AoI cap: train longer)" if r.cost.mean > 100 * bound else ""
+        print(f"{r.policy:>12} {r.cost.mean:>11.5g} {ci:>9} {gap:>10}{note}")
+    ppo, by_name = rows[0], {r.policy: r for r in rows[1:]}
+    if "greedy-age" in by_name:
+        met = ppo.gap_to_bound <= 10.0 and ppo.cost.mean < by_name["greedy-age"].cost.mean
+        print(f"issue-5 target (gap <= 10% and below greedy-age): {'met' if met else 'missed'}")
+    evaluation = {"lower_bound": bound, "seeds": seeds, "horizon": args.eval_horizon,
+                  "burn_in": args.eval_burn_in, "results": [r.as_dict() for r in rows]}
+    write_sidecar(out, network, venv.max_age, args.horizon, normalization, training=training,
+                  evaluation=evaluation)
+    print(f"saved {out} and {out.with_suffix('.json')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
