@@ -9,59 +9,9 @@ from typing import Sequence
 
 import numpy as np
 
-from matbp_envs.model import PRESETS, make_network
+from matbp_envs.cli_args import Parser, add_network_flags, float_arg, int_arg, network_from_args
 
 __all__ = ["main"]
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, exit status 2, no usage dump
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {value}")
-    return value
-
-
-def _non_negative_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {value}")
-    return value
-
-
-def _float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not np.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return value
-
-
-def _add_network_flags(p: argparse.ArgumentParser, n_agents: int = 100) -> None:
-    g = p.add_argument_group("network")
-    g.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="agent types")
-    g.add_argument("--n-agents", type=_positive_int, default=n_agents, help="N")
-    g.add_argument("--capacity", type=_positive_int, help="C (default: round(0.25 N))")
-    g.add_argument("--capacity-ratio", type=_float, help="alpha with C = round(alpha N)")
-    g.add_argument("--erasure", type=_float, default=0.2, help="erasure probability p")
-
-
-def _network(args, n_agents: int | None = None):
-    return make_network(n_agents=args.n_agents if n_agents is None else n_agents,
-                        capacity=args.capacity, capacity_ratio=args.capacity_ratio,
-                        erasure_prob=args.erasure, preset=args.preset)
 
 
 def _fmt(x: float | None, spec: str = ".4g") -> str:
@@ -71,7 +21,7 @@ def _fmt(x: float | None, spec: str = ".4g") -> str:
 def _cmd_bound(args) -> int:
     from matbp_envs.scheduling.relaxed import relaxed_solution
 
-    net = _network(args)
+    net = network_from_args(args)
     sol = relaxed_solution(net)
     if args.json:
         print(json.dumps({
@@ -104,7 +54,7 @@ def _resolve_policy(name: str, net, max_age):
 def _cmd_evaluate_scheduling(args) -> int:
     from matbp_envs.evaluation.harness import evaluate_scheduling
 
-    net = _network(args)
+    net = network_from_args(args)
     names = [s.strip() for s in args.policies.split(",") if s.strip()]
     if not names:
         raise ValueError("--policies must name at least one policy")
@@ -144,7 +94,7 @@ def _cmd_evaluate_consensus(args) -> int:
     from matbp_envs.evaluation.harness import evaluate_consensus
     from matbp_envs.game.mfe import AssumptionWarning
 
-    net = _network(args)
+    net = network_from_args(args)
     x0_mean = _float_list(args.x0_mean, "--x0-mean")
     x0_std = _float_list(args.x0_std, "--x0-std")
     controller = args.controller
@@ -220,37 +170,37 @@ def _cmd_reproduce(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = _Parser(prog="matbp", description=__doc__)
-    sub = parser.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    parser = Parser(prog="matbp", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True, parser_class=Parser)
 
     p = sub.add_parser("bound", help="lower bound, lambda* and thresholds of the relaxed problem")
-    _add_network_flags(p)
+    add_network_flags(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_bound)
 
     p = sub.add_parser("evaluate", help="run policies and report cost, CI and gap to the bound")
     p.add_argument("--env", choices=("scheduling", "consensus"), default="scheduling")
-    _add_network_flags(p)
+    add_network_flags(p)
     p.add_argument("--scheduler", default="matbp", help="consensus: the BS scheduler")
     p.add_argument("--controller", default="mfe", help="consensus: mfe, zero, or sb3:PATH")
     p.add_argument("--x0-mean", help="consensus: initial mean, one value or one per type (comma-separated)")
     p.add_argument("--x0-std", help="consensus: initial std, one value or one per type")
     p.add_argument("--policies", default="matbp,matbp-wc,whittle,greedy-age,greedy-cost,round-robin,random,relaxed",
                    help="comma-separated scheduler names, or sb3:PATH")
-    p.add_argument("--seeds", "--runs", dest="seeds", type=_positive_int, default=10,
+    p.add_argument("--seeds", "--runs", dest="seeds", type=int_arg(1), default=10,
                    help="independent runs")
-    p.add_argument("--seed", type=_non_negative_int, default=0, help="first seed")
-    p.add_argument("--horizon", type=_positive_int,
+    p.add_argument("--seed", type=int_arg(0), default=0, help="first seed")
+    p.add_argument("--horizon", type=int_arg(1),
                    help="slots averaged per run (default: scheduling 2000, consensus 500)")
-    p.add_argument("--burn-in", type=_non_negative_int,
+    p.add_argument("--burn-in", type=int_arg(0),
                    help="slots discarded first (default: scheduling 200, consensus 0)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("nash", help="exploitability (epsilon-Nash) of the MFE policy against N")
-    _add_network_flags(p)
+    add_network_flags(p)
     p.add_argument("--n-agents-list", "--ns", dest="n_agents_list", help="comma-separated N's")
-    p.add_argument("--horizon", type=_positive_int, default=500)
+    p.add_argument("--horizon", type=int_arg(1), default=500)
     p.add_argument("--information", choices=("full", "decoder"), default="decoder")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_nash)
@@ -259,8 +209,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", help="fig1, fig2-capacity, fig2-erasure or all")
     p.add_argument("--out", default="out", help="output directory")
     p.add_argument("--quick", action="store_true", help="a small version in seconds")
-    p.add_argument("--seeds", type=_positive_int, help="runs per point")
-    p.add_argument("--workers", type=_positive_int, default=1, help="worker processes (joblib)")
+    p.add_argument("--seeds", type=int_arg(1), help="runs per point")
+    p.add_argument("--workers", type=int_arg(1), default=1, help="worker processes (joblib)")
     p.add_argument("--backend", default="loky", choices=("loky", "ray"),
                    help="joblib backend; ray needs the ray extra and a running or local cluster")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

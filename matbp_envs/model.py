@@ -11,7 +11,8 @@ from typing import Sequence
 
 import numpy as np
 
-__all__ = ["AgentType", "Network", "paper_types", "PRESETS", "make_network", "check_game_dims"]
+__all__ = ["AgentType", "Network", "paper_types", "PRESETS", "make_network", "check_game_dims",
+           "check_int"]
 
 
 def _matrix(name: str, value, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -170,11 +171,15 @@ def _counts_from_shares(n: int, shares: Sequence[float]) -> tuple[int, ...]:
     return tuple(int(c) for c in counts)
 
 
-def _as_int(name: str, value) -> int:
+def check_int(name: str, value, minimum: int | None = None) -> int:
+    """``value`` as an int (integral floats accepted), or an error naming ``name``."""
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
         if isinstance(value, (float, np.floating)) and float(value).is_integer():
-            return int(value)
-        raise TypeError(f"{name} must be an integer, got {value!r}")
+            value = int(value)
+        else:
+            raise TypeError(f"{name} must be an integer, got {value!r}")
+    if minimum is not None and value < minimum:
+        raise ValueError(f"{name} must be >= {minimum}, got {value}")
     return int(value)
 
 
@@ -195,7 +200,7 @@ class Network:
         types = tuple(self.types)
         if not types or not all(isinstance(t, AgentType) for t in types):
             raise TypeError(f"types must be a non-empty sequence of AgentType, got {self.types!r}")
-        counts = tuple(_as_int("counts", c) for c in self.counts)
+        counts = tuple(check_int("counts", c) for c in self.counts)
         if len(counts) != len(types):
             raise ValueError(f"counts must have one entry per type ({len(types)}), got {counts}")
         if any(c < 0 for c in counts):
@@ -203,7 +208,7 @@ class Network:
         n = sum(counts)
         if n < 1:
             raise ValueError(f"n_agents must be >= 1, got {n}")
-        capacity = _as_int("capacity", self.capacity)
+        capacity = check_int("capacity", self.capacity)
         if not (1 <= capacity < n):
             raise ValueError(f"capacity must satisfy 1 <= C < N = {n}, got C = {capacity}")
         p = self.erasure_prob
@@ -267,7 +272,7 @@ def make_network(
         preset: name of a preset type set (``"paper"``); the default when ``agent_types`` is None.
         counts: explicit number of agents per type (overrides the shares; must sum to N).
     """
-    n_agents = _as_int("n_agents", n_agents)
+    n_agents = check_int("n_agents", n_agents)
     if n_agents < 1:
         raise ValueError(f"n_agents must be >= 1, got {n_agents}")
     if agent_types is not None and preset is not None:
@@ -286,7 +291,7 @@ def make_network(
             raise ValueError(f"type shares must sum to 1, got {shares} (sum {sum(shares):.12g})")
         counts = _counts_from_shares(n_agents, shares)
     else:
-        counts = tuple(_as_int("counts", c) for c in counts)
+        counts = tuple(check_int("counts", c) for c in counts)
         if sum(counts) != n_agents:
             raise ValueError(f"counts must sum to n_agents = {n_agents}, got {counts}")
     if capacity is not None and capacity_ratio is not None:

@@ -23,38 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, exit status 2
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
-def _int(lo: int):
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < lo:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {value}")
-        return value
-    return parse
-
-
-def _float(lo: float | None = None, hi: float | None = None, open_lo: bool = False):
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-        if not np.isfinite(value):
-            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-        if lo is not None and (value < lo or (open_lo and value == lo)):
-            raise argparse.ArgumentTypeError(f"expected a number {'>' if open_lo else '>='} {lo}, got {value}")
-        if hi is not None and value > hi:
-            raise argparse.ArgumentTypeError(f"expected a number <= {hi}, got {value}")
-        return value
-    return parse
+from matbp_envs.cli_args import Parser, add_network_flags, float_arg, int_arg, network_from_args
 
 
 def _net_arch(text: str) -> list[int]:
@@ -70,42 +39,36 @@ def _net_arch(text: str) -> list[int]:
 def _knee(text: str) -> float | None:
     if text.lower() in ("none", "off"):
         return None
-    return _float(0.0, open_lo=True)(text)
+    return float_arg(0.0, open_lo=True)(text)
 
 
 def build_parser() -> argparse.ArgumentParser:
     from matbp_envs.envs.wrappers import OBS_MODES, REWARD_MODES
-    from matbp_envs.model import PRESETS
 
-    p = _Parser(prog="scheduling_ppo.py", description=__doc__.split("\n\n")[0],
+    p = Parser(prog="scheduling_ppo.py", description=__doc__.split("\n\n")[0],
                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    g = p.add_argument_group("network (as in `matbp evaluate`)")
-    g.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="agent types")
-    g.add_argument("--n-agents", type=_int(2), default=10, help="N")
-    g.add_argument("--capacity", type=_int(1), help="C (default: round(0.25 N))")
-    g.add_argument("--capacity-ratio", type=_float(0.0, 1.0, open_lo=True), help="alpha, C = round(alpha N)")
-    g.add_argument("--erasure", type=_float(0.0, 1.0), default=0.2, help="erasure probability p")
+    add_network_flags(p, n_agents=10)
 
     g = p.add_argument_group("training")
-    g.add_argument("--seed", type=_int(0), default=0, help="seed of the policy and the training envs")
-    g.add_argument("--total-timesteps", type=_int(1), default=1_000_000, help="env steps (all sub-envs)")
-    g.add_argument("--num-envs", type=_int(1), default=16, help="sub-envs of the vector env")
-    g.add_argument("--horizon", type=_int(1), default=512, help="slots per training episode")
-    g.add_argument("--n-steps", type=_int(1), default=256, help="rollout length per sub-env")
-    g.add_argument("--batch-size", type=_int(1), default=512, help="minibatch size")
-    g.add_argument("--n-epochs", type=_int(1), default=10)
-    g.add_argument("--learning-rate", type=_float(0.0, open_lo=True), default=3e-4)
+    g.add_argument("--seed", type=int_arg(0), default=0, help="seed of the policy and the training envs")
+    g.add_argument("--total-timesteps", type=int_arg(1), default=1_000_000, help="env steps (all sub-envs)")
+    g.add_argument("--num-envs", type=int_arg(1), default=16, help="sub-envs of the vector env")
+    g.add_argument("--horizon", type=int_arg(1), default=512, help="slots per training episode")
+    g.add_argument("--n-steps", type=int_arg(1), default=256, help="rollout length per sub-env")
+    g.add_argument("--batch-size", type=int_arg(1), default=512, help="minibatch size")
+    g.add_argument("--n-epochs", type=int_arg(1), default=10)
+    g.add_argument("--learning-rate", type=float_arg(0.0, open_lo=True), default=3e-4)
     g.add_argument("--lr-schedule", choices=("constant", "linear"), default="linear",
                    help="linear: decays to 0 over the run")
-    g.add_argument("--gamma", type=_float(0.0, 1.0), default=0.99)
-    g.add_argument("--gae-lambda", type=_float(0.0, 1.0), default=0.95)
-    g.add_argument("--clip-range", type=_float(0.0, open_lo=True), default=0.2)
-    g.add_argument("--ent-coef", type=_float(0.0), default=0.0)
-    g.add_argument("--vf-coef", type=_float(0.0), default=0.5)
-    g.add_argument("--max-grad-norm", type=_float(0.0, open_lo=True), default=0.5)
-    g.add_argument("--log-std-init", type=_float(), default=-0.5, help="initial log std of the scores")
+    g.add_argument("--gamma", type=float_arg(0.0, 1.0), default=0.99)
+    g.add_argument("--gae-lambda", type=float_arg(0.0, 1.0), default=0.95)
+    g.add_argument("--clip-range", type=float_arg(0.0, open_lo=True), default=0.2)
+    g.add_argument("--ent-coef", type=float_arg(0.0), default=0.0)
+    g.add_argument("--vf-coef", type=float_arg(0.0), default=0.5)
+    g.add_argument("--max-grad-norm", type=float_arg(0.0, open_lo=True), default=0.5)
+    g.add_argument("--log-std-init", type=float_arg(), default=-0.5, help="initial log std of the scores")
     g.add_argument("--net-arch", type=_net_arch, default=[128, 128], help="hidden layer sizes, e.g. 64,64")
-    g.add_argument("--threads", type=_int(1), default=1, help="torch CPU threads")
+    g.add_argument("--threads", type=int_arg(1), default=1, help="torch CPU threads")
 
     g = p.add_argument_group("normalisation (matbp_envs.envs.wrappers)")
     g.add_argument("--obs-norm", choices=OBS_MODES, default="log", help="AoI transform")
@@ -115,16 +78,16 @@ def build_parser() -> argparse.ArgumentParser:
     g = p.add_argument_group("output")
     g.add_argument("--out", default="runs/scheduling_ppo/model", help="model path (OUT.zip + OUT.json)")
     g.add_argument("--checkpoint-dir", help="save checkpoints (zip + json) here")
-    g.add_argument("--checkpoint-freq", type=_int(1), default=100_000, help="env steps between checkpoints")
+    g.add_argument("--checkpoint-freq", type=int_arg(1), default=100_000, help="env steps between checkpoints")
     g.add_argument("--tensorboard", metavar="DIR", help="TensorBoard log directory (needs tensorboard)")
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.add_argument("--verbose", action="store_true", help="print SB3's training tables")
 
     g = p.add_argument_group("final evaluation (batched core, common random numbers)")
-    g.add_argument("--eval-seeds", type=_int(1), default=8, help="independent runs")
-    g.add_argument("--eval-seed", type=_int(0), default=10_000, help="first evaluation seed")
-    g.add_argument("--eval-horizon", type=_int(1), default=2000, help="slots averaged per run")
-    g.add_argument("--eval-burn-in", type=_int(0), default=200, help="slots discarded first")
+    g.add_argument("--eval-seeds", type=int_arg(1), default=8, help="independent runs")
+    g.add_argument("--eval-seed", type=int_arg(0), default=10_000, help="first evaluation seed")
+    g.add_argument("--eval-horizon", type=int_arg(1), default=2000, help="slots averaged per run")
+    g.add_argument("--eval-burn-in", type=int_arg(0), default=200, help="slots discarded first")
     g.add_argument("--eval-policies", default="greedy-age,matbp,whittle",
                    help="reference schedulers evaluated beside the policy ('' for none)")
     return p
@@ -218,13 +181,10 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     _check_args(parser, args)
 
-    from matbp_envs.model import make_network
     from matbp_envs.scheduling.relaxed import relaxed_solution
 
     try:
-        network = make_network(n_agents=args.n_agents, capacity=args.capacity,
-                               capacity_ratio=args.capacity_ratio, erasure_prob=args.erasure,
-                               preset=args.preset)
+        network = network_from_args(args)
         network.check_relaxed_finite()
         bound = relaxed_solution(network).lower_bound
     except (ValueError, TypeError) as exc:

@@ -52,7 +52,7 @@ import numpy as np
 
 from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome
 from matbp_envs.core.streams import RawStream, run_streams
-from matbp_envs.model import AgentType, Network, check_game_dims
+from matbp_envs.model import AgentType, Network, check_game_dims, check_int
 from matbp_envs.scheduling.schedulers import SCHEDULERS, make_scheduler
 
 __all__ = ["ConsensusModel", "ConsensusState", "ConsensusRuns", "Controller", "STATE_BOUND",
@@ -488,9 +488,7 @@ class ConsensusModel:
     def rollout(self, controller: Controller | Callable, horizon: int, seeds: Sequence[int] | None = None,
                 *, streams: Sequence[tuple] | None = None, burn_in: int = 0) -> ConsensusRuns:
         """Run ``burn_in + horizon`` slots for every run; statistics streamed (no (R, N, T) arrays)."""
-        for name, v, lo in (("horizon", horizon, 1), ("burn_in", burn_in, 0)):
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-                raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+        horizon, burn_in = check_int("horizon", horizon, 1), check_int("burn_in", burn_in, 0)
         state = self.reset(seeds, streams=streams)
         if hasattr(controller, "reset"):
             controller.reset(state.n_runs)

@@ -32,21 +32,13 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils import parallel_to_aec, wrappers
 
 from matbp_envs.core.consensus import ConsensusModel
-from matbp_envs.model import make_network
+from matbp_envs.model import check_int, make_network
 
 __all__ = ["ConsensusEnv", "parallel_env", "env", "raw_env", "U_MAX", "Z_MAX"]
 
 U_MAX = 1e4         # default action bound
 Z_MAX = 1e5         # default observation bound of Z (Z is clipped to it in the observation)
 REWARD_FLOOR = -1e300
-
-
-def _check_int(name: str, value, lo: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise TypeError(f"{name} must be an integer, got {value!r}")
-    if value < lo:
-        raise ValueError(f"{name} must be >= {lo}, got {value}")
-    return int(value)
 
 
 def _check_bound(name: str, value) -> float:
@@ -188,7 +180,7 @@ class ConsensusEnv(ParallelEnv):
             network = make_network(n_agents=n_agents, capacity=capacity,
                                    capacity_ratio=capacity_ratio, erasure_prob=erasure_prob,
                                    agent_types=agent_types, preset=preset, counts=counts)
-        self.horizon = _check_int("horizon", horizon, 1)
+        self.horizon = check_int("horizon", horizon, 1)
         self.u_max = _check_bound("u_max", u_max)
         self.z_max = _check_bound("z_max", z_max)
         self.model = ConsensusModel(network, scheduler, x0_mean=x0_mean, x0_std=x0_std,

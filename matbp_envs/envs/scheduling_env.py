@@ -9,17 +9,9 @@ import numpy as np
 from gymnasium import spaces
 
 from matbp_envs.core.scheduling import SchedulingModel
-from matbp_envs.model import make_network
+from matbp_envs.model import check_int, make_network
 
 __all__ = ["SchedulingEnv", "MultiBinaryRequests"]
-
-
-def _check_horizon(horizon) -> int:
-    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)):
-        raise TypeError(f"horizon must be an integer, got {horizon!r}")
-    if horizon < 1:
-        raise ValueError(f"horizon must be >= 1, got {horizon}")
-    return int(horizon)
 
 
 class SchedulingEnv(gym.Env):
@@ -117,7 +109,7 @@ class SchedulingEnv(gym.Env):
                              f"got {render_mode!r}")
         self.network = network
         self.model = SchedulingModel(network, max_age=max_age)
-        self.horizon = _check_horizon(horizon)
+        self.horizon = check_int("horizon", horizon, 1)
         self.render_mode = render_mode
         n, k = network.n_agents, network.n_types
         self.max_age = self.model.max_age

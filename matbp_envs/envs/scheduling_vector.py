@@ -22,8 +22,8 @@ from gymnasium.vector.utils import batch_space
 
 from matbp_envs.core.scheduling import SchedulingModel
 from matbp_envs.core.streams import RawStream, channel_rng
-from matbp_envs.envs.scheduling_env import SchedulingEnv, _check_horizon
-from matbp_envs.model import make_network
+from matbp_envs.envs.scheduling_env import SchedulingEnv
+from matbp_envs.model import check_int, make_network
 
 __all__ = ["SchedulingVectorEnv"]
 
@@ -142,10 +142,7 @@ class SchedulingVectorEnv(VectorEnv):
                  agent_types=None, preset: str | None = None, counts=None, horizon: int = 1000,
                  max_age: int | None = None, network=None, render_mode: str | None = None,
                  max_episode_steps: int | None = None):
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)):
-            raise TypeError(f"num_envs must be an integer, got {num_envs!r}")
-        if num_envs < 1:
-            raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+        num_envs = check_int("num_envs", num_envs, 1)
         if network is None:
             network = make_network(n_agents=n_agents, capacity=capacity,
                                    capacity_ratio=capacity_ratio, erasure_prob=erasure_prob,
@@ -156,9 +153,9 @@ class SchedulingVectorEnv(VectorEnv):
         self.num_envs = int(num_envs)
         self.network = network
         self.model = SchedulingModel(network, max_age=max_age)
-        self.horizon = _check_horizon(horizon)
+        self.horizon = check_int("horizon", horizon, 1)
         self._limit = self.horizon if max_episode_steps is None else min(
-            self.horizon, _check_horizon(max_episode_steps))
+            self.horizon, check_int("max_episode_steps", max_episode_steps, 1))
         self.render_mode = render_mode
         self.max_age = self.model.max_age
 

@@ -9,7 +9,7 @@ import numpy as np
 
 from matbp_envs.core.scheduling import SchedulingModel
 from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng
-from matbp_envs.model import Network
+from matbp_envs.model import Network, check_int
 from matbp_envs.scheduling.relaxed import relaxed_solution
 from matbp_envs.scheduling.schedulers import Scheduler, make_scheduler
 from matbp_envs.evaluation.stats import Summary, summarise
@@ -19,12 +19,7 @@ __all__ = ["SchedulingRuns", "simulate_scheduling", "evaluate_scheduling", "Poli
 
 
 def _check_counts(horizon, burn_in) -> tuple[int, int]:
-    for name, v, lo in (("horizon", horizon, 1), ("burn_in", burn_in, 0)):
-        if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
-            raise TypeError(f"{name} must be an integer, got {v!r}")
-        if v < lo:
-            raise ValueError(f"{name} must be >= {lo}, got {v}")
-    return int(horizon), int(burn_in)
+    return check_int("horizon", horizon, 1), check_int("burn_in", burn_in, 0)
 
 
 @dataclass(frozen=True)

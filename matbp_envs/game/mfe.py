@@ -53,7 +53,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.linalg
 
-from matbp_envs.model import AgentType, Network, check_game_dims
+from matbp_envs.model import AgentType, Network, check_game_dims, check_int
 
 __all__ = [
     "AssumptionWarning", "LQGains", "lq_gains", "dare_gains", "Assumption3", "assumption3",
@@ -393,14 +393,6 @@ def _apply_operator(types, gains, mu, g_tail):
     return _forward_x(Acl, Hb, x0, g), g
 
 
-def _check_horizon(horizon) -> int:
-    if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)):
-        raise TypeError(f"horizon must be an integer, got {horizon!r}")
-    if horizon < 1:
-        raise ValueError(f"horizon must be >= 1, got {horizon}")
-    return int(horizon)
-
-
 def mean_field_equilibrium(types, horizon: int, tol: float = 1e-12, method: str = "direct",
                            weights=None, tail: str = "stationary",
                            max_iter: int = 100_000) -> MeanFieldEquilibrium:
@@ -417,7 +409,7 @@ def mean_field_equilibrium(types, horizon: int, tol: float = 1e-12, method: str 
 
     Warns AssumptionWarning when the paper's Assumption 3 fails (it does for the paper preset).
     """
-    horizon = _check_horizon(horizon)
+    horizon = check_int("horizon", horizon, 1)
     if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
         raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
     if method not in ("direct", "picard"):

@@ -1,0 +1,67 @@
+"""Argument parsing shared by the ``matbp`` command and the scripts in ``train/`` and ``baselines/``.
+
+Bad values end in one line on stderr and exit status 2, never a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+
+from matbp_envs.model import PRESETS, Network, make_network
+
+__all__ = ["Parser", "int_arg", "float_arg", "add_network_flags", "network_from_args"]
+
+
+class Parser(argparse.ArgumentParser):
+    """An ArgumentParser whose errors are one line and exit status 2 (no usage dump)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message}\n")
+
+
+def int_arg(lo: int | None = None):
+    """argparse type: an integer >= lo."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if lo is not None and value < lo:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {value}")
+        return value
+    return parse
+
+
+def float_arg(lo: float | None = None, hi: float | None = None, open_lo: bool = False):
+    """argparse type: a finite number in [lo, hi] (or (lo, hi] with ``open_lo``)."""
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+        if not np.isfinite(value):
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+        if lo is not None and (value < lo or (open_lo and value == lo)):
+            raise argparse.ArgumentTypeError(f"expected a number {'>' if open_lo else '>='} {lo}, got {value}")
+        if hi is not None and value > hi:
+            raise argparse.ArgumentTypeError(f"expected a number <= {hi}, got {value}")
+        return value
+    return parse
+
+
+def add_network_flags(p: argparse.ArgumentParser, n_agents: int = 100) -> None:
+    """--preset --n-agents --capacity --capacity-ratio --erasure (checked again by make_network)."""
+    g = p.add_argument_group("network")
+    g.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="agent types")
+    g.add_argument("--n-agents", type=int_arg(1), default=n_agents, help="N")
+    g.add_argument("--capacity", type=int_arg(1), help="C (default: round(0.25 N))")
+    g.add_argument("--capacity-ratio", type=float_arg(), help="alpha with C = round(alpha N)")
+    g.add_argument("--erasure", type=float_arg(), default=0.2, help="erasure probability p")
+
+
+def network_from_args(args, n_agents: int | None = None) -> Network:
+    return make_network(n_agents=args.n_agents if n_agents is None else n_agents,
+                        capacity=args.capacity, capacity_ratio=args.capacity_ratio,
+                        erasure_prob=args.erasure, preset=args.preset)

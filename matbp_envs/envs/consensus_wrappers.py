@@ -1,0 +1,320 @@
+"""Normalisation for RL on ``consensus_v0``: a PettingZoo wrapper, never a change of the env itself.
+
+The raw per-agent observation of :class:`~matbp_envs.envs.consensus_v0.ConsensusEnv` is
+``[Z (n), AoI, k/horizon, one-hot type]`` and its action is the control U in
+``Box(-u_max, u_max)`` with ``u_max`` = 1e4, while useful controls are a few units and Z a few tens.
+A neural policy needs Z scaled, the action rescaled, and a reward on a sane scale.
+:class:`ConsensusNormalization` holds the transforms (pure functions of arrays, JSON-serialisable,
+so a loaded policy sees exactly the observations it was trained on) and :class:`NormalizeConsensus`
+applies them to the parallel env. :func:`make_consensus_vec_env` builds the parameter-sharing
+SB3 vector env (SuperSuit: ``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1``).
+
+Observation (same shape as the env's, ``Box(low, high, (n + 2 + n_types,), float32)``):
+
+| Index       | raw                  | normalised                                        | range            |
+|-------------|----------------------|---------------------------------------------------|------------------|
+| 0 .. n-1    | Z                    | clip(Z / z_scale, -z_clip, z_clip)                | [-z_clip, z_clip]|
+| n           | AoI tau              | `"log"`: log1p(tau) / log1p(max_age); `"linear"`: tau / max_age; `"none"`: tau | [0, 1] |
+| n + 1       | k / horizon          | `"decay"`: exp(-k / time_scale); `"horizon"`: k / horizon; `"none"`: 0 | [0, 1] |
+| n + 2 + phi | one-hot type         | unchanged                                         | {0, 1}           |
+
+Defaults: ``z_scale`` = 10, ``z_clip`` = 10 (|Z| up to 100 is seen linearly; under the MFE
+controller at N = 100, alpha = 0.45, p = 0.2 the 99.9th percentile of |Z| is 16 and the maximum over
+660k agent-slots 34). The default time feature ``"decay"`` (``time_scale`` = 10 slots) does not
+depend on the episode length, so a policy trained on 200-slot episodes can be evaluated on 500
+slots (the MFE's open-loop term K_2 g_{k+1} also decays within a few tens of slots); ``"horizon"``
+keeps the env's k / horizon.
+
+Action: the wrapped action space is ``Box(-1, 1, (m,), float32)``; the env receives
+``U = clip(a, -1, 1) * action_scale[type]``. ``action_scale`` is one number (default 100) or one
+per type. **Why 100 and not 5 or 10**: the median |U| of the MFE controller is ~2, but the
+unstable type (A = 1.15, B = 0.127) needs |U| up to ~40 after a long AoI (99.9th percentile 41,
+max 85 at N = 100, alpha = 0.45, p = 0.2). Clipping the MFE controller's U to +-40 lets that type
+run away (mean cost 4e8 instead of 136), to +-60 costs nothing measurable; 100 leaves a margin. On
+harsher networks (small alpha, large p) use a larger scale or one scale per type.
+
+Reward: ``-g(cost / cost_scale)`` with the env's slot cost (``-reward``), g(x) = x up to ``knee``
+and knee (1 + log(x / knee)) beyond (continuous, increasing). Dividing by a constant keeps the
+objective; the knee (default 100, i.e. slot costs above 1e4 with the default ``cost_scale`` = 100)
+only compresses the astronomically large costs of an early, destabilising policy (U = 0 lets the
+unstable type grow like 1.15^k); under the MFE controller no slot cost exceeds 1.7e4 and 99.9%
+stay below 3.9e3. ``knee=None`` is the exact rescaled objective. The raw cost stays in
+``info["cost"]``.
+
+SB3 bootstrapping: on the last step of an episode (truncation at the horizon) the wrapper sets
+``info["TimeLimit.truncated"] = True`` for every agent, the key SB3 reads (next to SuperSuit's
+``terminal_observation``) to bootstrap the value instead of treating the time limit as a terminal
+state; SuperSuit's SB3 wrapper does not add it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any, Sequence
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo.utils.wrappers import BaseParallelWrapper
+
+__all__ = ["ConsensusNormalization", "NormalizeConsensus", "make_consensus_vec_env",
+           "AGE_MODES", "TIME_MODES"]
+
+AGE_MODES = ("log", "linear", "none")
+TIME_MODES = ("decay", "horizon", "none")
+
+
+def _positive(name: str, value, allow_none: bool = False):
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"{name} must be a number, got {value!r}")
+    v = float(value)
+    if not (np.isfinite(v) and v > 0):
+        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class ConsensusNormalization:
+    """The observation, action and reward transforms of :class:`NormalizeConsensus`.
+
+    Build it with :meth:`for_env` (reads n, m, the types and the AoI cap off the env);
+    :meth:`as_dict` / :meth:`from_dict` round-trip it through JSON.
+    """
+
+    state_dim: int
+    control_dim: int
+    n_types: int
+    max_age: int
+    z_scale: float = 10.0
+    z_clip: float | None = 10.0
+    age_mode: str = "log"
+    time_mode: str = "decay"
+    time_scale: float = 10.0
+    action_scale: tuple = (100.0,)     # one value (every type) or one per type
+    cost_scale: float = 100.0
+    knee: float | None = 100.0
+
+    def __post_init__(self) -> None:
+        for name in ("state_dim", "control_dim", "n_types", "max_age"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+            object.__setattr__(self, name, int(v))
+        if self.age_mode not in AGE_MODES:
+            raise ValueError(f"age_mode must be one of {AGE_MODES}, got {self.age_mode!r}")
+        if self.time_mode not in TIME_MODES:
+            raise ValueError(f"time_mode must be one of {TIME_MODES}, got {self.time_mode!r}")
+        for name in ("z_scale", "time_scale", "cost_scale"):
+            object.__setattr__(self, name, _positive(name, getattr(self, name)))
+        for name in ("z_clip", "knee"):
+            object.__setattr__(self, name, _positive(name, getattr(self, name), allow_none=True))
+        scale = self.action_scale
+        scale = (scale,) if np.ndim(scale) == 0 else tuple(scale)
+        if len(scale) not in (1, self.n_types):
+            raise ValueError(f"action_scale must be one number or one per type ({self.n_types}), "
+                             f"got {len(scale)} values")
+        object.__setattr__(self, "action_scale",
+                           tuple(_positive("action_scale", s) for s in scale))
+
+    @classmethod
+    def for_env(cls, env, **kwargs) -> "ConsensusNormalization":
+        """Transforms for a :class:`~matbp_envs.envs.consensus_v0.ConsensusEnv` (or a wrapper of one)."""
+        base = env.unwrapped
+        return cls(state_dim=base.n, control_dim=base.m, n_types=base.network.n_types,
+                   max_age=base.max_age, **kwargs)
+
+    def as_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["action_scale"] = list(self.action_scale)
+        return d
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ConsensusNormalization":
+        fields = cls.__dataclass_fields__
+        return cls(**{k: (tuple(v) if k == "action_scale" else v) for k, v in data.items() if k in fields})
+
+    # -- spaces ---------------------------------------------------------------------------
+
+    @property
+    def obs_dim(self) -> int:
+        return self.state_dim + 2 + self.n_types
+
+    def observation_space(self, z_max: float = 1e5) -> spaces.Box:
+        """The wrapped per-agent observation space (``z_max``: the env's bound of Z)."""
+        n = self.state_dim
+        zb = z_max / self.z_scale if self.z_clip is None else min(self.z_clip, z_max / self.z_scale)
+        low = np.zeros(self.obs_dim, dtype=np.float32)
+        high = np.ones(self.obs_dim, dtype=np.float32)
+        low[:n], high[:n] = -np.float32(zb), np.float32(zb)
+        if self.age_mode == "none":
+            high[n] = self.max_age
+        return spaces.Box(low, high, dtype=np.float32)
+
+    def action_space(self) -> spaces.Box:
+        return spaces.Box(-1.0, 1.0, (self.control_dim,), dtype=np.float32)
+
+    # -- transforms -----------------------------------------------------------------------
+
+    def observation(self, obs: np.ndarray, horizon: int) -> np.ndarray:
+        """Transform raw observations (..., n + 2 + n_types) of an env of this ``horizon``."""
+        out = np.array(obs, dtype=np.float32, copy=True)
+        n = self.state_dim
+        z = out[..., :n]
+        z /= np.float32(self.z_scale)
+        if self.z_clip is not None:
+            np.clip(z, -self.z_clip, self.z_clip, out=z)
+        tau = np.clip(out[..., n], 0.0, self.max_age)
+        if self.age_mode == "log":
+            out[..., n] = np.log1p(tau) / np.float32(np.log1p(self.max_age))
+        elif self.age_mode == "linear":
+            out[..., n] = tau / np.float32(self.max_age)
+        if self.time_mode == "decay":
+            k = np.rint(out[..., n + 1].astype(np.float64) * horizon)
+            out[..., n + 1] = np.exp(-k / self.time_scale)
+        elif self.time_mode == "none":
+            out[..., n + 1] = 0.0
+        return out
+
+    def agent_scale(self, type_index: np.ndarray) -> np.ndarray:
+        """The action scale of each agent (float64, shape of ``type_index``)."""
+        s = np.asarray(self.action_scale, dtype=np.float64)
+        return np.full(np.shape(type_index), s[0]) if s.size == 1 else s[np.asarray(type_index)]
+
+    def action(self, a: np.ndarray, type_index: np.ndarray) -> np.ndarray:
+        """U = clip(a, -1, 1) * scale for actions (..., N, m) of agents of types ``type_index`` (N,).
+
+        Returns float64; NaN stays NaN (the env rejects it), +-inf is clipped like any value.
+        """
+        a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
+        return a * self.agent_scale(type_index)[:, None]
+
+    def reward(self, reward):
+        """-g(cost / cost_scale) for env rewards (-cost), a scalar or an array."""
+        x = np.maximum(-np.asarray(reward, dtype=np.float64), 0.0) / self.cost_scale
+        if self.knee is not None:
+            k = self.knee
+            x = np.where(x <= k, x, k * (1.0 + np.log(np.maximum(x, k) / k)))
+        out = -x
+        return float(out) if np.ndim(reward) == 0 else out
+
+
+class NormalizeConsensus(BaseParallelWrapper):
+    """``consensus_v0`` behind :class:`ConsensusNormalization` (a PettingZoo parallel env).
+
+    ```python
+    from matbp_envs.envs import consensus_v0
+    from matbp_envs.envs.consensus_wrappers import NormalizeConsensus
+    env = NormalizeConsensus(consensus_v0.parallel_env(n_agents=100, capacity_ratio=0.45),
+                             action_scale=100.0)
+    ```
+
+    Args:
+        env: a :class:`~matbp_envs.envs.consensus_v0.ConsensusEnv` (possibly wrapped).
+        normalization: the transforms; default ``ConsensusNormalization.for_env(env, **kwargs)``.
+
+    The dynamics, seeding and agent set are the env's; observations, actions and rewards are
+    transformed as documented in the module; ``info["cost"]`` holds the raw slot cost and, on the
+    truncating step, ``info["TimeLimit.truncated"]`` is True.
+    """
+
+    def __init__(self, env, normalization: ConsensusNormalization | None = None, **kwargs):
+        super().__init__(env)
+        base = env.unwrapped
+        if not all(hasattr(base, a) for a in ("network", "horizon", "max_age", "z_max", "n", "m")):
+            raise TypeError(f"NormalizeConsensus wraps a consensus_v0 env, got {type(base).__name__}")
+        if normalization is None:
+            normalization = ConsensusNormalization.for_env(env, **kwargs)
+        elif kwargs:
+            raise ValueError(f"give a normalization or its options, not both (got {sorted(kwargs)})")
+        expected = (base.n, base.m, base.network.n_types)
+        got = (normalization.state_dim, normalization.control_dim, normalization.n_types)
+        if got != expected:
+            raise ValueError(f"the normalization is for (n, m, n_types) = {got}, the env has {expected}")
+        self.normalization = normalization
+        self.metadata = env.metadata
+        self.possible_agents = list(env.possible_agents)
+        obs_space = normalization.observation_space(base.z_max)
+        act_space = normalization.action_space()
+        self.observation_spaces = dict.fromkeys(self.possible_agents, obs_space)
+        self.action_spaces = dict.fromkeys(self.possible_agents, act_space)
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self._type_index = np.asarray(base.network.type_index)
+
+    @property
+    def agents(self):
+        return self.env.agents
+
+    @property
+    def render_mode(self):
+        return self.env.unwrapped.render_mode
+
+    def observation_space(self, agent):
+        return self.observation_spaces[agent]
+
+    def action_space(self, agent):
+        return self.action_spaces[agent]
+
+    def _obs(self, obs: dict) -> dict:
+        if not obs:
+            return {}
+        agents = list(obs)
+        batch = self.normalization.observation(np.stack([obs[a] for a in agents]),
+                                               self.env.unwrapped.horizon)
+        return dict(zip(agents, batch))
+
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        return self._obs(obs), infos
+
+    def step(self, actions: dict):
+        agents = self.env.agents
+        if not isinstance(actions, dict) or not agents or actions.keys() != set(agents):
+            return self.env.step(actions)  # the env reports the error (state unchanged)
+        try:
+            a = np.array([actions[ag] for ag in agents], dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"every action must be a numeric array of shape "
+                             f"({self.normalization.control_dim},): {exc}") from None
+        m = self.normalization.control_dim
+        if a.shape != (len(agents), m):
+            raise ValueError(f"every action must have shape ({m},), got a batch of shape {a.shape}")
+        idx = self._type_index[[self._index[ag] for ag in agents]]
+        U = self.normalization.action(a, idx)
+        obs, rewards, terms, truncs, infos = self.env.step(dict(zip(agents, U)))
+        norm_rewards = self.normalization.reward(np.fromiter(rewards.values(), float, len(rewards)))
+        for ag, r in zip(rewards, rewards.values()):
+            infos[ag]["cost"] = -r
+        for ag, t in truncs.items():
+            if t and not terms.get(ag, False):
+                infos[ag]["TimeLimit.truncated"] = True
+        return (self._obs(obs), dict(zip(rewards, norm_rewards.tolist())), terms, truncs, infos)
+
+
+def make_consensus_vec_env(num_vec_envs: int = 1, num_cpus: int = 0, seed: int | None = None,
+                           normalization: ConsensusNormalization | dict | None = None,
+                           **env_kwargs):
+    """Parameter-sharing SB3 ``VecEnv`` over ``num_vec_envs`` copies of the wrapped env (SuperSuit).
+
+    Every agent of every copy is one SB3 sub-env (``num_envs = num_vec_envs * N``); a copy resets
+    automatically at its horizon. ``num_cpus`` > 1 steps the copies in worker processes.
+    ``seed`` seeds copy i with ``seed + i`` (later episodes draw their seeds from that), which
+    SB3's ``PPO(seed=...)`` alone does not do through SuperSuit. ``normalization`` is a
+    :class:`ConsensusNormalization`, a dict of its options, or None (defaults).
+
+    Returns ``(vec_env, normalization)``.
+    """
+    import supersuit as ss
+
+    from matbp_envs.envs.consensus_v0 import parallel_env
+
+    base = parallel_env(**env_kwargs)
+    if isinstance(normalization, ConsensusNormalization):
+        env = NormalizeConsensus(base, normalization)
+    else:
+        env = NormalizeConsensus(base, **(normalization or {}))
+    vec = ss.pettingzoo_env_to_vec_env_v1(env)
+    vec = ss.concat_vec_envs_v1(vec, num_vec_envs, num_cpus=num_cpus, base_class="stable_baselines3")
+    if seed is not None:
+        vec.venv.reset(seed=int(seed))  # SuperSuit's SB3 wrapper drops reset's seed
+    return vec, env.normalization
