@@ -18,6 +18,15 @@ def _fmt(x: float | None, spec: str = ".4g") -> str:
     return "n/a" if x is None else format(x, spec)
 
 
+def _write_csv(path: str, rows: list[dict]) -> None:
+    import csv
+
+    with open(path, "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+        writer.writeheader()
+        writer.writerows(rows)
+
+
 def _cmd_bound(args) -> int:
     from matbp_envs.scheduling.relaxed import relaxed_solution
 
@@ -60,7 +69,13 @@ def _cmd_evaluate_scheduling(args) -> int:
         raise ValueError("--policies must name at least one policy")
     policies = [_resolve_policy(n, net, None) for n in names]
     seeds = list(range(args.seed, args.seed + args.seeds))
-    bound, rows = evaluate_scheduling(net, policies, seeds, args.horizon, args.burn_in)
+    bound, rows = evaluate_scheduling(net, policies, seeds, args.horizon, args.burn_in,
+                                      workers=args.workers)
+    if args.csv:
+        _write_csv(args.csv, [dict(policy=r.policy, seed=int(s), mean_cost=float(c), attempts_per_slot=float(a),
+                                   lower_bound=bound, horizon=args.horizon, burn_in=args.burn_in)
+                              for r in (row.runs for row in rows)
+                              for s, c, a in zip(r.seeds, r.mean_cost, r.attempts_per_slot)])
     if args.json:
         print(json.dumps({"network": net.describe(), "lower_bound": bound,
                           "seeds": args.seeds, "horizon": args.horizon, "burn_in": args.burn_in,
@@ -105,8 +120,12 @@ def _cmd_evaluate_consensus(args) -> int:
     seeds = list(range(args.seed, args.seed + args.seeds))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", AssumptionWarning)
-        result = evaluate_consensus(net, args.scheduler, controller, seeds, args.horizon, args.burn_in,
-                                    x0_mean, x0_std)
+        result = evaluate_consensus(net, args.scheduler, controller, seeds, args.horizon,
+                                           args.burn_in, x0_mean, x0_std, workers=args.workers)
+    if args.csv:
+        _write_csv(args.csv, [dict(scheduler=result.scheduler, controller=result.controller, seed=s,
+                                   mean_cost=float(c), horizon=args.horizon, burn_in=args.burn_in)
+                              for s, c in zip(seeds, result.run_costs)])
     notes = [str(w.message) for w in caught if issubclass(w.category, AssumptionWarning)]
     if args.json:
         print(json.dumps({"network": net.describe(), "runs": args.seeds, "horizon": args.horizon,
@@ -194,6 +213,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="slots averaged per run (default: scheduling 2000, consensus 500)")
     p.add_argument("--burn-in", type=int_arg(0),
                    help="slots discarded first (default: scheduling 200, consensus 0)")
+    p.add_argument("--workers", type=int_arg(1), default=1, help="worker processes (joblib)")
+    p.add_argument("--csv", help="write one row per run to this CSV file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_evaluate)
 

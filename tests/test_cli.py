@@ -86,3 +86,19 @@ def test_readme_test_command_is_what_ci_runs():
     assert len(blocks) >= 2
     test_cmd = blocks[1].split("&&")[-1].strip()
     assert test_cmd.startswith("python -m pytest") and test_cmd in ci
+
+
+@pytest.mark.parametrize("env_flags", [["--env", "scheduling", "--policies", "matbp,whittle"],
+                                       ["--env", "consensus", "--n-agents", "24"]])
+def test_evaluate_workers_and_csv_match_the_serial_run(capsys, tmp_path, env_flags):
+    base = ["evaluate", *env_flags, "--runs", "4", "--horizon", "60", "--json"]
+    if "--n-agents" not in env_flags:
+        base += ["--n-agents", "16"]
+    _, serial, _ = run(capsys, *base)
+    csv_path = tmp_path / "runs.csv"
+    code, parallel, _ = run(capsys, *base, "--workers", "2", "--csv", str(csv_path))
+    assert code == 0
+    assert json.loads(serial)["results"] == json.loads(parallel)["results"]
+    lines = csv_path.read_text().strip().splitlines()
+    n_policies = len(json.loads(serial)["results"])
+    assert len(lines) == 1 + 4 * n_policies and "seed" in lines[0]

@@ -75,6 +75,7 @@ class PolicyResult:
     gap_to_bound: float
     gap_ci95: float | None
     feasible: bool
+    runs: SchedulingRuns
 
     def as_dict(self) -> dict:
         return {"policy": self.policy, "mean_cost": self.cost.mean, "ci95": self.cost.ci95,
@@ -83,17 +84,49 @@ class PolicyResult:
                 "n_runs": self.cost.n_runs}
 
 
+def _chunks(seeds: Sequence[int], workers: int) -> list[list[int]]:
+    seeds = [int(s) for s in seeds]
+    k = max(1, min(check_int("workers", workers, 1), len(seeds)))
+    return [list(c) for c in np.array_split(np.array(seeds, dtype=np.int64), k)]
+
+
+def _parallel(calls, workers: int) -> list:
+    """Run ``(fn, args)`` calls, in joblib worker processes when workers > 1 (same results)."""
+    if workers == 1:
+        return [fn(*args) for fn, args in calls]
+    from joblib import Parallel, delayed
+
+    return Parallel(n_jobs=workers)(delayed(fn)(*args) for fn, args in calls)
+
+
+def _merge_scheduling(parts: list[SchedulingRuns]) -> SchedulingRuns:
+    return SchedulingRuns(parts[0].policy, np.concatenate([p.seeds for p in parts]),
+                          np.concatenate([p.mean_cost for p in parts]),
+                          np.concatenate([p.attempts_per_slot for p in parts]),
+                          max(p.max_attempts for p in parts), sum(p.saturated for p in parts),
+                          parts[0].enforces_capacity)
+
+
 def evaluate_scheduling(network: Network, policies: Sequence[Scheduler | str], seeds: Sequence[int],
-                        horizon: int, burn_in: int = 0, max_age: int | None = None):
-    """Evaluate schedulers; returns (lower bound, list of :class:`PolicyResult`)."""
+                        horizon: int, burn_in: int = 0, max_age: int | None = None, workers: int = 1):
+    """Evaluate schedulers; returns (lower bound, list of :class:`PolicyResult`).
+
+    ``workers`` > 1 splits the seeds of every policy over joblib worker processes; the results
+    are those of the serial run (each run draws only from its own seed).
+    """
     bound = relaxed_solution(network).lower_bound
+    chunks = _chunks(seeds, workers)
+    calls = [(simulate_scheduling, (network, policy, chunk, horizon, burn_in, max_age))
+             for policy in policies for chunk in chunks]
+    done = _parallel(calls, workers)
     rows = []
-    for policy in policies:
-        runs = simulate_scheduling(network, policy, seeds, horizon, burn_in, max_age)
+    for i in range(len(policies)):
+        runs = _merge_scheduling(done[i * len(chunks):(i + 1) * len(chunks)])
         summary = summarise(runs.mean_cost)
         gap, gap_ci = summary.gap(bound)
         rows.append(PolicyResult(runs.policy, summary, float(runs.attempts_per_slot.mean()), gap,
-                                 gap_ci, runs.enforces_capacity and runs.max_attempts <= network.capacity))
+                                 gap_ci, runs.enforces_capacity and runs.max_attempts <= network.capacity,
+                                 runs))
     return bound, rows
 
 
@@ -123,6 +156,7 @@ class ConsensusResult:
     controller: str
     cost: Summary
     attempts_per_slot: float
+    run_costs: np.ndarray  # per run, in seed order
 
     def as_dict(self) -> dict:
         c = self.cost
@@ -133,8 +167,24 @@ class ConsensusResult:
 
 def evaluate_consensus(network: Network, scheduler: str = "matbp", controller="mfe",
                        seeds: Sequence[int] = range(10), horizon: int = 500, burn_in: int = 0,
-                       x0_mean=None, x0_std=None) -> ConsensusResult:
-    runs = simulate_consensus(network, scheduler, controller, seeds, horizon, burn_in, x0_mean, x0_std)
+                       x0_mean=None, x0_std=None, workers: int = 1):
+    """Evaluate one scheduler + controller; returns a :class:`ConsensusResult`.
+
+    ``workers`` > 1 splits the seeds over joblib worker processes (same results).
+    """
+    from matbp_envs.core.consensus import with_initial_state
+    from matbp_envs.game.controllers import make_controller
+
+    horizon, burn_in = _check_counts(horizon, burn_in)
     name = controller if isinstance(controller, str) else getattr(controller, "name", type(controller).__name__)
-    return ConsensusResult(scheduler if isinstance(scheduler, str) else scheduler.name, name,
-                           summarise(runs.mean_cost), float(runs.attempts_per_slot.mean()))
+    if isinstance(controller, str):  # solve once here, not in every worker
+        controller = make_controller(controller, with_initial_state(network, x0_mean=x0_mean, x0_std=x0_std),
+                                     burn_in + horizon)
+    chunks = _chunks(seeds, workers)
+    parts = _parallel([(simulate_consensus, (network, scheduler, controller, c, horizon, burn_in,
+                                             x0_mean, x0_std)) for c in chunks], workers)
+    cost = np.concatenate([p.mean_cost for p in parts])
+    attempts = np.concatenate([p.attempts_per_slot for p in parts])
+    result = ConsensusResult(scheduler if isinstance(scheduler, str) else scheduler.name, name,
+                             summarise(cost), float(attempts.mean()), cost)
+    return result
