@@ -17,6 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.signal import lfilter
 
 from matbp_envs.model import AgentType
 
@@ -140,8 +141,8 @@ class CostTable:
         prefix = np.concatenate(([0.0], np.cumsum(c[:-1])))
         T = np.empty(size + 1)
         T[size] = tail_cost(agent_type, p, size)
-        for k in range(size - 1, -1, -1):
-            T[k] = c[k] + p * T[k + 1]
+        # T(k) = c(k) + p T(k+1), run backwards from T(size) as a first-order IIR filter
+        T[size - 1::-1] = lfilter([1.0], [1.0, -p], c[size - 1::-1], zi=[p * T[size]])[0]
         S = prefix + T
         for arr in (c, prefix, S):
             arr.setflags(write=False)

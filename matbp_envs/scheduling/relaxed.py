@@ -45,9 +45,10 @@ def optimal_threshold(agent_type: AgentType, p: float, lam: float, size: int = 6
             if J[k] <= table.floor_beyond():
                 return k
         if table is None or size > 1 << 24:
-            raise RuntimeError(
-                f"no threshold found for type {agent_type.label} at lam = {lam:g} "
-                f"(cost tables overflow or exceed {size} entries)")
+            raise ValueError(
+                f"type {agent_type.label}: at price lam = {lam:.4g} its optimal threshold exceeds "
+                f"{size if table is not None else 'the largest tau with a finite c(tau) in float64'}; "
+                "the capacity is far too small for this network (costs overflow float64)")
         size *= 2
 
 
