@@ -10,6 +10,7 @@ from typing import Sequence
 import numpy as np
 
 from matbp_envs.cli_args import Parser, add_network_flags, float_arg, int_arg, network_from_args
+from matbp_envs.model import PRESETS
 
 __all__ = ["main"]
 
@@ -151,21 +152,29 @@ def _cmd_evaluate(args) -> int:
     return _cmd_evaluate_consensus(args)
 
 
-def _cmd_nash(args) -> int:
-    from matbp_envs.game.nash import exploitability
+def _int_list(text: str) -> list[int]:
+    try:
+        values = [int(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values or min(values) < 2:
+        raise argparse.ArgumentTypeError(f"expected integers >= 2, got {text!r}")
+    return values
 
-    ns = [int(v) for v in args.n_agents_list.split(",")] if args.n_agents_list else [9, 30, 90, 300, 900]
-    if any(n < 2 for n in ns):
-        raise ValueError(f"--n-agents values must be >= 2, got {ns}")
-    params = dict(capacity_ratio=args.capacity_ratio if args.capacity_ratio is not None else 0.45,
-                  erasure_prob=args.erasure, preset=args.preset)
+
+def _cmd_nash(args) -> int:
     import warnings
 
     from matbp_envs.game.mfe import AssumptionWarning
+    from matbp_envs.game.nash import centralised_exploitability, exploitability
 
+    params = dict(capacity_ratio=args.capacity_ratio, erasure_prob=args.erasure, preset=args.preset)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)  # the MFE's residual is what counts
-        res = exploitability(params, ns, horizon=args.horizon, information=args.information)
+        if args.information == "centralised":
+            res = centralised_exploitability(params, args.n_agents)
+        else:
+            res = exploitability(params, args.n_agents, horizon=args.horizon, information=args.information)
     if args.json:
         print(json.dumps({"n_agents": list(res.n_agents), "types": list(res.type_labels),
                           "epsilon": res.epsilon.tolist(), "cost_mfe": res.cost_mfe.tolist(),
@@ -219,10 +228,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_evaluate)
 
     p = sub.add_parser("nash", help="exploitability (epsilon-Nash) of the MFE policy against N")
-    add_network_flags(p)
-    p.add_argument("--n-agents-list", "--ns", dest="n_agents_list", help="comma-separated N's")
-    p.add_argument("--horizon", type=int_arg(1), default=500)
-    p.add_argument("--information", choices=("full", "decoder"), default="decoder")
+    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="agent types")
+    p.add_argument("--n-agents", "--ns", dest="n_agents", type=_int_list, default=[9, 30, 90, 300, 900],
+                   help="comma-separated N's (C = round(alpha N) for each)")
+    p.add_argument("--capacity-ratio", type=float_arg(0.0, 1.0, open_lo=True), default=0.45, help="alpha")
+    p.add_argument("--erasure", type=float_arg(0.0, 1.0), default=0.2, help="erasure probability p")
+    p.add_argument("--horizon", type=int_arg(1), default=500, help="window T (full, decoder)")
+    p.add_argument("--information", choices=("decoder", "full", "centralised"), default="decoder",
+                   help="what a deviating agent sees: its decoder estimate and AoI; its own state; "
+                        "or everybody's states (the paper's I^C; stationary fluctuation part)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_nash)
 

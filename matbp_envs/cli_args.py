@@ -17,6 +17,10 @@ __all__ = ["Parser", "int_arg", "float_arg", "add_network_flags", "network_from_
 class Parser(argparse.ArgumentParser):
     """An ArgumentParser whose errors are one line and exit status 2 (no usage dump)."""
 
+    def __init__(self, *args, **kwargs):
+        kwargs.setdefault("allow_abbrev", False)  # --capacity must not silently mean --capacity-ratio
+        super().__init__(*args, **kwargs)
+
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {message}\n")
 

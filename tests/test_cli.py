@@ -53,11 +53,14 @@ def test_evaluate_consensus_json_contract(capsys):
 
 
 def test_nash_reports_a_decreasing_exploitability(capsys):
-    code, out, _ = run(capsys, "nash", "--ns", "9,90", "--horizon", "100", "--json")
+    code, out, _ = run(capsys, "nash", "--n-agents", "9,90", "--horizon", "100", "--json")
     assert code == 0
     data = json.loads(out)
     eps = data["epsilon"]
     assert all(a > b for a, b in zip(eps[0], eps[1]))
+    code, out, _ = run(capsys, "nash", "--n-agents", "9,90", "--information", "centralised", "--json")
+    central = json.loads(out)["epsilon"]
+    assert all(a > b for a, b in zip(central[0], central[1]))
 
 
 @pytest.mark.parametrize("argv, pattern", [
@@ -68,7 +71,8 @@ def test_nash_reports_a_decreasing_exploitability(capsys):
     (["bound", "--capacity-ratio", "0"], "capacity_ratio"),
     (["evaluate", "--env", "consensus", "--x0-mean", "a,b"], "--x0-mean"),
     (["reproduce", "fig9", "--out", "/tmp/unused-matbp"], "unknown figure"),
-    (["nash", "--ns", "1,2"], "n-agents"),
+    (["nash", "--n-agents", "1,2"], "n-agents"),
+    (["nash", "--capacity", "3"], "unrecognized"),
 ])
 def test_bad_flags_give_one_line_and_status_2(argv, pattern):
     proc = subprocess.run([sys.executable, "-m", "matbp_envs.cli", *argv], capture_output=True, text=True)

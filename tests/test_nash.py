@@ -239,3 +239,49 @@ def test_bad_arguments():
     eq = mean_field_equilibrium(paper_types(), 10, tail="truncate")
     with pytest.raises(ValueError, match="stationary"):
         exploitability(paper_types(), (9,), 10, equilibrium=eq)
+
+
+def _lyap_cost(Acl, W, Q):
+    """Stationary E[s^T Q s] for s' = Acl s + w, via vec: (I - Acl (x) Acl) vec S = vec W."""
+    n = Acl.shape[0]
+    S = np.linalg.solve(np.eye(n * n) - np.kron(Acl, Acl), W.reshape(-1)).reshape(n, n)
+    return float(np.trace(Q @ S))
+
+
+def test_centralised_exploitability_matches_brute_force_on_two_agents():
+    from scipy.optimize import minimize
+
+    from matbp_envs.game.nash import centralised_exploitability
+
+    a, b, cw, q, r = 1.15, 0.1269, 5.0, 2.0, 2.0
+    t = AgentType(A=a, B=b, C_W=cw, Q=q, R=r, share=1.0)
+    res = centralised_exploitability([t], (2,))
+    # N = 2: agent 1 sees agent 2's deviation y (y' = (a - b k1) y + w); its cost is
+    # ||x/2 - y/2||^2_q + r u^2. Scalar DARE for k1, then minimise over linear feedback u = -l.s.
+    K = np.roots([b * b, r * (1 - a * a) - q * b * b, -q * r]).real.max()
+    k1 = b * K * a / (r + b * b * K)
+    A = np.array([[a, 0.0], [0.0, a - b * k1]])
+    B = np.array([[b], [0.0]])
+    M = np.array([[0.5, -0.5]])
+    W = np.diag([cw, cw])
+
+    def cost(l):
+        L = np.atleast_2d(l)
+        Acl = A - B @ L
+        if np.max(np.abs(np.linalg.eigvals(Acl))) >= 1:
+            return 1e12
+        return _lyap_cost(Acl, W, q * M.T @ M + r * L.T @ L)
+
+    j_mfe = cost(np.array([k1, 0.0]))
+    best = minimize(cost, x0=[k1, 0.0], method="Nelder-Mead", options={"xatol": 1e-10, "fatol": 1e-12})
+    assert res.cost_mfe[0, 0] == pytest.approx(j_mfe, rel=1e-9)
+    assert res.epsilon[0, 0] == pytest.approx(j_mfe - best.fun, rel=1e-5)
+    assert res.epsilon[0, 0] > 0
+
+
+def test_centralised_exploitability_decays_like_one_over_n():
+    from matbp_envs.game.nash import centralised_exploitability
+
+    res = centralised_exploitability("paper", (30, 90, 300, 900), capacity_ratio=0.45, erasure_prob=0.2)
+    assert np.all(np.diff(res.epsilon, axis=0) < 0)
+    assert np.all((res.slopes < -0.85) & (res.slopes > -1.2))

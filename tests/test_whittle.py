@@ -126,6 +126,6 @@ def test_relaxed_thresholds_consistent_with_index(name):
             randomising += 1
             assert W[k] == pytest.approx(lam, rel=1e-9)
             assert int(np.sum(W < lam - tol)) == k
-        else:
-            assert int(np.sum(W < lam)) == k
-    assert randomising <= net.n_types
+        else:  # up to a type that sits exactly at the tie W(k-1) = lam*
+            assert int(np.sum(W < lam - tol)) <= k <= int(np.sum(W <= lam + tol))
+    assert randomising <= 1  # the boundary attempts are filled type by type: one type is partial

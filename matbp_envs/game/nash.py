@@ -47,14 +47,15 @@ from dataclasses import dataclass
 from typing import Callable, Sequence
 
 import numpy as np
+import scipy.linalg
 
 from matbp_envs.game.mfe import (MeanFieldEquilibrium, check_game_dims, dare_gains,
                                  mean_field_equilibrium, resolve_types)
-from matbp_envs.model import AgentType, Network, make_network
+from matbp_envs.model import AgentType, Network, _counts_from_shares, make_network
 
 __all__ = ["DeliveryMoments", "full_information_moments", "relaxed_delivery_moments",
            "delivery_moments_from_ages", "Exploitability", "exploitability", "policy_cost",
-           "best_response"]
+           "best_response", "centralised_exploitability"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -262,11 +263,7 @@ class Exploitability:
 
 
 def _counts(shares: np.ndarray, n: int) -> np.ndarray:
-    exact = shares * n
-    counts = np.floor(exact).astype(int)
-    order = np.argsort(-(exact - counts), kind="stable")
-    counts[order[: n - counts.sum()]] += 1
-    return counts
+    return np.array(_counts_from_shares(n, shares))
 
 
 def _slope(ns, eps) -> float:
@@ -412,3 +409,66 @@ def _mfe_state_cov(t: AgentType, gains, mom: DeliveryMoments, T: int) -> np.ndar
         out[k] = S + mom.E[k]
         S = gains.A_cl @ S @ gains.A_cl.T + mom.D[k + 1]
     return out
+
+
+def _stationary_cost(A, B, Q, R, L, W) -> float:
+    """Average cost per slot of s' = (A - B L) s + w, w ~ (0, W), u = -L s."""
+    Acl = A - B @ L
+    S = scipy.linalg.solve_discrete_lyapunov(Acl, W)
+    return float(np.trace((Q + L.T @ R @ L) @ S))
+
+
+def centralised_exploitability(network_or_params, n_agents_list: Sequence[int] = (9, 30, 90, 300, 900),
+                               capacity_ratio: float | None = None, erasure_prob: float | None = None
+                               ) -> Exploitability:
+    """Exploitability against deviations that see the *others'* states too (the paper's I^{C_i}).
+
+    Full information, stationary regime, fluctuation part only: under the MFE policy each other
+    agent's deviation from its type mean follows x~' = A_cl x~ + w, so agent i can observe and track
+    the others' mean deviation delta_phi per type (delta_phi' = A_cl,phi delta_phi + wbar_phi,
+    Cov wbar_phi = C_W,phi / N'_phi, N'_phi the *other* agents of type phi). Its best response is the
+    LQ problem on s = (x~_i, delta_1, ..., delta_K) with cost ||(1-1/N) x~_i - sum_phi (N'_phi/N)
+    delta_phi||_Q^2 + ||u||_R^2; the MFE policy is u = -K_1 x~_i. The mean (tracking) part of the
+    exploitability is the same as for decentralised deviations and is not included, so this is a
+    lower bound on the centralised exploitability; it decays like 1/N (the decentralised one like
+    1/N^2), both faster than the paper's O(1/sqrt(min N_phi)).
+    """
+    types, shares, _, _ = _resolve(network_or_params, capacity_ratio, erasure_prob)
+    n, m = check_game_dims(types)
+    K = len(types)
+    gains = [dare_gains(t.A, t.B, t.Q, t.R, t.label) for t in types]
+    ns = tuple(int(v) for v in n_agents_list)
+    eps = np.full((len(ns), K), np.nan)
+    cost_mfe = np.full((len(ns), K), np.nan)
+    counts = np.array([_counts(shares, N) for N in ns])
+    for a, N in enumerate(ns):
+        for i, t in enumerate(types):
+            if counts[a, i] == 0:
+                continue
+            others = counts[a].astype(float)
+            others[i] -= 1
+            blocks = [j for j in range(K) if others[j] > 0]
+            dim = n * (1 + len(blocks))
+            A = np.zeros((dim, dim))
+            W = np.zeros((dim, dim))
+            A[:n, :n], W[:n, :n] = t.A, t.C_W
+            M = np.zeros((n, dim))
+            M[:, :n] = (1 - 1 / N) * np.eye(n)
+            for b, j in enumerate(blocks, start=1):
+                sl = slice(b * n, (b + 1) * n)
+                A[sl, sl] = gains[j].A_cl
+                W[sl, sl] = types[j].C_W / others[j]
+                M[:, sl] = -(others[j] / N) * np.eye(n)
+            B = np.zeros((dim, m))
+            B[:n] = t.B
+            Q = M.T @ t.Q @ M
+            L_mfe = np.zeros((m, dim))
+            L_mfe[:, :n] = gains[i].K_1
+            P = scipy.linalg.solve_discrete_are(A, B, Q, t.R)
+            L_br = np.linalg.solve(t.R + B.T @ P @ B, B.T @ P @ A)
+            cost_mfe[a, i] = _stationary_cost(A, B, Q, t.R, L_mfe, W)
+            eps[a, i] = cost_mfe[a, i] - _stationary_cost(A, B, Q, t.R, L_br, W)
+    slopes = np.array([_slope(ns, eps[:, j]) for j in range(K)])
+    return Exploitability(ns, tuple(t.label for t in types), counts, eps, cost_mfe, cost_mfe - eps,
+                          slopes, _slope(ns, np.nanmax(eps, axis=1)), "centralised (fluctuation)",
+                          "stationary", 0)

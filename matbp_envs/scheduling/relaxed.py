@@ -163,6 +163,8 @@ def _solve(types, counts, capacity, p) -> RelaxedSolution:
         length = 1.0 / ((1.0 - p) * target)
         eta[i] = float(np.clip(k_lo[i] + 1 + a - length, 0.0, 1.0))
         deficit -= counts_arr[i] * (target - r_none)
+        if eta[i] == 0.0:  # nothing left for this type: it is the plain threshold kappa + 1
+            thresholds[i], eta[i] = k_hi[i], 1.0
     # Types without agents (a share rounded to 0) cost nothing and may even have infinite cost.
     type_costs = np.zeros(len(types))
     J_min = np.zeros(len(types))
