@@ -38,30 +38,39 @@ class RawStream:
 
     Drawing a block of (B, width) values and handing them out slot by slot yields exactly the
     values of B separate draws of ``width``: a run's sequence does not depend on the block size or
-    on which runs share the batch.
+    on which runs share the batch. ``restart(mask)`` drops the rest of the masked runs' blocks
+    (what a fresh stream would do on an env's reset), so runs may sit at different positions.
     """
 
     def __init__(self, generators, width: int, block: int = 32):
         self.generators = list(generators)
         self.width = int(width)
         self.block = int(block)
-        self._buf: np.ndarray | None = None
-        self._pos = self.block
+        self._buf = np.empty((self.n_runs, self.block, self.width), dtype=np.uint64)
+        self._positions = np.full(self.n_runs, self.block, dtype=np.int64)
 
     @property
     def n_runs(self) -> int:
         return len(self.generators)
 
+    def restart(self, mask: np.ndarray, generators=None) -> None:
+        """Start the masked runs on a new block (of new generators, if given)."""
+        if generators is not None:
+            self.generators = list(generators)
+        self._positions[mask] = self.block
+
     def next(self) -> np.ndarray:
-        """The next slot's draws, shape (R, width), uint64."""
-        if self._pos >= self.block:
-            if self._buf is None:
-                self._buf = np.empty((self.n_runs, self.block, self.width), dtype=np.uint64)
-            for r, g in enumerate(self.generators):
-                self._buf[r] = g.bit_generator.random_raw((self.block, self.width))
-            self._pos = 0
-        out = self._buf[:, self._pos]
-        self._pos += 1
+        """The next slot's draws, shape (R, width), uint64 (valid until the next call)."""
+        pos = self._positions
+        for r in np.flatnonzero(pos >= self.block):
+            self._buf[r] = self.generators[r].bit_generator.random_raw((self.block, self.width))
+            pos[r] = 0
+        first = pos[0]
+        if np.all(pos == first):
+            out = self._buf[:, first]
+        else:
+            out = self._buf[np.arange(self.n_runs), pos]
+        pos += 1
         return out
 
 

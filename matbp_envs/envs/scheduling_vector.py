@@ -30,40 +30,6 @@ __all__ = ["SchedulingVectorEnv"]
 _STEP_INFO_KEYS = ("cost", "requests", "attempts", "deliveries", "saturated", "slot")
 
 
-class _RunStreams(RawStream):
-    """K per-run :class:`RawStream` s (one per sub-env) in one buffer, each with its own position.
-
-    Run j yields exactly what ``RawStream([g_j], width, block)`` would: blocks of ``block`` slots
-    drawn from g_j, handed out slot by slot. ``restart(mask)`` drops the rest of the masked runs'
-    blocks, which is what :class:`SchedulingEnv` does on ``reset`` (it starts a new stream), so the
-    sub-envs stay bit-for-bit equal to single envs across autoresets. In the common case (every
-    run at the same position) a step costs one slice; refills happen once per block per run.
-    """
-
-    def __init__(self, generators, width: int, block: int):
-        super().__init__(generators, width, block)
-        self._buf = np.empty((self.n_runs, self.block, self.width), dtype=np.uint64)
-        self._positions = np.full(self.n_runs, self.block, dtype=np.int64)
-
-    def restart(self, mask: np.ndarray, generators=None) -> None:
-        if generators is not None:
-            self.generators = list(generators)
-        self._positions[mask] = self.block
-
-    def next(self) -> np.ndarray:
-        pos = self._positions
-        for r in np.flatnonzero(pos >= self.block):
-            self._buf[r] = self.generators[r].bit_generator.random_raw((self.block, self.width))
-            pos[r] = 0
-        first = pos[0]
-        if np.all(pos == first):
-            out = self._buf[:, first].copy()
-        else:
-            out = self._buf[np.arange(self.n_runs), pos]
-        pos += 1
-        return out
-
-
 def _check_seed(seed) -> int | None:
     if seed is None:
         return None
@@ -173,7 +139,7 @@ class SchedulingVectorEnv(VectorEnv):
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
         # the single env's block size, so that leftover draws are dropped at the same points
         self._block = self.model.channel_stream([]).block
-        self._stream: _RunStreams | None = None
+        self._stream: RawStream | None = None
         self._seeds: list[int | None] = [None] * self.num_envs
         self._age = self.model.initial_age(self.num_envs)
         self._slot = np.zeros(self.num_envs, dtype=np.int64)
@@ -242,7 +208,7 @@ class SchedulingVectorEnv(VectorEnv):
                 self._rngs[j] = channel_rng(seeds[j])
                 self._seeds[j] = seeds[j]
         if self._stream is None:
-            self._stream = _RunStreams(self._rngs, self.network.n_agents, self._block)
+            self._stream = RawStream(self._rngs, self.network.n_agents, self._block)
         # a reset starts a new stream for the reset sub-envs, as SchedulingEnv.reset does
         self._stream.restart(mask, self._rngs)
         self._age = self._age.copy()
