@@ -1,7 +1,6 @@
 """The evaluation harness: batching invariance, agreement with the envs, sweeps and resume."""
 
 import csv
-import os
 
 import gymnasium as gym
 import numpy as np

@@ -52,7 +52,7 @@ import numpy as np
 
 from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome
 from matbp_envs.core.streams import RawStream, run_streams
-from matbp_envs.model import AgentType, Network, check_game_dims, check_int
+from matbp_envs.model import Network, check_game_dims, check_int
 from matbp_envs.scheduling.schedulers import SCHEDULERS, make_scheduler
 
 __all__ = ["ConsensusModel", "ConsensusState", "ConsensusRuns", "Controller", "STATE_BOUND",

@@ -14,6 +14,39 @@ from matbp_envs.model import check_int, make_network
 __all__ = ["SchedulingEnv", "MultiBinaryRequests"]
 
 
+def _setup(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes):
+    """What the single and the vector env share: network, core model, horizon, spaces, template."""
+    if network is None:
+        network = make_network(**network_kwargs)
+    if render_mode is not None and render_mode not in render_modes:
+        raise ValueError(f"render_mode must be one of {render_modes} or None, got {render_mode!r}")
+    model = SchedulingModel(network, max_age=max_age)
+    n, k = network.n_agents, network.n_types
+    action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
+    high = np.ones((n, 1 + k), dtype=np.float32)
+    high[:, 0] = model.max_age
+    observation_space = spaces.Box(np.zeros_like(high), high, dtype=np.float32)
+    template = np.zeros((n, 1 + k), dtype=np.float32)
+    template[np.arange(n), 1 + network.type_index] = 1.0
+    return network, model, check_int("horizon", horizon, 1), action_space, observation_space, template
+
+
+def _check_scores(action, shape: tuple) -> np.ndarray:
+    """The action as float32 scores clipped to [-1, 1]; ValueError for a wrong shape or NaN/inf."""
+    scores = np.asarray(action, dtype=np.float32)
+    if scores.shape != shape:
+        raise ValueError(f"action must have shape {shape}, got {scores.shape}")
+    if not np.isfinite(scores).all():
+        raise ValueError("action must be finite; got NaN or inf in the scores")
+    return np.clip(scores, -1.0, 1.0)
+
+
+def _render_text(slot: int, horizon: int, network, age: np.ndarray, last: dict) -> str:
+    return (f"slot {slot}/{horizon}  {network.describe()}\n"
+            f"AoI mean {age.mean():.2f} max {age.max()}  last slot: cost {last.get('cost', 0):.3f}, "
+            f"attempts {last.get('attempts', 0)}, deliveries {last.get('deliveries', 0)}\n")
+
+
 class SchedulingEnv(gym.Env):
     """
     ## Description
@@ -100,25 +133,13 @@ class SchedulingEnv(gym.Env):
                  capacity_ratio: float | None = None, erasure_prob: float = 0.2,
                  agent_types=None, preset: str | None = None, counts=None, horizon: int = 1000,
                  max_age: int | None = None, network=None, render_mode: str | None = None):
-        if network is None:
-            network = make_network(n_agents=n_agents, capacity=capacity,
-                                   capacity_ratio=capacity_ratio, erasure_prob=erasure_prob,
-                                   agent_types=agent_types, preset=preset, counts=counts)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
-                             f"got {render_mode!r}")
-        self.network = network
-        self.model = SchedulingModel(network, max_age=max_age)
-        self.horizon = check_int("horizon", horizon, 1)
+        (self.network, self.model, self.horizon, self.action_space, self.observation_space,
+         self._obs_template) = _setup(
+            network, dict(n_agents=n_agents, capacity=capacity, capacity_ratio=capacity_ratio,
+                          erasure_prob=erasure_prob, agent_types=agent_types, preset=preset,
+                          counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
-        n, k = network.n_agents, network.n_types
         self.max_age = self.model.max_age
-        self.action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
-        high = np.ones((n, 1 + k), dtype=np.float32)
-        high[:, 0] = self.max_age
-        self.observation_space = spaces.Box(np.zeros_like(high), high, dtype=np.float32)
-        self._obs_template = np.zeros((n, 1 + k), dtype=np.float32)
-        self._obs_template[np.arange(n), 1 + network.type_index] = 1.0
         self._age = self.model.initial_age()
         self._slot = 0
         self._last: dict[str, Any] = {}
@@ -143,12 +164,7 @@ class SchedulingEnv(gym.Env):
         return self._observation(), {"slot": 0}
 
     def step(self, action):
-        scores = np.asarray(action, dtype=np.float32)
-        if scores.shape != self.action_space.shape:
-            raise ValueError(f"action must have shape {self.action_space.shape}, got {scores.shape}")
-        if not np.isfinite(scores).all():
-            raise ValueError("action must be finite; got NaN or inf in the scores")
-        scores = np.clip(scores, -1.0, 1.0)
+        scores = _check_scores(action, self.action_space.shape)
         if self._stream is None:
             self._stream = self.model.channel_stream([self.np_random])
         self._age, out = self.model.step(self._age, scores[None], self._stream)
@@ -162,11 +178,7 @@ class SchedulingEnv(gym.Env):
     def render(self):
         if self.render_mode != "ansi":
             return None
-        age = self._age[0]
-        info = self._last
-        return (f"slot {self._slot}/{self.horizon}  {self.network.describe()}\n"
-                f"AoI mean {age.mean():.2f} max {age.max()}  last slot: cost {info.get('cost', 0):.3f}, "
-                f"attempts {info.get('attempts', 0)}, deliveries {info.get('deliveries', 0)}\n")
+        return _render_text(self._slot, self.horizon, self.network, self._age[0], self._last)
 
 
 class MultiBinaryRequests(gym.ActionWrapper, gym.utils.RecordConstructorArgs):

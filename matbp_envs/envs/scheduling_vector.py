@@ -16,14 +16,12 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import numpy as np
-from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from matbp_envs.core.scheduling import SchedulingModel
 from matbp_envs.core.streams import RawStream, channel_rng
-from matbp_envs.envs.scheduling_env import SchedulingEnv
-from matbp_envs.model import check_int, make_network
+from matbp_envs.envs.scheduling_env import SchedulingEnv, _check_scores, _render_text, _setup
+from matbp_envs.model import check_int
 
 __all__ = ["SchedulingVectorEnv"]
 
@@ -109,32 +107,19 @@ class SchedulingVectorEnv(VectorEnv):
                  max_age: int | None = None, network=None, render_mode: str | None = None,
                  max_episode_steps: int | None = None):
         num_envs = check_int("num_envs", num_envs, 1)
-        if network is None:
-            network = make_network(n_agents=n_agents, capacity=capacity,
-                                   capacity_ratio=capacity_ratio, erasure_prob=erasure_prob,
-                                   agent_types=agent_types, preset=preset, counts=counts)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
-                             f"got {render_mode!r}")
+        (self.network, self.model, self.horizon, self.single_action_space,
+         self.single_observation_space, template) = _setup(
+            network, dict(n_agents=n_agents, capacity=capacity, capacity_ratio=capacity_ratio,
+                          erasure_prob=erasure_prob, agent_types=agent_types, preset=preset,
+                          counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"])
         self.num_envs = int(num_envs)
-        self.network = network
-        self.model = SchedulingModel(network, max_age=max_age)
-        self.horizon = check_int("horizon", horizon, 1)
         self._limit = self.horizon if max_episode_steps is None else min(
             self.horizon, check_int("max_episode_steps", max_episode_steps, 1))
         self.render_mode = render_mode
         self.max_age = self.model.max_age
-
-        n, k = network.n_agents, network.n_types
-        self.single_action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
-        high = np.ones((n, 1 + k), dtype=np.float32)
-        high[:, 0] = self.max_age
-        self.single_observation_space = spaces.Box(np.zeros_like(high), high, dtype=np.float32)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-
-        template = np.zeros((n, 1 + k), dtype=np.float32)
-        template[np.arange(n), 1 + network.type_index] = 1.0
+        n, k = self.network.n_agents, self.network.n_types
         self._obs_template = np.broadcast_to(template, (self.num_envs, n, 1 + k))
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
         # the single env's block size, so that leftover draws are dropped at the same points
@@ -223,12 +208,7 @@ class SchedulingVectorEnv(VectorEnv):
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
-        scores = np.asarray(actions, dtype=np.float32)
-        if scores.shape != self.action_space.shape:
-            raise ValueError(f"actions must have shape {self.action_space.shape}, got {scores.shape}")
-        if not np.all(np.isfinite(scores)):
-            raise ValueError("actions must be finite; got NaN or inf in the scores")
-        scores = np.clip(scores, -1.0, 1.0)
+        scores = _check_scores(actions, self.action_space.shape)
         age, out = self.model.step(self._age, scores, self._stream)
         slot = self._slot + 1
         truncated = slot >= self._limit
@@ -276,16 +256,9 @@ class SchedulingVectorEnv(VectorEnv):
     def render(self) -> tuple[str, ...] | None:
         if self.render_mode != "ansi":
             return None
-        frames = []
-        for j in range(self.num_envs):
-            age = self._age[j]
-            last = {key: value[j] for key, value in self._last.items()}
-            frames.append(
-                f"slot {self._slot[j]}/{self.horizon}  {self.network.describe()}\n"
-                f"AoI mean {age.mean():.2f} max {age.max()}  last slot: cost "
-                f"{last.get('cost', 0):.3f}, attempts {last.get('attempts', 0)}, "
-                f"deliveries {last.get('deliveries', 0)}\n")
-        return tuple(frames)
+        return tuple(_render_text(self._slot[j], self.horizon, self.network, self._age[j],
+                                  {key: value[j] for key, value in self._last.items()})
+                     for j in range(self.num_envs))
 
     def single_env(self, **overrides) -> SchedulingEnv:
         """A single :class:`SchedulingEnv` with the same network, horizon and AoI cap."""
