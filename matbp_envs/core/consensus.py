@@ -396,7 +396,7 @@ class ConsensusModel:
             raise RuntimeError(f"slot {state.k} is already observed: apply a control first")
         if scores is None:
             scores = self.scores(state)
-        next_age, out = self.scheduling.step(state.age, scores, state.channel_stream)
+        next_age, out = self.scheduling.step(state.age, scores, state.channel_stream, with_cost=False)
         Z = state.Z
         if state.k > 0:  # Z_k = A Z_{k-1} + B U_{k-1}; at k = 0, Z holds the prior
             if self._scalar:

@@ -77,7 +77,7 @@ def select_attempts(scores: np.ndarray, age: np.ndarray, capacity: int | None, r
 class SlotOutcome:
     """What one slot did, per run (arrays of shape (R,)) and per agent (masks of shape (R, N))."""
 
-    cost: np.ndarray        # mean c(tau_k) over agents
+    cost: np.ndarray | None  # mean c(tau_k) over agents (None if not asked for)
     requests: np.ndarray    # agents with score > 0
     attempts: np.ndarray    # packets sent
     deliveries: np.ndarray  # packets not erased
@@ -130,15 +130,17 @@ class SchedulingModel:
         """The draws :meth:`step` consumes: one raw 64-bit value per agent and slot."""
         return RawStream(rngs, self.n_agents, block)
 
-    def step(self, age: np.ndarray, scores: np.ndarray, rngs) -> tuple[np.ndarray, SlotOutcome]:
+    def step(self, age: np.ndarray, scores: np.ndarray, rngs,
+             with_cost: bool = True) -> tuple[np.ndarray, SlotOutcome]:
         """Advance every run one slot; returns the next ages and the outcome.
 
         ``rngs``: the runs' channel generators, or the :meth:`channel_stream` over them (faster;
-        the same draws).
+        the same draws). ``with_cost=False`` skips the AoI cost (``outcome.cost`` is None), for
+        callers that pay their own cost, like the consensus game.
         """
         n = self.n_agents
         raw = as_raw_stream(rngs, n).next()
-        costs = self.slot_cost(age).mean(axis=1)
+        costs = self.slot_cost(age).mean(axis=1) if with_cost else None
         sent = select_attempts(scores, age, self.capacity, None, self._age_bits, raw)
         erased = (raw & np.uint64(0xFFFFFFFF)) < self._erasure_threshold
         delivered = sent & ~erased
