@@ -80,9 +80,9 @@ def bench_core(scheduler="matbp", controller="linear", runs=100, n_agents=900, s
     inner = model.scheduling.step
     spent = [0.0]
 
-    def timed_step(*a):  # SchedulingModel.step, timed from inside observe
+    def timed_step(*a, **kw):  # SchedulingModel.step, timed from inside observe
         t0 = time.perf_counter()
-        out = inner(*a)
+        out = inner(*a, **kw)
         spent[0] += time.perf_counter() - t0
         return out
 
