@@ -115,7 +115,7 @@ def _cmd_evaluate_consensus(args) -> int:
     x0_std = _float_list(args.x0_std, "--x0-std")
     controller = args.controller
     if controller.startswith("sb3:"):
-        from matbp_envs.evaluation.sb3_policy import load_sb3_controller
+        from matbp_envs.evaluation.sb3_controller import load_sb3_controller
 
         controller = load_sb3_controller(controller[4:], net, args.horizon)
     seeds = list(range(args.seed, args.seed + args.seeds))

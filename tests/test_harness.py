@@ -1,6 +1,7 @@
 """The evaluation harness: batching invariance, agreement with the envs, sweeps and resume."""
 
 import csv
+import importlib.util
 
 import gymnasium as gym
 import numpy as np
@@ -104,7 +105,8 @@ def test_reproduce_quick_writes_csv_png_and_resumes(tmp_path):
     path = tmp_path / "fig2-capacity.csv"
     rows = _rows(path)
     assert len(rows) == 3 * 8 and {r["seed"] for r in rows} == {str(s) for s in range(8)}
-    assert (tmp_path / "fig2-capacity.png").exists()
+    if importlib.util.find_spec("matplotlib") is not None:
+        assert (tmp_path / "fig2-capacity.png").exists()
     # interrupt: drop the last point's rows, re-run: only that point is recomputed, same values
     with open(path, newline="") as f:
         lines = f.readlines()

@@ -20,26 +20,27 @@ Observation (same shape as the env's, ``Box(low, high, (n + 2 + n_types,), float
 
 Defaults: ``z_scale`` = 10, ``z_clip`` = 10 (|Z| up to 100 is seen linearly; under the MFE
 controller at N = 100, alpha = 0.45, p = 0.2 the 99.9th percentile of |Z| is 16 and the maximum over
-660k agent-slots 34). The default time feature ``"decay"`` (``time_scale`` = 10 slots) does not
-depend on the episode length, so a policy trained on 200-slot episodes can be evaluated on 500
-slots (the MFE's open-loop term K_2 g_{k+1} also decays within a few tens of slots); ``"horizon"``
+10^6 agent-slots 34). The default time feature ``"decay"`` (``time_scale`` = 10 slots) does not
+depend on the episode length, so a policy trained on 50-slot episodes (the default of
+``train/consensus_ppo.py``) can be evaluated on 500 slots (the MFE's open-loop term K_2 g_{k+1} also decays within a few tens of slots); ``"horizon"``
 keeps the env's k / horizon.
 
 Action: the wrapped action space is ``Box(-1, 1, (m,), float32)``; the env receives
 ``U = clip(a, -1, 1) * action_scale[type]``. ``action_scale`` is one number (default 100) or one
 per type. **Why 100 and not 5 or 10**: the median |U| of the MFE controller is ~2, but the
 unstable type (A = 1.15, B = 0.127) needs |U| up to ~40 after a long AoI (99.9th percentile 41,
-max 85 at N = 100, alpha = 0.45, p = 0.2). Clipping the MFE controller's U to +-40 lets that type
-run away (mean cost 4e8 instead of 136), to +-60 costs nothing measurable; 100 leaves a margin. On
-harsher networks (small alpha, large p) use a larger scale or one scale per type.
+max 85 at N = 100, alpha = 0.45, p = 0.2, 50 runs x 200 slots). Clipping the MFE controller's U
+to +-40 lets that type run away (mean cost ~5e8 instead of 136 over 100 runs x 200 slots), to +-60
+costs 0.002%; 100 leaves a margin. On harsher networks (small alpha, large p) use a larger scale or
+one scale per type.
 
 Reward: ``-g(cost / cost_scale)`` with the env's slot cost (``-reward``), g(x) = x up to ``knee``
 and knee (1 + log(x / knee)) beyond (continuous, increasing). Dividing by a constant keeps the
 objective; the knee (default 100, i.e. slot costs above 1e4 with the default ``cost_scale`` = 100)
 only compresses the astronomically large costs of an early, destabilising policy (U = 0 lets the
-unstable type grow like 1.15^k); under the MFE controller no slot cost exceeds 1.7e4 and 99.9%
-stay below 3.9e3. ``knee=None`` is the exact rescaled objective. The raw cost stays in
-``info["cost"]``.
+unstable type grow like 1.15^k); under the MFE controller (100 runs x 200 slots) no agent's slot
+cost exceeded 1.7e4, and 99.9% of the unstable type's stayed below 3.9e3. ``knee=None`` is the
+exact rescaled objective. The raw cost stays in ``info["cost"]``.
 
 SB3 bootstrapping: on the last step of an episode (truncation at the horizon) the wrapper sets
 ``info["TimeLimit.truncated"] = True`` for every agent, the key SB3 reads (next to SuperSuit's
@@ -54,6 +55,7 @@ from typing import Any, Sequence
 
 import numpy as np
 from gymnasium import spaces
+from pettingzoo import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 __all__ = ["ConsensusNormalization", "NormalizeConsensus", "make_consensus_vec_env",
@@ -219,6 +221,9 @@ class NormalizeConsensus(BaseParallelWrapper):
     """
 
     def __init__(self, env, normalization: ConsensusNormalization | None = None, **kwargs):
+        if not isinstance(env, ParallelEnv):
+            raise TypeError(f"NormalizeConsensus wraps a consensus_v0 parallel env, got "
+                            f"{type(env).__name__} (use consensus_v0.parallel_env)")
         super().__init__(env)
         base = env.unwrapped
         if not all(hasattr(base, a) for a in ("network", "horizon", "max_age", "z_max", "n", "m")):

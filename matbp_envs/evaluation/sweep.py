@@ -38,7 +38,6 @@ def _task_key(row: dict, key_fields: Sequence[str]) -> tuple:
 def run_sweep(tasks: Sequence[Task], csv_path: str, key_fields: Sequence[str], fieldnames: Sequence[str],
               workers: int = 1, backend: str = "loky", progress: bool = True) -> list[dict]:
     """Run the tasks missing from ``csv_path``; return all rows (old and new) of these tasks."""
-    from joblib import Parallel, delayed
     from tqdm.auto import tqdm
 
     done = {_task_key(r, key_fields) for r in read_rows(csv_path)}
@@ -58,8 +57,7 @@ def run_sweep(tasks: Sequence[Task], csv_path: str, key_fields: Sequence[str], f
                 from ray.util.joblib import register_ray
 
                 register_ray()
-            results = Parallel(n_jobs=workers, backend=backend, return_as="generator")(
-                delayed(t.fn)(**t.kwargs) for t in todo)
+            results = _parallel(todo, workers, backend)
         for rows in results:
             writer.writerows(rows)
             f.flush()
@@ -67,3 +65,18 @@ def run_sweep(tasks: Sequence[Task], csv_path: str, key_fields: Sequence[str], f
         bar.close()
     wanted = {tuple(str(k) for k in t.key) for t in tasks}
     return [r for r in read_rows(csv_path) if _task_key(r, key_fields) in wanted]
+
+
+def _parallel(todo, workers: int, backend: str):
+    """Results of the tasks in order, streamed: joblib's generator output where the backend has it;
+    the Ray backend has not (``return_as="generator"`` raises), so it runs chunks of 2 x workers tasks."""
+    from joblib import Parallel, delayed
+
+    if backend != "ray":
+        yield from Parallel(n_jobs=workers, backend=backend, return_as="generator")(
+            delayed(t.fn)(**t.kwargs) for t in todo)
+        return
+    step = max(1, 2 * workers)
+    with Parallel(n_jobs=workers, backend=backend) as parallel:
+        for i in range(0, len(todo), step):
+            yield from parallel(delayed(t.fn)(**t.kwargs) for t in todo[i:i + step])

@@ -1,0 +1,261 @@
+"""Trained SB3 consensus policies as batched controllers (``matbp evaluate --env consensus --controller sb3:PATH``).
+
+A parameter-shared policy trained by ``train/consensus_ppo.py`` is saved as ``NAME.zip`` (SB3's
+format) with a JSON sidecar ``NAME.json``:
+
+```json
+{"format": "matbp-sb3-consensus/1", "algorithm": "PPO", "env_id": "consensus_v0",
+ "network": {"types": [...], "counts": [34, 33, 33], "capacity": 45, "erasure_prob": 0.2},
+ "env": {"horizon": 200, "max_age": 790, "z_max": 100000.0, "u_max": 10000.0,
+         "scheduler": "matbp", "z_prior": "mean"},
+ "normalization": {"z_scale": 10.0, "z_clip": 10.0, "age_mode": "log", "time_mode": "decay",
+                   "action_scale": [100.0], "cost_scale": 100.0, "knee": 100.0, ...},
+ "training": {...}, "evaluation": {...}, "versions": {...}}
+```
+
+:func:`load_sb3_controller` returns an :class:`SB3Controller` with the interface of
+:mod:`matbp_envs.game.controllers` (``reset(n_runs)``, ``control(z, age, k)`` over (R, N)): it builds
+for all R x N agents at once the observation ``consensus_v0`` emits (Z clipped to +-z_max in
+float32, AoI, k / horizon, type one-hot), applies the training normalisation
+(:class:`~matbp_envs.envs.consensus_wrappers.ConsensusNormalization`), runs
+``policy.predict(..., deterministic=True)`` on the R x N rows in one call, and maps the actions to
+U exactly as :class:`~matbp_envs.envs.consensus_wrappers.NormalizeConsensus` does (then clips to
++-u_max, as the env does). So ``simulate_consensus(net, "matbp", controller, [s], T)`` equals stepping
+the wrapped env for seed s with the same policy (bit for bit for one run; for R > 1 runs the
+network's forward pass sees a larger batch, which may change float32 round-off in the last bits).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
+from matbp_envs.model import Network
+
+__all__ = ["CONSENSUS_SIDECAR_FORMAT", "SB3Controller", "load_sb3_controller", "write_consensus_sidecar",
+           "read_consensus_sidecar", "consensus_sidecar_path", "make_consensus_env_from_sidecar"]
+
+CONSENSUS_SIDECAR_FORMAT = "matbp-sb3-consensus/1"
+
+
+def _model_path(path) -> Path:
+    p = Path(path)
+    return p if p.suffix == ".zip" else p.with_name(p.name + ".zip")
+
+
+def consensus_sidecar_path(path) -> Path:
+    """``NAME.json`` beside ``NAME.zip`` (``path`` with or without the ``.zip``)."""
+    return _model_path(path).with_suffix(".json")
+
+
+def _network_io():
+    from matbp_envs.evaluation.sb3_policy import network_from_dict, network_to_dict
+
+    return network_to_dict, network_from_dict
+
+
+def write_consensus_sidecar(path, network: Network, env_config: dict[str, Any],
+                            normalization: ConsensusNormalization, algorithm: str = "PPO",
+                            **extra) -> Path:
+    """Write the sidecar of the model saved at ``path``.
+
+    ``env_config``: ``horizon``, ``max_age``, ``z_max``, ``u_max`` (the env's), and optionally
+    ``scheduler`` (a name) and ``z_prior``. ``extra`` entries (training, evaluation) are stored as given.
+    """
+    import gymnasium
+
+    network_to_dict, _ = _network_io()
+    versions = {"numpy": np.__version__, "gymnasium": gymnasium.__version__}
+    for mod in ("stable_baselines3", "torch", "supersuit", "pettingzoo"):
+        try:
+            versions[mod] = __import__(mod).__version__
+        except (ImportError, AttributeError):
+            pass
+    from matbp_envs import __version__
+
+    versions["matbp_envs"] = __version__
+    missing = {"horizon", "max_age", "z_max", "u_max"} - set(env_config)
+    if missing:
+        raise ValueError(f"env_config lacks {sorted(missing)}")
+    data = {"format": CONSENSUS_SIDECAR_FORMAT, "algorithm": algorithm, "env_id": "consensus_v0",
+            "network": network_to_dict(network), "env": dict(env_config),
+            "normalization": normalization.as_dict(), **extra, "versions": versions}
+    out = consensus_sidecar_path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
+    tmp.replace(out)
+    return out
+
+
+def read_consensus_sidecar(path) -> dict[str, Any]:
+    side = consensus_sidecar_path(path)
+    if not side.is_file():
+        raise ValueError(f"no sidecar {side} beside the model {_model_path(path)} (train/consensus_ppo.py "
+                         "writes one; it describes the network, the env and the normalisation)")
+    try:
+        data = json.loads(side.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"sidecar {side} is not valid JSON: {exc}") from None
+    if data.get("format") != CONSENSUS_SIDECAR_FORMAT:
+        raise ValueError(f"sidecar {side} has format {data.get('format')!r}, expected "
+                         f"{CONSENSUS_SIDECAR_FORMAT!r} (a scheduling policy? use --policies sb3:PATH)")
+    return data
+
+
+def _same_network(a: dict[str, Any], b: dict[str, Any]) -> bool:
+    if list(a["counts"]) != list(b["counts"]) or a["capacity"] != b["capacity"] \
+            or not np.isclose(a["erasure_prob"], b["erasure_prob"]) or len(a["types"]) != len(b["types"]):
+        return False
+    for ta, tb in zip(a["types"], b["types"]):
+        for f in ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov"):
+            x, y = np.asarray(ta[f], dtype=float), np.asarray(tb[f], dtype=float)
+            if x.shape != y.shape or not np.allclose(x, y):
+                return False
+    return True
+
+
+class SB3Controller:
+    """A trained parameter-shared SB3 policy as a batched consensus controller (deterministic).
+
+    Args:
+        model: an SB3 model (anything with ``predict(obs, deterministic=True)`` and
+            ``observation_space``), trained behind :class:`NormalizeConsensus`.
+        network: the game to control (same N and number of types as in training).
+        meta: the sidecar (its ``env`` and ``normalization`` entries are used).
+        horizon: the episode length whose k / horizon the env would show (default: training's).
+    """
+
+    def __init__(self, model, network: Network, meta: dict[str, Any], horizon: int | None = None,
+                 name: str = "sb3"):
+        self.model = model
+        self.network = network
+        self.meta = meta
+        self.name = name
+        env = meta["env"]
+        self.train_horizon = int(env["horizon"])
+        self.horizon = self.train_horizon if horizon is None else int(horizon)
+        if self.horizon < 1:
+            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        self.z_max = float(env["z_max"])
+        self.u_max = float(env["u_max"])
+        self.normalization = ConsensusNormalization.from_dict(meta["normalization"])
+        norm = self.normalization
+        if norm.n_types != network.n_types:
+            raise ValueError(f"the policy was trained on {norm.n_types} types, the network has "
+                             f"{network.n_types}")
+        n = norm.state_dim
+        if norm.time_mode == "horizon" and self.horizon != self.train_horizon:
+            warnings.warn(f"the policy sees k / horizon and was trained with horizon "
+                          f"{self.train_horizon}; evaluating with horizon {self.horizon} changes "
+                          "that feature", stacklevel=2)
+        N = network.n_agents
+        self.type_index = np.asarray(network.type_index)
+        self._template = np.zeros((N, norm.obs_dim), dtype=np.float32)
+        self._template[np.arange(N), n + 2 + self.type_index] = 1.0
+        expected = tuple(model.observation_space.shape)
+        if expected != (norm.obs_dim,):
+            raise ValueError(f"the policy expects observations of shape {expected}, the network gives "
+                             f"({norm.obs_dim},)")
+        self.n_runs = None
+
+    def reset(self, n_runs: int) -> None:
+        """Start of an episode (the policy is stateless)."""
+        self.n_runs = int(n_runs)
+
+    def raw_observation(self, z: np.ndarray, age: np.ndarray, k: int) -> np.ndarray:
+        """The env's (unnormalised) observations, float32 (R, N, n + 2 + n_types)."""
+        z = np.asarray(z)
+        n = self.normalization.state_dim
+        N = self.network.n_agents
+        if z.ndim != 3 or z.shape[1:] != (N, n):
+            raise ValueError(f"z must have shape (R, {N}, {n}), got {z.shape}")
+        if np.shape(age) != z.shape[:2]:
+            raise ValueError(f"age must have shape {z.shape[:2]}, got {np.shape(age)}")
+        obs = np.repeat(self._template[None], z.shape[0], axis=0)
+        np.clip(z, -self.z_max, self.z_max, out=obs[..., :n], casting="same_kind")
+        obs[..., n] = age
+        obs[..., n + 1] = k / self.horizon
+        return obs
+
+    def observation(self, z, age, k) -> np.ndarray:
+        """The normalised observations the policy sees, float32 (R, N, obs_dim)."""
+        return self.normalization.observation(self.raw_observation(z, age, k), self.horizon)
+
+    def control(self, z, age, k) -> np.ndarray:
+        obs = self.observation(z, age, k)
+        R, N, d = obs.shape
+        actions, _ = self.model.predict(obs.reshape(R * N, d), deterministic=True)
+        actions = np.asarray(actions).reshape(R, N, self.normalization.control_dim)
+        U = self.normalization.action(actions, self.type_index)
+        if not np.isfinite(U).all():
+            raise ValueError("the policy produced NaN actions")
+        np.clip(U, -self.u_max, self.u_max, out=U)
+        return U
+
+    def __repr__(self) -> str:
+        return f"SB3Controller({self.name!r}, {self.network.describe()})"
+
+
+def _algorithm(name: str):
+    try:
+        import stable_baselines3
+    except ImportError:
+        raise ValueError("loading an sb3: controller needs stable-baselines3: pip install "
+                         "'matbp-envs[train]' (torch first: see DEVELOPERS.md)") from None
+    cls = getattr(stable_baselines3, name, None)
+    if cls is None:
+        raise ValueError(f"unknown SB3 algorithm {name!r} in the sidecar")
+    return cls
+
+
+def load_sb3_controller(path, network: Network | None = None, horizon: int | None = None,
+                        device: str = "cpu") -> SB3Controller:
+    """Load ``PATH.zip`` (+ ``PATH.json``) as a consensus controller for ``network``.
+
+    ``network`` defaults to the training network; another one with the same N and number of types
+    is accepted with a warning (the policy then generalises, or not). ``horizon`` is the episode
+    length of the evaluation (it sets the k / horizon feature; the default time feature of the
+    normalisation does not depend on it). Errors are one-line ``ValueError`` s, for the CLI.
+    """
+    _, network_from_dict = _network_io()
+    model_path = _model_path(path)
+    if not model_path.is_file():
+        raise ValueError(f"no SB3 model at {model_path}")
+    meta = read_consensus_sidecar(model_path)
+    trained = meta["network"]
+    if network is None:
+        network = network_from_dict(trained)
+    else:
+        n_trained, k_trained = sum(trained["counts"]), len(trained["types"])
+        if (network.n_agents, network.n_types) != (n_trained, k_trained):
+            raise ValueError(f"the controller was trained on {trained.get('describe', 'another network')}: "
+                             f"it needs N = {n_trained} agents of {k_trained} types, got "
+                             f"{network.describe()}")
+        network_to_dict, _ = _network_io()
+        if not _same_network(network_to_dict(network), trained):
+            warnings.warn(f"evaluating a controller trained on {trained.get('describe', 'another network')}"
+                          f" on {network.describe()}", stacklevel=2)
+    model = _algorithm(meta.get("algorithm", "PPO")).load(str(model_path), device=device)
+    return SB3Controller(model, network, meta, horizon, name=f"sb3:{path}")
+
+
+def make_consensus_env_from_sidecar(path, **overrides):
+    """Rebuild the wrapped training env (``NormalizeConsensus(consensus_v0.parallel_env(...))``)."""
+    from matbp_envs.envs.consensus_v0 import parallel_env
+    from matbp_envs.envs.consensus_wrappers import NormalizeConsensus
+
+    _, network_from_dict = _network_io()
+    meta = read_consensus_sidecar(path)
+    env = meta["env"]
+    kwargs = dict(network=network_from_dict(meta["network"]), horizon=env["horizon"],
+                  max_age=env["max_age"], z_max=env["z_max"], u_max=env["u_max"],
+                  z_prior=env.get("z_prior", "mean"), scheduler=env.get("scheduler", "matbp"))
+    kwargs.update(overrides)
+    return NormalizeConsensus(parallel_env(**kwargs),
+                              ConsensusNormalization.from_dict(meta["normalization"]))

@@ -1,0 +1,342 @@
+"""RL on consensus_v0: the normalisation wrapper, the SuperSuit parameter-sharing route with PPO,
+the sb3: controller loader and train/consensus_ppo.py (tiny budgets)."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import pickle
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from pettingzoo.test import parallel_api_test
+
+from matbp_envs.envs import consensus_v0
+from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus
+from matbp_envs.model import make_network
+
+ROOT = Path(__file__).resolve().parents[1]
+NET = make_network(n_agents=12, capacity_ratio=0.25, erasure_prob=0.2)
+HORIZON = 24
+
+needs_sb3 = pytest.mark.skipif(
+    any(importlib.util.find_spec(m) is None for m in ("stable_baselines3", "supersuit", "torch")),
+    reason="needs the train extra: pip install torch==2.13.0 && pip install 'matbp-envs[train]'")
+
+
+def wrapped(horizon=HORIZON, network=NET, **norm):
+    return NormalizeConsensus(consensus_v0.parallel_env(network=network, horizon=horizon), **norm)
+
+
+def _load_script(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "train" / f"{name}.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+# ----------------------------------------------------------------------------- the wrapper
+
+
+def test_wrapper_passes_parallel_api_test():
+    parallel_api_test(wrapped(horizon=15), num_cycles=40)
+
+
+def test_wrapper_keeps_the_dynamics_and_transforms_as_documented():
+    """Lockstep: raw env driven with U = a * scale equals the wrapped env driven with a."""
+    scale = (2.0, 50.0, 100.0)
+    env = wrapped(action_scale=scale)
+    raw = consensus_v0.parallel_env(network=NET, horizon=HORIZON)
+    norm = env.normalization
+    obs, _ = env.reset(seed=3)
+    robs, _ = raw.reset(seed=3)
+    rng = np.random.default_rng(0)
+    per_agent_scale = np.asarray(scale)[NET.type_index]
+    space = env.observation_space(env.possible_agents[0])
+    steps = 0
+    while env.agents:
+        for a in env.agents:
+            assert space.contains(obs[a]), (a, obs[a])
+        raw_batch = np.stack([robs[a] for a in raw.agents])
+        got = np.stack([obs[a] for a in env.agents])
+        expected = raw_batch.copy()
+        expected[:, 0] = np.clip(raw_batch[:, 0] / np.float32(10.0), -10, 10)
+        expected[:, 1] = np.log1p(raw_batch[:, 1]) / np.float32(np.log1p(raw.max_age))
+        expected[:, 2] = np.exp(-raw.core_state.k / 10.0)
+        np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-7)
+        acts = rng.uniform(-1.3, 1.3, (len(env.agents), 1)).astype(np.float32)  # some outside [-1, 1]
+        U = np.clip(acts.astype(np.float64), -1, 1) * per_agent_scale[:, None]
+        obs, rew, term, trunc, info = env.step(dict(zip(env.agents, acts)))
+        robs, rrew, rterm, rtrunc, rinfo = raw.step(dict(zip(raw.agents, U)))
+        assert pickle.dumps(env.unwrapped.core_state) == pickle.dumps(raw.core_state)
+        for a in rrew:
+            assert info[a]["cost"] == -rrew[a]
+            assert rew[a] == pytest.approx(norm.reward(rrew[a]))
+            assert info[a].get("TimeLimit.truncated", False) == rtrunc[a]
+        assert trunc == rtrunc and term == rterm
+        steps += 1
+    assert steps == HORIZON and raw.agents == []
+
+
+def test_wrapper_spaces_and_cached_objects():
+    env = wrapped()
+    a0, a1 = env.possible_agents[:2]
+    assert env.observation_space(a0) is env.observation_space(a1)
+    assert env.action_space(a0) is env.action_space(a0)
+    assert env.action_space(a0).low.tolist() == [-1.0] and env.action_space(a0).high.tolist() == [1.0]
+    box = env.observation_space(a0)
+    assert box.dtype == np.float32 and box.shape == (1 + 2 + NET.n_types,)
+    assert box.low[0] == -10 and box.high[0] == 10 and box.high[1] == 1
+    assert env.unwrapped.render_mode is None and env.render_mode is None
+
+
+def test_decay_time_feature_does_not_depend_on_the_horizon():
+    n1 = ConsensusNormalization.for_env(wrapped())
+    raw = np.zeros((3, 6), dtype=np.float32)
+    for h in (24, 200, 1000):
+        raw[:, 2] = np.array([0, 7, 24]) / h
+        np.testing.assert_allclose(n1.observation(raw, h)[:, 2], np.exp(-np.array([0, 7, 24]) / 10.0),
+                                   rtol=1e-6)
+
+
+def test_wrapper_rejects_bad_actions_and_keeps_the_state():
+    env = wrapped()
+    env.reset(seed=1)
+    before = pickle.dumps(env.unwrapped.core_state)
+    acts = {a: np.zeros(1, np.float32) for a in env.agents}
+    with pytest.raises(ValueError, match="finite"):
+        env.step({**acts, env.agents[0]: np.array([np.nan], np.float32)})
+    with pytest.raises(ValueError, match="one entry per live agent"):
+        env.step({a: v for a, v in list(acts.items())[1:]})
+    with pytest.raises(ValueError, match="shape"):
+        env.step({**acts, env.agents[0]: np.zeros(2, np.float32)})
+    assert pickle.dumps(env.unwrapped.core_state) == before
+
+
+def test_normalization_round_trip_and_validation():
+    norm = ConsensusNormalization.for_env(wrapped(), action_scale=(1.0, 2.0, 3.0), knee=None,
+                                          time_mode="horizon", age_mode="linear")
+    again = ConsensusNormalization.from_dict(json.loads(json.dumps(norm.as_dict())))
+    assert again == norm
+    for bad, match in [(dict(action_scale=(1.0, 2.0)), "one per type"), (dict(z_scale=0), "z_scale"),
+                       (dict(age_mode="sqrt"), "age_mode"), (dict(time_mode="x"), "time_mode"),
+                       (dict(knee=-1.0), "knee"), (dict(action_scale=float("nan")), "action_scale")]:
+        with pytest.raises(ValueError, match=match):
+            ConsensusNormalization.for_env(wrapped(), **bad)
+    with pytest.raises(TypeError, match="consensus_v0"):
+        NormalizeConsensus(consensus_v0.raw_env(network=NET))  # an AEC env is not a parallel env
+    with pytest.raises(ValueError, match="not both"):
+        NormalizeConsensus(consensus_v0.parallel_env(network=NET), norm, knee=1.0)
+
+
+def test_reward_transform():
+    norm = ConsensusNormalization.for_env(wrapped(), cost_scale=10.0, knee=5.0)
+    cost = np.array([0.0, 10.0, 50.0, 50.0 + 1e-9, 500.0, 1e300])
+    r = norm.reward(-cost)
+    assert r[0] == 0.0 and r[1] == -1.0 and r[2] == pytest.approx(-5.0) and r[3] == pytest.approx(-5.0)
+    assert np.all(np.diff(r) <= 0) and np.all(np.isfinite(r))
+    exact = ConsensusNormalization.for_env(wrapped(), cost_scale=10.0, knee=None)
+    np.testing.assert_array_equal(exact.reward(-cost[:5]), -cost[:5] / 10.0)
+    assert isinstance(norm.reward(-3.0), float)
+
+
+# ----------------------------------------------------------------------------- SuperSuit + PPO
+
+
+@needs_sb3
+def test_supersuit_vec_env_seeding_and_truncation_keys():
+    from matbp_envs.envs.consensus_wrappers import make_consensus_vec_env
+
+    v1, _ = make_consensus_vec_env(2, seed=5, network=NET, horizon=6)
+    v2, _ = make_consensus_vec_env(2, seed=5, network=NET, horizon=6)
+    assert v1.num_envs == 2 * NET.n_agents
+    o1, o2 = v1.reset(), v2.reset()  # unseeded resets continue the seeded streams
+    np.testing.assert_array_equal(o1, o2)
+    actions = np.zeros((v1.num_envs, 1), np.float32)
+    for k in range(6):
+        _, rewards, dones, infos = v1.step(actions)
+        assert dones.all() == (k == 5) and not (dones.any() and k < 5)
+    assert all(info["TimeLimit.truncated"] and "terminal_observation" in info for info in infos)
+    assert np.all(np.isfinite(rewards))
+    v1.close()
+    v2.close()
+
+
+@needs_sb3
+def test_supersuit_with_two_worker_processes():
+    from matbp_envs.envs.consensus_wrappers import make_consensus_vec_env
+
+    venv, _ = make_consensus_vec_env(2, num_cpus=2, seed=0, network=NET, horizon=4)
+    try:
+        obs = venv.reset()
+        assert obs.shape == (2 * NET.n_agents, 3 + NET.n_types)
+        obs, rewards, dones, infos = venv.step(np.zeros((venv.num_envs, 1), np.float32))
+        assert rewards.shape == (venv.num_envs,) and "cost" in infos[0]
+    finally:
+        venv.close()
+
+
+def _train_tiny(tmp_path_factory, network=NET, horizon=HORIZON, steps=256):
+    from stable_baselines3 import PPO
+
+    from matbp_envs.envs.consensus_wrappers import make_consensus_vec_env
+    from matbp_envs.evaluation.sb3_controller import write_consensus_sidecar
+
+    venv, norm = make_consensus_vec_env(2, seed=0, network=network, horizon=horizon)
+    model = PPO("MlpPolicy", venv, n_steps=8, batch_size=64, n_epochs=2, device="cpu",
+                policy_kwargs={"net_arch": [16, 16], "log_std_init": -2.0})
+    model.learn(total_timesteps=steps)
+    venv.close()
+    path = tmp_path_factory.mktemp("consensus_sb3") / "tiny.zip"
+    model.save(path)
+    base = consensus_v0.parallel_env(network=network, horizon=horizon)
+    write_consensus_sidecar(path, network, {"horizon": horizon, "max_age": base.max_age,
+                                            "z_max": base.z_max, "u_max": base.u_max,
+                                            "scheduler": "matbp"}, norm)
+    return path, model
+
+
+@pytest.fixture(scope="module")
+def tiny_model(tmp_path_factory):
+    if any(importlib.util.find_spec(m) is None for m in ("stable_baselines3", "supersuit", "torch")):
+        pytest.skip("needs the train extra")
+    return _train_tiny(tmp_path_factory)
+
+
+@needs_sb3
+def test_ppo_parameter_sharing_trains(tiny_model):
+    path, model = tiny_model
+    assert model.num_timesteps >= 256
+    assert model.observation_space.shape == (3 + NET.n_types,) and model.action_space.shape == (1,)
+    assert path.is_file() and path.with_suffix(".json").is_file()
+
+
+# ----------------------------------------------------------------------------- the loader
+
+
+def _step_env_with_policy(model, seed, horizon=HORIZON):
+    """Cost per agent and slot (overall and per type) of the wrapped env driven by the policy."""
+    env = wrapped(horizon=horizon)
+    obs, _ = env.reset(seed=seed)
+    total = np.zeros(NET.n_agents)
+    while env.agents:
+        agents = env.agents
+        actions, _ = model.predict(np.stack([obs[a] for a in agents]), deterministic=True)
+        obs, _, _, _, infos = env.step(dict(zip(agents, actions)))
+        total += np.array([infos[a]["cost"] for a in agents])
+    per_agent = total / horizon
+    by_type = [per_agent[NET.type_index == t].mean() for t in range(NET.n_types)]
+    return per_agent.mean(), np.array(by_type), env.unwrapped.core_state
+
+
+@needs_sb3
+def test_loaded_controller_equals_stepping_the_env(tiny_model):
+    from matbp_envs.evaluation.harness import simulate_consensus
+    from matbp_envs.evaluation.sb3_controller import load_sb3_controller
+
+    path, model = tiny_model
+    controller = load_sb3_controller(path, NET, HORIZON)
+    assert controller.name == f"sb3:{path}"
+    for seed in (0, 7):
+        runs = simulate_consensus(NET, "matbp", controller, [seed], HORIZON)
+        cost, by_type, _ = _step_env_with_policy(model, seed)
+        # one run: the same observation batch (N rows) reaches the network -> the same trajectory;
+        # the sums differ only in their order (per slot vs per agent)
+        assert runs.mean_cost[0] == pytest.approx(cost, rel=1e-12)
+        np.testing.assert_allclose(runs.mean_cost_by_type[0], by_type, rtol=1e-12)
+    # R runs batched: R x N rows in one forward pass (float32 round-off may differ in the last bit)
+    batched = simulate_consensus(NET, "matbp", controller, [0, 7, 11], HORIZON)
+    single = [simulate_consensus(NET, "matbp", controller, [s], HORIZON).mean_cost[0] for s in (0, 7, 11)]
+    np.testing.assert_allclose(batched.mean_cost, single, rtol=1e-5)
+
+
+@needs_sb3
+def test_loaded_controller_in_evaluate_consensus(tiny_model):
+    """What `matbp evaluate --env consensus --controller sb3:PATH` runs (burn-in: k beyond the horizon)."""
+    from matbp_envs.evaluation.harness import evaluate_consensus
+    from matbp_envs.evaluation.sb3_controller import load_sb3_controller
+
+    path, _ = tiny_model
+    controller = load_sb3_controller(str(path), NET, 30)
+    result = evaluate_consensus(NET, "matbp", controller, [0, 1], horizon=30, burn_in=5)
+    assert result.controller == f"sb3:{path}" and result.cost.n_runs == 2
+    assert np.isfinite(result.cost.mean) and result.cost.mean > 0
+
+
+@needs_sb3
+def test_loader_observation_matches_the_wrapped_env(tiny_model):
+    from matbp_envs.evaluation.sb3_controller import load_sb3_controller
+
+    path, _ = tiny_model
+    controller = load_sb3_controller(path)  # the training network and horizon from the sidecar
+    env = wrapped()
+    obs, _ = env.reset(seed=2)
+    for k in range(5):
+        s = env.unwrapped.core_state
+        got = controller.observation(s.Z, s.age, s.k)[0]
+        np.testing.assert_array_equal(got, np.stack([obs[a] for a in env.agents]))
+        obs, *_ = env.step({a: np.full(1, 0.3 * (-1) ** k, np.float32) for a in env.agents})
+
+
+@needs_sb3
+def test_loader_errors_and_warnings(tiny_model, tmp_path):
+    from matbp_envs.evaluation.sb3_controller import load_sb3_controller
+
+    path, _ = tiny_model
+    with pytest.raises(ValueError, match="no SB3 model"):
+        load_sb3_controller(tmp_path / "missing.zip")
+    with pytest.raises(ValueError, match="needs N = 12"):
+        load_sb3_controller(path, make_network(n_agents=20, capacity_ratio=0.25))
+    with pytest.warns(UserWarning, match="trained on"):
+        load_sb3_controller(path, make_network(n_agents=12, capacity_ratio=0.5))
+    alone = tmp_path / "alone.zip"
+    alone.write_bytes(path.read_bytes())
+    with pytest.raises(ValueError, match="no sidecar"):
+        load_sb3_controller(alone)
+    alone.with_suffix(".json").write_text(json.dumps({"format": "matbp-sb3-scheduling/1"}))
+    with pytest.raises(ValueError, match="format"):
+        load_sb3_controller(alone)
+
+
+# ----------------------------------------------------------------------------- train/consensus_ppo.py
+
+
+@needs_sb3
+def test_train_script_end_to_end(tmp_path, capsys):
+    mod = _load_script("consensus_ppo")
+    out = tmp_path / "model"
+    rc = mod.main(["--n-agents", "12", "--capacity-ratio", "0.25", "--horizon", "16",
+                   "--total-timesteps", "384", "--num-vec-envs", "2", "--n-steps", "8",
+                   "--net-arch", "16", "--eval-seeds", "2", "--no-progress", "--out", str(out),
+                   "--checkpoint-dir", str(tmp_path / "ckpt"), "--checkpoint-freq", "192"])
+    assert rc == 0
+    text = capsys.readouterr().out
+    assert "gap to MFE" in text and "mfe" in text and "zero" in text
+    meta = json.loads(out.with_suffix(".json").read_text())
+    assert meta["format"] == "matbp-sb3-consensus/1" and meta["env"]["horizon"] == 16
+    assert meta["normalization"]["action_scale"] == [100.0]
+    assert [r["controller"] for r in meta["evaluation"]["results"]] == ["ppo", "mfe", "zero"]
+    assert sorted(p.name for p in (tmp_path / "ckpt").glob("*.zip"))  # checkpoints written
+    from matbp_envs.evaluation.sb3_controller import load_sb3_controller
+
+    assert load_sb3_controller(out.with_suffix(".zip"), horizon=40).horizon == 40
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--capacity", "3", "--capacity-ratio", "0.5"], "not both"),
+    (["--erasure", "1.0"], "erasure"),
+    (["--action-scale", "1,2"], "one value or one per type"),
+    (["--action-scale", "-1"], "positive"),
+    (["--num-cpus", "3", "--num-vec-envs", "2"], "exceeds"),
+    (["--batch-size", "100000", "--n-agents", "10", "--n-steps", "8", "--num-vec-envs", "1"], "exceeds"),
+    (["--total-timesteps", "0"], ">= 1"),
+])
+def test_train_script_argument_errors(argv, match, capsys):
+    mod = _load_script("consensus_ppo")
+    with pytest.raises(SystemExit) as exc:
+        mod.main(argv)
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert match in err and len(err.splitlines()) == 1

@@ -1,0 +1,388 @@
+#!/usr/bin/env python
+"""Parameter-shared PPO (Stable-Baselines3) on ``consensus_v0``, evaluated against the MFE controller.
+
+Every agent of the PettingZoo env is one row of one shared policy: the env is wrapped in
+``NormalizeConsensus`` (Z / z_scale, log AoI, decaying time feature, actions in [-1, 1] times
+``--action-scale``, reward -cost / cost_scale with a soft knee: see
+``matbp_envs/envs/consensus_wrappers.py``) and turned into an SB3 ``VecEnv`` with SuperSuit
+(``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1``), so one SB3 step moves
+``num_vec_envs`` copies of the game and ``num_vec_envs * N`` agents. ``--total-timesteps`` counts
+agent-steps. At the end the deterministic policy is evaluated as a controller of the batched core
+(``simulate_consensus``) beside the MFE and zero controllers: same scheduler, same seeds (common
+random numbers), and the gap to the MFE is printed. The model is saved as ``OUT.zip`` with a
+sidecar ``OUT.json``; ``matbp evaluate --env consensus --controller sb3:OUT.zip`` (or
+``load_sb3_controller``) reloads it.
+
+    python train/consensus_ppo.py --n-agents 100 --capacity-ratio 0.45 --erasure 0.2 \
+        --total-timesteps 8000000 --seed 1 --eval-seeds 32 --eval-horizon 500
+
+Measured on this 2-core machine (that command, the defaults otherwise: 50-slot training episodes,
+ReLU 128x128, gamma 0.98, lr 1e-3 decaying linearly, 10 epochs, action scale 100): 8.0M
+agent-steps in 381 s (374 CPU s), cost 138.4 vs 136.7 for the MFE controller over 32 runs x 500
+slots, a gap of 1.26% +- 0.12% (paired 95% CI); the 6M checkpoint was at 1.47%, while at 2M and 4M
+some evaluation runs still diverged (the unstable type, A = 1.15, escapes where the policy
+under-controls large |Z|). Earlier settings that failed (2M-6M agent-steps): 200-slot episodes
+with 64x64 nets, lr 3e-4, gamma 0.99, 5 epochs learned nothing (cost of the zero controller: the
+early run-aways of the unstable type swamp the signal); the same with 30-slot episodes reached a
+15% gap with ReLU but type-blind gains; tanh policies saturate at large |Z| and diverged in
+200-slot evaluations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from matbp_envs.cli_args import Parser, add_network_flags, float_arg, int_arg, network_from_args
+
+
+def _optional_positive(text: str) -> float | None:
+    if text.lower() in ("none", "off"):
+        return None
+    return float_arg(0.0, open_lo=True)(text)
+
+
+def _positive_list(text: str) -> list[float]:
+    try:
+        values = [float(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
+    if not values or not all(np.isfinite(v) and v > 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected positive finite numbers, got {text!r}")
+    return values
+
+
+def _net_arch(text: str) -> list[int]:
+    try:
+        sizes = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated layer sizes, got {text!r}") from None
+    if not sizes or min(sizes) < 1:
+        raise argparse.ArgumentTypeError(f"expected positive layer sizes, got {text!r}")
+    return sizes
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from matbp_envs.envs.consensus_wrappers import AGE_MODES, TIME_MODES
+
+    p = Parser(prog="consensus_ppo.py", description=__doc__.split("\n\n")[0],
+               epilog="Network default here: alpha = 0.45 (C = 45 at N = 100) when neither --capacity "
+                      "nor --capacity-ratio is given.",
+               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    add_network_flags(p, n_agents=100)
+    g = p.add_argument_group("game")
+    g.add_argument("--scheduler", default="matbp", help="the BS's reference scheduler")
+
+    g = p.add_argument_group("training")
+    g.add_argument("--horizon", type=int_arg(1), default=50,
+                   help="slots per training episode (short episodes bound the early run-aways of the "
+                        "unstable type; the value is bootstrapped at the time limit)")
+    g.add_argument("--seed", type=int_arg(0), default=0, help="seed of the policy and the training envs")
+    g.add_argument("--total-timesteps", type=int_arg(1), default=6_000_000,
+                   help="agent-steps (all agents of all env copies)")
+    g.add_argument("--num-vec-envs", type=int_arg(1), default=4, help="copies of the game stepped together")
+    g.add_argument("--num-cpus", type=int_arg(0), default=0,
+                   help="worker processes for the copies (0: in this process)")
+    g.add_argument("--n-steps", type=int_arg(1), default=64, help="rollout length per agent")
+    g.add_argument("--batch-size", type=int_arg(1),
+                   help="minibatch size in agent-steps (default: an eighth of the rollout)")
+    g.add_argument("--n-epochs", type=int_arg(1), default=10)
+    g.add_argument("--learning-rate", type=float_arg(0.0, open_lo=True), default=1e-3)
+    g.add_argument("--lr-schedule", choices=("constant", "linear"), default="linear",
+                   help="linear: decays to 0 over the run")
+    g.add_argument("--gamma", type=float_arg(0.0, 1.0), default=0.98,
+                   help="discount (the discounted LQ gain of the A = 1.15 type is 5%% below the "
+                        "undiscounted one at 0.98)")
+    g.add_argument("--gae-lambda", type=float_arg(0.0, 1.0), default=0.95)
+    g.add_argument("--clip-range", type=float_arg(0.0, open_lo=True), default=0.2)
+    g.add_argument("--ent-coef", type=float_arg(0.0), default=0.0)
+    g.add_argument("--vf-coef", type=float_arg(0.0), default=0.5)
+    g.add_argument("--max-grad-norm", type=float_arg(0.0, open_lo=True), default=0.5)
+    g.add_argument("--log-std-init", type=float_arg(), default=-2.5,
+                   help="initial log std of the normalised action (exp(-2.5) x 100 ~ 8 in U)")
+    g.add_argument("--net-arch", type=_net_arch, default=[128, 128], help="hidden layer sizes")
+    g.add_argument("--activation", choices=("tanh", "relu"), default="relu",
+                   help="relu extrapolates linearly to large |Z| (tanh policies saturated there and let "
+                        "the unstable type run away in long evaluations)")
+    g.add_argument("--threads", type=int_arg(1), default=1, help="torch CPU threads")
+
+    g = p.add_argument_group("normalisation (matbp_envs.envs.consensus_wrappers)")
+    g.add_argument("--z-scale", type=float_arg(0.0, open_lo=True), default=10.0, help="Z is divided by it")
+    g.add_argument("--z-clip", type=_optional_positive, default=10.0, help="clip of Z / z_scale (or none)")
+    g.add_argument("--age-norm", choices=AGE_MODES, default="log", help="AoI transform")
+    g.add_argument("--time-feature", choices=TIME_MODES, default="decay", help="k / horizon transform")
+    g.add_argument("--time-scale", type=float_arg(0.0, open_lo=True), default=10.0,
+                   help="slots of the 'decay' time feature exp(-k / time_scale)")
+    g.add_argument("--action-scale", type=_positive_list, default=[100.0],
+                   help="U = a x scale, a in [-1, 1]: one value, or one per type (comma-separated)")
+    g.add_argument("--cost-scale", type=float_arg(0.0, open_lo=True), default=100.0,
+                   help="reward = -g(cost / cost_scale)")
+    g.add_argument("--reward-knee", type=_optional_positive, default=100.0,
+                   help="knee of g in units of cost_scale (or none: exact rescaled cost)")
+
+    g = p.add_argument_group("output")
+    g.add_argument("--out", default="runs/consensus_ppo/model", help="model path (OUT.zip + OUT.json)")
+    g.add_argument("--checkpoint-dir", help="save checkpoints (zip + json) here")
+    g.add_argument("--checkpoint-freq", type=int_arg(1), default=200_000, help="agent-steps between checkpoints")
+    g.add_argument("--tensorboard", metavar="DIR", help="TensorBoard log directory (needs tensorboard)")
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.add_argument("--verbose", action="store_true", help="print SB3's training tables")
+
+    g = p.add_argument_group("final evaluation (batched core, common random numbers)")
+    g.add_argument("--eval-seeds", type=int_arg(0), default=16, help="independent runs (0: no evaluation)")
+    g.add_argument("--eval-seed", type=int_arg(0), default=10_000, help="first evaluation seed")
+    g.add_argument("--eval-horizon", type=int_arg(1), help="slots per run (default: --horizon)")
+    g.add_argument("--eval-burn-in", type=int_arg(0), default=0, help="slots discarded first")
+    return p
+
+
+def check_args(p: argparse.ArgumentParser, args) -> None:
+    """Cross-flag checks (one-line errors, exit status 2)."""
+    if args.capacity is not None and args.capacity_ratio is not None:
+        p.error("give --capacity or --capacity-ratio, not both")
+    if args.capacity is None and args.capacity_ratio is None:
+        args.capacity_ratio = 0.45
+    if args.erasure >= 1.0:
+        p.error(f"--erasure must be in [0, 1), got {args.erasure}")
+    if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
+        p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
+    if args.num_cpus > args.num_vec_envs:
+        p.error(f"--num-cpus {args.num_cpus} exceeds --num-vec-envs {args.num_vec_envs}")
+    if args.eval_horizon is None:
+        args.eval_horizon = args.horizon
+
+
+def build_network(p, args):
+    try:
+        network = network_from_args(args)
+    except (ValueError, TypeError) as exc:
+        p.error(str(exc))
+    if len(args.action_scale) not in (1, network.n_types):
+        p.error(f"--action-scale needs one value or one per type ({network.n_types}), "
+                f"got {len(args.action_scale)}")
+    rollout = args.n_steps * args.num_vec_envs * network.n_agents
+    if args.batch_size is None:
+        args.batch_size = max(1, rollout // 8)
+    if args.batch_size > rollout:
+        p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_vec_envs x N "
+                f"= {rollout}")
+    return network
+
+
+def check_modules(p) -> None:
+    for mod in ("stable_baselines3", "torch", "supersuit"):
+        if importlib.util.find_spec(mod) is None:
+            p.error(f"{mod} is not installed: pip install torch==2.13.0 && pip install 'matbp-envs[train]'")
+
+
+def normalization_options(args) -> dict:
+    return {"z_scale": args.z_scale, "z_clip": args.z_clip, "age_mode": args.age_norm,
+            "time_mode": args.time_feature, "time_scale": args.time_scale,
+            "action_scale": tuple(args.action_scale), "cost_scale": args.cost_scale,
+            "knee": args.reward_knee}
+
+
+def _jsonable(d: dict) -> dict:
+    return json.loads(json.dumps(d, default=str))
+
+
+def _callbacks(args, save_sidecar):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class Progress(BaseCallback):
+        """tqdm bar over agent-steps, with the raw cost per agent-slot of the last rollout."""
+
+        def __init__(self, total: int, enabled: bool):
+            super().__init__()
+            self.total, self.enabled = total, enabled
+            self.cost_sum, self.cost_n = 0.0, 0
+            self.rollout_cost = float("nan")
+            self.bar = None
+
+        def _on_training_start(self) -> None:
+            if self.enabled:
+                from tqdm.auto import tqdm
+
+                self.bar = tqdm(total=self.total, unit="agent-step", unit_scale=True,
+                                dynamic_ncols=True, file=sys.stderr)
+
+        def _on_step(self) -> bool:
+            for info in self.locals["infos"]:
+                c = info.get("cost")
+                if c is not None:
+                    self.cost_sum += c
+                    self.cost_n += 1
+            if self.bar is not None:
+                self.bar.update(self.training_env.num_envs)
+            return True
+
+        def _on_rollout_end(self) -> None:
+            if self.cost_n:
+                self.rollout_cost = self.cost_sum / self.cost_n
+                self.logger.record("rollout/cost_per_agent_slot", self.rollout_cost)
+                self.cost_sum, self.cost_n = 0.0, 0
+                if self.bar is not None:
+                    self.bar.set_postfix(cost=f"{self.rollout_cost:.4g}", refresh=False)
+
+        def _on_training_end(self) -> None:
+            if self.bar is not None:
+                self.bar.close()
+
+    class Checkpoint(BaseCallback):
+        """Model + sidecar every ``freq`` agent-steps."""
+
+        def __init__(self, directory: str, freq: int):
+            super().__init__()
+            self.directory, self.freq, self.next = Path(directory), freq, freq
+
+        def _on_step(self) -> bool:
+            if self.num_timesteps >= self.next:
+                self.directory.mkdir(parents=True, exist_ok=True)
+                path = self.directory / f"ppo_consensus_{self.num_timesteps}_steps.zip"
+                self.model.save(path)
+                save_sidecar(path, {"num_timesteps": int(self.num_timesteps)})
+                self.next += self.freq
+            return True
+
+    progress = Progress(args.total_timesteps, not args.no_progress)
+    cbs = [progress]
+    if args.checkpoint_dir:
+        cbs.append(Checkpoint(args.checkpoint_dir, args.checkpoint_freq))
+    return progress, cbs
+
+
+def evaluate(network, controller, scheduler: str, seeds, horizon: int, burn_in: int = 0,
+             references=("mfe", "zero")) -> list[dict]:
+    """Rows {controller, mean_cost, ci95, median, gap_to_mfe} for the controller and references."""
+    from matbp_envs.evaluation.harness import simulate_consensus
+    from matbp_envs.evaluation.stats import summarise
+    from matbp_envs.game.mfe import AssumptionWarning
+
+    rows = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)
+        with np.errstate(over="ignore", invalid="ignore"):
+            for c in ([controller] if controller is not None else []) + list(references):
+                runs = simulate_consensus(network, scheduler, c, seeds, horizon, burn_in)
+                s = summarise(runs.mean_cost)
+                rows.append({"controller": c if isinstance(c, str) else getattr(c, "name", "rl"),
+                             "mean_cost": s.mean, "ci95": s.ci95, "median": s.median,
+                             "attempts_per_slot": float(runs.attempts_per_slot.mean()),
+                             "per_run": runs.mean_cost.tolist()})
+    mfe = next((r for r in rows if r["controller"] == "mfe"), None)
+    for r in rows:
+        r["gap_to_mfe"] = None if mfe is None else 100.0 * (r["mean_cost"] - mfe["mean_cost"]) / mfe["mean_cost"]
+        if mfe is not None and len(r["per_run"]) > 1:  # paired (common random numbers) CI of the gap
+            d = 100.0 * (np.asarray(r["per_run"]) - np.asarray(mfe["per_run"])) / mfe["mean_cost"]
+            from scipy import stats
+
+            r["gap_ci95"] = float(stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size))
+        else:
+            r["gap_ci95"] = None
+    return rows
+
+
+def format_rows(rows) -> str:
+    lines = [f"{'controller':>14} {'mean cost':>12} {'95% CI':>10} {'gap to MFE':>11} {'+/-':>7}"]
+    for r in rows:
+        ci = "n/a" if r["ci95"] is None else f"{r['ci95']:.4g}"
+        g = r["gap_to_mfe"]
+        gap = "n/a" if g is None else (f"{g:.2f}%" if abs(g) < 1e6 else f"{g:.3g}%")
+        gci = "n/a" if r.get("gap_ci95") is None else (f"{r['gap_ci95']:.2f}" if abs(r["gap_ci95"]) < 1e6
+                                                       else f"{r['gap_ci95']:.2g}")
+        lines.append(f"{r['controller'][:14]:>14} {r['mean_cost']:>12.6g} {ci:>10} {gap:>11} {gci:>7}")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    check_args(parser, args)
+    network = build_network(parser, args)
+    check_modules(parser)
+
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.utils import set_random_seed
+
+    from matbp_envs.envs.consensus_wrappers import make_consensus_vec_env
+    from matbp_envs.evaluation.sb3_controller import SB3Controller, read_consensus_sidecar, \
+        write_consensus_sidecar
+
+    torch.set_num_threads(args.threads)
+    set_random_seed(args.seed)  # PPO(seed=...) fails on SuperSuit's VecEnv (no seed method)
+    env_kwargs = dict(network=network, horizon=args.horizon, scheduler=args.scheduler)
+    try:
+        venv, normalization = make_consensus_vec_env(args.num_vec_envs, args.num_cpus, seed=args.seed,
+                                                     normalization=normalization_options(args),
+                                                     **env_kwargs)
+    except (ValueError, TypeError) as exc:
+        parser.error(str(exc))
+    from matbp_envs.envs.consensus_v0 import parallel_env
+
+    probe = parallel_env(**env_kwargs)
+    env_config = {"horizon": args.horizon, "max_age": probe.max_age, "z_max": probe.z_max,
+                  "u_max": probe.u_max, "scheduler": args.scheduler, "z_prior": "mean"}
+
+    def save_sidecar(path, training, **extra):
+        training = {**training, "args": _jsonable(vars(args))}
+        return write_consensus_sidecar(path, network, env_config, normalization, training=training, **extra)
+
+    print(f"{network.describe()}; scheduler {args.scheduler}; {args.num_vec_envs} env copies x "
+          f"{network.n_agents} agents, horizon {args.horizon}; action scale {list(args.action_scale)}, "
+          f"z scale {args.z_scale}, cost scale {args.cost_scale} (knee {args.reward_knee})", flush=True)
+    lr = args.learning_rate
+    schedule = (lambda f: f * lr) if args.lr_schedule == "linear" else lr
+    activation = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[args.activation]
+    model = PPO("MlpPolicy", venv, learning_rate=schedule, n_steps=args.n_steps,
+                batch_size=args.batch_size, n_epochs=args.n_epochs, gamma=args.gamma,
+                gae_lambda=args.gae_lambda, clip_range=args.clip_range, ent_coef=args.ent_coef,
+                vf_coef=args.vf_coef, max_grad_norm=args.max_grad_norm,
+                policy_kwargs={"net_arch": list(args.net_arch), "log_std_init": args.log_std_init,
+                               "activation_fn": activation},
+                tensorboard_log=args.tensorboard, device="cpu", verbose=1 if args.verbose else 0)
+    model.action_space.seed(args.seed)
+    progress, callbacks = _callbacks(args, save_sidecar)
+    t0, c0 = time.perf_counter(), time.process_time()
+    model.learn(total_timesteps=args.total_timesteps, callback=callbacks, tb_log_name="ppo_consensus")
+    train_time, train_cpu = time.perf_counter() - t0, time.process_time() - c0
+    venv.close()
+
+    out = Path(args.out)
+    out = out if out.suffix == ".zip" else out.with_name(out.name + ".zip")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(out)
+    training = {"num_timesteps": int(model.num_timesteps), "wall_seconds": round(train_time, 2),
+                "cpu_seconds": round(train_cpu, 2), "last_rollout_cost": progress.rollout_cost}
+    save_sidecar(out, training)
+    print(f"trained {model.num_timesteps} agent-steps in {train_time:.1f} s "
+          f"({model.num_timesteps / train_time:.0f} agent-steps/s, {train_cpu:.0f} CPU s of this "
+          f"process); last rollout cost per agent-slot {progress.rollout_cost:.5g}")
+
+    if args.eval_seeds:
+        t1 = time.perf_counter()
+        controller = SB3Controller(model, network, read_consensus_sidecar(out), args.eval_horizon, name="ppo")
+        seeds = list(range(args.eval_seed, args.eval_seed + args.eval_seeds))
+        rows = evaluate(network, controller, args.scheduler, seeds, args.eval_horizon, args.eval_burn_in)
+        print(f"evaluation ({time.perf_counter() - t1:.1f} s): {len(seeds)} runs x {args.eval_horizon} "
+              f"slots after {args.eval_burn_in} burn-in, scheduler {args.scheduler}; cost per agent and slot")
+        print(format_rows(rows))
+        gap = rows[0]["gap_to_mfe"]
+        print(f"issue-5 target (within 10% of the MFE controller): {'met' if gap <= 10.0 else 'missed'} "
+              f"(gap {gap:.3g}%)")
+        evaluation = {"seeds": seeds, "horizon": args.eval_horizon, "burn_in": args.eval_burn_in,
+                      "scheduler": args.scheduler, "results": rows}
+        save_sidecar(out, training, evaluation=evaluation)
+    print(f"saved {out} and {out.with_suffix('.json')}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
