@@ -6,7 +6,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import pickle
-import warnings
 from pathlib import Path
 
 import numpy as np

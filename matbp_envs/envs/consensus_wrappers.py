@@ -51,7 +51,7 @@ state; SuperSuit's SB3 wrapper does not add it.
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 from gymnasium import spaces
