@@ -27,7 +27,6 @@ network's forward pass sees a larger batch, which may change float32 round-off i
 
 from __future__ import annotations
 
-import json
 import warnings
 from pathlib import Path
 from typing import Any
@@ -35,6 +34,8 @@ from typing import Any
 import numpy as np
 
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
+from matbp_envs.evaluation.sidecar import (model_path, network_from_dict, network_to_dict, package_versions,
+                                           read_sidecar_json, same_network, sidecar_path, write_json)
 from matbp_envs.model import Network
 
 __all__ = ["CONSENSUS_SIDECAR_FORMAT", "SB3Controller", "load_sb3_controller", "write_consensus_sidecar",
@@ -43,20 +44,9 @@ __all__ = ["CONSENSUS_SIDECAR_FORMAT", "SB3Controller", "load_sb3_controller", "
 CONSENSUS_SIDECAR_FORMAT = "matbp-sb3-consensus/1"
 
 
-def _model_path(path) -> Path:
-    p = Path(path)
-    return p if p.suffix == ".zip" else p.with_name(p.name + ".zip")
-
-
 def consensus_sidecar_path(path) -> Path:
     """``NAME.json`` beside ``NAME.zip`` (``path`` with or without the ``.zip``)."""
-    return _model_path(path).with_suffix(".json")
-
-
-def _network_io():
-    from matbp_envs.evaluation.sb3_policy import network_from_dict, network_to_dict
-
-    return network_to_dict, network_from_dict
+    return sidecar_path(path)
 
 
 def write_consensus_sidecar(path, network: Network, env_config: dict[str, Any],
@@ -67,57 +57,19 @@ def write_consensus_sidecar(path, network: Network, env_config: dict[str, Any],
     ``env_config``: ``horizon``, ``max_age``, ``z_max``, ``u_max`` (the env's), and optionally
     ``scheduler`` (a name) and ``z_prior``. ``extra`` entries (training, evaluation) are stored as given.
     """
-    import gymnasium
-
-    network_to_dict, _ = _network_io()
-    versions = {"numpy": np.__version__, "gymnasium": gymnasium.__version__}
-    for mod in ("stable_baselines3", "torch", "supersuit", "pettingzoo"):
-        try:
-            versions[mod] = __import__(mod).__version__
-        except (ImportError, AttributeError):
-            pass
-    from matbp_envs import __version__
-
-    versions["matbp_envs"] = __version__
     missing = {"horizon", "max_age", "z_max", "u_max"} - set(env_config)
     if missing:
         raise ValueError(f"env_config lacks {sorted(missing)}")
     data = {"format": CONSENSUS_SIDECAR_FORMAT, "algorithm": algorithm, "env_id": "consensus_v0",
             "network": network_to_dict(network), "env": dict(env_config),
-            "normalization": normalization.as_dict(), **extra, "versions": versions}
-    out = consensus_sidecar_path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
-    tmp.replace(out)
-    return out
+            "normalization": normalization.as_dict(), **extra,
+            "versions": package_versions(("stable_baselines3", "torch", "supersuit", "pettingzoo"))}
+    return write_json(sidecar_path(path), data)
 
 
 def read_consensus_sidecar(path) -> dict[str, Any]:
-    side = consensus_sidecar_path(path)
-    if not side.is_file():
-        raise ValueError(f"no sidecar {side} beside the model {_model_path(path)} (train/consensus_ppo.py "
-                         "writes one; it describes the network, the env and the normalisation)")
-    try:
-        data = json.loads(side.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"sidecar {side} is not valid JSON: {exc}") from None
-    if data.get("format") != CONSENSUS_SIDECAR_FORMAT:
-        raise ValueError(f"sidecar {side} has format {data.get('format')!r}, expected "
-                         f"{CONSENSUS_SIDECAR_FORMAT!r} (a scheduling policy? use --policies sb3:PATH)")
-    return data
-
-
-def _same_network(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    if list(a["counts"]) != list(b["counts"]) or a["capacity"] != b["capacity"] \
-            or not np.isclose(a["erasure_prob"], b["erasure_prob"]) or len(a["types"]) != len(b["types"]):
-        return False
-    for ta, tb in zip(a["types"], b["types"]):
-        for f in ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov"):
-            x, y = np.asarray(ta[f], dtype=float), np.asarray(tb[f], dtype=float)
-            if x.shape != y.shape or not np.allclose(x, y):
-                return False
-    return True
+    return read_sidecar_json(path, CONSENSUS_SIDECAR_FORMAT, "train/consensus_ppo.py",
+                             " (a scheduling policy? use --policies sb3:PATH)")
 
 
 class SB3Controller:
@@ -223,11 +175,10 @@ def load_sb3_controller(path, network: Network | None = None, horizon: int | Non
     length of the evaluation (it sets the k / horizon feature; the default time feature of the
     normalisation does not depend on it). Errors are one-line ``ValueError`` s, for the CLI.
     """
-    _, network_from_dict = _network_io()
-    model_path = _model_path(path)
-    if not model_path.is_file():
-        raise ValueError(f"no SB3 model at {model_path}")
-    meta = read_consensus_sidecar(model_path)
+    zip_path = model_path(path)
+    if not zip_path.is_file():
+        raise ValueError(f"no SB3 model at {zip_path}")
+    meta = read_consensus_sidecar(zip_path)
     trained = meta["network"]
     if network is None:
         network = network_from_dict(trained)
@@ -237,11 +188,10 @@ def load_sb3_controller(path, network: Network | None = None, horizon: int | Non
             raise ValueError(f"the controller was trained on {trained.get('describe', 'another network')}: "
                              f"it needs N = {n_trained} agents of {k_trained} types, got "
                              f"{network.describe()}")
-        network_to_dict, _ = _network_io()
-        if not _same_network(network_to_dict(network), trained):
+        if not same_network(network_to_dict(network), trained):
             warnings.warn(f"evaluating a controller trained on {trained.get('describe', 'another network')}"
                           f" on {network.describe()}", stacklevel=2)
-    model = _algorithm(meta.get("algorithm", "PPO")).load(str(model_path), device=device)
+    model = _algorithm(meta.get("algorithm", "PPO")).load(str(zip_path), device=device)
     return SB3Controller(model, network, meta, horizon, name=f"sb3:{path}")
 
 
@@ -250,7 +200,6 @@ def make_consensus_env_from_sidecar(path, **overrides):
     from matbp_envs.envs.consensus_v0 import parallel_env
     from matbp_envs.envs.consensus_wrappers import NormalizeConsensus
 
-    _, network_from_dict = _network_io()
     meta = read_consensus_sidecar(path)
     env = meta["env"]
     kwargs = dict(network=network_from_dict(meta["network"]), horizon=env["horizon"],

@@ -22,104 +22,33 @@ ages, so the harness and the CLI evaluate it exactly like MATB-P or the Whittle 
 
 from __future__ import annotations
 
-import json
 import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from matbp_envs.model import AgentType, Network
+from matbp_envs.evaluation.sidecar import (model_path, network_from_dict, network_to_dict, package_versions,
+                                           read_sidecar_json, same_network, sidecar_path, write_json)
+from matbp_envs.model import Network
 from matbp_envs.scheduling.schedulers import Scheduler
 
 __all__ = ["SIDECAR_FORMAT", "network_to_dict", "network_from_dict", "sidecar_path", "write_sidecar",
            "read_sidecar", "SB3Scheduler", "load_sb3_scheduler", "make_env_from_sidecar"]
 
 SIDECAR_FORMAT = "matbp-sb3-scheduling/1"
-_TYPE_FIELDS = ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov")
-
-
-def network_to_dict(network: Network) -> dict[str, Any]:
-    """A JSON-able description from which :func:`network_from_dict` rebuilds the network."""
-    types = []
-    for t in network.types:
-        d = {f: np.asarray(getattr(t, f)).tolist() for f in _TYPE_FIELDS}
-        d.update(share=float(t.share), name=t.name)
-        types.append(d)
-    return {"types": types, "counts": [int(c) for c in network.counts],
-            "capacity": int(network.capacity), "erasure_prob": float(network.erasure_prob),
-            "describe": network.describe()}
-
-
-def network_from_dict(data: dict[str, Any]) -> Network:
-    types = tuple(AgentType(**{k: v for k, v in t.items() if k in _TYPE_FIELDS + ("share", "name")})
-                  for t in data["types"])
-    return Network(types=types, counts=tuple(data["counts"]), capacity=data["capacity"],
-                   erasure_prob=data["erasure_prob"])
-
-
-def _same_network(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    if a["counts"] != b["counts"] or a["capacity"] != b["capacity"] \
-            or not np.isclose(a["erasure_prob"], b["erasure_prob"]) or len(a["types"]) != len(b["types"]):
-        return False
-    for ta, tb in zip(a["types"], b["types"]):
-        for f in _TYPE_FIELDS:
-            x, y = np.asarray(ta[f], dtype=float), np.asarray(tb[f], dtype=float)
-            if x.shape != y.shape or not np.allclose(x, y):
-                return False
-    return True
-
-
-def _model_path(path) -> Path:
-    p = Path(path)
-    return p if p.suffix == ".zip" else p.with_name(p.name + ".zip")
-
-
-def sidecar_path(path) -> Path:
-    """``NAME.json`` beside ``NAME.zip`` (``path`` with or without the ``.zip``)."""
-    return _model_path(path).with_suffix(".json")
-
-
 def write_sidecar(path, network: Network, max_age: int, horizon: int, normalization=None,
                   algorithm: str = "PPO", **extra) -> Path:
     """Write the sidecar of the model saved at ``path``; ``extra`` entries are stored as given."""
-    import gymnasium
-
-    versions = {"numpy": np.__version__, "gymnasium": gymnasium.__version__}
-    try:
-        import stable_baselines3
-        import torch
-
-        versions.update(stable_baselines3=stable_baselines3.__version__, torch=torch.__version__)
-    except ImportError:
-        pass
-    from matbp_envs import __version__
-
-    versions["matbp_envs"] = __version__
     data = {"format": SIDECAR_FORMAT, "algorithm": algorithm, "env_id": "matbp/Scheduling-v0",
             "network": network_to_dict(network), "env": {"horizon": int(horizon), "max_age": int(max_age)},
             "normalization": None if normalization is None else normalization.as_dict(),
-            **extra, "versions": versions}
-    out = sidecar_path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
-    tmp.replace(out)
-    return out
+            **extra, "versions": package_versions()}
+    return write_json(sidecar_path(path), data)
 
 
 def read_sidecar(path) -> dict[str, Any]:
-    side = sidecar_path(path)
-    if not side.is_file():
-        raise ValueError(f"no sidecar {side} beside the model {_model_path(path)} (train/scheduling_ppo.py "
-                         "writes one; it describes the network and the normalisation)")
-    try:
-        data = json.loads(side.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"sidecar {side} is not valid JSON: {exc}") from None
-    if data.get("format") != SIDECAR_FORMAT:
-        raise ValueError(f"sidecar {side} has format {data.get('format')!r}, expected {SIDECAR_FORMAT!r}")
-    return data
+    return read_sidecar_json(path, SIDECAR_FORMAT, "train/scheduling_ppo.py")
 
 
 class SB3Scheduler(Scheduler):
@@ -182,10 +111,10 @@ def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None
     the policy then generalises, or not. Errors (missing files, mismatched shapes, SB3 missing) are
     ``ValueError`` s with one-line messages, so the CLI can report them.
     """
-    model_path = _model_path(path)
-    if not model_path.is_file():
-        raise ValueError(f"no SB3 model at {model_path}")
-    meta = read_sidecar(model_path)
+    zip_path = model_path(path)
+    if not zip_path.is_file():
+        raise ValueError(f"no SB3 model at {zip_path}")
+    meta = read_sidecar(zip_path)
     trained = meta["network"]
     if network is None:
         network = network_from_dict(trained)
@@ -193,10 +122,10 @@ def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None
         raise ValueError(f"the policy was trained on {trained.get('describe', 'another network')}: it "
                          f"needs N = {sum(trained['counts'])} agents of {len(trained['types'])} types, got "
                          f"{network.describe()} (observation shape mismatch)")
-    elif not _same_network(network_to_dict(network), trained):
+    elif not same_network(network_to_dict(network), trained):
         warnings.warn(f"evaluating a policy trained on {trained.get('describe', 'another network')} on "
                       f"{network.describe()}", stacklevel=2)
-    model = _algorithm(meta.get("algorithm", "PPO")).load(str(model_path), device=device)
+    model = _algorithm(meta.get("algorithm", "PPO")).load(str(zip_path), device=device)
     return SB3Scheduler(model, network, meta, max_age, name=f"sb3:{path}")
 
 
