@@ -29,7 +29,7 @@ try:
     from stable_baselines3.common.vec_env import VecEnv
 except ImportError as exc:  # pragma: no cover - exercised only without the train extra
     raise ImportError("matbp_envs.envs.sb3 needs stable-baselines3: "
-                      "pip install 'matbp-envs[train]' (torch first: see DEVELOPERS.md)") from exc
+                      "pip install 'matbp-envs[train]' (torch first, pinned: see the README)") from exc
 
 from gymnasium.vector import AutoresetMode
 

@@ -35,7 +35,8 @@ import numpy as np
 
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
 from matbp_envs.evaluation.sidecar import (model_path, network_from_dict, network_to_dict, package_versions,
-                                           read_sidecar_json, same_network, sidecar_path, write_json)
+                                           read_sidecar_json, same_network, sb3_algorithm, sidecar_path,
+                                           write_json)
 from matbp_envs.model import Network
 
 __all__ = ["CONSENSUS_SIDECAR_FORMAT", "SB3Controller", "load_sb3_controller", "write_consensus_sidecar",
@@ -154,18 +155,6 @@ class SB3Controller:
         return f"SB3Controller({self.name!r}, {self.network.describe()})"
 
 
-def _algorithm(name: str):
-    try:
-        import stable_baselines3
-    except ImportError:
-        raise ValueError("loading an sb3: controller needs stable-baselines3: pip install "
-                         "'matbp-envs[train]' (torch first: see DEVELOPERS.md)") from None
-    cls = getattr(stable_baselines3, name, None)
-    if cls is None:
-        raise ValueError(f"unknown SB3 algorithm {name!r} in the sidecar")
-    return cls
-
-
 def load_sb3_controller(path, network: Network | None = None, horizon: int | None = None,
                         device: str = "cpu") -> SB3Controller:
     """Load ``PATH.zip`` (+ ``PATH.json``) as a consensus controller for ``network``.
@@ -191,7 +180,7 @@ def load_sb3_controller(path, network: Network | None = None, horizon: int | Non
         if not same_network(network_to_dict(network), trained):
             warnings.warn(f"evaluating a controller trained on {trained.get('describe', 'another network')}"
                           f" on {network.describe()}", stacklevel=2)
-    model = _algorithm(meta.get("algorithm", "PPO")).load(str(zip_path), device=device)
+    model = sb3_algorithm(meta.get("algorithm", "PPO")).load(str(zip_path), device=device)
     return SB3Controller(model, network, meta, horizon, name=f"sb3:{path}")
 
 

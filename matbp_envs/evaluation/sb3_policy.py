@@ -29,7 +29,8 @@ from typing import Any
 import numpy as np
 
 from matbp_envs.evaluation.sidecar import (model_path, network_from_dict, network_to_dict, package_versions,
-                                           read_sidecar_json, same_network, sidecar_path, write_json)
+                                           read_sidecar_json, same_network, sb3_algorithm, sidecar_path,
+                                           write_json)
 from matbp_envs.model import Network
 from matbp_envs.scheduling.schedulers import Scheduler
 
@@ -91,18 +92,6 @@ class SB3Scheduler(Scheduler):
         return np.clip(np.nan_to_num(actions, nan=-1.0), -1.0, 1.0)
 
 
-def _algorithm(name: str):
-    try:
-        import stable_baselines3
-    except ImportError:
-        raise ValueError("loading an sb3: policy needs stable-baselines3: pip install 'matbp-envs[train]'"
-                         " (torch first: see DEVELOPERS.md)") from None
-    cls = getattr(stable_baselines3, name, None)
-    if cls is None:
-        raise ValueError(f"unknown SB3 algorithm {name!r} in the sidecar")
-    return cls
-
-
 def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None = None,
                        device: str = "cpu") -> SB3Scheduler:
     """Load ``PATH.zip`` (+ ``PATH.json``) as a scheduler for ``network`` (default: the training one).
@@ -125,7 +114,7 @@ def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None
     elif not same_network(network_to_dict(network), trained):
         warnings.warn(f"evaluating a policy trained on {trained.get('describe', 'another network')} on "
                       f"{network.describe()}", stacklevel=2)
-    model = _algorithm(meta.get("algorithm", "PPO")).load(str(zip_path), device=device)
+    model = sb3_algorithm(meta.get("algorithm", "PPO")).load(str(zip_path), device=device)
     return SB3Scheduler(model, network, meta, max_age, name=f"sb3:{path}")
 
 

@@ -11,7 +11,7 @@ import numpy as np
 from matbp_envs.model import AgentType, Network
 
 __all__ = ["network_to_dict", "network_from_dict", "same_network", "model_path", "sidecar_path",
-           "package_versions", "write_json", "read_sidecar_json"]
+           "package_versions", "write_json", "read_sidecar_json", "sb3_algorithm"]
 
 _TYPE_FIELDS = ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov")
 
@@ -94,3 +94,16 @@ def read_sidecar_json(path, fmt: str, writer: str, hint: str = "") -> dict[str, 
     if data.get("format") != fmt:
         raise ValueError(f"sidecar {side} has format {data.get('format')!r}, expected {fmt!r}{hint}")
     return data
+
+
+def sb3_algorithm(name: str):
+    """The stable-baselines3 algorithm class named in a sidecar; ValueError if unavailable."""
+    try:
+        import stable_baselines3
+    except ImportError:
+        raise ValueError("loading an sb3: model needs stable-baselines3: pip install torch==2.13.0 "
+                         "&& pip install 'matbp-envs[train]' (torch first: see the README)") from None
+    cls = getattr(stable_baselines3, name, None)
+    if cls is None:
+        raise ValueError(f"unknown SB3 algorithm {name!r} in the sidecar")
+    return cls
