@@ -194,68 +194,11 @@ def _jsonable(d: dict) -> dict:
 
 
 def _callbacks(args, save_sidecar):
-    from stable_baselines3.common.callbacks import BaseCallback
+    from matbp_envs.evaluation.sb3_callbacks import training_callbacks
 
-    class Progress(BaseCallback):
-        """tqdm bar over agent-steps, with the raw cost per agent-slot of the last rollout."""
-
-        def __init__(self, total: int, enabled: bool):
-            super().__init__()
-            self.total, self.enabled = total, enabled
-            self.cost_sum, self.cost_n = 0.0, 0
-            self.rollout_cost = float("nan")
-            self.bar = None
-
-        def _on_training_start(self) -> None:
-            if self.enabled:
-                from tqdm.auto import tqdm
-
-                self.bar = tqdm(total=self.total, unit="agent-step", unit_scale=True,
-                                dynamic_ncols=True, file=sys.stderr)
-
-        def _on_step(self) -> bool:
-            for info in self.locals["infos"]:
-                c = info.get("cost")
-                if c is not None:
-                    self.cost_sum += c
-                    self.cost_n += 1
-            if self.bar is not None:
-                self.bar.update(self.training_env.num_envs)
-            return True
-
-        def _on_rollout_end(self) -> None:
-            if self.cost_n:
-                self.rollout_cost = self.cost_sum / self.cost_n
-                self.logger.record("rollout/cost_per_agent_slot", self.rollout_cost)
-                self.cost_sum, self.cost_n = 0.0, 0
-                if self.bar is not None:
-                    self.bar.set_postfix(cost=f"{self.rollout_cost:.4g}", refresh=False)
-
-        def _on_training_end(self) -> None:
-            if self.bar is not None:
-                self.bar.close()
-
-    class Checkpoint(BaseCallback):
-        """Model + sidecar every ``freq`` agent-steps."""
-
-        def __init__(self, directory: str, freq: int):
-            super().__init__()
-            self.directory, self.freq, self.next = Path(directory), freq, freq
-
-        def _on_step(self) -> bool:
-            if self.num_timesteps >= self.next:
-                self.directory.mkdir(parents=True, exist_ok=True)
-                path = self.directory / f"ppo_consensus_{self.num_timesteps}_steps.zip"
-                self.model.save(path)
-                save_sidecar(path, {"num_timesteps": int(self.num_timesteps)})
-                self.next += self.freq
-            return True
-
-    progress = Progress(args.total_timesteps, not args.no_progress)
-    cbs = [progress]
-    if args.checkpoint_dir:
-        cbs.append(Checkpoint(args.checkpoint_dir, args.checkpoint_freq))
-    return progress, cbs
+    return training_callbacks(args.total_timesteps, "agent-step", not args.no_progress, args.checkpoint_dir,
+                              args.checkpoint_freq, "ppo_consensus",
+                              lambda path, steps: save_sidecar(path, {"num_timesteps": steps}))
 
 
 def evaluate(network, controller, scheduler: str, seeds, horizon: int, burn_in: int = 0,

@@ -20,8 +20,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 from matbp_envs.cli_args import Parser, add_network_flags, float_arg, int_arg, network_from_args
 
 
@@ -108,67 +106,16 @@ def _check_args(p: argparse.ArgumentParser, args) -> None:
 
 
 def _callbacks(args, network, max_age, normalization):
-    from stable_baselines3.common.callbacks import BaseCallback
-
+    from matbp_envs.evaluation.sb3_callbacks import training_callbacks
     from matbp_envs.evaluation.sb3_policy import write_sidecar
 
-    class Progress(BaseCallback):
-        """tqdm bar over env steps, with the raw cost per agent-slot of recent rollouts."""
-
-        def __init__(self, total: int, enabled: bool):
-            super().__init__()
-            self.total, self.enabled = total, enabled
-            self.costs: list[float] = []
-            self.rollout_cost = float("nan")
-            self.bar = None
-
-        def _on_training_start(self) -> None:
-            if self.enabled:
-                from tqdm.auto import tqdm
-
-                self.bar = tqdm(total=self.total, unit="step", dynamic_ncols=True, file=sys.stderr)
-
-        def _on_step(self) -> bool:
-            self.costs.extend(info["cost"] for info in self.locals["infos"] if "cost" in info)
-            if self.bar is not None:
-                self.bar.update(self.training_env.num_envs)
-            return True
-
-        def _on_rollout_end(self) -> None:
-            if self.costs:
-                self.rollout_cost = float(np.mean(self.costs))
-                self.logger.record("rollout/cost_per_agent_slot", self.rollout_cost)
-                self.costs = []
-                if self.bar is not None:
-                    self.bar.set_postfix(cost=f"{self.rollout_cost:.3g}", refresh=False)
-
-        def _on_training_end(self) -> None:
-            if self.bar is not None:
-                self.bar.close()
-
-    class Checkpoint(BaseCallback):
-        """Model + sidecar every ``freq`` env steps."""
-
-        def __init__(self, directory: str, freq: int):
-            super().__init__()
-            self.directory, self.freq, self.next = Path(directory), freq, freq
-            self.directory.mkdir(parents=True, exist_ok=True)
-
-        def _on_step(self) -> bool:
-            if self.num_timesteps >= self.next:
-                path = self.directory / f"ppo_scheduling_{self.num_timesteps}_steps.zip"
-                self.model.save(path)
-                write_sidecar(path, network, max_age, args.horizon, normalization,
-                              training={"num_timesteps": self.num_timesteps, "args": _jsonable(vars(args))})
-                self.next += self.freq
-            return True
+    def save(path, steps):
+        write_sidecar(path, network, max_age, args.horizon, normalization,
+                      training={"num_timesteps": steps, "args": _jsonable(vars(args))})
 
     rollout = args.n_steps * args.num_envs  # SB3 always finishes the rollout it started
-    progress = Progress(-(-args.total_timesteps // rollout) * rollout, not args.no_progress)
-    cbs = [progress]
-    if args.checkpoint_dir:
-        cbs.append(Checkpoint(args.checkpoint_dir, args.checkpoint_freq))
-    return progress, cbs
+    return training_callbacks(-(-args.total_timesteps // rollout) * rollout, "step", not args.no_progress,
+                              args.checkpoint_dir, args.checkpoint_freq, "ppo_scheduling", save)
 
 
 def _jsonable(d: dict) -> dict:
