@@ -9,7 +9,8 @@ from typing import Sequence
 
 import numpy as np
 
-from matbp_envs.cli_args import Parser, add_network_flags, float_arg, int_arg, network_from_args
+from matbp_envs.cli_args import (Parser, add_network_flags, float_arg, int_arg, int_list_arg,
+                                  network_from_args)
 from matbp_envs.model import PRESETS
 
 __all__ = ["main"]
@@ -152,16 +153,6 @@ def _cmd_evaluate(args) -> int:
     return _cmd_evaluate_consensus(args)
 
 
-def _int_list(text: str) -> list[int]:
-    try:
-        values = [int(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-    if not values or min(values) < 2:
-        raise argparse.ArgumentTypeError(f"expected integers >= 2, got {text!r}")
-    return values
-
-
 def _cmd_nash(args) -> int:
     import warnings
 
@@ -229,7 +220,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("nash", help="exploitability (epsilon-Nash) of the MFE policy against N")
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="agent types")
-    p.add_argument("--n-agents", "--ns", dest="n_agents", type=_int_list, default=[9, 30, 90, 300, 900],
+    p.add_argument("--n-agents", "--ns", dest="n_agents", type=int_list_arg(2), default=[9, 30, 90, 300, 900],
                    help="comma-separated N's (C = round(alpha N) for each)")
     p.add_argument("--capacity-ratio", type=float_arg(0.0, 1.0, open_lo=True), default=0.45, help="alpha")
     p.add_argument("--erasure", type=float_arg(0.0, 1.0), default=0.2, help="erasure probability p")

@@ -11,7 +11,8 @@ import numpy as np
 
 from matbp_envs.model import PRESETS, Network, make_network
 
-__all__ = ["Parser", "int_arg", "float_arg", "add_network_flags", "network_from_args"]
+__all__ = ["Parser", "int_arg", "float_arg", "int_list_arg", "float_list_arg", "optional_arg",
+           "add_network_flags", "network_from_args"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -48,10 +49,43 @@ def float_arg(lo: float | None = None, hi: float | None = None, open_lo: bool = 
         if not np.isfinite(value):
             raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
         if lo is not None and (value < lo or (open_lo and value == lo)):
-            raise argparse.ArgumentTypeError(f"expected a number {'>' if open_lo else '>='} {lo}, got {value}")
+            wanted = "a positive number" if (open_lo and lo == 0) else f"a number {'>' if open_lo else '>='} {lo}"
+            raise argparse.ArgumentTypeError(f"expected {wanted}, got {value}")
         if hi is not None and value > hi:
             raise argparse.ArgumentTypeError(f"expected a number <= {hi}, got {value}")
         return value
+    return parse
+
+
+def int_list_arg(lo: int | None = None):
+    """argparse type: comma-separated integers, each >= lo."""
+    def parse(text: str) -> list[int]:
+        try:
+            values = [int(v) for v in text.split(",") if v.strip()]
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+        if not values or (lo is not None and min(values) < lo):
+            raise argparse.ArgumentTypeError(f"expected integers >= {lo}, got {text!r}")
+        return values
+    return parse
+
+
+def float_list_arg(lo: float | None = None, open_lo: bool = False):
+    """argparse type: comma-separated finite numbers, each as :func:`float_arg` checks them."""
+    one = float_arg(lo, open_lo=open_lo)
+
+    def parse(text: str) -> list[float]:
+        values = [one(v) for v in text.split(",") if v.strip()]
+        if not values:
+            raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
+        return values
+    return parse
+
+
+def optional_arg(parse_value):
+    """argparse type: ``none``/``off`` for None, else ``parse_value``."""
+    def parse(text: str):
+        return None if text.lower() in ("none", "off") else parse_value(text)
     return parse
 
 

@@ -40,33 +40,8 @@ from pathlib import Path
 
 import numpy as np
 
-from matbp_envs.cli_args import Parser, add_network_flags, float_arg, int_arg, network_from_args
-
-
-def _optional_positive(text: str) -> float | None:
-    if text.lower() in ("none", "off"):
-        return None
-    return float_arg(0.0, open_lo=True)(text)
-
-
-def _positive_list(text: str) -> list[float]:
-    try:
-        values = [float(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    if not values or not all(np.isfinite(v) and v > 0 for v in values):
-        raise argparse.ArgumentTypeError(f"expected positive finite numbers, got {text!r}")
-    return values
-
-
-def _net_arch(text: str) -> list[int]:
-    try:
-        sizes = [int(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated layer sizes, got {text!r}") from None
-    if not sizes or min(sizes) < 1:
-        raise argparse.ArgumentTypeError(f"expected positive layer sizes, got {text!r}")
-    return sizes
+from matbp_envs.cli_args import (Parser, add_network_flags, float_arg, float_list_arg, int_arg,
+                                  int_list_arg, network_from_args, optional_arg)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -107,7 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--max-grad-norm", type=float_arg(0.0, open_lo=True), default=0.5)
     g.add_argument("--log-std-init", type=float_arg(), default=-2.5,
                    help="initial log std of the normalised action (exp(-2.5) x 100 ~ 8 in U)")
-    g.add_argument("--net-arch", type=_net_arch, default=[128, 128], help="hidden layer sizes")
+    g.add_argument("--net-arch", type=int_list_arg(1), default=[128, 128], help="hidden layer sizes")
     g.add_argument("--activation", choices=("tanh", "relu"), default="relu",
                    help="relu extrapolates linearly to large |Z| (tanh policies saturated there and let "
                         "the unstable type run away in long evaluations)")
@@ -115,16 +90,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     g = p.add_argument_group("normalisation (matbp_envs.envs.consensus_wrappers)")
     g.add_argument("--z-scale", type=float_arg(0.0, open_lo=True), default=10.0, help="Z is divided by it")
-    g.add_argument("--z-clip", type=_optional_positive, default=10.0, help="clip of Z / z_scale (or none)")
+    g.add_argument("--z-clip", type=optional_arg(float_arg(0.0, open_lo=True)), default=10.0, help="clip of Z / z_scale (or none)")
     g.add_argument("--age-norm", choices=AGE_MODES, default="log", help="AoI transform")
     g.add_argument("--time-feature", choices=TIME_MODES, default="decay", help="k / horizon transform")
     g.add_argument("--time-scale", type=float_arg(0.0, open_lo=True), default=10.0,
                    help="slots of the 'decay' time feature exp(-k / time_scale)")
-    g.add_argument("--action-scale", type=_positive_list, default=[100.0],
+    g.add_argument("--action-scale", type=float_list_arg(0.0, open_lo=True), default=[100.0],
                    help="U = a x scale, a in [-1, 1]: one value, or one per type (comma-separated)")
     g.add_argument("--cost-scale", type=float_arg(0.0, open_lo=True), default=100.0,
                    help="reward = -g(cost / cost_scale)")
-    g.add_argument("--reward-knee", type=_optional_positive, default=100.0,
+    g.add_argument("--reward-knee", type=optional_arg(float_arg(0.0, open_lo=True)), default=100.0,
                    help="knee of g in units of cost_scale (or none: exact rescaled cost)")
 
     g = p.add_argument_group("output")

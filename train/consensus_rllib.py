@@ -36,23 +36,8 @@ import time
 
 import numpy as np
 
-from matbp_envs.cli_args import Parser, add_network_flags, float_arg, int_arg
-
-
-def _positive_list(text: str) -> list[float]:
-    try:
-        values = [float(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}") from None
-    if not values or not all(np.isfinite(v) and v > 0 for v in values):
-        raise argparse.ArgumentTypeError(f"expected positive finite numbers, got {text!r}")
-    return values
-
-
-def _optional_positive(text: str) -> float | None:
-    if text.lower() in ("none", "off"):
-        return None
-    return float_arg(0.0, open_lo=True)(text)
+from matbp_envs.cli_args import (Parser, add_network_flags, float_arg, float_list_arg, int_arg,
+                                  optional_arg)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -67,11 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--horizon", type=int_arg(1), default=100, help="slots per episode")
 
     g = p.add_argument_group("normalisation (matbp_envs.envs.consensus_wrappers)")
-    g.add_argument("--action-scale", type=_positive_list, default=[100.0], help="U = a x scale")
+    g.add_argument("--action-scale", type=float_list_arg(0.0, open_lo=True), default=[100.0], help="U = a x scale")
     g.add_argument("--z-scale", type=float_arg(0.0, open_lo=True), default=10.0)
     g.add_argument("--time-feature", choices=TIME_MODES, default="decay")
     g.add_argument("--cost-scale", type=float_arg(0.0, open_lo=True), default=100.0)
-    g.add_argument("--reward-knee", type=_optional_positive, default=100.0)
+    g.add_argument("--reward-knee", type=optional_arg(float_arg(0.0, open_lo=True)), default=100.0)
 
     g = p.add_argument_group("RLlib")
     g.add_argument("--iterations", type=int_arg(1), default=1, help="training iterations (algo.train() calls)")

@@ -20,23 +20,8 @@ import sys
 import time
 from pathlib import Path
 
-from matbp_envs.cli_args import Parser, add_network_flags, float_arg, int_arg, network_from_args
-
-
-def _net_arch(text: str) -> list[int]:
-    try:
-        sizes = [int(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated layer sizes, got {text!r}") from None
-    if not sizes or min(sizes) < 1:
-        raise argparse.ArgumentTypeError(f"expected positive layer sizes, got {text!r}")
-    return sizes
-
-
-def _knee(text: str) -> float | None:
-    if text.lower() in ("none", "off"):
-        return None
-    return float_arg(0.0, open_lo=True)(text)
+from matbp_envs.cli_args import (Parser, add_network_flags, float_arg, int_arg, int_list_arg,
+                                  network_from_args, optional_arg)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -64,13 +49,13 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--vf-coef", type=float_arg(0.0), default=0.5)
     g.add_argument("--max-grad-norm", type=float_arg(0.0, open_lo=True), default=0.5)
     g.add_argument("--log-std-init", type=float_arg(), default=-0.5, help="initial log std of the scores")
-    g.add_argument("--net-arch", type=_net_arch, default=[128, 128], help="hidden layer sizes, e.g. 64,64")
+    g.add_argument("--net-arch", type=int_list_arg(1), default=[128, 128], help="hidden layer sizes, e.g. 64,64")
     g.add_argument("--threads", type=int_arg(1), default=1, help="torch CPU threads")
 
     g = p.add_argument_group("normalisation (matbp_envs.envs.wrappers)")
     g.add_argument("--obs-norm", choices=OBS_MODES, default="log", help="AoI transform")
     g.add_argument("--reward-norm", choices=REWARD_MODES, default="bound", help="reward transform")
-    g.add_argument("--reward-knee", type=_knee, default=10.0, help="knee of the 'bound' reward (or none)")
+    g.add_argument("--reward-knee", type=optional_arg(float_arg(0.0, open_lo=True)), default=10.0, help="knee of the 'bound' reward (or none)")
 
     g = p.add_argument_group("output")
     g.add_argument("--out", default="runs/scheduling_ppo/model", help="model path (OUT.zip + OUT.json)")
