@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from matbp_envs.model import check_int
+
 __all__ = ["channel_rng", "scheduler_rng", "noise_rng", "run_streams", "RawStream", "as_raw_stream",
            "uniform_from_raw"]
 
@@ -44,8 +46,10 @@ class RawStream:
 
     def __init__(self, generators, width: int, block: int = 32):
         self.generators = list(generators)
-        self.width = int(width)
-        self.block = int(block)
+        if not all(isinstance(g, np.random.Generator) for g in self.generators):
+            raise TypeError("generators must be numpy Generators (one per run)")
+        self.width = check_int("width", width, 1)
+        self.block = check_int("block", block, 1)
         self._buf = np.empty((self.n_runs, self.block, self.width), dtype=np.uint64)
         self._positions = np.full(self.n_runs, self.block, dtype=np.int64)
 

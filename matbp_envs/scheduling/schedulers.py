@@ -24,7 +24,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from matbp_envs.core.streams import as_raw_stream
-from matbp_envs.model import Network
+from matbp_envs.model import Network, check_int
 from matbp_envs.scheduling.aoi import cost, default_max_age
 from matbp_envs.scheduling.relaxed import relaxed_solution
 from matbp_envs.scheduling.whittle import whittle_index
@@ -53,8 +53,10 @@ class Scheduler:
     enforces_capacity = True
 
     def __init__(self, network: Network, max_age: int | None = None):
+        if not isinstance(network, Network):
+            raise TypeError(f"network must be a Network (see make_network), got {network!r}")
         self.network = network
-        self.max_age = default_max_age(network.types) if max_age is None else int(max_age)
+        self.max_age = default_max_age(network.types) if max_age is None else check_int("max_age", max_age, 1)
         self.type_index = network.type_index
         self._offset = self.type_index * (self.max_age + 1)
 
