@@ -179,11 +179,16 @@ def test_relaxed_chain_matches_simulated_ages():
     for j, t in enumerate(net.types):
         exact = relaxed_delivery_moments(t, 0.2, int(sol.thresholds[j]),
                                          float(sol.boundary_prob[j]), T)
-        sim = delivery_moments_from_ages(t, ages[:, net.type_index == j])
-        tailD, tailE = exact.D[10:].mean(), exact.E[10:].mean()
-        assert sim.D[10:].mean() == pytest.approx(tailD, rel=0.02)
-        assert sim.E[10:].mean() == pytest.approx(tailE, rel=0.02)
-        np.testing.assert_allclose(sim.D[:3], exact.D[:3], rtol=0.1, atol=1e-3)
+        own = ages[:, net.type_index == j]
+        # batch means over 30 independent groups of 100 replications: tolerance 4 standard errors
+        batches = [delivery_moments_from_ages(t, b) for b in np.array_split(own, 30)]
+        for name in ("D", "E"):
+            per_batch = np.array([getattr(b, name)[10:].mean() for b in batches])
+            se = per_batch.std(ddof=1) / np.sqrt(per_batch.size)
+            assert abs(per_batch.mean() - getattr(exact, name)[10:].mean()) <= 4 * se + 1e-12, name
+            head = np.array([getattr(b, name)[:3] for b in batches])
+            se_head = head.std(axis=0, ddof=1) / np.sqrt(head.shape[0])
+            assert np.all(np.abs(head.mean(axis=0) - getattr(exact, name)[:3]) <= 4 * se_head + 1e-12), name
     # moments= plugs simulated ages into the measurement
     moms = lambda n: [delivery_moments_from_ages(t, ages[:, n.type_index == j])
                       for j, t in enumerate(n.types)]
