@@ -12,7 +12,7 @@ import numpy as np
 from matbp_envs.model import PRESETS, Network, make_network
 
 __all__ = ["Parser", "int_arg", "float_arg", "int_list_arg", "float_list_arg", "optional_arg",
-           "add_network_flags", "network_from_args"]
+           "add_network_flags", "check_network_flags", "network_from_args"]
 
 
 class Parser(argparse.ArgumentParser):
@@ -97,6 +97,17 @@ def add_network_flags(p: argparse.ArgumentParser, n_agents: int = 100) -> None:
     g.add_argument("--capacity", type=int_arg(1), help="C (default: round(0.25 N))")
     g.add_argument("--capacity-ratio", type=float_arg(), help="alpha with C = round(alpha N)")
     g.add_argument("--erasure", type=float_arg(), default=0.2, help="erasure probability p")
+
+
+def check_network_flags(p: argparse.ArgumentParser, args, default_ratio: float | None = None) -> None:
+    """Cross-flag checks of the network flags (one-line errors); ``default_ratio`` sets alpha when
+    neither --capacity nor --capacity-ratio is given."""
+    if args.capacity is not None and args.capacity_ratio is not None:
+        p.error("give --capacity or --capacity-ratio, not both")
+    if default_ratio is not None and args.capacity is None and args.capacity_ratio is None:
+        args.capacity_ratio = default_ratio
+    if args.erasure >= 1.0:
+        p.error(f"--erasure must be in [0, 1), got {args.erasure}")
 
 
 def network_from_args(args, n_agents: int | None = None) -> Network:

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from matbp_envs.cli_args import (Parser, add_network_flags, float_arg, float_list_arg, int_arg,
+from matbp_envs.cli_args import (Parser, add_network_flags, check_network_flags, float_arg, float_list_arg, int_arg,
                                   int_list_arg, network_from_args, optional_arg)
 
 
@@ -120,12 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def check_args(p: argparse.ArgumentParser, args) -> None:
     """Cross-flag checks (one-line errors, exit status 2)."""
-    if args.capacity is not None and args.capacity_ratio is not None:
-        p.error("give --capacity or --capacity-ratio, not both")
-    if args.capacity is None and args.capacity_ratio is None:
-        args.capacity_ratio = 0.45
-    if args.erasure >= 1.0:
-        p.error(f"--erasure must be in [0, 1), got {args.erasure}")
+    check_network_flags(p, args, default_ratio=0.45)
     if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
         p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
     if args.num_cpus > args.num_vec_envs:

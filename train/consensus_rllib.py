@@ -36,7 +36,7 @@ import time
 
 import numpy as np
 
-from matbp_envs.cli_args import (Parser, add_network_flags, float_arg, float_list_arg, int_arg,
+from matbp_envs.cli_args import (Parser, add_network_flags, check_network_flags, float_arg, float_list_arg, int_arg,
                                   optional_arg)
 
 
@@ -80,12 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def check_args(p, args) -> None:
-    if args.capacity is not None and args.capacity_ratio is not None:
-        p.error("give --capacity or --capacity-ratio, not both")
-    if args.capacity is None and args.capacity_ratio is None:
-        args.capacity_ratio = 0.45
-    if args.erasure >= 1.0:
-        p.error(f"--erasure must be in [0, 1), got {args.erasure}")
+    check_network_flags(p, args, default_ratio=0.45)
     if args.minibatch_size > args.train_batch_size:
         p.error(f"--minibatch-size {args.minibatch_size} exceeds --train-batch-size {args.train_batch_size}")
     if importlib.util.find_spec("ray") is None or importlib.util.find_spec("ray.rllib") is None:

@@ -20,7 +20,7 @@ import sys
 import time
 from pathlib import Path
 
-from matbp_envs.cli_args import (Parser, add_network_flags, float_arg, int_arg, int_list_arg,
+from matbp_envs.cli_args import (Parser, add_network_flags, check_network_flags, float_arg, int_arg, int_list_arg,
                                   network_from_args, optional_arg)
 
 
@@ -76,10 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _check_args(p: argparse.ArgumentParser, args) -> None:
-    if args.capacity is not None and args.capacity_ratio is not None:
-        p.error("give --capacity or --capacity-ratio, not both")
-    if args.erasure >= 1.0:
-        p.error(f"--erasure must be in [0, 1), got {args.erasure}")
+    check_network_flags(p, args)
     if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
         p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
     for mod in ("stable_baselines3", "torch"):

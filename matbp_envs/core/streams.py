@@ -10,8 +10,7 @@ import numpy as np
 
 from matbp_envs.model import check_int
 
-__all__ = ["channel_rng", "scheduler_rng", "noise_rng", "run_streams", "RawStream", "as_raw_stream",
-           "uniform_from_raw"]
+__all__ = ["channel_rng", "scheduler_rng", "noise_rng", "run_streams", "RawStream", "as_raw_stream"]
 
 
 def channel_rng(seed: int | None) -> np.random.Generator:
@@ -85,8 +84,3 @@ def as_raw_stream(rngs, width: int) -> RawStream:
             raise ValueError(f"stream gives {rngs.width} draws per run and slot, {width} needed")
         return rngs
     return RawStream(rngs, width, block=1)
-
-
-def uniform_from_raw(raw: np.ndarray) -> np.ndarray:
-    """Uniform floats in [0, 1) from raw 64-bit draws (53 bits kept)."""
-    return (raw >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)

@@ -35,7 +35,7 @@ import numpy as np
 
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
 from matbp_envs.evaluation.sidecar import (model_path, network_from_dict, network_to_dict, package_versions,
-                                           read_sidecar_json, same_network, sb3_algorithm, sidecar_path,
+                                           read_sidecar_json, sb3_algorithm, sidecar_path, trained_network,
                                            write_json)
 from matbp_envs.model import Network
 
@@ -168,18 +168,7 @@ def load_sb3_controller(path, network: Network | None = None, horizon: int | Non
     if not zip_path.is_file():
         raise ValueError(f"no SB3 model at {zip_path}")
     meta = read_consensus_sidecar(zip_path)
-    trained = meta["network"]
-    if network is None:
-        network = network_from_dict(trained)
-    else:
-        n_trained, k_trained = sum(trained["counts"]), len(trained["types"])
-        if (network.n_agents, network.n_types) != (n_trained, k_trained):
-            raise ValueError(f"the controller was trained on {trained.get('describe', 'another network')}: "
-                             f"it needs N = {n_trained} agents of {k_trained} types, got "
-                             f"{network.describe()}")
-        if not same_network(network_to_dict(network), trained):
-            warnings.warn(f"evaluating a controller trained on {trained.get('describe', 'another network')}"
-                          f" on {network.describe()}", stacklevel=2)
+    network = trained_network(meta, network, "controller")
     model = sb3_algorithm(meta.get("algorithm", "PPO")).load(str(zip_path), device=device)
     return SB3Controller(model, network, meta, horizon, name=f"sb3:{path}")
 

@@ -22,14 +22,13 @@ ages, so the harness and the CLI evaluate it exactly like MATB-P or the Whittle 
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from matbp_envs.evaluation.sidecar import (model_path, network_from_dict, network_to_dict, package_versions,
-                                           read_sidecar_json, same_network, sb3_algorithm, sidecar_path,
+                                           read_sidecar_json, sb3_algorithm, sidecar_path, trained_network,
                                            write_json)
 from matbp_envs.model import Network
 from matbp_envs.scheduling.schedulers import Scheduler
@@ -104,16 +103,7 @@ def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None
     if not zip_path.is_file():
         raise ValueError(f"no SB3 model at {zip_path}")
     meta = read_sidecar(zip_path)
-    trained = meta["network"]
-    if network is None:
-        network = network_from_dict(trained)
-    elif (network.n_agents, network.n_types) != (sum(trained["counts"]), len(trained["types"])):
-        raise ValueError(f"the policy was trained on {trained.get('describe', 'another network')}: it "
-                         f"needs N = {sum(trained['counts'])} agents of {len(trained['types'])} types, got "
-                         f"{network.describe()} (observation shape mismatch)")
-    elif not same_network(network_to_dict(network), trained):
-        warnings.warn(f"evaluating a policy trained on {trained.get('describe', 'another network')} on "
-                      f"{network.describe()}", stacklevel=2)
+    network = trained_network(meta, network, "policy")
     model = sb3_algorithm(meta.get("algorithm", "PPO")).load(str(zip_path), device=device)
     return SB3Scheduler(model, network, meta, max_age, name=f"sb3:{path}")
 

@@ -11,7 +11,8 @@ import numpy as np
 from matbp_envs.model import AgentType, Network
 
 __all__ = ["network_to_dict", "network_from_dict", "same_network", "model_path", "sidecar_path",
-           "package_versions", "write_json", "read_sidecar_json", "sb3_algorithm"]
+           "package_versions", "write_json", "read_sidecar_json", "sb3_algorithm",
+           "trained_network"]
 
 _TYPE_FIELDS = ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov")
 
@@ -94,6 +95,24 @@ def read_sidecar_json(path, fmt: str, writer: str, hint: str = "") -> dict[str, 
     if data.get("format") != fmt:
         raise ValueError(f"sidecar {side} has format {data.get('format')!r}, expected {fmt!r}{hint}")
     return data
+
+
+def trained_network(meta: dict[str, Any], network: Network | None, what: str) -> Network:
+    """The network to evaluate a loaded model on: the training one by default; another one must
+    have the same N and number of types (ValueError), and differs with a warning."""
+    import warnings
+
+    trained = meta["network"]
+    if network is None:
+        return network_from_dict(trained)
+    described = trained.get("describe", "another network")
+    n_trained, k_trained = sum(trained["counts"]), len(trained["types"])
+    if (network.n_agents, network.n_types) != (n_trained, k_trained):
+        raise ValueError(f"the {what} was trained on {described}: it needs N = {n_trained} agents of "
+                         f"{k_trained} types, got {network.describe()} (observation shape mismatch)")
+    if not same_network(network_to_dict(network), trained):
+        warnings.warn(f"evaluating a {what} trained on {described} on {network.describe()}", stacklevel=3)
+    return network
 
 
 def sb3_algorithm(name: str):
