@@ -6,11 +6,10 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from matbp_envs.cli import main
-from matbp_envs.model import make_network
-from matbp_envs.scheduling.relaxed import relaxed_solution
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -21,13 +20,128 @@ def run(capsys, *argv):
     return code, out.out, out.err
 
 
-def test_bound_json_matches_the_solver(capsys):
+def paper_direct_tables(p, K=60, terms=300):
+    """c(0..K) and S(0..K) of the three paper types from the defining sums.
+
+    w(tau) = sum_{l<tau} A^(2l) C_W, c = tau w, S(k) = sum_{t<k} c(t) + sum_{j<terms} p^j c(k+j);
+    the truncated tail is below (p A^2)^terms <= 0.27^300 relative.
+    """
+    out = []
+    for A in (0.5, 1.0, 1.15):
+        c = np.zeros(K + terms + 1)
+        w = 0.0
+        for tau in range(1, c.size):
+            w += 5.0 * A ** (2 * (tau - 1))
+            c[tau] = tau * w
+        prefix = np.concatenate(([0.0], np.cumsum(c)))
+        pw = p ** np.arange(terms)
+        out.append((c, np.array([prefix[k] + pw @ c[k:k + terms] for k in range(K + 1)])))
+    return out
+
+
+def brute_force_bound(counts, C, p):
+    """LB, lam*, thresholds, boundary probabilities, rates and costs, without the solver.
+
+    The dual g(lam) = (1/N)[sum_i N_i min_k J_i(k; lam) - lam C] is concave and piecewise
+    linear, so its maximum sits at a crossing of two lines J_i(k; .) = J_i(k'; .): evaluate g
+    at every crossing. At lam* a type whose minimiser is unique uses it (eta = 1); a type with
+    two minimisers k < k+1 attempts w.p. eta at tau = k, eta fixed by sum_i N_i rate_i = C with
+    the renewal rate 1 / ((1-p)(k + 1 + (1 - eta(1-p))/(1-p))).
+    """
+    a = 1.0 / (1.0 - p)
+    tables = paper_direct_tables(p)
+    K = tables[0][1].size - 1
+    ks = np.arange(K + 1)
+    i, j = np.triu_indices(K + 1, 1)
+    lams = np.unique(np.concatenate(
+        [[0.0]] + [(S[j] * (i + a) - S[i] * (j + a)) / (a * (j - i)) for _, S in tables]))
+    lams = lams[lams >= 0]
+    N = sum(counts)
+    g = -lams * C
+    for (_, S), n in zip(tables, counts):
+        g = g + n * ((S[None, :] + lams[:, None] * a) / (ks[None, :] + a)).min(axis=1)
+    g /= N
+    lam = lams[np.argmax(g)]
+    kappa, eta, rate, cost, mixing = [], [], [], [], None
+    for t, (c, S) in enumerate(tables):
+        J = (S + lam * a) / (ks + a)
+        best = np.flatnonzero(J <= J.min() * (1 + 1e-12))
+        assert best.max() < K - 5 and best.size <= 2
+        kappa.append(int(best[0]))
+        if best.size == 2:
+            mixing = t
+        eta.append(1.0)
+    rate = [1.0 / (1.0 + k * (1.0 - p)) for k in kappa]
+    if mixing is not None:
+        k = kappa[mixing]
+        need = (C - sum(n * r for t, (n, r) in enumerate(zip(counts, rate)) if t != mixing)) / counts[mixing]
+        length = 1.0 / ((1.0 - p) * need)          # cycle length k + 1 + (1 - eta(1-p)) a
+        eta[mixing] = (1.0 - (length - k - 1) / a) / (1.0 - p)
+        rate[mixing] = need
+    for t, (c, _) in enumerate(tables):
+        k, e = kappa[t], eta[t]
+        miss = 1.0 - e * (1.0 - p)                 # P(no delivery at tau = k)
+        tail = sum(p ** m * c[k + 1 + m] for m in range(300 - 2))
+        cycle = c[:k + 1].sum() + miss * tail
+        cost.append(cycle / (k + 1 + miss * a))
+    return float(g.max()), float(lam), kappa, eta, rate, cost
+
+
+def parse_bound_text(out):
+    head = re.search(r"lower bound LB = (\S+) \(cost per agent and slot\), lambda\* = (\S+)", out)
+    rows = re.findall(r"^\s*(A=\S+)\s+(\d+)\s+(\d+)\s+(\S+)\s+(\S+)\s+(\S+)\s*$", out, re.M)
+    return float(head.group(1)), float(head.group(2)), rows
+
+
+def test_bound_against_brute_force_dual(capsys):
+    lb, lam, kappa, eta, rate, cost = brute_force_bound((34, 33, 33), 25, 0.2)
+    assert 0.0 < eta[2] < 1.0 and eta[:2] == [1.0, 1.0]   # one type randomises its boundary
     code, out, _ = run(capsys, "bound", "--n-agents", "100", "--capacity", "25", "--erasure", "0.2", "--json")
     assert code == 0
     data = json.loads(out)
-    sol = relaxed_solution(make_network(100, capacity=25, erasure_prob=0.2))
-    assert data["lower_bound"] == pytest.approx(sol.lower_bound)
-    assert [t["threshold"] for t in data["types"]] == sol.thresholds.tolist()
+    # measured: LB and lam* agree to 4e-16, eta to 5e-15, rates and costs to 1e-16: rounding
+    # only (the series' truncation is far below), so 1e-12 leaves room for other platforms
+    assert data["lower_bound"] == pytest.approx(lb, rel=1e-12)
+    assert data["multiplier"] == pytest.approx(lam, rel=1e-12)
+    assert [t["agents"] for t in data["types"]] == [34, 33, 33]      # largest remainder of 100/3
+    assert [t["threshold"] for t in data["types"]] == kappa
+    np.testing.assert_allclose([t["boundary_prob"] for t in data["types"]], eta, rtol=1e-12)
+    np.testing.assert_allclose([t["attempt_rate"] for t in data["types"]], rate, rtol=1e-12)
+    np.testing.assert_allclose([t["relaxed_cost"] for t in data["types"]], cost, rtol=1e-12)
+    # the table prints the same numbers, rounded to its formats (.6g, .4f)
+    code, out, _ = run(capsys, "bound", "--n-agents", "100", "--capacity", "25", "--erasure", "0.2")
+    assert code == 0
+    lb_text, lam_text, rows = parse_bound_text(out)
+    assert lb_text == pytest.approx(lb, rel=5e-6) and lam_text == pytest.approx(lam, rel=5e-6)
+    assert [r[0] for r in rows] == ["A=0.5", "A=1", "A=1.15"]
+    for r, n, k, e, rt, c in zip(rows, (34, 33, 33), kappa, eta, rate, cost):
+        assert (int(r[1]), int(r[2])) == (n, k)
+        np.testing.assert_allclose([float(x) for x in r[3:]], [e, rt, c], rtol=0, atol=5e-5)
+
+
+def test_bound_of_an_exact_fit_by_hand(capsys):
+    """N = 10, C = 5, p = 0, paper types: c(1) = 1 * w(1) = C_W = 5 for every type.
+
+    Threshold 1 (attempt at tau >= 1, always delivered) is a 2-slot cycle 0 -> 1 -> 0: rate 1/2
+    per agent, 10 * 1/2 = C exactly, cost (c(0) + c(1)) / 2 = 2.5, and no randomisation. It is
+    optimal on lam in [W(0), min W(1)] = [5, 20]: with p = 0, J(k; lam) = (sum_{t<=k} c(t) + lam)
+    / (k + 1), J(0) = J(1) at lam = 5, and J(1) = J(2) at lam = 20 for A = 0.5 (c(2) = 2 * 6.25).
+    There g(lam) = (5 + lam)/2 - lam C/N = 2.5: LB = 2.5.
+    """
+    code, out, _ = run(capsys, "bound", "--n-agents", "10", "--capacity", "5", "--erasure", "0", "--json")
+    assert code == 0
+    data = json.loads(out)
+    assert data["lower_bound"] == pytest.approx(2.5, rel=1e-12)
+    assert 5.0 - 1e-9 <= data["multiplier"] <= 20.0 + 1e-9
+    for t in data["types"]:
+        assert (t["threshold"], t["boundary_prob"]) == (1, 1.0)
+        assert t["attempt_rate"] == pytest.approx(0.5, rel=1e-12)
+        assert t["relaxed_cost"] == pytest.approx(2.5, rel=1e-12)
+    code, out, _ = run(capsys, "bound", "--n-agents", "10", "--capacity", "5", "--erasure", "0")
+    lb_text, lam_text, rows = parse_bound_text(out)
+    assert code == 0 and lb_text == 2.5 and 5.0 <= lam_text <= 20.0
+    assert [(r[0], int(r[1]), int(r[2])) for r in rows] == [("A=0.5", 4, 1), ("A=1", 3, 1), ("A=1.15", 3, 1)]
+    assert all([float(x) for x in r[3:]] == [1.0, 0.5, 2.5] for r in rows)
 
 
 def test_evaluate_scheduling_json_contract(capsys):
