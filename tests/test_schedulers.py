@@ -10,9 +10,9 @@ import pytest
 from hypothesis import given, settings, strategies as st
 from scipy import stats
 
-from matbp_envs import SCHEDULERS, make_network, make_scheduler, relaxed_solution, whittle_index
+from matbp_envs import SCHEDULERS, make_network, make_scheduler, relaxed_solution
 from matbp_envs.core.scheduling import SchedulingModel, select_attempts
-from matbp_envs.scheduling.aoi import cost, default_max_age
+from matbp_envs.scheduling.aoi import default_max_age
 
 ALL = sorted(SCHEDULERS)
 
@@ -163,19 +163,71 @@ def test_greedy_age_picks_largest_ages(net):
         assert sorted(age[r, sent[r]]) == sorted(age[r])[-net.capacity:]
 
 
-@pytest.mark.parametrize("name, value", [
-    ("greedy-cost", lambda net, age: np.stack([cost(net.types[i], age[:, j])
-                                               for j, i in enumerate(net.type_index)], axis=1)),
-    ("whittle", lambda net, age: np.stack([
-        whittle_index(net.types[i], net.erasure_prob, 60)[age[:, j]]
-        for j, i in enumerate(net.type_index)], axis=1)),
-])
-def test_index_schedulers_pick_largest_value(net, name, value):
+def direct_c(t, n):
+    """c(0..n-1) = tau w(tau), w(tau) = sum_{l<tau} tr((A^l)^T A^l C_W), from the defining sum."""
+    w, P, out = 0.0, np.eye(t.state_dim), np.zeros(n)
+    for tau in range(1, n):
+        w += np.trace(P.T @ P @ t.C_W)
+        P = t.A @ P
+        out[tau] = tau * w
+    return out
+
+
+def whittle_by_definition(c, p, n_index):
+    """W(0..n_index-1) as defined: the price lam at which attempting and waiting tie at tau.
+
+    Single agent, average cost c(tau) + lam a, ages 0..M (M = c.size - 1 keeps its age when it
+    waits). Parametric policy iteration: on a stretch of prices the optimal policy is fixed and
+    its relative values h (h(0) = 0) are affine in lam; Q(s, 1) - Q(s, 0) = lam - (1-p) h(s+1)
+    is then affine too, and the next price where it reaches 0 for an attempting state s is where
+    s turns to waiting: its index. No threshold structure and no renewal formula is used.
+    """
+    M = c.size - 1
+    nxt = np.minimum(np.arange(M + 1) + 1, M)
+    attempt = np.ones(M + 1, bool)   # optimal at lam = 0: h increases with the age
+    W = np.full(n_index, np.nan)
+    lam = 0.0
+    while np.isnan(W).any():
+        P = np.zeros((M + 1, M + 1))
+        P[np.arange(M + 1), nxt] = np.where(attempt, p, 1.0)
+        P[attempt, 0] += 1.0 - p
+        L = np.eye(M + 1) - P
+        L[:, 0] = 1.0                # unknowns (g, h(1), ..., h(M))
+        h0, h1 = np.linalg.solve(L, np.stack([c, attempt.astype(float)], axis=1)).T
+        slope, off = 1.0 - (1.0 - p) * h1[nxt], (1.0 - p) * h0[nxt]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            root = np.where(slope != 0.0, off / slope, np.inf)
+        ahead = root > lam * (1 - 1e-13)
+        turn_off = attempt & (slope > 0) & ahead
+        turn_on = ~attempt & (slope < 0) & ahead
+        cand = np.where(turn_off | turn_on, root, np.inf)
+        cand[M] = np.inf             # the last age keeps attempting (the chain stays unichain)
+        lam = cand.min()
+        flip = cand <= lam * (1 + 1e-12)
+        assert np.isfinite(lam) and not np.any(flip & turn_on), "not indexable"
+        W[np.flatnonzero(flip[:n_index])] = lam
+        attempt &= ~flip
+    return W
+
+
+@pytest.fixture(scope="module")
+def whittle_tables(net):
+    # M = 120: a wait beyond age 60 + j has weight (p A^2)^j <= 0.27^j, 1e-35 at j = 60;
+    # measured against the closed form: 2e-14 relative
+    return [whittle_by_definition(direct_c(t, 121), net.erasure_prob, 61) for t in net.types]
+
+
+@pytest.mark.parametrize("name", ["greedy-cost", "whittle"])
+def test_index_schedulers_pick_largest_value(net, name, request):
+    if name == "greedy-cost":
+        table = [direct_c(t, 61) for t in net.types]
+    else:
+        table = request.getfixturevalue("whittle_tables")
     sched = make_scheduler(name, net)
     rng = np.random.default_rng(8)
     R = 40
     age = rng.integers(0, 61, size=(R, net.n_agents))
-    v = value(net, age)
+    v = np.stack([table[i][age[:, j]] for j, i in enumerate(net.type_index)], axis=1)
     sc = sched.scores(age, rngs(0, R))
     assert np.all(sc > 0)  # everyone requests
     sent = select_attempts(sc, age, net.capacity, rngs(1, R))
@@ -190,7 +242,17 @@ def test_whittle_scores_order_across_types_at_large_ages():
     net = make_network(100, capacity=25)
     sched = make_scheduler("whittle", net)
     cap = sched.max_age
-    W = [whittle_index(t, net.erasure_prob, cap) for t in net.types]
+    p, a, terms = net.erasure_prob, 1.0 / (1.0 - net.erasure_prob), 300
+    W = []
+    for t in net.types:
+        # W(tau) solves J(tau; lam) = J(tau + 1; lam), J(k; lam) = (S(k) + lam a) / (k + a), with
+        # S(k) = sum_{t<k} c(t) + sum_{j<300} p^j c(k+j) summed directly (tail below 0.27^300)
+        c = direct_c(t, cap + 2 + terms)
+        prefix = np.concatenate(([0.0], np.cumsum(c)))
+        pw = p ** np.arange(terms)
+        S = np.array([prefix[k] + pw @ c[k:k + terms] for k in range(cap + 2)])
+        tau = np.arange(cap + 1)
+        W.append((S[1:] * (tau + a) - S[:-1] * (tau + 1 + a)) / a)
     rng = np.random.default_rng(0)
     age = rng.integers(0, cap + 1, size=(20, net.n_agents))
     sc = sched.scores(age, rngs(0, 20))
