@@ -30,12 +30,67 @@ def planar_network(N=12):
     return make_network(N, capacity=3, agent_types=types, counts=(5, N - 5))
 
 
+def riccati_gains(t):
+    """K_1, K_2 of one type from the Riccati recursion iterated to its fixed point (no DARE solver).
+
+    K <- Q + A^T K A - A^T K B (R + B^T K B)^-1 B^T K A from K = Q; K_2 = (R + B^T K B)^-1 B^T,
+    K_1 = K_2 K A.
+    """
+    A, B, Q, R = t.A, t.B, t.Q, t.R
+    K = Q.copy()
+    for _ in range(100_000):
+        new = Q + A.T @ K @ A - A.T @ K @ B @ np.linalg.solve(R + B.T @ K @ B, B.T @ K @ A)
+        done = np.abs(new - K).max() <= 1e-15 * np.abs(new).max()
+        K = new
+        if done:
+            break
+    else:
+        raise AssertionError("the Riccati recursion did not settle")
+    K_2 = np.linalg.solve(R + B.T @ K @ B, B.T)
+    return K_2 @ K @ A, K_2
+
+
+def mfe_by_picard(net, horizon, extra=200):
+    """Gains, co-states g_k (k = 0..horizon+1) and type means xbar_k from the defining equations.
+
+    On a long window L = horizon + extra with mu_j = 0 beyond L: g_k = A_cl^T g_{k+1} - Q mu_k
+    (that is, g_k = -sum_{j>=k} (A_cl^T)^(j-k) Q mu_j), xbar_{k+1} = A_cl xbar_k - B K_2 g_{k+1},
+    xbar_0 = x0_mean, mu_k = sum_phi P(phi) xbar^phi_k with P = counts / N, iterated from mu = 0
+    to its fixed point. The truncation reaches slot horizon + 1 damped by rho(A_cl)^extra (0.88^200
+    for the paper types); measured against the solver: 6e-14 relative.
+    """
+    w = np.array(net.counts) / net.n_agents
+    K1, K2 = map(np.stack, zip(*[riccati_gains(t) for t in net.types]))
+    A, B, Q = (np.stack([getattr(t, f) for t in net.types]) for f in ("A", "B", "Q"))
+    x0 = np.stack([t.x0_mean for t in net.types])
+    Acl, BK2 = A - B @ K1, B @ K2
+    L = horizon + extra
+    mu = np.zeros((L + 1, x0.shape[1]))
+    for _ in range(10_000):
+        g = np.zeros((L + 2,) + x0.shape)
+        Qmu = np.einsum("pij,kj->kpi", Q, mu)
+        for k in range(L, -1, -1):
+            g[k] = np.einsum("pji,pj->pi", Acl, g[k + 1]) - Qmu[k]
+        xbar = np.empty((L + 1,) + x0.shape)
+        xbar[0] = x0
+        for k in range(L):
+            xbar[k + 1] = np.einsum("pij,pj->pi", Acl, xbar[k]) - np.einsum("pij,pj->pi", BK2, g[k + 1])
+        new = np.einsum("p,kpi->ki", w, xbar)
+        step = np.abs(new - mu).max()
+        mu = new
+        if step < 1e-14:
+            break
+    else:
+        raise AssertionError("the MF iteration did not settle")
+    return K1, K2, g[:horizon + 2], xbar[:horizon + 1]
+
+
 @pytest.mark.parametrize("net", [make_network(30, capacity=9), planar_network()],
                          ids=["paper", "planar"])
 def test_batched_equals_per_agent_and_formula(net):
     T = 20
     ctrl = make_controller("mfe", net, T)
-    eq = ctrl.equilibrium
+    K1, K2, g, _ = mfe_by_picard(net, T)
     rng = np.random.default_rng(1)
     n, m = net.types[0].state_dim, net.types[0].control_dim
     z = rng.normal(size=(3, net.n_agents, n))
@@ -45,9 +100,9 @@ def test_batched_equals_per_agent_and_formula(net):
         U = ctrl.control(z, age, k)
         assert U.shape == (3, net.n_agents, m)
         for i, phi in enumerate(net.type_index):
-            g = eq.gains[phi]
-            expect = -(g.K_1 @ z[:, i].T).T - g.K_2 @ eq.g[k + 1, phi]
-            np.testing.assert_allclose(U[:, i], expect, atol=1e-12)
+            expect = -(K1[phi] @ z[:, i].T).T - K2[phi] @ g[k + 1, phi]
+            # measured: 1e-14 (paper) and 7e-14 (planar), with |U| up to 7
+            np.testing.assert_allclose(U[:, i], expect, rtol=0, atol=1e-12)
             np.testing.assert_allclose(ctrl.act_one(z[1, i], phi, k), U[1, i], atol=1e-12)
 
 
@@ -115,7 +170,6 @@ def test_mfe_means_follow_xbar_under_any_schedule():
     net = make_network(6, capacity=2, agent_types=paper_types())
     T, R = 25, 4000
     ctrl = make_controller("mfe", net, T)
-    eq = ctrl.equilibrium
     rng = np.random.default_rng(3)
     ti = net.type_index
     A = np.array([t.A[0, 0] for t in net.types])[ti]
@@ -135,7 +189,7 @@ def test_mfe_means_follow_xbar_under_any_schedule():
         U = ctrl.control(Z[..., None], np.zeros((R, 6), int), k)[..., 0]
         X = A * X + B * U + np.sqrt(cw) * rng.normal(size=(R, 6))
         Zprev, Uprev = Z, U
-    expect = eq.xbar[:, ti, 0]
+    expect = mfe_by_picard(net, T)[3][:, ti, 0]
     z = np.abs(means - expect) / se
     assert z.max() < 5.0            # 156 correlated comparisons
     assert se.max() < 0.15          # resolves the means (which start at +-5) to ~3 %
