@@ -176,12 +176,14 @@ def test_relaxed_chain_matches_simulated_ages():
     T = 40
     ages, _ = _simulate_relaxed_ages(net, T, 3000, 5)
     sol = relaxed_solution(net)
+    groups = []
     for j, t in enumerate(net.types):
         exact = relaxed_delivery_moments(t, 0.2, int(sol.thresholds[j]),
                                          float(sol.boundary_prob[j]), T)
         own = ages[:, net.type_index == j]
         # batch means over 30 independent groups of 100 replications: tolerance 4 standard errors
         batches = [delivery_moments_from_ages(t, b) for b in np.array_split(own, 30)]
+        groups.append(batches)
         for name in ("D", "E"):
             per_batch = np.array([getattr(b, name)[10:].mean() for b in batches])
             se = per_batch.std(ddof=1) / np.sqrt(per_batch.size)
@@ -192,9 +194,18 @@ def test_relaxed_chain_matches_simulated_ages():
     # moments= plugs simulated ages into the measurement
     moms = lambda n: [delivery_moments_from_ages(t, ages[:, n.type_index == j])
                       for j, t in enumerate(n.types)]
-    a = exploitability(net, (30,), T, information="decoder", moments=moms)
-    b = exploitability(net, (30,), T, information="decoder")
-    np.testing.assert_allclose(a.epsilon, b.epsilon, rtol=0.05)
+    eq = mean_field_equilibrium(net, T)
+    a = exploitability(net, (30,), T, information="decoder", moments=moms, equilibrium=eq)
+    b = exploitability(net, (30,), T, information="decoder", equilibrium=eq)
+    # eps is affine in the moments (fixed policies, certainty equivalence), so the pooled eps is
+    # the mean of the 30 groups' eps: its standard error sets the tolerance (measured: the gap is
+    # 0.2 to 0.9 standard errors, 1e-5 to 2.5e-4 relative)
+    per_group = np.array([exploitability(net, (30,), T, information="decoder", equilibrium=eq,
+                                         moments=lambda n, g=g: [groups[j][g] for j in range(3)]
+                                         ).epsilon[0] for g in range(30)])
+    np.testing.assert_allclose(per_group.mean(axis=0), a.epsilon[0], rtol=1e-10)
+    se = per_group.std(axis=0, ddof=1) / np.sqrt(per_group.shape[0])
+    assert np.all(np.abs(a.epsilon[0] - b.epsilon[0]) <= 4 * se), (a.epsilon, b.epsilon, se)
 
 
 # ------------------------------------------------------------------------------ Monte Carlo
