@@ -251,9 +251,20 @@ def test_million_agents_solves():
     sol = relaxed_solution(net)
     assert sol.expected_attempts == pytest.approx(250_000, rel=1e-12)
     assert sol.relaxed_cost == pytest.approx(sol.lower_bound, rel=1e-9)
-    # the per-agent problem depends on N only through C/N and the shares
-    small = relaxed_solution(make_network(300, capacity_ratio=0.25, agent_types=types))
-    assert sol.lower_bound == pytest.approx(small.lower_bound, rel=1e-2)
+    # The per-agent problem depends on N only through C/N (0.25 for both) and the shares s
+    # (333334/10^6 against 1/3). LB(s) = max_lam [sum_i s_i J*_i(lam) - lam C/N] is a maximum of
+    # functions affine in s, so LB(s') - LB(s) lies between (s' - s) . J*(lam*(s)) and
+    # (s' - s) . J*(lam*(s')), J*_i(lam) = min_k J_i(k; lam) from the direct series (measured:
+    # both ends within 1.2e-15 of the difference, -1.8e-5).
+    small_net = make_network(300, capacity_ratio=0.25, agent_types=types)
+    small = relaxed_solution(small_net)
+    a = 1 / (1 - 0.2)
+    tables = [direct_S(t, 0.2, 200) for t in types]
+    j_star = lambda lam: np.array([((S + lam * a) / (np.arange(S.size) + a)).min() for S in tables])
+    ds = np.array(net.counts) / net.n_agents - np.array(small_net.counts) / small_net.n_agents
+    diff = sol.lower_bound - small.lower_bound
+    ends = sorted([ds @ j_star(small.multiplier), ds @ j_star(sol.multiplier)])
+    assert ends[0] - 1e-12 <= diff <= ends[1] + 1e-12, (diff, ends)
 
 
 # --------------------------------------------------------------------------- randomisation
