@@ -14,7 +14,9 @@ import matbp_envs  # noqa: F401  (registers matbp/Scheduling-v0)
 from matbp_envs.core.consensus import NOISE_BLOCK, STATE_BOUND, ConsensusModel, with_initial_state
 from matbp_envs.core.streams import scheduler_rng
 from matbp_envs.envs import consensus_v0
+from matbp_envs.game.controllers import make_controller
 from matbp_envs.model import AgentType, make_network
+from matbp_envs.scheduling.relaxed import relaxed_solution
 from matbp_envs.scheduling.schedulers import make_scheduler
 
 
@@ -464,16 +466,17 @@ def test_with_initial_state_overrides():
         with_initial_state(net, x0_std=1.0, x0_cov=1.0)
     model = ConsensusModel(make_network(n_agents=3000, capacity_ratio=0.1), "matbp", x0_std=2.0)
     x0 = model.reset(seeds=[0]).X[0, :, 0]
-    assert abs(x0[:1000].std() - 2.0) < 0.15 and abs(x0[:1000].mean() - 5.0) < 0.2
+    # 1000 normal draws: standard errors 2/sqrt(1000) of the mean, 2/sqrt(2 * 999) of the std
+    assert abs(x0[:1000].std() - 2.0) < 4 * 2.0 / np.sqrt(2 * 999)
+    assert abs(x0[:1000].mean() - 5.0) < 4 * 2.0 / np.sqrt(1000)
 
 
 def test_mfe_controller_drives_the_core():
-    mod = pytest.importorskip("matbp_envs.game.controllers")
     net = make_network(n_agents=60, capacity_ratio=0.45, erasure_prob=0.2)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        mfe = mod.make_controller("mfe", net, 40)
-    zero = mod.make_controller("zero", net, 40)
+        mfe = make_controller("mfe", net, 40)
+    zero = make_controller("zero", net, 40)
     model = ConsensusModel(net, "matbp")
     c_mfe = model.rollout(mfe, 40, seeds=range(20)).mean_cost
     c_zero = model.rollout(zero, 40, seeds=range(20)).mean_cost
@@ -490,6 +493,26 @@ def test_scheduler_objects_are_checked_and_relaxed_ignores_the_capacity():
         ConsensusModel(net, 42)
     model = ConsensusModel(net, "relaxed")
     assert model.scheduling.capacity is None
-    res = model.rollout(Linear(net), 200, seeds=range(4))
+    burn_in, horizon, runs = 200, 400, 24
+    res = model.rollout(Linear(net), horizon, seeds=range(runs), burn_in=burn_in)
     assert res.max_attempts > net.capacity  # the relaxed policy meets C only on average
-    assert abs(res.attempts_per_slot.mean() - net.capacity) < 0.15 * net.capacity
+    # Every agent starts at age 0, so the population starts in step and de-phases slowly (the A=0.5
+    # type's cycle is 36 slots long and varies by 0.56 slots): the expected attempts over the
+    # window come from the exact age chain, not from C.
+    sol = relaxed_solution(net)
+    p, slots = net.erasure_prob, burn_in + horizon
+    expected = np.zeros(slots)
+    for n, kappa, eta in zip(net.counts, sol.thresholds, sol.boundary_prob):
+        ages = np.arange(slots + 1)
+        attempt = np.where(ages > kappa, 1.0, np.where(ages == kappa, eta, 0.0))
+        dist = np.zeros(slots + 1)
+        dist[0] = 1.0
+        for k in range(slots):
+            expected[k] += n * dist @ attempt
+            sent = dist * attempt * (1 - p)
+            dist = np.concatenate(([sent.sum()], (dist - sent)[:-1]))
+    window = expected[burn_in:].mean()
+    # what is left of the transient after the burn-in: 0.09 % of C (0.0036 attempts per slot)
+    assert abs(window - net.capacity) < 1e-3 * net.capacity
+    se = res.attempts_per_slot.std(ddof=1) / np.sqrt(runs)   # measured: 0.0087, gap 0.26 se
+    assert abs(res.attempts_per_slot.mean() - window) <= 4 * se, (res.attempts_per_slot.mean(), window, se)
