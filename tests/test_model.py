@@ -7,7 +7,7 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import assume, given, settings, strategies as st
 
 from matbp_envs import relaxed_solution
 from matbp_envs.model import AgentType, Network, make_network, paper_types
@@ -219,15 +219,22 @@ def test_largest_remainder_examples(n, shares, expected):
 def test_largest_remainder_property(n, weights):
     total = sum(weights)
     shares = [w / total for w in weights]
-    if not math.isclose(sum(shares), 1.0, rel_tol=0, abs_tol=1e-9):
-        return
+    # at most 6 rounded quotients: their sum is within 1e-15 of 1, inside make_network's 1e-9
+    assume(math.isclose(sum(shares), 1.0, rel_tol=0, abs_tol=1e-9))
     net = make_network(n_agents=n, capacity=1, agent_types=_types(shares))
     assert sum(net.counts) == n
-    assert all(abs(c - s * n) < 1 for c, s in zip(net.counts, shares))
-    # Exact ties in Fractions may differ from float ties only when remainders tie in floats:
-    # compare where the exact remainders are distinct.
+    # Against the exact quotas: each type gets its floor or one more, and the extra agents go to
+    # remainders at least as large as every remainder left out. Exact ties may be broken either
+    # way by the floats; distinct remainders differ by >= 1/total, far above float error, so
+    # where they are distinct this is the largest-remainder apportionment itself.
     exact = [Fraction(w, total) * n for w in weights]
-    fracs = [e - math.floor(e) for e in exact]
+    floors = [math.floor(e) for e in exact]
+    extra = [c - f for c, f in zip(net.counts, floors)]
+    assert set(extra) <= {0, 1}
+    fracs = [e - f for e, f in zip(exact, floors)]
+    given_one = [f for f, x in zip(fracs, extra) if x]
+    left_out = [f for f, x in zip(fracs, extra) if not x]
+    assert not given_one or not left_out or min(given_one) >= max(left_out)
     if len(set(fracs)) == len(fracs):
         assert net.counts == largest_remainder(n, [Fraction(w, total) for w in weights])
 
