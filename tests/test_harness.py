@@ -2,10 +2,12 @@
 
 import csv
 import importlib.util
+import re
 
 import gymnasium as gym
 import numpy as np
 import pytest
+import scipy.stats
 
 import matbp_envs
 from matbp_envs.core.streams import scheduler_rng
@@ -78,9 +80,12 @@ def test_summary_statistics_against_numpy():
     s = summarise(x)
     assert s.mean == pytest.approx(x.mean())
     assert s.median == pytest.approx(np.median(x))
-    assert s.q25 < s.median < s.q75
-    # 95% t interval: 2.0096 = t_{49, 0.975}
-    assert s.ci95 == pytest.approx(2.0096 * x.std(ddof=1) / np.sqrt(50), rel=1e-3)
+    # quartiles by linear interpolation between order statistics: position 0.25 * 49 = 12.25
+    xs = np.sort(x)
+    assert s.q25 == pytest.approx(xs[12] + 0.25 * (xs[13] - xs[12]), rel=1e-12)
+    assert s.q75 == pytest.approx(xs[36] + 0.75 * (xs[37] - xs[36]), rel=1e-12)
+    # 95% t interval: t_{49, 0.975} = 2.009575 (tables), here to 7 digits
+    assert s.ci95 == pytest.approx(2.009575 * x.std(ddof=1) / np.sqrt(50), rel=1e-6)
     assert summarise([1.0]).ci95 is None
     with pytest.raises(ValueError):
         summarise([1.0, np.nan])
@@ -101,10 +106,20 @@ def _rows(path):
 def test_reproduce_quick_writes_csv_png_and_resumes(tmp_path):
     cfg = ReproduceConfig(quick=True, progress=False)
     text = reproduce("fig2-capacity", str(tmp_path), cfg)
-    assert "median" in text
     path = tmp_path / "fig2-capacity.csv"
     rows = _rows(path)
     assert len(rows) == 3 * 8 and {r["seed"] for r in rows} == {str(s) for s in range(8)}
+    # the printed table: per alpha, box-plot statistics and the mean's 95% t interval of the
+    # per-run costs in the CSV, recomputed here (printed to 4 decimals)
+    table = re.findall(r"^\s*(\d\.\d{3})" + r"\s+(-?\d+\.\d{4})" * 5 + r"\s*$", text, re.M)
+    assert [float(r[0]) for r in table] == [0.2, 0.45, 0.7]
+    for alpha, *printed in table:
+        x = np.array([float(r["mean_cost"]) for r in rows if float(r["alpha"]) == float(alpha)])
+        assert x.size == 8
+        q25, median, q75 = np.percentile(x, [25, 50, 75])
+        ci = scipy.stats.t.ppf(0.975, x.size - 1) * x.std(ddof=1) / np.sqrt(x.size)
+        np.testing.assert_allclose([float(v) for v in printed], [median, q25, q75, x.mean(), ci],
+                                   rtol=0, atol=5.1e-5)
     if importlib.util.find_spec("matplotlib") is not None:
         assert (tmp_path / "fig2-capacity.png").exists()
     # interrupt: drop the last point's rows, re-run: only that point is recomputed, same values
@@ -112,7 +127,7 @@ def test_reproduce_quick_writes_csv_png_and_resumes(tmp_path):
         lines = f.readlines()
     with open(path, "w", newline="") as f:
         f.writelines(lines[: 1 + 16])
-    reproduce("fig2-capacity", str(tmp_path), cfg)
+    assert reproduce("fig2-capacity", str(tmp_path), cfg) == text
     again = _rows(path)
     assert sorted(map(tuple, (r.values() for r in again))) == sorted(map(tuple, (r.values() for r in rows)))
 
@@ -125,6 +140,32 @@ def test_workers_give_the_serial_results(tmp_path):
     a = sorted(_rows(tmp_path / "a" / "fig1.csv"), key=key)
     b = sorted(_rows(tmp_path / "b" / "fig1.csv"), key=key)
     assert a == b
+    # the printed table against the CSV: LB, then mean +/- 95% t half-width per policy (3 decimals)
+    lines = re.findall(r"^\s*(\d+)\s+(\d+\.\d{3})((?:\s+\S+ \+/- \S+)+)\s*$", serial, re.M)
+    assert [int(n) for n, _, _ in lines] == [5, 10, 20, 40]
+    gaps = []
+    for n, lb, cells in lines:
+        mine = [r for r in a if int(r["n_agents"]) == int(n)]
+        assert float(lb) == pytest.approx(float(mine[0]["lower_bound"]), abs=5.1e-4)
+        printed = [tuple(map(float, c)) for c in re.findall(r"(\S+) \+/- (\S+)", cells)]
+        assert len(printed) == 5
+        for (mean, ci), policy in zip(printed, ("relaxed", "matbp", "whittle", "matbp-wc", "greedy-cost")):
+            x = np.array([float(r["mean_cost"]) for r in mine if r["policy"] == policy])
+            assert x.size == 3
+            half = scipy.stats.t.ppf(0.975, 2) * x.std(ddof=1) / np.sqrt(3)
+            np.testing.assert_allclose([mean, ci], [x.mean(), half], rtol=0, atol=5.1e-4)
+            if policy == "matbp":
+                gaps.append(x.mean() - float(mine[0]["lower_bound"]))
+    # the fitted decay of MATB-P's gap: least squares of log(gap) on log(N) and on N
+    fit = re.search(r"log-log slope (\S+) \(R\^2 (\S+)\); exponential rate (\S+)/agent \(R\^2 (\S+)\)",
+                    serial)
+    y = np.log(gaps)
+    expect = []
+    for x in (np.log([5, 10, 20, 40]), np.array([5.0, 10, 20, 40])):
+        slope, icpt = np.polyfit(x, y, 1)
+        expect += [slope, 1 - np.var(y - slope * x - icpt) / np.var(y)]
+    printed = np.array([float(v) for v in fit.groups()])
+    assert np.all(np.abs(printed - expect) <= [5.1e-4, 5.1e-4, 5.1e-5, 5.1e-4]), (printed, expect)
 
 
 def test_ray_backend_smoke(tmp_path):
