@@ -6,10 +6,13 @@ from __future__ import annotations
 import importlib.util
 import json
 import pickle
+import re
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
+import scipy.stats
 from pettingzoo.test import parallel_api_test
 
 from matbp_envs.envs import consensus_v0
@@ -312,11 +315,36 @@ def test_train_script_end_to_end(tmp_path, capsys):
                    "--checkpoint-dir", str(tmp_path / "ckpt"), "--checkpoint-freq", "192"])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "gap to MFE" in text and "mfe" in text and "zero" in text
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["format"] == "matbp-sb3-consensus/1" and meta["env"]["horizon"] == 16
     assert meta["normalization"]["action_scale"] == [100.0]
-    assert [r["controller"] for r in meta["evaluation"]["results"]] == ["ppo", "mfe", "zero"]
+    results = meta["evaluation"]["results"]
+    assert [r["controller"] for r in results] == ["ppo", "mfe", "zero"]
+    assert meta["evaluation"]["seeds"] == [10_000, 10_001]
+    # the references' runs are the harness' runs of the same seeds
+    from matbp_envs.evaluation.harness import simulate_consensus
+
+    net = make_network(n_agents=12, capacity_ratio=0.25, erasure_prob=0.2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for r in results[1:]:
+            runs = simulate_consensus(net, "matbp", r["controller"], [10_000, 10_001], 16)
+            np.testing.assert_allclose(r["per_run"], runs.mean_cost, rtol=1e-12)
+    # the printed table: means, 95% t half-widths, gaps to the MFE controller and their paired
+    # half-widths, recomputed from the per-run costs (printed to .6g, .4g and 2 decimals)
+    rows = re.findall(r"^\s*(ppo|mfe|zero)\s+(\S+)\s+(\S+)\s+(\S+)%\s+(\S+)\s*$", text, re.M)
+    assert [r[0] for r in rows] == ["ppo", "mfe", "zero"]
+    mfe = np.array(results[1]["per_run"])
+    t975 = scipy.stats.t.ppf(0.975, 1)
+    for (name, mean, ci, gap, gap_ci), r in zip(rows, results):
+        x = np.array(r["per_run"])
+        assert float(mean) == pytest.approx(x.mean(), rel=5e-6)
+        assert float(ci) == pytest.approx(t975 * x.std(ddof=1) / np.sqrt(2), rel=5e-4)
+        d = 100 * (x - mfe) / mfe.mean()
+        # 2 decimals below 1e6 %, else 3 (gap) and 2 (its half-width) significant digits
+        for printed, value, digits in ((gap, d.mean(), 5e-3), (gap_ci, t975 * d.std(ddof=1) / np.sqrt(2), 5e-2)):
+            assert float(printed) == (pytest.approx(value, abs=5.1e-3) if abs(value) < 1e6
+                                      else pytest.approx(value, rel=digits))
     assert sorted(p.name for p in (tmp_path / "ckpt").glob("*.zip"))  # checkpoints written
     from matbp_envs.evaluation.sb3_controller import load_sb3_controller
 

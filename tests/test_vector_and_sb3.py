@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import importlib.util
 import pickle
+import re
 import warnings
 from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
 import pytest
+import scipy.stats
 from gymnasium.utils.env_checker import data_equivalence
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from gymnasium.vector.utils import batch_space
@@ -378,7 +380,6 @@ def test_train_script_end_to_end(sb3, tmp_path, capsys):
                      "--out", str(out)])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "lower bound" in text and "greedy-age" in text and "ppo" in text
     assert (tmp_path / "run" / "model.zip").is_file() and (tmp_path / "run" / "model.json").is_file()
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == [
         "ppo_scheduling_128_steps.json", "ppo_scheduling_128_steps.zip",
@@ -387,6 +388,27 @@ def test_train_script_end_to_end(sb3, tmp_path, capsys):
 
     meta = read_sidecar(out)
     assert meta["evaluation"]["results"][0]["policy"] == "ppo" and meta["normalization"]["obs_mode"] == "log"
+    # the printed evaluation: LB, then per policy the mean over runs, its 95% t half-width and the
+    # gap to LB; the greedy-age row is the harness' run of the same seeds (printed to .5g, .4g)
+    from matbp_envs.evaluation.harness import simulate_scheduling
+
+    evaluation = meta["evaluation"]
+    assert evaluation["seeds"] == [10_000, 10_001]
+    lb = float(re.search(r"lower bound LB = (\S+)", text).group(1))
+    assert lb == pytest.approx(relaxed_solution(NET).lower_bound, rel=5e-5)
+    rows = re.findall(r"^\s*(ppo|greedy-age)\s+(\S+)\s+(\S+)\s+(\S+)%(?:\s+\(.*\))?\s*$", text, re.M)
+    assert [r[0] for r in rows] == ["ppo", "greedy-age"]
+    greedy = simulate_scheduling(NET, "greedy-age", [10_000, 10_001], 50, 0).mean_cost
+    assert float(rows[1][1]) == pytest.approx(greedy.mean(), rel=5e-5)
+    assert float(rows[1][2]) == pytest.approx(scipy.stats.t.ppf(0.975, 1) * greedy.std(ddof=1) / np.sqrt(2),
+                                              rel=5e-4)
+    assert evaluation["lower_bound"] == pytest.approx(lb, rel=5e-5)
+    for (name, mean, ci, gap), r in zip(rows, evaluation["results"]):
+        assert r["policy"] == name and float(mean) == pytest.approx(r["mean_cost"], rel=5e-5)
+        expect = 100 * (r["mean_cost"] - evaluation["lower_bound"]) / evaluation["lower_bound"]
+        # 2 decimals, or 3 significant digits for gaps beyond 1e6 % (an untrained policy starves)
+        assert float(gap) == (pytest.approx(expect, abs=5.1e-3) if abs(expect) < 1e6
+                              else pytest.approx(expect, rel=5e-3))
     load_sb3_scheduler(tmp_path / "ckpt" / "ppo_scheduling_128_steps.zip")
 
 
