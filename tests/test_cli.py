@@ -177,6 +177,62 @@ def test_nash_reports_a_decreasing_exploitability(capsys):
     assert all(a > b for a, b in zip(central[0], central[1]))
 
 
+def test_evaluate_text_reports_the_numbers(capsys, tmp_path):
+    flags = ["evaluate", "--n-agents", "12", "--capacity", "3", "--policies", "matbp,whittle,relaxed",
+             "--seeds", "3", "--horizon", "200", "--burn-in", "10"]
+    _, out, _ = run(capsys, *flags, "--json")
+    data = json.loads(out)
+    code, text, _ = run(capsys, *flags)
+    assert code == 0
+    lb = brute_force_bound((4, 4, 4), 3, 0.2)[0]
+    assert data["lower_bound"] == pytest.approx(lb, rel=1e-12)
+    assert float(re.search(r"lower bound LB = (\S+)", text).group(1)) == pytest.approx(lb, rel=5e-5)
+    rows = re.findall(r"^\s*(matbp|whittle|relaxed)\s+(\S+)\s+(\S+)\s+(\S+)%\s+(\S+)\s+(\S+)(.*)$",
+                      text, re.M)
+    assert [r[0] for r in rows] == ["matbp", "whittle", "relaxed"]
+    for (name, mean, ci, gap, gap_ci, att, note), r in zip(rows, data["results"]):
+        # printed to .5g, .4g, 2 decimals and 3 decimals
+        assert float(mean) == pytest.approx(r["mean_cost"], rel=5e-5)
+        assert float(ci) == pytest.approx(r["ci95"], rel=5e-4)
+        assert float(gap) == pytest.approx(100 * (r["mean_cost"] - lb) / lb, abs=5.1e-3)
+        assert float(gap_ci) == pytest.approx(100 * r["ci95"] / lb, abs=5.1e-3)
+        assert float(att) == pytest.approx(r["attempts_per_slot"], abs=5.1e-4)
+        assert ("infeasible" in note) == (name == "relaxed")
+    # consensus: box-plot statistics and the t interval of the per-run costs written to the CSV
+    csv_path = tmp_path / "runs.csv"
+    code, text, _ = run(capsys, "evaluate", "--env", "consensus", "--n-agents", "30", "--capacity-ratio",
+                        "0.45", "--runs", "4", "--horizon", "40", "--csv", str(csv_path))
+    assert code == 0
+    x = np.array([float(line.split(",")[3]) for line in csv_path.read_text().strip().splitlines()[1:]])
+    assert x.size == 4
+    m = re.search(r"median (\S+)  quartiles \[(\S+), (\S+)\]  mean (\S+) \+/- (\S+) \(95% CI\)", text)
+    q25, median, q75 = np.percentile(x, [25, 50, 75])
+    half = 3.182446 * x.std(ddof=1) / 2     # t_{3, 0.975} = 3.182446
+    np.testing.assert_allclose([float(v) for v in m.groups()[:4]], [median, q25, q75, x.mean()], rtol=5e-6)
+    assert float(m.group(5)) == pytest.approx(half, rel=5e-4)  # .4g
+
+
+def test_nash_text_reports_the_numbers(capsys):
+    _, out, _ = run(capsys, "nash", "--n-agents", "9,90", "--horizon", "100", "--json")
+    data = json.loads(out)
+    code, text, _ = run(capsys, "nash", "--n-agents", "9,90", "--horizon", "100")
+    assert code == 0
+    eps, cost = np.array(data["epsilon"]), np.array(data["cost_mfe"])
+    rows = re.findall(r"^\s*(9|90)((?:\s+\S+e[-+]\d+){6})\s*$", text, re.M)
+    assert [int(r[0]) for r in rows] == [9, 90]
+    for i, (_, cells) in enumerate(rows):
+        v = np.array(cells.split(), float).reshape(3, 2)
+        np.testing.assert_allclose(v[:, 0], eps[i], rtol=5e-5)          # .4e
+        np.testing.assert_allclose(v[:, 1], eps[i] / cost[i], rtol=5e-3)  # .2e
+    # log-log slopes through the two N's, per type and of the largest eps
+    slope = lambda e: np.log(e[1] / e[0]) / np.log(90 / 9)
+    slopes = np.array(re.search(r"^slope((?:\s+-?\d+\.\d{3}){3})", text, re.M).group(1).split(), float)
+    np.testing.assert_allclose(slopes, [slope(eps[:, j]) for j in range(3)], rtol=0, atol=5.1e-4)
+    top = float(re.search(r"max over types: (\S+);", text).group(1))
+    assert top == pytest.approx(slope(eps.max(axis=1)), abs=5.1e-4)
+    assert float(re.search(r"decay ~ N\^(\S+):", text).group(1)) == pytest.approx(top, abs=5.1e-3)
+
+
 @pytest.mark.parametrize("argv, pattern", [
     (["evaluate", "--capacity", "200"], "capacity"),
     (["evaluate", "--policies", "nope"], "unknown scheduler"),
