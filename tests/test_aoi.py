@@ -277,11 +277,14 @@ def test_cost_table_consistency(t, p):
     np.testing.assert_allclose(table.c, direct_c, rtol=1e-12)
     np.testing.assert_allclose(table.prefix, np.concatenate(([0.0], np.cumsum(direct_c[:-1]))),
                                rtol=1e-12)
-    S = np.array([cycle_cost(t, p, k) for k in range(size + 1)])
-    np.testing.assert_allclose(table.S, S, rtol=1e-10)
+    rho = max(abs(np.linalg.eigvals(t.A)))
+    terms = terms_for(p, rho) + 60
+    S = np.array([direct_c[:k].sum() + direct_tail(t.A, t.C_W, p, k, terms) for k in range(size + 1)])
+    np.testing.assert_allclose(table.S, S, rtol=1e-13)  # measured: 4e-16, rounding only
+    a = 1 / (1 - p)
     for lam in (0.0, 1.0, 1e3):
-        J = np.array([lagrangian_cost(t, p, k, lam) for k in range(size + 1)])
-        np.testing.assert_allclose(table.lagrangian(lam), J, rtol=1e-10)
+        J = (S + lam * a) / (np.arange(size + 1) + a)
+        np.testing.assert_allclose(table.lagrangian(lam), J, rtol=1e-13)
         # floor_beyond bounds J(kappa) for every kappa beyond the table
         floor = table.floor_beyond()
         beyond = [lagrangian_cost(t, p, k, lam) for k in range(size + 1, size + 60)]
