@@ -367,7 +367,8 @@ def test_rollout_matches_manual_loop_and_env():
         U = ctl.control(s.Z, s.age, s.k)[0]
         obs, rew, *_ = e.step({a: U[i].astype(np.float32) for i, a in enumerate(e.agents)})
         rewards.append(np.mean(list(rew.values())))
-    assert np.isclose(-np.mean(rewards[5:]), res.mean_cost[1], rtol=1e-5)
+    # the env takes float32 actions, the core float64 ones: measured 4e-9 relative
+    assert np.isclose(-np.mean(rewards[5:]), res.mean_cost[1], rtol=1e-7, atol=0)
 
 
 def test_state_copy_is_independent():
