@@ -38,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 
-from matbp_envs.cli_args import Parser, int_arg
+from matbp_envs.cli.args import Parser, int_arg
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEDULING_NS = (10, 50)
@@ -152,7 +152,7 @@ def consensus_model(args, models: Path, logs: Path) -> Path:
 
 def evaluate_scheduling_grid(args, models: Path, logs: Path) -> list[dict]:
     from matbp_envs.evaluation.harness import evaluate_scheduling
-    from matbp_envs.evaluation.sb3_policy import load_sb3_scheduler
+    from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
     from matbp_envs.model import make_network
 
     rows = []
@@ -184,7 +184,7 @@ def evaluate_scheduling_grid(args, models: Path, logs: Path) -> list[dict]:
 
 
 def evaluate_consensus_grid(args, models: Path, logs: Path) -> list[dict]:
-    from matbp_envs.evaluation.sb3_controller import load_sb3_controller
+    from matbp_envs.integrations.sb3_controller import load_sb3_controller
     from matbp_envs.model import make_network
 
     spec = importlib.util.spec_from_file_location("consensus_ppo", ROOT / "train" / "consensus_ppo.py")

@@ -24,10 +24,10 @@ import numpy as np
 
 from matbp_envs.core.consensus import ConsensusModel
 from matbp_envs.envs import consensus_v0
-from matbp_envs.game.controllers import make_controller
-from matbp_envs.game.mfe import lq_gains
+from matbp_envs.policies.controllers import make_controller
+from matbp_envs.theory.mfe import lq_gains
 from matbp_envs.model import make_network
-from matbp_envs.scheduling.schedulers import SCHEDULERS
+from matbp_envs.policies.schedulers import SCHEDULERS
 
 
 class LinearStandIn:

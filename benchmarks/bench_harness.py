@@ -17,11 +17,11 @@ import warnings
 import numpy as np
 
 from matbp_envs.evaluation.harness import simulate_consensus, simulate_scheduling
-from matbp_envs.game.mfe import AssumptionWarning
+from matbp_envs.theory.mfe import AssumptionWarning
 from matbp_envs.model import make_network
-from matbp_envs.scheduling.aoi import cost
-from matbp_envs.scheduling.relaxed import relaxed_solution
-from matbp_envs.scheduling.schedulers import SCHEDULERS
+from matbp_envs.theory.aoi import cost
+from matbp_envs.theory.relaxed import relaxed_solution
+from matbp_envs.policies.schedulers import SCHEDULERS
 
 
 def rate(fn, agent_slots: int, repeat: int = 3) -> float:

@@ -4,9 +4,9 @@
 """
 
 from matbp_envs.model import AgentType, Network, make_network, paper_types
-from matbp_envs.scheduling.relaxed import RelaxedSolution, relaxed_solution
-from matbp_envs.scheduling.schedulers import SCHEDULERS, make_scheduler
-from matbp_envs.scheduling.whittle import whittle_index
+from matbp_envs.theory.relaxed import RelaxedSolution, relaxed_solution
+from matbp_envs.policies.schedulers import SCHEDULERS, make_scheduler
+from matbp_envs.theory.whittle import whittle_index
 
 __version__ = "0.1.0"
 
@@ -19,7 +19,7 @@ def _register() -> None:
 
     if "matbp/Scheduling-v0" not in gymnasium.registry:
         gymnasium.register(id="matbp/Scheduling-v0",
-                           entry_point="matbp_envs.envs.scheduling_env:SchedulingEnv",
+                           entry_point="matbp_envs.envs.scheduling_v0:SchedulingEnv",
                            vector_entry_point="matbp_envs.envs.scheduling_vector:SchedulingVectorEnv")
 
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from matbp_envs.model import AgentType, paper_types
-from matbp_envs.scheduling.aoi import (
+from matbp_envs.theory.aoi import (
     CostTable, attempt_rate, cost, cycle_cost, default_max_age, lagrangian_cost, tail_cost, weight)
 
 

@@ -10,7 +10,7 @@ import pytest
 
 from matbp_envs.cli import main
 from matbp_envs.model import make_network
-from matbp_envs.scheduling.relaxed import relaxed_solution
+from matbp_envs.theory.relaxed import relaxed_solution
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -15,7 +15,7 @@ from matbp_envs.core.consensus import NOISE_BLOCK, STATE_BOUND, ConsensusModel, 
 from matbp_envs.core.streams import scheduler_rng
 from matbp_envs.envs import consensus_v0
 from matbp_envs.model import AgentType, make_network
-from matbp_envs.scheduling.schedulers import make_scheduler
+from matbp_envs.policies.schedulers import make_scheduler
 
 
 class Linear:
@@ -468,7 +468,7 @@ def test_with_initial_state_overrides():
 
 
 def test_mfe_controller_drives_the_core():
-    mod = pytest.importorskip("matbp_envs.game.controllers")
+    mod = pytest.importorskip("matbp_envs.policies.controllers")
     net = make_network(n_agents=60, capacity_ratio=0.45, erasure_prob=0.2)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -181,7 +181,7 @@ def _train_tiny(tmp_path_factory, network=NET, horizon=HORIZON, steps=256):
     from stable_baselines3 import PPO
 
     from matbp_envs.envs.consensus_wrappers import make_consensus_vec_env
-    from matbp_envs.evaluation.sb3_controller import write_consensus_sidecar
+    from matbp_envs.integrations.sb3_controller import write_consensus_sidecar
 
     venv, norm = make_consensus_vec_env(2, seed=0, network=network, horizon=horizon)
     model = PPO("MlpPolicy", venv, n_steps=8, batch_size=64, n_epochs=2, device="cpu",
@@ -233,7 +233,7 @@ def _step_env_with_policy(model, seed, horizon=HORIZON):
 @needs_sb3
 def test_loaded_controller_equals_stepping_the_env(tiny_model):
     from matbp_envs.evaluation.harness import simulate_consensus
-    from matbp_envs.evaluation.sb3_controller import load_sb3_controller
+    from matbp_envs.integrations.sb3_controller import load_sb3_controller
 
     path, model = tiny_model
     controller = load_sb3_controller(path, NET, HORIZON)
@@ -255,7 +255,7 @@ def test_loaded_controller_equals_stepping_the_env(tiny_model):
 def test_loaded_controller_in_evaluate_consensus(tiny_model):
     """What `matbp evaluate --env consensus --controller sb3:PATH` runs (burn-in: k beyond the horizon)."""
     from matbp_envs.evaluation.harness import evaluate_consensus
-    from matbp_envs.evaluation.sb3_controller import load_sb3_controller
+    from matbp_envs.integrations.sb3_controller import load_sb3_controller
 
     path, _ = tiny_model
     controller = load_sb3_controller(str(path), NET, 30)
@@ -266,7 +266,7 @@ def test_loaded_controller_in_evaluate_consensus(tiny_model):
 
 @needs_sb3
 def test_loader_observation_matches_the_wrapped_env(tiny_model):
-    from matbp_envs.evaluation.sb3_controller import load_sb3_controller
+    from matbp_envs.integrations.sb3_controller import load_sb3_controller
 
     path, _ = tiny_model
     controller = load_sb3_controller(path)  # the training network and horizon from the sidecar
@@ -281,7 +281,7 @@ def test_loader_observation_matches_the_wrapped_env(tiny_model):
 
 @needs_sb3
 def test_loader_errors_and_warnings(tiny_model, tmp_path):
-    from matbp_envs.evaluation.sb3_controller import load_sb3_controller
+    from matbp_envs.integrations.sb3_controller import load_sb3_controller
 
     path, _ = tiny_model
     with pytest.raises(ValueError, match="no SB3 model"):
@@ -318,7 +318,7 @@ def test_train_script_end_to_end(tmp_path, capsys):
     assert meta["normalization"]["action_scale"] == [100.0]
     assert [r["controller"] for r in meta["evaluation"]["results"]] == ["ppo", "mfe", "zero"]
     assert sorted(p.name for p in (tmp_path / "ckpt").glob("*.zip"))  # checkpoints written
-    from matbp_envs.evaluation.sb3_controller import load_sb3_controller
+    from matbp_envs.integrations.sb3_controller import load_sb3_controller
 
     assert load_sb3_controller(out.with_suffix(".zip"), horizon=40).horizon == 40
 

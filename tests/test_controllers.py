@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from matbp_envs.model import AgentType, Network, make_network, paper_types
-from matbp_envs.game.controllers import MFEController, ZeroController, make_controller
-from matbp_envs.game.mfe import AssumptionWarning, mean_field_equilibrium
+from matbp_envs.policies.controllers import MFEController, ZeroController, make_controller
+from matbp_envs.theory.mfe import AssumptionWarning, mean_field_equilibrium
 
 
 @pytest.fixture(autouse=True)

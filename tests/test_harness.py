@@ -13,7 +13,7 @@ from matbp_envs.evaluation.harness import evaluate_scheduling, simulate_consensu
 from matbp_envs.evaluation.reproduce import ReproduceConfig, fit_decay, reproduce
 from matbp_envs.evaluation.stats import summarise
 from matbp_envs.model import make_network
-from matbp_envs.scheduling.schedulers import make_scheduler
+from matbp_envs.policies.schedulers import make_scheduler
 
 NET = make_network(30, capacity=7, erasure_prob=0.3)
 

@@ -10,7 +10,7 @@ import pytest
 import scipy.optimize
 
 from matbp_envs.model import AgentType, make_network, paper_types
-from matbp_envs.game.mfe import (AssumptionWarning, assumption3, check_game_dims, dare_gains,
+from matbp_envs.theory.mfe import (AssumptionWarning, assumption3, check_game_dims, dare_gains,
                                  lq_gains, mean_field_equilibrium, mf_operator_norm, stacked_form)
 
 

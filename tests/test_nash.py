@@ -10,10 +10,10 @@ import pytest
 import scipy.optimize
 
 from matbp_envs.model import AgentType, Network, make_network, paper_types
-from matbp_envs.game.mfe import AssumptionWarning, dare_gains, mean_field_equilibrium
-from matbp_envs.game.nash import (best_response, delivery_moments_from_ages, exploitability,
+from matbp_envs.theory.mfe import AssumptionWarning, dare_gains, mean_field_equilibrium
+from matbp_envs.theory.nash import (best_response, delivery_moments_from_ages, exploitability,
                                   full_information_moments, relaxed_delivery_moments)
-from matbp_envs.scheduling.relaxed import relaxed_solution
+from matbp_envs.theory.relaxed import relaxed_solution
 
 
 @pytest.fixture(autouse=True)
@@ -256,7 +256,7 @@ def _lyap_cost(Acl, W, Q):
 def test_centralised_exploitability_matches_brute_force_on_two_agents():
     from scipy.optimize import minimize
 
-    from matbp_envs.game.nash import centralised_exploitability
+    from matbp_envs.theory.nash import centralised_exploitability
 
     a, b, cw, q, r = 1.15, 0.1269, 5.0, 2.0, 2.0
     t = AgentType(A=a, B=b, C_W=cw, Q=q, R=r, share=1.0)
@@ -285,7 +285,7 @@ def test_centralised_exploitability_matches_brute_force_on_two_agents():
 
 
 def test_centralised_exploitability_decays_like_one_over_n():
-    from matbp_envs.game.nash import centralised_exploitability
+    from matbp_envs.theory.nash import centralised_exploitability
 
     res = centralised_exploitability("paper", (30, 90, 300, 900), capacity_ratio=0.45, erasure_prob=0.2)
     assert np.all(np.diff(res.epsilon, axis=0) < 0)

@@ -9,8 +9,8 @@ from matbp_envs import make_network, make_scheduler, relaxed_solution
 from matbp_envs.core.scheduling import SchedulingModel
 from matbp_envs.core.streams import channel_rng, scheduler_rng
 from matbp_envs.model import AgentType, paper_types
-from matbp_envs.scheduling.aoi import lagrangian_cost
-from matbp_envs.scheduling.relaxed import optimal_threshold, randomised_threshold_stats
+from matbp_envs.theory.aoi import lagrangian_cost
+from matbp_envs.theory.relaxed import optimal_threshold, randomised_threshold_stats
 
 CW2 = np.array([[2.0, 0.5], [0.5, 1.0]])
 

@@ -29,7 +29,7 @@ def _script():
 def test_env_creator_is_importable_and_steps():
     from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
-    from matbp_envs.envs.consensus_rllib import make_rllib_env
+    from matbp_envs.integrations.rllib import make_rllib_env
 
     env = make_rllib_env({"n_agents": 6, "capacity_ratio": 0.5, "horizon": 3})
     assert isinstance(env, MultiAgentEnv)

@@ -12,7 +12,7 @@ from scipy import stats
 
 from matbp_envs import SCHEDULERS, make_network, make_scheduler, relaxed_solution, whittle_index
 from matbp_envs.core.scheduling import SchedulingModel, select_attempts
-from matbp_envs.scheduling.aoi import cost, default_max_age
+from matbp_envs.theory.aoi import cost, default_max_age
 
 ALL = sorted(SCHEDULERS)
 

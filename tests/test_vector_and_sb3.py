@@ -16,11 +16,11 @@ from gymnasium.vector.utils import batch_space
 
 import matbp_envs
 from matbp_envs import make_network
-from matbp_envs.envs.scheduling_env import SchedulingEnv
+from matbp_envs.envs.scheduling_v0 import SchedulingEnv
 from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
-from matbp_envs.envs.wrappers import (NormalizeScheduling, NormalizeSchedulingVector,
+from matbp_envs.envs.scheduling_wrappers import (NormalizeScheduling, NormalizeSchedulingVector,
                                       SchedulingNormalization)
-from matbp_envs.scheduling.relaxed import relaxed_solution
+from matbp_envs.theory.relaxed import relaxed_solution
 
 ROOT = Path(__file__).resolve().parents[1]
 NET = make_network(n_agents=10, capacity_ratio=0.25, erasure_prob=0.2)
@@ -160,7 +160,7 @@ def test_make_vec_through_vector_entry_point():
     if gym.spec(VEC_ID).vector_entry_point is None:  # registration not there yet: a test-local id
         env_id = "matbp-test/Scheduling-v0"
         if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point="matbp_envs.envs.scheduling_env:SchedulingEnv",
+            gym.register(id=env_id, entry_point="matbp_envs.envs.scheduling_v0:SchedulingEnv",
                          vector_entry_point="matbp_envs.envs.scheduling_vector:SchedulingVectorEnv")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
@@ -259,7 +259,7 @@ def test_sb3_check_env_on_single_env(sb3):
 
 
 def test_adapter_api_and_terminal_observation(sb3):
-    from matbp_envs.envs.sb3 import SB3VecEnvAdapter
+    from matbp_envs.integrations.sb3 import SB3VecEnvAdapter
 
     k, horizon = 3, 5
     inner = NormalizeSchedulingVector(SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon))
@@ -312,9 +312,9 @@ def _ppo(venv, **kw):
 def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
     import torch
 
-    from matbp_envs.envs.sb3 import make_sb3_vec_env
+    from matbp_envs.integrations.sb3 import make_sb3_vec_env
     from matbp_envs.evaluation.harness import evaluate_scheduling
-    from matbp_envs.evaluation.sb3_policy import (load_sb3_scheduler, make_env_from_sidecar,
+    from matbp_envs.integrations.sb3_scheduler import (load_sb3_scheduler, make_env_from_sidecar,
                                                   network_from_dict, network_to_dict, write_sidecar)
 
     torch.set_num_threads(1)
@@ -383,7 +383,7 @@ def test_train_script_end_to_end(sb3, tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == [
         "ppo_scheduling_128_steps.json", "ppo_scheduling_128_steps.zip",
         "ppo_scheduling_256_steps.json", "ppo_scheduling_256_steps.zip"]
-    from matbp_envs.evaluation.sb3_policy import load_sb3_scheduler, read_sidecar
+    from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler, read_sidecar
 
     meta = read_sidecar(out)
     assert meta["evaluation"]["results"][0]["policy"] == "ppo" and meta["normalization"]["obs_mode"] == "log"

@@ -7,8 +7,8 @@ import pytest
 
 from matbp_envs import make_network, relaxed_solution, whittle_index
 from matbp_envs.model import AgentType, paper_types
-from matbp_envs.scheduling.aoi import default_max_age, lagrangian_cost
-from matbp_envs.scheduling.relaxed import optimal_threshold
+from matbp_envs.theory.aoi import default_max_age, lagrangian_cost
+from matbp_envs.theory.relaxed import optimal_threshold
 
 
 def mtype(A, C_W=((2.0, 0.5), (0.5, 1.0)), share=1.0):

@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-from matbp_envs.cli_args import (Parser, add_network_flags, check_network_flags, float_arg, float_list_arg, int_arg,
+from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags, float_arg, float_list_arg, int_arg,
                                   int_list_arg, network_from_args, optional_arg)
 
 
@@ -164,7 +164,7 @@ def _jsonable(d: dict) -> dict:
 
 
 def _callbacks(args, save_sidecar):
-    from matbp_envs.evaluation.sb3_callbacks import training_callbacks
+    from matbp_envs.integrations.callbacks import training_callbacks
 
     return training_callbacks(args.total_timesteps, "agent-step", not args.no_progress, args.checkpoint_dir,
                               args.checkpoint_freq, "ppo_consensus",
@@ -176,7 +176,7 @@ def evaluate(network, controller, scheduler: str, seeds, horizon: int, burn_in: 
     """Rows {controller, mean_cost, ci95, median, gap_to_mfe} for the controller and references."""
     from matbp_envs.evaluation.harness import simulate_consensus
     from matbp_envs.evaluation.stats import summarise
-    from matbp_envs.game.mfe import AssumptionWarning
+    from matbp_envs.theory.mfe import AssumptionWarning
 
     rows = []
     with warnings.catch_warnings():
@@ -226,7 +226,7 @@ def main(argv=None) -> int:
     from stable_baselines3.common.utils import set_random_seed
 
     from matbp_envs.envs.consensus_wrappers import make_consensus_vec_env
-    from matbp_envs.evaluation.sb3_controller import SB3Controller, read_consensus_sidecar, \
+    from matbp_envs.integrations.sb3_controller import SB3Controller, read_consensus_sidecar, \
         write_consensus_sidecar
 
     torch.set_num_threads(args.threads)

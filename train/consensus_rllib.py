@@ -19,7 +19,7 @@ On a cluster: start the head node with ``ray start --head --port=6379`` (and eac
 ``ray start --address=HEAD_IP:6379``), then run the script on the head with ``--address auto`` (or
 from anywhere with ``--address HEAD_IP:6379``; a Ray Client URL ``ray://HEAD_IP:10001`` works too).
 The script calls ``ray.init(address=...)``; ``matbp_envs`` must be installed on every node (the env
-creator ``matbp_envs.envs.consensus_rllib.make_rllib_env`` is imported there by name). Scale out
+creator ``matbp_envs.integrations.rllib.make_rllib_env`` is imported there by name). Scale out
 with ``--num-env-runners`` (one CPU each) and ``--num-envs-per-env-runner``.
 
 Each iteration prints the mean episode return (summed over the N agents, normalised rewards) and the
@@ -36,7 +36,7 @@ import time
 
 import numpy as np
 
-from matbp_envs.cli_args import (Parser, add_network_flags, check_network_flags, float_arg, float_list_arg, int_arg,
+from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags, float_arg, float_list_arg, int_arg,
                                   optional_arg)
 
 
@@ -105,7 +105,7 @@ def build_config(args):
     """The PPOConfig (new API stack, one shared policy ``p0``)."""
     from ray.rllib.algorithms.ppo import PPOConfig
 
-    from matbp_envs.envs.consensus_rllib import register
+    from matbp_envs.integrations.rllib import register
 
     name = register()
     return (PPOConfig()
@@ -174,7 +174,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     check_args(parser, args)
     try:  # validate the env arguments before starting Ray
-        from matbp_envs.envs.consensus_rllib import make_parallel_env
+        from matbp_envs.integrations.rllib import make_parallel_env
 
         make_parallel_env(env_config(args))
     except (ValueError, TypeError) as exc:

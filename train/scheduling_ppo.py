@@ -20,12 +20,12 @@ import sys
 import time
 from pathlib import Path
 
-from matbp_envs.cli_args import (Parser, add_network_flags, check_network_flags, float_arg, int_arg, int_list_arg,
+from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags, float_arg, int_arg, int_list_arg,
                                   network_from_args, optional_arg)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from matbp_envs.envs.wrappers import OBS_MODES, REWARD_MODES
+    from matbp_envs.envs.scheduling_wrappers import OBS_MODES, REWARD_MODES
 
     p = Parser(prog="scheduling_ppo.py", description=__doc__.split("\n\n")[0],
                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -52,7 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--net-arch", type=int_list_arg(1), default=[128, 128], help="hidden layer sizes, e.g. 64,64")
     g.add_argument("--threads", type=int_arg(1), default=1, help="torch CPU threads")
 
-    g = p.add_argument_group("normalisation (matbp_envs.envs.wrappers)")
+    g = p.add_argument_group("normalisation (matbp_envs.envs.scheduling_wrappers)")
     g.add_argument("--obs-norm", choices=OBS_MODES, default="log", help="AoI transform")
     g.add_argument("--reward-norm", choices=REWARD_MODES, default="bound", help="reward transform")
     g.add_argument("--reward-knee", type=optional_arg(float_arg(0.0, open_lo=True)), default=10.0, help="knee of the 'bound' reward (or none)")
@@ -88,8 +88,8 @@ def _check_args(p: argparse.ArgumentParser, args) -> None:
 
 
 def _callbacks(args, network, max_age, normalization):
-    from matbp_envs.evaluation.sb3_callbacks import training_callbacks
-    from matbp_envs.evaluation.sb3_policy import write_sidecar
+    from matbp_envs.integrations.callbacks import training_callbacks
+    from matbp_envs.integrations.sb3_scheduler import write_sidecar
 
     def save(path, steps):
         write_sidecar(path, network, max_age, args.horizon, normalization,
@@ -109,7 +109,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     _check_args(parser, args)
 
-    from matbp_envs.scheduling.relaxed import relaxed_solution
+    from matbp_envs.theory.relaxed import relaxed_solution
 
     try:
         network = network_from_args(args)
@@ -121,11 +121,11 @@ def main(argv=None) -> int:
     import torch
     from stable_baselines3 import PPO
 
-    from matbp_envs.envs.sb3 import SB3VecEnvAdapter
+    from matbp_envs.integrations.sb3 import SB3VecEnvAdapter
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
-    from matbp_envs.envs.wrappers import NormalizeSchedulingVector, SchedulingNormalization
+    from matbp_envs.envs.scheduling_wrappers import NormalizeSchedulingVector, SchedulingNormalization
     from matbp_envs.evaluation.harness import evaluate_scheduling
-    from matbp_envs.evaluation.sb3_policy import SB3Scheduler, read_sidecar, write_sidecar
+    from matbp_envs.integrations.sb3_scheduler import SB3Scheduler, read_sidecar, write_sidecar
 
     torch.set_num_threads(args.threads)
     venv = SchedulingVectorEnv(num_envs=args.num_envs, network=network, horizon=args.horizon)

@@ -53,7 +53,7 @@ import numpy as np
 from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome
 from matbp_envs.core.streams import RawStream, run_streams
 from matbp_envs.model import Network, check_game_dims, check_int
-from matbp_envs.scheduling.schedulers import SCHEDULERS, make_scheduler
+from matbp_envs.policies.schedulers import SCHEDULERS, make_scheduler
 
 __all__ = ["ConsensusModel", "ConsensusState", "ConsensusRuns", "Controller", "STATE_BOUND",
            "NOISE_BLOCK", "with_initial_state"]
@@ -252,7 +252,7 @@ class ConsensusModel:
     Args:
         network: the :class:`~matbp_envs.model.Network`; every type must share n and m.
         scheduler: a reference scheduler's name (see :data:`~matbp_envs.SCHEDULERS`), a
-            :class:`~matbp_envs.scheduling.schedulers.Scheduler`, any object with
+            :class:`~matbp_envs.policies.schedulers.Scheduler`, any object with
             ``scores(age, rngs) -> (R, N) float32`` (and optionally ``reset(n_runs)``), or such a
             callable ``f(age, rngs)``. Scores of anything but a reference scheduler are checked
             (shape, finite) and clipped to [-1, 1], as ``matbp/Scheduling-v0`` does with actions.

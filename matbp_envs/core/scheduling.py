@@ -18,7 +18,7 @@ import numpy as np
 
 from matbp_envs.core.streams import RawStream, as_raw_stream
 from matbp_envs.model import Network
-from matbp_envs.scheduling.aoi import cost, default_max_age
+from matbp_envs.theory.aoi import cost, default_max_age
 
 __all__ = ["SchedulingModel", "SlotOutcome", "select_attempts"]
 

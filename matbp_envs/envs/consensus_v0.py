@@ -94,7 +94,7 @@ class ConsensusEnv(ParallelEnv):
     leave the state unchanged.
 
     Default `u_max` = 1e4, chosen so that the box practically never binds for the MFE controller
-    (`matbp_envs.game.controllers`, U = -K_1 Z - K_2 g) on the paper's settings, measured by
+    (`matbp_envs.policies.controllers`, U = -K_1 Z - K_2 g) on the paper's settings, measured by
     `benchmarks/bench_consensus.py`: at N = 900, alpha = 0.45, p = 0.2, T = 500 (100 runs) its
     |U| has median 2.0, 99th percentile 25, 99.9th percentile 36 and maximum 100; at the harshest
     point of the paper's Fig. 2 grid (alpha = 0.1, p = 0.6; 50 runs) the 99.9th percentile is 350

@@ -20,7 +20,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from matbp_envs.core.streams import RawStream, channel_rng
-from matbp_envs.envs.scheduling_env import SchedulingEnv, _check_scores, _render_text, _setup
+from matbp_envs.envs.scheduling_v0 import SchedulingEnv, _check_scores, _render_text, _setup
 from matbp_envs.model import check_int
 
 __all__ = ["SchedulingVectorEnv"]
@@ -68,7 +68,7 @@ class SchedulingVectorEnv(VectorEnv):
     learners, cannot. With `SAME_STEP` the truncating step returns the first observation of the
     next episode, the last observation of the old one in `info["final_obs"]` (an object array,
     mask `info["_final_obs"]`) and that step's info in `info["final_info"]`, Gymnasium's
-    convention, which is also what SB3's VecEnv API wants (see `matbp_envs.envs.sb3`).
+    convention, which is also what SB3's VecEnv API wants (see `matbp_envs.integrations.sb3`).
 
     Reproducibility detail: the core draws each run's channel bits in blocks of slots, and
     `SchedulingEnv.reset` starts a new block; the vector env does the same per sub-env (at every

@@ -10,8 +10,8 @@ import numpy as np
 from matbp_envs.core.scheduling import SchedulingModel
 from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng
 from matbp_envs.model import Network, check_int
-from matbp_envs.scheduling.relaxed import relaxed_solution
-from matbp_envs.scheduling.schedulers import Scheduler, make_scheduler
+from matbp_envs.theory.relaxed import relaxed_solution
+from matbp_envs.policies.schedulers import Scheduler, make_scheduler
 from matbp_envs.evaluation.stats import Summary, summarise
 
 __all__ = ["SchedulingRuns", "simulate_scheduling", "evaluate_scheduling", "PolicyResult",
@@ -139,7 +139,7 @@ def simulate_consensus(network: Network, scheduler="matbp", controller="mfe", se
     object with ``control(z, age, k)`` (and optionally ``reset(n_runs)``).
     """
     from matbp_envs.core.consensus import ConsensusModel
-    from matbp_envs.game.controllers import make_controller
+    from matbp_envs.policies.controllers import make_controller
 
     horizon, burn_in = _check_counts(horizon, burn_in)
     model = ConsensusModel(network, scheduler, x0_mean=x0_mean, x0_std=x0_std, max_age=max_age)
@@ -173,7 +173,7 @@ def evaluate_consensus(network: Network, scheduler: str = "matbp", controller="m
     ``workers`` > 1 splits the seeds over joblib worker processes (same results).
     """
     from matbp_envs.core.consensus import with_initial_state
-    from matbp_envs.game.controllers import make_controller
+    from matbp_envs.policies.controllers import make_controller
 
     horizon, burn_in = _check_counts(horizon, burn_in)
     name = controller if isinstance(controller, str) else getattr(controller, "name", type(controller).__name__)

@@ -46,7 +46,7 @@ class ReproduceConfig:
 def _fig1_task(n_agents: int, policy: str, seeds: list[int], horizon: int, burn_in: int) -> list[dict]:
     from matbp_envs.evaluation.harness import simulate_scheduling
     from matbp_envs.model import make_network
-    from matbp_envs.scheduling.relaxed import relaxed_solution
+    from matbp_envs.theory.relaxed import relaxed_solution
 
     net = make_network(n_agents, capacity_ratio=0.25, erasure_prob=0.2)
     runs = simulate_scheduling(net, policy, seeds, horizon, burn_in)
@@ -142,7 +142,7 @@ def _fig2_task(alpha: float, erasure: float, n_agents: int, seeds: list[int], ho
     import warnings
 
     from matbp_envs.evaluation.harness import simulate_consensus
-    from matbp_envs.game.mfe import AssumptionWarning
+    from matbp_envs.theory.mfe import AssumptionWarning
     from matbp_envs.model import make_network
 
     net = make_network(n_agents, capacity_ratio=alpha, erasure_prob=erasure)

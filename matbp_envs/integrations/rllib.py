@@ -2,7 +2,7 @@
 
 ```python
 from ray.tune.registry import register_env
-from matbp_envs.envs.consensus_rllib import ENV_NAME, make_rllib_env
+from matbp_envs.integrations.rllib import ENV_NAME, make_rllib_env
 register_env(ENV_NAME, make_rllib_env)
 config = PPOConfig().environment(ENV_NAME, env_config={"n_agents": 100, "capacity_ratio": 0.45})
 ```

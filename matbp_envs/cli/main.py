@@ -9,7 +9,7 @@ from typing import Sequence
 
 import numpy as np
 
-from matbp_envs.cli_args import (Parser, add_network_flags, float_arg, int_arg, int_list_arg,
+from matbp_envs.cli.args import (Parser, add_network_flags, float_arg, int_arg, int_list_arg,
                                   network_from_args)
 from matbp_envs.model import PRESETS
 
@@ -30,7 +30,7 @@ def _write_csv(path: str, rows: list[dict]) -> None:
 
 
 def _cmd_bound(args) -> int:
-    from matbp_envs.scheduling.relaxed import relaxed_solution
+    from matbp_envs.theory.relaxed import relaxed_solution
 
     net = network_from_args(args)
     sol = relaxed_solution(net)
@@ -54,10 +54,10 @@ def _cmd_bound(args) -> int:
 
 def _resolve_policy(name: str, net, max_age):
     if name.startswith("sb3:"):
-        from matbp_envs.evaluation.sb3_policy import load_sb3_scheduler
+        from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
 
         return load_sb3_scheduler(name[4:], net, max_age)
-    from matbp_envs.scheduling.schedulers import make_scheduler
+    from matbp_envs.policies.schedulers import make_scheduler
 
     return make_scheduler(name, net, max_age)
 
@@ -109,14 +109,14 @@ def _cmd_evaluate_consensus(args) -> int:
     import warnings
 
     from matbp_envs.evaluation.harness import evaluate_consensus
-    from matbp_envs.game.mfe import AssumptionWarning
+    from matbp_envs.theory.mfe import AssumptionWarning
 
     net = network_from_args(args)
     x0_mean = _float_list(args.x0_mean, "--x0-mean")
     x0_std = _float_list(args.x0_std, "--x0-std")
     controller = args.controller
     if controller.startswith("sb3:"):
-        from matbp_envs.evaluation.sb3_controller import load_sb3_controller
+        from matbp_envs.integrations.sb3_controller import load_sb3_controller
 
         controller = load_sb3_controller(controller[4:], net, args.horizon)
     seeds = list(range(args.seed, args.seed + args.seeds))
@@ -156,8 +156,8 @@ def _cmd_evaluate(args) -> int:
 def _cmd_nash(args) -> int:
     import warnings
 
-    from matbp_envs.game.mfe import AssumptionWarning
-    from matbp_envs.game.nash import centralised_exploitability, exploitability
+    from matbp_envs.theory.mfe import AssumptionWarning
+    from matbp_envs.theory.nash import centralised_exploitability, exploitability
 
     params = dict(capacity_ratio=args.capacity_ratio, erasure_prob=args.erasure, preset=args.preset)
     with warnings.catch_warnings():

@@ -14,7 +14,7 @@ wrapper it was trained behind, so it can be rebuilt without the training script:
  "training": {...}, "evaluation": {...}, "versions": {...}}
 ```
 
-:func:`load_sb3_scheduler` returns a :class:`~matbp_envs.scheduling.schedulers.Scheduler`: it runs
+:func:`load_sb3_scheduler` returns a :class:`~matbp_envs.policies.schedulers.Scheduler`: it runs
 the policy deterministically on the (normalised) observation the env would emit for the given
 ages, so the harness and the CLI evaluate it exactly like MATB-P or the Whittle index.
 :func:`make_env_from_sidecar` rebuilds the (wrapped) training env.
@@ -27,11 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from matbp_envs.evaluation.sidecar import (model_path, network_from_dict, network_to_dict, package_versions,
+from matbp_envs.integrations.artifacts import (model_path, network_from_dict, network_to_dict, package_versions,
                                            read_sidecar_json, sb3_algorithm, sidecar_path, trained_network,
                                            write_json)
 from matbp_envs.model import Network
-from matbp_envs.scheduling.schedulers import Scheduler
+from matbp_envs.policies.schedulers import Scheduler
 
 __all__ = ["SIDECAR_FORMAT", "network_to_dict", "network_from_dict", "sidecar_path", "write_sidecar",
            "read_sidecar", "SB3Scheduler", "load_sb3_scheduler", "make_env_from_sidecar"]
@@ -63,7 +63,7 @@ class SB3Scheduler(Scheduler):
     def __init__(self, model, network: Network, meta: dict[str, Any], max_age: int | None = None,
                  name: str = "sb3"):
         super().__init__(network, max_age)
-        from matbp_envs.envs.wrappers import SchedulingNormalization
+        from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
 
         self.model = model
         self.meta = meta
@@ -111,9 +111,9 @@ def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None
 def make_env_from_sidecar(path, num_envs: int | None = None, **overrides):
     """Rebuild the training env: the single env (``num_envs=None``) or the native vector env,
     behind the normalisation wrapper recorded in the sidecar."""
-    from matbp_envs.envs.scheduling_env import SchedulingEnv
+    from matbp_envs.envs.scheduling_v0 import SchedulingEnv
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
-    from matbp_envs.envs.wrappers import (NormalizeScheduling, NormalizeSchedulingVector,
+    from matbp_envs.envs.scheduling_wrappers import (NormalizeScheduling, NormalizeSchedulingVector,
                                           SchedulingNormalization)
 
     meta = read_sidecar(path)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from matbp_envs.model import AgentType
-from matbp_envs.scheduling.relaxed import _table
+from matbp_envs.theory.relaxed import _table
 
 __all__ = ["whittle_index"]
 

@@ -20,7 +20,7 @@ The one-hot type columns are kept as they are, so the observation space becomes
 well apart and still maps the cap to 1.
 
 Reward (``reward_mode``), with cost = -reward the env's slot cost and LB the relaxed lower bound
-(:func:`matbp_envs.scheduling.relaxed.relaxed_solution`) of the network:
+(:func:`matbp_envs.theory.relaxed.relaxed_solution`) of the network:
 
 | mode       | reward                             | objective                      |
 |------------|------------------------------------|--------------------------------|
@@ -49,7 +49,7 @@ from gymnasium.vector import AutoresetMode, VectorWrapper
 from gymnasium.vector.utils import batch_space
 
 from matbp_envs.model import Network
-from matbp_envs.scheduling.aoi import default_max_age
+from matbp_envs.theory.aoi import default_max_age
 
 __all__ = ["SchedulingNormalization", "NormalizeScheduling", "NormalizeSchedulingVector",
            "OBS_MODES", "REWARD_MODES"]
@@ -96,7 +96,7 @@ class SchedulingNormalization:
         max_age = default_max_age(network.types) if max_age is None else int(max_age)
         scale = 1.0
         if reward_mode in ("bound", "log"):
-            from matbp_envs.scheduling.relaxed import relaxed_solution
+            from matbp_envs.theory.relaxed import relaxed_solution
 
             scale = float(relaxed_solution(network).lower_bound)
         return cls(max_age=max_age, obs_mode=obs_mode, reward_mode=reward_mode, scale=scale,

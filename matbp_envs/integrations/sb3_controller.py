@@ -14,7 +14,7 @@ format) with a JSON sidecar ``NAME.json``:
 ```
 
 :func:`load_sb3_controller` returns an :class:`SB3Controller` with the interface of
-:mod:`matbp_envs.game.controllers` (``reset(n_runs)``, ``control(z, age, k)`` over (R, N)): it builds
+:mod:`matbp_envs.policies.controllers` (``reset(n_runs)``, ``control(z, age, k)`` over (R, N)): it builds
 for all R x N agents at once the observation ``consensus_v0`` emits (Z clipped to +-z_max in
 float32, AoI, k / horizon, type one-hot), applies the training normalisation
 (:class:`~matbp_envs.envs.consensus_wrappers.ConsensusNormalization`), runs
@@ -34,7 +34,7 @@ from typing import Any
 import numpy as np
 
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
-from matbp_envs.evaluation.sidecar import (model_path, network_from_dict, network_to_dict, package_versions,
+from matbp_envs.integrations.artifacts import (model_path, network_from_dict, network_to_dict, package_versions,
                                            read_sidecar_json, sb3_algorithm, sidecar_path, trained_network,
                                            write_json)
 from matbp_envs.model import Network

@@ -11,8 +11,10 @@ from typing import Sequence
 
 import numpy as np
 
+from matbp_envs.model.validation import check_int, check_real
+
 __all__ = ["AgentType", "Network", "paper_types", "PRESETS", "make_network", "check_game_dims",
-           "check_int"]
+           "counts_from_shares"]
 
 
 def _matrix(name: str, value, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -161,7 +163,7 @@ def paper_types(x0_means: Sequence[float] = (5.0, 0.0, -5.0), x0_var: float = 1.
 PRESETS = {"paper": paper_types}
 
 
-def _counts_from_shares(n: int, shares: Sequence[float]) -> tuple[int, ...]:
+def counts_from_shares(n: int, shares: Sequence[float]) -> tuple[int, ...]:
     """Largest-remainder apportionment of n agents over the shares (ties: lower type index)."""
     exact = np.array(shares, dtype=float) * n
     counts = np.floor(exact).astype(int)
@@ -169,18 +171,6 @@ def _counts_from_shares(n: int, shares: Sequence[float]) -> tuple[int, ...]:
     order = np.argsort(-(exact - counts), kind="stable")
     counts[order[:remainder]] += 1
     return tuple(int(c) for c in counts)
-
-
-def check_int(name: str, value, minimum: int | None = None) -> int:
-    """``value`` as an int (integral floats accepted), or an error naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        if isinstance(value, (float, np.floating)) and float(value).is_integer():
-            value = int(value)
-        else:
-            raise TypeError(f"{name} must be an integer, got {value!r}")
-    if minimum is not None and value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
-    return int(value)
 
 
 @dataclass(frozen=True, eq=False)
@@ -289,7 +279,7 @@ def make_network(
         shares = [t.share for t in agent_types]
         if not math.isclose(sum(shares), 1.0, rel_tol=0, abs_tol=1e-9):
             raise ValueError(f"type shares must sum to 1, got {shares} (sum {sum(shares):.12g})")
-        counts = _counts_from_shares(n_agents, shares)
+        counts = counts_from_shares(n_agents, shares)
     else:
         counts = tuple(check_int("counts", c) for c in counts)
         if sum(counts) != n_agents:

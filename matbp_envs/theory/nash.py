@@ -49,9 +49,9 @@ from typing import Callable, Sequence
 import numpy as np
 import scipy.linalg
 
-from matbp_envs.game.mfe import (MeanFieldEquilibrium, check_game_dims, dare_gains,
+from matbp_envs.theory.mfe import (MeanFieldEquilibrium, check_game_dims, dare_gains,
                                  mean_field_equilibrium, resolve_types)
-from matbp_envs.model import AgentType, Network, _counts_from_shares, make_network
+from matbp_envs.model import AgentType, Network, counts_from_shares, make_network
 
 __all__ = ["DeliveryMoments", "full_information_moments", "relaxed_delivery_moments",
            "delivery_moments_from_ages", "Exploitability", "exploitability", "policy_cost",
@@ -263,7 +263,7 @@ class Exploitability:
 
 
 def _counts(shares: np.ndarray, n: int) -> np.ndarray:
-    return np.array(_counts_from_shares(n, shares))
+    return np.array(counts_from_shares(n, shares))
 
 
 def _slope(ns, eps) -> float:
@@ -356,7 +356,7 @@ def exploitability(network_or_params, n_agents_list: Sequence[int] = (9, 30, 90,
             if moments is not None:
                 mom = list(moments(net))
             else:
-                from matbp_envs.scheduling.relaxed import relaxed_solution
+                from matbp_envs.theory.relaxed import relaxed_solution
                 sol = relaxed_solution(net)
                 mom = [relaxed_delivery_moments(t, p, int(sol.thresholds[j]),
                                                 float(sol.boundary_prob[j]), T)

@@ -20,7 +20,7 @@ from functools import lru_cache
 import numpy as np
 
 from matbp_envs.model import AgentType, Network
-from matbp_envs.scheduling.aoi import CostTable
+from matbp_envs.theory.aoi import CostTable
 
 __all__ = ["RelaxedSolution", "relaxed_solution", "optimal_threshold", "randomised_threshold_stats"]
 

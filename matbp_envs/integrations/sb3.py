@@ -6,9 +6,9 @@ dicts, and autoreset in the same step with the last observation in ``info["termi
 and ``info["TimeLimit.truncated"]`` for value bootstrapping. :class:`SB3VecEnvAdapter` maps one onto
 the other for any Gymnasium vector env with ``AutoresetMode.SAME_STEP`` (as
 :class:`~matbp_envs.envs.scheduling_vector.SchedulingVectorEnv` and
-:class:`~matbp_envs.envs.wrappers.NormalizeSchedulingVector` over it are)::
+:class:`~matbp_envs.envs.scheduling_wrappers.NormalizeSchedulingVector` over it are)::
 
-    from matbp_envs.envs.sb3 import make_sb3_vec_env
+    from matbp_envs.integrations.sb3 import make_sb3_vec_env
     from stable_baselines3 import PPO
     venv = make_sb3_vec_env(num_envs=8, normalize=True, n_agents=10, capacity_ratio=0.25)
     PPO("MlpPolicy", venv).learn(10_000)
@@ -28,7 +28,7 @@ import numpy as np
 try:
     from stable_baselines3.common.vec_env import VecEnv
 except ImportError as exc:  # pragma: no cover - exercised only without the train extra
-    raise ImportError("matbp_envs.envs.sb3 needs stable-baselines3: "
+    raise ImportError("matbp_envs.integrations.sb3 needs stable-baselines3: "
                       "pip install 'matbp-envs[train]' (torch first, pinned: see the README)") from exc
 
 from gymnasium.vector import AutoresetMode
@@ -174,7 +174,7 @@ def make_sb3_vec_env(num_envs: int = 8, normalize: bool | dict = True, **env_kwa
     keyword arguments (``obs_mode``, ``reward_mode``, ``knee``), or False for the raw env.
     """
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
-    from matbp_envs.envs.wrappers import NormalizeSchedulingVector
+    from matbp_envs.envs.scheduling_wrappers import NormalizeSchedulingVector
 
     venv = SchedulingVectorEnv(num_envs=num_envs, **env_kwargs)
     if normalize:

@@ -25,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from matbp_envs.game.mfe import MeanFieldEquilibrium, check_game_dims, mean_field_equilibrium
+from matbp_envs.theory.mfe import MeanFieldEquilibrium, check_game_dims, mean_field_equilibrium
 from matbp_envs.model import Network
 
 __all__ = ["Controller", "MFEController", "ZeroController", "CONTROLLERS", "make_controller"]
@@ -83,7 +83,7 @@ class MFEController(Controller):
 
     Args:
         network: the game (agents ordered by type; its types must be the equilibrium's).
-        equilibrium: a :class:`~matbp_envs.game.mfe.MeanFieldEquilibrium` of these types; it covers
+        equilibrium: a :class:`~matbp_envs.theory.mfe.MeanFieldEquilibrium` of these types; it covers
             slots k = 0..equilibrium.horizon.
     """
 
@@ -164,7 +164,7 @@ CONTROLLERS: dict[str, Callable[..., Controller]] = {"mfe": _make_mfe, "zero": _
 def make_controller(name: str, network: Network, horizon: int, **kw) -> Controller:
     """Build a controller by name ("mfe", "zero") for ``network`` over slots 0..horizon.
 
-    For "mfe", ``kw`` goes to :func:`~matbp_envs.game.mfe.mean_field_equilibrium` (tol, method,
+    For "mfe", ``kw`` goes to :func:`~matbp_envs.theory.mfe.mean_field_equilibrium` (tol, method,
     weights, tail), or pass ``equilibrium=`` to reuse a solved one. By default the MF trajectory
     uses the network's own shares P(phi) = counts / N.
     """

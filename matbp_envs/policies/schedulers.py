@@ -25,9 +25,9 @@ import numpy as np
 
 from matbp_envs.core.streams import as_raw_stream
 from matbp_envs.model import Network, check_int
-from matbp_envs.scheduling.aoi import cost, default_max_age
-from matbp_envs.scheduling.relaxed import relaxed_solution
-from matbp_envs.scheduling.whittle import whittle_index
+from matbp_envs.theory.aoi import cost, default_max_age
+from matbp_envs.theory.relaxed import relaxed_solution
+from matbp_envs.theory.whittle import whittle_index
 
 __all__ = ["Scheduler", "SCHEDULERS", "make_scheduler", "monotone_score"]
 

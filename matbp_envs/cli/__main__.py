@@ -1,0 +1,3 @@
+from matbp_envs.cli.main import main
+
+raise SystemExit(main())
