@@ -27,7 +27,7 @@ from matbp_envs.envs import consensus_v0
 from matbp_envs.policies.controllers import make_controller
 from matbp_envs.theory.mfe import lq_gains
 from matbp_envs.model import make_network
-from matbp_envs.policies.schedulers import SCHEDULERS
+from matbp_envs.policies.schedulers import SCHEDULERS, make_scheduler
 
 
 class LinearStandIn:
@@ -75,7 +75,7 @@ def bench_env_step(n_agents=900, steps=300, repeats=3):
 def bench_core(scheduler="matbp", controller="linear", runs=100, n_agents=900, slots=200, repeats=2):
     """Best-of-repeats agent-slots/s and the split of one slot (ms): scores, step, rest."""
     net = paper_network(n_agents)
-    model = ConsensusModel(net, scheduler)
+    model = ConsensusModel(net, make_scheduler(scheduler, net))
     ctl = LinearStandIn(net, slots) if controller == "linear" else make_controller(controller, net, slots)
     inner = model.scheduling.step
     spent = [0.0]
@@ -119,7 +119,7 @@ def bench_core(scheduler="matbp", controller="linear", runs=100, n_agents=900, s
 
 def mfe_ranges(runs=100, horizon=500, n_agents=900, alpha=0.45, p=0.2):
     net = make_network(n_agents=n_agents, capacity_ratio=alpha, erasure_prob=p, preset="paper")
-    model = ConsensusModel(net, "matbp")
+    model = ConsensusModel(net, make_scheduler("matbp", net))
     ctl = make_controller("mfe", net, horizon)
     state = model.reset(seeds=range(runs))
     u_abs, z_max, x_max = [], 0.0, 0.0

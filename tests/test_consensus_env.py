@@ -320,7 +320,7 @@ def test_embedded_scheduling_is_matbp_scheduling_v0(name):
 def test_batched_core_equals_runs_one_by_one_bit_for_bit(types, scheduler):
     kw = {"agent_types": vector_types()} if types == "vector" else {}
     net = small_network(40, capacity_ratio=0.2, **kw)
-    model = ConsensusModel(net, scheduler)
+    model = ConsensusModel(net, make_scheduler(scheduler, net))
     ctl = Linear(net, gain=(0.3, 0.6, 1.2))
     seeds = [5, 17, 2, 99]
     slots = NOISE_BLOCK + 9
@@ -345,7 +345,7 @@ def test_batched_core_equals_runs_one_by_one_bit_for_bit(types, scheduler):
 
 def test_rollout_matches_manual_loop_and_env():
     net = small_network(30)
-    model = ConsensusModel(net, "matbp")
+    model = ConsensusModel(net, make_scheduler("matbp", net))
     ctl = Linear(net)
     res = model.rollout(ctl, 25, seeds=[3, 4], burn_in=5)
     st = model.reset(seeds=[3, 4])
@@ -369,7 +369,8 @@ def test_rollout_matches_manual_loop_and_env():
 
 
 def test_state_copy_is_independent():
-    model = ConsensusModel(small_network(20), "matbp")
+    net = small_network(20)
+    model = ConsensusModel(net, make_scheduler("matbp", net))
     ctl = Linear(model.network)
     st = model.reset(seeds=[1, 2])
     for _ in range(5):
@@ -385,7 +386,7 @@ def test_state_copy_is_independent():
 
 def test_everybody_delivered_gives_z_equal_x():
     net = small_network(30, erasure_prob=0.0)
-    model = ConsensusModel(net, "greedy-age", enforce_capacity=False)  # p = 0, every packet sent
+    model = ConsensusModel(net, make_scheduler("greedy-age", net), enforce_capacity=False)  # p = 0, every packet sent
     ctl = Linear(net)
     st = model.reset(seeds=[0, 1, 2])
     for k in range(40):
@@ -398,7 +399,7 @@ def test_everybody_delivered_gives_z_equal_x():
 def test_decoder_recursion_and_zero_state_weight():
     types = tuple(t.replace(Q=0.0) for t in make_network(preset="paper").types)
     net = small_network(30, agent_types=types)
-    model = ConsensusModel(net, "matbp")
+    model = ConsensusModel(net, make_scheduler("matbp", net))
     ctl = Linear(net)
     st = model.reset(seeds=[8])
     prior = st.Z.copy()
@@ -421,7 +422,7 @@ def test_decoder_recursion_and_zero_state_weight():
 def test_decoder_prior_conventions():
     net = small_network(30)
     for prior, expect in (("mean", np.repeat([5.0, 0.0, -5.0], 10)), ("zero", np.zeros(30))):
-        model = ConsensusModel(net, "matbp", z_prior=prior)
+        model = ConsensusModel(net, make_scheduler("matbp", net), z_prior=prior)
         st = model.reset(seeds=[0])
         out = model.observe(st)  # slot 0: every age is 0, MATB-P's thresholds are >= 1: no packet
         assert out.deliveries[0] == 0
@@ -431,7 +432,7 @@ def test_decoder_prior_conventions():
 def test_mean_follows_the_mean_recursion_for_a_fixed_linear_control():
     """E[X_{k+1}] = (A - B K) E[X_k] + B c_k per type: the decoder is unbiased whatever the schedule."""
     net = small_network(30, capacity_ratio=0.2, erasure_prob=0.3)
-    model = ConsensusModel(net, "matbp")
+    model = ConsensusModel(net, make_scheduler("matbp", net))
     ctl = Linear(net, gain=(0.5, 1.5, 3.0), offset=0.8)
     runs, slots = 400, 30
     st = model.reset(seeds=range(1000, 1000 + runs))
@@ -462,7 +463,8 @@ def test_with_initial_state_overrides():
     assert new.counts == net.counts and new.capacity == net.capacity
     with pytest.raises(ValueError):
         with_initial_state(net, x0_std=1.0, x0_cov=1.0)
-    model = ConsensusModel(make_network(n_agents=3000, capacity_ratio=0.1), "matbp", x0_std=2.0)
+    net = make_network(n_agents=3000, capacity_ratio=0.1)
+    model = ConsensusModel(net, make_scheduler("matbp", net), x0_std=2.0)
     x0 = model.reset(seeds=[0]).X[0, :, 0]
     assert abs(x0[:1000].std() - 2.0) < 0.15 and abs(x0[:1000].mean() - 5.0) < 0.2
 
@@ -474,7 +476,7 @@ def test_mfe_controller_drives_the_core():
         warnings.simplefilter("ignore")
         mfe = mod.make_controller("mfe", net, 40)
     zero = mod.make_controller("zero", net, 40)
-    model = ConsensusModel(net, "matbp")
+    model = ConsensusModel(net, make_scheduler("matbp", net))
     c_mfe = model.rollout(mfe, 40, seeds=range(20)).mean_cost
     c_zero = model.rollout(zero, 40, seeds=range(20)).mean_cost
     assert np.all(np.isfinite(c_mfe)) and c_mfe.mean() < c_zero.mean()
@@ -488,7 +490,7 @@ def test_scheduler_objects_are_checked_and_relaxed_ignores_the_capacity():
         ConsensusModel(net, make_scheduler("matbp", small_network(30)))
     with pytest.raises(TypeError):
         ConsensusModel(net, 42)
-    model = ConsensusModel(net, "relaxed")
+    model = ConsensusModel(net, make_scheduler("relaxed", net))
     assert model.scheduling.capacity is None
     res = model.rollout(Linear(net), 200, seeds=range(4))
     assert res.max_attempts > net.capacity  # the relaxed policy meets C only on average

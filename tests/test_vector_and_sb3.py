@@ -332,7 +332,7 @@ def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
     age = np.random.default_rng(0).integers(0, 30, size=(5, NET.n_agents))
     scores = sched.scores(age, None)
     env = SchedulingEnv(network=NET)
-    obs = np.stack([env._obs_template] * 5)
+    obs = np.stack([env.reset(seed=0)[0]] * 5)  # the reset observation: age 0, type one-hot
     obs[:, :, 0] = age
     expected, _ = model.predict(norm.observation(obs), deterministic=True)
     assert scores.dtype == np.float32 and scores.shape == (5, NET.n_agents)

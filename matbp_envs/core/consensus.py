@@ -50,10 +50,9 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome
+from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome, check_scores
 from matbp_envs.core.streams import RawStream, run_streams
 from matbp_envs.model import Network, check_game_dims, check_int
-from matbp_envs.policies.schedulers import SCHEDULERS, make_scheduler
 
 __all__ = ["ConsensusModel", "ConsensusState", "ConsensusRuns", "Controller", "STATE_BOUND",
            "NOISE_BLOCK", "with_initial_state"]
@@ -251,11 +250,13 @@ class ConsensusModel:
 
     Args:
         network: the :class:`~matbp_envs.model.Network`; every type must share n and m.
-        scheduler: a reference scheduler's name (see :data:`~matbp_envs.SCHEDULERS`), a
-            :class:`~matbp_envs.policies.schedulers.Scheduler`, any object with
-            ``scores(age, rngs) -> (R, N) float32`` (and optionally ``reset(n_runs)``), or such a
-            callable ``f(age, rngs)``. Scores of anything but a reference scheduler are checked
-            (shape, finite) and clipped to [-1, 1], as ``matbp/Scheduling-v0`` does with actions.
+        scheduler: an object with ``scores(age, rngs) -> (R, N) float32`` (and optionally
+            ``reset(n_runs)``), such as a reference scheduler of :mod:`matbp_envs.policies`
+            (``make_scheduler(name, network, max_age)``), or a callable ``f(age, rngs)``. Scores
+            are checked (shape, finite) and clipped to [-1, 1], as ``matbp/Scheduling-v0`` does
+            with actions, unless the scheduler declares ``raw_stream_scores = True``: then it is
+            given the block-drawn :class:`~matbp_envs.core.streams.RawStream` of the scheduler
+            streams and its scores are used as they are (the reference schedulers).
         x0_mean, x0_std, x0_cov: overrides of the types' initial-state law
             (:func:`with_initial_state`); the model's ``network`` carries the result.
         max_age: the AoI cap (default as the scheduling env chooses it).
@@ -263,7 +264,7 @@ class ConsensusModel:
         z_prior: ``"mean"`` (default) or ``"zero"``: the decoder's estimate before any packet.
     """
 
-    def __init__(self, network: Network, scheduler: Any = "matbp", *, x0_mean=None, x0_std=None,
+    def __init__(self, network: Network, scheduler: Any, *, x0_mean=None, x0_std=None,
                  x0_cov=None, max_age: int | None = None, enforce_capacity: bool | None = None,
                  z_prior: str = "mean"):
         network = with_initial_state(network, x0_mean=x0_mean, x0_std=x0_std, x0_cov=x0_cov)
@@ -280,12 +281,11 @@ class ConsensusModel:
             self.type_slices.append(slice(start, start + c))
             start += c
         scheduling = SchedulingModel(network, max_age=max_age)  # validates max_age
-        if isinstance(scheduler, str):
-            scheduler = make_scheduler(scheduler, network, scheduling.max_age)
-        elif not hasattr(scheduler, "scores"):
-            if not callable(scheduler):
-                raise TypeError("scheduler must be a name, an object with scores(age, rngs), or a "
-                                f"callable f(age, rngs); got {scheduler!r}")
+        if not hasattr(scheduler, "scores"):
+            if isinstance(scheduler, str) or not callable(scheduler):
+                raise TypeError("scheduler must be an object with scores(age, rngs) or a callable "
+                                f"f(age, rngs) (names resolve with matbp_envs.policies.make_scheduler); "
+                                f"got {scheduler!r}")
             scheduler = _CallableScheduler(scheduler)
         if getattr(getattr(scheduler, "network", None), "n_agents", network.n_agents) != network.n_agents:
             raise ValueError(f"the scheduler was built for N = {scheduler.network.n_agents} agents, "
@@ -295,7 +295,7 @@ class ConsensusModel:
                              f"game's AoI cap {scheduling.max_age}: build it with max_age="
                              f"{scheduling.max_age} or give the game max_age={scheduler.max_age}")
         self.scheduler = scheduler
-        self._trusted_scores = type(scheduler) in SCHEDULERS.values()
+        self._trusted_scores = bool(getattr(scheduler, "raw_stream_scores", False))
         if enforce_capacity is None:
             enforce_capacity = bool(getattr(scheduler, "enforces_capacity", True))
         if not enforce_capacity:

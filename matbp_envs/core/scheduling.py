@@ -20,7 +20,7 @@ from matbp_envs.core.streams import RawStream, as_raw_stream
 from matbp_envs.model import Network
 from matbp_envs.theory.aoi import cost, default_max_age
 
-__all__ = ["SchedulingModel", "SlotOutcome", "select_attempts"]
+__all__ = ["SchedulingModel", "SlotOutcome", "select_attempts", "check_scores"]
 
 _SCORE_BITS = 30  # bit patterns of float32 scores in (0, 1] are < 2**30
 
@@ -151,3 +151,13 @@ class SchedulingModel:
             deliveries=delivered.sum(axis=1), saturated=(next_age == self.max_age).sum(axis=1),
             sent=sent, delivered=delivered)
         return next_age, outcome
+
+
+def check_scores(scores, shape: tuple, name: str = "scores") -> np.ndarray:
+    """Priority scores as float32 clipped to [-1, 1]; ValueError for a wrong shape or NaN/inf."""
+    out = np.asarray(scores, dtype=np.float32)
+    if out.shape != shape:
+        raise ValueError(f"{name} must have shape {shape}, got {out.shape}")
+    if not np.isfinite(out).all():
+        raise ValueError(f"{name} must be finite; got NaN or inf in the scores")
+    return np.clip(out, -1.0, 1.0)

@@ -32,7 +32,9 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils import parallel_to_aec, wrappers
 
 from matbp_envs.core.consensus import ConsensusModel
+from matbp_envs.core.observations import ConsensusObservation
 from matbp_envs.model import check_int, make_network
+from matbp_envs.policies.schedulers import as_scheduler
 
 __all__ = ["ConsensusEnv", "parallel_env", "env", "raw_env", "U_MAX", "Z_MAX"]
 
@@ -183,7 +185,8 @@ class ConsensusEnv(ParallelEnv):
         self.horizon = check_int("horizon", horizon, 1)
         self.u_max = _check_bound("u_max", u_max)
         self.z_max = _check_bound("z_max", z_max)
-        self.model = ConsensusModel(network, scheduler, x0_mean=x0_mean, x0_std=x0_std,
+        self.model = ConsensusModel(network, as_scheduler(scheduler, network, max_age),
+                                    x0_mean=x0_mean, x0_std=x0_std,
                                     x0_cov=x0_cov, max_age=max_age, z_prior=z_prior)
         self.network = self.model.network
         self.scheduler = self.model.scheduler
@@ -200,8 +203,7 @@ class ConsensusEnv(ParallelEnv):
         act_space = spaces.Box(-self.u_max, self.u_max, (m,), dtype=np.float32)
         self.observation_spaces = dict.fromkeys(self.possible_agents, obs_space)
         self.action_spaces = dict.fromkeys(self.possible_agents, act_space)
-        self._obs_template = np.zeros((N, n + 2 + K), dtype=np.float32)
-        self._obs_template[np.arange(N), n + 2 + self.network.type_index] = 1.0
+        self._obs = ConsensusObservation(self.network, n, self.horizon, self.z_max)
         self._state = None
         self._seed_rng: np.random.Generator | None = None
         self.episode_seed: int | None = None
@@ -290,12 +292,8 @@ class ConsensusEnv(ParallelEnv):
         return U[None]
 
     def _observations(self) -> dict:
-        s, n = self._state, self.n
-        obs = self._obs_template.copy()
-        np.clip(s.Z[0], -self.z_max, self.z_max, out=obs[:, :n], casting="same_kind")
-        obs[:, n] = s.age[0]
-        obs[:, n + 1] = s.k / self.horizon
-        return dict(zip(self.agents, obs))
+        s = self._state
+        return dict(zip(self.agents, self._obs(s.Z[0], s.age[0], s.k)))
 
     def _infos(self) -> dict:
         out, k = self._state.outcome, self._state.k

@@ -8,14 +8,15 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from matbp_envs.core.scheduling import SchedulingModel
+from matbp_envs.core.observations import SchedulingObservation
+from matbp_envs.core.scheduling import SchedulingModel, check_scores
 from matbp_envs.model import check_int, make_network
 
-__all__ = ["SchedulingEnv", "MultiBinaryRequests"]
+__all__ = ["SchedulingEnv", "MultiBinaryRequests", "build_scheduling", "render_text"]
 
 
-def _setup(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes):
-    """What the single and the vector env share: network, core model, horizon, spaces, template."""
+def build_scheduling(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes):
+    """What the single and the vector env share: network, core model, horizon, spaces, observation."""
     if network is None:
         network = make_network(**network_kwargs)
     if render_mode is not None and render_mode not in render_modes:
@@ -26,22 +27,11 @@ def _setup(network, network_kwargs: dict, max_age, horizon, render_mode, render_
     high = np.ones((n, 1 + k), dtype=np.float32)
     high[:, 0] = model.max_age
     observation_space = spaces.Box(np.zeros_like(high), high, dtype=np.float32)
-    template = np.zeros((n, 1 + k), dtype=np.float32)
-    template[np.arange(n), 1 + network.type_index] = 1.0
-    return network, model, check_int("horizon", horizon, 1), action_space, observation_space, template
+    return (network, model, check_int("horizon", horizon, 1), action_space, observation_space,
+            SchedulingObservation(network))
 
 
-def _check_scores(action, shape: tuple) -> np.ndarray:
-    """The action as float32 scores clipped to [-1, 1]; ValueError for a wrong shape or NaN/inf."""
-    scores = np.asarray(action, dtype=np.float32)
-    if scores.shape != shape:
-        raise ValueError(f"action must have shape {shape}, got {scores.shape}")
-    if not np.isfinite(scores).all():
-        raise ValueError("action must be finite; got NaN or inf in the scores")
-    return np.clip(scores, -1.0, 1.0)
-
-
-def _render_text(slot: int, horizon: int, network, age: np.ndarray, last: dict) -> str:
+def render_text(slot: int, horizon: int, network, age: np.ndarray, last: dict) -> str:
     return (f"slot {slot}/{horizon}  {network.describe()}\n"
             f"AoI mean {age.mean():.2f} max {age.max()}  last slot: cost {last.get('cost', 0):.3f}, "
             f"attempts {last.get('attempts', 0)}, deliveries {last.get('deliveries', 0)}\n")
@@ -134,7 +124,7 @@ class SchedulingEnv(gym.Env):
                  agent_types=None, preset: str | None = None, counts=None, horizon: int = 1000,
                  max_age: int | None = None, network=None, render_mode: str | None = None):
         (self.network, self.model, self.horizon, self.action_space, self.observation_space,
-         self._obs_template) = _setup(
+         self._obs) = build_scheduling(
             network, dict(n_agents=n_agents, capacity=capacity, capacity_ratio=capacity_ratio,
                           erasure_prob=erasure_prob, agent_types=agent_types, preset=preset,
                           counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"])
@@ -146,9 +136,7 @@ class SchedulingEnv(gym.Env):
         self._stream = None
 
     def _observation(self) -> np.ndarray:
-        obs = self._obs_template.copy()
-        obs[:, 0] = self._age[0]
-        return obs
+        return self._obs(self._age[0])
 
     @property
     def age(self) -> np.ndarray:
@@ -164,7 +152,7 @@ class SchedulingEnv(gym.Env):
         return self._observation(), {"slot": 0}
 
     def step(self, action):
-        scores = _check_scores(action, self.action_space.shape)
+        scores = check_scores(action, self.action_space.shape, "action")
         if self._stream is None:
             self._stream = self.model.channel_stream([self.np_random])
         self._age, out = self.model.step(self._age, scores[None], self._stream)
@@ -178,7 +166,7 @@ class SchedulingEnv(gym.Env):
     def render(self):
         if self.render_mode != "ansi":
             return None
-        return _render_text(self._slot, self.horizon, self.network, self._age[0], self._last)
+        return render_text(self._slot, self.horizon, self.network, self._age[0], self._last)
 
 
 class MultiBinaryRequests(gym.ActionWrapper, gym.utils.RecordConstructorArgs):

@@ -20,7 +20,8 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from matbp_envs.core.streams import RawStream, channel_rng
-from matbp_envs.envs.scheduling_v0 import SchedulingEnv, _check_scores, _render_text, _setup
+from matbp_envs.core.scheduling import check_scores
+from matbp_envs.envs.scheduling_v0 import SchedulingEnv, build_scheduling, render_text
 from matbp_envs.model import check_int
 
 __all__ = ["SchedulingVectorEnv"]
@@ -108,7 +109,7 @@ class SchedulingVectorEnv(VectorEnv):
                  max_episode_steps: int | None = None):
         num_envs = check_int("num_envs", num_envs, 1)
         (self.network, self.model, self.horizon, self.single_action_space,
-         self.single_observation_space, template) = _setup(
+         self.single_observation_space, self._obs) = build_scheduling(
             network, dict(n_agents=n_agents, capacity=capacity, capacity_ratio=capacity_ratio,
                           erasure_prob=erasure_prob, agent_types=agent_types, preset=preset,
                           counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"])
@@ -119,8 +120,6 @@ class SchedulingVectorEnv(VectorEnv):
         self.max_age = self.model.max_age
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        n, k = self.network.n_agents, self.network.n_types
-        self._obs_template = np.broadcast_to(template, (self.num_envs, n, 1 + k))
         self._rngs: list[np.random.Generator | None] = [None] * self.num_envs
         # the single env's block size, so that leftover draws are dropped at the same points
         self._block = self.model.channel_stream([]).block
@@ -134,9 +133,7 @@ class SchedulingVectorEnv(VectorEnv):
     # -- helpers ---------------------------------------------------------------------------------
 
     def _observation(self, age: np.ndarray) -> np.ndarray:
-        obs = self._obs_template.copy()
-        obs[:, :, 0] = age
-        return obs
+        return self._obs(age)
 
     @property
     def age(self) -> np.ndarray:
@@ -208,7 +205,7 @@ class SchedulingVectorEnv(VectorEnv):
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
-        scores = _check_scores(actions, self.action_space.shape)
+        scores = check_scores(actions, self.action_space.shape, "actions")
         age, out = self.model.step(self._age, scores, self._stream)
         slot = self._slot + 1
         truncated = slot >= self._limit
@@ -245,7 +242,7 @@ class SchedulingVectorEnv(VectorEnv):
             age[truncated] = 0
             slot[truncated] = 0
             self._stream.restart(truncated)
-            obs[truncated] = self._obs_template[truncated]
+            obs[truncated, :, 0] = 0.0  # the reset observation: age 0
             reset_slot = info.get("slot", np.zeros(self.num_envs, dtype=np.int64))
             reset_slot[truncated] = 0
             info["slot"], info["_slot"] = reset_slot, np.ones(self.num_envs, dtype=bool)
@@ -256,7 +253,7 @@ class SchedulingVectorEnv(VectorEnv):
     def render(self) -> tuple[str, ...] | None:
         if self.render_mode != "ansi":
             return None
-        return tuple(_render_text(self._slot[j], self.horizon, self.network, self._age[j],
+        return tuple(render_text(self._slot[j], self.horizon, self.network, self._age[j],
                                   {key: value[j] for key, value in self._last.items()})
                      for j in range(self.num_envs))
 

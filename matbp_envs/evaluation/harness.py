@@ -11,7 +11,7 @@ from matbp_envs.core.scheduling import SchedulingModel
 from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng
 from matbp_envs.model import Network, check_int
 from matbp_envs.theory.relaxed import relaxed_solution
-from matbp_envs.policies.schedulers import Scheduler, make_scheduler
+from matbp_envs.policies.schedulers import Scheduler, as_scheduler, make_scheduler
 from matbp_envs.evaluation.stats import Summary, summarise
 
 __all__ = ["SchedulingRuns", "simulate_scheduling", "evaluate_scheduling", "PolicyResult",
@@ -142,7 +142,8 @@ def simulate_consensus(network: Network, scheduler="matbp", controller="mfe", se
     from matbp_envs.policies.controllers import make_controller
 
     horizon, burn_in = _check_counts(horizon, burn_in)
-    model = ConsensusModel(network, scheduler, x0_mean=x0_mean, x0_std=x0_std, max_age=max_age)
+    model = ConsensusModel(network, as_scheduler(scheduler, network, max_age), x0_mean=x0_mean,
+                           x0_std=x0_std, max_age=max_age)
     if isinstance(controller, str):
         controller = make_controller(controller, model.network, burn_in + horizon)
     return model.rollout(controller, horizon, [int(s) for s in seeds], burn_in=burn_in)

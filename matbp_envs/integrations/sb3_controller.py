@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from matbp_envs.core.observations import ConsensusObservation
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
 from matbp_envs.integrations.artifacts import (model_path, network_from_dict, network_to_dict, package_versions,
                                            read_sidecar_json, sb3_algorithm, sidecar_path, trained_network,
@@ -109,8 +110,7 @@ class SB3Controller:
                           "that feature", stacklevel=2)
         N = network.n_agents
         self.type_index = np.asarray(network.type_index)
-        self._template = np.zeros((N, norm.obs_dim), dtype=np.float32)
-        self._template[np.arange(N), n + 2 + self.type_index] = 1.0
+        self._obs = ConsensusObservation(network, n, self.horizon, self.z_max)
         expected = tuple(model.observation_space.shape)
         if expected != (norm.obs_dim,):
             raise ValueError(f"the policy expects observations of shape {expected}, the network gives "
@@ -130,11 +130,7 @@ class SB3Controller:
             raise ValueError(f"z must have shape (R, {N}, {n}), got {z.shape}")
         if np.shape(age) != z.shape[:2]:
             raise ValueError(f"age must have shape {z.shape[:2]}, got {np.shape(age)}")
-        obs = np.repeat(self._template[None], z.shape[0], axis=0)
-        np.clip(z, -self.z_max, self.z_max, out=obs[..., :n], casting="same_kind")
-        obs[..., n] = age
-        obs[..., n + 1] = k / self.horizon
-        return obs
+        return self._obs(z, age, k)
 
     def observation(self, z, age, k) -> np.ndarray:
         """The normalised observations the policy sees, float32 (R, N, obs_dim)."""

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from matbp_envs.core.observations import SchedulingObservation
 from matbp_envs.integrations.artifacts import (model_path, network_from_dict, network_to_dict, package_versions,
                                            read_sidecar_json, sb3_algorithm, sidecar_path, trained_network,
                                            write_json)
@@ -72,17 +73,14 @@ class SB3Scheduler(Scheduler):
         norm = meta.get("normalization")
         self.normalization = None if norm is None else SchedulingNormalization.from_dict(norm)
         n, k = network.n_agents, network.n_types
-        self._template = np.zeros((n, 1 + k), dtype=np.float32)
-        self._template[np.arange(n), 1 + network.type_index] = 1.0
+        self._obs = SchedulingObservation(network)
         expected = tuple(model.observation_space.shape)
-        if expected != self._template.shape:
+        if expected != self._obs.template.shape:
             raise ValueError(f"the policy expects observations of shape {expected}, the network gives "
-                             f"{self._template.shape} (N = {n}, {k} types)")
+                             f"{self._obs.template.shape} (N = {n}, {k} types)")
 
     def observation(self, age: np.ndarray) -> np.ndarray:
-        age = np.asarray(age)
-        obs = np.repeat(self._template[None], age.shape[0], axis=0)
-        obs[:, :, 0] = np.minimum(age, self.train_max_age)
+        obs = self._obs(np.minimum(age, self.train_max_age))
         return obs if self.normalization is None else self.normalization.observation(obs)
 
     def scores(self, age, rngs=None):

@@ -29,7 +29,7 @@ from matbp_envs.theory.aoi import cost, default_max_age
 from matbp_envs.theory.relaxed import relaxed_solution
 from matbp_envs.theory.whittle import whittle_index
 
-__all__ = ["Scheduler", "SCHEDULERS", "make_scheduler", "monotone_score"]
+__all__ = ["Scheduler", "SCHEDULERS", "make_scheduler", "as_scheduler", "monotone_score"]
 
 
 def monotone_score(values: np.ndarray) -> np.ndarray:
@@ -51,6 +51,9 @@ class Scheduler:
 
     name = ""
     enforces_capacity = True
+    # A reference scheduler reads a RawStream and returns float32 scores in [-1, 1]: the cores
+    # use its scores as they are. A trained or user scheduler leaves this False and is checked.
+    raw_stream_scores = False
 
     def __init__(self, network: Network, max_age: int | None = None):
         if not isinstance(network, Network):
@@ -83,6 +86,7 @@ class MATBP(Scheduler):
     """MATB-P: the relaxed policy's requests; above C, the C oldest (idle capacity stays idle)."""
 
     name = "matbp"
+    raw_stream_scores = True
     idle_score = -1.0
 
     def __init__(self, network: Network, max_age: int | None = None):
@@ -123,6 +127,7 @@ class Whittle(Scheduler):
     """The C agents with the largest Whittle index W(tau_i) of their type."""
 
     name = "whittle"
+    raw_stream_scores = True
 
     def __init__(self, network: Network, max_age: int | None = None):
         super().__init__(network, max_age)
@@ -140,6 +145,7 @@ class GreedyAge(Scheduler):
     """The C agents with the largest AoI."""
 
     name = "greedy-age"
+    raw_stream_scores = True
 
     def scores(self, age, rngs):
         return np.ones(age.shape, dtype=np.float32)
@@ -149,6 +155,7 @@ class GreedyCost(Scheduler):
     """The C agents with the largest slot cost c(tau) (myopic)."""
 
     name = "greedy-cost"
+    raw_stream_scores = True
 
     def __init__(self, network: Network, max_age: int | None = None):
         super().__init__(network, max_age)
@@ -163,6 +170,7 @@ class RoundRobin(Scheduler):
     """C agents per slot in the fixed cyclic order 0, 1, ..., N-1, 0, ... (one pointer per run)."""
 
     name = "round-robin"
+    raw_stream_scores = True
 
     def reset(self, n_runs: int = 1) -> None:
         self._pointer = np.zeros((n_runs, 1), dtype=np.int64)
@@ -180,6 +188,7 @@ class Random(Scheduler):
     """C agents uniformly at random."""
 
     name = "random"
+    raw_stream_scores = True
 
     def scores(self, age, rngs):
         raw = as_raw_stream(rngs, age.shape[1]).next()
@@ -198,3 +207,10 @@ def make_scheduler(name: str, network: Network, max_age: int | None = None) -> S
     if name not in SCHEDULERS:
         raise ValueError(f"unknown scheduler {name!r}; choose one of {sorted(SCHEDULERS)}")
     return SCHEDULERS[name](network, max_age)
+
+
+def as_scheduler(scheduler, network: Network, max_age: int | None = None):
+    """A reference scheduler's name resolved for ``network``; any other scheduler passed through."""
+    if isinstance(scheduler, str):
+        return make_scheduler(scheduler, network, max_age)
+    return scheduler

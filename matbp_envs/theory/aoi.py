@@ -15,6 +15,7 @@ p/(1-p^2) where the series gives p/(1-p)^2); matrix types an exact resolvent on 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from scipy.signal import lfilter
@@ -23,7 +24,7 @@ from matbp_envs.model import AgentType
 
 __all__ = [
     "weight", "cost", "tail_cost", "attempt_rate", "cycle_cost", "lagrangian_cost", "CostTable",
-    "default_max_age",
+    "default_max_age", "cost_table",
 ]
 
 # Largest slot cost the envs let an agent reach (their AoI saturates before it): finite with a
@@ -172,3 +173,9 @@ def default_max_age(types, limit: int = 1000) -> int:
     worst = np.max([cost(t, taus) for t in types], axis=0)
     ok = np.flatnonzero(~(worst <= COST_CEILING))
     return int(limit if ok.size == 0 else ok[0] - 1)
+
+
+@lru_cache(maxsize=256)
+def cost_table(agent_type: AgentType, p: float, size: int) -> CostTable:
+    """:meth:`CostTable.build`, cached per (type, p, size): the solvers ask for the same tables often."""
+    return CostTable.build(agent_type, p, size)

@@ -20,14 +20,9 @@ from functools import lru_cache
 import numpy as np
 
 from matbp_envs.model import AgentType, Network
-from matbp_envs.theory.aoi import CostTable
+from matbp_envs.theory.aoi import cost_table
 
 __all__ = ["RelaxedSolution", "relaxed_solution", "optimal_threshold", "randomised_threshold_stats"]
-
-
-@lru_cache(maxsize=256)
-def _table(agent_type: AgentType, p: float, size: int) -> CostTable:
-    return CostTable.build(agent_type, p, size)
 
 
 def optimal_threshold(agent_type: AgentType, p: float, lam: float, size: int = 64) -> int:
@@ -36,7 +31,7 @@ def optimal_threshold(agent_type: AgentType, p: float, lam: float, size: int = 6
         raise ValueError(f"lam must be finite and >= 0, got {lam}")
     while True:
         try:
-            table = _table(agent_type, p, size)
+            table = cost_table(agent_type, p, size)
         except OverflowError:
             table = None
         if table is not None:
@@ -60,7 +55,7 @@ def randomised_threshold_stats(agent_type: AgentType, p: float, kappa: int, eta:
     """
     if not (0.0 <= eta <= 1.0):
         raise ValueError(f"eta must be in [0, 1], got {eta}")
-    table = _table(agent_type, p, max(64, kappa + 2))
+    table = cost_table(agent_type, p, max(64, kappa + 2))
     miss = 1.0 - eta * (1.0 - p)
     length = kappa + 1 + miss / (1.0 - p)
     # T(kappa + 1) = (S(kappa+1) - sum_{t<=kappa} c(t))
@@ -138,7 +133,7 @@ def _solve(types, counts, capacity, p) -> RelaxedSolution:
     switching = np.flatnonzero(k_lo != k_hi)
     if switching.size:
         i = switching[0]
-        t = _table(types[i], p, int(k_hi[i]) + 2)
+        t = cost_table(types[i], p, int(k_hi[i]) + 2)
         kl, kh = int(k_lo[i]), int(k_hi[i])
         al, ah = t.S[kl] / (kl + a), t.S[kh] / (kh + a)
         bl, bh = a / (kl + a), a / (kh + a)
@@ -171,7 +166,7 @@ def _solve(types, counts, capacity, p) -> RelaxedSolution:
     for i, t in enumerate(types):
         if counts[i]:
             rates[i], type_costs[i] = randomised_threshold_stats(t, p, int(thresholds[i]), eta[i])
-            J_min[i] = _table(t, p, int(k_hi[i]) + 2).lagrangian(lam_star)[k_hi[i]]
+            J_min[i] = cost_table(t, p, int(k_hi[i]) + 2).lagrangian(lam_star)[k_hi[i]]
     n = counts_arr.sum()
     lower_bound = float((counts_arr @ J_min - lam_star * capacity) / n)
     return RelaxedSolution(
