@@ -12,6 +12,7 @@ from scipy import stats
 
 from matbp_envs import SCHEDULERS, make_network, make_scheduler, relaxed_solution, whittle_index
 from matbp_envs.core.scheduling import SchedulingModel, select_attempts
+from matbp_envs.model import AgentType
 from matbp_envs.scheduling.aoi import cost, default_max_age
 
 ALL = sorted(SCHEDULERS)
@@ -145,6 +146,50 @@ def test_matbp_leaves_capacity_idle_when_few_request(net):
     wc = make_scheduler("matbp-wc", net)
     sent = select_attempts(wc.scores(age, rngs(0, 1)), age, net.capacity, rngs(1, 1))
     assert sent.sum() == net.capacity and sent[0, :5].all()
+
+
+@pytest.fixture(scope="module")
+def exact_fit():
+    """N = 10 agents with A = 1, C = 5, p = 0. By hand: R(kappa) = 1 / (1 + kappa) at p = 0, and
+    10 R(kappa) = 5 = C exactly at kappa = 1, so the relaxed policy is the plain threshold
+    1{tau >= 1}, no boundary randomisation."""
+    return make_network(10, capacity=5, erasure_prob=0.0, agent_types=[AgentType(A=1.0)])
+
+
+@pytest.mark.parametrize("name", ["matbp", "relaxed"])
+def test_matbp_plain_threshold_on_an_exact_fit(exact_fit, name):
+    sol = relaxed_solution(exact_fit)
+    assert sol.thresholds.tolist() == [1] and sol.boundary_prob.tolist() == [1.0]
+    sched = make_scheduler(name, exact_fit)
+    age = np.array([[0, 1, 0, 2, 0, 0, 1, 0, 0, 7],
+                    [1, 1, 1, 1, 1, 1, 1, 1, 1, 1],
+                    [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]])
+    # 1{tau >= 1}: the agents with age 1 request as well as the older ones
+    expected = age >= 1
+    sc = sched.scores(age, rngs(0, 3))
+    assert np.array_equal(sc > 0, expected), f"requests {np.flatnonzero(sc[0] > 0)} at ages {age[0]}"
+    # row 0: four requests <= C, all sent; row 1: ten requests, C = 5 sent; row 2: nobody
+    sent = select_attempts(sc, age, exact_fit.capacity, rngs(1, 3))
+    assert np.flatnonzero(sent[0]).tolist() == [1, 3, 6, 9], np.flatnonzero(sent[0])
+    assert sent[1].sum() == 5 and not sent[2].any()
+
+
+def test_matbp_exact_fit_schedule_alternates(exact_fit):
+    """From all ages 0 under 1{tau >= 1} with p = 0: slot 0 is idle; slot 1 sends 5 of the 10
+    (all at age 1); from then on the 5 at age 2 request and are sent, the 5 just delivered wait,
+    so every slot k >= 1 sends exactly 5 and each agent is sent every other slot."""
+    sched = make_scheduler("matbp", exact_fit)
+    model = SchedulingModel(exact_fit)
+    age = model.initial_age(2)
+    chan = rngs(3, 2)
+    history = []
+    for _ in range(12):
+        age, out = model.step(age, sched.scores(age, rngs(4, 2)), chan)
+        history.append(out.sent.copy())
+    sent = np.stack(history)                            # (slot, run, agent)
+    per_slot = sent.sum(axis=2).tolist()
+    assert per_slot == [[0, 0]] + [[5, 5]] * 11, f"attempts per slot (2 runs): {per_slot}"
+    assert np.array_equal(sent[1:-1] ^ sent[2:], np.ones_like(sent[2:]))  # alternation
 
 
 # --------------------------------------------------------------------------- the others
