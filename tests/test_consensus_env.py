@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import pickle
 import warnings
 
@@ -12,7 +13,7 @@ from pettingzoo.test import api_test, parallel_api_test
 
 import matbp_envs  # noqa: F401  (registers matbp/Scheduling-v0)
 from matbp_envs.core.consensus import NOISE_BLOCK, STATE_BOUND, ConsensusModel, with_initial_state
-from matbp_envs.core.streams import scheduler_rng
+from matbp_envs.core.streams import channel_rng, noise_rng, run_streams, scheduler_rng
 from matbp_envs.envs import consensus_v0
 from matbp_envs.model import AgentType, make_network
 from matbp_envs.scheduling.schedulers import make_scheduler
@@ -368,6 +369,49 @@ def test_rollout_matches_manual_loop_and_env():
     assert np.isclose(-np.mean(rewards[5:]), res.mean_cost[1], rtol=1e-5)
 
 
+STREAM_NAMES = ("channel", "scheduler", "noise")
+
+
+def shared_streams(generators):
+    """Pairs of (channel, scheduler, noise) that are one generator object or in one state."""
+    pairs = []
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        a, b = generators[i], generators[j]
+        if a is b or a.bit_generator.state == b.bit_generator.state:
+            pairs.append((STREAM_NAMES[i], STREAM_NAMES[j]))
+    return pairs
+
+
+@pytest.mark.parametrize("seed", [0, 1, 123])
+def test_the_three_streams_of_a_run_are_distinct(seed):
+    streams = run_streams(seed)
+    singles = (channel_rng(seed), scheduler_rng(seed), noise_rng(seed))
+    assert not shared_streams(streams), f"run_streams({seed}) shares {shared_streams(streams)}"
+    assert not shared_streams(singles), f"seed {seed}: {shared_streams(singles)} in one state"
+    for name, g, h in zip(STREAM_NAMES, streams, singles):
+        assert g.bit_generator.state == h.bit_generator.state, name
+    # no stream's first draws appear anywhere in another's first 10^4 (a copy or a lagged copy
+    # of one generator would): 64-bit values collide by chance with probability ~ 1e-10
+    draws = [g.bit_generator.random_raw(10_000) for g in singles]
+    for a, b in itertools.permutations(range(3), 2):
+        common = np.intersect1d(draws[a][:64], draws[b])
+        assert common.size == 0, f"{STREAM_NAMES[a]} and {STREAM_NAMES[b]} streams share draws"
+
+
+def test_core_reset_uses_the_three_streams_of_each_seed():
+    model = ConsensusModel(small_network(12), "random")
+    seeds = [5, 6]
+    st = model.reset(seeds=seeds)
+    for r, s in enumerate(seeds):
+        got = (st.channel_rngs[r], st.scheduler_rngs[r], st.noise_rngs[r])
+        assert not shared_streams(got), f"run {r} (seed {s}) shares {shared_streams(got)}"
+    # the channel and scheduler streams are untouched by reset; the noise stream gave X_0
+    ch, sc, no = run_streams(seeds[1])
+    assert st.channel_rngs[1].bit_generator.state == ch.bit_generator.state
+    assert st.scheduler_rngs[1].bit_generator.state == sc.bit_generator.state
+    assert st.noise_rngs[1].bit_generator.state != no.bit_generator.state
+
+
 def test_state_copy_is_independent():
     model = ConsensusModel(small_network(20), "matbp")
     ctl = Linear(model.network)
@@ -416,6 +460,92 @@ def test_decoder_recursion_and_zero_state_weight():
         cost = model.apply(st, u)
         assert np.allclose(cost, R * u[..., 0] ** 2, rtol=1e-14)  # Q = 0: only the control cost
         z_prev, u_prev = st.Z.copy(), u
+
+
+def per_agent(network, attr):
+    """The types' matrix ``attr`` repeated per agent, shape (N, ., .) (agents ordered by type)."""
+    return np.stack([getattr(network.types[i], attr) for i in network.type_index])
+
+
+def direct_slot_cost(network, X, U):
+    """Per agent i: (x_i - mu)^T Q_i (x_i - mu) + u_i^T R_i u_i, mu the mean of x over all N agents."""
+    d = X - X.mean(axis=-2, keepdims=True)
+    Q, R = per_agent(network, "Q"), per_agent(network, "R")
+    return np.einsum("...ia,iab,...ib->...i", d, Q, d) + np.einsum("...ia,iab,...ib->...i", U, R, U)
+
+
+def cost_types(kind):
+    if kind == "scalar":  # both the state and the control weight differ between types
+        return tuple(t.replace(Q=q, R=r) for t, q, r in
+                     zip(make_network(preset="paper").types, (1.5, 3.0, 0.7), (2.0, 0.4, 1.1)))
+    a, b = vector_types()
+    return (a, b.replace(Q=[[1.0, -0.3], [-0.3, 0.7]], R=0.8))
+
+
+@pytest.mark.parametrize("kind", ["scalar", "vector"])
+def test_slot_cost_is_deviation_from_population_mean(kind):
+    net = small_network(30, agent_types=cost_types(kind))
+    model = ConsensusModel(net, "matbp")
+    st = model.reset(seeds=[4, 9])
+    rng = np.random.default_rng(1)
+    for k in range(12):
+        model.observe(st)
+        X = st.X.copy()  # apply updates X in place
+        U = rng.normal(0.0, 2.0, st.U_prev.shape)
+        cost = model.apply(st, U)
+        expect = direct_slot_cost(net, X, U)
+        # the same sums in another order: measured relative difference 4e-16, the mean of the
+        # other agents instead of all N would be off by (N / (N - 1))^2 - 1 = 7%
+        assert np.allclose(cost, expect, rtol=1e-12, atol=0), \
+            f"slot {k}: largest cost / direct ratio {np.max(cost / expect)}"
+
+
+def test_env_rewards_are_minus_the_slot_cost():
+    net = small_network(24, agent_types=cost_types("vector"))
+    e = consensus_v0.parallel_env(network=net, horizon=10)
+    e.reset(seed=2)
+    rng = np.random.default_rng(3)
+    while e.agents:
+        X = e.core_state.X[0].copy()
+        actions = policy_actions(e, rng)
+        U = np.stack([actions[a] for a in e.agents]).astype(np.float64)
+        _, rew, *_ = e.step(actions)
+        expect = -direct_slot_cost(net, X, U)
+        got = np.array([rew[a] for a in e.possible_agents])
+        assert np.allclose(got, expect, rtol=1e-12, atol=0), \
+            f"slot {e.core_state.k}: largest reward / direct ratio {np.max(got / expect)}"
+
+
+@pytest.mark.parametrize("kind", ["scalar", "vector"])
+def test_process_noise_has_covariance_c_w(kind):
+    """W_k = X_{k+1} - A X_k - B U_k: mean 0 and covariance C_W of its type (paper: C_W = 5)."""
+    types = make_network(preset="paper").types if kind == "scalar" else vector_types()
+    net = small_network(90, agent_types=types)
+    model = ConsensusModel(net, "matbp")
+    ctl = Linear(net)
+    st = model.reset(seeds=[11, 12, 13, 14])
+    A, B = per_agent(net, "A"), per_agent(net, "B")
+    W = []
+    for k in range(2 * NOISE_BLOCK + 5):  # crosses noise blocks
+        model.observe(st)
+        X = st.X.copy()
+        U = ctl.control(st.Z[..., :1], st.age, k) * np.ones(st.U_prev.shape)
+        model.apply(st, U)
+        W.append(st.X - np.einsum("iab,...ib->...ia", A, X) - np.einsum("iab,...ib->...ia", B, U))
+    W = np.stack(W)  # (slot, run, agent, n), iid N(0, C_W) across slots, runs and agents
+    for i, sl in enumerate(model.type_slices):
+        w = W[:, :, sl].reshape(-1, net.types[i].state_dim)
+        n, C = w.shape[0], net.types[i].C_W
+        sd = np.sqrt(np.diag(C))
+        # mean: standard error sqrt(C_aa / n)
+        z_mean = np.abs(w.mean(axis=0)) / (sd / np.sqrt(n))
+        # covariance of a Gaussian sample: Var(S_ab) = (C_aa C_bb + C_ab^2) / (n - 1)
+        S = np.cov(w, rowvar=False).reshape(C.shape)
+        se = np.sqrt((np.outer(sd ** 2, sd ** 2) + C ** 2) / (n - 1))
+        z_cov = np.abs(S - C) / se
+        # at most 2 + 4 comparisons per type: P(any |z| > 5) < 1e-5 under the model
+        assert z_mean.max() < 5 and z_cov.max() < 5, \
+            f"type {net.types[i].label}: noise mean {w.mean(axis=0)}, covariance {S.tolist()}, C_W {C.tolist()}"
 
 
 def test_decoder_prior_conventions():
