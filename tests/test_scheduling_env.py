@@ -129,10 +129,12 @@ def test_registration_on_import_in_fresh_process():
     import sys
     code = ("import gymnasium as gym; assert 'matbp/Scheduling-v0' not in gym.registry; "
             "import matbp_envs; e = gym.make('matbp/Scheduling-v0', n_agents=5, capacity=2); "
-            "print(e.unwrapped.network.n_agents)")
+            "print(e.unwrapped.network.n_agents); "
+            "v = gym.make_vec('matbp/Scheduling-v0', num_envs=2, vectorization_mode='vector_entry_point', "
+            "n_agents=5, capacity=2); print(type(v).__name__, v.num_envs)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.strip() == "5"
+    assert out.stdout.split("\n")[:2] == ["5", "SchedulingVectorEnv 2"], out.stdout
 
 
 def test_reset_and_observation_layout():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import pickle
 import warnings
@@ -10,9 +11,11 @@ from pathlib import Path
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.envs.registration import load_env_creator
 from gymnasium.utils.env_checker import data_equivalence
 from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from gymnasium.vector.utils import batch_space
+from gymnasium.wrappers import TimeLimit
 
 import matbp_envs
 from matbp_envs import make_network
@@ -155,22 +158,75 @@ def test_pickle_round_trip_continues_identically():
         _assert_same(vec.step(a), clone.step(a), f"step {t}")
 
 
+def test_registration_has_the_vector_entry_point():
+    spec = gym.spec(VEC_ID)
+    assert spec.vector_entry_point is not None, f"{VEC_ID} is registered without a vector_entry_point"
+    assert load_env_creator(spec.vector_entry_point) is SchedulingVectorEnv, spec.vector_entry_point
+    assert load_env_creator(spec.entry_point) is SchedulingEnv, spec.entry_point
+
+
 def test_make_vec_through_vector_entry_point():
-    env_id = VEC_ID
-    if gym.spec(VEC_ID).vector_entry_point is None:  # registration not there yet: a test-local id
-        env_id = "matbp-test/Scheduling-v0"
-        if env_id not in gym.registry:
-            gym.register(id=env_id, entry_point="matbp_envs.envs.scheduling_env:SchedulingEnv",
-                         vector_entry_point="matbp_envs.envs.scheduling_vector:SchedulingVectorEnv")
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        envs = gym.make_vec(env_id, num_envs=3, vectorization_mode="vector_entry_point",
+        envs = gym.make_vec(VEC_ID, num_envs=3, vectorization_mode="vector_entry_point",
                             n_agents=10, capacity_ratio=0.25, horizon=20)
     assert isinstance(envs.unwrapped, SchedulingVectorEnv) and envs.num_envs == 3
     assert envs.spec.kwargs["n_agents"] == 10
     obs, _ = envs.reset(seed=0)
     assert obs.shape == (3, 10, 4)
     envs.close()
+    # with no mode given, make_vec takes the vector entry point when the registration has one
+    envs = gym.make_vec(VEC_ID, num_envs=2, n_agents=10, capacity_ratio=0.25)
+    assert type(envs) is SchedulingVectorEnv, type(envs)
+    envs.close()
+
+
+def _limited(build, limit, horizon, k=3):
+    kw = dict(n_agents=10, capacity_ratio=0.25, erasure_prob=0.2, horizon=horizon)
+    if build == "direct":
+        return SchedulingVectorEnv(num_envs=k, max_episode_steps=limit, **kw)
+    if build == "make_vec kwarg":
+        return gym.make_vec(VEC_ID, num_envs=k, vectorization_mode="vector_entry_point",
+                            max_episode_steps=limit, **kw)
+    # a registration that sets max_episode_steps (make_vec passes it to the vector entry point)
+    spec = dataclasses.replace(gym.spec(VEC_ID), max_episode_steps=limit)
+    return gym.make_vec(spec, num_envs=k, vectorization_mode="vector_entry_point", **kw)
+
+
+@pytest.mark.parametrize("build", ["direct", "make_vec kwarg", "make_vec spec"])
+def test_vector_env_truncates_at_max_episode_steps(build):
+    limit, horizon, k = 7, 20, 3
+    envs = _limited(build, limit, horizon, k)
+    assert isinstance(envs.unwrapped, SchedulingVectorEnv)
+    envs.reset(seed=4)
+    rng = np.random.default_rng(0)
+    for t in range(1, 3 * limit + 1):
+        _, _, term, trunc, info = envs.step(_actions(rng, k, NET.n_agents))
+        assert not term.any()
+        assert trunc.tolist() == [t % limit == 0] * k, f"step {t}: truncated {trunc.tolist()}"
+        if t % limit == 0:
+            assert info["final_info"]["slot"].tolist() == [limit] * k
+            assert info["slot"].tolist() == [0] * k  # same-step autoreset
+        else:
+            assert info["slot"].tolist() == [t % limit] * k
+    # below the horizon the limit binds; above it, the horizon does
+    envs = _limited(build, 30, 5, k)
+    envs.reset(seed=4)
+    steps = [t for t in range(1, 11) if envs.step(_actions(rng, k, NET.n_agents))[3].all()]
+    assert steps == [5, 10], f"horizon 5, max_episode_steps 30: truncated at steps {steps}"
+
+
+def test_vector_env_with_max_episode_steps_matches_time_limited_single_envs():
+    k, limit = 3, 9
+    vec = SchedulingVectorEnv(num_envs=k, network=NET, horizon=20, max_episode_steps=limit)
+    sync = SyncVectorEnv([lambda: TimeLimit(SchedulingEnv(network=NET, horizon=20), limit)
+                          for _ in range(k)], autoreset_mode=AutoresetMode.SAME_STEP)
+    _assert_same(vec.reset(seed=2), sync.reset(seed=2), "reset")
+    rng = np.random.default_rng(1)
+    for t in range(40):
+        a = _actions(rng, k, NET.n_agents)
+        for x, y, name in zip(vec.step(a), sync.step(a), ("obs", "reward", "term", "trunc", "info")):
+            _assert_same(x, y, f"{name} differs at step {t}")
 
 
 def test_render_ansi():
