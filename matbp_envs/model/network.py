@@ -104,11 +104,7 @@ class AgentType:
         for name, mat in (("Q", Q), ("x0_cov", x0_cov)):
             if np.linalg.eigvalsh(mat).min() < -1e-12 * max(1.0, np.abs(mat).max()):
                 raise ValueError(f"{name} must be positive semi-definite, got {mat.tolist()}")
-        share = self.share
-        if isinstance(share, bool) or not isinstance(share, (int, float, np.floating, np.integer)):
-            raise TypeError(f"share must be a number, got {share!r}")
-        if not (0.0 < float(share) <= 1.0):
-            raise ValueError(f"share must be in (0, 1], got {share}")
+        share = check_real("share", self.share, 0.0, 1.0, open_lo=True)
         for key, value in (("A", A), ("B", B), ("C_W", C_W), ("Q", Q), ("R", R),
                            ("x0_mean", x0_mean), ("x0_cov", x0_cov), ("share", float(share))):
             object.__setattr__(self, key, value)
@@ -201,11 +197,7 @@ class Network:
         capacity = check_int("capacity", self.capacity)
         if not (1 <= capacity < n):
             raise ValueError(f"capacity must satisfy 1 <= C < N = {n}, got C = {capacity}")
-        p = self.erasure_prob
-        if isinstance(p, bool) or not isinstance(p, (int, float, np.floating, np.integer)):
-            raise TypeError(f"erasure_prob must be a number, got {p!r}")
-        if not (0.0 <= float(p) < 1.0):
-            raise ValueError(f"erasure_prob must be in [0, 1), got {p}")
+        p = check_real("erasure_prob", self.erasure_prob, 0.0, 1.0, open_hi=True)
         object.__setattr__(self, "types", types)
         object.__setattr__(self, "counts", counts)
         object.__setattr__(self, "capacity", capacity)
@@ -287,12 +279,9 @@ def make_network(
     if capacity is not None and capacity_ratio is not None:
         raise ValueError("give capacity or capacity_ratio, not both")
     if capacity is None:
-        ratio = 0.25 if capacity_ratio is None else capacity_ratio
-        if isinstance(ratio, bool) or not isinstance(ratio, (int, float, np.floating)):
-            raise TypeError(f"capacity_ratio must be a number, got {ratio!r}")
-        if not (0.0 < float(ratio) < 1.0):
-            raise ValueError(f"capacity_ratio must be in (0, 1), got {ratio}")
-        capacity = int(math.floor(float(ratio) * n_agents + 0.5))
+        ratio = check_real("capacity_ratio", 0.25 if capacity_ratio is None else capacity_ratio,
+                           0.0, 1.0, open_lo=True, open_hi=True)
+        capacity = int(math.floor(ratio * n_agents + 0.5))
         if not (1 <= capacity < n_agents):
             raise ValueError(
                 f"capacity_ratio = {ratio} gives C = {capacity} for N = {n_agents}; need 1 <= C < N")
