@@ -11,8 +11,10 @@ from typing import Sequence
 
 import numpy as np
 
+from matbp_envs.model.validation import check_int, check_real
+
 __all__ = ["AgentType", "Network", "paper_types", "PRESETS", "make_network", "check_game_dims",
-           "check_int"]
+           "counts_from_shares"]
 
 
 def _matrix(name: str, value, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -102,11 +104,7 @@ class AgentType:
         for name, mat in (("Q", Q), ("x0_cov", x0_cov)):
             if np.linalg.eigvalsh(mat).min() < -1e-12 * max(1.0, np.abs(mat).max()):
                 raise ValueError(f"{name} must be positive semi-definite, got {mat.tolist()}")
-        share = self.share
-        if isinstance(share, bool) or not isinstance(share, (int, float, np.floating, np.integer)):
-            raise TypeError(f"share must be a number, got {share!r}")
-        if not (0.0 < float(share) <= 1.0):
-            raise ValueError(f"share must be in (0, 1], got {share}")
+        share = check_real("share", self.share, 0.0, 1.0, open_lo=True)
         for key, value in (("A", A), ("B", B), ("C_W", C_W), ("Q", Q), ("R", R),
                            ("x0_mean", x0_mean), ("x0_cov", x0_cov), ("share", float(share))):
             object.__setattr__(self, key, value)
@@ -161,7 +159,7 @@ def paper_types(x0_means: Sequence[float] = (5.0, 0.0, -5.0), x0_var: float = 1.
 PRESETS = {"paper": paper_types}
 
 
-def _counts_from_shares(n: int, shares: Sequence[float]) -> tuple[int, ...]:
+def counts_from_shares(n: int, shares: Sequence[float]) -> tuple[int, ...]:
     """Largest-remainder apportionment of n agents over the shares (ties: lower type index)."""
     exact = np.array(shares, dtype=float) * n
     counts = np.floor(exact).astype(int)
@@ -169,18 +167,6 @@ def _counts_from_shares(n: int, shares: Sequence[float]) -> tuple[int, ...]:
     order = np.argsort(-(exact - counts), kind="stable")
     counts[order[:remainder]] += 1
     return tuple(int(c) for c in counts)
-
-
-def check_int(name: str, value, minimum: int | None = None) -> int:
-    """``value`` as an int (integral floats accepted), or an error naming ``name``."""
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        if isinstance(value, (float, np.floating)) and float(value).is_integer():
-            value = int(value)
-        else:
-            raise TypeError(f"{name} must be an integer, got {value!r}")
-    if minimum is not None and value < minimum:
-        raise ValueError(f"{name} must be >= {minimum}, got {value}")
-    return int(value)
 
 
 @dataclass(frozen=True, eq=False)
@@ -211,11 +197,7 @@ class Network:
         capacity = check_int("capacity", self.capacity)
         if not (1 <= capacity < n):
             raise ValueError(f"capacity must satisfy 1 <= C < N = {n}, got C = {capacity}")
-        p = self.erasure_prob
-        if isinstance(p, bool) or not isinstance(p, (int, float, np.floating, np.integer)):
-            raise TypeError(f"erasure_prob must be a number, got {p!r}")
-        if not (0.0 <= float(p) < 1.0):
-            raise ValueError(f"erasure_prob must be in [0, 1), got {p}")
+        p = check_real("erasure_prob", self.erasure_prob, 0.0, 1.0, open_hi=True)
         object.__setattr__(self, "types", types)
         object.__setattr__(self, "counts", counts)
         object.__setattr__(self, "capacity", capacity)
@@ -289,7 +271,7 @@ def make_network(
         shares = [t.share for t in agent_types]
         if not math.isclose(sum(shares), 1.0, rel_tol=0, abs_tol=1e-9):
             raise ValueError(f"type shares must sum to 1, got {shares} (sum {sum(shares):.12g})")
-        counts = _counts_from_shares(n_agents, shares)
+        counts = counts_from_shares(n_agents, shares)
     else:
         counts = tuple(check_int("counts", c) for c in counts)
         if sum(counts) != n_agents:
@@ -297,12 +279,9 @@ def make_network(
     if capacity is not None and capacity_ratio is not None:
         raise ValueError("give capacity or capacity_ratio, not both")
     if capacity is None:
-        ratio = 0.25 if capacity_ratio is None else capacity_ratio
-        if isinstance(ratio, bool) or not isinstance(ratio, (int, float, np.floating)):
-            raise TypeError(f"capacity_ratio must be a number, got {ratio!r}")
-        if not (0.0 < float(ratio) < 1.0):
-            raise ValueError(f"capacity_ratio must be in (0, 1), got {ratio}")
-        capacity = int(math.floor(float(ratio) * n_agents + 0.5))
+        ratio = check_real("capacity_ratio", 0.25 if capacity_ratio is None else capacity_ratio,
+                           0.0, 1.0, open_lo=True, open_hi=True)
+        capacity = int(math.floor(ratio * n_agents + 0.5))
         if not (1 <= capacity < n_agents):
             raise ValueError(
                 f"capacity_ratio = {ratio} gives C = {capacity} for N = {n_agents}; need 1 <= C < N")
