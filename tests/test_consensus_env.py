@@ -17,6 +17,9 @@ from matbp_envs.envs import consensus_v0
 from matbp_envs.model import AgentType, make_network
 from matbp_envs.policies.schedulers import make_scheduler
 
+# .ci/run also runs the `envs` tests in the ray[rllib] venv (another gymnasium version).
+pytestmark = pytest.mark.envs
+
 
 class Linear:
     """A fixed linear controller U = -K Z + c_k (per agent), the same for every run."""

@@ -1,20 +1,29 @@
 """Smoke test of train/consensus_rllib.py: one RLlib PPO iteration on consensus_v0 (parameter sharing).
 
 ray[rllib] pins gymnasium 1.2.2, so it lives in an environment of its own (see the script's
-docstring); without it this file is skipped.
+docstring); without it this file is skipped, unless MATBP_REQUIRE_RLLIB=1 (set by .ci/run in
+that environment), where a missing ray fails the run instead.
 """
 
 from __future__ import annotations
 
 import importlib.util
 import math
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-pytest.importorskip("ray.rllib", reason="ray[rllib] is not installed (pip install 'matbp-envs[rllib]' in "
-                                        "its own environment: it pins gymnasium 1.2.2)")
+try:
+    import ray.rllib  # noqa: F401
+except ImportError:
+    if os.environ.get("MATBP_REQUIRE_RLLIB") == "1":
+        raise
+    pytest.skip("ray[rllib] is not installed (pip install 'matbp-envs[rllib]' in its own environment: "
+                "it pins gymnasium 1.2.2)", allow_module_level=True)
+
+pytestmark = pytest.mark.rllib
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -18,6 +18,9 @@ from matbp_envs.core.streams import channel_rng
 from matbp_envs.envs.scheduling_v0 import MultiBinaryRequests, SchedulingEnv
 from matbp_envs.model import AgentType, make_network
 
+# .ci/run also runs the `envs` tests in the ray[rllib] venv (another gymnasium version).
+pytestmark = pytest.mark.envs
+
 ENV_ID = "matbp/Scheduling-v0"
 
 
