@@ -20,6 +20,9 @@ from matbp_envs.policies.controllers import make_controller
 from matbp_envs.policies.schedulers import make_scheduler
 from matbp_envs.theory.relaxed import relaxed_solution
 
+# .ci/run also runs the `envs` tests in the ray[rllib] venv (another gymnasium version).
+pytestmark = pytest.mark.envs
+
 
 class Linear:
     """A fixed linear controller U = -K Z + c_k (per agent), the same for every run."""
