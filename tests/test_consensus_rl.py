@@ -146,7 +146,7 @@ def test_reward_transform():
 
 @needs_sb3
 def test_supersuit_vec_env_seeding_and_truncation_keys():
-    from matbp_envs.envs.consensus_wrappers import make_consensus_vec_env
+    from matbp_envs.integrations.sb3 import make_consensus_vec_env
 
     v1, _ = make_consensus_vec_env(2, seed=5, network=NET, horizon=6)
     v2, _ = make_consensus_vec_env(2, seed=5, network=NET, horizon=6)
@@ -165,7 +165,7 @@ def test_supersuit_vec_env_seeding_and_truncation_keys():
 
 @needs_sb3
 def test_supersuit_with_two_worker_processes():
-    from matbp_envs.envs.consensus_wrappers import make_consensus_vec_env
+    from matbp_envs.integrations.sb3 import make_consensus_vec_env
 
     venv, _ = make_consensus_vec_env(2, num_cpus=2, seed=0, network=NET, horizon=4)
     try:
@@ -180,7 +180,7 @@ def test_supersuit_with_two_worker_processes():
 def _train_tiny(tmp_path_factory, network=NET, horizon=HORIZON, steps=256):
     from stable_baselines3 import PPO
 
-    from matbp_envs.envs.consensus_wrappers import make_consensus_vec_env
+    from matbp_envs.integrations.sb3 import make_consensus_vec_env
     from matbp_envs.integrations.sb3_controller import write_consensus_sidecar
 
     venv, norm = make_consensus_vec_env(2, seed=0, network=network, horizon=horizon)

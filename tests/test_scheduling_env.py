@@ -15,7 +15,8 @@ from hypothesis import given, settings, strategies as st
 import matbp_envs  # noqa: F401  (registers the env)
 from matbp_envs.core.scheduling import SchedulingModel
 from matbp_envs.core.streams import channel_rng
-from matbp_envs.envs.scheduling_v0 import MultiBinaryRequests, SchedulingEnv
+from matbp_envs.envs.scheduling_v0 import SchedulingEnv
+from matbp_envs.envs.scheduling_wrappers import MultiBinaryRequests
 from matbp_envs.model import AgentType, make_network
 
 ENV_ID = "matbp/Scheduling-v0"

@@ -19,7 +19,7 @@ from matbp_envs import make_network
 from matbp_envs.envs.scheduling_v0 import SchedulingEnv
 from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
 from matbp_envs.envs.scheduling_wrappers import (NormalizeScheduling, NormalizeSchedulingVector,
-                                      SchedulingNormalization)
+                                                 SchedulingNormalization)
 from matbp_envs.theory.relaxed import relaxed_solution
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -186,8 +186,9 @@ def test_render_ansi():
 
 def test_normalization_transforms():
     lb = relaxed_solution(NET).lower_bound
-    norm = SchedulingNormalization.for_network(NET, max_age=790)
-    assert norm.scale == pytest.approx(lb)
+    env = SchedulingEnv(network=NET, max_age=790)
+    norm = SchedulingNormalization.for_env(env)
+    assert norm.cost_scale == pytest.approx(lb) and norm.max_age == 790
     obs = np.zeros((2, NET.n_agents, 4), np.float32)
     obs[..., 0] = np.arange(NET.n_agents) * 80.0
     obs[..., 1] = 1.0
@@ -200,13 +201,13 @@ def test_normalization_transforms():
     r = norm.reward(-x)
     np.testing.assert_allclose(r[:5], -x[:5] / lb)
     assert np.all(np.diff(r) < 0) and abs(r[5] - r[4]) < 1e-3 and np.all(np.isfinite(r)) and r[-1] > -1e4
-    exact = SchedulingNormalization.for_network(NET, max_age=790, knee=None)
+    exact = SchedulingNormalization.for_env(env, knee=None)
     assert exact.reward(-3 * lb) == pytest.approx(-3.0)
-    log = SchedulingNormalization.for_network(NET, max_age=790, reward_mode="log")
+    log = SchedulingNormalization.for_env(env, reward_mode="log")
     assert log.reward(-lb) == pytest.approx(-np.log(2.0))
     assert SchedulingNormalization.from_dict(norm.as_dict()) == norm
-    with pytest.raises(ValueError):
-        SchedulingNormalization(max_age=10, obs_mode="sqrt")
+    with pytest.raises(ValueError, match="age_mode"):
+        SchedulingNormalization(max_age=10, age_mode="sqrt")
 
 
 def test_normalize_single_env_check_env_and_worst_policy():
@@ -312,19 +313,19 @@ def _ppo(venv, **kw):
 def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
     import torch
 
-    from matbp_envs.integrations.sb3 import make_sb3_vec_env
+    from matbp_envs.integrations.sb3 import make_scheduling_vec_env
     from matbp_envs.evaluation.harness import evaluate_scheduling
     from matbp_envs.integrations.sb3_scheduler import (load_sb3_scheduler, make_env_from_sidecar,
                                                   network_from_dict, network_to_dict, write_sidecar)
 
     torch.set_num_threads(1)
-    venv = make_sb3_vec_env(num_envs=4, normalize=True, network=NET, horizon=40)
+    venv, norm = make_scheduling_vec_env(num_envs=4, network=NET, horizon=40)
+    assert norm is venv.venv.normalization
     model = _ppo(venv)
     model.learn(256)
     assert model.num_timesteps == 256
     path = tmp_path / "policy.zip"
     model.save(path)
-    norm = venv.venv.normalization
     write_sidecar(path, NET, venv.venv.unwrapped.max_age, 40, norm, training={"steps": 256})
 
     sched = load_sb3_scheduler(path, NET)
@@ -386,13 +387,13 @@ def test_train_script_end_to_end(sb3, tmp_path, capsys):
     from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler, read_sidecar
 
     meta = read_sidecar(out)
-    assert meta["evaluation"]["results"][0]["policy"] == "ppo" and meta["normalization"]["obs_mode"] == "log"
+    assert meta["evaluation"]["results"][0]["policy"] == "ppo" and meta["normalization"]["age_mode"] == "log"
     load_sb3_scheduler(tmp_path / "ckpt" / "ppo_scheduling_128_steps.zip")
 
 
 @pytest.mark.parametrize("argv", [["--n-agents", "0"], ["--capacity", "3", "--capacity-ratio", "0.3"],
                                   ["--erasure", "1"], ["--n-agents", "10", "--capacity", "10"],
-                                  ["--total-timesteps", "x"], ["--obs-norm", "sqrt"],
+                                  ["--total-timesteps", "x"], ["--age-norm", "sqrt"],
                                   ["--num-envs", "1", "--n-steps", "8", "--batch-size", "64"]])
 def test_train_script_rejects_bad_arguments(sb3, argv, capsys):
     train = _train_module()

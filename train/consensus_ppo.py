@@ -225,7 +225,7 @@ def main(argv=None) -> int:
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import set_random_seed
 
-    from matbp_envs.envs.consensus_wrappers import make_consensus_vec_env
+    from matbp_envs.integrations.sb3 import make_consensus_vec_env
     from matbp_envs.integrations.sb3_controller import SB3Controller, read_consensus_sidecar, \
         write_consensus_sidecar
 

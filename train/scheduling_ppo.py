@@ -3,7 +3,7 @@
 
 The env is the native vector env (``SchedulingVectorEnv``, K sub-envs in one numpy batch) behind
 ``NormalizeSchedulingVector`` (log-scaled AoI, reward -cost/LB with a soft knee: see
-``matbp_envs/envs/wrappers.py``) and the SB3 adapter. At the end the deterministic policy is
+``matbp_envs/envs/scheduling_wrappers.py``) and the SB3 adapter. At the end the deterministic policy is
 evaluated on the batched core beside ``greedy-age``, ``matbp`` and ``whittle`` (same seeds, common
 random numbers) and the gap to LB is printed. The model is saved as ``OUT.zip`` with a sidecar
 ``OUT.json``; ``matbp evaluate --policies sb3:OUT.zip`` (or ``load_sb3_scheduler``) reloads it.
@@ -25,7 +25,7 @@ from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags,
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from matbp_envs.envs.scheduling_wrappers import OBS_MODES, REWARD_MODES
+    from matbp_envs.envs.scheduling_wrappers import AGE_MODES, REWARD_MODES
 
     p = Parser(prog="scheduling_ppo.py", description=__doc__.split("\n\n")[0],
                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -53,9 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--threads", type=int_arg(1), default=1, help="torch CPU threads")
 
     g = p.add_argument_group("normalisation (matbp_envs.envs.scheduling_wrappers)")
-    g.add_argument("--obs-norm", choices=OBS_MODES, default="log", help="AoI transform")
-    g.add_argument("--reward-norm", choices=REWARD_MODES, default="bound", help="reward transform")
-    g.add_argument("--reward-knee", type=optional_arg(float_arg(0.0, open_lo=True)), default=10.0, help="knee of the 'bound' reward (or none)")
+    g.add_argument("--age-norm", choices=AGE_MODES, default="log", help="AoI transform")
+    g.add_argument("--reward-norm", choices=REWARD_MODES, default="linear", help="reward transform")
+    g.add_argument("--reward-knee", type=optional_arg(float_arg(0.0, open_lo=True)), default=10.0, help="knee of the 'linear' reward (or none)")
 
     g = p.add_argument_group("output")
     g.add_argument("--out", default="runs/scheduling_ppo/model", help="model path (OUT.zip + OUT.json)")
@@ -129,12 +129,12 @@ def main(argv=None) -> int:
 
     torch.set_num_threads(args.threads)
     venv = SchedulingVectorEnv(num_envs=args.num_envs, network=network, horizon=args.horizon)
-    normalization = SchedulingNormalization.for_network(
-        network, venv.max_age, obs_mode=args.obs_norm, reward_mode=args.reward_norm, knee=args.reward_knee)
+    normalization = SchedulingNormalization.for_env(
+        venv, age_mode=args.age_norm, reward_mode=args.reward_norm, knee=args.reward_knee)
     env = SB3VecEnvAdapter(NormalizeSchedulingVector(venv, normalization))
 
     print(f"{network.describe()}; LB = {bound:.5g}; {args.num_envs} envs x horizon {args.horizon}; "
-          f"obs {args.obs_norm}, reward {args.reward_norm} (knee {args.reward_knee})", flush=True)
+          f"age {args.age_norm}, reward {args.reward_norm} (knee {args.reward_knee})", flush=True)
     lr = args.learning_rate
     schedule = (lambda f: f * lr) if args.lr_schedule == "linear" else lr
     model = PPO("MlpPolicy", env, learning_rate=schedule, n_steps=args.n_steps,

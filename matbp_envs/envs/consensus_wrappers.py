@@ -1,4 +1,4 @@
-"""Normalisation for RL on ``consensus_v0``: a PettingZoo wrapper, never a change of the env itself.
+"""Wrappers for RL on ``consensus_v0``: normalisation, never a change of the env itself.
 
 The raw per-agent observation of :class:`~matbp_envs.envs.consensus_v0.ConsensusEnv` is
 ``[Z (n), AoI, k/horizon, one-hot type]`` and its action is the control U in
@@ -6,8 +6,10 @@ The raw per-agent observation of :class:`~matbp_envs.envs.consensus_v0.Consensus
 A neural policy needs Z scaled, the action rescaled, and a reward on a sane scale.
 :class:`ConsensusNormalization` holds the transforms (pure functions of arrays, JSON-serialisable,
 so a loaded policy sees exactly the observations it was trained on) and :class:`NormalizeConsensus`
-applies them to the parallel env. :func:`make_consensus_vec_env` builds the parameter-sharing
-SB3 vector env (SuperSuit: ``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1``).
+applies them to the parallel env. The fields are named as in
+:class:`~matbp_envs.envs.scheduling_wrappers.SchedulingNormalization`
+(:mod:`matbp_envs.envs.normalization`); the parameter-sharing SB3 vector env is
+:func:`matbp_envs.integrations.sb3.make_consensus_vec_env`.
 
 Observation (same shape as the env's, ``Box(low, high, (n + 2 + n_types,), float32)``):
 
@@ -34,13 +36,20 @@ to +-40 lets that type run away (mean cost ~5e8 instead of 136 over 100 runs x 2
 costs 0.002%; 100 leaves a margin. On harsher networks (small alpha, large p) use a larger scale or
 one scale per type.
 
-Reward: ``-g(cost / cost_scale)`` with the env's slot cost (``-reward``), g(x) = x up to ``knee``
-and knee (1 + log(x / knee)) beyond (continuous, increasing). Dividing by a constant keeps the
-objective; the knee (default 100, i.e. slot costs above 1e4 with the default ``cost_scale`` = 100)
-only compresses the astronomically large costs of an early, destabilising policy (U = 0 lets the
-unstable type grow like 1.15^k); under the MFE controller (100 runs x 200 slots) no agent's slot
-cost exceeded 1.7e4, and 99.9% of the unstable type's stayed below 3.9e3. ``knee=None`` is the
-exact rescaled objective. The raw cost stays in ``info["cost"]``.
+Reward (``reward_mode``), with cost = -reward the env's slot cost:
+
+| mode       | reward                             | objective                              |
+|------------|------------------------------------|----------------------------------------|
+| `"linear"` | -g(cost / cost_scale)              | preserved while cost < knee cost_scale |
+| `"log"`    | -log1p(cost / cost_scale)          | changed (concave in the cost)          |
+| `"none"`   | -cost (unchanged)                  | preserved                              |
+
+g(x) = x up to ``knee`` and knee (1 + log(x / knee)) beyond (continuous, increasing). Dividing by
+a constant keeps the objective; the knee (default 100, i.e. slot costs above 1e4 with the default
+``cost_scale`` = 100) only compresses the astronomically large costs of an early, destabilising
+policy (U = 0 lets the unstable type grow like 1.15^k); under the MFE controller (100 runs x 200
+slots) no agent's slot cost exceeded 1.7e4, and 99.9% of the unstable type's stayed below 3.9e3.
+``knee=None`` is the exact rescaled objective. The raw cost stays in ``info["cost"]``.
 
 SB3 bootstrapping: on the last step of an episode (truncation at the horizon) the wrapper sets
 ``info["TimeLimit.truncated"] = True`` for every agent, the key SB3 reads (next to SuperSuit's
@@ -50,34 +59,27 @@ state; SuperSuit's SB3 wrapper does not add it.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from typing import Any
+from dataclasses import dataclass
 
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-__all__ = ["ConsensusNormalization", "NormalizeConsensus", "make_consensus_vec_env",
-           "AGE_MODES", "TIME_MODES"]
+from matbp_envs.envs.normalization import (AGE_MODES, REWARD_MODES, Normalization, check_mode,
+                                           resolve_normalization)
+from matbp_envs.model import check_int, check_real
 
-AGE_MODES = ("log", "linear", "none")
+__all__ = ["ConsensusNormalization", "NormalizeConsensus", "AGE_MODES", "REWARD_MODES", "TIME_MODES"]
+
 TIME_MODES = ("decay", "horizon", "none")
 
 
-def _positive(name: str, value, allow_none: bool = False):
-    if value is None and allow_none:
-        return None
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TypeError(f"{name} must be a number, got {value!r}")
-    v = float(value)
-    if not (np.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be finite and > 0, got {value!r}")
-    return v
+# -- the transforms ------------------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
-class ConsensusNormalization:
+class ConsensusNormalization(Normalization):
     """The observation, action and reward transforms of :class:`NormalizeConsensus`.
 
     Build it with :meth:`for_env` (reads n, m, the types and the AoI cap off the env);
@@ -88,55 +90,47 @@ class ConsensusNormalization:
     control_dim: int
     n_types: int
     max_age: int
+    age_mode: str = "log"
+    reward_mode: str = "linear"
+    cost_scale: float = 100.0
+    knee: float | None = 100.0
     z_scale: float = 10.0
     z_clip: float | None = 10.0
-    age_mode: str = "log"
     time_mode: str = "decay"
     time_scale: float = 10.0
     action_scale: tuple = (100.0,)     # one value (every type) or one per type
-    cost_scale: float = 100.0
-    knee: float | None = 100.0
 
     def __post_init__(self) -> None:
-        for name in ("state_dim", "control_dim", "n_types", "max_age"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
-                raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
-            object.__setattr__(self, name, int(v))
-        if self.age_mode not in AGE_MODES:
-            raise ValueError(f"age_mode must be one of {AGE_MODES}, got {self.age_mode!r}")
-        if self.time_mode not in TIME_MODES:
-            raise ValueError(f"time_mode must be one of {TIME_MODES}, got {self.time_mode!r}")
-        for name in ("z_scale", "time_scale", "cost_scale"):
-            object.__setattr__(self, name, _positive(name, getattr(self, name)))
-        for name in ("z_clip", "knee"):
-            object.__setattr__(self, name, _positive(name, getattr(self, name), allow_none=True))
+        self.check_shared_fields()
+        for name in ("state_dim", "control_dim", "n_types"):
+            object.__setattr__(self, name, check_int(name, getattr(self, name), 1))
+        check_mode("time_mode", self.time_mode, TIME_MODES)
+        for name in ("z_scale", "time_scale"):
+            object.__setattr__(self, name, check_real(name, getattr(self, name), 0.0, open_lo=True))
+        if self.z_clip is not None:
+            object.__setattr__(self, "z_clip", check_real("z_clip", self.z_clip, 0.0, open_lo=True))
         scale = self.action_scale
         scale = (scale,) if np.ndim(scale) == 0 else tuple(scale)
         if len(scale) not in (1, self.n_types):
             raise ValueError(f"action_scale must be one number or one per type ({self.n_types}), "
                              f"got {len(scale)} values")
         object.__setattr__(self, "action_scale",
-                           tuple(_positive("action_scale", s) for s in scale))
+                           tuple(check_real("action_scale", s, 0.0, open_lo=True) for s in scale))
 
     @classmethod
-    def for_env(cls, env, **kwargs) -> "ConsensusNormalization":
-        """Transforms for a :class:`~matbp_envs.envs.consensus_v0.ConsensusEnv` (or a wrapper of one)."""
+    def for_env(cls, env, **options) -> "ConsensusNormalization":
+        """Transforms for a :class:`~matbp_envs.envs.consensus_v0.ConsensusEnv` (or a wrapper of one).
+
+        ``options`` are the other fields (their defaults above).
+        """
         base = env.unwrapped
+        if not all(hasattr(base, a) for a in ("network", "max_age", "n", "m")):
+            raise TypeError(f"{env} is not a consensus env (no network / max_age / n / m attributes); "
+                            "pass normalization=ConsensusNormalization(...) explicitly")
         return cls(state_dim=base.n, control_dim=base.m, n_types=base.network.n_types,
-                   max_age=base.max_age, **kwargs)
+                   max_age=base.max_age, **options)
 
-    def as_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["action_scale"] = list(self.action_scale)
-        return d
-
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "ConsensusNormalization":
-        fields = cls.__dataclass_fields__
-        return cls(**{k: (tuple(v) if k == "action_scale" else v) for k, v in data.items() if k in fields})
-
-    # -- spaces ---------------------------------------------------------------------------
+    # -- spaces --------------------------------------------------------------------------------
 
     @property
     def obs_dim(self) -> int:
@@ -156,7 +150,7 @@ class ConsensusNormalization:
     def action_space(self) -> spaces.Box:
         return spaces.Box(-1.0, 1.0, (self.control_dim,), dtype=np.float32)
 
-    # -- transforms -----------------------------------------------------------------------
+    # -- transforms ----------------------------------------------------------------------------
 
     def observation(self, obs: np.ndarray, horizon: int) -> np.ndarray:
         """Transform raw observations (..., n + 2 + n_types) of an env of this ``horizon``."""
@@ -166,11 +160,7 @@ class ConsensusNormalization:
         z /= np.float32(self.z_scale)
         if self.z_clip is not None:
             np.clip(z, -self.z_clip, self.z_clip, out=z)
-        tau = np.clip(out[..., n], 0.0, self.max_age)
-        if self.age_mode == "log":
-            out[..., n] = np.log1p(tau) / np.float32(np.log1p(self.max_age))
-        elif self.age_mode == "linear":
-            out[..., n] = tau / np.float32(self.max_age)
+        out[..., n] = self.age(out[..., n])
         if self.time_mode == "decay":
             k = np.rint(out[..., n + 1].astype(np.float64) * horizon)
             out[..., n + 1] = np.exp(-k / self.time_scale)
@@ -191,14 +181,8 @@ class ConsensusNormalization:
         a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
         return a * self.agent_scale(type_index)[:, None]
 
-    def reward(self, reward):
-        """-g(cost / cost_scale) for env rewards (-cost), a scalar or an array."""
-        x = np.maximum(-np.asarray(reward, dtype=np.float64), 0.0) / self.cost_scale
-        if self.knee is not None:
-            k = self.knee
-            x = np.where(x <= k, x, k * (1.0 + np.log(np.maximum(x, k) / k)))
-        out = -x
-        return float(out) if np.ndim(reward) == 0 else out
+
+# -- the wrappers --------------------------------------------------------------------------------
 
 
 class NormalizeConsensus(BaseParallelWrapper):
@@ -213,14 +197,14 @@ class NormalizeConsensus(BaseParallelWrapper):
 
     Args:
         env: a :class:`~matbp_envs.envs.consensus_v0.ConsensusEnv` (possibly wrapped).
-        normalization: the transforms; default ``ConsensusNormalization.for_env(env, **kwargs)``.
+        normalization: the transforms; default ``ConsensusNormalization.for_env(env, **options)``.
 
     The dynamics, seeding and agent set are the env's; observations, actions and rewards are
     transformed as documented in the module; ``info["cost"]`` holds the raw slot cost and, on the
     truncating step, ``info["TimeLimit.truncated"]`` is True.
     """
 
-    def __init__(self, env, normalization: ConsensusNormalization | None = None, **kwargs):
+    def __init__(self, env, normalization: ConsensusNormalization | None = None, **options):
         if not isinstance(env, ParallelEnv):
             raise TypeError(f"NormalizeConsensus wraps a consensus_v0 parallel env, got "
                             f"{type(env).__name__} (use consensus_v0.parallel_env)")
@@ -228,10 +212,7 @@ class NormalizeConsensus(BaseParallelWrapper):
         base = env.unwrapped
         if not all(hasattr(base, a) for a in ("network", "horizon", "max_age", "z_max", "n", "m")):
             raise TypeError(f"NormalizeConsensus wraps a consensus_v0 env, got {type(base).__name__}")
-        if normalization is None:
-            normalization = ConsensusNormalization.for_env(env, **kwargs)
-        elif kwargs:
-            raise ValueError(f"give a normalization or its options, not both (got {sorted(kwargs)})")
+        normalization = resolve_normalization(ConsensusNormalization, env, normalization, options)
         expected = (base.n, base.m, base.network.n_types)
         got = (normalization.state_dim, normalization.control_dim, normalization.n_types)
         if got != expected:
@@ -295,31 +276,3 @@ class NormalizeConsensus(BaseParallelWrapper):
                 infos[ag]["TimeLimit.truncated"] = True
         return (self._obs(obs), dict(zip(rewards, norm_rewards.tolist())), terms, truncs, infos)
 
-
-def make_consensus_vec_env(num_vec_envs: int = 1, num_cpus: int = 0, seed: int | None = None,
-                           normalization: ConsensusNormalization | dict | None = None,
-                           **env_kwargs):
-    """Parameter-sharing SB3 ``VecEnv`` over ``num_vec_envs`` copies of the wrapped env (SuperSuit).
-
-    Every agent of every copy is one SB3 sub-env (``num_envs = num_vec_envs * N``); a copy resets
-    automatically at its horizon. ``num_cpus`` > 1 steps the copies in worker processes.
-    ``seed`` seeds copy i with ``seed + i`` (later episodes draw their seeds from that), which
-    SB3's ``PPO(seed=...)`` alone does not do through SuperSuit. ``normalization`` is a
-    :class:`ConsensusNormalization`, a dict of its options, or None (defaults).
-
-    Returns ``(vec_env, normalization)``.
-    """
-    import supersuit as ss
-
-    from matbp_envs.envs.consensus_v0 import parallel_env
-
-    base = parallel_env(**env_kwargs)
-    if isinstance(normalization, ConsensusNormalization):
-        env = NormalizeConsensus(base, normalization)
-    else:
-        env = NormalizeConsensus(base, **(normalization or {}))
-    vec = ss.pettingzoo_env_to_vec_env_v1(env)
-    vec = ss.concat_vec_envs_v1(vec, num_vec_envs, num_cpus=num_cpus, base_class="stable_baselines3")
-    if seed is not None:
-        vec.venv.reset(seed=int(seed))  # SuperSuit's SB3 wrapper drops reset's seed
-    return vec, env.normalization

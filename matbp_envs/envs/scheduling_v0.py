@@ -12,7 +12,7 @@ from matbp_envs.core.observations import SchedulingObservation
 from matbp_envs.core.scheduling import SchedulingModel, check_scores
 from matbp_envs.model import check_int, make_network
 
-__all__ = ["SchedulingEnv", "MultiBinaryRequests", "build_scheduling", "render_text"]
+__all__ = ["SchedulingEnv", "build_scheduling", "render_text"]
 
 
 def build_scheduling(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes):
@@ -55,8 +55,8 @@ class SchedulingEnv(gym.Env):
     env's RNG. Finite values outside [-1, 1] are clipped; NaN, inf or a wrong shape raise
     `ValueError` and leave the state unchanged. Every reference scheduler of
     `matbp_envs.scheduling` is such a score (e.g. MATB-P: 1 for the relaxed policy's requests,
-    -1 otherwise). `MultiBinaryRequests` wraps the env for `MultiBinary(N)` requests (projection:
-    largest AoI first).
+    -1 otherwise). `scheduling_wrappers.MultiBinaryRequests` wraps the env for `MultiBinary(N)`
+    requests (projection: largest AoI first).
 
     ## Observation Space
 
@@ -168,23 +168,3 @@ class SchedulingEnv(gym.Env):
             return None
         return render_text(self._slot, self.horizon, self.network, self._age[0], self._last)
 
-
-class MultiBinaryRequests(gym.ActionWrapper, gym.utils.RecordConstructorArgs):
-    """Actions as `MultiBinary(N)` requests; above C requests, the largest AoIs are sent.
-
-    A request becomes score 1, no request score -1, so the env's tie rule (larger AoI first, then
-    random) does the projection.
-    """
-
-    def __init__(self, env: gym.Env):
-        gym.utils.RecordConstructorArgs.__init__(self)
-        gym.ActionWrapper.__init__(self, env)
-        self.action_space = spaces.MultiBinary(env.action_space.shape[0])
-
-    def action(self, action):
-        a = np.asarray(action)
-        if a.shape != self.action_space.shape:
-            raise ValueError(f"action must have shape {self.action_space.shape}, got {a.shape}")
-        if not np.all((a == 0) | (a == 1)):
-            raise ValueError("MultiBinary action must contain only 0 and 1")
-        return np.where(a == 1, np.float32(1.0), np.float32(-1.0))

@@ -1,22 +1,29 @@
-"""Stable-Baselines3 adapter for the native scheduling vector env (imports SB3; the core never does).
+"""Stable-Baselines3 vector envs of both envs (imports SB3; the core never does).
 
-SB3 cannot consume a Gymnasium ``VectorEnv``: its ``VecEnv`` API has ``reset()`` return the
-observations only, ``step`` return ``(obs, rewards, dones, infos)`` with a *list* of per-env info
-dicts, and autoreset in the same step with the last observation in ``info["terminal_observation"]``
-and ``info["TimeLimit.truncated"]`` for value bootstrapping. :class:`SB3VecEnvAdapter` maps one onto
+:func:`make_scheduling_vec_env` and :func:`make_consensus_vec_env` build an SB3 ``VecEnv`` of
+``matbp/Scheduling-v0`` and of ``consensus_v0`` behind their normalisation wrappers; both return
+``(vec_env, normalization)``.
+
+Scheduling: SB3 cannot consume a Gymnasium ``VectorEnv``: its ``VecEnv`` API has ``reset()`` return the
+observations only, ``step`` return ``(obs, rewards, dones, infos)`` with a *list* of per-env
+info dicts, and autoreset in the same step with the last observation in
+``info["terminal_observation"]`` and ``info["TimeLimit.truncated"]`` for value bootstrapping. :class:`SB3VecEnvAdapter` maps one onto
 the other for any Gymnasium vector env with ``AutoresetMode.SAME_STEP`` (as
 :class:`~matbp_envs.envs.scheduling_vector.SchedulingVectorEnv` and
 :class:`~matbp_envs.envs.scheduling_wrappers.NormalizeSchedulingVector` over it are)::
 
-    from matbp_envs.integrations.sb3 import make_sb3_vec_env
+    from matbp_envs.integrations.sb3 import make_scheduling_vec_env
     from stable_baselines3 import PPO
-    venv = make_sb3_vec_env(num_envs=8, normalize=True, n_agents=10, capacity_ratio=0.25)
+    venv, normalization = make_scheduling_vec_env(num_envs=8, n_agents=10, capacity_ratio=0.25)
     PPO("MlpPolicy", venv).learn(10_000)
 
 Per-env info: the step's info of the native env (``cost``, ``requests``, ``attempts``,
 ``deliveries``, ``saturated``, ``slot``); in a step that ends an episode it is that final step's
 info plus ``terminal_observation``, and the reset info goes to ``reset_infos``, as in SB3's
 ``DummyVecEnv``.
+
+Consensus: parameter sharing through SuperSuit (``pettingzoo_env_to_vec_env_v1`` +
+``concat_vec_envs_v1``): every agent of every copy of the game is one SB3 sub-env.
 """
 
 from __future__ import annotations
@@ -33,7 +40,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the trai
 
 from gymnasium.vector import AutoresetMode
 
-__all__ = ["SB3VecEnvAdapter", "make_sb3_vec_env"]
+__all__ = ["SB3VecEnvAdapter", "make_scheduling_vec_env", "make_consensus_vec_env"]
 
 
 def _split_info(info: dict[str, Any], num_envs: int) -> list[dict[str, Any]]:
@@ -167,16 +174,66 @@ class SB3VecEnvAdapter(VecEnv):
         return self.venv.render()
 
 
-def make_sb3_vec_env(num_envs: int = 8, normalize: bool | dict = True, **env_kwargs) -> SB3VecEnvAdapter:
-    """``SchedulingVectorEnv(num_envs, **env_kwargs)``, optionally normalised, as an SB3 VecEnv.
+def make_scheduling_vec_env(num_envs: int = 8, *, seed: int | None = None, normalization=None,
+                            **env_kwargs):
+    """SB3 ``VecEnv`` over ``SchedulingVectorEnv(num_envs, **env_kwargs)`` behind
+    :class:`~matbp_envs.envs.scheduling_wrappers.NormalizeSchedulingVector`.
 
-    ``normalize``: True for :class:`NormalizeSchedulingVector` with its defaults, a dict of its
-    keyword arguments (``obs_mode``, ``reward_mode``, ``knee``), or False for the raw env.
+    ``seed`` seeds sub-env i with ``seed + i`` at the first reset. ``normalization`` is a
+    :class:`~matbp_envs.envs.scheduling_wrappers.SchedulingNormalization`, a dict of its options,
+    or None (defaults). For the raw env, wrap ``SchedulingVectorEnv`` in :class:`SB3VecEnvAdapter`.
+
+    Returns ``(vec_env, normalization)``.
     """
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
-    from matbp_envs.envs.scheduling_wrappers import NormalizeSchedulingVector
+    from matbp_envs.envs.scheduling_wrappers import NormalizeSchedulingVector, SchedulingNormalization
 
     venv = SchedulingVectorEnv(num_envs=num_envs, **env_kwargs)
-    if normalize:
-        venv = NormalizeSchedulingVector(venv, **({} if normalize is True else dict(normalize)))
-    return SB3VecEnvAdapter(venv)
+    if isinstance(normalization, SchedulingNormalization):
+        venv = NormalizeSchedulingVector(venv, normalization)
+    else:
+        venv = NormalizeSchedulingVector(venv, **_options("normalization", normalization))
+    vec = SB3VecEnvAdapter(venv)
+    if seed is not None:
+        vec.seed(int(seed))
+    return vec, venv.normalization
+
+
+def make_consensus_vec_env(num_vec_envs: int = 1, num_cpus: int = 0, *, seed: int | None = None,
+                           normalization=None, **env_kwargs):
+    """Parameter-sharing SB3 ``VecEnv`` over ``num_vec_envs`` copies of ``consensus_v0``
+    (``parallel_env(**env_kwargs)``) behind :class:`~matbp_envs.envs.consensus_wrappers.NormalizeConsensus`.
+
+    Every agent of every copy is one SB3 sub-env (``num_envs = num_vec_envs * N``); a copy resets
+    automatically at its horizon. ``num_cpus`` > 1 steps the copies in worker processes.
+    ``seed`` seeds copy i with ``seed + i`` (later episodes draw their seeds from that), which
+    SB3's ``PPO(seed=...)`` alone does not do through SuperSuit. ``normalization`` is a
+    :class:`~matbp_envs.envs.consensus_wrappers.ConsensusNormalization`, a dict of its options, or
+    None (defaults).
+
+    Returns ``(vec_env, normalization)``.
+    """
+    import supersuit as ss
+
+    from matbp_envs.envs.consensus_v0 import parallel_env
+    from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus
+
+    base = parallel_env(**env_kwargs)
+    if isinstance(normalization, ConsensusNormalization):
+        env = NormalizeConsensus(base, normalization)
+    else:
+        env = NormalizeConsensus(base, **_options("normalization", normalization))
+    vec = ss.pettingzoo_env_to_vec_env_v1(env)
+    vec = ss.concat_vec_envs_v1(vec, num_vec_envs, num_cpus=num_cpus, base_class="stable_baselines3")
+    if seed is not None:
+        vec.venv.reset(seed=int(seed))  # SuperSuit's SB3 wrapper drops reset's seed
+    return vec, env.normalization
+
+
+def _options(name: str, value) -> dict[str, Any]:
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise TypeError(f"{name} must be a normalization object, a dict of its options or None, "
+                        f"got {value!r}")
+    return dict(value)
