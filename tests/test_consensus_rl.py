@@ -180,8 +180,8 @@ def test_supersuit_with_two_worker_processes():
 def _train_tiny(tmp_path_factory, network=NET, horizon=HORIZON, steps=256):
     from stable_baselines3 import PPO
 
+    from matbp_envs.integrations.artifacts import write_artifact
     from matbp_envs.integrations.sb3 import make_consensus_vec_env
-    from matbp_envs.integrations.sb3_controller import write_consensus_sidecar
 
     venv, norm = make_consensus_vec_env(2, seed=0, network=network, horizon=horizon)
     model = PPO("MlpPolicy", venv, n_steps=8, batch_size=64, n_epochs=2, device="cpu",
@@ -191,9 +191,9 @@ def _train_tiny(tmp_path_factory, network=NET, horizon=HORIZON, steps=256):
     path = tmp_path_factory.mktemp("consensus_sb3") / "tiny.zip"
     model.save(path)
     base = consensus_v0.parallel_env(network=network, horizon=horizon)
-    write_consensus_sidecar(path, network, {"horizon": horizon, "max_age": base.max_age,
-                                            "z_max": base.z_max, "u_max": base.u_max,
-                                            "scheduler": "matbp"}, norm)
+    write_artifact(path, "consensus", network, {"horizon": horizon, "max_age": base.max_age,
+                                                "z_max": base.z_max, "u_max": base.u_max,
+                                                "scheduler": "matbp"}, norm)
     return path, model
 
 
@@ -294,7 +294,7 @@ def test_loader_errors_and_warnings(tiny_model, tmp_path):
     alone.write_bytes(path.read_bytes())
     with pytest.raises(ValueError, match="no sidecar"):
         load_sb3_controller(alone)
-    alone.with_suffix(".json").write_text(json.dumps({"format": "matbp-sb3-scheduling/1"}))
+    alone.with_suffix(".json").write_text(json.dumps({"format": "matbp-sb3-consensus/1"}))
     with pytest.raises(ValueError, match="format"):
         load_sb3_controller(alone)
 
@@ -314,7 +314,8 @@ def test_train_script_end_to_end(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "gap to MFE" in text and "mfe" in text and "zero" in text
     meta = json.loads(out.with_suffix(".json").read_text())
-    assert meta["format"] == "matbp-sb3-consensus/1" and meta["env"]["horizon"] == 16
+    assert meta["format"] == "matbp-sb3/1" and meta["problem"] == "consensus"
+    assert meta["env"]["horizon"] == 16
     assert meta["normalization"]["action_scale"] == [100.0]
     assert [r["controller"] for r in meta["evaluation"]["results"]] == ["ppo", "mfe", "zero"]
     assert sorted(p.name for p in (tmp_path / "ckpt").glob("*.zip"))  # checkpoints written

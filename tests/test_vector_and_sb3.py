@@ -313,10 +313,11 @@ def _ppo(venv, **kw):
 def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
     import torch
 
-    from matbp_envs.integrations.sb3 import make_scheduling_vec_env
     from matbp_envs.evaluation.harness import evaluate_scheduling
-    from matbp_envs.integrations.sb3_scheduler import (load_sb3_scheduler, make_env_from_sidecar,
-                                                  network_from_dict, network_to_dict, write_sidecar)
+    from matbp_envs.integrations.artifacts import (make_env_from_artifact, network_from_dict,
+                                                   network_to_dict, write_artifact)
+    from matbp_envs.integrations.sb3 import make_scheduling_vec_env
+    from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
 
     torch.set_num_threads(1)
     venv, norm = make_scheduling_vec_env(num_envs=4, network=NET, horizon=40)
@@ -326,7 +327,8 @@ def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
     assert model.num_timesteps == 256
     path = tmp_path / "policy.zip"
     model.save(path)
-    write_sidecar(path, NET, venv.venv.unwrapped.max_age, 40, norm, training={"steps": 256})
+    write_artifact(path, "scheduling", NET, {"horizon": 40, "max_age": venv.venv.unwrapped.max_age},
+                   norm, training={"steps": 256})
 
     sched = load_sb3_scheduler(path, NET)
     assert network_to_dict(network_from_dict(network_to_dict(NET))) == network_to_dict(NET)
@@ -350,10 +352,10 @@ def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
         load_sb3_scheduler(path, make_network(n_agents=12))
     with pytest.raises(ValueError, match="no SB3 model"):
         load_sb3_scheduler(tmp_path / "missing.zip", NET)
-    rebuilt = make_env_from_sidecar(path)
+    rebuilt = make_env_from_artifact(path)
     assert isinstance(rebuilt, NormalizeScheduling)
     assert rebuilt.observation_space == gym.spaces.Box(0.0, 1.0, env.observation_space.shape, np.float32)
-    assert make_env_from_sidecar(path, num_envs=2).num_envs == 2
+    assert make_env_from_artifact(path, num_envs=2).num_envs == 2
 
     from matbp_envs import cli
 
@@ -384,9 +386,10 @@ def test_train_script_end_to_end(sb3, tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == [
         "ppo_scheduling_128_steps.json", "ppo_scheduling_128_steps.zip",
         "ppo_scheduling_256_steps.json", "ppo_scheduling_256_steps.zip"]
-    from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler, read_sidecar
+    from matbp_envs.integrations.artifacts import read_artifact
+    from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
 
-    meta = read_sidecar(out)
+    meta = read_artifact(out, "scheduling")
     assert meta["evaluation"]["results"][0]["policy"] == "ppo" and meta["normalization"]["age_mode"] == "log"
     load_sb3_scheduler(tmp_path / "ckpt" / "ppo_scheduling_128_steps.zip")
 

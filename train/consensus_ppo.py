@@ -225,9 +225,9 @@ def main(argv=None) -> int:
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import set_random_seed
 
+    from matbp_envs.integrations.artifacts import read_artifact, write_artifact
     from matbp_envs.integrations.sb3 import make_consensus_vec_env
-    from matbp_envs.integrations.sb3_controller import SB3Controller, read_consensus_sidecar, \
-        write_consensus_sidecar
+    from matbp_envs.integrations.sb3_controller import SB3Controller
 
     torch.set_num_threads(args.threads)
     set_random_seed(args.seed)  # PPO(seed=...) fails on SuperSuit's VecEnv (no seed method)
@@ -246,7 +246,7 @@ def main(argv=None) -> int:
 
     def save_sidecar(path, training, **extra):
         training = {**training, "args": _jsonable(vars(args))}
-        return write_consensus_sidecar(path, network, env_config, normalization, training=training, **extra)
+        return write_artifact(path, "consensus", network, env_config, normalization, training=training, **extra)
 
     print(f"{network.describe()}; scheduler {args.scheduler}; {args.num_vec_envs} env copies x "
           f"{network.n_agents} agents, horizon {args.horizon}; action scale {list(args.action_scale)}, "
@@ -281,7 +281,7 @@ def main(argv=None) -> int:
 
     if args.eval_seeds:
         t1 = time.perf_counter()
-        controller = SB3Controller(model, network, read_consensus_sidecar(out), args.eval_horizon, name="ppo")
+        controller = SB3Controller(model, network, read_artifact(out, "consensus"), args.eval_horizon, name="ppo")
         seeds = list(range(args.eval_seed, args.eval_seed + args.eval_seeds))
         rows = evaluate(network, controller, args.scheduler, seeds, args.eval_horizon, args.eval_burn_in)
         print(f"evaluation ({time.perf_counter() - t1:.1f} s): {len(seeds)} runs x {args.eval_horizon} "

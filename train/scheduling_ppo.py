@@ -89,11 +89,11 @@ def _check_args(p: argparse.ArgumentParser, args) -> None:
 
 def _callbacks(args, network, max_age, normalization):
     from matbp_envs.integrations.callbacks import training_callbacks
-    from matbp_envs.integrations.sb3_scheduler import write_sidecar
+    from matbp_envs.integrations.artifacts import write_artifact
 
     def save(path, steps):
-        write_sidecar(path, network, max_age, args.horizon, normalization,
-                      training={"num_timesteps": steps, "args": _jsonable(vars(args))})
+        write_artifact(path, "scheduling", network, {"horizon": args.horizon, "max_age": max_age},
+                       normalization, training={"num_timesteps": steps, "args": _jsonable(vars(args))})
 
     rollout = args.n_steps * args.num_envs  # SB3 always finishes the rollout it started
     return training_callbacks(-(-args.total_timesteps // rollout) * rollout, "step", not args.no_progress,
@@ -125,7 +125,8 @@ def main(argv=None) -> int:
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
     from matbp_envs.envs.scheduling_wrappers import NormalizeSchedulingVector, SchedulingNormalization
     from matbp_envs.evaluation.harness import evaluate_scheduling
-    from matbp_envs.integrations.sb3_scheduler import SB3Scheduler, read_sidecar, write_sidecar
+    from matbp_envs.integrations.artifacts import read_artifact, write_artifact
+    from matbp_envs.integrations.sb3_scheduler import SB3Scheduler
 
     torch.set_num_threads(args.threads)
     venv = SchedulingVectorEnv(num_envs=args.num_envs, network=network, horizon=args.horizon)
@@ -155,11 +156,12 @@ def main(argv=None) -> int:
     model.save(out)
     training = {"num_timesteps": int(model.num_timesteps), "wall_seconds": round(train_time, 2),
                 "cpu_seconds": round(time.process_time(), 2), "args": _jsonable(vars(args))}
-    write_sidecar(out, network, venv.max_age, args.horizon, normalization, training=training)
+    env_config = {"horizon": args.horizon, "max_age": venv.max_age}
+    write_artifact(out, "scheduling", network, env_config, normalization, training=training)
 
     # Final evaluation: the deterministic policy and references on the same seeds.
     t1 = time.perf_counter()
-    policy = SB3Scheduler(model, network, read_sidecar(out), venv.max_age, name="ppo")
+    policy = SB3Scheduler(model, network, read_artifact(out, "scheduling"), venv.max_age, name="ppo")
     refs = [s.strip() for s in args.eval_policies.split(",") if s.strip()]
     seeds = list(range(args.eval_seed, args.eval_seed + args.eval_seeds))
     try:
@@ -184,8 +186,8 @@ def main(argv=None) -> int:
         print(f"issue-5 target (gap <= 10% and below greedy-age): {'met' if met else 'missed'}")
     evaluation = {"lower_bound": bound, "seeds": seeds, "horizon": args.eval_horizon,
                   "burn_in": args.eval_burn_in, "results": [r.as_dict() for r in rows]}
-    write_sidecar(out, network, venv.max_age, args.horizon, normalization, training=training,
-                  evaluation=evaluation)
+    write_artifact(out, "scheduling", network, env_config, normalization, training=training,
+                   evaluation=evaluation)
     print(f"saved {out} and {out.with_suffix('.json')}")
     return 0
 

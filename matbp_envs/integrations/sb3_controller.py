@@ -1,17 +1,8 @@
 """Trained SB3 consensus policies as batched controllers (``matbp evaluate --env consensus --controller sb3:PATH``).
 
 A parameter-shared policy trained by ``train/consensus_ppo.py`` is saved as ``NAME.zip`` (SB3's
-format) with a JSON sidecar ``NAME.json``:
-
-```json
-{"format": "matbp-sb3-consensus/1", "algorithm": "PPO", "env_id": "consensus_v0",
- "network": {"types": [...], "counts": [34, 33, 33], "capacity": 45, "erasure_prob": 0.2},
- "env": {"horizon": 200, "max_age": 790, "z_max": 100000.0, "u_max": 10000.0,
-         "scheduler": "matbp", "z_prior": "mean"},
- "normalization": {"z_scale": 10.0, "z_clip": 10.0, "age_mode": "log", "time_mode": "decay",
-                   "action_scale": [100.0], "cost_scale": 100.0, "knee": 100.0, ...},
- "training": {...}, "evaluation": {...}, "versions": {...}}
-```
+format) with the sidecar ``NAME.json`` of :mod:`matbp_envs.integrations.artifacts`
+(``"problem": "consensus"``).
 
 :func:`load_sb3_controller` returns an :class:`SB3Controller` with the interface of
 :mod:`matbp_envs.policies.controllers` (``reset(n_runs)``, ``control(z, age, k)`` over (R, N)): it builds
@@ -23,55 +14,22 @@ U exactly as :class:`~matbp_envs.envs.consensus_wrappers.NormalizeConsensus` doe
 +-u_max, as the env does). So ``simulate_consensus(net, "matbp", controller, [s], T)`` equals stepping
 the wrapped env for seed s with the same policy (bit for bit for one run; for R > 1 runs the
 network's forward pass sees a larger batch, which may change float32 round-off in the last bits).
+``make_controller("sb3:PATH", network, horizon)`` loads it through this module.
 """
 
 from __future__ import annotations
 
 import warnings
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from matbp_envs.core.observations import ConsensusObservation
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
-from matbp_envs.integrations.artifacts import (model_path, network_from_dict, network_to_dict, package_versions,
-                                           read_sidecar_json, sb3_algorithm, sidecar_path, trained_network,
-                                           write_json)
+from matbp_envs.integrations.artifacts import model_path, read_artifact, sb3_algorithm, trained_network
 from matbp_envs.model import Network
 
-__all__ = ["CONSENSUS_SIDECAR_FORMAT", "SB3Controller", "load_sb3_controller", "write_consensus_sidecar",
-           "read_consensus_sidecar", "consensus_sidecar_path", "make_consensus_env_from_sidecar"]
-
-CONSENSUS_SIDECAR_FORMAT = "matbp-sb3-consensus/1"
-
-
-def consensus_sidecar_path(path) -> Path:
-    """``NAME.json`` beside ``NAME.zip`` (``path`` with or without the ``.zip``)."""
-    return sidecar_path(path)
-
-
-def write_consensus_sidecar(path, network: Network, env_config: dict[str, Any],
-                            normalization: ConsensusNormalization, algorithm: str = "PPO",
-                            **extra) -> Path:
-    """Write the sidecar of the model saved at ``path``.
-
-    ``env_config``: ``horizon``, ``max_age``, ``z_max``, ``u_max`` (the env's), and optionally
-    ``scheduler`` (a name) and ``z_prior``. ``extra`` entries (training, evaluation) are stored as given.
-    """
-    missing = {"horizon", "max_age", "z_max", "u_max"} - set(env_config)
-    if missing:
-        raise ValueError(f"env_config lacks {sorted(missing)}")
-    data = {"format": CONSENSUS_SIDECAR_FORMAT, "algorithm": algorithm, "env_id": "consensus_v0",
-            "network": network_to_dict(network), "env": dict(env_config),
-            "normalization": normalization.as_dict(), **extra,
-            "versions": package_versions(("stable_baselines3", "torch", "supersuit", "pettingzoo"))}
-    return write_json(sidecar_path(path), data)
-
-
-def read_consensus_sidecar(path) -> dict[str, Any]:
-    return read_sidecar_json(path, CONSENSUS_SIDECAR_FORMAT, "train/consensus_ppo.py",
-                             " (a scheduling policy? use --policies sb3:PATH)")
+__all__ = ["SB3Controller", "load_sb3_controller"]
 
 
 class SB3Controller:
@@ -163,22 +121,8 @@ def load_sb3_controller(path, network: Network | None = None, horizon: int | Non
     zip_path = model_path(path)
     if not zip_path.is_file():
         raise ValueError(f"no SB3 model at {zip_path}")
-    meta = read_consensus_sidecar(zip_path)
+    meta = read_artifact(zip_path, "consensus")
     network = trained_network(meta, network, "controller")
     model = sb3_algorithm(meta.get("algorithm", "PPO")).load(str(zip_path), device=device)
     return SB3Controller(model, network, meta, horizon, name=f"sb3:{path}")
 
-
-def make_consensus_env_from_sidecar(path, **overrides):
-    """Rebuild the wrapped training env (``NormalizeConsensus(consensus_v0.parallel_env(...))``)."""
-    from matbp_envs.envs.consensus_v0 import parallel_env
-    from matbp_envs.envs.consensus_wrappers import NormalizeConsensus
-
-    meta = read_consensus_sidecar(path)
-    env = meta["env"]
-    kwargs = dict(network=network_from_dict(meta["network"]), horizon=env["horizon"],
-                  max_age=env["max_age"], z_max=env["z_max"], u_max=env["u_max"],
-                  z_prior=env.get("z_prior", "mean"), scheduler=env.get("scheduler", "matbp"))
-    kwargs.update(overrides)
-    return NormalizeConsensus(parallel_env(**kwargs),
-                              ConsensusNormalization.from_dict(meta["normalization"]))
