@@ -258,10 +258,60 @@ def test_loaded_controller_in_evaluate_consensus(tiny_model):
     from matbp_envs.integrations.sb3_controller import load_sb3_controller
 
     path, _ = tiny_model
-    controller = load_sb3_controller(str(path), NET, 30)
+    controller = load_sb3_controller(str(path), NET, 35)
     result = evaluate_consensus(NET, "matbp", controller, [0, 1], horizon=30, burn_in=5)
     assert result.controller == f"sb3:{path}" and result.cost.n_runs == 2
     assert np.isfinite(result.cost.mean) and result.cost.mean > 0
+    by_name = evaluate_consensus(NET, "matbp", f"sb3:{path}", [0, 1], horizon=30, burn_in=5)
+    assert by_name.controller == result.controller
+    np.testing.assert_array_equal(by_name.run_costs, result.run_costs)
+
+
+@needs_sb3
+def test_make_controller_resolves_sb3_names(tiny_model):
+    from matbp_envs.integrations.sb3_controller import SB3Controller, load_sb3_controller
+    from matbp_envs.policies.controllers import make_controller
+    from matbp_envs.policies.schedulers import make_scheduler
+
+    path, model = tiny_model
+    controller = make_controller(f"sb3:{path}", NET, 40)
+    assert isinstance(controller, SB3Controller) and controller.name == f"sb3:{path}"
+    assert controller.horizon == 40
+    direct = load_sb3_controller(path, NET, 40)
+    rng = np.random.default_rng(5)
+    z = rng.normal(0.0, 20.0, (3, NET.n_agents, 1))
+    age = rng.integers(0, 30, (3, NET.n_agents))
+    np.testing.assert_array_equal(controller.control(z, age, 7), direct.control(z, age, 7))
+    # the policy itself, row by row, on the observations the loader builds
+    actions, _ = model.predict(controller.observation(z, age, 7).reshape(3 * NET.n_agents, -1),
+                               deterministic=True)
+    scale = np.asarray(controller.normalization.action_scale)[0]
+    np.testing.assert_allclose(controller.control(z, age, 7).reshape(-1),
+                               np.clip(actions.reshape(-1), -1, 1) * scale)
+    with pytest.raises(ValueError, match="is a consensus controller.*--controller sb3:"):
+        make_scheduler(f"sb3:{path}", NET)
+    with pytest.raises(ValueError, match="names no model"):
+        make_controller("sb3:", NET, 10)
+    with pytest.raises(ValueError, match="no SB3 model"):
+        make_controller(f"sb3:{path.parent / 'missing.zip'}", NET, 10)
+
+
+@needs_sb3
+def test_cli_evaluates_an_sb3_controller(tiny_model, capsys):
+    from matbp_envs import cli
+    from matbp_envs.evaluation.harness import evaluate_consensus
+
+    path, _ = tiny_model
+    assert cli.main(["evaluate", "--env", "consensus", "--n-agents", "12", "--capacity-ratio", "0.25",
+                     "--controller", f"sb3:{path}", "--runs", "2", "--horizon", "20", "--burn-in", "3",
+                     "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)["results"][0]
+    expected = evaluate_consensus(NET, "matbp", f"sb3:{path}", [0, 1], horizon=20, burn_in=3)
+    assert out["controller"] == f"sb3:{path}" and out["mean_cost"] == expected.cost.mean
+    assert cli.main(["evaluate", "--n-agents", "12", "--capacity-ratio", "0.25", "--policies",
+                     f"sb3:{path}", "--seeds", "2", "--horizon", "5"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "is a consensus controller" in err and "--controller sb3:" in err and len(err.splitlines()) == 1
 
 
 @needs_sb3

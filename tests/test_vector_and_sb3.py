@@ -363,6 +363,72 @@ def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
                      "--seeds", "2", "--horizon", "50", "--burn-in", "0", "--json"]) == 0
 
 
+@pytest.fixture(scope="module")
+def tiny_scheduler(sb3, tmp_path_factory):
+    """A tiny PPO scheduling policy on NET saved with its artifact: (path, model)."""
+    import torch
+
+    from matbp_envs.integrations.artifacts import write_artifact
+    from matbp_envs.integrations.sb3 import make_scheduling_vec_env
+
+    torch.set_num_threads(1)
+    venv, norm = make_scheduling_vec_env(num_envs=2, seed=3, network=NET, horizon=30)
+    model = _ppo(venv)
+    model.learn(128)
+    path = tmp_path_factory.mktemp("sb3_scheduler") / "tiny.zip"
+    model.save(path)
+    write_artifact(path, "scheduling", NET, {"horizon": 30, "max_age": venv.venv.unwrapped.max_age}, norm)
+    return path, model
+
+
+def test_make_scheduler_resolves_sb3_names(tiny_scheduler):
+    from matbp_envs.integrations.sb3_scheduler import SB3Scheduler, load_sb3_scheduler
+    from matbp_envs.policies.controllers import make_controller
+    from matbp_envs.policies.schedulers import as_scheduler, make_scheduler
+
+    path, model = tiny_scheduler
+    sched = make_scheduler(f"sb3:{path}", NET)
+    assert isinstance(sched, SB3Scheduler) and sched.name == f"sb3:{path}"
+    assert isinstance(as_scheduler(f"sb3:{path}", NET), SB3Scheduler)
+    age = np.random.default_rng(1).integers(0, 40, size=(4, NET.n_agents))
+    np.testing.assert_array_equal(sched.scores(age, None), load_sb3_scheduler(path, NET).scores(age, None))
+    # the policy itself on the env's observation for these ages, normalised as in training
+    obs = np.repeat(SchedulingEnv(network=NET).reset(seed=0)[0][None], 4, axis=0)
+    obs[:, :, 0] = age
+    expected, _ = model.predict(sched.normalization.observation(obs), deterministic=True)
+    np.testing.assert_array_equal(sched.scores(age, None), np.clip(expected, -1, 1).astype(np.float32))
+    with pytest.raises(ValueError, match="is a scheduling policy.*--policies sb3:"):
+        make_controller(f"sb3:{path}", NET, 10)
+    with pytest.raises(ValueError, match="names no model"):
+        make_scheduler("sb3:", NET)
+
+
+def test_sb3_names_in_the_harness_and_the_consensus_env(tiny_scheduler):
+    from matbp_envs.envs import consensus_v0
+    from matbp_envs.evaluation.harness import evaluate_scheduling
+    from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
+
+    path, _ = tiny_scheduler
+    name = f"sb3:{path}"
+    _, by_name = evaluate_scheduling(NET, [name], [0, 1, 2], 40)
+    _, by_object = evaluate_scheduling(NET, [load_sb3_scheduler(path, NET)], [0, 1, 2], 40)
+    assert by_name[0].policy == name
+    np.testing.assert_array_equal(by_name[0].runs.mean_cost, by_object[0].runs.mean_cost)
+    # the BS of the consensus game driven by the trained policy, named or passed as an object
+    env = consensus_v0.parallel_env(network=NET, scheduler=name, horizon=8)
+    ref = consensus_v0.parallel_env(network=NET, scheduler=load_sb3_scheduler(path, NET), horizon=8)
+    assert env.scheduler.name == name
+    obs, _ = env.reset(seed=2)
+    ref_obs, _ = ref.reset(seed=2)
+    while env.agents:
+        for a in env.agents:
+            np.testing.assert_array_equal(obs[a], ref_obs[a])
+        actions = {a: np.full(env.m, 0.5, np.float32) for a in env.agents}
+        obs, _, _, _, infos = env.step(actions)
+        ref_obs, _, _, _, ref_infos = ref.step(actions)
+        assert [infos[a]["sent"] for a in env.possible_agents] == [ref_infos[a]["sent"] for a in env.possible_agents]
+
+
 def _train_module():
     spec = importlib.util.spec_from_file_location("scheduling_ppo", ROOT / "train" / "scheduling_ppo.py")
     module = importlib.util.module_from_spec(spec)

@@ -52,16 +52,6 @@ def _cmd_bound(args) -> int:
     return 0
 
 
-def _resolve_policy(name: str, net, max_age):
-    if name.startswith("sb3:"):
-        from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
-
-        return load_sb3_scheduler(name[4:], net, max_age)
-    from matbp_envs.policies.schedulers import make_scheduler
-
-    return make_scheduler(name, net, max_age)
-
-
 def _cmd_evaluate_scheduling(args) -> int:
     from matbp_envs.evaluation.harness import evaluate_scheduling
 
@@ -69,9 +59,8 @@ def _cmd_evaluate_scheduling(args) -> int:
     names = [s.strip() for s in args.policies.split(",") if s.strip()]
     if not names:
         raise ValueError("--policies must name at least one policy")
-    policies = [_resolve_policy(n, net, None) for n in names]
     seeds = list(range(args.seed, args.seed + args.seeds))
-    bound, rows = evaluate_scheduling(net, policies, seeds, args.horizon, args.burn_in,
+    bound, rows = evaluate_scheduling(net, names, seeds, args.horizon, args.burn_in,
                                       workers=args.workers)
     if args.csv:
         _write_csv(args.csv, [dict(policy=r.policy, seed=int(s), mean_cost=float(c), attempts_per_slot=float(a),
@@ -114,15 +103,10 @@ def _cmd_evaluate_consensus(args) -> int:
     net = network_from_args(args)
     x0_mean = _float_list(args.x0_mean, "--x0-mean")
     x0_std = _float_list(args.x0_std, "--x0-std")
-    controller = args.controller
-    if controller.startswith("sb3:"):
-        from matbp_envs.integrations.sb3_controller import load_sb3_controller
-
-        controller = load_sb3_controller(controller[4:], net, args.horizon)
     seeds = list(range(args.seed, args.seed + args.seeds))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", AssumptionWarning)
-        result = evaluate_consensus(net, args.scheduler, controller, seeds, args.horizon,
+        result = evaluate_consensus(net, args.scheduler, args.controller, seeds, args.horizon,
                                            args.burn_in, x0_mean, x0_std, workers=args.workers)
     if args.csv:
         _write_csv(args.csv, [dict(scheduler=result.scheduler, controller=result.controller, seed=s,

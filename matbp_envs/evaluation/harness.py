@@ -11,7 +11,7 @@ from matbp_envs.core.scheduling import SchedulingModel
 from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng
 from matbp_envs.model import Network, check_int
 from matbp_envs.theory.relaxed import relaxed_solution
-from matbp_envs.policies.schedulers import Scheduler, as_scheduler, make_scheduler
+from matbp_envs.policies.schedulers import Scheduler, as_scheduler
 from matbp_envs.evaluation.stats import Summary, summarise
 
 __all__ = ["SchedulingRuns", "simulate_scheduling", "evaluate_scheduling", "PolicyResult",
@@ -42,8 +42,7 @@ def simulate_scheduling(network: Network, scheduler: Scheduler | str, seeds: Seq
     seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
     if seeds.size == 0:
         raise ValueError("seeds must not be empty")
-    if isinstance(scheduler, str):
-        scheduler = make_scheduler(scheduler, network, max_age)
+    scheduler = as_scheduler(scheduler, network, max_age)
     model = SchedulingModel(network, max_age=max_age, enforce_capacity=scheduler.enforces_capacity)
     channel = model.channel_stream([channel_rng(int(s)) for s in seeds])
     sched = RawStream([scheduler_rng(int(s)) for s in seeds], network.n_agents)
@@ -111,10 +110,12 @@ def evaluate_scheduling(network: Network, policies: Sequence[Scheduler | str], s
                         horizon: int, burn_in: int = 0, max_age: int | None = None, workers: int = 1):
     """Evaluate schedulers; returns (lower bound, list of :class:`PolicyResult`).
 
+    ``policies``: scheduler objects or names (reference names or ``sb3:PATH``, resolved once here).
     ``workers`` > 1 splits the seeds of every policy over joblib worker processes; the results
     are those of the serial run (each run draws only from its own seed).
     """
     bound = relaxed_solution(network).lower_bound
+    policies = [as_scheduler(p, network, max_age) for p in policies]
     chunks = _chunks(seeds, workers)
     calls = [(simulate_scheduling, (network, policy, chunk, horizon, burn_in, max_age))
              for policy in policies for chunk in chunks]
@@ -135,8 +136,9 @@ def simulate_consensus(network: Network, scheduler="matbp", controller="mfe", se
                        max_age: int | None = None):
     """Run the consensus game for every seed (batched); returns a ConsensusRuns.
 
-    ``scheduler``: a reference scheduler's name or object; ``controller``: "mfe", "zero" or an
-    object with ``control(z, age, k)`` (and optionally ``reset(n_runs)``).
+    ``scheduler``: a scheduler's name (see :func:`~matbp_envs.policies.schedulers.make_scheduler`)
+    or object; ``controller``: a controller's name ("mfe", "zero", "sb3:PATH") or an object with
+    ``control(z, age, k)`` (and optionally ``reset(n_runs)``).
     """
     from matbp_envs.core.consensus import ConsensusModel
     from matbp_envs.policies.controllers import make_controller
@@ -178,7 +180,10 @@ def evaluate_consensus(network: Network, scheduler: str = "matbp", controller="m
 
     horizon, burn_in = _check_counts(horizon, burn_in)
     name = controller if isinstance(controller, str) else getattr(controller, "name", type(controller).__name__)
-    if isinstance(controller, str):  # solve once here, not in every worker
+    scheduler_name = scheduler if isinstance(scheduler, str) else scheduler.name
+    # names resolve once here, not in every worker (an MFE solve, a model load)
+    scheduler = as_scheduler(scheduler, network)
+    if isinstance(controller, str):
         controller = make_controller(controller, with_initial_state(network, x0_mean=x0_mean, x0_std=x0_std),
                                      burn_in + horizon)
     chunks = _chunks(seeds, workers)
@@ -186,6 +191,5 @@ def evaluate_consensus(network: Network, scheduler: str = "matbp", controller="m
                                              x0_mean, x0_std)) for c in chunks], workers)
     cost = np.concatenate([p.mean_cost for p in parts])
     attempts = np.concatenate([p.attempts_per_slot for p in parts])
-    result = ConsensusResult(scheduler if isinstance(scheduler, str) else scheduler.name, name,
-                             summarise(cost), float(attempts.mean()), cost)
+    result = ConsensusResult(scheduler_name, name, summarise(cost), float(attempts.mean()), cost)
     return result

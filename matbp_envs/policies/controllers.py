@@ -17,6 +17,10 @@ RL agent of ``consensus_v0`` observes.
 |--------|----------------------------------------------------------------|
 | `mfe`  | U_k = -K_1 Z_k - K_2 g_{k+1} (the MFE policy, paper eq. (13))  |
 | `zero` | U_k = 0 (the obvious baseline)                                 |
+| `sb3:PATH` | a trained stable-baselines3 controller (``PATH.zip`` + ``PATH.json``) |
+
+``sb3:PATH`` loads through :data:`SB3_CONTROLLER_LOADER`
+(:func:`matbp_envs.integrations.sb3_controller.load_sb3_controller`, imported when called).
 """
 
 from __future__ import annotations
@@ -25,10 +29,14 @@ from typing import Callable
 
 import numpy as np
 
-from matbp_envs.theory.mfe import MeanFieldEquilibrium, check_game_dims, mean_field_equilibrium
 from matbp_envs.model import Network
+from matbp_envs.policies.entry_points import load_entry_point, sb3_path
+from matbp_envs.theory.mfe import MeanFieldEquilibrium, check_game_dims, mean_field_equilibrium
 
-__all__ = ["Controller", "MFEController", "ZeroController", "CONTROLLERS", "make_controller"]
+__all__ = ["Controller", "MFEController", "ZeroController", "CONTROLLERS", "SB3_CONTROLLER_LOADER",
+           "make_controller"]
+
+SB3_CONTROLLER_LOADER = "matbp_envs.integrations.sb3_controller:load_sb3_controller"
 
 
 class Controller:
@@ -162,12 +170,18 @@ CONTROLLERS: dict[str, Callable[..., Controller]] = {"mfe": _make_mfe, "zero": _
 
 
 def make_controller(name: str, network: Network, horizon: int, **kw) -> Controller:
-    """Build a controller by name ("mfe", "zero") for ``network`` over slots 0..horizon.
+    """Build a controller by name ("mfe", "zero", "sb3:PATH") for ``network`` over slots 0..horizon.
 
     For "mfe", ``kw`` goes to :func:`~matbp_envs.theory.mfe.mean_field_equilibrium` (tol, method,
     weights, tail), or pass ``equilibrium=`` to reuse a solved one. By default the MF trajectory
-    uses the network's own shares P(phi) = counts / N.
+    uses the network's own shares P(phi) = counts / N. For "sb3:PATH", ``kw`` goes to the loader
+    (``device``); ``horizon`` is the episode length whose k / horizon the policy sees.
     """
+    if not isinstance(name, str):
+        raise TypeError(f"name must be a controller name (str), got {name!r}")
+    path = sb3_path(name)
+    if path is not None:
+        return load_entry_point(SB3_CONTROLLER_LOADER)(path, network, horizon, **kw)
     if name not in CONTROLLERS:
-        raise ValueError(f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)}")
+        raise ValueError(f"unknown controller {name!r}; choose one of {sorted(CONTROLLERS)} or sb3:PATH")
     return CONTROLLERS[name](network, horizon, **kw)

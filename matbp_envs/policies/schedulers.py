@@ -15,6 +15,10 @@ every scheduler here is exactly an action of ``matbp/Scheduling-v0``, and the en
 | `greedy-cost` | increasing in c(tau): the C largest slot costs              |
 | `round-robin` | 1 for the next C agents in a fixed cyclic order             |
 | `random`      | uniform: C agents uniformly at random                       |
+| `sb3:PATH`    | a trained stable-baselines3 policy (``PATH.zip`` + ``PATH.json``) |
+
+``sb3:PATH`` loads through :data:`SB3_SCHEDULER_LOADER`
+(:func:`matbp_envs.integrations.sb3_scheduler.load_sb3_scheduler`, imported when called).
 """
 
 from __future__ import annotations
@@ -25,11 +29,15 @@ import numpy as np
 
 from matbp_envs.core.streams import as_raw_stream
 from matbp_envs.model import Network, check_int
+from matbp_envs.policies.entry_points import load_entry_point, sb3_path
 from matbp_envs.theory.aoi import cost, default_max_age
 from matbp_envs.theory.relaxed import relaxed_solution
 from matbp_envs.theory.whittle import whittle_index
 
-__all__ = ["Scheduler", "SCHEDULERS", "make_scheduler", "as_scheduler", "monotone_score"]
+__all__ = ["Scheduler", "SCHEDULERS", "SB3_SCHEDULER_LOADER", "make_scheduler", "as_scheduler",
+           "monotone_score"]
+
+SB3_SCHEDULER_LOADER = "matbp_envs.integrations.sb3_scheduler:load_sb3_scheduler"
 
 
 def monotone_score(values: np.ndarray) -> np.ndarray:
@@ -203,14 +211,24 @@ SCHEDULERS: dict[str, Callable[..., Scheduler]] = {
 
 
 def make_scheduler(name: str, network: Network, max_age: int | None = None) -> Scheduler:
-    """Build a reference scheduler by its name (see the table in this module's docstring)."""
+    """Build a scheduler by its name (see the table in this module's docstring).
+
+    ``"sb3:PATH"`` loads a trained policy for ``network`` (another network than the training one,
+    with the same N and number of types, warns).
+    """
+    if not isinstance(name, str):
+        raise TypeError(f"name must be a scheduler name (str), got {name!r}")
+    path = sb3_path(name)
+    if path is not None:
+        return load_entry_point(SB3_SCHEDULER_LOADER)(path, network, max_age)
     if name not in SCHEDULERS:
-        raise ValueError(f"unknown scheduler {name!r}; choose one of {sorted(SCHEDULERS)}")
+        raise ValueError(f"unknown scheduler {name!r}; choose one of {sorted(SCHEDULERS)} or sb3:PATH")
     return SCHEDULERS[name](network, max_age)
 
 
 def as_scheduler(scheduler, network: Network, max_age: int | None = None):
-    """A reference scheduler's name resolved for ``network``; any other scheduler passed through."""
+    """A scheduler's name (reference or ``sb3:PATH``) resolved for ``network``; any other
+    scheduler passed through."""
     if isinstance(scheduler, str):
         return make_scheduler(scheduler, network, max_age)
     return scheduler
