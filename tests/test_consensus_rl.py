@@ -164,6 +164,21 @@ def test_supersuit_vec_env_seeding_and_truncation_keys():
 
 
 @needs_sb3
+def test_make_consensus_vec_env_takes_a_normalization_or_its_options():
+    from matbp_envs.integrations.sb3 import make_consensus_vec_env
+
+    venv, norm = make_consensus_vec_env(1, normalization={"knee": None, "cost_scale": 5.0}, network=NET,
+                                        horizon=3)
+    assert norm.knee is None and norm.cost_scale == 5.0 and norm.state_dim == 1
+    venv.close()
+    again, same = make_consensus_vec_env(1, normalization=norm, network=NET, horizon=3)
+    assert same is norm and again.num_envs == NET.n_agents
+    again.close()
+    with pytest.raises(TypeError, match="normalization"):
+        make_consensus_vec_env(1, normalization="log", network=NET)
+
+
+@needs_sb3
 def test_supersuit_with_two_worker_processes():
     from matbp_envs.integrations.sb3 import make_consensus_vec_env
 

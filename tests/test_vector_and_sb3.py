@@ -363,6 +363,19 @@ def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
                      "--seeds", "2", "--horizon", "50", "--burn-in", "0", "--json"]) == 0
 
 
+def test_make_scheduling_vec_env_takes_a_normalization_its_options_and_a_seed(sb3):
+    from matbp_envs.integrations.sb3 import make_scheduling_vec_env
+
+    venv, norm = make_scheduling_vec_env(3, seed=11, normalization={"knee": None}, network=NET, horizon=9)
+    assert norm.knee is None and norm.cost_scale == pytest.approx(relaxed_solution(NET).lower_bound)
+    ref = NormalizeSchedulingVector(SchedulingVectorEnv(num_envs=3, network=NET, horizon=9), norm)
+    np.testing.assert_array_equal(venv.reset(), ref.reset(seed=11)[0])
+    again, same = make_scheduling_vec_env(2, normalization=norm, network=NET)
+    assert same is norm and again.num_envs == 2
+    with pytest.raises(TypeError, match="normalization"):
+        make_scheduling_vec_env(2, normalization="log", network=NET)
+
+
 @pytest.fixture(scope="module")
 def tiny_scheduler(sb3, tmp_path_factory):
     """A tiny PPO scheduling policy on NET saved with its artifact: (path, model)."""

@@ -16,10 +16,10 @@ training script: the network, the env and the normalisation it was trained behin
  "training": {...}, "evaluation": {...}, "versions": {...}}
 ```
 
-| `problem`      | `env_id`              | `env` keys                                            | `normalization`            |
-|----------------|-----------------------|-------------------------------------------------------|----------------------------|
-| `"scheduling"` | `matbp/Scheduling-v0` | `horizon`, `max_age`                                  | `SchedulingNormalization` or null |
-| `"consensus"`  | `consensus_v0`        | `horizon`, `max_age`, `z_max`, `u_max` (+ `scheduler`, `z_prior`) | `ConsensusNormalization` |
+| `problem`      | `env_id`              | `env` keys                     | `normalization`            |
+|----------------|-----------------------|--------------------------------|----------------------------|
+| `"scheduling"` | `matbp/Scheduling-v0` | `horizon`, `max_age`           | `SchedulingNormalization` or null |
+| `"consensus"`  | `consensus_v0`        | `horizon`, `max_age`, `z_max`, `u_max`; optional `scheduler`, `z_prior` | `ConsensusNormalization` |
 
 :func:`write_artifact` writes the sidecar, :func:`read_artifact` reads and checks it, and
 :func:`make_env_from_artifact` rebuilds the (wrapped) training env.

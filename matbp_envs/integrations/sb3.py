@@ -7,8 +7,9 @@
 Scheduling: SB3 cannot consume a Gymnasium ``VectorEnv``: its ``VecEnv`` API has ``reset()`` return the
 observations only, ``step`` return ``(obs, rewards, dones, infos)`` with a *list* of per-env
 info dicts, and autoreset in the same step with the last observation in
-``info["terminal_observation"]`` and ``info["TimeLimit.truncated"]`` for value bootstrapping. :class:`SB3VecEnvAdapter` maps one onto
-the other for any Gymnasium vector env with ``AutoresetMode.SAME_STEP`` (as
+``info["terminal_observation"]`` and ``info["TimeLimit.truncated"]`` for value bootstrapping.
+:class:`SB3VecEnvAdapter` maps one onto the other for any Gymnasium vector env with
+``AutoresetMode.SAME_STEP`` (as
 :class:`~matbp_envs.envs.scheduling_vector.SchedulingVectorEnv` and
 :class:`~matbp_envs.envs.scheduling_wrappers.NormalizeSchedulingVector` over it are)::
 
