@@ -149,7 +149,7 @@ def test_reward_transform():
 
 @needs_sb3
 def test_supersuit_vec_env_seeding_and_truncation_keys():
-    from matbp_envs.envs.consensus_wrappers import make_consensus_vec_env
+    from matbp_envs.integrations.sb3 import make_consensus_vec_env
 
     v1, _ = make_consensus_vec_env(2, seed=5, network=NET, horizon=6)
     v2, _ = make_consensus_vec_env(2, seed=5, network=NET, horizon=6)
@@ -167,8 +167,23 @@ def test_supersuit_vec_env_seeding_and_truncation_keys():
 
 
 @needs_sb3
+def test_make_consensus_vec_env_takes_a_normalization_or_its_options():
+    from matbp_envs.integrations.sb3 import make_consensus_vec_env
+
+    venv, norm = make_consensus_vec_env(1, normalization={"knee": None, "cost_scale": 5.0}, network=NET,
+                                        horizon=3)
+    assert norm.knee is None and norm.cost_scale == 5.0 and norm.state_dim == 1
+    venv.close()
+    again, same = make_consensus_vec_env(1, normalization=norm, network=NET, horizon=3)
+    assert same is norm and again.num_envs == NET.n_agents
+    again.close()
+    with pytest.raises(TypeError, match="normalization"):
+        make_consensus_vec_env(1, normalization="log", network=NET)
+
+
+@needs_sb3
 def test_supersuit_with_two_worker_processes():
-    from matbp_envs.envs.consensus_wrappers import make_consensus_vec_env
+    from matbp_envs.integrations.sb3 import make_consensus_vec_env
 
     venv, _ = make_consensus_vec_env(2, num_cpus=2, seed=0, network=NET, horizon=4)
     try:
@@ -183,8 +198,8 @@ def test_supersuit_with_two_worker_processes():
 def _train_tiny(tmp_path_factory, network=NET, horizon=HORIZON, steps=256):
     from stable_baselines3 import PPO
 
-    from matbp_envs.envs.consensus_wrappers import make_consensus_vec_env
-    from matbp_envs.integrations.sb3_controller import write_consensus_sidecar
+    from matbp_envs.integrations.artifacts import write_artifact
+    from matbp_envs.integrations.sb3 import make_consensus_vec_env
 
     venv, norm = make_consensus_vec_env(2, seed=0, network=network, horizon=horizon)
     model = PPO("MlpPolicy", venv, n_steps=8, batch_size=64, n_epochs=2, device="cpu",
@@ -194,9 +209,9 @@ def _train_tiny(tmp_path_factory, network=NET, horizon=HORIZON, steps=256):
     path = tmp_path_factory.mktemp("consensus_sb3") / "tiny.zip"
     model.save(path)
     base = consensus_v0.parallel_env(network=network, horizon=horizon)
-    write_consensus_sidecar(path, network, {"horizon": horizon, "max_age": base.max_age,
-                                            "z_max": base.z_max, "u_max": base.u_max,
-                                            "scheduler": "matbp"}, norm)
+    write_artifact(path, "consensus", network, {"horizon": horizon, "max_age": base.max_age,
+                                                "z_max": base.z_max, "u_max": base.u_max,
+                                                "scheduler": "matbp"}, norm)
     return path, model
 
 
@@ -261,10 +276,60 @@ def test_loaded_controller_in_evaluate_consensus(tiny_model):
     from matbp_envs.integrations.sb3_controller import load_sb3_controller
 
     path, _ = tiny_model
-    controller = load_sb3_controller(str(path), NET, 30)
+    controller = load_sb3_controller(str(path), NET, 35)
     result = evaluate_consensus(NET, "matbp", controller, [0, 1], horizon=30, burn_in=5)
     assert result.controller == f"sb3:{path}" and result.cost.n_runs == 2
     assert np.isfinite(result.cost.mean) and result.cost.mean > 0
+    by_name = evaluate_consensus(NET, "matbp", f"sb3:{path}", [0, 1], horizon=30, burn_in=5)
+    assert by_name.controller == result.controller
+    np.testing.assert_array_equal(by_name.run_costs, result.run_costs)
+
+
+@needs_sb3
+def test_make_controller_resolves_sb3_names(tiny_model):
+    from matbp_envs.integrations.sb3_controller import SB3Controller, load_sb3_controller
+    from matbp_envs.policies.controllers import make_controller
+    from matbp_envs.policies.schedulers import make_scheduler
+
+    path, model = tiny_model
+    controller = make_controller(f"sb3:{path}", NET, 40)
+    assert isinstance(controller, SB3Controller) and controller.name == f"sb3:{path}"
+    assert controller.horizon == 40
+    direct = load_sb3_controller(path, NET, 40)
+    rng = np.random.default_rng(5)
+    z = rng.normal(0.0, 20.0, (3, NET.n_agents, 1))
+    age = rng.integers(0, 30, (3, NET.n_agents))
+    np.testing.assert_array_equal(controller.control(z, age, 7), direct.control(z, age, 7))
+    # the policy itself, row by row, on the observations the loader builds
+    actions, _ = model.predict(controller.observation(z, age, 7).reshape(3 * NET.n_agents, -1),
+                               deterministic=True)
+    scale = np.asarray(controller.normalization.action_scale)[0]
+    np.testing.assert_allclose(controller.control(z, age, 7).reshape(-1),
+                               np.clip(actions.reshape(-1), -1, 1) * scale)
+    with pytest.raises(ValueError, match="is a consensus controller.*--controller sb3:"):
+        make_scheduler(f"sb3:{path}", NET)
+    with pytest.raises(ValueError, match="names no model"):
+        make_controller("sb3:", NET, 10)
+    with pytest.raises(ValueError, match="no SB3 model"):
+        make_controller(f"sb3:{path.parent / 'missing.zip'}", NET, 10)
+
+
+@needs_sb3
+def test_cli_evaluates_an_sb3_controller(tiny_model, capsys):
+    from matbp_envs import cli
+    from matbp_envs.evaluation.harness import evaluate_consensus
+
+    path, _ = tiny_model
+    assert cli.main(["evaluate", "--env", "consensus", "--n-agents", "12", "--capacity-ratio", "0.25",
+                     "--controller", f"sb3:{path}", "--runs", "2", "--horizon", "20", "--burn-in", "3",
+                     "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)["results"][0]
+    expected = evaluate_consensus(NET, "matbp", f"sb3:{path}", [0, 1], horizon=20, burn_in=3)
+    assert out["controller"] == f"sb3:{path}" and out["mean_cost"] == expected.cost.mean
+    assert cli.main(["evaluate", "--n-agents", "12", "--capacity-ratio", "0.25", "--policies",
+                     f"sb3:{path}", "--seeds", "2", "--horizon", "5"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "is a consensus controller" in err and "--controller sb3:" in err and len(err.splitlines()) == 1
 
 
 @needs_sb3
@@ -297,7 +362,7 @@ def test_loader_errors_and_warnings(tiny_model, tmp_path):
     alone.write_bytes(path.read_bytes())
     with pytest.raises(ValueError, match="no sidecar"):
         load_sb3_controller(alone)
-    alone.with_suffix(".json").write_text(json.dumps({"format": "matbp-sb3-scheduling/1"}))
+    alone.with_suffix(".json").write_text(json.dumps({"format": "matbp-sb3-consensus/1"}))
     with pytest.raises(ValueError, match="format"):
         load_sb3_controller(alone)
 
@@ -316,7 +381,8 @@ def test_train_script_end_to_end(tmp_path, capsys):
     assert rc == 0
     text = capsys.readouterr().out
     meta = json.loads(out.with_suffix(".json").read_text())
-    assert meta["format"] == "matbp-sb3-consensus/1" and meta["env"]["horizon"] == 16
+    assert meta["format"] == "matbp-sb3/1" and meta["problem"] == "consensus"
+    assert meta["env"]["horizon"] == 16
     assert meta["normalization"]["action_scale"] == [100.0]
     results = meta["evaluation"]["results"]
     assert [r["controller"] for r in results] == ["ppo", "mfe", "zero"]

@@ -24,7 +24,7 @@ from matbp_envs import make_network
 from matbp_envs.envs.scheduling_v0 import SchedulingEnv
 from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
 from matbp_envs.envs.scheduling_wrappers import (NormalizeScheduling, NormalizeSchedulingVector,
-                                      SchedulingNormalization)
+                                                 SchedulingNormalization)
 from matbp_envs.theory.relaxed import relaxed_solution
 
 # .ci/run also runs the `envs` tests in the ray[rllib] venv (another gymnasium version).
@@ -247,8 +247,9 @@ def test_render_ansi():
 
 def test_normalization_transforms():
     lb = relaxed_solution(NET).lower_bound
-    norm = SchedulingNormalization.for_network(NET, max_age=790)
-    assert norm.scale == pytest.approx(lb)
+    env = SchedulingEnv(network=NET, max_age=790)
+    norm = SchedulingNormalization.for_env(env)
+    assert norm.cost_scale == pytest.approx(lb) and norm.max_age == 790
     obs = np.zeros((2, NET.n_agents, 4), np.float32)
     obs[..., 0] = np.arange(NET.n_agents) * 80.0
     obs[..., 1] = 1.0
@@ -261,13 +262,13 @@ def test_normalization_transforms():
     r = norm.reward(-x)
     np.testing.assert_allclose(r[:5], -x[:5] / lb)
     assert np.all(np.diff(r) < 0) and abs(r[5] - r[4]) < 1e-3 and np.all(np.isfinite(r)) and r[-1] > -1e4
-    exact = SchedulingNormalization.for_network(NET, max_age=790, knee=None)
+    exact = SchedulingNormalization.for_env(env, knee=None)
     assert exact.reward(-3 * lb) == pytest.approx(-3.0)
-    log = SchedulingNormalization.for_network(NET, max_age=790, reward_mode="log")
+    log = SchedulingNormalization.for_env(env, reward_mode="log")
     assert log.reward(-lb) == pytest.approx(-np.log(2.0))
     assert SchedulingNormalization.from_dict(norm.as_dict()) == norm
-    with pytest.raises(ValueError):
-        SchedulingNormalization(max_age=10, obs_mode="sqrt")
+    with pytest.raises(ValueError, match="age_mode"):
+        SchedulingNormalization(max_age=10, age_mode="sqrt")
 
 
 def test_normalize_single_env_check_env_and_worst_policy():
@@ -373,20 +374,22 @@ def _ppo(venv, **kw):
 def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
     import torch
 
-    from matbp_envs.integrations.sb3 import make_sb3_vec_env
     from matbp_envs.evaluation.harness import evaluate_scheduling
-    from matbp_envs.integrations.sb3_scheduler import (load_sb3_scheduler, make_env_from_sidecar,
-                                                  network_from_dict, network_to_dict, write_sidecar)
+    from matbp_envs.integrations.artifacts import (make_env_from_artifact, network_from_dict,
+                                                   network_to_dict, write_artifact)
+    from matbp_envs.integrations.sb3 import make_scheduling_vec_env
+    from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
 
     torch.set_num_threads(1)
-    venv = make_sb3_vec_env(num_envs=4, normalize=True, network=NET, horizon=40)
+    venv, norm = make_scheduling_vec_env(num_envs=4, network=NET, horizon=40)
+    assert norm is venv.venv.normalization
     model = _ppo(venv)
     model.learn(256)
     assert model.num_timesteps == 256
     path = tmp_path / "policy.zip"
     model.save(path)
-    norm = venv.venv.normalization
-    write_sidecar(path, NET, venv.venv.unwrapped.max_age, 40, norm, training={"steps": 256})
+    write_artifact(path, "scheduling", NET, {"horizon": 40, "max_age": venv.venv.unwrapped.max_age},
+                   norm, training={"steps": 256})
 
     sched = load_sb3_scheduler(path, NET)
     assert network_to_dict(network_from_dict(network_to_dict(NET))) == network_to_dict(NET)
@@ -410,15 +413,94 @@ def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
         load_sb3_scheduler(path, make_network(n_agents=12))
     with pytest.raises(ValueError, match="no SB3 model"):
         load_sb3_scheduler(tmp_path / "missing.zip", NET)
-    rebuilt = make_env_from_sidecar(path)
+    rebuilt = make_env_from_artifact(path)
     assert isinstance(rebuilt, NormalizeScheduling)
     assert rebuilt.observation_space == gym.spaces.Box(0.0, 1.0, env.observation_space.shape, np.float32)
-    assert make_env_from_sidecar(path, num_envs=2).num_envs == 2
+    assert make_env_from_artifact(path, num_envs=2).num_envs == 2
 
     from matbp_envs import cli
 
     assert cli.main(["evaluate", "--n-agents", "10", "--policies", f"sb3:{path},greedy-age",
                      "--seeds", "2", "--horizon", "50", "--burn-in", "0", "--json"]) == 0
+
+
+def test_make_scheduling_vec_env_takes_a_normalization_its_options_and_a_seed(sb3):
+    from matbp_envs.integrations.sb3 import make_scheduling_vec_env
+
+    venv, norm = make_scheduling_vec_env(3, seed=11, normalization={"knee": None}, network=NET, horizon=9)
+    assert norm.knee is None and norm.cost_scale == pytest.approx(relaxed_solution(NET).lower_bound)
+    ref = NormalizeSchedulingVector(SchedulingVectorEnv(num_envs=3, network=NET, horizon=9), norm)
+    np.testing.assert_array_equal(venv.reset(), ref.reset(seed=11)[0])
+    again, same = make_scheduling_vec_env(2, normalization=norm, network=NET)
+    assert same is norm and again.num_envs == 2
+    with pytest.raises(TypeError, match="normalization"):
+        make_scheduling_vec_env(2, normalization="log", network=NET)
+
+
+@pytest.fixture(scope="module")
+def tiny_scheduler(sb3, tmp_path_factory):
+    """A tiny PPO scheduling policy on NET saved with its artifact: (path, model)."""
+    import torch
+
+    from matbp_envs.integrations.artifacts import write_artifact
+    from matbp_envs.integrations.sb3 import make_scheduling_vec_env
+
+    torch.set_num_threads(1)
+    venv, norm = make_scheduling_vec_env(num_envs=2, seed=3, network=NET, horizon=30)
+    model = _ppo(venv)
+    model.learn(128)
+    path = tmp_path_factory.mktemp("sb3_scheduler") / "tiny.zip"
+    model.save(path)
+    write_artifact(path, "scheduling", NET, {"horizon": 30, "max_age": venv.venv.unwrapped.max_age}, norm)
+    return path, model
+
+
+def test_make_scheduler_resolves_sb3_names(tiny_scheduler):
+    from matbp_envs.integrations.sb3_scheduler import SB3Scheduler, load_sb3_scheduler
+    from matbp_envs.policies.controllers import make_controller
+    from matbp_envs.policies.schedulers import as_scheduler, make_scheduler
+
+    path, model = tiny_scheduler
+    sched = make_scheduler(f"sb3:{path}", NET)
+    assert isinstance(sched, SB3Scheduler) and sched.name == f"sb3:{path}"
+    assert isinstance(as_scheduler(f"sb3:{path}", NET), SB3Scheduler)
+    age = np.random.default_rng(1).integers(0, 40, size=(4, NET.n_agents))
+    np.testing.assert_array_equal(sched.scores(age, None), load_sb3_scheduler(path, NET).scores(age, None))
+    # the policy itself on the env's observation for these ages, normalised as in training
+    obs = np.repeat(SchedulingEnv(network=NET).reset(seed=0)[0][None], 4, axis=0)
+    obs[:, :, 0] = age
+    expected, _ = model.predict(sched.normalization.observation(obs), deterministic=True)
+    np.testing.assert_array_equal(sched.scores(age, None), np.clip(expected, -1, 1).astype(np.float32))
+    with pytest.raises(ValueError, match="is a scheduling policy.*--policies sb3:"):
+        make_controller(f"sb3:{path}", NET, 10)
+    with pytest.raises(ValueError, match="names no model"):
+        make_scheduler("sb3:", NET)
+
+
+def test_sb3_names_in_the_harness_and_the_consensus_env(tiny_scheduler):
+    from matbp_envs.envs import consensus_v0
+    from matbp_envs.evaluation.harness import evaluate_scheduling
+    from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
+
+    path, _ = tiny_scheduler
+    name = f"sb3:{path}"
+    _, by_name = evaluate_scheduling(NET, [name], [0, 1, 2], 40)
+    _, by_object = evaluate_scheduling(NET, [load_sb3_scheduler(path, NET)], [0, 1, 2], 40)
+    assert by_name[0].policy == name
+    np.testing.assert_array_equal(by_name[0].runs.mean_cost, by_object[0].runs.mean_cost)
+    # the BS of the consensus game driven by the trained policy, named or passed as an object
+    env = consensus_v0.parallel_env(network=NET, scheduler=name, horizon=8)
+    ref = consensus_v0.parallel_env(network=NET, scheduler=load_sb3_scheduler(path, NET), horizon=8)
+    assert env.scheduler.name == name
+    obs, _ = env.reset(seed=2)
+    ref_obs, _ = ref.reset(seed=2)
+    while env.agents:
+        for a in env.agents:
+            np.testing.assert_array_equal(obs[a], ref_obs[a])
+        actions = {a: np.full(env.m, 0.5, np.float32) for a in env.agents}
+        obs, _, _, _, infos = env.step(actions)
+        ref_obs, _, _, _, ref_infos = ref.step(actions)
+        assert [infos[a]["sent"] for a in env.possible_agents] == [ref_infos[a]["sent"] for a in env.possible_agents]
 
 
 def _train_module():
@@ -443,10 +525,11 @@ def test_train_script_end_to_end(sb3, tmp_path, capsys):
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == [
         "ppo_scheduling_128_steps.json", "ppo_scheduling_128_steps.zip",
         "ppo_scheduling_256_steps.json", "ppo_scheduling_256_steps.zip"]
-    from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler, read_sidecar
+    from matbp_envs.integrations.artifacts import read_artifact
+    from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
 
-    meta = read_sidecar(out)
-    assert meta["evaluation"]["results"][0]["policy"] == "ppo" and meta["normalization"]["obs_mode"] == "log"
+    meta = read_artifact(out, "scheduling")
+    assert meta["evaluation"]["results"][0]["policy"] == "ppo" and meta["normalization"]["age_mode"] == "log"
     # the printed evaluation: LB, then per policy the mean over runs, its 95% t half-width and the
     # gap to LB; the greedy-age row is the harness' run of the same seeds (printed to .5g, .4g)
     from matbp_envs.evaluation.harness import simulate_scheduling
@@ -473,7 +556,7 @@ def test_train_script_end_to_end(sb3, tmp_path, capsys):
 
 @pytest.mark.parametrize("argv", [["--n-agents", "0"], ["--capacity", "3", "--capacity-ratio", "0.3"],
                                   ["--erasure", "1"], ["--n-agents", "10", "--capacity", "10"],
-                                  ["--total-timesteps", "x"], ["--obs-norm", "sqrt"],
+                                  ["--total-timesteps", "x"], ["--age-norm", "sqrt"],
                                   ["--num-envs", "1", "--n-steps", "8", "--batch-size", "64"]])
 def test_train_script_rejects_bad_arguments(sb3, argv, capsys):
     train = _train_module()

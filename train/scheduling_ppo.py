@@ -3,7 +3,7 @@
 
 The env is the native vector env (``SchedulingVectorEnv``, K sub-envs in one numpy batch) behind
 ``NormalizeSchedulingVector`` (log-scaled AoI, reward -cost/LB with a soft knee: see
-``matbp_envs/envs/wrappers.py``) and the SB3 adapter. At the end the deterministic policy is
+``matbp_envs/envs/scheduling_wrappers.py``) and the SB3 adapter. At the end the deterministic policy is
 evaluated on the batched core beside ``greedy-age``, ``matbp`` and ``whittle`` (same seeds, common
 random numbers) and the gap to LB is printed. The model is saved as ``OUT.zip`` with a sidecar
 ``OUT.json``; ``matbp evaluate --policies sb3:OUT.zip`` (or ``load_sb3_scheduler``) reloads it.
@@ -25,7 +25,7 @@ from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags,
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from matbp_envs.envs.scheduling_wrappers import OBS_MODES, REWARD_MODES
+    from matbp_envs.envs.scheduling_wrappers import AGE_MODES, REWARD_MODES
 
     p = Parser(prog="scheduling_ppo.py", description=__doc__.split("\n\n")[0],
                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
@@ -53,9 +53,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--threads", type=int_arg(1), default=1, help="torch CPU threads")
 
     g = p.add_argument_group("normalisation (matbp_envs.envs.scheduling_wrappers)")
-    g.add_argument("--obs-norm", choices=OBS_MODES, default="log", help="AoI transform")
-    g.add_argument("--reward-norm", choices=REWARD_MODES, default="bound", help="reward transform")
-    g.add_argument("--reward-knee", type=optional_arg(float_arg(0.0, open_lo=True)), default=10.0, help="knee of the 'bound' reward (or none)")
+    g.add_argument("--age-norm", choices=AGE_MODES, default="log", help="AoI transform")
+    g.add_argument("--reward-norm", choices=REWARD_MODES, default="linear", help="reward transform")
+    g.add_argument("--reward-knee", type=optional_arg(float_arg(0.0, open_lo=True)), default=10.0, help="knee of the 'linear' reward (or none)")
 
     g = p.add_argument_group("output")
     g.add_argument("--out", default="runs/scheduling_ppo/model", help="model path (OUT.zip + OUT.json)")
@@ -89,11 +89,11 @@ def _check_args(p: argparse.ArgumentParser, args) -> None:
 
 def _callbacks(args, network, max_age, normalization):
     from matbp_envs.integrations.callbacks import training_callbacks
-    from matbp_envs.integrations.sb3_scheduler import write_sidecar
+    from matbp_envs.integrations.artifacts import write_artifact
 
     def save(path, steps):
-        write_sidecar(path, network, max_age, args.horizon, normalization,
-                      training={"num_timesteps": steps, "args": _jsonable(vars(args))})
+        write_artifact(path, "scheduling", network, {"horizon": args.horizon, "max_age": max_age},
+                       normalization, training={"num_timesteps": steps, "args": _jsonable(vars(args))})
 
     rollout = args.n_steps * args.num_envs  # SB3 always finishes the rollout it started
     return training_callbacks(-(-args.total_timesteps // rollout) * rollout, "step", not args.no_progress,
@@ -125,16 +125,17 @@ def main(argv=None) -> int:
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
     from matbp_envs.envs.scheduling_wrappers import NormalizeSchedulingVector, SchedulingNormalization
     from matbp_envs.evaluation.harness import evaluate_scheduling
-    from matbp_envs.integrations.sb3_scheduler import SB3Scheduler, read_sidecar, write_sidecar
+    from matbp_envs.integrations.artifacts import read_artifact, write_artifact
+    from matbp_envs.integrations.sb3_scheduler import SB3Scheduler
 
     torch.set_num_threads(args.threads)
     venv = SchedulingVectorEnv(num_envs=args.num_envs, network=network, horizon=args.horizon)
-    normalization = SchedulingNormalization.for_network(
-        network, venv.max_age, obs_mode=args.obs_norm, reward_mode=args.reward_norm, knee=args.reward_knee)
+    normalization = SchedulingNormalization.for_env(
+        venv, age_mode=args.age_norm, reward_mode=args.reward_norm, knee=args.reward_knee)
     env = SB3VecEnvAdapter(NormalizeSchedulingVector(venv, normalization))
 
     print(f"{network.describe()}; LB = {bound:.5g}; {args.num_envs} envs x horizon {args.horizon}; "
-          f"obs {args.obs_norm}, reward {args.reward_norm} (knee {args.reward_knee})", flush=True)
+          f"age {args.age_norm}, reward {args.reward_norm} (knee {args.reward_knee})", flush=True)
     lr = args.learning_rate
     schedule = (lambda f: f * lr) if args.lr_schedule == "linear" else lr
     model = PPO("MlpPolicy", env, learning_rate=schedule, n_steps=args.n_steps,
@@ -155,11 +156,12 @@ def main(argv=None) -> int:
     model.save(out)
     training = {"num_timesteps": int(model.num_timesteps), "wall_seconds": round(train_time, 2),
                 "cpu_seconds": round(time.process_time(), 2), "args": _jsonable(vars(args))}
-    write_sidecar(out, network, venv.max_age, args.horizon, normalization, training=training)
+    env_config = {"horizon": args.horizon, "max_age": venv.max_age}
+    write_artifact(out, "scheduling", network, env_config, normalization, training=training)
 
     # Final evaluation: the deterministic policy and references on the same seeds.
     t1 = time.perf_counter()
-    policy = SB3Scheduler(model, network, read_sidecar(out), venv.max_age, name="ppo")
+    policy = SB3Scheduler(model, network, read_artifact(out, "scheduling"), venv.max_age, name="ppo")
     refs = [s.strip() for s in args.eval_policies.split(",") if s.strip()]
     seeds = list(range(args.eval_seed, args.eval_seed + args.eval_seeds))
     try:
@@ -184,8 +186,8 @@ def main(argv=None) -> int:
         print(f"issue-5 target (gap <= 10% and below greedy-age): {'met' if met else 'missed'}")
     evaluation = {"lower_bound": bound, "seeds": seeds, "horizon": args.eval_horizon,
                   "burn_in": args.eval_burn_in, "results": [r.as_dict() for r in rows]}
-    write_sidecar(out, network, venv.max_age, args.horizon, normalization, training=training,
-                  evaluation=evaluation)
+    write_artifact(out, "scheduling", network, env_config, normalization, training=training,
+                   evaluation=evaluation)
     print(f"saved {out} and {out.with_suffix('.json')}")
     return 0
 
