@@ -13,9 +13,10 @@ mu^N = (1/N) sum_j X_j,
     ||X_i - mu^N||_Q^2 = ||X_i - r_k||^2_{Q'} + (others' fluctuation, policy-independent),
     Q' = (1 - 1/N)^2 Q,   r_k = sum_{j != i} xbar^{phi_j}_k / (N - 1),
 
-so the BR is an LQ tracking problem with weight Q' and reference r (paper-notes section 6). The
-others' means xbar^phi_k are the MFE type means (their mean dynamics do not depend on the
-schedule); beyond the horizon they follow the stacked form xbar_{k+1} = F xbar_k.
+so the BR is an LQ tracking problem with weight Q' and reference r (docs/theory.md,
+epsilon-Nash: reduction to LQ tracking). The others' means xbar^phi_k are the MFE type means
+(their mean dynamics do not depend on the schedule); beyond the horizon they follow the stacked
+form xbar_{k+1} = F xbar_k.
 
 Decoder. The scheduler looks at ages only, so agent i's AoI process is exogenous to its control;
 the error e = X - Z is zero-mean, orthogonal to Z, with covariance a function of the AoI, and the
@@ -317,17 +318,51 @@ def exploitability(network_or_params, n_agents_list: Sequence[int] = (9, 30, 90,
         moments: for "decoder", a function network -> one DeliveryMoments per type (horizon+1
             slots), replacing the relaxed chain (e.g. from simulated MATB-P ages).
     """
+    _check_information(information, terminal, moments)
+    types, shares, alpha, p = _resolve(network_or_params, capacity_ratio, erasure_prob)
+    check_game_dims(types)
+    ns = _population_sizes(n_agents_list)
+    equilibrium = _stationary_equilibrium(equilibrium, types, shares, horizon)
+    T = int(horizon)
+    eps = np.full((len(ns), len(types)), np.nan)
+    cost_mfe = np.full_like(eps, np.nan)
+    cost_br = np.full_like(eps, np.nan)
+    counts_all = np.zeros((len(ns), len(types)), dtype=int)
+    for a, N in enumerate(ns):
+        counts = _counts(shares, N)
+        counts_all[a] = counts
+        mom = _agent_moments(types, counts, N, alpha, p, T, information, moments)
+        covx = _others_state_covs(types, counts, equilibrium, mom, T)
+        for j, t in enumerate(types):
+            if counts[j]:
+                eps[a, j], cost_mfe[a, j], cost_br[a, j] = _deviation_gain(
+                    t, j, counts, N, equilibrium, mom[j], covx, T, terminal)
+    slopes = np.array([_slope(ns, eps[:, j]) for j in range(len(types))])
+    return Exploitability(
+        n_agents=ns, type_labels=tuple(t.label for t in types), counts=counts_all, epsilon=eps,
+        cost_mfe=cost_mfe, cost_br=cost_br, slopes=slopes,
+        slope_max=_slope(ns, np.nanmax(eps, axis=1)), information=information, terminal=terminal,
+        horizon=T)
+
+
+def _check_information(information: str, terminal: str, moments) -> None:
     if information not in ("full", "decoder"):
         raise ValueError(f"information must be 'full' or 'decoder', got {information!r}")
     if terminal not in ("value", "none"):
         raise ValueError(f"terminal must be 'value' or 'none', got {terminal!r}")
     if moments is not None and information != "decoder":
         raise ValueError("moments= applies to information='decoder'")
-    types, shares, alpha, p = _resolve(network_or_params, capacity_ratio, erasure_prob)
-    n, _ = check_game_dims(types)
+
+
+def _population_sizes(n_agents_list) -> tuple[int, ...]:
     ns = tuple(int(x) for x in n_agents_list)
     if not ns or any(x < 2 for x in ns):
         raise ValueError(f"n_agents_list must hold integers >= 2, got {n_agents_list!r}")
+    return ns
+
+
+def _stationary_equilibrium(equilibrium, types, shares, horizon) -> MeanFieldEquilibrium:
+    """The MFE the others play (solved with the limiting shares unless given): stationary tail."""
     if equilibrium is None:
         equilibrium = mean_field_equilibrium(types, horizon, weights=shares)
     if equilibrium.tail != "stationary" or equilibrium.F is None:
@@ -335,70 +370,78 @@ def exploitability(network_or_params, n_agents_list: Sequence[int] = (9, 30, 90,
                          "means beyond the window follow the stacked form)")
     if equilibrium.horizon < horizon:
         raise ValueError(f"the equilibrium covers {equilibrium.horizon} slots, {horizon} needed")
-    T = int(horizon)
-    p_types = len(types)
-    xbar = equilibrium.xbar[: T + 1]                       # (T+1, p, n)
-    xbar_T = xbar[T].reshape(-1)
-    offsets = equilibrium.offsets[:T]                      # K_2 g_{k+1}, k < T
-    eps = np.full((len(ns), p_types), np.nan)
-    cost_mfe = np.full_like(eps, np.nan)
-    cost_br = np.full_like(eps, np.nan)
-    counts_all = np.zeros((len(ns), p_types), dtype=int)
-    for a, N in enumerate(ns):
-        counts = _counts(shares, N)
-        counts_all[a] = counts
-        if information == "full":
-            mom = [full_information_moments(t, T) for t in types]
-        else:
-            C = int(math.floor(alpha * N + 0.5))
-            net = Network(types=types, counts=tuple(int(c) for c in counts), capacity=C,
-                          erasure_prob=p)
-            if moments is not None:
-                mom = list(moments(net))
-            else:
-                from matbp_envs.theory.relaxed import relaxed_solution
-                sol = relaxed_solution(net)
-                mom = [relaxed_delivery_moments(t, p, int(sol.thresholds[j]),
-                                                float(sol.boundary_prob[j]), T)
-                       if counts[j] else None for j, t in enumerate(types)]
-        # others' fluctuation under the MFE policy: Cov(X_j) per type
-        covx = []
-        for j, t in enumerate(types):
-            if counts[j] == 0 or mom[j] is None:
-                covx.append(np.zeros((T, n, n)))
-                continue
-            covx.append(_mfe_state_cov(t, equilibrium.gains[j], mom[j], T))
-        for j, t in enumerate(types):
-            if counts[j] == 0:
-                continue
-            others = counts.astype(float).copy()
-            others[j] -= 1
-            scale = (1.0 - 1.0 / N) ** 2
-            Qp = scale * t.Q
-            r = np.einsum("p,kpi->ki", others, xbar) / (N - 1)
-            gains_p = dare_gains(t.A, t.B, Qp, t.R, t.label)
-            Cw = np.kron(others[None, :] / (N - 1), np.eye(n))      # r = Cw xbar (stacked)
-            Gam = _stein(gains_p.A_cl.T, equilibrium.F, -Qp @ Cw)
-            term = (gains_p.K, Gam @ xbar_T)
-            L_br, v_br = best_response(t.A, t.B, Qp, t.R, r,
-                                       term if terminal == "value" else
-                                       (np.zeros((n, n)), np.zeros(n)))
-            term_eval = term if terminal == "value" else None
-            run_m, term_m = policy_cost(t.A, t.B, Qp, t.R, equilibrium.gains[j].K_1, offsets[:, j],
-                                        r, t.x0_mean, mom[j], term_eval)
-            run_b, term_b = policy_cost(t.A, t.B, Qp, t.R, L_br, v_br, r, t.x0_mean, mom[j],
-                                        term_eval)
-            var_s = sum(others[q] * covx[q] for q in range(p_types))   # (T, n, n)
-            fluct = np.einsum("ij,kji->k", t.Q, var_s).sum() / N ** 2
-            eps[a, j] = (run_m.sum() + term_m - run_b.sum() - term_b) / T
-            cost_mfe[a, j] = (run_m.sum() + fluct) / T
-            cost_br[a, j] = (run_b.sum() + fluct) / T
-    slopes = np.array([_slope(ns, eps[:, j]) for j in range(p_types)])
-    return Exploitability(
-        n_agents=ns, type_labels=tuple(t.label for t in types), counts=counts_all, epsilon=eps,
-        cost_mfe=cost_mfe, cost_br=cost_br, slopes=slopes,
-        slope_max=_slope(ns, np.nanmax(eps, axis=1)), information=information, terminal=terminal,
-        horizon=T)
+    return equilibrium
+
+
+def _agent_moments(types, counts, N, alpha, p, T, information, moments) -> list:
+    """Agent i's D_k, E_k per type in the N-agent game (None for a type with no agent)."""
+    if information == "full":
+        return [full_information_moments(t, T) for t in types]
+    C = int(math.floor(alpha * N + 0.5))
+    net = Network(types=types, counts=tuple(int(c) for c in counts), capacity=C, erasure_prob=p)
+    if moments is not None:
+        return list(moments(net))
+    from matbp_envs.theory.relaxed import relaxed_solution
+    sol = relaxed_solution(net)
+    return [relaxed_delivery_moments(t, p, int(sol.thresholds[j]), float(sol.boundary_prob[j]), T)
+            if counts[j] else None for j, t in enumerate(types)]
+
+
+def _others_state_covs(types, counts, equilibrium, mom, T) -> list:
+    """Cov(X_k), k < T, per type of an agent on the MFE policy (zeros for a type with no agent)."""
+    n = types[0].state_dim
+    covx = []
+    for j, t in enumerate(types):
+        if counts[j] == 0 or mom[j] is None:
+            covx.append(np.zeros((T, n, n)))
+            continue
+        covx.append(_mfe_state_cov(t, equilibrium.gains[j], mom[j], T))
+    return covx
+
+
+def _deviation_gain(t: AgentType, j: int, counts, N: int, equilibrium, mom: DeliveryMoments,
+                    covx, T: int, terminal: str) -> tuple[float, float, float]:
+    """(eps, J_i(MFE), J_i(BR)) per slot for agent i of type j: the MFE policy against the BR."""
+    n = t.state_dim
+    others, Qp, r = _tracking_problem(t, j, counts, N, equilibrium, T)
+    value = _continuation_value(t, others, N, Qp, equilibrium, T)
+    L_br, v_br = best_response(t.A, t.B, Qp, t.R, r,
+                               value if terminal == "value" else (np.zeros((n, n)), np.zeros(n)))
+    value_T = value if terminal == "value" else None
+    run_m, term_m = policy_cost(t.A, t.B, Qp, t.R, equilibrium.gains[j].K_1,
+                                equilibrium.offsets[:T, j], r, t.x0_mean, mom, value_T)
+    run_b, term_b = policy_cost(t.A, t.B, Qp, t.R, L_br, v_br, r, t.x0_mean, mom, value_T)
+    fluct = _others_fluctuation(t, others, covx, N)
+    return ((run_m.sum() + term_m - run_b.sum() - term_b) / T, (run_m.sum() + fluct) / T,
+            (run_b.sum() + fluct) / T)
+
+
+def _tracking_problem(t: AgentType, j: int, counts, N: int, equilibrium, T: int):
+    """Agent i's BR problem: the others' counts, the weight Q' = (1 - 1/N)^2 Q, the reference r_k."""
+    others = counts.astype(float).copy()
+    others[j] -= 1
+    scale = (1.0 - 1.0 / N) ** 2
+    Qp = scale * t.Q
+    r = np.einsum("p,kpi->ki", others, equilibrium.xbar[: T + 1]) / (N - 1)
+    return others, Qp, r
+
+
+def _continuation_value(t: AgentType, others, N: int, Qp, equilibrium, T: int):
+    """(K', g'_T) of the BR problem's value after the window, V'(Z) = Z^T K' Z + 2 g'_T^T Z.
+
+    K' solves the DARE with Q'; beyond T the reference is r = C_r xbar with xbar_{k+1} = F xbar_k,
+    so g'_T = Gamma xbar_T with Gamma = A'_cl^T Gamma F - Q' C_r (a Stein equation).
+    """
+    gains_p = dare_gains(t.A, t.B, Qp, t.R, t.label)
+    Cw = np.kron(others[None, :] / (N - 1), np.eye(t.state_dim))      # r = Cw xbar (stacked)
+    Gam = _stein(gains_p.A_cl.T, equilibrium.F, -Qp @ Cw)
+    return gains_p.K, Gam @ equilibrium.xbar[T].reshape(-1)
+
+
+def _others_fluctuation(t: AgentType, others, covx, N: int) -> float:
+    """sum_k (1/N^2) sum_{j != i} tr(Q Cov X_j,k): the others' fluctuation in agent i's cost."""
+    var_s = sum(others[q] * covx[q] for q in range(len(covx)))   # (T, n, n)
+    return np.einsum("ij,kji->k", t.Q, var_s).sum() / N ** 2
 
 
 def _mfe_state_cov(t: AgentType, gains, mom: DeliveryMoments, T: int) -> np.ndarray:
