@@ -1,4 +1,4 @@
-"""The mean-field equilibrium (MFE) of the consensus game (paper Section V, paper-notes section 6).
+"""The mean-field equilibrium (MFE) of the consensus game (paper Section V).
 
 Per type phi (Proposition 2, with the paper's slips corrected):
 
@@ -19,7 +19,7 @@ Stacked form. Stack the type means xbar_k (n_types * n) and co-states g_k. The p
 E s_{k+1} = M s_k with s = (xbar, g); the bounded (infinite-horizon) solution lies in its stable
 deflating subspace, g_k = G xbar_k, and the means follow xbar_{k+1} = F xbar_k for a constant F
 (:func:`stacked_form`, ordered QZ). mu*_k = W xbar_k alone follows no constant K_3 when there are
-several types (paper-notes section 6); the stacked xbar does.
+several types; the stacked xbar does.
 
 Finite horizon T (our choice, ``tail="stationary"``, the default): the finite-horizon MFE is the
 *restriction of the infinite-horizon one* to k = 0..T. The future beyond T enters only through
@@ -35,12 +35,14 @@ sweep g_k = P_k xbar_k, P_{T+1} = G or 0; with the stationary tail P_k = G, i.e.
 sup_k ||mu_k - MF(mu)_k||_inf with MF applied explicitly (backward sum, forward recursion).
 
 Assumption 3 (the paper's contraction condition) is only checked and warned about
-(:class:`AssumptionWarning`): it fails for the paper's own example (max ||A_cl|| = 0.881, sum term
-0.493), while the operator still contracts (:func:`mf_operator_norm`, about 0.49 on 500 slots).
-The operator's initial-condition part A_cl^k x0 does not depend on mu, so the ||A_cl|| term of the
-assumption is not needed for a contraction: for scalar types the induced inf-norm of MF's linear
-part tends (T -> infinity) to exactly the sum term sum_phi |Q| |B K_2| (1 - |A_cl|)^-2 P(phi)
-(0.492556 for the paper preset, both ways, tested).
+(:class:`AssumptionWarning`): it fails for the paper's own example, while the operator still
+contracts (:func:`mf_operator_norm`). The operator's initial-condition part A_cl^k x0 does not
+depend on mu, so the ||A_cl|| term of the assumption is not needed for a contraction: for scalar
+types the induced inf-norm of MF's linear part tends (T -> infinity) to exactly the sum term
+sum_phi |Q| |B K_2| (1 - |A_cl|)^-2 P(phi).
+
+The derivations, and the values for the paper preset: docs/theory.md, The mean-field equilibrium
+(stacked form; finite horizon; the contraction assumption; the paper preset).
 """
 
 from __future__ import annotations
@@ -409,68 +411,30 @@ def mean_field_equilibrium(types, horizon: int, tol: float = 1e-12, method: str 
 
     Warns AssumptionWarning when the paper's Assumption 3 fails (it does for the paper preset).
     """
-    horizon = check_int("horizon", horizon, 1)
-    if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
-        raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-    if method not in ("direct", "picard"):
-        raise ValueError(f"method must be 'direct' or 'picard', got {method!r}")
-    if tail not in ("stationary", "truncate"):
-        raise ValueError(f"tail must be 'stationary' or 'truncate', got {tail!r}")
+    horizon = _check_solver_options(horizon, max_iter, method, tail)
     types, w = resolve_types(types, weights)
     n, _ = check_game_dims(types)
     gains = tuple(lq_gains(t) for t in types)
     a3 = assumption3(types, w)
-    if not a3.holds:
-        warnings.warn(
-            f"Assumption 3 fails: max ||A_cl|| = {a3.max_acl_norm:.4g}, sum term "
-            f"{a3.sum_term:.4g}, total {a3.value:.4g} >= 1; the MFE is computed anyway and its "
-            "residual reported (the condition is sufficient, not necessary)",
-            AssumptionWarning, stacklevel=2)
-    p = len(types)
+    _warn_unless_assumption3(a3)
     x0 = np.stack([t.x0_mean for t in types])
-    try:
-        sf = stacked_form(types, w)
-    except ValueError:
-        if tail == "stationary":
-            raise
-        sf = None
+    sf = _stacked_form_for_tail(types, w, tail)
     T1 = horizon + 1
-    if sf is not None:
-        x_stack = np.empty((T1 + 1, p * n))
-        x_stack[0] = x0.reshape(-1)
-        for k in range(T1):
-            x_stack[k + 1] = sf.F @ x_stack[k]
     if tail == "stationary":
-        g_tail = (sf.G @ x_stack[T1]).reshape(p, n)
+        x_stack = _stationary_means(sf.F, x0, T1)
+        g_tail = (sf.G @ x_stack[T1]).reshape(x0.shape)
     else:
-        g_tail = np.zeros((p, n))
+        g_tail = np.zeros(x0.shape)
     iterations = 0
     if method == "direct":
-        if tail == "stationary":
-            xbar = x_stack[:T1].reshape(T1, p, n)
-        else:
-            xbar = _sweep(types, gains, w, x0, horizon)
+        xbar = x_stack[:T1].reshape((T1,) + x0.shape) if tail == "stationary" \
+            else _sweep(types, gains, w, x0, horizon)
         mu = np.einsum("p,kpi->ki", w, xbar)
     else:
-        mu = np.broadcast_to(w @ x0, (T1, n)).copy()
-        for iterations in range(1, max_iter + 1):
-            x, _ = _apply_operator(types, gains, mu, g_tail)
-            new = np.einsum("p,kpi->ki", w, x)
-            step = float(np.abs(new - mu).max())
-            mu = new
-            if not np.isfinite(step):
-                warnings.warn("Picard iteration diverged (non-finite iterate); use method='direct'",
-                              RuntimeWarning, stacklevel=2)
-                break
-            if step < tol:
-                break
-        else:
-            warnings.warn(f"Picard iteration did not reach tol = {tol:g} in {max_iter} iterations "
-                          f"(last change {step:.3g})", RuntimeWarning, stacklevel=2)
+        mu, iterations = _picard(types, gains, w, x0, g_tail, T1, tol, max_iter)
     # the equilibrium's own xbar, g, and residual through the explicit operator
     x, g = _apply_operator(types, gains, mu, g_tail)
-    mf = np.einsum("p,kpi->ki", w, x)
-    residual = float(np.abs(mu - mf).max())
+    residual = float(np.abs(mu - np.einsum("p,kpi->ki", w, x)).max())
     if method == "picard":
         xbar = x
     return MeanFieldEquilibrium(
@@ -479,6 +443,66 @@ def mean_field_equilibrium(types, horizon: int, tol: float = 1e-12, method: str 
         g_tail=_frozen(g_tail), residual=residual,
         F=None if sf is None else sf.F, G=None if sf is None else sf.G,
         eigenvalues=None if sf is None else sf.eigenvalues, assumption=a3)
+
+
+def _check_solver_options(horizon, max_iter, method: str, tail: str) -> int:
+    horizon = check_int("horizon", horizon, 1)
+    if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
+        raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
+    if method not in ("direct", "picard"):
+        raise ValueError(f"method must be 'direct' or 'picard', got {method!r}")
+    if tail not in ("stationary", "truncate"):
+        raise ValueError(f"tail must be 'stationary' or 'truncate', got {tail!r}")
+    return horizon
+
+
+def _warn_unless_assumption3(a3: Assumption3) -> None:
+    """AssumptionWarning, attributed to the caller of :func:`mean_field_equilibrium`."""
+    if not a3.holds:
+        warnings.warn(
+            f"Assumption 3 fails: max ||A_cl|| = {a3.max_acl_norm:.4g}, sum term "
+            f"{a3.sum_term:.4g}, total {a3.value:.4g} >= 1; the MFE is computed anyway and its "
+            "residual reported (the condition is sufficient, not necessary)",
+            AssumptionWarning, stacklevel=3)
+
+
+def _stacked_form_for_tail(types, w, tail: str) -> StackedForm | None:
+    """The stacked form; a truncated tail does without it (None) when it does not exist."""
+    try:
+        return stacked_form(types, w)
+    except ValueError:
+        if tail == "stationary":
+            raise
+        return None
+
+
+def _stationary_means(F: np.ndarray, x0: np.ndarray, T1: int) -> np.ndarray:
+    """Stacked type means xbar_k = F^k xbar_0, k = 0..T+1, shape (T+2, n_types * n)."""
+    x_stack = np.empty((T1 + 1, x0.size))
+    x_stack[0] = x0.reshape(-1)
+    for k in range(T1):
+        x_stack[k + 1] = F @ x_stack[k]
+    return x_stack
+
+
+def _picard(types, gains, w, x0, g_tail, T1: int, tol: float, max_iter: int):
+    """(mu, iterations) of mu <- MF(mu) from the constant mu_k = mu_0; RuntimeWarning if it stalls."""
+    mu = np.broadcast_to(w @ x0, (T1, x0.shape[1])).copy()
+    for iterations in range(1, max_iter + 1):
+        x, _ = _apply_operator(types, gains, mu, g_tail)
+        new = np.einsum("p,kpi->ki", w, x)
+        step = float(np.abs(new - mu).max())
+        mu = new
+        if not np.isfinite(step):
+            warnings.warn("Picard iteration diverged (non-finite iterate); use method='direct'",
+                          RuntimeWarning, stacklevel=3)
+            break
+        if step < tol:
+            break
+    else:
+        warnings.warn(f"Picard iteration did not reach tol = {tol:g} in {max_iter} iterations "
+                      f"(last change {step:.3g})", RuntimeWarning, stacklevel=3)
+    return mu, iterations
 
 
 def _sweep(types, gains, w, x0, horizon):
@@ -506,8 +530,8 @@ def _sweep(types, gains, w, x0, horizon):
 def mf_operator_norm(eq: MeanFieldEquilibrium) -> float:
     """Induced inf-norm of the linear part of the MF operator on eq's horizon (dense; small n*T).
 
-    The paper-notes report about 0.49 for the paper preset on 500 slots: the operator contracts
-    although Assumption 3 fails.
+    Below 1 for the paper preset although Assumption 3 fails (docs/theory.md, The mean-field
+    equilibrium: the contraction assumption).
     """
     T1, n = eq.horizon + 1, eq.state_dim
     if T1 * n > 4000:
