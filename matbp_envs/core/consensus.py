@@ -1,6 +1,6 @@
 """The batched consensus-game core: R independent runs of N agents, one slot at a time.
 
-One slot k of the game (paper-notes section 6), for every run at once:
+One slot k of the game (docs/theory.md, The game: slot order), for every run at once:
 
 1. the state is X_k (true plant states), the BS knows the ages tau_k;
 2. **observe**: the BS schedules from the ages (``scheduler.scores(age, scheduler_rngs)`` ->
@@ -245,6 +245,44 @@ class _CallableScheduler:
         return self.fn(age, rngs)
 
 
+def _type_slices(counts: Sequence[int]) -> list[slice]:
+    """The agents of each type (agents are ordered by type)."""
+    slices = []
+    start = 0
+    for c in counts:
+        slices.append(slice(start, start + c))
+        start += c
+    return slices
+
+
+def _scheduler_for(scheduler: Any, network: Network, max_age: int):
+    """``scheduler`` as an object with ``scores(age, rngs)``, checked against the game (N, AoI cap)."""
+    if not hasattr(scheduler, "scores"):
+        if isinstance(scheduler, str) or not callable(scheduler):
+            raise TypeError("scheduler must be an object with scores(age, rngs) or a callable "
+                            f"f(age, rngs) (names resolve with matbp_envs.policies.make_scheduler); "
+                            f"got {scheduler!r}")
+        scheduler = _CallableScheduler(scheduler)
+    if getattr(getattr(scheduler, "network", None), "n_agents", network.n_agents) != network.n_agents:
+        raise ValueError(f"the scheduler was built for N = {scheduler.network.n_agents} agents, "
+                         f"the game has N = {network.n_agents}")
+    if getattr(scheduler, "max_age", max_age) < max_age:
+        raise ValueError(f"the scheduler was built for max_age = {scheduler.max_age}, below the "
+                         f"game's AoI cap {max_age}: build it with max_age="
+                         f"{max_age} or give the game max_age={scheduler.max_age}")
+    return scheduler
+
+
+def _with_capacity_rule(scheduling: SchedulingModel, scheduler, enforce_capacity: bool | None
+                        ) -> SchedulingModel:
+    """The scheduling model under the capacity rule: ``enforce_capacity``, else the scheduler's own."""
+    if enforce_capacity is None:
+        enforce_capacity = bool(getattr(scheduler, "enforces_capacity", True))
+    if enforce_capacity:
+        return scheduling
+    return SchedulingModel(scheduling.network, max_age=scheduling.max_age, enforce_capacity=False)
+
+
 class ConsensusModel:
     """Precomputed per-agent arrays of one game and the batched slot.
 
@@ -275,33 +313,17 @@ class ConsensusModel:
         self.z_prior = z_prior
         self.n_agents = network.n_agents
         self.type_index = network.type_index
-        self.type_slices = []
-        start = 0
-        for c in network.counts:
-            self.type_slices.append(slice(start, start + c))
-            start += c
+        self.type_slices = _type_slices(network.counts)
         scheduling = SchedulingModel(network, max_age=max_age)  # validates max_age
-        if not hasattr(scheduler, "scores"):
-            if isinstance(scheduler, str) or not callable(scheduler):
-                raise TypeError("scheduler must be an object with scores(age, rngs) or a callable "
-                                f"f(age, rngs) (names resolve with matbp_envs.policies.make_scheduler); "
-                                f"got {scheduler!r}")
-            scheduler = _CallableScheduler(scheduler)
-        if getattr(getattr(scheduler, "network", None), "n_agents", network.n_agents) != network.n_agents:
-            raise ValueError(f"the scheduler was built for N = {scheduler.network.n_agents} agents, "
-                             f"the game has N = {network.n_agents}")
-        if getattr(scheduler, "max_age", scheduling.max_age) < scheduling.max_age:
-            raise ValueError(f"the scheduler was built for max_age = {scheduler.max_age}, below the "
-                             f"game's AoI cap {scheduling.max_age}: build it with max_age="
-                             f"{scheduling.max_age} or give the game max_age={scheduler.max_age}")
-        self.scheduler = scheduler
-        self._trusted_scores = bool(getattr(scheduler, "raw_stream_scores", False))
-        if enforce_capacity is None:
-            enforce_capacity = bool(getattr(scheduler, "enforces_capacity", True))
-        if not enforce_capacity:
-            scheduling = SchedulingModel(network, max_age=scheduling.max_age, enforce_capacity=False)
-        self.scheduling = scheduling
-        self.max_age = scheduling.max_age
+        self.scheduler = _scheduler_for(scheduler, network, scheduling.max_age)
+        self._trusted_scores = bool(getattr(self.scheduler, "raw_stream_scores", False))
+        self.scheduling = _with_capacity_rule(scheduling, self.scheduler, enforce_capacity)
+        self.max_age = self.scheduling.max_age
+        self._build_agent_coefficients(network)
+        self._scratch: dict = {}
+
+    def _build_agent_coefficients(self, network: Network) -> None:
+        """A, B, Q, R, sqrt(C_W), sqrt(x0_cov) and x0_mean per agent; floats for scalar types."""
         counts, types = network.counts, network.types
         self.A = _AgentMatrix([t.A for t in types], counts)
         self.B = _AgentMatrix([t.B for t in types], counts)
@@ -318,7 +340,6 @@ class ConsensusModel:
             self._q = self._coef(self.Q)
             self._r = self._coef(self.R)
             self._sd = self._coef(self.noise_sqrt)
-        self._scratch: dict = {}
 
     @staticmethod
     def _coef(mat: _AgentMatrix):
