@@ -62,7 +62,13 @@ NOISE_BLOCK = 32
 
 
 class Controller(Protocol):
-    """What :meth:`ConsensusModel.step` and :meth:`ConsensusModel.rollout` drive."""
+    """What :meth:`ConsensusModel.step` and :meth:`ConsensusModel.rollout` drive.
+
+    ``control(z, age, k)`` maps the decoder estimates Z_k (R, N, n) and ages tau_{k+1} (R, N) of
+    slot k to the controls U_k (R, N, m); ``reset(n_runs)`` starts an episode. The reference
+    controllers of :mod:`matbp_envs.policies.controllers` implement it; a plain callable
+    ``f(z, age, k)`` is accepted as well.
+    """
 
     def reset(self, n_runs: int) -> None: ...
 

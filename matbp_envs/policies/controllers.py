@@ -1,17 +1,16 @@
 """Controllers of the consensus game: batched maps from decoder estimates to controls.
 
-Interface (what the batched consensus core, the PettingZoo env and the harness drive)::
+Interface: :class:`~matbp_envs.core.consensus.Controller`, what the batched consensus core, the
+PettingZoo env and the harness drive (re-exported here)::
 
-    class Controller:
-        name: str
-        def reset(self, n_runs: int) -> None
-        def control(self, z, age, k) -> U
-            # z: (R, N, n) decoder estimates Z_k after slot k's delivery; age: (R, N) int AoI;
-            # k: slot index; returns U_k, shape (R, N, m)
+    def reset(self, n_runs: int) -> None
+    def control(self, z, age, k) -> U
+        # z: (R, N, n) decoder estimates Z_k after slot k's delivery; age: (R, N) int AoI;
+        # k: slot index; returns U_k, shape (R, N, m)
 
-Agents are ordered by type (as in :class:`~matbp_envs.model.Network`). Every controller here is
-decentralised: agent i's U_k depends only on its own Z_k, its type and k, which is exactly what an
-RL agent of ``consensus_v0`` observes.
+Agents are ordered by type (as in :class:`~matbp_envs.model.Network`). Every controller here is a
+:class:`DecentralisedController`: agent i's U_k depends only on its own Z_k, its type and k, which
+is exactly what an RL agent of ``consensus_v0`` observes; each also has a ``name``.
 
 | name   | control                                                        |
 |--------|----------------------------------------------------------------|
@@ -25,14 +24,20 @@ from typing import Callable
 
 import numpy as np
 
+from matbp_envs.core.consensus import Controller
 from matbp_envs.theory.mfe import MeanFieldEquilibrium, check_game_dims, mean_field_equilibrium
 from matbp_envs.model import Network
 
-__all__ = ["Controller", "MFEController", "ZeroController", "CONTROLLERS", "make_controller"]
+__all__ = ["Controller", "DecentralisedController", "MFEController", "ZeroController",
+           "CONTROLLERS", "make_controller"]
 
 
-class Controller:
-    """Base class: ``control(z, age, k)`` for a batch of R runs of N agents."""
+class DecentralisedController(Controller):
+    """Base of the controllers here: agent i's U_k from its own Z_k, its type and k.
+
+    Implements :class:`~matbp_envs.core.consensus.Controller` for a batch of R runs of N agents
+    of ``network``; :meth:`act_one` gives one agent's control.
+    """
 
     name = ""
 
@@ -78,7 +83,7 @@ class Controller:
         return f"{type(self).__name__}({self.network.describe()})"
 
 
-class MFEController(Controller):
+class MFEController(DecentralisedController):
     """The MFE policy U_k = -K_1(phi) Z_k - K_2(phi) g^phi_{k+1}, batched per type.
 
     Args:
@@ -123,7 +128,7 @@ class MFEController(Controller):
                              "(solve the MFE with a longer horizon)")
 
 
-class ZeroController(Controller):
+class ZeroController(DecentralisedController):
     """U = 0 for every agent."""
 
     name = "zero"
