@@ -37,6 +37,26 @@ def _check_seed(seed) -> int | None:
     return int(seed)
 
 
+def _step_info(out, slot: np.ndarray) -> dict[str, np.ndarray]:
+    """One step's info per sub-env (the values, before Gymnasium's masks)."""
+    return {"cost": np.asarray(out.cost, dtype=np.float64),
+            "requests": np.asarray(out.requests, dtype=np.int64),
+            "attempts": np.asarray(out.attempts, dtype=np.int64),
+            "deliveries": np.asarray(out.deliveries, dtype=np.int64),
+            "saturated": np.asarray(out.saturated, dtype=np.int64),
+            "slot": slot.copy()}
+
+
+def _masked_info(step_info: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
+    """Gymnasium's vector info of the sub-envs in ``mask``: ``key`` (0 elsewhere) and ``_key``."""
+    info = {}
+    for key in _STEP_INFO_KEYS:
+        value = step_info[key].copy()
+        value[~mask] = 0
+        info[key], info[f"_{key}"] = value, mask.copy()
+    return info
+
+
 class SchedulingVectorEnv(VectorEnv):
     """
     ## Description
@@ -77,8 +97,9 @@ class SchedulingVectorEnv(VectorEnv):
 
     ## Speed
 
-    One `step` is one batched slot: ~2 x 10^5 sub-env steps/s at K = 256, N = 100 on this 2-core
-    machine (2 x 10^7 agent-slots/s), against ~2 x 10^4 for one `SchedulingEnv` through `gym.make`.
+    One `step` is one batched slot: numpy work over the K x N agents with no Python loop over
+    sub-envs, so a step of K sub-envs costs far less than K steps of `SchedulingEnv` through
+    `gym.make`.
 
     ## Info
 
@@ -212,43 +233,34 @@ class SchedulingVectorEnv(VectorEnv):
         terminated = np.zeros(self.num_envs, dtype=bool)
         rewards = -np.asarray(out.cost, dtype=np.float64)
         obs = self._observation(age)
-        step_info = {"cost": np.asarray(out.cost, dtype=np.float64),
-                     "requests": np.asarray(out.requests, dtype=np.int64),
-                     "attempts": np.asarray(out.attempts, dtype=np.int64),
-                     "deliveries": np.asarray(out.deliveries, dtype=np.int64),
-                     "saturated": np.asarray(out.saturated, dtype=np.int64),
-                     "slot": slot.copy()}
+        step_info = _step_info(out, slot)
         self._last = {key: value.copy() for key, value in step_info.items()}
         keep = ~truncated
-        info: dict[str, Any] = {}
-        if keep.any():
-            for key in _STEP_INFO_KEYS:
-                value = step_info[key].copy()
-                value[truncated] = 0
-                info[key], info[f"_{key}"] = value, keep.copy()
+        info = _masked_info(step_info, keep) if keep.any() else {}
         if truncated.any():
-            final_obs = np.full(self.num_envs, None, dtype=object)
-            for j in np.flatnonzero(truncated):
-                final_obs[j] = obs[j].copy()
-            final_info = {}
-            for key in _STEP_INFO_KEYS:
-                value = step_info[key].copy()
-                value[keep] = 0
-                final_info[key], final_info[f"_{key}"] = value, truncated.copy()
-            info["final_obs"], info["_final_obs"] = final_obs, truncated.copy()
-            info["final_info"], info["_final_info"] = final_info, truncated.copy()
-            # Same-step autoreset: the reset keeps each sub-env's channel generator, as
-            # ``Env.reset()`` without a seed does (and, like it, drops the rest of the block).
-            age[truncated] = 0
-            slot[truncated] = 0
-            self._stream.restart(truncated)
-            obs[truncated, :, 0] = 0.0  # the reset observation: age 0
-            reset_slot = info.get("slot", np.zeros(self.num_envs, dtype=np.int64))
-            reset_slot[truncated] = 0
-            info["slot"], info["_slot"] = reset_slot, np.ones(self.num_envs, dtype=bool)
+            self._autoreset(truncated, obs, age, slot, step_info, info)
         self._age = age
         self._slot = slot
         return obs, rewards, terminated, truncated.copy(), info
+
+    def _autoreset(self, truncated: np.ndarray, obs: np.ndarray, age: np.ndarray, slot: np.ndarray,
+                   step_info: dict[str, np.ndarray], info: dict[str, Any]) -> None:
+        """Same-step autoreset of the truncated sub-envs, in place: ``final_obs``/``final_info``
+        keep the old episode's last step, ``obs``, ``age``, ``slot`` and ``info`` the reset."""
+        final_obs = np.full(self.num_envs, None, dtype=object)
+        for j in np.flatnonzero(truncated):
+            final_obs[j] = obs[j].copy()
+        info["final_obs"], info["_final_obs"] = final_obs, truncated.copy()
+        info["final_info"], info["_final_info"] = _masked_info(step_info, truncated), truncated.copy()
+        # The reset keeps each sub-env's channel generator, as ``Env.reset()`` without a seed
+        # does (and, like it, drops the rest of the block).
+        age[truncated] = 0
+        slot[truncated] = 0
+        self._stream.restart(truncated)
+        obs[truncated, :, 0] = 0.0  # the reset observation: age 0
+        reset_slot = info.get("slot", np.zeros(self.num_envs, dtype=np.int64))
+        reset_slot[truncated] = 0
+        info["slot"], info["_slot"] = reset_slot, np.ones(self.num_envs, dtype=bool)
 
     def render(self) -> tuple[str, ...] | None:
         if self.render_mode != "ansi":
