@@ -477,7 +477,7 @@ def centralised_exploitability(network_or_params, n_agents_list: Sequence[int] =
     1/N^2), both faster than the paper's O(1/sqrt(min N_phi)).
     """
     types, shares, _, _ = _resolve(network_or_params, capacity_ratio, erasure_prob)
-    n, m = check_game_dims(types)
+    check_game_dims(types)
     K = len(types)
     gains = [dare_gains(t.A, t.B, t.Q, t.R, t.label) for t in types]
     ns = tuple(int(v) for v in n_agents_list)
@@ -490,23 +490,7 @@ def centralised_exploitability(network_or_params, n_agents_list: Sequence[int] =
                 continue
             others = counts[a].astype(float)
             others[i] -= 1
-            blocks = [j for j in range(K) if others[j] > 0]
-            dim = n * (1 + len(blocks))
-            A = np.zeros((dim, dim))
-            W = np.zeros((dim, dim))
-            A[:n, :n], W[:n, :n] = t.A, t.C_W
-            M = np.zeros((n, dim))
-            M[:, :n] = (1 - 1 / N) * np.eye(n)
-            for b, j in enumerate(blocks, start=1):
-                sl = slice(b * n, (b + 1) * n)
-                A[sl, sl] = gains[j].A_cl
-                W[sl, sl] = types[j].C_W / others[j]
-                M[:, sl] = -(others[j] / N) * np.eye(n)
-            B = np.zeros((dim, m))
-            B[:n] = t.B
-            Q = M.T @ t.Q @ M
-            L_mfe = np.zeros((m, dim))
-            L_mfe[:, :n] = gains[i].K_1
+            A, B, W, Q, L_mfe = _fluctuation_system(i, others, N, types, gains)
             P = scipy.linalg.solve_discrete_are(A, B, Q, t.R)
             L_br = np.linalg.solve(t.R + B.T @ P @ B, B.T @ P @ A)
             cost_mfe[a, i] = _stationary_cost(A, B, Q, t.R, L_mfe, W)
@@ -515,3 +499,31 @@ def centralised_exploitability(network_or_params, n_agents_list: Sequence[int] =
     return Exploitability(ns, tuple(t.label for t in types), counts, eps, cost_mfe, cost_mfe - eps,
                           slopes, _slope(ns, np.nanmax(eps, axis=1)), "centralised (fluctuation)",
                           "stationary", 0)
+
+
+def _fluctuation_system(i: int, others, N: int, types, gains):
+    """Agent i's LQ problem on s = (x~_i, delta_phi for the types with other agents).
+
+    Returns (A, B, W, Q, L_mfe): dynamics, noise covariance, state weight of
+    ||(1-1/N) x~_i - sum_phi (N'_phi/N) delta_phi||_Q^2, and the MFE policy u = -K_1 x~_i.
+    """
+    t = types[i]
+    n, m = t.state_dim, t.control_dim
+    blocks = [j for j in range(len(types)) if others[j] > 0]
+    dim = n * (1 + len(blocks))
+    A = np.zeros((dim, dim))
+    W = np.zeros((dim, dim))
+    A[:n, :n], W[:n, :n] = t.A, t.C_W
+    M = np.zeros((n, dim))
+    M[:, :n] = (1 - 1 / N) * np.eye(n)
+    for b, j in enumerate(blocks, start=1):
+        sl = slice(b * n, (b + 1) * n)
+        A[sl, sl] = gains[j].A_cl
+        W[sl, sl] = types[j].C_W / others[j]
+        M[:, sl] = -(others[j] / N) * np.eye(n)
+    B = np.zeros((dim, m))
+    B[:n] = t.B
+    Q = M.T @ t.Q @ M
+    L_mfe = np.zeros((m, dim))
+    L_mfe[:, :n] = gains[i].K_1
+    return A, B, W, Q, L_mfe
