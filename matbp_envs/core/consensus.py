@@ -262,14 +262,15 @@ def _type_slices(counts: Sequence[int]) -> list[slice]:
 
 
 def _scheduler_for(scheduler: Any, network: Network, max_age: int):
-    """``scheduler`` as an object with ``scores(age, rngs)``, checked against the game (N, AoI cap)."""
+    """``scheduler`` as an object with ``scores(age, rngs)``, checked against N and the AoI cap."""
     if not hasattr(scheduler, "scores"):
         if isinstance(scheduler, str) or not callable(scheduler):
             raise TypeError("scheduler must be an object with scores(age, rngs) or a callable "
                             f"f(age, rngs) (names resolve with matbp_envs.policies.make_scheduler); "
                             f"got {scheduler!r}")
         scheduler = _CallableScheduler(scheduler)
-    if getattr(getattr(scheduler, "network", None), "n_agents", network.n_agents) != network.n_agents:
+    built_for = getattr(getattr(scheduler, "network", None), "n_agents", network.n_agents)
+    if built_for != network.n_agents:
         raise ValueError(f"the scheduler was built for N = {scheduler.network.n_agents} agents, "
                          f"the game has N = {network.n_agents}")
     if getattr(scheduler, "max_age", max_age) < max_age:
@@ -281,7 +282,7 @@ def _scheduler_for(scheduler: Any, network: Network, max_age: int):
 
 def _with_capacity_rule(scheduling: SchedulingModel, scheduler, enforce_capacity: bool | None
                         ) -> SchedulingModel:
-    """The scheduling model under the capacity rule: ``enforce_capacity``, else the scheduler's own."""
+    """The scheduling model under ``enforce_capacity``, by default the scheduler's own rule."""
     if enforce_capacity is None:
         enforce_capacity = bool(getattr(scheduler, "enforces_capacity", True))
     if enforce_capacity:

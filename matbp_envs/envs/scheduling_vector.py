@@ -251,7 +251,8 @@ class SchedulingVectorEnv(VectorEnv):
         for j in np.flatnonzero(truncated):
             final_obs[j] = obs[j].copy()
         info["final_obs"], info["_final_obs"] = final_obs, truncated.copy()
-        info["final_info"], info["_final_info"] = _masked_info(step_info, truncated), truncated.copy()
+        final_info = _masked_info(step_info, truncated)
+        info["final_info"], info["_final_info"] = final_info, truncated.copy()
         # The reset keeps each sub-env's channel generator, as ``Env.reset()`` without a seed
         # does (and, like it, drops the rest of the block).
         age[truncated] = 0

@@ -486,7 +486,7 @@ def _stationary_means(F: np.ndarray, x0: np.ndarray, T1: int) -> np.ndarray:
 
 
 def _picard(types, gains, w, x0, g_tail, T1: int, tol: float, max_iter: int):
-    """(mu, iterations) of mu <- MF(mu) from the constant mu_k = mu_0; RuntimeWarning if it stalls."""
+    """(mu, iterations) of mu <- MF(mu) from mu_k = mu_0; a RuntimeWarning if it stalls."""
     mu = np.broadcast_to(w @ x0, (T1, x0.shape[1])).copy()
     for iterations in range(1, max_iter + 1):
         x, _ = _apply_operator(types, gains, mu, g_tail)

@@ -318,7 +318,7 @@ def exploitability(network_or_params, n_agents_list: Sequence[int] = (9, 30, 90,
         moments: for "decoder", a function network -> one DeliveryMoments per type (horizon+1
             slots), replacing the relaxed chain (e.g. from simulated MATB-P ages).
     """
-    _check_information(information, terminal, moments)
+    _check_options(information, terminal, moments)
     types, shares, alpha, p = _resolve(network_or_params, capacity_ratio, erasure_prob)
     check_game_dims(types)
     ns = _population_sizes(n_agents_list)
@@ -335,7 +335,7 @@ def exploitability(network_or_params, n_agents_list: Sequence[int] = (9, 30, 90,
         covx = _others_state_covs(types, counts, equilibrium, mom, T)
         for j, t in enumerate(types):
             if counts[j]:
-                eps[a, j], cost_mfe[a, j], cost_br[a, j] = _deviation_gain(
+                eps[a, j], cost_mfe[a, j], cost_br[a, j] = _type_exploitability(
                     t, j, counts, N, equilibrium, mom[j], covx, T, terminal)
     slopes = np.array([_slope(ns, eps[:, j]) for j in range(len(types))])
     return Exploitability(
@@ -345,7 +345,7 @@ def exploitability(network_or_params, n_agents_list: Sequence[int] = (9, 30, 90,
         horizon=T)
 
 
-def _check_information(information: str, terminal: str, moments) -> None:
+def _check_options(information: str, terminal: str, moments) -> None:
     if information not in ("full", "decoder"):
         raise ValueError(f"information must be 'full' or 'decoder', got {information!r}")
     if terminal not in ("value", "none"):
@@ -399,9 +399,10 @@ def _others_state_covs(types, counts, equilibrium, mom, T) -> list:
     return covx
 
 
-def _deviation_gain(t: AgentType, j: int, counts, N: int, equilibrium, mom: DeliveryMoments,
-                    covx, T: int, terminal: str) -> tuple[float, float, float]:
-    """(eps, J_i(MFE), J_i(BR)) per slot for agent i of type j: the MFE policy against the BR."""
+def _type_exploitability(t: AgentType, j: int, counts, N: int, equilibrium,
+                         mom: DeliveryMoments, covx, T: int, terminal: str
+                         ) -> tuple[float, float, float]:
+    """(eps_phi(N), J_i(MFE), J_i(BR)) per slot for agent i of type phi = j."""
     n = t.state_dim
     others, Qp, r = _tracking_problem(t, j, counts, N, equilibrium, T)
     value = _continuation_value(t, others, N, Qp, equilibrium, T)
@@ -417,7 +418,7 @@ def _deviation_gain(t: AgentType, j: int, counts, N: int, equilibrium, mom: Deli
 
 
 def _tracking_problem(t: AgentType, j: int, counts, N: int, equilibrium, T: int):
-    """Agent i's BR problem: the others' counts, the weight Q' = (1 - 1/N)^2 Q, the reference r_k."""
+    """Agent i's BR problem: the others' counts, the weight Q' = (1 - 1/N)^2 Q, the reference r."""
     others = counts.astype(float).copy()
     others[j] -= 1
     scale = (1.0 - 1.0 / N) ** 2
