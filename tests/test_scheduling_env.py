@@ -15,7 +15,8 @@ from hypothesis import given, settings, strategies as st
 import matbp_envs  # noqa: F401  (registers the env)
 from matbp_envs.core.scheduling import SchedulingModel
 from matbp_envs.core.streams import channel_rng
-from matbp_envs.envs.scheduling_v0 import MultiBinaryRequests, SchedulingEnv
+from matbp_envs.envs.rendering import INK, draw_text, text_width, type_colours
+from matbp_envs.envs.scheduling_v0 import MultiBinaryRequests, SchedulingEnv, SchedulingFrame
 from matbp_envs.model import AgentType, make_network
 
 ENV_ID = "matbp/Scheduling-v0"
@@ -93,6 +94,10 @@ def test_check_env_warnings_as_errors(kwargs):
     ansi.step(ansi.action_space.sample())
     text = ansi.render()
     assert isinstance(text, str) and "slot 1/30" in text
+    rgb = make(horizon=30, render_mode="rgb_array", **kwargs)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        check_env(rgb.unwrapped)  # renders after reset and checks the frame's type, dtype and shape
 
 
 def test_registration_and_kwargs():
@@ -121,7 +126,20 @@ def test_registration_and_kwargs():
         gym.make(ENV_ID, n_agents=10, capacity=2, horizon=2.5)
     with warnings.catch_warnings(), pytest.raises(ValueError, match="render_mode"):
         warnings.simplefilter("ignore")  # gym.make warns before the env refuses
-        gym.make(ENV_ID, n_agents=10, capacity=2, render_mode="human")
+        gym.make(ENV_ID, n_agents=10, capacity=2, render_mode="depth_array")
+    with pytest.raises(ValueError, match="render_mode"):
+        SchedulingEnv(n_agents=10, capacity=2, render_mode="human")
+    # "human" through gym.make: Gymnasium shows the rgb_array frames in a window
+    with pytest.warns(UserWarning, match="HumanRendering"):
+        human = gym.make(ENV_ID, n_agents=10, capacity=2, render_mode="human")
+    assert human.render_mode == "human" and human.unwrapped.render_mode == "rgb_array"
+    assert any(isinstance(w, gym.wrappers.HumanRendering) for w in _wrapper_chain(human))
+
+
+def _wrapper_chain(env):
+    while isinstance(env, gym.Wrapper):
+        yield env
+        env = env.env
 
 
 def test_registration_on_import_in_fresh_process():
@@ -479,3 +497,315 @@ def test_multibinary_wrapper_recreatable_from_spec():
         warnings.filterwarnings("ignore", message=".*different from the unwrapped version")
         check_env(MultiBinaryRequests(make(n_agents=15, capacity=4).unwrapped),
                   skip_render_check=True)
+
+
+# --------------------------------------------------------------------------- rgb_array rendering
+
+SENT = SchedulingFrame.SENT_COLOUR
+DELIVERED = SchedulingFrame.DELIVERED_COLOUR
+
+
+def rgb(**kw):
+    return make(render_mode="rgb_array", **kw)
+
+
+def layout(env):
+    """The frame layout of an env (it depends only on the network, AoI cap and horizon)."""
+    u = env.unwrapped
+    return SchedulingFrame(u.network, u.max_age, u.horizon)
+
+
+def pixel_is(img, colour):
+    return np.all(img == np.array(colour, np.uint8), axis=-1)
+
+
+def bar_height(frame, img, i, colour):
+    """Pixels of agent i's type colour in the AoI panel, counted in each of its bar's columns."""
+    top, bottom = frame.panel_rows
+    cols = slice(frame.agent_x[i], frame.agent_x[i] + frame.bar_width)
+    heights = pixel_is(img[top:bottom, cols], colour).sum(axis=0)
+    assert np.all(heights == heights[0]), "a bar is a rectangle"
+    return int(heights[0])
+
+
+def expected_height(tau, max_age, panel=150):
+    """The documented bar height: log(1 + tau) / log(1 + max_age) of the 150-pixel panel."""
+    return panel * np.log1p(min(tau, max_age)) / np.log1p(max_age)
+
+
+@pytest.mark.parametrize("n, width", [(2, 640), (20, 640), (100, 640), (500, 640)])
+def test_rgb_frame_shape_and_dtype(n, width):
+    env = rgb(n_agents=n, capacity=max(1, n // 4), horizon=5)
+    env.reset(seed=0)
+    frames = [env.render()]
+    for _ in range(5):
+        env.step(env.action_space.sample())
+        frames.append(env.render())
+    for f in frames:
+        assert isinstance(f, np.ndarray) and f.dtype == np.uint8 and f.shape == (240, width, 3)
+        assert f.flags.c_contiguous
+    assert env.unwrapped.metadata["render_fps"] == 4
+    assert "rgb_array" in env.unwrapped.metadata["render_modes"]
+
+
+@pytest.mark.parametrize("n", [900, 2000])
+def test_rgb_frame_widens_past_one_pixel_per_agent(n):
+    env = rgb(n_agents=n, capacity=n // 4, horizon=5)
+    env.reset(seed=0)
+    f = env.render()
+    assert f.shape[0] == 240 and f.shape[1] > n and f.shape[1] % 16 == 0  # even: what encoders need
+    frame = layout(env)
+    assert frame.shape == f.shape and frame.bar_width == 1 and len(set(frame.agent_x.tolist())) == n
+
+
+def test_rgb_layout_bars_in_type_order_inside_the_frame():
+    types = [AgentType(A=0.5, share=0.3), AgentType(A=1.0, share=0.2), AgentType(A=1.15, share=0.5)]
+    for n in (5, 17, 100, 700):
+        env = rgb(n_agents=n, capacity=1, agent_types=types)
+        frame = layout(env)
+        x, w = frame.agent_x, frame.bar_width
+        assert np.all(np.diff(x) >= w)                   # disjoint, left to right
+        assert x[0] > 0 and x[-1] + w <= frame.shape[1]
+        change = np.diff(env.unwrapped.network.type_index) != 0
+        assert change.sum() == 2 and (~change).any()
+        assert np.diff(x)[change].min() > np.diff(x)[~change].max()  # a gap where the type changes
+
+
+def test_rgb_render_is_pure_and_deterministic():
+    a, b = rgb(n_agents=30, capacity=7), rgb(n_agents=30, capacity=7)
+    a.reset(seed=3)
+    b.reset(seed=3)
+    acts = action_stream(2, 30, "ties")
+    for _ in range(40):
+        act = next(acts)
+        fa = a.render()
+        fa[:] = 0  # the caller owns the frame
+        assert not np.array_equal(a.render(), fa)
+        a.step(act)
+        b.step(act)
+        assert np.array_equal(a.render(), b.render())
+    # rendering leaves the trajectory alone
+    for _ in range(40):
+        act = next(acts)
+        x, y = a.step(act), b.step(act)
+        a.render()
+        assert np.array_equal(x[0], y[0]) and x[1:] == y[1:]
+
+
+def test_rgb_frame_changes_with_the_state():
+    env = rgb(n_agents=20, capacity=5, horizon=50)
+    env.reset(seed=0)
+    first = env.render()
+    frames = [first]
+    acts = action_stream(0, 20, "uniform")
+    for _ in range(10):
+        env.step(next(acts))
+        frames.append(env.render())
+    assert all(not np.array_equal(x, y) for x, y in zip(frames, frames[1:]))
+    env.reset(seed=0)
+    assert np.array_equal(env.render(), first)  # reset: slot 0, every AoI 0, no marks
+
+
+def test_rgb_slot_counter_is_the_only_change_in_a_steady_state():
+    # every agent saturated and nobody sent: only the slot differs between two slots
+    env = rgb(n_agents=12, capacity=3, max_age=4, horizon=100)
+    env.reset(seed=0)
+    never = -np.ones(12, np.float32)
+    for _ in range(6):
+        env.step(never)
+    f6 = env.render()
+    env.step(never)
+    f7 = env.render()
+    rows = np.flatnonzero(np.any(f6 != f7, axis=(1, 2)))
+    assert rows.size > 0 and rows.max() < layout(env).panel_rows[0]
+
+
+def test_rgb_bar_heights_are_the_log_scaled_ages():
+    # p = 0 and one request per slot: agent i is delivered in slot i, so the ages end up distinct
+    n, max_age = 16, 40
+    env = rgb(n_agents=n, capacity=2, erasure_prob=0.0, max_age=max_age, horizon=1000)
+    u = env.unwrapped
+    env.reset(seed=0)
+    for i in list(range(n)) + [None] * 30:
+        a = -np.ones(n, np.float32)
+        if i is not None:
+            a[i] = 1.0
+        env.step(a)
+    img, frame = env.render(), layout(env)
+    colours = type_colours(u.network.n_types)[u.network.type_index]
+    assert len(set(u.age.tolist())) > 2 and u.age.max() == max_age
+    for i, tau in enumerate(u.age):
+        assert abs(bar_height(frame, img, i, colours[i]) - expected_height(tau, max_age)) <= 0.5 + 1e-9
+    # nothing of a type colour outside the bars in the panel
+    top, bottom = frame.panel_rows
+    coloured = np.zeros(img.shape[1], bool)
+    for colour in type_colours(u.network.n_types):
+        coloured |= pixel_is(img[top:bottom], colour).any(axis=0)
+    bars = np.zeros(img.shape[1], bool)
+    for x in frame.agent_x:
+        bars[x:x + frame.bar_width] = True
+    assert not np.any(coloured & ~bars)
+
+
+def test_rgb_marks_at_the_sent_and_delivered_agents():
+    """Requests below C are all sent; the delivered ones are those whose AoI is 0 afterwards."""
+    n, c = 20, 6
+    requesters = [1, 4, 9, 13, 18]
+    for seed in range(50):
+        env = rgb(n_agents=n, capacity=c, erasure_prob=0.5, horizon=100)
+        u = env.unwrapped
+        env.reset(seed=seed)
+        for _ in range(3):
+            env.step(-np.ones(n, np.float32))
+        a = -np.ones(n, np.float32)
+        a[requesters] = 0.7
+        obs, *_, info = env.step(a)
+        delivered = set(np.flatnonzero(obs[:, 0] == 0).tolist())
+        if 0 < len(delivered) < len(requesters):
+            break
+    else:
+        pytest.fail("no seed with both delivered and erased packets")
+    assert delivered <= set(requesters) and info["attempts"] == len(requesters)
+    img, frame = env.render(), layout(env)
+    for i in range(n):
+        cols = slice(frame.agent_x[i], frame.agent_x[i] + frame.bar_width)
+        sent_mark = pixel_is(img[slice(*frame.sent_rows), cols], SENT)
+        got_mark = pixel_is(img[slice(*frame.delivered_rows), cols], DELIVERED)
+        assert sent_mark.all() == (i in requesters) and sent_mark.any() == (i in requesters), i
+        assert got_mark.all() == (i in delivered) and got_mark.any() == (i in delivered), i
+    # no mark outside the agents' columns
+    for rows, colour, agents in ((frame.sent_rows, SENT, requesters),
+                                 (frame.delivered_rows, DELIVERED, sorted(delivered))):
+        marked = np.flatnonzero(pixel_is(img[slice(*rows)], colour).any(axis=0))
+        expected = np.concatenate([np.arange(frame.agent_x[i], frame.agent_x[i] + frame.bar_width)
+                                   for i in agents])
+        assert np.array_equal(marked, expected)
+    # the next frame after a slot without requests has no marks
+    env.step(-np.ones(n, np.float32))
+    img = env.render()
+    assert not pixel_is(img[slice(*frame.sent_rows)], SENT).any()
+    assert not pixel_is(img[slice(*frame.delivered_rows)], DELIVERED).any()
+
+
+@pytest.mark.parametrize("requests", [0, 1, 3, 7, 12])
+def test_rgb_capacity_bar_is_attempts_over_c(requests):
+    n, c = 30, 7
+    env = rgb(n_agents=n, capacity=c, erasure_prob=0.3)
+    env.reset(seed=5)
+    a = -np.ones(n, np.float32)
+    a[:requests] = 1.0
+    _, _, _, _, info = env.step(a)
+    img, frame = env.render(), layout(env)
+    r0, r1 = frame.capacity_rows
+    row = img[(r0 + r1) // 2]
+    outline = np.flatnonzero(pixel_is(img[r0 - 1], INK))  # the bar's top border
+    x0, x1 = outline.min() + 1, outline.max()
+    grey = np.flatnonzero(pixel_is(row, SENT))
+    green = np.flatnonzero(pixel_is(row, DELIVERED))
+    filled = np.concatenate([grey, green])
+    attempts, deliveries = min(requests, c), info["deliveries"]
+    assert info["attempts"] == attempts
+    # the filled length, from the bar's left end, is attempts / C of it (a pixel for the rounding)
+    end = filled.max() + 1 if filled.size else x0
+    assert abs((end - x0) - (x1 - x0) * attempts / c) <= 1
+    green_end = green.max() + 1 if green.size else x0
+    assert abs((green_end - x0) - (x1 - x0) * deliveries / c) <= 1
+    if green.size and grey.size:
+        assert green.max() < grey.min()  # deliveries first, the erased attempts after them
+
+
+def test_render_mode_none_draws_nothing():
+    env = make(n_agents=10, capacity=2)
+    env.reset(seed=0)
+    env.step(env.action_space.sample())
+    assert env.unwrapped.render() is None
+
+
+def test_frame_rejects_bad_inputs():
+    frame = SchedulingFrame(make_network(10, capacity=2), max_age=50, horizon=9)
+    with pytest.raises(ValueError, match="age"):
+        frame.draw(0, np.zeros(9, np.int64))
+    with pytest.raises(ValueError, match="sent"):
+        frame.draw(0, np.zeros(10, np.int64), sent=np.zeros(10, np.int64))
+    with pytest.raises(ValueError, match="delivered"):
+        frame.draw(0, np.zeros(10, np.int64), delivered=np.zeros(11, bool))
+
+
+def test_rgb_episode_collected_by_render_collection():
+    """Without moviepy, what RecordVideo would encode: a frame after reset and after each step."""
+    horizon = 6
+    env = gym.wrappers.RenderCollection(rgb(n_agents=20, capacity=5, horizon=horizon))
+    ref = rgb(n_agents=20, capacity=5, horizon=horizon)
+    assert env.render_mode == "rgb_array_list"
+    env.reset(seed=1)
+    ref.reset(seed=1)
+    expected = [ref.render()]
+    acts = action_stream(3, 20, "sparse")
+    done = False
+    while not done:
+        a = next(acts)
+        *_, term, trunc, _ = env.step(a)
+        ref.step(a)
+        expected.append(ref.render())
+        done = term or trunc
+    frames = env.render()
+    assert len(frames) == horizon + 1
+    assert all(np.array_equal(f, e) for f, e in zip(frames, expected))
+    assert all(f.shape == frames[0].shape and f.dtype == np.uint8 for f in frames)
+
+
+def test_rgb_episode_recorded_by_record_video(tmp_path):
+    moviepy = pytest.importorskip("moviepy")
+    try:
+        VideoFileClip = moviepy.VideoFileClip  # moviepy >= 2
+    except AttributeError:
+        from moviepy.editor import VideoFileClip
+    horizon = 12
+    env = gym.wrappers.RecordVideo(rgb(n_agents=20, capacity=5, horizon=horizon),
+                                   str(tmp_path / "videos"), episode_trigger=lambda episode: True)
+    ref = rgb(n_agents=20, capacity=5, horizon=horizon)
+    env.reset(seed=2)
+    ref.reset(seed=2)
+    expected = [ref.render()]
+    acts = action_stream(4, 20, "sparse")
+    for _ in range(horizon):
+        a = next(acts)
+        env.step(a)
+        ref.step(a)
+        expected.append(ref.render())
+    env.close()
+    videos = sorted((tmp_path / "videos").glob("*.mp4"))
+    assert len(videos) == 1 and videos[0].stat().st_size > 0
+    clip = VideoFileClip(str(videos[0]))
+    try:
+        assert tuple(clip.size) == (640, 240) and clip.fps == 4
+        decoded = list(clip.iter_frames())
+    finally:
+        clip.close()
+    assert len(decoded) == horizon + 1
+    # lossy encoding: each decoded frame is close to the frame rendered at that slot, and closer
+    # to it than to the other slots' frames
+    for k, f in enumerate(decoded):
+        err = [np.abs(f.astype(int) - e.astype(int)).mean() for e in expected]
+        assert err[k] < 3 and err[k] == min(err), (k, err)
+
+
+def test_text_font():
+    img = np.zeros((20, 200, 3), np.uint8)
+    draw_text(img, 2, 2, "slot 12/90", (255, 255, 255), 2)
+    upper = np.zeros_like(img)
+    draw_text(upper, 2, 2, "SLOT 12/90", (255, 255, 255), 2)
+    assert np.array_equal(img, upper) and img.any()
+    drawn = np.flatnonzero(img.any(axis=(0, 2)))
+    assert drawn.min() >= 2 and drawn.max() < 2 + text_width("SLOT 12/90", 2)
+    glyphs = {}
+    for ch in "0123456789ABCDEFGHIJKLMNOPQRSTUVWXYZ./:=-%()":
+        g = np.zeros((5, 3, 3), np.uint8)
+        draw_text(g, 0, 0, ch, (1, 1, 1))
+        glyphs[ch] = g.tobytes()
+        assert g.any(), ch
+    assert len(set(glyphs.values())) == len(glyphs)  # every character is told apart
+    draw_text(img, -5, -3, "CLIPPED", (9, 9, 9), 2)   # partly outside: drawn where it fits
+    draw_text(img, 500, 500, "GONE", (9, 9, 9), 2)
+    with pytest.raises(ValueError, match="lacks"):
+        draw_text(img, 0, 0, "AOI#", (0, 0, 0))
