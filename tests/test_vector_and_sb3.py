@@ -181,6 +181,28 @@ def test_render_ansi():
     assert len(frames) == 2 and all("slot 1/5" in f for f in frames)
 
 
+def test_render_rgb_array_matches_single_envs():
+    """Each sub-env's frame is the single env's, across autoresets (slot 0, no marks) and a masked reset."""
+    k, horizon = 3, 7
+    vec = SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon, render_mode="rgb_array")
+    sync = _sync(k, horizon, render_mode="rgb_array")
+    vec.reset(seed=4), sync.reset(seed=4)
+    rng = np.random.default_rng(3)
+    for t in range(20):
+        if t == 10:
+            mask = np.array([False, True, False])
+            vec.reset(seed=[None, 9, None], options={"reset_mask": mask})
+            sync.reset(seed=[None, 9, None], options={"reset_mask": mask.copy()})
+        frames, expected = vec.render(), sync.render()
+        assert isinstance(frames, tuple) and len(frames) == k
+        for j in range(k):
+            assert frames[j].dtype == np.uint8 and frames[j].shape == expected[j].shape
+            assert np.array_equal(frames[j], expected[j]), f"sub-env {j} at step {t}"
+        a = _actions(rng, k, NET.n_agents)
+        vec.step(a)
+        sync.step(a)
+
+
 # -- normalisation ---------------------------------------------------------------------------------
 
 

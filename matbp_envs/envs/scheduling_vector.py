@@ -21,7 +21,8 @@ from gymnasium.vector.utils import batch_space
 
 from matbp_envs.core.streams import RawStream, channel_rng
 from matbp_envs.core.scheduling import check_scores
-from matbp_envs.envs.scheduling_v0 import SchedulingEnv, build_scheduling, render_text
+from matbp_envs.envs.scheduling_v0 import (SchedulingEnv, SchedulingFrame, build_scheduling,
+                                           render_text)
 from matbp_envs.model import check_int
 
 __all__ = ["SchedulingVectorEnv"]
@@ -87,6 +88,13 @@ class SchedulingVectorEnv(VectorEnv):
     the single envs' infos. In the truncating step the top level carries the reset info
     (`slot` = 0) and the step's info is in `final_info`.
 
+    ## Rendering
+
+    `render()` returns a tuple with one frame per sub-env, each what the single env's `render()`
+    would give in the same state (`render_mode` "rgb_array" or "ansi", as for `SchedulingEnv`),
+    so that `gymnasium.wrappers.vector.HumanRendering` tiles them. A sub-env that has just been
+    (auto)reset shows slot 0 without marks.
+
     ## Arguments
 
     `num_envs` (K, default 1) plus every argument of :class:`SchedulingEnv` (`n_agents`,
@@ -100,7 +108,8 @@ class SchedulingVectorEnv(VectorEnv):
     * v0: initial version.
     """
 
-    metadata = {"render_modes": ["ansi"], "render_fps": 4, "autoreset_mode": AutoresetMode.SAME_STEP}
+    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4,
+                "autoreset_mode": AutoresetMode.SAME_STEP}
 
     def __init__(self, num_envs: int = 1, n_agents: int = 100, capacity: int | None = None,
                  capacity_ratio: float | None = None, erasure_prob: float = 0.2,
@@ -129,6 +138,9 @@ class SchedulingVectorEnv(VectorEnv):
         self._slot = np.zeros(self.num_envs, dtype=np.int64)
         self._needs_reset = True
         self._last: dict[str, Any] = {}
+        self._outcome = None
+        self._frame = (SchedulingFrame(self.network, self.max_age, self.horizon)
+                       if render_mode == "rgb_array" else None)
 
     # -- helpers ---------------------------------------------------------------------------------
 
@@ -207,6 +219,7 @@ class SchedulingVectorEnv(VectorEnv):
             raise RuntimeError("call reset() before step()")
         scores = check_scores(actions, self.action_space.shape, "actions")
         age, out = self.model.step(self._age, scores, self._stream)
+        self._outcome = out
         slot = self._slot + 1
         truncated = slot >= self._limit
         terminated = np.zeros(self.num_envs, dtype=bool)
@@ -250,12 +263,19 @@ class SchedulingVectorEnv(VectorEnv):
         self._slot = slot
         return obs, rewards, terminated, truncated.copy(), info
 
-    def render(self) -> tuple[str, ...] | None:
-        if self.render_mode != "ansi":
-            return None
-        return tuple(render_text(self._slot[j], self.horizon, self.network, self._age[j],
-                                  {key: value[j] for key, value in self._last.items()})
-                     for j in range(self.num_envs))
+    def render(self) -> tuple[str, ...] | tuple[np.ndarray, ...] | None:
+        """One frame per sub-env, what each single env's ``render()`` would give."""
+        if self.render_mode == "ansi":
+            return tuple(render_text(self._slot[j], self.horizon, self.network, self._age[j],
+                                      {key: value[j] for key, value in self._last.items()})
+                         for j in range(self.num_envs))
+        if self.render_mode == "rgb_array":
+            out = self._outcome
+            # slot 0: (auto)reset since the last step, so no marks, as after SchedulingEnv.reset
+            return tuple(self._frame.draw(self._slot[j], self._age[j], out.sent[j], out.delivered[j])
+                         if self._slot[j] > 0 else self._frame.draw(0, self._age[j])
+                         for j in range(self.num_envs))
+        return None
 
     def single_env(self, **overrides) -> SchedulingEnv:
         """A single :class:`SchedulingEnv` with the same network, horizon and AoI cap."""
