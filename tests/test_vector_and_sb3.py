@@ -280,6 +280,32 @@ def test_sb3_check_env_on_single_env(sb3):
         check_env(NormalizeScheduling(SchedulingEnv(network=NET, horizon=30)))
 
 
+def test_adapter_rgb_array_images_and_tiling(sb3):
+    from stable_baselines3.common.vec_env.base_vec_env import tile_images
+
+    from matbp_envs.integrations.sb3 import SB3VecEnvAdapter
+
+    k = 3
+    inner = SchedulingVectorEnv(num_envs=k, network=NET, horizon=9, render_mode="rgb_array")
+    ref = SchedulingVectorEnv(num_envs=k, network=NET, horizon=9, render_mode="rgb_array")
+    venv = SB3VecEnvAdapter(NormalizeSchedulingVector(inner))
+    assert venv.render_mode == "rgb_array"
+    venv.seed(5)
+    venv.reset()
+    ref.reset(seed=5)
+    rng = np.random.default_rng(1)
+    for _ in range(4):
+        a = _actions(rng, k, NET.n_agents)
+        venv.step(a)
+        ref.step(a)
+    expected = ref.render()
+    images = venv.get_images()
+    assert len(images) == k and all(np.array_equal(x, y) for x, y in zip(images, expected))
+    big = venv.render()
+    assert isinstance(big, np.ndarray) and np.array_equal(big, tile_images(list(expected)))
+    assert big.shape == (2 * 240, 2 * 640, 3)  # 3 frames tiled 2 x 2
+
+
 def test_adapter_api_and_terminal_observation(sb3):
     from matbp_envs.integrations.sb3 import SB3VecEnvAdapter
 

@@ -64,7 +64,8 @@ class SB3VecEnvAdapter(VecEnv):
     ``seed(s)`` sets the seeds s, s + 1, ... used by the next ``reset()`` (SB3's convention, the
     same sub-env seeds as ``venv.reset(seed=s)``). ``get_attr`` / ``set_attr`` / ``env_method`` act on
     the one vector env (attributes are shared by all its sub-envs) and return one entry per
-    requested index. ``render()`` returns the vector env's frames (``render_mode="ansi"``).
+    requested index. ``render()`` returns the vector env's frames for ``render_mode="ansi"``, and
+    for ``"rgb_array"`` SB3's usual tiling of the sub-envs' frames (``get_images()`` gives them).
     """
 
     def __init__(self, venv):
@@ -159,10 +160,13 @@ class SB3VecEnvAdapter(VecEnv):
         return [False for _ in self._indices(indices)]
 
     def get_images(self) -> Sequence[np.ndarray | None]:
+        if self.render_mode == "rgb_array":
+            return list(self.venv.render())
         return [None for _ in range(self.num_envs)]
 
     def render(self, mode: str | None = None):
-        if mode is not None and mode != self.render_mode:
+        # rgb_array: SB3's tiled image of the sub-envs' frames (what VecVideoRecorder records)
+        if self.render_mode == "rgb_array" or (mode is not None and mode != self.render_mode):
             return super().render(mode)
         return self.venv.render()
 
