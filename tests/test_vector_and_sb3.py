@@ -242,6 +242,28 @@ def test_render_ansi():
     assert len(frames) == 2 and all("slot 1/5" in f for f in frames)
 
 
+def test_render_rgb_array_matches_single_envs():
+    """Each sub-env's frame is the single env's, across autoresets (slot 0, no marks) and a masked reset."""
+    k, horizon = 3, 7
+    vec = SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon, render_mode="rgb_array")
+    sync = _sync(k, horizon, render_mode="rgb_array")
+    vec.reset(seed=4), sync.reset(seed=4)
+    rng = np.random.default_rng(3)
+    for t in range(20):
+        if t == 10:
+            mask = np.array([False, True, False])
+            vec.reset(seed=[None, 9, None], options={"reset_mask": mask})
+            sync.reset(seed=[None, 9, None], options={"reset_mask": mask.copy()})
+        frames, expected = vec.render(), sync.render()
+        assert isinstance(frames, tuple) and len(frames) == k
+        for j in range(k):
+            assert frames[j].dtype == np.uint8 and frames[j].shape == expected[j].shape
+            assert np.array_equal(frames[j], expected[j]), f"sub-env {j} at step {t}"
+        a = _actions(rng, k, NET.n_agents)
+        vec.step(a)
+        sync.step(a)
+
+
 # -- normalisation ---------------------------------------------------------------------------------
 
 
@@ -318,6 +340,32 @@ def test_sb3_check_env_on_single_env(sb3):
         warnings.filterwarnings("ignore", message=".*unconventional shape.*")
         check_env(SchedulingEnv(network=NET, horizon=30))
         check_env(NormalizeScheduling(SchedulingEnv(network=NET, horizon=30)))
+
+
+def test_adapter_rgb_array_images_and_tiling(sb3):
+    from stable_baselines3.common.vec_env.base_vec_env import tile_images
+
+    from matbp_envs.integrations.sb3 import SB3VecEnvAdapter
+
+    k = 3
+    inner = SchedulingVectorEnv(num_envs=k, network=NET, horizon=9, render_mode="rgb_array")
+    ref = SchedulingVectorEnv(num_envs=k, network=NET, horizon=9, render_mode="rgb_array")
+    venv = SB3VecEnvAdapter(NormalizeSchedulingVector(inner))
+    assert venv.render_mode == "rgb_array"
+    venv.seed(5)
+    venv.reset()
+    ref.reset(seed=5)
+    rng = np.random.default_rng(1)
+    for _ in range(4):
+        a = _actions(rng, k, NET.n_agents)
+        venv.step(a)
+        ref.step(a)
+    expected = ref.render()
+    images = venv.get_images()
+    assert len(images) == k and all(np.array_equal(x, y) for x, y in zip(images, expected))
+    big = venv.render()
+    assert isinstance(big, np.ndarray) and np.array_equal(big, tile_images(list(expected)))
+    assert big.shape == (2 * 240, 2 * 640, 3)  # 3 frames tiled 2 x 2
 
 
 def test_adapter_api_and_terminal_observation(sb3):
