@@ -76,7 +76,7 @@ def test_scalar_weight_and_cost_against_direct_sum(A):
 
 
 def test_scalar_weight_closed_form():
-    # w = C_W (1 - A^{2 tau}) / (1 - A^2), and C_W tau at A^2 = 1 (paper-notes section 1).
+    # w = C_W (1 - A^{2 tau}) / (1 - A^2), and C_W tau at A^2 = 1 (docs/theory.md §1.4).
     taus = np.arange(30)
     np.testing.assert_allclose(weight(AgentType(A=0.5, C_W=5.0), taus),
                                5 * (1 - 0.25 ** taus) / 0.75, rtol=1e-13)
@@ -128,7 +128,7 @@ def test_scalar_tail_against_series(A, p, k):
 
 
 def test_scalar_tail_closed_forms_written_out():
-    # The closed forms of paper-notes section 2 / Appendix A with the p/(1-p)^2 correction.
+    # The closed forms of docs/theory.md §3.2 (Appendix A with the p/(1-p)^2 correction).
     p, cw = 0.2, 5.0
     for k in (0, 3, 9):
         # A^2 = 1: sum_j p^j (k+j)^2 cw

@@ -1,6 +1,6 @@
 """The batched consensus-game core: R independent runs of N agents, one slot at a time.
 
-One slot k of the game (paper-notes section 6), for every run at once:
+One slot k of the game (docs/theory.md §5.3), for every run at once:
 
 1. the state is X_k (true plant states), the BS knows the ages tau_k;
 2. **observe**: the BS schedules from the ages (``scheduler.scores(age, scheduler_rngs)`` ->

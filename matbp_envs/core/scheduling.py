@@ -1,6 +1,6 @@
 """The batched scheduling step: R independent runs of N agents as (R, N) arrays.
 
-One slot (paper-notes section 1): the slot costs c(tau_k); the BS turns priority scores into at most
+One slot (docs/theory.md §1.3): the slot costs c(tau_k); the BS turns priority scores into at most
 C attempts; each attempt is erased with probability p; tau_{k+1} = 0 after a delivery, else
 min(tau_k + 1, max_age). Every face (Gymnasium env, PettingZoo env, harness) steps through here.
 

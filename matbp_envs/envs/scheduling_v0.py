@@ -54,7 +54,7 @@ class SchedulingEnv(gym.Env):
     if more than C request, the C highest scores are sent; ties go to the larger AoI, then to the
     env's RNG. Finite values outside [-1, 1] are clipped; NaN, inf or a wrong shape raise
     `ValueError` and leave the state unchanged. Every reference scheduler of
-    `matbp_envs.scheduling` is such a score (e.g. MATB-P: 1 for the relaxed policy's requests,
+    `matbp_envs.policies.schedulers` is such a score (e.g. MATB-P: 1 for the relaxed policy's requests,
     -1 otherwise). `MultiBinaryRequests` wraps the env for `MultiBinary(N)` requests (projection:
     largest AoI first).
 

@@ -1,4 +1,4 @@
-"""Age-of-information maths for one agent type (paper-notes sections 1-2).
+"""Age-of-information maths for one agent type (docs/theory.md §1.4, §3).
 
 An agent of type (A, C_W) whose decoder last heard from it tau slots ago has expected squared
 estimation error w(tau) = sum_{l=1..tau} tr((A^{l-1})^T A^{l-1} C_W) and costs c(tau) = tau w(tau)

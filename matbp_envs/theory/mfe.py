@@ -1,4 +1,4 @@
-"""The mean-field equilibrium (MFE) of the consensus game (paper Section V, paper-notes section 6).
+"""The mean-field equilibrium (MFE) of the consensus game (paper Section V; docs/theory.md §6).
 
 Per type phi (Proposition 2, with the paper's slips corrected):
 
@@ -19,7 +19,7 @@ Stacked form. Stack the type means xbar_k (n_types * n) and co-states g_k. The p
 E s_{k+1} = M s_k with s = (xbar, g); the bounded (infinite-horizon) solution lies in its stable
 deflating subspace, g_k = G xbar_k, and the means follow xbar_{k+1} = F xbar_k for a constant F
 (:func:`stacked_form`, ordered QZ). mu*_k = W xbar_k alone follows no constant K_3 when there are
-several types (paper-notes section 6); the stacked xbar does.
+several types (docs/theory.md §6.3); the stacked xbar does.
 
 Finite horizon T (our choice, ``tail="stationary"``, the default): the finite-horizon MFE is the
 *restriction of the infinite-horizon one* to k = 0..T. The future beyond T enters only through
@@ -506,7 +506,7 @@ def _sweep(types, gains, w, x0, horizon):
 def mf_operator_norm(eq: MeanFieldEquilibrium) -> float:
     """Induced inf-norm of the linear part of the MF operator on eq's horizon (dense; small n*T).
 
-    The paper-notes report about 0.49 for the paper preset on 500 slots: the operator contracts
+    About 0.49 for the paper preset on 500 slots (docs/theory.md §6.6): the operator contracts
     although Assumption 3 fails.
     """
     T1, n = eq.horizon + 1, eq.state_dim

@@ -13,7 +13,7 @@ mu^N = (1/N) sum_j X_j,
     ||X_i - mu^N||_Q^2 = ||X_i - r_k||^2_{Q'} + (others' fluctuation, policy-independent),
     Q' = (1 - 1/N)^2 Q,   r_k = sum_{j != i} xbar^{phi_j}_k / (N - 1),
 
-so the BR is an LQ tracking problem with weight Q' and reference r (paper-notes section 6). The
+so the BR is an LQ tracking problem with weight Q' and reference r (docs/theory.md §7.2). The
 others' means xbar^phi_k are the MFE type means (their mean dynamics do not depend on the
 schedule); beyond the horizon they follow the stacked form xbar_{k+1} = F xbar_k.
 

@@ -1,4 +1,4 @@
-"""Whittle index of the AoI bandit on the erasure channel (paper-notes section 4)."""
+"""Whittle index of the AoI bandit on the erasure channel (docs/theory.md §4.3)."""
 
 from __future__ import annotations
 
