@@ -1,0 +1,253 @@
+"""README.md and docs/: every code block runs, every included docstring is current, every link resolves.
+
+Fences: ```python blocks run in order, one namespace per page (a page reads top to bottom), in a
+temporary directory. ```console blocks hold ``$ matbp ...`` commands, each run in-process; the lines
+after a command, if any, are its expected output. Every other fence (```bash, ```text, ```math ...)
+is shown, not run: long training runs and set-up commands go there.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import importlib
+import inspect
+import io
+import re
+import shlex
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from matbp_envs.cli import main as matbp_main
+
+ROOT = Path(__file__).resolve().parents[1]
+PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
+PAGE_IDS = [str(p.relative_to(ROOT)) for p in PAGES]
+FENCE = re.compile(r"^```(\S*)\s*$")
+DOCSTRING = re.compile(r"^<!-- begin docstring (?P<target>[\w.]+:[\w.]*) -->\n(?P<body>.*?)^<!-- end docstring -->$",
+                       re.DOTALL | re.MULTILINE)
+LINK = re.compile(r"\]\(([^)\s]+)\)")
+
+
+def code_blocks(path: Path) -> list[tuple[str, int, str]]:
+    """(language, first line number, text) of every fenced block of a Markdown page."""
+    blocks, lang, start, lines = [], None, 0, []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        match = FENCE.match(line)
+        if lang is None and match:
+            lang, start, lines = match[1], number + 1, []
+        elif lang is not None and line.rstrip() == "```":
+            blocks.append((lang, start, "\n".join(lines) + "\n"))
+            lang = None
+        elif lang is not None:
+            lines.append(line)
+    assert lang is None, f"{path}: the fence opened at line {start - 1} is never closed"
+    return blocks
+
+
+def console_commands(text: str) -> list[tuple[str, list[str]]]:
+    """(command, expected output lines) of a console block."""
+    commands = []
+    for line in text.splitlines():
+        if line.startswith("$ "):
+            commands.append((line[2:], []))
+        else:
+            assert commands, f"console block starts with output, not a command: {line!r}"
+            commands[-1][1].append(line.rstrip())
+    return commands
+
+
+def test_the_pages_hold_runnable_blocks():
+    # The runner below must find what it is meant to run (a fence syntax it missed would pass silently).
+    langs = {p.name: {lang for lang, _, _ in code_blocks(p)} for p in PAGES}
+    assert "python" in langs["README.md"]
+    assert "console" in langs["cli.md"]
+    assert sum(lang == "python" for p in PAGES for lang, _, _ in code_blocks(p)) >= 8
+
+
+@pytest.mark.parametrize("page", PAGES, ids=PAGE_IDS)
+def test_code_blocks_run(page, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("MPLBACKEND", "Agg")
+    namespace = {"__name__": "__docs__"}
+    for lang, line, text in code_blocks(page):
+        where = f"{page.relative_to(ROOT)}:{line}"
+        if lang == "python":
+            exec(compile(text, where, "exec"), namespace)  # noqa: S102 (running the pages is the point)
+        elif lang == "console":
+            for command, expected in console_commands(text):
+                argv = shlex.split(command)
+                assert argv[0] == "matbp", f"{where}: console blocks run matbp commands only, got {command!r}"
+                out = io.StringIO()
+                with contextlib.redirect_stdout(out):
+                    status = matbp_main(argv[1:])
+                assert status == 0, f"{where}: {command!r} exited with {status}"
+                if expected:
+                    got = [s.rstrip() for s in out.getvalue().rstrip("\n").split("\n")]
+                    assert got == expected, f"{where}: output of {command!r} differs from the page"
+
+
+def _docstring(target: str) -> str:
+    module, _, qualname = target.partition(":")
+    obj = importlib.import_module(module)
+    for part in filter(None, qualname.split(".")):  # "module:" is the module's docstring
+        obj = getattr(obj, part)
+    return inspect.getdoc(obj)
+
+
+def test_env_pages_include_the_env_docstrings():
+    included = {m["target"] for p in PAGES for m in DOCSTRING.finditer(p.read_text())}
+    assert {"matbp_envs.envs.scheduling_v0:SchedulingEnv",
+            "matbp_envs.envs.consensus_v0:ConsensusEnv"} <= included
+
+
+@pytest.mark.parametrize("page", PAGES, ids=PAGE_IDS)
+def test_docstring_blocks_are_current(page):
+    stale = [m["target"] for m in DOCSTRING.finditer(page.read_text())
+             if m["body"] != _docstring(m["target"]) + "\n"]
+    assert not stale, f"{page.relative_to(ROOT)}: stale docstring blocks {stale}; run python docs/sync.py"
+
+
+def test_sync_script_rewrites_a_stale_block(tmp_path):
+    page = tmp_path / "page.md"
+    target = "matbp_envs.envs.scheduling_v0:SchedulingEnv"
+    page.write_text(f"# t\n\n<!-- begin docstring {target} -->\nold text\n<!-- end docstring -->\n\nafter\n")
+    sync = [sys.executable, str(ROOT / "docs" / "sync.py")]
+    check = subprocess.run([*sync, "--check", str(page)], capture_output=True, text=True, check=False)
+    assert check.returncode == 1 and target in check.stdout
+    assert "old text" in page.read_text()
+    subprocess.run([*sync, str(page)], check=True, capture_output=True)
+    text = page.read_text()
+    assert DOCSTRING.search(text)["body"] == _docstring(target) + "\n"
+    assert text.startswith(f"# t\n\n<!-- begin docstring {target} -->\n") and text.endswith("\n\nafter\n")
+
+
+def anchors(path: Path) -> set[str]:
+    """GitHub's heading anchors of a page (fenced blocks skipped, repeats numbered)."""
+    seen: dict[str, int] = {}
+    in_fence = False
+    for line in path.read_text().splitlines():
+        if line.startswith("```"):
+            in_fence = not in_fence
+        elif not in_fence and (match := re.match(r"#{1,6} (.+)", line)):
+            slug = re.sub(r"[^\w\- ]", "", match[1].strip().lower()).replace(" ", "-")
+            seen[slug] = seen.get(slug, -1) + 1
+            if seen[slug]:
+                seen[f"{slug}-{seen[slug]}"] = 0
+    return set(seen)
+
+
+@pytest.mark.parametrize("page", PAGES, ids=PAGE_IDS)
+def test_relative_links_resolve(page):
+    broken = []
+    for target in LINK.findall(page.read_text()):
+        if re.match(r"[a-z]+:", target):
+            continue
+        file, _, fragment = target.partition("#")
+        path = (page.parent / file).resolve() if file else page
+        if not path.exists() or (fragment and path.suffix == ".md" and fragment not in anchors(path)):
+            broken.append(target)
+    assert not broken, f"{page.relative_to(ROOT)}: broken links {broken}"
+
+
+def test_the_index_lists_every_page():
+    index = ROOT / "docs" / "index.md"
+    linked = {(index.parent / t.split("#")[0]).resolve() for t in LINK.findall(index.read_text())}
+    unlisted = [str(p.relative_to(ROOT)) for p in PAGES if p.parent != ROOT and p != index and p not in linked]
+    assert not unlisted, f"docs/index.md does not link {unlisted}"
+
+
+@pytest.mark.parametrize("page", PAGES, ids=PAGE_IDS)
+def test_pages_cite_only_what_the_repository_holds(page):
+    text = page.read_text()
+    assert not re.search(r"shared/|paper-notes|architecture\.md", text), page
+
+
+def markdown_table(text: str, header: str) -> dict[str, list[str]]:
+    """The first table of a page whose header row starts with ``| header``: first cell -> other cells."""
+    lines = text.splitlines()
+    start = next(i for i, line in enumerate(lines) if line.startswith(f"| {header}"))
+    rows = {}
+    for line in lines[start:]:
+        if not line.startswith("|"):
+            break
+        cells = [c.strip() for c in line.strip().strip("|").split("|")]
+        if not set(cells[0]) <= set("-"):
+            rows[cells[0]] = cells[1:]
+    return rows
+
+
+def committed_rows(path: str) -> list[dict]:
+    with open(ROOT / path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+@pytest.mark.parametrize("header, figure, column", [("alpha (p = 0.2)", "fig2-capacity", "alpha"),
+                                                    ("p (alpha = 0.45)", "fig2-erasure", "erasure")])
+def test_fig2_medians_are_those_of_the_committed_csv(header, figure, column):
+    table = markdown_table((ROOT / "docs" / "results.md").read_text(), f"{header} |")
+    rows = committed_rows(f"docs/figures/{figure}.csv")
+    points = table[header]
+    assert len(points) == len(table["median cost"]) == len({r[column] for r in rows})
+    for point, shown in zip(points, table["median cost"]):
+        costs = [float(r["mean_cost"]) for r in rows if float(r[column]) == float(point)]
+        assert len(costs) == 100, (figure, point)
+        assert f"{np.median(costs):.1f}" == shown, (figure, point)
+
+
+def test_rl_tables_are_those_of_the_committed_baselines():
+    rows = committed_rows("docs/baselines/results.csv")
+
+    def row(problem, policy, n_agents):
+        # the consensus problem is labelled with its scheduler, e.g. "consensus (MATB-P)"
+        return next(r for r in rows if r["problem"].split(" ")[0] == problem
+                    and (r["policy"], r["n_agents"]) == (policy, n_agents))
+
+    results = (ROOT / "docs" / "results.md").read_text()
+    scheduling = markdown_table(results, "policy | N = 10 (C = 3) | N = 50 (C = 13) |")
+    labels = {"ppo": next(k for k in scheduling if k.startswith("PPO")), "whittle": "`whittle`",
+              "greedy-cost": "`greedy-cost`", "matbp-wc": "`matbp-wc`", "greedy-age": "`greedy-age`",
+              "matbp": "`matbp`"}
+    for policy, label in labels.items():
+        for column, n_agents in enumerate(("10", "50")):
+            r = row("scheduling", policy, n_agents)
+            expected = f"{float(r['mean_cost']):.3f} +- {float(r['ci95']):.3f} (+{float(r['gap_to_lb']):.1f}%)"
+            assert scheduling[label][column] == expected, (policy, n_agents)
+    for column, n_agents in enumerate(("10", "50")):
+        assert scheduling["LB"][column] == f"{float(row('scheduling', 'LB', n_agents)['mean_cost']):.3f}"
+
+    mfe, ppo = row("consensus", "mfe", "100"), row("consensus", "ppo", "100")
+    for page, mfe_label in (("docs/results.md", "MFE"), ("README.md", "mean-field equilibrium (MFE)")):
+        consensus = markdown_table((ROOT / page).read_text(), "controller | mean cost | gap to MFE |")
+        ppo_label = next(k for k in consensus if k.startswith("PPO"))
+        assert consensus[mfe_label][0] == f"{float(mfe['mean_cost']):.2f} +- {float(mfe['ci95']):.2f}", page
+        assert consensus[ppo_label][:2] == [f"{float(ppo['mean_cost']):.2f} +- {float(ppo['ci95']):.2f}",
+                                            f"+{float(ppo['gap_to_mfe']):.1f}%"], page
+
+
+def _help_flags(command: str) -> set[str]:
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as exit_:
+        matbp_main([command, "--help"])
+    assert exit_.value.code == 0
+    return set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", out.getvalue())) - {"--help"}
+
+
+def _sections(text: str) -> dict[str, str]:
+    parts = re.split(r"^## (.+)$", text, flags=re.MULTILINE)
+    return dict(zip(parts[1::2], parts[2::2]))
+
+
+@pytest.mark.parametrize("command", ["bound", "evaluate", "nash", "reproduce"])
+def test_cli_reference_documents_exactly_the_flags(command):
+    sections = _sections((ROOT / "docs" / "cli.md").read_text())
+    section = sections[f"`matbp {command}`"]
+    flags = re.compile(r"(?<![\w-])--[a-z][a-z0-9-]*")
+    documented = set(flags.findall(section))
+    if "network flags" in section:
+        documented |= set(flags.findall(sections["Network flags"]))
+    assert documented == _help_flags(command)
