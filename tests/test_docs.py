@@ -27,7 +27,7 @@ from matbp_envs.cli import main as matbp_main
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 PAGE_IDS = [str(p.relative_to(ROOT)) for p in PAGES]
-FENCE = re.compile(r"^```(\S*)\s*$")
+FENCE = re.compile(r"^```\s*(\S*)")  # the language is the first word of the info string
 DOCSTRING = re.compile(r"^<!-- begin docstring (?P<target>[\w.]+:[\w.]*) -->\n(?P<body>.*?)^<!-- end docstring -->$",
                        re.DOTALL | re.MULTILINE)
 LINK = re.compile(r"\]\(([^)\s]+)\)")
