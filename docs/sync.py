@@ -28,30 +28,30 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # this clone's package, not an installed copy
 
 # The body runs from the line after the begin marker to the end marker's line (empty when new).
-BLOCK = re.compile(r"^(<!-- begin docstring (?P<target>[\w.]+:[\w.]*) -->\n)(?P<body>.*?)^(<!-- end docstring -->)$",
+BLOCK = re.compile(r"^(<!-- begin docstring (?P<name>[\w.]+:[\w.]*) -->\n)(?P<body>.*?)^(<!-- end docstring -->)$",
                    re.DOTALL | re.MULTILINE)
 
 
-def docstring(target: str) -> str:
-    module, _, qualname = target.partition(":")
+def docstring(name: str) -> str:
+    module, _, qualname = name.partition(":")
     obj = importlib.import_module(module)
     for part in filter(None, qualname.split(".")):  # "module:" is the module's docstring
         obj = getattr(obj, part)
     doc = inspect.getdoc(obj)
     if not doc:
-        raise ValueError(f"{target} has no docstring")
+        raise ValueError(f"{name} has no docstring")
     return doc
 
 
 def sync(path: Path, check: bool) -> list[str]:
-    """Rewrite (or, with ``check``, only compare) the blocks of one page; returns the stale targets."""
+    """Rewrite (or, with ``check``, only compare) the blocks of one page; returns the stale names."""
     text = path.read_text()
     stale = []
 
     def replace(match: re.Match) -> str:
-        doc = docstring(match["target"]) + "\n"
+        doc = docstring(match["name"]) + "\n"
         if match["body"] != doc:
-            stale.append(match["target"])
+            stale.append(match["name"])
         return match.group(1) + doc + match.group(4)
 
     new = BLOCK.sub(replace, text)
@@ -67,8 +67,8 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     pages = args.pages or [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
     stale = {str(page): s for page in pages if (s := sync(page, args.check))}
-    for page, targets in stale.items():
-        print(f"{page}: {'stale' if args.check else 'rewrote'} {', '.join(targets)}")
+    for page, names in stale.items():
+        print(f"{page}: {'stale' if args.check else 'rewrote'} {', '.join(names)}")
     return 1 if stale and args.check else 0
 
 

@@ -28,7 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 PAGE_IDS = [str(p.relative_to(ROOT)) for p in PAGES]
 FENCE = re.compile(r"^```\s*(\S*)")  # the language is the first word of the info string
-DOCSTRING = re.compile(r"^<!-- begin docstring (?P<target>[\w.]+:[\w.]*) -->\n(?P<body>.*?)^<!-- end docstring -->$",
+DOCSTRING = re.compile(r"^<!-- begin docstring (?P<name>[\w.]+:[\w.]*) -->\n(?P<body>.*?)^<!-- end docstring -->$",
                        re.DOTALL | re.MULTILINE)
 LINK = re.compile(r"\]\(([^)\s]+)\)")
 
@@ -91,8 +91,8 @@ def test_code_blocks_run(page, tmp_path, monkeypatch):
                     assert got == expected, f"{where}: output of {command!r} differs from the page"
 
 
-def _docstring(target: str) -> str:
-    module, _, qualname = target.partition(":")
+def _docstring(name: str) -> str:
+    module, _, qualname = name.partition(":")
     obj = importlib.import_module(module)
     for part in filter(None, qualname.split(".")):  # "module:" is the module's docstring
         obj = getattr(obj, part)
@@ -100,30 +100,30 @@ def _docstring(target: str) -> str:
 
 
 def test_env_pages_include_the_env_docstrings():
-    included = {m["target"] for p in PAGES for m in DOCSTRING.finditer(p.read_text())}
+    included = {m["name"] for p in PAGES for m in DOCSTRING.finditer(p.read_text())}
     assert {"matbp_envs.envs.scheduling_v0:SchedulingEnv",
             "matbp_envs.envs.consensus_v0:ConsensusEnv"} <= included
 
 
 @pytest.mark.parametrize("page", PAGES, ids=PAGE_IDS)
 def test_docstring_blocks_are_current(page):
-    stale = [m["target"] for m in DOCSTRING.finditer(page.read_text())
-             if m["body"] != _docstring(m["target"]) + "\n"]
+    stale = [m["name"] for m in DOCSTRING.finditer(page.read_text())
+             if m["body"] != _docstring(m["name"]) + "\n"]
     assert not stale, f"{page.relative_to(ROOT)}: stale docstring blocks {stale}; run python docs/sync.py"
 
 
 def test_sync_script_rewrites_a_stale_block(tmp_path):
     page = tmp_path / "page.md"
-    target = "matbp_envs.envs.scheduling_v0:SchedulingEnv"
-    page.write_text(f"# t\n\n<!-- begin docstring {target} -->\nold text\n<!-- end docstring -->\n\nafter\n")
+    name = "matbp_envs.envs.scheduling_v0:SchedulingEnv"
+    page.write_text(f"# t\n\n<!-- begin docstring {name} -->\nold text\n<!-- end docstring -->\n\nafter\n")
     sync = [sys.executable, str(ROOT / "docs" / "sync.py")]
     check = subprocess.run([*sync, "--check", str(page)], capture_output=True, text=True, check=False)
-    assert check.returncode == 1 and target in check.stdout
+    assert check.returncode == 1 and name in check.stdout
     assert "old text" in page.read_text()
     subprocess.run([*sync, str(page)], check=True, capture_output=True)
     text = page.read_text()
-    assert DOCSTRING.search(text)["body"] == _docstring(target) + "\n"
-    assert text.startswith(f"# t\n\n<!-- begin docstring {target} -->\n") and text.endswith("\n\nafter\n")
+    assert DOCSTRING.search(text)["body"] == _docstring(name) + "\n"
+    assert text.startswith(f"# t\n\n<!-- begin docstring {name} -->\n") and text.endswith("\n\nafter\n")
 
 
 def anchors(path: Path) -> set[str]:
@@ -144,13 +144,13 @@ def anchors(path: Path) -> set[str]:
 @pytest.mark.parametrize("page", PAGES, ids=PAGE_IDS)
 def test_relative_links_resolve(page):
     broken = []
-    for target in LINK.findall(page.read_text()):
-        if re.match(r"[a-z]+:", target):
+    for href in LINK.findall(page.read_text()):
+        if re.match(r"[a-z]+:", href):
             continue
-        file, _, fragment = target.partition("#")
+        file, _, fragment = href.partition("#")
         path = (page.parent / file).resolve() if file else page
         if not path.exists() or (fragment and path.suffix == ".md" and fragment not in anchors(path)):
-            broken.append(target)
+            broken.append(href)
     assert not broken, f"{page.relative_to(ROOT)}: broken links {broken}"
 
 
