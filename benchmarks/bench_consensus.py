@@ -143,7 +143,7 @@ def main(argv=None):
     ap.add_argument("--slots", type=int, default=200)
     ap.add_argument("--all-schedulers", action="store_true")
     args = ap.parse_args(argv)
-    warnings.filterwarnings("ignore", message="Assumption 3 fails")  # expected on the paper preset
+    warnings.filterwarnings("ignore", message="The contraction condition")  # expected on the paper preset
 
     step = bench_env_step()
     print(f"consensus_v0 step, N = 900: median {1e3 * step:.3f} ms (target <= 2 ms)")

@@ -1,4 +1,4 @@
-"""The MFE solver: DARE gains, Assumption 3, fixed point, stacked form, closed forms."""
+"""The MFE solver: DARE gains, the contraction condition (Assumption 2), fixed point, stacked form, closed forms."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 import scipy.optimize
 
 from matbp_envs.model import AgentType, make_network, paper_types
-from matbp_envs.theory.mfe import (AssumptionWarning, assumption3, check_game_dims, dare_gains,
+from matbp_envs.theory.mfe import (AssumptionWarning, contraction_condition, check_game_dims, dare_gains,
                                  lq_gains, mean_field_equilibrium, mf_operator_norm, stacked_form)
 
 
@@ -81,11 +81,11 @@ def test_r_not_positive_definite_raises():
         dare_gains(1.1, 1.0, 1.0, -1.0)
 
 
-# ------------------------------------------------------------------------------ Assumption 3
+# ------------------------------------------------------------------------------ contraction condition
 
 
-def test_assumption3_on_paper_preset_fails_with_noted_values():
-    a3 = assumption3(paper_types())
+def test_contraction_condition_on_paper_preset_fails_with_noted_values():
+    a3 = contraction_condition(paper_types())
     assert a3.max_acl_norm == pytest.approx(0.881, abs=1e-3)
     assert a3.sum_term == pytest.approx(0.493, abs=1e-3)
     assert a3.value == pytest.approx(a3.max_acl_norm + a3.sum_term)
@@ -97,14 +97,14 @@ def test_equilibrium_warns_but_computes_on_paper_preset():
         warnings.simplefilter("error", AssumptionWarning)
         with pytest.raises(AssumptionWarning):
             mean_field_equilibrium(paper_types(), 50)
-    with pytest.warns(AssumptionWarning, match="Assumption 3 fails"):
+    with pytest.warns(AssumptionWarning, match=r"contraction condition \(Assumption 2\) fails"):
         eq = mean_field_equilibrium(paper_types(), 50)
     assert eq.residual < 1e-9 and not eq.assumption.holds
 
 
 def test_no_warning_when_assumption_holds():
     t = AgentType(A=0.5, B=1.0, C_W=1.0, Q=0.1, R=1.0, x0_mean=1.0)
-    assert assumption3(t).holds
+    assert contraction_condition(t).holds
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         mean_field_equilibrium(t, 20)
@@ -155,7 +155,7 @@ def test_operator_contracts_on_paper_preset():
     eq = mean_field_equilibrium(paper_types(), 500)
     norm = mf_operator_norm(eq)
     assert norm == pytest.approx(0.49, abs=0.01)
-    # scalar types: the interior rows of the operator sum to exactly Assumption 3's sum term
+    # scalar types: the interior rows of the operator sum to exactly the contraction condition's sum term
     assert norm == pytest.approx(eq.assumption.sum_term, rel=1e-9)
     short = mean_field_equilibrium(paper_types(), 10)
     assert mf_operator_norm(short) < norm

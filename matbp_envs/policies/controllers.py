@@ -14,7 +14,7 @@ is exactly what an RL agent of ``consensus_v0`` observes; each also has a ``name
 
 | name   | control                                                        |
 |--------|----------------------------------------------------------------|
-| `mfe`  | U_k = -K_1 Z_k - K_2 g_{k+1} (the MFE policy, paper eq. (13))  |
+| `mfe`  | U_k = -K_1 Z_k - K_2 g_{k+1} (the MFE policy, the paper's MFE policy)  |
 | `zero` | U_k = 0 (the obvious baseline)                                 |
 | `sb3:PATH` | a trained stable-baselines3 controller (``PATH.zip`` + ``PATH.json``) |
 

@@ -1,6 +1,6 @@
 """The mean-field equilibrium (MFE) of the consensus game (paper Section V; docs/theory.md §6).
 
-Per type phi (Proposition 2, with the paper's slips corrected):
+Per type phi (Proposition 3, with the paper's slips corrected):
 
     K    = DARE(A, B, Q, R)                      (scipy.linalg.solve_discrete_are)
     K_2  = (R + B^T K B)^-1 B^T                  (the paper's "K_1" inside the inverse is a slip)
@@ -34,7 +34,7 @@ sweep g_k = P_k xbar_k, P_{T+1} = G or 0; with the stationary tail P_k = G, i.e.
 ``method="picard"`` iterates mu <- MF(mu) to ``tol``. Either way the reported ``residual`` is
 sup_k ||mu_k - MF(mu)_k||_inf with MF applied explicitly (backward sum, forward recursion).
 
-Assumption 3 (the paper's contraction condition) is only checked and warned about
+Assumption 2 (the paper's contraction condition) is only checked and warned about
 (:class:`AssumptionWarning`): it fails for the paper's own example, while the operator still
 contracts (:func:`mf_operator_norm`). The operator's initial-condition part A_cl^k x0 does not
 depend on mu, so the ||A_cl|| term of the assumption is not needed for a contraction: for scalar
@@ -58,14 +58,14 @@ import scipy.linalg
 from matbp_envs.model import AgentType, Network, check_game_dims, check_int
 
 __all__ = [
-    "AssumptionWarning", "LQGains", "lq_gains", "dare_gains", "Assumption3", "assumption3",
+    "AssumptionWarning", "LQGains", "lq_gains", "dare_gains", "ContractionCondition", "contraction_condition",
     "StackedForm", "stacked_form", "MeanFieldEquilibrium", "mean_field_equilibrium",
     "mf_operator_norm", "check_game_dims", "resolve_types",
 ]
 
 
 class AssumptionWarning(UserWarning):
-    """A sufficient condition of the paper (Assumption 3) fails; the result is still computed."""
+    """A sufficient condition of the paper (Assumption 2, contraction) fails; the result is still computed."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -74,7 +74,7 @@ class AssumptionWarning(UserWarning):
 
 @dataclass(frozen=True, eq=False)
 class LQGains:
-    """Stationary LQ tracking gains of one type (paper Proposition 2, corrected).
+    """Stationary LQ tracking gains of one type (paper Proposition 3, corrected).
 
     Attributes:
         K: stabilising DARE solution (n x n).
@@ -186,12 +186,12 @@ def resolve_types(types, weights=None) -> tuple[tuple[AgentType, ...], np.ndarra
 
 
 # ---------------------------------------------------------------------------------------------
-# Assumption 3
+# Assumption 2: the contraction condition
 
 
 @dataclass(frozen=True)
-class Assumption3:
-    """The paper's Assumption 3: ||A_cl(phi)|| + sum_phi' ||Q|| ||B K_2|| (1-||A_cl||)^-2 P(phi') < 1.
+class ContractionCondition:
+    """The paper's Assumption 2 (contraction): ||A_cl(phi)|| + sum_phi' ||Q|| ||B K_2|| (1-||A_cl||)^-2 P(phi') < 1.
 
     Norms are spectral norms. ``value`` = max_phi ||A_cl(phi)|| + ``sum_term``; ``holds`` iff < 1.
     """
@@ -206,8 +206,8 @@ class Assumption3:
         return max(self.acl_norms)
 
 
-def assumption3(types, weights=None) -> Assumption3:
-    """Evaluate Assumption 3 (Section V) for the types (and shares) of a game."""
+def contraction_condition(types, weights=None) -> ContractionCondition:
+    """Evaluate the contraction condition, Assumption 2 (Section V), for the types (and shares) of a game."""
     types, w = resolve_types(types, weights)
     norms, total = [], 0.0
     for t, p in zip(types, w):
@@ -219,7 +219,7 @@ def assumption3(types, weights=None) -> Assumption3:
             q = float(np.linalg.norm(t.Q, 2))
             total += math.inf if a >= 1.0 else q * bk / (1.0 - a) ** 2 * p
     value = max(norms) + total
-    return Assumption3(value=float(value), holds=bool(value < 1.0), acl_norms=tuple(norms),
+    return ContractionCondition(value=float(value), holds=bool(value < 1.0), acl_norms=tuple(norms),
                        sum_term=float(total))
 
 
@@ -344,7 +344,7 @@ class MeanFieldEquilibrium:
         g_tail: (n_types, n) the fixed g_{T+1} of the tail (G F^{T+1} xbar_0, or 0 if truncated).
         residual: sup_k ||mu_k - MF(mu)_k||_inf.
         F, G: stacked form (None if it does not exist), eigenvalues: F's eigenvalues.
-        assumption: Assumption 3 evaluated for these types.
+        assumption: the contraction condition (Assumption 2) evaluated for these types.
     """
 
     types: tuple[AgentType, ...]
@@ -362,7 +362,7 @@ class MeanFieldEquilibrium:
     F: np.ndarray | None
     G: np.ndarray | None
     eigenvalues: np.ndarray | None
-    assumption: Assumption3
+    assumption: ContractionCondition
 
     @property
     def n_types(self) -> int:
@@ -409,14 +409,14 @@ def mean_field_equilibrium(types, horizon: int, tol: float = 1e-12, method: str 
         tail: "stationary" (default: restriction of the infinite-horizon MFE) or "truncate".
         max_iter: Picard iteration cap (a RuntimeWarning if reached; never an error).
 
-    Warns AssumptionWarning when the paper's Assumption 3 fails (it does for the paper preset).
+    Warns AssumptionWarning when the paper's contraction condition (Assumption 2) fails (it does for the paper preset).
     """
     horizon = _check_solver_options(horizon, max_iter, method, tail)
     types, w = resolve_types(types, weights)
     n, _ = check_game_dims(types)
     gains = tuple(lq_gains(t) for t in types)
-    a3 = assumption3(types, w)
-    _warn_unless_assumption3(a3)
+    a3 = contraction_condition(types, w)
+    _warn_unless_contraction(a3)
     x0 = np.stack([t.x0_mean for t in types])
     sf = _stacked_form_for_tail(types, w, tail)
     T1 = horizon + 1
@@ -456,11 +456,11 @@ def _check_solver_options(horizon, max_iter, method: str, tail: str) -> int:
     return horizon
 
 
-def _warn_unless_assumption3(a3: Assumption3) -> None:
+def _warn_unless_contraction(a3: ContractionCondition) -> None:
     """AssumptionWarning, attributed to the caller of :func:`mean_field_equilibrium`."""
     if not a3.holds:
         warnings.warn(
-            f"Assumption 3 fails: max ||A_cl|| = {a3.max_acl_norm:.4g}, sum term "
+            f"The contraction condition (Assumption 2) fails: max ||A_cl|| = {a3.max_acl_norm:.4g}, sum term "
             f"{a3.sum_term:.4g}, total {a3.value:.4g} >= 1; the MFE is computed anyway and its "
             "residual reported (the condition is sufficient, not necessary)",
             AssumptionWarning, stacklevel=3)

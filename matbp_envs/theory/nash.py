@@ -1,4 +1,4 @@
-"""Epsilon-Nash, measured: exploitability of the MFE policy in the N-agent game (Section V, Thm 4).
+"""Epsilon-Nash, measured: exploitability of the MFE policy in the N-agent game (Section V, Theorem 5).
 
 For each N and type phi: fix the N-1 others on the MFE policy; agent i (of type phi) plays either
 the MFE policy or its best response (BR). Exploitability eps = J_i(MFE) - J_i(BR) >= 0, computed
