@@ -25,7 +25,7 @@ except ImportError:
 
 pytestmark = pytest.mark.rllib
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def _script():

@@ -182,7 +182,7 @@ def test_consensus_v0_has_one_import_path():
     import matbp_envs
 
     assert not hasattr(matbp_envs, "consensus_v0")
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     files = [p for d in ("matbp_envs", "tests", "train", "baselines", "benchmarks", "docs")
              for p in (root / d).rglob("*") if p.suffix in (".py", ".md")] + [root / "README.md"]
     assert [str(p) for p in files if other in p.read_text()] == []

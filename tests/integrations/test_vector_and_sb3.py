@@ -30,7 +30,7 @@ from matbp_envs.theory.relaxed import relaxed_solution
 # .ci/run also runs the `envs` tests in the ray[rllib] venv (another gymnasium version).
 pytestmark = pytest.mark.envs
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 NET = make_network(n_agents=10, capacity_ratio=0.25, erasure_prob=0.2)
 VEC_ID = "matbp/Scheduling-v0"
 

@@ -19,7 +19,7 @@ from matbp_envs.envs import consensus_v0
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus
 from matbp_envs.model import make_network
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 NET = make_network(n_agents=12, capacity_ratio=0.25, erasure_prob=0.2)
 HORIZON = 24
 
