@@ -2,21 +2,16 @@
 
 from __future__ import annotations
 
-import warnings
 
 import numpy as np
 import pytest
 
 from matbp_envs.model import AgentType, Network, make_network, paper_types
 from matbp_envs.policies.controllers import MFEController, ZeroController, make_controller
-from matbp_envs.theory.mfe import AssumptionWarning, mean_field_equilibrium
+from matbp_envs.theory.mfe import mean_field_equilibrium
 
 
-@pytest.fixture(autouse=True)
-def _quiet_assumption():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", AssumptionWarning)
-        yield
+pytestmark = pytest.mark.usefixtures("quiet_assumption")
 
 
 def planar_network(N=12):

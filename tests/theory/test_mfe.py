@@ -14,11 +14,7 @@ from matbp_envs.theory.mfe import (AssumptionWarning, contraction_condition, che
                                  lq_gains, mean_field_equilibrium, mf_operator_norm, stacked_form)
 
 
-@pytest.fixture(autouse=True)
-def _quiet_assumption():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", AssumptionWarning)
-        yield
+pytestmark = pytest.mark.usefixtures("quiet_assumption")
 
 
 def vector_types():

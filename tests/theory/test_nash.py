@@ -16,11 +16,7 @@ from matbp_envs.theory.nash import (best_response, delivery_moments_from_ages, e
 from matbp_envs.theory.relaxed import relaxed_solution
 
 
-@pytest.fixture(autouse=True)
-def _quiet_assumption():
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", AssumptionWarning)
-        yield
+pytestmark = pytest.mark.usefixtures("quiet_assumption")
 
 
 @pytest.fixture(scope="module")
