@@ -13,7 +13,8 @@ import matbp_envs
 from matbp_envs.core.streams import scheduler_rng
 from matbp_envs.evaluation.harness import evaluate_scheduling, simulate_consensus, simulate_scheduling
 from matbp_envs.evaluation.reproduce import ReproduceConfig, fit_decay, reproduce
-from matbp_envs.evaluation.stats import summarise
+from matbp_envs.evaluation.parallel import run_calls
+from matbp_envs.evaluation.stats import paired_gap, summarise, t_half_width
 from matbp_envs.model import make_network
 from matbp_envs.policies.schedulers import make_scheduler
 
@@ -89,6 +90,38 @@ def test_summary_statistics_against_numpy():
     assert summarise([1.0]).ci95 is None
     with pytest.raises(ValueError):
         summarise([1.0, np.nan])
+
+
+def test_t_half_width_and_paired_gap():
+    x = np.random.default_rng(3).normal(5.0, 2.0, size=10)
+    # t_{9, 0.975} = 2.262157 and t_{9, 0.95} = 1.833113 (tables)
+    assert t_half_width(x) == pytest.approx(2.262157 * x.std(ddof=1) / np.sqrt(10), rel=1e-6)
+    assert t_half_width(x, level=0.9) == pytest.approx(1.833113 * x.std(ddof=1) / np.sqrt(10), rel=1e-6)
+    assert t_half_width([2.0]) is None
+    with pytest.raises(ValueError, match="level"):
+        t_half_width(x, level=1.0)
+    # paired: a common shift of both series leaves the difference, not the spread of each
+    ref = x + 1.0
+    y = ref + np.linspace(-0.1, 0.1, 10)
+    gap, half = paired_gap(y, ref)
+    d = 100.0 * (y - ref) / ref.mean()
+    assert gap == pytest.approx(100.0 * (y.mean() - ref.mean()) / ref.mean(), rel=1e-12)
+    assert half == pytest.approx(2.262157 * d.std(ddof=1) / np.sqrt(10), rel=1e-6)
+    assert half < 100.0 * t_half_width(y) / ref.mean()
+    assert paired_gap([3.0], [2.0]) == (pytest.approx(50.0), None)
+    with pytest.raises(ValueError, match="paired"):
+        paired_gap([1.0, 2.0], [1.0])
+
+
+def _power(base, exponent=2):
+    return base ** exponent
+
+
+@pytest.mark.parametrize("workers, backend", [(1, "loky"), (2, "loky"), (2, "threading")])
+def test_run_calls_keeps_the_call_order(workers, backend):
+    calls = [(_power, (b,), {"exponent": e}) for b, e in ((2, 3), (3, 2), (5, 1), (7, 0), (4, 2))]
+    assert list(run_calls(calls, workers, backend)) == [8, 9, 5, 1, 16]
+    assert list(run_calls([], workers, backend)) == []
 
 
 def test_fit_decay_recognises_power_laws_and_exponentials():

@@ -12,6 +12,7 @@ from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng
 from matbp_envs.model import Network, check_int
 from matbp_envs.theory.relaxed import relaxed_solution
 from matbp_envs.policies.schedulers import Scheduler, as_scheduler
+from matbp_envs.evaluation.parallel import run_calls
 from matbp_envs.evaluation.stats import Summary, summarise
 
 __all__ = ["SchedulingRuns", "simulate_scheduling", "evaluate_scheduling", "PolicyResult",
@@ -89,15 +90,6 @@ def _chunks(seeds: Sequence[int], workers: int) -> list[list[int]]:
     return [list(c) for c in np.array_split(np.array(seeds, dtype=np.int64), k)]
 
 
-def _parallel(calls, workers: int) -> list:
-    """Run ``(fn, args)`` calls, in joblib worker processes when workers > 1 (same results)."""
-    if workers == 1:
-        return [fn(*args) for fn, args in calls]
-    from joblib import Parallel, delayed
-
-    return Parallel(n_jobs=workers)(delayed(fn)(*args) for fn, args in calls)
-
-
 def _merge_scheduling(parts: list[SchedulingRuns]) -> SchedulingRuns:
     return SchedulingRuns(parts[0].policy, np.concatenate([p.seeds for p in parts]),
                           np.concatenate([p.mean_cost for p in parts]),
@@ -117,9 +109,9 @@ def evaluate_scheduling(network: Network, policies: Sequence[Scheduler | str], s
     bound = relaxed_solution(network).lower_bound
     policies = [as_scheduler(p, network, max_age) for p in policies]
     chunks = _chunks(seeds, workers)
-    calls = [(simulate_scheduling, (network, policy, chunk, horizon, burn_in, max_age))
+    calls = [(simulate_scheduling, (network, policy, chunk, horizon, burn_in, max_age), {})
              for policy in policies for chunk in chunks]
-    done = _parallel(calls, workers)
+    done = list(run_calls(calls, workers))
     rows = []
     for i in range(len(policies)):
         runs = _merge_scheduling(done[i * len(chunks):(i + 1) * len(chunks)])
@@ -187,8 +179,8 @@ def evaluate_consensus(network: Network, scheduler: str = "matbp", controller="m
         controller = make_controller(controller, with_initial_state(network, x0_mean=x0_mean, x0_std=x0_std),
                                      burn_in + horizon)
     chunks = _chunks(seeds, workers)
-    parts = _parallel([(simulate_consensus, (network, scheduler, controller, c, horizon, burn_in,
-                                             x0_mean, x0_std)) for c in chunks], workers)
+    parts = list(run_calls([(simulate_consensus, (network, scheduler, controller, c, horizon, burn_in,
+                                                  x0_mean, x0_std), {}) for c in chunks], workers))
     cost = np.concatenate([p.mean_cost for p in parts])
     attempts = np.concatenate([p.attempts_per_slot for p in parts])
     result = ConsensusResult(scheduler_name, name, summarise(cost), float(attempts.mean()), cost)

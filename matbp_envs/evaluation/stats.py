@@ -7,7 +7,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-__all__ = ["Summary", "summarise"]
+__all__ = ["Summary", "summarise", "t_half_width", "paired_gap"]
 
 
 @dataclass(frozen=True)
@@ -27,12 +27,30 @@ class Summary:
         return 100.0 * (self.mean - bound) / bound, half
 
 
+def t_half_width(values, level: float = 0.95) -> float | None:
+    """Half-width of the Student-t interval of the mean at ``level`` (None for a single value)."""
+    x = np.asarray(values, dtype=float).reshape(-1)
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level!r}")
+    if x.size < 2:
+        return None
+    return float(stats.t.ppf(0.5 + level / 2, x.size - 1) * x.std(ddof=1) / np.sqrt(x.size))
+
+
+def paired_gap(values, reference) -> tuple[float, float | None]:
+    """Gap of ``values`` to ``reference`` in percent of the reference mean, with the 95% half-width
+    of the paired interval (run i of both on the same seed: common random numbers)."""
+    x, ref = np.asarray(values, dtype=float), np.asarray(reference, dtype=float)
+    if x.shape != ref.shape or x.ndim != 1 or x.size == 0:
+        raise ValueError(f"values and reference must be paired runs of one shape, got {x.shape} and {ref.shape}")
+    d = 100.0 * (x - ref) / ref.mean()
+    return float(d.mean()), t_half_width(d)
+
+
 def summarise(values) -> Summary:
     x = np.asarray(values, dtype=float)
     if x.size == 0 or not np.all(np.isfinite(x)):
         raise ValueError(f"need finite per-run values, got {x}")
-    half = None
-    if x.size > 1:
-        half = float(stats.t.ppf(0.975, x.size - 1) * x.std(ddof=1) / np.sqrt(x.size))
+    half = t_half_width(x)
     q25, median, q75 = np.percentile(x, [25, 50, 75])
     return Summary(float(x.mean()), half, float(median), float(q25), float(q75), int(x.size))

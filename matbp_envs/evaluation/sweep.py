@@ -12,6 +12,8 @@ import os
 from dataclasses import dataclass
 from typing import Callable, Sequence
 
+from matbp_envs.evaluation.parallel import run_calls
+
 __all__ = ["Task", "run_sweep", "read_rows"]
 
 
@@ -50,14 +52,11 @@ def run_sweep(tasks: Sequence[Task], csv_path: str, key_fields: Sequence[str], f
             writer.writeheader()
         bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), disable=not progress,
                    desc=os.path.basename(csv_path), unit="task")
-        if workers == 1 and backend == "loky":
-            results = (t.fn(**t.kwargs) for t in todo)
-        else:
-            if backend == "ray":
-                from ray.util.joblib import register_ray
+        if backend == "ray":
+            from ray.util.joblib import register_ray
 
-                register_ray()
-            results = _parallel(todo, workers, backend)
+            register_ray()
+        results = run_calls([(t.fn, (), t.kwargs) for t in todo], workers, backend)
         for rows in results:
             writer.writerows(rows)
             f.flush()
@@ -66,17 +65,3 @@ def run_sweep(tasks: Sequence[Task], csv_path: str, key_fields: Sequence[str], f
     wanted = {tuple(str(k) for k in t.key) for t in tasks}
     return [r for r in read_rows(csv_path) if _task_key(r, key_fields) in wanted]
 
-
-def _parallel(todo, workers: int, backend: str):
-    """Results of the tasks in order, streamed: joblib's generator output where the backend has it;
-    the Ray backend has not (``return_as="generator"`` raises), so it runs chunks of 2 x workers tasks."""
-    from joblib import Parallel, delayed
-
-    if backend != "ray":
-        yield from Parallel(n_jobs=workers, backend=backend, return_as="generator")(
-            delayed(t.fn)(**t.kwargs) for t in todo)
-        return
-    step = max(1, 2 * workers)
-    with Parallel(n_jobs=workers, backend=backend) as parallel:
-        for i in range(0, len(todo), step):
-            yield from parallel(delayed(t.fn)(**t.kwargs) for t in todo[i:i + step])
