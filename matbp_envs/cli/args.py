@@ -6,13 +6,16 @@ Bad values end in one line on stderr and exit status 2, never a traceback.
 from __future__ import annotations
 
 import argparse
+import importlib.util
 
 import numpy as np
 
 from matbp_envs.model import PRESETS, Network, make_network
 
 __all__ = ["Parser", "int_arg", "float_arg", "int_list_arg", "float_list_arg", "optional_arg",
-           "add_network_flags", "check_network_flags", "network_from_args"]
+           "add_network_flags", "check_network_flags", "network_from_args", "require_modules", "TRAIN_INSTALL"]
+
+TRAIN_INSTALL = "pip install torch==2.13.0 && pip install 'matbp-envs[train]'"
 
 
 class Parser(argparse.ArgumentParser):
@@ -114,3 +117,10 @@ def network_from_args(args, n_agents: int | None = None) -> Network:
     return make_network(n_agents=args.n_agents if n_agents is None else n_agents,
                         capacity=args.capacity, capacity_ratio=args.capacity_ratio,
                         erasure_prob=args.erasure, preset=args.preset)
+
+
+def require_modules(p: argparse.ArgumentParser, modules, install: str = TRAIN_INSTALL) -> None:
+    """A one-line parser error naming the first of ``modules`` that is not installed."""
+    for mod in modules:
+        if importlib.util.find_spec(mod) is None:
+            p.error(f"{mod} is not installed: {install}")

@@ -1,0 +1,145 @@
+"""matbp_envs.evaluation.comparison: final evaluations, the comparison tables, CSV, Markdown, figure;
+and baselines/compare.py --plot-only."""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+import re
+import shutil
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+import scipy.stats
+
+from matbp_envs.evaluation.comparison import (COLUMNS, consensus_rows, evaluate_controllers, format_controller_table,
+                                              gap_line, markdown, plot, read_csv, scheduling_rows, write_csv)
+from matbp_envs.evaluation.harness import simulate_consensus, simulate_scheduling
+from matbp_envs.model import make_network
+from matbp_envs.theory.relaxed import relaxed_solution
+
+ROOT = Path(__file__).resolve().parents[1]
+COMMITTED = ROOT / "docs" / "baselines"
+NET = make_network(n_agents=12, capacity_ratio=0.25, erasure_prob=0.2)
+needs_matplotlib = pytest.mark.skipif(importlib.util.find_spec("matplotlib") is None, reason="needs matplotlib")
+
+
+class Half:
+    """U = -Z / 2: a fixed linear feedback (any deterministic rule will do)."""
+
+    name = "half"
+
+    def control(self, z, age, k):
+        return -0.5 * z
+
+
+def test_evaluate_controllers_runs_the_harness_and_pairs_the_gap():
+    seeds = [3, 4, 5]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        rows = evaluate_controllers(NET, Half(), "matbp", seeds, 20)
+        runs = {c: simulate_consensus(NET, "matbp", c, seeds, 20).mean_cost for c in ("mfe", "zero")}
+        runs["half"] = simulate_consensus(NET, "matbp", Half(), seeds, 20).mean_cost
+    assert [r["controller"] for r in rows] == ["half", "mfe", "zero"]
+    t975 = scipy.stats.t.ppf(0.975, 2)
+    for r in rows:
+        x = runs[r["controller"]]
+        np.testing.assert_allclose(r["per_run"], x, rtol=1e-12)
+        assert r["mean_cost"] == pytest.approx(x.mean(), rel=1e-12)
+        assert r["ci95"] == pytest.approx(t975 * x.std(ddof=1) / np.sqrt(3), rel=1e-9)
+        d = 100 * (x - runs["mfe"]) / runs["mfe"].mean()  # paired differences, in % of the MFE mean
+        assert r["gap_to_mfe"] == pytest.approx(d.mean(), rel=1e-9, abs=1e-12)
+        assert r["gap_ci95"] == pytest.approx(t975 * d.std(ddof=1) / np.sqrt(3), rel=1e-9, abs=1e-12)
+    table = format_controller_table(rows).splitlines()
+    assert len(table) == 4 and table[2].split()[:5] == ["mfe", f"{rows[1]['mean_cost']:.6g}",
+                                                         f"{rows[1]['ci95']:.4g}", "0.00%", "0.00"]
+    # without the MFE controller among the references there is no gap
+    alone = evaluate_controllers(NET, None, "matbp", seeds, 20, references=("zero",))
+    assert [r["controller"] for r in alone] == ["zero"] and alone[0]["gap_to_mfe"] is None
+
+
+def test_gap_line_formats_the_figure_and_its_yardsticks():
+    assert gap_line("LB", "ppo", 6.5734, 0.93, {"whittle": 4.0813, "greedy-cost": 8.372}) == (
+        "gap to LB: ppo +6.57% +- 0.93% (whittle +4.08%, greedy-cost +8.37% on the same seeds)")
+    assert gap_line("MFE", "ppo", -0.5, None, {}) == "gap to MFE: ppo -0.50%"
+    assert gap_line("MFE", "ppo", 1.0, 0.1, {"zero": 4.94e59}) == (
+        "gap to MFE: ppo +1.00% +- 0.10% (zero +4.94e+59% on the same seeds)")
+
+
+def test_scheduling_and_consensus_rows_are_the_harness_runs():
+    seeds = [0, 1]
+    rows = scheduling_rows(NET, 0.25, ["whittle", "greedy-age"], seeds, 60, 10,
+                           training={"whittle": {"num_timesteps": 7, "wall_seconds": 1.5}})
+    lb = relaxed_solution(NET).lower_bound
+    assert [r["policy"] for r in rows] == ["whittle", "greedy-age", "LB"]
+    for r in rows[:2]:
+        x = simulate_scheduling(NET, r["policy"], seeds, 60, 10).mean_cost
+        assert r["mean_cost"] == pytest.approx(x.mean(), rel=1e-12)
+        assert r["gap_to_lb"] == pytest.approx(100 * (x.mean() - lb) / lb, rel=1e-9)
+        assert set(r) == set(COLUMNS) and r["alpha"] == 0.25 and r["capacity"] == 3 and r["n_runs"] == 2
+    assert rows[0]["train_timesteps"] == 7 and rows[1]["train_timesteps"] is None
+    assert rows[2]["mean_cost"] == pytest.approx(lb, rel=1e-12) and rows[2]["gap_to_lb"] == 0.0
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        cons = consensus_rows(NET, 0.25, Half(), "matbp", seeds, 20)
+    assert [r["policy"] for r in cons] == ["half", "mfe", "zero"]
+    assert {r["problem"] for r in cons} == {"consensus (MATB-P)"} and cons[1]["gap_to_mfe"] == 0.0
+
+
+def test_csv_round_trip_and_the_committed_tables(tmp_path):
+    rows = read_csv(COMMITTED / "results.csv")
+    assert len(rows) == 19 and rows[0]["feasible"] is True and rows[0]["n_agents"] == 10
+    assert rows[7]["policy"] == "LB" and rows[7]["ci95"] is None
+    write_csv(rows, tmp_path / "again.csv")
+    assert read_csv(tmp_path / "again.csv") == rows
+    # the committed Markdown is the tables of the committed CSV
+    text = (COMMITTED / "results.md").read_text()
+    command = re.search(r"^Command: `(.*)`$", text, re.M).group(1)
+    assert markdown(rows, "full", command, loaded_from="out/compare") == text
+    (tmp_path / "bad.csv").write_text("problem,policy\nscheduling,ppo\n")
+    with pytest.raises(ValueError, match="columns"):
+        read_csv(tmp_path / "bad.csv")
+
+
+def _bars(ax):
+    from matplotlib.container import BarContainer
+
+    return [b for c in ax.containers if isinstance(c, BarContainer) for b in c]
+
+
+@needs_matplotlib
+def test_plot_draws_gaps_on_linear_axes_and_names_the_diverging(tmp_path):
+    rows = read_csv(COMMITTED / "results.csv")
+    fig = plot(rows, tmp_path / "results.png")
+    assert (tmp_path / "results.png").stat().st_size > 10_000
+    sched, cons = fig.axes[:2]
+    assert sched.get_yscale() == cons.get_yscale() == "linear"
+    heights = sorted(round(b.get_height(), 9) for b in _bars(sched))
+    expect = sorted(round(r["gap_to_lb"], 9) for r in rows
+                    if r["problem"] == "scheduling" and r["policy"] not in ("LB", "random"))
+    assert heights == expect and max(heights) < 100
+    assert [t.get_text() for t in sched.get_xticklabels()] == ["ppo", "matbp", "matbp-wc", "whittle",
+                                                              "greedy-age", "greedy-cost"]
+    notes = " ".join(t.get_text() for ax in fig.axes for t in ax.texts)
+    assert "random at N = 10" in notes and "random at N = 50" in notes and "zero" in notes
+    assert [round(b.get_height(), 9) for b in _bars(cons)] == [round(rows[16]["gap_to_mfe"], 9)]
+    assert [t.get_text() for t in cons.get_xticklabels()] == ["ppo"]
+
+
+@needs_matplotlib
+def test_compare_plot_only_redraws_from_the_csv(tmp_path):
+    shutil.copy(COMMITTED / "results.csv", tmp_path / "results.csv")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    proc = subprocess.run([sys.executable, "baselines/compare.py", "--plot-only", "--out", str(tmp_path)],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "results.png").stat().st_size > 10_000
+    assert (tmp_path / "results.csv").read_bytes() == (COMMITTED / "results.csv").read_bytes()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.csv", "results.png"]
+    proc = subprocess.run([sys.executable, "baselines/compare.py", "--plot-only", "--out", str(tmp_path / "none")],
+                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 2 and "no " in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
