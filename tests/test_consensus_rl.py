@@ -5,8 +5,11 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import pickle
 import re
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -32,11 +35,10 @@ def wrapped(horizon=HORIZON, network=NET, **norm):
     return NormalizeConsensus(consensus_v0.parallel_env(network=network, horizon=horizon), **norm)
 
 
-def _load_script(name):
-    spec = importlib.util.spec_from_file_location(name, ROOT / "train" / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def run_script(*argv):
+    """The script as a user runs it, on this checkout's package."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    return subprocess.run([sys.executable, *argv], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
 
 
 # ----------------------------------------------------------------------------- the wrapper
@@ -371,15 +373,14 @@ def test_loader_errors_and_warnings(tiny_model, tmp_path):
 
 
 @needs_sb3
-def test_train_script_end_to_end(tmp_path, capsys):
-    mod = _load_script("consensus_ppo")
+def test_train_script_end_to_end(tmp_path):
     out = tmp_path / "model"
-    rc = mod.main(["--n-agents", "12", "--capacity-ratio", "0.25", "--horizon", "16",
-                   "--total-timesteps", "384", "--num-vec-envs", "2", "--n-steps", "8",
-                   "--net-arch", "16", "--eval-seeds", "2", "--no-progress", "--out", str(out),
-                   "--checkpoint-dir", str(tmp_path / "ckpt"), "--checkpoint-freq", "192"])
-    assert rc == 0
-    text = capsys.readouterr().out
+    proc = run_script("train/consensus_ppo.py", "--n-agents", "12", "--capacity-ratio", "0.25", "--horizon", "16",
+                      "--total-timesteps", "384", "--num-vec-envs", "2", "--n-steps", "8",
+                      "--net-arch", "16", "--eval-seeds", "2", "--no-progress", "--out", str(out),
+                      "--checkpoint-dir", str(tmp_path / "ckpt"), "--checkpoint-freq", "192")
+    assert proc.returncode == 0, proc.stderr
+    text = proc.stdout
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["format"] == "matbp-sb3/1" and meta["problem"] == "consensus"
     assert meta["env"]["horizon"] == 16
@@ -411,6 +412,13 @@ def test_train_script_end_to_end(tmp_path, capsys):
         for printed, value, digits in ((gap, d.mean(), 5e-3), (gap_ci, t975 * d.std(ddof=1) / np.sqrt(2), 5e-2)):
             assert float(printed) == (pytest.approx(value, abs=5.1e-3) if abs(value) < 1e6
                                       else pytest.approx(value, rel=digits))
+    # the closing line: the policy's gap to the MFE controller, the zero controller's beside it
+    line = re.search(r"^gap to MFE: ppo (\S+)% \+- (\S+)% \(zero (\S+)% on the same seeds\)$", text, re.M)
+    assert line, text
+    assert float(line.group(1)) == pytest.approx(float(rows[0][3]), rel=5e-3, abs=5.1e-3)
+    assert float(line.group(2)) == pytest.approx(float(rows[0][4]), rel=5e-2, abs=5.1e-3)
+    assert float(line.group(3)) == pytest.approx(float(rows[2][3]), rel=5e-3, abs=5.1e-3)
+    assert not re.search(r"target|issue|\bmet\b|missed", text)
     assert sorted(p.name for p in (tmp_path / "ckpt").glob("*.zip"))  # checkpoints written
     from matbp_envs.integrations.sb3_controller import load_sb3_controller
 
@@ -426,10 +434,8 @@ def test_train_script_end_to_end(tmp_path, capsys):
     (["--batch-size", "100000", "--n-agents", "10", "--n-steps", "8", "--num-vec-envs", "1"], "exceeds"),
     (["--total-timesteps", "0"], ">= 1"),
 ])
-def test_train_script_argument_errors(argv, match, capsys):
-    mod = _load_script("consensus_ppo")
-    with pytest.raises(SystemExit) as exc:
-        mod.main(argv)
-    assert exc.value.code == 2
-    err = capsys.readouterr().err.strip()
-    assert match in err and len(err.splitlines()) == 1
+def test_train_script_argument_errors(argv, match):
+    proc = run_script("train/consensus_ppo.py", *argv)
+    assert proc.returncode == 2 and proc.stdout == ""
+    err = proc.stderr.strip()
+    assert match in err and len(err.splitlines()) == 1, err

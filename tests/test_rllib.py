@@ -7,9 +7,11 @@ that environment), where a missing ray fails the run instead.
 
 from __future__ import annotations
 
-import importlib.util
+import json
 import math
 import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -28,11 +30,10 @@ pytestmark = pytest.mark.rllib
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("consensus_rllib", ROOT / "train" / "consensus_rllib.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def run_script(*argv):
+    """The script as a user runs it, on this checkout's package."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    return subprocess.run([sys.executable, *argv], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
 
 
 def test_env_creator_is_importable_and_steps():
@@ -51,18 +52,20 @@ def test_env_creator_is_importable_and_steps():
 
 
 def test_one_training_iteration():
-    import ray
-
-    mod = _script()
-    parser = mod.build_parser()
-    args = parser.parse_args(["--n-agents", "6", "--capacity-ratio", "0.5", "--horizon", "10",
-                              "--iterations", "1", "--train-batch-size", "120", "--minibatch-size", "60",
-                              "--num-epochs", "1", "--rollout-fragment-length", "10", "--num-cpus", "1"])
-    mod.check_args(parser, args)
-    try:
-        summaries = mod.run(args)
-    finally:
-        ray.shutdown()
+    proc = run_script("train/consensus_rllib.py", "--n-agents", "6", "--capacity-ratio", "0.5", "--horizon", "10",
+                      "--iterations", "1", "--train-batch-size", "120", "--minibatch-size", "60",
+                      "--num-epochs", "1", "--rollout-fragment-length", "10", "--num-cpus", "1", "--json")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summaries = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
     assert len(summaries) == 1
     s = summaries[0]
+    assert s["iteration"] == 1
     assert s["env_steps"] >= 20 and math.isfinite(s["episode_return_mean"]) and s["episode_return_mean"] < 0
+    # the per-agent-slot figure is the episode return over N agents x horizon slots
+    assert s["return_per_agent_slot"] == pytest.approx(s["episode_return_mean"] / (6 * 10), rel=1e-12)
+
+
+def test_argument_errors_come_before_ray_starts():
+    proc = run_script("train/consensus_rllib.py", "--minibatch-size", "10", "--train-batch-size", "5")
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.strip().endswith("--minibatch-size 10 exceeds --train-batch-size 5")

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
+import os
 import pickle
 import re
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
@@ -503,24 +505,22 @@ def test_sb3_names_in_the_harness_and_the_consensus_env(tiny_scheduler):
         assert [infos[a]["sent"] for a in env.possible_agents] == [ref_infos[a]["sent"] for a in env.possible_agents]
 
 
-def _train_module():
-    spec = importlib.util.spec_from_file_location("scheduling_ppo", ROOT / "train" / "scheduling_ppo.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def run_script(*argv):
+    """The script as a user runs it, on this checkout's package."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    return subprocess.run([sys.executable, *argv], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
 
 
-def test_train_script_end_to_end(sb3, tmp_path, capsys):
-    train = _train_module()
+def test_train_script_end_to_end(sb3, tmp_path):
     out = tmp_path / "run" / "model"
-    rc = train.main(["--n-agents", "10", "--capacity-ratio", "0.25", "--total-timesteps", "256",
-                     "--num-envs", "2", "--n-steps", "128", "--batch-size", "64", "--n-epochs", "1",
-                     "--horizon", "64", "--net-arch", "16", "--eval-seeds", "2", "--eval-horizon", "50",
-                     "--eval-burn-in", "0", "--eval-policies", "greedy-age", "--no-progress",
-                     "--checkpoint-dir", str(tmp_path / "ckpt"), "--checkpoint-freq", "128",
-                     "--out", str(out)])
-    assert rc == 0
-    text = capsys.readouterr().out
+    proc = run_script("train/scheduling_ppo.py", "--n-agents", "10", "--capacity-ratio", "0.25",
+                      "--total-timesteps", "256", "--num-envs", "2", "--n-steps", "128", "--batch-size", "64",
+                      "--n-epochs", "1", "--horizon", "64", "--net-arch", "16", "--eval-seeds", "2",
+                      "--eval-horizon", "50", "--eval-burn-in", "0", "--eval-policies", "greedy-age,whittle",
+                      "--no-progress", "--checkpoint-dir", str(tmp_path / "ckpt"), "--checkpoint-freq", "128",
+                      "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    text = proc.stdout
     assert (tmp_path / "run" / "model.zip").is_file() and (tmp_path / "run" / "model.json").is_file()
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == [
         "ppo_scheduling_128_steps.json", "ppo_scheduling_128_steps.zip",
@@ -538,8 +538,8 @@ def test_train_script_end_to_end(sb3, tmp_path, capsys):
     assert evaluation["seeds"] == [10_000, 10_001]
     lb = float(re.search(r"lower bound LB = (\S+)", text).group(1))
     assert lb == pytest.approx(relaxed_solution(NET).lower_bound, rel=5e-5)
-    rows = re.findall(r"^\s*(ppo|greedy-age)\s+(\S+)\s+(\S+)\s+(\S+)%(?:\s+\(.*\))?\s*$", text, re.M)
-    assert [r[0] for r in rows] == ["ppo", "greedy-age"]
+    rows = re.findall(r"^\s*(ppo|greedy-age|whittle)\s+(\S+)\s+(\S+)\s+(\S+)%(?:\s+\(.*\))?\s*$", text, re.M)
+    assert [r[0] for r in rows] == ["ppo", "greedy-age", "whittle"]
     greedy = simulate_scheduling(NET, "greedy-age", [10_000, 10_001], 50, 0).mean_cost
     assert float(rows[1][1]) == pytest.approx(greedy.mean(), rel=5e-5)
     assert float(rows[1][2]) == pytest.approx(scipy.stats.t.ppf(0.975, 1) * greedy.std(ddof=1) / np.sqrt(2),
@@ -551,17 +551,25 @@ def test_train_script_end_to_end(sb3, tmp_path, capsys):
         # 2 decimals, or 3 significant digits for gaps beyond 1e6 % (an untrained policy starves)
         assert float(gap) == (pytest.approx(expect, abs=5.1e-3) if abs(expect) < 1e6
                               else pytest.approx(expect, rel=5e-3))
+    # the closing line: the policy's gap to LB with its half-width, the references' beside it
+    line = re.search(r"^gap to LB: ppo (\S+)% \+- (\S+)% \(greedy-age (\S+)%, whittle (\S+)% on the same seeds\)$",
+                     text, re.M)
+    assert line, text
+    results = evaluation["results"]
+    for printed, value in zip(line.groups(), (results[0]["gap_to_bound"], results[0]["gap_ci95"],
+                                              results[1]["gap_to_bound"], results[2]["gap_to_bound"])):
+        assert float(printed) == (pytest.approx(value, abs=5.1e-3) if abs(value) < 1e6 else pytest.approx(value, rel=5e-3))
+    assert not re.search(r"target|issue|\bmet\b|missed", text)
     load_sb3_scheduler(tmp_path / "ckpt" / "ppo_scheduling_128_steps.zip")
 
 
 @pytest.mark.parametrize("argv", [["--n-agents", "0"], ["--capacity", "3", "--capacity-ratio", "0.3"],
                                   ["--erasure", "1"], ["--n-agents", "10", "--capacity", "10"],
                                   ["--total-timesteps", "x"], ["--age-norm", "sqrt"],
-                                  ["--num-envs", "1", "--n-steps", "8", "--batch-size", "64"]])
-def test_train_script_rejects_bad_arguments(sb3, argv, capsys):
-    train = _train_module()
-    with pytest.raises(SystemExit) as exc:
-        train.main(argv)
-    assert exc.value.code == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "error:" in err
+                                  ["--num-envs", "1", "--n-steps", "8", "--batch-size", "64"],
+                                  ["--eval-policies", "greedy-age,nope"]])
+def test_train_script_rejects_bad_arguments(sb3, argv):
+    proc = run_script("train/scheduling_ppo.py", *argv)
+    assert proc.returncode == 2 and proc.stdout == ""
+    err = proc.stderr
+    assert err.count("\n") == 1 and "error:" in err, err

@@ -9,23 +9,16 @@ Every agent of the PettingZoo env is one row of one shared policy: the env is wr
 ``num_vec_envs`` copies of the game and ``num_vec_envs * N`` agents. ``--total-timesteps`` counts
 agent-steps. At the end the deterministic policy is evaluated as a controller of the batched core
 (``simulate_consensus``) beside the MFE and zero controllers: same scheduler, same seeds (common
-random numbers), and the gap to the MFE is printed. The model is saved as ``OUT.zip`` with a
-sidecar ``OUT.json``; ``matbp evaluate --env consensus --controller sb3:OUT.zip`` (or
-``load_sb3_controller``) reloads it.
+random numbers), and the gap to the MFE controller is printed with its paired 95% interval. The
+model is saved as ``OUT.zip`` with a sidecar ``OUT.json``; ``matbp evaluate --env consensus
+--controller sb3:OUT.zip`` (or ``load_sb3_controller``) reloads it.
 
     python train/consensus_ppo.py --n-agents 100 --capacity-ratio 0.45 --erasure 0.2 \
         --total-timesteps 8000000 --seed 1 --eval-seeds 32 --eval-horizon 500
 
-Measured on this 2-core machine (that command, the defaults otherwise: 50-slot training episodes,
-ReLU 128x128, gamma 0.98, lr 1e-3 decaying linearly, 10 epochs, action scale 100): 8.0M
-agent-steps in 381 s (374 CPU s), cost 138.4 vs 136.7 for the MFE controller over 32 runs x 500
-slots, a gap of 1.26% +- 0.12% (paired 95% CI); the 6M checkpoint was at 1.47%, while at 2M and 4M
-some evaluation runs still diverged (the unstable type, A = 1.15, escapes where the policy
-under-controls large |Z|). Earlier settings that failed (2M-6M agent-steps): 200-slot episodes
-with 64x64 nets, lr 3e-4, gamma 0.99, 5 epochs learned nothing (cost of the zero controller: the
-early run-aways of the unstable type swamp the signal); the same with 30-slot episodes reached a
-15% gap with ReLU but type-blind gains; tanh policies saturate at large |Z| and diverged in
-200-slot evaluations.
+The defaults (50-slot training episodes, ReLU 128x128, gamma 0.98, lr 1e-3 decaying linearly,
+10 epochs, action scale 100) are the settings that learned: long episodes let the early run-aways
+of the unstable type swamp the reward, and tanh policies saturate at large |Z|.
 """
 
 from __future__ import annotations
@@ -35,16 +28,13 @@ import importlib.util
 import json
 import sys
 import time
-import warnings
-from pathlib import Path
-
-import numpy as np
 
 from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags, float_arg, float_list_arg, int_arg,
-                                  int_list_arg, network_from_args, optional_arg)
+                                  int_list_arg, network_from_args, optional_arg, require_modules)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def parse_args(argv=None):
+    """The flags, checked (one-line errors, exit status 2), and the network they give."""
     from matbp_envs.envs.consensus_wrappers import AGE_MODES, TIME_MODES
 
     p = Parser(prog="consensus_ppo.py", description=__doc__.split("\n\n")[0],
@@ -115,11 +105,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--eval-seed", type=int_arg(0), default=10_000, help="first evaluation seed")
     g.add_argument("--eval-horizon", type=int_arg(1), help="slots per run (default: --horizon)")
     g.add_argument("--eval-burn-in", type=int_arg(0), default=0, help="slots discarded first")
-    return p
+    args = p.parse_args(argv)
 
-
-def check_args(p: argparse.ArgumentParser, args) -> None:
-    """Cross-flag checks (one-line errors, exit status 2)."""
     check_network_flags(p, args, default_ratio=0.45)
     if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
         p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
@@ -127,9 +114,6 @@ def check_args(p: argparse.ArgumentParser, args) -> None:
         p.error(f"--num-cpus {args.num_cpus} exceeds --num-vec-envs {args.num_vec_envs}")
     if args.eval_horizon is None:
         args.eval_horizon = args.horizon
-
-
-def build_network(p, args):
     try:
         network = network_from_args(args)
     except (ValueError, TypeError) as exc:
@@ -143,156 +127,95 @@ def build_network(p, args):
     if args.batch_size > rollout:
         p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_vec_envs x N "
                 f"= {rollout}")
-    return network
-
-
-def check_modules(p) -> None:
-    for mod in ("stable_baselines3", "torch", "supersuit"):
-        if importlib.util.find_spec(mod) is None:
-            p.error(f"{mod} is not installed: pip install torch==2.13.0 && pip install 'matbp-envs[train]'")
-
-
-def normalization_options(args) -> dict:
-    return {"z_scale": args.z_scale, "z_clip": args.z_clip, "age_mode": args.age_norm,
-            "time_mode": args.time_feature, "time_scale": args.time_scale,
-            "action_scale": tuple(args.action_scale), "cost_scale": args.cost_scale,
-            "knee": args.reward_knee}
-
-
-def _jsonable(d: dict) -> dict:
-    return json.loads(json.dumps(d, default=str))
-
-
-def _callbacks(args, save_sidecar):
-    from matbp_envs.integrations.callbacks import training_callbacks
-
-    return training_callbacks(args.total_timesteps, "agent-step", not args.no_progress, args.checkpoint_dir,
-                              args.checkpoint_freq, "ppo_consensus",
-                              lambda path, steps: save_sidecar(path, {"num_timesteps": steps}))
-
-
-def evaluate(network, controller, scheduler: str, seeds, horizon: int, burn_in: int = 0,
-             references=("mfe", "zero")) -> list[dict]:
-    """Rows {controller, mean_cost, ci95, median, gap_to_mfe} for the controller and references."""
-    from matbp_envs.evaluation.harness import simulate_consensus
-    from matbp_envs.evaluation.stats import summarise
-    from matbp_envs.theory.mfe import AssumptionWarning
-
-    rows = []
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", AssumptionWarning)
-        with np.errstate(over="ignore", invalid="ignore"):
-            for c in ([controller] if controller is not None else []) + list(references):
-                runs = simulate_consensus(network, scheduler, c, seeds, horizon, burn_in)
-                s = summarise(runs.mean_cost)
-                rows.append({"controller": c if isinstance(c, str) else getattr(c, "name", "rl"),
-                             "mean_cost": s.mean, "ci95": s.ci95, "median": s.median,
-                             "attempts_per_slot": float(runs.attempts_per_slot.mean()),
-                             "per_run": runs.mean_cost.tolist()})
-    mfe = next((r for r in rows if r["controller"] == "mfe"), None)
-    for r in rows:
-        r["gap_to_mfe"] = None if mfe is None else 100.0 * (r["mean_cost"] - mfe["mean_cost"]) / mfe["mean_cost"]
-        if mfe is not None and len(r["per_run"]) > 1:  # paired (common random numbers) CI of the gap
-            d = 100.0 * (np.asarray(r["per_run"]) - np.asarray(mfe["per_run"])) / mfe["mean_cost"]
-            from scipy import stats
-
-            r["gap_ci95"] = float(stats.t.ppf(0.975, d.size - 1) * d.std(ddof=1) / np.sqrt(d.size))
-        else:
-            r["gap_ci95"] = None
-    return rows
-
-
-def format_rows(rows) -> str:
-    lines = [f"{'controller':>14} {'mean cost':>12} {'95% CI':>10} {'gap to MFE':>11} {'+/-':>7}"]
-    for r in rows:
-        ci = "n/a" if r["ci95"] is None else f"{r['ci95']:.4g}"
-        g = r["gap_to_mfe"]
-        gap = "n/a" if g is None else (f"{g:.2f}%" if abs(g) < 1e6 else f"{g:.3g}%")
-        gci = "n/a" if r.get("gap_ci95") is None else (f"{r['gap_ci95']:.2f}" if abs(r["gap_ci95"]) < 1e6
-                                                       else f"{r['gap_ci95']:.2g}")
-        lines.append(f"{r['controller'][:14]:>14} {r['mean_cost']:>12.6g} {ci:>10} {gap:>11} {gci:>7}")
-    return "\n".join(lines)
+    require_modules(p, ("stable_baselines3", "torch", "supersuit"))
+    return args, network
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    check_args(parser, args)
-    network = build_network(parser, args)
-    check_modules(parser)
+    args, network = parse_args(argv)
 
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.utils import set_random_seed
 
-    from matbp_envs.integrations.artifacts import read_artifact, write_artifact
+    from matbp_envs.envs.consensus_v0 import parallel_env
+    from matbp_envs.evaluation.comparison import evaluate_controllers, format_controller_table, gap_line
+    from matbp_envs.integrations.artifacts import model_path, read_artifact, write_artifact
+    from matbp_envs.integrations.callbacks import training_callbacks
     from matbp_envs.integrations.sb3 import make_consensus_vec_env
     from matbp_envs.integrations.sb3_controller import SB3Controller
 
+    # env: copies of the game, normalised, every agent a row of one SB3 VecEnv
     torch.set_num_threads(args.threads)
     set_random_seed(args.seed)  # PPO(seed=...) fails on SuperSuit's VecEnv (no seed method)
     env_kwargs = dict(network=network, horizon=args.horizon, scheduler=args.scheduler)
+    normalization = {"z_scale": args.z_scale, "z_clip": args.z_clip, "age_mode": args.age_norm,
+                     "time_mode": args.time_feature, "time_scale": args.time_scale,
+                     "action_scale": tuple(args.action_scale), "cost_scale": args.cost_scale,
+                     "knee": args.reward_knee}
     try:
         venv, normalization = make_consensus_vec_env(args.num_vec_envs, args.num_cpus, seed=args.seed,
-                                                     normalization=normalization_options(args),
-                                                     **env_kwargs)
-    except (ValueError, TypeError) as exc:
-        parser.error(str(exc))
-    from matbp_envs.envs.consensus_v0 import parallel_env
-
+                                                     normalization=normalization, **env_kwargs)
+    except (ValueError, TypeError) as exc:  # the normalisation's options, checked by the wrapper
+        print(f"consensus_ppo.py: error: {exc}", file=sys.stderr)
+        return 2
     probe = parallel_env(**env_kwargs)
     env_config = {"horizon": args.horizon, "max_age": probe.max_age, "z_max": probe.z_max,
                   "u_max": probe.u_max, "scheduler": args.scheduler, "z_prior": "mean"}
-
-    def save_sidecar(path, training, **extra):
-        training = {**training, "args": _jsonable(vars(args))}
-        return write_artifact(path, "consensus", network, env_config, normalization, training=training, **extra)
-
     print(f"{network.describe()}; scheduler {args.scheduler}; {args.num_vec_envs} env copies x "
           f"{network.n_agents} agents, horizon {args.horizon}; action scale {list(args.action_scale)}, "
           f"z scale {args.z_scale}, cost scale {args.cost_scale} (knee {args.reward_knee})", flush=True)
+
+    # model
     lr = args.learning_rate
-    schedule = (lambda f: f * lr) if args.lr_schedule == "linear" else lr
-    activation = {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[args.activation]
-    model = PPO("MlpPolicy", venv, learning_rate=schedule, n_steps=args.n_steps,
-                batch_size=args.batch_size, n_epochs=args.n_epochs, gamma=args.gamma,
+    model = PPO("MlpPolicy", venv, learning_rate=(lambda f: f * lr) if args.lr_schedule == "linear" else lr,
+                n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs, gamma=args.gamma,
                 gae_lambda=args.gae_lambda, clip_range=args.clip_range, ent_coef=args.ent_coef,
                 vf_coef=args.vf_coef, max_grad_norm=args.max_grad_norm,
                 policy_kwargs={"net_arch": list(args.net_arch), "log_std_init": args.log_std_init,
-                               "activation_fn": activation},
+                               "activation_fn": {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[args.activation]},
                 tensorboard_log=args.tensorboard, device="cpu", verbose=1 if args.verbose else 0)
     model.action_space.seed(args.seed)
-    progress, callbacks = _callbacks(args, save_sidecar)
+
+    # train (checkpoints with their sidecars)
+    def save(path, training, **extra):
+        training = {**training, "args": json.loads(json.dumps(vars(args), default=str))}
+        return write_artifact(path, "consensus", network, env_config, normalization, training=training, **extra)
+
+    progress, callbacks = training_callbacks(args.total_timesteps, "agent-step", not args.no_progress,
+                                             args.checkpoint_dir, args.checkpoint_freq, "ppo_consensus",
+                                             lambda path, steps: save(path, {"num_timesteps": steps}))
     t0, c0 = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=args.total_timesteps, callback=callbacks, tb_log_name="ppo_consensus")
     train_time, train_cpu = time.perf_counter() - t0, time.process_time() - c0
     venv.close()
-
-    out = Path(args.out)
-    out = out if out.suffix == ".zip" else out.with_name(out.name + ".zip")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    model.save(out)
-    training = {"num_timesteps": int(model.num_timesteps), "wall_seconds": round(train_time, 2),
-                "cpu_seconds": round(train_cpu, 2), "last_rollout_cost": progress.rollout_cost}
-    save_sidecar(out, training)
     print(f"trained {model.num_timesteps} agent-steps in {train_time:.1f} s "
           f"({model.num_timesteps / train_time:.0f} agent-steps/s, {train_cpu:.0f} CPU s of this "
           f"process); last rollout cost per agent-slot {progress.rollout_cost:.5g}")
 
+    # save
+    out = model_path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(out)
+    training = {"num_timesteps": int(model.num_timesteps), "wall_seconds": round(train_time, 2),
+                "cpu_seconds": round(train_cpu, 2), "last_rollout_cost": progress.rollout_cost}
+    save(out, training)
+
+    # evaluate: the deterministic policy as a controller of the batched core, beside the references
     if args.eval_seeds:
         t1 = time.perf_counter()
         controller = SB3Controller(model, network, read_artifact(out, "consensus"), args.eval_horizon, name="ppo")
         seeds = list(range(args.eval_seed, args.eval_seed + args.eval_seeds))
-        rows = evaluate(network, controller, args.scheduler, seeds, args.eval_horizon, args.eval_burn_in)
+        rows = evaluate_controllers(network, controller, args.scheduler, seeds, args.eval_horizon,
+                                    args.eval_burn_in)
         print(f"evaluation ({time.perf_counter() - t1:.1f} s): {len(seeds)} runs x {args.eval_horizon} "
               f"slots after {args.eval_burn_in} burn-in, scheduler {args.scheduler}; cost per agent and slot")
-        print(format_rows(rows))
-        gap = rows[0]["gap_to_mfe"]
-        print(f"issue-5 target (within 10% of the MFE controller): {'met' if gap <= 10.0 else 'missed'} "
-              f"(gap {gap:.3g}%)")
+        print(format_controller_table(rows))
+        print(gap_line("MFE", "ppo", rows[0]["gap_to_mfe"], rows[0]["gap_ci95"],
+                       {r["controller"]: r["gap_to_mfe"] for r in rows[1:] if r["controller"] != "mfe"}))
         evaluation = {"seeds": seeds, "horizon": args.eval_horizon, "burn_in": args.eval_burn_in,
                       "scheduler": args.scheduler, "results": rows}
-        save_sidecar(out, training, evaluation=evaluation)
+        save(out, training, evaluation=evaluation)
     print(f"saved {out} and {out.with_suffix('.json')}")
     return 0
 

@@ -29,7 +29,6 @@ mean per agent and slot.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import sys
 import time
@@ -37,10 +36,11 @@ import time
 import numpy as np
 
 from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags, float_arg, float_list_arg, int_arg,
-                                  optional_arg)
+                                  optional_arg, require_modules)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def parse_args(argv=None) -> argparse.Namespace:
+    """The flags, checked (one-line errors, exit status 2) before Ray starts."""
     from matbp_envs.envs.consensus_wrappers import TIME_MODES
 
     p = Parser(prog="consensus_rllib.py", description=__doc__.split("\n\n")[0],
@@ -76,16 +76,20 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--num-cpus", type=int_arg(1), help="CPUs of a local Ray (default: all)")
     g.add_argument("--checkpoint-dir", help="save the algorithm here after the last iteration")
     g.add_argument("--json", action="store_true", help="print one JSON line per iteration")
-    return p
+    args = p.parse_args(argv)
 
-
-def check_args(p, args) -> None:
     check_network_flags(p, args, default_ratio=0.45)
     if args.minibatch_size > args.train_batch_size:
         p.error(f"--minibatch-size {args.minibatch_size} exceeds --train-batch-size {args.train_batch_size}")
-    if importlib.util.find_spec("ray") is None or importlib.util.find_spec("ray.rllib") is None:
-        p.error("ray[rllib] is not installed: pip install 'matbp-envs[rllib]' (in its own environment: "
-                "it pins gymnasium 1.2.2)")
+    require_modules(p, ("ray", "ray.rllib"), "pip install 'matbp-envs[rllib]' (in its own environment: "
+                                            "it pins gymnasium 1.2.2)")
+    try:
+        from matbp_envs.integrations.rllib import make_parallel_env
+
+        make_parallel_env(env_config(args))
+    except (ValueError, TypeError) as exc:
+        p.error(str(exc))
+    return args
 
 
 def env_config(args) -> dict:
@@ -131,7 +135,7 @@ def _metric(result: dict, *keys):
     return float("nan")
 
 
-def run(args) -> list[dict]:
+def train(args) -> list[dict]:
     """Train ``args.iterations`` iterations; returns one summary dict per iteration."""
     import ray
 
@@ -170,19 +174,11 @@ def run(args) -> list[dict]:
 
 
 def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    check_args(parser, args)
-    try:  # validate the env arguments before starting Ray
-        from matbp_envs.integrations.rllib import make_parallel_env
-
-        make_parallel_env(env_config(args))
-    except (ValueError, TypeError) as exc:
-        parser.error(str(exc))
+    args = parse_args(argv)
     import ray
 
     try:
-        run(args)
+        train(args)
     finally:
         if not args.address:
             ray.shutdown()

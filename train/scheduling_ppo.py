@@ -4,8 +4,8 @@
 The env is the native vector env (``SchedulingVectorEnv``, K sub-envs in one numpy batch) behind
 ``NormalizeSchedulingVector`` (log-scaled AoI, reward -cost/LB with a soft knee: see
 ``matbp_envs/envs/scheduling_wrappers.py``) and the SB3 adapter. At the end the deterministic policy is
-evaluated on the batched core beside ``greedy-age``, ``matbp`` and ``whittle`` (same seeds, common
-random numbers) and the gap to LB is printed. The model is saved as ``OUT.zip`` with a sidecar
+evaluated on the batched core beside the reference schedulers (same seeds, common random numbers)
+and its gap to LB is printed beside theirs. The model is saved as ``OUT.zip`` with a sidecar
 ``OUT.json``; ``matbp evaluate --policies sb3:OUT.zip`` (or ``load_sb3_scheduler``) reloads it.
 
     python train/scheduling_ppo.py --n-agents 10 --capacity-ratio 0.25 --total-timesteps 2048
@@ -18,13 +18,13 @@ import importlib.util
 import json
 import sys
 import time
-from pathlib import Path
 
 from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags, float_arg, int_arg, int_list_arg,
-                                  network_from_args, optional_arg)
+                                  network_from_args, optional_arg, require_modules)
 
 
-def build_parser() -> argparse.ArgumentParser:
+def parse_args(argv=None):
+    """The flags, checked (one-line errors, exit status 2), and the network they give."""
     from matbp_envs.envs.scheduling_wrappers import AGE_MODES, REWARD_MODES
 
     p = Parser(prog="scheduling_ppo.py", description=__doc__.split("\n\n")[0],
@@ -70,120 +70,108 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--eval-seed", type=int_arg(0), default=10_000, help="first evaluation seed")
     g.add_argument("--eval-horizon", type=int_arg(1), default=2000, help="slots averaged per run")
     g.add_argument("--eval-burn-in", type=int_arg(0), default=200, help="slots discarded first")
-    g.add_argument("--eval-policies", default="greedy-age,matbp,whittle",
+    g.add_argument("--eval-policies", default="greedy-age,greedy-cost,matbp,whittle",
                    help="reference schedulers evaluated beside the policy ('' for none)")
-    return p
+    args = p.parse_args(argv)
 
-
-def _check_args(p: argparse.ArgumentParser, args) -> None:
     check_network_flags(p, args)
     if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
         p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
-    for mod in ("stable_baselines3", "torch"):
-        if importlib.util.find_spec(mod) is None:
-            p.error(f"{mod} is not installed: pip install torch==2.13.0 && pip install 'matbp-envs[train]'")
-    rollout = args.n_steps * args.num_envs
-    if args.batch_size > rollout:
-        p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_envs = {rollout}")
-
-
-def _callbacks(args, network, max_age, normalization):
-    from matbp_envs.integrations.callbacks import training_callbacks
-    from matbp_envs.integrations.artifacts import write_artifact
-
-    def save(path, steps):
-        write_artifact(path, "scheduling", network, {"horizon": args.horizon, "max_age": max_age},
-                       normalization, training={"num_timesteps": steps, "args": _jsonable(vars(args))})
-
-    rollout = args.n_steps * args.num_envs  # SB3 always finishes the rollout it started
-    return training_callbacks(-(-args.total_timesteps // rollout) * rollout, "step", not args.no_progress,
-                              args.checkpoint_dir, args.checkpoint_freq, "ppo_scheduling", save)
-
-
-def _jsonable(d: dict) -> dict:
-    return json.loads(json.dumps(d, default=str))
-
-
-def main(argv=None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    _check_args(parser, args)
-
-    from matbp_envs.theory.relaxed import relaxed_solution
-
+    require_modules(p, ("stable_baselines3", "torch"))
+    if args.batch_size > args.n_steps * args.num_envs:
+        p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_envs = "
+                f"{args.n_steps * args.num_envs}")
     try:
         network = network_from_args(args)
         network.check_relaxed_finite()
-        bound = relaxed_solution(network).lower_bound
     except (ValueError, TypeError) as exc:
-        parser.error(str(exc))
+        p.error(str(exc))
+    args.eval_policies = [s.strip() for s in args.eval_policies.split(",") if s.strip()]
+    try:  # reference names checked before training, not after it
+        from matbp_envs.policies.schedulers import as_scheduler
+
+        for name in args.eval_policies:
+            as_scheduler(name, network)
+    except (ValueError, TypeError) as exc:
+        p.error(f"--eval-policies: {exc}")
+    return args, network
+
+
+def jsonable(args) -> dict:
+    return json.loads(json.dumps(vars(args), default=str))
+
+
+def main(argv=None) -> int:
+    args, network = parse_args(argv)
 
     import torch
     from stable_baselines3 import PPO
 
-    from matbp_envs.integrations.sb3 import SB3VecEnvAdapter
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
     from matbp_envs.envs.scheduling_wrappers import NormalizeSchedulingVector, SchedulingNormalization
+    from matbp_envs.evaluation.comparison import format_scheduler_table, gap_line
     from matbp_envs.evaluation.harness import evaluate_scheduling
-    from matbp_envs.integrations.artifacts import read_artifact, write_artifact
+    from matbp_envs.integrations.artifacts import model_path, read_artifact, write_artifact
+    from matbp_envs.integrations.callbacks import training_callbacks
+    from matbp_envs.integrations.sb3 import SB3VecEnvAdapter
     from matbp_envs.integrations.sb3_scheduler import SB3Scheduler
+    from matbp_envs.theory.relaxed import relaxed_solution
 
+    # env: K sub-envs in one batch, normalised, behind the SB3 adapter
     torch.set_num_threads(args.threads)
     venv = SchedulingVectorEnv(num_envs=args.num_envs, network=network, horizon=args.horizon)
     normalization = SchedulingNormalization.for_env(
         venv, age_mode=args.age_norm, reward_mode=args.reward_norm, knee=args.reward_knee)
     env = SB3VecEnvAdapter(NormalizeSchedulingVector(venv, normalization))
+    env_config = {"horizon": args.horizon, "max_age": venv.max_age}
+    print(f"{network.describe()}; LB = {relaxed_solution(network).lower_bound:.5g}; {args.num_envs} envs x "
+          f"horizon {args.horizon}; age {args.age_norm}, reward {args.reward_norm} (knee {args.reward_knee})",
+          flush=True)
 
-    print(f"{network.describe()}; LB = {bound:.5g}; {args.num_envs} envs x horizon {args.horizon}; "
-          f"age {args.age_norm}, reward {args.reward_norm} (knee {args.reward_knee})", flush=True)
+    # model
     lr = args.learning_rate
-    schedule = (lambda f: f * lr) if args.lr_schedule == "linear" else lr
-    model = PPO("MlpPolicy", env, learning_rate=schedule, n_steps=args.n_steps,
-                batch_size=args.batch_size, n_epochs=args.n_epochs, gamma=args.gamma,
+    model = PPO("MlpPolicy", env, learning_rate=(lambda f: f * lr) if args.lr_schedule == "linear" else lr,
+                n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs, gamma=args.gamma,
                 gae_lambda=args.gae_lambda, clip_range=args.clip_range, ent_coef=args.ent_coef,
                 vf_coef=args.vf_coef, max_grad_norm=args.max_grad_norm,
                 policy_kwargs={"net_arch": list(args.net_arch), "log_std_init": args.log_std_init},
                 tensorboard_log=args.tensorboard, seed=args.seed, device="cpu",
                 verbose=1 if args.verbose else 0)
-    progress, callbacks = _callbacks(args, network, venv.max_age, normalization)
+
+    # train (checkpoints with their sidecars; SB3 always finishes the rollout it started)
+    def save(path, steps):
+        write_artifact(path, "scheduling", network, env_config, normalization,
+                       training={"num_timesteps": steps, "args": jsonable(args)})
+
+    rollout = args.n_steps * args.num_envs
+    progress, callbacks = training_callbacks(-(-args.total_timesteps // rollout) * rollout, "step",
+                                             not args.no_progress, args.checkpoint_dir, args.checkpoint_freq,
+                                             "ppo_scheduling", save)
     t0 = time.perf_counter()
     model.learn(total_timesteps=args.total_timesteps, callback=callbacks, tb_log_name="ppo_scheduling")
     train_time = time.perf_counter() - t0
+    print(f"trained {model.num_timesteps} steps in {train_time:.1f} s "
+          f"({model.num_timesteps / train_time:.0f} steps/s); last rollout cost {progress.rollout_cost:.4g}")
 
-    out = Path(args.out)
-    out = out if out.suffix == ".zip" else out.with_name(out.name + ".zip")
+    # save
+    out = model_path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
     training = {"num_timesteps": int(model.num_timesteps), "wall_seconds": round(train_time, 2),
-                "cpu_seconds": round(time.process_time(), 2), "args": _jsonable(vars(args))}
-    env_config = {"horizon": args.horizon, "max_age": venv.max_age}
+                "cpu_seconds": round(time.process_time(), 2), "args": jsonable(args)}
     write_artifact(out, "scheduling", network, env_config, normalization, training=training)
 
-    # Final evaluation: the deterministic policy and references on the same seeds.
+    # evaluate: the deterministic policy and the references on the same seeds
     t1 = time.perf_counter()
     policy = SB3Scheduler(model, network, read_artifact(out, "scheduling"), venv.max_age, name="ppo")
-    refs = [s.strip() for s in args.eval_policies.split(",") if s.strip()]
     seeds = list(range(args.eval_seed, args.eval_seed + args.eval_seeds))
-    try:
-        bound, rows = evaluate_scheduling(network, [policy, *refs], seeds, args.eval_horizon,
-                                          args.eval_burn_in, venv.max_age)
-    except ValueError as exc:
-        parser.error(str(exc))
-    eval_time = time.perf_counter() - t1
-    print(f"trained {model.num_timesteps} steps in {train_time:.1f} s "
-          f"({model.num_timesteps / train_time:.0f} steps/s); last rollout cost {progress.rollout_cost:.4g}")
+    bound, rows = evaluate_scheduling(network, [policy, *args.eval_policies], seeds, args.eval_horizon,
+                                      args.eval_burn_in, venv.max_age)
     print(f"evaluation: {len(seeds)} seeds x {args.eval_horizon} slots after {args.eval_burn_in} burn-in "
-          f"({eval_time:.1f} s); lower bound LB = {bound:.5g}")
-    print(f"{'policy':>12} {'mean cost':>11} {'95% CI':>9} {'gap to LB':>10}")
-    for r in rows:
-        ci = "n/a" if r.cost.ci95 is None else f"{r.cost.ci95:.4g}"
-        gap = f"{r.gap_to_bound:.2f}%" if abs(r.gap_to_bound) < 1e6 else f"{r.gap_to_bound:.3g}%"
-        note = "  (some agents starve at the AoI cap: train longer)" if r.cost.mean > 100 * bound else ""
-        print(f"{r.policy:>12} {r.cost.mean:>11.5g} {ci:>9} {gap:>10}{note}")
-    ppo, by_name = rows[0], {r.policy: r for r in rows[1:]}
-    if "greedy-age" in by_name:
-        met = ppo.gap_to_bound <= 10.0 and ppo.cost.mean < by_name["greedy-age"].cost.mean
-        print(f"issue-5 target (gap <= 10% and below greedy-age): {'met' if met else 'missed'}")
+          f"({time.perf_counter() - t1:.1f} s); lower bound LB = {bound:.5g}")
+    print(format_scheduler_table(bound, rows))
+    print(gap_line("LB", "ppo", rows[0].gap_to_bound, rows[0].gap_ci95,
+                   {r.policy: r.gap_to_bound for r in rows[1:]}))
     evaluation = {"lower_bound": bound, "seeds": seeds, "horizon": args.eval_horizon,
                   "burn_in": args.eval_burn_in, "results": [r.as_dict() for r in rows]}
     write_artifact(out, "scheduling", network, env_config, normalization, training=training,
