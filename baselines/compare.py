@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
 import shlex
 import subprocess
 import sys
@@ -96,9 +97,14 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 def run_script(cmd: list[str], log: Path) -> None:
     """Run a training script; its stdout goes to ``log`` (and is echoed), stderr (progress) passes."""
+    import matbp_envs
+
     print("$ " + " ".join(shlex.quote(c) for c in cmd), flush=True)
+    # the scripts import the package this script imported, not whichever is installed
+    package = str(Path(matbp_envs.__file__).resolve().parents[1])
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package, os.environ.get("PYTHONPATH")]))}
     with open(log, "w") as fh:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT)
+        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT, env=env)
         for line in proc.stdout:
             fh.write(line)
             print("  " + line, end="", flush=True)
