@@ -9,7 +9,6 @@ import numpy as np
 import pytest
 import scipy.stats
 
-import matbp_envs
 from matbp_envs.core.streams import scheduler_rng
 from matbp_envs.evaluation.harness import evaluate_scheduling, simulate_consensus, simulate_scheduling
 from matbp_envs.evaluation.reproduce import ReproduceConfig, fit_decay, reproduce

@@ -5,11 +5,8 @@ from __future__ import annotations
 
 import importlib.util
 import json
-import os
 import pickle
 import re
-import subprocess
-import sys
 import warnings
 from pathlib import Path
 
@@ -33,12 +30,6 @@ needs_sb3 = pytest.mark.skipif(
 
 def wrapped(horizon=HORIZON, network=NET, **norm):
     return NormalizeConsensus(consensus_v0.parallel_env(network=network, horizon=horizon), **norm)
-
-
-def run_script(*argv):
-    """The script as a user runs it, on this checkout's package."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
-    return subprocess.run([sys.executable, *argv], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
 
 
 # ----------------------------------------------------------------------------- the wrapper
@@ -373,7 +364,7 @@ def test_loader_errors_and_warnings(tiny_model, tmp_path):
 
 
 @needs_sb3
-def test_train_script_end_to_end(tmp_path):
+def test_train_script_end_to_end(tmp_path, run_script):
     out = tmp_path / "model"
     proc = run_script("train/consensus_ppo.py", "--n-agents", "12", "--capacity-ratio", "0.25", "--horizon", "16",
                       "--total-timesteps", "384", "--num-vec-envs", "2", "--n-steps", "8",
@@ -434,7 +425,7 @@ def test_train_script_end_to_end(tmp_path):
     (["--batch-size", "100000", "--n-agents", "10", "--n-steps", "8", "--num-vec-envs", "1"], "exceeds"),
     (["--total-timesteps", "0"], ">= 1"),
 ])
-def test_train_script_argument_errors(argv, match):
+def test_train_script_argument_errors(argv, match, run_script):
     proc = run_script("train/consensus_ppo.py", *argv)
     assert proc.returncode == 2 and proc.stdout == ""
     err = proc.stderr.strip()

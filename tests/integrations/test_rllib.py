@@ -10,8 +10,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -30,12 +28,6 @@ pytestmark = pytest.mark.rllib
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def run_script(*argv):
-    """The script as a user runs it, on this checkout's package."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
-    return subprocess.run([sys.executable, *argv], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
-
-
 def test_env_creator_is_importable_and_steps():
     from ray.rllib.env.multi_agent_env import MultiAgentEnv
 
@@ -51,7 +43,7 @@ def test_env_creator_is_importable_and_steps():
     assert all(np.isfinite(r) for r in rew.values())
 
 
-def test_one_training_iteration():
+def test_one_training_iteration(run_script):
     proc = run_script("train/consensus_rllib.py", "--n-agents", "6", "--capacity-ratio", "0.5", "--horizon", "10",
                       "--iterations", "1", "--train-batch-size", "120", "--minibatch-size", "60",
                       "--num-epochs", "1", "--rollout-fragment-length", "10", "--num-cpus", "1", "--json")
@@ -65,7 +57,7 @@ def test_one_training_iteration():
     assert s["return_per_agent_slot"] == pytest.approx(s["episode_return_mean"] / (6 * 10), rel=1e-12)
 
 
-def test_argument_errors_come_before_ray_starts():
+def test_argument_errors_come_before_ray_starts(run_script):
     proc = run_script("train/consensus_rllib.py", "--minibatch-size", "10", "--train-batch-size", "5")
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr.strip().endswith("--minibatch-size 10 exceeds --train-batch-size 5")

@@ -3,11 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
-import os
 import pickle
 import re
-import subprocess
-import sys
 import warnings
 from pathlib import Path
 
@@ -21,7 +18,6 @@ from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from gymnasium.vector.utils import batch_space
 from gymnasium.wrappers import TimeLimit
 
-import matbp_envs
 from matbp_envs import make_network
 from matbp_envs.envs.scheduling_v0 import SchedulingEnv
 from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
@@ -553,13 +549,7 @@ def test_sb3_names_in_the_harness_and_the_consensus_env(tiny_scheduler):
         assert [infos[a]["sent"] for a in env.possible_agents] == [ref_infos[a]["sent"] for a in env.possible_agents]
 
 
-def run_script(*argv):
-    """The script as a user runs it, on this checkout's package."""
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
-    return subprocess.run([sys.executable, *argv], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
-
-
-def test_train_script_end_to_end(sb3, tmp_path):
+def test_train_script_end_to_end(sb3, tmp_path, run_script):
     out = tmp_path / "run" / "model"
     proc = run_script("train/scheduling_ppo.py", "--n-agents", "10", "--capacity-ratio", "0.25",
                       "--total-timesteps", "256", "--num-envs", "2", "--n-steps", "128", "--batch-size", "64",
@@ -616,7 +606,7 @@ def test_train_script_end_to_end(sb3, tmp_path):
                                   ["--total-timesteps", "x"], ["--age-norm", "sqrt"],
                                   ["--num-envs", "1", "--n-steps", "8", "--batch-size", "64"],
                                   ["--eval-policies", "greedy-age,nope"]])
-def test_train_script_rejects_bad_arguments(sb3, argv):
+def test_train_script_rejects_bad_arguments(sb3, argv, run_script):
     proc = run_script("train/scheduling_ppo.py", *argv)
     assert proc.returncode == 2 and proc.stdout == ""
     err = proc.stderr

@@ -22,7 +22,7 @@ from matbp_envs.evaluation.harness import simulate_consensus, simulate_schedulin
 from matbp_envs.model import make_network
 from matbp_envs.theory.relaxed import relaxed_solution
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 COMMITTED = ROOT / "docs" / "baselines"
 NET = make_network(n_agents=12, capacity_ratio=0.25, erasure_prob=0.2)
 needs_matplotlib = pytest.mark.skipif(importlib.util.find_spec("matplotlib") is None, reason="needs matplotlib")
