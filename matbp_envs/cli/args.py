@@ -7,15 +7,29 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import os
+import tempfile
+from decimal import Decimal, InvalidOperation
 
 import numpy as np
 
 from matbp_envs.model import PRESETS, Network, make_network
 
 __all__ = ["Parser", "int_arg", "float_arg", "int_list_arg", "float_list_arg", "optional_arg",
-           "add_network_flags", "check_network_flags", "network_from_args", "require_modules", "TRAIN_INSTALL"]
+           "add_network_flags", "check_network_flags", "network_from_args", "require_modules", "TRAIN_INSTALL",
+           "seed_arg", "check_seed_range", "check_output_file", "check_output_dir", "MAX_AGENTS", "MAX_SEEDS",
+           "MAX_SLOTS", "MAX_AGENT_RUNS", "MAX_WORKERS", "SEED_MAX", "TRAIN_SEED_MAX"]
 
 TRAIN_INSTALL = "pip install torch==2.13.0 && pip install 'matbp-envs[train]'"
+
+# Limits of the integer flags, checked before any work starts.
+MAX_AGENTS = 10**6          # N
+MAX_SEEDS = 10**4           # independent runs per point
+MAX_SLOTS = 10**6           # burn-in + horizon of one run (the game's MFE holds every slot)
+MAX_AGENT_RUNS = 10**7      # runs x N simulated in one batch (memory grows with it)
+MAX_WORKERS = 256
+SEED_MAX = 2**63 - 1        # the harness holds seeds as int64
+TRAIN_SEED_MAX = 2**32 - 1  # SB3 and RLlib seed numpy's global generator, which takes 32 bits
 
 
 class Parser(argparse.ArgumentParser):
@@ -26,49 +40,91 @@ class Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
     def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {message}\n")
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
 
 
-def int_arg(lo: int | None = None):
-    """argparse type: an integer >= lo."""
+def _show(value: int) -> str:
+    return next((f"2**{e} - 1" for e in (32, 63) if value == 2**e - 1), str(value))
+
+
+def _quote(text: str) -> str:
+    return repr(text) if len(text) <= 40 else repr(text[:37] + "...")
+
+
+def _integer(text: str) -> int | None:
+    """``text`` as an integer: plain digits, or a decimal like 1e6 or 2.5e3 that is a whole number."""
+    text = text.strip()
+    try:
+        return int(text)
+    except ValueError:
+        pass
+    try:
+        d = Decimal(text)
+    except InvalidOperation:
+        return None
+    if not d.is_finite() or d != d.to_integral_value():
+        return None
+    if d.adjusted() > 40:       # beyond every limit; int() of 1e999999999 would take forever
+        return 10**41 if d > 0 else -10**41
+    return int(d)
+
+
+def _int_range(lo: int | None, hi: int | None) -> str:
+    if hi is None:
+        return "" if lo is None else f" >= {lo}"
+    return f" <= {_show(hi)}" if lo is None else f" in [{lo}, {_show(hi)}]"
+
+
+def int_arg(lo: int | None = None, hi: int | None = None):
+    """argparse type: an integer in [lo, hi] (1e6 and the like accepted when whole)."""
     def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if lo is not None and value < lo:
-            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {value}")
+        value = _integer(text)
+        if value is None or (lo is not None and value < lo) or (hi is not None and value > hi):
+            raise argparse.ArgumentTypeError(f"expected an integer{_int_range(lo, hi)}, got {_quote(text)}")
         return value
     return parse
 
 
-def float_arg(lo: float | None = None, hi: float | None = None, open_lo: bool = False):
-    """argparse type: a finite number in [lo, hi] (or (lo, hi] with ``open_lo``)."""
+def seed_arg(hi: int = SEED_MAX):
+    """argparse type: a seed, an integer in [0, hi]."""
+    return int_arg(0, hi)
+
+
+def float_arg(lo: float | None = None, hi: float | None = None, open_lo: bool = False, open_hi: bool = False):
+    """argparse type: a finite number in [lo, hi] (open ends with ``open_lo`` / ``open_hi``)."""
     def parse(text: str) -> float:
         try:
             value = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+            raise argparse.ArgumentTypeError(f"expected a number, got {_quote(text)}") from None
         if not np.isfinite(value):
-            raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-        if lo is not None and (value < lo or (open_lo and value == lo)):
-            wanted = "a positive number" if (open_lo and lo == 0) else f"a number {'>' if open_lo else '>='} {lo}"
-            raise argparse.ArgumentTypeError(f"expected {wanted}, got {value}")
-        if hi is not None and value > hi:
-            raise argparse.ArgumentTypeError(f"expected a number <= {hi}, got {value}")
+            raise argparse.ArgumentTypeError(f"expected a finite number, got {_quote(text)}")
+        low_bad = lo is not None and (value <= lo if open_lo else value < lo)
+        high_bad = hi is not None and (value >= hi if open_hi else value > hi)
+        if low_bad or high_bad:
+            if lo is not None and hi is not None:
+                wanted = f"a number in {'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'}"
+            elif lo is not None:
+                wanted = "a positive number" if (open_lo and lo == 0) else f"a number {'>' if open_lo else '>='} {lo:g}"
+            else:
+                wanted = f"a number {'<' if open_hi else '<='} {hi:g}"
+            raise argparse.ArgumentTypeError(f"expected {wanted}, got {value:g}")
         return value
     return parse
 
 
-def int_list_arg(lo: int | None = None):
-    """argparse type: comma-separated integers, each >= lo."""
+def int_list_arg(lo: int | None = None, hi: int | None = None, distinct: bool = False):
+    """argparse type: comma-separated integers, each in [lo, hi] (and all different with ``distinct``)."""
     def parse(text: str) -> list[int]:
-        try:
-            values = [int(v) for v in text.split(",") if v.strip()]
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
-        if not values or (lo is not None and min(values) < lo):
-            raise argparse.ArgumentTypeError(f"expected integers >= {lo}, got {text!r}")
+        items = [v for v in text.split(",") if v.strip()]
+        values = [_integer(v) for v in items]
+        if not values or None in values:
+            raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {_quote(text)}")
+        if (lo is not None and min(values) < lo) or (hi is not None and max(values) > hi):
+            raise argparse.ArgumentTypeError(f"expected integers{_int_range(lo, hi)}, got {_quote(text)}")
+        if distinct and len(set(values)) < len(values):
+            twice = next(v for v in values if values.count(v) > 1)
+            raise argparse.ArgumentTypeError(f"expected different integers, got {twice} twice in {_quote(text)}")
         return values
     return parse
 
@@ -80,7 +136,7 @@ def float_list_arg(lo: float | None = None, open_lo: bool = False):
     def parse(text: str) -> list[float]:
         values = [one(v) for v in text.split(",") if v.strip()]
         if not values:
-            raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {text!r}")
+            raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {_quote(text)}")
         return values
     return parse
 
@@ -96,10 +152,11 @@ def add_network_flags(p: argparse.ArgumentParser, n_agents: int = 100) -> None:
     """--preset --n-agents --capacity --capacity-ratio --erasure (checked again by make_network)."""
     g = p.add_argument_group("network")
     g.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="agent types")
-    g.add_argument("--n-agents", type=int_arg(1), default=n_agents, help="N")
-    g.add_argument("--capacity", type=int_arg(1), help="C (default: round(0.25 N))")
-    g.add_argument("--capacity-ratio", type=float_arg(), help="alpha with C = round(alpha N)")
-    g.add_argument("--erasure", type=float_arg(), default=0.2, help="erasure probability p")
+    g.add_argument("--n-agents", type=int_arg(1, MAX_AGENTS), default=n_agents, help="N")
+    g.add_argument("--capacity", type=int_arg(1, MAX_AGENTS), help="C (default: round(0.25 N))")
+    g.add_argument("--capacity-ratio", type=float_arg(0.0, 1.0, open_lo=True, open_hi=True),
+                   help="alpha with C = round(alpha N)")
+    g.add_argument("--erasure", type=float_arg(0.0, 1.0, open_hi=True), default=0.2, help="erasure probability p")
 
 
 def check_network_flags(p: argparse.ArgumentParser, args, default_ratio: float | None = None) -> None:
@@ -109,14 +166,54 @@ def check_network_flags(p: argparse.ArgumentParser, args, default_ratio: float |
         p.error("give --capacity or --capacity-ratio, not both")
     if default_ratio is not None and args.capacity is None and args.capacity_ratio is None:
         args.capacity_ratio = default_ratio
-    if args.erasure >= 1.0:
-        p.error(f"--erasure must be in [0, 1), got {args.erasure}")
 
 
 def network_from_args(args, n_agents: int | None = None) -> Network:
     return make_network(n_agents=args.n_agents if n_agents is None else n_agents,
                         capacity=args.capacity, capacity_ratio=args.capacity_ratio,
                         erasure_prob=args.erasure, preset=args.preset)
+
+
+def check_seed_range(first: int, count: int, first_flag: str, count_flag: str, maximum: int = SEED_MAX) -> None:
+    """ValueError unless the seeds first .. first + count - 1 are all <= maximum."""
+    if first + count - 1 > maximum:
+        raise ValueError(f"{first_flag} {first} with {count_flag} {count} runs past the largest seed "
+                         f"{_show(maximum)}")
+
+
+def _check_writable(folder: str, flag: str, path: str) -> None:
+    """Create and remove a file in ``folder``: the one test that permissions, read-only mounts and
+    the superuser all answer truthfully."""
+    try:
+        fd, probe = tempfile.mkstemp(dir=folder, prefix=".matbp-probe-")
+    except OSError as exc:
+        raise ValueError(f"{flag} {path}: cannot write in {folder} ({exc.strerror or exc})") from None
+    os.close(fd)
+    os.remove(probe)
+
+
+def check_output_file(path: str, flag: str) -> None:
+    """ValueError unless a file can be written at ``path``: its directory exists and takes files."""
+    if not path.strip():
+        raise ValueError(f"{flag} needs a file name, got {path!r}")
+    if os.path.isdir(path):
+        raise ValueError(f"{flag} {path}: is a directory, not a file")
+    folder = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(folder):
+        raise ValueError(f"{flag} {path}: no directory {folder}")
+    _check_writable(folder, flag, path)
+
+
+def check_output_dir(path: str, flag: str) -> None:
+    """ValueError unless ``path`` is, or can be made, a directory that takes files (nothing is created)."""
+    if not path.strip():
+        raise ValueError(f"{flag} needs a directory name, got {path!r}")
+    folder = os.path.abspath(path)
+    while not os.path.exists(folder):
+        folder = os.path.dirname(folder)
+    if not os.path.isdir(folder):
+        raise ValueError(f"{flag} {path}: {folder} is a file, not a directory")
+    _check_writable(folder, flag, path)
 
 
 def require_modules(p: argparse.ArgumentParser, modules, install: str = TRAIN_INSTALL) -> None:

@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
+import math
+import os
 import sys
 from typing import Sequence
 
 import numpy as np
 
-from matbp_envs.cli.args import (Parser, add_network_flags, float_arg, int_arg, int_list_arg,
-                                  network_from_args)
+from matbp_envs.cli.args import (MAX_AGENT_RUNS, MAX_AGENTS, MAX_SEEDS, MAX_SLOTS, MAX_WORKERS, Parser,
+                                  add_network_flags, check_output_dir, check_output_file, check_seed_range,
+                                  float_arg, int_arg, int_list_arg, network_from_args, seed_arg)
 from matbp_envs.model import PRESETS
 
 __all__ = ["main"]
@@ -20,13 +24,37 @@ def _fmt(x: float | None, spec: str = ".4g") -> str:
     return "n/a" if x is None else format(x, spec)
 
 
+def _strict(value):
+    """``value`` with every NaN or infinity (undefined: a slope through one N, a type with no
+    agent) as None, so that the JSON printed is JSON."""
+    if isinstance(value, dict):
+        return {k: _strict(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def _print_json(data: dict) -> None:
+    print(json.dumps(_strict(data), allow_nan=False))
+
+
 def _write_csv(path: str, rows: list[dict]) -> None:
+    """Write ``rows`` to ``path`` whole or not at all (a temporary file, then a rename)."""
     import csv
 
-    with open(path, "w", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-        writer.writeheader()
-        writer.writerows(rows)
+    folder, name = os.path.split(os.path.abspath(path))
+    tmp = os.path.join(folder, f".{name}.{os.getpid()}.tmp")   # open() gives it the usual permissions
+    try:
+        with open(tmp, "w", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
+            writer.writeheader()
+            writer.writerows(rows)
+        os.replace(tmp, path)
+    except BaseException:
+        os.remove(tmp)
+        raise
 
 
 def _cmd_bound(args) -> int:
@@ -35,12 +63,12 @@ def _cmd_bound(args) -> int:
     net = network_from_args(args)
     sol = relaxed_solution(net)
     if args.json:
-        print(json.dumps({
+        _print_json({
             "network": net.describe(), "lower_bound": sol.lower_bound, "multiplier": sol.multiplier,
             "types": [{"type": t.label, "agents": int(c), "threshold": int(k), "boundary_prob": float(e),
                        "attempt_rate": float(r), "relaxed_cost": float(j)}
                       for t, c, k, e, r, j in zip(net.types, net.counts, sol.thresholds,
-                                                  sol.boundary_prob, sol.attempt_rates, sol.type_costs)]}))
+                                                  sol.boundary_prob, sol.attempt_rates, sol.type_costs)]})
         return 0
     print(net.describe())
     print(f"lower bound LB = {sol.lower_bound:.6g} (cost per agent and slot), lambda* = {sol.multiplier:.6g}")
@@ -68,9 +96,9 @@ def _cmd_evaluate_scheduling(args) -> int:
                               for r in (row.runs for row in rows)
                               for s, c, a in zip(r.seeds, r.mean_cost, r.attempts_per_slot)])
     if args.json:
-        print(json.dumps({"network": net.describe(), "lower_bound": bound,
+        _print_json({"network": net.describe(), "lower_bound": bound,
                           "seeds": args.seeds, "horizon": args.horizon, "burn_in": args.burn_in,
-                          "results": [r.as_dict() for r in rows]}))
+                          "results": [r.as_dict() for r in rows]})
         return 0
     print(f"{net.describe()}; {args.seeds} seeds x {args.horizon} slots after {args.burn_in} burn-in")
     print(f"lower bound LB = {bound:.5g}")
@@ -114,8 +142,8 @@ def _cmd_evaluate_consensus(args) -> int:
                               for s, c in zip(seeds, result.run_costs)])
     notes = [str(w.message) for w in caught if issubclass(w.category, AssumptionWarning)]
     if args.json:
-        print(json.dumps({"network": net.describe(), "runs": args.seeds, "horizon": args.horizon,
-                          "burn_in": args.burn_in, "warnings": notes, "results": [result.as_dict()]}))
+        _print_json({"network": net.describe(), "runs": args.seeds, "horizon": args.horizon,
+                          "burn_in": args.burn_in, "warnings": notes, "results": [result.as_dict()]})
         return 0
     c = result.cost
     print(f"{net.describe()}; {args.seeds} runs x {args.horizon} slots; scheduler {result.scheduler}, "
@@ -128,10 +156,29 @@ def _cmd_evaluate_consensus(args) -> int:
     return 0
 
 
-def _cmd_evaluate(args) -> int:
-    horizon, burn_in = (2000, 200) if args.env == "scheduling" else (500, 0)
+EVALUATE_BUDGET = {"scheduling": (2000, 200), "consensus": (500, 0)}  # default horizon, burn-in
+
+
+def _check_evaluate(args) -> None:
+    horizon, burn_in = EVALUATE_BUDGET[args.env]
     args.horizon = horizon if args.horizon is None else args.horizon
     args.burn_in = burn_in if args.burn_in is None else args.burn_in
+    if args.burn_in + args.horizon > MAX_SLOTS:
+        raise ValueError(f"--burn-in {args.burn_in} + --horizon {args.horizon} slots exceed the limit of "
+                         f"{MAX_SLOTS} slots per run")
+    check_seed_range(args.seed, args.seeds, "--seed", "--seeds")
+    if args.seeds * args.n_agents > MAX_AGENT_RUNS:
+        raise ValueError(f"--seeds {args.seeds} x --n-agents {args.n_agents} agent-runs exceed the limit of "
+                         f"{MAX_AGENT_RUNS} simulated at once")
+    sb3 = [f for f, v in (("--policies", args.policies), ("--scheduler", args.scheduler),
+                          ("--controller", args.controller)) if "sb3:" in v]
+    if sb3 and importlib.util.find_spec("stable_baselines3") is None:
+        raise ValueError(f"{sb3[0]} sb3:PATH needs stable-baselines3: pip install 'matbp-envs[train]'")
+    if args.csv is not None:
+        check_output_file(args.csv, "--csv")
+
+
+def _cmd_evaluate(args) -> int:
     if args.env == "scheduling":
         return _cmd_evaluate_scheduling(args)
     return _cmd_evaluate_consensus(args)
@@ -151,15 +198,24 @@ def _cmd_nash(args) -> int:
         else:
             res = exploitability(params, args.n_agents, horizon=args.horizon, information=args.information)
     if args.json:
-        print(json.dumps({"n_agents": list(res.n_agents), "types": list(res.type_labels),
+        _print_json({"n_agents": list(res.n_agents), "types": list(res.type_labels),
                           "epsilon": res.epsilon.tolist(), "cost_mfe": res.cost_mfe.tolist(),
                           "slopes": res.slopes.tolist(), "slope_max": res.slope_max,
-                          "information": res.information, "horizon": res.horizon}))
+                          "information": res.information, "horizon": res.horizon})
         return 0
     print(res.table())
+    if not math.isfinite(res.slope_max):
+        print("no decay slope: it needs two or more N's with a positive exploitability")
+        return 0
     verdict = "faster than" if res.slope_max < -0.5 else "no faster than"
     print(f"measured decay ~ N^{res.slope_max:.2f}: {verdict} the paper's O(1/sqrt(min N_phi)) bound")
     return 0
+
+
+def _check_reproduce(args) -> None:
+    check_output_dir(args.out, "--out")
+    if args.backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise ValueError("--backend ray needs ray: pip install 'matbp-envs[ray]'")
 
 
 def _cmd_reproduce(args) -> int:
@@ -190,25 +246,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--x0-std", help="consensus: initial std, one value or one per type")
     p.add_argument("--policies", default="matbp,matbp-wc,whittle,greedy-age,greedy-cost,round-robin,random,relaxed",
                    help="comma-separated scheduler names, or sb3:PATH")
-    p.add_argument("--seeds", "--runs", dest="seeds", type=int_arg(1), default=10,
+    p.add_argument("--seeds", "--runs", dest="seeds", type=int_arg(1, MAX_SEEDS), default=10,
                    help="independent runs")
-    p.add_argument("--seed", type=int_arg(0), default=0, help="first seed")
-    p.add_argument("--horizon", type=int_arg(1),
+    p.add_argument("--seed", type=seed_arg(), default=0, help="first seed")
+    p.add_argument("--horizon", type=int_arg(1, MAX_SLOTS),
                    help="slots averaged per run (default: scheduling 2000, consensus 500)")
-    p.add_argument("--burn-in", type=int_arg(0),
+    p.add_argument("--burn-in", type=int_arg(0, MAX_SLOTS),
                    help="slots discarded first (default: scheduling 200, consensus 0)")
-    p.add_argument("--workers", type=int_arg(1), default=1, help="worker processes (joblib)")
+    p.add_argument("--workers", type=int_arg(1, MAX_WORKERS), default=1, help="worker processes (joblib)")
     p.add_argument("--csv", help="write one row per run to this CSV file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=_cmd_evaluate)
+    p.set_defaults(func=_cmd_evaluate, check=_check_evaluate)
 
     p = sub.add_parser("nash", help="exploitability (epsilon-Nash) of the MFE policy against N")
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="agent types")
-    p.add_argument("--n-agents", "--ns", dest="n_agents", type=int_list_arg(2), default=[9, 30, 90, 300, 900],
-                   help="comma-separated N's (C = round(alpha N) for each)")
-    p.add_argument("--capacity-ratio", type=float_arg(0.0, 1.0, open_lo=True), default=0.45, help="alpha")
-    p.add_argument("--erasure", type=float_arg(0.0, 1.0), default=0.2, help="erasure probability p")
-    p.add_argument("--horizon", type=int_arg(1), default=500, help="window T (full, decoder)")
+    p.add_argument("--n-agents", "--ns", dest="n_agents", type=int_list_arg(2, MAX_AGENTS, distinct=True),
+                   default=[9, 30, 90, 300, 900], help="comma-separated different N's (C = round(alpha N) for each)")
+    p.add_argument("--capacity-ratio", type=float_arg(0.0, 1.0, open_lo=True, open_hi=True), default=0.45,
+                   help="alpha")
+    p.add_argument("--erasure", type=float_arg(0.0, 1.0, open_hi=True), default=0.2, help="erasure probability p")
+    p.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), default=500, help="window T (full, decoder)")
     p.add_argument("--information", choices=("decoder", "full", "centralised"), default="decoder",
                    help="what a deviating agent sees: its decoder estimate and AoI; its own state; "
                         "or everybody's states (the paper's I^C; stationary fluctuation part)")
@@ -219,23 +276,50 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("name", help="fig1, fig2-capacity, fig2-erasure or all")
     p.add_argument("--out", default="out", help="output directory")
     p.add_argument("--quick", action="store_true", help="a small version in seconds")
-    p.add_argument("--seeds", type=int_arg(1), help="runs per point")
-    p.add_argument("--workers", type=int_arg(1), default=1, help="worker processes (joblib)")
+    p.add_argument("--seeds", type=int_arg(2, MAX_SEEDS), help="runs per point")
+    p.add_argument("--workers", type=int_arg(1, MAX_WORKERS), default=1, help="worker processes (joblib)")
     p.add_argument("--backend", default="loky", choices=("loky", "ray"),
                    help="joblib backend; ray needs the ray extra and a running or local cluster")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd_reproduce)
+    p.set_defaults(func=_cmd_reproduce, check=_check_reproduce)
     return parser
 
 
+def _one_line(exc: BaseException) -> str:
+    if isinstance(exc, MemoryError):
+        return "out of memory: try a smaller --n-agents, --seeds or --horizon"
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``matbp`` with ``argv`` (default: the command line); returns the exit status.
+
+    Failures are one line on stderr and status 2; the flags are checked before any work starts.
+    """
     parser = build_parser()
-    args = parser.parse_args(argv)
     try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:          # --help, or a bad flag already reported in one line
+        return exc.code if isinstance(exc.code, int) else 2
+    try:
+        if hasattr(args, "check"):
+            args.check(args)
         return args.func(args)
-    except (ValueError, TypeError) as exc:
-        print(f"matbp: error: {exc}", file=sys.stderr)
+    except (ValueError, TypeError, OSError, OverflowError, MemoryError, ImportError) as exc:
+        if isinstance(exc, BrokenPipeError):   # the reader went away (| head): nothing to report
+            _silence_stdout()
+            return 1
+        print(f"matbp: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+
+
+def _silence_stdout() -> None:
+    """Point stdout at /dev/null so that the interpreter's final flush does not fail again."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError, AttributeError):
+        pass
 
 
 if __name__ == "__main__":

@@ -257,8 +257,9 @@ class Exploitability:
             lines.append(f"{n:>6}  " + "  ".join(
                 f"{self.epsilon[i, j]:>14.4e}  {self.relative[i, j]:>9.2e}"
                 for j in range(len(self.type_labels))))
-        lines.append("slope  " + "  ".join(f"{s:>14.3f}  {'':>9}" for s in self.slopes)
-                     + f"   (max over types: {self.slope_max:.3f}; the paper's bound: -0.5)")
+        if len(self.n_agents) >= 2:  # a slope needs two N's
+            lines.append("slope  " + "  ".join(f"{s:>14.3f}  {'':>9}" for s in self.slopes)
+                         + f"   (max over types: {self.slope_max:.3f}; the paper's bound: -0.5)")
         return "\n".join(lines)
 
 
