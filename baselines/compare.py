@@ -37,7 +37,8 @@ import time
 import warnings
 from pathlib import Path
 
-from matbp_envs.cli.args import Parser, int_arg, require_modules
+from matbp_envs.cli.args import (MAX_SEEDS, MAX_SLOTS, TRAIN_SEED_MAX, Parser, check_output_dir, check_seed_range,
+                                  check_slots, int_arg, require_modules, seed_arg)
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEDULING_NS = (10, 50)
@@ -56,17 +57,18 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--load", metavar="DIR", help="load the RL agents from DIR/models instead of training")
     p.add_argument("--plot-only", action="store_true", help="redraw OUT/results.png from OUT/results.csv")
     p.add_argument("--quick", action="store_true", help="tiny budgets, few seeds, short horizons")
-    p.add_argument("--seeds", type=int_arg(2), help="evaluation runs per policy (default 10; quick 3)")
-    p.add_argument("--seed", type=int_arg(0), default=0, help="training seed")
-    p.add_argument("--eval-seed", type=int_arg(0), default=20_000, help="first evaluation seed")
+    p.add_argument("--seeds", type=int_arg(2, MAX_SEEDS), help="evaluation runs per policy (default 10; quick 3)")
+    p.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0, help="training seed")
+    p.add_argument("--eval-seed", type=seed_arg(), default=20_000, help="first evaluation seed")
     p.add_argument("--scheduling-timesteps", type=int_arg(1),
                    help="PPO env steps per scheduling network (default 1000000; quick 2048)")
     p.add_argument("--consensus-timesteps", type=int_arg(1),
                    help="PPO agent-steps on the consensus game (default 6000000; quick 51200)")
-    p.add_argument("--scheduling-horizon", type=int_arg(1),
+    p.add_argument("--scheduling-horizon", type=int_arg(1, MAX_SLOTS),
                    help="evaluation slots per run after the burn-in (default 2000; quick 300)")
-    p.add_argument("--scheduling-burn-in", type=int_arg(0), help="(default 200; quick 50)")
-    p.add_argument("--consensus-horizon", type=int_arg(1), help="evaluation slots per run (default 500; quick 100)")
+    p.add_argument("--scheduling-burn-in", type=int_arg(0, MAX_SLOTS), help="(default 200; quick 50)")
+    p.add_argument("--consensus-horizon", type=int_arg(1, MAX_SLOTS),
+                   help="evaluation slots per run (default 500; quick 100)")
     p.add_argument("--scheduling-args", default="",
                    help="extra flags for train/scheduling_ppo.py (one string, shell syntax)")
     p.add_argument("--consensus-args", default="",
@@ -92,6 +94,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("the PNG needs matplotlib (pip install 'matbp-envs[plot]') or pass --no-plot")
     if not args.plot_only:
         require_modules(p, ("stable_baselines3", "torch", "supersuit"))
+    try:
+        check_seed_range(args.eval_seed, args.seeds, "--eval-seed", "--seeds")
+        check_slots(args.scheduling_burn_in, args.scheduling_horizon, "--scheduling-burn-in", "--scheduling-horizon")
+        check_output_dir(args.out, "--out")
+    except ValueError as exc:
+        p.error(str(exc))
     return args
 
 

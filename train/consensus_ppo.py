@@ -29,8 +29,10 @@ import json
 import sys
 import time
 
-from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags, float_arg, float_list_arg, int_arg,
-                                  int_list_arg, network_from_args, optional_arg, require_modules)
+from matbp_envs.cli.args import (MAX_SLOTS, TRAIN_SEED_MAX, Parser, add_network_flags, check_network_flags,
+                                  check_output_dir, check_output_file, check_seed_range, check_slots, float_arg,
+                                  float_list_arg, int_arg, int_list_arg, network_from_args, optional_arg,
+                                  require_modules, seed_arg)
 
 
 def parse_args(argv=None):
@@ -46,10 +48,10 @@ def parse_args(argv=None):
     g.add_argument("--scheduler", default="matbp", help="the BS's reference scheduler")
 
     g = p.add_argument_group("training")
-    g.add_argument("--horizon", type=int_arg(1), default=50,
+    g.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), default=50,
                    help="slots per training episode (short episodes bound the early run-aways of the "
                         "unstable type; the value is bootstrapped at the time limit)")
-    g.add_argument("--seed", type=int_arg(0), default=0, help="seed of the policy and the training envs")
+    g.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0, help="seed of the policy and the training envs")
     g.add_argument("--total-timesteps", type=int_arg(1), default=6_000_000,
                    help="agent-steps (all agents of all env copies)")
     g.add_argument("--num-vec-envs", type=int_arg(1), default=4, help="copies of the game stepped together")
@@ -102,9 +104,9 @@ def parse_args(argv=None):
 
     g = p.add_argument_group("final evaluation (batched core, common random numbers)")
     g.add_argument("--eval-seeds", type=int_arg(0), default=16, help="independent runs (0: no evaluation)")
-    g.add_argument("--eval-seed", type=int_arg(0), default=10_000, help="first evaluation seed")
-    g.add_argument("--eval-horizon", type=int_arg(1), help="slots per run (default: --horizon)")
-    g.add_argument("--eval-burn-in", type=int_arg(0), default=0, help="slots discarded first")
+    g.add_argument("--eval-seed", type=seed_arg(), default=10_000, help="first evaluation seed")
+    g.add_argument("--eval-horizon", type=int_arg(1, MAX_SLOTS), help="slots per run (default: --horizon)")
+    g.add_argument("--eval-burn-in", type=int_arg(0, MAX_SLOTS), default=0, help="slots discarded first")
     args = p.parse_args(argv)
 
     check_network_flags(p, args, default_ratio=0.45)
@@ -116,6 +118,12 @@ def parse_args(argv=None):
         args.eval_horizon = args.horizon
     try:
         network = network_from_args(args)
+        check_seed_range(args.eval_seed, max(args.eval_seeds, 1), "--eval-seed", "--eval-seeds")
+        check_slots(args.eval_burn_in, args.eval_horizon, "--eval-burn-in", "--eval-horizon")
+        check_output_file(args.out, "--out", make_dirs=True)   # before training, not after it
+        for flag in ("checkpoint_dir", "tensorboard"):
+            if getattr(args, flag):
+                check_output_dir(getattr(args, flag), "--" + flag.replace("_", "-"))
     except (ValueError, TypeError) as exc:
         p.error(str(exc))
     if len(args.action_scale) not in (1, network.n_types):

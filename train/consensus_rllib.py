@@ -35,8 +35,9 @@ import time
 
 import numpy as np
 
-from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags, float_arg, float_list_arg, int_arg,
-                                  optional_arg, require_modules)
+from matbp_envs.cli.args import (MAX_SLOTS, TRAIN_SEED_MAX, Parser, add_network_flags, check_network_flags,
+                                  check_output_dir, float_arg, float_list_arg, int_arg, optional_arg,
+                                  require_modules, seed_arg)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -49,7 +50,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     add_network_flags(p, n_agents=100)
     g = p.add_argument_group("game")
     g.add_argument("--scheduler", default="matbp", help="the BS's reference scheduler")
-    g.add_argument("--horizon", type=int_arg(1), default=100, help="slots per episode")
+    g.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), default=100, help="slots per episode")
 
     g = p.add_argument_group("normalisation (matbp_envs.envs.consensus_wrappers)")
     g.add_argument("--action-scale", type=float_list_arg(0.0, open_lo=True), default=[100.0], help="U = a x scale")
@@ -70,7 +71,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--num-epochs", type=int_arg(1), default=5)
     g.add_argument("--lr", type=float_arg(0.0, open_lo=True), default=3e-4)
     g.add_argument("--gamma", type=float_arg(0.0, 1.0), default=0.99)
-    g.add_argument("--seed", type=int_arg(0), default=0)
+    g.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0)
     g.add_argument("--address", help="Ray cluster address (auto, HOST:PORT or ray://HOST:10001); "
                                      "default: start Ray locally")
     g.add_argument("--num-cpus", type=int_arg(1), help="CPUs of a local Ray (default: all)")
@@ -87,6 +88,8 @@ def parse_args(argv=None) -> argparse.Namespace:
         from matbp_envs.integrations.rllib import make_parallel_env
 
         make_parallel_env(env_config(args))
+        if args.checkpoint_dir:
+            check_output_dir(args.checkpoint_dir, "--checkpoint-dir")
     except (ValueError, TypeError) as exc:
         p.error(str(exc))
     return args

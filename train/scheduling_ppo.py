@@ -19,8 +19,9 @@ import json
 import sys
 import time
 
-from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags, float_arg, int_arg, int_list_arg,
-                                  network_from_args, optional_arg, require_modules)
+from matbp_envs.cli.args import (MAX_SLOTS, TRAIN_SEED_MAX, Parser, add_network_flags, check_network_flags,
+                                  check_output_dir, check_output_file, check_seed_range, check_slots, float_arg,
+                                  int_arg, int_list_arg, network_from_args, optional_arg, require_modules, seed_arg)
 
 
 def parse_args(argv=None):
@@ -32,10 +33,10 @@ def parse_args(argv=None):
     add_network_flags(p, n_agents=10)
 
     g = p.add_argument_group("training")
-    g.add_argument("--seed", type=int_arg(0), default=0, help="seed of the policy and the training envs")
+    g.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0, help="seed of the policy and the training envs")
     g.add_argument("--total-timesteps", type=int_arg(1), default=1_000_000, help="env steps (all sub-envs)")
     g.add_argument("--num-envs", type=int_arg(1), default=16, help="sub-envs of the vector env")
-    g.add_argument("--horizon", type=int_arg(1), default=512, help="slots per training episode")
+    g.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), default=512, help="slots per training episode")
     g.add_argument("--n-steps", type=int_arg(1), default=256, help="rollout length per sub-env")
     g.add_argument("--batch-size", type=int_arg(1), default=512, help="minibatch size")
     g.add_argument("--n-epochs", type=int_arg(1), default=10)
@@ -67,9 +68,9 @@ def parse_args(argv=None):
 
     g = p.add_argument_group("final evaluation (batched core, common random numbers)")
     g.add_argument("--eval-seeds", type=int_arg(1), default=8, help="independent runs")
-    g.add_argument("--eval-seed", type=int_arg(0), default=10_000, help="first evaluation seed")
-    g.add_argument("--eval-horizon", type=int_arg(1), default=2000, help="slots averaged per run")
-    g.add_argument("--eval-burn-in", type=int_arg(0), default=200, help="slots discarded first")
+    g.add_argument("--eval-seed", type=seed_arg(), default=10_000, help="first evaluation seed")
+    g.add_argument("--eval-horizon", type=int_arg(1, MAX_SLOTS), default=2000, help="slots averaged per run")
+    g.add_argument("--eval-burn-in", type=int_arg(0, MAX_SLOTS), default=200, help="slots discarded first")
     g.add_argument("--eval-policies", default="greedy-age,greedy-cost,matbp,whittle",
                    help="reference schedulers evaluated beside the policy ('' for none)")
     args = p.parse_args(argv)
@@ -84,6 +85,12 @@ def parse_args(argv=None):
     try:
         network = network_from_args(args)
         network.check_relaxed_finite()
+        check_seed_range(args.eval_seed, args.eval_seeds, "--eval-seed", "--eval-seeds")
+        check_slots(args.eval_burn_in, args.eval_horizon, "--eval-burn-in", "--eval-horizon")
+        check_output_file(args.out, "--out", make_dirs=True)   # before training, not after it
+        for flag in ("checkpoint_dir", "tensorboard"):
+            if getattr(args, flag):
+                check_output_dir(getattr(args, flag), "--" + flag.replace("_", "-"))
     except (ValueError, TypeError) as exc:
         p.error(str(exc))
     args.eval_policies = [s.strip() for s in args.eval_policies.split(",") if s.strip()]

@@ -17,7 +17,7 @@ from matbp_envs.model import PRESETS, Network, make_network
 
 __all__ = ["Parser", "int_arg", "float_arg", "int_list_arg", "float_list_arg", "optional_arg",
            "add_network_flags", "check_network_flags", "network_from_args", "require_modules", "TRAIN_INSTALL",
-           "seed_arg", "check_seed_range", "check_output_file", "check_output_dir", "MAX_AGENTS", "MAX_SEEDS",
+           "seed_arg", "check_seed_range", "check_slots", "check_output_file", "check_output_dir", "MAX_AGENTS", "MAX_SEEDS",
            "MAX_SLOTS", "MAX_AGENT_RUNS", "MAX_WORKERS", "SEED_MAX", "TRAIN_SEED_MAX"]
 
 TRAIN_INSTALL = "pip install torch==2.13.0 && pip install 'matbp-envs[train]'"
@@ -181,6 +181,13 @@ def check_seed_range(first: int, count: int, first_flag: str, count_flag: str, m
                          f"{_show(maximum)}")
 
 
+def check_slots(burn_in: int, horizon: int, burn_in_flag: str = "--burn-in", horizon_flag: str = "--horizon") -> None:
+    """ValueError unless burn-in + horizon slots of one run are within MAX_SLOTS."""
+    if burn_in + horizon > MAX_SLOTS:
+        raise ValueError(f"{burn_in_flag} {burn_in} + {horizon_flag} {horizon} slots exceed the limit of "
+                         f"{MAX_SLOTS} slots per run")
+
+
 def _check_writable(folder: str, flag: str, path: str) -> None:
     """Create and remove a file in ``folder``: the one test that permissions, read-only mounts and
     the superuser all answer truthfully."""
@@ -192,28 +199,33 @@ def _check_writable(folder: str, flag: str, path: str) -> None:
     os.remove(probe)
 
 
-def check_output_file(path: str, flag: str) -> None:
-    """ValueError unless a file can be written at ``path``: its directory exists and takes files."""
+def check_output_file(path: str, flag: str, make_dirs: bool = False) -> None:
+    """ValueError unless a file can be written at ``path``: its directory exists (or, with
+    ``make_dirs``, can be made) and takes files. Nothing is left behind."""
     if not path.strip():
         raise ValueError(f"{flag} needs a file name, got {path!r}")
     if os.path.isdir(path):
         raise ValueError(f"{flag} {path}: is a directory, not a file")
     folder = os.path.dirname(os.path.abspath(path))
+    if make_dirs:
+        check_output_dir(folder, flag, shown=path)
+        return
     if not os.path.isdir(folder):
         raise ValueError(f"{flag} {path}: no directory {folder}")
     _check_writable(folder, flag, path)
 
 
-def check_output_dir(path: str, flag: str) -> None:
+def check_output_dir(path: str, flag: str, shown: str | None = None) -> None:
     """ValueError unless ``path`` is, or can be made, a directory that takes files (nothing is created)."""
+    shown = path if shown is None else shown
     if not path.strip():
         raise ValueError(f"{flag} needs a directory name, got {path!r}")
     folder = os.path.abspath(path)
     while not os.path.exists(folder):
         folder = os.path.dirname(folder)
     if not os.path.isdir(folder):
-        raise ValueError(f"{flag} {path}: {folder} is a file, not a directory")
-    _check_writable(folder, flag, path)
+        raise ValueError(f"{flag} {shown}: {folder} is a file, not a directory")
+    _check_writable(folder, flag, shown)
 
 
 def require_modules(p: argparse.ArgumentParser, modules, install: str = TRAIN_INSTALL) -> None:

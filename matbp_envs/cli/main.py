@@ -14,7 +14,7 @@ import numpy as np
 
 from matbp_envs.cli.args import (MAX_AGENT_RUNS, MAX_AGENTS, MAX_SEEDS, MAX_SLOTS, MAX_WORKERS, Parser,
                                   add_network_flags, check_output_dir, check_output_file, check_seed_range,
-                                  float_arg, int_arg, int_list_arg, network_from_args, seed_arg)
+                                  check_slots, float_arg, int_arg, int_list_arg, network_from_args, seed_arg)
 from matbp_envs.model import PRESETS
 
 __all__ = ["main"]
@@ -53,7 +53,8 @@ def _write_csv(path: str, rows: list[dict]) -> None:
             writer.writerows(rows)
         os.replace(tmp, path)
     except BaseException:
-        os.remove(tmp)
+        if os.path.exists(tmp):
+            os.remove(tmp)
         raise
 
 
@@ -163,9 +164,7 @@ def _check_evaluate(args) -> None:
     horizon, burn_in = EVALUATE_BUDGET[args.env]
     args.horizon = horizon if args.horizon is None else args.horizon
     args.burn_in = burn_in if args.burn_in is None else args.burn_in
-    if args.burn_in + args.horizon > MAX_SLOTS:
-        raise ValueError(f"--burn-in {args.burn_in} + --horizon {args.horizon} slots exceed the limit of "
-                         f"{MAX_SLOTS} slots per run")
+    check_slots(args.burn_in, args.horizon)
     check_seed_range(args.seed, args.seeds, "--seed", "--seeds")
     if args.seeds * args.n_agents > MAX_AGENT_RUNS:
         raise ValueError(f"--seeds {args.seeds} x --n-agents {args.n_agents} agent-runs exceed the limit of "
