@@ -92,14 +92,14 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error(f"--load {args.load}: no models/ directory there")
     if not args.no_plot and importlib.util.find_spec("matplotlib") is None:
         p.error("the PNG needs matplotlib (pip install 'matbp-envs[plot]') or pass --no-plot")
-    if not args.plot_only:
-        require_modules(p, ("stable_baselines3", "torch", "supersuit"))
     try:
         check_seed_range(args.eval_seed, args.seeds, "--eval-seed", "--seeds")
         check_slots(args.scheduling_burn_in, args.scheduling_horizon, "--scheduling-burn-in", "--scheduling-horizon")
         check_output_dir(args.out, "--out")
     except ValueError as exc:
         p.error(str(exc))
+    if not args.plot_only:
+        require_modules(p, ("stable_baselines3", "torch", "supersuit"))
     return args
 
 

@@ -78,7 +78,6 @@ def parse_args(argv=None):
     check_network_flags(p, args)
     if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
         p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
-    require_modules(p, ("stable_baselines3", "torch"))
     if args.batch_size > args.n_steps * args.num_envs:
         p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_envs = "
                 f"{args.n_steps * args.num_envs}")
@@ -101,6 +100,7 @@ def parse_args(argv=None):
             as_scheduler(name, network)
     except (ValueError, TypeError) as exc:
         p.error(f"--eval-policies: {exc}")
+    require_modules(p, ("stable_baselines3", "torch"))
     return args, network
 
 
