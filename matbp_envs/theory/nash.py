@@ -112,19 +112,21 @@ def relaxed_delivery_moments(agent_type: AgentType, p: float, kappa: int, eta: f
     E = np.empty((horizon + 1, n, n))
     ever = np.zeros(M + 1)      # P(tau_k = t, some delivery before slot k)
     never = 1.0                 # P(no delivery before slot k); then tau_k = k
-    C0 = S0.copy()              # Cov of X_k - x0 propagated: A^k S0 A^k^T + P(k)
+    # never * C0, C0 = Cov of X_k - x0 propagated (A^k S0 A^k^T + P(k)): the product, as C0 alone
+    # overflows for rho(A) > 1 on long horizons (and 0 * inf is NaN) while never * C0 -> 0
+    nC0 = S0.copy()
     for k in range(horizon + 1):
         s_never = succ[min(k, M)]
-        D[k] = np.einsum("t,tij->ij", ever * succ, P[1:M + 2]) + never * s_never * C0
-        E[k] = np.einsum("t,tij->ij", ever * (1.0 - succ), P[1:M + 2]) + never * (1 - s_never) * C0
+        D[k] = np.einsum("t,tij->ij", ever * succ, P[1:M + 2]) + s_never * nC0
+        E[k] = np.einsum("t,tij->ij", ever * (1.0 - succ), P[1:M + 2]) + (1 - s_never) * nC0
         new = np.zeros(M + 1)
         new[0] = (ever * succ).sum() + never * s_never
         stay = ever * (1.0 - succ)
         new[1:] = stay[:-1]
         new[M] += stay[M]
         ever = new
+        nC0 = (1.0 - s_never) * (A @ nC0 @ A.T + never * agent_type.C_W)
         never *= 1.0 - s_never
-        C0 = A @ C0 @ A.T + agent_type.C_W
     return DeliveryMoments(D=D, E=E)
 
 

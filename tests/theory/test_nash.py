@@ -149,6 +149,28 @@ def test_full_information_moments_are_the_p0_always_attempt_chain():
     np.testing.assert_allclose(a.E, b.E, atol=1e-12)
 
 
+def test_relaxed_moments_on_a_long_horizon_reach_the_stationary_renewal_values():
+    """A = 1.15: A^k overflows past k ~ 2540, but a never-delivered agent is then long gone.
+
+    Stationary, the age is a renewal chain: pi(t) ~ prod_{s<t} (1 - succ(s)), and the innovation
+    covariance is D = sum_t pi(t) succ(t) P(t+1), E = sum_t pi(t) (1 - succ(t)) P(t+1), with the
+    scalar P(a) = C_W sum_{l<a} A^(2l). Terms decay like (p A^2)^t = 0.26^t: 400 ages suffice.
+    """
+    t = paper_types()[2]
+    p, kappa, eta, T = 0.2, 3, 0.4, 4000
+    mom = relaxed_delivery_moments(t, p, kappa, eta, T)
+    assert np.all(np.isfinite(mom.D)) and np.all(np.isfinite(mom.E))
+    a, cw = float(t.A[0, 0]), float(t.C_W[0, 0])
+    ages = np.arange(400)
+    succ = np.where(ages > kappa, 1 - p, np.where(ages == kappa, eta * (1 - p), 0.0))
+    pi = np.concatenate(([1.0], np.cumprod(1 - succ)[:-1]))
+    pi /= pi.sum()
+    P_next = cw * np.array([sum(a ** (2 * l) for l in range(k + 1)) for k in ages])
+    # the chain forgets its start geometrically: by slot 4000 only rounding is left
+    assert mom.D[T, 0, 0] == pytest.approx((pi * succ * P_next).sum(), rel=1e-10)
+    assert mom.E[T, 0, 0] == pytest.approx((pi * (1 - succ) * P_next).sum(), rel=1e-10)
+
+
 def _simulate_relaxed_ages(net, T, R, seed):
     """Post-delivery ages tau_{k+1} (R, N, T+1) under the relaxed policy, own implementation."""
     sol = relaxed_solution(net)
