@@ -303,7 +303,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         if hasattr(args, "check"):
             args.check(args)
-        return args.func(args)
+        code = args.func(args)
+        sys.stdout.flush()              # a closed pipe fails here, inside the handler below
+        return code
     except (ValueError, TypeError, OSError, OverflowError, MemoryError, ImportError) as exc:
         if isinstance(exc, BrokenPipeError):   # the reader went away (| head): nothing to report
             _silence_stdout()

@@ -323,3 +323,25 @@ def test_script_argument_errors_are_one_line(path, argv, pattern, tmp_path, caps
     err = capsys.readouterr().err
     assert exc.value.code == 2 and len(err.splitlines()) == 1 and pattern in err, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+# ---------------------------------------------------------------------------------------------
+# the reader going away, and help
+
+
+@pytest.mark.parametrize("argv", [["bound", "--json"], ["nash", "--n-agents", "9,30", "--horizon", "30"]])
+def test_a_closed_pipe_is_no_traceback(argv):
+    import subprocess
+    import sys
+
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    proc = subprocess.Popen([sys.executable, "-m", "matbp_envs.cli", *argv], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, env=env, cwd=ROOT)
+    proc.stdout.close()                 # as `| head` does once it has its lines
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 1 and err == ""
+
+
+def test_help_returns_status_0():
+    code, out, err = run(["nash", "--help"])
+    assert code == 0 and "--n-agents" in out and err == ""
