@@ -231,9 +231,8 @@ def test_rl_tables_are_those_of_the_committed_baselines():
 
 def _help_flags(command: str) -> set[str]:
     out = io.StringIO()
-    with contextlib.redirect_stdout(out), pytest.raises(SystemExit) as exit_:
-        matbp_main([command, "--help"])
-    assert exit_.value.code == 0
+    with contextlib.redirect_stdout(out):
+        assert matbp_main([command, "--help"]) == 0
     return set(re.findall(r"(?<![\w-])--[a-z][a-z0-9-]*", out.getvalue())) - {"--help"}
 
 
