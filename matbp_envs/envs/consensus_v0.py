@@ -85,9 +85,9 @@ class ConsensusEnv(ParallelEnv):
 
     The AoI is tau_{k+1} of the scheduling MDP: slots since the decoder last received X, so
     w(AoI) is the variance of X_k - Z_k; it saturates at `max_age`. Z is clipped *in the
-    observation only* to +-`z_max` (default 1e5; under the MFE controller the largest |Z| seen
-    was 40 at alpha = 0.45, p = 0.2 and 5e3 at alpha = 0.1, p = 0.6); the decoder itself is not
-    clipped. The types' matrices are in `env.network.types` (the one-hot says which applies).
+    observation only* to +-`z_max` (default 1e5, far above the |Z| the MFE controller reaches on
+    the paper's settings: docs/results.md, Action and observation bounds); the decoder itself is
+    not clipped. The types' matrices are in `env.network.types` (the one-hot says which applies).
 
     ## Action Space
 
@@ -96,14 +96,12 @@ class ConsensusEnv(ParallelEnv):
     leave the state unchanged.
 
     Default `u_max` = 1e4, chosen so that the box practically never binds for the MFE controller
-    (`matbp_envs.policies.controllers`, U = -K_1 Z - K_2 g) on the paper's settings, measured by
-    `benchmarks/bench_consensus.py`: at N = 900, alpha = 0.45, p = 0.2, T = 500 (100 runs) its
-    |U| has median 2.0, 99th percentile 25, 99.9th percentile 36 and maximum 100; at the harshest
-    point of the paper's Fig. 2 grid (alpha = 0.1, p = 0.6; 50 runs) the 99.9th percentile is 350
-    and the maximum 1.3e4 (one agent-slot in 10^7 above 1e4): the tail comes from the unstable
-    type (A = 1.15) meeting a long AoI. An RL agent needs an action rescaling wrapper anyway
-    (the typical |U| is ~2), which leaves the env's semantics alone; pass a smaller `u_max` to
-    restrict the agents.
+    (`matbp_envs.policies.controllers`, U = -K_1 Z - K_2 g) on the paper's settings: its |U| is
+    far below it, and only at the harshest points of the paper's Fig. 2 grid (small alpha, large
+    p), where the unstable type (A = 1.15) meets long AoIs, does its tail reach it
+    (docs/results.md, Action and observation bounds). An RL agent needs an action rescaling
+    wrapper anyway (the typical |U| is a few units), which leaves the env's semantics alone;
+    pass a smaller `u_max` to restrict the agents.
 
     ## Rewards
 

@@ -20,21 +20,21 @@ Observation (same shape as the env's, ``Box(low, high, (n + 2 + n_types,), float
 | n + 1       | k / horizon          | `"decay"`: exp(-k / time_scale); `"horizon"`: k / horizon; `"none"`: 0 | [0, 1] |
 | n + 2 + phi | one-hot type         | unchanged                                         | {0, 1}           |
 
-Defaults: ``z_scale`` = 10, ``z_clip`` = 10 (|Z| up to 100 is seen linearly; under the MFE
-controller at N = 100, alpha = 0.45, p = 0.2 the 99.9th percentile of |Z| is 16 and the maximum over
-10^6 agent-slots 34). The default time feature ``"decay"`` (``time_scale`` = 10 slots) does not
-depend on the episode length, so a policy trained on 50-slot episodes (the default of
-``train/consensus_ppo.py``) can be evaluated on 500 slots (the MFE's open-loop term K_2 g_{k+1} also decays within a few tens of slots); ``"horizon"``
-keeps the env's k / horizon.
+Defaults: ``z_scale`` = 10, ``z_clip`` = 10 (|Z| up to 100 is seen linearly, beyond what the MFE
+controller reaches at alpha = 0.45, p = 0.2: docs/results.md, Action and observation bounds). The
+default time feature ``"decay"`` (``time_scale`` = 10 slots) does not depend on the episode length,
+so a policy trained on 50-slot episodes (the default of ``train/consensus_ppo.py``) can be evaluated
+on 500 slots (the MFE's open-loop term K_2 g_{k+1} also decays within a few tens of slots);
+``"horizon"`` keeps the env's k / horizon.
 
 Action: the wrapped action space is ``Box(-1, 1, (m,), float32)``; the env receives
 ``U = clip(a, -1, 1) * action_scale[type]``. ``action_scale`` is one number (default 100) or one
-per type. **Why 100 and not 5 or 10**: the median |U| of the MFE controller is ~2, but the
-unstable type (A = 1.15, B = 0.127) needs |U| up to ~40 after a long AoI (99.9th percentile 41,
-max 85 at N = 100, alpha = 0.45, p = 0.2, 50 runs x 200 slots). Clipping the MFE controller's U
-to +-40 lets that type run away (mean cost ~5e8 instead of 136 over 100 runs x 200 slots), to +-60
-costs 0.002%; 100 leaves a margin. On harsher networks (small alpha, large p) use a larger scale or
-one scale per type.
+per type. **Why 100 and not 5 or 10**: the MFE controller's |U| is typically a few units, but the
+unstable type (A = 1.15, B = 0.127) needs a few tens after a long AoI: clipping the MFE
+controller's U just below what that type needs lets it run away, clipping a little above costs
+almost nothing, and 100 leaves a margin (the percentiles of |U| and the cost of clipping are in
+docs/results.md, Action and observation bounds). On harsher networks (small alpha, large p) use a
+larger scale or one scale per type.
 
 Reward (``reward_mode``), with cost = -reward the env's slot cost:
 
@@ -47,8 +47,8 @@ Reward (``reward_mode``), with cost = -reward the env's slot cost:
 g(x) = x up to ``knee`` and knee (1 + log(x / knee)) beyond (continuous, increasing). Dividing by
 a constant keeps the objective; the knee (default 100, i.e. slot costs above 1e4 with the default
 ``cost_scale`` = 100) only compresses the astronomically large costs of an early, destabilising
-policy (U = 0 lets the unstable type grow like 1.15^k); under the MFE controller (100 runs x 200
-slots) no agent's slot cost exceeded 1.7e4, and 99.9% of the unstable type's stayed below 3.9e3.
+policy (U = 0 lets the unstable type grow like 1.15^k); under the MFE controller slot costs seldom
+come near it (docs/results.md, Action and observation bounds).
 ``knee=None`` is the exact rescaled objective. The raw cost stays in ``info["cost"]``.
 
 SB3 bootstrapping: on the last step of an episode (truncation at the horizon) the wrapper sets

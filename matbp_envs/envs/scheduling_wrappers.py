@@ -1,12 +1,12 @@
 """Wrappers for RL on ``matbp/Scheduling-v0``: normalisation and binary requests, never a change of the env.
 
-AoI and slot costs span orders of magnitude (an agent of type A = 1.15 costs ~1 at tau = 0 and ~1e6
-at tau = 50; a random policy's slot cost reaches 1e5 x LB), which is poison for a neural network's
-inputs and for a value function's regression target. :class:`SchedulingNormalization` holds the
-transforms (pure functions of arrays, JSON-serialisable, so a loaded policy sees exactly the
-observations it was trained on); :class:`NormalizeScheduling` applies them to the single env and
-:class:`NormalizeSchedulingVector` to the native vector env (or any Gymnasium vector env of
-scheduling envs), including the ``final_obs`` of a same-step autoreset.
+AoI and slot costs span orders of magnitude (an agent of type A = 1.15 costs c(1) = 5 and c(50) =
+9.1e8; a random policy's slot cost climbs orders of magnitude above LB), which is poison for a
+neural network's inputs and for a value function's regression target.
+:class:`SchedulingNormalization` holds the transforms (pure functions of arrays, JSON-serialisable,
+so a loaded policy sees exactly the observations it was trained on); :class:`NormalizeScheduling`
+applies them to the single env and :class:`NormalizeSchedulingVector` to the native vector env (or
+any Gymnasium vector env of scheduling envs), including the ``final_obs`` of a same-step autoreset.
 :class:`MultiBinaryRequests` turns the action into 0/1 requests. The fields are named as in
 :class:`~matbp_envs.envs.consensus_wrappers.ConsensusNormalization`
 (:mod:`matbp_envs.envs.normalization`).
