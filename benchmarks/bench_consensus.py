@@ -117,6 +117,7 @@ def main(argv=None):
         ap.error("--runs and --slots must be >= 1")
     warnings.filterwarnings("ignore", message="The contraction condition")  # expected on the paper preset
 
+    print(f"numpy {np.__version__}; paper preset, N = 900, alpha = 0.45, p = 0.2, MFE controller")
     step = bench_env_step()
     one_run = 900 / best_yardstick(1, 300, 3)  # seconds per slot of one run
     yardstick.header("consensus_v0 step, N = 900, ms; yardstick: one slot of one run in the numpy loop")

@@ -71,8 +71,8 @@ def simulate(network, runs: int, slots: int, game: bool = False, seed: int = 0) 
 
 def header(title: str, label: str = "") -> None:
     """A table's title and column names: label, figure, yardstick, ratio (figure / yardstick)."""
-    print(f"\n{title}\n  {label:<30} {'figure':>10} | {'yardstick':>10} | ratio")
+    print(f"\n{title}\n  {label:<36} {'figure':>10} | {'yardstick':>10} | ratio")
 
 
 def row(label: str, figure: float, stick: float, fmt: str = ",.1f") -> None:
-    print(f"  {label:<30} {figure:>10{fmt}} | {stick:>10{fmt}} | {figure / stick:>6.3f}")
+    print(f"  {label:<36} {figure:>10{fmt}} | {stick:>10{fmt}} | {figure / stick:>6.3f}")
