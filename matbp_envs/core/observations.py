@@ -31,7 +31,11 @@ class SchedulingObservation:
 
     def __call__(self, age: np.ndarray) -> np.ndarray:
         age = np.asarray(age)
-        obs = np.broadcast_to(self.template, age.shape + self.template.shape[1:]).copy()
+        if age.ndim == 1:  # one env: a plain copy is several times cheaper than a broadcast
+            obs = self.template.copy()
+        else:
+            obs = np.empty(age.shape + self.template.shape[1:], dtype=np.float32)
+            obs[...] = self.template
         obs[..., 0] = age
         return obs
 
@@ -52,7 +56,11 @@ class ConsensusObservation:
 
     def __call__(self, z: np.ndarray, age: np.ndarray, k: int) -> np.ndarray:
         z, n = np.asarray(z), self.n
-        obs = np.broadcast_to(self.template, z.shape[:-1] + self.template.shape[1:]).copy()
+        if z.ndim == 2:
+            obs = self.template.copy()
+        else:
+            obs = np.empty(z.shape[:-1] + self.template.shape[1:], dtype=np.float32)
+            obs[...] = self.template
         np.clip(z, -self.z_max, self.z_max, out=obs[..., :n], casting="same_kind")
         obs[..., n] = age
         obs[..., n + 1] = k / self.horizon
