@@ -180,5 +180,5 @@ def test_read_artifact_rejects_bad_files(tmp_path):
     with pytest.raises(ValueError, match="not valid JSON"):
         read_artifact(path)
     side.write_text("[1, 2]")
-    with pytest.raises(ValueError, match="format"):
+    with pytest.raises(ValueError, match="holds a list, not an object"):
         read_artifact(path)

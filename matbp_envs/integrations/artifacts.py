@@ -21,21 +21,31 @@ training script: the network, the env and the normalisation it was trained behin
 | `"scheduling"` | `matbp/Scheduling-v0` | `horizon`, `max_age`           | `SchedulingNormalization` or null |
 | `"consensus"`  | `consensus_v0`        | `horizon`, `max_age`, `z_max`, `u_max`; optional `scheduler`, `z_prior` | `ConsensusNormalization` |
 
-:func:`write_artifact` writes the sidecar, :func:`read_artifact` reads and checks it, and
-:func:`make_env_from_artifact` rebuilds the (wrapped) training env.
+The sidecar also holds a ``fingerprint``: the SHA-256 of each of ``problem``, ``algorithm``,
+``env_id``, ``network``, ``env`` and ``normalization`` as written. Most edits of the normalisation
+(``age_mode`` log or linear, ``max_age``, the time and action scales) leave the model's observation
+space as it was, so no check of the zip alone could see them; the fingerprint does, and a sidecar
+edited by hand is refused instead of silently feeding the policy other inputs than in training.
+
+:func:`write_artifact` writes the sidecar, :func:`read_artifact` reads and checks it (keys,
+values, fingerprint), and :func:`make_env_from_artifact` rebuilds the (wrapped) training env.
+:mod:`matbp_envs.integrations.sb3_model` checks the zip against the sidecar and loads it.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from matbp_envs.model import AgentType, Network
+from matbp_envs.model import AgentType, Network, check_game_dims, check_int, check_real
 
-__all__ = ["ARTIFACT_FORMAT", "PROBLEMS", "write_artifact", "read_artifact", "make_env_from_artifact",
+__all__ = ["ARTIFACT_FORMAT", "PROBLEMS", "ALGORITHMS", "SIDECAR_KEYS", "FINGERPRINTED",
+           "write_artifact", "read_artifact", "check_sidecar", "fingerprint", "make_env_from_artifact",
            "network_to_dict", "network_from_dict", "same_network", "model_path", "sidecar_path",
            "package_versions", "sb3_algorithm", "trained_network"]
 
@@ -48,7 +58,16 @@ PROBLEMS = {
                   "--env consensus --controller sb3:{path}"),
 }
 
+# The stable-baselines3 algorithms for Box actions (both problems act in a Box); DQN needs Discrete.
+ALGORITHMS = ("A2C", "DDPG", "PPO", "SAC", "TD3")
+SIDECAR_KEYS = ("format", "problem", "algorithm", "env_id", "network", "env", "normalization",
+                "fingerprint")
+# The entries that decide what the policy sees and how it is loaded (not training, evaluation,
+# versions: those describe the run and are rewritten after the final evaluation).
+FINGERPRINTED = ("problem", "algorithm", "env_id", "network", "env", "normalization")
+
 _TYPE_FIELDS = ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov")
+_NETWORK_KEYS = ("types", "counts", "capacity", "erasure_prob")
 
 
 def network_to_dict(network: Network) -> dict[str, Any]:
@@ -108,23 +127,50 @@ def package_versions(modules=("stable_baselines3", "torch", "supersuit", "pettin
 
 
 def _check_problem(problem) -> str:
-    if problem not in PROBLEMS:
+    if not isinstance(problem, str) or problem not in PROBLEMS:
         raise ValueError(f"problem must be one of {sorted(PROBLEMS)}, got {problem!r}")
     return problem
 
 
-def _check_normalization(problem: str, normalization) -> None:
+def _check_algorithm(algorithm) -> str:
+    if not isinstance(algorithm, str) or algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm must be one of {list(ALGORITHMS)} (the stable-baselines3 "
+                         f"algorithms for Box actions), got {algorithm!r}")
+    return algorithm
+
+
+def _normalization_class(problem: str):
     from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
     from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
 
+    return SchedulingNormalization if problem == "scheduling" else ConsensusNormalization
+
+
+def _check_normalization(problem: str, normalization) -> None:
+    cls = _normalization_class(problem)
     if problem == "scheduling":
-        allowed, ok = "a SchedulingNormalization or None", normalization is None or isinstance(
-            normalization, SchedulingNormalization)
+        allowed, ok = f"a {cls.__name__} or None", normalization is None or isinstance(normalization, cls)
     else:
-        allowed, ok = "a ConsensusNormalization", isinstance(normalization, ConsensusNormalization)
+        allowed, ok = f"a {cls.__name__}", isinstance(normalization, cls)
     if not ok:
         raise TypeError(f"normalization of a {problem} artifact must be {allowed}, "
                         f"got {type(normalization).__name__}")
+
+
+def _jsonable(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    return str(value)
+
+
+def fingerprint(data: dict[str, Any]) -> dict[str, str]:
+    """The SHA-256 (hex) of each :data:`FINGERPRINTED` entry of a sidecar, over its canonical JSON
+    (sorted keys, no spaces): layout and key order do not count, any change of a value does."""
+    return {key: hashlib.sha256(json.dumps(data.get(key), sort_keys=True, separators=(",", ":"))
+                                .encode()).hexdigest()
+            for key in FINGERPRINTED}
 
 
 def write_artifact(path, problem: str, network: Network, env_config: dict[str, Any], normalization,
@@ -138,13 +184,17 @@ def write_artifact(path, problem: str, network: Network, env_config: dict[str, A
         env_config: the env's settings (the keys of the module's table; extra keys are kept).
         normalization: the wrapper's transforms the model was trained behind.
         training, evaluation: stored as given (JSON-able dicts), when not None.
-        algorithm: the stable-baselines3 class that loads the zip.
+        algorithm: the stable-baselines3 class that loads the zip, one of :data:`ALGORITHMS`.
 
-    The file is written atomically (a temporary file, then a rename); returns its path.
+    The sidecar gets the :func:`fingerprint` of what it holds and passes :func:`check_sidecar`
+    before it is written, atomically (a temporary file, then a rename); returns its path.
     """
     env_id, keys, _, _ = PROBLEMS[_check_problem(problem)]
+    _check_algorithm(algorithm)
     if not isinstance(network, Network):
         raise TypeError(f"network must be a Network, got {network!r}")
+    if not isinstance(env_config, dict):
+        raise TypeError(f"env_config must be a dict, got {type(env_config).__name__}")
     missing = [k for k in keys if k not in env_config]
     if missing:
         raise ValueError(f"env_config of a {problem} artifact lacks {missing} (needs {list(keys)})")
@@ -157,19 +207,130 @@ def write_artifact(path, problem: str, network: Network, env_config: dict[str, A
     if evaluation is not None:
         data["evaluation"] = evaluation
     data["versions"] = package_versions()
+    data = json.loads(json.dumps(data, default=_jsonable))  # fingerprint what the file will hold
+    data["fingerprint"] = fingerprint(data)
     side = sidecar_path(path)
+    check_sidecar(data, f"the sidecar {side} to write")
     side.parent.mkdir(parents=True, exist_ok=True)
     tmp = side.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=2, default=str) + "\n")
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
     tmp.replace(side)
     return side
 
 
+def _kind(value) -> str:
+    """What a parsed JSON value is, in JSON's words."""
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "a boolean"
+    for types, name in ((dict, "an object"), (list, "a list"), (str, "a string"), ((int, float), "a number")):
+        if isinstance(value, types):
+            return name
+    return type(value).__name__
+
+
+def _names(keys) -> str:
+    return ", ".join(repr(k) for k in keys)
+
+
+def _entry(label: str, where: str, value, keys: tuple[str, ...], owner: str):
+    """``value`` if it is a JSON object with every one of ``keys``, else a ValueError naming them."""
+    if not isinstance(value, dict):
+        raise ValueError(f"{label}: {where} must be a JSON object, got {_kind(value)}")
+    missing = [k for k in keys if k not in value]
+    if missing:
+        raise ValueError(f"{label}: {where} lacks the key{'s' * (len(missing) > 1)} {_names(missing)} "
+                         f"({owner} has {', '.join(keys)})")
+    return value
+
+
+def check_sidecar(data, label: str = "sidecar") -> None:
+    """Check a parsed sidecar; a ``ValueError`` of one line starting with ``label`` if it is not valid.
+
+    In this order: a JSON object of :data:`ARTIFACT_FORMAT`; every key of :data:`SIDECAR_KEYS`; a
+    known ``problem``, its ``env_id`` and an ``algorithm`` of :data:`ALGORITHMS`; the keys of
+    ``network`` (and of each type), of ``env`` (the problem's) and of ``normalization``; the
+    :func:`fingerprint`; then the values (the network and the normalisation are rebuilt; a consensus
+    normalisation must have the network's n, m and number of types).
+    """
+    if not isinstance(data, dict):
+        raise ValueError(f"{label} holds {_kind(data)}, not an object: it is not a {ARTIFACT_FORMAT} sidecar")
+    if "format" in data and data["format"] != ARTIFACT_FORMAT:
+        raise ValueError(f"{label} has format {data['format']!r}, expected {ARTIFACT_FORMAT!r}")
+    missing = [k for k in SIDECAR_KEYS if k not in data]
+    if missing:
+        raise ValueError(f"{label} lacks the key{'s' * (len(missing) > 1)} {_names(missing)} "
+                         f"(a {ARTIFACT_FORMAT} sidecar has {', '.join(SIDECAR_KEYS)})")
+    problem = data["problem"]
+    if not isinstance(problem, str) or problem not in PROBLEMS:
+        raise ValueError(f"{label} has problem {problem!r}, expected one of {sorted(PROBLEMS)}")
+    env_id, env_keys, _, _ = PROBLEMS[problem]
+    if data["env_id"] != env_id:
+        raise ValueError(f"{label} has env_id {data['env_id']!r}; a {problem} artifact has {env_id!r}")
+    if not isinstance(data["algorithm"], str) or data["algorithm"] not in ALGORITHMS:
+        raise ValueError(f"{label} names the algorithm {data['algorithm']!r}; the loaders take "
+                         f"{', '.join(ALGORITHMS)} (the stable-baselines3 algorithms for Box actions)")
+    network = _entry(label, "network", data["network"], _NETWORK_KEYS, "a network")
+    types = network["types"]
+    if not isinstance(types, list) or not types:
+        raise ValueError(f"{label}: network.types must be a non-empty list, got {_kind(types)}")
+    for i, t in enumerate(types):
+        _entry(label, f"network.types[{i}]", t, _TYPE_FIELDS + ("share", "name"), "a type")
+    env = _entry(label, "env", data["env"], env_keys, f"the env of a {problem} artifact")
+    norm_cls = _normalization_class(problem)
+    norm = data["normalization"]
+    if norm is None and problem == "consensus":
+        raise ValueError(f"{label}: normalization is null; a consensus artifact has a {norm_cls.__name__}")
+    if norm is not None:
+        _entry(label, "normalization", norm, tuple(f.name for f in dataclasses.fields(norm_cls)),
+               f"a {norm_cls.__name__}")
+    recorded = data["fingerprint"]
+    if not isinstance(recorded, dict):
+        raise ValueError(f"{label}: fingerprint must be an object of SHA-256 digests, got {_kind(recorded)}")
+    edited = [k for k, digest in fingerprint(data).items() if recorded.get(k) != digest]
+    if edited:
+        raise ValueError(f"{label}: {_names(edited)} no longer match{'es' * (len(edited) == 1)} the "
+                         "fingerprint written with the model (edited since?): the model would be evaluated "
+                         "with other settings than it was trained with; restore the sidecar or retrain")
+    _check_values(label, problem, network, env, norm_cls, norm)
+
+
+def _check_values(label: str, problem: str, network: dict, env: dict, norm_cls, norm) -> None:
+    try:
+        net = network_from_dict(network)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{label}: network: {exc}") from None
+    try:
+        check_int("env.horizon", env["horizon"], 1)
+        check_int("env.max_age", env["max_age"], 1)
+        if problem == "consensus":
+            for key in ("z_max", "u_max"):
+                check_real(f"env.{key}", env[key], 0.0, open_lo=True)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{label}: {exc}") from None
+    if norm is None:
+        return
+    try:
+        normalization = norm_cls.from_dict(norm)
+    except (ValueError, TypeError) as exc:
+        raise ValueError(f"{label}: normalization: {exc}") from None
+    if problem == "consensus":
+        try:
+            n, m = check_game_dims(net)
+        except ValueError as exc:
+            raise ValueError(f"{label}: network: {exc}") from None
+        got = (normalization.state_dim, normalization.control_dim, normalization.n_types)
+        if got != (n, m, net.n_types):
+            raise ValueError(f"{label}: the normalization is for (n, m, n_types) = {got}, the network "
+                             f"has {(n, m, net.n_types)}")
+
+
 def read_artifact(path, problem: str | None = None) -> dict[str, Any]:
-    """The sidecar of the model at ``path`` (with or without ``.zip``), checked.
+    """The sidecar of the model at ``path`` (with or without ``.zip``), checked by :func:`check_sidecar`.
 
     ``problem`` (``"scheduling"`` or ``"consensus"``), when given, must be the artifact's; every
-    failure is a one-line ``ValueError`` (for the CLI).
+    failure is a one-line ``ValueError`` naming the file (for the CLI).
     """
     if problem is not None:
         _check_problem(problem)
@@ -178,15 +339,13 @@ def read_artifact(path, problem: str | None = None) -> dict[str, Any]:
         raise ValueError(f"no sidecar {side} beside the model {model_path(path)} (the training scripts "
                          "write one; it describes the network, the env and the normalisation)")
     try:
-        data = json.loads(side.read_text())
+        data = json.loads(side.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
         raise ValueError(f"sidecar {side} is not valid JSON: {exc}") from None
-    if not isinstance(data, dict) or data.get("format") != ARTIFACT_FORMAT:
-        found = data.get("format") if isinstance(data, dict) else type(data).__name__
-        raise ValueError(f"sidecar {side} has format {found!r}, expected {ARTIFACT_FORMAT!r}")
-    found = data.get("problem")
-    if found not in PROBLEMS:
-        raise ValueError(f"sidecar {side} has problem {found!r}, expected one of {sorted(PROBLEMS)}")
+    except (OSError, UnicodeDecodeError, RecursionError) as exc:
+        raise ValueError(f"sidecar {side} cannot be read: {type(exc).__name__}: {exc}") from None
+    check_sidecar(data, f"sidecar {side}")
+    found = data["problem"]
     if problem is not None and found != problem:
         _, _, what, flag = PROBLEMS[found]
         raise ValueError(f"{model_path(path)} is a {what}, not a {PROBLEMS[problem][2]}; use "
@@ -250,13 +409,11 @@ def trained_network(meta: dict[str, Any], network: Network | None, what: str) ->
 
 
 def sb3_algorithm(name: str):
-    """The stable-baselines3 algorithm class named in a sidecar; ValueError if unavailable."""
+    """The stable-baselines3 class of an algorithm of :data:`ALGORITHMS`; ValueError if unavailable."""
+    _check_algorithm(name)
     try:
         import stable_baselines3
     except ImportError:
         raise ValueError("loading an sb3: model needs stable-baselines3: pip install torch==2.13.0 "
                          "&& pip install 'matbp-envs[train]' (torch first: see the README)") from None
-    cls = getattr(stable_baselines3, name, None)
-    if cls is None:
-        raise ValueError(f"unknown SB3 algorithm {name!r} in the sidecar")
-    return cls
+    return getattr(stable_baselines3, name)

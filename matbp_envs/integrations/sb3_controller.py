@@ -26,7 +26,8 @@ import numpy as np
 
 from matbp_envs.core.observations import ConsensusObservation
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
-from matbp_envs.integrations.artifacts import model_path, read_artifact, sb3_algorithm, trained_network
+from matbp_envs.integrations.artifacts import model_path, read_artifact, trained_network
+from matbp_envs.integrations.sb3_model import load_sb3_model
 from matbp_envs.model import Network
 
 __all__ = ["SB3Controller", "load_sb3_controller"]
@@ -123,6 +124,6 @@ def load_sb3_controller(path, network: Network | None = None, horizon: int | Non
         raise ValueError(f"no SB3 model at {zip_path}")
     meta = read_artifact(zip_path, "consensus")
     network = trained_network(meta, network, "controller")
-    model = sb3_algorithm(meta.get("algorithm", "PPO")).load(str(zip_path), device=device)
+    model = load_sb3_model(zip_path, meta, device)
     return SB3Controller(model, network, meta, horizon, name=f"sb3:{path}")
 

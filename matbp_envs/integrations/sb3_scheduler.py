@@ -16,7 +16,8 @@ import numpy as np
 
 from matbp_envs.core.observations import SchedulingObservation
 from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
-from matbp_envs.integrations.artifacts import model_path, read_artifact, sb3_algorithm, trained_network
+from matbp_envs.integrations.artifacts import model_path, read_artifact, trained_network
+from matbp_envs.integrations.sb3_model import load_sb3_model
 from matbp_envs.model import Network
 from matbp_envs.policies.schedulers import Scheduler
 
@@ -71,6 +72,6 @@ def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None
         raise ValueError(f"no SB3 model at {zip_path}")
     meta = read_artifact(zip_path, "scheduling")
     network = trained_network(meta, network, "policy")
-    model = sb3_algorithm(meta.get("algorithm", "PPO")).load(str(zip_path), device=device)
+    model = load_sb3_model(zip_path, meta, device)
     return SB3Scheduler(model, network, meta, max_age, name=f"sb3:{path}")
 
