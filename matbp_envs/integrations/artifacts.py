@@ -390,19 +390,21 @@ def make_env_from_artifact(path, num_envs: int | None = None, **overrides):
     return NormalizeScheduling(base, norm) if single else NormalizeSchedulingVector(base, norm)
 
 
-def trained_network(meta: dict[str, Any], network: Network | None, what: str) -> Network:
+def trained_network(meta: dict[str, Any], network: Network | None, what: str, path=None) -> Network:
     """The network to evaluate a loaded model on: the training one by default; another one must
-    have the same N and number of types (ValueError), and differs with a warning."""
+    have the same N and number of types (ValueError, naming the model at ``path`` if given), and
+    differs with a warning."""
     import warnings
 
     trained = meta["network"]
     if network is None:
         return network_from_dict(trained)
-    described = trained.get("describe", "another network")
+    described = network_from_dict(trained).describe()
     n_trained, k_trained = sum(trained["counts"]), len(trained["types"])
     if (network.n_agents, network.n_types) != (n_trained, k_trained):
-        raise ValueError(f"the {what} was trained on {described}: it needs N = {n_trained} agents of "
-                         f"{k_trained} types, got {network.describe()} (observation shape mismatch)")
+        where = "" if path is None else f"{model_path(path)}: "
+        raise ValueError(f"{where}the {what} was trained on {described}: it needs N = {n_trained} agents "
+                         f"of {k_trained} types, got {network.describe()} (observation shape mismatch)")
     if not same_network(network_to_dict(network), trained):
         warnings.warn(f"evaluating a {what} trained on {described} on {network.describe()}", stacklevel=3)
     return network

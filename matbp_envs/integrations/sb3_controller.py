@@ -123,7 +123,7 @@ def load_sb3_controller(path, network: Network | None = None, horizon: int | Non
     if not zip_path.is_file():
         raise ValueError(f"no SB3 model at {zip_path}")
     meta = read_artifact(zip_path, "consensus")
-    network = trained_network(meta, network, "controller")
+    network = trained_network(meta, network, "controller", zip_path)
     model = load_sb3_model(zip_path, meta, device)
     return SB3Controller(model, network, meta, horizon, name=f"sb3:{path}")
 

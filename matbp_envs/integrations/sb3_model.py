@@ -101,7 +101,7 @@ def _read_data(zip_path: Path) -> dict[str, Any]:
         raise ValueError(f"{zip_path} lacks {', '.join(missing)} (cut short, or not a model saved by "
                          "stable-baselines3)")
     if bad is not None:
-        raise ValueError(f"{zip_path} is corrupt: its member {bad} fails the CRC check")
+        raise ValueError(f"{zip_path} is corrupt: its member {bad!r} fails the CRC or header check")
     try:
         data = json.loads(text)
     except (json.JSONDecodeError, RecursionError) as exc:
@@ -160,11 +160,17 @@ def load_sb3_model(path, meta: dict[str, Any], device: str = "cpu"):
         if difference is not None:
             raise ValueError(f"{zip_path}: the model's {what} space {difference} from the sidecar's "
                              "network, env and normalization: the sidecar of another model?")
-    try:
-        model = cls.load(str(zip_path), device=device)
-    except Exception as exc:  # SB3 and torch report damaged weights in many ways
-        raise ValueError(f"{zip_path}: stable-baselines3 cannot load the {algorithm} model "
-                         f"({_one_line(exc)}): corrupt weights?") from exc
+    # torch warns about what it finds in damaged weights: kept for a model that loads, dropped
+    # with the error for one that does not (the error says it all, in one line)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            model = cls.load(str(zip_path), device=device)
+        except Exception as exc:  # SB3 and torch report damaged weights in many ways
+            raise ValueError(f"{zip_path}: stable-baselines3 cannot load the {algorithm} model "
+                             f"({_one_line(exc)}): corrupt weights?") from exc
+    for w in caught:
+        warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
     if not all(bool(p.isfinite().all()) for p in model.policy.parameters()):
         raise ValueError(f"{zip_path}: the policy's weights hold NaN or inf (corrupt weights?)")
     return model

@@ -71,7 +71,7 @@ def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None
     if not zip_path.is_file():
         raise ValueError(f"no SB3 model at {zip_path}")
     meta = read_artifact(zip_path, "scheduling")
-    network = trained_network(meta, network, "policy")
+    network = trained_network(meta, network, "policy", zip_path)
     model = load_sb3_model(zip_path, meta, device)
     return SB3Scheduler(model, network, meta, max_age, name=f"sb3:{path}")
 
