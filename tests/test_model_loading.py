@@ -25,7 +25,8 @@ from matbp_envs.envs import consensus_v0
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
 from matbp_envs.envs.scheduling_v0 import SchedulingEnv
 from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
-from matbp_envs.integrations.artifacts import (PROBLEMS as ARTIFACT_PROBLEMS, SIDECAR_KEYS, fingerprint, read_artifact, sidecar_path,
+from matbp_envs.integrations.artifacts import PROBLEMS as ARTIFACT_PROBLEMS
+from matbp_envs.integrations.artifacts import (SIDECAR_KEYS, fingerprint, read_artifact, sidecar_path,
                                                write_artifact)
 from matbp_envs.model import make_network
 
@@ -400,7 +401,7 @@ def test_write_artifact_takes_only_supported_algorithms(tmp_path, algorithm):
 
 
 def test_write_artifact_refuses_a_normalization_of_another_game(tmp_path):
-    env = consensus_v0.parallel_env(network=make_network(n_agents=12, preset="paper"), horizon=5)
+    env = consensus_v0.parallel_env(network=CONS_NET, horizon=5)
     two_types = make_network(n_agents=12, counts=(6, 6), agent_types=CONS_NET.types[:2])
     norm = ConsensusNormalization.for_env(env)  # three types
     config = {"horizon": 5, "max_age": env.max_age, "z_max": env.z_max, "u_max": env.u_max}
@@ -409,7 +410,7 @@ def test_write_artifact_refuses_a_normalization_of_another_game(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
-def test_unreadable_sidecar_is_a_one_line_error(sidecars, tmp_path):
+def test_unreadable_sidecar_is_a_one_line_error(tmp_path):
     path = tmp_path / "m.zip"
     sidecar_path(path).write_bytes(b"\xff\xfe{}")
     one_line_error(lambda: read_artifact(path), f"sidecar {sidecar_path(path)} cannot be read")
