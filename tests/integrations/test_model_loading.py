@@ -30,7 +30,7 @@ from matbp_envs.integrations.artifacts import (SIDECAR_KEYS, fingerprint, read_a
                                                write_artifact)
 from matbp_envs.model import make_network
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 SCHED_NET = make_network(n_agents=10, capacity_ratio=0.25, erasure_prob=0.2)
 CONS_NET = make_network(n_agents=12, capacity_ratio=0.25, erasure_prob=0.2)
 CONS_HORIZON = 24
