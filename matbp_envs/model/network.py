@@ -11,10 +11,10 @@ from typing import Sequence
 
 import numpy as np
 
-from matbp_envs.model.validation import check_int, check_real
+from matbp_envs.model.validation import check_int, check_int_sequence, check_real
 
-__all__ = ["AgentType", "Network", "paper_types", "PRESETS", "make_network", "check_game_dims",
-           "counts_from_shares"]
+__all__ = ["AgentType", "Network", "paper_types", "PRESETS", "make_network", "resolve_network",
+           "check_game_dims", "counts_from_shares"]
 
 
 def _matrix(name: str, value, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -186,7 +186,7 @@ class Network:
         types = tuple(self.types)
         if not types or not all(isinstance(t, AgentType) for t in types):
             raise TypeError(f"types must be a non-empty sequence of AgentType, got {self.types!r}")
-        counts = tuple(check_int("counts", c) for c in self.counts)
+        counts = check_int_sequence("counts", self.counts)
         if len(counts) != len(types):
             raise ValueError(f"counts must have one entry per type ({len(types)}), got {counts}")
         if any(c < 0 for c in counts):
@@ -273,7 +273,7 @@ def make_network(
             raise ValueError(f"type shares must sum to 1, got {shares} (sum {sum(shares):.12g})")
         counts = counts_from_shares(n_agents, shares)
     else:
-        counts = tuple(check_int("counts", c) for c in counts)
+        counts = check_int_sequence("counts", counts)
         if sum(counts) != n_agents:
             raise ValueError(f"counts must sum to n_agents = {n_agents}, got {counts}")
     if capacity is not None and capacity_ratio is not None:
@@ -286,6 +286,24 @@ def make_network(
             raise ValueError(
                 f"capacity_ratio = {ratio} gives C = {capacity} for N = {n_agents}; need 1 <= C < N")
     return Network(types=agent_types, counts=counts, capacity=capacity, erasure_prob=erasure_prob)
+
+
+def resolve_network(network: Network | None = None, **network_kwargs) -> Network:
+    """``network`` as given, or :func:`make_network` of the arguments that are not None.
+
+    A ready network fixes N, C, p and the types: giving any of ``make_network``'s arguments with
+    it is a ValueError naming them (they would otherwise be ignored).
+    """
+    given = {k: v for k, v in network_kwargs.items() if v is not None}
+    if network is None:
+        return make_network(**given)
+    if not isinstance(network, Network):
+        raise TypeError(f"network must be a Network (see make_network) or None, got {network!r}")
+    if given:
+        listing = ", ".join(f"{k}={v!r}" for k, v in given.items())
+        raise ValueError(f"network= already fixes the agents, their types, C and p; give either "
+                         f"network or the network arguments, got also {listing}")
+    return network
 
 
 def check_game_dims(network_or_types) -> tuple[int, int]:

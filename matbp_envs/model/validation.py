@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import math
+import numbers
 
 import numpy as np
 
-__all__ = ["check_int", "check_real", "check_seed"]
+__all__ = ["check_int", "check_int_sequence", "check_real", "check_real_array", "check_seed",
+           "holds_bool"]
 
 
 def check_int(name: str, value, minimum: int | None = None) -> int:
@@ -19,6 +21,14 @@ def check_int(name: str, value, minimum: int | None = None) -> int:
     if minimum is not None and value < minimum:
         raise ValueError(f"{name} must be >= {minimum}, got {value}")
     return int(value)
+
+
+def check_int_sequence(name: str, value, minimum: int | None = None) -> tuple[int, ...]:
+    """``value`` as a tuple of ints (a list, tuple or 1-D array), or an error naming ``name``."""
+    if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__") or np.ndim(value) != 1:
+        raise TypeError(f"{name} must be a sequence of integers (a list, tuple or 1-D array), "
+                        f"got {value!r}")
+    return tuple(check_int(name, v, minimum) for v in value)
 
 
 def check_real(name: str, value, lo: float | None = None, hi: float | None = None, *,
@@ -40,8 +50,77 @@ def check_real(name: str, value, lo: float | None = None, hi: float | None = Non
     return value
 
 
+_FLOAT64_MAX = float(np.finfo(np.float64).max)
+
+
+def holds_bool(value) -> bool:
+    """A bool anywhere in ``value``: a bool, a bool array, or lists / tuples holding one (numpy
+    turns bools mixed with numbers into 0 and 1 without a word)."""
+    if isinstance(value, (bool, np.bool_)):
+        return True
+    if isinstance(value, np.ndarray):
+        return value.dtype == np.bool_
+    return isinstance(value, (list, tuple)) and any(map(holds_bool, value))
+
+
+def _objects_as_floats(name: str, arr: np.ndarray) -> np.ndarray:
+    """An object array of real numbers (e.g. Python ints beyond int64) as float64, huge values
+    saturated at the largest float64 (finite, so a later clip still applies)."""
+    flat = arr.reshape(-1)
+    for v in flat:
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
+            raise TypeError(f"{name} must hold real numbers (int or float), got "
+                            f"{type(v).__name__} {v!r}")
+    # v != v: NaN, found without converting (a huge int would overflow float())
+    return np.array([math.nan if v != v else float(max(-_FLOAT64_MAX, min(_FLOAT64_MAX, v)))
+                     for v in flat], dtype=np.float64).reshape(arr.shape)
+
+
+def _describe(value) -> str:
+    if isinstance(value, np.ndarray):
+        return f"an array of dtype {value.dtype}"
+    text = repr(value)
+    return f"{type(value).__name__} {text if len(text) <= 60 else text[:57] + '...'}"
+
+
+def check_real_array(name: str, value, shape: tuple | None = None,
+                     lo: float | None = None, hi: float | None = None) -> np.ndarray:
+    """``value`` as a float array of real numbers, finite values clipped to [lo, hi].
+
+    Floating arrays keep their dtype; integers become float64. TypeError (naming ``name``) for
+    entries that are not real numbers: bool, complex, strings, other objects; ValueError for a
+    shape other than ``shape`` or for NaN / inf (checked before the clip, which would hide inf).
+    """
+    arr = value
+    if not isinstance(value, np.ndarray):
+        try:
+            arr = np.asarray(value)
+        except ValueError:  # ragged nesting
+            raise ValueError(f"{name} must be an array of shape {shape}, got the ragged "
+                             f"{_describe(value)}") from None
+        if arr.dtype.kind in "iuf" and isinstance(value, (list, tuple)) and holds_bool(value):
+            raise TypeError(f"{name} must hold real numbers (int or float), got a bool in "
+                            f"{_describe(value)}")
+    kind = arr.dtype.kind
+    if kind == "O":
+        arr = _objects_as_floats(name, arr)
+    elif kind not in "iuf":
+        raise TypeError(f"{name} must hold real numbers (int or float), got "
+                        f"{_describe(value if isinstance(value, np.ndarray) or arr.ndim == 0 else arr)}")
+    if shape is not None and arr.shape != tuple(shape):
+        raise ValueError(f"{name} must have shape {tuple(shape)}, got {arr.shape}")
+    if arr.dtype.kind != "f":
+        arr = arr.astype(np.float64)
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{name} must be finite; got NaN or inf")
+    if lo is not None or hi is not None:
+        arr = np.clip(arr, lo, hi)
+    return arr
+
+
 def check_seed(name: str, seed) -> int | None:
-    """A seed as Gymnasium takes it: None or a non-negative integer (not a bool, not a float)."""
+    """A seed as Gymnasium takes it: None or a non-negative integer of any size (numpy integers
+    too; not a bool, not a float)."""
     if seed is None:
         return None
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
