@@ -52,7 +52,7 @@ import numpy as np
 
 from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome, check_scores
 from matbp_envs.core.streams import RawStream, run_streams
-from matbp_envs.model import Network, check_game_dims, check_int
+from matbp_envs.model import Network, check_game_dims, check_int, check_real_array, check_seed
 
 __all__ = ["ConsensusModel", "ConsensusState", "ConsensusRuns", "Controller", "STATE_BOUND",
            "NOISE_BLOCK", "with_initial_state"]
@@ -230,6 +230,13 @@ class ConsensusRuns:
     max_attempts: int
     horizon: int
     burn_in: int
+    capacity: int | None = None    # the network's C
+    enforces_capacity: bool = True  # False under the relaxed scheduler
+
+    @property
+    def feasible(self) -> bool:
+        """C enforced and never exceeded (the relaxed scheduler's game is not)."""
+        return self.enforces_capacity and (self.capacity is None or self.max_attempts <= self.capacity)
 
 
 # ----------------------------------------------------------------------------- model
@@ -249,6 +256,12 @@ class _CallableScheduler:
 
     def scores(self, age, rngs):
         return self.fn(age, rngs)
+
+
+def _run_seed(j: int, seed) -> int:
+    if seed is None:
+        raise TypeError(f"seeds[{j}] must be a non-negative integer, got None")
+    return check_seed(f"seeds[{j}]", seed)
 
 
 def _type_slices(counts: Sequence[int]) -> list[slice]:
@@ -376,7 +389,8 @@ class ConsensusModel:
         if (seeds is None) == (streams is None):
             raise ValueError("give seeds or streams (one entry per run)")
         if seeds is not None:
-            seeds = tuple(int(s) for s in np.asarray(seeds, dtype=np.int64).reshape(-1))
+            flat = np.asarray(seeds, dtype=object).reshape(-1)  # Python ints of any size stay exact
+            seeds = tuple(_run_seed(j, s) for j, s in enumerate(flat))
             streams = [run_streams(s) for s in seeds]
         streams = [tuple(s) for s in streams]
         if not streams or any(len(s) != 3 for s in streams):
@@ -407,13 +421,8 @@ class ConsensusModel:
         """The scheduler's priority scores for slot k (float32 (R, N), checked for non-reference)."""
         if self._trusted_scores:
             return self.scheduler.scores(state.age, state.scheduler_stream)
-        scores = self.scheduler.scores(state.age, state.scheduler_rngs)
-        scores = np.asarray(scores, dtype=np.float32)
-        if scores.shape != state.age.shape:
-            raise ValueError(f"scheduler scores must have shape {state.age.shape}, got {scores.shape}")
-        if not np.all(np.isfinite(scores)):
-            raise ValueError("scheduler scores must be finite; got NaN or inf")
-        return np.clip(scores, -1.0, 1.0)
+        return check_scores(self.scheduler.scores(state.age, state.scheduler_rngs), state.age.shape,
+                            "scheduler scores")
 
     def observe(self, state: ConsensusState, scores: np.ndarray | None = None) -> SlotOutcome:
         """Slot k's scheduling and decoding: ages -> schedule -> Z_k; ages become tau_{k+1}.
@@ -449,14 +458,10 @@ class ConsensusModel:
         return out
 
     def check_control(self, state: ConsensusState, U) -> np.ndarray:
-        """U as a float64 (R, N, m) array; ValueError for a wrong shape or NaN/inf."""
-        U = np.asarray(U, dtype=np.float64)
-        shape = (state.n_runs, self.n_agents, self.m)
-        if U.shape != shape:
-            raise ValueError(f"U must have shape {shape}, got {U.shape}")
-        if not np.isfinite(U).all():
-            raise ValueError("U must be finite; got NaN or inf")
-        return U
+        """U as a float64 (R, N, m) array; ValueError for a wrong shape or NaN/inf, TypeError
+        for values that are not real numbers."""
+        return check_real_array("U", U, (state.n_runs, self.n_agents, self.m)).astype(
+            np.float64, copy=False)
 
     def apply(self, state: ConsensusState, U, check: bool = True) -> np.ndarray:
         """Apply U_k: returns each agent's slot cost (R, N); X -> X_{k+1}, k -> k + 1."""
@@ -540,7 +545,9 @@ class ConsensusModel:
                              mean_cost_by_type=by_type / (counts * horizon),
                              attempts_per_slot=attempts / horizon,
                              deliveries_per_slot=deliveries / horizon, max_attempts=max_attempts,
-                             horizon=int(horizon), burn_in=int(burn_in))
+                             horizon=int(horizon), burn_in=int(burn_in),
+                             capacity=self.network.capacity,
+                             enforces_capacity=self.scheduling.enforce_capacity)
 
 
 def _saturate(a: np.ndarray) -> None:

@@ -17,10 +17,12 @@ from typing import Sequence
 import numpy as np
 
 from matbp_envs.core.streams import RawStream, as_raw_stream
-from matbp_envs.model import Network
-from matbp_envs.theory.aoi import cost, default_max_age
+from matbp_envs.model import Network, check_int, check_real_array
+from matbp_envs.theory.aoi import COST_CEILING, cost, default_max_age
 
-__all__ = ["SchedulingModel", "SlotOutcome", "select_attempts", "check_scores"]
+__all__ = ["SchedulingModel", "SlotOutcome", "select_attempts", "check_scores", "aoi_cap"]
+
+COST_LIMIT = 1e300  # an explicit max_age may go up to here (the default stops at COST_CEILING)
 
 _SCORE_BITS = 30  # bit patterns of float32 scores in (0, 1] are < 2**30
 
@@ -96,16 +98,8 @@ class SchedulingModel:
     """
 
     def __init__(self, network: Network, max_age: int | None = None, enforce_capacity: bool = True):
-        if max_age is None:
-            max_age = default_max_age(network.types)
-        if isinstance(max_age, bool) or not isinstance(max_age, (int, np.integer)):
-            raise TypeError(f"max_age must be an integer, got {max_age!r}")
-        if not (1 <= max_age < 1 << 16):
-            raise ValueError(f"max_age must be in [1, 65535], got {max_age}")
+        max_age = aoi_cap(network, max_age)
         table = np.stack([cost(t, np.arange(max_age + 1)) for t in network.types])
-        if not np.all(table <= 1e300):
-            raise ValueError(f"max_age = {max_age} is too large: c(max_age) overflows for some type; "
-                             f"use at most {default_max_age(network.types)}")
         self.network = network
         self.max_age = int(max_age)
         self.enforce_capacity = bool(enforce_capacity)
@@ -154,10 +148,49 @@ class SchedulingModel:
 
 
 def check_scores(scores, shape: tuple, name: str = "scores") -> np.ndarray:
-    """Priority scores as float32 clipped to [-1, 1]; ValueError for a wrong shape or NaN/inf."""
-    out = np.asarray(scores, dtype=np.float32)
-    if out.shape != shape:
-        raise ValueError(f"{name} must have shape {shape}, got {out.shape}")
-    if not np.isfinite(out).all():
-        raise ValueError(f"{name} must be finite; got NaN or inf in the scores")
-    return np.clip(out, -1.0, 1.0)
+    """Priority scores as float32 clipped to [-1, 1] (any finite real, e.g. 1e300, clips).
+
+    TypeError for values that are not real numbers (bool, complex, strings, objects); ValueError
+    for a wrong shape or NaN/inf.
+    """
+    return check_real_array(name, scores, shape, -1.0, 1.0).astype(np.float32, copy=False)
+
+
+def _first_overflow(agent_type, limit: float, taus: np.ndarray) -> int | None:
+    """The first tau in ``taus`` with c(tau) above ``limit`` (or not a number), or None."""
+    bad = np.flatnonzero(~(cost(agent_type, taus) <= limit))
+    return None if bad.size == 0 else int(taus[bad[0]])
+
+
+def _overflowing_type(network: Network, limit: float, taus: np.ndarray) -> str:
+    """Which type's slot cost overflows first, and from which tau."""
+    first = [(_first_overflow(t, limit, taus), i) for i, t in enumerate(network.types)]
+    tau, i = min((f, i) for f, i in first if f is not None)
+    absent = " (it has no agents: leave it out of agent_types)" if network.counts[i] == 0 else ""
+    return (f"the slot cost c(tau) of type {i} ({network.types[i].label}){absent} exceeds "
+            f"{limit:g} from tau = {tau}")
+
+
+def aoi_cap(network: Network, max_age=None) -> int:
+    """The AoI cap of the envs, schedulers and harness for ``network``.
+
+    None: the largest tau <= 1000 with c(tau) <= 1e100 for every type (what
+    :func:`~matbp_envs.theory.aoi.default_max_age` gives). An explicit cap must be an integer in
+    [1, 65535] at which every c(tau) stays below 1e300. A type whose cost overflows is named.
+    """
+    if max_age is None:
+        max_age = default_max_age(network.types)
+        if max_age < 1:
+            raise ValueError(f"{_overflowing_type(network, COST_CEILING, np.arange(2))}, so no AoI "
+                             "cap (max_age) keeps the costs finite")
+        return max_age
+    max_age = check_int("max_age", max_age)
+    if not (1 <= max_age < 1 << 16):
+        raise ValueError(f"max_age must be in [1, 65535], got {max_age}")
+    taus = np.arange(int(max_age) + 1)
+    if any(_first_overflow(t, COST_LIMIT, taus) is not None for t in network.types):
+        fallback = default_max_age(network.types)
+        hint = f"; use at most {fallback}" if fallback >= 1 else ""
+        raise ValueError(f"max_age = {max_age} is too large: "
+                         f"{_overflowing_type(network, COST_LIMIT, taus)}{hint}")
+    return int(max_age)

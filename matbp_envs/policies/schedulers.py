@@ -27,10 +27,11 @@ from typing import Callable, Sequence
 
 import numpy as np
 
+from matbp_envs.core.scheduling import aoi_cap
 from matbp_envs.core.streams import as_raw_stream
-from matbp_envs.model import Network, check_int
+from matbp_envs.model import Network
 from matbp_envs.policies.entry_points import load_entry_point, sb3_path
-from matbp_envs.theory.aoi import cost, default_max_age
+from matbp_envs.theory.aoi import cost
 from matbp_envs.theory.relaxed import relaxed_solution
 from matbp_envs.theory.whittle import whittle_index
 
@@ -67,7 +68,7 @@ class Scheduler:
         if not isinstance(network, Network):
             raise TypeError(f"network must be a Network (see make_network), got {network!r}")
         self.network = network
-        self.max_age = default_max_age(network.types) if max_age is None else check_int("max_age", max_age, 1)
+        self.max_age = aoi_cap(network, max_age)
         self.type_index = network.type_index
         self._offset = self.type_index * (self.max_age + 1)
 
