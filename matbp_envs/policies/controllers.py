@@ -29,14 +29,19 @@ from typing import Callable
 import numpy as np
 
 from matbp_envs.core.consensus import Controller
-from matbp_envs.model import Network
+from matbp_envs.model import Network, check_int
 from matbp_envs.policies.entry_points import load_entry_point, sb3_path
 from matbp_envs.theory.mfe import MeanFieldEquilibrium, check_game_dims, mean_field_equilibrium
 
 __all__ = ["Controller", "DecentralisedController", "MFEController", "ZeroController",
-           "CONTROLLERS", "SB3_CONTROLLER_LOADER", "make_controller"]
+           "CONTROLLERS", "SB3_CONTROLLER_LOADER", "MFE_MAX_VALUES", "check_mfe_horizon",
+           "make_controller"]
 
 SB3_CONTROLLER_LOADER = "matbp_envs.integrations.sb3_controller:load_sb3_controller"
+
+# The MFE's trajectories are stored for every slot: (horizon + 1) x n_types x n values, about ten
+# float64 arrays of that size at the solve's peak. The cap keeps the solve within a few hundred MB.
+MFE_MAX_VALUES = 4_000_000
 
 
 class DecentralisedController(Controller):
@@ -153,10 +158,26 @@ def _same_type(a, b) -> bool:
                for f in ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov"))
 
 
+def check_mfe_horizon(network: Network, horizon) -> int:
+    """``horizon`` if the MFE over slots 0..horizon fits :data:`MFE_MAX_VALUES`, else a ValueError
+    that gives the longest horizon this network allows."""
+    horizon = check_int("horizon", horizon, 1)
+    n, _ = check_game_dims(network)
+    per_slot = network.n_types * n
+    if (horizon + 1) * per_slot > MFE_MAX_VALUES:
+        raise ValueError(
+            f"horizon = {horizon} slots (burn-in included) is too long for the MFE controller: it "
+            f"precomputes its open-loop term for every slot, {per_slot} values per slot "
+            f"({network.n_types} types x n = {n}), at most {MFE_MAX_VALUES:,} values in all, so at "
+            f"most {MFE_MAX_VALUES // per_slot - 1} slots for this network; average over more runs "
+            "(seeds) instead of one longer run")
+    return horizon
+
+
 def _make_mfe(network: Network, horizon: int, equilibrium: MeanFieldEquilibrium | None = None,
               **kw) -> MFEController:
     if equilibrium is None:
-        equilibrium = mean_field_equilibrium(network, horizon, **kw)
+        equilibrium = mean_field_equilibrium(network, check_mfe_horizon(network, horizon), **kw)
     elif kw:
         raise ValueError(f"give an equilibrium or solver options, not both (got {sorted(kw)})")
     elif equilibrium.horizon < horizon:
@@ -177,7 +198,9 @@ def make_controller(name: str, network: Network, horizon: int, **kw) -> Controll
     """Build a controller by name ("mfe", "zero", "sb3:PATH") for ``network`` over slots 0..horizon.
 
     For "mfe", ``kw`` goes to :func:`~matbp_envs.theory.mfe.mean_field_equilibrium` (tol, method,
-    weights, tail), or pass ``equilibrium=`` to reuse a solved one. By default the MF trajectory
+    weights, tail), or pass ``equilibrium=`` to reuse a solved one; the solve stores every slot,
+    so (horizon + 1) x n_types x n may not exceed :data:`MFE_MAX_VALUES` (ValueError otherwise,
+    before any work). By default the MF trajectory
     uses the network's own shares P(phi) = counts / N. For "sb3:PATH", ``kw`` goes to the loader
     (``device``); ``horizon`` is the episode length whose k / horizon the policy sees.
     """
