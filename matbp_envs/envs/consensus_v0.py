@@ -23,24 +23,27 @@ See :class:`ConsensusEnv` for the full description.
 
 from __future__ import annotations
 
+import operator
 from typing import Any
 
 import gymnasium
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
-from pettingzoo.utils import parallel_to_aec, wrappers
+from pettingzoo.utils import wrappers
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
 from matbp_envs.core.consensus import ConsensusModel
 from matbp_envs.core.observations import ConsensusObservation
-from matbp_envs.model import check_int, make_network
+from matbp_envs.model import check_int, check_real_array, check_seed, holds_bool, resolve_network
 from matbp_envs.policies.schedulers import as_scheduler
 
-__all__ = ["ConsensusEnv", "parallel_env", "env", "raw_env", "U_MAX", "Z_MAX"]
+__all__ = ["ConsensusEnv", "ConsensusAEC", "parallel_env", "env", "raw_env", "U_MAX", "Z_MAX"]
 
 U_MAX = 1e4         # default action bound
 Z_MAX = 1e5         # default observation bound of Z (Z is clipped to it in the observation)
 REWARD_FLOOR = -1e300
+_DTYPE = operator.attrgetter("dtype")
 
 
 def _check_bound(name: str, value) -> float:
@@ -50,6 +53,26 @@ def _check_bound(name: str, value) -> float:
     if not (np.isfinite(v) and v > 0):
         raise ValueError(f"{name} must be a positive finite float32 number, got {value!r}")
     return v
+
+
+def _stack_real(values: list) -> np.ndarray | None:
+    """The actions as one float64 array, or None if some action is not an array of real numbers
+    (bool, complex, strings, None...) or the shapes differ; stacking alone would turn a bool
+    among numbers into 0 or 1."""
+    if set(map(type, values)) == {np.ndarray}:  # the usual case: one look at each dtype
+        if not all(d.kind in "iuf" for d in set(map(_DTYPE, values))):
+            return None
+        try:
+            return np.array(values, dtype=np.float64)
+        except ValueError:  # ragged
+            return None
+    try:
+        U = np.asarray(values)
+    except ValueError:
+        return None
+    if U.dtype.kind not in "iuf" or holds_bool(values):
+        return None
+    return U.astype(np.float64)
 
 
 class ConsensusEnv(ParallelEnv):
@@ -91,9 +114,12 @@ class ConsensusEnv(ParallelEnv):
 
     ## Action Space
 
-    `Box(-u_max, u_max, (m,), float32)`: the control U_k. Finite values outside the box are
-    clipped to it. A missing or extra agent, a wrong shape, or NaN/inf raise `ValueError` and
-    leave the state unchanged.
+    `Box(-u_max, u_max, (m,), float32)`: the control U_k. Any finite real value outside the box
+    is clipped to it (float64 values beyond float32's range too). A missing or extra agent, a
+    wrong shape, or NaN/inf raise `ValueError`; values that are not real numbers (None, bool,
+    complex, strings, objects) raise `TypeError`; the message names the agent and the state is
+    unchanged. In the AEC version (`raw_env`, `env`) each agent's action is checked when the
+    agent gives it, so a bad action (None included) fails at once and the agent may try again.
 
     Default `u_max` = 1e4, chosen so that the box practically never binds for the MFE controller
     (`matbp_envs.policies.controllers`, U = -K_1 Z - K_2 g) on the paper's settings, measured by
@@ -118,19 +144,28 @@ class ConsensusEnv(ParallelEnv):
     then slot 0 is scheduled and delivered agents see Z_0 = X_0. `reset(seed=s)` uses the
     streams `matbp_envs.core.streams.run_streams(s)` (channel, scheduler, noise) of the harness's
     run s; without a seed, the episode seed is drawn from a generator seeded by the last seed
-    given (`env.episode_seed` tells which).
+    given (`env.episode_seed` tells which). A seed is None or a non-negative integer of any size
+    (Python or numpy; a bool, a float or a string is a `TypeError`, a negative one a
+    `ValueError`), checked before anything changes.
 
     ## Episode End
 
-    No termination. Truncation of every agent after `horizon` steps; `agents` is then empty
-    (call `reset`). The last observation is that of slot `horizon` (scheduled as usual, so the
+    No termination. Truncation of every agent after `horizon` steps; `agents` is then empty and
+    `step` raises `RuntimeError` until `reset` is called, as `matbp/Scheduling-v0` does
+    (PettingZoo's AEC `OrderEnforcingWrapper`, in `env()`, warns and ignores such a step before
+    it reaches the env). The last observation is that of slot `horizon` (scheduled as usual, so the
     episode consumes `horizon + 1` scheduling slots). X and Z saturate at +-1e100 per coordinate
     (never reached by a stabilising policy), so no output is ever NaN or inf.
 
     ## Info
 
     Per agent, for the slot of the returned observation: `sent`, `delivered` (this agent), and
-    the slot totals `slot`, `requests`, `attempts`, `deliveries`, `saturated` (AoIs at the cap).
+    the slot totals `slot`, `requests`, `attempts`, `deliveries`, `saturated` (AoIs at the cap),
+    `over_capacity` (more than C attempts in the slot: infeasible for the network).
+
+    `scheduler="relaxed"` runs the relaxed problem, with C not enforced (`env.enforces_capacity`
+    is False): its slots may carry more than C attempts, which `over_capacity` marks; a game
+    played with it is infeasible for the network, a reference point only.
 
     ## Arguments
 
@@ -148,7 +183,8 @@ class ConsensusEnv(ParallelEnv):
     | `agent_types`    | None      | sequence of `AgentType` (all with the same n and m)        |
     | `preset`         | "paper"   | named type set, used when `agent_types` is None            |
     | `counts`         | None      | explicit agents per type                                   |
-    | `network`        | None      | a ready `Network` (instead of the network arguments)       |
+    | `network`        | None      | a ready `Network`; `n_agents` to `counts` must then be     |
+    |                  |           | left out (`ValueError` otherwise)                          |
     | `horizon`        | 500       | steps per episode (truncation)                             |
     | `x0_mean`        | None      | initial mean: a scalar or one entry per type               |
     | `x0_std`         | None      | initial std (covariance std^2 I), scalar or per type       |
@@ -169,8 +205,8 @@ class ConsensusEnv(ParallelEnv):
     metadata = {"name": "consensus_v0", "render_modes": ["ansi", "rgb_array"],
                 "is_parallelizable": True, "render_fps": 4}
 
-    def __init__(self, n_agents: int = 100, capacity: int | None = None,
-                 capacity_ratio: float | None = None, erasure_prob: float = 0.2, agent_types=None,
+    def __init__(self, n_agents: int | None = None, capacity: int | None = None,
+                 capacity_ratio: float | None = None, erasure_prob: float | None = None, agent_types=None,
                  preset: str | None = None, counts=None, network=None, horizon: int = 500,
                  x0_mean=None, x0_std=None, x0_cov=None, scheduler: Any = "matbp",
                  u_max: float = U_MAX, z_max: float = Z_MAX, max_age: int | None = None,
@@ -178,10 +214,9 @@ class ConsensusEnv(ParallelEnv):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
                              f"got {render_mode!r}")
-        if network is None:
-            network = make_network(n_agents=n_agents, capacity=capacity,
-                                   capacity_ratio=capacity_ratio, erasure_prob=erasure_prob,
-                                   agent_types=agent_types, preset=preset, counts=counts)
+        network = resolve_network(network, n_agents=n_agents, capacity=capacity,
+                                  capacity_ratio=capacity_ratio, erasure_prob=erasure_prob,
+                                  agent_types=agent_types, preset=preset, counts=counts)
         self.horizon = check_int("horizon", horizon, 1)
         self.u_max = _check_bound("u_max", u_max)
         self.z_max = _check_bound("z_max", z_max)
@@ -192,6 +227,7 @@ class ConsensusEnv(ParallelEnv):
         self.scheduler = self.model.scheduler
         self.render_mode = render_mode
         self.max_age = self.model.max_age
+        self.enforces_capacity = self.model.scheduling.enforce_capacity
         N, n, m, K = self.network.n_agents, self.model.n, self.model.m, self.network.n_types
         self.n, self.m = n, m
         self.possible_agents = [f"agent_{i}" for i in range(N)]
@@ -229,8 +265,8 @@ class ConsensusEnv(ParallelEnv):
         Without a seed, the episode seed comes from a generator seeded by the last seed given
         (or from OS entropy if none was), so a seeded sequence of episodes is reproducible.
         """
+        seed = check_seed("seed", seed)
         if seed is not None:
-            seed = int(seed)
             self._seed_rng = np.random.default_rng(seed)
         else:
             if self._seed_rng is None:
@@ -248,7 +284,8 @@ class ConsensusEnv(ParallelEnv):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         if not self.agents:
-            raise RuntimeError(f"the episode ended (truncated at horizon {self.horizon}); call reset()")
+            raise RuntimeError(f"the episode ended: it was truncated at slot {self.horizon} (the "
+                               "horizon); call reset() to start a new one")
         U = self._actions_to_array(actions)
         cost = self.model.apply(self._state, U, check=False)[0]
         self.model.observe(self._state)
@@ -277,19 +314,20 @@ class ConsensusEnv(ParallelEnv):
             raise ValueError(f"actions must have exactly one entry per live agent; missing "
                              f"{missing[:5]}{'...' if len(missing) > 5 else ''}, unexpected "
                              f"{extra[:5]}{'...' if len(extra) > 5 else ''}")
-        try:
-            U = np.array(list(map(actions.__getitem__, agents)), dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise ValueError(f"every action must be a numeric array of shape ({self.m},): {exc}") from None
-        if U.shape != (len(agents), self.m):
-            bad = next((a for a in agents if np.shape(actions[a]) != (self.m,)), agents[0])
-            raise ValueError(f"every action must have shape ({self.m},); {bad} has shape "
-                             f"{np.shape(actions[bad])}")
+        values = list(map(actions.__getitem__, agents))
+        U = _stack_real(values)
+        if U is None or U.shape != (len(agents), self.m):
+            # name the first agent whose action is not a real (m,) array
+            U = np.stack([self._agent_action(a, actions[a]) for a in agents])
         if not np.isfinite(U).all():
             bad = [agents[i] for i in np.flatnonzero(~np.isfinite(U).all(axis=1))[:5]]
             raise ValueError(f"actions must be finite; NaN or inf for {bad}")
         np.clip(U, -self.u_max, self.u_max, out=U)
         return U[None]
+
+    def _agent_action(self, agent: str, action) -> np.ndarray:
+        """One agent's action as float64 (m,); the errors name the agent."""
+        return check_real_array(f"the action of {agent}", action, (self.m,)).astype(np.float64)
 
     def _observations(self) -> dict:
         s = self._state
@@ -297,9 +335,11 @@ class ConsensusEnv(ParallelEnv):
 
     def _infos(self) -> dict:
         out, k = self._state.outcome, self._state.k
+        attempts = int(out.attempts[0])
         base = {"sent": False, "delivered": False, "slot": k, "requests": int(out.requests[0]),
-                "attempts": int(out.attempts[0]), "deliveries": int(out.deliveries[0]),
-                "saturated": int(out.saturated[0])}
+                "attempts": attempts, "deliveries": int(out.deliveries[0]),
+                "saturated": int(out.saturated[0]),
+                "over_capacity": attempts > self.network.capacity}
         infos = {}
         for a, s, d in zip(self.agents, out.sent[0].tolist(), out.delivered[0].tolist()):
             info = infos[a] = base.copy()  # a copy per agent (cheaper than a dict display)
@@ -381,14 +421,52 @@ def parallel_env(**kwargs) -> ConsensusEnv:
     return ConsensusEnv(**kwargs)
 
 
-def raw_env(**kwargs):
-    """The AEC version: ``parallel_to_aec(parallel_env(**kwargs))``."""
-    return parallel_to_aec(parallel_env(**kwargs))
+def _checked_aec_action(aec, action):
+    """The action of ``aec``'s selected agent, checked: None only for an agent that is done."""
+    agent = aec.agent_selection
+    if aec.terminations[agent] or aec.truncations[agent]:
+        return action
+    shape = aec.action_space(agent).shape
+    if action is None:
+        raise TypeError(f"{agent} is not done: its action must be a real array of shape {shape}, "
+                        "got None (None is for agents that are done)")
+    return check_real_array(f"the action of {agent}", action, shape)
+
+
+class ConsensusAEC(parallel_to_aec_wrapper):
+    """The AEC version of :class:`ConsensusEnv` (PettingZoo's ``parallel_to_aec``), which checks
+    each agent's action when the agent gives it.
+
+    A live agent's action must be a real (m,) array: None, a wrong shape, NaN/inf or a non-real
+    value raises at once, naming the agent, and the cycle is unchanged (the agent may give a valid
+    action next). None stays the action of agents that are done, as PettingZoo wants.
+    """
+
+    def step(self, action):
+        super().step(_checked_aec_action(self, action))
+
+
+class _CheckedActions(wrappers.BaseWrapper):
+    """The checks of :class:`ConsensusAEC`, outside PettingZoo's clip wrapper (whose own errors
+    do not name the agent)."""
+
+    def step(self, action):
+        super().step(_checked_aec_action(self, action))
+
+    def __str__(self) -> str:
+        return str(self.env)
+
+
+def raw_env(**kwargs) -> ConsensusAEC:
+    """The AEC version: ``ConsensusAEC(parallel_env(**kwargs))``, PettingZoo's
+    ``parallel_to_aec`` with each action checked as it is given."""
+    return ConsensusAEC(parallel_env(**kwargs))
 
 
 def env(**kwargs):
-    """The AEC version with PettingZoo's usual wrappers (clip out-of-bounds actions, order checks)."""
+    """The AEC version with PettingZoo's usual wrappers (clip out-of-bounds actions, order checks),
+    each action checked as in :class:`ConsensusAEC` before them."""
     e = raw_env(**kwargs)
     e = wrappers.ClipOutOfBoundsWrapper(e)
-    return wrappers.OrderEnforcingWrapper(e)
+    return wrappers.OrderEnforcingWrapper(_CheckedActions(e))
 

@@ -107,11 +107,14 @@ class Normalization:
 
 
 def resolve_normalization(cls, env, normalization, options: dict[str, Any]):
-    """``normalization`` if given (of type ``cls``), else ``cls.for_env(env, **options)``."""
+    """``normalization`` if given (a ``cls``, or its ``as_dict()``), else ``cls.for_env(env, **options)``."""
     if normalization is None:
         return cls.for_env(env, **options)
     if options:
         raise ValueError(f"give a normalization or its options, not both (got {sorted(options)})")
+    if isinstance(normalization, dict):
+        return cls.from_dict(normalization)
     if not isinstance(normalization, cls):
-        raise TypeError(f"normalization must be a {cls.__name__}, got {type(normalization).__name__}")
+        raise TypeError(f"normalization must be a {cls.__name__} or its as_dict(), got "
+                        f"{type(normalization).__name__}")
     return normalization

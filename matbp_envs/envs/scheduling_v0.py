@@ -12,15 +12,14 @@ from matbp_envs.core.observations import SchedulingObservation
 from matbp_envs.core.scheduling import SchedulingModel, check_scores
 from matbp_envs.envs.rendering import (BACKGROUND, GRID, INK, PANEL, GLYPH_HEIGHT, draw_text,
                                        text_width, type_colours)
-from matbp_envs.model import check_int, make_network
+from matbp_envs.model import check_int, check_seed, resolve_network
 
 __all__ = ["SchedulingEnv", "SchedulingFrame", "build_scheduling", "render_text"]
 
 
 def build_scheduling(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes):
     """What the single and the vector env share: network, core model, horizon, spaces, observation."""
-    if network is None:
-        network = make_network(**network_kwargs)
+    network = resolve_network(network, **network_kwargs)
     if render_mode is not None and render_mode not in render_modes:
         raise ValueError(f"render_mode must be one of {render_modes} or None, got {render_mode!r}")
     model = SchedulingModel(network, max_age=max_age)
@@ -185,8 +184,10 @@ class SchedulingEnv(gym.Env):
 
     `Box(-1, 1, (N,), float32)`: a priority score per agent. Agents with score > 0 request a slot;
     if more than C request, the C highest scores are sent; ties go to the larger AoI, then to the
-    env's RNG. Finite values outside [-1, 1] are clipped; NaN, inf or a wrong shape raise
-    `ValueError` and leave the state unchanged. Every reference scheduler of
+    env's RNG. Any finite real value outside [-1, 1] is clipped (float64 or integer actions too,
+    e.g. 1e300 acts as 1); NaN, inf or a wrong shape raise `ValueError`, and values that are not
+    real numbers (bool, complex, strings, objects) raise `TypeError`, both leaving the state
+    unchanged. Every reference scheduler of
     `matbp_envs.policies.schedulers` is such a score (e.g. MATB-P: 1 for the relaxed policy's requests,
     -1 otherwise). `MultiBinaryRequests` wraps the env for `MultiBinary(N)` requests (projection:
     largest AoI first).
@@ -210,11 +211,16 @@ class SchedulingEnv(gym.Env):
 
     ## Starting State
 
-    Every agent starts at tau = 0.
+    Every agent starts at tau = 0. `reset(seed=s)` takes None or a non-negative integer of any
+    size (a Python or numpy integer; not a bool, not a float: `TypeError`; negative:
+    `ValueError`), checked before anything changes.
 
     ## Episode End
 
-    No termination. Truncation after `horizon` slots.
+    No termination. Truncation after `horizon` slots. The episode is then over: `step` raises
+    `RuntimeError` until `reset` is called, as it does in `consensus_v0` (Gymnasium leaves
+    stepping past the end undefined; an error keeps a loop that forgot to reset from running one
+    long episode through `horizon`).
 
     The AoI saturates at `max_age` (default: the largest tau <= 1000 with c(tau) <= 1e100 for every
     type; 790 for the paper preset), so a policy that never sends an agent meets a bounded, finite
@@ -261,7 +267,8 @@ class SchedulingEnv(gym.Env):
     | `counts`         | None       | explicit agents per type                                |
     | `horizon`        | 1000       | slots per episode (truncation)                          |
     | `max_age`        | None       | AoI cap (see Episode End)                               |
-    | `network`        | None       | a ready `Network` (instead of the network arguments)    |
+    | `network`        | None       | a ready `Network`; `n_agents` to `counts` must then be  |
+    |                  |            | left out (`ValueError` otherwise)                       |
     | `render_mode`    | None       | "rgb_array", "ansi" or None (see Rendering)             |
 
     ## Version History
@@ -271,8 +278,8 @@ class SchedulingEnv(gym.Env):
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
 
-    def __init__(self, n_agents: int = 100, capacity: int | None = None,
-                 capacity_ratio: float | None = None, erasure_prob: float = 0.2,
+    def __init__(self, n_agents: int | None = None, capacity: int | None = None,
+                 capacity_ratio: float | None = None, erasure_prob: float | None = None,
                  agent_types=None, preset: str | None = None, counts=None, horizon: int = 1000,
                  max_age: int | None = None, network=None, render_mode: str | None = None):
         (self.network, self.model, self.horizon, self.action_space, self.observation_space,
@@ -299,7 +306,7 @@ class SchedulingEnv(gym.Env):
         return self._age[0].copy()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=seed)
+        super().reset(seed=check_seed("seed", seed))
         self._stream = self.model.channel_stream([self.np_random])
         self._age = self.model.initial_age()
         self._slot = 0
@@ -308,6 +315,9 @@ class SchedulingEnv(gym.Env):
         return self._observation(), {"slot": 0}
 
     def step(self, action):
+        if self._slot >= self.horizon:
+            raise RuntimeError(f"the episode ended: it was truncated at slot {self.horizon} (the "
+                               "horizon); call reset() to start a new one")
         scores = check_scores(action, self.action_space.shape, "action")
         if self._stream is None:
             self._stream = self.model.channel_stream([self.np_random])

@@ -23,19 +23,11 @@ from matbp_envs.core.streams import RawStream, channel_rng
 from matbp_envs.core.scheduling import check_scores
 from matbp_envs.envs.scheduling_v0 import (SchedulingEnv, SchedulingFrame, build_scheduling,
                                            render_text)
-from matbp_envs.model import check_int
+from matbp_envs.model import check_int, check_seed
 
 __all__ = ["SchedulingVectorEnv"]
 
 _STEP_INFO_KEYS = ("cost", "requests", "attempts", "deliveries", "saturated", "slot")
-
-
-def _check_seed(seed) -> int | None:
-    if seed is None:
-        return None
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seeds must be non-negative integers or None, got {seed!r}")
-    return int(seed)
 
 
 def _step_info(out, slot: np.ndarray) -> dict[str, np.ndarray]:
@@ -79,8 +71,10 @@ class SchedulingVectorEnv(VectorEnv):
 
     `reset(seed=s)` with an int seeds sub-env j with s + j (as Gymnasium's `SyncVectorEnv` does);
     a list gives one seed per sub-env (`None` entries keep that sub-env's current stream, or draw a
-    fresh one on first use, as `Env.reset(seed=None)` does). `options={"reset_mask": mask}` resets
-    only the masked sub-envs.
+    fresh one on first use, as `Env.reset(seed=None)` does). Seeds are checked as in
+    `SchedulingEnv` (non-negative integers of any size; a bool, a float or a string is a
+    `TypeError`) before any sub-env changes. `options={"reset_mask": mask}` resets only the
+    masked sub-envs.
 
     ## Autoreset: `AutoresetMode.SAME_STEP`
 
@@ -132,8 +126,8 @@ class SchedulingVectorEnv(VectorEnv):
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4,
                 "autoreset_mode": AutoresetMode.SAME_STEP}
 
-    def __init__(self, num_envs: int = 1, n_agents: int = 100, capacity: int | None = None,
-                 capacity_ratio: float | None = None, erasure_prob: float = 0.2,
+    def __init__(self, num_envs: int = 1, n_agents: int | None = None, capacity: int | None = None,
+                 capacity_ratio: float | None = None, erasure_prob: float | None = None,
                  agent_types=None, preset: str | None = None, counts=None, horizon: int = 1000,
                  max_age: int | None = None, network=None, render_mode: str | None = None,
                  max_episode_steps: int | None = None):
@@ -186,16 +180,18 @@ class SchedulingVectorEnv(VectorEnv):
     def _seed_list(self, seed) -> list[int | None]:
         if seed is None:
             return [None] * self.num_envs
-        if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
-            base = _check_seed(seed)
-            return [base + j for j in range(self.num_envs)]
         if isinstance(seed, (list, tuple, np.ndarray)):
-            seeds = [_check_seed(s) for s in seed]
-            if len(seeds) != self.num_envs:
+            if isinstance(seed, np.ndarray) and seed.ndim != 1:
+                raise ValueError(f"an array of seeds must be 1-D, got shape {seed.shape}")
+            if len(seed) != self.num_envs:
                 raise ValueError(f"a list of seeds must have num_envs = {self.num_envs} entries, "
-                                 f"got {len(seeds)}")
-            return seeds
-        raise ValueError(f"seed must be None, an int or a list of num_envs ints, got {seed!r}")
+                                 f"got {len(seed)}")
+            return [check_seed(f"seed[{j}]", s) for j, s in enumerate(seed)]
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+            raise TypeError(f"seed must be None, a non-negative integer or a list of num_envs "
+                            f"of them, got {seed!r}")
+        base = check_seed("seed", seed)
+        return [base + j for j in range(self.num_envs)]
 
     # -- Gymnasium API ---------------------------------------------------------------------------
 

@@ -123,7 +123,7 @@ def _scheduling_attributes(env) -> tuple[Network, int]:
 # -- the wrappers --------------------------------------------------------------------------------
 
 
-class NormalizeScheduling(gym.Wrapper):
+class NormalizeScheduling(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """``matbp/Scheduling-v0`` behind :class:`SchedulingNormalization` (a Gymnasium env).
 
     ```python
@@ -138,11 +138,18 @@ class NormalizeScheduling(gym.Wrapper):
 
     Actions and dynamics are the env's; observations and rewards are transformed as documented in
     the module; ``info["cost"]`` holds the raw slot cost.
+
+    The wrapper records its transforms (as the dict of ``SchedulingNormalization.as_dict``, which
+    ``normalization`` also accepts) in the env's spec, so ``gym.make(env.spec)`` rebuilds it with
+    the same transforms and Gymnasium's ``check_env`` can recreate it.
     """
 
-    def __init__(self, env: gym.Env, normalization: SchedulingNormalization | None = None, **options):
-        super().__init__(env)
-        self.normalization = resolve_normalization(SchedulingNormalization, env, normalization, options)
+    def __init__(self, env: gym.Env, normalization: SchedulingNormalization | dict | None = None,
+                 **options):
+        normalization = resolve_normalization(SchedulingNormalization, env, normalization, options)
+        gym.utils.RecordConstructorArgs.__init__(self, normalization=normalization.as_dict())
+        gym.Wrapper.__init__(self, env)
+        self.normalization = normalization
         self.observation_space = self.normalization.observation_space(env.observation_space)
 
     def reset(self, *, seed=None, options=None):
@@ -155,7 +162,7 @@ class NormalizeScheduling(gym.Wrapper):
                 terminated, truncated, info)
 
 
-class NormalizeSchedulingVector(VectorWrapper):
+class NormalizeSchedulingVector(VectorWrapper, gym.utils.RecordConstructorArgs):
     """:class:`NormalizeScheduling` for a vector env (native or Sync/Async of scheduling envs).
 
     Observations of shape (K, N, 1 + n_types) are transformed in one numpy call; with same-step
@@ -163,9 +170,11 @@ class NormalizeSchedulingVector(VectorWrapper):
     at truncation). Rewards of a next-step autoreset's reset step are 0 and stay 0.
     """
 
-    def __init__(self, env, normalization: SchedulingNormalization | None = None, **options):
-        super().__init__(env)
-        self.normalization = resolve_normalization(SchedulingNormalization, env, normalization, options)
+    def __init__(self, env, normalization: SchedulingNormalization | dict | None = None, **options):
+        normalization = resolve_normalization(SchedulingNormalization, env, normalization, options)
+        gym.utils.RecordConstructorArgs.__init__(self, normalization=normalization.as_dict())
+        VectorWrapper.__init__(self, env)
+        self.normalization = normalization
         self.single_observation_space = self.normalization.observation_space(
             env.single_observation_space)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
