@@ -178,19 +178,25 @@ def test_pickling_mid_episode():
         assert r1[1:] == r2[1:]
 
 
-@pytest.mark.parametrize("make_bad", [
-    lambda acts: {k: v for k, v in list(acts.items())[1:]},                       # missing agent
-    lambda acts: {**acts, "agent_99": np.zeros(1, np.float32)},                  # extra agent
-    lambda acts: {**acts, "intruder": np.zeros(1, np.float32)},
-    lambda acts: {**acts, "agent_0": np.zeros(2, np.float32)},                   # wrong shape
-    lambda acts: {**acts, "agent_0": np.zeros((1, 1), np.float32)},
-    lambda acts: {k: np.zeros(2, np.float32) for k in acts},
-    lambda acts: {**acts, "agent_3": np.array([np.nan], np.float32)},            # NaN / inf
-    lambda acts: {**acts, "agent_3": np.array([np.inf], np.float32)},
-    lambda acts: {**acts, "agent_3": "fast"},
-    lambda acts: list(acts.values()),
+@pytest.mark.parametrize("make_bad, error", [
+    (lambda acts: {k: v for k, v in list(acts.items())[1:]}, ValueError),         # missing agent
+    (lambda acts: {**acts, "agent_99": np.zeros(1, np.float32)}, ValueError),    # extra agent
+    (lambda acts: {**acts, "intruder": np.zeros(1, np.float32)}, ValueError),
+    (lambda acts: {**acts, "agent_0": np.zeros(2, np.float32)}, ValueError),     # wrong shape
+    (lambda acts: {**acts, "agent_0": np.zeros((1, 1), np.float32)}, ValueError),
+    (lambda acts: {k: np.zeros(2, np.float32) for k in acts}, ValueError),
+    (lambda acts: {**acts, "agent_3": np.array([np.nan], np.float32)}, ValueError),  # NaN / inf
+    (lambda acts: {**acts, "agent_3": np.array([np.inf], np.float32)}, ValueError),
+    (lambda acts: list(acts.values()), ValueError),
+    (lambda acts: {**acts, "agent_3": "fast"}, TypeError),                       # not real numbers
+    (lambda acts: {**acts, "agent_3": ["1.5"]}, TypeError),
+    (lambda acts: {**acts, "agent_3": None}, TypeError),
+    (lambda acts: {k: np.array([True]) for k in acts}, TypeError),
+    (lambda acts: {k: [False] for k in acts}, TypeError),
+    (lambda acts: {**acts, "agent_3": np.array([1 + 1j])}, TypeError),
+    (lambda acts: {k: np.array(["0.5"]) for k in acts}, TypeError),
 ])
-def test_bad_actions_raise_and_leave_state_unchanged(make_bad):
+def test_bad_actions_raise_and_leave_state_unchanged(make_bad, error):
     e = consensus_v0.parallel_env(n_agents=10, horizon=20)
     ref = consensus_v0.parallel_env(n_agents=10, horizon=20)
     rng = np.random.default_rng(1)
@@ -202,7 +208,7 @@ def test_bad_actions_raise_and_leave_state_unchanged(make_bad):
         ref.step(acts)
     before = snapshot(e)
     acts = policy_actions(e, rng)
-    with pytest.raises(ValueError):
+    with pytest.raises(error):
         e.step(make_bad(acts))
     assert same_snapshot(before, snapshot(e))
     r1, r2 = e.step(acts), ref.step(acts)  # and the episode goes on as if nothing happened

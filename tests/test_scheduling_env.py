@@ -359,12 +359,13 @@ def test_bad_action_raises_and_leaves_state(bad, wrapped):
         a = next(acts)
         target.step(a)
         ref_target.step(a)
+    error = TypeError if isinstance(bad, str) and bad == "text" else ValueError
     if isinstance(bad, str) and bad != "text":
         value = float(bad)
         bad = next(action_stream(2, n)).copy()
         bad[3] = value
     before = _state(env.unwrapped)
-    with pytest.raises(ValueError):
+    with pytest.raises(error):
         target.step(bad)
     after = _state(env.unwrapped)
     assert np.array_equal(before[0], after[0]) and before[1] == after[1] and before[2] == after[2]
