@@ -507,3 +507,25 @@ def test_a_horizon_too_long_for_the_mfe_is_refused_before_any_work():
     with pytest.raises(ValueError, match=f"at most {MFE_MAX_VALUES // 2 - 1} slots"):
         check_mfe_horizon(two_dim, MFE_MAX_VALUES // 2)
     assert make_controller("zero", net, 10 ** 9) is not None  # nothing to precompute
+
+
+def test_the_relaxed_game_is_reported_infeasible_by_the_harness_and_the_cli(capsys):
+    from matbp_envs.cli import main
+    from matbp_envs.evaluation.harness import evaluate_consensus
+
+    net = make_network(n_agents=20, capacity=5, erasure_prob=0.2)
+    relaxed = evaluate_consensus(net, "relaxed", "zero", seeds=range(3), horizon=40)
+    matbp = evaluate_consensus(net, "matbp", "zero", seeds=range(3), horizon=40)
+    assert not relaxed.feasible and relaxed.max_attempts > net.capacity
+    assert matbp.feasible and matbp.max_attempts <= net.capacity
+    assert relaxed.as_dict()["feasible"] is False and matbp.as_dict()["feasible"] is True
+    flags = ["evaluate", "--env", "consensus", "--n-agents", "20", "--capacity", "5", "--runs", "3",
+             "--horizon", "40", "--controller", "zero", "--scheduler"]
+    assert main(flags + ["relaxed"]) == 0
+    text = capsys.readouterr().out
+    line = next(ln for ln in text.splitlines() if "infeasible" in ln)
+    assert f"up to {relaxed.max_attempts} attempts in a slot, C = 5" in line
+    assert main(flags + ["matbp"]) == 0
+    assert "infeasible" not in capsys.readouterr().out
+    assert main(flags + ["relaxed", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["results"][0]["feasible"] is False

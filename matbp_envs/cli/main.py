@@ -125,6 +125,9 @@ def _cmd_evaluate_consensus(args) -> int:
     print("average cost per agent and slot over the horizon, across runs:")
     print(f"  median {c.median:.6g}  quartiles [{c.q25:.6g}, {c.q75:.6g}]  mean {c.mean:.6g} "
           f"+/- {_fmt(c.ci95)} (95% CI)  attempts/slot {result.attempts_per_slot:.2f}")
+    if not result.feasible:
+        print(f"  infeasible: C not enforced (up to {result.max_attempts} attempts in a slot, "
+              f"C = {net.capacity})")
     return 0
 
 

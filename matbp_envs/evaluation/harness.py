@@ -160,12 +160,15 @@ class ConsensusResult:
     cost: Summary
     attempts_per_slot: float
     run_costs: np.ndarray  # per run, in seed order
+    feasible: bool = True   # C enforced and never exceeded (not so under the relaxed scheduler)
+    max_attempts: int = 0   # the most attempts in any slot of any run
 
     def as_dict(self) -> dict:
         c = self.cost
         return {"scheduler": self.scheduler, "controller": self.controller, "median_cost": c.median,
                 "q25": c.q25, "q75": c.q75, "mean_cost": c.mean, "ci95": c.ci95, "n_runs": c.n_runs,
-                "attempts_per_slot": self.attempts_per_slot}
+                "attempts_per_slot": self.attempts_per_slot, "feasible": self.feasible,
+                "max_attempts": self.max_attempts}
 
 
 def evaluate_consensus(network: Network, scheduler: str = "matbp", controller="mfe",
@@ -191,5 +194,7 @@ def evaluate_consensus(network: Network, scheduler: str = "matbp", controller="m
                                              x0_mean, x0_std)) for c in chunks], workers)
     cost = np.concatenate([p.mean_cost for p in parts])
     attempts = np.concatenate([p.attempts_per_slot for p in parts])
-    result = ConsensusResult(scheduler_name, name, summarise(cost), float(attempts.mean()), cost)
+    result = ConsensusResult(scheduler_name, name, summarise(cost), float(attempts.mean()), cost,
+                             feasible=all(p.feasible for p in parts),
+                             max_attempts=max(p.max_attempts for p in parts))
     return result
