@@ -151,11 +151,11 @@ class ConsensusEnv(ParallelEnv):
     ## Episode End
 
     No termination. Truncation of every agent after `horizon` steps; `agents` is then empty and
-    `step` raises `RuntimeError` until `reset` is called, as `matbp/Scheduling-v0` does
-    (PettingZoo's AEC `OrderEnforcingWrapper`, in `env()`, warns and ignores such a step before
-    it reaches the env). The last observation is that of slot `horizon` (scheduled as usual, so the
-    episode consumes `horizon + 1` scheduling slots). X and Z saturate at +-1e100 per coordinate
-    (never reached by a stabilising policy), so no output is ever NaN or inf.
+    `step` raises `RuntimeError` until `reset` is called, as in `matbp/Scheduling-v0`
+    (PettingZoo's `OrderEnforcingWrapper` in `env()` warns and drops such a step before it
+    reaches the env). The last observation is that of slot `horizon` (scheduled as usual, so
+    the episode consumes `horizon + 1` scheduling slots). X and Z saturate at +-1e100 per
+    coordinate (never reached by a stabilising policy), so no output is ever NaN or inf.
 
     ## Info
 
@@ -206,8 +206,9 @@ class ConsensusEnv(ParallelEnv):
                 "is_parallelizable": True, "render_fps": 4}
 
     def __init__(self, n_agents: int | None = None, capacity: int | None = None,
-                 capacity_ratio: float | None = None, erasure_prob: float | None = None, agent_types=None,
-                 preset: str | None = None, counts=None, network=None, horizon: int = 500,
+                 capacity_ratio: float | None = None, erasure_prob: float | None = None,
+                 agent_types=None, preset: str | None = None, counts=None, network=None,
+                 horizon: int = 500,
                  x0_mean=None, x0_std=None, x0_cov=None, scheduler: Any = "matbp",
                  u_max: float = U_MAX, z_max: float = Z_MAX, max_age: int | None = None,
                  z_prior: str = "mean", render_mode: str | None = None):

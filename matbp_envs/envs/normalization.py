@@ -107,7 +107,7 @@ class Normalization:
 
 
 def resolve_normalization(cls, env, normalization, options: dict[str, Any]):
-    """``normalization`` if given (a ``cls``, or its ``as_dict()``), else ``cls.for_env(env, **options)``."""
+    """``normalization`` if given (a ``cls`` or its ``as_dict()``), else ``cls.for_env(env, **options)``."""
     if normalization is None:
         return cls.for_env(env, **options)
     if options:

@@ -187,9 +187,8 @@ class SchedulingEnv(gym.Env):
     env's RNG. Any finite real value outside [-1, 1] is clipped (float64 or integer actions too,
     e.g. 1e300 acts as 1); NaN, inf or a wrong shape raise `ValueError`, and values that are not
     real numbers (bool, complex, strings, objects) raise `TypeError`, both leaving the state
-    unchanged. Every reference scheduler of
-    `matbp_envs.policies.schedulers` is such a score (e.g. MATB-P: 1 for the relaxed policy's requests,
-    -1 otherwise). `MultiBinaryRequests` wraps the env for `MultiBinary(N)` requests (projection:
+    unchanged. Every reference scheduler of `matbp_envs.policies.schedulers` is such a score
+    (e.g. MATB-P: 1 for the relaxed policy's requests, -1 otherwise). `MultiBinaryRequests` wraps the env for `MultiBinary(N)` requests (projection:
     largest AoI first).
 
     ## Observation Space

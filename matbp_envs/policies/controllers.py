@@ -20,6 +20,11 @@ is exactly what an RL agent of ``consensus_v0`` observes; each also has a ``name
 
 ``sb3:PATH`` loads through :data:`SB3_CONTROLLER_LOADER`
 (:func:`matbp_envs.integrations.sb3_controller.load_sb3_controller`, imported when called).
+
+The MFE controller stores its open-loop term K_2 g_{k+1} for every slot of its horizon, so
+``make_controller("mfe", network, horizon)`` refuses, with a ``ValueError`` before any work, a
+horizon with (horizon + 1) x n_types x n above :data:`MFE_MAX_VALUES` = 4,000,000 values
+(1,333,332 slots for the paper's three scalar types); tighter averages come from more runs.
 """
 
 from __future__ import annotations
