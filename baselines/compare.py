@@ -37,8 +37,18 @@ import time
 import warnings
 from pathlib import Path
 
-from matbp_envs.cli.args import (MAX_SEEDS, MAX_SLOTS, TRAIN_SEED_MAX, Parser, check_output_dir, check_seed_range,
-                                  check_slots, int_arg, require_modules, seed_arg)
+from matbp_envs.cli.args import (
+    MAX_SEEDS,
+    MAX_SLOTS,
+    TRAIN_SEED_MAX,
+    Parser,
+    check_output_dir,
+    check_seed_range,
+    check_slots,
+    int_arg,
+    require_modules,
+    seed_arg,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SCHEDULING_NS = (10, 50)

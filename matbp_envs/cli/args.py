@@ -15,9 +15,9 @@ import numpy as np
 
 from matbp_envs.model import PRESETS, Network, make_network
 
-__all__ = ["Parser", "int_arg", "float_arg", "int_list_arg", "float_list_arg", "optional_arg",
+__all__ = ["Parser", "int_arg", "float_arg", "int_list_arg", "float_list_arg", "optional_arg", "seed_arg",
            "add_network_flags", "check_network_flags", "network_from_args", "require_modules", "TRAIN_INSTALL",
-           "seed_arg", "check_seed_range", "check_slots", "check_output_file", "check_output_dir", "MAX_AGENTS", "MAX_SEEDS",
+           "check_seed_range", "check_slots", "check_output_file", "check_output_dir", "MAX_AGENTS", "MAX_SEEDS",
            "MAX_SLOTS", "MAX_AGENT_RUNS", "MAX_WORKERS", "SEED_MAX", "TRAIN_SEED_MAX"]
 
 TRAIN_INSTALL = "pip install torch==2.13.0 && pip install 'matbp-envs[train]'"

@@ -168,6 +168,10 @@ def _check_evaluate(args) -> None:
     args.horizon = horizon if args.horizon is None else args.horizon
     args.burn_in = burn_in if args.burn_in is None else args.burn_in
     check_slots(args.burn_in, args.horizon)
+    if args.env == "consensus" and args.controller == "mfe":
+        from matbp_envs.policies.controllers import check_mfe_horizon
+
+        check_mfe_horizon(network_from_args(args), args.burn_in + args.horizon)
     check_seed_range(args.seed, args.seeds, "--seed", "--seeds")
     if args.seeds * args.n_agents > MAX_AGENT_RUNS:
         raise ValueError(f"--seeds {args.seeds} x --n-agents {args.n_agents} agent-runs exceed the limit of "

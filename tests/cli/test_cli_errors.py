@@ -4,6 +4,7 @@ leaving nothing behind; ``--json`` prints strict JSON. The training scripts shar
 from __future__ import annotations
 
 import contextlib
+import csv
 import importlib.util
 import io
 import json
@@ -187,13 +188,13 @@ def test_evaluate_csv_is_whole_or_absent(tmp_path, monkeypatch):
     target = tmp_path / "runs.csv"
     target.write_text("kept\n")
 
-    def broken_writerows(self, rows):
+    def disk_full(self, rows):
         raise OSError(28, "No space left on device")
-    import csv
-    monkeypatch.setattr(csv.DictWriter, "writerows", broken_writerows)
+
+    monkeypatch.setattr(csv.DictWriter, "writerows", disk_full)
     code, out, err = run(["evaluate", "--n-agents", "6", "--seeds", "2", "--horizon", "3", "--burn-in", "0",
                           "--policies", "matbp", "--csv", target])
-    assert_one_line_error(code, "", err, "No space left on device")
+    assert_one_line_error(code, out, err, "No space left on device")
     assert target.read_text() == "kept\n" and sorted(p.name for p in tmp_path.iterdir()) == ["runs.csv"]
 
 
@@ -276,6 +277,18 @@ def test_nash_with_a_repeated_n(ns):
 def test_a_game_horizon_beyond_the_limit_is_refused_at_once(argv):
     code, out, err = run(argv)
     assert_one_line_error(code, out, err, str(MAX_SLOTS))
+
+
+def test_the_mfe_controller_limit_is_checked_before_the_precompute(monkeypatch):
+    from matbp_envs.policies import controllers
+
+    solved = []
+    monkeypatch.setattr(controllers, "MFE_MAX_VALUES", 300)      # 99 slots of the paper's 3 types
+    monkeypatch.setattr(controllers, "mean_field_equilibrium", lambda *a, **k: solved.append(1))
+    code, out, err = run(["evaluate", "--env", "consensus", "--n-agents", "12", "--runs", "2",
+                          "--horizon", "95", "--burn-in", "5"])
+    assert_one_line_error(code, out, err, "horizon = 100", "at most 99 slots")
+    assert not solved
 
 
 def test_evaluate_too_many_agent_runs_at_once():
