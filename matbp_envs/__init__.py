@@ -1,17 +1,38 @@
 """matbp-envs: RL environments for "Large Population Games on Constrained Unreliable Networks".
 
-``import matbp_envs`` registers ``matbp/Scheduling-v0`` with Gymnasium.
+``import matbp_envs`` registers ``matbp/Scheduling-v0`` (and its vector entry point) with
+Gymnasium. The names below are re-exported from their layers and imported on first use, so that
+``import matbp_envs.theory`` loads no policy or core module (Gymnasium itself is loaded by the
+registration).
 """
 
-from matbp_envs.model import AgentType, Network, make_network, paper_types
-from matbp_envs.theory.relaxed import RelaxedSolution, relaxed_solution
-from matbp_envs.policies.schedulers import SCHEDULERS, make_scheduler
-from matbp_envs.theory.whittle import whittle_index
+from __future__ import annotations
+
+import importlib
 
 __version__ = "0.1.0"
 
-__all__ = ["AgentType", "Network", "make_network", "paper_types", "RelaxedSolution",
-           "relaxed_solution", "SCHEDULERS", "make_scheduler", "whittle_index", "__version__"]
+_EXPORTS = {
+    "AgentType": "matbp_envs.model", "Network": "matbp_envs.model", "make_network": "matbp_envs.model",
+    "paper_types": "matbp_envs.model",
+    "RelaxedSolution": "matbp_envs.theory.relaxed", "relaxed_solution": "matbp_envs.theory.relaxed",
+    "whittle_index": "matbp_envs.theory.whittle",
+    "SCHEDULERS": "matbp_envs.policies.schedulers", "make_scheduler": "matbp_envs.policies.schedulers",
+}
+
+__all__ = [*_EXPORTS, "__version__"]
+
+
+def __getattr__(name: str):
+    if name in _EXPORTS:
+        value = getattr(importlib.import_module(_EXPORTS[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'matbp_envs' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_EXPORTS))
 
 
 def _register() -> None:

@@ -9,6 +9,9 @@ string and imported when called, as Gymnasium's registry does.
 from __future__ import annotations
 
 import ast
+import importlib
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -100,3 +103,28 @@ def test_theory_draws_no_random_numbers():
         if _level(module) == LAYERS.index("theory"):
             text = path.read_text()
             assert "np.random" not in text and "default_rng" not in text, module
+
+
+@pytest.mark.parametrize("module", ["matbp_envs.model", "matbp_envs.theory.relaxed", "matbp_envs.theory.nash",
+                                    "matbp_envs.core.consensus", "matbp_envs.policies.schedulers"])
+def test_importing_a_layer_loads_no_layer_above_it(module):
+    code = (f"import sys, {module}\n"
+            "print(sorted({m.split('.')[1] for m in sys.modules if m.startswith('matbp_envs.')}))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=PACKAGE.parent).stdout
+    loaded = ast.literal_eval(out.strip())
+    level = _level(module)
+    above = [layer for layer in loaded if layer in LAYERS and LAYERS.index(layer) > level]
+    assert not above, f"import {module} loads {above}"
+
+
+def test_entry_point_strings_name_loaders_above_the_registry():
+    """The policy registries name their trained-policy loaders by string: each resolves, and sits
+    in the integrations layer (a string is how a lower layer may name a higher one)."""
+    from matbp_envs.policies.controllers import SB3_CONTROLLER_LOADER
+    from matbp_envs.policies.schedulers import SB3_SCHEDULER_LOADER
+
+    for target in (SB3_SCHEDULER_LOADER, SB3_CONTROLLER_LOADER):
+        module, name = target.split(":")
+        assert _level(module) == LAYERS.index("integrations"), target
+        assert callable(getattr(importlib.import_module(module), name)), target

@@ -267,7 +267,7 @@ class SchedulingVectorEnv(VectorEnv):
         age[truncated] = 0
         slot[truncated] = 0
         self._stream.restart(truncated)
-        obs[truncated, :, 0] = 0.0  # the reset observation: age 0
+        obs[truncated] = self._obs(age[truncated])  # the reset observation
         reset_slot = info.get("slot", np.zeros(self.num_envs, dtype=np.int64))
         reset_slot[truncated] = 0
         info["slot"], info["_slot"] = reset_slot, np.ones(self.num_envs, dtype=bool)

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from matbp_envs import make_network, relaxed_solution
 from matbp_envs.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -256,10 +257,27 @@ def test_readme_test_command_is_what_ci_runs():
     readme = (ROOT / "README.md").read_text()
     ci = (ROOT / ".ci" / "run").read_text()
     quick = readme.split("## Quickstart", 1)[1]
+    quick = quick.split("\n## ", 1)[0]
     blocks = re.findall(r"```bash\n(.*?)\n```", quick, re.S)
-    assert len(blocks) >= 2
+    assert len(blocks) == 2, blocks
     test_cmd = blocks[1].split("&&")[-1].strip()
     assert test_cmd.startswith("python -m pytest") and test_cmd in ci
+
+
+def test_readme_main_job_runs_and_prints_the_bound(capsys):
+    """The Quickstart's first command, its ``matbp`` part run in-process: it prints LB and a row per
+    reference scheduler with its gap to LB."""
+    readme = (ROOT / "README.md").read_text()
+    quick = readme.split("## Quickstart", 1)[1].split("\n## ", 1)[0]
+    first = re.findall(r"```bash\n(.*?)\n```", quick, re.S)[0]
+    argv = first.split("&&")[-1].split()
+    assert argv[0] == "matbp"
+    assert main(argv[1:]) == 0
+    out = capsys.readouterr().out
+    lb = float(re.search(r"lower bound LB = ([0-9.]+)", out).group(1))
+    assert lb == pytest.approx(relaxed_solution(make_network(n_agents=20)).lower_bound, rel=1e-4)
+    for name in ("matbp", "whittle", "greedy-cost", "round-robin"):
+        assert re.search(rf"^\s*{name}\s", out, re.M), name
 
 
 @pytest.mark.parametrize("env_flags", [["--env", "scheduling", "--policies", "matbp,whittle"],
