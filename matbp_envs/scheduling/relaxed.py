@@ -115,8 +115,7 @@ def relaxed_solution(network: Network) -> RelaxedSolution:
     return _solve(network.types, network.counts, network.capacity, network.erasure_prob)
 
 
-@lru_cache(maxsize=128)
-def _solve(types, counts, capacity, p) -> RelaxedSolution:
+def _solve_uncached(types, counts, capacity, p) -> RelaxedSolution:
     counts_arr = np.array(counts, dtype=float)
     # lam = 0 makes every type attempt always (kappa = 0): N > C attempts; grow hi until <= C.
     lo, hi = 0.0, 1.0
@@ -178,3 +177,7 @@ def _solve(types, counts, capacity, p) -> RelaxedSolution:
         multiplier=float(lam_star), lower_bound=lower_bound, thresholds=thresholds.astype(int),
         boundary_prob=eta, attempt_rates=rates, type_costs=type_costs, counts=counts_arr,
         capacity=int(capacity))
+
+
+# wrapped, not decorated: mutmut skips decorated functions (docs/testing.md)
+_solve = lru_cache(maxsize=128)(_solve_uncached)
