@@ -279,3 +279,28 @@ def test_check_game_dims_names_the_types():
         check_game_dims([a, b])
     with pytest.raises(ValueError, match="share the state dimension"):
         mean_field_equilibrium([a.replace(share=0.5), b.replace(share=0.5)], 10)
+
+
+def _probed_operator(eq):
+    """The linear part of eq.operator, column by column from unit inputs (MF is affine in mu)."""
+    d = (eq.horizon + 1) * eq.state_dim
+    base = eq.operator(np.zeros(d)).reshape(-1)
+    return np.column_stack([eq.operator(e).reshape(-1) - base for e in np.eye(d)])
+
+
+@pytest.mark.parametrize("weights", [None, (0.0, 1.0), (1.0, 0.0)])
+def test_operator_norm_is_the_row_sum_norm_of_the_probed_operator(weights):
+    eq = mean_field_equilibrium(vector_types(), 12, weights=weights)
+    L = _probed_operator(eq)
+    assert np.abs(L).max() > 0.01  # a non-trivial operator
+    assert mf_operator_norm(eq) == pytest.approx(np.abs(L).sum(axis=1).max(), rel=1e-12)
+
+
+def test_operator_norm_size_limit():
+    import dataclasses
+
+    # no types: what is left is the size check on (horizon + 1) * n, here n = 2
+    eq = dataclasses.replace(mean_field_equilibrium(vector_types(), 3), types=(), gains=(), weights=())
+    assert mf_operator_norm(dataclasses.replace(eq, horizon=1999)) == 0.0  # 4000 entries: allowed
+    with pytest.raises(ValueError, match=r"horizon \* n = 4002 too large"):
+        mf_operator_norm(dataclasses.replace(eq, horizon=2000))

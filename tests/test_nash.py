@@ -290,3 +290,81 @@ def test_centralised_exploitability_decays_like_one_over_n():
     res = centralised_exploitability("paper", (30, 90, 300, 900), capacity_ratio=0.45, erasure_prob=0.2)
     assert np.all(np.diff(res.epsilon, axis=0) < 0)
     assert np.all((res.slopes < -0.85) & (res.slopes > -1.2))
+
+
+def _scalar_k1(a, b, q, r):
+    """MFE feedback of a scalar type from the scalar DARE b^2 K^2 + (r(1-a^2) - q b^2) K - q r = 0."""
+    K = np.roots([b * b, r * (1 - a * a) - q * b * b, -q * r]).real.max()
+    return b * K * a / (r + b * b * K)
+
+
+def _centralised_two_agent_brute_force(me, other):
+    """(J_MFE, eps) for agent ``me`` facing one agent ``other`` (N = 2), by direct minimisation."""
+    from scipy.optimize import minimize
+
+    a, b, q, r, cw = (float(np.squeeze(x)) for x in (me.A, me.B, me.Q, me.R, me.C_W))
+    ao, bo, qo, ro, cwo = (float(np.squeeze(x)) for x in (other.A, other.B, other.Q, other.R, other.C_W))
+    k_me, k_other = _scalar_k1(a, b, q, r), _scalar_k1(ao, bo, qo, ro)
+    A = np.array([[a, 0.0], [0.0, ao - bo * k_other]])
+    B = np.array([[b], [0.0]])
+    M = np.array([[0.5, -0.5]])
+    W = np.diag([cw, cwo])
+
+    def cost(l):
+        L = np.atleast_2d(l)
+        Acl = A - B @ L
+        if np.max(np.abs(np.linalg.eigvals(Acl))) >= 1:
+            return 1e12
+        return _lyap_cost(Acl, W, q * M.T @ M + r * L.T @ L)
+
+    j_mfe = cost(np.array([k_me, 0.0]))
+    best = minimize(cost, x0=[k_me, 0.0], method="Nelder-Mead",
+                    options={"xatol": 1e-10, "fatol": 1e-12})
+    return j_mfe, j_mfe - best.fun
+
+
+def test_centralised_exploitability_two_types_one_agent_each_and_an_empty_type():
+    from matbp_envs.game.nash import centralised_exploitability
+
+    # shares (0.1, 0.45, 0.45) at N = 2: largest remainder gives counts (0, 1, 1)
+    empty = AgentType(A=0.9, B=0.5, C_W=1.0, Q=1.0, R=1.0, share=0.1, name="e")
+    t1 = AgentType(A=1.15, B=0.1269, C_W=5.0, Q=2.0, R=2.0, share=0.45, name="t1")
+    t2 = AgentType(A=0.8, B=0.4, C_W=1.5, Q=1.0, R=0.5, share=0.45, name="t2")
+    res = centralised_exploitability([empty, t1, t2], (2,))
+    assert res.counts.tolist() == [[0, 1, 1]]
+    assert np.isnan(res.epsilon[0, 0]) and np.isnan(res.cost_mfe[0, 0])
+    for i, (me, other) in enumerate(((t1, t2), (t2, t1)), start=1):
+        j_mfe, eps = _centralised_two_agent_brute_force(me, other)
+        assert res.cost_mfe[0, i] == pytest.approx(j_mfe, rel=1e-9)
+        # Nelder-Mead stops at xatol 1e-10: eps agrees to its last digits only
+        assert res.epsilon[0, i] == pytest.approx(eps, rel=1e-5)
+        assert res.cost_br[0, i] == pytest.approx(j_mfe - eps, rel=1e-7)
+
+
+def test_centralised_exploitability_names_an_unstabilisable_type():
+    from matbp_envs.game.nash import centralised_exploitability
+
+    bad = AgentType(A=2.0, B=0.0, C_W=1.0, Q=1.0, R=1.0, share=1.0, name="stuck")
+    with pytest.raises(ValueError, match="type stuck: "):
+        centralised_exploitability([bad], (2,))
+
+
+def test_exploitability_table_layout():
+    from matbp_envs.game.nash import Exploitability
+
+    res = Exploitability(
+        n_agents=(9, 30), type_labels=("a", "bb"), counts=np.array([[4, 5], [15, 15]]),
+        epsilon=np.array([[1e-3, 2.5e-3], [1e-4, 2e-4]]),
+        cost_mfe=np.array([[2.0, 4.0], [2.0, 4.0]]), cost_br=np.zeros((2, 2)),
+        slopes=np.array([-1.9123, -2.25]), slope_max=-2.0, information="full", terminal="value",
+        horizon=50)
+    expected = [
+        "exploitability of the MFE policy (full information, terminal=value, T=50), per slot",
+        "     N           eps a      eps/J          eps bb      eps/J",
+        "     9      1.0000e-03   5.00e-04      2.5000e-03   6.25e-04",
+        "    30      1.0000e-04   5.00e-05      2.0000e-04   5.00e-05",
+        # slopes sit under the eps columns
+        "slope          -1.912" + " " * 21 + "-2.250" + " " * 14
+        + "(max over types: -2.000; the paper's bound: -0.5)",
+    ]
+    assert res.table().split("\n") == expected
