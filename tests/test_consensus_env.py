@@ -493,3 +493,78 @@ def test_scheduler_objects_are_checked_and_relaxed_ignores_the_capacity():
     res = model.rollout(Linear(net), 200, seeds=range(4))
     assert res.max_attempts > net.capacity  # the relaxed policy meets C only on average
     assert abs(res.attempts_per_slot.mean() - net.capacity) < 0.15 * net.capacity
+
+
+def test_vector_slot_cost_is_the_quadratic_form_about_the_run_mean():
+    net = small_network(12, agent_types=vector_types())
+    model = ConsensusModel(net, "random")
+    st = model.reset(seeds=[3, 4])
+    Q = np.stack([t.Q for t in net.types])[net.type_index]   # (N, 2, 2), off-diagonal entries
+    R = np.stack([t.R for t in net.types])[net.type_index]   # (N, 1, 1)
+    rng = np.random.default_rng(0)
+    for k in range(5):
+        model.observe(st)
+        X = st.X.copy()
+        U = rng.normal(size=(2, 12, 1))
+        d = X - X.mean(axis=1, keepdims=True)
+        expect = np.einsum("rai,aij,raj->ra", d, Q, d) + np.einsum("rai,aij,raj->ra", U, R, U)
+        np.testing.assert_allclose(model.apply(st, U), expect, rtol=1e-12)
+
+
+def test_per_type_overrides_need_one_entry_per_type():
+    net = small_network(30)
+    with pytest.raises(ValueError, match=r"x0_mean must be a scalar or have one entry per type \(3\), got 2"):
+        with_initial_state(net, x0_mean=[1.0, 2.0])
+
+
+def test_callable_scheduler_gets_the_runs_scheduler_generators_and_its_name():
+    net = small_network(12)
+    seen = []
+
+    def by_age(age, rngs):
+        seen.append(rngs)
+        return (age + 1).astype(np.float32) / 100
+
+    model = ConsensusModel(net, by_age)
+    assert model.scheduler.name == "by_age"
+    st = model.reset(seeds=[5, 6])
+    model.observe(st)
+    assert seen[-1] is st.scheduler_rngs and len(seen[-1]) == 2
+
+    class Scores:  # a callable without __name__
+        def __call__(self, age, rngs):
+            return np.ones(age.shape, dtype=np.float32)
+
+    assert ConsensusModel(net, Scores()).scheduler.name == "custom"
+
+
+def test_step_drives_callables_and_controller_objects_with_the_observed_age():
+    net = small_network(12)
+    model = ConsensusModel(net, "matbp")
+    calls = []
+
+    def record(z, age, k):
+        calls.append((age.copy(), k))
+        return np.zeros(z.shape[:-1] + (1,))
+
+    class Obj:
+        def control(self, z, age, k):
+            return record(z, age, k)
+
+    st = model.reset(seeds=[2])
+    for k in range(4):
+        model.step(st, record if k % 2 else Obj())
+        assert np.array_equal(calls[-1][0], st.age) and calls[-1][1] == k
+    assert len(calls) == 4
+
+
+def test_pickled_model_carries_no_scratch_buffers():
+    net = small_network(30)
+    model = ConsensusModel(net, "matbp")
+    fresh = len(pickle.dumps(model))
+    st = model.reset(seeds=list(range(50)))
+    for k in range(3):
+        model.observe(st)
+        model.apply(st, np.zeros((50, 30, 1)))
+    assert model._scratch  # the scalar fast path keeps (50, 30) work arrays between slots
+    assert len(pickle.dumps(model)) == fresh  # the (50, 30) work arrays are not pickled
