@@ -368,3 +368,28 @@ def test_exploitability_table_layout():
         + "(max over types: -2.000; the paper's bound: -0.5)",
     ]
     assert res.table().split("\n") == expected
+
+
+def test_centralised_exploitability_reports_what_it_computed():
+    from matbp_envs.game.nash import centralised_exploitability
+
+    ns = (30, 90, 300)
+    res = centralised_exploitability("paper", ns, capacity_ratio=0.45, erasure_prob=0.2)
+    assert (res.information, res.terminal, res.horizon) == ("centralised (fluctuation)", "stationary", 0)
+    assert res.counts.sum(axis=1).tolist() == list(ns)
+    np.testing.assert_allclose(res.cost_br, res.cost_mfe - res.epsilon, rtol=1e-12)
+    worst = np.polyfit(np.log(ns), np.log(res.epsilon.max(axis=1)), 1)[0]
+    assert res.slope_max == pytest.approx(worst, rel=1e-12)
+
+
+def test_delivery_moments_from_ages_input():
+    t = paper_types()[0]
+    one = np.array([1, 0, 1, 2, 0, 1])
+    a = delivery_moments_from_ages(t, one)          # one trajectory, no run axis
+    b = delivery_moments_from_ages(t, one[None])
+    np.testing.assert_array_equal(a.D, b.D)
+    np.testing.assert_array_equal(a.E, b.E)
+    msg = r"ages must be a non-negative integer array \(\.\.\., T\+1\)"
+    for bad in (np.array(3), one.astype(float), -one):
+        with pytest.raises(ValueError, match=msg):
+            delivery_moments_from_ages(t, bad)
