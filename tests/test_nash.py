@@ -393,3 +393,11 @@ def test_delivery_moments_from_ages_input():
     for bad in (np.array(3), one.astype(float), -one):
         with pytest.raises(ValueError, match=msg):
             delivery_moments_from_ages(t, bad)
+
+
+def test_relaxed_delivery_moments_rejects_a_channel_that_never_delivers():
+    t = paper_types()[0]  # rho(A) < 1, so only the range of p can reject p = 1
+    assert t.spectral_radius < 1
+    for p in (1.0, -0.1):
+        with pytest.raises(ValueError, match=r"p must be in \[0, 1\)"):
+            relaxed_delivery_moments(t, p, 2, 0.5, 10)
