@@ -13,6 +13,7 @@ from matbp_envs.model import AgentType, Network, make_network, paper_types
 from matbp_envs.game.mfe import AssumptionWarning, dare_gains, mean_field_equilibrium
 from matbp_envs.game.nash import (best_response, delivery_moments_from_ages, exploitability,
                                   full_information_moments, relaxed_delivery_moments)
+from matbp_envs.game.nash import DeliveryMoments, policy_cost
 from matbp_envs.scheduling.relaxed import relaxed_solution
 
 
@@ -401,3 +402,59 @@ def test_relaxed_delivery_moments_rejects_a_channel_that_never_delivers():
     for p in (1.0, -0.1):
         with pytest.raises(ValueError, match=r"p must be in \[0, 1\)"):
             relaxed_delivery_moments(t, p, 2, 0.5, 10)
+
+
+def test_relaxed_delivery_moments_rejects_a_diverging_error_covariance():
+    def scalar(a):
+        return AgentType(A=a, B=0.5, C_W=1.0, Q=1.0, R=1.0, name=f"a{a}")
+
+    # p rho^2 = 1 exactly, and p rho^2 > 1 where 2 p rho < 1 (rho = 3)
+    for a, p in ((2.0, 0.25), (3.0, 0.12)):
+        with pytest.raises(ValueError, match=rf"type a{a}: p \* rho\(A\)\^2 >= 1"):
+            relaxed_delivery_moments(scalar(a), p, 2, 0.5, 10)
+    relaxed_delivery_moments(scalar(1.15), 0.7, 2, 0.5, 10)  # p rho^2 = 0.93 < 1 < p rho^3
+
+
+def _uncapped_relaxed_moments(t, p, kappa, eta, horizon):
+    """The age chain of the randomised threshold with every age kept (tau_k <= k, no cap)."""
+    a, cw, v0 = float(t.A[0, 0]), float(t.C_W[0, 0]), float(t.x0_cov[0, 0])
+    P = np.concatenate(([0.0], np.cumsum(cw * a ** (2 * np.arange(horizon + 2)))))  # P(age)
+    ever = np.zeros(horizon + 2)   # P(age = t and some delivery before)
+    never, c0 = 1.0, v0
+    D, E = np.empty(horizon + 1), np.empty(horizon + 1)
+    for k in range(horizon + 1):
+        ages = np.arange(horizon + 2)
+        s = (1 - p) * np.where(ages > kappa, 1.0, np.where(ages == kappa, eta, 0.0))
+        s_never = s[k]
+        D[k] = np.sum(ever * s * P[1:horizon + 3]) + never * s_never * c0
+        E[k] = np.sum(ever * (1 - s) * P[1:horizon + 3]) + never * (1 - s_never) * c0
+        new = np.zeros_like(ever)
+        new[0] = np.sum(ever * s) + never * s_never
+        new[1:] = (ever * (1 - s))[:-1]
+        ever, never, c0 = new, never * (1 - s_never), a * a * c0 + cw
+    return D, E
+
+
+def test_relaxed_delivery_moments_age_cap_is_invisible():
+    # p rho^2 = 0.93 close to 1: a cap placed from p alone (or a shorter one) would show
+    t = AgentType(A=1.3, B=0.5, C_W=1.0, Q=1.0, R=1.0, x0_cov=2.0)
+    p, kappa, eta, T = 0.55, 3, 0.4, 400
+    mom = relaxed_delivery_moments(t, p, kappa, eta, T)
+    D, E = _uncapped_relaxed_moments(t, p, kappa, eta, T)
+    np.testing.assert_allclose(mom.D[:, 0, 0], D, rtol=1e-11)
+    np.testing.assert_allclose(mom.E[:, 0, 0], E, rtol=1e-11)
+
+
+def test_policy_cost_one_slot_by_hand():
+    A, B, Qp, R = np.array([[1.2]]), np.array([[0.5]]), np.array([[2.0]]), np.array([[3.0]])
+    L, v, r, m0 = np.array([[0.7]]), np.array([[0.4]]), np.array([[1.0], [-2.0]]), np.array([1.5])
+    mom = DeliveryMoments(D=np.array([[[0.8]], [[0.3]]]), E=np.array([[[0.25]], [[0.0]]]))
+    PT, pT = np.array([[1.7]]), np.array([-0.6])
+    run, term = policy_cost(A, B, Qp, R, L, v, r, m0, mom, (PT, pT))
+    u = 0.7 * 1.5 + 0.4                                   # E U_0
+    run0 = 2.0 * ((1.5 - 1.0) ** 2 + 0.8 + 0.25) + 3.0 * (u ** 2 + 0.7 ** 2 * 0.8)
+    m1 = (1.2 - 0.5 * 0.7) * 1.5 - 0.5 * 0.4              # E Z_1
+    s1 = (1.2 - 0.5 * 0.7) ** 2 * 0.8 + 0.3               # Var Z_1
+    assert run.tolist() == [pytest.approx(run0, rel=1e-14)]
+    assert term == pytest.approx(1.7 * (s1 + m1 ** 2) + 2 * (-0.6) * m1, rel=1e-14)
+    assert policy_cost(A, B, Qp, R, L, v, r, m0, mom)[1] == 0.0   # no terminal value
