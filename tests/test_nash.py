@@ -458,3 +458,77 @@ def test_policy_cost_one_slot_by_hand():
     assert run.tolist() == [pytest.approx(run0, rel=1e-14)]
     assert term == pytest.approx(1.7 * (s1 + m1 ** 2) + 2 * (-0.6) * m1, rel=1e-14)
     assert policy_cost(A, B, Qp, R, L, v, r, m0, mom)[1] == 0.0   # no terminal value
+
+
+def test_exploitability_default_window():
+    assert exploitability(paper_types(), (9,)).horizon == 500
+
+
+def _vector_game():
+    A1 = np.array([[1.05, 0.2], [0.0, 0.9]])
+    A2 = np.array([[0.6, -0.3], [0.4, 0.8]])
+    Q = np.array([[2.0, 0.3], [0.3, 1.0]])
+    return (AgentType(A=A1, B=[[0.0], [0.5]], C_W=np.eye(2), Q=Q, R=1.0, x0_mean=[3.0, -1.0],
+                      x0_cov=np.eye(2), share=0.5, name="v1"),
+            AgentType(A=A2, B=[[0.3], [0.1]], C_W=0.5 * np.eye(2), Q=Q, R=2.0, x0_mean=[-2.0, 2.0],
+                      x0_cov=np.diag([1.0, 3.0]), share=0.5, name="v2"))
+
+
+def test_performance_difference_identity_vector_types():
+    """As above with n = 2 (the continuation's linear term is a matrix equation) and Z = X."""
+    types = _vector_game()
+    N, T = 4, 8   # short: the continuation after T still carries weight (rho(F) = 0.75)
+    eq = mean_field_equilibrium(types, T)
+    ex = exploitability(types, (N,), T, equilibrium=eq)
+    for j, t in enumerate(types):
+        others = np.array([2.0, 2.0])
+        others[j] -= 1
+        Qp = (1 - 1 / N) ** 2 * t.Q
+        r = np.einsum("p,kpi->ki", others, eq.xbar) / (N - 1)
+        gp = dare_gains(t.A, t.B, Qp, t.R)
+        x, gT = eq.xbar[T].reshape(-1), np.zeros(2)
+        Cw = np.kron(others[None, :] / (N - 1), np.eye(2))
+        for i in range(2000):   # rho(A'_cl) rho(F) < 0.9: the series is exhausted long before
+            gT = gT - np.linalg.matrix_power(gp.A_cl.T, i) @ Qp @ (Cw @ x)
+            x = eq.F @ x
+        L, v = best_response(t.A, t.B, Qp, t.R, r, (gp.K, gT))
+        K1, off, Acl = eq.gains[j].K_1, eq.offsets[:T, j], eq.gains[j].A_cl
+        H = t.R + t.B.T @ gp.K @ t.B
+        m, S, total = t.x0_mean.copy(), t.x0_cov.copy(), 0.0
+        for k in range(T):
+            dL, dv = K1 - L[k], off[k] - v[k]
+            du = dL @ m + dv
+            total += du @ H @ du + np.trace(dL.T @ H @ dL @ S)
+            m = Acl @ m - t.B @ off[k]
+            S = Acl @ S @ Acl.T + t.C_W
+        assert ex.epsilon[0, j] == pytest.approx(total / T, rel=1e-7)
+
+
+def test_mfe_cost_is_the_exact_n_agent_cost_vector_types():
+    """Everybody on the MFE policy, Z = X: propagate the joint mean and covariance of N agents."""
+    types = _vector_game()
+    N, T = 4, 40
+    eq = mean_field_equilibrium(types, T)
+    ex = exploitability(types, (N,), T, equilibrium=eq)
+    kinds = [0, 0, 1, 1]
+    blk = lambda f: scipy.linalg.block_diag(*[f(j) for j in kinds])  # noqa: E731
+    Acl = blk(lambda j: eq.gains[j].A_cl)
+    W = blk(lambda j: types[j].C_W)
+    K1 = blk(lambda j: eq.gains[j].K_1)
+    m = np.concatenate([types[j].x0_mean for j in kinds])
+    S = blk(lambda j: types[j].x0_cov)
+    J = np.zeros(2)
+    for k in range(T):
+        off = np.concatenate([eq.offsets[k, j] for j in kinds])
+        for i in (0, 2):                       # one agent of each type
+            t = types[kinds[i]]
+            # X_i - mu^N = D X, D = e_i (x) I - (1/N) 1^T (x) I
+            D = np.kron(np.eye(N)[i] - 1.0 / N, np.eye(2))
+            Ki = np.kron(np.eye(N)[i], np.eye(1)) @ K1     # U_i = -K1_i X_i - off_i
+            u = Ki @ m + off[i:i + 1]
+            J[i // 2] += ((D @ m) @ t.Q @ (D @ m) + np.trace(D.T @ t.Q @ D @ S)
+                          + u @ t.R @ u + np.trace(Ki.T @ t.R @ Ki @ S))
+        B = blk(lambda j: types[j].B)
+        m = Acl @ m - B @ off
+        S = Acl @ S @ Acl.T + W
+    np.testing.assert_allclose(ex.cost_mfe[0], J / T, rtol=1e-9)
