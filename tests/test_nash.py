@@ -504,31 +504,85 @@ def test_performance_difference_identity_vector_types():
         assert ex.epsilon[0, j] == pytest.approx(total / T, rel=1e-7)
 
 
-def test_mfe_cost_is_the_exact_n_agent_cost_vector_types():
+def _empty_and_vector_game():
+    v1, v2 = _vector_game()
+    empty = v1.replace(A=[[0.5, 0.0], [0.0, 0.5]], name="e", share=0.02)
+    return (empty, v1.replace(share=0.49), v2.replace(share=0.49))
+
+
+# N = 3: counts (2, 1), a type with one agent; N = 4 with shares (0.02, 0.49, 0.49): (0, 2, 2)
+@pytest.mark.parametrize("game,N,counts", [(_vector_game, 3, (2, 1)), (_vector_game, 4, (2, 2)),
+                                           (_empty_and_vector_game, 4, (0, 2, 2))])
+def test_mfe_cost_is_the_exact_n_agent_cost_vector_types(game, N, counts):
     """Everybody on the MFE policy, Z = X: propagate the joint mean and covariance of N agents."""
-    types = _vector_game()
-    N, T = 4, 40
+    types = game()
+    T = 40
     eq = mean_field_equilibrium(types, T)
     ex = exploitability(types, (N,), T, equilibrium=eq)
-    kinds = [0, 0, 1, 1]
+    assert ex.counts.tolist() == [list(counts)] and ex.counts.dtype.kind == "i"
+    kinds = [j for j, c in enumerate(counts) for _ in range(c)]
+    first = [kinds.index(j) for j in range(len(types)) if counts[j]]   # one agent of each type
     blk = lambda f: scipy.linalg.block_diag(*[f(j) for j in kinds])  # noqa: E731
     Acl = blk(lambda j: eq.gains[j].A_cl)
     W = blk(lambda j: types[j].C_W)
     K1 = blk(lambda j: eq.gains[j].K_1)
     m = np.concatenate([types[j].x0_mean for j in kinds])
     S = blk(lambda j: types[j].x0_cov)
-    J = np.zeros(2)
+    J = np.zeros(len(types))
     for k in range(T):
         off = np.concatenate([eq.offsets[k, j] for j in kinds])
-        for i in (0, 2):                       # one agent of each type
+        for i in first:
             t = types[kinds[i]]
             # X_i - mu^N = D X, D = e_i (x) I - (1/N) 1^T (x) I
             D = np.kron(np.eye(N)[i] - 1.0 / N, np.eye(2))
             Ki = np.kron(np.eye(N)[i], np.eye(1)) @ K1     # U_i = -K1_i X_i - off_i
             u = Ki @ m + off[i:i + 1]
-            J[i // 2] += ((D @ m) @ t.Q @ (D @ m) + np.trace(D.T @ t.Q @ D @ S)
+            J[kinds[i]] += ((D @ m) @ t.Q @ (D @ m) + np.trace(D.T @ t.Q @ D @ S)
                           + u @ t.R @ u + np.trace(Ki.T @ t.R @ Ki @ S))
         B = blk(lambda j: types[j].B)
         m = Acl @ m - B @ off
         S = Acl @ S @ Acl.T + W
-    np.testing.assert_allclose(ex.cost_mfe[0], J / T, rtol=1e-9)
+    full = [j for j in range(len(types)) if counts[j]]
+    np.testing.assert_allclose(ex.cost_mfe[0, full], J[full] / T, rtol=1e-9)
+    assert np.isnan(ex.cost_mfe[0]).sum() == len(types) - len(full)
+
+
+def test_exploitability_messages():
+    with pytest.raises(ValueError, match=r"^moments= applies to information='decoder'$"):
+        exploitability(paper_types(), (9,), 10, moments=lambda net: [])
+    eq = mean_field_equilibrium(paper_types(), 10, tail="truncate")
+    with pytest.raises(ValueError, match=r"^exploitability needs an equilibrium with tail='stationary' "
+                                         r"\(the others' means beyond the window follow the stacked form\)$"):
+        exploitability(paper_types(), (9,), 10, equilibrium=eq)
+    with pytest.raises(ValueError, match=r"^the equilibrium covers 10 slots, 20 needed$"):
+        exploitability(paper_types(), (9,), 20, equilibrium=mean_field_equilibrium(paper_types(), 10))
+
+
+def test_exploitability_inputs_agree():
+    types = paper_types()
+    T = 30
+    # a sequence of types with explicit C/N and p is the network with those values
+    a = exploitability(types, (9,), T, information="decoder", capacity_ratio=0.45, erasure_prob=0.3)
+    net = Network(types=types, counts=(3, 3, 3), capacity=4, erasure_prob=0.3)   # C = round(0.45 * 9)
+    b = exploitability(net, (9,), T, information="decoder")
+    np.testing.assert_array_equal(a.epsilon, b.epsilon)
+    # the default equilibrium uses the network's shares counts / N, not the types' own shares
+    uneven = Network(types=types, counts=(2, 3, 4), capacity=4, erasure_prob=0.3)
+    shares = np.array([2, 3, 4]) / 9
+    c = exploitability(uneven, (9,), T)
+    d = exploitability(uneven, (9,), T, equilibrium=mean_field_equilibrium(types, T, weights=shares))
+    np.testing.assert_array_equal(c.epsilon, d.epsilon)
+    # a longer equilibrium than the window changes nothing
+    e = exploitability(uneven, (9,), T, equilibrium=mean_field_equilibrium(types, T + 7, weights=shares))
+    np.testing.assert_allclose(e.epsilon, c.epsilon, rtol=1e-10)
+    np.testing.assert_allclose(e.cost_mfe, c.cost_mfe, rtol=1e-10)
+
+
+def test_decoder_exploitability_skips_an_empty_type_with_a_diverging_tail():
+    ok = paper_types()[0].replace(share=0.95)
+    # p rho^2 = 0.2 * 9 >= 1: its error covariance diverges, but it has no agent at N = 9
+    bad = AgentType(A=3.0, B=1.0, C_W=1.0, Q=1.0, R=1.0, share=0.05, name="bad")
+    res = exploitability([ok, bad], (9,), 20, information="decoder", capacity_ratio=0.45,
+                         erasure_prob=0.2)
+    assert res.counts.tolist() == [[9, 0]]
+    assert np.isfinite(res.epsilon[0, 0]) and np.isnan(res.epsilon[0, 1])
