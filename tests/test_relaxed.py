@@ -338,3 +338,30 @@ def test_feasible_policies_cost_at_least_bound(paper_net, name):
     assert max_att <= paper_net.capacity
     m, se = mean_se(cost)
     assert m + 4 * se >= lb, (name, m, se, lb)
+
+
+def test_exact_fit_multiplier_is_the_lowest_price_that_fits():
+    """N = 10, C = 5, p = 0, A = 1: threshold 1 (one attempt every 2 slots) fits exactly.
+
+    By hand, with a = 1/(1-p) = 1: S(0) = 0, S(1) = c(1) = C_W, so J(0; lam) = lam and
+    J(1; lam) = (C_W + lam) / 2 tie at lam = C_W, the lowest price at which kappa = 1 is optimal;
+    the relaxed cost is S(1) / 2 = C_W / 2. C_W = 0.5 puts lam* below the first bracket [0, 1].
+    """
+    from matbp_envs.model import Network
+
+    t = AgentType(A=1.0, B=1.0, C_W=0.5, Q=1.0, R=1.0, share=1.0)
+    sol = relaxed_solution(Network(types=(t,), counts=(10,), capacity=5, erasure_prob=0.0))
+    assert sol.multiplier == pytest.approx(0.5, rel=1e-12)
+    assert sol.thresholds.tolist() == [1] and sol.boundary_prob.tolist() == [1.0]
+    assert sol.lower_bound == pytest.approx(0.25, rel=1e-12)
+
+
+def test_empty_type_with_a_diverging_tail_is_ignored():
+    from matbp_envs.model import Network
+
+    ok = paper_types()[0]
+    bad = AgentType(A=3.0, B=1.0, C_W=1.0, Q=1.0, R=1.0, name="bad")  # p rho^2 = 1.8 >= 1
+    sol = relaxed_solution(Network(types=(ok, bad), counts=(20, 0), capacity=5, erasure_prob=0.2))
+    alone = relaxed_solution(Network(types=(ok,), counts=(20,), capacity=5, erasure_prob=0.2))
+    assert sol.lower_bound == alone.lower_bound and sol.multiplier == alone.multiplier
+    assert sol.type_costs[1] == 0.0 and sol.thresholds[1] == 0  # no agents: no cost, threshold 0
