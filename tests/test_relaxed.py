@@ -353,6 +353,7 @@ def test_exact_fit_multiplier_is_the_lowest_price_that_fits():
     sol = relaxed_solution(Network(types=(t,), counts=(10,), capacity=5, erasure_prob=0.0))
     assert sol.multiplier == pytest.approx(0.5, rel=1e-12)
     assert sol.thresholds.tolist() == [1] and sol.boundary_prob.tolist() == [1.0]
+    assert sol.thresholds.dtype.kind == "i" and sol.capacity == 5
     assert sol.lower_bound == pytest.approx(0.25, rel=1e-12)
 
 
@@ -364,4 +365,5 @@ def test_empty_type_with_a_diverging_tail_is_ignored():
     sol = relaxed_solution(Network(types=(ok, bad), counts=(20, 0), capacity=5, erasure_prob=0.2))
     alone = relaxed_solution(Network(types=(ok,), counts=(20,), capacity=5, erasure_prob=0.2))
     assert sol.lower_bound == alone.lower_bound and sol.multiplier == alone.multiplier
-    assert sol.type_costs[1] == 0.0 and sol.thresholds[1] == 0  # no agents: no cost, threshold 0
+    # no agents: no cost, reported at threshold 0 (attempt every slot)
+    assert sol.type_costs[1] == 0.0 and sol.thresholds[1] == 0 and sol.attempt_rates[1] == 1.0
