@@ -302,3 +302,31 @@ def test_default_max_age_is_last_finite_enough_age():
     assert 1 <= m <= 1000
     assert worst(m) <= 1e100 < worst(m + 1)
     assert default_max_age([AgentType(A=0.5)]) == 1000  # c grows linearly: the limit applies
+
+
+def test_weight_of_an_exploding_matrix_type_saturates_at_inf_silently():
+    import warnings
+
+    # |lambda| = 1.1: tr(A^l C_W A^l^T) ~ 1.21^l overflows float64 near l = 3700
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        w = weight(ROTATION, np.array([10, 5000]))
+    assert w[0] == pytest.approx(direct_w(ROTATION.A, ROTATION.C_W, 10), rel=1e-12)
+    assert w[1] == np.inf
+
+
+def test_default_max_age_keeps_a_cost_equal_to_the_ceiling():
+    # A = 0: w(tau) = C_W for tau >= 1, so c(1) = 1e100 exactly and c(2) = 2e100
+    t = AgentType(A=0.0, B=1.0, C_W=1e100, Q=1.0, R=1.0)
+    assert default_max_age([t]) == 1
+
+
+def test_default_max_age_at_the_limit():
+    t = paper_types()[2]
+    c, tau = 0.0, 0
+    while c <= 1e100:          # the first tau whose cost passes the ceiling, by the direct sum
+        tau += 1
+        c = float(direct_c_table(t.A, t.C_W, tau + 1)[tau])
+    assert default_max_age([t], limit=tau) == tau - 1
+    assert default_max_age([t], limit=tau - 1) == tau - 1
+    assert default_max_age([t], limit=tau + 5) == tau - 1

@@ -367,3 +367,15 @@ def test_empty_type_with_a_diverging_tail_is_ignored():
     assert sol.lower_bound == alone.lower_bound and sol.multiplier == alone.multiplier
     # no agents: no cost, reported at threshold 0 (attempt every slot)
     assert sol.type_costs[1] == 0.0 and sol.thresholds[1] == 0 and sol.attempt_rates[1] == 1.0
+
+
+def test_optimal_threshold_messages():
+    t = paper_types()[0]
+    with pytest.raises(ValueError, match=r"^lam must be finite and >= 0, got -1.0$"):
+        optimal_threshold(t, 0.2, -1.0)
+    with pytest.raises(ValueError, match=r"^eta must be in \[0, 1\], got 1.5$"):
+        randomised_threshold_stats(t, 0.2, 3, 1.5)
+    # c(tau) ~ 1e6^tau overflows float64 before tau = 64 (p rho^2 = 0.1 keeps the tail finite)
+    steep = AgentType(A=1e3, B=1.0, C_W=1.0, Q=1.0, R=1.0, name="steep")
+    with pytest.raises(ValueError, match=r"type steep: .*the largest tau with a finite c\(tau\)"):
+        optimal_threshold(steep, 1e-7, 1.0)

@@ -57,7 +57,8 @@ def weight(agent_type: AgentType, tau) -> np.ndarray:
                 return cw * tau.astype(float)
             return cw * -np.expm1(tau * np.log(a)) / (1.0 - a) if a > 0 else cw * (tau > 0)
     n = int(tau.max(initial=0))
-    w = np.concatenate(([0.0], np.cumsum(_error_increments(agent_type, n))))
+    with np.errstate(over="ignore"):  # saturates at inf, as the scalar closed form does
+        w = np.concatenate(([0.0], np.cumsum(_error_increments(agent_type, n))))
     return w[tau]
 
 
