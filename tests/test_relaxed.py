@@ -377,5 +377,7 @@ def test_optimal_threshold_messages():
         randomised_threshold_stats(t, 0.2, 3, 1.5)
     # c(tau) ~ 1e6^tau overflows float64 before tau = 64 (p rho^2 = 0.1 keeps the tail finite)
     steep = AgentType(A=1e3, B=1.0, C_W=1.0, Q=1.0, R=1.0, name="steep")
-    with pytest.raises(ValueError, match=r"type steep: .*the largest tau with a finite c\(tau\)"):
+    with pytest.raises(ValueError, match=r"^type steep: at price lam = 1 its optimal threshold exceeds "
+                                         r"the largest tau with a finite c\(tau\) in float64; the capacity "
+                                         r"is far too small for this network \(costs overflow float64\)$"):
         optimal_threshold(steep, 1e-7, 1.0)
