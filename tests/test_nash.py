@@ -586,3 +586,11 @@ def test_decoder_exploitability_skips_an_empty_type_with_a_diverging_tail():
                          erasure_prob=0.2)
     assert res.counts.tolist() == [[9, 0]]
     assert np.isfinite(res.epsilon[0, 0]) and np.isnan(res.epsilon[0, 1])
+
+
+def test_slopes_from_two_sizes_are_the_two_point_slope():
+    from matbp_envs.game.nash import centralised_exploitability
+
+    res = centralised_exploitability("paper", (30, 90), capacity_ratio=0.45, erasure_prob=0.2)
+    two_point = np.log(res.epsilon[1] / res.epsilon[0]) / np.log(90 / 30)
+    np.testing.assert_allclose(res.slopes, two_point, rtol=1e-10)
