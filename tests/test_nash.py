@@ -594,3 +594,12 @@ def test_slopes_from_two_sizes_are_the_two_point_slope():
     res = centralised_exploitability("paper", (30, 90), capacity_ratio=0.45, erasure_prob=0.2)
     two_point = np.log(res.epsilon[1] / res.epsilon[0]) / np.log(90 / 30)
     np.testing.assert_allclose(res.slopes, two_point, rtol=1e-10)
+
+
+def test_centralised_exploitability_vector_types_is_finite_and_positive():
+    from matbp_envs.game.nash import centralised_exploitability
+
+    # n = 2: the tracking weights are (1 - 1/N) I and -(N'_phi / N) I blocks, not scalars
+    res = centralised_exploitability(_vector_game(), (4, 12))
+    assert np.all(np.isfinite(res.epsilon)) and np.all(res.epsilon > 0)
+    assert np.all(np.diff(res.epsilon, axis=0) < 0)
