@@ -13,6 +13,7 @@ from matbp_envs.model import AgentType, Network, make_network, paper_types
 from matbp_envs.theory.mfe import AssumptionWarning, dare_gains, mean_field_equilibrium
 from matbp_envs.theory.nash import (best_response, delivery_moments_from_ages, exploitability,
                                   full_information_moments, relaxed_delivery_moments)
+from matbp_envs.theory.nash import DeliveryMoments, policy_cost
 from matbp_envs.theory.relaxed import relaxed_solution
 
 
@@ -319,3 +320,315 @@ def test_centralised_exploitability_decays_like_one_over_n():
     res = centralised_exploitability("paper", (30, 90, 300, 900), capacity_ratio=0.45, erasure_prob=0.2)
     assert np.all(np.diff(res.epsilon, axis=0) < 0)
     assert np.all((res.slopes < -0.85) & (res.slopes > -1.2))
+
+
+def _scalar_k1(a, b, q, r):
+    """MFE feedback of a scalar type from the scalar DARE b^2 K^2 + (r(1-a^2) - q b^2) K - q r = 0."""
+    K = np.roots([b * b, r * (1 - a * a) - q * b * b, -q * r]).real.max()
+    return b * K * a / (r + b * b * K)
+
+
+def _centralised_two_agent_brute_force(me, other):
+    """(J_MFE, eps) for agent ``me`` facing one agent ``other`` (N = 2), by direct minimisation."""
+    from scipy.optimize import minimize
+
+    a, b, q, r, cw = (float(np.squeeze(x)) for x in (me.A, me.B, me.Q, me.R, me.C_W))
+    ao, bo, qo, ro, cwo = (float(np.squeeze(x)) for x in (other.A, other.B, other.Q, other.R, other.C_W))
+    k_me, k_other = _scalar_k1(a, b, q, r), _scalar_k1(ao, bo, qo, ro)
+    A = np.array([[a, 0.0], [0.0, ao - bo * k_other]])
+    B = np.array([[b], [0.0]])
+    M = np.array([[0.5, -0.5]])
+    W = np.diag([cw, cwo])
+
+    def cost(l):
+        L = np.atleast_2d(l)
+        Acl = A - B @ L
+        if np.max(np.abs(np.linalg.eigvals(Acl))) >= 1:
+            return 1e12
+        return _lyap_cost(Acl, W, q * M.T @ M + r * L.T @ L)
+
+    j_mfe = cost(np.array([k_me, 0.0]))
+    best = minimize(cost, x0=[k_me, 0.0], method="Nelder-Mead",
+                    options={"xatol": 1e-10, "fatol": 1e-12})
+    return j_mfe, j_mfe - best.fun
+
+
+def test_centralised_exploitability_two_types_one_agent_each_and_an_empty_type():
+    from matbp_envs.theory.nash import centralised_exploitability
+
+    # shares (0.1, 0.45, 0.45) at N = 2: largest remainder gives counts (0, 1, 1)
+    empty = AgentType(A=0.9, B=0.5, C_W=1.0, Q=1.0, R=1.0, share=0.1, name="e")
+    t1 = AgentType(A=1.15, B=0.1269, C_W=5.0, Q=2.0, R=2.0, share=0.45, name="t1")
+    t2 = AgentType(A=0.8, B=0.4, C_W=1.5, Q=1.0, R=0.5, share=0.45, name="t2")
+    res = centralised_exploitability([empty, t1, t2], (2,))
+    assert res.counts.tolist() == [[0, 1, 1]]
+    assert np.isnan(res.epsilon[0, 0]) and np.isnan(res.cost_mfe[0, 0])
+    for i, (me, other) in enumerate(((t1, t2), (t2, t1)), start=1):
+        j_mfe, eps = _centralised_two_agent_brute_force(me, other)
+        assert res.cost_mfe[0, i] == pytest.approx(j_mfe, rel=1e-9)
+        # Nelder-Mead stops at xatol 1e-10: eps agrees to its last digits only
+        assert res.epsilon[0, i] == pytest.approx(eps, rel=1e-5)
+        assert res.cost_br[0, i] == pytest.approx(j_mfe - eps, rel=1e-7)
+
+
+def test_centralised_exploitability_names_an_unstabilisable_type():
+    from matbp_envs.theory.nash import centralised_exploitability
+
+    bad = AgentType(A=2.0, B=0.0, C_W=1.0, Q=1.0, R=1.0, share=1.0, name="stuck")
+    with pytest.raises(ValueError, match="type stuck: "):
+        centralised_exploitability([bad], (2,))
+
+
+def test_exploitability_table_layout():
+    from matbp_envs.theory.nash import Exploitability
+
+    res = Exploitability(
+        n_agents=(9, 30), type_labels=("a", "bb"), counts=np.array([[4, 5], [15, 15]]),
+        epsilon=np.array([[1e-3, 2.5e-3], [1e-4, 2e-4]]),
+        cost_mfe=np.array([[2.0, 4.0], [2.0, 4.0]]), cost_br=np.zeros((2, 2)),
+        slopes=np.array([-1.9123, -2.25]), slope_max=-2.0, information="full", terminal="value",
+        horizon=50)
+    expected = [
+        "exploitability of the MFE policy (full information, terminal=value, T=50), per slot",
+        "     N           eps a      eps/J          eps bb      eps/J",
+        "     9      1.0000e-03   5.00e-04      2.5000e-03   6.25e-04",
+        "    30      1.0000e-04   5.00e-05      2.0000e-04   5.00e-05",
+        # slopes sit under the eps columns
+        "slope          -1.912" + " " * 21 + "-2.250" + " " * 14
+        + "(max over types: -2.000; the paper's bound: -0.5)",
+    ]
+    assert res.table().split("\n") == expected
+
+
+def test_centralised_exploitability_reports_what_it_computed():
+    from matbp_envs.theory.nash import centralised_exploitability
+
+    ns = (30, 90, 300)
+    res = centralised_exploitability("paper", ns, capacity_ratio=0.45, erasure_prob=0.2)
+    assert (res.information, res.terminal, res.horizon) == ("centralised (fluctuation)", "stationary", 0)
+    assert res.counts.sum(axis=1).tolist() == list(ns)
+    np.testing.assert_allclose(res.cost_br, res.cost_mfe - res.epsilon, rtol=1e-12)
+    worst = np.polyfit(np.log(ns), np.log(res.epsilon.max(axis=1)), 1)[0]
+    assert res.slope_max == pytest.approx(worst, rel=1e-12)
+
+
+def test_delivery_moments_from_ages_input():
+    t = paper_types()[0]
+    one = np.array([1, 0, 1, 2, 0, 1])
+    a = delivery_moments_from_ages(t, one)          # one trajectory, no run axis
+    b = delivery_moments_from_ages(t, one[None])
+    np.testing.assert_array_equal(a.D, b.D)
+    np.testing.assert_array_equal(a.E, b.E)
+    msg = r"ages must be a non-negative integer array \(\.\.\., T\+1\)"
+    for bad in (np.array(3), one.astype(float), -one):
+        with pytest.raises(ValueError, match=msg):
+            delivery_moments_from_ages(t, bad)
+
+
+def test_relaxed_delivery_moments_rejects_a_channel_that_never_delivers():
+    t = paper_types()[0]  # rho(A) < 1, so only the range of p can reject p = 1
+    assert t.spectral_radius < 1
+    for p in (1.0, -0.1):
+        with pytest.raises(ValueError, match=r"p must be in \[0, 1\)"):
+            relaxed_delivery_moments(t, p, 2, 0.5, 10)
+
+
+def test_relaxed_delivery_moments_rejects_a_diverging_error_covariance():
+    def scalar(a):
+        return AgentType(A=a, B=0.5, C_W=1.0, Q=1.0, R=1.0, name=f"a{a}")
+
+    # p rho^2 = 1 exactly, and p rho^2 > 1 where 2 p rho < 1 (rho = 3)
+    for a, p in ((2.0, 0.25), (3.0, 0.12)):
+        with pytest.raises(ValueError, match=rf"type a{a}: p \* rho\(A\)\^2 >= 1"):
+            relaxed_delivery_moments(scalar(a), p, 2, 0.5, 10)
+    relaxed_delivery_moments(scalar(1.15), 0.7, 2, 0.5, 10)  # p rho^2 = 0.93 < 1 < p rho^3
+
+
+def _uncapped_relaxed_moments(t, p, kappa, eta, horizon):
+    """The age chain of the randomised threshold with every age kept (tau_k <= k, no cap)."""
+    a, cw, v0 = float(t.A[0, 0]), float(t.C_W[0, 0]), float(t.x0_cov[0, 0])
+    P = np.concatenate(([0.0], np.cumsum(cw * a ** (2 * np.arange(horizon + 2)))))  # P(age)
+    ever = np.zeros(horizon + 2)   # P(age = t and some delivery before)
+    never, c0 = 1.0, v0
+    D, E = np.empty(horizon + 1), np.empty(horizon + 1)
+    for k in range(horizon + 1):
+        ages = np.arange(horizon + 2)
+        s = (1 - p) * np.where(ages > kappa, 1.0, np.where(ages == kappa, eta, 0.0))
+        s_never = s[k]
+        D[k] = np.sum(ever * s * P[1:horizon + 3]) + never * s_never * c0
+        E[k] = np.sum(ever * (1 - s) * P[1:horizon + 3]) + never * (1 - s_never) * c0
+        new = np.zeros_like(ever)
+        new[0] = np.sum(ever * s) + never * s_never
+        new[1:] = (ever * (1 - s))[:-1]
+        ever, never, c0 = new, never * (1 - s_never), a * a * c0 + cw
+    return D, E
+
+
+def test_relaxed_delivery_moments_age_cap_is_invisible():
+    # p rho^2 = 0.93 close to 1: a cap placed from p alone (or a shorter one) would show
+    t = AgentType(A=1.3, B=0.5, C_W=1.0, Q=1.0, R=1.0, x0_cov=2.0)
+    p, kappa, eta, T = 0.55, 3, 0.4, 400
+    mom = relaxed_delivery_moments(t, p, kappa, eta, T)
+    D, E = _uncapped_relaxed_moments(t, p, kappa, eta, T)
+    np.testing.assert_allclose(mom.D[:, 0, 0], D, rtol=1e-11)
+    np.testing.assert_allclose(mom.E[:, 0, 0], E, rtol=1e-11)
+
+
+def test_policy_cost_one_slot_by_hand():
+    A, B, Qp, R = np.array([[1.2]]), np.array([[0.5]]), np.array([[2.0]]), np.array([[3.0]])
+    L, v, r, m0 = np.array([[0.7]]), np.array([[0.4]]), np.array([[1.0], [-2.0]]), np.array([1.5])
+    mom = DeliveryMoments(D=np.array([[[0.8]], [[0.3]]]), E=np.array([[[0.25]], [[0.0]]]))
+    PT, pT = np.array([[1.7]]), np.array([-0.6])
+    run, term = policy_cost(A, B, Qp, R, L, v, r, m0, mom, (PT, pT))
+    u = 0.7 * 1.5 + 0.4                                   # E U_0
+    run0 = 2.0 * ((1.5 - 1.0) ** 2 + 0.8 + 0.25) + 3.0 * (u ** 2 + 0.7 ** 2 * 0.8)
+    m1 = (1.2 - 0.5 * 0.7) * 1.5 - 0.5 * 0.4              # E Z_1
+    s1 = (1.2 - 0.5 * 0.7) ** 2 * 0.8 + 0.3               # Var Z_1
+    assert run.tolist() == [pytest.approx(run0, rel=1e-14)]
+    assert term == pytest.approx(1.7 * (s1 + m1 ** 2) + 2 * (-0.6) * m1, rel=1e-14)
+    assert policy_cost(A, B, Qp, R, L, v, r, m0, mom)[1] == 0.0   # no terminal value
+
+
+def test_exploitability_default_window():
+    assert exploitability(paper_types(), (9,)).horizon == 500
+
+
+def _vector_game():
+    A1 = np.array([[1.05, 0.2], [0.0, 0.9]])
+    A2 = np.array([[0.6, -0.3], [0.4, 0.8]])
+    Q = np.array([[2.0, 0.3], [0.3, 1.0]])
+    return (AgentType(A=A1, B=[[0.0], [0.5]], C_W=np.eye(2), Q=Q, R=1.0, x0_mean=[3.0, -1.0],
+                      x0_cov=np.eye(2), share=0.5, name="v1"),
+            AgentType(A=A2, B=[[0.3], [0.1]], C_W=0.5 * np.eye(2), Q=Q, R=2.0, x0_mean=[-2.0, 2.0],
+                      x0_cov=np.diag([1.0, 3.0]), share=0.5, name="v2"))
+
+
+def test_performance_difference_identity_vector_types():
+    """As above with n = 2 (the continuation's linear term is a matrix equation) and Z = X."""
+    types = _vector_game()
+    N, T = 4, 8   # short: the continuation after T still carries weight (rho(F) = 0.75)
+    eq = mean_field_equilibrium(types, T)
+    ex = exploitability(types, (N,), T, equilibrium=eq)
+    for j, t in enumerate(types):
+        others = np.array([2.0, 2.0])
+        others[j] -= 1
+        Qp = (1 - 1 / N) ** 2 * t.Q
+        r = np.einsum("p,kpi->ki", others, eq.xbar) / (N - 1)
+        gp = dare_gains(t.A, t.B, Qp, t.R)
+        x, gT = eq.xbar[T].reshape(-1), np.zeros(2)
+        Cw = np.kron(others[None, :] / (N - 1), np.eye(2))
+        for i in range(2000):   # rho(A'_cl) rho(F) < 0.9: the series is exhausted long before
+            gT = gT - np.linalg.matrix_power(gp.A_cl.T, i) @ Qp @ (Cw @ x)
+            x = eq.F @ x
+        L, v = best_response(t.A, t.B, Qp, t.R, r, (gp.K, gT))
+        K1, off, Acl = eq.gains[j].K_1, eq.offsets[:T, j], eq.gains[j].A_cl
+        H = t.R + t.B.T @ gp.K @ t.B
+        m, S, total = t.x0_mean.copy(), t.x0_cov.copy(), 0.0
+        for k in range(T):
+            dL, dv = K1 - L[k], off[k] - v[k]
+            du = dL @ m + dv
+            total += du @ H @ du + np.trace(dL.T @ H @ dL @ S)
+            m = Acl @ m - t.B @ off[k]
+            S = Acl @ S @ Acl.T + t.C_W
+        assert ex.epsilon[0, j] == pytest.approx(total / T, rel=1e-7)
+
+
+def _empty_and_vector_game():
+    v1, v2 = _vector_game()
+    empty = v1.replace(A=[[0.5, 0.0], [0.0, 0.5]], name="e", share=0.02)
+    return (empty, v1.replace(share=0.49), v2.replace(share=0.49))
+
+
+# N = 3: counts (2, 1), a type with one agent; N = 4 with shares (0.02, 0.49, 0.49): (0, 2, 2)
+@pytest.mark.parametrize("game,N,counts", [(_vector_game, 3, (2, 1)), (_vector_game, 4, (2, 2)),
+                                           (_empty_and_vector_game, 4, (0, 2, 2))])
+def test_mfe_cost_is_the_exact_n_agent_cost_vector_types(game, N, counts):
+    """Everybody on the MFE policy, Z = X: propagate the joint mean and covariance of N agents."""
+    types = game()
+    T = 40
+    eq = mean_field_equilibrium(types, T)
+    ex = exploitability(types, (N,), T, equilibrium=eq)
+    assert ex.counts.tolist() == [list(counts)] and ex.counts.dtype.kind == "i"
+    kinds = [j for j, c in enumerate(counts) for _ in range(c)]
+    first = [kinds.index(j) for j in range(len(types)) if counts[j]]   # one agent of each type
+    blk = lambda f: scipy.linalg.block_diag(*[f(j) for j in kinds])  # noqa: E731
+    Acl = blk(lambda j: eq.gains[j].A_cl)
+    W = blk(lambda j: types[j].C_W)
+    K1 = blk(lambda j: eq.gains[j].K_1)
+    m = np.concatenate([types[j].x0_mean for j in kinds])
+    S = blk(lambda j: types[j].x0_cov)
+    J = np.zeros(len(types))
+    for k in range(T):
+        off = np.concatenate([eq.offsets[k, j] for j in kinds])
+        for i in first:
+            t = types[kinds[i]]
+            # X_i - mu^N = D X, D = e_i (x) I - (1/N) 1^T (x) I
+            D = np.kron(np.eye(N)[i] - 1.0 / N, np.eye(2))
+            Ki = np.kron(np.eye(N)[i], np.eye(1)) @ K1     # U_i = -K1_i X_i - off_i
+            u = Ki @ m + off[i:i + 1]
+            J[kinds[i]] += ((D @ m) @ t.Q @ (D @ m) + np.trace(D.T @ t.Q @ D @ S)
+                          + u @ t.R @ u + np.trace(Ki.T @ t.R @ Ki @ S))
+        B = blk(lambda j: types[j].B)
+        m = Acl @ m - B @ off
+        S = Acl @ S @ Acl.T + W
+    full = [j for j in range(len(types)) if counts[j]]
+    np.testing.assert_allclose(ex.cost_mfe[0, full], J[full] / T, rtol=1e-9)
+    assert np.isnan(ex.cost_mfe[0]).sum() == len(types) - len(full)
+
+
+def test_exploitability_messages():
+    with pytest.raises(ValueError, match=r"^moments= applies to information='decoder'$"):
+        exploitability(paper_types(), (9,), 10, moments=lambda net: [])
+    eq = mean_field_equilibrium(paper_types(), 10, tail="truncate")
+    with pytest.raises(ValueError, match=r"^exploitability needs an equilibrium with tail='stationary' "
+                                         r"\(the others' means beyond the window follow the stacked form\)$"):
+        exploitability(paper_types(), (9,), 10, equilibrium=eq)
+    with pytest.raises(ValueError, match=r"^the equilibrium covers 10 slots, 20 needed$"):
+        exploitability(paper_types(), (9,), 20, equilibrium=mean_field_equilibrium(paper_types(), 10))
+
+
+def test_exploitability_inputs_agree():
+    types = paper_types()
+    T = 30
+    # a sequence of types with explicit C/N and p is the network with those values
+    a = exploitability(types, (9,), T, information="decoder", capacity_ratio=0.45, erasure_prob=0.3)
+    net = Network(types=types, counts=(3, 3, 3), capacity=4, erasure_prob=0.3)   # C = round(0.45 * 9)
+    b = exploitability(net, (9,), T, information="decoder")
+    np.testing.assert_array_equal(a.epsilon, b.epsilon)
+    # the default equilibrium uses the network's shares counts / N, not the types' own shares
+    uneven = Network(types=types, counts=(2, 3, 4), capacity=4, erasure_prob=0.3)
+    shares = np.array([2, 3, 4]) / 9
+    c = exploitability(uneven, (9,), T)
+    d = exploitability(uneven, (9,), T, equilibrium=mean_field_equilibrium(types, T, weights=shares))
+    np.testing.assert_array_equal(c.epsilon, d.epsilon)
+    # a longer equilibrium than the window changes nothing
+    e = exploitability(uneven, (9,), T, equilibrium=mean_field_equilibrium(types, T + 7, weights=shares))
+    np.testing.assert_allclose(e.epsilon, c.epsilon, rtol=1e-10)
+    np.testing.assert_allclose(e.cost_mfe, c.cost_mfe, rtol=1e-10)
+
+
+def test_decoder_exploitability_skips_an_empty_type_with_a_diverging_tail():
+    ok = paper_types()[0].replace(share=0.95)
+    # p rho^2 = 0.2 * 9 >= 1: its error covariance diverges, but it has no agent at N = 9
+    bad = AgentType(A=3.0, B=1.0, C_W=1.0, Q=1.0, R=1.0, share=0.05, name="bad")
+    res = exploitability([ok, bad], (9,), 20, information="decoder", capacity_ratio=0.45,
+                         erasure_prob=0.2)
+    assert res.counts.tolist() == [[9, 0]]
+    assert np.isfinite(res.epsilon[0, 0]) and np.isnan(res.epsilon[0, 1])
+
+
+def test_slopes_from_two_sizes_are_the_two_point_slope():
+    from matbp_envs.theory.nash import centralised_exploitability
+
+    res = centralised_exploitability("paper", (30, 90), capacity_ratio=0.45, erasure_prob=0.2)
+    two_point = np.log(res.epsilon[1] / res.epsilon[0]) / np.log(90 / 30)
+    np.testing.assert_allclose(res.slopes, two_point, rtol=1e-10)
+
+
+def test_centralised_exploitability_vector_types_is_finite_and_positive():
+    from matbp_envs.theory.nash import centralised_exploitability
+
+    # n = 2: the tracking weights are (1 - 1/N) I and -(N'_phi / N) I blocks, not scalars
+    res = centralised_exploitability(_vector_game(), (4, 12))
+    assert np.all(np.isfinite(res.epsilon)) and np.all(res.epsilon > 0)
+    assert np.all(np.diff(res.epsilon, axis=0) < 0)
