@@ -35,7 +35,15 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
 from matbp_envs.core.consensus import ConsensusModel
 from matbp_envs.core.observations import ConsensusObservation
-from matbp_envs.model import check_int, check_real_array, check_seed, holds_bool, resolve_network
+from matbp_envs.model import (
+    check_choice,
+    check_int,
+    check_real,
+    check_real_array,
+    check_seed,
+    holds_bool,
+    resolve_network,
+)
 from matbp_envs.policies.schedulers import as_scheduler
 
 __all__ = ["ConsensusEnv", "ConsensusAEC", "parallel_env", "env", "raw_env", "U_MAX", "Z_MAX"]
@@ -47,9 +55,9 @@ _DTYPE = operator.attrgetter("dtype")
 
 
 def _check_bound(name: str, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise TypeError(f"{name} must be a number, got {value!r}")
-    v = float(np.float32(value))  # representable in float32, so clipped float32 values stay inside
+    value = check_real(name, value)
+    with np.errstate(over="ignore"):  # beyond float32: inf, refused below
+        v = float(np.float32(value))  # representable in float32, so clipped float32 values stay inside
     if not (np.isfinite(v) and v > 0):
         raise ValueError(f"{name} must be a positive finite float32 number, got {value!r}")
     return v
@@ -210,9 +218,7 @@ class ConsensusEnv(ParallelEnv):
                  x0_mean=None, x0_std=None, x0_cov=None, scheduler: Any = "matbp",
                  u_max: float = U_MAX, z_max: float = Z_MAX, max_age: int | None = None,
                  z_prior: str = "mean", render_mode: str | None = None):
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
-                             f"got {render_mode!r}")
+        check_choice("render_mode", render_mode, (None, *self.metadata["render_modes"]))
         network = resolve_network(network, n_agents=n_agents, capacity=capacity,
                                   capacity_ratio=capacity_ratio, erasure_prob=erasure_prob,
                                   agent_types=agent_types, preset=preset, counts=counts)

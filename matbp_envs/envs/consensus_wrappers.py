@@ -66,9 +66,9 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from matbp_envs.envs.normalization import (AGE_MODES, REWARD_MODES, Normalization, check_mode,
+from matbp_envs.envs.normalization import (AGE_MODES, REWARD_MODES, Normalization,
                                            resolve_normalization)
-from matbp_envs.model import check_int, check_real
+from matbp_envs.model import check_choice, check_int, check_real
 
 __all__ = ["ConsensusNormalization", "NormalizeConsensus", "AGE_MODES", "REWARD_MODES", "TIME_MODES"]
 
@@ -104,7 +104,7 @@ class ConsensusNormalization(Normalization):
         self.check_shared_fields()
         for name in ("state_dim", "control_dim", "n_types"):
             object.__setattr__(self, name, check_int(name, getattr(self, name), 1))
-        check_mode("time_mode", self.time_mode, TIME_MODES)
+        check_choice("time_mode", self.time_mode, TIME_MODES)
         for name in ("z_scale", "time_scale"):
             object.__setattr__(self, name, check_real(name, getattr(self, name), 0.0, open_lo=True))
         if self.z_clip is not None:

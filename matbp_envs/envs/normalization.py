@@ -24,19 +24,13 @@ from typing import Any
 
 import numpy as np
 
-from matbp_envs.model import check_int, check_real
+from matbp_envs.model import check_choice, check_int, check_real
 
-__all__ = ["AGE_MODES", "REWARD_MODES", "Normalization", "check_mode", "normalize_age", "soft_knee",
+__all__ = ["AGE_MODES", "REWARD_MODES", "Normalization", "normalize_age", "soft_knee",
            "normalize_reward", "resolve_normalization"]
 
 AGE_MODES = ("log", "linear", "none")
 REWARD_MODES = ("linear", "log", "none")
-
-
-def check_mode(name: str, value, modes: tuple[str, ...]) -> str:
-    if value not in modes:
-        raise ValueError(f"{name} must be one of {modes}, got {value!r}")
-    return value
 
 
 def normalize_age(tau: np.ndarray, mode: str, max_age: int) -> np.ndarray:
@@ -79,8 +73,8 @@ class Normalization:
     def check_shared_fields(self) -> None:
         """Validate and normalise ``max_age``, ``age_mode``, ``reward_mode``, ``cost_scale``, ``knee``."""
         object.__setattr__(self, "max_age", check_int("max_age", self.max_age, 1))
-        check_mode("age_mode", self.age_mode, AGE_MODES)
-        check_mode("reward_mode", self.reward_mode, REWARD_MODES)
+        check_choice("age_mode", self.age_mode, AGE_MODES)
+        check_choice("reward_mode", self.reward_mode, REWARD_MODES)
         object.__setattr__(self, "cost_scale", check_real("cost_scale", self.cost_scale, 0.0, open_lo=True))
         if self.knee is not None:
             object.__setattr__(self, "knee", check_real("knee", self.knee, 0.0, open_lo=True))

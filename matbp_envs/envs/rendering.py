@@ -10,6 +10,8 @@ from functools import lru_cache
 
 import numpy as np
 
+from matbp_envs.model import check_int
+
 __all__ = ["BACKGROUND", "INK", "GRID", "PANEL", "TYPE_COLOURS", "type_colours", "GLYPH_HEIGHT",
            "GLYPH_WIDTH", "text_width", "draw_text"]
 
@@ -73,9 +75,8 @@ def draw_text(img: np.ndarray, x: int, y: int, text: str, colour, scale: int = 1
                          f"A-Z and {''.join(c for c in _GLYPHS if not c.isalnum())!r}")
     if not text:
         return
-    if isinstance(scale, bool) or not isinstance(scale, (int, np.integer)) or scale < 1:
-        raise ValueError(f"scale must be a positive integer, got {scale!r}")
-    glyphs = _scaled_glyphs(int(scale))
+    scale = check_int("scale", scale, 1)
+    glyphs = _scaled_glyphs(scale)
     mask = np.concatenate([glyphs[c] for c in text], axis=1)[:, :-scale]
     h, w = mask.shape
     x0, y0 = max(x, 0), max(y, 0)

@@ -12,7 +12,7 @@ from matbp_envs.core.observations import SchedulingObservation
 from matbp_envs.core.scheduling import SchedulingModel, check_scores
 from matbp_envs.envs.rendering import (BACKGROUND, GRID, INK, PANEL, GLYPH_HEIGHT, draw_text,
                                        text_width, type_colours)
-from matbp_envs.model import check_int, check_seed, resolve_network
+from matbp_envs.model import check_choice, check_int, check_seed, resolve_network
 
 __all__ = ["SchedulingEnv", "SchedulingFrame", "build_scheduling", "render_text"]
 
@@ -20,8 +20,7 @@ __all__ = ["SchedulingEnv", "SchedulingFrame", "build_scheduling", "render_text"
 def build_scheduling(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes):
     """What the single and the vector env share: network, core model, horizon, spaces, observation."""
     network = resolve_network(network, **network_kwargs)
-    if render_mode is not None and render_mode not in render_modes:
-        raise ValueError(f"render_mode must be one of {render_modes} or None, got {render_mode!r}")
+    check_choice("render_mode", render_mode, (None, *render_modes))
     model = SchedulingModel(network, max_age=max_age)
     n, k = network.n_agents, network.n_types
     action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)

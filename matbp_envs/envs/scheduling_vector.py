@@ -187,9 +187,6 @@ class SchedulingVectorEnv(VectorEnv):
                 raise ValueError(f"a list of seeds must have num_envs = {self.num_envs} entries, "
                                  f"got {len(seed)}")
             return [check_seed(f"seed[{j}]", s) for j, s in enumerate(seed)]
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-            raise TypeError(f"seed must be None, a non-negative integer or a list of num_envs "
-                            f"of them, got {seed!r}")
         base = check_seed("seed", seed)
         return [base + j for j in range(self.num_envs)]
 

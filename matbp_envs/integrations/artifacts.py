@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from matbp_envs.model import AgentType, Network, check_game_dims, check_int, check_real
+from matbp_envs.model import AgentType, Network, check_choice, check_game_dims, check_int, check_real
 
 __all__ = ["ARTIFACT_FORMAT", "PROBLEMS", "ALGORITHMS", "SIDECAR_KEYS", "FINGERPRINTED",
            "write_artifact", "read_artifact", "check_sidecar", "fingerprint", "make_env_from_artifact",
@@ -127,16 +127,12 @@ def package_versions(modules=("stable_baselines3", "torch", "supersuit", "pettin
 
 
 def _check_problem(problem) -> str:
-    if not isinstance(problem, str) or problem not in PROBLEMS:
-        raise ValueError(f"problem must be one of {sorted(PROBLEMS)}, got {problem!r}")
-    return problem
+    return check_choice("problem", problem, sorted(PROBLEMS))
 
 
 def _check_algorithm(algorithm) -> str:
-    if not isinstance(algorithm, str) or algorithm not in ALGORITHMS:
-        raise ValueError(f"algorithm must be one of {list(ALGORITHMS)} (the stable-baselines3 "
-                         f"algorithms for Box actions), got {algorithm!r}")
-    return algorithm
+    # ALGORITHMS: the stable-baselines3 algorithms for Box actions
+    return check_choice("algorithm", algorithm, ALGORITHMS)
 
 
 def _normalization_class(problem: str):
@@ -222,9 +218,9 @@ def _kind(value) -> str:
     """What a parsed JSON value is, in JSON's words."""
     if value is None:
         return "null"
-    if isinstance(value, bool):
-        return "a boolean"
-    for types, name in ((dict, "an object"), (list, "a list"), (str, "a string"), ((int, float), "a number")):
+    # bool before int: a JSON boolean parses to a Python bool, a subclass of int
+    for types, name in ((bool, "a boolean"), (dict, "an object"), (list, "a list"), (str, "a string"),
+                        ((int, float), "a number")):
         if isinstance(value, types):
             return name
     return type(value).__name__

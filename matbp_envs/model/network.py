@@ -11,7 +11,7 @@ from typing import Sequence
 
 import numpy as np
 
-from matbp_envs.model.validation import check_int, check_int_sequence, check_real
+from matbp_envs.model.validation import check_choice, check_int, check_int_sequence, check_real
 
 __all__ = ["AgentType", "Network", "paper_types", "PRESETS", "make_network", "resolve_network",
            "check_game_dims", "counts_from_shares"]
@@ -261,9 +261,7 @@ def make_network(
         raise ValueError("give agent_types or preset, not both")
     if agent_types is None:
         preset = "paper" if preset is None else preset
-        if preset not in PRESETS:
-            raise ValueError(f"preset must be one of {sorted(PRESETS)}, got {preset!r}")
-        agent_types = PRESETS[preset]()
+        agent_types = PRESETS[check_choice("preset", preset, sorted(PRESETS))]()
     agent_types = tuple(agent_types)
     if not agent_types or not all(isinstance(t, AgentType) for t in agent_types):
         raise TypeError(f"agent_types must be a non-empty sequence of AgentType, got {agent_types!r}")

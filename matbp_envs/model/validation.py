@@ -7,8 +7,18 @@ import numbers
 
 import numpy as np
 
-__all__ = ["check_int", "check_int_sequence", "check_real", "check_real_array", "check_seed",
-           "holds_bool"]
+__all__ = ["check_choice", "check_int", "check_int_sequence", "check_real", "check_real_array",
+           "check_seed", "holds_bool"]
+
+
+def check_choice(name: str, value, choices):
+    """The one of ``choices`` that ``value`` is, or a ValueError naming ``name``, the value and
+    the choices. A value only matches a choice of its own type (so an array or a bool never
+    matches a string, and comparing never raises)."""
+    for choice in choices:
+        if value is choice or (isinstance(value, type(choice)) and value == choice):
+            return choice
+    raise ValueError(f"{name} must be one of {list(choices)}, got {value!r}")
 
 
 def check_int(name: str, value, minimum: int | None = None) -> int:

@@ -85,16 +85,14 @@ class DecentralisedController(Controller):
     def _control_type(self, z: np.ndarray, t: int, k: int) -> np.ndarray:
         raise NotImplementedError
 
-    def _check(self, z: np.ndarray, age: np.ndarray | None, k) -> np.ndarray:
+    def _check(self, z: np.ndarray, age: np.ndarray | None, k) -> tuple[np.ndarray, int]:
         z = np.asarray(z, dtype=float)
         N = self.network.n_agents
         if z.ndim != 3 or z.shape[1:] != (N, self.state_dim):
             raise ValueError(f"z must have shape (R, {N}, {self.state_dim}), got {z.shape}")
         if age is not None and np.shape(age) != z.shape[:2]:
             raise ValueError(f"age must have shape {z.shape[:2]}, got {np.shape(age)}")
-        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 0:
-            raise ValueError(f"k must be a non-negative integer slot index, got {k!r}")
-        return z
+        return z, check_int("k", k, 0)
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.network.describe()})"
@@ -124,7 +122,7 @@ class MFEController(DecentralisedController):
         self._offsets = np.ascontiguousarray(equilibrium.offsets)    # (T+1, n_types, m)
 
     def control(self, z, age, k):
-        z = self._check(z, age, k)
+        z, k = self._check(z, age, k)
         self._check_k(k)
         U = np.empty(z.shape[:2] + (self.control_dim,))
         for t, sl in enumerate(self._slices):
@@ -151,7 +149,7 @@ class ZeroController(DecentralisedController):
     name = "zero"
 
     def control(self, z, age, k):
-        z = self._check(z, age, k)
+        z, k = self._check(z, age, k)
         return np.zeros(z.shape[:2] + (self.control_dim,))
 
     def _control_type(self, z, t, k):

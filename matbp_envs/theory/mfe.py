@@ -55,7 +55,7 @@ from functools import lru_cache
 import numpy as np
 import scipy.linalg
 
-from matbp_envs.model import AgentType, Network, check_game_dims, check_int
+from matbp_envs.model import AgentType, Network, check_choice, check_game_dims, check_int
 
 __all__ = [
     "AssumptionWarning", "LQGains", "lq_gains", "dare_gains", "ContractionCondition", "contraction_condition",
@@ -411,7 +411,7 @@ def mean_field_equilibrium(types, horizon: int, tol: float = 1e-12, method: str 
 
     Warns AssumptionWarning when the paper's contraction condition (Assumption 2) fails (it does for the paper preset).
     """
-    horizon = _check_solver_options(horizon, max_iter, method, tail)
+    horizon, max_iter = _check_solver_options(horizon, max_iter, method, tail)
     types, w = resolve_types(types, weights)
     n, _ = check_game_dims(types)
     gains = tuple(lq_gains(t) for t in types)
@@ -445,15 +445,12 @@ def mean_field_equilibrium(types, horizon: int, tol: float = 1e-12, method: str 
         eigenvalues=None if sf is None else sf.eigenvalues, assumption=a3)
 
 
-def _check_solver_options(horizon, max_iter, method: str, tail: str) -> int:
+def _check_solver_options(horizon, max_iter, method: str, tail: str) -> tuple[int, int]:
     horizon = check_int("horizon", horizon, 1)
-    if not (isinstance(max_iter, (int, np.integer)) and max_iter >= 1):
-        raise ValueError(f"max_iter must be an integer >= 1, got {max_iter!r}")
-    if method not in ("direct", "picard"):
-        raise ValueError(f"method must be 'direct' or 'picard', got {method!r}")
-    if tail not in ("stationary", "truncate"):
-        raise ValueError(f"tail must be 'stationary' or 'truncate', got {tail!r}")
-    return horizon
+    max_iter = check_int("max_iter", max_iter, 1)
+    check_choice("method", method, ("direct", "picard"))
+    check_choice("tail", tail, ("stationary", "truncate"))
+    return horizon, max_iter
 
 
 def _warn_unless_contraction(a3: ContractionCondition) -> None:

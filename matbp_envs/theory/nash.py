@@ -51,7 +51,8 @@ import scipy.linalg
 
 from matbp_envs.theory.mfe import (MeanFieldEquilibrium, check_game_dims, dare_gains,
                                  mean_field_equilibrium, resolve_types)
-from matbp_envs.model import AgentType, Network, counts_from_shares, make_network
+from matbp_envs.model import (AgentType, Network, check_choice, check_int_sequence, counts_from_shares,
+                              make_network)
 
 __all__ = ["DeliveryMoments", "full_information_moments", "relaxed_delivery_moments",
            "delivery_moments_from_ages", "Exploitability", "exploitability", "policy_cost",
@@ -348,17 +349,15 @@ def exploitability(network_or_params, n_agents_list: Sequence[int] = (9, 30, 90,
 
 
 def _check_options(information: str, terminal: str, moments) -> None:
-    if information not in ("full", "decoder"):
-        raise ValueError(f"information must be 'full' or 'decoder', got {information!r}")
-    if terminal not in ("value", "none"):
-        raise ValueError(f"terminal must be 'value' or 'none', got {terminal!r}")
+    check_choice("information", information, ("full", "decoder"))
+    check_choice("terminal", terminal, ("value", "none"))
     if moments is not None and information != "decoder":
         raise ValueError("moments= applies to information='decoder'")
 
 
 def _population_sizes(n_agents_list) -> tuple[int, ...]:
-    ns = tuple(int(x) for x in n_agents_list)
-    if not ns or any(x < 2 for x in ns):
+    ns = check_int_sequence("n_agents_list", n_agents_list, 2)
+    if not ns:
         raise ValueError(f"n_agents_list must hold integers >= 2, got {n_agents_list!r}")
     return ns
 
@@ -483,7 +482,7 @@ def centralised_exploitability(network_or_params, n_agents_list: Sequence[int] =
     check_game_dims(types)
     K = len(types)
     gains = [dare_gains(t.A, t.B, t.Q, t.R, t.label) for t in types]
-    ns = tuple(int(v) for v in n_agents_list)
+    ns = _population_sizes(n_agents_list)
     eps = np.full((len(ns), K), np.nan)
     cost_mfe = np.full((len(ns), K), np.nan)
     counts = np.array([_counts(shares, N) for N in ns])

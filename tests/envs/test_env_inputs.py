@@ -529,3 +529,42 @@ def test_the_relaxed_game_is_reported_infeasible_by_the_harness_and_the_cli(caps
     assert "infeasible" not in capsys.readouterr().out
     assert main(flags + ["relaxed", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["results"][0]["feasible"] is False
+
+
+@pytest.mark.parametrize("name", ["u_max", "z_max"])
+@pytest.mark.parametrize("value, error, message", [
+    (True, TypeError, "{name} must be a real number, got True"),
+    ("5", TypeError, "{name} must be a real number, got '5'"),
+    (float("nan"), ValueError, "{name} must be finite, got nan"),
+    (0.0, ValueError, "{name} must be a positive finite float32 number, got 0.0"),
+    (1e39, ValueError, "{name} must be a positive finite float32 number, got 1e+39"),
+])
+def test_the_consensus_bounds_are_positive_float32_numbers(name, value, error, message):
+    with pytest.raises(error) as info:
+        consensus_v0.parallel_env(network=NET, horizon=5, **{name: value})
+    assert str(info.value) == message.format(name=name)
+
+
+def test_a_render_mode_is_one_of_the_envs_modes_or_none():
+    modes = list(SchedulingEnv.metadata["render_modes"])
+    with pytest.raises(ValueError) as info:
+        SchedulingEnv(network=NET, render_mode="depth_array")
+    assert str(info.value) == f"render_mode must be one of {[None, *modes]}, got 'depth_array'"
+    with pytest.raises(ValueError) as info:
+        SchedulingVectorEnv(num_envs=2, network=NET, render_mode=True)
+    assert str(info.value) == f"render_mode must be one of {[None, *modes]}, got True"
+    modes = list(consensus_v0.ConsensusEnv.metadata["render_modes"])
+    with pytest.raises(ValueError) as info:
+        consensus_v0.parallel_env(network=NET, render_mode=["ansi"])
+    assert str(info.value) == f"render_mode must be one of {[None, *modes]}, got ['ansi']"
+
+
+@pytest.mark.parametrize("scale, error", [(True, TypeError), (2.5, TypeError), ("2", TypeError),
+                                          (0, ValueError), (-1, ValueError)])
+def test_the_font_scale_is_a_positive_integer(scale, error):
+    from matbp_envs.envs.rendering import draw_text
+
+    img = np.zeros((20, 40, 3), np.uint8)
+    with pytest.raises(error, match="^scale must be "):
+        draw_text(img, 0, 0, "AB", (1, 1, 1), scale)
+    assert not img.any()

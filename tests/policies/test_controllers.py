@@ -141,8 +141,12 @@ def test_bad_inputs_raise():
         ctrl.control(np.zeros((1, 30, 1)), np.zeros((2, 30), int), 0)
     with pytest.raises(ValueError, match="beyond the equilibrium's horizon"):
         ctrl.control(np.zeros((1, 30, 1)), age, 11)
-    with pytest.raises(ValueError, match="non-negative"):
+    with pytest.raises(ValueError, match="k must be >= 0, got -1"):
         ctrl.control(np.zeros((1, 30, 1)), age, -1)
+    with pytest.raises(TypeError, match="k must be an integer, got True"):
+        ctrl.control(np.zeros((1, 30, 1)), age, True)
+    with pytest.raises(TypeError, match="k must be an integer, got 2.5"):
+        ctrl.control(np.zeros((1, 30, 1)), age, 2.5)
     other = mean_field_equilibrium(planar_network(), 10)
     with pytest.raises(ValueError, match="other types"):
         MFEController(net, other)

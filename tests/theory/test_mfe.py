@@ -258,6 +258,26 @@ def test_weights_and_network_input():
         mean_field_equilibrium(paper_types(), 0)
 
 
+@pytest.mark.parametrize("kwargs, error, message", [
+    (dict(max_iter=True), TypeError, "max_iter must be an integer, got True"),
+    (dict(max_iter=2.5), TypeError, "max_iter must be an integer, got 2.5"),
+    (dict(max_iter="10"), TypeError, "max_iter must be an integer, got '10'"),
+    (dict(max_iter=0), ValueError, "max_iter must be >= 1, got 0"),
+    (dict(method="newton"), ValueError, "method must be one of ['direct', 'picard'], got 'newton'"),
+    (dict(tail=None), ValueError, "tail must be one of ['stationary', 'truncate'], got None"),
+])
+def test_solver_options_are_checked(kwargs, error, message):
+    with pytest.raises(error) as info:
+        mean_field_equilibrium(paper_types(), 30, **kwargs)
+    assert str(info.value) == message
+
+
+def test_an_integral_float_max_iter_is_an_iteration_count():
+    a = mean_field_equilibrium(paper_types(), 30, method="picard", max_iter=50.0)
+    b = mean_field_equilibrium(paper_types(), 30, method="picard", max_iter=50)
+    assert a.iterations == b.iterations and np.array_equal(a.mu, b.mu)
+
+
 def test_no_stationary_form_for_a_single_integrator_type():
     t = AgentType(A=1.0, B=0.1269, C_W=5.0, Q=2.0, R=2.0, x0_mean=3.0)
     with pytest.raises(ValueError, match="tail='truncate'"):

@@ -11,7 +11,8 @@ import scipy.optimize
 
 from matbp_envs.model import AgentType, Network, make_network, paper_types
 from matbp_envs.theory.mfe import AssumptionWarning, dare_gains, mean_field_equilibrium
-from matbp_envs.theory.nash import (best_response, delivery_moments_from_ages, exploitability,
+from matbp_envs.theory.nash import (best_response, centralised_exploitability, delivery_moments_from_ages,
+                                  exploitability,
                                   full_information_moments, relaxed_delivery_moments)
 from matbp_envs.theory.nash import DeliveryMoments, policy_cost
 from matbp_envs.theory.relaxed import relaxed_solution
@@ -271,6 +272,27 @@ def test_bad_arguments():
         exploitability(paper_types(), (9,), 10, terminal="zero")
     with pytest.raises(ValueError, match=">= 2"):
         exploitability(paper_types(), (1,), 10)
+    with pytest.raises(ValueError, match=r"^information must be one of \['full', 'decoder'\], got 'partial'$"):
+        exploitability(paper_types(), (9,), 10, information="partial")
+    with pytest.raises(ValueError, match=r"^terminal must be one of \['value', 'none'\], got None$"):
+        exploitability(paper_types(), (9,), 10, terminal=None)
+
+
+@pytest.mark.parametrize("n_agents_list, error, message", [
+    ([9.7], TypeError, "n_agents_list must be an integer, got 9.7"),
+    (["9"], TypeError, "n_agents_list must be an integer, got '9'"),
+    ("9", TypeError, "n_agents_list must be a sequence of integers"),
+    ([True, 9], TypeError, "n_agents_list must be an integer, got True"),
+    (9, TypeError, "n_agents_list must be a sequence of integers"),
+    ([9, 1], ValueError, "n_agents_list must be >= 2, got 1"),
+    ([], ValueError, "n_agents_list must hold integers >= 2, got []"),
+])
+@pytest.mark.parametrize("function", [exploitability, centralised_exploitability])
+def test_population_sizes_are_integers_of_at_least_two(function, n_agents_list, error, message):
+    # 9.7 and '9' are refused, not read as 9
+    with pytest.raises(error) as info:
+        function(paper_types(), n_agents_list)
+    assert str(info.value).startswith(message)
     eq = mean_field_equilibrium(paper_types(), 10, tail="truncate")
     with pytest.raises(ValueError, match="stationary"):
         exploitability(paper_types(), (9,), 10, equilibrium=eq)
