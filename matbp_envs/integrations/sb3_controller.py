@@ -4,8 +4,8 @@ A parameter-shared policy trained by ``train/consensus_ppo.py`` is saved as ``NA
 format) with the sidecar ``NAME.json`` of :mod:`matbp_envs.integrations.artifacts`
 (``"problem": "consensus"``).
 
-:func:`load_sb3_controller` returns an :class:`SB3Controller` with the interface of
-:mod:`matbp_envs.policies.controllers` (``reset(n_runs)``, ``control(z, age, k)`` over (R, N)): it builds
+:func:`load_sb3_controller` returns an :class:`SB3Controller`, a
+:class:`~matbp_envs.core.consensus.Controller` (``reset(n_runs)``, ``control(z, age, k)`` over (R, N)): it builds
 for all R x N agents at once the observation ``consensus_v0`` emits (Z clipped to +-z_max in
 float32, AoI, k / horizon, type one-hot), applies the training normalisation
 (:class:`~matbp_envs.envs.consensus_wrappers.ConsensusNormalization`), runs
@@ -24,17 +24,21 @@ from typing import Any
 
 import numpy as np
 
+from matbp_envs.core.consensus import Controller
 from matbp_envs.core.observations import ConsensusObservation
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
 from matbp_envs.integrations.artifacts import model_path, read_artifact, trained_network
-from matbp_envs.integrations.sb3_model import load_sb3_model
-from matbp_envs.model import Network
+from matbp_envs.integrations.sb3_model import load_sb3_model, predict_actions
+from matbp_envs.model import Network, check_int
 
 __all__ = ["SB3Controller", "load_sb3_controller"]
 
 
-class SB3Controller:
+class SB3Controller(Controller):
     """A trained parameter-shared SB3 policy as a batched consensus controller (deterministic).
+
+    Implements :class:`~matbp_envs.core.consensus.Controller`; a NaN action is a ``ValueError``
+    naming the policy.
 
     Args:
         model: an SB3 model (anything with ``predict(obs, deterministic=True)`` and
@@ -52,9 +56,7 @@ class SB3Controller:
         self.name = name
         env = meta["env"]
         self.train_horizon = int(env["horizon"])
-        self.horizon = self.train_horizon if horizon is None else int(horizon)
-        if self.horizon < 1:
-            raise ValueError(f"horizon must be >= 1, got {horizon}")
+        self.horizon = self.train_horizon if horizon is None else check_int("horizon", horizon, 1)
         self.z_max = float(env["z_max"])
         self.u_max = float(env["u_max"])
         self.normalization = ConsensusNormalization.from_dict(meta["normalization"])
@@ -98,12 +100,9 @@ class SB3Controller:
     def control(self, z, age, k) -> np.ndarray:
         obs = self.observation(z, age, k)
         R, N, d = obs.shape
-        actions, _ = self.model.predict(obs.reshape(R * N, d), deterministic=True)
-        actions = np.asarray(actions).reshape(R, N, self.normalization.control_dim)
-        U = self.normalization.action(actions, self.type_index)
-        if not np.isfinite(U).all():
-            raise ValueError("the policy produced NaN actions")
-        np.clip(U, -self.u_max, self.u_max, out=U)
+        actions = predict_actions(self.model, obs.reshape(R * N, d), self.name)
+        U = self.normalization.action(actions.reshape(R, N, self.normalization.control_dim), self.type_index)
+        np.clip(U, -self.u_max, self.u_max, out=U)  # finite: NaN was refused, inf clipped to +-1
         return U
 
     def __repr__(self) -> str:

@@ -28,7 +28,7 @@ import numpy as np
 
 from matbp_envs.integrations.artifacts import model_path, network_from_dict, sb3_algorithm
 
-__all__ = ["SB3_MEMBERS", "expected_spaces", "load_sb3_model"]
+__all__ = ["SB3_MEMBERS", "expected_spaces", "load_sb3_model", "predict_actions"]
 
 # What stable-baselines3's save() always writes into the zip (and load() needs).
 SB3_MEMBERS = ("data", "policy.pth")
@@ -174,3 +174,20 @@ def load_sb3_model(path, meta: dict[str, Any], device: str = "cpu"):
     if not all(bool(p.isfinite().all()) for p in model.policy.parameters()):
         raise ValueError(f"{zip_path}: the policy's weights hold NaN or inf (corrupt weights?)")
     return model
+
+
+def predict_actions(model, obs: np.ndarray, name: str) -> np.ndarray:
+    """The deterministic actions of ``model`` for ``obs``; a one-line ``ValueError`` naming
+    ``name`` if one is NaN (a trained policy never hands NaN on as a score or a control).
+
+    torch's distributions refuse a NaN mean themselves (PPO, A2C, SAC), the deterministic actors
+    (TD3, DDPG) return it: either way the error names the policy.
+    """
+    try:
+        actions, _ = model.predict(obs, deterministic=True)
+    except ValueError as exc:
+        raise ValueError(f"the trained policy {name} could not act: {_one_line(exc)}") from exc
+    actions = np.asarray(actions)
+    if np.isnan(actions).any():
+        raise ValueError(f"the trained policy {name} produced NaN actions")
+    return actions

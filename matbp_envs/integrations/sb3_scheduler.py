@@ -17,7 +17,7 @@ import numpy as np
 from matbp_envs.core.observations import SchedulingObservation
 from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
 from matbp_envs.integrations.artifacts import model_path, read_artifact, trained_network
-from matbp_envs.integrations.sb3_model import load_sb3_model
+from matbp_envs.integrations.sb3_model import load_sb3_model, predict_actions
 from matbp_envs.model import Network
 from matbp_envs.policies.schedulers import Scheduler
 
@@ -29,8 +29,8 @@ class SB3Scheduler(Scheduler):
 
     ``scores(age, rngs)`` builds the observations the env emits for ``age`` (AoI column and type
     one-hot; ages above the training AoI cap are clipped to it), applies the training
-    normalisation, and returns the policy's mean action clipped to [-1, 1] as float32 (R, N).
-    ``rngs`` is not used.
+    normalisation, and returns the policy's mean action clipped to [-1, 1] as float32 (R, N); a
+    NaN action is a ``ValueError`` naming the policy. ``rngs`` is not used.
     """
 
     def __init__(self, model, network: Network, meta: dict[str, Any], max_age: int | None = None,
@@ -54,9 +54,8 @@ class SB3Scheduler(Scheduler):
         return obs if self.normalization is None else self.normalization.observation(obs)
 
     def scores(self, age, rngs=None):
-        actions, _ = self.model.predict(self.observation(age), deterministic=True)
-        actions = np.asarray(actions, dtype=np.float32).reshape(np.shape(age))
-        return np.clip(np.nan_to_num(actions, nan=-1.0), -1.0, 1.0)
+        actions = predict_actions(self.model, self.observation(age), self.name)
+        return np.clip(actions.astype(np.float32).reshape(np.shape(age)), -1.0, 1.0)
 
 
 def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None = None,

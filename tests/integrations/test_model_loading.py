@@ -330,6 +330,75 @@ def test_valid_artifacts_load_and_act_as_the_model(models, problem):
 
 
 @needs_sb3
+@pytest.mark.parametrize("problem", PROBLEMS)
+@pytest.mark.parametrize("algorithm", ["PPO", "TD3"])
+def test_a_nan_action_is_a_value_error_naming_the_policy(models, problem, algorithm):
+    import torch
+
+    loaded = load(problem, models[problem])
+    assert np.isfinite(actions(problem, loaded)).all()
+    if algorithm == "TD3":  # a deterministic actor: NaN comes out of predict
+        loaded.model = _td3_like(loaded.model)
+        net = loaded.model.policy.actor.mu
+    else:  # a distribution: torch refuses the NaN mean inside predict
+        net = loaded.model.policy.action_net
+    with torch.no_grad():  # the output layer gives NaN for every input
+        for p in net.parameters():
+            p.fill_(float("nan"))
+    with pytest.raises(ValueError) as info:
+        actions(problem, loaded)
+    prefix = f"the trained policy sb3:{models[problem]} "
+    if algorithm == "TD3":
+        assert str(info.value) == prefix + "produced NaN actions"
+    else:
+        assert str(info.value).startswith(prefix + "could not act: ValueError: Expected parameter loc")
+        assert "\n" not in str(info.value)
+
+
+def _td3_like(model):
+    """A TD3 model of ``model``'s spaces."""
+    import gymnasium as gym
+    from stable_baselines3 import TD3
+
+    class Spaces(gym.Env):
+        observation_space, action_space = model.observation_space, model.action_space
+
+    return TD3("MlpPolicy", Spaces(), device="cpu")
+
+
+@needs_sb3
+def test_the_trained_controller_is_a_core_controller(models):
+    from matbp_envs.core.consensus import Controller
+    from matbp_envs.integrations.sb3_controller import SB3Controller, load_sb3_controller
+    from matbp_envs.integrations.sb3_scheduler import SB3Scheduler
+    from matbp_envs.policies.schedulers import Scheduler
+
+    # Controller is a typing.Protocol that is not runtime-checkable: isinstance is not available
+    assert Controller in SB3Controller.__mro__ and issubclass(SB3Scheduler, Scheduler)
+    for method in ("reset", "control"):
+        assert getattr(SB3Controller, method) is not getattr(Controller, method)
+    loaded = load_sb3_controller(models["consensus"])
+    loaded.reset(3)
+    assert loaded.n_runs == 3
+
+
+@needs_sb3
+@pytest.mark.parametrize("horizon, error, message", [
+    (9.5, TypeError, "horizon must be an integer, got 9.5"),
+    (True, TypeError, "horizon must be an integer, got True"),
+    ("10", TypeError, "horizon must be an integer, got '10'"),
+    (0, ValueError, "horizon must be >= 1, got 0"),
+])
+def test_the_controller_horizon_is_a_positive_integer(models, horizon, error, message):
+    from matbp_envs.integrations.sb3_controller import load_sb3_controller
+
+    with pytest.raises(error) as info:
+        load_sb3_controller(models["consensus"], horizon=horizon)
+    assert str(info.value) == message
+    assert load_sb3_controller(models["consensus"], horizon=12.0).horizon == 12
+
+
+@needs_sb3
 @pytest.mark.parametrize("problem, change, refingerprint, fragment",
                          sidecar_cases("scheduling") + sidecar_cases("consensus"))
 def test_damaged_sidecar_is_a_one_line_error_naming_it(models, scratch, problem, change, refingerprint,
