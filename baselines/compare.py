@@ -188,7 +188,7 @@ def main(argv=None) -> int:
                      "--erasure", str(CONSENSUS_P), "--total-timesteps", str(args.consensus_timesteps),
                      "--eval-seeds", "0"]
             if args.quick:
-                flags += ["--num-vec-envs", "2", "--n-steps", "32", "--horizon", "50"]
+                flags += ["--num-envs", "2", "--n-steps", "32", "--horizon", "50"]
             model = trained_model(args, f"consensus_N{CONSENSUS_N}", "consensus_ppo.py",
                                   flags + shlex.split(args.consensus_args), out)
             net = make_network(n_agents=CONSENSUS_N, capacity_ratio=CONSENSUS_ALPHA, erasure_prob=CONSENSUS_P)

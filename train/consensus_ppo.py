@@ -6,7 +6,7 @@ Every agent of the PettingZoo env is one row of one shared policy: the env is wr
 ``--action-scale``, reward -cost / cost_scale with a soft knee: see
 ``matbp_envs/envs/consensus_wrappers.py``) and turned into an SB3 ``VecEnv`` with SuperSuit
 (``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1``), so one SB3 step moves
-``num_vec_envs`` copies of the game and ``num_vec_envs * N`` agents. ``--total-timesteps`` counts
+``num_envs`` copies of the game and ``num_envs * N`` agents. ``--total-timesteps`` counts
 agent-steps. At the end the deterministic policy is evaluated as a controller of the batched core
 (``simulate_consensus``) beside the MFE and zero controllers: same scheduler, same seeds (common
 random numbers), and the gap to the MFE controller is printed with its paired 95% interval. The
@@ -54,7 +54,7 @@ def parse_args(argv=None):
     g.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0, help="seed of the policy and the training envs")
     g.add_argument("--total-timesteps", type=int_arg(1), default=6_000_000,
                    help="agent-steps (all agents of all env copies)")
-    g.add_argument("--num-vec-envs", type=int_arg(1), default=4, help="copies of the game stepped together")
+    g.add_argument("--num-envs", type=int_arg(1), default=4, help="copies of the game stepped together")
     g.add_argument("--num-cpus", type=int_arg(0), default=0,
                    help="worker processes for the copies (0: in this process)")
     g.add_argument("--n-steps", type=int_arg(1), default=64, help="rollout length per agent")
@@ -112,8 +112,8 @@ def parse_args(argv=None):
     check_network_flags(p, args, default_ratio=0.45)
     if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
         p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
-    if args.num_cpus > args.num_vec_envs:
-        p.error(f"--num-cpus {args.num_cpus} exceeds --num-vec-envs {args.num_vec_envs}")
+    if args.num_cpus > args.num_envs:
+        p.error(f"--num-cpus {args.num_cpus} exceeds --num-envs {args.num_envs}")
     if args.eval_horizon is None:
         args.eval_horizon = args.horizon
     try:
@@ -129,11 +129,11 @@ def parse_args(argv=None):
     if len(args.action_scale) not in (1, network.n_types):
         p.error(f"--action-scale needs one value or one per type ({network.n_types}), "
                 f"got {len(args.action_scale)}")
-    rollout = args.n_steps * args.num_vec_envs * network.n_agents
+    rollout = args.n_steps * args.num_envs * network.n_agents
     if args.batch_size is None:
         args.batch_size = max(1, rollout // 8)
     if args.batch_size > rollout:
-        p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_vec_envs x N "
+        p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_envs x N "
                 f"= {rollout}")
     require_modules(p, ("stable_baselines3", "torch", "supersuit"))
     return args, network
@@ -162,7 +162,7 @@ def main(argv=None) -> int:
                      "action_scale": tuple(args.action_scale), "cost_scale": args.cost_scale,
                      "knee": args.reward_knee}
     try:
-        venv, normalization = make_consensus_vec_env(args.num_vec_envs, args.num_cpus, seed=args.seed,
+        venv, normalization = make_consensus_vec_env(args.num_envs, num_cpus=args.num_cpus, seed=args.seed,
                                                      normalization=normalization, **env_kwargs)
     except (ValueError, TypeError) as exc:  # the normalisation's options, checked by the wrapper
         print(f"consensus_ppo.py: error: {exc}", file=sys.stderr)
@@ -170,7 +170,7 @@ def main(argv=None) -> int:
     probe = parallel_env(**env_kwargs)
     env_config = {"horizon": args.horizon, "max_age": probe.max_age, "z_max": probe.z_max,
                   "u_max": probe.u_max, "scheduler": args.scheduler, "z_prior": "mean"}
-    print(f"{network.describe()}; scheduler {args.scheduler}; {args.num_vec_envs} env copies x "
+    print(f"{network.describe()}; scheduler {args.scheduler}; {args.num_envs} env copies x "
           f"{network.n_agents} agents, horizon {args.horizon}; action scale {list(args.action_scale)}, "
           f"z scale {args.z_scale}, cost scale {args.cost_scale} (knee {args.reward_knee})", flush=True)
 

@@ -1,8 +1,9 @@
 """Stable-Baselines3 vector envs of both envs (imports SB3; the core never does).
 
 :func:`make_scheduling_vec_env` and :func:`make_consensus_vec_env` build an SB3 ``VecEnv`` of
-``matbp/Scheduling-v0`` and of ``consensus_v0`` behind their normalisation wrappers; both return
-``(vec_env, normalization)``.
+``num_envs`` copies of ``matbp/Scheduling-v0`` and of ``consensus_v0`` behind their normalisation
+wrappers; both take ``num_envs`` first and the rest by keyword (``seed``, ``normalization``, then the
+env's arguments), and both return ``(vec_env, normalization)``.
 
 Scheduling: SB3 cannot consume a Gymnasium ``VectorEnv``: its ``VecEnv`` API has ``reset()`` return the
 observations only, ``step`` return ``(obs, rewards, dones, infos)`` with a *list* of per-env
@@ -204,13 +205,13 @@ def make_scheduling_vec_env(num_envs: int = 8, *, seed: int | None = None, norma
     return vec, venv.normalization
 
 
-def make_consensus_vec_env(num_vec_envs: int = 1, num_cpus: int = 0, *, seed: int | None = None,
+def make_consensus_vec_env(num_envs: int = 1, *, num_cpus: int = 0, seed: int | None = None,
                            normalization=None, **env_kwargs):
-    """Parameter-sharing SB3 ``VecEnv`` over ``num_vec_envs`` copies of ``consensus_v0``
+    """Parameter-sharing SB3 ``VecEnv`` over ``num_envs`` copies of ``consensus_v0``
     (``parallel_env(**env_kwargs)``) behind :class:`~matbp_envs.envs.consensus_wrappers.NormalizeConsensus`.
 
-    Every agent of every copy is one SB3 sub-env (``num_envs = num_vec_envs * N``); a copy resets
-    automatically at its horizon. ``num_cpus`` > 1 steps the copies in worker processes.
+    Every agent of every copy is one SB3 sub-env (the ``VecEnv``'s ``num_envs`` is ``num_envs * N``);
+    a copy resets automatically at its horizon. ``num_cpus`` > 1 steps the copies in worker processes.
     ``seed`` seeds copy i with ``seed + i`` (later episodes draw their seeds from that), which
     SB3's ``PPO(seed=...)`` alone does not do through SuperSuit. ``normalization`` is a
     :class:`~matbp_envs.envs.consensus_wrappers.ConsensusNormalization`, a dict of its options, or
@@ -229,7 +230,7 @@ def make_consensus_vec_env(num_vec_envs: int = 1, num_cpus: int = 0, *, seed: in
     else:
         env = NormalizeConsensus(base, **_options("normalization", normalization))
     vec = ss.pettingzoo_env_to_vec_env_v1(env)
-    vec = ss.concat_vec_envs_v1(vec, num_vec_envs, num_cpus=num_cpus, base_class="stable_baselines3")
+    vec = ss.concat_vec_envs_v1(vec, num_envs, num_cpus=num_cpus, base_class="stable_baselines3")
     if seed is not None:
         vec.venv.reset(seed=int(seed))  # SuperSuit's SB3 wrapper drops reset's seed
     return vec, env.normalization

@@ -175,10 +175,28 @@ def test_make_consensus_vec_env_takes_a_normalization_or_its_options():
 
 
 @needs_sb3
+def test_both_vec_env_factories_take_num_envs_first_and_the_rest_by_keyword():
+    import inspect
+
+    from matbp_envs.integrations.sb3 import make_consensus_vec_env, make_scheduling_vec_env
+
+    for factory in (make_scheduling_vec_env, make_consensus_vec_env):
+        params = list(inspect.signature(factory).parameters.values())
+        assert params[0].name == "num_envs" and params[0].kind is inspect.Parameter.POSITIONAL_OR_KEYWORD
+        assert all(p.kind in (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.VAR_KEYWORD) for p in params[1:])
+        assert [p.name for p in params[1:] if p.name in ("seed", "normalization")] == ["seed", "normalization"]
+    with pytest.raises(TypeError):
+        make_consensus_vec_env(2, 2, network=NET)  # num_cpus by keyword only
+    venv, _ = make_consensus_vec_env(num_envs=3, network=NET, horizon=2)
+    assert venv.num_envs == 3 * NET.n_agents  # num_envs copies of the game, one sub-env per agent
+    venv.close()
+
+
+@needs_sb3
 def test_supersuit_with_two_worker_processes():
     from matbp_envs.integrations.sb3 import make_consensus_vec_env
 
-    venv, _ = make_consensus_vec_env(2, num_cpus=2, seed=0, network=NET, horizon=4)
+    venv, _ = make_consensus_vec_env(num_envs=2, num_cpus=2, seed=0, network=NET, horizon=4)
     try:
         obs = venv.reset()
         assert obs.shape == (2 * NET.n_agents, 3 + NET.n_types)
@@ -367,7 +385,7 @@ def test_loader_errors_and_warnings(tiny_model, tmp_path):
 def test_train_script_end_to_end(tmp_path, run_script):
     out = tmp_path / "model"
     proc = run_script("train/consensus_ppo.py", "--n-agents", "12", "--capacity-ratio", "0.25", "--horizon", "16",
-                      "--total-timesteps", "384", "--num-vec-envs", "2", "--n-steps", "8",
+                      "--total-timesteps", "384", "--num-envs", "2", "--n-steps", "8",
                       "--net-arch", "16", "--eval-seeds", "2", "--no-progress", "--out", str(out),
                       "--checkpoint-dir", str(tmp_path / "ckpt"), "--checkpoint-freq", "192")
     assert proc.returncode == 0, proc.stderr
@@ -421,8 +439,8 @@ def test_train_script_end_to_end(tmp_path, run_script):
     (["--erasure", "1.0"], "erasure"),
     (["--action-scale", "1,2"], "one value or one per type"),
     (["--action-scale", "-1"], "positive"),
-    (["--num-cpus", "3", "--num-vec-envs", "2"], "exceeds"),
-    (["--batch-size", "100000", "--n-agents", "10", "--n-steps", "8", "--num-vec-envs", "1"], "exceeds"),
+    (["--num-cpus", "3", "--num-envs", "2"], "exceeds"),
+    (["--batch-size", "100000", "--n-agents", "10", "--n-steps", "8", "--num-envs", "1"], "exceeds"),
     (["--total-timesteps", "0"], ">= 1"),
 ])
 def test_train_script_argument_errors(argv, match, run_script):
