@@ -46,7 +46,8 @@ from matbp_envs.model import (
 )
 from matbp_envs.policies.schedulers import as_scheduler
 
-__all__ = ["ConsensusEnv", "ConsensusAEC", "parallel_env", "env", "raw_env", "U_MAX", "Z_MAX"]
+__all__ = ["ConsensusEnv", "ConsensusAEC", "parallel_env", "env", "raw_env", "build_consensus", "U_MAX",
+           "Z_MAX"]
 
 U_MAX = 1e4         # default action bound
 Z_MAX = 1e5         # default observation bound of Z (Z is clipped to it in the observation)
@@ -55,12 +56,39 @@ _DTYPE = operator.attrgetter("dtype")
 
 
 def _check_bound(name: str, value) -> float:
-    value = check_real(name, value)
+    v = check_real(name, value)
     with np.errstate(over="ignore"):  # beyond float32: inf, refused below
-        v = float(np.float32(value))  # representable in float32, so clipped float32 values stay inside
+        v = float(np.float32(v))  # representable in float32, so clipped float32 values stay inside
     if not (np.isfinite(v) and v > 0):
         raise ValueError(f"{name} must be a positive finite float32 number, got {value!r}")
     return v
+
+
+def build_consensus(network, network_kwargs: dict, model_kwargs: dict, max_age, horizon, u_max, z_max,
+                    render_mode, render_modes):
+    """The game's network, core model, horizon, bounds, spaces and observation, as
+    :func:`~matbp_envs.envs.scheduling_v0.build_scheduling` gives them for the scheduling env.
+
+    ``model_kwargs``: the ``scheduler`` and the :class:`ConsensusModel` options (``x0_mean``,
+    ``x0_std``, ``x0_cov``, ``z_prior``). Returns ``(network, model, horizon, u_max, z_max,
+    action_space, observation_space, observation)``; one agent's spaces, shared by all.
+    """
+    check_choice("render_mode", render_mode, (None, *render_modes))
+    network = resolve_network(network, **network_kwargs)
+    horizon = check_int("horizon", horizon, 1)
+    u_max = _check_bound("u_max", u_max)
+    z_max = _check_bound("z_max", z_max)
+    options = dict(model_kwargs)
+    scheduler = as_scheduler(options.pop("scheduler"), network, max_age)
+    model = ConsensusModel(network, scheduler, max_age=max_age, **options)
+    network, n, m, k = model.network, model.n, model.m, model.network.n_types
+    low = np.zeros(n + 2 + k, dtype=np.float32)
+    high = np.ones(n + 2 + k, dtype=np.float32)
+    low[:n], high[:n], high[n] = -z_max, z_max, model.max_age
+    observation_space = spaces.Box(low, high, dtype=np.float32)
+    action_space = spaces.Box(-u_max, u_max, (m,), dtype=np.float32)
+    return (network, model, horizon, u_max, z_max, action_space, observation_space,
+            ConsensusObservation(network, n, horizon, z_max))
 
 
 def _stack_real(values: list) -> np.ndarray | None:
@@ -218,33 +246,21 @@ class ConsensusEnv(ParallelEnv):
                  x0_mean=None, x0_std=None, x0_cov=None, scheduler: Any = "matbp",
                  u_max: float = U_MAX, z_max: float = Z_MAX, max_age: int | None = None,
                  z_prior: str = "mean", render_mode: str | None = None):
-        check_choice("render_mode", render_mode, (None, *self.metadata["render_modes"]))
-        network = resolve_network(network, n_agents=n_agents, capacity=capacity,
-                                  capacity_ratio=capacity_ratio, erasure_prob=erasure_prob,
-                                  agent_types=agent_types, preset=preset, counts=counts)
-        self.horizon = check_int("horizon", horizon, 1)
-        self.u_max = _check_bound("u_max", u_max)
-        self.z_max = _check_bound("z_max", z_max)
-        self.model = ConsensusModel(network, as_scheduler(scheduler, network, max_age),
-                                    x0_mean=x0_mean, x0_std=x0_std,
-                                    x0_cov=x0_cov, max_age=max_age, z_prior=z_prior)
-        self.network = self.model.network
+        network_kwargs = dict(n_agents=n_agents, capacity=capacity, capacity_ratio=capacity_ratio,
+                              erasure_prob=erasure_prob, agent_types=agent_types, preset=preset, counts=counts)
+        model_kwargs = dict(scheduler=scheduler, x0_mean=x0_mean, x0_std=x0_std, x0_cov=x0_cov, z_prior=z_prior)
+        (self.network, self.model, self.horizon, self.u_max, self.z_max, act_space, obs_space,
+         self._obs) = build_consensus(network, network_kwargs, model_kwargs, max_age, horizon, u_max, z_max,
+                                      render_mode, self.metadata["render_modes"])
         self.scheduler = self.model.scheduler
         self.render_mode = render_mode
         self.max_age = self.model.max_age
         self.enforces_capacity = self.model.scheduling.enforce_capacity
-        N, n, m, K = self.network.n_agents, self.model.n, self.model.m, self.network.n_types
-        self.n, self.m = n, m
-        self.possible_agents = [f"agent_{i}" for i in range(N)]
+        self.n, self.m = self.model.n, self.model.m
+        self.possible_agents = [f"agent_{i}" for i in range(self.network.n_agents)]
         self.agents: list[str] = []
-        low = np.zeros(n + 2 + K, dtype=np.float32)
-        high = np.ones(n + 2 + K, dtype=np.float32)
-        low[:n], high[:n], high[n] = -self.z_max, self.z_max, self.max_age
-        obs_space = spaces.Box(low, high, dtype=np.float32)
-        act_space = spaces.Box(-self.u_max, self.u_max, (m,), dtype=np.float32)
         self.observation_spaces = dict.fromkeys(self.possible_agents, obs_space)
         self.action_spaces = dict.fromkeys(self.possible_agents, act_space)
-        self._obs = ConsensusObservation(self.network, n, self.horizon, self.z_max)
         self._state = None
         self._seed_rng: np.random.Generator | None = None
         self.episode_seed: int | None = None
