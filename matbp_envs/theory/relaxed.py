@@ -112,6 +112,23 @@ def relaxed_solution(network: Network) -> RelaxedSolution:
 
 def _solve_uncached(types, counts, capacity, p) -> RelaxedSolution:
     counts_arr = np.array(counts, dtype=float)
+    lo, hi = _bracket_multiplier(types, counts, capacity, p)
+    k_lo, _ = _rates(types, counts, p, lo)
+    k_hi, rate_hi = _rates(types, counts, p, hi)
+    switching = np.flatnonzero(k_lo != k_hi)
+    lam_star = _crossing_multiplier(types, p, k_lo, k_hi, switching, hi)
+    _check_adjacent(types, k_lo, k_hi, switching)
+    thresholds, eta = _fill_boundary(counts_arr, capacity, p, k_lo, k_hi, rate_hi, switching)
+    rates, type_costs, J_min = _type_costs(types, counts, p, k_hi, thresholds, eta, lam_star)
+    lower_bound = float((counts_arr @ J_min - lam_star * capacity) / counts_arr.sum())
+    return RelaxedSolution(
+        multiplier=float(lam_star), lower_bound=lower_bound, thresholds=thresholds.astype(int),
+        boundary_prob=eta, attempt_rates=rates, type_costs=type_costs, counts=counts_arr,
+        capacity=int(capacity))
+
+
+def _bracket_multiplier(types, counts, capacity, p) -> tuple[float, float]:
+    """(lo, hi): adjacent floats with more than C attempts at lo and at most C at hi."""
     # lam = 0 makes every type attempt always (kappa = 0): N > C attempts; grow hi until <= C.
     lo, hi = 0.0, 1.0
     while _rates(types, counts, p, hi)[1] > capacity:
@@ -126,28 +143,37 @@ def _solve_uncached(types, counts, capacity, p) -> RelaxedSolution:
             lo = mid
         else:
             hi = mid
-    k_lo, _ = _rates(types, counts, p, lo)
-    k_hi, rate_hi = _rates(types, counts, p, hi)
+    return lo, hi
+
+
+def _crossing_multiplier(types, p, k_lo, k_hi, switching, hi) -> float:
+    """lam*: where the average-cost lines of thresholds k_lo and k_hi of the first switching type
+    cross (hi when no type switches)."""
+    if not switching.size:
+        return hi
+    i = switching[0]
     a = 1.0 / (1.0 - p)
-    switching = np.flatnonzero(k_lo != k_hi)
-    if switching.size:
-        i = switching[0]
-        t = cost_table(types[i], p, int(k_hi[i]) + 2)
-        kl, kh = int(k_lo[i]), int(k_hi[i])
-        al, ah = t.S[kl] / (kl + a), t.S[kh] / (kh + a)
-        bl, bh = a / (kl + a), a / (kh + a)
-        lam_star = (ah - al) / (bl - bh)  # where lines kl and kh of type i cross
-    else:
-        lam_star = hi
+    t = cost_table(types[i], p, int(k_hi[i]) + 2)
+    kl, kh = int(k_lo[i]), int(k_hi[i])
+    al, ah = t.S[kl] / (kl + a), t.S[kh] / (kh + a)
+    bl, bh = a / (kl + a), a / (kh + a)
+    return (ah - al) / (bl - bh)
+
+
+def _check_adjacent(types, k_lo, k_hi, switching) -> None:
     for i in switching:
         if k_hi[i] != k_lo[i] + 1:
             raise ValueError(
                 f"type {i} ({types[i].label}) jumps from threshold {k_lo[i]} to {k_hi[i]} at lam*: "
                 "boundary randomisation needs adjacent thresholds (the type is not indexable here)")
-    # Fill the missing attempts type by type at the boundary state of the switching types.
+
+
+def _fill_boundary(counts_arr, capacity, p, k_lo, k_hi, rate_hi, switching):
+    """(thresholds, eta): the attempts missing at hi, filled type by type at the boundary state of
+    the switching types, so that the expected total is C."""
+    a = 1.0 / (1.0 - p)
     thresholds = k_hi.copy()
-    eta = np.ones(len(types))
-    rates = 1.0 / (1.0 + thresholds * (1.0 - p))
+    eta = np.ones(len(k_hi))
     deficit = capacity - rate_hi
     for i in switching:
         thresholds[i] = k_lo[i]
@@ -159,6 +185,12 @@ def _solve_uncached(types, counts, capacity, p) -> RelaxedSolution:
         deficit -= counts_arr[i] * (target - r_none)
         if eta[i] == 0.0:  # nothing left for this type: it is the plain threshold kappa + 1
             thresholds[i], eta[i] = k_hi[i], 1.0
+    return thresholds, eta
+
+
+def _type_costs(types, counts, p, k_hi, thresholds, eta, lam_star):
+    """(attempt rates, average costs, min_kappa J(kappa; lam*)) per type."""
+    rates = 1.0 / (1.0 + k_hi * (1.0 - p))
     # Types without agents (a share rounded to 0) cost nothing and may even have infinite cost.
     type_costs = np.zeros(len(types))
     J_min = np.zeros(len(types))
@@ -166,12 +198,7 @@ def _solve_uncached(types, counts, capacity, p) -> RelaxedSolution:
         if counts[i]:
             rates[i], type_costs[i] = randomised_threshold_stats(t, p, int(thresholds[i]), eta[i])
             J_min[i] = cost_table(t, p, int(k_hi[i]) + 2).lagrangian(lam_star)[k_hi[i]]
-    n = counts_arr.sum()
-    lower_bound = float((counts_arr @ J_min - lam_star * capacity) / n)
-    return RelaxedSolution(
-        multiplier=float(lam_star), lower_bound=lower_bound, thresholds=thresholds.astype(int),
-        boundary_prob=eta, attempt_rates=rates, type_costs=type_costs, counts=counts_arr,
-        capacity=int(capacity))
+    return rates, type_costs, J_min
 
 
 # wrapped, not decorated: mutmut skips decorated functions (docs/testing.md)
