@@ -16,6 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
+from matbp_envs.core import kernels
 from matbp_envs.core.streams import RawStream, as_raw_stream
 from matbp_envs.model import Network
 from matbp_envs.theory.aoi import cost, default_max_age
@@ -93,9 +94,13 @@ class SchedulingModel:
         network: the :class:`~matbp_envs.model.Network`.
         max_age: AoI cap (default: the largest tau <= 1000 with c(tau) <= 1e100 for every type).
         enforce_capacity: False runs the relaxed problem (any number of attempts per slot).
+        backend: ``"numba"`` (the compiled slot), ``"numpy"`` (the readable reference: the same
+            bits) or None: numba where it is installed.
     """
 
-    def __init__(self, network: Network, max_age: int | None = None, enforce_capacity: bool = True):
+    def __init__(self, network: Network, max_age: int | None = None, enforce_capacity: bool = True,
+                 backend: str | None = None):
+        self.backend = kernels.resolve_backend(backend)
         if max_age is None:
             max_age = default_max_age(network.types)
         if isinstance(max_age, bool) or not isinstance(max_age, (int, np.integer)):
@@ -140,6 +145,8 @@ class SchedulingModel:
         """
         n = self.n_agents
         raw = as_raw_stream(rngs, n).next()
+        if self.backend == "numba":
+            return self._compiled_step(age, scores, raw, with_cost)
         costs = self.slot_cost(age).mean(axis=1) if with_cost else None
         sent = select_attempts(scores, age, self.capacity, None, self._age_bits, raw)
         erased = (raw & np.uint64(0xFFFFFFFF)) < self._erasure_threshold
@@ -150,6 +157,15 @@ class SchedulingModel:
             cost=costs, requests=(scores > 0).sum(axis=1), attempts=sent.sum(axis=1),
             deliveries=delivered.sum(axis=1), saturated=(next_age == self.max_age).sum(axis=1),
             sent=sent, delivered=delivered)
+        return next_age, outcome
+
+    def _compiled_step(self, age, scores, raw, with_cost):
+        next_age, sent, delivered, costs, counts = kernels.scheduling_slot(
+            age, scores, raw, self.capacity, self._age_bits, self._erasure_threshold, self.max_age,
+            self._flat_cost, self._offset, with_cost)
+        outcome = SlotOutcome(cost=costs, requests=counts[:, 0], attempts=counts[:, 1],
+                              deliveries=counts[:, 2], saturated=counts[:, 3], sent=sent,
+                              delivered=delivered)
         return next_age, outcome
 
 

@@ -1,0 +1,352 @@
+"""Compiled slots (numba): the scheduling slot and the game's decoder and dynamics, fused.
+
+Each kernel does, run by run, exactly the arithmetic of the numpy reference
+(:mod:`matbp_envs.core.scheduling`, :mod:`matbp_envs.core.consensus`) in the same order, so the
+two backends give the same bits: sums over agents follow numpy's pairwise summation (a
+contiguous axis) or its sequential one (the agent axis of an (R, N, n) array); the top-C
+selection builds the reference's 64-bit keys and finds the same C-th largest. Runs are
+independent, so the parallel loop over runs cannot change a result.
+
+Without numba installed, :data:`AVAILABLE` is False and the cores use the numpy reference.
+"""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+
+try:
+    import numba
+    from numba import njit, prange
+except ImportError:  # the numpy reference serves
+    numba = None
+    AVAILABLE = False
+else:
+    AVAILABLE = True
+
+__all__ = ["AVAILABLE", "BACKENDS", "resolve_backend", "scheduling_slot", "consensus_observe",
+           "consensus_apply", "fill_standard_normal", "PARALLEL_MIN"]
+
+BACKENDS = ("numba", "numpy")
+# Below this many agent-slots per call a serial loop beats starting the worker threads.
+PARALLEL_MIN = 1 << 14
+
+
+def resolve_backend(backend: str | None) -> str:
+    """``backend`` checked; None means numba where it is installed, else numpy."""
+    if backend is None:
+        return "numba" if AVAILABLE else "numpy"
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS} or None (numba where installed), "
+                         f"got {backend!r}")
+    if backend == "numba" and not AVAILABLE:
+        raise ValueError("backend='numba' needs numba: pip install 'matbp-envs[fast]', "
+                         "or use backend='numpy'")
+    return backend
+
+
+if AVAILABLE:
+    # cache=True keeps compiled kernels on disk (__pycache__ or NUMBA_CACHE_DIR) across processes
+    _jit = dict(cache=not os.environ.get("MATBP_NO_KERNEL_CACHE"), nogil=True)
+    _U = np.uint64
+
+    @njit(**_jit)
+    def _pairwise(a, lo, n):
+        """numpy's pairwise sum of a[lo:lo + n] (blocks of 128 with 8 accumulators)."""
+        if n < 8:
+            res = 0.0
+            for i in range(lo, lo + n):
+                res += a[i]
+            return res
+        if n <= 128:
+            r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+            r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+            i = 8
+            stop = n - n % 8
+            while i < stop:
+                j = lo + i
+                r0 += a[j]
+                r1 += a[j + 1]
+                r2 += a[j + 2]
+                r3 += a[j + 3]
+                r4 += a[j + 4]
+                r5 += a[j + 5]
+                r6 += a[j + 6]
+                r7 += a[j + 7]
+                i += 8
+            res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+            while i < n:
+                res += a[lo + i]
+                i += 1
+            return res
+        n2 = n // 2
+        n2 -= n2 % 8
+        return _pairwise(a, lo, n2) + _pairwise(a, lo + n2, n - n2)
+
+    @njit(**_jit)
+    def _row_sum(a):
+        """``a.sum()`` of a contiguous 1-d row as numpy's reduction computes it."""
+        return 0.0 + _pairwise(a, 0, a.size)
+
+    @njit(**_jit)
+    def _select(v, k):
+        """The k-th smallest of v (0-based); v is reordered."""
+        lo, hi = 0, v.size - 1
+        while hi > lo:
+            mid = (lo + hi) >> 1
+            # median of three as the pivot
+            a, b, c = v[lo], v[mid], v[hi]
+            if a < b:
+                pivot = b if b < c else (c if a < c else a)
+            else:
+                pivot = a if a < c else (c if b < c else b)
+            i, j = lo, hi
+            while i <= j:
+                while v[i] < pivot:
+                    i += 1
+                while v[j] > pivot:
+                    j -= 1
+                if i <= j:
+                    v[i], v[j] = v[j], v[i]
+                    i += 1
+                    j -= 1
+            if k <= j:
+                hi = j
+            elif k >= i:
+                lo = i
+            else:
+                return v[k]
+        return v[k]
+
+    @njit(**_jit)
+    def _schedule_row(age, scores, sbits, raw, capacity, age_bits, threshold, max_age, flat_cost,
+                      offset, with_cost, next_age, sent, delivered, cost_row, key, work, counts):
+        """One run's slot; counts = (requests, attempts, deliveries, saturated)."""
+        n = age.size
+        n_req = 0
+        for i in range(n):
+            q = scores[i] > 0
+            sent[i] = q
+            n_req += q
+        if capacity >= 0 and n_req > capacity:
+            rand_bits = 64 - 30 - age_bits
+            rshift = _U(64 - rand_bits)
+            for i in range(n):
+                k = _U(0)
+                if sent[i]:
+                    k = (_U(sbits[i]) << _U(34)) | (_U(age[i]) << _U(rand_bits))
+                k |= raw[i] >> rshift
+                key[i] = k
+                work[i] = k
+            kth = _select(work, n - capacity)
+            above = 0
+            n_sel = 0
+            for i in range(n):
+                sent[i] = key[i] >= kth
+                n_sel += sent[i]
+                above += key[i] > kth
+            if n_sel != capacity:
+                # the random bits collided at the boundary: order the tied agents by further bits
+                width = max(0, 32 - rand_bits)
+                mask = _U((1 << width) - 1)
+                n_tied = n_sel - above
+                tied = np.empty(n_tied, np.int64)
+                low = np.empty(n_tied, np.float64)
+                j = 0
+                for i in range(n):
+                    if key[i] == kth:
+                        sent[i] = False
+                        tied[j] = i
+                        low[j] = -np.float64((raw[i] >> _U(32)) & mask)
+                        j += 1
+                order = np.argsort(low, kind="mergesort")
+                for j in range(capacity - above):
+                    sent[tied[order[j]]] = True
+        attempts = 0
+        deliveries = 0
+        saturated = 0
+        for i in range(n):
+            a = age[i]
+            if with_cost:
+                cost_row[i] = flat_cost[offset[i] + a]
+            d = sent[i] and (raw[i] & _U(0xFFFFFFFF)) >= threshold
+            delivered[i] = d
+            attempts += sent[i]
+            deliveries += d
+            a1 = 0 if d else min(a + 1, max_age)
+            next_age[i] = a1
+            saturated += a1 == max_age
+        counts[0] = n_req
+        counts[1] = attempts
+        counts[2] = deliveries
+        counts[3] = saturated
+        return _row_sum(cost_row) / n if with_cost else 0.0
+
+    def _schedule_rows(age, scores, sbits, raw, capacity, age_bits, threshold, max_age, flat_cost,
+                       offset, with_cost, next_age, sent, delivered, costs, counts, cost_rows, keys,
+                       work):
+        for r in prange(age.shape[0]):
+            costs[r] = _schedule_row(age[r], scores[r], sbits[r], raw[r], capacity, age_bits,
+                                     threshold, max_age, flat_cost, offset, with_cost, next_age[r],
+                                     sent[r], delivered[r], cost_rows[r], keys[r], work[r],
+                                     counts[r])
+
+    _schedule_serial = njit(**_jit)(_schedule_rows)
+    _schedule_parallel = njit(parallel=True, **_jit)(_schedule_rows)
+
+    @njit(**_jit)
+    def _fill_normal(rng, out):
+        flat = out.reshape(-1)
+        for i in range(flat.size):
+            flat[i] = rng.standard_normal()
+
+    @njit(parallel=True, **_jit)
+    def _fill_normal_runs(rngs, out):
+        for r in prange(len(rngs)):
+            _fill_normal(rngs[r], out[r])
+
+    # -- the game -------------------------------------------------------------------------
+
+    @njit(**_jit)
+    def _clip(v, bound):
+        return bound if v > bound else (-bound if v < -bound else v)
+
+    def _observe_rows(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b, advance,
+                      bound):
+        R, N, n = Z.shape
+        m = U_prev.shape[2]
+        for r in prange(R):
+            if advance:
+                if scalar:
+                    for i in range(N):
+                        z = Z[r, i, 0] * a[i, 0, 0]
+                        if use_b:
+                            z += U_prev[r, i, 0] * b[i, 0, 0]
+                        Z[r, i, 0] = _clip(z, bound)
+                else:
+                    new = np.empty(n)
+                    for i in range(N):
+                        for p in range(n):
+                            z = 0.0
+                            for q in range(n):
+                                if terms_a[p, q]:
+                                    z += a[i, p, q] * Z[r, i, q]
+                            for q in range(m):
+                                if terms_b[p, q]:
+                                    z += b[i, p, q] * U_prev[r, i, q]
+                            new[p] = z
+                        for p in range(n):
+                            Z[r, i, p] = _clip(new[p], bound)
+            for i in range(N):
+                if delivered[r, i]:
+                    for p in range(n):
+                        Z[r, i, p] = X[r, i, p]
+
+    _observe_serial = njit(**_jit)(_observe_rows)
+    _observe_parallel = njit(parallel=True, **_jit)(_observe_rows)
+
+    @njit(**_jit)
+    def _quad(mat, terms, v, i):
+        out = 0.0
+        for p in range(terms.shape[0]):
+            for q in range(terms.shape[1]):
+                if terms[p, q]:
+                    out += mat[i, p, q] * (v[p] * v[q])
+        return out
+
+    def _apply_rows(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar,
+                    bound):
+        R, N, n = X.shape
+        m = U.shape[2]
+        for r in prange(R):
+            mean = np.zeros(n)
+            if n == 1:
+                mean[0] = _row_sum(X[r, :, 0].copy()) / N
+            else:  # numpy sums the middle axis of (R, N, n) agent by agent
+                for i in range(N):
+                    for p in range(n):
+                        mean[p] += X[r, i, p]
+                for p in range(n):
+                    mean[p] /= N
+            if scalar:
+                for i in range(N):
+                    x, u = X[r, i, 0], U[r, i, 0]
+                    d = x - mean[0]
+                    c = d * d
+                    c *= qm[i, 0, 0]
+                    c += (u * u) * rm[i, 0, 0]
+                    cost[r, i] = c
+                    x = x * a[i, 0, 0]
+                    x += u * b[i, 0, 0]
+                    x += noise[r, i, 0]
+                    X[r, i, 0] = _clip(x, bound)
+            else:
+                d = np.empty(n)
+                new = np.empty(n)
+                for i in range(N):
+                    for p in range(n):
+                        d[p] = X[r, i, p] - mean[p]
+                    cost[r, i] = _quad(qm, terms_q, d, i) + _quad(rm, terms_r, U[r, i], i)
+                    for p in range(n):
+                        z = 0.0
+                        for q in range(n):
+                            if terms_a[p, q]:
+                                z += a[i, p, q] * X[r, i, q]
+                        for q in range(m):
+                            if terms_b[p, q]:
+                                z += b[i, p, q] * U[r, i, q]
+                        new[p] = z + noise[r, i, p]
+                    for p in range(n):
+                        X[r, i, p] = _clip(new[p], bound)
+
+    _apply_serial = njit(**_jit)(_apply_rows)
+    _apply_parallel = njit(parallel=True, **_jit)(_apply_rows)
+
+
+def _pick(serial, parallel, work: int):
+    return parallel if work >= PARALLEL_MIN else serial
+
+
+def scheduling_slot(age, scores, raw, capacity, age_bits, threshold, max_age, flat_cost, offset,
+                    with_cost):
+    """The compiled :meth:`SchedulingModel.step <matbp_envs.core.scheduling.SchedulingModel.step>`
+    body: returns (next_age, sent, delivered, costs or None, counts (R, 4))."""
+    R, N = age.shape
+    scores = np.ascontiguousarray(scores, dtype=np.float32)
+    next_age = np.empty((R, N), dtype=age.dtype)
+    sent = np.empty((R, N), dtype=np.bool_)
+    delivered = np.empty((R, N), dtype=np.bool_)
+    costs = np.empty(R)
+    counts = np.empty((R, 4), dtype=np.int64)
+    kernel = _pick(_schedule_serial, _schedule_parallel, R * N)
+    kernel(age, scores, scores.view(np.uint32), raw, -1 if capacity is None else int(capacity), int(age_bits),
+           np.uint64(threshold), int(max_age), flat_cost, offset, bool(with_cost), next_age, sent,
+           delivered, costs, counts, np.empty((R, N)), np.empty((R, N), np.uint64),
+           np.empty((R, N), np.uint64))
+    return next_age, sent, delivered, (costs if with_cost else None), counts
+
+
+def consensus_observe(Z, X, U_prev, delivered, coefs, advance, bound):
+    """Z_k = A Z_{k-1} + B U_{k-1} (if ``advance``), saturated; then Z = X where delivered."""
+    kernel = _pick(_observe_serial, _observe_parallel, Z.size)
+    kernel(Z, X, U_prev, delivered, coefs["A"], coefs["B"], coefs["terms_A"], coefs["terms_B"],
+           coefs["scalar"], coefs["use_B"], bool(advance), float(bound))
+
+
+def consensus_apply(X, U, noise, coefs, bound):
+    """Each agent's slot cost (R, N); X becomes X_{k+1} in place."""
+    cost = np.empty(X.shape[:2])
+    kernel = _pick(_apply_serial, _apply_parallel, X.size)
+    kernel(X, U, noise, cost, coefs["A"], coefs["B"], coefs["Q"], coefs["R"], coefs["terms_A"],
+           coefs["terms_B"], coefs["terms_Q"], coefs["terms_R"], coefs["scalar"], float(bound))
+    return cost
+
+
+def fill_standard_normal(generators, out) -> None:
+    """``generators[r].standard_normal(out=out[r])`` for every run (same values, same states)."""
+    if len(generators) * out[0].size >= PARALLEL_MIN and len(generators) > 1:
+        _fill_normal_runs(list(generators), out)
+    else:
+        for g, o in zip(generators, out):
+            _fill_normal(g, o)
