@@ -50,6 +50,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
+from matbp_envs.core import kernels
 from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome, check_scores
 from matbp_envs.core.streams import RawStream, run_streams
 from matbp_envs.model import Network, check_game_dims, check_int
@@ -287,7 +288,8 @@ def _with_capacity_rule(scheduling: SchedulingModel, scheduler, enforce_capacity
         enforce_capacity = bool(getattr(scheduler, "enforces_capacity", True))
     if enforce_capacity:
         return scheduling
-    return SchedulingModel(scheduling.network, max_age=scheduling.max_age, enforce_capacity=False)
+    return SchedulingModel(scheduling.network, max_age=scheduling.max_age, enforce_capacity=False,
+                           backend=scheduling.backend)
 
 
 class ConsensusModel:
@@ -307,11 +309,14 @@ class ConsensusModel:
         max_age: the AoI cap (default as the scheduling env chooses it).
         enforce_capacity: default: unless the scheduler says otherwise (``relaxed``).
         z_prior: ``"mean"`` (default) or ``"zero"``: the decoder's estimate before any packet.
+        backend: ``"numba"`` (compiled slots), ``"numpy"`` (the readable reference: the same
+            bits) or None: numba where it is installed.
     """
 
     def __init__(self, network: Network, scheduler: Any, *, x0_mean=None, x0_std=None,
                  x0_cov=None, max_age: int | None = None, enforce_capacity: bool | None = None,
-                 z_prior: str = "mean"):
+                 z_prior: str = "mean", backend: str | None = None):
+        self.backend = kernels.resolve_backend(backend)
         network = with_initial_state(network, x0_mean=x0_mean, x0_std=x0_std, x0_cov=x0_cov)
         self.n, self.m = check_game_dims(network)
         if z_prior not in ("mean", "zero"):
@@ -321,7 +326,7 @@ class ConsensusModel:
         self.n_agents = network.n_agents
         self.type_index = network.type_index
         self.type_slices = _type_slices(network.counts)
-        scheduling = SchedulingModel(network, max_age=max_age)  # validates max_age
+        scheduling = SchedulingModel(network, max_age=max_age, backend=self.backend)
         self.scheduler = _scheduler_for(scheduler, network, scheduling.max_age)
         self._trusted_scores = bool(getattr(self.scheduler, "raw_stream_scores", False))
         self.scheduling = _with_capacity_rule(scheduling, self.scheduler, enforce_capacity)
@@ -347,6 +352,12 @@ class ConsensusModel:
             self._q = self._coef(self.Q)
             self._r = self._coef(self.R)
             self._sd = self._coef(self.noise_sqrt)
+        self._dense = {"A": _dense(self.A, self.n_agents), "B": _dense(self.B, self.n_agents),
+                       "Q": _dense(self.Q, self.n_agents), "R": _dense(self.R, self.n_agents),
+                       "terms_A": _term_mask(self.A), "terms_B": _term_mask(self.B),
+                       "terms_Q": _term_mask(self.Q), "terms_R": _term_mask(self.R),
+                       "scalar": self._scalar,
+                       "use_B": not self._scalar or not (isinstance(self._b, float) and self._b == 0.0)}
 
     @staticmethod
     def _coef(mat: _AgentMatrix):
@@ -425,6 +436,13 @@ class ConsensusModel:
         if scores is None:
             scores = self.scores(state)
         next_age, out = self.scheduling.step(state.age, scores, state.channel_stream, with_cost=False)
+        if self.backend == "numba":
+            kernels.consensus_observe(state.Z, state.X, state.U_prev, out.delivered, self._dense,
+                                      state.k > 0, STATE_BOUND)
+            state.age = next_age
+            state.outcome = out
+            state.observed = True
+            return out
         Z = state.Z
         if state.k > 0:  # Z_k = A Z_{k-1} + B U_{k-1}; at k = 0, Z holds the prior
             if self._scalar:
@@ -462,12 +480,17 @@ class ConsensusModel:
         """Apply U_k: returns each agent's slot cost (R, N); X -> X_{k+1}, k -> k + 1."""
         if not state.observed:
             raise RuntimeError(f"slot {state.k} is not observed yet: call observe first")
-        if check:
-            U = self.check_control(state, U)
+        U = self.check_control(state, U) if check else np.asarray(U, dtype=np.float64)
         slot = state.k % NOISE_BLOCK
         if slot == 0:
             self._draw_noise(state)
         X = state.X
+        if self.backend == "numba":
+            cost = kernels.consensus_apply(X, U, state.noise[:, slot], self._dense, STATE_BOUND)
+            np.copyto(state.U_prev, U)
+            state.k += 1
+            state.observed = False
+            return cost
         if self._scalar:
             x, u = X[..., 0], U[..., 0]
             cost = np.subtract(x, x.mean(axis=1, keepdims=True))
@@ -498,8 +521,11 @@ class ConsensusModel:
 
     def _draw_noise(self, state: ConsensusState) -> None:
         buf = state.noise
-        for i, rng in enumerate(state.noise_rngs):
-            rng.standard_normal(out=buf[i])
+        if self.backend == "numba":
+            kernels.fill_standard_normal(state.noise_rngs, buf)
+        else:
+            for i, rng in enumerate(state.noise_rngs):
+                rng.standard_normal(out=buf[i])
         if self._scalar:
             if not (isinstance(self._sd, float) and self._sd == 1.0):
                 buf[..., 0] *= self._sd
@@ -541,6 +567,24 @@ class ConsensusModel:
                              attempts_per_slot=attempts / horizon,
                              deliveries_per_slot=deliveries / horizon, max_attempts=max_attempts,
                              horizon=int(horizon), burn_in=int(burn_in))
+
+
+def _dense(mat: _AgentMatrix, n_agents: int) -> np.ndarray:
+    """The per-agent matrices (N, p, q) of an _AgentMatrix (zero where it has no term)."""
+    out = np.zeros((n_agents,) + mat.shape)
+    for a, row in enumerate(mat.terms):
+        for b, c in row:
+            out[:, a, b] = c
+    return out
+
+
+def _term_mask(mat: _AgentMatrix) -> np.ndarray:
+    """Which entries the reference multiplies (those not zero for every agent)."""
+    mask = np.zeros(mat.shape, dtype=np.bool_)
+    for a, row in enumerate(mat.terms):
+        for b, _ in row:
+            mask[a, b] = True
+    return mask
 
 
 def _saturate(a: np.ndarray) -> None:

@@ -52,37 +52,69 @@ if AVAILABLE:
     _U = np.uint64
 
     @njit(**_jit)
-    def _pairwise(a, lo, n):
-        """numpy's pairwise sum of a[lo:lo + n] (blocks of 128 with 8 accumulators)."""
+    def _block_sum(a, lo, n):
+        """numpy's pairwise sum of a block of n <= 128 values (8 accumulators)."""
         if n < 8:
             res = 0.0
             for i in range(lo, lo + n):
                 res += a[i]
             return res
+        r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+        r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+        i = 8
+        stop = n - n % 8
+        while i < stop:
+            j = lo + i
+            r0 += a[j]
+            r1 += a[j + 1]
+            r2 += a[j + 2]
+            r3 += a[j + 3]
+            r4 += a[j + 4]
+            r5 += a[j + 5]
+            r6 += a[j + 6]
+            r7 += a[j + 7]
+            i += 8
+        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        while i < n:
+            res += a[lo + i]
+            i += 1
+        return res
+
+    @njit(**_jit)
+    def _pairwise(a, lo, n):
+        """numpy's pairwise sum of a[lo:lo + n]: halves (a multiple of 8 on the left) down to
+        blocks of 128, added up the same tree (an explicit stack: cached kernels cannot recurse)."""
         if n <= 128:
-            r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-            r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
-            i = 8
-            stop = n - n % 8
-            while i < stop:
-                j = lo + i
-                r0 += a[j]
-                r1 += a[j + 1]
-                r2 += a[j + 2]
-                r3 += a[j + 3]
-                r4 += a[j + 4]
-                r5 += a[j + 5]
-                r6 += a[j + 6]
-                r7 += a[j + 7]
-                i += 8
-            res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-            while i < n:
-                res += a[lo + i]
-                i += 1
-            return res
-        n2 = n // 2
-        n2 -= n2 % 8
-        return _pairwise(a, lo, n2) + _pairwise(a, lo + n2, n - n2)
+            return _block_sum(a, lo, n)
+        st_lo = np.empty(64, np.int64)
+        st_n = np.empty(64, np.int64)
+        st_phase = np.zeros(64, np.int64)
+        vals = np.empty(64)
+        sp, vp = 1, 0
+        st_lo[0], st_n[0] = lo, n
+        while sp > 0:
+            t = sp - 1
+            n_t = st_n[t]
+            if n_t <= 128:
+                vals[vp] = _block_sum(a, st_lo[t], n_t)
+                vp += 1
+                sp -= 1
+                continue
+            half = n_t // 2
+            half -= half % 8
+            if st_phase[t] == 0:
+                st_phase[t] = 1
+                st_lo[sp], st_n[sp], st_phase[sp] = st_lo[t], half, 0
+                sp += 1
+            elif st_phase[t] == 1:
+                st_phase[t] = 2
+                st_lo[sp], st_n[sp], st_phase[sp] = st_lo[t] + half, n_t - half, 0
+                sp += 1
+            else:
+                vals[vp - 2] = vals[vp - 2] + vals[vp - 1]
+                vp -= 1
+                sp -= 1
+        return vals[0]
 
     @njit(**_jit)
     def _row_sum(a):
@@ -183,17 +215,25 @@ if AVAILABLE:
         counts[3] = saturated
         return _row_sum(cost_row) / n if with_cost else 0.0
 
-    def _schedule_rows(age, scores, sbits, raw, capacity, age_bits, threshold, max_age, flat_cost,
-                       offset, with_cost, next_age, sent, delivered, costs, counts, cost_rows, keys,
-                       work):
-        for r in prange(age.shape[0]):
+    @njit(**_jit)
+    def _schedule_serial(age, scores, sbits, raw, capacity, age_bits, threshold, max_age,
+                         flat_cost, offset, with_cost, next_age, sent, delivered, costs, counts,
+                         cost_rows, keys, work):
+        for r in range(age.shape[0]):
             costs[r] = _schedule_row(age[r], scores[r], sbits[r], raw[r], capacity, age_bits,
                                      threshold, max_age, flat_cost, offset, with_cost, next_age[r],
                                      sent[r], delivered[r], cost_rows[r], keys[r], work[r],
                                      counts[r])
 
-    _schedule_serial = njit(**_jit)(_schedule_rows)
-    _schedule_parallel = njit(parallel=True, **_jit)(_schedule_rows)
+    @njit(parallel=True, **_jit)
+    def _schedule_parallel(age, scores, sbits, raw, capacity, age_bits, threshold, max_age,
+                           flat_cost, offset, with_cost, next_age, sent, delivered, costs, counts,
+                           cost_rows, keys, work):
+        for r in prange(age.shape[0]):
+            costs[r] = _schedule_row(age[r], scores[r], sbits[r], raw[r], capacity, age_bits,
+                                     threshold, max_age, flat_cost, offset, with_cost, next_age[r],
+                                     sent[r], delivered[r], cost_rows[r], keys[r], work[r],
+                                     counts[r])
 
     @njit(**_jit)
     def _fill_normal(rng, out):
@@ -212,39 +252,51 @@ if AVAILABLE:
     def _clip(v, bound):
         return bound if v > bound else (-bound if v < -bound else v)
 
-    def _observe_rows(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b, advance,
-                      bound):
-        R, N, n = Z.shape
-        m = U_prev.shape[2]
-        for r in prange(R):
-            if advance:
-                if scalar:
-                    for i in range(N):
-                        z = Z[r, i, 0] * a[i, 0, 0]
-                        if use_b:
-                            z += U_prev[r, i, 0] * b[i, 0, 0]
-                        Z[r, i, 0] = _clip(z, bound)
-                else:
-                    new = np.empty(n)
-                    for i in range(N):
-                        for p in range(n):
-                            z = 0.0
-                            for q in range(n):
-                                if terms_a[p, q]:
-                                    z += a[i, p, q] * Z[r, i, q]
-                            for q in range(m):
-                                if terms_b[p, q]:
-                                    z += b[i, p, q] * U_prev[r, i, q]
-                            new[p] = z
-                        for p in range(n):
-                            Z[r, i, p] = _clip(new[p], bound)
-            for i in range(N):
-                if delivered[r, i]:
+    @njit(**_jit)
+    def _observe_run(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b, advance,
+                     bound):
+        """One run: Z (N, n), X (N, n), U_prev (N, m), delivered (N,)."""
+        N, n = Z.shape
+        m = U_prev.shape[1]
+        if advance:
+            if scalar:
+                for i in range(N):
+                    z = Z[i, 0] * a[i, 0, 0]
+                    if use_b:
+                        z += U_prev[i, 0] * b[i, 0, 0]
+                    Z[i, 0] = _clip(z, bound)
+            else:
+                new = np.empty(n)
+                for i in range(N):
                     for p in range(n):
-                        Z[r, i, p] = X[r, i, p]
+                        z = 0.0
+                        for q in range(n):
+                            if terms_a[p, q]:
+                                z += a[i, p, q] * Z[i, q]
+                        for q in range(m):
+                            if terms_b[p, q]:
+                                z += b[i, p, q] * U_prev[i, q]
+                        new[p] = z
+                    for p in range(n):
+                        Z[i, p] = _clip(new[p], bound)
+        for i in range(N):
+            if delivered[i]:
+                for p in range(n):
+                    Z[i, p] = X[i, p]
 
-    _observe_serial = njit(**_jit)(_observe_rows)
-    _observe_parallel = njit(parallel=True, **_jit)(_observe_rows)
+    @njit(**_jit)
+    def _observe_serial(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b, advance,
+                        bound):
+        for r in range(Z.shape[0]):
+            _observe_run(Z[r], X[r], U_prev[r], delivered[r], a, b, terms_a, terms_b, scalar,
+                         use_b, advance, bound)
+
+    @njit(parallel=True, **_jit)
+    def _observe_parallel(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b,
+                          advance, bound):
+        for r in prange(Z.shape[0]):
+            _observe_run(Z[r], X[r], U_prev[r], delivered[r], a, b, terms_a, terms_b, scalar,
+                         use_b, advance, bound)
 
     @njit(**_jit)
     def _quad(mat, terms, v, i):
@@ -255,53 +307,65 @@ if AVAILABLE:
                     out += mat[i, p, q] * (v[p] * v[q])
         return out
 
-    def _apply_rows(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar,
-                    bound):
-        R, N, n = X.shape
-        m = U.shape[2]
-        for r in prange(R):
-            mean = np.zeros(n)
-            if n == 1:
-                mean[0] = _row_sum(X[r, :, 0].copy()) / N
-            else:  # numpy sums the middle axis of (R, N, n) agent by agent
-                for i in range(N):
-                    for p in range(n):
-                        mean[p] += X[r, i, p]
+    @njit(**_jit)
+    def _apply_run(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar,
+                   bound):
+        """One run: X (N, n), U (N, m), noise (N, n), cost (N,)."""
+        N, n = X.shape
+        m = U.shape[1]
+        mean = np.zeros(n)
+        if n == 1:
+            mean[0] = _row_sum(X[:, 0].copy()) / N
+        else:  # numpy sums the middle axis of (R, N, n) agent by agent
+            for i in range(N):
                 for p in range(n):
-                    mean[p] /= N
-            if scalar:
-                for i in range(N):
-                    x, u = X[r, i, 0], U[r, i, 0]
-                    d = x - mean[0]
-                    c = d * d
-                    c *= qm[i, 0, 0]
-                    c += (u * u) * rm[i, 0, 0]
-                    cost[r, i] = c
-                    x = x * a[i, 0, 0]
-                    x += u * b[i, 0, 0]
-                    x += noise[r, i, 0]
-                    X[r, i, 0] = _clip(x, bound)
-            else:
-                d = np.empty(n)
-                new = np.empty(n)
-                for i in range(N):
-                    for p in range(n):
-                        d[p] = X[r, i, p] - mean[p]
-                    cost[r, i] = _quad(qm, terms_q, d, i) + _quad(rm, terms_r, U[r, i], i)
-                    for p in range(n):
-                        z = 0.0
-                        for q in range(n):
-                            if terms_a[p, q]:
-                                z += a[i, p, q] * X[r, i, q]
-                        for q in range(m):
-                            if terms_b[p, q]:
-                                z += b[i, p, q] * U[r, i, q]
-                        new[p] = z + noise[r, i, p]
-                    for p in range(n):
-                        X[r, i, p] = _clip(new[p], bound)
+                    mean[p] += X[i, p]
+            for p in range(n):
+                mean[p] /= N
+        if scalar:
+            for i in range(N):
+                x, u = X[i, 0], U[i, 0]
+                d = x - mean[0]
+                c = d * d
+                c *= qm[i, 0, 0]
+                c += (u * u) * rm[i, 0, 0]
+                cost[i] = c
+                x = x * a[i, 0, 0]
+                x += u * b[i, 0, 0]
+                x += noise[i, 0]
+                X[i, 0] = _clip(x, bound)
+        else:
+            d = np.empty(n)
+            new = np.empty(n)
+            for i in range(N):
+                for p in range(n):
+                    d[p] = X[i, p] - mean[p]
+                cost[i] = _quad(qm, terms_q, d, i) + _quad(rm, terms_r, U[i], i)
+                for p in range(n):
+                    z = 0.0
+                    for q in range(n):
+                        if terms_a[p, q]:
+                            z += a[i, p, q] * X[i, q]
+                    for q in range(m):
+                        if terms_b[p, q]:
+                            z += b[i, p, q] * U[i, q]
+                    new[p] = z + noise[i, p]
+                for p in range(n):
+                    X[i, p] = _clip(new[p], bound)
 
-    _apply_serial = njit(**_jit)(_apply_rows)
-    _apply_parallel = njit(parallel=True, **_jit)(_apply_rows)
+    @njit(**_jit)
+    def _apply_serial(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r,
+                      scalar, bound):
+        for r in range(X.shape[0]):
+            _apply_run(X[r], U[r], noise[r], cost[r], a, b, qm, rm, terms_a, terms_b, terms_q,
+                       terms_r, scalar, bound)
+
+    @njit(parallel=True, **_jit)
+    def _apply_parallel(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r,
+                        scalar, bound):
+        for r in prange(X.shape[0]):
+            _apply_run(X[r], U[r], noise[r], cost[r], a, b, qm, rm, terms_a, terms_b, terms_q,
+                       terms_r, scalar, bound)
 
 
 def _pick(serial, parallel, work: int):
