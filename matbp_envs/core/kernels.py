@@ -164,14 +164,16 @@ if AVAILABLE:
         if capacity >= 0 and n_req > capacity:
             rand_bits = 64 - 30 - age_bits
             rshift = _U(64 - rand_bits)
+            n_work = 0
             for i in range(n):
-                k = _U(0)
+                k = raw[i] >> rshift
                 if sent[i]:
-                    k = (_U(sbits[i]) << _U(34)) | (_U(age[i]) << _U(rand_bits))
-                k |= raw[i] >> rshift
+                    k |= (_U(sbits[i]) << _U(34)) | (_U(age[i]) << _U(rand_bits))
+                    # the C-th largest key is a requester's (theirs are above all others)
+                    work[n_work] = k
+                    n_work += 1
                 key[i] = k
-                work[i] = k
-            kth = _select(work, n - capacity)
+            kth = _select(work[:n_work], n_req - capacity)
             above = 0
             n_sel = 0
             for i in range(n):
