@@ -61,7 +61,7 @@ def _cmd_evaluate_scheduling(args) -> int:
         raise ValueError("--policies must name at least one policy")
     seeds = list(range(args.seed, args.seed + args.seeds))
     bound, rows = evaluate_scheduling(net, names, seeds, args.horizon, args.burn_in,
-                                      workers=args.workers)
+                                      workers=args.workers, backend=args.core)
     if args.csv:
         _write_csv(args.csv, [dict(policy=r.policy, seed=int(s), mean_cost=float(c), attempts_per_slot=float(a),
                                    lower_bound=bound, horizon=args.horizon, burn_in=args.burn_in)
@@ -107,7 +107,8 @@ def _cmd_evaluate_consensus(args) -> int:
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", AssumptionWarning)
         result = evaluate_consensus(net, args.scheduler, args.controller, seeds, args.horizon,
-                                           args.burn_in, x0_mean, x0_std, workers=args.workers)
+                                           args.burn_in, x0_mean, x0_std, workers=args.workers,
+                                           backend=args.core)
     if args.csv:
         _write_csv(args.csv, [dict(scheduler=result.scheduler, controller=result.controller, seed=s,
                                    mean_cost=float(c), horizon=args.horizon, burn_in=args.burn_in)
@@ -198,6 +199,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--burn-in", type=int_arg(0),
                    help="slots discarded first (default: scheduling 200, consensus 0)")
     p.add_argument("--workers", type=int_arg(1), default=1, help="worker processes (joblib)")
+    p.add_argument("--core", choices=("numba", "numpy"), default=None,
+                   help="the simulation core: numba (compiled) or numpy (the reference; same "
+                        "results); default numba where installed")
     p.add_argument("--csv", help="write one row per run to this CSV file")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_evaluate)

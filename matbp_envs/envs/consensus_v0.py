@@ -160,6 +160,7 @@ class ConsensusEnv(ParallelEnv):
     | `max_age`        | None      | AoI cap (default as in `matbp/Scheduling-v0`)              |
     | `z_prior`        | "mean"    | decoder prior before any packet: "mean" or "zero"          |
     | `render_mode`    | None      | "ansi" (text summary) or "rgb_array" (matplotlib plot)     |
+    | `backend`        | None      | "numba" (compiled), "numpy" (reference; same bits)         |
 
     ## Version History
 
@@ -174,7 +175,7 @@ class ConsensusEnv(ParallelEnv):
                  preset: str | None = None, counts=None, network=None, horizon: int = 500,
                  x0_mean=None, x0_std=None, x0_cov=None, scheduler: Any = "matbp",
                  u_max: float = U_MAX, z_max: float = Z_MAX, max_age: int | None = None,
-                 z_prior: str = "mean", render_mode: str | None = None):
+                 z_prior: str = "mean", render_mode: str | None = None, backend: str | None = None):
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(f"render_mode must be one of {self.metadata['render_modes']} or None, "
                              f"got {render_mode!r}")
@@ -187,7 +188,8 @@ class ConsensusEnv(ParallelEnv):
         self.z_max = _check_bound("z_max", z_max)
         self.model = ConsensusModel(network, as_scheduler(scheduler, network, max_age),
                                     x0_mean=x0_mean, x0_std=x0_std,
-                                    x0_cov=x0_cov, max_age=max_age, z_prior=z_prior)
+                                    x0_cov=x0_cov, max_age=max_age, z_prior=z_prior,
+                                    backend=backend)
         self.network = self.model.network
         self.scheduler = self.model.scheduler
         self.render_mode = render_mode

@@ -17,13 +17,14 @@ from matbp_envs.model import check_int, make_network
 __all__ = ["SchedulingEnv", "SchedulingFrame", "build_scheduling", "render_text"]
 
 
-def build_scheduling(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes):
+def build_scheduling(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes,
+                     backend=None):
     """What the single and the vector env share: network, core model, horizon, spaces, observation."""
     if network is None:
         network = make_network(**network_kwargs)
     if render_mode is not None and render_mode not in render_modes:
         raise ValueError(f"render_mode must be one of {render_modes} or None, got {render_mode!r}")
-    model = SchedulingModel(network, max_age=max_age)
+    model = SchedulingModel(network, max_age=max_age, backend=backend)
     n, k = network.n_agents, network.n_types
     action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
     high = np.ones((n, 1 + k), dtype=np.float32)
@@ -263,6 +264,7 @@ class SchedulingEnv(gym.Env):
     | `max_age`        | None       | AoI cap (see Episode End)                               |
     | `network`        | None       | a ready `Network` (instead of the network arguments)    |
     | `render_mode`    | None       | "rgb_array", "ansi" or None (see Rendering)             |
+    | `backend`        | None       | "numba" (compiled), "numpy" (reference; same bits)      |
 
     ## Version History
 
@@ -274,12 +276,14 @@ class SchedulingEnv(gym.Env):
     def __init__(self, n_agents: int = 100, capacity: int | None = None,
                  capacity_ratio: float | None = None, erasure_prob: float = 0.2,
                  agent_types=None, preset: str | None = None, counts=None, horizon: int = 1000,
-                 max_age: int | None = None, network=None, render_mode: str | None = None):
+                 max_age: int | None = None, network=None, render_mode: str | None = None,
+                 backend: str | None = None):
         (self.network, self.model, self.horizon, self.action_space, self.observation_space,
          self._obs) = build_scheduling(
             network, dict(n_agents=n_agents, capacity=capacity, capacity_ratio=capacity_ratio,
                           erasure_prob=erasure_prob, agent_types=agent_types, preset=preset,
-                          counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"])
+                          counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"],
+            backend)
         self.render_mode = render_mode
         self.max_age = self.model.max_age
         self._age = self.model.initial_age()

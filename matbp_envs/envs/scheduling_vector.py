@@ -120,7 +120,7 @@ class SchedulingVectorEnv(VectorEnv):
 
     `num_envs` (K, default 1) plus every argument of :class:`SchedulingEnv` (`n_agents`,
     `capacity`, `capacity_ratio`, `erasure_prob`, `agent_types`, `preset`, `counts`, `horizon`,
-    `max_age`, `network`, `render_mode`). `max_episode_steps`, if given (e.g. by a registration
+    `max_age`, `network`, `render_mode`, `backend`). `max_episode_steps`, if given (e.g. by a registration
     that sets it), truncates at min(`horizon`, `max_episode_steps`), as a `TimeLimit` around the
     single env would.
 
@@ -136,13 +136,14 @@ class SchedulingVectorEnv(VectorEnv):
                  capacity_ratio: float | None = None, erasure_prob: float = 0.2,
                  agent_types=None, preset: str | None = None, counts=None, horizon: int = 1000,
                  max_age: int | None = None, network=None, render_mode: str | None = None,
-                 max_episode_steps: int | None = None):
+                 max_episode_steps: int | None = None, backend: str | None = None):
         num_envs = check_int("num_envs", num_envs, 1)
         (self.network, self.model, self.horizon, self.single_action_space,
          self.single_observation_space, self._obs) = build_scheduling(
             network, dict(n_agents=n_agents, capacity=capacity, capacity_ratio=capacity_ratio,
                           erasure_prob=erasure_prob, agent_types=agent_types, preset=preset,
-                          counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"])
+                          counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"],
+            backend)
         self.num_envs = int(num_envs)
         self._limit = self.horizon if max_episode_steps is None else min(
             self.horizon, check_int("max_episode_steps", max_episode_steps, 1))

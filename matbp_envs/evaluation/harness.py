@@ -37,14 +37,19 @@ class SchedulingRuns:
 
 
 def simulate_scheduling(network: Network, scheduler: Scheduler | str, seeds: Sequence[int],
-                        horizon: int, burn_in: int = 0, max_age: int | None = None) -> SchedulingRuns:
-    """Run ``scheduler`` on ``network`` for every seed (one run each, all batched)."""
+                        horizon: int, burn_in: int = 0, max_age: int | None = None,
+                        backend: str | None = None) -> SchedulingRuns:
+    """Run ``scheduler`` on ``network`` for every seed (one run each, all batched).
+
+    ``backend``: the core's, "numba" or "numpy" (the same results), None: numba where installed.
+    """
     horizon, burn_in = _check_counts(horizon, burn_in)
     seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
     if seeds.size == 0:
         raise ValueError("seeds must not be empty")
     scheduler = as_scheduler(scheduler, network, max_age)
-    model = SchedulingModel(network, max_age=max_age, enforce_capacity=scheduler.enforces_capacity)
+    model = SchedulingModel(network, max_age=max_age, enforce_capacity=scheduler.enforces_capacity,
+                            backend=backend)
     channel = model.channel_stream([channel_rng(int(s)) for s in seeds])
     sched = RawStream([scheduler_rng(int(s)) for s in seeds], network.n_agents)
     scheduler.reset(seeds.size)
@@ -99,7 +104,8 @@ def _merge_scheduling(parts: list[SchedulingRuns]) -> SchedulingRuns:
 
 
 def evaluate_scheduling(network: Network, policies: Sequence[Scheduler | str], seeds: Sequence[int],
-                        horizon: int, burn_in: int = 0, max_age: int | None = None, workers: int = 1):
+                        horizon: int, burn_in: int = 0, max_age: int | None = None, workers: int = 1,
+                        backend: str | None = None):
     """Evaluate schedulers; returns (lower bound, list of :class:`PolicyResult`).
 
     ``policies``: scheduler objects or names (reference names or ``sb3:PATH``, resolved once here).
@@ -109,7 +115,7 @@ def evaluate_scheduling(network: Network, policies: Sequence[Scheduler | str], s
     bound = relaxed_solution(network).lower_bound
     policies = [as_scheduler(p, network, max_age) for p in policies]
     chunks = _chunks(seeds, workers)
-    calls = [(simulate_scheduling, (network, policy, chunk, horizon, burn_in, max_age), {})
+    calls = [(simulate_scheduling, (network, policy, chunk, horizon, burn_in, max_age, backend), {})
              for policy in policies for chunk in chunks]
     done = list(run_calls(calls, workers))
     rows = []
@@ -125,7 +131,7 @@ def evaluate_scheduling(network: Network, policies: Sequence[Scheduler | str], s
 
 def simulate_consensus(network: Network, scheduler="matbp", controller="mfe", seeds: Sequence[int] = (0,),
                        horizon: int = 500, burn_in: int = 0, x0_mean=None, x0_std=None,
-                       max_age: int | None = None):
+                       max_age: int | None = None, backend: str | None = None):
     """Run the consensus game for every seed (batched); returns a ConsensusRuns.
 
     ``scheduler``: a scheduler's name (see :func:`~matbp_envs.policies.schedulers.make_scheduler`)
@@ -137,7 +143,7 @@ def simulate_consensus(network: Network, scheduler="matbp", controller="mfe", se
 
     horizon, burn_in = _check_counts(horizon, burn_in)
     model = ConsensusModel(network, as_scheduler(scheduler, network, max_age), x0_mean=x0_mean,
-                           x0_std=x0_std, max_age=max_age)
+                           x0_std=x0_std, max_age=max_age, backend=backend)
     if isinstance(controller, str):
         controller = make_controller(controller, model.network, burn_in + horizon)
     return model.rollout(controller, horizon, [int(s) for s in seeds], burn_in=burn_in)
@@ -162,7 +168,7 @@ class ConsensusResult:
 
 def evaluate_consensus(network: Network, scheduler: str = "matbp", controller="mfe",
                        seeds: Sequence[int] = range(10), horizon: int = 500, burn_in: int = 0,
-                       x0_mean=None, x0_std=None, workers: int = 1):
+                       x0_mean=None, x0_std=None, workers: int = 1, backend: str | None = None):
     """Evaluate one scheduler + controller; returns a :class:`ConsensusResult`.
 
     ``workers`` > 1 splits the seeds over joblib worker processes (same results).
@@ -180,7 +186,8 @@ def evaluate_consensus(network: Network, scheduler: str = "matbp", controller="m
                                      burn_in + horizon)
     chunks = _chunks(seeds, workers)
     parts = list(run_calls([(simulate_consensus, (network, scheduler, controller, c, horizon, burn_in,
-                                                  x0_mean, x0_std), {}) for c in chunks], workers))
+                                                  x0_mean, x0_std, None, backend), {})
+                                for c in chunks], workers))
     cost = np.concatenate([p.mean_cost for p in parts])
     attempts = np.concatenate([p.attempts_per_slot for p in parts])
     result = ConsensusResult(scheduler_name, name, summarise(cost), float(attempts.mean()), cost)
