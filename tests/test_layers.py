@@ -21,6 +21,8 @@ ROOT_LEVEL = LAYERS.index("envs")
 # Third-party packages that only the layers from the envs up may import.
 FACE_ONLY = ("gymnasium", "pettingzoo", "torch", "stable_baselines3", "supersuit", "ray",
              "matplotlib")
+# The compiler of the fast core: imported by the core's kernels only (optional there).
+CORE_ONLY = {"numba": "matbp_envs.core.kernels"}
 
 
 def _module_name(path: Path) -> str:
@@ -66,6 +68,8 @@ def test_imports_run_down_the_layers(module):
             bad.append(f"line {line}: {target} ({LAYERS[target_level]}) is above {LAYERS[level]}")
         if target.split(".")[0] in FACE_ONLY and level < LAYERS.index("envs"):
             bad.append(f"line {line}: {target} imported below the envs")
+        if target.split(".")[0] in CORE_ONLY and module != CORE_ONLY[target.split(".")[0]]:
+            bad.append(f"line {line}: {target} imported outside {CORE_ONLY[target.split('.')[0]]}")
     assert not bad, f"{module}: " + "; ".join(bad)
 
 

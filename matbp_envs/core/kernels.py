@@ -13,6 +13,7 @@ Without numba installed, :data:`AVAILABLE` is False and the cores use the numpy 
 from __future__ import annotations
 
 import os
+import warnings
 
 import numpy as np
 
@@ -26,7 +27,7 @@ else:
     AVAILABLE = True
 
 __all__ = ["AVAILABLE", "BACKENDS", "resolve_backend", "scheduling_slot", "consensus_observe",
-           "consensus_apply", "fill_standard_normal", "PARALLEL_MIN"]
+           "consensus_apply", "fill_standard_normal", "sum_like_numpy", "PARALLEL_MIN"]
 
 BACKENDS = ("numba", "numpy")
 # Below this many agent-slots per call a serial loop beats starting the worker threads.
@@ -409,10 +410,17 @@ def consensus_apply(X, U, noise, coefs, bound):
     return cost
 
 
+def sum_like_numpy(a) -> float:
+    """The kernels' sum of a 1-d float64 array (numpy's ``a.sum()``, bit for bit)."""
+    return float(_row_sum(np.ascontiguousarray(a, dtype=np.float64)))
+
+
 def fill_standard_normal(generators, out) -> None:
     """``generators[r].standard_normal(out=out[r])`` for every run (same values, same states)."""
     if len(generators) * out[0].size >= PARALLEL_MIN and len(generators) > 1:
-        _fill_normal_runs(list(generators), out)
+        with warnings.catch_warnings():  # numba's notice on list arguments (compile time only)
+            warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
+            _fill_normal_runs(list(generators), out)
     else:
         for g, o in zip(generators, out):
             _fill_normal(g, o)

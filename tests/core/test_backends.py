@@ -1,0 +1,216 @@
+"""The compiled core gives the numpy reference's bits: trajectories, outcomes and costs."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+pytest.importorskip("numba")
+
+from matbp_envs.core import kernels  # noqa: E402
+from matbp_envs.core.consensus import ConsensusModel  # noqa: E402
+from matbp_envs.core.scheduling import SchedulingModel, select_attempts  # noqa: E402
+from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng  # noqa: E402
+from matbp_envs.envs.consensus_v0 import parallel_env  # noqa: E402
+from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv  # noqa: E402
+from matbp_envs.model import AgentType, make_network  # noqa: E402
+from matbp_envs.policies.controllers import make_controller  # noqa: E402
+from matbp_envs.policies.schedulers import SCHEDULERS, make_scheduler  # noqa: E402
+from matbp_envs.theory.mfe import AssumptionWarning  # noqa: E402
+
+FIELDS = ("cost", "requests", "attempts", "deliveries", "saturated", "sent", "delivered")
+
+
+def trained_like(age, rngs):
+    """A stand-in for a trained policy's scores: a smooth function of the age with few levels
+    (ties in score and age, so the random tie-break decides), some idle agents."""
+    return (np.round(np.tanh(age / 7.0 - 0.5) * 4) / 4).astype(np.float32)
+
+
+def scheduling_trajectory(network, scheduler, backend, seeds, slots):
+    if callable(scheduler) and not hasattr(scheduler, "scores"):
+        fn, enforce = scheduler, True
+    else:
+        fn, enforce = scheduler.scores, scheduler.enforces_capacity
+        scheduler.reset(len(seeds))
+    model = SchedulingModel(network, enforce_capacity=enforce, backend=backend)
+    channel = model.channel_stream([channel_rng(s) for s in seeds])
+    sched = RawStream([scheduler_rng(s) for s in seeds], network.n_agents)
+    age = model.initial_age(len(seeds))
+    out = []
+    for _ in range(slots):
+        age, o = model.step(age, fn(age, sched), channel)
+        out.append((age, *(getattr(o, f) for f in FIELDS)))
+    return out
+
+
+def assert_same(a, b):
+    assert len(a) == len(b)
+    for k, (x, y) in enumerate(zip(a, b)):
+        for u, v in zip(x, y):
+            assert np.array_equal(u, v), f"slot {k} differs"
+            assert np.asarray(u).dtype == np.asarray(v).dtype
+
+
+@pytest.mark.parametrize("name", sorted(SCHEDULERS) + ["trained"])
+@pytest.mark.parametrize("ratio", [0.1, 0.8])  # over- and under-subscribed
+@pytest.mark.parametrize("p", [0.0, 0.3])
+@pytest.mark.parametrize("seeds", [(3,), (0, 1, 2, 7)])  # R = 1 (the env) and R > 1
+def test_scheduling_slots_match(name, ratio, p, seeds):
+    net = make_network(n_agents=60, capacity_ratio=ratio, erasure_prob=p)
+    runs = {}
+    for backend in ("numpy", "numba"):
+        sched = trained_like if name == "trained" else make_scheduler(name, net)
+        runs[backend] = scheduling_trajectory(net, sched, backend, list(seeds), 80)
+    assert_same(runs["numpy"], runs["numba"])
+
+
+def test_parallel_and_serial_kernels_agree(monkeypatch):
+    # above PARALLEL_MIN agent-slots the kernels loop over runs in threads: same bits
+    net = make_network(n_agents=300, capacity_ratio=0.3, erasure_prob=0.2)
+    seeds = list(range(60))
+    assert len(seeds) * net.n_agents >= kernels.PARALLEL_MIN
+    ref = scheduling_trajectory(net, make_scheduler("matbp", net), "numpy", seeds, 20)
+    par = scheduling_trajectory(net, make_scheduler("matbp", net), "numba", seeds, 20)
+    assert_same(ref, par)
+
+
+@settings(max_examples=60, deadline=None)
+@given(n=st.integers(2, 300), cap_frac=st.floats(0.01, 0.99), levels=st.integers(1, 4),
+       age_top=st.integers(1, 4), top_bits=st.integers(0, 3), seed=st.integers(0, 2 ** 32 - 1))
+def test_selection_matches_reference_on_ties(n, cap_frac, levels, age_top, top_bits, seed):
+    """Few score levels, few ages and raw draws whose top bits collide: the rare tie path runs."""
+    rng = np.random.default_rng(seed)
+    capacity = min(max(1, int(cap_frac * n)), n - 1)
+    scores = (rng.integers(-1, levels + 1, (3, n)) / levels).astype(np.float32)
+    age = rng.integers(0, age_top, (3, n))
+    # top bits from a tiny set, then random: the tie-break's first key bits collide often
+    raw = (rng.integers(0, 1 << top_bits, (3, n), dtype=np.uint64) << np.uint64(62 - top_bits)) \
+        | rng.integers(0, 1 << 40, (3, n), dtype=np.uint64)
+    model = SchedulingModel(make_network(n_agents=n, capacity=capacity, erasure_prob=0.25))
+    ref = select_attempts(scores, age, model.capacity, None, max(1, model.max_age.bit_length()), raw)
+    _, sent, delivered, _, counts = kernels.scheduling_slot(
+        age, scores, raw, model.capacity, max(1, model.max_age.bit_length()), np.uint64(2 ** 30),
+        model.max_age, model.cost_table.reshape(-1), model.type_index * (model.max_age + 1), True)
+    assert np.array_equal(sent, ref)
+    n_req = (scores > 0).sum(axis=1)
+    assert np.array_equal(sent.sum(axis=1), np.minimum(n_req, model.capacity))
+    assert np.array_equal(counts[:, 0], n_req)
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 3000), spread=st.integers(0, 8), seed=st.integers(0, 2 ** 32 - 1))
+def test_row_sum_is_numpys(n, spread, seed):
+    # magnitudes over 10^spread: rounding then depends on the order of the additions
+    rng = np.random.default_rng(seed)
+    a = rng.standard_normal(n) * 10.0 ** rng.integers(0, spread + 1, n)
+    assert kernels.sum_like_numpy(a) == a.sum()
+
+
+def test_row_sum_is_numpys_for_long_rows():
+    a = np.random.default_rng(1).standard_normal(10 ** 6 + 13) * 1e3
+    assert kernels.sum_like_numpy(a) == a.sum()
+
+
+def test_normal_draws_equal_numpys_and_leave_the_same_state():
+    mine = [np.random.default_rng(s) for s in range(40)]
+    ref = [np.random.default_rng(s) for s in range(40)]
+    out = np.empty((40, 32, 20, 2))
+    kernels.fill_standard_normal(mine, out)  # 40 * 1280 draws: the parallel loop
+    expected = np.empty_like(out)
+    for g, o in zip(ref, expected):
+        g.standard_normal(out=o)
+    assert np.array_equal(out, expected)
+    assert all(a.bit_generator.state == b.bit_generator.state for a, b in zip(mine, ref))
+
+
+def matrix_network(p=0.2):
+    a = AgentType(A=[[1.0, 0.1], [0.0, 0.9]], B=[[0.0], [0.2]], C_W=[[1.0, 0.2], [0.2, 0.5]],
+                  Q=[[2.0, 0.5], [0.5, 1.0]], R=1.5, x0_mean=[1.0, -1.0], x0_cov=np.eye(2),
+                  share=0.5, name="v1")
+    b = a.replace(A=[[0.5, 0.0], [0.3, 1.1]], x0_mean=[-2.0, 0.5], name="v2")
+    return make_network(n_agents=40, capacity=9, erasure_prob=p, agent_types=[a, b])
+
+
+def game_trajectory(network, scheduler, controller, backend, seeds, slots):
+    model = ConsensusModel(network, scheduler, backend=backend)
+    state = model.reset(seeds)
+    if hasattr(controller, "reset"):
+        controller.reset(len(seeds))
+    out = []
+    for _ in range(slots):
+        cost, o = model.step(state, controller)
+        out.append((cost, state.X.copy(), state.Z.copy(), state.age.copy(), o.sent, o.delivered,
+                    o.attempts))
+    return out
+
+
+@pytest.mark.parametrize("case", ["scalar", "matrix"])
+@pytest.mark.parametrize("scheduler", ["matbp", "whittle", "random", "relaxed", "trained"])
+@pytest.mark.parametrize("p", [0.0, 0.2])
+@pytest.mark.parametrize("seeds", [(5,), (0, 1, 2)])
+def test_game_slots_match(case, scheduler, p, seeds):
+    net = make_network(n_agents=45, capacity_ratio=0.3, erasure_prob=p) if case == "scalar" \
+        else matrix_network(p)
+    slots = 70  # past two noise blocks
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)
+        ctl = make_controller("mfe", net, slots)
+    runs = {}
+    for backend in ("numpy", "numba"):
+        sched = trained_like if scheduler == "trained" else make_scheduler(scheduler, net)
+        runs[backend] = game_trajectory(net, sched, ctl, backend, list(seeds), slots)
+    assert_same(runs["numpy"], runs["numba"])
+
+
+def test_game_saturation_and_zero_control_match():
+    # an unstable plant under U = 0 runs into the state bound: the clip must agree too
+    net = make_network(n_agents=20, capacity=3, erasure_prob=0.5,
+                       agent_types=[AgentType(A=40.0, share=0.5), AgentType(A=0.3, B=0.0, share=0.5)])
+    runs = {b: game_trajectory(net, make_scheduler("greedy-age", net),
+                               make_controller("zero", net, 90), b, [1, 2], 90)
+            for b in ("numpy", "numba")}
+    assert np.abs(runs["numpy"][-1][1]).max() == 1e100
+    assert_same(runs["numpy"], runs["numba"])
+
+
+def test_vector_env_autoresets_match():
+    envs = {b: SchedulingVectorEnv(num_envs=3, n_agents=30, capacity=6, horizon=7, backend=b)
+            for b in ("numpy", "numba")}
+    obs = {b: e.reset(seed=11)[0] for b, e in envs.items()}
+    assert np.array_equal(obs["numpy"], obs["numba"])
+    rng = np.random.default_rng(0)
+    for _ in range(25):  # several autoresets of every sub-env
+        action = rng.uniform(-1, 1, (3, 30)).astype(np.float32)
+        res = {b: e.step(action) for b, e in envs.items()}
+        for x, y in zip(res["numpy"][:4], res["numba"][:4]):
+            assert np.array_equal(x, y)
+
+
+def test_consensus_env_matches():
+    envs = {b: parallel_env(n_agents=30, capacity=7, horizon=40, backend=b) for b in ("numpy", "numba")}
+    for e in envs.values():
+        e.reset(seed=4)
+    rng = np.random.default_rng(2)
+    for _ in range(40):
+        u = rng.uniform(-2, 2, (30, 1)).astype(np.float32)
+        res = {b: e.step(dict(zip(e.agents, u))) for b, e in envs.items()}
+        obs_a, rew_a = res["numpy"][:2]
+        obs_b, rew_b = res["numba"][:2]
+        assert rew_a == rew_b
+        assert all(np.array_equal(obs_a[k], obs_b[k]) for k in obs_a)
+
+
+def test_backend_choice(monkeypatch):
+    net = make_network(n_agents=10, capacity=2)
+    assert SchedulingModel(net).backend == "numba"
+    assert SchedulingModel(net, backend="numpy").backend == "numpy"
+    with pytest.raises(ValueError, match="backend must be one of"):
+        SchedulingModel(net, backend="cuda")
+    monkeypatch.setattr(kernels, "AVAILABLE", False)  # as without numba installed
+    assert SchedulingModel(net).backend == "numpy"
+    with pytest.raises(ValueError, match="needs numba"):
+        ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
