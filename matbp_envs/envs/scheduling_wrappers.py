@@ -1,12 +1,12 @@
 """Wrappers for RL on ``matbp/Scheduling-v0``: normalisation and binary requests, never a change of the env.
 
-AoI and slot costs span orders of magnitude (an agent of type A = 1.15 costs ~1 at tau = 0 and ~1e6
-at tau = 50; a random policy's slot cost reaches 1e5 x LB), which is poison for a neural network's
-inputs and for a value function's regression target. :class:`SchedulingNormalization` holds the
-transforms (pure functions of arrays, JSON-serialisable, so a loaded policy sees exactly the
-observations it was trained on); :class:`NormalizeScheduling` applies them to the single env and
-:class:`NormalizeSchedulingVector` to the native vector env (or any Gymnasium vector env of
-scheduling envs), including the ``final_obs`` of a same-step autoreset.
+AoI and slot costs span orders of magnitude (an agent of type A = 1.15 costs c(1) = 5 and c(50) =
+9.1e8; a random policy's slot cost climbs orders of magnitude above LB), which is poison for a
+neural network's inputs and for a value function's regression target.
+:class:`SchedulingNormalization` holds the transforms (pure functions of arrays, JSON-serialisable,
+so a loaded policy sees exactly the observations it was trained on); :class:`NormalizeScheduling`
+applies them to the single env and :class:`NormalizeSchedulingVector` to the native vector env (or
+any Gymnasium vector env of scheduling envs), including the ``final_obs`` of a same-step autoreset.
 :class:`MultiBinaryRequests` turns the action into 0/1 requests. The fields are named as in
 :class:`~matbp_envs.envs.consensus_wrappers.ConsensusNormalization`
 (:mod:`matbp_envs.envs.normalization`).
@@ -123,7 +123,7 @@ def _scheduling_attributes(env) -> tuple[Network, int]:
 # -- the wrappers --------------------------------------------------------------------------------
 
 
-class NormalizeScheduling(gym.Wrapper):
+class NormalizeScheduling(gym.Wrapper, gym.utils.RecordConstructorArgs):
     """``matbp/Scheduling-v0`` behind :class:`SchedulingNormalization` (a Gymnasium env).
 
     ```python
@@ -138,11 +138,18 @@ class NormalizeScheduling(gym.Wrapper):
 
     Actions and dynamics are the env's; observations and rewards are transformed as documented in
     the module; ``info["cost"]`` holds the raw slot cost.
+
+    The wrapper records its transforms (as the dict of ``SchedulingNormalization.as_dict``, which
+    ``normalization`` also accepts) in the env's spec, so ``gym.make(env.spec)`` rebuilds it with
+    the same transforms and Gymnasium's ``check_env`` can recreate it.
     """
 
-    def __init__(self, env: gym.Env, normalization: SchedulingNormalization | None = None, **options):
-        super().__init__(env)
-        self.normalization = resolve_normalization(SchedulingNormalization, env, normalization, options)
+    def __init__(self, env: gym.Env, normalization: SchedulingNormalization | dict | None = None,
+                 **options):
+        normalization = resolve_normalization(SchedulingNormalization, env, normalization, options)
+        gym.utils.RecordConstructorArgs.__init__(self, normalization=normalization.as_dict())
+        gym.Wrapper.__init__(self, env)
+        self.normalization = normalization
         self.observation_space = self.normalization.observation_space(env.observation_space)
 
     def reset(self, *, seed=None, options=None):
@@ -155,7 +162,7 @@ class NormalizeScheduling(gym.Wrapper):
                 terminated, truncated, info)
 
 
-class NormalizeSchedulingVector(VectorWrapper):
+class NormalizeSchedulingVector(VectorWrapper, gym.utils.RecordConstructorArgs):
     """:class:`NormalizeScheduling` for a vector env (native or Sync/Async of scheduling envs).
 
     Observations of shape (K, N, 1 + n_types) are transformed in one numpy call; with same-step
@@ -163,9 +170,11 @@ class NormalizeSchedulingVector(VectorWrapper):
     at truncation). Rewards of a next-step autoreset's reset step are 0 and stay 0.
     """
 
-    def __init__(self, env, normalization: SchedulingNormalization | None = None, **options):
-        super().__init__(env)
-        self.normalization = resolve_normalization(SchedulingNormalization, env, normalization, options)
+    def __init__(self, env, normalization: SchedulingNormalization | dict | None = None, **options):
+        normalization = resolve_normalization(SchedulingNormalization, env, normalization, options)
+        gym.utils.RecordConstructorArgs.__init__(self, normalization=normalization.as_dict())
+        VectorWrapper.__init__(self, env)
+        self.normalization = normalization
         self.single_observation_space = self.normalization.observation_space(
             env.single_observation_space)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
