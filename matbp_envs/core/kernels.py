@@ -30,8 +30,10 @@ __all__ = ["AVAILABLE", "BACKENDS", "resolve_backend", "scheduling_slot", "conse
            "consensus_apply", "fill_standard_normal", "sum_like_numpy", "PARALLEL_MIN"]
 
 BACKENDS = ("numba", "numpy")
-# Below this many agent-slots per call a serial loop beats starting the worker threads.
-PARALLEL_MIN = 1 << 14
+# The loop over runs goes to numba's threads from this many agent-slots per call, and only when
+# MATBP_PARALLEL=1: on a machine whose cores are busy with other work the threads' waiting costs
+# more than they gain, so the serial loop is the default.
+PARALLEL_MIN = 1 << 14 if os.environ.get("MATBP_PARALLEL") == "1" else 1 << 62
 
 
 def resolve_backend(backend: str | None) -> str:

@@ -70,6 +70,7 @@ def test_scheduling_slots_match(name, ratio, p, seeds):
 
 def test_parallel_and_serial_kernels_agree(monkeypatch):
     # above PARALLEL_MIN agent-slots the kernels loop over runs in threads: same bits
+    monkeypatch.setattr(kernels, "PARALLEL_MIN", 1 << 14)
     net = make_network(n_agents=300, capacity_ratio=0.3, erasure_prob=0.2)
     seeds = list(range(60))
     assert len(seeds) * net.n_agents >= kernels.PARALLEL_MIN
@@ -119,7 +120,7 @@ def test_normal_draws_equal_numpys_and_leave_the_same_state():
     mine = [np.random.default_rng(s) for s in range(40)]
     ref = [np.random.default_rng(s) for s in range(40)]
     out = np.empty((40, 32, 20, 2))
-    kernels.fill_standard_normal(mine, out)  # 40 * 1280 draws: the parallel loop
+    kernels.fill_standard_normal(mine, out)  # 40 * 1280 draws
     expected = np.empty_like(out)
     for g, o in zip(ref, expected):
         g.standard_normal(out=o)
