@@ -17,12 +17,13 @@ from matbp_envs.model import check_int, check_seed, resolve_network
 __all__ = ["SchedulingEnv", "SchedulingFrame", "build_scheduling", "render_text"]
 
 
-def build_scheduling(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes):
+def build_scheduling(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes,
+                     backend=None):
     """What the single and the vector env share: network, core model, horizon, spaces, observation."""
     network = resolve_network(network, **network_kwargs)
     if render_mode is not None and render_mode not in render_modes:
         raise ValueError(f"render_mode must be one of {render_modes} or None, got {render_mode!r}")
-    model = SchedulingModel(network, max_age=max_age)
+    model = SchedulingModel(network, max_age=max_age, backend=backend)
     n, k = network.n_agents, network.n_types
     action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
     high = np.ones((n, 1 + k), dtype=np.float32)
@@ -269,6 +270,7 @@ class SchedulingEnv(gym.Env):
     | `network`        | None       | a ready `Network`; `n_agents` to `counts` must then be  |
     |                  |            | left out (`ValueError` otherwise)                       |
     | `render_mode`    | None       | "rgb_array", "ansi" or None (see Rendering)             |
+    | `backend`        | None       | "numpy" (reference) or "numba" (compiled; same bits)      |
 
     ## Version History
 
@@ -280,12 +282,14 @@ class SchedulingEnv(gym.Env):
     def __init__(self, n_agents: int | None = None, capacity: int | None = None,
                  capacity_ratio: float | None = None, erasure_prob: float | None = None,
                  agent_types=None, preset: str | None = None, counts=None, horizon: int = 1000,
-                 max_age: int | None = None, network=None, render_mode: str | None = None):
+                 max_age: int | None = None, network=None, render_mode: str | None = None,
+                 backend: str | None = None):
         (self.network, self.model, self.horizon, self.action_space, self.observation_space,
          self._obs) = build_scheduling(
             network, dict(n_agents=n_agents, capacity=capacity, capacity_ratio=capacity_ratio,
                           erasure_prob=erasure_prob, agent_types=agent_types, preset=preset,
-                          counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"])
+                          counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"],
+            backend)
         self.render_mode = render_mode
         self.max_age = self.model.max_age
         self._age = self.model.initial_age()

@@ -1,0 +1,414 @@
+"""Compiled slots (numba): the scheduling slot and the game's decoder and dynamics, fused.
+
+Each kernel does, run by run, exactly the arithmetic of the numpy reference
+(:mod:`matbp_envs.core.scheduling`, :mod:`matbp_envs.core.consensus`) in the same order, so the
+two backends give the same bits: sums over agents follow numpy's pairwise summation (a
+contiguous axis) or its sequential one (the agent axis of an (R, N, n) array); the top-C
+selection builds the reference's 64-bit keys and finds the same C-th largest. Runs are
+independent, so the parallel loop over runs cannot change a result.
+
+Imported only when a core runs with ``backend="numba"`` (:mod:`matbp_envs.core.backend`).
+"""
+
+from __future__ import annotations
+
+import os
+import warnings
+
+import numpy as np
+
+try:
+    import numba
+    from numba import njit, prange
+except ImportError:  # the numpy reference serves
+    numba = None
+    AVAILABLE = False
+else:
+    AVAILABLE = True
+
+__all__ = ["AVAILABLE", "scheduling_slot", "consensus_observe",
+           "consensus_apply", "fill_standard_normal", "sum_like_numpy", "PARALLEL_MIN"]
+
+# The loop over runs goes to numba's threads from this many agent-slots per call, and only when
+# MATBP_PARALLEL=1: on a machine whose cores are busy with other work the threads' waiting costs
+# more than they gain, so the serial loop is the default.
+PARALLEL_MIN = 1 << 14 if os.environ.get("MATBP_PARALLEL") == "1" else 1 << 62
+
+
+if AVAILABLE:
+    # cache=True keeps compiled kernels on disk (__pycache__ or NUMBA_CACHE_DIR) across processes
+    _jit = dict(cache=not os.environ.get("MATBP_NO_KERNEL_CACHE"), nogil=True)
+    _U = np.uint64
+
+    @njit(**_jit)
+    def _block_sum(a, lo, n):
+        """numpy's pairwise sum of a block of n <= 128 values (8 accumulators)."""
+        if n < 8:
+            res = 0.0
+            for i in range(lo, lo + n):
+                res += a[i]
+            return res
+        r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+        r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+        i = 8
+        stop = n - n % 8
+        while i < stop:
+            j = lo + i
+            r0 += a[j]
+            r1 += a[j + 1]
+            r2 += a[j + 2]
+            r3 += a[j + 3]
+            r4 += a[j + 4]
+            r5 += a[j + 5]
+            r6 += a[j + 6]
+            r7 += a[j + 7]
+            i += 8
+        res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+        while i < n:
+            res += a[lo + i]
+            i += 1
+        return res
+
+    @njit(**_jit)
+    def _pairwise(a, lo, n):
+        """numpy's pairwise sum of a[lo:lo + n]: halves (a multiple of 8 on the left) down to
+        blocks of 128, added up the same tree (an explicit stack: cached kernels cannot recurse)."""
+        if n <= 128:
+            return _block_sum(a, lo, n)
+        st_lo = np.empty(64, np.int64)
+        st_n = np.empty(64, np.int64)
+        st_phase = np.zeros(64, np.int64)
+        vals = np.empty(64)
+        sp, vp = 1, 0
+        st_lo[0], st_n[0] = lo, n
+        while sp > 0:
+            t = sp - 1
+            n_t = st_n[t]
+            if n_t <= 128:
+                vals[vp] = _block_sum(a, st_lo[t], n_t)
+                vp += 1
+                sp -= 1
+                continue
+            half = n_t // 2
+            half -= half % 8
+            if st_phase[t] == 0:
+                st_phase[t] = 1
+                st_lo[sp], st_n[sp], st_phase[sp] = st_lo[t], half, 0
+                sp += 1
+            elif st_phase[t] == 1:
+                st_phase[t] = 2
+                st_lo[sp], st_n[sp], st_phase[sp] = st_lo[t] + half, n_t - half, 0
+                sp += 1
+            else:
+                vals[vp - 2] = vals[vp - 2] + vals[vp - 1]
+                vp -= 1
+                sp -= 1
+        return vals[0]
+
+    @njit(**_jit)
+    def _row_sum(a):
+        """``a.sum()`` of a contiguous 1-d row as numpy's reduction computes it."""
+        return 0.0 + _pairwise(a, 0, a.size)
+
+    @njit(**_jit)
+    def _select(v, k):
+        """The k-th smallest of v (0-based); v is reordered."""
+        lo, hi = 0, v.size - 1
+        while hi > lo:
+            mid = (lo + hi) >> 1
+            # median of three as the pivot
+            a, b, c = v[lo], v[mid], v[hi]
+            if a < b:
+                pivot = b if b < c else (c if a < c else a)
+            else:
+                pivot = a if a < c else (c if b < c else b)
+            i, j = lo, hi
+            while i <= j:
+                while v[i] < pivot:
+                    i += 1
+                while v[j] > pivot:
+                    j -= 1
+                if i <= j:
+                    v[i], v[j] = v[j], v[i]
+                    i += 1
+                    j -= 1
+            if k <= j:
+                hi = j
+            elif k >= i:
+                lo = i
+            else:
+                return v[k]
+        return v[k]
+
+    @njit(**_jit)
+    def _schedule_row(age, scores, sbits, raw, capacity, age_bits, threshold, max_age, flat_cost,
+                      offset, with_cost, next_age, sent, delivered, cost_row, key, work, counts):
+        """One run's slot; counts = (requests, attempts, deliveries, saturated)."""
+        n = age.size
+        n_req = 0
+        for i in range(n):
+            q = scores[i] > 0
+            sent[i] = q
+            n_req += q
+        if capacity >= 0 and n_req > capacity:
+            rand_bits = 64 - 30 - age_bits
+            rshift = _U(64 - rand_bits)
+            n_work = 0
+            for i in range(n):
+                k = raw[i] >> rshift
+                if sent[i]:
+                    k |= (_U(sbits[i]) << _U(34)) | (_U(age[i]) << _U(rand_bits))
+                    # the C-th largest key is a requester's (theirs are above all others)
+                    work[n_work] = k
+                    n_work += 1
+                key[i] = k
+            kth = _select(work[:n_work], n_req - capacity)
+            above = 0
+            n_sel = 0
+            for i in range(n):
+                sent[i] = key[i] >= kth
+                n_sel += sent[i]
+                above += key[i] > kth
+            if n_sel != capacity:
+                # the random bits collided at the boundary: order the tied agents by further bits
+                width = max(0, 32 - rand_bits)
+                mask = _U((1 << width) - 1)
+                n_tied = n_sel - above
+                tied = np.empty(n_tied, np.int64)
+                low = np.empty(n_tied, np.float64)
+                j = 0
+                for i in range(n):
+                    if key[i] == kth:
+                        sent[i] = False
+                        tied[j] = i
+                        low[j] = -np.float64((raw[i] >> _U(32)) & mask)
+                        j += 1
+                order = np.argsort(low, kind="mergesort")
+                for j in range(capacity - above):
+                    sent[tied[order[j]]] = True
+        attempts = 0
+        deliveries = 0
+        saturated = 0
+        for i in range(n):
+            a = age[i]
+            if with_cost:
+                cost_row[i] = flat_cost[offset[i] + a]
+            d = sent[i] and (raw[i] & _U(0xFFFFFFFF)) >= threshold
+            delivered[i] = d
+            attempts += sent[i]
+            deliveries += d
+            a1 = 0 if d else min(a + 1, max_age)
+            next_age[i] = a1
+            saturated += a1 == max_age
+        counts[0] = n_req
+        counts[1] = attempts
+        counts[2] = deliveries
+        counts[3] = saturated
+        return _row_sum(cost_row) / n if with_cost else 0.0
+
+    @njit(**_jit)
+    def _schedule_serial(age, scores, sbits, raw, capacity, age_bits, threshold, max_age,
+                         flat_cost, offset, with_cost, next_age, sent, delivered, costs, counts,
+                         cost_rows, keys, work):
+        for r in range(age.shape[0]):
+            costs[r] = _schedule_row(age[r], scores[r], sbits[r], raw[r], capacity, age_bits,
+                                     threshold, max_age, flat_cost, offset, with_cost, next_age[r],
+                                     sent[r], delivered[r], cost_rows[r], keys[r], work[r],
+                                     counts[r])
+
+    @njit(parallel=True, **_jit)
+    def _schedule_parallel(age, scores, sbits, raw, capacity, age_bits, threshold, max_age,
+                           flat_cost, offset, with_cost, next_age, sent, delivered, costs, counts,
+                           cost_rows, keys, work):
+        for r in prange(age.shape[0]):
+            costs[r] = _schedule_row(age[r], scores[r], sbits[r], raw[r], capacity, age_bits,
+                                     threshold, max_age, flat_cost, offset, with_cost, next_age[r],
+                                     sent[r], delivered[r], cost_rows[r], keys[r], work[r],
+                                     counts[r])
+
+    @njit(**_jit)
+    def _fill_normal(rng, out):
+        flat = out.reshape(-1)
+        for i in range(flat.size):
+            flat[i] = rng.standard_normal()
+
+    @njit(parallel=True, **_jit)
+    def _fill_normal_runs(rngs, out):
+        for r in prange(len(rngs)):
+            _fill_normal(rngs[r], out[r])
+
+    # -- the game -------------------------------------------------------------------------
+
+    @njit(**_jit)
+    def _clip(v, bound):
+        return bound if v > bound else (-bound if v < -bound else v)
+
+    @njit(**_jit)
+    def _observe_run(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b, advance,
+                     bound):
+        """One run: Z (N, n), X (N, n), U_prev (N, m), delivered (N,)."""
+        N, n = Z.shape
+        m = U_prev.shape[1]
+        if advance:
+            if scalar:
+                for i in range(N):
+                    z = Z[i, 0] * a[i, 0, 0]
+                    if use_b:
+                        z += U_prev[i, 0] * b[i, 0, 0]
+                    Z[i, 0] = _clip(z, bound)
+            else:
+                new = np.empty(n)
+                for i in range(N):
+                    for p in range(n):
+                        z = 0.0
+                        for q in range(n):
+                            if terms_a[p, q]:
+                                z += a[i, p, q] * Z[i, q]
+                        for q in range(m):
+                            if terms_b[p, q]:
+                                z += b[i, p, q] * U_prev[i, q]
+                        new[p] = z
+                    for p in range(n):
+                        Z[i, p] = _clip(new[p], bound)
+        for i in range(N):
+            if delivered[i]:
+                for p in range(n):
+                    Z[i, p] = X[i, p]
+
+    @njit(**_jit)
+    def _observe_serial(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b, advance,
+                        bound):
+        for r in range(Z.shape[0]):
+            _observe_run(Z[r], X[r], U_prev[r], delivered[r], a, b, terms_a, terms_b, scalar,
+                         use_b, advance, bound)
+
+    @njit(parallel=True, **_jit)
+    def _observe_parallel(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b,
+                          advance, bound):
+        for r in prange(Z.shape[0]):
+            _observe_run(Z[r], X[r], U_prev[r], delivered[r], a, b, terms_a, terms_b, scalar,
+                         use_b, advance, bound)
+
+    @njit(**_jit)
+    def _quad(mat, terms, v, i):
+        out = 0.0
+        for p in range(terms.shape[0]):
+            for q in range(terms.shape[1]):
+                if terms[p, q]:
+                    out += mat[i, p, q] * (v[p] * v[q])
+        return out
+
+    @njit(**_jit)
+    def _apply_run(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar,
+                   bound):
+        """One run: X (N, n), U (N, m), noise (N, n), cost (N,)."""
+        N, n = X.shape
+        m = U.shape[1]
+        mean = np.zeros(n)
+        if n == 1:
+            mean[0] = _row_sum(X[:, 0].copy()) / N
+        else:  # numpy sums the middle axis of (R, N, n) agent by agent
+            for i in range(N):
+                for p in range(n):
+                    mean[p] += X[i, p]
+            for p in range(n):
+                mean[p] /= N
+        if scalar:
+            for i in range(N):
+                x, u = X[i, 0], U[i, 0]
+                d = x - mean[0]
+                c = d * d
+                c *= qm[i, 0, 0]
+                c += (u * u) * rm[i, 0, 0]
+                cost[i] = c
+                x = x * a[i, 0, 0]
+                x += u * b[i, 0, 0]
+                x += noise[i, 0]
+                X[i, 0] = _clip(x, bound)
+        else:
+            d = np.empty(n)
+            new = np.empty(n)
+            for i in range(N):
+                for p in range(n):
+                    d[p] = X[i, p] - mean[p]
+                cost[i] = _quad(qm, terms_q, d, i) + _quad(rm, terms_r, U[i], i)
+                for p in range(n):
+                    z = 0.0
+                    for q in range(n):
+                        if terms_a[p, q]:
+                            z += a[i, p, q] * X[i, q]
+                    for q in range(m):
+                        if terms_b[p, q]:
+                            z += b[i, p, q] * U[i, q]
+                    new[p] = z + noise[i, p]
+                for p in range(n):
+                    X[i, p] = _clip(new[p], bound)
+
+    @njit(**_jit)
+    def _apply_serial(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r,
+                      scalar, bound):
+        for r in range(X.shape[0]):
+            _apply_run(X[r], U[r], noise[r], cost[r], a, b, qm, rm, terms_a, terms_b, terms_q,
+                       terms_r, scalar, bound)
+
+    @njit(parallel=True, **_jit)
+    def _apply_parallel(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r,
+                        scalar, bound):
+        for r in prange(X.shape[0]):
+            _apply_run(X[r], U[r], noise[r], cost[r], a, b, qm, rm, terms_a, terms_b, terms_q,
+                       terms_r, scalar, bound)
+
+
+def _pick(serial, parallel, work: int):
+    return parallel if work >= PARALLEL_MIN else serial
+
+
+def scheduling_slot(age, scores, raw, capacity, age_bits, threshold, max_age, flat_cost, offset,
+                    with_cost):
+    """The compiled :meth:`SchedulingModel.step <matbp_envs.core.scheduling.SchedulingModel.step>`
+    body: returns (next_age, sent, delivered, costs or None, counts (R, 4))."""
+    R, N = age.shape
+    scores = np.ascontiguousarray(scores, dtype=np.float32)
+    next_age = np.empty((R, N), dtype=age.dtype)
+    sent = np.empty((R, N), dtype=np.bool_)
+    delivered = np.empty((R, N), dtype=np.bool_)
+    costs = np.empty(R)
+    counts = np.empty((R, 4), dtype=np.int64)
+    kernel = _pick(_schedule_serial, _schedule_parallel, R * N)
+    kernel(age, scores, scores.view(np.uint32), raw, -1 if capacity is None else int(capacity), int(age_bits),
+           np.uint64(threshold), int(max_age), flat_cost, offset, bool(with_cost), next_age, sent,
+           delivered, costs, counts, np.empty((R, N)), np.empty((R, N), np.uint64),
+           np.empty((R, N), np.uint64))
+    return next_age, sent, delivered, (costs if with_cost else None), counts
+
+
+def consensus_observe(Z, X, U_prev, delivered, coefs, advance, bound):
+    """Z_k = A Z_{k-1} + B U_{k-1} (if ``advance``), saturated; then Z = X where delivered."""
+    kernel = _pick(_observe_serial, _observe_parallel, Z.size)
+    kernel(Z, X, U_prev, delivered, coefs["A"], coefs["B"], coefs["terms_A"], coefs["terms_B"],
+           coefs["scalar"], coefs["use_B"], bool(advance), float(bound))
+
+
+def consensus_apply(X, U, noise, coefs, bound):
+    """Each agent's slot cost (R, N); X becomes X_{k+1} in place."""
+    cost = np.empty(X.shape[:2])
+    kernel = _pick(_apply_serial, _apply_parallel, X.size)
+    kernel(X, U, noise, cost, coefs["A"], coefs["B"], coefs["Q"], coefs["R"], coefs["terms_A"],
+           coefs["terms_B"], coefs["terms_Q"], coefs["terms_R"], coefs["scalar"], float(bound))
+    return cost
+
+
+def sum_like_numpy(a) -> float:
+    """The kernels' sum of a 1-d float64 array (numpy's ``a.sum()``, bit for bit)."""
+    return float(_row_sum(np.ascontiguousarray(a, dtype=np.float64)))
+
+
+def fill_standard_normal(generators, out) -> None:
+    """``generators[r].standard_normal(out=out[r])`` for every run (same values, same states)."""
+    if len(generators) * out[0].size >= PARALLEL_MIN and len(generators) > 1:
+        with warnings.catch_warnings():  # numba's notice on list arguments (compile time only)
+            warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
+            _fill_normal_runs(list(generators), out)
+    else:
+        for g, o in zip(generators, out):
+            _fill_normal(g, o)
