@@ -70,7 +70,7 @@ def build_consensus(network, network_kwargs: dict, model_kwargs: dict, max_age, 
     :func:`~matbp_envs.envs.scheduling_v0.build_scheduling` gives them for the scheduling env.
 
     ``model_kwargs``: the ``scheduler`` and the :class:`ConsensusModel` options (``x0_mean``,
-    ``x0_std``, ``x0_cov``, ``z_prior``). Returns ``(network, model, horizon, u_max, z_max,
+    ``x0_std``, ``x0_cov``, ``z_prior``, ``backend``). Returns ``(network, model, horizon, u_max, z_max,
     action_space, observation_space, observation)``; one agent's spaces, shared by all.
     """
     check_choice("render_mode", render_mode, (None, *render_modes))
@@ -230,6 +230,7 @@ class ConsensusEnv(ParallelEnv):
     | `max_age`        | None      | AoI cap (default as in `matbp/Scheduling-v0`)              |
     | `z_prior`        | "mean"    | decoder prior before any packet: "mean" or "zero"          |
     | `render_mode`    | None      | "ansi" (text summary) or "rgb_array" (matplotlib plot)     |
+    | `backend`        | None      | "numpy" (reference) or "numba" (compiled; same bits)         |
 
     ## Version History
 
@@ -245,10 +246,11 @@ class ConsensusEnv(ParallelEnv):
                  horizon: int = 500,
                  x0_mean=None, x0_std=None, x0_cov=None, scheduler: Any = "matbp",
                  u_max: float = U_MAX, z_max: float = Z_MAX, max_age: int | None = None,
-                 z_prior: str = "mean", render_mode: str | None = None):
+                 z_prior: str = "mean", render_mode: str | None = None, backend: str | None = None):
         network_kwargs = dict(n_agents=n_agents, capacity=capacity, capacity_ratio=capacity_ratio,
                               erasure_prob=erasure_prob, agent_types=agent_types, preset=preset, counts=counts)
-        model_kwargs = dict(scheduler=scheduler, x0_mean=x0_mean, x0_std=x0_std, x0_cov=x0_cov, z_prior=z_prior)
+        model_kwargs = dict(scheduler=scheduler, x0_mean=x0_mean, x0_std=x0_std, x0_cov=x0_cov, z_prior=z_prior,
+                            backend=backend)
         (self.network, self.model, self.horizon, self.u_max, self.z_max, act_space, obs_space,
          self._obs) = build_consensus(network, network_kwargs, model_kwargs, max_age, horizon, u_max, z_max,
                                       render_mode, self.metadata["render_modes"])
