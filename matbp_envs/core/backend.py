@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import importlib.util
 
+from matbp_envs.model import check_choice
+
 __all__ = ["BACKENDS", "numba_available", "resolve_backend"]
 
 BACKENDS = ("numba", "numpy")
@@ -21,8 +23,7 @@ def resolve_backend(backend: str | None) -> str:
     """``backend`` checked: "numpy" (also for None) or "numba" (ValueError if not installed)."""
     if backend is None:
         return "numpy"
-    if backend not in BACKENDS:
-        raise ValueError(f"backend must be one of {BACKENDS} or None (numpy), got {backend!r}")
+    backend = check_choice("backend", backend, BACKENDS)
     if backend == "numba" and not numba_available():
         raise ValueError("backend='numba' needs numba: pip install 'matbp-envs[fast]', "
                          "or use backend='numpy'")

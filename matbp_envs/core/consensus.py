@@ -53,7 +53,7 @@ import numpy as np
 from matbp_envs.core.backend import resolve_backend
 from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome, check_scores
 from matbp_envs.core.streams import RawStream, run_streams
-from matbp_envs.model import Network, check_game_dims, check_int, check_real_array, check_seed
+from matbp_envs.model import Network, check_choice, check_game_dims, check_int, check_real_array, check_seed
 
 __all__ = ["ConsensusModel", "ConsensusState", "ConsensusRuns", "Controller", "STATE_BOUND",
            "NOISE_BLOCK", "with_initial_state"]
@@ -339,10 +339,8 @@ class ConsensusModel:
         self.backend = resolve_backend(backend)
         network = with_initial_state(network, x0_mean=x0_mean, x0_std=x0_std, x0_cov=x0_cov)
         self.n, self.m = check_game_dims(network)
-        if z_prior not in ("mean", "zero"):
-            raise ValueError(f"z_prior must be 'mean' or 'zero', got {z_prior!r}")
         self.network = network
-        self.z_prior = z_prior
+        self.z_prior = check_choice("z_prior", z_prior, ("mean", "zero"))
         self.n_agents = network.n_agents
         self.type_index = network.type_index
         self.type_slices = _type_slices(network.counts)
