@@ -1,0 +1,266 @@
+"""The results store: one SQLite row per run, keyed by the run's full configuration and its seed.
+
+Sweeps (``matbp reproduce``, ``matbp evaluate --store``, ``baselines/compare.py``) keep their runs
+here and write their CSVs as exports of it. A configuration is a JSON object naming everything a
+run depends on (command, network, horizon, burn-in, policy, package version, ...); with the seed
+it is the primary key, so a run is stored once, and runs of other settings never stand in for
+each other. Rows are written by the sweep's own process, one transaction per finished batch: a
+kill or a second writer leaves each batch in the store whole or not at all.
+
+    >>> with RunStore(":memory:") as store:
+    ...     config = {"command": "demo", "horizon": 10}
+    ...     store.put(config, [{"seed": 0, "cost": 1.5}, {"seed": 1, "cost": 2.0}])
+    ...     store.missing(config, [0, 1, 2]), store.get(config, [1])
+    2
+    ([2], [{'seed': 1, 'cost': 2.0}])
+
+The table, for queries of your own (``sqlite3 results.sqlite``)::
+
+    runs(config TEXT, seed INTEGER, command TEXT, result TEXT, written TEXT)
+
+``config`` and ``result`` are JSON (``json_extract(result, '$.mean_cost')``).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import hashlib
+import io
+import json
+import os
+import sqlite3
+import tempfile
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+
+from matbp_envs.model import Network
+
+__all__ = ["RunStore", "config_key", "network_config", "file_digest", "atomic_write", "write_csv"]
+
+APPLICATION_ID = 0x6D617462  # "matb": tells a results store from any other SQLite file
+SCHEMA_VERSION = 1
+MAX_SEED = 2 ** 63 - 1  # SQLite's INTEGER
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS runs (
+    config  TEXT NOT NULL,
+    seed    INTEGER NOT NULL,
+    command TEXT NOT NULL,
+    result  TEXT NOT NULL,
+    written TEXT NOT NULL DEFAULT (strftime('%Y-%m-%dT%H:%M:%fZ', 'now')),
+    PRIMARY KEY (config, seed)
+)
+"""
+
+
+def _plain(value):
+    """numpy scalars and arrays as JSON values."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.bool_):
+        return bool(value)
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    if isinstance(value, (tuple, set, frozenset)):
+        return list(value)
+    raise TypeError(f"a run's configuration and results must be JSON values, got {value!r}")
+
+
+def config_key(config: dict) -> str:
+    """The canonical JSON text of a configuration (sorted keys, shortest round-trip floats)."""
+    if not isinstance(config, dict) or not isinstance(config.get("command"), str):
+        raise TypeError(f"config must be a dict with a 'command' string, got {config!r}")
+    try:
+        return json.dumps(config, sort_keys=True, separators=(",", ":"), allow_nan=False, default=_plain)
+    except ValueError:
+        raise ValueError(f"config must hold finite numbers only, got {config!r}") from None
+
+
+def network_config(network: Network) -> dict:
+    """What a run depends on of ``network``: N, the types' dynamics and costs, C, p and x0."""
+    types = [{"name": t.name, "share": float(t.share),
+              **{f: np.asarray(getattr(t, f)).tolist() for f in ("A", "B", "C_W", "Q", "R")}}
+             for t in network.types]
+    x0 = [{"mean": t.x0_mean.tolist(), "cov": t.x0_cov.tolist()} for t in network.types]
+    return {"n_agents": int(network.n_agents), "counts": [int(c) for c in network.counts],
+            "types": types, "capacity": int(network.capacity),
+            "erasure": float(network.erasure_prob), "x0": x0}
+
+
+def file_digest(path) -> str:
+    """SHA-256 of a file's bytes (a trained model's identity in a configuration)."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _check_seeds(seeds) -> list[int]:
+    out = []
+    for s in seeds:
+        if isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer)) or not 0 <= s <= MAX_SEED:
+            raise ValueError(f"seeds must be integers in [0, 2**63 - 1], got {s!r}")
+        out.append(int(s))
+    if len(set(out)) != len(out):
+        raise ValueError(f"seeds must be distinct, got {out}")
+    return out
+
+
+class RunStore:
+    """Runs in an SQLite file (created on first use), or in memory with ``path=":memory:"``.
+
+    Args:
+        path: the database file; its folder must exist.
+        timeout: seconds to wait for another process's write to finish.
+    """
+
+    def __init__(self, path="results.sqlite", timeout: float = 60.0):
+        self.path = str(path)
+        self.timeout = timeout
+        try:
+            self._db = sqlite3.connect(self.path, timeout=timeout, isolation_level=None)
+        except sqlite3.Error as exc:
+            raise ValueError(f"cannot open the results store {self.path}: {exc}") from None
+        try:
+            with self._errors():
+                self._setup()
+        except BaseException:
+            self._db.close()
+            raise
+
+    @contextlib.contextmanager
+    def _errors(self):
+        """SQLite's errors as one-line ValueErrors naming the file."""
+        try:
+            yield
+        except sqlite3.OperationalError as exc:
+            if "locked" in str(exc) or "busy" in str(exc):
+                raise ValueError(f"the results store {self.path} is busy: another process kept it "
+                                 f"locked for over {self.timeout:g} s") from None
+            raise ValueError(f"cannot use the results store {self.path}: {exc}") from None
+        except sqlite3.DatabaseError as exc:
+            raise ValueError(f"{self.path} is not a usable results store ({exc}); move it away to "
+                             "start a new one") from None
+
+    def _setup(self) -> None:
+        db = self._db
+        app, version = db.execute("PRAGMA application_id").fetchone()[0], db.execute("PRAGMA user_version").fetchone()[0]
+        if app == 0 and version == 0:
+            if db.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]:
+                raise ValueError(f"{self.path} is an SQLite file of something else, not a results store")
+            if self.path != ":memory:":
+                db.execute("PRAGMA journal_mode=WAL")  # readers never block the writer
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                db.execute(_SCHEMA)
+                db.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+                db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+                db.execute("COMMIT")
+            except BaseException:
+                if db.in_transaction:
+                    db.execute("ROLLBACK")
+                raise
+        elif app != APPLICATION_ID:
+            raise ValueError(f"{self.path} is an SQLite file of something else, not a results store")
+        elif version != SCHEMA_VERSION:
+            raise ValueError(f"{self.path} is a results store of format {version}; this version of "
+                             f"matbp-envs reads format {SCHEMA_VERSION}")
+
+    def _seeds_of(self, key: str) -> set[int]:
+        with self._errors():
+            return {s for (s,) in self._db.execute("SELECT seed FROM runs WHERE config = ?", (key,))}
+
+    def missing(self, config: dict, seeds: Iterable[int]) -> list[int]:
+        """The ``seeds`` (in their order) with no run of ``config`` in the store."""
+        have = self._seeds_of(config_key(config))
+        return [s for s in _check_seeds(seeds) if s not in have]
+
+    def put(self, config: dict, rows: Sequence[dict]) -> int:
+        """Store one run per row (each a dict with an integer ``"seed"``), in one transaction.
+
+        A run already stored is kept as it is (every run is a function of its configuration and
+        seed, so both are the same run). Returns the number of rows added.
+        """
+        key = config_key(config)
+        seeds = _check_seeds([r["seed"] for r in rows])
+        values = [(key, s, config["command"], json.dumps(r, default=_plain)) for s, r in zip(seeds, rows)]
+        db = self._db
+        with self._errors():
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                before = db.total_changes
+                db.executemany("INSERT INTO runs (config, seed, command, result) VALUES (?, ?, ?, ?) "
+                               "ON CONFLICT (config, seed) DO NOTHING", values)
+                added = db.total_changes - before
+                db.execute("COMMIT")
+            except BaseException:
+                if db.in_transaction:
+                    db.execute("ROLLBACK")
+                raise
+        return added
+
+    def get(self, config: dict, seeds: Iterable[int]) -> list[dict]:
+        """The stored runs of ``config`` for ``seeds``, in that order; ValueError if one is missing."""
+        key = config_key(config)
+        seeds = _check_seeds(seeds)
+        with self._errors():
+            found = dict(self._db.execute("SELECT seed, result FROM runs WHERE config = ?", (key,)))
+        lacking = [s for s in seeds if s not in found]
+        if lacking:
+            raise ValueError(f"the store {self.path} has no run of seeds {lacking} for {key}")
+        return [json.loads(found[s]) for s in seeds]
+
+    def __len__(self) -> int:
+        with self._errors():
+            return self._db.execute("SELECT count(*) FROM runs").fetchone()[0]
+
+    def close(self) -> None:
+        self._db.close()
+
+    def __enter__(self) -> "RunStore":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"RunStore({self.path!r})"
+
+
+def atomic_write(path, data: bytes | str) -> None:
+    """Write ``path`` whole or not at all: a temporary file beside it, then a rename."""
+    path = Path(path)
+    data = data.encode() if isinstance(data, str) else data
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # as open() would have made it, not mkstemp's 0600
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def write_csv(path, fieldnames: Sequence[str], rows: Iterable[dict], missing: str = "") -> None:
+    """Rows as a CSV file (``csv`` module defaults), written atomically; None is ``missing``."""
+    buf = io.StringIO(newline="")
+    writer = csv.DictWriter(buf, fieldnames=list(fieldnames))
+    writer.writeheader()
+    for r in rows:
+        writer.writerow({k: (missing if r.get(k) is None else r.get(k)) for k in fieldnames})
+    atomic_write(path, buf.getvalue())
+

@@ -1,0 +1,210 @@
+"""matbp_envs.evaluation.store: one row per (configuration, seed), transactions, atomic exports."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import sqlite3
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import given, settings, strategies as st
+
+from matbp_envs.evaluation.store import (RunStore, atomic_write, config_key, file_digest, network_config,
+                                         write_csv)
+from matbp_envs.model import make_network, paper_types
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG = {"command": "test", "horizon": 10, "policy": "matbp"}
+
+
+def rows(seeds, tag=0.0):
+    return [{"seed": s, "cost": s + tag + 0.1, "name": f"run{s}"} for s in seeds]
+
+
+def test_put_get_missing_round_trip(tmp_path):
+    path = tmp_path / "r.sqlite"
+    with RunStore(path) as store:
+        assert store.missing(CONFIG, [3, 1, 2]) == [3, 1, 2]
+        assert store.put(CONFIG, rows([1, 2])) == 2
+        assert store.missing(CONFIG, [3, 1, 2]) == [3]
+        # values come back as they went in: ints, the shortest round-trip float, strings
+        assert store.get(CONFIG, [2, 1]) == rows([2, 1])
+        assert isinstance(store.get(CONFIG, [1])[0]["seed"], int)
+        with pytest.raises(ValueError, match=r"no run of seeds \[3\]"):
+            store.get(CONFIG, [1, 3])
+    # on disk, and a second open sees the same rows
+    with RunStore(path) as store:
+        assert len(store) == 2 and store.get(CONFIG, [1, 2]) == rows([1, 2])
+        raw = sqlite3.connect(path).execute("SELECT command, seed, result FROM runs ORDER BY seed").fetchall()
+    assert [(c, s) for c, s, _ in raw] == [("test", 1), ("test", 2)]
+    assert json.loads(raw[0][2]) == rows([1])[0]
+
+
+def test_a_run_is_stored_once_and_the_first_stays():
+    with RunStore(":memory:") as store:
+        store.put(CONFIG, rows([0, 1]))
+        assert store.put(CONFIG, rows([1, 2], tag=100.0)) == 1       # seed 1 is there already
+        assert len(store) == 3
+        assert store.get(CONFIG, [0, 1, 2]) == rows([0, 1]) + rows([2], tag=100.0)
+
+
+def test_other_settings_are_other_runs():
+    """Every field of the configuration is in the key; the order of its keys is not."""
+    with RunStore(":memory:") as store:
+        store.put(CONFIG, rows([0]))
+        for change in ({"horizon": 11}, {"policy": "whittle"}, {"burn_in": 0}, {"command": "other"}):
+            assert store.missing({**CONFIG, **change}, [0]) == [0], change
+        assert store.missing(dict(reversed(list(CONFIG.items()))), [0]) == []
+    # floats by their exact value: 0.1 + 0.2 is not 0.3
+    assert config_key({"command": "x", "a": 0.1 + 0.2}) != config_key({"command": "x", "a": 0.3})
+    # numpy values are the plain ones
+    assert config_key({"command": "x", "a": np.float64(0.25), "n": np.int64(3), "v": np.array([1.0, 2.0])}) == \
+        config_key({"command": "x", "a": 0.25, "n": 3, "v": [1.0, 2.0]})
+
+
+@pytest.mark.parametrize("config, error, pattern", [
+    ({"horizon": 1}, TypeError, "command"),
+    ("test", TypeError, "command"),
+    ({"command": "x", "a": float("nan")}, ValueError, "finite"),
+    ({"command": "x", "a": object()}, TypeError, "JSON"),
+])
+def test_bad_configurations_are_refused(config, error, pattern):
+    with pytest.raises(error, match=pattern):
+        config_key(config)
+
+
+@pytest.mark.parametrize("seeds, pattern", [([1, 1], "distinct"), ([-1], "integers"), ([2 ** 63], "integers"),
+                                            ([1.0], "integers"), ([True], "integers")])
+def test_bad_seeds_are_refused(seeds, pattern):
+    with RunStore(":memory:") as store, pytest.raises(ValueError, match=pattern):
+        store.missing(CONFIG, seeds)
+
+
+def test_network_config_names_everything_a_run_depends_on():
+    base = make_network(30, capacity_ratio=0.25, erasure_prob=0.2)
+    key = config_key({"command": "x", "network": network_config(base)})
+    others = [make_network(31, capacity_ratio=0.25, erasure_prob=0.2),
+              make_network(30, capacity=9, erasure_prob=0.2),
+              make_network(30, capacity_ratio=0.25, erasure_prob=0.3),
+              make_network(30, capacity_ratio=0.25, erasure_prob=0.2, agent_types=paper_types(x0_means=(5.0, 0.0, -4.0))),
+              make_network(30, capacity_ratio=0.25, erasure_prob=0.2, agent_types=paper_types(x0_var=2.0)),
+              make_network(30, capacity_ratio=0.25, erasure_prob=0.2,
+                           agent_types=tuple(t.replace(A=t.A * 1.01) for t in paper_types()))]
+    keys = {config_key({"command": "x", "network": network_config(n)}) for n in others}
+    assert len(keys) == len(others) and key not in keys
+    assert config_key({"command": "x", "network": network_config(make_network(30, capacity_ratio=0.25,
+                                                                               erasure_prob=0.2))}) == key
+
+
+def test_files_that_are_not_a_store_give_one_line_errors(tmp_path):
+    (tmp_path / "text.sqlite").write_text("not a database, " * 40)
+    other = sqlite3.connect(tmp_path / "other.sqlite")
+    other.execute("CREATE TABLE t (x)")
+    other.commit()
+    other.close()
+    with RunStore(tmp_path / "cut.sqlite") as store:
+        for i in range(100):
+            store.put({"command": "x", "i": i}, rows(range(5)))
+    data = (tmp_path / "cut.sqlite").read_bytes()
+    (tmp_path / "cut.sqlite").write_bytes(data[: len(data) // 2])  # a file cut short behind SQLite's back
+    for name, pattern in (("text.sqlite", "not a usable results store"), ("other.sqlite", "something else"),
+                          ("cut.sqlite", "not a usable results store")):
+        with pytest.raises(ValueError, match=pattern) as err:
+            with RunStore(tmp_path / name) as store:
+                store.missing({"command": "x", "i": 99}, [0])
+        assert name in str(err.value) and "\n" not in str(err.value)
+    with pytest.raises(ValueError, match="cannot open"):
+        RunStore(tmp_path / "no" / "such" / "dir.sqlite")
+
+
+@settings(max_examples=40, deadline=None)
+@given(batches=st.lists(st.tuples(st.integers(0, 2), st.lists(st.integers(0, 9), unique=True, max_size=6),
+                                  st.floats(-1e6, 1e6)), max_size=12))
+def test_any_sequence_of_writes_keeps_one_row_per_run(batches):
+    """Whatever batches arrive, in any order and overlapping, the store holds each (config, seed)
+    once, with the values of the first batch that had it."""
+    expect = {}
+    with RunStore(":memory:") as store:
+        for c, seeds, tag in batches:
+            config = {"command": "p", "c": c}
+            added = store.put(config, rows(seeds, tag))
+            new = [s for s in seeds if (c, s) not in expect]
+            assert added == len(new)
+            for r in rows(seeds, tag):
+                expect.setdefault((c, r["seed"]), r)
+        assert len(store) == len(expect)
+        for c in range(3):
+            config = {"command": "p", "c": c}
+            have = sorted(s for cc, s in expect if cc == c)
+            assert store.missing(config, range(10)) == [s for s in range(10) if s not in have]
+            assert store.get(config, have) == [expect[(c, s)] for s in have]
+
+
+WRITER = textwrap.dedent("""
+    import sys
+    from matbp_envs.evaluation.store import RunStore
+    path, offset = sys.argv[1], int(sys.argv[2])
+    with RunStore(path) as store:
+        for i in range(40):
+            seeds = [(offset + i + k) % 50 for k in range(5)]
+            store.put({"command": "race", "i": i % 4}, [{"seed": s, "v": i % 4 * 100 + s} for s in seeds])
+""")
+
+
+def test_two_concurrent_writers_neither_lose_nor_duplicate_runs(tmp_path):
+    path = tmp_path / "shared.sqlite"
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    procs = [subprocess.Popen([sys.executable, "-c", WRITER, str(path), str(off)], env=env, stderr=subprocess.PIPE,
+                              text=True) for off in (0, 7)]
+    for p in procs:
+        assert p.wait(timeout=300) == 0, p.stderr.read()
+    # what each writer wrote, computed here: config i % 4, seeds (offset + i + k) % 50
+    expect = {(i % 4, (off + i + k) % 50) for off in (0, 7) for i in range(40) for k in range(5)}
+    with RunStore(path) as store:
+        assert len(store) == len(expect)
+        for c in range(4):
+            seeds = sorted(s for cc, s in expect if cc == c)
+            assert store.get({"command": "race", "i": c}, seeds) == [{"seed": s, "v": c * 100 + s} for s in seeds]
+
+
+def test_write_csv_is_the_csv_module_written_atomically(tmp_path):
+    data = [{"a": 1, "b": 0.1, "c": "x"}, {"a": 2, "b": None, "c": "y,z"}]
+    buf = io.StringIO(newline="")
+    w = csv.DictWriter(buf, fieldnames=["a", "b", "c"])
+    w.writeheader()
+    w.writerows([{**r, "b": "" if r["b"] is None else r["b"]} for r in data])
+    write_csv(tmp_path / "t.csv", ["a", "b", "c"], data)
+    assert (tmp_path / "t.csv").read_bytes() == buf.getvalue().encode()
+    assert (tmp_path / "t.csv").read_bytes().startswith(b"a,b,c\r\n1,0.1,x\r\n")
+
+
+def test_atomic_write_leaves_the_old_file_when_cut_short(tmp_path, monkeypatch):
+    target = tmp_path / "out.csv"
+    target.write_text("old\n")
+
+    def cut(*args):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "replace", cut)
+    with pytest.raises(KeyboardInterrupt):
+        atomic_write(target, "new, longer contents\n")
+    monkeypatch.undo()
+    assert target.read_text() == "old\n" and os.listdir(tmp_path) == ["out.csv"]
+    atomic_write(target, "new\n")
+    umask = os.umask(0)
+    os.umask(umask)
+    assert target.read_text() == "new\n" and (target.stat().st_mode & 0o777) == 0o666 & ~umask
+
+
+def test_file_digest_is_sha256(tmp_path):
+    import hashlib
+
+    (tmp_path / "m.zip").write_bytes(b"weights" * 1000)
+    assert file_digest(tmp_path / "m.zip") == hashlib.sha256(b"weights" * 1000).hexdigest()
