@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import subprocess
 import sys
+import time
 import warnings
 from pathlib import Path
 
@@ -37,3 +38,47 @@ def run_script():
                               timeout=timeout)
 
     return run
+
+
+def _state(pid: int) -> str | None:
+    """The /proc state letter of a process (None once it is gone; "Z" for a zombie)."""
+    try:
+        with open(f"/proc/{pid}/stat") as fh:
+            return fh.read().rsplit(")", 1)[1].split()[0]
+    except (FileNotFoundError, ProcessLookupError, IndexError):
+        return None
+
+
+@pytest.fixture
+def processes():
+    """Process helpers on /proc (Linux): ``children(pid)`` lists a process's children,
+    ``wait_gone(pids, timeout)`` returns those still running after ``timeout`` seconds (zombies,
+    which run nothing and only wait to be reaped, count as gone)."""
+    if not os.path.isdir("/proc/self"):
+        pytest.skip("needs /proc")
+
+    class Processes:
+        @staticmethod
+        def children(pid: int) -> list[int]:
+            out = []
+            for entry in os.listdir("/proc"):
+                if entry.isdigit():
+                    try:
+                        with open(f"/proc/{entry}/stat") as fh:
+                            ppid = int(fh.read().rsplit(")", 1)[1].split()[1])
+                    except (OSError, IndexError, ValueError):
+                        continue
+                    if ppid == pid:
+                        out.append(int(entry))
+            return out
+
+        @staticmethod
+        def wait_gone(pids, timeout: float = 30.0) -> list[int]:
+            deadline = time.monotonic() + timeout
+            while True:
+                alive = [p for p in pids if _state(p) not in (None, "Z", "X")]
+                if not alive or time.monotonic() > deadline:
+                    return alive
+                time.sleep(0.05)
+
+    return Processes()

@@ -1,12 +1,62 @@
-"""Calls run in joblib worker processes, results in call order."""
+"""Calls run in joblib worker processes, results in call order.
+
+Worker processes (loky, multiprocessing) do not outlive the process that started them: an
+exception in it (KeyboardInterrupt included, or SIGTERM turned into one by the caller) ends them
+before it propagates, and when it dies without a word (SIGKILL) the kernel ends them (Linux;
+elsewhere they see it within ``PARENT_POLL`` seconds); one still starting up exits once started.
+Workers ignore SIGINT: a Ctrl-C at a terminal reaches the whole process group, and it is the
+parent that stops the sweep.
+"""
 
 from __future__ import annotations
 
+import ctypes
+import os
+import signal
+import sys
+import threading
+import time
+import warnings
 from typing import Any, Callable, Iterator, Sequence
 
-__all__ = ["run_calls"]
+__all__ = ["run_calls", "stop_workers", "PARENT_POLL"]
 
 Call = tuple[Callable[..., Any], tuple, dict]
+
+PARENT_POLL = 0.2  # seconds between a worker's checks that its parent is alive
+PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
+
+
+def _watch_parent(parent: int) -> None:
+    while True:
+        time.sleep(PARENT_POLL)
+        if os.getppid() != parent:  # re-parented: the sweep's process is gone
+            os._exit(1)
+
+
+def _init_worker(parent: int) -> None:
+    """First thing in a worker process: ignore SIGINT, and exit when ``parent`` does."""
+    if sys.platform.startswith("linux"):
+        try:  # the kernel kills this process when its parent dies: no polling, no GIL needed
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+        except (OSError, AttributeError):
+            pass
+    if os.getppid() != parent:  # the parent died while this worker started
+        os._exit(1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    # elsewhere (and should the parent thread that spawned this worker end first): poll
+    threading.Thread(target=_watch_parent, args=(parent,), daemon=True, name="matbp-parent-watch").start()
+
+
+def stop_workers() -> None:
+    """End the processes of joblib's (loky's) reusable executor, if it started any."""
+    try:
+        from joblib.externals.loky import reusable_executor
+    except ImportError:  # pragma: no cover - joblib without loky
+        return
+    executor = getattr(reusable_executor, "_executor", None)
+    if executor is not None:
+        executor.shutdown(wait=True, kill_workers=True)
 
 
 def run_calls(calls: Sequence[Call], workers: int = 1, backend: str = "loky") -> Iterator[Any]:
@@ -15,18 +65,35 @@ def run_calls(calls: Sequence[Call], workers: int = 1, backend: str = "loky") ->
     Streamed: each result is yielded as soon as it and those before it are done. One worker on
     the default backend runs in this process; results never depend on ``workers`` as long as each
     call draws only from its own seeds. The Ray backend has no generator output
-    (``return_as="generator"`` raises), so it runs chunks of ``2 * workers`` calls.
+    (``return_as="generator"`` raises), so it runs chunks of ``2 * workers`` calls. On any
+    exception (KeyboardInterrupt included) the workers are ended before it propagates.
     """
     if workers == 1 and backend == "loky":
         yield from (fn(*args, **kwargs) for fn, args, kwargs in calls)
         return
     from joblib import Parallel, delayed
 
-    if backend != "ray":
-        yield from Parallel(n_jobs=workers, backend=backend, return_as="generator")(
-            delayed(fn)(*args, **kwargs) for fn, args, kwargs in calls)
+    jobs = [delayed(fn)(*args, **kwargs) for fn, args, kwargs in calls]
+    # worker processes of these backends are children of this one
+    init = (dict(initializer=_init_worker, initargs=(os.getpid(),))
+            if backend in ("loky", "multiprocessing") else {})
+    if backend == "ray":
+        from ray.util.joblib import register_ray
+
+        register_ray()
+        step = max(1, 2 * workers)
+        with Parallel(n_jobs=workers, backend=backend) as parallel:
+            for i in range(0, len(jobs), step):
+                yield from parallel(jobs[i:i + step])
         return
-    step = max(1, 2 * workers)
-    with Parallel(n_jobs=workers, backend=backend) as parallel:
-        for i in range(0, len(calls), step):
-            yield from parallel(delayed(fn)(*args, **kwargs) for fn, args, kwargs in calls[i:i + step])
+    results = Parallel(n_jobs=workers, backend=backend, return_as="generator", **init)(jobs)
+    try:
+        for r in results:  # not ``yield from``: closing this generator must not reach joblib's first
+            yield r
+    except BaseException:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # joblib's note that the cancelled tasks were cancelled
+            results.close()
+        if backend == "loky":
+            stop_workers()
+        raise
