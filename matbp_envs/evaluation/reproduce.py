@@ -5,19 +5,27 @@
   The paper does not state Fig. 1's types: we use the three Fig. 2 types in equal shares.
 - fig2-capacity / fig2-erasure: N = 900, MATB-P + MFE, T = 500, box plots of the average cost per
   agent against alpha (p = 0.2) and against p (alpha = 0.45).
+
+Every run is kept in the results store (``OUT/results.sqlite`` unless told otherwise) under its
+full configuration and seed; each figure's CSV is an export of the runs it asks for, so a rerun,
+after an interrupt or with other settings, computes exactly the runs the store lacks.
 """
 
 from __future__ import annotations
 
+import io
 import os
 from dataclasses import dataclass
 
 import numpy as np
 
+from matbp_envs import __version__
 from matbp_envs.evaluation.stats import summarise
-from matbp_envs.evaluation.sweep import Task, run_sweep
+from matbp_envs.evaluation.store import RunStore, atomic_write, network_config, write_csv
+from matbp_envs.evaluation.sweep import STORE_NAME, Task, run_sweep
+from matbp_envs.model import make_network
 
-__all__ = ["FIGURES", "reproduce", "ReproduceConfig", "fit_decay"]
+__all__ = ["FIGURES", "reproduce", "ReproduceConfig", "fit_decay", "store_path"]
 
 FIG1_POLICIES = ("relaxed", "matbp", "whittle", "matbp-wc", "greedy-cost")
 FIG1_FIELDS = ("n_agents", "capacity", "erasure", "policy", "seed", "mean_cost", "attempts_per_slot",
@@ -33,6 +41,7 @@ class ReproduceConfig:
     workers: int = 1
     backend: str = "loky"
     progress: bool = True
+    store: str | None = None      # the results store; default OUT/results.sqlite
 
     def __post_init__(self):
         if self.seeds is not None and (not isinstance(self.seeds, int) or self.seeds < 2):
@@ -45,7 +54,6 @@ class ReproduceConfig:
 
 def _fig1_task(n_agents: int, policy: str, seeds: list[int], horizon: int, burn_in: int) -> list[dict]:
     from matbp_envs.evaluation.harness import simulate_scheduling
-    from matbp_envs.model import make_network
     from matbp_envs.theory.relaxed import relaxed_solution
 
     net = make_network(n_agents, capacity_ratio=0.25, erasure_prob=0.2)
@@ -73,20 +81,33 @@ def fit_decay(n: np.ndarray, gap: np.ndarray) -> dict:
     return out
 
 
-def _fig1(out_dir: str, cfg: ReproduceConfig) -> str:
+def _config(figure: str, network, horizon: int, burn_in: int, scheduler: str, controller: str | None) -> dict:
+    """Everything a run of ``figure`` depends on, but its seed."""
+    return {"command": f"reproduce {figure}", "version": __version__, "network": network_config(network),
+            "horizon": horizon, "burn_in": burn_in, "scheduler": scheduler, "controller": controller,
+            "max_age": None}
+
+
+def _export(store: RunStore, tasks: list[Task], out_dir: str, name: str, fields, cfg: ReproduceConfig) -> list[dict]:
+    """Run what the store lacks, then write ``name.csv``: the tasks' runs in task and seed order."""
+    per_task = run_sweep(tasks, store, cfg.workers, cfg.backend, cfg.progress, desc=name)
+    rows = [r for rows in per_task for r in rows]
+    write_csv(os.path.join(out_dir, f"{name}.csv"), fields, rows)
+    return rows
+
+
+def _fig1(out_dir: str, cfg: ReproduceConfig, store: RunStore) -> str:
     grid = [5, 10, 20, 40] if cfg.quick else [5, 10, 15, 20, 30, 40, 50, 60, 70, 80, 90, 100]
     horizon, burn_in = (500, 100) if cfg.quick else (5000, 500)
     seeds = list(range(cfg.seeds or (3 if cfg.quick else 10)))
-    tasks = [Task(("%d" % n, p), _fig1_task, dict(n_agents=n, policy=p, seeds=seeds, horizon=horizon,
-                                                  burn_in=burn_in))
+    tasks = [Task(_config("fig1", make_network(n, capacity_ratio=0.25, erasure_prob=0.2), horizon, burn_in, p, None),
+                  seeds, _fig1_task, dict(n_agents=n, policy=p, horizon=horizon, burn_in=burn_in))
              for n in grid for p in FIG1_POLICIES]
-    csv_path = os.path.join(out_dir, "fig1.csv")
-    rows = run_sweep(tasks, csv_path, ("n_agents", "policy"), FIG1_FIELDS, cfg.workers, cfg.backend,
-                     cfg.progress)
+    rows = _export(store, tasks, out_dir, "fig1", FIG1_FIELDS, cfg)
     table = {}
     for r in rows:
-        table.setdefault((int(r["n_agents"]), r["policy"]), []).append(float(r["mean_cost"]))
-    bounds = {int(r["n_agents"]): float(r["lower_bound"]) for r in rows}
+        table.setdefault((r["n_agents"], r["policy"]), []).append(r["mean_cost"])
+    bounds = {r["n_agents"]: r["lower_bound"] for r in rows}
     lines = [f"fig1: C = 0.25 N, p = 0.2, T = {horizon} (+{burn_in} burn-in), {len(seeds)} seeds; "
              "mean cost per agent and slot (95% CI)",
              f"{'N':>5} {'LB':>8} " + " ".join(f"{p:>18}" for p in FIG1_POLICIES)]
@@ -134,7 +155,7 @@ def _plot_fig1(out_dir, grid, table, bounds, gaps) -> None:
     ax2.set_title("MATB-P's gap, log-log")
     ax2.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(os.path.join(out_dir, "fig1.png"), dpi=120)
+    _save(fig, os.path.join(out_dir, "fig1.png"))
     plt.close(fig)
 
 
@@ -143,7 +164,6 @@ def _fig2_task(alpha: float, erasure: float, n_agents: int, seeds: list[int], ho
 
     from matbp_envs.evaluation.harness import simulate_consensus
     from matbp_envs.theory.mfe import AssumptionWarning
-    from matbp_envs.model import make_network
 
     net = make_network(n_agents, capacity_ratio=alpha, erasure_prob=erasure)
     with warnings.catch_warnings():
@@ -154,7 +174,13 @@ def _fig2_task(alpha: float, erasure: float, n_agents: int, seeds: list[int], ho
             for s, c in zip(seeds, runs.mean_cost)]
 
 
-def _fig2(out_dir: str, cfg: ReproduceConfig, axis: str) -> str:
+def _save(fig, path: str) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120)
+    atomic_write(path, buf.getvalue())
+
+
+def _fig2(out_dir: str, cfg: ReproduceConfig, store: RunStore, axis: str) -> str:
     if cfg.quick:
         n_agents, horizon, n_seeds = 90, 100, cfg.seeds or 8
         grid = [0.2, 0.45, 0.7] if axis == "alpha" else [0.0, 0.2, 0.4]
@@ -165,14 +191,14 @@ def _fig2(out_dir: str, cfg: ReproduceConfig, axis: str) -> str:
     seeds = list(range(n_seeds))
     name = "fig2-capacity" if axis == "alpha" else "fig2-erasure"
     points = [(a, 0.2) if axis == "alpha" else (0.45, a) for a in grid]
-    tasks = [Task((repr(float(a)), repr(float(p))), _fig2_task,
-                  dict(alpha=float(a), erasure=float(p), n_agents=n_agents, seeds=seeds, horizon=horizon))
+    tasks = [Task(_config(name, make_network(n_agents, capacity_ratio=float(a), erasure_prob=float(p)), horizon, 0,
+                          "matbp", "mfe"),
+                  seeds, _fig2_task, dict(alpha=float(a), erasure=float(p), n_agents=n_agents, horizon=horizon))
              for a, p in points]
-    rows = run_sweep(tasks, os.path.join(out_dir, f"{name}.csv"), ("alpha", "erasure"), FIG2_FIELDS,
-                     cfg.workers, cfg.backend, cfg.progress)
+    rows = _export(store, tasks, out_dir, name, FIG2_FIELDS, cfg)
     by_point = {}
     for r in rows:
-        by_point.setdefault((float(r["alpha"]), float(r["erasure"])), []).append(float(r["mean_cost"]))
+        by_point.setdefault((r["alpha"], r["erasure"]), []).append(r["mean_cost"])
     label = "alpha" if axis == "alpha" else "p"
     fixed = "p = 0.2" if axis == "alpha" else "alpha = 0.45"
     lines = [f"{name}: N = {n_agents}, {fixed}, T = {horizon}, {n_seeds} runs per point, MATB-P + MFE; "
@@ -202,20 +228,29 @@ def _plot_box(path, grid, data, label, title) -> None:
     ax.set_ylabel("average cost per agent")
     ax.set_title(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _save(fig, path)
     plt.close(fig)
 
 
 FIGURES = {"fig1": _fig1,
-           "fig2-capacity": lambda out, cfg: _fig2(out, cfg, "alpha"),
-           "fig2-erasure": lambda out, cfg: _fig2(out, cfg, "erasure")}
+           "fig2-capacity": lambda out, cfg, store: _fig2(out, cfg, store, "alpha"),
+           "fig2-erasure": lambda out, cfg, store: _fig2(out, cfg, store, "erasure")}
+
+
+def store_path(out_dir: str, cfg: ReproduceConfig = ReproduceConfig()) -> str:
+    """The results store :func:`reproduce` keeps its runs in."""
+    return cfg.store or os.path.join(out_dir, STORE_NAME)
 
 
 def reproduce(name: str, out_dir: str, cfg: ReproduceConfig = ReproduceConfig()) -> str:
-    """Run one figure (or ``all``) into ``out_dir``; returns the printed summary."""
+    """Run one figure (or ``all``) into ``out_dir``; returns the printed summary.
+
+    Runs are kept in :func:`store_path`; the CSVs are exports of it, written whole or not at all.
+    """
     names = list(FIGURES) if name == "all" else [name]
     for n in names:
         if n not in FIGURES:
             raise ValueError(f"unknown figure {n!r}; choose one of {sorted(FIGURES) + ['all']}")
     os.makedirs(out_dir, exist_ok=True)
-    return "\n\n".join(FIGURES[n](out_dir, cfg) for n in names)
+    with RunStore(store_path(out_dir, cfg)) as store:
+        return "\n\n".join(FIGURES[n](out_dir, cfg, store) for n in names)

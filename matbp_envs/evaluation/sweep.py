@@ -1,67 +1,65 @@
-"""Sweeps: points x policies x seeds, run in worker processes, resumable from a CSV.
+"""Sweeps: configurations x seeds, run in worker processes, kept in a results store.
 
-Each task (one point, one policy, all its seeds batched) returns rows; finished tasks are appended
-to the CSV as they complete, so an interrupted sweep re-run with the same arguments only runs what
-is missing. Results do not depend on the number of workers: every run draws from its own seed.
+A task is one configuration and the seeds it wants. Only the seeds the store lacks are run, in
+batches (one call per task, or ``chunks`` calls to spread one task over the workers); each
+finished batch is written to the store by this process in one transaction. So an interrupted
+sweep run again computes exactly what is missing, whatever else the store holds, and results do
+not depend on the number of workers or on how the seeds were batched: every run draws from its
+own seed.
 """
 
 from __future__ import annotations
 
-import csv
+import contextlib
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
-from matbp_envs.evaluation.parallel import run_calls
+import numpy as np
 
-__all__ = ["Task", "run_sweep", "read_rows"]
+from matbp_envs.evaluation.parallel import run_calls
+from matbp_envs.evaluation.store import RunStore
+
+__all__ = ["Task", "run_sweep", "STORE_NAME"]
+
+STORE_NAME = "results.sqlite"  # the store of a sweep that writes its CSVs into a folder
 
 
 @dataclass(frozen=True)
 class Task:
-    """One unit of work: ``fn(**kwargs)`` returns a list of row dicts (one per run)."""
+    """``fn(seeds=[...], **kwargs)`` returns one row dict per seed, in order, each with its
+    ``"seed"``; ``config`` names everything those rows depend on (see
+    :class:`~matbp_envs.evaluation.store.RunStore`)."""
 
-    key: tuple          # identifies the task in the CSV, e.g. ("fig1", 50, "matbp")
+    config: dict
+    seeds: Sequence[int]
     fn: Callable
-    kwargs: dict
+    kwargs: dict = field(default_factory=dict)
 
 
-def read_rows(path: str) -> list[dict]:
-    if not os.path.exists(path):
+def _batches(seeds: list[int], chunks: int) -> list[list[int]]:
+    if not seeds:
         return []
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
+    k = max(1, min(chunks, len(seeds)))
+    return [[int(s) for s in c] for c in np.array_split(np.array(seeds, dtype=np.int64), k)]
 
 
-def _task_key(row: dict, key_fields: Sequence[str]) -> tuple:
-    return tuple(str(row[k]) for k in key_fields)
-
-
-def run_sweep(tasks: Sequence[Task], csv_path: str, key_fields: Sequence[str], fieldnames: Sequence[str],
-              workers: int = 1, backend: str = "loky", progress: bool = True) -> list[dict]:
-    """Run the tasks missing from ``csv_path``; return all rows (old and new) of these tasks."""
+def run_sweep(tasks: Sequence[Task], store: RunStore, workers: int = 1, backend: str = "loky",
+              progress: bool = False, desc: str = "runs", chunks: int = 1) -> list[list[dict]]:
+    """Run what ``store`` lacks of ``tasks``; return, per task, the rows of its seeds in order."""
     from tqdm.auto import tqdm
 
-    done = {_task_key(r, key_fields) for r in read_rows(csv_path)}
-    todo = [t for t in tasks if tuple(str(k) for k in t.key) not in done]
-    new_file = not os.path.exists(csv_path)
-    os.makedirs(os.path.dirname(os.path.abspath(csv_path)), exist_ok=True)
-    with open(csv_path, "a", newline="") as f:
-        writer = csv.DictWriter(f, fieldnames=list(fieldnames))
-        if new_file:
-            writer.writeheader()
-        bar = tqdm(total=len(tasks), initial=len(tasks) - len(todo), disable=not progress,
-                   desc=os.path.basename(csv_path), unit="task")
-        if backend == "ray":
-            from ray.util.joblib import register_ray
-
-            register_ray()
-        results = run_calls([(t.fn, (), t.kwargs) for t in todo], workers, backend)
-        for rows in results:
-            writer.writerows(rows)
-            f.flush()
-            bar.update(1)
-        bar.close()
-    wanted = {tuple(str(k) for k in t.key) for t in tasks}
-    return [r for r in read_rows(csv_path) if _task_key(r, key_fields) in wanted]
+    todo = [(t, batch) for t in tasks for batch in _batches(store.missing(t.config, t.seeds), chunks)]
+    total = sum(len(t.seeds) for t in tasks)
+    calls = [(t.fn, (), {**t.kwargs, "seeds": batch}) for t, batch in todo]
+    with tqdm(total=total, initial=total - sum(len(b) for _, b in todo), disable=not progress,
+              desc=desc, unit="run") as bar, contextlib.closing(run_calls(calls, workers, backend)) as results:
+        for (task, batch), rows in zip(todo, results):
+            got = [r.get("seed") for r in rows]
+            if got != batch:
+                raise RuntimeError(f"{getattr(task.fn, '__name__', task.fn)} returned the runs of seeds "
+                                   f"{got} for seeds {batch}")
+            store.put(task.config, rows)
+            bar.update(len(batch))
+    return [store.get(t.config, t.seeds) for t in tasks]
 

@@ -154,14 +154,11 @@ def test_reproduce_quick_writes_csv_png_and_resumes(tmp_path):
                                    rtol=0, atol=5.1e-5)
     if importlib.util.find_spec("matplotlib") is not None:
         assert (tmp_path / "fig2-capacity.png").exists()
-    # interrupt: drop the last point's rows, re-run: only that point is recomputed, same values
-    with open(path, newline="") as f:
-        lines = f.readlines()
-    with open(path, "w", newline="") as f:
-        f.writelines(lines[: 1 + 16])
+    # the CSV is an export of the store: rows lost from it come back, byte for byte
+    exported = path.read_bytes()
+    path.write_bytes(b"".join(exported.splitlines(keepends=True)[: 1 + 16]))
     assert reproduce("fig2-capacity", str(tmp_path), cfg) == text
-    again = _rows(path)
-    assert sorted(map(tuple, (r.values() for r in again))) == sorted(map(tuple, (r.values() for r in rows)))
+    assert path.read_bytes() == exported
 
 
 def test_workers_give_the_serial_results(tmp_path):
