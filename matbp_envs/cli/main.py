@@ -226,13 +226,20 @@ def _check_reproduce(args) -> None:
 
 
 def _cmd_reproduce(args) -> int:
-    from matbp_envs.evaluation.reproduce import ReproduceConfig, reproduce
+    from matbp_envs.cli.interrupt import run_interruptible
+    from matbp_envs.evaluation.reproduce import ReproduceConfig, reproduce, store_path
 
     cfg = ReproduceConfig(quick=args.quick, seeds=args.seeds, workers=args.workers,
                           backend=args.backend, progress=not args.no_progress)
-    print(reproduce(args.name, args.out, cfg))
-    print(f"CSV and PNG files in {args.out}")
-    return 0
+    store = store_path(args.out, cfg)
+
+    def work() -> int:
+        print(reproduce(args.name, args.out, cfg))
+        print(f"CSV and PNG files in {args.out}, every run in {store}")
+        return 0
+
+    return run_interruptible("matbp", work, f"the finished runs are kept in {store}: run the same "
+                                            "command again to resume")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -282,9 +289,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_nash)
 
-    p = sub.add_parser("reproduce", help="reproduce the paper's figures (CSV + PNG, resumable)")
+    p = sub.add_parser("reproduce", help="reproduce the paper's figures (CSV + PNG, resumable)",
+                       description="Reproduce the paper's figures. Every run is kept in OUT/results.sqlite "
+                                   "under its full configuration and seed; the CSVs are exports of it, so "
+                                   "an interrupted or changed run computes only the runs it lacks.")
     p.add_argument("name", help="fig1, fig2-capacity, fig2-erasure or all")
-    p.add_argument("--out", default="out", help="output directory")
+    p.add_argument("--out", default="out", help="output directory: the CSVs, the PNGs and results.sqlite")
     p.add_argument("--quick", action="store_true", help="a small version in seconds")
     p.add_argument("--seeds", type=int_arg(2, MAX_SEEDS), help="runs per point")
     p.add_argument("--workers", type=int_arg(1, MAX_WORKERS), default=1, help="worker processes (joblib)")
