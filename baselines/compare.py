@@ -15,7 +15,10 @@ Grid:
 Every policy of a problem is evaluated on the same seeds (common random numbers) on the batched
 core (``matbp_envs.evaluation.comparison``). The RL agents are trained here (each training script
 runs in a subprocess, with its own progress bar on stderr) or loaded from an earlier output
-directory (``--load DIR``: ``DIR/models/*.zip`` with their sidecars). ``--plot-only`` redraws
+directory (``--load DIR``: ``DIR/models/*.zip`` with their sidecars). Every evaluation run is
+kept in ``OUT/results.sqlite`` under its full configuration (a trained model by the SHA-256 of
+its files) and seed, so a run stopped by Ctrl-C, or repeated with more seeds, computes only the
+runs the store lacks; ``results.csv`` is written from them. ``--plot-only`` redraws
 ``OUT/results.png`` from ``OUT/results.csv``.
 
     python baselines/compare.py --quick --out out/compare-quick
@@ -123,9 +126,14 @@ def run_script(cmd: list[str], log: Path) -> None:
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package, os.environ.get("PYTHONPATH")]))}
     with open(log, "w") as fh:
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT, env=env)
-        for line in proc.stdout:
-            fh.write(line)
-            print("  " + line, end="", flush=True)
+        try:
+            for line in proc.stdout:
+                fh.write(line)
+                print("  " + line, end="", flush=True)
+        except BaseException:  # Ctrl-C, SIGTERM: the training ends with this script
+            proc.terminate()
+            proc.wait()
+            raise
         rc = proc.wait()
     if rc != 0:
         raise SystemExit(f"compare.py: error: {cmd[1]} exited with status {rc} (log: {log})")
@@ -146,19 +154,37 @@ def trained_model(args, name: str, script: str, flags: list[str], out: Path) -> 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    from matbp_envs.evaluation.comparison import consensus_rows, markdown, plot, read_csv, scheduling_rows, write_csv
+    from matbp_envs.cli.interrupt import run_interruptible
+    from matbp_envs.evaluation.comparison import plot, read_csv
+    from matbp_envs.evaluation.store import RunStore
 
     out = Path(args.out)
     if args.plot_only:
         plot(read_csv(out / "results.csv"), out / "results.png")
         print(f"wrote {out / 'results.png'}")
         return 0
+    out.mkdir(parents=True, exist_ok=True)
+    store_path = out / "results.sqlite"
+    try:
+        store = RunStore(store_path)
+    except ValueError as exc:
+        raise SystemExit(f"compare.py: error: {exc}") from None
+    resume = f"the finished evaluation runs are kept in {store_path}: run the same command again to resume"
+    with store:
+        return run_interruptible("compare.py", lambda: compare(args, argv, store), resume)
 
+
+def compare(args, argv, store) -> int:
+    """Train or load the agents, evaluate them with the references into ``store``, write the table."""
+    from matbp_envs.evaluation.comparison import consensus_rows, markdown, plot, scheduling_rows, write_csv
+    from matbp_envs.evaluation.harness import policy_key
+    from matbp_envs.evaluation.store import atomic_write
     from matbp_envs.integrations.artifacts import read_artifact
     from matbp_envs.integrations.sb3_controller import load_sb3_controller
     from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
     from matbp_envs.model import make_network
 
+    out = Path(args.out)
     (out / "models").mkdir(parents=True, exist_ok=True)
     (out / "logs").mkdir(parents=True, exist_ok=True)
     seeds = list(range(args.eval_seed, args.eval_seed + args.seeds))
@@ -177,10 +203,12 @@ def main(argv=None) -> int:
             net = make_network(n_agents=n, capacity_ratio=SCHEDULING_ALPHA, erasure_prob=SCHEDULING_P)
             ppo = load_sb3_scheduler(model, net)
             ppo.name = "ppo"
+            ppo.store_key = policy_key(f"sb3:{model}")
             t1 = time.perf_counter()
             rows += scheduling_rows(net, SCHEDULING_ALPHA, [ppo, *REFERENCE_SCHEDULERS], seeds,
                                     args.scheduling_horizon, args.scheduling_burn_in,
-                                    training={"ppo": read_artifact(model, "scheduling").get("training", {})})
+                                    training={"ppo": read_artifact(model, "scheduling").get("training", {})},
+                                    store=store)
             print(f"scheduling N = {n}: evaluated {len(REFERENCE_SCHEDULERS) + 1} policies on {len(seeds)} "
                   f"seeds in {time.perf_counter() - t1:.1f} s; LB = {rows[-1]['mean_cost']:.5g}", flush=True)
         if not args.skip_consensus:
@@ -194,16 +222,18 @@ def main(argv=None) -> int:
             net = make_network(n_agents=CONSENSUS_N, capacity_ratio=CONSENSUS_ALPHA, erasure_prob=CONSENSUS_P)
             ppo = load_sb3_controller(model, net, args.consensus_horizon)
             ppo.name = "ppo"
+            ppo.store_key = policy_key(f"sb3:{model}")
             t1 = time.perf_counter()
             rows += consensus_rows(net, CONSENSUS_ALPHA, ppo, "matbp", seeds, args.consensus_horizon,
-                                   training={"ppo": read_artifact(model, "consensus").get("training", {})})
+                                   training={"ppo": read_artifact(model, "consensus").get("training", {})},
+                                   store=store)
             print(f"consensus N = {CONSENSUS_N}: evaluated 3 controllers on {len(seeds)} seeds in "
                   f"{time.perf_counter() - t1:.1f} s", flush=True)
 
     write_csv(rows, out / "results.csv")
     command = "python baselines/compare.py " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
     md = markdown(rows, "quick" if args.quick else "full", command.strip(), loaded_from=args.load)
-    (out / "results.md").write_text(md)
+    atomic_write(out / "results.md", md)
     if not args.no_plot:
         plot(rows, out / "results.png")
     print()

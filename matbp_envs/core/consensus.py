@@ -240,6 +240,7 @@ class ConsensusRuns:
     burn_in: int
     capacity: int | None = None    # the network's C
     enforces_capacity: bool = True  # False under the relaxed scheduler
+    run_max_attempts: np.ndarray | None = None  # (R,) the most attempts in a slot, per run
 
     @property
     def feasible(self) -> bool:
@@ -563,7 +564,7 @@ class ConsensusModel:
         by_type = np.zeros((r, self.network.n_types))
         attempts = np.zeros(r)
         deliveries = np.zeros(r)
-        max_attempts = 0
+        max_attempts = np.zeros(r, dtype=np.int64)
         for k in range(burn_in + horizon):
             out = self.observe(state)
             cost = self.apply(state, control(state.Z, state.age, k))
@@ -572,15 +573,16 @@ class ConsensusModel:
                     by_type[:, t] += cost[:, sl].sum(axis=1)
                 attempts += out.attempts
                 deliveries += out.deliveries
-            max_attempts = max(max_attempts, int(out.attempts.max()))
+            np.maximum(max_attempts, out.attempts, out=max_attempts)
         counts = np.maximum(np.asarray(self.network.counts, dtype=float), 1.0)
         return ConsensusRuns(seeds=state.seeds, mean_cost=by_type.sum(axis=1) / (self.n_agents * horizon),
                              mean_cost_by_type=by_type / (counts * horizon),
                              attempts_per_slot=attempts / horizon,
-                             deliveries_per_slot=deliveries / horizon, max_attempts=max_attempts,
+                             deliveries_per_slot=deliveries / horizon, max_attempts=int(max_attempts.max()),
                              horizon=int(horizon), burn_in=int(burn_in),
                              capacity=self.network.capacity,
-                             enforces_capacity=self.scheduling.enforce_capacity)
+                             enforces_capacity=self.scheduling.enforce_capacity,
+                             run_max_attempts=max_attempts)
 
 
 def _dense(mat: _AgentMatrix, n_agents: int) -> np.ndarray:

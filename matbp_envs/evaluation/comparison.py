@@ -2,7 +2,9 @@
 
 Used by the training scripts (their final evaluation) and by ``baselines/compare.py``. Every
 policy of one table runs on the same seeds (common random numbers) on the batched core, so gaps
-between policies are paired.
+between policies are paired. Given a results store (:class:`~matbp_envs.evaluation.store.RunStore`),
+the runs are kept there and a table built again computes only the runs the store lacks; the CSV
+(:func:`write_csv`) is written whole or not at all.
 """
 
 from __future__ import annotations
@@ -14,8 +16,10 @@ from typing import Sequence
 
 import numpy as np
 
-from matbp_envs.evaluation.harness import PolicyResult, evaluate_scheduling, simulate_consensus
+from matbp_envs.evaluation.harness import PolicyResult, consensus_runs, evaluate_scheduling, policy_key, run_config
 from matbp_envs.evaluation.stats import paired_gap, summarise
+from matbp_envs.evaluation.store import RunStore, write_csv as export_csv
+from matbp_envs.evaluation.sweep import Task, run_sweep
 from matbp_envs.model import Network
 from matbp_envs.theory.mfe import AssumptionWarning
 
@@ -39,23 +43,38 @@ def _pct(x, spec: str = ".2f", big: str = ".3g") -> str:
 
 
 def evaluate_controllers(network: Network, controller, scheduler: str, seeds: Sequence[int], horizon: int,
-                         burn_in: int = 0, references: Sequence[str] = ("mfe", "zero")) -> list[dict]:
+                         burn_in: int = 0, references: Sequence[str] = ("mfe", "zero"),
+                         store: RunStore | None = None, command: str = "compare consensus") -> list[dict]:
     """Rows {controller, mean_cost, ci95, median, attempts_per_slot, per_run, gap_to_mfe, gap_ci95}.
 
     ``controller`` (an object, or None for the references alone) first, then the ``references``;
-    the gap to the MFE controller (when among them) with its paired 95% half-width.
+    the gap to the MFE controller (when among them) with its paired 95% half-width. ``store``:
+    keep the runs there and compute only those it lacks (a controller object needs a
+    ``store_key``, see :func:`~matbp_envs.evaluation.harness.policy_key`).
     """
-    rows = []
+    seeds = [int(s) for s in seeds]
+    controllers = ([controller] if controller is not None else []) + list(references)
+    tasks = [Task(run_config(command, network, horizon, burn_in, scheduler=policy_key(scheduler, store is None),
+                             controller=policy_key(c, store is None), max_age=None),
+                  seeds, consensus_runs, dict(network=network, scheduler=scheduler, controller=c, horizon=horizon,
+                                              burn_in=burn_in))
+             for c in controllers]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)
         with np.errstate(over="ignore", invalid="ignore"):  # the zero controller diverges
-            for c in ([controller] if controller is not None else []) + list(references):
-                runs = simulate_consensus(network, scheduler, c, seeds, horizon, burn_in)
-                s = summarise(runs.mean_cost)
+            if store is None:
+                with RunStore(":memory:") as memory:
+                    per_controller = run_sweep(tasks, memory)
+            else:
+                per_controller = run_sweep(tasks, store)
+            rows = []
+            for c, runs in zip(controllers, per_controller):
+                cost = np.array([r["mean_cost"] for r in runs])
+                s = summarise(cost)
                 rows.append({"controller": c if isinstance(c, str) else getattr(c, "name", "rl"),
                              "mean_cost": s.mean, "ci95": s.ci95, "median": s.median,
-                             "attempts_per_slot": float(runs.attempts_per_slot.mean()),
-                             "per_run": runs.mean_cost.tolist()})
+                             "attempts_per_slot": float(np.mean([r["attempts_per_slot"] for r in runs])),
+                             "per_run": cost.tolist()})
     mfe = next((r for r in rows if r["controller"] == "mfe"), None)
     for r in rows:
         r["gap_to_mfe"], r["gap_ci95"] = (None, None) if mfe is None else paired_gap(r["per_run"], mfe["per_run"])
@@ -95,13 +114,15 @@ def gap_line(yardstick: str, name: str, gap: float, half: float | None, referenc
 
 
 def scheduling_rows(network: Network, alpha: float, policies: Sequence, seeds: Sequence[int], horizon: int,
-                    burn_in: int = 0, training: dict | None = None) -> list[dict]:
+                    burn_in: int = 0, training: dict | None = None, store: RunStore | None = None) -> list[dict]:
     """CSV rows (:data:`COLUMNS`): one per scheduler, then one for LB.
 
     ``alpha``: the capacity ratio the network was made with (recorded, C rounds it);
-    ``training`` maps a policy's name to its artifact's training record (steps, seconds).
+    ``training`` maps a policy's name to its artifact's training record (steps, seconds);
+    ``store`` keeps the runs (see :func:`evaluate_controllers`).
     """
-    bound, results = evaluate_scheduling(network, policies, seeds, horizon, burn_in)
+    bound, results = evaluate_scheduling(network, policies, seeds, horizon, burn_in, store=store,
+                                         command="compare scheduling")
     training = training or {}
     base = {"problem": "scheduling", "n_agents": network.n_agents, "capacity": network.capacity,
             "alpha": alpha, "p": network.erasure_prob, "n_runs": len(seeds),
@@ -120,12 +141,12 @@ def scheduling_rows(network: Network, alpha: float, policies: Sequence, seeds: S
 
 
 def consensus_rows(network: Network, alpha: float, controller, scheduler: str, seeds: Sequence[int],
-                   horizon: int, training: dict | None = None) -> list[dict]:
-    """CSV rows (:data:`COLUMNS`): the controller, the MFE and the zero controller (``alpha`` as in
-    :func:`scheduling_rows`)."""
+                   horizon: int, training: dict | None = None, store: RunStore | None = None) -> list[dict]:
+    """CSV rows (:data:`COLUMNS`): the controller, the MFE and the zero controller (``alpha``
+    and ``store`` as in :func:`scheduling_rows`)."""
     training = training or {}
     rows = []
-    for r in evaluate_controllers(network, controller, scheduler, seeds, horizon):
+    for r in evaluate_controllers(network, controller, scheduler, seeds, horizon, store=store):
         info = training.get(r["controller"], {})
         rows.append({"problem": f"consensus ({SCHEDULER_LABELS.get(scheduler, scheduler)})",
                      "n_agents": network.n_agents, "capacity": network.capacity,
@@ -138,11 +159,8 @@ def consensus_rows(network: Network, alpha: float, controller, scheduler: str, s
 
 
 def write_csv(rows: Sequence[dict], path) -> None:
-    with open(path, "w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=COLUMNS)
-        w.writeheader()
-        for r in rows:
-            w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in COLUMNS})
+    """The rows as a CSV of :data:`COLUMNS` (None as an empty cell), written atomically."""
+    export_csv(path, COLUMNS, rows)
 
 
 _INTS = ("n_agents", "capacity", "n_runs", "horizon", "burn_in", "train_timesteps")

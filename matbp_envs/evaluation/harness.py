@@ -1,4 +1,9 @@
-"""Policy evaluation on the batched core: R independent runs at once, statistics streamed."""
+"""Policy evaluation on the batched core: R independent runs at once, statistics streamed.
+
+The evaluations keep their runs in a results store (:class:`~matbp_envs.evaluation.store.RunStore`,
+one in memory unless one is given) under their full configuration and seed: given a store on
+disk, an evaluation run again, interrupted or with more seeds, computes only the runs it lacks.
+"""
 
 from __future__ import annotations
 
@@ -12,11 +17,14 @@ from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng
 from matbp_envs.model import Network, check_int
 from matbp_envs.theory.relaxed import relaxed_solution
 from matbp_envs.policies.schedulers import Scheduler, as_scheduler
-from matbp_envs.evaluation.parallel import run_calls
+from matbp_envs.policies.entry_points import sb3_path
 from matbp_envs.evaluation.stats import Summary, summarise
+from matbp_envs.evaluation.store import RunStore, file_digest, network_config
+from matbp_envs.evaluation.sweep import Task, run_sweep
 
 __all__ = ["SchedulingRuns", "simulate_scheduling", "evaluate_scheduling", "PolicyResult",
-           "simulate_consensus", "evaluate_consensus", "ConsensusResult"]
+           "simulate_consensus", "evaluate_consensus", "ConsensusResult", "scheduling_runs",
+           "consensus_runs", "policy_key", "run_config"]
 
 
 def _check_counts(horizon, burn_in) -> tuple[int, int]:
@@ -34,6 +42,8 @@ class SchedulingRuns:
     max_attempts: int              # largest number of attempts in any slot of any run
     saturated: int                 # agent-slots spent at the AoI cap
     enforces_capacity: bool
+    run_max_attempts: np.ndarray | None = None  # per run: max_attempts, saturated
+    run_saturated: np.ndarray | None = None
 
 
 def simulate_scheduling(network: Network, scheduler: Scheduler | str, seeds: Sequence[int],
@@ -56,18 +66,19 @@ def simulate_scheduling(network: Network, scheduler: Scheduler | str, seeds: Seq
     age = model.initial_age(seeds.size)
     total_cost = np.zeros(seeds.size)
     total_attempts = np.zeros(seeds.size)
-    max_attempts = saturated = 0
+    max_attempts = np.zeros(seeds.size, dtype=np.int64)
+    saturated = np.zeros(seeds.size, dtype=np.int64)
     for k in range(burn_in + horizon):
         scores = scheduler.scores(age, sched)
         age, out = model.step(age, scores, channel)
         if k >= burn_in:
             total_cost += out.cost
             total_attempts += out.attempts
-        max_attempts = max(max_attempts, int(out.attempts.max()))
-        saturated += int(out.saturated.sum())
+        np.maximum(max_attempts, out.attempts, out=max_attempts)
+        saturated += out.saturated
     return SchedulingRuns(scheduler.name or type(scheduler).__name__, seeds, total_cost / horizon,
-                          total_attempts / horizon, max_attempts, saturated,
-                          scheduler.enforces_capacity)
+                          total_attempts / horizon, int(max_attempts.max()), int(saturated.sum()),
+                          scheduler.enforces_capacity, max_attempts, saturated)
 
 
 @dataclass(frozen=True)
@@ -89,38 +100,98 @@ class PolicyResult:
                 "n_runs": self.cost.n_runs}
 
 
-def _chunks(seeds: Sequence[int], workers: int) -> list[list[int]]:
-    seeds = [int(s) for s in seeds]
-    k = max(1, min(check_int("workers", workers, 1), len(seeds)))
-    return [list(c) for c in np.array_split(np.array(seeds, dtype=np.int64), k)]
+def policy_key(policy, in_memory: bool = False):
+    """How a scheduler or controller is named in a run's configuration.
+
+    A name stands for itself; ``sb3:PATH`` for the SHA-256 of the model and its sidecar (moving
+    the files changes nothing, retraining does); an object for its ``store_key`` attribute.
+    Objects without one can only be kept in a store in memory (``in_memory``).
+    """
+    if isinstance(policy, str):
+        path = sb3_path(policy)
+        if path is None:
+            return policy
+        from matbp_envs.integrations.artifacts import model_path, sidecar_path
+
+        try:
+            return {"sb3": file_digest(model_path(path)), "sidecar": file_digest(sidecar_path(path))}
+        except OSError as exc:
+            raise ValueError(f"{policy}: cannot read the model ({exc.strerror}: {exc.filename})") from None
+    key = getattr(policy, "store_key", None)
+    if key is not None:
+        return key
+    if in_memory:
+        return {"object": f"{type(policy).__qualname__}@{id(policy):x}"}
+    raise ValueError(f"a results store on disk needs schedulers and controllers named by a string or "
+                     f"carrying a store_key, got {policy!r}")
 
 
-def _merge_scheduling(parts: list[SchedulingRuns]) -> SchedulingRuns:
-    return SchedulingRuns(parts[0].policy, np.concatenate([p.seeds for p in parts]),
-                          np.concatenate([p.mean_cost for p in parts]),
-                          np.concatenate([p.attempts_per_slot for p in parts]),
-                          max(p.max_attempts for p in parts), sum(p.saturated for p in parts),
-                          parts[0].enforces_capacity)
+def run_config(command: str, network: Network, horizon: int, burn_in: int, **policy) -> dict:
+    """A run's configuration: ``command``, the network (with its initial states), horizon,
+    burn-in, the package version and ``policy`` (scheduler, controller, max_age)."""
+    from matbp_envs import __version__
+
+    return {"command": command, "version": __version__, "network": network_config(network),
+            "horizon": int(horizon), "burn_in": int(burn_in), **policy}
+
+
+def scheduling_runs(network: Network, scheduler, seeds: Sequence[int], horizon: int, burn_in: int = 0,
+                    max_age: int | None = None, backend: str | None = None) -> list[dict]:
+    """:func:`simulate_scheduling` as one row per seed (what a results store keeps of a run)."""
+    runs = simulate_scheduling(network, scheduler, seeds, horizon, burn_in, max_age, backend)
+    return [{"seed": int(s), "mean_cost": float(c), "attempts_per_slot": float(a), "max_attempts": int(m),
+             "saturated": int(k)}
+            for s, c, a, m, k in zip(runs.seeds, runs.mean_cost, runs.attempts_per_slot, runs.run_max_attempts,
+                                     runs.run_saturated)]
+
+
+def _sweep(tasks: list[Task], store: RunStore | None, workers: int) -> list[list[dict]]:
+    """The rows of every task, from ``store`` or (None) a store in memory for this call only."""
+    if store is not None:
+        return run_sweep(tasks, store, workers, chunks=workers)
+    with RunStore(":memory:") as memory:
+        return run_sweep(tasks, memory, workers, chunks=workers)
+
+
+def _seed_list(seeds) -> list[int]:
+    seeds = [int(s) for s in np.asarray(seeds, dtype=np.int64).reshape(-1)]
+    if not seeds:
+        raise ValueError("seeds must not be empty")
+    return seeds
 
 
 def evaluate_scheduling(network: Network, policies: Sequence[Scheduler | str], seeds: Sequence[int],
                         horizon: int, burn_in: int = 0, max_age: int | None = None, workers: int = 1,
-                        backend: str | None = None):
+                        backend: str | None = None, store: RunStore | None = None,
+                        command: str = "evaluate scheduling"):
     """Evaluate schedulers; returns (lower bound, list of :class:`PolicyResult`).
 
     ``policies``: scheduler objects or names (reference names or ``sb3:PATH``, resolved once here).
     ``workers`` > 1 splits the seeds of every policy over joblib worker processes; the results
-    are those of the serial run (each run draws only from its own seed).
+    are those of the serial run (each run draws only from its own seed). ``store``: keep the
+    runs there (under ``command`` and the full configuration) and compute only those it lacks;
+    ``backend`` (as in :func:`simulate_scheduling`) is not part of a run's configuration, since
+    both cores give the same bits.
     """
+    horizon, burn_in = _check_counts(horizon, burn_in)
+    workers = check_int("workers", workers, 1)
+    seeds = _seed_list(seeds)
     bound = relaxed_solution(network).lower_bound
-    policies = [as_scheduler(p, network, max_age) for p in policies]
-    chunks = _chunks(seeds, workers)
-    calls = [(simulate_scheduling, (network, policy, chunk, horizon, burn_in, max_age, backend), {})
-             for policy in policies for chunk in chunks]
-    done = list(run_calls(calls, workers))
+    keys = [policy_key(p, in_memory=store is None) for p in policies]
+    resolved = [as_scheduler(p, network, max_age) for p in policies]
+    tasks = [Task(run_config(command, network, horizon, burn_in, scheduler=key, max_age=max_age), seeds,
+                  scheduling_runs, dict(network=network, scheduler=policy, horizon=horizon, burn_in=burn_in,
+                                        max_age=max_age, backend=backend))
+             for key, policy in zip(keys, resolved)]
+    per_policy = _sweep(tasks, store, workers)
     rows = []
-    for i in range(len(policies)):
-        runs = _merge_scheduling(done[i * len(chunks):(i + 1) * len(chunks)])
+    for policy, runs in zip(resolved, per_policy):
+        runs = SchedulingRuns(policy.name or type(policy).__name__,
+                              np.array([r["seed"] for r in runs], dtype=np.int64),
+                              np.array([r["mean_cost"] for r in runs]), np.array([r["attempts_per_slot"] for r in runs]),
+                              max(r["max_attempts"] for r in runs), sum(r["saturated"] for r in runs),
+                              policy.enforces_capacity, np.array([r["max_attempts"] for r in runs]),
+                              np.array([r["saturated"] for r in runs]))
         summary = summarise(runs.mean_cost)
         gap, gap_ci = summary.gap(bound)
         rows.append(PolicyResult(runs.policy, summary, float(runs.attempts_per_slot.mean()), gap,
@@ -169,31 +240,48 @@ class ConsensusResult:
                 "max_attempts": self.max_attempts}
 
 
+def consensus_runs(network: Network, scheduler, controller, seeds: Sequence[int], horizon: int, burn_in: int = 0,
+                   x0_mean=None, x0_std=None, backend: str | None = None) -> list[dict]:
+    """:func:`simulate_consensus` as one row per seed (what a results store keeps of a run)."""
+    runs = simulate_consensus(network, scheduler, controller, seeds, horizon, burn_in, x0_mean, x0_std,
+                              backend=backend)
+    return [{"seed": int(s), "mean_cost": float(c), "attempts_per_slot": float(a), "max_attempts": int(m),
+             "feasible": bool(runs.enforces_capacity and (runs.capacity is None or m <= runs.capacity))}
+            for s, c, a, m in zip(seeds, runs.mean_cost, runs.attempts_per_slot, runs.run_max_attempts)]
+
+
 def evaluate_consensus(network: Network, scheduler: str = "matbp", controller="mfe",
                        seeds: Sequence[int] = range(10), horizon: int = 500, burn_in: int = 0,
-                       x0_mean=None, x0_std=None, workers: int = 1, backend: str | None = None):
+                       x0_mean=None, x0_std=None, workers: int = 1, backend: str | None = None,
+                       store: RunStore | None = None, command: str = "evaluate consensus"):
     """Evaluate one scheduler + controller; returns a :class:`ConsensusResult`.
 
-    ``workers`` > 1 splits the seeds over joblib worker processes (same results).
+    ``workers`` > 1 splits the seeds over joblib worker processes (same results); ``store`` as
+    in :func:`evaluate_scheduling`.
     """
     from matbp_envs.core.consensus import with_initial_state
     from matbp_envs.policies.controllers import make_controller
 
     horizon, burn_in = _check_counts(horizon, burn_in)
+    workers = check_int("workers", workers, 1)
+    seeds = _seed_list(seeds)
     name = controller if isinstance(controller, str) else getattr(controller, "name", type(controller).__name__)
     scheduler_name = scheduler if isinstance(scheduler, str) else scheduler.name
-    # names resolve once here, not in every worker (an MFE solve, a model load)
-    scheduler = as_scheduler(scheduler, network)
-    if isinstance(controller, str):
-        controller = make_controller(controller, with_initial_state(network, x0_mean=x0_mean, x0_std=x0_std),
-                                     burn_in + horizon)
-    chunks = _chunks(seeds, workers)
-    parts = list(run_calls([(simulate_consensus, (network, scheduler, controller, c, horizon, burn_in,
-                                                  x0_mean, x0_std, None, backend), {})
-                                for c in chunks], workers))
-    cost = np.concatenate([p.mean_cost for p in parts])
-    attempts = np.concatenate([p.attempts_per_slot for p in parts])
-    result = ConsensusResult(scheduler_name, name, summarise(cost), float(attempts.mean()), cost,
-                             feasible=all(p.feasible for p in parts),
-                             max_attempts=max(p.max_attempts for p in parts))
-    return result
+    started = with_initial_state(network, x0_mean=x0_mean, x0_std=x0_std)
+    config = run_config(command, started, horizon, burn_in, scheduler=policy_key(scheduler, store is None),
+                        controller=policy_key(controller, store is None), max_age=None)
+    # names resolve once here, not in every worker (an MFE solve, a model load), and only when
+    # some run is missing
+    if store is None or store.missing(config, seeds):
+        scheduler = as_scheduler(scheduler, network)
+        if isinstance(controller, str):
+            controller = make_controller(controller, started, burn_in + horizon)
+    task = Task(config, seeds, consensus_runs, dict(network=network, scheduler=scheduler, controller=controller,
+                                                    horizon=horizon, burn_in=burn_in, x0_mean=x0_mean,
+                                                    x0_std=x0_std, backend=backend))
+    (runs,) = _sweep([task], store, workers)
+    cost = np.array([r["mean_cost"] for r in runs])
+    attempts = np.array([r["attempts_per_slot"] for r in runs])
+    return ConsensusResult(scheduler_name, name, summarise(cost), float(attempts.mean()), cost,
+                           feasible=all(r["feasible"] for r in runs),
+                           max_attempts=max(r["max_attempts"] for r in runs))

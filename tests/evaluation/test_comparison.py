@@ -143,3 +143,32 @@ def test_compare_plot_only_redraws_from_the_csv(tmp_path):
     proc = subprocess.run([sys.executable, "baselines/compare.py", "--plot-only", "--out", str(tmp_path / "none")],
                           cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 2 and "no " in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+def test_tables_from_a_store_are_the_tables_computed_afresh(tmp_path, monkeypatch):
+    """Rows built from a results store equal those computed without one, and a rebuild with the
+    store computes nothing; the committed CSV is written back byte for byte."""
+    import matbp_envs.evaluation.harness as harness
+    from matbp_envs.evaluation.harness import policy_key
+    from matbp_envs.evaluation.store import RunStore
+
+    seeds = [0, 1, 2]
+    half = Half()
+    half.store_key = {"controller": "half"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fresh = (scheduling_rows(NET, 0.25, ["whittle", "matbp"], seeds, 40, 5),
+                 consensus_rows(NET, 0.25, half, "matbp", seeds, 20))
+        with RunStore(tmp_path / "r.sqlite") as store:
+            first = (scheduling_rows(NET, 0.25, ["whittle", "matbp"], seeds, 40, 5, store=store),
+                     consensus_rows(NET, 0.25, half, "matbp", seeds, 20, store=store))
+            calls = []
+            monkeypatch.setattr(harness, "simulate_scheduling", lambda *a, **k: calls.append(a))
+            monkeypatch.setattr(harness, "simulate_consensus", lambda *a, **k: calls.append(a))
+            again = (scheduling_rows(NET, 0.25, ["whittle", "matbp"], seeds, 40, 5, store=store),
+                     consensus_rows(NET, 0.25, half, "matbp", seeds, 20, store=store))
+            assert len(store) == 2 * 3 + 3 * 3
+    assert calls == [] and first == fresh == again
+    assert policy_key(half) == {"controller": "half"}
+    write_csv(read_csv(COMMITTED / "results.csv"), tmp_path / "again.csv")
+    assert (tmp_path / "again.csv").read_bytes() == (COMMITTED / "results.csv").read_bytes()

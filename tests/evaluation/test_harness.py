@@ -219,3 +219,84 @@ def test_bad_configuration_is_refused():
         simulate_scheduling(NET, "matbp", [0], horizon=0)
     with pytest.raises(ValueError, match="seeds"):
         simulate_scheduling(NET, "matbp", [], horizon=5)
+
+
+@pytest.fixture
+def counted(monkeypatch):
+    """The (scheduler, seeds) of every batched simulation from now on."""
+    import matbp_envs.evaluation.harness as harness
+
+    calls = []
+    real_s, real_c = harness.simulate_scheduling, harness.simulate_consensus
+
+    def scheduling(network, scheduler, seeds, *a, **k):
+        calls.append((getattr(scheduler, "name", scheduler), [int(s) for s in seeds]))
+        return real_s(network, scheduler, seeds, *a, **k)
+
+    def consensus(network, scheduler, controller, seeds, *a, **k):
+        calls.append((getattr(controller, "name", controller), [int(s) for s in seeds]))
+        return real_c(network, scheduler, controller, seeds, *a, **k)
+
+    monkeypatch.setattr(harness, "simulate_scheduling", scheduling)
+    monkeypatch.setattr(harness, "simulate_consensus", consensus)
+    return calls
+
+
+def test_evaluations_in_a_store_compute_only_the_missing_runs(tmp_path, counted, quiet_assumption):
+    from matbp_envs.evaluation.harness import evaluate_consensus
+    from matbp_envs.evaluation.store import RunStore
+
+    net = make_network(12, capacity=3, erasure_prob=0.2)
+    plain = evaluate_scheduling(net, ["matbp", "whittle"], range(5), 60, 10)
+    assert counted == [("matbp", [0, 1, 2, 3, 4]), ("whittle", [0, 1, 2, 3, 4])]
+    with RunStore(tmp_path / "r.sqlite") as store:
+        evaluate_scheduling(net, ["matbp", "whittle"], range(3), 60, 10, store=store)
+        counted.clear()
+        bound, rows = evaluate_scheduling(net, ["matbp", "whittle"], range(5), 60, 10, store=store)
+        assert counted == [("matbp", [3, 4]), ("whittle", [3, 4])]
+        assert bound == plain[0]
+        for a, b in zip(rows, plain[1]):
+            assert a.as_dict() == b.as_dict()
+            np.testing.assert_array_equal(a.runs.mean_cost, b.runs.mean_cost)
+            assert (a.runs.max_attempts, a.runs.saturated) == (b.runs.max_attempts, b.runs.saturated)
+        # another burn-in, another network: other runs
+        counted.clear()
+        evaluate_scheduling(net, ["matbp"], range(2), 60, 11, store=store)
+        evaluate_scheduling(make_network(12, capacity=4, erasure_prob=0.2), ["matbp"], range(2), 60, 10, store=store)
+        assert counted == [("matbp", [0, 1])] * 2
+        # consensus: the initial state is part of the configuration
+        counted.clear()
+        first = evaluate_consensus(net, "matbp", "zero", range(3), 20, store=store)
+        again = evaluate_consensus(net, "matbp", "zero", range(3), 20, store=store)
+        moved = evaluate_consensus(net, "matbp", "zero", range(3), 20, x0_mean=1.0, store=store)
+        assert counted == [("zero", [0, 1, 2])] * 2
+        np.testing.assert_array_equal(first.run_costs, again.run_costs)
+        assert not np.array_equal(first.run_costs, moved.run_costs)
+        np.testing.assert_array_equal(first.run_costs,
+                                      evaluate_consensus(net, "matbp", "zero", range(3), 20).run_costs)
+
+
+def test_what_names_a_policy_in_a_store(tmp_path):
+    from matbp_envs.evaluation.harness import policy_key
+    from matbp_envs.evaluation.store import RunStore, file_digest
+
+    (tmp_path / "m.zip").write_bytes(b"model")
+    (tmp_path / "m.json").write_text("{}")
+    key = policy_key(f"sb3:{tmp_path / 'm'}")
+    assert key == {"sb3": file_digest(tmp_path / "m.zip"), "sidecar": file_digest(tmp_path / "m.json")}
+    assert policy_key(f"sb3:{tmp_path / 'm.zip'}") == key
+    (tmp_path / "m.zip").write_bytes(b"retrained")
+    assert policy_key(f"sb3:{tmp_path / 'm'}") != key
+    with pytest.raises(ValueError, match="cannot read the model"):
+        policy_key(f"sb3:{tmp_path / 'none'}")
+    assert policy_key("whittle") == "whittle"
+    sched = make_scheduler("whittle", NET)
+    with pytest.raises(ValueError, match="store_key"):
+        policy_key(sched)
+    sched.store_key = {"custom": 1}
+    assert policy_key(sched) == {"custom": 1}
+    # an object without a key: fine for a store in memory, refused by one on disk
+    plain = make_scheduler("matbp", NET)
+    evaluate_scheduling(NET, [plain], [0], 20)
+    with RunStore(tmp_path / "r.sqlite") as store, pytest.raises(ValueError, match="store_key"):
+        evaluate_scheduling(NET, [plain], [0], 20, store=store)
