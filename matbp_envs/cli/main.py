@@ -90,7 +90,7 @@ def _cmd_evaluate_scheduling(args) -> int:
         raise ValueError("--policies must name at least one policy")
     seeds = list(range(args.seed, args.seed + args.seeds))
     bound, rows = evaluate_scheduling(net, names, seeds, args.horizon, args.burn_in,
-                                      workers=args.workers, backend=args.core)
+                                      workers=args.workers, backend=args.core, store=args.run_store)
     if args.csv:
         _write_csv(args.csv, [dict(policy=r.policy, seed=int(s), mean_cost=float(c), attempts_per_slot=float(a),
                                    lower_bound=bound, horizon=args.horizon, burn_in=args.burn_in)
@@ -137,7 +137,7 @@ def _cmd_evaluate_consensus(args) -> int:
         warnings.simplefilter("always", AssumptionWarning)
         result = evaluate_consensus(net, args.scheduler, args.controller, seeds, args.horizon,
                                            args.burn_in, x0_mean, x0_std, workers=args.workers,
-                                           backend=args.core)
+                                           backend=args.core, store=args.run_store)
     if args.csv:
         _write_csv(args.csv, [dict(scheduler=result.scheduler, controller=result.controller, seed=s,
                                    mean_cost=float(c), horizon=args.horizon, burn_in=args.burn_in)
@@ -183,12 +183,22 @@ def _check_evaluate(args) -> None:
         raise ValueError(f"{sb3[0]} sb3:PATH needs stable-baselines3: pip install 'matbp-envs[train]'")
     if args.csv is not None:
         check_output_file(args.csv, "--csv")
+    if args.store is not None:
+        check_output_file(args.store, "--store")
 
 
 def _cmd_evaluate(args) -> int:
-    if args.env == "scheduling":
-        return _cmd_evaluate_scheduling(args)
-    return _cmd_evaluate_consensus(args)
+    from matbp_envs.cli.interrupt import run_interruptible
+    from matbp_envs.evaluation.store import RunStore
+
+    command = _cmd_evaluate_scheduling if args.env == "scheduling" else _cmd_evaluate_consensus
+    if args.store is None:
+        args.run_store = None
+        return run_interruptible("matbp", lambda: command(args),
+                                 "no run was kept: add --store PATH to keep the finished ones")
+    with RunStore(args.store) as args.run_store:
+        return run_interruptible("matbp", lambda: command(args), f"the finished runs are kept in {args.store}: "
+                                                                 "run the same command again to resume")
 
 
 def _cmd_nash(args) -> int:
@@ -272,6 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the simulation core: numpy (the reference, default) or numba (compiled, "
                         "same results; pip install 'matbp-envs[fast]')")
     p.add_argument("--csv", help="write one row per run to this CSV file")
+    p.add_argument("--store", metavar="PATH",
+                   help="keep every run in this SQLite results store; a rerun computes only the runs it lacks")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_evaluate, check=_check_evaluate)
 
