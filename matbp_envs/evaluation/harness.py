@@ -19,7 +19,7 @@ from matbp_envs.theory.relaxed import relaxed_solution
 from matbp_envs.policies.schedulers import Scheduler, as_scheduler
 from matbp_envs.policies.entry_points import sb3_path
 from matbp_envs.evaluation.stats import Summary, summarise
-from matbp_envs.evaluation.store import RunStore, file_digest, network_config
+from matbp_envs.evaluation.store import RunStore, check_seeds, file_digest, network_config
 from matbp_envs.evaluation.sweep import Task, run_sweep
 
 __all__ = ["SchedulingRuns", "simulate_scheduling", "evaluate_scheduling", "PolicyResult",
@@ -154,7 +154,7 @@ def _sweep(tasks: list[Task], store: RunStore | None, workers: int) -> list[list
 
 
 def _seed_list(seeds) -> list[int]:
-    seeds = [int(s) for s in np.asarray(seeds, dtype=np.int64).reshape(-1)]
+    seeds = check_seeds(seeds)
     if not seeds:
         raise ValueError("seeds must not be empty")
     return seeds

@@ -14,9 +14,11 @@ kill or a second writer leaves each batch in the store whole or not at all.
     2
     ([2], [{'seed': 1, 'cost': 2.0}])
 
-The table, for queries of your own (``sqlite3 results.sqlite``)::
+The tables, for queries of your own (``sqlite3 results.sqlite``)::
 
-    runs(config TEXT, seed INTEGER, command TEXT, result TEXT, written TEXT)
+    configs(id INTEGER, command TEXT, config TEXT)        -- one row per configuration
+    runs(config_id INTEGER, seed INTEGER, result TEXT, written TEXT)
+    results(command, config, seed, result, written)       -- a view joining the two
 
 ``config`` and ``result`` are JSON (``json_extract(result, '$.mean_cost')``).
 """
@@ -38,21 +40,27 @@ import numpy as np
 
 from matbp_envs.model import Network
 
-__all__ = ["RunStore", "config_key", "network_config", "file_digest", "atomic_write", "write_csv"]
+__all__ = ["RunStore", "config_key", "network_config", "file_digest", "check_seeds", "atomic_write", "write_csv"]
 
 APPLICATION_ID = 0x6D617462  # "matb": tells a results store from any other SQLite file
 SCHEMA_VERSION = 1
 MAX_SEED = 2 ** 63 - 1  # SQLite's INTEGER
 
 _SCHEMA = """
-CREATE TABLE IF NOT EXISTS runs (
-    config  TEXT NOT NULL,
-    seed    INTEGER NOT NULL,
+CREATE TABLE IF NOT EXISTS configs (
+    id      INTEGER PRIMARY KEY,
     command TEXT NOT NULL,
-    result  TEXT NOT NULL,
-    written TEXT NOT NULL DEFAULT (strftime('%Y-%m-%dT%H:%M:%fZ', 'now')),
-    PRIMARY KEY (config, seed)
-)
+    config  TEXT NOT NULL UNIQUE
+);
+CREATE TABLE IF NOT EXISTS runs (
+    config_id INTEGER NOT NULL REFERENCES configs (id),
+    seed      INTEGER NOT NULL,
+    result    TEXT NOT NULL,
+    written   TEXT NOT NULL DEFAULT (strftime('%Y-%m-%dT%H:%M:%fZ', 'now')),
+    PRIMARY KEY (config_id, seed)
+) WITHOUT ROWID;
+CREATE VIEW IF NOT EXISTS results AS
+    SELECT c.command, c.config, r.seed, r.result, r.written FROM runs r JOIN configs c ON c.id = r.config_id;
 """
 
 
@@ -101,7 +109,8 @@ def file_digest(path) -> str:
     return h.hexdigest()
 
 
-def _check_seeds(seeds) -> list[int]:
+def check_seeds(seeds) -> list[int]:
+    """Seeds as a store keys them: distinct integers in [0, 2**63 - 1] (SQLite's INTEGER)."""
     out = []
     for s in seeds:
         if isinstance(s, (bool, np.bool_)) or not isinstance(s, (int, np.integer)) or not 0 <= s <= MAX_SEED:
@@ -158,7 +167,8 @@ class RunStore:
                 db.execute("PRAGMA journal_mode=WAL")  # readers never block the writer
             db.execute("BEGIN IMMEDIATE")
             try:
-                db.execute(_SCHEMA)
+                for statement in filter(str.strip, _SCHEMA.split(";")):
+                    db.execute(statement)
                 db.execute(f"PRAGMA application_id = {APPLICATION_ID}")
                 db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
                 db.execute("COMMIT")
@@ -174,12 +184,13 @@ class RunStore:
 
     def _seeds_of(self, key: str) -> set[int]:
         with self._errors():
-            return {s for (s,) in self._db.execute("SELECT seed FROM runs WHERE config = ?", (key,))}
+            return {s for (s,) in self._db.execute(
+                "SELECT seed FROM runs JOIN configs ON id = config_id WHERE config = ?", (key,))}
 
     def missing(self, config: dict, seeds: Iterable[int]) -> list[int]:
         """The ``seeds`` (in their order) with no run of ``config`` in the store."""
         have = self._seeds_of(config_key(config))
-        return [s for s in _check_seeds(seeds) if s not in have]
+        return [s for s in check_seeds(seeds) if s not in have]
 
     def put(self, config: dict, rows: Sequence[dict]) -> int:
         """Store one run per row (each a dict with an integer ``"seed"``), in one transaction.
@@ -188,15 +199,19 @@ class RunStore:
         seed, so both are the same run). Returns the number of rows added.
         """
         key = config_key(config)
-        seeds = _check_seeds([r["seed"] for r in rows])
-        values = [(key, s, config["command"], json.dumps(r, default=_plain)) for s, r in zip(seeds, rows)]
+        seeds = check_seeds([r["seed"] for r in rows])
+        results = [json.dumps(r, default=_plain) for r in rows]
         db = self._db
         with self._errors():
             db.execute("BEGIN IMMEDIATE")
             try:
+                db.execute("INSERT INTO configs (command, config) VALUES (?, ?) ON CONFLICT (config) DO NOTHING",
+                           (config["command"], key))
+                (cid,) = db.execute("SELECT id FROM configs WHERE config = ?", (key,)).fetchone()
                 before = db.total_changes
-                db.executemany("INSERT INTO runs (config, seed, command, result) VALUES (?, ?, ?, ?) "
-                               "ON CONFLICT (config, seed) DO NOTHING", values)
+                db.executemany("INSERT INTO runs (config_id, seed, result) VALUES (?, ?, ?) "
+                               "ON CONFLICT (config_id, seed) DO NOTHING",
+                               [(cid, s, r) for s, r in zip(seeds, results)])
                 added = db.total_changes - before
                 db.execute("COMMIT")
             except BaseException:
@@ -208,9 +223,10 @@ class RunStore:
     def get(self, config: dict, seeds: Iterable[int]) -> list[dict]:
         """The stored runs of ``config`` for ``seeds``, in that order; ValueError if one is missing."""
         key = config_key(config)
-        seeds = _check_seeds(seeds)
+        seeds = check_seeds(seeds)
         with self._errors():
-            found = dict(self._db.execute("SELECT seed, result FROM runs WHERE config = ?", (key,)))
+            found = dict(self._db.execute(
+                "SELECT seed, result FROM runs JOIN configs ON id = config_id WHERE config = ?", (key,)))
         lacking = [s for s in seeds if s not in found]
         if lacking:
             raise ValueError(f"the store {self.path} has no run of seeds {lacking} for {key}")

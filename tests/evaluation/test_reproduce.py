@@ -74,7 +74,7 @@ def test_a_second_run_into_one_folder_adds_no_row(tmp_path, fresh, computed):
     assert len(rows) == 3 * 8 and len({(r["alpha"], r["seed"]) for r in rows}) == 3 * 8
     assert (tmp_path / f"{NAME}.csv").read_bytes() == fresh[None][1]
     db = sqlite3.connect(tmp_path / "results.sqlite")
-    assert db.execute("SELECT count(*), count(DISTINCT config || seed) FROM runs").fetchone() == (24, 24)
+    assert db.execute("SELECT count(*), count(DISTINCT config || ' ' || seed) FROM results").fetchone() == (24, 24)
 
 
 @pytest.mark.parametrize("with_store", [True, False])

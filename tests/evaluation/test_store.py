@@ -42,7 +42,7 @@ def test_put_get_missing_round_trip(tmp_path):
     # on disk, and a second open sees the same rows
     with RunStore(path) as store:
         assert len(store) == 2 and store.get(CONFIG, [1, 2]) == rows([1, 2])
-        raw = sqlite3.connect(path).execute("SELECT command, seed, result FROM runs ORDER BY seed").fetchall()
+        raw = sqlite3.connect(path).execute("SELECT command, seed, result FROM results ORDER BY seed").fetchall()
     assert [(c, s) for c, s, _ in raw] == [("test", 1), ("test", 2)]
     assert json.loads(raw[0][2]) == rows([1])[0]
 
