@@ -19,9 +19,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from matbp_envs import __version__
+from matbp_envs.evaluation.harness import run_config
 from matbp_envs.evaluation.stats import summarise
-from matbp_envs.evaluation.store import RunStore, atomic_write, network_config, write_csv
+from matbp_envs.evaluation.store import RunStore, atomic_write, write_csv
 from matbp_envs.evaluation.sweep import STORE_NAME, Task, run_sweep
 from matbp_envs.model import make_network
 
@@ -83,9 +83,8 @@ def fit_decay(n: np.ndarray, gap: np.ndarray) -> dict:
 
 def _config(figure: str, network, horizon: int, burn_in: int, scheduler: str, controller: str | None) -> dict:
     """Everything a run of ``figure`` depends on, but its seed."""
-    return {"command": f"reproduce {figure}", "version": __version__, "network": network_config(network),
-            "horizon": horizon, "burn_in": burn_in, "scheduler": scheduler, "controller": controller,
-            "max_age": None}
+    return run_config(f"reproduce {figure}", network, horizon, burn_in, scheduler=scheduler, controller=controller,
+                      max_age=None)
 
 
 def _export(store: RunStore, tasks: list[Task], out_dir: str, name: str, fields, cfg: ReproduceConfig) -> list[dict]:
