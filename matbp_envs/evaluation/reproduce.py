@@ -87,22 +87,23 @@ def _config(figure: str, network, horizon: int, burn_in: int, scheduler: str, co
                       max_age=None)
 
 
-def _export(store: RunStore, tasks: list[Task], out_dir: str, name: str, fields, cfg: ReproduceConfig) -> list[dict]:
+def _export(tasks: list[Task], out_dir: str, name: str, fields, cfg: ReproduceConfig) -> list[dict]:
     """Run what the store lacks, then write ``name.csv``: the tasks' runs in task and seed order."""
-    per_task = run_sweep(tasks, store, cfg.workers, cfg.backend, cfg.progress, desc=name)
+    with RunStore(store_path(out_dir, cfg)) as store:
+        per_task = run_sweep(tasks, store, cfg.workers, cfg.backend, cfg.progress, desc=name)
     rows = [r for rows in per_task for r in rows]
     write_csv(os.path.join(out_dir, f"{name}.csv"), fields, rows)
     return rows
 
 
-def _fig1(out_dir: str, cfg: ReproduceConfig, store: RunStore) -> str:
+def _fig1(out_dir: str, cfg: ReproduceConfig) -> str:
     grid = [5, 10, 20, 40] if cfg.quick else [5, 10, 15, 20, 30, 40, 50, 60, 70, 80, 90, 100]
     horizon, burn_in = (500, 100) if cfg.quick else (5000, 500)
     seeds = list(range(cfg.seeds or (3 if cfg.quick else 10)))
     tasks = [Task(_config("fig1", make_network(n, capacity_ratio=0.25, erasure_prob=0.2), horizon, burn_in, p, None),
                   seeds, _fig1_task, dict(n_agents=n, policy=p, horizon=horizon, burn_in=burn_in))
              for n in grid for p in FIG1_POLICIES]
-    rows = _export(store, tasks, out_dir, "fig1", FIG1_FIELDS, cfg)
+    rows = _export(tasks, out_dir, "fig1", FIG1_FIELDS, cfg)
     table = {}
     for r in rows:
         table.setdefault((r["n_agents"], r["policy"]), []).append(r["mean_cost"])
@@ -179,7 +180,7 @@ def _save(fig, path: str) -> None:
     atomic_write(path, buf.getvalue())
 
 
-def _fig2(out_dir: str, cfg: ReproduceConfig, store: RunStore, axis: str) -> str:
+def _fig2(out_dir: str, cfg: ReproduceConfig, axis: str) -> str:
     if cfg.quick:
         n_agents, horizon, n_seeds = 90, 100, cfg.seeds or 8
         grid = [0.2, 0.45, 0.7] if axis == "alpha" else [0.0, 0.2, 0.4]
@@ -194,7 +195,7 @@ def _fig2(out_dir: str, cfg: ReproduceConfig, store: RunStore, axis: str) -> str
                           "matbp", "mfe"),
                   seeds, _fig2_task, dict(alpha=float(a), erasure=float(p), n_agents=n_agents, horizon=horizon))
              for a, p in points]
-    rows = _export(store, tasks, out_dir, name, FIG2_FIELDS, cfg)
+    rows = _export(tasks, out_dir, name, FIG2_FIELDS, cfg)
     by_point = {}
     for r in rows:
         by_point.setdefault((r["alpha"], r["erasure"]), []).append(r["mean_cost"])
@@ -232,8 +233,8 @@ def _plot_box(path, grid, data, label, title) -> None:
 
 
 FIGURES = {"fig1": _fig1,
-           "fig2-capacity": lambda out, cfg, store: _fig2(out, cfg, store, "alpha"),
-           "fig2-erasure": lambda out, cfg, store: _fig2(out, cfg, store, "erasure")}
+           "fig2-capacity": lambda out, cfg: _fig2(out, cfg, "alpha"),
+           "fig2-erasure": lambda out, cfg: _fig2(out, cfg, "erasure")}
 
 
 def store_path(out_dir: str, cfg: ReproduceConfig = ReproduceConfig()) -> str:
@@ -251,5 +252,4 @@ def reproduce(name: str, out_dir: str, cfg: ReproduceConfig = ReproduceConfig())
         if n not in FIGURES:
             raise ValueError(f"unknown figure {n!r}; choose one of {sorted(FIGURES) + ['all']}")
     os.makedirs(out_dir, exist_ok=True)
-    with RunStore(store_path(out_dir, cfg)) as store:
-        return "\n\n".join(FIGURES[n](out_dir, cfg, store) for n in names)
+    return "\n\n".join(FIGURES[n](out_dir, cfg) for n in names)

@@ -52,7 +52,7 @@ def test_more_seeds_into_a_store_compute_only_the_new_ones(capsys, tmp_path, com
 
 def test_a_store_that_cannot_be_opened_fails_before_the_work(capsys, tmp_path, computed):
     code, out, err = run(capsys, *BASE, "--store", str(tmp_path / "no" / "runs.sqlite"))
-    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1 and "results store" in err
+    assert code == 2 and out == "" and len(err.strip().splitlines()) == 1 and "--store" in err and "no directory" in err
     (tmp_path / "text.sqlite").write_text("not a database " * 50)
     code, _, err = run(capsys, *BASE, "--store", str(tmp_path / "text.sqlite"))
     assert code == 2 and "not a usable results store" in err and computed == []
