@@ -18,7 +18,8 @@ import numpy as np
 
 from matbp_envs.evaluation.harness import PolicyResult, consensus_runs, evaluate_scheduling, policy_key, run_config
 from matbp_envs.evaluation.stats import paired_gap, summarise
-from matbp_envs.evaluation.store import RunStore, write_csv as export_csv
+from matbp_envs.evaluation.store import RunStore
+from matbp_envs.evaluation.store import write_csv as export_csv
 from matbp_envs.evaluation.sweep import Task, run_sweep
 from matbp_envs.model import Network
 from matbp_envs.theory.mfe import AssumptionWarning

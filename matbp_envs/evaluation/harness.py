@@ -188,7 +188,8 @@ def evaluate_scheduling(network: Network, policies: Sequence[Scheduler | str], s
     for policy, runs in zip(resolved, per_policy):
         runs = SchedulingRuns(policy.name or type(policy).__name__,
                               np.array([r["seed"] for r in runs], dtype=np.int64),
-                              np.array([r["mean_cost"] for r in runs]), np.array([r["attempts_per_slot"] for r in runs]),
+                              np.array([r["mean_cost"] for r in runs]),
+                              np.array([r["attempts_per_slot"] for r in runs]),
                               max(r["max_attempts"] for r in runs), sum(r["saturated"] for r in runs),
                               policy.enforces_capacity, np.array([r["max_attempts"] for r in runs]),
                               np.array([r["saturated"] for r in runs]))

@@ -88,7 +88,7 @@ def run_calls(calls: Sequence[Call], workers: int = 1, backend: str = "loky") ->
         return
     results = Parallel(n_jobs=workers, backend=backend, return_as="generator", **init)(jobs)
     try:
-        for r in results:  # not ``yield from``: closing this generator must not reach joblib's first
+        for r in results:  # noqa: UP028 (``yield from`` would hand a close to joblib before us)
             yield r
     except BaseException:
         with warnings.catch_warnings():

@@ -11,7 +11,6 @@ own seed.
 from __future__ import annotations
 
 import contextlib
-import os
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 

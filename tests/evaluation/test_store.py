@@ -14,10 +14,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from matbp_envs.evaluation.store import (RunStore, atomic_write, config_key, file_digest, network_config,
-                                         write_csv)
+from matbp_envs.evaluation.store import RunStore, atomic_write, config_key, file_digest, network_config, write_csv
 from matbp_envs.model import make_network, paper_types
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -93,7 +93,8 @@ def test_network_config_names_everything_a_run_depends_on():
     others = [make_network(31, capacity_ratio=0.25, erasure_prob=0.2),
               make_network(30, capacity=9, erasure_prob=0.2),
               make_network(30, capacity_ratio=0.25, erasure_prob=0.3),
-              make_network(30, capacity_ratio=0.25, erasure_prob=0.2, agent_types=paper_types(x0_means=(5.0, 0.0, -4.0))),
+              make_network(30, capacity_ratio=0.25, erasure_prob=0.2,
+                           agent_types=paper_types(x0_means=(5.0, 0.0, -4.0))),
               make_network(30, capacity_ratio=0.25, erasure_prob=0.2, agent_types=paper_types(x0_var=2.0)),
               make_network(30, capacity_ratio=0.25, erasure_prob=0.2,
                            agent_types=tuple(t.replace(A=t.A * 1.01) for t in paper_types()))]

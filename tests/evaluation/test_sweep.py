@@ -9,7 +9,8 @@ import time
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from matbp_envs.evaluation.parallel import run_calls
 from matbp_envs.evaluation.store import RunStore
