@@ -90,7 +90,7 @@ def _cmd_evaluate_scheduling(args) -> int:
         raise ValueError("--policies must name at least one policy")
     seeds = list(range(args.seed, args.seed + args.seeds))
     bound, rows = evaluate_scheduling(net, names, seeds, args.horizon, args.burn_in,
-                                      workers=args.workers, backend=args.core)
+                                      workers=args.workers, backend=args.core, store=args.run_store)
     if args.csv:
         _write_csv(args.csv, [dict(policy=r.policy, seed=int(s), mean_cost=float(c), attempts_per_slot=float(a),
                                    lower_bound=bound, horizon=args.horizon, burn_in=args.burn_in)
@@ -137,7 +137,7 @@ def _cmd_evaluate_consensus(args) -> int:
         warnings.simplefilter("always", AssumptionWarning)
         result = evaluate_consensus(net, args.scheduler, args.controller, seeds, args.horizon,
                                            args.burn_in, x0_mean, x0_std, workers=args.workers,
-                                           backend=args.core)
+                                           backend=args.core, store=args.run_store)
     if args.csv:
         _write_csv(args.csv, [dict(scheduler=result.scheduler, controller=result.controller, seed=s,
                                    mean_cost=float(c), horizon=args.horizon, burn_in=args.burn_in)
@@ -183,12 +183,22 @@ def _check_evaluate(args) -> None:
         raise ValueError(f"{sb3[0]} sb3:PATH needs stable-baselines3: pip install 'matbp-envs[train]'")
     if args.csv is not None:
         check_output_file(args.csv, "--csv")
+    if args.store is not None:
+        check_output_file(args.store, "--store")
 
 
 def _cmd_evaluate(args) -> int:
-    if args.env == "scheduling":
-        return _cmd_evaluate_scheduling(args)
-    return _cmd_evaluate_consensus(args)
+    from matbp_envs.cli.interrupt import run_interruptible
+    from matbp_envs.evaluation.store import RunStore
+
+    command = _cmd_evaluate_scheduling if args.env == "scheduling" else _cmd_evaluate_consensus
+    if args.store is None:
+        args.run_store = None
+        return run_interruptible("matbp", lambda: command(args),
+                                 "no run was kept: add --store PATH to keep the finished ones")
+    with RunStore(args.store) as args.run_store:
+        return run_interruptible("matbp", lambda: command(args), f"the finished runs are kept in {args.store}: "
+                                                                 "run the same command again to resume")
 
 
 def _cmd_nash(args) -> int:
@@ -226,13 +236,20 @@ def _check_reproduce(args) -> None:
 
 
 def _cmd_reproduce(args) -> int:
-    from matbp_envs.evaluation.reproduce import ReproduceConfig, reproduce
+    from matbp_envs.cli.interrupt import run_interruptible
+    from matbp_envs.evaluation.reproduce import ReproduceConfig, reproduce, store_path
 
     cfg = ReproduceConfig(quick=args.quick, seeds=args.seeds, workers=args.workers,
                           backend=args.backend, progress=not args.no_progress)
-    print(reproduce(args.name, args.out, cfg))
-    print(f"CSV and PNG files in {args.out}")
-    return 0
+    store = store_path(args.out, cfg)
+
+    def work() -> int:
+        print(reproduce(args.name, args.out, cfg))
+        print(f"CSV and PNG files in {args.out}, every run in {store}")
+        return 0
+
+    return run_interruptible("matbp", work, f"the finished runs are kept in {store}: run the same "
+                                            "command again to resume")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -265,6 +282,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the simulation core: numpy (the reference, default) or numba (compiled, "
                         "same results; pip install 'matbp-envs[fast]')")
     p.add_argument("--csv", help="write one row per run to this CSV file")
+    p.add_argument("--store", metavar="PATH",
+                   help="keep every run in this SQLite results store; a rerun computes only the runs it lacks")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_evaluate, check=_check_evaluate)
 
@@ -282,9 +301,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_nash)
 
-    p = sub.add_parser("reproduce", help="reproduce the paper's figures (CSV + PNG, resumable)")
+    p = sub.add_parser("reproduce", help="reproduce the paper's figures (CSV + PNG, resumable)",
+                       description="Reproduce the paper's figures. Every run is kept in OUT/results.sqlite "
+                                   "under its full configuration and seed; the CSVs are exports of it, so "
+                                   "an interrupted or changed run computes only the runs it lacks.")
     p.add_argument("name", help="fig1, fig2-capacity, fig2-erasure or all")
-    p.add_argument("--out", default="out", help="output directory")
+    p.add_argument("--out", default="out", help="output directory: the CSVs, the PNGs and results.sqlite")
     p.add_argument("--quick", action="store_true", help="a small version in seconds")
     p.add_argument("--seeds", type=int_arg(2, MAX_SEEDS), help="runs per point")
     p.add_argument("--workers", type=int_arg(1, MAX_WORKERS), default=1, help="worker processes (joblib)")
