@@ -231,9 +231,12 @@ def make_env_from_artifact(path, num_envs: int | None = None, **overrides):
     return NormalizeScheduling(base, norm) if single else NormalizeSchedulingVector(base, norm)
 
 
-def trained_network(meta: dict[str, Any], network: Network | None, what: str) -> Network:
+def trained_network(meta: dict[str, Any], network: Network | None, what: str,
+                    any_size: bool = False) -> Network:
     """The network to evaluate a loaded model on: the training one by default; another one must
-    have the same N and number of types (ValueError), and differs with a warning."""
+    have the same N (unless ``any_size``: a model whose input does not depend on N) and number of
+    types (ValueError). With ``any_size`` only other agent types warn (N, C and p may differ);
+    otherwise any difference warns."""
     import warnings
 
     trained = meta["network"]
@@ -241,6 +244,16 @@ def trained_network(meta: dict[str, Any], network: Network | None, what: str) ->
         return network_from_dict(trained)
     described = trained.get("describe", "another network")
     n_trained, k_trained = sum(trained["counts"]), len(trained["types"])
+    if any_size:
+        if network.n_types != k_trained:
+            raise ValueError(f"the {what} was trained on {described}: it needs agents of {k_trained} "
+                             f"types, got {network.describe()} (observation shape mismatch)")
+        ours = network_to_dict(network)["types"]
+        if any(np.shape(a[f]) != np.shape(b[f]) or not np.allclose(a[f], b[f])
+               for a, b in zip(ours, trained["types"]) for f in _TYPE_FIELDS):
+            warnings.warn(f"evaluating a {what} trained on {described} on other agent types: "
+                          f"{network.describe()}", stacklevel=3)
+        return network
     if (network.n_agents, network.n_types) != (n_trained, k_trained):
         raise ValueError(f"the {what} was trained on {described}: it needs N = {n_trained} agents of "
                          f"{k_trained} types, got {network.describe()} (observation shape mismatch)")

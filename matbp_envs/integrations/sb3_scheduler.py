@@ -6,6 +6,11 @@ sidecar ``NAME.json`` of :mod:`matbp_envs.integrations.artifacts` (``"problem": 
 the policy deterministically on the (normalised) observation the env would emit for the given
 ages, so the harness and the CLI evaluate it exactly like MATB-P or the Whittle index.
 ``make_scheduler("sb3:PATH", network)`` loads it through this module.
+
+An agent-wise policy (:class:`~matbp_envs.integrations.agentwise.AgentwisePolicy`) has weights
+that do not depend on N: it is evaluated at any N, C and p (same number of types) by calling its
+networks directly (SB3's ``predict`` would refuse an observation shape other than the training
+one). A flat MLP policy reads exactly the training N: another N is a shape error.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import numpy as np
 
 from matbp_envs.core.observations import SchedulingObservation
 from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
+from matbp_envs.integrations.agentwise import is_agentwise
 from matbp_envs.integrations.artifacts import model_path, read_artifact, sb3_algorithm, trained_network
 from matbp_envs.model import Network
 from matbp_envs.policies.schedulers import Scheduler
@@ -44,7 +50,13 @@ class SB3Scheduler(Scheduler):
         n, k = network.n_agents, network.n_types
         self._obs = SchedulingObservation(network)
         expected = tuple(model.observation_space.shape)
-        if expected != self._obs.template.shape:
+        self.agentwise = is_agentwise(model)
+        if self.agentwise:
+            if expected[-1] != self._obs.template.shape[-1]:
+                raise ValueError(f"the agent-wise policy reads rows of {expected[-1]} features "
+                                 f"(AoI and {expected[-1] - 1} types), the network gives "
+                                 f"{self._obs.template.shape[-1]} ({k} types)")
+        elif expected != self._obs.template.shape:
             raise ValueError(f"the policy expects observations of shape {expected}, the network gives "
                              f"{self._obs.template.shape} (N = {n}, {k} types)")
 
@@ -53,7 +65,10 @@ class SB3Scheduler(Scheduler):
         return obs if self.normalization is None else self.normalization.observation(obs)
 
     def scores(self, age, rngs=None):
-        actions, _ = self.model.predict(self.observation(age), deterministic=True)
+        if self.agentwise:
+            actions = self.model.policy.scores(self.observation(np.asarray(age)))
+        else:
+            actions, _ = self.model.predict(self.observation(age), deterministic=True)
         actions = np.asarray(actions, dtype=np.float32).reshape(np.shape(age))
         return np.clip(np.nan_to_num(actions, nan=-1.0), -1.0, 1.0)
 
@@ -62,15 +77,15 @@ def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None
                        device: str = "cpu") -> SB3Scheduler:
     """Load ``PATH.zip`` (+ ``PATH.json``) as a scheduler for ``network`` (default: the training one).
 
-    A network other than the training one (same N and number of types) is allowed, with a warning:
-    the policy then generalises, or not. Errors (missing files, mismatched shapes, SB3 missing) are
+    A network other than the training one (same N and number of types; any N for an agent-wise
+    policy) is allowed, with a warning: the policy then generalises, or not. Errors (missing files, mismatched shapes, SB3 missing) are
     ``ValueError`` s with one-line messages, so the CLI can report them.
     """
     zip_path = model_path(path)
     if not zip_path.is_file():
         raise ValueError(f"no SB3 model at {zip_path}")
     meta = read_artifact(zip_path, "scheduling")
-    network = trained_network(meta, network, "policy")
     model = sb3_algorithm(meta.get("algorithm", "PPO")).load(str(zip_path), device=device)
+    network = trained_network(meta, network, "policy", any_size=is_agentwise(model))
     return SB3Scheduler(model, network, meta, max_age, name=f"sb3:{path}")
 

@@ -1,0 +1,269 @@
+"""An agent-wise (permutation-equivariant) actor-critic for ``matbp/Scheduling-v0`` in SB3.
+
+The observation is one row per agent, ``[normalised AoI, type one-hot]``, shape (N, 1 + n_types).
+:class:`AgentwisePolicy` applies one shared network to every row and joins it with a population
+summary pooled over the agents, so its weights do not depend on N (nor on C or p):
+
+| part        | computes                                                                    |
+|-------------|-----------------------------------------------------------------------------|
+| embedding   | e_i = MLP(row_i), the same MLP for every agent                              |
+| summary     | m = mean_i e_i (invariant under a permutation of the agents)                |
+| score       | h_i = MLP([e_i, m]); mean score mu_i = (1 + tanh h_i) / 2 in (0, 1)         |
+| value       | V = MLP(m)                                                                  |
+| noise       | a_i = mu_i + sigma eps_i, one learned log sigma for all agents              |
+
+Permuting the agents permutes the scores and leaves the value unchanged. The deterministic
+scores lie in (0, 1): every agent requests and the env sends the C highest, so the policy acts
+as a ranking, which is all a work-conserving scheduler needs (idle capacity never lowers the
+AoI cost).
+
+The log-probability and the entropy of the N independent scores are *averaged* over the agents
+(``per_agent=True``, the default): PPO's ratio is then the geometric mean of the per-agent
+ratios, so its clip range and the entropy coefficient mean the same thing at any N.
+
+:func:`imitation_targets` and :func:`imitate` fit the score logits h to a reference index (the
+Whittle index by default) on states the reference visits: a start for PPO that is already a good
+scheduler. :meth:`AgentwisePolicy.scores` evaluates the mean scores for observations of any N
+(SB3's ``predict`` checks the observation shape against the training one; the loaders of
+:mod:`matbp_envs.integrations.sb3_scheduler` call this instead).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.distributions import DiagGaussianDistribution
+from stable_baselines3.common.policies import ActorCriticPolicy
+from torch import nn
+
+from matbp_envs.model import Network, check_int, check_real
+
+__all__ = ["AgentwisePolicy", "PerAgentGaussian", "imitation_targets", "imitate",
+           "is_agentwise"]
+
+
+def _mlp(sizes: list[int], activation: type[nn.Module]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+        layers.append(nn.Linear(a, b))
+        if i < len(sizes) - 2:
+            layers.append(activation())
+    return nn.Sequential(*layers)
+
+
+class PerAgentGaussian(DiagGaussianDistribution):
+    """Independent Gaussian scores whose log-probability and entropy are means over the agents
+    (``per_agent=True``) or sums (``False``, SB3's convention)."""
+
+    def __init__(self, action_dim: int, per_agent: bool = True):
+        super().__init__(action_dim)
+        self.per_agent = per_agent
+
+    def log_prob(self, actions: th.Tensor) -> th.Tensor:
+        lp = self.distribution.log_prob(actions)
+        return lp.mean(dim=-1) if self.per_agent else lp.sum(dim=-1)
+
+    def entropy(self) -> th.Tensor:
+        ent = self.distribution.entropy()
+        return ent.mean(dim=-1) if self.per_agent else ent.sum(dim=-1)
+
+
+class AgentwisePolicy(ActorCriticPolicy):
+    """SB3 actor-critic whose weights act on any number of agents (see the module docstring).
+
+    ``PPO(AgentwisePolicy, env, policy_kwargs={...})`` with the keyword arguments:
+
+    Args:
+        embed_arch: hidden sizes of the per-agent embedding (its output has the last size).
+        score_arch: hidden sizes of the score head over [e_i, m].
+        value_arch: hidden sizes of the value head over m.
+        log_std_init: initial log sigma of the scores (the scores' mean lies in (0, 1)).
+        per_agent: average (True) or sum (False) the log-probability over the agents.
+        activation_fn: activation of every hidden layer.
+
+    The observation space must be a Box of shape (N, F) and the action space a Box of shape (N,).
+    """
+
+    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space, lr_schedule,
+                 embed_arch: list[int] | None = None, score_arch: list[int] | None = None,
+                 value_arch: list[int] | None = None, log_std_init: float = -3.0,
+                 per_agent: bool = True, activation_fn: type[nn.Module] = nn.Tanh, **kwargs: Any):
+        if not (isinstance(observation_space, spaces.Box) and len(observation_space.shape) == 2):
+            raise ValueError(f"observation_space must be a Box of shape (N, F), got {observation_space}")
+        if not (isinstance(action_space, spaces.Box)
+                and action_space.shape == observation_space.shape[:1]):
+            raise ValueError(f"action_space must be a Box of shape ({observation_space.shape[0]},), "
+                             f"got {action_space}")
+        for key in ("net_arch", "use_sde", "share_features_extractor"):
+            if kwargs.get(key):
+                raise ValueError(f"AgentwisePolicy builds its own networks; {key} is not supported")
+        kwargs.pop("net_arch", None)
+        self.embed_arch = list(embed_arch or [64, 64])
+        self.score_arch = list(score_arch or [64])
+        self.value_arch = list(value_arch or [64])
+        self.per_agent = bool(per_agent)
+        self.n_features = int(observation_space.shape[1])
+        super().__init__(observation_space, action_space, lr_schedule, net_arch=[],
+                         activation_fn=activation_fn, log_std_init=log_std_init, ortho_init=False,
+                         **kwargs)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.pop("net_arch", None)
+        data.update(embed_arch=self.embed_arch, score_arch=self.score_arch, value_arch=self.value_arch,
+                    per_agent=self.per_agent)
+        return data
+
+    def _build(self, lr_schedule) -> None:
+        self.action_dist = PerAgentGaussian(int(self.action_space.shape[0]), self.per_agent)
+        act, emb = self.activation_fn, self.embed_arch[-1]
+        self.embed = _mlp([self.n_features, *self.embed_arch], act)
+        self.embed.append(act())
+        self.score_net = _mlp([2 * emb, *self.score_arch, 1], act)
+        self.value_head = _mlp([emb, *self.value_arch, 1], act)
+        self.log_std = nn.Parameter(th.full((1,), float(self.log_std_init)))
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+
+    # -- the networks, for any N -----------------------------------------------------------------
+
+    def _rows(self, obs: th.Tensor) -> th.Tensor:
+        obs = obs.float()
+        if obs.dim() == 2:
+            obs = obs.unsqueeze(0)
+        if obs.dim() != 3 or obs.shape[-1] != self.n_features:
+            raise ValueError(f"observations must have shape (batch, N, {self.n_features}), "
+                             f"got {tuple(obs.shape)}")
+        return obs
+
+    def latent(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
+        """Per-agent embeddings (B, N, E) and the pooled summary (B, E)."""
+        e = self.embed(self._rows(obs))
+        return e, e.mean(dim=1)
+
+    def logits(self, obs: th.Tensor) -> th.Tensor:
+        """Score logits h (B, N): the mean score is (1 + tanh h) / 2."""
+        e, m = self.latent(obs)
+        joined = th.cat([e, m.unsqueeze(1).expand_as(e)], dim=-1)
+        return self.score_net(joined).squeeze(-1)
+
+    def scores(self, obs) -> np.ndarray:
+        """Deterministic scores (mean actions) for observations (B, N, F) or (N, F) of any N."""
+        with th.no_grad():
+            h = self.logits(th.as_tensor(np.asarray(obs), device=self.device))
+            return (0.5 + 0.5 * th.tanh(h)).cpu().numpy()
+
+    def _heads(self, obs: th.Tensor):
+        e, m = self.latent(obs)
+        joined = th.cat([e, m.unsqueeze(1).expand_as(e)], dim=-1)
+        mean = 0.5 + 0.5 * th.tanh(self.score_net(joined).squeeze(-1))
+        self.action_dist.action_dim = mean.shape[-1]
+        return self.action_dist.proba_distribution(mean, self.log_std), self.value_head(m)
+
+    # -- SB3's interface ---------------------------------------------------------------------------
+
+    def forward(self, obs: th.Tensor, deterministic: bool = False):
+        dist, values = self._heads(obs)
+        actions = dist.get_actions(deterministic=deterministic)
+        return actions, values, dist.log_prob(actions)
+
+    def evaluate_actions(self, obs: th.Tensor, actions: th.Tensor):
+        dist, values = self._heads(obs)
+        return values, dist.log_prob(actions), dist.entropy()
+
+    def get_distribution(self, obs: th.Tensor):
+        return self._heads(obs)[0]
+
+    def predict_values(self, obs: th.Tensor) -> th.Tensor:
+        return self.value_head(self.latent(obs)[1])
+
+    def actor_parameters(self) -> list[nn.Parameter]:
+        """The parameters that move the scores (embedding, score head, log sigma)."""
+        return [*self.embed.parameters(), *self.score_net.parameters(), self.log_std]
+
+    def set_actor_trainable(self, trainable: bool) -> None:
+        """Freeze (False) or free the actor; a frozen actor lets PPO fit the critic alone."""
+        for p in self.actor_parameters():
+            p.requires_grad_(trainable)
+        if not trainable:
+            for p in self.actor_parameters():
+                p.grad = None
+
+
+def is_agentwise(model) -> bool:
+    """Whether an SB3 model's policy is an :class:`AgentwisePolicy`."""
+    return isinstance(getattr(model, "policy", None), AgentwisePolicy)
+
+
+# -- imitation of a reference index ----------------------------------------------------------------
+
+
+def imitation_targets(network: Network, max_age: int, scale: float = 3.0) -> np.ndarray:
+    """Score logits (n_types, max_age + 1) that rank agents as the Whittle index does.
+
+    h = log(W / lambda) / scale, with lambda the relaxed problem's multiplier (the index at the
+    relaxed thresholds), so the agents at the boundary of the C sent sit near h = 0, where tanh
+    keeps them apart; clipped to [-4, 4].
+    """
+    from matbp_envs.policies.schedulers import Whittle
+    from matbp_envs.theory.relaxed import relaxed_solution
+
+    scale = check_real("scale", scale, 0.0, open_lo=True)
+    index = Whittle(network, max_age).index
+    lam = max(float(relaxed_solution(network).multiplier), 1e-12)
+    logit = np.log(np.maximum(index, 1e-12) / lam) / scale
+    return np.clip(logit, -4.0, 4.0).astype(np.float32)
+
+
+def imitate(policy: AgentwisePolicy, network: Network, normalization, max_age: int, *,
+            runs: int = 16, slots: int = 600, epochs: int = 300, batch_size: int = 64,
+            learning_rate: float = 3e-3, noise: float = 0.05, seed: int = 0) -> dict[str, float]:
+    """Fit the policy's score logits to :func:`imitation_targets` on states of Whittle rollouts.
+
+    The states come from ``runs`` runs of ``slots`` slots of the Whittle scheduler with Gaussian
+    noise of std ``noise`` on its scores (so that the states near its path are seen too); every
+    row's target depends only on its own AoI and type. Returns the final loss and the fraction of
+    pairs of agents (in a state) that the fitted scores order as the targets do.
+    """
+    from matbp_envs.core.observations import SchedulingObservation
+    from matbp_envs.core.scheduling import SchedulingModel
+    from matbp_envs.core.streams import channel_rng
+    from matbp_envs.policies.schedulers import Whittle
+
+    runs, slots = check_int("runs", runs, 1), check_int("slots", slots, 1)
+    epochs, batch_size = check_int("epochs", epochs, 1), check_int("batch_size", batch_size, 1)
+    targets = imitation_targets(network, max_age)
+    model = SchedulingModel(network, max_age=max_age)
+    whittle = Whittle(network, max_age)
+    rng = np.random.default_rng(seed)
+    channel = model.channel_stream([channel_rng(seed * 1000 + r) for r in range(runs)])
+    age = model.initial_age(runs)
+    ages = []
+    for k in range(slots):
+        s = whittle.scores(age, None) + rng.normal(0.0, noise, age.shape).astype(np.float32)
+        age, _ = model.step(age, np.clip(s, -1, 1).astype(np.float32), channel)
+        if k >= slots // 10:
+            ages.append(age.copy())
+    ages = np.concatenate(ages)  # (states, N)
+    obs = SchedulingObservation(network)(ages)
+    obs = obs if normalization is None else normalization.observation(obs)
+    y = targets.reshape(-1)[network.type_index * (max_age + 1) + ages]
+    x_t, y_t = th.as_tensor(obs, device=policy.device), th.as_tensor(y, device=policy.device)
+    opt = th.optim.Adam([*policy.embed.parameters(), *policy.score_net.parameters()], lr=learning_rate)
+    gen = th.Generator().manual_seed(seed)
+    loss = th.tensor(0.0)
+    for _ in range(epochs):
+        idx = th.randint(0, len(x_t), (batch_size,), generator=gen)
+        loss = nn.functional.smooth_l1_loss(policy.logits(x_t[idx]), y_t[idx], beta=0.1)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    with th.no_grad():
+        pick = th.randint(0, len(x_t), (min(256, len(x_t)),), generator=gen)
+        h, t = policy.logits(x_t[pick]), y_t[pick]
+        dh, dt = h[:, :, None] - h[:, None, :], t[:, :, None] - t[:, None, :]
+        strict = dt.abs() > 1e-6
+        agree = ((dh * dt > 0) & strict).sum() / strict.sum().clamp(min=1)
+    return {"loss": float(loss.detach()), "pair_agreement": float(agree), "states": int(len(x_t))}
