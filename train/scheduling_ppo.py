@@ -3,9 +3,22 @@
 
 The env is the native vector env (``SchedulingVectorEnv``, K sub-envs in one numpy batch) behind
 ``NormalizeSchedulingVector`` (log-scaled AoI, reward -cost/LB with a soft knee: see
-``matbp_envs/envs/scheduling_wrappers.py``) and the SB3 adapter. At the end the deterministic policy is
-evaluated on the batched core beside the reference schedulers (same seeds, common random numbers)
-and its gap to LB is printed beside theirs. The model is saved as ``OUT.zip`` with a sidecar
+``matbp_envs/envs/scheduling_wrappers.py``) and the SB3 adapter.
+
+``--policy agentwise`` (the default) trains
+:class:`~matbp_envs.integrations.agentwise.AgentwisePolicy`: one network shared by the agents and
+a mean-pooled population summary, whose weights act at any N, C and p. Its recipe: the score
+network is first fitted to the Whittle index (``--imitate whittle``; that prior is saved as
+``OUT-prior.zip`` and evaluated beside the trained policy), then PPO starts with the actor frozen
+for ``--critic-warmup`` steps (the value function is fitted first, so that the first policy
+updates do not follow the advantages of an untrained critic), with a small score noise, a small
+learning rate and per-agent log-probabilities. ``--policy mlp`` is SB3's flat ``MlpPolicy``
+(its input and output sizes are N: it acts only at the training N). Flags left unset take the
+defaults of the chosen policy (``--help`` lists both).
+
+At the end the deterministic policy is evaluated on the batched core beside the reference
+schedulers (same seeds, common random numbers), and ``--eval-n-agents`` evaluates an agent-wise
+policy again at other N (C = round(alpha N)). The model is saved as ``OUT.zip`` with a sidecar
 ``OUT.json``; ``matbp evaluate --policies sb3:OUT.zip`` (or ``load_sb3_scheduler``) reloads it.
 
     python train/scheduling_ppo.py --n-agents 10 --capacity-ratio 0.25 --total-timesteps 2048
@@ -23,6 +36,24 @@ from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags,
                                   network_from_args, optional_arg, require_modules)
 
 
+# Defaults of the flags that differ between the two policies (the agent-wise recipe was found by
+# measurement at N = 100: see docs/rl.md).
+POLICY_DEFAULTS = {
+    "agentwise": {"horizon": 256, "n_steps": 128, "n_epochs": 4, "learning_rate": 1e-4,
+                  "lr_schedule": "constant", "gamma": 0.98, "clip_range": 0.1, "log_std_init": -3.5,
+                  "net_arch": [64, 64], "imitate": "whittle", "critic_warmup": 40_960},
+    "mlp": {"horizon": 512, "n_steps": 256, "n_epochs": 10, "learning_rate": 3e-4, "lr_schedule": "linear",
+            "gamma": 0.99, "clip_range": 0.2, "log_std_init": -0.5, "net_arch": [128, 128],
+            "imitate": "none", "critic_warmup": 0},
+}
+
+
+def _default(name: str) -> str:
+    a, m = POLICY_DEFAULTS["agentwise"][name], POLICY_DEFAULTS["mlp"][name]
+    show = (lambda v: ",".join(map(str, v))) if isinstance(a, list) else str
+    return f"default: agentwise {show(a)}, mlp {show(m)}"
+
+
 def parse_args(argv=None):
     """The flags, checked (one-line errors, exit status 2), and the network they give."""
     from matbp_envs.envs.scheduling_wrappers import AGE_MODES, REWARD_MODES
@@ -31,25 +62,36 @@ def parse_args(argv=None):
                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     add_network_flags(p, n_agents=10)
 
+    g = p.add_argument_group("policy")
+    g.add_argument("--policy", choices=tuple(POLICY_DEFAULTS), default="agentwise",
+                   help="agentwise: shared per-agent network, any N; mlp: SB3's MlpPolicy, the training N only")
+    g.add_argument("--net-arch", type=int_list_arg(1),
+                   help="hidden sizes: agentwise the per-agent embedding (its heads get one layer of the "
+                        f"last size), mlp the MLP ({_default('net_arch')})")
+    g.add_argument("--imitate", choices=("whittle", "none"),
+                   help=f"agentwise: fit the scores to the Whittle index before PPO ({_default('imitate')})")
+    g.add_argument("--imitate-epochs", type=int_arg(1), default=2000, help="minibatches of the imitation fit")
+    g.add_argument("--critic-warmup", type=int_arg(0),
+                   help=f"env steps of PPO with the actor frozen ({_default('critic_warmup')})")
+
     g = p.add_argument_group("training")
     g.add_argument("--seed", type=int_arg(0), default=0, help="seed of the policy and the training envs")
     g.add_argument("--total-timesteps", type=int_arg(1), default=1_000_000, help="env steps (all sub-envs)")
     g.add_argument("--num-envs", type=int_arg(1), default=16, help="sub-envs of the vector env")
-    g.add_argument("--horizon", type=int_arg(1), default=512, help="slots per training episode")
-    g.add_argument("--n-steps", type=int_arg(1), default=256, help="rollout length per sub-env")
+    g.add_argument("--horizon", type=int_arg(1), help=f"slots per training episode ({_default('horizon')})")
+    g.add_argument("--n-steps", type=int_arg(1), help=f"rollout length per sub-env ({_default('n_steps')})")
     g.add_argument("--batch-size", type=int_arg(1), default=512, help="minibatch size")
-    g.add_argument("--n-epochs", type=int_arg(1), default=10)
-    g.add_argument("--learning-rate", type=float_arg(0.0, open_lo=True), default=3e-4)
-    g.add_argument("--lr-schedule", choices=("constant", "linear"), default="linear",
-                   help="linear: decays to 0 over the run")
-    g.add_argument("--gamma", type=float_arg(0.0, 1.0), default=0.99)
+    g.add_argument("--n-epochs", type=int_arg(1), help=_default("n_epochs"))
+    g.add_argument("--learning-rate", type=float_arg(0.0, open_lo=True), help=_default("learning_rate"))
+    g.add_argument("--lr-schedule", choices=("constant", "linear"),
+                   help=f"linear: decays to 0 over the run ({_default('lr_schedule')})")
+    g.add_argument("--gamma", type=float_arg(0.0, 1.0), help=_default("gamma"))
     g.add_argument("--gae-lambda", type=float_arg(0.0, 1.0), default=0.95)
-    g.add_argument("--clip-range", type=float_arg(0.0, open_lo=True), default=0.2)
+    g.add_argument("--clip-range", type=float_arg(0.0, open_lo=True), help=_default("clip_range"))
     g.add_argument("--ent-coef", type=float_arg(0.0), default=0.0)
     g.add_argument("--vf-coef", type=float_arg(0.0), default=0.5)
     g.add_argument("--max-grad-norm", type=float_arg(0.0, open_lo=True), default=0.5)
-    g.add_argument("--log-std-init", type=float_arg(), default=-0.5, help="initial log std of the scores")
-    g.add_argument("--net-arch", type=int_list_arg(1), default=[128, 128], help="hidden layer sizes, e.g. 64,64")
+    g.add_argument("--log-std-init", type=float_arg(), help=f"initial log std of the scores ({_default('log_std_init')})")
     g.add_argument("--threads", type=int_arg(1), default=1, help="torch CPU threads")
 
     g = p.add_argument_group("normalisation (matbp_envs.envs.scheduling_wrappers)")
@@ -72,7 +114,15 @@ def parse_args(argv=None):
     g.add_argument("--eval-burn-in", type=int_arg(0), default=200, help="slots discarded first")
     g.add_argument("--eval-policies", default="greedy-age,greedy-cost,matbp,whittle",
                    help="reference schedulers evaluated beside the policy ('' for none)")
+    g.add_argument("--eval-n-agents", type=int_list_arg(2), default=[],
+                   help="agentwise: also evaluate at these N, C = round(alpha N), e.g. 900,10000")
     args = p.parse_args(argv)
+
+    for name, value in POLICY_DEFAULTS[args.policy].items():
+        if getattr(args, name) is None:
+            setattr(args, name, value)
+    if args.policy == "mlp" and (args.imitate != "none" or args.eval_n_agents):
+        p.error("--imitate and --eval-n-agents need --policy agentwise (an MLP acts at its training N only)")
 
     check_network_flags(p, args)
     if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
@@ -115,6 +165,7 @@ def main(argv=None) -> int:
     from matbp_envs.integrations.callbacks import training_callbacks
     from matbp_envs.integrations.sb3 import SB3VecEnvAdapter
     from matbp_envs.integrations.sb3_scheduler import SB3Scheduler
+    from matbp_envs.model import make_network
     from matbp_envs.theory.relaxed import relaxed_solution
 
     # env: K sub-envs in one batch, normalised, behind the SB3 adapter
@@ -128,15 +179,39 @@ def main(argv=None) -> int:
           f"horizon {args.horizon}; age {args.age_norm}, reward {args.reward_norm} (knee {args.reward_knee})",
           flush=True)
 
-    # model
+    # model: the agent-wise policy (fitted to the Whittle index first) or the flat MLP
     lr = args.learning_rate
-    model = PPO("MlpPolicy", env, learning_rate=(lambda f: f * lr) if args.lr_schedule == "linear" else lr,
+    if args.policy == "agentwise":
+        from matbp_envs.integrations.agentwise import AgentwisePolicy
+
+        arch = list(args.net_arch)
+        policy_class, policy_kwargs = AgentwisePolicy, {
+            "embed_arch": arch, "score_arch": arch[-1:], "value_arch": arch[-1:],
+            "log_std_init": args.log_std_init}
+    else:
+        policy_class, policy_kwargs = "MlpPolicy", {"net_arch": list(args.net_arch),
+                                                    "log_std_init": args.log_std_init}
+    model = PPO(policy_class, env, learning_rate=(lambda f: f * lr) if args.lr_schedule == "linear" else lr,
                 n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs, gamma=args.gamma,
                 gae_lambda=args.gae_lambda, clip_range=args.clip_range, ent_coef=args.ent_coef,
-                vf_coef=args.vf_coef, max_grad_norm=args.max_grad_norm,
-                policy_kwargs={"net_arch": list(args.net_arch), "log_std_init": args.log_std_init},
+                vf_coef=args.vf_coef, max_grad_norm=args.max_grad_norm, policy_kwargs=policy_kwargs,
                 tensorboard_log=args.tensorboard, seed=args.seed, device="cpu",
                 verbose=1 if args.verbose else 0)
+    out = model_path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    t0, c0 = time.perf_counter(), time.process_time()
+    prior = None
+    if args.imitate == "whittle":
+        from matbp_envs.integrations.agentwise import imitate
+
+        fit = imitate(model.policy, network, normalization, venv.max_age, epochs=args.imitate_epochs,
+                      seed=args.seed)
+        prior = out.with_name(out.stem + "-prior.zip")
+        model.save(prior)
+        write_artifact(prior, "scheduling", network, env_config, normalization,
+                       training={"imitation": "whittle", **fit, "cpu_seconds": round(time.process_time() - c0, 2)})
+        print(f"prior: scores fitted to the Whittle index ({fit['states']} states; pairs of agents "
+              f"ordered alike: {100 * fit['pair_agreement']:.2f}%); saved {prior}", flush=True)
 
     # train (checkpoints with their sidecars; SB3 always finishes the rollout it started)
     def save(path, steps):
@@ -147,35 +222,49 @@ def main(argv=None) -> int:
     progress, callbacks = training_callbacks(-(-args.total_timesteps // rollout) * rollout, "step",
                                              not args.no_progress, args.checkpoint_dir, args.checkpoint_freq,
                                              "ppo_scheduling", save)
-    t0 = time.perf_counter()
+    if args.critic_warmup and args.policy == "agentwise":
+        from matbp_envs.integrations.agentwise import critic_warmup_callback
+
+        callbacks.append(critic_warmup_callback(args.critic_warmup))
     model.learn(total_timesteps=args.total_timesteps, callback=callbacks, tb_log_name="ppo_scheduling")
-    train_time = time.perf_counter() - t0
-    print(f"trained {model.num_timesteps} steps in {train_time:.1f} s "
-          f"({model.num_timesteps / train_time:.0f} steps/s); last rollout cost {progress.rollout_cost:.4g}")
+    train_time, train_cpu = time.perf_counter() - t0, time.process_time() - c0
+    print(f"trained {model.num_timesteps} steps in {train_time:.1f} s, {train_cpu:.1f} CPU s "
+          f"({model.num_timesteps / train_time:.0f} steps/s, "
+          f"{model.num_timesteps * network.n_agents / train_time:.0f} agent-steps/s); "
+          f"last rollout cost {progress.rollout_cost:.4g}")
 
     # save
-    out = model_path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
     training = {"num_timesteps": int(model.num_timesteps), "wall_seconds": round(train_time, 2),
-                "cpu_seconds": round(time.process_time(), 2), "args": jsonable(args)}
+                "cpu_seconds": round(train_cpu, 2), "args": jsonable(args)}
     write_artifact(out, "scheduling", network, env_config, normalization, training=training)
 
-    # evaluate: the deterministic policy and the references on the same seeds
-    t1 = time.perf_counter()
-    policy = SB3Scheduler(model, network, read_artifact(out, "scheduling"), venv.max_age, name="ppo")
+    # evaluate: the deterministic policy, its prior and the references on the same seeds
+    meta = read_artifact(out, "scheduling")
     seeds = list(range(args.eval_seed, args.eval_seed + args.eval_seeds))
-    bound, rows = evaluate_scheduling(network, [policy, *args.eval_policies], seeds, args.eval_horizon,
-                                      args.eval_burn_in, venv.max_age)
-    print(f"evaluation: {len(seeds)} seeds x {args.eval_horizon} slots after {args.eval_burn_in} burn-in "
-          f"({time.perf_counter() - t1:.1f} s); lower bound LB = {bound:.5g}")
-    print(format_scheduler_table(bound, rows))
-    print(gap_line("LB", "ppo", rows[0].gap_to_bound, rows[0].gap_ci95,
-                   {r.policy: r.gap_to_bound for r in rows[1:]}))
-    evaluation = {"lower_bound": bound, "seeds": seeds, "horizon": args.eval_horizon,
-                  "burn_in": args.eval_burn_in, "results": [r.as_dict() for r in rows]}
+    alpha = args.capacity_ratio if args.capacity_ratio is not None else (
+        0.25 if args.capacity is None else network.capacity / network.n_agents)
+    nets = [network] + [make_network(n_agents=n, capacity_ratio=alpha, erasure_prob=network.erasure_prob,
+                                     agent_types=network.types) for n in args.eval_n_agents]
+    evaluations = []
+    for net in nets:
+        t1 = time.perf_counter()
+        policies = [SB3Scheduler(model, net, meta, venv.max_age, name="ppo")]
+        if prior is not None:
+            policies.append(SB3Scheduler(PPO.load(prior, device="cpu"), net, meta, venv.max_age, name="prior"))
+        bound, rows = evaluate_scheduling(net, [*policies, *args.eval_policies], seeds, args.eval_horizon,
+                                          args.eval_burn_in, venv.max_age)
+        print(f"evaluation at {net.describe()}: {len(seeds)} seeds x {args.eval_horizon} slots after "
+              f"{args.eval_burn_in} burn-in ({time.perf_counter() - t1:.1f} s); lower bound LB = {bound:.5g}")
+        print(format_scheduler_table(bound, rows))
+        print("agent-slots at the AoI cap: " + ", ".join(f"{r.policy} {r.runs.saturated}" for r in rows))
+        print(gap_line("LB", "ppo", rows[0].gap_to_bound, rows[0].gap_ci95,
+                       {r.policy: r.gap_to_bound for r in rows[1:]}))
+        evaluations.append({"n_agents": net.n_agents, "capacity": net.capacity, "lower_bound": bound,
+                            "seeds": seeds, "horizon": args.eval_horizon, "burn_in": args.eval_burn_in,
+                            "results": [{**r.as_dict(), "saturated": r.runs.saturated} for r in rows]})
     write_artifact(out, "scheduling", network, env_config, normalization, training=training,
-                   evaluation=evaluation)
+                   evaluation={**evaluations[0], "other_sizes": evaluations[1:]})
     print(f"saved {out} and {out.with_suffix('.json')}")
     return 0
 

@@ -9,9 +9,11 @@ summary pooled over the agents, so its weights do not depend on N (nor on C or p
 | embedding   | e_i = MLP(row_i), the same MLP for every agent                              |
 | summary     | m = mean_i e_i (invariant under a permutation of the agents)                |
 | score       | h_i = MLP([e_i, m]); mean score mu_i = (1 + tanh h_i) / 2 in (0, 1)         |
-| value       | V = MLP(m)                                                                  |
+| value       | V = MLP(mean_i e'_i), with its own per-agent embedding e'_i = MLP'(row_i)   |
 | noise       | a_i = mu_i + sigma eps_i, one learned log sigma for all agents              |
 
+The critic has its own embedding: the value loss, whose scale is that of the returns, then never
+moves the scores (with a shared embedding it wrecked a good start within a few updates).
 Permuting the agents permutes the scores and leaves the value unchanged. The deterministic
 scores lie in (0, 1): every agent requests and the env sends the C highest, so the policy acts
 as a ranking, which is all a work-conserving scheduler needs (idle capacity never lowers the
@@ -42,7 +44,7 @@ from torch import nn
 from matbp_envs.model import Network, check_int, check_real
 
 __all__ = ["AgentwisePolicy", "PerAgentGaussian", "imitation_targets", "imitate",
-           "is_agentwise"]
+           "critic_warmup_callback", "is_agentwise"]
 
 
 def _mlp(sizes: list[int], activation: type[nn.Module]) -> nn.Sequential:
@@ -123,6 +125,8 @@ class AgentwisePolicy(ActorCriticPolicy):
         self.embed = _mlp([self.n_features, *self.embed_arch], act)
         self.embed.append(act())
         self.score_net = _mlp([2 * emb, *self.score_arch, 1], act)
+        self.value_embed = _mlp([self.n_features, *self.embed_arch], act)
+        self.value_embed.append(act())
         self.value_head = _mlp([emb, *self.value_arch, 1], act)
         self.log_std = nn.Parameter(th.full((1,), float(self.log_std_init)))
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
@@ -155,29 +159,27 @@ class AgentwisePolicy(ActorCriticPolicy):
             h = self.logits(th.as_tensor(np.asarray(obs), device=self.device))
             return (0.5 + 0.5 * th.tanh(h)).cpu().numpy()
 
-    def _heads(self, obs: th.Tensor):
-        e, m = self.latent(obs)
-        joined = th.cat([e, m.unsqueeze(1).expand_as(e)], dim=-1)
-        mean = 0.5 + 0.5 * th.tanh(self.score_net(joined).squeeze(-1))
+    def _distribution(self, obs: th.Tensor) -> PerAgentGaussian:
+        mean = 0.5 + 0.5 * th.tanh(self.logits(obs))
         self.action_dist.action_dim = mean.shape[-1]
-        return self.action_dist.proba_distribution(mean, self.log_std), self.value_head(m)
+        return self.action_dist.proba_distribution(mean, self.log_std)
 
     # -- SB3's interface ---------------------------------------------------------------------------
 
     def forward(self, obs: th.Tensor, deterministic: bool = False):
-        dist, values = self._heads(obs)
+        dist = self._distribution(obs)
         actions = dist.get_actions(deterministic=deterministic)
-        return actions, values, dist.log_prob(actions)
+        return actions, self.predict_values(obs), dist.log_prob(actions)
 
     def evaluate_actions(self, obs: th.Tensor, actions: th.Tensor):
-        dist, values = self._heads(obs)
-        return values, dist.log_prob(actions), dist.entropy()
+        dist = self._distribution(obs)
+        return self.predict_values(obs), dist.log_prob(actions), dist.entropy()
 
-    def get_distribution(self, obs: th.Tensor):
-        return self._heads(obs)[0]
+    def get_distribution(self, obs: th.Tensor) -> PerAgentGaussian:
+        return self._distribution(obs)
 
     def predict_values(self, obs: th.Tensor) -> th.Tensor:
-        return self.value_head(self.latent(obs)[1])
+        return self.value_head(self.value_embed(self._rows(obs)).mean(dim=1))
 
     def actor_parameters(self) -> list[nn.Parameter]:
         """The parameters that move the scores (embedding, score head, log sigma)."""
@@ -190,6 +192,31 @@ class AgentwisePolicy(ActorCriticPolicy):
         if not trainable:
             for p in self.actor_parameters():
                 p.grad = None
+
+
+def critic_warmup_callback(steps: int):
+    """An SB3 callback that keeps the actor of an :class:`AgentwisePolicy` frozen for the first
+    ``steps`` env steps (whole rollouts), so that PPO fits the critic before it moves the scores."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    steps = check_int("steps", steps, 0)
+
+    class CriticWarmup(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.frozen: bool | None = None
+
+        def _on_rollout_end(self) -> None:
+            # the update that follows this rollout sees num_timesteps steps
+            frozen = self.num_timesteps <= steps
+            if frozen != self.frozen:
+                self.model.policy.set_actor_trainable(not frozen)
+                self.frozen = frozen
+
+        def _on_step(self) -> bool:
+            return True
+
+    return CriticWarmup()
 
 
 def is_agentwise(model) -> bool:

@@ -561,7 +561,7 @@ def run_script(*argv):
 
 def test_train_script_end_to_end(sb3, tmp_path):
     out = tmp_path / "run" / "model"
-    proc = run_script("train/scheduling_ppo.py", "--n-agents", "10", "--capacity-ratio", "0.25",
+    proc = run_script("train/scheduling_ppo.py", "--policy", "mlp", "--n-agents", "10", "--capacity-ratio", "0.25",
                       "--total-timesteps", "256", "--num-envs", "2", "--n-steps", "128", "--batch-size", "64",
                       "--n-epochs", "1", "--horizon", "64", "--net-arch", "16", "--eval-seeds", "2",
                       "--eval-horizon", "50", "--eval-burn-in", "0", "--eval-policies", "greedy-age,whittle",
@@ -615,9 +615,39 @@ def test_train_script_end_to_end(sb3, tmp_path):
                                   ["--erasure", "1"], ["--n-agents", "10", "--capacity", "10"],
                                   ["--total-timesteps", "x"], ["--age-norm", "sqrt"],
                                   ["--num-envs", "1", "--n-steps", "8", "--batch-size", "64"],
-                                  ["--eval-policies", "greedy-age,nope"]])
+                                  ["--eval-policies", "greedy-age,nope"],
+                                  ["--policy", "mlp", "--imitate", "whittle"],
+                                  ["--policy", "mlp", "--eval-n-agents", "20"]])
 def test_train_script_rejects_bad_arguments(sb3, argv):
     proc = run_script("train/scheduling_ppo.py", *argv)
     assert proc.returncode == 2 and proc.stdout == ""
     err = proc.stderr
     assert err.count("\n") == 1 and "error:" in err, err
+
+
+def test_agentwise_train_script_reports_its_prior_and_other_sizes(sb3, tmp_path):
+    from matbp_envs import cli
+    from matbp_envs.integrations.artifacts import read_artifact
+
+    out = tmp_path / "aw"
+    proc = run_script("train/scheduling_ppo.py", "--n-agents", "10", "--total-timesteps", "512",
+                      "--num-envs", "2", "--n-steps", "128", "--batch-size", "128", "--n-epochs", "1",
+                      "--imitate-epochs", "50", "--critic-warmup", "256", "--eval-seeds", "2",
+                      "--eval-horizon", "40", "--eval-burn-in", "0", "--eval-policies", "whittle",
+                      "--eval-n-agents", "20", "--no-progress", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    text = proc.stdout
+    assert (tmp_path / "aw-prior.zip").is_file() and (tmp_path / "aw-prior.json").is_file()
+    meta = read_artifact(out, "scheduling")
+    assert meta["training"]["args"]["policy"] == "agentwise" and meta["training"]["num_timesteps"] == 512
+    sizes = [meta["evaluation"]["n_agents"]] + [e["n_agents"] for e in meta["evaluation"]["other_sizes"]]
+    assert sizes == [10, 20] and meta["evaluation"]["other_sizes"][0]["capacity"] == 5
+    for evaluation in [meta["evaluation"], *meta["evaluation"]["other_sizes"]]:
+        assert [r["policy"] for r in evaluation["results"]] == ["ppo", "prior", "whittle"]
+        assert all(r["saturated"] >= 0 for r in evaluation["results"])
+    assert len(re.findall(r"^agent-slots at the AoI cap: ppo \d+, prior \d+, whittle \d+$", text, re.M)) == 2
+    assert re.search(r"^gap to LB: ppo \S+% \+- \S+% \(prior \S+%, whittle \S+% on the same seeds\)$", text, re.M)
+    assert not re.search(r"target|issue|\bmet\b|missed", text)
+    # the same weights at another N through the CLI
+    assert cli.main(["evaluate", "--n-agents", "30", "--policies", f"sb3:{out}.zip,whittle", "--seeds", "2",
+                     "--horizon", "30", "--burn-in", "0", "--json"]) == 0
