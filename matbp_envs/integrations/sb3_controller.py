@@ -113,8 +113,9 @@ def load_sb3_controller(path, network: Network | None = None, horizon: int | Non
                         device: str = "cpu") -> SB3Controller:
     """Load ``PATH.zip`` (+ ``PATH.json``) as a consensus controller for ``network``.
 
-    ``network`` defaults to the training network; another one with the same N and number of types
-    is accepted with a warning (the policy then generalises, or not). ``horizon`` is the episode
+    ``network`` defaults to the training network. The policy reads one agent's row, whose size does
+    not depend on N: any N, C and p with the same number of types is accepted, other agent types
+    with a warning (the policy then generalises, or not). ``horizon`` is the episode
     length of the evaluation (it sets the k / horizon feature; the default time feature of the
     normalisation does not depend on it). Errors are one-line ``ValueError`` s, for the CLI.
     """
@@ -122,7 +123,7 @@ def load_sb3_controller(path, network: Network | None = None, horizon: int | Non
     if not zip_path.is_file():
         raise ValueError(f"no SB3 model at {zip_path}")
     meta = read_artifact(zip_path, "consensus")
-    network = trained_network(meta, network, "controller")
+    network = trained_network(meta, network, "controller", any_size=True)
     model = sb3_algorithm(meta.get("algorithm", "PPO")).load(str(zip_path), device=device)
     return SB3Controller(model, network, meta, horizon, name=f"sb3:{path}")
 

@@ -20,7 +20,7 @@ from pettingzoo.test import parallel_api_test
 
 from matbp_envs.envs import consensus_v0
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus
-from matbp_envs.model import make_network
+from matbp_envs.model import AgentType, make_network
 
 ROOT = Path(__file__).resolve().parents[2]
 NET = make_network(n_agents=12, capacity_ratio=0.25, erasure_prob=0.2)
@@ -356,10 +356,20 @@ def test_loader_errors_and_warnings(tiny_model, tmp_path):
     path, _ = tiny_model
     with pytest.raises(ValueError, match="no SB3 model"):
         load_sb3_controller(tmp_path / "missing.zip")
-    with pytest.raises(ValueError, match="needs N = 12"):
-        load_sb3_controller(path, make_network(n_agents=20, capacity_ratio=0.25))
-    with pytest.warns(UserWarning, match="trained on"):
-        load_sb3_controller(path, make_network(n_agents=12, capacity_ratio=0.5))
+    # the per-agent observation does not depend on N, C or p: any of them is accepted silently
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        bigger = load_sb3_controller(path, make_network(n_agents=20, capacity_ratio=0.5, erasure_prob=0.3))
+    z, age = np.random.default_rng(0).normal(size=(2, 20, 1)), np.arange(40).reshape(2, 20) % 7
+    u = bigger.control(z, age, 3)
+    expected, _ = bigger.model.predict(bigger.observation(z, age, 3).reshape(40, -1), deterministic=True)
+    assert u.shape == (2, 20, 1)
+    np.testing.assert_array_equal(u, np.clip(bigger.normalization.action(
+        expected.reshape(2, 20, 1), bigger.type_index), -bigger.u_max, bigger.u_max))
+    with pytest.raises(ValueError, match="3 types"):
+        load_sb3_controller(path, make_network(n_agents=12, agent_types=[AgentType(A=0.5)]))
+    with pytest.warns(UserWarning, match="other agent types"):
+        load_sb3_controller(path, make_network(n_agents=12, agent_types=[AgentType(A=a, share=1 / 3) for a in (0.5, 1.0, 1.1)]))
     alone = tmp_path / "alone.zip"
     alone.write_bytes(path.read_bytes())
     with pytest.raises(ValueError, match="no sidecar"):
