@@ -198,7 +198,9 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
     training = {"num_timesteps": int(model.num_timesteps), "wall_seconds": round(train_time, 2),
-                "cpu_seconds": round(train_cpu, 2), "last_rollout_cost": progress.rollout_cost}
+                "cpu_seconds": round(train_cpu, 2), "last_rollout_cost": progress.rollout_cost,
+                "curve": {"steps": [h[0] for h in progress.history],
+                          "rollout_cost": [round(h[1], 6) for h in progress.history]}}
     save(out, training)
 
     # evaluate: the deterministic policy as a controller of the batched core, beside the references

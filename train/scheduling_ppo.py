@@ -236,7 +236,9 @@ def main(argv=None) -> int:
     # save
     model.save(out)
     training = {"num_timesteps": int(model.num_timesteps), "wall_seconds": round(train_time, 2),
-                "cpu_seconds": round(train_cpu, 2), "args": jsonable(args)}
+                "cpu_seconds": round(train_cpu, 2), "args": jsonable(args),
+                "curve": {"steps": [h[0] for h in progress.history],
+                          "rollout_cost": [round(h[1], 6) for h in progress.history]}}
     write_artifact(out, "scheduling", network, env_config, normalization, training=training)
 
     # evaluate: the deterministic policy, its prior and the references on the same seeds

@@ -12,7 +12,8 @@ __all__ = ["training_callbacks"]
 def training_callbacks(total: int, unit: str, progress: bool, checkpoint_dir: str | None,
                        checkpoint_freq: int, prefix: str, save_checkpoint: Callable[[Path, int], None]):
     """(progress callback, callback list): a tqdm bar over ``total`` steps showing the raw cost
-    per agent-slot of the last rollout (``info["cost"]``), and a checkpoint every
+    per agent-slot of the last rollout (``info["cost"]``; ``progress.history`` keeps
+    (steps, cost) of every rollout: the training curve), and a checkpoint every
     ``checkpoint_freq`` steps (``save_checkpoint(path, num_timesteps)`` saves model + sidecar)."""
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -21,6 +22,7 @@ def training_callbacks(total: int, unit: str, progress: bool, checkpoint_dir: st
             super().__init__()
             self.cost_sum, self.cost_n = 0.0, 0
             self.rollout_cost = float("nan")
+            self.history: list[tuple[int, float]] = []
             self.bar = None
 
         def _on_training_start(self) -> None:
@@ -42,6 +44,7 @@ def training_callbacks(total: int, unit: str, progress: bool, checkpoint_dir: st
         def _on_rollout_end(self) -> None:
             if self.cost_n:
                 self.rollout_cost = self.cost_sum / self.cost_n
+                self.history.append((int(self.num_timesteps), float(self.rollout_cost)))
                 self.logger.record("rollout/cost_per_agent_slot", self.rollout_cost)
                 self.cost_sum, self.cost_n = 0.0, 0
                 if self.bar is not None:

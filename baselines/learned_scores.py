@@ -1,0 +1,134 @@
+#!/usr/bin/env python
+"""What an agent-wise scheduling policy learned, and how it trained (one PNG).
+
+Left: the learned score logit h (the mean score is (1 + tanh h) / 2) of one agent against its AoI,
+per type, beside the Whittle index of the same type in the same units, log(W / lambda) / 3 (the
+scale the imitation fits; lambda is the relaxed problem's multiplier). The agent is placed in a
+typical population: a state of a Whittle run on the training network. Right: the training curve
+(the mean cost of each rollout over LB, against env steps) with the gaps of the reference
+schedulers of the model's final evaluation as lines; with ``--consensus MODEL`` a third panel gives
+the consensus controller's curve.
+
+    python baselines/learned_scores.py docs/models/agentwise_N100.zip --out docs/figures/learned_scores.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from matbp_envs.cli.args import Parser, int_arg, require_modules
+
+
+def parse_args(argv=None):
+    p = Parser(prog="learned_scores.py", description=__doc__.split("\n\n")[0],
+               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p.add_argument("model", help="an agent-wise scheduling model (PATH.zip with PATH.json)")
+    p.add_argument("--out", default="docs/figures/learned_scores.png", help="the PNG")
+    p.add_argument("--max-age", type=int_arg(1), default=25, help="largest AoI drawn")
+    p.add_argument("--consensus", metavar="MODEL", help="a consensus model whose training curve is drawn too")
+    args = p.parse_args(argv)
+    require_modules(p, ("stable_baselines3", "torch", "matplotlib"))
+    return args
+
+
+def learned_logits(model, network, normalization, max_age: int, ages, seed: int = 0):
+    """h of a probe agent of every type at every AoI in ``ages``, in a state of a Whittle run."""
+    import numpy as np
+    import torch
+
+    from matbp_envs.core.observations import SchedulingObservation
+    from matbp_envs.core.scheduling import SchedulingModel
+    from matbp_envs.core.streams import channel_rng
+    from matbp_envs.policies.schedulers import Whittle
+
+    core, whittle = SchedulingModel(network, max_age=max_age), Whittle(network, max_age)
+    stream = core.channel_stream([channel_rng(seed)])
+    age = core.initial_age(1)
+    for _ in range(300):
+        age, _ = core.step(age, whittle.scores(age, None), stream)
+    obs = normalization.observation(SchedulingObservation(network)(age))[0]  # (N, F)
+    probes = np.repeat(obs[None], network.n_types * len(ages), axis=0)
+    for k in range(network.n_types):
+        for j, tau in enumerate(ages):
+            row = probes[k * len(ages) + j, 0]
+            row[:] = 0.0
+            row[0] = normalization.observation(np.array([[[tau] + [0.0] * network.n_types]]))[0, 0, 0]
+            row[1 + k] = 1.0
+    with torch.no_grad():
+        h = model.policy.logits(torch.as_tensor(probes))[:, 0].numpy()
+    return h.reshape(network.n_types, len(ages))
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+    from stable_baselines3 import PPO
+
+    from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
+    from matbp_envs.integrations.agentwise import imitation_targets, is_agentwise
+    from matbp_envs.integrations.artifacts import model_path, network_from_dict, read_artifact
+
+    meta = read_artifact(args.model, "scheduling")
+    model = PPO.load(model_path(args.model), device="cpu")
+    if not is_agentwise(model):
+        raise SystemExit(f"learned_scores.py: error: {args.model} is not an agent-wise policy")
+    network = network_from_dict(meta["network"])
+    normalization = SchedulingNormalization.from_dict(meta["normalization"])
+    max_age = int(meta["env"]["max_age"])
+    ages = np.arange(args.max_age + 1)
+    h = learned_logits(model, network, normalization, max_age, ages)
+    target = imitation_targets(network, max_age)[:, ages]
+
+    panels = 3 if args.consensus else 2
+    fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 4.0))
+    ax = axes[0]
+    for k, t in enumerate(network.types):
+        ax.plot(ages, h[k], color=f"C{k}", lw=2, label=f"learned, {t.name}")
+        ax.plot(ages, target[k], color=f"C{k}", ls="--", lw=1, label=f"Whittle, {t.name}")
+    ax.axhline(0.0, color="k", lw=0.6)
+    ax.set_xlabel("AoI tau")
+    ax.set_ylabel("score logit h;  Whittle: log(W / lambda) / 3")
+    ax.set_title(f"scores at {network.describe().split(' (')[0]}", fontsize=10)
+    ax.legend(fontsize=7)
+
+    def curve(ax, meta, yardstick, refs, title, unit):
+        c = meta.get("training", {}).get("curve")
+        if not c:
+            ax.text(0.5, 0.5, "no training curve in the sidecar", ha="center", transform=ax.transAxes)
+            return
+        ax.plot(np.asarray(c["steps"]), np.asarray(c["rollout_cost"]) / yardstick, lw=1, label="rollout (stochastic)")
+        for k, (name, value) in enumerate(refs):
+            ax.axhline(value, color=f"C{k + 1}", ls="--", lw=1, label=name)
+        ax.set_xlabel(unit)
+        ax.set_title(title, fontsize=10)
+        ax.legend(fontsize=7)
+
+    ev = meta.get("evaluation", {})
+    refs = [(r["policy"], 1 + r["gap_to_bound"] / 100) for r in ev.get("results", [])
+            if r["policy"] not in ("ppo",) and abs(r["gap_to_bound"]) < 50]
+    curve(axes[1], meta, ev.get("lower_bound", 1.0), refs, "scheduling training", "env steps")
+    axes[1].set_ylabel("cost / LB")
+    if args.consensus:
+        cmeta = read_artifact(args.consensus, "consensus")
+        rows = cmeta.get("evaluation", {}).get("results", [])
+        mfe = next((r["mean_cost"] for r in rows if r.get("controller") == "mfe"), None)
+        if mfe is None:
+            raise SystemExit("learned_scores.py: error: the consensus sidecar has no MFE evaluation")
+        crefs = [(r["controller"], r["mean_cost"] / mfe) for r in rows
+                 if r.get("controller") not in ("ppo",) and r["mean_cost"] / mfe < 5]
+        curve(axes[2], cmeta, mfe, crefs, "consensus training", "agent-steps")
+        axes[2].set_ylabel("cost / MFE controller's cost")
+    fig.tight_layout()
+    fig.savefig(args.out, dpi=120)
+    plt.close(fig)
+    print(f"wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
