@@ -39,10 +39,10 @@ from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags,
 # Defaults of the flags that differ between the two policies (the agent-wise recipe was found by
 # measurement at N = 100: see docs/rl.md).
 POLICY_DEFAULTS = {
-    "agentwise": {"horizon": 256, "n_steps": 128, "n_epochs": 4, "learning_rate": 1e-4,
+    "agentwise": {"horizon": 256, "n_steps": 128, "batch_size": 2048, "n_epochs": 1, "learning_rate": 1e-5,
                   "lr_schedule": "constant", "gamma": 0.98, "clip_range": 0.1, "log_std_init": -3.5,
                   "net_arch": [64, 64], "imitate": "whittle", "critic_warmup": 40_960},
-    "mlp": {"horizon": 512, "n_steps": 256, "n_epochs": 10, "learning_rate": 3e-4, "lr_schedule": "linear",
+    "mlp": {"horizon": 512, "n_steps": 256, "batch_size": 512, "n_epochs": 10, "learning_rate": 3e-4, "lr_schedule": "linear",
             "gamma": 0.99, "clip_range": 0.2, "log_std_init": -0.5, "net_arch": [128, 128],
             "imitate": "none", "critic_warmup": 0},
 }
@@ -80,7 +80,7 @@ def parse_args(argv=None):
     g.add_argument("--num-envs", type=int_arg(1), default=16, help="sub-envs of the vector env")
     g.add_argument("--horizon", type=int_arg(1), help=f"slots per training episode ({_default('horizon')})")
     g.add_argument("--n-steps", type=int_arg(1), help=f"rollout length per sub-env ({_default('n_steps')})")
-    g.add_argument("--batch-size", type=int_arg(1), default=512, help="minibatch size")
+    g.add_argument("--batch-size", type=int_arg(1), help=f"minibatch size ({_default('batch_size')})")
     g.add_argument("--n-epochs", type=int_arg(1), help=_default("n_epochs"))
     g.add_argument("--learning-rate", type=float_arg(0.0, open_lo=True), help=_default("learning_rate"))
     g.add_argument("--lr-schedule", choices=("constant", "linear"),
@@ -264,7 +264,7 @@ def main(argv=None) -> int:
                        {r.policy: r.gap_to_bound for r in rows[1:]}))
         evaluations.append({"n_agents": net.n_agents, "capacity": net.capacity, "lower_bound": bound,
                             "seeds": seeds, "horizon": args.eval_horizon, "burn_in": args.eval_burn_in,
-                            "results": [{**r.as_dict(), "saturated": r.runs.saturated} for r in rows]})
+                            "results": [r.as_dict() for r in rows]})
     write_artifact(out, "scheduling", network, env_config, normalization, training=training,
                    evaluation={**evaluations[0], "other_sizes": evaluations[1:]})
     print(f"saved {out} and {out.with_suffix('.json')}")

@@ -74,11 +74,12 @@ def _cmd_evaluate_scheduling(args) -> int:
         return 0
     print(f"{net.describe()}; {args.seeds} seeds x {args.horizon} slots after {args.burn_in} burn-in")
     print(f"lower bound LB = {bound:.5g}")
-    print(f"{'policy':>14} {'mean cost':>11} {'95% CI':>9} {'gap to LB':>10} {'+/-':>7} {'attempts/slot':>14}")
+    print(f"{'policy':>14} {'mean cost':>11} {'95% CI':>9} {'gap to LB':>10} {'+/-':>7} {'attempts/slot':>14}"
+          f" {'at cap':>7}")
     for r in rows:
         note = "" if r.feasible else "  infeasible: C not enforced"
         print(f"{r.policy:>14} {r.cost.mean:>11.5g} {_fmt(r.cost.ci95):>9} {r.gap_to_bound:>9.2f}% "
-              f"{_fmt(r.gap_ci95, '.2f'):>7} {r.attempts_per_slot:>14.3f}{note}")
+              f"{_fmt(r.gap_ci95, '.2f'):>7} {r.attempts_per_slot:>14.3f} {r.runs.saturated:>7}{note}")
     return 0
 
 

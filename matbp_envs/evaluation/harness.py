@@ -81,7 +81,7 @@ class PolicyResult:
         return {"policy": self.policy, "mean_cost": self.cost.mean, "ci95": self.cost.ci95,
                 "gap_to_bound": self.gap_to_bound, "gap_ci95": self.gap_ci95,
                 "attempts_per_slot": self.attempts_per_slot, "feasible": self.feasible,
-                "n_runs": self.cost.n_runs}
+                "n_runs": self.cost.n_runs, "saturated": self.runs.saturated}
 
 
 def _chunks(seeds: Sequence[int], workers: int) -> list[list[int]]:
