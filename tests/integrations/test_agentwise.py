@@ -181,3 +181,36 @@ def test_ppo_trains_and_the_saved_model_evaluates_at_another_n(tmp_path):
     assert cli.main(["evaluate", "--n-agents", "40", "--capacity-ratio", "0.25", "--policies",
                      f"sb3:{path},whittle", "--seeds", "2", "--horizon", "50", "--burn-in", "0",
                      "--json"]) == 0
+
+
+def test_learned_scores_figure_of_an_imitated_policy(tmp_path):
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from stable_baselines3 import PPO
+
+    from matbp_envs.integrations.artifacts import write_artifact
+    from matbp_envs.integrations.sb3 import make_scheduling_vec_env
+
+    root = Path(__file__).resolve().parents[2]
+    venv, norm = make_scheduling_vec_env(num_envs=2, seed=0, network=NET, horizon=40)
+    model = PPO(AgentwisePolicy, venv, n_steps=32, batch_size=64, n_epochs=1, seed=0, device="cpu")
+    max_age = venv.venv.unwrapped.max_age
+    imitate(model.policy, NET, norm, max_age, runs=4, slots=300, epochs=300, seed=0)
+    path = tmp_path / "aw.zip"
+    model.save(path)
+    write_artifact(path, "scheduling", NET, {"horizon": 40, "max_age": max_age}, norm)
+    env = {**os.environ, "PYTHONPATH": str(root), "MPLBACKEND": "Agg"}
+    run = [sys.executable, str(root / "baselines" / "learned_scores.py")]
+    proc = subprocess.run([*run, str(path), "--out", str(tmp_path / "s.png")], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "s.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    flat = tmp_path / "flat.zip"
+    PPO("MlpPolicy", venv, n_steps=32, batch_size=64, seed=0, device="cpu").save(flat)
+    write_artifact(flat, "scheduling", NET, {"horizon": 40, "max_age": max_age}, norm)
+    proc = subprocess.run([*run, str(flat), "--out", str(tmp_path / "f.png")], env=env, capture_output=True,
+                          text=True, timeout=300)
+    assert proc.returncode != 0 and "not an agent-wise policy" in proc.stderr
