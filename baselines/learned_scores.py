@@ -101,10 +101,14 @@ def main(argv=None) -> int:
         if not c:
             ax.text(0.5, 0.5, "no training curve in the sidecar", ha="center", transform=ax.transAxes)
             return
-        ax.plot(np.asarray(c["steps"]), np.asarray(c["rollout_cost"]) / yardstick, lw=1, label="rollout (stochastic)")
+        ax.plot(np.asarray(c["steps"]) / 1e3, np.asarray(c["rollout_cost"]) / yardstick, lw=1,
+                label="rollout (stochastic)")
+        warmup = meta["training"].get("args", {}).get("critic_warmup") or 0
+        if warmup:
+            ax.axvspan(0, warmup / 1e3, color="0.9", zorder=0, label="actor frozen")
         for k, (name, value) in enumerate(refs):
             ax.axhline(value, color=f"C{k + 1}", ls="--", lw=1, label=name)
-        ax.set_xlabel(unit)
+        ax.set_xlabel(f"{unit} (thousands)")
         ax.set_title(title, fontsize=10)
         ax.legend(fontsize=7)
 
