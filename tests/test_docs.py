@@ -251,3 +251,22 @@ def test_cli_reference_documents_exactly_the_flags(command):
     if "network flags" in section:
         documented |= set(flags.findall(sections["Network flags"]))
     assert documented == _help_flags(command)
+
+
+def test_agentwise_table_is_that_of_the_committed_runs():
+    from scipy import stats
+
+    rows = committed_rows("docs/baselines/agentwise_runs.csv")
+    table = markdown_table((ROOT / "docs" / "results.md").read_text(), "policy | N = 10 (C = 3) | N = 100 (C = 25) |")
+    del table["policy"]
+    labels = {"agent-wise PPO": "agentwise-ppo", "its prior (Whittle imitation)": "agentwise-prior",
+              "`whittle`": "whittle", "`greedy-cost`": "greedy-cost", "`matbp-wc`": "matbp-wc",
+              "`matbp`": "matbp", "`greedy-age`": "greedy-age"}
+    assert set(table) == set(labels)
+    for label, policy in labels.items():
+        for column, n_agents in enumerate(("10", "100", "900", "10000")):
+            runs = [r for r in rows if (r["policy"], r["n_agents"]) == (policy, n_agents)]
+            x = np.array([float(r["mean_cost"]) for r in runs])
+            lb = float(runs[0]["lower_bound"])
+            half = stats.t.ppf(0.975, x.size - 1) * x.std(ddof=1) / np.sqrt(x.size)
+            assert table[label][column] == f"{100 * (x.mean() - lb) / lb:+.2f}% +- {100 * half / lb:.2f}%"
