@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     from stable_baselines3 import PPO
 
     from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
-    from matbp_envs.integrations.agentwise import imitation_targets, is_agentwise
+    from matbp_envs.integrations.agentwise import whittle_logits, is_agentwise
     from matbp_envs.integrations.artifacts import model_path, network_from_dict, read_artifact
 
     meta = read_artifact(args.model, "scheduling")
@@ -82,14 +82,14 @@ def main(argv=None) -> int:
     max_age = int(meta["env"]["max_age"])
     ages = np.arange(args.max_age + 1)
     h = learned_logits(model, network, normalization, max_age, ages)
-    target = imitation_targets(network, max_age)[:, ages]
+    whittle = whittle_logits(network, max_age)[:, ages]
 
     panels = 3 if args.consensus else 2
     fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 4.0))
     ax = axes[0]
     for k, t in enumerate(network.types):
         ax.plot(ages, h[k], color=f"C{k}", lw=2, label=f"learned, {t.name}")
-        ax.plot(ages, target[k], color=f"C{k}", ls="--", lw=1, label=f"Whittle, {t.name}")
+        ax.plot(ages, whittle[k], color=f"C{k}", ls="--", lw=1, label=f"Whittle, {t.name}")
     ax.axhline(0.0, color="k", lw=0.6)
     ax.set_xlabel("AoI tau")
     ax.set_ylabel("score logit h;  Whittle: log(W / lambda) / 3")

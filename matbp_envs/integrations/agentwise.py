@@ -23,7 +23,7 @@ The log-probability and the entropy of the N independent scores are *averaged* o
 (``per_agent=True``, the default): PPO's ratio is then the geometric mean of the per-agent
 ratios, so its clip range and the entropy coefficient mean the same thing at any N.
 
-:func:`imitation_targets` and :func:`imitate` fit the score logits h to a reference index (the
+:func:`whittle_logits` and :func:`imitate` fit the score logits h to a reference index (the
 Whittle index by default) on states the reference visits: a start for PPO that is already a good
 scheduler. :meth:`AgentwisePolicy.scores` evaluates the mean scores for observations of any N
 (SB3's ``predict`` checks the observation shape against the training one; the loaders of
@@ -43,7 +43,7 @@ from torch import nn
 
 from matbp_envs.model import Network, check_int, check_real
 
-__all__ = ["AgentwisePolicy", "PerAgentGaussian", "imitation_targets", "imitate",
+__all__ = ["AgentwisePolicy", "PerAgentGaussian", "whittle_logits", "imitate",
            "critic_warmup_callback", "is_agentwise"]
 
 
@@ -227,7 +227,7 @@ def is_agentwise(model) -> bool:
 # -- imitation of a reference index ----------------------------------------------------------------
 
 
-def imitation_targets(network: Network, max_age: int, scale: float = 3.0) -> np.ndarray:
+def whittle_logits(network: Network, max_age: int, scale: float = 3.0) -> np.ndarray:
     """Score logits (n_types, max_age + 1) that rank agents as the Whittle index does.
 
     h = log(W / lambda) / scale, with lambda the relaxed problem's multiplier (the index at the
@@ -247,12 +247,12 @@ def imitation_targets(network: Network, max_age: int, scale: float = 3.0) -> np.
 def imitate(policy: AgentwisePolicy, network: Network, normalization, max_age: int, *,
             runs: int = 16, slots: int = 600, epochs: int = 300, batch_size: int = 64,
             learning_rate: float = 3e-3, noise: float = 0.05, seed: int = 0) -> dict[str, float]:
-    """Fit the policy's score logits to :func:`imitation_targets` on states of Whittle rollouts.
+    """Fit the policy's score logits to :func:`whittle_logits` on states of Whittle rollouts.
 
     The states come from ``runs`` runs of ``slots`` slots of the Whittle scheduler with Gaussian
     noise of std ``noise`` on its scores (so that the states near its path are seen too); every
-    row's target depends only on its own AoI and type. Returns the final loss and the fraction of
-    pairs of agents (in a state) that the fitted scores order as the targets do.
+    row's fitted logit depends only on its own AoI and type. Returns the final loss and the fraction of
+    pairs of agents (in a state) that the fitted scores order as the Whittle logits do.
     """
     from matbp_envs.core.observations import SchedulingObservation
     from matbp_envs.core.scheduling import SchedulingModel
@@ -261,7 +261,7 @@ def imitate(policy: AgentwisePolicy, network: Network, normalization, max_age: i
 
     runs, slots = check_int("runs", runs, 1), check_int("slots", slots, 1)
     epochs, batch_size = check_int("epochs", epochs, 1), check_int("batch_size", batch_size, 1)
-    targets = imitation_targets(network, max_age)
+    logits = whittle_logits(network, max_age)
     model = SchedulingModel(network, max_age=max_age)
     whittle = Whittle(network, max_age)
     rng = np.random.default_rng(seed)
@@ -276,7 +276,7 @@ def imitate(policy: AgentwisePolicy, network: Network, normalization, max_age: i
     ages = np.concatenate(ages)  # (states, N)
     obs = SchedulingObservation(network)(ages)
     obs = obs if normalization is None else normalization.observation(obs)
-    y = targets.reshape(-1)[network.type_index * (max_age + 1) + ages]
+    y = logits.reshape(-1)[network.type_index * (max_age + 1) + ages]
     x_t, y_t = th.as_tensor(obs, device=policy.device), th.as_tensor(y, device=policy.device)
     opt = th.optim.Adam([*policy.embed.parameters(), *policy.score_net.parameters()], lr=learning_rate)
     gen = th.Generator().manual_seed(seed)

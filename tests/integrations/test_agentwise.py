@@ -15,7 +15,7 @@ import torch  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
 from matbp_envs.integrations.agentwise import (AgentwisePolicy, imitate,  # noqa: E402
-                                               imitation_targets)
+                                               whittle_logits)
 
 torch.set_num_threads(1)
 NET = make_network(n_agents=10, capacity_ratio=0.25)
@@ -115,17 +115,17 @@ def test_frozen_actor_keeps_the_scores_under_an_optimizer_step():
     assert all(p.requires_grad for p in policy.actor_parameters())
 
 
-def test_imitation_targets_order_agents_as_the_whittle_index():
+def test_whittle_logits_order_agents_as_the_whittle_index():
     from matbp_envs.policies.schedulers import Whittle
 
     index = Whittle(NET, 200).index
-    logits = imitation_targets(NET, 200)
+    logits = whittle_logits(NET, 200)
     inside = np.abs(logits) < 4.0  # the clip keeps the order only inside [-4, 4]
     a, b = index[inside], logits[inside]
     order = np.sign(a[:, None] - a[None, :])
     assert np.all(np.sign(b[:, None] - b[None, :])[order != 0] == order[order != 0])
     with pytest.raises(ValueError, match="scale"):
-        imitation_targets(NET, 200, scale=0.0)
+        whittle_logits(NET, 200, scale=0.0)
 
 
 def test_imitation_sends_the_agents_whittle_sends():
