@@ -32,8 +32,9 @@ import json
 import sys
 import time
 
-from matbp_envs.cli.args import (Parser, add_network_flags, check_network_flags, float_arg, int_arg, int_list_arg,
-                                  network_from_args, optional_arg, require_modules)
+from matbp_envs.cli.args import (MAX_SLOTS, TRAIN_SEED_MAX, Parser, add_network_flags, check_network_flags,
+                                  check_output_dir, check_output_file, check_seed_range, check_slots, float_arg,
+                                  int_arg, int_list_arg, network_from_args, optional_arg, require_modules, seed_arg)
 
 
 # Defaults of the flags that differ between the two policies (the agent-wise recipe was found by
@@ -75,10 +76,10 @@ def parse_args(argv=None):
                    help=f"env steps of PPO with the actor frozen ({_default('critic_warmup')})")
 
     g = p.add_argument_group("training")
-    g.add_argument("--seed", type=int_arg(0), default=0, help="seed of the policy and the training envs")
+    g.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0, help="seed of the policy and the training envs")
     g.add_argument("--total-timesteps", type=int_arg(1), default=1_000_000, help="env steps (all sub-envs)")
     g.add_argument("--num-envs", type=int_arg(1), default=16, help="sub-envs of the vector env")
-    g.add_argument("--horizon", type=int_arg(1), help=f"slots per training episode ({_default('horizon')})")
+    g.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), help=f"slots per training episode ({_default('horizon')})")
     g.add_argument("--n-steps", type=int_arg(1), help=f"rollout length per sub-env ({_default('n_steps')})")
     g.add_argument("--batch-size", type=int_arg(1), help=f"minibatch size ({_default('batch_size')})")
     g.add_argument("--n-epochs", type=int_arg(1), help=_default("n_epochs"))
@@ -109,9 +110,9 @@ def parse_args(argv=None):
 
     g = p.add_argument_group("final evaluation (batched core, common random numbers)")
     g.add_argument("--eval-seeds", type=int_arg(1), default=8, help="independent runs")
-    g.add_argument("--eval-seed", type=int_arg(0), default=10_000, help="first evaluation seed")
-    g.add_argument("--eval-horizon", type=int_arg(1), default=2000, help="slots averaged per run")
-    g.add_argument("--eval-burn-in", type=int_arg(0), default=200, help="slots discarded first")
+    g.add_argument("--eval-seed", type=seed_arg(), default=10_000, help="first evaluation seed")
+    g.add_argument("--eval-horizon", type=int_arg(1, MAX_SLOTS), default=2000, help="slots averaged per run")
+    g.add_argument("--eval-burn-in", type=int_arg(0, MAX_SLOTS), default=200, help="slots discarded first")
     g.add_argument("--eval-policies", default="greedy-age,greedy-cost,matbp,whittle",
                    help="reference schedulers evaluated beside the policy ('' for none)")
     g.add_argument("--eval-n-agents", type=int_list_arg(2), default=[],
@@ -127,13 +128,18 @@ def parse_args(argv=None):
     check_network_flags(p, args)
     if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
         p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
-    require_modules(p, ("stable_baselines3", "torch"))
     if args.batch_size > args.n_steps * args.num_envs:
         p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_envs = "
                 f"{args.n_steps * args.num_envs}")
     try:
         network = network_from_args(args)
         network.check_relaxed_finite()
+        check_seed_range(args.eval_seed, args.eval_seeds, "--eval-seed", "--eval-seeds")
+        check_slots(args.eval_burn_in, args.eval_horizon, "--eval-burn-in", "--eval-horizon")
+        check_output_file(args.out, "--out", make_dirs=True)   # before training, not after it
+        for flag in ("checkpoint_dir", "tensorboard"):
+            if getattr(args, flag):
+                check_output_dir(getattr(args, flag), "--" + flag.replace("_", "-"))
     except (ValueError, TypeError) as exc:
         p.error(str(exc))
     args.eval_policies = [s.strip() for s in args.eval_policies.split(",") if s.strip()]
@@ -144,6 +150,7 @@ def parse_args(argv=None):
             as_scheduler(name, network)
     except (ValueError, TypeError) as exc:
         p.error(f"--eval-policies: {exc}")
+    require_modules(p, ("stable_baselines3", "torch"))
     return args, network
 
 

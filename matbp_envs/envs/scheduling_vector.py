@@ -23,19 +23,11 @@ from matbp_envs.core.streams import RawStream, channel_rng
 from matbp_envs.core.scheduling import check_scores
 from matbp_envs.envs.scheduling_v0 import (SchedulingEnv, SchedulingFrame, build_scheduling,
                                            render_text)
-from matbp_envs.model import check_int
+from matbp_envs.model import check_int, check_seed
 
 __all__ = ["SchedulingVectorEnv"]
 
 _STEP_INFO_KEYS = ("cost", "requests", "attempts", "deliveries", "saturated", "slot")
-
-
-def _check_seed(seed) -> int | None:
-    if seed is None:
-        return None
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seeds must be non-negative integers or None, got {seed!r}")
-    return int(seed)
 
 
 def _step_info(out, slot: np.ndarray) -> dict[str, np.ndarray]:
@@ -79,8 +71,10 @@ class SchedulingVectorEnv(VectorEnv):
 
     `reset(seed=s)` with an int seeds sub-env j with s + j (as Gymnasium's `SyncVectorEnv` does);
     a list gives one seed per sub-env (`None` entries keep that sub-env's current stream, or draw a
-    fresh one on first use, as `Env.reset(seed=None)` does). `options={"reset_mask": mask}` resets
-    only the masked sub-envs.
+    fresh one on first use, as `Env.reset(seed=None)` does). Seeds are checked as in
+    `SchedulingEnv` (non-negative integers of any size; a bool, a float or a string is a
+    `TypeError`) before any sub-env changes. `options={"reset_mask": mask}` resets only the
+    masked sub-envs.
 
     ## Autoreset: `AutoresetMode.SAME_STEP`
 
@@ -120,7 +114,7 @@ class SchedulingVectorEnv(VectorEnv):
 
     `num_envs` (K, default 1) plus every argument of :class:`SchedulingEnv` (`n_agents`,
     `capacity`, `capacity_ratio`, `erasure_prob`, `agent_types`, `preset`, `counts`, `horizon`,
-    `max_age`, `network`, `render_mode`). `max_episode_steps`, if given (e.g. by a registration
+    `max_age`, `network`, `render_mode`, `backend`). `max_episode_steps`, if given (e.g. by a registration
     that sets it), truncates at min(`horizon`, `max_episode_steps`), as a `TimeLimit` around the
     single env would.
 
@@ -132,17 +126,18 @@ class SchedulingVectorEnv(VectorEnv):
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4,
                 "autoreset_mode": AutoresetMode.SAME_STEP}
 
-    def __init__(self, num_envs: int = 1, n_agents: int = 100, capacity: int | None = None,
-                 capacity_ratio: float | None = None, erasure_prob: float = 0.2,
+    def __init__(self, num_envs: int = 1, n_agents: int | None = None, capacity: int | None = None,
+                 capacity_ratio: float | None = None, erasure_prob: float | None = None,
                  agent_types=None, preset: str | None = None, counts=None, horizon: int = 1000,
                  max_age: int | None = None, network=None, render_mode: str | None = None,
-                 max_episode_steps: int | None = None):
+                 max_episode_steps: int | None = None, backend: str | None = None):
         num_envs = check_int("num_envs", num_envs, 1)
         (self.network, self.model, self.horizon, self.single_action_space,
          self.single_observation_space, self._obs) = build_scheduling(
             network, dict(n_agents=n_agents, capacity=capacity, capacity_ratio=capacity_ratio,
                           erasure_prob=erasure_prob, agent_types=agent_types, preset=preset,
-                          counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"])
+                          counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"],
+            backend)
         self.num_envs = int(num_envs)
         self._limit = self.horizon if max_episode_steps is None else min(
             self.horizon, check_int("max_episode_steps", max_episode_steps, 1))
@@ -186,16 +181,18 @@ class SchedulingVectorEnv(VectorEnv):
     def _seed_list(self, seed) -> list[int | None]:
         if seed is None:
             return [None] * self.num_envs
-        if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
-            base = _check_seed(seed)
-            return [base + j for j in range(self.num_envs)]
         if isinstance(seed, (list, tuple, np.ndarray)):
-            seeds = [_check_seed(s) for s in seed]
-            if len(seeds) != self.num_envs:
+            if isinstance(seed, np.ndarray) and seed.ndim != 1:
+                raise ValueError(f"an array of seeds must be 1-D, got shape {seed.shape}")
+            if len(seed) != self.num_envs:
                 raise ValueError(f"a list of seeds must have num_envs = {self.num_envs} entries, "
-                                 f"got {len(seeds)}")
-            return seeds
-        raise ValueError(f"seed must be None, an int or a list of num_envs ints, got {seed!r}")
+                                 f"got {len(seed)}")
+            return [check_seed(f"seed[{j}]", s) for j, s in enumerate(seed)]
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+            raise TypeError(f"seed must be None, a non-negative integer or a list of num_envs "
+                            f"of them, got {seed!r}")
+        base = check_seed("seed", seed)
+        return [base + j for j in range(self.num_envs)]
 
     # -- Gymnasium API ---------------------------------------------------------------------------
 
@@ -271,7 +268,7 @@ class SchedulingVectorEnv(VectorEnv):
         age[truncated] = 0
         slot[truncated] = 0
         self._stream.restart(truncated)
-        obs[truncated, :, 0] = 0.0  # the reset observation: age 0
+        obs[truncated] = self._obs(age[truncated])  # the reset observation
         reset_slot = info.get("slot", np.zeros(self.num_envs, dtype=np.int64))
         reset_slot[truncated] = 0
         info["slot"], info["_slot"] = reset_slot, np.ones(self.num_envs, dtype=bool)
