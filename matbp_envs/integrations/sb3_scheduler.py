@@ -78,15 +78,34 @@ def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None
                        device: str = "cpu") -> SB3Scheduler:
     """Load ``PATH.zip`` (+ ``PATH.json``) as a scheduler for ``network`` (default: the training one).
 
-    A network other than the training one (same N and number of types; any N for an agent-wise
-    policy) is allowed, with a warning: the policy then generalises, or not. Errors (missing files, mismatched shapes, SB3 missing) are
+    A network other than the training one (same N and number of types) is allowed, with a warning:
+    the policy then generalises, or not. An agent-wise policy also takes another N (any C and p;
+    other agent types warn). Errors (missing files, mismatched shapes, SB3 missing) are
     ``ValueError`` s with one-line messages, so the CLI can report them.
     """
     zip_path = model_path(path)
     if not zip_path.is_file():
         raise ValueError(f"no SB3 model at {zip_path}")
     meta = read_artifact(zip_path, "scheduling")
-    model = load_sb3_model(zip_path, meta, device)
-    network = trained_network(meta, network, "policy", zip_path, any_size=is_agentwise(model))
-    return SB3Scheduler(model, network, meta, max_age, name=f"sb3:{path}")
+    try:  # the network is checked first: its message names the training network
+        checked, mismatch = trained_network(meta, network, "policy", zip_path), None
+    except ValueError as exc:
+        checked, mismatch = None, exc
+    if mismatch is None:
+        model = load_sb3_model(zip_path, meta, device)
+    else:
+        model = _any_size_model(zip_path, meta, device, mismatch)
+        checked = trained_network(meta, network, "policy", zip_path, any_size=True)
+    return SB3Scheduler(model, checked, meta, max_age, name=f"sb3:{path}")
+
+
+def _any_size_model(zip_path, meta, device, mismatch: ValueError):
+    """The model, if it is agent-wise (its input does not depend on N); else the network's error."""
+    try:
+        model = load_sb3_model(zip_path, meta, device)
+    except ValueError:
+        raise mismatch from None
+    if not is_agentwise(model):
+        raise mismatch
+    return model
 
