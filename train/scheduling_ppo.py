@@ -8,7 +8,8 @@ The env is the native vector env (``SchedulingVectorEnv``, K sub-envs in one num
 ``--policy agentwise`` (the default) trains
 :class:`~matbp_envs.integrations.agentwise.AgentwisePolicy`: one network shared by the agents and
 a mean-pooled population summary, whose weights act at any N, C and p. Its recipe: the score
-network is first fitted to the Whittle index (``--imitate whittle``; that prior is saved as
+network is first fitted to the Whittle index (``--imitate whittle``, or the weaker greedy-cost
+index with ``--imitate greedy-cost``; that prior is saved as
 ``OUT-prior.zip`` and evaluated beside the trained policy), then PPO starts with the actor frozen
 for ``--critic-warmup`` steps (the value function is fitted first, so that the first policy
 updates do not follow the advantages of an untrained critic), with a small score noise, a small
@@ -43,8 +44,8 @@ POLICY_DEFAULTS = {
     "agentwise": {"horizon": 256, "n_steps": 128, "batch_size": 2048, "n_epochs": 1, "learning_rate": 1e-5,
                   "lr_schedule": "constant", "gamma": 0.98, "clip_range": 0.1, "log_std_init": -3.5,
                   "net_arch": [64, 64], "imitate": "whittle", "critic_warmup": 40_960},
-    "mlp": {"horizon": 512, "n_steps": 256, "batch_size": 512, "n_epochs": 10, "learning_rate": 3e-4, "lr_schedule": "linear",
-            "gamma": 0.99, "clip_range": 0.2, "log_std_init": -0.5, "net_arch": [128, 128],
+    "mlp": {"horizon": 512, "n_steps": 256, "batch_size": 512, "n_epochs": 10, "learning_rate": 3e-4,
+            "lr_schedule": "linear", "gamma": 0.99, "clip_range": 0.2, "log_std_init": -0.5, "net_arch": [128, 128],
             "imitate": "none", "critic_warmup": 0},
 }
 
@@ -65,12 +66,14 @@ def parse_args(argv=None):
 
     g = p.add_argument_group("policy")
     g.add_argument("--policy", choices=tuple(POLICY_DEFAULTS), default="agentwise",
-                   help="agentwise: shared per-agent network, any N; mlp: SB3's MlpPolicy, the training N only")
+                   help="agentwise: shared per-agent network, any N; mlp: SB3's MlpPolicy, "
+                        "the training N only")
     g.add_argument("--net-arch", type=int_list_arg(1),
                    help="hidden sizes: agentwise the per-agent embedding (its heads get one layer of the "
                         f"last size), mlp the MLP ({_default('net_arch')})")
-    g.add_argument("--imitate", choices=("whittle", "none"),
-                   help=f"agentwise: fit the scores to the Whittle index before PPO ({_default('imitate')})")
+    g.add_argument("--imitate", choices=("whittle", "greedy-cost", "none"),
+                   help="agentwise: fit the scores to this index before PPO "
+                        f"({_default('imitate')})")
     g.add_argument("--imitate-epochs", type=int_arg(1), default=2000, help="minibatches of the imitation fit")
     g.add_argument("--critic-warmup", type=int_arg(0),
                    help=f"env steps of PPO with the actor frozen ({_default('critic_warmup')})")
@@ -79,8 +82,10 @@ def parse_args(argv=None):
     g.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0, help="seed of the policy and the training envs")
     g.add_argument("--total-timesteps", type=int_arg(1), default=1_000_000, help="env steps (all sub-envs)")
     g.add_argument("--num-envs", type=int_arg(1), default=16, help="sub-envs of the vector env")
-    g.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), help=f"slots per training episode ({_default('horizon')})")
-    g.add_argument("--n-steps", type=int_arg(1), help=f"rollout length per sub-env ({_default('n_steps')})")
+    g.add_argument("--horizon", type=int_arg(1, MAX_SLOTS),
+                   help=f"slots per training episode ({_default('horizon')})")
+    g.add_argument("--n-steps", type=int_arg(1),
+                   help=f"rollout length per sub-env ({_default('n_steps')})")
     g.add_argument("--batch-size", type=int_arg(1), help=f"minibatch size ({_default('batch_size')})")
     g.add_argument("--n-epochs", type=int_arg(1), help=_default("n_epochs"))
     g.add_argument("--learning-rate", type=float_arg(0.0, open_lo=True), help=_default("learning_rate"))
@@ -208,16 +213,17 @@ def main(argv=None) -> int:
     out.parent.mkdir(parents=True, exist_ok=True)
     t0, c0 = time.perf_counter(), time.process_time()
     prior = None
-    if args.imitate == "whittle":
+    if args.imitate != "none":
         from matbp_envs.integrations.agentwise import imitate
 
         fit = imitate(model.policy, network, normalization, venv.max_age, epochs=args.imitate_epochs,
-                      seed=args.seed)
+                      seed=args.seed, reference=args.imitate)
         prior = out.with_name(out.stem + "-prior.zip")
         model.save(prior)
         write_artifact(prior, "scheduling", network, env_config, normalization,
-                       training={"imitation": "whittle", **fit, "cpu_seconds": round(time.process_time() - c0, 2)})
-        print(f"prior: scores fitted to the Whittle index ({fit['states']} states; pairs of agents "
+                       training={"imitation": args.imitate, **fit,
+                                 "cpu_seconds": round(time.process_time() - c0, 2)})
+        print(f"prior: scores fitted to the {args.imitate} index ({fit['states']} states; pairs of agents "
               f"ordered alike: {100 * fit['pair_agreement']:.2f}%); saved {prior}", flush=True)
 
     # train (checkpoints with their sidecars; SB3 always finishes the rollout it started)
@@ -260,7 +266,8 @@ def main(argv=None) -> int:
         t1 = time.perf_counter()
         policies = [SB3Scheduler(model, net, meta, venv.max_age, name="ppo")]
         if prior is not None:
-            policies.append(SB3Scheduler(PPO.load(prior, device="cpu"), net, meta, venv.max_age, name="prior"))
+            prior_model = PPO.load(prior, device="cpu")
+            policies.append(SB3Scheduler(prior_model, net, meta, venv.max_age, name="prior"))
         bound, rows = evaluate_scheduling(net, [*policies, *args.eval_policies], seeds, args.eval_horizon,
                                           args.eval_burn_in, venv.max_age)
         print(f"evaluation at {net.describe()}: {len(seeds)} seeds x {args.eval_horizon} slots after "

@@ -43,7 +43,7 @@ from torch import nn
 
 from matbp_envs.model import Network, check_int, check_real
 
-__all__ = ["AgentwisePolicy", "PerAgentGaussian", "whittle_logits", "imitate",
+__all__ = ["AgentwisePolicy", "PerAgentGaussian", "IMITATED", "whittle_logits", "imitate",
            "critic_warmup_callback", "is_agentwise"]
 
 
@@ -94,10 +94,12 @@ class AgentwisePolicy(ActorCriticPolicy):
                  value_arch: list[int] | None = None, log_std_init: float = -3.0,
                  per_agent: bool = True, activation_fn: type[nn.Module] = nn.Tanh, **kwargs: Any):
         if not (isinstance(observation_space, spaces.Box) and len(observation_space.shape) == 2):
-            raise ValueError(f"observation_space must be a Box of shape (N, F), got {observation_space}")
+            raise ValueError(f"observation_space must be a Box of shape (N, F), "
+                             f"got {observation_space}")
         if not (isinstance(action_space, spaces.Box)
                 and action_space.shape == observation_space.shape[:1]):
-            raise ValueError(f"action_space must be a Box of shape ({observation_space.shape[0]},), "
+            raise ValueError(f"action_space must be a Box of shape "
+                             f"({observation_space.shape[0]},), "
                              f"got {action_space}")
         for key in ("net_arch", "use_sde", "share_features_extractor"):
             if kwargs.get(key):
@@ -115,8 +117,8 @@ class AgentwisePolicy(ActorCriticPolicy):
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.pop("net_arch", None)
-        data.update(embed_arch=self.embed_arch, score_arch=self.score_arch, value_arch=self.value_arch,
-                    per_agent=self.per_agent)
+        data.update(embed_arch=self.embed_arch, score_arch=self.score_arch,
+                    value_arch=self.value_arch, per_agent=self.per_agent)
         return data
 
     def _build(self, lr_schedule) -> None:
@@ -129,7 +131,8 @@ class AgentwisePolicy(ActorCriticPolicy):
         self.value_embed.append(act())
         self.value_head = _mlp([emb, *self.value_arch, 1], act)
         self.log_std = nn.Parameter(th.full((1,), float(self.log_std_init)))
-        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1),
+                                              **self.optimizer_kwargs)
 
     # -- the networks, for any N -----------------------------------------------------------------
 
@@ -227,32 +230,47 @@ def is_agentwise(model) -> bool:
 # -- imitation of a reference index ----------------------------------------------------------------
 
 
-def whittle_logits(network: Network, max_age: int, scale: float = 3.0) -> np.ndarray:
-    """Score logits (n_types, max_age + 1) that rank agents as the Whittle index does.
+IMITATED = ("whittle", "greedy-cost")
 
-    h = log(W / lambda) / scale, with lambda the relaxed problem's multiplier (the index at the
-    relaxed thresholds), so the agents at the boundary of the C sent sit near h = 0, where tanh
-    keeps them apart; clipped to [-4, 4].
+
+def whittle_logits(network: Network, max_age: int, scale: float = 3.0,
+                   reference: str = "whittle") -> np.ndarray:
+    """Score logits (n_types, max_age + 1) that rank agents as a reference index does.
+
+    ``reference="whittle"``: h = log(W / lambda) / scale, with lambda the relaxed problem's
+    multiplier (the index at the relaxed thresholds), so the agents at the boundary of the C sent
+    sit near h = 0, where tanh keeps them apart. ``"greedy-cost"``: h = log(c(tau) / c_0) / scale
+    with c_0 the median slot cost over the types at tau < 10 (the myopic index, a weaker start).
+    Clipped to [-4, 4].
     """
     from matbp_envs.policies.schedulers import Whittle
+    from matbp_envs.theory.aoi import cost
     from matbp_envs.theory.relaxed import relaxed_solution
 
     scale = check_real("scale", scale, 0.0, open_lo=True)
-    index = Whittle(network, max_age).index
-    lam = max(float(relaxed_solution(network).multiplier), 1e-12)
-    logit = np.log(np.maximum(index, 1e-12) / lam) / scale
-    return np.clip(logit, -4.0, 4.0).astype(np.float32)
+    if reference not in IMITATED:
+        raise ValueError(f"reference must be one of {IMITATED}, got {reference!r}")
+    if reference == "whittle":
+        index = Whittle(network, max_age).index
+        lam = max(float(relaxed_solution(network).multiplier), 1e-12)
+        logit = np.log(np.maximum(index, 1e-12) / lam)
+    else:
+        log_cost = np.log(np.stack([cost(t, np.arange(max_age + 1)) for t in network.types]))
+        logit = log_cost - np.median(log_cost[:, :10])
+    return np.clip(logit / scale, -4.0, 4.0).astype(np.float32)
 
 
 def imitate(policy: AgentwisePolicy, network: Network, normalization, max_age: int, *,
             runs: int = 16, slots: int = 600, epochs: int = 300, batch_size: int = 64,
-            learning_rate: float = 3e-3, noise: float = 0.05, seed: int = 0) -> dict[str, float]:
-    """Fit the policy's score logits to :func:`whittle_logits` on states of Whittle rollouts.
+            learning_rate: float = 3e-3, noise: float = 0.05, seed: int = 0,
+            reference: str = "whittle") -> dict[str, float]:
+    """Fit the policy's score logits to :func:`whittle_logits` of ``reference`` on states of
+    Whittle rollouts.
 
     The states come from ``runs`` runs of ``slots`` slots of the Whittle scheduler with Gaussian
     noise of std ``noise`` on its scores (so that the states near its path are seen too); every
-    row's fitted logit depends only on its own AoI and type. Returns the final loss and the fraction of
-    pairs of agents (in a state) that the fitted scores order as the Whittle logits do.
+    row's fitted logit depends only on its own AoI and type. Returns the final loss and the
+    fraction of pairs of agents (in a state) that the fitted scores order as the Whittle logits do.
     """
     from matbp_envs.core.observations import SchedulingObservation
     from matbp_envs.core.scheduling import SchedulingModel
@@ -261,7 +279,7 @@ def imitate(policy: AgentwisePolicy, network: Network, normalization, max_age: i
 
     runs, slots = check_int("runs", runs, 1), check_int("slots", slots, 1)
     epochs, batch_size = check_int("epochs", epochs, 1), check_int("batch_size", batch_size, 1)
-    logits = whittle_logits(network, max_age)
+    logits = whittle_logits(network, max_age, reference=reference)
     model = SchedulingModel(network, max_age=max_age)
     whittle = Whittle(network, max_age)
     rng = np.random.default_rng(seed)
@@ -278,7 +296,8 @@ def imitate(policy: AgentwisePolicy, network: Network, normalization, max_age: i
     obs = obs if normalization is None else normalization.observation(obs)
     y = logits.reshape(-1)[network.type_index * (max_age + 1) + ages]
     x_t, y_t = th.as_tensor(obs, device=policy.device), th.as_tensor(y, device=policy.device)
-    opt = th.optim.Adam([*policy.embed.parameters(), *policy.score_net.parameters()], lr=learning_rate)
+    opt = th.optim.Adam([*policy.embed.parameters(), *policy.score_net.parameters()],
+                        lr=learning_rate)
     gen = th.Generator().manual_seed(seed)
     loss = th.tensor(0.0)
     for _ in range(epochs):

@@ -115,17 +115,23 @@ def test_frozen_actor_keeps_the_scores_under_an_optimizer_step():
     assert all(p.requires_grad for p in policy.actor_parameters())
 
 
-def test_whittle_logits_order_agents_as_the_whittle_index():
+@pytest.mark.parametrize("reference", ["whittle", "greedy-cost"])
+def test_whittle_logits_order_agents_as_the_reference_index(reference):
     from matbp_envs.policies.schedulers import Whittle
+    from matbp_envs.theory.aoi import cost
 
-    index = Whittle(NET, 200).index
-    logits = whittle_logits(NET, 200)
+    index = (Whittle(NET, 200).index if reference == "whittle"
+             else np.stack([cost(t, np.arange(201)) for t in NET.types]))
+    logits = whittle_logits(NET, 200, reference=reference)
     inside = np.abs(logits) < 4.0  # the clip keeps the order only inside [-4, 4]
+    assert inside.sum() > 20
     a, b = index[inside], logits[inside]
     order = np.sign(a[:, None] - a[None, :])
     assert np.all(np.sign(b[:, None] - b[None, :])[order != 0] == order[order != 0])
     with pytest.raises(ValueError, match="scale"):
         whittle_logits(NET, 200, scale=0.0)
+    with pytest.raises(ValueError, match="reference must be one of"):
+        whittle_logits(NET, 200, reference="matbp")
 
 
 def test_imitation_sends_the_agents_whittle_sends():
