@@ -255,7 +255,8 @@ def whittle_logits(network: Network, max_age: int, scale: float = 3.0,
         lam = max(float(relaxed_solution(network).multiplier), 1e-12)
         logit = np.log(np.maximum(index, 1e-12) / lam)
     else:
-        log_cost = np.log(np.stack([cost(t, np.arange(max_age + 1)) for t in network.types]))
+        costs = np.stack([cost(t, np.arange(max_age + 1)) for t in network.types])
+        log_cost = np.log(np.maximum(costs, 1e-300))  # c(0) = 0: clipped below with the rest
         logit = log_cost - np.median(log_cost[:, :10])
     return np.clip(logit / scale, -4.0, 4.0).astype(np.float32)
 
