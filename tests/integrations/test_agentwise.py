@@ -220,3 +220,19 @@ def test_learned_scores_figure_of_an_imitated_policy(tmp_path):
     proc = subprocess.run([*run, str(flat), "--out", str(tmp_path / "f.png")], env=env, capture_output=True,
                           text=True, timeout=300)
     assert proc.returncode != 0 and "not an agent-wise policy" in proc.stderr
+
+
+def test_the_committed_model_loads_at_another_n_and_ranks_as_the_whittle_index():
+    from pathlib import Path
+
+    from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
+    from matbp_envs.policies.schedulers import Whittle
+
+    path = Path(__file__).resolve().parents[2] / "docs" / "models" / "agentwise_N100.zip"
+    net = make_network(n_agents=40, capacity_ratio=0.25)
+    sched = load_sb3_scheduler(path, net)
+    age = np.random.default_rng(7).integers(0, 12, size=(100, 40))
+    top = np.argsort(-sched.scores(age), axis=1)[:, :net.capacity]
+    ref = np.argsort(-Whittle(net, sched.max_age).scores(age, None), axis=1, kind="stable")[:, :net.capacity]
+    same = np.mean([len(set(x) & set(y)) / net.capacity for x, y in zip(top, ref)])
+    assert same > 0.95  # ties of equal Whittle index may go either way
