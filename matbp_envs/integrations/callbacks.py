@@ -18,13 +18,15 @@ __all__ = ["ArtifactCheckpoint", "CostProgress", "training_callbacks"]
 class CostProgress(BaseCallback):
     """The raw cost per agent-slot of the last rollout (the mean of the steps' ``info["cost"]``),
     logged as ``rollout/cost_per_agent_slot``, and a tqdm bar over ``total`` steps showing it (no
-    bar if ``progress`` is False)."""
+    bar if ``progress`` is False). ``history`` keeps (steps, cost) of every rollout: the training
+    curve."""
 
     def __init__(self, total: int, unit: str, progress: bool = True):
         super().__init__()
         self.total, self.unit, self.progress = total, unit, progress
         self.cost_sum, self.cost_n = 0.0, 0
         self.rollout_cost = float("nan")
+        self.history: list[tuple[int, float]] = []
         self.bar = None
 
     def _on_training_start(self) -> None:
@@ -47,6 +49,7 @@ class CostProgress(BaseCallback):
     def _on_rollout_end(self) -> None:
         if self.cost_n:
             self.rollout_cost = self.cost_sum / self.cost_n
+            self.history.append((int(self.num_timesteps), float(self.rollout_cost)))
             self.logger.record("rollout/cost_per_agent_slot", self.rollout_cost)
             self.cost_sum, self.cost_n = 0.0, 0
             if self.bar is not None:
