@@ -59,13 +59,20 @@ SCHEDULING_ALPHA, SCHEDULING_P = 0.25, 0.2
 CONSENSUS_N, CONSENSUS_ALPHA, CONSENSUS_P = 100, 0.45, 0.2
 REFERENCE_SCHEDULERS = ("matbp", "matbp-wc", "whittle", "greedy-age", "greedy-cost", "random")
 # (full, quick) defaults of the budget flags
-DEFAULTS = {"seeds": (10, 3), "scheduling_timesteps": (1_000_000, 2048), "consensus_timesteps": (6_000_000, 51_200),
-            "scheduling_horizon": (2000, 300), "scheduling_burn_in": (200, 50), "consensus_horizon": (500, 100)}
+DEFAULTS = {
+    "seeds": (10, 3),
+    "scheduling_timesteps": (1_000_000, 2048),
+    "consensus_timesteps": (6_000_000, 51_200),
+    "scheduling_horizon": (2000, 300),
+    "scheduling_burn_in": (200, 50),
+    "consensus_horizon": (500, 100),
+}
 
 
 def parse_args(argv=None) -> argparse.Namespace:
-    p = Parser(prog="compare.py", description=__doc__.split("\n\n")[0],
-               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = Parser(
+        prog="compare.py", description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
+    )
     p.add_argument("--out", default="out/compare", help="output directory (results.csv/.md/.png, models/)")
     p.add_argument("--load", metavar="DIR", help="load the RL agents from DIR/models instead of training")
     p.add_argument("--plot-only", action="store_true", help="redraw OUT/results.png from OUT/results.csv")
@@ -73,19 +80,31 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--seeds", type=int_arg(2, MAX_SEEDS), help="evaluation runs per policy (default 10; quick 3)")
     p.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0, help="training seed")
     p.add_argument("--eval-seed", type=seed_arg(), default=20_000, help="first evaluation seed")
-    p.add_argument("--scheduling-timesteps", type=int_arg(1),
-                   help="PPO env steps per scheduling network (default 1000000; quick 2048)")
-    p.add_argument("--consensus-timesteps", type=int_arg(1),
-                   help="PPO agent-steps on the consensus game (default 6000000; quick 51200)")
-    p.add_argument("--scheduling-horizon", type=int_arg(1, MAX_SLOTS),
-                   help="evaluation slots per run after the burn-in (default 2000; quick 300)")
+    p.add_argument(
+        "--scheduling-timesteps",
+        type=int_arg(1),
+        help="PPO env steps per scheduling network (default 1000000; quick 2048)",
+    )
+    p.add_argument(
+        "--consensus-timesteps",
+        type=int_arg(1),
+        help="PPO agent-steps on the consensus game (default 6000000; quick 51200)",
+    )
+    p.add_argument(
+        "--scheduling-horizon",
+        type=int_arg(1, MAX_SLOTS),
+        help="evaluation slots per run after the burn-in (default 2000; quick 300)",
+    )
     p.add_argument("--scheduling-burn-in", type=int_arg(0, MAX_SLOTS), help="(default 200; quick 50)")
-    p.add_argument("--consensus-horizon", type=int_arg(1, MAX_SLOTS),
-                   help="evaluation slots per run (default 500; quick 100)")
-    p.add_argument("--scheduling-args", default="",
-                   help="extra flags for train/scheduling_ppo.py (one string, shell syntax)")
-    p.add_argument("--consensus-args", default="",
-                   help="extra flags for train/consensus_ppo.py (one string, shell syntax)")
+    p.add_argument(
+        "--consensus-horizon", type=int_arg(1, MAX_SLOTS), help="evaluation slots per run (default 500; quick 100)"
+    )
+    p.add_argument(
+        "--scheduling-args", default="", help="extra flags for train/scheduling_ppo.py (one string, shell syntax)"
+    )
+    p.add_argument(
+        "--consensus-args", default="", help="extra flags for train/consensus_ppo.py (one string, shell syntax)"
+    )
     p.add_argument("--skip-scheduling", action="store_true", help="only the consensus row")
     p.add_argument("--skip-consensus", action="store_true", help="only the scheduling rows")
     p.add_argument("--no-plot", action="store_true", help="no PNG (matplotlib not needed)")
@@ -193,53 +212,103 @@ def compare(args, argv, store) -> int:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", UserWarning)  # AssumptionWarning of the MFE (documented)
         for n in () if args.skip_scheduling else SCHEDULING_NS:
-            flags = ["--n-agents", str(n), "--capacity-ratio", str(SCHEDULING_ALPHA), "--erasure", str(SCHEDULING_P),
-                     "--total-timesteps", str(args.scheduling_timesteps),
-                     "--eval-seeds", "1", "--eval-horizon", "100", "--eval-burn-in", "0", "--eval-policies", ""]
+            flags = [
+                "--n-agents",
+                str(n),
+                "--capacity-ratio",
+                str(SCHEDULING_ALPHA),
+                "--erasure",
+                str(SCHEDULING_P),
+                "--total-timesteps",
+                str(args.scheduling_timesteps),
+                "--eval-seeds",
+                "1",
+                "--eval-horizon",
+                "100",
+                "--eval-burn-in",
+                "0",
+                "--eval-policies",
+                "",
+            ]
             if args.quick:
                 flags += ["--num-envs", "4", "--n-steps", "128", "--batch-size", "256", "--n-epochs", "4"]
-            model = trained_model(args, f"scheduling_N{n}", "scheduling_ppo.py",
-                                  flags + shlex.split(args.scheduling_args), out)
+            model = trained_model(
+                args, f"scheduling_N{n}", "scheduling_ppo.py", flags + shlex.split(args.scheduling_args), out
+            )
             net = make_network(n_agents=n, capacity_ratio=SCHEDULING_ALPHA, erasure_prob=SCHEDULING_P)
             ppo = load_sb3_scheduler(model, net)
             ppo.name = "ppo"
             ppo.store_key = policy_key(f"sb3:{model}")
             t1 = time.perf_counter()
-            rows += scheduling_rows(net, SCHEDULING_ALPHA, [ppo, *REFERENCE_SCHEDULERS], seeds,
-                                    args.scheduling_horizon, args.scheduling_burn_in,
-                                    training={"ppo": read_artifact(model, "scheduling").get("training", {})},
-                                    store=store)
-            print(f"scheduling N = {n}: evaluated {len(REFERENCE_SCHEDULERS) + 1} policies on {len(seeds)} "
-                  f"seeds in {time.perf_counter() - t1:.1f} s; LB = {rows[-1]['mean_cost']:.5g}", flush=True)
+            rows += scheduling_rows(
+                net,
+                SCHEDULING_ALPHA,
+                [ppo, *REFERENCE_SCHEDULERS],
+                seeds,
+                args.scheduling_horizon,
+                args.scheduling_burn_in,
+                training={"ppo": read_artifact(model, "scheduling").get("training", {})},
+                store=store,
+            )
+            print(
+                f"scheduling N = {n}: evaluated {len(REFERENCE_SCHEDULERS) + 1} policies on {len(seeds)} "
+                f"seeds in {time.perf_counter() - t1:.1f} s; LB = {rows[-1]['mean_cost']:.5g}",
+                flush=True,
+            )
         if not args.skip_consensus:
-            flags = ["--n-agents", str(CONSENSUS_N), "--capacity-ratio", str(CONSENSUS_ALPHA),
-                     "--erasure", str(CONSENSUS_P), "--total-timesteps", str(args.consensus_timesteps),
-                     "--eval-seeds", "0"]
+            flags = [
+                "--n-agents",
+                str(CONSENSUS_N),
+                "--capacity-ratio",
+                str(CONSENSUS_ALPHA),
+                "--erasure",
+                str(CONSENSUS_P),
+                "--total-timesteps",
+                str(args.consensus_timesteps),
+                "--eval-seeds",
+                "0",
+            ]
             if args.quick:
                 flags += ["--num-envs", "2", "--n-steps", "32", "--horizon", "50"]
-            model = trained_model(args, f"consensus_N{CONSENSUS_N}", "consensus_ppo.py",
-                                  flags + shlex.split(args.consensus_args), out)
+            model = trained_model(
+                args, f"consensus_N{CONSENSUS_N}", "consensus_ppo.py", flags + shlex.split(args.consensus_args), out
+            )
             net = make_network(n_agents=CONSENSUS_N, capacity_ratio=CONSENSUS_ALPHA, erasure_prob=CONSENSUS_P)
             ppo = load_sb3_controller(model, net, args.consensus_horizon)
             ppo.name = "ppo"
             ppo.store_key = policy_key(f"sb3:{model}")
             t1 = time.perf_counter()
-            rows += consensus_rows(net, CONSENSUS_ALPHA, ppo, "matbp", seeds, args.consensus_horizon,
-                                   training={"ppo": read_artifact(model, "consensus").get("training", {})},
-                                   store=store)
-            print(f"consensus N = {CONSENSUS_N}: evaluated 3 controllers on {len(seeds)} seeds in "
-                  f"{time.perf_counter() - t1:.1f} s", flush=True)
+            rows += consensus_rows(
+                net,
+                CONSENSUS_ALPHA,
+                ppo,
+                "matbp",
+                seeds,
+                args.consensus_horizon,
+                training={"ppo": read_artifact(model, "consensus").get("training", {})},
+                store=store,
+            )
+            print(
+                f"consensus N = {CONSENSUS_N}: evaluated 3 controllers on {len(seeds)} seeds in "
+                f"{time.perf_counter() - t1:.1f} s",
+                flush=True,
+            )
 
     write_csv(rows, out / "results.csv")
-    command = "python baselines/compare.py " + " ".join(shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv))
+    command = "python baselines/compare.py " + " ".join(
+        shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)
+    )
     md = markdown(rows, "quick" if args.quick else "full", command.strip(), loaded_from=args.load)
     atomic_write(out / "results.md", md)
     if not args.no_plot:
         plot(rows, out / "results.png")
     print()
     print(md)
-    print(f"wrote {out / 'results.csv'}, {out / 'results.md'}" + ("" if args.no_plot else f", {out / 'results.png'}")
-          + f" in {time.perf_counter() - t0:.0f} s")
+    print(
+        f"wrote {out / 'results.csv'}, {out / 'results.md'}"
+        + ("" if args.no_plot else f", {out / 'results.png'}")
+        + f" in {time.perf_counter() - t0:.0f} s"
+    )
     return 0
 
 

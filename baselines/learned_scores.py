@@ -21,8 +21,11 @@ from matbp_envs.cli.args import Parser, int_arg, require_modules
 
 
 def parse_args(argv=None):
-    p = Parser(prog="learned_scores.py", description=__doc__.split("\n\n")[0],
-               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = Parser(
+        prog="learned_scores.py",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     p.add_argument("model", help="an agent-wise scheduling model (PATH.zip with PATH.json)")
     p.add_argument("--out", default="docs/figures/learned_scores.png", help="the PNG")
     p.add_argument("--max-age", type=int_arg(1), default=25, help="largest AoI drawn")
@@ -70,7 +73,7 @@ def main(argv=None) -> int:
     from stable_baselines3 import PPO
 
     from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
-    from matbp_envs.integrations.agentwise import whittle_logits, is_agentwise
+    from matbp_envs.integrations.agentwise import is_agentwise, whittle_logits
     from matbp_envs.integrations.artifacts import model_path, network_from_dict, read_artifact
 
     meta = read_artifact(args.model, "scheduling")
@@ -101,8 +104,9 @@ def main(argv=None) -> int:
         if not c:
             ax.text(0.5, 0.5, "no training curve in the sidecar", ha="center", transform=ax.transAxes)
             return
-        ax.plot(np.asarray(c["steps"]) / 1e3, np.asarray(c["rollout_cost"]) / yardstick, lw=1,
-                label="rollout (stochastic)")
+        ax.plot(
+            np.asarray(c["steps"]) / 1e3, np.asarray(c["rollout_cost"]) / yardstick, lw=1, label="rollout (stochastic)"
+        )
         warmup = meta["training"].get("args", {}).get("critic_warmup") or 0
         if warmup:
             ax.axvspan(0, warmup / 1e3, color="0.9", zorder=0, label="actor frozen")
@@ -113,8 +117,11 @@ def main(argv=None) -> int:
         ax.legend(fontsize=7)
 
     ev = meta.get("evaluation", {})
-    refs = [(r["policy"], 1 + r["gap_to_bound"] / 100) for r in ev.get("results", [])
-            if r["policy"] not in ("ppo",) and abs(r["gap_to_bound"]) < 50]
+    refs = [
+        (r["policy"], 1 + r["gap_to_bound"] / 100)
+        for r in ev.get("results", [])
+        if r["policy"] not in ("ppo",) and abs(r["gap_to_bound"]) < 50
+    ]
     curve(axes[1], meta, ev.get("lower_bound", 1.0), refs, "scheduling training", "env steps")
     axes[1].set_ylabel("cost / LB")
     if args.consensus:
@@ -123,8 +130,11 @@ def main(argv=None) -> int:
         mfe = next((r["mean_cost"] for r in rows if r.get("controller") == "mfe"), None)
         if mfe is None:
             raise SystemExit("learned_scores.py: error: the consensus sidecar has no MFE evaluation")
-        crefs = [(r["controller"], r["mean_cost"] / mfe) for r in rows
-                 if r.get("controller") not in ("ppo",) and r["mean_cost"] / mfe < 5]
+        crefs = [
+            (r["controller"], r["mean_cost"] / mfe)
+            for r in rows
+            if r.get("controller") not in ("ppo",) and r["mean_cost"] / mfe < 5
+        ]
         curve(axes[2], cmeta, mfe, crefs, "consensus training", "agent-steps")
         axes[2].set_ylabel("cost / MFE controller's cost")
     fig.tight_layout()

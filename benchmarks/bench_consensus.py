@@ -23,14 +23,13 @@ import time
 import warnings
 
 import numpy as np
+import yardstick
 
 from matbp_envs.core.consensus import ConsensusModel
 from matbp_envs.envs import consensus_v0
 from matbp_envs.model import make_network
 from matbp_envs.policies.controllers import make_controller
 from matbp_envs.policies.schedulers import SCHEDULERS, make_scheduler
-
-import yardstick
 
 
 def paper_network(n_agents=900):
@@ -91,9 +90,13 @@ def bench_core(scheduler="matbp", runs=100, n_agents=900, slots=200, repeats=2):
             t_scores += t1 - t0
             t_ctl += t3 - t2
         total = time.perf_counter() - t_start
-        row = {"rate": runs * n_agents * slots / total, "slot_ms": 1e3 * total / slots,
-               "scores_ms": 1e3 * t_scores / slots, "sched_step_ms": 1e3 * spent[0] / slots,
-               "control_ms": 1e3 * t_ctl / slots}
+        row = {
+            "rate": runs * n_agents * slots / total,
+            "slot_ms": 1e3 * total / slots,
+            "scores_ms": 1e3 * t_scores / slots,
+            "sched_step_ms": 1e3 * spent[0] / slots,
+            "control_ms": 1e3 * t_ctl / slots,
+        }
         row["core_ms"] = row["slot_ms"] - row["scores_ms"] - row["sched_step_ms"] - row["control_ms"]
         if best is None or row["rate"] > best["rate"]:
             best = row
@@ -124,19 +127,27 @@ def main(argv=None):
     yardstick.row("median step (dicts included)", 1e3 * step, 1e3 * one_run, ".3f")
 
     stick = best_yardstick(args.runs, args.slots, 2)
-    yardstick.header(f"core, R = {args.runs}, N = 900, {args.slots} slots, MFE controller, M agent-slots/s "
-                     "(best of 2); yardstick: MATB-P + MFE in the numpy loop", "scheduler")
+    yardstick.header(
+        f"core, R = {args.runs}, N = 900, {args.slots} slots, MFE controller, M agent-slots/s "
+        "(best of 2); yardstick: MATB-P + MFE in the numpy loop",
+        "scheduler",
+    )
     names = sorted(SCHEDULERS) if args.all_schedulers else ["matbp"]
     rows = {}
     for sched in names:
         rows[sched] = r = bench_core(sched, runs=args.runs, slots=args.slots)
         yardstick.row(sched, 1e-6 * r["rate"], 1e-6 * stick)
     if args.split:
-        print(f"\none slot, ms\n  {'scheduler':<12} {'slot':>6} {'scores':>7} {'sched.step':>10} {'control':>8} "
-              f"{'core rest':>9}")
+        print(
+            f"\none slot, ms\n  {'scheduler':<12} {'slot':>6} {'scores':>7} {'sched.step':>10} {'control':>8} "
+            f"{'core rest':>9}"
+        )
         for sched, r in rows.items():
-            print(f"  {sched:<12} {r['slot_ms']:>6.2f} {r['scores_ms']:>7.2f} {r['sched_step_ms']:>10.2f} "
-                  f"{r['control_ms']:>8.2f} {r['core_ms']:>9.2f}")
+            print(
+                f"  {sched:<12} {r['slot_ms']:>6.2f} {r['scores_ms']:>7.2f} {r['sched_step_ms']:>10.2f} "
+                f"{r['control_ms']:>8.2f} {r['core_ms']:>9.2f}"
+            )
+
 
 if __name__ == "__main__":
     main()

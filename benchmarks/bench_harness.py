@@ -21,6 +21,7 @@ import time
 import warnings
 
 import numpy as np
+import yardstick
 
 from matbp_envs.evaluation.harness import simulate_consensus, simulate_scheduling
 from matbp_envs.model import make_network
@@ -28,8 +29,6 @@ from matbp_envs.policies.schedulers import SCHEDULERS
 from matbp_envs.theory.aoi import cost
 from matbp_envs.theory.mfe import AssumptionWarning
 from matbp_envs.theory.relaxed import relaxed_solution
-
-import yardstick
 
 
 def best_rate(fn, agent_slots: int, repeats: int) -> float:
@@ -85,13 +84,18 @@ def main(argv=None) -> None:
     seeds = list(range(args.runs))
     work = args.runs * args.n_agents * args.slots
     names = list(SCHEDULERS) if args.all_schedulers else ["matbp", "whittle"]
-    print(f"numpy {np.__version__}, {os.cpu_count()} cores (one used); R = {args.runs} runs x "
-          f"N = {args.n_agents} agents x {args.slots} slots, alpha = 0.45, p = 0.2; best of {args.repeats}")
+    print(
+        f"numpy {np.__version__}, {os.cpu_count()} cores (one used); R = {args.runs} runs x "
+        f"N = {args.n_agents} agents x {args.slots} slots, alpha = 0.45, p = 0.2; best of {args.repeats}"
+    )
 
     M = 1e-6
-    titles = {False: "scheduling problem, M agent-slots/s; yardstick: MATB-P in the numpy loop",
-              True: "consensus game, MFE controller, M agent-slots/s; yardstick: MATB-P + MFE in the numpy loop"}
+    titles = {
+        False: "scheduling problem, M agent-slots/s; yardstick: MATB-P in the numpy loop",
+        True: "consensus game, MFE controller, M agent-slots/s; yardstick: MATB-P + MFE in the numpy loop",
+    }
     for game, title in titles.items():
+
         def core(name, game=game):
             if game:
                 return simulate_consensus(net, name, "mfe", seeds, args.slots)
@@ -110,9 +114,13 @@ def main(argv=None) -> None:
         yardstick.header("MATB-P, N = 100, M agent-slots/s; yardstick: a per-agent Python loop, one run")
         one = best_rate(lambda: simulate_scheduling(small, "matbp", [0], slots), small.n_agents * slots, args.repeats)
         yardstick.row("core, one run", M * one, loop, ".2f")
-        batched = best_rate(lambda: simulate_scheduling(small, "matbp", list(range(100)), slots // 10),
-                            100 * small.n_agents * (slots // 10), args.repeats)
+        batched = best_rate(
+            lambda: simulate_scheduling(small, "matbp", list(range(100)), slots // 10),
+            100 * small.n_agents * (slots // 10),
+            args.repeats,
+        )
         yardstick.row("core, 100 runs batched", M * batched, loop, ".2f")
+
 
 if __name__ == "__main__":
     main()

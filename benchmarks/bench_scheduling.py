@@ -26,12 +26,11 @@ import time
 
 import gymnasium as gym
 import numpy as np
+import yardstick
 
 import matbp_envs  # noqa: F401  (registers matbp/Scheduling-v0)
 from matbp_envs import make_network, make_scheduler, relaxed_solution
 from matbp_envs.model import paper_types
-
-import yardstick
 
 
 def constant_action(n: int, capacity: int, over: bool) -> np.ndarray:
@@ -72,7 +71,7 @@ def time_cartpole(steps: int, repeats: int) -> float:
 
 
 def time_env(n: int, steps: int, repeats: int, over: bool) -> float:
-    env = gym.make("matbp/Scheduling-v0", n_agents=n, capacity_ratio=0.25, horizon=10 ** 9)
+    env = gym.make("matbp/Scheduling-v0", n_agents=n, capacity_ratio=0.25, horizon=10**9)
     action = constant_action(n, env.unwrapped.network.capacity, over)
     env.reset(seed=0)
 
@@ -85,7 +84,7 @@ def time_env(n: int, steps: int, repeats: int, over: bool) -> float:
 
 
 def time_env_with_matbp(n: int, steps: int, repeats: int) -> float:
-    env = gym.make("matbp/Scheduling-v0", n_agents=n, capacity_ratio=0.25, horizon=10 ** 9)
+    env = gym.make("matbp/Scheduling-v0", n_agents=n, capacity_ratio=0.25, horizon=10**9)
     sched = make_scheduler("matbp", env.unwrapped.network, env.unwrapped.max_age)
     rng = np.random.default_rng(1)
     obs = [env.reset(seed=0)[0]]
@@ -115,13 +114,15 @@ def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=10_000, help="steps per timed repetition")
     parser.add_argument("--repeats", type=int, default=3, help="repetitions (the best is printed)")
-    parser.add_argument("--solve-agents", type=int, default=10 ** 6, help="N of the relaxed solution")
+    parser.add_argument("--solve-agents", type=int, default=10**6, help="N of the relaxed solution")
     args = parser.parse_args(argv)
     if min(args.steps, args.repeats) < 1 or args.solve_agents < 4:
         parser.error("--steps and --repeats must be >= 1, --solve-agents >= 4")
 
-    print(f"python {platform.python_version()}, numpy {np.__version__}, gymnasium {gym.__version__}, "
-          f"{platform.machine()}; best of {args.repeats} x {args.steps} steps")
+    print(
+        f"python {platform.python_version()}, numpy {np.__version__}, gymnasium {gym.__version__}, "
+        f"{platform.machine()}; best of {args.repeats} x {args.steps} steps"
+    )
     cartpole = time_cartpole(args.steps, args.repeats)
     yardstick.header("single env through gym.make, C = N/4, steps/s; yardstick: CartPole-v1 through gym.make")
     for n in (100, 1000):
@@ -135,9 +136,12 @@ def main(argv=None) -> None:
     t, lb = time_relaxed(n, args.repeats)
     net = make_network(n, capacity_ratio=0.25)
     slot = min(n / yardstick.simulate(net, 1, 3, seed=s)[0] for s in range(args.repeats))
-    yardstick.header("relaxed solution, 3 paper types, C = N/4, p = 0.2, ms; yardstick: one MATB-P slot of "
-                     "the same N agents in the numpy loop")
+    yardstick.header(
+        "relaxed solution, 3 paper types, C = N/4, p = 0.2, ms; yardstick: one MATB-P slot of "
+        "the same N agents in the numpy loop"
+    )
     yardstick.row(f"N = {n:,} (LB = {lb:.6f})", 1e3 * t, 1e3 * slot, ".2f")
+
 
 if __name__ == "__main__":
     main()

@@ -57,7 +57,7 @@ def record(model, controller, seeds, horizon):
 
 def summary(label: str, values: np.ndarray) -> str:
     q = np.percentile(values, QUANTILES)
-    return (f"  {label:<9} " + " ".join(f"{v:>10.4g}" for v in q) + f" {values.max():>10.4g}")
+    return f"  {label:<9} " + " ".join(f"{v:>10.4g}" for v in q) + f" {values.max():>10.4g}"
 
 
 def main(argv=None) -> None:
@@ -75,21 +75,21 @@ def main(argv=None) -> None:
         ap.error(f"--clip bounds must be > 0, got {args.clip}")
     warnings.filterwarnings("ignore", message="The contraction condition")  # expected on the paper preset
 
-    net = make_network(args.n_agents, capacity_ratio=args.capacity_ratio, erasure_prob=args.erasure,
-                       preset="paper")
+    net = make_network(args.n_agents, capacity_ratio=args.capacity_ratio, erasure_prob=args.erasure, preset="paper")
     model = ConsensusModel(net, make_scheduler("matbp", net))
     ctl = make_controller("mfe", net, args.horizon)
     seeds = list(range(args.runs))
     u, z, cost, x_max = record(model, ctl, seeds, args.horizon)
-    print(f"MATB-P + MFE, paper preset, N = {net.n_agents}, C = {net.capacity}, p = {net.erasure_prob}, "
-          f"T = {args.horizon}, {args.runs} runs ({u.size:,} agent-slots)")
+    print(
+        f"MATB-P + MFE, paper preset, N = {net.n_agents}, C = {net.capacity}, p = {net.erasure_prob}, "
+        f"T = {args.horizon}, {args.runs} runs ({u.size:,} agent-slots)"
+    )
     for name, values in (("|U|", u), ("|Z|", z), ("slot cost", cost)):
         print(f"\n{name}\n  {'type':<9} " + " ".join(f"{f'p{q:g}':>10}" for q in QUANTILES) + f" {'max':>10}")
         print(summary("all", values))
         for t, sl in zip(net.types, model.type_slices):
             print(summary(t.label, values[..., sl]))
-    print(f"\nshare of |U| above the env's u_max = {U_MAX:g}: {np.mean(u > U_MAX):.3g}; "
-          f"largest |X|: {x_max:.4g}")
+    print(f"\nshare of |U| above the env's u_max = {U_MAX:g}: {np.mean(u > U_MAX):.3g}; largest |X|: {x_max:.4g}")
 
     if args.clip:
         base = model.rollout(ctl, args.horizon, seeds).mean_cost.mean()

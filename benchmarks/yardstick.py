@@ -55,7 +55,7 @@ def simulate(network, runs: int, slots: int, game: bool = False, seed: int = 0) 
         request = (age > kappa) | ((age == kappa) & (rng.random((R, N)) < eta))
         key = np.where(request, age + rng.random((R, N)), -1.0)
         sent = np.zeros((R, N), dtype=bool)
-        sent[rows, np.argpartition(key, N - C, axis=1)[:, N - C:]] = True
+        sent[rows, np.argpartition(key, N - C, axis=1)[:, N - C :]] = True
         delivered = sent & request & (rng.random((R, N)) >= p)
         age = np.where(delivered, 0, np.minimum(age + 1, max_age))
         if game:
@@ -63,7 +63,7 @@ def simulate(network, runs: int, slots: int, game: bool = False, seed: int = 0) 
                 z = a * z + b * u
             z = np.where(delivered, x, z)
             u = -k1 * z - off[k]
-            total += (q * (x - x.mean(axis=1, keepdims=True)) ** 2 + r * u ** 2).sum()
+            total += (q * (x - x.mean(axis=1, keepdims=True)) ** 2 + r * u**2).sum()
             x = a * x + b * u + sd * rng.normal(size=(R, N))
     elapsed = time.perf_counter() - start
     return R * N * slots / elapsed, total / (R * N * slots)

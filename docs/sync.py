@@ -28,8 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))  # this clone's package, not an installed copy
 
 # The body runs from the line after the begin marker to the end marker's line (empty when new).
-BLOCK = re.compile(r"^(<!-- begin docstring (?P<name>[\w.]+:[\w.]*) -->\n)(?P<body>.*?)^(<!-- end docstring -->)$",
-                   re.DOTALL | re.MULTILINE)
+BLOCK = re.compile(
+    r"^(<!-- begin docstring (?P<name>[\w.]+:[\w.]*) -->\n)(?P<body>.*?)^(<!-- end docstring -->)$",
+    re.DOTALL | re.MULTILINE,
+)
 
 
 def docstring(name: str) -> str:

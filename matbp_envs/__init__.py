@@ -13,11 +13,15 @@ import importlib
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "AgentType": "matbp_envs.model", "Network": "matbp_envs.model", "make_network": "matbp_envs.model",
+    "AgentType": "matbp_envs.model",
+    "Network": "matbp_envs.model",
+    "make_network": "matbp_envs.model",
     "paper_types": "matbp_envs.model",
-    "RelaxedSolution": "matbp_envs.theory.relaxed", "relaxed_solution": "matbp_envs.theory.relaxed",
+    "RelaxedSolution": "matbp_envs.theory.relaxed",
+    "relaxed_solution": "matbp_envs.theory.relaxed",
     "whittle_index": "matbp_envs.theory.whittle",
-    "SCHEDULERS": "matbp_envs.policies.schedulers", "make_scheduler": "matbp_envs.policies.schedulers",
+    "SCHEDULERS": "matbp_envs.policies.schedulers",
+    "make_scheduler": "matbp_envs.policies.schedulers",
 }
 
 __all__ = [*_EXPORTS, "__version__"]
@@ -39,9 +43,11 @@ def _register() -> None:
     import gymnasium
 
     if "matbp/Scheduling-v0" not in gymnasium.registry:
-        gymnasium.register(id="matbp/Scheduling-v0",
-                           entry_point="matbp_envs.envs.scheduling_v0:SchedulingEnv",
-                           vector_entry_point="matbp_envs.envs.scheduling_vector:SchedulingVectorEnv")
+        gymnasium.register(
+            id="matbp/Scheduling-v0",
+            entry_point="matbp_envs.envs.scheduling_v0:SchedulingEnv",
+            vector_entry_point="matbp_envs.envs.scheduling_vector:SchedulingVectorEnv",
+        )
 
 
 _register()

@@ -32,10 +32,10 @@ def run_script():
     checkout's package: ``run_script("train/scheduling_ppo.py", "--help")`` -> CompletedProcess."""
 
     def run(*argv, timeout: float = 900):
-        env = {**os.environ,
-               "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
-        return subprocess.run([sys.executable, *argv], cwd=ROOT, env=env, capture_output=True, text=True,
-                              timeout=timeout)
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+        return subprocess.run(
+            [sys.executable, *argv], cwd=ROOT, env=env, capture_output=True, text=True, timeout=timeout
+        )
 
     return run
 

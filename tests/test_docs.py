@@ -28,8 +28,10 @@ ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 PAGE_IDS = [str(p.relative_to(ROOT)) for p in PAGES]
 FENCE = re.compile(r"^```\s*(\S*)")  # the language is the first word of the info string
-DOCSTRING = re.compile(r"^<!-- begin docstring (?P<name>[\w.]+:[\w.]*) -->\n(?P<body>.*?)^<!-- end docstring -->$",
-                       re.DOTALL | re.MULTILINE)
+DOCSTRING = re.compile(
+    r"^<!-- begin docstring (?P<name>[\w.]+:[\w.]*) -->\n(?P<body>.*?)^<!-- end docstring -->$",
+    re.DOTALL | re.MULTILINE,
+)
 LINK = re.compile(r"\]\(([^)\s]+)\)")
 
 
@@ -101,14 +103,12 @@ def _docstring(name: str) -> str:
 
 def test_env_pages_include_the_env_docstrings():
     included = {m["name"] for p in PAGES for m in DOCSTRING.finditer(p.read_text())}
-    assert {"matbp_envs.envs.scheduling_v0:SchedulingEnv",
-            "matbp_envs.envs.consensus_v0:ConsensusEnv"} <= included
+    assert {"matbp_envs.envs.scheduling_v0:SchedulingEnv", "matbp_envs.envs.consensus_v0:ConsensusEnv"} <= included
 
 
 @pytest.mark.parametrize("page", PAGES, ids=PAGE_IDS)
 def test_docstring_blocks_are_current(page):
-    stale = [m["name"] for m in DOCSTRING.finditer(page.read_text())
-             if m["body"] != _docstring(m["name"]) + "\n"]
+    stale = [m["name"] for m in DOCSTRING.finditer(page.read_text()) if m["body"] != _docstring(m["name"]) + "\n"]
     assert not stale, f"{page.relative_to(ROOT)}: stale docstring blocks {stale}; run python docs/sync.py"
 
 
@@ -186,8 +186,10 @@ def committed_rows(path: str) -> list[dict]:
         return list(csv.DictReader(f))
 
 
-@pytest.mark.parametrize("header, figure, column", [("alpha (p = 0.2)", "fig2-capacity", "alpha"),
-                                                    ("p (alpha = 0.45)", "fig2-erasure", "erasure")])
+@pytest.mark.parametrize(
+    "header, figure, column",
+    [("alpha (p = 0.2)", "fig2-capacity", "alpha"), ("p (alpha = 0.45)", "fig2-erasure", "erasure")],
+)
 def test_fig2_medians_are_those_of_the_committed_csv(header, figure, column):
     table = markdown_table((ROOT / "docs" / "results.md").read_text(), f"{header} |")
     rows = committed_rows(f"docs/figures/{figure}.csv")
@@ -204,14 +206,22 @@ def test_rl_tables_are_those_of_the_committed_baselines():
 
     def row(problem, policy, n_agents):
         # the consensus problem is labelled with its scheduler, e.g. "consensus (MATB-P)"
-        return next(r for r in rows if r["problem"].split(" ")[0] == problem
-                    and (r["policy"], r["n_agents"]) == (policy, n_agents))
+        return next(
+            r
+            for r in rows
+            if r["problem"].split(" ")[0] == problem and (r["policy"], r["n_agents"]) == (policy, n_agents)
+        )
 
     results = (ROOT / "docs" / "results.md").read_text()
     scheduling = markdown_table(results, "policy | N = 10 (C = 3) | N = 50 (C = 13) |")
-    labels = {"ppo": next(k for k in scheduling if k.startswith("PPO")), "whittle": "`whittle`",
-              "greedy-cost": "`greedy-cost`", "matbp-wc": "`matbp-wc`", "greedy-age": "`greedy-age`",
-              "matbp": "`matbp`"}
+    labels = {
+        "ppo": next(k for k in scheduling if k.startswith("PPO")),
+        "whittle": "`whittle`",
+        "greedy-cost": "`greedy-cost`",
+        "matbp-wc": "`matbp-wc`",
+        "greedy-age": "`greedy-age`",
+        "matbp": "`matbp`",
+    }
     for policy, label in labels.items():
         for column, n_agents in enumerate(("10", "50")):
             r = row("scheduling", policy, n_agents)
@@ -225,8 +235,10 @@ def test_rl_tables_are_those_of_the_committed_baselines():
         consensus = markdown_table((ROOT / page).read_text(), "controller | mean cost | gap to MFE |")
         ppo_label = next(k for k in consensus if k.startswith("PPO"))
         assert consensus[mfe_label][0] == f"{float(mfe['mean_cost']):.2f} +- {float(mfe['ci95']):.2f}", page
-        assert consensus[ppo_label][:2] == [f"{float(ppo['mean_cost']):.2f} +- {float(ppo['ci95']):.2f}",
-                                            f"+{float(ppo['gap_to_mfe']):.1f}%"], page
+        assert consensus[ppo_label][:2] == [
+            f"{float(ppo['mean_cost']):.2f} +- {float(ppo['ci95']):.2f}",
+            f"+{float(ppo['gap_to_mfe']):.1f}%",
+        ], page
 
 
 def _help_flags(command: str) -> set[str]:
@@ -258,9 +270,15 @@ def test_agentwise_table_is_that_of_the_committed_runs():
     rows = committed_rows("docs/baselines/agentwise_runs.csv")
     table = markdown_table((ROOT / "docs" / "results.md").read_text(), "policy | N = 10 (C = 3) | N = 100 (C = 25) |")
     del table["policy"]
-    labels = {"agent-wise PPO": "agentwise-ppo", "its prior (Whittle imitation)": "agentwise-prior",
-              "`whittle`": "whittle", "`greedy-cost`": "greedy-cost", "`matbp-wc`": "matbp-wc",
-              "`matbp`": "matbp", "`greedy-age`": "greedy-age"}
+    labels = {
+        "agent-wise PPO": "agentwise-ppo",
+        "its prior (Whittle imitation)": "agentwise-prior",
+        "`whittle`": "whittle",
+        "`greedy-cost`": "greedy-cost",
+        "`matbp-wc`": "matbp-wc",
+        "`matbp`": "matbp",
+        "`greedy-age`": "greedy-age",
+    }
     assert set(table) == set(labels)
     for label, policy in labels.items():
         for column, n_agents in enumerate(("10", "100", "900", "10000")):

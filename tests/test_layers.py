@@ -22,8 +22,7 @@ LAYERS = ("model", "theory", "core", "policies", "envs", "integrations", "evalua
 # the envs by name: it sits with the envs.
 ROOT_LEVEL = LAYERS.index("envs")
 # Third-party packages that only the layers from the envs up may import.
-FACE_ONLY = ("gymnasium", "pettingzoo", "torch", "stable_baselines3", "supersuit", "ray",
-             "matplotlib")
+FACE_ONLY = ("gymnasium", "pettingzoo", "torch", "stable_baselines3", "supersuit", "ray", "matplotlib")
 # The compiler of the fast core: imported by the core's kernels only (optional there).
 CORE_ONLY = {"numba": "matbp_envs.core.kernels"}
 
@@ -95,9 +94,14 @@ def test_no_private_name_crosses_a_module(module):
                 if a.name.startswith("matbp_envs"):
                     aliases[a.asname or a.name.split(".")[0]] = a.name
     for node in ast.walk(tree):
-        if (isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__")
-                and isinstance(node.value, ast.Name) and node.value.id in aliases
-                and aliases[node.value.id] in MODULES):
+        if (
+            isinstance(node, ast.Attribute)
+            and node.attr.startswith("_")
+            and not node.attr.startswith("__")
+            and isinstance(node.value, ast.Name)
+            and node.value.id in aliases
+            and aliases[node.value.id] in MODULES
+        ):
             bad.append(f"line {node.lineno}: {aliases[node.value.id]}.{node.attr}")
     assert not bad, f"{module} uses private names of other modules: {bad}"
 
@@ -109,13 +113,23 @@ def test_theory_draws_no_random_numbers():
             assert "np.random" not in text and "default_rng" not in text, module
 
 
-@pytest.mark.parametrize("module", ["matbp_envs.model", "matbp_envs.theory.relaxed", "matbp_envs.theory.nash",
-                                    "matbp_envs.core.consensus", "matbp_envs.policies.schedulers"])
+@pytest.mark.parametrize(
+    "module",
+    [
+        "matbp_envs.model",
+        "matbp_envs.theory.relaxed",
+        "matbp_envs.theory.nash",
+        "matbp_envs.core.consensus",
+        "matbp_envs.policies.schedulers",
+    ],
+)
 def test_importing_a_layer_loads_no_layer_above_it(module):
-    code = (f"import sys, {module}\n"
-            "print(sorted({m.split('.')[1] for m in sys.modules if m.startswith('matbp_envs.')}))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                         cwd=PACKAGE.parent).stdout
+    code = (
+        f"import sys, {module}\nprint(sorted({{m.split('.')[1] for m in sys.modules if m.startswith('matbp_envs.')}}))"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, cwd=PACKAGE.parent
+    ).stdout
     loaded = ast.literal_eval(out.strip())
     level = _level(module)
     above = [layer for layer in loaded if layer in LAYERS and LAYERS.index(layer) > level]

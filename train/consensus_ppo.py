@@ -29,70 +29,122 @@ import json
 import sys
 import time
 
-from matbp_envs.cli.args import (MAX_SLOTS, TRAIN_SEED_MAX, Parser, add_network_flags, check_network_flags,
-                                  check_output_dir, check_output_file, check_seed_range, check_slots, float_arg,
-                                  float_list_arg, int_arg, int_list_arg, network_from_args, optional_arg,
-                                  require_modules, seed_arg)
+from matbp_envs.cli.args import (
+    MAX_SLOTS,
+    TRAIN_SEED_MAX,
+    Parser,
+    add_network_flags,
+    check_network_flags,
+    check_output_dir,
+    check_output_file,
+    check_seed_range,
+    check_slots,
+    float_arg,
+    float_list_arg,
+    int_arg,
+    int_list_arg,
+    network_from_args,
+    optional_arg,
+    require_modules,
+    seed_arg,
+)
 
 
 def parse_args(argv=None):
     """The flags, checked (one-line errors, exit status 2), and the network they give."""
     from matbp_envs.envs.consensus_wrappers import AGE_MODES, TIME_MODES
 
-    p = Parser(prog="consensus_ppo.py", description=__doc__.split("\n\n")[0],
-               epilog="Network default here: alpha = 0.45 (C = 45 at N = 100) when neither --capacity "
-                      "nor --capacity-ratio is given.",
-               formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = Parser(
+        prog="consensus_ppo.py",
+        description=__doc__.split("\n\n")[0],
+        epilog="Network default here: alpha = 0.45 (C = 45 at N = 100) when neither --capacity "
+        "nor --capacity-ratio is given.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     add_network_flags(p, n_agents=100)
     g = p.add_argument_group("game")
     g.add_argument("--scheduler", default="matbp", help="the BS's reference scheduler")
 
     g = p.add_argument_group("training")
-    g.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), default=50,
-                   help="slots per training episode (short episodes bound the early run-aways of the "
-                        "unstable type; the value is bootstrapped at the time limit)")
+    g.add_argument(
+        "--horizon",
+        type=int_arg(1, MAX_SLOTS),
+        default=50,
+        help="slots per training episode (short episodes bound the early run-aways of the "
+        "unstable type; the value is bootstrapped at the time limit)",
+    )
     g.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0, help="seed of the policy and the training envs")
-    g.add_argument("--total-timesteps", type=int_arg(1), default=6_000_000,
-                   help="agent-steps (all agents of all env copies)")
+    g.add_argument(
+        "--total-timesteps", type=int_arg(1), default=6_000_000, help="agent-steps (all agents of all env copies)"
+    )
     g.add_argument("--num-envs", type=int_arg(1), default=4, help="copies of the game stepped together")
-    g.add_argument("--num-cpus", type=int_arg(0), default=0,
-                   help="worker processes for the copies (0: in this process)")
+    g.add_argument(
+        "--num-cpus", type=int_arg(0), default=0, help="worker processes for the copies (0: in this process)"
+    )
     g.add_argument("--n-steps", type=int_arg(1), default=64, help="rollout length per agent")
-    g.add_argument("--batch-size", type=int_arg(1),
-                   help="minibatch size in agent-steps (default: an eighth of the rollout)")
+    g.add_argument(
+        "--batch-size", type=int_arg(1), help="minibatch size in agent-steps (default: an eighth of the rollout)"
+    )
     g.add_argument("--n-epochs", type=int_arg(1), default=10)
     g.add_argument("--learning-rate", type=float_arg(0.0, open_lo=True), default=1e-3)
-    g.add_argument("--lr-schedule", choices=("constant", "linear"), default="linear",
-                   help="linear: decays to 0 over the run")
-    g.add_argument("--gamma", type=float_arg(0.0, 1.0), default=0.98,
-                   help="discount (the discounted LQ gain of the A = 1.15 type is 5%% below the "
-                        "undiscounted one at 0.98)")
+    g.add_argument(
+        "--lr-schedule", choices=("constant", "linear"), default="linear", help="linear: decays to 0 over the run"
+    )
+    g.add_argument(
+        "--gamma",
+        type=float_arg(0.0, 1.0),
+        default=0.98,
+        help="discount (the discounted LQ gain of the A = 1.15 type is 5%% below the undiscounted one at 0.98)",
+    )
     g.add_argument("--gae-lambda", type=float_arg(0.0, 1.0), default=0.95)
     g.add_argument("--clip-range", type=float_arg(0.0, open_lo=True), default=0.2)
     g.add_argument("--ent-coef", type=float_arg(0.0), default=0.0)
     g.add_argument("--vf-coef", type=float_arg(0.0), default=0.5)
     g.add_argument("--max-grad-norm", type=float_arg(0.0, open_lo=True), default=0.5)
-    g.add_argument("--log-std-init", type=float_arg(), default=-2.5,
-                   help="initial log std of the normalised action (exp(-2.5) x 100 ~ 8 in U)")
+    g.add_argument(
+        "--log-std-init",
+        type=float_arg(),
+        default=-2.5,
+        help="initial log std of the normalised action (exp(-2.5) x 100 ~ 8 in U)",
+    )
     g.add_argument("--net-arch", type=int_list_arg(1), default=[128, 128], help="hidden layer sizes")
-    g.add_argument("--activation", choices=("tanh", "relu"), default="relu",
-                   help="relu extrapolates linearly to large |Z| (tanh policies saturated there and let "
-                        "the unstable type run away in long evaluations)")
+    g.add_argument(
+        "--activation",
+        choices=("tanh", "relu"),
+        default="relu",
+        help="relu extrapolates linearly to large |Z| (tanh policies saturated there and let "
+        "the unstable type run away in long evaluations)",
+    )
     g.add_argument("--threads", type=int_arg(1), default=1, help="torch CPU threads")
 
     g = p.add_argument_group("normalisation (matbp_envs.envs.consensus_wrappers)")
     g.add_argument("--z-scale", type=float_arg(0.0, open_lo=True), default=10.0, help="Z is divided by it")
-    g.add_argument("--z-clip", type=optional_arg(float_arg(0.0, open_lo=True)), default=10.0, help="clip of Z / z_scale (or none)")
+    g.add_argument(
+        "--z-clip", type=optional_arg(float_arg(0.0, open_lo=True)), default=10.0, help="clip of Z / z_scale (or none)"
+    )
     g.add_argument("--age-norm", choices=AGE_MODES, default="log", help="AoI transform")
     g.add_argument("--time-feature", choices=TIME_MODES, default="decay", help="k / horizon transform")
-    g.add_argument("--time-scale", type=float_arg(0.0, open_lo=True), default=10.0,
-                   help="slots of the 'decay' time feature exp(-k / time_scale)")
-    g.add_argument("--action-scale", type=float_list_arg(0.0, open_lo=True), default=[100.0],
-                   help="U = a x scale, a in [-1, 1]: one value, or one per type (comma-separated)")
-    g.add_argument("--cost-scale", type=float_arg(0.0, open_lo=True), default=100.0,
-                   help="reward = -g(cost / cost_scale)")
-    g.add_argument("--reward-knee", type=optional_arg(float_arg(0.0, open_lo=True)), default=100.0,
-                   help="knee of g in units of cost_scale (or none: exact rescaled cost)")
+    g.add_argument(
+        "--time-scale",
+        type=float_arg(0.0, open_lo=True),
+        default=10.0,
+        help="slots of the 'decay' time feature exp(-k / time_scale)",
+    )
+    g.add_argument(
+        "--action-scale",
+        type=float_list_arg(0.0, open_lo=True),
+        default=[100.0],
+        help="U = a x scale, a in [-1, 1]: one value, or one per type (comma-separated)",
+    )
+    g.add_argument(
+        "--cost-scale", type=float_arg(0.0, open_lo=True), default=100.0, help="reward = -g(cost / cost_scale)"
+    )
+    g.add_argument(
+        "--reward-knee",
+        type=optional_arg(float_arg(0.0, open_lo=True)),
+        default=100.0,
+        help="knee of g in units of cost_scale (or none: exact rescaled cost)",
+    )
 
     g = p.add_argument_group("output")
     g.add_argument("--out", default="runs/consensus_ppo/model", help="model path (OUT.zip + OUT.json)")
@@ -120,21 +172,19 @@ def parse_args(argv=None):
         network = network_from_args(args)
         check_seed_range(args.eval_seed, max(args.eval_seeds, 1), "--eval-seed", "--eval-seeds")
         check_slots(args.eval_burn_in, args.eval_horizon, "--eval-burn-in", "--eval-horizon")
-        check_output_file(args.out, "--out", make_dirs=True)   # before training, not after it
+        check_output_file(args.out, "--out", make_dirs=True)  # before training, not after it
         for flag in ("checkpoint_dir", "tensorboard"):
             if getattr(args, flag):
                 check_output_dir(getattr(args, flag), "--" + flag.replace("_", "-"))
     except (ValueError, TypeError) as exc:
         p.error(str(exc))
     if len(args.action_scale) not in (1, network.n_types):
-        p.error(f"--action-scale needs one value or one per type ({network.n_types}), "
-                f"got {len(args.action_scale)}")
+        p.error(f"--action-scale needs one value or one per type ({network.n_types}), got {len(args.action_scale)}")
     rollout = args.n_steps * args.num_envs * network.n_agents
     if args.batch_size is None:
         args.batch_size = max(1, rollout // 8)
     if args.batch_size > rollout:
-        p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_envs x N "
-                f"= {rollout}")
+        p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_envs x N = {rollout}")
     require_modules(p, ("stable_baselines3", "torch", "supersuit"))
     return args, network
 
@@ -157,32 +207,63 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     set_random_seed(args.seed)  # PPO(seed=...) fails on SuperSuit's VecEnv (no seed method)
     env_kwargs = dict(network=network, horizon=args.horizon, scheduler=args.scheduler)
-    normalization = {"z_scale": args.z_scale, "z_clip": args.z_clip, "age_mode": args.age_norm,
-                     "time_mode": args.time_feature, "time_scale": args.time_scale,
-                     "action_scale": tuple(args.action_scale), "cost_scale": args.cost_scale,
-                     "knee": args.reward_knee}
+    normalization = {
+        "z_scale": args.z_scale,
+        "z_clip": args.z_clip,
+        "age_mode": args.age_norm,
+        "time_mode": args.time_feature,
+        "time_scale": args.time_scale,
+        "action_scale": tuple(args.action_scale),
+        "cost_scale": args.cost_scale,
+        "knee": args.reward_knee,
+    }
     try:
-        venv, normalization = make_consensus_vec_env(args.num_envs, num_cpus=args.num_cpus, seed=args.seed,
-                                                     normalization=normalization, **env_kwargs)
+        venv, normalization = make_consensus_vec_env(
+            args.num_envs, num_cpus=args.num_cpus, seed=args.seed, normalization=normalization, **env_kwargs
+        )
     except (ValueError, TypeError) as exc:  # the normalisation's options, checked by the wrapper
         print(f"consensus_ppo.py: error: {exc}", file=sys.stderr)
         return 2
     probe = parallel_env(**env_kwargs)
-    env_config = {"horizon": args.horizon, "max_age": probe.max_age, "z_max": probe.z_max,
-                  "u_max": probe.u_max, "scheduler": args.scheduler, "z_prior": "mean"}
-    print(f"{network.describe()}; scheduler {args.scheduler}; {args.num_envs} env copies x "
-          f"{network.n_agents} agents, horizon {args.horizon}; action scale {list(args.action_scale)}, "
-          f"z scale {args.z_scale}, cost scale {args.cost_scale} (knee {args.reward_knee})", flush=True)
+    env_config = {
+        "horizon": args.horizon,
+        "max_age": probe.max_age,
+        "z_max": probe.z_max,
+        "u_max": probe.u_max,
+        "scheduler": args.scheduler,
+        "z_prior": "mean",
+    }
+    print(
+        f"{network.describe()}; scheduler {args.scheduler}; {args.num_envs} env copies x "
+        f"{network.n_agents} agents, horizon {args.horizon}; action scale {list(args.action_scale)}, "
+        f"z scale {args.z_scale}, cost scale {args.cost_scale} (knee {args.reward_knee})",
+        flush=True,
+    )
 
     # model
     lr = args.learning_rate
-    model = PPO("MlpPolicy", venv, learning_rate=(lambda f: f * lr) if args.lr_schedule == "linear" else lr,
-                n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs, gamma=args.gamma,
-                gae_lambda=args.gae_lambda, clip_range=args.clip_range, ent_coef=args.ent_coef,
-                vf_coef=args.vf_coef, max_grad_norm=args.max_grad_norm,
-                policy_kwargs={"net_arch": list(args.net_arch), "log_std_init": args.log_std_init,
-                               "activation_fn": {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[args.activation]},
-                tensorboard_log=args.tensorboard, device="cpu", verbose=1 if args.verbose else 0)
+    model = PPO(
+        "MlpPolicy",
+        venv,
+        learning_rate=(lambda f: f * lr) if args.lr_schedule == "linear" else lr,
+        n_steps=args.n_steps,
+        batch_size=args.batch_size,
+        n_epochs=args.n_epochs,
+        gamma=args.gamma,
+        gae_lambda=args.gae_lambda,
+        clip_range=args.clip_range,
+        ent_coef=args.ent_coef,
+        vf_coef=args.vf_coef,
+        max_grad_norm=args.max_grad_norm,
+        policy_kwargs={
+            "net_arch": list(args.net_arch),
+            "log_std_init": args.log_std_init,
+            "activation_fn": {"tanh": torch.nn.Tanh, "relu": torch.nn.ReLU}[args.activation],
+        },
+        tensorboard_log=args.tensorboard,
+        device="cpu",
+        verbose=1 if args.verbose else 0,
+    )
     model.action_space.seed(args.seed)
 
     # train (checkpoints with their sidecars)
@@ -190,25 +271,39 @@ def main(argv=None) -> int:
         training = {**training, "args": json.loads(json.dumps(vars(args), default=str))}
         return write_artifact(path, "consensus", network, env_config, normalization, training=training, **extra)
 
-    progress, callbacks = training_callbacks(args.total_timesteps, "agent-step", not args.no_progress,
-                                             args.checkpoint_dir, args.checkpoint_freq, "ppo_consensus",
-                                             lambda path, steps: save(path, {"num_timesteps": steps}))
+    progress, callbacks = training_callbacks(
+        args.total_timesteps,
+        "agent-step",
+        not args.no_progress,
+        args.checkpoint_dir,
+        args.checkpoint_freq,
+        "ppo_consensus",
+        lambda path, steps: save(path, {"num_timesteps": steps}),
+    )
     t0, c0 = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=args.total_timesteps, callback=callbacks, tb_log_name="ppo_consensus")
     train_time, train_cpu = time.perf_counter() - t0, time.process_time() - c0
     venv.close()
-    print(f"trained {model.num_timesteps} agent-steps in {train_time:.1f} s "
-          f"({model.num_timesteps / train_time:.0f} agent-steps/s, {train_cpu:.0f} CPU s of this "
-          f"process); last rollout cost per agent-slot {progress.rollout_cost:.5g}")
+    print(
+        f"trained {model.num_timesteps} agent-steps in {train_time:.1f} s "
+        f"({model.num_timesteps / train_time:.0f} agent-steps/s, {train_cpu:.0f} CPU s of this "
+        f"process); last rollout cost per agent-slot {progress.rollout_cost:.5g}"
+    )
 
     # save
     out = model_path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     model.save(out)
-    training = {"num_timesteps": int(model.num_timesteps), "wall_seconds": round(train_time, 2),
-                "cpu_seconds": round(train_cpu, 2), "last_rollout_cost": progress.rollout_cost,
-                "curve": {"steps": [h[0] for h in progress.history],
-                          "rollout_cost": [round(h[1], 6) for h in progress.history]}}
+    training = {
+        "num_timesteps": int(model.num_timesteps),
+        "wall_seconds": round(train_time, 2),
+        "cpu_seconds": round(train_cpu, 2),
+        "last_rollout_cost": progress.rollout_cost,
+        "curve": {
+            "steps": [h[0] for h in progress.history],
+            "rollout_cost": [round(h[1], 6) for h in progress.history],
+        },
+    }
     save(out, training)
 
     # evaluate: the deterministic policy as a controller of the batched core, beside the references
@@ -216,15 +311,28 @@ def main(argv=None) -> int:
         t1 = time.perf_counter()
         controller = SB3Controller(model, network, read_artifact(out, "consensus"), args.eval_horizon, name="ppo")
         seeds = list(range(args.eval_seed, args.eval_seed + args.eval_seeds))
-        rows = evaluate_controllers(network, controller, args.scheduler, seeds, args.eval_horizon,
-                                    args.eval_burn_in)
-        print(f"evaluation ({time.perf_counter() - t1:.1f} s): {len(seeds)} runs x {args.eval_horizon} "
-              f"slots after {args.eval_burn_in} burn-in, scheduler {args.scheduler}; cost per agent and slot")
+        rows = evaluate_controllers(network, controller, args.scheduler, seeds, args.eval_horizon, args.eval_burn_in)
+        print(
+            f"evaluation ({time.perf_counter() - t1:.1f} s): {len(seeds)} runs x {args.eval_horizon} "
+            f"slots after {args.eval_burn_in} burn-in, scheduler {args.scheduler}; cost per agent and slot"
+        )
         print(format_controller_table(rows))
-        print(gap_line("MFE", "ppo", rows[0]["gap_to_mfe"], rows[0]["gap_ci95"],
-                       {r["controller"]: r["gap_to_mfe"] for r in rows[1:] if r["controller"] != "mfe"}))
-        evaluation = {"seeds": seeds, "horizon": args.eval_horizon, "burn_in": args.eval_burn_in,
-                      "scheduler": args.scheduler, "results": rows}
+        print(
+            gap_line(
+                "MFE",
+                "ppo",
+                rows[0]["gap_to_mfe"],
+                rows[0]["gap_ci95"],
+                {r["controller"]: r["gap_to_mfe"] for r in rows[1:] if r["controller"] != "mfe"},
+            )
+        )
+        evaluation = {
+            "seeds": seeds,
+            "horizon": args.eval_horizon,
+            "burn_in": args.eval_burn_in,
+            "scheduler": args.scheduler,
+            "results": rows,
+        }
         save(out, training, evaluation=evaluation)
     print(f"saved {out} and {out.with_suffix('.json')}")
     return 0

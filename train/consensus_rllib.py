@@ -35,18 +35,32 @@ import time
 
 import numpy as np
 
-from matbp_envs.cli.args import (MAX_SLOTS, TRAIN_SEED_MAX, Parser, add_network_flags, check_network_flags,
-                                  check_output_dir, float_arg, float_list_arg, int_arg, optional_arg,
-                                  require_modules, seed_arg)
+from matbp_envs.cli.args import (
+    MAX_SLOTS,
+    TRAIN_SEED_MAX,
+    Parser,
+    add_network_flags,
+    check_network_flags,
+    check_output_dir,
+    float_arg,
+    float_list_arg,
+    int_arg,
+    optional_arg,
+    require_modules,
+    seed_arg,
+)
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     """The flags, checked (one-line errors, exit status 2) before Ray starts."""
     from matbp_envs.envs.consensus_wrappers import TIME_MODES
 
-    p = Parser(prog="consensus_rllib.py", description=__doc__.split("\n\n")[0],
-               epilog="Network default here: alpha = 0.45 when neither --capacity nor --capacity-ratio "
-                      "is given.", formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = Parser(
+        prog="consensus_rllib.py",
+        description=__doc__.split("\n\n")[0],
+        epilog="Network default here: alpha = 0.45 when neither --capacity nor --capacity-ratio is given.",
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     add_network_flags(p, n_agents=100)
     g = p.add_argument_group("game")
     g.add_argument("--scheduler", default="matbp", help="the BS's reference scheduler")
@@ -61,19 +75,20 @@ def parse_args(argv=None) -> argparse.Namespace:
 
     g = p.add_argument_group("RLlib")
     g.add_argument("--iterations", type=int_arg(1), default=1, help="training iterations (algo.train() calls)")
-    g.add_argument("--num-env-runners", type=int_arg(0), default=0,
-                   help="sampling actors (0: sample in the driver)")
+    g.add_argument("--num-env-runners", type=int_arg(0), default=0, help="sampling actors (0: sample in the driver)")
     g.add_argument("--num-envs-per-env-runner", type=int_arg(1), default=1)
     g.add_argument("--rollout-fragment-length", type=int_arg(1), default=50, help="env steps per fragment")
-    g.add_argument("--train-batch-size", type=int_arg(1), default=20_000,
-                   help="agent-steps per iteration (per learner)")
+    g.add_argument(
+        "--train-batch-size", type=int_arg(1), default=20_000, help="agent-steps per iteration (per learner)"
+    )
     g.add_argument("--minibatch-size", type=int_arg(1), default=4_000)
     g.add_argument("--num-epochs", type=int_arg(1), default=5)
     g.add_argument("--lr", type=float_arg(0.0, open_lo=True), default=3e-4)
     g.add_argument("--gamma", type=float_arg(0.0, 1.0), default=0.99)
     g.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0)
-    g.add_argument("--address", help="Ray cluster address (auto, HOST:PORT or ray://HOST:10001); "
-                                     "default: start Ray locally")
+    g.add_argument(
+        "--address", help="Ray cluster address (auto, HOST:PORT or ray://HOST:10001); default: start Ray locally"
+    )
     g.add_argument("--num-cpus", type=int_arg(1), help="CPUs of a local Ray (default: all)")
     g.add_argument("--checkpoint-dir", help="save the algorithm here after the last iteration")
     g.add_argument("--json", action="store_true", help="print one JSON line per iteration")
@@ -82,8 +97,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     check_network_flags(p, args, default_ratio=0.45)
     if args.minibatch_size > args.train_batch_size:
         p.error(f"--minibatch-size {args.minibatch_size} exceeds --train-batch-size {args.train_batch_size}")
-    require_modules(p, ("ray", "ray.rllib"), "pip install 'matbp-envs[rllib]' (in its own environment: "
-                                            "it pins gymnasium 1.2.2)")
+    require_modules(
+        p, ("ray", "ray.rllib"), "pip install 'matbp-envs[rllib]' (in its own environment: it pins gymnasium 1.2.2)"
+    )
     try:
         from matbp_envs.integrations.rllib import make_parallel_env
 
@@ -96,15 +112,24 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def env_config(args) -> dict:
-    net = {"n_agents": args.n_agents, "erasure_prob": args.erasure, "preset": args.preset,
-           "horizon": args.horizon, "scheduler": args.scheduler}
+    net = {
+        "n_agents": args.n_agents,
+        "erasure_prob": args.erasure,
+        "preset": args.preset,
+        "horizon": args.horizon,
+        "scheduler": args.scheduler,
+    }
     if args.capacity is not None:
         net["capacity"] = args.capacity
     else:
         net["capacity_ratio"] = args.capacity_ratio
-    net["normalization"] = {"action_scale": tuple(args.action_scale), "z_scale": args.z_scale,
-                            "time_mode": args.time_feature, "cost_scale": args.cost_scale,
-                            "knee": args.reward_knee}
+    net["normalization"] = {
+        "action_scale": tuple(args.action_scale),
+        "z_scale": args.z_scale,
+        "time_mode": args.time_feature,
+        "cost_scale": args.cost_scale,
+        "knee": args.reward_knee,
+    }
     return net
 
 
@@ -115,17 +140,24 @@ def build_config(args):
     from matbp_envs.integrations.rllib import register
 
     name = register()
-    return (PPOConfig()
-            .environment(name, env_config=env_config(args))
-            .multi_agent(policies={"p0"}, policy_mapping_fn=lambda aid, *a, **k: "p0",
-                         count_steps_by="agent_steps")
-            .env_runners(num_env_runners=args.num_env_runners,
-                         num_envs_per_env_runner=args.num_envs_per_env_runner,
-                         rollout_fragment_length=args.rollout_fragment_length)
-            .training(train_batch_size_per_learner=args.train_batch_size,
-                      minibatch_size=args.minibatch_size, num_epochs=args.num_epochs, lr=args.lr,
-                      gamma=args.gamma)
-            .debugging(seed=args.seed))
+    return (
+        PPOConfig()
+        .environment(name, env_config=env_config(args))
+        .multi_agent(policies={"p0"}, policy_mapping_fn=lambda aid, *a, **k: "p0", count_steps_by="agent_steps")
+        .env_runners(
+            num_env_runners=args.num_env_runners,
+            num_envs_per_env_runner=args.num_envs_per_env_runner,
+            rollout_fragment_length=args.rollout_fragment_length,
+        )
+        .training(
+            train_batch_size_per_learner=args.train_batch_size,
+            minibatch_size=args.minibatch_size,
+            num_epochs=args.num_epochs,
+            lr=args.lr,
+            gamma=args.gamma,
+        )
+        .debugging(seed=args.seed)
+    )
 
 
 def _metric(result: dict, *keys):
@@ -155,19 +187,26 @@ def train(args) -> list[dict]:
             t0 = time.perf_counter()
             result = algo.train()
             ret = _metric(result, "env_runners/episode_return_mean")
-            s = {"iteration": i + 1, "episode_return_mean": ret,
-                 "return_per_agent_slot": ret / (n * args.horizon) if np.isfinite(ret) else ret,
-                 "episodes": _metric(result, "env_runners/num_episodes_lifetime", "env_runners/num_episodes"),
-                 "env_steps": _metric(result, "env_runners/num_env_steps_sampled_lifetime",
-                                      "num_env_steps_sampled_lifetime"),
-                 "seconds": round(time.perf_counter() - t0, 2)}
+            s = {
+                "iteration": i + 1,
+                "episode_return_mean": ret,
+                "return_per_agent_slot": ret / (n * args.horizon) if np.isfinite(ret) else ret,
+                "episodes": _metric(result, "env_runners/num_episodes_lifetime", "env_runners/num_episodes"),
+                "env_steps": _metric(
+                    result, "env_runners/num_env_steps_sampled_lifetime", "num_env_steps_sampled_lifetime"
+                ),
+                "seconds": round(time.perf_counter() - t0, 2),
+            }
             summaries.append(s)
             if args.json:
                 print(json.dumps(s), flush=True)
             else:
-                print(f"iteration {s['iteration']}: episode return mean {ret:.5g} "
-                      f"(per agent and slot {s['return_per_agent_slot']:.4g}), episodes {s['episodes']:.0f}, "
-                      f"env steps {s['env_steps']:.0f} (x {n} agents), {s['seconds']:.1f} s", flush=True)
+                print(
+                    f"iteration {s['iteration']}: episode return mean {ret:.5g} "
+                    f"(per agent and slot {s['return_per_agent_slot']:.4g}), episodes {s['episodes']:.0f}, "
+                    f"env steps {s['env_steps']:.0f} (x {n} agents), {s['seconds']:.1f} s",
+                    flush=True,
+                )
         if args.checkpoint_dir:
             path = algo.save(args.checkpoint_dir)
             print(f"saved {getattr(path, 'checkpoint', path)}")

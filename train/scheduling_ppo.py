@@ -33,20 +33,56 @@ import json
 import sys
 import time
 
-from matbp_envs.cli.args import (MAX_SLOTS, TRAIN_SEED_MAX, Parser, add_network_flags, check_network_flags,
-                                  check_output_dir, check_output_file, check_seed_range, check_slots, float_arg,
-                                  int_arg, int_list_arg, network_from_args, optional_arg, require_modules, seed_arg)
-
+from matbp_envs.cli.args import (
+    MAX_SLOTS,
+    TRAIN_SEED_MAX,
+    Parser,
+    add_network_flags,
+    check_network_flags,
+    check_output_dir,
+    check_output_file,
+    check_seed_range,
+    check_slots,
+    float_arg,
+    int_arg,
+    int_list_arg,
+    network_from_args,
+    optional_arg,
+    require_modules,
+    seed_arg,
+)
 
 # Defaults of the flags that differ between the two policies (the agent-wise recipe was found by
 # measurement at N = 100: see docs/rl.md).
 POLICY_DEFAULTS = {
-    "agentwise": {"horizon": 256, "n_steps": 128, "batch_size": 2048, "n_epochs": 1, "learning_rate": 1e-5,
-                  "lr_schedule": "constant", "gamma": 0.98, "clip_range": 0.1, "log_std_init": -3.5,
-                  "net_arch": [64, 64], "imitate": "whittle", "critic_warmup": 40_960},
-    "mlp": {"horizon": 512, "n_steps": 256, "batch_size": 512, "n_epochs": 10, "learning_rate": 3e-4,
-            "lr_schedule": "linear", "gamma": 0.99, "clip_range": 0.2, "log_std_init": -0.5, "net_arch": [128, 128],
-            "imitate": "none", "critic_warmup": 0},
+    "agentwise": {
+        "horizon": 256,
+        "n_steps": 128,
+        "batch_size": 2048,
+        "n_epochs": 1,
+        "learning_rate": 1e-5,
+        "lr_schedule": "constant",
+        "gamma": 0.98,
+        "clip_range": 0.1,
+        "log_std_init": -3.5,
+        "net_arch": [64, 64],
+        "imitate": "whittle",
+        "critic_warmup": 40_960,
+    },
+    "mlp": {
+        "horizon": 512,
+        "n_steps": 256,
+        "batch_size": 512,
+        "n_epochs": 10,
+        "learning_rate": 3e-4,
+        "lr_schedule": "linear",
+        "gamma": 0.99,
+        "clip_range": 0.2,
+        "log_std_init": -0.5,
+        "net_arch": [128, 128],
+        "imitate": "none",
+        "critic_warmup": 0,
+    },
 }
 
 
@@ -60,50 +96,70 @@ def parse_args(argv=None):
     """The flags, checked (one-line errors, exit status 2), and the network they give."""
     from matbp_envs.envs.scheduling_wrappers import AGE_MODES, REWARD_MODES
 
-    p = Parser(prog="scheduling_ppo.py", description=__doc__.split("\n\n")[0],
-                formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+    p = Parser(
+        prog="scheduling_ppo.py",
+        description=__doc__.split("\n\n")[0],
+        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+    )
     add_network_flags(p, n_agents=10)
 
     g = p.add_argument_group("policy")
-    g.add_argument("--policy", choices=tuple(POLICY_DEFAULTS), default="agentwise",
-                   help="agentwise: shared per-agent network, any N; mlp: SB3's MlpPolicy, "
-                        "the training N only")
-    g.add_argument("--net-arch", type=int_list_arg(1),
-                   help="hidden sizes: agentwise the per-agent embedding (its heads get one layer of the "
-                        f"last size), mlp the MLP ({_default('net_arch')})")
-    g.add_argument("--imitate", choices=("whittle", "greedy-cost", "none"),
-                   help="agentwise: fit the scores to this index before PPO "
-                        f"({_default('imitate')})")
+    g.add_argument(
+        "--policy",
+        choices=tuple(POLICY_DEFAULTS),
+        default="agentwise",
+        help="agentwise: shared per-agent network, any N; mlp: SB3's MlpPolicy, the training N only",
+    )
+    g.add_argument(
+        "--net-arch",
+        type=int_list_arg(1),
+        help="hidden sizes: agentwise the per-agent embedding (its heads get one layer of the "
+        f"last size), mlp the MLP ({_default('net_arch')})",
+    )
+    g.add_argument(
+        "--imitate",
+        choices=("whittle", "greedy-cost", "none"),
+        help=f"agentwise: fit the scores to this index before PPO ({_default('imitate')})",
+    )
     g.add_argument("--imitate-epochs", type=int_arg(1), default=2000, help="minibatches of the imitation fit")
-    g.add_argument("--critic-warmup", type=int_arg(0),
-                   help=f"env steps of PPO with the actor frozen ({_default('critic_warmup')})")
+    g.add_argument(
+        "--critic-warmup", type=int_arg(0), help=f"env steps of PPO with the actor frozen ({_default('critic_warmup')})"
+    )
 
     g = p.add_argument_group("training")
     g.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0, help="seed of the policy and the training envs")
     g.add_argument("--total-timesteps", type=int_arg(1), default=1_000_000, help="env steps (all sub-envs)")
     g.add_argument("--num-envs", type=int_arg(1), default=16, help="sub-envs of the vector env")
-    g.add_argument("--horizon", type=int_arg(1, MAX_SLOTS),
-                   help=f"slots per training episode ({_default('horizon')})")
-    g.add_argument("--n-steps", type=int_arg(1),
-                   help=f"rollout length per sub-env ({_default('n_steps')})")
+    g.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), help=f"slots per training episode ({_default('horizon')})")
+    g.add_argument("--n-steps", type=int_arg(1), help=f"rollout length per sub-env ({_default('n_steps')})")
     g.add_argument("--batch-size", type=int_arg(1), help=f"minibatch size ({_default('batch_size')})")
     g.add_argument("--n-epochs", type=int_arg(1), help=_default("n_epochs"))
     g.add_argument("--learning-rate", type=float_arg(0.0, open_lo=True), help=_default("learning_rate"))
-    g.add_argument("--lr-schedule", choices=("constant", "linear"),
-                   help=f"linear: decays to 0 over the run ({_default('lr_schedule')})")
+    g.add_argument(
+        "--lr-schedule",
+        choices=("constant", "linear"),
+        help=f"linear: decays to 0 over the run ({_default('lr_schedule')})",
+    )
     g.add_argument("--gamma", type=float_arg(0.0, 1.0), help=_default("gamma"))
     g.add_argument("--gae-lambda", type=float_arg(0.0, 1.0), default=0.95)
     g.add_argument("--clip-range", type=float_arg(0.0, open_lo=True), help=_default("clip_range"))
     g.add_argument("--ent-coef", type=float_arg(0.0), default=0.0)
     g.add_argument("--vf-coef", type=float_arg(0.0), default=0.5)
     g.add_argument("--max-grad-norm", type=float_arg(0.0, open_lo=True), default=0.5)
-    g.add_argument("--log-std-init", type=float_arg(), help=f"initial log std of the scores ({_default('log_std_init')})")
+    g.add_argument(
+        "--log-std-init", type=float_arg(), help=f"initial log std of the scores ({_default('log_std_init')})"
+    )
     g.add_argument("--threads", type=int_arg(1), default=1, help="torch CPU threads")
 
     g = p.add_argument_group("normalisation (matbp_envs.envs.scheduling_wrappers)")
     g.add_argument("--age-norm", choices=AGE_MODES, default="log", help="AoI transform")
     g.add_argument("--reward-norm", choices=REWARD_MODES, default="linear", help="reward transform")
-    g.add_argument("--reward-knee", type=optional_arg(float_arg(0.0, open_lo=True)), default=10.0, help="knee of the 'linear' reward (or none)")
+    g.add_argument(
+        "--reward-knee",
+        type=optional_arg(float_arg(0.0, open_lo=True)),
+        default=10.0,
+        help="knee of the 'linear' reward (or none)",
+    )
 
     g = p.add_argument_group("output")
     g.add_argument("--out", default="runs/scheduling_ppo/model", help="model path (OUT.zip + OUT.json)")
@@ -118,10 +174,17 @@ def parse_args(argv=None):
     g.add_argument("--eval-seed", type=seed_arg(), default=10_000, help="first evaluation seed")
     g.add_argument("--eval-horizon", type=int_arg(1, MAX_SLOTS), default=2000, help="slots averaged per run")
     g.add_argument("--eval-burn-in", type=int_arg(0, MAX_SLOTS), default=200, help="slots discarded first")
-    g.add_argument("--eval-policies", default="greedy-age,greedy-cost,matbp,whittle",
-                   help="reference schedulers evaluated beside the policy ('' for none)")
-    g.add_argument("--eval-n-agents", type=int_list_arg(2), default=[],
-                   help="agentwise: also evaluate at these N, C = round(alpha N), e.g. 900,10000")
+    g.add_argument(
+        "--eval-policies",
+        default="greedy-age,greedy-cost,matbp,whittle",
+        help="reference schedulers evaluated beside the policy ('' for none)",
+    )
+    g.add_argument(
+        "--eval-n-agents",
+        type=int_list_arg(2),
+        default=[],
+        help="agentwise: also evaluate at these N, C = round(alpha N), e.g. 900,10000",
+    )
     args = p.parse_args(argv)
 
     for name, value in POLICY_DEFAULTS[args.policy].items():
@@ -134,14 +197,16 @@ def parse_args(argv=None):
     if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
         p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
     if args.batch_size > args.n_steps * args.num_envs:
-        p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_envs = "
-                f"{args.n_steps * args.num_envs}")
+        p.error(
+            f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_envs = "
+            f"{args.n_steps * args.num_envs}"
+        )
     try:
         network = network_from_args(args)
         network.check_relaxed_finite()
         check_seed_range(args.eval_seed, args.eval_seeds, "--eval-seed", "--eval-seeds")
         check_slots(args.eval_burn_in, args.eval_horizon, "--eval-burn-in", "--eval-horizon")
-        check_output_file(args.out, "--out", make_dirs=True)   # before training, not after it
+        check_output_file(args.out, "--out", make_dirs=True)  # before training, not after it
         for flag in ("checkpoint_dir", "tensorboard"):
             if getattr(args, flag):
                 check_output_dir(getattr(args, flag), "--" + flag.replace("_", "-"))
@@ -184,12 +249,15 @@ def main(argv=None) -> int:
     torch.set_num_threads(args.threads)
     venv = SchedulingVectorEnv(num_envs=args.num_envs, network=network, horizon=args.horizon)
     normalization = SchedulingNormalization.for_env(
-        venv, age_mode=args.age_norm, reward_mode=args.reward_norm, knee=args.reward_knee)
+        venv, age_mode=args.age_norm, reward_mode=args.reward_norm, knee=args.reward_knee
+    )
     env = SB3VecEnvAdapter(NormalizeSchedulingVector(venv, normalization))
     env_config = {"horizon": args.horizon, "max_age": venv.max_age}
-    print(f"{network.describe()}; LB = {relaxed_solution(network).lower_bound:.5g}; {args.num_envs} envs x "
-          f"horizon {args.horizon}; age {args.age_norm}, reward {args.reward_norm} (knee {args.reward_knee})",
-          flush=True)
+    print(
+        f"{network.describe()}; LB = {relaxed_solution(network).lower_bound:.5g}; {args.num_envs} envs x "
+        f"horizon {args.horizon}; age {args.age_norm}, reward {args.reward_norm} (knee {args.reward_knee})",
+        flush=True,
+    )
 
     # model: the agent-wise policy (fitted to the Whittle index first) or the flat MLP
     lr = args.learning_rate
@@ -197,18 +265,31 @@ def main(argv=None) -> int:
         from matbp_envs.integrations.agentwise import AgentwisePolicy
 
         arch = list(args.net_arch)
-        policy_class, policy_kwargs = AgentwisePolicy, {
-            "embed_arch": arch, "score_arch": arch[-1:], "value_arch": arch[-1:],
-            "log_std_init": args.log_std_init}
+        policy_class, policy_kwargs = (
+            AgentwisePolicy,
+            {"embed_arch": arch, "score_arch": arch[-1:], "value_arch": arch[-1:], "log_std_init": args.log_std_init},
+        )
     else:
-        policy_class, policy_kwargs = "MlpPolicy", {"net_arch": list(args.net_arch),
-                                                    "log_std_init": args.log_std_init}
-    model = PPO(policy_class, env, learning_rate=(lambda f: f * lr) if args.lr_schedule == "linear" else lr,
-                n_steps=args.n_steps, batch_size=args.batch_size, n_epochs=args.n_epochs, gamma=args.gamma,
-                gae_lambda=args.gae_lambda, clip_range=args.clip_range, ent_coef=args.ent_coef,
-                vf_coef=args.vf_coef, max_grad_norm=args.max_grad_norm, policy_kwargs=policy_kwargs,
-                tensorboard_log=args.tensorboard, seed=args.seed, device="cpu",
-                verbose=1 if args.verbose else 0)
+        policy_class, policy_kwargs = "MlpPolicy", {"net_arch": list(args.net_arch), "log_std_init": args.log_std_init}
+    model = PPO(
+        policy_class,
+        env,
+        learning_rate=(lambda f: f * lr) if args.lr_schedule == "linear" else lr,
+        n_steps=args.n_steps,
+        batch_size=args.batch_size,
+        n_epochs=args.n_epochs,
+        gamma=args.gamma,
+        gae_lambda=args.gae_lambda,
+        clip_range=args.clip_range,
+        ent_coef=args.ent_coef,
+        vf_coef=args.vf_coef,
+        max_grad_norm=args.max_grad_norm,
+        policy_kwargs=policy_kwargs,
+        tensorboard_log=args.tensorboard,
+        seed=args.seed,
+        device="cpu",
+        verbose=1 if args.verbose else 0,
+    )
     out = model_path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -216,51 +297,91 @@ def main(argv=None) -> int:
     if args.imitate != "none":
         from matbp_envs.integrations.agentwise import imitate
 
-        fit = imitate(model.policy, network, normalization, venv.max_age, epochs=args.imitate_epochs,
-                      seed=args.seed, reference=args.imitate)
+        fit = imitate(
+            model.policy,
+            network,
+            normalization,
+            venv.max_age,
+            epochs=args.imitate_epochs,
+            seed=args.seed,
+            reference=args.imitate,
+        )
         prior = out.with_name(out.stem + "-prior.zip")
         model.save(prior)
-        write_artifact(prior, "scheduling", network, env_config, normalization,
-                       training={"imitation": args.imitate, **fit,
-                                 "cpu_seconds": round(time.process_time() - c0, 2)})
-        print(f"prior: scores fitted to the {args.imitate} index ({fit['states']} states; pairs of agents "
-              f"ordered alike: {100 * fit['pair_agreement']:.2f}%); saved {prior}", flush=True)
+        write_artifact(
+            prior,
+            "scheduling",
+            network,
+            env_config,
+            normalization,
+            training={"imitation": args.imitate, **fit, "cpu_seconds": round(time.process_time() - c0, 2)},
+        )
+        print(
+            f"prior: scores fitted to the {args.imitate} index ({fit['states']} states; pairs of agents "
+            f"ordered alike: {100 * fit['pair_agreement']:.2f}%); saved {prior}",
+            flush=True,
+        )
 
     # train (checkpoints with their sidecars; SB3 always finishes the rollout it started)
     def save(path, steps):
-        write_artifact(path, "scheduling", network, env_config, normalization,
-                       training={"num_timesteps": steps, "args": jsonable(args)})
+        write_artifact(
+            path,
+            "scheduling",
+            network,
+            env_config,
+            normalization,
+            training={"num_timesteps": steps, "args": jsonable(args)},
+        )
 
     rollout = args.n_steps * args.num_envs
-    progress, callbacks = training_callbacks(-(-args.total_timesteps // rollout) * rollout, "step",
-                                             not args.no_progress, args.checkpoint_dir, args.checkpoint_freq,
-                                             "ppo_scheduling", save)
+    progress, callbacks = training_callbacks(
+        -(-args.total_timesteps // rollout) * rollout,
+        "step",
+        not args.no_progress,
+        args.checkpoint_dir,
+        args.checkpoint_freq,
+        "ppo_scheduling",
+        save,
+    )
     if args.critic_warmup and args.policy == "agentwise":
         from matbp_envs.integrations.agentwise import critic_warmup_callback
 
         callbacks.append(critic_warmup_callback(args.critic_warmup))
     model.learn(total_timesteps=args.total_timesteps, callback=callbacks, tb_log_name="ppo_scheduling")
     train_time, train_cpu = time.perf_counter() - t0, time.process_time() - c0
-    print(f"trained {model.num_timesteps} steps in {train_time:.1f} s, {train_cpu:.1f} CPU s "
-          f"({model.num_timesteps / train_time:.0f} steps/s, "
-          f"{model.num_timesteps * network.n_agents / train_time:.0f} agent-steps/s); "
-          f"last rollout cost {progress.rollout_cost:.4g}")
+    print(
+        f"trained {model.num_timesteps} steps in {train_time:.1f} s, {train_cpu:.1f} CPU s "
+        f"({model.num_timesteps / train_time:.0f} steps/s, "
+        f"{model.num_timesteps * network.n_agents / train_time:.0f} agent-steps/s); "
+        f"last rollout cost {progress.rollout_cost:.4g}"
+    )
 
     # save
     model.save(out)
-    training = {"num_timesteps": int(model.num_timesteps), "wall_seconds": round(train_time, 2),
-                "cpu_seconds": round(train_cpu, 2), "args": jsonable(args),
-                "curve": {"steps": [h[0] for h in progress.history],
-                          "rollout_cost": [round(h[1], 6) for h in progress.history]}}
+    training = {
+        "num_timesteps": int(model.num_timesteps),
+        "wall_seconds": round(train_time, 2),
+        "cpu_seconds": round(train_cpu, 2),
+        "args": jsonable(args),
+        "curve": {
+            "steps": [h[0] for h in progress.history],
+            "rollout_cost": [round(h[1], 6) for h in progress.history],
+        },
+    }
     write_artifact(out, "scheduling", network, env_config, normalization, training=training)
 
     # evaluate: the deterministic policy, its prior and the references on the same seeds
     meta = read_artifact(out, "scheduling")
     seeds = list(range(args.eval_seed, args.eval_seed + args.eval_seeds))
-    alpha = args.capacity_ratio if args.capacity_ratio is not None else (
-        0.25 if args.capacity is None else network.capacity / network.n_agents)
-    nets = [network] + [make_network(n_agents=n, capacity_ratio=alpha, erasure_prob=network.erasure_prob,
-                                     agent_types=network.types) for n in args.eval_n_agents]
+    alpha = (
+        args.capacity_ratio
+        if args.capacity_ratio is not None
+        else (0.25 if args.capacity is None else network.capacity / network.n_agents)
+    )
+    nets = [network] + [
+        make_network(n_agents=n, capacity_ratio=alpha, erasure_prob=network.erasure_prob, agent_types=network.types)
+        for n in args.eval_n_agents
+    ]
     evaluations = []
     for net in nets:
         t1 = time.perf_counter()
@@ -268,19 +389,38 @@ def main(argv=None) -> int:
         if prior is not None:
             prior_model = PPO.load(prior, device="cpu")
             policies.append(SB3Scheduler(prior_model, net, meta, venv.max_age, name="prior"))
-        bound, rows = evaluate_scheduling(net, [*policies, *args.eval_policies], seeds, args.eval_horizon,
-                                          args.eval_burn_in, venv.max_age)
-        print(f"evaluation at {net.describe()}: {len(seeds)} seeds x {args.eval_horizon} slots after "
-              f"{args.eval_burn_in} burn-in ({time.perf_counter() - t1:.1f} s); lower bound LB = {bound:.5g}")
+        bound, rows = evaluate_scheduling(
+            net, [*policies, *args.eval_policies], seeds, args.eval_horizon, args.eval_burn_in, venv.max_age
+        )
+        print(
+            f"evaluation at {net.describe()}: {len(seeds)} seeds x {args.eval_horizon} slots after "
+            f"{args.eval_burn_in} burn-in ({time.perf_counter() - t1:.1f} s); lower bound LB = {bound:.5g}"
+        )
         print(format_scheduler_table(bound, rows))
         print("agent-slots at the AoI cap: " + ", ".join(f"{r.policy} {r.runs.saturated}" for r in rows))
-        print(gap_line("LB", "ppo", rows[0].gap_to_bound, rows[0].gap_ci95,
-                       {r.policy: r.gap_to_bound for r in rows[1:]}))
-        evaluations.append({"n_agents": net.n_agents, "capacity": net.capacity, "lower_bound": bound,
-                            "seeds": seeds, "horizon": args.eval_horizon, "burn_in": args.eval_burn_in,
-                            "results": [r.as_dict() for r in rows]})
-    write_artifact(out, "scheduling", network, env_config, normalization, training=training,
-                   evaluation={**evaluations[0], "other_sizes": evaluations[1:]})
+        print(
+            gap_line("LB", "ppo", rows[0].gap_to_bound, rows[0].gap_ci95, {r.policy: r.gap_to_bound for r in rows[1:]})
+        )
+        evaluations.append(
+            {
+                "n_agents": net.n_agents,
+                "capacity": net.capacity,
+                "lower_bound": bound,
+                "seeds": seeds,
+                "horizon": args.eval_horizon,
+                "burn_in": args.eval_burn_in,
+                "results": [r.as_dict() for r in rows],
+            }
+        )
+    write_artifact(
+        out,
+        "scheduling",
+        network,
+        env_config,
+        normalization,
+        training=training,
+        evaluation={**evaluations[0], "other_sizes": evaluations[1:]},
+    )
     print(f"saved {out} and {out.with_suffix('.json')}")
     return 0
 

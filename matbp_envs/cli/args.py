@@ -15,20 +15,41 @@ import numpy as np
 
 from matbp_envs.model import PRESETS, Network, make_network
 
-__all__ = ["Parser", "int_arg", "float_arg", "int_list_arg", "float_list_arg", "optional_arg", "seed_arg",
-           "add_network_flags", "check_network_flags", "network_from_args", "require_modules", "TRAIN_INSTALL",
-           "check_seed_range", "check_slots", "check_output_file", "check_output_dir", "MAX_AGENTS", "MAX_SEEDS",
-           "MAX_SLOTS", "MAX_AGENT_RUNS", "MAX_WORKERS", "SEED_MAX", "TRAIN_SEED_MAX"]
+__all__ = [
+    "Parser",
+    "int_arg",
+    "float_arg",
+    "int_list_arg",
+    "float_list_arg",
+    "optional_arg",
+    "seed_arg",
+    "add_network_flags",
+    "check_network_flags",
+    "network_from_args",
+    "require_modules",
+    "TRAIN_INSTALL",
+    "check_seed_range",
+    "check_slots",
+    "check_output_file",
+    "check_output_dir",
+    "MAX_AGENTS",
+    "MAX_SEEDS",
+    "MAX_SLOTS",
+    "MAX_AGENT_RUNS",
+    "MAX_WORKERS",
+    "SEED_MAX",
+    "TRAIN_SEED_MAX",
+]
 
 TRAIN_INSTALL = "pip install torch==2.13.0 && pip install 'matbp-envs[train]'"
 
 # Limits of the integer flags, checked before any work starts.
-MAX_AGENTS = 10**6          # N
-MAX_SEEDS = 10**4           # independent runs per point
-MAX_SLOTS = 10**6           # burn-in + horizon of one run (the game's MFE holds every slot)
-MAX_AGENT_RUNS = 10**7      # runs x N simulated in one batch (memory grows with it)
+MAX_AGENTS = 10**6  # N
+MAX_SEEDS = 10**4  # independent runs per point
+MAX_SLOTS = 10**6  # burn-in + horizon of one run (the game's MFE holds every slot)
+MAX_AGENT_RUNS = 10**7  # runs x N simulated in one batch (memory grows with it)
 MAX_WORKERS = 256
-SEED_MAX = 2**63 - 1        # the harness holds seeds as int64
+SEED_MAX = 2**63 - 1  # the harness holds seeds as int64
 TRAIN_SEED_MAX = 2**32 - 1  # SB3 and RLlib seed numpy's global generator, which takes 32 bits
 
 
@@ -64,8 +85,8 @@ def _integer(text: str) -> int | None:
         return None
     if not d.is_finite() or d != d.to_integral_value():
         return None
-    if d.adjusted() > 40:       # beyond every limit; int() of 1e999999999 would take forever
-        return 10**41 if d > 0 else -10**41
+    if d.adjusted() > 40:  # beyond every limit; int() of 1e999999999 would take forever
+        return 10**41 if d > 0 else -(10**41)
     return int(d)
 
 
@@ -77,11 +98,13 @@ def _int_range(lo: int | None, hi: int | None) -> str:
 
 def int_arg(lo: int | None = None, hi: int | None = None):
     """argparse type: an integer in [lo, hi] (1e6 and the like accepted when whole)."""
+
     def parse(text: str) -> int:
         value = _integer(text)
         if value is None or (lo is not None and value < lo) or (hi is not None and value > hi):
             raise argparse.ArgumentTypeError(f"expected an integer{_int_range(lo, hi)}, got {_quote(text)}")
         return value
+
     return parse
 
 
@@ -92,6 +115,7 @@ def seed_arg(hi: int = SEED_MAX):
 
 def float_arg(lo: float | None = None, hi: float | None = None, open_lo: bool = False, open_hi: bool = False):
     """argparse type: a finite number in [lo, hi] (open ends with ``open_lo`` / ``open_hi``)."""
+
     def parse(text: str) -> float:
         try:
             value = float(text)
@@ -110,11 +134,13 @@ def float_arg(lo: float | None = None, hi: float | None = None, open_lo: bool = 
                 wanted = f"a number {'<' if open_hi else '<='} {hi:g}"
             raise argparse.ArgumentTypeError(f"expected {wanted}, got {value:g}")
         return value
+
     return parse
 
 
 def int_list_arg(lo: int | None = None, hi: int | None = None, distinct: bool = False):
     """argparse type: comma-separated integers, each in [lo, hi] (and all different with ``distinct``)."""
+
     def parse(text: str) -> list[int]:
         items = [v for v in text.split(",") if v.strip()]
         values = [_integer(v) for v in items]
@@ -126,6 +152,7 @@ def int_list_arg(lo: int | None = None, hi: int | None = None, distinct: bool = 
             twice = next(v for v in values if values.count(v) > 1)
             raise argparse.ArgumentTypeError(f"expected different integers, got {twice} twice in {_quote(text)}")
         return values
+
     return parse
 
 
@@ -138,13 +165,16 @@ def float_list_arg(lo: float | None = None, open_lo: bool = False):
         if not values:
             raise argparse.ArgumentTypeError(f"expected comma-separated numbers, got {_quote(text)}")
         return values
+
     return parse
 
 
 def optional_arg(parse_value):
     """argparse type: ``none``/``off`` for None, else ``parse_value``."""
+
     def parse(text: str):
         return None if text.lower() in ("none", "off") else parse_value(text)
+
     return parse
 
 
@@ -154,8 +184,9 @@ def add_network_flags(p: argparse.ArgumentParser, n_agents: int = 100) -> None:
     g.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="agent types")
     g.add_argument("--n-agents", type=int_arg(1, MAX_AGENTS), default=n_agents, help="N")
     g.add_argument("--capacity", type=int_arg(1, MAX_AGENTS), help="C (default: round(0.25 N))")
-    g.add_argument("--capacity-ratio", type=float_arg(0.0, 1.0, open_lo=True, open_hi=True),
-                   help="alpha with C = round(alpha N)")
+    g.add_argument(
+        "--capacity-ratio", type=float_arg(0.0, 1.0, open_lo=True, open_hi=True), help="alpha with C = round(alpha N)"
+    )
     g.add_argument("--erasure", type=float_arg(0.0, 1.0, open_hi=True), default=0.2, help="erasure probability p")
 
 
@@ -169,23 +200,27 @@ def check_network_flags(p: argparse.ArgumentParser, args, default_ratio: float |
 
 
 def network_from_args(args, n_agents: int | None = None) -> Network:
-    return make_network(n_agents=args.n_agents if n_agents is None else n_agents,
-                        capacity=args.capacity, capacity_ratio=args.capacity_ratio,
-                        erasure_prob=args.erasure, preset=args.preset)
+    return make_network(
+        n_agents=args.n_agents if n_agents is None else n_agents,
+        capacity=args.capacity,
+        capacity_ratio=args.capacity_ratio,
+        erasure_prob=args.erasure,
+        preset=args.preset,
+    )
 
 
 def check_seed_range(first: int, count: int, first_flag: str, count_flag: str, maximum: int = SEED_MAX) -> None:
     """ValueError unless the seeds first .. first + count - 1 are all <= maximum."""
     if first + count - 1 > maximum:
-        raise ValueError(f"{first_flag} {first} with {count_flag} {count} runs past the largest seed "
-                         f"{_show(maximum)}")
+        raise ValueError(f"{first_flag} {first} with {count_flag} {count} runs past the largest seed {_show(maximum)}")
 
 
 def check_slots(burn_in: int, horizon: int, burn_in_flag: str = "--burn-in", horizon_flag: str = "--horizon") -> None:
     """ValueError unless burn-in + horizon slots of one run are within MAX_SLOTS."""
     if burn_in + horizon > MAX_SLOTS:
-        raise ValueError(f"{burn_in_flag} {burn_in} + {horizon_flag} {horizon} slots exceed the limit of "
-                         f"{MAX_SLOTS} slots per run")
+        raise ValueError(
+            f"{burn_in_flag} {burn_in} + {horizon_flag} {horizon} slots exceed the limit of {MAX_SLOTS} slots per run"
+        )
 
 
 def _check_writable(folder: str, flag: str, path: str) -> None:

@@ -10,12 +10,12 @@ from __future__ import annotations
 import signal
 import sys
 import threading
-from typing import Callable
+from collections.abc import Callable
 
 __all__ = ["Terminated", "run_interruptible", "EXIT_INTERRUPTED", "EXIT_TERMINATED"]
 
-EXIT_INTERRUPTED = 128 + signal.SIGINT   # 130, as a shell reports a Ctrl-C
-EXIT_TERMINATED = 128 + signal.SIGTERM   # 143
+EXIT_INTERRUPTED = 128 + signal.SIGINT  # 130, as a shell reports a Ctrl-C
+EXIT_TERMINATED = 128 + signal.SIGTERM  # 143
 
 
 class Terminated(KeyboardInterrupt):

@@ -8,13 +8,28 @@ import json
 import math
 import os
 import sys
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
-from matbp_envs.cli.args import (MAX_AGENT_RUNS, MAX_AGENTS, MAX_SEEDS, MAX_SLOTS, MAX_WORKERS, Parser,
-                                  add_network_flags, check_output_dir, check_output_file, check_seed_range,
-                                  check_slots, float_arg, int_arg, int_list_arg, network_from_args, seed_arg)
+from matbp_envs.cli.args import (
+    MAX_AGENT_RUNS,
+    MAX_AGENTS,
+    MAX_SEEDS,
+    MAX_SLOTS,
+    MAX_WORKERS,
+    Parser,
+    add_network_flags,
+    check_output_dir,
+    check_output_file,
+    check_seed_range,
+    check_slots,
+    float_arg,
+    int_arg,
+    int_list_arg,
+    network_from_args,
+    seed_arg,
+)
 from matbp_envs.model import PRESETS
 
 __all__ = ["main"]
@@ -45,7 +60,7 @@ def _write_csv(path: str, rows: list[dict]) -> None:
     import csv
 
     folder, name = os.path.split(os.path.abspath(path))
-    tmp = os.path.join(folder, f".{name}.{os.getpid()}.tmp")   # open() gives it the usual permissions
+    tmp = os.path.join(folder, f".{name}.{os.getpid()}.tmp")  # open() gives it the usual permissions
     try:
         with open(tmp, "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=list(rows[0]))
@@ -64,18 +79,33 @@ def _cmd_bound(args) -> int:
     net = network_from_args(args)
     sol = relaxed_solution(net)
     if args.json:
-        _print_json({
-            "network": net.describe(), "lower_bound": sol.lower_bound, "multiplier": sol.multiplier,
-            "types": [{"type": t.label, "agents": int(c), "threshold": int(k), "boundary_prob": float(e),
-                       "attempt_rate": float(r), "relaxed_cost": float(j)}
-                      for t, c, k, e, r, j in zip(net.types, net.counts, sol.thresholds,
-                                                  sol.boundary_prob, sol.attempt_rates, sol.type_costs)]})
+        _print_json(
+            {
+                "network": net.describe(),
+                "lower_bound": sol.lower_bound,
+                "multiplier": sol.multiplier,
+                "types": [
+                    {
+                        "type": t.label,
+                        "agents": int(c),
+                        "threshold": int(k),
+                        "boundary_prob": float(e),
+                        "attempt_rate": float(r),
+                        "relaxed_cost": float(j),
+                    }
+                    for t, c, k, e, r, j in zip(
+                        net.types, net.counts, sol.thresholds, sol.boundary_prob, sol.attempt_rates, sol.type_costs
+                    )
+                ],
+            }
+        )
         return 0
     print(net.describe())
     print(f"lower bound LB = {sol.lower_bound:.6g} (cost per agent and slot), lambda* = {sol.multiplier:.6g}")
     print(f"{'type':>10} {'agents':>7} {'kappa':>6} {'eta':>8} {'rate':>8} {'cost':>10}")
-    for t, c, k, e, r, j in zip(net.types, net.counts, sol.thresholds, sol.boundary_prob,
-                                sol.attempt_rates, sol.type_costs):
+    for t, c, k, e, r, j in zip(
+        net.types, net.counts, sol.thresholds, sol.boundary_prob, sol.attempt_rates, sol.type_costs
+    ):
         print(f"{t.label:>10} {c:>7d} {k:>6d} {e:>8.4f} {r:>8.4f} {j:>10.4f}")
     print("policy: attempt if tau > kappa; at tau == kappa attempt with probability eta")
     return 0
@@ -89,26 +119,50 @@ def _cmd_evaluate_scheduling(args) -> int:
     if not names:
         raise ValueError("--policies must name at least one policy")
     seeds = list(range(args.seed, args.seed + args.seeds))
-    bound, rows = evaluate_scheduling(net, names, seeds, args.horizon, args.burn_in,
-                                      workers=args.workers, backend=args.core, store=args.run_store)
+    bound, rows = evaluate_scheduling(
+        net, names, seeds, args.horizon, args.burn_in, workers=args.workers, backend=args.core, store=args.run_store
+    )
     if args.csv:
-        _write_csv(args.csv, [dict(policy=r.policy, seed=int(s), mean_cost=float(c), attempts_per_slot=float(a),
-                                   lower_bound=bound, horizon=args.horizon, burn_in=args.burn_in)
-                              for r in (row.runs for row in rows)
-                              for s, c, a in zip(r.seeds, r.mean_cost, r.attempts_per_slot)])
+        _write_csv(
+            args.csv,
+            [
+                dict(
+                    policy=r.policy,
+                    seed=int(s),
+                    mean_cost=float(c),
+                    attempts_per_slot=float(a),
+                    lower_bound=bound,
+                    horizon=args.horizon,
+                    burn_in=args.burn_in,
+                )
+                for r in (row.runs for row in rows)
+                for s, c, a in zip(r.seeds, r.mean_cost, r.attempts_per_slot)
+            ],
+        )
     if args.json:
-        _print_json({"network": net.describe(), "lower_bound": bound,
-                          "seeds": args.seeds, "horizon": args.horizon, "burn_in": args.burn_in,
-                          "results": [r.as_dict() for r in rows]})
+        _print_json(
+            {
+                "network": net.describe(),
+                "lower_bound": bound,
+                "seeds": args.seeds,
+                "horizon": args.horizon,
+                "burn_in": args.burn_in,
+                "results": [r.as_dict() for r in rows],
+            }
+        )
         return 0
     print(f"{net.describe()}; {args.seeds} seeds x {args.horizon} slots after {args.burn_in} burn-in")
     print(f"lower bound LB = {bound:.5g}")
-    print(f"{'policy':>14} {'mean cost':>11} {'95% CI':>9} {'gap to LB':>10} {'+/-':>7} {'attempts/slot':>14}"
-          f" {'at cap':>7}")
+    print(
+        f"{'policy':>14} {'mean cost':>11} {'95% CI':>9} {'gap to LB':>10} {'+/-':>7} {'attempts/slot':>14}"
+        f" {'at cap':>7}"
+    )
     for r in rows:
         note = "" if r.feasible else "  infeasible: C not enforced"
-        print(f"{r.policy:>14} {r.cost.mean:>11.5g} {_fmt(r.cost.ci95):>9} {r.gap_to_bound:>9.2f}% "
-              f"{_fmt(r.gap_ci95, '.2f'):>7} {r.attempts_per_slot:>14.3f} {r.runs.saturated:>7}{note}")
+        print(
+            f"{r.policy:>14} {r.cost.mean:>11.5g} {_fmt(r.cost.ci95):>9} {r.gap_to_bound:>9.2f}% "
+            f"{_fmt(r.gap_ci95, '.2f'):>7} {r.attempts_per_slot:>14.3f} {r.runs.saturated:>7}{note}"
+        )
     return 0
 
 
@@ -136,29 +190,61 @@ def _cmd_evaluate_consensus(args) -> int:
     seeds = list(range(args.seed, args.seed + args.seeds))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", AssumptionWarning)
-        result = evaluate_consensus(net, args.scheduler, args.controller, seeds, args.horizon,
-                                           args.burn_in, x0_mean, x0_std, workers=args.workers,
-                                           backend=args.core, store=args.run_store)
+        result = evaluate_consensus(
+            net,
+            args.scheduler,
+            args.controller,
+            seeds,
+            args.horizon,
+            args.burn_in,
+            x0_mean,
+            x0_std,
+            workers=args.workers,
+            backend=args.core,
+            store=args.run_store,
+        )
     if args.csv:
-        _write_csv(args.csv, [dict(scheduler=result.scheduler, controller=result.controller, seed=s,
-                                   mean_cost=float(c), horizon=args.horizon, burn_in=args.burn_in)
-                              for s, c in zip(seeds, result.run_costs)])
+        _write_csv(
+            args.csv,
+            [
+                dict(
+                    scheduler=result.scheduler,
+                    controller=result.controller,
+                    seed=s,
+                    mean_cost=float(c),
+                    horizon=args.horizon,
+                    burn_in=args.burn_in,
+                )
+                for s, c in zip(seeds, result.run_costs)
+            ],
+        )
     notes = [str(w.message) for w in caught if issubclass(w.category, AssumptionWarning)]
     if args.json:
-        _print_json({"network": net.describe(), "runs": args.seeds, "horizon": args.horizon,
-                          "burn_in": args.burn_in, "warnings": notes, "results": [result.as_dict()]})
+        _print_json(
+            {
+                "network": net.describe(),
+                "runs": args.seeds,
+                "horizon": args.horizon,
+                "burn_in": args.burn_in,
+                "warnings": notes,
+                "results": [result.as_dict()],
+            }
+        )
         return 0
     c = result.cost
-    print(f"{net.describe()}; {args.seeds} runs x {args.horizon} slots; scheduler {result.scheduler}, "
-          f"controller {result.controller}")
+    print(
+        f"{net.describe()}; {args.seeds} runs x {args.horizon} slots; scheduler {result.scheduler}, "
+        f"controller {result.controller}"
+    )
     for n in notes:
         print(f"note: {n}")
     print("average cost per agent and slot over the horizon, across runs:")
-    print(f"  median {c.median:.6g}  quartiles [{c.q25:.6g}, {c.q75:.6g}]  mean {c.mean:.6g} "
-          f"+/- {_fmt(c.ci95)} (95% CI)  attempts/slot {result.attempts_per_slot:.2f}")
+    print(
+        f"  median {c.median:.6g}  quartiles [{c.q25:.6g}, {c.q75:.6g}]  mean {c.mean:.6g} "
+        f"+/- {_fmt(c.ci95)} (95% CI)  attempts/slot {result.attempts_per_slot:.2f}"
+    )
     if not result.feasible:
-        print(f"  infeasible: C not enforced (up to {result.max_attempts} attempts in a slot, "
-              f"C = {net.capacity})")
+        print(f"  infeasible: C not enforced (up to {result.max_attempts} attempts in a slot, C = {net.capacity})")
     return 0
 
 
@@ -176,10 +262,15 @@ def _check_evaluate(args) -> None:
         check_mfe_horizon(network_from_args(args), args.burn_in + args.horizon)
     check_seed_range(args.seed, args.seeds, "--seed", "--seeds")
     if args.seeds * args.n_agents > MAX_AGENT_RUNS:
-        raise ValueError(f"--seeds {args.seeds} x --n-agents {args.n_agents} agent-runs exceed the limit of "
-                         f"{MAX_AGENT_RUNS} simulated at once")
-    sb3 = [f for f, v in (("--policies", args.policies), ("--scheduler", args.scheduler),
-                          ("--controller", args.controller)) if "sb3:" in v]
+        raise ValueError(
+            f"--seeds {args.seeds} x --n-agents {args.n_agents} agent-runs exceed the limit of "
+            f"{MAX_AGENT_RUNS} simulated at once"
+        )
+    sb3 = [
+        f
+        for f, v in (("--policies", args.policies), ("--scheduler", args.scheduler), ("--controller", args.controller))
+        if "sb3:" in v
+    ]
     if sb3 and importlib.util.find_spec("stable_baselines3") is None:
         raise ValueError(f"{sb3[0]} sb3:PATH needs stable-baselines3: pip install 'matbp-envs[train]'")
     if args.csv is not None:
@@ -195,11 +286,15 @@ def _cmd_evaluate(args) -> int:
     command = _cmd_evaluate_scheduling if args.env == "scheduling" else _cmd_evaluate_consensus
     if args.store is None:
         args.run_store = None
-        return run_interruptible("matbp", lambda: command(args),
-                                 "no run was kept: add --store PATH to keep the finished ones")
+        return run_interruptible(
+            "matbp", lambda: command(args), "no run was kept: add --store PATH to keep the finished ones"
+        )
     with RunStore(args.store) as args.run_store:
-        return run_interruptible("matbp", lambda: command(args), f"the finished runs are kept in {args.store}: "
-                                                                 "run the same command again to resume")
+        return run_interruptible(
+            "matbp",
+            lambda: command(args),
+            f"the finished runs are kept in {args.store}: run the same command again to resume",
+        )
 
 
 def _cmd_nash(args) -> int:
@@ -216,10 +311,18 @@ def _cmd_nash(args) -> int:
         else:
             res = exploitability(params, args.n_agents, horizon=args.horizon, information=args.information)
     if args.json:
-        _print_json({"n_agents": list(res.n_agents), "types": list(res.type_labels),
-                          "epsilon": res.epsilon.tolist(), "cost_mfe": res.cost_mfe.tolist(),
-                          "slopes": res.slopes.tolist(), "slope_max": res.slope_max,
-                          "information": res.information, "horizon": res.horizon})
+        _print_json(
+            {
+                "n_agents": list(res.n_agents),
+                "types": list(res.type_labels),
+                "epsilon": res.epsilon.tolist(),
+                "cost_mfe": res.cost_mfe.tolist(),
+                "slopes": res.slopes.tolist(),
+                "slope_max": res.slope_max,
+                "information": res.information,
+                "horizon": res.horizon,
+            }
+        )
         return 0
     print(res.table())
     if not math.isfinite(res.slope_max):
@@ -240,8 +343,9 @@ def _cmd_reproduce(args) -> int:
     from matbp_envs.cli.interrupt import run_interruptible
     from matbp_envs.evaluation.reproduce import ReproduceConfig, reproduce, store_path
 
-    cfg = ReproduceConfig(quick=args.quick, seeds=args.seeds, workers=args.workers,
-                          backend=args.backend, progress=not args.no_progress)
+    cfg = ReproduceConfig(
+        quick=args.quick, seeds=args.seeds, workers=args.workers, backend=args.backend, progress=not args.no_progress
+    )
     store = store_path(args.out, cfg)
 
     def work() -> int:
@@ -249,8 +353,9 @@ def _cmd_reproduce(args) -> int:
         print(f"CSV and PNG files in {args.out}, every run in {store}")
         return 0
 
-    return run_interruptible("matbp", work, f"the finished runs are kept in {store}: run the same "
-                                            "command again to resume")
+    return run_interruptible(
+        "matbp", work, f"the finished runs are kept in {store}: run the same command again to resume"
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -269,50 +374,77 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--controller", default="mfe", help="consensus: mfe, zero, or sb3:PATH")
     p.add_argument("--x0-mean", help="consensus: initial mean, one value or one per type (comma-separated)")
     p.add_argument("--x0-std", help="consensus: initial std, one value or one per type")
-    p.add_argument("--policies", default="matbp,matbp-wc,whittle,greedy-age,greedy-cost,round-robin,random,relaxed",
-                   help="comma-separated scheduler names, or sb3:PATH")
-    p.add_argument("--seeds", "--runs", dest="seeds", type=int_arg(1, MAX_SEEDS), default=10,
-                   help="independent runs")
+    p.add_argument(
+        "--policies",
+        default="matbp,matbp-wc,whittle,greedy-age,greedy-cost,round-robin,random,relaxed",
+        help="comma-separated scheduler names, or sb3:PATH",
+    )
+    p.add_argument("--seeds", "--runs", dest="seeds", type=int_arg(1, MAX_SEEDS), default=10, help="independent runs")
     p.add_argument("--seed", type=seed_arg(), default=0, help="first seed")
-    p.add_argument("--horizon", type=int_arg(1, MAX_SLOTS),
-                   help="slots averaged per run (default: scheduling 2000, consensus 500)")
-    p.add_argument("--burn-in", type=int_arg(0, MAX_SLOTS),
-                   help="slots discarded first (default: scheduling 200, consensus 0)")
+    p.add_argument(
+        "--horizon", type=int_arg(1, MAX_SLOTS), help="slots averaged per run (default: scheduling 2000, consensus 500)"
+    )
+    p.add_argument(
+        "--burn-in", type=int_arg(0, MAX_SLOTS), help="slots discarded first (default: scheduling 200, consensus 0)"
+    )
     p.add_argument("--workers", type=int_arg(1, MAX_WORKERS), default=1, help="worker processes (joblib)")
-    p.add_argument("--core", choices=("numba", "numpy"), default=None,
-                   help="the simulation core: numpy (the reference, default) or numba (compiled, "
-                        "same results; pip install 'matbp-envs[fast]')")
+    p.add_argument(
+        "--core",
+        choices=("numba", "numpy"),
+        default=None,
+        help="the simulation core: numpy (the reference, default) or numba (compiled, "
+        "same results; pip install 'matbp-envs[fast]')",
+    )
     p.add_argument("--csv", help="write one row per run to this CSV file")
-    p.add_argument("--store", metavar="PATH",
-                   help="keep every run in this SQLite results store; a rerun computes only the runs it lacks")
+    p.add_argument(
+        "--store",
+        metavar="PATH",
+        help="keep every run in this SQLite results store; a rerun computes only the runs it lacks",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_evaluate, check=_check_evaluate)
 
     p = sub.add_parser("nash", help="exploitability (epsilon-Nash) of the MFE policy against N")
     p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="agent types")
-    p.add_argument("--n-agents", "--ns", dest="n_agents", type=int_list_arg(2, MAX_AGENTS, distinct=True),
-                   default=[9, 30, 90, 300, 900], help="comma-separated different N's (C = round(alpha N) for each)")
-    p.add_argument("--capacity-ratio", type=float_arg(0.0, 1.0, open_lo=True, open_hi=True), default=0.45,
-                   help="alpha")
+    p.add_argument(
+        "--n-agents",
+        "--ns",
+        dest="n_agents",
+        type=int_list_arg(2, MAX_AGENTS, distinct=True),
+        default=[9, 30, 90, 300, 900],
+        help="comma-separated different N's (C = round(alpha N) for each)",
+    )
+    p.add_argument("--capacity-ratio", type=float_arg(0.0, 1.0, open_lo=True, open_hi=True), default=0.45, help="alpha")
     p.add_argument("--erasure", type=float_arg(0.0, 1.0, open_hi=True), default=0.2, help="erasure probability p")
     p.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), default=500, help="window T (full, decoder)")
-    p.add_argument("--information", choices=("decoder", "full", "centralised"), default="decoder",
-                   help="what a deviating agent sees: its decoder estimate and AoI; its own state; "
-                        "or everybody's states (the paper's I^C; stationary fluctuation part)")
+    p.add_argument(
+        "--information",
+        choices=("decoder", "full", "centralised"),
+        default="decoder",
+        help="what a deviating agent sees: its decoder estimate and AoI; its own state; "
+        "or everybody's states (the paper's I^C; stationary fluctuation part)",
+    )
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_nash)
 
-    p = sub.add_parser("reproduce", help="reproduce the paper's figures (CSV + PNG, resumable)",
-                       description="Reproduce the paper's figures. Every run is kept in OUT/results.sqlite "
-                                   "under its full configuration and seed; the CSVs are exports of it, so "
-                                   "an interrupted or changed run computes only the runs it lacks.")
+    p = sub.add_parser(
+        "reproduce",
+        help="reproduce the paper's figures (CSV + PNG, resumable)",
+        description="Reproduce the paper's figures. Every run is kept in OUT/results.sqlite "
+        "under its full configuration and seed; the CSVs are exports of it, so "
+        "an interrupted or changed run computes only the runs it lacks.",
+    )
     p.add_argument("name", help="fig1, fig2-capacity, fig2-erasure or all")
     p.add_argument("--out", default="out", help="output directory: the CSVs, the PNGs and results.sqlite")
     p.add_argument("--quick", action="store_true", help="a small version in seconds")
     p.add_argument("--seeds", type=int_arg(2, MAX_SEEDS), help="runs per point")
     p.add_argument("--workers", type=int_arg(1, MAX_WORKERS), default=1, help="worker processes (joblib)")
-    p.add_argument("--backend", default="loky", choices=("loky", "ray"),
-                   help="joblib backend; ray needs the ray extra and a running or local cluster")
+    p.add_argument(
+        "--backend",
+        default="loky",
+        choices=("loky", "ray"),
+        help="joblib backend; ray needs the ray extra and a running or local cluster",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_reproduce, check=_check_reproduce)
     return parser
@@ -332,16 +464,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-    except SystemExit as exc:          # --help, or a bad flag already reported in one line
+    except SystemExit as exc:  # --help, or a bad flag already reported in one line
         return exc.code if isinstance(exc.code, int) else 2
     try:
         if hasattr(args, "check"):
             args.check(args)
         code = args.func(args)
-        sys.stdout.flush()              # a closed pipe fails here, inside the handler below
+        sys.stdout.flush()  # a closed pipe fails here, inside the handler below
         return code
     except (ValueError, TypeError, OSError, OverflowError, MemoryError, ImportError) as exc:
-        if isinstance(exc, BrokenPipeError):   # the reader went away (| head): nothing to report
+        if isinstance(exc, BrokenPipeError):  # the reader went away (| head): nothing to report
             _silence_stdout()
             return 1
         print(f"matbp: error: {_one_line(exc)}", file=sys.stderr)

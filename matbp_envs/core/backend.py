@@ -25,6 +25,5 @@ def resolve_backend(backend: str | None) -> str:
         return "numpy"
     backend = check_choice("backend", backend, BACKENDS)
     if backend == "numba" and not numba_available():
-        raise ValueError("backend='numba' needs numba: pip install 'matbp-envs[fast]', "
-                         "or use backend='numpy'")
+        raise ValueError("backend='numba' needs numba: pip install 'matbp-envs[fast]', or use backend='numpy'")
     return backend

@@ -45,8 +45,9 @@ Python loop over agents; for scalar types (n = m = 1) X and Z are updated in pla
 from __future__ import annotations
 
 import copy
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol, Sequence
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -55,12 +56,18 @@ from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome, check_score
 from matbp_envs.core.streams import RawStream, run_streams
 from matbp_envs.model import Network, check_choice, check_game_dims, check_int, check_real_array, check_seed
 
-__all__ = ["ConsensusModel", "ConsensusState", "ConsensusRuns", "Controller", "STATE_BOUND",
-           "NOISE_BLOCK", "with_initial_state"]
+__all__ = [
+    "ConsensusModel",
+    "ConsensusState",
+    "ConsensusRuns",
+    "Controller",
+    "STATE_BOUND",
+    "NOISE_BLOCK",
+    "with_initial_state",
+]
 
 STATE_BOUND = 1e100
 NOISE_BLOCK = 32
-
 
 
 def _kernels():
@@ -68,6 +75,7 @@ def _kernels():
     from matbp_envs.core import kernels
 
     return kernels
+
 
 class Controller(Protocol):
     """What :meth:`ConsensusModel.step` and :meth:`ConsensusModel.rollout` drive.
@@ -94,8 +102,7 @@ def _per_type(name: str, value, n_types: int) -> list:
         return [value] * n_types
     seq = list(value)
     if len(seq) != n_types:
-        raise ValueError(f"{name} must be a scalar or have one entry per type ({n_types}), "
-                         f"got {len(seq)} entries")
+        raise ValueError(f"{name} must be a scalar or have one entry per type ({n_types}), got {len(seq)} entries")
     return seq
 
 
@@ -125,7 +132,7 @@ def with_initial_state(network: Network, x0_mean=None, x0_std=None, x0_cov=None)
             if not np.all(np.isfinite(s)) or np.any(s < 0):
                 raise ValueError(f"x0_std must be finite and >= 0, got {s.tolist()} for type {i}")
             n = network.types[i].state_dim
-            covs.append(np.diag(np.broadcast_to(s ** 2, (n,)).astype(float)))
+            covs.append(np.diag(np.broadcast_to(s**2, (n,)).astype(float)))
     else:
         covs = _per_type("x0_cov", x0_cov, k)
     types = []
@@ -137,8 +144,9 @@ def with_initial_state(network: Network, x0_mean=None, x0_std=None, x0_cov=None)
             c = np.asarray(cov, dtype=float)
             changes["x0_cov"] = c * np.eye(t.state_dim) if c.ndim == 0 else c
         types.append(t.replace(**changes) if changes else t)
-    return Network(types=tuple(types), counts=network.counts, capacity=network.capacity,
-                   erasure_prob=network.erasure_prob)
+    return Network(
+        types=tuple(types), counts=network.counts, capacity=network.capacity, erasure_prob=network.erasure_prob
+    )
 
 
 def _psd_sqrt(m: np.ndarray) -> np.ndarray:
@@ -157,8 +165,7 @@ class _AgentMatrix:
     """
 
     def __init__(self, mats: Sequence[np.ndarray], counts: Sequence[int]):
-        full = np.concatenate([np.broadcast_to(np.asarray(m, float), (c,) + np.shape(m))
-                               for m, c in zip(mats, counts)])
+        full = np.concatenate([np.broadcast_to(np.asarray(m, float), (c,) + np.shape(m)) for m, c in zip(mats, counts)])
         self.shape = full.shape[1:]
         self.terms: list[list[tuple[int, Any]]] = []
         for a in range(self.shape[0]):
@@ -202,26 +209,26 @@ class ConsensusState:
     The model updates these arrays in place: copy them (or the state, :meth:`copy`) to keep them.
     """
 
-    X: np.ndarray              # (R, N, n) true states X_k
-    Z: np.ndarray              # (R, N, n) decoder estimates: Z_k once slot k is observed, else Z_{k-1}
-    U_prev: np.ndarray         # (R, N, m) U_{k-1} (zeros before the first control)
-    age: np.ndarray            # (R, N) int64 AoI: tau_k before slot k is observed, tau_{k+1} after
-    k: int                     # the current slot
-    observed: bool             # slot k scheduled (observe done), control pending
-    channel_rngs: list         # per run: erasures and tie-breaks (= Scheduling-v0's np_random)
-    scheduler_rngs: list       # per run: the scheduler's own randomness
-    noise_rngs: list           # per run: initial state, then process noise
+    X: np.ndarray  # (R, N, n) true states X_k
+    Z: np.ndarray  # (R, N, n) decoder estimates: Z_k once slot k is observed, else Z_{k-1}
+    U_prev: np.ndarray  # (R, N, m) U_{k-1} (zeros before the first control)
+    age: np.ndarray  # (R, N) int64 AoI: tau_k before slot k is observed, tau_{k+1} after
+    k: int  # the current slot
+    observed: bool  # slot k scheduled (observe done), control pending
+    channel_rngs: list  # per run: erasures and tie-breaks (= Scheduling-v0's np_random)
+    scheduler_rngs: list  # per run: the scheduler's own randomness
+    noise_rngs: list  # per run: initial state, then process noise
     channel_stream: RawStream  # block-drawn raw bits of channel_rngs (what SchedulingModel.step eats)
     scheduler_stream: RawStream | None  # the same over scheduler_rngs, for reference schedulers
-    noise: np.ndarray          # (R, NOISE_BLOCK, N, n) process noise W of the current block
-    outcome: SlotOutcome | None = None   # scheduling outcome of the last observed slot
+    noise: np.ndarray  # (R, NOISE_BLOCK, N, n) process noise W of the current block
+    outcome: SlotOutcome | None = None  # scheduling outcome of the last observed slot
     seeds: tuple | None = None
 
     @property
     def n_runs(self) -> int:
         return self.X.shape[0]
 
-    def copy(self) -> "ConsensusState":
+    def copy(self) -> ConsensusState:
         """A deep copy (arrays and generators): stepping one does not move the other."""
         return copy.deepcopy(self)
 
@@ -231,14 +238,14 @@ class ConsensusRuns:
     """Per-run results of :meth:`ConsensusModel.rollout`, averaged over the slots after burn-in."""
 
     seeds: tuple | None
-    mean_cost: np.ndarray          # (R,) cost per agent and slot
+    mean_cost: np.ndarray  # (R,) cost per agent and slot
     mean_cost_by_type: np.ndarray  # (R, n_types)
     attempts_per_slot: np.ndarray  # (R,)
     deliveries_per_slot: np.ndarray
     max_attempts: int
     horizon: int
     burn_in: int
-    capacity: int | None = None    # the network's C
+    capacity: int | None = None  # the network's C
     enforces_capacity: bool = True  # False under the relaxed scheduler
     run_max_attempts: np.ndarray | None = None  # (R,) the most attempts in a slot, per run
 
@@ -287,30 +294,35 @@ def _scheduler_for(scheduler: Any, network: Network, max_age: int):
     """``scheduler`` as an object with ``scores(age, rngs)``, checked against N and the AoI cap."""
     if not hasattr(scheduler, "scores"):
         if isinstance(scheduler, str) or not callable(scheduler):
-            raise TypeError("scheduler must be an object with scores(age, rngs) or a callable "
-                            f"f(age, rngs) (names resolve with matbp_envs.policies.make_scheduler); "
-                            f"got {scheduler!r}")
+            raise TypeError(
+                "scheduler must be an object with scores(age, rngs) or a callable "
+                f"f(age, rngs) (names resolve with matbp_envs.policies.make_scheduler); "
+                f"got {scheduler!r}"
+            )
         scheduler = _CallableScheduler(scheduler)
     built_for = getattr(getattr(scheduler, "network", None), "n_agents", network.n_agents)
     if built_for != network.n_agents:
-        raise ValueError(f"the scheduler was built for N = {scheduler.network.n_agents} agents, "
-                         f"the game has N = {network.n_agents}")
+        raise ValueError(
+            f"the scheduler was built for N = {scheduler.network.n_agents} agents, the game has N = {network.n_agents}"
+        )
     if getattr(scheduler, "max_age", max_age) < max_age:
-        raise ValueError(f"the scheduler was built for max_age = {scheduler.max_age}, below the "
-                         f"game's AoI cap {max_age}: build it with max_age="
-                         f"{max_age} or give the game max_age={scheduler.max_age}")
+        raise ValueError(
+            f"the scheduler was built for max_age = {scheduler.max_age}, below the "
+            f"game's AoI cap {max_age}: build it with max_age="
+            f"{max_age} or give the game max_age={scheduler.max_age}"
+        )
     return scheduler
 
 
-def _with_capacity_rule(scheduling: SchedulingModel, scheduler, enforce_capacity: bool | None
-                        ) -> SchedulingModel:
+def _with_capacity_rule(scheduling: SchedulingModel, scheduler, enforce_capacity: bool | None) -> SchedulingModel:
     """The scheduling model under ``enforce_capacity``, by default the scheduler's own rule."""
     if enforce_capacity is None:
         enforce_capacity = bool(getattr(scheduler, "enforces_capacity", True))
     if enforce_capacity:
         return scheduling
-    return SchedulingModel(scheduling.network, max_age=scheduling.max_age, enforce_capacity=False,
-                           backend=scheduling.backend)
+    return SchedulingModel(
+        scheduling.network, max_age=scheduling.max_age, enforce_capacity=False, backend=scheduling.backend
+    )
 
 
 class ConsensusModel:
@@ -334,9 +346,19 @@ class ConsensusModel:
             bits) or None: numpy.
     """
 
-    def __init__(self, network: Network, scheduler: Any, *, x0_mean=None, x0_std=None,
-                 x0_cov=None, max_age: int | None = None, enforce_capacity: bool | None = None,
-                 z_prior: str = "mean", backend: str | None = None):
+    def __init__(
+        self,
+        network: Network,
+        scheduler: Any,
+        *,
+        x0_mean=None,
+        x0_std=None,
+        x0_cov=None,
+        max_age: int | None = None,
+        enforce_capacity: bool | None = None,
+        z_prior: str = "mean",
+        backend: str | None = None,
+    ):
         self.backend = resolve_backend(backend)
         network = with_initial_state(network, x0_mean=x0_mean, x0_std=x0_std, x0_cov=x0_cov)
         self.n, self.m = check_game_dims(network)
@@ -362,8 +384,7 @@ class ConsensusModel:
         self.R = _AgentMatrix([t.R for t in types], counts)
         self.noise_sqrt = _AgentMatrix([_psd_sqrt(t.C_W) for t in types], counts)
         self.x0_sqrt = _AgentMatrix([_psd_sqrt(t.x0_cov) for t in types], counts)
-        self.x0_mean = np.concatenate([np.broadcast_to(t.x0_mean, (c, self.n))
-                                       for t, c in zip(types, counts)])
+        self.x0_mean = np.concatenate([np.broadcast_to(t.x0_mean, (c, self.n)) for t, c in zip(types, counts)])
         self._scalar = self.n == 1 and self.m == 1
         if self._scalar:  # coefficient vectors (or floats) of the scalar fast path
             self._a = self._coef(self.A)
@@ -371,12 +392,18 @@ class ConsensusModel:
             self._q = self._coef(self.Q)
             self._r = self._coef(self.R)
             self._sd = self._coef(self.noise_sqrt)
-        self._dense = {"A": _dense(self.A, self.n_agents), "B": _dense(self.B, self.n_agents),
-                       "Q": _dense(self.Q, self.n_agents), "R": _dense(self.R, self.n_agents),
-                       "terms_A": _term_mask(self.A), "terms_B": _term_mask(self.B),
-                       "terms_Q": _term_mask(self.Q), "terms_R": _term_mask(self.R),
-                       "scalar": self._scalar,
-                       "use_B": not self._scalar or not (isinstance(self._b, float) and self._b == 0.0)}
+        self._dense = {
+            "A": _dense(self.A, self.n_agents),
+            "B": _dense(self.B, self.n_agents),
+            "Q": _dense(self.Q, self.n_agents),
+            "R": _dense(self.R, self.n_agents),
+            "terms_A": _term_mask(self.A),
+            "terms_B": _term_mask(self.B),
+            "terms_Q": _term_mask(self.Q),
+            "terms_R": _term_mask(self.R),
+            "scalar": self._scalar,
+            "use_B": not self._scalar or not (isinstance(self._b, float) and self._b == 0.0),
+        }
 
     @staticmethod
     def _coef(mat: _AgentMatrix):
@@ -396,8 +423,7 @@ class ConsensusModel:
 
     # -- episode start --------------------------------------------------------------------
 
-    def reset(self, seeds: Sequence[int] | None = None, *, streams: Sequence[tuple] | None = None
-              ) -> ConsensusState:
+    def reset(self, seeds: Sequence[int] | None = None, *, streams: Sequence[tuple] | None = None) -> ConsensusState:
         """A new state at slot 0: one run per seed (or per (channel, scheduler, noise) triple).
 
         X_0 ~ N(x0_mean, x0_cov) per agent from the run's noise stream; ages 0; Z holds the
@@ -421,16 +447,24 @@ class ConsensusModel:
             rng.standard_normal(out=z0[i])
         X = self.x0_sqrt.apply(z0)
         X += self.x0_mean
-        Z = np.broadcast_to(self.x0_mean, (r, N, n)).copy() if self.z_prior == "mean" \
-            else np.zeros((r, N, n))
+        Z = np.broadcast_to(self.x0_mean, (r, N, n)).copy() if self.z_prior == "mean" else np.zeros((r, N, n))
         if hasattr(self.scheduler, "reset"):
             self.scheduler.reset(r)
-        return ConsensusState(X=X, Z=Z, U_prev=np.zeros((r, N, m)),
-                              age=self.scheduling.initial_age(r), k=0, observed=False,
-                              channel_rngs=channel, scheduler_rngs=sched, noise_rngs=noise,
-                              channel_stream=self.scheduling.channel_stream(channel),
-                              scheduler_stream=RawStream(sched, N) if self._trusted_scores else None,
-                              noise=np.empty((r, NOISE_BLOCK, N, n)), seeds=seeds)
+        return ConsensusState(
+            X=X,
+            Z=Z,
+            U_prev=np.zeros((r, N, m)),
+            age=self.scheduling.initial_age(r),
+            k=0,
+            observed=False,
+            channel_rngs=channel,
+            scheduler_rngs=sched,
+            noise_rngs=noise,
+            channel_stream=self.scheduling.channel_stream(channel),
+            scheduler_stream=RawStream(sched, N) if self._trusted_scores else None,
+            noise=np.empty((r, NOISE_BLOCK, N, n)),
+            seeds=seeds,
+        )
 
     # -- the slot -------------------------------------------------------------------------
 
@@ -438,8 +472,7 @@ class ConsensusModel:
         """The scheduler's priority scores for slot k (float32 (R, N), checked for non-reference)."""
         if self._trusted_scores:
             return self.scheduler.scores(state.age, state.scheduler_stream)
-        return check_scores(self.scheduler.scores(state.age, state.scheduler_rngs), state.age.shape,
-                            "scheduler scores")
+        return check_scores(self.scheduler.scores(state.age, state.scheduler_rngs), state.age.shape, "scheduler scores")
 
     def observe(self, state: ConsensusState, scores: np.ndarray | None = None) -> SlotOutcome:
         """Slot k's scheduling and decoding: ages -> schedule -> Z_k; ages become tau_{k+1}.
@@ -452,8 +485,9 @@ class ConsensusModel:
             scores = self.scores(state)
         next_age, out = self.scheduling.step(state.age, scores, state.channel_stream, with_cost=False)
         if self.backend == "numba":
-            _kernels().consensus_observe(state.Z, state.X, state.U_prev, out.delivered, self._dense,
-                                      state.k > 0, STATE_BOUND)
+            _kernels().consensus_observe(
+                state.Z, state.X, state.U_prev, out.delivered, self._dense, state.k > 0, STATE_BOUND
+            )
             state.age = next_age
             state.outcome = out
             state.observed = True
@@ -484,8 +518,7 @@ class ConsensusModel:
     def check_control(self, state: ConsensusState, U) -> np.ndarray:
         """U as a float64 (R, N, m) array; ValueError for a wrong shape or NaN/inf, TypeError
         for values that are not real numbers."""
-        return check_real_array("U", U, (state.n_runs, self.n_agents, self.m)).astype(
-            np.float64, copy=False)
+        return check_real_array("U", U, (state.n_runs, self.n_agents, self.m)).astype(np.float64, copy=False)
 
     def apply(self, state: ConsensusState, U, check: bool = True) -> np.ndarray:
         """Apply U_k: returns each agent's slot cost (R, N); X -> X_{k+1}, k -> k + 1."""
@@ -550,8 +583,15 @@ class ConsensusModel:
         cost = self.apply(state, control(state.Z, state.age, state.k))
         return cost, out
 
-    def rollout(self, controller: Controller | Callable, horizon: int, seeds: Sequence[int] | None = None,
-                *, streams: Sequence[tuple] | None = None, burn_in: int = 0) -> ConsensusRuns:
+    def rollout(
+        self,
+        controller: Controller | Callable,
+        horizon: int,
+        seeds: Sequence[int] | None = None,
+        *,
+        streams: Sequence[tuple] | None = None,
+        burn_in: int = 0,
+    ) -> ConsensusRuns:
         """Run ``burn_in + horizon`` slots for every run; statistics streamed (no (R, N, T) arrays)."""
         horizon, burn_in = check_int("horizon", horizon, 1), check_int("burn_in", burn_in, 0)
         state = self.reset(seeds, streams=streams)
@@ -573,14 +613,19 @@ class ConsensusModel:
                 deliveries += out.deliveries
             np.maximum(max_attempts, out.attempts, out=max_attempts)
         counts = np.maximum(np.asarray(self.network.counts, dtype=float), 1.0)
-        return ConsensusRuns(seeds=state.seeds, mean_cost=by_type.sum(axis=1) / (self.n_agents * horizon),
-                             mean_cost_by_type=by_type / (counts * horizon),
-                             attempts_per_slot=attempts / horizon,
-                             deliveries_per_slot=deliveries / horizon, max_attempts=int(max_attempts.max()),
-                             horizon=int(horizon), burn_in=int(burn_in),
-                             capacity=self.network.capacity,
-                             enforces_capacity=self.scheduling.enforce_capacity,
-                             run_max_attempts=max_attempts)
+        return ConsensusRuns(
+            seeds=state.seeds,
+            mean_cost=by_type.sum(axis=1) / (self.n_agents * horizon),
+            mean_cost_by_type=by_type / (counts * horizon),
+            attempts_per_slot=attempts / horizon,
+            deliveries_per_slot=deliveries / horizon,
+            max_attempts=int(max_attempts.max()),
+            horizon=int(horizon),
+            burn_in=int(burn_in),
+            capacity=self.network.capacity,
+            enforces_capacity=self.scheduling.enforce_capacity,
+            run_max_attempts=max_attempts,
+        )
 
 
 def _dense(mat: _AgentMatrix, n_agents: int) -> np.ndarray:

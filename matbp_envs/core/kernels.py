@@ -26,8 +26,15 @@ except ImportError:  # the numpy reference serves
 else:
     AVAILABLE = True
 
-__all__ = ["AVAILABLE", "scheduling_slot", "consensus_observe",
-           "consensus_apply", "fill_standard_normal", "sum_like_numpy", "PARALLEL_MIN"]
+__all__ = [
+    "AVAILABLE",
+    "scheduling_slot",
+    "consensus_observe",
+    "consensus_apply",
+    "fill_standard_normal",
+    "sum_like_numpy",
+    "PARALLEL_MIN",
+]
 
 # The loop over runs goes to numba's threads from this many agent-slots per call, and only when
 # MATBP_PARALLEL=1: on a machine whose cores are busy with other work the threads' waiting costs
@@ -141,8 +148,26 @@ if AVAILABLE:
         return v[k]
 
     @njit(**_jit)
-    def _schedule_row(age, scores, sbits, raw, capacity, age_bits, threshold, max_age, flat_cost,
-                      offset, with_cost, next_age, sent, delivered, cost_row, key, work, counts):
+    def _schedule_row(
+        age,
+        scores,
+        sbits,
+        raw,
+        capacity,
+        age_bits,
+        threshold,
+        max_age,
+        flat_cost,
+        offset,
+        with_cost,
+        next_age,
+        sent,
+        delivered,
+        cost_row,
+        key,
+        work,
+        counts,
+    ):
         """One run's slot; counts = (requests, attempts, deliveries, saturated)."""
         n = age.size
         n_req = 0
@@ -207,24 +232,92 @@ if AVAILABLE:
         return _row_sum(cost_row) / n if with_cost else 0.0
 
     @njit(**_jit)
-    def _schedule_serial(age, scores, sbits, raw, capacity, age_bits, threshold, max_age,
-                         flat_cost, offset, with_cost, next_age, sent, delivered, costs, counts,
-                         cost_rows, keys, work):
+    def _schedule_serial(
+        age,
+        scores,
+        sbits,
+        raw,
+        capacity,
+        age_bits,
+        threshold,
+        max_age,
+        flat_cost,
+        offset,
+        with_cost,
+        next_age,
+        sent,
+        delivered,
+        costs,
+        counts,
+        cost_rows,
+        keys,
+        work,
+    ):
         for r in range(age.shape[0]):
-            costs[r] = _schedule_row(age[r], scores[r], sbits[r], raw[r], capacity, age_bits,
-                                     threshold, max_age, flat_cost, offset, with_cost, next_age[r],
-                                     sent[r], delivered[r], cost_rows[r], keys[r], work[r],
-                                     counts[r])
+            costs[r] = _schedule_row(
+                age[r],
+                scores[r],
+                sbits[r],
+                raw[r],
+                capacity,
+                age_bits,
+                threshold,
+                max_age,
+                flat_cost,
+                offset,
+                with_cost,
+                next_age[r],
+                sent[r],
+                delivered[r],
+                cost_rows[r],
+                keys[r],
+                work[r],
+                counts[r],
+            )
 
     @njit(parallel=True, **_jit)
-    def _schedule_parallel(age, scores, sbits, raw, capacity, age_bits, threshold, max_age,
-                           flat_cost, offset, with_cost, next_age, sent, delivered, costs, counts,
-                           cost_rows, keys, work):
+    def _schedule_parallel(
+        age,
+        scores,
+        sbits,
+        raw,
+        capacity,
+        age_bits,
+        threshold,
+        max_age,
+        flat_cost,
+        offset,
+        with_cost,
+        next_age,
+        sent,
+        delivered,
+        costs,
+        counts,
+        cost_rows,
+        keys,
+        work,
+    ):
         for r in prange(age.shape[0]):
-            costs[r] = _schedule_row(age[r], scores[r], sbits[r], raw[r], capacity, age_bits,
-                                     threshold, max_age, flat_cost, offset, with_cost, next_age[r],
-                                     sent[r], delivered[r], cost_rows[r], keys[r], work[r],
-                                     counts[r])
+            costs[r] = _schedule_row(
+                age[r],
+                scores[r],
+                sbits[r],
+                raw[r],
+                capacity,
+                age_bits,
+                threshold,
+                max_age,
+                flat_cost,
+                offset,
+                with_cost,
+                next_age[r],
+                sent[r],
+                delivered[r],
+                cost_rows[r],
+                keys[r],
+                work[r],
+                counts[r],
+            )
 
     @njit(**_jit)
     def _fill_normal(rng, out):
@@ -244,8 +337,7 @@ if AVAILABLE:
         return bound if v > bound else (-bound if v < -bound else v)
 
     @njit(**_jit)
-    def _observe_run(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b, advance,
-                     bound):
+    def _observe_run(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b, advance, bound):
         """One run: Z (N, n), X (N, n), U_prev (N, m), delivered (N,)."""
         N, n = Z.shape
         m = U_prev.shape[1]
@@ -276,18 +368,14 @@ if AVAILABLE:
                     Z[i, p] = X[i, p]
 
     @njit(**_jit)
-    def _observe_serial(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b, advance,
-                        bound):
+    def _observe_serial(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b, advance, bound):
         for r in range(Z.shape[0]):
-            _observe_run(Z[r], X[r], U_prev[r], delivered[r], a, b, terms_a, terms_b, scalar,
-                         use_b, advance, bound)
+            _observe_run(Z[r], X[r], U_prev[r], delivered[r], a, b, terms_a, terms_b, scalar, use_b, advance, bound)
 
     @njit(parallel=True, **_jit)
-    def _observe_parallel(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b,
-                          advance, bound):
+    def _observe_parallel(Z, X, U_prev, delivered, a, b, terms_a, terms_b, scalar, use_b, advance, bound):
         for r in prange(Z.shape[0]):
-            _observe_run(Z[r], X[r], U_prev[r], delivered[r], a, b, terms_a, terms_b, scalar,
-                         use_b, advance, bound)
+            _observe_run(Z[r], X[r], U_prev[r], delivered[r], a, b, terms_a, terms_b, scalar, use_b, advance, bound)
 
     @njit(**_jit)
     def _quad(mat, terms, v, i):
@@ -299,8 +387,7 @@ if AVAILABLE:
         return out
 
     @njit(**_jit)
-    def _apply_run(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar,
-                   bound):
+    def _apply_run(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound):
         """One run: X (N, n), U (N, m), noise (N, n), cost (N,)."""
         N, n = X.shape
         m = U.shape[1]
@@ -345,26 +432,21 @@ if AVAILABLE:
                     X[i, p] = _clip(new[p], bound)
 
     @njit(**_jit)
-    def _apply_serial(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r,
-                      scalar, bound):
+    def _apply_serial(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound):
         for r in range(X.shape[0]):
-            _apply_run(X[r], U[r], noise[r], cost[r], a, b, qm, rm, terms_a, terms_b, terms_q,
-                       terms_r, scalar, bound)
+            _apply_run(X[r], U[r], noise[r], cost[r], a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
 
     @njit(parallel=True, **_jit)
-    def _apply_parallel(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r,
-                        scalar, bound):
+    def _apply_parallel(X, U, noise, cost, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound):
         for r in prange(X.shape[0]):
-            _apply_run(X[r], U[r], noise[r], cost[r], a, b, qm, rm, terms_a, terms_b, terms_q,
-                       terms_r, scalar, bound)
+            _apply_run(X[r], U[r], noise[r], cost[r], a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
 
 
 def _pick(serial, parallel, work: int):
     return parallel if work >= PARALLEL_MIN else serial
 
 
-def scheduling_slot(age, scores, raw, capacity, age_bits, threshold, max_age, flat_cost, offset,
-                    with_cost):
+def scheduling_slot(age, scores, raw, capacity, age_bits, threshold, max_age, flat_cost, offset, with_cost):
     """The compiled :meth:`SchedulingModel.step <matbp_envs.core.scheduling.SchedulingModel.step>`
     body: returns (next_age, sent, delivered, costs or None, counts (R, 4))."""
     R, N = age.shape
@@ -375,26 +457,69 @@ def scheduling_slot(age, scores, raw, capacity, age_bits, threshold, max_age, fl
     costs = np.empty(R)
     counts = np.empty((R, 4), dtype=np.int64)
     kernel = _pick(_schedule_serial, _schedule_parallel, R * N)
-    kernel(age, scores, scores.view(np.uint32), raw, -1 if capacity is None else int(capacity), int(age_bits),
-           np.uint64(threshold), int(max_age), flat_cost, offset, bool(with_cost), next_age, sent,
-           delivered, costs, counts, np.empty((R, N)), np.empty((R, N), np.uint64),
-           np.empty((R, N), np.uint64))
+    kernel(
+        age,
+        scores,
+        scores.view(np.uint32),
+        raw,
+        -1 if capacity is None else int(capacity),
+        int(age_bits),
+        np.uint64(threshold),
+        int(max_age),
+        flat_cost,
+        offset,
+        bool(with_cost),
+        next_age,
+        sent,
+        delivered,
+        costs,
+        counts,
+        np.empty((R, N)),
+        np.empty((R, N), np.uint64),
+        np.empty((R, N), np.uint64),
+    )
     return next_age, sent, delivered, (costs if with_cost else None), counts
 
 
 def consensus_observe(Z, X, U_prev, delivered, coefs, advance, bound):
     """Z_k = A Z_{k-1} + B U_{k-1} (if ``advance``), saturated; then Z = X where delivered."""
     kernel = _pick(_observe_serial, _observe_parallel, Z.size)
-    kernel(Z, X, U_prev, delivered, coefs["A"], coefs["B"], coefs["terms_A"], coefs["terms_B"],
-           coefs["scalar"], coefs["use_B"], bool(advance), float(bound))
+    kernel(
+        Z,
+        X,
+        U_prev,
+        delivered,
+        coefs["A"],
+        coefs["B"],
+        coefs["terms_A"],
+        coefs["terms_B"],
+        coefs["scalar"],
+        coefs["use_B"],
+        bool(advance),
+        float(bound),
+    )
 
 
 def consensus_apply(X, U, noise, coefs, bound):
     """Each agent's slot cost (R, N); X becomes X_{k+1} in place."""
     cost = np.empty(X.shape[:2])
     kernel = _pick(_apply_serial, _apply_parallel, X.size)
-    kernel(X, U, noise, cost, coefs["A"], coefs["B"], coefs["Q"], coefs["R"], coefs["terms_A"],
-           coefs["terms_B"], coefs["terms_Q"], coefs["terms_R"], coefs["scalar"], float(bound))
+    kernel(
+        X,
+        U,
+        noise,
+        cost,
+        coefs["A"],
+        coefs["B"],
+        coefs["Q"],
+        coefs["R"],
+        coefs["terms_A"],
+        coefs["terms_B"],
+        coefs["terms_Q"],
+        coefs["terms_R"],
+        coefs["scalar"],
+        float(bound),
+    )
     return cost
 
 

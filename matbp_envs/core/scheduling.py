@@ -5,14 +5,14 @@ C attempts; each attempt is erased with probability p; tau_{k+1} = 0 after a del
 min(tau_k + 1, max_age). Every face (Gymnasium env, PettingZoo env, harness) steps through here.
 
 Randomness: run r draws only from its own generator, a fixed amount per slot (one raw 64-bit value
-per agent: its low 32 bits decide the erasure, its top bits the tie-break), so its trajectory depends neither on which other runs share its
-batch nor on the block size of a :class:`~matbp_envs.core.streams.RawStream`.
+per agent: its low 32 bits decide the erasure, its top bits the tie-break), so its trajectory
+depends neither on which other runs share its batch nor on the block size of a :class:`~matbp_envs.core.streams.RawStream`.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -28,8 +28,14 @@ COST_LIMIT = 1e300  # an explicit max_age may go up to here (the default stops a
 _SCORE_BITS = 30  # bit patterns of float32 scores in (0, 1] are < 2**30
 
 
-def select_attempts(scores: np.ndarray, age: np.ndarray, capacity: int | None, rngs,
-                    age_bits: int = 11, tie_raw: np.ndarray | None = None) -> np.ndarray:
+def select_attempts(
+    scores: np.ndarray,
+    age: np.ndarray,
+    capacity: int | None,
+    rngs,
+    age_bits: int = 11,
+    tie_raw: np.ndarray | None = None,
+) -> np.ndarray:
     """Agents with score > 0 request; if more than ``capacity`` do, send the C highest scores.
 
     Ties go to the larger AoI, then at random: by the top bits of one raw 64-bit draw per agent
@@ -50,8 +56,7 @@ def select_attempts(scores: np.ndarray, age: np.ndarray, capacity: int | None, r
     n = scores.shape[1]
     rand_bits = 64 - _SCORE_BITS - age_bits
     whole = over.size == scores.shape[0]  # skip the row selections when every run overflows
-    s, a, t, q = ((scores, age, tie_raw, request) if whole else
-                  (scores[over], age[over], tie_raw[over], request[over]))
+    s, a, t, q = (scores, age, tie_raw, request) if whole else (scores[over], age[over], tie_raw[over], request[over])
     # One uint64 key orders (score, age, random bits) lexicographically.
     key = np.ascontiguousarray(s).view(np.uint32).astype(np.uint64) << np.uint64(64 - _SCORE_BITS)
     key |= a.astype(np.uint64) << np.uint64(rand_bits)
@@ -76,22 +81,22 @@ def select_attempts(scores: np.ndarray, age: np.ndarray, capacity: int | None, r
     return send
 
 
-
 def _kernels():
     """The compiled kernels, imported (and numba with them) only when the numba core runs."""
     from matbp_envs.core import kernels
 
     return kernels
 
+
 @dataclass(frozen=True)
 class SlotOutcome:
     """What one slot did, per run (arrays of shape (R,)) and per agent (masks of shape (R, N))."""
 
     cost: np.ndarray | None  # mean c(tau_k) over agents (None if not asked for)
-    requests: np.ndarray    # agents with score > 0
-    attempts: np.ndarray    # packets sent
+    requests: np.ndarray  # agents with score > 0
+    attempts: np.ndarray  # packets sent
     deliveries: np.ndarray  # packets not erased
-    saturated: np.ndarray   # agents whose AoI sits at max_age after the slot
+    saturated: np.ndarray  # agents whose AoI sits at max_age after the slot
     sent: np.ndarray
     delivered: np.ndarray
 
@@ -107,8 +112,9 @@ class SchedulingModel:
             bits) or None: numpy.
     """
 
-    def __init__(self, network: Network, max_age: int | None = None, enforce_capacity: bool = True,
-                 backend: str | None = None):
+    def __init__(
+        self, network: Network, max_age: int | None = None, enforce_capacity: bool = True, backend: str | None = None
+    ):
         self.backend = resolve_backend(backend)
         max_age = aoi_cap(network, max_age)
         table = np.stack([cost(t, np.arange(max_age + 1)) for t in network.types])
@@ -123,7 +129,7 @@ class SchedulingModel:
         self._offset = self.type_index * (self.max_age + 1)
         self._age_bits = max(1, self.max_age.bit_length())
         # erased iff the low 32 bits of the agent's draw fall below p * 2**32 (p to 2**-32)
-        self._erasure_threshold = np.uint64(round(network.erasure_prob * 2.0 ** 32))
+        self._erasure_threshold = np.uint64(round(network.erasure_prob * 2.0**32))
 
     def initial_age(self, n_runs: int = 1) -> np.ndarray:
         return np.zeros((n_runs, self.n_agents), dtype=np.int64)
@@ -136,8 +142,7 @@ class SchedulingModel:
         """The draws :meth:`step` consumes: one raw 64-bit value per agent and slot."""
         return RawStream(rngs, self.n_agents, block)
 
-    def step(self, age: np.ndarray, scores: np.ndarray, rngs,
-             with_cost: bool = True) -> tuple[np.ndarray, SlotOutcome]:
+    def step(self, age: np.ndarray, scores: np.ndarray, rngs, with_cost: bool = True) -> tuple[np.ndarray, SlotOutcome]:
         """Advance every run one slot; returns the next ages and the outcome.
 
         ``rngs``: the runs' channel generators, or the :meth:`channel_stream` over them (faster;
@@ -155,18 +160,38 @@ class SchedulingModel:
         next_age = np.minimum(age + 1, self.max_age)
         next_age *= ~delivered
         outcome = SlotOutcome(
-            cost=costs, requests=(scores > 0).sum(axis=1), attempts=sent.sum(axis=1),
-            deliveries=delivered.sum(axis=1), saturated=(next_age == self.max_age).sum(axis=1),
-            sent=sent, delivered=delivered)
+            cost=costs,
+            requests=(scores > 0).sum(axis=1),
+            attempts=sent.sum(axis=1),
+            deliveries=delivered.sum(axis=1),
+            saturated=(next_age == self.max_age).sum(axis=1),
+            sent=sent,
+            delivered=delivered,
+        )
         return next_age, outcome
 
     def _compiled_step(self, age, scores, raw, with_cost):
         next_age, sent, delivered, costs, counts = _kernels().scheduling_slot(
-            age, scores, raw, self.capacity, self._age_bits, self._erasure_threshold, self.max_age,
-            self._flat_cost, self._offset, with_cost)
-        outcome = SlotOutcome(cost=costs, requests=counts[:, 0], attempts=counts[:, 1],
-                              deliveries=counts[:, 2], saturated=counts[:, 3], sent=sent,
-                              delivered=delivered)
+            age,
+            scores,
+            raw,
+            self.capacity,
+            self._age_bits,
+            self._erasure_threshold,
+            self.max_age,
+            self._flat_cost,
+            self._offset,
+            with_cost,
+        )
+        outcome = SlotOutcome(
+            cost=costs,
+            requests=counts[:, 0],
+            attempts=counts[:, 1],
+            deliveries=counts[:, 2],
+            saturated=counts[:, 3],
+            sent=sent,
+            delivered=delivered,
+        )
         return next_age, outcome
 
 
@@ -190,8 +215,7 @@ def _overflowing_type(network: Network, limit: float, taus: np.ndarray) -> str:
     first = [(_first_overflow(t, limit, taus), i) for i, t in enumerate(network.types)]
     tau, i = min((f, i) for f, i in first if f is not None)
     absent = " (it has no agents: leave it out of agent_types)" if network.counts[i] == 0 else ""
-    return (f"the slot cost c(tau) of type {i} ({network.types[i].label}){absent} exceeds "
-            f"{limit:g} from tau = {tau}")
+    return f"the slot cost c(tau) of type {i} ({network.types[i].label}){absent} exceeds {limit:g} from tau = {tau}"
 
 
 def aoi_cap(network: Network, max_age=None) -> int:
@@ -204,8 +228,10 @@ def aoi_cap(network: Network, max_age=None) -> int:
     if max_age is None:
         max_age = default_max_age(network.types)
         if max_age < 1:
-            raise ValueError(f"{_overflowing_type(network, COST_CEILING, np.arange(2))}, so no AoI "
-                             "cap (max_age) keeps the costs finite")
+            raise ValueError(
+                f"{_overflowing_type(network, COST_CEILING, np.arange(2))}, so no AoI "
+                "cap (max_age) keeps the costs finite"
+            )
         return max_age
     max_age = check_int("max_age", max_age)
     if not (1 <= max_age < 1 << 16):
@@ -214,6 +240,5 @@ def aoi_cap(network: Network, max_age=None) -> int:
     if any(_first_overflow(t, COST_LIMIT, taus) is not None for t in network.types):
         fallback = default_max_age(network.types)
         hint = f"; use at most {fallback}" if fallback >= 1 else ""
-        raise ValueError(f"max_age = {max_age} is too large: "
-                         f"{_overflowing_type(network, COST_LIMIT, taus)}{hint}")
+        raise ValueError(f"max_age = {max_age} is too large: {_overflowing_type(network, COST_LIMIT, taus)}{hint}")
     return int(max_age)

@@ -46,11 +46,10 @@ from matbp_envs.model import (
 )
 from matbp_envs.policies.schedulers import as_scheduler
 
-__all__ = ["ConsensusEnv", "ConsensusAEC", "parallel_env", "env", "raw_env", "build_consensus", "U_MAX",
-           "Z_MAX"]
+__all__ = ["ConsensusEnv", "ConsensusAEC", "parallel_env", "env", "raw_env", "build_consensus", "U_MAX", "Z_MAX"]
 
-U_MAX = 1e4         # default action bound
-Z_MAX = 1e5         # default observation bound of Z (Z is clipped to it in the observation)
+U_MAX = 1e4  # default action bound
+Z_MAX = 1e5  # default observation bound of Z (Z is clipped to it in the observation)
 REWARD_FLOOR = -1e300
 _DTYPE = operator.attrgetter("dtype")
 
@@ -64,8 +63,9 @@ def _check_bound(name: str, value) -> float:
     return v
 
 
-def build_consensus(network, network_kwargs: dict, model_kwargs: dict, max_age, horizon, u_max, z_max,
-                    render_mode, render_modes):
+def build_consensus(
+    network, network_kwargs: dict, model_kwargs: dict, max_age, horizon, u_max, z_max, render_mode, render_modes
+):
     """The game's network, core model, horizon, bounds, spaces and observation, as
     :func:`~matbp_envs.envs.scheduling_v0.build_scheduling` gives them for the scheduling env.
 
@@ -87,8 +87,16 @@ def build_consensus(network, network_kwargs: dict, model_kwargs: dict, max_age, 
     low[:n], high[:n], high[n] = -z_max, z_max, model.max_age
     observation_space = spaces.Box(low, high, dtype=np.float32)
     action_space = spaces.Box(-u_max, u_max, (m,), dtype=np.float32)
-    return (network, model, horizon, u_max, z_max, action_space, observation_space,
-            ConsensusObservation(network, n, horizon, z_max))
+    return (
+        network,
+        model,
+        horizon,
+        u_max,
+        z_max,
+        action_space,
+        observation_space,
+        ConsensusObservation(network, n, horizon, z_max),
+    )
 
 
 def _stack_real(values: list) -> np.ndarray | None:
@@ -237,23 +245,60 @@ class ConsensusEnv(ParallelEnv):
     * v0: initial version.
     """
 
-    metadata = {"name": "consensus_v0", "render_modes": ["ansi", "rgb_array"],
-                "is_parallelizable": True, "render_fps": 4}
+    metadata = {
+        "name": "consensus_v0",
+        "render_modes": ["ansi", "rgb_array"],
+        "is_parallelizable": True,
+        "render_fps": 4,
+    }
 
-    def __init__(self, n_agents: int | None = None, capacity: int | None = None,
-                 capacity_ratio: float | None = None, erasure_prob: float | None = None,
-                 agent_types=None, preset: str | None = None, counts=None, network=None,
-                 horizon: int = 500,
-                 x0_mean=None, x0_std=None, x0_cov=None, scheduler: Any = "matbp",
-                 u_max: float = U_MAX, z_max: float = Z_MAX, max_age: int | None = None,
-                 z_prior: str = "mean", render_mode: str | None = None, backend: str | None = None):
-        network_kwargs = dict(n_agents=n_agents, capacity=capacity, capacity_ratio=capacity_ratio,
-                              erasure_prob=erasure_prob, agent_types=agent_types, preset=preset, counts=counts)
-        model_kwargs = dict(scheduler=scheduler, x0_mean=x0_mean, x0_std=x0_std, x0_cov=x0_cov, z_prior=z_prior,
-                            backend=backend)
-        (self.network, self.model, self.horizon, self.u_max, self.z_max, act_space, obs_space,
-         self._obs) = build_consensus(network, network_kwargs, model_kwargs, max_age, horizon, u_max, z_max,
-                                      render_mode, self.metadata["render_modes"])
+    def __init__(
+        self,
+        n_agents: int | None = None,
+        capacity: int | None = None,
+        capacity_ratio: float | None = None,
+        erasure_prob: float | None = None,
+        agent_types=None,
+        preset: str | None = None,
+        counts=None,
+        network=None,
+        horizon: int = 500,
+        x0_mean=None,
+        x0_std=None,
+        x0_cov=None,
+        scheduler: Any = "matbp",
+        u_max: float = U_MAX,
+        z_max: float = Z_MAX,
+        max_age: int | None = None,
+        z_prior: str = "mean",
+        render_mode: str | None = None,
+        backend: str | None = None,
+    ):
+        network_kwargs = dict(
+            n_agents=n_agents,
+            capacity=capacity,
+            capacity_ratio=capacity_ratio,
+            erasure_prob=erasure_prob,
+            agent_types=agent_types,
+            preset=preset,
+            counts=counts,
+        )
+        model_kwargs = dict(
+            scheduler=scheduler, x0_mean=x0_mean, x0_std=x0_std, x0_cov=x0_cov, z_prior=z_prior, backend=backend
+        )
+        (self.network, self.model, self.horizon, self.u_max, self.z_max, act_space, obs_space, self._obs) = (
+            build_consensus(
+                network,
+                network_kwargs,
+                model_kwargs,
+                max_age,
+                horizon,
+                u_max,
+                z_max,
+                render_mode,
+                self.metadata["render_modes"],
+            )
+        )
         self.scheduler = self.model.scheduler
         self.render_mode = render_mode
         self.max_age = self.model.max_age
@@ -294,7 +339,7 @@ class ConsensusEnv(ParallelEnv):
         else:
             if self._seed_rng is None:
                 self._seed_rng = np.random.default_rng()
-            seed = int(self._seed_rng.integers(0, 2 ** 63 - 1))
+            seed = int(self._seed_rng.integers(0, 2**63 - 1))
         self.episode_seed = seed
         self._state = self.model.reset([seed])
         self.model.observe(self._state)
@@ -307,8 +352,10 @@ class ConsensusEnv(ParallelEnv):
         if self._state is None:
             raise RuntimeError("call reset() before step()")
         if not self.agents:
-            raise RuntimeError(f"the episode ended: it was truncated at slot {self.horizon} (the "
-                               "horizon); call reset() to start a new one")
+            raise RuntimeError(
+                f"the episode ended: it was truncated at slot {self.horizon} (the "
+                "horizon); call reset() to start a new one"
+            )
         U = self._actions_to_array(actions)
         cost = self.model.apply(self._state, U, check=False)[0]
         self.model.observe(self._state)
@@ -334,9 +381,11 @@ class ConsensusEnv(ParallelEnv):
         if len(actions) != len(agents) or actions.keys() != self._agent_set:
             missing = [a for a in agents if a not in actions]
             extra = [a for a in actions if a not in self._agent_set]
-            raise ValueError(f"actions must have exactly one entry per live agent; missing "
-                             f"{missing[:5]}{'...' if len(missing) > 5 else ''}, unexpected "
-                             f"{extra[:5]}{'...' if len(extra) > 5 else ''}")
+            raise ValueError(
+                f"actions must have exactly one entry per live agent; missing "
+                f"{missing[:5]}{'...' if len(missing) > 5 else ''}, unexpected "
+                f"{extra[:5]}{'...' if len(extra) > 5 else ''}"
+            )
         values = list(map(actions.__getitem__, agents))
         U = _stack_real(values)
         if U is None or U.shape != (len(agents), self.m):
@@ -359,10 +408,16 @@ class ConsensusEnv(ParallelEnv):
     def _infos(self) -> dict:
         out, k = self._state.outcome, self._state.k
         attempts = int(out.attempts[0])
-        base = {"sent": False, "delivered": False, "slot": k, "requests": int(out.requests[0]),
-                "attempts": attempts, "deliveries": int(out.deliveries[0]),
-                "saturated": int(out.saturated[0]),
-                "over_capacity": attempts > self.network.capacity}
+        base = {
+            "sent": False,
+            "delivered": False,
+            "slot": k,
+            "requests": int(out.requests[0]),
+            "attempts": attempts,
+            "deliveries": int(out.deliveries[0]),
+            "saturated": int(out.saturated[0]),
+            "over_capacity": attempts > self.network.capacity,
+        }
         infos = {}
         for a, s, d in zip(self.agents, out.sent[0].tolist(), out.delivered[0].tolist()):
             info = infos[a] = base.copy()  # a copy per agent (cheaper than a dict display)
@@ -385,24 +440,35 @@ class ConsensusEnv(ParallelEnv):
 
     def _type_means(self):
         s = self._state
-        return [(t.label, s.X[0, sl].mean(axis=0), s.Z[0, sl].mean(axis=0))
-                for t, sl in zip(self.network.types, self.model.type_slices) if sl.stop > sl.start]
+        return [
+            (t.label, s.X[0, sl].mean(axis=0), s.Z[0, sl].mean(axis=0))
+            for t, sl in zip(self.network.types, self.model.type_slices)
+            if sl.stop > sl.start
+        ]
 
     def _render_ansi(self) -> str:
         s, out = self._state, self._state.outcome
-        fmt = lambda v: np.array2string(np.asarray(v), precision=3, floatmode="fixed",
-                                        separator=", ", max_line_width=60)
-        lines = [f"consensus_v0  slot {s.k}/{self.horizon}  {self.network.describe()}  "
-                 f"scheduler {getattr(self.scheduler, 'name', '') or type(self.scheduler).__name__}",
-                 f"mu^N = {fmt(s.X[0].mean(axis=0))}"]
+
+        def fmt(v):
+            return np.array2string(np.asarray(v), precision=3, floatmode="fixed", separator=", ", max_line_width=60)
+
+        lines = [
+            f"consensus_v0  slot {s.k}/{self.horizon}  {self.network.describe()}  "
+            f"scheduler {getattr(self.scheduler, 'name', '') or type(self.scheduler).__name__}",
+            f"mu^N = {fmt(s.X[0].mean(axis=0))}",
+        ]
         for label, xm, zm in self._type_means():
             lines.append(f"  type {label:<10} mean X {fmt(xm)}  mean Z {fmt(zm)}")
         if self._last_cost is not None:
-            lines.append(f"last step: mean cost {float(np.mean(self._last_cost)):.4g}, "
-                         f"mean |U| {float(np.abs(self._last_u).mean()):.4g}")
-        lines.append(f"slot {s.k} schedule: requests {int(out.requests[0])}, attempts "
-                     f"{int(out.attempts[0])}/{self.network.capacity}, deliveries "
-                     f"{int(out.deliveries[0])}; AoI mean {s.age[0].mean():.2f}, max {int(s.age[0].max())}")
+            lines.append(
+                f"last step: mean cost {float(np.mean(self._last_cost)):.4g}, "
+                f"mean |U| {float(np.abs(self._last_u).mean()):.4g}"
+            )
+        lines.append(
+            f"slot {s.k} schedule: requests {int(out.requests[0])}, attempts "
+            f"{int(out.attempts[0])}/{self.network.capacity}, deliveries "
+            f"{int(out.deliveries[0])}; AoI mean {s.age[0].mean():.2f}, max {int(s.age[0].max())}"
+        )
         return "\n".join(lines) + "\n"
 
     def _render_rgb(self) -> np.ndarray:
@@ -410,8 +476,7 @@ class ConsensusEnv(ParallelEnv):
             from matplotlib.backends.backend_agg import FigureCanvasAgg
             from matplotlib.figure import Figure
         except ImportError as exc:  # pragma: no cover - depends on the environment
-            raise ImportError("render_mode='rgb_array' needs matplotlib: pip install "
-                              "'matbp-envs[plot]'") from exc
+            raise ImportError("render_mode='rgb_array' needs matplotlib: pip install 'matbp-envs[plot]'") from exc
         s = self._state
         fig = Figure(figsize=(8, 3.2), dpi=80)
         canvas = FigureCanvasAgg(fig)
@@ -429,8 +494,7 @@ class ConsensusEnv(ParallelEnv):
         ax1.legend(fontsize=7)
         ax2.set_xlabel("AoI", fontsize=8)
         ax2.set_ylabel("|X - Z|", fontsize=8)
-        ax2.set_title(f"deliveries {int(s.outcome.deliveries[0])} of C = {self.network.capacity}",
-                      fontsize=9)
+        ax2.set_title(f"deliveries {int(s.outcome.deliveries[0])} of C = {self.network.capacity}", fontsize=9)
         fig.tight_layout()
         canvas.draw()
         return np.asarray(canvas.buffer_rgba())[..., :3].copy()
@@ -451,8 +515,10 @@ def _checked_aec_action(aec, action):
         return action
     shape = aec.action_space(agent).shape
     if action is None:
-        raise TypeError(f"{agent} is not done: its action must be a real array of shape {shape}, "
-                        "got None (None is for agents that are done)")
+        raise TypeError(
+            f"{agent} is not done: its action must be a real array of shape {shape}, "
+            "got None (None is for agents that are done)"
+        )
     return check_real_array(f"the action of {agent}", action, shape)
 
 
@@ -492,4 +558,3 @@ def env(**kwargs):
     e = raw_env(**kwargs)
     e = wrappers.ClipOutOfBoundsWrapper(e)
     return wrappers.OrderEnforcingWrapper(_CheckedActions(e))
-

@@ -66,8 +66,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from matbp_envs.envs.normalization import (AGE_MODES, REWARD_MODES, Normalization,
-                                           resolve_normalization)
+from matbp_envs.envs.normalization import AGE_MODES, REWARD_MODES, Normalization, resolve_normalization
 from matbp_envs.model import check_choice, check_int, check_real
 
 __all__ = ["ConsensusNormalization", "NormalizeConsensus", "AGE_MODES", "REWARD_MODES", "TIME_MODES"]
@@ -98,7 +97,7 @@ class ConsensusNormalization(Normalization):
     z_clip: float | None = 10.0
     time_mode: str = "decay"
     time_scale: float = 10.0
-    action_scale: tuple = (100.0,)     # one value (every type) or one per type
+    action_scale: tuple = (100.0,)  # one value (every type) or one per type
 
     def __post_init__(self) -> None:
         self.check_shared_fields()
@@ -112,23 +111,24 @@ class ConsensusNormalization(Normalization):
         scale = self.action_scale
         scale = (scale,) if np.ndim(scale) == 0 else tuple(scale)
         if len(scale) not in (1, self.n_types):
-            raise ValueError(f"action_scale must be one number or one per type ({self.n_types}), "
-                             f"got {len(scale)} values")
-        object.__setattr__(self, "action_scale",
-                           tuple(check_real("action_scale", s, 0.0, open_lo=True) for s in scale))
+            raise ValueError(
+                f"action_scale must be one number or one per type ({self.n_types}), got {len(scale)} values"
+            )
+        object.__setattr__(self, "action_scale", tuple(check_real("action_scale", s, 0.0, open_lo=True) for s in scale))
 
     @classmethod
-    def for_env(cls, env, **options) -> "ConsensusNormalization":
+    def for_env(cls, env, **options) -> ConsensusNormalization:
         """Transforms for a :class:`~matbp_envs.envs.consensus_v0.ConsensusEnv` (or a wrapper of one).
 
         ``options`` are the other fields (their defaults above).
         """
         base = env.unwrapped
         if not all(hasattr(base, a) for a in ("network", "max_age", "n", "m")):
-            raise TypeError(f"{env} is not a consensus env (no network / max_age / n / m attributes); "
-                            "pass normalization=ConsensusNormalization(...) explicitly")
-        return cls(state_dim=base.n, control_dim=base.m, n_types=base.network.n_types,
-                   max_age=base.max_age, **options)
+            raise TypeError(
+                f"{env} is not a consensus env (no network / max_age / n / m attributes); "
+                "pass normalization=ConsensusNormalization(...) explicitly"
+            )
+        return cls(state_dim=base.n, control_dim=base.m, n_types=base.network.n_types, max_age=base.max_age, **options)
 
     # -- spaces --------------------------------------------------------------------------------
 
@@ -206,8 +206,10 @@ class NormalizeConsensus(BaseParallelWrapper):
 
     def __init__(self, env, normalization: ConsensusNormalization | None = None, **options):
         if not isinstance(env, ParallelEnv):
-            raise TypeError(f"NormalizeConsensus wraps a consensus_v0 parallel env, got "
-                            f"{type(env).__name__} (use consensus_v0.parallel_env)")
+            raise TypeError(
+                f"NormalizeConsensus wraps a consensus_v0 parallel env, got "
+                f"{type(env).__name__} (use consensus_v0.parallel_env)"
+            )
         super().__init__(env)
         base = env.unwrapped
         if not all(hasattr(base, a) for a in ("network", "horizon", "max_age", "z_max", "n", "m")):
@@ -245,8 +247,7 @@ class NormalizeConsensus(BaseParallelWrapper):
         if not obs:
             return {}
         agents = list(obs)
-        batch = self.normalization.observation(np.stack([obs[a] for a in agents]),
-                                               self.env.unwrapped.horizon)
+        batch = self.normalization.observation(np.stack([obs[a] for a in agents]), self.env.unwrapped.horizon)
         return dict(zip(agents, batch))
 
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -260,8 +261,9 @@ class NormalizeConsensus(BaseParallelWrapper):
         try:
             a = np.array([actions[ag] for ag in agents], dtype=np.float64)
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"every action must be a numeric array of shape "
-                             f"({self.normalization.control_dim},): {exc}") from None
+            raise ValueError(
+                f"every action must be a numeric array of shape ({self.normalization.control_dim},): {exc}"
+            ) from None
         m = self.normalization.control_dim
         if a.shape != (len(agents), m):
             raise ValueError(f"every action must have shape ({m},), got a batch of shape {a.shape}")
@@ -275,4 +277,3 @@ class NormalizeConsensus(BaseParallelWrapper):
             if t and not terms.get(ag, False):
                 infos[ag]["TimeLimit.truncated"] = True
         return (self._obs(obs), dict(zip(rewards, norm_rewards.tolist())), terms, truncs, infos)
-

@@ -26,8 +26,15 @@ import numpy as np
 
 from matbp_envs.model import check_choice, check_int, check_real
 
-__all__ = ["AGE_MODES", "REWARD_MODES", "Normalization", "normalize_age", "soft_knee",
-           "normalize_reward", "resolve_normalization"]
+__all__ = [
+    "AGE_MODES",
+    "REWARD_MODES",
+    "Normalization",
+    "normalize_age",
+    "soft_knee",
+    "normalize_reward",
+    "resolve_normalization",
+]
 
 AGE_MODES = ("log", "linear", "none")
 REWARD_MODES = ("linear", "log", "none")
@@ -87,16 +94,18 @@ class Normalization:
         return normalize_reward(reward, self.reward_mode, self.cost_scale, self.knee)
 
     def as_dict(self) -> dict[str, Any]:
-        return {f.name: (list(v) if isinstance(v, tuple) else v)
-                for f in dataclasses.fields(self) for v in [getattr(self, f.name)]}
+        return {
+            f.name: (list(v) if isinstance(v, tuple) else v)
+            for f in dataclasses.fields(self)
+            for v in [getattr(self, f.name)]
+        }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]):
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - names)
         if unknown:
-            raise ValueError(f"{cls.__name__}.from_dict: unknown fields {unknown}; the fields are "
-                             f"{sorted(names)}")
+            raise ValueError(f"{cls.__name__}.from_dict: unknown fields {unknown}; the fields are {sorted(names)}")
         return cls(**data)
 
 
@@ -109,6 +118,5 @@ def resolve_normalization(cls, env, normalization, options: dict[str, Any]):
     if isinstance(normalization, dict):
         return cls.from_dict(normalization)
     if not isinstance(normalization, cls):
-        raise TypeError(f"normalization must be a {cls.__name__} or its as_dict(), got "
-                        f"{type(normalization).__name__}")
+        raise TypeError(f"normalization must be a {cls.__name__} or its as_dict(), got {type(normalization).__name__}")
     return normalization

@@ -10,15 +10,13 @@ from gymnasium import spaces
 
 from matbp_envs.core.observations import SchedulingObservation
 from matbp_envs.core.scheduling import SchedulingModel, check_scores
-from matbp_envs.envs.rendering import (BACKGROUND, GRID, INK, PANEL, GLYPH_HEIGHT, draw_text,
-                                       text_width, type_colours)
+from matbp_envs.envs.rendering import BACKGROUND, GLYPH_HEIGHT, GRID, INK, PANEL, draw_text, text_width, type_colours
 from matbp_envs.model import check_choice, check_int, check_seed, resolve_network
 
 __all__ = ["SchedulingEnv", "SchedulingFrame", "build_scheduling", "render_text"]
 
 
-def build_scheduling(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes,
-                     backend=None):
+def build_scheduling(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes, backend=None):
     """What the single and the vector env share: network, core model, horizon, spaces, observation."""
     network = resolve_network(network, **network_kwargs)
     check_choice("render_mode", render_mode, (None, *render_modes))
@@ -28,14 +26,22 @@ def build_scheduling(network, network_kwargs: dict, max_age, horizon, render_mod
     high = np.ones((n, 1 + k), dtype=np.float32)
     high[:, 0] = model.max_age
     observation_space = spaces.Box(np.zeros_like(high), high, dtype=np.float32)
-    return (network, model, check_int("horizon", horizon, 1), action_space, observation_space,
-            SchedulingObservation(network))
+    return (
+        network,
+        model,
+        check_int("horizon", horizon, 1),
+        action_space,
+        observation_space,
+        SchedulingObservation(network),
+    )
 
 
 def render_text(slot: int, horizon: int, network, age: np.ndarray, last: dict) -> str:
-    return (f"slot {slot}/{horizon}  {network.describe()}\n"
-            f"AoI mean {age.mean():.2f} max {age.max()}  last slot: cost {last.get('cost', 0):.3f}, "
-            f"attempts {last.get('attempts', 0)}, deliveries {last.get('deliveries', 0)}\n")
+    return (
+        f"slot {slot}/{horizon}  {network.describe()}\n"
+        f"AoI mean {age.mean():.2f} max {age.max()}  last slot: cost {last.get('cost', 0):.3f}, "
+        f"attempts {last.get('attempts', 0)}, deliveries {last.get('deliveries', 0)}\n"
+    )
 
 
 class SchedulingFrame:
@@ -54,11 +60,11 @@ class SchedulingFrame:
     MIN_WIDTH = 640
     SENT_COLOUR = (90, 90, 90)
     DELIVERED_COLOUR = (0, 158, 115)
-    _SCALE = 2       # text scale: 6 x 10 pixel characters
+    _SCALE = 2  # text scale: 6 x 10 pixel characters
     _MARGIN = 8
-    _LEFT = 56       # the label column
-    _GAP = 6         # between types
-    _MAX_BAR = 24    # pixels per agent at most
+    _LEFT = 56  # the label column
+    _GAP = 6  # between types
+    _MAX_BAR = 24  # pixels per agent at most
     panel_rows = (28, 178)
     strip_rows = (179, 182)
     sent_rows = (186, 196)
@@ -82,18 +88,23 @@ class SchedulingFrame:
         for j in range(self.bar_width):
             owner[self.agent_x - self._span[0] + j] = np.arange(n)
         self._owner = owner
-        self._colour = np.vstack([type_colours(network.n_types)[network.type_index],
-                                  np.array([PANEL], np.uint8)])[owner]
+        self._colour = np.vstack([type_colours(network.n_types)[network.type_index], np.array([PANEL], np.uint8)])[
+            owner
+        ]
         self._owner3, self._colour3 = np.repeat(owner, 3), self._colour.reshape(-1)
         top, bottom = self.panel_rows
-        self._height = np.rint((bottom - top) * np.log1p(np.arange(self.max_age + 1))
-                               / np.log1p(self.max_age)).astype(np.int64)
+        self._height = np.rint((bottom - top) * np.log1p(np.arange(self.max_age + 1)) / np.log1p(self.max_age)).astype(
+            np.int64
+        )
         self._depth = (bottom - 1 - np.arange(top, bottom))[:, None]  # pixel rows above the floor
         self._plot = (self._LEFT, width - self._MARGIN)
         x0, x1 = self._plot
         # white columns cut the capacity bar into C segments, where each gets 6 pixels or more
-        self._segments = (x0 + np.rint(np.arange(1, c) * (x1 - x0) / c).astype(np.int64)
-                          if x1 - x0 >= 6 * c else np.zeros(0, dtype=np.int64))
+        self._segments = (
+            x0 + np.rint(np.arange(1, c) * (x1 - x0) / c).astype(np.int64)
+            if x1 - x0 >= 6 * c
+            else np.zeros(0, dtype=np.int64)
+        )
         self._background = self._draw_background()
 
     def _draw_background(self) -> np.ndarray:
@@ -104,8 +115,7 @@ class SchedulingFrame:
         img[top:bottom, x0:x1] = PANEL
         labelled: list[int] = []
         # max_age first, so that a power of ten just below it is the one left unlabelled
-        for tau in [self.max_age] + [10 ** e for e in range(len(str(self.max_age)))
-                                     if 10 ** e < self.max_age]:
+        for tau in [self.max_age] + [10**e for e in range(len(str(self.max_age))) if 10**e < self.max_age]:
             y = bottom - int(self._height[tau])
             img[y, x0:x1] = GRID
             label_y = int(np.clip(y - GLYPH_HEIGHT * s // 2, top, bottom - GLYPH_HEIGHT * s))
@@ -113,18 +123,16 @@ class SchedulingFrame:
                 draw_text(img, x0 - 4 - text_width(str(tau), s), label_y, str(tau), INK, s)
                 labelled.append(label_y)
         draw_text(img, x0 + 6, top + 4, "AOI PER AGENT (LOG SCALE)", INK, s)
-        img[top:bottom + 1, x0 - 1] = INK
-        img[bottom, x0 - 1:x1] = INK
+        img[top : bottom + 1, x0 - 1] = INK
+        img[bottom, x0 - 1 : x1] = INK
         bars = self._owner < n
-        img[self.strip_rows[0]:self.strip_rows[1], self._span[0]:self._span[1]][:, bars] = \
-            self._colour[bars]
-        for label, (r0, _) in (("SENT", self.sent_rows), ("DELIV", self.delivered_rows),
-                               ("CAP", self.capacity_rows)):
+        img[self.strip_rows[0] : self.strip_rows[1], self._span[0] : self._span[1]][:, bars] = self._colour[bars]
+        for label, (r0, _) in (("SENT", self.sent_rows), ("DELIV", self.delivered_rows), ("CAP", self.capacity_rows)):
             draw_text(img, self._MARGIN, r0, label, INK, s)
         r0, r1 = self.capacity_rows
         img[r0:r1, x0:x1] = PANEL
-        img[[r0 - 1, r1], x0 - 1:x1 + 1] = INK
-        img[r0 - 1:r1 + 1, [x0 - 1, x1]] = INK
+        img[[r0 - 1, r1], x0 - 1 : x1 + 1] = INK
+        img[r0 - 1 : r1 + 1, [x0 - 1, x1]] = INK
         img[r0:r1, self._segments] = BACKGROUND
         return img
 
@@ -133,12 +141,14 @@ class SchedulingFrame:
             return np.zeros(self.n_agents, dtype=bool)
         mask = np.asarray(value)
         if mask.shape != (self.n_agents,) or mask.dtype != np.bool_:
-            raise ValueError(f"{name} must be a boolean array of shape ({self.n_agents},), got "
-                             f"{mask.dtype} {mask.shape}")
+            raise ValueError(
+                f"{name} must be a boolean array of shape ({self.n_agents},), got {mask.dtype} {mask.shape}"
+            )
         return mask
 
-    def draw(self, slot: int, age: np.ndarray, sent: np.ndarray | None = None,
-             delivered: np.ndarray | None = None) -> np.ndarray:
+    def draw(
+        self, slot: int, age: np.ndarray, sent: np.ndarray | None = None, delivered: np.ndarray | None = None
+    ) -> np.ndarray:
         """The frame for the ages ``age`` (N,) after ``slot`` slots.
 
         ``sent`` / ``delivered``: boolean (N,) masks of the agents sent and delivered in the slot
@@ -153,15 +163,17 @@ class SchedulingFrame:
         height[:-1] = self._height[np.minimum(age, self.max_age)]
         # on the (H, 3W) byte view the mask needs no broadcasting over RGB: several times faster
         filled = self._depth < height[self._owner3]
-        np.copyto(img.reshape(self.HEIGHT, -1)[top:bottom, 3 * c0:3 * c1], self._colour3, where=filled)
+        np.copyto(img.reshape(self.HEIGHT, -1)[top:bottom, 3 * c0 : 3 * c1], self._colour3, where=filled)
         sent, delivered = self._mask("sent", sent), self._mask("delivered", delivered)
-        for mask, (r0, r1), colour in ((sent, self.sent_rows, self.SENT_COLOUR),
-                                       (delivered, self.delivered_rows, self.DELIVERED_COLOUR)):
+        for mask, (r0, r1), colour in (
+            (sent, self.sent_rows, self.SENT_COLOUR),
+            (delivered, self.delivered_rows, self.DELIVERED_COLOUR),
+        ):
             img[r0:r1, c0:c1][:, np.append(mask, False)[self._owner]] = colour
         attempts, deliveries = int(np.count_nonzero(sent)), int(np.count_nonzero(delivered))
         r0, r1 = self.capacity_rows
         for count, colour in ((attempts, self.SENT_COLOUR), (deliveries, self.DELIVERED_COLOUR)):
-            img[r0:r1, x0:x0 + round((x1 - x0) * min(count, self.capacity) / self.capacity)] = colour
+            img[r0:r1, x0 : x0 + round((x1 - x0) * min(count, self.capacity) / self.capacity)] = colour
         img[r0:r1, self._segments] = BACKGROUND
         draw_text(img, self._MARGIN, 6, f"SLOT {int(slot)}/{self.horizon}", INK, s)
         right = f"SENT {attempts}/{self.capacity}  DELIVERED {deliveries}"
@@ -278,17 +290,40 @@ class SchedulingEnv(gym.Env):
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
 
-    def __init__(self, n_agents: int | None = None, capacity: int | None = None,
-                 capacity_ratio: float | None = None, erasure_prob: float | None = None,
-                 agent_types=None, preset: str | None = None, counts=None, horizon: int = 1000,
-                 max_age: int | None = None, network=None, render_mode: str | None = None,
-                 backend: str | None = None):
-        (self.network, self.model, self.horizon, self.action_space, self.observation_space,
-         self._obs) = build_scheduling(
-            network, dict(n_agents=n_agents, capacity=capacity, capacity_ratio=capacity_ratio,
-                          erasure_prob=erasure_prob, agent_types=agent_types, preset=preset,
-                          counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"],
-            backend)
+    def __init__(
+        self,
+        n_agents: int | None = None,
+        capacity: int | None = None,
+        capacity_ratio: float | None = None,
+        erasure_prob: float | None = None,
+        agent_types=None,
+        preset: str | None = None,
+        counts=None,
+        horizon: int = 1000,
+        max_age: int | None = None,
+        network=None,
+        render_mode: str | None = None,
+        backend: str | None = None,
+    ):
+        (self.network, self.model, self.horizon, self.action_space, self.observation_space, self._obs) = (
+            build_scheduling(
+                network,
+                dict(
+                    n_agents=n_agents,
+                    capacity=capacity,
+                    capacity_ratio=capacity_ratio,
+                    erasure_prob=erasure_prob,
+                    agent_types=agent_types,
+                    preset=preset,
+                    counts=counts,
+                ),
+                max_age,
+                horizon,
+                render_mode,
+                self.metadata["render_modes"],
+                backend,
+            )
+        )
         self.render_mode = render_mode
         self.max_age = self.model.max_age
         self._age = self.model.initial_age()
@@ -296,8 +331,7 @@ class SchedulingEnv(gym.Env):
         self._last: dict[str, Any] = {}
         self._outcome = None
         self._stream = None
-        self._frame = (SchedulingFrame(self.network, self.max_age, self.horizon)
-                       if render_mode == "rgb_array" else None)
+        self._frame = SchedulingFrame(self.network, self.max_age, self.horizon) if render_mode == "rgb_array" else None
 
     def _observation(self) -> np.ndarray:
         return self._obs(self._age[0])
@@ -318,17 +352,24 @@ class SchedulingEnv(gym.Env):
 
     def step(self, action):
         if self._slot >= self.horizon:
-            raise RuntimeError(f"the episode ended: it was truncated at slot {self.horizon} (the "
-                               "horizon); call reset() to start a new one")
+            raise RuntimeError(
+                f"the episode ended: it was truncated at slot {self.horizon} (the "
+                "horizon); call reset() to start a new one"
+            )
         scores = check_scores(action, self.action_space.shape, "action")
         if self._stream is None:
             self._stream = self.model.channel_stream([self.np_random])
         self._age, out = self.model.step(self._age, scores[None], self._stream)
         self._slot += 1
         self._outcome = out
-        info = {"cost": float(out.cost[0]), "requests": int(out.requests[0]),
-                "attempts": int(out.attempts[0]), "deliveries": int(out.deliveries[0]),
-                "saturated": int(out.saturated[0]), "slot": self._slot}
+        info = {
+            "cost": float(out.cost[0]),
+            "requests": int(out.requests[0]),
+            "attempts": int(out.attempts[0]),
+            "deliveries": int(out.deliveries[0]),
+            "saturated": int(out.saturated[0]),
+            "slot": self._slot,
+        }
         self._last = info
         return self._observation(), -info["cost"], False, self._slot >= self.horizon, info
 
@@ -341,4 +382,3 @@ class SchedulingEnv(gym.Env):
                 return self._frame.draw(self._slot, self._age[0])
             return self._frame.draw(self._slot, self._age[0], out.sent[0], out.delivered[0])
         return None
-

@@ -13,16 +13,16 @@ Registered (by ``matbp_envs``) as the ``vector_entry_point`` of ``matbp/Scheduli
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from matbp_envs.core.streams import RawStream, channel_rng
 from matbp_envs.core.scheduling import check_scores
-from matbp_envs.envs.scheduling_v0 import (SchedulingEnv, SchedulingFrame, build_scheduling,
-                                           render_text)
+from matbp_envs.core.streams import RawStream, channel_rng
+from matbp_envs.envs.scheduling_v0 import SchedulingEnv, SchedulingFrame, build_scheduling, render_text
 from matbp_envs.model import check_int, check_seed
 
 __all__ = ["SchedulingVectorEnv"]
@@ -32,12 +32,14 @@ _STEP_INFO_KEYS = ("cost", "requests", "attempts", "deliveries", "saturated", "s
 
 def _step_info(out, slot: np.ndarray) -> dict[str, np.ndarray]:
     """One step's info per sub-env (the values, before Gymnasium's masks)."""
-    return {"cost": np.asarray(out.cost, dtype=np.float64),
-            "requests": np.asarray(out.requests, dtype=np.int64),
-            "attempts": np.asarray(out.attempts, dtype=np.int64),
-            "deliveries": np.asarray(out.deliveries, dtype=np.int64),
-            "saturated": np.asarray(out.saturated, dtype=np.int64),
-            "slot": slot.copy()}
+    return {
+        "cost": np.asarray(out.cost, dtype=np.float64),
+        "requests": np.asarray(out.requests, dtype=np.int64),
+        "attempts": np.asarray(out.attempts, dtype=np.int64),
+        "deliveries": np.asarray(out.deliveries, dtype=np.int64),
+        "saturated": np.asarray(out.saturated, dtype=np.int64),
+        "slot": slot.copy(),
+    }
 
 
 def _masked_info(step_info: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
@@ -123,24 +125,51 @@ class SchedulingVectorEnv(VectorEnv):
     * v0: initial version.
     """
 
-    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4,
-                "autoreset_mode": AutoresetMode.SAME_STEP}
+    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4, "autoreset_mode": AutoresetMode.SAME_STEP}
 
-    def __init__(self, num_envs: int = 1, n_agents: int | None = None, capacity: int | None = None,
-                 capacity_ratio: float | None = None, erasure_prob: float | None = None,
-                 agent_types=None, preset: str | None = None, counts=None, horizon: int = 1000,
-                 max_age: int | None = None, network=None, render_mode: str | None = None,
-                 max_episode_steps: int | None = None, backend: str | None = None):
+    def __init__(
+        self,
+        num_envs: int = 1,
+        n_agents: int | None = None,
+        capacity: int | None = None,
+        capacity_ratio: float | None = None,
+        erasure_prob: float | None = None,
+        agent_types=None,
+        preset: str | None = None,
+        counts=None,
+        horizon: int = 1000,
+        max_age: int | None = None,
+        network=None,
+        render_mode: str | None = None,
+        max_episode_steps: int | None = None,
+        backend: str | None = None,
+    ):
         num_envs = check_int("num_envs", num_envs, 1)
-        (self.network, self.model, self.horizon, self.single_action_space,
-         self.single_observation_space, self._obs) = build_scheduling(
-            network, dict(n_agents=n_agents, capacity=capacity, capacity_ratio=capacity_ratio,
-                          erasure_prob=erasure_prob, agent_types=agent_types, preset=preset,
-                          counts=counts), max_age, horizon, render_mode, self.metadata["render_modes"],
-            backend)
+        (self.network, self.model, self.horizon, self.single_action_space, self.single_observation_space, self._obs) = (
+            build_scheduling(
+                network,
+                dict(
+                    n_agents=n_agents,
+                    capacity=capacity,
+                    capacity_ratio=capacity_ratio,
+                    erasure_prob=erasure_prob,
+                    agent_types=agent_types,
+                    preset=preset,
+                    counts=counts,
+                ),
+                max_age,
+                horizon,
+                render_mode,
+                self.metadata["render_modes"],
+                backend,
+            )
+        )
         self.num_envs = int(num_envs)
-        self._limit = self.horizon if max_episode_steps is None else min(
-            self.horizon, check_int("max_episode_steps", max_episode_steps, 1))
+        self._limit = (
+            self.horizon
+            if max_episode_steps is None
+            else min(self.horizon, check_int("max_episode_steps", max_episode_steps, 1))
+        )
         self.render_mode = render_mode
         self.max_age = self.model.max_age
         self.action_space = batch_space(self.single_action_space, self.num_envs)
@@ -155,8 +184,7 @@ class SchedulingVectorEnv(VectorEnv):
         self._needs_reset = True
         self._last: dict[str, Any] = {}
         self._outcome = None
-        self._frame = (SchedulingFrame(self.network, self.max_age, self.horizon)
-                       if render_mode == "rgb_array" else None)
+        self._frame = SchedulingFrame(self.network, self.max_age, self.horizon) if render_mode == "rgb_array" else None
 
     # -- helpers ---------------------------------------------------------------------------------
 
@@ -185,16 +213,16 @@ class SchedulingVectorEnv(VectorEnv):
             if isinstance(seed, np.ndarray) and seed.ndim != 1:
                 raise ValueError(f"an array of seeds must be 1-D, got shape {seed.shape}")
             if len(seed) != self.num_envs:
-                raise ValueError(f"a list of seeds must have num_envs = {self.num_envs} entries, "
-                                 f"got {len(seed)}")
+                raise ValueError(f"a list of seeds must have num_envs = {self.num_envs} entries, got {len(seed)}")
             return [check_seed(f"seed[{j}]", s) for j, s in enumerate(seed)]
         base = check_seed("seed", seed)
         return [base + j for j in range(self.num_envs)]
 
     # -- Gymnasium API ---------------------------------------------------------------------------
 
-    def reset(self, *, seed: int | Sequence[int | None] | None = None,
-              options: dict[str, Any] | None = None) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | Sequence[int | None] | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         seeds = self._seed_list(seed)
         mask = np.ones(self.num_envs, dtype=bool)
         if options is not None:
@@ -202,10 +230,10 @@ class SchedulingVectorEnv(VectorEnv):
                 raise TypeError(f"options must be a dict or None, got {type(options).__name__}")
             if "reset_mask" in options:
                 mask = options["reset_mask"]
-                if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ \
-                        or mask.shape != (self.num_envs,):
-                    raise ValueError(f"options['reset_mask'] must be a bool numpy array of shape "
-                                     f"({self.num_envs},), got {mask!r}")
+                if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.shape != (self.num_envs,):
+                    raise ValueError(
+                        f"options['reset_mask'] must be a bool numpy array of shape ({self.num_envs},), got {mask!r}"
+                    )
                 if not mask.any():
                     raise ValueError("options['reset_mask'] must select at least one sub-env")
                 if self._needs_reset and not mask.all():
@@ -250,8 +278,15 @@ class SchedulingVectorEnv(VectorEnv):
         self._slot = slot
         return obs, rewards, terminated, truncated.copy(), info
 
-    def _autoreset(self, truncated: np.ndarray, obs: np.ndarray, age: np.ndarray, slot: np.ndarray,
-                   step_info: dict[str, np.ndarray], info: dict[str, Any]) -> None:
+    def _autoreset(
+        self,
+        truncated: np.ndarray,
+        obs: np.ndarray,
+        age: np.ndarray,
+        slot: np.ndarray,
+        step_info: dict[str, np.ndarray],
+        info: dict[str, Any],
+    ) -> None:
         """Same-step autoreset of the truncated sub-envs, in place: ``final_obs``/``final_info``
         keep the old episode's last step, ``obs``, ``age``, ``slot`` and ``info`` the reset."""
         final_obs = np.full(self.num_envs, None, dtype=object)
@@ -273,21 +308,30 @@ class SchedulingVectorEnv(VectorEnv):
     def render(self) -> tuple[str, ...] | tuple[np.ndarray, ...] | None:
         """One frame per sub-env, what each single env's ``render()`` would give."""
         if self.render_mode == "ansi":
-            return tuple(render_text(self._slot[j], self.horizon, self.network, self._age[j],
-                                      {key: value[j] for key, value in self._last.items()})
-                         for j in range(self.num_envs))
+            return tuple(
+                render_text(
+                    self._slot[j],
+                    self.horizon,
+                    self.network,
+                    self._age[j],
+                    {key: value[j] for key, value in self._last.items()},
+                )
+                for j in range(self.num_envs)
+            )
         if self.render_mode == "rgb_array":
             out = self._outcome
             # slot 0: (auto)reset since the last step, so no marks, as after SchedulingEnv.reset
-            return tuple(self._frame.draw(self._slot[j], self._age[j], out.sent[j], out.delivered[j])
-                         if self._slot[j] > 0 else self._frame.draw(0, self._age[j])
-                         for j in range(self.num_envs))
+            return tuple(
+                self._frame.draw(self._slot[j], self._age[j], out.sent[j], out.delivered[j])
+                if self._slot[j] > 0
+                else self._frame.draw(0, self._age[j])
+                for j in range(self.num_envs)
+            )
         return None
 
     def single_env(self, **overrides) -> SchedulingEnv:
         """A single :class:`SchedulingEnv` with the same network, horizon and AoI cap."""
-        kwargs = dict(network=self.network, horizon=self.horizon, max_age=self.max_age,
-                      render_mode=self.render_mode)
+        kwargs = dict(network=self.network, horizon=self.horizon, max_age=self.max_age, render_mode=self.render_mode)
         kwargs.update(overrides)
         return SchedulingEnv(**kwargs)
 

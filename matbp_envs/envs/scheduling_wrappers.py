@@ -52,8 +52,14 @@ from gymnasium.vector.utils import batch_space
 from matbp_envs.envs.normalization import AGE_MODES, REWARD_MODES, Normalization, resolve_normalization
 from matbp_envs.model import Network
 
-__all__ = ["SchedulingNormalization", "NormalizeScheduling", "NormalizeSchedulingVector",
-           "MultiBinaryRequests", "AGE_MODES", "REWARD_MODES"]
+__all__ = [
+    "SchedulingNormalization",
+    "NormalizeScheduling",
+    "NormalizeSchedulingVector",
+    "MultiBinaryRequests",
+    "AGE_MODES",
+    "REWARD_MODES",
+]
 
 
 # -- the transforms ------------------------------------------------------------------------------
@@ -77,7 +83,7 @@ class SchedulingNormalization(Normalization):
         self.check_shared_fields()
 
     @classmethod
-    def for_env(cls, env, **options) -> "SchedulingNormalization":
+    def for_env(cls, env, **options) -> SchedulingNormalization:
         """Transforms for a scheduling env: the single env, the native vector env, a Sync/Async
         vector env of single envs, or a wrapper of one of them.
 
@@ -115,8 +121,10 @@ def _scheduling_attributes(env) -> tuple[Network, int]:
     if network is None and hasattr(base, "get_attr"):  # SyncVectorEnv / AsyncVectorEnv of envs
         network, max_age = base.get_attr("network")[0], base.get_attr("max_age")[0]
     if network is None or max_age is None:
-        raise TypeError(f"{env} is not a scheduling env (no network / max_age attributes); pass "
-                        "normalization=SchedulingNormalization(...) explicitly")
+        raise TypeError(
+            f"{env} is not a scheduling env (no network / max_age attributes); pass "
+            "normalization=SchedulingNormalization(...) explicitly"
+        )
     return network, int(max_age)
 
 
@@ -144,8 +152,7 @@ class NormalizeScheduling(gym.Wrapper, gym.utils.RecordConstructorArgs):
     the same transforms and Gymnasium's ``check_env`` can recreate it.
     """
 
-    def __init__(self, env: gym.Env, normalization: SchedulingNormalization | dict | None = None,
-                 **options):
+    def __init__(self, env: gym.Env, normalization: SchedulingNormalization | dict | None = None, **options):
         normalization = resolve_normalization(SchedulingNormalization, env, normalization, options)
         gym.utils.RecordConstructorArgs.__init__(self, normalization=normalization.as_dict())
         gym.Wrapper.__init__(self, env)
@@ -158,8 +165,7 @@ class NormalizeScheduling(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        return (self.normalization.observation(obs), self.normalization.reward(reward),
-                terminated, truncated, info)
+        return (self.normalization.observation(obs), self.normalization.reward(reward), terminated, truncated, info)
 
 
 class NormalizeSchedulingVector(VectorWrapper, gym.utils.RecordConstructorArgs):
@@ -175,8 +181,7 @@ class NormalizeSchedulingVector(VectorWrapper, gym.utils.RecordConstructorArgs):
         gym.utils.RecordConstructorArgs.__init__(self, normalization=normalization.as_dict())
         VectorWrapper.__init__(self, env)
         self.normalization = normalization
-        self.single_observation_space = self.normalization.observation_space(
-            env.single_observation_space)
+        self.single_observation_space = self.normalization.observation_space(env.single_observation_space)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self._same_step = env.metadata.get("autoreset_mode") == AutoresetMode.SAME_STEP
 
@@ -192,8 +197,7 @@ class NormalizeSchedulingVector(VectorWrapper, gym.utils.RecordConstructorArgs):
                 final[j] = self.normalization.observation(final[j])
             info = dict(info)
             info["final_obs"] = final
-        return (self.normalization.observation(obs), self.normalization.reward(rewards),
-                terminated, truncated, info)
+        return (self.normalization.observation(obs), self.normalization.reward(rewards), terminated, truncated, info)
 
 
 class MultiBinaryRequests(gym.ActionWrapper, gym.utils.RecordConstructorArgs):

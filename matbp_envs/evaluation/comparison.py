@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import csv
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -24,13 +24,40 @@ from matbp_envs.evaluation.sweep import Task, run_sweep
 from matbp_envs.model import Network
 from matbp_envs.theory.mfe import AssumptionWarning
 
-__all__ = ["COLUMNS", "DIVERGED_GAP", "evaluate_controllers", "format_controller_table",
-           "format_scheduler_table", "gap_line", "scheduling_rows", "consensus_rows", "write_csv",
-           "read_csv", "markdown", "plot"]
+__all__ = [
+    "COLUMNS",
+    "DIVERGED_GAP",
+    "evaluate_controllers",
+    "format_controller_table",
+    "format_scheduler_table",
+    "gap_line",
+    "scheduling_rows",
+    "consensus_rows",
+    "write_csv",
+    "read_csv",
+    "markdown",
+    "plot",
+]
 
-COLUMNS = ("problem", "n_agents", "capacity", "alpha", "p", "policy", "mean_cost", "ci95", "gap_to_lb",
-           "gap_to_mfe", "attempts_per_slot", "feasible", "n_runs", "horizon", "burn_in",
-           "train_timesteps", "train_seconds")
+COLUMNS = (
+    "problem",
+    "n_agents",
+    "capacity",
+    "alpha",
+    "p",
+    "policy",
+    "mean_cost",
+    "ci95",
+    "gap_to_lb",
+    "gap_to_mfe",
+    "attempts_per_slot",
+    "feasible",
+    "n_runs",
+    "horizon",
+    "burn_in",
+    "train_timesteps",
+    "train_seconds",
+)
 # A policy this far (in percent) above its yardstick has diverged: the figure names it, no bar.
 DIVERGED_GAP = 1000.0
 SCHEDULER_LABELS = {"matbp": "MATB-P"}
@@ -43,9 +70,17 @@ def _pct(x, spec: str = ".2f", big: str = ".3g") -> str:
 # ----------------------------------------------------------------------------- final evaluations
 
 
-def evaluate_controllers(network: Network, controller, scheduler: str, seeds: Sequence[int], horizon: int,
-                         burn_in: int = 0, references: Sequence[str] = ("mfe", "zero"),
-                         store: RunStore | None = None, command: str = "compare consensus") -> list[dict]:
+def evaluate_controllers(
+    network: Network,
+    controller,
+    scheduler: str,
+    seeds: Sequence[int],
+    horizon: int,
+    burn_in: int = 0,
+    references: Sequence[str] = ("mfe", "zero"),
+    store: RunStore | None = None,
+    command: str = "compare consensus",
+) -> list[dict]:
     """Rows {controller, mean_cost, ci95, median, attempts_per_slot, per_run, gap_to_mfe, gap_ci95}.
 
     ``controller`` (an object, or None for the references alone) first, then the ``references``;
@@ -55,11 +90,23 @@ def evaluate_controllers(network: Network, controller, scheduler: str, seeds: Se
     """
     seeds = [int(s) for s in seeds]
     controllers = ([controller] if controller is not None else []) + list(references)
-    tasks = [Task(run_config(command, network, horizon, burn_in, scheduler=policy_key(scheduler, store is None),
-                             controller=policy_key(c, store is None), max_age=None),
-                  seeds, consensus_runs, dict(network=network, scheduler=scheduler, controller=c, horizon=horizon,
-                                              burn_in=burn_in))
-             for c in controllers]
+    tasks = [
+        Task(
+            run_config(
+                command,
+                network,
+                horizon,
+                burn_in,
+                scheduler=policy_key(scheduler, store is None),
+                controller=policy_key(c, store is None),
+                max_age=None,
+            ),
+            seeds,
+            consensus_runs,
+            dict(network=network, scheduler=scheduler, controller=c, horizon=horizon, burn_in=burn_in),
+        )
+        for c in controllers
+    ]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)
         with np.errstate(over="ignore", invalid="ignore"):  # the zero controller diverges
@@ -72,10 +119,16 @@ def evaluate_controllers(network: Network, controller, scheduler: str, seeds: Se
             for c, runs in zip(controllers, per_controller):
                 cost = np.array([r["mean_cost"] for r in runs])
                 s = summarise(cost)
-                rows.append({"controller": c if isinstance(c, str) else getattr(c, "name", "rl"),
-                             "mean_cost": s.mean, "ci95": s.ci95, "median": s.median,
-                             "attempts_per_slot": float(np.mean([r["attempts_per_slot"] for r in runs])),
-                             "per_run": cost.tolist()})
+                rows.append(
+                    {
+                        "controller": c if isinstance(c, str) else getattr(c, "name", "rl"),
+                        "mean_cost": s.mean,
+                        "ci95": s.ci95,
+                        "median": s.median,
+                        "attempts_per_slot": float(np.mean([r["attempts_per_slot"] for r in runs])),
+                        "per_run": cost.tolist(),
+                    }
+                )
     mfe = next((r for r in rows if r["controller"] == "mfe"), None)
     for r in rows:
         r["gap_to_mfe"], r["gap_ci95"] = (None, None) if mfe is None else paired_gap(r["per_run"], mfe["per_run"])
@@ -89,8 +142,9 @@ def format_controller_table(rows: Sequence[dict]) -> str:
         ci = "n/a" if r["ci95"] is None else f"{r['ci95']:.4g}"
         gci = r.get("gap_ci95")
         gci = "n/a" if gci is None else (f"{gci:.2f}" if abs(gci) < 1e6 else f"{gci:.2g}")
-        lines.append(f"{r['controller'][:14]:>14} {r['mean_cost']:>12.6g} {ci:>10} "
-                     f"{_pct(r['gap_to_mfe']):>11} {gci:>7}")
+        lines.append(
+            f"{r['controller'][:14]:>14} {r['mean_cost']:>12.6g} {ci:>10} {_pct(r['gap_to_mfe']):>11} {gci:>7}"
+        )
     return "\n".join(lines)
 
 
@@ -114,48 +168,106 @@ def gap_line(yardstick: str, name: str, gap: float, half: float | None, referenc
 # ----------------------------------------------------------------------------- comparison tables
 
 
-def scheduling_rows(network: Network, alpha: float, policies: Sequence, seeds: Sequence[int], horizon: int,
-                    burn_in: int = 0, training: dict | None = None, store: RunStore | None = None) -> list[dict]:
+def scheduling_rows(
+    network: Network,
+    alpha: float,
+    policies: Sequence,
+    seeds: Sequence[int],
+    horizon: int,
+    burn_in: int = 0,
+    training: dict | None = None,
+    store: RunStore | None = None,
+) -> list[dict]:
     """CSV rows (:data:`COLUMNS`): one per scheduler, then one for LB.
 
     ``alpha``: the capacity ratio the network was made with (recorded, C rounds it);
     ``training`` maps a policy's name to its artifact's training record (steps, seconds);
     ``store`` keeps the runs (see :func:`evaluate_controllers`).
     """
-    bound, results = evaluate_scheduling(network, policies, seeds, horizon, burn_in, store=store,
-                                         command="compare scheduling")
+    bound, results = evaluate_scheduling(
+        network, policies, seeds, horizon, burn_in, store=store, command="compare scheduling"
+    )
     training = training or {}
-    base = {"problem": "scheduling", "n_agents": network.n_agents, "capacity": network.capacity,
-            "alpha": alpha, "p": network.erasure_prob, "n_runs": len(seeds),
-            "horizon": horizon, "burn_in": burn_in, "gap_to_mfe": None}
+    base = {
+        "problem": "scheduling",
+        "n_agents": network.n_agents,
+        "capacity": network.capacity,
+        "alpha": alpha,
+        "p": network.erasure_prob,
+        "n_runs": len(seeds),
+        "horizon": horizon,
+        "burn_in": burn_in,
+        "gap_to_mfe": None,
+    }
     rows = []
     for r in results:
         info = training.get(r.policy, {})
-        rows.append({**base, "policy": r.policy, "mean_cost": r.cost.mean, "ci95": r.cost.ci95,
-                     "gap_to_lb": r.gap_to_bound, "attempts_per_slot": r.attempts_per_slot,
-                     "feasible": r.feasible, "train_timesteps": info.get("num_timesteps"),
-                     "train_seconds": info.get("wall_seconds")})
-    rows.append({**base, "policy": "LB", "mean_cost": bound, "ci95": None, "gap_to_lb": 0.0,
-                 "attempts_per_slot": float(network.capacity), "feasible": True,
-                 "train_timesteps": None, "train_seconds": None})
+        rows.append(
+            {
+                **base,
+                "policy": r.policy,
+                "mean_cost": r.cost.mean,
+                "ci95": r.cost.ci95,
+                "gap_to_lb": r.gap_to_bound,
+                "attempts_per_slot": r.attempts_per_slot,
+                "feasible": r.feasible,
+                "train_timesteps": info.get("num_timesteps"),
+                "train_seconds": info.get("wall_seconds"),
+            }
+        )
+    rows.append(
+        {
+            **base,
+            "policy": "LB",
+            "mean_cost": bound,
+            "ci95": None,
+            "gap_to_lb": 0.0,
+            "attempts_per_slot": float(network.capacity),
+            "feasible": True,
+            "train_timesteps": None,
+            "train_seconds": None,
+        }
+    )
     return rows
 
 
-def consensus_rows(network: Network, alpha: float, controller, scheduler: str, seeds: Sequence[int],
-                   horizon: int, training: dict | None = None, store: RunStore | None = None) -> list[dict]:
+def consensus_rows(
+    network: Network,
+    alpha: float,
+    controller,
+    scheduler: str,
+    seeds: Sequence[int],
+    horizon: int,
+    training: dict | None = None,
+    store: RunStore | None = None,
+) -> list[dict]:
     """CSV rows (:data:`COLUMNS`): the controller, the MFE and the zero controller (``alpha``
     and ``store`` as in :func:`scheduling_rows`)."""
     training = training or {}
     rows = []
     for r in evaluate_controllers(network, controller, scheduler, seeds, horizon, store=store):
         info = training.get(r["controller"], {})
-        rows.append({"problem": f"consensus ({SCHEDULER_LABELS.get(scheduler, scheduler)})",
-                     "n_agents": network.n_agents, "capacity": network.capacity,
-                     "alpha": alpha, "p": network.erasure_prob, "n_runs": len(seeds), "horizon": horizon, "burn_in": 0, "policy": r["controller"],
-                     "mean_cost": r["mean_cost"], "ci95": r["ci95"], "gap_to_lb": None,
-                     "gap_to_mfe": r["gap_to_mfe"], "attempts_per_slot": r["attempts_per_slot"],
-                     "feasible": True, "train_timesteps": info.get("num_timesteps"),
-                     "train_seconds": info.get("wall_seconds")})
+        rows.append(
+            {
+                "problem": f"consensus ({SCHEDULER_LABELS.get(scheduler, scheduler)})",
+                "n_agents": network.n_agents,
+                "capacity": network.capacity,
+                "alpha": alpha,
+                "p": network.erasure_prob,
+                "n_runs": len(seeds),
+                "horizon": horizon,
+                "burn_in": 0,
+                "policy": r["controller"],
+                "mean_cost": r["mean_cost"],
+                "ci95": r["ci95"],
+                "gap_to_lb": None,
+                "gap_to_mfe": r["gap_to_mfe"],
+                "attempts_per_slot": r["attempts_per_slot"],
+                "feasible": True,
+                "train_timesteps": info.get("num_timesteps"),
+                "train_seconds": info.get("wall_seconds"),
+            }
+        )
     return rows
 
 
@@ -225,34 +337,52 @@ def _trained(rows, unit: str, loaded_from: str | None) -> str:
 
 def markdown(rows: Sequence[dict], run: str, command: str, loaded_from: str | None = None) -> str:
     """The tables of the rows; ``run`` names the run (full, quick), ``command`` rebuilds it."""
-    lines = [f"# RL agents vs reference policies ({run} run)", "",
-             "Cost per agent and slot, mean over runs with the 95% CI half-width; every policy of a "
-             "table on the same seeds (common random numbers).", ""]
+    lines = [
+        f"# RL agents vs reference policies ({run} run)",
+        "",
+        "Cost per agent and slot, mean over runs with the 95% CI half-width; every policy of a "
+        "table on the same seeds (common random numbers).",
+        "",
+    ]
     sched = [r for r in rows if r["problem"] == "scheduling"]
     if sched:
         r0 = sched[0]
-        lines += [f"## Scheduling (`matbp/Scheduling-v0`), alpha = {r0['alpha']}, p = {r0['p']}",
-                  "", f"{r0['n_runs']} runs x {r0['horizon']} slots after {r0['burn_in']} burn-in; PPO "
-                  f"{_trained(sched, 'env steps', loaded_from)}.", ""]
-        lines += ["| N | C | policy | mean cost | 95% CI | gap to LB | attempts/slot |",
-                  "|---|---|---|---|---|---|---|"]
+        lines += [
+            f"## Scheduling (`matbp/Scheduling-v0`), alpha = {r0['alpha']}, p = {r0['p']}",
+            "",
+            f"{r0['n_runs']} runs x {r0['horizon']} slots after {r0['burn_in']} burn-in; PPO "
+            f"{_trained(sched, 'env steps', loaded_from)}.",
+            "",
+        ]
+        lines += [
+            "| N | C | policy | mean cost | 95% CI | gap to LB | attempts/slot |",
+            "|---|---|---|---|---|---|---|",
+        ]
         for r in sched:
             note = "" if r["feasible"] else " (C not enforced)"
-            lines.append(f"| {r['n_agents']} | {r['capacity']} | {r['policy']}{note} | {_num(r['mean_cost'])} | "
-                         f"{_num(r['ci95'], '.3g')} | {_md_pct(r['gap_to_lb'])} | "
-                         f"{_num(r['attempts_per_slot'], '.3f')} |")
+            lines.append(
+                f"| {r['n_agents']} | {r['capacity']} | {r['policy']}{note} | {_num(r['mean_cost'])} | "
+                f"{_num(r['ci95'], '.3g')} | {_md_pct(r['gap_to_lb'])} | "
+                f"{_num(r['attempts_per_slot'], '.3f')} |"
+            )
         lines.append("")
     cons = [r for r in rows if r["problem"].startswith("consensus")]
     if cons:
         r0 = cons[0]
-        under = r0["problem"][len("consensus ("):-1]
-        lines += [f"## Consensus (`consensus_v0`) under {under}, N = {r0['n_agents']}, alpha = {r0['alpha']}, "
-                  f"p = {r0['p']}", "", f"{r0['n_runs']} runs x {r0['horizon']} slots; PPO (parameter "
-                  f"sharing) {_trained(cons, 'agent-steps', loaded_from)}.", "",
-                  "| controller | mean cost | 95% CI | gap to MFE |", "|---|---|---|---|"]
+        under = r0["problem"][len("consensus (") : -1]
+        lines += [
+            f"## Consensus (`consensus_v0`) under {under}, N = {r0['n_agents']}, alpha = {r0['alpha']}, p = {r0['p']}",
+            "",
+            f"{r0['n_runs']} runs x {r0['horizon']} slots; PPO (parameter "
+            f"sharing) {_trained(cons, 'agent-steps', loaded_from)}.",
+            "",
+            "| controller | mean cost | 95% CI | gap to MFE |",
+            "|---|---|---|---|",
+        ]
         for r in cons:
-            lines.append(f"| {r['policy']} | {_num(r['mean_cost'])} | {_num(r['ci95'], '.3g')} | "
-                         f"{_md_pct(r['gap_to_mfe'])} |")
+            lines.append(
+                f"| {r['policy']} | {_num(r['mean_cost'])} | {_num(r['ci95'], '.3g')} | {_md_pct(r['gap_to_mfe'])} |"
+            )
         lines.append("")
     lines.append(f"Command: `{command}`")
     return "\n".join(lines) + "\n"
@@ -264,9 +394,15 @@ def markdown(rows: Sequence[dict], run: str, command: str, loaded_from: str | No
 def _value_labels(ax, x, vals, err, fontsize) -> None:
     for xi, v, e in zip(x, vals, err):
         if np.isfinite(v):
-            ax.annotate(f"{v:.1f}", (xi, v + e if v >= 0 else v - e), xytext=(0, 2 if v >= 0 else -2),
-                        textcoords="offset points", ha="center", va="bottom" if v >= 0 else "top",
-                        fontsize=fontsize)
+            ax.annotate(
+                f"{v:.1f}",
+                (xi, v + e if v >= 0 else v - e),
+                xytext=(0, 2 if v >= 0 else -2),
+                textcoords="offset points",
+                ha="center",
+                va="bottom" if v >= 0 else "top",
+                fontsize=fontsize,
+            )
 
 
 def _diverged_note(diverged: list[str]) -> str:
@@ -290,8 +426,13 @@ def plot(rows: Sequence[dict], path, diverged_gap: float = DIVERGED_GAP):
     panels = [p for p in (sched, cons) if p]
     if not panels:
         raise ValueError("plot needs scheduling or consensus rows, got none")
-    fig, axes = plt.subplots(1, len(panels), figsize=(6.5 * len(panels), 4.2), squeeze=False,
-                             gridspec_kw={"width_ratios": [3, 1][:len(panels)] if len(panels) == 2 else None})
+    fig, axes = plt.subplots(
+        1,
+        len(panels),
+        figsize=(6.5 * len(panels), 4.2),
+        squeeze=False,
+        gridspec_kw={"width_ratios": [3, 1][: len(panels)] if len(panels) == 2 else None},
+    )
     ax_iter = iter(axes[0])
     if sched:
         ax = next(ax_iter)
@@ -316,10 +457,16 @@ def plot(rows: Sequence[dict], path, diverged_gap: float = DIVERGED_GAP):
         ax.set_title(f"scheduling, alpha = {r0['alpha']}, p = {r0['p']}", fontsize=10)
         ax.legend(fontsize=8, loc="upper left")
         if diverged:
-            ax.text(0.99, 0.97, _diverged_note([f"{r['policy']} at N = {r['n_agents']}: +{r['gap_to_lb']:.3g}%"
-                                                for r in diverged]),
-                    transform=ax.transAxes, ha="right", va="top", fontsize=7,
-                    bbox={"boxstyle": "round", "fc": "w", "ec": "0.7"})
+            ax.text(
+                0.99,
+                0.97,
+                _diverged_note([f"{r['policy']} at N = {r['n_agents']}: +{r['gap_to_lb']:.3g}%" for r in diverged]),
+                transform=ax.transAxes,
+                ha="right",
+                va="top",
+                fontsize=7,
+                bbox={"boxstyle": "round", "fc": "w", "ec": "0.7"},
+            )
     if cons:
         ax = next(ax_iter)
         kept = [r for r in cons if r["policy"] != "mfe"]
@@ -342,13 +489,25 @@ def plot(rows: Sequence[dict], path, diverged_gap: float = DIVERGED_GAP):
         r0 = cons[0]
         ax.set_title(f"{r0['problem']}, N = {r0['n_agents']},\nalpha = {r0['alpha']}, p = {r0['p']}", fontsize=10)
         if diverged:
-            ax.text(0.97, 0.97, _diverged_note([f"{r['policy']}: +{r['gap_to_mfe']:.3g}%" for r in diverged]),
-                    transform=ax.transAxes, ha="right", va="top", fontsize=7,
-                    bbox={"boxstyle": "round", "fc": "w", "ec": "0.7"})
+            ax.text(
+                0.97,
+                0.97,
+                _diverged_note([f"{r['policy']}: +{r['gap_to_mfe']:.3g}%" for r in diverged]),
+                transform=ax.transAxes,
+                ha="right",
+                va="top",
+                fontsize=7,
+                bbox={"boxstyle": "round", "fc": "w", "ec": "0.7"},
+            )
         top = max([1.0, band, *(v + e for v, e in zip(vals, err))])
         ax.set_ylim(min([-band, *(v - e for v, e in zip(vals, err))]) * 1.3, 1.6 * top)
-    fig.text(0.005, 0.005, "error bars: 95% CI of the mean cost over runs, in percent of the yardstick "
-             "(LB or the MFE controller's mean)", fontsize=7, color="0.3")
+    fig.text(
+        0.005,
+        0.005,
+        "error bars: 95% CI of the mean cost over runs, in percent of the yardstick (LB or the MFE controller's mean)",
+        fontsize=7,
+        color="0.3",
+    )
     fig.tight_layout(rect=(0, 0.03, 1, 1))
     fig.savefig(Path(path), dpi=110)
     plt.close(fig)  # out of pyplot's registry; the returned figure stays inspectable

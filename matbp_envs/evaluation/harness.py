@@ -7,24 +7,34 @@ disk, an evaluation run again, interrupted or with more seeds, computes only the
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
 from matbp_envs.core.scheduling import SchedulingModel
 from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng
-from matbp_envs.model import Network, check_int
-from matbp_envs.theory.relaxed import relaxed_solution
-from matbp_envs.policies.schedulers import Scheduler, as_scheduler
-from matbp_envs.policies.entry_points import sb3_path
 from matbp_envs.evaluation.stats import Summary, summarise
 from matbp_envs.evaluation.store import RunStore, check_seeds, file_digest, network_config
 from matbp_envs.evaluation.sweep import Task, run_sweep
+from matbp_envs.model import Network, check_int
+from matbp_envs.policies.entry_points import sb3_path
+from matbp_envs.policies.schedulers import Scheduler, as_scheduler
+from matbp_envs.theory.relaxed import relaxed_solution
 
-__all__ = ["SchedulingRuns", "simulate_scheduling", "evaluate_scheduling", "PolicyResult",
-           "simulate_consensus", "evaluate_consensus", "ConsensusResult", "scheduling_runs",
-           "consensus_runs", "policy_key", "run_config"]
+__all__ = [
+    "SchedulingRuns",
+    "simulate_scheduling",
+    "evaluate_scheduling",
+    "PolicyResult",
+    "simulate_consensus",
+    "evaluate_consensus",
+    "ConsensusResult",
+    "scheduling_runs",
+    "consensus_runs",
+    "policy_key",
+    "run_config",
+]
 
 
 def _check_counts(horizon, burn_in) -> tuple[int, int]:
@@ -37,18 +47,24 @@ class SchedulingRuns:
 
     policy: str
     seeds: np.ndarray
-    mean_cost: np.ndarray          # cost per agent and slot
+    mean_cost: np.ndarray  # cost per agent and slot
     attempts_per_slot: np.ndarray
-    max_attempts: int              # largest number of attempts in any slot of any run
-    saturated: int                 # agent-slots spent at the AoI cap
+    max_attempts: int  # largest number of attempts in any slot of any run
+    saturated: int  # agent-slots spent at the AoI cap
     enforces_capacity: bool
     run_max_attempts: np.ndarray | None = None  # per run: max_attempts, saturated
     run_saturated: np.ndarray | None = None
 
 
-def simulate_scheduling(network: Network, scheduler: Scheduler | str, seeds: Sequence[int],
-                        horizon: int, burn_in: int = 0, max_age: int | None = None,
-                        backend: str | None = None) -> SchedulingRuns:
+def simulate_scheduling(
+    network: Network,
+    scheduler: Scheduler | str,
+    seeds: Sequence[int],
+    horizon: int,
+    burn_in: int = 0,
+    max_age: int | None = None,
+    backend: str | None = None,
+) -> SchedulingRuns:
     """Run ``scheduler`` on ``network`` for every seed (one run each, all batched).
 
     ``backend``: the core's, "numba" or "numpy" (the same results), None: numpy.
@@ -58,8 +74,7 @@ def simulate_scheduling(network: Network, scheduler: Scheduler | str, seeds: Seq
     if seeds.size == 0:
         raise ValueError("seeds must not be empty")
     scheduler = as_scheduler(scheduler, network, max_age)
-    model = SchedulingModel(network, max_age=max_age, enforce_capacity=scheduler.enforces_capacity,
-                            backend=backend)
+    model = SchedulingModel(network, max_age=max_age, enforce_capacity=scheduler.enforces_capacity, backend=backend)
     channel = model.channel_stream([channel_rng(int(s)) for s in seeds])
     sched = RawStream([scheduler_rng(int(s)) for s in seeds], network.n_agents)
     scheduler.reset(seeds.size)
@@ -76,9 +91,17 @@ def simulate_scheduling(network: Network, scheduler: Scheduler | str, seeds: Seq
             total_attempts += out.attempts
         np.maximum(max_attempts, out.attempts, out=max_attempts)
         saturated += out.saturated
-    return SchedulingRuns(scheduler.name or type(scheduler).__name__, seeds, total_cost / horizon,
-                          total_attempts / horizon, int(max_attempts.max()), int(saturated.sum()),
-                          scheduler.enforces_capacity, max_attempts, saturated)
+    return SchedulingRuns(
+        scheduler.name or type(scheduler).__name__,
+        seeds,
+        total_cost / horizon,
+        total_attempts / horizon,
+        int(max_attempts.max()),
+        int(saturated.sum()),
+        scheduler.enforces_capacity,
+        max_attempts,
+        saturated,
+    )
 
 
 @dataclass(frozen=True)
@@ -94,10 +117,17 @@ class PolicyResult:
     runs: SchedulingRuns
 
     def as_dict(self) -> dict:
-        return {"policy": self.policy, "mean_cost": self.cost.mean, "ci95": self.cost.ci95,
-                "gap_to_bound": self.gap_to_bound, "gap_ci95": self.gap_ci95,
-                "attempts_per_slot": self.attempts_per_slot, "feasible": self.feasible,
-                "n_runs": self.cost.n_runs, "saturated": self.runs.saturated}
+        return {
+            "policy": self.policy,
+            "mean_cost": self.cost.mean,
+            "ci95": self.cost.ci95,
+            "gap_to_bound": self.gap_to_bound,
+            "gap_ci95": self.gap_ci95,
+            "attempts_per_slot": self.attempts_per_slot,
+            "feasible": self.feasible,
+            "n_runs": self.cost.n_runs,
+            "saturated": self.runs.saturated,
+        }
 
 
 def policy_key(policy, in_memory: bool = False):
@@ -122,8 +152,10 @@ def policy_key(policy, in_memory: bool = False):
         return key
     if in_memory:
         return {"object": f"{type(policy).__qualname__}@{id(policy):x}"}
-    raise ValueError(f"a results store on disk needs schedulers and controllers named by a string or "
-                     f"carrying a store_key, got {policy!r}")
+    raise ValueError(
+        f"a results store on disk needs schedulers and controllers named by a string or "
+        f"carrying a store_key, got {policy!r}"
+    )
 
 
 def run_config(command: str, network: Network, horizon: int, burn_in: int, **policy) -> dict:
@@ -131,18 +163,39 @@ def run_config(command: str, network: Network, horizon: int, burn_in: int, **pol
     burn-in, the package version and ``policy`` (scheduler, controller, max_age)."""
     from matbp_envs import __version__
 
-    return {"command": command, "version": __version__, "network": network_config(network),
-            "horizon": int(horizon), "burn_in": int(burn_in), **policy}
+    return {
+        "command": command,
+        "version": __version__,
+        "network": network_config(network),
+        "horizon": int(horizon),
+        "burn_in": int(burn_in),
+        **policy,
+    }
 
 
-def scheduling_runs(network: Network, scheduler, seeds: Sequence[int], horizon: int, burn_in: int = 0,
-                    max_age: int | None = None, backend: str | None = None) -> list[dict]:
+def scheduling_runs(
+    network: Network,
+    scheduler,
+    seeds: Sequence[int],
+    horizon: int,
+    burn_in: int = 0,
+    max_age: int | None = None,
+    backend: str | None = None,
+) -> list[dict]:
     """:func:`simulate_scheduling` as one row per seed (what a results store keeps of a run)."""
     runs = simulate_scheduling(network, scheduler, seeds, horizon, burn_in, max_age, backend)
-    return [{"seed": int(s), "mean_cost": float(c), "attempts_per_slot": float(a), "max_attempts": int(m),
-             "saturated": int(k)}
-            for s, c, a, m, k in zip(runs.seeds, runs.mean_cost, runs.attempts_per_slot, runs.run_max_attempts,
-                                     runs.run_saturated)]
+    return [
+        {
+            "seed": int(s),
+            "mean_cost": float(c),
+            "attempts_per_slot": float(a),
+            "max_attempts": int(m),
+            "saturated": int(k),
+        }
+        for s, c, a, m, k in zip(
+            runs.seeds, runs.mean_cost, runs.attempts_per_slot, runs.run_max_attempts, runs.run_saturated
+        )
+    ]
 
 
 def _sweep(tasks: list[Task], store: RunStore | None, workers: int) -> list[list[dict]]:
@@ -160,10 +213,18 @@ def _seed_list(seeds) -> list[int]:
     return seeds
 
 
-def evaluate_scheduling(network: Network, policies: Sequence[Scheduler | str], seeds: Sequence[int],
-                        horizon: int, burn_in: int = 0, max_age: int | None = None, workers: int = 1,
-                        backend: str | None = None, store: RunStore | None = None,
-                        command: str = "evaluate scheduling"):
+def evaluate_scheduling(
+    network: Network,
+    policies: Sequence[Scheduler | str],
+    seeds: Sequence[int],
+    horizon: int,
+    burn_in: int = 0,
+    max_age: int | None = None,
+    workers: int = 1,
+    backend: str | None = None,
+    store: RunStore | None = None,
+    command: str = "evaluate scheduling",
+):
     """Evaluate schedulers; returns (lower bound, list of :class:`PolicyResult`).
 
     ``policies``: scheduler objects or names (reference names or ``sb3:PATH``, resolved once here).
@@ -179,31 +240,57 @@ def evaluate_scheduling(network: Network, policies: Sequence[Scheduler | str], s
     bound = relaxed_solution(network).lower_bound
     keys = [policy_key(p, in_memory=store is None) for p in policies]
     resolved = [as_scheduler(p, network, max_age) for p in policies]
-    tasks = [Task(run_config(command, network, horizon, burn_in, scheduler=key, max_age=max_age), seeds,
-                  scheduling_runs, dict(network=network, scheduler=policy, horizon=horizon, burn_in=burn_in,
-                                        max_age=max_age, backend=backend))
-             for key, policy in zip(keys, resolved)]
+    tasks = [
+        Task(
+            run_config(command, network, horizon, burn_in, scheduler=key, max_age=max_age),
+            seeds,
+            scheduling_runs,
+            dict(network=network, scheduler=policy, horizon=horizon, burn_in=burn_in, max_age=max_age, backend=backend),
+        )
+        for key, policy in zip(keys, resolved)
+    ]
     per_policy = _sweep(tasks, store, workers)
     rows = []
     for policy, runs in zip(resolved, per_policy):
-        runs = SchedulingRuns(policy.name or type(policy).__name__,
-                              np.array([r["seed"] for r in runs], dtype=np.int64),
-                              np.array([r["mean_cost"] for r in runs]),
-                              np.array([r["attempts_per_slot"] for r in runs]),
-                              max(r["max_attempts"] for r in runs), sum(r["saturated"] for r in runs),
-                              policy.enforces_capacity, np.array([r["max_attempts"] for r in runs]),
-                              np.array([r["saturated"] for r in runs]))
+        runs = SchedulingRuns(
+            policy.name or type(policy).__name__,
+            np.array([r["seed"] for r in runs], dtype=np.int64),
+            np.array([r["mean_cost"] for r in runs]),
+            np.array([r["attempts_per_slot"] for r in runs]),
+            max(r["max_attempts"] for r in runs),
+            sum(r["saturated"] for r in runs),
+            policy.enforces_capacity,
+            np.array([r["max_attempts"] for r in runs]),
+            np.array([r["saturated"] for r in runs]),
+        )
         summary = summarise(runs.mean_cost)
         gap, gap_ci = summary.gap(bound)
-        rows.append(PolicyResult(runs.policy, summary, float(runs.attempts_per_slot.mean()), gap,
-                                 gap_ci, runs.enforces_capacity and runs.max_attempts <= network.capacity,
-                                 runs))
+        rows.append(
+            PolicyResult(
+                runs.policy,
+                summary,
+                float(runs.attempts_per_slot.mean()),
+                gap,
+                gap_ci,
+                runs.enforces_capacity and runs.max_attempts <= network.capacity,
+                runs,
+            )
+        )
     return bound, rows
 
 
-def simulate_consensus(network: Network, scheduler="matbp", controller="mfe", seeds: Sequence[int] = (0,),
-                       horizon: int = 500, burn_in: int = 0, x0_mean=None, x0_std=None,
-                       max_age: int | None = None, backend: str | None = None):
+def simulate_consensus(
+    network: Network,
+    scheduler="matbp",
+    controller="mfe",
+    seeds: Sequence[int] = (0,),
+    horizon: int = 500,
+    burn_in: int = 0,
+    x0_mean=None,
+    x0_std=None,
+    max_age: int | None = None,
+    backend: str | None = None,
+):
     """Run the consensus game for every seed (batched); returns a ConsensusRuns.
 
     ``scheduler``: a scheduler's name (see :func:`~matbp_envs.policies.schedulers.make_scheduler`)
@@ -214,8 +301,14 @@ def simulate_consensus(network: Network, scheduler="matbp", controller="mfe", se
     from matbp_envs.policies.controllers import make_controller
 
     horizon, burn_in = _check_counts(horizon, burn_in)
-    model = ConsensusModel(network, as_scheduler(scheduler, network, max_age), x0_mean=x0_mean,
-                           x0_std=x0_std, max_age=max_age, backend=backend)
+    model = ConsensusModel(
+        network,
+        as_scheduler(scheduler, network, max_age),
+        x0_mean=x0_mean,
+        x0_std=x0_std,
+        max_age=max_age,
+        backend=backend,
+    )
     if isinstance(controller, str):
         controller = make_controller(controller, model.network, burn_in + horizon)
     return model.rollout(controller, horizon, [int(s) for s in seeds], burn_in=burn_in)
@@ -230,31 +323,65 @@ class ConsensusResult:
     cost: Summary
     attempts_per_slot: float
     run_costs: np.ndarray  # per run, in seed order
-    feasible: bool = True   # C enforced and never exceeded (not so under the relaxed scheduler)
-    max_attempts: int = 0   # the most attempts in any slot of any run
+    feasible: bool = True  # C enforced and never exceeded (not so under the relaxed scheduler)
+    max_attempts: int = 0  # the most attempts in any slot of any run
 
     def as_dict(self) -> dict:
         c = self.cost
-        return {"scheduler": self.scheduler, "controller": self.controller, "median_cost": c.median,
-                "q25": c.q25, "q75": c.q75, "mean_cost": c.mean, "ci95": c.ci95, "n_runs": c.n_runs,
-                "attempts_per_slot": self.attempts_per_slot, "feasible": self.feasible,
-                "max_attempts": self.max_attempts}
+        return {
+            "scheduler": self.scheduler,
+            "controller": self.controller,
+            "median_cost": c.median,
+            "q25": c.q25,
+            "q75": c.q75,
+            "mean_cost": c.mean,
+            "ci95": c.ci95,
+            "n_runs": c.n_runs,
+            "attempts_per_slot": self.attempts_per_slot,
+            "feasible": self.feasible,
+            "max_attempts": self.max_attempts,
+        }
 
 
-def consensus_runs(network: Network, scheduler, controller, seeds: Sequence[int], horizon: int, burn_in: int = 0,
-                   x0_mean=None, x0_std=None, backend: str | None = None) -> list[dict]:
+def consensus_runs(
+    network: Network,
+    scheduler,
+    controller,
+    seeds: Sequence[int],
+    horizon: int,
+    burn_in: int = 0,
+    x0_mean=None,
+    x0_std=None,
+    backend: str | None = None,
+) -> list[dict]:
     """:func:`simulate_consensus` as one row per seed (what a results store keeps of a run)."""
-    runs = simulate_consensus(network, scheduler, controller, seeds, horizon, burn_in, x0_mean, x0_std,
-                              backend=backend)
-    return [{"seed": int(s), "mean_cost": float(c), "attempts_per_slot": float(a), "max_attempts": int(m),
-             "feasible": bool(runs.enforces_capacity and (runs.capacity is None or m <= runs.capacity))}
-            for s, c, a, m in zip(seeds, runs.mean_cost, runs.attempts_per_slot, runs.run_max_attempts)]
+    runs = simulate_consensus(network, scheduler, controller, seeds, horizon, burn_in, x0_mean, x0_std, backend=backend)
+    return [
+        {
+            "seed": int(s),
+            "mean_cost": float(c),
+            "attempts_per_slot": float(a),
+            "max_attempts": int(m),
+            "feasible": bool(runs.enforces_capacity and (runs.capacity is None or m <= runs.capacity)),
+        }
+        for s, c, a, m in zip(seeds, runs.mean_cost, runs.attempts_per_slot, runs.run_max_attempts)
+    ]
 
 
-def evaluate_consensus(network: Network, scheduler: str = "matbp", controller="mfe",
-                       seeds: Sequence[int] = range(10), horizon: int = 500, burn_in: int = 0,
-                       x0_mean=None, x0_std=None, workers: int = 1, backend: str | None = None,
-                       store: RunStore | None = None, command: str = "evaluate consensus"):
+def evaluate_consensus(
+    network: Network,
+    scheduler: str = "matbp",
+    controller="mfe",
+    seeds: Sequence[int] = range(10),
+    horizon: int = 500,
+    burn_in: int = 0,
+    x0_mean=None,
+    x0_std=None,
+    workers: int = 1,
+    backend: str | None = None,
+    store: RunStore | None = None,
+    command: str = "evaluate consensus",
+):
     """Evaluate one scheduler + controller; returns a :class:`ConsensusResult`.
 
     ``workers`` > 1 splits the seeds over joblib worker processes (same results); ``store`` as
@@ -269,20 +396,45 @@ def evaluate_consensus(network: Network, scheduler: str = "matbp", controller="m
     name = controller if isinstance(controller, str) else getattr(controller, "name", type(controller).__name__)
     scheduler_name = scheduler if isinstance(scheduler, str) else scheduler.name
     started = with_initial_state(network, x0_mean=x0_mean, x0_std=x0_std)
-    config = run_config(command, started, horizon, burn_in, scheduler=policy_key(scheduler, store is None),
-                        controller=policy_key(controller, store is None), max_age=None)
+    config = run_config(
+        command,
+        started,
+        horizon,
+        burn_in,
+        scheduler=policy_key(scheduler, store is None),
+        controller=policy_key(controller, store is None),
+        max_age=None,
+    )
     # names resolve once here, not in every worker (an MFE solve, a model load), and only when
     # some run is missing
     if store is None or store.missing(config, seeds):
         scheduler = as_scheduler(scheduler, network)
         if isinstance(controller, str):
             controller = make_controller(controller, started, burn_in + horizon)
-    task = Task(config, seeds, consensus_runs, dict(network=network, scheduler=scheduler, controller=controller,
-                                                    horizon=horizon, burn_in=burn_in, x0_mean=x0_mean,
-                                                    x0_std=x0_std, backend=backend))
+    task = Task(
+        config,
+        seeds,
+        consensus_runs,
+        dict(
+            network=network,
+            scheduler=scheduler,
+            controller=controller,
+            horizon=horizon,
+            burn_in=burn_in,
+            x0_mean=x0_mean,
+            x0_std=x0_std,
+            backend=backend,
+        ),
+    )
     (runs,) = _sweep([task], store, workers)
     cost = np.array([r["mean_cost"] for r in runs])
     attempts = np.array([r["attempts_per_slot"] for r in runs])
-    return ConsensusResult(scheduler_name, name, summarise(cost), float(attempts.mean()), cost,
-                           feasible=all(r["feasible"] for r in runs),
-                           max_attempts=max(r["max_attempts"] for r in runs))
+    return ConsensusResult(
+        scheduler_name,
+        name,
+        summarise(cost),
+        float(attempts.mean()),
+        cost,
+        feasible=all(r["feasible"] for r in runs),
+        max_attempts=max(r["max_attempts"] for r in runs),
+    )

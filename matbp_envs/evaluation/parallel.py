@@ -17,7 +17,8 @@ import sys
 import threading
 import time
 import warnings
-from typing import Any, Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 __all__ = ["run_calls", "stop_workers", "PARENT_POLL"]
 
@@ -75,8 +76,7 @@ def run_calls(calls: Sequence[Call], workers: int = 1, backend: str = "loky") ->
 
     jobs = [delayed(fn)(*args, **kwargs) for fn, args, kwargs in calls]
     # worker processes of these backends are children of this one
-    init = (dict(initializer=_init_worker, initargs=(os.getpid(),))
-            if backend in ("loky", "multiprocessing") else {})
+    init = dict(initializer=_init_worker, initargs=(os.getpid(),)) if backend in ("loky", "multiprocessing") else {}
     if backend == "ray":
         from ray.util.joblib import register_ray
 
@@ -84,7 +84,7 @@ def run_calls(calls: Sequence[Call], workers: int = 1, backend: str = "loky") ->
         step = max(1, 2 * workers)
         with Parallel(n_jobs=workers, backend=backend) as parallel:
             for i in range(0, len(jobs), step):
-                yield from parallel(jobs[i:i + step])
+                yield from parallel(jobs[i : i + step])
         return
     results = Parallel(n_jobs=workers, backend=backend, return_as="generator", **init)(jobs)
     try:

@@ -28,20 +28,18 @@ from matbp_envs.model import make_network
 __all__ = ["FIGURES", "reproduce", "ReproduceConfig", "fit_decay", "store_path"]
 
 FIG1_POLICIES = ("relaxed", "matbp", "whittle", "matbp-wc", "greedy-cost")
-FIG1_FIELDS = ("n_agents", "capacity", "erasure", "policy", "seed", "mean_cost", "attempts_per_slot",
-               "lower_bound")
-FIG2_FIELDS = ("alpha", "erasure", "n_agents", "capacity", "scheduler", "controller", "seed",
-               "mean_cost")
+FIG1_FIELDS = ("n_agents", "capacity", "erasure", "policy", "seed", "mean_cost", "attempts_per_slot", "lower_bound")
+FIG2_FIELDS = ("alpha", "erasure", "n_agents", "capacity", "scheduler", "controller", "seed", "mean_cost")
 
 
 @dataclass(frozen=True)
 class ReproduceConfig:
     quick: bool = False
-    seeds: int | None = None      # per point; default 10 (fig1) / 100 (fig2), quick: 3 / 8
+    seeds: int | None = None  # per point; default 10 (fig1) / 100 (fig2), quick: 3 / 8
     workers: int = 1
     backend: str = "loky"
     progress: bool = True
-    store: str | None = None      # the results store; default OUT/results.sqlite
+    store: str | None = None  # the results store; default OUT/results.sqlite
 
     def __post_init__(self):
         if self.seeds is not None and (not isinstance(self.seeds, int) or self.seeds < 2):
@@ -59,9 +57,19 @@ def _fig1_task(n_agents: int, policy: str, seeds: list[int], horizon: int, burn_
     net = make_network(n_agents, capacity_ratio=0.25, erasure_prob=0.2)
     runs = simulate_scheduling(net, policy, seeds, horizon, burn_in)
     lb = relaxed_solution(net).lower_bound
-    return [dict(n_agents=n_agents, capacity=net.capacity, erasure=0.2, policy=policy, seed=int(s),
-                 mean_cost=float(c), attempts_per_slot=float(a), lower_bound=lb)
-            for s, c, a in zip(runs.seeds, runs.mean_cost, runs.attempts_per_slot)]
+    return [
+        dict(
+            n_agents=n_agents,
+            capacity=net.capacity,
+            erasure=0.2,
+            policy=policy,
+            seed=int(s),
+            mean_cost=float(c),
+            attempts_per_slot=float(a),
+            lower_bound=lb,
+        )
+        for s, c, a in zip(runs.seeds, runs.mean_cost, runs.attempts_per_slot)
+    ]
 
 
 def fit_decay(n: np.ndarray, gap: np.ndarray) -> dict:
@@ -83,8 +91,9 @@ def fit_decay(n: np.ndarray, gap: np.ndarray) -> dict:
 
 def _config(figure: str, network, horizon: int, burn_in: int, scheduler: str, controller: str | None) -> dict:
     """Everything a run of ``figure`` depends on, but its seed."""
-    return run_config(f"reproduce {figure}", network, horizon, burn_in, scheduler=scheduler, controller=controller,
-                      max_age=None)
+    return run_config(
+        f"reproduce {figure}", network, horizon, burn_in, scheduler=scheduler, controller=controller, max_age=None
+    )
 
 
 def _export(tasks: list[Task], out_dir: str, name: str, fields, cfg: ReproduceConfig) -> list[dict]:
@@ -100,17 +109,26 @@ def _fig1(out_dir: str, cfg: ReproduceConfig) -> str:
     grid = [5, 10, 20, 40] if cfg.quick else [5, 10, 15, 20, 30, 40, 50, 60, 70, 80, 90, 100]
     horizon, burn_in = (500, 100) if cfg.quick else (5000, 500)
     seeds = list(range(cfg.seeds or (3 if cfg.quick else 10)))
-    tasks = [Task(_config("fig1", make_network(n, capacity_ratio=0.25, erasure_prob=0.2), horizon, burn_in, p, None),
-                  seeds, _fig1_task, dict(n_agents=n, policy=p, horizon=horizon, burn_in=burn_in))
-             for n in grid for p in FIG1_POLICIES]
+    tasks = [
+        Task(
+            _config("fig1", make_network(n, capacity_ratio=0.25, erasure_prob=0.2), horizon, burn_in, p, None),
+            seeds,
+            _fig1_task,
+            dict(n_agents=n, policy=p, horizon=horizon, burn_in=burn_in),
+        )
+        for n in grid
+        for p in FIG1_POLICIES
+    ]
     rows = _export(tasks, out_dir, "fig1", FIG1_FIELDS, cfg)
     table = {}
     for r in rows:
         table.setdefault((r["n_agents"], r["policy"]), []).append(r["mean_cost"])
     bounds = {r["n_agents"]: r["lower_bound"] for r in rows}
-    lines = [f"fig1: C = 0.25 N, p = 0.2, T = {horizon} (+{burn_in} burn-in), {len(seeds)} seeds; "
-             "mean cost per agent and slot (95% CI)",
-             f"{'N':>5} {'LB':>8} " + " ".join(f"{p:>18}" for p in FIG1_POLICIES)]
+    lines = [
+        f"fig1: C = 0.25 N, p = 0.2, T = {horizon} (+{burn_in} burn-in), {len(seeds)} seeds; "
+        "mean cost per agent and slot (95% CI)",
+        f"{'N':>5} {'LB':>8} " + " ".join(f"{p:>18}" for p in FIG1_POLICIES),
+    ]
     gaps = []
     for n in grid:
         cells = []
@@ -124,7 +142,8 @@ def _fig1(out_dir: str, cfg: ReproduceConfig) -> str:
         lines.append(
             f"gap matbp - LB: log-log slope {fit['polynomial']['slope']:.3f} (R^2 {fit['polynomial']['r2']:.3f}); "
             f"exponential rate {fit['exponential']['slope']:.4f}/agent (R^2 {fit['exponential']['r2']:.3f}); "
-            f"looks {fit['better']}")
+            f"looks {fit['better']}"
+        )
     _plot_fig1(out_dir, grid, table, bounds, gaps)
     return "\n".join(lines)
 
@@ -140,8 +159,15 @@ def _plot_fig1(out_dir, grid, table, bounds, gaps) -> None:
     fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4))
     for p in FIG1_POLICIES:
         s = [summarise(table[(n, p)]) for n in grid]
-        ax.errorbar(grid, [x.mean for x in s], yerr=[x.ci95 for x in s], capsize=3, marker="o",
-                    ms=3, label=p + (" (C not enforced)" if p == "relaxed" else ""))
+        ax.errorbar(
+            grid,
+            [x.mean for x in s],
+            yerr=[x.ci95 for x in s],
+            capsize=3,
+            marker="o",
+            ms=3,
+            label=p + (" (C not enforced)" if p == "relaxed" else ""),
+        )
     ax.plot(grid, [bounds[n] for n in grid], "k--", label="lower bound")
     ax.set_xlabel("N")
     ax.set_ylabel("average weighted AoI per agent")
@@ -169,9 +195,19 @@ def _fig2_task(alpha: float, erasure: float, n_agents: int, seeds: list[int], ho
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)  # known to fail on this preset
         runs = simulate_consensus(net, "matbp", "mfe", seeds, horizon)
-    return [dict(alpha=alpha, erasure=erasure, n_agents=n_agents, capacity=net.capacity,
-                 scheduler="matbp", controller="mfe", seed=int(s), mean_cost=float(c))
-            for s, c in zip(seeds, runs.mean_cost)]
+    return [
+        dict(
+            alpha=alpha,
+            erasure=erasure,
+            n_agents=n_agents,
+            capacity=net.capacity,
+            scheduler="matbp",
+            controller="mfe",
+            seed=int(s),
+            mean_cost=float(c),
+        )
+        for s, c in zip(seeds, runs.mean_cost)
+    ]
 
 
 def _save(fig, path: str) -> None:
@@ -186,24 +222,36 @@ def _fig2(out_dir: str, cfg: ReproduceConfig, axis: str) -> str:
         grid = [0.2, 0.45, 0.7] if axis == "alpha" else [0.0, 0.2, 0.4]
     else:
         n_agents, horizon, n_seeds = 900, 500, cfg.seeds or 100
-        grid = ([round(a, 3) for a in np.linspace(0.1, 0.9, 9)] if axis == "alpha"
-                else [round(p, 3) for p in np.linspace(0.0, 0.6, 9)])
+        grid = (
+            [round(a, 3) for a in np.linspace(0.1, 0.9, 9)]
+            if axis == "alpha"
+            else [round(p, 3) for p in np.linspace(0.0, 0.6, 9)]
+        )
     seeds = list(range(n_seeds))
     name = "fig2-capacity" if axis == "alpha" else "fig2-erasure"
     points = [(a, 0.2) if axis == "alpha" else (0.45, a) for a in grid]
-    tasks = [Task(_config(name, make_network(n_agents, capacity_ratio=float(a), erasure_prob=float(p)), horizon, 0,
-                          "matbp", "mfe"),
-                  seeds, _fig2_task, dict(alpha=float(a), erasure=float(p), n_agents=n_agents, horizon=horizon))
-             for a, p in points]
+    tasks = [
+        Task(
+            _config(
+                name, make_network(n_agents, capacity_ratio=float(a), erasure_prob=float(p)), horizon, 0, "matbp", "mfe"
+            ),
+            seeds,
+            _fig2_task,
+            dict(alpha=float(a), erasure=float(p), n_agents=n_agents, horizon=horizon),
+        )
+        for a, p in points
+    ]
     rows = _export(tasks, out_dir, name, FIG2_FIELDS, cfg)
     by_point = {}
     for r in rows:
         by_point.setdefault((r["alpha"], r["erasure"]), []).append(r["mean_cost"])
     label = "alpha" if axis == "alpha" else "p"
     fixed = "p = 0.2" if axis == "alpha" else "alpha = 0.45"
-    lines = [f"{name}: N = {n_agents}, {fixed}, T = {horizon}, {n_seeds} runs per point, MATB-P + MFE; "
-             "average cost per agent and slot",
-             f"{label:>6} {'median':>10} {'q25':>10} {'q75':>10} {'mean':>10} {'95% CI':>8}"]
+    lines = [
+        f"{name}: N = {n_agents}, {fixed}, T = {horizon}, {n_seeds} runs per point, MATB-P + MFE; "
+        "average cost per agent and slot",
+        f"{label:>6} {'median':>10} {'q25':>10} {'q75':>10} {'mean':>10} {'95% CI':>8}",
+    ]
     data = []
     for (a, p), g in zip(points, grid):
         s = summarise(by_point[(float(a), float(p))])
@@ -232,9 +280,11 @@ def _plot_box(path, grid, data, label, title) -> None:
     plt.close(fig)
 
 
-FIGURES = {"fig1": _fig1,
-           "fig2-capacity": lambda out, cfg: _fig2(out, cfg, "alpha"),
-           "fig2-erasure": lambda out, cfg: _fig2(out, cfg, "erasure")}
+FIGURES = {
+    "fig1": _fig1,
+    "fig2-capacity": lambda out, cfg: _fig2(out, cfg, "alpha"),
+    "fig2-erasure": lambda out, cfg: _fig2(out, cfg, "erasure"),
+}
 
 
 def store_path(out_dir: str, cfg: ReproduceConfig = ReproduceConfig()) -> str:

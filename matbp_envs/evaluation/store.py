@@ -33,8 +33,8 @@ import json
 import os
 import sqlite3
 import tempfile
+from collections.abc import Iterable, Sequence
 from pathlib import Path
-from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -44,7 +44,7 @@ __all__ = ["RunStore", "config_key", "network_config", "file_digest", "check_see
 
 APPLICATION_ID = 0x6D617462  # "matb": tells a results store from any other SQLite file
 SCHEMA_VERSION = 1
-MAX_SEED = 2 ** 63 - 1  # SQLite's INTEGER
+MAX_SEED = 2**63 - 1  # SQLite's INTEGER
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS configs (
@@ -91,13 +91,23 @@ def config_key(config: dict) -> str:
 
 def network_config(network: Network) -> dict:
     """What a run depends on of ``network``: N, the types' dynamics and costs, C, p and x0."""
-    types = [{"name": t.name, "share": float(t.share),
-              **{f: np.asarray(getattr(t, f)).tolist() for f in ("A", "B", "C_W", "Q", "R")}}
-             for t in network.types]
+    types = [
+        {
+            "name": t.name,
+            "share": float(t.share),
+            **{f: np.asarray(getattr(t, f)).tolist() for f in ("A", "B", "C_W", "Q", "R")},
+        }
+        for t in network.types
+    ]
     x0 = [{"mean": t.x0_mean.tolist(), "cov": t.x0_cov.tolist()} for t in network.types]
-    return {"n_agents": int(network.n_agents), "counts": [int(c) for c in network.counts],
-            "types": types, "capacity": int(network.capacity),
-            "erasure": float(network.erasure_prob), "x0": x0}
+    return {
+        "n_agents": int(network.n_agents),
+        "counts": [int(c) for c in network.counts],
+        "types": types,
+        "capacity": int(network.capacity),
+        "erasure": float(network.erasure_prob),
+        "x0": x0,
+    }
 
 
 def file_digest(path) -> str:
@@ -150,12 +160,14 @@ class RunStore:
             yield
         except sqlite3.OperationalError as exc:
             if "locked" in str(exc) or "busy" in str(exc):
-                raise ValueError(f"the results store {self.path} is busy: another process kept it "
-                                 f"locked for over {self.timeout:g} s") from None
+                raise ValueError(
+                    f"the results store {self.path} is busy: another process kept it locked for over {self.timeout:g} s"
+                ) from None
             raise ValueError(f"cannot use the results store {self.path}: {exc}") from None
         except sqlite3.DatabaseError as exc:
-            raise ValueError(f"{self.path} is not a usable results store ({exc}); move it away to "
-                             "start a new one") from None
+            raise ValueError(
+                f"{self.path} is not a usable results store ({exc}); move it away to start a new one"
+            ) from None
 
     def _setup(self) -> None:
         db = self._db
@@ -180,13 +192,19 @@ class RunStore:
         elif app != APPLICATION_ID:
             raise ValueError(f"{self.path} is an SQLite file of something else, not a results store")
         elif version != SCHEMA_VERSION:
-            raise ValueError(f"{self.path} is a results store of format {version}; this version of "
-                             f"matbp-envs reads format {SCHEMA_VERSION}")
+            raise ValueError(
+                f"{self.path} is a results store of format {version}; this version of "
+                f"matbp-envs reads format {SCHEMA_VERSION}"
+            )
 
     def _seeds_of(self, key: str) -> set[int]:
         with self._errors():
-            return {s for (s,) in self._db.execute(
-                "SELECT seed FROM runs JOIN configs ON id = config_id WHERE config = ?", (key,))}
+            return {
+                s
+                for (s,) in self._db.execute(
+                    "SELECT seed FROM runs JOIN configs ON id = config_id WHERE config = ?", (key,)
+                )
+            }
 
     def missing(self, config: dict, seeds: Iterable[int]) -> list[int]:
         """The ``seeds`` (in their order) with no run of ``config`` in the store."""
@@ -206,13 +224,17 @@ class RunStore:
         with self._errors():
             db.execute("BEGIN IMMEDIATE")
             try:
-                db.execute("INSERT INTO configs (command, config) VALUES (?, ?) ON CONFLICT (config) DO NOTHING",
-                           (config["command"], key))
+                db.execute(
+                    "INSERT INTO configs (command, config) VALUES (?, ?) ON CONFLICT (config) DO NOTHING",
+                    (config["command"], key),
+                )
                 (cid,) = db.execute("SELECT id FROM configs WHERE config = ?", (key,)).fetchone()
                 before = db.total_changes
-                db.executemany("INSERT INTO runs (config_id, seed, result) VALUES (?, ?, ?) "
-                               "ON CONFLICT (config_id, seed) DO NOTHING",
-                               [(cid, s, r) for s, r in zip(seeds, results)])
+                db.executemany(
+                    "INSERT INTO runs (config_id, seed, result) VALUES (?, ?, ?) "
+                    "ON CONFLICT (config_id, seed) DO NOTHING",
+                    [(cid, s, r) for s, r in zip(seeds, results)],
+                )
                 added = db.total_changes - before
                 db.execute("COMMIT")
             except BaseException:
@@ -226,8 +248,11 @@ class RunStore:
         key = config_key(config)
         seeds = check_seeds(seeds)
         with self._errors():
-            found = dict(self._db.execute(
-                "SELECT seed, result FROM runs JOIN configs ON id = config_id WHERE config = ?", (key,)))
+            found = dict(
+                self._db.execute(
+                    "SELECT seed, result FROM runs JOIN configs ON id = config_id WHERE config = ?", (key,)
+                )
+            )
         lacking = [s for s in seeds if s not in found]
         if lacking:
             raise ValueError(f"the store {self.path} has no run of seeds {lacking} for {key}")
@@ -280,4 +305,3 @@ def write_csv(path, fieldnames: Sequence[str], rows: Iterable[dict], missing: st
     for r in rows:
         writer.writerow({k: (missing if r.get(k) is None else r.get(k)) for k in fieldnames})
     atomic_write(path, buf.getvalue())
-

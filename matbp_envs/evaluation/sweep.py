@@ -11,8 +11,8 @@ own seed.
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -43,22 +43,33 @@ def _batches(seeds: list[int], chunks: int) -> list[list[int]]:
     return [[int(s) for s in c] for c in np.array_split(np.array(seeds, dtype=np.int64), k)]
 
 
-def run_sweep(tasks: Sequence[Task], store: RunStore, workers: int = 1, backend: str = "loky",
-              progress: bool = False, desc: str = "runs", chunks: int = 1) -> list[list[dict]]:
+def run_sweep(
+    tasks: Sequence[Task],
+    store: RunStore,
+    workers: int = 1,
+    backend: str = "loky",
+    progress: bool = False,
+    desc: str = "runs",
+    chunks: int = 1,
+) -> list[list[dict]]:
     """Run what ``store`` lacks of ``tasks``; return, per task, the rows of its seeds in order."""
     from tqdm.auto import tqdm
 
     todo = [(t, batch) for t in tasks for batch in _batches(store.missing(t.config, t.seeds), chunks)]
     total = sum(len(t.seeds) for t in tasks)
     calls = [(t.fn, (), {**t.kwargs, "seeds": batch}) for t, batch in todo]
-    with tqdm(total=total, initial=total - sum(len(b) for _, b in todo), disable=not progress,
-              desc=desc, unit="run") as bar, contextlib.closing(run_calls(calls, workers, backend)) as results:
+    with (
+        tqdm(
+            total=total, initial=total - sum(len(b) for _, b in todo), disable=not progress, desc=desc, unit="run"
+        ) as bar,
+        contextlib.closing(run_calls(calls, workers, backend)) as results,
+    ):
         for (task, batch), rows in zip(todo, results):
             got = [r.get("seed") for r in rows]
             if got != batch:
-                raise RuntimeError(f"{getattr(task.fn, '__name__', task.fn)} returned the runs of seeds "
-                                   f"{got} for seeds {batch}")
+                raise RuntimeError(
+                    f"{getattr(task.fn, '__name__', task.fn)} returned the runs of seeds {got} for seeds {batch}"
+                )
             store.put(task.config, rows)
             bar.update(len(batch))
     return [store.get(t.config, t.seeds) for t in tasks]
-

@@ -43,8 +43,15 @@ from torch import nn
 
 from matbp_envs.model import Network, check_int, check_real
 
-__all__ = ["AgentwisePolicy", "PerAgentGaussian", "IMITATED", "whittle_logits", "imitate",
-           "critic_warmup_callback", "is_agentwise"]
+__all__ = [
+    "AgentwisePolicy",
+    "PerAgentGaussian",
+    "IMITATED",
+    "whittle_logits",
+    "imitate",
+    "critic_warmup_callback",
+    "is_agentwise",
+]
 
 
 def _mlp(sizes: list[int], activation: type[nn.Module]) -> nn.Sequential:
@@ -89,18 +96,23 @@ class AgentwisePolicy(ActorCriticPolicy):
     The observation space must be a Box of shape (N, F) and the action space a Box of shape (N,).
     """
 
-    def __init__(self, observation_space: spaces.Space, action_space: spaces.Space, lr_schedule,
-                 embed_arch: list[int] | None = None, score_arch: list[int] | None = None,
-                 value_arch: list[int] | None = None, log_std_init: float = -3.0,
-                 per_agent: bool = True, activation_fn: type[nn.Module] = nn.Tanh, **kwargs: Any):
+    def __init__(
+        self,
+        observation_space: spaces.Space,
+        action_space: spaces.Space,
+        lr_schedule,
+        embed_arch: list[int] | None = None,
+        score_arch: list[int] | None = None,
+        value_arch: list[int] | None = None,
+        log_std_init: float = -3.0,
+        per_agent: bool = True,
+        activation_fn: type[nn.Module] = nn.Tanh,
+        **kwargs: Any,
+    ):
         if not (isinstance(observation_space, spaces.Box) and len(observation_space.shape) == 2):
-            raise ValueError(f"observation_space must be a Box of shape (N, F), "
-                             f"got {observation_space}")
-        if not (isinstance(action_space, spaces.Box)
-                and action_space.shape == observation_space.shape[:1]):
-            raise ValueError(f"action_space must be a Box of shape "
-                             f"({observation_space.shape[0]},), "
-                             f"got {action_space}")
+            raise ValueError(f"observation_space must be a Box of shape (N, F), got {observation_space}")
+        if not (isinstance(action_space, spaces.Box) and action_space.shape == observation_space.shape[:1]):
+            raise ValueError(f"action_space must be a Box of shape ({observation_space.shape[0]},), got {action_space}")
         for key in ("net_arch", "use_sde", "share_features_extractor"):
             if kwargs.get(key):
                 raise ValueError(f"AgentwisePolicy builds its own networks; {key} is not supported")
@@ -110,15 +122,23 @@ class AgentwisePolicy(ActorCriticPolicy):
         self.value_arch = list(value_arch or [64])
         self.per_agent = bool(per_agent)
         self.n_features = int(observation_space.shape[1])
-        super().__init__(observation_space, action_space, lr_schedule, net_arch=[],
-                         activation_fn=activation_fn, log_std_init=log_std_init, ortho_init=False,
-                         **kwargs)
+        super().__init__(
+            observation_space,
+            action_space,
+            lr_schedule,
+            net_arch=[],
+            activation_fn=activation_fn,
+            log_std_init=log_std_init,
+            ortho_init=False,
+            **kwargs,
+        )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
         data.pop("net_arch", None)
-        data.update(embed_arch=self.embed_arch, score_arch=self.score_arch,
-                    value_arch=self.value_arch, per_agent=self.per_agent)
+        data.update(
+            embed_arch=self.embed_arch, score_arch=self.score_arch, value_arch=self.value_arch, per_agent=self.per_agent
+        )
         return data
 
     def _build(self, lr_schedule) -> None:
@@ -131,8 +151,7 @@ class AgentwisePolicy(ActorCriticPolicy):
         self.value_embed.append(act())
         self.value_head = _mlp([emb, *self.value_arch, 1], act)
         self.log_std = nn.Parameter(th.full((1,), float(self.log_std_init)))
-        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1),
-                                              **self.optimizer_kwargs)
+        self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
     # -- the networks, for any N -----------------------------------------------------------------
 
@@ -141,8 +160,7 @@ class AgentwisePolicy(ActorCriticPolicy):
         if obs.dim() == 2:
             obs = obs.unsqueeze(0)
         if obs.dim() != 3 or obs.shape[-1] != self.n_features:
-            raise ValueError(f"observations must have shape (batch, N, {self.n_features}), "
-                             f"got {tuple(obs.shape)}")
+            raise ValueError(f"observations must have shape (batch, N, {self.n_features}), got {tuple(obs.shape)}")
         return obs
 
     def latent(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -233,8 +251,7 @@ def is_agentwise(model) -> bool:
 IMITATED = ("whittle", "greedy-cost")
 
 
-def whittle_logits(network: Network, max_age: int, scale: float = 3.0,
-                   reference: str = "whittle") -> np.ndarray:
+def whittle_logits(network: Network, max_age: int, scale: float = 3.0, reference: str = "whittle") -> np.ndarray:
     """Score logits (n_types, max_age + 1) that rank agents as a reference index does.
 
     ``reference="whittle"``: h = log(W / lambda) / scale, with lambda the relaxed problem's
@@ -261,10 +278,21 @@ def whittle_logits(network: Network, max_age: int, scale: float = 3.0,
     return np.clip(logit / scale, -4.0, 4.0).astype(np.float32)
 
 
-def imitate(policy: AgentwisePolicy, network: Network, normalization, max_age: int, *,
-            runs: int = 16, slots: int = 600, epochs: int = 300, batch_size: int = 64,
-            learning_rate: float = 3e-3, noise: float = 0.05, seed: int = 0,
-            reference: str = "whittle") -> dict[str, float]:
+def imitate(
+    policy: AgentwisePolicy,
+    network: Network,
+    normalization,
+    max_age: int,
+    *,
+    runs: int = 16,
+    slots: int = 600,
+    epochs: int = 300,
+    batch_size: int = 64,
+    learning_rate: float = 3e-3,
+    noise: float = 0.05,
+    seed: int = 0,
+    reference: str = "whittle",
+) -> dict[str, float]:
     """Fit the policy's score logits to :func:`whittle_logits` of ``reference`` on states of
     Whittle rollouts.
 
@@ -297,8 +325,7 @@ def imitate(policy: AgentwisePolicy, network: Network, normalization, max_age: i
     obs = obs if normalization is None else normalization.observation(obs)
     y = logits.reshape(-1)[network.type_index * (max_age + 1) + ages]
     x_t, y_t = th.as_tensor(obs, device=policy.device), th.as_tensor(y, device=policy.device)
-    opt = th.optim.Adam([*policy.embed.parameters(), *policy.score_net.parameters()],
-                        lr=learning_rate)
+    opt = th.optim.Adam([*policy.embed.parameters(), *policy.score_net.parameters()], lr=learning_rate)
     gen = th.Generator().manual_seed(seed)
     loss = th.tensor(0.0)
     for _ in range(epochs):

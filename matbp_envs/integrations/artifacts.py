@@ -44,24 +44,42 @@ import numpy as np
 
 from matbp_envs.model import AgentType, Network, check_choice, check_game_dims, check_int, check_real
 
-__all__ = ["ARTIFACT_FORMAT", "PROBLEMS", "ALGORITHMS", "SIDECAR_KEYS", "FINGERPRINTED",
-           "write_artifact", "read_artifact", "check_sidecar", "fingerprint", "make_env_from_artifact",
-           "network_to_dict", "network_from_dict", "same_network", "model_path", "sidecar_path",
-           "package_versions", "sb3_algorithm", "trained_network"]
+__all__ = [
+    "ARTIFACT_FORMAT",
+    "PROBLEMS",
+    "ALGORITHMS",
+    "SIDECAR_KEYS",
+    "FINGERPRINTED",
+    "write_artifact",
+    "read_artifact",
+    "check_sidecar",
+    "fingerprint",
+    "make_env_from_artifact",
+    "network_to_dict",
+    "network_from_dict",
+    "same_network",
+    "model_path",
+    "sidecar_path",
+    "package_versions",
+    "sb3_algorithm",
+    "trained_network",
+]
 
 ARTIFACT_FORMAT = "matbp-sb3/1"
 # problem -> (env id, required env keys, what the model is, how the CLI takes it)
 PROBLEMS = {
-    "scheduling": ("matbp/Scheduling-v0", ("horizon", "max_age"), "scheduling policy",
-                   "--policies sb3:{path}"),
-    "consensus": ("consensus_v0", ("horizon", "max_age", "z_max", "u_max"), "consensus controller",
-                  "--env consensus --controller sb3:{path}"),
+    "scheduling": ("matbp/Scheduling-v0", ("horizon", "max_age"), "scheduling policy", "--policies sb3:{path}"),
+    "consensus": (
+        "consensus_v0",
+        ("horizon", "max_age", "z_max", "u_max"),
+        "consensus controller",
+        "--env consensus --controller sb3:{path}",
+    ),
 }
 
 # The stable-baselines3 algorithms for Box actions (both problems act in a Box); DQN needs Discrete.
 ALGORITHMS = ("A2C", "DDPG", "PPO", "SAC", "TD3")
-SIDECAR_KEYS = ("format", "problem", "algorithm", "env_id", "network", "env", "normalization",
-                "fingerprint")
+SIDECAR_KEYS = ("format", "problem", "algorithm", "env_id", "network", "env", "normalization", "fingerprint")
 # The entries that decide what the policy sees and how it is loaded (not training, evaluation,
 # versions: those describe the run and are rewritten after the final evaluation).
 FINGERPRINTED = ("problem", "algorithm", "env_id", "network", "env", "normalization")
@@ -77,21 +95,31 @@ def network_to_dict(network: Network) -> dict[str, Any]:
         d = {f: np.asarray(getattr(t, f)).tolist() for f in _TYPE_FIELDS}
         d.update(share=float(t.share), name=t.name)
         types.append(d)
-    return {"types": types, "counts": [int(c) for c in network.counts],
-            "capacity": int(network.capacity), "erasure_prob": float(network.erasure_prob),
-            "describe": network.describe()}
+    return {
+        "types": types,
+        "counts": [int(c) for c in network.counts],
+        "capacity": int(network.capacity),
+        "erasure_prob": float(network.erasure_prob),
+        "describe": network.describe(),
+    }
 
 
 def network_from_dict(data: dict[str, Any]) -> Network:
-    types = tuple(AgentType(**{k: v for k, v in t.items() if k in _TYPE_FIELDS + ("share", "name")})
-                  for t in data["types"])
-    return Network(types=types, counts=tuple(data["counts"]), capacity=data["capacity"],
-                   erasure_prob=data["erasure_prob"])
+    types = tuple(
+        AgentType(**{k: v for k, v in t.items() if k in _TYPE_FIELDS + ("share", "name")}) for t in data["types"]
+    )
+    return Network(
+        types=types, counts=tuple(data["counts"]), capacity=data["capacity"], erasure_prob=data["erasure_prob"]
+    )
 
 
 def same_network(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    if a["counts"] != b["counts"] or a["capacity"] != b["capacity"] \
-            or not np.isclose(a["erasure_prob"], b["erasure_prob"]) or len(a["types"]) != len(b["types"]):
+    if (
+        a["counts"] != b["counts"]
+        or a["capacity"] != b["capacity"]
+        or not np.isclose(a["erasure_prob"], b["erasure_prob"])
+        or len(a["types"]) != len(b["types"])
+    ):
         return False
     for ta, tb in zip(a["types"], b["types"]):
         for f in _TYPE_FIELDS:
@@ -149,8 +177,7 @@ def _check_normalization(problem: str, normalization) -> None:
     else:
         allowed, ok = f"a {cls.__name__}", isinstance(normalization, cls)
     if not ok:
-        raise TypeError(f"normalization of a {problem} artifact must be {allowed}, "
-                        f"got {type(normalization).__name__}")
+        raise TypeError(f"normalization of a {problem} artifact must be {allowed}, got {type(normalization).__name__}")
 
 
 def _jsonable(value):
@@ -164,14 +191,22 @@ def _jsonable(value):
 def fingerprint(data: dict[str, Any]) -> dict[str, str]:
     """The SHA-256 (hex) of each :data:`FINGERPRINTED` entry of a sidecar, over its canonical JSON
     (sorted keys, no spaces): layout and key order do not count, any change of a value does."""
-    return {key: hashlib.sha256(json.dumps(data.get(key), sort_keys=True, separators=(",", ":"))
-                                .encode()).hexdigest()
-            for key in FINGERPRINTED}
+    return {
+        key: hashlib.sha256(json.dumps(data.get(key), sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+        for key in FINGERPRINTED
+    }
 
 
-def write_artifact(path, problem: str, network: Network, env_config: dict[str, Any], normalization,
-                   training: dict[str, Any] | None = None, evaluation: dict[str, Any] | None = None,
-                   algorithm: str = "PPO") -> Path:
+def write_artifact(
+    path,
+    problem: str,
+    network: Network,
+    env_config: dict[str, Any],
+    normalization,
+    training: dict[str, Any] | None = None,
+    evaluation: dict[str, Any] | None = None,
+    algorithm: str = "PPO",
+) -> Path:
     """Write the sidecar ``NAME.json`` of the model saved (by SB3) at ``path`` = ``NAME[.zip]``.
 
     Args:
@@ -195,9 +230,15 @@ def write_artifact(path, problem: str, network: Network, env_config: dict[str, A
     if missing:
         raise ValueError(f"env_config of a {problem} artifact lacks {missing} (needs {list(keys)})")
     _check_normalization(problem, normalization)
-    data = {"format": ARTIFACT_FORMAT, "problem": problem, "algorithm": algorithm, "env_id": env_id,
-            "network": network_to_dict(network), "env": dict(env_config),
-            "normalization": None if normalization is None else normalization.as_dict()}
+    data = {
+        "format": ARTIFACT_FORMAT,
+        "problem": problem,
+        "algorithm": algorithm,
+        "env_id": env_id,
+        "network": network_to_dict(network),
+        "env": dict(env_config),
+        "normalization": None if normalization is None else normalization.as_dict(),
+    }
     if training is not None:
         data["training"] = training
     if evaluation is not None:
@@ -219,8 +260,13 @@ def _kind(value) -> str:
     if value is None:
         return "null"
     # bool before int: a JSON boolean parses to a Python bool, a subclass of int
-    for types, name in ((bool, "a boolean"), (dict, "an object"), (list, "a list"), (str, "a string"),
-                        ((int, float), "a number")):
+    for types, name in (
+        (bool, "a boolean"),
+        (dict, "an object"),
+        (list, "a list"),
+        (str, "a string"),
+        ((int, float), "a number"),
+    ):
         if isinstance(value, types):
             return name
     return type(value).__name__
@@ -236,8 +282,10 @@ def _entry(label: str, where: str, value, keys: tuple[str, ...], owner: str):
         raise ValueError(f"{label}: {where} must be a JSON object, got {_kind(value)}")
     missing = [k for k in keys if k not in value]
     if missing:
-        raise ValueError(f"{label}: {where} lacks the key{'s' * (len(missing) > 1)} {_names(missing)} "
-                         f"({owner} has {', '.join(keys)})")
+        raise ValueError(
+            f"{label}: {where} lacks the key{'s' * (len(missing) > 1)} {_names(missing)} "
+            f"({owner} has {', '.join(keys)})"
+        )
     return value
 
 
@@ -256,8 +304,10 @@ def check_sidecar(data, label: str = "sidecar") -> None:
         raise ValueError(f"{label} has format {data['format']!r}, expected {ARTIFACT_FORMAT!r}")
     missing = [k for k in SIDECAR_KEYS if k not in data]
     if missing:
-        raise ValueError(f"{label} lacks the key{'s' * (len(missing) > 1)} {_names(missing)} "
-                         f"(a {ARTIFACT_FORMAT} sidecar has {', '.join(SIDECAR_KEYS)})")
+        raise ValueError(
+            f"{label} lacks the key{'s' * (len(missing) > 1)} {_names(missing)} "
+            f"(a {ARTIFACT_FORMAT} sidecar has {', '.join(SIDECAR_KEYS)})"
+        )
     problem = data["problem"]
     if not isinstance(problem, str) or problem not in PROBLEMS:
         raise ValueError(f"{label} has problem {problem!r}, expected one of {sorted(PROBLEMS)}")
@@ -265,8 +315,10 @@ def check_sidecar(data, label: str = "sidecar") -> None:
     if data["env_id"] != env_id:
         raise ValueError(f"{label} has env_id {data['env_id']!r}; a {problem} artifact has {env_id!r}")
     if not isinstance(data["algorithm"], str) or data["algorithm"] not in ALGORITHMS:
-        raise ValueError(f"{label} names the algorithm {data['algorithm']!r}; the loaders take "
-                         f"{', '.join(ALGORITHMS)} (the stable-baselines3 algorithms for Box actions)")
+        raise ValueError(
+            f"{label} names the algorithm {data['algorithm']!r}; the loaders take "
+            f"{', '.join(ALGORITHMS)} (the stable-baselines3 algorithms for Box actions)"
+        )
     network = _entry(label, "network", data["network"], _NETWORK_KEYS, "a network")
     types = network["types"]
     if not isinstance(types, list) or not types:
@@ -279,16 +331,19 @@ def check_sidecar(data, label: str = "sidecar") -> None:
     if norm is None and problem == "consensus":
         raise ValueError(f"{label}: normalization is null; a consensus artifact has a {norm_cls.__name__}")
     if norm is not None:
-        _entry(label, "normalization", norm, tuple(f.name for f in dataclasses.fields(norm_cls)),
-               f"a {norm_cls.__name__}")
+        _entry(
+            label, "normalization", norm, tuple(f.name for f in dataclasses.fields(norm_cls)), f"a {norm_cls.__name__}"
+        )
     recorded = data["fingerprint"]
     if not isinstance(recorded, dict):
         raise ValueError(f"{label}: fingerprint must be an object of SHA-256 digests, got {_kind(recorded)}")
     edited = [k for k, digest in fingerprint(data).items() if recorded.get(k) != digest]
     if edited:
-        raise ValueError(f"{label}: {_names(edited)} no longer match{'es' * (len(edited) == 1)} the "
-                         "fingerprint written with the model (edited since?): the model would be evaluated "
-                         "with other settings than it was trained with; restore the sidecar or retrain")
+        raise ValueError(
+            f"{label}: {_names(edited)} no longer match{'es' * (len(edited) == 1)} the "
+            "fingerprint written with the model (edited since?): the model would be evaluated "
+            "with other settings than it was trained with; restore the sidecar or retrain"
+        )
     _check_values(label, problem, network, env, norm_cls, norm)
 
 
@@ -318,8 +373,9 @@ def _check_values(label: str, problem: str, network: dict, env: dict, norm_cls, 
             raise ValueError(f"{label}: network: {exc}") from None
         got = (normalization.state_dim, normalization.control_dim, normalization.n_types)
         if got != (n, m, net.n_types):
-            raise ValueError(f"{label}: the normalization is for (n, m, n_types) = {got}, the network "
-                             f"has {(n, m, net.n_types)}")
+            raise ValueError(
+                f"{label}: the normalization is for (n, m, n_types) = {got}, the network has {(n, m, net.n_types)}"
+            )
 
 
 def read_artifact(path, problem: str | None = None) -> dict[str, Any]:
@@ -332,8 +388,10 @@ def read_artifact(path, problem: str | None = None) -> dict[str, Any]:
         _check_problem(problem)
     side = sidecar_path(path)
     if not side.is_file():
-        raise ValueError(f"no sidecar {side} beside the model {model_path(path)} (the training scripts "
-                         "write one; it describes the network, the env and the normalisation)")
+        raise ValueError(
+            f"no sidecar {side} beside the model {model_path(path)} (the training scripts "
+            "write one; it describes the network, the env and the normalisation)"
+        )
     try:
         data = json.loads(side.read_text(encoding="utf-8"))
     except json.JSONDecodeError as exc:
@@ -344,8 +402,7 @@ def read_artifact(path, problem: str | None = None) -> dict[str, Any]:
     found = data["problem"]
     if problem is not None and found != problem:
         _, _, what, flag = PROBLEMS[found]
-        raise ValueError(f"{model_path(path)} is a {what}, not a {PROBLEMS[problem][2]}; use "
-                         + flag.format(path=path))
+        raise ValueError(f"{model_path(path)} is a {what}, not a {PROBLEMS[problem][2]}; use " + flag.format(path=path))
     return data
 
 
@@ -358,24 +415,32 @@ def make_env_from_artifact(path, num_envs: int | None = None, **overrides):
     """
     meta = read_artifact(path)
     env = meta["env"]
-    kwargs = dict(network=network_from_dict(meta["network"]), horizon=env["horizon"],
-                  max_age=env["max_age"])
+    kwargs = dict(network=network_from_dict(meta["network"]), horizon=env["horizon"], max_age=env["max_age"])
     norm = meta["normalization"]
     if meta["problem"] == "consensus":
         from matbp_envs.envs.consensus_v0 import parallel_env
         from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus
 
         if num_envs is not None:
-            raise ValueError(f"num_envs must be None for a consensus artifact (one parallel env), "
-                             f"got {num_envs!r}; see make_consensus_vec_env for vector envs")
-        kwargs.update(z_max=env["z_max"], u_max=env["u_max"], z_prior=env.get("z_prior", "mean"),
-                      scheduler=env.get("scheduler", "matbp"))
+            raise ValueError(
+                f"num_envs must be None for a consensus artifact (one parallel env), "
+                f"got {num_envs!r}; see make_consensus_vec_env for vector envs"
+            )
+        kwargs.update(
+            z_max=env["z_max"],
+            u_max=env["u_max"],
+            z_prior=env.get("z_prior", "mean"),
+            scheduler=env.get("scheduler", "matbp"),
+        )
         kwargs.update(overrides)
         return NormalizeConsensus(parallel_env(**kwargs), ConsensusNormalization.from_dict(norm))
     from matbp_envs.envs.scheduling_v0 import SchedulingEnv
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
-    from matbp_envs.envs.scheduling_wrappers import (NormalizeScheduling, NormalizeSchedulingVector,
-                                                     SchedulingNormalization)
+    from matbp_envs.envs.scheduling_wrappers import (
+        NormalizeScheduling,
+        NormalizeSchedulingVector,
+        SchedulingNormalization,
+    )
 
     kwargs.update(overrides)
     single = num_envs is None
@@ -386,8 +451,9 @@ def make_env_from_artifact(path, num_envs: int | None = None, **overrides):
     return NormalizeScheduling(base, norm) if single else NormalizeSchedulingVector(base, norm)
 
 
-def trained_network(meta: dict[str, Any], network: Network | None, what: str, path=None,
-                    any_size: bool = False) -> Network:
+def trained_network(
+    meta: dict[str, Any], network: Network | None, what: str, path=None, any_size: bool = False
+) -> Network:
     """The network to evaluate a loaded model on: the training one by default; another one must
     have the same N (unless ``any_size``: a model whose input does not depend on N) and number of
     types (ValueError, naming the model at ``path`` if given). With ``any_size`` only other agent
@@ -401,18 +467,26 @@ def trained_network(meta: dict[str, Any], network: Network | None, what: str, pa
     n_trained, k_trained = sum(trained["counts"]), len(trained["types"])
     if any_size:
         if network.n_types != k_trained:
-            raise ValueError(f"the {what} was trained on {described}: it needs agents of {k_trained} "
-                             f"types, got {network.describe()} (observation shape mismatch)")
+            raise ValueError(
+                f"the {what} was trained on {described}: it needs agents of {k_trained} "
+                f"types, got {network.describe()} (observation shape mismatch)"
+            )
         ours = network_to_dict(network)["types"]
-        if any(np.shape(a[f]) != np.shape(b[f]) or not np.allclose(a[f], b[f])
-               for a, b in zip(ours, trained["types"]) for f in _TYPE_FIELDS):
-            warnings.warn(f"evaluating a {what} trained on {described} on other agent types: "
-                          f"{network.describe()}", stacklevel=3)
+        if any(
+            np.shape(a[f]) != np.shape(b[f]) or not np.allclose(a[f], b[f])
+            for a, b in zip(ours, trained["types"])
+            for f in _TYPE_FIELDS
+        ):
+            warnings.warn(
+                f"evaluating a {what} trained on {described} on other agent types: {network.describe()}", stacklevel=3
+            )
         return network
     if (network.n_agents, network.n_types) != (n_trained, k_trained):
         where = "" if path is None else f"{model_path(path)}: "
-        raise ValueError(f"{where}the {what} was trained on {described}: it needs N = {n_trained} agents "
-                         f"of {k_trained} types, got {network.describe()} (observation shape mismatch)")
+        raise ValueError(
+            f"{where}the {what} was trained on {described}: it needs N = {n_trained} agents "
+            f"of {k_trained} types, got {network.describe()} (observation shape mismatch)"
+        )
     if not same_network(network_to_dict(network), trained):
         warnings.warn(f"evaluating a {what} trained on {described} on {network.describe()}", stacklevel=3)
     return network
@@ -424,6 +498,8 @@ def sb3_algorithm(name: str):
     try:
         import stable_baselines3
     except ImportError:
-        raise ValueError("loading an sb3: model needs stable-baselines3: pip install torch==2.13.0 "
-                         "&& pip install 'matbp-envs[train]' (torch first: see the README)") from None
+        raise ValueError(
+            "loading an sb3: model needs stable-baselines3: pip install torch==2.13.0 "
+            "&& pip install 'matbp-envs[train]' (torch first: see the README)"
+        ) from None
     return getattr(stable_baselines3, name)

@@ -3,14 +3,16 @@
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 try:
     from stable_baselines3.common.callbacks import BaseCallback
 except ImportError as exc:  # pragma: no cover - exercised only without the train extra
-    raise ImportError("matbp_envs.integrations.callbacks needs stable-baselines3: "
-                      "pip install 'matbp-envs[train]' (torch first, pinned: see the README)") from exc
+    raise ImportError(
+        "matbp_envs.integrations.callbacks needs stable-baselines3: "
+        "pip install 'matbp-envs[train]' (torch first, pinned: see the README)"
+    ) from exc
 
 __all__ = ["ArtifactCheckpoint", "CostProgress", "training_callbacks"]
 
@@ -33,8 +35,7 @@ class CostProgress(BaseCallback):
         if self.progress:
             from tqdm.auto import tqdm
 
-            self.bar = tqdm(total=self.total, unit=self.unit, unit_scale=True, dynamic_ncols=True,
-                            file=sys.stderr)
+            self.bar = tqdm(total=self.total, unit=self.unit, unit_scale=True, dynamic_ncols=True, file=sys.stderr)
 
     def _on_step(self) -> bool:
         for info in self.locals["infos"]:
@@ -80,8 +81,15 @@ class ArtifactCheckpoint(BaseCallback):
         return True
 
 
-def training_callbacks(total: int, unit: str, progress: bool, checkpoint_dir: str | None,
-                       checkpoint_freq: int, prefix: str, save_checkpoint: Callable[[Path, int], None]):
+def training_callbacks(
+    total: int,
+    unit: str,
+    progress: bool,
+    checkpoint_dir: str | None,
+    checkpoint_freq: int,
+    prefix: str,
+    save_checkpoint: Callable[[Path, int], None],
+):
     """(progress callback, callback list): a :class:`CostProgress` over ``total`` steps and, if
     ``checkpoint_dir`` is given, an :class:`ArtifactCheckpoint` every ``checkpoint_freq`` steps
     (``save_checkpoint(path, num_timesteps)`` saves the sidecar beside the model)."""

@@ -30,15 +30,18 @@ Consensus: parameter sharing through SuperSuit (``pettingzoo_env_to_vec_env_v1``
 
 from __future__ import annotations
 
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
 try:
     from stable_baselines3.common.vec_env import VecEnv
 except ImportError as exc:  # pragma: no cover - exercised only without the train extra
-    raise ImportError("matbp_envs.integrations.sb3 needs stable-baselines3: "
-                      "pip install 'matbp-envs[train]' (torch first, pinned: see the README)") from exc
+    raise ImportError(
+        "matbp_envs.integrations.sb3 needs stable-baselines3: "
+        "pip install 'matbp-envs[train]' (torch first, pinned: see the README)"
+    ) from exc
 
 from gymnasium.vector import AutoresetMode
 
@@ -80,8 +83,7 @@ class SB3VecEnvAdapter(VecEnv):
     def __init__(self, venv):
         mode = venv.metadata.get("autoreset_mode")
         if mode != AutoresetMode.SAME_STEP:
-            raise ValueError(f"SB3VecEnvAdapter needs a vector env with autoreset_mode SAME_STEP, got "
-                             f"{mode!r}")
+            raise ValueError(f"SB3VecEnvAdapter needs a vector env with autoreset_mode SAME_STEP, got {mode!r}")
         self.venv = venv
         self._actions: np.ndarray | None = None
         super().__init__(venv.num_envs, venv.single_observation_space, venv.single_action_space)
@@ -154,8 +156,9 @@ class SB3VecEnvAdapter(VecEnv):
 
     def set_attr(self, attr_name: str, value: Any, indices=None) -> None:
         if len(self._indices(indices)) != self.num_envs:
-            raise ValueError("attributes of the native vector env are shared by all sub-envs; "
-                             "set_attr only works for all indices")
+            raise ValueError(
+                "attributes of the native vector env are shared by all sub-envs; set_attr only works for all indices"
+            )
         setattr(self._owner(attr_name) or self.venv.unwrapped, attr_name, value)
 
     def env_method(self, method_name: str, *method_args, indices=None, **method_kwargs) -> list[Any]:
@@ -180,8 +183,7 @@ class SB3VecEnvAdapter(VecEnv):
         return self.venv.render()
 
 
-def make_scheduling_vec_env(num_envs: int = 8, *, seed: int | None = None, normalization=None,
-                            **env_kwargs):
+def make_scheduling_vec_env(num_envs: int = 8, *, seed: int | None = None, normalization=None, **env_kwargs):
     """SB3 ``VecEnv`` over ``SchedulingVectorEnv(num_envs, **env_kwargs)`` behind
     :class:`~matbp_envs.envs.scheduling_wrappers.NormalizeSchedulingVector`.
 
@@ -205,8 +207,9 @@ def make_scheduling_vec_env(num_envs: int = 8, *, seed: int | None = None, norma
     return vec, venv.normalization
 
 
-def make_consensus_vec_env(num_envs: int = 1, *, num_cpus: int = 0, seed: int | None = None,
-                           normalization=None, **env_kwargs):
+def make_consensus_vec_env(
+    num_envs: int = 1, *, num_cpus: int = 0, seed: int | None = None, normalization=None, **env_kwargs
+):
     """Parameter-sharing SB3 ``VecEnv`` over ``num_envs`` copies of ``consensus_v0``
     (``parallel_env(**env_kwargs)``) behind :class:`~matbp_envs.envs.consensus_wrappers.NormalizeConsensus`.
 
@@ -240,6 +243,5 @@ def _options(name: str, value) -> dict[str, Any]:
     if value is None:
         return {}
     if not isinstance(value, dict):
-        raise TypeError(f"{name} must be a normalization object, a dict of its options or None, "
-                        f"got {value!r}")
+        raise TypeError(f"{name} must be a normalization object, a dict of its options or None, got {value!r}")
     return dict(value)

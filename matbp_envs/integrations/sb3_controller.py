@@ -48,8 +48,7 @@ class SB3Controller(Controller):
         horizon: the episode length whose k / horizon the env would show (default: training's).
     """
 
-    def __init__(self, model, network: Network, meta: dict[str, Any], horizon: int | None = None,
-                 name: str = "sb3"):
+    def __init__(self, model, network: Network, meta: dict[str, Any], horizon: int | None = None, name: str = "sb3"):
         self.model = model
         self.network = network
         self.meta = meta
@@ -62,20 +61,22 @@ class SB3Controller(Controller):
         self.normalization = ConsensusNormalization.from_dict(meta["normalization"])
         norm = self.normalization
         if norm.n_types != network.n_types:
-            raise ValueError(f"the policy was trained on {norm.n_types} types, the network has "
-                             f"{network.n_types}")
+            raise ValueError(f"the policy was trained on {norm.n_types} types, the network has {network.n_types}")
         n = norm.state_dim
         if norm.time_mode == "horizon" and self.horizon != self.train_horizon:
-            warnings.warn(f"the policy sees k / horizon and was trained with horizon "
-                          f"{self.train_horizon}; evaluating with horizon {self.horizon} changes "
-                          "that feature", stacklevel=2)
-        N = network.n_agents
+            warnings.warn(
+                f"the policy sees k / horizon and was trained with horizon "
+                f"{self.train_horizon}; evaluating with horizon {self.horizon} changes "
+                "that feature",
+                stacklevel=2,
+            )
         self.type_index = np.asarray(network.type_index)
         self._obs = ConsensusObservation(network, n, self.horizon, self.z_max)
         expected = tuple(model.observation_space.shape)
         if expected != (norm.obs_dim,):
-            raise ValueError(f"the policy expects observations of shape {expected}, the network gives "
-                             f"({norm.obs_dim},)")
+            raise ValueError(
+                f"the policy expects observations of shape {expected}, the network gives ({norm.obs_dim},)"
+            )
         self.n_runs = None
 
     def reset(self, n_runs: int) -> None:
@@ -109,8 +110,9 @@ class SB3Controller(Controller):
         return f"SB3Controller({self.name!r}, {self.network.describe()})"
 
 
-def load_sb3_controller(path, network: Network | None = None, horizon: int | None = None,
-                        device: str = "cpu") -> SB3Controller:
+def load_sb3_controller(
+    path, network: Network | None = None, horizon: int | None = None, device: str = "cpu"
+) -> SB3Controller:
     """Load ``PATH.zip`` (+ ``PATH.json``) as a consensus controller for ``network``.
 
     ``network`` defaults to the training network. The policy reads one agent's row, whose size does
@@ -126,4 +128,3 @@ def load_sb3_controller(path, network: Network | None = None, horizon: int | Non
     network = trained_network(meta, network, "controller", zip_path, any_size=True)
     model = load_sb3_model(zip_path, meta, device)
     return SB3Controller(model, network, meta, horizon, name=f"sb3:{path}")
-

@@ -39,7 +39,7 @@ def _one_line(exc: BaseException) -> str:
     """``Type: message`` on one line, cut to a readable length (torch's can run to pages)."""
     text = " ".join(str(exc).split())
     if len(text) > _MESSAGE_CHARS:
-        text = text[:_MESSAGE_CHARS - 3] + "..."
+        text = text[: _MESSAGE_CHARS - 3] + "..."
     return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
@@ -55,8 +55,7 @@ def expected_spaces(meta: dict[str, Any]):
         base = SchedulingEnv(network=network, horizon=env["horizon"], max_age=env["max_age"])
         if norm is None:
             return base.observation_space, base.action_space
-        return (SchedulingNormalization.from_dict(norm).observation_space(base.observation_space),
-                base.action_space)
+        return (SchedulingNormalization.from_dict(norm).observation_space(base.observation_space), base.action_space)
     from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
 
     norm = ConsensusNormalization.from_dict(norm)
@@ -87,8 +86,7 @@ def _read_data(zip_path: Path) -> dict[str, Any]:
     if zip_path.stat().st_size == 0:
         raise ValueError(f"{zip_path} is empty: not a model saved by stable-baselines3")
     if not zipfile.is_zipfile(zip_path):
-        raise ValueError(f"{zip_path} is not a zip archive (cut short, or not a model saved by "
-                         "stable-baselines3)")
+        raise ValueError(f"{zip_path} is not a zip archive (cut short, or not a model saved by stable-baselines3)")
     try:
         with zipfile.ZipFile(zip_path) as archive:
             names = set(archive.namelist())
@@ -98,8 +96,9 @@ def _read_data(zip_path: Path) -> dict[str, Any]:
     except Exception as exc:  # a damaged archive fails in many ways: BadZipFile, EOFError, zlib.error, ...
         raise ValueError(f"{zip_path} is a damaged zip archive ({_one_line(exc)})") from exc
     if missing:
-        raise ValueError(f"{zip_path} lacks {', '.join(missing)} (cut short, or not a model saved by "
-                         "stable-baselines3)")
+        raise ValueError(
+            f"{zip_path} lacks {', '.join(missing)} (cut short, or not a model saved by stable-baselines3)"
+        )
     if bad is not None:
         raise ValueError(f"{zip_path} is corrupt: its member {bad!r} fails the CRC or header check")
     try:
@@ -148,18 +147,24 @@ def load_sb3_model(path, meta: dict[str, Any], device: str = "cpu"):
     accepted = tuple(set(cls.policy_aliases.values()))
     if not (isinstance(policy, type) and issubclass(policy, accepted)):
         name = getattr(policy, "__name__", type(policy).__name__)
-        raise ValueError(f"{zip_path} holds a {name}, which {algorithm} (the sidecar's algorithm) does not "
-                         "load: a model of another algorithm?")
+        raise ValueError(
+            f"{zip_path} holds a {name}, which {algorithm} (the sidecar's algorithm) does not "
+            "load: a model of another algorithm?"
+        )
     try:
         observation, action = expected_spaces(meta)
     except (ValueError, TypeError) as exc:
         raise ValueError(f"{zip_path}: the sidecar's env: {exc}") from None
-    for what, got, expected in (("observation", objects["observation_space"], observation),
-                                ("action", objects["action_space"], action)):
+    for what, got, expected in (
+        ("observation", objects["observation_space"], observation),
+        ("action", objects["action_space"], action),
+    ):
         difference = _space_difference(got, expected)
         if difference is not None:
-            raise ValueError(f"{zip_path}: the model's {what} space {difference} from the sidecar's "
-                             "network, env and normalization: the sidecar of another model?")
+            raise ValueError(
+                f"{zip_path}: the model's {what} space {difference} from the sidecar's "
+                "network, env and normalization: the sidecar of another model?"
+            )
     # torch warns about what it finds in damaged weights: kept for a model that loads, dropped
     # with the error for one that does not (the error says it all, in one line)
     with warnings.catch_warnings(record=True) as caught:
@@ -167,8 +172,9 @@ def load_sb3_model(path, meta: dict[str, Any], device: str = "cpu"):
         try:
             model = cls.load(str(zip_path), device=device)
         except Exception as exc:  # SB3 and torch report damaged weights in many ways
-            raise ValueError(f"{zip_path}: stable-baselines3 cannot load the {algorithm} model "
-                             f"({_one_line(exc)}): corrupt weights?") from exc
+            raise ValueError(
+                f"{zip_path}: stable-baselines3 cannot load the {algorithm} model ({_one_line(exc)}): corrupt weights?"
+            ) from exc
     for w in caught:
         warnings.warn_explicit(w.message, w.category, w.filename, w.lineno, source=w.source)
     if not all(bool(p.isfinite().all()) for p in model.policy.parameters()):

@@ -39,8 +39,7 @@ class SB3Scheduler(Scheduler):
     NaN action is a ``ValueError`` naming the policy. ``rngs`` is not used.
     """
 
-    def __init__(self, model, network: Network, meta: dict[str, Any], max_age: int | None = None,
-                 name: str = "sb3"):
+    def __init__(self, model, network: Network, meta: dict[str, Any], max_age: int | None = None, name: str = "sb3"):
         super().__init__(network, max_age)
         self.model = model
         self.meta = meta
@@ -54,12 +53,16 @@ class SB3Scheduler(Scheduler):
         self.agentwise = is_agentwise(model)
         if self.agentwise:
             if expected[-1] != self._obs.template.shape[-1]:
-                raise ValueError(f"the agent-wise policy reads rows of {expected[-1]} features "
-                                 f"(AoI and {expected[-1] - 1} types), the network gives "
-                                 f"{self._obs.template.shape[-1]} ({k} types)")
+                raise ValueError(
+                    f"the agent-wise policy reads rows of {expected[-1]} features "
+                    f"(AoI and {expected[-1] - 1} types), the network gives "
+                    f"{self._obs.template.shape[-1]} ({k} types)"
+                )
         elif expected != self._obs.template.shape:
-            raise ValueError(f"the policy expects observations of shape {expected}, the network gives "
-                             f"{self._obs.template.shape} (N = {n}, {k} types)")
+            raise ValueError(
+                f"the policy expects observations of shape {expected}, the network gives "
+                f"{self._obs.template.shape} (N = {n}, {k} types)"
+            )
 
     def observation(self, age: np.ndarray) -> np.ndarray:
         obs = self._obs(np.minimum(age, self.train_max_age))
@@ -75,8 +78,9 @@ class SB3Scheduler(Scheduler):
         return np.clip(actions.astype(np.float32).reshape(np.shape(age)), -1.0, 1.0)
 
 
-def load_sb3_scheduler(path, network: Network | None = None, max_age: int | None = None,
-                       device: str = "cpu") -> SB3Scheduler:
+def load_sb3_scheduler(
+    path, network: Network | None = None, max_age: int | None = None, device: str = "cpu"
+) -> SB3Scheduler:
     """Load ``PATH.zip`` (+ ``PATH.json``) as a scheduler for ``network`` (default: the training one).
 
     A network other than the training one (same N and number of types) is allowed, with a warning:
@@ -109,4 +113,3 @@ def _any_size_model(zip_path, meta, device, mismatch: ValueError):
     if not is_agentwise(model):
         raise mismatch
     return model
-

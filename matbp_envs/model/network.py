@@ -6,15 +6,23 @@ Plain, validated, frozen data. Nothing here draws random numbers or imports an R
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 
 from matbp_envs.model.validation import check_choice, check_int, check_int_sequence, check_real
 
-__all__ = ["AgentType", "Network", "paper_types", "PRESETS", "make_network", "resolve_network",
-           "check_game_dims", "counts_from_shares"]
+__all__ = [
+    "AgentType",
+    "Network",
+    "paper_types",
+    "PRESETS",
+    "make_network",
+    "resolve_network",
+    "check_game_dims",
+    "counts_from_shares",
+]
 
 
 def _matrix(name: str, value, shape: tuple[int, int] | None = None) -> np.ndarray:
@@ -105,8 +113,16 @@ class AgentType:
             if np.linalg.eigvalsh(mat).min() < -1e-12 * max(1.0, np.abs(mat).max()):
                 raise ValueError(f"{name} must be positive semi-definite, got {mat.tolist()}")
         share = check_real("share", self.share, 0.0, 1.0, open_lo=True)
-        for key, value in (("A", A), ("B", B), ("C_W", C_W), ("Q", Q), ("R", R),
-                           ("x0_mean", x0_mean), ("x0_cov", x0_cov), ("share", float(share))):
+        for key, value in (
+            ("A", A),
+            ("B", B),
+            ("C_W", C_W),
+            ("Q", Q),
+            ("R", R),
+            ("x0_mean", x0_mean),
+            ("x0_cov", x0_cov),
+            ("share", float(share)),
+        ):
             object.__setattr__(self, key, value)
 
     @property
@@ -131,9 +147,18 @@ class AgentType:
             return self.name
         return f"A={self.A[0, 0]:g}" if self.is_scalar else f"n={self.state_dim}"
 
-    def replace(self, **changes) -> "AgentType":
-        fields = dict(A=self.A, B=self.B, C_W=self.C_W, Q=self.Q, R=self.R, x0_mean=self.x0_mean,
-                      x0_cov=self.x0_cov, share=self.share, name=self.name)
+    def replace(self, **changes) -> AgentType:
+        fields = dict(
+            A=self.A,
+            B=self.B,
+            C_W=self.C_W,
+            Q=self.Q,
+            R=self.R,
+            x0_mean=self.x0_mean,
+            x0_cov=self.x0_cov,
+            share=self.share,
+            name=self.name,
+        )
         fields.update(changes)
         return AgentType(**fields)
 
@@ -150,8 +175,7 @@ def paper_types(x0_means: Sequence[float] = (5.0, 0.0, -5.0), x0_var: float = 1.
     if len(x0_means) != 3:
         raise ValueError(f"x0_means must have 3 entries (one per paper type), got {len(x0_means)}")
     return tuple(
-        AgentType(A=a, B=0.1269, C_W=5.0, Q=2.0, R=2.0, x0_mean=m, x0_cov=x0_var, share=1 / 3,
-                  name=f"A={a:g}")
+        AgentType(A=a, B=0.1269, C_W=5.0, Q=2.0, R=2.0, x0_mean=m, x0_cov=x0_var, share=1 / 3, name=f"A={a:g}")
         for a, m in zip((0.5, 1.0, 1.15), x0_means)
     )
 
@@ -220,11 +244,12 @@ class Network:
         """Raise ValueError if some type's relaxed cost is infinite (p * rho(A)^2 >= 1)."""
         p = self.erasure_prob
         for i, t in enumerate(self.types):
-            if self.counts[i] and p * t.spectral_radius ** 2 >= 1.0:
+            if self.counts[i] and p * t.spectral_radius**2 >= 1.0:
                 raise ValueError(
-                    f"type {i} ({t.label}) has p * rho(A)^2 = {p * t.spectral_radius ** 2:.4g} >= 1 "
+                    f"type {i} ({t.label}) has p * rho(A)^2 = {p * t.spectral_radius**2:.4g} >= 1 "
                     f"(p = {p}, rho(A) = {t.spectral_radius:.4g}): its expected AoI cost under any "
-                    "policy with a finite attempt rate diverges, so the relaxed cost is infinite")
+                    "policy with a finite attempt rate diverges, so the relaxed cost is infinite"
+                )
 
     def describe(self) -> str:
         kinds = ", ".join(f"{c} x {t.label}" for t, c in zip(self.types, self.counts))
@@ -277,12 +302,12 @@ def make_network(
     if capacity is not None and capacity_ratio is not None:
         raise ValueError("give capacity or capacity_ratio, not both")
     if capacity is None:
-        ratio = check_real("capacity_ratio", 0.25 if capacity_ratio is None else capacity_ratio,
-                           0.0, 1.0, open_lo=True, open_hi=True)
+        ratio = check_real(
+            "capacity_ratio", 0.25 if capacity_ratio is None else capacity_ratio, 0.0, 1.0, open_lo=True, open_hi=True
+        )
         capacity = int(math.floor(ratio * n_agents + 0.5))
         if not (1 <= capacity < n_agents):
-            raise ValueError(
-                f"capacity_ratio = {ratio} gives C = {capacity} for N = {n_agents}; need 1 <= C < N")
+            raise ValueError(f"capacity_ratio = {ratio} gives C = {capacity} for N = {n_agents}; need 1 <= C < N")
     return Network(types=agent_types, counts=counts, capacity=capacity, erasure_prob=erasure_prob)
 
 
@@ -299,8 +324,10 @@ def resolve_network(network: Network | None = None, **network_kwargs) -> Network
         raise TypeError(f"network must be a Network (see make_network) or None, got {network!r}")
     if given:
         listing = ", ".join(f"{k}={v!r}" for k, v in given.items())
-        raise ValueError(f"network= already fixes the agents, their types, C and p; give either "
-                         f"network or the network arguments, got also {listing}")
+        raise ValueError(
+            f"network= already fixes the agents, their types, C and p; give either "
+            f"network or the network arguments, got also {listing}"
+        )
     return network
 
 
@@ -310,12 +337,15 @@ def check_game_dims(network_or_types) -> tuple[int, int]:
     The consensus cost ||X_i - mu^N||_Q compares states of different types, so every type needs the
     same state dimension n; the batched controllers also need one control dimension m.
     """
-    types = network_or_types.types if isinstance(network_or_types, Network) else (
-        (network_or_types,) if isinstance(network_or_types, AgentType) else tuple(network_or_types))
+    types = (
+        network_or_types.types
+        if isinstance(network_or_types, Network)
+        else ((network_or_types,) if isinstance(network_or_types, AgentType) else tuple(network_or_types))
+    )
     dims = [(t.state_dim, t.control_dim) for t in types]
     if len(set(dims)) > 1:
-        listing = ", ".join(f"type {i} ({t.label}): n={d[0]}, m={d[1]}"
-                            for i, (t, d) in enumerate(zip(types, dims)))
-        raise ValueError(f"all types of a game must share the state dimension n and the control "
-                         f"dimension m; got {listing}")
+        listing = ", ".join(f"type {i} ({t.label}): n={d[0]}, m={d[1]}" for i, (t, d) in enumerate(zip(types, dims)))
+        raise ValueError(
+            f"all types of a game must share the state dimension n and the control dimension m; got {listing}"
+        )
     return dims[0]

@@ -7,8 +7,15 @@ import numbers
 
 import numpy as np
 
-__all__ = ["check_choice", "check_int", "check_int_sequence", "check_real", "check_real_array",
-           "check_seed", "holds_bool"]
+__all__ = [
+    "check_choice",
+    "check_int",
+    "check_int_sequence",
+    "check_real",
+    "check_real_array",
+    "check_seed",
+    "holds_bool",
+]
 
 
 def check_choice(name: str, value, choices):
@@ -36,13 +43,13 @@ def check_int(name: str, value, minimum: int | None = None) -> int:
 def check_int_sequence(name: str, value, minimum: int | None = None) -> tuple[int, ...]:
     """``value`` as a tuple of ints (a list, tuple or 1-D array), or an error naming ``name``."""
     if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__") or np.ndim(value) != 1:
-        raise TypeError(f"{name} must be a sequence of integers (a list, tuple or 1-D array), "
-                        f"got {value!r}")
+        raise TypeError(f"{name} must be a sequence of integers (a list, tuple or 1-D array), got {value!r}")
     return tuple(check_int(name, v, minimum) for v in value)
 
 
-def check_real(name: str, value, lo: float | None = None, hi: float | None = None, *,
-               open_lo: bool = False, open_hi: bool = False) -> float:
+def check_real(
+    name: str, value, lo: float | None = None, hi: float | None = None, *, open_lo: bool = False, open_hi: bool = False
+) -> float:
     """``value`` as a finite float in the given range (a real number, not a bool), or an error naming ``name``."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise TypeError(f"{name} must be a real number, got {value!r}")
@@ -79,11 +86,11 @@ def _objects_as_floats(name: str, arr: np.ndarray) -> np.ndarray:
     flat = arr.reshape(-1)
     for v in flat:
         if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
-            raise TypeError(f"{name} must hold real numbers (int or float), got "
-                            f"{type(v).__name__} {v!r}")
+            raise TypeError(f"{name} must hold real numbers (int or float), got {type(v).__name__} {v!r}")
     # v != v: NaN, found without converting (a huge int would overflow float())
-    return np.array([math.nan if v != v else float(max(-_FLOAT64_MAX, min(_FLOAT64_MAX, v)))
-                     for v in flat], dtype=np.float64).reshape(arr.shape)
+    return np.array(
+        [math.nan if v != v else float(max(-_FLOAT64_MAX, min(_FLOAT64_MAX, v))) for v in flat], dtype=np.float64
+    ).reshape(arr.shape)
 
 
 def _describe(value) -> str:
@@ -93,8 +100,9 @@ def _describe(value) -> str:
     return f"{type(value).__name__} {text if len(text) <= 60 else text[:57] + '...'}"
 
 
-def check_real_array(name: str, value, shape: tuple | None = None,
-                     lo: float | None = None, hi: float | None = None) -> np.ndarray:
+def check_real_array(
+    name: str, value, shape: tuple | None = None, lo: float | None = None, hi: float | None = None
+) -> np.ndarray:
     """``value`` as a float array of real numbers, finite values clipped to [lo, hi].
 
     Floating arrays keep their dtype; integers become float64. TypeError (naming ``name``) for
@@ -106,17 +114,17 @@ def check_real_array(name: str, value, shape: tuple | None = None,
         try:
             arr = np.asarray(value)
         except ValueError:  # ragged nesting
-            raise ValueError(f"{name} must be an array of shape {shape}, got the ragged "
-                             f"{_describe(value)}") from None
+            raise ValueError(f"{name} must be an array of shape {shape}, got the ragged {_describe(value)}") from None
         if arr.dtype.kind in "iuf" and isinstance(value, (list, tuple)) and holds_bool(value):
-            raise TypeError(f"{name} must hold real numbers (int or float), got a bool in "
-                            f"{_describe(value)}")
+            raise TypeError(f"{name} must hold real numbers (int or float), got a bool in {_describe(value)}")
     kind = arr.dtype.kind
     if kind == "O":
         arr = _objects_as_floats(name, arr)
     elif kind not in "iuf":
-        raise TypeError(f"{name} must hold real numbers (int or float), got "
-                        f"{_describe(value if isinstance(value, np.ndarray) or arr.ndim == 0 else arr)}")
+        raise TypeError(
+            f"{name} must hold real numbers (int or float), got "
+            f"{_describe(value if isinstance(value, np.ndarray) or arr.ndim == 0 else arr)}"
+        )
     if shape is not None and arr.shape != tuple(shape):
         raise ValueError(f"{name} must have shape {tuple(shape)}, got {arr.shape}")
     if arr.dtype.kind != "f":

@@ -29,7 +29,7 @@ horizon with (horizon + 1) x n_types x n above :data:`MFE_MAX_VALUES` = 4,000,00
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -38,9 +38,17 @@ from matbp_envs.model import Network, check_int
 from matbp_envs.policies.entry_points import load_entry_point, sb3_path
 from matbp_envs.theory.mfe import MeanFieldEquilibrium, check_game_dims, mean_field_equilibrium
 
-__all__ = ["Controller", "DecentralisedController", "MFEController", "ZeroController",
-           "CONTROLLERS", "SB3_CONTROLLER_LOADER", "MFE_MAX_VALUES", "check_mfe_horizon",
-           "make_controller"]
+__all__ = [
+    "Controller",
+    "DecentralisedController",
+    "MFEController",
+    "ZeroController",
+    "CONTROLLERS",
+    "SB3_CONTROLLER_LOADER",
+    "MFE_MAX_VALUES",
+    "check_mfe_horizon",
+    "make_controller",
+]
 
 SB3_CONTROLLER_LOADER = "matbp_envs.integrations.sb3_controller:load_sb3_controller"
 
@@ -114,12 +122,13 @@ class MFEController(DecentralisedController):
         if not isinstance(equilibrium, MeanFieldEquilibrium):
             raise TypeError(f"equilibrium must be a MeanFieldEquilibrium, got {equilibrium!r}")
         if len(equilibrium.types) != network.n_types or any(
-                a is not b and not _same_type(a, b) for a, b in zip(equilibrium.types, network.types)):
+            a is not b and not _same_type(a, b) for a, b in zip(equilibrium.types, network.types)
+        ):
             raise ValueError("the equilibrium was solved for other types than the network's")
         self.equilibrium = equilibrium
         self.horizon = equilibrium.horizon
-        self._K1T = [g.K_1.T.copy() for g in equilibrium.gains]      # (n, m) per type
-        self._offsets = np.ascontiguousarray(equilibrium.offsets)    # (T+1, n_types, m)
+        self._K1T = [g.K_1.T.copy() for g in equilibrium.gains]  # (n, m) per type
+        self._offsets = np.ascontiguousarray(equilibrium.offsets)  # (T+1, n_types, m)
 
     def control(self, z, age, k):
         z, k = self._check(z, age, k)
@@ -139,8 +148,9 @@ class MFEController(DecentralisedController):
 
     def _check_k(self, k):
         if not (0 <= k <= self.horizon):
-            raise ValueError(f"slot k = {k} is beyond the equilibrium's horizon {self.horizon} "
-                             "(solve the MFE with a longer horizon)")
+            raise ValueError(
+                f"slot k = {k} is beyond the equilibrium's horizon {self.horizon} (solve the MFE with a longer horizon)"
+            )
 
 
 class ZeroController(DecentralisedController):
@@ -157,8 +167,7 @@ class ZeroController(DecentralisedController):
 
 
 def _same_type(a, b) -> bool:
-    return all(np.array_equal(getattr(a, f), getattr(b, f))
-               for f in ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov"))
+    return all(np.array_equal(getattr(a, f), getattr(b, f)) for f in ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov"))
 
 
 def check_mfe_horizon(network: Network, horizon) -> int:
@@ -173,12 +182,12 @@ def check_mfe_horizon(network: Network, horizon) -> int:
             f"precomputes its open-loop term for every slot, {per_slot} values per slot "
             f"({network.n_types} types x n = {n}), at most {MFE_MAX_VALUES:,} values in all, so at "
             f"most {MFE_MAX_VALUES // per_slot - 1} slots for this network; average over more runs "
-            "(seeds) instead of one longer run")
+            "(seeds) instead of one longer run"
+        )
     return horizon
 
 
-def _make_mfe(network: Network, horizon: int, equilibrium: MeanFieldEquilibrium | None = None,
-              **kw) -> MFEController:
+def _make_mfe(network: Network, horizon: int, equilibrium: MeanFieldEquilibrium | None = None, **kw) -> MFEController:
     if equilibrium is None:
         equilibrium = mean_field_equilibrium(network, check_mfe_horizon(network, horizon), **kw)
     elif kw:

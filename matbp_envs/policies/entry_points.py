@@ -9,7 +9,8 @@ does for envs.
 from __future__ import annotations
 
 import importlib
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 __all__ = ["SB3_PREFIX", "load_entry_point", "sb3_path"]
 
@@ -28,7 +29,7 @@ def sb3_path(name: str) -> str | None:
     """``PATH`` of a ``"sb3:PATH"`` name, None for any other name."""
     if not name.startswith(SB3_PREFIX):
         return None
-    path = name[len(SB3_PREFIX):]
+    path = name[len(SB3_PREFIX) :]
     if not path:
         raise ValueError(f"{name!r} names no model: write sb3:PATH (PATH.zip with its PATH.json)")
     return path

@@ -23,7 +23,7 @@ every scheduler here is exactly an action of ``matbp/Scheduling-v0``, and the en
 
 from __future__ import annotations
 
-from typing import Callable, Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -35,8 +35,7 @@ from matbp_envs.theory.aoi import cost
 from matbp_envs.theory.relaxed import relaxed_solution
 from matbp_envs.theory.whittle import whittle_index
 
-__all__ = ["Scheduler", "SCHEDULERS", "SB3_SCHEDULER_LOADER", "make_scheduler", "as_scheduler",
-           "monotone_score"]
+__all__ = ["Scheduler", "SCHEDULERS", "SB3_SCHEDULER_LOADER", "make_scheduler", "as_scheduler", "monotone_score"]
 
 SB3_SCHEDULER_LOADER = "matbp_envs.integrations.sb3_scheduler:load_sb3_scheduler"
 
@@ -105,7 +104,7 @@ class MATBP(Scheduler):
         self.eta = self.solution.boundary_prob[self.type_index]
         self._randomised = bool(np.any(self.eta < 1.0))
         # attempt at the boundary iff a 53-bit uniform integer falls below eta * 2**53
-        self._eta_int = np.round(self.eta * 2.0 ** 53).astype(np.uint64)
+        self._eta_int = np.round(self.eta * 2.0**53).astype(np.uint64)
 
     def requests(self, age: np.ndarray, rngs) -> np.ndarray:
         if self._randomised:
@@ -141,9 +140,14 @@ class Whittle(Scheduler):
     def __init__(self, network: Network, max_age: int | None = None):
         super().__init__(network, max_age)
         network.check_relaxed_finite()
-        self.index = np.stack([whittle_index(t, network.erasure_prob, self.max_age) if c
-                               else np.zeros(self.max_age + 1)  # a type without agents
-                               for t, c in zip(network.types, network.counts)])
+        self.index = np.stack(
+            [
+                whittle_index(t, network.erasure_prob, self.max_age)
+                if c
+                else np.zeros(self.max_age + 1)  # a type without agents
+                for t, c in zip(network.types, network.counts)
+            ]
+        )
         self._table = monotone_score(self.index)
 
     def scores(self, age, rngs):
@@ -168,8 +172,7 @@ class GreedyCost(Scheduler):
 
     def __init__(self, network: Network, max_age: int | None = None):
         super().__init__(network, max_age)
-        self._table = monotone_score(
-            np.stack([cost(t, np.arange(self.max_age + 1)) for t in network.types]))
+        self._table = monotone_score(np.stack([cost(t, np.arange(self.max_age + 1)) for t in network.types]))
 
     def scores(self, age, rngs):
         return self._table_scores(self._table, age)
@@ -202,12 +205,11 @@ class Random(Scheduler):
     def scores(self, age, rngs):
         raw = as_raw_stream(rngs, age.shape[1]).next()
         # 24 random bits -> (0, 1] exactly representable in float32
-        return ((raw >> np.uint64(40)) + np.uint64(1)).astype(np.float32) * np.float32(2.0 ** -24)
+        return ((raw >> np.uint64(40)) + np.uint64(1)).astype(np.float32) * np.float32(2.0**-24)
 
 
 SCHEDULERS: dict[str, Callable[..., Scheduler]] = {
-    cls.name: cls
-    for cls in (MATBP, WorkConservingMATBP, Whittle, GreedyAge, GreedyCost, RoundRobin, Random, Relaxed)
+    cls.name: cls for cls in (MATBP, WorkConservingMATBP, Whittle, GreedyAge, GreedyCost, RoundRobin, Random, Relaxed)
 }
 
 

@@ -23,8 +23,15 @@ from scipy.signal import lfilter
 from matbp_envs.model import AgentType
 
 __all__ = [
-    "weight", "cost", "tail_cost", "attempt_rate", "cycle_cost", "lagrangian_cost", "CostTable",
-    "default_max_age", "cost_table",
+    "weight",
+    "cost",
+    "tail_cost",
+    "attempt_rate",
+    "cycle_cost",
+    "lagrangian_cost",
+    "CostTable",
+    "default_max_age",
+    "cost_table",
 ]
 
 # Largest slot cost the envs let an agent reach (their AoI saturates before it): finite with a
@@ -72,10 +79,11 @@ def cost(agent_type: AgentType, tau) -> np.ndarray:
 
 
 def _check_finite_tail(agent_type: AgentType, p: float) -> None:
-    if p * agent_type.spectral_radius ** 2 >= 1.0:
+    if p * agent_type.spectral_radius**2 >= 1.0:
         raise ValueError(
-            f"type {agent_type.label}: p * rho(A)^2 = {p * agent_type.spectral_radius ** 2:.4g} >= 1, "
-            "so sum_j p^j c(k + j) diverges and the relaxed cost is infinite")
+            f"type {agent_type.label}: p * rho(A)^2 = {p * agent_type.spectral_radius**2:.4g} >= 1, "
+            "so sum_j p^j c(k + j) diverges and the relaxed cost is infinite"
+        )
 
 
 def tail_cost(agent_type: AgentType, p: float, k: int) -> float:
@@ -88,8 +96,7 @@ def tail_cost(agent_type: AgentType, p: float, k: int) -> float:
         if a == 1.0:
             return cw * (k * k / (1 - p) + 2 * k * p / (1 - p) ** 2 + p * (1 + p) / (1 - p) ** 3)
         pa = p * a
-        return cw / (1 - a) * (k / (1 - p) + p / (1 - p) ** 2
-                               - a ** k * (k / (1 - pa) + pa / (1 - pa) ** 2))
+        return cw / (1 - a) * (k / (1 - p) + p / (1 - p) ** 2 - a**k * (k / (1 - pa) + pa / (1 - pa) ** 2))
     # y_j = (vec P_{k+j}, w(k+j)) follows y_{j+1} = M y_j; sum p^j (k+j) w_{k+j} via (I - pM)^-1.
     A, n = agent_type.A, agent_type.state_dim
     M = np.zeros((n * n + 1, n * n + 1))
@@ -135,7 +142,7 @@ class CostTable:
     S: np.ndarray
 
     @classmethod
-    def build(cls, agent_type: AgentType, p: float, size: int) -> "CostTable":
+    def build(cls, agent_type: AgentType, p: float, size: int) -> CostTable:
         _check_finite_tail(agent_type, p)
         c = cost(agent_type, np.arange(size + 1))
         if not np.all(np.isfinite(c)):
@@ -144,7 +151,7 @@ class CostTable:
         T = np.empty(size + 1)
         T[size] = tail_cost(agent_type, p, size)
         # T(k) = c(k) + p T(k+1), run backwards from T(size) as a first-order IIR filter
-        T[size - 1::-1] = lfilter([1.0], [1.0, -p], c[size - 1::-1], zi=[p * T[size]])[0]
+        T[size - 1 :: -1] = lfilter([1.0], [1.0, -p], c[size - 1 :: -1], zi=[p * T[size]])[0]
         S = prefix + T
         for arr in (c, prefix, S):
             arr.setflags(write=False)

@@ -58,9 +58,19 @@ import scipy.linalg
 from matbp_envs.model import AgentType, Network, check_choice, check_game_dims, check_int
 
 __all__ = [
-    "AssumptionWarning", "LQGains", "lq_gains", "dare_gains", "ContractionCondition", "contraction_condition",
-    "StackedForm", "stacked_form", "MeanFieldEquilibrium", "mean_field_equilibrium",
-    "mf_operator_norm", "check_game_dims", "resolve_types",
+    "AssumptionWarning",
+    "LQGains",
+    "lq_gains",
+    "dare_gains",
+    "ContractionCondition",
+    "contraction_condition",
+    "StackedForm",
+    "stacked_form",
+    "MeanFieldEquilibrium",
+    "mean_field_equilibrium",
+    "mf_operator_norm",
+    "check_game_dims",
+    "resolve_types",
 ]
 
 
@@ -124,13 +134,15 @@ def dare_gains(A, B, Q, R, label: str = "") -> LQGains:
                 raise ValueError(
                     f"{what}(A, B) is not stabilisable: the mode lambda = {lam:.6g} "
                     f"(|lambda| = {abs(lam):.6g} >= 1) is uncontrollable (PBH rank test), so no "
-                    "feedback stabilises it and the DARE has no stabilising solution")
+                    "feedback stabilises it and the DARE has no stabilising solution"
+                )
     try:
         K = scipy.linalg.solve_discrete_are(A, B, Q, R)
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise ValueError(
             f"{what}the DARE has no stabilising solution ({exc}); check that (A, Q^(1/2)) has no "
-            "unobservable mode on the unit circle") from None
+            "unobservable mode on the unit circle"
+        ) from None
     if not np.all(np.isfinite(K)):
         raise ValueError(f"{what}the DARE returned a non-finite solution")
     K = 0.5 * (K + K.T)
@@ -143,7 +155,8 @@ def dare_gains(A, B, Q, R, label: str = "") -> LQGains:
     if rho >= 1.0 or np.abs(riccati).max() > 1e-8 * max(1.0, float(np.abs(K).max())):
         raise ValueError(
             f"{what}the DARE solution is not stabilising (rho(A_cl) = {rho:.6g}, Riccati residual "
-            f"{np.abs(riccati).max():.3g}); check that (A, Q^(1/2)) is detectable")
+            f"{np.abs(riccati).max():.3g}); check that (A, Q^(1/2)) is detectable"
+        )
     return LQGains(K=_frozen(K), K_1=_frozen(K_1), K_2=_frozen(K_2), A_cl=_frozen(A_cl), H=_frozen(H))
 
 
@@ -180,8 +193,10 @@ def resolve_types(types, weights=None) -> tuple[tuple[AgentType, ...], np.ndarra
     if w.shape != (len(types),):
         raise ValueError(f"weights must have one entry per type ({len(types)}), got {np.shape(weights)}")
     if not np.all(np.isfinite(w)) or np.any(w < 0) or not math.isclose(w.sum(), 1.0, abs_tol=1e-9):
-        raise ValueError(f"weights (population shares P(phi)) must be >= 0 and sum to 1, got "
-                         f"{w.tolist()}; pass weights= explicitly for types whose shares do not")
+        raise ValueError(
+            f"weights (population shares P(phi)) must be >= 0 and sum to 1, got "
+            f"{w.tolist()}; pass weights= explicitly for types whose shares do not"
+        )
     return types, w / w.sum()
 
 
@@ -219,8 +234,9 @@ def contraction_condition(types, weights=None) -> ContractionCondition:
             q = float(np.linalg.norm(t.Q, 2))
             total += math.inf if a >= 1.0 else q * bk / (1.0 - a) ** 2 * p
     value = max(norms) + total
-    return ContractionCondition(value=float(value), holds=bool(value < 1.0), acl_norms=tuple(norms),
-                       sum_term=float(total))
+    return ContractionCondition(
+        value=float(value), holds=bool(value < 1.0), acl_norms=tuple(norms), sum_term=float(total)
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -284,11 +300,14 @@ def stacked_form(types, weights=None) -> StackedForm:
         raise ValueError(
             f"the MFE pencil has {n_stable} eigenvalues strictly inside the unit circle and {n_unit} "
             f"on it, {d} needed: no decaying stationary stacked form exists for these types "
-            "(use tail='truncate' for a finite horizon)")
+            "(use tail='truncate' for a finite horizon)"
+        )
     Z11, Z21 = Zq[:d, :d], Zq[d:, :d]
     if np.linalg.cond(Z11) > 1e12:
-        raise ValueError("the stable deflating subspace of the MFE pencil is not a graph over the "
-                         "type means (Z11 singular): no stacked form g = G xbar")
+        raise ValueError(
+            "the stable deflating subspace of the MFE pencil is not a graph over the "
+            "type means (Z11 singular): no stacked form g = G xbar"
+        )
     Z11inv = np.linalg.inv(Z11)
     F = Z11 @ np.linalg.solve(BB[:d, :d], AA[:d, :d]) @ Z11inv
     G = Z21 @ Z11inv
@@ -395,9 +414,15 @@ def _apply_operator(types, gains, mu, g_tail):
     return _forward_x(Acl, Hb, x0, g), g
 
 
-def mean_field_equilibrium(types, horizon: int, tol: float = 1e-12, method: str = "direct",
-                           weights=None, tail: str = "stationary",
-                           max_iter: int = 100_000) -> MeanFieldEquilibrium:
+def mean_field_equilibrium(
+    types,
+    horizon: int,
+    tol: float = 1e-12,
+    method: str = "direct",
+    weights=None,
+    tail: str = "stationary",
+    max_iter: int = 100_000,
+) -> MeanFieldEquilibrium:
     """Solve the MFE on slots 0..horizon.
 
     Args:
@@ -427,8 +452,7 @@ def mean_field_equilibrium(types, horizon: int, tol: float = 1e-12, method: str 
         g_tail = np.zeros(x0.shape)
     iterations = 0
     if method == "direct":
-        xbar = x_stack[:T1].reshape((T1,) + x0.shape) if tail == "stationary" \
-            else _sweep(types, gains, w, x0, horizon)
+        xbar = x_stack[:T1].reshape((T1,) + x0.shape) if tail == "stationary" else _sweep(types, gains, w, x0, horizon)
         mu = np.einsum("p,kpi->ki", w, xbar)
     else:
         mu, iterations = _picard(types, gains, w, x0, g_tail, T1, tol, max_iter)
@@ -438,11 +462,23 @@ def mean_field_equilibrium(types, horizon: int, tol: float = 1e-12, method: str 
     if method == "picard":
         xbar = x
     return MeanFieldEquilibrium(
-        types=types, weights=_frozen(w), horizon=horizon, tail=tail, method=method,
-        iterations=iterations, gains=gains, mu=_frozen(mu), xbar=_frozen(xbar), g=_frozen(g),
-        g_tail=_frozen(g_tail), residual=residual,
-        F=None if sf is None else sf.F, G=None if sf is None else sf.G,
-        eigenvalues=None if sf is None else sf.eigenvalues, assumption=a3)
+        types=types,
+        weights=_frozen(w),
+        horizon=horizon,
+        tail=tail,
+        method=method,
+        iterations=iterations,
+        gains=gains,
+        mu=_frozen(mu),
+        xbar=_frozen(xbar),
+        g=_frozen(g),
+        g_tail=_frozen(g_tail),
+        residual=residual,
+        F=None if sf is None else sf.F,
+        G=None if sf is None else sf.G,
+        eigenvalues=None if sf is None else sf.eigenvalues,
+        assumption=a3,
+    )
 
 
 def _check_solver_options(horizon, max_iter, method: str, tail: str) -> tuple[int, int]:
@@ -460,7 +496,9 @@ def _warn_unless_contraction(a3: ContractionCondition) -> None:
             f"The contraction condition (Assumption 2) fails: max ||A_cl|| = {a3.max_acl_norm:.4g}, sum term "
             f"{a3.sum_term:.4g}, total {a3.value:.4g} >= 1; the MFE is computed anyway and its "
             "residual reported (the condition is sufficient, not necessary)",
-            AssumptionWarning, stacklevel=3)
+            AssumptionWarning,
+            stacklevel=3,
+        )
 
 
 def _stacked_form_for_tail(types, w, tail: str) -> StackedForm | None:
@@ -485,20 +523,24 @@ def _stationary_means(F: np.ndarray, x0: np.ndarray, T1: int) -> np.ndarray:
 def _picard(types, gains, w, x0, g_tail, T1: int, tol: float, max_iter: int):
     """(mu, iterations) of mu <- MF(mu) from mu_k = mu_0; a RuntimeWarning if it stalls."""
     mu = np.broadcast_to(w @ x0, (T1, x0.shape[1])).copy()
-    for iterations in range(1, max_iter + 1):
+    for iterations in range(1, max_iter + 1):  # noqa: B007 (returned after the loop)
         x, _ = _apply_operator(types, gains, mu, g_tail)
         new = np.einsum("p,kpi->ki", w, x)
         step = float(np.abs(new - mu).max())
         mu = new
         if not np.isfinite(step):
-            warnings.warn("Picard iteration diverged (non-finite iterate); use method='direct'",
-                          RuntimeWarning, stacklevel=3)
+            warnings.warn(
+                "Picard iteration diverged (non-finite iterate); use method='direct'", RuntimeWarning, stacklevel=3
+            )
             break
         if step < tol:
             break
     else:
-        warnings.warn(f"Picard iteration did not reach tol = {tol:g} in {max_iter} iterations "
-                      f"(last change {step:.3g})", RuntimeWarning, stacklevel=3)
+        warnings.warn(
+            f"Picard iteration did not reach tol = {tol:g} in {max_iter} iterations (last change {step:.3g})",
+            RuntimeWarning,
+            stacklevel=3,
+        )
     return mu, iterations
 
 

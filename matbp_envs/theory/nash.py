@@ -43,20 +43,32 @@ eps is reported per slot: (total over the window, terminal included) / T.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from typing import Callable, Sequence
 
 import numpy as np
 import scipy.linalg
 
-from matbp_envs.theory.mfe import (MeanFieldEquilibrium, check_game_dims, dare_gains,
-                                 mean_field_equilibrium, resolve_types)
-from matbp_envs.model import (AgentType, Network, check_choice, check_int_sequence, counts_from_shares,
-                              make_network)
+from matbp_envs.model import AgentType, Network, check_choice, check_int_sequence, counts_from_shares, make_network
+from matbp_envs.theory.mfe import (
+    MeanFieldEquilibrium,
+    check_game_dims,
+    dare_gains,
+    mean_field_equilibrium,
+    resolve_types,
+)
 
-__all__ = ["DeliveryMoments", "full_information_moments", "relaxed_delivery_moments",
-           "delivery_moments_from_ages", "Exploitability", "exploitability", "policy_cost",
-           "best_response", "centralised_exploitability"]
+__all__ = [
+    "DeliveryMoments",
+    "full_information_moments",
+    "relaxed_delivery_moments",
+    "delivery_moments_from_ages",
+    "Exploitability",
+    "exploitability",
+    "policy_cost",
+    "best_response",
+    "centralised_exploitability",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,8 +101,7 @@ def full_information_moments(agent_type: AgentType, horizon: int) -> DeliveryMom
     return DeliveryMoments(D=D, E=np.zeros((horizon + 1, n, n)))
 
 
-def relaxed_delivery_moments(agent_type: AgentType, p: float, kappa: int, eta: float,
-                             horizon: int) -> DeliveryMoments:
+def relaxed_delivery_moments(agent_type: AgentType, p: float, kappa: int, eta: float, horizon: int) -> DeliveryMoments:
     """Exact moments under the randomised threshold policy (attempt if tau > kappa, w.p. eta at
     tau == kappa), erasure p, tau_0 = 0, decoder prior x0_mean: a Markov chain on the age.
 
@@ -98,9 +109,9 @@ def relaxed_delivery_moments(agent_type: AgentType, p: float, kappa: int, eta: f
     """
     if not (0.0 <= p < 1.0):
         raise ValueError(f"p must be in [0, 1), got {p}")
-    if p * agent_type.spectral_radius ** 2 >= 1.0:
+    if p * agent_type.spectral_radius**2 >= 1.0:
         raise ValueError(f"type {agent_type.label}: p * rho(A)^2 >= 1, the error covariance diverges")
-    decay = max(p, p * agent_type.spectral_radius ** 2)
+    decay = max(p, p * agent_type.spectral_radius**2)
     extra = 2 if decay == 0.0 else int(math.ceil(30 * math.log(10) / -math.log(decay))) + 2
     M = int(kappa) + extra
     P = _error_covs(agent_type, M + 2)
@@ -111,15 +122,15 @@ def relaxed_delivery_moments(agent_type: AgentType, p: float, kappa: int, eta: f
     A, S0 = agent_type.A, agent_type.x0_cov
     D = np.empty((horizon + 1, n, n))
     E = np.empty((horizon + 1, n, n))
-    ever = np.zeros(M + 1)      # P(tau_k = t, some delivery before slot k)
-    never = 1.0                 # P(no delivery before slot k); then tau_k = k
+    ever = np.zeros(M + 1)  # P(tau_k = t, some delivery before slot k)
+    never = 1.0  # P(no delivery before slot k); then tau_k = k
     # never * C0, C0 = Cov of X_k - x0 propagated (A^k S0 A^k^T + P(k)): the product, as C0 alone
     # overflows for rho(A) > 1 on long horizons (and 0 * inf is NaN) while never * C0 -> 0
     nC0 = S0.copy()
     for k in range(horizon + 1):
         s_never = succ[min(k, M)]
-        D[k] = np.einsum("t,tij->ij", ever * succ, P[1:M + 2]) + s_never * nC0
-        E[k] = np.einsum("t,tij->ij", ever * (1.0 - succ), P[1:M + 2]) + (1 - s_never) * nC0
+        D[k] = np.einsum("t,tij->ij", ever * succ, P[1 : M + 2]) + s_never * nC0
+        E[k] = np.einsum("t,tij->ij", ever * (1.0 - succ), P[1 : M + 2]) + (1 - s_never) * nC0
         new = np.zeros(M + 1)
         new[0] = (ever * succ).sum() + never * s_never
         stay = ever * (1.0 - succ)
@@ -145,7 +156,7 @@ def delivery_moments_from_ages(agent_type: AgentType, ages: np.ndarray) -> Deliv
     T1 = a.shape[1]
     k = np.arange(T1)
     prev = np.concatenate([np.zeros((a.shape[0], 1), dtype=a.dtype), a[:, :-1]], axis=1)
-    never_before = prev == k[None, :]      # tau_k = k: nothing delivered before slot k
+    never_before = prev == k[None, :]  # tau_k = k: nothing delivered before slot k
     delivered = a == 0
     P = _error_covs(agent_type, int(a.max()) + 2)
     A, n = agent_type.A, agent_type.state_dim
@@ -181,8 +192,7 @@ def policy_cost(A, B, Qp, R, L, v, r, m0, moments: DeliveryMoments, terminal=Non
     for k in range(T):
         d = m - r[k]
         u = L[k] @ m + v[k]
-        out[k] = (d @ Qp @ d + np.trace(Qp @ (S + moments.E[k])) + u @ R @ u
-                  + np.trace(L[k].T @ R @ L[k] @ S))
+        out[k] = d @ Qp @ d + np.trace(Qp @ (S + moments.E[k])) + u @ R @ u + np.trace(L[k].T @ R @ L[k] @ S)
         Acl = A - B @ L[k]
         m = Acl @ m - B @ v[k]
         S = Acl @ S @ Acl.T + moments.D[k + 1]
@@ -254,15 +264,24 @@ class Exploitability:
 
     def table(self) -> str:
         head = f"{'N':>6}  " + "  ".join(f"{'eps ' + l:>14}  {'eps/J':>9}" for l in self.type_labels)
-        lines = [f"exploitability of the MFE policy ({self.information} information, "
-                 f"terminal={self.terminal}, T={self.horizon}), per slot", head]
+        lines = [
+            f"exploitability of the MFE policy ({self.information} information, "
+            f"terminal={self.terminal}, T={self.horizon}), per slot",
+            head,
+        ]
         for i, n in enumerate(self.n_agents):
-            lines.append(f"{n:>6}  " + "  ".join(
-                f"{self.epsilon[i, j]:>14.4e}  {self.relative[i, j]:>9.2e}"
-                for j in range(len(self.type_labels))))
+            lines.append(
+                f"{n:>6}  "
+                + "  ".join(
+                    f"{self.epsilon[i, j]:>14.4e}  {self.relative[i, j]:>9.2e}" for j in range(len(self.type_labels))
+                )
+            )
         if len(self.n_agents) >= 2:  # a slope needs two N's
-            lines.append("slope  " + "  ".join(f"{s:>14.3f}  {'':>9}" for s in self.slopes)
-                         + f"   (max over types: {self.slope_max:.3f}; the paper's bound: -0.5)")
+            lines.append(
+                "slope  "
+                + "  ".join(f"{s:>14.3f}  {'':>9}" for s in self.slopes)
+                + f"   (max over types: {self.slope_max:.3f}; the paper's bound: -0.5)"
+            )
         return "\n".join(lines)
 
 
@@ -295,16 +314,25 @@ def _resolve(network_or_params, capacity_ratio, erasure_prob):
             kw["erasure_prob"] = erasure_prob
         return _resolve(make_network(**kw), None, None)
     types, shares = resolve_types(network_or_params)
-    return (types, shares, 0.25 if capacity_ratio is None else capacity_ratio,
-            0.2 if erasure_prob is None else erasure_prob)
+    return (
+        types,
+        shares,
+        0.25 if capacity_ratio is None else capacity_ratio,
+        0.2 if erasure_prob is None else erasure_prob,
+    )
 
 
-def exploitability(network_or_params, n_agents_list: Sequence[int] = (9, 30, 90, 300, 900),
-                   horizon: int = 500, information: str = "full", terminal: str = "value",
-                   equilibrium: MeanFieldEquilibrium | None = None,
-                   capacity_ratio: float | None = None, erasure_prob: float | None = None,
-                   moments: Callable[[Network], Sequence[DeliveryMoments]] | None = None
-                   ) -> Exploitability:
+def exploitability(
+    network_or_params,
+    n_agents_list: Sequence[int] = (9, 30, 90, 300, 900),
+    horizon: int = 500,
+    information: str = "full",
+    terminal: str = "value",
+    equilibrium: MeanFieldEquilibrium | None = None,
+    capacity_ratio: float | None = None,
+    erasure_prob: float | None = None,
+    moments: Callable[[Network], Sequence[DeliveryMoments]] | None = None,
+) -> Exploitability:
     """Exploitability of the MFE policy for every N in ``n_agents_list`` and every type.
 
     Args:
@@ -339,13 +367,22 @@ def exploitability(network_or_params, n_agents_list: Sequence[int] = (9, 30, 90,
         for j, t in enumerate(types):
             if counts[j]:
                 eps[a, j], cost_mfe[a, j], cost_br[a, j] = _type_exploitability(
-                    t, j, counts, N, equilibrium, mom[j], covx, T, terminal)
+                    t, j, counts, N, equilibrium, mom[j], covx, T, terminal
+                )
     slopes = np.array([_slope(ns, eps[:, j]) for j in range(len(types))])
     return Exploitability(
-        n_agents=ns, type_labels=tuple(t.label for t in types), counts=counts_all, epsilon=eps,
-        cost_mfe=cost_mfe, cost_br=cost_br, slopes=slopes,
-        slope_max=_slope(ns, np.nanmax(eps, axis=1)), information=information, terminal=terminal,
-        horizon=T)
+        n_agents=ns,
+        type_labels=tuple(t.label for t in types),
+        counts=counts_all,
+        epsilon=eps,
+        cost_mfe=cost_mfe,
+        cost_br=cost_br,
+        slopes=slopes,
+        slope_max=_slope(ns, np.nanmax(eps, axis=1)),
+        information=information,
+        terminal=terminal,
+        horizon=T,
+    )
 
 
 def _check_options(information: str, terminal: str, moments) -> None:
@@ -367,8 +404,10 @@ def _stationary_equilibrium(equilibrium, types, shares, horizon) -> MeanFieldEqu
     if equilibrium is None:
         equilibrium = mean_field_equilibrium(types, horizon, weights=shares)
     if equilibrium.tail != "stationary" or equilibrium.F is None:
-        raise ValueError("exploitability needs an equilibrium with tail='stationary' (the others' "
-                         "means beyond the window follow the stacked form)")
+        raise ValueError(
+            "exploitability needs an equilibrium with tail='stationary' (the others' "
+            "means beyond the window follow the stacked form)"
+        )
     if equilibrium.horizon < horizon:
         raise ValueError(f"the equilibrium covers {equilibrium.horizon} slots, {horizon} needed")
     return equilibrium
@@ -383,9 +422,12 @@ def _agent_moments(types, counts, N, alpha, p, T, information, moments) -> list:
     if moments is not None:
         return list(moments(net))
     from matbp_envs.theory.relaxed import relaxed_solution
+
     sol = relaxed_solution(net)
-    return [relaxed_delivery_moments(t, p, int(sol.thresholds[j]), float(sol.boundary_prob[j]), T)
-            if counts[j] else None for j, t in enumerate(types)]
+    return [
+        relaxed_delivery_moments(t, p, int(sol.thresholds[j]), float(sol.boundary_prob[j]), T) if counts[j] else None
+        for j, t in enumerate(types)
+    ]
 
 
 def _others_state_covs(types, counts, equilibrium, mom, T) -> list:
@@ -400,22 +442,21 @@ def _others_state_covs(types, counts, equilibrium, mom, T) -> list:
     return covx
 
 
-def _type_exploitability(t: AgentType, j: int, counts, N: int, equilibrium,
-                         mom: DeliveryMoments, covx, T: int, terminal: str
-                         ) -> tuple[float, float, float]:
+def _type_exploitability(
+    t: AgentType, j: int, counts, N: int, equilibrium, mom: DeliveryMoments, covx, T: int, terminal: str
+) -> tuple[float, float, float]:
     """(eps_phi(N), J_i(MFE), J_i(BR)) per slot for agent i of type phi = j."""
     n = t.state_dim
     others, Qp, r = _tracking_problem(t, j, counts, N, equilibrium, T)
     value = _continuation_value(t, others, N, Qp, equilibrium, T)
-    L_br, v_br = best_response(t.A, t.B, Qp, t.R, r,
-                               value if terminal == "value" else (np.zeros((n, n)), np.zeros(n)))
+    L_br, v_br = best_response(t.A, t.B, Qp, t.R, r, value if terminal == "value" else (np.zeros((n, n)), np.zeros(n)))
     value_T = value if terminal == "value" else None
-    run_m, term_m = policy_cost(t.A, t.B, Qp, t.R, equilibrium.gains[j].K_1,
-                                equilibrium.offsets[:T, j], r, t.x0_mean, mom, value_T)
+    run_m, term_m = policy_cost(
+        t.A, t.B, Qp, t.R, equilibrium.gains[j].K_1, equilibrium.offsets[:T, j], r, t.x0_mean, mom, value_T
+    )
     run_b, term_b = policy_cost(t.A, t.B, Qp, t.R, L_br, v_br, r, t.x0_mean, mom, value_T)
     fluct = _others_fluctuation(t, others, covx, N)
-    return ((run_m.sum() + term_m - run_b.sum() - term_b) / T, (run_m.sum() + fluct) / T,
-            (run_b.sum() + fluct) / T)
+    return ((run_m.sum() + term_m - run_b.sum() - term_b) / T, (run_m.sum() + fluct) / T, (run_b.sum() + fluct) / T)
 
 
 def _tracking_problem(t: AgentType, j: int, counts, N: int, equilibrium, T: int):
@@ -435,15 +476,15 @@ def _continuation_value(t: AgentType, others, N: int, Qp, equilibrium, T: int):
     so g'_T = Gamma xbar_T with Gamma = A'_cl^T Gamma F - Q' C_r (a Stein equation).
     """
     gains_p = dare_gains(t.A, t.B, Qp, t.R, t.label)
-    Cw = np.kron(others[None, :] / (N - 1), np.eye(t.state_dim))      # r = Cw xbar (stacked)
+    Cw = np.kron(others[None, :] / (N - 1), np.eye(t.state_dim))  # r = Cw xbar (stacked)
     Gam = _stein(gains_p.A_cl.T, equilibrium.F, -Qp @ Cw)
     return gains_p.K, Gam @ equilibrium.xbar[T].reshape(-1)
 
 
 def _others_fluctuation(t: AgentType, others, covx, N: int) -> float:
     """sum_k (1/N^2) sum_{j != i} tr(Q Cov X_j,k): the others' fluctuation in agent i's cost."""
-    var_s = sum(others[q] * covx[q] for q in range(len(covx)))   # (T, n, n)
-    return np.einsum("ij,kji->k", t.Q, var_s).sum() / N ** 2
+    var_s = sum(others[q] * covx[q] for q in range(len(covx)))  # (T, n, n)
+    return np.einsum("ij,kji->k", t.Q, var_s).sum() / N**2
 
 
 def _mfe_state_cov(t: AgentType, gains, mom: DeliveryMoments, T: int) -> np.ndarray:
@@ -463,9 +504,12 @@ def _stationary_cost(A, B, Q, R, L, W) -> float:
     return float(np.trace((Q + L.T @ R @ L) @ S))
 
 
-def centralised_exploitability(network_or_params, n_agents_list: Sequence[int] = (9, 30, 90, 300, 900),
-                               capacity_ratio: float | None = None, erasure_prob: float | None = None
-                               ) -> Exploitability:
+def centralised_exploitability(
+    network_or_params,
+    n_agents_list: Sequence[int] = (9, 30, 90, 300, 900),
+    capacity_ratio: float | None = None,
+    erasure_prob: float | None = None,
+) -> Exploitability:
     """Exploitability against deviations that see the *others'* states too (the paper's I^{C_i}).
 
     Full information, stationary regime, fluctuation part only: under the MFE policy each other
@@ -498,9 +542,19 @@ def centralised_exploitability(network_or_params, n_agents_list: Sequence[int] =
             cost_mfe[a, i] = _stationary_cost(A, B, Q, t.R, L_mfe, W)
             eps[a, i] = cost_mfe[a, i] - _stationary_cost(A, B, Q, t.R, L_br, W)
     slopes = np.array([_slope(ns, eps[:, j]) for j in range(K)])
-    return Exploitability(ns, tuple(t.label for t in types), counts, eps, cost_mfe, cost_mfe - eps,
-                          slopes, _slope(ns, np.nanmax(eps, axis=1)), "centralised (fluctuation)",
-                          "stationary", 0)
+    return Exploitability(
+        ns,
+        tuple(t.label for t in types),
+        counts,
+        eps,
+        cost_mfe,
+        cost_mfe - eps,
+        slopes,
+        _slope(ns, np.nanmax(eps, axis=1)),
+        "centralised (fluctuation)",
+        "stationary",
+        0,
+    )
 
 
 def _fluctuation_system(i: int, others, N: int, types, gains):

@@ -43,7 +43,8 @@ def optimal_threshold(agent_type: AgentType, p: float, lam: float, size: int = 6
             raise ValueError(
                 f"type {agent_type.label}: at price lam = {lam:.4g} its optimal threshold exceeds "
                 f"{size if table is not None else 'the largest tau with a finite c(tau) in float64'}; "
-                "the capacity is far too small for this network (costs overflow float64)")
+                "the capacity is far too small for this network (costs overflow float64)"
+            )
         size *= 2
 
 
@@ -122,9 +123,15 @@ def _solve_uncached(types, counts, capacity, p) -> RelaxedSolution:
     rates, type_costs, J_min = _type_costs(types, counts, p, k_hi, thresholds, eta, lam_star)
     lower_bound = float((counts_arr @ J_min - lam_star * capacity) / counts_arr.sum())
     return RelaxedSolution(
-        multiplier=float(lam_star), lower_bound=lower_bound, thresholds=thresholds.astype(int),
-        boundary_prob=eta, attempt_rates=rates, type_costs=type_costs, counts=counts_arr,
-        capacity=int(capacity))
+        multiplier=float(lam_star),
+        lower_bound=lower_bound,
+        thresholds=thresholds.astype(int),
+        boundary_prob=eta,
+        attempt_rates=rates,
+        type_costs=type_costs,
+        counts=counts_arr,
+        capacity=int(capacity),
+    )
 
 
 def _bracket_multiplier(types, counts, capacity, p) -> tuple[float, float]:
@@ -165,7 +172,8 @@ def _check_adjacent(types, k_lo, k_hi, switching) -> None:
         if k_hi[i] != k_lo[i] + 1:
             raise ValueError(
                 f"type {i} ({types[i].label}) jumps from threshold {k_lo[i]} to {k_hi[i]} at lam*: "
-                "boundary randomisation needs adjacent thresholds (the type is not indexable here)")
+                "boundary randomisation needs adjacent thresholds (the type is not indexable here)"
+            )
 
 
 def _fill_boundary(counts_arr, capacity, p, k_lo, k_hi, rate_hi, switching):

@@ -36,7 +36,7 @@ def paper_direct_tables(p, K=60, terms=300):
             c[tau] = tau * w
         prefix = np.concatenate(([0.0], np.cumsum(c)))
         pw = p ** np.arange(terms)
-        out.append((c, np.array([prefix[k] + pw @ c[k:k + terms] for k in range(K + 1)])))
+        out.append((c, np.array([prefix[k] + pw @ c[k : k + terms] for k in range(K + 1)])))
     return out
 
 
@@ -54,8 +54,7 @@ def brute_force_bound(counts, C, p):
     K = tables[0][1].size - 1
     ks = np.arange(K + 1)
     i, j = np.triu_indices(K + 1, 1)
-    lams = np.unique(np.concatenate(
-        [[0.0]] + [(S[j] * (i + a) - S[i] * (j + a)) / (a * (j - i)) for _, S in tables]))
+    lams = np.unique(np.concatenate([[0.0]] + [(S[j] * (i + a) - S[i] * (j + a)) / (a * (j - i)) for _, S in tables]))
     lams = lams[lams >= 0]
     N = sum(counts)
     g = -lams * C
@@ -76,14 +75,14 @@ def brute_force_bound(counts, C, p):
     if mixing is not None:
         k = kappa[mixing]
         need = (C - sum(n * r for t, (n, r) in enumerate(zip(counts, rate)) if t != mixing)) / counts[mixing]
-        length = 1.0 / ((1.0 - p) * need)          # cycle length k + 1 + (1 - eta(1-p)) a
+        length = 1.0 / ((1.0 - p) * need)  # cycle length k + 1 + (1 - eta(1-p)) a
         eta[mixing] = (1.0 - (length - k - 1) / a) / (1.0 - p)
         rate[mixing] = need
     for t, (c, _) in enumerate(tables):
         k, e = kappa[t], eta[t]
-        miss = 1.0 - e * (1.0 - p)                 # P(no delivery at tau = k)
-        tail = sum(p ** m * c[k + 1 + m] for m in range(300 - 2))
-        cycle = c[:k + 1].sum() + miss * tail
+        miss = 1.0 - e * (1.0 - p)  # P(no delivery at tau = k)
+        tail = sum(p**m * c[k + 1 + m] for m in range(300 - 2))
+        cycle = c[: k + 1].sum() + miss * tail
         cost.append(cycle / (k + 1 + miss * a))
     return float(g.max()), float(lam), kappa, eta, rate, cost
 
@@ -96,7 +95,7 @@ def parse_bound_text(out):
 
 def test_bound_against_brute_force_dual(capsys):
     lb, lam, kappa, eta, rate, cost = brute_force_bound((34, 33, 33), 25, 0.2)
-    assert 0.0 < eta[2] < 1.0 and eta[:2] == [1.0, 1.0]   # one type randomises its boundary
+    assert 0.0 < eta[2] < 1.0 and eta[:2] == [1.0, 1.0]  # one type randomises its boundary
     code, out, _ = run(capsys, "bound", "--n-agents", "100", "--capacity", "25", "--erasure", "0.2", "--json")
     assert code == 0
     data = json.loads(out)
@@ -104,7 +103,7 @@ def test_bound_against_brute_force_dual(capsys):
     # only (the series' truncation is far below), so 1e-12 leaves room for other platforms
     assert data["lower_bound"] == pytest.approx(lb, rel=1e-12)
     assert data["multiplier"] == pytest.approx(lam, rel=1e-12)
-    assert [t["agents"] for t in data["types"]] == [34, 33, 33]      # largest remainder of 100/3
+    assert [t["agents"] for t in data["types"]] == [34, 33, 33]  # largest remainder of 100/3
     assert [t["threshold"] for t in data["types"]] == kappa
     np.testing.assert_allclose([t["boundary_prob"] for t in data["types"]], eta, rtol=1e-12)
     np.testing.assert_allclose([t["attempt_rate"] for t in data["types"]], rate, rtol=1e-12)
@@ -146,8 +145,23 @@ def test_bound_of_an_exact_fit_by_hand(capsys):
 
 
 def test_evaluate_scheduling_json_contract(capsys):
-    code, out, _ = run(capsys, "evaluate", "--n-agents", "12", "--capacity", "3", "--policies",
-                       "matbp,whittle,relaxed", "--seeds", "3", "--horizon", "200", "--burn-in", "10", "--json")
+    code, out, _ = run(
+        capsys,
+        "evaluate",
+        "--n-agents",
+        "12",
+        "--capacity",
+        "3",
+        "--policies",
+        "matbp,whittle,relaxed",
+        "--seeds",
+        "3",
+        "--horizon",
+        "200",
+        "--burn-in",
+        "10",
+        "--json",
+    )
     assert code == 0
     data = json.loads(out)
     assert data["lower_bound"] > 0
@@ -159,8 +173,25 @@ def test_evaluate_scheduling_json_contract(capsys):
 
 
 def test_evaluate_consensus_json_contract(capsys):
-    code, out, _ = run(capsys, "evaluate", "--env", "consensus", "--n-agents", "30", "--capacity-ratio", "0.45",
-                       "--runs", "4", "--horizon", "40", "--x0-mean", "3,0,-3", "--x0-std", "0.5", "--json")
+    code, out, _ = run(
+        capsys,
+        "evaluate",
+        "--env",
+        "consensus",
+        "--n-agents",
+        "30",
+        "--capacity-ratio",
+        "0.45",
+        "--runs",
+        "4",
+        "--horizon",
+        "40",
+        "--x0-mean",
+        "3,0,-3",
+        "--x0-std",
+        "0.5",
+        "--json",
+    )
     assert code == 0
     (r,) = json.loads(out)["results"]
     assert set(r) >= {"scheduler", "controller", "median_cost", "q25", "q75", "mean_cost", "ci95"}
@@ -179,8 +210,21 @@ def test_nash_reports_a_decreasing_exploitability(capsys):
 
 
 def test_evaluate_text_reports_the_numbers(capsys, tmp_path):
-    flags = ["evaluate", "--n-agents", "12", "--capacity", "3", "--policies", "matbp,whittle,relaxed",
-             "--seeds", "3", "--horizon", "200", "--burn-in", "10"]
+    flags = [
+        "evaluate",
+        "--n-agents",
+        "12",
+        "--capacity",
+        "3",
+        "--policies",
+        "matbp,whittle,relaxed",
+        "--seeds",
+        "3",
+        "--horizon",
+        "200",
+        "--burn-in",
+        "10",
+    ]
     _, out, _ = run(capsys, *flags, "--json")
     data = json.loads(out)
     code, text, _ = run(capsys, *flags)
@@ -188,8 +232,7 @@ def test_evaluate_text_reports_the_numbers(capsys, tmp_path):
     lb = brute_force_bound((4, 4, 4), 3, 0.2)[0]
     assert data["lower_bound"] == pytest.approx(lb, rel=1e-12)
     assert float(re.search(r"lower bound LB = (\S+)", text).group(1)) == pytest.approx(lb, rel=5e-5)
-    rows = re.findall(r"^\s*(matbp|whittle|relaxed)\s+(\S+)\s+(\S+)\s+(\S+)%\s+(\S+)\s+(\S+)(.*)$",
-                      text, re.M)
+    rows = re.findall(r"^\s*(matbp|whittle|relaxed)\s+(\S+)\s+(\S+)\s+(\S+)%\s+(\S+)\s+(\S+)(.*)$", text, re.M)
     assert [r[0] for r in rows] == ["matbp", "whittle", "relaxed"]
     for (name, mean, ci, gap, gap_ci, att, note), r in zip(rows, data["results"]):
         # printed to .5g, .4g, 2 decimals and 3 decimals
@@ -201,14 +244,28 @@ def test_evaluate_text_reports_the_numbers(capsys, tmp_path):
         assert ("infeasible" in note) == (name == "relaxed")
     # consensus: box-plot statistics and the t interval of the per-run costs written to the CSV
     csv_path = tmp_path / "runs.csv"
-    code, text, _ = run(capsys, "evaluate", "--env", "consensus", "--n-agents", "30", "--capacity-ratio",
-                        "0.45", "--runs", "4", "--horizon", "40", "--csv", str(csv_path))
+    code, text, _ = run(
+        capsys,
+        "evaluate",
+        "--env",
+        "consensus",
+        "--n-agents",
+        "30",
+        "--capacity-ratio",
+        "0.45",
+        "--runs",
+        "4",
+        "--horizon",
+        "40",
+        "--csv",
+        str(csv_path),
+    )
     assert code == 0
     x = np.array([float(line.split(",")[3]) for line in csv_path.read_text().strip().splitlines()[1:]])
     assert x.size == 4
     m = re.search(r"median (\S+)  quartiles \[(\S+), (\S+)\]  mean (\S+) \+/- (\S+) \(95% CI\)", text)
     q25, median, q75 = np.percentile(x, [25, 50, 75])
-    half = 3.182446 * x.std(ddof=1) / 2     # t_{3, 0.975} = 3.182446
+    half = 3.182446 * x.std(ddof=1) / 2  # t_{3, 0.975} = 3.182446
     np.testing.assert_allclose([float(v) for v in m.groups()[:4]], [median, q25, q75, x.mean()], rtol=5e-6)
     assert float(m.group(5)) == pytest.approx(half, rel=5e-4)  # .4g
 
@@ -223,7 +280,7 @@ def test_nash_text_reports_the_numbers(capsys):
     assert [int(r[0]) for r in rows] == [9, 90]
     for i, (_, cells) in enumerate(rows):
         v = np.array(cells.split(), float).reshape(3, 2)
-        np.testing.assert_allclose(v[:, 0], eps[i], rtol=5e-5)          # .4e
+        np.testing.assert_allclose(v[:, 0], eps[i], rtol=5e-5)  # .4e
         np.testing.assert_allclose(v[:, 1], eps[i] / cost[i], rtol=5e-3)  # .2e
     # log-log slopes through the two N's, per type and of the largest eps
     slope = lambda e: np.log(e[1] / e[0]) / np.log(90 / 9)
@@ -234,17 +291,20 @@ def test_nash_text_reports_the_numbers(capsys):
     assert float(re.search(r"decay ~ N\^(\S+):", text).group(1)) == pytest.approx(top, abs=5.1e-3)
 
 
-@pytest.mark.parametrize("argv, pattern", [
-    (["evaluate", "--capacity", "200"], "capacity"),
-    (["evaluate", "--policies", "nope"], "unknown scheduler"),
-    (["evaluate", "--seeds", "x"], "--seeds"),
-    (["evaluate", "--erasure", "1.5"], r"--erasure: .*\[0, 1\)"),
-    (["bound", "--capacity-ratio", "0"], r"--capacity-ratio: .*\(0, 1\)"),
-    (["evaluate", "--env", "consensus", "--x0-mean", "a,b"], "--x0-mean"),
-    (["reproduce", "fig9", "--out", "/tmp/unused-matbp"], "unknown figure"),
-    (["nash", "--n-agents", "1,2"], "n-agents"),
-    (["nash", "--capacity", "3"], "unrecognized"),
-])
+@pytest.mark.parametrize(
+    "argv, pattern",
+    [
+        (["evaluate", "--capacity", "200"], "capacity"),
+        (["evaluate", "--policies", "nope"], "unknown scheduler"),
+        (["evaluate", "--seeds", "x"], "--seeds"),
+        (["evaluate", "--erasure", "1.5"], r"--erasure: .*\[0, 1\)"),
+        (["bound", "--capacity-ratio", "0"], r"--capacity-ratio: .*\(0, 1\)"),
+        (["evaluate", "--env", "consensus", "--x0-mean", "a,b"], "--x0-mean"),
+        (["reproduce", "fig9", "--out", "/tmp/unused-matbp"], "unknown figure"),
+        (["nash", "--n-agents", "1,2"], "n-agents"),
+        (["nash", "--capacity", "3"], "unrecognized"),
+    ],
+)
 def test_bad_flags_give_one_line_and_status_2(argv, pattern):
     proc = subprocess.run([sys.executable, "-m", "matbp_envs.cli", *argv], capture_output=True, text=True)
     assert proc.returncode == 2
@@ -280,8 +340,9 @@ def test_readme_main_job_runs_and_prints_the_bound(capsys):
         assert re.search(rf"^\s*{name}\s", out, re.M), name
 
 
-@pytest.mark.parametrize("env_flags", [["--env", "scheduling", "--policies", "matbp,whittle"],
-                                       ["--env", "consensus", "--n-agents", "24"]])
+@pytest.mark.parametrize(
+    "env_flags", [["--env", "scheduling", "--policies", "matbp,whittle"], ["--env", "consensus", "--n-agents", "24"]]
+)
 def test_evaluate_workers_and_csv_match_the_serial_run(capsys, tmp_path, env_flags):
     base = ["evaluate", *env_flags, "--runs", "4", "--horizon", "60", "--json"]
     if "--n-agents" not in env_flags:

@@ -34,6 +34,7 @@ def run(argv):
 def strict_json(text: str):
     def refuse(name):
         raise ValueError(f"not JSON: {name}")
+
     return json.loads(text, parse_constant=refuse)
 
 
@@ -54,8 +55,11 @@ def without_ray():
     """``ray`` looks not installed, whether or not it is."""
     real = importlib.util.find_spec
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(importlib.util, "find_spec",
-                   lambda name, *a, **k: None if name.split(".")[0] == "ray" else real(name, *a, **k))
+        mp.setattr(
+            importlib.util,
+            "find_spec",
+            lambda name, *a, **k: None if name.split(".")[0] == "ray" else real(name, *a, **k),
+        )
         yield
 
 
@@ -72,44 +76,116 @@ def stub_figures(calls: list):
 # random argument vectors
 
 
-NAMES = ["matbp", "whittle", "relaxed", "round-robin", "random", "greedy-age", "greedy-cost", "matbp-wc",
-         "matbp,whittle", "mfe", "zero", "sb3:/nonexistent/model.zip", "sb3:", "nope", "fig1", "fig2-capacity",
-         "fig2-erasure", "all", "fig9", "paper", "loky", "ray", "threading", "decoder", "full", "centralised",
-         "scheduling", "consensus", "none"]
+NAMES = [
+    "matbp",
+    "whittle",
+    "relaxed",
+    "round-robin",
+    "random",
+    "greedy-age",
+    "greedy-cost",
+    "matbp-wc",
+    "matbp,whittle",
+    "mfe",
+    "zero",
+    "sb3:/nonexistent/model.zip",
+    "sb3:",
+    "nope",
+    "fig1",
+    "fig2-capacity",
+    "fig2-erasure",
+    "all",
+    "fig9",
+    "paper",
+    "loky",
+    "ray",
+    "threading",
+    "decoder",
+    "full",
+    "centralised",
+    "scheduling",
+    "consensus",
+    "none",
+]
 SMALL = st.integers(-3, 12).map(str)
 NUMBERS = st.one_of(
     SMALL,
     st.sampled_from([2**31, 2**32 - 1, 2**32, 2**53, 2**63 - 1, 2**63, 2**64, 10**21, 10**400]).map(str),
     st.integers(MAX_AGENTS + 1, 2**80).map(str),
-    st.sampled_from(["1e9", "1e21", "1e400", "-1e3", "2.5", "1e-3", "1.0", "2e1", "nan", "inf", "-inf",
-                     "0x10", "1_0", " 7 ", "9" * 5000, "1e999999999"]),
+    st.sampled_from(
+        [
+            "1e9",
+            "1e21",
+            "1e400",
+            "-1e3",
+            "2.5",
+            "1e-3",
+            "1.0",
+            "2e1",
+            "nan",
+            "inf",
+            "-inf",
+            "0x10",
+            "1_0",
+            " 7 ",
+            "9" * 5000,
+            "1e999999999",
+        ]
+    ),
     st.floats(allow_nan=True, allow_infinity=True).map(repr),
 )
-LISTS = st.lists(st.one_of(SMALL, st.sampled_from(["1e21", "2.5", "x", "nan", "", str(2**64)])),
-                 max_size=4).map(",".join)
+LISTS = st.lists(st.one_of(SMALL, st.sampled_from(["1e21", "2.5", "x", "nan", "", str(2**64)])), max_size=4).map(
+    ",".join
+)
 TEXT = st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), max_size=8)
-PLAUSIBLE = st.sampled_from(["0", "1", "2", "3", "5", "8", "0.1", "0.3", "0.45", "0.9", "0.99", "3,0,-3", "1,2",
-                             "2,3,12", "0.5"])
+PLAUSIBLE = st.sampled_from(
+    ["0", "1", "2", "3", "5", "8", "0.1", "0.3", "0.45", "0.9", "0.99", "3,0,-3", "1,2", "2,3,12", "0.5"]
+)
 VALUES = st.one_of(PLAUSIBLE, PLAUSIBLE, st.sampled_from(NAMES), SMALL, NUMBERS, LISTS, TEXT)  # valid ones too
 # valid worker counts > 1 start processes: only the cheap and the wrong ones
 WORKERS = st.sampled_from(["1", "0", "-1", "2.5", "1e9", "257", str(2**64), "x", ""])
 PATH_KINDS = ["fresh", "nested", "missing-parent", "under-file", "directory", "empty"] + (["proc"] if HAS_PROC else [])
 
 NETWORK = ["--preset", "--n-agents", "--capacity", "--capacity-ratio", "--erasure"]
-EVALUATE = NETWORK + ["--env", "--scheduler", "--controller", "--x0-mean", "--x0-std", "--policies", "--seeds",
-                      "--runs", "--seed", "--horizon", "--burn-in", "--workers", "--csv", "--bogus"]
+EVALUATE = NETWORK + [
+    "--env",
+    "--scheduler",
+    "--controller",
+    "--x0-mean",
+    "--x0-std",
+    "--policies",
+    "--seeds",
+    "--runs",
+    "--seed",
+    "--horizon",
+    "--burn-in",
+    "--workers",
+    "--csv",
+    "--bogus",
+]
 # (base argv with tiny budgets, flags taking a value, switches)
 COMMANDS = {
     "bound": (["bound", "--n-agents", "12"], NETWORK + ["--bogus"], ["--json"]),
-    "scheduling": (["evaluate", "--n-agents", "12", "--seeds", "2", "--horizon", "3", "--burn-in", "0",
-                    "--policies", "matbp"], EVALUATE, ["--json"]),
-    "consensus": (["evaluate", "--env", "consensus", "--n-agents", "12", "--runs", "2", "--horizon", "3"],
-                  EVALUATE, ["--json"]),
-    "nash": (["nash", "--n-agents", "4,6", "--horizon", "3"],
-             ["--preset", "--n-agents", "--ns", "--capacity-ratio", "--erasure", "--horizon", "--information",
-              "--capacity"], ["--json"]),
-    "reproduce": (["reproduce", "fig1", "--quick", "--no-progress", "--out", ("path", "fresh")],
-                  ["NAME", "--out", "--seeds", "--workers", "--backend"], ["--quick", "--no-progress"]),
+    "scheduling": (
+        ["evaluate", "--n-agents", "12", "--seeds", "2", "--horizon", "3", "--burn-in", "0", "--policies", "matbp"],
+        EVALUATE,
+        ["--json"],
+    ),
+    "consensus": (
+        ["evaluate", "--env", "consensus", "--n-agents", "12", "--runs", "2", "--horizon", "3"],
+        EVALUATE,
+        ["--json"],
+    ),
+    "nash": (
+        ["nash", "--n-agents", "4,6", "--horizon", "3"],
+        ["--preset", "--n-agents", "--ns", "--capacity-ratio", "--erasure", "--horizon", "--information", "--capacity"],
+        ["--json"],
+    ),
+    "reproduce": (
+        ["reproduce", "fig1", "--quick", "--no-progress", "--out", ("path", "fresh")],
+        ["NAME", "--out", "--seeds", "--workers", "--backend"],
+        ["--quick", "--no-progress"],
+    ),
 }
 
 
@@ -142,9 +218,15 @@ def resolve_paths(argv, root: Path) -> list[str]:
     """Path placeholders as paths under ``root`` (never the working directory)."""
     (root / "a-file").write_text("x")
     (root / "a-dir").mkdir()
-    where = {"fresh": root / "new", "nested": root / "new2" / "deeper", "missing-parent": root / "none" / "x.csv",
-             "under-file": root / "a-file" / "x", "directory": root / "a-dir", "empty": "",
-             "proc": "/proc/matbp-nowhere/x"}
+    where = {
+        "fresh": root / "new",
+        "nested": root / "new2" / "deeper",
+        "missing-parent": root / "none" / "x.csv",
+        "under-file": root / "a-file" / "x",
+        "directory": root / "a-dir",
+        "empty": "",
+        "proc": "/proc/matbp-nowhere/x",
+    }
     return [str(where[a[1]]) if isinstance(a, tuple) else a for a in argv]
 
 
@@ -155,14 +237,14 @@ def test_random_flags_end_in_success_or_one_line_and_status_2(argv):
     with tempfile.TemporaryDirectory() as tmp, pytest.MonkeyPatch.context() as mp, stub_figures(calls):
         root = Path(tmp)
         argv = resolve_paths(argv, root)
-        mp.chdir(root)                      # relative paths land in the temporary directory
+        mp.chdir(root)  # relative paths land in the temporary directory
         before = files_under(root)
         code, out, err = run(argv)
         event(f"{argv[0]}: exit {code}")
         if code == 2:
             assert_one_line_error(code, out, err)
-            assert files_under(root) == before   # nothing written, not even an empty CSV or folder
-            assert not calls                     # the figures never started
+            assert files_under(root) == before  # nothing written, not even an empty CSV or folder
+            assert not calls  # the figures never started
         else:
             assert code == 0, (argv, code, err)
             if "--json" in argv:
@@ -178,8 +260,9 @@ def test_random_flags_end_in_success_or_one_line_and_status_2(argv):
 def test_evaluate_csv_into_a_missing_directory_fails_before_the_evaluation(monkeypatch):
     ran = []
     monkeypatch.setattr(harness, "evaluate_scheduling", lambda *a, **k: ran.append(1))
-    code, out, err = run(["evaluate", "--n-agents", "12", "--seeds", "2", "--horizon", "5",
-                          "--csv", "/nonexistent/x.csv"])
+    code, out, err = run(
+        ["evaluate", "--n-agents", "12", "--seeds", "2", "--horizon", "5", "--csv", "/nonexistent/x.csv"]
+    )
     assert_one_line_error(code, out, err, "--csv /nonexistent/x.csv", "no directory /nonexistent")
     assert not ran
 
@@ -192,8 +275,23 @@ def test_evaluate_csv_is_whole_or_absent(tmp_path, monkeypatch):
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(csv.DictWriter, "writerows", disk_full)
-    code, out, err = run(["evaluate", "--n-agents", "6", "--seeds", "2", "--horizon", "3", "--burn-in", "0",
-                          "--policies", "matbp", "--csv", target])
+    code, out, err = run(
+        [
+            "evaluate",
+            "--n-agents",
+            "6",
+            "--seeds",
+            "2",
+            "--horizon",
+            "3",
+            "--burn-in",
+            "0",
+            "--policies",
+            "matbp",
+            "--csv",
+            target,
+        ]
+    )
     assert_one_line_error(code, out, err, "No space left on device")
     assert target.read_text() == "kept\n" and sorted(p.name for p in tmp_path.iterdir()) == ["runs.csv"]
 
@@ -201,8 +299,11 @@ def test_evaluate_csv_is_whole_or_absent(tmp_path, monkeypatch):
 @pytest.mark.parametrize("kind", ["under-file", "existing-file"] + (["proc"] if HAS_PROC else []))
 def test_reproduce_out_where_nothing_can_be_written(tmp_path, kind):
     (tmp_path / "a-file").write_text("x")
-    out_dir = {"under-file": tmp_path / "a-file" / "out", "existing-file": tmp_path / "a-file",
-               "proc": Path("/proc/matbp-nowhere/out")}[kind]
+    out_dir = {
+        "under-file": tmp_path / "a-file" / "out",
+        "existing-file": tmp_path / "a-file",
+        "proc": Path("/proc/matbp-nowhere/out"),
+    }[kind]
     calls = []
     with stub_figures(calls):
         code, out, err = run(["reproduce", "fig1", "--quick", "--no-progress", "--out", out_dir])
@@ -213,8 +314,9 @@ def test_reproduce_out_where_nothing_can_be_written(tmp_path, kind):
 def test_reproduce_ray_backend_without_ray_writes_nothing(tmp_path):
     calls = []
     with without_ray(), stub_figures(calls):
-        code, out, err = run(["reproduce", "fig1", "--quick", "--no-progress", "--backend", "ray",
-                              "--out", tmp_path / "out"])
+        code, out, err = run(
+            ["reproduce", "fig1", "--quick", "--no-progress", "--backend", "ray", "--out", tmp_path / "out"]
+        )
     assert_one_line_error(code, out, err, "--backend ray needs ray", "pip install 'matbp-envs[ray]'")
     assert not calls and not (tmp_path / "out").exists()
 
@@ -223,7 +325,7 @@ def test_reproduce_ray_backend_without_ray_writes_nothing(tmp_path):
 def test_bound_with_too_many_agents(value):
     code, out, err = run(["bound", "--n-agents", value])
     assert_one_line_error(code, out, err, "--n-agents", f"[1, {MAX_AGENTS}]")
-    assert len(err) < 200      # the value is shortened, not echoed whole
+    assert len(err) < 200  # the value is shortened, not echoed whole
 
 
 def test_integers_written_as_decimals_mean_those_integers():
@@ -232,12 +334,15 @@ def test_integers_written_as_decimals_mean_those_integers():
     assert_one_line_error(*run(["bound", "--n-agents", "12.5"]), "--n-agents", "'12.5'")
 
 
-@pytest.mark.parametrize("argv, pattern", [
-    (["--seed", str(2**64)], "[0, 2**63 - 1]"),
-    (["--seed", str(2**63)], "[0, 2**63 - 1]"),
-    (["--seed", str(2**63 - 1), "--seeds", "2"], "runs past the largest seed 2**63 - 1"),
-    (["--seed", "-1"], "--seed"),
-])
+@pytest.mark.parametrize(
+    "argv, pattern",
+    [
+        (["--seed", str(2**64)], "[0, 2**63 - 1]"),
+        (["--seed", str(2**63)], "[0, 2**63 - 1]"),
+        (["--seed", str(2**63 - 1), "--seeds", "2"], "runs past the largest seed 2**63 - 1"),
+        (["--seed", "-1"], "--seed"),
+    ],
+)
 def test_seeds_beyond_int64(argv, pattern):
     code, out, err = run(["evaluate", "--n-agents", "6", "--horizon", "3", "--policies", "matbp", *argv])
     assert_one_line_error(code, out, err, pattern)
@@ -245,8 +350,25 @@ def test_seeds_beyond_int64(argv, pattern):
 
 def test_the_largest_seeds_run_and_are_the_seeds_asked_for(tmp_path):
     first = SEED_MAX - 1
-    code, out, err = run(["evaluate", "--n-agents", "6", "--seeds", "2", "--seed", first, "--horizon", "3",
-                          "--burn-in", "0", "--policies", "matbp", "--csv", tmp_path / "runs.csv"])
+    code, out, err = run(
+        [
+            "evaluate",
+            "--n-agents",
+            "6",
+            "--seeds",
+            "2",
+            "--seed",
+            first,
+            "--horizon",
+            "3",
+            "--burn-in",
+            "0",
+            "--policies",
+            "matbp",
+            "--csv",
+            tmp_path / "runs.csv",
+        ]
+    )
     assert code == 0, err
     rows = (tmp_path / "runs.csv").read_text().splitlines()[1:]
     assert [int(r.split(",")[1]) for r in rows] == [SEED_MAX - 1, SEED_MAX]
@@ -269,11 +391,14 @@ def test_nash_with_a_repeated_n(ns):
     assert_one_line_error(*run(["nash", "--n-agents", ns, "--horizon", "40"]), "--n-agents", "9 twice")
 
 
-@pytest.mark.parametrize("argv", [
-    ["evaluate", "--env", "consensus", "--horizon", "1e9"],
-    ["evaluate", "--env", "consensus", "--horizon", str(MAX_SLOTS), "--burn-in", "1"],
-    ["nash", "--horizon", "1e9"],
-])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["evaluate", "--env", "consensus", "--horizon", "1e9"],
+        ["evaluate", "--env", "consensus", "--horizon", str(MAX_SLOTS), "--burn-in", "1"],
+        ["nash", "--horizon", "1e9"],
+    ],
+)
 def test_a_game_horizon_beyond_the_limit_is_refused_at_once(argv):
     code, out, err = run(argv)
     assert_one_line_error(code, out, err, str(MAX_SLOTS))
@@ -283,10 +408,11 @@ def test_the_mfe_controller_limit_is_checked_before_the_precompute(monkeypatch):
     from matbp_envs.policies import controllers
 
     solved = []
-    monkeypatch.setattr(controllers, "MFE_MAX_VALUES", 300)      # 99 slots of the paper's 3 types
+    monkeypatch.setattr(controllers, "MFE_MAX_VALUES", 300)  # 99 slots of the paper's 3 types
     monkeypatch.setattr(controllers, "mean_field_equilibrium", lambda *a, **k: solved.append(1))
-    code, out, err = run(["evaluate", "--env", "consensus", "--n-agents", "12", "--runs", "2",
-                          "--horizon", "95", "--burn-in", "5"])
+    code, out, err = run(
+        ["evaluate", "--env", "consensus", "--n-agents", "12", "--runs", "2", "--horizon", "95", "--burn-in", "5"]
+    )
     assert_one_line_error(code, out, err, "horizon = 100", "at most 99 slots")
     assert not solved
 
@@ -298,8 +424,9 @@ def test_evaluate_too_many_agent_runs_at_once():
 
 def test_evaluate_sb3_policy_without_stable_baselines3(monkeypatch):
     real = importlib.util.find_spec
-    monkeypatch.setattr(importlib.util, "find_spec",
-                        lambda name, *a, **k: None if name == "stable_baselines3" else real(name, *a, **k))
+    monkeypatch.setattr(
+        importlib.util, "find_spec", lambda name, *a, **k: None if name == "stable_baselines3" else real(name, *a, **k)
+    )
     code, out, err = run(["evaluate", "--policies", "matbp,sb3:model.zip", "--horizon", "3"])
     assert_one_line_error(code, out, err, "--policies sb3:PATH needs stable-baselines3")
 
@@ -315,18 +442,21 @@ def script(path: str):
     return module
 
 
-@pytest.mark.parametrize("path, argv, pattern", [
-    ("train/scheduling_ppo.py", ["--seed", str(TRAIN_SEED_MAX + 1)], "[0, 2**32 - 1]"),
-    ("train/scheduling_ppo.py", ["--n-agents", "1e21"], "--n-agents"),
-    ("train/scheduling_ppo.py", ["--eval-seed", str(SEED_MAX)], "runs past the largest seed"),
-    ("train/scheduling_ppo.py", ["--out", "{file}/model"], "is a file, not a directory"),
-    ("train/consensus_ppo.py", ["--seed", str(2**64)], "--seed"),
-    ("train/consensus_ppo.py", ["--horizon", "1e9"], str(MAX_SLOTS)),
-    ("train/consensus_ppo.py", ["--checkpoint-dir", "{file}/ckpt"], "--checkpoint-dir"),
-    ("train/consensus_rllib.py", ["--seed", str(TRAIN_SEED_MAX + 1)], "[0, 2**32 - 1]"),
-    ("baselines/compare.py", ["--out", "{file}/out", "--no-plot"], "--out"),
-    ("baselines/compare.py", ["--eval-seed", "1e30", "--no-plot"], "--eval-seed"),
-])
+@pytest.mark.parametrize(
+    "path, argv, pattern",
+    [
+        ("train/scheduling_ppo.py", ["--seed", str(TRAIN_SEED_MAX + 1)], "[0, 2**32 - 1]"),
+        ("train/scheduling_ppo.py", ["--n-agents", "1e21"], "--n-agents"),
+        ("train/scheduling_ppo.py", ["--eval-seed", str(SEED_MAX)], "runs past the largest seed"),
+        ("train/scheduling_ppo.py", ["--out", "{file}/model"], "is a file, not a directory"),
+        ("train/consensus_ppo.py", ["--seed", str(2**64)], "--seed"),
+        ("train/consensus_ppo.py", ["--horizon", "1e9"], str(MAX_SLOTS)),
+        ("train/consensus_ppo.py", ["--checkpoint-dir", "{file}/ckpt"], "--checkpoint-dir"),
+        ("train/consensus_rllib.py", ["--seed", str(TRAIN_SEED_MAX + 1)], "[0, 2**32 - 1]"),
+        ("baselines/compare.py", ["--out", "{file}/out", "--no-plot"], "--out"),
+        ("baselines/compare.py", ["--eval-seed", "1e30", "--no-plot"], "--eval-seed"),
+    ],
+)
 def test_script_argument_errors_are_one_line(path, argv, pattern, tmp_path, capsys):
     (tmp_path / "file").write_text("x")
     argv = [a.replace("{file}", str(tmp_path / "file")) for a in argv]
@@ -348,9 +478,14 @@ def test_a_closed_pipe_is_no_traceback(argv):
     import sys
 
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
-    proc = subprocess.Popen([sys.executable, "-m", "matbp_envs.cli", *argv], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, env=env, cwd=ROOT)
-    proc.stdout.close()                 # as `| head` does once it has its lines
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "matbp_envs.cli", *argv],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        env=env,
+        cwd=ROOT,
+    )
+    proc.stdout.close()  # as `| head` does once it has its lines
     err = proc.stderr.read().decode()
     assert proc.wait(timeout=120) == 1 and err == ""
 

@@ -9,8 +9,20 @@ import pytest
 import matbp_envs.evaluation.harness as harness
 from matbp_envs.cli import main
 
-BASE = ["evaluate", "--n-agents", "12", "--capacity", "3", "--policies", "matbp,whittle", "--horizon", "40",
-        "--burn-in", "5", "--json"]
+BASE = [
+    "evaluate",
+    "--n-agents",
+    "12",
+    "--capacity",
+    "3",
+    "--policies",
+    "matbp,whittle",
+    "--horizon",
+    "40",
+    "--burn-in",
+    "5",
+    "--json",
+]
 
 
 def run(capsys, *argv):

@@ -30,9 +30,26 @@ def fresh_csv(tmp_path_factory) -> bytes:
 
 
 def cli(out: Path, *extra: str, **kw) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "matbp_envs.cli", "reproduce", NAME, "--quick", "--no-progress",
-                             "--out", str(out), *extra], cwd=ROOT, env=ENV, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True, **kw)
+    return subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "matbp_envs.cli",
+            "reproduce",
+            NAME,
+            "--quick",
+            "--no-progress",
+            "--out",
+            str(out),
+            *extra,
+        ],
+        cwd=ROOT,
+        env=ENV,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kw,
+    )
 
 
 def stored(path: Path) -> int:
@@ -67,7 +84,7 @@ def test_a_signal_mid_sweep_then_a_rerun(tmp_path, fresh_csv, processes, capsys,
         assert len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
         assert "run the same command again to resume" in err and str(tmp_path / "results.sqlite") in err
     assert processes.wait_gone(children, timeout=60) == []
-    assert 0 < stored(tmp_path / "results.sqlite") < RUNS   # cut short mid-sweep
+    assert 0 < stored(tmp_path / "results.sqlite") < RUNS  # cut short mid-sweep
     assert main(["reproduce", NAME, "--quick", "--no-progress", "--out", str(tmp_path)]) == 0
     capsys.readouterr()
     assert (tmp_path / f"{NAME}.csv").read_bytes() == fresh_csv

@@ -6,7 +6,8 @@ import warnings
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 pytest.importorskip("numba")
 
@@ -81,8 +82,14 @@ def test_parallel_and_serial_kernels_agree(monkeypatch):
 
 
 @settings(max_examples=60, deadline=None)
-@given(n=st.integers(2, 300), cap_frac=st.floats(0.01, 0.99), levels=st.integers(1, 4),
-       age_top=st.integers(1, 4), top_bits=st.integers(0, 3), seed=st.integers(0, 2 ** 32 - 1))
+@given(
+    n=st.integers(2, 300),
+    cap_frac=st.floats(0.01, 0.99),
+    levels=st.integers(1, 4),
+    age_top=st.integers(1, 4),
+    top_bits=st.integers(0, 3),
+    seed=st.integers(0, 2**32 - 1),
+)
 def test_selection_matches_reference_on_ties(n, cap_frac, levels, age_top, top_bits, seed):
     """Few score levels, few ages and raw draws whose top bits collide: the rare tie path runs."""
     rng = np.random.default_rng(seed)
@@ -90,13 +97,23 @@ def test_selection_matches_reference_on_ties(n, cap_frac, levels, age_top, top_b
     scores = (rng.integers(-1, levels + 1, (3, n)) / levels).astype(np.float32)
     age = rng.integers(0, age_top, (3, n))
     # top bits from a tiny set, then random: the tie-break's first key bits collide often
-    raw = (rng.integers(0, 1 << top_bits, (3, n), dtype=np.uint64) << np.uint64(62 - top_bits)) \
-        | rng.integers(0, 1 << 40, (3, n), dtype=np.uint64)
+    raw = (rng.integers(0, 1 << top_bits, (3, n), dtype=np.uint64) << np.uint64(62 - top_bits)) | rng.integers(
+        0, 1 << 40, (3, n), dtype=np.uint64
+    )
     model = SchedulingModel(make_network(n_agents=n, capacity=capacity, erasure_prob=0.25))
     ref = select_attempts(scores, age, model.capacity, None, max(1, model.max_age.bit_length()), raw)
     _, sent, delivered, _, counts = kernels.scheduling_slot(
-        age, scores, raw, model.capacity, max(1, model.max_age.bit_length()), np.uint64(2 ** 30),
-        model.max_age, model.cost_table.reshape(-1), model.type_index * (model.max_age + 1), True)
+        age,
+        scores,
+        raw,
+        model.capacity,
+        max(1, model.max_age.bit_length()),
+        np.uint64(2**30),
+        model.max_age,
+        model.cost_table.reshape(-1),
+        model.type_index * (model.max_age + 1),
+        True,
+    )
     assert np.array_equal(sent, ref)
     n_req = (scores > 0).sum(axis=1)
     assert np.array_equal(sent.sum(axis=1), np.minimum(n_req, model.capacity))
@@ -104,7 +121,7 @@ def test_selection_matches_reference_on_ties(n, cap_frac, levels, age_top, top_b
 
 
 @settings(max_examples=40, deadline=None)
-@given(n=st.integers(1, 3000), spread=st.integers(0, 8), seed=st.integers(0, 2 ** 32 - 1))
+@given(n=st.integers(1, 3000), spread=st.integers(0, 8), seed=st.integers(0, 2**32 - 1))
 def test_row_sum_is_numpys(n, spread, seed):
     # magnitudes over 10^spread: rounding then depends on the order of the additions
     rng = np.random.default_rng(seed)
@@ -113,7 +130,7 @@ def test_row_sum_is_numpys(n, spread, seed):
 
 
 def test_row_sum_is_numpys_for_long_rows():
-    a = np.random.default_rng(1).standard_normal(10 ** 6 + 13) * 1e3
+    a = np.random.default_rng(1).standard_normal(10**6 + 13) * 1e3
     assert kernels.sum_like_numpy(a) == a.sum()
 
 
@@ -130,9 +147,17 @@ def test_normal_draws_equal_numpys_and_leave_the_same_state():
 
 
 def matrix_network(p=0.2):
-    a = AgentType(A=[[1.0, 0.1], [0.0, 0.9]], B=[[0.0], [0.2]], C_W=[[1.0, 0.2], [0.2, 0.5]],
-                  Q=[[2.0, 0.5], [0.5, 1.0]], R=1.5, x0_mean=[1.0, -1.0], x0_cov=np.eye(2),
-                  share=0.5, name="v1")
+    a = AgentType(
+        A=[[1.0, 0.1], [0.0, 0.9]],
+        B=[[0.0], [0.2]],
+        C_W=[[1.0, 0.2], [0.2, 0.5]],
+        Q=[[2.0, 0.5], [0.5, 1.0]],
+        R=1.5,
+        x0_mean=[1.0, -1.0],
+        x0_cov=np.eye(2),
+        share=0.5,
+        name="v1",
+    )
     b = a.replace(A=[[0.5, 0.0], [0.3, 1.1]], x0_mean=[-2.0, 0.5], name="v2")
     return make_network(n_agents=40, capacity=9, erasure_prob=p, agent_types=[a, b])
 
@@ -145,8 +170,7 @@ def game_trajectory(network, scheduler, controller, backend, seeds, slots):
     out = []
     for _ in range(slots):
         cost, o = model.step(state, controller)
-        out.append((cost, state.X.copy(), state.Z.copy(), state.age.copy(), o.sent, o.delivered,
-                    o.attempts))
+        out.append((cost, state.X.copy(), state.Z.copy(), state.age.copy(), o.sent, o.delivered, o.attempts))
     return out
 
 
@@ -155,8 +179,7 @@ def game_trajectory(network, scheduler, controller, backend, seeds, slots):
 @pytest.mark.parametrize("p", [0.0, 0.2])
 @pytest.mark.parametrize("seeds", [(5,), (0, 1, 2)])
 def test_game_slots_match(case, scheduler, p, seeds):
-    net = make_network(n_agents=45, capacity_ratio=0.3, erasure_prob=p) if case == "scalar" \
-        else matrix_network(p)
+    net = make_network(n_agents=45, capacity_ratio=0.3, erasure_prob=p) if case == "scalar" else matrix_network(p)
     slots = 70  # past two noise blocks
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)
@@ -170,18 +193,24 @@ def test_game_slots_match(case, scheduler, p, seeds):
 
 def test_game_saturation_and_zero_control_match():
     # an unstable plant under U = 0 runs into the state bound: the clip must agree too
-    net = make_network(n_agents=20, capacity=3, erasure_prob=0.5,
-                       agent_types=[AgentType(A=40.0, share=0.5), AgentType(A=0.3, B=0.0, share=0.5)])
-    runs = {b: game_trajectory(net, make_scheduler("greedy-age", net),
-                               make_controller("zero", net, 90), b, [1, 2], 90)
-            for b in ("numpy", "numba")}
+    net = make_network(
+        n_agents=20,
+        capacity=3,
+        erasure_prob=0.5,
+        agent_types=[AgentType(A=40.0, share=0.5), AgentType(A=0.3, B=0.0, share=0.5)],
+    )
+    runs = {
+        b: game_trajectory(net, make_scheduler("greedy-age", net), make_controller("zero", net, 90), b, [1, 2], 90)
+        for b in ("numpy", "numba")
+    }
     assert np.abs(runs["numpy"][-1][1]).max() == 1e100
     assert_same(runs["numpy"], runs["numba"])
 
 
 def test_vector_env_autoresets_match():
-    envs = {b: SchedulingVectorEnv(num_envs=3, n_agents=30, capacity=6, horizon=7, backend=b)
-            for b in ("numpy", "numba")}
+    envs = {
+        b: SchedulingVectorEnv(num_envs=3, n_agents=30, capacity=6, horizon=7, backend=b) for b in ("numpy", "numba")
+    }
     obs = {b: e.reset(seed=11)[0] for b, e in envs.items()}
     assert np.array_equal(obs["numpy"], obs["numba"])
     rng = np.random.default_rng(0)
@@ -208,7 +237,7 @@ def test_consensus_env_matches():
 
 def test_backend_choice(monkeypatch):
     net = make_network(n_agents=10, capacity=2)
-    assert SchedulingModel(net).backend == "numpy"      # the reference is the default
+    assert SchedulingModel(net).backend == "numpy"  # the reference is the default
     assert SchedulingModel(net, backend="numba").backend == "numba"
     with pytest.raises(ValueError, match="backend must be one of"):
         SchedulingModel(net, backend="cuda")

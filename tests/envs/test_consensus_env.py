@@ -44,9 +44,17 @@ def small_network(n=30, **kw):
 
 
 def vector_types():
-    a = AgentType(A=[[1.0, 0.1], [0.0, 0.9]], B=[[0.0], [0.2]], C_W=[[1.0, 0.2], [0.2, 0.5]],
-                  Q=[[2.0, 0.5], [0.5, 1.0]], R=1.5, x0_mean=[1.0, -1.0], x0_cov=np.eye(2), share=0.5,
-                  name="v1")
+    a = AgentType(
+        A=[[1.0, 0.1], [0.0, 0.9]],
+        B=[[0.0], [0.2]],
+        C_W=[[1.0, 0.2], [0.2, 0.5]],
+        Q=[[2.0, 0.5], [0.5, 1.0]],
+        R=1.5,
+        x0_mean=[1.0, -1.0],
+        x0_cov=np.eye(2),
+        share=0.5,
+        name="v1",
+    )
     b = a.replace(A=[[0.5, 0.0], [0.3, 1.1]], x0_mean=[-2.0, 0.5], name="v2")
     return (a, b)
 
@@ -143,8 +151,11 @@ def test_multistep_determinism_for_a_seed():
         trace = [np.stack(list(obs.values()))]
         while e.agents:
             obs, rew, _, _, infos = e.step(policy_actions(e, rng))
-            trace += [np.stack(list(obs.values())), np.array(list(rew.values())),
-                      np.array([[i["sent"], i["delivered"]] for i in infos.values()])]
+            trace += [
+                np.stack(list(obs.values())),
+                np.array(list(rew.values())),
+                np.array([[i["sent"], i["delivered"]] for i in infos.values()]),
+            ]
         return trace
 
     a, b, c = rollout(11), rollout(11), rollout(12)
@@ -178,24 +189,27 @@ def test_pickling_mid_episode():
         assert r1[1:] == r2[1:]
 
 
-@pytest.mark.parametrize("make_bad, error", [
-    (lambda acts: {k: v for k, v in list(acts.items())[1:]}, ValueError),         # missing agent
-    (lambda acts: {**acts, "agent_99": np.zeros(1, np.float32)}, ValueError),    # extra agent
-    (lambda acts: {**acts, "intruder": np.zeros(1, np.float32)}, ValueError),
-    (lambda acts: {**acts, "agent_0": np.zeros(2, np.float32)}, ValueError),     # wrong shape
-    (lambda acts: {**acts, "agent_0": np.zeros((1, 1), np.float32)}, ValueError),
-    (lambda acts: {k: np.zeros(2, np.float32) for k in acts}, ValueError),
-    (lambda acts: {**acts, "agent_3": np.array([np.nan], np.float32)}, ValueError),  # NaN / inf
-    (lambda acts: {**acts, "agent_3": np.array([np.inf], np.float32)}, ValueError),
-    (lambda acts: list(acts.values()), ValueError),
-    (lambda acts: {**acts, "agent_3": "fast"}, TypeError),                       # not real numbers
-    (lambda acts: {**acts, "agent_3": ["1.5"]}, TypeError),
-    (lambda acts: {**acts, "agent_3": None}, TypeError),
-    (lambda acts: {k: np.array([True]) for k in acts}, TypeError),
-    (lambda acts: {k: [False] for k in acts}, TypeError),
-    (lambda acts: {**acts, "agent_3": np.array([1 + 1j])}, TypeError),
-    (lambda acts: {k: np.array(["0.5"]) for k in acts}, TypeError),
-])
+@pytest.mark.parametrize(
+    "make_bad, error",
+    [
+        (lambda acts: {k: v for k, v in list(acts.items())[1:]}, ValueError),  # missing agent
+        (lambda acts: {**acts, "agent_99": np.zeros(1, np.float32)}, ValueError),  # extra agent
+        (lambda acts: {**acts, "intruder": np.zeros(1, np.float32)}, ValueError),
+        (lambda acts: {**acts, "agent_0": np.zeros(2, np.float32)}, ValueError),  # wrong shape
+        (lambda acts: {**acts, "agent_0": np.zeros((1, 1), np.float32)}, ValueError),
+        (lambda acts: {k: np.zeros(2, np.float32) for k in acts}, ValueError),
+        (lambda acts: {**acts, "agent_3": np.array([np.nan], np.float32)}, ValueError),  # NaN / inf
+        (lambda acts: {**acts, "agent_3": np.array([np.inf], np.float32)}, ValueError),
+        (lambda acts: list(acts.values()), ValueError),
+        (lambda acts: {**acts, "agent_3": "fast"}, TypeError),  # not real numbers
+        (lambda acts: {**acts, "agent_3": ["1.5"]}, TypeError),
+        (lambda acts: {**acts, "agent_3": None}, TypeError),
+        (lambda acts: {k: np.array([True]) for k in acts}, TypeError),
+        (lambda acts: {k: [False] for k in acts}, TypeError),
+        (lambda acts: {**acts, "agent_3": np.array([1 + 1j])}, TypeError),
+        (lambda acts: {k: np.array(["0.5"]) for k in acts}, TypeError),
+    ],
+)
 def test_bad_actions_raise_and_leave_state_unchanged(make_bad, error):
     e = consensus_v0.parallel_env(n_agents=10, horizon=20)
     ref = consensus_v0.parallel_env(n_agents=10, horizon=20)
@@ -218,8 +232,15 @@ def test_bad_actions_raise_and_leave_state_unchanged(make_bad, error):
 def test_no_nan_or_inf_with_extreme_actions_and_an_exploding_type():
     wild = AgentType(A=40.0, B=1.0, C_W=1.0, Q=1e5, R=1.0, x0_mean=1.0, share=0.5, name="wild")
     calm = AgentType(A=0.5, B=1.0, C_W=1.0, Q=1.0, R=1.0, share=0.5, name="calm")
-    e = consensus_v0.parallel_env(n_agents=10, capacity=2, agent_types=(wild, calm), horizon=150,
-                                  erasure_prob=0.5, max_age=40, scheduler="greedy-age")
+    e = consensus_v0.parallel_env(
+        n_agents=10,
+        capacity=2,
+        agent_types=(wild, calm),
+        horizon=150,
+        erasure_prob=0.5,
+        max_age=40,
+        scheduler="greedy-age",
+    )
     obs, _ = e.reset(seed=0)
     space = e.observation_space("agent_0")
     k = 0
@@ -320,8 +341,11 @@ def test_embedded_scheduling_is_matbp_scheduling_v0(name):
         ages = np.array([obs[a][1] for a in game.possible_agents])
         assert np.array_equal(ages, gobs[:, 0]), k
         i0 = infos["agent_0"]
-        assert (i0["requests"], i0["attempts"], i0["deliveries"]) == \
-            (ginfo["requests"], ginfo["attempts"], ginfo["deliveries"]), k
+        assert (i0["requests"], i0["attempts"], i0["deliveries"]) == (
+            ginfo["requests"],
+            ginfo["attempts"],
+            ginfo["deliveries"],
+        ), k
         obs, _, _, _, infos = game.step(policy_actions(game, rng))
 
 
@@ -490,8 +514,9 @@ def direct_slot_cost(network, X, U):
 
 def cost_types(kind):
     if kind == "scalar":  # both the state and the control weight differ between types
-        return tuple(t.replace(Q=q, R=r) for t, q, r in
-                     zip(make_network(preset="paper").types, (1.5, 3.0, 0.7), (2.0, 0.4, 1.1)))
+        return tuple(
+            t.replace(Q=q, R=r) for t, q, r in zip(make_network(preset="paper").types, (1.5, 3.0, 0.7), (2.0, 0.4, 1.1))
+        )
     a, b = vector_types()
     return (a, b.replace(Q=[[1.0, -0.3], [-0.3, 0.7]], R=0.8))
 
@@ -510,8 +535,9 @@ def test_slot_cost_is_deviation_from_population_mean(kind):
         expect = direct_slot_cost(net, X, U)
         # the same sums in another order: measured relative difference 4e-16, the mean of the
         # other agents instead of all N would be off by (N / (N - 1))^2 - 1 = 7%
-        assert np.allclose(cost, expect, rtol=1e-12, atol=0), \
+        assert np.allclose(cost, expect, rtol=1e-12, atol=0), (
             f"slot {k}: largest cost / direct ratio {np.max(cost / expect)}"
+        )
 
 
 def test_env_rewards_are_minus_the_slot_cost():
@@ -526,8 +552,9 @@ def test_env_rewards_are_minus_the_slot_cost():
         _, rew, *_ = e.step(actions)
         expect = -direct_slot_cost(net, X, U)
         got = np.array([rew[a] for a in e.possible_agents])
-        assert np.allclose(got, expect, rtol=1e-12, atol=0), \
+        assert np.allclose(got, expect, rtol=1e-12, atol=0), (
             f"slot {e.core_state.k}: largest reward / direct ratio {np.max(got / expect)}"
+        )
 
 
 @pytest.mark.parametrize("kind", ["scalar", "vector"])
@@ -555,11 +582,12 @@ def test_process_noise_has_covariance_c_w(kind):
         z_mean = np.abs(w.mean(axis=0)) / (sd / np.sqrt(n))
         # covariance of a Gaussian sample: Var(S_ab) = (C_aa C_bb + C_ab^2) / (n - 1)
         S = np.cov(w, rowvar=False).reshape(C.shape)
-        se = np.sqrt((np.outer(sd ** 2, sd ** 2) + C ** 2) / (n - 1))
+        se = np.sqrt((np.outer(sd**2, sd**2) + C**2) / (n - 1))
         z_cov = np.abs(S - C) / se
         # at most 2 + 4 comparisons per type: P(any |z| > 5) < 1e-5 under the model
-        assert z_mean.max() < 5 and z_cov.max() < 5, \
+        assert z_mean.max() < 5 and z_cov.max() < 5, (
             f"type {net.types[i].label}: noise mean {w.mean(axis=0)}, covariance {S.tolist()}, C_W {C.tolist()}"
+        )
 
 
 def test_decoder_prior_conventions():
@@ -657,7 +685,7 @@ def test_scheduler_objects_are_checked_and_relaxed_ignores_the_capacity():
     window = expected[burn_in:].mean()
     # what is left of the transient after the burn-in: 0.09 % of C (0.0036 attempts per slot)
     assert abs(window - net.capacity) < 1e-3 * net.capacity
-    se = res.attempts_per_slot.std(ddof=1) / np.sqrt(runs)   # measured: 0.0087, gap 0.26 se
+    se = res.attempts_per_slot.std(ddof=1) / np.sqrt(runs)  # measured: 0.0087, gap 0.26 se
     assert abs(res.attempts_per_slot.mean() - window) <= 4 * se, (res.attempts_per_slot.mean(), window, se)
 
 
@@ -665,8 +693,8 @@ def test_vector_slot_cost_is_the_quadratic_form_about_the_run_mean():
     net = small_network(12, agent_types=vector_types())
     model = ConsensusModel(net, make_scheduler("random", net))
     st = model.reset(seeds=[3, 4])
-    Q = np.stack([t.Q for t in net.types])[net.type_index]   # (N, 2, 2), off-diagonal entries
-    R = np.stack([t.R for t in net.types])[net.type_index]   # (N, 1, 1)
+    Q = np.stack([t.Q for t in net.types])[net.type_index]  # (N, 2, 2), off-diagonal entries
+    R = np.stack([t.R for t in net.types])[net.type_index]  # (N, 1, 1)
     rng = np.random.default_rng(0)
     for k in range(5):
         model.observe(st)
@@ -740,7 +768,8 @@ def test_build_consensus_gives_the_spaces_the_observation_lives_in():
     # two-dimensional types, so the bounds of Z (n = 2), the AoI and the one-hot are told apart
     net = make_network(n_agents=6, capacity=2, agent_types=vector_types())
     network, model, horizon, u_max, z_max, act, obs_space, obs = consensus_v0.build_consensus(
-        net, {}, {"scheduler": "matbp"}, 40, 7.0, 30, 2.5, None, ["ansi"])
+        net, {}, {"scheduler": "matbp"}, 40, 7.0, 30, 2.5, None, ["ansi"]
+    )
     assert network is model.network and horizon == 7 and model.max_age == 40
     assert (u_max, z_max) == (30.0, 2.5) and act.shape == (1,) and act.high[0] == 30.0
     n, k = 2, network.n_types

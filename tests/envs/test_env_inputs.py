@@ -18,7 +18,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.utils.env_checker import check_env
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
 import matbp_envs  # noqa: F401  (registers the env)
@@ -28,8 +29,7 @@ from matbp_envs.core.streams import channel_rng, run_streams
 from matbp_envs.envs import consensus_v0
 from matbp_envs.envs.scheduling_v0 import SchedulingEnv
 from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
-from matbp_envs.envs.scheduling_wrappers import (NormalizeScheduling, NormalizeSchedulingVector,
-                                                 SchedulingNormalization)
+from matbp_envs.envs.scheduling_wrappers import NormalizeScheduling, NormalizeSchedulingVector, SchedulingNormalization
 from matbp_envs.model import AgentType, check_real_array, make_network
 from matbp_envs.policies.controllers import MFE_MAX_VALUES, check_mfe_horizon, make_controller
 from matbp_envs.policies.schedulers import make_scheduler
@@ -70,8 +70,7 @@ def zero_actions(env):
 
 
 def same_parallel_step(x, y):
-    return (x[1:] == y[1:]) and x[0].keys() == y[0].keys() and all(
-        np.array_equal(x[0][a], y[0][a]) for a in x[0])
+    return (x[1:] == y[1:]) and x[0].keys() == y[0].keys() and all(np.array_equal(x[0][a], y[0][a]) for a in x[0])
 
 
 # A non-real value in every shape the action could take (each must be a TypeError).
@@ -100,7 +99,7 @@ def test_any_finite_float64_scores_act_as_their_clipped_float32_values(values):
 
 
 @settings(max_examples=30, deadline=None)
-@given(values=st.lists(st.integers(-2 ** 1100, 2 ** 1100), min_size=N, max_size=N))
+@given(values=st.lists(st.integers(-(2**1100), 2**1100), min_size=N, max_size=N))
 def test_integer_scores_of_any_size_act_as_their_clipped_values(values):
     """Python ints beyond float32 and float64 (2**1100) are finite reals too."""
     a, b = scheduling_pair()
@@ -201,7 +200,7 @@ def test_any_finite_consensus_action_acts_as_its_clipped_value(values):
 def test_check_real_array_keeps_float_dtypes_and_converts_integers():
     assert check_real_array("x", np.ones(3, np.float32)).dtype == np.float32
     assert check_real_array("x", [1, 2, 3]).dtype == np.float64
-    assert check_real_array("x", [10 ** 400], lo=-1.0, hi=1.0).tolist() == [1.0]
+    assert check_real_array("x", [10**400], lo=-1.0, hi=1.0).tolist() == [1.0]
     with pytest.raises(ValueError, match="must be finite"):
         check_real_array("x", [1e300, np.inf], lo=-1.0, hi=1.0)  # inf is not clipped
     with pytest.raises(ValueError, match="shape"):
@@ -210,9 +209,16 @@ def test_check_real_array_keeps_float_dtypes_and_converts_integers():
 
 # --------------------------------------------------------------------------- seeds
 
-NOT_INTEGER = st.one_of(st.floats(), st.text(max_size=4), st.booleans(), st.complex_numbers(),
-                        st.binary(max_size=4), st.just(np.float64(3.0)), st.just(np.bool_(True)),
-                        st.dictionaries(st.integers(0, 3), st.integers(0, 3), max_size=2))
+NOT_INTEGER = st.one_of(
+    st.floats(),
+    st.text(max_size=4),
+    st.booleans(),
+    st.complex_numbers(),
+    st.binary(max_size=4),
+    st.just(np.float64(3.0)),
+    st.just(np.bool_(True)),
+    st.dictionaries(st.integers(0, 3), st.integers(0, 3), max_size=2),
+)
 
 
 @settings(max_examples=40, deadline=None)
@@ -259,7 +265,7 @@ def test_a_non_integer_seed_is_a_type_error_and_changes_nothing_in_the_vector_en
     assert np.array_equal(x[0], y[0]) and np.array_equal(x[1], y[1])
 
 
-@pytest.mark.parametrize("seed", [2 ** 63, 2 ** 64, 2 ** 100])
+@pytest.mark.parametrize("seed", [2**63, 2**64, 2**100])
 def test_seeds_beyond_64_bits_work_as_in_gymnasium(seed):
     e = consensus_v0.parallel_env(network=NET, horizon=5)
     e.reset(seed=seed)
@@ -276,8 +282,8 @@ def test_seeds_beyond_64_bits_work_as_in_gymnasium(seed):
     vec.reset(seed=seed)
     assert vec.np_random_seeds == (seed, seed + 1)
     # numpy integers are integers
-    s.reset(seed=np.uint64(2 ** 63))
-    assert s.np_random.bit_generator.state == channel_rng(2 ** 63).bit_generator.state
+    s.reset(seed=np.uint64(2**63))
+    assert s.np_random.bit_generator.state == channel_rng(2**63).bit_generator.state
 
 
 def test_negative_seeds_are_value_errors_and_change_nothing():
@@ -287,7 +293,7 @@ def test_negative_seeds_are_value_errors_and_change_nothing():
     assert same_parallel_step(e.step(zero_actions(e)), f.step(zero_actions(f)))
     a, b = scheduling_pair()
     with pytest.raises(ValueError, match="non-negative"):
-        a.reset(seed=-(2 ** 70))
+        a.reset(seed=-(2**70))
     act = np.zeros(N, np.float32)
     assert same_step(a.step(act), b.step(act))
     with pytest.raises(TypeError, match=r"seeds\[1\]"):
@@ -298,10 +304,16 @@ def test_negative_seeds_are_value_errors_and_change_nothing():
 
 
 @pytest.mark.parametrize("make", [consensus_v0.raw_env, consensus_v0.env], ids=["raw_env", "env"])
-@pytest.mark.parametrize("bad, error", [(None, TypeError), ("fast", TypeError),
-                                        (np.array([np.nan], np.float32), ValueError),
-                                        (np.zeros(2, np.float32), ValueError)],
-                         ids=["None", "string", "nan", "shape"])
+@pytest.mark.parametrize(
+    "bad, error",
+    [
+        (None, TypeError),
+        ("fast", TypeError),
+        (np.array([np.nan], np.float32), ValueError),
+        (np.zeros(2, np.float32), ValueError),
+    ],
+    ids=["None", "string", "nan", "shape"],
+)
 @pytest.mark.parametrize("position", [0, 1, 2], ids=["first", "middle", "last"])
 def test_a_bad_aec_action_fails_at_once_naming_the_agent_and_the_cycle_goes_on(make, bad, error, position):
     net = make_network(n_agents=3, capacity=1)
@@ -363,16 +375,29 @@ def test_both_envs_raise_after_truncation_until_reset():
 # --------------------------------------------------------------------------- network arguments
 
 
-@pytest.mark.parametrize("extra", [dict(n_agents=50), dict(capacity=3), dict(erasure_prob=0.5),
-                                   dict(capacity_ratio=0.3), dict(preset="paper"),
-                                   dict(counts=(4, 2, 2)), dict(agent_types=NET.types)],
-                         ids=lambda d: next(iter(d)))
-@pytest.mark.parametrize("build", [
-    lambda **kw: SchedulingEnv(**kw),
-    lambda **kw: SchedulingVectorEnv(num_envs=2, **kw),
-    lambda **kw: gym.make("matbp/Scheduling-v0", **kw),
-    lambda **kw: consensus_v0.parallel_env(**kw),
-], ids=["single", "vector", "gym.make", "consensus"])
+@pytest.mark.parametrize(
+    "extra",
+    [
+        dict(n_agents=50),
+        dict(capacity=3),
+        dict(erasure_prob=0.5),
+        dict(capacity_ratio=0.3),
+        dict(preset="paper"),
+        dict(counts=(4, 2, 2)),
+        dict(agent_types=NET.types),
+    ],
+    ids=lambda d: next(iter(d)),
+)
+@pytest.mark.parametrize(
+    "build",
+    [
+        lambda **kw: SchedulingEnv(**kw),
+        lambda **kw: SchedulingVectorEnv(num_envs=2, **kw),
+        lambda **kw: gym.make("matbp/Scheduling-v0", **kw),
+        lambda **kw: consensus_v0.parallel_env(**kw),
+    ],
+    ids=["single", "vector", "gym.make", "consensus"],
+)
 def test_network_with_network_arguments_is_rejected(build, extra):
     name = next(iter(extra))
     with pytest.raises(ValueError, match=rf"network=.*{name}="):
@@ -392,12 +417,16 @@ OVERFLOWING = AgentType(A=1e200, share=0.5, name="huge")
 
 
 @pytest.mark.parametrize("counts", [(5, 5), (0, 10)], ids=["with agents", "without agents"])
-@pytest.mark.parametrize("build", [
-    lambda **kw: SchedulingEnv(**kw),
-    lambda **kw: consensus_v0.parallel_env(**kw),
-    lambda **kw: SchedulingModel(make_network(**kw)),
-    lambda **kw: make_scheduler("greedy-age", make_network(**kw)),
-], ids=["scheduling", "consensus", "core", "scheduler"])
+@pytest.mark.parametrize(
+    "build",
+    [
+        lambda **kw: SchedulingEnv(**kw),
+        lambda **kw: consensus_v0.parallel_env(**kw),
+        lambda **kw: SchedulingModel(make_network(**kw)),
+        lambda **kw: make_scheduler("greedy-age", make_network(**kw)),
+    ],
+    ids=["scheduling", "consensus", "core", "scheduler"],
+)
 def test_a_type_whose_cost_overflows_is_named(build, counts):
     types = (OVERFLOWING, AgentType(A=0.5, share=0.5))
     with pytest.raises(ValueError) as info:
@@ -413,7 +442,7 @@ def test_an_explicit_cap_too_large_names_the_type_and_the_largest_cap():
     net = make_network(n_agents=4, capacity=1, agent_types=[fast])
     default = aoi_cap(net)
     # c(tau) ~ 9^tau / 8 * tau first exceeds 1e300 where 9^tau / 8 * tau > 1e300: a direct scan
-    first = next(t for t in range(1, 2000) if t * sum(9.0 ** l for l in range(t)) > 1e300)
+    first = next(t for t in range(1, 2000) if t * sum(9.0**l for l in range(t)) > 1e300)
     with pytest.raises(ValueError, match=rf"type 0 \(fast\).*tau = {first}; use at most {default}"):
         SchedulingEnv(network=net, max_age=first)
     assert SchedulingEnv(network=net, max_age=first - 1).max_age == first - 1
@@ -426,16 +455,18 @@ def test_check_env_passes_on_the_normalized_env():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         warnings.filterwarnings("ignore", message=".*different from the unwrapped version")
-        check_env(NormalizeScheduling(gym.make("matbp/Scheduling-v0", network=NET, horizon=20)),
-                  skip_render_check=True)
+        check_env(NormalizeScheduling(gym.make("matbp/Scheduling-v0", network=NET, horizon=20)), skip_render_check=True)
 
 
 @pytest.mark.parametrize("given", ["options", "object", "dict"])
 def test_the_normalized_env_is_recreated_from_its_spec_with_the_same_transforms(given):
     base = gym.make("matbp/Scheduling-v0", n_agents=N, capacity=C, horizon=20)
     norm = SchedulingNormalization.for_env(base, knee=None, age_mode="linear")
-    arg = {"options": dict(knee=None, age_mode="linear"), "object": dict(normalization=norm),
-           "dict": dict(normalization=norm.as_dict())}[given]
+    arg = {
+        "options": dict(knee=None, age_mode="linear"),
+        "object": dict(normalization=norm),
+        "dict": dict(normalization=norm.as_dict()),
+    }[given]
     wrapped = NormalizeScheduling(base, **arg)
     assert wrapped.normalization == norm
     spec = gym.envs.registration.EnvSpec.from_json(wrapped.spec.to_json())  # JSON-able
@@ -493,11 +524,11 @@ def test_a_horizon_too_long_for_the_mfe_is_refused_before_any_work():
     tracemalloc.start()
     start = time.perf_counter()
     with pytest.raises(ValueError, match=r"horizon = 1000000000 slots.*at most 1333332 slots"):
-        make_controller("mfe", net, 10 ** 9)
+        make_controller("mfe", net, 10**9)
     elapsed = time.perf_counter() - start
     peak = tracemalloc.get_traced_memory()[1]
     tracemalloc.stop()
-    assert elapsed < 1.0 and peak < 10 * 2 ** 20  # the solve would take hours and ~100 GB
+    assert elapsed < 1.0 and peak < 10 * 2**20  # the solve would take hours and ~100 GB
     # the limit is the documented one: (horizon + 1) x n_types x n values
     assert check_mfe_horizon(net, MFE_MAX_VALUES // 3 - 1) == MFE_MAX_VALUES // 3 - 1
     with pytest.raises(ValueError, match="too long"):
@@ -506,7 +537,7 @@ def test_a_horizon_too_long_for_the_mfe_is_refused_before_any_work():
     two_dim = make_network(n_agents=4, capacity=1, agent_types=[plane])
     with pytest.raises(ValueError, match=f"at most {MFE_MAX_VALUES // 2 - 1} slots"):
         check_mfe_horizon(two_dim, MFE_MAX_VALUES // 2)
-    assert make_controller("zero", net, 10 ** 9) is not None  # nothing to precompute
+    assert make_controller("zero", net, 10**9) is not None  # nothing to precompute
 
 
 def test_the_relaxed_game_is_reported_infeasible_by_the_harness_and_the_cli(capsys):
@@ -519,8 +550,22 @@ def test_the_relaxed_game_is_reported_infeasible_by_the_harness_and_the_cli(caps
     assert not relaxed.feasible and relaxed.max_attempts > net.capacity
     assert matbp.feasible and matbp.max_attempts <= net.capacity
     assert relaxed.as_dict()["feasible"] is False and matbp.as_dict()["feasible"] is True
-    flags = ["evaluate", "--env", "consensus", "--n-agents", "20", "--capacity", "5", "--runs", "3",
-             "--horizon", "40", "--controller", "zero", "--scheduler"]
+    flags = [
+        "evaluate",
+        "--env",
+        "consensus",
+        "--n-agents",
+        "20",
+        "--capacity",
+        "5",
+        "--runs",
+        "3",
+        "--horizon",
+        "40",
+        "--controller",
+        "zero",
+        "--scheduler",
+    ]
     assert main(flags + ["relaxed"]) == 0
     text = capsys.readouterr().out
     line = next(ln for ln in text.splitlines() if "infeasible" in ln)
@@ -532,13 +577,16 @@ def test_the_relaxed_game_is_reported_infeasible_by_the_harness_and_the_cli(caps
 
 
 @pytest.mark.parametrize("name", ["u_max", "z_max"])
-@pytest.mark.parametrize("value, error, message", [
-    (True, TypeError, "{name} must be a real number, got True"),
-    ("5", TypeError, "{name} must be a real number, got '5'"),
-    (float("nan"), ValueError, "{name} must be finite, got nan"),
-    (0.0, ValueError, "{name} must be a positive finite float32 number, got 0.0"),
-    (1e39, ValueError, "{name} must be a positive finite float32 number, got 1e+39"),
-])
+@pytest.mark.parametrize(
+    "value, error, message",
+    [
+        (True, TypeError, "{name} must be a real number, got True"),
+        ("5", TypeError, "{name} must be a real number, got '5'"),
+        (float("nan"), ValueError, "{name} must be finite, got nan"),
+        (0.0, ValueError, "{name} must be a positive finite float32 number, got 0.0"),
+        (1e39, ValueError, "{name} must be a positive finite float32 number, got 1e+39"),
+    ],
+)
 def test_the_consensus_bounds_are_positive_float32_numbers(name, value, error, message):
     with pytest.raises(error) as info:
         consensus_v0.parallel_env(network=NET, horizon=5, **{name: value})
@@ -559,8 +607,9 @@ def test_a_render_mode_is_one_of_the_envs_modes_or_none():
     assert str(info.value) == f"render_mode must be one of {[None, *modes]}, got ['ansi']"
 
 
-@pytest.mark.parametrize("scale, error", [(True, TypeError), (2.5, TypeError), ("2", TypeError),
-                                          (0, ValueError), (-1, ValueError)])
+@pytest.mark.parametrize(
+    "scale, error", [(True, TypeError), (2.5, TypeError), ("2", TypeError), (0, ValueError), (-1, ValueError)]
+)
 def test_the_font_scale_is_a_positive_integer(scale, error):
     from matbp_envs.envs.rendering import draw_text
 

@@ -11,7 +11,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from matbp_envs.envs import consensus_v0, consensus_wrappers, normalization, scheduling_wrappers
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
@@ -32,8 +33,10 @@ def test_the_shared_ideas_have_the_same_field_names():
     assert sched == list(SHARED)  # every field of the scheduling transforms is a shared idea
     assert [f for f in cons if f in SHARED] == list(SHARED)  # ... present, in the same order
     for name in SHARED[1:]:
-        assert dataclasses.fields(SchedulingNormalization)[sched.index(name)].type == \
-            dataclasses.fields(ConsensusNormalization)[cons.index(name)].type, name
+        assert (
+            dataclasses.fields(SchedulingNormalization)[sched.index(name)].type
+            == dataclasses.fields(ConsensusNormalization)[cons.index(name)].type
+        ), name
 
 
 def test_the_same_constructor_and_dict_io():
@@ -74,10 +77,12 @@ def g_direct(x: float, knee: float | None) -> float:
 
 
 @settings(max_examples=60, deadline=None)
-@given(mode=st.sampled_from(normalization.REWARD_MODES),
-       cost_scale=st.floats(1e-3, 1e4),
-       knee=st.one_of(st.none(), st.floats(1e-2, 1e3)),
-       costs=st.lists(st.floats(0.0, 1e12), min_size=1, max_size=8))
+@given(
+    mode=st.sampled_from(normalization.REWARD_MODES),
+    cost_scale=st.floats(1e-3, 1e4),
+    knee=st.one_of(st.none(), st.floats(1e-2, 1e3)),
+    costs=st.lists(st.floats(0.0, 1e12), min_size=1, max_size=8),
+)
 def test_both_rewards_are_one_transform(mode, cost_scale, knee, costs):
     options = dict(reward_mode=mode, cost_scale=cost_scale, knee=knee)
     rewards = -np.array(costs)
@@ -103,9 +108,11 @@ def test_soft_knee_is_continuous_increasing_and_exact_below_the_knee(knee, x, dx
 
 
 @settings(max_examples=40, deadline=None)
-@given(age_mode=st.sampled_from(normalization.AGE_MODES),
-       ages=st.lists(st.integers(0, 2000), min_size=1, max_size=8),
-       max_age=st.integers(1, 1000))
+@given(
+    age_mode=st.sampled_from(normalization.AGE_MODES),
+    ages=st.lists(st.integers(0, 2000), min_size=1, max_size=8),
+    max_age=st.integers(1, 1000),
+)
 def test_both_ages_are_one_transform(age_mode, ages, max_age):
     tau = np.array(ages, dtype=np.float32)
     sched = SchedulingNormalization(max_age=max_age, age_mode=age_mode)
@@ -117,22 +124,31 @@ def test_both_ages_are_one_transform(age_mode, ages, max_age):
     raw[:, 1] = tau
     np.testing.assert_array_equal(cons.observation(raw, horizon=10)[:, 1], got)
     capped = np.minimum(np.array(ages, dtype=float), max_age)
-    expected = {"log": np.log1p(capped) / np.log1p(max_age), "linear": capped / max_age,
-                "none": np.array(ages, dtype=float)}[age_mode]
+    expected = {
+        "log": np.log1p(capped) / np.log1p(max_age),
+        "linear": capped / max_age,
+        "none": np.array(ages, dtype=float),
+    }[age_mode]
     np.testing.assert_allclose(got, expected, rtol=1e-6)
 
 
 @settings(max_examples=40, deadline=None)
-@given(age_mode=st.sampled_from(normalization.AGE_MODES), reward_mode=st.sampled_from(normalization.REWARD_MODES),
-       cost_scale=st.floats(1e-3, 1e6), knee=st.one_of(st.none(), st.floats(1e-2, 1e3)),
-       action_scale=st.one_of(st.floats(1e-2, 1e4), st.tuples(st.floats(1e-2, 1e4), st.floats(1e-2, 1e4))),
-       z_clip=st.one_of(st.none(), st.floats(1e-2, 1e3)))
-def test_as_dict_from_dict_round_trip_through_json(age_mode, reward_mode, cost_scale, knee, action_scale,
-                                                   z_clip):
+@given(
+    age_mode=st.sampled_from(normalization.AGE_MODES),
+    reward_mode=st.sampled_from(normalization.REWARD_MODES),
+    cost_scale=st.floats(1e-3, 1e6),
+    knee=st.one_of(st.none(), st.floats(1e-2, 1e3)),
+    action_scale=st.one_of(st.floats(1e-2, 1e4), st.tuples(st.floats(1e-2, 1e4), st.floats(1e-2, 1e4))),
+    z_clip=st.one_of(st.none(), st.floats(1e-2, 1e3)),
+)
+def test_as_dict_from_dict_round_trip_through_json(age_mode, reward_mode, cost_scale, knee, action_scale, z_clip):
     shared = dict(max_age=37, age_mode=age_mode, reward_mode=reward_mode, cost_scale=cost_scale, knee=knee)
-    objects = [SchedulingNormalization(**shared),
-               ConsensusNormalization(state_dim=2, control_dim=1, n_types=2, **shared,
-                                      action_scale=action_scale, z_clip=z_clip)]
+    objects = [
+        SchedulingNormalization(**shared),
+        ConsensusNormalization(
+            state_dim=2, control_dim=1, n_types=2, **shared, action_scale=action_scale, z_clip=z_clip
+        ),
+    ]
     for obj in objects:
         again = type(obj).from_dict(json.loads(json.dumps(obj.as_dict())))
         assert again == obj
@@ -140,21 +156,24 @@ def test_as_dict_from_dict_round_trip_through_json(age_mode, reward_mode, cost_s
 
 
 def test_from_dict_rejects_unknown_fields_and_validates():
-    for cls, data in [(SchedulingNormalization, {"max_age": 5, "obs_mode": "log"}),
-                      (SchedulingNormalization, {"max_age": 5, "scale": 2.0}),
-                      (ConsensusNormalization, {"state_dim": 1, "control_dim": 1, "n_types": 1,
-                                                "max_age": 5, "age_norm": "log"})]:
+    for cls, data in [
+        (SchedulingNormalization, {"max_age": 5, "obs_mode": "log"}),
+        (SchedulingNormalization, {"max_age": 5, "scale": 2.0}),
+        (ConsensusNormalization, {"state_dim": 1, "control_dim": 1, "n_types": 1, "max_age": 5, "age_norm": "log"}),
+    ]:
         with pytest.raises(ValueError, match="unknown fields"):
             cls.from_dict(data)
     for make in (scheduling_norm, consensus_norm):
-        for bad, match, exc in [(dict(reward_mode="bound"), "reward_mode", ValueError),
-                                (dict(age_mode="sqrt"), "age_mode", ValueError),
-                                (dict(cost_scale=0.0), "cost_scale", ValueError),
-                                (dict(cost_scale=float("inf")), "cost_scale", ValueError),
-                                (dict(cost_scale="1"), "cost_scale", TypeError),
-                                (dict(knee=-1.0), "knee", ValueError),
-                                (dict(max_age=0), "max_age", ValueError),
-                                (dict(max_age=True), "max_age", TypeError)]:
+        for bad, match, exc in [
+            (dict(reward_mode="bound"), "reward_mode", ValueError),
+            (dict(age_mode="sqrt"), "age_mode", ValueError),
+            (dict(cost_scale=0.0), "cost_scale", ValueError),
+            (dict(cost_scale=float("inf")), "cost_scale", ValueError),
+            (dict(cost_scale="1"), "cost_scale", TypeError),
+            (dict(knee=-1.0), "knee", ValueError),
+            (dict(max_age=0), "max_age", ValueError),
+            (dict(max_age=True), "max_age", TypeError),
+        ]:
             with pytest.raises(exc, match=match):
                 type(make()).from_dict({**make().as_dict(), **bad})
 
@@ -164,8 +183,9 @@ def test_the_wrappers_take_a_normalization_or_its_options():
     from matbp_envs.envs.scheduling_wrappers import NormalizeScheduling
 
     for wrap, env, norm, other in [
-            (NormalizeScheduling, SchedulingEnv(network=NET), scheduling_norm(), consensus_norm()),
-            (NormalizeConsensus, consensus_v0.parallel_env(network=NET), consensus_norm(), scheduling_norm())]:
+        (NormalizeScheduling, SchedulingEnv(network=NET), scheduling_norm(), consensus_norm()),
+        (NormalizeConsensus, consensus_v0.parallel_env(network=NET), consensus_norm(), scheduling_norm()),
+    ]:
         assert wrap(env, norm).normalization is norm
         assert wrap(env, knee=3.0).normalization.knee == 3.0
         with pytest.raises(ValueError, match="not both"):
@@ -183,6 +203,10 @@ def test_consensus_v0_has_one_import_path():
 
     assert not hasattr(matbp_envs, "consensus_v0")
     root = Path(__file__).resolve().parents[2]
-    files = [p for d in ("matbp_envs", "tests", "train", "baselines", "benchmarks", "docs")
-             for p in (root / d).rglob("*") if p.suffix in (".py", ".md")] + [root / "README.md"]
+    files = [
+        p
+        for d in ("matbp_envs", "tests", "train", "baselines", "benchmarks", "docs")
+        for p in (root / d).rglob("*")
+        if p.suffix in (".py", ".md")
+    ] + [root / "README.md"]
     assert [str(p) for p in files if other in p.read_text()] == []

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 from gymnasium.utils.env_checker import check_env
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import matbp_envs  # noqa: F401  (registers the env)
 from matbp_envs.core.scheduling import SchedulingModel
@@ -76,15 +77,26 @@ def assert_same(tr1, tr2):
 # --------------------------------------------------------------------------- API
 
 
-MATRIX_TYPE = AgentType(A=[[1.0, 0.3], [0.0, 0.8]], B=[[0.1], [0.2]], C_W=[[1.0, 0.2], [0.2, 1.0]],
-                        Q=np.eye(2), x0_cov=np.eye(2), share=0.5, name="2x2")
+MATRIX_TYPE = AgentType(
+    A=[[1.0, 0.3], [0.0, 0.8]],
+    B=[[0.1], [0.2]],
+    C_W=[[1.0, 0.2], [0.2, 1.0]],
+    Q=np.eye(2),
+    x0_cov=np.eye(2),
+    share=0.5,
+    name="2x2",
+)
 
 
-@pytest.mark.parametrize("kwargs", [
-    dict(),
-    dict(n_agents=7, capacity=2, erasure_prob=0.0),
-    dict(n_agents=9, capacity=4, agent_types=[MATRIX_TYPE, AgentType(A=1.15, share=0.5)]),
-], ids=["paper", "small p=0", "matrix"])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        dict(),
+        dict(n_agents=7, capacity=2, erasure_prob=0.0),
+        dict(n_agents=9, capacity=4, agent_types=[MATRIX_TYPE, AgentType(A=1.15, share=0.5)]),
+    ],
+    ids=["paper", "small p=0", "matrix"],
+)
 def test_check_env_warnings_as_errors(kwargs):
     env = make(horizon=30, **kwargs)
     with warnings.catch_warnings():
@@ -149,11 +161,14 @@ def _wrapper_chain(env):
 def test_registration_on_import_in_fresh_process():
     import subprocess
     import sys
-    code = ("import gymnasium as gym; assert 'matbp/Scheduling-v0' not in gym.registry; "
-            "import matbp_envs; e = gym.make('matbp/Scheduling-v0', n_agents=5, capacity=2); "
-            "print(e.unwrapped.network.n_agents); "
-            "v = gym.make_vec('matbp/Scheduling-v0', num_envs=2, vectorization_mode='vector_entry_point', "
-            "n_agents=5, capacity=2); print(type(v).__name__, v.num_envs)")
+
+    code = (
+        "import gymnasium as gym; assert 'matbp/Scheduling-v0' not in gym.registry; "
+        "import matbp_envs; e = gym.make('matbp/Scheduling-v0', n_agents=5, capacity=2); "
+        "print(e.unwrapped.network.n_agents); "
+        "v = gym.make_vec('matbp/Scheduling-v0', num_envs=2, vectorization_mode='vector_entry_point', "
+        "n_agents=5, capacity=2); print(type(v).__name__, v.num_envs)"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split("\n")[:2] == ["5", "SchedulingVectorEnv 2"], out.stdout
@@ -185,8 +200,10 @@ def test_reward_and_info_are_the_slot_cost():
         before = u.age
         a = next(acts)
         obs, r, term, trunc, info = env.step(a)
-        c = [tables.setdefault((i, tau), direct_cost(u.network.types[i], tau))
-             for i, tau in zip(u.network.type_index, before)]
+        c = [
+            tables.setdefault((i, tau), direct_cost(u.network.types[i], tau))
+            for i, tau in zip(u.network.type_index, before)
+        ]
         assert info["cost"] == pytest.approx(np.mean(c), rel=1e-12, abs=1e-12)
         assert r == -info["cost"]
         assert info["requests"] == int(np.sum(a > 0))
@@ -253,9 +270,13 @@ def test_same_seed_channel_stream():
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2 ** 31 - 1), action_seed=st.integers(0, 2 ** 31 - 1),
-       kind=st.sampled_from(["uniform", "sparse", "ties", "all", "never"]),
-       n=st.integers(2, 40), data=st.data())
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    action_seed=st.integers(0, 2**31 - 1),
+    kind=st.sampled_from(["uniform", "sparse", "ties", "all", "never"]),
+    n=st.integers(2, 40),
+    data=st.data(),
+)
 def test_observation_in_space_and_capacity(seed, action_seed, kind, n, data):
     c = data.draw(st.integers(1, n - 1))
     p = data.draw(st.sampled_from([0.0, 0.2, 0.7]))
@@ -277,9 +298,12 @@ def test_observation_in_space_and_capacity(seed, action_seed, kind, n, data):
 
 
 @settings(max_examples=25, deadline=None)
-@given(seed=st.integers(0, 2 ** 31 - 1), action_seed=st.integers(0, 2 ** 31 - 1),
-       kind=st.sampled_from(["uniform", "sparse", "ties", "all"]),
-       max_age=st.sampled_from([None, 3, 20]))
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    action_seed=st.integers(0, 2**31 - 1),
+    kind=st.sampled_from(["uniform", "sparse", "ties", "all"]),
+    max_age=st.sampled_from([None, 3, 20]),
+)
 def test_aoi_resets_only_on_delivery(seed, action_seed, kind, max_age):
     env = make(n_agents=15, capacity=4, erasure_prob=0.3, max_age=max_age)
     u = env.unwrapped
@@ -291,8 +315,8 @@ def test_aoi_resets_only_on_delivery(seed, action_seed, kind, max_age):
         _, _, _, _, info = env.step(a)
         after = u.age
         zero = after == 0
-        assert zero.sum() == info["deliveries"]          # zero AoI <=> delivered this slot
-        assert np.all(a[zero] > 0)                        # only requesters can be delivered
+        assert zero.sum() == info["deliveries"]  # zero AoI <=> delivered this slot
+        assert np.all(a[zero] > 0)  # only requesters can be delivered
         assert np.array_equal(after[~zero], np.minimum(before[~zero] + 1, u.max_age))
 
 
@@ -343,10 +367,20 @@ def _state(u):
     return u.age.copy(), u._slot, u.np_random.bit_generator.state
 
 
-@pytest.mark.parametrize("bad", [
-    np.zeros(19, np.float32), np.zeros(21, np.float32), np.zeros((20, 1), np.float32),
-    np.zeros((), np.float32), "nan", "inf", "-inf", "text",
-], ids=["short", "long", "column", "scalar", "nan", "inf", "-inf", "text"])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        np.zeros(19, np.float32),
+        np.zeros(21, np.float32),
+        np.zeros((20, 1), np.float32),
+        np.zeros((), np.float32),
+        "nan",
+        "inf",
+        "-inf",
+        "text",
+    ],
+    ids=["short", "long", "column", "scalar", "nan", "inf", "-inf", "text"],
+)
 @pytest.mark.parametrize("wrapped", [False, True])
 def test_bad_action_raises_and_leaves_state(bad, wrapped):
     n = 20
@@ -393,7 +427,7 @@ def test_out_of_range_finite_scores_are_clipped():
 
 def test_never_send_saturates_without_overflow():
     n, steps = 30, 3000
-    env = make(n_agents=n, capacity=5, horizon=10 ** 6)
+    env = make(n_agents=n, capacity=5, horizon=10**6)
     u = env.unwrapped
     env.reset(seed=0)
     never = -np.ones(n, np.float32)
@@ -413,18 +447,18 @@ def test_never_send_saturates_without_overflow():
 def test_never_send_unstable_type_is_finite():
     # p rho^2 >= 1: the relaxed cost is infinite, but the env still runs and stays finite.
     t = AgentType(A=3.0, C_W=1.0, name="unstable")
-    env = make(n_agents=6, capacity=2, erasure_prob=0.5, agent_types=[t], horizon=10 ** 6)
+    env = make(n_agents=6, capacity=2, erasure_prob=0.5, agent_types=[t], horizon=10**6)
     u = env.unwrapped
     env.reset(seed=0)
     assert direct_cost(t, u.max_age) <= 1e100 < direct_cost(t, u.max_age + 1)
     for _ in range(u.max_age + 50):
-        obs, r, *_ , info = env.step(-np.ones(6, np.float32))
+        obs, r, *_, info = env.step(-np.ones(6, np.float32))
         assert np.all(np.isfinite(obs)) and np.isfinite(r)
     assert info["saturated"] == 6 and np.isfinite(r) and r < -1e90
 
 
 def test_rewards_sum_finite_over_long_worst_episode():
-    env = make(n_agents=1000, capacity=10, horizon=10 ** 6)
+    env = make(n_agents=1000, capacity=10, horizon=10**6)
     env.reset(seed=0)
     total = 0.0
     never = -np.ones(1000, np.float32)
@@ -502,8 +536,7 @@ def test_multibinary_wrapper_recreatable_from_spec():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         warnings.filterwarnings("ignore", message=".*different from the unwrapped version")
-        check_env(MultiBinaryRequests(make(n_agents=15, capacity=4).unwrapped),
-                  skip_render_check=True)
+        check_env(MultiBinaryRequests(make(n_agents=15, capacity=4).unwrapped), skip_render_check=True)
 
 
 # --------------------------------------------------------------------------- rgb_array rendering
@@ -571,7 +604,7 @@ def test_rgb_layout_bars_in_type_order_inside_the_frame():
         env = rgb(n_agents=n, capacity=1, agent_types=types)
         frame = layout(env)
         x, w = frame.agent_x, frame.bar_width
-        assert np.all(np.diff(x) >= w)                   # disjoint, left to right
+        assert np.all(np.diff(x) >= w)  # disjoint, left to right
         assert x[0] > 0 and x[-1] + w <= frame.shape[1]
         change = np.diff(env.unwrapped.network.type_index) != 0
         assert change.sum() == 2 and (~change).any()
@@ -650,7 +683,7 @@ def test_rgb_bar_heights_are_the_log_scaled_ages():
         coloured |= pixel_is(img[top:bottom], colour).any(axis=0)
     bars = np.zeros(img.shape[1], bool)
     for x in frame.agent_x:
-        bars[x:x + frame.bar_width] = True
+        bars[x : x + frame.bar_width] = True
     assert not np.any(coloured & ~bars)
 
 
@@ -660,7 +693,6 @@ def test_rgb_marks_at_the_sent_and_delivered_agents():
     requesters = [1, 4, 9, 13, 18]
     for seed in range(50):
         env = rgb(n_agents=n, capacity=c, erasure_prob=0.5, horizon=100)
-        u = env.unwrapped
         env.reset(seed=seed)
         for _ in range(3):
             env.step(-np.ones(n, np.float32))
@@ -681,11 +713,12 @@ def test_rgb_marks_at_the_sent_and_delivered_agents():
         assert sent_mark.all() == (i in requesters) and sent_mark.any() == (i in requesters), i
         assert got_mark.all() == (i in delivered) and got_mark.any() == (i in delivered), i
     # no mark outside the agents' columns
-    for rows, colour, agents in ((frame.sent_rows, SENT, requesters),
-                                 (frame.delivered_rows, DELIVERED, sorted(delivered))):
+    for rows, colour, agents in (
+        (frame.sent_rows, SENT, requesters),
+        (frame.delivered_rows, DELIVERED, sorted(delivered)),
+    ):
         marked = np.flatnonzero(pixel_is(img[slice(*rows)], colour).any(axis=0))
-        expected = np.concatenate([np.arange(frame.agent_x[i], frame.agent_x[i] + frame.bar_width)
-                                   for i in agents])
+        expected = np.concatenate([np.arange(frame.agent_x[i], frame.agent_x[i] + frame.bar_width) for i in agents])
         assert np.array_equal(marked, expected)
     # the next frame after a slot without requests has no marks
     env.step(-np.ones(n, np.float32))
@@ -768,8 +801,9 @@ def test_rgb_episode_recorded_by_record_video(tmp_path):
     except AttributeError:
         from moviepy.editor import VideoFileClip
     horizon = 12
-    env = gym.wrappers.RecordVideo(rgb(n_agents=20, capacity=5, horizon=horizon),
-                                   str(tmp_path / "videos"), episode_trigger=lambda episode: True)
+    env = gym.wrappers.RecordVideo(
+        rgb(n_agents=20, capacity=5, horizon=horizon), str(tmp_path / "videos"), episode_trigger=lambda episode: True
+    )
     ref = rgb(n_agents=20, capacity=5, horizon=horizon)
     env.reset(seed=2)
     ref.reset(seed=2)
@@ -812,7 +846,7 @@ def test_text_font():
         glyphs[ch] = g.tobytes()
         assert g.any(), ch
     assert len(set(glyphs.values())) == len(glyphs)  # every character is told apart
-    draw_text(img, -5, -3, "CLIPPED", (9, 9, 9), 2)   # partly outside: drawn where it fits
+    draw_text(img, -5, -3, "CLIPPED", (9, 9, 9), 2)  # partly outside: drawn where it fits
     draw_text(img, 500, 500, "GONE", (9, 9, 9), 2)
     with pytest.raises(ValueError, match="lacks"):
         draw_text(img, 0, 0, "AOI#", (0, 0, 0))

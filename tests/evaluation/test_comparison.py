@@ -16,8 +16,18 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from matbp_envs.evaluation.comparison import (COLUMNS, consensus_rows, evaluate_controllers, format_controller_table,
-                                              gap_line, markdown, plot, read_csv, scheduling_rows, write_csv)
+from matbp_envs.evaluation.comparison import (
+    COLUMNS,
+    consensus_rows,
+    evaluate_controllers,
+    format_controller_table,
+    gap_line,
+    markdown,
+    plot,
+    read_csv,
+    scheduling_rows,
+    write_csv,
+)
 from matbp_envs.evaluation.harness import simulate_consensus, simulate_scheduling
 from matbp_envs.model import make_network
 from matbp_envs.theory.relaxed import relaxed_solution
@@ -55,8 +65,13 @@ def test_evaluate_controllers_runs_the_harness_and_pairs_the_gap():
         assert r["gap_to_mfe"] == pytest.approx(d.mean(), rel=1e-9, abs=1e-12)
         assert r["gap_ci95"] == pytest.approx(t975 * d.std(ddof=1) / np.sqrt(3), rel=1e-9, abs=1e-12)
     table = format_controller_table(rows).splitlines()
-    assert len(table) == 4 and table[2].split()[:5] == ["mfe", f"{rows[1]['mean_cost']:.6g}",
-                                                         f"{rows[1]['ci95']:.4g}", "0.00%", "0.00"]
+    assert len(table) == 4 and table[2].split()[:5] == [
+        "mfe",
+        f"{rows[1]['mean_cost']:.6g}",
+        f"{rows[1]['ci95']:.4g}",
+        "0.00%",
+        "0.00",
+    ]
     # without the MFE controller among the references there is no gap
     alone = evaluate_controllers(NET, None, "matbp", seeds, 20, references=("zero",))
     assert [r["controller"] for r in alone] == ["zero"] and alone[0]["gap_to_mfe"] is None
@@ -64,16 +79,25 @@ def test_evaluate_controllers_runs_the_harness_and_pairs_the_gap():
 
 def test_gap_line_formats_the_figure_and_its_yardsticks():
     assert gap_line("LB", "ppo", 6.5734, 0.93, {"whittle": 4.0813, "greedy-cost": 8.372}) == (
-        "gap to LB: ppo +6.57% +- 0.93% (whittle +4.08%, greedy-cost +8.37% on the same seeds)")
+        "gap to LB: ppo +6.57% +- 0.93% (whittle +4.08%, greedy-cost +8.37% on the same seeds)"
+    )
     assert gap_line("MFE", "ppo", -0.5, None, {}) == "gap to MFE: ppo -0.50%"
     assert gap_line("MFE", "ppo", 1.0, 0.1, {"zero": 4.94e59}) == (
-        "gap to MFE: ppo +1.00% +- 0.10% (zero +4.94e+59% on the same seeds)")
+        "gap to MFE: ppo +1.00% +- 0.10% (zero +4.94e+59% on the same seeds)"
+    )
 
 
 def test_scheduling_and_consensus_rows_are_the_harness_runs():
     seeds = [0, 1]
-    rows = scheduling_rows(NET, 0.25, ["whittle", "greedy-age"], seeds, 60, 10,
-                           training={"whittle": {"num_timesteps": 7, "wall_seconds": 1.5}})
+    rows = scheduling_rows(
+        NET,
+        0.25,
+        ["whittle", "greedy-age"],
+        seeds,
+        60,
+        10,
+        training={"whittle": {"num_timesteps": 7, "wall_seconds": 1.5}},
+    )
     lb = relaxed_solution(NET).lower_bound
     assert [r["policy"] for r in rows] == ["whittle", "greedy-age", "LB"]
     for r in rows[:2]:
@@ -119,11 +143,18 @@ def test_plot_draws_gaps_on_linear_axes_and_names_the_diverging(tmp_path):
     sched, cons = fig.axes[:2]
     assert sched.get_yscale() == cons.get_yscale() == "linear"
     heights = sorted(round(b.get_height(), 9) for b in _bars(sched))
-    expect = sorted(round(r["gap_to_lb"], 9) for r in rows
-                    if r["problem"] == "scheduling" and r["policy"] not in ("LB", "random"))
+    expect = sorted(
+        round(r["gap_to_lb"], 9) for r in rows if r["problem"] == "scheduling" and r["policy"] not in ("LB", "random")
+    )
     assert heights == expect and max(heights) < 100
-    assert [t.get_text() for t in sched.get_xticklabels()] == ["ppo", "matbp", "matbp-wc", "whittle",
-                                                              "greedy-age", "greedy-cost"]
+    assert [t.get_text() for t in sched.get_xticklabels()] == [
+        "ppo",
+        "matbp",
+        "matbp-wc",
+        "whittle",
+        "greedy-age",
+        "greedy-cost",
+    ]
     notes = " ".join(t.get_text() for ax in fig.axes for t in ax.texts)
     assert "random at N = 10" in notes and "random at N = 50" in notes and "zero" in notes
     assert [round(b.get_height(), 9) for b in _bars(cons)] == [round(rows[16]["gap_to_mfe"], 9)]
@@ -134,14 +165,26 @@ def test_plot_draws_gaps_on_linear_axes_and_names_the_diverging(tmp_path):
 def test_compare_plot_only_redraws_from_the_csv(tmp_path):
     shutil.copy(COMMITTED / "results.csv", tmp_path / "results.csv")
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
-    proc = subprocess.run([sys.executable, "baselines/compare.py", "--plot-only", "--out", str(tmp_path)],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "baselines/compare.py", "--plot-only", "--out", str(tmp_path)],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "results.png").stat().st_size > 10_000
     assert (tmp_path / "results.csv").read_bytes() == (COMMITTED / "results.csv").read_bytes()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["results.csv", "results.png"]
-    proc = subprocess.run([sys.executable, "baselines/compare.py", "--plot-only", "--out", str(tmp_path / "none")],
-                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    proc = subprocess.run(
+        [sys.executable, "baselines/compare.py", "--plot-only", "--out", str(tmp_path / "none")],
+        cwd=ROOT,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert proc.returncode == 2 and "no " in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
 
 
@@ -157,16 +200,22 @@ def test_tables_from_a_store_are_the_tables_computed_afresh(tmp_path, monkeypatc
     half.store_key = {"controller": "half"}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        fresh = (scheduling_rows(NET, 0.25, ["whittle", "matbp"], seeds, 40, 5),
-                 consensus_rows(NET, 0.25, half, "matbp", seeds, 20))
+        fresh = (
+            scheduling_rows(NET, 0.25, ["whittle", "matbp"], seeds, 40, 5),
+            consensus_rows(NET, 0.25, half, "matbp", seeds, 20),
+        )
         with RunStore(tmp_path / "r.sqlite") as store:
-            first = (scheduling_rows(NET, 0.25, ["whittle", "matbp"], seeds, 40, 5, store=store),
-                     consensus_rows(NET, 0.25, half, "matbp", seeds, 20, store=store))
+            first = (
+                scheduling_rows(NET, 0.25, ["whittle", "matbp"], seeds, 40, 5, store=store),
+                consensus_rows(NET, 0.25, half, "matbp", seeds, 20, store=store),
+            )
             calls = []
             monkeypatch.setattr(harness, "simulate_scheduling", lambda *a, **k: calls.append(a))
             monkeypatch.setattr(harness, "simulate_consensus", lambda *a, **k: calls.append(a))
-            again = (scheduling_rows(NET, 0.25, ["whittle", "matbp"], seeds, 40, 5, store=store),
-                     consensus_rows(NET, 0.25, half, "matbp", seeds, 20, store=store))
+            again = (
+                scheduling_rows(NET, 0.25, ["whittle", "matbp"], seeds, 40, 5, store=store),
+                consensus_rows(NET, 0.25, half, "matbp", seeds, 20, store=store),
+            )
             assert len(store) == 2 * 3 + 3 * 3
     assert calls == [] and first == fresh == again
     assert policy_key(half) == {"controller": "half"}

@@ -11,8 +11,8 @@ import scipy.stats
 
 from matbp_envs.core.streams import scheduler_rng
 from matbp_envs.evaluation.harness import evaluate_scheduling, simulate_consensus, simulate_scheduling
-from matbp_envs.evaluation.reproduce import ReproduceConfig, fit_decay, reproduce
 from matbp_envs.evaluation.parallel import run_calls
+from matbp_envs.evaluation.reproduce import ReproduceConfig, fit_decay, reproduce
 from matbp_envs.evaluation.stats import paired_gap, summarise, t_half_width
 from matbp_envs.model import make_network
 from matbp_envs.policies.schedulers import make_scheduler
@@ -70,8 +70,9 @@ def test_mfe_beats_zero_control_and_more_capacity_helps():
     mfe = simulate_consensus(net, "matbp", "mfe", range(4), horizon=100).mean_cost
     zero = simulate_consensus(net, "matbp", "zero", range(4), horizon=100).mean_cost
     assert np.all(mfe < zero)
-    small = simulate_consensus(make_network(60, capacity_ratio=0.15, erasure_prob=0.2), "matbp", "mfe",
-                               range(4), horizon=100).mean_cost
+    small = simulate_consensus(
+        make_network(60, capacity_ratio=0.15, erasure_prob=0.2), "matbp", "mfe", range(4), horizon=100
+    ).mean_cost
     assert small.mean() > mfe.mean()
 
 
@@ -113,7 +114,7 @@ def test_t_half_width_and_paired_gap():
 
 
 def _power(base, exponent=2):
-    return base ** exponent
+    return base**exponent
 
 
 @pytest.mark.parametrize("workers, backend", [(1, "loky"), (2, "loky"), (2, "threading")])
@@ -125,8 +126,8 @@ def test_run_calls_keeps_the_call_order(workers, backend):
 
 def test_fit_decay_recognises_power_laws_and_exponentials():
     n = np.arange(5, 100, 5)
-    assert fit_decay(n, 3.0 * n ** -0.7)["better"] == "polynomial"
-    assert fit_decay(n, 3.0 * n ** -0.7)["polynomial"]["slope"] == pytest.approx(-0.7)
+    assert fit_decay(n, 3.0 * n**-0.7)["better"] == "polynomial"
+    assert fit_decay(n, 3.0 * n**-0.7)["polynomial"]["slope"] == pytest.approx(-0.7)
     assert fit_decay(n, np.exp(-0.05 * n))["better"] == "exponential"
 
 
@@ -150,8 +151,7 @@ def test_reproduce_quick_writes_csv_png_and_resumes(tmp_path):
         assert x.size == 8
         q25, median, q75 = np.percentile(x, [25, 50, 75])
         ci = scipy.stats.t.ppf(0.975, x.size - 1) * x.std(ddof=1) / np.sqrt(x.size)
-        np.testing.assert_allclose([float(v) for v in printed], [median, q25, q75, x.mean(), ci],
-                                   rtol=0, atol=5.1e-5)
+        np.testing.assert_allclose([float(v) for v in printed], [median, q25, q75, x.mean(), ci], rtol=0, atol=5.1e-5)
     if importlib.util.find_spec("matplotlib") is not None:
         assert (tmp_path / "fig2-capacity.png").exists()
     # the CSV is an export of the store: rows lost from it come back, byte for byte
@@ -186,8 +186,7 @@ def test_workers_give_the_serial_results(tmp_path):
             if policy == "matbp":
                 gaps.append(x.mean() - float(mine[0]["lower_bound"]))
     # the fitted decay of MATB-P's gap: least squares of log(gap) on log(N) and on N
-    fit = re.search(r"log-log slope (\S+) \(R\^2 (\S+)\); exponential rate (\S+)/agent \(R\^2 (\S+)\)",
-                    serial)
+    fit = re.search(r"log-log slope (\S+) \(R\^2 (\S+)\); exponential rate (\S+)/agent \(R\^2 (\S+)\)", serial)
     y = np.log(gaps)
     expect = []
     for x in (np.log([5, 10, 20, 40]), np.array([5.0, 10, 20, 40])):
@@ -201,8 +200,7 @@ def test_ray_backend_smoke(tmp_path):
     ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'matbp-envs[ray]')")
     ray.init(num_cpus=1, include_dashboard=False, ignore_reinit_error=True)
     try:
-        out = reproduce("fig1", str(tmp_path), ReproduceConfig(quick=True, backend="ray", workers=1,
-                                                               progress=False))
+        out = reproduce("fig1", str(tmp_path), ReproduceConfig(quick=True, backend="ray", workers=1, progress=False))
     finally:
         ray.shutdown()
     assert out == reproduce("fig1", str(tmp_path / "serial"), ReproduceConfig(quick=True, progress=False))
@@ -272,8 +270,7 @@ def test_evaluations_in_a_store_compute_only_the_missing_runs(tmp_path, counted,
         assert counted == [("zero", [0, 1, 2])] * 2
         np.testing.assert_array_equal(first.run_costs, again.run_costs)
         assert not np.array_equal(first.run_costs, moved.run_costs)
-        np.testing.assert_array_equal(first.run_costs,
-                                      evaluate_consensus(net, "matbp", "zero", range(3), 20).run_costs)
+        np.testing.assert_array_equal(first.run_costs, evaluate_consensus(net, "matbp", "zero", range(3), 20).run_costs)
 
 
 def test_what_names_a_policy_in_a_store(tmp_path):

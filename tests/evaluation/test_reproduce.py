@@ -85,7 +85,7 @@ def test_a_csv_ending_in_a_partial_line(tmp_path, fresh, computed, with_store):
     reproduce(NAME, str(tmp_path), QUICK)
     path = tmp_path / f"{NAME}.csv"
     data = path.read_bytes()
-    cut = data[: data.rindex(b"\r\n", 0, len(data) - 2) + 9]   # the last line cut after 7 characters
+    cut = data[: data.rindex(b"\r\n", 0, len(data) - 2) + 9]  # the last line cut after 7 characters
     assert not cut.endswith(b"\n") and cut.count(b"\r\n") == 3 * 8
     path.write_bytes(cut)
     if not with_store:

@@ -50,7 +50,7 @@ def test_put_get_missing_round_trip(tmp_path):
 def test_a_run_is_stored_once_and_the_first_stays():
     with RunStore(":memory:") as store:
         store.put(CONFIG, rows([0, 1]))
-        assert store.put(CONFIG, rows([1, 2], tag=100.0)) == 1       # seed 1 is there already
+        assert store.put(CONFIG, rows([1, 2], tag=100.0)) == 1  # seed 1 is there already
         assert len(store) == 3
         assert store.get(CONFIG, [0, 1, 2]) == rows([0, 1]) + rows([2], tag=100.0)
 
@@ -65,23 +65,29 @@ def test_other_settings_are_other_runs():
     # floats by their exact value: 0.1 + 0.2 is not 0.3
     assert config_key({"command": "x", "a": 0.1 + 0.2}) != config_key({"command": "x", "a": 0.3})
     # numpy values are the plain ones
-    assert config_key({"command": "x", "a": np.float64(0.25), "n": np.int64(3), "v": np.array([1.0, 2.0])}) == \
-        config_key({"command": "x", "a": 0.25, "n": 3, "v": [1.0, 2.0]})
+    assert config_key(
+        {"command": "x", "a": np.float64(0.25), "n": np.int64(3), "v": np.array([1.0, 2.0])}
+    ) == config_key({"command": "x", "a": 0.25, "n": 3, "v": [1.0, 2.0]})
 
 
-@pytest.mark.parametrize("config, error, pattern", [
-    ({"horizon": 1}, TypeError, "command"),
-    ("test", TypeError, "command"),
-    ({"command": "x", "a": float("nan")}, ValueError, "finite"),
-    ({"command": "x", "a": object()}, TypeError, "JSON"),
-])
+@pytest.mark.parametrize(
+    "config, error, pattern",
+    [
+        ({"horizon": 1}, TypeError, "command"),
+        ("test", TypeError, "command"),
+        ({"command": "x", "a": float("nan")}, ValueError, "finite"),
+        ({"command": "x", "a": object()}, TypeError, "JSON"),
+    ],
+)
 def test_bad_configurations_are_refused(config, error, pattern):
     with pytest.raises(error, match=pattern):
         config_key(config)
 
 
-@pytest.mark.parametrize("seeds, pattern", [([1, 1], "distinct"), ([-1], "integers"), ([2 ** 63], "integers"),
-                                            ([1.0], "integers"), ([True], "integers")])
+@pytest.mark.parametrize(
+    "seeds, pattern",
+    [([1, 1], "distinct"), ([-1], "integers"), ([2**63], "integers"), ([1.0], "integers"), ([True], "integers")],
+)
 def test_bad_seeds_are_refused(seeds, pattern):
     with RunStore(":memory:") as store, pytest.raises(ValueError, match=pattern):
         store.missing(CONFIG, seeds)
@@ -90,18 +96,22 @@ def test_bad_seeds_are_refused(seeds, pattern):
 def test_network_config_names_everything_a_run_depends_on():
     base = make_network(30, capacity_ratio=0.25, erasure_prob=0.2)
     key = config_key({"command": "x", "network": network_config(base)})
-    others = [make_network(31, capacity_ratio=0.25, erasure_prob=0.2),
-              make_network(30, capacity=9, erasure_prob=0.2),
-              make_network(30, capacity_ratio=0.25, erasure_prob=0.3),
-              make_network(30, capacity_ratio=0.25, erasure_prob=0.2,
-                           agent_types=paper_types(x0_means=(5.0, 0.0, -4.0))),
-              make_network(30, capacity_ratio=0.25, erasure_prob=0.2, agent_types=paper_types(x0_var=2.0)),
-              make_network(30, capacity_ratio=0.25, erasure_prob=0.2,
-                           agent_types=tuple(t.replace(A=t.A * 1.01) for t in paper_types()))]
+    others = [
+        make_network(31, capacity_ratio=0.25, erasure_prob=0.2),
+        make_network(30, capacity=9, erasure_prob=0.2),
+        make_network(30, capacity_ratio=0.25, erasure_prob=0.3),
+        make_network(30, capacity_ratio=0.25, erasure_prob=0.2, agent_types=paper_types(x0_means=(5.0, 0.0, -4.0))),
+        make_network(30, capacity_ratio=0.25, erasure_prob=0.2, agent_types=paper_types(x0_var=2.0)),
+        make_network(
+            30, capacity_ratio=0.25, erasure_prob=0.2, agent_types=tuple(t.replace(A=t.A * 1.01) for t in paper_types())
+        ),
+    ]
     keys = {config_key({"command": "x", "network": network_config(n)}) for n in others}
     assert len(keys) == len(others) and key not in keys
-    assert config_key({"command": "x", "network": network_config(make_network(30, capacity_ratio=0.25,
-                                                                               erasure_prob=0.2))}) == key
+    assert (
+        config_key({"command": "x", "network": network_config(make_network(30, capacity_ratio=0.25, erasure_prob=0.2))})
+        == key
+    )
 
 
 def test_files_that_are_not_a_store_give_one_line_errors(tmp_path):
@@ -115,8 +125,11 @@ def test_files_that_are_not_a_store_give_one_line_errors(tmp_path):
             store.put({"command": "x", "i": i}, rows(range(5)))
     data = (tmp_path / "cut.sqlite").read_bytes()
     (tmp_path / "cut.sqlite").write_bytes(data[: len(data) // 2])  # a file cut short behind SQLite's back
-    for name, pattern in (("text.sqlite", "not a usable results store"), ("other.sqlite", "something else"),
-                          ("cut.sqlite", "not a usable results store")):
+    for name, pattern in (
+        ("text.sqlite", "not a usable results store"),
+        ("other.sqlite", "something else"),
+        ("cut.sqlite", "not a usable results store"),
+    ):
         with pytest.raises(ValueError, match=pattern) as err:
             with RunStore(tmp_path / name) as store:
                 store.missing({"command": "x", "i": 99}, [0])
@@ -126,8 +139,12 @@ def test_files_that_are_not_a_store_give_one_line_errors(tmp_path):
 
 
 @settings(max_examples=40, deadline=None)
-@given(batches=st.lists(st.tuples(st.integers(0, 2), st.lists(st.integers(0, 9), unique=True, max_size=6),
-                                  st.floats(-1e6, 1e6)), max_size=12))
+@given(
+    batches=st.lists(
+        st.tuples(st.integers(0, 2), st.lists(st.integers(0, 9), unique=True, max_size=6), st.floats(-1e6, 1e6)),
+        max_size=12,
+    )
+)
 def test_any_sequence_of_writes_keeps_one_row_per_run(batches):
     """Whatever batches arrive, in any order and overlapping, the store holds each (config, seed)
     once, with the values of the first batch that had it."""
@@ -162,8 +179,12 @@ WRITER = textwrap.dedent("""
 def test_two_concurrent_writers_neither_lose_nor_duplicate_runs(tmp_path):
     path = tmp_path / "shared.sqlite"
     env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
-    procs = [subprocess.Popen([sys.executable, "-c", WRITER, str(path), str(off)], env=env, stderr=subprocess.PIPE,
-                              text=True) for off in (0, 7)]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", WRITER, str(path), str(off)], env=env, stderr=subprocess.PIPE, text=True
+        )
+        for off in (0, 7)
+    ]
     for p in procs:
         assert p.wait(timeout=300) == 0, p.stderr.read()
     # what each writer wrote, computed here: config i % 4, seeds (offset + i + k) % 50

@@ -39,8 +39,10 @@ def run_point(point: int, seeds: list[int], budget: Budget | None = None) -> lis
 
 
 def tasks(points, seeds, budget=None, horizon=10):
-    return [Task({"command": "test", "point": p, "horizon": horizon}, seeds, run_point,
-                 {"point": p, "budget": budget}) for p in points]
+    return [
+        Task({"command": "test", "point": p, "horizon": horizon}, seeds, run_point, {"point": p, "budget": budget})
+        for p in points
+    ]
 
 
 def expected(points, seeds):
@@ -79,9 +81,17 @@ def test_a_task_returning_other_seeds_is_caught_before_the_store():
 
 
 @settings(max_examples=40, deadline=None)
-@given(runs=st.lists(st.tuples(st.lists(st.integers(0, 3), min_size=1, max_size=4, unique=True),
-                               st.lists(st.integers(0, 7), min_size=1, max_size=8, unique=True),
-                               st.integers(0, 4), st.integers(1, 3)), max_size=6))
+@given(
+    runs=st.lists(
+        st.tuples(
+            st.lists(st.integers(0, 3), min_size=1, max_size=4, unique=True),
+            st.lists(st.integers(0, 7), min_size=1, max_size=8, unique=True),
+            st.integers(0, 4),
+            st.integers(1, 3),
+        ),
+        max_size=6,
+    )
+)
 def test_any_interleaving_of_interrupted_runs_gives_the_same_export(runs):
     """Runs of any points and seeds, each cut short by a Ctrl-C after some batches, then the full
     sweep: its rows are those of one uninterrupted sweep, each run stored once."""

@@ -14,8 +14,7 @@ pytest.importorskip("stable_baselines3", reason="stable-baselines3 not installed
 import torch  # noqa: E402
 from gymnasium import spaces  # noqa: E402
 
-from matbp_envs.integrations.agentwise import (AgentwisePolicy, imitate,  # noqa: E402
-                                               whittle_logits)
+from matbp_envs.integrations.agentwise import AgentwisePolicy, imitate, whittle_logits  # noqa: E402
 
 torch.set_num_threads(1)
 NET = make_network(n_agents=10, capacity_ratio=0.25)
@@ -82,12 +81,10 @@ def test_log_prob_and_entropy_are_per_agent_means_of_the_gaussian():
     # independent computation of the normal log-density and entropy
     lp = -0.5 * ((actions.numpy() - mu) / sigma) ** 2 - np.log(sigma) - 0.5 * np.log(2 * np.pi)
     np.testing.assert_allclose(log_prob.detach().numpy(), lp.mean(axis=1), rtol=1e-5)
-    np.testing.assert_allclose(entropy.detach().numpy(), 0.5 + 0.5 * np.log(2 * np.pi) + np.log(sigma),
-                               rtol=1e-5)
+    np.testing.assert_allclose(entropy.detach().numpy(), 0.5 + 0.5 * np.log(2 * np.pi) + np.log(sigma), rtol=1e-5)
     assert values.shape == (4, 1)
     summed = _policy(log_std_init=-1.0, per_agent=False)
-    np.testing.assert_allclose(summed.evaluate_actions(obs, actions)[1].detach().numpy(),
-                               lp.sum(axis=1), rtol=1e-5)
+    np.testing.assert_allclose(summed.evaluate_actions(obs, actions)[1].detach().numpy(), lp.sum(axis=1), rtol=1e-5)
 
 
 def test_bad_spaces_and_options_are_refused():
@@ -120,8 +117,9 @@ def test_whittle_logits_order_agents_as_the_reference_index(reference):
     from matbp_envs.policies.schedulers import Whittle
     from matbp_envs.theory.aoi import cost
 
-    index = (Whittle(NET, 200).index if reference == "whittle"
-             else np.stack([cost(t, np.arange(201)) for t in NET.types]))
+    index = (
+        Whittle(NET, 200).index if reference == "whittle" else np.stack([cost(t, np.arange(201)) for t in NET.types])
+    )
     logits = whittle_logits(NET, 200, reference=reference)
     inside = np.abs(logits) < 4.0  # the clip keeps the order only inside [-4, 4]
     assert inside.sum() > 20
@@ -153,8 +151,8 @@ def test_imitation_sends_the_agents_whittle_sends():
     model.policy = policy
     sched = SB3Scheduler(model, NET, {"env": {"max_age": max_age}, "normalization": norm.as_dict()})
     age = np.random.default_rng(5).integers(0, 15, size=(200, NET.n_agents))
-    top = np.argsort(-sched.scores(age), axis=1)[:, :NET.capacity]
-    ref = np.argsort(-Whittle(NET, max_age).scores(age, None), axis=1, kind="stable")[:, :NET.capacity]
+    top = np.argsort(-sched.scores(age), axis=1)[:, : NET.capacity]
+    ref = np.argsort(-Whittle(NET, max_age).scores(age, None), axis=1, kind="stable")[:, : NET.capacity]
     same = np.mean([len(set(x) & set(y)) / NET.capacity for x, y in zip(top, ref)])
     assert same > 0.9
 
@@ -184,9 +182,27 @@ def test_ppo_trains_and_the_saved_model_evaluates_at_another_n(tmp_path):
     np.testing.assert_allclose(scores, model.policy.scores(sched.observation(age)), rtol=0, atol=0)
     with pytest.raises(ValueError, match="types"):
         load_sb3_scheduler(path, make_network(n_agents=12, agent_types=[AgentType(A=0.5)]))
-    assert cli.main(["evaluate", "--n-agents", "40", "--capacity-ratio", "0.25", "--policies",
-                     f"sb3:{path},whittle", "--seeds", "2", "--horizon", "50", "--burn-in", "0",
-                     "--json"]) == 0
+    assert (
+        cli.main(
+            [
+                "evaluate",
+                "--n-agents",
+                "40",
+                "--capacity-ratio",
+                "0.25",
+                "--policies",
+                f"sb3:{path},whittle",
+                "--seeds",
+                "2",
+                "--horizon",
+                "50",
+                "--burn-in",
+                "0",
+                "--json",
+            ]
+        )
+        == 0
+    )
 
 
 def test_learned_scores_figure_of_an_imitated_policy(tmp_path):
@@ -210,15 +226,17 @@ def test_learned_scores_figure_of_an_imitated_policy(tmp_path):
     write_artifact(path, "scheduling", NET, {"horizon": 40, "max_age": max_age}, norm)
     env = {**os.environ, "PYTHONPATH": str(root), "MPLBACKEND": "Agg"}
     run = [sys.executable, str(root / "baselines" / "learned_scores.py")]
-    proc = subprocess.run([*run, str(path), "--out", str(tmp_path / "s.png")], env=env, capture_output=True,
-                          text=True, timeout=300)
+    proc = subprocess.run(
+        [*run, str(path), "--out", str(tmp_path / "s.png")], env=env, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "s.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     flat = tmp_path / "flat.zip"
     PPO("MlpPolicy", venv, n_steps=32, batch_size=64, seed=0, device="cpu").save(flat)
     write_artifact(flat, "scheduling", NET, {"horizon": 40, "max_age": max_age}, norm)
-    proc = subprocess.run([*run, str(flat), "--out", str(tmp_path / "f.png")], env=env, capture_output=True,
-                          text=True, timeout=300)
+    proc = subprocess.run(
+        [*run, str(flat), "--out", str(tmp_path / "f.png")], env=env, capture_output=True, text=True, timeout=300
+    )
     assert proc.returncode != 0 and "not an agent-wise policy" in proc.stderr
 
 
@@ -232,7 +250,7 @@ def test_the_committed_model_loads_at_another_n_and_ranks_as_the_whittle_index()
     net = make_network(n_agents=40, capacity_ratio=0.25)
     sched = load_sb3_scheduler(path, net)
     age = np.random.default_rng(7).integers(0, 12, size=(100, 40))
-    top = np.argsort(-sched.scores(age), axis=1)[:, :net.capacity]
-    ref = np.argsort(-Whittle(net, sched.max_age).scores(age, None), axis=1, kind="stable")[:, :net.capacity]
+    top = np.argsort(-sched.scores(age), axis=1)[:, : net.capacity]
+    ref = np.argsort(-Whittle(net, sched.max_age).scores(age, None), axis=1, kind="stable")[:, : net.capacity]
     same = np.mean([len(set(x) & set(y)) / net.capacity for x, y in zip(top, ref)])
     assert same > 0.95  # ties of equal Whittle index may go either way

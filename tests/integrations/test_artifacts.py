@@ -11,10 +11,15 @@ from matbp_envs.envs import consensus_v0
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus
 from matbp_envs.envs.scheduling_v0 import SchedulingEnv
 from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
-from matbp_envs.envs.scheduling_wrappers import (NormalizeScheduling, NormalizeSchedulingVector,
-                                                 SchedulingNormalization)
-from matbp_envs.integrations.artifacts import (ARTIFACT_FORMAT, make_env_from_artifact, network_from_dict,
-                                               read_artifact, sidecar_path, write_artifact)
+from matbp_envs.envs.scheduling_wrappers import NormalizeScheduling, NormalizeSchedulingVector, SchedulingNormalization
+from matbp_envs.integrations.artifacts import (
+    ARTIFACT_FORMAT,
+    make_env_from_artifact,
+    network_from_dict,
+    read_artifact,
+    sidecar_path,
+    write_artifact,
+)
 from matbp_envs.model import AgentType, make_network
 
 TYPE_FIELDS = ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov")
@@ -22,9 +27,17 @@ TYPE_FIELDS = ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov")
 
 def vector_network():
     """Two 2-dimensional types with unequal shares: every field of the network is non-trivial."""
-    a = AgentType(A=[[1.0, 0.1], [0.0, 0.9]], B=[[0.0], [0.2]], C_W=[[1.0, 0.2], [0.2, 0.5]],
-                  Q=[[2.0, 0.5], [0.5, 1.0]], R=1.5, x0_mean=[1.0, -1.0], x0_cov=np.eye(2), share=0.6,
-                  name="v1")
+    a = AgentType(
+        A=[[1.0, 0.1], [0.0, 0.9]],
+        B=[[0.0], [0.2]],
+        C_W=[[1.0, 0.2], [0.2, 0.5]],
+        Q=[[2.0, 0.5], [0.5, 1.0]],
+        R=1.5,
+        x0_mean=[1.0, -1.0],
+        x0_cov=np.eye(2),
+        share=0.6,
+        name="v1",
+    )
     b = a.replace(A=[[0.5, 0.0], [0.3, 1.1]], x0_mean=[-2.0, 0.5], share=0.4, name="v2")
     return make_network(n_agents=10, capacity=3, erasure_prob=0.35, agent_types=(a, b))
 
@@ -43,18 +56,32 @@ def scheduling_artifact(tmp_path, network=None, name="policy"):
     env = SchedulingEnv(network=network, horizon=40)
     norm = SchedulingNormalization.for_env(env, age_mode="linear", reward_mode="log", knee=None)
     path = tmp_path / f"{name}.zip"
-    write_artifact(path, "scheduling", network, {"horizon": 40, "max_age": env.max_age}, norm,
-                   training={"num_timesteps": 128}, evaluation={"seeds": [1, 2]})
+    write_artifact(
+        path,
+        "scheduling",
+        network,
+        {"horizon": 40, "max_age": env.max_age},
+        norm,
+        training={"num_timesteps": 128},
+        evaluation={"seeds": [1, 2]},
+    )
     return path, network, env, norm
 
 
 def consensus_artifact(tmp_path, network=None, name="controller"):
     network = vector_network() if network is None else network
     env = consensus_v0.parallel_env(network=network, horizon=30, scheduler="whittle", z_max=50.0)
-    norm = ConsensusNormalization.for_env(env, action_scale=(20.0, 40.0), z_clip=None, time_mode="horizon",
-                                          reward_mode="log", cost_scale=7.0)
-    config = {"horizon": 30, "max_age": env.max_age, "z_max": env.z_max, "u_max": env.u_max,
-              "scheduler": "whittle", "z_prior": "mean"}
+    norm = ConsensusNormalization.for_env(
+        env, action_scale=(20.0, 40.0), z_clip=None, time_mode="horizon", reward_mode="log", cost_scale=7.0
+    )
+    config = {
+        "horizon": 30,
+        "max_age": env.max_age,
+        "z_max": env.z_max,
+        "u_max": env.u_max,
+        "scheduler": "whittle",
+        "z_prior": "mean",
+    }
     path = tmp_path / f"{name}.zip"
     write_artifact(path, "consensus", network, config, norm, training={"num_timesteps": 64})
     return path, network, config, norm
@@ -116,10 +143,13 @@ def test_consensus_round_trip(tmp_path):
         make_env_from_artifact(path, num_envs=2)
 
 
-@pytest.mark.parametrize("written, asked, what, hint", [
-    ("scheduling", "consensus", "is a scheduling policy", "use --policies sb3:"),
-    ("consensus", "scheduling", "is a consensus controller", "use --env consensus --controller sb3:"),
-])
+@pytest.mark.parametrize(
+    "written, asked, what, hint",
+    [
+        ("scheduling", "consensus", "is a scheduling policy", "use --policies sb3:"),
+        ("consensus", "scheduling", "is a consensus controller", "use --env consensus --controller sb3:"),
+    ],
+)
 def test_wrong_problem_says_so_in_one_line(tmp_path, written, asked, what, hint):
     make = scheduling_artifact if written == "scheduling" else consensus_artifact
     path = make(tmp_path)[0]
@@ -171,8 +201,11 @@ def test_read_artifact_rejects_bad_files(tmp_path):
         read_artifact(tmp_path / "missing.zip")
     side = sidecar_path(path)
     meta = json.loads(side.read_text())
-    for change, match in [({"format": "matbp-sb3-scheduling/1"}, "format"), ({"problem": "routing"}, "problem"),
-                          ({"problem": None}, "problem")]:
+    for change, match in [
+        ({"format": "matbp-sb3-scheduling/1"}, "format"),
+        ({"problem": "routing"}, "problem"),
+        ({"problem": None}, "problem"),
+    ]:
         side.write_text(json.dumps({**meta, **change}))
         with pytest.raises(ValueError, match=match):
             read_artifact(path)

@@ -34,14 +34,16 @@ def test_the_callbacks_report_the_rollout_cost_and_save_checkpoints_on_schedule(
             self.rollouts.append([])
 
     saved = []
-    progress, callbacks = training_callbacks(384, "step", False, str(tmp_path / "ckpt"), 100, "m",
-                                             lambda path, steps: saved.append((path.name, steps)))
+    progress, callbacks = training_callbacks(
+        384, "step", False, str(tmp_path / "ckpt"), 100, "m", lambda path, steps: saved.append((path.name, steps))
+    )
     assert isinstance(progress, CostProgress) and callbacks[0] is progress
     assert isinstance(callbacks[1], ArtifactCheckpoint)
     costs = Costs()
     venv, _ = make_scheduling_vec_env(2, seed=0, network=NET, horizon=20)
-    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu",
-                policy_kwargs={"net_arch": [8]})
+    model = PPO(
+        "MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=1, seed=0, device="cpu", policy_kwargs={"net_arch": [8]}
+    )
     model.learn(384, callback=[costs, *callbacks])
     assert len(costs.rollouts[-2]) == 128  # 64 steps of 2 sub-envs
     assert progress.rollout_cost == pytest.approx(np.mean(costs.rollouts[-2]), rel=1e-12)

@@ -25,7 +25,8 @@ HORIZON = 24
 
 needs_sb3 = pytest.mark.skipif(
     any(importlib.util.find_spec(m) is None for m in ("stable_baselines3", "supersuit", "torch")),
-    reason="needs the train extra: pip install torch==2.13.0 && pip install 'matbp-envs[train]'")
+    reason="needs the train extra: pip install torch==2.13.0 && pip install 'matbp-envs[train]'",
+)
 
 
 def wrapped(horizon=HORIZON, network=NET, **norm):
@@ -92,8 +93,7 @@ def test_decay_time_feature_does_not_depend_on_the_horizon():
     raw = np.zeros((3, 6), dtype=np.float32)
     for h in (24, 200, 1000):
         raw[:, 2] = np.array([0, 7, 24]) / h
-        np.testing.assert_allclose(n1.observation(raw, h)[:, 2], np.exp(-np.array([0, 7, 24]) / 10.0),
-                                   rtol=1e-6)
+        np.testing.assert_allclose(n1.observation(raw, h)[:, 2], np.exp(-np.array([0, 7, 24]) / 10.0), rtol=1e-6)
 
 
 def test_wrapper_rejects_bad_actions_and_keeps_the_state():
@@ -111,13 +111,19 @@ def test_wrapper_rejects_bad_actions_and_keeps_the_state():
 
 
 def test_normalization_round_trip_and_validation():
-    norm = ConsensusNormalization.for_env(wrapped(), action_scale=(1.0, 2.0, 3.0), knee=None,
-                                          time_mode="horizon", age_mode="linear")
+    norm = ConsensusNormalization.for_env(
+        wrapped(), action_scale=(1.0, 2.0, 3.0), knee=None, time_mode="horizon", age_mode="linear"
+    )
     again = ConsensusNormalization.from_dict(json.loads(json.dumps(norm.as_dict())))
     assert again == norm
-    for bad, match in [(dict(action_scale=(1.0, 2.0)), "one per type"), (dict(z_scale=0), "z_scale"),
-                       (dict(age_mode="sqrt"), "age_mode"), (dict(time_mode="x"), "time_mode"),
-                       (dict(knee=-1.0), "knee"), (dict(action_scale=float("nan")), "action_scale")]:
+    for bad, match in [
+        (dict(action_scale=(1.0, 2.0)), "one per type"),
+        (dict(z_scale=0), "z_scale"),
+        (dict(age_mode="sqrt"), "age_mode"),
+        (dict(time_mode="x"), "time_mode"),
+        (dict(knee=-1.0), "knee"),
+        (dict(action_scale=float("nan")), "action_scale"),
+    ]:
         with pytest.raises(ValueError, match=match):
             ConsensusNormalization.for_env(wrapped(), **bad)
     with pytest.raises(TypeError, match="consensus_v0"):
@@ -163,8 +169,7 @@ def test_supersuit_vec_env_seeding_and_truncation_keys():
 def test_make_consensus_vec_env_takes_a_normalization_or_its_options():
     from matbp_envs.integrations.sb3 import make_consensus_vec_env
 
-    venv, norm = make_consensus_vec_env(1, normalization={"knee": None, "cost_scale": 5.0}, network=NET,
-                                        horizon=3)
+    venv, norm = make_consensus_vec_env(1, normalization={"knee": None, "cost_scale": 5.0}, network=NET, horizon=3)
     assert norm.knee is None and norm.cost_scale == 5.0 and norm.state_dim == 1
     venv.close()
     again, same = make_consensus_vec_env(1, normalization=norm, network=NET, horizon=3)
@@ -213,16 +218,27 @@ def _train_tiny(tmp_path_factory, network=NET, horizon=HORIZON, steps=256):
     from matbp_envs.integrations.sb3 import make_consensus_vec_env
 
     venv, norm = make_consensus_vec_env(2, seed=0, network=network, horizon=horizon)
-    model = PPO("MlpPolicy", venv, n_steps=8, batch_size=64, n_epochs=2, device="cpu",
-                policy_kwargs={"net_arch": [16, 16], "log_std_init": -2.0})
+    model = PPO(
+        "MlpPolicy",
+        venv,
+        n_steps=8,
+        batch_size=64,
+        n_epochs=2,
+        device="cpu",
+        policy_kwargs={"net_arch": [16, 16], "log_std_init": -2.0},
+    )
     model.learn(total_timesteps=steps)
     venv.close()
     path = tmp_path_factory.mktemp("consensus_sb3") / "tiny.zip"
     model.save(path)
     base = consensus_v0.parallel_env(network=network, horizon=horizon)
-    write_artifact(path, "consensus", network, {"horizon": horizon, "max_age": base.max_age,
-                                                "z_max": base.z_max, "u_max": base.u_max,
-                                                "scheduler": "matbp"}, norm)
+    write_artifact(
+        path,
+        "consensus",
+        network,
+        {"horizon": horizon, "max_age": base.max_age, "z_max": base.z_max, "u_max": base.u_max, "scheduler": "matbp"},
+        norm,
+    )
     return path, model
 
 
@@ -312,11 +328,9 @@ def test_make_controller_resolves_sb3_names(tiny_model):
     age = rng.integers(0, 30, (3, NET.n_agents))
     np.testing.assert_array_equal(controller.control(z, age, 7), direct.control(z, age, 7))
     # the policy itself, row by row, on the observations the loader builds
-    actions, _ = model.predict(controller.observation(z, age, 7).reshape(3 * NET.n_agents, -1),
-                               deterministic=True)
+    actions, _ = model.predict(controller.observation(z, age, 7).reshape(3 * NET.n_agents, -1), deterministic=True)
     scale = np.asarray(controller.normalization.action_scale)[0]
-    np.testing.assert_allclose(controller.control(z, age, 7).reshape(-1),
-                               np.clip(actions.reshape(-1), -1, 1) * scale)
+    np.testing.assert_allclose(controller.control(z, age, 7).reshape(-1), np.clip(actions.reshape(-1), -1, 1) * scale)
     with pytest.raises(ValueError, match="is a consensus controller.*--controller sb3:"):
         make_scheduler(f"sb3:{path}", NET)
     with pytest.raises(ValueError, match="names no model"):
@@ -331,14 +345,50 @@ def test_cli_evaluates_an_sb3_controller(tiny_model, capsys):
     from matbp_envs.evaluation.harness import evaluate_consensus
 
     path, _ = tiny_model
-    assert cli.main(["evaluate", "--env", "consensus", "--n-agents", "12", "--capacity-ratio", "0.25",
-                     "--controller", f"sb3:{path}", "--runs", "2", "--horizon", "20", "--burn-in", "3",
-                     "--json"]) == 0
+    assert (
+        cli.main(
+            [
+                "evaluate",
+                "--env",
+                "consensus",
+                "--n-agents",
+                "12",
+                "--capacity-ratio",
+                "0.25",
+                "--controller",
+                f"sb3:{path}",
+                "--runs",
+                "2",
+                "--horizon",
+                "20",
+                "--burn-in",
+                "3",
+                "--json",
+            ]
+        )
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)["results"][0]
     expected = evaluate_consensus(NET, "matbp", f"sb3:{path}", [0, 1], horizon=20, burn_in=3)
     assert out["controller"] == f"sb3:{path}" and out["mean_cost"] == expected.cost.mean
-    assert cli.main(["evaluate", "--n-agents", "12", "--capacity-ratio", "0.25", "--policies",
-                     f"sb3:{path}", "--seeds", "2", "--horizon", "5"]) == 2
+    assert (
+        cli.main(
+            [
+                "evaluate",
+                "--n-agents",
+                "12",
+                "--capacity-ratio",
+                "0.25",
+                "--policies",
+                f"sb3:{path}",
+                "--seeds",
+                "2",
+                "--horizon",
+                "5",
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err.strip()
     assert "is a consensus controller" in err and "--controller sb3:" in err and len(err.splitlines()) == 1
 
@@ -373,12 +423,18 @@ def test_loader_errors_and_warnings(tiny_model, tmp_path):
     u = bigger.control(z, age, 3)
     expected, _ = bigger.model.predict(bigger.observation(z, age, 3).reshape(40, -1), deterministic=True)
     assert u.shape == (2, 20, 1)
-    np.testing.assert_array_equal(u, np.clip(bigger.normalization.action(
-        expected.reshape(2, 20, 1), bigger.type_index), -bigger.u_max, bigger.u_max))
+    np.testing.assert_array_equal(
+        u,
+        np.clip(
+            bigger.normalization.action(expected.reshape(2, 20, 1), bigger.type_index), -bigger.u_max, bigger.u_max
+        ),
+    )
     with pytest.raises(ValueError, match="3 types"):
         load_sb3_controller(path, make_network(n_agents=12, agent_types=[AgentType(A=0.5)]))
     with pytest.warns(UserWarning, match="other agent types"):
-        load_sb3_controller(path, make_network(n_agents=12, agent_types=[AgentType(A=a, share=1 / 3) for a in (0.5, 1.0, 1.1)]))
+        load_sb3_controller(
+            path, make_network(n_agents=12, agent_types=[AgentType(A=a, share=1 / 3) for a in (0.5, 1.0, 1.1)])
+        )
     alone = tmp_path / "alone.zip"
     alone.write_bytes(path.read_bytes())
     with pytest.raises(ValueError, match="no sidecar"):
@@ -394,10 +450,32 @@ def test_loader_errors_and_warnings(tiny_model, tmp_path):
 @needs_sb3
 def test_train_script_end_to_end(tmp_path, run_script):
     out = tmp_path / "model"
-    proc = run_script("train/consensus_ppo.py", "--n-agents", "12", "--capacity-ratio", "0.25", "--horizon", "16",
-                      "--total-timesteps", "384", "--num-envs", "2", "--n-steps", "8",
-                      "--net-arch", "16", "--eval-seeds", "2", "--no-progress", "--out", str(out),
-                      "--checkpoint-dir", str(tmp_path / "ckpt"), "--checkpoint-freq", "192")
+    proc = run_script(
+        "train/consensus_ppo.py",
+        "--n-agents",
+        "12",
+        "--capacity-ratio",
+        "0.25",
+        "--horizon",
+        "16",
+        "--total-timesteps",
+        "384",
+        "--num-envs",
+        "2",
+        "--n-steps",
+        "8",
+        "--net-arch",
+        "16",
+        "--eval-seeds",
+        "2",
+        "--no-progress",
+        "--out",
+        str(out),
+        "--checkpoint-dir",
+        str(tmp_path / "ckpt"),
+        "--checkpoint-freq",
+        "192",
+    )
     assert proc.returncode == 0, proc.stderr
     text = proc.stdout
     meta = json.loads(out.with_suffix(".json").read_text())
@@ -429,8 +507,9 @@ def test_train_script_end_to_end(tmp_path, run_script):
         d = 100 * (x - mfe) / mfe.mean()
         # 2 decimals below 1e6 %, else 3 (gap) and 2 (its half-width) significant digits
         for printed, value, digits in ((gap, d.mean(), 5e-3), (gap_ci, t975 * d.std(ddof=1) / np.sqrt(2), 5e-2)):
-            assert float(printed) == (pytest.approx(value, abs=5.1e-3) if abs(value) < 1e6
-                                      else pytest.approx(value, rel=digits))
+            assert float(printed) == (
+                pytest.approx(value, abs=5.1e-3) if abs(value) < 1e6 else pytest.approx(value, rel=digits)
+            )
     # the closing line: the policy's gap to the MFE controller, the zero controller's beside it
     line = re.search(r"^gap to MFE: ppo (\S+)% \+- (\S+)% \(zero (\S+)% on the same seeds\)$", text, re.M)
     assert line, text
@@ -444,15 +523,18 @@ def test_train_script_end_to_end(tmp_path, run_script):
     assert load_sb3_controller(out.with_suffix(".zip"), horizon=40).horizon == 40
 
 
-@pytest.mark.parametrize("argv, match", [
-    (["--capacity", "3", "--capacity-ratio", "0.5"], "not both"),
-    (["--erasure", "1.0"], "erasure"),
-    (["--action-scale", "1,2"], "one value or one per type"),
-    (["--action-scale", "-1"], "positive"),
-    (["--num-cpus", "3", "--num-envs", "2"], "exceeds"),
-    (["--batch-size", "100000", "--n-agents", "10", "--n-steps", "8", "--num-envs", "1"], "exceeds"),
-    (["--total-timesteps", "0"], ">= 1"),
-])
+@pytest.mark.parametrize(
+    "argv, match",
+    [
+        (["--capacity", "3", "--capacity-ratio", "0.5"], "not both"),
+        (["--erasure", "1.0"], "erasure"),
+        (["--action-scale", "1,2"], "one value or one per type"),
+        (["--action-scale", "-1"], "positive"),
+        (["--num-cpus", "3", "--num-envs", "2"], "exceeds"),
+        (["--batch-size", "100000", "--n-agents", "10", "--n-steps", "8", "--num-envs", "1"], "exceeds"),
+        (["--total-timesteps", "0"], ">= 1"),
+    ],
+)
 def test_train_script_argument_errors(argv, match, run_script):
     proc = run_script("train/consensus_ppo.py", *argv)
     assert proc.returncode == 2 and proc.stdout == ""

@@ -26,8 +26,7 @@ from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
 from matbp_envs.envs.scheduling_v0 import SchedulingEnv
 from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
 from matbp_envs.integrations.artifacts import PROBLEMS as ARTIFACT_PROBLEMS
-from matbp_envs.integrations.artifacts import (SIDECAR_KEYS, fingerprint, read_artifact, sidecar_path,
-                                               write_artifact)
+from matbp_envs.integrations.artifacts import SIDECAR_KEYS, fingerprint, read_artifact, sidecar_path, write_artifact
 from matbp_envs.model import make_network
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -36,8 +35,9 @@ CONS_NET = make_network(n_agents=12, capacity_ratio=0.25, erasure_prob=0.2)
 CONS_HORIZON = 24
 PROBLEMS = ("scheduling", "consensus")
 HAS_SB3 = all(importlib.util.find_spec(m) is not None for m in ("stable_baselines3", "supersuit", "torch"))
-needs_sb3 = pytest.mark.skipif(not HAS_SB3, reason="needs the train extra: pip install torch==2.13.0 "
-                                                   "&& pip install 'matbp-envs[train]'")
+needs_sb3 = pytest.mark.skipif(
+    not HAS_SB3, reason="needs the train extra: pip install torch==2.13.0 && pip install 'matbp-envs[train]'"
+)
 
 
 # -- artifacts ------------------------------------------------------------------------------------
@@ -49,8 +49,13 @@ def scheduling_config(horizon=30):
 
 def consensus_config():
     base = consensus_v0.parallel_env(network=CONS_NET, horizon=CONS_HORIZON)
-    return {"horizon": CONS_HORIZON, "max_age": base.max_age, "z_max": base.z_max, "u_max": base.u_max,
-            "scheduler": "matbp"}
+    return {
+        "horizon": CONS_HORIZON,
+        "max_age": base.max_age,
+        "z_max": base.z_max,
+        "u_max": base.u_max,
+        "scheduler": "matbp",
+    }
 
 
 @pytest.fixture(scope="module")
@@ -58,11 +63,11 @@ def sidecars(tmp_path_factory):
     """Valid sidecars of both problems, without a model: {problem: zip path}."""
     root = tmp_path_factory.mktemp("sidecars")
     sched_env = SchedulingEnv(network=SCHED_NET)
-    write_artifact(root / "sched", "scheduling", SCHED_NET, scheduling_config(),
-                   SchedulingNormalization.for_env(sched_env))
+    write_artifact(
+        root / "sched", "scheduling", SCHED_NET, scheduling_config(), SchedulingNormalization.for_env(sched_env)
+    )
     cons_env = consensus_v0.parallel_env(network=CONS_NET, horizon=CONS_HORIZON)
-    write_artifact(root / "cons", "consensus", CONS_NET, consensus_config(),
-                   ConsensusNormalization.for_env(cons_env))
+    write_artifact(root / "cons", "consensus", CONS_NET, consensus_config(), ConsensusNormalization.for_env(cons_env))
     return {"scheduling": root / "sched.zip", "consensus": root / "cons.zip"}
 
 
@@ -79,14 +84,23 @@ def models(tmp_path_factory):
     torch.set_num_threads(1)
     root = tmp_path_factory.mktemp("models")
     venv, norm = make_scheduling_vec_env(num_envs=2, seed=3, network=SCHED_NET, horizon=30)
-    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=2, seed=0, device="cpu",
-                policy_kwargs={"net_arch": [16, 16]})
+    model = PPO(
+        "MlpPolicy",
+        venv,
+        n_steps=64,
+        batch_size=64,
+        n_epochs=2,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [16, 16]},
+    )
     model.learn(128)
     model.save(root / "sched.zip")
     write_artifact(root / "sched.zip", "scheduling", SCHED_NET, scheduling_config(), norm)
     venv, norm = make_consensus_vec_env(2, seed=0, network=CONS_NET, horizon=CONS_HORIZON)
-    model = PPO("MlpPolicy", venv, n_steps=8, batch_size=64, n_epochs=2, device="cpu",
-                policy_kwargs={"net_arch": [16, 16]})
+    model = PPO(
+        "MlpPolicy", venv, n_steps=8, batch_size=64, n_epochs=2, device="cpu", policy_kwargs={"net_arch": [16, 16]}
+    )
     model.learn(192)
     venv.close()
     model.save(root / "cons.zip")
@@ -157,7 +171,7 @@ def member_offset(raw: bytes, name: str) -> tuple[int, int]:
     """(offset, size) of member ``name``'s stored bytes in the zip ``raw``."""
     with zipfile.ZipFile(io.BytesIO(raw)) as archive:
         info = archive.getinfo(name)
-    name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26:info.header_offset + 30])
+    name_len, extra_len = struct.unpack("<HH", raw[info.header_offset + 26 : info.header_offset + 30])
     return info.header_offset + 30 + name_len + extra_len, info.compress_size
 
 
@@ -171,6 +185,7 @@ def drop(*keys):
             entry = entry[k]
         del entry[keys[-1]]
         return data
+
     return change
 
 
@@ -183,6 +198,7 @@ def put(keys, value):
             entry = entry[k]
         entry[keys[-1]] = value
         return data
+
     return change
 
 
@@ -191,8 +207,7 @@ SIDECAR_CASES = [
     ("no network", drop("network"), False, "lacks the key 'network'"),
     ("no env", drop("env"), False, "lacks the key 'env'"),
     ("no env.max_age", drop("env", "max_age"), False, "env lacks the key 'max_age'"),
-    ("no normalization.max_age", drop("normalization", "max_age"), False,
-     "normalization lacks the key 'max_age'"),
+    ("no normalization.max_age", drop("normalization", "max_age"), False, "normalization lacks the key 'max_age'"),
     ("no fingerprint", drop("fingerprint"), False, "lacks the key 'fingerprint'"),
     ("a JSON list", lambda d: [d], False, "holds a list, not an object"),
     ("a JSON string", lambda d: "PPO", False, "holds a string, not an object"),
@@ -202,17 +217,24 @@ SIDECAR_CASES = [
     ("algorithm null", put("algorithm", None), False, "names the algorithm None"),
     ("SAC written over PPO", put("algorithm", "SAC"), False, "'algorithm' no longer matches the fingerprint"),
     ("another env id", put("env_id", "CartPole-v1"), False, "has env_id 'CartPole-v1'"),
-    ("edited age_mode", put(("normalization", "age_mode"), "linear"), False,
-     "'normalization' no longer matches the fingerprint"),
-    ("edited normalization.max_age", put(("normalization", "max_age"), 50), False,
-     "'normalization' no longer matches the fingerprint"),
+    (
+        "edited age_mode",
+        put(("normalization", "age_mode"), "linear"),
+        False,
+        "'normalization' no longer matches the fingerprint",
+    ),
+    (
+        "edited normalization.max_age",
+        put(("normalization", "max_age"), 50),
+        False,
+        "'normalization' no longer matches the fingerprint",
+    ),
     ("edited env.max_age", put(("env", "max_age"), 60), False, "'env' no longer matches the fingerprint"),
     ("edited capacity", put(("network", "capacity"), 4), False, "'network' no longer matches the fingerprint"),
     ("fingerprint a string", put("fingerprint", "0" * 64), False, "fingerprint must be an object"),
     # fingerprinted anew: values checked all the same
     ("env.max_age 0", put(("env", "max_age"), 0), True, "env.max_age must be >= 1, got 0"),
-    ("age_mode cubic", put(("normalization", "age_mode"), "cubic"), True,
-     "normalization: age_mode must be one of"),
+    ("age_mode cubic", put(("normalization", "age_mode"), "cubic"), True, "normalization: age_mode must be one of"),
     ("capacity 0", put(("network", "capacity"), 0), True, "network: capacity must satisfy"),
 ]
 CONSENSUS_SIDECAR_CASES = [
@@ -225,8 +247,7 @@ MISMATCH_CASES = {
     "scheduling": [
         ("age_mode none", put(("normalization", "age_mode"), "none"), "observation space has high[0, 0]"),
         ("no normalization", put("normalization", None), "observation space has high[0, 0]"),
-        ("another N", put(("network", "counts"), [5, 3, 3]), "observation space has shape (10, 4), "
-                                                              "expected (11, 4)"),
+        ("another N", put(("network", "counts"), [5, 3, 3]), "observation space has shape (10, 4), expected (11, 4)"),
         ("SAC for a PPO zip", put("algorithm", "SAC"), "holds a ActorCriticPolicy, which SAC"),
     ],
     "consensus": [
@@ -243,8 +264,11 @@ def sidecar_cases(problem):
 
 
 def mismatch_cases():
-    return [pytest.param(problem, change, fragment, id=f"{problem}-{case}")
-            for problem, cases in MISMATCH_CASES.items() for case, change, fragment in cases]
+    return [
+        pytest.param(problem, change, fragment, id=f"{problem}-{case}")
+        for problem, cases in MISMATCH_CASES.items()
+        for case, change, fragment in cases
+    ]
 
 
 def nan_weights(problem: str, raw: bytes, other: bytes) -> bytes:
@@ -270,24 +294,32 @@ def flipped_weights(problem: str, raw: bytes, other: bytes) -> bytes:
 ZIP_CASES = [
     ("empty", lambda p, raw, other: b"", ("is empty",)),
     ("text", lambda p, raw, other: b"PPO weights\n", ("is not a zip archive",)),
-    ("cut to half", lambda p, raw, other: raw[:len(raw) // 2], ()),
+    ("cut to half", lambda p, raw, other: raw[: len(raw) // 2], ()),
     ("last byte cut", lambda p, raw, other: raw[:-1], ("is not a zip archive",)),
     ("no data member", lambda p, raw, other: rewrite_member(raw, "data", None), ("lacks data",)),
     ("no policy.pth", lambda p, raw, other: rewrite_member(raw, "policy.pth", None), ("lacks policy.pth",)),
     ("data not JSON", lambda p, raw, other: rewrite_member(raw, "data", b"{"), ("data entry is not valid JSON",)),
-    ("garbage weights", lambda p, raw, other: rewrite_member(raw, "policy.pth", b"\x80\x04garbage"),
-     ("cannot load the PPO model", "corrupt weights?")),
-    ("weights of another net", lambda p, raw, other: rewrite_member(
-        raw, "policy.pth", zipfile.ZipFile(io.BytesIO(other)).read("policy.pth")),
-     ("cannot load the PPO model", "size mismatch")),
+    (
+        "garbage weights",
+        lambda p, raw, other: rewrite_member(raw, "policy.pth", b"\x80\x04garbage"),
+        ("cannot load the PPO model", "corrupt weights?"),
+    ),
+    (
+        "weights of another net",
+        lambda p, raw, other: rewrite_member(raw, "policy.pth", zipfile.ZipFile(io.BytesIO(other)).read("policy.pth")),
+        ("cannot load the PPO model", "size mismatch"),
+    ),
     ("NaN weights", nan_weights, ("weights hold NaN or inf",)),
     ("a flipped byte in the weights", flipped_weights, ("member 'policy.pth' fails the CRC or header check",)),
 ]
 
 
 def zip_cases():
-    return [pytest.param(problem, make, fragments, id=f"{problem}-{case}")
-            for problem in PROBLEMS for case, make, fragments in ZIP_CASES]
+    return [
+        pytest.param(problem, make, fragments, id=f"{problem}-{case}")
+        for problem in PROBLEMS
+        for case, make, fragments in ZIP_CASES
+    ]
 
 
 def other(problem: str) -> str:
@@ -302,8 +334,9 @@ def damaged_sidecar(models, scratch, problem, change, refingerprint) -> Path:
 
 def damaged_zip(models, scratch, problem, make) -> Path:
     raw = models[problem].read_bytes()
-    return copy_artifact(models[problem], scratch / f"{problem}-zip.zip",
-                         make(problem, raw, models[other(problem)].read_bytes()))
+    return copy_artifact(
+        models[problem], scratch / f"{problem}-zip.zip", make(problem, raw, models[other(problem)].read_bytes())
+    )
 
 
 # -- the loaders ----------------------------------------------------------------------------------
@@ -383,12 +416,15 @@ def test_the_trained_controller_is_a_core_controller(models):
 
 
 @needs_sb3
-@pytest.mark.parametrize("horizon, error, message", [
-    (9.5, TypeError, "horizon must be an integer, got 9.5"),
-    (True, TypeError, "horizon must be an integer, got True"),
-    ("10", TypeError, "horizon must be an integer, got '10'"),
-    (0, ValueError, "horizon must be >= 1, got 0"),
-])
+@pytest.mark.parametrize(
+    "horizon, error, message",
+    [
+        (9.5, TypeError, "horizon must be an integer, got 9.5"),
+        (True, TypeError, "horizon must be an integer, got True"),
+        ("10", TypeError, "horizon must be an integer, got '10'"),
+        (0, ValueError, "horizon must be >= 1, got 0"),
+    ],
+)
 def test_the_controller_horizon_is_a_positive_integer(models, horizon, error, message):
     from matbp_envs.integrations.sb3_controller import load_sb3_controller
 
@@ -399,10 +435,10 @@ def test_the_controller_horizon_is_a_positive_integer(models, horizon, error, me
 
 
 @needs_sb3
-@pytest.mark.parametrize("problem, change, refingerprint, fragment",
-                         sidecar_cases("scheduling") + sidecar_cases("consensus"))
-def test_damaged_sidecar_is_a_one_line_error_naming_it(models, scratch, problem, change, refingerprint,
-                                                       fragment):
+@pytest.mark.parametrize(
+    "problem, change, refingerprint, fragment", sidecar_cases("scheduling") + sidecar_cases("consensus")
+)
+def test_damaged_sidecar_is_a_one_line_error_naming_it(models, scratch, problem, change, refingerprint, fragment):
     path = damaged_sidecar(models, scratch, problem, change, refingerprint)
     one_line_error(lambda: load(problem, path), f"sidecar {sidecar_path(path)}", fragment)
 
@@ -431,8 +467,9 @@ def test_reformatted_sidecar_still_loads(models, scratch, problem):
     path = copy_artifact(models[problem], scratch / f"{problem}-reformatted.zip")
     data = json.loads(sidecar_path(path).read_text())
     sidecar_path(path).write_text(json.dumps(dict(reversed(list(data.items()))), indent=7, sort_keys=True))
-    np.testing.assert_array_equal(actions(problem, load(problem, path)),
-                                  actions(problem, load(problem, models[problem])))
+    np.testing.assert_array_equal(
+        actions(problem, load(problem, path)), actions(problem, load(problem, models[problem]))
+    )
 
 
 @needs_sb3
@@ -446,8 +483,16 @@ def test_other_supported_algorithm_loads_and_a_mismatched_one_is_refused(scratch
 
     torch.set_num_threads(1)
     venv, norm = make_scheduling_vec_env(num_envs=1, seed=0, network=SCHED_NET, horizon=30)
-    model = SAC("MlpPolicy", venv, learning_starts=16, batch_size=16, buffer_size=64, seed=0,
-                device="cpu", policy_kwargs={"net_arch": [16]})
+    model = SAC(
+        "MlpPolicy",
+        venv,
+        learning_starts=16,
+        batch_size=16,
+        buffer_size=64,
+        seed=0,
+        device="cpu",
+        policy_kwargs={"net_arch": [16]},
+    )
     model.learn(32)
     path = scratch / "sac.zip"
     model.save(path)
@@ -463,9 +508,11 @@ def test_other_supported_algorithm_loads_and_a_mismatched_one_is_refused(scratch
 @pytest.mark.parametrize("algorithm", ["DQN", "__class__", "ppo", None, 3])
 def test_write_artifact_takes_only_supported_algorithms(tmp_path, algorithm):
     norm = SchedulingNormalization.for_env(SchedulingEnv(network=SCHED_NET))
-    one_line_error(lambda: write_artifact(tmp_path / "m", "scheduling", SCHED_NET, scheduling_config(), norm,
-                                          algorithm=algorithm),
-                   "algorithm must be one of ['A2C', 'DDPG', 'PPO', 'SAC', 'TD3']", repr(algorithm))
+    one_line_error(
+        lambda: write_artifact(tmp_path / "m", "scheduling", SCHED_NET, scheduling_config(), norm, algorithm=algorithm),
+        "algorithm must be one of ['A2C', 'DDPG', 'PPO', 'SAC', 'TD3']",
+        repr(algorithm),
+    )
     assert not list(tmp_path.iterdir())
 
 
@@ -474,8 +521,10 @@ def test_write_artifact_refuses_a_normalization_of_another_game(tmp_path):
     two_types = make_network(n_agents=12, counts=(6, 6), agent_types=CONS_NET.types[:2])
     norm = ConsensusNormalization.for_env(env)  # three types
     config = {"horizon": 5, "max_age": env.max_age, "z_max": env.z_max, "u_max": env.u_max}
-    one_line_error(lambda: write_artifact(tmp_path / "m", "consensus", two_types, config, norm),
-                   "the normalization is for (n, m, n_types) = (1, 1, 3), the network has (1, 1, 2)")
+    one_line_error(
+        lambda: write_artifact(tmp_path / "m", "consensus", two_types, config, norm),
+        "the normalization is for (n, m, n_types) = (1, 1, 3), the network has (1, 1, 2)",
+    )
     assert not list(tmp_path.iterdir())
 
 
@@ -503,9 +552,12 @@ def test_any_keys_removed_are_named(sidecars, scratch, problem, removed):
 
 def nested_keys(problem):
     norm_cls = SchedulingNormalization if problem == "scheduling" else ConsensusNormalization
-    return {"env": ARTIFACT_PROBLEMS[problem][1], "network": ("types", "counts", "capacity", "erasure_prob"),
-            "network.types[1]": ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov", "share", "name"),
-            "normalization": tuple(f.name for f in dataclasses.fields(norm_cls))}
+    return {
+        "env": ARTIFACT_PROBLEMS[problem][1],
+        "network": ("types", "counts", "capacity", "erasure_prob"),
+        "network.types[1]": ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov", "share", "name"),
+        "normalization": tuple(f.name for f in dataclasses.fields(norm_cls)),
+    }
 
 
 @settings(max_examples=80, deadline=None)
@@ -536,13 +588,17 @@ def leaves(value, path=()):
         yield path, value
 
 
-JSON_SCALARS = st.one_of(st.none(), st.booleans(), st.integers(-10**6, 10**6),
-                         st.floats(allow_nan=False, allow_infinity=False), st.text(max_size=6))
+JSON_SCALARS = st.one_of(
+    st.none(),
+    st.booleans(),
+    st.integers(-(10**6), 10**6),
+    st.floats(allow_nan=False, allow_infinity=False),
+    st.text(max_size=6),
+)
 
 
 @settings(max_examples=100, deadline=None)
-@given(problem=st.sampled_from(PROBLEMS), entry=st.sampled_from(["network", "env", "normalization"]),
-       data=st.data())
+@given(problem=st.sampled_from(PROBLEMS), entry=st.sampled_from(["network", "env", "normalization"]), data=st.data())
 def test_any_edited_value_is_named_by_the_fingerprint(sidecars, scratch, problem, entry, data):
     """Any one value of the network, the env or the normalisation changed (a different JSON text):
     refused, naming the entry, before the value is used."""
@@ -552,8 +608,9 @@ def test_any_edited_value_is_named_by_the_fingerprint(sidecars, scratch, problem
     new = data.draw(JSON_SCALARS.filter(lambda v: json.dumps(v) != json.dumps(old)), label="new value")
     put((entry,) + where, new)(meta)
     write_sidecar(path, meta)
-    one_line_error(lambda: read_artifact(path), f"sidecar {sidecar_path(path)}: '{entry}' no longer matches "
-                                                "the fingerprint")
+    one_line_error(
+        lambda: read_artifact(path), f"sidecar {sidecar_path(path)}: '{entry}' no longer matches the fingerprint"
+    )
 
 
 @settings(max_examples=30, deadline=None)
@@ -573,7 +630,7 @@ def test_any_layout_of_a_sidecar_reads_the_same(sidecars, scratch, problem, inde
 @given(problem=st.sampled_from(PROBLEMS), fraction=st.floats(0.0, 1.0, exclude_max=True))
 def test_any_truncation_of_the_zip_is_a_one_line_error(models, scratch, problem, fraction):
     raw = models[problem].read_bytes()
-    path = copy_artifact(models[problem], scratch / "cut.zip", raw[:int(fraction * len(raw))])
+    path = copy_artifact(models[problem], scratch / "cut.zip", raw[: int(fraction * len(raw))])
     one_line_error(lambda: load(problem, path), str(path))
 
 
@@ -601,8 +658,9 @@ def test_any_changed_byte_is_refused_or_harmless(models, scratch, reference_acti
     """One byte of the zip changed: a one-line error naming the zip, or (a byte no reader uses,
     e.g. a timestamp) a model that acts exactly as the original."""
     raw = bytearray(models[problem].read_bytes())
-    position = data.draw(st.one_of(st.integers(0, len(raw) - 1), st.sampled_from(header_positions(raw))),
-                         label="position")
+    position = data.draw(
+        st.one_of(st.integers(0, len(raw) - 1), st.sampled_from(header_positions(raw))), label="position"
+    )
     raw[position] ^= mask
     path = copy_artifact(models[problem], scratch / "byte.zip", bytes(raw))
     try:
@@ -618,10 +676,36 @@ def test_any_changed_byte_is_refused_or_harmless(models, scratch, reference_acti
 
 def cli_args(problem: str, path) -> list[str]:
     if problem == "scheduling":
-        return ["evaluate", "--n-agents", "10", "--capacity-ratio", "0.25", "--policies", f"sb3:{path}",
-                "--seeds", "1", "--horizon", "5", "--burn-in", "0"]
-    return ["evaluate", "--env", "consensus", "--n-agents", "12", "--capacity-ratio", "0.25",
-            "--controller", f"sb3:{path}", "--runs", "1", "--horizon", "5"]
+        return [
+            "evaluate",
+            "--n-agents",
+            "10",
+            "--capacity-ratio",
+            "0.25",
+            "--policies",
+            f"sb3:{path}",
+            "--seeds",
+            "1",
+            "--horizon",
+            "5",
+            "--burn-in",
+            "0",
+        ]
+    return [
+        "evaluate",
+        "--env",
+        "consensus",
+        "--n-agents",
+        "12",
+        "--capacity-ratio",
+        "0.25",
+        "--controller",
+        f"sb3:{path}",
+        "--runs",
+        "1",
+        "--horizon",
+        "5",
+    ]
 
 
 def cli_cases():
@@ -629,23 +713,21 @@ def cli_cases():
     for problem in PROBLEMS:
         for case in sidecar_cases(problem):
             _, change, refingerprint, fragment = case.values
-            params.append(pytest.param(problem, "sidecar", (change, refingerprint), fragment,
-                                       id=f"sidecar-{case.id}"))
+            params.append(pytest.param(problem, "sidecar", (change, refingerprint), fragment, id=f"sidecar-{case.id}"))
         for case, change, fragment in MISMATCH_CASES[problem]:
             if case == "another N":  # the CLI's network (N = 10) is checked against the sidecar's first
                 fragment = "the policy was trained on N=11 (5 x A=0.5, 3 x A=1, 3 x A=1.15), C=3, p=0.2"
-            params.append(pytest.param(problem, "mismatch", (change, True), fragment,
-                                       id=f"mismatch-{problem}-{case}"))
+            params.append(pytest.param(problem, "mismatch", (change, True), fragment, id=f"mismatch-{problem}-{case}"))
         for case, make, fragments in ZIP_CASES:
-            params.append(pytest.param(problem, "zip", make, fragments[0] if fragments else "",
-                                       id=f"zip-{problem}-{case}"))
+            params.append(
+                pytest.param(problem, "zip", make, fragments[0] if fragments else "", id=f"zip-{problem}-{case}")
+            )
     return params
 
 
 @needs_sb3
 @pytest.mark.parametrize("problem, kind, how, fragment", cli_cases())
-def test_cli_reports_a_bad_model_in_one_line_with_status_2(models, scratch, capsys, problem, kind, how,
-                                                           fragment):
+def test_cli_reports_a_bad_model_in_one_line_with_status_2(models, scratch, capsys, problem, kind, how, fragment):
     from matbp_envs import cli
 
     if kind == "zip":
@@ -664,10 +746,16 @@ def test_cli_reports_a_bad_model_in_one_line_with_status_2(models, scratch, caps
 def test_cli_process_prints_no_traceback(models, tmp_path):
     """The installed entry point, end to end: damaged weights, one line on stderr, exit status 2."""
     raw = models["scheduling"].read_bytes()
-    path = copy_artifact(models["scheduling"], tmp_path / "bad.zip",
-                         rewrite_member(raw, "policy.pth", b"\x80\x04garbage"))
-    proc = subprocess.run([sys.executable, "-m", "matbp_envs.cli", *cli_args("scheduling", path)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=120)
+    path = copy_artifact(
+        models["scheduling"], tmp_path / "bad.zip", rewrite_member(raw, "policy.pth", b"\x80\x04garbage")
+    )
+    proc = subprocess.run(
+        [sys.executable, "-m", "matbp_envs.cli", *cli_args("scheduling", path)],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 2 and proc.stdout == ""
     assert proc.stderr.startswith(f"matbp: error: {path}: stable-baselines3 cannot load the PPO model")
     assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr

@@ -20,8 +20,10 @@ try:
 except ImportError:
     if os.environ.get("MATBP_REQUIRE_RLLIB") == "1":
         raise
-    pytest.skip("ray[rllib] is not installed (pip install 'matbp-envs[rllib]' in its own environment: "
-                "it pins gymnasium 1.2.2)", allow_module_level=True)
+    pytest.skip(
+        "ray[rllib] is not installed (pip install 'matbp-envs[rllib]' in its own environment: it pins gymnasium 1.2.2)",
+        allow_module_level=True,
+    )
 
 pytestmark = pytest.mark.rllib
 
@@ -44,9 +46,28 @@ def test_env_creator_is_importable_and_steps():
 
 
 def test_one_training_iteration(run_script):
-    proc = run_script("train/consensus_rllib.py", "--n-agents", "6", "--capacity-ratio", "0.5", "--horizon", "10",
-                      "--iterations", "1", "--train-batch-size", "120", "--minibatch-size", "60",
-                      "--num-epochs", "1", "--rollout-fragment-length", "10", "--num-cpus", "1", "--json")
+    proc = run_script(
+        "train/consensus_rllib.py",
+        "--n-agents",
+        "6",
+        "--capacity-ratio",
+        "0.5",
+        "--horizon",
+        "10",
+        "--iterations",
+        "1",
+        "--train-batch-size",
+        "120",
+        "--minibatch-size",
+        "60",
+        "--num-epochs",
+        "1",
+        "--rollout-fragment-length",
+        "10",
+        "--num-cpus",
+        "1",
+        "--json",
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     summaries = [json.loads(line) for line in proc.stdout.splitlines() if line.startswith("{")]
     assert len(summaries) == 1

@@ -21,8 +21,7 @@ from gymnasium.wrappers import TimeLimit
 from matbp_envs import make_network
 from matbp_envs.envs.scheduling_v0 import SchedulingEnv
 from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
-from matbp_envs.envs.scheduling_wrappers import (NormalizeScheduling, NormalizeSchedulingVector,
-                                                 SchedulingNormalization)
+from matbp_envs.envs.scheduling_wrappers import NormalizeScheduling, NormalizeSchedulingVector, SchedulingNormalization
 from matbp_envs.theory.relaxed import relaxed_solution
 
 # .ci/run also runs the `envs` tests in the ray[rllib] venv (another gymnasium version).
@@ -39,8 +38,10 @@ def _actions(rng, k, n):
 
 
 def _sync(k, horizon, **kw):
-    return SyncVectorEnv([lambda: SchedulingEnv(network=NET, horizon=horizon, **kw) for _ in range(k)],
-                         autoreset_mode=AutoresetMode.SAME_STEP)
+    return SyncVectorEnv(
+        [lambda: SchedulingEnv(network=NET, horizon=horizon, **kw) for _ in range(k)],
+        autoreset_mode=AutoresetMode.SAME_STEP,
+    )
 
 
 def _assert_same(a, b, what):
@@ -90,8 +91,11 @@ def test_partial_reset_with_mask_matches_sync():
     for t in range(60):
         if t == 20:
             mask = np.array([True, False, True])
-            _assert_same(vec.reset(seed=[5, None, None], options={"reset_mask": mask}),
-                         sync.reset(seed=[5, None, None], options={"reset_mask": mask.copy()}), "reset")
+            _assert_same(
+                vec.reset(seed=[5, None, None], options={"reset_mask": mask}),
+                sync.reset(seed=[5, None, None], options={"reset_mask": mask.copy()}),
+                "reset",
+            )
         a = _actions(rng, k, NET.n_agents)
         _assert_same(vec.step(a), sync.step(a), f"step {t}")
 
@@ -171,8 +175,9 @@ def test_registration_has_the_vector_entry_point():
 def test_make_vec_through_vector_entry_point():
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        envs = gym.make_vec(VEC_ID, num_envs=3, vectorization_mode="vector_entry_point",
-                            n_agents=10, capacity_ratio=0.25, horizon=20)
+        envs = gym.make_vec(
+            VEC_ID, num_envs=3, vectorization_mode="vector_entry_point", n_agents=10, capacity_ratio=0.25, horizon=20
+        )
     assert isinstance(envs.unwrapped, SchedulingVectorEnv) and envs.num_envs == 3
     assert envs.spec.kwargs["n_agents"] == 10
     obs, _ = envs.reset(seed=0)
@@ -189,8 +194,7 @@ def _limited(build, limit, horizon, k=3):
     if build == "direct":
         return SchedulingVectorEnv(num_envs=k, max_episode_steps=limit, **kw)
     if build == "make_vec kwarg":
-        return gym.make_vec(VEC_ID, num_envs=k, vectorization_mode="vector_entry_point",
-                            max_episode_steps=limit, **kw)
+        return gym.make_vec(VEC_ID, num_envs=k, vectorization_mode="vector_entry_point", max_episode_steps=limit, **kw)
     # a registration that sets max_episode_steps (make_vec passes it to the vector entry point)
     spec = dataclasses.replace(gym.spec(VEC_ID), max_episode_steps=limit)
     return gym.make_vec(spec, num_envs=k, vectorization_mode="vector_entry_point", **kw)
@@ -222,8 +226,10 @@ def test_vector_env_truncates_at_max_episode_steps(build):
 def test_vector_env_with_max_episode_steps_matches_time_limited_single_envs():
     k, limit = 3, 9
     vec = SchedulingVectorEnv(num_envs=k, network=NET, horizon=20, max_episode_steps=limit)
-    sync = SyncVectorEnv([lambda: TimeLimit(SchedulingEnv(network=NET, horizon=20), limit)
-                          for _ in range(k)], autoreset_mode=AutoresetMode.SAME_STEP)
+    sync = SyncVectorEnv(
+        [lambda: TimeLimit(SchedulingEnv(network=NET, horizon=20), limit) for _ in range(k)],
+        autoreset_mode=AutoresetMode.SAME_STEP,
+    )
     _assert_same(vec.reset(seed=2), sync.reset(seed=2), "reset")
     rng = np.random.default_rng(1)
     for t in range(40):
@@ -311,8 +317,10 @@ def test_normalize_single_env_check_env_and_worst_policy():
 def test_normalize_vector_matches_normalized_single_envs():
     k, horizon = 3, 17
     vec = NormalizeSchedulingVector(SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon))
-    sync = SyncVectorEnv([lambda: NormalizeScheduling(SchedulingEnv(network=NET, horizon=horizon))
-                          for _ in range(k)], autoreset_mode=AutoresetMode.SAME_STEP)
+    sync = SyncVectorEnv(
+        [lambda: NormalizeScheduling(SchedulingEnv(network=NET, horizon=horizon)) for _ in range(k)],
+        autoreset_mode=AutoresetMode.SAME_STEP,
+    )
     assert vec.single_observation_space == sync.single_observation_space
     _assert_same(vec.reset(seed=1), sync.reset(seed=1), "reset")
     rng = np.random.default_rng(3)
@@ -413,16 +421,30 @@ def test_adapter_api_and_terminal_observation(sb3):
 def _ppo(venv, **kw):
     from stable_baselines3 import PPO
 
-    return PPO("MlpPolicy", venv, n_steps=64, batch_size=64, n_epochs=2, seed=0, device="cpu",
-               verbose=0, policy_kwargs={"net_arch": [32, 32]}, **kw)
+    return PPO(
+        "MlpPolicy",
+        venv,
+        n_steps=64,
+        batch_size=64,
+        n_epochs=2,
+        seed=0,
+        device="cpu",
+        verbose=0,
+        policy_kwargs={"net_arch": [32, 32]},
+        **kw,
+    )
 
 
 def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
     import torch
 
     from matbp_envs.evaluation.harness import evaluate_scheduling
-    from matbp_envs.integrations.artifacts import (make_env_from_artifact, network_from_dict,
-                                                   network_to_dict, write_artifact)
+    from matbp_envs.integrations.artifacts import (
+        make_env_from_artifact,
+        network_from_dict,
+        network_to_dict,
+        write_artifact,
+    )
     from matbp_envs.integrations.sb3 import make_scheduling_vec_env
     from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
 
@@ -434,8 +456,9 @@ def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
     assert model.num_timesteps == 256
     path = tmp_path / "policy.zip"
     model.save(path)
-    write_artifact(path, "scheduling", NET, {"horizon": 40, "max_age": venv.venv.unwrapped.max_age},
-                   norm, training={"steps": 256})
+    write_artifact(
+        path, "scheduling", NET, {"horizon": 40, "max_age": venv.venv.unwrapped.max_age}, norm, training={"steps": 256}
+    )
 
     sched = load_sb3_scheduler(path, NET)
     assert network_to_dict(network_from_dict(network_to_dict(NET))) == network_to_dict(NET)
@@ -466,8 +489,25 @@ def test_tiny_ppo_and_sb3_scheduler_round_trip(sb3, tmp_path):
 
     from matbp_envs import cli
 
-    assert cli.main(["evaluate", "--n-agents", "10", "--policies", f"sb3:{path},greedy-age",
-                     "--seeds", "2", "--horizon", "50", "--burn-in", "0", "--json"]) == 0
+    assert (
+        cli.main(
+            [
+                "evaluate",
+                "--n-agents",
+                "10",
+                "--policies",
+                f"sb3:{path},greedy-age",
+                "--seeds",
+                "2",
+                "--horizon",
+                "50",
+                "--burn-in",
+                "0",
+                "--json",
+            ]
+        )
+        == 0
+    )
 
 
 def test_make_scheduling_vec_env_takes_a_normalization_its_options_and_a_seed(sb3):
@@ -551,18 +591,53 @@ def test_sb3_names_in_the_harness_and_the_consensus_env(tiny_scheduler):
 
 def test_train_script_end_to_end(sb3, tmp_path, run_script):
     out = tmp_path / "run" / "model"
-    proc = run_script("train/scheduling_ppo.py", "--policy", "mlp", "--n-agents", "10", "--capacity-ratio", "0.25",
-                      "--total-timesteps", "256", "--num-envs", "2", "--n-steps", "128", "--batch-size", "64",
-                      "--n-epochs", "1", "--horizon", "64", "--net-arch", "16", "--eval-seeds", "2",
-                      "--eval-horizon", "50", "--eval-burn-in", "0", "--eval-policies", "greedy-age,whittle",
-                      "--no-progress", "--checkpoint-dir", str(tmp_path / "ckpt"), "--checkpoint-freq", "128",
-                      "--out", str(out))
+    proc = run_script(
+        "train/scheduling_ppo.py",
+        "--policy",
+        "mlp",
+        "--n-agents",
+        "10",
+        "--capacity-ratio",
+        "0.25",
+        "--total-timesteps",
+        "256",
+        "--num-envs",
+        "2",
+        "--n-steps",
+        "128",
+        "--batch-size",
+        "64",
+        "--n-epochs",
+        "1",
+        "--horizon",
+        "64",
+        "--net-arch",
+        "16",
+        "--eval-seeds",
+        "2",
+        "--eval-horizon",
+        "50",
+        "--eval-burn-in",
+        "0",
+        "--eval-policies",
+        "greedy-age,whittle",
+        "--no-progress",
+        "--checkpoint-dir",
+        str(tmp_path / "ckpt"),
+        "--checkpoint-freq",
+        "128",
+        "--out",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr
     text = proc.stdout
     assert (tmp_path / "run" / "model.zip").is_file() and (tmp_path / "run" / "model.json").is_file()
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == [
-        "ppo_scheduling_128_steps.json", "ppo_scheduling_128_steps.zip",
-        "ppo_scheduling_256_steps.json", "ppo_scheduling_256_steps.zip"]
+        "ppo_scheduling_128_steps.json",
+        "ppo_scheduling_128_steps.zip",
+        "ppo_scheduling_256_steps.json",
+        "ppo_scheduling_256_steps.zip",
+    ]
     from matbp_envs.integrations.artifacts import read_artifact
     from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
 
@@ -580,34 +655,47 @@ def test_train_script_end_to_end(sb3, tmp_path, run_script):
     assert [r[0] for r in rows] == ["ppo", "greedy-age", "whittle"]
     greedy = simulate_scheduling(NET, "greedy-age", [10_000, 10_001], 50, 0).mean_cost
     assert float(rows[1][1]) == pytest.approx(greedy.mean(), rel=5e-5)
-    assert float(rows[1][2]) == pytest.approx(scipy.stats.t.ppf(0.975, 1) * greedy.std(ddof=1) / np.sqrt(2),
-                                              rel=5e-4)
+    assert float(rows[1][2]) == pytest.approx(scipy.stats.t.ppf(0.975, 1) * greedy.std(ddof=1) / np.sqrt(2), rel=5e-4)
     assert evaluation["lower_bound"] == pytest.approx(lb, rel=5e-5)
     for (name, mean, ci, gap), r in zip(rows, evaluation["results"]):
         assert r["policy"] == name and float(mean) == pytest.approx(r["mean_cost"], rel=5e-5)
         expect = 100 * (r["mean_cost"] - evaluation["lower_bound"]) / evaluation["lower_bound"]
         # 2 decimals, or 3 significant digits for gaps beyond 1e6 % (an untrained policy starves)
-        assert float(gap) == (pytest.approx(expect, abs=5.1e-3) if abs(expect) < 1e6
-                              else pytest.approx(expect, rel=5e-3))
+        assert float(gap) == (
+            pytest.approx(expect, abs=5.1e-3) if abs(expect) < 1e6 else pytest.approx(expect, rel=5e-3)
+        )
     # the closing line: the policy's gap to LB with its half-width, the references' beside it
-    line = re.search(r"^gap to LB: ppo (\S+)% \+- (\S+)% \(greedy-age (\S+)%, whittle (\S+)% on the same seeds\)$",
-                     text, re.M)
+    line = re.search(
+        r"^gap to LB: ppo (\S+)% \+- (\S+)% \(greedy-age (\S+)%, whittle (\S+)% on the same seeds\)$", text, re.M
+    )
     assert line, text
     results = evaluation["results"]
-    for printed, value in zip(line.groups(), (results[0]["gap_to_bound"], results[0]["gap_ci95"],
-                                              results[1]["gap_to_bound"], results[2]["gap_to_bound"])):
-        assert float(printed) == (pytest.approx(value, abs=5.1e-3) if abs(value) < 1e6 else pytest.approx(value, rel=5e-3))
+    for printed, value in zip(
+        line.groups(),
+        (results[0]["gap_to_bound"], results[0]["gap_ci95"], results[1]["gap_to_bound"], results[2]["gap_to_bound"]),
+    ):
+        assert float(printed) == (
+            pytest.approx(value, abs=5.1e-3) if abs(value) < 1e6 else pytest.approx(value, rel=5e-3)
+        )
     assert not re.search(r"target|issue|\bmet\b|missed", text)
     load_sb3_scheduler(tmp_path / "ckpt" / "ppo_scheduling_128_steps.zip")
 
 
-@pytest.mark.parametrize("argv", [["--n-agents", "0"], ["--capacity", "3", "--capacity-ratio", "0.3"],
-                                  ["--erasure", "1"], ["--n-agents", "10", "--capacity", "10"],
-                                  ["--total-timesteps", "x"], ["--age-norm", "sqrt"],
-                                  ["--num-envs", "1", "--n-steps", "8", "--batch-size", "64"],
-                                  ["--eval-policies", "greedy-age,nope"],
-                                  ["--policy", "mlp", "--imitate", "whittle"],
-                                  ["--policy", "mlp", "--eval-n-agents", "20"]])
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["--n-agents", "0"],
+        ["--capacity", "3", "--capacity-ratio", "0.3"],
+        ["--erasure", "1"],
+        ["--n-agents", "10", "--capacity", "10"],
+        ["--total-timesteps", "x"],
+        ["--age-norm", "sqrt"],
+        ["--num-envs", "1", "--n-steps", "8", "--batch-size", "64"],
+        ["--eval-policies", "greedy-age,nope"],
+        ["--policy", "mlp", "--imitate", "whittle"],
+        ["--policy", "mlp", "--eval-n-agents", "20"],
+    ],
+)
 def test_train_script_rejects_bad_arguments(sb3, argv, run_script):
     proc = run_script("train/scheduling_ppo.py", *argv)
     assert proc.returncode == 2 and proc.stdout == ""
@@ -620,11 +708,38 @@ def test_agentwise_train_script_reports_its_prior_and_other_sizes(sb3, tmp_path,
     from matbp_envs.integrations.artifacts import read_artifact
 
     out = tmp_path / "aw"
-    proc = run_script("train/scheduling_ppo.py", "--n-agents", "10", "--total-timesteps", "512",
-                      "--num-envs", "2", "--n-steps", "128", "--batch-size", "128", "--n-epochs", "1",
-                      "--imitate-epochs", "50", "--critic-warmup", "256", "--eval-seeds", "2",
-                      "--eval-horizon", "40", "--eval-burn-in", "0", "--eval-policies", "whittle",
-                      "--eval-n-agents", "20", "--no-progress", "--out", str(out))
+    proc = run_script(
+        "train/scheduling_ppo.py",
+        "--n-agents",
+        "10",
+        "--total-timesteps",
+        "512",
+        "--num-envs",
+        "2",
+        "--n-steps",
+        "128",
+        "--batch-size",
+        "128",
+        "--n-epochs",
+        "1",
+        "--imitate-epochs",
+        "50",
+        "--critic-warmup",
+        "256",
+        "--eval-seeds",
+        "2",
+        "--eval-horizon",
+        "40",
+        "--eval-burn-in",
+        "0",
+        "--eval-policies",
+        "whittle",
+        "--eval-n-agents",
+        "20",
+        "--no-progress",
+        "--out",
+        str(out),
+    )
     assert proc.returncode == 0, proc.stderr
     text = proc.stdout
     assert (tmp_path / "aw-prior.zip").is_file() and (tmp_path / "aw-prior.json").is_file()
@@ -639,5 +754,22 @@ def test_agentwise_train_script_reports_its_prior_and_other_sizes(sb3, tmp_path,
     assert re.search(r"^gap to LB: ppo \S+% \+- \S+% \(prior \S+%, whittle \S+% on the same seeds\)$", text, re.M)
     assert not re.search(r"target|issue|\bmet\b|missed", text)
     # the same weights at another N through the CLI
-    assert cli.main(["evaluate", "--n-agents", "30", "--policies", f"sb3:{out}.zip,whittle", "--seeds", "2",
-                     "--horizon", "30", "--burn-in", "0", "--json"]) == 0
+    assert (
+        cli.main(
+            [
+                "evaluate",
+                "--n-agents",
+                "30",
+                "--policies",
+                f"sb3:{out}.zip,whittle",
+                "--seeds",
+                "2",
+                "--horizon",
+                "30",
+                "--burn-in",
+                "0",
+                "--json",
+            ]
+        )
+        == 0
+    )

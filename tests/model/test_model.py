@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from fractions import Fraction
 
 import numpy as np
 import pytest
-from hypothesis import assume, given, settings, strategies as st
+from hypothesis import assume, given, settings
+from hypothesis import strategies as st
 
 from matbp_envs import relaxed_solution
 from matbp_envs.model import AgentType, Network, make_network, paper_types
@@ -52,22 +54,25 @@ def test_arrays_are_frozen():
     t = AgentType(A=0.5)
     with pytest.raises(ValueError):
         t.A[0, 0] = 2.0
-    with pytest.raises(Exception):
+    with pytest.raises(dataclasses.FrozenInstanceError):
         t.share = 0.5  # frozen dataclass
 
 
-@pytest.mark.parametrize("kwargs, match", [
-    (dict(A=[[1.0, 2.0]]), "A must be square"),
-    (dict(A=np.zeros((2, 2, 2))), "A must be a scalar or a 2-D array"),
-    (dict(A=np.eye(2), B=np.ones((3, 1))), "B must have 2 rows"),
-    (dict(A=0.5, C_W=np.eye(2)), r"C_W must have shape \(1, 1\)"),
-    (dict(A=0.5, Q=np.eye(2)), r"Q must have shape \(1, 1\)"),
-    (dict(A=0.5, B=np.ones((1, 2)), R=1.0), r"R must have shape \(2, 2\)"),
-    (dict(A=0.5, x0_mean=[1.0, 2.0]), "x0_mean must be a finite vector of length 1"),
-    (dict(A=0.5, x0_cov=np.eye(3)), r"x0_cov must have shape \(1, 1\)"),
-    (dict(A=float("nan")), "A must be finite"),
-    (dict(A=0.5, C_W=float("inf")), "C_W must be finite"),
-])
+@pytest.mark.parametrize(
+    "kwargs, match",
+    [
+        (dict(A=[[1.0, 2.0]]), "A must be square"),
+        (dict(A=np.zeros((2, 2, 2))), "A must be a scalar or a 2-D array"),
+        (dict(A=np.eye(2), B=np.ones((3, 1))), "B must have 2 rows"),
+        (dict(A=0.5, C_W=np.eye(2)), r"C_W must have shape \(1, 1\)"),
+        (dict(A=0.5, Q=np.eye(2)), r"Q must have shape \(1, 1\)"),
+        (dict(A=0.5, B=np.ones((1, 2)), R=1.0), r"R must have shape \(2, 2\)"),
+        (dict(A=0.5, x0_mean=[1.0, 2.0]), "x0_mean must be a finite vector of length 1"),
+        (dict(A=0.5, x0_cov=np.eye(3)), r"x0_cov must have shape \(1, 1\)"),
+        (dict(A=float("nan")), "A must be finite"),
+        (dict(A=0.5, C_W=float("inf")), "C_W must be finite"),
+    ],
+)
 def test_agent_type_shape_errors(kwargs, match):
     with pytest.raises(ValueError, match=match):
         AgentType(**kwargs)
@@ -186,7 +191,7 @@ def test_paper_preset():
 
 def largest_remainder(n, shares):
     """Independent largest-remainder apportionment in exact rational arithmetic (ties: low index)."""
-    exact = [Fraction(s).limit_denominator(10 ** 9) * n for s in shares]
+    exact = [Fraction(s).limit_denominator(10**9) * n for s in shares]
     counts = [math.floor(e) for e in exact]
     rem = n - sum(counts)
     order = sorted(range(len(shares)), key=lambda i: (-(exact[i] - counts[i]), i))
@@ -199,15 +204,18 @@ def _types(shares):
     return [AgentType(A=0.5, share=s) for s in shares]
 
 
-@pytest.mark.parametrize("n, shares, expected", [
-    (100, (1 / 3, 1 / 3, 1 / 3), (34, 33, 33)),
-    (101, (1 / 3, 1 / 3, 1 / 3), (34, 34, 33)),
-    (7, (0.5, 0.3, 0.2), (4, 2, 1)),       # 3.5, 2.1, 1.4: the .5 remainder wins
-    (3, (0.5, 0.5), (2, 1)),               # exact tie goes to the lower type index
-    (10, (0.05, 0.95), (1, 9)),            # 0.5 vs 9.5: remainders tie, lower index
-    (9, (0.15, 0.45, 0.4), (1, 4, 4)),     # 1.35, 4.05, 3.6 -> 1, 4, 3 + 1 to the 0.6 remainder
-    (2, (0.25, 0.25, 0.5), (1, 0, 1)),     # 0.5, 0.5, 1.0: the spare agent to the lower index
-])
+@pytest.mark.parametrize(
+    "n, shares, expected",
+    [
+        (100, (1 / 3, 1 / 3, 1 / 3), (34, 33, 33)),
+        (101, (1 / 3, 1 / 3, 1 / 3), (34, 34, 33)),
+        (7, (0.5, 0.3, 0.2), (4, 2, 1)),  # 3.5, 2.1, 1.4: the .5 remainder wins
+        (3, (0.5, 0.5), (2, 1)),  # exact tie goes to the lower type index
+        (10, (0.05, 0.95), (1, 9)),  # 0.5 vs 9.5: remainders tie, lower index
+        (9, (0.15, 0.45, 0.4), (1, 4, 4)),  # 1.35, 4.05, 3.6 -> 1, 4, 3 + 1 to the 0.6 remainder
+        (2, (0.25, 0.25, 0.5), (1, 0, 1)),  # 0.5, 0.5, 1.0: the spare agent to the lower index
+    ],
+)
 def test_largest_remainder_examples(n, shares, expected):
     net = make_network(n_agents=n, capacity=1, agent_types=_types(shares))
     assert net.counts == expected
@@ -242,17 +250,20 @@ def test_largest_remainder_property(n, weights):
 # --------------------------------------------------------------------------- capacity ratio
 
 
-@pytest.mark.parametrize("n, alpha, expected", [
-    (10, 0.25, 3),     # 2.5 rounds half up (Python's round would give 2)
-    (2, 0.25, 1),      # 0.5 -> 1
-    (4, 0.375, 2),     # 1.5 -> 2
-    (6, 0.25, 2),      # 1.5 -> 2
-    (100, 0.25, 25),
-    (900, 0.45, 405),
-    (10, 0.33, 3),     # 3.3 -> 3
-    (10, 0.37, 4),     # 3.7 -> 4
-    (8, 0.6875, 6),    # 5.5 -> 6
-])
+@pytest.mark.parametrize(
+    "n, alpha, expected",
+    [
+        (10, 0.25, 3),  # 2.5 rounds half up (Python's round would give 2)
+        (2, 0.25, 1),  # 0.5 -> 1
+        (4, 0.375, 2),  # 1.5 -> 2
+        (6, 0.25, 2),  # 1.5 -> 2
+        (100, 0.25, 25),
+        (900, 0.45, 405),
+        (10, 0.33, 3),  # 3.3 -> 3
+        (10, 0.37, 4),  # 3.7 -> 4
+        (8, 0.6875, 6),  # 5.5 -> 6
+    ],
+)
 def test_capacity_ratio_rounding(n, alpha, expected):
     assert make_network(n_agents=n, capacity_ratio=alpha).capacity == expected
 
@@ -276,8 +287,7 @@ def test_relaxed_infinite_names_the_type():
         msg = str(err.value)
         assert "type 2" in msg and "A=1.15" in msg and "infinite" in msg
     # The other two types are fine at this p: 0.8 * 1 < 1.
-    ok = make_network(n_agents=20, capacity=5, agent_types=paper_types()[:2], counts=(10, 10),
-                      erasure_prob=0.8)
+    ok = make_network(n_agents=20, capacity=5, agent_types=paper_types()[:2], counts=(10, 10), erasure_prob=0.8)
     ok.check_relaxed_finite()
     assert np.isfinite(relaxed_solution(ok).lower_bound)
 
@@ -320,9 +330,6 @@ def test_absent_type_does_not_block_relaxed_solution():
     """
     present = AgentType(A=0.5, share=0.5)
     absent = AgentType(A=3.0, share=0.5, name="absent")  # 0.5 * 9 >= 1: infinite if it had agents
-    net = make_network(n_agents=10, capacity=2, agent_types=(present, absent), counts=(10, 0),
-                       erasure_prob=0.5)
-    alone = make_network(n_agents=10, capacity=2, agent_types=(present.replace(share=1.0),),
-                         erasure_prob=0.5)
-    assert relaxed_solution(net).lower_bound == pytest.approx(relaxed_solution(alone).lower_bound,
-                                                              rel=1e-12)
+    net = make_network(n_agents=10, capacity=2, agent_types=(present, absent), counts=(10, 0), erasure_prob=0.5)
+    alone = make_network(n_agents=10, capacity=2, agent_types=(present.replace(share=1.0),), erasure_prob=0.5)
+    assert relaxed_solution(net).lower_bound == pytest.approx(relaxed_solution(alone).lower_bound, rel=1e-12)

@@ -28,8 +28,9 @@ def test_check_choice_returns_the_plain_choice_for_a_numpy_string():
     assert out == "log" and type(out) is str
 
 
-@pytest.mark.parametrize("value", [None, True, 0, 1.5, np.array(["log"]), np.array(["log", "none"]),
-                                   ["log"], ("log",), b"log"])
+@pytest.mark.parametrize(
+    "value", [None, True, 0, 1.5, np.array(["log"]), np.array(["log", "none"]), ["log"], ("log",), b"log"]
+)
 def test_check_choice_never_matches_a_value_of_another_type(value):
     # an array compared with == would give an array (ambiguous truth value): no comparison happens
     with pytest.raises(ValueError, match=r"^mode must be one of \['log', 'linear', 'none'\], got "):

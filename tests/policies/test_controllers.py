@@ -2,14 +2,12 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 import pytest
 
 from matbp_envs.model import AgentType, Network, make_network, paper_types
 from matbp_envs.policies.controllers import MFEController, ZeroController, make_controller
 from matbp_envs.theory.mfe import mean_field_equilibrium
-
 
 pytestmark = pytest.mark.usefixtures("quiet_assumption")
 
@@ -18,10 +16,10 @@ def planar_network(N=12):
     A1 = np.array([[1.05, 0.2], [0.0, 0.9]])
     A2 = np.array([[0.6, -0.3], [0.4, 0.8]])
     B = np.array([[0.2, 0.0], [0.5, 1.0]])
-    types = (AgentType(A=A1, B=B, C_W=np.eye(2), Q=np.eye(2), R=np.eye(2), x0_mean=[3.0, -1.0],
-                       x0_cov=np.eye(2), share=0.5),
-             AgentType(A=A2, B=B, C_W=np.eye(2), Q=np.eye(2), R=np.eye(2), x0_mean=[-2.0, 2.0],
-                       x0_cov=np.eye(2), share=0.5))
+    types = (
+        AgentType(A=A1, B=B, C_W=np.eye(2), Q=np.eye(2), R=np.eye(2), x0_mean=[3.0, -1.0], x0_cov=np.eye(2), share=0.5),
+        AgentType(A=A2, B=B, C_W=np.eye(2), Q=np.eye(2), R=np.eye(2), x0_mean=[-2.0, 2.0], x0_cov=np.eye(2), share=0.5),
+    )
     return make_network(N, capacity=3, agent_types=types, counts=(5, N - 5))
 
 
@@ -77,11 +75,10 @@ def mfe_by_picard(net, horizon, extra=200):
             break
     else:
         raise AssertionError("the MF iteration did not settle")
-    return K1, K2, g[:horizon + 2], xbar[:horizon + 1]
+    return K1, K2, g[: horizon + 2], xbar[: horizon + 1]
 
 
-@pytest.mark.parametrize("net", [make_network(30, capacity=9), planar_network()],
-                         ids=["paper", "planar"])
+@pytest.mark.parametrize("net", [make_network(30, capacity=9), planar_network()], ids=["paper", "planar"])
 def test_batched_equals_per_agent_and_formula(net):
     T = 20
     ctrl = make_controller("mfe", net, T)
@@ -109,7 +106,7 @@ def test_decentralised():
     age = np.zeros((2, 30), dtype=int)
     U = ctrl.control(z, age, 4)
     z2 = z.copy()
-    z2[:, 1:] = rng.normal(size=(2, 29, 1)) * 100      # everyone else changes
+    z2[:, 1:] = rng.normal(size=(2, 29, 1)) * 100  # everyone else changes
     age2 = rng.integers(0, 9, size=(2, 30))
     U2 = ctrl.control(z2, age2, 4)
     np.testing.assert_array_equal(U[:, 0], U2[:, 0])
@@ -154,8 +151,9 @@ def test_bad_inputs_raise():
 
 def test_mixed_dimensions_raise_naming_types():
     a = AgentType(A=0.5, share=0.5, name="scalar")
-    b = AgentType(A=np.eye(2) * 0.5, B=np.ones((2, 1)), C_W=np.eye(2), Q=np.eye(2),
-                  x0_cov=np.eye(2), share=0.5, name="planar")
+    b = AgentType(
+        A=np.eye(2) * 0.5, B=np.ones((2, 1)), C_W=np.eye(2), Q=np.eye(2), x0_cov=np.eye(2), share=0.5, name="planar"
+    )
     net = Network(types=(a, b), counts=(3, 3), capacity=2, erasure_prob=0.1)
     with pytest.raises(ValueError, match="scalar.*planar"):
         ZeroController(net)
@@ -190,5 +188,5 @@ def test_mfe_means_follow_xbar_under_any_schedule():
         Zprev, Uprev = Z, U
     expect = mfe_by_picard(net, T)[3][:, ti, 0]
     z = np.abs(means - expect) / se
-    assert z.max() < 5.0            # 156 correlated comparisons
-    assert se.max() < 0.15          # resolves the means (which start at +-5) to ~3 %
+    assert z.max() < 5.0  # 156 correlated comparisons
+    assert se.max() < 0.15  # resolves the means (which start at +-5) to ~3 %

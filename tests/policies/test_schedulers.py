@@ -7,7 +7,8 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy import stats
 
 from matbp_envs import SCHEDULERS, make_network, make_scheduler, relaxed_solution
@@ -121,11 +122,11 @@ def test_matbp_sending(net, name):
         n_req, n_sent = req.sum(1), sent.sum(1)
         regimes |= set(np.sign(n_req - net.capacity))
         if name == "matbp":
-            assert not np.any(sent & ~req)                        # never a non-requester
+            assert not np.any(sent & ~req)  # never a non-requester
             assert np.array_equal(n_sent, np.minimum(n_req, net.capacity))
             check_selection_order(sent, req, np.zeros_like(sc), age)  # largest AoI first
         else:
-            assert np.all(n_sent == net.capacity)                 # fills C (always possible: N > C)
+            assert np.all(n_sent == net.capacity)  # fills C (always possible: N > C)
             # requesters first: if fewer than C request, all of them are sent ...
             few = n_req <= net.capacity
             assert np.all((sent | ~req)[few])
@@ -161,9 +162,7 @@ def test_matbp_plain_threshold_on_an_exact_fit(exact_fit, name):
     sol = relaxed_solution(exact_fit)
     assert sol.thresholds.tolist() == [1] and sol.boundary_prob.tolist() == [1.0]
     sched = make_scheduler(name, exact_fit)
-    age = np.array([[0, 1, 0, 2, 0, 0, 1, 0, 0, 7],
-                    [1, 1, 1, 1, 1, 1, 1, 1, 1, 1],
-                    [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]])
+    age = np.array([[0, 1, 0, 2, 0, 0, 1, 0, 0, 7], [1, 1, 1, 1, 1, 1, 1, 1, 1, 1], [0, 0, 0, 0, 0, 0, 0, 0, 0, 0]])
     # 1{tau >= 1}: the agents with age 1 request as well as the older ones
     expected = age >= 1
     sc = sched.scores(age, rngs(0, 3))
@@ -186,7 +185,7 @@ def test_matbp_exact_fit_schedule_alternates(exact_fit):
     for _ in range(12):
         age, out = model.step(age, sched.scores(age, rngs(4, 2)), chan)
         history.append(out.sent.copy())
-    sent = np.stack(history)                            # (slot, run, agent)
+    sent = np.stack(history)  # (slot, run, agent)
     per_slot = sent.sum(axis=2).tolist()
     assert per_slot == [[0, 0]] + [[5, 5]] * 11, f"attempts per slot (2 runs): {per_slot}"
     assert np.array_equal(sent[1:-1] ^ sent[2:], np.ones_like(sent[2:]))  # alternation
@@ -205,7 +204,7 @@ def test_greedy_age_picks_largest_ages(net):
     for r in range(R):
         assert age[r, sent[r]].min() >= age[r, ~sent[r]].max()
         # the multiset of sent ages is the C largest ages
-        assert sorted(age[r, sent[r]]) == sorted(age[r])[-net.capacity:]
+        assert sorted(age[r, sent[r]]) == sorted(age[r])[-net.capacity :]
 
 
 def direct_c(t, n):
@@ -229,7 +228,7 @@ def whittle_by_definition(c, p, n_index):
     """
     M = c.size - 1
     nxt = np.minimum(np.arange(M + 1) + 1, M)
-    attempt = np.ones(M + 1, bool)   # optimal at lam = 0: h increases with the age
+    attempt = np.ones(M + 1, bool)  # optimal at lam = 0: h increases with the age
     W = np.full(n_index, np.nan)
     lam = 0.0
     while np.isnan(W).any():
@@ -237,7 +236,7 @@ def whittle_by_definition(c, p, n_index):
         P[np.arange(M + 1), nxt] = np.where(attempt, p, 1.0)
         P[attempt, 0] += 1.0 - p
         L = np.eye(M + 1) - P
-        L[:, 0] = 1.0                # unknowns (g, h(1), ..., h(M))
+        L[:, 0] = 1.0  # unknowns (g, h(1), ..., h(M))
         h0, h1 = np.linalg.solve(L, np.stack([c, attempt.astype(float)], axis=1)).T
         slope, off = 1.0 - (1.0 - p) * h1[nxt], (1.0 - p) * h0[nxt]
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -246,7 +245,7 @@ def whittle_by_definition(c, p, n_index):
         turn_off = attempt & (slope > 0) & ahead
         turn_on = ~attempt & (slope < 0) & ahead
         cand = np.where(turn_off | turn_on, root, np.inf)
-        cand[M] = np.inf             # the last age keeps attempting (the chain stays unichain)
+        cand[M] = np.inf  # the last age keeps attempting (the chain stays unichain)
         lam = cand.min()
         flip = cand <= lam * (1 + 1e-12)
         assert np.isfinite(lam) and not np.any(flip & turn_on), "not indexable"
@@ -295,7 +294,7 @@ def test_whittle_scores_order_across_types_at_large_ages():
         c = direct_c(t, cap + 2 + terms)
         prefix = np.concatenate(([0.0], np.cumsum(c)))
         pw = p ** np.arange(terms)
-        S = np.array([prefix[k] + pw @ c[k:k + terms] for k in range(cap + 2)])
+        S = np.array([prefix[k] + pw @ c[k : k + terms] for k in range(cap + 2)])
         tau = np.arange(cap + 1)
         W.append((S[1:] * (tau + a) - S[:-1] * (tau + 1 + a)) / a)
     rng = np.random.default_rng(0)
@@ -359,14 +358,12 @@ def selection_case(draw):
     tie_heavy = draw(st.booleans())
     if tie_heavy:
         sc = draw(st.lists(st.sampled_from(list(SCORE_VALUES)), min_size=R * N, max_size=R * N))
-        ages = draw(st.lists(st.integers(0, min(3, (1 << age_bits) - 1)),
-                             min_size=R * N, max_size=R * N))
+        ages = draw(st.lists(st.integers(0, min(3, (1 << age_bits) - 1)), min_size=R * N, max_size=R * N))
     else:
         sc = draw(st.lists(st.floats(-1, 1, width=32), min_size=R * N, max_size=R * N))
         ages = draw(st.lists(st.integers(0, (1 << age_bits) - 1), min_size=R * N, max_size=R * N))
-    seed = draw(st.integers(0, 2 ** 32 - 1))
-    return (np.array(sc, np.float32).reshape(R, N), np.array(ages, np.int64).reshape(R, N), C,
-            age_bits, seed)
+    seed = draw(st.integers(0, 2**32 - 1))
+    return (np.array(sc, np.float32).reshape(R, N), np.array(ages, np.int64).reshape(R, N), C, age_bits, seed)
 
 
 @settings(max_examples=150, deadline=None)
@@ -402,7 +399,7 @@ def test_select_attempts_run_independent_of_batch():
     batched = select_attempts(scores, age, 5, rngs(9, 4))
     gens = rngs(9, 4)
     for r in range(4):
-        alone = select_attempts(scores[r:r + 1], age[r:r + 1], 5, [gens[r]])
+        alone = select_attempts(scores[r : r + 1], age[r : r + 1], 5, [gens[r]])
         assert np.array_equal(alone[0], batched[r])
 
 

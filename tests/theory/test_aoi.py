@@ -7,7 +7,15 @@ import pytest
 
 from matbp_envs.model import AgentType, paper_types
 from matbp_envs.theory.aoi import (
-    CostTable, attempt_rate, cost, cycle_cost, default_max_age, lagrangian_cost, tail_cost, weight)
+    CostTable,
+    attempt_rate,
+    cost,
+    cycle_cost,
+    default_max_age,
+    lagrangian_cost,
+    tail_cost,
+    weight,
+)
 
 
 def mtype(A, C_W):
@@ -16,12 +24,11 @@ def mtype(A, C_W):
 
 
 CW2 = np.array([[2.0, 0.5], [0.5, 1.0]])
-NON_NORMAL = mtype([[0.9, 2.0], [0.0, 0.7]], CW2)          # A A^T != A^T A
-EIG_ONE = mtype([[1.0, 1.0], [0.0, 0.5]], CW2)             # eigenvalues 1 and 0.5
-JORDAN_ONE = mtype([[1.0, 1.0], [0.0, 1.0]], np.eye(2))    # defective, double eigenvalue 1
-ROTATION = mtype([[0.0, -1.1], [1.1, 0.0]], CW2)            # complex eigenvalues, |lambda| = 1.1
-MATRIX_TYPES = {"non-normal": NON_NORMAL, "eig-one": EIG_ONE, "jordan": JORDAN_ONE,
-                "rotation": ROTATION}
+NON_NORMAL = mtype([[0.9, 2.0], [0.0, 0.7]], CW2)  # A A^T != A^T A
+EIG_ONE = mtype([[1.0, 1.0], [0.0, 0.5]], CW2)  # eigenvalues 1 and 0.5
+JORDAN_ONE = mtype([[1.0, 1.0], [0.0, 1.0]], np.eye(2))  # defective, double eigenvalue 1
+ROTATION = mtype([[0.0, -1.1], [1.1, 0.0]], CW2)  # complex eigenvalues, |lambda| = 1.1
+MATRIX_TYPES = {"non-normal": NON_NORMAL, "eig-one": EIG_ONE, "jordan": JORDAN_ONE, "rotation": ROTATION}
 SCALARS = [0.5, 1.15, -0.8, 0.0, 1.0, -1.0]
 
 
@@ -52,7 +59,7 @@ def direct_c_table(A, C_W, n):
 def direct_tail(A, C_W, p, k, terms):
     c = direct_c_table(A, C_W, k + terms)
     j = np.arange(terms)
-    return float(np.sum(p ** j * c[k + j]))
+    return float(np.sum(p**j * c[k + j]))
 
 
 def terms_for(p, rho):
@@ -78,8 +85,7 @@ def test_scalar_weight_and_cost_against_direct_sum(A):
 def test_scalar_weight_closed_form():
     # w = C_W (1 - A^{2 tau}) / (1 - A^2), and C_W tau at A^2 = 1 (docs/theory.md §1.4).
     taus = np.arange(30)
-    np.testing.assert_allclose(weight(AgentType(A=0.5, C_W=5.0), taus),
-                               5 * (1 - 0.25 ** taus) / 0.75, rtol=1e-13)
+    np.testing.assert_allclose(weight(AgentType(A=0.5, C_W=5.0), taus), 5 * (1 - 0.25**taus) / 0.75, rtol=1e-13)
     np.testing.assert_allclose(weight(AgentType(A=1.0, C_W=5.0), taus), 5.0 * taus, rtol=0)
 
 
@@ -132,13 +138,13 @@ def test_scalar_tail_closed_forms_written_out():
     p, cw = 0.2, 5.0
     for k in (0, 3, 9):
         # A^2 = 1: sum_j p^j (k+j)^2 cw
-        expected = cw * sum(p ** j * (k + j) ** 2 for j in range(400))
+        expected = cw * sum(p**j * (k + j) ** 2 for j in range(400))
         assert tail_cost(AgentType(A=1.0, C_W=cw), p, k) == pytest.approx(expected, rel=1e-12)
         # A^2 = a != 1: cw/(1-a) [sum p^j (k+j) - a^k sum (pa)^j (k+j)]
-        a = 1.15 ** 2
+        a = 1.15**2
         s1 = k / (1 - p) + p / (1 - p) ** 2
         s2 = k / (1 - p * a) + p * a / (1 - p * a) ** 2
-        expected = cw / (1 - a) * (s1 - a ** k * s2)
+        expected = cw / (1 - a) * (s1 - a**k * s2)
         assert tail_cost(AgentType(A=1.15, C_W=cw), p, k) == pytest.approx(expected, rel=1e-12)
 
 
@@ -148,7 +154,7 @@ def test_scalar_tail_closed_forms_written_out():
 def test_matrix_tail_against_series(name, p, k):
     t = MATRIX_TYPES[name]
     rho = max(abs(np.linalg.eigvals(t.A)))
-    if p * rho ** 2 >= 1:
+    if p * rho**2 >= 1:
         pytest.skip("infinite")
     expected = direct_tail(t.A, t.C_W, p, k, terms_for(p, rho) + 60)
     assert tail_cost(t, p, k) == pytest.approx(expected, rel=1e-10, abs=1e-12)
@@ -170,12 +176,11 @@ def test_cycle_cost_and_lagrangian_against_direct():
     for t, p in ((AgentType(A=1.15, C_W=5.0), 0.2), (NON_NORMAL, 0.3), (EIG_ONE, 0.4)):
         c = direct_c_table(t.A, t.C_W, 400)
         for kappa in (0, 1, 3, 8):
-            S = c[:kappa].sum() + sum(p ** j * c[kappa + j] for j in range(300))
+            S = c[:kappa].sum() + sum(p**j * c[kappa + j] for j in range(300))
             assert cycle_cost(t, p, kappa) == pytest.approx(S, rel=1e-10)
             a = 1 / (1 - p)
             for lam in (0.0, 7.5, 300.0):
-                assert lagrangian_cost(t, p, kappa, lam) == pytest.approx(
-                    (S + lam * a) / (kappa + a), rel=1e-10)
+                assert lagrangian_cost(t, p, kappa, lam) == pytest.approx((S + lam * a) / (kappa + a), rel=1e-10)
 
 
 def test_attempt_rate_formula():
@@ -230,8 +235,7 @@ CHAIN_CASES = [
 @pytest.mark.parametrize("label, t, p, kappa", CHAIN_CASES, ids=[c[0] for c in CHAIN_CASES])
 def test_threshold_policy_monte_carlo(label, t, p, kappa):
     seed = 1000 + CHAIN_CASES.index((label, t, p, kappa))
-    avg_cost, rate = simulate_threshold_chain(t.A, t.C_W, p, kappa, n_agents=2000, burn_in=100,
-                                              slots=1500, seed=seed)
+    avg_cost, rate = simulate_threshold_chain(t.A, t.C_W, p, kappa, n_agents=2000, burn_in=100, slots=1500, seed=seed)
     m, se = mean_se(rate)
     assert abs(m - float(attempt_rate(kappa, p))) <= 4 * se + 1e-12, (m, se)
     length = kappa + 1 / (1 - p)
@@ -267,16 +271,16 @@ def test_no_erasure_is_deterministic():
 # --------------------------------------------------------------------------- CostTable
 
 
-@pytest.mark.parametrize("t, p", [(AgentType(A=1.15, C_W=5.0), 0.2), (AgentType(A=1.0), 0.6),
-                                  (NON_NORMAL, 0.3), (JORDAN_ONE, 0.5)])
+@pytest.mark.parametrize(
+    "t, p", [(AgentType(A=1.15, C_W=5.0), 0.2), (AgentType(A=1.0), 0.6), (NON_NORMAL, 0.3), (JORDAN_ONE, 0.5)]
+)
 def test_cost_table_consistency(t, p):
     size = 40
     table = CostTable.build(t, p, size)
     assert table.size == size
     direct_c = direct_c_table(t.A, t.C_W, size + 1)
     np.testing.assert_allclose(table.c, direct_c, rtol=1e-12)
-    np.testing.assert_allclose(table.prefix, np.concatenate(([0.0], np.cumsum(direct_c[:-1]))),
-                               rtol=1e-12)
+    np.testing.assert_allclose(table.prefix, np.concatenate(([0.0], np.cumsum(direct_c[:-1]))), rtol=1e-12)
     rho = max(abs(np.linalg.eigvals(t.A)))
     terms = terms_for(p, rho) + 60
     S = np.array([direct_c[:k].sum() + direct_tail(t.A, t.C_W, p, k, terms) for k in range(size + 1)])
@@ -327,7 +331,7 @@ def test_default_max_age_keeps_a_cost_equal_to_the_ceiling():
 def test_default_max_age_at_the_limit():
     t = paper_types()[2]
     c, tau = 0.0, 0
-    while c <= 1e100:          # the first tau whose cost passes the ceiling, by the direct sum
+    while c <= 1e100:  # the first tau whose cost passes the ceiling, by the direct sum
         tau += 1
         c = float(direct_c_table(t.A, t.C_W, tau + 1)[tau])
     assert default_max_age([t], limit=tau) == tau - 1

@@ -10,9 +10,16 @@ import pytest
 import scipy.optimize
 
 from matbp_envs.model import AgentType, make_network, paper_types
-from matbp_envs.theory.mfe import (AssumptionWarning, contraction_condition, check_game_dims, dare_gains,
-                                 lq_gains, mean_field_equilibrium, mf_operator_norm, stacked_form)
-
+from matbp_envs.theory.mfe import (
+    AssumptionWarning,
+    check_game_dims,
+    contraction_condition,
+    dare_gains,
+    lq_gains,
+    mean_field_equilibrium,
+    mf_operator_norm,
+    stacked_form,
+)
 
 pytestmark = pytest.mark.usefixtures("quiet_assumption")
 
@@ -24,10 +31,12 @@ def vector_types():
     B1 = np.array([[0.0], [0.5]])
     B2 = np.array([[0.3], [0.1]])
     Q = np.array([[2.0, 0.3], [0.3, 1.0]])
-    return (AgentType(A=A1, B=B1, C_W=np.eye(2), Q=Q, R=1.0, x0_mean=[3.0, -1.0], x0_cov=np.eye(2),
-                      share=0.5, name="v1"),
-            AgentType(A=A2, B=B2, C_W=0.5 * np.eye(2), Q=Q, R=2.0, x0_mean=[-2.0, 2.0],
-                      x0_cov=np.eye(2), share=0.5, name="v2"))
+    return (
+        AgentType(A=A1, B=B1, C_W=np.eye(2), Q=Q, R=1.0, x0_mean=[3.0, -1.0], x0_cov=np.eye(2), share=0.5, name="v1"),
+        AgentType(
+            A=A2, B=B2, C_W=0.5 * np.eye(2), Q=Q, R=2.0, x0_mean=[-2.0, 2.0], x0_cov=np.eye(2), share=0.5, name="v2"
+        ),
+    )
 
 
 # ------------------------------------------------------------------------------ DARE gains
@@ -66,8 +75,9 @@ def test_not_stabilisable_raises():
     g = dare_gains(np.diag([0.8, 1.5]), np.array([[0.0], [1.0]]), np.eye(2), np.eye(1))
     assert g.spectral_radius < 1
     # marginal uncontrollable mode (|lambda| = 1) is not stabilisable either
-    t = AgentType(A=np.diag([1.0, 0.5]), B=np.array([[0.0], [1.0]]), C_W=np.eye(2), Q=np.eye(2),
-                  x0_mean=0.0, x0_cov=np.eye(2))
+    t = AgentType(
+        A=np.diag([1.0, 0.5]), B=np.array([[0.0], [1.0]]), C_W=np.eye(2), Q=np.eye(2), x0_mean=0.0, x0_cov=np.eye(2)
+    )
     with pytest.raises(ValueError, match="not stabilisable"):
         lq_gains(t)
 
@@ -180,7 +190,7 @@ def test_finite_horizon_agrees_with_stacked_form_away_from_the_end():
     diff = np.abs(trunc.xbar - stat.xbar).max(axis=(1, 2))
     scale = np.abs(stat.xbar).max(axis=(1, 2))
     rel = diff / scale
-    assert rel[: T // 3].max() < 1e-3             # far from the end: the stacked form
+    assert rel[: T // 3].max() < 1e-3  # far from the end: the stacked form
     assert rel[-5:].max() > 10 * rel[: T // 3].max()  # the truncation shows near the end
     # and the gap closes geometrically as the horizon moves away
     long = mean_field_equilibrium(types, 4 * T, tail="truncate")
@@ -209,15 +219,21 @@ def test_single_scalar_type_closed_form():
         np.testing.assert_allclose(eq.F, [[r]], rtol=1e-9)
         np.testing.assert_allclose(eq.mu[:, 0], 4.0 * r ** np.arange(41), rtol=1e-9, atol=1e-12)
         # g_k = -q mu_k / (1 - a r)
-        np.testing.assert_allclose(eq.g[:41, 0, 0], -q * eq.mu[:, 0] / (1 - a * r), rtol=1e-9,
-                                   atol=1e-12)
+        np.testing.assert_allclose(eq.g[:41, 0, 0], -q * eq.mu[:, 0] / (1 - a * r), rtol=1e-9, atol=1e-12)
 
 
 def test_single_vector_type_stable_a_gives_f_equal_a():
     """A single type with stable A: mu_k = A^k x0 (zero mean control) is the bounded fixed point."""
     A = np.array([[0.9, 0.3], [-0.2, 0.7]])
-    t = AgentType(A=A, B=np.array([[0.0], [1.0]]), C_W=np.eye(2), Q=np.diag([1.0, 2.0]), R=1.0,
-                  x0_mean=[1.0, -2.0], x0_cov=np.eye(2))
+    t = AgentType(
+        A=A,
+        B=np.array([[0.0], [1.0]]),
+        C_W=np.eye(2),
+        Q=np.diag([1.0, 2.0]),
+        R=1.0,
+        x0_mean=[1.0, -2.0],
+        x0_cov=np.eye(2),
+    )
     eq = mean_field_equilibrium(t, 30)
     np.testing.assert_allclose(eq.F, A, atol=1e-10)
     x = np.array([1.0, -2.0])
@@ -245,7 +261,7 @@ def test_vector_types_work():
 
 
 def test_weights_and_network_input():
-    net = make_network(10, capacity=3, agent_types=paper_types())   # counts 4, 3, 3
+    net = make_network(10, capacity=3, agent_types=paper_types())  # counts 4, 3, 3
     eq = mean_field_equilibrium(net, 30)
     np.testing.assert_allclose(eq.weights, [0.4, 0.3, 0.3])
     eq2 = mean_field_equilibrium(paper_types(), 30, weights=[0.4, 0.3, 0.3])
@@ -258,14 +274,17 @@ def test_weights_and_network_input():
         mean_field_equilibrium(paper_types(), 0)
 
 
-@pytest.mark.parametrize("kwargs, error, message", [
-    (dict(max_iter=True), TypeError, "max_iter must be an integer, got True"),
-    (dict(max_iter=2.5), TypeError, "max_iter must be an integer, got 2.5"),
-    (dict(max_iter="10"), TypeError, "max_iter must be an integer, got '10'"),
-    (dict(max_iter=0), ValueError, "max_iter must be >= 1, got 0"),
-    (dict(method="newton"), ValueError, "method must be one of ['direct', 'picard'], got 'newton'"),
-    (dict(tail=None), ValueError, "tail must be one of ['stationary', 'truncate'], got None"),
-])
+@pytest.mark.parametrize(
+    "kwargs, error, message",
+    [
+        (dict(max_iter=True), TypeError, "max_iter must be an integer, got True"),
+        (dict(max_iter=2.5), TypeError, "max_iter must be an integer, got 2.5"),
+        (dict(max_iter="10"), TypeError, "max_iter must be an integer, got '10'"),
+        (dict(max_iter=0), ValueError, "max_iter must be >= 1, got 0"),
+        (dict(method="newton"), ValueError, "method must be one of ['direct', 'picard'], got 'newton'"),
+        (dict(tail=None), ValueError, "tail must be one of ['stationary', 'truncate'], got None"),
+    ],
+)
 def test_solver_options_are_checked(kwargs, error, message):
     with pytest.raises(error) as info:
         mean_field_equilibrium(paper_types(), 30, **kwargs)
@@ -288,8 +307,7 @@ def test_no_stationary_form_for_a_single_integrator_type():
 
 def test_check_game_dims_names_the_types():
     a = AgentType(A=0.5, name="scalar")
-    b = AgentType(A=np.eye(2) * 0.5, B=np.ones((2, 1)), C_W=np.eye(2), Q=np.eye(2),
-                  x0_cov=np.eye(2), name="planar")
+    b = AgentType(A=np.eye(2) * 0.5, B=np.ones((2, 1)), C_W=np.eye(2), Q=np.eye(2), x0_cov=np.eye(2), name="planar")
     assert check_game_dims([a, a]) == (1, 1)
     with pytest.raises(ValueError, match="scalar.*n=1.*planar.*n=2"):
         check_game_dims([a, b])

@@ -11,12 +11,17 @@ import scipy.optimize
 
 from matbp_envs.model import AgentType, Network, make_network, paper_types
 from matbp_envs.theory.mfe import AssumptionWarning, dare_gains, mean_field_equilibrium
-from matbp_envs.theory.nash import (best_response, centralised_exploitability, delivery_moments_from_ages,
-                                  exploitability,
-                                  full_information_moments, relaxed_delivery_moments)
-from matbp_envs.theory.nash import DeliveryMoments, policy_cost
+from matbp_envs.theory.nash import (
+    DeliveryMoments,
+    best_response,
+    centralised_exploitability,
+    delivery_moments_from_ages,
+    exploitability,
+    full_information_moments,
+    policy_cost,
+    relaxed_delivery_moments,
+)
 from matbp_envs.theory.relaxed import relaxed_solution
-
 
 pytestmark = pytest.mark.usefixtures("quiet_assumption")
 
@@ -27,9 +32,10 @@ def paper_tables():
         warnings.simplefilter("ignore", AssumptionWarning)
         net = make_network(900, capacity_ratio=0.45, erasure_prob=0.2)
         eq = mean_field_equilibrium(paper_types(), 500)
-        return {info: exploitability(net, (9, 30, 90, 300, 900), 500, information=info,
-                                     equilibrium=eq)
-                for info in ("full", "decoder")}
+        return {
+            info: exploitability(net, (9, 30, 90, 300, 900), 500, information=info, equilibrium=eq)
+            for info in ("full", "decoder")
+        }
 
 
 @pytest.mark.parametrize("info", ["full", "decoder"])
@@ -94,13 +100,13 @@ def test_brute_force_two_agents_one_scalar_type(terminal):
             J += Kp * (s + m * m) + 2 * gpT * m
         return J
 
-    mfe = np.concatenate([np.full(T, K1), K2 * g[1:T + 1]])
+    mfe = np.concatenate([np.full(T, K1), K2 * g[1 : T + 1]])
     res = scipy.optimize.minimize(cost, mfe, method="BFGS", options={"gtol": 1e-10, "maxiter": 5000})
     eps_bf = (cost(mfe) - res.fun) / T
-    assert eps_bf > 1e-4                                  # a real gain to find
+    assert eps_bf > 1e-4  # a real gain to find
     ex = exploitability([t], (2,), T, terminal=terminal)
     assert ex.epsilon[0, 0] == pytest.approx(eps_bf, rel=1e-6)
-    if terminal == "value":                               # the BR is stationary: K'_1
+    if terminal == "value":  # the BR is stationary: K'_1
         Kp1 = B * Kp * A / (R + B * B * Kp)
         np.testing.assert_allclose(res.x[:T], Kp1, rtol=1e-5)
 
@@ -198,8 +204,7 @@ def test_relaxed_chain_matches_simulated_ages():
     sol = relaxed_solution(net)
     groups = []
     for j, t in enumerate(net.types):
-        exact = relaxed_delivery_moments(t, 0.2, int(sol.thresholds[j]),
-                                         float(sol.boundary_prob[j]), T)
+        exact = relaxed_delivery_moments(t, 0.2, int(sol.thresholds[j]), float(sol.boundary_prob[j]), T)
         own = ages[:, net.type_index == j]
         # batch means over 30 independent groups of 100 replications: tolerance 4 standard errors
         batches = [delivery_moments_from_ages(t, b) for b in np.array_split(own, 30)]
@@ -212,17 +217,26 @@ def test_relaxed_chain_matches_simulated_ages():
             se_head = head.std(axis=0, ddof=1) / np.sqrt(head.shape[0])
             assert np.all(np.abs(head.mean(axis=0) - getattr(exact, name)[:3]) <= 4 * se_head + 1e-12), name
     # moments= plugs simulated ages into the measurement
-    moms = lambda n: [delivery_moments_from_ages(t, ages[:, n.type_index == j])
-                      for j, t in enumerate(n.types)]
+    moms = lambda n: [delivery_moments_from_ages(t, ages[:, n.type_index == j]) for j, t in enumerate(n.types)]
     eq = mean_field_equilibrium(net, T)
     a = exploitability(net, (30,), T, information="decoder", moments=moms, equilibrium=eq)
     b = exploitability(net, (30,), T, information="decoder", equilibrium=eq)
     # eps is affine in the moments (fixed policies, certainty equivalence), so the pooled eps is
     # the mean of the 30 groups' eps: its standard error sets the tolerance (measured: the gap is
     # 0.2 to 0.9 standard errors, 1e-5 to 2.5e-4 relative)
-    per_group = np.array([exploitability(net, (30,), T, information="decoder", equilibrium=eq,
-                                         moments=lambda n, g=g: [groups[j][g] for j in range(3)]
-                                         ).epsilon[0] for g in range(30)])
+    per_group = np.array(
+        [
+            exploitability(
+                net,
+                (30,),
+                T,
+                information="decoder",
+                equilibrium=eq,
+                moments=lambda n, g=g: [groups[j][g] for j in range(3)],
+            ).epsilon[0]
+            for g in range(30)
+        ]
+    )
     np.testing.assert_allclose(per_group.mean(axis=0), a.epsilon[0], rtol=1e-10)
     se = per_group.std(axis=0, ddof=1) / np.sqrt(per_group.shape[0])
     assert np.all(np.abs(a.epsilon[0] - b.epsilon[0]) <= 4 * se), (a.epsilon, b.epsilon, se)
@@ -256,7 +270,7 @@ def test_mfe_cost_matches_monte_carlo_of_the_n_agent_game(info):
     for k in range(T):
         Z = np.where(delivered[..., k], X, A * Z + B * U if k else Z)
         U = -K1 * Z - off[k]
-        J += Q * (X - X.mean(axis=1, keepdims=True)) ** 2 + Rw * U ** 2
+        J += Q * (X - X.mean(axis=1, keepdims=True)) ** 2 + Rw * U**2
         X = A * X + B * U + np.sqrt(CW) * rng.normal(size=(R, 6))
     J /= T
     for j in range(3):
@@ -278,15 +292,18 @@ def test_bad_arguments():
         exploitability(paper_types(), (9,), 10, terminal=None)
 
 
-@pytest.mark.parametrize("n_agents_list, error, message", [
-    ([9.7], TypeError, "n_agents_list must be an integer, got 9.7"),
-    (["9"], TypeError, "n_agents_list must be an integer, got '9'"),
-    ("9", TypeError, "n_agents_list must be a sequence of integers"),
-    ([True, 9], TypeError, "n_agents_list must be an integer, got True"),
-    (9, TypeError, "n_agents_list must be a sequence of integers"),
-    ([9, 1], ValueError, "n_agents_list must be >= 2, got 1"),
-    ([], ValueError, "n_agents_list must hold integers >= 2, got []"),
-])
+@pytest.mark.parametrize(
+    "n_agents_list, error, message",
+    [
+        ([9.7], TypeError, "n_agents_list must be an integer, got 9.7"),
+        (["9"], TypeError, "n_agents_list must be an integer, got '9'"),
+        ("9", TypeError, "n_agents_list must be a sequence of integers"),
+        ([True, 9], TypeError, "n_agents_list must be an integer, got True"),
+        (9, TypeError, "n_agents_list must be a sequence of integers"),
+        ([9, 1], ValueError, "n_agents_list must be >= 2, got 1"),
+        ([], ValueError, "n_agents_list must hold integers >= 2, got []"),
+    ],
+)
 @pytest.mark.parametrize("function", [exploitability, centralised_exploitability])
 def test_population_sizes_are_integers_of_at_least_two(function, n_agents_list, error, message):
     # 9.7 and '9' are refused, not read as 9
@@ -370,8 +387,7 @@ def _centralised_two_agent_brute_force(me, other):
         return _lyap_cost(Acl, W, q * M.T @ M + r * L.T @ L)
 
     j_mfe = cost(np.array([k_me, 0.0]))
-    best = minimize(cost, x0=[k_me, 0.0], method="Nelder-Mead",
-                    options={"xatol": 1e-10, "fatol": 1e-12})
+    best = minimize(cost, x0=[k_me, 0.0], method="Nelder-Mead", options={"xatol": 1e-10, "fatol": 1e-12})
     return j_mfe, j_mfe - best.fun
 
 
@@ -405,19 +421,25 @@ def test_exploitability_table_layout():
     from matbp_envs.theory.nash import Exploitability
 
     res = Exploitability(
-        n_agents=(9, 30), type_labels=("a", "bb"), counts=np.array([[4, 5], [15, 15]]),
+        n_agents=(9, 30),
+        type_labels=("a", "bb"),
+        counts=np.array([[4, 5], [15, 15]]),
         epsilon=np.array([[1e-3, 2.5e-3], [1e-4, 2e-4]]),
-        cost_mfe=np.array([[2.0, 4.0], [2.0, 4.0]]), cost_br=np.zeros((2, 2)),
-        slopes=np.array([-1.9123, -2.25]), slope_max=-2.0, information="full", terminal="value",
-        horizon=50)
+        cost_mfe=np.array([[2.0, 4.0], [2.0, 4.0]]),
+        cost_br=np.zeros((2, 2)),
+        slopes=np.array([-1.9123, -2.25]),
+        slope_max=-2.0,
+        information="full",
+        terminal="value",
+        horizon=50,
+    )
     expected = [
         "exploitability of the MFE policy (full information, terminal=value, T=50), per slot",
         "     N           eps a      eps/J          eps bb      eps/J",
         "     9      1.0000e-03   5.00e-04      2.5000e-03   6.25e-04",
         "    30      1.0000e-04   5.00e-05      2.0000e-04   5.00e-05",
         # slopes sit under the eps columns
-        "slope          -1.912" + " " * 21 + "-2.250" + " " * 14
-        + "(max over types: -2.000; the paper's bound: -0.5)",
+        "slope          -1.912" + " " * 21 + "-2.250" + " " * 14 + "(max over types: -2.000; the paper's bound: -0.5)",
     ]
     assert res.table().split("\n") == expected
 
@@ -437,7 +459,7 @@ def test_centralised_exploitability_reports_what_it_computed():
 def test_delivery_moments_from_ages_input():
     t = paper_types()[0]
     one = np.array([1, 0, 1, 2, 0, 1])
-    a = delivery_moments_from_ages(t, one)          # one trajectory, no run axis
+    a = delivery_moments_from_ages(t, one)  # one trajectory, no run axis
     b = delivery_moments_from_ages(t, one[None])
     np.testing.assert_array_equal(a.D, b.D)
     np.testing.assert_array_equal(a.E, b.E)
@@ -470,15 +492,15 @@ def _uncapped_relaxed_moments(t, p, kappa, eta, horizon):
     """The age chain of the randomised threshold with every age kept (tau_k <= k, no cap)."""
     a, cw, v0 = float(t.A[0, 0]), float(t.C_W[0, 0]), float(t.x0_cov[0, 0])
     P = np.concatenate(([0.0], np.cumsum(cw * a ** (2 * np.arange(horizon + 2)))))  # P(age)
-    ever = np.zeros(horizon + 2)   # P(age = t and some delivery before)
+    ever = np.zeros(horizon + 2)  # P(age = t and some delivery before)
     never, c0 = 1.0, v0
     D, E = np.empty(horizon + 1), np.empty(horizon + 1)
     for k in range(horizon + 1):
         ages = np.arange(horizon + 2)
         s = (1 - p) * np.where(ages > kappa, 1.0, np.where(ages == kappa, eta, 0.0))
         s_never = s[k]
-        D[k] = np.sum(ever * s * P[1:horizon + 3]) + never * s_never * c0
-        E[k] = np.sum(ever * (1 - s) * P[1:horizon + 3]) + never * (1 - s_never) * c0
+        D[k] = np.sum(ever * s * P[1 : horizon + 3]) + never * s_never * c0
+        E[k] = np.sum(ever * (1 - s) * P[1 : horizon + 3]) + never * (1 - s_never) * c0
         new = np.zeros_like(ever)
         new[0] = np.sum(ever * s) + never * s_never
         new[1:] = (ever * (1 - s))[:-1]
@@ -502,13 +524,13 @@ def test_policy_cost_one_slot_by_hand():
     mom = DeliveryMoments(D=np.array([[[0.8]], [[0.3]]]), E=np.array([[[0.25]], [[0.0]]]))
     PT, pT = np.array([[1.7]]), np.array([-0.6])
     run, term = policy_cost(A, B, Qp, R, L, v, r, m0, mom, (PT, pT))
-    u = 0.7 * 1.5 + 0.4                                   # E U_0
-    run0 = 2.0 * ((1.5 - 1.0) ** 2 + 0.8 + 0.25) + 3.0 * (u ** 2 + 0.7 ** 2 * 0.8)
-    m1 = (1.2 - 0.5 * 0.7) * 1.5 - 0.5 * 0.4              # E Z_1
-    s1 = (1.2 - 0.5 * 0.7) ** 2 * 0.8 + 0.3               # Var Z_1
+    u = 0.7 * 1.5 + 0.4  # E U_0
+    run0 = 2.0 * ((1.5 - 1.0) ** 2 + 0.8 + 0.25) + 3.0 * (u**2 + 0.7**2 * 0.8)
+    m1 = (1.2 - 0.5 * 0.7) * 1.5 - 0.5 * 0.4  # E Z_1
+    s1 = (1.2 - 0.5 * 0.7) ** 2 * 0.8 + 0.3  # Var Z_1
     assert run.tolist() == [pytest.approx(run0, rel=1e-14)]
-    assert term == pytest.approx(1.7 * (s1 + m1 ** 2) + 2 * (-0.6) * m1, rel=1e-14)
-    assert policy_cost(A, B, Qp, R, L, v, r, m0, mom)[1] == 0.0   # no terminal value
+    assert term == pytest.approx(1.7 * (s1 + m1**2) + 2 * (-0.6) * m1, rel=1e-14)
+    assert policy_cost(A, B, Qp, R, L, v, r, m0, mom)[1] == 0.0  # no terminal value
 
 
 def test_exploitability_default_window():
@@ -519,16 +541,36 @@ def _vector_game():
     A1 = np.array([[1.05, 0.2], [0.0, 0.9]])
     A2 = np.array([[0.6, -0.3], [0.4, 0.8]])
     Q = np.array([[2.0, 0.3], [0.3, 1.0]])
-    return (AgentType(A=A1, B=[[0.0], [0.5]], C_W=np.eye(2), Q=Q, R=1.0, x0_mean=[3.0, -1.0],
-                      x0_cov=np.eye(2), share=0.5, name="v1"),
-            AgentType(A=A2, B=[[0.3], [0.1]], C_W=0.5 * np.eye(2), Q=Q, R=2.0, x0_mean=[-2.0, 2.0],
-                      x0_cov=np.diag([1.0, 3.0]), share=0.5, name="v2"))
+    return (
+        AgentType(
+            A=A1,
+            B=[[0.0], [0.5]],
+            C_W=np.eye(2),
+            Q=Q,
+            R=1.0,
+            x0_mean=[3.0, -1.0],
+            x0_cov=np.eye(2),
+            share=0.5,
+            name="v1",
+        ),
+        AgentType(
+            A=A2,
+            B=[[0.3], [0.1]],
+            C_W=0.5 * np.eye(2),
+            Q=Q,
+            R=2.0,
+            x0_mean=[-2.0, 2.0],
+            x0_cov=np.diag([1.0, 3.0]),
+            share=0.5,
+            name="v2",
+        ),
+    )
 
 
 def test_performance_difference_identity_vector_types():
     """As above with n = 2 (the continuation's linear term is a matrix equation) and Z = X."""
     types = _vector_game()
-    N, T = 4, 8   # short: the continuation after T still carries weight (rho(F) = 0.75)
+    N, T = 4, 8  # short: the continuation after T still carries weight (rho(F) = 0.75)
     eq = mean_field_equilibrium(types, T)
     ex = exploitability(types, (N,), T, equilibrium=eq)
     for j, t in enumerate(types):
@@ -539,7 +581,7 @@ def test_performance_difference_identity_vector_types():
         gp = dare_gains(t.A, t.B, Qp, t.R)
         x, gT = eq.xbar[T].reshape(-1), np.zeros(2)
         Cw = np.kron(others[None, :] / (N - 1), np.eye(2))
-        for i in range(2000):   # rho(A'_cl) rho(F) < 0.9: the series is exhausted long before
+        for i in range(2000):  # rho(A'_cl) rho(F) < 0.9: the series is exhausted long before
             gT = gT - np.linalg.matrix_power(gp.A_cl.T, i) @ Qp @ (Cw @ x)
             x = eq.F @ x
         L, v = best_response(t.A, t.B, Qp, t.R, r, (gp.K, gT))
@@ -562,8 +604,9 @@ def _empty_and_vector_game():
 
 
 # N = 3: counts (2, 1), a type with one agent; N = 4 with shares (0.02, 0.49, 0.49): (0, 2, 2)
-@pytest.mark.parametrize("game,N,counts", [(_vector_game, 3, (2, 1)), (_vector_game, 4, (2, 2)),
-                                           (_empty_and_vector_game, 4, (0, 2, 2))])
+@pytest.mark.parametrize(
+    "game,N,counts", [(_vector_game, 3, (2, 1)), (_vector_game, 4, (2, 2)), (_empty_and_vector_game, 4, (0, 2, 2))]
+)
 def test_mfe_cost_is_the_exact_n_agent_cost_vector_types(game, N, counts):
     """Everybody on the MFE policy, Z = X: propagate the joint mean and covariance of N agents."""
     types = game()
@@ -572,7 +615,7 @@ def test_mfe_cost_is_the_exact_n_agent_cost_vector_types(game, N, counts):
     ex = exploitability(types, (N,), T, equilibrium=eq)
     assert ex.counts.tolist() == [list(counts)] and ex.counts.dtype.kind == "i"
     kinds = [j for j, c in enumerate(counts) for _ in range(c)]
-    first = [kinds.index(j) for j in range(len(types)) if counts[j]]   # one agent of each type
+    first = [kinds.index(j) for j in range(len(types)) if counts[j]]  # one agent of each type
     blk = lambda f: scipy.linalg.block_diag(*[f(j) for j in kinds])  # noqa: E731
     Acl = blk(lambda j: eq.gains[j].A_cl)
     W = blk(lambda j: types[j].C_W)
@@ -586,10 +629,11 @@ def test_mfe_cost_is_the_exact_n_agent_cost_vector_types(game, N, counts):
             t = types[kinds[i]]
             # X_i - mu^N = D X, D = e_i (x) I - (1/N) 1^T (x) I
             D = np.kron(np.eye(N)[i] - 1.0 / N, np.eye(2))
-            Ki = np.kron(np.eye(N)[i], np.eye(1)) @ K1     # U_i = -K1_i X_i - off_i
-            u = Ki @ m + off[i:i + 1]
-            J[kinds[i]] += ((D @ m) @ t.Q @ (D @ m) + np.trace(D.T @ t.Q @ D @ S)
-                          + u @ t.R @ u + np.trace(Ki.T @ t.R @ Ki @ S))
+            Ki = np.kron(np.eye(N)[i], np.eye(1)) @ K1  # U_i = -K1_i X_i - off_i
+            u = Ki @ m + off[i : i + 1]
+            J[kinds[i]] += (
+                (D @ m) @ t.Q @ (D @ m) + np.trace(D.T @ t.Q @ D @ S) + u @ t.R @ u + np.trace(Ki.T @ t.R @ Ki @ S)
+            )
         B = blk(lambda j: types[j].B)
         m = Acl @ m - B @ off
         S = Acl @ S @ Acl.T + W
@@ -602,8 +646,11 @@ def test_exploitability_messages():
     with pytest.raises(ValueError, match=r"^moments= applies to information='decoder'$"):
         exploitability(paper_types(), (9,), 10, moments=lambda net: [])
     eq = mean_field_equilibrium(paper_types(), 10, tail="truncate")
-    with pytest.raises(ValueError, match=r"^exploitability needs an equilibrium with tail='stationary' "
-                                         r"\(the others' means beyond the window follow the stacked form\)$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^exploitability needs an equilibrium with tail='stationary' "
+        r"\(the others' means beyond the window follow the stacked form\)$",
+    ):
         exploitability(paper_types(), (9,), 10, equilibrium=eq)
     with pytest.raises(ValueError, match=r"^the equilibrium covers 10 slots, 20 needed$"):
         exploitability(paper_types(), (9,), 20, equilibrium=mean_field_equilibrium(paper_types(), 10))
@@ -614,7 +661,7 @@ def test_exploitability_inputs_agree():
     T = 30
     # a sequence of types with explicit C/N and p is the network with those values
     a = exploitability(types, (9,), T, information="decoder", capacity_ratio=0.45, erasure_prob=0.3)
-    net = Network(types=types, counts=(3, 3, 3), capacity=4, erasure_prob=0.3)   # C = round(0.45 * 9)
+    net = Network(types=types, counts=(3, 3, 3), capacity=4, erasure_prob=0.3)  # C = round(0.45 * 9)
     b = exploitability(net, (9,), T, information="decoder")
     np.testing.assert_array_equal(a.epsilon, b.epsilon)
     # the default equilibrium uses the network's shares counts / N, not the types' own shares
@@ -633,8 +680,7 @@ def test_decoder_exploitability_skips_an_empty_type_with_a_diverging_tail():
     ok = paper_types()[0].replace(share=0.95)
     # p rho^2 = 0.2 * 9 >= 1: its error covariance diverges, but it has no agent at N = 9
     bad = AgentType(A=3.0, B=1.0, C_W=1.0, Q=1.0, R=1.0, share=0.05, name="bad")
-    res = exploitability([ok, bad], (9,), 20, information="decoder", capacity_ratio=0.45,
-                         erasure_prob=0.2)
+    res = exploitability([ok, bad], (9,), 20, information="decoder", capacity_ratio=0.45, erasure_prob=0.2)
     assert res.counts.tolist() == [[9, 0]]
     assert np.isfinite(res.epsilon[0, 0]) and np.isnan(res.epsilon[0, 1])
 

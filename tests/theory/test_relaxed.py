@@ -39,7 +39,7 @@ def direct_S(t, p, K, terms=300):
     c = direct_c(t, K + terms + 1)
     pw = p ** np.arange(terms)
     prefix = np.concatenate(([0.0], np.cumsum(c)))
-    return np.array([prefix[k] + pw @ c[k:k + terms] for k in range(K + 1)])
+    return np.array([prefix[k] + pw @ c[k : k + terms] for k in range(K + 1)])
 
 
 def dual_function(S_list, counts, C, p, lams):
@@ -156,17 +156,24 @@ NETWORKS = {
     "paper p=0.5": lambda: make_network(60, capacity=20, erasure_prob=0.5),
     "paper p=0": lambda: make_network(60, capacity=10, erasure_prob=0.0),
     "matrix mix": lambda: make_network(
-        50, capacity=12, erasure_prob=0.3,
-        agent_types=[mtype([[0.9, 2.0], [0.0, 0.7]], share=0.4),
-                     mtype([[1.0, 1.0], [0.0, 0.5]], share=0.4),
-                     AgentType(A=1.15, C_W=5.0, share=0.2)]),
+        50,
+        capacity=12,
+        erasure_prob=0.3,
+        agent_types=[
+            mtype([[0.9, 2.0], [0.0, 0.7]], share=0.4),
+            mtype([[1.0, 1.0], [0.0, 0.5]], share=0.4),
+            AgentType(A=1.15, C_W=5.0, share=0.2),
+        ],
+    ),
     # sum of rates hits C exactly at kappa = 1 (N/2 = C): a flat dual, eta at an end point
-    "exact fit": lambda: make_network(10, capacity=5, erasure_prob=0.0,
-                                      agent_types=[AgentType(A=1.0, C_W=5.0)]),
+    "exact fit": lambda: make_network(10, capacity=5, erasure_prob=0.0, agent_types=[AgentType(A=1.0, C_W=5.0)]),
     # two copies of one type switch at the same price
     "duplicate types": lambda: make_network(
-        40, capacity=9, erasure_prob=0.2,
-        agent_types=[AgentType(A=1.15, C_W=5.0, share=0.5), AgentType(A=1.15, C_W=5.0, share=0.5)]),
+        40,
+        capacity=9,
+        erasure_prob=0.2,
+        agent_types=[AgentType(A=1.15, C_W=5.0, share=0.5), AgentType(A=1.15, C_W=5.0, share=0.5)],
+    ),
 }
 
 
@@ -192,8 +199,7 @@ def test_expected_attempts_equal_capacity(solved):
         kappa, eta = int(sol.thresholds[i]), float(sol.boundary_prob[i])
         assert 0.0 <= eta <= 1.0
         length = kappa + 1 + (1 - eta * (1 - net.erasure_prob)) / (1 - net.erasure_prob)
-        assert sol.attempt_rates[i] == pytest.approx(1 / ((1 - net.erasure_prob) * length),
-                                                     rel=1e-12)
+        assert sol.attempt_rates[i] == pytest.approx(1 / ((1 - net.erasure_prob) * length), rel=1e-12)
 
 
 def test_relaxed_cost_equals_lower_bound(solved):
@@ -212,12 +218,10 @@ def test_lower_bound_is_dual_maximum(solved, direct_tables):
     hi = 1.0
     while brute_rate(S_list, net.counts, p, hi) > C:
         hi *= 2
-    assert all(np.argmin((S + hi / (1 - p)) / (np.arange(S.size) + 1 / (1 - p))) < K - 10
-               for S in S_list)
+    assert all(np.argmin((S + hi / (1 - p)) / (np.arange(S.size) + 1 / (1 - p))) < K - 10 for S in S_list)
     lams = np.linspace(0.0, hi, 20001)
     h = lams[1] - lams[0]
-    g = np.concatenate([dual_function(S_list, net.counts, C, p, chunk)
-                        for chunk in np.array_split(lams, 20)])
+    g = np.concatenate([dual_function(S_list, net.counts, C, p, chunk) for chunk in np.array_split(lams, 20)])
     scale = max(1.0, abs(sol.lower_bound))
     assert np.all(g <= sol.lower_bound + 1e-9 * scale)
     # the dual is concave piecewise linear with slope in [-C/N, 1 - C/N]: the grid max is within h
@@ -247,7 +251,7 @@ def test_lower_bound_decreases_with_capacity():
 
 def test_million_agents_solves():
     types = paper_types()
-    net = make_network(10 ** 6, capacity_ratio=0.25, agent_types=types)
+    net = make_network(10**6, capacity_ratio=0.25, agent_types=types)
     sol = relaxed_solution(net)
     assert sol.expected_attempts == pytest.approx(250_000, rel=1e-12)
     assert sol.relaxed_cost == pytest.approx(sol.lower_bound, rel=1e-9)
@@ -281,8 +285,7 @@ RANDOMISED = [
 @pytest.mark.parametrize("label, t, p, kappa, eta", RANDOMISED, ids=[x[0] for x in RANDOMISED])
 def test_randomised_threshold_stats_monte_carlo(label, t, p, kappa, eta):
     rate, avg = randomised_threshold_stats(t, p, kappa, eta)
-    costs, atts = simulate_chain(t, p, kappa, eta, n_agents=2000, burn_in=100, slots=1500,
-                                 seed=4242 + kappa)
+    costs, atts = simulate_chain(t, p, kappa, eta, n_agents=2000, burn_in=100, slots=1500, seed=4242 + kappa)
     m, se = mean_se(atts)
     assert abs(m - rate) <= 4 * se
     m, se = mean_se(costs)
@@ -332,8 +335,7 @@ def paper_net():
 def test_relaxed_policy_monte_carlo_matches_bound(paper_net):
     sol = relaxed_solution(paper_net)
     assert np.any(sol.boundary_prob < 1)  # the randomisation is exercised
-    cost, att, max_att = run_batched(paper_net, "relaxed", False, n_runs=60, burn_in=200,
-                                     slots=2000, seed=2024)
+    cost, att, max_att = run_batched(paper_net, "relaxed", False, n_runs=60, burn_in=200, slots=2000, seed=2024)
     m, se = mean_se(cost)
     assert abs(m - sol.lower_bound) <= 4 * se, (m, se, sol.lower_bound)
     m, se = mean_se(att)
@@ -344,8 +346,7 @@ def test_relaxed_policy_monte_carlo_matches_bound(paper_net):
 @pytest.mark.parametrize("name", ["matbp", "matbp-wc", "whittle", "greedy-age"])
 def test_feasible_policies_cost_at_least_bound(paper_net, name):
     lb = relaxed_solution(paper_net).lower_bound
-    cost, att, max_att = run_batched(paper_net, name, True, n_runs=20, burn_in=200, slots=1000,
-                                     seed=77)
+    cost, att, max_att = run_batched(paper_net, name, True, n_runs=20, burn_in=200, slots=1000, seed=77)
     assert max_att <= paper_net.capacity
     m, se = mean_se(cost)
     assert m + 4 * se >= lb, (name, m, se, lb)
@@ -388,7 +389,10 @@ def test_optimal_threshold_messages():
         randomised_threshold_stats(t, 0.2, 3, 1.5)
     # c(tau) ~ 1e6^tau overflows float64 before tau = 64 (p rho^2 = 0.1 keeps the tail finite)
     steep = AgentType(A=1e3, B=1.0, C_W=1.0, Q=1.0, R=1.0, name="steep")
-    with pytest.raises(ValueError, match=r"^type steep: at price lam = 1 its optimal threshold exceeds "
-                                         r"the largest tau with a finite c\(tau\) in float64; the capacity "
-                                         r"is far too small for this network \(costs overflow float64\)$"):
+    with pytest.raises(
+        ValueError,
+        match=r"^type steep: at price lam = 1 its optimal threshold exceeds "
+        r"the largest tau with a finite c\(tau\) in float64; the capacity "
+        r"is far too small for this network \(costs overflow float64\)$",
+    ):
         optimal_threshold(steep, 1e-7, 1.0)

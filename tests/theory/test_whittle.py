@@ -13,15 +13,17 @@ from matbp_envs.theory.relaxed import optimal_threshold
 
 def mtype(A, C_W=((2.0, 0.5), (0.5, 1.0)), share=1.0):
     n = np.shape(A)[0]
-    return AgentType(A=A, B=np.ones((n, 1)), C_W=np.array(C_W), Q=np.eye(n), x0_cov=np.eye(n),
-                     share=share)
+    return AgentType(A=A, B=np.ones((n, 1)), C_W=np.array(C_W), Q=np.eye(n), x0_cov=np.eye(n), share=share)
 
 
 NON_NORMAL = mtype([[0.9, 2.0], [0.0, 0.7]])
 EIG_ONE = mtype([[1.0, 1.0], [0.0, 0.5]])
 CASES = [(f"paper {t.label} p={p}", t, p) for t in paper_types() for p in (0.0, 0.2, 0.5)]
-CASES += [("2x2 non-normal p=0.3", NON_NORMAL, 0.3), ("2x2 eig-one p=0.4", EIG_ONE, 0.4),
-          ("2x2 non-normal p=0", NON_NORMAL, 0.0)]
+CASES += [
+    ("2x2 non-normal p=0.3", NON_NORMAL, 0.3),
+    ("2x2 eig-one p=0.4", EIG_ONE, 0.4),
+    ("2x2 non-normal p=0", NON_NORMAL, 0.0),
+]
 IDS = [c[0] for c in CASES]
 
 
@@ -35,7 +37,7 @@ def direct_S(t, p, K, terms=300):
         c[tau] = tau * w
     prefix = np.concatenate(([0.0], np.cumsum(c)))
     pw = p ** np.arange(terms)
-    return np.array([prefix[k] + pw @ c[k:k + terms] for k in range(K + 1)])
+    return np.array([prefix[k] + pw @ c[k : k + terms] for k in range(K + 1)])
 
 
 @pytest.mark.parametrize("label, t, p", CASES, ids=IDS)
@@ -98,9 +100,11 @@ NETWORKS = {
     "paper N=900 alpha=.45": lambda: make_network(900, capacity_ratio=0.45),
     "paper p=0.5": lambda: make_network(60, capacity=20, erasure_prob=0.5),
     "matrix mix": lambda: make_network(
-        50, capacity=12, erasure_prob=0.3,
-        agent_types=[mtype([[0.9, 2.0], [0.0, 0.7]], share=0.5),
-                     mtype([[1.0, 1.0], [0.0, 0.5]], share=0.5)]),
+        50,
+        capacity=12,
+        erasure_prob=0.3,
+        agent_types=[mtype([[0.9, 2.0], [0.0, 0.7]], share=0.5), mtype([[1.0, 1.0], [0.0, 0.5]], share=0.5)],
+    ),
 }
 
 
