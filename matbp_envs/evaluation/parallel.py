@@ -10,6 +10,7 @@ parent that stops the sweep.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import os
 import signal
@@ -20,7 +21,7 @@ import warnings
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
-__all__ = ["run_calls", "stop_workers", "PARENT_POLL"]
+__all__ = ["run_calls", "stop_workers", "kill_workers", "PARENT_POLL"]
 
 Call = tuple[Callable[..., Any], tuple, dict]
 
@@ -49,15 +50,52 @@ def _init_worker(parent: int) -> None:
     threading.Thread(target=_watch_parent, args=(parent,), daemon=True, name="matbp-parent-watch").start()
 
 
+def kill_workers(timeout: float = 10.0) -> None:
+    """SIGKILL the loky worker processes this process started, and reap them. Takes no lock:
+    safe in a signal handler, wherever the main thread was.
+
+    Killed here rather than left to loky, whose own kill runs ``pgrep`` for each worker (without
+    psutil) and, should a second Ctrl-C end that ``pgrep``, leaves the worker running and the
+    interpreter's exit waiting for it.
+    """
+    import multiprocessing
+
+    workers = [p for p in multiprocessing.active_children() if type(p).__name__ == "LokyProcess"]
+    for p in workers:
+        try:
+            os.kill(p.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+    for p in workers:
+        p.join(timeout)
+
+
 def stop_workers() -> None:
-    """End the processes of joblib's (loky's) reusable executor, if it started any."""
+    """:func:`kill_workers`, then loky's reusable executor shut down (a new one is made when
+    next asked)."""
+    kill_workers()
     try:
         from joblib.externals.loky import reusable_executor
     except ImportError:  # pragma: no cover - joblib without loky
         return
     executor = getattr(reusable_executor, "_executor", None)
-    if executor is not None:
+    if executor is not None:  # waited for: loky then frees its queues' semaphores itself
         executor.shutdown(wait=True, kill_workers=True)
+
+
+@contextlib.contextmanager
+def _sigint_ignored():
+    """SIGINT ignored while worker processes start, so that they inherit it ignored: a Ctrl-C
+    before their initializer runs must not end them with a traceback (main thread only; a
+    Ctrl-C in these few milliseconds is lost)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def run_calls(calls: Sequence[Call], workers: int = 1, backend: str = "loky") -> Iterator[Any]:
@@ -86,7 +124,8 @@ def run_calls(calls: Sequence[Call], workers: int = 1, backend: str = "loky") ->
             for i in range(0, len(jobs), step):
                 yield from parallel(jobs[i : i + step])
         return
-    results = Parallel(n_jobs=workers, backend=backend, return_as="generator", **init)(jobs)
+    with _sigint_ignored():  # the workers start here, inside joblib's first dispatch
+        results = Parallel(n_jobs=workers, backend=backend, return_as="generator", **init)(jobs)
     try:
         for r in results:  # noqa: UP028 (``yield from`` would hand a close to joblib before us)
             yield r
