@@ -218,7 +218,7 @@ if AVAILABLE:
             a = age[i]
             if with_cost:
                 cost_row[i] = flat_cost[offset[i] + a]
-            d = sent[i] and (raw[i] & _U(0xFFFFFFFF)) >= threshold
+            d = sent[i] and (raw[i] & _U(0xFFFFFFFF)) >= threshold[i]
             delivered[i] = d
             attempts += sent[i]
             deliveries += d
@@ -464,7 +464,7 @@ def scheduling_slot(age, scores, raw, capacity, age_bits, threshold, max_age, fl
         raw,
         -1 if capacity is None else int(capacity),
         int(age_bits),
-        np.uint64(threshold),
+        np.ascontiguousarray(threshold, dtype=np.uint64),  # per agent, shape (N,)
         int(max_age),
         flat_cost,
         offset,

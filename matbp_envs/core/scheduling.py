@@ -1,7 +1,7 @@
 """The batched scheduling step: R independent runs of N agents as (R, N) arrays.
 
 One slot (docs/theory.md §1.3): the slot costs c(tau_k); the BS turns priority scores into at most
-C attempts; each attempt is erased with probability p; tau_{k+1} = 0 after a delivery, else
+C attempts; each attempt is erased with the probability p of the agent's type; tau_{k+1} = 0 after a delivery, else
 min(tau_k + 1, max_age). Every face (Gymnasium env, PettingZoo env, harness) steps through here.
 
 Randomness: run r draws only from its own generator, a fixed amount per slot (one raw 64-bit value
@@ -128,8 +128,9 @@ class SchedulingModel:
         self._flat_cost = table.reshape(-1)
         self._offset = self.type_index * (self.max_age + 1)
         self._age_bits = max(1, self.max_age.bit_length())
-        # erased iff the low 32 bits of the agent's draw fall below p * 2**32 (p to 2**-32)
-        self._erasure_threshold = np.uint64(round(network.erasure_prob * 2.0**32))
+        # erased iff the low 32 bits of the agent's draw fall below its p * 2**32 (p to 2**-32);
+        # one threshold per agent, from its type's link
+        self._erasure_threshold = np.round(network.agent_erasure_probs * 2.0**32).astype(np.uint64)
 
     def initial_age(self, n_runs: int = 1) -> np.ndarray:
         return np.zeros((n_runs, self.n_agents), dtype=np.int64)

@@ -105,7 +105,8 @@ def network_config(network: Network) -> dict:
         "counts": [int(c) for c in network.counts],
         "types": types,
         "capacity": int(network.capacity),
-        "erasure": float(network.erasure_prob),
+        # one number (every type) as before; a list for per-type links
+        "erasure": list(network.erasure_prob) if isinstance(network.erasure_prob, tuple) else network.erasure_prob,
         "x0": x0,
     }
 

@@ -193,18 +193,34 @@ def counts_from_shares(n: int, shares: Sequence[float]) -> tuple[int, ...]:
     return tuple(int(c) for c in counts)
 
 
+def _check_erasure(value, types: tuple[AgentType, ...]) -> float | tuple[float, ...]:
+    """p for every type (a number), or one p per type (a sequence), each in [0, 1)."""
+    if isinstance(value, (list, tuple, np.ndarray)):
+        if np.ndim(value) != 1 or len(value) != len(types):
+            raise ValueError(
+                f"erasure_prob must be a number (every type) or one number per type ({len(types)}), got {value!r}"
+            )
+        return tuple(
+            check_real(f"erasure_prob of type {i} ({t.label})", v, 0.0, 1.0, open_hi=True)
+            for i, (t, v) in enumerate(zip(types, value))
+        )
+    return check_real("erasure_prob", value, 0.0, 1.0, open_hi=True)
+
+
 @dataclass(frozen=True, eq=False)
 class Network:
-    """N agents of a few types behind a downlink of capacity C with erasure probability p.
+    """N agents of a few types behind a downlink of capacity C; erasure probability p per type.
 
     Agents are ordered by type: the first ``counts[0]`` agents are of type 0, and so on.
+    ``erasure_prob`` is one number (every type's link) or one number per type; each agent's
+    channel erases with its type's p (:attr:`erasure_probs`, :attr:`agent_erasure_probs`).
     Build one with :func:`make_network` (shares, capacity ratios, presets) or directly.
     """
 
     types: tuple[AgentType, ...]
     counts: tuple[int, ...]
     capacity: int
-    erasure_prob: float
+    erasure_prob: float | tuple[float, ...]
 
     def __post_init__(self) -> None:
         types = tuple(self.types)
@@ -221,11 +237,11 @@ class Network:
         capacity = check_int("capacity", self.capacity)
         if not (1 <= capacity < n):
             raise ValueError(f"capacity must satisfy 1 <= C < N = {n}, got C = {capacity}")
-        p = check_real("erasure_prob", self.erasure_prob, 0.0, 1.0, open_hi=True)
+        p = _check_erasure(self.erasure_prob, types)
         object.__setattr__(self, "types", types)
         object.__setattr__(self, "counts", counts)
         object.__setattr__(self, "capacity", capacity)
-        object.__setattr__(self, "erasure_prob", float(p))
+        object.__setattr__(self, "erasure_prob", p)
 
     @property
     def n_agents(self) -> int:
@@ -240,10 +256,20 @@ class Network:
         """Type of each agent, shape (N,)."""
         return np.repeat(np.arange(self.n_types), self.counts)
 
+    @property
+    def erasure_probs(self) -> tuple[float, ...]:
+        """p of each type (the one number repeated when ``erasure_prob`` is one number)."""
+        p = self.erasure_prob
+        return p if isinstance(p, tuple) else (p,) * self.n_types
+
+    @property
+    def agent_erasure_probs(self) -> np.ndarray:
+        """p of each agent's link, shape (N,)."""
+        return np.repeat(np.array(self.erasure_probs, dtype=float), self.counts)
+
     def check_relaxed_finite(self) -> None:
         """Raise ValueError if some type's relaxed cost is infinite (p * rho(A)^2 >= 1)."""
-        p = self.erasure_prob
-        for i, t in enumerate(self.types):
+        for i, (t, p) in enumerate(zip(self.types, self.erasure_probs)):
             if self.counts[i] and p * t.spectral_radius**2 >= 1.0:
                 raise ValueError(
                     f"type {i} ({t.label}) has p * rho(A)^2 = {p * t.spectral_radius**2:.4g} >= 1 "
@@ -253,7 +279,9 @@ class Network:
 
     def describe(self) -> str:
         kinds = ", ".join(f"{c} x {t.label}" for t, c in zip(self.types, self.counts))
-        return f"N={self.n_agents} ({kinds}), C={self.capacity}, p={self.erasure_prob:g}"
+        p = self.erasure_prob
+        shown = f"({', '.join(f'{q:g}' for q in p)})" if isinstance(p, tuple) else f"{p:g}"
+        return f"N={self.n_agents} ({kinds}), C={self.capacity}, p={shown}"
 
     def __repr__(self) -> str:
         return f"Network({self.describe()})"
@@ -263,7 +291,7 @@ def make_network(
     n_agents: int = 100,
     capacity: int | None = None,
     capacity_ratio: float | None = None,
-    erasure_prob: float = 0.2,
+    erasure_prob: float | Sequence[float] = 0.2,
     agent_types: Sequence[AgentType] | None = None,
     preset: str | None = None,
     counts: Sequence[int] | None = None,
@@ -274,7 +302,7 @@ def make_network(
         n_agents: N >= 2.
         capacity: C, an integer in [1, N). Give this or ``capacity_ratio`` (default ratio 0.25).
         capacity_ratio: alpha in (0, 1) with C = round-half-up(alpha * N).
-        erasure_prob: p in [0, 1).
+        erasure_prob: p in [0, 1) for every type, or a sequence of one p per type.
         agent_types: sequence of :class:`AgentType`; their shares split N by largest remainder.
         preset: name of a preset type set (``"paper"``); the default when ``agent_types`` is None.
         counts: explicit number of agents per type (overrides the shares; must sum to N).

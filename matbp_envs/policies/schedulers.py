@@ -132,7 +132,7 @@ class Relaxed(MATBP):
 
 
 class Whittle(Scheduler):
-    """The C agents with the largest Whittle index W(tau_i) of their type."""
+    """The C agents with the largest Whittle index W(tau_i) of their type (and its link's p)."""
 
     name = "whittle"
     raw_stream_scores = True
@@ -142,10 +142,10 @@ class Whittle(Scheduler):
         network.check_relaxed_finite()
         self.index = np.stack(
             [
-                whittle_index(t, network.erasure_prob, self.max_age)
+                whittle_index(t, p, self.max_age)
                 if c
                 else np.zeros(self.max_age + 1)  # a type without agents
-                for t, c in zip(network.types, network.counts)
+                for t, c, p in zip(network.types, network.counts, network.erasure_probs)
             ]
         )
         self._table = monotone_score(self.index)

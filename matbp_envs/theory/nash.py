@@ -339,6 +339,7 @@ def exploitability(
         network_or_params: a Network (its types, shares counts/N, C/N and p), a dict of
             :func:`~matbp_envs.model.make_network` keywords, a preset name, or a sequence of
             AgentType (their shares; then ``capacity_ratio``/``erasure_prob``, default 0.25/0.2).
+            ``erasure_prob`` is one p for every type or one per type.
         n_agents_list: the N's (agents split over types by largest remainder).
         horizon: T, the window (slots 0..T-1).
         information: "full" (Z = X) or "decoder" (AoI of the relaxed policy, exact chain; or
@@ -414,7 +415,8 @@ def _stationary_equilibrium(equilibrium, types, shares, horizon) -> MeanFieldEqu
 
 
 def _agent_moments(types, counts, N, alpha, p, T, information, moments) -> list:
-    """Agent i's D_k, E_k per type in the N-agent game (None for a type with no agent)."""
+    """Agent i's D_k, E_k per type in the N-agent game (None for a type with no agent); each
+    type's AoI law on its own link (``p``: one erasure probability, or one per type)."""
     if information == "full":
         return [full_information_moments(t, T) for t in types]
     C = int(math.floor(alpha * N + 0.5))
@@ -425,7 +427,9 @@ def _agent_moments(types, counts, N, alpha, p, T, information, moments) -> list:
 
     sol = relaxed_solution(net)
     return [
-        relaxed_delivery_moments(t, p, int(sol.thresholds[j]), float(sol.boundary_prob[j]), T) if counts[j] else None
+        relaxed_delivery_moments(t, net.erasure_probs[j], int(sol.thresholds[j]), float(sol.boundary_prob[j]), T)
+        if counts[j]
+        else None
         for j, t in enumerate(types)
     ]
 

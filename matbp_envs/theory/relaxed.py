@@ -1,6 +1,7 @@
 """The relaxed problem (average capacity constraint): thresholds, bisection, randomisation, bound.
 
-For a price lam on attempts each agent solves its own MDP; Theorem 1 makes the optimum a threshold,
+Every quantity is per type, with the type's own erasure probability p_phi (the relaxed problem
+decouples by agent). For a price lam on attempts each agent solves its own MDP; Theorem 1 makes the optimum a threshold,
 here the integer minimiser of J(kappa; lam). The total attempt rate sum_i R_i(kappa_i(lam)) is a
 non-increasing step function of lam; bisection finds the step lam* where it crosses C. At lam* the
 switching type is indifferent between kappa and kappa + 1, and we randomise *at the boundary
@@ -78,6 +79,7 @@ class RelaxedSolution:
         type_costs: average cost per agent of each type under the relaxed policy.
         counts: agents per type.
         capacity: C.
+        erasure_probs: p per type.
     """
 
     multiplier: float
@@ -88,6 +90,7 @@ class RelaxedSolution:
     type_costs: np.ndarray
     counts: np.ndarray
     capacity: int
+    erasure_probs: np.ndarray
 
     @property
     def expected_attempts(self) -> float:
@@ -100,27 +103,28 @@ class RelaxedSolution:
         return float(self.counts @ self.type_costs / self.counts.sum())
 
 
-def _rates(types, counts, p, lam) -> tuple[np.ndarray, float]:
-    kappas = np.array([optimal_threshold(t, p, lam) if c else 0 for t, c in zip(types, counts)])
-    return kappas, float(np.dot(counts, 1.0 / (1.0 + kappas * (1.0 - p))))
+def _rates(types, counts, ps, lam) -> tuple[np.ndarray, float]:
+    """Optimal thresholds at price lam and the total attempt rate sum_i R_i(kappa_i)."""
+    kappas = np.array([optimal_threshold(t, p, lam) if c else 0 for t, c, p in zip(types, counts, ps)])
+    return kappas, float(np.dot(counts, 1.0 / (1.0 + kappas * (1.0 - np.array(ps)))))
 
 
 def relaxed_solution(network: Network) -> RelaxedSolution:
     """Solve the relaxed problem for ``network`` (types, not agents, are the unit of work)."""
     network.check_relaxed_finite()
-    return _solve(network.types, network.counts, network.capacity, network.erasure_prob)
+    return _solve(network.types, network.counts, network.capacity, network.erasure_probs)
 
 
-def _solve_uncached(types, counts, capacity, p) -> RelaxedSolution:
+def _solve_uncached(types, counts, capacity, ps) -> RelaxedSolution:
     counts_arr = np.array(counts, dtype=float)
-    lo, hi = _bracket_multiplier(types, counts, capacity, p)
-    k_lo, _ = _rates(types, counts, p, lo)
-    k_hi, rate_hi = _rates(types, counts, p, hi)
+    lo, hi = _bracket_multiplier(types, counts, capacity, ps)
+    k_lo, _ = _rates(types, counts, ps, lo)
+    k_hi, rate_hi = _rates(types, counts, ps, hi)
     switching = np.flatnonzero(k_lo != k_hi)
-    lam_star = _crossing_multiplier(types, p, k_lo, k_hi, switching, hi)
+    lam_star = _crossing_multiplier(types, ps, k_lo, k_hi, switching, hi)
     _check_adjacent(types, k_lo, k_hi, switching)
-    thresholds, eta = _fill_boundary(counts_arr, capacity, p, k_lo, k_hi, rate_hi, switching)
-    rates, type_costs, J_min = _type_costs(types, counts, p, k_hi, thresholds, eta, lam_star)
+    thresholds, eta = _fill_boundary(counts_arr, capacity, ps, k_lo, k_hi, rate_hi, switching)
+    rates, type_costs, J_min = _type_costs(types, counts, ps, k_hi, thresholds, eta, lam_star)
     lower_bound = float((counts_arr @ J_min - lam_star * capacity) / counts_arr.sum())
     return RelaxedSolution(
         multiplier=float(lam_star),
@@ -131,14 +135,15 @@ def _solve_uncached(types, counts, capacity, p) -> RelaxedSolution:
         type_costs=type_costs,
         counts=counts_arr,
         capacity=int(capacity),
+        erasure_probs=np.array(ps, dtype=float),
     )
 
 
-def _bracket_multiplier(types, counts, capacity, p) -> tuple[float, float]:
+def _bracket_multiplier(types, counts, capacity, ps) -> tuple[float, float]:
     """(lo, hi): adjacent floats with more than C attempts at lo and at most C at hi."""
     # lam = 0 makes every type attempt always (kappa = 0): N > C attempts; grow hi until <= C.
     lo, hi = 0.0, 1.0
-    while _rates(types, counts, p, hi)[1] > capacity:
+    while _rates(types, counts, ps, hi)[1] > capacity:
         lo, hi = hi, hi * 2.0
         if hi > 1e300:
             raise RuntimeError("bisection on lam did not bracket the capacity")
@@ -146,21 +151,21 @@ def _bracket_multiplier(types, counts, capacity, p) -> tuple[float, float]:
         mid = 0.5 * (lo + hi)
         if mid in (lo, hi):
             break
-        if _rates(types, counts, p, mid)[1] > capacity:
+        if _rates(types, counts, ps, mid)[1] > capacity:
             lo = mid
         else:
             hi = mid
     return lo, hi
 
 
-def _crossing_multiplier(types, p, k_lo, k_hi, switching, hi) -> float:
+def _crossing_multiplier(types, ps, k_lo, k_hi, switching, hi) -> float:
     """lam*: where the average-cost lines of thresholds k_lo and k_hi of the first switching type
-    cross (hi when no type switches)."""
+    cross (hi when no type switches); a = 1/(1 - p) of that type."""
     if not switching.size:
         return hi
     i = switching[0]
-    a = 1.0 / (1.0 - p)
-    t = cost_table(types[i], p, int(k_hi[i]) + 2)
+    a = 1.0 / (1.0 - ps[i])
+    t = cost_table(types[i], ps[i], int(k_hi[i]) + 2)
     kl, kh = int(k_lo[i]), int(k_hi[i])
     al, ah = t.S[kl] / (kl + a), t.S[kh] / (kh + a)
     bl, bh = a / (kl + a), a / (kh + a)
@@ -176,14 +181,15 @@ def _check_adjacent(types, k_lo, k_hi, switching) -> None:
             )
 
 
-def _fill_boundary(counts_arr, capacity, p, k_lo, k_hi, rate_hi, switching):
+def _fill_boundary(counts_arr, capacity, ps, k_lo, k_hi, rate_hi, switching):
     """(thresholds, eta): the attempts missing at hi, filled type by type at the boundary state of
     the switching types, so that the expected total is C."""
-    a = 1.0 / (1.0 - p)
     thresholds = k_hi.copy()
     eta = np.ones(len(k_hi))
     deficit = capacity - rate_hi
     for i in switching:
+        p = ps[i]
+        a = 1.0 / (1.0 - p)
         thresholds[i] = k_lo[i]
         r_full = 1.0 / (1.0 + k_lo[i] * (1.0 - p))
         r_none = 1.0 / (1.0 + k_hi[i] * (1.0 - p))
@@ -196,13 +202,13 @@ def _fill_boundary(counts_arr, capacity, p, k_lo, k_hi, rate_hi, switching):
     return thresholds, eta
 
 
-def _type_costs(types, counts, p, k_hi, thresholds, eta, lam_star):
+def _type_costs(types, counts, ps, k_hi, thresholds, eta, lam_star):
     """(attempt rates, average costs, min_kappa J(kappa; lam*)) per type."""
-    rates = 1.0 / (1.0 + k_hi * (1.0 - p))
+    rates = 1.0 / (1.0 + k_hi * (1.0 - np.array(ps)))
     # Types without agents (a share rounded to 0) cost nothing and may even have infinite cost.
     type_costs = np.zeros(len(types))
     J_min = np.zeros(len(types))
-    for i, t in enumerate(types):
+    for i, (t, p) in enumerate(zip(types, ps)):
         if counts[i]:
             rates[i], type_costs[i] = randomised_threshold_stats(t, p, int(thresholds[i]), eta[i])
             J_min[i] = cost_table(t, p, int(k_hi[i]) + 2).lagrangian(lam_star)[k_hi[i]]
