@@ -24,6 +24,7 @@ See :class:`ConsensusEnv` for the full description.
 from __future__ import annotations
 
 import operator
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium
@@ -128,7 +129,7 @@ class ConsensusEnv(ParallelEnv):
     to stay close to the population mean mu^N = (1/N) sum_j X_j at little control effort. An
     agent does not see its state: its decoder receives X only when the base station (BS) sends
     the agent's packet over a downlink of capacity C packets per slot that erases each packet
-    with probability p, and otherwise predicts Z_k = A Z_{k-1} + B U_{k-1}. The BS schedules with
+    with probability p (its type's p, when the types' links differ), and otherwise predicts Z_k = A Z_{k-1} + B U_{k-1}. The BS schedules with
     a fixed reference policy (MATB-P by default) from the ages of information, exactly the MDP of
     `matbp/Scheduling-v0`: with the same seed and scheduler, the ages and the schedule are the
     same as there (the scheduler draws its randomness from `streams.scheduler_rng(seed)`).
@@ -221,7 +222,7 @@ class ConsensusEnv(ParallelEnv):
     | `n_agents`       | 100       | N                                                          |
     | `capacity`       | None      | C, integer in [1, N)                                       |
     | `capacity_ratio` | None      | alpha, C = round(alpha N) (default 0.25 if no capacity)    |
-    | `erasure_prob`   | 0.2       | p in [0, 1)                                                |
+    | `erasure_prob`   | 0.2       | p in [0, 1), or a sequence of one p per type               |
     | `agent_types`    | None      | sequence of `AgentType` (all with the same n and m)        |
     | `preset`         | "paper"   | named type set, used when `agent_types` is None            |
     | `counts`         | None      | explicit agents per type                                   |
@@ -257,7 +258,7 @@ class ConsensusEnv(ParallelEnv):
         n_agents: int | None = None,
         capacity: int | None = None,
         capacity_ratio: float | None = None,
-        erasure_prob: float | None = None,
+        erasure_prob: float | Sequence[float] | None = None,
         agent_types=None,
         preset: str | None = None,
         counts=None,

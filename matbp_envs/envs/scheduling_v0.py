@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -187,7 +188,8 @@ class SchedulingEnv(gym.Env):
 
     A base station (BS) serves N agents over a downlink that carries at most C packets per slot and
     erases each packet independently with probability p ("Large Population Games on Constrained
-    Unreliable Networks", Section III). Agent i's age of information tau_i (slots since its decoder
+    Unreliable Networks", Section III); p may differ between agent types (near and far users),
+    each agent's link erasing with its type's p. Agent i's age of information tau_i (slots since its decoder
     last received its state) costs c(tau) = tau * w(tau) per slot, where
     w(tau) = sum_{l=1..tau} tr((A^{l-1})^T A^{l-1} C_W) is the expected squared estimation error of
     its type. The agent controlling the BS picks, every slot, which agents to send.
@@ -272,7 +274,7 @@ class SchedulingEnv(gym.Env):
     | `n_agents`       | 100        | N                                                       |
     | `capacity`       | None       | C, integer in [1, N)                                    |
     | `capacity_ratio` | None       | alpha, C = round(alpha N) (default 0.25 if no capacity) |
-    | `erasure_prob`   | 0.2        | p in [0, 1)                                             |
+    | `erasure_prob`   | 0.2        | p in [0, 1), or a sequence of one p per type            |
     | `agent_types`    | None       | sequence of `AgentType`                                 |
     | `preset`         | "paper"    | named type set, used when `agent_types` is None         |
     | `counts`         | None       | explicit agents per type                                |
@@ -295,7 +297,7 @@ class SchedulingEnv(gym.Env):
         n_agents: int | None = None,
         capacity: int | None = None,
         capacity_ratio: float | None = None,
-        erasure_prob: float | None = None,
+        erasure_prob: float | Sequence[float] | None = None,
         agent_types=None,
         preset: str | None = None,
         counts=None,

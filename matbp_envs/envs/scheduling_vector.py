@@ -133,7 +133,7 @@ class SchedulingVectorEnv(VectorEnv):
         n_agents: int | None = None,
         capacity: int | None = None,
         capacity_ratio: float | None = None,
-        erasure_prob: float | None = None,
+        erasure_prob: float | Sequence[float] | None = None,
         agent_types=None,
         preset: str | None = None,
         counts=None,

@@ -142,9 +142,7 @@ class Whittle(Scheduler):
         network.check_relaxed_finite()
         self.index = np.stack(
             [
-                whittle_index(t, p, self.max_age)
-                if c
-                else np.zeros(self.max_age + 1)  # a type without agents
+                whittle_index(t, p, self.max_age) if c else np.zeros(self.max_age + 1)  # a type without agents
                 for t, c, p in zip(network.types, network.counts, network.erasure_probs)
             ]
         )
