@@ -43,6 +43,7 @@ from typing import Any
 import numpy as np
 
 from matbp_envs.model import AgentType, Network, check_choice, check_game_dims, check_int, check_real
+from matbp_envs.model.typefile import type_records
 
 __all__ = [
     "ARTIFACT_FORMAT",
@@ -89,36 +90,47 @@ _NETWORK_KEYS = ("types", "counts", "capacity", "erasure_prob")
 
 
 def network_to_dict(network: Network) -> dict[str, Any]:
-    """A JSON-able description from which :func:`network_from_dict` rebuilds the network."""
-    types = []
-    for t in network.types:
-        d = {f: np.asarray(getattr(t, f)).tolist() for f in _TYPE_FIELDS}
-        d.update(share=float(t.share), name=t.name)
-        types.append(d)
+    """A JSON-able description from which :func:`network_from_dict` rebuilds the network.
+
+    Each type is a ``[[types]]`` table of a types file (:func:`~matbp_envs.model.typefile.type_records`:
+    name, the matrices, count, erasure_prob) with its nominal ``share``; ``erasure_prob`` is the
+    network's own (one number, or a list of one per type)."""
+    p = network.erasure_prob
     return {
-        "types": types,
+        "types": [{**r, "share": float(t.share)} for r, t in zip(type_records(network), network.types)],
         "counts": [int(c) for c in network.counts],
         "capacity": int(network.capacity),
-        "erasure_prob": float(network.erasure_prob),
+        "erasure_prob": list(p) if isinstance(p, tuple) else float(p),
         "describe": network.describe(),
     }
 
 
 def network_from_dict(data: dict[str, Any]) -> Network:
+    """The network of :func:`network_to_dict` (sidecars written before the per-type ``count`` and
+    ``erasure_prob`` fields load as well); a per-type field that disagrees is a ValueError."""
     types = tuple(
         AgentType(**{k: v for k, v in t.items() if k in _TYPE_FIELDS + ("share", "name")}) for t in data["types"]
     )
-    return Network(
+    network = Network(
         types=types, counts=tuple(data["counts"]), capacity=data["capacity"], erasure_prob=data["erasure_prob"]
     )
+    for i, (t, c, p) in enumerate(zip(data["types"], network.counts, network.erasure_probs)):
+        for field, value in (("count", c), ("erasure_prob", p)):
+            if field in t and t[field] != value:
+                raise ValueError(
+                    f"types[{i}] ({types[i].label}) has {field} {t[field]!r}, but the network's is {value!r}"
+                )
+    return network
 
 
 def same_network(a: dict[str, Any], b: dict[str, Any]) -> bool:
     if (
         a["counts"] != b["counts"]
         or a["capacity"] != b["capacity"]
-        or not np.isclose(a["erasure_prob"], b["erasure_prob"])
         or len(a["types"]) != len(b["types"])
+        or not np.allclose(
+            np.broadcast_to(a["erasure_prob"], len(a["types"])), np.broadcast_to(b["erasure_prob"], len(b["types"]))
+        )
     ):
         return False
     for ta, tb in zip(a["types"], b["types"]):

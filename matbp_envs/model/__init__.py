@@ -10,6 +10,7 @@ from matbp_envs.model.network import (
     paper_types,
     resolve_network,
 )
+from matbp_envs.model.typefile import TypeSet, preset_file, read_types, type_records, types_from_records
 from matbp_envs.model.validation import (
     check_choice,
     check_int,
@@ -29,6 +30,11 @@ __all__ = [
     "paper_types",
     "check_game_dims",
     "counts_from_shares",
+    "TypeSet",
+    "read_types",
+    "types_from_records",
+    "type_records",
+    "preset_file",
     "check_choice",
     "check_int",
     "check_int_sequence",
