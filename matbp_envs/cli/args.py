@@ -13,7 +13,7 @@ from decimal import Decimal, InvalidOperation
 
 import numpy as np
 
-from matbp_envs.model import PRESETS, Network, make_network
+from matbp_envs.model import PRESETS, Network, TypeSet, make_network, read_types
 
 __all__ = [
     "Parser",
@@ -23,7 +23,12 @@ __all__ = [
     "float_list_arg",
     "optional_arg",
     "seed_arg",
+    "erasure_arg",
+    "types_arg",
+    "resolve_types_counts",
     "add_network_flags",
+    "add_types_flags",
+    "erasure_from_args",
     "check_network_flags",
     "network_from_args",
     "require_modules",
@@ -178,16 +183,65 @@ def optional_arg(parse_value):
     return parse
 
 
+def erasure_arg(text: str) -> float | list[float]:
+    """argparse type: one erasure probability in [0, 1) (every type), or one per type, comma-separated."""
+    one = float_arg(0.0, 1.0, open_hi=True)
+    values = [one(v.strip()) for v in text.split(",")]
+    return values[0] if len(values) == 1 else values
+
+
+def types_arg(text: str) -> TypeSet:
+    """argparse type: a types file (TOML), read and checked (:func:`~matbp_envs.model.read_types`)."""
+    try:
+        return read_types(text)
+    except (ValueError, TypeError) as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
+class _Given(argparse.Action):
+    """Stores the value and notes that the flag was given (a types file with counts fixes N)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, values)
+        setattr(namespace, f"{self.dest}_given", True)
+
+
+ERASURE_HELP = (
+    "erasure probability p: one value for every type, or one per type (comma-separated, e.g. "
+    "0.1,0.2,0.4); default: the --types file's, else 0.2"
+)
+
+
+def add_types_flags(g) -> None:
+    """--preset or --types FILE.toml, and --erasure (one p, or one per type)."""
+    which = g.add_mutually_exclusive_group()
+    which.add_argument("--preset", choices=sorted(PRESETS), help="named agent types (default: paper)")
+    which.add_argument(
+        "--types",
+        type=types_arg,
+        metavar="FILE.toml",
+        help="agent types from a TOML file of [[types]] tables (docs/cli.md; the paper preset: "
+        "matbp_envs/model/presets/paper.toml)",
+    )
+    g.add_argument("--erasure", type=erasure_arg, help=ERASURE_HELP)
+
+
 def add_network_flags(p: argparse.ArgumentParser, n_agents: int = 100) -> None:
-    """--preset --n-agents --capacity --capacity-ratio --erasure (checked again by make_network)."""
+    """--preset/--types --n-agents --capacity --capacity-ratio --erasure (checked again by make_network)."""
     g = p.add_argument_group("network")
-    g.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="agent types")
-    g.add_argument("--n-agents", type=int_arg(1, MAX_AGENTS), default=n_agents, help="N")
+    add_types_flags(g)
+    p.set_defaults(resolve_network=resolve_types_counts)
+    g.add_argument(
+        "--n-agents",
+        type=int_arg(1, MAX_AGENTS),
+        default=n_agents,
+        action=_Given,
+        help="N (default: a --types file's counts, else %(default)s)",
+    )
     g.add_argument("--capacity", type=int_arg(1, MAX_AGENTS), help="C (default: round(0.25 N))")
     g.add_argument(
         "--capacity-ratio", type=float_arg(0.0, 1.0, open_lo=True, open_hi=True), help="alpha with C = round(alpha N)"
     )
-    g.add_argument("--erasure", type=float_arg(0.0, 1.0, open_hi=True), default=0.2, help="erasure probability p")
 
 
 def check_network_flags(p: argparse.ArgumentParser, args, default_ratio: float | None = None) -> None:
@@ -199,13 +253,53 @@ def check_network_flags(p: argparse.ArgumentParser, args, default_ratio: float |
         args.capacity_ratio = default_ratio
 
 
+def resolve_types_counts(args) -> None:
+    """A --types file with counts fixes N: set ``args.n_agents`` to their sum (ValueError if
+    --n-agents says otherwise)."""
+    types = getattr(args, "types", None)
+    if types is None or types.counts is None:
+        return
+    if getattr(args, "n_agents_given", False) and args.n_agents != types.n_agents:
+        raise ValueError(
+            f"--n-agents {args.n_agents}, but the --types file's counts {list(types.counts)} make "
+            f"N = {types.n_agents}: leave --n-agents out, or give shares in the file"
+        )
+    args.n_agents = types.n_agents
+
+
+def erasure_from_args(args, types) -> float | list[float]:
+    """--erasure, else the --types file's p, else 0.2; one value or one per type (ValueError naming
+    --erasure otherwise)."""
+    erasure = getattr(args, "erasure", None)
+    if erasure is None:
+        ts = getattr(args, "types", None)
+        return 0.2 if ts is None or ts.erasure_probs is None else list(ts.erasure_probs)
+    if isinstance(erasure, list) and len(erasure) != len(types):
+        labels = ", ".join(t.label for t in types)
+        raise ValueError(
+            f"--erasure takes one value for every type or one per type ({len(types)}: {labels}), "
+            f"got {len(erasure)} values"
+        )
+    return erasure
+
+
 def network_from_args(args, n_agents: int | None = None) -> Network:
+    """The network of the flags of :func:`add_network_flags` (``n_agents`` overrides N: then a
+    types file's counts become shares)."""
+    ts = getattr(args, "types", None)
+    if ts is None:
+        types = PRESETS["paper" if args.preset is None else args.preset]()
+        counts = None
+    else:
+        resolve_types_counts(args)
+        types, counts = ts.types, (ts.counts if n_agents is None else None)
     return make_network(
         n_agents=args.n_agents if n_agents is None else n_agents,
         capacity=args.capacity,
         capacity_ratio=args.capacity_ratio,
-        erasure_prob=args.erasure,
-        preset=args.preset,
+        erasure_prob=erasure_from_args(args, types),
+        agent_types=types,
+        counts=counts,
     )
 
 

@@ -20,17 +20,19 @@ from matbp_envs.cli.args import (
     MAX_WORKERS,
     Parser,
     add_network_flags,
+    add_types_flags,
     check_output_dir,
     check_output_file,
     check_seed_range,
     check_slots,
+    erasure_from_args,
     float_arg,
     int_arg,
     int_list_arg,
     network_from_args,
     seed_arg,
 )
-from matbp_envs.model import PRESETS
+from matbp_envs.model import PRESETS, TypeSet
 
 __all__ = ["main"]
 
@@ -88,13 +90,20 @@ def _cmd_bound(args) -> int:
                     {
                         "type": t.label,
                         "agents": int(c),
+                        "erasure_prob": float(q),
                         "threshold": int(k),
                         "boundary_prob": float(e),
                         "attempt_rate": float(r),
                         "relaxed_cost": float(j),
                     }
-                    for t, c, k, e, r, j in zip(
-                        net.types, net.counts, sol.thresholds, sol.boundary_prob, sol.attempt_rates, sol.type_costs
+                    for t, c, q, k, e, r, j in zip(
+                        net.types,
+                        net.counts,
+                        net.erasure_probs,
+                        sol.thresholds,
+                        sol.boundary_prob,
+                        sol.attempt_rates,
+                        sol.type_costs,
                     )
                 ],
             }
@@ -102,12 +111,13 @@ def _cmd_bound(args) -> int:
         return 0
     print(net.describe())
     print(f"lower bound LB = {sol.lower_bound:.6g} (cost per agent and slot), lambda* = {sol.multiplier:.6g}")
-    print(f"{'type':>10} {'agents':>7} {'kappa':>6} {'eta':>8} {'rate':>8} {'cost':>10}")
-    for t, c, k, e, r, j in zip(
-        net.types, net.counts, sol.thresholds, sol.boundary_prob, sol.attempt_rates, sol.type_costs
+    print(f"{'type':>10} {'agents':>7} {'p':>6} {'kappa':>6} {'eta':>8} {'rate':>8} {'cost':>10}")
+    for t, c, q, k, e, r, j in zip(
+        net.types, net.counts, net.erasure_probs, sol.thresholds, sol.boundary_prob, sol.attempt_rates, sol.type_costs
     ):
-        print(f"{t.label:>10} {c:>7d} {k:>6d} {e:>8.4f} {r:>8.4f} {j:>10.4f}")
+        print(f"{t.label:>10} {c:>7d} {q:>6.4g} {k:>6d} {e:>8.4f} {r:>8.4f} {j:>10.4f}")
     print("policy: attempt if tau > kappa; at tau == kappa attempt with probability eta")
+    print("rate: attempts per slot of one agent of the type (the rates times the agents sum to C)")
     return 0
 
 
@@ -303,7 +313,7 @@ def _cmd_nash(args) -> int:
     from matbp_envs.theory.mfe import AssumptionWarning
     from matbp_envs.theory.nash import centralised_exploitability, exploitability
 
-    params = dict(capacity_ratio=args.capacity_ratio, erasure_prob=args.erasure, preset=args.preset)
+    params = _nash_params(args)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)  # the MFE's residual is what counts
         if args.information == "centralised":
@@ -331,6 +341,22 @@ def _cmd_nash(args) -> int:
     verdict = "faster than" if res.slope_max < -0.5 else "no faster than"
     print(f"measured decay ~ N^{res.slope_max:.2f}: {verdict} the paper's O(1/sqrt(min N_phi)) bound")
     return 0
+
+
+def _nash_params(args) -> dict:
+    """make_network keywords for the nash command: the preset or the types file's types (a file's
+    counts as shares: the command sets N itself) and their links."""
+    ts = args.types
+    if ts is None:
+        types = PRESETS["paper" if args.preset is None else args.preset]()
+    elif ts.counts is None:
+        types = ts.types
+    else:
+        types = tuple(t.replace(share=c / ts.n_agents) for t, c in zip(ts.types, ts.counts) if c)
+        if ts.erasure_probs is not None:
+            ts = TypeSet(types, None, tuple(q for q, c in zip(ts.erasure_probs, ts.counts) if c))
+    args.types = ts
+    return dict(capacity_ratio=args.capacity_ratio, erasure_prob=erasure_from_args(args, types), agent_types=types)
 
 
 def _check_reproduce(args) -> None:
@@ -405,7 +431,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_evaluate, check=_check_evaluate)
 
     p = sub.add_parser("nash", help="exploitability (epsilon-Nash) of the MFE policy against N")
-    p.add_argument("--preset", default="paper", choices=sorted(PRESETS), help="agent types")
+    add_types_flags(p)
     p.add_argument(
         "--n-agents",
         "--ns",
@@ -415,7 +441,6 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated different N's (C = round(alpha N) for each)",
     )
     p.add_argument("--capacity-ratio", type=float_arg(0.0, 1.0, open_lo=True, open_hi=True), default=0.45, help="alpha")
-    p.add_argument("--erasure", type=float_arg(0.0, 1.0, open_hi=True), default=0.2, help="erasure probability p")
     p.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), default=500, help="window T (full, decoder)")
     p.add_argument(
         "--information",
@@ -467,6 +492,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     except SystemExit as exc:  # --help, or a bad flag already reported in one line
         return exc.code if isinstance(exc.code, int) else 2
     try:
+        if hasattr(args, "resolve_network"):  # a types file's counts fix N before the checks
+            args.resolve_network(args)
         if hasattr(args, "check"):
             args.check(args)
         code = args.func(args)
