@@ -42,6 +42,7 @@ from matbp_envs.cli.args import (
     add_network_flags,
     check_network_flags,
     check_output_dir,
+    erasure_from_args,
     float_arg,
     float_list_arg,
     int_arg,
@@ -49,6 +50,7 @@ from matbp_envs.cli.args import (
     require_modules,
     seed_arg,
 )
+from matbp_envs.model import PRESETS
 
 
 def parse_args(argv=None) -> argparse.Namespace:
@@ -112,13 +114,21 @@ def parse_args(argv=None) -> argparse.Namespace:
 
 
 def env_config(args) -> dict:
+    ts = args.types
+    preset = "paper" if args.preset is None else args.preset
+    types = PRESETS[preset]() if ts is None else ts.types
     net = {
         "n_agents": args.n_agents,
-        "erasure_prob": args.erasure,
-        "preset": args.preset,
+        "erasure_prob": erasure_from_args(args, types),
         "horizon": args.horizon,
         "scheduler": args.scheduler,
     }
+    if ts is None:
+        net["preset"] = preset
+    else:
+        net["agent_types"] = ts.types
+        if ts.counts is not None:
+            net["counts"] = ts.counts
     if args.capacity is not None:
         net["capacity"] = args.capacity
     else:

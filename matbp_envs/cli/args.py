@@ -249,6 +249,10 @@ def check_network_flags(p: argparse.ArgumentParser, args, default_ratio: float |
     neither --capacity nor --capacity-ratio is given."""
     if args.capacity is not None and args.capacity_ratio is not None:
         p.error("give --capacity or --capacity-ratio, not both")
+    try:
+        resolve_types_counts(args)
+    except ValueError as exc:
+        p.error(str(exc))
     if default_ratio is not None and args.capacity is None and args.capacity_ratio is None:
         args.capacity_ratio = default_ratio
 

@@ -22,13 +22,14 @@ def run(capsys, *argv):
 
 
 def paper_direct_tables(p, K=60, terms=300):
-    """c(0..K) and S(0..K) of the three paper types from the defining sums.
+    """c(0..K) and S(0..K) of the three paper types from the defining sums (p: one for all or one
+    per type).
 
     w(tau) = sum_{l<tau} A^(2l) C_W, c = tau w, S(k) = sum_{t<k} c(t) + sum_{j<terms} p^j c(k+j);
-    the truncated tail is below (p A^2)^terms <= 0.27^300 relative.
+    the truncated tail is below (p A^2)^terms <= 0.53^300 relative.
     """
     out = []
-    for A in (0.5, 1.0, 1.15):
+    for A, p in zip((0.5, 1.0, 1.15), np.broadcast_to(p, 3)):
         c = np.zeros(K + terms + 1)
         w = 0.0
         for tau in range(1, c.size):
@@ -41,7 +42,8 @@ def paper_direct_tables(p, K=60, terms=300):
 
 
 def brute_force_bound(counts, C, p):
-    """LB, lam*, thresholds, boundary probabilities, rates and costs, without the solver.
+    """LB, lam*, thresholds, boundary probabilities, rates and costs, without the solver (p: one
+    for every type or one per type; each type's a = 1/(1-p) and rates use its own p).
 
     The dual g(lam) = (1/N)[sum_i N_i min_k J_i(k; lam) - lam C] is concave and piecewise
     linear, so its maximum sits at a crossing of two lines J_i(k; .) = J_i(k'; .): evaluate g
@@ -49,21 +51,25 @@ def brute_force_bound(counts, C, p):
     two minimisers k < k+1 attempts w.p. eta at tau = k, eta fixed by sum_i N_i rate_i = C with
     the renewal rate 1 / ((1-p)(k + 1 + (1 - eta(1-p))/(1-p))).
     """
-    a = 1.0 / (1.0 - p)
-    tables = paper_direct_tables(p)
+    ps = [float(q) for q in np.broadcast_to(p, 3)]
+    aa = [1.0 / (1.0 - q) for q in ps]
+    tables = paper_direct_tables(ps)
     K = tables[0][1].size - 1
     ks = np.arange(K + 1)
     i, j = np.triu_indices(K + 1, 1)
-    lams = np.unique(np.concatenate([[0.0]] + [(S[j] * (i + a) - S[i] * (j + a)) / (a * (j - i)) for _, S in tables]))
+    lams = np.unique(
+        np.concatenate([[0.0]] + [(S[j] * (i + a) - S[i] * (j + a)) / (a * (j - i)) for (_, S), a in zip(tables, aa)])
+    )
     lams = lams[lams >= 0]
     N = sum(counts)
     g = -lams * C
-    for (_, S), n in zip(tables, counts):
+    for (_, S), n, a in zip(tables, counts, aa):
         g = g + n * ((S[None, :] + lams[:, None] * a) / (ks[None, :] + a)).min(axis=1)
     g /= N
     lam = lams[np.argmax(g)]
     kappa, eta, rate, cost, mixing = [], [], [], [], None
     for t, (c, S) in enumerate(tables):
+        a = aa[t]
         J = (S + lam * a) / (ks + a)
         best = np.flatnonzero(J <= J.min() * (1 + 1e-12))
         assert best.max() < K - 5 and best.size <= 2
@@ -71,15 +77,15 @@ def brute_force_bound(counts, C, p):
         if best.size == 2:
             mixing = t
         eta.append(1.0)
-    rate = [1.0 / (1.0 + k * (1.0 - p)) for k in kappa]
+    rate = [1.0 / (1.0 + k * (1.0 - p)) for k, p in zip(kappa, ps)]
     if mixing is not None:
-        k = kappa[mixing]
+        k, p, a = kappa[mixing], ps[mixing], aa[mixing]
         need = (C - sum(n * r for t, (n, r) in enumerate(zip(counts, rate)) if t != mixing)) / counts[mixing]
         length = 1.0 / ((1.0 - p) * need)  # cycle length k + 1 + (1 - eta(1-p)) a
         eta[mixing] = (1.0 - (length - k - 1) / a) / (1.0 - p)
         rate[mixing] = need
     for t, (c, _) in enumerate(tables):
-        k, e = kappa[t], eta[t]
+        k, e, p, a = kappa[t], eta[t], ps[t], aa[t]
         miss = 1.0 - e * (1.0 - p)  # P(no delivery at tau = k)
         tail = sum(p**m * c[k + 1 + m] for m in range(300 - 2))
         cycle = c[: k + 1].sum() + miss * tail
@@ -89,7 +95,8 @@ def brute_force_bound(counts, C, p):
 
 def parse_bound_text(out):
     head = re.search(r"lower bound LB = (\S+) \(cost per agent and slot\), lambda\* = (\S+)", out)
-    rows = re.findall(r"^\s*(A=\S+)\s+(\d+)\s+(\d+)\s+(\S+)\s+(\S+)\s+(\S+)\s*$", out, re.M)
+    # type, agents, p, kappa, eta, rate, cost
+    rows = re.findall(r"^\s*(A=\S+)\s+(\d+)\s+(\S+)\s+(\d+)\s+(\S+)\s+(\S+)\s+(\S+)\s*$", out, re.M)
     return float(head.group(1)), float(head.group(2)), rows
 
 
@@ -115,8 +122,31 @@ def test_bound_against_brute_force_dual(capsys):
     assert lb_text == pytest.approx(lb, rel=5e-6) and lam_text == pytest.approx(lam, rel=5e-6)
     assert [r[0] for r in rows] == ["A=0.5", "A=1", "A=1.15"]
     for r, n, k, e, rt, c in zip(rows, (34, 33, 33), kappa, eta, rate, cost):
-        assert (int(r[1]), int(r[2])) == (n, k)
-        np.testing.assert_allclose([float(x) for x in r[3:]], [e, rt, c], rtol=0, atol=5e-5)
+        assert (int(r[1]), float(r[2]), int(r[3])) == (n, 0.2, k)
+        np.testing.assert_allclose([float(x) for x in r[4:]], [e, rt, c], rtol=0, atol=5e-5)
+
+
+def test_bound_per_type_erasure_against_brute_force_dual(capsys):
+    """--erasure 0.1,0.2,0.4: each type's link its own p, against the brute-force dual."""
+    ps = (0.1, 0.2, 0.4)
+    lb, lam, kappa, eta, rate, cost = brute_force_bound((32, 32, 32), 24, ps)
+    assert sum(0.0 < e < 1.0 for e in eta) == 1  # one type randomises its boundary
+    code, out, _ = run(capsys, "bound", "--n-agents", "96", "--capacity", "24", "--erasure", "0.1,0.2,0.4", "--json")
+    assert code == 0
+    data = json.loads(out)
+    assert data["network"].endswith("p=(0.1, 0.2, 0.4)")
+    # rounding only, as in the homogeneous case above
+    assert data["lower_bound"] == pytest.approx(lb, rel=1e-12)
+    assert data["multiplier"] == pytest.approx(lam, rel=1e-12)
+    assert [t["erasure_prob"] for t in data["types"]] == list(ps)
+    assert [t["threshold"] for t in data["types"]] == kappa
+    np.testing.assert_allclose([t["boundary_prob"] for t in data["types"]], eta, rtol=1e-12)
+    np.testing.assert_allclose([t["attempt_rate"] for t in data["types"]], rate, rtol=1e-12)
+    np.testing.assert_allclose([t["relaxed_cost"] for t in data["types"]], cost, rtol=1e-12)
+    assert sum(n * r for n, r in zip((32, 32, 32), rate)) == pytest.approx(24, rel=1e-12)
+    code, out, _ = run(capsys, "bound", "--n-agents", "96", "--capacity", "24", "--erasure", "0.1,0.2,0.4")
+    _, _, rows = parse_bound_text(out)
+    assert [float(r[2]) for r in rows] == list(ps) and [int(r[3]) for r in rows] == kappa
 
 
 def test_bound_of_an_exact_fit_by_hand(capsys):
@@ -140,8 +170,12 @@ def test_bound_of_an_exact_fit_by_hand(capsys):
     code, out, _ = run(capsys, "bound", "--n-agents", "10", "--capacity", "5", "--erasure", "0")
     lb_text, lam_text, rows = parse_bound_text(out)
     assert code == 0 and lb_text == 2.5 and 5.0 <= lam_text <= 20.0
-    assert [(r[0], int(r[1]), int(r[2])) for r in rows] == [("A=0.5", 4, 1), ("A=1", 3, 1), ("A=1.15", 3, 1)]
-    assert all([float(x) for x in r[3:]] == [1.0, 0.5, 2.5] for r in rows)
+    assert [(r[0], int(r[1]), float(r[2]), int(r[3])) for r in rows] == [
+        ("A=0.5", 4, 0.0, 1),
+        ("A=1", 3, 0.0, 1),
+        ("A=1.15", 3, 0.0, 1),
+    ]
+    assert all([float(x) for x in r[4:]] == [1.0, 0.5, 2.5] for r in rows)
 
 
 def test_evaluate_scheduling_json_contract(capsys):
