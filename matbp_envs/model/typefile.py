@@ -11,6 +11,7 @@ A file holds one ``[[types]]`` table per type::
     R = 2.0                  # control weight, positive definite; default 1
     x0_mean = 5.0            # initial mean: a number (every coordinate) or n numbers; default 0
     x0_cov = 1.0             # initial covariance, PSD; default 1
+    # (for n > 1, a number s for C_W, Q or x0_cov means s I)
     share = 0.5              # population share (all types: shares summing to 1) ...
     # count = 48             # ... or a number of agents (all types: counts, N their sum)
     erasure_prob = 0.1       # p of this type's link, in [0, 1) (all types, or none)
@@ -110,6 +111,15 @@ def _one(source: str, i: int, record: dict) -> tuple[AgentType, int | None, floa
             if holds_bool(record[f]) or isinstance(record[f], (str, dict)):
                 raise TypeError(f"{where}: field {f!r} must be a number or a list of numbers, got {record[f]!r}")
             fields[f] = record[f]
+    B = fields.get("B")
+    if isinstance(B, list) and B and not any(isinstance(b, list) for b in B):
+        fields["B"] = [[b] for b in B]  # n numbers: one input (m = 1)
+    n = len(record["A"]) if isinstance(record["A"], list) else 1
+    if n > 1:  # a number (or nothing: 1) for an n x n weight or covariance means that times I
+        for f in ("C_W", "Q", "x0_cov"):
+            value = fields.get(f, 1.0)
+            if isinstance(value, (int, float)):
+                fields[f] = np.eye(n) * value
     name = record.get("name", "")
     if not isinstance(name, str):
         raise TypeError(f"{where}: field 'name' must be a string, got {name!r}")

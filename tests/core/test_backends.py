@@ -59,7 +59,7 @@ def assert_same(a, b):
 
 @pytest.mark.parametrize("name", sorted(SCHEDULERS) + ["trained"])
 @pytest.mark.parametrize("ratio", [0.1, 0.8])  # over- and under-subscribed
-@pytest.mark.parametrize("p", [0.0, 0.3])
+@pytest.mark.parametrize("p", [0.0, 0.3, (0.05, 0.3, 0.6)])  # and one p per type
 @pytest.mark.parametrize("seeds", [(3,), (0, 1, 2, 7)])  # R = 1 (the env) and R > 1
 def test_scheduling_slots_match(name, ratio, p, seeds):
     net = make_network(n_agents=60, capacity_ratio=ratio, erasure_prob=p)
