@@ -29,14 +29,14 @@ def paper_direct_tables(p, K=60, terms=300):
     the truncated tail is below (p A^2)^terms <= 0.53^300 relative.
     """
     out = []
-    for A, p in zip((0.5, 1.0, 1.15), np.broadcast_to(p, 3)):
+    for A, q in zip((0.5, 1.0, 1.15), np.broadcast_to(p, 3)):
         c = np.zeros(K + terms + 1)
         w = 0.0
         for tau in range(1, c.size):
             w += 5.0 * A ** (2 * (tau - 1))
             c[tau] = tau * w
         prefix = np.concatenate(([0.0], np.cumsum(c)))
-        pw = p ** np.arange(terms)
+        pw = q ** np.arange(terms)
         out.append((c, np.array([prefix[k] + pw @ c[k : k + terms] for k in range(K + 1)])))
     return out
 
