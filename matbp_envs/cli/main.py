@@ -459,7 +459,7 @@ def build_parser() -> argparse.ArgumentParser:
         "under its full configuration and seed; the CSVs are exports of it, so "
         "an interrupted or changed run computes only the runs it lacks.",
     )
-    p.add_argument("name", help="fig1, fig2-capacity, fig2-erasure or all")
+    p.add_argument("name", help="fig1, fig2-capacity, fig2-erasure, heterogeneity or all")
     p.add_argument("--out", default="out", help="output directory: the CSVs, the PNGs and results.sqlite")
     p.add_argument("--quick", action="store_true", help="a small version in seconds")
     p.add_argument("--seeds", type=int_arg(2, MAX_SEEDS), help="runs per point")

@@ -5,6 +5,9 @@
   The paper does not state Fig. 1's types: we use the three Fig. 2 types in equal shares.
 - fig2-capacity / fig2-erasure: N = 900, MATB-P + MFE, T = 500, box plots of the average cost per
   agent against alpha (p = 0.2) and against p (alpha = 0.45).
+- heterogeneity (beyond the paper): links that differ by type, p = (0.2 - d, 0.2, 0.2 + d) for the
+  paper's types A = 0.5, 1, 1.15, d from 0 to 0.2, at N = 96 and N = 900, C = N/4: each
+  scheduler's gap to the lower bound (which is recomputed for every d) against d.
 
 Every run is kept in the results store (``OUT/results.sqlite`` unless told otherwise) under its
 full configuration and seed; each figure's CSV is an export of the runs it asks for, so a rerun,
@@ -25,11 +28,25 @@ from matbp_envs.evaluation.store import RunStore, atomic_write, write_csv
 from matbp_envs.evaluation.sweep import STORE_NAME, Task, run_sweep
 from matbp_envs.model import make_network
 
-__all__ = ["FIGURES", "reproduce", "ReproduceConfig", "fit_decay", "store_path"]
+__all__ = ["FIGURES", "reproduce", "ReproduceConfig", "fit_decay", "store_path", "het_links"]
 
 FIG1_POLICIES = ("relaxed", "matbp", "whittle", "matbp-wc", "greedy-cost")
 FIG1_FIELDS = ("n_agents", "capacity", "erasure", "policy", "seed", "mean_cost", "attempts_per_slot", "lower_bound")
 FIG2_FIELDS = ("alpha", "erasure", "n_agents", "capacity", "scheduler", "controller", "seed", "mean_cost")
+HET_POLICIES = ("matbp", "matbp-wc", "whittle", "greedy-cost")
+HET_FIELDS = (
+    "spread",
+    "erasure",
+    "n_agents",
+    "capacity",
+    "policy",
+    "seed",
+    "mean_cost",
+    "attempts_per_slot",
+    "lower_bound",
+    "gap_to_lb",
+)
+HET_CENTRE = 0.2
 
 
 @dataclass(frozen=True)
@@ -280,10 +297,110 @@ def _plot_box(path, grid, data, label, title) -> None:
     plt.close(fig)
 
 
+def het_links(spread: float) -> tuple[float, float, float]:
+    """p of the three paper types' links at spread d: (0.2 - d, 0.2, 0.2 + d), rounded to 1e-12."""
+    return tuple(round(HET_CENTRE + k * spread, 12) for k in (-1, 0, 1))
+
+
+def _het_network(n_agents: int, spread: float):
+    return make_network(n_agents, capacity_ratio=0.25, erasure_prob=het_links(spread))
+
+
+def _het_task(n_agents: int, spread: float, policy: str, seeds: list[int], horizon: int, burn_in: int) -> list[dict]:
+    from matbp_envs.evaluation.harness import simulate_scheduling
+    from matbp_envs.theory.relaxed import relaxed_solution
+
+    net = _het_network(n_agents, spread)
+    runs = simulate_scheduling(net, policy, seeds, horizon, burn_in)
+    lb = relaxed_solution(net).lower_bound
+    return [
+        dict(
+            spread=spread,
+            erasure="/".join(f"{q:g}" for q in net.erasure_probs),
+            n_agents=n_agents,
+            capacity=net.capacity,
+            policy=policy,
+            seed=int(s),
+            mean_cost=float(c),
+            attempts_per_slot=float(a),
+            lower_bound=lb,
+            gap_to_lb=100.0 * (float(c) - lb) / lb,
+        )
+        for s, c, a in zip(runs.seeds, runs.mean_cost, runs.attempts_per_slot)
+    ]
+
+
+def _heterogeneity(out_dir: str, cfg: ReproduceConfig) -> str:
+    if cfg.quick:
+        sizes, spreads, (horizon, burn_in), n_seeds = (24, 96), [0.0, 0.1, 0.2], (300, 50), cfg.seeds or 3
+    else:
+        sizes, spreads, (horizon, burn_in), n_seeds = (
+            (96, 900),
+            [0.0, 0.05, 0.1, 0.15, 0.2],
+            (2000, 200),
+            cfg.seeds or 20,
+        )
+    seeds = list(range(n_seeds))
+    tasks = [
+        Task(
+            _config("heterogeneity", _het_network(n, d), horizon, burn_in, p, None),
+            seeds,
+            _het_task,
+            dict(n_agents=n, spread=d, policy=p, horizon=horizon, burn_in=burn_in),
+        )
+        for n in sizes
+        for d in spreads
+        for p in HET_POLICIES
+    ]
+    rows = _export(tasks, out_dir, "heterogeneity", HET_FIELDS, cfg)
+    gaps, bounds = {}, {}
+    for r in rows:
+        gaps.setdefault((r["n_agents"], r["spread"], r["policy"]), []).append(r["gap_to_lb"])
+        bounds[(r["n_agents"], r["spread"])] = r["lower_bound"]
+    lines = [
+        f"heterogeneity: paper types, p = (0.2 - d, 0.2, 0.2 + d), C = N/4, T = {horizon} (+{burn_in} "
+        f"burn-in), {n_seeds} seeds; gap to LB in % (95% CI)",
+        f"{'N':>5} {'d':>5} {'LB':>9} " + " ".join(f"{p:>16}" for p in HET_POLICIES),
+    ]
+    for n in sizes:
+        for d in spreads:
+            cells = []
+            for p in HET_POLICIES:
+                st = summarise(gaps[(n, d, p)])
+                cells.append(f"{st.mean:>7.2f} +/- {st.ci95:<5.2f}")
+            lines.append(f"{n:>5} {d:>5.2f} {bounds[(n, d)]:>9.3f} " + " ".join(cells))
+    _plot_heterogeneity(out_dir, sizes, spreads, gaps)
+    return "\n".join(lines)
+
+
+def _plot_heterogeneity(out_dir, sizes, spreads, gaps) -> None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return
+    fig, axes = plt.subplots(1, len(sizes), figsize=(5.5 * len(sizes), 4), sharey=True)
+    for ax, n in zip(np.atleast_1d(axes), sizes):
+        for p in HET_POLICIES:
+            st = [summarise(gaps[(n, d, p)]) for d in spreads]
+            ax.errorbar(spreads, [x.mean for x in st], yerr=[x.ci95 for x in st], capsize=3, marker="o", ms=3, label=p)
+        ax.axhline(0.0, color="k", ls="--", lw=0.8)
+        ax.set_xlabel("spread d: p = (0.2 - d, 0.2, 0.2 + d)")
+        ax.set_title(f"N = {n}, C = N/4")
+        ax.legend(fontsize=8)
+    np.atleast_1d(axes)[0].set_ylabel("gap to the lower bound (%)")
+    fig.tight_layout()
+    _save(fig, os.path.join(out_dir, "heterogeneity.png"))
+    plt.close(fig)
+
+
 FIGURES = {
     "fig1": _fig1,
     "fig2-capacity": lambda out, cfg: _fig2(out, cfg, "alpha"),
     "fig2-erasure": lambda out, cfg: _fig2(out, cfg, "erasure"),
+    "heterogeneity": _heterogeneity,
 }
 
 

@@ -10,6 +10,7 @@ import sqlite3
 import pytest
 
 import matbp_envs.evaluation.harness as harness
+from matbp_envs import make_network, relaxed_solution
 from matbp_envs.evaluation.reproduce import ReproduceConfig, reproduce, store_path
 from matbp_envs.evaluation.store import RunStore
 
@@ -131,3 +132,23 @@ def test_the_store_can_live_elsewhere(tmp_path, fresh):
     assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [f"{NAME}.csv", f"{NAME}.png"]
     with RunStore(tmp_path / "elsewhere.sqlite") as store:
         assert len(store) == 3 * 8
+
+
+def test_heterogeneity_figure_tiny(tmp_path):
+    """The links' spread sweep: a row per size, spread, policy and seed; each point's LB is the
+    relaxed solution of its own links, and the PNG is written."""
+    text = reproduce("heterogeneity", str(tmp_path), ReproduceConfig(quick=True, progress=False, seeds=2))
+    assert text.startswith("heterogeneity: paper types, p = (0.2 - d, 0.2, 0.2 + d)")
+    with open(tmp_path / "heterogeneity.csv", newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    assert len(rows) == 2 * 3 * 4 * 2
+    assert {r["policy"] for r in rows} == {"matbp", "matbp-wc", "whittle", "greedy-cost"}
+    for r in rows:
+        d, n = float(r["spread"]), int(r["n_agents"])
+        links = (round(0.2 - d, 12), 0.2, round(0.2 + d, 12))
+        assert r["erasure"] == "/".join(f"{q:g}" for q in links)
+        lb = relaxed_solution(make_network(n, capacity_ratio=0.25, erasure_prob=links)).lower_bound
+        assert float(r["lower_bound"]) == lb and int(r["capacity"]) == n // 4
+        assert float(r["gap_to_lb"]) == pytest.approx(100 * (float(r["mean_cost"]) - lb) / lb, rel=1e-12)
+        assert float(r["attempts_per_slot"]) <= n // 4
+    assert (tmp_path / "heterogeneity.png").stat().st_size > 0
