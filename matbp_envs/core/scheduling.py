@@ -1,8 +1,9 @@
 """The batched scheduling step: R independent runs of N agents as (R, N) arrays.
 
 One slot (docs/theory.md §1.3): the slot costs c(tau_k); the BS turns priority scores into at most
-C attempts; each attempt is erased with the probability p of the agent's type; tau_{k+1} = 0 after a delivery, else
-min(tau_k + 1, max_age). Every face (Gymnasium env, PettingZoo env, harness) steps through here.
+C attempts; each attempt is erased with the probability p of the agent's type; tau_{k+1} = 0
+after a delivery, else min(tau_k + 1, max_age). Every face (Gymnasium env, PettingZoo env,
+harness) steps through here.
 
 Randomness: run r draws only from its own generator, a fixed amount per slot (one raw 64-bit value
 per agent: its low 32 bits decide the erasure, its top bits the tie-break), so its trajectory

@@ -195,7 +195,7 @@ def counts_from_shares(n: int, shares: Sequence[float]) -> tuple[int, ...]:
 
 def _check_erasure(value, types: tuple[AgentType, ...]) -> float | tuple[float, ...]:
     """p for every type (a number), or one p per type (a sequence), each in [0, 1)."""
-    if isinstance(value, (list, tuple, np.ndarray)):
+    if isinstance(value, (list, tuple)) or (isinstance(value, np.ndarray) and value.ndim > 0):
         if np.ndim(value) != 1 or len(value) != len(types):
             raise ValueError(
                 f"erasure_prob must be a number (every type) or one number per type ({len(types)}), got {value!r}"

@@ -1,12 +1,12 @@
 """The relaxed problem (average capacity constraint): thresholds, bisection, randomisation, bound.
 
 Every quantity is per type, with the type's own erasure probability p_phi (the relaxed problem
-decouples by agent). For a price lam on attempts each agent solves its own MDP; Theorem 1 makes the optimum a threshold,
-here the integer minimiser of J(kappa; lam). The total attempt rate sum_i R_i(kappa_i(lam)) is a
-non-increasing step function of lam; bisection finds the step lam* where it crosses C. At lam* the
-switching type is indifferent between kappa and kappa + 1, and we randomise *at the boundary
-state*: an agent with tau = kappa attempts with probability eta, one with tau > kappa always. eta is
-chosen so that the expected total attempt rate is exactly C (Proposition 1).
+decouples by agent). For a price lam on attempts each agent solves its own MDP; Theorem 1 makes the
+optimum a threshold, here the integer minimiser of J(kappa; lam). The total attempt rate sum_i
+R_i(kappa_i(lam)) is a non-increasing step function of lam; bisection finds the step lam* where it
+crosses C. At lam* the switching type is indifferent between kappa and kappa + 1, and we randomise
+*at the boundary state*: an agent with tau = kappa attempts with probability eta, one with tau >
+kappa always. eta is chosen so that the expected total attempt rate is exactly C (Proposition 1).
 
 Duality gives the bound LB = max_lam (1/N)[sum_i min_kappa J_i(kappa; lam) - lam C], attained at
 lam*, below the cost of every policy that respects the hard constraint, and equal to the relaxed
