@@ -8,7 +8,7 @@ training script: the network, the env and the normalisation it was trained behin
 ```json
 {"format": "matbp-sb3/1", "problem": "scheduling", "algorithm": "PPO",
  "env_id": "matbp/Scheduling-v0",
- "network": {"types": [{"A": [[0.5]], "B": ..., "share": 0.333, "name": "A=0.5"}, ...],
+ "network": {"types": [{"name": "A=0.5", "A": [[0.5]], "B": ..., "erasure_prob": 0.2, "share": 0.333}, ...],
              "counts": [4, 3, 3], "capacity": 3, "erasure_prob": 0.2, "describe": "..."},
  "env": {"horizon": 500, "max_age": 790},
  "normalization": {"max_age": 790, "age_mode": "log", "reward_mode": "linear",
@@ -93,11 +93,14 @@ def network_to_dict(network: Network) -> dict[str, Any]:
     """A JSON-able description from which :func:`network_from_dict` rebuilds the network.
 
     Each type is a ``[[types]]`` table of a types file (:func:`~matbp_envs.model.typefile.type_records`:
-    name, the matrices, count, erasure_prob) with its nominal ``share``; ``erasure_prob`` is the
-    network's own (one number, or a list of one per type)."""
+    name, the matrices, erasure_prob) with its nominal ``share``; the agents per type are
+    ``counts``, and ``erasure_prob`` is the network's own (one number, or a list of one per type)."""
     p = network.erasure_prob
     return {
-        "types": [{**r, "share": float(t.share)} for r, t in zip(type_records(network), network.types)],
+        "types": [
+            {**{k: v for k, v in r.items() if k != "count"}, "share": float(t.share)}
+            for r, t in zip(type_records(network), network.types)
+        ],
         "counts": [int(c) for c in network.counts],
         "capacity": int(network.capacity),
         "erasure_prob": list(p) if isinstance(p, tuple) else float(p),
@@ -106,8 +109,9 @@ def network_to_dict(network: Network) -> dict[str, Any]:
 
 
 def network_from_dict(data: dict[str, Any]) -> Network:
-    """The network of :func:`network_to_dict` (sidecars written before the per-type ``count`` and
-    ``erasure_prob`` fields load as well); a per-type field that disagrees is a ValueError."""
+    """The network of :func:`network_to_dict` (sidecars written before the per-type
+    ``erasure_prob`` load as well); a per-type ``erasure_prob`` or ``count`` that disagrees with
+    the network's is a ValueError."""
     types = tuple(
         AgentType(**{k: v for k, v in t.items() if k in _TYPE_FIELDS + ("share", "name")}) for t in data["types"]
     )

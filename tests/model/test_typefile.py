@@ -227,19 +227,21 @@ def test_artifact_network_records_the_types_file_fields():
     data = json.loads(json.dumps(network_to_dict(net)))
     assert data["erasure_prob"] == [0.1, 0.45]
     assert [t["erasure_prob"] for t in data["types"]] == [0.1, 0.45]
-    assert [t["count"] for t in data["types"]] == [6, 4]
+    assert data["counts"] == [6, 4] and not any("count" in t for t in data["types"])
     back = network_from_dict(data)
     assert back.erasure_prob == (0.1, 0.45) and back.counts == (6, 4)
     assert same_network(network_to_dict(back), data)
-    # the type tables without the nominal share are a types file
-    ts = types_from_records([{k: v for k, v in t.items() if k != "share"} for t in data["types"]])
+    # the type tables with the counts in place of the nominal share are a types file
+    ts = types_from_records(
+        [{**{k: v for k, v in t.items() if k != "share"}, "count": c} for t, c in zip(data["types"], data["counts"])]
+    )
     assert ts.counts == (6, 4) and ts.erasure_probs == (0.1, 0.45)
     # one p for all types: a number, as sidecars always had it
     one = network_to_dict(make_network(10, capacity=3, agent_types=types, erasure_prob=0.2))
     assert one["erasure_prob"] == 0.2 and not same_network(one, data)
-    # a sidecar of the earlier schema (no per-type count and erasure_prob) loads
+    # a sidecar of the earlier schema (no per-type erasure_prob) loads
     for t in one["types"]:
-        del t["count"], t["erasure_prob"]
+        del t["erasure_prob"]
     assert network_from_dict(one).erasure_prob == 0.2
     # a per-type field that disagrees with the network is refused, naming the type
     data["types"][1]["erasure_prob"] = 0.3
