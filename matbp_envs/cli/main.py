@@ -32,7 +32,7 @@ from matbp_envs.cli.args import (
     network_from_args,
     seed_arg,
 )
-from matbp_envs.model import PRESETS, TypeSet
+from matbp_envs.model import PRESETS
 
 __all__ = ["main"]
 
@@ -347,16 +347,13 @@ def _nash_params(args) -> dict:
     """make_network keywords for the nash command: the preset or the types file's types (a file's
     counts as shares: the command sets N itself) and their links."""
     ts = args.types
-    if ts is None:
-        types = PRESETS["paper" if args.preset is None else args.preset]()
-    elif ts.counts is None:
-        types = ts.types
-    else:
+    types = PRESETS["paper" if args.preset is None else args.preset]() if ts is None else ts.types
+    erasure = erasure_from_args(args, types)  # one p, or one per type of the file
+    if ts is not None and ts.counts is not None:  # a type with count 0 leaves the game, and its p
         types = tuple(t.replace(share=c / ts.n_agents) for t, c in zip(ts.types, ts.counts) if c)
-        if ts.erasure_probs is not None:
-            ts = TypeSet(types, None, tuple(q for q, c in zip(ts.erasure_probs, ts.counts) if c))
-    args.types = ts
-    return dict(capacity_ratio=args.capacity_ratio, erasure_prob=erasure_from_args(args, types), agent_types=types)
+        if isinstance(erasure, list):
+            erasure = [q for q, c in zip(erasure, ts.counts) if c]
+    return dict(capacity_ratio=args.capacity_ratio, erasure_prob=erasure, agent_types=types)
 
 
 def _check_reproduce(args) -> None:

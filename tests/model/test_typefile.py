@@ -330,3 +330,22 @@ def test_evaluate_and_nash_take_per_type_links(tmp_path):
     het = json.loads(out)["epsilon"]
     code, out, _ = run(["nash", "--n-agents", "9,30", "--horizon", "30", "--json"])
     assert het != json.loads(out)["epsilon"]
+
+
+def test_nash_takes_one_p_per_file_type_when_a_count_is_zero(tmp_path):
+    """A type with count 0 leaves the game, but --erasure still takes one p per type of the file:
+    the result is the file without that type and its p."""
+    near = '[[types]]\nname = "near"\nA = 0.5\ncount = 10\nerasure_prob = 0.1\n'
+    mid = '[[types]]\nname = "mid"\nA = 1.0\ncount = 0\nerasure_prob = 0.3\n'
+    far = '[[types]]\nname = "far"\nA = 1.1\ncount = 6\nerasure_prob = 0.4\n'
+    three, two = write(tmp_path, near + mid + far, "three.toml"), write(tmp_path, near + far, "two.toml")
+    flags = ["--n-agents", "16,32", "--horizon", "30", "--information", "decoder", "--json"]
+    want = run(["nash", "--types", two, "--erasure", "0.2,0.35", *flags])
+    assert want[0] == 0, want[2]
+    got = run(["nash", "--types", three, "--erasure", "0.2,0.9,0.35", *flags])
+    assert got[0] == 0, got[2]
+    assert json.loads(got[1]) == json.loads(want[1])
+    # the file's own links: the same as the two-type file's
+    assert run(["nash", "--types", three, *flags])[1] == run(["nash", "--types", two, *flags])[1]
+    code, _, err = run(["nash", "--types", three, "--erasure", "0.2,0.35", *flags])
+    assert code == 2 and "one per type (3: near, mid, far)" in err, err
