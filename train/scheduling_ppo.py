@@ -228,6 +228,27 @@ def jsonable(args) -> dict:
     return json.loads(json.dumps(vars(args), default=str))
 
 
+def resized(network, n_agents: int, alpha: float):
+    """The trained network's population at another N (C = round(alpha N)): split by the types'
+    shares, or by the counts where those shares are no split (a types file's type with count 0
+    keeps the default share 1)."""
+    import math
+
+    from matbp_envs.model import counts_from_shares, make_network
+
+    shares = [t.share for t in network.types]
+    counts = None
+    if not math.isclose(sum(shares), 1.0, rel_tol=0, abs_tol=1e-9):
+        counts = counts_from_shares(n_agents, [c / network.n_agents for c in network.counts])
+    return make_network(
+        n_agents=n_agents,
+        capacity_ratio=alpha,
+        erasure_prob=network.erasure_prob,
+        agent_types=network.types,
+        counts=counts,
+    )
+
+
 def main(argv=None) -> int:
     args, network = parse_args(argv)
 
@@ -242,7 +263,6 @@ def main(argv=None) -> int:
     from matbp_envs.integrations.callbacks import training_callbacks
     from matbp_envs.integrations.sb3 import SB3VecEnvAdapter
     from matbp_envs.integrations.sb3_scheduler import SB3Scheduler
-    from matbp_envs.model import make_network
     from matbp_envs.theory.relaxed import relaxed_solution
 
     # env: K sub-envs in one batch, normalised, behind the SB3 adapter
@@ -378,10 +398,7 @@ def main(argv=None) -> int:
         if args.capacity_ratio is not None
         else (0.25 if args.capacity is None else network.capacity / network.n_agents)
     )
-    nets = [network] + [
-        make_network(n_agents=n, capacity_ratio=alpha, erasure_prob=network.erasure_prob, agent_types=network.types)
-        for n in args.eval_n_agents
-    ]
+    nets = [network] + [resized(network, n, alpha) for n in args.eval_n_agents]
     evaluations = []
     for net in nets:
         t1 = time.perf_counter()

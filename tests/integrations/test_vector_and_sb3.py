@@ -773,3 +773,53 @@ def test_agentwise_train_script_reports_its_prior_and_other_sizes(sb3, tmp_path,
         )
         == 0
     )
+
+
+def test_train_script_other_sizes_of_a_types_file_with_an_empty_type(sb3, tmp_path, run_script):
+    """A types file's type with count 0: the evaluation at another N splits it by the file's
+    counts (10 agents as 6 / 0 / 4 give 12 / 0 / 8 at N = 20), each type on its own link."""
+    from matbp_envs.integrations.artifacts import read_artifact
+
+    types = tmp_path / "types.toml"
+    types.write_text(
+        '[[types]]\nname = "near"\nA = 0.5\ncount = 6\nerasure_prob = 0.1\n'
+        '[[types]]\nname = "mid"\nA = 1.0\ncount = 0\nerasure_prob = 0.3\n'
+        '[[types]]\nname = "far"\nA = 1.1\ncount = 4\nerasure_prob = 0.4\n'
+    )
+    out = tmp_path / "aw"
+    proc = run_script(
+        "train/scheduling_ppo.py",
+        "--types",
+        str(types),
+        "--capacity-ratio",
+        "0.25",
+        "--total-timesteps",
+        "256",
+        "--num-envs",
+        "2",
+        "--n-steps",
+        "128",
+        "--batch-size",
+        "128",
+        "--n-epochs",
+        "1",
+        "--imitate-epochs",
+        "5",
+        "--eval-seeds",
+        "2",
+        "--eval-horizon",
+        "30",
+        "--eval-burn-in",
+        "0",
+        "--eval-policies",
+        "whittle",
+        "--eval-n-agents",
+        "20",
+        "--no-progress",
+        "--out",
+        str(out),
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "evaluation at N=20 (12 x near, 0 x mid, 8 x far), C=5, p=(0.1, 0.3, 0.4)" in proc.stdout
+    other = read_artifact(out, "scheduling")["evaluation"]["other_sizes"][0]
+    assert other["n_agents"] == 20 and other["capacity"] == 5
