@@ -271,9 +271,14 @@ def consensus_rows(
     return rows
 
 
+def _p_text(p) -> str | float:
+    """p of the rows: one number, or one per type as ``0.1/0.2/0.4`` (one CSV cell)."""
+    return "/".join(repr(float(q)) for q in p) if isinstance(p, (tuple, list)) else p
+
+
 def write_csv(rows: Sequence[dict], path) -> None:
     """The rows as a CSV of :data:`COLUMNS` (None as an empty cell), written atomically."""
-    export_csv(path, COLUMNS, rows)
+    export_csv(path, COLUMNS, [{**r, "p": _p_text(r.get("p"))} for r in rows])
 
 
 _INTS = ("n_agents", "capacity", "n_runs", "horizon", "burn_in", "train_timesteps")
@@ -294,6 +299,8 @@ def read_csv(path) -> list[dict]:
                 row[k] = None
             elif k in _INTS:
                 row[k] = int(v)
+            elif k == "p" and "/" in v:
+                row[k] = tuple(float(q) for q in v.split("/"))
             elif k in _FLOATS:
                 row[k] = float(v)
             elif k == "feasible":
@@ -348,7 +355,7 @@ def markdown(rows: Sequence[dict], run: str, command: str, loaded_from: str | No
     if sched:
         r0 = sched[0]
         lines += [
-            f"## Scheduling (`matbp/Scheduling-v0`), alpha = {r0['alpha']}, p = {r0['p']}",
+            f"## Scheduling (`matbp/Scheduling-v0`), alpha = {r0['alpha']}, p = {_p_text(r0['p'])}",
             "",
             f"{r0['n_runs']} runs x {r0['horizon']} slots after {r0['burn_in']} burn-in; PPO "
             f"{_trained(sched, 'env steps', loaded_from)}.",
@@ -371,7 +378,7 @@ def markdown(rows: Sequence[dict], run: str, command: str, loaded_from: str | No
         r0 = cons[0]
         under = r0["problem"][len("consensus (") : -1]
         lines += [
-            f"## Consensus (`consensus_v0`) under {under}, N = {r0['n_agents']}, alpha = {r0['alpha']}, p = {r0['p']}",
+            f"## Consensus (`consensus_v0`) under {under}, N = {r0['n_agents']}, alpha = {r0['alpha']}, p = {_p_text(r0['p'])}",
             "",
             f"{r0['n_runs']} runs x {r0['horizon']} slots; PPO (parameter "
             f"sharing) {_trained(cons, 'agent-steps', loaded_from)}.",
@@ -454,7 +461,7 @@ def plot(rows: Sequence[dict], path, diverged_gap: float = DIVERGED_GAP):
         ax.set_xticks(np.arange(len(policies)), policies, rotation=30, ha="right", fontsize=8)
         ax.set_ylabel("gap to LB (%)")
         r0 = sched[0]
-        ax.set_title(f"scheduling, alpha = {r0['alpha']}, p = {r0['p']}", fontsize=10)
+        ax.set_title(f"scheduling, alpha = {r0['alpha']}, p = {_p_text(r0['p'])}", fontsize=10)
         ax.legend(fontsize=8, loc="upper left")
         if diverged:
             ax.text(
@@ -487,7 +494,9 @@ def plot(rows: Sequence[dict], path, diverged_gap: float = DIVERGED_GAP):
         ax.legend(fontsize=7, loc="upper left")
         ax.set_ylabel("gap to the MFE controller (%)")
         r0 = cons[0]
-        ax.set_title(f"{r0['problem']}, N = {r0['n_agents']},\nalpha = {r0['alpha']}, p = {r0['p']}", fontsize=10)
+        ax.set_title(
+            f"{r0['problem']}, N = {r0['n_agents']},\nalpha = {r0['alpha']}, p = {_p_text(r0['p'])}", fontsize=10
+        )
         if diverged:
             ax.text(
                 0.97,

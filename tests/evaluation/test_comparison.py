@@ -129,6 +129,16 @@ def test_csv_round_trip_and_the_committed_tables(tmp_path):
         read_csv(tmp_path / "bad.csv")
 
 
+def test_rows_of_per_type_links_survive_the_csv(tmp_path):
+    net = make_network(12, capacity=3, erasure_prob=(0.1, 0.2, 0.4))
+    rows = scheduling_rows(net, 0.25, ["whittle"], [0, 1], 30, 0)
+    assert {r["p"] for r in rows} == {(0.1, 0.2, 0.4)}
+    write_csv(rows, tmp_path / "het.csv")
+    assert "0.1/0.2/0.4" in (tmp_path / "het.csv").read_text()
+    assert read_csv(tmp_path / "het.csv") == rows
+    assert "p = 0.1/0.2/0.4" in markdown(rows, "full", "cmd")
+
+
 def _bars(ax):
     from matplotlib.container import BarContainer
 
