@@ -330,7 +330,7 @@ def exploitability(
     terminal: str = "value",
     equilibrium: MeanFieldEquilibrium | None = None,
     capacity_ratio: float | None = None,
-    erasure_prob: float | None = None,
+    erasure_prob: float | Sequence[float] | None = None,
     moments: Callable[[Network], Sequence[DeliveryMoments]] | None = None,
 ) -> Exploitability:
     """Exploitability of the MFE policy for every N in ``n_agents_list`` and every type.
