@@ -61,6 +61,7 @@ __all__ = [
     "ConsensusState",
     "ConsensusRuns",
     "Controller",
+    "LinearFeedback",
     "STATE_BOUND",
     "NOISE_BLOCK",
     "with_initial_state",
@@ -89,6 +90,20 @@ class Controller(Protocol):
     def reset(self, n_runs: int) -> None: ...
 
     def control(self, z: np.ndarray, age: np.ndarray, k: int) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class LinearFeedback:
+    """A controller as data, so that a compiled rollout computes it itself.
+
+    ``kind="linear"``: U_k = -(Z_k G_t + g_{k, t}) for an agent of type t, with the products of
+    Z_k G_t summed in the order of the state's coordinates; ``gain`` (n_types, n, m) holds the
+    G_t, ``offsets`` (slots, n_types, m) the g_{k, t}. ``kind="zero"``: U = 0.
+    """
+
+    kind: str
+    gain: np.ndarray
+    offsets: np.ndarray
 
 
 # ----------------------------------------------------------------------------- parameters
@@ -401,6 +416,8 @@ class ConsensusModel:
             "terms_B": _term_mask(self.B),
             "terms_Q": _term_mask(self.Q),
             "terms_R": _term_mask(self.R),
+            "W": _dense(self.noise_sqrt, self.n_agents),
+            "terms_W": _term_mask(self.noise_sqrt),
             "scalar": self._scalar,
             "use_B": not self._scalar or not (isinstance(self._b, float) and self._b == 0.0),
         }
@@ -597,6 +614,9 @@ class ConsensusModel:
         state = self.reset(seeds, streams=streams)
         if hasattr(controller, "reset"):
             controller.reset(state.n_runs)
+        fused = self._fused_rollout(state, controller, horizon, burn_in)
+        if fused is not None:
+            return fused
         control = getattr(controller, "control", controller)
         r = state.n_runs
         by_type = np.zeros((r, self.network.n_types))
@@ -612,6 +632,37 @@ class ConsensusModel:
                 attempts += out.attempts
                 deliveries += out.deliveries
             np.maximum(max_attempts, out.attempts, out=max_attempts)
+        return self._runs(state, by_type, attempts, deliveries, max_attempts, horizon, burn_in)
+
+
+    def _fused_rollout(self, state, controller, horizon, burn_in) -> ConsensusRuns | None:
+        """The whole rollout in one compiled call, when the numba core runs a reference
+        scheduler and a controller that describe themselves as data; else None."""
+        if self.backend != "numba" or not self._trusted_scores:
+            return None
+        rule = getattr(self.scheduler, "score_rule", lambda: None)()
+        feedback = getattr(controller, "linear_feedback", lambda n: None)(burn_in + horizon)
+        if rule is None or feedback is None:
+            return None
+        sch = self.scheduling
+        by_type, attempts, deliveries, max_attempts = _kernels().game_rollout(
+            rule,
+            feedback,
+            state,
+            sch.capacity,
+            sch.age_bits,
+            sch.erasure_thresholds,
+            sch.max_age,
+            self._dense,
+            self.type_index,
+            np.concatenate(([0], np.cumsum(self.network.counts))),
+            burn_in,
+            horizon,
+            STATE_BOUND,
+        )
+        return self._runs(state, by_type, attempts, deliveries, max_attempts, horizon, burn_in)
+
+    def _runs(self, state, by_type, attempts, deliveries, max_attempts, horizon, burn_in) -> ConsensusRuns:
         counts = np.maximum(np.asarray(self.network.counts, dtype=float), 1.0)
         return ConsensusRuns(
             seeds=state.seeds,

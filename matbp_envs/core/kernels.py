@@ -20,6 +20,8 @@ import numpy as np
 try:
     import numba
     from numba import njit, prange
+    from numba.np.random.generator_core import next_uint64
+    from numba.typed import List
 except ImportError:  # the numpy reference serves
     numba = None
     AVAILABLE = False
@@ -34,6 +36,9 @@ __all__ = [
     "fill_standard_normal",
     "sum_like_numpy",
     "PARALLEL_MIN",
+    "SCORE_KINDS",
+    "scheduling_rollout",
+    "game_rollout",
 ]
 
 # The loop over runs goes to numba's threads from this many agent-slots per call, and only when
@@ -218,7 +223,7 @@ if AVAILABLE:
             a = age[i]
             if with_cost:
                 cost_row[i] = flat_cost[offset[i] + a]
-            d = sent[i] and (raw[i] & _U(0xFFFFFFFF)) >= threshold
+            d = sent[i] and (raw[i] & _U(0xFFFFFFFF)) >= threshold[i]
             delivered[i] = d
             attempts += sent[i]
             deliveries += d
@@ -442,6 +447,252 @@ if AVAILABLE:
             _apply_run(X[r], U[r], noise[r], cost[r], a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
 
 
+    # -- whole rollouts: every slot of every run in one call ----------------------------------
+
+    @njit(**_jit)
+    def _rule_scores(kind, age, sbg, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc):
+        """One run's reference scores for one slot (kinds as in SCORE_KINDS); returns the
+        round-robin pointer of the next slot."""
+        n = age.size
+        one = np.float32(1.0)
+        if kind == 0:  # table by type and AoI
+            for i in range(n):
+                sc[i] = table[toffset[i] + age[i]]
+        elif kind == 1:  # thresholds, randomised at the boundary
+            if randomised:
+                for i in range(n):
+                    raw_s[i] = next_uint64(sbg)
+                for i in range(n):
+                    a, k = age[i], kappa[i]
+                    sc[i] = one if a > k or (a == k and (raw_s[i] >> _U(11)) < eta_int[i]) else idle
+            else:
+                for i in range(n):
+                    sc[i] = one if age[i] >= kappa[i] else idle
+        elif kind == 2:  # uniform random
+            for i in range(n):
+                sc[i] = np.float32((next_uint64(sbg) >> _U(40)) + _U(1)) * np.float32(2.0**-24)
+        else:  # round robin
+            for i in range(n):
+                sc[i] = one if (i - pointer) % n < rr_cap else -one
+            pointer = (pointer + rr_cap) % n
+        return pointer
+
+    @njit(parallel=True, **_jit)
+    def _scheduling_rollout(
+        chan,
+        sgens,
+        age0,
+        kind,
+        table,
+        toffset,
+        kappa,
+        eta_int,
+        randomised,
+        idle,
+        rr_cap,
+        capacity,
+        age_bits,
+        threshold,
+        max_age,
+        flat_cost,
+        offset,
+        burn_in,
+        horizon,
+        total_cost,
+        total_attempts,
+        max_attempts,
+        saturated,
+    ):
+        R, N = age0.shape
+        for r in prange(R):
+            rr = np.int64(r)
+            cbg = chan[rr].bit_generator
+            sbg = sgens[rr].bit_generator
+            age = age0[rr]
+            sc = np.empty(N, np.float32)
+            sb = sc.view(np.uint32)
+            raw = np.empty(N, np.uint64)
+            raw_s = np.empty(N, np.uint64)
+            sent = np.empty(N, np.bool_)
+            delivered = np.empty(N, np.bool_)
+            cost_row = np.empty(N)
+            key = np.empty(N, np.uint64)
+            work = np.empty(N, np.uint64)
+            counts = np.zeros(4, np.int64)
+            pointer = 0
+            tc, ta, mx, sat = 0.0, 0.0, 0, 0
+            for k in range(burn_in + horizon):
+                pointer = _rule_scores(
+                    kind, age, sbg, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc
+                )
+                for i in range(N):
+                    raw[i] = next_uint64(cbg)
+                c = _schedule_row(
+                    age,
+                    sc,
+                    sb,
+                    raw,
+                    capacity,
+                    age_bits,
+                    threshold,
+                    max_age,
+                    flat_cost,
+                    offset,
+                    True,
+                    age,
+                    sent,
+                    delivered,
+                    cost_row,
+                    key,
+                    work,
+                    counts,
+                )
+                if k >= burn_in:
+                    tc += c
+                    ta += counts[1]
+                mx = max(mx, counts[1])
+                sat += counts[3]
+            total_cost[rr] = tc
+            total_attempts[rr] = ta
+            max_attempts[rr] = mx
+            saturated[rr] = sat
+
+    @njit(parallel=True, **_jit)
+    def _game_rollout(
+        chan,
+        sgens,
+        noise,
+        X,
+        Z,
+        U,
+        age0,
+        kind,
+        table,
+        toffset,
+        kappa,
+        eta_int,
+        randomised,
+        idle,
+        rr_cap,
+        capacity,
+        age_bits,
+        threshold,
+        max_age,
+        a,
+        b,
+        qm,
+        rm,
+        sw,
+        terms_a,
+        terms_b,
+        terms_q,
+        terms_r,
+        terms_w,
+        scalar,
+        use_b,
+        bound,
+        ctl_zero,
+        gain,
+        offsets,
+        type_index,
+        type_start,
+        burn_in,
+        horizon,
+        by_type,
+        attempts,
+        deliveries,
+        max_attempts,
+    ):
+        R, N = age0.shape
+        n, m = X.shape[2], U.shape[2]
+        n_types = type_start.size - 1
+        no_cost = np.empty(1)
+        no_offset = np.zeros(N, np.int64)
+        for r in prange(R):
+            rr = np.int64(r)
+            cbg = chan[rr].bit_generator
+            sbg = sgens[rr].bit_generator
+            nrng = noise[rr]
+            age, Xr, Zr, Ur = age0[rr], X[rr], Z[rr], U[rr]
+            sc = np.empty(N, np.float32)
+            sb = sc.view(np.uint32)
+            raw = np.empty(N, np.uint64)
+            raw_s = np.empty(N, np.uint64)
+            sent = np.empty(N, np.bool_)
+            delivered = np.empty(N, np.bool_)
+            cost_row = np.empty(N)
+            key = np.empty(N, np.uint64)
+            work = np.empty(N, np.uint64)
+            counts = np.zeros(4, np.int64)
+            w = np.empty((N, n))
+            z = np.empty(n)
+            pointer = 0
+            att, dlv, mx = 0.0, 0.0, 0
+            for k in range(burn_in + horizon):
+                pointer = _rule_scores(
+                    kind, age, sbg, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc
+                )
+                for i in range(N):
+                    raw[i] = next_uint64(cbg)
+                _schedule_row(
+                    age,
+                    sc,
+                    sb,
+                    raw,
+                    capacity,
+                    age_bits,
+                    threshold,
+                    max_age,
+                    no_cost,
+                    no_offset,
+                    False,
+                    age,
+                    sent,
+                    delivered,
+                    no_cost,
+                    key,
+                    work,
+                    counts,
+                )
+                _observe_run(Zr, Xr, Ur, delivered, a, b, terms_a, terms_b, scalar, use_b, k > 0, bound)
+                # the controller: U_k from Z_k (U_{k-1} is no longer needed)
+                for i in range(N):
+                    t = type_index[i]
+                    for j in range(m):
+                        if ctl_zero:
+                            Ur[i, j] = 0.0
+                        else:
+                            u = Zr[i, 0] * gain[t, 0, j]
+                            for p in range(1, n):
+                                u += Zr[i, p] * gain[t, p, j]
+                            u += offsets[k, t, j]
+                            Ur[i, j] = -u
+                # process noise W_k, in the order the reference draws its blocks
+                for i in range(N):
+                    for p in range(n):
+                        z[p] = nrng.standard_normal()
+                    if scalar:
+                        w[i, 0] = z[0] * sw[i, 0, 0]
+                    else:
+                        for p in range(n):
+                            v = 0.0
+                            for q in range(n):
+                                if terms_w[p, q]:
+                                    v += sw[i, p, q] * z[q]
+                            w[i, p] = v
+                _apply_run(Xr, Ur, w, cost_row, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
+                if k >= burn_in:
+                    for t in range(n_types):
+                        lo = type_start[t]
+                        by_type[rr, t] += 0.0 + _pairwise(cost_row, lo, type_start[t + 1] - lo)
+                    att += counts[1]
+                    dlv += counts[2]
+                mx = max(mx, counts[1])
+            attempts[rr] = att
+            deliveries[rr] = dlv
+            max_attempts[rr] = mx
+
+
 def _pick(serial, parallel, work: int):
     return parallel if work >= PARALLEL_MIN else serial
 
@@ -464,7 +715,7 @@ def scheduling_slot(age, scores, raw, capacity, age_bits, threshold, max_age, fl
         raw,
         -1 if capacity is None else int(capacity),
         int(age_bits),
-        np.uint64(threshold),
+        np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
         int(max_age),
         flat_cost,
         offset,
@@ -521,6 +772,107 @@ def consensus_apply(X, U, noise, coefs, bound):
         float(bound),
     )
     return cost
+
+
+SCORE_KINDS = {"table": 0, "threshold": 1, "random": 2, "round-robin": 3}
+
+
+def _rule_args(rule, n_agents: int) -> tuple:
+    """A ScoreRule as the kernels' fixed argument types (unused fields as small dummies)."""
+    empty_i = np.zeros(n_agents, np.int64)
+    table = rule.table if rule.table is not None else np.zeros((1, 1), np.float32)
+    return (
+        SCORE_KINDS[rule.kind],
+        np.ascontiguousarray(table, dtype=np.float32).reshape(-1),
+        empty_i if rule.offset is None else np.ascontiguousarray(rule.offset, dtype=np.int64),
+        empty_i if rule.kappa is None else np.ascontiguousarray(rule.kappa, dtype=np.int64),
+        np.zeros(n_agents, np.uint64) if rule.eta_int is None else np.ascontiguousarray(rule.eta_int, dtype=np.uint64),
+        bool(rule.randomised),
+        np.float32(rule.idle),
+        int(rule.capacity),
+    )
+
+
+def _generators(gens):
+    with warnings.catch_warnings():  # numba's notices at the first compilation
+        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
+        return List(gens)
+
+
+def scheduling_rollout(rule, channel_rngs, scheduler_rngs, age, capacity, age_bits, threshold, max_age, flat_cost,
+                       offset, burn_in, horizon):
+    """Every slot of every run in one call; ``age`` (R, N) advances in place.
+
+    Returns per run: the summed slot costs and attempts after the burn-in, the most attempts in
+    a slot and the agent-slots at the AoI cap (over every slot).
+    """
+    R, N = age.shape
+    out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64), np.zeros(R, np.int64))
+    _scheduling_rollout(
+        _generators(channel_rngs),
+        _generators(scheduler_rngs),
+        age,
+        *_rule_args(rule, N),
+        -1 if capacity is None else int(capacity),
+        int(age_bits),
+        np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
+        int(max_age),
+        flat_cost,
+        offset,
+        int(burn_in),
+        int(horizon),
+        *out,
+    )
+    return out
+
+
+def game_rollout(rule, feedback, state, capacity, age_bits, threshold, max_age, coefs, type_index, type_start,
+                 burn_in, horizon, bound):
+    """Every slot of every run of the game in one call (the state's arrays advance in place).
+
+    Returns per run: the summed costs by type and the attempts and deliveries after the
+    burn-in, and the most attempts in a slot.
+    """
+    R, N = state.age.shape
+    by_type = np.zeros((R, type_start.size - 1))
+    out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64))
+    _game_rollout(
+        _generators(state.channel_rngs),
+        _generators(state.scheduler_rngs),
+        _generators(state.noise_rngs),
+        state.X,
+        state.Z,
+        state.U_prev,
+        state.age,
+        *_rule_args(rule, N),
+        -1 if capacity is None else int(capacity),
+        int(age_bits),
+        np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
+        int(max_age),
+        coefs["A"],
+        coefs["B"],
+        coefs["Q"],
+        coefs["R"],
+        coefs["W"],
+        coefs["terms_A"],
+        coefs["terms_B"],
+        coefs["terms_Q"],
+        coefs["terms_R"],
+        coefs["terms_W"],
+        coefs["scalar"],
+        coefs["use_B"],
+        float(bound),
+        feedback.kind == "zero",
+        np.ascontiguousarray(feedback.gain, dtype=np.float64),
+        np.ascontiguousarray(feedback.offsets, dtype=np.float64),
+        np.ascontiguousarray(type_index, dtype=np.int64),
+        np.ascontiguousarray(type_start, dtype=np.int64),
+        int(burn_in),
+        int(horizon),
+        by_type,
+        *out,
+    )
+    return (by_type, *out)
 
 
 def sum_like_numpy(a) -> float:

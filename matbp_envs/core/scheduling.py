@@ -21,7 +21,7 @@ from matbp_envs.core.streams import RawStream, as_raw_stream
 from matbp_envs.model import Network, check_int, check_real_array
 from matbp_envs.theory.aoi import COST_CEILING, cost, default_max_age
 
-__all__ = ["SchedulingModel", "SlotOutcome", "select_attempts", "check_scores", "aoi_cap"]
+__all__ = ["SchedulingModel", "SlotOutcome", "ScoreRule", "SchedulingTotals", "select_attempts", "check_scores", "aoi_cap"]
 
 COST_LIMIT = 1e300  # an explicit max_age may go up to here (the default stops at COST_CEILING)
 
@@ -101,6 +101,38 @@ class SlotOutcome:
     delivered: np.ndarray
 
 
+@dataclass(frozen=True)
+class ScoreRule:
+    """A reference scheduler's scores as data, so that a compiled rollout computes them itself.
+
+    ``kind``: ``"table"`` (score ``table[type, tau]``, per agent at ``offset + tau`` of the
+    flattened table), ``"threshold"`` (1 if tau > kappa, or tau = kappa and the agent's raw draw
+    ``>> 11`` is below ``eta_int``, when ``randomised``; tau >= kappa otherwise; else ``idle``),
+    ``"random"`` (``((raw >> 40) + 1) * 2**-24``) or ``"round-robin"`` (1 for the next
+    ``capacity`` agents of a cyclic order starting at 0, else -1). Randomised kinds read one raw
+    draw per agent and slot from the scheduler's generator, as the scheduler does.
+    """
+
+    kind: str
+    table: np.ndarray | None = None  # float32 (n_types, width)
+    offset: np.ndarray | None = None  # (N,) type * width
+    kappa: np.ndarray | None = None  # (N,) int
+    eta_int: np.ndarray | None = None  # (N,) uint64
+    randomised: bool = False
+    idle: float = -1.0
+    capacity: int = 0
+
+
+@dataclass(frozen=True)
+class SchedulingTotals:
+    """Per-run sums of :meth:`SchedulingModel.rollout` (arrays of shape (R,))."""
+
+    cost: np.ndarray  # summed mean slot costs after the burn-in
+    attempts: np.ndarray  # summed attempts after the burn-in
+    max_attempts: np.ndarray  # the most attempts in any slot
+    saturated: np.ndarray  # agent-slots at the AoI cap, every slot
+
+
 class SchedulingModel:
     """Precomputed arrays of one network for the batched step.
 
@@ -127,9 +159,13 @@ class SchedulingModel:
         self.cost_table = table
         self._flat_cost = table.reshape(-1)
         self._offset = self.type_index * (self.max_age + 1)
-        self._age_bits = max(1, self.max_age.bit_length())
+        self.age_bits = max(1, self.max_age.bit_length())
         # erased iff the low 32 bits of the agent's draw fall below p * 2**32 (p to 2**-32)
         self._erasure_threshold = np.uint64(round(network.erasure_prob * 2.0**32))
+        # the compiled slots take one threshold per agent
+        self.erasure_thresholds = np.ascontiguousarray(
+            np.broadcast_to(self._erasure_threshold, (self.n_agents,)), dtype=np.uint64
+        )
 
     def initial_age(self, n_runs: int = 1) -> np.ndarray:
         return np.zeros((n_runs, self.n_agents), dtype=np.int64)
@@ -154,7 +190,7 @@ class SchedulingModel:
         if self.backend == "numba":
             return self._compiled_step(age, scores, raw, with_cost)
         costs = self.slot_cost(age).mean(axis=1) if with_cost else None
-        sent = select_attempts(scores, age, self.capacity, None, self._age_bits, raw)
+        sent = select_attempts(scores, age, self.capacity, None, self.age_bits, raw)
         erased = (raw & np.uint64(0xFFFFFFFF)) < self._erasure_threshold
         delivered = sent & ~erased
         next_age = np.minimum(age + 1, self.max_age)
@@ -170,14 +206,40 @@ class SchedulingModel:
         )
         return next_age, outcome
 
+    def rollout(self, rule: ScoreRule, channel_rngs, scheduler_rngs, horizon: int, burn_in: int = 0):
+        """Every slot of R runs from age 0 in one compiled call (the numba core only).
+
+        ``rule``: the scores (a reference scheduler's :meth:`score_rule`); the generators are
+        the runs' fresh channel and scheduler streams. Gives the bits of stepping :meth:`step`
+        slot by slot with that scheduler; returns a :class:`SchedulingTotals`.
+        """
+        if self.backend != "numba":
+            raise ValueError(f"rollout runs on the numba core, this model's backend is {self.backend!r}")
+        age = self.initial_age(len(channel_rngs))
+        cost, attempts, max_attempts, saturated = _kernels().scheduling_rollout(
+            rule,
+            channel_rngs,
+            scheduler_rngs,
+            age,
+            self.capacity,
+            self.age_bits,
+            self.erasure_thresholds,
+            self.max_age,
+            self._flat_cost,
+            self._offset,
+            burn_in,
+            horizon,
+        )
+        return SchedulingTotals(cost, attempts, max_attempts, saturated)
+
     def _compiled_step(self, age, scores, raw, with_cost):
         next_age, sent, delivered, costs, counts = _kernels().scheduling_slot(
             age,
             scores,
             raw,
             self.capacity,
-            self._age_bits,
-            self._erasure_threshold,
+            self.age_bits,
+            self.erasure_thresholds,
             self.max_age,
             self._flat_cost,
             self._offset,

@@ -75,9 +75,25 @@ def simulate_scheduling(
         raise ValueError("seeds must not be empty")
     scheduler = as_scheduler(scheduler, network, max_age)
     model = SchedulingModel(network, max_age=max_age, enforce_capacity=scheduler.enforces_capacity, backend=backend)
+    scheduler.reset(seeds.size)
+    rule = getattr(scheduler, "score_rule", lambda: None)() if model.backend == "numba" else None
+    if rule is not None:  # every slot in one compiled call
+        totals = model.rollout(
+            rule, [channel_rng(int(s)) for s in seeds], [scheduler_rng(int(s)) for s in seeds], horizon, burn_in
+        )
+        return SchedulingRuns(
+            scheduler.name or type(scheduler).__name__,
+            seeds,
+            totals.cost / horizon,
+            totals.attempts / horizon,
+            int(totals.max_attempts.max()),
+            int(totals.saturated.sum()),
+            scheduler.enforces_capacity,
+            totals.max_attempts,
+            totals.saturated,
+        )
     channel = model.channel_stream([channel_rng(int(s)) for s in seeds])
     sched = RawStream([scheduler_rng(int(s)) for s in seeds], network.n_agents)
-    scheduler.reset(seeds.size)
     age = model.initial_age(seeds.size)
     total_cost = np.zeros(seeds.size)
     total_attempts = np.zeros(seeds.size)

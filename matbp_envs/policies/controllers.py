@@ -33,7 +33,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from matbp_envs.core.consensus import Controller
+from matbp_envs.core.consensus import Controller, LinearFeedback
 from matbp_envs.model import Network, check_int
 from matbp_envs.policies.entry_points import load_entry_point, sb3_path
 from matbp_envs.theory.mfe import MeanFieldEquilibrium, check_game_dims, mean_field_equilibrium
@@ -137,14 +137,24 @@ class MFEController(DecentralisedController):
         for t, sl in enumerate(self._slices):
             if sl.start == sl.stop:
                 continue
-            np.matmul(z[:, sl, :], self._K1T[t], out=U[:, sl, :])
+            _feedback(z[:, sl, :], self._K1T[t], U[:, sl, :])
             U[:, sl, :] += self._offsets[k, t]
         np.negative(U, out=U)
         return U
 
     def _control_type(self, z, t, k):
         self._check_k(k)
-        return -(z @ self._K1T[t]) - self._offsets[k, t]
+        U = np.empty(z.shape[:-1] + (self.control_dim,))
+        _feedback(z, self._K1T[t], U)
+        return -(U + self._offsets[k, t])
+
+    def linear_feedback(self, n_slots: int) -> LinearFeedback | None:
+        """The policy as data for the compiled rollout over slots 0..n_slots-1 (the same bits
+        as :meth:`control`); None for a subclass that changes ``control``."""
+        if type(self).control is not MFEController.control:
+            return None
+        self._check_k(n_slots - 1)
+        return LinearFeedback("linear", np.stack(self._K1T), self._offsets)
 
     def _check_k(self, k):
         if not (0 <= k <= self.horizon):
@@ -164,6 +174,22 @@ class ZeroController(DecentralisedController):
 
     def _control_type(self, z, t, k):
         return np.zeros(z.shape[:2] + (self.control_dim,))
+
+    def linear_feedback(self, n_slots: int) -> LinearFeedback | None:
+        if type(self).control is not ZeroController.control:
+            return None
+        shape = (self.network.n_types, self.state_dim, self.control_dim)
+        return LinearFeedback("zero", np.zeros(shape), np.zeros((1,) + shape[::2]))
+
+
+def _feedback(z: np.ndarray, gain: np.ndarray, out: np.ndarray) -> None:
+    """out = z @ gain as explicit products summed in order (a BLAS product may fuse them
+    differently), so that the compiled rollout gives the same bits."""
+    for j in range(gain.shape[1]):
+        u = out[..., j]
+        np.multiply(z[..., 0], gain[0, j], out=u)
+        for p in range(1, gain.shape[0]):
+            u += z[..., p] * gain[p, j]
 
 
 def _same_type(a, b) -> bool:

@@ -27,7 +27,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from matbp_envs.core.scheduling import aoi_cap
+from matbp_envs.core.scheduling import ScoreRule, aoi_cap
 from matbp_envs.core.streams import as_raw_stream
 from matbp_envs.model import Network
 from matbp_envs.policies.entry_points import load_entry_point, sb3_path
@@ -77,6 +77,12 @@ class Scheduler:
     def scores(self, age: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
         raise NotImplementedError
 
+    def score_rule(self) -> ScoreRule | None:
+        """The scores as data for the compiled rollouts (the same bits as :meth:`scores`), or
+        None: when the class that defines ``scores`` does not also describe it."""
+        owner = next(c for c in type(self).__mro__ if "scores" in c.__dict__)
+        return owner.__dict__["_score_rule"](self) if "_score_rule" in owner.__dict__ else None
+
     def act(self, observation: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """The action for one ``matbp/Scheduling-v0`` observation (AoI in column 0)."""
         age = np.asarray(observation)[:, 0].astype(np.int64)[None]
@@ -116,6 +122,11 @@ class MATBP(Scheduler):
         request = self.requests(age, rngs).astype(np.float32)
         return request * np.float32(1.0 - self.idle_score) + np.float32(self.idle_score)
 
+    def _score_rule(self):
+        return ScoreRule(
+            "threshold", kappa=self.kappa, eta_int=self._eta_int, randomised=self._randomised, idle=self.idle_score
+        )
+
 
 class WorkConservingMATBP(MATBP):
     """Extension (not in the paper): MATB-P that fills idle slots, largest AoI first."""
@@ -153,6 +164,9 @@ class Whittle(Scheduler):
     def scores(self, age, rngs):
         return self._table_scores(self._table, age)
 
+    def _score_rule(self):
+        return ScoreRule("table", table=self._table, offset=self._offset)
+
 
 class GreedyAge(Scheduler):
     """The C agents with the largest AoI."""
@@ -162,6 +176,11 @@ class GreedyAge(Scheduler):
 
     def scores(self, age, rngs):
         return np.ones(age.shape, dtype=np.float32)
+
+    def _score_rule(self):
+        return ScoreRule(
+            "table", table=np.ones((1, self.max_age + 1), np.float32), offset=np.zeros(self.network.n_agents, np.int64)
+        )
 
 
 class GreedyCost(Scheduler):
@@ -176,6 +195,9 @@ class GreedyCost(Scheduler):
 
     def scores(self, age, rngs):
         return self._table_scores(self._table, age)
+
+    def _score_rule(self):
+        return ScoreRule("table", table=self._table, offset=self._offset)
 
 
 class RoundRobin(Scheduler):
@@ -195,6 +217,9 @@ class RoundRobin(Scheduler):
         self._pointer = (self._pointer + c) % n
         return np.where(turn, np.float32(1.0), np.float32(-1.0))
 
+    def _score_rule(self):  # the cyclic order from its start (a reset)
+        return ScoreRule("round-robin", capacity=self.network.capacity)
+
 
 class Random(Scheduler):
     """C agents uniformly at random."""
@@ -206,6 +231,9 @@ class Random(Scheduler):
         raw = as_raw_stream(rngs, age.shape[1]).next()
         # 24 random bits -> (0, 1] exactly representable in float32
         return ((raw >> np.uint64(40)) + np.uint64(1)).astype(np.float32) * np.float32(2.0**-24)
+
+    def _score_rule(self):
+        return ScoreRule("random")
 
 
 SCHEDULERS: dict[str, Callable[..., Scheduler]] = {
