@@ -123,34 +123,90 @@ if AVAILABLE:
         return 0.0 + _pairwise(a, 0, a.size)
 
     @njit(**_jit)
+    def _part_less(v, lo, hi, pivot):
+        """Reorder v[lo:hi + 1] so that the values below pivot come first; returns their end.
+        Branch-free (the comparisons of a selection are unpredictable)."""
+        j = lo
+        for i in range(lo, hi + 1):
+            x = v[i]
+            v[i] = v[j]
+            v[j] = x
+            j += x < pivot
+        return j
+
+    @njit(**_jit)
+    def _part_leq(v, lo, hi, pivot):
+        j = lo
+        for i in range(lo, hi + 1):
+            x = v[i]
+            v[i] = v[j]
+            v[j] = x
+            j += x <= pivot
+        return j
+
+    @njit(**_jit)
     def _select(v, k):
         """The k-th smallest of v (0-based); v is reordered."""
         lo, hi = 0, v.size - 1
-        while hi > lo:
-            mid = (lo + hi) >> 1
-            # median of three as the pivot
-            a, b, c = v[lo], v[mid], v[hi]
+        while hi - lo > 8:
+            a, b, c = v[lo], v[(lo + hi) >> 1], v[hi]  # median of three as the pivot
             if a < b:
                 pivot = b if b < c else (c if a < c else a)
             else:
                 pivot = a if a < c else (c if b < c else b)
-            i, j = lo, hi
-            while i <= j:
-                while v[i] < pivot:
-                    i += 1
-                while v[j] > pivot:
-                    j -= 1
-                if i <= j:
-                    v[i], v[j] = v[j], v[i]
-                    i += 1
-                    j -= 1
-            if k <= j:
-                hi = j
-            elif k >= i:
-                lo = i
-            else:
-                return v[k]
+            j = _part_less(v, lo, hi, pivot)
+            if k < j:
+                hi = j - 1
+            elif j > lo:
+                lo = j
+            else:  # pivot is the smallest: split off the values equal to it
+                j = _part_leq(v, lo, hi, pivot)
+                if k < j:
+                    return pivot
+                lo = j
+        for i in range(lo, hi + 1):  # a few left: selection by insertion
+            x = v[i]
+            j = i
+            while j > lo and v[j - 1] > x:
+                v[j] = v[j - 1]
+                j -= 1
+            v[j] = x
         return v[k]
+
+    @njit(**_jit)
+    def _kth(v, k, buf):
+        """The k-th smallest of v (0-based; v is reordered, buf is scratch of v's size).
+
+        Two pivots from a sorted sample bracket the k-th value; one branch-free pass counts the
+        values below and gathers those between, which a small selection finishes. If the
+        bracket misses (rare), the whole selection runs.
+        """
+        n = v.size
+        if n < 256:
+            return _select(v, k)
+        s = 32
+        sample = np.empty(s, np.uint64)
+        step = n // s
+        for i in range(s):
+            x = v[i * step]
+            j = i
+            while j > 0 and sample[j - 1] > x:
+                sample[j] = sample[j - 1]
+                j -= 1
+            sample[j] = x
+        pos = (k * s) // n
+        lo_p = sample[max(pos - 3, 0)]
+        hi_p = sample[min(pos + 3, s - 1)]
+        below = 0
+        m = 0
+        for i in range(n):
+            x = v[i]
+            below += x < lo_p
+            buf[m] = x
+            m += (x >= lo_p) & (x <= hi_p)
+        if below <= k < below + m:
+            return _select(buf[:m], k - below)
+        return _select(v, k)
 
     @njit(**_jit)
     def _schedule_row(
@@ -173,7 +229,7 @@ if AVAILABLE:
         work,
         counts,
     ):
-        """One run's slot; counts = (requests, attempts, deliveries, saturated)."""
+        """One run's slot; counts = (requests, attempts, deliveries, saturated); work: 2N scratch."""
         n = age.size
         n_req = 0
         for i in range(n):
@@ -185,20 +241,23 @@ if AVAILABLE:
             rshift = _U(64 - rand_bits)
             n_work = 0
             for i in range(n):
-                k = raw[i] >> rshift
-                if sent[i]:
-                    k |= (_U(sbits[i]) << _U(34)) | (_U(age[i]) << _U(rand_bits))
-                    # the C-th largest key is a requester's (theirs are above all others)
-                    work[n_work] = k
-                    n_work += 1
+                q = sent[i]
+                high = (_U(sbits[i]) << _U(34)) | (_U(age[i]) << _U(rand_bits))
+                # branch-free: a requester's key gets its score and age bits
+                k = (raw[i] >> rshift) | (high & (_U(0) - _U(q)))
+                # the C-th largest key is a requester's (theirs are above all others)
+                work[n_work] = k
+                n_work += q
                 key[i] = k
-            kth = _select(work[:n_work], n_req - capacity)
+            kth = _kth(work[:n_work], n_req - capacity, work[n : n + n_work])
             above = 0
             n_sel = 0
             for i in range(n):
-                sent[i] = key[i] >= kth
-                n_sel += sent[i]
-                above += key[i] > kth
+                k = key[i]
+                q = k >= kth
+                sent[i] = q
+                n_sel += q
+                above += k > kth
             if n_sel != capacity:
                 # the random bits collided at the boundary: order the tied agents by further bits
                 width = max(0, 32 - rand_bits)
@@ -223,11 +282,12 @@ if AVAILABLE:
             a = age[i]
             if with_cost:
                 cost_row[i] = flat_cost[offset[i] + a]
-            d = sent[i] and (raw[i] & _U(0xFFFFFFFF)) >= threshold[i]
+            s = sent[i]
+            d = s & ((raw[i] & _U(0xFFFFFFFF)) >= threshold[i])
             delivered[i] = d
-            attempts += sent[i]
+            attempts += s
             deliveries += d
-            a1 = 0 if d else min(a + 1, max_age)
+            a1 = min(a + 1, max_age) * (1 - d)
             next_age[i] = a1
             saturated += a1 == max_age
         counts[0] = n_req
@@ -517,7 +577,7 @@ if AVAILABLE:
             delivered = np.empty(N, np.bool_)
             cost_row = np.empty(N)
             key = np.empty(N, np.uint64)
-            work = np.empty(N, np.uint64)
+            work = np.empty(2 * N, np.uint64)
             counts = np.zeros(4, np.int64)
             pointer = 0
             tc, ta, mx, sat = 0.0, 0.0, 0, 0
@@ -622,7 +682,7 @@ if AVAILABLE:
             delivered = np.empty(N, np.bool_)
             cost_row = np.empty(N)
             key = np.empty(N, np.uint64)
-            work = np.empty(N, np.uint64)
+            work = np.empty(2 * N, np.uint64)
             counts = np.zeros(4, np.int64)
             w = np.empty((N, n))
             z = np.empty(n)
@@ -727,7 +787,7 @@ def scheduling_slot(age, scores, raw, capacity, age_bits, threshold, max_age, fl
         counts,
         np.empty((R, N)),
         np.empty((R, N), np.uint64),
-        np.empty((R, N), np.uint64),
+        np.empty((R, 2 * N), np.uint64),
     )
     return next_age, sent, delivered, (costs if with_cost else None), counts
 
