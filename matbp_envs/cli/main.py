@@ -344,7 +344,12 @@ def _cmd_reproduce(args) -> int:
     from matbp_envs.evaluation.reproduce import ReproduceConfig, reproduce, store_path
 
     cfg = ReproduceConfig(
-        quick=args.quick, seeds=args.seeds, workers=args.workers, backend=args.backend, progress=not args.no_progress
+        quick=args.quick,
+        seeds=args.seeds,
+        workers=args.workers,
+        backend=args.backend,
+        progress=not args.no_progress,
+        core=args.core,
     )
     store = store_path(args.out, cfg)
 
@@ -355,6 +360,16 @@ def _cmd_reproduce(args) -> int:
 
     return run_interruptible(
         "matbp", work, f"the finished runs are kept in {store}: run the same command again to resume"
+    )
+
+
+def add_core_flag(p) -> None:
+    p.add_argument(
+        "--core",
+        choices=("numba", "numpy"),
+        default=None,
+        help="the simulation core: numba (compiled, the default when installed: pip install "
+        "'matbp-envs[fast]') or numpy (the reference); both give the same results",
     )
 
 
@@ -388,13 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--burn-in", type=int_arg(0, MAX_SLOTS), help="slots discarded first (default: scheduling 200, consensus 0)"
     )
     p.add_argument("--workers", type=int_arg(1, MAX_WORKERS), default=1, help="worker processes (joblib)")
-    p.add_argument(
-        "--core",
-        choices=("numba", "numpy"),
-        default=None,
-        help="the simulation core: numpy (the reference, default) or numba (compiled, "
-        "same results; pip install 'matbp-envs[fast]')",
-    )
+    add_core_flag(p)
     p.add_argument("--csv", help="write one row per run to this CSV file")
     p.add_argument(
         "--store",
@@ -445,6 +454,7 @@ def build_parser() -> argparse.ArgumentParser:
         choices=("loky", "ray"),
         help="joblib backend; ray needs the ray extra and a running or local cluster",
     )
+    add_core_flag(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_cmd_reproduce, check=_check_reproduce)
     return parser

@@ -358,7 +358,7 @@ class ConsensusModel:
         enforce_capacity: default: unless the scheduler says otherwise (``relaxed``).
         z_prior: ``"mean"`` (default) or ``"zero"``: the decoder's estimate before any packet.
         backend: ``"numba"`` (compiled slots), ``"numpy"`` (the readable reference: the same
-            bits) or None: numpy.
+            bits) or None: numba if installed (:func:`~matbp_envs.core.backend.default_backend`).
     """
 
     def __init__(

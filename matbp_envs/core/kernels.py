@@ -506,7 +506,6 @@ if AVAILABLE:
         for r in prange(X.shape[0]):
             _apply_run(X[r], U[r], noise[r], cost[r], a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
 
-
     # -- whole rollouts: every slot of every run in one call ----------------------------------
 
     @njit(**_jit)
@@ -617,6 +616,43 @@ if AVAILABLE:
             max_attempts[rr] = mx
             saturated[rr] = sat
 
+    @njit(**_jit)
+    def _scalar_game_slot(
+        X, Z, U, delivered, cost, rng, a, b, q, r, sw, g, off, type_index, zero, use_b, advance, bound
+    ):
+        """The game's slot after the scheduling, for scalar types in one pass over the agents:
+        decoder, control, noise, cost and dynamics (each agent's arithmetic as the reference's)."""
+        N = X.shape[0]
+        mean = _row_sum(X[:, 0].copy()) / N
+        for i in range(N):
+            x = X[i, 0]
+            z = Z[i, 0]
+            if advance:
+                z = z * a[i]
+                if use_b:
+                    z += U[i, 0] * b[i]
+                z = _clip(z, bound)
+            if delivered[i]:
+                z = x
+            Z[i, 0] = z
+            if zero:
+                u = 0.0
+            else:
+                u = z * g[i]
+                u += off[type_index[i], 0]
+                u = -u
+            U[i, 0] = u
+            w = rng.standard_normal() * sw[i]
+            d = x - mean
+            c = d * d
+            c *= q[i]
+            c += (u * u) * r[i]
+            cost[i] = c
+            x = x * a[i]
+            x += u * b[i]
+            x += w
+            X[i, 0] = _clip(x, bound)
+
     @njit(parallel=True, **_jit)
     def _game_rollout(
         chan,
@@ -668,6 +704,18 @@ if AVAILABLE:
         n_types = type_start.size - 1
         no_cost = np.empty(1)
         no_offset = np.zeros(N, np.int64)
+        # scalar types: per-agent coefficients as vectors
+        a1, b1, q1, r1, w1 = (
+            a[:, 0, 0].copy(),
+            b[:, 0, 0].copy(),
+            qm[:, 0, 0].copy(),
+            rm[:, 0, 0].copy(),
+            sw[:, 0, 0].copy(),
+        )
+        g1 = np.empty(N)
+        last = offsets.shape[0] - 1  # the zero controller has no offsets
+        for i in range(N):
+            g1[i] = gain[type_index[i], 0, 0]
         for r in prange(R):
             rr = np.int64(r)
             cbg = chan[rr].bit_generator
@@ -714,33 +762,55 @@ if AVAILABLE:
                     work,
                     counts,
                 )
-                _observe_run(Zr, Xr, Ur, delivered, a, b, terms_a, terms_b, scalar, use_b, k > 0, bound)
-                # the controller: U_k from Z_k (U_{k-1} is no longer needed)
-                for i in range(N):
-                    t = type_index[i]
-                    for j in range(m):
-                        if ctl_zero:
-                            Ur[i, j] = 0.0
-                        else:
-                            u = Zr[i, 0] * gain[t, 0, j]
-                            for p in range(1, n):
-                                u += Zr[i, p] * gain[t, p, j]
-                            u += offsets[k, t, j]
-                            Ur[i, j] = -u
-                # process noise W_k, in the order the reference draws its blocks
-                for i in range(N):
-                    for p in range(n):
-                        z[p] = nrng.standard_normal()
-                    if scalar:
-                        w[i, 0] = z[0] * sw[i, 0, 0]
-                    else:
+                if scalar:
+                    _scalar_game_slot(
+                        Xr,
+                        Zr,
+                        Ur,
+                        delivered,
+                        cost_row,
+                        nrng,
+                        a1,
+                        b1,
+                        q1,
+                        r1,
+                        w1,
+                        g1,
+                        offsets[min(k, last)],
+                        type_index,
+                        ctl_zero,
+                        use_b,
+                        k > 0,
+                        bound,
+                    )
+                else:
+                    _observe_run(Zr, Xr, Ur, delivered, a, b, terms_a, terms_b, scalar, use_b, k > 0, bound)
+                    # the controller: U_k from Z_k (U_{k-1} is no longer needed)
+                    for i in range(N):
+                        t = type_index[i]
+                        for j in range(m):
+                            if ctl_zero:
+                                Ur[i, j] = 0.0
+                            else:
+                                u = Zr[i, 0] * gain[t, 0, j]
+                                for p in range(1, n):
+                                    u += Zr[i, p] * gain[t, p, j]
+                                u += offsets[k, t, j]
+                                Ur[i, j] = -u
+                    # process noise W_k, in the order the reference draws its blocks
+                    for i in range(N):
                         for p in range(n):
-                            v = 0.0
-                            for q in range(n):
-                                if terms_w[p, q]:
-                                    v += sw[i, p, q] * z[q]
-                            w[i, p] = v
-                _apply_run(Xr, Ur, w, cost_row, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
+                            z[p] = nrng.standard_normal()
+                        if scalar:
+                            w[i, 0] = z[0] * sw[i, 0, 0]
+                        else:
+                            for p in range(n):
+                                v = 0.0
+                                for q in range(n):
+                                    if terms_w[p, q]:
+                                        v += sw[i, p, q] * z[q]
+                                w[i, p] = v
+                    _apply_run(Xr, Ur, w, cost_row, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
                 if k >= burn_in:
                     for t in range(n_types):
                         lo = type_start[t]
@@ -757,9 +827,15 @@ def _pick(serial, parallel, work: int):
     return parallel if work >= PARALLEL_MIN else serial
 
 
-def scheduling_slot(age, scores, raw, capacity, age_bits, threshold, max_age, flat_cost, offset, with_cost):
+def scheduling_slot(
+    age, scores, raw, capacity, age_bits, threshold, max_age, flat_cost, offset, with_cost, scratch=None
+):
     """The compiled :meth:`SchedulingModel.step <matbp_envs.core.scheduling.SchedulingModel.step>`
-    body: returns (next_age, sent, delivered, costs or None, counts (R, 4))."""
+    body: returns (next_age, sent, delivered, costs or None, counts (R, 4)).
+
+    ``threshold``: the erasure threshold of every agent, uint64 (N,); ``scratch``: a dict that
+    keeps the work arrays between calls (None: fresh ones).
+    """
     R, N = age.shape
     scores = np.ascontiguousarray(scores, dtype=np.float32)
     next_age = np.empty((R, N), dtype=age.dtype)
@@ -767,27 +843,30 @@ def scheduling_slot(age, scores, raw, capacity, age_bits, threshold, max_age, fl
     delivered = np.empty((R, N), dtype=np.bool_)
     costs = np.empty(R)
     counts = np.empty((R, 4), dtype=np.int64)
+    work = None if scratch is None else scratch.get((R, N))
+    if work is None:
+        work = (np.empty((R, N)), np.empty((R, N), np.uint64), np.empty((R, 2 * N), np.uint64))
+        if scratch is not None:
+            scratch[(R, N)] = work
     kernel = _pick(_schedule_serial, _schedule_parallel, R * N)
     kernel(
         age,
         scores,
         scores.view(np.uint32),
         raw,
-        -1 if capacity is None else int(capacity),
-        int(age_bits),
-        np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
-        int(max_age),
+        -1 if capacity is None else capacity,
+        age_bits,
+        threshold,
+        max_age,
         flat_cost,
         offset,
-        bool(with_cost),
+        with_cost,
         next_age,
         sent,
         delivered,
         costs,
         counts,
-        np.empty((R, N)),
-        np.empty((R, N), np.uint64),
-        np.empty((R, 2 * N), np.uint64),
+        *work,
     )
     return next_age, sent, delivered, (costs if with_cost else None), counts
 
@@ -859,8 +938,9 @@ def _generators(gens):
         return List(gens)
 
 
-def scheduling_rollout(rule, channel_rngs, scheduler_rngs, age, capacity, age_bits, threshold, max_age, flat_cost,
-                       offset, burn_in, horizon):
+def scheduling_rollout(
+    rule, channel_rngs, scheduler_rngs, age, capacity, age_bits, threshold, max_age, flat_cost, offset, burn_in, horizon
+):
     """Every slot of every run in one call; ``age`` (R, N) advances in place.
 
     Returns per run: the summed slot costs and attempts after the burn-in, the most attempts in
@@ -886,8 +966,21 @@ def scheduling_rollout(rule, channel_rngs, scheduler_rngs, age, capacity, age_bi
     return out
 
 
-def game_rollout(rule, feedback, state, capacity, age_bits, threshold, max_age, coefs, type_index, type_start,
-                 burn_in, horizon, bound):
+def game_rollout(
+    rule,
+    feedback,
+    state,
+    capacity,
+    age_bits,
+    threshold,
+    max_age,
+    coefs,
+    type_index,
+    type_start,
+    burn_in,
+    horizon,
+    bound,
+):
     """Every slot of every run of the game in one call (the state's arrays advance in place).
 
     Returns per run: the summed costs by type and the attempts and deliveries after the

@@ -141,7 +141,7 @@ class SchedulingModel:
         max_age: AoI cap (default: the largest tau <= 1000 with c(tau) <= 1e100 for every type).
         enforce_capacity: False runs the relaxed problem (any number of attempts per slot).
         backend: ``"numba"`` (the compiled slot), ``"numpy"`` (the readable reference: the same
-            bits) or None: numpy.
+            bits) or None: numba if installed (:func:`~matbp_envs.core.backend.default_backend`).
     """
 
     def __init__(
@@ -160,12 +160,18 @@ class SchedulingModel:
         self._flat_cost = table.reshape(-1)
         self._offset = self.type_index * (self.max_age + 1)
         self.age_bits = max(1, self.max_age.bit_length())
+        self._scratch: dict = {}  # the compiled slot's work arrays, by batch shape
         # erased iff the low 32 bits of the agent's draw fall below p * 2**32 (p to 2**-32)
         self._erasure_threshold = np.uint64(round(network.erasure_prob * 2.0**32))
         # the compiled slots take one threshold per agent
         self.erasure_thresholds = np.ascontiguousarray(
             np.broadcast_to(self._erasure_threshold, (self.n_agents,)), dtype=np.uint64
         )
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_scratch"] = {}
+        return state
 
     def initial_age(self, n_runs: int = 1) -> np.ndarray:
         return np.zeros((n_runs, self.n_agents), dtype=np.int64)
@@ -243,7 +249,8 @@ class SchedulingModel:
             self.max_age,
             self._flat_cost,
             self._offset,
-            with_cost,
+            bool(with_cost),
+            self._scratch,
         )
         outcome = SlotOutcome(
             cost=costs,

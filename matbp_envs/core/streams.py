@@ -65,6 +65,13 @@ class RawStream:
     def next(self) -> np.ndarray:
         """The next slot's draws, shape (R, width), uint64 (valid until the next call)."""
         pos = self._positions
+        if self.n_runs == 1:  # one env: plain integers
+            p = int(pos[0])
+            if p >= self.block:
+                self._buf[0] = self.generators[0].bit_generator.random_raw((self.block, self.width))
+                p = 0
+            pos[0] = p + 1
+            return self._buf[:, p]
         for r in np.flatnonzero(pos >= self.block):
             self._buf[r] = self.generators[r].bit_generator.random_raw((self.block, self.width))
             pos[r] = 0

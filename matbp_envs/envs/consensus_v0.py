@@ -238,7 +238,8 @@ class ConsensusEnv(ParallelEnv):
     | `max_age`        | None      | AoI cap (default as in `matbp/Scheduling-v0`)              |
     | `z_prior`        | "mean"    | decoder prior before any packet: "mean" or "zero"          |
     | `render_mode`    | None      | "ansi" (text summary) or "rgb_array" (matplotlib plot)     |
-    | `backend`        | None      | "numpy" (reference) or "numba" (compiled; same bits)         |
+    | `backend`        | None      | "numba" (compiled) or "numpy" (reference):                 |
+    |                  |           | same bits; None: numba if installed                        |
 
     ## Version History
 

@@ -281,7 +281,8 @@ class SchedulingEnv(gym.Env):
     | `network`        | None       | a ready `Network`; `n_agents` to `counts` must then be  |
     |                  |            | left out (`ValueError` otherwise)                       |
     | `render_mode`    | None       | "rgb_array", "ansi" or None (see Rendering)             |
-    | `backend`        | None       | "numpy" (reference) or "numba" (compiled; same bits)      |
+    | `backend`        | None       | "numba" (compiled) or "numpy" (reference):              |
+    |                  |            | same bits; None: numba if installed                     |
 
     ## Version History
 

@@ -67,7 +67,7 @@ def simulate_scheduling(
 ) -> SchedulingRuns:
     """Run ``scheduler`` on ``network`` for every seed (one run each, all batched).
 
-    ``backend``: the core's, "numba" or "numpy" (the same results), None: numpy.
+    ``backend``: the core's, "numba" or "numpy" (the same results); None: numba if installed.
     """
     horizon, burn_in = _check_counts(horizon, burn_in)
     seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)

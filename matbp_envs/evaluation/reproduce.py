@@ -19,6 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from matbp_envs.core.backend import resolve_backend
 from matbp_envs.evaluation.harness import run_config
 from matbp_envs.evaluation.stats import summarise
 from matbp_envs.evaluation.store import RunStore, atomic_write, write_csv
@@ -40,6 +41,7 @@ class ReproduceConfig:
     backend: str = "loky"
     progress: bool = True
     store: str | None = None  # the results store; default OUT/results.sqlite
+    core: str | None = None  # the simulation core, "numba" or "numpy" (None: the default)
 
     def __post_init__(self):
         if self.seeds is not None and (not isinstance(self.seeds, int) or self.seeds < 2):
@@ -48,14 +50,18 @@ class ReproduceConfig:
             raise ValueError(f"workers must be an integer >= 1, got {self.workers!r}")
         if self.backend not in ("loky", "ray", "threading", "multiprocessing"):
             raise ValueError(f"backend must be loky, ray, threading or multiprocessing, got {self.backend!r}")
+        if self.core is not None:
+            resolve_backend(self.core)
 
 
-def _fig1_task(n_agents: int, policy: str, seeds: list[int], horizon: int, burn_in: int) -> list[dict]:
+def _fig1_task(
+    n_agents: int, policy: str, seeds: list[int], horizon: int, burn_in: int, core: str | None = None
+) -> list[dict]:
     from matbp_envs.evaluation.harness import simulate_scheduling
     from matbp_envs.theory.relaxed import relaxed_solution
 
     net = make_network(n_agents, capacity_ratio=0.25, erasure_prob=0.2)
-    runs = simulate_scheduling(net, policy, seeds, horizon, burn_in)
+    runs = simulate_scheduling(net, policy, seeds, horizon, burn_in, backend=core)
     lb = relaxed_solution(net).lower_bound
     return [
         dict(
@@ -114,7 +120,7 @@ def _fig1(out_dir: str, cfg: ReproduceConfig) -> str:
             _config("fig1", make_network(n, capacity_ratio=0.25, erasure_prob=0.2), horizon, burn_in, p, None),
             seeds,
             _fig1_task,
-            dict(n_agents=n, policy=p, horizon=horizon, burn_in=burn_in),
+            dict(n_agents=n, policy=p, horizon=horizon, burn_in=burn_in, core=cfg.core),
         )
         for n in grid
         for p in FIG1_POLICIES
@@ -185,7 +191,9 @@ def _plot_fig1(out_dir, grid, table, bounds, gaps) -> None:
     plt.close(fig)
 
 
-def _fig2_task(alpha: float, erasure: float, n_agents: int, seeds: list[int], horizon: int) -> list[dict]:
+def _fig2_task(
+    alpha: float, erasure: float, n_agents: int, seeds: list[int], horizon: int, core: str | None = None
+) -> list[dict]:
     import warnings
 
     from matbp_envs.evaluation.harness import simulate_consensus
@@ -194,7 +202,7 @@ def _fig2_task(alpha: float, erasure: float, n_agents: int, seeds: list[int], ho
     net = make_network(n_agents, capacity_ratio=alpha, erasure_prob=erasure)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)  # known to fail on this preset
-        runs = simulate_consensus(net, "matbp", "mfe", seeds, horizon)
+        runs = simulate_consensus(net, "matbp", "mfe", seeds, horizon, backend=core)
     return [
         dict(
             alpha=alpha,
@@ -237,7 +245,7 @@ def _fig2(out_dir: str, cfg: ReproduceConfig, axis: str) -> str:
             ),
             seeds,
             _fig2_task,
-            dict(alpha=float(a), erasure=float(p), n_agents=n_agents, horizon=horizon),
+            dict(alpha=float(a), erasure=float(p), n_agents=n_agents, horizon=horizon, core=cfg.core),
         )
         for a, p in points
     ]

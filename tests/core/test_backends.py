@@ -108,7 +108,7 @@ def test_selection_matches_reference_on_ties(n, cap_frac, levels, age_top, top_b
         raw,
         model.capacity,
         max(1, model.max_age.bit_length()),
-        np.uint64(2**30),
+        np.full(n, 2**30, np.uint64),
         model.max_age,
         model.cost_table.reshape(-1),
         model.type_index * (model.max_age + 1),
@@ -237,10 +237,19 @@ def test_consensus_env_matches():
 
 def test_backend_choice(monkeypatch):
     net = make_network(n_agents=10, capacity=2)
-    assert SchedulingModel(net).backend == "numpy"  # the reference is the default
-    assert SchedulingModel(net, backend="numba").backend == "numba"
+    monkeypatch.delenv("MATBP_CORE", raising=False)
+    assert SchedulingModel(net).backend == "numba"  # the compiled core is the default when installed
+    assert SchedulingModel(net, backend="numpy").backend == "numpy"
     with pytest.raises(ValueError, match="backend must be one of"):
         SchedulingModel(net, backend="cuda")
+    monkeypatch.setenv("MATBP_CORE", "numpy")
+    assert SchedulingModel(net).backend == "numpy"
+    assert ConsensusModel(net, make_scheduler("matbp", net)).scheduling.backend == "numpy"
+    monkeypatch.setenv("MATBP_CORE", "fortran")
+    with pytest.raises(ValueError, match="MATBP_CORE must be one of"):
+        SchedulingModel(net)
+    monkeypatch.delenv("MATBP_CORE")
     monkeypatch.setattr(backend_module, "numba_available", lambda: False)  # as without numba installed
+    assert SchedulingModel(net).backend == "numpy"  # the silent fallback
     with pytest.raises(ValueError, match="needs numba"):
         ConsensusModel(net, make_scheduler("matbp", net), backend="numba")

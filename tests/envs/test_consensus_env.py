@@ -752,16 +752,20 @@ def test_step_drives_callables_and_controller_objects_with_the_observed_age():
     assert len(calls) == 4
 
 
-def test_pickled_model_carries_no_scratch_buffers():
+@pytest.mark.parametrize("backend", ["numpy", "numba"])
+def test_pickled_model_carries_no_scratch_buffers(backend):
+    if backend == "numba":
+        pytest.importorskip("numba")
     net = small_network(30)
-    model = ConsensusModel(net, make_scheduler("matbp", net))
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
     fresh = len(pickle.dumps(model))
     st = model.reset(seeds=list(range(50)))
     for k in range(3):
         model.observe(st)
         model.apply(st, np.zeros((50, 30, 1)))
-    assert model._scratch  # the scalar fast path keeps (50, 30) work arrays between slots
-    assert len(pickle.dumps(model)) == fresh  # the (50, 30) work arrays are not pickled
+    # the numpy scalar fast path and the compiled slot keep (50, 30) work arrays between slots
+    assert model._scratch if backend == "numpy" else model.scheduling._scratch
+    assert len(pickle.dumps(model)) == fresh  # the work arrays are not pickled
 
 
 def test_build_consensus_gives_the_spaces_the_observation_lives_in():
