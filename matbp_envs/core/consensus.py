@@ -634,7 +634,6 @@ class ConsensusModel:
             np.maximum(max_attempts, out.attempts, out=max_attempts)
         return self._runs(state, by_type, attempts, deliveries, max_attempts, horizon, burn_in)
 
-
     def _fused_rollout(self, state, controller, horizon, burn_in) -> ConsensusRuns | None:
         """The whole rollout in one compiled call, when the numba core runs a reference
         scheduler and a controller that describe themselves as data; else None."""

@@ -21,7 +21,15 @@ from matbp_envs.core.streams import RawStream, as_raw_stream
 from matbp_envs.model import Network, check_int, check_real_array
 from matbp_envs.theory.aoi import COST_CEILING, cost, default_max_age
 
-__all__ = ["SchedulingModel", "SlotOutcome", "ScoreRule", "SchedulingTotals", "select_attempts", "check_scores", "aoi_cap"]
+__all__ = [
+    "SchedulingModel",
+    "SlotOutcome",
+    "ScoreRule",
+    "SchedulingTotals",
+    "select_attempts",
+    "check_scores",
+    "aoi_cap",
+]
 
 COST_LIMIT = 1e300  # an explicit max_age may go up to here (the default stops at COST_CEILING)
 

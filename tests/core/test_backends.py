@@ -18,6 +18,7 @@ from matbp_envs.core.scheduling import SchedulingModel, select_attempts  # noqa:
 from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng  # noqa: E402
 from matbp_envs.envs.consensus_v0 import parallel_env  # noqa: E402
 from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv  # noqa: E402
+from matbp_envs.evaluation.harness import simulate_consensus, simulate_scheduling  # noqa: E402
 from matbp_envs.model import AgentType, make_network  # noqa: E402
 from matbp_envs.policies.controllers import make_controller  # noqa: E402
 from matbp_envs.policies.schedulers import SCHEDULERS, make_scheduler  # noqa: E402
@@ -146,7 +147,7 @@ def test_normal_draws_equal_numpys_and_leave_the_same_state():
     assert all(a.bit_generator.state == b.bit_generator.state for a, b in zip(mine, ref))
 
 
-def matrix_network(p=0.2):
+def matrix_network(p=0.2, capacity=9):
     a = AgentType(
         A=[[1.0, 0.1], [0.0, 0.9]],
         B=[[0.0], [0.2]],
@@ -159,7 +160,7 @@ def matrix_network(p=0.2):
         name="v1",
     )
     b = a.replace(A=[[0.5, 0.0], [0.3, 1.1]], x0_mean=[-2.0, 0.5], name="v2")
-    return make_network(n_agents=40, capacity=9, erasure_prob=p, agent_types=[a, b])
+    return make_network(n_agents=40, capacity=capacity, erasure_prob=p, agent_types=[a, b])
 
 
 def game_trajectory(network, scheduler, controller, backend, seeds, slots):
@@ -253,3 +254,175 @@ def test_backend_choice(monkeypatch):
     assert SchedulingModel(net).backend == "numpy"  # the silent fallback
     with pytest.raises(ValueError, match="needs numba"):
         ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+
+
+# -- whole compiled rollouts against the numpy reference's slot-by-slot loop ----------------------
+
+
+def _no_slot_loop(monkeypatch, cls, method):
+    """Fail if the compiled rollout falls back to the slot-by-slot loop."""
+
+    def refuse(*args, **kwargs):
+        raise AssertionError(f"{cls.__name__}.{method} ran: the rollout was not compiled whole")
+
+    monkeypatch.setattr(cls, method, refuse)
+
+
+RUN_FIELDS = ("mean_cost", "attempts_per_slot", "run_max_attempts", "run_saturated")
+
+
+@pytest.mark.parametrize("name", sorted(SCHEDULERS))
+@pytest.mark.parametrize("ratio", [0.1, 0.8])  # over- and under-subscribed
+@pytest.mark.parametrize("p", [0.0, 0.3])
+@pytest.mark.parametrize("seeds", [(3,), (0, 1, 2, 7)])  # R = 1 and R > 1
+def test_compiled_scheduling_rollout_matches(monkeypatch, name, ratio, p, seeds):
+    net = make_network(n_agents=60, capacity_ratio=ratio, erasure_prob=p)
+    ref = simulate_scheduling(net, make_scheduler(name, net), list(seeds), 70, burn_in=9, backend="numpy")
+    assert make_scheduler(name, net).score_rule() is not None  # every reference scheduler compiles
+    _no_slot_loop(monkeypatch, SchedulingModel, "step")
+    fast = simulate_scheduling(net, make_scheduler(name, net), list(seeds), 70, burn_in=9, backend="numba")
+    for f in RUN_FIELDS:
+        assert np.array_equal(getattr(ref, f), getattr(fast, f)), f
+    assert (ref.max_attempts, ref.saturated) == (fast.max_attempts, fast.saturated)
+
+
+def test_compiled_scheduling_rollout_at_a_small_age_cap(monkeypatch):
+    # max_age = 3: agents sit at the cap (saturated counts) and the tie-break has 31 random bits
+    net = make_network(n_agents=50, capacity=4, erasure_prob=0.6)
+    runs = {}
+    for backend in ("numpy", "numba"):
+        if backend == "numba":
+            _no_slot_loop(monkeypatch, SchedulingModel, "step")
+        runs[backend] = simulate_scheduling(net, "greedy-age", [1, 2, 3], 60, max_age=3, backend=backend)
+    assert runs["numpy"].saturated > 0
+    for f in RUN_FIELDS:
+        assert np.array_equal(getattr(runs["numpy"], f), getattr(runs["numba"], f)), f
+
+
+class ShiftedMATBP(SCHEDULERS["matbp"]):
+    """A user's subclass that changes the scores: it has no rule, so it runs slot by slot."""
+
+    def scores(self, age, rngs):
+        return super().scores(age + 1, rngs)
+
+
+def test_a_subclass_that_changes_scores_runs_slot_by_slot():
+    net = make_network(n_agents=40, capacity_ratio=0.2, erasure_prob=0.2)
+    assert ShiftedMATBP(net).score_rule() is None
+    assert SCHEDULERS["matbp-wc"](net).score_rule().idle == 0.5  # a subclass keeping its parent's scores
+    runs = [simulate_scheduling(net, ShiftedMATBP(net), [4, 5], 50, backend=b) for b in ("numpy", "numba")]
+    assert np.array_equal(runs[0].mean_cost, runs[1].mean_cost)
+    plain = simulate_scheduling(net, "matbp", [4, 5], 50, backend="numba")
+    assert not np.array_equal(plain.mean_cost, runs[1].mean_cost)  # the subclass's scores did count
+
+
+GAME_FIELDS = (
+    "mean_cost",
+    "mean_cost_by_type",
+    "attempts_per_slot",
+    "deliveries_per_slot",
+    "run_max_attempts",
+)
+
+
+def game_rollouts(monkeypatch, network, scheduler, controller, seeds, slots, burn_in=0):
+    """The numpy reference's rollout and the compiled one (which must not step slot by slot)."""
+    out = {}
+    for backend in ("numpy", "numba"):
+        model = ConsensusModel(network, make_scheduler(scheduler, network), backend=backend)
+        with monkeypatch.context() as m:
+            if backend == "numba":
+                _no_slot_loop(m, ConsensusModel, "observe")
+            out[backend] = model.rollout(controller, slots, list(seeds), burn_in=burn_in)
+    return out["numpy"], out["numba"]
+
+
+def assert_same_runs(a, b):
+    for f in GAME_FIELDS:
+        assert np.array_equal(getattr(a, f), getattr(b, f)), f
+    assert a.max_attempts == b.max_attempts
+
+
+@pytest.mark.parametrize("case", ["scalar", "matrix"])
+@pytest.mark.parametrize("scheduler", sorted(SCHEDULERS))
+@pytest.mark.parametrize("ratio", [0.1, 0.8])
+@pytest.mark.parametrize("p", [0.0, 0.2])
+@pytest.mark.parametrize("seeds", [(5,), (0, 1, 2)])
+def test_compiled_game_rollout_matches(monkeypatch, case, scheduler, ratio, p, seeds):
+    if case == "scalar":
+        net = make_network(n_agents=45, capacity_ratio=ratio, erasure_prob=p)
+    else:
+        net = matrix_network(p, capacity=max(1, round(ratio * 40)))
+    slots = 70  # past two noise blocks
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)
+        ctl = make_controller("mfe", net, slots + 5)
+    ref, fast = game_rollouts(monkeypatch, net, scheduler, ctl, seeds, slots, burn_in=5)
+    assert_same_runs(ref, fast)
+
+
+@pytest.mark.parametrize("case", ["scalar", "matrix"])
+def test_compiled_game_rollout_with_zero_control_and_saturation(monkeypatch, case):
+    # an unstable plant under U = 0 runs into the state bound: the clip must agree too
+    if case == "scalar":
+        types = [AgentType(A=40.0, share=0.5), AgentType(A=0.3, B=0.0, share=0.5)]
+        net = make_network(n_agents=20, capacity=3, erasure_prob=0.5, agent_types=types)
+    else:
+        net = matrix_network(0.5)
+    ctl = make_controller("zero", net, 90)
+    ref, fast = game_rollouts(monkeypatch, net, "greedy-age", ctl, [1, 2], 90)
+    if case == "scalar":
+        assert ref.mean_cost_by_type[:, 0].max() > 1e190  # the cost of states at the bound
+    assert_same_runs(ref, fast)
+
+
+def test_compiled_game_rollout_refuses_a_horizon_beyond_the_equilibrium():
+    net = make_network(n_agents=30, capacity_ratio=0.3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)
+        ctl = make_controller("mfe", net, 20)
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+    with pytest.raises(ValueError, match="beyond the equilibrium's horizon 20"):
+        model.rollout(ctl, 22, [0])
+
+
+def test_harness_consensus_compiled_matches(monkeypatch):
+    net = make_network(n_agents=90, capacity_ratio=0.45, erasure_prob=0.2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)
+        ref = simulate_consensus(net, "matbp", "mfe", range(6), 40, burn_in=3, backend="numpy")
+        _no_slot_loop(monkeypatch, ConsensusModel, "observe")
+        fast = simulate_consensus(net, "matbp", "mfe", range(6), 40, burn_in=3, backend="numba")
+    assert_same_runs(ref, fast)
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    n=st.integers(256, 4000),
+    cap_frac=st.floats(0.01, 0.99),
+    levels=st.integers(1, 6),
+    age_top=st.integers(1, 6),
+    seed=st.integers(0, 2**32 - 1),
+)
+def test_selection_of_large_rows_matches_reference(n, cap_frac, levels, age_top, seed):
+    """Rows long enough for the sampled bracket around the C-th key (and its fallback)."""
+    rng = np.random.default_rng(seed)
+    capacity = min(max(1, int(cap_frac * n)), n - 1)
+    scores = (rng.integers(-1, levels + 1, (2, n)) / levels).astype(np.float32)
+    age = rng.integers(0, age_top, (2, n))
+    raw = rng.integers(0, 2**64 - 1, (2, n), dtype=np.uint64, endpoint=True)
+    model = SchedulingModel(make_network(n_agents=n, capacity=capacity, erasure_prob=0.25), backend="numpy")
+    ref = select_attempts(scores, age, model.capacity, None, model.age_bits, raw)
+    _, sent, _, _, _ = kernels.scheduling_slot(
+        age,
+        scores,
+        raw,
+        model.capacity,
+        model.age_bits,
+        model.erasure_thresholds,
+        model.max_age,
+        model.cost_table.reshape(-1),
+        model.type_index * (model.max_age + 1),
+        True,
+    )
+    assert np.array_equal(sent, ref)
