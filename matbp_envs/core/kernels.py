@@ -21,7 +21,6 @@ try:
     import numba
     from numba import njit, prange
     from numba.np.random.generator_core import next_uint64
-    from numba.typed import List
 except ImportError:  # the numpy reference serves
     numba = None
     AVAILABLE = False
@@ -932,10 +931,9 @@ def _rule_args(rule, n_agents: int) -> tuple:
     )
 
 
-def _generators(gens):
-    with warnings.catch_warnings():  # numba's notices at the first compilation
-        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
-        return List(gens)
+def _generators(gens) -> list:
+    # a plain (reflected) list: a typed List would compile its methods in every process
+    return list(gens)
 
 
 def scheduling_rollout(
@@ -948,21 +946,23 @@ def scheduling_rollout(
     """
     R, N = age.shape
     out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64), np.zeros(R, np.int64))
-    _scheduling_rollout(
-        _generators(channel_rngs),
-        _generators(scheduler_rngs),
-        age,
-        *_rule_args(rule, N),
-        -1 if capacity is None else int(capacity),
-        int(age_bits),
-        np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
-        int(max_age),
-        flat_cost,
-        offset,
-        int(burn_in),
-        int(horizon),
-        *out,
-    )
+    with warnings.catch_warnings():  # numba's notice on list arguments
+        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
+        _scheduling_rollout(
+            _generators(channel_rngs),
+            _generators(scheduler_rngs),
+            age,
+            *_rule_args(rule, N),
+            -1 if capacity is None else int(capacity),
+            int(age_bits),
+            np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
+            int(max_age),
+            flat_cost,
+            offset,
+            int(burn_in),
+            int(horizon),
+            *out,
+        )
     return out
 
 
@@ -989,42 +989,44 @@ def game_rollout(
     R, N = state.age.shape
     by_type = np.zeros((R, type_start.size - 1))
     out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64))
-    _game_rollout(
-        _generators(state.channel_rngs),
-        _generators(state.scheduler_rngs),
-        _generators(state.noise_rngs),
-        state.X,
-        state.Z,
-        state.U_prev,
-        state.age,
-        *_rule_args(rule, N),
-        -1 if capacity is None else int(capacity),
-        int(age_bits),
-        np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
-        int(max_age),
-        coefs["A"],
-        coefs["B"],
-        coefs["Q"],
-        coefs["R"],
-        coefs["W"],
-        coefs["terms_A"],
-        coefs["terms_B"],
-        coefs["terms_Q"],
-        coefs["terms_R"],
-        coefs["terms_W"],
-        coefs["scalar"],
-        coefs["use_B"],
-        float(bound),
-        feedback.kind == "zero",
-        np.ascontiguousarray(feedback.gain, dtype=np.float64),
-        np.ascontiguousarray(feedback.offsets, dtype=np.float64),
-        np.ascontiguousarray(type_index, dtype=np.int64),
-        np.ascontiguousarray(type_start, dtype=np.int64),
-        int(burn_in),
-        int(horizon),
-        by_type,
-        *out,
-    )
+    with warnings.catch_warnings():  # numba's notice on list arguments
+        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
+        _game_rollout(
+            _generators(state.channel_rngs),
+            _generators(state.scheduler_rngs),
+            _generators(state.noise_rngs),
+            state.X,
+            state.Z,
+            state.U_prev,
+            state.age,
+            *_rule_args(rule, N),
+            -1 if capacity is None else int(capacity),
+            int(age_bits),
+            np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
+            int(max_age),
+            coefs["A"],
+            coefs["B"],
+            coefs["Q"],
+            coefs["R"],
+            coefs["W"],
+            coefs["terms_A"],
+            coefs["terms_B"],
+            coefs["terms_Q"],
+            coefs["terms_R"],
+            coefs["terms_W"],
+            coefs["scalar"],
+            coefs["use_B"],
+            float(bound),
+            feedback.kind == "zero",
+            np.ascontiguousarray(feedback.gain, dtype=np.float64),
+            np.ascontiguousarray(feedback.offsets, dtype=np.float64),
+            np.ascontiguousarray(type_index, dtype=np.int64),
+            np.ascontiguousarray(type_start, dtype=np.int64),
+            int(burn_in),
+            int(horizon),
+            by_type,
+            *out,
+        )
     return (by_type, *out)
 
 
