@@ -155,6 +155,10 @@ print(json.dumps({"ms_per_slot": 1e3 * seconds / slots, "peak_mb": resource.getr
 
 
 def million(slots: int) -> None:
+    import matbp_envs
+
+    # the child imports the package this process runs (a clone's, not an installed copy)
+    path = [HERE, os.path.dirname(os.path.dirname(matbp_envs.__file__)), os.environ.get("PYTHONPATH", "")]
     results = {}
     for what in ("scheduling", "game"):
         for core in ("numba", "numpy", "yardstick"):
@@ -163,7 +167,7 @@ def million(slots: int) -> None:
                 capture_output=True,
                 text=True,
                 cwd=HERE,
-                env={**os.environ, "PYTHONPATH": os.pathsep.join([HERE, os.environ.get("PYTHONPATH", "")])},
+                env={**os.environ, "PYTHONPATH": os.pathsep.join(path)},
             )
             if done.returncode:
                 results[what, core] = None
