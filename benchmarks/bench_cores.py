@@ -44,10 +44,8 @@ SECTIONS = ("fig2", "scheduling", "reproduce", "million", "env")
 
 
 def header(title: str, unit: str) -> None:
-    print(
-        f"\n{title}\n  {'':<28} {'compiled':>10} {'numpy':>10} {'yardstick':>10} | compiled/numpy  compiled/yardstick"
-    )
-    print(f"  {'(' + unit + ')':<28}")
+    print(f"\n{title}")
+    print(f"  {unit:<36} {'compiled':>10} {'numpy':>10} {'yardstick':>10} | compiled/numpy  compiled/yardstick")
 
 
 def row(label: str, fast: float, ref: float, stick: float, higher_is_better: bool = True, fmt: str = ",.1f") -> None:
@@ -55,7 +53,7 @@ def row(label: str, fast: float, ref: float, stick: float, higher_is_better: boo
         return a / b if higher_is_better else b / a
 
     print(
-        f"  {label:<28} {fast:>10{fmt}} {ref:>10{fmt}} {stick:>10{fmt}} | "
+        f"  {label:<36} {fast:>10{fmt}} {ref:>10{fmt}} {stick:>10{fmt}} | "
         f"{ratio(fast, ref):>13.2f}x {ratio(fast, stick):>17.2f}x"
     )
 
@@ -127,7 +125,7 @@ def reproduce_all() -> None:
     yardstick.simulate(make_network(900, capacity_ratio=0.45, erasure_prob=0.2), 100, 500, game=True)
     stick += 18 * (time.perf_counter() - t)
     header("matbp reproduce all, full size (one worker)", "seconds")
-    row("fig1 + fig2-capacity + fig2-erasure", seconds["numba"], seconds["numpy"], stick, higher_is_better=False)
+    row("all three figures", seconds["numba"], seconds["numpy"], stick, higher_is_better=False)
 
 
 ONE_MILLION = """
