@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from matbp_envs.core.backend import resolve_backend
 from matbp_envs.core.scheduling import SchedulingModel
 from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng
 from matbp_envs.evaluation.stats import Summary, summarise
@@ -67,13 +68,15 @@ def simulate_scheduling(
 ) -> SchedulingRuns:
     """Run ``scheduler`` on ``network`` for every seed (one run each, all batched).
 
-    ``backend``: the core's, "numba" or "numpy" (the same results); None: numba if installed.
+    ``backend``: the core's, "numba" or "numpy" (the same results); None: numba if installed
+    (numpy for a small job while numba is not loaded: :func:`~matbp_envs.core.backend.default_backend`).
     """
     horizon, burn_in = _check_counts(horizon, burn_in)
     seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
     if seeds.size == 0:
         raise ValueError("seeds must not be empty")
     scheduler = as_scheduler(scheduler, network, max_age)
+    backend = resolve_backend(backend, seeds.size * network.n_agents * (burn_in + horizon))
     model = SchedulingModel(network, max_age=max_age, enforce_capacity=scheduler.enforces_capacity, backend=backend)
     scheduler.reset(seeds.size)
     rule = getattr(scheduler, "score_rule", lambda: None)() if model.backend == "numba" else None
@@ -317,6 +320,8 @@ def simulate_consensus(
     from matbp_envs.policies.controllers import make_controller
 
     horizon, burn_in = _check_counts(horizon, burn_in)
+    seeds = [int(s) for s in seeds]
+    backend = resolve_backend(backend, len(seeds) * network.n_agents * (burn_in + horizon))
     model = ConsensusModel(
         network,
         as_scheduler(scheduler, network, max_age),
@@ -327,7 +332,7 @@ def simulate_consensus(
     )
     if isinstance(controller, str):
         controller = make_controller(controller, model.network, burn_in + horizon)
-    return model.rollout(controller, horizon, [int(s) for s in seeds], burn_in=burn_in)
+    return model.rollout(controller, horizon, seeds, burn_in=burn_in)
 
 
 @dataclass(frozen=True)

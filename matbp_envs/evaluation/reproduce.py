@@ -13,6 +13,7 @@ after an interrupt or with other settings, computes exactly the runs the store l
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import os
 from dataclasses import dataclass
@@ -310,4 +311,6 @@ def reproduce(name: str, out_dir: str, cfg: ReproduceConfig = ReproduceConfig())
         if n not in FIGURES:
             raise ValueError(f"unknown figure {n!r}; choose one of {sorted(FIGURES) + ['all']}")
     os.makedirs(out_dir, exist_ok=True)
+    if cfg.core is None and not cfg.quick:  # many small Fig. 1 jobs: one choice for the sweep
+        cfg = dataclasses.replace(cfg, core=resolve_backend(None))
     return "\n\n".join(FIGURES[n](out_dir, cfg) for n in names)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 import warnings
 
 import numpy as np
@@ -250,6 +251,11 @@ def test_backend_choice(monkeypatch):
     with pytest.raises(ValueError, match="MATBP_CORE must be one of"):
         SchedulingModel(net)
     monkeypatch.delenv("MATBP_CORE")
+    # a small harness job in a process without numba loaded: numpy (loading would cost more)
+    monkeypatch.delitem(sys.modules, "numba")
+    assert backend_module.default_backend(backend_module.SMALL_WORK - 1) == "numpy"
+    assert backend_module.default_backend(backend_module.SMALL_WORK) == "numba"
+    assert backend_module.default_backend() == "numba"
     monkeypatch.setattr(backend_module, "numba_available", lambda: False)  # as without numba installed
     assert SchedulingModel(net).backend == "numpy"  # the silent fallback
     with pytest.raises(ValueError, match="needs numba"):
