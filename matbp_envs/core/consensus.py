@@ -52,7 +52,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from matbp_envs.core.backend import resolve_backend
-from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome, check_scores
+from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome, check_scores, distinct_generators
 from matbp_envs.core.streams import RawStream, run_streams
 from matbp_envs.model import Network, check_choice, check_game_dims, check_int, check_real_array, check_seed
 
@@ -643,6 +643,8 @@ class ConsensusModel:
         feedback = getattr(controller, "linear_feedback", lambda n: None)(burn_in + horizon)
         if rule is None or feedback is None:
             return None
+        if not distinct_generators(state.channel_rngs, state.scheduler_rngs, state.noise_rngs):
+            return None  # runs that share a generator draw in the slot-by-slot order
         sch = self.scheduling
         by_type, attempts, deliveries, max_attempts = _kernels().game_rollout(
             rule,

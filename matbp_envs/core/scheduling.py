@@ -229,6 +229,11 @@ class SchedulingModel:
         """
         if self.backend != "numba":
             raise ValueError(f"rollout runs on the numba core, this model's backend is {self.backend!r}")
+        if len(channel_rngs) != len(scheduler_rngs) or not distinct_generators(channel_rngs, scheduler_rngs):
+            raise ValueError(
+                "channel_rngs and scheduler_rngs must hold one generator per run each, none shared "
+                "(runs run apart, each drawing from its own)"
+            )
         age = self.initial_age(len(channel_rngs))
         cost, attempts, max_attempts, saturated = _kernels().scheduling_rollout(
             rule,
@@ -270,6 +275,13 @@ class SchedulingModel:
             delivered=delivered,
         )
         return next_age, outcome
+
+
+def distinct_generators(*groups) -> bool:
+    """No generator object appears twice across ``groups`` (a compiled rollout runs each run
+    apart, which equals the slot-by-slot order only when runs share no generator)."""
+    gens = [g for group in groups for g in group]
+    return len({id(g) for g in gens}) == len(gens)
 
 
 def check_scores(scores, shape: tuple, name: str = "scores") -> np.ndarray:

@@ -432,3 +432,24 @@ def test_selection_of_large_rows_matches_reference(n, cap_frac, levels, age_top,
         True,
     )
     assert np.array_equal(sent, ref)
+
+
+def test_runs_sharing_a_generator_step_slot_by_slot():
+    # one noise generator for two runs: the draws interleave slot by slot, so the whole-run
+    # kernel (each run apart) would not give the reference's bits; the model falls back
+    net = make_network(n_agents=30, capacity_ratio=0.3, erasure_prob=0.2)
+    ctl = make_controller("zero", net, 20)
+
+    def streams():
+        shared = np.random.default_rng(9)
+        return [(channel_rng(s), scheduler_rng(s), shared) for s in (1, 2)]
+
+    runs = [
+        ConsensusModel(net, make_scheduler("matbp", net), backend=b).rollout(ctl, 20, streams=streams())
+        for b in ("numpy", "numba")
+    ]
+    assert_same_runs(*runs)
+    model = SchedulingModel(net, backend="numba")
+    shared = [channel_rng(1)] * 2
+    with pytest.raises(ValueError, match="none shared"):
+        model.rollout(make_scheduler("matbp", net).score_rule(), shared, [scheduler_rng(1), scheduler_rng(2)], 5)
