@@ -1,7 +1,7 @@
 """Throughput of the batched core: agent-slots per second in one process, beside a numpy yardstick.
 
     python benchmarks/bench_harness.py [--runs 100] [--n-agents 900] [--slots 100] [--all-schedulers]
-                                       [--python-loop]
+                                       [--python-loop] [--core numba|numpy]
 
 For the scheduling problem and the consensus game (MFE controller), at alpha = 0.45, p = 0.2, prints
 the core's agent-slots/s (``simulate_scheduling`` and ``simulate_consensus`` of
@@ -10,7 +10,8 @@ the core's agent-slots/s (``simulate_scheduling`` and ``simulate_consensus`` of
 yardstick; then the mean cost per agent and slot of both under MATB-P, equal up to Monte Carlo
 noise since they simulate the same point. ``--all-schedulers`` times every scheduler, not only
 ``matbp`` and ``whittle``; ``--python-loop`` adds MATB-P at N = 100 beside a per-agent Python loop
-of one run. Rates are the best of ``--repeats`` timings.
+of one run. Rates are the best of ``--repeats`` timings; ``--core`` picks the simulation core (default:
+the package's default; ``bench_cores.py`` sets both cores side by side).
 """
 
 from __future__ import annotations
@@ -76,6 +77,7 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=2, help="timings per figure (the best is printed)")
     parser.add_argument("--all-schedulers", action="store_true", help="every scheduler, not only matbp and whittle")
     parser.add_argument("--python-loop", action="store_true", help="also a per-agent Python loop (N = 100, one run)")
+    parser.add_argument("--core", choices=("numba", "numpy"), default=None, help="the simulation core")
     args = parser.parse_args(argv)
     if min(args.runs, args.n_agents, args.slots, args.repeats) < 1:
         parser.error("--runs, --n-agents, --slots and --repeats must be >= 1")
@@ -85,7 +87,7 @@ def main(argv=None) -> None:
     work = args.runs * args.n_agents * args.slots
     names = list(SCHEDULERS) if args.all_schedulers else ["matbp", "whittle"]
     print(
-        f"numpy {np.__version__}, {os.cpu_count()} cores (one used); R = {args.runs} runs x "
+        f"numpy {np.__version__}, {os.cpu_count()} cores, core {args.core or 'default'}; R = {args.runs} runs x "
         f"N = {args.n_agents} agents x {args.slots} slots, alpha = 0.45, p = 0.2; best of {args.repeats}"
     )
 
@@ -98,8 +100,8 @@ def main(argv=None) -> None:
 
         def core(name, game=game):
             if game:
-                return simulate_consensus(net, name, "mfe", seeds, args.slots)
-            return simulate_scheduling(net, name, seeds, args.slots)
+                return simulate_consensus(net, name, "mfe", seeds, args.slots, backend=args.core)
+            return simulate_scheduling(net, name, seeds, args.slots, backend=args.core)
 
         sticks = [yardstick.simulate(net, args.runs, args.slots, game=game, seed=s) for s in range(args.repeats)]
         stick = max(r for r, _ in sticks)
