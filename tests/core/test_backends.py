@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import sys
 import warnings
 
@@ -360,11 +361,17 @@ def test_compiled_game_rollout_matches(monkeypatch, case, scheduler, ratio, p, s
     else:
         net = matrix_network(p, capacity=max(1, round(ratio * 40)))
     slots = 70  # past two noise blocks
+    ref, fast = game_rollouts(monkeypatch, net, scheduler, mfe_for(case), seeds, slots, burn_in=5)
+    assert_same_runs(ref, fast)
+
+
+@functools.cache
+def mfe_for(case):
+    """The MFE controller of the case's types over 75 slots (it depends on neither C nor p)."""
+    net = make_network(n_agents=45, capacity_ratio=0.5) if case == "scalar" else matrix_network()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)
-        ctl = make_controller("mfe", net, slots + 5)
-    ref, fast = game_rollouts(monkeypatch, net, scheduler, ctl, seeds, slots, burn_in=5)
-    assert_same_runs(ref, fast)
+        return make_controller("mfe", net, 75)
 
 
 @pytest.mark.parametrize("case", ["scalar", "matrix"])
