@@ -460,3 +460,20 @@ def test_runs_sharing_a_generator_step_slot_by_slot():
     shared = [channel_rng(1)] * 2
     with pytest.raises(ValueError, match="none shared"):
         model.rollout(make_scheduler("matbp", net).score_rule(), shared, [scheduler_rng(1), scheduler_rng(2)], 5)
+
+
+@pytest.mark.parametrize("name", ["matbp", "whittle", "greedy-cost"])
+def test_compiled_rollouts_with_a_link_per_type(monkeypatch, name):
+    # one erasure probability per type: the kernels read a threshold per agent
+    net = make_network(n_agents=60, capacity_ratio=0.3, erasure_prob=(0.05, 0.3, 0.6))
+    assert len(set(SchedulingModel(net).erasure_thresholds.tolist())) == 3
+    ref = simulate_scheduling(net, name, [1, 2], 60, backend="numpy")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)
+        ctl = make_controller("mfe", net, 40)
+    ref_game, fast_game = game_rollouts(monkeypatch, net, name, ctl, [3, 4], 40)
+    _no_slot_loop(monkeypatch, SchedulingModel, "step")
+    fast = simulate_scheduling(net, name, [1, 2], 60, backend="numba")
+    for f in RUN_FIELDS:
+        assert np.array_equal(getattr(ref, f), getattr(fast, f)), f
+    assert_same_runs(ref_game, fast_game)
