@@ -11,8 +11,8 @@ so that a loaded machine depresses all three alike; the load average is printed 
   ``simulate_consensus``, M agent-slots/s;
 - ``scheduling``: MATB-P and Whittle through ``simulate_scheduling`` (same R, N, T), M agent-slots/s;
 - ``reproduce``: ``matbp reproduce all`` at full size, seconds (the yardstick: its loop over the
-  same points and seeds, MATB-P for every Fig. 1 policy, timed once per N and once for a Fig. 2
-  point, scaled by the number of policies and points);
+  same points and seeds, MATB-P for every policy, timed once per N and once for a Fig. 2 point,
+  scaled by the number of policies and points);
 - ``million``: the harness at N = 10^6 agents x R = 10 runs (scheduling, then the game): ms per
   slot and peak resident memory, each in a fresh process;
 - ``env``: ``matbp/Scheduling-v0`` through ``gym.make`` at N = 100, C = 25, a constant action with
@@ -124,8 +124,14 @@ def reproduce_all() -> None:
     t = time.perf_counter()
     yardstick.simulate(make_network(900, capacity_ratio=0.45, erasure_prob=0.2), 100, 500, game=True)
     stick += 18 * (time.perf_counter() - t)
+    # heterogeneity: N = 96 and 900, 20 seeds, 2000 + 200 slots, 4 policies x 5 spreads of the
+    # links (the yardstick's one p: the same work)
+    for n in (96, 900):
+        t = time.perf_counter()
+        yardstick.simulate(make_network(n, capacity_ratio=0.25, erasure_prob=0.2), 20, 2200)
+        stick += 20 * (time.perf_counter() - t)
     header("matbp reproduce all, full size (one worker)", "seconds")
-    row("all three figures", seconds["numba"], seconds["numpy"], stick, higher_is_better=False)
+    row("every figure", seconds["numba"], seconds["numpy"], stick, higher_is_better=False)
 
 
 ONE_MILLION = """
