@@ -20,6 +20,7 @@ import numpy as np
 try:
     import numba
     from numba import njit, prange
+    from numba.np.random.generator_core import next_uint64
 except ImportError:  # the numpy reference serves
     numba = None
     AVAILABLE = False
@@ -34,6 +35,9 @@ __all__ = [
     "fill_standard_normal",
     "sum_like_numpy",
     "PARALLEL_MIN",
+    "SCORE_KINDS",
+    "scheduling_rollout",
+    "game_rollout",
 ]
 
 # The loop over runs goes to numba's threads from this many agent-slots per call, and only when
@@ -118,34 +122,90 @@ if AVAILABLE:
         return 0.0 + _pairwise(a, 0, a.size)
 
     @njit(**_jit)
+    def _part_less(v, lo, hi, pivot):
+        """Reorder v[lo:hi + 1] so that the values below pivot come first; returns their end.
+        Branch-free (the comparisons of a selection are unpredictable)."""
+        j = lo
+        for i in range(lo, hi + 1):
+            x = v[i]
+            v[i] = v[j]
+            v[j] = x
+            j += x < pivot
+        return j
+
+    @njit(**_jit)
+    def _part_leq(v, lo, hi, pivot):
+        j = lo
+        for i in range(lo, hi + 1):
+            x = v[i]
+            v[i] = v[j]
+            v[j] = x
+            j += x <= pivot
+        return j
+
+    @njit(**_jit)
     def _select(v, k):
         """The k-th smallest of v (0-based); v is reordered."""
         lo, hi = 0, v.size - 1
-        while hi > lo:
-            mid = (lo + hi) >> 1
-            # median of three as the pivot
-            a, b, c = v[lo], v[mid], v[hi]
+        while hi - lo > 8:
+            a, b, c = v[lo], v[(lo + hi) >> 1], v[hi]  # median of three as the pivot
             if a < b:
                 pivot = b if b < c else (c if a < c else a)
             else:
                 pivot = a if a < c else (c if b < c else b)
-            i, j = lo, hi
-            while i <= j:
-                while v[i] < pivot:
-                    i += 1
-                while v[j] > pivot:
-                    j -= 1
-                if i <= j:
-                    v[i], v[j] = v[j], v[i]
-                    i += 1
-                    j -= 1
-            if k <= j:
-                hi = j
-            elif k >= i:
-                lo = i
-            else:
-                return v[k]
+            j = _part_less(v, lo, hi, pivot)
+            if k < j:
+                hi = j - 1
+            elif j > lo:
+                lo = j
+            else:  # pivot is the smallest: split off the values equal to it
+                j = _part_leq(v, lo, hi, pivot)
+                if k < j:
+                    return pivot
+                lo = j
+        for i in range(lo, hi + 1):  # a few left: selection by insertion
+            x = v[i]
+            j = i
+            while j > lo and v[j - 1] > x:
+                v[j] = v[j - 1]
+                j -= 1
+            v[j] = x
         return v[k]
+
+    @njit(**_jit)
+    def _kth(v, k, buf):
+        """The k-th smallest of v (0-based; v is reordered, buf is scratch of v's size).
+
+        Two pivots from a sorted sample bracket the k-th value; one branch-free pass counts the
+        values below and gathers those between, which a small selection finishes. If the
+        bracket misses (rare), the whole selection runs.
+        """
+        n = v.size
+        if n < 256:
+            return _select(v, k)
+        s = 32
+        sample = np.empty(s, np.uint64)
+        step = n // s
+        for i in range(s):
+            x = v[i * step]
+            j = i
+            while j > 0 and sample[j - 1] > x:
+                sample[j] = sample[j - 1]
+                j -= 1
+            sample[j] = x
+        pos = (k * s) // n
+        lo_p = sample[max(pos - 3, 0)]
+        hi_p = sample[min(pos + 3, s - 1)]
+        below = 0
+        m = 0
+        for i in range(n):
+            x = v[i]
+            below += x < lo_p
+            buf[m] = x
+            m += (x >= lo_p) & (x <= hi_p)
+        if below <= k < below + m:
+            return _select(buf[:m], k - below)
+        return _select(v, k)
 
     @njit(**_jit)
     def _schedule_row(
@@ -168,7 +228,7 @@ if AVAILABLE:
         work,
         counts,
     ):
-        """One run's slot; counts = (requests, attempts, deliveries, saturated)."""
+        """One run's slot; counts = (requests, attempts, deliveries, saturated); work: 2N scratch."""
         n = age.size
         n_req = 0
         for i in range(n):
@@ -180,20 +240,23 @@ if AVAILABLE:
             rshift = _U(64 - rand_bits)
             n_work = 0
             for i in range(n):
-                k = raw[i] >> rshift
-                if sent[i]:
-                    k |= (_U(sbits[i]) << _U(34)) | (_U(age[i]) << _U(rand_bits))
-                    # the C-th largest key is a requester's (theirs are above all others)
-                    work[n_work] = k
-                    n_work += 1
+                q = sent[i]
+                high = (_U(sbits[i]) << _U(34)) | (_U(age[i]) << _U(rand_bits))
+                # branch-free: a requester's key gets its score and age bits
+                k = (raw[i] >> rshift) | (high & (_U(0) - _U(q)))
+                # the C-th largest key is a requester's (theirs are above all others)
+                work[n_work] = k
+                n_work += q
                 key[i] = k
-            kth = _select(work[:n_work], n_req - capacity)
+            kth = _kth(work[:n_work], n_req - capacity, work[n : n + n_work])
             above = 0
             n_sel = 0
             for i in range(n):
-                sent[i] = key[i] >= kth
-                n_sel += sent[i]
-                above += key[i] > kth
+                k = key[i]
+                q = k >= kth
+                sent[i] = q
+                n_sel += q
+                above += k > kth
             if n_sel != capacity:
                 # the random bits collided at the boundary: order the tied agents by further bits
                 width = max(0, 32 - rand_bits)
@@ -218,11 +281,12 @@ if AVAILABLE:
             a = age[i]
             if with_cost:
                 cost_row[i] = flat_cost[offset[i] + a]
-            d = sent[i] and (raw[i] & _U(0xFFFFFFFF)) >= threshold[i]
+            s = sent[i]
+            d = s & ((raw[i] & _U(0xFFFFFFFF)) >= threshold[i])
             delivered[i] = d
-            attempts += sent[i]
+            attempts += s
             deliveries += d
-            a1 = 0 if d else min(a + 1, max_age)
+            a1 = min(a + 1, max_age) * (1 - d)
             next_age[i] = a1
             saturated += a1 == max_age
         counts[0] = n_req
@@ -441,14 +505,336 @@ if AVAILABLE:
         for r in prange(X.shape[0]):
             _apply_run(X[r], U[r], noise[r], cost[r], a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
 
+    # -- whole rollouts: every slot of every run in one call ----------------------------------
+
+    @njit(**_jit)
+    def _rule_scores(kind, age, sbg, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc):
+        """One run's reference scores for one slot (kinds as in SCORE_KINDS); returns the
+        round-robin pointer of the next slot."""
+        n = age.size
+        one = np.float32(1.0)
+        if kind == 0:  # table by type and AoI
+            for i in range(n):
+                sc[i] = table[toffset[i] + age[i]]
+        elif kind == 1:  # thresholds, randomised at the boundary
+            if randomised:
+                for i in range(n):
+                    raw_s[i] = next_uint64(sbg)
+                for i in range(n):
+                    a, k = age[i], kappa[i]
+                    sc[i] = one if a > k or (a == k and (raw_s[i] >> _U(11)) < eta_int[i]) else idle
+            else:
+                for i in range(n):
+                    sc[i] = one if age[i] >= kappa[i] else idle
+        elif kind == 2:  # uniform random
+            for i in range(n):
+                sc[i] = np.float32((next_uint64(sbg) >> _U(40)) + _U(1)) * np.float32(2.0**-24)
+        else:  # round robin
+            for i in range(n):
+                sc[i] = one if (i - pointer) % n < rr_cap else -one
+            pointer = (pointer + rr_cap) % n
+        return pointer
+
+    @njit(parallel=True, **_jit)
+    def _scheduling_rollout(
+        chan,
+        sgens,
+        age0,
+        kind,
+        table,
+        toffset,
+        kappa,
+        eta_int,
+        randomised,
+        idle,
+        rr_cap,
+        capacity,
+        age_bits,
+        threshold,
+        max_age,
+        flat_cost,
+        offset,
+        burn_in,
+        horizon,
+        total_cost,
+        total_attempts,
+        max_attempts,
+        saturated,
+    ):
+        R, N = age0.shape
+        for r in prange(R):
+            rr = np.int64(r)
+            cbg = chan[rr].bit_generator
+            sbg = sgens[rr].bit_generator
+            age = age0[rr]
+            sc = np.empty(N, np.float32)
+            sb = sc.view(np.uint32)
+            raw = np.empty(N, np.uint64)
+            raw_s = np.empty(N, np.uint64)
+            sent = np.empty(N, np.bool_)
+            delivered = np.empty(N, np.bool_)
+            cost_row = np.empty(N)
+            key = np.empty(N, np.uint64)
+            work = np.empty(2 * N, np.uint64)
+            counts = np.zeros(4, np.int64)
+            pointer = 0
+            tc, ta, mx, sat = 0.0, 0.0, 0, 0
+            for k in range(burn_in + horizon):
+                pointer = _rule_scores(
+                    kind, age, sbg, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc
+                )
+                for i in range(N):
+                    raw[i] = next_uint64(cbg)
+                c = _schedule_row(
+                    age,
+                    sc,
+                    sb,
+                    raw,
+                    capacity,
+                    age_bits,
+                    threshold,
+                    max_age,
+                    flat_cost,
+                    offset,
+                    True,
+                    age,
+                    sent,
+                    delivered,
+                    cost_row,
+                    key,
+                    work,
+                    counts,
+                )
+                if k >= burn_in:
+                    tc += c
+                    ta += counts[1]
+                mx = max(mx, counts[1])
+                sat += counts[3]
+            total_cost[rr] = tc
+            total_attempts[rr] = ta
+            max_attempts[rr] = mx
+            saturated[rr] = sat
+
+    @njit(**_jit)
+    def _scalar_game_slot(
+        X, Z, U, delivered, cost, rng, a, b, q, r, sw, g, off, type_index, zero, use_b, advance, bound
+    ):
+        """The game's slot after the scheduling, for scalar types in one pass over the agents:
+        decoder, control, noise, cost and dynamics (each agent's arithmetic as the reference's)."""
+        N = X.shape[0]
+        mean = _row_sum(X[:, 0].copy()) / N
+        for i in range(N):
+            x = X[i, 0]
+            z = Z[i, 0]
+            if advance:
+                z = z * a[i]
+                if use_b:
+                    z += U[i, 0] * b[i]
+                z = _clip(z, bound)
+            if delivered[i]:
+                z = x
+            Z[i, 0] = z
+            if zero:
+                u = 0.0
+            else:
+                u = z * g[i]
+                u += off[type_index[i], 0]
+                u = -u
+            U[i, 0] = u
+            w = rng.standard_normal() * sw[i]
+            d = x - mean
+            c = d * d
+            c *= q[i]
+            c += (u * u) * r[i]
+            cost[i] = c
+            x = x * a[i]
+            x += u * b[i]
+            x += w
+            X[i, 0] = _clip(x, bound)
+
+    @njit(parallel=True, **_jit)
+    def _game_rollout(
+        chan,
+        sgens,
+        noise,
+        X,
+        Z,
+        U,
+        age0,
+        kind,
+        table,
+        toffset,
+        kappa,
+        eta_int,
+        randomised,
+        idle,
+        rr_cap,
+        capacity,
+        age_bits,
+        threshold,
+        max_age,
+        a,
+        b,
+        qm,
+        rm,
+        sw,
+        terms_a,
+        terms_b,
+        terms_q,
+        terms_r,
+        terms_w,
+        scalar,
+        use_b,
+        bound,
+        ctl_zero,
+        gain,
+        offsets,
+        type_index,
+        type_start,
+        burn_in,
+        horizon,
+        by_type,
+        attempts,
+        deliveries,
+        max_attempts,
+    ):
+        R, N = age0.shape
+        n, m = X.shape[2], U.shape[2]
+        n_types = type_start.size - 1
+        no_cost = np.empty(1)
+        no_offset = np.zeros(N, np.int64)
+        # scalar types: per-agent coefficients as vectors
+        a1, b1, q1, r1, w1 = (
+            a[:, 0, 0].copy(),
+            b[:, 0, 0].copy(),
+            qm[:, 0, 0].copy(),
+            rm[:, 0, 0].copy(),
+            sw[:, 0, 0].copy(),
+        )
+        g1 = np.empty(N)
+        last = offsets.shape[0] - 1  # the zero controller has no offsets
+        for i in range(N):
+            g1[i] = gain[type_index[i], 0, 0]
+        for r in prange(R):
+            rr = np.int64(r)
+            cbg = chan[rr].bit_generator
+            sbg = sgens[rr].bit_generator
+            nrng = noise[rr]
+            age, Xr, Zr, Ur = age0[rr], X[rr], Z[rr], U[rr]
+            sc = np.empty(N, np.float32)
+            sb = sc.view(np.uint32)
+            raw = np.empty(N, np.uint64)
+            raw_s = np.empty(N, np.uint64)
+            sent = np.empty(N, np.bool_)
+            delivered = np.empty(N, np.bool_)
+            cost_row = np.empty(N)
+            key = np.empty(N, np.uint64)
+            work = np.empty(2 * N, np.uint64)
+            counts = np.zeros(4, np.int64)
+            w = np.empty((N, n))
+            z = np.empty(n)
+            pointer = 0
+            att, dlv, mx = 0.0, 0.0, 0
+            for k in range(burn_in + horizon):
+                pointer = _rule_scores(
+                    kind, age, sbg, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc
+                )
+                for i in range(N):
+                    raw[i] = next_uint64(cbg)
+                _schedule_row(
+                    age,
+                    sc,
+                    sb,
+                    raw,
+                    capacity,
+                    age_bits,
+                    threshold,
+                    max_age,
+                    no_cost,
+                    no_offset,
+                    False,
+                    age,
+                    sent,
+                    delivered,
+                    no_cost,
+                    key,
+                    work,
+                    counts,
+                )
+                if scalar:
+                    _scalar_game_slot(
+                        Xr,
+                        Zr,
+                        Ur,
+                        delivered,
+                        cost_row,
+                        nrng,
+                        a1,
+                        b1,
+                        q1,
+                        r1,
+                        w1,
+                        g1,
+                        offsets[min(k, last)],
+                        type_index,
+                        ctl_zero,
+                        use_b,
+                        k > 0,
+                        bound,
+                    )
+                else:
+                    _observe_run(Zr, Xr, Ur, delivered, a, b, terms_a, terms_b, scalar, use_b, k > 0, bound)
+                    # the controller: U_k from Z_k (U_{k-1} is no longer needed)
+                    for i in range(N):
+                        t = type_index[i]
+                        for j in range(m):
+                            if ctl_zero:
+                                Ur[i, j] = 0.0
+                            else:
+                                u = Zr[i, 0] * gain[t, 0, j]
+                                for p in range(1, n):
+                                    u += Zr[i, p] * gain[t, p, j]
+                                u += offsets[k, t, j]
+                                Ur[i, j] = -u
+                    # process noise W_k, in the order the reference draws its blocks
+                    for i in range(N):
+                        for p in range(n):
+                            z[p] = nrng.standard_normal()
+                        if scalar:
+                            w[i, 0] = z[0] * sw[i, 0, 0]
+                        else:
+                            for p in range(n):
+                                v = 0.0
+                                for q in range(n):
+                                    if terms_w[p, q]:
+                                        v += sw[i, p, q] * z[q]
+                                w[i, p] = v
+                    _apply_run(Xr, Ur, w, cost_row, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
+                if k >= burn_in:
+                    for t in range(n_types):
+                        lo = type_start[t]
+                        by_type[rr, t] += 0.0 + _pairwise(cost_row, lo, type_start[t + 1] - lo)
+                    att += counts[1]
+                    dlv += counts[2]
+                mx = max(mx, counts[1])
+            attempts[rr] = att
+            deliveries[rr] = dlv
+            max_attempts[rr] = mx
+
 
 def _pick(serial, parallel, work: int):
     return parallel if work >= PARALLEL_MIN else serial
 
 
-def scheduling_slot(age, scores, raw, capacity, age_bits, threshold, max_age, flat_cost, offset, with_cost):
+def scheduling_slot(
+    age, scores, raw, capacity, age_bits, threshold, max_age, flat_cost, offset, with_cost, scratch=None
+):
     """The compiled :meth:`SchedulingModel.step <matbp_envs.core.scheduling.SchedulingModel.step>`
-    body: returns (next_age, sent, delivered, costs or None, counts (R, 4))."""
+    body: returns (next_age, sent, delivered, costs or None, counts (R, 4)).
+
+    ``threshold``: the erasure threshold of every agent, uint64 (N,); ``scratch``: a dict that
+    keeps the work arrays between calls (None: fresh ones).
+    """
     R, N = age.shape
     scores = np.ascontiguousarray(scores, dtype=np.float32)
     next_age = np.empty((R, N), dtype=age.dtype)
@@ -456,27 +842,30 @@ def scheduling_slot(age, scores, raw, capacity, age_bits, threshold, max_age, fl
     delivered = np.empty((R, N), dtype=np.bool_)
     costs = np.empty(R)
     counts = np.empty((R, 4), dtype=np.int64)
+    work = None if scratch is None else scratch.get((R, N))
+    if work is None:
+        work = (np.empty((R, N)), np.empty((R, N), np.uint64), np.empty((R, 2 * N), np.uint64))
+        if scratch is not None:
+            scratch[(R, N)] = work
     kernel = _pick(_schedule_serial, _schedule_parallel, R * N)
     kernel(
         age,
         scores,
         scores.view(np.uint32),
         raw,
-        -1 if capacity is None else int(capacity),
-        int(age_bits),
-        np.ascontiguousarray(threshold, dtype=np.uint64),  # per agent, shape (N,)
-        int(max_age),
+        -1 if capacity is None else capacity,
+        age_bits,
+        threshold,
+        max_age,
         flat_cost,
         offset,
-        bool(with_cost),
+        with_cost,
         next_age,
         sent,
         delivered,
         costs,
         counts,
-        np.empty((R, N)),
-        np.empty((R, N), np.uint64),
-        np.empty((R, N), np.uint64),
+        *work,
     )
     return next_age, sent, delivered, (costs if with_cost else None), counts
 
@@ -521,6 +910,124 @@ def consensus_apply(X, U, noise, coefs, bound):
         float(bound),
     )
     return cost
+
+
+SCORE_KINDS = {"table": 0, "threshold": 1, "random": 2, "round-robin": 3}
+
+
+def _rule_args(rule, n_agents: int) -> tuple:
+    """A ScoreRule as the kernels' fixed argument types (unused fields as small dummies)."""
+    empty_i = np.zeros(n_agents, np.int64)
+    table = rule.table if rule.table is not None else np.zeros((1, 1), np.float32)
+    return (
+        SCORE_KINDS[rule.kind],
+        np.ascontiguousarray(table, dtype=np.float32).reshape(-1),
+        empty_i if rule.offset is None else np.ascontiguousarray(rule.offset, dtype=np.int64),
+        empty_i if rule.kappa is None else np.ascontiguousarray(rule.kappa, dtype=np.int64),
+        np.zeros(n_agents, np.uint64) if rule.eta_int is None else np.ascontiguousarray(rule.eta_int, dtype=np.uint64),
+        bool(rule.randomised),
+        np.float32(rule.idle),
+        int(rule.capacity),
+    )
+
+
+def _generators(gens) -> list:
+    # a plain (reflected) list: a typed List would compile its methods in every process
+    return list(gens)
+
+
+def scheduling_rollout(
+    rule, channel_rngs, scheduler_rngs, age, capacity, age_bits, threshold, max_age, flat_cost, offset, burn_in, horizon
+):
+    """Every slot of every run in one call; ``age`` (R, N) advances in place.
+
+    Returns per run: the summed slot costs and attempts after the burn-in, the most attempts in
+    a slot and the agent-slots at the AoI cap (over every slot).
+    """
+    R, N = age.shape
+    out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64), np.zeros(R, np.int64))
+    with warnings.catch_warnings():  # numba's notice on list arguments
+        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
+        _scheduling_rollout(
+            _generators(channel_rngs),
+            _generators(scheduler_rngs),
+            age,
+            *_rule_args(rule, N),
+            -1 if capacity is None else int(capacity),
+            int(age_bits),
+            np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
+            int(max_age),
+            flat_cost,
+            offset,
+            int(burn_in),
+            int(horizon),
+            *out,
+        )
+    return out
+
+
+def game_rollout(
+    rule,
+    feedback,
+    state,
+    capacity,
+    age_bits,
+    threshold,
+    max_age,
+    coefs,
+    type_index,
+    type_start,
+    burn_in,
+    horizon,
+    bound,
+):
+    """Every slot of every run of the game in one call (the state's arrays advance in place).
+
+    Returns per run: the summed costs by type and the attempts and deliveries after the
+    burn-in, and the most attempts in a slot.
+    """
+    R, N = state.age.shape
+    by_type = np.zeros((R, type_start.size - 1))
+    out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64))
+    with warnings.catch_warnings():  # numba's notice on list arguments
+        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
+        _game_rollout(
+            _generators(state.channel_rngs),
+            _generators(state.scheduler_rngs),
+            _generators(state.noise_rngs),
+            state.X,
+            state.Z,
+            state.U_prev,
+            state.age,
+            *_rule_args(rule, N),
+            -1 if capacity is None else int(capacity),
+            int(age_bits),
+            np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
+            int(max_age),
+            coefs["A"],
+            coefs["B"],
+            coefs["Q"],
+            coefs["R"],
+            coefs["W"],
+            coefs["terms_A"],
+            coefs["terms_B"],
+            coefs["terms_Q"],
+            coefs["terms_R"],
+            coefs["terms_W"],
+            coefs["scalar"],
+            coefs["use_B"],
+            float(bound),
+            feedback.kind == "zero",
+            np.ascontiguousarray(feedback.gain, dtype=np.float64),
+            np.ascontiguousarray(feedback.offsets, dtype=np.float64),
+            np.ascontiguousarray(type_index, dtype=np.int64),
+            np.ascontiguousarray(type_start, dtype=np.int64),
+            int(burn_in),
+            int(horizon),
+            by_type,
+            *out,
+        )
+    return (by_type, *out)
 
 
 def sum_like_numpy(a) -> float:
