@@ -67,6 +67,7 @@ POLICY_DEFAULTS = {
         "log_std_init": -3.5,
         "net_arch": [64, 64],
         "imitate": "whittle",
+        "credit": "population",
         "critic_warmup": 40_960,
     },
     "mlp": {
@@ -81,6 +82,7 @@ POLICY_DEFAULTS = {
         "log_std_init": -0.5,
         "net_arch": [128, 128],
         "imitate": "none",
+        "credit": "population",
         "critic_warmup": 0,
     },
 }
@@ -122,6 +124,12 @@ def parse_args(argv=None):
         help=f"agentwise: fit the scores to this index before PPO ({_default('imitate')})",
     )
     g.add_argument("--imitate-epochs", type=int_arg(1), default=2000, help="minibatches of the imitation fit")
+    g.add_argument(
+        "--credit",
+        choices=("agent", "population"),
+        help="agentwise: each agent's own priced cost as its advantage (AgentwisePPO) or the "
+        f"population's one return (SB3's PPO) ({_default('credit')})",
+    )
     g.add_argument(
         "--critic-warmup", type=int_arg(0), help=f"env steps of PPO with the actor frozen ({_default('critic_warmup')})"
     )
@@ -190,8 +198,10 @@ def parse_args(argv=None):
     for name, value in POLICY_DEFAULTS[args.policy].items():
         if getattr(args, name) is None:
             setattr(args, name, value)
-    if args.policy == "mlp" and (args.imitate != "none" or args.eval_n_agents):
-        p.error("--imitate and --eval-n-agents need --policy agentwise (an MLP acts at its training N only)")
+    if args.policy == "mlp" and (args.imitate != "none" or args.eval_n_agents or args.credit != "population"):
+        p.error(
+            "--imitate, --credit agent and --eval-n-agents need --policy agentwise (an MLP acts at its training N only)"
+        )
 
     check_network_flags(p, args)
     if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
@@ -271,7 +281,10 @@ def main(argv=None) -> int:
         )
     else:
         policy_class, policy_kwargs = "MlpPolicy", {"net_arch": list(args.net_arch), "log_std_init": args.log_std_init}
-    model = PPO(
+    algorithm = PPO
+    if args.credit == "agent":
+        from matbp_envs.integrations.agentwise_ppo import AgentwisePPO as algorithm
+    model = algorithm(
         policy_class,
         env,
         learning_rate=(lambda f: f * lr) if args.lr_schedule == "linear" else lr,

@@ -10,6 +10,7 @@ summary pooled over the agents, so its weights do not depend on N (nor on C or p
 | summary     | m = mean_i e_i (invariant under a permutation of the agents)                |
 | score       | h_i = MLP([e_i, m]); mean score mu_i = (1 + tanh h_i) / 2 in (0, 1)         |
 | value       | V = MLP(mean_i e'_i), with its own per-agent embedding e'_i = MLP'(row_i)   |
+| agent value | V_i = MLP([e'_i, mean_j e'_j]) (``critic="agent"``: one value per agent)     |
 | noise       | a_i = mu_i + sigma eps_i, one learned log sigma for all agents              |
 
 The critic has its own embedding: the value loss, whose scale is that of the returns, then never
@@ -22,6 +23,9 @@ AoI cost).
 The log-probability and the entropy of the N independent scores are *averaged* over the agents
 (``per_agent=True``, the default): PPO's ratio is then the geometric mean of the per-agent
 ratios, so its clip range and the entropy coefficient mean the same thing at any N.
+With ``critic="agent"`` the critic gives one value per agent, for
+:class:`~matbp_envs.integrations.agentwise_ppo.AgentwisePPO`, which credits each agent with its
+own priced cost instead of the population's one return.
 
 :func:`whittle_logits` and :func:`imitate` fit the score logits h to a reference index (the
 Whittle index by default) on states the reference visits: a start for PPO that is already a good
@@ -45,6 +49,7 @@ from matbp_envs.model import Network, check_int, check_real
 
 __all__ = [
     "AgentwisePolicy",
+    "CRITICS",
     "PerAgentGaussian",
     "IMITATED",
     "whittle_logits",
@@ -52,6 +57,9 @@ __all__ = [
     "critic_warmup_callback",
     "is_agentwise",
 ]
+
+
+CRITICS = ("pooled", "agent")
 
 
 def _mlp(sizes: list[int], activation: type[nn.Module]) -> nn.Sequential:
@@ -70,6 +78,14 @@ class PerAgentGaussian(DiagGaussianDistribution):
     def __init__(self, action_dim: int, per_agent: bool = True):
         super().__init__(action_dim)
         self.per_agent = per_agent
+
+    def agent_log_prob(self, actions: th.Tensor) -> th.Tensor:
+        """Log-probability of each agent's score (..., N), not reduced."""
+        return self.distribution.log_prob(actions)
+
+    def agent_entropy(self) -> th.Tensor:
+        """Entropy of each agent's score (..., N), not reduced."""
+        return self.distribution.entropy()
 
     def log_prob(self, actions: th.Tensor) -> th.Tensor:
         lp = self.distribution.log_prob(actions)
@@ -91,6 +107,8 @@ class AgentwisePolicy(ActorCriticPolicy):
         value_arch: hidden sizes of the value head over m.
         log_std_init: initial log sigma of the scores (the scores' mean lies in (0, 1)).
         per_agent: average (True) or sum (False) the log-probability over the agents.
+        critic: ``"pooled"``, one value of the population (SB3's PPO), or ``"agent"``, one value
+            per agent from its own row and the pooled summary (for ``AgentwisePPO``).
         activation_fn: activation of every hidden layer.
 
     The observation space must be a Box of shape (N, F) and the action space a Box of shape (N,).
@@ -106,9 +124,12 @@ class AgentwisePolicy(ActorCriticPolicy):
         value_arch: list[int] | None = None,
         log_std_init: float = -3.0,
         per_agent: bool = True,
+        critic: str = "pooled",
         activation_fn: type[nn.Module] = nn.Tanh,
         **kwargs: Any,
     ):
+        if critic not in CRITICS:
+            raise ValueError(f"critic must be one of {CRITICS}, got {critic!r}")
         if not (isinstance(observation_space, spaces.Box) and len(observation_space.shape) == 2):
             raise ValueError(f"observation_space must be a Box of shape (N, F), got {observation_space}")
         if not (isinstance(action_space, spaces.Box) and action_space.shape == observation_space.shape[:1]):
@@ -121,6 +142,7 @@ class AgentwisePolicy(ActorCriticPolicy):
         self.score_arch = list(score_arch or [64])
         self.value_arch = list(value_arch or [64])
         self.per_agent = bool(per_agent)
+        self.critic = critic
         self.n_features = int(observation_space.shape[1])
         super().__init__(
             observation_space,
@@ -137,7 +159,11 @@ class AgentwisePolicy(ActorCriticPolicy):
         data = super()._get_constructor_parameters()
         data.pop("net_arch", None)
         data.update(
-            embed_arch=self.embed_arch, score_arch=self.score_arch, value_arch=self.value_arch, per_agent=self.per_agent
+            embed_arch=self.embed_arch,
+            score_arch=self.score_arch,
+            value_arch=self.value_arch,
+            per_agent=self.per_agent,
+            critic=self.critic,
         )
         return data
 
@@ -149,7 +175,7 @@ class AgentwisePolicy(ActorCriticPolicy):
         self.score_net = _mlp([2 * emb, *self.score_arch, 1], act)
         self.value_embed = _mlp([self.n_features, *self.embed_arch], act)
         self.value_embed.append(act())
-        self.value_head = _mlp([emb, *self.value_arch, 1], act)
+        self.value_head = _mlp([emb if self.critic == "pooled" else 2 * emb, *self.value_arch, 1], act)
         self.log_std = nn.Parameter(th.full((1,), float(self.log_std_init)))
         self.optimizer = self.optimizer_class(self.parameters(), lr=lr_schedule(1), **self.optimizer_kwargs)
 
@@ -200,7 +226,17 @@ class AgentwisePolicy(ActorCriticPolicy):
         return self._distribution(obs)
 
     def predict_values(self, obs: th.Tensor) -> th.Tensor:
+        if self.critic == "agent":  # the mean of the agents' values, shape (B, 1)
+            return self.agent_values(obs).mean(dim=1, keepdim=True)
         return self.value_head(self.value_embed(self._rows(obs)).mean(dim=1))
+
+    def agent_values(self, obs: th.Tensor) -> th.Tensor:
+        """One value per agent (B, N), from its row and the pooled summary (``critic="agent"``)."""
+        if self.critic != "agent":
+            raise ValueError(f"agent_values needs critic='agent', this policy has critic={self.critic!r}")
+        e = self.value_embed(self._rows(obs))
+        joined = th.cat([e, e.mean(dim=1, keepdim=True).expand_as(e)], dim=-1)
+        return self.value_head(joined).squeeze(-1)
 
     def actor_parameters(self) -> list[nn.Parameter]:
         """The parameters that move the scores (embedding, score head, log sigma)."""
