@@ -1,30 +1,28 @@
 #!/usr/bin/env python
-"""RL agents against the reference policies on a fixed grid (CSV + Markdown + PNG).
+"""The trained RL agents of ``docs/models`` against the reference policies (CSV + Markdown + PNG).
 
 Grid:
 
-* scheduling (``matbp/Scheduling-v0``) at N in {10, 50}, alpha = 0.25, p = 0.2: PPO
-  (``train/scheduling_ppo.py``, loaded with ``load_sb3_scheduler``), ``matbp``, ``matbp-wc``,
-  ``whittle``, ``greedy-age``, ``greedy-cost``, ``random`` and the lower bound LB; cost per agent
-  and slot with its 95% CI and the gap to LB;
-* consensus (``consensus_v0``) at N = 100, alpha = 0.45, p = 0.2, all under MATB-P: the
-  parameter-shared PPO controller (``train/consensus_ppo.py``, loaded with
-  ``load_sb3_controller``), the MFE controller and the zero controller; cost per agent and slot
-  and the gap to the MFE.
+* scheduling (``matbp/Scheduling-v0``) at N in {10, 100, 900, 10,000}, C = round(0.25 N),
+  p = 0.2: the agent-wise PPO policies (one set of weights at every N) beside the prior they
+  started from, the flat PPO policy at its training N, ``whittle``, ``greedy-cost``,
+  ``matbp-wc``, ``matbp``, ``greedy-age`` and the lower bound LB; the gap to LB with its 95% CI,
+  the agent-slots at the AoI cap, and each policy's paired gap to its prior (same seeds);
+* consensus (``consensus_v0``) at N in {100, 900}, alpha = 0.45, p = 0.2, under MATB-P: the
+  parameter-shared PPO controllers (each trained at one N, evaluated at both), the MFE
+  controller and the zero controller;
+* the training throughput of every model (env steps/s and agent-steps/s, from its sidecar).
 
-Every policy of a problem is evaluated on the same seeds (common random numbers) on the batched
-core (``matbp_envs.evaluation.comparison``). The RL agents are trained here (each training script
-runs in a subprocess, with its own progress bar on stderr) or loaded from an earlier output
-directory (``--load DIR``: ``DIR/models/*.zip`` with their sidecars). Every evaluation run is
-kept in ``OUT/results.sqlite`` under its full configuration (a trained model by the SHA-256 of
-its files) and seed, so a run stopped by Ctrl-C, or repeated with more seeds, computes only the
-runs the store lacks; ``results.csv`` is written from them. ``--plot-only`` redraws
-``OUT/results.png`` from ``OUT/results.csv``.
+Every policy of one network runs on the same seeds (common random numbers) on the batched core
+(``matbp_envs.evaluation.comparison``). The models are read from ``--models`` (``NAME.zip`` with
+its sidecar ``NAME.json``, as the training scripts save them); a model that is absent is left
+out with a note. Every evaluation run is kept in ``OUT/results.sqlite`` under its configuration
+(a model by the SHA-256 of its files) and seed, so a run stopped by Ctrl-C, or repeated with more
+seeds, computes only the runs the store lacks. ``--plot-only`` redraws ``OUT/results.png`` from
+``OUT/results.csv``.
 
+    python baselines/compare.py                      # docs/baselines, a few minutes
     python baselines/compare.py --quick --out out/compare-quick
-    python baselines/compare.py --out out/compare --scheduling-timesteps 1000000 \\
-        --consensus-timesteps 6000000
-    python baselines/compare.py --load out/compare --out out/compare-eval --seeds 20
     python baselines/compare.py --plot-only --out docs/baselines
 """
 
@@ -32,9 +30,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import os
 import shlex
-import subprocess
 import sys
 import time
 import warnings
@@ -43,72 +39,64 @@ from pathlib import Path
 from matbp_envs.cli.args import (
     MAX_SEEDS,
     MAX_SLOTS,
-    TRAIN_SEED_MAX,
     Parser,
     check_output_dir,
     check_seed_range,
     check_slots,
     int_arg,
+    int_list_arg,
     require_modules,
     seed_arg,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
-SCHEDULING_NS = (10, 50)
 SCHEDULING_ALPHA, SCHEDULING_P = 0.25, 0.2
-CONSENSUS_N, CONSENSUS_ALPHA, CONSENSUS_P = 100, 0.45, 0.2
-REFERENCE_SCHEDULERS = ("matbp", "matbp-wc", "whittle", "greedy-age", "greedy-cost", "random")
+CONSENSUS_ALPHA, CONSENSUS_P = 0.45, 0.2
+REFERENCE_SCHEDULERS = ("whittle", "greedy-cost", "matbp-wc", "matbp", "greedy-age")
+# (table name, model file in --models, the name of its prior in this table or None)
+SCHEDULING_MODELS = (
+    ("agentwise-ppo", "agentwise_credit_N100", "agentwise-prior"),
+    ("agentwise-prior", "agentwise_credit_N100-prior", None),
+    ("agentwise-ppo-whittle", "agentwise_N100", "whittle"),
+    ("flat-ppo", "flat_N10", None),
+)
+CONSENSUS_MODELS = (("ppo-N100", "consensus_N100"), ("ppo-N900", "consensus_N900"))
 # (full, quick) defaults of the budget flags
 DEFAULTS = {
-    "seeds": (10, 3),
-    "scheduling_timesteps": (1_000_000, 2048),
-    "consensus_timesteps": (6_000_000, 51_200),
-    "scheduling_horizon": (2000, 300),
-    "scheduling_burn_in": (200, 50),
-    "consensus_horizon": (500, 100),
+    "n_agents": ([10, 100, 900, 10_000], [10, 100]),
+    "seeds": (8, 2),
+    "horizon": (2000, 200),
+    "burn_in": (200, 50),
+    "large_seeds": (4, 2),
+    "large_horizon": (1000, 100),
+    "consensus_n_agents": ([100, 900], [100]),
+    "consensus_seeds": (16, 2),
+    "consensus_horizon": (500, 50),
 }
+LARGE_N = 5000  # networks from this size are evaluated with --large-seeds x --large-horizon
 
 
 def parse_args(argv=None) -> argparse.Namespace:
     p = Parser(
         prog="compare.py", description=__doc__.split("\n\n")[0], formatter_class=argparse.ArgumentDefaultsHelpFormatter
     )
-    p.add_argument("--out", default="out/compare", help="output directory (results.csv/.md/.png, models/)")
-    p.add_argument("--load", metavar="DIR", help="load the RL agents from DIR/models instead of training")
+    p.add_argument("--out", default="docs/baselines", help="output directory (results.csv/.md/.png, training.csv)")
+    p.add_argument("--models", default="docs/models", help="directory of the trained models")
     p.add_argument("--plot-only", action="store_true", help="redraw OUT/results.png from OUT/results.csv")
-    p.add_argument("--quick", action="store_true", help="tiny budgets, few seeds, short horizons")
-    p.add_argument("--seeds", type=int_arg(2, MAX_SEEDS), help="evaluation runs per policy (default 10; quick 3)")
-    p.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0, help="training seed")
-    p.add_argument("--eval-seed", type=seed_arg(), default=20_000, help="first evaluation seed")
-    p.add_argument(
-        "--scheduling-timesteps",
-        type=int_arg(1),
-        help="PPO env steps per scheduling network (default 1000000; quick 2048)",
-    )
-    p.add_argument(
-        "--consensus-timesteps",
-        type=int_arg(1),
-        help="PPO agent-steps on the consensus game (default 6000000; quick 51200)",
-    )
-    p.add_argument(
-        "--scheduling-horizon",
-        type=int_arg(1, MAX_SLOTS),
-        help="evaluation slots per run after the burn-in (default 2000; quick 300)",
-    )
-    p.add_argument("--scheduling-burn-in", type=int_arg(0, MAX_SLOTS), help="(default 200; quick 50)")
-    p.add_argument(
-        "--consensus-horizon", type=int_arg(1, MAX_SLOTS), help="evaluation slots per run (default 500; quick 100)"
-    )
-    p.add_argument(
-        "--scheduling-args", default="", help="extra flags for train/scheduling_ppo.py (one string, shell syntax)"
-    )
-    p.add_argument(
-        "--consensus-args", default="", help="extra flags for train/consensus_ppo.py (one string, shell syntax)"
-    )
-    p.add_argument("--skip-scheduling", action="store_true", help="only the consensus row")
+    p.add_argument("--quick", action="store_true", help="N = 10 and 100, few seeds, short horizons")
+    p.add_argument("--n-agents", type=int_list_arg(2), help="scheduling N (default 10,100,900,10000; quick 10,100)")
+    p.add_argument("--seeds", type=int_arg(2, MAX_SEEDS), help="scheduling runs per policy (default 8; quick 2)")
+    p.add_argument("--eval-seed", type=seed_arg(), default=10_000, help="first evaluation seed")
+    p.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), help="scheduling slots per run after the burn-in")
+    p.add_argument("--burn-in", type=int_arg(0, MAX_SLOTS), help="scheduling slots discarded first")
+    p.add_argument("--large-seeds", type=int_arg(2, MAX_SEEDS), help=f"runs per policy from N = {LARGE_N}")
+    p.add_argument("--large-horizon", type=int_arg(1, MAX_SLOTS), help=f"slots per run from N = {LARGE_N}")
+    p.add_argument("--consensus-n-agents", type=int_list_arg(2), help="consensus N (default 100,900; quick 100)")
+    p.add_argument("--consensus-seeds", type=int_arg(2, MAX_SEEDS), help="consensus runs (default 16; quick 2)")
+    p.add_argument("--consensus-horizon", type=int_arg(1, MAX_SLOTS), help="consensus slots per run")
+    p.add_argument("--skip-scheduling", action="store_true", help="only the consensus rows")
     p.add_argument("--skip-consensus", action="store_true", help="only the scheduling rows")
     p.add_argument("--no-plot", action="store_true", help="no PNG (matplotlib not needed)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bars in the training scripts")
     args = p.parse_args(argv)
 
     for name, (full, quick) in DEFAULTS.items():
@@ -120,55 +108,20 @@ def parse_args(argv=None) -> argparse.Namespace:
         p.error("--plot-only and --no-plot leave nothing to do")
     if args.plot_only and not (Path(args.out) / "results.csv").is_file():
         p.error(f"--plot-only: no {Path(args.out) / 'results.csv'}")
-    if args.load and not (Path(args.load) / "models").is_dir():
-        p.error(f"--load {args.load}: no models/ directory there")
+    if not args.plot_only and not Path(args.models).is_dir():
+        p.error(f"--models {args.models}: not a directory")
     if not args.no_plot and importlib.util.find_spec("matplotlib") is None:
         p.error("the PNG needs matplotlib (pip install 'matbp-envs[plot]') or pass --no-plot")
     try:
-        check_seed_range(args.eval_seed, args.seeds, "--eval-seed", "--seeds")
-        check_slots(args.scheduling_burn_in, args.scheduling_horizon, "--scheduling-burn-in", "--scheduling-horizon")
+        for seeds in (args.seeds, args.large_seeds, args.consensus_seeds):
+            check_seed_range(args.eval_seed, seeds, "--eval-seed", "--seeds")
+        check_slots(args.burn_in, args.horizon, "--burn-in", "--horizon")
         check_output_dir(args.out, "--out")
     except ValueError as exc:
         p.error(str(exc))
     if not args.plot_only:
-        require_modules(p, ("stable_baselines3", "torch", "supersuit"))
+        require_modules(p, ("stable_baselines3", "torch"))
     return args
-
-
-def run_script(cmd: list[str], log: Path) -> None:
-    """Run a training script; its stdout goes to ``log`` (and is echoed), stderr (progress) passes."""
-    import matbp_envs
-
-    print("$ " + " ".join(shlex.quote(c) for c in cmd), flush=True)
-    # the scripts import the package this script imported, not whichever is installed
-    package = str(Path(matbp_envs.__file__).resolve().parents[1])
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [package, os.environ.get("PYTHONPATH")]))}
-    with open(log, "w") as fh:
-        proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, cwd=ROOT, env=env)
-        try:
-            for line in proc.stdout:
-                fh.write(line)
-                print("  " + line, end="", flush=True)
-        except BaseException:  # Ctrl-C, SIGTERM: the training ends with this script
-            proc.terminate()
-            proc.wait()
-            raise
-        rc = proc.wait()
-    if rc != 0:
-        raise SystemExit(f"compare.py: error: {cmd[1]} exited with status {rc} (log: {log})")
-
-
-def trained_model(args, name: str, script: str, flags: list[str], out: Path) -> Path:
-    """``OUT/models/NAME.zip``: trained by ``train/SCRIPT`` with ``flags``, or taken from ``--load``."""
-    if args.load:
-        src = Path(args.load) / "models" / f"{name}.zip"
-        if not src.is_file():
-            raise SystemExit(f"compare.py: error: --load: no {src}")
-        return src
-    path = out / "models" / f"{name}.zip"
-    cmd = [sys.executable, str(ROOT / "train" / script), *flags, "--seed", str(args.seed), "--out", str(path)]
-    run_script(cmd + (["--no-progress"] if args.no_progress else []), out / "logs" / f"{name}.log")
-    return path
 
 
 def main(argv=None) -> int:
@@ -193,119 +146,152 @@ def main(argv=None) -> int:
         return run_interruptible("compare.py", lambda: compare(args, argv, store), resume)
 
 
+def _model(args, file: str) -> Path | None:
+    path = Path(args.models) / f"{file}.zip"
+    return path if path.is_file() and path.with_suffix(".json").is_file() else None
+
+
+def throughput(name: str, path: Path, meta: dict) -> dict:
+    """A training.csv row: steps, seconds and rates of a model's training (from its sidecar)."""
+    t = meta.get("training", {})
+    n = int(sum(meta["network"]["counts"]))
+    steps, wall, cpu = t.get("num_timesteps"), t.get("wall_seconds"), t.get("cpu_seconds")
+    # the scheduling scripts count env steps, the consensus one agent-steps
+    env_steps = None if steps is None else (steps if meta["problem"] == "scheduling" else steps / n)
+    # per CPU-second (one torch thread): wall time on a shared machine depends on its load
+    rate = None if not (env_steps and cpu) else env_steps / cpu
+    return {
+        "problem": meta["problem"],
+        "policy": name,
+        "model": path.name,
+        "n_agents": n,
+        "env_steps": None if env_steps is None else int(round(env_steps)),
+        "agent_steps": None if env_steps is None else int(round(env_steps * n)),
+        "wall_seconds": wall,
+        "cpu_seconds": t.get("cpu_seconds"),
+        "env_steps_per_cpu_s": None if rate is None else round(rate, 1),
+        "agent_steps_per_cpu_s": None if rate is None else round(rate * n),
+    }
+
+
+TRAINING_COLUMNS = (
+    "problem",
+    "policy",
+    "model",
+    "n_agents",
+    "env_steps",
+    "agent_steps",
+    "wall_seconds",
+    "cpu_seconds",
+    "env_steps_per_cpu_s",
+    "agent_steps_per_cpu_s",
+)
+
+
 def compare(args, argv, store) -> int:
-    """Train or load the agents, evaluate them with the references into ``store``, write the table."""
+    """Load the agents, evaluate them with the references into ``store``, write the tables."""
     from matbp_envs.evaluation.comparison import consensus_rows, markdown, plot, scheduling_rows, write_csv
     from matbp_envs.evaluation.harness import policy_key
     from matbp_envs.evaluation.store import atomic_write
+    from matbp_envs.evaluation.store import write_csv as export_csv
     from matbp_envs.integrations.artifacts import read_artifact
     from matbp_envs.integrations.sb3_controller import load_sb3_controller
     from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
     from matbp_envs.model import make_network
 
     out = Path(args.out)
-    (out / "models").mkdir(parents=True, exist_ok=True)
-    (out / "logs").mkdir(parents=True, exist_ok=True)
-    seeds = list(range(args.eval_seed, args.eval_seed + args.seeds))
     t0 = time.perf_counter()
     rows: list[dict] = []
+    notes: list[str] = []
+    training: list[dict] = []
     with warnings.catch_warnings():
-        warnings.simplefilter("ignore", UserWarning)  # AssumptionWarning of the MFE (documented)
-        for n in () if args.skip_scheduling else SCHEDULING_NS:
-            flags = [
-                "--n-agents",
-                str(n),
-                "--capacity-ratio",
-                str(SCHEDULING_ALPHA),
-                "--erasure",
-                str(SCHEDULING_P),
-                "--total-timesteps",
-                str(args.scheduling_timesteps),
-                "--eval-seeds",
-                "1",
-                "--eval-horizon",
-                "100",
-                "--eval-burn-in",
-                "0",
-                "--eval-policies",
-                "",
-            ]
-            if args.quick:
-                flags += ["--num-envs", "4", "--n-steps", "128", "--batch-size", "256", "--n-epochs", "4"]
-            model = trained_model(
-                args, f"scheduling_N{n}", "scheduling_ppo.py", flags + shlex.split(args.scheduling_args), out
-            )
+        warnings.simplefilter("ignore", UserWarning)  # other-network and MFE assumption warnings (documented)
+        models = [] if args.skip_scheduling else [(n, _model(args, f), prior) for n, f, prior in SCHEDULING_MODELS]
+        for name, path, _ in models:
+            if path is None:
+                notes.append(f"scheduling model {name} not found in {args.models}: left out")
+            else:
+                training.append(throughput(name, path, read_artifact(path, "scheduling")))
+        for n in () if args.skip_scheduling else args.n_agents:
             net = make_network(n_agents=n, capacity_ratio=SCHEDULING_ALPHA, erasure_prob=SCHEDULING_P)
-            ppo = load_sb3_scheduler(model, net)
-            ppo.name = "ppo"
-            ppo.store_key = policy_key(f"sb3:{model}")
+            large = n >= LARGE_N
+            seeds = list(range(args.eval_seed, args.eval_seed + (args.large_seeds if large else args.seeds)))
+            horizon = args.large_horizon if large else args.horizon
+            policies, trained, paired = [], {}, {}
+            for name, path, prior in models:
+                if path is None:
+                    continue
+                try:
+                    policy = load_sb3_scheduler(path, net)
+                except ValueError:  # a flat MLP reads its training N only
+                    continue
+                policy.name, policy.store_key = name, policy_key(f"sb3:{path}")
+                policies.append(policy)
+                trained[name] = read_artifact(path, "scheduling").get("training", {})
+                if prior is not None:
+                    paired[name] = prior
             t1 = time.perf_counter()
             rows += scheduling_rows(
                 net,
                 SCHEDULING_ALPHA,
-                [ppo, *REFERENCE_SCHEDULERS],
+                [*policies, *REFERENCE_SCHEDULERS],
                 seeds,
-                args.scheduling_horizon,
-                args.scheduling_burn_in,
-                training={"ppo": read_artifact(model, "scheduling").get("training", {})},
+                horizon,
+                args.burn_in,
+                training=trained,
                 store=store,
+                paired_to={
+                    k: v for k, v in paired.items() if v in {p.name for p in policies} | set(REFERENCE_SCHEDULERS)
+                },
             )
             print(
-                f"scheduling N = {n}: evaluated {len(REFERENCE_SCHEDULERS) + 1} policies on {len(seeds)} "
-                f"seeds in {time.perf_counter() - t1:.1f} s; LB = {rows[-1]['mean_cost']:.5g}",
+                f"scheduling N = {n}: {len(policies) + len(REFERENCE_SCHEDULERS)} policies, {len(seeds)} seeds x "
+                f"{horizon} slots in {time.perf_counter() - t1:.1f} s",
                 flush=True,
             )
-        if not args.skip_consensus:
-            flags = [
-                "--n-agents",
-                str(CONSENSUS_N),
-                "--capacity-ratio",
-                str(CONSENSUS_ALPHA),
-                "--erasure",
-                str(CONSENSUS_P),
-                "--total-timesteps",
-                str(args.consensus_timesteps),
-                "--eval-seeds",
-                "0",
-            ]
-            if args.quick:
-                flags += ["--num-envs", "2", "--n-steps", "32", "--horizon", "50"]
-            model = trained_model(
-                args, f"consensus_N{CONSENSUS_N}", "consensus_ppo.py", flags + shlex.split(args.consensus_args), out
-            )
-            net = make_network(n_agents=CONSENSUS_N, capacity_ratio=CONSENSUS_ALPHA, erasure_prob=CONSENSUS_P)
-            ppo = load_sb3_controller(model, net, args.consensus_horizon)
-            ppo.name = "ppo"
-            ppo.store_key = policy_key(f"sb3:{model}")
+        controllers = [] if args.skip_consensus else [(n, _model(args, f)) for n, f in CONSENSUS_MODELS]
+        for name, path in controllers:
+            if path is None:
+                notes.append(f"consensus model {name} not found in {args.models}: left out")
+            else:
+                training.append(throughput(name, path, read_artifact(path, "consensus")))
+        for n in () if args.skip_consensus else args.consensus_n_agents:
+            net = make_network(n_agents=n, capacity_ratio=CONSENSUS_ALPHA, erasure_prob=CONSENSUS_P)
+            seeds = list(range(args.eval_seed, args.eval_seed + args.consensus_seeds))
             t1 = time.perf_counter()
-            rows += consensus_rows(
-                net,
-                CONSENSUS_ALPHA,
-                ppo,
-                "matbp",
-                seeds,
-                args.consensus_horizon,
-                training={"ppo": read_artifact(model, "consensus").get("training", {})},
-                store=store,
-            )
-            print(
-                f"consensus N = {CONSENSUS_N}: evaluated 3 controllers on {len(seeds)} seeds in "
-                f"{time.perf_counter() - t1:.1f} s",
-                flush=True,
-            )
+            first = True
+            for name, path in controllers:
+                if path is None:
+                    continue
+                ctrl = load_sb3_controller(path, net, args.consensus_horizon)
+                ctrl.name, ctrl.store_key = name, policy_key(f"sb3:{path}")
+                got = consensus_rows(
+                    net,
+                    CONSENSUS_ALPHA,
+                    ctrl,
+                    "matbp",
+                    seeds,
+                    args.consensus_horizon,
+                    training={name: read_artifact(path, "consensus").get("training", {})},
+                    store=store,
+                )
+                rows += got if first else got[:1]  # the references once per N
+                first = False
+            print(f"consensus N = {n}: {len(seeds)} seeds in {time.perf_counter() - t1:.1f} s", flush=True)
 
     write_csv(rows, out / "results.csv")
+    export_csv(out / "training.csv", TRAINING_COLUMNS, training)
     command = "python baselines/compare.py " + " ".join(
         shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)
     )
-    md = markdown(rows, "quick" if args.quick else "full", command.strip(), loaded_from=args.load)
+    md = markdown(rows, "quick" if args.quick else "full", command.strip(), training=training, notes=notes)
     atomic_write(out / "results.md", md)
     if not args.no_plot:
         plot(rows, out / "results.png")
     print()
     print(md)
     print(
-        f"wrote {out / 'results.csv'}, {out / 'results.md'}"
+        f"wrote {out / 'results.csv'}, {out / 'training.csv'}, {out / 'results.md'}"
         + ("" if args.no_plot else f", {out / 'results.png'}")
         + f" in {time.perf_counter() - t0:.0f} s"
     )

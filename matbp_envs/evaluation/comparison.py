@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from matbp_envs.evaluation.harness import PolicyResult, consensus_runs, evaluate_scheduling, policy_key, run_config
-from matbp_envs.evaluation.stats import paired_gap, summarise
+from matbp_envs.evaluation.stats import paired_gap, summarise, t_half_width
 from matbp_envs.evaluation.store import RunStore
 from matbp_envs.evaluation.store import write_csv as export_csv
 from matbp_envs.evaluation.sweep import Task, run_sweep
@@ -57,6 +57,10 @@ COLUMNS = (
     "burn_in",
     "train_timesteps",
     "train_seconds",
+    "saturated",
+    "paired_to",
+    "paired_gap",
+    "paired_ci95",
 )
 # A policy this far (in percent) above its yardstick has diverged: the figure names it, no bar.
 DIVERGED_GAP = 1000.0
@@ -177,17 +181,24 @@ def scheduling_rows(
     burn_in: int = 0,
     training: dict | None = None,
     store: RunStore | None = None,
+    paired_to: dict | None = None,
 ) -> list[dict]:
     """CSV rows (:data:`COLUMNS`): one per scheduler, then one for LB.
 
     ``alpha``: the capacity ratio the network was made with (recorded, C rounds it);
     ``training`` maps a policy's name to its artifact's training record (steps, seconds);
-    ``store`` keeps the runs (see :func:`evaluate_controllers`).
+    ``store`` keeps the runs (see :func:`evaluate_controllers`); ``paired_to`` maps a policy's
+    name to another policy of the table: its ``paired_gap`` is the mean over runs of the cost
+    difference in percent of LB, with the 95% half-width ``paired_ci95`` of the paired interval.
     """
     bound, results = evaluate_scheduling(
         network, policies, seeds, horizon, burn_in, store=store, command="compare scheduling"
     )
-    training = training or {}
+    training, paired_to = training or {}, paired_to or {}
+    by_name = {r.policy: r for r in results}
+    for name, ref in paired_to.items():
+        if name not in by_name or ref not in by_name:
+            raise ValueError(f"paired_to: {name!r} -> {ref!r} names a policy not in {sorted(by_name)}")
     base = {
         "problem": "scheduling",
         "n_agents": network.n_agents,
@@ -202,6 +213,11 @@ def scheduling_rows(
     rows = []
     for r in results:
         info = training.get(r.policy, {})
+        ref = paired_to.get(r.policy)
+        gap, half = None, None
+        if ref is not None:
+            d = 100.0 * (r.runs.mean_cost - by_name[ref].runs.mean_cost) / bound
+            gap, half = float(d.mean()), t_half_width(d)
         rows.append(
             {
                 **base,
@@ -213,6 +229,10 @@ def scheduling_rows(
                 "feasible": r.feasible,
                 "train_timesteps": info.get("num_timesteps"),
                 "train_seconds": info.get("wall_seconds"),
+                "saturated": int(r.runs.saturated),
+                "paired_to": ref,
+                "paired_gap": gap,
+                "paired_ci95": half,
             }
         )
     rows.append(
@@ -226,6 +246,10 @@ def scheduling_rows(
             "feasible": True,
             "train_timesteps": None,
             "train_seconds": None,
+            "saturated": None,
+            "paired_to": None,
+            "paired_gap": None,
+            "paired_ci95": None,
         }
     )
     return rows
@@ -266,6 +290,10 @@ def consensus_rows(
                 "feasible": True,
                 "train_timesteps": info.get("num_timesteps"),
                 "train_seconds": info.get("wall_seconds"),
+                "saturated": None,
+                "paired_to": None if r["controller"] == "mfe" else "mfe",
+                "paired_gap": None if r["controller"] == "mfe" else r["gap_to_mfe"],
+                "paired_ci95": None if r["controller"] == "mfe" else r["gap_ci95"],
             }
         )
     return rows
@@ -276,8 +304,19 @@ def write_csv(rows: Sequence[dict], path) -> None:
     export_csv(path, COLUMNS, rows)
 
 
-_INTS = ("n_agents", "capacity", "n_runs", "horizon", "burn_in", "train_timesteps")
-_FLOATS = ("alpha", "p", "mean_cost", "ci95", "gap_to_lb", "gap_to_mfe", "attempts_per_slot", "train_seconds")
+_INTS = ("n_agents", "capacity", "n_runs", "horizon", "burn_in", "train_timesteps", "saturated")
+_FLOATS = (
+    "alpha",
+    "p",
+    "mean_cost",
+    "ci95",
+    "gap_to_lb",
+    "gap_to_mfe",
+    "attempts_per_slot",
+    "train_seconds",
+    "paired_gap",
+    "paired_ci95",
+)
 
 
 def read_csv(path) -> list[dict]:
@@ -323,47 +362,109 @@ def _md_pct(x):
     return f"{x:.1f}%" if abs(x) < 1e5 else f"{x:.2e}%"
 
 
-def _trained(rows, unit: str, loaded_from: str | None) -> str:
-    """'trained for T unit (S s)' per network, from the models' training records."""
-    parts = []
+def _gap_cell(gap, half) -> str:
+    if gap is None:
+        return ""
+    if abs(gap) >= 1e5:
+        return f"{gap:.2e}%"
+    return f"{gap:+.2f}%" + ("" if half is None else f" +- {half:.2f}%")
+
+
+def _by_n(rows) -> dict[int, list[dict]]:
+    out: dict[int, list[dict]] = {}
     for r in rows:
-        if r["policy"] == "ppo":
-            t = "?" if r["train_timesteps"] is None else f"{r['train_timesteps']:,}"
-            sec = "" if r["train_seconds"] is None else f", {r['train_seconds']:.0f} s"
-            parts.append(f"{t} {unit}{sec}" + (f" at N = {r['n_agents']}" if r["problem"] == "scheduling" else ""))
-    src = f"loaded from {loaded_from}, " if loaded_from else ""
-    return f"{src}trained for " + "; ".join(parts) if parts else "not evaluated"
+        out.setdefault(r["n_agents"], []).append(r)
+    return out
 
 
-def markdown(rows: Sequence[dict], run: str, command: str, loaded_from: str | None = None) -> str:
-    """The tables of the rows; ``run`` names the run (full, quick), ``command`` rebuilds it."""
+def markdown(
+    rows: Sequence[dict],
+    run: str,
+    command: str,
+    training: Sequence[dict] | None = None,
+    notes: Sequence[str] | None = None,
+) -> str:
+    """The tables of the rows; ``run`` names the run (full, quick), ``command`` rebuilds it,
+    ``training`` are rows of training throughput (model, steps, seconds, rates), ``notes`` lines
+    printed before the command."""
     lines = [
         f"# RL agents vs reference policies ({run} run)",
         "",
-        "Cost per agent and slot, mean over runs with the 95% CI half-width; every policy of a "
-        "table on the same seeds (common random numbers).",
+        "Cost per agent and slot, mean over runs with the 95% CI half-width; every policy of one "
+        "network on the same seeds (common random numbers).",
         "",
     ]
     sched = [r for r in rows if r["problem"] == "scheduling"]
     if sched:
-        r0 = sched[0]
+        r0, groups = sched[0], _by_n(sched)
+        runs = sorted({(r["n_runs"], r["horizon"], r["burn_in"]) for r in sched})
+        budget = "; ".join(
+            f"{k} runs x {h} slots after {b} burn-in (N = "
+            + ", ".join(
+                f"{n:,}" for n, g in groups.items() if (g[0]["n_runs"], g[0]["horizon"], g[0]["burn_in"]) == (k, h, b)
+            )
+            + ")"
+            for k, h, b in runs
+        )
+        policies = [p for p in dict.fromkeys(r["policy"] for r in sched) if p != "LB"]
+        cell = {(r["policy"], r["n_agents"]): r for r in sched}
+        head = " | ".join(f"N = {n:,} (C = {g[0]['capacity']:,})" for n, g in groups.items())
         lines += [
             f"## Scheduling (`matbp/Scheduling-v0`), alpha = {r0['alpha']}, p = {r0['p']}",
             "",
-            f"{r0['n_runs']} runs x {r0['horizon']} slots after {r0['burn_in']} burn-in; PPO "
-            f"{_trained(sched, 'env steps', loaded_from)}.",
+            f"{budget}. Gap to LB with the 95% CI half-width of the mean cost (LB is exact):",
             "",
+            f"| policy | {head} |",
+            "|---|" + "---|" * len(groups),
+        ]
+        for p in policies:
+            cells = []
+            for n in groups:
+                r = cell.get((p, n))
+                cells.append(
+                    ""
+                    if r is None
+                    else _gap_cell(
+                        r["gap_to_lb"], None if r["ci95"] is None else 100 * r["ci95"] / cell[("LB", n)]["mean_cost"]
+                    )
+                )
+            lines.append(f"| {p} | " + " | ".join(cells) + " |")
+        lines.append("| LB | " + " | ".join(_num(cell[("LB", n)]["mean_cost"]) for n in groups) + " |")
+        paired = [p for p in policies if any(cell.get((p, n), {}).get("paired_to") for n in groups)]
+        if paired:
+            lines += [
+                "",
+                "Paired gap to the policy it started from (mean over runs of the cost difference in "
+                "percent of LB, with its 95% half-width, same seeds):",
+                "",
+                f"| policy | against | {' | '.join(f'N = {n:,}' for n in groups)} |",
+                "|---|---|" + "---|" * len(groups),
+            ]
+            for p in paired:
+                refs = {cell[(p, n)]["paired_to"] for n in groups if (p, n) in cell}
+                cells = [
+                    _gap_cell(cell[(p, n)]["paired_gap"], cell[(p, n)]["paired_ci95"]) if (p, n) in cell else ""
+                    for n in groups
+                ]
+                lines.append(f"| {p} | {', '.join(sorted(refs))} | " + " | ".join(cells) + " |")
+        starving = [
+            f"{r['policy']} at N = {r['n_agents']:,}: {r['saturated']}" for r in sched if (r.get("saturated") or 0) > 0
         ]
         lines += [
-            "| N | C | policy | mean cost | 95% CI | gap to LB | attempts/slot |",
-            "|---|---|---|---|---|---|---|",
+            "",
+            "Agent-slots at the AoI cap (starving agents): "
+            + ("; ".join(starving) if starving else "none, for every policy at every N")
+            + ".",
+            "",
+            "| N | C | policy | mean cost | 95% CI | gap to LB | attempts/slot | at cap |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for r in sched:
             note = "" if r["feasible"] else " (C not enforced)"
             lines.append(
                 f"| {r['n_agents']} | {r['capacity']} | {r['policy']}{note} | {_num(r['mean_cost'])} | "
                 f"{_num(r['ci95'], '.3g')} | {_md_pct(r['gap_to_lb'])} | "
-                f"{_num(r['attempts_per_slot'], '.3f')} |"
+                f"{_num(r['attempts_per_slot'], '.3f')} | {_num(r.get('saturated'))} |"
             )
         lines.append("")
     cons = [r for r in rows if r["problem"].startswith("consensus")]
@@ -371,21 +472,46 @@ def markdown(rows: Sequence[dict], run: str, command: str, loaded_from: str | No
         r0 = cons[0]
         under = r0["problem"][len("consensus (") : -1]
         lines += [
-            f"## Consensus (`consensus_v0`) under {under}, N = {r0['n_agents']}, alpha = {r0['alpha']}, p = {r0['p']}",
+            f"## Consensus (`consensus_v0`) under {under}, alpha = {r0['alpha']}, p = {r0['p']}",
             "",
-            f"{r0['n_runs']} runs x {r0['horizon']} slots; PPO (parameter "
-            f"sharing) {_trained(cons, 'agent-steps', loaded_from)}.",
+            f"{r0['n_runs']} runs x {r0['horizon']} slots; the PPO controllers are parameter-shared "
+            "(one per-agent policy), each trained at the N of its name. Gap to the MFE controller "
+            "with its paired 95% half-width:",
             "",
-            "| controller | mean cost | 95% CI | gap to MFE |",
-            "|---|---|---|---|",
+            "| N | C | controller | mean cost | 95% CI | gap to MFE |",
+            "|---|---|---|---|---|---|",
         ]
         for r in cons:
             lines.append(
-                f"| {r['policy']} | {_num(r['mean_cost'])} | {_num(r['ci95'], '.3g')} | {_md_pct(r['gap_to_mfe'])} |"
+                f"| {r['n_agents']} | {r['capacity']} | {r['policy']} | {_num(r['mean_cost'])} | "
+                f"{_num(r['ci95'], '.3g')} | {_gap_cell(r['gap_to_mfe'], r.get('paired_ci95'))} |"
             )
         lines.append("")
+    if training:
+        lines += [
+            "## Training",
+            "",
+            "Steps and time of each model's training (from its sidecar), on a 2-core machine shared "
+            "with other jobs; the rates are per CPU-second of the training process (one torch thread):",
+            "",
+            "| policy | model | trained at N | env steps | agent-steps | wall s | CPU s | env steps/CPU-s | agent-steps/CPU-s |",
+            "|---|---|---|---|---|---|---|---|---|",
+        ]
+        for t in training:
+            lines.append(
+                f"| {t['policy']} | `{t['model']}` | {t['n_agents']:,} | {_int(t['env_steps'])} | "
+                f"{_int(t['agent_steps'])} | {_num(t['wall_seconds'], '.0f')} | {_num(t['cpu_seconds'], '.0f')} | "
+                f"{_int(t['env_steps_per_cpu_s'])} | {_int(t['agent_steps_per_cpu_s'])} |"
+            )
+        lines.append("")
+    for note in notes or ():
+        lines += [note, ""]
     lines.append(f"Command: `{command}`")
     return "\n".join(lines) + "\n"
+
+
+def _int(x) -> str:
+    return "" if x is None else f"{round(x):,}"
 
 
 # ----------------------------------------------------------------------------- figure
@@ -472,27 +598,29 @@ def plot(rows: Sequence[dict], path, diverged_gap: float = DIVERGED_GAP):
         kept = [r for r in cons if r["policy"] != "mfe"]
         diverged = [r for r in kept if r["gap_to_mfe"] > diverged_gap]
         drawn = [r for r in kept if r not in diverged]
-        mfe = next(r for r in cons if r["policy"] == "mfe")
-        names = [r["policy"] for r in drawn]
+        mfe = {r["n_agents"]: r for r in cons if r["policy"] == "mfe"}
+        several = len(mfe) > 1
+        names = [r["policy"] + (f"\nN = {r['n_agents']}" if several else "") for r in drawn]
         vals = [r["gap_to_mfe"] for r in drawn]
-        err = [100.0 * (r["ci95"] or 0.0) / mfe["mean_cost"] for r in drawn]
+        err = [100.0 * (r["ci95"] or 0.0) / mfe[r["n_agents"]]["mean_cost"] for r in drawn]
         x = np.arange(len(names))
-        ax.bar(x, vals, 0.5, yerr=err, capsize=3, color=["C2" if n == "ppo" else "C7" for n in names])
+        ax.bar(x, vals, 0.5, yerr=err, capsize=3, color=["C7" if r["policy"] == "zero" else "C2" for r in drawn])
         _value_labels(ax, x, vals, err, fontsize=7)
-        band = 100.0 * (mfe["ci95"] or 0.0) / mfe["mean_cost"]
+        band = max(100.0 * (m["ci95"] or 0.0) / m["mean_cost"] for m in mfe.values())
         ax.axhspan(-band, band, color="0.85", zorder=0, label="MFE controller, 95% CI")
         ax.axhline(0.0, color="k", lw=0.8)
-        ax.set_xticks(x, names)
+        ax.set_xticks(x, names, fontsize=7 if several else None)
         ax.set_xlim(-1, max(1, len(names)))
         ax.legend(fontsize=7, loc="upper left")
         ax.set_ylabel("gap to the MFE controller (%)")
         r0 = cons[0]
-        ax.set_title(f"{r0['problem']}, N = {r0['n_agents']},\nalpha = {r0['alpha']}, p = {r0['p']}", fontsize=10)
+        ns = ", ".join(str(n) for n in mfe)
+        ax.set_title(f"{r0['problem']}, N = {ns},\nalpha = {r0['alpha']}, p = {r0['p']}", fontsize=10)
         if diverged:
             ax.text(
                 0.97,
                 0.97,
-                _diverged_note([f"{r['policy']}: +{r['gap_to_mfe']:.3g}%" for r in diverged]),
+                _diverged_note([f"{r['policy']} at N = {r['n_agents']}: +{r['gap_to_mfe']:.3g}%" for r in diverged]),
                 transform=ax.transAxes,
                 ha="right",
                 va="top",
