@@ -49,7 +49,6 @@ from matbp_envs.cli.args import (
     seed_arg,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
 SCHEDULING_ALPHA, SCHEDULING_P = 0.25, 0.2
 CONSENSUS_ALPHA, CONSENSUS_P = 0.45, 0.2
 REFERENCE_SCHEDULERS = ("whittle", "greedy-cost", "matbp-wc", "matbp", "greedy-age")
@@ -151,46 +150,17 @@ def _model(args, file: str) -> Path | None:
     return path if path.is_file() and path.with_suffix(".json").is_file() else None
 
 
-def throughput(name: str, path: Path, meta: dict) -> dict:
-    """A training.csv row: steps, seconds and rates of a model's training (from its sidecar)."""
-    t = meta.get("training", {})
-    n = int(sum(meta["network"]["counts"]))
-    steps, wall, cpu = t.get("num_timesteps"), t.get("wall_seconds"), t.get("cpu_seconds")
-    # the scheduling scripts count env steps, the consensus one agent-steps
-    env_steps = None if steps is None else (steps if meta["problem"] == "scheduling" else steps / n)
-    # per CPU-second (one torch thread): wall time on a shared machine depends on its load
-    rate = None if not (env_steps and cpu) else env_steps / cpu
-    return {
-        "problem": meta["problem"],
-        "policy": name,
-        "model": path.name,
-        "n_agents": n,
-        "env_steps": None if env_steps is None else int(round(env_steps)),
-        "agent_steps": None if env_steps is None else int(round(env_steps * n)),
-        "wall_seconds": wall,
-        "cpu_seconds": t.get("cpu_seconds"),
-        "env_steps_per_cpu_s": None if rate is None else round(rate, 1),
-        "agent_steps_per_cpu_s": None if rate is None else round(rate * n),
-    }
-
-
-TRAINING_COLUMNS = (
-    "problem",
-    "policy",
-    "model",
-    "n_agents",
-    "env_steps",
-    "agent_steps",
-    "wall_seconds",
-    "cpu_seconds",
-    "env_steps_per_cpu_s",
-    "agent_steps_per_cpu_s",
-)
-
-
 def compare(args, argv, store) -> int:
     """Load the agents, evaluate them with the references into ``store``, write the tables."""
-    from matbp_envs.evaluation.comparison import consensus_rows, markdown, plot, scheduling_rows, write_csv
+    from matbp_envs.evaluation.comparison import (
+        TRAINING_COLUMNS,
+        consensus_rows,
+        markdown,
+        plot,
+        scheduling_rows,
+        training_row,
+        write_csv,
+    )
     from matbp_envs.evaluation.harness import policy_key
     from matbp_envs.evaluation.store import atomic_write
     from matbp_envs.evaluation.store import write_csv as export_csv
@@ -211,7 +181,7 @@ def compare(args, argv, store) -> int:
             if path is None:
                 notes.append(f"scheduling model {name} not found in {args.models}: left out")
             else:
-                training.append(throughput(name, path, read_artifact(path, "scheduling")))
+                training.append(training_row(name, path.name, read_artifact(path, "scheduling")))
         for n in () if args.skip_scheduling else args.n_agents:
             net = make_network(n_agents=n, capacity_ratio=SCHEDULING_ALPHA, erasure_prob=SCHEDULING_P)
             large = n >= LARGE_N
@@ -254,7 +224,7 @@ def compare(args, argv, store) -> int:
             if path is None:
                 notes.append(f"consensus model {name} not found in {args.models}: left out")
             else:
-                training.append(throughput(name, path, read_artifact(path, "consensus")))
+                training.append(training_row(name, path.name, read_artifact(path, "consensus")))
         for n in () if args.skip_consensus else args.consensus_n_agents:
             net = make_network(n_agents=n, capacity_ratio=CONSENSUS_ALPHA, erasure_prob=CONSENSUS_P)
             seeds = list(range(args.eval_seed, args.eval_seed + args.consensus_seeds))

@@ -2,12 +2,15 @@
 """What an agent-wise scheduling policy learned, and how it trained (one PNG).
 
 Left: the learned score logit h (the mean score is (1 + tanh h) / 2) of one agent against its AoI,
-per type, beside the Whittle index of the same type in the same units, log(W / lambda) / 3 (the
-scale the imitation fits; lambda is the relaxed problem's multiplier). The agent is placed in a
-typical population: a state of a Whittle run on the training network. Right: the training curve
-(the mean cost of each rollout over LB, against env steps) with the gaps of the reference
-schedulers of the model's final evaluation as lines; with ``--consensus MODEL`` a third panel gives
-the consensus controller's curve.
+per type, beside the Whittle index of the same type, log(W / lambda) (lambda is the relaxed
+problem's multiplier), and beside the model's prior (``MODEL-prior.zip``, the imitation PPO started
+from) when there is one. A ranking is all a scheduler's scores mean, so each policy's curves are
+normalised alike: min-max over all types and the AoIs 1..max drawn (AoI 0 is never sent). The
+agent is placed in a typical population: a state of a Whittle run on the training network.
+Middle: the training curve (the mean cost of each rollout over LB against env steps; the thin
+line per rollout, the thick one a moving mean over 8) with the gaps of the reference schedulers
+of the model's final evaluation as lines (those within 10% of LB). With ``--consensus MODEL`` a
+third panel gives the consensus controller's curve over the MFE controller's cost (log scale).
 
     python baselines/learned_scores.py docs/models/agentwise_N100.zip --out docs/figures/learned_scores.png
 """
@@ -63,6 +66,12 @@ def learned_logits(model, network, normalization, max_age: int, ages, seed: int 
     return h.reshape(network.n_types, len(ages))
 
 
+def normalised(h):
+    """Min-max over every type and the AoIs from 1 on (the order, which is what a ranking uses, is kept)."""
+    lo, hi = h[:, 1:].min(), h[:, 1:].max()
+    return (h - lo) / max(hi - lo, 1e-12)
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     import matplotlib
@@ -85,17 +94,22 @@ def main(argv=None) -> int:
     max_age = int(meta["env"]["max_age"])
     ages = np.arange(args.max_age + 1)
     h = learned_logits(model, network, normalization, max_age, ages)
-    whittle = whittle_logits(network, max_age)[:, ages]
+    whittle = whittle_logits(network, max_age, scale=1e3)[:, ages]  # a large scale: never clipped
+    prior_path = model_path(args.model).with_name(model_path(args.model).stem + "-prior.zip")
+    prior = None
+    if prior_path.is_file():
+        prior = learned_logits(PPO.load(prior_path, device="cpu"), network, normalization, max_age, ages)
 
     panels = 3 if args.consensus else 2
     fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 4.0))
     ax = axes[0]
     for k, t in enumerate(network.types):
-        ax.plot(ages, h[k], color=f"C{k}", lw=2, label=f"learned, {t.name}")
-        ax.plot(ages, whittle[k], color=f"C{k}", ls="--", lw=1, label=f"Whittle, {t.name}")
-    ax.axhline(0.0, color="k", lw=0.6)
+        ax.plot(ages[1:], normalised(h)[k, 1:], color=f"C{k}", lw=2, label=f"learned, {t.name}")
+        ax.plot(ages[1:], normalised(whittle)[k, 1:], color=f"C{k}", ls="--", lw=1, label=f"Whittle, {t.name}")
+        if prior is not None:
+            ax.plot(ages[1:], normalised(prior)[k, 1:], color=f"C{k}", ls=":", lw=1, label=f"prior, {t.name}")
     ax.set_xlabel("AoI tau")
-    ax.set_ylabel("score logit h;  Whittle: log(W / lambda) / 3")
+    ax.set_ylabel("normalised score (min-max over types and AoIs)")
     ax.set_title(f"scores at {network.describe().split(' (')[0]}", fontsize=10)
     ax.legend(fontsize=7)
 
@@ -104,9 +118,10 @@ def main(argv=None) -> int:
         if not c:
             ax.text(0.5, 0.5, "no training curve in the sidecar", ha="center", transform=ax.transAxes)
             return
-        ax.plot(
-            np.asarray(c["steps"]) / 1e3, np.asarray(c["rollout_cost"]) / yardstick, lw=1, label="rollout (stochastic)"
-        )
+        x, y = np.asarray(c["steps"]) / 1e3, np.asarray(c["rollout_cost"]) / yardstick
+        ax.plot(x, y, lw=0.6, color="C0", alpha=0.4)
+        k = min(8, len(y))
+        ax.plot(x[k - 1 :], np.convolve(y, np.ones(k) / k, "valid"), lw=2, color="C0", label="rollout (stochastic)")
         warmup = meta["training"].get("args", {}).get("critic_warmup") or 0
         if warmup:
             ax.axvspan(0, warmup / 1e3, color="0.9", zorder=0, label="actor frozen")
@@ -120,7 +135,7 @@ def main(argv=None) -> int:
     refs = [
         (r["policy"], 1 + r["gap_to_bound"] / 100)
         for r in ev.get("results", [])
-        if r["policy"] not in ("ppo",) and abs(r["gap_to_bound"]) < 50
+        if r["policy"] not in ("ppo",) and abs(r["gap_to_bound"]) < 10
     ]
     curve(axes[1], meta, ev.get("lower_bound", 1.0), refs, "scheduling training", "env steps")
     axes[1].set_ylabel("cost / LB")
@@ -136,6 +151,7 @@ def main(argv=None) -> int:
             if r.get("controller") not in ("ppo",) and r["mean_cost"] / mfe < 5
         ]
         curve(axes[2], cmeta, mfe, crefs, "consensus training", "agent-steps")
+        axes[2].set_yscale("log")
         axes[2].set_ylabel("cost / MFE controller's cost")
     fig.tight_layout()
     fig.savefig(args.out, dpi=120)

@@ -35,6 +35,9 @@ __all__ = [
     "consensus_rows",
     "write_csv",
     "read_csv",
+    "TRAINING_COLUMNS",
+    "training_row",
+    "read_training_csv",
     "markdown",
     "plot",
 ]
@@ -61,6 +64,19 @@ COLUMNS = (
     "paired_to",
     "paired_gap",
     "paired_ci95",
+)
+# Rows of the training table (training_row, read_training_csv).
+TRAINING_COLUMNS = (
+    "problem",
+    "policy",
+    "model",
+    "n_agents",
+    "env_steps",
+    "agent_steps",
+    "wall_seconds",
+    "cpu_seconds",
+    "env_steps_per_cpu_s",
+    "agent_steps_per_cpu_s",
 )
 # A policy this far (in percent) above its yardstick has diverged: the figure names it, no bar.
 DIVERGED_GAP = 1000.0
@@ -341,6 +357,43 @@ def read_csv(path) -> list[dict]:
                 row[k] = v
         rows.append(row)
     return rows
+
+
+def training_row(policy: str, model: str, meta: dict) -> dict:
+    """A row of :data:`TRAINING_COLUMNS` from a model's sidecar ``meta``: its steps, seconds and
+    rates per CPU-second (one torch thread: wall time on a shared machine depends on its load).
+    The scheduling script counts env steps, the consensus one agent-steps (N per env step)."""
+    t = meta.get("training", {})
+    n = int(sum(meta["network"]["counts"]))
+    steps, cpu = t.get("num_timesteps"), t.get("cpu_seconds")
+    env_steps = None if steps is None else (steps if meta["problem"] == "scheduling" else steps / n)
+    rate = None if not (env_steps and cpu) else env_steps / cpu
+    return {
+        "problem": meta["problem"],
+        "policy": policy,
+        "model": model,
+        "n_agents": n,
+        "env_steps": None if env_steps is None else int(round(env_steps)),
+        "agent_steps": None if env_steps is None else int(round(env_steps * n)),
+        "wall_seconds": t.get("wall_seconds"),
+        "cpu_seconds": cpu,
+        "env_steps_per_cpu_s": None if rate is None else round(rate, 1),
+        "agent_steps_per_cpu_s": None if rate is None else int(round(rate * n)),
+    }
+
+
+def read_training_csv(path) -> list[dict]:
+    """The rows of a training CSV (:data:`TRAINING_COLUMNS`), typed again."""
+    with open(path, newline="") as fh:
+        raw = list(csv.DictReader(fh))
+    if raw and tuple(raw[0]) != TRAINING_COLUMNS:
+        raise ValueError(f"{path}: columns must be {TRAINING_COLUMNS}, got {tuple(raw[0])}")
+    ints = ("n_agents", "env_steps", "agent_steps", "agent_steps_per_cpu_s")
+    floats = ("wall_seconds", "cpu_seconds", "env_steps_per_cpu_s")
+    return [
+        {k: None if v == "" else int(v) if k in ints else float(v) if k in floats else v for k, v in r.items()}
+        for r in raw
+    ]
 
 
 # ----------------------------------------------------------------------------- Markdown

@@ -25,7 +25,9 @@ from matbp_envs.evaluation.comparison import (
     markdown,
     plot,
     read_csv,
+    read_training_csv,
     scheduling_rows,
+    training_row,
     write_csv,
 )
 from matbp_envs.evaluation.harness import simulate_consensus, simulate_scheduling
@@ -97,8 +99,17 @@ def test_scheduling_and_consensus_rows_are_the_harness_runs():
         60,
         10,
         training={"whittle": {"num_timesteps": 7, "wall_seconds": 1.5}},
+        paired_to={"greedy-age": "whittle"},
     )
     lb = relaxed_solution(NET).lower_bound
+    whittle, greedy = (simulate_scheduling(NET, p, seeds, 60, 10) for p in ("whittle", "greedy-age"))
+    d = 100 * (greedy.mean_cost - whittle.mean_cost) / lb  # paired differences, in % of LB
+    assert rows[1]["paired_to"] == "whittle" and rows[1]["paired_gap"] == pytest.approx(d.mean(), rel=1e-9)
+    assert rows[1]["paired_ci95"] == pytest.approx(scipy.stats.t.ppf(0.975, 1) * d.std(ddof=1) / np.sqrt(2), rel=1e-9)
+    assert rows[0]["paired_to"] is None and rows[0]["paired_gap"] is None
+    assert [r["saturated"] for r in rows[:2]] == [whittle.saturated, greedy.saturated]
+    with pytest.raises(ValueError, match="paired_to"):
+        scheduling_rows(NET, 0.25, ["whittle"], seeds, 60, 10, paired_to={"whittle": "matbp"})
     assert [r["policy"] for r in rows] == ["whittle", "greedy-age", "LB"]
     for r in rows[:2]:
         x = simulate_scheduling(NET, r["policy"], seeds, 60, 10).mean_cost
@@ -112,21 +123,46 @@ def test_scheduling_and_consensus_rows_are_the_harness_runs():
         cons = consensus_rows(NET, 0.25, Half(), "matbp", seeds, 20)
     assert [r["policy"] for r in cons] == ["half", "mfe", "zero"]
     assert {r["problem"] for r in cons} == {"consensus (MATB-P)"} and cons[1]["gap_to_mfe"] == 0.0
+    assert [r["paired_to"] for r in cons] == ["mfe", None, "mfe"] and cons[0]["paired_gap"] == cons[0]["gap_to_mfe"]
+
+
+def test_training_row_rates_per_cpu_second():
+    meta = {
+        "problem": "consensus",
+        "network": {"counts": [30, 30, 40]},
+        "training": {"num_timesteps": 6_000_000, "wall_seconds": 400.0, "cpu_seconds": 300.0},
+    }
+    row = training_row("ppo", "m.zip", meta)
+    # the consensus script counts agent-steps: 60,000 env steps of 100 agents
+    assert row["n_agents"] == 100 and row["env_steps"] == 60_000 and row["agent_steps"] == 6_000_000
+    assert row["env_steps_per_cpu_s"] == 200.0 and row["agent_steps_per_cpu_s"] == 20_000
+    row = training_row("ppo", "s.zip", {**meta, "problem": "scheduling"})
+    assert row["env_steps"] == 6_000_000 and row["agent_steps_per_cpu_s"] == 2_000_000
+    assert training_row("x", "y.zip", {**meta, "training": {}})["env_steps_per_cpu_s"] is None
 
 
 def test_csv_round_trip_and_the_committed_tables(tmp_path):
     rows = read_csv(COMMITTED / "results.csv")
-    assert len(rows) == 19 and rows[0]["feasible"] is True and rows[0]["n_agents"] == 10
-    assert rows[7]["policy"] == "LB" and rows[7]["ci95"] is None
+    sched = [r for r in rows if r["problem"] == "scheduling"]
+    ns = sorted({r["n_agents"] for r in sched})
+    assert ns == [10, 100, 900, 10_000] and all(r["feasible"] for r in sched)
+    for n in ns:  # each network's rows end with LB, which has no CI
+        group = [r for r in sched if r["n_agents"] == n]
+        assert group[-1]["policy"] == "LB" and group[-1]["ci95"] is None and group[-1]["gap_to_lb"] == 0.0
+    cons = [r for r in rows if r["problem"].startswith("consensus")]
+    assert sorted({r["n_agents"] for r in cons}) == [100, 900]
     write_csv(rows, tmp_path / "again.csv")
     assert read_csv(tmp_path / "again.csv") == rows
-    # the committed Markdown is the tables of the committed CSV
+    # the committed Markdown is the tables of the committed CSVs
     text = (COMMITTED / "results.md").read_text()
     command = re.search(r"^Command: `(.*)`$", text, re.M).group(1)
-    assert markdown(rows, "full", command, loaded_from="out/compare") == text
+    training = read_training_csv(COMMITTED / "training.csv")
+    assert markdown(rows, "full", command, training=training) == text
     (tmp_path / "bad.csv").write_text("problem,policy\nscheduling,ppo\n")
     with pytest.raises(ValueError, match="columns"):
         read_csv(tmp_path / "bad.csv")
+    with pytest.raises(ValueError, match="columns"):
+        read_training_csv(tmp_path / "bad.csv")
 
 
 def _bars(ax):
@@ -147,18 +183,13 @@ def test_plot_draws_gaps_on_linear_axes_and_names_the_diverging(tmp_path):
         round(r["gap_to_lb"], 9) for r in rows if r["problem"] == "scheduling" and r["policy"] not in ("LB", "random")
     )
     assert heights == expect and max(heights) < 100
-    assert [t.get_text() for t in sched.get_xticklabels()] == [
-        "ppo",
-        "matbp",
-        "matbp-wc",
-        "whittle",
-        "greedy-age",
-        "greedy-cost",
-    ]
+    names = [p for p in dict.fromkeys(r["policy"] for r in rows if r["problem"] == "scheduling") if p != "LB"]
+    assert [t.get_text() for t in sched.get_xticklabels()] == names
     notes = " ".join(t.get_text() for ax in fig.axes for t in ax.texts)
-    assert "random at N = 10" in notes and "random at N = 50" in notes and "zero" in notes
-    assert [round(b.get_height(), 9) for b in _bars(cons)] == [round(rows[16]["gap_to_mfe"], 9)]
-    assert [t.get_text() for t in cons.get_xticklabels()] == ["ppo"]
+    assert "zero at N = 100" in notes and "zero at N = 900" in notes
+    drawn = [r for r in rows if r["problem"].startswith("consensus") and r["policy"] not in ("mfe", "zero")]
+    assert [round(b.get_height(), 9) for b in _bars(cons)] == [round(r["gap_to_mfe"], 9) for r in drawn]
+    assert [t.get_text() for t in cons.get_xticklabels()] == [f"{r['policy']}\nN = {r['n_agents']}" for r in drawn]
 
 
 @needs_matplotlib
