@@ -56,7 +56,6 @@ REFERENCE_SCHEDULERS = ("whittle", "greedy-cost", "matbp-wc", "matbp", "greedy-a
 SCHEDULING_MODELS = (
     ("agentwise-ppo", "agentwise_credit_N100", "agentwise-prior"),
     ("agentwise-prior", "agentwise_credit_N100-prior", None),
-    ("agentwise-ppo-whittle", "agentwise_N100", "whittle"),
     ("flat-ppo", "flat_N10", None),
 )
 CONSENSUS_MODELS = (("ppo-N100", "consensus_N100"), ("ppo-N900", "consensus_N900"))
@@ -66,8 +65,8 @@ DEFAULTS = {
     "seeds": (8, 2),
     "horizon": (2000, 200),
     "burn_in": (200, 50),
-    "large_seeds": (4, 2),
-    "large_horizon": (1000, 100),
+    "large_seeds": (3, 2),
+    "large_horizon": (500, 100),
     "consensus_n_agents": ([100, 900], [100]),
     "consensus_seeds": (16, 2),
     "consensus_horizon": (500, 50),
@@ -152,6 +151,8 @@ def _model(args, file: str) -> Path | None:
 
 def compare(args, argv, store) -> int:
     """Load the agents, evaluate them with the references into ``store``, write the tables."""
+    import torch
+
     from matbp_envs.evaluation.comparison import (
         TRAINING_COLUMNS,
         consensus_rows,
@@ -169,6 +170,7 @@ def compare(args, argv, store) -> int:
     from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
     from matbp_envs.model import make_network
 
+    torch.set_num_threads(1)  # the policies' forward passes: one thread on a shared machine
     out = Path(args.out)
     t0 = time.perf_counter()
     rows: list[dict] = []

@@ -178,7 +178,8 @@ def test_plot_draws_gaps_on_linear_axes_and_names_the_diverging(tmp_path):
     assert (tmp_path / "results.png").stat().st_size > 10_000
     sched, cons = fig.axes[:2]
     assert sched.get_yscale() == cons.get_yscale() == "linear"
-    heights = sorted(round(b.get_height(), 9) for b in _bars(sched))
+    # a policy absent at some N (the flat MLP acts at its training N only) has an empty (NaN) bar there
+    heights = sorted(round(b.get_height(), 9) for b in _bars(sched) if np.isfinite(b.get_height()))
     expect = sorted(
         round(r["gap_to_lb"], 9) for r in rows if r["problem"] == "scheduling" and r["policy"] not in ("LB", "random")
     )
