@@ -116,6 +116,12 @@ def parse_args(argv=None):
         "the unstable type run away in long evaluations)",
     )
     g.add_argument("--threads", type=int_arg(1), default=1, help="torch CPU threads")
+    g.add_argument(
+        "--init",
+        metavar="MODEL",
+        help="start from the weights of this consensus model (same network sizes and normalisation; "
+        "any N: the policy reads one agent's row)",
+    )
 
     g = p.add_argument_group("normalisation (matbp_envs.envs.consensus_wrappers)")
     g.add_argument("--z-scale", type=float_arg(0.0, open_lo=True), default=10.0, help="Z is divided by it")
@@ -187,6 +193,26 @@ def parse_args(argv=None):
         p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_envs x N = {rollout}")
     require_modules(p, ("stable_baselines3", "torch", "supersuit"))
     return args, network
+
+
+def init_from(model, path, normalization) -> None:
+    """Copy the weights of the consensus model at ``path`` into ``model`` (a ``SystemExit`` with
+    one line if its normalisation or network sizes differ)."""
+    from stable_baselines3 import PPO
+
+    from matbp_envs.integrations.artifacts import model_path, read_artifact
+
+    try:
+        meta = read_artifact(model_path(path), "consensus")
+    except ValueError as exc:
+        raise SystemExit(f"consensus_ppo.py: error: --init: {exc}") from None
+    if meta.get("normalization") != normalization.as_dict():
+        raise SystemExit(f"consensus_ppo.py: error: --init {path}: its normalisation differs from this run's")
+    source = PPO.load(model_path(path), device="cpu").policy.state_dict()
+    target = model.policy.state_dict()
+    if {k: tuple(v.shape) for k, v in source.items()} != {k: tuple(v.shape) for k, v in target.items()}:
+        raise SystemExit(f"consensus_ppo.py: error: --init {path}: its network sizes differ (--net-arch)")
+    model.policy.load_state_dict(source)
 
 
 def main(argv=None) -> int:
@@ -265,6 +291,8 @@ def main(argv=None) -> int:
         verbose=1 if args.verbose else 0,
     )
     model.action_space.seed(args.seed)
+    if args.init:
+        init_from(model, args.init, normalization)
 
     # train (checkpoints with their sidecars)
     def save(path, training, **extra):

@@ -540,3 +540,35 @@ def test_train_script_argument_errors(argv, match, run_script):
     assert proc.returncode == 2 and proc.stdout == ""
     err = proc.stderr.strip()
     assert match in err and len(err.splitlines()) == 1, err
+
+
+@needs_sb3
+def test_train_script_starts_from_a_model_of_another_n(tmp_path, run_script):
+    from stable_baselines3 import PPO
+
+    tiny = ["--capacity-ratio", "0.25", "--horizon", "8", "--num-envs", "1", "--n-steps", "8", "--net-arch", "16"]
+    tiny += ["--eval-seeds", "0", "--no-progress"]
+    first = run_script(
+        "train/consensus_ppo.py", "--n-agents", "6", "--total-timesteps", "96", *tiny, "--out", str(tmp_path / "a")
+    )
+    assert first.returncode == 0, first.stderr
+    # a learning rate of 1e-12 keeps the copied weights (Adam moves a weight by about the rate)
+    again = ["--n-agents", "10", "--total-timesteps", "160", "--learning-rate", "1e-12", "--lr-schedule", "constant"]
+    proc = run_script(
+        "train/consensus_ppo.py", *again, *tiny, "--init", str(tmp_path / "a.zip"), "--out", str(tmp_path / "b")
+    )
+    assert proc.returncode == 0, proc.stderr
+    a = PPO.load(tmp_path / "a.zip", device="cpu").policy.state_dict()
+    b = PPO.load(tmp_path / "b.zip", device="cpu").policy.state_dict()
+    assert a.keys() == b.keys()
+    for k in a:
+        np.testing.assert_allclose(b[k].numpy(), a[k].numpy(), rtol=0, atol=1e-8, err_msg=k)
+    for extra, message in (
+        (["--z-scale", "5"], "normalisation differs"),
+        (["--net-arch", "8"], "network sizes differ"),
+    ):
+        flags = [*tiny, *extra] if extra[0] != "--net-arch" else [*tiny[:-5], *extra, *tiny[-3:]]
+        bad = run_script(
+            "train/consensus_ppo.py", *again, *flags, "--init", str(tmp_path / "a.zip"), "--out", str(tmp_path / "c")
+        )
+        assert bad.returncode != 0 and message in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
