@@ -9,7 +9,8 @@ Grid:
   ``matbp-wc``, ``matbp``, ``greedy-age`` and the lower bound LB; the gap to LB with its 95% CI,
   the agent-slots at the AoI cap, and each policy's paired gap to its prior (same seeds);
 * consensus (``consensus_v0``) at N in {100, 900}, alpha = 0.45, p = 0.2, under MATB-P: the
-  parameter-shared PPO controllers (each trained at one N, evaluated at both), the MFE
+  parameter-shared PPO controllers (each trained at one N, evaluated at both; ``from-N100``:
+  trained at N = 900 starting from the N = 100 controller), the MFE
   controller and the zero controller;
 * the training throughput of every model (env steps/s and agent-steps/s, from its sidecar).
 
@@ -58,7 +59,11 @@ SCHEDULING_MODELS = (
     ("agentwise-prior", "agentwise_credit_N100-prior", None),
     ("flat-ppo", "flat_N10", None),
 )
-CONSENSUS_MODELS = (("ppo-N100", "consensus_N100"), ("ppo-N900", "consensus_N900"))
+CONSENSUS_MODELS = (
+    ("ppo-N100", "consensus_N100"),
+    ("ppo-N900", "consensus_N900"),
+    ("ppo-N900-from-N100", "consensus_N900_from_N100"),
+)
 # (full, quick) defaults of the budget flags
 DEFAULTS = {
     "n_agents": ([10, 100, 900, 10_000], [10, 100]),
