@@ -209,8 +209,8 @@ def init_from(model, path, normalization) -> None:
     if meta.get("normalization") != normalization.as_dict():
         raise SystemExit(f"consensus_ppo.py: error: --init {path}: its normalisation differs from this run's")
     source = PPO.load(model_path(path), device="cpu").policy.state_dict()
-    target = model.policy.state_dict()
-    if {k: tuple(v.shape) for k, v in source.items()} != {k: tuple(v.shape) for k, v in target.items()}:
+    own = model.policy.state_dict()
+    if {k: tuple(v.shape) for k, v in source.items()} != {k: tuple(v.shape) for k, v in own.items()}:
         raise SystemExit(f"consensus_ppo.py: error: --init {path}: its network sizes differ (--net-arch)")
     model.policy.load_state_dict(source)
 
