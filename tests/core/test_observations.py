@@ -77,3 +77,7 @@ def test_observations_do_not_alias_the_template_or_each_other(net):
     x = c(np.ones((2, 5, 1)), np.zeros((2, 5), dtype=int), 1)
     y = c(-np.ones((2, 5, 1)), np.zeros((2, 5), dtype=int), 1)
     assert x[0, 0, 0] == 1 and y[0, 0, 0] == -1
+
+
+def test_type_one_hot_default_has_no_lead_columns(net):
+    np.testing.assert_array_equal(type_one_hot(net), np.eye(3, dtype=np.float32)[[0, 0, 2, 2, 2]])

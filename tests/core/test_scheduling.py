@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from matbp_envs.core.scheduling import SchedulingModel, aoi_cap
-from matbp_envs.core.streams import channel_rng
+from matbp_envs.core.streams import RawStream, channel_rng
 from matbp_envs.model import AgentType, Network
 
 HUGE = AgentType(A=1e200, share=0.5, name="huge")
@@ -69,3 +69,83 @@ def test_explicit_cap_range(bad):
     with pytest.raises(ValueError, match=rf"^max_age must be in \[1, 65535\], got {bad}$"):
         aoi_cap(net, bad)
     assert aoi_cap(net, 65535) == 65535 and aoi_cap(net, 1) == 1
+
+
+def test_the_numpy_core_runs_without_importing_numba(run_script, tmp_path):
+    # numba is imported only when the compiled core is asked for (a lazy import: seconds saved)
+    script = tmp_path / "probe.py"
+    script.write_text(
+        "import sys\n"
+        "import numpy as np\n"
+        "from matbp_envs.core.scheduling import SchedulingModel\n"
+        "from matbp_envs.core.streams import channel_rng\n"
+        "from matbp_envs.model import make_network\n"
+        "model = SchedulingModel(make_network(n_agents=6, capacity=2))\n"
+        "age = model.initial_age(2)\n"
+        "for _ in range(3):\n"
+        "    age, _ = model.step(age, np.ones((2, 6), np.float32), [channel_rng(0), channel_rng(1)])\n"
+        "print('numba' in sys.modules)\n"
+    )
+    done = run_script(str(script))
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False"
+
+
+class FixedDraws(RawStream):
+    """A stream whose every slot gives the same chosen raw draws (R, N)."""
+
+    def __init__(self, raw):
+        self.raw = np.asarray(raw, dtype=np.uint64)
+        self.width = self.raw.shape[1]
+
+    def next(self):
+        return self.raw
+
+
+def test_one_slot_by_hand():
+    t0, t1 = AgentType(A=1.0, C_W=2.0, name="a"), AgentType(A=0.5, name="b")
+    net = Network(types=(t0, t1), counts=(3, 3), capacity=3, erasure_prob=0.25)
+    model = SchedulingModel(net, max_age=4)
+    # erased iff the low 32 bits are below p 2**32 = 2**30; high bits only break ties
+    cut = 1 << 30
+    low = [cut - 1, cut, 0, (1 << 32) - 1, cut + 5, 7]
+    raw = [[v + (h << 40) for v, h in zip(low, (1, 2, 3, 4, 5, 6))]]
+    age = np.array([[4, 0, 2, 3, 4, 1]])
+    scores = np.array([[0.9, -1.0, 0.5, 0.5, 0.2, 0.1]], dtype=np.float32)
+    next_age, out = model.step(age, scores, FixedDraws(raw))
+    # 5 request, C = 3: scores 0.9, 0.5, 0.5 win; agent 0 (low < cut) is erased, 2 is erased (0 < cut), 3 delivered
+    sent = [True, False, True, True, False, False]
+    delivered = [False, False, False, True, False, False]
+    assert out.sent.tolist() == [sent] and out.delivered.tolist() == [delivered]
+    assert next_age.tolist() == [[4, 1, 3, 0, 4, 2]]  # min(age + 1, 4), 0 after the delivery
+    assert out.requests.tolist() == [5] and out.attempts.tolist() == [3] and out.deliveries.tolist() == [1]
+    assert out.saturated.tolist() == [2]
+    # c(tau) = tau w(tau): type a w = 2 tau, type b w = (1 - 0.25**tau) / 0.75
+    wb = lambda tau: (1 - 0.25**tau) / 0.75
+    by_hand = [4 * 8, 0, 2 * 4, 3 * wb(3), 4 * wb(4), 1 * wb(1)]
+    assert out.cost[0] == pytest.approx(sum(by_hand) / 6, rel=1e-14)
+    again, quiet = model.step(age, scores, FixedDraws(raw), with_cost=False)
+    assert quiet.cost is None and np.array_equal(again, next_age)
+
+
+def test_a_draw_on_the_erasure_threshold_is_delivered():
+    for p, low in ((0.0, 0), (0.5, 1 << 31)):
+        net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=2, erasure_prob=p)
+        model = SchedulingModel(net)
+        _, out = model.step(np.zeros((1, 3), dtype=np.int64), np.ones((1, 3), np.float32), FixedDraws([[low] * 3]))
+        assert out.delivered.sum() == 2, p
+
+
+def test_the_numba_backend_runs_the_compiled_slot(monkeypatch):
+    pytest.importorskip("numba")
+    from matbp_envs.core import kernels
+
+    calls = []
+    compiled = kernels.scheduling_slot
+    monkeypatch.setattr(kernels, "scheduling_slot", lambda *a: calls.append(1) or compiled(*a))
+    net = Network(types=(AgentType(A=0.5),), counts=(4,), capacity=2, erasure_prob=0.1)
+    for backend, expected in (("numba", 1), ("numpy", 0)):
+        calls.clear()
+        model = SchedulingModel(net, backend=backend)
+        model.step(model.initial_age(1), np.ones((1, 4), np.float32), [channel_rng(0)])
+        assert len(calls) == expected, backend

@@ -1,0 +1,19 @@
+"""Choosing the simulation core."""
+
+from __future__ import annotations
+
+import re
+
+import pytest
+
+from matbp_envs.core import backend as backend_module
+from matbp_envs.core.backend import resolve_backend
+
+
+def test_resolve_backend(monkeypatch):
+    assert resolve_backend(None) == "numpy" and resolve_backend("numpy") == "numpy"
+    monkeypatch.setattr(backend_module, "numba_available", lambda: False)  # as without numba installed
+    assert resolve_backend("numpy") == "numpy"
+    expected = "backend='numba' needs numba: pip install 'matbp-envs[fast]', or use backend='numpy'"
+    with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
+        resolve_backend("numba")
