@@ -149,3 +149,22 @@ def test_the_numba_backend_runs_the_compiled_slot(monkeypatch):
         model = SchedulingModel(net, backend=backend)
         model.step(model.initial_age(1), np.ones((1, 4), np.float32), [channel_rng(0)])
         assert len(calls) == expected, backend
+
+
+def test_a_default_cap_of_one():
+    # c(1) = C_W = 1, c(2) = 2 (1 + 1e120) > 1e100: only tau = 1 keeps the cost below the ceiling
+    net = Network(types=(AgentType(A=1e60),), counts=(3,), capacity=1, erasure_prob=0.0)
+    assert aoi_cap(net) == 1 and SchedulingModel(net).max_age == 1
+
+
+def test_ties_read_every_random_bit_left_in_the_key():
+    # max_age = 1 takes one age bit, so 64 - 30 - 1 = 33 top bits of the draw break ties: two
+    # agents equal in score and age whose draws differ only in bit 31 are ordered by it
+    net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=1, erasure_prob=0.0)
+    model = SchedulingModel(net, max_age=1)
+    top = 12345 << 32
+    for winner in (0, 1):
+        raw = [[top + (winner == 0) * (1 << 31), top + (winner == 1) * (1 << 31), 0]]
+        scores = np.array([[0.5, 0.5, 0.25]], dtype=np.float32)
+        _, out = model.step(np.zeros((1, 3), dtype=np.int64), scores, FixedDraws(raw))
+        assert out.sent[0].tolist() == [winner == 0, winner == 1, False]
