@@ -168,3 +168,22 @@ def test_ties_read_every_random_bit_left_in_the_key():
         scores = np.array([[0.5, 0.5, 0.25]], dtype=np.float32)
         _, out = model.step(np.zeros((1, 3), dtype=np.int64), scores, FixedDraws(raw))
         assert out.sent[0].tolist() == [winner == 0, winner == 1, False]
+
+
+def test_an_explicit_cap_suggests_a_fallback_of_one():
+    # A = 1e150: w(1) = 1, w(2) = 1 + 1e300 (a^2 = 1e600 overflows to inf in the closed form), so
+    # the default cap is 1 and an explicit cap of 2 meets an infinite c(2)
+    net = Network(types=(AgentType(A=1e150, name="wild"),), counts=(3,), capacity=1, erasure_prob=0.0)
+    assert aoi_cap(net) == 1
+    expected = (
+        "max_age = 2 is too large: the slot cost c(tau) of type 0 (wild) exceeds 1e+300 from tau = 2; use at most 1"
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
+        aoi_cap(net, 2)
+
+
+def test_a_non_integer_cap_is_named():
+    net = Network(types=(CALM,), counts=(4,), capacity=1, erasure_prob=0.0)
+    with pytest.raises(TypeError, match=r"^max_age must be an integer, got 2\.5$"):
+        aoi_cap(net, 2.5)
+    assert aoi_cap(net, 3.0) == 3
