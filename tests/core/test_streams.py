@@ -81,9 +81,9 @@ def test_restart_with_new_generators():
 def test_raw_stream_rejects_bad_arguments():
     with pytest.raises(TypeError, match=r"^generators must be numpy Generators \(one per run\)$"):
         RawStream([channel_rng(0), np.random.PCG64(0)], 2)
-    with pytest.raises(ValueError, match="width"):
+    with pytest.raises(ValueError, match=r"^width must be >= 1, got 0$"):
         RawStream([channel_rng(0)], 0)
-    with pytest.raises(ValueError, match="block"):
+    with pytest.raises(ValueError, match=r"^block must be >= 1, got 0$"):
         RawStream([channel_rng(0)], 1, block=0)
     assert RawStream([channel_rng(0)], 1, block=1).block == 1
 
