@@ -293,6 +293,8 @@ def test_cost_table_consistency(t, p):
         floor = table.floor_beyond()
         beyond = [lagrangian_cost(t, p, k, lam) for k in range(size + 1, size + 60)]
         assert floor <= min(beyond) * (1 + 1e-12)
+    # and it is the bound sum_{t<kappa} c(t) / (kappa + a) itself at kappa = size + 1, by direct sums
+    assert table.floor_beyond() == pytest.approx(direct_c.sum() / (size + 1 + a), rel=1e-13)
     for arr in (table.c, table.prefix, table.S):
         assert not arr.flags.writeable
 
