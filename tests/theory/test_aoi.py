@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -109,8 +111,20 @@ def test_jordan_weight_is_cubic():
 
 
 def test_weight_rejects_negative_age():
-    with pytest.raises(ValueError):
-        weight(AgentType(A=0.5), np.array([1, -1]))
+    with pytest.raises(ValueError, match=r"^tau must be >= 0, got min -3$"):
+        weight(AgentType(A=0.5), np.array([1, -1, -3]))
+    assert weight(AgentType(A=0.5), np.array([0]))[0] == 0.0
+
+
+def test_cost_overflows_to_inf_silently():
+    import warnings
+
+    # A = 1: w(tau) = C_W tau is finite at tau = 100 (1e308), c(100) = 100 w(100) is not
+    t = AgentType(A=1.0, C_W=1e306)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        c = cost(t, np.array([0, 1, 100]))
+    assert c.tolist() == [0.0, 1e306, np.inf]
 
 
 def test_cost_is_nondecreasing():
@@ -161,7 +175,10 @@ def test_matrix_tail_against_series(name, p, k):
 
 
 def test_tail_diverges_error():
-    with pytest.raises(ValueError, match="infinite"):
+    expected = (
+        "type A=1.15: p * rho(A)^2 = 1.058 >= 1, so sum_j p^j c(k + j) diverges and the relaxed cost is infinite"
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):  # 0.8 * 1.15^2 = 1.058
         tail_cost(AgentType(A=1.15), 0.8, 3)
     with pytest.raises(ValueError, match="infinite"):
         tail_cost(ROTATION, 1 / 1.21, 0)  # p rho^2 == 1 exactly (rotation: eigenvalues +-1.1i)
@@ -300,7 +317,7 @@ def test_cost_table_consistency(t, p):
 
 
 def test_cost_table_overflow():
-    with pytest.raises(OverflowError):
+    with pytest.raises(OverflowError, match=r"^c\(tau\) overflows before tau = 400 for type A=10$"):
         CostTable.build(AgentType(A=10.0), 0.001, 400)  # 100^400 overflows float64
 
 
