@@ -174,6 +174,14 @@ def test_matrix_tail_against_series(name, p, k):
     assert tail_cost(t, p, k) == pytest.approx(expected, rel=1e-10, abs=1e-12)
 
 
+@pytest.mark.parametrize("A", [0.9, 1.15, -0.8, 0.0, 1.0])
+def test_no_erasure_tail_is_the_slot_cost_itself(A):
+    # p = 0: T(k) = sum_j 0^j c(k + j) = c(k), to the last bit (no series is summed)
+    t = AgentType(A=A, C_W=5.0)
+    for k in (0, 1, 2, 7):
+        assert tail_cost(t, 0.0, k) == float(cost(t, k))
+
+
 def test_tail_diverges_error():
     expected = (
         "type A=1.15: p * rho(A)^2 = 1.058 >= 1, so sum_j p^j c(k + j) diverges and the relaxed cost is infinite"
@@ -314,6 +322,7 @@ def test_cost_table_consistency(t, p):
     assert table.floor_beyond() == pytest.approx(direct_c.sum() / (size + 1 + a), rel=1e-13)
     for arr in (table.c, table.prefix, table.S):
         assert not arr.flags.writeable
+    assert table.agent_type is t and table.erasure_prob == p
 
 
 def test_cost_table_overflow():
