@@ -191,6 +191,9 @@ def test_tail_diverges_error():
     with pytest.raises(ValueError, match="infinite"):
         tail_cost(ROTATION, 1 / 1.21, 0)  # p rho^2 == 1 exactly (rotation: eigenvalues +-1.1i)
     with pytest.raises(ValueError, match="infinite"):
+        # 0.25 * 2^2 = 1 in binary floating point too: p^j c(k + j) ~ (k + j) / 3 does not decay
+        tail_cost(AgentType(A=2.0), 0.25, 0)
+    with pytest.raises(ValueError, match="infinite"):
         CostTable.build(AgentType(A=2.0), 0.3, 10)
 
 
