@@ -7,7 +7,7 @@ import re
 import numpy as np
 import pytest
 
-from matbp_envs.core.scheduling import SchedulingModel, aoi_cap
+from matbp_envs.core.scheduling import SchedulingModel, aoi_cap, select_attempts
 from matbp_envs.core.streams import RawStream, channel_rng
 from matbp_envs.model import AgentType, Network
 
@@ -187,3 +187,33 @@ def test_a_non_integer_cap_is_named():
     with pytest.raises(TypeError, match=r"^max_age must be an integer, got 2\.5$"):
         aoi_cap(net, 2.5)
     assert aoi_cap(net, 3.0) == 3
+
+
+def test_the_highest_scores_win_across_the_whole_float32_range():
+    # scores from 2**-126 to 1: the order of the 64-bit keys must be that of the scores
+    rng = np.random.default_rng(5)
+    levels = np.float32([1.0, 0.5, 0.3, 1e-3, 2.0**-63, 2.0**-64, 1e-20, 1e-30, 1e-37, 2.0**-126])
+    for _ in range(20):
+        scores = rng.permutation(levels)[None, :]
+        age = rng.integers(0, 1000, size=(1, levels.size))
+        for capacity in (1, 3, 6):
+            sent = select_attempts(scores, age, capacity, None, 10, np.zeros((1, levels.size), np.uint64))
+            expected = scores[0] >= np.sort(scores[0])[-capacity]
+            assert sent[0].tolist() == expected.tolist()
+
+
+def test_one_ulp_of_score_beats_any_age():
+    x = np.float32(0.5)
+    above = np.nextafter(x, np.float32(1.0))
+    scores = np.array([[x, above, -1.0]], dtype=np.float32)
+    age = np.array([[1024, 0, 0]])  # age_bits = 11: the largest ages use the field's top bit
+    sent = select_attempts(scores, age, 1, None, 11, np.zeros((1, 3), np.uint64))
+    assert sent.tolist() == [[False, True, False]]
+
+
+def test_rows_below_capacity_send_their_requesters_only_when_others_overflow():
+    # R = 4 runs of N = 3 agents, C = 1: three runs overflow, the last has no requester
+    scores = np.array([[0.9, 0.5, 0.2], [0.1, 0.8, 0.3], [0.4, 0.6, 0.7], [-1.0, -1.0, -1.0]], dtype=np.float32)
+    age = np.zeros((4, 3), dtype=np.int64)
+    sent = select_attempts(scores, age, 1, None, 4, np.zeros((4, 3), np.uint64))
+    assert sent.tolist() == [[True, False, False], [False, True, False], [False, False, True], [False] * 3]

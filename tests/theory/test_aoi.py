@@ -183,9 +183,7 @@ def test_no_erasure_tail_is_the_slot_cost_itself(A):
 
 
 def test_tail_diverges_error():
-    expected = (
-        "type A=1.15: p * rho(A)^2 = 1.058 >= 1, so sum_j p^j c(k + j) diverges and the relaxed cost is infinite"
-    )
+    expected = "type A=1.15: p * rho(A)^2 = 1.058 >= 1, so sum_j p^j c(k + j) diverges and the relaxed cost is infinite"
     with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):  # 0.8 * 1.15^2 = 1.058
         tail_cost(AgentType(A=1.15), 0.8, 3)
     with pytest.raises(ValueError, match="infinite"):
