@@ -217,3 +217,14 @@ def test_rows_below_capacity_send_their_requesters_only_when_others_overflow():
     age = np.zeros((4, 3), dtype=np.int64)
     sent = select_attempts(scores, age, 1, None, 4, np.zeros((4, 3), np.uint64))
     assert sent.tolist() == [[True, False, False], [False, True, False], [False, False, True], [False] * 3]
+
+
+@pytest.mark.parametrize("max_age", [1, 1000])
+def test_agents_tied_to_the_last_bit_go_by_index(max_age):
+    # equal score, age and draw: nothing random is left, the lower index is sent
+    net = Network(types=(AgentType(A=0.5),), counts=(4,), capacity=2, erasure_prob=0.0)
+    model = SchedulingModel(net, max_age=max_age)
+    draws = FixedDraws([[0xDEADBEEF12345678] * 4])
+    scores = np.array([[0.5, 0.5, 0.5, 0.5]], dtype=np.float32)
+    _, out = model.step(np.zeros((1, 4), dtype=np.int64), scores, draws)
+    assert out.sent.tolist() == [[True, True, False, False]]
