@@ -116,6 +116,17 @@ def test_weight_rejects_negative_age():
     assert weight(AgentType(A=0.5), np.array([0]))[0] == 0.0
 
 
+def test_scalar_weight_saturates_at_inf_silently():
+    import warnings
+
+    # a = 1.15^2: a^tau overflows float64 from tau ~ 2540 (log(1.79e308) / log(1.3225) = 2538.6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        w = weight(AgentType(A=1.15, C_W=2.0), np.array([10, 5000]))
+    assert w[0] == pytest.approx(direct_w(1.15, 2.0, 10), rel=1e-12)
+    assert w[1] == np.inf
+
+
 def test_cost_overflows_to_inf_silently():
     import warnings
 
