@@ -103,6 +103,13 @@ def test_matrix_weight_and_cost_against_direct_sum(name):
     np.testing.assert_allclose(cost(t, sample), sample * expected_w[sample], rtol=1e-12)
 
 
+@pytest.mark.parametrize("t", [AgentType(A=0.5), NON_NORMAL], ids=["scalar", "matrix"])
+def test_weight_and_cost_of_no_ages_are_empty(t):
+    for f in (weight, cost):
+        out = f(t, np.array([], dtype=np.int64))
+        assert out.shape == (0,)
+
+
 def test_jordan_weight_is_cubic():
     # A = [[1,1],[0,1]], C_W = I: tr((A^l)^T A^l) = 2 + l^2, so w(tau) = 2 tau + (tau-1)tau(2tau-1)/6.
     taus = np.arange(40)
