@@ -338,3 +338,27 @@ def test_operator_norm_size_limit():
     assert mf_operator_norm(dataclasses.replace(eq, horizon=1999)) == 0.0  # 4000 entries: allowed
     with pytest.raises(ValueError, match=r"horizon \* n = 4002 too large"):
         mf_operator_norm(dataclasses.replace(eq, horizon=2000))
+
+
+@pytest.mark.parametrize("max_iter", [1, 2, 3])
+def test_picard_applies_the_operator_max_iter_times(max_iter, quiet_assumption):
+    t = AgentType(A=0.5, Q=1.0, x0_mean=2.0)
+    with pytest.warns(RuntimeWarning, match=rf"did not reach tol = 0 in {max_iter} iterations"):
+        eq = mean_field_equilibrium(t, 8, method="picard", tol=0.0, max_iter=max_iter)
+    assert eq.iterations == max_iter
+    mu = np.full((9, 1), 2.0)  # Picard starts from mu_k = mu_0 = sum_phi P(phi) x0_mean(phi)
+    for _ in range(max_iter):
+        mu = eq.operator(mu)
+    np.testing.assert_allclose(eq.mu, mu, rtol=1e-15, atol=0)
+
+
+def test_picard_reports_a_non_finite_iterate(quiet_assumption):
+    # x0_mean = 1e308: Q mu overflows float64 in the first sweep
+    t = AgentType(A=0.5, Q=10.0, x0_mean=1e308)
+    with np.errstate(over="ignore", invalid="ignore"):
+        with pytest.warns(RuntimeWarning) as record:
+            eq = mean_field_equilibrium(t, 10, method="picard", tail="truncate")
+    diverged = [w for w in record if w.category is RuntimeWarning]
+    assert [str(w.message) for w in diverged] == ["Picard iteration diverged (non-finite iterate); use method='direct'"]
+    assert diverged[0].filename == __file__  # attributed to the caller
+    assert eq.iterations == 1
