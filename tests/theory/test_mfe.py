@@ -338,13 +338,21 @@ def test_operator_norm_size_limit():
     assert mf_operator_norm(dataclasses.replace(eq, horizon=1999)) == 0.0  # 4000 entries: allowed
     with pytest.raises(ValueError, match=r"horizon \* n = 4002 too large"):
         mf_operator_norm(dataclasses.replace(eq, horizon=2000))
+    scalar = mean_field_equilibrium(AgentType(A=0.5), 3)
+    scalar = dataclasses.replace(scalar, types=(), gains=(), weights=())
+    assert mf_operator_norm(dataclasses.replace(scalar, horizon=3999)) == 0.0
+    with pytest.raises(ValueError, match=r"^horizon \* n = 4001 too large for the dense operator \(max 4000\)$"):
+        mf_operator_norm(dataclasses.replace(scalar, horizon=4000))
 
 
 @pytest.mark.parametrize("max_iter", [1, 2, 3])
 def test_picard_applies_the_operator_max_iter_times(max_iter, quiet_assumption):
     t = AgentType(A=0.5, Q=1.0, x0_mean=2.0)
-    with pytest.warns(RuntimeWarning, match=rf"did not reach tol = 0 in {max_iter} iterations"):
+    with pytest.warns(
+        RuntimeWarning, match=rf"^Picard iteration did not reach tol = 0 in {max_iter} iterations"
+    ) as rec:
         eq = mean_field_equilibrium(t, 8, method="picard", tol=0.0, max_iter=max_iter)
+    assert [w.filename for w in rec if w.category is RuntimeWarning] == [__file__]  # attributed to the caller
     assert eq.iterations == max_iter
     mu = np.full((9, 1), 2.0)  # Picard starts from mu_k = mu_0 = sum_phi P(phi) x0_mean(phi)
     for _ in range(max_iter):
@@ -361,4 +369,14 @@ def test_picard_reports_a_non_finite_iterate(quiet_assumption):
     diverged = [w for w in record if w.category is RuntimeWarning]
     assert [str(w.message) for w in diverged] == ["Picard iteration diverged (non-finite iterate); use method='direct'"]
     assert diverged[0].filename == __file__  # attributed to the caller
+    assert eq.iterations == 1
+
+
+def test_picard_stops_only_below_tol(quiet_assumption):
+    # x0_mean = 0: mu = 0 is the fixed point from the start, every change is exactly 0, not < 0
+    t = AgentType(A=0.5, Q=1.0, x0_mean=0.0)
+    with pytest.warns(RuntimeWarning, match="did not reach tol = 0 in 4 iterations"):
+        eq = mean_field_equilibrium(t, 5, method="picard", tol=0.0, max_iter=4)
+    assert eq.iterations == 4 and not np.any(eq.mu)
+    eq = mean_field_equilibrium(t, 5, method="picard", tol=1e-300, max_iter=4)
     assert eq.iterations == 1
