@@ -380,3 +380,13 @@ def test_picard_stops_only_below_tol(quiet_assumption):
     assert eq.iterations == 4 and not np.any(eq.mu)
     eq = mean_field_equilibrium(t, 5, method="picard", tol=1e-300, max_iter=4)
     assert eq.iterations == 1
+
+
+def test_stacked_form_with_an_infinite_pencil_eigenvalue_is_silent():
+    # A = 0 makes A_cl = 0, so E is singular (an infinite generalised eigenvalue, beta = 0);
+    # the closed form above gives r = A = 0 and g = -q mu / (1 - a r) = -mu
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sf = stacked_form(AgentType(A=0.0))
+    np.testing.assert_allclose(sf.F, [[0.0]], atol=1e-12)
+    np.testing.assert_allclose(sf.G, [[-1.0]], rtol=1e-12)
