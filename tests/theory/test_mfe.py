@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import warnings
 
 import numpy as np
@@ -299,7 +300,12 @@ def test_an_integral_float_max_iter_is_an_iteration_count():
 
 def test_no_stationary_form_for_a_single_integrator_type():
     t = AgentType(A=1.0, B=0.1269, C_W=5.0, Q=2.0, R=2.0, x0_mean=3.0)
-    with pytest.raises(ValueError, match="tail='truncate'"):
+    # the mean stays put: the pencil's mean mode and its co-state sit at eigenvalue 1, none inside
+    expected = (
+        "the MFE pencil has 0 eigenvalues strictly inside the unit circle and 2 on it, 1 needed: no decaying "
+        "stationary stacked form exists for these types (use tail='truncate' for a finite horizon)"
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
         mean_field_equilibrium(t, 20)
     eq = mean_field_equilibrium(t, 20, tail="truncate")
     assert eq.F is None and eq.residual < 1e-9
