@@ -396,3 +396,10 @@ def test_stacked_form_with_an_infinite_pencil_eigenvalue_is_silent():
         sf = stacked_form(AgentType(A=0.0))
     np.testing.assert_allclose(sf.F, [[0.0]], atol=1e-12)
     np.testing.assert_allclose(sf.G, [[-1.0]], rtol=1e-12)
+
+
+def test_stacked_form_eigenvalues_are_fs_by_decreasing_modulus():
+    sf = stacked_form(paper_types())
+    ev = np.linalg.eigvals(sf.F)
+    assert np.all(np.diff(np.abs(sf.eigenvalues)) <= 1e-15)
+    np.testing.assert_allclose(np.sort_complex(sf.eigenvalues), np.sort_complex(ev), rtol=1e-12, atol=1e-14)
