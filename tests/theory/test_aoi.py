@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -101,6 +103,13 @@ def test_matrix_weight_and_cost_against_direct_sum(name):
     np.testing.assert_allclose(cost(t, sample), sample * expected_w[sample], rtol=1e-12)
 
 
+@pytest.mark.parametrize("t", [AgentType(A=0.5), NON_NORMAL], ids=["scalar", "matrix"])
+def test_weight_and_cost_of_no_ages_are_empty(t):
+    for f in (weight, cost):
+        out = f(t, np.array([], dtype=np.int64))
+        assert out.shape == (0,)
+
+
 def test_jordan_weight_is_cubic():
     # A = [[1,1],[0,1]], C_W = I: tr((A^l)^T A^l) = 2 + l^2, so w(tau) = 2 tau + (tau-1)tau(2tau-1)/6.
     taus = np.arange(40)
@@ -109,8 +118,31 @@ def test_jordan_weight_is_cubic():
 
 
 def test_weight_rejects_negative_age():
-    with pytest.raises(ValueError):
-        weight(AgentType(A=0.5), np.array([1, -1]))
+    with pytest.raises(ValueError, match=r"^tau must be >= 0, got min -3$"):
+        weight(AgentType(A=0.5), np.array([1, -1, -3]))
+    assert weight(AgentType(A=0.5), np.array([0]))[0] == 0.0
+
+
+def test_scalar_weight_saturates_at_inf_silently():
+    import warnings
+
+    # a = 1.15^2: a^tau overflows float64 from tau ~ 2540 (log(1.79e308) / log(1.3225) = 2538.6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        w = weight(AgentType(A=1.15, C_W=2.0), np.array([10, 5000]))
+    assert w[0] == pytest.approx(direct_w(1.15, 2.0, 10), rel=1e-12)
+    assert w[1] == np.inf
+
+
+def test_cost_overflows_to_inf_silently():
+    import warnings
+
+    # A = 1: w(tau) = C_W tau is finite at tau = 100 (1e308), c(100) = 100 w(100) is not
+    t = AgentType(A=1.0, C_W=1e306)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        c = cost(t, np.array([0, 1, 100]))
+    assert c.tolist() == [0.0, 1e306, np.inf]
 
 
 def test_cost_is_nondecreasing():
@@ -160,11 +192,23 @@ def test_matrix_tail_against_series(name, p, k):
     assert tail_cost(t, p, k) == pytest.approx(expected, rel=1e-10, abs=1e-12)
 
 
+@pytest.mark.parametrize("A", [0.9, 1.15, -0.8, 0.0, 1.0])
+def test_no_erasure_tail_is_the_slot_cost_itself(A):
+    # p = 0: T(k) = sum_j 0^j c(k + j) = c(k), to the last bit (no series is summed)
+    t = AgentType(A=A, C_W=5.0)
+    for k in (0, 1, 2, 7):
+        assert tail_cost(t, 0.0, k) == float(cost(t, k))
+
+
 def test_tail_diverges_error():
-    with pytest.raises(ValueError, match="infinite"):
+    expected = "type A=1.15: p * rho(A)^2 = 1.058 >= 1, so sum_j p^j c(k + j) diverges and the relaxed cost is infinite"
+    with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):  # 0.8 * 1.15^2 = 1.058
         tail_cost(AgentType(A=1.15), 0.8, 3)
     with pytest.raises(ValueError, match="infinite"):
         tail_cost(ROTATION, 1 / 1.21, 0)  # p rho^2 == 1 exactly (rotation: eigenvalues +-1.1i)
+    with pytest.raises(ValueError, match="infinite"):
+        # 0.25 * 2^2 = 1 in binary floating point too: p^j c(k + j) ~ (k + j) / 3 does not decay
+        tail_cost(AgentType(A=2.0), 0.25, 0)
     with pytest.raises(ValueError, match="infinite"):
         CostTable.build(AgentType(A=2.0), 0.3, 10)
 
@@ -293,12 +337,15 @@ def test_cost_table_consistency(t, p):
         floor = table.floor_beyond()
         beyond = [lagrangian_cost(t, p, k, lam) for k in range(size + 1, size + 60)]
         assert floor <= min(beyond) * (1 + 1e-12)
+    # and it is the bound sum_{t<kappa} c(t) / (kappa + a) itself at kappa = size + 1, by direct sums
+    assert table.floor_beyond() == pytest.approx(direct_c.sum() / (size + 1 + a), rel=1e-13)
     for arr in (table.c, table.prefix, table.S):
         assert not arr.flags.writeable
+    assert table.agent_type is t and table.erasure_prob == p
 
 
 def test_cost_table_overflow():
-    with pytest.raises(OverflowError):
+    with pytest.raises(OverflowError, match=r"^c\(tau\) overflows before tau = 400 for type A=10$"):
         CostTable.build(AgentType(A=10.0), 0.001, 400)  # 100^400 overflows float64
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 import warnings
 
 import numpy as np
@@ -299,7 +300,12 @@ def test_an_integral_float_max_iter_is_an_iteration_count():
 
 def test_no_stationary_form_for_a_single_integrator_type():
     t = AgentType(A=1.0, B=0.1269, C_W=5.0, Q=2.0, R=2.0, x0_mean=3.0)
-    with pytest.raises(ValueError, match="tail='truncate'"):
+    # the mean stays put: the pencil's mean mode and its co-state sit at eigenvalue 1, none inside
+    expected = (
+        "the MFE pencil has 0 eigenvalues strictly inside the unit circle and 2 on it, 1 needed: no decaying "
+        "stationary stacked form exists for these types (use tail='truncate' for a finite horizon)"
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
         mean_field_equilibrium(t, 20)
     eq = mean_field_equilibrium(t, 20, tail="truncate")
     assert eq.F is None and eq.residual < 1e-9
@@ -338,3 +344,62 @@ def test_operator_norm_size_limit():
     assert mf_operator_norm(dataclasses.replace(eq, horizon=1999)) == 0.0  # 4000 entries: allowed
     with pytest.raises(ValueError, match=r"horizon \* n = 4002 too large"):
         mf_operator_norm(dataclasses.replace(eq, horizon=2000))
+    scalar = mean_field_equilibrium(AgentType(A=0.5), 3)
+    scalar = dataclasses.replace(scalar, types=(), gains=(), weights=())
+    assert mf_operator_norm(dataclasses.replace(scalar, horizon=3999)) == 0.0
+    with pytest.raises(ValueError, match=r"^horizon \* n = 4001 too large for the dense operator \(max 4000\)$"):
+        mf_operator_norm(dataclasses.replace(scalar, horizon=4000))
+
+
+@pytest.mark.parametrize("max_iter", [1, 2, 3])
+def test_picard_applies_the_operator_max_iter_times(max_iter, quiet_assumption):
+    t = AgentType(A=0.5, Q=1.0, x0_mean=2.0)
+    with pytest.warns(
+        RuntimeWarning, match=rf"^Picard iteration did not reach tol = 0 in {max_iter} iterations"
+    ) as rec:
+        eq = mean_field_equilibrium(t, 8, method="picard", tol=0.0, max_iter=max_iter)
+    assert [w.filename for w in rec if w.category is RuntimeWarning] == [__file__]  # attributed to the caller
+    assert eq.iterations == max_iter
+    mu = np.full((9, 1), 2.0)  # Picard starts from mu_k = mu_0 = sum_phi P(phi) x0_mean(phi)
+    for _ in range(max_iter):
+        mu = eq.operator(mu)
+    np.testing.assert_allclose(eq.mu, mu, rtol=1e-15, atol=0)
+
+
+def test_picard_reports_a_non_finite_iterate(quiet_assumption):
+    # x0_mean = 1e308: Q mu overflows float64 in the first sweep
+    t = AgentType(A=0.5, Q=10.0, x0_mean=1e308)
+    with np.errstate(over="ignore", invalid="ignore"):
+        with pytest.warns(RuntimeWarning) as record:
+            eq = mean_field_equilibrium(t, 10, method="picard", tail="truncate")
+    diverged = [w for w in record if w.category is RuntimeWarning]
+    assert [str(w.message) for w in diverged] == ["Picard iteration diverged (non-finite iterate); use method='direct'"]
+    assert diverged[0].filename == __file__  # attributed to the caller
+    assert eq.iterations == 1
+
+
+def test_picard_stops_only_below_tol(quiet_assumption):
+    # x0_mean = 0: mu = 0 is the fixed point from the start, every change is exactly 0, not < 0
+    t = AgentType(A=0.5, Q=1.0, x0_mean=0.0)
+    with pytest.warns(RuntimeWarning, match="did not reach tol = 0 in 4 iterations"):
+        eq = mean_field_equilibrium(t, 5, method="picard", tol=0.0, max_iter=4)
+    assert eq.iterations == 4 and not np.any(eq.mu)
+    eq = mean_field_equilibrium(t, 5, method="picard", tol=1e-300, max_iter=4)
+    assert eq.iterations == 1
+
+
+def test_stacked_form_with_an_infinite_pencil_eigenvalue_is_silent():
+    # A = 0 makes A_cl = 0, so E is singular (an infinite generalised eigenvalue, beta = 0);
+    # the closed form above gives r = A = 0 and g = -q mu / (1 - a r) = -mu
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        sf = stacked_form(AgentType(A=0.0))
+    np.testing.assert_allclose(sf.F, [[0.0]], atol=1e-12)
+    np.testing.assert_allclose(sf.G, [[-1.0]], rtol=1e-12)
+
+
+def test_stacked_form_eigenvalues_are_fs_by_decreasing_modulus():
+    sf = stacked_form(paper_types())
+    ev = np.linalg.eigvals(sf.F)
+    assert np.all(np.diff(np.abs(sf.eigenvalues)) <= 1e-15)
+    np.testing.assert_allclose(np.sort_complex(sf.eigenvalues), np.sort_complex(ev), rtol=1e-12, atol=1e-14)

@@ -1,0 +1,230 @@
+"""The batched scheduling core: the AoI cap, one slot against a by-hand count, the tie-break."""
+
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pytest
+
+from matbp_envs.core.scheduling import SchedulingModel, aoi_cap, select_attempts
+from matbp_envs.core.streams import RawStream, channel_rng
+from matbp_envs.model import AgentType, Network
+
+HUGE = AgentType(A=1e200, share=0.5, name="huge")
+CALM = AgentType(A=0.5, share=0.5, name="calm")
+
+
+FAST = AgentType(A=3.0, share=0.5, name="fast")
+
+
+def first_above(limit):
+    """The first tau with c(tau) = tau sum_{l<tau} 9^l above ``limit`` (type FAST): a direct scan."""
+    return next(t for t in range(1, 2000) if t * sum(9.0**l for l in range(t)) > limit)
+
+
+@pytest.mark.parametrize("counts", [(5, 5), (0, 10)], ids=["with agents", "without agents"])
+def test_the_overflow_messages_in_full(counts):
+    absent = " (it has no agents: leave it out of agent_types)" if counts[0] == 0 else ""
+    # A = 1e200: c(1) = C_W = 1 but the closed form is NaN from a^tau = inf, not a number either
+    net = Network(types=(HUGE, CALM), counts=counts, capacity=2, erasure_prob=0.1)
+    expected = (
+        f"the slot cost c(tau) of type 0 (huge){absent} exceeds 1e+100 from tau = 1, "
+        "so no AoI cap (max_age) keeps the costs finite"
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
+        aoi_cap(net)
+    net = Network(types=(FAST, CALM), counts=counts, capacity=2, erasure_prob=0.1)
+    cap, tau = first_above(1e100) - 1, first_above(1e300)
+    assert aoi_cap(net) == cap
+    expected = (
+        f"max_age = {tau} is too large: the slot cost c(tau) of type 0 (fast){absent} exceeds 1e+300 "
+        f"from tau = {tau}; use at most {cap}"
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
+        aoi_cap(net, tau)
+    assert aoi_cap(net, tau - 1) == tau - 1
+
+
+def test_an_explicit_cap_without_a_fallback_suggests_none():
+    steep = AgentType(A=1.0, C_W=1e295, share=0.5, name="steep")  # c(tau) = 1e295 tau^2
+    net = Network(types=(steep, CALM), counts=(3, 3), capacity=2, erasure_prob=0.1)
+    tau = next(t for t in range(1, 2000) if 1e295 * t * t > 1e300)
+    with pytest.raises(ValueError, match=rf"exceeds 1e\+300 from tau = {tau}$"):
+        aoi_cap(net, tau)
+
+
+def test_a_cost_equal_to_the_explicit_limit_is_allowed():
+    # A = 1: w(tau) = C_W tau exactly, so c(1) = C_W = 1e300 sits on the limit and c(2) = 4e300 above
+    edge = AgentType(A=1.0, C_W=1e300, share=1.0, name="edge")
+    net = Network(types=(edge,), counts=(4,), capacity=1, erasure_prob=0.0)
+    assert aoi_cap(net, 1) == 1
+    with pytest.raises(ValueError, match="from tau = 2"):
+        aoi_cap(net, 2)
+
+
+@pytest.mark.parametrize("bad", [0, -1, 1 << 16])
+def test_explicit_cap_range(bad):
+    net = Network(types=(CALM,), counts=(4,), capacity=1, erasure_prob=0.0)
+    with pytest.raises(ValueError, match=rf"^max_age must be in \[1, 65535\], got {bad}$"):
+        aoi_cap(net, bad)
+    assert aoi_cap(net, 65535) == 65535 and aoi_cap(net, 1) == 1
+
+
+def test_the_numpy_core_runs_without_importing_numba(run_script, tmp_path):
+    # numba is imported only when the compiled core is asked for (a lazy import: seconds saved)
+    script = tmp_path / "probe.py"
+    script.write_text(
+        "import sys\n"
+        "import numpy as np\n"
+        "from matbp_envs.core.scheduling import SchedulingModel\n"
+        "from matbp_envs.core.streams import channel_rng\n"
+        "from matbp_envs.model import make_network\n"
+        "model = SchedulingModel(make_network(n_agents=6, capacity=2))\n"
+        "age = model.initial_age(2)\n"
+        "for _ in range(3):\n"
+        "    age, _ = model.step(age, np.ones((2, 6), np.float32), [channel_rng(0), channel_rng(1)])\n"
+        "print('numba' in sys.modules)\n"
+    )
+    done = run_script(str(script))
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "False"
+
+
+class FixedDraws(RawStream):
+    """A stream whose every slot gives the same chosen raw draws (R, N)."""
+
+    def __init__(self, raw):
+        self.raw = np.asarray(raw, dtype=np.uint64)
+        self.width = self.raw.shape[1]
+
+    def next(self):
+        return self.raw
+
+
+def test_one_slot_by_hand():
+    t0, t1 = AgentType(A=1.0, C_W=2.0, name="a"), AgentType(A=0.5, name="b")
+    net = Network(types=(t0, t1), counts=(3, 3), capacity=3, erasure_prob=0.25)
+    model = SchedulingModel(net, max_age=4)
+    # erased iff the low 32 bits are below p 2**32 = 2**30; high bits only break ties
+    cut = 1 << 30
+    low = [cut - 1, cut, 0, (1 << 32) - 1, cut + 5, 7]
+    raw = [[v + (h << 40) for v, h in zip(low, (1, 2, 3, 4, 5, 6))]]
+    age = np.array([[4, 0, 2, 3, 4, 1]])
+    scores = np.array([[0.9, -1.0, 0.5, 0.5, 0.2, 0.1]], dtype=np.float32)
+    next_age, out = model.step(age, scores, FixedDraws(raw))
+    # 5 request, C = 3: scores 0.9, 0.5, 0.5 win; agent 0 (low < cut) is erased, 2 is erased (0 < cut), 3 delivered
+    sent = [True, False, True, True, False, False]
+    delivered = [False, False, False, True, False, False]
+    assert out.sent.tolist() == [sent] and out.delivered.tolist() == [delivered]
+    assert next_age.tolist() == [[4, 1, 3, 0, 4, 2]]  # min(age + 1, 4), 0 after the delivery
+    assert out.requests.tolist() == [5] and out.attempts.tolist() == [3] and out.deliveries.tolist() == [1]
+    assert out.saturated.tolist() == [2]
+    # c(tau) = tau w(tau): type a w = 2 tau, type b w = (1 - 0.25**tau) / 0.75
+    wb = lambda tau: (1 - 0.25**tau) / 0.75
+    by_hand = [4 * 8, 0, 2 * 4, 3 * wb(3), 4 * wb(4), 1 * wb(1)]
+    assert out.cost[0] == pytest.approx(sum(by_hand) / 6, rel=1e-14)
+    again, quiet = model.step(age, scores, FixedDraws(raw), with_cost=False)
+    assert quiet.cost is None and np.array_equal(again, next_age)
+
+
+def test_a_draw_on_the_erasure_threshold_is_delivered():
+    for p, low in ((0.0, 0), (0.5, 1 << 31)):
+        net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=2, erasure_prob=p)
+        model = SchedulingModel(net)
+        _, out = model.step(np.zeros((1, 3), dtype=np.int64), np.ones((1, 3), np.float32), FixedDraws([[low] * 3]))
+        assert out.delivered.sum() == 2, p
+
+
+def test_the_numba_backend_runs_the_compiled_slot(monkeypatch):
+    pytest.importorskip("numba")
+    from matbp_envs.core import kernels
+
+    calls = []
+    compiled = kernels.scheduling_slot
+    monkeypatch.setattr(kernels, "scheduling_slot", lambda *a: calls.append(1) or compiled(*a))
+    net = Network(types=(AgentType(A=0.5),), counts=(4,), capacity=2, erasure_prob=0.1)
+    for backend, expected in (("numba", 1), ("numpy", 0)):
+        calls.clear()
+        model = SchedulingModel(net, backend=backend)
+        model.step(model.initial_age(1), np.ones((1, 4), np.float32), [channel_rng(0)])
+        assert len(calls) == expected, backend
+
+
+def test_a_default_cap_of_one():
+    # c(1) = C_W = 1, c(2) = 2 (1 + 1e120) > 1e100: only tau = 1 keeps the cost below the ceiling
+    net = Network(types=(AgentType(A=1e60),), counts=(3,), capacity=1, erasure_prob=0.0)
+    assert aoi_cap(net) == 1 and SchedulingModel(net).max_age == 1
+
+
+def test_ties_read_every_random_bit_left_in_the_key():
+    # max_age = 1 takes one age bit, so 64 - 30 - 1 = 33 top bits of the draw break ties: two
+    # agents equal in score and age whose draws differ only in bit 31 are ordered by it
+    net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=1, erasure_prob=0.0)
+    model = SchedulingModel(net, max_age=1)
+    top = 12345 << 32
+    for winner in (0, 1):
+        raw = [[top + (winner == 0) * (1 << 31), top + (winner == 1) * (1 << 31), 0]]
+        scores = np.array([[0.5, 0.5, 0.25]], dtype=np.float32)
+        _, out = model.step(np.zeros((1, 3), dtype=np.int64), scores, FixedDraws(raw))
+        assert out.sent[0].tolist() == [winner == 0, winner == 1, False]
+
+
+def test_an_explicit_cap_suggests_a_fallback_of_one():
+    # A = 1e150: w(1) = 1, w(2) = 1 + 1e300 (a^2 = 1e600 overflows to inf in the closed form), so
+    # the default cap is 1 and an explicit cap of 2 meets an infinite c(2)
+    net = Network(types=(AgentType(A=1e150, name="wild"),), counts=(3,), capacity=1, erasure_prob=0.0)
+    assert aoi_cap(net) == 1
+    expected = (
+        "max_age = 2 is too large: the slot cost c(tau) of type 0 (wild) exceeds 1e+300 from tau = 2; use at most 1"
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
+        aoi_cap(net, 2)
+
+
+def test_a_non_integer_cap_is_named():
+    net = Network(types=(CALM,), counts=(4,), capacity=1, erasure_prob=0.0)
+    with pytest.raises(TypeError, match=r"^max_age must be an integer, got 2\.5$"):
+        aoi_cap(net, 2.5)
+    assert aoi_cap(net, 3.0) == 3
+
+
+def test_the_highest_scores_win_across_the_whole_float32_range():
+    # scores from 2**-126 to 1: the order of the 64-bit keys must be that of the scores
+    rng = np.random.default_rng(5)
+    levels = np.float32([1.0, 0.5, 0.3, 1e-3, 2.0**-63, 2.0**-64, 1e-20, 1e-30, 1e-37, 2.0**-126])
+    for _ in range(20):
+        scores = rng.permutation(levels)[None, :]
+        age = rng.integers(0, 1000, size=(1, levels.size))
+        for capacity in (1, 3, 6):
+            sent = select_attempts(scores, age, capacity, None, 10, np.zeros((1, levels.size), np.uint64))
+            expected = scores[0] >= np.sort(scores[0])[-capacity]
+            assert sent[0].tolist() == expected.tolist()
+
+
+def test_one_ulp_of_score_beats_any_age():
+    x = np.float32(0.5)
+    above = np.nextafter(x, np.float32(1.0))
+    scores = np.array([[x, above, -1.0]], dtype=np.float32)
+    age = np.array([[1024, 0, 0]])  # age_bits = 11: the largest ages use the field's top bit
+    sent = select_attempts(scores, age, 1, None, 11, np.zeros((1, 3), np.uint64))
+    assert sent.tolist() == [[False, True, False]]
+
+
+def test_rows_below_capacity_send_their_requesters_only_when_others_overflow():
+    # R = 4 runs of N = 3 agents, C = 1: three runs overflow, the last has no requester
+    scores = np.array([[0.9, 0.5, 0.2], [0.1, 0.8, 0.3], [0.4, 0.6, 0.7], [-1.0, -1.0, -1.0]], dtype=np.float32)
+    age = np.zeros((4, 3), dtype=np.int64)
+    sent = select_attempts(scores, age, 1, None, 4, np.zeros((4, 3), np.uint64))
+    assert sent.tolist() == [[True, False, False], [False, True, False], [False, False, True], [False] * 3]
+
+
+@pytest.mark.parametrize("max_age", [1, 1000])
+def test_agents_tied_to_the_last_bit_go_by_index(max_age):
+    # equal score, age and draw: nothing random is left, the lower index is sent
+    net = Network(types=(AgentType(A=0.5),), counts=(4,), capacity=2, erasure_prob=0.0)
+    model = SchedulingModel(net, max_age=max_age)
+    draws = FixedDraws([[0xDEADBEEF12345678] * 4])
+    scores = np.array([[0.5, 0.5, 0.5, 0.5]], dtype=np.float32)
+    _, out = model.step(np.zeros((1, 4), dtype=np.int64), scores, draws)
+    assert out.sent.tolist() == [[True, True, False, False]]
