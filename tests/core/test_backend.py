@@ -11,9 +11,10 @@ from matbp_envs.core.backend import resolve_backend
 
 
 def test_resolve_backend(monkeypatch):
-    assert resolve_backend(None) == "numpy" and resolve_backend("numpy") == "numpy"
+    monkeypatch.delenv("MATBP_CORE", raising=False)
+    assert resolve_backend("numpy") == "numpy" and resolve_backend("numba") == "numba"
     monkeypatch.setattr(backend_module, "numba_available", lambda: False)  # as without numba installed
-    assert resolve_backend("numpy") == "numpy"
+    assert resolve_backend("numpy") == "numpy" and resolve_backend(None) == "numpy"
     expected = "backend='numba' needs numba: pip install 'matbp-envs[fast]', or use backend='numpy'"
     with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
         resolve_backend("numba")

@@ -80,7 +80,7 @@ def test_the_numpy_core_runs_without_importing_numba(run_script, tmp_path):
         "from matbp_envs.core.scheduling import SchedulingModel\n"
         "from matbp_envs.core.streams import channel_rng\n"
         "from matbp_envs.model import make_network\n"
-        "model = SchedulingModel(make_network(n_agents=6, capacity=2))\n"
+        "model = SchedulingModel(make_network(n_agents=6, capacity=2), backend='numpy')\n"
         "age = model.initial_age(2)\n"
         "for _ in range(3):\n"
         "    age, _ = model.step(age, np.ones((2, 6), np.float32), [channel_rng(0), channel_rng(1)])\n"
