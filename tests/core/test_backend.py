@@ -12,7 +12,9 @@ from matbp_envs.core.backend import resolve_backend
 
 def test_resolve_backend(monkeypatch):
     monkeypatch.delenv("MATBP_CORE", raising=False)
-    assert resolve_backend("numpy") == "numpy" and resolve_backend("numba") == "numba"
+    assert resolve_backend("numpy") == "numpy"
+    if backend_module.numba_available():
+        assert resolve_backend("numba") == "numba" and resolve_backend(None) == "numba"
     monkeypatch.setattr(backend_module, "numba_available", lambda: False)  # as without numba installed
     assert resolve_backend("numpy") == "numpy" and resolve_backend(None) == "numpy"
     expected = "backend='numba' needs numba: pip install 'matbp-envs[fast]', or use backend='numpy'"
