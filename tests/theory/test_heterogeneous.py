@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 
 import matbp_envs  # noqa: F401  (registers the envs)
 from matbp_envs import make_network, relaxed_solution
+from matbp_envs.core.backend import numba_available
 from matbp_envs.core.scheduling import SchedulingModel
 from matbp_envs.core.streams import channel_rng
 from matbp_envs.evaluation.harness import simulate_scheduling
@@ -25,6 +26,9 @@ from matbp_envs.theory.nash import exploitability, relaxed_delivery_moments
 from matbp_envs.theory.whittle import whittle_index
 
 PS = (0.1, 0.2, 0.4)
+
+# the compiled core where it is installed (the same bits), the numpy reference everywhere
+BACKENDS = ("numpy", "numba") if numba_available() else ("numpy",)
 
 
 def direct_c(A, C_W, n):
@@ -67,7 +71,7 @@ def test_homogeneous_values_are_unchanged():
         "greedy-cost": [25.455642927308816, 25.45098630704281, 25.668228990081005],
     }
     for name, costs in recorded.items():
-        for backend in ("numpy", "numba"):
+        for backend in BACKENDS:
             runs = simulate_scheduling(net, name, [0, 1, 2], 300, 50, backend=backend)
             assert runs.mean_cost.tolist() == costs, (name, backend)
     W = whittle_index(net.types[2], 0.2, 50)
@@ -100,7 +104,7 @@ def test_equal_per_type_p_is_the_scalar_bit_for_bit(p):
     for f in ("multiplier", "lower_bound", "thresholds", "boundary_prob", "attempt_rates", "type_costs"):
         assert np.array_equal(getattr(a, f), getattr(b, f)), f
     for name in ("matbp", "matbp-wc", "whittle", "greedy-cost", "relaxed"):
-        for backend in ("numpy", "numba"):
+        for backend in BACKENDS:
             x = simulate_scheduling(one, name, [3, 4], 150, 10, backend=backend)
             y = simulate_scheduling(per, name, [3, 4], 150, 10, backend=backend)
             assert np.array_equal(x.mean_cost, y.mean_cost) and np.array_equal(
@@ -220,7 +224,7 @@ def test_channel_erases_with_each_agents_p():
     ps = (0.05, 0.5, 0.9)
     types = [AgentType(A=0.5, share=1 / 3, name=f"t{i}") for i in range(3)]
     net = Network(types=tuple(types), counts=(20, 20, 20), capacity=5, erasure_prob=ps)
-    for backend in ("numpy", "numba"):
+    for backend in BACKENDS:
         model = SchedulingModel(net, enforce_capacity=False, backend=backend)
         ch = model.channel_stream([channel_rng(s) for s in range(4)])
         age = model.initial_age(4)
