@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 import re
 import warnings
+from fractions import Fraction
 
 import numpy as np
 import pytest
@@ -19,6 +20,7 @@ from matbp_envs.theory.mfe import (
     lq_gains,
     mean_field_equilibrium,
     mf_operator_norm,
+    resolve_types,
     stacked_form,
 )
 
@@ -52,6 +54,7 @@ def test_dare_gains_satisfy_riccati(t):
     np.testing.assert_allclose(K, rhs, rtol=1e-10, atol=1e-10)
     np.testing.assert_allclose(K, K.T, atol=1e-12)
     assert np.linalg.eigvalsh(K).min() > 0
+    np.testing.assert_allclose(g.H, R + B.T @ K @ B, rtol=1e-12)
     np.testing.assert_allclose(g.K_2, inv @ B.T, rtol=1e-12)
     np.testing.assert_allclose(g.K_1, inv @ B.T @ K @ A, rtol=1e-12)
     np.testing.assert_allclose(g.A_cl, A - B @ g.K_1, atol=1e-14)
@@ -83,9 +86,111 @@ def test_not_stabilisable_raises():
         lq_gains(t)
 
 
+def smallest_pbh_singular_value(A, B, lam):
+    return float(np.linalg.svd(np.hstack([A - lam * np.eye(len(A)), B]), compute_uv=False)[len(A) - 1])
+
+
+def test_pbh_tolerance_is_1e_10_times_max_of_1_a_and_b():
+    # A = c * ones: eigenvalue 2c on w = (1, 1) / sqrt(2); B's component on w sets the smallest
+    # singular value s of [A - 2c I, B]; the mode counts as uncontrollable iff s <= 1e-10 max(1, |A|, |B|)
+    def message(lam):
+        return (
+            f"(A, B) is not stabilisable: the mode lambda = {lam} (|lambda| = {lam} >= 1) is uncontrollable (PBH "
+            "rank test), so no feedback stabilises it and the DARE has no stabilising solution"
+        )
+
+    e = 4e-10
+    cases = [  # (c, B, the tolerance 1e-10 * max(1, |A|, |B|), uncontrollable)
+        (0.6, [[1.2e-10], [0.0]], 1e-10, True),  # entries below 1: the tolerance is 1e-10
+        (0.6, [[2e-10], [0.0]], 1e-10, False),
+        (3.0, [[3e-10], [0.0]], 3e-10, True),  # |A| = 3
+        (0.6, [[3 + e], [-3 + e]], 3e-10, True),  # |B| = 3: B is large off w, small along it
+    ]
+    for c, B, tol, uncontrollable in cases:
+        A, B = np.full((2, 2), c), np.array(B)
+        s = smallest_pbh_singular_value(A, B, 2 * c)
+        assert (s <= tol) == uncontrollable and 0.4 * tol < s < 2 * tol  # each case near the tolerance
+        with pytest.raises(ValueError) as info:
+            dare_gains(A, B, np.eye(2), np.eye(1))
+        if uncontrollable:
+            assert str(info.value) == message(f"{2 * c:g}")
+        else:  # nearly uncontrollable: the DARE, not the PBH test, fails
+            assert "stabilisable" not in str(info.value)
+
+
+def test_pbh_bounds_are_inclusive():
+    # diagonal A: exact eigenvalues; the smallest PBH singular value is B's first entry exactly
+    cases = [  # (A, B, lambda as printed)
+        (np.diag([1.0 - 1e-12, 0.5]), [[0.0], [1.0]], "1"),  # |lambda| = 1 - 1e-12 is checked
+        (np.diag([2.0, 0.5]), [[2e-10], [0.0]], "2"),  # s = 1e-10 max(1, |A|, |B|) exactly
+    ]
+    for A, B, lam in cases:
+        B = np.array(B)
+        assert np.linalg.eigvals(A)[0] == A[0, 0]
+        assert smallest_pbh_singular_value(A, B, A[0, 0]) == B[0, 0]
+        with pytest.raises(ValueError) as info:
+            dare_gains(A, B, np.eye(2), np.eye(1))
+        assert str(info.value).startswith(
+            f"(A, B) is not stabilisable: the mode lambda = {lam} (|lambda| = {lam} >= 1)"
+        )
+
+
+def test_dare_without_a_stabilising_solution_raises():
+    # a = b = r = 1, q = 0: the scalar DARE K = K - K^2 / (1 + K) has the one root K = 0, so A_cl = 1
+    with pytest.raises(ValueError) as info:
+        dare_gains(1.0, 1.0, 0.0, 1.0, "u")
+    assert str(info.value) == (
+        "type u: the DARE solution is not stabilising (rho(A_cl) = 1, Riccati residual 0); "
+        "check that (A, Q^(1/2)) is detectable"
+    )
+    # an unobservable mode on the unit circle: the solver finds no finite solution
+    with pytest.raises(ValueError) as info:
+        dare_gains(np.diag([1.0, 0.5]), np.eye(2), np.diag([0.0, 1.0]), np.eye(2))
+    assert re.fullmatch(
+        r"the DARE has no stabilising solution \(.+\); check that \(A, Q\^\(1/2\)\) has no unobservable mode "
+        r"on the unit circle",
+        str(info.value),
+    )
+
+
+def test_dare_non_finite_solution_raises():
+    # Q = 1e308: the solver's intermediate products overflow float64
+    with warnings.catch_warnings(), np.errstate(over="ignore", invalid="ignore"):
+        warnings.simplefilter("ignore", RuntimeWarning)
+        with pytest.raises(ValueError) as info:
+            dare_gains(2.0, 1.0, 1e308, 1.0, "big")
+    assert str(info.value) == "type big: the DARE returned a non-finite solution"
+
+
+def test_dare_residual_tolerance_is_relative_to_k():
+    # q = 1e8: K is about 1e8, and the Riccati equation holds to rounding relative to K only
+    a, b, q, r = 1.1, 1.0, 1e8, 1.0
+    c1 = r - a * a * r - q * b * b
+    K = (-c1 + math.sqrt(c1 * c1 + 4 * b * b * q * r)) / (2 * b * b)
+    assert dare_gains(a, b, q, r).K[0, 0] == pytest.approx(K, rel=1e-10)
+    A = np.array([[1.1, 0.3], [0.0, 0.7]])
+    g = dare_gains(A, np.eye(2), 1e8 * np.eye(2), np.eye(2))
+    A_cl, _ = riccati_iterated(A, np.eye(2), 1e8 * np.eye(2), np.eye(2), iters=200)
+    np.testing.assert_allclose(g.A_cl, A_cl, atol=1e-9)
+
+
 def test_r_not_positive_definite_raises():
     with pytest.raises(ValueError, match="positive definite"):
         dare_gains(1.1, 1.0, 1.0, -1.0)
+    with pytest.raises(ValueError) as info:
+        dare_gains(1.1, 1.0, 1.0, [[1.0, 2.0], [2.0, 1.0]])
+    assert str(info.value) == "R must be positive definite, got [[1.0, 2.0], [2.0, 1.0]]"
+    with pytest.raises(ValueError) as info:
+        dare_gains(1.1, 1.0, 1.0, 0.0, "v7")
+    assert str(info.value) == "type v7: R must be positive definite, got [[0.0]]"
+
+
+def test_dare_gains_read_any_real_numbers_as_floats():
+    exact = dare_gains(Fraction(11, 10), Fraction(1, 2), 2, Fraction(3, 2))
+    ref = dare_gains(1.1, 0.5, 2.0, 1.5)
+    for name in ("K", "K_1", "K_2", "A_cl", "H"):
+        assert getattr(exact, name).dtype == np.float64
+        np.testing.assert_array_equal(getattr(exact, name), getattr(ref, name))
 
 
 # ------------------------------------------------------------------------------ contraction condition
@@ -99,6 +204,72 @@ def test_contraction_condition_on_paper_preset_fails_with_noted_values():
     assert not a3.holds
 
 
+def riccati_iterated(A, B, Q, R, iters=5000):
+    """A_cl and K_2 from the Riccati recursion run to its limit (no DARE solver)."""
+    K = Q.copy()
+    for _ in range(iters):
+        K = A.T @ K @ A - A.T @ K @ B @ np.linalg.inv(R + B.T @ K @ B) @ B.T @ K @ A + Q
+    K_2 = np.linalg.inv(R + B.T @ K @ B) @ B.T
+    return A - B @ K_2 @ K @ A, K_2
+
+
+def spectral_norm(M):
+    return float(np.linalg.svd(np.atleast_2d(M), compute_uv=False)[0])
+
+
+def assumption_terms(t):
+    """(||A_cl||, ||Q|| ||B K_2|| / (1 - ||A_cl||)^2) of one type, spectral norms from the SVD."""
+    A_cl, K_2 = riccati_iterated(t.A, t.B, t.Q, t.R)
+    a = spectral_norm(A_cl)
+    return a, spectral_norm(t.Q) * spectral_norm(t.B @ K_2) / (1.0 - a) ** 2
+
+
+def contracting_types():
+    """Two n = 2, m = 2 types with ||A_cl|| < 1; shares left at their default."""
+    kw = dict(C_W=np.eye(2), Q=np.array([[2.0, 0.3], [0.3, 1.0]]), x0_cov=np.eye(2))
+    return (
+        AgentType(A=[[0.6, 0.2], [0.1, 0.5]], B=[[1.0, 0.2], [0.0, 0.5]], R=np.eye(2), **kw),
+        AgentType(A=[[0.4, -0.1], [0.2, 0.3]], B=[[0.2, 0.0], [1.0, 0.3]], R=2 * np.eye(2), **kw),
+    )
+
+
+def test_contraction_condition_uses_spectral_norms_and_the_given_weights():
+    # 2 x 2 types, a non-diagonal Q and two inputs: spectral and Frobenius norms differ
+    types = contracting_types()
+    (a1, s1), (a2, s2) = (assumption_terms(t) for t in types)
+    assert max(a1, a2) < 1
+    a3 = contraction_condition(types, weights=[0.8, 0.2])
+    np.testing.assert_allclose(a3.acl_norms, [a1, a2], rtol=1e-9)
+    assert a3.sum_term == pytest.approx(0.8 * s1 + 0.2 * s2, rel=1e-9)
+    assert a3.value == pytest.approx(max(a1, a2) + 0.8 * s1 + 0.2 * s2, rel=1e-9)
+
+
+def test_contraction_condition_is_infinite_for_a_non_contracting_closed_loop():
+    # A_cl is Schur stable but non-normal: ||A_cl|| > 1, so (1 - ||A_cl||)^-2 has no meaning
+    wide = AgentType(A=[[0.5, 1.5], [0.0, 0.5]], B=[[0.0], [0.1]], C_W=np.eye(2), Q=0.01 * np.eye(2), x0_cov=np.eye(2))
+    small = AgentType(A=0.5, Q=0.1)
+    a_wide, _ = assumption_terms(wide)
+    assert 1 < a_wide < 2
+    a3 = contraction_condition([wide, wide], weights=[0.5, 0.5])
+    assert a3.sum_term == math.inf and a3.value == math.inf and not a3.holds
+    # a type of weight 0 adds nothing to the sum, but its ||A_cl|| still counts in the max
+    a_small, s_small = assumption_terms(small)
+    a3 = contraction_condition([wide, small], weights=[0.0, 1.0])
+    assert a3.sum_term == pytest.approx(s_small, rel=1e-9)
+    assert a3.value == pytest.approx(a_wide + s_small, rel=1e-9) and not a3.holds
+
+
+def test_contraction_condition_at_exactly_one():
+    # B = 0: A_cl = A exactly; the nilpotent A has ||A|| = 1 exactly, so the sum term is infinite
+    # and the condition (strictly < 1) fails already at a value of exactly 1
+    kw = dict(B=[[0.0], [0.0]], C_W=np.eye(2), Q=np.eye(2), x0_cov=np.eye(2))
+    nilpotent = AgentType(A=[[0.0, 1.0], [0.0, 0.0]], **kw)
+    a3 = contraction_condition(nilpotent)
+    assert a3.acl_norms == (1.0,) and a3.sum_term == math.inf and not a3.holds
+    a3 = contraction_condition([nilpotent, AgentType(A=0.5 * np.eye(2), **kw)], weights=[0.0, 1.0])
+    assert (a3.acl_norms, a3.sum_term, a3.value, a3.holds) == ((1.0, 0.5), 0.0, 1.0, False)
+
+
 def test_equilibrium_warns_but_computes_on_paper_preset():
     with warnings.catch_warnings():
         warnings.simplefilter("error", AssumptionWarning)
@@ -107,6 +278,32 @@ def test_equilibrium_warns_but_computes_on_paper_preset():
     with pytest.warns(AssumptionWarning, match=r"contraction condition \(Assumption 2\) fails"):
         eq = mean_field_equilibrium(paper_types(), 50)
     assert eq.residual < 1e-9 and not eq.assumption.holds
+
+
+def test_assumption_warning_message():
+    with pytest.warns(AssumptionWarning) as record:
+        mean_field_equilibrium(paper_types(), 20)
+    [w] = [w for w in record if w.category is AssumptionWarning]
+    # the values: test_contraction_condition_on_paper_preset_fails_with_noted_values
+    assert re.fullmatch(
+        r"The contraction condition \(Assumption 2\) fails: max \|\|A_cl\|\| = 0\.88\d*, sum term 0\.49\d*, "
+        r"total 1\.37\d* >= 1; the MFE is computed anyway and its residual reported "
+        r"\(the condition is sufficient, not necessary\)",
+        str(w.message),
+    )
+
+
+def test_assumption_warning_is_attributed_to_the_caller():
+    with pytest.warns(AssumptionWarning) as record:
+        mean_field_equilibrium(paper_types(), 20)
+    assert [w.filename for w in record if w.category is AssumptionWarning] == [__file__]
+
+
+def test_equilibrium_reports_the_condition_for_its_weights():
+    (a1, s1), (a2, s2) = (assumption_terms(t) for t in contracting_types())
+    eq = mean_field_equilibrium(contracting_types(), 5, weights=[0.8, 0.2])
+    assert eq.assumption.sum_term == pytest.approx(0.8 * s1 + 0.2 * s2, rel=1e-9)
+    assert eq.assumption.value == pytest.approx(max(a1, a2) + 0.8 * s1 + 0.2 * s2, rel=1e-9)
 
 
 def test_no_warning_when_assumption_holds():
@@ -124,6 +321,7 @@ def test_no_warning_when_assumption_holds():
 @pytest.mark.parametrize("tail", ["stationary", "truncate"])
 def test_fixed_point_reproduces_itself(method, tail):
     eq = mean_field_equilibrium(paper_types(), 500, method=method, tail=tail)
+    assert (eq.method, eq.tail, eq.horizon) == (method, tail, 500)
     assert eq.residual < 1e-9
     assert np.abs(eq.operator(eq.mu) - eq.mu).max() < 1e-9
     # the stored arrays satisfy the paper's recursions
@@ -135,6 +333,16 @@ def test_fixed_point_reproduces_itself(method, tail):
         np.testing.assert_allclose(eq.xbar[1:, j], nxt, atol=1e-9)
         back = eq.g[1:, j] @ g.A_cl - eq.mu @ t.Q.T
         np.testing.assert_allclose(eq.g[:-1, j], back, atol=1e-9)
+
+
+def test_results_are_read_only():
+    # the gains are cached per type, and the equilibrium shares them: no caller may edit them in place
+    eq = mean_field_equilibrium(vector_types(), 5)
+    g = eq.gains[0]
+    arrays = [eq.weights, eq.mu, eq.xbar, eq.g, eq.g_tail, eq.F, eq.G, g.K, g.K_1, g.K_2, g.A_cl, g.H]
+    for a in arrays:
+        with pytest.raises(ValueError, match="read-only"):
+            a.flat[0] = 1.0
 
 
 def test_direct_and_picard_agree():
@@ -218,6 +426,8 @@ def test_single_scalar_type_closed_form():
         assert r == pytest.approx(A if abs(A) < 1 else 1 / A, rel=1e-9)
         eq = mean_field_equilibrium(t, 40)
         np.testing.assert_allclose(eq.F, [[r]], rtol=1e-9)
+        np.testing.assert_allclose(eq.eigenvalues, [r], rtol=1e-9)
+        np.testing.assert_allclose(eq.G, [[-q / (1 - a * r)]], rtol=1e-9)
         np.testing.assert_allclose(eq.mu[:, 0], 4.0 * r ** np.arange(41), rtol=1e-9, atol=1e-12)
         # g_k = -q mu_k / (1 - a r)
         np.testing.assert_allclose(eq.g[:41, 0, 0], -q * eq.mu[:, 0] / (1 - a * r), rtol=1e-9, atol=1e-12)
@@ -275,6 +485,61 @@ def test_weights_and_network_input():
         mean_field_equilibrium(paper_types(), 0)
 
 
+def test_a_single_type_has_weight_one_whatever_its_share():
+    for types in (AgentType(A=0.5, share=0.3), [AgentType(A=0.5, share=0.3)]):
+        _, w = resolve_types(types)
+        assert w.tolist() == [1.0]
+
+
+def test_weights_of_any_shape_are_read_flat():
+    _, w = resolve_types(paper_types(), np.array([[0.5], [0.25], [0.25]]))
+    assert w.tolist() == [0.5, 0.25, 0.25]
+    # any real numbers, read as floats
+    _, w = resolve_types(paper_types(), [Fraction(1, 2), Fraction(1, 4), Fraction(1, 4)])
+    assert w.dtype == np.float64 and w.tolist() == [0.5, 0.25, 0.25]
+
+
+@pytest.mark.parametrize(
+    "weights, message",
+    [
+        ([0.5, 0.5], "weights must have one entry per type (3), got (2,)"),
+        (np.full((3, 3), 1 / 9), "weights must have one entry per type (3), got (3, 3)"),
+        (0.5, "weights must have one entry per type (3), got ()"),
+        ([0.5, 0.3, 0.3], "[0.5, 0.3, 0.3]"),
+        ([-0.5, 1.0, 0.5], "[-0.5, 1.0, 0.5]"),
+        ([np.nan, 0.5, 0.5], "[nan, 0.5, 0.5]"),
+        ([np.inf, 0.5, 0.5], "[inf, 0.5, 0.5]"),
+        ([0.5, 0.25, 0.25 + 2e-9], f"{[0.5, 0.25, 0.25 + 2e-9]}"),
+    ],
+)
+def test_weights_are_checked(weights, message):
+    if message.startswith("["):
+        message = (
+            f"weights (population shares P(phi)) must be >= 0 and sum to 1, got {message}; "
+            "pass weights= explicitly for types whose shares do not"
+        )
+    with pytest.raises(ValueError) as info:
+        resolve_types(paper_types(), weights)
+    assert str(info.value) == message
+
+
+def test_weights_summing_to_one_within_1e_9_are_normalised():
+    _, w = resolve_types(paper_types(), [0.5, 0.25, 0.25 + 5e-10])
+    np.testing.assert_allclose(w, np.array([0.5, 0.25, 0.25 + 5e-10]) / (1 + 5e-10), rtol=1e-15)
+    assert w.sum() == pytest.approx(1.0, abs=1e-15)
+
+
+def test_types_must_all_be_agent_types():
+    prefix = "types must be a Network, an AgentType or a sequence of them, got "
+    with pytest.raises(TypeError) as info:
+        resolve_types([])
+    assert str(info.value) == prefix + "()"
+    t = AgentType(A=0.5)
+    with pytest.raises(TypeError) as info:
+        resolve_types([t, "v2"])
+    assert str(info.value) == prefix + repr((t, "v2"))
+
+
 @pytest.mark.parametrize(
     "kwargs, error, message",
     [
@@ -290,6 +555,26 @@ def test_solver_options_are_checked(kwargs, error, message):
     with pytest.raises(error) as info:
         mean_field_equilibrium(paper_types(), 30, **kwargs)
     assert str(info.value) == message
+
+
+@pytest.mark.parametrize(
+    "horizon, error, message",
+    [
+        (0, ValueError, "horizon must be >= 1, got 0"),
+        (2.5, TypeError, "horizon must be an integer, got 2.5"),
+        ("3", TypeError, "horizon must be an integer, got '3'"),
+    ],
+)
+def test_horizon_is_checked(horizon, error, message):
+    with pytest.raises(error) as info:
+        mean_field_equilibrium(paper_types(), horizon)
+    assert str(info.value) == message
+
+
+def test_a_one_slot_horizon_is_allowed():
+    # one stable type: the stacked form is F = A (test_single_scalar_type_closed_form), so mu_k = 4 * 0.6^k
+    eq = mean_field_equilibrium(AgentType(A=0.6, B=0.4, Q=2.0, R=1.5, x0_mean=4.0), 1)
+    np.testing.assert_allclose(eq.mu[:, 0], [4.0, 2.4], rtol=1e-9)
 
 
 def test_an_integral_float_max_iter_is_an_iteration_count():
@@ -376,6 +661,20 @@ def test_picard_reports_a_non_finite_iterate(quiet_assumption):
     assert [str(w.message) for w in diverged] == ["Picard iteration diverged (non-finite iterate); use method='direct'"]
     assert diverged[0].filename == __file__  # attributed to the caller
     assert eq.iterations == 1
+
+
+def test_direct_solve_counts_no_iteration():
+    for t in (paper_types(), AgentType(A=0.5, Q=1.0, x0_mean=2.0)):
+        assert mean_field_equilibrium(t, 10).iterations == 0
+
+
+@pytest.mark.slow
+def test_picard_stops_at_100000_iterations_by_default(quiet_assumption):
+    # x0_mean = 0 and tol = 0: every change is exactly 0, not < 0, so only the cap stops it
+    t = AgentType(A=0.5, Q=1.0, x0_mean=0.0)
+    with pytest.warns(RuntimeWarning, match=r"^Picard iteration did not reach tol = 0 in 100000 iterations"):
+        eq = mean_field_equilibrium(t, 1, method="picard", tol=0.0)
+    assert eq.iterations == 100_000
 
 
 def test_picard_stops_only_below_tol(quiet_assumption):
