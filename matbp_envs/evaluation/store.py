@@ -172,31 +172,41 @@ class RunStore:
 
     def _setup(self) -> None:
         db = self._db
-        app = db.execute("PRAGMA application_id").fetchone()[0]
-        version = db.execute("PRAGMA user_version").fetchone()[0]
+        app, version = self._format()
         if app == 0 and version == 0:
-            if db.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]:
-                raise ValueError(f"{self.path} is an SQLite file of something else, not a results store")
-            if self.path != ":memory:":
-                db.execute("PRAGMA journal_mode=WAL")  # readers never block the writer
+            # A new file: one process at a time makes it a store, looking again under the lock in
+            # case another did it meanwhile. The journal stays SQLite's default: turning a file to
+            # WAL while another process sets it up can deadlock the two until the timeout.
             db.execute("BEGIN IMMEDIATE")
             try:
-                for statement in filter(str.strip, _SCHEMA.split(";")):
-                    db.execute(statement)
-                db.execute(f"PRAGMA application_id = {APPLICATION_ID}")
-                db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+                app, version = self._format()
+                if app == 0 and version == 0:
+                    if db.execute("SELECT count(*) FROM sqlite_master").fetchone()[0]:
+                        raise ValueError(f"{self.path} is an SQLite file of something else, not a results store")
+                    for statement in filter(str.strip, _SCHEMA.split(";")):
+                        db.execute(statement)
+                    db.execute(f"PRAGMA application_id = {APPLICATION_ID}")
+                    db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
+                    app, version = APPLICATION_ID, SCHEMA_VERSION
                 db.execute("COMMIT")
             except BaseException:
                 if db.in_transaction:
                     db.execute("ROLLBACK")
                 raise
-        elif app != APPLICATION_ID:
+        if app != APPLICATION_ID:
             raise ValueError(f"{self.path} is an SQLite file of something else, not a results store")
-        elif version != SCHEMA_VERSION:
+        if version != SCHEMA_VERSION:
             raise ValueError(
                 f"{self.path} is a results store of format {version}; this version of "
                 f"matbp-envs reads format {SCHEMA_VERSION}"
             )
+
+    def _format(self) -> tuple[int, int]:
+        """(application_id, user_version) of the file: (0, 0) for a new one."""
+        return (
+            self._db.execute("PRAGMA application_id").fetchone()[0],
+            self._db.execute("PRAGMA user_version").fetchone()[0],
+        )
 
     def _seeds_of(self, key: str) -> set[int]:
         with self._errors():

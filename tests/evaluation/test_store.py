@@ -10,6 +10,7 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import numpy as np
@@ -194,6 +195,38 @@ def test_two_concurrent_writers_neither_lose_nor_duplicate_runs(tmp_path):
         for c in range(4):
             seeds = sorted(s for cc, s in expect if cc == c)
             assert store.get({"command": "race", "i": c}, seeds) == [{"seed": s, "v": c * 100 + s} for s in seeds]
+
+
+CREATOR = textwrap.dedent("""
+    import sys, time
+    from matbp_envs.evaluation.store import RunStore
+    path, start = sys.argv[1], float(sys.argv[2])
+    while time.time() < start:  # both processes open the new file at the same instant
+        pass
+    with RunStore(path, timeout=5) as store:
+        store.put({"command": "race"}, [{"seed": int(sys.argv[3]), "v": 1}])
+""")
+
+
+def test_two_processes_creating_one_new_store_at_once_both_succeed(tmp_path):
+    # Setting a new file up races: before the set-up took its lock, about one race in three
+    # deadlocked both processes until their busy timeout.
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join(filter(None, [str(ROOT), os.environ.get("PYTHONPATH")]))}
+    for trial in range(6):
+        path, start = tmp_path / f"new{trial}.sqlite", time.time() + 1.0
+        procs = [
+            subprocess.Popen(
+                [sys.executable, "-c", CREATOR, str(path), str(start), str(seed)],
+                env=env,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            for seed in (0, 1)
+        ]
+        for p in procs:
+            assert p.wait(timeout=60) == 0, p.stderr.read()
+        with RunStore(path) as store:
+            assert store.get({"command": "race"}, [0, 1]) == [{"seed": 0, "v": 1}, {"seed": 1, "v": 1}]
 
 
 def test_write_csv_is_the_csv_module_written_atomically(tmp_path):
