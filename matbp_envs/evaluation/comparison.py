@@ -591,8 +591,18 @@ def _value_labels(ax, x, vals, err, fontsize) -> None:
             )
 
 
-def _diverged_note(diverged: list[str]) -> str:
-    return "diverge, not drawn:\n" + "\n".join(diverged)
+def _diverged_note(ax, x: float, diverged: list[str]) -> None:
+    """The policies left out of the bars, named in a box at the top right of ``ax``."""
+    ax.text(
+        x,
+        0.97,
+        "diverge, not drawn:\n" + "\n".join(diverged),
+        transform=ax.transAxes,
+        ha="right",
+        va="top",
+        fontsize=7,
+        bbox={"boxstyle": "round", "fc": "w", "ec": "0.7"},
+    )
 
 
 def plot(rows: Sequence[dict], path, diverged_gap: float = DIVERGED_GAP):
@@ -643,15 +653,8 @@ def plot(rows: Sequence[dict], path, diverged_gap: float = DIVERGED_GAP):
         ax.set_title(f"scheduling, alpha = {r0['alpha']}, p = {_p_text(r0['p'])}", fontsize=10)
         ax.legend(fontsize=8, loc="upper left")
         if diverged:
-            ax.text(
-                0.99,
-                0.97,
-                _diverged_note([f"{r['policy']} at N = {r['n_agents']}: +{r['gap_to_lb']:.3g}%" for r in diverged]),
-                transform=ax.transAxes,
-                ha="right",
-                va="top",
-                fontsize=7,
-                bbox={"boxstyle": "round", "fc": "w", "ec": "0.7"},
+            _diverged_note(
+                ax, 0.99, [f"{r['policy']} at N = {r['n_agents']}: +{r['gap_to_lb']:.3g}%" for r in diverged]
             )
     if cons:
         ax = next(ax_iter)
@@ -677,15 +680,8 @@ def plot(rows: Sequence[dict], path, diverged_gap: float = DIVERGED_GAP):
         ns = ", ".join(str(n) for n in mfe)
         ax.set_title(f"{r0['problem']}, N = {ns},\nalpha = {r0['alpha']}, p = {_p_text(r0['p'])}", fontsize=10)
         if diverged:
-            ax.text(
-                0.97,
-                0.97,
-                _diverged_note([f"{r['policy']} at N = {r['n_agents']}: +{r['gap_to_mfe']:.3g}%" for r in diverged]),
-                transform=ax.transAxes,
-                ha="right",
-                va="top",
-                fontsize=7,
-                bbox={"boxstyle": "round", "fc": "w", "ec": "0.7"},
+            _diverged_note(
+                ax, 0.97, [f"{r['policy']} at N = {r['n_agents']}: +{r['gap_to_mfe']:.3g}%" for r in diverged]
             )
         top = max([1.0, band, *(v + e for v, e in zip(vals, err))])
         ax.set_ylim(min([-band, *(v - e for v, e in zip(vals, err))]) * 1.3, 1.6 * top)
