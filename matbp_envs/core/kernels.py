@@ -616,32 +616,32 @@ if AVAILABLE:
             saturated[rr] = sat
 
     @njit(**_jit)
-    def _scalar_game_slot(
-        X, Z, U, delivered, cost, rng, a, b, q, r, sw, g, off, type_index, zero, use_b, advance, bound
-    ):
-        """The game's slot after the scheduling, for scalar types in one pass over the agents:
-        decoder, control, noise, cost and dynamics (each agent's arithmetic as the reference's)."""
+    def _scalar_game_slot(X, Z, U, delivered, cost, rng, a, b, q, r, sw, g, off, zero, use_b, advance, bound, normals):
+        """The game's slot after the scheduling, for scalar types: decoder, control, noise, cost
+        and dynamics (each agent's arithmetic as the reference's). X, Z, U, off, normals: (N,).
+        The normals are drawn first, in agent order: a loop without calls compiles to vector code."""
         N = X.shape[0]
-        mean = _row_sum(X[:, 0].copy()) / N
         for i in range(N):
-            x = X[i, 0]
-            z = Z[i, 0]
+            normals[i] = rng.standard_normal()
+        mean = _row_sum(X) / N
+        for i in range(N):
+            x = X[i]
+            z = Z[i]
             if advance:
                 z = z * a[i]
                 if use_b:
-                    z += U[i, 0] * b[i]
+                    z += U[i] * b[i]
                 z = _clip(z, bound)
-            if delivered[i]:
-                z = x
-            Z[i, 0] = z
+            z = x if delivered[i] else z
+            Z[i] = z
             if zero:
                 u = 0.0
             else:
                 u = z * g[i]
-                u += off[type_index[i], 0]
+                u += off[i]
                 u = -u
-            U[i, 0] = u
-            w = rng.standard_normal() * sw[i]
+            U[i] = u
+            w = normals[i] * sw[i]
             d = x - mean
             c = d * d
             c *= q[i]
@@ -650,7 +650,7 @@ if AVAILABLE:
             x = x * a[i]
             x += u * b[i]
             x += w
-            X[i, 0] = _clip(x, bound)
+            X[i] = _clip(x, bound)
 
     @njit(parallel=True, **_jit)
     def _game_rollout(
@@ -733,6 +733,8 @@ if AVAILABLE:
             counts = np.zeros(4, np.int64)
             w = np.empty((N, n))
             z = np.empty(n)
+            normals = np.empty(N)
+            off_i = np.zeros(N)  # this slot's control offset, agent by agent
             pointer = 0
             att, dlv, mx = 0.0, 0.0, 0
             for k in range(burn_in + horizon):
@@ -762,10 +764,13 @@ if AVAILABLE:
                     counts,
                 )
                 if scalar:
+                    kk = min(k, last)
+                    for i in range(N):
+                        off_i[i] = offsets[kk, type_index[i], 0]
                     _scalar_game_slot(
-                        Xr,
-                        Zr,
-                        Ur,
+                        Xr.reshape(N),
+                        Zr.reshape(N),
+                        Ur.reshape(N),
                         delivered,
                         cost_row,
                         nrng,
@@ -775,12 +780,12 @@ if AVAILABLE:
                         r1,
                         w1,
                         g1,
-                        offsets[min(k, last)],
-                        type_index,
+                        off_i,
                         ctl_zero,
                         use_b,
                         k > 0,
                         bound,
+                        normals,
                     )
                 else:
                     _observe_run(Zr, Xr, Ur, delivered, a, b, terms_a, terms_b, scalar, use_b, k > 0, bound)
