@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import itertools
-
 import numpy as np
 import pytest
 
@@ -23,31 +21,36 @@ pytestmark = pytest.mark.usefixtures("quiet_assumption")
 
 
 def _path_moments(t, p, kappa, eta, horizon):
-    """D_k, E_k by enumerating every delivery pattern of slots 0..horizon with its probability.
+    """D_k, E_k by walking every delivery pattern of slots 0..horizon with its probability.
 
     From the definitions: after a delivery the error restarts from 0 and grows to P(a) after a
     undelivered slots, P(a) = sum_{l<a} A^l C_W A^l^T; before any delivery the decoder holds the
     propagated prior, error covariance C0_k = A^k x0_cov A^k^T + P(k). A delivery at slot k has
     innovation covariance P(tau_k + 1) (C0_k if none before); no delivery leaves error P(tau_k + 1).
+    Patterns of probability 0 are not followed (a threshold far above 0 leaves one path up to it).
     """
     A, C, S0 = t.A, t.C_W, t.x0_cov
     n = A.shape[0]
-    powers = [np.linalg.matrix_power(A, l) for l in range(horizon + 2)]
+    powers = [np.linalg.matrix_power(A, l) for l in range(horizon + 1)]
     P = [sum((powers[l] @ C @ powers[l].T for l in range(a)), np.zeros((n, n))) for a in range(horizon + 2)]
     C0 = [powers[k] @ S0 @ powers[k].T + P[k] for k in range(horizon + 1)]
     D = np.zeros((horizon + 1, n, n))
     E = np.zeros((horizon + 1, n, n))
-    for pattern in itertools.product((0, 1), repeat=horizon + 1):
-        prob, tau, before = 1.0, 0, False
-        covs = []
-        for k, d in enumerate(pattern):
-            attempt = 1.0 if tau > kappa else (eta if tau == kappa else 0.0)
-            s = attempt * (1.0 - p)
-            prob *= s if d else 1.0 - s
-            covs.append((d, P[tau + 1] if before else C0[k]))
-            before, tau = before or bool(d), 0 if d else tau + 1
-        for k, (d, cov) in enumerate(covs):
-            (D if d else E)[k] += prob * cov
+
+    def walk(k, prob, tau, before):
+        if k > horizon:
+            return
+        attempt = 1.0 if tau > kappa else (eta if tau == kappa else 0.0)
+        s = attempt * (1.0 - p)
+        cov = P[tau + 1] if before else C0[k]
+        if s > 0:
+            D[k] += prob * s * cov
+            walk(k + 1, prob * s, 0, True)
+        if s < 1:
+            E[k] += prob * (1 - s) * cov
+            walk(k + 1, prob * (1 - s), tau + 1, before)
+
+    walk(0, 1.0, 0, False)
     return D, E
 
 
@@ -71,6 +74,19 @@ def test_relaxed_moments_match_path_enumeration_down_to_a_near_perfect_channel(p
     np.testing.assert_allclose(mom.E, E, rtol=1e-12, atol=1e-12 * np.abs(E).max())
 
 
+@pytest.mark.parametrize("p, kappa", [(0.0, 152), (5e-33, 151)])
+def test_relaxed_moments_stay_finite_where_the_error_covariance_nearly_overflows(p, kappa):
+    # A = 10: P(a) ~ 100^(a-1) is finite up to a = 155, inf from 156. Ages above kappa + 1 have
+    # probability 0 (p = 0) or ~p^j, and the cap must not bring a P(156) into the sums (0 * inf)
+    t = AgentType(A=10.0, B=1.0, C_W=1.0, Q=1.0, R=1.0, name="fast")
+    T = 153  # C0_T ~ 100^153 is still finite
+    mom = relaxed_delivery_moments(t, p, kappa, 0.5, T)
+    D, E = _path_moments(t, p, kappa, 0.5, T)
+    assert np.all(np.isfinite(mom.D)) and np.all(np.isfinite(mom.E))
+    np.testing.assert_allclose(mom.D, D, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(mom.E, E, rtol=1e-12, atol=0)
+
+
 def test_delivery_moments_from_ages_message_is_exact():
     with pytest.raises(ValueError, match=r"^ages must be a non-negative integer array \(\.\.\., T\+1\)$"):
         delivery_moments_from_ages(paper_types()[0], np.array([1, -1]))
@@ -84,7 +100,9 @@ def test_policy_cost_of_an_empty_window_is_the_terminal_value_in_floating_point(
     PT, pT = np.array([[1.0, 0.25], [0.25, 2.0]]), np.array([0.5, -1.0])
     mom = DeliveryMoments(D=S0[None], E=np.zeros((1, 2, 2)))
     A, B = np.eye(2), np.array([[1.0], [0.0]])
-    run, term = policy_cost(A, B, np.eye(2), np.eye(1), np.zeros((1, 2)), np.zeros((0, 1)), np.zeros((1, 2)), m0, mom, (PT, pT))
+    run, term = policy_cost(
+        A, B, np.eye(2), np.eye(1), np.zeros((1, 2)), np.zeros((0, 1)), np.zeros((1, 2)), m0, mom, (PT, pT)
+    )
     assert run.shape == (0,)
     x, y = 4e9, -3.0
     expected = (0.5 * 1.0 + 2 * 0.1 * 0.25 + 2.0 * 2.0) + (x * x + 2 * 0.25 * x * y + 2.0 * y * y) + 2 * (0.5 * x - y)
@@ -128,7 +146,12 @@ def test_decoder_moments_replace_the_relaxed_chain():
     eq = mean_field_equilibrium(types, T)
     full = exploitability(types, (9,), T, equilibrium=eq)
     given = exploitability(
-        types, (9,), T, "decoder", equilibrium=eq, moments=lambda net: [full_information_moments(t, T) for t in net.types]
+        types,
+        (9,),
+        T,
+        "decoder",
+        equilibrium=eq,
+        moments=lambda net: [full_information_moments(t, T) for t in net.types],
     )
     np.testing.assert_allclose(given.epsilon, full.epsilon, rtol=1e-12)
     np.testing.assert_allclose(given.cost_mfe, full.cost_mfe, rtol=1e-12)
@@ -186,3 +209,22 @@ def test_deviation_problem_without_a_stabilising_solution_names_the_type():
     eq = mean_field_equilibrium([good], 10)
     with pytest.raises(ValueError, match=r"^type stuck: \(A, B\) is not stabilisable"):
         exploitability([stuck], (2,), 10, equilibrium=eq)
+
+
+def test_an_n_without_gain_is_left_out_of_the_slope():
+    # all means 0 and, at N = 4, a decoder that never receives (D = 0): Z stays at its prior 0, both
+    # policies apply u = 0 and eps = 0 exactly; log eps = -inf there, so the slope uses N = 8, 16
+    t = AgentType(A=0.9, B=0.5, C_W=1.0, Q=1.0, R=1.0, name="t")
+    T = 20
+    silent = DeliveryMoments(D=np.zeros((T + 1, 1, 1)), E=np.zeros((T + 1, 1, 1)))
+    res = exploitability(
+        [t],
+        (4, 8, 16),
+        T,
+        "decoder",
+        moments=lambda net: [silent if net.n_agents == 4 else full_information_moments(t, T)],
+    )
+    assert res.epsilon[0, 0] == 0.0 and np.all(res.epsilon[1:, 0] > 0)
+    two_point = np.log(res.epsilon[2, 0] / res.epsilon[1, 0]) / np.log(2)
+    assert res.slopes[0] == pytest.approx(two_point, rel=1e-12)
+    assert res.slope_max == pytest.approx(two_point, rel=1e-12)
