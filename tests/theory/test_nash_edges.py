@@ -74,6 +74,7 @@ def test_relaxed_moments_match_path_enumeration_down_to_a_near_perfect_channel(p
     np.testing.assert_allclose(mom.E, E, rtol=1e-12, atol=1e-12 * np.abs(E).max())
 
 
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # nothing that cannot be reached is computed
 @pytest.mark.parametrize("p, kappa", [(0.0, 152), (5e-33, 151)])
 def test_relaxed_moments_stay_finite_where_the_error_covariance_nearly_overflows(p, kappa):
     # A = 10: P(a) ~ 100^(a-1) is finite up to a = 155, inf from 156. Ages above kappa + 1 have
@@ -85,6 +86,23 @@ def test_relaxed_moments_stay_finite_where_the_error_covariance_nearly_overflows
     assert np.all(np.isfinite(mom.D)) and np.all(np.isfinite(mom.E))
     np.testing.assert_allclose(mom.D, D, rtol=1e-12, atol=0)
     np.testing.assert_allclose(mom.E, E, rtol=1e-12, atol=0)
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # nothing that cannot be reached is computed
+def test_delivery_moments_from_ages_near_overflow_by_hand():
+    # A = 10, C_W = x0_cov = 1: P(a) = (100^a - 1) / 99 (finite up to a = 155), C0_k = 100^k + P(k).
+    # Two runs over 154 slots: one never delivered (ages 1..154), one delivered at slot 10 only.
+    t = AgentType(A=10.0, B=1.0, C_W=1.0, Q=1.0, R=1.0, name="fast")
+    k = np.arange(154)
+    second = np.where(k < 10, k + 1, k - 10)
+    mom = delivery_moments_from_ages(t, np.stack([k + 1, second]))
+    P = lambda a: (100.0**a - 1) / 99  # noqa: E731
+    C0 = 100.0**k + P(k)
+    D = np.zeros(154)
+    D[10] = 0.5 * C0[10]  # a first delivery: the innovation is the prior's error
+    E = 0.5 * (C0 + np.where(k < 10, C0, np.where(k == 10, 0.0, P(k - 10.0))))
+    np.testing.assert_allclose(mom.D[:, 0, 0], D, rtol=1e-12, atol=0)
+    np.testing.assert_allclose(mom.E[:, 0, 0], E, rtol=1e-12, atol=0)
 
 
 def test_delivery_moments_from_ages_message_is_exact():
