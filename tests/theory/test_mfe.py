@@ -9,6 +9,7 @@ from fractions import Fraction
 
 import numpy as np
 import pytest
+import scipy.linalg
 import scipy.optimize
 
 from matbp_envs.model import AgentType, make_network, paper_types
@@ -702,3 +703,195 @@ def test_stacked_form_eigenvalues_are_fs_by_decreasing_modulus():
     ev = np.linalg.eigvals(sf.F)
     assert np.all(np.diff(np.abs(sf.eigenvalues)) <= 1e-15)
     np.testing.assert_allclose(np.sort_complex(sf.eigenvalues), np.sort_complex(ev), rtol=1e-12, atol=1e-14)
+
+
+# ------------------------------------------------------------------------------ stacked form guards
+# The guards below check the ordered QZ (and the DARE solver) that stacked_form (dare_gains) relies
+# on. Genuine types give an accurate decomposition whose stable subspace is a graph over the means,
+# so the tests hand the code a decomposition edited at one point and check the guard's response.
+
+
+def edit_ordqz(monkeypatch, edit):
+    """Make scipy's ordqz return its true result (AA, BB, alpha, beta, Q, Z) passed through ``edit``."""
+    real = scipy.linalg.ordqz
+
+    def ordqz(*args, **kwargs):
+        AA, BB, alpha, beta, Qq, Z = real(*args, **kwargs)
+        return edit(AA.copy(), BB.copy(), alpha.copy(), beta.copy(), Qq.copy(), Z.copy())
+
+    monkeypatch.setattr(scipy.linalg, "ordqz", ordqz)
+
+
+def pencil_message(n_stable, n_unit, d):
+    return (
+        f"the MFE pencil has {n_stable} eigenvalues strictly inside the unit circle and {n_unit} on it, {d} "
+        "needed: no decaying stationary stacked form exists for these types (use tail='truncate' for a finite "
+        "horizon)"
+    )
+
+
+def test_pencil_message_counts_only_eigenvalues_on_the_unit_circle():
+    # A = diag(1, 0.5), decoupled: the integrator mode keeps its pencil eigenvalues at 1 (twice, see
+    # the single integrator type above); the stable mode has F = A = 0.5 and its co-state 1 / 0.5 = 2,
+    # which are neither inside nor on the circle within 1e-9
+    t = AgentType(
+        A=np.diag([1.0, 0.5]),
+        B=np.eye(2),
+        C_W=np.eye(2),
+        Q=np.eye(2),
+        R=np.eye(2),
+        x0_mean=[1.0, 1.0],
+        x0_cov=np.eye(2),
+    )
+    with pytest.raises(ValueError, match=f"^{re.escape(pencil_message(1, 2, 2))}$"):
+        stacked_form(t)
+
+
+def test_a_pencil_eigenvalue_exactly_1e_9_inside_the_circle_is_not_stable(monkeypatch):
+    t = AgentType(A=1.2)  # one stable and one unstable pencil eigenvalue; ordqz puts the stable first
+    ref = stacked_form(t)
+    bound = 1.0 - 1e-9
+
+    def at(modulus):
+        def edit(AA, BB, alpha, beta, Qq, Z):
+            alpha[0], beta[0] = modulus, 1.0
+            return AA, BB, alpha, beta, Qq, Z
+
+        return edit
+
+    # exactly at the bound: not strictly inside, and within 1e-9 of the circle
+    edit_ordqz(monkeypatch, at(bound))
+    with pytest.raises(ValueError, match=f"^{re.escape(pencil_message(0, 1, 1))}$"):
+        stacked_form(t)
+    # one float below: stable, and the (unedited) subspace gives the true stacked form
+    edit_ordqz(monkeypatch, at(np.nextafter(bound, 0.0)))
+    sf = stacked_form(t)
+    np.testing.assert_array_equal(sf.F, ref.F)
+    np.testing.assert_array_equal(sf.G, ref.G)
+
+
+def test_an_undetermined_pencil_eigenvalue_counts_as_unstable_without_a_warning(monkeypatch):
+    # alpha = beta = 0 (a singular pencil): the eigenvalue 0/0 is neither inside nor on the circle
+    def edit(AA, BB, alpha, beta, Qq, Z):
+        alpha[0], beta[0] = 0.0, 0.0
+        return AA, BB, alpha, beta, Qq, Z
+
+    edit_ordqz(monkeypatch, edit)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with pytest.raises(ValueError, match=f"^{re.escape(pencil_message(0, 0, 1))}$"):
+            stacked_form(AgentType(A=1.2))
+
+
+def rebased_stable_subspace(scale):
+    """An ordqz edit that keeps the stable subspace but gives it the basis [D; G D], D = diag(scale, 1, ...),
+    G = Z21 Z11^-1 of the true basis: cond(Z11) = scale exactly."""
+
+    def edit(AA, BB, alpha, beta, Qq, Z):
+        d = Z.shape[0] // 2
+        G = Z[d:, :d] @ np.linalg.inv(Z[:d, :d])
+        D = np.diag([scale] + [1.0] * (d - 1))
+        Z[:d, :d], Z[d:, :d] = D, G @ D
+        return AA, BB, alpha, beta, Qq, Z
+
+    return edit
+
+
+NOT_A_GRAPH = (
+    "the stable deflating subspace of the MFE pencil is not a graph over the type means (Z11 singular): "
+    "no stacked form g = G xbar"
+)
+
+
+def test_stacked_form_accepts_a_stable_basis_with_condition_number_exactly_1e12(monkeypatch):
+    types = paper_types()
+    ref = stacked_form(types)
+    assert np.linalg.cond(np.diag([1e12, 1.0, 1.0])) == 1e12
+    edit_ordqz(monkeypatch, rebased_stable_subspace(1e12))
+    sf = stacked_form(types)
+    # a change of basis of the same subspace: the same G and F up to rounding
+    np.testing.assert_allclose(sf.G, ref.G, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(sf.F, ref.F, rtol=1e-12, atol=1e-14)
+
+
+def test_stacked_form_rejects_a_stable_basis_conditioned_beyond_1e12(monkeypatch):
+    edit_ordqz(monkeypatch, rebased_stable_subspace(np.nextafter(1e12, np.inf)))
+    with pytest.raises(ValueError, match=f"^{re.escape(NOT_A_GRAPH)}$"):
+        stacked_form(paper_types())
+
+
+def test_stacked_form_rejects_a_stable_subspace_that_is_not_a_graph(monkeypatch):
+    # the first stable basis vector has no mean part: Z11 is singular
+    def edit(AA, BB, alpha, beta, Qq, Z):
+        d = Z.shape[0] // 2
+        Z[:d, 0] = 0.0
+        return AA, BB, alpha, beta, Qq, Z
+
+    edit_ordqz(monkeypatch, edit)
+    with pytest.raises(ValueError, match=f"^{re.escape(NOT_A_GRAPH)}$"):
+        stacked_form(paper_types())
+
+
+def stable_basis_graph_of(g):
+    """An ordqz edit that makes the stable basis [1; g] (d = 1): the stacked form reads G = g exactly."""
+
+    def edit(AA, BB, alpha, beta, Qq, Z):
+        Z[0, 0], Z[1, 0] = 1.0, g
+        return AA, BB, alpha, beta, Qq, Z
+
+    return edit
+
+
+@pytest.mark.parametrize(
+    "q, g, accepted",
+    [
+        # A = 0: A_cl = 0 and F = 0 exactly, so the backward equation's residual is |Q + G|
+        (1e-8, -2e-8, True),  # residual exactly 1e-8 = 1e-8 * max(1, |G|): accepted
+        (1e-8, np.nextafter(-2e-8, -1.0), False),  # one float more
+        (1e-8, -2.5e-8, False),  # |G| < 1: the tolerance is 1e-8, not 1e-8 * 2
+        (4.0, -4.0 - 2e-8, True),  # |G| > 1: the tolerance is 1e-8 |G|, about 4e-8
+        (4.0, -4.0 - 5e-8, False),
+        (1.0, -1.001, False),
+        (1.0, np.nan, False),
+    ],
+)
+def test_stacked_form_residual_tolerance_is_1e_8_times_max_of_1_and_g(monkeypatch, q, g, accepted):
+    t = AgentType(A=0.0, Q=q)
+    residual = abs(-q - g)
+    assert bool(residual <= 1e-8 * max(1.0, abs(g))) == accepted
+    edit_ordqz(monkeypatch, stable_basis_graph_of(g))
+    if accepted:
+        sf = stacked_form(t)
+        assert sf.G[0, 0] == g and sf.F[0, 0] == 0.0
+    else:
+        with pytest.raises(ValueError) as info:
+            stacked_form(t)
+        assert str(info.value) == f"the stacked MFE form is inaccurate (residual {residual:.3g})"
+
+
+@pytest.mark.parametrize(
+    "q, k, accepted",
+    [
+        # A = 0: A_cl = 0 whatever K, and the Riccati residual is |Q - K|
+        (1e-8, 2e-8, True),  # residual exactly 1e-8 = 1e-8 * max(1, |K|): accepted
+        (1e-8, np.nextafter(2e-8, 1.0), False),
+        (1e-8, 2.5e-8, False),  # |K| < 1: the tolerance is 1e-8, not 1e-8 * 2
+        (4.0, 4.0 + 2e-8, True),  # |K| > 1: the tolerance is 1e-8 |K|
+        (4.0, 4.0 + 5e-8, False),
+        (1.0, 1.001, False),
+    ],
+)
+def test_dare_residual_tolerance_is_1e_8_times_max_of_1_and_k(monkeypatch, q, k, accepted):
+    residual = abs(q - k)
+    assert bool(residual <= 1e-8 * max(1.0, k)) == accepted
+    monkeypatch.setattr(scipy.linalg, "solve_discrete_are", lambda A, B, Q, R: np.array([[k]]))
+    if accepted:
+        g = dare_gains(0.0, 1.0, q, 1.0, "z")
+        assert g.K[0, 0] == k and g.A_cl[0, 0] == 0.0
+    else:
+        with pytest.raises(ValueError) as info:
+            dare_gains(0.0, 1.0, q, 1.0, "z")
+        assert str(info.value) == (
+            f"type z: the DARE solution is not stabilising (rho(A_cl) = 0, Riccati residual {residual:.3g}); "
+            "check that (A, Q^(1/2)) is detectable"
+        )
