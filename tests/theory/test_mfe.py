@@ -711,12 +711,14 @@ def test_stacked_form_eigenvalues_are_fs_by_decreasing_modulus():
 # so the tests hand the code a decomposition edited at one point and check the guard's response.
 
 
+REAL_ORDQZ = scipy.linalg.ordqz
+
+
 def edit_ordqz(monkeypatch, edit):
     """Make scipy's ordqz return its true result (AA, BB, alpha, beta, Q, Z) passed through ``edit``."""
-    real = scipy.linalg.ordqz
 
     def ordqz(*args, **kwargs):
-        AA, BB, alpha, beta, Qq, Z = real(*args, **kwargs)
+        AA, BB, alpha, beta, Qq, Z = REAL_ORDQZ(*args, **kwargs)
         return edit(AA.copy(), BB.copy(), alpha.copy(), beta.copy(), Qq.copy(), Z.copy())
 
     monkeypatch.setattr(scipy.linalg, "ordqz", ordqz)
