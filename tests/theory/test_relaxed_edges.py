@@ -140,13 +140,9 @@ def test_capacity_met_exactly_by_a_plain_threshold():
 def test_a_jump_over_a_threshold_is_reported(monkeypatch):
     # Thresholds jump by one at each step for every type (the costs grow); a type whose minimiser
     # jumps from 0 to 2 stands in for one that does not.
+    # (type 0 has no agents, so its threshold is never asked for)
     jumpy = AgentType(A=1.0, C_W=1.0, name="jumpy")
-    real = relaxed.optimal_threshold
-    monkeypatch.setattr(
-        relaxed,
-        "optimal_threshold",
-        lambda t, p, lam: (0 if lam < 1.0 else 2) if t is jumpy else real(t, p, lam),
-    )
+    monkeypatch.setattr(relaxed, "optimal_threshold", lambda t, p, lam: 0 if lam < 1.0 else 2)
     net = Network(types=(paper_types()[0], jumpy), counts=(0, 4), capacity=2, erasure_prob=0.0)
     with pytest.raises(
         ValueError,
@@ -197,3 +193,16 @@ def test_an_overflowing_table_is_final(monkeypatch):
     with pytest.raises(ValueError, match=r"exceeds the largest tau with a finite c\(tau\) in float64"):
         optimal_threshold(AgentType(A=1.0, name="over"), 0.2, 3.0)
     assert sizes == [64]
+
+
+def test_no_type_switching_keeps_the_thresholds_at_a_zero_price(monkeypatch):
+    # At price 0 every real type attempts always (N > C attempts). A type content with kappa = 5
+    # at any price already fits C = N / 6 (p = 0): no price is needed, the bound is its cost.
+    calm = AgentType(A=1.0, C_W=1.0, name="calm")
+    monkeypatch.setattr(relaxed, "optimal_threshold", lambda t, p, lam: 5)
+    sol = relaxed_solution(Network(types=(calm,), counts=(12,), capacity=2, erasure_prob=0.0))
+    assert 0.0 <= sol.multiplier < 1e-50
+    assert sol.thresholds.tolist() == [5] and sol.boundary_prob.tolist() == [1.0]
+    # p = 0: the cycle is ages 0..5, cost sum_{t<=5} t^2 over 6 slots
+    assert sol.lower_bound == pytest.approx(sum(t * t for t in range(6)) / 6, rel=1e-12)
+    assert sol.expected_attempts == pytest.approx(2.0, rel=1e-12)
