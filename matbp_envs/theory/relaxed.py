@@ -21,7 +21,7 @@ from functools import lru_cache
 import numpy as np
 
 from matbp_envs.model import AgentType, Network
-from matbp_envs.theory.aoi import cost_table
+from matbp_envs.theory.aoi import cost, cost_table
 
 __all__ = ["RelaxedSolution", "relaxed_solution", "optimal_threshold", "randomised_threshold_stats"]
 
@@ -141,21 +141,36 @@ def _solve_uncached(types, counts, capacity, ps) -> RelaxedSolution:
 
 def _bracket_multiplier(types, counts, capacity, ps) -> tuple[float, float]:
     """(lo, hi): adjacent floats with more than C attempts at lo and at most C at hi."""
-    # lam = 0 makes every type attempt always (kappa = 0): N > C attempts; grow hi until <= C.
-    lo, hi = 0.0, 1.0
-    while _rates(types, counts, ps, hi)[1] > capacity:
-        lo, hi = hi, hi * 2.0
-        if hi > 1e300:
-            raise RuntimeError("bisection on lam did not bracket the capacity")
-    for _ in range(200):
-        mid = 0.5 * (lo + hi)
-        if mid in (lo, hi):
-            break
-        if _rates(types, counts, ps, mid)[1] > capacity:
+
+    def over(lam):
+        return _rates(types, counts, ps, lam)[1] > capacity
+
+    # The search starts at the costs' own scale and moves by factors of 2, so that scaling every
+    # cost by 2^k scales the bracket exactly. At lam = 0 every agent attempts (kappa = 0): N > C.
+    lo, hi = 0.0, _price_scale(types, counts)
+    if over(hi):
+        while over(hi):
+            if hi > np.finfo(float).max / 2:
+                raise RuntimeError("the price of an attempt overflows float64 before the attempts come down to C")
+            lo, hi = hi, hi * 2.0
+    else:
+        lo = hi / 2
+        while lo > 0.0 and not over(lo):
+            lo, hi = lo / 2, lo
+    # bisection down to adjacent floats: at most about 2100 halvings from [0, max float]
+    while (mid := 0.5 * (lo + hi)) not in (lo, hi):
+        if over(mid):
             lo = mid
         else:
             hi = mid
     return lo, hi
+
+
+def _price_scale(types, counts) -> float:
+    """c(1) of the costliest type with agents (1.0 if no such cost is positive and finite)."""
+    scales = [float(cost(t, 1)) for t, n in zip(types, counts) if n]
+    scales = [c for c in scales if 0.0 < c < np.inf]
+    return max(scales, default=1.0)
 
 
 def _crossing_multiplier(types, ps, k_lo, k_hi, switching, hi) -> float:

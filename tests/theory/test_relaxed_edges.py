@@ -29,19 +29,50 @@ def test_counts_add_up_in_floating_point_for_any_population():
     assert big.expected_attempts == pytest.approx(2.0**62, rel=1e-12)
 
 
-def test_prices_near_the_largest_float():
+@pytest.mark.parametrize("cw", [5e299, 1e301])
+def test_prices_near_the_largest_float(cw):
     # A = 1, p = 0, N = 2, C = 1: J(0) = lam, J(1) = (c(1) + lam) / 2, so lam* = c(1) = C_W and
-    # LB = (2 J(1; lam*) - lam*) / 2 = C_W / 2. 5e299 lies between 3^628 and 2^996: the price
-    # bracket, doubled from 1, reaches it below 1e300.
-    t = AgentType(A=1.0, C_W=5e299)
+    # LB = (2 J(1; lam*) - lam*) / 2 = C_W / 2.
+    t = AgentType(A=1.0, C_W=cw)
     sol = relaxed_solution(Network(types=(t,), counts=(2,), capacity=1, erasure_prob=0.0))
-    assert sol.multiplier == pytest.approx(5e299, rel=1e-12)
-    assert sol.lower_bound == pytest.approx(2.5e299, rel=1e-12)
+    assert sol.multiplier == pytest.approx(cw, rel=1e-12)
+    assert sol.lower_bound == pytest.approx(cw / 2, rel=1e-12)
     assert sol.thresholds.tolist() == [1] and sol.boundary_prob.tolist() == [1.0]
-    # lam* = 1e301: no price below 1e300 brings the attempts down to C
-    t = AgentType(A=1.0, C_W=1e301)
-    with pytest.raises(RuntimeError, match=r"^bisection on lam did not bracket the capacity$"):
-        relaxed_solution(Network(types=(t,), counts=(2,), capacity=1, erasure_prob=0.0))
+
+
+@pytest.mark.filterwarnings("ignore:overflow:RuntimeWarning")  # tables overflow far beyond kappa
+@pytest.mark.parametrize("cw", [1e299, 1e302, 1e303])
+def test_a_price_beyond_the_largest_float_is_reported(cw):
+    # A = 1, p = 0, c(k) = k^2 C_W, N = 124, C = 2: kappa = 61 attempts exactly C, so lam* is where
+    # kappa 60 and 61 tie: lam = 61 c(61) - S(60) = (61^3 - 60 * 61 * 121 / 6) C_W = 153171 C_W.
+    # The doubling search from c(1) = C_W passes 2^18 C_W, beyond float64 at C_W = 1e303.
+    net = Network(types=(AgentType(A=1.0, C_W=cw),), counts=(124,), capacity=2, erasure_prob=0.0)
+    if cw * 2.0**18 < np.finfo(float).max:
+        sol = relaxed_solution(net)
+        assert sol.multiplier == pytest.approx(153171 * cw, rel=1e-12)
+        assert sol.thresholds.tolist() == [61]
+    else:
+        with pytest.raises(RuntimeError, match=r"^the price of an attempt overflows float64 before the attempts"):
+            relaxed_solution(net)
+
+
+@pytest.mark.parametrize(
+    "a, scale",
+    [(2.0, 1.0), (2.0, 2.0**-205), (2.0, 1e-70), (2.0, 1e-200), (2.0, 1e250), (1.0, 1e-40), (1.0, 1e-300)],
+)
+def test_the_solution_scales_with_the_costs(a, scale):
+    # every cost is linear in C_W: thresholds and eta do not move, lam* and LB scale with C_W.
+    # A = 2, N = 12, C = 5 by hand: lam* = 19 C_W, kappa = 1, eta = 0.6, LB = 25/12 C_W (below);
+    # A = 1: c(k) = k^2 C_W, compared with the solution at C_W = 1.
+    base = relaxed_solution(Network(types=(AgentType(A=a),), counts=(12,), capacity=5, erasure_prob=0.0))
+    sol = relaxed_solution(Network(types=(AgentType(A=a, C_W=scale),), counts=(12,), capacity=5, erasure_prob=0.0))
+    assert sol.thresholds.tolist() == base.thresholds.tolist()
+    assert sol.boundary_prob[0] == pytest.approx(base.boundary_prob[0], rel=1e-12)
+    assert sol.multiplier == pytest.approx(base.multiplier * scale, rel=1e-12)
+    assert sol.lower_bound == pytest.approx(base.lower_bound * scale, rel=1e-12)
+    if a == 2.0:
+        assert (base.multiplier, base.thresholds[0]) == (pytest.approx(19.0), 1)
+        assert base.boundary_prob[0] == pytest.approx(0.6) and base.lower_bound == pytest.approx(25 / 12)
 
 
 def test_a_tiny_cost_scale_gives_the_hand_solution():
