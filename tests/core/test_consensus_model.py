@@ -1,0 +1,335 @@
+"""The batched consensus core (ConsensusModel) against direct recomputations of the same game."""
+
+from __future__ import annotations
+
+import pickle
+import warnings
+
+import numpy as np
+import pytest
+
+from matbp_envs.core.backend import numba_available
+from matbp_envs.core.consensus import NOISE_BLOCK, STATE_BOUND, ConsensusModel
+from matbp_envs.core.streams import channel_rng, noise_rng, scheduler_rng
+from matbp_envs.model import AgentType, make_network
+from matbp_envs.policies.controllers import make_controller
+from matbp_envs.policies.schedulers import make_scheduler
+from matbp_envs.theory.mfe import AssumptionWarning
+
+needs_numba = pytest.mark.skipif(not numba_available(), reason="the compiled core needs numba")
+BACKENDS = ["numpy", pytest.param("numba", marks=needs_numba)]
+
+
+def scalar_network(kind="paper", n_agents=13, capacity=4, erasure_prob=0.3):
+    """Scalar types; "no-input": B = 0 for every type (A = 0 for one), so U moves nothing."""
+    if kind == "paper":
+        return make_network(n_agents=n_agents, capacity=capacity, erasure_prob=erasure_prob, counts=(1, 7, 5))
+    types = [
+        AgentType(A=0.0, B=0.0, C_W=0.5, R=2.0, x0_mean=1.5, x0_cov=0.7, share=0.5),
+        AgentType(A=0.9, B=0.0, C_W=1.3, Q=2.0, x0_mean=-1.0, share=0.5),
+    ]
+    return make_network(n_agents=n_agents, capacity=capacity, erasure_prob=erasure_prob, agent_types=types)
+
+
+def per_agent(network, field):
+    """The scalar ``field`` (A, B, Q, ...) of each agent's type, agents ordered by type."""
+    return np.array([float(np.asarray(getattr(t, field)).reshape(-1)[0]) for t in network.types])[network.type_index]
+
+
+class AgeFeedback:
+    """U = -0.4 Z + 0.05 age + 0.1 cos(k): depends on the age, so a missing age shows."""
+
+    def __init__(self):
+        self.resets = []
+
+    def reset(self, n_runs):
+        self.resets.append(n_runs)
+
+    def control(self, z, age, k):
+        return -0.4 * z + 0.05 * age[..., None] + 0.1 * np.cos(k)
+
+
+def manual_trace(model, controller, seeds, slots):
+    """Slot costs (slots, R, N) and outcomes of an explicit observe / apply loop."""
+    st = model.reset(seeds=seeds)
+    costs, outcomes = [], []
+    for k in range(slots):
+        out = model.observe(st)
+        costs.append(model.apply(st, controller.control(st.Z, st.age, k)).copy())
+        outcomes.append(out)
+    return np.array(costs), outcomes
+
+
+# ----------------------------------------------------------------------------- one slot
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("kind", ["paper", "no-input"])
+def test_slots_follow_the_game_recursion(backend, kind):
+    """X, Z, ages and costs against the recursion of the game written out per agent, with the
+    noise drawn again from each run's noise stream and the deliveries the scheduler made."""
+    net = scalar_network(kind)
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
+    a, b, q, r = (per_agent(net, f) for f in ("A", "B", "Q", "R"))
+    sd, x0_sd = (np.sqrt(per_agent(net, f)) for f in ("C_W", "x0_cov"))
+    x0_mean = per_agent(net, "x0_mean")
+    seeds = [4, 11]
+    ctl = AgeFeedback()
+    st = model.reset(seeds=seeds)
+    gens = [noise_rng(s) for s in seeds]
+    x = np.array([x0_sd * g.standard_normal((net.n_agents, 1))[:, 0] + x0_mean for g in gens])
+    z = np.broadcast_to(x0_mean, x.shape).copy()
+    u_prev = np.zeros_like(x)
+    age = np.zeros(x.shape, dtype=np.int64)
+    for k in range(NOISE_BLOCK + 5):  # into the second noise block
+        if k % NOISE_BLOCK == 0:
+            w = np.array([g.standard_normal((NOISE_BLOCK, net.n_agents, 1))[..., 0] for g in gens]) * sd
+        out = model.observe(st)
+        if k > 0:
+            z = a * z + b * u_prev
+        z = np.where(out.delivered, x, z)
+        age = np.where(out.delivered, 0, np.minimum(age + 1, model.max_age))
+        np.testing.assert_allclose(st.Z[..., 0], z, rtol=1e-12, atol=1e-14)
+        assert np.array_equal(st.age, age)
+        U = ctl.control(st.Z, st.age, k)
+        cost = model.apply(st, U)
+        u = U[..., 0]
+        expect = q * (x - x.mean(axis=1, keepdims=True)) ** 2 + r * u**2
+        np.testing.assert_allclose(cost, expect, rtol=1e-12, atol=1e-14)
+        x = a * x + b * u + w[:, k % NOISE_BLOCK]
+        np.testing.assert_allclose(st.X[..., 0], x, rtol=1e-12, atol=1e-14)
+        u_prev = u
+
+
+# ----------------------------------------------------------------------------- rollout
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_rollout_statistics_are_the_slot_averages_after_burn_in(backend):
+    net = scalar_network("paper")  # a type of one agent: its mean is its own cost
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
+    seeds, horizon, burn_in = [3, 8, 21], 17, 6
+    costs, outs = manual_trace(model, AgeFeedback(), seeds, burn_in + horizon)
+    ctl = AgeFeedback()
+    runs = model.rollout(ctl, horizon, seeds, burn_in=burn_in)
+    assert ctl.resets == [3]
+    window = costs[burn_in:]  # (horizon, R, N)
+    bounds = np.cumsum((0,) + net.counts)
+    by_type = np.stack(
+        [window[:, :, lo:hi].sum(axis=(0, 2)) / ((hi - lo) * horizon) for lo, hi in zip(bounds, bounds[1:])], axis=1
+    )
+    np.testing.assert_allclose(runs.mean_cost_by_type, by_type, rtol=1e-12)
+    np.testing.assert_allclose(runs.mean_cost, window.mean(axis=(0, 2)), rtol=1e-12)
+    attempts = np.array([o.attempts for o in outs])
+    deliveries = np.array([o.deliveries for o in outs])
+    np.testing.assert_allclose(runs.attempts_per_slot, attempts[burn_in:].mean(axis=0), rtol=1e-12)
+    np.testing.assert_allclose(runs.deliveries_per_slot, deliveries[burn_in:].mean(axis=0), rtol=1e-12)
+    assert deliveries[burn_in:].sum() > 0
+    # the most attempts in any slot, burn-in included (the capacity holds at every slot)
+    assert runs.run_max_attempts.dtype == np.int64
+    assert np.array_equal(runs.run_max_attempts, attempts.max(axis=0))
+    assert runs.max_attempts == attempts.max()
+    assert runs.seeds == (3, 8, 21) and (runs.horizon, runs.burn_in) == (horizon, burn_in)
+    assert runs.capacity == net.capacity == 4 and runs.enforces_capacity and runs.feasible
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_rollout_without_burn_in_averages_every_slot(backend):
+    net = scalar_network("paper")
+    model = ConsensusModel(net, make_scheduler("greedy-age", net), backend=backend)
+    costs, _ = manual_trace(model, AgeFeedback(), [5, 6], 9)
+    runs = model.rollout(AgeFeedback(), 9, [5, 6])
+    assert runs.burn_in == 0
+    np.testing.assert_allclose(runs.mean_cost, costs.mean(axis=(0, 2)), rtol=1e-12)
+    one = model.rollout(AgeFeedback(), 1, [5, 6])  # the shortest horizon: slot 0 alone
+    np.testing.assert_allclose(one.mean_cost, costs[0].mean(axis=1), rtol=1e-12)
+
+
+def test_rollout_drives_a_plain_callable_with_the_observed_age():
+    net = scalar_network("paper")
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    seen = []
+
+    def control(z, age, k):
+        seen.append(age.copy())
+        return AgeFeedback().control(z, age, k)
+
+    runs = model.rollout(control, 12, [2])
+    costs, outs = manual_trace(model, AgeFeedback(), [2], 12)
+    np.testing.assert_allclose(runs.mean_cost, costs.mean(axis=(0, 2)), rtol=1e-12)
+    age = np.zeros((1, net.n_agents), dtype=np.int64)
+    for k, out in enumerate(outs):  # the age next to Z_k is tau_{k+1}, after slot k's delivery
+        age = np.where(out.delivered, 0, np.minimum(age + 1, model.max_age))
+        assert np.array_equal(seen[k], age)
+
+
+@pytest.mark.parametrize(
+    "kw,error,message",
+    [
+        ({"horizon": 0}, ValueError, "horizon must be >= 1, got 0"),
+        ({"horizon": 2.5}, TypeError, "horizon must be an integer, got 2.5"),
+        ({"burn_in": -1}, ValueError, "burn_in must be >= 0, got -1"),
+        ({"burn_in": "3"}, TypeError, "burn_in must be an integer, got '3'"),
+    ],
+)
+def test_rollout_rejects_bad_horizon_and_burn_in(kw, error, message):
+    net = scalar_network("paper")
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    args = {"horizon": 5, "burn_in": 0} | kw
+    with pytest.raises(error) as info:
+        model.rollout(AgeFeedback(), args["horizon"], [0], burn_in=args["burn_in"])
+    assert str(info.value) == message
+
+
+def test_rollout_under_the_relaxed_scheduler_is_not_feasible():
+    net = scalar_network("paper", capacity=2)
+    model = ConsensusModel(net, make_scheduler("relaxed", net), backend="numpy")
+    runs = model.rollout(AgeFeedback(), 30, [1, 2])
+    assert runs.capacity == 2 and not runs.enforces_capacity and not runs.feasible
+
+
+# ----------------------------------------------------------------------------- which core runs
+
+
+def refuse(*args, **kwargs):
+    raise AssertionError("the compiled whole-run rollout ran")
+
+
+def test_the_numpy_core_never_runs_the_compiled_rollout(monkeypatch):
+    if numba_available():
+        from matbp_envs.core import kernels
+
+        monkeypatch.setattr(kernels, "game_rollout", refuse)
+    net = scalar_network("paper")
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    ctl = make_controller("zero", net, 10)
+    runs = model.rollout(ctl, 10, [1, 2])
+    costs, _ = manual_trace(model, ctl, [1, 2], 10)
+    np.testing.assert_allclose(runs.mean_cost, costs.mean(axis=(0, 2)), rtol=1e-12)
+
+
+class AgeScores:
+    """A scheduler that reads raw streams (so its scores are trusted) but has no score rule."""
+
+    raw_stream_scores = True
+
+    def scores(self, age, stream):
+        return (np.minimum(age, 20) / 20.0).astype(np.float32)
+
+
+@needs_numba
+def test_a_trusted_scheduler_without_a_rule_runs_slot_by_slot(monkeypatch):
+    from matbp_envs.core import kernels
+
+    net = scalar_network("paper")
+    ctl = make_controller("zero", net, 40)
+    ref = ConsensusModel(net, AgeScores(), backend="numpy").rollout(ctl, 40, [1, 2])
+    monkeypatch.setattr(kernels, "game_rollout", refuse)
+    fast = ConsensusModel(net, AgeScores(), backend="numba").rollout(ctl, 40, [1, 2])
+    assert np.array_equal(ref.mean_cost_by_type, fast.mean_cost_by_type)
+    assert np.array_equal(ref.run_max_attempts, fast.run_max_attempts)
+
+
+@needs_numba
+@pytest.mark.parametrize("shared", ["channel", "scheduler", "noise"])
+def test_runs_sharing_any_generator_step_slot_by_slot(monkeypatch, shared):
+    from matbp_envs.core import kernels
+
+    net = scalar_network("paper")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)
+        ctl = make_controller("mfe", net, 40)
+
+    def streams():
+        one = np.random.default_rng(9)
+        out = []
+        for s in (1, 2):
+            run = {"channel": channel_rng(s), "scheduler": scheduler_rng(s), "noise": noise_rng(s)}
+            run[shared] = one
+            out.append((run["channel"], run["scheduler"], run["noise"]))
+        return out
+
+    ref = ConsensusModel(net, make_scheduler("random", net), backend="numpy").rollout(ctl, 40, streams=streams())
+    monkeypatch.setattr(kernels, "game_rollout", refuse)
+    fast = ConsensusModel(net, make_scheduler("random", net), backend="numba").rollout(ctl, 40, streams=streams())
+    assert np.array_equal(ref.mean_cost_by_type, fast.mean_cost_by_type)
+    assert np.array_equal(ref.attempts_per_slot, fast.attempts_per_slot)
+
+
+# ----------------------------------------------------------------------------- controls, buffers, bound
+
+
+def test_check_control_shape_and_dtype():
+    net = scalar_network("paper")
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    st = model.reset(seeds=[0, 1])
+    with pytest.raises(ValueError) as info:
+        model.check_control(st, np.zeros((2, 13)))
+    assert str(info.value) == "U must have shape (2, 13, 1), got (2, 13)"
+    for dtype in (np.float32, np.int64):
+        assert model.check_control(st, np.ones((2, 13, 1), dtype=dtype)).dtype == np.float64
+    U = np.ones((2, 13, 1))
+    assert model.check_control(st, U) is U  # a float64 control is used as it is, not copied
+
+
+def test_work_arrays_follow_the_number_of_runs():
+    net = scalar_network("paper")
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    ctl = AgeFeedback()
+    alone = [model.rollout(ctl, 8, [s]).mean_cost[0] for s in (4, 5, 6)]
+    together = model.rollout(ctl, 8, [4, 5, 6]).mean_cost  # after R = 1: the arrays grow
+    assert np.array_equal(together, alone)
+    assert model.rollout(ctl, 8, [6]).mean_cost[0] == alone[2]
+    # a scratch array is kept for the next call of the same shape
+    buf = model._buffer("probe", (3, 13))
+    assert model._buffer("probe", (3, 13)) is buf
+    assert model._buffer("probe", (2, 13)).shape == (2, 13)
+
+
+def test_an_unpickled_model_runs_the_same_game():
+    net = scalar_network("paper")
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    before = model.rollout(AgeFeedback(), 8, [1, 2]).mean_cost
+    twin = pickle.loads(pickle.dumps(model))
+    assert np.array_equal(twin.rollout(AgeFeedback(), 8, [1, 2]).mean_cost, before)
+
+
+def bound_network(a, signs):
+    """One scalar type per sign, states starting at sign * STATE_BOUND exactly."""
+    types = [AgentType(A=a, B=0.0, x0_mean=s * STATE_BOUND, x0_cov=0.0, share=1 / len(signs)) for s in signs]
+    return make_network(n_agents=6, capacity=2, erasure_prob=0.2, agent_types=types)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_state_beyond_the_bound_on_one_side_is_clipped(backend, sign):
+    # A = 2 doubles states at the bound (noise of variance 1 is below their ulp)
+    net = bound_network(2.0, [sign])
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
+    st = model.reset(seeds=[0])
+    for k in range(3):
+        model.observe(st)
+        assert np.array_equal(st.Z, np.full_like(st.Z, sign * STATE_BOUND))
+        model.apply(st, np.ones((1, 6, 1)))
+        assert np.array_equal(st.X, np.full_like(st.X, sign * STATE_BOUND))
+
+
+def test_the_clip_runs_only_for_states_beyond_the_bound(monkeypatch):
+    calls = []
+    clip = np.clip
+
+    def counting_clip(*args, **kwargs):
+        calls.append(1)
+        return clip(*args, **kwargs)
+
+    # states at +-STATE_BOUND exactly, A = 1: within the bound, never clipped
+    net = bound_network(1.0, [1.0, -1.0])
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    monkeypatch.setattr(np, "clip", counting_clip)
+    model.rollout(make_controller("zero", net, 5), 5, [0])
+    assert not calls
+    # A = 1.5: beyond it from the first slot, the clip runs
+    net = bound_network(1.5, [1.0, -1.0])
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    model.rollout(make_controller("zero", net, 5), 5, [0])
+    assert calls
