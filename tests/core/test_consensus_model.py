@@ -63,41 +63,81 @@ def manual_trace(model, controller, seeds, slots):
 # ----------------------------------------------------------------------------- one slot
 
 
+def vector_network(erasure_prob=0.3):
+    """Two 2-d types: off-diagonal A, Q, C_W, a zero entry in B, a singular x0_cov."""
+    a = AgentType(
+        A=[[1.0, 0.1], [0.0, 0.9]],
+        B=[[0.0], [0.2]],
+        C_W=[[1.0, 0.2], [0.2, 0.5]],
+        Q=[[2.0, 0.5], [0.5, 1.0]],
+        R=1.5,
+        x0_mean=[1.0, -1.0],
+        x0_cov=[[1.0, 1.0], [1.0, 1.0]],
+        share=0.5,
+    )
+    b = a.replace(A=[[0.5, 0.0], [0.3, 1.1]], B=[[0.4], [0.0]], x0_mean=[-2.0, 0.5], x0_cov=np.diag([0.3, 2.0]))
+    return make_network(n_agents=9, capacity=3, erasure_prob=erasure_prob, agent_types=[a, b])
+
+
+def psd_root(m):
+    """The symmetric root of a 1 x 1 or 2 x 2 PSD matrix in closed form:
+    sqrt(M) = (M + s I) / sqrt(tr M + 2 s), s = sqrt(det M)."""
+    if m.shape == (1, 1):
+        return np.sqrt(m)
+    s = np.sqrt(max(m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0], 0.0))
+    return (m + s * np.eye(2)) / np.sqrt(np.trace(m) + 2 * s)
+
+
+def per_agent_matrix(network, field):
+    """Each agent's ``field`` (A, B, ...) as a matrix, (N, p, q); the root of the covariances."""
+    mats = []
+    for t in network.types:
+        m = np.atleast_2d(np.asarray(getattr(t, field), dtype=float))
+        mats.append(psd_root(m) if field in ("C_W", "x0_cov") else m)
+    return np.stack(mats)[network.type_index]
+
+
+class VectorFeedback(AgeFeedback):
+    def control(self, z, age, k):
+        return -0.3 * z[..., :1] + 0.2 * z[..., -1:] + 0.05 * age[..., None] + 0.1 * np.cos(k)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("kind", ["paper", "no-input"])
+@pytest.mark.parametrize("kind", ["paper", "no-input", "vector"])
 def test_slots_follow_the_game_recursion(backend, kind):
     """X, Z, ages and costs against the recursion of the game written out per agent, with the
     noise drawn again from each run's noise stream and the deliveries the scheduler made."""
-    net = scalar_network(kind)
+    net = vector_network() if kind == "vector" else scalar_network(kind)
     model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
-    a, b, q, r = (per_agent(net, f) for f in ("A", "B", "Q", "R"))
-    sd, x0_sd = (np.sqrt(per_agent(net, f)) for f in ("C_W", "x0_cov"))
-    x0_mean = per_agent(net, "x0_mean")
+    A, B, Q, R, S_w, S_0 = (per_agent_matrix(net, f) for f in ("A", "B", "Q", "R", "C_W", "x0_cov"))
+    N, n = net.n_agents, A.shape[1]
+    x0_mean = np.stack([np.broadcast_to(t.x0_mean, (n,)) for t in net.types])[net.type_index]
     seeds = [4, 11]
-    ctl = AgeFeedback()
+    ctl = VectorFeedback() if kind == "vector" else AgeFeedback()
     st = model.reset(seeds=seeds)
     gens = [noise_rng(s) for s in seeds]
-    x = np.array([x0_sd * g.standard_normal((net.n_agents, 1))[:, 0] + x0_mean for g in gens])
+    x = np.array([np.einsum("aij,aj->ai", S_0, g.standard_normal((N, n))) + x0_mean for g in gens])
     z = np.broadcast_to(x0_mean, x.shape).copy()
-    u_prev = np.zeros_like(x)
-    age = np.zeros(x.shape, dtype=np.int64)
+    u_prev = np.zeros((len(seeds), N, 1))
+    age = np.zeros((len(seeds), N), dtype=np.int64)
+    tol = {"rtol": 1e-12, "atol": 1e-13}
     for k in range(NOISE_BLOCK + 5):  # into the second noise block
         if k % NOISE_BLOCK == 0:
-            w = np.array([g.standard_normal((NOISE_BLOCK, net.n_agents, 1))[..., 0] for g in gens]) * sd
+            w = np.array([np.einsum("aij,taj->tai", S_w, g.standard_normal((NOISE_BLOCK, N, n))) for g in gens])
         out = model.observe(st)
         if k > 0:
-            z = a * z + b * u_prev
-        z = np.where(out.delivered, x, z)
+            z = np.einsum("aij,raj->rai", A, z) + np.einsum("aij,raj->rai", B, u_prev)
+        z = np.where(out.delivered[..., None], x, z)
         age = np.where(out.delivered, 0, np.minimum(age + 1, model.max_age))
-        np.testing.assert_allclose(st.Z[..., 0], z, rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(st.Z, z, **tol)
         assert np.array_equal(st.age, age)
-        U = ctl.control(st.Z, st.age, k)
-        cost = model.apply(st, U)
-        u = U[..., 0]
-        expect = q * (x - x.mean(axis=1, keepdims=True)) ** 2 + r * u**2
-        np.testing.assert_allclose(cost, expect, rtol=1e-12, atol=1e-14)
-        x = a * x + b * u + w[:, k % NOISE_BLOCK]
-        np.testing.assert_allclose(st.X[..., 0], x, rtol=1e-12, atol=1e-14)
+        u = ctl.control(st.Z, st.age, k)
+        cost = model.apply(st, u)
+        d = x - x.mean(axis=1, keepdims=True)
+        expect = np.einsum("rai,aij,raj->ra", d, Q, d) + np.einsum("rai,aij,raj->ra", u, R, u)
+        np.testing.assert_allclose(cost, expect, **tol)
+        x = np.einsum("aij,raj->rai", A, x) + np.einsum("aij,raj->rai", B, u) + w[:, k % NOISE_BLOCK]
+        np.testing.assert_allclose(st.X, x, **tol)
         u_prev = u
 
 
@@ -333,3 +373,86 @@ def test_the_clip_runs_only_for_states_beyond_the_bound(monkeypatch):
     model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
     model.rollout(make_controller("zero", net, 5), 5, [0])
     assert calls
+
+
+# ----------------------------------------------------------------------------- bad input
+
+
+def test_bad_initial_state_laws_are_refused_by_name():
+    net = scalar_network("paper")
+    sched = make_scheduler("matbp", net)
+    cases = [
+        ({"x0_mean": [1.0, 2.0]}, "x0_mean must be a scalar or have one entry per type (3), got 2 entries"),
+        ({"x0_std": 1.0, "x0_cov": 1.0}, "give x0_std or x0_cov, not both"),
+        ({"x0_std": [1.0, -0.5, 2.0]}, "x0_std must be finite and >= 0, got -0.5 for type 1"),
+        ({"x0_std": [1.0, 1.0, np.inf]}, "x0_std must be finite and >= 0, got inf for type 2"),
+    ]
+    for kw, message in cases:
+        with pytest.raises(ValueError) as info:
+            ConsensusModel(net, sched, **kw)
+        assert str(info.value) == message
+    with pytest.raises(ValueError) as info:
+        ConsensusModel(net, sched, z_prior="last")
+    assert str(info.value) == "z_prior must be one of ['mean', 'zero'], got 'last'"
+
+
+def test_bad_schedulers_are_refused_with_what_is_allowed():
+    net = scalar_network("paper")
+    with pytest.raises(TypeError) as info:
+        ConsensusModel(net, "matbp")
+    assert str(info.value) == (
+        "scheduler must be an object with scores(age, rngs) or a callable f(age, rngs) (names resolve "
+        "with matbp_envs.policies.make_scheduler); got 'matbp'"
+    )
+    with pytest.raises(ValueError) as info:
+        ConsensusModel(net, make_scheduler("matbp", make_network(n_agents=20)))
+    assert str(info.value) == "the scheduler was built for N = 20 agents, the game has N = 13"
+    with pytest.raises(ValueError) as info:
+        ConsensusModel(net, make_scheduler("matbp", net, max_age=5), max_age=9)
+    assert str(info.value) == (
+        "the scheduler was built for max_age = 5, below the game's AoI cap 9: build it with max_age=9 "
+        "or give the game max_age=5"
+    )
+    ConsensusModel(net, make_scheduler("matbp", net, max_age=9), max_age=5)  # a higher cap is fine
+
+
+def test_bad_seeds_streams_and_slot_order_are_refused():
+    net = scalar_network("paper")
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    cases = [
+        ({}, ValueError, "give seeds or streams (one entry per run)"),
+        ({"seeds": [1], "streams": [(1, 2, 3)]}, ValueError, "give seeds or streams (one entry per run)"),
+        ({"seeds": [3, None]}, TypeError, "seeds[1] must be a non-negative integer, got None"),
+        ({"seeds": [3, 4, 1.5]}, TypeError, "seeds[2] must be None or a non-negative integer, got 1.5"),
+        ({"seeds": []}, ValueError, "need at least one run; streams are (channel, scheduler, noise) triples"),
+        (
+            {"streams": [(channel_rng(1), scheduler_rng(1))]},
+            ValueError,
+            "need at least one run; streams are (channel, scheduler, noise) triples",
+        ),
+    ]
+    for kw, error, message in cases:
+        with pytest.raises(error) as info:
+            model.reset(**kw)
+        assert str(info.value) == message
+    st = model.reset(seeds=[1])
+    with pytest.raises(RuntimeError) as info:
+        model.apply(st, np.zeros((1, 13, 1)))
+    assert str(info.value) == "slot 0 is not observed yet: call observe first"
+    model.observe(st)
+    with pytest.raises(RuntimeError) as info:
+        model.observe(st)
+    assert str(info.value) == "slot 0 is already observed: apply a control first"
+    model.apply(st, np.zeros((1, 13, 1)))
+    model.observe(st)
+    with pytest.raises(RuntimeError, match="^slot 1 is already observed"):
+        model.observe(st)
+
+
+def test_user_scheduler_scores_are_checked_by_name():
+    net = scalar_network("paper")
+    model = ConsensusModel(net, lambda age, rngs: np.zeros(age.shape[1]), backend="numpy")
+    st = model.reset(seeds=[1])
+    with pytest.raises(ValueError) as info:
+        model.observe(st)
+    assert str(info.value) == "scheduler scores must have shape (1, 13), got (13,)"
