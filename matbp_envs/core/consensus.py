@@ -113,7 +113,7 @@ def _per_type(name: str, value, n_types: int) -> list:
     """A scalar (applies to every type) or one entry per type."""
     if value is None:
         return [None] * n_types
-    if np.ndim(value) == 0:
+    if not isinstance(value, (list, tuple)) and np.ndim(value) == 0:  # np.ndim fails on ragged lists
         return [value] * n_types
     seq = list(value)
     if len(seq) != n_types:
