@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from matbp_envs.core.backend import numba_available
-from matbp_envs.core.consensus import NOISE_BLOCK, STATE_BOUND, ConsensusModel
+from matbp_envs.core.consensus import NOISE_BLOCK, STATE_BOUND, ConsensusModel, with_initial_state
 from matbp_envs.core.streams import channel_rng, noise_rng, scheduler_rng
 from matbp_envs.model import AgentType, make_network
 from matbp_envs.policies.controllers import make_controller
@@ -456,3 +456,95 @@ def test_user_scheduler_scores_are_checked_by_name():
     with pytest.raises(ValueError) as info:
         model.observe(st)
     assert str(info.value) == "scheduler scores must have shape (1, 13), got (13,)"
+
+
+# ----------------------------------------------------------------------------- initial law, capacity rule, reset
+
+
+def test_with_initial_state_replaces_only_what_it_is_given():
+    net = vector_network()
+    net = make_network(n_agents=9, capacity=3, erasure_prob=(0.1, 0.4), agent_types=net.types)
+    assert with_initial_state(net) is net
+    a, b = net.types
+    out = with_initial_state(net, x0_mean=[None, [3.0, 4.0]], x0_std=[[1.0, 2.0], None])
+    assert (out.counts, out.capacity, out.erasure_prob) == (net.counts, 3, (0.1, 0.4))
+    assert np.array_equal(out.types[0].x0_mean, a.x0_mean) and np.array_equal(out.types[1].x0_mean, [3.0, 4.0])
+    assert np.array_equal(out.types[0].x0_cov, np.diag([1.0, 4.0]))  # std^2 per coordinate
+    assert np.array_equal(out.types[1].x0_cov, b.x0_cov)
+    out = with_initial_state(net, x0_mean=2.0, x0_std=3.0)
+    for t in out.types:
+        assert np.array_equal(t.x0_mean, [2.0, 2.0]) and np.array_equal(t.x0_cov, 9.0 * np.eye(2))
+    assert np.array_equal(with_initial_state(net, x0_std=0.0).types[1].x0_cov, np.zeros((2, 2)))
+    out = with_initial_state(net, x0_cov=[0.5, [[2.0, 0.3], [0.3, 1.0]]])
+    assert np.array_equal(out.types[0].x0_cov, 0.5 * np.eye(2))
+    assert np.array_equal(out.types[1].x0_cov, [[2.0, 0.3], [0.3, 1.0]])
+    out = with_initial_state(net, x0_cov=[None, 4.0])
+    assert np.array_equal(out.types[0].x0_cov, a.x0_cov) and np.array_equal(out.types[1].x0_cov, 4 * np.eye(2))
+    # the model draws X_0 from the replaced law: x0_std = 0 puts every agent at its mean
+    model = ConsensusModel(net, make_scheduler("matbp", net), x0_mean=[[1.0, 2.0], -3.0], x0_std=0.0)
+    X = model.reset(seeds=[1, 2]).X
+    assert np.array_equal(X, np.broadcast_to(np.repeat([[1.0, 2.0], [-3.0, -3.0]], net.counts, axis=0), X.shape))
+
+
+def test_the_capacity_rule_is_the_schedulers_unless_told():
+    net = scalar_network("paper", erasure_prob=0.0)
+    # greedy-age requests every agent: under the rule, C per slot; without it, all N
+    for sched, enforce, expected in [
+        ("greedy-age", None, True),
+        ("greedy-age", False, False),
+        ("relaxed", None, False),
+        ("relaxed", True, True),
+    ]:
+        model = ConsensusModel(net, make_scheduler(sched, net), enforce_capacity=enforce, backend="numpy", max_age=7)
+        assert model.scheduling.enforce_capacity is expected
+        assert (model.scheduling.backend, model.max_age, model.scheduling.max_age) == ("numpy", 7, 7)
+        if sched == "greedy-age":
+            runs = model.rollout(AgeFeedback(), 5, [1])
+            assert runs.max_attempts == (net.capacity if expected else net.n_agents)
+    # a scheduler object that does not say follows the rule
+    assert ConsensusModel(net, AgeScores()).scheduling.enforce_capacity is True
+    assert ConsensusModel(net, lambda age, rngs: np.ones(age.shape, np.float32)).scheduling.enforce_capacity
+
+
+class CountingScheduler:
+    """Scores from the age; counts its resets."""
+
+    def __init__(self):
+        self.resets = []
+
+    def reset(self, n_runs):
+        self.resets.append(n_runs)
+
+    def scores(self, age, rngs):
+        assert isinstance(rngs, list) and len(rngs) == age.shape[0]
+        return (np.minimum(age, 20) / 20.0).astype(np.float32)
+
+
+@pytest.mark.parametrize("z_prior", ["mean", "zero"])
+def test_reset_starts_every_run_at_slot_zero(z_prior):
+    net = scalar_network("paper")
+    sched = CountingScheduler()
+    model = ConsensusModel(net, sched, backend="numpy", x0_mean=[1.0, -2.0, 3.0], z_prior=z_prior)
+    big = 2**70  # a seed of any size, exact
+    st = model.reset(seeds=np.array([[5], [big]], dtype=object))
+    assert st.seeds == (5, big) and sched.resets == [2]
+    x0_mean = np.repeat([1.0, -2.0, 3.0], net.counts)
+    x0_sd = np.sqrt(per_agent(net, "x0_cov"))
+    for r, s in enumerate((5, big)):
+        np.testing.assert_allclose(st.X[r, :, 0], x0_sd * noise_rng(s).standard_normal((13, 1))[:, 0] + x0_mean)
+        assert st.channel_rngs[r].bit_generator.state == channel_rng(s).bit_generator.state
+        assert st.scheduler_rngs[r].bit_generator.state == scheduler_rng(s).bit_generator.state
+    assert np.array_equal(st.Z[..., 0], np.broadcast_to(x0_mean if z_prior == "mean" else 0.0, (2, 13)))
+    assert np.array_equal(st.U_prev, np.zeros((2, 13, 1))) and np.array_equal(st.age, np.zeros((2, 13)))
+    assert st.age.dtype == np.int64 and st.k == 0 and not st.observed and st.outcome is None
+    assert st.scheduler_stream is None and st.noise.shape == (2, NOISE_BLOCK, 13, 1) and st.n_runs == 2
+    # streams: the runs' generators as given, no seeds
+    gens = [(channel_rng(7), scheduler_rng(7), noise_rng(7))]
+    st = model.reset(streams=gens)
+    assert st.seeds is None and st.channel_rngs[0] is gens[0][0] and st.scheduler_rngs[0] is gens[0][1]
+    assert st.noise_rngs[0] is gens[0][2] and sched.resets == [2, 1]
+    np.testing.assert_allclose(st.X[0, :, 0], x0_sd * noise_rng(7).standard_normal((13, 1))[:, 0] + x0_mean)
+    # a reference scheduler reads a raw stream of width N over the scheduler generators
+    model = ConsensusModel(net, make_scheduler("random", net), backend="numpy")
+    st = model.reset(seeds=[3])
+    assert st.scheduler_stream is not None and st.scheduler_stream.width == 13
