@@ -24,6 +24,9 @@ def scalar_network(kind="paper", n_agents=13, capacity=4, erasure_prob=0.3):
     """Scalar types; "no-input": B = 0 for every type (A = 0 for one), so U moves nothing."""
     if kind == "paper":
         return make_network(n_agents=n_agents, capacity=capacity, erasure_prob=erasure_prob, counts=(1, 7, 5))
+    if kind == "shared":  # B, Q, C_W shared by the types, with Q = 1 and C_W = 4 (sd 2)
+        types = [AgentType(A=0.8, B=0.3, C_W=4.0, R=1.0, share=0.5), AgentType(A=1.1, B=0.3, C_W=4.0, R=3.0, share=0.5)]
+        return make_network(n_agents=n_agents, capacity=capacity, erasure_prob=erasure_prob, agent_types=types)
     types = [
         AgentType(A=0.0, B=0.0, C_W=0.5, R=2.0, x0_mean=1.5, x0_cov=0.7, share=0.5),
         AgentType(A=0.9, B=0.0, C_W=1.3, Q=2.0, x0_mean=-1.0, share=0.5),
@@ -103,7 +106,7 @@ class VectorFeedback(AgeFeedback):
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("kind", ["paper", "no-input", "vector"])
+@pytest.mark.parametrize("kind", ["paper", "no-input", "shared", "vector"])
 def test_slots_follow_the_game_recursion(backend, kind):
     """X, Z, ages and costs against the recursion of the game written out per agent, with the
     noise drawn again from each run's noise stream and the deliveries the scheduler made."""
@@ -232,7 +235,7 @@ def test_rollout_under_the_relaxed_scheduler_is_not_feasible():
 
 
 def refuse(*args, **kwargs):
-    raise AssertionError("the compiled whole-run rollout ran")
+    raise AssertionError("a path that must not run here ran")
 
 
 def test_the_numpy_core_never_runs_the_compiled_rollout(monkeypatch):
@@ -297,6 +300,21 @@ def test_runs_sharing_any_generator_step_slot_by_slot(monkeypatch, shared):
 
 
 # ----------------------------------------------------------------------------- controls, buffers, bound
+
+
+def test_apply_without_the_check_takes_the_control_as_float64(monkeypatch):
+    net = scalar_network("paper")
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    U = np.random.default_rng(0).normal(0.0, 3.0, (2, 13, 1)).astype(np.float32)
+    checked, unchecked = model.reset(seeds=[0, 1]), model.reset(seeds=[0, 1])
+    costs = []
+    for st, check in ((checked, True), (unchecked, False)):
+        model.observe(st)
+        if not check:  # the check is skipped, not only passed
+            monkeypatch.setattr(model, "check_control", refuse)
+        costs.append(model.apply(st, U, check=check))
+    assert np.array_equal(costs[0], costs[1]) and np.array_equal(checked.X, unchecked.X)
+    assert checked.observed is False and unchecked.k == 1
 
 
 def test_check_control_shape_and_dtype():
@@ -548,3 +566,42 @@ def test_reset_starts_every_run_at_slot_zero(z_prior):
     model = ConsensusModel(net, make_scheduler("random", net), backend="numpy")
     st = model.reset(seeds=[3])
     assert st.scheduler_stream is not None and st.scheduler_stream.width == 13
+
+
+def counting(monkeypatch, module, name):
+    """Count the calls of module.name (still calling it)."""
+    calls = []
+    fn = getattr(module, name)
+
+    def spy(*args, **kwargs):
+        calls.append(1)
+        return fn(*args, **kwargs)
+
+    monkeypatch.setattr(module, name, spy)
+    return calls
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_each_backend_runs_its_own_slot(monkeypatch, backend):
+    """The numba core runs the compiled slot and noise kernels, the numpy core none of them."""
+    net = scalar_network("paper")
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
+    ctl = AgeFeedback()
+    names = ("consensus_observe", "consensus_apply", "fill_standard_normal")
+    calls = {}
+    if numba_available():
+        from matbp_envs.core import kernels
+
+        for name in names:
+            if backend == "numba":
+                calls[name] = counting(monkeypatch, kernels, name)
+            else:
+                monkeypatch.setattr(kernels, name, refuse)
+    st = model.reset(seeds=[1, 2])
+    for k in range(NOISE_BLOCK + 1):
+        model.observe(st)
+        assert st.observed is True
+        model.apply(st, ctl.control(st.Z, st.age, k))
+        assert st.observed is False
+    if backend == "numba":
+        assert [len(calls[n]) for n in names] == [NOISE_BLOCK + 1, NOISE_BLOCK + 1, 2]  # two noise blocks
