@@ -75,7 +75,7 @@ def vector_network(erasure_prob=0.3):
         Q=[[2.0, 0.5], [0.5, 1.0]],
         R=1.5,
         x0_mean=[1.0, -1.0],
-        x0_cov=[[1.0, 1.0], [1.0, 1.0]],
+        x0_cov=[[0.09, 0.27], [0.27, 0.81]],  # rank one: its eigh gives an eigenvalue of -1e-17
         share=0.5,
     )
     b = a.replace(A=[[0.5, 0.0], [0.3, 1.1]], B=[[0.4], [0.0]], x0_mean=[-2.0, 0.5], x0_cov=np.diag([0.3, 2.0]))
@@ -100,28 +100,50 @@ def per_agent_matrix(network, field):
     return np.stack(mats)[network.type_index]
 
 
+def two_input_network():
+    """Two 2-d types with m = 2: B's first row reads only the second input, R diagonal."""
+    a = AgentType(
+        A=[[0.9, 0.2], [-0.1, 1.0]],
+        B=[[0.0, 0.5], [0.2, 0.0]],
+        C_W=[[1.0, 0.0], [0.0, 2.0]],
+        Q=[[1.0, 0.0], [0.0, 0.5]],
+        R=[[1.0, 0.0], [0.0, 2.0]],
+        x0_mean=[0.5, 1.0],
+        x0_cov=np.eye(2),
+        share=0.5,
+    )
+    return make_network(
+        n_agents=8, capacity=3, erasure_prob=0.3, agent_types=[a, a.replace(A=[[1.1, 0.0], [0.0, 0.7]])]
+    )
+
+
 class VectorFeedback(AgeFeedback):
     def control(self, z, age, k):
         return -0.3 * z[..., :1] + 0.2 * z[..., -1:] + 0.05 * age[..., None] + 0.1 * np.cos(k)
 
 
+class TwoInputFeedback(AgeFeedback):
+    def control(self, z, age, k):
+        return -0.3 * z[..., ::-1] + 0.05 * age[..., None] + 0.1 * np.cos(k)
+
+
 @pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("kind", ["paper", "no-input", "shared", "vector"])
+@pytest.mark.parametrize("kind", ["paper", "no-input", "shared", "vector", "two-input"])
 def test_slots_follow_the_game_recursion(backend, kind):
     """X, Z, ages and costs against the recursion of the game written out per agent, with the
     noise drawn again from each run's noise stream and the deliveries the scheduler made."""
-    net = vector_network() if kind == "vector" else scalar_network(kind)
+    net = {"vector": vector_network, "two-input": two_input_network}.get(kind, lambda: scalar_network(kind))()
     model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
     A, B, Q, R, S_w, S_0 = (per_agent_matrix(net, f) for f in ("A", "B", "Q", "R", "C_W", "x0_cov"))
     N, n = net.n_agents, A.shape[1]
     x0_mean = np.stack([np.broadcast_to(t.x0_mean, (n,)) for t in net.types])[net.type_index]
     seeds = [4, 11]
-    ctl = VectorFeedback() if kind == "vector" else AgeFeedback()
+    ctl = {"vector": VectorFeedback, "two-input": TwoInputFeedback}.get(kind, AgeFeedback)()
     st = model.reset(seeds=seeds)
     gens = [noise_rng(s) for s in seeds]
     x = np.array([np.einsum("aij,aj->ai", S_0, g.standard_normal((N, n))) + x0_mean for g in gens])
     z = np.broadcast_to(x0_mean, x.shape).copy()
-    u_prev = np.zeros((len(seeds), N, 1))
+    u_prev = np.zeros((len(seeds), N, B.shape[2]))
     age = np.zeros((len(seeds), N), dtype=np.int64)
     tol = {"rtol": 1e-12, "atol": 1e-13}
     for k in range(NOISE_BLOCK + 5):  # into the second noise block
@@ -403,6 +425,9 @@ def test_bad_initial_state_laws_are_refused_by_name():
         ({"x0_mean": [1.0, 2.0]}, "x0_mean must be a scalar or have one entry per type (3), got 2 entries"),
         ({"x0_std": 1.0, "x0_cov": 1.0}, "give x0_std or x0_cov, not both"),
         ({"x0_std": [1.0, -0.5, 2.0]}, "x0_std must be finite and >= 0, got -0.5 for type 1"),
+        ({"x0_std": [1, -1, 2]}, "x0_std must be finite and >= 0, got -1.0 for type 1"),  # as floats
+        ({"x0_std": [1.0, 2.0]}, "x0_std must be a scalar or have one entry per type (3), got 2 entries"),
+        ({"x0_cov": [1.0, 2.0]}, "x0_cov must be a scalar or have one entry per type (3), got 2 entries"),
         ({"x0_std": [1.0, 1.0, np.inf]}, "x0_std must be finite and >= 0, got inf for type 2"),
     ]
     for kw, message in cases:
@@ -489,6 +514,9 @@ def test_with_initial_state_replaces_only_what_it_is_given():
     assert np.array_equal(out.types[0].x0_mean, a.x0_mean) and np.array_equal(out.types[1].x0_mean, [3.0, 4.0])
     assert np.array_equal(out.types[0].x0_cov, np.diag([1.0, 4.0]))  # std^2 per coordinate
     assert np.array_equal(out.types[1].x0_cov, b.x0_cov)
+    out = with_initial_state(net, x0_std=[None, [1.0, 2.0]])  # a None before a given entry
+    assert out.types[0] is a and np.array_equal(out.types[1].x0_cov, np.diag([1.0, 4.0]))
+    assert with_initial_state(net, x0_mean=[None, 1.0]).types[0] is a  # an unchanged type is kept
     out = with_initial_state(net, x0_mean=2.0, x0_std=3.0)
     for t in out.types:
         assert np.array_equal(t.x0_mean, [2.0, 2.0]) and np.array_equal(t.x0_cov, 9.0 * np.eye(2))
@@ -605,3 +633,18 @@ def test_each_backend_runs_its_own_slot(monkeypatch, backend):
         assert st.observed is False
     if backend == "numba":
         assert [len(calls[n]) for n in names] == [NOISE_BLOCK + 1, NOISE_BLOCK + 1, 2]  # two noise blocks
+
+
+def test_agent_coefficients_are_floats_when_shared_and_zero_entries_are_skipped():
+    net = two_input_network()  # A differs between the types, B is shared and has zeros
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    assert [b for b, _ in model.B.terms[0]] == [1] and [b for b, _ in model.B.terms[1]] == [0]
+    assert model.B.terms[0][0][1] == 0.5 and isinstance(model.B.terms[0][0][1], float)
+    c = model.A.terms[0][0][1]  # A[0, 0]: 0.9 for type 0, 1.1 for type 1
+    assert isinstance(c, np.ndarray) and np.array_equal(c, np.repeat([0.9, 1.1], net.counts))
+    # a control so large that ||U||_R^2 overflows costs inf (a skipped zero entry adds no 0 * inf)
+    st = model.reset(seeds=[1])
+    model.observe(st)
+    with np.errstate(over="ignore"):
+        cost = model.apply(st, np.full((1, 8, 2), 1e200))
+    assert np.all(cost == np.inf)
