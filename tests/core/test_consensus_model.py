@@ -447,6 +447,9 @@ def test_bad_schedulers_are_refused_with_what_is_allowed():
         "scheduler must be an object with scores(age, rngs) or a callable f(age, rngs) (names resolve "
         "with matbp_envs.policies.make_scheduler); got 'matbp'"
     )
+    with pytest.raises(TypeError) as info:
+        ConsensusModel(net, 42)  # neither an object with scores nor a callable
+    assert str(info.value).endswith("make_scheduler); got 42")
     with pytest.raises(ValueError) as info:
         ConsensusModel(net, make_scheduler("matbp", make_network(n_agents=20)))
     assert str(info.value) == "the scheduler was built for N = 20 agents, the game has N = 13"
