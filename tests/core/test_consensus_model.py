@@ -651,3 +651,26 @@ def test_agent_coefficients_are_floats_when_shared_and_zero_entries_are_skipped(
     with np.errstate(over="ignore"):
         cost = model.apply(st, np.full((1, 8, 2), 1e200))
     assert np.all(cost == np.inf)
+
+
+@needs_numba
+def test_the_compiled_rollout_runs_whole_and_gives_the_slot_by_slot_statistics(monkeypatch):
+    net = scalar_network("paper")  # a type of one agent
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)
+        ctl = make_controller("mfe", net, 30)
+    ref = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    costs, outs = manual_trace(ref, ctl, [3, 4], 30)
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+    monkeypatch.setattr(ConsensusModel, "observe", refuse)  # not slot by slot
+    runs = model.rollout(ctl, 24, [3, 4], burn_in=6)
+    bounds = np.cumsum((0,) + net.counts)
+    by_type = np.stack(
+        [costs[6:, :, lo:hi].sum(axis=(0, 2)) / ((hi - lo) * 24) for lo, hi in zip(bounds, bounds[1:])], 1
+    )
+    np.testing.assert_allclose(runs.mean_cost_by_type, by_type, rtol=1e-12)
+    np.testing.assert_allclose(runs.mean_cost, costs[6:].mean(axis=(0, 2)), rtol=1e-12)
+    attempts = np.array([o.attempts for o in outs])
+    assert np.array_equal(runs.run_max_attempts, attempts.max(axis=0)) and runs.run_max_attempts.dtype == np.int64
+    np.testing.assert_allclose(runs.attempts_per_slot, attempts[6:].mean(axis=0), rtol=1e-12)
+    assert runs.seeds == (3, 4) and (runs.horizon, runs.burn_in, runs.capacity) == (24, 6, 4) and runs.feasible
