@@ -24,8 +24,8 @@ def scalar_network(kind="paper", n_agents=13, capacity=4, erasure_prob=0.3):
     """Scalar types; "no-input": B = 0 for every type (A = 0 for one), so U moves nothing."""
     if kind == "paper":
         return make_network(n_agents=n_agents, capacity=capacity, erasure_prob=erasure_prob, counts=(1, 7, 5))
-    if kind == "shared":  # B, Q, C_W shared by the types, with Q = 1 and C_W = 4 (sd 2)
-        types = [AgentType(A=0.8, B=0.3, C_W=4.0, R=1.0, share=0.5), AgentType(A=1.1, B=0.3, C_W=4.0, R=3.0, share=0.5)]
+    if kind == "shared":  # B, Q, C_W shared by the types, with B = Q = 1 and C_W = 4 (sd 2)
+        types = [AgentType(A=0.8, B=1.0, C_W=4.0, R=1.0, share=0.5), AgentType(A=1.1, B=1.0, C_W=4.0, R=3.0, share=0.5)]
         return make_network(n_agents=n_agents, capacity=capacity, erasure_prob=erasure_prob, agent_types=types)
     types = [
         AgentType(A=0.0, B=0.0, C_W=0.5, R=2.0, x0_mean=1.5, x0_cov=0.7, share=0.5),
@@ -630,7 +630,7 @@ def test_each_backend_runs_its_own_slot(monkeypatch, backend):
                 monkeypatch.setattr(kernels, name, refuse)
     st = model.reset(seeds=[1, 2])
     for k in range(NOISE_BLOCK + 1):
-        model.observe(st)
+        assert model.observe(st).cost is None  # the AoI cost is not the game's: not computed
         assert st.observed is True
         model.apply(st, ctl.control(st.Z, st.age, k))
         assert st.observed is False
@@ -674,3 +674,17 @@ def test_the_compiled_rollout_runs_whole_and_gives_the_slot_by_slot_statistics(m
     assert np.array_equal(runs.run_max_attempts, attempts.max(axis=0)) and runs.run_max_attempts.dtype == np.int64
     np.testing.assert_allclose(runs.attempts_per_slot, attempts[6:].mean(axis=0), rtol=1e-12)
     assert runs.seeds == (3, 4) and (runs.horizon, runs.burn_in, runs.capacity) == (24, 6, 4) and runs.feasible
+
+
+@pytest.mark.parametrize("kind", ["paper", "shared"])
+def test_states_stepped_in_turn_on_one_model_do_not_mix(kind):
+    # the model's work arrays hold nothing of a state between calls
+    net = scalar_network(kind)
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    ctl = AgeFeedback()
+    alone = [manual_trace(model, ctl, [s], 12)[0] for s in (1, 2)]
+    states = [model.reset(seeds=[s]) for s in (1, 2)]
+    for k in range(12):
+        for st, ref in zip(states, alone):
+            model.observe(st)
+            assert np.array_equal(model.apply(st, ctl.control(st.Z, st.age, k)), ref[k])
