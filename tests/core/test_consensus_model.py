@@ -688,3 +688,15 @@ def test_states_stepped_in_turn_on_one_model_do_not_mix(kind):
         for st, ref in zip(states, alone):
             model.observe(st)
             assert np.array_equal(model.apply(st, ctl.control(st.Z, st.age, k)), ref[k])
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_scalar_states_are_updated_in_place(backend):
+    net = scalar_network("paper")
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
+    st = model.reset(seeds=[1, 2])
+    X, Z = st.X, st.Z
+    for k in range(3):
+        model.observe(st)
+        model.apply(st, AgeFeedback().control(st.Z, st.age, k))
+    assert st.X is X and st.Z is Z
