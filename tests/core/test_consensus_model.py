@@ -585,7 +585,7 @@ def test_reset_starts_every_run_at_slot_zero(z_prior):
         assert st.scheduler_rngs[r].bit_generator.state == scheduler_rng(s).bit_generator.state
     assert np.array_equal(st.Z[..., 0], np.broadcast_to(x0_mean if z_prior == "mean" else 0.0, (2, 13)))
     assert np.array_equal(st.U_prev, np.zeros((2, 13, 1))) and np.array_equal(st.age, np.zeros((2, 13)))
-    assert st.age.dtype == np.int64 and st.k == 0 and not st.observed and st.outcome is None
+    assert st.age.dtype == np.int64 and st.k == 0 and st.observed is False and st.outcome is None
     assert st.scheduler_stream is None and st.noise.shape == (2, NOISE_BLOCK, 13, 1) and st.n_runs == 2
     # streams: the runs' generators as given, no seeds
     gens = [(channel_rng(7), scheduler_rng(7), noise_rng(7))]
