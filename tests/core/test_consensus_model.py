@@ -502,6 +502,11 @@ def test_user_scheduler_scores_are_checked_by_name():
     with pytest.raises(ValueError) as info:
         model.observe(st)
     assert str(info.value) == "scheduler scores must have shape (1, 13), got (13,)"
+    seen = []
+    model = ConsensusModel(net, lambda age, rngs: seen.append(rngs) or np.zeros(age.shape), backend="numpy")
+    st = model.reset(seeds=[1, 2])
+    model.observe(st)
+    assert seen == [st.scheduler_rngs] and seen[0] is st.scheduler_rngs  # the runs' own generators
 
 
 # ----------------------------------------------------------------------------- initial law, capacity rule, reset
@@ -630,8 +635,9 @@ def test_each_backend_runs_its_own_slot(monkeypatch, backend):
                 monkeypatch.setattr(kernels, name, refuse)
     st = model.reset(seeds=[1, 2])
     for k in range(NOISE_BLOCK + 1):
-        assert model.observe(st).cost is None  # the AoI cost is not the game's: not computed
-        assert st.observed is True
+        out = model.observe(st)
+        assert out.cost is None  # the AoI cost is not the game's: not computed
+        assert st.observed is True and st.outcome is out
         model.apply(st, ctl.control(st.Z, st.age, k))
         assert st.observed is False
     if backend == "numba":
