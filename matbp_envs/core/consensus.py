@@ -290,9 +290,7 @@ class _CallableScheduler:
 
 
 def _run_seed(j: int, seed) -> int:
-    if seed is None:
-        raise TypeError(f"seeds[{j}] must be a non-negative integer, got None")
-    return check_seed(f"seeds[{j}]", seed)
+    return check_seed(f"seeds[{j}]", seed, allow_none=False)
 
 
 def _type_slices(counts: Sequence[int]) -> list[slice]:

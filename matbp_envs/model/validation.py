@@ -136,13 +136,14 @@ def check_real_array(
     return arr
 
 
-def check_seed(name: str, seed) -> int | None:
-    """A seed as Gymnasium takes it: None or a non-negative integer of any size (numpy integers
-    too; not a bool, not a float)."""
-    if seed is None:
+def check_seed(name: str, seed, allow_none: bool = True) -> int | None:
+    """A seed as Gymnasium takes it: None (if allowed) or a non-negative integer of any size
+    (numpy integers too; not a bool, not a float)."""
+    allowed = "None or a non-negative integer" if allow_none else "a non-negative integer"
+    if seed is None and allow_none:
         return None
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-        raise TypeError(f"{name} must be None or a non-negative integer, got {seed!r}")
+        raise TypeError(f"{name} must be {allowed}, got {seed!r}")
     if seed < 0:
-        raise ValueError(f"{name} must be None or a non-negative integer, got {seed}")
+        raise ValueError(f"{name} must be {allowed}, got {seed}")
     return int(seed)

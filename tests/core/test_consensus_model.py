@@ -469,7 +469,8 @@ def test_bad_seeds_streams_and_slot_order_are_refused():
         ({}, ValueError, "give seeds or streams (one entry per run)"),
         ({"seeds": [1], "streams": [(1, 2, 3)]}, ValueError, "give seeds or streams (one entry per run)"),
         ({"seeds": [3, None]}, TypeError, "seeds[1] must be a non-negative integer, got None"),
-        ({"seeds": [3, 4, 1.5]}, TypeError, "seeds[2] must be None or a non-negative integer, got 1.5"),
+        ({"seeds": [3, 4, 1.5]}, TypeError, "seeds[2] must be a non-negative integer, got 1.5"),
+        ({"seeds": [3, -1]}, ValueError, "seeds[1] must be a non-negative integer, got -1"),
         ({"seeds": []}, ValueError, "need at least one run; streams are (channel, scheduler, noise) triples"),
         (
             {"streams": [(channel_rng(1), scheduler_rng(1))]},
