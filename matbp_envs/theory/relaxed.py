@@ -147,8 +147,8 @@ def _bracket_multiplier(types, counts, capacity, ps) -> tuple[float, float]:
 
     # The search starts at the costs' own scale and moves by factors of 2, so that scaling every
     # cost by 2^k scales the bracket exactly. At lam = 0 every agent attempts (kappa = 0): N > C.
-    lo, hi = 0.0, _price_scale(types, counts)
-    if over(hi):
+    hi = _price_scale(types, counts)
+    if over(hi):  # (the loop runs at least once, so lo is set)
         while over(hi):
             if hi > np.finfo(float).max / 2:
                 raise RuntimeError("the price of an attempt overflows float64 before the attempts come down to C")

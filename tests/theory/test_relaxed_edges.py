@@ -52,7 +52,9 @@ def test_a_price_beyond_the_largest_float_is_reported(cw):
         assert sol.multiplier == pytest.approx(153171 * cw, rel=1e-12)
         assert sol.thresholds.tolist() == [61]
     else:
-        with pytest.raises(RuntimeError, match=r"^the price of an attempt overflows float64 before the attempts"):
+        with pytest.raises(
+            RuntimeError, match=r"^the price of an attempt overflows float64 before the attempts come down to C$"
+        ):
             relaxed_solution(net)
 
 
