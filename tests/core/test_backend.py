@@ -20,3 +20,12 @@ def test_resolve_backend(monkeypatch):
     expected = "backend='numba' needs numba: pip install 'matbp-envs[fast]', or use backend='numpy'"
     with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
         resolve_backend("numba")
+
+
+@pytest.mark.skipif(not backend_module.numba_available(), reason="needs numba")
+def test_a_small_job_runs_compiled_once_numba_is_loaded(monkeypatch):
+    import numba  # noqa: F401  (loaded: the compiled core costs no import any more)
+
+    monkeypatch.delenv("MATBP_CORE", raising=False)
+    assert backend_module.default_backend(1) == "numba"
+    assert resolve_backend(None, backend_module.SMALL_WORK - 1) == "numba"

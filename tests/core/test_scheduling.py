@@ -228,3 +228,82 @@ def test_agents_tied_to_the_last_bit_go_by_index(max_age):
     scores = np.array([[0.5, 0.5, 0.5, 0.5]], dtype=np.float32)
     _, out = model.step(np.zeros((1, 4), dtype=np.int64), scores, draws)
     assert out.sent.tolist() == [[True, True, False, False]]
+
+
+def slot_by_slot_totals(network, name, seeds, horizon, max_age):
+    """The sums a rollout without burn-in returns, from the numpy core's step, slot by slot."""
+    from matbp_envs.core.streams import scheduler_rng
+    from matbp_envs.policies.schedulers import make_scheduler
+
+    scheduler = make_scheduler(name, network)
+    scheduler.reset(len(seeds))
+    model = SchedulingModel(network, max_age=max_age, backend="numpy")
+    channel = [channel_rng(s) for s in seeds]
+    sched = RawStream([scheduler_rng(s) for s in seeds], network.n_agents)
+    age = model.initial_age(len(seeds))
+    cost, attempts, top, saturated = 0.0, 0, 0, 0
+    for _ in range(horizon):
+        age, out = model.step(age, scheduler.scores(age, sched), channel)
+        cost, attempts = cost + out.cost, attempts + out.attempts
+        top, saturated = np.maximum(top, out.attempts), saturated + out.saturated
+    return cost, attempts, top, saturated
+
+
+def test_a_rollout_counts_every_slot_by_default():
+    pytest.importorskip("numba")
+    from matbp_envs.core.streams import scheduler_rng
+    from matbp_envs.policies.schedulers import make_scheduler
+
+    # "random" requests for every agent from slot 0 on, so slot 0's C attempts count
+    net = Network(types=(AgentType(A=0.5),), counts=(12,), capacity=3, erasure_prob=0.4)
+    seeds = (5, 6)
+    model = SchedulingModel(net, max_age=6, backend="numba")
+    rule = make_scheduler("random", net).score_rule()
+    got = model.rollout(rule, [channel_rng(s) for s in seeds], [scheduler_rng(s) for s in seeds], 15)
+    cost, attempts, top, saturated = slot_by_slot_totals(net, "random", seeds, 15, max_age=6)
+    assert got.attempts.tolist() == attempts.tolist() == [15 * 3] * 2
+    assert np.allclose(got.cost, cost, rtol=1e-12, atol=0)
+    assert got.max_attempts.tolist() == top.tolist()
+    assert got.saturated.tolist() == saturated.tolist() and saturated.min() > 0
+
+
+def test_a_rollout_names_its_core_and_its_generators():
+    from matbp_envs.core.streams import scheduler_rng
+    from matbp_envs.policies.schedulers import make_scheduler
+
+    net = Network(types=(AgentType(A=0.5),), counts=(6,), capacity=2, erasure_prob=0.1)
+    rule = make_scheduler("matbp", net).score_rule()
+    expected = "rollout runs on the numba core, this model's backend is 'numpy'"
+    with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
+        SchedulingModel(net, backend="numpy").rollout(rule, [channel_rng(1)], [scheduler_rng(1)], 5)
+    pytest.importorskip("numba")
+    model = SchedulingModel(net, backend="numba")
+    expected = (
+        "channel_rngs and scheduler_rngs must hold one generator per run each, none shared "
+        "(runs run apart, each drawing from its own)"
+    )
+    shared = channel_rng(1)
+    # one generator in both lists (each list alone holds distinct ones), and unequal lengths
+    for channel, sched in (([shared, channel_rng(2)], [shared, scheduler_rng(2)]), ([channel_rng(1)], [])):
+        with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
+            model.rollout(rule, channel, sched, 5)
+
+
+def test_an_unpickled_model_keeps_its_compiled_work_arrays(monkeypatch):
+    pytest.importorskip("numba")
+    import pickle
+
+    from matbp_envs.core import kernels
+
+    seen = []
+    compiled = kernels.scheduling_slot
+    monkeypatch.setattr(kernels, "scheduling_slot", lambda *a: seen.append(a[-1]) or compiled(*a))
+    net = Network(types=(AgentType(A=0.5),), counts=(5,), capacity=2, erasure_prob=0.1)
+    model = SchedulingModel(net, backend="numba")
+    model.step(model.initial_age(2), np.ones((2, 5), np.float32), [channel_rng(0), channel_rng(1)])
+    copy = pickle.loads(pickle.dumps(model))
+    for _ in range(2):
+        copy.step(copy.initial_age(2), np.ones((2, 5), np.float32), [channel_rng(0), channel_rng(1)])
+    # the copy starts with no work arrays of its own (not the original's) and keeps the ones it makes
+    assert isinstance(seen[1], dict) and seen[1] is seen[2] and seen[1] is not seen[0]
+    assert list(seen[1]) == [(2, 5)]
