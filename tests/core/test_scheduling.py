@@ -9,7 +9,11 @@ import pytest
 
 from matbp_envs.core.scheduling import SchedulingModel, aoi_cap, select_attempts
 from matbp_envs.core.streams import RawStream, channel_rng
+from matbp_envs.core.backend import numba_available
 from matbp_envs.model import AgentType, Network
+
+# both cores against the same by-hand outcomes (the numpy one runs select_attempts itself)
+CORES = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(not numba_available(), reason="needs numba"))]
 
 HUGE = AgentType(A=1e200, share=0.5, name="huge")
 CALM = AgentType(A=0.5, share=0.5, name="calm")
@@ -102,10 +106,11 @@ class FixedDraws(RawStream):
         return self.raw
 
 
-def test_one_slot_by_hand():
+@pytest.mark.parametrize("core", CORES)
+def test_one_slot_by_hand(core):
     t0, t1 = AgentType(A=1.0, C_W=2.0, name="a"), AgentType(A=0.5, name="b")
     net = Network(types=(t0, t1), counts=(3, 3), capacity=3, erasure_prob=0.25)
-    model = SchedulingModel(net, max_age=4)
+    model = SchedulingModel(net, max_age=4, backend=core)
     # erased iff the low 32 bits are below p 2**32 = 2**30; high bits only break ties
     cut = 1 << 30
     low = [cut - 1, cut, 0, (1 << 32) - 1, cut + 5, 7]
@@ -128,10 +133,11 @@ def test_one_slot_by_hand():
     assert quiet.cost is None and np.array_equal(again, next_age)
 
 
-def test_a_draw_on_the_erasure_threshold_is_delivered():
+@pytest.mark.parametrize("core", CORES)
+def test_a_draw_on_the_erasure_threshold_is_delivered(core):
     for p, low in ((0.0, 0), (0.5, 1 << 31)):
         net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=2, erasure_prob=p)
-        model = SchedulingModel(net)
+        model = SchedulingModel(net, backend=core)
         _, out = model.step(np.zeros((1, 3), dtype=np.int64), np.ones((1, 3), np.float32), FixedDraws([[low] * 3]))
         assert out.delivered.sum() == 2, p
 
@@ -157,11 +163,12 @@ def test_a_default_cap_of_one():
     assert aoi_cap(net) == 1 and SchedulingModel(net).max_age == 1
 
 
-def test_ties_read_every_random_bit_left_in_the_key():
+@pytest.mark.parametrize("core", CORES)
+def test_ties_read_every_random_bit_left_in_the_key(core):
     # max_age = 1 takes one age bit, so 64 - 30 - 1 = 33 top bits of the draw break ties: two
     # agents equal in score and age whose draws differ only in bit 31 are ordered by it
     net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=1, erasure_prob=0.0)
-    model = SchedulingModel(net, max_age=1)
+    model = SchedulingModel(net, max_age=1, backend=core)
     top = 12345 << 32
     for winner in (0, 1):
         raw = [[top + (winner == 0) * (1 << 31), top + (winner == 1) * (1 << 31), 0]]
@@ -219,11 +226,12 @@ def test_rows_below_capacity_send_their_requesters_only_when_others_overflow():
     assert sent.tolist() == [[True, False, False], [False, True, False], [False, False, True], [False] * 3]
 
 
+@pytest.mark.parametrize("core", CORES)
 @pytest.mark.parametrize("max_age", [1, 1000])
-def test_agents_tied_to_the_last_bit_go_by_index(max_age):
+def test_agents_tied_to_the_last_bit_go_by_index(max_age, core):
     # equal score, age and draw: nothing random is left, the lower index is sent
     net = Network(types=(AgentType(A=0.5),), counts=(4,), capacity=2, erasure_prob=0.0)
-    model = SchedulingModel(net, max_age=max_age)
+    model = SchedulingModel(net, max_age=max_age, backend=core)
     draws = FixedDraws([[0xDEADBEEF12345678] * 4])
     scores = np.array([[0.5, 0.5, 0.5, 0.5]], dtype=np.float32)
     _, out = model.step(np.zeros((1, 4), dtype=np.int64), scores, draws)
@@ -307,3 +315,27 @@ def test_an_unpickled_model_keeps_its_compiled_work_arrays(monkeypatch):
     # the copy starts with no work arrays of its own (not the original's) and keeps the ones it makes
     assert isinstance(seen[1], dict) and seen[1] is seen[2] and seen[1] is not seen[0]
     assert list(seen[1]) == [(2, 5)]
+
+
+class NoFancyIndex(np.ndarray):
+    """Draws that refuse to be picked by an index array (row or agent selection)."""
+
+    def __getitem__(self, index):
+        parts = index if isinstance(index, tuple) else (index,)
+        if any(isinstance(i, (np.ndarray, list)) for i in parts):
+            raise AssertionError(f"indexed by {index!r}")
+        return super().__getitem__(index)
+
+
+def test_rows_that_all_overflow_are_selected_whole_and_without_the_collision_pass():
+    # every run overflows and the draws differ at the boundary: no row picks, no collision pass
+    rng = np.random.default_rng(3)
+    scores = np.float32(rng.choice([0.25, 0.5, 1.0], size=(4, 20)))
+    age = rng.integers(0, 3, size=(4, 20))
+    raw = rng.integers(0, 2**63, size=(4, 20), dtype=np.uint64) * np.uint64(2)
+    assert len({int(v) >> 41 for v in raw.ravel()}) == raw.size  # the key's random bits are distinct
+    sent = select_attempts(scores, age, 5, None, 11, raw.view(NoFancyIndex))
+    # lexicographic (score, age, draw) by a sort of Python tuples
+    for r in range(4):
+        best = sorted(range(20), key=lambda i: (scores[r, i], age[r, i], int(raw[r, i])), reverse=True)[:5]
+        assert np.flatnonzero(sent[r]).tolist() == sorted(best)
