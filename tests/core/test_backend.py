@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import sys
 
 import pytest
 
@@ -29,3 +30,6 @@ def test_a_small_job_runs_compiled_once_numba_is_loaded(monkeypatch):
     monkeypatch.delenv("MATBP_CORE", raising=False)
     assert backend_module.default_backend(1) == "numba"
     assert resolve_backend(None, backend_module.SMALL_WORK - 1) == "numba"
+    monkeypatch.delitem(sys.modules, "numba")  # a process that has not loaded it: numpy for a small job
+    assert resolve_backend(None, backend_module.SMALL_WORK - 1) == "numpy"
+    assert resolve_backend(None, backend_module.SMALL_WORK) == "numba"

@@ -313,7 +313,7 @@ def test_an_unpickled_model_keeps_its_compiled_work_arrays(monkeypatch):
     for _ in range(2):
         copy.step(copy.initial_age(2), np.ones((2, 5), np.float32), [channel_rng(0), channel_rng(1)])
     # the copy starts with no work arrays of its own (not the original's) and keeps the ones it makes
-    assert isinstance(seen[1], dict) and seen[1] is seen[2] and seen[1] is not seen[0]
+    assert all(isinstance(w, dict) for w in seen) and seen[1] is seen[2] and seen[1] is not seen[0]
     assert list(seen[1]) == [(2, 5)]
 
 

@@ -100,3 +100,12 @@ def test_as_raw_stream():
     s = as_raw_stream(gens, 2)
     s.next()
     assert np.array_equal(gens[0].bit_generator.random_raw(2), channel_rng(3).bit_generator.random_raw(4)[2:])
+
+
+def test_runs_at_one_position_get_views_of_their_block():
+    # runs in step hand out one column of the block per slot, no copy (valid until the next call)
+    stream = RawStream([np.random.default_rng(s) for s in (1, 2, 3)], 4, block=5)
+    first, second = stream.next(), stream.next()
+    assert first.base is not None and first.base is second.base
+    expected = [np.random.default_rng(s).bit_generator.random_raw((5, 4))[1] for s in (1, 2, 3)]
+    assert np.array_equal(second, expected)
