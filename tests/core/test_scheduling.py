@@ -339,3 +339,20 @@ def test_rows_that_all_overflow_are_selected_whole_and_without_the_collision_pas
     for r in range(4):
         best = sorted(range(20), key=lambda i: (scores[r, i], age[r, i], int(raw[r, i])), reverse=True)[:5]
         assert np.flatnonzero(sent[r]).tolist() == sorted(best)
+
+
+@pytest.mark.parametrize("core", CORES)
+@pytest.mark.parametrize("max_age", [1, 1000])
+def test_each_tie_break_bit_of_the_draw_counts(max_age, core):
+    # equal score and age; the draws differ in one bit b: the draw with b set is sent when b is
+    # one of bits 32-63 (bit 31 too when max_age = 1 leaves 33 random bits in the key), and
+    # bits below go by index (they are the erasure's)
+    net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=1, erasure_prob=0.0)
+    model = SchedulingModel(net, max_age=max_age, backend=core)
+    lowest = 31 if max_age == 1 else 32
+    base = 0x5A5A5A5A5A5A5A5A
+    scores = np.array([[0.5, 0.5, 0.25]], dtype=np.float32)
+    for b in range(64):
+        cleared, set_ = base & ~(1 << b), base | (1 << b)
+        _, out = model.step(np.ones((1, 3), dtype=np.int64), scores, FixedDraws([[cleared, set_, base]]))
+        assert out.sent[0].tolist() == ([False, True, False] if b >= lowest else [True, False, False]), b
