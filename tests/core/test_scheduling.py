@@ -2,15 +2,17 @@
 
 from __future__ import annotations
 
+import pickle
 import re
 
 import numpy as np
 import pytest
 
-from matbp_envs.core.scheduling import SchedulingModel, aoi_cap, select_attempts
-from matbp_envs.core.streams import RawStream, channel_rng
 from matbp_envs.core.backend import numba_available
+from matbp_envs.core.scheduling import SchedulingModel, aoi_cap, select_attempts
+from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng
 from matbp_envs.model import AgentType, Network
+from matbp_envs.policies.schedulers import make_scheduler
 
 # both cores against the same by-hand outcomes (the numpy one runs select_attempts itself)
 CORES = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(not numba_available(), reason="needs numba"))]
@@ -240,9 +242,6 @@ def test_agents_tied_to_the_last_bit_go_by_index(max_age, core):
 
 def slot_by_slot_totals(network, name, seeds, horizon, max_age):
     """The sums a rollout without burn-in returns, from the numpy core's step, slot by slot."""
-    from matbp_envs.core.streams import scheduler_rng
-    from matbp_envs.policies.schedulers import make_scheduler
-
     scheduler = make_scheduler(name, network)
     scheduler.reset(len(seeds))
     model = SchedulingModel(network, max_age=max_age, backend="numpy")
@@ -259,9 +258,6 @@ def slot_by_slot_totals(network, name, seeds, horizon, max_age):
 
 def test_a_rollout_counts_every_slot_by_default():
     pytest.importorskip("numba")
-    from matbp_envs.core.streams import scheduler_rng
-    from matbp_envs.policies.schedulers import make_scheduler
-
     # "random" requests for every agent from slot 0 on, so slot 0's C attempts count
     net = Network(types=(AgentType(A=0.5),), counts=(12,), capacity=3, erasure_prob=0.4)
     seeds = (5, 6)
@@ -276,9 +272,6 @@ def test_a_rollout_counts_every_slot_by_default():
 
 
 def test_a_rollout_names_its_core_and_its_generators():
-    from matbp_envs.core.streams import scheduler_rng
-    from matbp_envs.policies.schedulers import make_scheduler
-
     net = Network(types=(AgentType(A=0.5),), counts=(6,), capacity=2, erasure_prob=0.1)
     rule = make_scheduler("matbp", net).score_rule()
     expected = "rollout runs on the numba core, this model's backend is 'numpy'"
@@ -299,8 +292,6 @@ def test_a_rollout_names_its_core_and_its_generators():
 
 def test_an_unpickled_model_keeps_its_compiled_work_arrays(monkeypatch):
     pytest.importorskip("numba")
-    import pickle
-
     from matbp_envs.core import kernels
 
     seen = []
