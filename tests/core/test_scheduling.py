@@ -347,3 +347,9 @@ def test_each_tie_break_bit_of_the_draw_counts(max_age, core):
         cleared, set_ = base & ~(1 << b), base | (1 << b)
         _, out = model.step(np.ones((1, 3), dtype=np.int64), scores, FixedDraws([[cleared, set_, base]]))
         assert out.sent[0].tolist() == ([False, True, False] if b >= lowest else [True, False, False]), b
+
+
+def test_one_run_of_zero_ages_by_default():
+    net = Network(types=(CALM,), counts=(4,), capacity=1, erasure_prob=0.0)
+    age = SchedulingModel(net, backend="numpy").initial_age()
+    assert age.shape == (1, 4) and age.dtype == np.int64 and not age.any()
