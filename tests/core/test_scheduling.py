@@ -2,14 +2,20 @@
 
 from __future__ import annotations
 
+import pickle
 import re
 
 import numpy as np
 import pytest
 
+from matbp_envs.core.backend import numba_available
 from matbp_envs.core.scheduling import SchedulingModel, aoi_cap, select_attempts
-from matbp_envs.core.streams import RawStream, channel_rng
+from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng
 from matbp_envs.model import AgentType, Network
+from matbp_envs.policies.schedulers import make_scheduler
+
+# both cores against the same by-hand outcomes (the numpy one runs select_attempts itself)
+CORES = ["numpy", pytest.param("numba", marks=pytest.mark.skipif(not numba_available(), reason="needs numba"))]
 
 HUGE = AgentType(A=1e200, share=0.5, name="huge")
 CALM = AgentType(A=0.5, share=0.5, name="calm")
@@ -102,10 +108,11 @@ class FixedDraws(RawStream):
         return self.raw
 
 
-def test_one_slot_by_hand():
+@pytest.mark.parametrize("core", CORES)
+def test_one_slot_by_hand(core):
     t0, t1 = AgentType(A=1.0, C_W=2.0, name="a"), AgentType(A=0.5, name="b")
     net = Network(types=(t0, t1), counts=(3, 3), capacity=3, erasure_prob=0.25)
-    model = SchedulingModel(net, max_age=4)
+    model = SchedulingModel(net, max_age=4, backend=core)
     # erased iff the low 32 bits are below p 2**32 = 2**30; high bits only break ties
     cut = 1 << 30
     low = [cut - 1, cut, 0, (1 << 32) - 1, cut + 5, 7]
@@ -128,10 +135,11 @@ def test_one_slot_by_hand():
     assert quiet.cost is None and np.array_equal(again, next_age)
 
 
-def test_a_draw_on_the_erasure_threshold_is_delivered():
+@pytest.mark.parametrize("core", CORES)
+def test_a_draw_on_the_erasure_threshold_is_delivered(core):
     for p, low in ((0.0, 0), (0.5, 1 << 31)):
         net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=2, erasure_prob=p)
-        model = SchedulingModel(net)
+        model = SchedulingModel(net, backend=core)
         _, out = model.step(np.zeros((1, 3), dtype=np.int64), np.ones((1, 3), np.float32), FixedDraws([[low] * 3]))
         assert out.delivered.sum() == 2, p
 
@@ -157,11 +165,12 @@ def test_a_default_cap_of_one():
     assert aoi_cap(net) == 1 and SchedulingModel(net).max_age == 1
 
 
-def test_ties_read_every_random_bit_left_in_the_key():
+@pytest.mark.parametrize("core", CORES)
+def test_ties_read_every_random_bit_left_in_the_key(core):
     # max_age = 1 takes one age bit, so 64 - 30 - 1 = 33 top bits of the draw break ties: two
     # agents equal in score and age whose draws differ only in bit 31 are ordered by it
     net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=1, erasure_prob=0.0)
-    model = SchedulingModel(net, max_age=1)
+    model = SchedulingModel(net, max_age=1, backend=core)
     top = 12345 << 32
     for winner in (0, 1):
         raw = [[top + (winner == 0) * (1 << 31), top + (winner == 1) * (1 << 31), 0]]
@@ -219,12 +228,128 @@ def test_rows_below_capacity_send_their_requesters_only_when_others_overflow():
     assert sent.tolist() == [[True, False, False], [False, True, False], [False, False, True], [False] * 3]
 
 
+@pytest.mark.parametrize("core", CORES)
 @pytest.mark.parametrize("max_age", [1, 1000])
-def test_agents_tied_to_the_last_bit_go_by_index(max_age):
+def test_agents_tied_to_the_last_bit_go_by_index(max_age, core):
     # equal score, age and draw: nothing random is left, the lower index is sent
     net = Network(types=(AgentType(A=0.5),), counts=(4,), capacity=2, erasure_prob=0.0)
-    model = SchedulingModel(net, max_age=max_age)
+    model = SchedulingModel(net, max_age=max_age, backend=core)
     draws = FixedDraws([[0xDEADBEEF12345678] * 4])
     scores = np.array([[0.5, 0.5, 0.5, 0.5]], dtype=np.float32)
     _, out = model.step(np.zeros((1, 4), dtype=np.int64), scores, draws)
     assert out.sent.tolist() == [[True, True, False, False]]
+
+
+def slot_by_slot_totals(network, name, seeds, horizon, max_age):
+    """The sums a rollout without burn-in returns, from the numpy core's step, slot by slot."""
+    scheduler = make_scheduler(name, network)
+    scheduler.reset(len(seeds))
+    model = SchedulingModel(network, max_age=max_age, backend="numpy")
+    channel = [channel_rng(s) for s in seeds]
+    sched = RawStream([scheduler_rng(s) for s in seeds], network.n_agents)
+    age = model.initial_age(len(seeds))
+    cost, attempts, top, saturated = 0.0, 0, 0, 0
+    for _ in range(horizon):
+        age, out = model.step(age, scheduler.scores(age, sched), channel)
+        cost, attempts = cost + out.cost, attempts + out.attempts
+        top, saturated = np.maximum(top, out.attempts), saturated + out.saturated
+    return cost, attempts, top, saturated
+
+
+def test_a_rollout_counts_every_slot_by_default():
+    pytest.importorskip("numba")
+    # "random" requests for every agent from slot 0 on, so slot 0's C attempts count
+    net = Network(types=(AgentType(A=0.5),), counts=(12,), capacity=3, erasure_prob=0.4)
+    seeds = (5, 6)
+    model = SchedulingModel(net, max_age=6, backend="numba")
+    rule = make_scheduler("random", net).score_rule()
+    got = model.rollout(rule, [channel_rng(s) for s in seeds], [scheduler_rng(s) for s in seeds], 15)
+    cost, attempts, top, saturated = slot_by_slot_totals(net, "random", seeds, 15, max_age=6)
+    assert got.attempts.tolist() == attempts.tolist() == [15 * 3] * 2
+    assert np.allclose(got.cost, cost, rtol=1e-12, atol=0)
+    assert got.max_attempts.tolist() == top.tolist()
+    assert got.saturated.tolist() == saturated.tolist() and saturated.min() > 0
+
+
+def test_a_rollout_names_its_core_and_its_generators():
+    net = Network(types=(AgentType(A=0.5),), counts=(6,), capacity=2, erasure_prob=0.1)
+    rule = make_scheduler("matbp", net).score_rule()
+    expected = "rollout runs on the numba core, this model's backend is 'numpy'"
+    with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
+        SchedulingModel(net, backend="numpy").rollout(rule, [channel_rng(1)], [scheduler_rng(1)], 5)
+    pytest.importorskip("numba")
+    model = SchedulingModel(net, backend="numba")
+    expected = (
+        "channel_rngs and scheduler_rngs must hold one generator per run each, none shared "
+        "(runs run apart, each drawing from its own)"
+    )
+    shared = channel_rng(1)
+    # one generator in both lists (each list alone holds distinct ones), and unequal lengths
+    for channel, sched in (([shared, channel_rng(2)], [shared, scheduler_rng(2)]), ([channel_rng(1)], [])):
+        with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
+            model.rollout(rule, channel, sched, 5)
+
+
+def test_an_unpickled_model_keeps_its_compiled_work_arrays(monkeypatch):
+    pytest.importorskip("numba")
+    from matbp_envs.core import kernels
+
+    seen = []
+    compiled = kernels.scheduling_slot
+    monkeypatch.setattr(kernels, "scheduling_slot", lambda *a: seen.append(a[-1]) or compiled(*a))
+    net = Network(types=(AgentType(A=0.5),), counts=(5,), capacity=2, erasure_prob=0.1)
+    model = SchedulingModel(net, backend="numba")
+    model.step(model.initial_age(2), np.ones((2, 5), np.float32), [channel_rng(0), channel_rng(1)])
+    copy = pickle.loads(pickle.dumps(model))
+    for _ in range(2):
+        copy.step(copy.initial_age(2), np.ones((2, 5), np.float32), [channel_rng(0), channel_rng(1)])
+    # the copy starts with no work arrays of its own (not the original's) and keeps the ones it makes
+    assert all(isinstance(w, dict) for w in seen) and seen[1] is seen[2] and seen[1] is not seen[0]
+    assert list(seen[1]) == [(2, 5)]
+
+
+class NoFancyIndex(np.ndarray):
+    """Draws that refuse to be picked by an index array (row or agent selection)."""
+
+    def __getitem__(self, index):
+        parts = index if isinstance(index, tuple) else (index,)
+        if any(isinstance(i, (np.ndarray, list)) for i in parts):
+            raise AssertionError(f"indexed by {index!r}")
+        return super().__getitem__(index)
+
+
+def test_rows_that_all_overflow_are_selected_whole_and_without_the_collision_pass():
+    # every run overflows and the draws differ at the boundary: no row picks, no collision pass
+    rng = np.random.default_rng(3)
+    scores = np.float32(rng.choice([0.25, 0.5, 1.0], size=(4, 20)))
+    age = rng.integers(0, 3, size=(4, 20))
+    raw = rng.integers(0, 2**63, size=(4, 20), dtype=np.uint64) * np.uint64(2)
+    assert len({int(v) >> 41 for v in raw.ravel()}) == raw.size  # the key's random bits are distinct
+    sent = select_attempts(scores, age, 5, None, 11, raw.view(NoFancyIndex))
+    # lexicographic (score, age, draw) by a sort of Python tuples
+    for r in range(4):
+        best = sorted(range(20), key=lambda i: (scores[r, i], age[r, i], int(raw[r, i])), reverse=True)[:5]
+        assert np.flatnonzero(sent[r]).tolist() == sorted(best)
+
+
+@pytest.mark.parametrize("core", CORES)
+@pytest.mark.parametrize("max_age", [1, 1000])
+def test_each_tie_break_bit_of_the_draw_counts(max_age, core):
+    # equal score and age; the draws differ in one bit b: the draw with b set is sent when b is
+    # one of bits 32-63 (bit 31 too when max_age = 1 leaves 33 random bits in the key), and
+    # bits below go by index (they are the erasure's)
+    net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=1, erasure_prob=0.0)
+    model = SchedulingModel(net, max_age=max_age, backend=core)
+    lowest = 31 if max_age == 1 else 32
+    base = 0x5A5A5A5A5A5A5A5A
+    scores = np.array([[0.5, 0.5, 0.25]], dtype=np.float32)
+    for b in range(64):
+        cleared, set_ = base & ~(1 << b), base | (1 << b)
+        _, out = model.step(np.ones((1, 3), dtype=np.int64), scores, FixedDraws([[cleared, set_, base]]))
+        assert out.sent[0].tolist() == ([False, True, False] if b >= lowest else [True, False, False]), b
+
+
+def test_one_run_of_zero_ages_by_default():
+    net = Network(types=(CALM,), counts=(4,), capacity=1, erasure_prob=0.0)
+    age = SchedulingModel(net, backend="numpy").initial_age()
+    assert age.shape == (1, 4) and age.dtype == np.int64 and not age.any()
