@@ -51,11 +51,14 @@ def select_attempts(
     (``tie_raw``, drawn from ``rngs`` when not given) and, in the rare rows where those collide at
     the boundary, by bits 32-40 of it (bits 0-31 are the erasure's), then by index: exact up
     to events of probability ~ k / 2**32 for k tied agents. ``scores`` is float32 in [-1, 1]; ``age`` an integer array
-    below 2**age_bits. Returns the boolean (R, N) mask of attempts.
+    below 2**age_bits; ``capacity`` None (no limit) or at least 1. Returns the boolean (R, N)
+    mask of attempts.
     """
     request = scores > 0
     if capacity is None:
         return request
+    if capacity < 1:
+        raise ValueError(f"capacity must be None or at least 1, got {capacity}")
     if tie_raw is None:
         tie_raw = as_raw_stream(rngs, scores.shape[1]).next()
     n_request = np.count_nonzero(request, axis=1)

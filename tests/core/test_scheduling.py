@@ -353,3 +353,11 @@ def test_one_run_of_zero_ages_by_default():
     net = Network(types=(CALM,), counts=(4,), capacity=1, erasure_prob=0.0)
     age = SchedulingModel(net, backend="numpy").initial_age()
     assert age.shape == (1, 4) and age.dtype == np.int64 and not age.any()
+
+
+@pytest.mark.parametrize("capacity", [0, -3])
+def test_select_attempts_refuses_a_capacity_below_one(capacity):
+    scores = np.array([[-1.0, -1.0, -1.0]], np.float32)  # nobody requests: still refused
+    age = np.zeros((1, 3), np.int64)
+    with pytest.raises(ValueError, match=rf"^capacity must be None or at least 1, got {capacity}$"):
+        select_attempts(scores, age, capacity, None, 10, np.zeros((1, 3), np.uint64))
