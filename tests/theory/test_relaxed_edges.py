@@ -239,3 +239,16 @@ def test_no_type_switching_keeps_the_thresholds_at_a_zero_price(monkeypatch):
     # p = 0: the cycle is ages 0..5, cost sum_{t<=5} t^2 over 6 slots
     assert sol.lower_bound == pytest.approx(sum(t * t for t in range(6)) / 6, rel=1e-12)
     assert sol.expected_attempts == pytest.approx(2.0, rel=1e-12)
+
+
+def test_a_type_whose_first_cost_overflows_is_refused_at_the_default_price():
+    # C_W = diag(1e308, 1e308): c(1) = tr C_W = inf, so no finite price scale exists and the search
+    # starts at 1; the cost table then refuses the type by name
+    t = AgentType(A=np.eye(2), B=np.ones((2, 1)), C_W=np.diag([1e308, 1e308]), Q=np.eye(2), x0_cov=np.eye(2))
+    assert cost(t, 1) == np.inf
+    with pytest.raises(ValueError) as info:
+        relaxed_solution(Network(types=(t,), counts=(4,), capacity=2, erasure_prob=0.0))
+    assert str(info.value) == (
+        "type n=2: at price lam = 1 its optimal threshold exceeds the largest tau with a finite c(tau) in "
+        "float64; the capacity is far too small for this network (costs overflow float64)"
+    )
