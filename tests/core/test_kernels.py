@@ -15,7 +15,7 @@ import numba  # noqa: E402
 from matbp_envs.core import kernels  # noqa: E402
 from matbp_envs.core.consensus import ConsensusModel  # noqa: E402
 from matbp_envs.core.scheduling import SchedulingModel, select_attempts  # noqa: E402
-from matbp_envs.core.streams import channel_rng, scheduler_rng  # noqa: E402
+from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng  # noqa: E402
 from matbp_envs.model import make_network  # noqa: E402
 from matbp_envs.policies.controllers import make_controller  # noqa: E402
 from matbp_envs.policies.schedulers import make_scheduler  # noqa: E402
@@ -107,3 +107,144 @@ def test_game_slot_threads_from_parallel_min(monkeypatch, n_runs, parallel_min, 
         assert np.array_equal(state.X, ref_state.X)
         assert np.array_equal(state.Z, ref_state.Z)
     assert seen == expected + [name for name in expected if name != "_fill_normal_runs"]
+
+
+def test_scheduling_slot_keeps_its_work_arrays_by_batch_shape():
+    model, age, scores, raw = slot_inputs(2, 40, 6)
+    scratch = {}
+    first = compiled_slot(model, age, scores, raw, scratch=scratch)
+    (work,) = scratch.values()
+    second = compiled_slot(model, age, scores, raw, scratch=scratch)
+    fresh = compiled_slot(model, age, scores, raw)
+    (again,) = scratch.values()
+    assert all(x is y for x, y in zip(work, again))  # reused, not reallocated
+    for a, b, c in zip(first, second, fresh):
+        assert np.array_equal(a, b) and np.array_equal(a, c)
+    _, age1, scores1, raw1 = slot_inputs(3, 40, 6)  # another batch shape: its own arrays
+    compiled_slot(model, age1, scores1, raw1, scratch=scratch)
+    assert len(scratch) == 2
+    assert any(x is work for x in scratch.values())
+
+
+def noisy(monkeypatch, name):
+    """Make kernel ``name`` emit numba's notice on list arguments (as a first call compiling it does)."""
+    kernel = getattr(kernels, name)
+
+    def wrapper(*args):
+        warnings.warn("reflected list argument", numba.NumbaPendingDeprecationWarning, stacklevel=2)
+        return kernel(*args)
+
+    monkeypatch.setattr(kernels, name, wrapper)
+
+
+def test_rollouts_silence_numbas_list_notice(monkeypatch):
+    net = make_network(n_agents=30, capacity=5, erasure_prob=0.2)
+    ctl = make_controller("zero", net, 12)
+    for name in ("_scheduling_rollout", "_game_rollout", "_fill_normal_runs"):
+        noisy(monkeypatch, name)
+    monkeypatch.setattr(kernels, "PARALLEL_MIN", 1)  # the noise too is drawn by the threaded kernel
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        model = SchedulingModel(net, backend="numba")
+        totals = model.rollout(
+            make_scheduler("matbp", net).score_rule(), [channel_rng(1), channel_rng(2)], [scheduler_rng(1), scheduler_rng(2)], 12
+        )
+        game = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+        runs = game.rollout(ctl, 12, [1, 2])
+        state = game.reset([1, 2])
+        game.step(state, ctl)  # draws the noise block of two runs
+    assert totals.attempts.shape == (2,) and runs.mean_cost.shape == (2,)
+
+
+def test_rollouts_let_other_warnings_through(monkeypatch):
+    # only numba's list notice is silenced: a warning of another kind still reaches the caller
+    net = make_network(n_agents=30, capacity=5, erasure_prob=0.2)
+    ctl = make_controller("zero", net, 12)
+    for name in ("_scheduling_rollout", "_game_rollout", "_fill_normal_runs"):
+        kernel = getattr(kernels, name)
+
+        def wrapper(*args, _kernel=kernel, _name=name):
+            warnings.warn(f"from {_name}", UserWarning, stacklevel=2)
+            return _kernel(*args)
+
+        monkeypatch.setattr(kernels, name, wrapper)
+    monkeypatch.setattr(kernels, "PARALLEL_MIN", 1)
+    model = SchedulingModel(net, backend="numba")
+    rule = make_scheduler("matbp", net).score_rule()
+    with pytest.warns(UserWarning, match="from _scheduling_rollout"):
+        model.rollout(rule, [channel_rng(1), channel_rng(2)], [scheduler_rng(1), scheduler_rng(2)], 12)
+    game = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+    with pytest.warns(UserWarning, match="from _game_rollout"):
+        game.rollout(ctl, 12, [1, 2])
+    state = game.reset([1, 2])
+    with pytest.warns(UserWarning, match="from _fill_normal_runs"):
+        game.step(state, ctl)
+
+
+def test_scheduling_slot_converts_scores_to_float32():
+    model, age, scores, raw = slot_inputs(2, 60, 9)
+    wide = scores.astype(np.float64)[:, ::-1].copy()[:, ::-1]  # float64 and not contiguous
+    assert wide.dtype == np.float64 and not wide.flags.c_contiguous
+    next_age, sent, delivered, costs, counts = compiled_slot(model, age, wide, raw)
+    assert np.array_equal(sent, select_attempts(scores, age, model.capacity, None, model.age_bits, raw))
+    assert counts.shape == (2, 4) and counts.dtype == np.int64  # requests, attempts, deliveries, saturated
+    assert np.array_equal(counts[:, 0], (scores > 0).sum(axis=1))
+    assert np.array_equal(counts[:, 3], (next_age == model.max_age).sum(axis=1))
+
+
+def test_scheduling_slot_without_cost_or_capacity():
+    model, age, scores, raw = slot_inputs(2, 60, 9)
+    next_age, sent, delivered, costs, counts = compiled_slot(model, age, scores, raw, with_cost=False, capacity=None)
+    assert costs is None
+    assert np.array_equal(sent, scores > 0)  # no capacity: every requester attempts
+    assert next_age.dtype == age.dtype and sent.dtype == delivered.dtype == np.bool_
+
+
+def slot_by_slot_totals(net, name, seeds, burn_in, horizon, max_age=None):
+    """The numpy reference stepped slot by slot: the sums a compiled scheduling rollout returns."""
+    scheduler = make_scheduler(name, net, max_age)
+    model = SchedulingModel(net, max_age=max_age, enforce_capacity=scheduler.enforces_capacity, backend="numpy")
+    scheduler.reset(len(seeds))
+    channel = model.channel_stream([channel_rng(s) for s in seeds])
+    sched = RawStream([scheduler_rng(s) for s in seeds], net.n_agents)
+    age = model.initial_age(len(seeds))
+    cost, attempts = np.zeros(len(seeds)), np.zeros(len(seeds), np.int64)
+    most, saturated = np.zeros(len(seeds), np.int64), np.zeros(len(seeds), np.int64)
+    for k in range(burn_in + horizon):
+        age, out = model.step(age, scheduler.scores(age, sched), channel)
+        if k >= burn_in:
+            cost += out.cost
+            attempts += out.attempts
+        most = np.maximum(most, out.attempts)
+        saturated += out.saturated
+    return model, cost, attempts, most, saturated
+
+
+@pytest.mark.parametrize("name", ["matbp", "greedy-age", "relaxed", "round-robin"])
+def test_scheduling_rollout_sums_the_slots(name):
+    net = make_network(n_agents=40, capacity=5, erasure_prob=0.4)
+    seeds, burn_in, horizon = [3, 4], 6, 30
+    model, cost, attempts, most, saturated = slot_by_slot_totals(net, name, seeds, burn_in, horizon, max_age=6)
+    compiled = SchedulingModel(net, max_age=6, backend="numba")
+    scheduler = make_scheduler(name, net, 6)
+    for threshold in (compiled.erasure_thresholds, int(compiled.erasure_thresholds[0])):  # one p: a scalar serves
+        age = compiled.initial_age(len(seeds))
+        totals = kernels.scheduling_rollout(
+            scheduler.score_rule(),
+            [channel_rng(s) for s in seeds],
+            [scheduler_rng(s) for s in seeds],
+            age,
+            compiled.capacity if scheduler.enforces_capacity else None,
+            compiled.age_bits,
+            threshold,
+            compiled.max_age,
+            compiled.cost_table.reshape(-1),
+            compiled.type_index * (compiled.max_age + 1),
+            burn_in,
+            horizon,
+        )
+        assert np.array_equal(totals[0], cost)
+        assert np.array_equal(totals[1], attempts)
+        assert np.array_equal(totals[2], most) and totals[2].dtype.kind == "i"
+        assert np.array_equal(totals[3], saturated) and totals[3].dtype.kind == "i"
+    assert saturated.min() > 0  # the small AoI cap is reached
