@@ -248,3 +248,10 @@ def test_scheduling_rollout_sums_the_slots(name):
         assert np.array_equal(totals[2], most) and totals[2].dtype.kind == "i"
         assert np.array_equal(totals[3], saturated) and totals[3].dtype.kind == "i"
     assert saturated.min() > 0  # the small AoI cap is reached
+
+
+def test_sum_like_numpy_sums_in_float64():
+    # float32 input: summed as float64 values (a float32 accumulator would round at every step)
+    a = (np.random.default_rng(5).standard_normal(1001) * 1e3).astype(np.float32)
+    assert kernels.sum_like_numpy(a) == a.astype(np.float64).sum()
+    assert kernels.sum_like_numpy(a) != a.sum(dtype=np.float32)
