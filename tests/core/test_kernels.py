@@ -16,7 +16,7 @@ from matbp_envs.core import kernels  # noqa: E402
 from matbp_envs.core.consensus import ConsensusModel  # noqa: E402
 from matbp_envs.core.scheduling import SchedulingModel, select_attempts  # noqa: E402
 from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng  # noqa: E402
-from matbp_envs.model import make_network  # noqa: E402
+from matbp_envs.model import AgentType, make_network  # noqa: E402
 from matbp_envs.policies.controllers import make_controller  # noqa: E402
 from matbp_envs.policies.schedulers import make_scheduler  # noqa: E402
 
@@ -255,3 +255,21 @@ def test_sum_like_numpy_sums_in_float64():
     a = (np.random.default_rng(5).standard_normal(1001) * 1e3).astype(np.float32)
     assert kernels.sum_like_numpy(a) == a.astype(np.float64).sum()
     assert kernels.sum_like_numpy(a) != a.sum(dtype=np.float32)
+
+
+def test_decoder_keeps_the_references_signed_zeros():
+    # A < 0 and no input: an undelivered estimate at 0.0 advances to -0.0 in the reference
+    net = make_network(
+        n_agents=20, capacity=2, erasure_prob=0.5, agent_types=[AgentType(A=-0.5, B=0.0, x0_mean=0.0, share=1.0)]
+    )
+    ctl = make_controller("zero", net, 5)
+    models = {b: ConsensusModel(net, make_scheduler("greedy-age", net), backend=b) for b in ("numpy", "numba")}
+    states = {b: m.reset([7]) for b, m in models.items()}
+    negative_zeros = 0
+    for _ in range(3):
+        for b, m in models.items():
+            m.step(states[b], ctl)
+        ref, fast = states["numpy"].Z, states["numba"].Z
+        assert np.array_equal(ref.view(np.uint64), fast.view(np.uint64))  # bit for bit, signs of zero too
+        negative_zeros += np.signbit(ref[ref == 0]).sum()
+    assert negative_zeros > 0
