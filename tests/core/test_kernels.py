@@ -19,6 +19,7 @@ from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng  # noq
 from matbp_envs.model import AgentType, make_network  # noqa: E402
 from matbp_envs.policies.controllers import make_controller  # noqa: E402
 from matbp_envs.policies.schedulers import make_scheduler  # noqa: E402
+from matbp_envs.theory.mfe import AssumptionWarning  # noqa: E402
 
 
 def record_calls(monkeypatch, *names):
@@ -273,3 +274,36 @@ def test_decoder_keeps_the_references_signed_zeros():
         assert np.array_equal(ref.view(np.uint64), fast.view(np.uint64))  # bit for bit, signs of zero too
         negative_zeros += np.signbit(ref[ref == 0]).sum()
     assert negative_zeros > 0
+
+
+def bits(a):
+    return np.ascontiguousarray(a).view(np.uint8)
+
+
+@pytest.mark.parametrize("controller", ["zero", "mfe"])
+def test_game_rollout_leaves_the_slot_loops_state(monkeypatch, controller):
+    net = make_network(n_agents=24, capacity=5, erasure_prob=0.3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)
+        ctl = make_controller(controller, net, 20)
+    seeds, burn_in, horizon = [5, 6], 4, 16
+    ref_model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    ref_runs = ref_model.rollout(ctl, horizon, seeds, burn_in=burn_in)
+    ref_state = ref_model.reset(seeds)
+    for _ in range(burn_in + horizon):
+        ref_model.step(ref_state, ctl)
+    states = []
+    kernel = kernels.game_rollout
+
+    def keep_state(rule, feedback, state, *args):
+        states.append(state)
+        return kernel(rule, feedback, state, *args)
+
+    monkeypatch.setattr(kernels, "game_rollout", keep_state)
+    runs = ConsensusModel(net, make_scheduler("matbp", net), backend="numba").rollout(ctl, horizon, seeds, burn_in=burn_in)
+    (state,) = states  # the whole rollout ran compiled
+    for name in ("X", "Z", "U_prev", "age"):  # bit for bit (signed zeros of the zero control too)
+        assert np.array_equal(bits(getattr(state, name)), bits(getattr(ref_state, name))), name
+    for f in ("mean_cost", "mean_cost_by_type", "attempts_per_slot", "deliveries_per_slot", "run_max_attempts"):
+        assert np.array_equal(getattr(runs, f), getattr(ref_runs, f)), f
+    assert runs.run_max_attempts.dtype == ref_runs.run_max_attempts.dtype
