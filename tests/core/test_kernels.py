@@ -307,3 +307,32 @@ def test_game_rollout_leaves_the_slot_loops_state(monkeypatch, controller):
     for f in ("mean_cost", "mean_cost_by_type", "attempts_per_slot", "deliveries_per_slot", "run_max_attempts"):
         assert np.array_equal(getattr(runs, f), getattr(ref_runs, f)), f
     assert runs.run_max_attempts.dtype == ref_runs.run_max_attempts.dtype
+
+
+def test_scheduling_rollout_reads_thresholds_as_integers():
+    # a delivery compares the draw's low 32 bits with an integer threshold: a fractional one
+    # acts as its integer part (agent 0 sends in slot 0 under round robin; its draw is the first)
+    net = make_network(n_agents=10, capacity=3, erasure_prob=0.5)
+    model = SchedulingModel(net, backend="numba")
+    rule = make_scheduler("round-robin", net).score_rule()
+    low = int(channel_rng(3).bit_generator.random_raw()) & 0xFFFFFFFF
+    ages = []
+    for threshold in (np.full(10, low, np.uint64), np.full(10, low + 0.5)):
+        age = model.initial_age(1)
+        kernels.scheduling_rollout(
+            rule,
+            [channel_rng(3)],
+            [scheduler_rng(3)],
+            age,
+            model.capacity,
+            model.age_bits,
+            threshold,
+            model.max_age,
+            model.cost_table.reshape(-1),
+            model.type_index * (model.max_age + 1),
+            0,
+            1,
+        )
+        ages.append(age.copy())
+    assert ages[0][0, 0] == 0  # the draw equals the threshold: delivered
+    assert np.array_equal(ages[0], ages[1])
