@@ -148,7 +148,10 @@ def test_rollouts_silence_numbas_list_notice(monkeypatch):
         warnings.simplefilter("error")
         model = SchedulingModel(net, backend="numba")
         totals = model.rollout(
-            make_scheduler("matbp", net).score_rule(), [channel_rng(1), channel_rng(2)], [scheduler_rng(1), scheduler_rng(2)], 12
+            make_scheduler("matbp", net).score_rule(),
+            [channel_rng(1), channel_rng(2)],
+            [scheduler_rng(1), scheduler_rng(2)],
+            12,
         )
         game = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
         runs = game.rollout(ctl, 12, [1, 2])
@@ -300,7 +303,9 @@ def test_game_rollout_leaves_the_slot_loops_state(monkeypatch, controller):
         return kernel(rule, feedback, state, *args)
 
     monkeypatch.setattr(kernels, "game_rollout", keep_state)
-    runs = ConsensusModel(net, make_scheduler("matbp", net), backend="numba").rollout(ctl, horizon, seeds, burn_in=burn_in)
+    runs = ConsensusModel(net, make_scheduler("matbp", net), backend="numba").rollout(
+        ctl, horizon, seeds, burn_in=burn_in
+    )
     (state,) = states  # the whole rollout ran compiled
     for name in ("X", "Z", "U_prev", "age"):  # bit for bit (signed zeros of the zero control too)
         assert np.array_equal(bits(getattr(state, name)), bits(getattr(ref_state, name))), name
