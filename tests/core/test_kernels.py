@@ -45,14 +45,14 @@ def slot_inputs(n_runs, n_agents, capacity, seed=0):
     return model, age, scores, raw
 
 
-def compiled_slot(model, age, scores, raw, with_cost=True, scratch=None, threshold=None, capacity="model"):
+def compiled_slot(model, age, scores, raw, with_cost=True, scratch=None, capacity="model"):
     return kernels.scheduling_slot(
         age,
         scores,
         raw,
         model.capacity if capacity == "model" else capacity,
         model.age_bits,
-        model.erasure_thresholds if threshold is None else threshold,
+        model.erasure_thresholds,
         model.max_age,
         model.cost_table.reshape(-1),
         model.type_index * (model.max_age + 1),
