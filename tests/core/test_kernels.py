@@ -261,11 +261,19 @@ def test_sum_like_numpy_sums_in_float64():
     assert kernels.sum_like_numpy(a) != a.sum(dtype=np.float32)
 
 
-def test_decoder_keeps_the_references_signed_zeros():
+def bits(a):
+    return np.ascontiguousarray(a).view(np.uint8)
+
+
+def signed_zero_network():
     # A < 0 and no input: an undelivered estimate at 0.0 advances to -0.0 in the reference
-    net = make_network(
+    return make_network(
         n_agents=20, capacity=2, erasure_prob=0.5, agent_types=[AgentType(A=-0.5, B=0.0, x0_mean=0.0, share=1.0)]
     )
+
+
+def test_decoder_keeps_the_references_signed_zeros():
+    net = signed_zero_network()
     ctl = make_controller("zero", net, 5)
     models = {b: ConsensusModel(net, make_scheduler("greedy-age", net), backend=b) for b in ("numpy", "numba")}
     states = {b: m.reset([7]) for b, m in models.items()}
@@ -274,13 +282,38 @@ def test_decoder_keeps_the_references_signed_zeros():
         for b, m in models.items():
             m.step(states[b], ctl)
         ref, fast = states["numpy"].Z, states["numba"].Z
-        assert np.array_equal(ref.view(np.uint64), fast.view(np.uint64))  # bit for bit, signs of zero too
+        assert np.array_equal(bits(ref), bits(fast))  # bit for bit, signs of zero too
         negative_zeros += np.signbit(ref[ref == 0]).sum()
     assert negative_zeros > 0
 
 
-def bits(a):
-    return np.ascontiguousarray(a).view(np.uint8)
+def compiled_rollout_state(monkeypatch, model, controller, horizon, seeds, burn_in=0):
+    """A compiled game rollout's runs and the state it advanced (it must run whole)."""
+    states = []
+    kernel = kernels.game_rollout
+
+    def keep_state(rule, feedback, state, *args):
+        states.append(state)
+        return kernel(rule, feedback, state, *args)
+
+    with monkeypatch.context() as m:
+        m.setattr(kernels, "game_rollout", keep_state)
+        runs = model.rollout(controller, horizon, seeds, burn_in=burn_in)
+    (state,) = states
+    return runs, state
+
+
+def test_compiled_rollout_keeps_the_references_signed_zeros(monkeypatch):
+    net = signed_zero_network()
+    ctl = make_controller("zero", net, 5)
+    ref_model = ConsensusModel(net, make_scheduler("greedy-age", net), backend="numpy")
+    ref = ref_model.reset([7])
+    for _ in range(2):  # Z_1 = A Z_0: -0.0 where undelivered
+        ref_model.step(ref, ctl)
+    assert np.signbit(ref.Z[ref.Z == 0]).any()
+    model = ConsensusModel(net, make_scheduler("greedy-age", net), backend="numba")
+    _, state = compiled_rollout_state(monkeypatch, model, ctl, 2, [7])
+    assert np.array_equal(bits(state.Z), bits(ref.Z))
 
 
 @pytest.mark.parametrize("controller", ["zero", "mfe"])
@@ -295,18 +328,8 @@ def test_game_rollout_leaves_the_slot_loops_state(monkeypatch, controller):
     ref_state = ref_model.reset(seeds)
     for _ in range(burn_in + horizon):
         ref_model.step(ref_state, ctl)
-    states = []
-    kernel = kernels.game_rollout
-
-    def keep_state(rule, feedback, state, *args):
-        states.append(state)
-        return kernel(rule, feedback, state, *args)
-
-    monkeypatch.setattr(kernels, "game_rollout", keep_state)
-    runs = ConsensusModel(net, make_scheduler("matbp", net), backend="numba").rollout(
-        ctl, horizon, seeds, burn_in=burn_in
-    )
-    (state,) = states  # the whole rollout ran compiled
+    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+    runs, state = compiled_rollout_state(monkeypatch, model, ctl, horizon, seeds, burn_in)
     for name in ("X", "Z", "U_prev", "age"):  # bit for bit (signed zeros of the zero control too)
         assert np.array_equal(bits(getattr(state, name)), bits(getattr(ref_state, name))), name
     for f in ("mean_cost", "mean_cost_by_type", "attempts_per_slot", "deliveries_per_slot", "run_max_attempts"):
