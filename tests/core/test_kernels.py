@@ -364,3 +364,23 @@ def test_scheduling_rollout_reads_thresholds_as_integers():
         ages.append(age.copy())
     assert ages[0][0, 0] == 0  # the draw equals the threshold: delivered
     assert np.array_equal(ages[0], ages[1])
+
+
+def test_game_rollout_reads_thresholds_as_integers(monkeypatch):
+    # as in the scheduling rollout: agent 0 sends in slot 0 under round robin, its draw is the first
+    net = make_network(n_agents=10, capacity=3, erasure_prob=0.5)
+    ctl = make_controller("zero", net, 1)
+    low = int(channel_rng(3).bit_generator.random_raw()) & 0xFFFFFFFF
+    kernel = kernels.game_rollout
+    ages = []
+    for threshold in (np.full(10, low, np.uint64), np.full(10, low + 0.5)):
+
+        def with_threshold(rule, feedback, state, capacity, age_bits, _, *rest, _threshold=threshold):
+            return kernel(rule, feedback, state, capacity, age_bits, _threshold, *rest)
+
+        monkeypatch.setattr(kernels, "game_rollout", with_threshold)
+        model = ConsensusModel(net, make_scheduler("round-robin", net), backend="numba")
+        _, state = compiled_rollout_state(monkeypatch, model, ctl, 1, [3])
+        ages.append(state.age.copy())
+    assert ages[0][0, 0] == 0  # the draw equals the threshold: delivered
+    assert np.array_equal(ages[0], ages[1])
