@@ -8,6 +8,7 @@ same command run again resumes.
 
 from __future__ import annotations
 
+import os
 import signal
 import sys
 import threading
@@ -34,9 +35,19 @@ def _on_signal(signum, frame):
     raise Terminated() if signum == signal.SIGTERM else KeyboardInterrupt()
 
 
+def _quiet_resource_tracker() -> None:
+    # loky's resource tracker outlives killed workers and warns on stderr about the temporary
+    # folders they used, which this process has already removed: the one line must stay one
+    entry = "ignore:resource_tracker:UserWarning"
+    current = os.environ.get("PYTHONWARNINGS", "")
+    if entry not in current.split(","):
+        os.environ["PYTHONWARNINGS"] = f"{current},{entry}" if current else entry
+
+
 def run_interruptible(prog: str, work: Callable[[], int], resume: str) -> int:
     """``work()``'s exit status; on Ctrl-C or SIGTERM, ``"PROG: interrupted; RESUME"`` on stderr
     and 130 (Ctrl-C) or 143 (SIGTERM)."""
+    _quiet_resource_tracker()
     main = threading.current_thread() is threading.main_thread()
     if main:
         previous = {s: signal.signal(s, _on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
