@@ -13,6 +13,8 @@ from hypothesis import strategies as st
 
 pytest.importorskip("numba")
 
+from two_d_types import two_d_types  # noqa: E402
+
 from matbp_envs.core import backend as backend_module  # noqa: E402
 from matbp_envs.core import kernels  # noqa: E402
 from matbp_envs.core.consensus import ConsensusModel  # noqa: E402
@@ -150,19 +152,7 @@ def test_normal_draws_equal_numpys_and_leave_the_same_state():
 
 
 def matrix_network(p=0.2, capacity=9):
-    a = AgentType(
-        A=[[1.0, 0.1], [0.0, 0.9]],
-        B=[[0.0], [0.2]],
-        C_W=[[1.0, 0.2], [0.2, 0.5]],
-        Q=[[2.0, 0.5], [0.5, 1.0]],
-        R=1.5,
-        x0_mean=[1.0, -1.0],
-        x0_cov=np.eye(2),
-        share=0.5,
-        name="v1",
-    )
-    b = a.replace(A=[[0.5, 0.0], [0.3, 1.1]], x0_mean=[-2.0, 0.5], name="v2")
-    return make_network(n_agents=40, capacity=capacity, erasure_prob=p, agent_types=[a, b])
+    return make_network(n_agents=40, capacity=capacity, erasure_prob=p, agent_types=two_d_types())
 
 
 def game_trajectory(network, scheduler, controller, backend, seeds, slots):

@@ -7,6 +7,7 @@ import warnings
 
 import numpy as np
 import pytest
+from two_d_types import two_d_types
 
 from matbp_envs.core.backend import numba_available
 from matbp_envs.core.consensus import NOISE_BLOCK, STATE_BOUND, ConsensusModel, with_initial_state
@@ -68,17 +69,9 @@ def manual_trace(model, controller, seeds, slots):
 
 def vector_network(erasure_prob=0.3):
     """Two 2-d types: off-diagonal A, Q, C_W, a zero entry in B, a singular x0_cov."""
-    a = AgentType(
-        A=[[1.0, 0.1], [0.0, 0.9]],
-        B=[[0.0], [0.2]],
-        C_W=[[1.0, 0.2], [0.2, 0.5]],
-        Q=[[2.0, 0.5], [0.5, 1.0]],
-        R=1.5,
-        x0_mean=[1.0, -1.0],
-        x0_cov=[[0.09, 0.27], [0.27, 0.81]],  # rank one: its eigh gives an eigenvalue of -1e-17
-        share=0.5,
-    )
-    b = a.replace(A=[[0.5, 0.0], [0.3, 1.1]], B=[[0.4], [0.0]], x0_mean=[-2.0, 0.5], x0_cov=np.diag([0.3, 2.0]))
+    v1, v2 = two_d_types()
+    a = v1.replace(x0_cov=[[0.09, 0.27], [0.27, 0.81]])  # rank one: its eigh gives an eigenvalue of -1e-17
+    b = v2.replace(B=[[0.4], [0.0]], x0_cov=np.diag([0.3, 2.0]))
     return make_network(n_agents=9, capacity=3, erasure_prob=erasure_prob, agent_types=[a, b])
 
 

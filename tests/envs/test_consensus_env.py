@@ -10,6 +10,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from pettingzoo.test import api_test, parallel_api_test
+from two_d_types import two_d_types
 
 import matbp_envs  # noqa: F401  (registers matbp/Scheduling-v0)
 from matbp_envs.core.consensus import NOISE_BLOCK, STATE_BOUND, ConsensusModel, with_initial_state
@@ -41,22 +42,6 @@ class Linear:
 def small_network(n=30, **kw):
     kw.setdefault("capacity_ratio", 0.3)
     return make_network(n_agents=n, erasure_prob=kw.pop("erasure_prob", 0.2), **kw)
-
-
-def vector_types():
-    a = AgentType(
-        A=[[1.0, 0.1], [0.0, 0.9]],
-        B=[[0.0], [0.2]],
-        C_W=[[1.0, 0.2], [0.2, 0.5]],
-        Q=[[2.0, 0.5], [0.5, 1.0]],
-        R=1.5,
-        x0_mean=[1.0, -1.0],
-        x0_cov=np.eye(2),
-        share=0.5,
-        name="v1",
-    )
-    b = a.replace(A=[[0.5, 0.0], [0.3, 1.1]], x0_mean=[-2.0, 0.5], name="v2")
-    return (a, b)
 
 
 def snapshot(env):
@@ -291,7 +276,7 @@ def test_arguments_and_validation():
     e.step({a: np.array([100.0], np.float32) for a in e.agents})
     assert np.all(e.core_state.U_prev == 2.5)  # clipped to the bound
     with pytest.raises(ValueError, match="share the state dimension"):
-        consensus_v0.parallel_env(n_agents=10, agent_types=(vector_types()[0], AgentType(A=1.0, share=0.5)))
+        consensus_v0.parallel_env(n_agents=10, agent_types=(two_d_types()[0], AgentType(A=1.0, share=0.5)))
     with pytest.raises(ValueError):
         consensus_v0.parallel_env(n_agents=10, u_max=-1.0)
     with pytest.raises(ValueError):
@@ -354,7 +339,7 @@ def test_embedded_scheduling_is_matbp_scheduling_v0(name):
 
 @pytest.mark.parametrize("types,scheduler", [(None, "matbp"), (None, "random"), ("vector", "whittle")])
 def test_batched_core_equals_runs_one_by_one_bit_for_bit(types, scheduler):
-    kw = {"agent_types": vector_types()} if types == "vector" else {}
+    kw = {"agent_types": two_d_types()} if types == "vector" else {}
     net = small_network(40, capacity_ratio=0.2, **kw)
     model = ConsensusModel(net, make_scheduler(scheduler, net))
     ctl = Linear(net, gain=(0.3, 0.6, 1.2))
@@ -517,7 +502,7 @@ def cost_types(kind):
         return tuple(
             t.replace(Q=q, R=r) for t, q, r in zip(make_network(preset="paper").types, (1.5, 3.0, 0.7), (2.0, 0.4, 1.1))
         )
-    a, b = vector_types()
+    a, b = two_d_types()
     return (a, b.replace(Q=[[1.0, -0.3], [-0.3, 0.7]], R=0.8))
 
 
@@ -560,7 +545,7 @@ def test_env_rewards_are_minus_the_slot_cost():
 @pytest.mark.parametrize("kind", ["scalar", "vector"])
 def test_process_noise_has_covariance_c_w(kind):
     """W_k = X_{k+1} - A X_k - B U_k: mean 0 and covariance C_W of its type (paper: C_W = 5)."""
-    types = make_network(preset="paper").types if kind == "scalar" else vector_types()
+    types = make_network(preset="paper").types if kind == "scalar" else two_d_types()
     net = small_network(90, agent_types=types)
     model = ConsensusModel(net, make_scheduler("matbp", net))
     ctl = Linear(net)
@@ -690,7 +675,7 @@ def test_scheduler_objects_are_checked_and_relaxed_ignores_the_capacity():
 
 
 def test_vector_slot_cost_is_the_quadratic_form_about_the_run_mean():
-    net = small_network(12, agent_types=vector_types())
+    net = small_network(12, agent_types=two_d_types())
     model = ConsensusModel(net, make_scheduler("random", net))
     st = model.reset(seeds=[3, 4])
     Q = np.stack([t.Q for t in net.types])[net.type_index]  # (N, 2, 2), off-diagonal entries
@@ -770,7 +755,7 @@ def test_pickled_model_carries_no_scratch_buffers(backend):
 
 def test_build_consensus_gives_the_spaces_the_observation_lives_in():
     # two-dimensional types, so the bounds of Z (n = 2), the AoI and the one-hot are told apart
-    net = make_network(n_agents=6, capacity=2, agent_types=vector_types())
+    net = make_network(n_agents=6, capacity=2, agent_types=two_d_types())
     network, model, horizon, u_max, z_max, act, obs_space, obs = consensus_v0.build_consensus(
         net, {}, {"scheduler": "matbp"}, 40, 7.0, 30, 2.5, None, ["ansi"]
     )

@@ -6,6 +6,7 @@ import json
 
 import numpy as np
 import pytest
+from two_d_types import two_d_types
 
 from matbp_envs.envs import consensus_v0
 from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus
@@ -20,26 +21,17 @@ from matbp_envs.integrations.artifacts import (
     sidecar_path,
     write_artifact,
 )
-from matbp_envs.model import AgentType, make_network
+from matbp_envs.model import make_network
 
 TYPE_FIELDS = ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov")
 
 
 def vector_network():
     """Two 2-dimensional types with unequal shares: every field of the network is non-trivial."""
-    a = AgentType(
-        A=[[1.0, 0.1], [0.0, 0.9]],
-        B=[[0.0], [0.2]],
-        C_W=[[1.0, 0.2], [0.2, 0.5]],
-        Q=[[2.0, 0.5], [0.5, 1.0]],
-        R=1.5,
-        x0_mean=[1.0, -1.0],
-        x0_cov=np.eye(2),
-        share=0.6,
-        name="v1",
+    v1, v2 = two_d_types()
+    return make_network(
+        n_agents=10, capacity=3, erasure_prob=0.35, agent_types=(v1.replace(share=0.6), v2.replace(share=0.4))
     )
-    b = a.replace(A=[[0.5, 0.0], [0.3, 1.1]], x0_mean=[-2.0, 0.5], share=0.4, name="v2")
-    return make_network(n_agents=10, capacity=3, erasure_prob=0.35, agent_types=(a, b))
 
 
 def assert_same_network(got, expected):
