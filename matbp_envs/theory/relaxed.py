@@ -148,11 +148,13 @@ def _bracket_multiplier(types, counts, capacity, ps) -> tuple[float, float]:
     # The search starts at the costs' own scale and moves by factors of 2, so that scaling every
     # cost by 2^k scales the bracket exactly. At lam = 0 every agent attempts (kappa = 0): N > C.
     hi = _price_scale(types, counts)
-    if over(hi):  # (the loop runs at least once, so lo is set)
-        while over(hi):
+    if over(hi):
+        while True:
             if hi > np.finfo(float).max / 2:
                 raise RuntimeError("the price of an attempt overflows float64 before the attempts come down to C")
             lo, hi = hi, hi * 2.0
+            if not over(hi):
+                break
     else:
         lo = hi / 2
         while lo > 0.0 and not over(lo):
