@@ -8,12 +8,14 @@ The env is the native vector env (``SchedulingVectorEnv``, K sub-envs in one num
 ``--policy agentwise`` (the default) trains
 :class:`~matbp_envs.integrations.agentwise.AgentwisePolicy`: one network shared by the agents and
 a mean-pooled population summary, whose weights act at any N, C and p. Its recipe: the score
-network is first fitted to the Whittle index (``--imitate whittle``, or the weaker greedy-cost
-index with ``--imitate greedy-cost``; that prior is saved as
-``OUT-prior.zip`` and evaluated beside the trained policy), then PPO starts with the actor frozen
-for ``--critic-warmup`` steps (the value function is fitted first, so that the first policy
-updates do not follow the advantages of an untrained critic), with a small score noise, a small
-learning rate and per-agent log-probabilities. ``--policy mlp`` is SB3's flat ``MlpPolicy``
+network is first fitted to the greedy-cost index (``--imitate greedy-cost``; ``--imitate whittle``
+copies the Whittle index instead, which PPO then leaves as it is); that prior is saved as
+``OUT-prior.zip`` and evaluated beside the trained policy. PPO then credits every agent with its
+own priced cost (``--credit agent``, :class:`~matbp_envs.integrations.agentwise_ppo.AgentwisePPO`;
+``--credit population`` is SB3's one return per slot) and starts with the actor frozen for
+``--critic-warmup`` steps (the value function is fitted first, so that the first policy updates
+do not follow the advantages of an untrained critic), with a small score noise and a learning
+rate that decays to 0. ``--policy mlp`` is SB3's flat ``MlpPolicy``
 (its input and output sizes are N: it acts only at the training N). Flags left unset take the
 defaults of the chosen policy (``--help`` lists both).
 
@@ -58,17 +60,17 @@ POLICY_DEFAULTS = {
     "agentwise": {
         "horizon": 256,
         "n_steps": 128,
-        "batch_size": 2048,
-        "n_epochs": 1,
-        "learning_rate": 1e-5,
-        "lr_schedule": "constant",
+        "batch_size": 512,
+        "n_epochs": 4,
+        "learning_rate": 2e-4,
+        "lr_schedule": "linear",
         "gamma": 0.98,
         "clip_range": 0.1,
         "log_std_init": -3.5,
         "net_arch": [64, 64],
-        "imitate": "whittle",
-        "credit": "population",
-        "critic_warmup": 40_960,
+        "imitate": "greedy-cost",
+        "credit": "agent",
+        "critic_warmup": 20_480,
     },
     "mlp": {
         "horizon": 512,

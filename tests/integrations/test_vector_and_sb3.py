@@ -745,6 +745,7 @@ def test_agentwise_train_script_reports_its_prior_and_other_sizes(sb3, tmp_path,
     assert (tmp_path / "aw-prior.zip").is_file() and (tmp_path / "aw-prior.json").is_file()
     meta = read_artifact(out, "scheduling")
     assert meta["training"]["args"]["policy"] == "agentwise" and meta["training"]["num_timesteps"] == 512
+    assert (meta["training"]["args"]["credit"], meta["training"]["args"]["imitate"]) == ("agent", "greedy-cost")
     sizes = [meta["evaluation"]["n_agents"]] + [e["n_agents"] for e in meta["evaluation"]["other_sizes"]]
     assert sizes == [10, 20] and meta["evaluation"]["other_sizes"][0]["capacity"] == 5
     for evaluation in [meta["evaluation"], *meta["evaluation"]["other_sizes"]]:
@@ -777,7 +778,8 @@ def test_agentwise_train_script_reports_its_prior_and_other_sizes(sb3, tmp_path,
 
 def test_train_script_other_sizes_of_a_types_file_with_an_empty_type(sb3, tmp_path, run_script):
     """A types file's type with count 0: the evaluation at another N splits it by the file's
-    counts (10 agents as 6 / 0 / 4 give 12 / 0 / 8 at N = 20), each type on its own link."""
+    counts (10 agents as 6 / 0 / 4 give 12 / 0 / 8 at N = 20), each type on its own link. (SB3's
+    one return per slot here; the test above trains with the default per-agent credit.)"""
     from matbp_envs.integrations.artifacts import read_artifact
 
     types = tmp_path / "types.toml"
@@ -805,6 +807,8 @@ def test_train_script_other_sizes_of_a_types_file_with_an_empty_type(sb3, tmp_pa
         "1",
         "--imitate-epochs",
         "5",
+        "--credit",
+        "population",
         "--eval-seeds",
         "2",
         "--eval-horizon",
@@ -821,5 +825,7 @@ def test_train_script_other_sizes_of_a_types_file_with_an_empty_type(sb3, tmp_pa
     )
     assert proc.returncode == 0, proc.stderr
     assert "evaluation at N=20 (12 x near, 0 x mid, 8 x far), C=5, p=(0.1, 0.3, 0.4)" in proc.stdout
-    other = read_artifact(out, "scheduling")["evaluation"]["other_sizes"][0]
+    meta = read_artifact(out, "scheduling")
+    assert meta["training"]["args"]["credit"] == "population"
+    other = meta["evaluation"]["other_sizes"][0]
     assert other["n_agents"] == 20 and other["capacity"] == 5
