@@ -128,10 +128,13 @@ def _cmd_evaluate_scheduling(args) -> int:
     names = [s.strip() for s in args.policies.split(",") if s.strip()]
     if not names:
         raise ValueError("--policies must name at least one policy")
+    if args.paired_to is not None and args.paired_to not in names:
+        raise ValueError(f"--paired-to {args.paired_to!r} must be one of the --policies, got {names}")
     seeds = list(range(args.seed, args.seed + args.seeds))
     bound, rows = evaluate_scheduling(
         net, names, seeds, args.horizon, args.burn_in, workers=args.workers, backend=args.core, store=args.run_store
     )
+    paired = _paired_gaps(rows, args.paired_to, bound)
     if args.csv:
         _write_csv(
             args.csv,
@@ -158,6 +161,7 @@ def _cmd_evaluate_scheduling(args) -> int:
                 "horizon": args.horizon,
                 "burn_in": args.burn_in,
                 "results": [r.as_dict() for r in rows],
+                **({"paired_to": args.paired_to, "paired": paired} if paired else {}),
             }
         )
         return 0
@@ -173,7 +177,27 @@ def _cmd_evaluate_scheduling(args) -> int:
             f"{r.policy:>14} {r.cost.mean:>11.5g} {_fmt(r.cost.ci95):>9} {r.gap_to_bound:>9.2f}% "
             f"{_fmt(r.gap_ci95, '.2f'):>7} {r.attempts_per_slot:>14.3f} {r.runs.saturated:>7}{note}"
         )
+    if paired:
+        print(f"paired to {args.paired_to} on the same seeds (mean cost difference in % of LB, 95% half-width):")
+        for g in paired:
+            print(f"{g['policy']:>14} {g['gap']:>+9.3f}% {_fmt(g['ci95'], '.3f'):>7}")
     return 0
+
+
+def _paired_gaps(rows, reference: str | None, bound: float) -> list[dict]:
+    """Every other policy's mean per-run cost difference to ``reference``, in percent of the
+    bound, with the 95% half-width of the paired interval (None for one run)."""
+    from matbp_envs.evaluation.stats import t_half_width
+
+    if reference is None:
+        return []
+    ref = next(r for r in rows if r.policy == reference).runs.mean_cost
+    out = []
+    for r in rows:
+        if r.policy != reference:
+            d = 100.0 * (np.asarray(r.runs.mean_cost) - np.asarray(ref)) / bound
+            out.append({"policy": r.policy, "gap": float(d.mean()), "ci95": t_half_width(d)})
+    return out
 
 
 def _float_list(text: str | None, name: str):
@@ -271,6 +295,8 @@ def _check_evaluate(args) -> None:
 
         check_mfe_horizon(network_from_args(args), args.burn_in + args.horizon)
     check_seed_range(args.seed, args.seeds, "--seed", "--seeds")
+    if args.paired_to is not None and args.env != "scheduling":
+        raise ValueError(f"--paired-to {args.paired_to!r}: scheduling only (the game reports its gap to the MFE)")
     if args.seeds * args.n_agents > MAX_AGENT_RUNS:
         raise ValueError(
             f"--seeds {args.seeds} x --n-agents {args.n_agents} agent-runs exceed the limit of "
@@ -424,6 +450,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument(
         "--burn-in", type=int_arg(0, MAX_SLOTS), help="slots discarded first (default: scheduling 200, consensus 0)"
+    )
+    p.add_argument(
+        "--paired-to",
+        metavar="POLICY",
+        help="scheduling: also print every policy's paired gap to this one of --policies (same seeds)",
     )
     p.add_argument("--workers", type=int_arg(1, MAX_WORKERS), default=1, help="worker processes (joblib)")
     add_core_flag(p)

@@ -374,6 +374,41 @@ def test_readme_main_job_runs_and_prints_the_bound(capsys):
         assert re.search(rf"^\s*{name}\s", out, re.M), name
 
 
+def test_evaluate_paired_to_is_the_per_seed_difference_of_the_csv(capsys, tmp_path):
+    csv_path = tmp_path / "runs.csv"
+    argv = ["evaluate", "--n-agents", "12", "--seeds", "5", "--horizon", "80", "--burn-in", "10"]
+    argv += ["--policies", "whittle,greedy-age,matbp", "--paired-to", "whittle", "--csv", str(csv_path)]
+    code, out, _ = run(capsys, *argv, "--json")
+    assert code == 0
+    rows = [line.split(",") for line in csv_path.read_text().strip().splitlines()[1:]]
+    cost = {(r[0], int(r[1])): float(r[2]) for r in rows}
+    lb = float(rows[0][4])
+    got = json.loads(out)
+    assert got["paired_to"] == "whittle" and [g["policy"] for g in got["paired"]] == ["greedy-age", "matbp"]
+    for g in got["paired"]:
+        d = np.array([100 * (cost[g["policy"], s] - cost["whittle", s]) / lb for s in range(5)])
+        half = 2.7764451051977934 * d.std(ddof=1) / np.sqrt(5)  # t(0.975, 4)
+        assert g["gap"] == pytest.approx(d.mean(), rel=1e-12) and g["ci95"] == pytest.approx(half, rel=1e-9)
+    code, text, _ = run(capsys, *argv)
+    lines = text.splitlines()
+    assert lines[-3] == "paired to whittle on the same seeds (mean cost difference in % of LB, 95% half-width):"
+    assert lines[-2].split()[0] == "greedy-age" and float(lines[-2].split()[1].rstrip("%")) == pytest.approx(
+        got["paired"][0]["gap"], abs=5e-4
+    )
+
+
+@pytest.mark.parametrize(
+    "argv,message",
+    [
+        (["--policies", "whittle", "--paired-to", "matbp"], "--paired-to 'matbp' must be one of the --policies"),
+        (["--env", "consensus", "--paired-to", "mfe"], "--paired-to 'mfe': scheduling only"),
+    ],
+)
+def test_evaluate_paired_to_errors(capsys, argv, message):
+    code, out, err = run(capsys, "evaluate", "--n-agents", "12", "--seeds", "2", "--horizon", "5", *argv)
+    assert code == 2 and out == "" and message in err and err.count("\n") == 1
+
+
 @pytest.mark.parametrize(
     "env_flags", [["--env", "scheduling", "--policies", "matbp,whittle"], ["--env", "consensus", "--n-agents", "24"]]
 )

@@ -154,6 +154,7 @@ EVALUATE = NETWORK + [
     "--x0-mean",
     "--x0-std",
     "--policies",
+    "--paired-to",
     "--seeds",
     "--runs",
     "--seed",
