@@ -81,7 +81,12 @@ def parse_args(argv=None):
     g.add_argument(
         "--num-cpus", type=int_arg(0), default=0, help="worker processes for the copies (0: in this process)"
     )
-    g.add_argument("--n-steps", type=int_arg(1), default=64, help="rollout length per agent")
+    g.add_argument(
+        "--n-steps",
+        type=int_arg(1),
+        default=64,
+        help="rollout length per agent: at least --horizon, so that every update sees whole episodes",
+    )
     g.add_argument(
         "--batch-size", type=int_arg(1), help="minibatch size in agent-steps (default: an eighth of the rollout)"
     )
