@@ -478,6 +478,7 @@ def test_train_script_end_to_end(tmp_path, run_script):
     )
     assert proc.returncode == 0, proc.stderr
     text = proc.stdout
+    assert "note: --n-steps 8 < --horizon 16: each update sees part of an episode" in text.splitlines()
     meta = json.loads(out.with_suffix(".json").read_text())
     assert meta["format"] == "matbp-sb3/1" and meta["problem"] == "consensus"
     assert meta["env"]["horizon"] == 16
@@ -552,6 +553,7 @@ def test_train_script_starts_from_a_model_of_another_n(tmp_path, run_script):
         "train/consensus_ppo.py", "--n-agents", "6", "--total-timesteps", "96", *tiny, "--out", str(tmp_path / "a")
     )
     assert first.returncode == 0, first.stderr
+    assert "note:" not in first.stdout  # rollouts of whole episodes (--n-steps = --horizon)
     # a learning rate of 1e-12 keeps the copied weights (Adam moves a weight by about the rate)
     again = ["--n-agents", "10", "--total-timesteps", "160", "--learning-rate", "1e-12", "--lr-schedule", "constant"]
     proc = run_script(
