@@ -4,10 +4,11 @@
 Grid:
 
 * scheduling (``matbp/Scheduling-v0``) at N in {10, 100, 900, 10,000}, C = round(0.25 N),
-  p = 0.2: the agent-wise PPO policies (one set of weights at every N) beside the prior they
-  started from, the flat PPO policy at its training N, ``whittle``, ``greedy-cost``,
-  ``matbp-wc``, ``matbp``, ``greedy-age`` and the lower bound LB; the gap to LB with its 95% CI,
-  the agent-slots at the AoI cap, and each policy's paired gap to its prior (same seeds);
+  p = 0.2: the agent-wise PPO policies (each one set of weights at every N: ``agentwise-ppo``
+  trained at N = 100, ``agentwise-ppo-N10`` at N = 10) beside the prior they started from, the
+  flat PPO policy at its training N, ``whittle``, ``greedy-cost``, ``matbp-wc``, ``matbp``,
+  ``greedy-age`` and the lower bound LB; the gap to LB with its 95% CI, the agent-slots at the
+  AoI cap, and each policy's paired gap to its prior (same seeds);
 * consensus (``consensus_v0``) at N in {100, 900}, alpha = 0.45, p = 0.2, under MATB-P: the
   parameter-shared PPO controllers (each trained at one N, evaluated at both; ``from-N100``:
   trained at N = 900 starting from the N = 100 controller), the MFE
@@ -57,6 +58,8 @@ REFERENCE_SCHEDULERS = ("whittle", "greedy-cost", "matbp-wc", "matbp", "greedy-a
 SCHEDULING_MODELS = (
     ("agentwise-ppo", "agentwise_credit_N100", "agentwise-prior"),
     ("agentwise-prior", "agentwise_credit_N100-prior", None),
+    ("agentwise-ppo-N10", "agentwise_credit_N10", "agentwise-prior-N10"),
+    ("agentwise-prior-N10", "agentwise_credit_N10-prior", None),
     ("flat-ppo", "flat_N10", None),
 )
 CONSENSUS_MODELS = (
@@ -67,10 +70,10 @@ CONSENSUS_MODELS = (
 # (full, quick) defaults of the budget flags
 DEFAULTS = {
     "n_agents": ([10, 100, 900, 10_000], [10, 100]),
-    "seeds": (8, 2),
+    "seeds": (16, 2),
     "horizon": (2000, 200),
     "burn_in": (200, 50),
-    "large_seeds": (3, 2),
+    "large_seeds": (8, 2),
     "large_horizon": (500, 100),
     "consensus_n_agents": ([100, 900], [100]),
     "consensus_seeds": (16, 2),
@@ -88,7 +91,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     p.add_argument("--plot-only", action="store_true", help="redraw OUT/results.png from OUT/results.csv")
     p.add_argument("--quick", action="store_true", help="N = 10 and 100, few seeds, short horizons")
     p.add_argument("--n-agents", type=int_list_arg(2), help="scheduling N (default 10,100,900,10000; quick 10,100)")
-    p.add_argument("--seeds", type=int_arg(2, MAX_SEEDS), help="scheduling runs per policy (default 8; quick 2)")
+    p.add_argument("--seeds", type=int_arg(2, MAX_SEEDS), help="scheduling runs per policy (default 16; quick 2)")
     p.add_argument("--eval-seed", type=seed_arg(), default=10_000, help="first evaluation seed")
     p.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), help="scheduling slots per run after the burn-in")
     p.add_argument("--burn-in", type=int_arg(0, MAX_SLOTS), help="scheduling slots discarded first")

@@ -672,7 +672,7 @@ def plot(rows: Sequence[dict], path, diverged_gap: float = DIVERGED_GAP):
         band = max(100.0 * (m["ci95"] or 0.0) / m["mean_cost"] for m in mfe.values())
         ax.axhspan(-band, band, color="0.85", zorder=0, label="MFE controller, 95% CI")
         ax.axhline(0.0, color="k", lw=0.8)
-        ax.set_xticks(x, names, fontsize=7 if several else None)
+        ax.set_xticks(x, names, rotation=30, ha="right", fontsize=7 if several else None)
         ax.set_xlim(-1, max(1, len(names)))
         ax.legend(fontsize=7, loc="upper left")
         ax.set_ylabel("gap to the MFE controller (%)")
