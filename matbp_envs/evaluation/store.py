@@ -202,10 +202,12 @@ class RunStore:
             )
 
     def _format(self) -> tuple[int, int]:
-        """(application_id, user_version) of the file: (0, 0) for a new one."""
-        return (
-            self._db.execute("PRAGMA application_id").fetchone()[0],
-            self._db.execute("PRAGMA user_version").fetchone()[0],
+        """(application_id, user_version) of the file: (0, 0) for a new one. One statement, so one
+        read of the file: two could fall on either side of another process's set-up."""
+        return tuple(
+            self._db.execute(
+                "SELECT a.application_id, v.user_version FROM pragma_application_id AS a, pragma_user_version AS v"
+            ).fetchone()
         )
 
     def _seeds_of(self, key: str) -> set[int]:

@@ -229,6 +229,47 @@ def test_two_processes_creating_one_new_store_at_once_both_succeed(tmp_path):
             assert store.get({"command": "race"}, [0, 1]) == [{"seed": 0, "v": 1}, {"seed": 1, "v": 1}]
 
 
+class _Rows:
+    def __init__(self, rows):
+        self.rows = rows
+
+    def fetchone(self):
+        return self.rows[0]
+
+
+def test_a_store_set_up_between_two_looks_at_its_header_is_recognised(tmp_path, monkeypatch):
+    """Another process finishes setting the new file up right after this one's first look at its
+    format: reading application_id and user_version in two statements saw the old id and the new
+    version, and called a store "an SQLite file of something else"."""
+    path = tmp_path / "new.sqlite"
+    real_connect = sqlite3.connect
+    raced = []
+
+    class Racing:
+        def __init__(self, db):
+            self.db = db
+
+        def execute(self, sql, *args):
+            cursor = self.db.execute(sql, *args)
+            if raced or "application_id" not in sql or sql.startswith("PRAGMA application_id ="):
+                return cursor
+            raced.append(sql)
+            rows = cursor.fetchall()  # this look is over; now the other process sets the file up
+            monkeypatch.setattr(sqlite3, "connect", real_connect)
+            with RunStore(path) as other:
+                other.put({"command": "race"}, [{"seed": 0, "v": 1}])
+            return _Rows(rows)
+
+        def __getattr__(self, name):
+            return getattr(self.db, name)
+
+    monkeypatch.setattr(sqlite3, "connect", lambda *a, **k: Racing(real_connect(*a, **k)))
+    with RunStore(path) as store:
+        assert raced
+        store.put({"command": "race"}, [{"seed": 1, "v": 1}])
+        assert store.get({"command": "race"}, [0, 1]) == [{"seed": 0, "v": 1}, {"seed": 1, "v": 1}]
+
+
 def test_write_csv_is_the_csv_module_written_atomically(tmp_path):
     data = [{"a": 1, "b": 0.1, "c": "x"}, {"a": 2, "b": None, "c": "y,z"}]
     buf = io.StringIO(newline="")
