@@ -58,6 +58,7 @@ from matbp_envs.cli.args import (
 # measurement at N = 100: see docs/rl.md).
 POLICY_DEFAULTS = {
     "agentwise": {
+        "total_timesteps": 300_000,  # at N = 10, 1M steps fit N = 10 and lost at N = 100
         "horizon": 256,
         "n_steps": 128,
         "batch_size": 512,
@@ -73,6 +74,7 @@ POLICY_DEFAULTS = {
         "critic_warmup": 20_480,
     },
     "mlp": {
+        "total_timesteps": 1_000_000,
         "horizon": 512,
         "n_steps": 256,
         "batch_size": 512,
@@ -138,7 +140,9 @@ def parse_args(argv=None):
 
     g = p.add_argument_group("training")
     g.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0, help="seed of the policy and the training envs")
-    g.add_argument("--total-timesteps", type=int_arg(1), default=1_000_000, help="env steps (all sub-envs)")
+    g.add_argument(
+        "--total-timesteps", type=int_arg(1), help=f"env steps (all sub-envs) ({_default('total_timesteps')})"
+    )
     g.add_argument("--num-envs", type=int_arg(1), default=16, help="sub-envs of the vector env")
     g.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), help=f"slots per training episode ({_default('horizon')})")
     g.add_argument("--n-steps", type=int_arg(1), help=f"rollout length per sub-env ({_default('n_steps')})")
