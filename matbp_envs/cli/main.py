@@ -187,17 +187,13 @@ def _cmd_evaluate_scheduling(args) -> int:
 def _paired_gaps(rows, reference: str | None, bound: float) -> list[dict]:
     """Every other policy's mean per-run cost difference to ``reference``, in percent of the
     bound, with the 95% half-width of the paired interval (None for one run)."""
-    from matbp_envs.evaluation.stats import t_half_width
+    from matbp_envs.evaluation.stats import paired_gap
 
     if reference is None:
         return []
     ref = next(r for r in rows if r.policy == reference).runs.mean_cost
-    out = []
-    for r in rows:
-        if r.policy != reference:
-            d = 100.0 * (np.asarray(r.runs.mean_cost) - np.asarray(ref)) / bound
-            out.append({"policy": r.policy, "gap": float(d.mean()), "ci95": t_half_width(d)})
-    return out
+    gaps = [(r.policy, paired_gap(r.runs.mean_cost, ref, bound)) for r in rows if r.policy != reference]
+    return [{"policy": name, "gap": gap, "ci95": half} for name, (gap, half) in gaps]
 
 
 def _float_list(text: str | None, name: str):

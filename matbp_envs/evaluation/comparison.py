@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from matbp_envs.evaluation.harness import PolicyResult, consensus_runs, evaluate_scheduling, policy_key, run_config
-from matbp_envs.evaluation.stats import paired_gap, summarise, t_half_width
+from matbp_envs.evaluation.stats import paired_gap, summarise
 from matbp_envs.evaluation.store import RunStore
 from matbp_envs.evaluation.store import write_csv as export_csv
 from matbp_envs.evaluation.sweep import Task, run_sweep
@@ -232,8 +232,7 @@ def scheduling_rows(
         ref = paired_to.get(r.policy)
         gap, half = None, None
         if ref is not None:
-            d = 100.0 * (r.runs.mean_cost - by_name[ref].runs.mean_cost) / bound
-            gap, half = float(d.mean()), t_half_width(d)
+            gap, half = paired_gap(r.runs.mean_cost, by_name[ref].runs.mean_cost, bound)
         rows.append(
             {
                 **base,

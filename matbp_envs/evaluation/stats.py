@@ -37,13 +37,14 @@ def t_half_width(values, level: float = 0.95) -> float | None:
     return float(stats.t.ppf(0.5 + level / 2, x.size - 1) * x.std(ddof=1) / np.sqrt(x.size))
 
 
-def paired_gap(values, reference) -> tuple[float, float | None]:
-    """Gap of ``values`` to ``reference`` in percent of the reference mean, with the 95% half-width
-    of the paired interval (run i of both on the same seed: common random numbers)."""
+def paired_gap(values, reference, scale: float | None = None) -> tuple[float, float | None]:
+    """Gap of ``values`` to ``reference`` in percent of ``scale`` (default the reference mean; a
+    bound such as LB for schedulers), with the 95% half-width of the paired interval (run i of
+    both on the same seed: common random numbers)."""
     x, ref = np.asarray(values, dtype=float), np.asarray(reference, dtype=float)
     if x.shape != ref.shape or x.ndim != 1 or x.size == 0:
         raise ValueError(f"values and reference must be paired runs of one shape, got {x.shape} and {ref.shape}")
-    d = 100.0 * (x - ref) / ref.mean()
+    d = 100.0 * (x - ref) / (ref.mean() if scale is None else scale)
     return float(d.mean()), t_half_width(d)
 
 

@@ -109,6 +109,7 @@ def test_t_half_width_and_paired_gap():
     assert half == pytest.approx(2.262157 * d.std(ddof=1) / np.sqrt(10), rel=1e-6)
     assert half < 100.0 * t_half_width(y) / ref.mean()
     assert paired_gap([3.0], [2.0]) == (pytest.approx(50.0), None)
+    assert paired_gap([3.0], [2.0], scale=4.0) == (pytest.approx(25.0), None)  # in percent of a bound
     with pytest.raises(ValueError, match="paired"):
         paired_gap([1.0, 2.0], [1.0])
 
