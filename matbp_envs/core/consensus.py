@@ -55,6 +55,7 @@ from matbp_envs.core.backend import resolve_backend
 from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome, check_scores, distinct_generators
 from matbp_envs.core.streams import RawStream, run_streams
 from matbp_envs.model import Network, check_choice, check_game_dims, check_int, check_real_array, check_seed
+from matbp_envs.model.numerics import psd_factor
 
 __all__ = [
     "ConsensusModel",
@@ -147,7 +148,7 @@ def with_initial_state(network: Network, x0_mean=None, x0_std=None, x0_cov=None)
             if not np.all(np.isfinite(s)) or np.any(s < 0):
                 raise ValueError(f"x0_std must be finite and >= 0, got {s.tolist()} for type {i}")
             n = network.types[i].state_dim
-            covs.append(np.diag(np.broadcast_to(s**2, (n,)).astype(float)))
+            covs.append(np.diag(np.broadcast_to(s * s, (n,)).astype(float)))
     else:
         covs = _per_type("x0_cov", x0_cov, k)
     types = []
@@ -162,14 +163,6 @@ def with_initial_state(network: Network, x0_mean=None, x0_std=None, x0_cov=None)
     return Network(
         types=tuple(types), counts=network.counts, capacity=network.capacity, erasure_prob=network.erasure_prob
     )
-
-
-def _psd_sqrt(m: np.ndarray) -> np.ndarray:
-    """S with S S^T = m for a symmetric PSD m (symmetric square root; exact for scalars)."""
-    if m.shape == (1, 1):
-        return np.sqrt(np.maximum(m, 0.0))
-    w, v = np.linalg.eigh(m)
-    return (v * np.sqrt(np.clip(w, 0.0, None))) @ v.T
 
 
 class _AgentMatrix:
@@ -395,8 +388,8 @@ class ConsensusModel:
         self.B = _AgentMatrix([t.B for t in types], counts)
         self.Q = _AgentMatrix([t.Q for t in types], counts)
         self.R = _AgentMatrix([t.R for t in types], counts)
-        self.noise_sqrt = _AgentMatrix([_psd_sqrt(t.C_W) for t in types], counts)
-        self.x0_sqrt = _AgentMatrix([_psd_sqrt(t.x0_cov) for t in types], counts)
+        self.noise_sqrt = _AgentMatrix([psd_factor(t.C_W) for t in types], counts)
+        self.x0_sqrt = _AgentMatrix([psd_factor(t.x0_cov) for t in types], counts)
         self.x0_mean = np.concatenate([np.broadcast_to(t.x0_mean, (c, self.n)) for t, c in zip(types, counts)])
         self._scalar = self.n == 1 and self.m == 1
         if self._scalar:  # coefficient vectors (or floats) of the scalar fast path

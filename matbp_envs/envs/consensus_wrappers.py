@@ -68,6 +68,7 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from matbp_envs.envs.normalization import AGE_MODES, REWARD_MODES, Normalization, resolve_normalization
 from matbp_envs.model import check_choice, check_int, check_real
+from matbp_envs.model.numerics import exp
 
 __all__ = ["ConsensusNormalization", "NormalizeConsensus", "AGE_MODES", "REWARD_MODES", "TIME_MODES"]
 
@@ -163,7 +164,7 @@ class ConsensusNormalization(Normalization):
         out[..., n] = self.age(out[..., n])
         if self.time_mode == "decay":
             k = np.rint(out[..., n + 1].astype(np.float64) * horizon)
-            out[..., n + 1] = np.exp(-k / self.time_scale)
+            out[..., n + 1] = exp(-k / self.time_scale)
         elif self.time_mode == "none":
             out[..., n + 1] = 0.0
         return out

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from matbp_envs.model import check_choice, check_int, check_real
+from matbp_envs.model.numerics import log, log1p
 
 __all__ = [
     "AGE_MODES",
@@ -47,7 +48,7 @@ def normalize_age(tau: np.ndarray, mode: str, max_age: int) -> np.ndarray:
         return tau.copy()
     tau = np.clip(tau, 0.0, max_age)
     if mode == "log":
-        return np.log1p(tau) / np.float32(np.log1p(max_age))
+        return (log1p(tau) / log1p(max_age)).astype(np.float32)
     return tau / np.float32(max_age)
 
 
@@ -56,7 +57,7 @@ def soft_knee(x: np.ndarray, knee: float | None) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     if knee is None:
         return x
-    return np.where(x <= knee, x, knee * (1.0 + np.log(np.maximum(x, knee) / knee)))
+    return np.where(x <= knee, x, knee * (1.0 + log(np.maximum(x, knee) / knee)))
 
 
 def normalize_reward(reward, mode: str, cost_scale: float, knee: float | None):
@@ -66,7 +67,7 @@ def normalize_reward(reward, mode: str, cost_scale: float, knee: float | None):
         out = r.copy()
     else:
         x = np.maximum(-r, 0.0) / cost_scale
-        out = -np.log1p(x) if mode == "log" else -soft_knee(x, knee)
+        out = -log1p(x) if mode == "log" else -soft_knee(x, knee)
     return float(out) if np.ndim(reward) == 0 else out
 
 

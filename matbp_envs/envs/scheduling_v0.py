@@ -13,6 +13,7 @@ from matbp_envs.core.observations import SchedulingObservation
 from matbp_envs.core.scheduling import SchedulingModel, check_scores
 from matbp_envs.envs.rendering import BACKGROUND, GLYPH_HEIGHT, GRID, INK, PANEL, draw_text, text_width, type_colours
 from matbp_envs.model import check_choice, check_int, check_seed, resolve_network
+from matbp_envs.model.numerics import log1p
 
 __all__ = ["SchedulingEnv", "SchedulingFrame", "build_scheduling", "render_text"]
 
@@ -94,7 +95,7 @@ class SchedulingFrame:
         ]
         self._owner3, self._colour3 = np.repeat(owner, 3), self._colour.reshape(-1)
         top, bottom = self.panel_rows
-        self._height = np.rint((bottom - top) * np.log1p(np.arange(self.max_age + 1)) / np.log1p(self.max_age)).astype(
+        self._height = np.rint((bottom - top) * log1p(np.arange(self.max_age + 1)) / log1p(self.max_age)).astype(
             np.int64
         )
         self._depth = (bottom - 1 - np.arange(top, bottom))[:, None]  # pixel rows above the floor

@@ -29,6 +29,7 @@ from matbp_envs.evaluation.stats import summarise
 from matbp_envs.evaluation.store import RunStore, atomic_write, write_csv
 from matbp_envs.evaluation.sweep import STORE_NAME, Task, run_sweep
 from matbp_envs.model import make_network
+from matbp_envs.model.numerics import line_fit, log
 
 __all__ = ["FIGURES", "reproduce", "ReproduceConfig", "fit_decay", "store_path", "het_links"]
 
@@ -103,10 +104,10 @@ def fit_decay(n: np.ndarray, gap: np.ndarray) -> dict:
     n, gap = n[ok], gap[ok]
     if n.size < 3:
         return {"points": int(n.size)}
-    y = np.log(gap)
+    y = log(gap)
     out = {"points": int(n.size)}
-    for name, x in (("polynomial", np.log(n)), ("exponential", n)):
-        slope, intercept = np.polyfit(x, y, 1)
+    for name, x in (("polynomial", log(n)), ("exponential", n)):
+        slope, intercept = line_fit(x, y)
         resid = y - (slope * x + intercept)
         out[name] = {"slope": float(slope), "r2": float(1 - resid.var() / y.var())}
     out["better"] = max(("polynomial", "exponential"), key=lambda k: out[k]["r2"])

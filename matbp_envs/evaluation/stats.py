@@ -5,7 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
+
+from matbp_envs.model.numerics import student_t_quantile
 
 __all__ = ["Summary", "summarise", "t_half_width", "paired_gap"]
 
@@ -34,7 +35,7 @@ def t_half_width(values, level: float = 0.95) -> float | None:
         raise ValueError(f"level must be in (0, 1), got {level!r}")
     if x.size < 2:
         return None
-    return float(stats.t.ppf(0.5 + level / 2, x.size - 1) * x.std(ddof=1) / np.sqrt(x.size))
+    return float(student_t_quantile(0.5 + level / 2, x.size - 1) * x.std(ddof=1) / np.sqrt(x.size))
 
 
 def paired_gap(values, reference, scale: float | None = None) -> tuple[float, float | None]:

@@ -46,6 +46,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 
 from matbp_envs.model import Network, check_int, check_real
+from matbp_envs.model.numerics import log
 
 __all__ = [
     "AgentwisePolicy",
@@ -306,10 +307,10 @@ def whittle_logits(network: Network, max_age: int, scale: float = 3.0, reference
     if reference == "whittle":
         index = Whittle(network, max_age).index
         lam = max(float(relaxed_solution(network).multiplier), 1e-12)
-        logit = np.log(np.maximum(index, 1e-12) / lam)
+        logit = log(np.maximum(index, 1e-12) / lam)
     else:
         costs = np.stack([cost(t, np.arange(max_age + 1)) for t in network.types])
-        log_cost = np.log(np.maximum(costs, 1e-300))  # c(0) = 0: clipped below with the rest
+        log_cost = log(np.maximum(costs, 1e-300))  # c(0) = 0: clipped below with the rest
         logit = log_cost - np.median(log_cost[:, :10])
     return np.clip(logit / scale, -4.0, 4.0).astype(np.float32)
 

@@ -30,6 +30,7 @@ import numpy as np
 from matbp_envs.core.scheduling import ScoreRule, aoi_cap
 from matbp_envs.core.streams import as_raw_stream
 from matbp_envs.model import Network
+from matbp_envs.model.numerics import log1p
 from matbp_envs.policies.entry_points import load_entry_point, sb3_path
 from matbp_envs.theory.aoi import cost
 from matbp_envs.theory.relaxed import relaxed_solution
@@ -42,7 +43,7 @@ SB3_SCHEDULER_LOADER = "matbp_envs.integrations.sb3_scheduler:load_sb3_scheduler
 
 def monotone_score(values: np.ndarray) -> np.ndarray:
     """An order-preserving map of reals into (0, 1) (float32) that keeps huge values apart."""
-    s = np.sign(values) * np.log1p(np.abs(values))
+    s = np.sign(values) * log1p(np.abs(values))
     return (0.5 + 0.5 * s / (1.0 + np.abs(s))).astype(np.float32)
 
 

@@ -10,6 +10,8 @@ per slot. Under the threshold policy a = 1{tau >= kappa} on an erasure channel w
 
 T(k) is finite iff p rho(A)^2 < 1. Scalar types use closed forms (the paper's Appendix A has
 p/(1-p^2) where the series gives p/(1-p)^2); matrix types an exact resolvent on the Kronecker lift.
+Powers, products and solves go through :mod:`matbp_envs.model.numerics`, so that every table has
+the same bits on every CPU.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import numpy as np
 from scipy.signal import lfilter
 
 from matbp_envs.model import AgentType
+from matbp_envs.model.numerics import ipow, matmul, matrix_power, solve
 
 __all__ = [
     "weight",
@@ -49,7 +52,7 @@ def _error_increments(agent_type: AgentType, n: int) -> np.ndarray:
             if not np.isfinite(out[l]):
                 out[l:] = np.inf
                 break
-            P = A @ P @ A.T
+            P = matmul(A, P, A.T)
     return out
 
 
@@ -59,15 +62,30 @@ def weight(agent_type: AgentType, tau) -> np.ndarray:
     if np.any(tau < 0):
         raise ValueError(f"tau must be >= 0, got min {tau.min()}")
     if agent_type.is_scalar:
-        a, cw = agent_type.A[0, 0] ** 2, agent_type.C_W[0, 0]
-        with np.errstate(over="ignore"):
+        a, cw = agent_type.A[0, 0] * agent_type.A[0, 0], agent_type.C_W[0, 0]
+        with np.errstate(over="ignore", invalid="ignore"):
             if a == 1.0:
                 return cw * tau.astype(float)
-            return cw * -np.expm1(tau * np.log(a)) / (1.0 - a) if a > 0 else cw * (tau > 0)
+            if a == 0.0:
+                return cw * (tau > 0)
+            # sum_{l<tau} a^l: the geometric sum, a^tau by repeated squaring
+            return cw * ((1.0 - _powers(a, tau)) / (1.0 - a))
     n = int(tau.max(initial=0))
     with np.errstate(over="ignore"):  # saturates at inf, as the scalar closed form does
         w = np.concatenate(([0.0], np.cumsum(_error_increments(agent_type, n))))
     return w[tau]
+
+
+def _powers(a: float, tau: np.ndarray) -> np.ndarray:
+    """a^tau for integer ages, elementwise, each by repeated squaring (inf once it overflows)."""
+    out = np.ones(tau.shape)
+    base, bits = a, tau.astype(np.int64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        while np.any(bits):
+            out = np.where(bits & 1, out * base, out)
+            bits = bits >> 1
+            base = base * base
+    return out
 
 
 def cost(agent_type: AgentType, tau) -> np.ndarray:
@@ -92,22 +110,24 @@ def tail_cost(agent_type: AgentType, p: float, k: int) -> float:
     if p == 0.0:
         return float(cost(agent_type, k))
     if agent_type.is_scalar:
-        a, cw = agent_type.A[0, 0] ** 2, agent_type.C_W[0, 0]
+        a, cw = agent_type.A[0, 0] * agent_type.A[0, 0], agent_type.C_W[0, 0]
+        q = 1 - p
         if a == 1.0:
-            return cw * (k * k / (1 - p) + 2 * k * p / (1 - p) ** 2 + p * (1 + p) / (1 - p) ** 3)
+            return cw * (k * k / q + 2 * k * p / (q * q) + p * (1 + p) / (q * q * q))
         pa = p * a
-        return cw / (1 - a) * (k / (1 - p) + p / (1 - p) ** 2 - a**k * (k / (1 - pa) + pa / (1 - pa) ** 2))
+        qa = 1 - pa
+        return cw / (1 - a) * (k / q + p / (q * q) - ipow(a, k) * (k / qa + pa / (qa * qa)))
     # y_j = (vec P_{k+j}, w(k+j)) follows y_{j+1} = M y_j; sum p^j (k+j) w_{k+j} via (I - pM)^-1.
     A, n = agent_type.A, agent_type.state_dim
     M = np.zeros((n * n + 1, n * n + 1))
     M[: n * n, : n * n] = np.kron(A, A)
     M[n * n, : n * n] = np.eye(n).reshape(-1)
     M[n * n, n * n] = 1.0
-    Ak = np.linalg.matrix_power(A, k)
-    y0 = np.concatenate(((Ak @ agent_type.C_W @ Ak.T).reshape(-1), [weight(agent_type, k)]))
+    Ak = matrix_power(A, k)
+    y0 = np.concatenate((matmul(Ak, agent_type.C_W, Ak.T).reshape(-1), [weight(agent_type, k)]))
     I = np.eye(n * n + 1)
-    Gy = np.linalg.solve(I - p * M, y0)
-    total = k * Gy + p * (M @ np.linalg.solve(I - p * M, Gy))
+    Gy = solve(I - p * M, y0)
+    total = k * Gy + p * matmul(M, solve(I - p * M, Gy))
     return float(total[-1])
 
 

@@ -2,7 +2,7 @@
 
 Per type phi (Proposition 3, with the paper's slips corrected):
 
-    K    = DARE(A, B, Q, R)                      (scipy.linalg.solve_discrete_are)
+    K    = DARE(A, B, Q, R)                      (structured doubling, :func:`doubling`)
     K_2  = (R + B^T K B)^-1 B^T                  (the paper's "K_1" inside the inverse is a slip)
     K_1  = K_2 K A,        A_cl = A - B K_1
     U_k  = -K_1 Z_k - K_2 g_{k+1},   g_k = A_cl^T g_{k+1} - Q mu_k = -sum_{j>=k} (A_cl^T)^{j-k} Q mu_j
@@ -56,12 +56,14 @@ import numpy as np
 import scipy.linalg
 
 from matbp_envs.model import AgentType, Network, check_choice, check_game_dims, check_int
+from matbp_envs.model.numerics import matmul, solve, weighted_sum
 
 __all__ = [
     "AssumptionWarning",
     "LQGains",
     "lq_gains",
     "dare_gains",
+    "doubling",
     "ContractionCondition",
     "contraction_condition",
     "StackedForm",
@@ -72,6 +74,12 @@ __all__ = [
     "check_game_dims",
     "resolve_types",
 ]
+
+
+# |lambda| within this of 1 (about 1e-6, a power of 2 so that 1 - tol is exact) counts as on the unit
+# circle: a defective (Jordan) pencil eigenvalue at 1, as a type with A = 1 has, splits by about
+# sqrt(machine epsilon) = 1.5e-8 in floating point, by an amount that depends on the last bits
+UNIT_CIRCLE_TOL = 2.0**-20
 
 
 class AssumptionWarning(UserWarning):
@@ -137,27 +145,58 @@ def dare_gains(A, B, Q, R, label: str = "") -> LQGains:
                     "feedback stabilises it and the DARE has no stabilising solution"
                 )
     try:
-        K = scipy.linalg.solve_discrete_are(A, B, Q, R)
+        K = doubling(A, A.T, matmul(B, solve(R, B.T)), Q, symmetric=True)
+    except FloatingPointError:
+        raise ValueError(f"{what}the DARE returned a non-finite solution") from None
     except (np.linalg.LinAlgError, ValueError) as exc:
         raise ValueError(
             f"{what}the DARE has no stabilising solution ({exc}); check that (A, Q^(1/2)) has no "
             "unobservable mode on the unit circle"
         ) from None
-    if not np.all(np.isfinite(K)):
-        raise ValueError(f"{what}the DARE returned a non-finite solution")
-    K = 0.5 * (K + K.T)
-    H = R + B.T @ K @ B
-    K_2 = np.linalg.solve(H, B.T)
-    K_1 = K_2 @ K @ A
-    A_cl = A - B @ K_1
+    H = R + matmul(B.T, K, B)
+    K_2 = solve(H, B.T)
+    K_1 = matmul(K_2, K, A)
+    A_cl = A - matmul(B, K_1)
     rho = float(np.max(np.abs(np.linalg.eigvals(A_cl))))
-    riccati = A.T @ K @ A - A.T @ K @ B @ K_1 + Q - K
+    riccati = matmul(A.T, K, A) - matmul(A.T, K, B, K_1) + Q - K
     if rho >= 1.0 or np.abs(riccati).max() > 1e-8 * max(1.0, float(np.abs(K).max())):
         raise ValueError(
             f"{what}the DARE solution is not stabilising (rho(A_cl) = {rho:.6g}, Riccati residual "
             f"{np.abs(riccati).max():.3g}); check that (A, Q^(1/2)) is detectable"
         )
     return LQGains(K=_frozen(K), K_1=_frozen(K_1), K_2=_frozen(K_2), A_cl=_frozen(A_cl), H=_frozen(H))
+
+
+def doubling(E, F, G, H, symmetric: bool = False, max_doublings: int = 64) -> np.ndarray:
+    """lim H_j of the structured doubling algorithm: the map g = X x of the decaying solutions of
+    x_{k+1} + G g_{k+1} = E x_k,  F g_{k+1} = g_k - H x_k.
+
+    Each doubling relates slot k to slot k + 2^j: with W = I + G H and V = I + H G,
+    E <- E W^-1 E, G <- G + E W^-1 G F, F <- F V^-1 F, H <- H + F V^-1 H E (quadratic
+    convergence). For the LQ problem (E = A, F = A^T, G = B R^-1 B^T, H = Q) the limit is the
+    stabilising DARE solution. Plain arithmetic in a fixed order (:mod:`matbp_envs.model.numerics`),
+    so the limit has the same bits on every CPU. ValueError if it does not converge (no decaying
+    solution), FloatingPointError if an iterate overflows.
+    """
+    E, F, G, H = (np.array(m, dtype=float) for m in (E, F, G, H))
+    I = np.eye(E.shape[0])
+    with np.errstate(over="ignore", invalid="ignore"):
+        for _ in range(max_doublings):
+            W, V = I + matmul(G, H), I + matmul(H, G)
+            EW = matmul(E, solve(W, np.concatenate([E, matmul(G, F)], axis=1)))
+            FV = matmul(F, solve(V, np.concatenate([F, matmul(H, E)], axis=1)))
+            n = E.shape[1]
+            E, G_next = EW[:, :n], G + EW[:, n:]
+            F, H_next = FV[:, :n], H + FV[:, n:]
+            if symmetric:
+                G_next, H_next = 0.5 * (G_next + G_next.T), 0.5 * (H_next + H_next.T)
+            if not (np.all(np.isfinite(H_next)) and np.all(np.isfinite(G_next))):
+                raise FloatingPointError("the doubling iteration overflowed")
+            step = float(np.abs(H_next - H).max())
+            G, H = G_next, H_next
+            if step <= 1e-15 * max(1.0, float(np.abs(H).max())) and float(np.abs(E).max()) < 1e-8:
+                return H
+    raise ValueError(f"the doubling iteration did not converge in {max_doublings} doublings")
 
 
 @lru_cache(maxsize=256)
@@ -230,9 +269,9 @@ def contraction_condition(types, weights=None) -> ContractionCondition:
         a = float(np.linalg.norm(gains.A_cl, 2))
         norms.append(a)
         if p > 0:
-            bk = float(np.linalg.norm(t.B @ gains.K_2, 2))
+            bk = float(np.linalg.norm(matmul(t.B, gains.K_2), 2))
             q = float(np.linalg.norm(t.Q, 2))
-            total += math.inf if a >= 1.0 else q * bk / (1.0 - a) ** 2 * p
+            total += math.inf if a >= 1.0 else q * bk / ((1.0 - a) * (1.0 - a)) * p
     value = max(norms) + total
     return ContractionCondition(
         value=float(value), holds=bool(value < 1.0), acl_norms=tuple(norms), sum_term=float(total)
@@ -264,7 +303,7 @@ def _blocks(types, gains):
     for i, (t, g) in enumerate(zip(types, gains)):
         sl = slice(i * n, (i + 1) * n)
         Acl[sl, sl] = g.A_cl
-        Hb[sl, sl] = t.B @ g.K_2
+        Hb[sl, sl] = matmul(t.B, g.K_2)
     return Acl, Hb
 
 
@@ -272,7 +311,7 @@ def _qw(types, w) -> np.ndarray:
     """Stacked Q(phi) W with W = [P(1) I, ..., P(p) I] (mu = W xbar)."""
     n = types[0].state_dim
     Wm = np.kron(w[None, :], np.eye(n))
-    return np.vstack([t.Q @ Wm for t in types])
+    return np.vstack([matmul(t.Q, Wm) for t in types])
 
 
 def stacked_form(types, weights=None) -> StackedForm:
@@ -291,29 +330,36 @@ def stacked_form(types, weights=None) -> StackedForm:
     I, Z0 = np.eye(d), np.zeros((d, d))
     E = np.block([[I, Hb], [Z0, Acl.T]])
     M = np.block([[Acl, Z0], [_qw(types, w), I]])
-    AA, BB, alpha, beta, _, Zq = scipy.linalg.ordqz(M, E, sort="iuc", output="real")
+    _, _, alpha, beta, _, Zq = scipy.linalg.ordqz(M, E, sort="iuc", output="real")
     with np.errstate(divide="ignore", invalid="ignore"):
         mod = np.where(np.abs(beta) > 0, np.abs(alpha) / np.abs(beta), np.inf)
-    n_stable = int(np.sum(mod < 1.0 - 1e-9))
-    n_unit = int(np.sum(np.abs(mod - 1.0) <= 1e-9))
+    n_stable = int(np.sum(mod < 1.0 - UNIT_CIRCLE_TOL))
+    n_unit = int(np.sum(np.abs(mod - 1.0) <= UNIT_CIRCLE_TOL))
     if n_stable != d:
         raise ValueError(
             f"the MFE pencil has {n_stable} eigenvalues strictly inside the unit circle and {n_unit} "
             f"on it, {d} needed: no decaying stationary stacked form exists for these types "
             "(use tail='truncate' for a finite horizon)"
         )
-    Z11, Z21 = Zq[:d, :d], Zq[d:, :d]
-    if np.linalg.cond(Z11) > 1e12:
+    if np.linalg.cond(Zq[:d, :d]) > 1e12:
         raise ValueError(
             "the stable deflating subspace of the MFE pencil is not a graph over the "
             "type means (Z11 singular): no stacked form g = G xbar"
         )
-    Z11inv = np.linalg.inv(Z11)
-    F = Z11 @ np.linalg.solve(BB[:d, :d], AA[:d, :d]) @ Z11inv
-    G = Z21 @ Z11inv
+    # QZ decides existence; G itself comes from the doubling iteration on the same pencil, whose
+    # arithmetic (unlike LAPACK's) does not depend on the CPU
+    try:
+        G = doubling(Acl, Acl.T, Hb, -_qw(types, w))
+    except (FloatingPointError, ValueError, np.linalg.LinAlgError) as exc:
+        raise ValueError(f"the stacked MFE form could not be computed ({exc})") from None
+    # g_phi = -sum_j (A_cl^T)^j Q_phi mu_j vanishes for a type without state cost; the iteration
+    # leaves rounding there, which exploitability would read as a gain
+    for i, t in enumerate(types):
+        if not np.any(t.Q):
+            G[i * n : (i + 1) * n] = 0.0
     # F from G through the forward equation (I + Hb G) F = Acl; check the backward one
-    F = np.linalg.solve(I + Hb @ G, Acl)
-    res = np.abs(Acl.T @ G @ F - _qw(types, w) - G).max()
+    F = solve(I + matmul(Hb, G), Acl)
+    res = np.abs(matmul(Acl.T, G, F) - _qw(types, w) - G).max()
     if not np.isfinite(res) or res > 1e-8 * max(1.0, float(np.abs(G).max())):
         raise ValueError(f"the stacked MFE form is inaccurate (residual {res:.3g})")
     ev = np.linalg.eigvals(F)
@@ -330,9 +376,9 @@ def _backward_g(AclT, Q, mu, g_tail):
     T1 = mu.shape[0]
     g = np.empty((T1 + 1,) + g_tail.shape)
     g[T1] = g_tail
-    Qmu = np.einsum("pij,kj->kpi", Q, mu)
+    Qmu = _apply(Q, mu[:, None, :])
     for k in range(T1 - 1, -1, -1):
-        g[k] = np.einsum("pij,pj->pi", AclT, g[k + 1]) - Qmu[k]
+        g[k] = _apply(AclT, g[k + 1]) - Qmu[k]
     return g
 
 
@@ -341,10 +387,15 @@ def _forward_x(Acl, Hb, x0, g):
     T1 = g.shape[0] - 1
     x = np.empty((T1,) + x0.shape)
     x[0] = x0
-    Hg = np.einsum("pij,kpj->kpi", Hb, g)
+    Hg = _apply(Hb, g)
     for k in range(T1 - 1):
-        x[k + 1] = np.einsum("pij,pj->pi", Acl, x[k]) - Hg[k + 1]
+        x[k + 1] = _apply(Acl, x[k]) - Hg[k + 1]
     return x
+
+
+def _apply(M: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """M[p] v[..., p] per type p: (p, i, j) matrices on (..., p, j) vectors, shape (..., p, i)."""
+    return matmul(M, v[..., None])[..., 0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -395,19 +446,19 @@ class MeanFieldEquilibrium:
     def offsets(self) -> np.ndarray:
         """K_2 g_{k+1} per slot and type, shape (T+1, n_types, m): U_k = -K_1 Z_k - offsets[k]."""
         K2 = np.stack([gn.K_2 for gn in self.gains])
-        return np.einsum("pij,kpj->kpi", K2, self.g[1:])
+        return _apply(K2, self.g[1:])
 
     def operator(self, mu: np.ndarray) -> np.ndarray:
         """The MF operator on the horizon (same tail g_{T+1}): mu -> sum_phi P(phi) xbar^phi."""
         mu = np.asarray(mu, dtype=float).reshape(self.horizon + 1, self.state_dim)
         x, _ = _apply_operator(self.types, self.gains, mu, self.g_tail)
-        return np.einsum("p,kpi->ki", self.weights, x)
+        return weighted_sum(self.weights, x, axis=1)
 
 
 def _apply_operator(types, gains, mu, g_tail):
     AclT = np.stack([g.A_cl.T for g in gains])
     Acl = np.stack([g.A_cl for g in gains])
-    Hb = np.stack([t.B @ g.K_2 for t, g in zip(types, gains)])
+    Hb = np.stack([matmul(t.B, g.K_2) for t, g in zip(types, gains)])
     Q = np.stack([t.Q for t in types])
     x0 = np.stack([t.x0_mean for t in types])
     g = _backward_g(AclT, Q, mu, g_tail)
@@ -447,18 +498,18 @@ def mean_field_equilibrium(
     T1 = horizon + 1
     if tail == "stationary":
         x_stack = _stationary_means(sf.F, x0, T1)
-        g_tail = (sf.G @ x_stack[T1]).reshape(x0.shape)
+        g_tail = matmul(sf.G, x_stack[T1]).reshape(x0.shape)
     else:
         g_tail = np.zeros(x0.shape)
     iterations = 0
     if method == "direct":
         xbar = x_stack[:T1].reshape((T1,) + x0.shape) if tail == "stationary" else _sweep(types, gains, w, x0, horizon)
-        mu = np.einsum("p,kpi->ki", w, xbar)
+        mu = weighted_sum(w, xbar, axis=1)
     else:
         mu, iterations = _picard(types, gains, w, x0, g_tail, T1, tol, max_iter)
     # the equilibrium's own xbar, g, and residual through the explicit operator
     x, g = _apply_operator(types, gains, mu, g_tail)
-    residual = float(np.abs(mu - np.einsum("p,kpi->ki", w, x)).max())
+    residual = float(np.abs(mu - weighted_sum(w, x, axis=1)).max())
     if method == "picard":
         xbar = x
     return MeanFieldEquilibrium(
@@ -516,16 +567,16 @@ def _stationary_means(F: np.ndarray, x0: np.ndarray, T1: int) -> np.ndarray:
     x_stack = np.empty((T1 + 1, x0.size))
     x_stack[0] = x0.reshape(-1)
     for k in range(T1):
-        x_stack[k + 1] = F @ x_stack[k]
+        x_stack[k + 1] = matmul(F, x_stack[k])
     return x_stack
 
 
 def _picard(types, gains, w, x0, g_tail, T1: int, tol: float, max_iter: int):
     """(mu, iterations) of mu <- MF(mu) from mu_k = mu_0; a RuntimeWarning if it stalls."""
-    mu = np.broadcast_to(w @ x0, (T1, x0.shape[1])).copy()
+    mu = np.broadcast_to(weighted_sum(w, x0), (T1, x0.shape[1])).copy()
     for iterations in range(1, max_iter + 1):  # noqa: B007 (returned after the loop)
         x, _ = _apply_operator(types, gains, mu, g_tail)
-        new = np.einsum("p,kpi->ki", w, x)
+        new = weighted_sum(w, x, axis=1)
         step = float(np.abs(new - mu).max())
         mu = new
         if not np.isfinite(step):
@@ -555,14 +606,14 @@ def _sweep(types, gains, w, x0, horizon):
     I = np.eye(d)
     # g_{k+1} = P_{k+1} xbar_{k+1}  =>  xbar_{k+1} = (I + Hb P_{k+1})^-1 Acl xbar_k = F_k xbar_k
     for k in range(horizon, -1, -1):
-        F = np.linalg.solve(I + Hb @ P, Acl)
+        F = solve(I + matmul(Hb, P), Acl)
         if k < horizon:
             Fk[k] = F
-        P = Acl.T @ P @ F - Qw
+        P = matmul(Acl.T, P, F) - Qw
     x = np.empty((horizon + 1, d))
     x[0] = x0.reshape(-1)
     for k in range(horizon):
-        x[k + 1] = Fk[k] @ x[k]
+        x[k + 1] = matmul(Fk[k], x[k])
     return x.reshape(horizon + 1, p, n)
 
 

@@ -47,13 +47,14 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.linalg
 
 from matbp_envs.model import AgentType, Network, check_choice, check_int_sequence, counts_from_shares, make_network
+from matbp_envs.model.numerics import line_fit, log, matmul, solve, weighted_sum
 from matbp_envs.theory.mfe import (
     MeanFieldEquilibrium,
     check_game_dims,
     dare_gains,
+    doubling,
     mean_field_equilibrium,
     resolve_types,
 )
@@ -89,7 +90,7 @@ def _error_covs(agent_type: AgentType, size: int) -> np.ndarray:
     n = A.shape[0]
     P = np.zeros((size, n, n))
     for a in range(1, size):
-        P[a] = A @ P[a - 1] @ A.T + C
+        P[a] = matmul(A, P[a - 1], A.T) + C
     return P
 
 
@@ -112,7 +113,7 @@ def relaxed_delivery_moments(agent_type: AgentType, p: float, kappa: int, eta: f
     if p * agent_type.spectral_radius**2 >= 1.0:
         raise ValueError(f"type {agent_type.label}: p * rho(A)^2 >= 1, the error covariance diverges")
     decay = max(p, p * agent_type.spectral_radius**2)
-    extra = 2 if decay == 0.0 else int(math.ceil(30 * math.log(10) / -math.log(decay))) + 2
+    extra = 2 if decay == 0.0 else int(math.ceil(30 * log(10.0) / -log(decay))) + 2
     M = int(kappa) + extra
     P = _error_covs(agent_type, M + 2)
     ages = np.arange(M + 1)
@@ -129,15 +130,15 @@ def relaxed_delivery_moments(agent_type: AgentType, p: float, kappa: int, eta: f
     nC0 = S0.copy()
     for k in range(horizon + 1):
         s_never = succ[min(k, M)]
-        D[k] = np.einsum("t,tij->ij", ever * succ, P[1 : M + 2]) + s_never * nC0
-        E[k] = np.einsum("t,tij->ij", ever * (1.0 - succ), P[1 : M + 2]) + (1 - s_never) * nC0
+        D[k] = weighted_sum(ever * succ, P[1 : M + 2]) + s_never * nC0
+        E[k] = weighted_sum(ever * (1.0 - succ), P[1 : M + 2]) + (1 - s_never) * nC0
         new = np.zeros(M + 1)
         new[0] = (ever * succ).sum() + never * s_never
         stay = ever * (1.0 - succ)
         new[1:] = stay[:-1]
         new[M] += stay[M]
         ever = new
-        nC0 = (1.0 - s_never) * (A @ nC0 @ A.T + never * agent_type.C_W)
+        nC0 = (1.0 - s_never) * (matmul(A, nC0, A.T) + never * agent_type.C_W)
         never *= 1.0 - s_never
     return DeliveryMoments(D=D, E=E)
 
@@ -163,7 +164,7 @@ def delivery_moments_from_ages(agent_type: AgentType, ages: np.ndarray) -> Deliv
     C0 = np.empty((T1, n, n))
     C0[0] = agent_type.x0_cov
     for j in range(1, T1):
-        C0[j] = A @ C0[j - 1] @ A.T + agent_type.C_W
+        C0[j] = matmul(A, C0[j - 1], A.T) + agent_type.C_W
     # innovation covariance of a delivery at slot k: P(tau_k + 1), or C0_k if never delivered
     inno_ever = P[prev + 1]
     cov_k = np.where(never_before[..., None, None], C0[None], inno_ever)
@@ -191,15 +192,20 @@ def policy_cost(A, B, Qp, R, L, v, r, m0, moments: DeliveryMoments, terminal=Non
     out = np.empty(T)
     for k in range(T):
         d = m - r[k]
-        u = L[k] @ m + v[k]
-        out[k] = d @ Qp @ d + np.trace(Qp @ (S + moments.E[k])) + u @ R @ u + np.trace(L[k].T @ R @ L[k] @ S)
-        Acl = A - B @ L[k]
-        m = Acl @ m - B @ v[k]
-        S = Acl @ S @ Acl.T + moments.D[k + 1]
+        u = matmul(L[k], m) + v[k]
+        out[k] = (
+            matmul(d, Qp, d)
+            + np.trace(matmul(Qp, S + moments.E[k]))
+            + matmul(u, R, u)
+            + np.trace(matmul(L[k].T, R, L[k], S))
+        )
+        Acl = A - matmul(B, L[k])
+        m = matmul(Acl, m) - matmul(B, v[k])
+        S = matmul(Acl, S, Acl.T) + moments.D[k + 1]
     term = 0.0
     if terminal is not None:
         PT, pT = terminal
-        term = float(np.trace(PT @ (S + np.outer(m, m))) + 2 * pT @ m)
+        term = float(np.trace(matmul(PT, S + np.outer(m, m))) + 2 * matmul(pT, m))
     return out, term
 
 
@@ -211,13 +217,13 @@ def best_response(A, B, Qp, R, r, terminal):
     L = np.empty((T, mdim, n))
     v = np.empty((T, mdim))
     for k in range(T - 1, -1, -1):
-        H = R + B.T @ P @ B
-        L[k] = np.linalg.solve(H, B.T @ P @ A)
-        v[k] = np.linalg.solve(H, B.T @ pv)
-        Acl = A - B @ L[k]
-        P = Qp + A.T @ P @ Acl
+        H = R + matmul(B.T, P, B)
+        L[k] = solve(H, matmul(B.T, P, A))
+        v[k] = solve(H, matmul(B.T, pv))
+        Acl = A - matmul(B, L[k])
+        P = Qp + matmul(A.T, P, Acl)
         P = 0.5 * (P + P.T)
-        pv = Acl.T @ pv - Qp @ r[k]
+        pv = matmul(Acl.T, pv) - matmul(Qp, r[k])
     return L, v
 
 
@@ -225,7 +231,7 @@ def _stein(AT, F, C):
     """X = AT X F + C (X: n x d), by the Kronecker form (small)."""
     n, d = C.shape
     M = np.eye(n * d) - np.kron(F.T, AT)
-    return np.linalg.solve(M, C.reshape(-1, order="F")).reshape((n, d), order="F")
+    return solve(M, C.reshape(-1, order="F")).reshape((n, d), order="F")
 
 
 # ---------------------------------------------------------------------------------------------
@@ -293,7 +299,7 @@ def _slope(ns, eps) -> float:
     ok = np.isfinite(eps) & (eps > 0)
     if ok.sum() < 2:
         return float("nan")
-    return float(np.polyfit(np.log(np.asarray(ns, float)[ok]), np.log(eps[ok]), 1)[0])
+    return float(line_fit(log(np.asarray(ns, float)[ok]), log(eps[ok]))[0])
 
 
 def _resolve(network_or_params, capacity_ratio, erasure_prob):
@@ -469,7 +475,7 @@ def _tracking_problem(t: AgentType, j: int, counts, N: int, equilibrium, T: int)
     others[j] -= 1
     scale = (1.0 - 1.0 / N) ** 2
     Qp = scale * t.Q
-    r = np.einsum("p,kpi->ki", others, equilibrium.xbar[: T + 1]) / (N - 1)
+    r = weighted_sum(others, equilibrium.xbar[: T + 1], axis=1) / (N - 1)
     return others, Qp, r
 
 
@@ -481,14 +487,14 @@ def _continuation_value(t: AgentType, others, N: int, Qp, equilibrium, T: int):
     """
     gains_p = dare_gains(t.A, t.B, Qp, t.R, t.label)
     Cw = np.kron(others[None, :] / (N - 1), np.eye(t.state_dim))  # r = Cw xbar (stacked)
-    Gam = _stein(gains_p.A_cl.T, equilibrium.F, -Qp @ Cw)
-    return gains_p.K, Gam @ equilibrium.xbar[T].reshape(-1)
+    Gam = _stein(gains_p.A_cl.T, equilibrium.F, -matmul(Qp, Cw))
+    return gains_p.K, matmul(Gam, equilibrium.xbar[T].reshape(-1))
 
 
 def _others_fluctuation(t: AgentType, others, covx, N: int) -> float:
     """sum_k (1/N^2) sum_{j != i} tr(Q Cov X_j,k): the others' fluctuation in agent i's cost."""
     var_s = sum(others[q] * covx[q] for q in range(len(covx)))  # (T, n, n)
-    return np.einsum("ij,kji->k", t.Q, var_s).sum() / N**2
+    return float((t.Q[None] * np.swapaxes(var_s, -1, -2)).sum()) / (N * N)
 
 
 def _mfe_state_cov(t: AgentType, gains, mom: DeliveryMoments, T: int) -> np.ndarray:
@@ -497,15 +503,17 @@ def _mfe_state_cov(t: AgentType, gains, mom: DeliveryMoments, T: int) -> np.ndar
     out = np.empty((T,) + S.shape)
     for k in range(T):
         out[k] = S + mom.E[k]
-        S = gains.A_cl @ S @ gains.A_cl.T + mom.D[k + 1]
+        S = matmul(gains.A_cl, S, gains.A_cl.T) + mom.D[k + 1]
     return out
 
 
 def _stationary_cost(A, B, Q, R, L, W) -> float:
     """Average cost per slot of s' = (A - B L) s + w, w ~ (0, W), u = -L s."""
-    Acl = A - B @ L
-    S = scipy.linalg.solve_discrete_lyapunov(Acl, W)
-    return float(np.trace((Q + L.T @ R @ L) @ S))
+    Acl = A - matmul(B, L)
+    n = Acl.shape[0]
+    # S = Acl S Acl^T + W, row-major vec: (I - Acl (x) Acl) vec S = vec W
+    S = solve(np.eye(n * n) - np.kron(Acl, Acl), W.reshape(-1)).reshape(n, n)
+    return float(np.trace(matmul(Q + matmul(L.T, R, L), S)))
 
 
 def centralised_exploitability(
@@ -541,8 +549,8 @@ def centralised_exploitability(
             others = counts[a].astype(float)
             others[i] -= 1
             A, B, W, Q, L_mfe = _fluctuation_system(i, others, N, types, gains)
-            P = scipy.linalg.solve_discrete_are(A, B, Q, t.R)
-            L_br = np.linalg.solve(t.R + B.T @ P @ B, B.T @ P @ A)
+            P = doubling(A, A.T, matmul(B, solve(t.R, B.T)), Q, symmetric=True)
+            L_br = solve(t.R + matmul(B.T, P, B), matmul(B.T, P, A))
             cost_mfe[a, i] = _stationary_cost(A, B, Q, t.R, L_mfe, W)
             eps[a, i] = cost_mfe[a, i] - _stationary_cost(A, B, Q, t.R, L_br, W)
     slopes = np.array([_slope(ns, eps[:, j]) for j in range(K)])
@@ -583,7 +591,7 @@ def _fluctuation_system(i: int, others, N: int, types, gains):
         M[:, sl] = -(others[j] / N) * np.eye(n)
     B = np.zeros((dim, m))
     B[:n] = t.B
-    Q = M.T @ t.Q @ M
+    Q = matmul(M.T, t.Q, M)
     L_mfe = np.zeros((m, dim))
     L_mfe[:, :n] = gains[i].K_1
     return A, B, W, Q, L_mfe

@@ -21,6 +21,7 @@ from functools import lru_cache
 import numpy as np
 
 from matbp_envs.model import AgentType, Network
+from matbp_envs.model.numerics import dot
 from matbp_envs.theory.aoi import cost, cost_table
 
 __all__ = ["RelaxedSolution", "relaxed_solution", "optimal_threshold", "randomised_threshold_stats"]
@@ -95,18 +96,18 @@ class RelaxedSolution:
     @property
     def expected_attempts(self) -> float:
         """Expected attempts per slot in total: C."""
-        return float(self.counts @ self.attempt_rates)
+        return dot(self.counts, self.attempt_rates)
 
     @property
     def relaxed_cost(self) -> float:
         """Average cost per agent and slot of the relaxed policy (equals ``lower_bound``)."""
-        return float(self.counts @ self.type_costs / self.counts.sum())
+        return dot(self.counts, self.type_costs) / float(self.counts.sum())
 
 
 def _rates(types, counts, ps, lam) -> tuple[np.ndarray, float]:
     """Optimal thresholds at price lam and the total attempt rate sum_i R_i(kappa_i)."""
     kappas = np.array([optimal_threshold(t, p, lam) if c else 0 for t, c, p in zip(types, counts, ps)])
-    return kappas, float(np.dot(counts, 1.0 / (1.0 + kappas * (1.0 - np.array(ps)))))
+    return kappas, dot(counts, 1.0 / (1.0 + kappas * (1.0 - np.array(ps))))
 
 
 def relaxed_solution(network: Network) -> RelaxedSolution:
@@ -125,7 +126,7 @@ def _solve_uncached(types, counts, capacity, ps) -> RelaxedSolution:
     _check_adjacent(types, k_lo, k_hi, switching)
     thresholds, eta = _fill_boundary(counts_arr, capacity, ps, k_lo, k_hi, rate_hi, switching)
     rates, type_costs, J_min = _type_costs(types, counts, ps, k_hi, thresholds, eta, lam_star)
-    lower_bound = float((counts_arr @ J_min - lam_star * capacity) / counts_arr.sum())
+    lower_bound = float((dot(counts_arr, J_min) - lam_star * capacity) / counts_arr.sum())
     return RelaxedSolution(
         multiplier=float(lam_star),
         lower_bound=lower_bound,

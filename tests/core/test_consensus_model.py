@@ -76,12 +76,13 @@ def vector_network(erasure_prob=0.3):
 
 
 def psd_root(m):
-    """The symmetric root of a 1 x 1 or 2 x 2 PSD matrix in closed form:
-    sqrt(M) = (M + s I) / sqrt(tr M + 2 s), s = sqrt(det M)."""
+    """The lower-triangular root L L^T = M of a 1 x 1 or 2 x 2 PSD matrix in closed form (the
+    noise is drawn as L z, z standard normal)."""
     if m.shape == (1, 1):
         return np.sqrt(m)
-    s = np.sqrt(max(m[0, 0] * m[1, 1] - m[0, 1] * m[1, 0], 0.0))
-    return (m + s * np.eye(2)) / np.sqrt(np.trace(m) + 2 * s)
+    l00 = np.sqrt(m[0, 0])
+    l10 = m[1, 0] / l00 if l00 > 0 else 0.0
+    return np.array([[l00, 0.0], [l10, np.sqrt(max(m[1, 1] - l10 * l10, 0.0))]])
 
 
 def per_agent_matrix(network, field):

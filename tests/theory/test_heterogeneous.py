@@ -57,16 +57,17 @@ def mean_se(x):
 
 
 def test_homogeneous_values_are_unchanged():
-    """Values recorded from the single-p code before the per-type links existed (same seeds)."""
+    """Values recorded from the single-p code (re-recorded when the arithmetic became the same on
+    every CPU; tests/test_determinism.py checks them across CPUs)."""
     net = make_network(96, capacity=24, erasure_prob=0.2)
     sol = relaxed_solution(net)
     assert sol.lower_bound == 24.806845074421158
-    assert sol.multiplier == 171.0008456536316
+    assert sol.multiplier == 171.00084565363161
     assert sol.thresholds.tolist() == [7, 3, 2]
     assert sol.boundary_prob.tolist() == [1.0, 1.0, 0.14311859443631114]
     assert sol.attempt_rates.tolist() == [0.1515151515151515, 0.2941176470588235, 0.30436720142602497]
     recorded = {
-        "matbp": [28.17947782736392, 28.175635079193114, 28.170154432357837],
+        "matbp": [28.179477827363918, 28.175635079193114, 28.170154432357837],
         "whittle": [25.159663604693762, 25.819271986924637, 25.516721518200974],
         "greedy-cost": [25.455642927308816, 25.45098630704281, 25.668228990081005],
     }
@@ -75,7 +76,7 @@ def test_homogeneous_values_are_unchanged():
             runs = simulate_scheduling(net, name, [0, 1, 2], 300, 50, backend=backend)
             assert runs.mean_cost.tolist() == costs, (name, backend)
     W = whittle_index(net.types[2], 0.2, 50)
-    assert hashlib.sha256(W.tobytes()).hexdigest() == "cd2d2a396170b4a2831ec664e8be591e3cc22f5e9407c7d6243d287cea93e98b"
+    assert hashlib.sha256(W.tobytes()).hexdigest() == "0b86cfd9da5b5e8e2e14c747e845a162dafe344c7616c29dda8e6253ee5ca433"
 
 
 def scheduling_env_digest(erasure_prob) -> str:
@@ -91,7 +92,7 @@ def scheduling_env_digest(erasure_prob) -> str:
 
 
 def test_homogeneous_env_trajectory_is_unchanged():
-    recorded = "05cd8ce6e3ab6ec829e19f3681874d7095de22d48f50fb93080102400ecbc073"  # single-p code
+    recorded = "48040961b375d781e4f1ee2b738dbc5f76c5af29644ff2eeae348999f2703792"  # single-p code
     assert scheduling_env_digest(0.3) == recorded
     assert scheduling_env_digest((0.3, 0.3, 0.3)) == recorded
 

@@ -13,6 +13,7 @@ import scipy.linalg
 import scipy.optimize
 
 from matbp_envs.model import AgentType, make_network, paper_types
+from matbp_envs.theory import mfe
 from matbp_envs.theory.mfe import (
     AssumptionWarning,
     check_game_dims,
@@ -138,11 +139,12 @@ def test_pbh_bounds_are_inclusive():
 
 def test_dare_without_a_stabilising_solution_raises():
     # a = b = r = 1, q = 0: the scalar DARE K = K - K^2 / (1 + K) has the one root K = 0, so A_cl = 1
+    # and the doubling iteration, whose E_j stays 1, never converges
     with pytest.raises(ValueError) as info:
         dare_gains(1.0, 1.0, 0.0, 1.0, "u")
     assert str(info.value) == (
-        "type u: the DARE solution is not stabilising (rho(A_cl) = 1, Riccati residual 0); "
-        "check that (A, Q^(1/2)) is detectable"
+        "type u: the DARE has no stabilising solution (the doubling iteration did not converge in 64 "
+        "doublings); check that (A, Q^(1/2)) has no unobservable mode on the unit circle"
     )
     # an unobservable mode on the unit circle: the solver finds no finite solution
     with pytest.raises(ValueError) as info:
@@ -749,10 +751,10 @@ def test_pencil_message_counts_only_eigenvalues_on_the_unit_circle():
         stacked_form(t)
 
 
-def test_a_pencil_eigenvalue_exactly_1e_9_inside_the_circle_is_not_stable(monkeypatch):
+def test_a_pencil_eigenvalue_exactly_the_tolerance_inside_the_circle_is_not_stable(monkeypatch):
     t = AgentType(A=1.2)  # one stable and one unstable pencil eigenvalue; ordqz puts the stable first
     ref = stacked_form(t)
-    bound = 1.0 - 1e-9
+    bound = 1.0 - mfe.UNIT_CIRCLE_TOL
 
     def at(modulus):
         def edit(AA, BB, alpha, beta, Qq, Z):
@@ -761,7 +763,7 @@ def test_a_pencil_eigenvalue_exactly_1e_9_inside_the_circle_is_not_stable(monkey
 
         return edit
 
-    # exactly at the bound: not strictly inside, and within 1e-9 of the circle
+    # exactly at the bound: not strictly inside, and within the tolerance of the circle
     edit_ordqz(monkeypatch, at(bound))
     with pytest.raises(ValueError, match=f"^{re.escape(pencil_message(0, 1, 1))}$"):
         stacked_form(t)
@@ -834,14 +836,14 @@ def test_stacked_form_rejects_a_stable_subspace_that_is_not_a_graph(monkeypatch)
         stacked_form(paper_types())
 
 
-def stable_basis_graph_of(g):
-    """An ordqz edit that makes the stable basis [1; g] (d = 1): the stacked form reads G = g exactly."""
+def replace_stacked_doubling(monkeypatch, g):
+    """The stacked form's doubling iteration (not the DARE's, which is symmetric) returns G = [[g]]."""
+    real = mfe.doubling
 
-    def edit(AA, BB, alpha, beta, Qq, Z):
-        Z[0, 0], Z[1, 0] = 1.0, g
-        return AA, BB, alpha, beta, Qq, Z
+    def doubling(*args, symmetric=False, **kwargs):
+        return real(*args, symmetric=True, **kwargs) if symmetric else np.array([[g]])
 
-    return edit
+    monkeypatch.setattr(mfe, "doubling", doubling)
 
 
 @pytest.mark.parametrize(
@@ -861,7 +863,7 @@ def test_stacked_form_residual_tolerance_is_1e_8_times_max_of_1_and_g(monkeypatc
     t = AgentType(A=0.0, Q=q)
     residual = abs(-q - g)
     assert bool(residual <= 1e-8 * max(1.0, abs(g))) == accepted
-    edit_ordqz(monkeypatch, stable_basis_graph_of(g))
+    replace_stacked_doubling(monkeypatch, g)
     if accepted:
         sf = stacked_form(t)
         assert sf.G[0, 0] == g and sf.F[0, 0] == 0.0
@@ -886,7 +888,7 @@ def test_stacked_form_residual_tolerance_is_1e_8_times_max_of_1_and_g(monkeypatc
 def test_dare_residual_tolerance_is_1e_8_times_max_of_1_and_k(monkeypatch, q, k, accepted):
     residual = abs(q - k)
     assert bool(residual <= 1e-8 * max(1.0, k)) == accepted
-    monkeypatch.setattr(scipy.linalg, "solve_discrete_are", lambda A, B, Q, R: np.array([[k]]))
+    monkeypatch.setattr(mfe, "doubling", lambda *args, **kwargs: np.array([[k]]))
     if accepted:
         g = dare_gains(0.0, 1.0, q, 1.0, "z")
         assert g.K[0, 0] == k and g.A_cl[0, 0] == 0.0
