@@ -124,7 +124,10 @@ def test_whittle_logits_order_agents_as_the_reference_index(reference):
     inside = np.abs(logits) < 4.0  # the clip keeps the order only inside [-4, 4]
     assert inside.sum() > 20
     a, b = index[inside], logits[inside]
-    order = np.sign(a[:, None] - a[None, :])
+    # float32 logits resolve relative differences of about 1e-7, not the last bits of two types'
+    # costs that are equal in exact arithmetic (5 * 6^2 = 180 against 179.99999999999997)
+    diff = a[:, None] - a[None, :]
+    order = np.sign(diff) * (np.abs(diff) > 1e-6 * np.maximum(np.abs(a[:, None]), np.abs(a[None, :])))
     assert np.all(np.sign(b[:, None] - b[None, :])[order != 0] == order[order != 0])
     with pytest.raises(ValueError, match="scale"):
         whittle_logits(NET, 200, scale=0.0)
