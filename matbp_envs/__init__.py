@@ -24,7 +24,10 @@ _EXPORTS = {
     "make_scheduler": "matbp_envs.policies.schedulers",
 }
 
-__all__ = [*_EXPORTS, "__version__"]
+# the env modules, as PettingZoo's families export theirs: ``from matbp_envs import consensus_v0``
+_MODULES = {"consensus_v0": "matbp_envs.envs.consensus_v0", "scheduling_v0": "matbp_envs.envs.scheduling_v0"}
+
+__all__ = [*_EXPORTS, *_MODULES, "__version__"]
 
 
 def __getattr__(name: str):
@@ -32,11 +35,15 @@ def __getattr__(name: str):
         value = getattr(importlib.import_module(_EXPORTS[name]), name)
         globals()[name] = value
         return value
+    if name in _MODULES:
+        value = importlib.import_module(_MODULES[name])
+        globals()[name] = value
+        return value
     raise AttributeError(f"module 'matbp_envs' has no attribute {name!r}")
 
 
 def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(_EXPORTS))
+    return sorted(set(globals()) | set(_EXPORTS) | set(_MODULES))
 
 
 def _register() -> None:

@@ -1,12 +1,12 @@
 """``consensus_v0``: the N-agent consensus game over the constrained unreliable downlink (PettingZoo).
 
 ```python
-from matbp_envs.envs import consensus_v0
+from matbp_envs import consensus_v0
 env = consensus_v0.parallel_env(n_agents=900, capacity_ratio=0.45, erasure_prob=0.2)
 observations, infos = env.reset(seed=0)
 ```
 
-| Import             | `from matbp_envs.envs import consensus_v0`                        |
+| Import             | `from matbp_envs import consensus_v0`                             |
 |--------------------|-------------------------------------------------------------------|
 | Actions            | Continuous                                                        |
 | Parallel API       | Yes                                                               |
@@ -17,6 +17,8 @@ observations, infos = env.reset(seed=0)
 | Action values      | [-u_max, u_max] (default 1e4)                                     |
 | Observation shape  | (n + 2 + n_types,)                                                |
 | Observation values | Z in [-z_max, z_max], AoI in [0, max_age], k/horizon in [0, 1], one-hot |
+| State shape        | (N (2 n + 1),): X, Z and AoI of every agent                        |
+| Render modes       | "human", "ansi", "rgb_array"                                      |
 
 See :class:`ConsensusEnv` for the full description.
 """
@@ -36,6 +38,7 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
 from matbp_envs.core.consensus import ConsensusModel
 from matbp_envs.core.observations import ConsensusObservation
+from matbp_envs.envs.rendering import ConsensusFrame, show_frame
 from matbp_envs.model import (
     check_choice,
     check_int,
@@ -229,6 +232,7 @@ class ConsensusEnv(ParallelEnv):
     | `network`        | None      | a ready `Network`; `n_agents` to `counts` must then be     |
     |                  |           | left out (`ValueError` otherwise)                          |
     | `horizon`        | 500       | steps per episode (truncation)                             |
+    | `max_cycles`     | None      | PettingZoo's name for `horizon` (give one of the two)      |
     | `x0_mean`        | None      | initial mean: a scalar or one entry per type               |
     | `x0_std`         | None      | initial std (covariance std^2 I), scalar or per type       |
     | `x0_cov`         | None      | initial covariance, scalar or one n x n matrix per type    |
@@ -238,18 +242,34 @@ class ConsensusEnv(ParallelEnv):
     | `z_max`          | 1e5       | observation bound of Z                                     |
     | `max_age`        | None      | AoI cap (default as in `matbp/Scheduling-v0`)              |
     | `z_prior`        | "mean"    | decoder prior before any packet: "mean" or "zero"          |
-    | `render_mode`    | None      | "ansi" (text summary) or "rgb_array" (matplotlib plot)     |
+    | `render_mode`    | None      | "human" (a window), "ansi" (text) or "rgb_array" (frame)   |
     | `backend`        | None      | "numba" (compiled) or "numpy" (reference):                 |
     |                  |           | same bits; None: numba if installed                        |
 
+    ## State
+
+    `state()` is the global state for centralised critics (MAPPO, QMIX-style mixers): per agent,
+    in agent order, X_k, Z_k (each clipped to +-z_max, as Z is in the observation) and the AoI,
+    float32 of shape (N (2 n + 1),), in `state_space`.
+
+    ## Rendering
+
+    `render_mode="rgb_array"`: a 300 x 640 frame drawn with numpy (a few ms at N = 1000): the
+    histogram of X (coordinate 0) stacked by type with the mean mu^N, each agent's AoI against
+    its decoder error |X - Z| (log scale), the type legend, the slot, the deliveries against C and
+    the last slot's mean cost. `"human"` shows that frame in a matplotlib window at every `reset`
+    and `step` (nothing where no display exists); `"ansi"` is a text summary of the type means and
+    the schedule.
+
     ## Version History
 
-    * v0: initial version.
+    * v0: initial version. Later additions that change no trajectory: `max_cycles`, `state()`,
+      `render_mode="human"`, the numpy-drawn frame.
     """
 
     metadata = {
         "name": "consensus_v0",
-        "render_modes": ["ansi", "rgb_array"],
+        "render_modes": ["human", "ansi", "rgb_array"],
         "is_parallelizable": True,
         "render_fps": 4,
     }
@@ -264,7 +284,7 @@ class ConsensusEnv(ParallelEnv):
         preset: str | None = None,
         counts=None,
         network=None,
-        horizon: int = 500,
+        horizon: int | None = None,
         x0_mean=None,
         x0_std=None,
         x0_cov=None,
@@ -275,7 +295,9 @@ class ConsensusEnv(ParallelEnv):
         z_prior: str = "mean",
         render_mode: str | None = None,
         backend: str | None = None,
+        max_cycles: int | None = None,
     ):
+        horizon = _resolve_horizon(horizon, max_cycles)
         network_kwargs = dict(
             n_agents=n_agents,
             capacity=capacity,
@@ -315,11 +337,42 @@ class ConsensusEnv(ParallelEnv):
         self.episode_seed: int | None = None
         self._last_cost: np.ndarray | None = None
         self._last_u: np.ndarray | None = None
+        self._frame: ConsensusFrame | None = None
+        self._window: dict = {}
+        N, n = self.network.n_agents, self.n
+        high = np.tile(np.concatenate([np.full(2 * n, self.z_max), [self.max_age]]), N).astype(np.float32)
+        low = np.tile(np.concatenate([np.full(2 * n, -self.z_max), [0.0]]), N).astype(np.float32)
+        self.state_space = spaces.Box(low, high, dtype=np.float32)
+
+    @property
+    def max_cycles(self) -> int:
+        """PettingZoo's name for the horizon: steps per episode (set it to change the horizon from
+        the next ``reset`` on)."""
+        return self.horizon
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self.horizon = check_int("max_cycles", value, 1)
+        self._obs = ConsensusObservation(self.network, self.n, self.horizon, self.z_max)
+        self._frame = None
 
     # -- PettingZoo API -------------------------------------------------------------------
 
     def observation_space(self, agent):
         return self.observation_spaces[agent]
+
+    def state(self) -> np.ndarray:
+        """The global state (for centralised critics): per agent, in agent order, its state X,
+        its decoder's estimate Z (each clipped to +-z_max, as in the observation) and its AoI,
+        float32 of shape (N * (2 n + 1),) in ``state_space``."""
+        if self._state is None:
+            raise RuntimeError("call reset() before state()")
+        s = self._state
+        out = np.empty((self.network.n_agents, 2 * self.n + 1), dtype=np.float32)
+        np.clip(s.X[0], -self.z_max, self.z_max, out=out[:, : self.n], casting="unsafe")
+        np.clip(s.Z[0], -self.z_max, self.z_max, out=out[:, self.n : 2 * self.n], casting="unsafe")
+        out[:, -1] = s.age[0]
+        return out.reshape(-1)
 
     def action_space(self, agent):
         return self.action_spaces[agent]
@@ -348,6 +401,8 @@ class ConsensusEnv(ParallelEnv):
         self.agents = self.possible_agents[:]
         self._agent_set = frozenset(self.agents)
         self._last_cost = self._last_u = None
+        if self.render_mode == "human":
+            self.render()
         return self._observations(), self._infos()
 
     def step(self, actions: dict):
@@ -374,6 +429,8 @@ class ConsensusEnv(ParallelEnv):
         truncations = dict.fromkeys(agents, truncated)
         if truncated:
             self.agents = []
+        if self.render_mode == "human":
+            self.render()
         return obs, rew, terminations, truncations, infos
 
     def _actions_to_array(self, actions) -> np.ndarray:
@@ -438,6 +495,9 @@ class ConsensusEnv(ParallelEnv):
             raise RuntimeError("call reset() before render()")
         if self.render_mode == "ansi":
             return self._render_ansi()
+        if self.render_mode == "human":
+            show_frame(self._render_rgb(), "consensus_v0", self._window)
+            return None
         return self._render_rgb()
 
     def _type_means(self):
@@ -474,35 +534,29 @@ class ConsensusEnv(ParallelEnv):
         return "\n".join(lines) + "\n"
 
     def _render_rgb(self) -> np.ndarray:
-        try:
-            from matplotlib.backends.backend_agg import FigureCanvasAgg
-            from matplotlib.figure import Figure
-        except ImportError as exc:  # pragma: no cover - depends on the environment
-            raise ImportError("render_mode='rgb_array' needs matplotlib: pip install 'matbp-envs[plot]'") from exc
+        if self._frame is None:
+            self._frame = ConsensusFrame(self.network, self.max_age, self.horizon)
         s = self._state
-        fig = Figure(figsize=(8, 3.2), dpi=80)
-        canvas = FigureCanvasAgg(fig)
-        ax1, ax2 = fig.subplots(1, 2)
-        x = s.X[0, :, 0]
-        err = np.abs(s.X[0, :, 0] - s.Z[0, :, 0])
-        lo, hi = np.percentile(x, [0.5, 99.5]) if x.size > 1 else (x[0] - 1, x[0] + 1)
-        bins = np.linspace(lo, hi if hi > lo else lo + 1, 40)
-        for t, sl in zip(self.network.types, self.model.type_slices):
-            if sl.stop > sl.start:
-                ax1.hist(np.clip(x[sl], bins[0], bins[-1]), bins=bins, alpha=0.6, label=t.label)
-                ax2.scatter(s.age[0, sl], err[sl], s=6, alpha=0.6, label=t.label)
-        ax1.axvline(x.mean(), color="k", lw=1, label="mu^N")
-        ax1.set_title(f"X (coordinate 0), slot {s.k}/{self.horizon}", fontsize=9)
-        ax1.legend(fontsize=7)
-        ax2.set_xlabel("AoI", fontsize=8)
-        ax2.set_ylabel("|X - Z|", fontsize=8)
-        ax2.set_title(f"deliveries {int(s.outcome.deliveries[0])} of C = {self.network.capacity}", fontsize=9)
-        fig.tight_layout()
-        canvas.draw()
-        return np.asarray(canvas.buffer_rgba())[..., :3].copy()
+        cost = None if self._last_cost is None else float(np.mean(self._last_cost))
+        return self._frame.draw(s.X[0], s.Z[0], s.age[0], s.k, int(s.outcome.deliveries[0]), cost)
 
     def close(self):
-        pass
+        figure = self._window.pop("figure", None)
+        self._window.clear()
+        if figure is not None:
+            import matplotlib.pyplot as plt
+
+            plt.close(figure)
+
+
+def _resolve_horizon(horizon, max_cycles) -> int:
+    """The horizon from ``horizon`` or its PettingZoo name ``max_cycles`` (500 if neither)."""
+    if horizon is not None and max_cycles is not None and horizon != max_cycles:
+        raise ValueError(
+            f"horizon={horizon!r} and max_cycles={max_cycles!r} name the same thing (steps per "
+            "episode): give one of them"
+        )
+    return 500 if horizon is None and max_cycles is None else (horizon if horizon is not None else max_cycles)
 
 
 def parallel_env(**kwargs) -> ConsensusEnv:

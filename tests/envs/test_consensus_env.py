@@ -9,13 +9,23 @@ import warnings
 import gymnasium as gym
 import numpy as np
 import pytest
-from pettingzoo.test import api_test, parallel_api_test
+from pettingzoo.test import (
+    api_test,
+    max_cycles_test,
+    parallel_api_test,
+    parallel_seed_test,
+    render_test,
+    seed_test,
+    state_test,
+)
+from pettingzoo.test import test_save_obs as save_obs_check
 from two_d_types import two_d_types
 
 import matbp_envs  # noqa: F401  (registers matbp/Scheduling-v0)
 from matbp_envs.core.consensus import NOISE_BLOCK, STATE_BOUND, ConsensusModel, with_initial_state
 from matbp_envs.core.streams import channel_rng, noise_rng, run_streams, scheduler_rng
 from matbp_envs.envs import consensus_v0
+from matbp_envs.envs.rendering import type_colours
 from matbp_envs.model import AgentType, make_network
 from matbp_envs.policies.controllers import make_controller
 from matbp_envs.policies.schedulers import make_scheduler
@@ -71,7 +81,7 @@ def test_aec_api_test_passes():
 def test_metadata_spaces_and_render_mode():
     e = consensus_v0.parallel_env(n_agents=10)
     assert e.metadata["name"] == "consensus_v0" and e.metadata["is_parallelizable"]
-    assert set(e.metadata["render_modes"]) == {"ansi", "rgb_array"}
+    assert set(e.metadata["render_modes"]) == {"human", "ansi", "rgb_array"}
     assert e.render_mode is None
     assert e.possible_agents == [f"agent_{i}" for i in range(10)]
     for a in e.possible_agents:
@@ -249,8 +259,8 @@ def test_render_modes():
     text = e.render()
     assert isinstance(text, str) and "slot 1/5" in text and "mean cost" in text and "deliveries" in text
     assert len(text.splitlines()) < 25
-    with pytest.raises(ValueError):
-        consensus_v0.parallel_env(n_agents=5, render_mode="human")
+    with pytest.raises(ValueError, match="render_mode"):
+        consensus_v0.parallel_env(n_agents=5, render_mode="window")
     none = consensus_v0.parallel_env(n_agents=5)
     none.reset(seed=0)
     with warnings.catch_warnings():
@@ -259,12 +269,83 @@ def test_render_modes():
 
 
 def test_render_rgb_array():
-    pytest.importorskip("matplotlib")
     e = consensus_v0.parallel_env(n_agents=30, horizon=5, render_mode="rgb_array")
     e.reset(seed=0)
     e.step({a: np.zeros(1, np.float32) for a in e.agents})
     img = e.render()
-    assert img.dtype == np.uint8 and img.ndim == 3 and img.shape[2] == 3 and img.std() > 0
+    assert img.dtype == np.uint8 and img.shape == (300, 640, 3)
+    # every type's colour is drawn (histogram, dots, legend), and the frame follows the state
+    colours = {tuple(c) for c in img.reshape(-1, 3).tolist()}
+    assert {tuple(c) for c in type_colours(3).tolist()} <= colours
+    e.step({a: np.full(1, 50.0, np.float32) for a in e.agents})
+    assert not np.array_equal(e.render(), img)
+
+
+def test_render_rgb_array_of_one_type_without_spread():
+    # every X equal: the histogram's range is widened instead of dividing by zero
+    e = consensus_v0.parallel_env(n_agents=4, horizon=3, render_mode="rgb_array", x0_std=0.0)
+    e.reset(seed=0)
+    assert e.render().shape == (300, 640, 3)
+
+
+def test_human_render_without_a_display_returns_none(monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    e = consensus_v0.parallel_env(n_agents=6, horizon=3, render_mode="human")
+    e.reset(seed=0)  # renders too, as PettingZoo's human mode does
+    assert e.render() is None
+    e.step({a: np.zeros(1, np.float32) for a in e.agents})
+    e.close()
+
+
+def test_pettingzoo_render_max_cycles_seed_and_state_tests_pass():
+    render_test(lambda render_mode=None: consensus_v0.env(n_agents=8, horizon=10, render_mode=render_mode))
+    max_cycles_test(consensus_v0)
+    seed_test(lambda: consensus_v0.env(n_agents=6, horizon=8), num_cycles=10)
+    parallel_seed_test(lambda: consensus_v0.parallel_env(n_agents=6, horizon=8), num_cycles=10)
+    state_test(consensus_v0.env(n_agents=6, horizon=8), consensus_v0.parallel_env(n_agents=6, horizon=8))
+    save_obs_check(consensus_v0.env(n_agents=4, horizon=5))
+
+
+def test_max_cycles_is_the_horizon():
+    e = consensus_v0.parallel_env(n_agents=6, max_cycles=7)
+    assert e.horizon == e.max_cycles == 7
+    assert consensus_v0.parallel_env(n_agents=6, horizon=7, max_cycles=7).horizon == 7
+    assert consensus_v0.parallel_env(n_agents=6).max_cycles == 500
+    with pytest.raises(ValueError, match="horizon=5 and max_cycles=7 name the same thing"):
+        consensus_v0.parallel_env(n_agents=6, horizon=5, max_cycles=7)
+    with pytest.raises(ValueError, match="max_cycles"):
+        e.max_cycles = 0
+    e.max_cycles = 3  # from the next episode on
+    obs, _ = e.reset(seed=1)
+    steps = 0
+    while e.agents:
+        obs, _, _, trunc, _ = e.step({a: np.zeros(1, np.float32) for a in e.agents})
+        steps += 1
+    assert steps == 3 and all(trunc.values())
+    assert obs["agent_0"][e.n + 1] == 1.0  # k / horizon of the last slot
+
+
+def test_state_is_every_agents_state_estimate_and_age():
+    e = consensus_v0.parallel_env(n_agents=8, horizon=6, agent_types=two_d_types(), z_max=3.0)
+    with pytest.raises(RuntimeError, match="reset"):
+        e.state()
+    e.reset(seed=2)
+    for _ in range(3):
+        e.step({a: np.full(1, 4.0, np.float32) for a in e.agents})
+    s, core = e.state(), e.core_state
+    assert s.dtype == np.float32 and s.shape == (8 * 5,) and e.state_space.contains(s)
+    per_agent = s.reshape(8, 5)
+    np.testing.assert_array_equal(per_agent[:, :2], np.clip(core.X[0], -3.0, 3.0).astype(np.float32))
+    np.testing.assert_array_equal(per_agent[:, 2:4], np.clip(core.Z[0], -3.0, 3.0).astype(np.float32))
+    np.testing.assert_array_equal(per_agent[:, 4], core.age[0])
+    assert np.abs(core.X[0]).max() > 3.0  # the clip was exercised
+
+
+def test_the_env_module_is_exported_from_the_package():
+    from matbp_envs import consensus_v0 as exported
+
+    assert exported is consensus_v0 and "consensus_v0" in dir(matbp_envs)
 
 
 def test_arguments_and_validation():
