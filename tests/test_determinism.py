@@ -132,7 +132,9 @@ def env_cases(backend: str) -> dict[str, str]:
             obs, r, *_, info = env.step(rng.uniform(-1, 1, 12).astype(np.float32))
             frames += [obs, [r, info["cost"]]]
         out[f"env/scheduling/p={p}"] = digest(*frames)
-    venv = SchedulingVectorEnv(num_envs=3, n_agents=12, capacity=3, erasure_prob=0.3, horizon=50, backend=backend)
+    venv = SchedulingVectorEnv(
+        num_envs=3, n_agents=12, capacity=3, erasure_prob=0.3, horizon=50, backend=backend, autoreset_mode="SameStep"
+    )
     obs, _ = venv.reset(seed=7)
     rng = np.random.default_rng(2)
     frames = [obs]

@@ -269,6 +269,7 @@ def main(argv=None) -> int:
     args, network = parse_args(argv)
 
     import torch
+    from gymnasium.vector import AutoresetMode
     from stable_baselines3 import PPO
 
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
@@ -283,7 +284,9 @@ def main(argv=None) -> int:
 
     # env: K sub-envs in one batch, normalised, behind the SB3 adapter
     torch.set_num_threads(args.threads)
-    venv = SchedulingVectorEnv(num_envs=args.num_envs, network=network, horizon=args.horizon)
+    venv = SchedulingVectorEnv(
+        num_envs=args.num_envs, network=network, horizon=args.horizon, autoreset_mode=AutoresetMode.SAME_STEP
+    )
     normalization = SchedulingNormalization.for_env(
         venv, age_mode=args.age_norm, reward_mode=args.reward_norm, knee=args.reward_knee
     )

@@ -62,6 +62,11 @@ class RawStream:
             self.generators = list(generators)
         self._positions[mask] = self.block
 
+    def subset(self, mask: np.ndarray) -> RawStream:
+        """A stream over the masked runs only, drawing from this one's buffers: the other runs
+        keep their positions (a sub-env that is being reset instead of stepped draws nothing)."""
+        return _SubsetStream(self, np.asarray(mask, dtype=bool))
+
     def next(self) -> np.ndarray:
         """The next slot's draws, shape (R, width), uint64 (valid until the next call)."""
         pos = self._positions
@@ -81,6 +86,28 @@ class RawStream:
         else:
             out = self._buf[np.arange(self.n_runs), pos]
         pos += 1
+        return out
+
+
+class _SubsetStream(RawStream):
+    """:meth:`RawStream.subset`: the masked runs of a parent stream."""
+
+    def __init__(self, parent: RawStream, mask: np.ndarray):
+        self.parent, self.runs = parent, np.flatnonzero(mask)
+        self.width = parent.width
+        self.generators = [parent.generators[r] for r in self.runs]
+
+    def restart(self, mask: np.ndarray, generators=None) -> None:
+        raise TypeError("restart the parent stream, not a subset of it")
+
+    def next(self) -> np.ndarray:
+        p = self.parent
+        pos = p._positions
+        for r in self.runs[pos[self.runs] >= p.block]:
+            p._buf[r] = p.generators[r].bit_generator.random_raw((p.block, p.width))
+            pos[r] = 0
+        out = p._buf[self.runs, pos[self.runs]]
+        pos[self.runs] += 1
         return out
 
 

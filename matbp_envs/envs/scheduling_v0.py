@@ -11,7 +11,17 @@ from gymnasium import spaces
 
 from matbp_envs.core.observations import SchedulingObservation
 from matbp_envs.core.scheduling import SchedulingModel, check_scores
-from matbp_envs.envs.rendering import BACKGROUND, GLYPH_HEIGHT, GRID, INK, PANEL, draw_text, text_width, type_colours
+from matbp_envs.envs.rendering import (
+    BACKGROUND,
+    GLYPH_HEIGHT,
+    GRID,
+    INK,
+    PANEL,
+    draw_text,
+    font_text,
+    text_width,
+    type_colours,
+)
 from matbp_envs.model import check_choice, check_int, check_seed, resolve_network
 from matbp_envs.model.numerics import log1p
 
@@ -54,11 +64,12 @@ class SchedulingFrame:
     log(1 + tau) / log(1 + max_age) of the panel, with grid lines at 1, 10, 100, ... and max_age;
     a strip in the type colours; a mark under every agent sent this slot (grey) and under every
     agent delivered (green); the capacity bar, C segments filled for the attempts (grey) and the
-    deliveries (green). The layout depends only on the network: agent i's bar covers the columns
-    ``agent_x[i] : agent_x[i] + bar_width``.
+    deliveries (green); the legend of the type colours and the slot's mean cost. The layout
+    depends only on the network: agent i's bar covers the columns ``agent_x[i] : agent_x[i] +
+    bar_width``.
     """
 
-    HEIGHT = 240
+    HEIGHT = 256
     MIN_WIDTH = 640
     SENT_COLOUR = (90, 90, 90)
     DELIVERED_COLOUR = (0, 158, 115)
@@ -72,6 +83,7 @@ class SchedulingFrame:
     sent_rows = (186, 196)
     delivered_rows = (200, 210)
     capacity_rows = (216, 228)
+    legend_rows = (236, 246)
 
     def __init__(self, network, max_age: int, horizon: int):
         n, c = network.n_agents, network.capacity
@@ -107,6 +119,7 @@ class SchedulingFrame:
             if x1 - x0 >= 6 * c
             else np.zeros(0, dtype=np.int64)
         )
+        self._labels = [font_text(t.label) for t in network.types]
         self._background = self._draw_background()
 
     def _draw_background(self) -> np.ndarray:
@@ -136,6 +149,12 @@ class SchedulingFrame:
         img[[r0 - 1, r1], x0 - 1 : x1 + 1] = INK
         img[r0 - 1 : r1 + 1, [x0 - 1, x1]] = INK
         img[r0:r1, self._segments] = BACKGROUND
+        x = self._LEFT
+        r0, r1 = self.legend_rows
+        for colour, label in zip(type_colours(len(self._labels)), self._labels):
+            img[r0:r1, x : x + r1 - r0] = colour
+            draw_text(img, x + r1 - r0 + 4, r0, label, INK, self._SCALE)
+            x += r1 - r0 + 16 + text_width(label, self._SCALE)
         return img
 
     def _mask(self, name: str, value) -> np.ndarray:
@@ -149,12 +168,17 @@ class SchedulingFrame:
         return mask
 
     def draw(
-        self, slot: int, age: np.ndarray, sent: np.ndarray | None = None, delivered: np.ndarray | None = None
+        self,
+        slot: int,
+        age: np.ndarray,
+        sent: np.ndarray | None = None,
+        delivered: np.ndarray | None = None,
+        cost: float | None = None,
     ) -> np.ndarray:
         """The frame for the ages ``age`` (N,) after ``slot`` slots.
 
         ``sent`` / ``delivered``: boolean (N,) masks of the agents sent and delivered in the slot
-        (None: no marks, as right after a reset).
+        (None: no marks, as right after a reset); ``cost``: the slot's mean cost (None: not shown).
         """
         age = np.asarray(age)
         if age.shape != (self.n_agents,):
@@ -180,6 +204,9 @@ class SchedulingFrame:
         draw_text(img, self._MARGIN, 6, f"SLOT {int(slot)}/{self.horizon}", INK, s)
         right = f"SENT {attempts}/{self.capacity}  DELIVERED {deliveries}"
         draw_text(img, x1 - text_width(right, s), 6, right, INK, s)
+        if cost is not None:
+            text = font_text(f"COST {cost:.4g}")
+            draw_text(img, x1 - text_width(text, s), self.legend_rows[0], text, INK, s)
         return img
 
 
@@ -384,5 +411,5 @@ class SchedulingEnv(gym.Env):
             out = self._outcome
             if out is None:
                 return self._frame.draw(self._slot, self._age[0])
-            return self._frame.draw(self._slot, self._age[0], out.sent[0], out.delivered[0])
+            return self._frame.draw(self._slot, self._age[0], out.sent[0], out.delivered[0], self._last["cost"])
         return None

@@ -14,6 +14,7 @@ Registered (by ``matbp_envs``) as the ``vector_entry_point`` of ``matbp/Scheduli
 from __future__ import annotations
 
 from collections.abc import Sequence
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -52,6 +53,26 @@ def _masked_info(step_info: dict[str, np.ndarray], mask: np.ndarray) -> dict[str
     return info
 
 
+def _check_autoreset_mode(mode) -> AutoresetMode:
+    if isinstance(mode, AutoresetMode):
+        return mode
+    for m in AutoresetMode:
+        if mode == m.value or mode == m.name:
+            return m
+    allowed = ", ".join(f"AutoresetMode.{m.name} ({m.value!r})" for m in AutoresetMode)
+    raise ValueError(f"autoreset_mode must be one of {allowed}, got {mode!r}")
+
+
+def _expand_outcome(out, mask: np.ndarray, n_agents: int) -> SimpleNamespace:
+    """What ``render`` reads of the masked runs' slot outcome, over every run (the others sent
+    nothing)."""
+    full = {}
+    for name in ("sent", "delivered"):
+        full[name] = np.zeros((mask.size, n_agents), dtype=bool)
+        full[name][mask] = getattr(out, name)
+    return SimpleNamespace(**full)
+
+
 class SchedulingVectorEnv(VectorEnv):
     """
     ## Description
@@ -78,15 +99,23 @@ class SchedulingVectorEnv(VectorEnv):
     `TypeError`) before any sub-env changes. `options={"reset_mask": mask}` resets only the
     masked sub-envs.
 
-    ## Autoreset: `AutoresetMode.SAME_STEP`
+    ## Autoreset
 
-    All sub-envs share the horizon and never terminate, so they all truncate in the same step.
-    Under `NEXT_STEP` every (horizon + 1)-th step would be a dummy step (action ignored, reward 0)
-    for the whole batch, which a learner must mask out and which SB3, like most on-policy
-    learners, cannot. With `SAME_STEP` the truncating step returns the first observation of the
-    next episode, the last observation of the old one in `info["final_obs"]` (an object array,
-    mask `info["_final_obs"]`) and that step's info in `info["final_info"]`, Gymnasium's
-    convention, which is also what SB3's VecEnv API wants (see `matbp_envs.integrations.sb3`).
+    `autoreset_mode` is one of Gymnasium's three (`gymnasium.vector.AutoresetMode`, or its
+    value as a string), in `metadata["autoreset_mode"]`, and in each the vector env equals a
+    `SyncVectorEnv` of single envs with that mode, bit for bit:
+
+    - `NEXT_STEP` (the default, Gymnasium's): the truncating step returns the episode's last
+      observation; the next `step` resets that sub-env instead (its action ignored, reward 0,
+      the reset's info). Every wrapper in `gymnasium.wrappers.vector` accepts it.
+    - `SAME_STEP`: the truncating step returns the first observation of the next episode, the
+      last observation of the old one in `info["final_obs"]` (an object array, mask
+      `info["_final_obs"]`) and that step's info in `info["final_info"]`. All sub-envs share the
+      horizon, so under `NEXT_STEP` every (horizon + 1)-th step is a dummy step that a learner must
+      mask out; SB3, like most on-policy learners, cannot, and `matbp_envs.integrations.sb3` uses
+      this mode.
+    - `DISABLED`: no reset but `reset()` (`options={"reset_mask": mask}` for some sub-envs);
+      stepping a sub-env whose episode ended raises `RuntimeError` and changes nothing.
 
     Reproducibility detail: the core draws each run's channel bits in blocks of slots, and
     `SchedulingEnv.reset` starts a new block; the vector env does the same per sub-env (at every
@@ -122,10 +151,12 @@ class SchedulingVectorEnv(VectorEnv):
 
     ## Version History
 
-    * v0: initial version.
+    * v0: initial version. `autoreset_mode` added; the default became Gymnasium's `NEXT_STEP`
+      (it was `SAME_STEP`: pass `autoreset_mode="SameStep"` for the old behaviour, as the SB3
+      adapter does). Single-env trajectories are unchanged.
     """
 
-    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4, "autoreset_mode": AutoresetMode.SAME_STEP}
+    metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(
         self,
@@ -143,8 +174,11 @@ class SchedulingVectorEnv(VectorEnv):
         render_mode: str | None = None,
         max_episode_steps: int | None = None,
         backend: str | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ):
         num_envs = check_int("num_envs", num_envs, 1)
+        self.autoreset_mode = _check_autoreset_mode(autoreset_mode)
+        self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}
         (self.network, self.model, self.horizon, self.single_action_space, self.single_observation_space, self._obs) = (
             build_scheduling(
                 network,
@@ -182,6 +216,7 @@ class SchedulingVectorEnv(VectorEnv):
         self._age = self.model.initial_age(self.num_envs)
         self._slot = np.zeros(self.num_envs, dtype=np.int64)
         self._needs_reset = True
+        self._ended = np.zeros(self.num_envs, dtype=bool)  # truncated in the last step
         self._last: dict[str, Any] = {}
         self._outcome = None
         self._frame = SchedulingFrame(self.network, self.max_age, self.horizon) if render_mode == "rgb_array" else None
@@ -252,6 +287,7 @@ class SchedulingVectorEnv(VectorEnv):
         self._age[mask] = 0
         self._slot = self._slot.copy()
         self._slot[mask] = 0
+        self._ended = self._ended & ~mask
         self._needs_reset = False
         self._last = {}
         info = {"slot": np.zeros(self.num_envs, dtype=np.int64), "_slot": mask.copy()}
@@ -261,22 +297,66 @@ class SchedulingVectorEnv(VectorEnv):
         if self._needs_reset:
             raise RuntimeError("call reset() before step()")
         scores = check_scores(actions, self.action_space.shape, "actions")
+        if self._ended.any():
+            if self.autoreset_mode == AutoresetMode.DISABLED:
+                raise RuntimeError(
+                    f"sub-envs {np.flatnonzero(self._ended).tolist()} ended their episodes at the horizon; "
+                    "reset them (reset(options={'reset_mask': mask})) before stepping"
+                )
+            if self.autoreset_mode == AutoresetMode.NEXT_STEP:
+                return self._step_next_reset(scores)
         age, out = self.model.step(self._age, scores, self._stream)
         self._outcome = out
         slot = self._slot + 1
         truncated = slot >= self._limit
-        terminated = np.zeros(self.num_envs, dtype=bool)
         rewards = -np.asarray(out.cost, dtype=np.float64)
         obs = self._observation(age)
         step_info = _step_info(out, slot)
         self._last = {key: value.copy() for key, value in step_info.items()}
-        keep = ~truncated
-        info = _masked_info(step_info, keep) if keep.any() else {}
-        if truncated.any():
-            self._autoreset(truncated, obs, age, slot, step_info, info)
+        if self.autoreset_mode == AutoresetMode.SAME_STEP:
+            keep = ~truncated
+            info = _masked_info(step_info, keep) if keep.any() else {}
+            if truncated.any():
+                self._autoreset(truncated, obs, age, slot, step_info, info)
+        else:
+            info = _masked_info(step_info, np.ones(self.num_envs, dtype=bool))
+            self._ended = truncated.copy()
         self._age = age
         self._slot = slot
-        return obs, rewards, terminated, truncated.copy(), info
+        return obs, rewards, np.zeros(self.num_envs, dtype=bool), truncated.copy(), info
+
+    def _step_next_reset(self, scores: np.ndarray):
+        """A ``NEXT_STEP`` step in which the sub-envs that ended last step reset (their actions
+        ignored, reward 0, the reset's info) and the others step, drawing only their own bits."""
+        reset, live = self._ended, ~self._ended
+        self._ended = np.zeros(self.num_envs, dtype=bool)
+        age, slot = self._age.copy(), self._slot.copy()
+        rewards = np.zeros(self.num_envs, dtype=np.float64)
+        truncated = np.zeros(self.num_envs, dtype=bool)
+        self._stream.restart(reset)  # as the single env's reset() starts a new block
+        age[reset], slot[reset] = 0, 0
+        info: dict[str, Any] = {}
+        if live.any():
+            new_age, out = self.model.step(self._age[live], scores[live], self._stream.subset(live))
+            age[live] = new_age
+            slot[live] += 1
+            rewards[live] = -np.asarray(out.cost, dtype=np.float64)
+            truncated[live] = slot[live] >= self._limit
+            step_info = {}
+            for key, value in _step_info(out, slot[live]).items():
+                step_info[key] = np.zeros(self.num_envs, dtype=value.dtype)
+                step_info[key][live] = value
+            info = _masked_info(step_info, live)
+            self._last = {key: value.copy() for key, value in step_info.items()}
+            self._outcome = _expand_outcome(out, live, self.network.n_agents)
+            self._ended = truncated.copy()
+        else:
+            self._last, self._outcome = {}, None
+        reset_slot = info.get("slot", np.zeros(self.num_envs, dtype=np.int64))
+        reset_slot[reset] = 0
+        info["slot"], info["_slot"] = reset_slot, reset | live
+        self._age, self._slot = age, slot
+        return self._observation(age), rewards, np.zeros(self.num_envs, dtype=bool), truncated, info
 
     def _autoreset(
         self,
@@ -322,7 +402,7 @@ class SchedulingVectorEnv(VectorEnv):
             out = self._outcome
             # slot 0: (auto)reset since the last step, so no marks, as after SchedulingEnv.reset
             return tuple(
-                self._frame.draw(self._slot[j], self._age[j], out.sent[j], out.delivered[j])
+                self._frame.draw(self._slot[j], self._age[j], out.sent[j], out.delivered[j], self._last["cost"][j])
                 if self._slot[j] > 0
                 else self._frame.draw(0, self._age[j])
                 for j in range(self.num_envs)

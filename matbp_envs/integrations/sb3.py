@@ -193,10 +193,13 @@ def make_scheduling_vec_env(num_envs: int = 8, *, seed: int | None = None, norma
 
     Returns ``(vec_env, normalization)``.
     """
+    from gymnasium.vector import AutoresetMode
+
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
     from matbp_envs.envs.scheduling_wrappers import NormalizeSchedulingVector, SchedulingNormalization
 
-    venv = SchedulingVectorEnv(num_envs=num_envs, **env_kwargs)
+    # SB3 resets a finished sub-env within the step that ends it
+    venv = SchedulingVectorEnv(num_envs=num_envs, autoreset_mode=AutoresetMode.SAME_STEP, **env_kwargs)
     if isinstance(normalization, SchedulingNormalization):
         venv = NormalizeSchedulingVector(venv, normalization)
     else:

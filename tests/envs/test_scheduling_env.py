@@ -582,7 +582,7 @@ def test_rgb_frame_shape_and_dtype(n, width):
         env.step(env.action_space.sample())
         frames.append(env.render())
     for f in frames:
-        assert isinstance(f, np.ndarray) and f.dtype == np.uint8 and f.shape == (240, width, 3)
+        assert isinstance(f, np.ndarray) and f.dtype == np.uint8 and f.shape == (256, width, 3)
         assert f.flags.c_contiguous
     assert env.unwrapped.metadata["render_fps"] == 4
     assert "rgb_array" in env.unwrapped.metadata["render_modes"]
@@ -593,7 +593,7 @@ def test_rgb_frame_widens_past_one_pixel_per_agent(n):
     env = rgb(n_agents=n, capacity=n // 4, horizon=5)
     env.reset(seed=0)
     f = env.render()
-    assert f.shape[0] == 240 and f.shape[1] > n and f.shape[1] % 16 == 0  # even: what encoders need
+    assert f.shape[0] == 256 and f.shape[1] > n and f.shape[1] % 16 == 0  # even: what encoders need
     frame = layout(env)
     assert frame.shape == f.shape and frame.bar_width == 1 and len(set(frame.agent_x.tolist())) == n
 
@@ -819,7 +819,7 @@ def test_rgb_episode_recorded_by_record_video(tmp_path):
     assert len(videos) == 1 and videos[0].stat().st_size > 0
     clip = VideoFileClip(str(videos[0]))
     try:
-        assert tuple(clip.size) == (640, 240) and clip.fps == 4
+        assert tuple(clip.size) == (640, 256) and clip.fps == 4
         decoded = list(clip.iter_frames())
     finally:
         clip.close()

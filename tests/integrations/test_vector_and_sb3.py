@@ -55,7 +55,10 @@ def _assert_same(a, b, what):
 def test_vector_env_matches_sync_vector_env_bit_for_bit(seed):
     """Obs, rewards, flags and infos (final_obs/final_info included) over 250 steps and 6 autoresets."""
     k, horizon = 4, 37  # 37: autoresets fall mid-way through the core's blocks of draws
-    vec, sync = SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon), _sync(k, horizon)
+    vec, sync = (
+        SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=k, network=NET, horizon=horizon),
+        _sync(k, horizon),
+    )
     _assert_same(vec.reset(seed=seed), sync.reset(seed=seed), "reset")
     rng = np.random.default_rng(0)
     for t in range(250):
@@ -67,7 +70,7 @@ def test_vector_env_matches_sync_vector_env_bit_for_bit(seed):
 def test_vector_env_matches_independent_single_envs():
     """Env j with seed s + j is the single env reset with s + j (no vector machinery on that side)."""
     k, horizon, seed = 3, 1000, 42
-    vec = SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon)
+    vec = SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=k, network=NET, horizon=horizon)
     singles = [SchedulingEnv(network=NET, horizon=horizon) for _ in range(k)]
     obs, _ = vec.reset(seed=seed)
     for j, env in enumerate(singles):
@@ -85,7 +88,10 @@ def test_vector_env_matches_independent_single_envs():
 
 def test_partial_reset_with_mask_matches_sync():
     k = 3
-    vec, sync = SchedulingVectorEnv(num_envs=k, network=NET, horizon=50), _sync(k, 50)
+    vec, sync = (
+        SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=k, network=NET, horizon=50),
+        _sync(k, 50),
+    )
     vec.reset(seed=0), sync.reset(seed=0)
     rng = np.random.default_rng(2)
     for t in range(60):
@@ -102,7 +108,10 @@ def test_partial_reset_with_mask_matches_sync():
 
 def test_spaces_metadata_and_observations_in_space():
     k = 3
-    vec, single = SchedulingVectorEnv(num_envs=k, network=NET, horizon=30), SchedulingEnv(network=NET)
+    vec, single = (
+        SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=k, network=NET, horizon=30),
+        SchedulingEnv(network=NET),
+    )
     assert vec.single_observation_space == single.observation_space
     assert vec.single_action_space == single.action_space
     assert vec.observation_space == batch_space(single.observation_space, k)
@@ -123,9 +132,9 @@ def test_returned_data_not_reused():
 
     check = getattr(env_checker, "check_returned_data_not_reused", None)  # gymnasium >= 1.4
     if check is not None:  # written for single envs; with num_envs = 1 it applies as it is
-        check(SchedulingVectorEnv(num_envs=1, network=NET, horizon=1))
-        check(SchedulingVectorEnv(num_envs=1, network=NET, horizon=10))
-    vec = SchedulingVectorEnv(num_envs=3, network=NET, horizon=2)
+        check(SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=1, network=NET, horizon=1))
+        check(SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=1, network=NET, horizon=10))
+    vec = SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=3, network=NET, horizon=2)
     o0, _ = vec.reset(seed=0)
     o1, _, _, _, _ = vec.step(vec.action_space.sample())
     o2, _, _, _, i2 = vec.step(vec.action_space.sample())
@@ -134,7 +143,7 @@ def test_returned_data_not_reused():
 
 
 def test_bad_actions_raise_and_leave_state_unchanged():
-    vec = SchedulingVectorEnv(num_envs=2, network=NET, horizon=30)
+    vec = SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=2, network=NET, horizon=30)
     with pytest.raises(RuntimeError):
         vec.step(np.zeros((2, NET.n_agents), np.float32))
     vec.reset(seed=3)
@@ -154,7 +163,7 @@ def test_bad_actions_raise_and_leave_state_unchanged():
 
 
 def test_pickle_round_trip_continues_identically():
-    vec = SchedulingVectorEnv(num_envs=2, network=NET, horizon=25)
+    vec = SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=2, network=NET, horizon=25)
     vec.reset(seed=9)
     rng = np.random.default_rng(0)
     for _ in range(10):
@@ -192,7 +201,8 @@ def test_make_vec_through_vector_entry_point():
 def _limited(build, limit, horizon, k=3):
     kw = dict(n_agents=10, capacity_ratio=0.25, erasure_prob=0.2, horizon=horizon)
     if build == "direct":
-        return SchedulingVectorEnv(num_envs=k, max_episode_steps=limit, **kw)
+        return SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=k, max_episode_steps=limit, **kw)
+    kw["autoreset_mode"] = AutoresetMode.SAME_STEP
     if build == "make_vec kwarg":
         return gym.make_vec(VEC_ID, num_envs=k, vectorization_mode="vector_entry_point", max_episode_steps=limit, **kw)
     # a registration that sets max_episode_steps (make_vec passes it to the vector entry point)
@@ -225,7 +235,9 @@ def test_vector_env_truncates_at_max_episode_steps(build):
 
 def test_vector_env_with_max_episode_steps_matches_time_limited_single_envs():
     k, limit = 3, 9
-    vec = SchedulingVectorEnv(num_envs=k, network=NET, horizon=20, max_episode_steps=limit)
+    vec = SchedulingVectorEnv(
+        autoreset_mode=AutoresetMode.SAME_STEP, num_envs=k, network=NET, horizon=20, max_episode_steps=limit
+    )
     sync = SyncVectorEnv(
         [lambda: TimeLimit(SchedulingEnv(network=NET, horizon=20), limit) for _ in range(k)],
         autoreset_mode=AutoresetMode.SAME_STEP,
@@ -239,7 +251,9 @@ def test_vector_env_with_max_episode_steps_matches_time_limited_single_envs():
 
 
 def test_render_ansi():
-    vec = SchedulingVectorEnv(num_envs=2, network=NET, horizon=5, render_mode="ansi")
+    vec = SchedulingVectorEnv(
+        autoreset_mode=AutoresetMode.SAME_STEP, num_envs=2, network=NET, horizon=5, render_mode="ansi"
+    )
     vec.reset(seed=0)
     vec.step(np.ones((2, NET.n_agents), np.float32))
     frames = vec.render()
@@ -249,7 +263,9 @@ def test_render_ansi():
 def test_render_rgb_array_matches_single_envs():
     """Each sub-env's frame is the single env's, across autoresets (slot 0, no marks) and a masked reset."""
     k, horizon = 3, 7
-    vec = SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon, render_mode="rgb_array")
+    vec = SchedulingVectorEnv(
+        autoreset_mode=AutoresetMode.SAME_STEP, num_envs=k, network=NET, horizon=horizon, render_mode="rgb_array"
+    )
     sync = _sync(k, horizon, render_mode="rgb_array")
     vec.reset(seed=4), sync.reset(seed=4)
     rng = np.random.default_rng(3)
@@ -316,7 +332,9 @@ def test_normalize_single_env_check_env_and_worst_policy():
 
 def test_normalize_vector_matches_normalized_single_envs():
     k, horizon = 3, 17
-    vec = NormalizeSchedulingVector(SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon))
+    vec = NormalizeSchedulingVector(
+        SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=k, network=NET, horizon=horizon)
+    )
     sync = SyncVectorEnv(
         [lambda: NormalizeScheduling(SchedulingEnv(network=NET, horizon=horizon)) for _ in range(k)],
         autoreset_mode=AutoresetMode.SAME_STEP,
@@ -354,8 +372,12 @@ def test_adapter_rgb_array_images_and_tiling(sb3):
     from matbp_envs.integrations.sb3 import SB3VecEnvAdapter
 
     k = 3
-    inner = SchedulingVectorEnv(num_envs=k, network=NET, horizon=9, render_mode="rgb_array")
-    ref = SchedulingVectorEnv(num_envs=k, network=NET, horizon=9, render_mode="rgb_array")
+    inner = SchedulingVectorEnv(
+        autoreset_mode=AutoresetMode.SAME_STEP, num_envs=k, network=NET, horizon=9, render_mode="rgb_array"
+    )
+    ref = SchedulingVectorEnv(
+        autoreset_mode=AutoresetMode.SAME_STEP, num_envs=k, network=NET, horizon=9, render_mode="rgb_array"
+    )
     venv = SB3VecEnvAdapter(NormalizeSchedulingVector(inner))
     assert venv.render_mode == "rgb_array"
     venv.seed(5)
@@ -371,15 +393,19 @@ def test_adapter_rgb_array_images_and_tiling(sb3):
     assert len(images) == k and all(np.array_equal(x, y) for x, y in zip(images, expected))
     big = venv.render()
     assert isinstance(big, np.ndarray) and np.array_equal(big, tile_images(list(expected)))
-    assert big.shape == (2 * 240, 2 * 640, 3)  # 3 frames tiled 2 x 2
+    assert big.shape == (2 * 256, 2 * 640, 3)  # 3 frames tiled 2 x 2
 
 
 def test_adapter_api_and_terminal_observation(sb3):
     from matbp_envs.integrations.sb3 import SB3VecEnvAdapter
 
     k, horizon = 3, 5
-    inner = NormalizeSchedulingVector(SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon))
-    ref = NormalizeSchedulingVector(SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon))
+    inner = NormalizeSchedulingVector(
+        SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=k, network=NET, horizon=horizon)
+    )
+    ref = NormalizeSchedulingVector(
+        SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=k, network=NET, horizon=horizon)
+    )
     venv = SB3VecEnvAdapter(inner)
     assert venv.num_envs == k and venv.observation_space == inner.single_observation_space
     assert venv.seed(21) == [21, 22, 23]
@@ -515,7 +541,9 @@ def test_make_scheduling_vec_env_takes_a_normalization_its_options_and_a_seed(sb
 
     venv, norm = make_scheduling_vec_env(3, seed=11, normalization={"knee": None}, network=NET, horizon=9)
     assert norm.knee is None and norm.cost_scale == pytest.approx(relaxed_solution(NET).lower_bound)
-    ref = NormalizeSchedulingVector(SchedulingVectorEnv(num_envs=3, network=NET, horizon=9), norm)
+    ref = NormalizeSchedulingVector(
+        SchedulingVectorEnv(autoreset_mode=AutoresetMode.SAME_STEP, num_envs=3, network=NET, horizon=9), norm
+    )
     np.testing.assert_array_equal(venv.reset(), ref.reset(seed=11)[0])
     again, same = make_scheduling_vec_env(2, normalization=norm, network=NET)
     assert same is norm and again.num_envs == 2
@@ -829,3 +857,115 @@ def test_train_script_other_sizes_of_a_types_file_with_an_empty_type(sb3, tmp_pa
     assert meta["training"]["args"]["credit"] == "population"
     other = meta["evaluation"]["other_sizes"][0]
     assert other["n_agents"] == 20 and other["capacity"] == 5
+
+
+# -- every autoreset mode, and Gymnasium's vector wrappers ----------------------------------------
+
+
+@pytest.mark.parametrize("mode", list(AutoresetMode))
+def test_each_autoreset_mode_matches_sync_vector_env_bit_for_bit(mode):
+    """Across truncations (mid-way through the blocks of draws) and a masked reset that puts the
+    sub-envs out of phase, so that some reset while others step."""
+    k, horizon = 3, 11
+    vec = SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon, autoreset_mode=mode)
+    sync = SyncVectorEnv([lambda: SchedulingEnv(network=NET, horizon=horizon) for _ in range(k)], autoreset_mode=mode)
+    assert vec.metadata["autoreset_mode"] is mode is sync.metadata["autoreset_mode"]
+    _assert_same(vec.reset(seed=[4, 9, 2]), sync.reset(seed=[4, 9, 2]), "reset")
+    rng = np.random.default_rng(3)
+    ended = np.zeros(k, dtype=bool)
+    for t in range(60):
+        if t == 5 or (mode is AutoresetMode.DISABLED and ended.any()):
+            mask = ended.copy() if ended.any() else np.array([True, False, False])
+            _assert_same(
+                vec.reset(options={"reset_mask": mask}),
+                sync.reset(options={"reset_mask": mask.copy()}),
+                f"masked reset at step {t}",
+            )
+        a = _actions(rng, k, NET.n_agents)
+        out_vec, out_sync = vec.step(a), sync.step(a)
+        for x, y, name in zip(out_vec, out_sync, ("obs", "reward", "term", "trunc", "info")):
+            _assert_same(x, y, f"{mode}: {name} differs at step {t}")
+        ended = out_vec[3].copy()
+
+
+def test_autoreset_mode_is_refused_by_name_and_accepted_as_its_value():
+    assert SchedulingVectorEnv(network=NET, autoreset_mode="SameStep").autoreset_mode is AutoresetMode.SAME_STEP
+    assert SchedulingVectorEnv(network=NET).metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP
+    assert SchedulingVectorEnv.metadata["autoreset_mode"] is AutoresetMode.NEXT_STEP  # the class is not changed
+    with pytest.raises(ValueError, match="autoreset_mode must be one of .*NEXT_STEP.*got 'sometimes'"):
+        SchedulingVectorEnv(network=NET, autoreset_mode="sometimes")
+
+
+def test_disabled_autoreset_refuses_to_step_an_ended_sub_env_and_changes_nothing():
+    vec = SchedulingVectorEnv(num_envs=2, network=NET, horizon=2, autoreset_mode=AutoresetMode.DISABLED)
+    vec.reset(seed=0)
+    a = np.zeros((2, NET.n_agents), dtype=np.float32)
+    vec.step(a)
+    *_, trunc, _ = vec.step(a)
+    assert trunc.all()
+    age = vec.age
+    with pytest.raises(RuntimeError, match=r"sub-envs \[0, 1\] ended their episodes"):
+        vec.step(a)
+    assert np.array_equal(vec.age, age)
+    vec.reset(options={"reset_mask": np.array([True, True])})
+    vec.step(a)
+
+
+def test_make_vec_takes_the_autoreset_mode():
+    envs = gym.make_vec(
+        VEC_ID, num_envs=2, vectorization_mode="vector_entry_point", network=NET, autoreset_mode=AutoresetMode.DISABLED
+    )
+    assert envs.metadata["autoreset_mode"] is AutoresetMode.DISABLED
+
+
+def _vector_wrappers():
+    """Every wrapper of gymnasium.wrappers.vector that applies to a Box observation and action
+    (the dict, image and framework wrappers aside), built over the env."""
+    import gymnasium.wrappers.vector as wv
+
+    return {
+        "FlattenObservation": wv.FlattenObservation,
+        "NormalizeObservation": wv.NormalizeObservation,
+        "RescaleObservation": lambda e: wv.RescaleObservation(e, np.float32(0.0), np.float32(1.0)),
+        "DtypeObservation": lambda e: wv.DtypeObservation(e, np.float64),
+        "TransformObservation": lambda e: wv.TransformObservation(e, lambda o: o / 2, e.observation_space),
+        "VectorizeTransformObservation": lambda e: wv.VectorizeTransformObservation(
+            e, gym.wrappers.TransformObservation, func=lambda o: o * 0.5, observation_space=e.single_observation_space
+        ),
+        "ClipAction": wv.ClipAction,
+        "RescaleAction": lambda e: wv.RescaleAction(e, np.float32(0.0), np.float32(2.0)),
+        "TransformAction": lambda e: wv.TransformAction(e, lambda a: a * 0.5, e.action_space),
+        "NormalizeReward": wv.NormalizeReward,
+        "ClipReward": lambda e: wv.ClipReward(e, -50.0, 0.0),
+        "TransformReward": lambda e: wv.TransformReward(e, lambda r: r * 0.1),
+        "RecordEpisodeStatistics": wv.RecordEpisodeStatistics,
+        "DictInfoToList": wv.DictInfoToList,
+    }
+
+
+@pytest.mark.parametrize("name", sorted(_vector_wrappers()))
+def test_every_gymnasium_vector_wrapper_runs_over_the_native_vector_env(name):
+    env = _vector_wrappers()[name](
+        gym.make_vec(VEC_ID, num_envs=3, vectorization_mode="vector_entry_point", network=NET, horizon=4)
+    )
+    obs, _ = env.reset(seed=0)
+    assert obs in env.observation_space
+    for _ in range(10):  # two truncations and their next-step resets
+        obs, rew, term, trunc, info = env.step(env.action_space.sample())
+        assert obs in env.observation_space and np.all(np.isfinite(rew))
+    env.close()
+
+
+def test_record_episode_statistics_counts_whole_episodes():
+    import gymnasium.wrappers.vector as wv
+
+    env = wv.RecordEpisodeStatistics(
+        gym.make_vec(VEC_ID, num_envs=2, vectorization_mode="vector_entry_point", network=NET, horizon=5)
+    )
+    env.reset(seed=1)
+    rewards = np.zeros(2)
+    for _ in range(5):
+        _, rew, _, trunc, info = env.step(np.ones((2, NET.n_agents), np.float32))
+        rewards += rew
+    assert trunc.all() and info["episode"]["l"].tolist() == [5, 5]
+    np.testing.assert_allclose(info["episode"]["r"], rewards, rtol=1e-6)
