@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 
 try:
-    from stable_baselines3.common.vec_env import VecEnv
+    from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper
 except ImportError as exc:  # pragma: no cover - exercised only without the train extra
     raise ImportError(
         "matbp_envs.integrations.sb3 needs stable-baselines3: "
@@ -45,7 +45,7 @@ except ImportError as exc:  # pragma: no cover - exercised only without the trai
 
 from gymnasium.vector import AutoresetMode
 
-__all__ = ["SB3VecEnvAdapter", "make_scheduling_vec_env", "make_consensus_vec_env"]
+__all__ = ["SB3VecEnvAdapter", "SeedableVecEnv", "make_scheduling_vec_env", "make_consensus_vec_env"]
 
 
 def _split_info(info: dict[str, Any], num_envs: int) -> list[dict[str, Any]]:
@@ -210,6 +210,25 @@ def make_scheduling_vec_env(num_envs: int = 8, *, seed: int | None = None, norma
     return vec, venv.normalization
 
 
+class SeedableVecEnv(VecEnvWrapper):
+    """SuperSuit's SB3 vector env with the ``seed`` SB3 calls (``PPO(..., seed=s)``), which
+    SuperSuit's concatenated env lacks: ``seed(s)`` resets copy i of the game with ``s + i``
+    (later episodes draw their seeds from that, so a seeded run is reproducible)."""
+
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        n = self.num_envs
+        if seed is None:
+            return [None] * n
+        self.venv.venv.reset(seed=int(seed))
+        return [int(seed) + i for i in range(n)]
+
+    def reset(self):
+        return self.venv.reset()
+
+    def step_wait(self):
+        return self.venv.step_wait()
+
+
 def make_consensus_vec_env(
     num_envs: int = 1, *, num_cpus: int = 0, seed: int | None = None, normalization=None, **env_kwargs
 ):
@@ -237,8 +256,9 @@ def make_consensus_vec_env(
         env = NormalizeConsensus(base, **_options("normalization", normalization))
     vec = ss.pettingzoo_env_to_vec_env_v1(env)
     vec = ss.concat_vec_envs_v1(vec, num_envs, num_cpus=num_cpus, base_class="stable_baselines3")
+    vec = SeedableVecEnv(vec)
     if seed is not None:
-        vec.venv.reset(seed=int(seed))  # SuperSuit's SB3 wrapper drops reset's seed
+        vec.seed(seed)  # SuperSuit's SB3 wrapper drops reset's seed
     return vec, env.normalization
 
 

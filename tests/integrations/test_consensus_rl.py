@@ -166,6 +166,28 @@ def test_supersuit_vec_env_seeding_and_truncation_keys():
 
 
 @needs_sb3
+def test_ppo_seed_on_the_consensus_vec_env_is_reproducible():
+    import torch
+    from stable_baselines3 import PPO
+
+    from matbp_envs.integrations.sb3 import make_consensus_vec_env
+
+    def train(seed):
+        vec, _ = make_consensus_vec_env(2, network=NET, horizon=6)
+        model = PPO("MlpPolicy", vec, seed=seed, n_steps=8, batch_size=16, n_epochs=1, device="cpu")
+        model.learn(2 * 8 * vec.num_envs)
+        vec.close()
+        return [p.detach().clone() for p in model.policy.parameters()]
+
+    a, b, c = train(0), train(0), train(1)
+    assert all(torch.equal(x, y) for x, y in zip(a, b))
+    assert not all(torch.equal(x, y) for x, y in zip(a, c))
+    vec, _ = make_consensus_vec_env(2, network=NET, horizon=6)
+    assert vec.seed(3) == list(range(3, 3 + vec.num_envs)) and vec.seed() == [None] * vec.num_envs
+    vec.close()
+
+
+@needs_sb3
 def test_make_consensus_vec_env_takes_a_normalization_or_its_options():
     from matbp_envs.integrations.sb3 import make_consensus_vec_env
 
