@@ -27,7 +27,9 @@ The sidecar also holds a ``fingerprint``: the SHA-256 of each of ``problem``, ``
 space as it was, so no check of the zip alone could see them; the fingerprint does, and a sidecar
 edited by hand is refused instead of silently feeding the policy other inputs than in training.
 
-:func:`write_artifact` writes the sidecar, :func:`read_artifact` reads and checks it (keys,
+:func:`save_policy` saves a trained SB3 model and its sidecar in one call, reading the network, the
+env settings and the normalisation off the env it was trained on; :func:`write_artifact` writes
+the sidecar of settings given explicitly, :func:`read_artifact` reads and checks it (keys,
 values, fingerprint), and :func:`make_env_from_artifact` rebuilds the (wrapped) training env.
 :mod:`matbp_envs.integrations.sb3_model` checks the zip against the sidecar and loads it.
 """
@@ -51,6 +53,7 @@ __all__ = [
     "ALGORITHMS",
     "SIDECAR_KEYS",
     "FINGERPRINTED",
+    "save_policy",
     "write_artifact",
     "read_artifact",
     "check_sidecar",
@@ -271,6 +274,87 @@ def write_artifact(
     return side
 
 
+def _training_env(env):
+    """(base env, normalisation or None) of an env as a training script holds it: the env itself,
+    behind the package's normalisation wrappers, Gymnasium's wrappers, SB3's VecEnv wrappers,
+    the SB3 adapter or SuperSuit's vector envs."""
+    from matbp_envs.envs.consensus_v0 import ConsensusEnv
+    from matbp_envs.envs.scheduling_v0 import SchedulingEnv
+    from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
+
+    normalization, seen = None, 0
+    while not isinstance(env, (SchedulingEnv, SchedulingVectorEnv, ConsensusEnv)):
+        if normalization is None and dataclasses.is_dataclass(getattr(env, "normalization", None)):
+            normalization = env.normalization
+        inner = None
+        for name in ("env", "venv", "par_env", "aec_env"):
+            inner = env.__dict__.get(name) if hasattr(env, "__dict__") else None
+            if inner is not None:
+                break
+        for name in ("vec_envs", "envs"):  # SuperSuit's concatenated copies, SB3's DummyVecEnv
+            if inner is None and isinstance(getattr(env, name, None), list) and getattr(env, name):
+                inner = getattr(env, name)[0]
+        seen += 1
+        if inner is None or seen > 64:
+            raise TypeError(
+                f"env must be the env the model was trained on (matbp/Scheduling-v0, its vector env or "
+                f"consensus_v0, possibly wrapped), got {type(env).__name__}, which wraps none of them"
+            )
+        env = inner
+    return env, normalization
+
+
+def save_policy(model, env, path, training: dict[str, Any] | None = None, evaluation: dict[str, Any] | None = None):
+    """Save a trained stable-baselines3 ``model`` as ``NAME.zip`` and its sidecar ``NAME.json``, what
+    ``matbp evaluate --policies sb3:NAME.zip`` (or ``--controller sb3:NAME.zip``) needs.
+
+    Args:
+        model: the SB3 model (its class, e.g. PPO, is the sidecar's ``algorithm``).
+        env: the env it was trained on, as the script holds it: ``gym.make("matbp/Scheduling-v0")``,
+            the native vector env, ``make_scheduling_vec_env``'s or ``make_consensus_vec_env``'s
+            result, ``consensus_v0.parallel_env``, each possibly behind the normalisation wrapper
+            (whose settings are saved) and other wrappers; None: ``model.get_env()``.
+        path: ``NAME`` or ``NAME.zip``.
+        training, evaluation: stored in the sidecar as given (JSON-able dicts).
+
+    Returns the sidecar's path. The network, the horizon, the AoI cap and (for the game) the
+    bounds, scheduler and prior are read off the env.
+    """
+    from matbp_envs.envs.consensus_v0 import ConsensusEnv
+
+    if not callable(getattr(model, "save", None)):
+        raise TypeError(f"model must be a stable-baselines3 model (with .save), got {type(model).__name__}")
+    algorithm = type(model).__name__
+    _check_algorithm(algorithm)
+    base, normalization = _training_env(model.get_env() if env is None else env)
+    if isinstance(base, ConsensusEnv):
+        if normalization is None:
+            raise ValueError(
+                "a consensus controller is trained behind NormalizeConsensus (make_consensus_vec_env "
+                "puts it there); env has none, so the controller's inputs cannot be rebuilt"
+            )
+        scheduler = getattr(base.scheduler, "name", "")
+        env_config = {
+            "horizon": base.horizon,
+            "max_age": base.max_age,
+            "z_max": base.z_max,
+            "u_max": base.u_max,
+            "z_prior": base.model.z_prior,
+        }
+        if scheduler:
+            env_config["scheduler"] = scheduler
+        problem = "consensus"
+    else:
+        env_config = {"horizon": base.horizon, "max_age": base.max_age}
+        problem = "scheduling"
+    zip_path = model_path(path)
+    zip_path.parent.mkdir(parents=True, exist_ok=True)
+    model.save(str(zip_path))
+    return write_artifact(
+        zip_path, problem, base.network, env_config, normalization, training, evaluation, algorithm=algorithm
+    )
+
+
 def _kind(value) -> str:
     """What a parsed JSON value is, in JSON's words."""
     if value is None:
@@ -405,8 +489,9 @@ def read_artifact(path, problem: str | None = None) -> dict[str, Any]:
     side = sidecar_path(path)
     if not side.is_file():
         raise ValueError(
-            f"no sidecar {side} beside the model {model_path(path)} (the training scripts "
-            "write one; it describes the network, the env and the normalisation)"
+            f"no sidecar {side} beside the model {model_path(path)}: it describes the network, the env "
+            "and the normalisation; the training scripts write one, and for a model of your own "
+            "matbp_envs.integrations.artifacts.save_policy(model, env, path) saves both"
         )
     try:
         data = json.loads(side.read_text(encoding="utf-8"))
