@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import os
+import stat
 import tempfile
 from decimal import Decimal, InvalidOperation
 
@@ -37,6 +38,7 @@ __all__ = [
     "check_slots",
     "check_output_file",
     "check_output_dir",
+    "check_output_paths",
     "MAX_AGENTS",
     "MAX_SEEDS",
     "MAX_SLOTS",
@@ -268,6 +270,11 @@ def resolve_types_counts(args) -> None:
             f"--n-agents {args.n_agents}, but the --types file's counts {list(types.counts)} make "
             f"N = {types.n_agents}: leave --n-agents out, or give shares in the file"
         )
+    if types.n_agents > MAX_AGENTS:
+        raise ValueError(
+            f"--types: the file's counts {list(types.counts)} make N = {types.n_agents}, above the "
+            f"limit of {MAX_AGENTS} agents"
+        )
     args.n_agents = types.n_agents
 
 
@@ -346,6 +353,53 @@ def check_output_file(path: str, flag: str, make_dirs: bool = False) -> None:
     if not os.path.isdir(folder):
         raise ValueError(f"{flag} {path}: no directory {folder}")
     _check_writable(folder, flag, path)
+
+
+_KINDS = (
+    (stat.S_ISDIR, "a directory"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISFIFO, "a FIFO"),
+    (stat.S_ISSOCK, "a socket"),
+)
+
+
+def _not_regular(path: str) -> str | None:
+    """What the existing ``path`` is when it is not a regular file (None if it is, or is absent)."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        return f"cannot be examined ({exc.strerror or exc})"
+    if stat.S_ISREG(mode):
+        return None
+    what = next((what for test, what in _KINDS if test(mode)), "something else")
+    return f"is {what}, not a regular file"
+
+
+def check_output_paths(outputs) -> None:
+    """ValueError unless every ``(flag, path)`` of ``outputs`` can be written as a regular file
+    and no two name the same file.
+
+    Paths are compared after resolving symlinks (a symlink to a regular file is written through,
+    so it counts as its target); an existing path that is not a regular file (a device, a
+    directory, a FIFO) is refused, since writing a file there would replace or bypass it.
+    """
+    seen: dict[str, tuple[str, str]] = {}
+    for flag, path in outputs:
+        if not path.strip():
+            raise ValueError(f"{flag} needs a file name, got {path!r}")
+        real = os.path.realpath(path)
+        what = _not_regular(real)
+        if what is not None:
+            shown = path if real == os.path.abspath(path) else f"{path} (-> {real})"
+            raise ValueError(f"{flag} {shown}: {what}")
+        if real in seen:
+            other_flag, other = seen[real]
+            raise ValueError(f"{flag} {path} and {other_flag} {other} are the same file ({real}): give another path")
+        seen[real] = (flag, path)
+        check_output_file(real, flag)
 
 
 def check_output_dir(path: str, flag: str, shown: str | None = None) -> None:

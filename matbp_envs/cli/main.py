@@ -22,7 +22,7 @@ from matbp_envs.cli.args import (
     add_network_flags,
     add_types_flags,
     check_output_dir,
-    check_output_file,
+    check_output_paths,
     check_seed_range,
     check_slots,
     erasure_from_args,
@@ -58,21 +58,10 @@ def _print_json(data: dict) -> None:
 
 
 def _write_csv(path: str, rows: list[dict]) -> None:
-    """Write ``rows`` to ``path`` whole or not at all (a temporary file, then a rename)."""
-    import csv
+    """Write ``rows`` to ``path`` whole or not at all (through a symlink to its target)."""
+    from matbp_envs.evaluation.store import write_csv
 
-    folder, name = os.path.split(os.path.abspath(path))
-    tmp = os.path.join(folder, f".{name}.{os.getpid()}.tmp")  # open() gives it the usual permissions
-    try:
-        with open(tmp, "w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(rows[0]))
-            writer.writeheader()
-            writer.writerows(rows)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    write_csv(path, list(rows[0]), rows)
 
 
 def _cmd_bound(args) -> int:
@@ -125,11 +114,7 @@ def _cmd_evaluate_scheduling(args) -> int:
     from matbp_envs.evaluation.harness import evaluate_scheduling
 
     net = network_from_args(args)
-    names = [s.strip() for s in args.policies.split(",") if s.strip()]
-    if not names:
-        raise ValueError("--policies must name at least one policy")
-    if args.paired_to is not None and args.paired_to not in names:
-        raise ValueError(f"--paired-to {args.paired_to!r} must be one of the --policies, got {names}")
+    names = args.policy_names
     seeds = list(range(args.seed, args.seed + args.seeds))
     bound, rows = evaluate_scheduling(
         net, names, seeds, args.horizon, args.burn_in, workers=args.workers, backend=args.core, store=args.run_store
@@ -279,36 +264,93 @@ def _cmd_evaluate_consensus(args) -> int:
 
 
 EVALUATE_BUDGET = {"scheduling": (2000, 200), "consensus": (500, 0)}  # default horizon, burn-in
+SCHEDULING_POLICIES = "matbp,matbp-wc,whittle,greedy-age,greedy-cost,round-robin,random,relaxed"
+# flags of one env only, with their defaults there (None in the parser, so that given is given)
+ENV_FLAGS = {
+    "scheduling": {"policies": SCHEDULING_POLICIES, "paired_to": None},
+    "consensus": {"scheduler": "matbp", "controller": "mfe", "x0_mean": None, "x0_std": None},
+}
+
+
+def _check_env_flags(args) -> None:
+    """Refuse the flags of the other env (given, not defaulted); fill in this env's defaults."""
+    for env, flags in ENV_FLAGS.items():
+        for dest, default in flags.items():
+            value = getattr(args, dest)
+            if env != args.env and value is not None:
+                raise ValueError(
+                    f"--{dest.replace('_', '-')} {value!r} applies to --env {env} only, not to --env {args.env}"
+                )
+            if env == args.env and value is None:
+                setattr(args, dest, default)
+
+
+def check_core(core: str | None) -> None:
+    """ValueError unless the core asked for (``--core`` or ``MATBP_CORE``) can run."""
+    from matbp_envs.core.backend import resolve_backend
+
+    if core is not None or os.environ.get("MATBP_CORE"):
+        resolve_backend(core)
 
 
 def _check_evaluate(args) -> None:
+    _check_env_flags(args)
     horizon, burn_in = EVALUATE_BUDGET[args.env]
     args.horizon = horizon if args.horizon is None else args.horizon
     args.burn_in = burn_in if args.burn_in is None else args.burn_in
     check_slots(args.burn_in, args.horizon)
-    if args.env == "consensus" and args.controller == "mfe":
-        from matbp_envs.policies.controllers import check_mfe_horizon
-
-        check_mfe_horizon(network_from_args(args), args.burn_in + args.horizon)
     check_seed_range(args.seed, args.seeds, "--seed", "--seeds")
-    if args.paired_to is not None and args.env != "scheduling":
-        raise ValueError(f"--paired-to {args.paired_to!r}: scheduling only (the game reports its gap to the MFE)")
     if args.seeds * args.n_agents > MAX_AGENT_RUNS:
         raise ValueError(
             f"--seeds {args.seeds} x --n-agents {args.n_agents} agent-runs exceed the limit of "
             f"{MAX_AGENT_RUNS} simulated at once"
         )
-    sb3 = [
-        f
-        for f, v in (("--policies", args.policies), ("--scheduler", args.scheduler), ("--controller", args.controller))
-        if "sb3:" in v
-    ]
+    outputs = [(f, p) for f, p in (("--store", args.store), ("--csv", args.csv)) if p is not None]
+    check_output_paths(outputs)
+    check_core(args.core)
+    flags = ("--policies", "--paired-to") if args.env == "scheduling" else ("--scheduler", "--controller")
+    sb3 = [f for f in flags if "sb3:" in (getattr(args, f[2:].replace("-", "_")) or "")]
     if sb3 and importlib.util.find_spec("stable_baselines3") is None:
         raise ValueError(f"{sb3[0]} sb3:PATH needs stable-baselines3: pip install 'matbp-envs[train]'")
-    if args.csv is not None:
-        check_output_file(args.csv, "--csv")
+    if args.env == "scheduling":
+        _resolve_policies(args)
+    else:
+        _resolve_consensus(args)
     if args.store is not None:
-        check_output_file(args.store, "--store")
+        from matbp_envs.evaluation.store import check_store_writable
+
+        check_store_writable(args.store)
+
+
+def _resolve_policies(args) -> None:
+    """The scheduling policies, resolved (names checked, models loaded) before any work."""
+    from matbp_envs.policies.schedulers import as_scheduler
+
+    names = [s.strip() for s in args.policies.split(",") if s.strip()]
+    if not names:
+        raise ValueError("--policies must name at least one policy")
+    if args.paired_to is not None and args.paired_to not in names:
+        raise ValueError(f"--paired-to {args.paired_to!r} must be one of the --policies, got {names}")
+    net = network_from_args(args)
+    for name in names:
+        as_scheduler(name, net)
+    args.policy_names = names
+
+
+def _resolve_consensus(args) -> None:
+    """The game's scheduler and controller checked before any work (an MFE is solved later, and
+    only if some run is missing)."""
+    from matbp_envs.policies.controllers import check_mfe_horizon
+    from matbp_envs.policies.schedulers import as_scheduler
+
+    net = network_from_args(args)
+    as_scheduler(args.scheduler, net)
+    if args.controller == "mfe":
+        check_mfe_horizon(net, args.burn_in + args.horizon)
+    elif args.controller != "zero":
+        from matbp_envs.policies.controllers import make_controller
+
+        make_controller(args.controller, net, args.burn_in + args.horizon)
 
 
 def _cmd_evaluate(args) -> int:
@@ -380,6 +422,7 @@ def _nash_params(args) -> dict:
 
 def _check_reproduce(args) -> None:
     check_output_dir(args.out, "--out")
+    check_core(args.core)
     if args.backend == "ray" and importlib.util.find_spec("ray") is None:
         raise ValueError("--backend ray needs ray: pip install 'matbp-envs[ray]'")
 
@@ -430,14 +473,15 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("evaluate", help="run policies and report cost, CI and gap to the bound")
     p.add_argument("--env", choices=("scheduling", "consensus"), default="scheduling")
     add_network_flags(p)
-    p.add_argument("--scheduler", default="matbp", help="consensus: the BS scheduler")
-    p.add_argument("--controller", default="mfe", help="consensus: mfe, zero, or sb3:PATH")
-    p.add_argument("--x0-mean", help="consensus: initial mean, one value or one per type (comma-separated)")
-    p.add_argument("--x0-std", help="consensus: initial std, one value or one per type")
+    p.add_argument("--scheduler", help="consensus: the BS scheduler (default: matbp)")
+    p.add_argument("--controller", help="consensus: mfe, zero, or sb3:PATH (default: mfe)")
+    p.add_argument(
+        "--x0-mean", help="consensus: initial mean, one value or one per type (comma-separated; default: the types')"
+    )
+    p.add_argument("--x0-std", help="consensus: initial std, one value or one per type (default: the types')")
     p.add_argument(
         "--policies",
-        default="matbp,matbp-wc,whittle,greedy-age,greedy-cost,round-robin,random,relaxed",
-        help="comma-separated scheduler names, or sb3:PATH",
+        help=f"scheduling: comma-separated scheduler names, or sb3:PATH (default: {SCHEDULING_POLICIES})",
     )
     p.add_argument("--seeds", "--runs", dest="seeds", type=int_arg(1, MAX_SEEDS), default=10, help="independent runs")
     p.add_argument("--seed", type=seed_arg(), default=0, help="first seed")

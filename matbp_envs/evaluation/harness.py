@@ -38,6 +38,11 @@ __all__ = [
 ]
 
 
+# what a stored run of each kind holds (checked when read)
+SCHEDULING_FIELDS = ("mean_cost", "attempts_per_slot", "max_attempts", "saturated")
+CONSENSUS_FIELDS = ("mean_cost", "attempts_per_slot", "max_attempts", "feasible")
+
+
 def _check_counts(horizon, burn_in) -> tuple[int, int]:
     return check_int("horizon", horizon, 1), check_int("burn_in", burn_in, 0)
 
@@ -265,6 +270,7 @@ def evaluate_scheduling(
             seeds,
             scheduling_runs,
             dict(network=network, scheduler=policy, horizon=horizon, burn_in=burn_in, max_age=max_age, backend=backend),
+            SCHEDULING_FIELDS,
         )
         for key, policy in zip(keys, resolved)
     ]
@@ -446,6 +452,7 @@ def evaluate_consensus(
             x0_std=x0_std,
             backend=backend,
         ),
+        CONSENSUS_FIELDS,
     )
     (runs,) = _sweep([task], store, workers)
     cost = np.array([r["mean_cost"] for r in runs])

@@ -30,6 +30,7 @@ import csv
 import hashlib
 import io
 import json
+import math
 import os
 import sqlite3
 import tempfile
@@ -40,7 +41,16 @@ import numpy as np
 
 from matbp_envs.model import Network
 
-__all__ = ["RunStore", "config_key", "network_config", "file_digest", "check_seeds", "atomic_write", "write_csv"]
+__all__ = [
+    "RunStore",
+    "config_key",
+    "network_config",
+    "file_digest",
+    "check_seeds",
+    "check_store_writable",
+    "atomic_write",
+    "write_csv",
+]
 
 APPLICATION_ID = 0x6D617462  # "matb": tells a results store from any other SQLite file
 SCHEMA_VERSION = 1
@@ -232,7 +242,16 @@ class RunStore:
         """
         key = config_key(config)
         seeds = check_seeds([r["seed"] for r in rows])
-        results = [json.dumps(r, default=_plain) for r in rows]
+        results = []
+        for s, r in zip(seeds, rows):
+            try:  # refused before anything is written: the store holds JSON only
+                results.append(json.dumps(r, default=_plain, allow_nan=False))
+            except ValueError:
+                bad = sorted(k for k, v in r.items() if not _finite(v))
+                raise ValueError(
+                    f"refusing to store the run of seed {s} for {config['command']!r} in {self.path}: "
+                    f"{', '.join(map(repr, bad)) or 'a value'} is not a finite number"
+                ) from None
         db = self._db
         with self._errors():
             db.execute("BEGIN IMMEDIATE")
@@ -256,20 +275,52 @@ class RunStore:
                 raise
         return added
 
-    def get(self, config: dict, seeds: Iterable[int]) -> list[dict]:
-        """The stored runs of ``config`` for ``seeds``, in that order; ValueError if one is missing."""
+    def get(self, config: dict, seeds: Iterable[int], fields: Sequence[str] = ()) -> list[dict]:
+        """The stored runs of ``config`` for ``seeds``, in that order; ValueError if one is missing.
+
+        Every row is checked as it is read: a JSON object of finite values whose ``"seed"`` is the
+        seed it is stored under, holding every one of ``fields``; an invalid row is a ValueError
+        naming the store and the row's key (configuration id and seed).
+        """
         key = config_key(config)
         seeds = check_seeds(seeds)
         with self._errors():
-            found = dict(
-                self._db.execute(
-                    "SELECT seed, result FROM runs JOIN configs ON id = config_id WHERE config = ?", (key,)
+            found = {
+                s: (cid, r)
+                for cid, s, r in self._db.execute(
+                    "SELECT id, seed, result FROM runs JOIN configs ON id = config_id WHERE config = ?", (key,)
                 )
-            )
+            }
         lacking = [s for s in seeds if s not in found]
         if lacking:
             raise ValueError(f"the store {self.path} has no run of seeds {lacking} for {key}")
-        return [json.loads(found[s]) for s in seeds]
+        return [self._row(config["command"], s, *found[s], fields) for s in seeds]
+
+    def _row(self, command: str, seed: int, cid: int, text, fields: Sequence[str]) -> dict:
+        """One stored result, parsed and checked (see :meth:`get`)."""
+
+        def refuse(what: str):
+            raise ValueError(
+                f"the results store {self.path} holds an invalid run ({command!r}, config id {cid}, seed "
+                f"{seed}): {what}; delete that row (DELETE FROM runs WHERE config_id = {cid} AND seed = "
+                f"{seed}) to compute it again"
+            )
+
+        try:
+            row = json.loads(text, parse_constant=_no_constant) if isinstance(text, (str, bytes)) else None
+        except (ValueError, RecursionError) as exc:
+            refuse(f"its result is not JSON ({' '.join(str(exc).split())})")
+        if not isinstance(row, dict):
+            refuse(f"its result is not a JSON object (got {type(row).__name__})")
+        if row.get("seed") != seed or isinstance(row.get("seed"), bool):
+            refuse(f"its result says seed {row.get('seed')!r}")
+        absent = [f for f in fields if f not in row]
+        if absent:
+            refuse(f"its result lacks {', '.join(map(repr, absent))}")
+        bad = sorted(k for k, v in row.items() if not _finite(v))
+        if bad:
+            refuse(f"{', '.join(map(repr, bad))} is not a finite number")
+        return row
 
     def __len__(self) -> int:
         with self._errors():
@@ -288,12 +339,53 @@ class RunStore:
         return f"RunStore({self.path!r})"
 
 
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not JSON")
+
+
+def _finite(value) -> bool:
+    """No NaN or infinity anywhere in a JSON value."""
+    if isinstance(value, float):
+        return math.isfinite(value)
+    if isinstance(value, dict):
+        return all(map(_finite, value.values()))
+    if isinstance(value, (list, tuple)):
+        return all(map(_finite, value))
+    if isinstance(value, (np.floating, np.ndarray)):
+        return bool(np.isfinite(value).all())
+    return True
+
+
+def check_store_writable(path) -> None:
+    """ValueError unless the results store at ``path`` (if it exists yet) is a store that takes
+    writes: checked before the work, so that a read-only store does not lose it."""
+    if not os.path.exists(path):
+        return
+    with RunStore(path) as store, store._errors():
+        db = store._db
+        db.execute("BEGIN IMMEDIATE")
+        try:
+            db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")  # a write that changes nothing
+        except sqlite3.OperationalError as exc:
+            raise ValueError(f"the results store {store.path} is read-only ({exc})") from None
+        finally:
+            db.execute("ROLLBACK")
+
+
 def atomic_write(path, data: bytes | str) -> None:
-    """Write ``path`` whole or not at all: a temporary file beside it, then a rename."""
-    path = Path(path)
+    """Write ``path`` whole or not at all: a temporary file beside it, then a rename.
+
+    A symlink is written through (its target is replaced, the link kept); an existing path that
+    is not a regular file (a device, a directory, a FIFO) is a ValueError, since the rename would
+    replace it. OSErrors name the path.
+    """
+    path = Path(os.path.realpath(path))
+    if path.exists() and not path.is_file():
+        raise ValueError(f"{path} is not a regular file: refusing to replace it")
     data = data.encode() if isinstance(data, str) else data
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    tmp = None
     try:
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
@@ -302,12 +394,20 @@ def atomic_write(path, data: bytes | str) -> None:
         os.umask(umask)
         os.chmod(tmp, 0o666 & ~umask)  # as open() would have made it, not mkstemp's 0600
         os.replace(tmp, path)
+    except OSError as exc:
+        _unlink(tmp)
+        raise OSError(exc.errno, f"cannot write {path}: {exc.strerror or exc}") from None
     except BaseException:
+        _unlink(tmp)
+        raise
+
+
+def _unlink(path) -> None:
+    if path is not None:
         try:
-            os.unlink(tmp)
+            os.unlink(path)
         except FileNotFoundError:
             pass
-        raise
 
 
 def write_csv(path, fieldnames: Sequence[str], rows: Iterable[dict], missing: str = "") -> None:
@@ -315,6 +415,5 @@ def write_csv(path, fieldnames: Sequence[str], rows: Iterable[dict], missing: st
     buf = io.StringIO(newline="")
     writer = csv.DictWriter(buf, fieldnames=list(fieldnames))
     writer.writeheader()
-    for r in rows:
-        writer.writerow({k: (missing if r.get(k) is None else r.get(k)) for k in fieldnames})
+    writer.writerows({k: (missing if r.get(k) is None else r.get(k)) for k in fieldnames} for r in rows)
     atomic_write(path, buf.getvalue())

@@ -28,12 +28,14 @@ STORE_NAME = "results.sqlite"  # the store of a sweep that writes its CSVs into 
 class Task:
     """``fn(seeds=[...], **kwargs)`` returns one row dict per seed, in order, each with its
     ``"seed"``; ``config`` names everything those rows depend on (see
-    :class:`~matbp_envs.evaluation.store.RunStore`)."""
+    :class:`~matbp_envs.evaluation.store.RunStore`); ``fields``: what every row must hold (a
+    stored row without one is an error, not a KeyError later)."""
 
     config: dict
     seeds: Sequence[int]
     fn: Callable
     kwargs: dict = field(default_factory=dict)
+    fields: Sequence[str] = ()
 
 
 def _batches(seeds: list[int], chunks: int) -> list[list[int]]:
@@ -72,4 +74,4 @@ def run_sweep(
                 )
             store.put(task.config, rows)
             bar.update(len(batch))
-    return [store.get(t.config, t.seeds) for t in tasks]
+    return [store.get(t.config, t.seeds, t.fields) for t in tasks]

@@ -401,7 +401,7 @@ def test_evaluate_paired_to_is_the_per_seed_difference_of_the_csv(capsys, tmp_pa
     "argv,message",
     [
         (["--policies", "whittle", "--paired-to", "matbp"], "--paired-to 'matbp' must be one of the --policies"),
-        (["--env", "consensus", "--paired-to", "mfe"], "--paired-to 'mfe': scheduling only"),
+        (["--env", "consensus", "--paired-to", "mfe"], "--paired-to 'mfe' applies to --env scheduling only"),
     ],
 )
 def test_evaluate_paired_to_errors(capsys, argv, message):
