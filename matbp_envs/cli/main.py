@@ -8,6 +8,7 @@ import json
 import math
 import os
 import sys
+import warnings
 from collections.abc import Sequence
 
 import numpy as np
@@ -290,7 +291,11 @@ def check_core(core: str | None) -> None:
     from matbp_envs.core.backend import resolve_backend
 
     if core is not None or os.environ.get("MATBP_CORE"):
-        resolve_backend(core)
+        try:
+            resolve_backend(core)
+        except ValueError as exc:
+            flag = f"--core {core}" if core is not None else f"MATBP_CORE={os.environ['MATBP_CORE']}"
+            raise ValueError(f"{flag}: {exc}".replace("use backend='numpy'", "use --core numpy")) from None
 
 
 def _check_evaluate(args) -> None:
@@ -569,6 +574,17 @@ def main(argv: Sequence[str] | None = None) -> int:
         args = parser.parse_args(argv)
     except SystemExit as exc:  # --help, or a bad flag already reported in one line
         return exc.code if isinstance(exc.code, int) else 2
+    with warnings.catch_warnings():
+        warnings.showwarning = _show_warning
+        return _run(args)
+
+
+def _show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning as one line on stderr (no source location: the user did not write it)."""
+    print(f"matbp: warning: {' '.join(str(message).split())}", file=sys.stderr)
+
+
+def _run(args) -> int:
     try:
         if hasattr(args, "resolve_network"):  # a types file's counts fix N before the checks
             args.resolve_network(args)
