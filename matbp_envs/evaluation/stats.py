@@ -34,7 +34,14 @@ def t_half_width(values, level: float = 0.95) -> float | None:
         raise ValueError(f"level must be in (0, 1), got {level!r}")
     if x.size < 2:
         return None
-    return float(stats.t.ppf(0.5 + level / 2, x.size - 1) * x.std(ddof=1) / np.sqrt(x.size))
+    with np.errstate(over="ignore"):
+        std = x.std(ddof=1)
+    if not np.isfinite(std) and np.isfinite(x).all():
+        # the squares overflow (costs near 1e199): scale by the largest deviation first
+        d = x - x.mean()
+        scale = np.abs(d).max()
+        std = scale * np.sqrt(np.sum((d / scale) ** 2) / (x.size - 1))
+    return float(stats.t.ppf(0.5 + level / 2, x.size - 1) * std / np.sqrt(x.size))
 
 
 def paired_gap(values, reference, scale: float | None = None) -> tuple[float, float | None]:

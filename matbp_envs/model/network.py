@@ -25,6 +25,9 @@ __all__ = [
 ]
 
 
+MAX_SPECTRAL_RADIUS = 1e150
+
+
 def _matrix(name: str, value, shape: tuple[int, int] | None = None) -> np.ndarray:
     """Promote a scalar or array to a finite float 2-D array, checking its shape."""
     try:
@@ -63,8 +66,8 @@ class AgentType:
     """One agent type phi of the paper: plant x' = A x + B u + w, w ~ N(0, C_W).
 
     Args:
-        A: state matrix (n x n); a scalar is promoted to 1 x 1.
-        B: input matrix (n x m).
+        A: state matrix (n x n, spectral radius at most 1e150); a scalar is promoted to 1 x 1.
+        B: input matrix (n x m); the default 1 fits a scalar A only.
         C_W: noise covariance (n x n, symmetric positive definite).
         Q: state weight of the consensus cost (n x n, symmetric positive semi-definite).
         R: control weight (m x m, symmetric positive definite).
@@ -89,8 +92,19 @@ class AgentType:
         n = A.shape[0]
         if A.shape != (n, n):
             raise ValueError(f"A must be square, got shape {A.shape}")
+        rho = float(np.max(np.abs(np.linalg.eigvals(A))))
+        if not rho <= MAX_SPECTRAL_RADIUS:  # the theory squares rho(A) (p rho(A)^2 < 1)
+            raise ValueError(
+                f"A must have spectral radius rho(A) <= {MAX_SPECTRAL_RADIUS:g} (rho(A)^2 must be a finite number), "
+                f"got rho(A) = {rho:.4g}"
+            )
         B = _matrix("B", self.B)
         if B.shape[0] != n:
+            if n > 1 and B.shape == (1, 1):
+                raise ValueError(
+                    f"B is required for a {n} x {n} A (its default, 1, fits a scalar A only): give an "
+                    f"{n} x m matrix, or n numbers for one input"
+                )
             raise ValueError(f"B must have {n} rows (the state dimension), got shape {B.shape}")
         m = B.shape[1]
         C_W = _matrix("C_W", self.C_W, (n, n))

@@ -5,7 +5,7 @@ A file holds one ``[[types]]`` table per type::
     [[types]]
     name = "near"            # label in tables (default: from A)
     A = 0.5                  # a number, or a matrix as a list of rows: [[1.0, 0.1], [0.0, 1.0]]
-    B = 0.1269               # n x m (a list of n numbers for m = 1); default 1
+    B = 0.1269               # n x m (a list of n numbers for m = 1); default 1 (scalar A only)
     C_W = 5.0                # noise covariance, symmetric positive definite; default 1
     Q = 2.0                  # state weight of the consensus cost, PSD; default 1
     R = 2.0                  # control weight, positive definite; default 1
@@ -79,6 +79,12 @@ def read_types(path) -> TypeSet:
             data = tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError as exc:
+        raise ValueError(
+            f"{path}: not a UTF-8 text file (byte {exc.start}: {exc.reason}); a types file is TOML, which is UTF-8"
+        ) from None
+    except RecursionError:
+        raise ValueError(f"{path}: not valid TOML for a types file (nested too deeply)") from None
     except OSError as exc:
         raise ValueError(f"{path}: cannot read it ({exc.strerror or exc})") from None
     unknown = sorted(set(data) - {"types"})
@@ -87,7 +93,10 @@ def read_types(path) -> TypeSet:
     records = data.get("types")
     if not isinstance(records, list) or not records or not all(isinstance(r, dict) for r in records):
         raise ValueError(f"{path}: needs one or more [[types]] tables")
-    return types_from_records(records, str(path))
+    try:
+        return types_from_records(records, str(path))
+    except RecursionError:  # arrays nested deeper than Python can look into
+        raise ValueError(f"{path}: a field is nested too deeply; the fields are numbers or lists of rows") from None
 
 
 def _where(source: str, i: int, record: dict) -> str:

@@ -497,3 +497,73 @@ def test_a_closed_pipe_is_no_traceback(argv):
 def test_help_returns_status_0():
     code, out, err = run(["nash", "--help"])
     assert code == 0 and "--n-agents" in out and err == ""
+
+
+@pytest.mark.parametrize(
+    "argv,flag",
+    [
+        (["--env", "scheduling", "--controller", "zero"], "--controller"),
+        (["--env", "scheduling", "--x0-mean", "5"], "--x0-mean"),
+        (["--x0-std", "1"], "--x0-std"),
+        (["--env", "scheduling", "--scheduler", "nosuch"], "--scheduler"),
+        (["--env", "consensus", "--policies", "whittle"], "--policies"),
+        (["--env", "consensus", "--paired-to", "matbp"], "--paired-to"),
+    ],
+)
+def test_evaluate_refuses_flags_of_the_other_env(argv, flag):
+    code, out, err = run(["evaluate", "--n-agents", "6", "--seeds", "2", "--horizon", "3", *argv])
+    assert_one_line_error(code, out, err, flag, "applies to --env")
+
+
+def test_evaluate_help_shows_the_defaults_of_the_env_flags():
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["evaluate", "--help"]) == 0
+    text = " ".join(out.getvalue().split())
+    assert "(default: matbp)" in text and "(default: mfe)" in text
+    assert "matbp,matbp-wc,whittle" in text.replace("- ", "-")
+
+
+def test_a_types_file_cannot_exceed_the_agent_limit(tmp_path):
+    path = tmp_path / "many.toml"
+    path.write_text(f"[[types]]\nA = 0.5\ncount = {MAX_AGENTS}\n\n[[types]]\nA = 1.0\ncount = 1\n")
+    for cmd in (["bound"], ["evaluate", "--seeds", "1", "--horizon", "1"]):
+        code, out, err = run([*cmd, "--types", path])
+        assert_one_line_error(code, out, err, str(MAX_AGENTS + 1), "limit")
+    path.write_text(f"[[types]]\nA = 0.5\ncount = {MAX_AGENTS - 1}\n\n[[types]]\nA = 1.0\ncount = 1\n")
+    code, out, err = run(["bound", "--types", path, "--json"])
+    assert code == 0 and json.loads(out)["types"][0]["agents"] == MAX_AGENTS - 1
+
+
+def test_per_type_lists_keep_their_order(tmp_path):
+    types = tmp_path / "three.toml"
+    types.write_text(
+        '[[types]]\nname = "a"\nA = 0.5\ncount = 3\n\n'
+        '[[types]]\nname = "b"\nA = 1.0\ncount = 5\n\n'
+        '[[types]]\nname = "c"\nA = 1.15\ncount = 4\n'
+    )
+    code, out, _ = run(["bound", "--types", types, "--erasure", "0.4,0.1,0.2", "--json"])
+    got = [(t["type"], t["agents"], t["erasure_prob"]) for t in json.loads(out)["types"]]
+    assert code == 0 and got == [("a", 3, 0.4), ("b", 5, 0.1), ("c", 4, 0.2)]
+    code, out, _ = run(["bound", "--types", types, "--erasure", "0.4,0.1,0.2", "--n-agents", "12", "--json"])
+    assert code == 0 and json.loads(out)["network"].startswith("N=12")
+    for argv, pattern in (
+        (["--n-agents", "13"], "--n-agents 13"),
+        (["--erasure", "0.1,0.2"], "3: a, b, c"),
+        (["--erasure", "0.1,0.2,0.3,0.4"], "got 4 values"),
+    ):
+        assert_one_line_error(*run(["bound", "--types", types, *argv]), pattern)
+    code, out, _ = run(["bound", "--erasure", "0.3,0.05,0.15", "--n-agents", "12", "--json"])
+    assert code == 0 and [t["erasure_prob"] for t in json.loads(out)["types"]] == [0.3, 0.05, 0.15]
+
+
+def test_evaluate_reports_a_finite_ci_for_huge_costs(tmp_path):
+    types = tmp_path / "unstable.toml"
+    types.write_text("[[types]]\nA = 2.2\n")  # zero control: the cost grows to about 1e199
+    code, out, err = run(
+        ["evaluate", "--env", "consensus", "--types", types, "--n-agents", "4", "--controller", "zero"]
+        + ["--seeds", "3", "--horizon", "1000", "--json"]
+    )
+    assert code == 0, err
+    result = strict_json(out)["results"][0]
+    assert result["mean_cost"] > 1e190 and result["ci95"] is not None and 0 < result["ci95"] < result["mean_cost"]

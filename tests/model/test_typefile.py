@@ -349,3 +349,51 @@ def test_nash_takes_one_p_per_file_type_when_a_count_is_zero(tmp_path):
     assert run(["nash", "--types", three, *flags])[1] == run(["nash", "--types", two, *flags])[1]
     code, _, err = run(["nash", "--types", three, "--erasure", "0.2,0.35", *flags])
     assert code == 2 and "one per type (3: near, mid, far)" in err, err
+
+
+def _one_line_types_error(tmp_path, path) -> str:
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        code = main(["bound", "--types", str(path)])
+    text = err.getvalue()
+    assert code == 2 and len(text.splitlines()) == 1 and "Traceback" not in text, text
+    assert str(path) in text, text
+    return text
+
+
+def test_a_deeply_nested_types_file_is_one_line(tmp_path):
+    for depth in (40, 900, 3000):
+        path = write(tmp_path, "[[types]]\nA = " + "[" * depth + "1" + "]" * depth + "\n", f"deep{depth}.toml")
+        with pytest.raises(ValueError, match=re.escape(str(path))):
+            read_types(path)
+        _one_line_types_error(tmp_path, path)
+
+
+@pytest.mark.parametrize("encoding", ["utf-16", "utf-32"])
+def test_a_types_file_that_is_not_utf8_is_named(tmp_path, encoding):
+    path = tmp_path / "wide.toml"
+    path.write_bytes("[[types]]\nA = 0.5\n".encode(encoding))
+    assert "UTF-8" in _one_line_types_error(tmp_path, path)
+    binary = tmp_path / "binary.toml"
+    binary.write_bytes(bytes(range(256)))
+    assert "UTF-8" in _one_line_types_error(tmp_path, binary)
+
+
+def test_a_huge_A_names_the_file_the_type_and_the_field(tmp_path):
+    path = write(tmp_path, '[[types]]\nname = "wild"\nA = 1e300\n')
+    text = _one_line_types_error(tmp_path, path)
+    assert "type 0 ('wild')" in text and "field 'A'" in text and "rho(A)" in text
+    with pytest.raises(ValueError, match="spectral radius"):
+        AgentType(A=[[0.0, 1e300], [1e300, 0.0]], B=[[1.0], [1.0]])
+
+
+def test_a_matrix_A_needs_its_B(tmp_path):
+    path = write(tmp_path, "[[types]]\nA = [[1.0, 0.1], [0.0, 0.5]]\n")
+    text = _one_line_types_error(tmp_path, path)
+    assert "field 'B'" in text and "B is required" in text and "2 x 2" in text
+    with pytest.raises(ValueError, match="B is required"):
+        AgentType(A=np.eye(3))
+    doc = (ROOT / "docs" / "cli.md").read_text()
+    line = next(x for x in doc.splitlines() if x.startswith("B = "))
+    assert "scalar A only" in line  # the docs say when B may be left out
+    assert AgentType(A=0.5).B.tolist() == [[1.0]]  # the default that the docs promise
