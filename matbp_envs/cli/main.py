@@ -385,10 +385,16 @@ def _cmd_nash(args) -> int:
     params = _nash_params(args)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)  # the MFE's residual is what counts
-        if args.information == "centralised":
-            res = centralised_exploitability(params, args.n_agents)
-        else:
-            res = exploitability(params, args.n_agents, horizon=args.horizon, information=args.information)
+        try:
+            if args.information == "centralised":
+                res = centralised_exploitability(params, args.n_agents)
+            else:
+                res = exploitability(params, args.n_agents, horizon=args.horizon, information=args.information)
+        except np.linalg.LinAlgError as exc:  # the solvers' own words, which name no type
+            raise ValueError(
+                f"the mean-field equilibrium of these types cannot be computed (linear algebra: {_one_line(exc)}); "
+                "try other --types"
+            ) from None
     if args.json:
         _print_json(
             {
@@ -558,10 +564,23 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+# library advice that names no flag, as what a user of the command can do
+_CLI_ADVICE = (
+    (
+        " (use tail='truncate' for a finite horizon)",
+        "; the game plays the stationary MFE, so these types have no equilibrium policy: change "
+        "the types (--types, --preset), e.g. so that A is stable (rho(A) < 1) for some type",
+    ),
+)
+
+
 def _one_line(exc: BaseException) -> str:
     if isinstance(exc, MemoryError):
         return "out of memory: try a smaller --n-agents, --seeds or --horizon"
-    return " ".join(str(exc).split()) or type(exc).__name__
+    text = " ".join(str(exc).split()) or type(exc).__name__
+    for library, cli in _CLI_ADVICE:
+        text = text.replace(library, cli)
+    return text
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -567,3 +567,15 @@ def test_evaluate_reports_a_finite_ci_for_huge_costs(tmp_path):
     assert code == 0, err
     result = strict_json(out)["results"][0]
     assert result["mean_cost"] > 1e190 and result["ci95"] is not None and 0 < result["ci95"] < result["mean_cost"]
+
+
+@pytest.mark.parametrize("command", ["nash", "evaluate"])
+def test_a_game_without_a_stationary_mfe_says_what_to_change(tmp_path, command):
+    types = tmp_path / "marginal.toml"
+    types.write_text("[[types]]\nA = 1.0\n")  # one marginally stable type: the stacked form fails
+    argv = ["--n-agents", "9,30", "--horizon", "20"] if command == "nash" else ["--env", "consensus"]
+    if command == "evaluate":
+        argv += ["--n-agents", "4", "--seeds", "2", "--horizon", "5"]
+    code, out, err = run([command, "--types", types, *argv])
+    assert_one_line_error(code, out, err, "--types")
+    assert "tail=" not in err and "truncate" not in err
