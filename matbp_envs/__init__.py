@@ -47,6 +47,10 @@ def _register() -> None:
             id="matbp/Scheduling-v0",
             entry_point="matbp_envs.envs.scheduling_v0:SchedulingEnv",
             vector_entry_point="matbp_envs.envs.scheduling_vector:SchedulingVectorEnv",
+            # Gymnasium's PassiveEnvChecker marks its first reset done before it runs, so a refused
+            # one (a bad seed) broke every later step; the env checks its inputs itself, and its
+            # tests run gymnasium's check_env
+            disable_env_checker=True,
         )
 
 

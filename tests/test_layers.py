@@ -23,8 +23,9 @@ LAYERS = ("model", "theory", "core", "policies", "envs", "integrations", "evalua
 ROOT_LEVEL = LAYERS.index("envs")
 # Third-party packages that only the layers from the envs up may import.
 FACE_ONLY = ("gymnasium", "pettingzoo", "torch", "stable_baselines3", "supersuit", "ray", "matplotlib")
-# The compiler of the fast core: imported by the core's kernels only (optional there).
-CORE_ONLY = {"numba": "matbp_envs.core.kernels"}
+# The compiler of the fast core: imported by the core's kernels only (optional there), and by the
+# backend's probe of whether it works.
+CORE_ONLY = {"numba": ("matbp_envs.core.kernels", "matbp_envs.core.backend")}
 
 
 def _module_name(path: Path) -> str:
@@ -70,8 +71,8 @@ def test_imports_run_down_the_layers(module):
             bad.append(f"line {line}: {target} ({LAYERS[target_level]}) is above {LAYERS[level]}")
         if target.split(".")[0] in FACE_ONLY and level < LAYERS.index("envs"):
             bad.append(f"line {line}: {target} imported below the envs")
-        if target.split(".")[0] in CORE_ONLY and module != CORE_ONLY[target.split(".")[0]]:
-            bad.append(f"line {line}: {target} imported outside {CORE_ONLY[target.split('.')[0]]}")
+        if target.split(".")[0] in CORE_ONLY and module not in CORE_ONLY[target.split(".")[0]]:
+            bad.append(f"line {line}: {target} imported outside {', '.join(CORE_ONLY[target.split('.')[0]])}")
     assert not bad, f"{module}: " + "; ".join(bad)
 
 

@@ -36,12 +36,12 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
 from matbp_envs.core.consensus import ConsensusModel
 from matbp_envs.core.observations import ConsensusObservation
+from matbp_envs.envs.reset import ResetNeeded, check_reset_args
 from matbp_envs.model import (
     check_choice,
     check_int,
     check_real,
     check_real_array,
-    check_seed,
     holds_bool,
     resolve_network,
 )
@@ -335,7 +335,7 @@ class ConsensusEnv(ParallelEnv):
         Without a seed, the episode seed comes from a generator seeded by the last seed given
         (or from OS entropy if none was), so a seeded sequence of episodes is reproducible.
         """
-        seed = check_seed("seed", seed)
+        seed = check_reset_args(seed, options)
         if seed is not None:
             self._seed_rng = np.random.default_rng(seed)
         else:
@@ -352,7 +352,7 @@ class ConsensusEnv(ParallelEnv):
 
     def step(self, actions: dict):
         if self._state is None:
-            raise RuntimeError("call reset() before step()")
+            raise ResetNeeded("call reset() before step()")
         if not self.agents:
             raise RuntimeError(
                 f"the episode ended: it was truncated at slot {self.horizon} (the "
@@ -530,10 +530,19 @@ class ConsensusAEC(parallel_to_aec_wrapper):
 
     A live agent's action must be a real (m,) array: None, a wrong shape, NaN/inf or a non-real
     value raises at once, naming the agent, and the cycle is unchanged (the agent may give a valid
-    action next). None stays the action of agents that are done, as PettingZoo wants.
+    action next). None stays the action of agents that are done, as PettingZoo wants. ``step``
+    before ``reset`` raises ``ResetNeeded``, and after the episode (every agent stepped out) a
+    RuntimeError saying so.
     """
 
     def step(self, action):
+        if getattr(self, "agent_selection", None) is None:
+            raise ResetNeeded("call reset() before step()")
+        if not self.agents:
+            raise RuntimeError(
+                f"the episode ended: it was truncated at slot {self.env.horizon} (the horizon) and every "
+                "agent has stepped out; call reset() to start a new one"
+            )
         super().step(_checked_aec_action(self, action))
 
 

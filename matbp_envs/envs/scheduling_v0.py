@@ -12,7 +12,8 @@ from gymnasium import spaces
 from matbp_envs.core.observations import SchedulingObservation
 from matbp_envs.core.scheduling import SchedulingModel, check_scores
 from matbp_envs.envs.rendering import BACKGROUND, GLYPH_HEIGHT, GRID, INK, PANEL, draw_text, text_width, type_colours
-from matbp_envs.model import check_choice, check_int, check_seed, resolve_network
+from matbp_envs.envs.reset import ResetNeeded, check_reset_args
+from matbp_envs.model import check_choice, check_int, resolve_network
 
 __all__ = ["SchedulingEnv", "SchedulingFrame", "build_scheduling", "render_text"]
 
@@ -345,7 +346,7 @@ class SchedulingEnv(gym.Env):
         return self._age[0].copy()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=check_seed("seed", seed))
+        super().reset(seed=check_reset_args(seed, options))
         self._stream = self.model.channel_stream([self.np_random])
         self._age = self.model.initial_age()
         self._slot = 0
@@ -354,14 +355,14 @@ class SchedulingEnv(gym.Env):
         return self._observation(), {"slot": 0}
 
     def step(self, action):
+        if self._stream is None:
+            raise ResetNeeded("call reset() before step()")
         if self._slot >= self.horizon:
             raise RuntimeError(
                 f"the episode ended: it was truncated at slot {self.horizon} (the "
                 "horizon); call reset() to start a new one"
             )
         scores = check_scores(action, self.action_space.shape, "action")
-        if self._stream is None:
-            self._stream = self.model.channel_stream([self.np_random])
         self._age, out = self.model.step(self._age, scores[None], self._stream)
         self._slot += 1
         self._outcome = out

@@ -22,6 +22,7 @@ from gymnasium.vector.utils import batch_space
 
 from matbp_envs.core.scheduling import check_scores
 from matbp_envs.core.streams import RawStream, channel_rng
+from matbp_envs.envs.reset import ResetNeeded, check_reset_args
 from matbp_envs.envs.scheduling_v0 import SchedulingEnv, SchedulingFrame, build_scheduling, render_text
 from matbp_envs.model import check_int, check_seed
 
@@ -226,8 +227,7 @@ class SchedulingVectorEnv(VectorEnv):
         seeds = self._seed_list(seed)
         mask = np.ones(self.num_envs, dtype=bool)
         if options is not None:
-            if not isinstance(options, dict):
-                raise TypeError(f"options must be a dict or None, got {type(options).__name__}")
+            check_reset_args(None, options)
             if "reset_mask" in options:
                 mask = options["reset_mask"]
                 if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.shape != (self.num_envs,):
@@ -259,7 +259,7 @@ class SchedulingVectorEnv(VectorEnv):
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if self._needs_reset:
-            raise RuntimeError("call reset() before step()")
+            raise ResetNeeded("call reset() before step()")
         scores = check_scores(actions, self.action_space.shape, "actions")
         age, out = self.model.step(self._age, scores, self._stream)
         self._outcome = out

@@ -25,9 +25,6 @@ __all__ = [
 ]
 
 
-MAX_SPECTRAL_RADIUS = 1e150
-
-
 def _matrix(name: str, value, shape: tuple[int, int] | None = None) -> np.ndarray:
     """Promote a scalar or array to a finite float 2-D array, checking its shape."""
     try:
@@ -66,7 +63,7 @@ class AgentType:
     """One agent type phi of the paper: plant x' = A x + B u + w, w ~ N(0, C_W).
 
     Args:
-        A: state matrix (n x n, spectral radius at most 1e150); a scalar is promoted to 1 x 1.
+        A: state matrix (n x n); a scalar is promoted to 1 x 1.
         B: input matrix (n x m); the default 1 fits a scalar A only.
         C_W: noise covariance (n x n, symmetric positive definite).
         Q: state weight of the consensus cost (n x n, symmetric positive semi-definite).
@@ -92,12 +89,6 @@ class AgentType:
         n = A.shape[0]
         if A.shape != (n, n):
             raise ValueError(f"A must be square, got shape {A.shape}")
-        rho = float(np.max(np.abs(np.linalg.eigvals(A))))
-        if not rho <= MAX_SPECTRAL_RADIUS:  # the theory squares rho(A) (p rho(A)^2 < 1)
-            raise ValueError(
-                f"A must have spectral radius rho(A) <= {MAX_SPECTRAL_RADIUS:g} (rho(A)^2 must be a finite number), "
-                f"got rho(A) = {rho:.4g}"
-            )
         B = _matrix("B", self.B)
         if B.shape[0] != n:
             if n > 1 and B.shape == (1, 1):
@@ -284,9 +275,10 @@ class Network:
     def check_relaxed_finite(self) -> None:
         """Raise ValueError if some type's relaxed cost is infinite (p * rho(A)^2 >= 1)."""
         for i, (t, p) in enumerate(zip(self.types, self.erasure_probs)):
-            if self.counts[i] and p * t.spectral_radius**2 >= 1.0:
+            rho = t.spectral_radius
+            if self.counts[i] and p * rho * rho >= 1.0:  # products overflow to inf, ** raises
                 raise ValueError(
-                    f"type {i} ({t.label}) has p * rho(A)^2 = {p * t.spectral_radius**2:.4g} >= 1 "
+                    f"type {i} ({t.label}) has p * rho(A)^2 = {p * rho * rho:.4g} >= 1 "
                     f"(p = {p}, rho(A) = {t.spectral_radius:.4g}): its expected AoI cost under any "
                     "policy with a finite attempt rate diverges, so the relaxed cost is infinite"
                 )

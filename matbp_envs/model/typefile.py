@@ -41,6 +41,7 @@ except ModuleNotFoundError:  # Python 3.10
 
 __all__ = ["TypeSet", "TYPE_FIELDS", "read_types", "types_from_records", "type_records", "preset_file"]
 
+MAX_SPECTRAL_RADIUS = 1e150  # rho(A)^2 stays a finite float
 _MATRIX_FIELDS = ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov")
 TYPE_FIELDS = ("name",) + _MATRIX_FIELDS + ("share", "count", "erasure_prob")
 
@@ -141,6 +142,11 @@ def _one(source: str, i: int, record: dict) -> tuple[AgentType, int | None, floa
         if "erasure_prob" in record:
             p = check_real("field 'erasure_prob'", record["erasure_prob"], 0.0, 1.0, open_hi=True)
         agent_type = AgentType(name=name, **fields)
+        if not agent_type.spectral_radius <= MAX_SPECTRAL_RADIUS:
+            raise ValueError(
+                f"A must have spectral radius rho(A) <= {MAX_SPECTRAL_RADIUS:g} (the bounds square it), "
+                f"got rho(A) = {agent_type.spectral_radius:.4g}"
+            )
     except (TypeError, ValueError) as exc:
         message = str(exc)
         if not message.startswith("field "):

@@ -617,3 +617,80 @@ def test_the_font_scale_is_a_positive_integer(scale, error):
     with pytest.raises(error, match="^scale must be "):
         draw_text(img, 0, 0, "AB", (1, 1, 1), scale)
     assert not img.any()
+
+
+def _aec_cycle(aec):
+    """One action per agent of the AEC cycle (None for an agent that is done)."""
+    a = aec.agent_selection
+    aec.step(None if aec.terminations[a] or aec.truncations[a] else np.zeros(1))
+
+
+@pytest.mark.parametrize(
+    "make,step",
+    [
+        (lambda: SchedulingEnv(network=NET), lambda e: e.step(np.zeros(N, np.float32))),
+        (lambda: SchedulingVectorEnv(num_envs=2, network=NET), lambda e: e.step(np.zeros((2, N), np.float32))),
+        (lambda: consensus_v0.parallel_env(network=NET), lambda e: e.step({})),
+        (lambda: consensus_v0.raw_env(network=NET), lambda e: e.step(np.zeros(1))),
+        (lambda: consensus_v0.raw_env(network=NET), lambda e: e.step(None)),
+    ],
+    ids=["scheduling", "vector", "consensus", "aec", "aec-none"],
+)
+def test_every_env_refuses_a_step_before_reset(make, step):
+    env = make()
+    with pytest.raises(gym.error.ResetNeeded, match="call reset"):
+        step(env)
+    with pytest.raises(TypeError, match="seed"):  # and a refused reset does not count as one
+        env.reset(seed=1.5)
+    with pytest.raises(gym.error.ResetNeeded):
+        step(env)
+
+
+def test_the_aec_env_says_its_episode_ended():
+    aec = consensus_v0.raw_env(network=NET, horizon=2)
+    aec.reset(seed=0)
+    while aec.agents:
+        _aec_cycle(aec)
+    with pytest.raises(RuntimeError, match="episode ended.*call reset"):
+        aec.step(None)
+    aec.reset(seed=0)
+    _aec_cycle(aec)  # a new episode goes on
+
+
+BAD_RESETS = [dict(seed=1.5), dict(seed=-1), dict(seed="1"), dict(seed=0, options="fast"), dict(options=[1])]
+
+
+@pytest.mark.parametrize("bad", BAD_RESETS, ids=lambda b: repr(b))
+def test_a_refused_reset_of_a_made_env_changes_nothing(bad):
+    env, twin = gym.make("matbp/Scheduling-v0", network=NET), gym.make("matbp/Scheduling-v0", network=NET)
+    with pytest.raises((TypeError, ValueError)):
+        env.reset(**bad)
+    for e in (env, twin):
+        e.reset(seed=3)
+    action = np.linspace(0, 1, N, dtype=np.float32)
+    for _ in range(5):
+        got, want = env.step(action), twin.step(action)
+        assert np.array_equal(got[0], want[0]) and got[1:4] == want[1:4] and got[4] == want[4]
+    with pytest.raises((TypeError, ValueError)):
+        env.reset(**bad)  # mid-episode: the episode goes on
+    assert env.step(action)[4] == twin.step(action)[4]
+
+
+@pytest.mark.parametrize("bad", BAD_RESETS, ids=lambda b: repr(b))
+def test_a_refused_reset_of_the_game_and_the_vector_env_changes_nothing(bad):
+    game, twin = consensus_v0.parallel_env(network=NET), consensus_v0.parallel_env(network=NET)
+    for e in (game, twin):
+        e.reset(seed=4)
+        e.step(zero_actions(e))
+    with pytest.raises((TypeError, ValueError)):
+        game.reset(**bad)
+    got, want = game.step(zero_actions(game)), twin.step(zero_actions(twin))
+    assert got[1] == want[1] and got[4] == want[4] and game.episode_seed == twin.episode_seed
+    vec, vtwin = SchedulingVectorEnv(num_envs=2, network=NET), SchedulingVectorEnv(num_envs=2, network=NET)
+    for e in (vec, vtwin):
+        e.reset(seed=5)
+    with pytest.raises((TypeError, ValueError)):
+        vec.reset(**bad)
+    action = np.tile(np.linspace(0, 1, N, dtype=np.float32), (2, 1))
+    got, want = vec.step(action), vtwin.step(action)
+    assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])

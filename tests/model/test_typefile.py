@@ -383,8 +383,11 @@ def test_a_huge_A_names_the_file_the_type_and_the_field(tmp_path):
     path = write(tmp_path, '[[types]]\nname = "wild"\nA = 1e300\n')
     text = _one_line_types_error(tmp_path, path)
     assert "type 0 ('wild')" in text and "field 'A'" in text and "rho(A)" in text
-    with pytest.raises(ValueError, match="spectral radius"):
-        AgentType(A=[[0.0, 1e300], [1e300, 0.0]], B=[[1.0], [1.0]])
+    path = write(tmp_path, "[[types]]\nA = [[0.0, 1e300], [1e300, 0.0]]\nB = [1.0, 1.0]\n", "rotation.toml")
+    assert "rho(A)" in _one_line_types_error(tmp_path, path)
+    net = make_network(4, agent_types=(AgentType(A=1e300),), erasure_prob=0.2)
+    with pytest.raises(ValueError, match=r"type 0 \(A=1e\+300\) has p \* rho\(A\)\^2 = inf"):
+        net.check_relaxed_finite()  # not an OverflowError without a word
 
 
 def test_a_matrix_A_needs_its_B(tmp_path):
