@@ -304,3 +304,86 @@ def test_file_digest_is_sha256(tmp_path):
 
     (tmp_path / "m.zip").write_bytes(b"weights" * 1000)
     assert file_digest(tmp_path / "m.zip") == hashlib.sha256(b"weights" * 1000).hexdigest()
+
+
+# Every setting a run's result depends on, as the harness keys it: perturbing any one changes the
+# key, and the same settings, built again, give the same key.
+KEY_BASE = dict(
+    n_agents=12,
+    capacity=3,
+    erasure=(0.1, 0.2, 0.4),
+    A=(0.5, 1.0, 1.15),
+    B=(0.1269, 0.1269, 0.1269),
+    C_W=(5.0, 5.0, 5.0),
+    Q=(2.0, 2.0, 2.0),
+    R=(2.0, 2.0, 2.0),
+    x0_mean=(5.0, 0.0, -5.0),
+    x0_cov=(1.0, 1.0, 1.0),
+    counts=(4, 4, 4),
+    horizon=50,
+    burn_in=5,
+    scheduler="matbp",
+    controller="mfe",
+    max_age=None,
+)
+PER_TYPE_FIELDS = ("erasure", "A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov")
+
+
+def _settings_key(s: dict) -> str:
+    from matbp_envs.evaluation.harness import run_config
+    from matbp_envs.model import AgentType, make_network
+
+    types = tuple(
+        AgentType(A=a, B=b, C_W=w, Q=q, R=r, x0_mean=m, x0_cov=v)
+        for a, b, w, q, r, m, v in zip(s["A"], s["B"], s["C_W"], s["Q"], s["R"], s["x0_mean"], s["x0_cov"])
+    )
+    net = make_network(
+        s["n_agents"], capacity=s["capacity"], erasure_prob=list(s["erasure"]), agent_types=types, counts=s["counts"]
+    )
+    config = run_config(
+        "evaluate consensus",
+        net,
+        s["horizon"],
+        s["burn_in"],
+        scheduler=s["scheduler"],
+        controller=s["controller"],
+        max_age=s["max_age"],
+    )
+    return config_key(config)
+
+
+@st.composite
+def _perturbed(draw):
+    field = draw(st.sampled_from(sorted(KEY_BASE)))
+    s = dict(KEY_BASE)
+    if field in PER_TYPE_FIELDS:
+        i = draw(st.integers(0, 2))
+        old = s[field][i]
+        lo, hi = {"erasure": (0.0, 0.3), "A": (-1.0, 1.15), "B": (0.01, 1.0), "x0_mean": (-10.0, 10.0)}.get(
+            field, (0.05, 10.0)
+        )
+        new = draw(st.floats(lo, hi, allow_nan=False).filter(lambda v: v != old))
+        s[field] = tuple(new if j == i else v for j, v in enumerate(s[field]))
+    elif field == "counts":
+        shift = draw(st.sampled_from([(1, -1, 0), (0, 1, -1), (-1, 0, 1), (2, -1, -1)]))
+        s["counts"] = tuple(c + d for c, d in zip(s["counts"], shift))
+    elif field == "n_agents":
+        extra = draw(st.integers(1, 5))
+        s["n_agents"] += extra
+        s["counts"] = (s["counts"][0] + extra,) + s["counts"][1:]
+    elif field in ("capacity", "horizon", "burn_in"):
+        s[field] = draw(st.integers(1, 9).filter(lambda v: v != s[field]))
+    elif field == "max_age":
+        s[field] = draw(st.integers(20, 500))
+    else:
+        s[field] = draw(st.sampled_from(["whittle", "greedy-age", "zero", "random"]))
+    return field, s
+
+
+@settings(max_examples=150, deadline=None)
+@given(_perturbed())
+def test_the_store_key_changes_with_every_setting(perturbed):
+    field, changed = perturbed
+    base = _settings_key(KEY_BASE)
+    assert _settings_key(dict(KEY_BASE)) == base  # the same settings built again
+    assert _settings_key(changed) != base, field

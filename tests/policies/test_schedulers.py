@@ -439,3 +439,83 @@ def test_ties_by_age_then_score_order():
     age = np.array([[5, 9, 7, 0, 100]])
     sent = select_attempts(scores, age, 3, [np.random.default_rng(0)])
     assert sent[0].tolist() == [False, True, True, True, False]
+
+
+# per-type links: each type's p differs, and the schedulers must use each type's own
+PER_TYPE = (0.1, 0.2, 0.4)
+
+
+@pytest.fixture(scope="module")
+def per_type_net():
+    return make_network(12, capacity=3, erasure_prob=PER_TYPE)
+
+
+def _lagrangian_thresholds(network, lam, ps):
+    """Per type, the smallest k minimising the type's Lagrangian cycle cost at ``lam`` (p of
+    ``ps``): the relaxed policy's threshold, computed type by type."""
+    from matbp_envs.theory.aoi import lagrangian_cost
+
+    out = []
+    for t, p in zip(network.types, ps):
+        costs = np.array([lagrangian_cost(t, p, k, lam) for k in range(1, 40)])
+        out.append(1 + int(np.flatnonzero(costs <= costs.min() * (1 + 1e-12))[0]))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("name", ["matbp", "matbp-wc", "relaxed"])
+def test_threshold_schedulers_use_each_types_own_link(per_type_net, name):
+    net = per_type_net
+    lam = relaxed_solution(net).multiplier
+    kappa = _lagrangian_thresholds(net, lam, PER_TYPE)
+    assert not np.array_equal(kappa, _lagrangian_thresholds(net, lam, PER_TYPE[::-1]))  # p matters here
+    sched = make_scheduler(name, net)
+    eta = relaxed_solution(net).boundary_prob
+    per_agent = kappa[net.type_index]
+    idle = {"matbp": -1.0, "relaxed": -1.0, "matbp-wc": 0.5}[name]
+    below = sched.scores((per_agent - 1)[None], rngs(0, 1))[0]
+    above = sched.scores((per_agent + 1)[None], rngs(0, 1))[0]
+    assert below.tolist() == [idle] * net.n_agents and above.tolist() == [1.0] * net.n_agents
+    at = sched.scores(per_agent[None], rngs(0, 1))[0]
+    sure = eta[net.type_index] == 1.0  # at the threshold: always for a type not randomised
+    assert np.all(at[sure] == 1.0)
+
+
+def test_whittle_uses_each_types_own_link(per_type_net):
+    from matbp_envs.theory.whittle import whittle_index
+
+    net = per_type_net
+    sched = make_scheduler("whittle", net)
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        age = rng.integers(0, 15, size=(1, net.n_agents))
+        expected = np.array(
+            [
+                whittle_index(net.types[k], PER_TYPE[k], sched.max_age)[a]
+                for k, a in zip(net.type_index, age[0], strict=True)
+            ]
+        )
+        scores = sched.scores(age, rngs(0, 1))[0]
+        # the scores order the agents as the indices of their own type and link do
+        for i, j in itertools.combinations(range(net.n_agents), 2):
+            if expected[i] > expected[j] * (1 + 1e-9) + 1e-12:
+                assert scores[i] >= scores[j], (i, j, expected[i], expected[j])
+            elif expected[j] > expected[i] * (1 + 1e-9) + 1e-12:
+                assert scores[j] >= scores[i], (i, j, expected[i], expected[j])
+    # and the link matters: type 0's index with type 2's p is another index
+    assert not np.allclose(whittle_index(net.types[0], 0.1, 20), whittle_index(net.types[0], 0.4, 20))
+
+
+@pytest.mark.parametrize("name", ["greedy-age", "greedy-cost", "round-robin", "random"])
+def test_link_blind_schedulers_decide_as_on_a_uniform_network(per_type_net, name):
+    """These never look at p: on per-type links they score exactly as with one p for all."""
+    from matbp_envs.theory.aoi import cost
+
+    uniform = make_network(12, capacity=3, erasure_prob=0.2)
+    a, b = make_scheduler(name, per_type_net), make_scheduler(name, uniform)
+    age = np.random.default_rng(3).integers(0, 15, size=(2, 12))
+    sa, sb = a.scores(age, rngs(5, 2)), b.scores(age, rngs(5, 2))
+    assert np.array_equal(sa, sb)
+    if name == "greedy-cost":  # increasing in each agent's own slot cost c(tau)
+        c = np.array([cost(per_type_net.types[k], age[0, i]) for i, k in enumerate(per_type_net.type_index)])
+        order = np.argsort(c, kind="stable")
+        assert np.all(np.diff(sa[0][order]) >= 0)
