@@ -1,8 +1,10 @@
 """Which simulation core runs: the compiled (numba) kernels or the numpy reference.
 
 Both give the same bits on the same seeds. The compiled core is the default when numba is
-installed (the ``fast`` extra), and numpy otherwise, silently; the ``MATBP_CORE`` environment
-variable (``numba`` or ``numpy``) changes the default. numba is imported only when its core runs.
+installed and works (the ``fast`` extra), and numpy otherwise: silently when numba is not
+installed, with one :class:`CoreWarning` when it is but fails to import or compile; the
+``MATBP_CORE`` environment variable (``numba`` or ``numpy``) changes the default. numba is
+imported only when its core may run: to ask whether it works, then by the kernels.
 
 A job that says how much work it is (the harness: runs x agents x slots) runs by default on the
 numpy core when it is below :data:`SMALL_WORK` agent-slots and numba is not loaded yet: importing

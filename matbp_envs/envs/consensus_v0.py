@@ -196,7 +196,10 @@ class ConsensusEnv(ParallelEnv):
     No termination. Truncation of every agent after `horizon` steps; `agents` is then empty and
     `step` raises `RuntimeError` until `reset` is called, as in `matbp/Scheduling-v0`
     (PettingZoo's `OrderEnforcingWrapper` in `env()` warns and drops such a step before it
-    reaches the env). The last observation is that of slot `horizon` (scheduled as usual, so
+    reaches the env). Before the first successful `reset`, `step` raises Gymnasium's
+    `ResetNeeded`, in the parallel and in the raw AEC env; the raw AEC env's `step` after every
+    agent has stepped out raises a `RuntimeError` saying the episode ended. A refused `reset` (a
+    bad `seed` or `options`) changes nothing. The last observation is that of slot `horizon` (scheduled as usual, so
     the episode consumes `horizon + 1` scheduling slots). X and Z saturate at +-1e100 per
     coordinate (never reached by a stabilising policy), so no output is ever NaN or inf.
 

@@ -234,7 +234,11 @@ class SchedulingEnv(gym.Env):
     No termination. Truncation after `horizon` slots. The episode is then over: `step` raises
     `RuntimeError` until `reset` is called, as it does in `consensus_v0` (Gymnasium leaves
     stepping past the end undefined; an error keeps a loop that forgot to reset from running one
-    long episode through `horizon`).
+    long episode through `horizon`). Before the first successful `reset`, `step` raises
+    Gymnasium's `ResetNeeded` (the unwrapped env too). `reset` checks `seed` (None or an integer
+    >= 0) and `options` (None or a dict) before it changes anything, so a refused reset leaves the
+    env as it was. `gym.make` registers the env without Gymnasium's `PassiveEnvChecker`, which
+    counts a refused first reset as done and then fails every step.
 
     The AoI saturates at `max_age` (default: the largest tau <= 1000 with c(tau) <= 1e100 for every
     type; 790 for the paper preset), so a policy that never sends an agent meets a bounded, finite
