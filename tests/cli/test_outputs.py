@@ -56,16 +56,20 @@ def test_csv_onto_the_store_is_refused_and_the_store_kept(tmp_path, monkeypatch)
     assert sqlite3.connect(store).execute("SELECT count(*) FROM runs").fetchone()[0] == 2
 
 
-@pytest.mark.parametrize("device", ["/dev/null", "/dev/full"])
-def test_a_device_is_never_an_output(tmp_path, device):
-    if not os.path.exists(device):
-        pytest.skip(f"no {device}")
+@pytest.mark.parametrize("minor", [3, 7], ids=["null", "full"])
+def test_a_device_is_never_an_output(tmp_path, minor):
+    # a device node of our own, like /dev/null or /dev/full: a regression must not replace the real one
+    device = tmp_path / "device"
+    try:
+        os.mknod(device, 0o666 | stat.S_IFCHR, os.makedev(1, minor))
+    except (PermissionError, AttributeError):
+        pytest.skip("making a device node needs root (and only root could replace one)")
     link = tmp_path / "link.csv"
     link.symlink_to(device)
-    for flag, path in (("--csv", device), ("--store", device), ("--csv", link)):
+    for flag, path in (("--csv", device), ("--store", device), ("--csv", link), ("--store", link)):
         assert_one_line_error(*run([*SMALL, flag, path]), flag, "device")
-        assert stat.S_ISCHR(os.stat(device).st_mode)
-    assert link.is_symlink() and os.readlink(link) == device
+        assert stat.S_ISCHR(os.lstat(device).st_mode)
+    assert link.is_symlink() and os.readlink(link) == str(device)
 
 
 def test_directories_and_fifos_are_refused(tmp_path):
