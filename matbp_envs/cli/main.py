@@ -7,6 +7,7 @@ import importlib.util
 import json
 import math
 import os
+import re
 import sys
 import warnings
 from collections.abc import Sequence
@@ -574,13 +575,21 @@ _CLI_ADVICE = (
 )
 
 
+# SciPy's own words inside the MFE's messages: they name nothing the user gave
+_SOLVER_TEXT = re.compile(r"the DARE has no stabilising solution \([^)]*\); check that \(A, Q\^\(1/2\)\) has no")
+_SOLVER_ADVICE = (
+    "the control problem (DARE) has no stabilising solution: give the type a positive definite Q "
+    "in the --types file, or make sure (A, Q^(1/2)) has no"
+)
+
+
 def _one_line(exc: BaseException) -> str:
     if isinstance(exc, MemoryError):
         return "out of memory: try a smaller --n-agents, --seeds or --horizon"
     text = " ".join(str(exc).split()) or type(exc).__name__
     for library, cli in _CLI_ADVICE:
         text = text.replace(library, cli)
-    return text
+    return _SOLVER_TEXT.sub(_SOLVER_ADVICE, text)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

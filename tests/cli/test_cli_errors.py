@@ -579,3 +579,13 @@ def test_a_game_without_a_stationary_mfe_says_what_to_change(tmp_path, command):
     code, out, err = run([command, "--types", types, *argv])
     assert_one_line_error(code, out, err, "--types")
     assert "tail=" not in err and "truncate" not in err
+
+
+def test_a_matrix_type_without_a_dare_solution_says_what_to_change(tmp_path):
+    types = tmp_path / "unobserved.toml"
+    types.write_text(  # A = I with Q = 0: the unit modes go unobserved, the DARE has no solution
+        "[[types]]\nA = [[1.0, 0.0], [0.0, 1.0]]\nB = [[1.0, 0.0], [0.0, 1.0]]\nR = [[1.0, 0.0], [0.0, 1.0]]\nQ = 0\n"
+    )
+    code, out, err = run(["nash", "--types", types, "--n-agents", "9,30", "--horizon", "20"])
+    assert_one_line_error(code, out, err, "positive definite Q", "--types")
+    assert "Failed to find" not in err  # SciPy's words name nothing the user gave
