@@ -344,18 +344,16 @@ def _resolve_policies(args) -> None:
 
 
 def _resolve_consensus(args) -> None:
-    """The game's scheduler and controller checked before any work (an MFE is solved later, and
-    only if some run is missing)."""
-    from matbp_envs.policies.controllers import check_mfe_horizon
+    """The game's scheduler and controller resolved before any work (an MFE takes milliseconds;
+    the command reports its warnings itself)."""
+    from matbp_envs.policies.controllers import make_controller
     from matbp_envs.policies.schedulers import as_scheduler
+    from matbp_envs.theory.mfe import AssumptionWarning
 
     net = network_from_args(args)
     as_scheduler(args.scheduler, net)
-    if args.controller == "mfe":
-        check_mfe_horizon(net, args.burn_in + args.horizon)
-    elif args.controller != "zero":
-        from matbp_envs.policies.controllers import make_controller
-
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)
         make_controller(args.controller, net, args.burn_in + args.horizon)
 
 

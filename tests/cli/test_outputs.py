@@ -159,6 +159,11 @@ def test_a_failed_command_creates_no_store(tmp_path):
     )
     assert_one_line_error(code, out, err, "nosuch")
     assert not store.exists()
+    marginal = tmp_path / "marginal.toml"
+    marginal.write_text("[[types]]\nA = 1.0\n")  # no stationary MFE: the controller cannot be made
+    code, out, err = run(["evaluate", "--env", "consensus", "--types", marginal, "--n-agents", "4", "--store", store])
+    assert_one_line_error(code, out, err, "MFE")
+    assert not store.exists()
 
 
 def test_reproduce_without_the_core_asked_for_writes_nothing(tmp_path, monkeypatch):
