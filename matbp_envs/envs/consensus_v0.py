@@ -39,12 +39,12 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 from matbp_envs.core.consensus import ConsensusModel
 from matbp_envs.core.observations import ConsensusObservation
 from matbp_envs.envs.rendering import ConsensusFrame, show_frame
+from matbp_envs.envs.reset import ResetNeeded, check_reset_args
 from matbp_envs.model import (
     check_choice,
     check_int,
     check_real,
     check_real_array,
-    check_seed,
     holds_bool,
     resolve_network,
 )
@@ -199,7 +199,10 @@ class ConsensusEnv(ParallelEnv):
     No termination. Truncation of every agent after `horizon` steps; `agents` is then empty and
     `step` raises `RuntimeError` until `reset` is called, as in `matbp/Scheduling-v0`
     (PettingZoo's `OrderEnforcingWrapper` in `env()` warns and drops such a step before it
-    reaches the env). The last observation is that of slot `horizon` (scheduled as usual, so
+    reaches the env). Before the first successful `reset`, `step` raises Gymnasium's
+    `ResetNeeded`, in the parallel and in the raw AEC env; the raw AEC env's `step` after every
+    agent has stepped out raises a `RuntimeError` saying the episode ended. A refused `reset` (a
+    bad `seed` or `options`) changes nothing. The last observation is that of slot `horizon` (scheduled as usual, so
     the episode consumes `horizon + 1` scheduling slots). X and Z saturate at +-1e100 per
     coordinate (never reached by a stabilising policy), so no output is ever NaN or inf.
 
@@ -388,7 +391,7 @@ class ConsensusEnv(ParallelEnv):
         Without a seed, the episode seed comes from a generator seeded by the last seed given
         (or from OS entropy if none was), so a seeded sequence of episodes is reproducible.
         """
-        seed = check_seed("seed", seed)
+        seed = check_reset_args(seed, options)
         if seed is not None:
             self._seed_rng = np.random.default_rng(seed)
         else:
@@ -407,7 +410,7 @@ class ConsensusEnv(ParallelEnv):
 
     def step(self, actions: dict):
         if self._state is None:
-            raise RuntimeError("call reset() before step()")
+            raise ResetNeeded("call reset() before step()")
         if not self.agents:
             raise RuntimeError(
                 f"the episode ended: it was truncated at slot {self.horizon} (the "
@@ -584,10 +587,19 @@ class ConsensusAEC(parallel_to_aec_wrapper):
 
     A live agent's action must be a real (m,) array: None, a wrong shape, NaN/inf or a non-real
     value raises at once, naming the agent, and the cycle is unchanged (the agent may give a valid
-    action next). None stays the action of agents that are done, as PettingZoo wants.
+    action next). None stays the action of agents that are done, as PettingZoo wants. ``step``
+    before ``reset`` raises ``ResetNeeded``, and after the episode (every agent stepped out) a
+    RuntimeError saying so.
     """
 
     def step(self, action):
+        if getattr(self, "agent_selection", None) is None:
+            raise ResetNeeded("call reset() before step()")
+        if not self.agents:
+            raise RuntimeError(
+                f"the episode ended: it was truncated at slot {self.env.horizon} (the horizon) and every "
+                "agent has stepped out; call reset() to start a new one"
+            )
         super().step(_checked_aec_action(self, action))
 
 

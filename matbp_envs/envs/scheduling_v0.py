@@ -22,7 +22,8 @@ from matbp_envs.envs.rendering import (
     text_width,
     type_colours,
 )
-from matbp_envs.model import check_choice, check_int, check_seed, resolve_network
+from matbp_envs.envs.reset import ResetNeeded, check_reset_args
+from matbp_envs.model import check_choice, check_int, resolve_network
 from matbp_envs.model.numerics import log1p
 
 __all__ = ["SchedulingEnv", "SchedulingFrame", "build_scheduling", "render_text"]
@@ -261,7 +262,11 @@ class SchedulingEnv(gym.Env):
     No termination. Truncation after `horizon` slots. The episode is then over: `step` raises
     `RuntimeError` until `reset` is called, as it does in `consensus_v0` (Gymnasium leaves
     stepping past the end undefined; an error keeps a loop that forgot to reset from running one
-    long episode through `horizon`).
+    long episode through `horizon`). Before the first successful `reset`, `step` raises
+    Gymnasium's `ResetNeeded` (the unwrapped env too). `reset` checks `seed` (None or an integer
+    >= 0) and `options` (None or a dict) before it changes anything, so a refused reset leaves the
+    env as it was. `gym.make` registers the env without Gymnasium's `PassiveEnvChecker`, which
+    counts a refused first reset as done and then fails every step.
 
     The AoI saturates at `max_age` (default: the largest tau <= 1000 with c(tau) <= 1e100 for every
     type; 790 for the paper preset), so a policy that never sends an agent meets a bounded, finite
@@ -373,7 +378,7 @@ class SchedulingEnv(gym.Env):
         return self._age[0].copy()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        super().reset(seed=check_seed("seed", seed))
+        super().reset(seed=check_reset_args(seed, options))
         self._stream = self.model.channel_stream([self.np_random])
         self._age = self.model.initial_age()
         self._slot = 0
@@ -382,14 +387,14 @@ class SchedulingEnv(gym.Env):
         return self._observation(), {"slot": 0}
 
     def step(self, action):
+        if self._stream is None:
+            raise ResetNeeded("call reset() before step()")
         if self._slot >= self.horizon:
             raise RuntimeError(
                 f"the episode ended: it was truncated at slot {self.horizon} (the "
                 "horizon); call reset() to start a new one"
             )
         scores = check_scores(action, self.action_space.shape, "action")
-        if self._stream is None:
-            self._stream = self.model.channel_stream([self.np_random])
         self._age, out = self.model.step(self._age, scores[None], self._stream)
         self._slot += 1
         self._outcome = out

@@ -23,6 +23,7 @@ from gymnasium.vector.utils import batch_space
 
 from matbp_envs.core.scheduling import check_scores
 from matbp_envs.core.streams import RawStream, channel_rng
+from matbp_envs.envs.reset import ResetNeeded, check_reset_args
 from matbp_envs.envs.scheduling_v0 import SchedulingEnv, SchedulingFrame, build_scheduling, render_text
 from matbp_envs.model import check_int, check_seed
 
@@ -261,8 +262,7 @@ class SchedulingVectorEnv(VectorEnv):
         seeds = self._seed_list(seed)
         mask = np.ones(self.num_envs, dtype=bool)
         if options is not None:
-            if not isinstance(options, dict):
-                raise TypeError(f"options must be a dict or None, got {type(options).__name__}")
+            check_reset_args(None, options)
             if "reset_mask" in options:
                 mask = options["reset_mask"]
                 if not isinstance(mask, np.ndarray) or mask.dtype != np.bool_ or mask.shape != (self.num_envs,):
@@ -289,13 +289,12 @@ class SchedulingVectorEnv(VectorEnv):
         self._slot[mask] = 0
         self._ended = self._ended & ~mask
         self._needs_reset = False
-        self._last = {}
         info = {"slot": np.zeros(self.num_envs, dtype=np.int64), "_slot": mask.copy()}
         return self._observation(self._age), info
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if self._needs_reset:
-            raise RuntimeError("call reset() before step()")
+            raise ResetNeeded("call reset() before step()")
         scores = check_scores(actions, self.action_space.shape, "actions")
         if self._ended.any():
             if self.autoreset_mode == AutoresetMode.DISABLED:
@@ -394,7 +393,7 @@ class SchedulingVectorEnv(VectorEnv):
                     self.horizon,
                     self.network,
                     self._age[j],
-                    {key: value[j] for key, value in self._last.items()},
+                    {key: value[j] for key, value in self._last.items()} if self._slot[j] > 0 else {},
                 )
                 for j in range(self.num_envs)
             )

@@ -64,7 +64,7 @@ class AgentType:
 
     Args:
         A: state matrix (n x n); a scalar is promoted to 1 x 1.
-        B: input matrix (n x m).
+        B: input matrix (n x m); the default 1 fits a scalar A only.
         C_W: noise covariance (n x n, symmetric positive definite).
         Q: state weight of the consensus cost (n x n, symmetric positive semi-definite).
         R: control weight (m x m, symmetric positive definite).
@@ -91,6 +91,11 @@ class AgentType:
             raise ValueError(f"A must be square, got shape {A.shape}")
         B = _matrix("B", self.B)
         if B.shape[0] != n:
+            if n > 1 and B.shape == (1, 1):
+                raise ValueError(
+                    f"B is required for a {n} x {n} A (its default, 1, fits a scalar A only): give an "
+                    f"{n} x m matrix, or n numbers for one input"
+                )
             raise ValueError(f"B must have {n} rows (the state dimension), got shape {B.shape}")
         m = B.shape[1]
         C_W = _matrix("C_W", self.C_W, (n, n))
@@ -270,9 +275,10 @@ class Network:
     def check_relaxed_finite(self) -> None:
         """Raise ValueError if some type's relaxed cost is infinite (p * rho(A)^2 >= 1)."""
         for i, (t, p) in enumerate(zip(self.types, self.erasure_probs)):
-            if self.counts[i] and p * t.spectral_radius**2 >= 1.0:
+            rho = t.spectral_radius
+            if self.counts[i] and p * rho * rho >= 1.0:  # products overflow to inf, ** raises
                 raise ValueError(
-                    f"type {i} ({t.label}) has p * rho(A)^2 = {p * t.spectral_radius**2:.4g} >= 1 "
+                    f"type {i} ({t.label}) has p * rho(A)^2 = {p * rho * rho:.4g} >= 1 "
                     f"(p = {p}, rho(A) = {t.spectral_radius:.4g}): its expected AoI cost under any "
                     "policy with a finite attempt rate diverges, so the relaxed cost is infinite"
                 )
