@@ -133,7 +133,8 @@ def parse_args(argv=None) -> argparse.Namespace:
 def main(argv=None) -> int:
     args = parse_args(argv)
     from matbp_envs.cli.interrupt import run_interruptible
-    from matbp_envs.evaluation.comparison import plot, read_csv
+    from matbp_envs.evaluation.figures import plot
+    from matbp_envs.evaluation.records import read_csv
     from matbp_envs.evaluation.store import RunStore
 
     out = Path(args.out)
@@ -161,18 +162,13 @@ def compare(args, argv, store) -> int:
     """Load the agents, evaluate them with the references into ``store``, write the tables."""
     import torch
 
-    from matbp_envs.evaluation.comparison import (
-        TRAINING_COLUMNS,
-        consensus_rows,
-        markdown,
-        plot,
-        scheduling_rows,
-        training_row,
-        write_csv,
-    )
+    from matbp_envs.evaluation.comparison import consensus_rows, scheduling_rows
+    from matbp_envs.evaluation.figures import plot
     from matbp_envs.evaluation.harness import policy_key
+    from matbp_envs.evaluation.records import TRAINING_COLUMNS, training_row, write_csv
     from matbp_envs.evaluation.store import atomic_write
     from matbp_envs.evaluation.store import write_csv as export_csv
+    from matbp_envs.evaluation.tables import markdown
     from matbp_envs.integrations.artifacts import read_artifact
     from matbp_envs.integrations.sb3_controller import load_sb3_controller
     from matbp_envs.integrations.sb3_scheduler import load_sb3_scheduler
@@ -259,7 +255,7 @@ def compare(args, argv, store) -> int:
                 first = False
             print(f"consensus N = {n}: {len(seeds)} seeds in {time.perf_counter() - t1:.1f} s", flush=True)
 
-    write_csv(rows, out / "results.csv")
+    write_csv(out / "results.csv", rows)
     export_csv(out / "training.csv", TRAINING_COLUMNS, training)
     command = "python baselines/compare.py " + " ".join(
         shlex.quote(a) for a in (sys.argv[1:] if argv is None else argv)

@@ -228,7 +228,8 @@ def main(argv=None) -> int:
     from stable_baselines3.common.utils import set_random_seed
 
     from matbp_envs.envs.consensus_v0 import parallel_env
-    from matbp_envs.evaluation.comparison import evaluate_controllers, format_controller_table, gap_line
+    from matbp_envs.evaluation.comparison import evaluate_controllers
+    from matbp_envs.evaluation.tables import format_controller_table, gap_line
     from matbp_envs.integrations.artifacts import model_path, read_artifact, write_artifact
     from matbp_envs.integrations.callbacks import training_callbacks
     from matbp_envs.integrations.sb3 import make_consensus_vec_env

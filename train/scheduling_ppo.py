@@ -274,8 +274,8 @@ def main(argv=None) -> int:
 
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
     from matbp_envs.envs.scheduling_wrappers import NormalizeSchedulingVector, SchedulingNormalization
-    from matbp_envs.evaluation.comparison import format_scheduler_table, gap_line
     from matbp_envs.evaluation.harness import evaluate_scheduling
+    from matbp_envs.evaluation.tables import format_scheduler_table, gap_line
     from matbp_envs.integrations.artifacts import model_path, read_artifact, write_artifact
     from matbp_envs.integrations.callbacks import training_callbacks
     from matbp_envs.integrations.sb3 import SB3VecEnvAdapter

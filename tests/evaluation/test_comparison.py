@@ -1,5 +1,5 @@
-"""matbp_envs.evaluation.comparison: final evaluations, the comparison tables, CSV, Markdown, figure;
-and baselines/compare.py --plot-only."""
+"""matbp_envs.evaluation.comparison, records, tables and figures: final evaluations, the comparison
+tables' rows, CSV, Markdown, figure; and baselines/compare.py --plot-only."""
 
 from __future__ import annotations
 
@@ -16,21 +16,11 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from matbp_envs.evaluation.comparison import (
-    COLUMNS,
-    consensus_rows,
-    evaluate_controllers,
-    format_controller_table,
-    gap_line,
-    markdown,
-    plot,
-    read_csv,
-    read_training_csv,
-    scheduling_rows,
-    training_row,
-    write_csv,
-)
+from matbp_envs.evaluation.comparison import consensus_rows, evaluate_controllers, scheduling_rows
+from matbp_envs.evaluation.figures import plot
 from matbp_envs.evaluation.harness import simulate_consensus, simulate_scheduling
+from matbp_envs.evaluation.records import COLUMNS, read_csv, read_training_csv, training_row, write_csv
+from matbp_envs.evaluation.tables import format_controller_table, gap_line, markdown
 from matbp_envs.model import make_network
 from matbp_envs.theory.relaxed import relaxed_solution
 
@@ -151,7 +141,7 @@ def test_csv_round_trip_and_the_committed_tables(tmp_path):
         assert group[-1]["policy"] == "LB" and group[-1]["ci95"] is None and group[-1]["gap_to_lb"] == 0.0
     cons = [r for r in rows if r["problem"].startswith("consensus")]
     assert sorted({r["n_agents"] for r in cons}) == [100, 900]
-    write_csv(rows, tmp_path / "again.csv")
+    write_csv(tmp_path / "again.csv", rows)
     assert read_csv(tmp_path / "again.csv") == rows
     # the committed Markdown is the tables of the committed CSVs
     text = (COMMITTED / "results.md").read_text()
@@ -169,7 +159,7 @@ def test_rows_of_per_type_links_survive_the_csv(tmp_path):
     net = make_network(12, capacity=3, erasure_prob=(0.1, 0.2, 0.4))
     rows = scheduling_rows(net, 0.25, ["whittle"], [0, 1], 30, 0)
     assert {r["p"] for r in rows} == {(0.1, 0.2, 0.4)}
-    write_csv(rows, tmp_path / "het.csv")
+    write_csv(tmp_path / "het.csv", rows)
     assert "0.1/0.2/0.4" in (tmp_path / "het.csv").read_text()
     assert read_csv(tmp_path / "het.csv") == rows
     assert "p = 0.1/0.2/0.4" in markdown(rows, "full", "cmd")
@@ -261,5 +251,18 @@ def test_tables_from_a_store_are_the_tables_computed_afresh(tmp_path, monkeypatc
             assert len(store) == 2 * 3 + 3 * 3
     assert calls == [] and first == fresh == again
     assert policy_key(half) == {"controller": "half"}
-    write_csv(read_csv(COMMITTED / "results.csv"), tmp_path / "again.csv")
+    write_csv(tmp_path / "again.csv", read_csv(COMMITTED / "results.csv"))
     assert (tmp_path / "again.csv").read_bytes() == (COMMITTED / "results.csv").read_bytes()
+
+
+def test_the_names_that_moved_still_import_from_comparison_with_a_warning(tmp_path):
+    import matbp_envs.evaluation.comparison as comparison
+    from matbp_envs.evaluation import records, tables
+
+    with pytest.warns(DeprecationWarning, match="matbp_envs.evaluation.tables"):
+        assert comparison.markdown is tables.markdown
+    with pytest.warns(DeprecationWarning, match=r"records.write_csv\(path, rows\)"):
+        comparison.write_csv(read_csv(COMMITTED / "results.csv"), tmp_path / "old.csv")
+    assert records.read_csv(tmp_path / "old.csv") == read_csv(COMMITTED / "results.csv")
+    with pytest.raises(AttributeError, match="no_such_name"):
+        comparison.no_such_name  # noqa: B018
