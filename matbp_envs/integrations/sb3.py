@@ -228,6 +228,13 @@ class SeedableVecEnv(VecEnvWrapper):
     def step_wait(self):
         return self.venv.step_wait()
 
+    def get_attr(self, attr_name: str, indices=None) -> list:
+        # SB3 asks for render_mode when wrapping; SuperSuit's get_attr passes that to a
+        # concatenated env that has none, so SB3 would warn. SuperSuit's wrapper holds it.
+        if attr_name == "render_mode":
+            return [self.venv.render_mode] * len(self._get_indices(indices))
+        return self.venv.get_attr(attr_name, indices)
+
 
 def make_consensus_vec_env(
     num_envs: int = 1, *, num_cpus: int = 0, seed: int | None = None, normalization=None, **env_kwargs

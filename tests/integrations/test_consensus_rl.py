@@ -182,8 +182,11 @@ def test_ppo_seed_on_the_consensus_vec_env_is_reproducible():
     a, b, c = train(0), train(0), train(1)
     assert all(torch.equal(x, y) for x, y in zip(a, b))
     assert not all(torch.equal(x, y) for x, y in zip(a, c))
-    vec, _ = make_consensus_vec_env(2, network=NET, horizon=6)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # SB3 warns when it cannot read the wrapped env's render_mode
+        vec, _ = make_consensus_vec_env(2, network=NET, horizon=6, render_mode="ansi")
     assert vec.seed(3) == list(range(3, 3 + vec.num_envs)) and vec.seed() == [None] * vec.num_envs
+    assert vec.render_mode == "ansi" and vec.get_attr("render_mode", [0, 1]) == ["ansi", "ansi"]
     vec.close()
 
 
