@@ -45,14 +45,13 @@ def learned_logits(model, network, normalization, max_age: int, ages, seed: int 
 
     from matbp_envs.core.observations import SchedulingObservation
     from matbp_envs.core.scheduling import SchedulingModel
-    from matbp_envs.core.streams import channel_rng
     from matbp_envs.policies.schedulers import Whittle
 
-    core, whittle = SchedulingModel(network, max_age=max_age), Whittle(network, max_age)
-    stream = core.channel_stream([channel_rng(seed)])
-    age = core.initial_age(1)
-    for _ in range(300):
-        age, _ = core.step(age, whittle.scores(age, None), stream)
+    last = {}
+    SchedulingModel(network, max_age=max_age).rollout(
+        Whittle(network, max_age), 300, [seed], on_slot=lambda k, a: last.update(age=a.copy())
+    )
+    age = last["age"]
     obs = normalization.observation(SchedulingObservation(network)(age))[0]  # (N, F)
     probes = np.repeat(obs[None], network.n_types * len(ages), axis=0)
     for k in range(network.n_types):

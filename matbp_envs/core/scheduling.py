@@ -12,18 +12,19 @@ depends neither on which other runs share its batch nor on the block size of a :
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from matbp_envs.core.backend import resolve_backend
-from matbp_envs.core.streams import RawStream, as_raw_stream
+from matbp_envs.core.streams import RawStream, as_raw_stream, channel_rng, scheduler_rng
 from matbp_envs.model import Network, check_int, check_real_array
 from matbp_envs.theory.aoi import COST_CEILING, cost, default_max_age
 
 __all__ = [
     "SchedulingModel",
+    "SchedulingRuns",
     "SlotOutcome",
     "ScoreRule",
     "SchedulingTotals",
@@ -137,12 +138,28 @@ class ScoreRule:
 
 @dataclass(frozen=True)
 class SchedulingTotals:
-    """Per-run sums of :meth:`SchedulingModel.rollout` (arrays of shape (R,))."""
+    """Per-run sums of :meth:`SchedulingModel.rollout_rule` (arrays of shape (R,))."""
 
     cost: np.ndarray  # summed mean slot costs after the burn-in
     attempts: np.ndarray  # summed attempts after the burn-in
     max_attempts: np.ndarray  # the most attempts in any slot
     saturated: np.ndarray  # agent-slots at the AoI cap, every slot
+
+
+@dataclass(frozen=True)
+class SchedulingRuns:
+    """Per-run results of one scheduler (:meth:`SchedulingModel.rollout`): averages over the
+    slots after the burn-in."""
+
+    policy: str
+    seeds: np.ndarray
+    mean_cost: np.ndarray  # cost per agent and slot
+    attempts_per_slot: np.ndarray
+    max_attempts: int  # largest number of attempts in any slot of any run
+    saturated: int  # agent-slots spent at the AoI cap
+    enforces_capacity: bool
+    run_max_attempts: np.ndarray | None = None  # per run: max_attempts, saturated
+    run_saturated: np.ndarray | None = None
 
 
 class SchedulingModel:
@@ -225,7 +242,80 @@ class SchedulingModel:
         )
         return next_age, outcome
 
-    def rollout(self, rule: ScoreRule, channel_rngs, scheduler_rngs, horizon: int, burn_in: int = 0):
+    def rollout(
+        self,
+        scheduler,
+        horizon: int,
+        seeds: Sequence[int],
+        *,
+        burn_in: int = 0,
+        on_slot: Callable[[int, np.ndarray], None] | None = None,
+    ) -> SchedulingRuns:
+        """One run per seed of ``burn_in + horizon`` slots from age 0, for any scheduler object
+        (``scores(age, rngs)``, ``reset(n_runs)``, ``name``, ``enforces_capacity``).
+
+        Run r draws its channel from ``channel_rng(seeds[r])`` and gives the scheduler
+        ``scheduler_rng(seeds[r])``. On the numba core a scheduler that describes its scores as data
+        (:meth:`score_rule`) runs every slot in one compiled call (:meth:`rollout_rule`); otherwise,
+        or when ``on_slot(k, age)`` is to see the ages after every slot k, slot by slot. The same
+        bits either way.
+        """
+        horizon, burn_in = check_int("horizon", horizon, 1), check_int("burn_in", burn_in, 0)
+        seeds = np.asarray(seeds, dtype=np.int64).reshape(-1)
+        if seeds.size == 0:
+            raise ValueError("seeds must not be empty")
+        if bool(scheduler.enforces_capacity) != self.enforce_capacity:
+            raise ValueError(
+                f"scheduler {scheduler.name or type(scheduler).__name__!r} has enforces_capacity="
+                f"{scheduler.enforces_capacity}, this model enforce_capacity={self.enforce_capacity}: build the "
+                "model with the scheduler's rule"
+            )
+        scheduler.reset(seeds.size)
+        name = scheduler.name or type(scheduler).__name__
+        rule = getattr(scheduler, "score_rule", lambda: None)() if self.backend == "numba" and on_slot is None else None
+        channel = [channel_rng(int(s)) for s in seeds]
+        if rule is not None:
+            totals = self.rollout_rule(rule, channel, [scheduler_rng(int(s)) for s in seeds], horizon, burn_in)
+            return SchedulingRuns(
+                name,
+                seeds,
+                totals.cost / horizon,
+                totals.attempts / horizon,
+                int(totals.max_attempts.max()),
+                int(totals.saturated.sum()),
+                self.enforce_capacity,
+                totals.max_attempts,
+                totals.saturated,
+            )
+        stream = self.channel_stream(channel)
+        sched = RawStream([scheduler_rng(int(s)) for s in seeds], self.n_agents)
+        age = self.initial_age(seeds.size)
+        total_cost = np.zeros(seeds.size)
+        total_attempts = np.zeros(seeds.size)
+        max_attempts = np.zeros(seeds.size, dtype=np.int64)
+        saturated = np.zeros(seeds.size, dtype=np.int64)
+        for k in range(burn_in + horizon):
+            age, out = self.step(age, scheduler.scores(age, sched), stream)
+            if k >= burn_in:
+                total_cost += out.cost
+                total_attempts += out.attempts
+            np.maximum(max_attempts, out.attempts, out=max_attempts)
+            saturated += out.saturated
+            if on_slot is not None:
+                on_slot(k, age)
+        return SchedulingRuns(
+            name,
+            seeds,
+            total_cost / horizon,
+            total_attempts / horizon,
+            int(max_attempts.max()),
+            int(saturated.sum()),
+            self.enforce_capacity,
+            max_attempts,
+            saturated,
+        )
+
+    def rollout_rule(self, rule: ScoreRule, channel_rngs, scheduler_rngs, horizon: int, burn_in: int = 0):
         """Every slot of R runs from age 0 in one compiled call (the numba core only).
 
         ``rule``: the scores (a reference scheduler's :meth:`score_rule`); the generators are
@@ -233,7 +323,7 @@ class SchedulingModel:
         slot by slot with that scheduler; returns a :class:`SchedulingTotals`.
         """
         if self.backend != "numba":
-            raise ValueError(f"rollout runs on the numba core, this model's backend is {self.backend!r}")
+            raise ValueError(f"rollout_rule runs on the numba core, this model's backend is {self.backend!r}")
         if len(channel_rngs) != len(scheduler_rngs) or not distinct_generators(channel_rngs, scheduler_rngs):
             raise ValueError(
                 "channel_rngs and scheduler_rngs must hold one generator per run each, none shared "

@@ -13,8 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from matbp_envs.core.backend import resolve_backend
-from matbp_envs.core.scheduling import SchedulingModel
-from matbp_envs.core.streams import RawStream, channel_rng, scheduler_rng
+from matbp_envs.core.scheduling import SchedulingModel, SchedulingRuns
 from matbp_envs.evaluation.stats import Summary, summarise
 from matbp_envs.evaluation.store import RunStore, check_seeds, file_digest, network_config
 from matbp_envs.evaluation.sweep import Task, run_sweep
@@ -47,21 +46,6 @@ def _check_counts(horizon, burn_in) -> tuple[int, int]:
     return check_int("horizon", horizon, 1), check_int("burn_in", burn_in, 0)
 
 
-@dataclass(frozen=True)
-class SchedulingRuns:
-    """Per-run results of one scheduler: averages over the slots after the burn-in."""
-
-    policy: str
-    seeds: np.ndarray
-    mean_cost: np.ndarray  # cost per agent and slot
-    attempts_per_slot: np.ndarray
-    max_attempts: int  # largest number of attempts in any slot of any run
-    saturated: int  # agent-slots spent at the AoI cap
-    enforces_capacity: bool
-    run_max_attempts: np.ndarray | None = None  # per run: max_attempts, saturated
-    run_saturated: np.ndarray | None = None
-
-
 def simulate_scheduling(
     network: Network,
     scheduler: Scheduler | str,
@@ -83,49 +67,7 @@ def simulate_scheduling(
     scheduler = as_scheduler(scheduler, network, max_age)
     backend = resolve_backend(backend, seeds.size * network.n_agents * (burn_in + horizon))
     model = SchedulingModel(network, max_age=max_age, enforce_capacity=scheduler.enforces_capacity, backend=backend)
-    scheduler.reset(seeds.size)
-    rule = getattr(scheduler, "score_rule", lambda: None)() if model.backend == "numba" else None
-    if rule is not None:  # every slot in one compiled call
-        totals = model.rollout(
-            rule, [channel_rng(int(s)) for s in seeds], [scheduler_rng(int(s)) for s in seeds], horizon, burn_in
-        )
-        return SchedulingRuns(
-            scheduler.name or type(scheduler).__name__,
-            seeds,
-            totals.cost / horizon,
-            totals.attempts / horizon,
-            int(totals.max_attempts.max()),
-            int(totals.saturated.sum()),
-            scheduler.enforces_capacity,
-            totals.max_attempts,
-            totals.saturated,
-        )
-    channel = model.channel_stream([channel_rng(int(s)) for s in seeds])
-    sched = RawStream([scheduler_rng(int(s)) for s in seeds], network.n_agents)
-    age = model.initial_age(seeds.size)
-    total_cost = np.zeros(seeds.size)
-    total_attempts = np.zeros(seeds.size)
-    max_attempts = np.zeros(seeds.size, dtype=np.int64)
-    saturated = np.zeros(seeds.size, dtype=np.int64)
-    for k in range(burn_in + horizon):
-        scores = scheduler.scores(age, sched)
-        age, out = model.step(age, scores, channel)
-        if k >= burn_in:
-            total_cost += out.cost
-            total_attempts += out.attempts
-        np.maximum(max_attempts, out.attempts, out=max_attempts)
-        saturated += out.saturated
-    return SchedulingRuns(
-        scheduler.name or type(scheduler).__name__,
-        seeds,
-        total_cost / horizon,
-        total_attempts / horizon,
-        int(max_attempts.max()),
-        int(saturated.sum()),
-        scheduler.enforces_capacity,
-        max_attempts,
-        saturated,
-    )
+    return model.rollout(scheduler, horizon, seeds, burn_in=burn_in)
 
 
 @dataclass(frozen=True)

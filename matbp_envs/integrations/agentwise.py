@@ -315,6 +315,21 @@ def whittle_logits(network: Network, max_age: int, scale: float = 3.0, reference
     return np.clip(logit / scale, -4.0, 4.0).astype(np.float32)
 
 
+def _noisy_whittle(network: Network, max_age: int, noise: float, rng: np.random.Generator):
+    """The Whittle scheduler with Gaussian noise of std ``noise`` (from ``rng``) on its scores,
+    clipped to [-1, 1]: its runs visit the states near the Whittle path too."""
+    from matbp_envs.policies.schedulers import Whittle
+
+    class NoisyWhittle(Whittle):
+        name = "noisy-whittle"
+
+        def scores(self, age, rngs):
+            s = super().scores(age, rngs) + rng.normal(0.0, noise, age.shape).astype(np.float32)
+            return np.clip(s, -1, 1).astype(np.float32)
+
+    return NoisyWhittle(network, max_age)
+
+
 def imitate(
     policy: AgentwisePolicy,
     network: Network,
@@ -340,23 +355,19 @@ def imitate(
     """
     from matbp_envs.core.observations import SchedulingObservation
     from matbp_envs.core.scheduling import SchedulingModel
-    from matbp_envs.core.streams import channel_rng
-    from matbp_envs.policies.schedulers import Whittle
 
     runs, slots = check_int("runs", runs, 1), check_int("slots", slots, 1)
     epochs, batch_size = check_int("epochs", epochs, 1), check_int("batch_size", batch_size, 1)
     logits = whittle_logits(network, max_age, reference=reference)
-    model = SchedulingModel(network, max_age=max_age)
-    whittle = Whittle(network, max_age)
-    rng = np.random.default_rng(seed)
-    channel = model.channel_stream([channel_rng(seed * 1000 + r) for r in range(runs)])
-    age = model.initial_age(runs)
     ages = []
-    for k in range(slots):
-        s = whittle.scores(age, None) + rng.normal(0.0, noise, age.shape).astype(np.float32)
-        age, _ = model.step(age, np.clip(s, -1, 1).astype(np.float32), channel)
+
+    def keep(k, age):
         if k >= slots // 10:
             ages.append(age.copy())
+
+    noisy = _noisy_whittle(network, max_age, noise, np.random.default_rng(seed))
+    model = SchedulingModel(network, max_age=max_age)
+    model.rollout(noisy, slots, [seed * 1000 + r for r in range(runs)], on_slot=keep)
     ages = np.concatenate(ages)  # (states, N)
     obs = SchedulingObservation(network)(ages)
     obs = obs if normalization is None else normalization.observation(obs)

@@ -449,7 +449,7 @@ def test_runs_sharing_a_generator_step_slot_by_slot():
     model = SchedulingModel(net, backend="numba")
     shared = [channel_rng(1)] * 2
     with pytest.raises(ValueError, match="none shared"):
-        model.rollout(make_scheduler("matbp", net).score_rule(), shared, [scheduler_rng(1), scheduler_rng(2)], 5)
+        model.rollout_rule(make_scheduler("matbp", net).score_rule(), shared, [scheduler_rng(1), scheduler_rng(2)], 5)
 
 
 @pytest.mark.parametrize("name", ["matbp", "whittle", "greedy-cost"])

@@ -147,7 +147,7 @@ def test_rollouts_silence_numbas_list_notice(monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         model = SchedulingModel(net, backend="numba")
-        totals = model.rollout(
+        totals = model.rollout_rule(
             make_scheduler("matbp", net).score_rule(),
             [channel_rng(1), channel_rng(2)],
             [scheduler_rng(1), scheduler_rng(2)],
@@ -176,7 +176,7 @@ def test_rollouts_let_other_warnings_through(monkeypatch):
     model = SchedulingModel(net, backend="numba")
     rule = make_scheduler("matbp", net).score_rule()
     with pytest.warns(UserWarning, match="from _scheduling_rollout"):
-        model.rollout(rule, [channel_rng(1), channel_rng(2)], [scheduler_rng(1), scheduler_rng(2)], 12)
+        model.rollout_rule(rule, [channel_rng(1), channel_rng(2)], [scheduler_rng(1), scheduler_rng(2)], 12)
     game = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
     with pytest.warns(UserWarning, match="from _game_rollout"):
         game.rollout(ctl, 12, [1, 2])

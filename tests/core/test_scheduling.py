@@ -263,7 +263,7 @@ def test_a_rollout_counts_every_slot_by_default():
     seeds = (5, 6)
     model = SchedulingModel(net, max_age=6, backend="numba")
     rule = make_scheduler("random", net).score_rule()
-    got = model.rollout(rule, [channel_rng(s) for s in seeds], [scheduler_rng(s) for s in seeds], 15)
+    got = model.rollout_rule(rule, [channel_rng(s) for s in seeds], [scheduler_rng(s) for s in seeds], 15)
     cost, attempts, top, saturated = slot_by_slot_totals(net, "random", seeds, 15, max_age=6)
     assert got.attempts.tolist() == attempts.tolist() == [15 * 3] * 2
     assert np.allclose(got.cost, cost, rtol=1e-12, atol=0)
@@ -274,9 +274,9 @@ def test_a_rollout_counts_every_slot_by_default():
 def test_a_rollout_names_its_core_and_its_generators():
     net = Network(types=(AgentType(A=0.5),), counts=(6,), capacity=2, erasure_prob=0.1)
     rule = make_scheduler("matbp", net).score_rule()
-    expected = "rollout runs on the numba core, this model's backend is 'numpy'"
+    expected = "rollout_rule runs on the numba core, this model's backend is 'numpy'"
     with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
-        SchedulingModel(net, backend="numpy").rollout(rule, [channel_rng(1)], [scheduler_rng(1)], 5)
+        SchedulingModel(net, backend="numpy").rollout_rule(rule, [channel_rng(1)], [scheduler_rng(1)], 5)
     pytest.importorskip("numba")
     model = SchedulingModel(net, backend="numba")
     expected = (
@@ -287,7 +287,55 @@ def test_a_rollout_names_its_core_and_its_generators():
     # one generator in both lists (each list alone holds distinct ones), and unequal lengths
     for channel, sched in (([shared, channel_rng(2)], [shared, scheduler_rng(2)]), ([channel_rng(1)], [])):
         with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
-            model.rollout(rule, channel, sched, 5)
+            model.rollout_rule(rule, channel, sched, 5)
+
+
+@pytest.mark.parametrize("core", ["numpy", "numba"])
+@pytest.mark.parametrize("name", ["matbp", "random", "greedy-cost"])
+def test_the_rollout_of_any_scheduler_sums_the_slots_of_step(core, name):
+    if core == "numba":
+        pytest.importorskip("numba")
+    net = Network(types=(AgentType(A=0.5), AgentType(A=1.2)), counts=(5, 4), capacity=3, erasure_prob=(0.1, 0.4))
+    seeds, horizon, burn_in = (3, 8), 9, 4
+    runs = SchedulingModel(net, max_age=7, backend=core).rollout(
+        make_scheduler(name, net, max_age=7), horizon, seeds, burn_in=burn_in
+    )
+    # an independent loop: burn_in + horizon slots, the sums of the last horizon ones
+    cost, attempts, top, saturated = slot_by_slot_totals(net, name, seeds, burn_in + horizon, max_age=7)
+    cost0, attempts0, _, _ = slot_by_slot_totals(net, name, seeds, burn_in, max_age=7)
+    assert np.allclose(runs.mean_cost, (cost - cost0) / horizon, rtol=1e-12, atol=0)
+    assert runs.attempts_per_slot.tolist() == ((attempts - attempts0) / horizon).tolist()
+    assert runs.run_max_attempts.tolist() == top.tolist() and runs.max_attempts == top.max()
+    assert runs.run_saturated.tolist() == saturated.tolist() and runs.saturated == saturated.sum()
+    assert runs.seeds.tolist() == list(seeds) and runs.enforces_capacity
+
+
+def test_the_rollout_shows_every_slot_and_keeps_its_bits():
+    net = Network(types=(AgentType(A=0.5),), counts=(6,), capacity=2, erasure_prob=0.3)
+    model = SchedulingModel(net, max_age=5, backend="numpy")
+    seen = []
+    runs = model.rollout(
+        make_scheduler("random", net, max_age=5), 6, [1, 2], on_slot=lambda k, a: seen.append((k, a.copy()))
+    )
+    assert [k for k, _ in seen] == list(range(6))
+    scheduler = make_scheduler("random", net, max_age=5)
+    channel, sched = [channel_rng(s) for s in (1, 2)], RawStream([scheduler_rng(s) for s in (1, 2)], 6)
+    age = model.initial_age(2)
+    for _, got in seen:
+        age, _ = model.step(age, scheduler.scores(age, sched), channel)
+        assert np.array_equal(got, age)
+    plain = model.rollout(make_scheduler("random", net, max_age=5), 6, [1, 2])
+    assert np.array_equal(plain.mean_cost, runs.mean_cost)
+
+
+def test_the_rollout_refuses_a_scheduler_of_the_other_capacity_rule_and_no_seeds():
+    net = Network(types=(AgentType(A=0.5),), counts=(6,), capacity=2, erasure_prob=0.3)
+    with pytest.raises(ValueError, match="has enforces_capacity=False, this model enforce_capacity=True"):
+        SchedulingModel(net).rollout(make_scheduler("relaxed", net), 5, [1])
+    with pytest.raises(ValueError, match="seeds must not be empty"):
+        SchedulingModel(net).rollout(make_scheduler("matbp", net), 5, [])
+    with pytest.raises(ValueError, match="horizon"):
+        SchedulingModel(net).rollout(make_scheduler("matbp", net), 0, [1])
 
 
 def test_an_unpickled_model_keeps_its_compiled_work_arrays(monkeypatch):
