@@ -233,5 +233,5 @@ def _type_costs(types, counts, ps, k_hi, thresholds, eta, lam_star):
     return rates, type_costs, J_min
 
 
-# wrapped, not decorated: mutmut skips decorated functions (docs/testing.md)
+# wrapped, not decorated: mutmut skips decorated functions (docs/development/testing.md)
 _solve = lru_cache(maxsize=128)(_solve_uncached)
