@@ -23,7 +23,6 @@ of the unstable type swamp the reward, and tanh policies saturate at large |Z|.
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import json
 import sys
@@ -32,6 +31,7 @@ import time
 from matbp_envs.cli.args import (
     MAX_SLOTS,
     TRAIN_SEED_MAX,
+    DefaultsHelpFormatter,
     Parser,
     add_network_flags,
     check_network_flags,
@@ -49,6 +49,8 @@ from matbp_envs.cli.args import (
     seed_arg,
 )
 
+CAPACITY_RATIO = 0.45  # alpha when neither --capacity nor --capacity-ratio is given
+
 
 def parse_args(argv=None):
     """The flags, checked (one-line errors, exit status 2), and the network they give."""
@@ -57,11 +59,9 @@ def parse_args(argv=None):
     p = Parser(
         prog="consensus_ppo.py",
         description=__doc__.split("\n\n")[0],
-        epilog="Network default here: alpha = 0.45 (C = 45 at N = 100) when neither --capacity "
-        "nor --capacity-ratio is given.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
-    add_network_flags(p, n_agents=100)
+    add_network_flags(p, n_agents=100, capacity_ratio=CAPACITY_RATIO)
     g = p.add_argument_group("game")
     g.add_argument("--scheduler", default="matbp", help="the BS's reference scheduler")
 
@@ -90,8 +90,13 @@ def parse_args(argv=None):
     g.add_argument(
         "--batch-size", type=int_arg(1), help="minibatch size in agent-steps (default: an eighth of the rollout)"
     )
-    g.add_argument("--n-epochs", type=int_arg(1), default=10)
-    g.add_argument("--learning-rate", type=float_arg(0.0, open_lo=True), default=1e-3)
+    g.add_argument("--n-epochs", type=int_arg(1), default=10, help="passes over each rollout")
+    g.add_argument(
+        "--learning-rate",
+        type=float_arg(0.0, open_lo=True),
+        default=1e-3,
+        help="Adam step size, at the start under --lr-schedule linear",
+    )
     g.add_argument(
         "--lr-schedule", choices=("constant", "linear"), default="linear", help="linear: decays to 0 over the run"
     )
@@ -101,11 +106,11 @@ def parse_args(argv=None):
         default=0.98,
         help="discount (the discounted LQ gain of the A = 1.15 type is 5%% below the undiscounted one at 0.98)",
     )
-    g.add_argument("--gae-lambda", type=float_arg(0.0, 1.0), default=0.95)
-    g.add_argument("--clip-range", type=float_arg(0.0, open_lo=True), default=0.2)
-    g.add_argument("--ent-coef", type=float_arg(0.0), default=0.0)
-    g.add_argument("--vf-coef", type=float_arg(0.0), default=0.5)
-    g.add_argument("--max-grad-norm", type=float_arg(0.0, open_lo=True), default=0.5)
+    g.add_argument("--gae-lambda", type=float_arg(0.0, 1.0), default=0.95, help="lambda of the GAE advantages")
+    g.add_argument("--clip-range", type=float_arg(0.0, open_lo=True), default=0.2, help="PPO's ratio clip")
+    g.add_argument("--ent-coef", type=float_arg(0.0), default=0.0, help="entropy bonus coefficient")
+    g.add_argument("--vf-coef", type=float_arg(0.0), default=0.5, help="value loss coefficient")
+    g.add_argument("--max-grad-norm", type=float_arg(0.0, open_lo=True), default=0.5, help="gradient norm clip")
     g.add_argument(
         "--log-std-init",
         type=float_arg(),
@@ -125,7 +130,7 @@ def parse_args(argv=None):
         "--init",
         metavar="MODEL",
         help="start from the weights of this consensus model (same network sizes and normalisation; "
-        "any N: the policy reads one agent's row)",
+        "any N: the policy reads one agent's row; default: random initial weights)",
     )
 
     g = p.add_argument_group("normalisation (matbp_envs.envs.consensus_wrappers)")
@@ -159,9 +164,11 @@ def parse_args(argv=None):
 
     g = p.add_argument_group("output")
     g.add_argument("--out", default="runs/consensus_ppo/model", help="model path (OUT.zip + OUT.json)")
-    g.add_argument("--checkpoint-dir", help="save checkpoints (zip + json) here")
+    g.add_argument("--checkpoint-dir", help="save checkpoints (zip + json) here (default: no checkpoints)")
     g.add_argument("--checkpoint-freq", type=int_arg(1), default=200_000, help="agent-steps between checkpoints")
-    g.add_argument("--tensorboard", metavar="DIR", help="TensorBoard log directory (needs tensorboard)")
+    g.add_argument(
+        "--tensorboard", metavar="DIR", help="TensorBoard log directory (needs tensorboard; default: no log)"
+    )
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.add_argument("--verbose", action="store_true", help="print SB3's training tables")
 
@@ -172,7 +179,7 @@ def parse_args(argv=None):
     g.add_argument("--eval-burn-in", type=int_arg(0, MAX_SLOTS), default=0, help="slots discarded first")
     args = p.parse_args(argv)
 
-    check_network_flags(p, args, default_ratio=0.45)
+    check_network_flags(p, args, default_ratio=CAPACITY_RATIO)
     if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
         p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
     if args.num_cpus > args.num_envs:

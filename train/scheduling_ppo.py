@@ -29,7 +29,6 @@ policy again at other N (C = round(alpha N)). The model is saved as ``OUT.zip`` 
 
 from __future__ import annotations
 
-import argparse
 import importlib.util
 import json
 import sys
@@ -38,6 +37,7 @@ import time
 from matbp_envs.cli.args import (
     MAX_SLOTS,
     TRAIN_SEED_MAX,
+    DefaultsHelpFormatter,
     Parser,
     add_network_flags,
     check_network_flags,
@@ -105,7 +105,7 @@ def parse_args(argv=None):
     p = Parser(
         prog="scheduling_ppo.py",
         description=__doc__.split("\n\n")[0],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     add_network_flags(p, n_agents=10)
 
@@ -147,19 +147,25 @@ def parse_args(argv=None):
     g.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), help=f"slots per training episode ({_default('horizon')})")
     g.add_argument("--n-steps", type=int_arg(1), help=f"rollout length per sub-env ({_default('n_steps')})")
     g.add_argument("--batch-size", type=int_arg(1), help=f"minibatch size ({_default('batch_size')})")
-    g.add_argument("--n-epochs", type=int_arg(1), help=_default("n_epochs"))
-    g.add_argument("--learning-rate", type=float_arg(0.0, open_lo=True), help=_default("learning_rate"))
+    g.add_argument("--n-epochs", type=int_arg(1), help=f"passes over each rollout ({_default('n_epochs')})")
+    g.add_argument(
+        "--learning-rate",
+        type=float_arg(0.0, open_lo=True),
+        help=f"Adam step size, at the start under --lr-schedule linear ({_default('learning_rate')})",
+    )
     g.add_argument(
         "--lr-schedule",
         choices=("constant", "linear"),
         help=f"linear: decays to 0 over the run ({_default('lr_schedule')})",
     )
-    g.add_argument("--gamma", type=float_arg(0.0, 1.0), help=_default("gamma"))
-    g.add_argument("--gae-lambda", type=float_arg(0.0, 1.0), default=0.95)
-    g.add_argument("--clip-range", type=float_arg(0.0, open_lo=True), help=_default("clip_range"))
-    g.add_argument("--ent-coef", type=float_arg(0.0), default=0.0)
-    g.add_argument("--vf-coef", type=float_arg(0.0), default=0.5)
-    g.add_argument("--max-grad-norm", type=float_arg(0.0, open_lo=True), default=0.5)
+    g.add_argument("--gamma", type=float_arg(0.0, 1.0), help=f"discount ({_default('gamma')})")
+    g.add_argument("--gae-lambda", type=float_arg(0.0, 1.0), default=0.95, help="lambda of the GAE advantages")
+    g.add_argument(
+        "--clip-range", type=float_arg(0.0, open_lo=True), help=f"PPO's ratio clip ({_default('clip_range')})"
+    )
+    g.add_argument("--ent-coef", type=float_arg(0.0), default=0.0, help="entropy bonus coefficient")
+    g.add_argument("--vf-coef", type=float_arg(0.0), default=0.5, help="value loss coefficient")
+    g.add_argument("--max-grad-norm", type=float_arg(0.0, open_lo=True), default=0.5, help="gradient norm clip")
     g.add_argument(
         "--log-std-init", type=float_arg(), help=f"initial log std of the scores ({_default('log_std_init')})"
     )
@@ -177,9 +183,11 @@ def parse_args(argv=None):
 
     g = p.add_argument_group("output")
     g.add_argument("--out", default="runs/scheduling_ppo/model", help="model path (OUT.zip + OUT.json)")
-    g.add_argument("--checkpoint-dir", help="save checkpoints (zip + json) here")
+    g.add_argument("--checkpoint-dir", help="save checkpoints (zip + json) here (default: no checkpoints)")
     g.add_argument("--checkpoint-freq", type=int_arg(1), default=100_000, help="env steps between checkpoints")
-    g.add_argument("--tensorboard", metavar="DIR", help="TensorBoard log directory (needs tensorboard)")
+    g.add_argument(
+        "--tensorboard", metavar="DIR", help="TensorBoard log directory (needs tensorboard; default: no log)"
+    )
     g.add_argument("--no-progress", action="store_true", help="no progress bar")
     g.add_argument("--verbose", action="store_true", help="print SB3's training tables")
 
@@ -197,7 +205,7 @@ def parse_args(argv=None):
         "--eval-n-agents",
         type=int_list_arg(2),
         default=[],
-        help="agentwise: also evaluate at these N, C = round(alpha N), e.g. 900,10000",
+        help="agentwise: also evaluate at these N, C = round(alpha N), e.g. 900,10000 (default: none)",
     )
     args = p.parse_args(argv)
 

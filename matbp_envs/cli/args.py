@@ -18,6 +18,7 @@ from matbp_envs.model import PRESETS, Network, TypeSet, make_network, read_types
 
 __all__ = [
     "Parser",
+    "DefaultsHelpFormatter",
     "int_arg",
     "float_arg",
     "int_list_arg",
@@ -69,6 +70,18 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
+
+
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` with every flag's default: "(default: X)" is appended unless the help already
+    says what the default is (a None default means what only the help can say, a switch's False
+    nothing)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default is None or action.default is False:
+            return text
+        return super()._get_help_string(action)
 
 
 def _show(value: int) -> str:
@@ -223,13 +236,15 @@ def add_types_flags(g) -> None:
         type=types_arg,
         metavar="FILE.toml",
         help="agent types from a TOML file of [[types]] tables (docs/cli.md; the paper preset: "
-        "matbp_envs/model/presets/paper.toml)",
+        "matbp_envs/model/presets/paper.toml; default: the --preset types)",
     )
     g.add_argument("--erasure", type=erasure_arg, help=ERASURE_HELP)
 
 
-def add_network_flags(p: argparse.ArgumentParser, n_agents: int = 100) -> None:
-    """--preset/--types --n-agents --capacity --capacity-ratio --erasure (checked again by make_network)."""
+def add_network_flags(p: argparse.ArgumentParser, n_agents: int = 100, capacity_ratio: float = 0.25) -> None:
+    """--preset/--types --n-agents --capacity --capacity-ratio --erasure (checked again by make_network);
+    ``n_agents`` and ``capacity_ratio`` are the defaults the help states (the caller applies alpha:
+    :func:`check_network_flags`)."""
     g = p.add_argument_group("network")
     add_types_flags(g)
     p.set_defaults(resolve_network=resolve_types_counts)
@@ -240,9 +255,11 @@ def add_network_flags(p: argparse.ArgumentParser, n_agents: int = 100) -> None:
         action=_Given,
         help="N (default: a --types file's counts, else %(default)s)",
     )
-    g.add_argument("--capacity", type=int_arg(1, MAX_AGENTS), help="C (default: round(0.25 N))")
+    g.add_argument("--capacity", type=int_arg(1, MAX_AGENTS), help="C (default: round(alpha N))")
     g.add_argument(
-        "--capacity-ratio", type=float_arg(0.0, 1.0, open_lo=True, open_hi=True), help="alpha with C = round(alpha N)"
+        "--capacity-ratio",
+        type=float_arg(0.0, 1.0, open_lo=True, open_hi=True),
+        help=f"alpha with C = round(alpha N) (default: {capacity_ratio} unless --capacity is given)",
     )
 
 
