@@ -6,10 +6,11 @@ For users who outgrow one machine: the same env as ``train/consensus_ppo.py`` (b
 shared policy ``p0``. Env runners (``--num-env-runners``) sample in parallel Ray actors, on this
 machine or on a cluster.
 
-Install (in an environment of its own: ray[rllib] pins gymnasium 1.2.2)::
+Install (the ``rllib`` extra: ray[rllib] and torch, in an environment of its own: ray[rllib] pins
+gymnasium 1.2.2)::
 
     python -m venv rllib-venv && rllib-venv/bin/pip install torch==2.13.0
-    rllib-venv/bin/pip install -e '.[rllib]'
+    rllib-venv/bin/pip install -e ".[rllib]"
 
 Local run (Ray starts in-process)::
 
@@ -38,6 +39,7 @@ import numpy as np
 from matbp_envs.cli.args import (
     MAX_SLOTS,
     TRAIN_SEED_MAX,
+    DefaultsHelpFormatter,
     Parser,
     add_network_flags,
     check_network_flags,
@@ -52,6 +54,8 @@ from matbp_envs.cli.args import (
 )
 from matbp_envs.model import PRESETS
 
+CAPACITY_RATIO = 0.45  # alpha when neither --capacity nor --capacity-ratio is given
+
 
 def parse_args(argv=None) -> argparse.Namespace:
     """The flags, checked (one-line errors, exit status 2) before Ray starts."""
@@ -60,43 +64,49 @@ def parse_args(argv=None) -> argparse.Namespace:
     p = Parser(
         prog="consensus_rllib.py",
         description=__doc__.split("\n\n")[0],
-        epilog="Network default here: alpha = 0.45 when neither --capacity nor --capacity-ratio is given.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
-    add_network_flags(p, n_agents=100)
+    add_network_flags(p, n_agents=100, capacity_ratio=CAPACITY_RATIO)
     g = p.add_argument_group("game")
     g.add_argument("--scheduler", default="matbp", help="the BS's reference scheduler")
     g.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), default=100, help="slots per episode")
 
     g = p.add_argument_group("normalisation (matbp_envs.envs.consensus_wrappers)")
     g.add_argument("--action-scale", type=float_list_arg(0.0, open_lo=True), default=[100.0], help="U = a x scale")
-    g.add_argument("--z-scale", type=float_arg(0.0, open_lo=True), default=10.0)
-    g.add_argument("--time-feature", choices=TIME_MODES, default="decay")
-    g.add_argument("--cost-scale", type=float_arg(0.0, open_lo=True), default=100.0)
-    g.add_argument("--reward-knee", type=optional_arg(float_arg(0.0, open_lo=True)), default=100.0)
+    g.add_argument("--z-scale", type=float_arg(0.0, open_lo=True), default=10.0, help="Z is divided by it")
+    g.add_argument("--time-feature", choices=TIME_MODES, default="decay", help="k / horizon transform")
+    g.add_argument(
+        "--cost-scale", type=float_arg(0.0, open_lo=True), default=100.0, help="reward = -g(cost / cost_scale)"
+    )
+    g.add_argument(
+        "--reward-knee",
+        type=optional_arg(float_arg(0.0, open_lo=True)),
+        default=100.0,
+        help="knee of g in units of cost_scale (or none: exact rescaled cost)",
+    )
 
     g = p.add_argument_group("RLlib")
     g.add_argument("--iterations", type=int_arg(1), default=1, help="training iterations (algo.train() calls)")
     g.add_argument("--num-env-runners", type=int_arg(0), default=0, help="sampling actors (0: sample in the driver)")
-    g.add_argument("--num-envs-per-env-runner", type=int_arg(1), default=1)
+    g.add_argument("--num-envs-per-env-runner", type=int_arg(1), default=1, help="copies of the game per actor")
     g.add_argument("--rollout-fragment-length", type=int_arg(1), default=50, help="env steps per fragment")
     g.add_argument(
         "--train-batch-size", type=int_arg(1), default=20_000, help="agent-steps per iteration (per learner)"
     )
-    g.add_argument("--minibatch-size", type=int_arg(1), default=4_000)
-    g.add_argument("--num-epochs", type=int_arg(1), default=5)
-    g.add_argument("--lr", type=float_arg(0.0, open_lo=True), default=3e-4)
-    g.add_argument("--gamma", type=float_arg(0.0, 1.0), default=0.99)
-    g.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0)
+    g.add_argument("--minibatch-size", type=int_arg(1), default=4_000, help="agent-steps per SGD minibatch")
+    g.add_argument("--num-epochs", type=int_arg(1), default=5, help="passes over each train batch")
+    g.add_argument("--lr", type=float_arg(0.0, open_lo=True), default=3e-4, help="learning rate")
+    g.add_argument("--gamma", type=float_arg(0.0, 1.0), default=0.99, help="discount")
+    g.add_argument("--seed", type=seed_arg(TRAIN_SEED_MAX), default=0, help="seed of the algorithm and the envs")
     g.add_argument(
         "--address", help="Ray cluster address (auto, HOST:PORT or ray://HOST:10001); default: start Ray locally"
     )
     g.add_argument("--num-cpus", type=int_arg(1), help="CPUs of a local Ray (default: all)")
-    g.add_argument("--checkpoint-dir", help="save the algorithm here after the last iteration")
+    g.add_argument("--checkpoint-dir", help="save the algorithm here after the last iteration (default: not saved)")
     g.add_argument("--json", action="store_true", help="print one JSON line per iteration")
     args = p.parse_args(argv)
 
-    check_network_flags(p, args, default_ratio=0.45)
+    check_network_flags(p, args, default_ratio=CAPACITY_RATIO)
     if args.minibatch_size > args.train_batch_size:
         p.error(f"--minibatch-size {args.minibatch_size} exceeds --train-batch-size {args.train_batch_size}")
     require_modules(
