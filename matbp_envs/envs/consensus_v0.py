@@ -6,19 +6,19 @@ env = consensus_v0.parallel_env(n_agents=900, capacity_ratio=0.45, erasure_prob=
 observations, infos = env.reset(seed=0)
 ```
 
-| Import             | `from matbp_envs import consensus_v0`                             |
-|--------------------|-------------------------------------------------------------------|
-| Actions            | Continuous                                                        |
-| Parallel API       | Yes                                                               |
-| Manual control     | No                                                                |
-| Agents             | `agents = ['agent_0', ..., 'agent_{N-1}']` (ordered by type)      |
-| Number of agents   | N (`n_agents`, default 100)                                       |
-| Action shape       | (m,)                                                              |
-| Action values      | [-u_max, u_max] (default 1e4)                                     |
-| Observation shape  | (n + 2 + n_types,)                                                |
-| Observation values | Z in [-z_max, z_max], AoI in [0, max_age], k/horizon in [0, 1], one-hot |
-| State shape        | (N (2 n + 1),): X, Z and AoI of every agent                        |
-| Render modes       | "human", "ansi", "rgb_array"                                      |
+| Import             | `from matbp_envs import consensus_v0`                                          |
+|--------------------|--------------------------------------------------------------------------------|
+| Actions            | Continuous                                                                     |
+| Parallel API       | Yes                                                                            |
+| Manual Control     | No                                                                             |
+| Agents             | `agents = ['agent_0', ..., 'agent_{N-1}']` (ordered by type)                   |
+| Agents count       | N (`n_agents`, default 100)                                                    |
+| Action shape       | (m,) (paper preset: (1,))                                                      |
+| Action values      | [-u_max, u_max] (`u_max` default 1e4)                                          |
+| Observation shape  | (n + 2 + n_types,) (paper preset: (6,))                                        |
+| Observation values | Z in [-z_max, z_max], AoI in [0, max_age], k / horizon in [0, 1], type one-hot |
+| State shape        | (N (2 n + 1),): X, Z and AoI of every agent (paper preset: (3 N,))             |
+| State values       | X and Z in [-z_max, z_max], AoI in [0, max_age]                                |
 
 See :class:`ConsensusEnv` for the full description.
 """
