@@ -8,9 +8,11 @@ is shown, not run: long training runs and set-up commands go there.
 
 from __future__ import annotations
 
+import argparse
 import contextlib
 import csv
 import importlib
+import importlib.util
 import inspect
 import io
 import re
@@ -18,6 +20,7 @@ import shlex
 import subprocess
 import sys
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import pytest
@@ -260,3 +263,104 @@ def test_cli_reference_documents_exactly_the_flags(command):
     if "network flags" in section:
         documented |= set(flags.findall(sections["Network flags"]))
     assert documented == _help_flags(command)
+
+
+# The env pages follow Gymnasium's env docs (cartpole) and PettingZoo's (MPE2): the sections live
+# in the class docstrings, which the pages include.
+ENV_SECTIONS = [
+    "Description",
+    "Action Space",
+    "Observation Space",
+    "Rewards",
+    "Starting State",
+    "Episode End",
+    "Arguments",
+    "Rendering",
+    "Version History",
+]
+ENV_PAGES = {
+    "scheduling.md": "matbp_envs.envs.scheduling_v0:SchedulingEnv",
+    "consensus.md": "matbp_envs.envs.consensus_v0:ConsensusEnv",
+}
+
+
+@pytest.mark.parametrize("page", sorted(ENV_PAGES))
+def test_env_pages_have_the_standard_sections_and_a_picture(page):
+    doc = _docstring(ENV_PAGES[page])
+    missing = [s for s in ENV_SECTIONS if s not in _sections(doc)]
+    assert not missing, f"{ENV_PAGES[page]} lacks the sections {missing}"
+    text = (ROOT / "docs" / "envs" / page).read_text()
+    assert f"<!-- begin docstring {ENV_PAGES[page]} -->" in text
+    pictures = re.findall(r"!\[[^\]]+\]\(([^)\s]+\.png)\)", text)
+    assert pictures and all((ROOT / "docs" / "envs" / p).exists() for p in pictures), pictures
+
+
+def test_consensus_summary_table_is_pettingzoos_and_agrees_with_the_env():
+    table = markdown_table(_docstring("matbp_envs.envs.consensus_v0:"), "Import")
+    rows = ["Import", "Actions", "Parallel API", "Manual Control", "Agents", "Agents count", "Action shape"]
+    rows += ["Action values", "Observation shape", "Observation values", "State shape", "State values"]
+    assert list(table) == rows
+    from matbp_envs import consensus_v0
+
+    n_agents = 12
+    game = consensus_v0.parallel_env(n_agents=n_agents)  # the paper preset
+    agent = game.possible_agents[0]
+    n, m, n_types = game.n, game.action_space(agent).shape[0], len(game.network.types)
+    assert (n, m, n_types) == (1, 1, 3)
+
+    def preset_shape(row: str) -> tuple:
+        # "(n + 2 + n_types,) (paper preset: (6,))": the preset's shape, N written as a factor
+        shown = re.search(r"paper preset: (\(.*?,\))", table[row][0])[1]
+        return tuple(eval(re.sub(r"(\d) N", r"\1 * N", shown), {"N": n_agents}))  # noqa: S307 (a shape literal)
+
+    assert preset_shape("Action shape") == game.action_space(agent).shape == (m,)
+    assert preset_shape("Observation shape") == game.observation_space(agent).shape == (n + 2 + n_types,)
+    assert preset_shape("State shape") == game.state_space.shape == (n_agents * (2 * n + 1),)
+    assert table["Agents count"][0].startswith("N (`n_agents`, default 100)")
+    assert consensus_v0.parallel_env().max_num_agents == 100
+
+
+def test_the_site_navigation_lists_every_page():
+    # mkdocs build --strict fails on a page left out of the nav too; this catches it without MkDocs
+    nav = re.findall(r"^\s*- (?:[^:\n]+: )?(\S+\.md)\s*$", (ROOT / "mkdocs.yml").read_text(), re.MULTILINE)
+    pages = {str(p.relative_to(ROOT / "docs")) for p in PAGES if p.parent != ROOT}
+    assert sorted(nav) == sorted(pages)
+
+
+def test_rllib_install_is_the_same_everywhere():
+    # the RL how-to and the RLlib script's docstring give one install: the pyproject `rllib` extra
+    line = re.compile(r"pip install -e \"\.\[rllib\]\"")
+    script = (ROOT / "train" / "consensus_rllib.py").read_text().split('"""')[1]
+    assert line.search((ROOT / "docs" / "rl.md").read_text()) and line.search(script)
+    assert re.search(r"^rllib = \[.*ray\[rllib\].*torch", (ROOT / "pyproject.toml").read_text(), re.MULTILINE)
+
+
+def _script_parser(path: Path) -> argparse.ArgumentParser:
+    """The parser a script's ``parse_args`` builds, caught before it parses anything."""
+    spec = importlib.util.spec_from_file_location(f"_docs_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    parsers = []
+
+    class Caught(Exception):
+        pass
+
+    def catch(self, *args, **kwargs):
+        parsers.append(self)
+        raise Caught
+
+    with mock.patch.object(argparse.ArgumentParser, "parse_args", catch), contextlib.suppress(Caught):
+        module.parse_args([])
+    return parsers[0]
+
+
+@pytest.mark.parametrize("script", sorted((ROOT / "train").glob("*.py")), ids=lambda p: p.name)
+def test_train_help_says_every_default(script):
+    parser = _script_parser(script)
+    flags = [a for a in parser._actions if a.option_strings and a.help != argparse.SUPPRESS and a.dest != "help"]
+    assert flags
+    unexplained = [a.option_strings[0] for a in flags if not a.help]
+    unexplained += [a.option_strings[0] for a in flags if a.default is None and "default" not in a.help]
+    assert not unexplained, f"{script.name}: flags whose help does not say their default: {unexplained}"
+    text = parser.format_help()
+    assert not re.search(r"default: (None|False|\[\])\)", text), text

@@ -233,7 +233,8 @@ def write_artifact(
         network: the network the model was trained on.
         env_config: the env's settings (the keys of the module's table; extra keys are kept).
         normalization: the wrapper's transforms the model was trained behind.
-        training, evaluation: stored as given (JSON-able dicts), when not None.
+        training: stored as given (a JSON-able dict), when not None.
+        evaluation: stored as given (a JSON-able dict), when not None.
         algorithm: the stable-baselines3 class that loads the zip, one of :data:`ALGORITHMS`.
 
     The sidecar gets the :func:`fingerprint` of what it holds and passes :func:`check_sidecar`
@@ -315,7 +316,8 @@ def save_policy(model, env, path, training: dict[str, Any] | None = None, evalua
             result, ``consensus_v0.parallel_env``, each possibly behind the normalisation wrapper
             (whose settings are saved) and other wrappers; None: ``model.get_env()``.
         path: ``NAME`` or ``NAME.zip``.
-        training, evaluation: stored in the sidecar as given (JSON-able dicts).
+        training: stored in the sidecar as given (a JSON-able dict).
+        evaluation: stored in the sidecar as given (a JSON-able dict).
 
     Returns the sidecar's path. The network, the horizon, the AoI cap and (for the game) the
     bounds, scheduler and prior are read off the env.
