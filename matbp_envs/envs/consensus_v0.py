@@ -20,7 +20,7 @@ observations, infos = env.reset(seed=0)
 | State shape        | (N (2 n + 1),): X, Z and AoI of every agent (paper preset: (3 N,))             |
 | State values       | X and Z in [-z_max, z_max], AoI in [0, max_age]                                |
 
-See :class:`ConsensusEnv` for the full description.
+See `ConsensusEnv` for the full description.
 """
 
 from __future__ import annotations
