@@ -34,6 +34,8 @@ __all__ = [
     "check_network_flags",
     "network_from_args",
     "require_modules",
+    "add_training_output_flags",
+    "check_training_output_flags",
     "TRAIN_INSTALL",
     "check_seed_range",
     "check_slots",
@@ -395,18 +397,39 @@ def _not_regular(path: str) -> str | None:
     return f"is {what}, not a regular file"
 
 
+def _special_target(path: str) -> str | None:
+    """The first name under /dev (but /dev/shm) or /proc that ``path`` or its chain of symlinks
+    reaches, if any: /dev/stdout is a link to /proc/self/fd/1, which resolves to whatever the
+    output was redirected to, so writing a file through it would replace that file."""
+    p = os.path.abspath(path)
+    for _ in range(40):  # the kernel's own limit on a chain of links
+        if p == "/proc" or p.startswith("/proc/") or (p.startswith("/dev/") and not p.startswith("/dev/shm/")):
+            return p
+        if not os.path.islink(p):
+            return None
+        p = os.path.abspath(os.path.join(os.path.dirname(p), os.readlink(p)))
+    return None
+
+
 def check_output_paths(outputs) -> None:
     """ValueError unless every ``(flag, path)`` of ``outputs`` can be written as a regular file
     and no two name the same file.
 
     Paths are compared after resolving symlinks (a symlink to a regular file is written through,
     so it counts as its target); an existing path that is not a regular file (a device, a
-    directory, a FIFO) is refused, since writing a file there would replace or bypass it.
+    directory, a FIFO) is refused, since writing a file there would replace or bypass it, and so is
+    a path under /dev or /proc or a link to one (/dev/stdout), whatever it resolves to.
     """
     seen: dict[str, tuple[str, str]] = {}
     for flag, path in outputs:
         if not path.strip():
             raise ValueError(f"{flag} needs a file name, got {path!r}")
+        special = _special_target(path)
+        if special is not None:
+            shown = path if special == os.path.abspath(path) else f"{path} (-> {special})"
+            raise ValueError(
+                f"{flag} {shown}: is a device or a process's open file, not a regular file: give a file path"
+            )
         real = os.path.realpath(path)
         what = _not_regular(real)
         if what is not None:
@@ -437,3 +460,30 @@ def require_modules(p: argparse.ArgumentParser, modules, install: str = TRAIN_IN
     for mod in modules:
         if importlib.util.find_spec(mod) is None:
             p.error(f"{mod} is not installed: {install}")
+
+
+def add_training_output_flags(p: argparse.ArgumentParser, out: str, checkpoint_freq: int, unit: str) -> None:
+    """The training scripts' output flags: the model path, checkpoints every ``checkpoint_freq``
+    ``unit`` (env steps or agent-steps), TensorBoard, the progress bar and SB3's tables."""
+    g = p.add_argument_group("output")
+    g.add_argument("--out", default=out, help="model path (OUT.zip + OUT.json)")
+    g.add_argument("--checkpoint-dir", help="save checkpoints (zip + json) here (default: no checkpoints)")
+    g.add_argument("--checkpoint-freq", type=int_arg(1), default=checkpoint_freq, help=f"{unit} between checkpoints")
+    g.add_argument(
+        "--tensorboard", metavar="DIR", help="TensorBoard log directory (needs tensorboard; default: no log)"
+    )
+    g.add_argument("--no-progress", action="store_true", help="no progress bar")
+    g.add_argument("--verbose", action="store_true", help="print SB3's training tables")
+
+
+def check_training_output_flags(p: argparse.ArgumentParser, args) -> None:
+    """Before any training: TensorBoard importable when asked for, and every output writable."""
+    if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
+        p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
+    try:
+        check_output_file(args.out, "--out", make_dirs=True)
+        for flag in ("checkpoint_dir", "tensorboard"):
+            if getattr(args, flag):
+                check_output_dir(getattr(args, flag), "--" + flag.replace("_", "-"))
+    except (ValueError, TypeError) as exc:
+        p.error(str(exc))

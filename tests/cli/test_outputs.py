@@ -72,6 +72,27 @@ def test_a_device_is_never_an_output(tmp_path, minor):
     assert link.is_symlink() and os.readlink(link) == str(device)
 
 
+@pytest.mark.parametrize("name", ["/dev/stdout", "/proc/self/fd/1", "link"])
+def test_standard_output_redirected_to_a_file_is_never_replaced(tmp_path, name):
+    # `--csv /dev/stdout >> log` would write through /proc/self/fd/1 to the log and replace it
+    log = tmp_path / "log.txt"
+    log.write_text("earlier lines\n")
+    if name == "link":
+        (tmp_path / "out.csv").symlink_to("/proc/self/fd/1")
+        name = str(tmp_path / "out.csv")
+    with open(log, "a") as out:
+        proc = subprocess.run(
+            [sys.executable, "-m", "matbp_envs.cli", *SMALL, "--csv", name],
+            stdout=out,
+            stderr=subprocess.PIPE,
+            text=True,
+            env={**os.environ, "MATBP_CORE": "numpy"},
+        )
+    assert proc.returncode == 2 and "--csv" in proc.stderr and "not a regular file" in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert log.read_text() == "earlier lines\n"
+
+
 def test_directories_and_fifos_are_refused(tmp_path):
     fifo = tmp_path / "pipe.csv"
     os.mkfifo(fifo)
