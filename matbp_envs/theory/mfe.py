@@ -330,7 +330,13 @@ def stacked_form(types, weights=None) -> StackedForm:
     I, Z0 = np.eye(d), np.zeros((d, d))
     E = np.block([[I, Hb], [Z0, Acl.T]])
     M = np.block([[Acl, Z0], [_qw(types, w), I]])
-    _, _, alpha, beta, _, Zq = scipy.linalg.ordqz(M, E, sort="iuc", output="real")
+    try:
+        _, _, alpha, beta, _, Zq = scipy.linalg.ordqz(M, E, sort="iuc", output="real")
+    except ValueError:  # LAPACK cannot reorder when eigenvalues sit on or too near the unit circle
+        raise ValueError(
+            "the MFE pencil's eigenvalues cannot be split at the unit circle (QZ reordering failed): no "
+            "decaying stationary stacked form exists for these types (use tail='truncate' for a finite horizon)"
+        ) from None
     with np.errstate(divide="ignore", invalid="ignore"):
         mod = np.where(np.abs(beta) > 0, np.abs(alpha) / np.abs(beta), np.inf)
     n_stable = int(np.sum(mod < 1.0 - UNIT_CIRCLE_TOL))

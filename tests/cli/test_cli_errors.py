@@ -557,6 +557,27 @@ def test_per_type_lists_keep_their_order(tmp_path):
     assert code == 0 and [t["erasure_prob"] for t in json.loads(out)["types"]] == [0.3, 0.05, 0.15]
 
 
+def test_per_type_initial_states_keep_their_order(monkeypatch):
+    import warnings
+
+    from matbp_envs.evaluation.harness import simulate_consensus
+    from matbp_envs.model import make_network
+
+    monkeypatch.setenv("MATBP_CORE", "numpy")
+    argv = ["evaluate", "--env", "consensus", "--n-agents", "9", "--capacity", "2", "--seeds", "2", "--horizon", "5"]
+    code, out, err = run([*argv, "--x0-mean", "5,0,-5", "--x0-std", "0.1,1,3", "--json"])
+    assert code == 0, err
+    got = strict_json(out)["results"][0]["mean_cost"]
+    net = make_network(n_agents=9, capacity=2, erasure_prob=0.2)  # the paper's types, in their order
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        ordered, flipped = (
+            simulate_consensus(net, "matbp", "mfe", [0, 1], 5, x0_mean=m, x0_std=s).mean_cost.mean()
+            for m, s in (([5.0, 0.0, -5.0], [0.1, 1.0, 3.0]), ([-5.0, 0.0, 5.0], [3.0, 1.0, 0.1]))
+        )
+    assert got == ordered and abs(ordered - flipped) > 1.0
+
+
 def test_evaluate_reports_a_finite_ci_for_huge_costs(tmp_path):
     types = tmp_path / "unstable.toml"
     types.write_text("[[types]]\nA = 2.2\n")  # zero control: the cost grows to about 1e199
@@ -570,15 +591,25 @@ def test_evaluate_reports_a_finite_ci_for_huge_costs(tmp_path):
 
 
 @pytest.mark.parametrize("command", ["nash", "evaluate"])
-def test_a_game_without_a_stationary_mfe_says_what_to_change(tmp_path, command):
+@pytest.mark.parametrize(
+    "marginal",
+    [
+        "[[types]]\nA = 1.0\n",
+        # a Jordan block at 1: LAPACK's QZ reordering itself fails on the pencil
+        "[[types]]\nA = [[1.0, 1.0], [0.0, 1.0]]\nB = [0.0, 1.0]\n",
+    ],
+    ids=["A=1", "jordan"],
+)
+def test_a_game_without_a_stationary_mfe_says_what_to_change(tmp_path, command, marginal):
     types = tmp_path / "marginal.toml"
-    types.write_text("[[types]]\nA = 1.0\n")  # one marginally stable type: the stacked form fails
+    types.write_text(marginal)  # marginally stable types: the stacked form fails
     argv = ["--n-agents", "9,30", "--horizon", "20"] if command == "nash" else ["--env", "consensus"]
     if command == "evaluate":
         argv += ["--n-agents", "4", "--seeds", "2", "--horizon", "5"]
     code, out, err = run([command, "--types", types, *argv])
     assert_one_line_error(code, out, err, "--types")
     assert "tail=" not in err and "truncate" not in err
+    assert "Reordering" not in err and "Schur" not in err  # LAPACK's words name nothing the user gave
 
 
 def test_a_matrix_type_without_a_dare_solution_says_what_to_change(tmp_path):
