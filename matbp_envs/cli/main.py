@@ -461,6 +461,174 @@ def _cmd_reproduce(args) -> int:
     )
 
 
+def _check_benchmark(args) -> None:
+    """One mode of three (run, --verify, --leaderboard), its flags only, everything resolved
+    before any work."""
+    from matbp_envs.evaluation import benchmark as bm
+
+    modes = [
+        m
+        for m, given in (("SUITE", args.suite), ("--verify", args.verify), ("--leaderboard", args.leaderboard))
+        if given
+    ]
+    if len(modes) != 1:
+        raise ValueError(
+            "give a SUITE with --policy, --verify RESULTS.json or --leaderboard FOLDER"
+            + (f", not {' and '.join(modes)}" if modes else "")
+        )
+    only = {
+        "SUITE": ("policy", "tasks", "quick", "store"),
+        "--verify": ("samples", "sample_seed"),
+        "--leaderboard": (),
+    }
+    for mode, flags in only.items():
+        for dest in flags:
+            value = getattr(args, dest)
+            if mode != modes[0] and value not in (None, False):
+                raise ValueError(f"--{dest.replace('_', '-')} applies to {mode} only, not to {modes[0]}")
+    if modes[0] != "--leaderboard":
+        check_core(args.core)
+    if args.suite:
+        args.bench_suite = bm.load_suite(args.suite)
+        if args.policy is None:
+            raise ValueError(f"matbp benchmark {args.suite} needs --policy NAME, sb3:PATH or module:function")
+        if "sb3:" in args.policy and importlib.util.find_spec("stable_baselines3") is None:
+            raise ValueError("--policy sb3:PATH needs stable-baselines3: pip install 'matbp-envs[train]'")
+        args.bench_policy = bm.resolve_policy(args.policy)
+        names = None if args.tasks is None else [t.strip() for t in args.tasks.split(",") if t.strip()]
+        if names is not None and not names:
+            raise ValueError("--tasks must name at least one task")
+        args.task_names = names
+        args.bench_suite.select(names, args.bench_policy.kind, args.quick)  # names checked now
+        args.out = args.out or f"{args.suite}-{_slug(args.policy)}{'-quick' if args.quick else ''}.json"
+        outputs = [(f, p) for f, p in (("--out", args.out), ("--store", args.store)) if p is not None]
+        check_output_paths(outputs)
+        if args.store is not None:
+            from matbp_envs.evaluation.store import check_store_writable
+
+            check_store_writable(args.store)
+    elif args.verify:
+        args.bench_results = bm.read_results(args.verify)
+        bm.load_suite(args.bench_results["suite"])
+        if args.out is not None:
+            raise ValueError("--out applies to a SUITE run and to --leaderboard, not to --verify")
+    else:
+        folder = args.leaderboard
+        if not os.path.isdir(folder):
+            raise ValueError(f"--leaderboard {folder}: not a folder of results files")
+        files = sorted(f for f in os.listdir(folder) if f.endswith(".json"))
+        if not files:
+            raise ValueError(f"--leaderboard {folder}: no results files (*.json) there")
+        args.bench_files = [os.path.join(folder, f) for f in files]
+        args.bench_all = [(f, bm.read_results(f)) for f in args.bench_files]
+        if args.out is not None:
+            check_output_paths([("--out", args.out)])
+
+
+def _slug(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9_.-]+", "-", os.path.basename(text.rstrip("/"))).strip("-") or "policy"
+
+
+def _cmd_benchmark(args) -> int:
+    from matbp_envs.evaluation import benchmark as bm
+    from matbp_envs.evaluation.store import atomic_write
+
+    if args.verify:
+        return _verify(args, bm)
+    if args.leaderboard:
+        out = args.out
+        base = os.path.dirname(os.path.abspath(out)) if out else os.getcwd()
+        rel = [(os.path.relpath(os.path.abspath(f), base), d) for f, d in args.bench_all]
+        command = "matbp benchmark --leaderboard " + args.leaderboard + (f" --out {out}" if out else "")
+        page = bm.leaderboard(rel, command) + "\n"
+        if out is None:
+            print(page, end="")
+        else:
+            atomic_write(out, page)
+            print(f"{out}: {len(rel)} results files")
+        return 0
+    from matbp_envs.cli.interrupt import run_interruptible
+    from matbp_envs.evaluation.store import RunStore
+
+    suite, policy = args.bench_suite, args.bench_policy
+    print(f"{suite.name}{' (quick)' if args.quick else ''}: policy {policy.spec}")
+    _benchmark_header()
+
+    def work(store) -> int:
+        data = bm.run_benchmark(
+            suite, policy, args.task_names, args.quick, args.workers, args.core, store, progress=_benchmark_row
+        )
+        atomic_write(args.out, json.dumps(_strict(data), indent=1, allow_nan=False) + "\n")
+        _benchmark_footer(data)
+        print(f"results in {args.out}; check them with: matbp benchmark --verify {args.out}")
+        return 0
+
+    if args.store is None:
+        return run_interruptible(
+            "matbp", lambda: work(None), "no run was kept: add --store PATH to keep the finished ones"
+        )
+    with RunStore(args.store) as store:
+        return run_interruptible(
+            "matbp",
+            lambda: work(store),
+            f"the finished runs are kept in {args.store}: run the same command again to resume",
+        )
+
+
+def _benchmark_header() -> None:
+    print(
+        f"{'task':>20} {'runs':>5} {'mean cost':>10} {'yardstick':>10} {'gap':>9} {'+/-':>7} "
+        f"{'paired':>9} {'+/-':>7} {'seconds':>8}"
+    )
+
+
+def _benchmark_row(r: dict) -> None:
+    y = r["yardstick"]
+    label = {"lower_bound": "LB", "optimum": "OPT"}.get(y["name"], y["name"])
+    note = "" if r["feasible"] else "  infeasible: C not enforced"
+    print(
+        f"{r['task']:>20} {len(r['costs']):>5} {r['mean']:>10.5g} {label + ' ' + format(y['value'], '.5g'):>10} "
+        f"{r['gap']:>+8.3f}% {_fmt(r['gap_ci95'], '.3f'):>7} {r['paired_difference']:>+8.3f}% "
+        f"{_fmt(r['paired_ci95'], '.3f'):>7} {r['seconds']:>8.1f}{note}",
+        flush=True,
+    )
+
+
+def _benchmark_footer(data: dict) -> None:
+    ref = data["tasks"][0]["reference"]
+    for metric, label in (("gap", "gap to the yardstick"), ("paired_difference", f"paired difference to {ref}")):
+        a = data["aggregate"][metric]
+        lo, hi = a["iqm_ci95"]
+        print(
+            f"over {data['aggregate']['tasks']} tasks, {label}: IQM {a['iqm']:+.3f}% [{lo:.3f}, {hi:.3f}] (95% bootstrap)"
+        )
+    print(
+        f"{data['seconds']:.1f} s ({data['cpu_seconds']:.1f} CPU-s in this process), core {data['core']}, {data['cpu_level']}"
+    )
+
+
+def _verify(args, bm) -> int:
+    import time
+
+    data = args.bench_results
+    t0 = time.perf_counter()
+    report = bm.verify_results(data, args.samples or 2, args.sample_seed, args.workers, args.core)
+    for note in report.notes:
+        print(f"note: {note}")
+    print(
+        f"{args.verify}: {data['suite']}{' (quick)' if data['quick'] else ''}, policy {data['policy']}: "
+        f"{report.runs} runs recomputed (seeds per task: {', '.join(report.checked) or 'none'}), every statistic recomputed "
+        f"from the recorded costs, in {time.perf_counter() - t0:.1f} s"
+    )
+    if report.ok:
+        print("verified: every recomputed run matches bit for bit and every statistic follows from the costs")
+        return 0
+    for f in report.failures:
+        print(f"mismatch: {f}")
+    print(f"NOT verified: {len(report.failures)} mismatches")
+    return 1
+
+
 def add_core_flag(p) -> None:
     p.add_argument(
         "--core",
@@ -516,6 +684,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=_cmd_evaluate, check=_check_evaluate)
+
+    p = sub.add_parser(
+        "benchmark",
+        help="the frozen benchmark: run a policy on a suite, verify a results file, make the leaderboard",
+        description="Run a policy on a frozen suite (matbp benchmark SUITE --policy P), check a results "
+        "file (matbp benchmark --verify FILE) or render the leaderboard (matbp benchmark --leaderboard FOLDER).",
+    )
+    p.add_argument("suite", nargs="?", help="the suite, e.g. matbp-bench-v1")
+    p.add_argument(
+        "--policy", help="a scheduler or controller name, sb3:PATH, or module:function (a factory of the task)"
+    )
+    p.add_argument("--tasks", help="comma-separated task names (default: every task of the policy's kind)")
+    p.add_argument("--quick", action="store_true", help="2 seeds x 60 slots per task: a smoke test, not the benchmark")
+    p.add_argument("--out", help="the results file (default SUITE-POLICY.json), or the leaderboard page")
+    p.add_argument("--store", metavar="PATH", help="keep every run in this results store (a rerun resumes)")
+    p.add_argument("--verify", metavar="RESULTS.json", help="recompute a random subset of a results file's runs")
+    p.add_argument("--samples", type=int_arg(1, MAX_SEEDS), help="--verify: seeds recomputed per task (default 2)")
+    p.add_argument("--sample-seed", type=seed_arg(), help="--verify: seed of the choice of seeds (default: random)")
+    p.add_argument("--leaderboard", metavar="FOLDER", help="render the leaderboard of the results files in FOLDER")
+    p.add_argument("--workers", type=int_arg(1, MAX_WORKERS), default=1, help="worker processes (joblib)")
+    add_core_flag(p)
+    p.set_defaults(func=_cmd_benchmark, check=_check_benchmark)
 
     p = sub.add_parser("nash", help="exploitability (epsilon-Nash) of the MFE policy against N")
     add_types_flags(p)

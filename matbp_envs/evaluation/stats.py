@@ -8,7 +8,15 @@ import numpy as np
 
 from matbp_envs.model.numerics import student_t_quantile
 
-__all__ = ["Summary", "summarise", "t_half_width", "paired_gap"]
+__all__ = [
+    "Summary",
+    "summarise",
+    "t_half_width",
+    "paired_gap",
+    "interquartile_mean",
+    "stratified_bootstrap",
+    "performance_profile",
+]
 
 
 @dataclass(frozen=True)
@@ -63,3 +71,41 @@ def summarise(values) -> Summary:
     half = t_half_width(x)
     q25, median, q75 = np.percentile(x, [25, 50, 75])
     return Summary(float(x.mean()), half, float(median), float(q25), float(q75), int(x.size))
+
+
+def interquartile_mean(values) -> float:
+    """The mean of the middle half: sorted, int(n / 4) values cut off each end (as
+    ``scipy.stats.trim_mean(x, 0.25)`` and rliable's IQM)."""
+    x = np.sort(np.asarray(values, dtype=float).reshape(-1))
+    if x.size == 0:
+        raise ValueError("interquartile_mean needs at least one value")
+    cut = x.size // 4
+    return float(x[cut : x.size - cut].mean())
+
+
+def stratified_bootstrap(groups, statistic, n_boot: int = 2000, seed: int = 0, level: float = 0.95):
+    """Percentile interval of ``statistic(means)``, ``means`` the vector of group means, with
+    every group (a task's runs) resampled with replacement on its own: rliable's stratified
+    bootstrap, for groups of different sizes. Returns (low, high); the draws come from
+    ``numpy.random.default_rng(seed)``, so the interval is the same wherever it is computed."""
+    groups = [np.asarray(g, dtype=float).reshape(-1) for g in groups]
+    if not groups or any(g.size == 0 for g in groups):
+        raise ValueError("stratified_bootstrap needs one or more non-empty groups")
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"level must be in (0, 1), got {level!r}")
+    rng = np.random.default_rng(seed)
+    means = np.empty((n_boot, len(groups)))
+    for j, g in enumerate(groups):
+        means[:, j] = g[rng.integers(0, g.size, size=(n_boot, g.size))].mean(axis=1)
+    draws = np.array([statistic(m) for m in means])
+    low, high = np.percentile(draws, [50.0 * (1.0 - level), 50.0 * (1.0 + level)])
+    return float(low), float(high)
+
+
+def performance_profile(scores, thresholds) -> list[float]:
+    """For each threshold tau, the fraction of ``scores`` at or below it (lower is better: a
+    gap in percent), rliable's performance profile over tasks."""
+    x = np.asarray(scores, dtype=float).reshape(-1)
+    if x.size == 0:
+        raise ValueError("performance_profile needs at least one score")
+    return [float(np.count_nonzero(x <= t) / x.size) for t in thresholds]
