@@ -52,6 +52,8 @@ __all__ = [
     "BenchmarkPolicy",
     "suite_names",
     "load_suite",
+    "parse_suite",
+    "task_yardstick",
     "resolve_policy",
     "exact_optimum",
     "run_benchmark",
@@ -208,23 +210,26 @@ def load_suite(name: str) -> Suite:
     files = _suite_files()
     if not isinstance(name, str) or name not in files:
         raise ValueError(f"unknown suite {name!r}; the suites are {', '.join(sorted(files))}")
-    path = files[name]
-    blob = path.read_bytes()
+    return parse_suite(files[name].read_bytes(), name, f"suite file {files[name]}")
+
+
+def parse_suite(blob: bytes, name: str, where: str = "suite") -> Suite:
+    """The suite ``name`` from the bytes of its TOML file, checked (ValueError starting with ``where``)."""
     try:
         data = tomllib.loads(blob.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"suite file {path}: {exc}") from None
+        raise ValueError(f"{where}: {exc}") from None
     if data.get("name") != name:
-        raise ValueError(f"suite file {path} names itself {data.get('name')!r}, not {name!r}")
+        raise ValueError(f"{where} names itself {data.get('name')!r}, not {name!r}")
     quick = data.get("quick")
     if not isinstance(quick, dict) or sorted(quick) != ["burn_in", "horizon", "runs"]:
-        raise ValueError(f"suite file {path}: [quick] must give runs, horizon and burn_in")
-    tasks = tuple(_check_task(t, f"suite {name}, task {i + 1}") for i, t in enumerate(data.get("tasks", ())))
+        raise ValueError(f"{where}: [quick] must give runs, horizon and burn_in")
+    tasks = tuple(_check_task(t, f"{where}, task {i + 1}") for i, t in enumerate(data.get("tasks", ())))
     if not tasks:
-        raise ValueError(f"suite file {path} has no [[tasks]]")
+        raise ValueError(f"{where} has no [[tasks]]")
     names = [t.name for t in tasks]
     if len(set(names)) < len(names):
-        raise ValueError(f"suite file {path}: task names must differ, got {names}")
+        raise ValueError(f"{where}: task names must differ, got {names}")
     return Suite(name, str(data.get("description", "")), tasks, quick, hashlib.sha256(blob).hexdigest())
 
 
@@ -356,14 +361,15 @@ def aggregate(tasks: list[dict]) -> dict:
     return out
 
 
-def _yardstick(task: BenchmarkTask, lower_bound: float) -> dict:
+def task_yardstick(task: BenchmarkTask, lower_bound: float) -> dict:
+    """A scheduling task's yardstick: the exact optimum where it applies and is known, else LB."""
     optimum = exact_optimum(task.network()) if task.optimum else None
     if optimum is not None:
         return {"name": "optimum", "value": float(optimum)}
     return {"name": "lower_bound", "value": float(lower_bound)}
 
 
-def _run_task(task, policy, given, workers, backend, store, command) -> dict:
+def _run_task(task, given, workers, backend, store, command) -> dict:
     net = task.network()
     seeds = task.seeds
     ref = task.reference
@@ -382,7 +388,7 @@ def _run_task(task, policy, given, workers, backend, store, command) -> dict:
         )
         costs, ref_costs = rows[0].runs.mean_cost, rows[-1].runs.mean_cost
         extra = {"lower_bound": float(bound), "feasible": bool(rows[0].feasible)}
-        yardstick = _yardstick(task, bound)
+        yardstick = task_yardstick(task, bound)
         extra["optimum"] = yardstick["value"] if yardstick["name"] == "optimum" else None
     else:
         from matbp_envs.theory.mfe import AssumptionWarning
@@ -439,7 +445,7 @@ def run_benchmark(
             continue
         t0 = time.perf_counter()
         try:
-            record = _run_task(task, policy, given, workers, backend, store, command)
+            record = _run_task(task, given, workers, backend, store, command)
         except (ValueError, TypeError) as exc:
             raise ValueError(f"task {task.name} ({task.network().describe()}): {exc}") from None
         record["seconds"] = round(time.perf_counter() - t0, 2)
@@ -554,6 +560,9 @@ def verify_results(
         if len(rec["costs"]) != task.runs:
             report.failures.append(f"{name}: {len(rec['costs'])} runs recorded, the task has {task.runs}")
             continue
+        mfe = {"name": task.reference, "value": summarise(rec["reference_costs"]).mean}
+        if task.kind == "game" and not _same(rec["yardstick"], mfe):
+            report.failures.append(f"{name}: the yardstick is not the reference's mean cost")
         stats = task_statistics(rec["costs"], rec["reference_costs"], rec["yardstick"]["value"])
         wrong = [k for k, v in stats.items() if not _same(v, rec.get(k))]
         if wrong:
@@ -566,11 +575,10 @@ def verify_results(
             if given is None:
                 report.failures.append(f"{name}: the policy now skips this task")
                 break
-            again = _run_task(one, policy, given, workers, backend, None, command)
-            if task.kind == "scheduling" and not _same(again["lower_bound"], rec.get("lower_bound")):
-                report.failures.append(
-                    f"{name}: lower bound {again['lower_bound']!r}, recorded {rec.get('lower_bound')!r}"
-                )
+            again = _run_task(one, given, workers, backend, None, command)
+            for key in ("lower_bound", "optimum", "yardstick") if task.kind == "scheduling" else ():
+                if not _same(again[key], rec.get(key)):
+                    report.failures.append(f"{name}: {key} {again[key]!r}, recorded {rec.get(key)!r}")
             for label, key in (("policy", "costs"), ("reference", "reference_costs")):
                 got, want = again[key][0], rec[key][i]
                 report.runs += 1
@@ -589,7 +597,7 @@ def verify_results(
 def _pct(value, half=None) -> str:
     if value is None:
         return "n/a"
-    text = f"{value:+.3f}%" if abs(value) < 1e4 else f"{value:+.3g}%"
+    text = (f"{value:+.3f}%" if abs(value) < 1e4 else f"{value:+.3g}%").replace("-0.000%", "+0.000%")
     return text if half is None else f"{text} ± {half:.3f}" if abs(half) < 1e4 else f"{text} ± {half:.3g}"
 
 
@@ -631,6 +639,9 @@ def leaderboard(results: list[tuple[str, dict]], command: str) -> str:
         "scheduling; the MFE controller's mean cost for the game) in percent, with its 95% half-width,",
         "then the paired difference to the reference in percent of the yardstick, with its 95%",
         "half-width. IQM: the interquartile mean over tasks, with a stratified bootstrap 95% interval.",
+        "A policy that exceeds C somewhere (`relaxed`) is listed last, unranked: it is not a",
+        "feasible scheduler. Seconds: wall time of the run (the reference's runs came from a",
+        "shared results store, so they are not counted); CPU-seconds: of the running process.",
         "How to submit a row and what verified means: [the protocol](benchmark-protocol.md).",
         "",
     ]
@@ -638,7 +649,10 @@ def leaderboard(results: list[tuple[str, dict]], command: str) -> str:
         rows = [(f, d) for f, d in results if d["kind"] == kind]
         if not rows:
             continue
-        rows.sort(key=lambda fd: fd[1]["aggregate"]["gap"]["iqm"])
+        # a policy that exceeds C is listed, not ranked: last
+        rows.sort(
+            key=lambda fd: (not all(r.get("feasible", True) for r in fd[1]["tasks"]), fd[1]["aggregate"]["gap"]["iqm"])
+        )
         names = [t.name for t in suite.tasks if t.kind == kind]
         lines += [f"## {'Scheduling' if kind == 'scheduling' else 'The consensus game'}", ""]
         budget = ", ".join(f"{t.name} {t.runs} x {t.horizon}" for t in suite.select(None, kind, is_quick))
@@ -663,15 +677,15 @@ def leaderboard(results: list[tuple[str, dict]], command: str) -> str:
             )
         lines += [
             "",
-            "| policy | results file | matbp-envs | git revision | core | CPU level | seconds |",
-            "|---|---|---|---|---|---|---|",
+            "| policy | results file | matbp-envs | git revision | core | CPU level | seconds | CPU-seconds |",
+            "|---|---|---|---|---|---|---|---|",
         ]
         for f, d in rows:
             pkg = d["package"]
             rev = (pkg.get("git_revision") or "n/a")[:12] + (" (modified)" if pkg.get("git_dirty") else "")
             lines.append(
                 f"| `{d['policy']}` | [{Path(f).name}]({f}) | {pkg.get('version')} | {rev} | {d['core']} | "
-                f"{d.get('cpu_level', 'n/a')} | {d.get('seconds', 'n/a')} |"
+                f"{d.get('cpu_level', 'n/a')} | {d.get('seconds', 'n/a')} | {d.get('cpu_seconds', 'n/a')} |"
             )
         lines.append("")
     return "\n".join(lines)

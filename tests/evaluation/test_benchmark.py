@@ -83,24 +83,52 @@ def test_every_suite_loads():
         assert bm.load_suite(name).name == name
 
 
+SMALL = """name = "s"
+[quick]
+runs = 2
+horizon = 5
+burn_in = 0
+[[tasks]]
+name = "t"
+kind = "scheduling"
+n_agents = 10
+capacity = 3
+erasure_prob = 0.2
+horizon = 5
+burn_in = 0
+runs = 2
+first_seed = 0
+"""
+
+
+def test_a_small_suite_parses():
+    suite = bm.parse_suite(SMALL.encode(), "s")
+    assert [t.name for t in suite.tasks] == ["t"] and suite.tasks[0].seeds == [0, 1]
+
+
 @pytest.mark.parametrize(
     "edit, pattern",
     [
-        (lambda t: t.update(kind="race"), "kind must be one of"),
-        (lambda t: t.update(colour="red"), "unknown field 'colour'"),
-        (lambda t: t.pop("runs"), "missing field 'runs'"),
-        (lambda t: t.update(runs=1), "runs must be >= 2"),
-        (lambda t: t.update(horizon="long"), "field 'horizon' has the wrong type"),
-        (lambda t: t.update(capacity=10), "capacity"),
-        (lambda t: t.update(scheduler="matbp"), "no scheduler field"),
+        (('kind = "scheduling"', 'kind = "race"'), "kind must be one of"),
+        (("runs = 2\nfirst", "colour = 1\nruns = 2\nfirst"), "unknown field 'colour'"),
+        (("runs = 2\nfirst", "first"), "missing field 'runs'"),
+        (("runs = 2\nfirst", "runs = 1\nfirst"), "runs must be >= 2"),
+        (
+            ("horizon = 5\nburn_in = 0\nruns", 'horizon = "long"\nburn_in = 0\nruns'),
+            "field 'horizon' has the wrong type",
+        ),
+        (("capacity = 3", "capacity = 10"), "capacity"),
+        (("first_seed = 0", 'first_seed = 0\nscheduler = "matbp"'), "no scheduler field"),
+        (("first_seed = 0\n", "first_seed = 0\n" + SMALL[SMALL.index("[[tasks]]") :]), "task names must differ"),
+        (("[quick]\nruns = 2", "[quick]\nruns = 2\nspeed = 1"), "[quick] must give"),
+        (('name = "s"', 'name = "v2"'), "names itself 'v2'"),
     ],
 )
-def test_a_malformed_task_is_refused_naming_it(edit, pattern):
-    raw = dict(name="t", kind="scheduling", n_agents=10, capacity=3, erasure_prob=0.2, horizon=5, burn_in=0)
-    raw.update(runs=2, first_seed=0)
-    edit(raw)
-    with pytest.raises(ValueError, match=pattern):
-        bm._check_task(raw, "suite x, task 1")
+def test_a_malformed_suite_is_refused_naming_the_task_and_field(edit, pattern):
+    old, new = edit
+    assert old in SMALL
+    with pytest.raises(ValueError, match=re.escape(pattern)):
+        bm.parse_suite(SMALL.replace(old, new, 1).encode(), "s", "suite s.toml")
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -294,8 +322,8 @@ def test_the_exact_tasks_take_lb_as_yardstick_until_the_optimum_is_wired(monkeyp
     task = bm.load_suite(SUITE).select(["exact-N4"])[0]
     assert task.optimum and bm.exact_optimum(task.network()) is None
     lb = relaxed_solution(task.network()).lower_bound
-    assert bm._yardstick(task, lb) == {"name": "lower_bound", "value": lb}
+    assert bm.task_yardstick(task, lb) == {"name": "lower_bound", "value": lb}
     monkeypatch.setattr(bm, "exact_optimum", lambda net: 21.5)
-    assert bm._yardstick(task, lb) == {"name": "optimum", "value": 21.5}
+    assert bm.task_yardstick(task, lb) == {"name": "optimum", "value": 21.5}
     other = bm.load_suite(SUITE).select(["sched-N10"])[0]
-    assert bm._yardstick(other, lb)["name"] == "lower_bound"  # a task without the field keeps LB
+    assert bm.task_yardstick(other, lb)["name"] == "lower_bound"  # a task without the field keeps LB
