@@ -251,7 +251,7 @@ def _sections(text: str) -> dict[str, str]:
     return dict(zip(parts[1::2], parts[2::2]))
 
 
-@pytest.mark.parametrize("command", ["bound", "evaluate", "nash", "reproduce"])
+@pytest.mark.parametrize("command", ["bound", "evaluate", "nash", "reproduce", "benchmark"])
 def test_cli_reference_documents_exactly_the_flags(command):
     sections = _sections((ROOT / "docs" / "cli.md").read_text())
     section = sections[f"`matbp {command}`"]
@@ -260,3 +260,23 @@ def test_cli_reference_documents_exactly_the_flags(command):
     if "network flags" in section:
         documented |= set(flags.findall(sections["Network flags"]))
     assert documented == _help_flags(command)
+
+
+def test_the_leaderboard_is_that_of_the_committed_results_files():
+    from matbp_envs.evaluation import benchmark as bm
+
+    folder = ROOT / "docs" / "benchmark" / "matbp-bench-v1"
+    files = sorted(folder.glob("*.json"))
+    results = [(str(f.relative_to(ROOT / "docs")), bm.read_results(f)) for f in files]
+    command = "matbp benchmark --leaderboard docs/benchmark/matbp-bench-v1 --out docs/benchmark.md"
+    assert (ROOT / "docs" / "benchmark.md").read_text() == bm.leaderboard(results, command) + "\n"
+    # a row per built-in scheduler and controller, each of the full suite of its kind
+    from matbp_envs.policies.controllers import CONTROLLERS
+    from matbp_envs.policies.schedulers import SCHEDULERS
+
+    assert sorted(d["policy"] for _, d in results) == sorted([*SCHEDULERS, *CONTROLLERS])
+    suite = bm.load_suite("matbp-bench-v1")
+    for _, d in results:
+        assert [r["task"] for r in d["tasks"]] == [t.name for t in suite.tasks if t.kind == d["kind"]]
+        report = bm.verify_results(d, samples=0)  # every statistic follows from the costs
+        assert report.ok, (d["policy"], report.failures)
