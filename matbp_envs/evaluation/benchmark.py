@@ -369,9 +369,10 @@ def task_yardstick(task: BenchmarkTask, lower_bound: float) -> dict:
     return {"name": "lower_bound", "value": float(lower_bound)}
 
 
-def _run_task(task, given, workers, backend, store, command) -> dict:
+def _run_task(task, given, workers, backend, store, command, seeds=None) -> dict:
+    """The record of ``task`` (on ``seeds``, default the task's) for the harness's ``given``."""
     net = task.network()
-    seeds = task.seeds
+    seeds = task.seeds if seeds is None else seeds
     ref = task.reference
     if task.kind == "scheduling":
         names = [given] if isinstance(given, str) and given == ref else [given, ref]
@@ -568,22 +569,21 @@ def verify_results(
         if wrong:
             report.failures.append(f"{name}: {', '.join(wrong)} do not follow from the recorded costs")
         picks = sorted(rng.choice(task.runs, size=min(samples, task.runs), replace=False).tolist())
-        sub = replace(task, runs=1)
-        for i in picks:
-            one = replace(sub, first_seed=task.first_seed + i)
-            given = policy.for_task(one)
-            if given is None:
-                report.failures.append(f"{name}: the policy now skips this task")
-                break
-            again = _run_task(one, given, workers, backend, None, command)
+        given = policy.for_task(task)
+        if given is None:
+            report.failures.append(f"{name}: the policy now skips this task")
+            continue
+        if picks:
+            seeds = [task.first_seed + i for i in picks]
+            again = _run_task(task, given, workers, backend, None, command, seeds)
             for key in ("lower_bound", "optimum", "yardstick") if task.kind == "scheduling" else ():
                 if not _same(again[key], rec.get(key)):
                     report.failures.append(f"{name}: {key} {again[key]!r}, recorded {rec.get(key)!r}")
             for label, key in (("policy", "costs"), ("reference", "reference_costs")):
-                got, want = again[key][0], rec[key][i]
-                report.runs += 1
-                if not _same(got, want):
-                    report.failures.append(f"{name}, seed {one.first_seed}, {label}: cost {got!r}, recorded {want!r}")
+                for seed, i, got in zip(seeds, picks, again[key]):
+                    report.runs += 1
+                    if not _same(got, rec[key][i]):
+                        report.failures.append(f"{name}, seed {seed}, {label}: cost {got!r}, recorded {rec[key][i]!r}")
         report.checked.append(f"{name} ({len(picks)})")
     agg = aggregate(data["tasks"])
     if not _same(agg, data.get("aggregate")):

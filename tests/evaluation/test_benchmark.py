@@ -327,3 +327,12 @@ def test_the_exact_tasks_take_lb_as_yardstick_until_the_optimum_is_wired(monkeyp
     assert bm.task_yardstick(task, lb) == {"name": "optimum", "value": 21.5}
     other = bm.load_suite(SUITE).select(["sched-N10"])[0]
     assert bm.task_yardstick(other, lb)["name"] == "lower_bound"  # a task without the field keeps LB
+
+
+@pytest.mark.parametrize("policy", ["whittle", "zero"])
+def test_the_committed_results_verify(policy):
+    data = bm.read_results(ROOT / "docs" / "benchmark" / SUITE / f"{policy}.json")
+    assert not data["quick"] and data["package"]["git_dirty"] is False
+    report = bm.verify_results(data, samples=1, seed=11)
+    assert report.ok, report.failures
+    assert report.runs == 2 * len(data["tasks"])
