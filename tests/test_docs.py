@@ -270,13 +270,18 @@ def test_the_leaderboard_is_that_of_the_committed_results_files():
     results = [(str(f.relative_to(ROOT / "docs")), bm.read_results(f)) for f in files]
     command = "matbp benchmark --leaderboard docs/benchmark/matbp-bench-v1 --out docs/benchmark.md"
     assert (ROOT / "docs" / "benchmark.md").read_text() == bm.leaderboard(results, command) + "\n"
-    # a row per built-in scheduler and controller, each of the full suite of its kind
+    # a row per built-in scheduler and controller, each on the suite's tasks of its kind (all of
+    # them, except a policy that applies to some only, whose other cells read "not run")
     from matbp_envs.policies.controllers import CONTROLLERS
     from matbp_envs.policies.schedulers import SCHEDULERS
 
     assert sorted(d["policy"] for _, d in results) == sorted([*SCHEDULERS, *CONTROLLERS])
     suite = bm.load_suite("matbp-bench-v1")
     for _, d in results:
-        assert [r["task"] for r in d["tasks"]] == [t.name for t in suite.tasks if t.kind == d["kind"]]
+        names = [r["task"] for r in d["tasks"]]
+        assert names == [t.name for t in suite.tasks if t.kind == d["kind"] and t.name in names]
+        assert not d["quick"] and d["package"]["git_dirty"] is False
+        if d["policy"] in bm.REFERENCES.values() or d["policy"] in ("greedy-cost", "zero"):
+            assert len(names) == sum(t.kind == d["kind"] for t in suite.tasks)
         report = bm.verify_results(d, samples=0)  # every statistic follows from the costs
         assert report.ok, (d["policy"], report.failures)
