@@ -546,6 +546,11 @@ def verify_results(
     if data["package"].get("version") != __version__:
         report.notes.append(f"made with matbp-envs {data['package'].get('version')}, checked with {__version__}")
     policy = resolve_policy(data["policy"])
+    if sb3_path(policy.spec) is not None:
+        report.notes.append(
+            "a torch policy's scores depend in their last bits on the batch it is evaluated in (and on "
+            "the CPU), so a seed recomputed alone may differ from the same seed among the task's others"
+        )
     if not _same(policy.key, data["policy_key"]):
         report.failures.append(f"policy {data['policy']}: its files are not those of the results (digests differ)")
         return report
