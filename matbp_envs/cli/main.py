@@ -599,9 +599,8 @@ def _benchmark_footer(data: dict) -> None:
     for metric, label in (("gap", "gap to the yardstick"), ("paired_difference", f"paired difference to {ref}")):
         a = data["aggregate"][metric]
         lo, hi = a["iqm_ci95"]
-        print(
-            f"over {data['aggregate']['tasks']} tasks, {label}: IQM {a['iqm']:+.3f}% [{lo:.3f}, {hi:.3f}] (95% bootstrap)"
-        )
+        iqm = f"{a['iqm']:+.3f}%".replace("-0.000%", "+0.000%")
+        print(f"over {data['aggregate']['tasks']} tasks, {label}: IQM {iqm} [{lo:.3f}, {hi:.3f}] (95% bootstrap)")
     print(
         f"{data['seconds']:.1f} s ({data['cpu_seconds']:.1f} CPU-s in this process), core {data['core']}, {data['cpu_level']}"
     )

@@ -645,8 +645,7 @@ def leaderboard(results: list[tuple[str, dict]], command: str) -> str:
         "then the paired difference to the reference in percent of the yardstick, with its 95%",
         "half-width. IQM: the interquartile mean over tasks, with a stratified bootstrap 95% interval.",
         "A policy that exceeds C somewhere (`relaxed`) is listed last, unranked: it is not a",
-        "feasible scheduler. Seconds: wall time of the run (the reference's runs came from a",
-        "shared results store, so they are not counted); CPU-seconds: of the running process.",
+        "feasible scheduler.",
         "How to submit a row and what verified means: [the protocol](benchmark-protocol.md).",
         "",
     ]
@@ -682,15 +681,15 @@ def leaderboard(results: list[tuple[str, dict]], command: str) -> str:
             )
         lines += [
             "",
-            "| policy | results file | matbp-envs | git revision | core | CPU level | seconds | CPU-seconds |",
-            "|---|---|---|---|---|---|---|---|",
+            "| policy | results file | matbp-envs | git revision | core | CPU level |",
+            "|---|---|---|---|---|---|",
         ]
         for f, d in rows:
             pkg = d["package"]
             rev = (pkg.get("git_revision") or "n/a")[:12] + (" (modified)" if pkg.get("git_dirty") else "")
             lines.append(
                 f"| `{d['policy']}` | [{Path(f).name}]({f}) | {pkg.get('version')} | {rev} | {d['core']} | "
-                f"{d.get('cpu_level', 'n/a')} | {d.get('seconds', 'n/a')} | {d.get('cpu_seconds', 'n/a')} |"
+                f"{d.get('cpu_level', 'n/a')} |"
             )
         lines.append("")
     return "\n".join(lines)
