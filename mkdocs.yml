@@ -41,6 +41,9 @@ nav:
   - Networks and policies: policies.md
   - RL how-to: rl.md
   - Command line: cli.md
+  - Benchmark:
+      - Leaderboard: benchmark.md
+      - Protocol: benchmark-protocol.md
   - Results:
       - Results: results.md
       - RL comparison table: baselines/results.md
