@@ -71,12 +71,8 @@ def normalised(h):
     return (h - lo) / max(hi - lo, 1e-12)
 
 
-def main(argv=None) -> int:
-    args = parse_args(argv)
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+def scores_panel(ax, model_file, max_ages) -> None:
+    """The learned scores of every type against the Whittle index (and the prior's, if saved)."""
     import numpy as np
     from stable_baselines3 import PPO
 
@@ -84,24 +80,20 @@ def main(argv=None) -> int:
     from matbp_envs.integrations.agentwise import is_agentwise, whittle_logits
     from matbp_envs.integrations.artifacts import model_path, network_from_dict, read_artifact
 
-    meta = read_artifact(args.model, "scheduling")
-    model = PPO.load(model_path(args.model), device="cpu")
+    meta = read_artifact(model_file, "scheduling")
+    model = PPO.load(model_path(model_file), device="cpu")
     if not is_agentwise(model):
-        raise SystemExit(f"learned_scores.py: error: {args.model} is not an agent-wise policy")
+        raise SystemExit(f"learned_scores.py: error: {model_file} is not an agent-wise policy")
     network = network_from_dict(meta["network"])
     normalization = SchedulingNormalization.from_dict(meta["normalization"])
     max_age = int(meta["env"]["max_age"])
-    ages = np.arange(args.max_age + 1)
+    ages = np.arange(max_ages + 1)
     h = learned_logits(model, network, normalization, max_age, ages)
     whittle = whittle_logits(network, max_age, scale=1e3)[:, ages]  # a large scale: never clipped
-    prior_path = model_path(args.model).with_name(model_path(args.model).stem + "-prior.zip")
+    prior_path = model_path(model_file).with_name(model_path(model_file).stem + "-prior.zip")
     prior = None
     if prior_path.is_file():
         prior = learned_logits(PPO.load(prior_path, device="cpu"), network, normalization, max_age, ages)
-
-    panels = 3 if args.consensus else 2
-    fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 4.0))
-    ax = axes[0]
     for k, t in enumerate(network.types):
         ax.plot(ages[1:], normalised(h)[k, 1:], color=f"C{k}", lw=2, label=f"learned, {t.name}")
         ax.plot(ages[1:], normalised(whittle)[k, 1:], color=f"C{k}", ls="--", lw=1, label=f"Whittle, {t.name}")
@@ -112,24 +104,42 @@ def main(argv=None) -> int:
     ax.set_title(f"scores at {network.describe().split(' (')[0]}", fontsize=10)
     ax.legend(fontsize=7)
 
-    def curve(ax, meta, yardstick, refs, title, unit):
-        c = meta.get("training", {}).get("curve")
-        if not c:
-            ax.text(0.5, 0.5, "no training curve in the sidecar", ha="center", transform=ax.transAxes)
-            return
-        x, y = np.asarray(c["steps"]) / 1e3, np.asarray(c["rollout_cost"]) / yardstick
-        ax.plot(x, y, lw=0.6, color="C0", alpha=0.4)
-        k = min(8, len(y))
-        ax.plot(x[k - 1 :], np.convolve(y, np.ones(k) / k, "valid"), lw=2, color="C0", label="rollout (stochastic)")
-        warmup = meta["training"].get("args", {}).get("critic_warmup") or 0
-        if warmup:
-            ax.axvspan(0, warmup / 1e3, color="0.9", zorder=0, label="actor frozen")
-        for k, (name, value) in enumerate(refs):
-            ax.axhline(value, color=f"C{k + 1}", ls="--", lw=1, label=name)
-        ax.set_xlabel(f"{unit} (thousands)")
-        ax.set_title(title, fontsize=10)
-        ax.legend(fontsize=7)
 
+def curve(ax, meta, yardstick, refs, title, unit) -> None:
+    """A sidecar's training curve in units of ``yardstick``, with the references as lines."""
+    import numpy as np
+
+    c = meta.get("training", {}).get("curve")
+    if not c:
+        ax.text(0.5, 0.5, "no training curve in the sidecar", ha="center", transform=ax.transAxes)
+        return
+    x, y = np.asarray(c["steps"]) / 1e3, np.asarray(c["rollout_cost"]) / yardstick
+    ax.plot(x, y, lw=0.6, color="C0", alpha=0.4)
+    k = min(8, len(y))
+    ax.plot(x[k - 1 :], np.convolve(y, np.ones(k) / k, "valid"), lw=2, color="C0", label="rollout (stochastic)")
+    warmup = meta["training"].get("args", {}).get("critic_warmup") or 0
+    if warmup:
+        ax.axvspan(0, warmup / 1e3, color="0.9", zorder=0, label="actor frozen")
+    for k, (name, value) in enumerate(refs):
+        ax.axhline(value, color=f"C{k + 1}", ls="--", lw=1, label=name)
+    ax.set_xlabel(f"{unit} (thousands)")
+    ax.set_title(title, fontsize=10)
+    ax.legend(fontsize=7)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from matbp_envs.integrations.artifacts import read_artifact
+
+    panels = 3 if args.consensus else 2
+    fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 4.0))
+    scores_panel(axes[0], args.model, args.max_age)
+    meta = read_artifact(args.model, "scheduling")
     ev = meta.get("evaluation", {})
     refs = [
         (r["policy"], 1 + r["gap_to_bound"] / 100)
