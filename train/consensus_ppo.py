@@ -23,7 +23,6 @@ of the unstable type swamp the reward, and tanh policies saturate at large |Z|.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 import time
@@ -34,11 +33,11 @@ from matbp_envs.cli.args import (
     DefaultsHelpFormatter,
     Parser,
     add_network_flags,
+    add_training_output_flags,
     check_network_flags,
-    check_output_dir,
-    check_output_file,
     check_seed_range,
     check_slots,
+    check_training_output_flags,
     float_arg,
     float_list_arg,
     int_arg,
@@ -162,15 +161,7 @@ def parse_args(argv=None):
         help="knee of g in units of cost_scale (or none: exact rescaled cost)",
     )
 
-    g = p.add_argument_group("output")
-    g.add_argument("--out", default="runs/consensus_ppo/model", help="model path (OUT.zip + OUT.json)")
-    g.add_argument("--checkpoint-dir", help="save checkpoints (zip + json) here (default: no checkpoints)")
-    g.add_argument("--checkpoint-freq", type=int_arg(1), default=200_000, help="agent-steps between checkpoints")
-    g.add_argument(
-        "--tensorboard", metavar="DIR", help="TensorBoard log directory (needs tensorboard; default: no log)"
-    )
-    g.add_argument("--no-progress", action="store_true", help="no progress bar")
-    g.add_argument("--verbose", action="store_true", help="print SB3's training tables")
+    add_training_output_flags(p, "runs/consensus_ppo/model", 200_000, "agent-steps")
 
     g = p.add_argument_group("final evaluation (batched core, common random numbers)")
     g.add_argument("--eval-seeds", type=int_arg(0), default=16, help="independent runs (0: no evaluation)")
@@ -180,8 +171,6 @@ def parse_args(argv=None):
     args = p.parse_args(argv)
 
     check_network_flags(p, args, default_ratio=CAPACITY_RATIO)
-    if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
-        p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
     if args.num_cpus > args.num_envs:
         p.error(f"--num-cpus {args.num_cpus} exceeds --num-envs {args.num_envs}")
     if args.eval_horizon is None:
@@ -190,10 +179,6 @@ def parse_args(argv=None):
         network = network_from_args(args)
         check_seed_range(args.eval_seed, max(args.eval_seeds, 1), "--eval-seed", "--eval-seeds")
         check_slots(args.eval_burn_in, args.eval_horizon, "--eval-burn-in", "--eval-horizon")
-        check_output_file(args.out, "--out", make_dirs=True)  # before training, not after it
-        for flag in ("checkpoint_dir", "tensorboard"):
-            if getattr(args, flag):
-                check_output_dir(getattr(args, flag), "--" + flag.replace("_", "-"))
     except (ValueError, TypeError) as exc:
         p.error(str(exc))
     if len(args.action_scale) not in (1, network.n_types):
@@ -203,6 +188,7 @@ def parse_args(argv=None):
         args.batch_size = max(1, rollout // 8)
     if args.batch_size > rollout:
         p.error(f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_envs x N = {rollout}")
+    check_training_output_flags(p, args)  # before training, not after it
     require_modules(p, ("stable_baselines3", "torch", "supersuit"))
     return args, network
 
@@ -227,24 +213,12 @@ def init_from(model, path, normalization) -> None:
     model.policy.load_state_dict(source)
 
 
-def main(argv=None) -> int:
-    args, network = parse_args(argv)
-
-    import torch
-    from stable_baselines3 import PPO
-    from stable_baselines3.common.utils import set_random_seed
-
+def make_env(args, network):
+    """Copies of the game, normalised, every agent a row of one SB3 VecEnv; with the settings the
+    sidecar records. Raises ValueError for bad normalisation options (checked by the wrapper)."""
     from matbp_envs.envs.consensus_v0 import parallel_env
-    from matbp_envs.evaluation.comparison import evaluate_controllers
-    from matbp_envs.evaluation.tables import format_controller_table, gap_line
-    from matbp_envs.integrations.artifacts import model_path, read_artifact, write_artifact
-    from matbp_envs.integrations.callbacks import training_callbacks
     from matbp_envs.integrations.sb3 import make_consensus_vec_env
-    from matbp_envs.integrations.sb3_controller import SB3Controller
 
-    # env: copies of the game, normalised, every agent a row of one SB3 VecEnv
-    torch.set_num_threads(args.threads)
-    set_random_seed(args.seed)  # PPO(seed=...) fails on SuperSuit's VecEnv (no seed method)
     env_kwargs = dict(network=network, horizon=args.horizon, scheduler=args.scheduler)
     normalization = {
         "z_scale": args.z_scale,
@@ -256,13 +230,9 @@ def main(argv=None) -> int:
         "cost_scale": args.cost_scale,
         "knee": args.reward_knee,
     }
-    try:
-        venv, normalization = make_consensus_vec_env(
-            args.num_envs, num_cpus=args.num_cpus, seed=args.seed, normalization=normalization, **env_kwargs
-        )
-    except (ValueError, TypeError) as exc:  # the normalisation's options, checked by the wrapper
-        print(f"consensus_ppo.py: error: {exc}", file=sys.stderr)
-        return 2
+    venv, normalization = make_consensus_vec_env(
+        args.num_envs, num_cpus=args.num_cpus, seed=args.seed, normalization=normalization, **env_kwargs
+    )
     probe = parallel_env(**env_kwargs)
     env_config = {
         "horizon": args.horizon,
@@ -272,16 +242,13 @@ def main(argv=None) -> int:
         "scheduler": args.scheduler,
         "z_prior": "mean",
     }
-    print(
-        f"{network.describe()}; scheduler {args.scheduler}; {args.num_envs} env copies x "
-        f"{network.n_agents} agents, horizon {args.horizon}; action scale {list(args.action_scale)}, "
-        f"z scale {args.z_scale}, cost scale {args.cost_scale} (knee {args.reward_knee})",
-        flush=True,
-    )
-    if args.n_steps < args.horizon:  # measured at N = 900: 32 of 50 slots ended at +4.2%, 50 at +0.8% to +2.7%
-        print(f"note: --n-steps {args.n_steps} < --horizon {args.horizon}: each update sees part of an episode")
+    return venv, normalization, env_config
 
-    # model
+
+def make_model(args, venv):
+    import torch
+    from stable_baselines3 import PPO
+
     lr = args.learning_rate
     model = PPO(
         "MlpPolicy",
@@ -306,13 +273,13 @@ def main(argv=None) -> int:
         verbose=1 if args.verbose else 0,
     )
     model.action_space.seed(args.seed)
-    if args.init:
-        init_from(model, args.init, normalization)
+    return model
 
-    # train (checkpoints with their sidecars)
-    def save(path, training, **extra):
-        training = {**training, "args": json.loads(json.dumps(vars(args), default=str))}
-        return write_artifact(path, "consensus", network, env_config, normalization, training=training, **extra)
+
+def train(args, model, save_checkpoint) -> dict:
+    """PPO with checkpoints (``save_checkpoint(path, steps)`` writes each one's sidecar); returns
+    the training record of the sidecar."""
+    from matbp_envs.integrations.callbacks import training_callbacks
 
     progress, callbacks = training_callbacks(
         args.total_timesteps,
@@ -321,23 +288,17 @@ def main(argv=None) -> int:
         args.checkpoint_dir,
         args.checkpoint_freq,
         "ppo_consensus",
-        lambda path, steps: save(path, {"num_timesteps": steps}),
+        save_checkpoint,
     )
     t0, c0 = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=args.total_timesteps, callback=callbacks, tb_log_name="ppo_consensus")
     train_time, train_cpu = time.perf_counter() - t0, time.process_time() - c0
-    venv.close()
     print(
         f"trained {model.num_timesteps} agent-steps in {train_time:.1f} s "
         f"({model.num_timesteps / train_time:.0f} agent-steps/s, {train_cpu:.0f} CPU s of this "
         f"process); last rollout cost per agent-slot {progress.rollout_cost:.5g}"
     )
-
-    # save
-    out = model_path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    model.save(out)
-    training = {
+    return {
         "num_timesteps": int(model.num_timesteps),
         "wall_seconds": round(train_time, 2),
         "cpu_seconds": round(train_cpu, 2),
@@ -347,36 +308,74 @@ def main(argv=None) -> int:
             "rollout_cost": [round(h[1], 6) for h in progress.history],
         },
     }
-    save(out, training)
 
-    # evaluate: the deterministic policy as a controller of the batched core, beside the references
+
+def evaluate(args, model, network, meta) -> dict:
+    """The deterministic policy as a controller of the batched core, beside the references."""
+    from matbp_envs.evaluation.comparison import evaluate_controllers
+    from matbp_envs.evaluation.tables import format_controller_table, gap_line
+    from matbp_envs.integrations.sb3_controller import SB3Controller
+
+    t1 = time.perf_counter()
+    controller = SB3Controller(model, network, meta, args.eval_horizon, name="ppo")
+    seeds = list(range(args.eval_seed, args.eval_seed + args.eval_seeds))
+    rows = evaluate_controllers(network, controller, args.scheduler, seeds, args.eval_horizon, args.eval_burn_in)
+    print(
+        f"evaluation ({time.perf_counter() - t1:.1f} s): {len(seeds)} runs x {args.eval_horizon} "
+        f"slots after {args.eval_burn_in} burn-in, scheduler {args.scheduler}; cost per agent and slot"
+    )
+    print(format_controller_table(rows))
+    references = {r["controller"]: r["gap_to_mfe"] for r in rows[1:] if r["controller"] != "mfe"}
+    print(gap_line("MFE", "ppo", rows[0]["gap_to_mfe"], rows[0]["gap_ci95"], references))
+    return {
+        "seeds": seeds,
+        "horizon": args.eval_horizon,
+        "burn_in": args.eval_burn_in,
+        "scheduler": args.scheduler,
+        "results": rows,
+    }
+
+
+def main(argv=None) -> int:
+    args, network = parse_args(argv)
+
+    import torch
+    from stable_baselines3.common.utils import set_random_seed
+
+    from matbp_envs.integrations.artifacts import model_path, read_artifact, write_artifact
+
+    torch.set_num_threads(args.threads)
+    set_random_seed(args.seed)
+    try:
+        venv, normalization, env_config = make_env(args, network)
+    except (ValueError, TypeError) as exc:  # the normalisation's options, checked by the wrapper
+        print(f"consensus_ppo.py: error: {exc}", file=sys.stderr)
+        return 2
+    print(
+        f"{network.describe()}; scheduler {args.scheduler}; {args.num_envs} env copies x "
+        f"{network.n_agents} agents, horizon {args.horizon}; action scale {list(args.action_scale)}, "
+        f"z scale {args.z_scale}, cost scale {args.cost_scale} (knee {args.reward_knee})",
+        flush=True,
+    )
+    if args.n_steps < args.horizon:  # measured at N = 900: 32 of 50 slots ended at +4.2%, 50 at +0.8% to +2.7%
+        print(f"note: --n-steps {args.n_steps} < --horizon {args.horizon}: each update sees part of an episode")
+    model = make_model(args, venv)
+    if args.init:
+        init_from(model, args.init, normalization)
+
+    def save(path, training, **extra):  # checkpoints and the model, with their sidecars
+        training = {**training, "args": json.loads(json.dumps(vars(args), default=str))}
+        return write_artifact(path, "consensus", network, env_config, normalization, training=training, **extra)
+
+    training = train(args, model, lambda path, steps: save(path, {"num_timesteps": steps}))
+    venv.close()
+
+    out = model_path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    model.save(out)
+    save(out, training)
     if args.eval_seeds:
-        t1 = time.perf_counter()
-        controller = SB3Controller(model, network, read_artifact(out, "consensus"), args.eval_horizon, name="ppo")
-        seeds = list(range(args.eval_seed, args.eval_seed + args.eval_seeds))
-        rows = evaluate_controllers(network, controller, args.scheduler, seeds, args.eval_horizon, args.eval_burn_in)
-        print(
-            f"evaluation ({time.perf_counter() - t1:.1f} s): {len(seeds)} runs x {args.eval_horizon} "
-            f"slots after {args.eval_burn_in} burn-in, scheduler {args.scheduler}; cost per agent and slot"
-        )
-        print(format_controller_table(rows))
-        print(
-            gap_line(
-                "MFE",
-                "ppo",
-                rows[0]["gap_to_mfe"],
-                rows[0]["gap_ci95"],
-                {r["controller"]: r["gap_to_mfe"] for r in rows[1:] if r["controller"] != "mfe"},
-            )
-        )
-        evaluation = {
-            "seeds": seeds,
-            "horizon": args.eval_horizon,
-            "burn_in": args.eval_burn_in,
-            "scheduler": args.scheduler,
-            "results": rows,
-        }
-        save(out, training, evaluation=evaluation)
+        save(out, training, evaluation=evaluate(args, model, network, read_artifact(out, "consensus")))
     print(f"saved {out} and {out.with_suffix('.json')}")
     return 0
 

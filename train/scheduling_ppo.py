@@ -29,7 +29,6 @@ policy again at other N (C = round(alpha N)). The model is saved as ``OUT.zip`` 
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 import time
@@ -40,11 +39,11 @@ from matbp_envs.cli.args import (
     DefaultsHelpFormatter,
     Parser,
     add_network_flags,
+    add_training_output_flags,
     check_network_flags,
-    check_output_dir,
-    check_output_file,
     check_seed_range,
     check_slots,
+    check_training_output_flags,
     float_arg,
     int_arg,
     int_list_arg,
@@ -181,15 +180,7 @@ def parse_args(argv=None):
         help="knee of the 'linear' reward (or none)",
     )
 
-    g = p.add_argument_group("output")
-    g.add_argument("--out", default="runs/scheduling_ppo/model", help="model path (OUT.zip + OUT.json)")
-    g.add_argument("--checkpoint-dir", help="save checkpoints (zip + json) here (default: no checkpoints)")
-    g.add_argument("--checkpoint-freq", type=int_arg(1), default=100_000, help="env steps between checkpoints")
-    g.add_argument(
-        "--tensorboard", metavar="DIR", help="TensorBoard log directory (needs tensorboard; default: no log)"
-    )
-    g.add_argument("--no-progress", action="store_true", help="no progress bar")
-    g.add_argument("--verbose", action="store_true", help="print SB3's training tables")
+    add_training_output_flags(p, "runs/scheduling_ppo/model", 100_000, "env steps")
 
     g = p.add_argument_group("final evaluation (batched core, common random numbers)")
     g.add_argument("--eval-seeds", type=int_arg(1), default=8, help="independent runs")
@@ -218,8 +209,6 @@ def parse_args(argv=None):
         )
 
     check_network_flags(p, args)
-    if args.tensorboard and importlib.util.find_spec("tensorboard") is None:
-        p.error("--tensorboard needs the tensorboard package (pip install tensorboard)")
     if args.batch_size > args.n_steps * args.num_envs:
         p.error(
             f"--batch-size {args.batch_size} exceeds the rollout size n_steps x num_envs = "
@@ -230,10 +219,6 @@ def parse_args(argv=None):
         network.check_relaxed_finite()
         check_seed_range(args.eval_seed, args.eval_seeds, "--eval-seed", "--eval-seeds")
         check_slots(args.eval_burn_in, args.eval_horizon, "--eval-burn-in", "--eval-horizon")
-        check_output_file(args.out, "--out", make_dirs=True)  # before training, not after it
-        for flag in ("checkpoint_dir", "tensorboard"):
-            if getattr(args, flag):
-                check_output_dir(getattr(args, flag), "--" + flag.replace("_", "-"))
     except (ValueError, TypeError) as exc:
         p.error(str(exc))
     args.eval_policies = [s.strip() for s in args.eval_policies.split(",") if s.strip()]
@@ -244,6 +229,7 @@ def parse_args(argv=None):
             as_scheduler(name, network)
     except (ValueError, TypeError) as exc:
         p.error(f"--eval-policies: {exc}")
+    check_training_output_flags(p, args)  # before training, not after it
     require_modules(p, ("stable_baselines3", "torch"))
     return args, network
 
@@ -273,40 +259,27 @@ def resized(network, n_agents: int, alpha: float):
     )
 
 
-def main(argv=None) -> int:
-    args, network = parse_args(argv)
-
-    import torch
+def make_env(args, network):
+    """K sub-envs in one batch, normalised, behind the SB3 adapter."""
     from gymnasium.vector import AutoresetMode
-    from stable_baselines3 import PPO
 
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
     from matbp_envs.envs.scheduling_wrappers import NormalizeSchedulingVector, SchedulingNormalization
-    from matbp_envs.evaluation.harness import evaluate_scheduling
-    from matbp_envs.evaluation.tables import format_scheduler_table, gap_line
-    from matbp_envs.integrations.artifacts import model_path, read_artifact, write_artifact
-    from matbp_envs.integrations.callbacks import training_callbacks
     from matbp_envs.integrations.sb3 import SB3VecEnvAdapter
-    from matbp_envs.integrations.sb3_scheduler import SB3Scheduler
-    from matbp_envs.theory.relaxed import relaxed_solution
 
-    # env: K sub-envs in one batch, normalised, behind the SB3 adapter
-    torch.set_num_threads(args.threads)
     venv = SchedulingVectorEnv(
         num_envs=args.num_envs, network=network, horizon=args.horizon, autoreset_mode=AutoresetMode.SAME_STEP
     )
     normalization = SchedulingNormalization.for_env(
         venv, age_mode=args.age_norm, reward_mode=args.reward_norm, knee=args.reward_knee
     )
-    env = SB3VecEnvAdapter(NormalizeSchedulingVector(venv, normalization))
-    env_config = {"horizon": args.horizon, "max_age": venv.max_age}
-    print(
-        f"{network.describe()}; LB = {relaxed_solution(network).lower_bound:.5g}; {args.num_envs} envs x "
-        f"horizon {args.horizon}; age {args.age_norm}, reward {args.reward_norm} (knee {args.reward_knee})",
-        flush=True,
-    )
+    return venv, normalization, SB3VecEnvAdapter(NormalizeSchedulingVector(venv, normalization))
 
-    # model: the agent-wise policy (fitted to the Whittle index first) or the flat MLP
+
+def make_model(args, env):
+    """The agent-wise policy or the flat MLP, under PPO or its per-agent credit variant."""
+    from stable_baselines3 import PPO
+
     lr = args.learning_rate
     if args.policy == "agentwise":
         from matbp_envs.integrations.agentwise import AgentwisePolicy
@@ -321,7 +294,7 @@ def main(argv=None) -> int:
     algorithm = PPO
     if args.credit == "agent":
         from matbp_envs.integrations.agentwise_ppo import AgentwisePPO as algorithm
-    model = algorithm(
+    return algorithm(
         policy_class,
         env,
         learning_rate=(lambda f: f * lr) if args.lr_schedule == "linear" else lr,
@@ -340,48 +313,44 @@ def main(argv=None) -> int:
         device="cpu",
         verbose=1 if args.verbose else 0,
     )
-    out = model_path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    t0, c0 = time.perf_counter(), time.process_time()
-    prior = None
-    if args.imitate != "none":
-        from matbp_envs.integrations.agentwise import imitate
 
-        fit = imitate(
-            model.policy,
-            network,
-            normalization,
-            venv.max_age,
-            epochs=args.imitate_epochs,
-            seed=args.seed,
-            reference=args.imitate,
-        )
-        prior = out.with_name(out.stem + "-prior.zip")
-        model.save(prior)
-        write_artifact(
-            prior,
-            "scheduling",
-            network,
-            env_config,
-            normalization,
-            training={"imitation": args.imitate, **fit, "cpu_seconds": round(time.process_time() - c0, 2)},
-        )
-        print(
-            f"prior: scores fitted to the {args.imitate} index ({fit['states']} states; pairs of agents "
-            f"ordered alike: {100 * fit['pair_agreement']:.2f}%); saved {prior}",
-            flush=True,
-        )
 
-    # train (checkpoints with their sidecars; SB3 always finishes the rollout it started)
+def fit_prior(args, model, network, normalization, env_config, out, max_age):
+    """The score network fitted to the --imitate index, saved beside OUT as OUT-prior.zip."""
+    from matbp_envs.integrations.agentwise import imitate
+    from matbp_envs.integrations.artifacts import write_artifact
+
+    c0 = time.process_time()
+    fit = imitate(
+        model.policy,
+        network,
+        normalization,
+        max_age,
+        epochs=args.imitate_epochs,
+        seed=args.seed,
+        reference=args.imitate,
+    )
+    prior = out.with_name(out.stem + "-prior.zip")
+    model.save(prior)
+    training = {"imitation": args.imitate, **fit, "cpu_seconds": round(time.process_time() - c0, 2)}
+    write_artifact(prior, "scheduling", network, env_config, normalization, training=training)
+    print(
+        f"prior: scores fitted to the {args.imitate} index ({fit['states']} states; pairs of agents "
+        f"ordered alike: {100 * fit['pair_agreement']:.2f}%); saved {prior}",
+        flush=True,
+    )
+    return prior
+
+
+def train(args, model, network, env_config, normalization):
+    """PPO with checkpoints (zip and sidecar); SB3 always finishes the rollout it started.
+    Returns the progress callback."""
+    from matbp_envs.integrations.artifacts import write_artifact
+    from matbp_envs.integrations.callbacks import training_callbacks
+
     def save(path, steps):
-        write_artifact(
-            path,
-            "scheduling",
-            network,
-            env_config,
-            normalization,
-            training={"num_timesteps": steps, "args": jsonable(args)},
-        )
+        training = {"num_timesteps": steps, "args": jsonable(args)}
+        write_artifact(path, "scheduling", network, env_config, normalization, training=training)
 
     rollout = args.n_steps * args.num_envs
     progress, callbacks = training_callbacks(
@@ -397,47 +366,41 @@ def main(argv=None) -> int:
         from matbp_envs.integrations.agentwise import critic_warmup_callback
 
         callbacks.append(critic_warmup_callback(args.critic_warmup))
+    t0, c0 = time.perf_counter(), time.process_time()
     model.learn(total_timesteps=args.total_timesteps, callback=callbacks, tb_log_name="ppo_scheduling")
-    train_time, train_cpu = time.perf_counter() - t0, time.process_time() - c0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     print(
-        f"trained {model.num_timesteps} steps in {train_time:.1f} s, {train_cpu:.1f} CPU s "
-        f"({model.num_timesteps / train_time:.0f} steps/s, "
-        f"{model.num_timesteps * network.n_agents / train_time:.0f} agent-steps/s); "
+        f"trained {model.num_timesteps} steps in {seconds:.1f} s, {cpu:.1f} CPU s "
+        f"({model.num_timesteps / seconds:.0f} steps/s, "
+        f"{model.num_timesteps * network.n_agents / seconds:.0f} agent-steps/s); "
         f"last rollout cost {progress.rollout_cost:.4g}"
     )
+    return progress
 
-    # save
-    model.save(out)
-    training = {
-        "num_timesteps": int(model.num_timesteps),
-        "wall_seconds": round(train_time, 2),
-        "cpu_seconds": round(train_cpu, 2),
-        "args": jsonable(args),
-        "curve": {
-            "steps": [h[0] for h in progress.history],
-            "rollout_cost": [round(h[1], 6) for h in progress.history],
-        },
-    }
-    write_artifact(out, "scheduling", network, env_config, normalization, training=training)
 
-    # evaluate: the deterministic policy, its prior and the references on the same seeds
-    meta = read_artifact(out, "scheduling")
+def evaluate(args, model, prior, network, meta, max_age) -> list[dict]:
+    """The deterministic policy, its prior and the references on the same seeds, at the
+    training N and at every --eval-n-agents."""
+    from stable_baselines3 import PPO
+
+    from matbp_envs.evaluation.harness import evaluate_scheduling
+    from matbp_envs.evaluation.tables import format_scheduler_table, gap_line
+    from matbp_envs.integrations.sb3_scheduler import SB3Scheduler
+
     seeds = list(range(args.eval_seed, args.eval_seed + args.eval_seeds))
     alpha = (
         args.capacity_ratio
         if args.capacity_ratio is not None
         else (0.25 if args.capacity is None else network.capacity / network.n_agents)
     )
-    nets = [network] + [resized(network, n, alpha) for n in args.eval_n_agents]
     evaluations = []
-    for net in nets:
+    for net in [network] + [resized(network, n, alpha) for n in args.eval_n_agents]:
         t1 = time.perf_counter()
-        policies = [SB3Scheduler(model, net, meta, venv.max_age, name="ppo")]
+        policies = [SB3Scheduler(model, net, meta, max_age, name="ppo")]
         if prior is not None:
-            prior_model = PPO.load(prior, device="cpu")
-            policies.append(SB3Scheduler(prior_model, net, meta, venv.max_age, name="prior"))
+            policies.append(SB3Scheduler(PPO.load(prior, device="cpu"), net, meta, max_age, name="prior"))
         bound, rows = evaluate_scheduling(
-            net, [*policies, *args.eval_policies], seeds, args.eval_horizon, args.eval_burn_in, venv.max_age
+            net, [*policies, *args.eval_policies], seeds, args.eval_horizon, args.eval_burn_in, max_age
         )
         print(
             f"evaluation at {net.describe()}: {len(seeds)} seeds x {args.eval_horizon} slots after "
@@ -459,15 +422,49 @@ def main(argv=None) -> int:
                 "results": [r.as_dict() for r in rows],
             }
         )
-    write_artifact(
-        out,
-        "scheduling",
-        network,
-        env_config,
-        normalization,
-        training=training,
-        evaluation={**evaluations[0], "other_sizes": evaluations[1:]},
+    return evaluations
+
+
+def main(argv=None) -> int:
+    args, network = parse_args(argv)
+
+    import torch
+
+    from matbp_envs.integrations.artifacts import model_path, read_artifact, write_artifact
+    from matbp_envs.theory.relaxed import relaxed_solution
+
+    torch.set_num_threads(args.threads)
+    venv, normalization, env = make_env(args, network)
+    env_config = {"horizon": args.horizon, "max_age": venv.max_age}
+    print(
+        f"{network.describe()}; LB = {relaxed_solution(network).lower_bound:.5g}; {args.num_envs} envs x "
+        f"horizon {args.horizon}; age {args.age_norm}, reward {args.reward_norm} (knee {args.reward_knee})",
+        flush=True,
     )
+    model = make_model(args, env)
+    out = model_path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    t0, c0 = time.perf_counter(), time.process_time()  # the record's times include the prior's fit
+    prior = None
+    if args.imitate != "none":
+        prior = fit_prior(args, model, network, normalization, env_config, out, venv.max_age)
+    progress = train(args, model, network, env_config, normalization)
+
+    model.save(out)
+    training = {
+        "num_timesteps": int(model.num_timesteps),
+        "wall_seconds": round(time.perf_counter() - t0, 2),
+        "cpu_seconds": round(time.process_time() - c0, 2),
+        "args": jsonable(args),
+        "curve": {
+            "steps": [h[0] for h in progress.history],
+            "rollout_cost": [round(h[1], 6) for h in progress.history],
+        },
+    }
+    write_artifact(out, "scheduling", network, env_config, normalization, training=training)
+    evaluations = evaluate(args, model, prior, network, read_artifact(out, "scheduling"), venv.max_age)
+    evaluation = {**evaluations[0], "other_sizes": evaluations[1:]}
+    write_artifact(out, "scheduling", network, env_config, normalization, training=training, evaluation=evaluation)
     print(f"saved {out} and {out.with_suffix('.json')}")
     return 0
 
