@@ -12,6 +12,7 @@ Imported only when a core runs with ``backend="numba"`` (:mod:`matbp_envs.core.b
 
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
 
@@ -19,7 +20,10 @@ import numpy as np
 
 try:
     import numba
-    from numba import njit, prange
+    from llvmlite import ir
+    from numba import njit, prange, types
+    from numba.extending import intrinsic
+    from numba.np.random._constants import fi_double, ki_double, wi_double, ziggurat_nor_inv_r, ziggurat_nor_r
     from numba.np.random.generator_core import next_uint64
 except ImportError:  # the numpy reference serves
     numba = None
@@ -40,10 +44,12 @@ __all__ = [
     "game_rollout",
 ]
 
-# The loop over runs goes to numba's threads from this many agent-slots per call, and only when
-# MATBP_PARALLEL=1: on a machine whose cores are busy with other work the threads' waiting costs
-# more than they gain, so the serial loop is the default.
-PARALLEL_MIN = 1 << 14 if os.environ.get("MATBP_PARALLEL") == "1" else 1 << 62
+# The loop over runs goes to numba's threads when a call has at least PARALLEL_MIN agent-slots
+# (runs x agents, x slots for a rollout) and more than one run, on as many threads as the process
+# may use cores (os.sched_getaffinity, capped by NUMBA_NUM_THREADS). Below it the serial loop is
+# faster: waking the threads costs about as much as the work they share. Measured (2-core AMD
+# EPYC, benchmarks/bench_threads.py): PARALLEL_MIN_MEASURED below.
+PARALLEL_MIN = 1 << 14
 
 
 if AVAILABLE:
@@ -383,6 +389,166 @@ if AVAILABLE:
                 counts[r],
             )
 
+    # -- PCG64 inline: numpy's generator without a call per draw ---------------------------
+    #
+    # numpy's PCG64 steps a 128-bit LCG, state = state * M + inc (mod 2^128), and outputs
+    # rotr64(high ^ low, high >> 58) of the new state. Here a stream is 4 uint64 (state high,
+    # low, inc high, low), read from the Generator before a rollout and written back after
+    # it: the same integers, so the same draws and the same final state. A block of draws
+    # runs 4 interleaved lanes, each stepped by M^4 (the LCG's jump), so that the multiplies
+    # of successive draws do not wait on each other.
+
+    _MH = _U(2549297995355413924)
+    _ML = _U(4865540595714422341)
+
+    @intrinsic
+    def _muladd128(typingctx, shi, slo, mhi, mlo, chi, clo):
+        """(s * m + c) mod 2^128 of 128-bit integers as (high, low) uint64 halves."""
+        sig = types.UniTuple(types.uint64, 2)(*([types.uint64] * 6))
+
+        def codegen(context, builder, signature, args):
+            i64, i128 = ir.IntType(64), ir.IntType(128)
+            sh = ir.Constant(i128, 64)
+
+            def wide(h, lo):
+                return builder.or_(builder.shl(builder.zext(h, i128), sh), builder.zext(lo, i128))
+
+            r = builder.add(builder.mul(wide(args[0], args[1]), wide(args[2], args[3])), wide(args[4], args[5]))
+            hi, lo = builder.trunc(builder.lshr(r, sh), i64), builder.trunc(r, i64)
+            return context.make_tuple(builder, signature.return_type, [hi, lo])
+
+        return sig, codegen
+
+    @njit(inline="always", **_jit)
+    def _pcg_out(hi, lo):
+        x = hi ^ lo
+        rot = hi >> _U(58)
+        return (x >> rot) | (x << ((_U(64) - rot) & _U(63)))
+
+    @njit(**_jit)
+    def _pcg_step(st):
+        """The next draw of stream st (4 uint64), as ``bit_generator.random_raw()``."""
+        hi, lo = _muladd128(st[0], st[1], _MH, _ML, st[2], st[3])
+        st[0] = hi
+        st[1] = lo
+        return _pcg_out(hi, lo)
+
+    @njit(**_jit)
+    def _pcg_fill(st, out):
+        """out[:] = the next out.size draws of stream st (``bit_generator.random_raw(n)``)."""
+        n = out.size
+        sh, sl, ih, il = st[0], st[1], st[2], st[3]
+        i = 0
+        if n >= 8:
+            zero = _U(0)
+            m2h, m2l = _muladd128(_MH, _ML, _MH, _ML, zero, zero)
+            m4h, m4l = _muladd128(m2h, m2l, m2h, m2l, zero, zero)
+            c2h, c2l = _muladd128(ih, il, _MH, _ML, ih, il)  # inc (M + 1)
+            p2h, p2l = _muladd128(m2h, m2l, zero, _U(1), zero, _U(1))  # M^2 + 1
+            c4h, c4l = _muladd128(c2h, c2l, p2h, p2l, zero, zero)  # inc (M^3 + M^2 + M + 1)
+            h0, l0 = _muladd128(sh, sl, _MH, _ML, ih, il)
+            h1, l1 = _muladd128(h0, l0, _MH, _ML, ih, il)
+            h2, l2 = _muladd128(h1, l1, _MH, _ML, ih, il)
+            h3, l3 = _muladd128(h2, l2, _MH, _ML, ih, il)
+            while True:
+                out[i] = _pcg_out(h0, l0)
+                out[i + 1] = _pcg_out(h1, l1)
+                out[i + 2] = _pcg_out(h2, l2)
+                out[i + 3] = _pcg_out(h3, l3)
+                i += 4
+                if i + 4 > n:
+                    break
+                h0, l0 = _muladd128(h0, l0, m4h, m4l, c4h, c4l)
+                h1, l1 = _muladd128(h1, l1, m4h, m4l, c4h, c4l)
+                h2, l2 = _muladd128(h2, l2, m4h, m4l, c4h, c4l)
+                h3, l3 = _muladd128(h3, l3, m4h, m4l, c4h, c4l)
+            sh, sl = h3, l3
+        while i < n:
+            sh, sl = _muladd128(sh, sl, _MH, _ML, ih, il)
+            out[i] = _pcg_out(sh, sl)
+            i += 1
+        st[0] = sh
+        st[1] = sl
+
+    @njit(inline="always", **_jit)
+    def _draw(st, buf, n, j):
+        """Draw j of a slot: from the block buf[:n] drawn ahead, then from the stream."""
+        if j < n:
+            return buf[j], j + 1
+        return _pcg_step(st), j + 1
+
+    @njit(inline="always", **_jit)
+    def _unit(st, buf, n, j):
+        r, j = _draw(st, buf, n, j)  # numpy's next_double: 53 bits
+        return np.float64(r >> _U(11)) * (1.0 / 9007199254740992.0), j
+
+    @njit(inline="always", **_jit)
+    def _first_try(r):
+        """The ziggurat's first try on draw r: (x, idx, rabs, accepted)."""
+        idx = r & _U(0xFF)
+        r >>= _U(8)
+        rabs = (r >> _U(1)) & _U(0x000FFFFFFFFFFFFF)
+        x = np.float64(np.int64(rabs)) * wi_double[idx]  # rabs < 2^52: exact as uint64 or int64
+        if r & _U(1):
+            x = -x
+        return x, idx, rabs, rabs < ki_double[idx]
+
+    @njit(**_jit)
+    def _normal_slow(st, buf, n, j, x, idx, rabs):
+        """The ziggurat's rare branches (numpy's random_standard_normal after a first miss)."""
+        while True:
+            if idx == 0:
+                while True:
+                    u, j = _unit(st, buf, n, j)
+                    xx = -ziggurat_nor_inv_r * np.log1p(-u)
+                    u, j = _unit(st, buf, n, j)
+                    yy = -np.log1p(-u)
+                    if yy + yy > xx * xx:
+                        if (rabs >> _U(8)) & _U(1):
+                            return -(ziggurat_nor_r + xx), j
+                        return ziggurat_nor_r + xx, j
+            else:
+                u, j = _unit(st, buf, n, j)
+                if (fi_double[idx - 1] - fi_double[idx]) * u + fi_double[idx] < np.exp(-0.5 * x * x):
+                    return x, j
+            r, j = _draw(st, buf, n, j)
+            x, idx, rabs, hit = _first_try(r)
+            if hit:
+                return x, j
+
+    @njit(**_jit)
+    def _pcg_normals(st, buf, xs, out):
+        """out[:] = the next n = out.size standard normals of stream st (numpy's
+        ``standard_normal(n)``); buf (uint64) and xs (float64): scratch of n.
+
+        Every normal takes at least one draw, so a block of n draws is used up whole. First the
+        ziggurat's first try on every draw of the block (a loop without branches: NaN marks a
+        miss); then a pass hands out the hits in order, and a miss runs the rare branches on
+        the draws after it; normals left past the block draw one by one from the stream."""
+        n = out.size
+        _pcg_fill(st, buf[:n])
+        for j in range(n):
+            x, idx, rabs, hit = _first_try(buf[j])
+            xs[j] = x if hit else np.nan
+        i = 0
+        j = 0
+        while i < n and j < n:
+            x = xs[j]
+            if x == x:
+                out[i] = x
+                j += 1
+            else:
+                x, idx, rabs, hit = _first_try(buf[j])
+                out[i], j = _normal_slow(st, buf, n, j + 1, x, idx, rabs)
+            i += 1
+        while i < n:
+            x, idx, rabs, hit = _first_try(_pcg_step(st))
+            if hit:
+                out[i] = x
+            else:
+                out[i], j = _normal_slow(st, buf, n, n, x, idx, rabs)
+            i += 1
+
     @njit(**_jit)
     def _fill_normal(rng, out):
         flat = out.reshape(-1)
@@ -535,8 +701,114 @@ if AVAILABLE:
             pointer = (pointer + rr_cap) % n
         return pointer
 
+    @njit(**_jit)
+    def _rule_scores_pcg(kind, age, sst, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc):
+        """_rule_scores with the scheduler stream as PCG64 state (4 uint64): one run's reference scores for one slot (kinds as in SCORE_KINDS); returns the
+        round-robin pointer of the next slot."""
+        n = age.size
+        one = np.float32(1.0)
+        if kind == 0:  # table by type and AoI
+            for i in range(n):
+                sc[i] = table[toffset[i] + age[i]]
+        elif kind == 1:  # thresholds, randomised at the boundary
+            if randomised:
+                _pcg_fill(sst, raw_s)
+                for i in range(n):
+                    a, k = age[i], kappa[i]
+                    sc[i] = one if a > k or (a == k and (raw_s[i] >> _U(11)) < eta_int[i]) else idle
+            else:
+                for i in range(n):
+                    sc[i] = one if age[i] >= kappa[i] else idle
+        elif kind == 2:  # uniform random
+            _pcg_fill(sst, raw_s)
+            for i in range(n):
+                sc[i] = np.float32((raw_s[i] >> _U(40)) + _U(1)) * np.float32(2.0**-24)
+        else:  # round robin
+            for i in range(n):
+                sc[i] = one if (i - pointer) % n < rr_cap else -one
+            pointer = (pointer + rr_cap) % n
+        return pointer
+
     @njit(parallel=True, **_jit)
     def _scheduling_rollout(
+        streams,
+        age0,
+        kind,
+        table,
+        toffset,
+        kappa,
+        eta_int,
+        randomised,
+        idle,
+        rr_cap,
+        capacity,
+        age_bits,
+        threshold,
+        max_age,
+        flat_cost,
+        offset,
+        burn_in,
+        horizon,
+        total_cost,
+        total_attempts,
+        max_attempts,
+        saturated,
+    ):
+        R, N = age0.shape
+        for r in prange(R):
+            rr = np.int64(r)
+            cst = streams[rr, 0]
+            sst = streams[rr, 1]
+            age = age0[rr]
+            sc = np.empty(N, np.float32)
+            sb = sc.view(np.uint32)
+            raw = np.empty(N, np.uint64)
+            raw_s = np.empty(N, np.uint64)
+            sent = np.empty(N, np.bool_)
+            delivered = np.empty(N, np.bool_)
+            cost_row = np.empty(N)
+            key = np.empty(N, np.uint64)
+            work = np.empty(2 * N, np.uint64)
+            counts = np.zeros(4, np.int64)
+            pointer = 0
+            tc, ta, mx, sat = 0.0, 0.0, 0, 0
+            for k in range(burn_in + horizon):
+                pointer = _rule_scores_pcg(
+                    kind, age, sst, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc
+                )
+                _pcg_fill(cst, raw)
+                c = _schedule_row(
+                    age,
+                    sc,
+                    sb,
+                    raw,
+                    capacity,
+                    age_bits,
+                    threshold,
+                    max_age,
+                    flat_cost,
+                    offset,
+                    True,
+                    age,
+                    sent,
+                    delivered,
+                    cost_row,
+                    key,
+                    work,
+                    counts,
+                )
+                if k >= burn_in:
+                    tc += c
+                    ta += counts[1]
+                mx = max(mx, counts[1])
+                sat += counts[3]
+            total_cost[rr] = tc
+            total_attempts[rr] = ta
+            max_attempts[rr] = mx
+            saturated[rr] = sat
+
+    @njit(parallel=True, **_jit)
+    def _scheduling_rollout_bitgen(
         chan,
         sgens,
         age0,
@@ -652,8 +924,217 @@ if AVAILABLE:
             x += w
             X[i] = _clip(x, bound)
 
+    @njit(**_jit)
+    def _scalar_game_slot_drawn(X, Z, U, delivered, cost, a, b, q, r, sw, g, off, zero, use_b, advance, bound, normals):
+        """The game's slot after the scheduling, for scalar types: decoder, control, noise, cost
+        and dynamics (each agent's arithmetic as the reference's). X, Z, U, off, normals: (N,).
+        The normals are drawn before the call, in agent order."""
+        N = X.shape[0]
+        mean = _row_sum(X) / N
+        for i in range(N):
+            x = X[i]
+            z = Z[i]
+            if advance:
+                z = z * a[i]
+                if use_b:
+                    z += U[i] * b[i]
+                z = _clip(z, bound)
+            z = x if delivered[i] else z
+            Z[i] = z
+            if zero:
+                u = 0.0
+            else:
+                u = z * g[i]
+                u += off[i]
+                u = -u
+            U[i] = u
+            w = normals[i] * sw[i]
+            d = x - mean
+            c = d * d
+            c *= q[i]
+            c += (u * u) * r[i]
+            cost[i] = c
+            x = x * a[i]
+            x += u * b[i]
+            x += w
+            X[i] = _clip(x, bound)
+
     @njit(parallel=True, **_jit)
     def _game_rollout(
+        streams,
+        X,
+        Z,
+        U,
+        age0,
+        kind,
+        table,
+        toffset,
+        kappa,
+        eta_int,
+        randomised,
+        idle,
+        rr_cap,
+        capacity,
+        age_bits,
+        threshold,
+        max_age,
+        a,
+        b,
+        qm,
+        rm,
+        sw,
+        terms_a,
+        terms_b,
+        terms_q,
+        terms_r,
+        terms_w,
+        scalar,
+        use_b,
+        bound,
+        ctl_zero,
+        gain,
+        offsets,
+        type_index,
+        type_start,
+        burn_in,
+        horizon,
+        by_type,
+        attempts,
+        deliveries,
+        max_attempts,
+    ):
+        R, N = age0.shape
+        n, m = X.shape[2], U.shape[2]
+        n_types = type_start.size - 1
+        no_cost = np.empty(1)
+        no_offset = np.zeros(N, np.int64)
+        # scalar types: per-agent coefficients as vectors
+        a1, b1, q1, r1, w1 = (
+            a[:, 0, 0].copy(),
+            b[:, 0, 0].copy(),
+            qm[:, 0, 0].copy(),
+            rm[:, 0, 0].copy(),
+            sw[:, 0, 0].copy(),
+        )
+        g1 = np.empty(N)
+        last = offsets.shape[0] - 1  # the zero controller has no offsets
+        for i in range(N):
+            g1[i] = gain[type_index[i], 0, 0]
+        for r in prange(R):
+            rr = np.int64(r)
+            cst = streams[rr, 0]
+            sst = streams[rr, 1]
+            nst = streams[rr, 2]
+            age, Xr, Zr, Ur = age0[rr], X[rr], Z[rr], U[rr]
+            sc = np.empty(N, np.float32)
+            sb = sc.view(np.uint32)
+            raw = np.empty(N, np.uint64)
+            raw_s = np.empty(N, np.uint64)
+            sent = np.empty(N, np.bool_)
+            delivered = np.empty(N, np.bool_)
+            cost_row = np.empty(N)
+            key = np.empty(N, np.uint64)
+            work = np.empty(2 * N, np.uint64)
+            counts = np.zeros(4, np.int64)
+            w = np.empty((N, n))
+            z = np.empty(n)
+            normals = np.empty(N * n)
+            nbuf = np.empty(N * n, np.uint64)
+            nxs = np.empty(N * n)
+            off_i = np.zeros(N)  # this slot's control offset, agent by agent
+            pointer = 0
+            att, dlv, mx = 0.0, 0.0, 0
+            for k in range(burn_in + horizon):
+                pointer = _rule_scores_pcg(
+                    kind, age, sst, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc
+                )
+                _pcg_fill(cst, raw)
+                _schedule_row(
+                    age,
+                    sc,
+                    sb,
+                    raw,
+                    capacity,
+                    age_bits,
+                    threshold,
+                    max_age,
+                    no_cost,
+                    no_offset,
+                    False,
+                    age,
+                    sent,
+                    delivered,
+                    no_cost,
+                    key,
+                    work,
+                    counts,
+                )
+                if scalar:
+                    kk = min(k, last)
+                    for i in range(N):
+                        off_i[i] = offsets[kk, type_index[i], 0]
+                    _pcg_normals(nst, nbuf, nxs, normals)
+                    _scalar_game_slot_drawn(
+                        Xr.reshape(N),
+                        Zr.reshape(N),
+                        Ur.reshape(N),
+                        delivered,
+                        cost_row,
+                        a1,
+                        b1,
+                        q1,
+                        r1,
+                        w1,
+                        g1,
+                        off_i,
+                        ctl_zero,
+                        use_b,
+                        k > 0,
+                        bound,
+                        normals,
+                    )
+                else:
+                    _observe_run(Zr, Xr, Ur, delivered, a, b, terms_a, terms_b, scalar, use_b, k > 0, bound)
+                    # the controller: U_k from Z_k (U_{k-1} is no longer needed)
+                    for i in range(N):
+                        t = type_index[i]
+                        for j in range(m):
+                            if ctl_zero:
+                                Ur[i, j] = 0.0
+                            else:
+                                u = Zr[i, 0] * gain[t, 0, j]
+                                for p in range(1, n):
+                                    u += Zr[i, p] * gain[t, p, j]
+                                u += offsets[k, t, j]
+                                Ur[i, j] = -u
+                    # process noise W_k, in the order the reference draws its blocks
+                    _pcg_normals(nst, nbuf, nxs, normals)
+                    for i in range(N):
+                        for p in range(n):
+                            z[p] = normals[i * n + p]
+                        if scalar:
+                            w[i, 0] = z[0] * sw[i, 0, 0]
+                        else:
+                            for p in range(n):
+                                v = 0.0
+                                for q in range(n):
+                                    if terms_w[p, q]:
+                                        v += sw[i, p, q] * z[q]
+                                w[i, p] = v
+                    _apply_run(Xr, Ur, w, cost_row, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
+                if k >= burn_in:
+                    for t in range(n_types):
+                        lo = type_start[t]
+                        by_type[rr, t] += 0.0 + _pairwise(cost_row, lo, type_start[t + 1] - lo)
+                    att += counts[1]
+                    dlv += counts[2]
+                mx = max(mx, counts[1])
+            attempts[rr] = att
+            deliveries[rr] = dlv
+            max_attempts[rr] = mx
+
+    @njit(parallel=True, **_jit)
+    def _game_rollout_bitgen(
         chan,
         sgens,
         noise,
@@ -827,8 +1308,40 @@ if AVAILABLE:
             max_attempts[rr] = mx
 
 
-def _pick(serial, parallel, work: int):
-    return parallel if work >= PARALLEL_MIN else serial
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity), capped by numba's thread pool."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, numba.config.NUMBA_NUM_THREADS))
+
+
+def threads_for(work: int, runs: int) -> int:
+    """How many threads a call of ``work`` agent-slots over ``runs`` runs uses."""
+    if runs < 2 or work < PARALLEL_MIN:
+        return 1
+    return min(usable_cores(), runs)
+
+
+@contextlib.contextmanager
+def _threads_for(work: int, runs: int):
+    """numba's threads for the parallel kernels called inside: :func:`threads_for` of the job,
+    each thread taking one run at a time (dynamic chunks: a thread on a busy core takes fewer)."""
+    threads = threads_for(work, runs)
+    before = numba.get_num_threads()
+    chunk = numba.get_parallel_chunksize()
+    numba.set_num_threads(threads)
+    numba.set_parallel_chunksize(1)
+    try:
+        yield threads
+    finally:
+        numba.set_parallel_chunksize(chunk)
+        numba.set_num_threads(before)
+
+
+def _pick(serial, parallel, work: int, runs: int):
+    return parallel if threads_for(work, runs) > 1 else serial
 
 
 def scheduling_slot(
@@ -852,7 +1365,7 @@ def scheduling_slot(
         work = (np.empty((R, N)), np.empty((R, N), np.uint64), np.empty((R, 2 * N), np.uint64))
         if scratch is not None:
             scratch[(R, N)] = work
-    kernel = _pick(_schedule_serial, _schedule_parallel, R * N)
+    kernel = _pick(_schedule_serial, _schedule_parallel, R * N, R)
     kernel(
         age,
         scores,
@@ -877,7 +1390,7 @@ def scheduling_slot(
 
 def consensus_observe(Z, X, U_prev, delivered, coefs, advance, bound):
     """Z_k = A Z_{k-1} + B U_{k-1} (if ``advance``), saturated; then Z = X where delivered."""
-    kernel = _pick(_observe_serial, _observe_parallel, Z.size)
+    kernel = _pick(_observe_serial, _observe_parallel, Z.size, Z.shape[0])
     kernel(
         Z,
         X,
@@ -897,7 +1410,7 @@ def consensus_observe(Z, X, U_prev, delivered, coefs, advance, bound):
 def consensus_apply(X, U, noise, coefs, bound):
     """Each agent's slot cost (R, N); X becomes X_{k+1} in place."""
     cost = np.empty(X.shape[:2])
-    kernel = _pick(_apply_serial, _apply_parallel, X.size)
+    kernel = _pick(_apply_serial, _apply_parallel, X.size, X.shape[0])
     kernel(
         X,
         U,
@@ -936,6 +1449,36 @@ def _rule_args(rule, n_agents: int) -> tuple:
     )
 
 
+_LOW64 = (1 << 64) - 1
+
+
+def _pcg_states(*generator_lists) -> np.ndarray | None:
+    """The PCG64 streams of k lists of R Generators as (R, k, 4) uint64 (state high, low, inc
+    high, low), for the kernels that step them inline; None if one is not a PCG64."""
+    n_runs = len(generator_lists[0])
+    out = np.empty((n_runs, len(generator_lists), 4), np.uint64)
+    for k, gens in enumerate(generator_lists):
+        for r, g in enumerate(gens):
+            bg = g.bit_generator
+            if type(bg) is not np.random.PCG64:
+                return None
+            st = bg.state["state"]
+            s, inc = st["state"], st["inc"]
+            out[r, k] = (s >> 64, s & _LOW64, inc >> 64, inc & _LOW64)
+    return out
+
+
+def _set_pcg_states(streams, *generator_lists) -> None:
+    """Write the streams the kernels advanced back into their Generators."""
+    for k, gens in enumerate(generator_lists):
+        for r, g in enumerate(gens):
+            bg = g.bit_generator
+            full = bg.state
+            hi, lo, inc_hi, inc_lo = (int(x) for x in streams[r, k])
+            full["state"] = {"state": (hi << 64) | lo, "inc": (inc_hi << 64) | inc_lo}
+            bg.state = full
+
+
 def _generators(gens) -> list:
     # a plain (reflected) list: a typed List would compile its methods in every process
     return list(gens)
@@ -951,11 +1494,13 @@ def scheduling_rollout(
     """
     R, N = age.shape
     out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64), np.zeros(R, np.int64))
-    with warnings.catch_warnings():  # numba's notice on list arguments
-        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
-        _scheduling_rollout(
-            _generators(channel_rngs),
-            _generators(scheduler_rngs),
+    streams = _pcg_states(channel_rngs, scheduler_rngs)
+    first = (streams,) if streams is not None else (_generators(channel_rngs), _generators(scheduler_rngs))
+    kernel = _scheduling_rollout if streams is not None else _scheduling_rollout_bitgen
+    with warnings.catch_warnings(), _threads_for(R * N * (int(burn_in) + int(horizon)), R):
+        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)  # numba's notice on list arguments
+        kernel(
+            *first,
             age,
             *_rule_args(rule, N),
             -1 if capacity is None else int(capacity),
@@ -968,6 +1513,8 @@ def scheduling_rollout(
             int(horizon),
             *out,
         )
+    if streams is not None:
+        _set_pcg_states(streams, channel_rngs, scheduler_rngs)
     return out
 
 
@@ -994,12 +1541,14 @@ def game_rollout(
     R, N = state.age.shape
     by_type = np.zeros((R, type_start.size - 1))
     out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64))
-    with warnings.catch_warnings():  # numba's notice on list arguments
-        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
-        _game_rollout(
-            _generators(state.channel_rngs),
-            _generators(state.scheduler_rngs),
-            _generators(state.noise_rngs),
+    gens = (state.channel_rngs, state.scheduler_rngs, state.noise_rngs)
+    streams = _pcg_states(*gens)
+    first = (streams,) if streams is not None else tuple(_generators(g) for g in gens)
+    kernel = _game_rollout if streams is not None else _game_rollout_bitgen
+    with warnings.catch_warnings(), _threads_for(R * N * (int(burn_in) + int(horizon)), R):
+        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)  # numba's notice on list arguments
+        kernel(
+            *first,
             state.X,
             state.Z,
             state.U_prev,
@@ -1032,6 +1581,8 @@ def game_rollout(
             by_type,
             *out,
         )
+    if streams is not None:
+        _set_pcg_states(streams, *gens)
     return (by_type, *out)
 
 
@@ -1042,7 +1593,7 @@ def sum_like_numpy(a) -> float:
 
 def fill_standard_normal(generators, out) -> None:
     """``generators[r].standard_normal(out=out[r])`` for every run (same values, same states)."""
-    if len(generators) * out[0].size >= PARALLEL_MIN and len(generators) > 1:
+    if threads_for(len(generators) * out[0].size, len(generators)) > 1:
         with warnings.catch_warnings():  # numba's notice on list arguments (compile time only)
             warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
             _fill_normal_runs(list(generators), out)

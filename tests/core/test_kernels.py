@@ -88,7 +88,7 @@ GAME_KERNELS = ("_observe_serial", "_observe_parallel", "_apply_serial", "_apply
         (2, 41, ["_observe_serial", "_fill_normal_runs", "_apply_serial"]),
         (2, 1280, ["_observe_serial", "_fill_normal_runs", "_apply_serial"]),
         (2, 1281, ["_observe_serial", "_apply_serial"]),
-        (1, 1, ["_observe_parallel", "_apply_parallel"]),  # one run draws its noise in place
+        (1, 1, ["_observe_serial", "_apply_serial"]),  # one run: no threads; it draws its noise in place
     ],
 )
 def test_game_slot_threads_from_parallel_min(monkeypatch, n_runs, parallel_min, expected):
@@ -204,13 +204,25 @@ def test_scheduling_slot_without_cost_or_capacity():
     assert next_age.dtype == age.dtype and sent.dtype == delivered.dtype == np.bool_
 
 
-def slot_by_slot_totals(net, name, seeds, burn_in, horizon, max_age=None):
-    """The numpy reference stepped slot by slot: the sums a compiled scheduling rollout returns."""
+def streams_of(seeds):
+    return [channel_rng(s) for s in seeds], [scheduler_rng(s) for s in seeds]
+
+
+def other_streams(seeds, bit_generator):
+    return [np.random.Generator(bit_generator(s)) for s in seeds], [
+        np.random.Generator(bit_generator(100 + s)) for s in seeds
+    ]
+
+
+def slot_by_slot_totals(net, name, seeds, burn_in, horizon, max_age=None, bit_generator=None):
+    """The numpy reference stepped slot by slot: the sums a compiled scheduling rollout returns
+    (on the runs' streams, or on Generators of ``bit_generator`` seeded s and 100 + s)."""
     scheduler = make_scheduler(name, net, max_age)
     model = SchedulingModel(net, max_age=max_age, enforce_capacity=scheduler.enforces_capacity, backend="numpy")
     scheduler.reset(len(seeds))
-    channel = model.channel_stream([channel_rng(s) for s in seeds])
-    sched = RawStream([scheduler_rng(s) for s in seeds], net.n_agents)
+    chan, gens = other_streams(seeds, bit_generator) if bit_generator else streams_of(seeds)
+    channel = model.channel_stream(chan)
+    sched = RawStream(gens, net.n_agents)
     age = model.initial_age(len(seeds))
     cost, attempts = np.zeros(len(seeds)), np.zeros(len(seeds), np.int64)
     most, saturated = np.zeros(len(seeds), np.int64), np.zeros(len(seeds), np.int64)
@@ -316,8 +328,11 @@ def test_compiled_rollout_keeps_the_references_signed_zeros(monkeypatch):
     assert np.array_equal(bits(state.Z), bits(ref.Z))
 
 
+@pytest.mark.parametrize("inline_pcg", [True, False])  # False: the kernel calling the bit generators
 @pytest.mark.parametrize("controller", ["zero", "mfe"])
-def test_game_rollout_leaves_the_slot_loops_state(monkeypatch, controller):
+def test_game_rollout_leaves_the_slot_loops_state(monkeypatch, controller, inline_pcg):
+    if not inline_pcg:
+        monkeypatch.setattr(kernels, "_pcg_states", lambda *gens: None)
     net = make_network(n_agents=24, capacity=5, erasure_prob=0.3)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)
@@ -384,3 +399,51 @@ def test_game_rollout_reads_thresholds_as_integers(monkeypatch):
         ages.append(state.age.copy())
     assert ages[0][0, 0] == 0  # the draw equals the threshold: delivered
     assert np.array_equal(ages[0], ages[1])
+
+
+@pytest.mark.parametrize("n", [1, 7, 8, 900, 100_003])
+def test_inline_pcg64_gives_numpys_draws_and_state(n):
+    gen = np.random.Generator(np.random.PCG64(np.random.SeedSequence(n)))
+    streams = kernels._pcg_states([gen])
+    st = streams[0, 0]
+    raw = np.empty(n, np.uint64)
+    kernels._pcg_fill(st, raw)
+    assert np.array_equal(raw, gen.bit_generator.random_raw(n))
+    assert np.array_equal(st, kernels._pcg_states([gen])[0, 0])
+    normals, buf, xs = np.empty(n), np.empty(n, np.uint64), np.empty(n)
+    for _ in range(3):  # the ziggurat's rare branches run thousands of times at n = 100_003
+        kernels._pcg_normals(st, buf, xs, normals)
+        assert np.array_equal(normals.view(np.uint64), gen.standard_normal(n).view(np.uint64))
+        assert np.array_equal(st, kernels._pcg_states([gen])[0, 0])
+    copy = np.random.Generator(np.random.PCG64(0))
+    kernels._set_pcg_states(streams, [copy])
+    assert np.array_equal(copy.bit_generator.random_raw(5), gen.bit_generator.random_raw(5))
+
+
+def test_rollouts_leave_the_generators_as_the_slot_loop_does():
+    net = make_network(n_agents=40, capacity=9, erasure_prob=0.3)
+    rule = make_scheduler("matbp", net).score_rule()
+    fresh = [(channel_rng(s), scheduler_rng(s)) for s in (3, 4)]
+    rolled = [(channel_rng(s), scheduler_rng(s)) for s in (3, 4)]
+    model = SchedulingModel(net, backend="numba")
+    model.rollout(rule, [c for c, _ in rolled], [s for _, s in rolled], 30, burn_in=5)
+    for (c0, s0), (c1, s1) in zip(fresh, rolled):  # 35 slots of N draws from each stream
+        c0.bit_generator.advance(35 * 40)
+        s0.bit_generator.advance(35 * 40)
+        assert c0.bit_generator.state == c1.bit_generator.state
+        assert s0.bit_generator.state == s1.bit_generator.state
+
+
+@pytest.mark.parametrize("bit_generator", [np.random.PCG64, np.random.Philox])
+def test_rollouts_take_other_bit_generators(bit_generator):
+    # PCG64 is stepped inline; another bit generator runs on the kernel that calls it
+    net = make_network(n_agents=30, capacity=5, erasure_prob=0.2)
+    seeds, burn_in, horizon = [1, 2], 3, 20
+    model, cost, attempts, most, saturated = slot_by_slot_totals(
+        net, "matbp", seeds, burn_in, horizon, None, bit_generator
+    )
+    chan, gens = other_streams(seeds, bit_generator)
+    compiled = SchedulingModel(net, backend="numba")
+    totals = compiled.rollout(make_scheduler("matbp", net).score_rule(), chan, gens, horizon, burn_in)
+    assert np.array_equal(totals.cost, cost) and np.array_equal(totals.attempts, attempts)
+    assert np.array_equal(totals.max_attempts, most) and np.array_equal(totals.saturated, saturated)
