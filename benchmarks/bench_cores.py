@@ -5,7 +5,9 @@
 
 Every figure is measured in this run, next to the numpy reference core (``backend="numpy"``)
 and the plain batched numpy loop of ``yardstick.py`` (MATB-P; for the game also the MFE control),
-so that a loaded machine depresses all three alike; the load average is printed first.
+so that a loaded machine depresses all three alike. First it prints the CPU (model name, numpy's
+x86-64 level X86_V2/V3/V4, the CPU numba compiles for: the host's, or ``NUMBA_CPU_NAME``) and the
+load average; under the rollouts' rows, the compiled core's wall and CPU time and its threads.
 
 - ``fig2``: one Fig. 2 point (N = 900, alpha = 0.45, p = 0.2, MATB-P + MFE) through
   ``simulate_consensus``, M agent-slots/s;
@@ -25,6 +27,7 @@ then a second process that loads them from that cache.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -59,12 +62,52 @@ def row(label: str, fast: float, ref: float, stick: float, higher_is_better: boo
 
 
 def best_seconds(fn, repeats: int) -> float:
-    best = np.inf
+    return best_timing(fn, repeats)[0]
+
+
+def best_timing(fn, repeats: int) -> tuple[float, float]:
+    """(wall, CPU) seconds of the fastest of ``repeats`` calls (CPU: every thread of the process)."""
+    best = (np.inf, np.inf)
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         fn()
-        best = min(best, time.perf_counter() - t)
+        wall, cpu = time.perf_counter() - t, time.process_time() - c
+        if wall < best[0]:
+            best = (wall, cpu)
     return best
+
+
+def compiled_note(wall: float, cpu: float) -> None:
+    """The compiled core's wall and CPU time and the threads its last rollout ran on."""
+    from matbp_envs.core import kernels
+
+    last = kernels.rollout_threads()
+    gain = last.get("gain")
+    measured = f", measured gain of threads {gain:.2f}x" if gain is not None else ""
+    print(
+        f"  {'':<36} compiled: wall {wall:.3f} s, CPU {cpu:.3f} s ({cpu / wall:.2f} cores), "
+        f"{last.get('threads', 1)} thread(s){measured}"
+    )
+
+
+def cpu_level() -> str:
+    """The CPU: model name, numpy's x86-64 level and the CPU numba compiles for."""
+    import llvmlite.binding as ll
+    import numba
+
+    model = "unknown CPU"
+    with contextlib.suppress(OSError):
+        with open("/proc/cpuinfo") as f:
+            model = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), model)
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as features
+    except ImportError:  # numpy < 2
+        from numpy.core._multiarray_umath import __cpu_features__ as features
+    levels = [lv for lv in ("X86_V4", "X86_V3", "X86_V2") if features.get(lv)]
+    level = levels[0] if levels else "below X86_V2"
+    target = numba.config.CPU_NAME or ll.get_host_cpu_name()
+    source = "NUMBA_CPU_NAME" if numba.config.CPU_NAME else "host"
+    return f"{model}, numpy level {level} (AVX-512F: {bool(features.get('AVX512F'))}), numba target CPU {target} ({source})"
 
 
 def fig2_point(runs: int, slots: int, repeats: int) -> None:
@@ -75,13 +118,15 @@ def fig2_point(runs: int, slots: int, repeats: int) -> None:
     net = make_network(900, capacity_ratio=0.45, erasure_prob=0.2)
     sched, ctl = make_scheduler("matbp", net), make_controller("mfe", net, slots)
     work = runs * net.n_agents * slots
-    rate = {
-        b: work / best_seconds(lambda b=b: simulate_consensus(net, sched, ctl, range(runs), slots, backend=b), repeats)
+    timing = {
+        b: best_timing(lambda b=b: simulate_consensus(net, sched, ctl, range(runs), slots, backend=b), repeats)
         for b in ("numba", "numpy")
     }
+    threads = timing["numba"]
     stick = max(yardstick.simulate(net, runs, slots, game=True, seed=s)[0] for s in range(repeats))
     header(f"Fig. 2 point: R = {runs}, N = 900, T = {slots}, MATB-P + MFE (best of {repeats})", "M agent-slots/s")
-    row("simulate_consensus", 1e-6 * rate["numba"], 1e-6 * rate["numpy"], 1e-6 * stick)
+    row("simulate_consensus", 1e-6 * work / threads[0], 1e-6 * work / timing["numpy"][0], 1e-6 * stick)
+    compiled_note(*threads)
 
 
 def scheduling(runs: int, slots: int, repeats: int) -> None:
@@ -97,12 +142,13 @@ def scheduling(runs: int, slots: int, repeats: int) -> None:
     )
     for name in ("matbp", "whittle"):
         sched = make_scheduler(name, net)
-        rate = {
-            b: work
-            / best_seconds(lambda b=b, s=sched: simulate_scheduling(net, s, range(runs), slots, backend=b), repeats)
+        timing = {
+            b: best_timing(lambda b=b, s=sched: simulate_scheduling(net, s, range(runs), slots, backend=b), repeats)
             for b in ("numba", "numpy")
         }
-        row(name, 1e-6 * rate["numba"], 1e-6 * rate["numpy"], 1e-6 * stick)
+        compiled = timing["numba"]
+        row(name, 1e-6 * work / compiled[0], 1e-6 * work / timing["numpy"][0], 1e-6 * stick)
+        compiled_note(*compiled)
 
 
 def reproduce_all() -> None:
@@ -272,9 +318,12 @@ def main(argv=None) -> None:
     import numba
 
     load = ", ".join(f"{x:.2f}" for x in os.getloadavg())
+    from matbp_envs.core import kernels
+
+    print(f"CPU: {cpu_level()}")
     print(
-        f"numpy {np.__version__}, numba {numba.__version__} ({numba.get_num_threads()} threads), "
-        f"{os.cpu_count()} cores, load average {load}"
+        f"numpy {np.__version__}, numba {numba.__version__} ({numba.config.NUMBA_NUM_THREADS} threads in its pool), "
+        f"{os.cpu_count()} cores, {kernels.usable_cores()} usable by the rollouts, load average {load}"
     )
     if "fig2" not in skip:
         fig2_point(args.runs, args.slots, args.repeats)

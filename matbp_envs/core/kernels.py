@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import time
 import warnings
 
 import numpy as np
@@ -39,6 +40,7 @@ __all__ = [
     "fill_standard_normal",
     "sum_like_numpy",
     "PARALLEL_MIN",
+    "rollout_threads",
     "SCORE_KINDS",
     "scheduling_rollout",
     "game_rollout",
@@ -46,10 +48,14 @@ __all__ = [
 
 # The loop over runs goes to numba's threads when a call has at least PARALLEL_MIN agent-slots
 # (runs x agents, x slots for a rollout) and more than one run, on as many threads as the process
-# may use cores (os.sched_getaffinity, capped by NUMBA_NUM_THREADS). Below it the serial loop is
-# faster: waking the threads costs about as much as the work they share. Measured (2-core AMD
-# EPYC, benchmarks/bench_threads.py): PARALLEL_MIN_MEASURED below.
-PARALLEL_MIN = 1 << 14
+# may use cores (os.sched_getaffinity, capped by NUMBA_NUM_THREADS). Below it one thread is as
+# fast: waking the threads (about 5 us) costs about what they share. Measured on a 2-core AMD
+# EPYC (scheduling rollouts, N = 10..1000, R = 2..16): threads gain 0.8-1.2x below 2,000
+# agent-slots, 1.4-2.0x from 4,000. A rollout also measures whether its threads gain (see
+# _run_measured): on a machine whose cores are busy it falls back to one thread.
+PARALLEL_MIN = 1 << 12
+PROBE_MIN = 1 << 17  # agent-slots of one run: long enough (about 2 ms) to time it
+GAIN_MIN = 1.1  # threads are kept when one run takes this much longer on one thread
 
 
 if AVAILABLE:
@@ -59,31 +65,32 @@ if AVAILABLE:
 
     @njit(**_jit)
     def _block_sum(a, lo, n):
-        """numpy's pairwise sum of a block of n <= 128 values (8 accumulators)."""
+        """numpy's pairwise sum of a block of n <= 128 values (8 accumulators). Unsigned
+        indices: numba checks a signed index for wraparound, which keeps the loop scalar."""
         if n < 8:
             res = 0.0
             for i in range(lo, lo + n):
                 res += a[i]
             return res
-        r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-        r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
-        i = 8
-        stop = n - n % 8
+        u = _U(lo)
+        r0, r1, r2, r3 = a[u], a[u + _U(1)], a[u + _U(2)], a[u + _U(3)]
+        r4, r5, r6, r7 = a[u + _U(4)], a[u + _U(5)], a[u + _U(6)], a[u + _U(7)]
+        i = _U(8)
+        stop = _U(n - n % 8)
         while i < stop:
-            j = lo + i
+            j = u + i
             r0 += a[j]
-            r1 += a[j + 1]
-            r2 += a[j + 2]
-            r3 += a[j + 3]
-            r4 += a[j + 4]
-            r5 += a[j + 5]
-            r6 += a[j + 6]
-            r7 += a[j + 7]
-            i += 8
+            r1 += a[j + _U(1)]
+            r2 += a[j + _U(2)]
+            r3 += a[j + _U(3)]
+            r4 += a[j + _U(4)]
+            r5 += a[j + _U(5)]
+            r6 += a[j + _U(6)]
+            r7 += a[j + _U(7)]
+            i += _U(8)
         res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-        while i < n:
-            res += a[lo + i]
-            i += 1
+        for k in range(lo + np.int64(i), lo + n):
+            res += a[k]
         return res
 
     @njit(**_jit)
@@ -292,7 +299,9 @@ if AVAILABLE:
             delivered[i] = d
             attempts += s
             deliveries += d
-            a1 = min(a + 1, max_age) * (1 - d)
+            a1 = a + 1
+            a1 = max_age if a1 > max_age else a1  # min(a + 1, max_age) without a call
+            a1 *= 1 - d
             next_age[i] = a1
             saturated += a1 == max_age
         counts[0] = n_req
@@ -398,6 +407,7 @@ if AVAILABLE:
     # runs 4 interleaved lanes, each stepped by M^4 (the LCG's jump), so that the multiplies
     # of successive draws do not wait on each other.
 
+    _CHUNK = 128  # draws at a time where they are used at once: the scratch stays in L1
     _MH = _U(2549297995355413924)
     _ML = _U(4865540595714422341)
 
@@ -516,38 +526,58 @@ if AVAILABLE:
             if hit:
                 return x, j
 
+    _M52 = _U(0x000FFFFFFFFFFFFF)
+    _MAGIC = _U(0x4330000000000000)  # the bits of 2^52: (2^52 + k) - 2^52 = k exactly for k < 2^52
+
     @njit(**_jit)
-    def _pcg_normals(st, buf, xs, out):
+    def _pcg_normals(st, buf, xs, miss, out):
         """out[:] = the next n = out.size standard normals of stream st (numpy's
-        ``standard_normal(n)``); buf (uint64) and xs (float64): scratch of n.
+        ``standard_normal(n)``); buf (uint64), xs (float64) and miss (int64): scratch of n.
 
         Every normal takes at least one draw, so a block of n draws is used up whole. First the
-        ziggurat's first try on every draw of the block (a loop without branches: NaN marks a
-        miss); then a pass hands out the hits in order, and a miss runs the rare branches on
-        the draws after it; normals left past the block draw one by one from the stream."""
+        ziggurat's first try on every draw of the block, in loops without branches or int-to-float
+        conversions (vector code; NaN marks a miss), which then list the misses; the hits between
+        two misses are copied as they are, and a miss runs the rare branches on the draws after
+        it; normals left past the block draw one by one from the stream."""
         n = out.size
         _pcg_fill(st, buf[:n])
+        bits = xs.view(np.uint64)
         for j in range(n):
-            x, idx, rabs, hit = _first_try(buf[j])
-            xs[j] = x if hit else np.nan
-        i = 0
-        j = 0
-        while i < n and j < n:
-            x = xs[j]
-            if x == x:
-                out[i] = x
-                j += 1
-            else:
+            bits[j] = ((buf[j] >> _U(9)) & _M52) | _MAGIC
+        for j in range(n):
+            r = buf[j]
+            idx = r & _U(0xFF)
+            x = (xs[j] - 4503599627370496.0) * wi_double[idx]  # numpy's rabs * wi[idx]
+            x = -x if (r >> _U(8)) & _U(1) else x
+            xs[j] = x if ((r >> _U(9)) & _M52) < ki_double[idx] else np.nan
+        m = 0
+        for j in range(n):
+            miss[m] = j
+            m += xs[j] != xs[j]
+        i = 0  # the next normal
+        j = 0  # the next draw of the block
+        p = 0  # the next miss at or after j
+        while i < n:
+            if j >= n:  # past the block
+                x, idx, rabs, hit = _first_try(_pcg_step(st))
+                if hit:
+                    out[i] = x
+                else:
+                    out[i], j = _normal_slow(st, buf, n, n, x, idx, rabs)
+                i += 1
+                continue
+            while p < m and miss[p] < j:  # misses whose draws a rare branch used
+                p += 1
+            stop = miss[p] if p < m else n
+            ui, uj = _U(i), _U(j)  # unsigned: numba then needs no check for negative indices
+            for t in range(_U(stop - j)):
+                out[ui + t] = xs[uj + t]
+            i += stop - j
+            j = stop
+            if j < n:
                 x, idx, rabs, hit = _first_try(buf[j])
                 out[i], j = _normal_slow(st, buf, n, j + 1, x, idx, rabs)
-            i += 1
-        while i < n:
-            x, idx, rabs, hit = _first_try(_pcg_step(st))
-            if hit:
-                out[i] = x
-            else:
-                out[i], j = _normal_slow(st, buf, n, n, x, idx, rabs)
-            i += 1
+                i += 1
 
     @njit(**_jit)
     def _fill_normal(rng, out):
@@ -562,7 +592,7 @@ if AVAILABLE:
 
     # -- the game -------------------------------------------------------------------------
 
-    @njit(**_jit)
+    @njit(inline="always", **_jit)  # inlined by numba: a call would keep the loops scalar
     def _clip(v, bound):
         return bound if v > bound else (-bound if v < -bound else v)
 
@@ -703,8 +733,8 @@ if AVAILABLE:
 
     @njit(**_jit)
     def _rule_scores_pcg(kind, age, sst, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc):
-        """_rule_scores with the scheduler stream as PCG64 state (4 uint64): one run's reference scores for one slot (kinds as in SCORE_KINDS); returns the
-        round-robin pointer of the next slot."""
+        """:func:`_rule_scores` on the scheduler stream sst (PCG64 state, 4 uint64), its draws
+        taken _CHUNK at a time into raw_s (scratch of _CHUNK)."""
         n = age.size
         one = np.float32(1.0)
         if kind == 0:  # table by type and AoI
@@ -712,17 +742,22 @@ if AVAILABLE:
                 sc[i] = table[toffset[i] + age[i]]
         elif kind == 1:  # thresholds, randomised at the boundary
             if randomised:
-                _pcg_fill(sst, raw_s)
-                for i in range(n):
-                    a, k = age[i], kappa[i]
-                    sc[i] = one if a > k or (a == k and (raw_s[i] >> _U(11)) < eta_int[i]) else idle
+                for lo in range(0, n, _CHUNK):
+                    hi = min(lo + _CHUNK, n)
+                    _pcg_fill(sst, raw_s[: hi - lo])
+                    for i in range(lo, hi):
+                        a, k = age[i], kappa[i]
+                        hit = (a > k) | ((a == k) & ((raw_s[i - lo] >> _U(11)) < eta_int[i]))
+                        sc[i] = one if hit else idle
             else:
                 for i in range(n):
                     sc[i] = one if age[i] >= kappa[i] else idle
         elif kind == 2:  # uniform random
-            _pcg_fill(sst, raw_s)
-            for i in range(n):
-                sc[i] = np.float32((raw_s[i] >> _U(40)) + _U(1)) * np.float32(2.0**-24)
+            for lo in range(0, n, _CHUNK):
+                hi = min(lo + _CHUNK, n)
+                _pcg_fill(sst, raw_s[: hi - lo])
+                for i in range(lo, hi):
+                    sc[i] = np.float32((raw_s[i - lo] >> _U(40)) + _U(1)) * np.float32(2.0**-24)
         else:  # round robin
             for i in range(n):
                 sc[i] = one if (i - pointer) % n < rr_cap else -one
@@ -757,9 +792,12 @@ if AVAILABLE:
         R, N = age0.shape
         for r in prange(R):
             rr = np.int64(r)
-            cst = streams[rr, 0]
-            sst = streams[rr, 1]
-            age = age0[rr]
+            # what a run changes is local (copied in, written back): runs side by side in
+            # memory would otherwise share cache lines between threads at every slot
+            cst = streams[rr, 0].copy()
+            sst = streams[rr, 1].copy()
+            age = age0[rr].copy()
+            age_next = np.empty_like(age)
             sc = np.empty(N, np.float32)
             sb = sc.view(np.uint32)
             raw = np.empty(N, np.uint64)
@@ -789,7 +827,7 @@ if AVAILABLE:
                     flat_cost,
                     offset,
                     True,
-                    age,
+                    age_next,
                     sent,
                     delivered,
                     cost_row,
@@ -797,6 +835,7 @@ if AVAILABLE:
                     work,
                     counts,
                 )
+                age, age_next = age_next, age  # two buffers: the age loop above is vector code
                 if k >= burn_in:
                     tc += c
                     ta += counts[1]
@@ -806,6 +845,9 @@ if AVAILABLE:
             total_attempts[rr] = ta
             max_attempts[rr] = mx
             saturated[rr] = sat
+            age0[rr] = age
+            streams[rr, 0] = cst
+            streams[rr, 1] = sst
 
     @njit(parallel=True, **_jit)
     def _scheduling_rollout_bitgen(
@@ -838,7 +880,8 @@ if AVAILABLE:
             rr = np.int64(r)
             cbg = chan[rr].bit_generator
             sbg = sgens[rr].bit_generator
-            age = age0[rr]
+            age = age0[rr].copy()
+            age_next = np.empty_like(age)
             sc = np.empty(N, np.float32)
             sb = sc.view(np.uint32)
             raw = np.empty(N, np.uint64)
@@ -869,7 +912,7 @@ if AVAILABLE:
                     flat_cost,
                     offset,
                     True,
-                    age,
+                    age_next,
                     sent,
                     delivered,
                     cost_row,
@@ -877,6 +920,7 @@ if AVAILABLE:
                     work,
                     counts,
                 )
+                age, age_next = age_next, age  # two buffers: the age loop above is vector code
                 if k >= burn_in:
                     tc += c
                     ta += counts[1]
@@ -886,78 +930,63 @@ if AVAILABLE:
             total_attempts[rr] = ta
             max_attempts[rr] = mx
             saturated[rr] = sat
+            age0[rr] = age
 
     @njit(**_jit)
-    def _scalar_game_slot(X, Z, U, delivered, cost, rng, a, b, q, r, sw, g, off, zero, use_b, advance, bound, normals):
-        """The game's slot after the scheduling, for scalar types: decoder, control, noise, cost
-        and dynamics (each agent's arithmetic as the reference's). X, Z, U, off, normals: (N,).
-        The normals are drawn first, in agent order: a loop without calls compiles to vector code."""
-        N = X.shape[0]
-        for i in range(N):
-            normals[i] = rng.standard_normal()
-        mean = _row_sum(X) / N
-        for i in range(N):
-            x = X[i]
-            z = Z[i]
-            if advance:
-                z = z * a[i]
-                if use_b:
-                    z += U[i] * b[i]
-                z = _clip(z, bound)
-            z = x if delivered[i] else z
-            Z[i] = z
-            if zero:
-                u = 0.0
-            else:
-                u = z * g[i]
-                u += off[i]
-                u = -u
-            U[i] = u
-            w = normals[i] * sw[i]
-            d = x - mean
-            c = d * d
-            c *= q[i]
-            c += (u * u) * r[i]
-            cost[i] = c
-            x = x * a[i]
-            x += u * b[i]
-            x += w
-            X[i] = _clip(x, bound)
+    def _type_coefficients(a, b, qm, rm, sw, gain, type_start):
+        """Scalar types: a, b, q, r, sqrt(C_W) and the gain of each type, (types, 6) (agents are
+        ordered by type and share their type's coefficients)."""
+        n_types = type_start.size - 1
+        coef = np.zeros((n_types, 6))
+        for t in range(n_types):
+            i = type_start[t]
+            if i < type_start[t + 1]:
+                coef[t, 0], coef[t, 1], coef[t, 2] = a[i, 0, 0], b[i, 0, 0], qm[i, 0, 0]
+                coef[t, 3], coef[t, 4], coef[t, 5] = rm[i, 0, 0], sw[i, 0, 0], gain[t, 0, 0]
+        return coef
 
     @njit(**_jit)
-    def _scalar_game_slot_drawn(X, Z, U, delivered, cost, a, b, q, r, sw, g, off, zero, use_b, advance, bound, normals):
+    def _scalar_game_slot(X, Z, U, delivered, cost, coef, off, type_start, zero, use_b, advance, bound, normals):
         """The game's slot after the scheduling, for scalar types: decoder, control, noise, cost
-        and dynamics (each agent's arithmetic as the reference's). X, Z, U, off, normals: (N,).
-        The normals are drawn before the call, in agent order."""
+        and dynamics (each agent's arithmetic as the reference's). X, Z, U, delivered, cost and
+        normals (drawn before, in agent order): (N,); coef: :func:`_type_coefficients`; off:
+        this slot's control offset of each type. A loop over one type's agents holds its
+        coefficients as scalars: fewer arrays to stream, and vector code."""
         N = X.shape[0]
         mean = _row_sum(X) / N
-        for i in range(N):
-            x = X[i]
-            z = Z[i]
-            if advance:
-                z = z * a[i]
-                if use_b:
-                    z += U[i] * b[i]
-                z = _clip(z, bound)
-            z = x if delivered[i] else z
-            Z[i] = z
-            if zero:
-                u = 0.0
-            else:
-                u = z * g[i]
-                u += off[i]
-                u = -u
-            U[i] = u
-            w = normals[i] * sw[i]
-            d = x - mean
-            c = d * d
-            c *= q[i]
-            c += (u * u) * r[i]
-            cost[i] = c
-            x = x * a[i]
-            x += u * b[i]
-            x += w
-            X[i] = _clip(x, bound)
+        for t in range(type_start.size - 1):
+            a, b, q, r, sw, g = coef[t, 0], coef[t, 1], coef[t, 2], coef[t, 3], coef[t, 4], coef[t, 5]
+            o = off[t]
+            lo, hi = type_start[t], type_start[t + 1]
+            # one type's slices, indexed from 0: numba then needs no check for negative indices
+            Xt, Zt, Ut, dt, ct, nt = X[lo:hi], Z[lo:hi], U[lo:hi], delivered[lo:hi], cost[lo:hi], normals[lo:hi]
+            for i in range(hi - lo):
+                x = Xt[i]
+                z = Zt[i]
+                if advance:
+                    z = z * a
+                    if use_b:
+                        z += Ut[i] * b
+                    z = _clip(z, bound)
+                z = x if dt[i] else z
+                Zt[i] = z
+                if zero:
+                    u = 0.0
+                else:
+                    u = z * g
+                    u += o
+                    u = -u
+                Ut[i] = u
+                w = nt[i] * sw
+                d = x - mean
+                c = d * d
+                c *= q
+                c += (u * u) * r
+                ct[i] = c
+                x = x * a
+                x += u * b
+                x += w
+                Xt[i] = _clip(x, bound)
 
     @njit(parallel=True, **_jit)
     def _game_rollout(
@@ -1008,24 +1037,18 @@ if AVAILABLE:
         n_types = type_start.size - 1
         no_cost = np.empty(1)
         no_offset = np.zeros(N, np.int64)
-        # scalar types: per-agent coefficients as vectors
-        a1, b1, q1, r1, w1 = (
-            a[:, 0, 0].copy(),
-            b[:, 0, 0].copy(),
-            qm[:, 0, 0].copy(),
-            rm[:, 0, 0].copy(),
-            sw[:, 0, 0].copy(),
-        )
-        g1 = np.empty(N)
+        coef = _type_coefficients(a, b, qm, rm, sw, gain, type_start) if scalar else np.zeros((n_types, 6))
         last = offsets.shape[0] - 1  # the zero controller has no offsets
-        for i in range(N):
-            g1[i] = gain[type_index[i], 0, 0]
         for r in prange(R):
             rr = np.int64(r)
-            cst = streams[rr, 0]
-            sst = streams[rr, 1]
-            nst = streams[rr, 2]
-            age, Xr, Zr, Ur = age0[rr], X[rr], Z[rr], U[rr]
+            # what a run changes is local (copied in, written back): runs side by side in
+            # memory would otherwise share cache lines between threads at every slot
+            cst = streams[rr, 0].copy()
+            sst = streams[rr, 1].copy()
+            nst = streams[rr, 2].copy()
+            age, Xr, Zr, Ur = age0[rr].copy(), X[rr].copy(), Z[rr].copy(), U[rr].copy()
+            age_next = np.empty_like(age)
+            bt = np.zeros(n_types)
             sc = np.empty(N, np.float32)
             sb = sc.view(np.uint32)
             raw = np.empty(N, np.uint64)
@@ -1041,7 +1064,7 @@ if AVAILABLE:
             normals = np.empty(N * n)
             nbuf = np.empty(N * n, np.uint64)
             nxs = np.empty(N * n)
-            off_i = np.zeros(N)  # this slot's control offset, agent by agent
+            nmiss = np.empty(N * n, np.int64)
             pointer = 0
             att, dlv, mx = 0.0, 0.0, 0
             for k in range(burn_in + horizon):
@@ -1061,7 +1084,7 @@ if AVAILABLE:
                     no_cost,
                     no_offset,
                     False,
-                    age,
+                    age_next,
                     sent,
                     delivered,
                     no_cost,
@@ -1069,24 +1092,18 @@ if AVAILABLE:
                     work,
                     counts,
                 )
+                age, age_next = age_next, age  # two buffers: the age loop above is vector code
                 if scalar:
-                    kk = min(k, last)
-                    for i in range(N):
-                        off_i[i] = offsets[kk, type_index[i], 0]
-                    _pcg_normals(nst, nbuf, nxs, normals)
-                    _scalar_game_slot_drawn(
+                    _pcg_normals(nst, nbuf, nxs, nmiss, normals)
+                    _scalar_game_slot(
                         Xr.reshape(N),
                         Zr.reshape(N),
                         Ur.reshape(N),
                         delivered,
                         cost_row,
-                        a1,
-                        b1,
-                        q1,
-                        r1,
-                        w1,
-                        g1,
-                        off_i,
+                        coef,
+                        offsets[min(k, last), :, 0],
+                        type_start,
                         ctl_zero,
                         use_b,
                         k > 0,
@@ -1108,7 +1125,7 @@ if AVAILABLE:
                                 u += offsets[k, t, j]
                                 Ur[i, j] = -u
                     # process noise W_k, in the order the reference draws its blocks
-                    _pcg_normals(nst, nbuf, nxs, normals)
+                    _pcg_normals(nst, nbuf, nxs, nmiss, normals)
                     for i in range(N):
                         for p in range(n):
                             z[p] = normals[i * n + p]
@@ -1125,13 +1142,22 @@ if AVAILABLE:
                 if k >= burn_in:
                     for t in range(n_types):
                         lo = type_start[t]
-                        by_type[rr, t] += 0.0 + _pairwise(cost_row, lo, type_start[t + 1] - lo)
+                        bt[t] += 0.0 + _pairwise(cost_row, lo, type_start[t + 1] - lo)
                     att += counts[1]
                     dlv += counts[2]
                 mx = max(mx, counts[1])
             attempts[rr] = att
             deliveries[rr] = dlv
             max_attempts[rr] = mx
+            age0[rr] = age
+            X[rr] = Xr
+            Z[rr] = Zr
+            U[rr] = Ur
+            for t in range(n_types):
+                by_type[rr, t] = bt[t]
+            streams[rr, 0] = cst
+            streams[rr, 1] = sst
+            streams[rr, 2] = nst
 
     @njit(parallel=True, **_jit)
     def _game_rollout_bitgen(
@@ -1184,24 +1210,16 @@ if AVAILABLE:
         n_types = type_start.size - 1
         no_cost = np.empty(1)
         no_offset = np.zeros(N, np.int64)
-        # scalar types: per-agent coefficients as vectors
-        a1, b1, q1, r1, w1 = (
-            a[:, 0, 0].copy(),
-            b[:, 0, 0].copy(),
-            qm[:, 0, 0].copy(),
-            rm[:, 0, 0].copy(),
-            sw[:, 0, 0].copy(),
-        )
-        g1 = np.empty(N)
+        coef = _type_coefficients(a, b, qm, rm, sw, gain, type_start) if scalar else np.zeros((n_types, 6))
         last = offsets.shape[0] - 1  # the zero controller has no offsets
-        for i in range(N):
-            g1[i] = gain[type_index[i], 0, 0]
         for r in prange(R):
             rr = np.int64(r)
             cbg = chan[rr].bit_generator
             sbg = sgens[rr].bit_generator
             nrng = noise[rr]
-            age, Xr, Zr, Ur = age0[rr], X[rr], Z[rr], U[rr]
+            age, Xr, Zr, Ur = age0[rr].copy(), X[rr].copy(), Z[rr].copy(), U[rr].copy()
+            age_next = np.empty_like(age)
+            bt = np.zeros(n_types)
             sc = np.empty(N, np.float32)
             sb = sc.view(np.uint32)
             raw = np.empty(N, np.uint64)
@@ -1215,7 +1233,6 @@ if AVAILABLE:
             w = np.empty((N, n))
             z = np.empty(n)
             normals = np.empty(N)
-            off_i = np.zeros(N)  # this slot's control offset, agent by agent
             pointer = 0
             att, dlv, mx = 0.0, 0.0, 0
             for k in range(burn_in + horizon):
@@ -1236,7 +1253,7 @@ if AVAILABLE:
                     no_cost,
                     no_offset,
                     False,
-                    age,
+                    age_next,
                     sent,
                     delivered,
                     no_cost,
@@ -1244,24 +1261,19 @@ if AVAILABLE:
                     work,
                     counts,
                 )
+                age, age_next = age_next, age  # two buffers: the age loop above is vector code
                 if scalar:
-                    kk = min(k, last)
                     for i in range(N):
-                        off_i[i] = offsets[kk, type_index[i], 0]
+                        normals[i] = nrng.standard_normal()
                     _scalar_game_slot(
                         Xr.reshape(N),
                         Zr.reshape(N),
                         Ur.reshape(N),
                         delivered,
                         cost_row,
-                        nrng,
-                        a1,
-                        b1,
-                        q1,
-                        r1,
-                        w1,
-                        g1,
-                        off_i,
+                        coef,
+                        offsets[min(k, last), :, 0],
+                        type_start,
                         ctl_zero,
                         use_b,
                         k > 0,
@@ -1299,13 +1311,19 @@ if AVAILABLE:
                 if k >= burn_in:
                     for t in range(n_types):
                         lo = type_start[t]
-                        by_type[rr, t] += 0.0 + _pairwise(cost_row, lo, type_start[t + 1] - lo)
+                        bt[t] += 0.0 + _pairwise(cost_row, lo, type_start[t + 1] - lo)
                     att += counts[1]
                     dlv += counts[2]
                 mx = max(mx, counts[1])
             attempts[rr] = att
             deliveries[rr] = dlv
             max_attempts[rr] = mx
+            age0[rr] = age
+            X[rr] = Xr
+            Z[rr] = Zr
+            U[rr] = Ur
+            for t in range(n_types):
+                by_type[rr, t] = bt[t]
 
 
 def usable_cores() -> int:
@@ -1325,10 +1343,9 @@ def threads_for(work: int, runs: int) -> int:
 
 
 @contextlib.contextmanager
-def _threads_for(work: int, runs: int):
-    """numba's threads for the parallel kernels called inside: :func:`threads_for` of the job,
-    each thread taking one run at a time (dynamic chunks: a thread on a busy core takes fewer)."""
-    threads = threads_for(work, runs)
+def _threads(threads: int):
+    """numba's threads for the parallel kernels called inside, each thread taking one run at a
+    time (dynamic chunks: a thread on a busy core takes fewer)."""
     before = numba.get_num_threads()
     chunk = numba.get_parallel_chunksize()
     numba.set_num_threads(threads)
@@ -1338,6 +1355,53 @@ def _threads_for(work: int, runs: int):
     finally:
         numba.set_parallel_chunksize(chunk)
         numba.set_num_threads(before)
+
+
+_GAIN: dict = {}  # rollout kernel -> its last measured gain (one run's time on one thread / on the threads)
+_LAST: dict = {}  # the last rollout: threads, measured gain
+
+
+def rollout_threads() -> dict:
+    """How the last rollout of this process ran: ``threads``, the numba threads over most of its
+    runs, and ``gain``, the gain of threads it measured or followed (None: not measured)."""
+    return dict(_LAST)
+
+
+def _run_measured(kernel, run, n_runs: int, run_work: int) -> None:
+    """``run(lo, hi)`` runs runs lo..hi-1 of a rollout on ``kernel`` (``run_work`` agent-slots
+    per run).
+
+    With :func:`threads_for` above one, a rollout long enough to time one run (PROBE_MIN) runs
+    one run alone, then the others on the threads, and keeps the gain: one run's time alone over
+    one run's time on the threads (their wake-up included). After a gain below GAIN_MIN the
+    next rollout of the kernel runs on one thread but for its last 2 runs per thread, which
+    measure again. A rollout too short to time follows the last gain of its kernel (threads
+    before any); the first call of a kernel, which compiles or loads it, is not kept. Runs are
+    independent (streams and state of their own): how they are spread cannot change a result.
+    """
+    threads = threads_for(n_runs * run_work, n_runs)
+    gain = _GAIN.get(kernel) if threads > 1 else None
+    if threads > 1 and run_work >= PROBE_MIN and n_runs >= 2 * threads + 1:
+        split = 1 if gain is None or gain >= GAIN_MIN else n_runs - 2 * threads
+        loaded = bool(kernel.signatures)
+        with _threads(1):
+            t = time.perf_counter()
+            run(0, split)
+            alone = (time.perf_counter() - t) / split
+        with _threads(threads):
+            t = time.perf_counter()
+            run(split, n_runs)
+            on_threads = (time.perf_counter() - t) / (n_runs - split)
+        gain = alone / max(on_threads, 1e-9)
+        if loaded:
+            _GAIN[kernel] = gain
+        used = threads if split == 1 else 1
+    else:
+        used = 1 if gain is not None and gain < GAIN_MIN else threads
+        with _threads(used):
+            run(0, n_runs)
+    _LAST.clear()
+    _LAST.update(threads=used, gain=gain)
 
 
 def _pick(serial, parallel, work: int, runs: int):
@@ -1495,27 +1559,43 @@ def scheduling_rollout(
     R, N = age.shape
     out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64), np.zeros(R, np.int64))
     streams = _pcg_states(channel_rngs, scheduler_rngs)
-    first = (streams,) if streams is not None else (_generators(channel_rngs), _generators(scheduler_rngs))
+    per_run = (streams,) if streams is not None else (_generators(channel_rngs), _generators(scheduler_rngs))
     kernel = _scheduling_rollout if streams is not None else _scheduling_rollout_bitgen
-    with warnings.catch_warnings(), _threads_for(R * N * (int(burn_in) + int(horizon)), R):
+    shared = (
+        *_rule_args(rule, N),
+        -1 if capacity is None else int(capacity),
+        int(age_bits),
+        np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
+        int(max_age),
+        flat_cost,
+        offset,
+        int(burn_in),
+        int(horizon),
+    )
+
+    def run(lo, hi):
+        kernel(*(x[lo:hi] for x in per_run), age[lo:hi], *shared, *(x[lo:hi] for x in out))
+
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)  # numba's notice on list arguments
-        kernel(
-            *first,
-            age,
-            *_rule_args(rule, N),
-            -1 if capacity is None else int(capacity),
-            int(age_bits),
-            np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
-            int(max_age),
-            flat_cost,
-            offset,
-            int(burn_in),
-            int(horizon),
-            *out,
-        )
+        _run_measured(kernel, run, R, N * (int(burn_in) + int(horizon)))
     if streams is not None:
         _set_pcg_states(streams, channel_rngs, scheduler_rngs)
     return out
+
+
+def _check_ordered_by_type(coefs, type_index, type_start) -> None:
+    """The game rollout reads a scalar type's coefficients once per type: agents must be
+    ordered by type and share their type's A, B, Q, R and C_W (as a Network's do)."""
+    counts = np.diff(type_start)
+    if not np.array_equal(type_index, np.repeat(np.arange(counts.size), counts)):
+        raise ValueError("game_rollout needs the agents ordered by type (type_index by type_start)")
+    if coefs["scalar"]:
+        first = np.minimum(type_start[:-1], max(type_index.size - 1, 0))
+        for name in ("A", "B", "Q", "R", "W"):
+            v = coefs[name][:, 0, 0]
+            if not np.array_equal(v, np.repeat(v[first], counts)):
+                raise ValueError(f"game_rollout needs one {name} per type, got several within a type")
 
 
 def game_rollout(
@@ -1539,48 +1619,48 @@ def game_rollout(
     burn-in, and the most attempts in a slot.
     """
     R, N = state.age.shape
+    _check_ordered_by_type(coefs, type_index, type_start)
     by_type = np.zeros((R, type_start.size - 1))
     out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64))
     gens = (state.channel_rngs, state.scheduler_rngs, state.noise_rngs)
     streams = _pcg_states(*gens)
-    first = (streams,) if streams is not None else tuple(_generators(g) for g in gens)
+    per_run = (streams,) if streams is not None else tuple(_generators(g) for g in gens)
     kernel = _game_rollout if streams is not None else _game_rollout_bitgen
-    with warnings.catch_warnings(), _threads_for(R * N * (int(burn_in) + int(horizon)), R):
+    shared = (
+        *_rule_args(rule, N),
+        -1 if capacity is None else int(capacity),
+        int(age_bits),
+        np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
+        int(max_age),
+        coefs["A"],
+        coefs["B"],
+        coefs["Q"],
+        coefs["R"],
+        coefs["W"],
+        coefs["terms_A"],
+        coefs["terms_B"],
+        coefs["terms_Q"],
+        coefs["terms_R"],
+        coefs["terms_W"],
+        coefs["scalar"],
+        coefs["use_B"],
+        float(bound),
+        feedback.kind == "zero",
+        np.ascontiguousarray(feedback.gain, dtype=np.float64),
+        np.ascontiguousarray(feedback.offsets, dtype=np.float64),
+        np.ascontiguousarray(type_index, dtype=np.int64),
+        np.ascontiguousarray(type_start, dtype=np.int64),
+        int(burn_in),
+        int(horizon),
+    )
+
+    def run(lo, hi):
+        state_rows = (state.X[lo:hi], state.Z[lo:hi], state.U_prev[lo:hi], state.age[lo:hi])
+        kernel(*(x[lo:hi] for x in per_run), *state_rows, *shared, by_type[lo:hi], *(x[lo:hi] for x in out))
+
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)  # numba's notice on list arguments
-        kernel(
-            *first,
-            state.X,
-            state.Z,
-            state.U_prev,
-            state.age,
-            *_rule_args(rule, N),
-            -1 if capacity is None else int(capacity),
-            int(age_bits),
-            np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
-            int(max_age),
-            coefs["A"],
-            coefs["B"],
-            coefs["Q"],
-            coefs["R"],
-            coefs["W"],
-            coefs["terms_A"],
-            coefs["terms_B"],
-            coefs["terms_Q"],
-            coefs["terms_R"],
-            coefs["terms_W"],
-            coefs["scalar"],
-            coefs["use_B"],
-            float(bound),
-            feedback.kind == "zero",
-            np.ascontiguousarray(feedback.gain, dtype=np.float64),
-            np.ascontiguousarray(feedback.offsets, dtype=np.float64),
-            np.ascontiguousarray(type_index, dtype=np.int64),
-            np.ascontiguousarray(type_start, dtype=np.int64),
-            int(burn_in),
-            int(horizon),
-            by_type,
-            *out,
-        )
+        _run_measured(kernel, run, R, N * (int(burn_in) + int(horizon)))
     if streams is not None:
         _set_pcg_states(streams, *gens)
     return (by_type, *out)

@@ -412,7 +412,7 @@ def test_inline_pcg64_gives_numpys_draws_and_state(n):
     assert np.array_equal(st, kernels._pcg_states([gen])[0, 0])
     normals, buf, xs = np.empty(n), np.empty(n, np.uint64), np.empty(n)
     for _ in range(3):  # the ziggurat's rare branches run thousands of times at n = 100_003
-        kernels._pcg_normals(st, buf, xs, normals)
+        kernels._pcg_normals(st, buf, xs, np.empty(n, np.int64), normals)
         assert np.array_equal(normals.view(np.uint64), gen.standard_normal(n).view(np.uint64))
         assert np.array_equal(st, kernels._pcg_states([gen])[0, 0])
     copy = np.random.Generator(np.random.PCG64(0))
@@ -447,3 +447,91 @@ def test_rollouts_take_other_bit_generators(bit_generator):
     totals = compiled.rollout(make_scheduler("matbp", net).score_rule(), chan, gens, horizon, burn_in)
     assert np.array_equal(totals.cost, cost) and np.array_equal(totals.attempts, attempts)
     assert np.array_equal(totals.max_attempts, most) and np.array_equal(totals.saturated, saturated)
+
+
+needs_two_threads = pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba has one thread here")
+
+
+class FakeKernel:
+    signatures = ["loaded"]  # compiled already: its timing is kept
+
+
+class Clock:
+    """A perf_counter that only the fake runs advance."""
+
+    def __init__(self):
+        self.now = 0.0
+
+    def perf_counter(self):
+        return self.now
+
+
+def timed_runs(monkeypatch, speedup, per_run=1.0):
+    """A rollout's run(lo, hi) that records its calls and takes per_run seconds (of a fake
+    clock) a run alone, per_run / speedup a run on the threads."""
+    clock = Clock()
+    monkeypatch.setattr(kernels, "time", clock)
+    calls = []
+
+    def run(lo, hi):
+        threads = numba.get_num_threads()
+        calls.append((lo, hi, threads))
+        clock.now += (hi - lo) * per_run / (speedup if threads > 1 else 1)
+
+    return run, calls
+
+
+@needs_two_threads
+def test_rollout_threads_follow_their_measured_gain(monkeypatch):
+    monkeypatch.setattr(kernels, "usable_cores", lambda: 2)
+    monkeypatch.setattr(kernels, "_GAIN", {})
+    big, small = kernels.PROBE_MIN, kernels.PROBE_MIN - 1
+    gaining, losing = FakeKernel(), FakeKernel()
+    run, calls = timed_runs(monkeypatch, speedup=4.0)
+    kernels._run_measured(gaining, run, 20, big)  # one run alone, the others on the threads
+    assert calls == [(0, 1, 1), (1, 20, 2)]
+    assert kernels.rollout_threads()["threads"] == 2 and kernels.rollout_threads()["gain"] > 2
+    run, calls = timed_runs(monkeypatch, speedup=0.5)
+    kernels._run_measured(losing, run, 20, big)
+    assert kernels.rollout_threads()["gain"] < kernels.GAIN_MIN
+    calls.clear()
+    kernels._run_measured(losing, run, 20, big)  # then one thread, but for 2 runs per thread
+    assert calls == [(0, 16, 1), (16, 20, 2)] and kernels.rollout_threads()["threads"] == 1
+    calls.clear()
+    kernels._run_measured(losing, run, 20, small)  # too short to time: the last gain decides
+    assert calls == [(0, 20, 1)]
+    run, calls = timed_runs(monkeypatch, speedup=4.0)
+    kernels._run_measured(gaining, run, 20, small)
+    assert calls == [(0, 20, 2)]
+    kernels._run_measured(gaining, run, 2, 10**9)  # two runs: too few to time both ways
+    assert calls[-1] == (0, 2, 2)
+
+
+@needs_two_threads
+def test_rollouts_measured_in_parts_keep_the_bits(monkeypatch):
+    # the runs spread over one thread and two in every way the measurement may choose
+    monkeypatch.setattr(kernels, "usable_cores", lambda: 2)
+    monkeypatch.setattr(kernels, "PROBE_MIN", 1)
+    net = make_network(n_agents=40, capacity=7, erasure_prob=0.3)
+    seeds, burn_in, horizon = [1, 2, 3, 4, 5, 6], 3, 25
+    model, cost, attempts, most, saturated = slot_by_slot_totals(net, "matbp", seeds, burn_in, horizon)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", AssumptionWarning)
+        ctl = make_controller("mfe", net, burn_in + horizon)
+    ref_runs = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy").rollout(
+        ctl, horizon, seeds, burn_in=burn_in
+    )
+    game = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+    for gain in (None, 0.5, 2.0):
+        monkeypatch.setattr(kernels, "_GAIN", {} if gain is None else {kernels._scheduling_rollout: gain})
+        chan, gens = streams_of(seeds)
+        totals = SchedulingModel(net, backend="numba").rollout(
+            make_scheduler("matbp", net).score_rule(), chan, gens, horizon, burn_in
+        )
+        assert np.array_equal(totals.cost, cost) and np.array_equal(totals.attempts, attempts)
+        assert np.array_equal(totals.max_attempts, most) and np.array_equal(totals.saturated, saturated)
+        if gain is not None:
+            kernels._GAIN[kernels._game_rollout] = gain
+        runs = game.rollout(ctl, horizon, seeds, burn_in=burn_in)
+        for f in ("mean_cost", "mean_cost_by_type", "attempts_per_slot", "deliveries_per_slot", "run_max_attempts"):
+            assert np.array_equal(getattr(runs, f), getattr(ref_runs, f)), (gain, f)
