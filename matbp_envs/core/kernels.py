@@ -1383,7 +1383,7 @@ def _run_measured(kernel, run, n_runs: int, run_work: int) -> None:
     gain = _GAIN.get(kernel) if threads > 1 else None
     if threads > 1 and run_work >= PROBE_MIN and n_runs >= 2 * threads + 1:
         split = 1 if gain is None or gain >= GAIN_MIN else n_runs - 2 * threads
-        loaded = bool(kernel.signatures)
+        loaded = bool(getattr(kernel, "signatures", True))
         with _threads(1):
             t = time.perf_counter()
             run(0, split)
