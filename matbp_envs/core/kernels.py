@@ -12,14 +12,19 @@ Imported only when a core runs with ``backend="numba"`` (:mod:`matbp_envs.core.b
 
 from __future__ import annotations
 
+import contextlib
 import os
+import time
 import warnings
 
 import numpy as np
 
 try:
     import numba
-    from numba import njit, prange
+    from llvmlite import ir
+    from numba import njit, prange, types
+    from numba.extending import intrinsic
+    from numba.np.random._constants import fi_double, ki_double, wi_double, ziggurat_nor_inv_r, ziggurat_nor_r
     from numba.np.random.generator_core import next_uint64
 except ImportError:  # the numpy reference serves
     numba = None
@@ -35,15 +40,22 @@ __all__ = [
     "fill_standard_normal",
     "sum_like_numpy",
     "PARALLEL_MIN",
+    "rollout_threads",
     "SCORE_KINDS",
     "scheduling_rollout",
     "game_rollout",
 ]
 
-# The loop over runs goes to numba's threads from this many agent-slots per call, and only when
-# MATBP_PARALLEL=1: on a machine whose cores are busy with other work the threads' waiting costs
-# more than they gain, so the serial loop is the default.
-PARALLEL_MIN = 1 << 14 if os.environ.get("MATBP_PARALLEL") == "1" else 1 << 62
+# The loop over runs goes to numba's threads when a call has at least PARALLEL_MIN agent-slots
+# (runs x agents, x slots for a rollout) and more than one run, on as many threads as the process
+# may use cores (os.sched_getaffinity, capped by NUMBA_NUM_THREADS). Below it one thread is as
+# fast: waking the threads (about 5 us) costs about what they share. Measured on a 2-core AMD
+# EPYC (scheduling rollouts, N = 10..1000, R = 2..16): threads gain 0.8-1.2x below 2,000
+# agent-slots, 1.4-2.0x from 4,000. A rollout also measures whether its threads gain (see
+# _run_measured): on a machine whose cores are busy it falls back to one thread.
+PARALLEL_MIN = 1 << 12
+PROBE_MIN = 1 << 17  # agent-slots of one run: long enough (about 2 ms) to time it
+GAIN_MIN = 1.1  # threads are kept when one run takes this much longer on one thread
 
 
 if AVAILABLE:
@@ -53,31 +65,32 @@ if AVAILABLE:
 
     @njit(**_jit)
     def _block_sum(a, lo, n):
-        """numpy's pairwise sum of a block of n <= 128 values (8 accumulators)."""
+        """numpy's pairwise sum of a block of n <= 128 values (8 accumulators). Unsigned
+        indices: numba checks a signed index for wraparound, which keeps the loop scalar."""
         if n < 8:
             res = 0.0
             for i in range(lo, lo + n):
                 res += a[i]
             return res
-        r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-        r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
-        i = 8
-        stop = n - n % 8
+        u = _U(lo)
+        r0, r1, r2, r3 = a[u], a[u + _U(1)], a[u + _U(2)], a[u + _U(3)]
+        r4, r5, r6, r7 = a[u + _U(4)], a[u + _U(5)], a[u + _U(6)], a[u + _U(7)]
+        i = _U(8)
+        stop = _U(n - n % 8)
         while i < stop:
-            j = lo + i
+            j = u + i
             r0 += a[j]
-            r1 += a[j + 1]
-            r2 += a[j + 2]
-            r3 += a[j + 3]
-            r4 += a[j + 4]
-            r5 += a[j + 5]
-            r6 += a[j + 6]
-            r7 += a[j + 7]
-            i += 8
+            r1 += a[j + _U(1)]
+            r2 += a[j + _U(2)]
+            r3 += a[j + _U(3)]
+            r4 += a[j + _U(4)]
+            r5 += a[j + _U(5)]
+            r6 += a[j + _U(6)]
+            r7 += a[j + _U(7)]
+            i += _U(8)
         res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
-        while i < n:
-            res += a[lo + i]
-            i += 1
+        for k in range(lo + np.int64(i), lo + n):
+            res += a[k]
         return res
 
     @njit(**_jit)
@@ -286,7 +299,9 @@ if AVAILABLE:
             delivered[i] = d
             attempts += s
             deliveries += d
-            a1 = min(a + 1, max_age) * (1 - d)
+            a1 = a + 1
+            a1 = max_age if a1 > max_age else a1  # min(a + 1, max_age) without a call
+            a1 *= 1 - d
             next_age[i] = a1
             saturated += a1 == max_age
         counts[0] = n_req
@@ -383,6 +398,187 @@ if AVAILABLE:
                 counts[r],
             )
 
+    # -- PCG64 inline: numpy's generator without a call per draw ---------------------------
+    #
+    # numpy's PCG64 steps a 128-bit LCG, state = state * M + inc (mod 2^128), and outputs
+    # rotr64(high ^ low, high >> 58) of the new state. Here a stream is 4 uint64 (state high,
+    # low, inc high, low), read from the Generator before a rollout and written back after
+    # it: the same integers, so the same draws and the same final state. A block of draws
+    # runs 4 interleaved lanes, each stepped by M^4 (the LCG's jump), so that the multiplies
+    # of successive draws do not wait on each other.
+
+    _CHUNK = 128  # draws at a time where they are used at once: the scratch stays in L1
+    _MH = _U(2549297995355413924)
+    _ML = _U(4865540595714422341)
+
+    @intrinsic
+    def _muladd128(typingctx, shi, slo, mhi, mlo, chi, clo):
+        """(s * m + c) mod 2^128 of 128-bit integers as (high, low) uint64 halves."""
+        sig = types.UniTuple(types.uint64, 2)(*([types.uint64] * 6))
+
+        def codegen(context, builder, signature, args):
+            i64, i128 = ir.IntType(64), ir.IntType(128)
+            sh = ir.Constant(i128, 64)
+
+            def wide(h, lo):
+                return builder.or_(builder.shl(builder.zext(h, i128), sh), builder.zext(lo, i128))
+
+            r = builder.add(builder.mul(wide(args[0], args[1]), wide(args[2], args[3])), wide(args[4], args[5]))
+            hi, lo = builder.trunc(builder.lshr(r, sh), i64), builder.trunc(r, i64)
+            return context.make_tuple(builder, signature.return_type, [hi, lo])
+
+        return sig, codegen
+
+    @njit(inline="always", **_jit)
+    def _pcg_out(hi, lo):
+        x = hi ^ lo
+        rot = hi >> _U(58)
+        return (x >> rot) | (x << ((_U(64) - rot) & _U(63)))
+
+    @njit(**_jit)
+    def _pcg_step(st):
+        """The next draw of stream st (4 uint64), as ``bit_generator.random_raw()``."""
+        hi, lo = _muladd128(st[0], st[1], _MH, _ML, st[2], st[3])
+        st[0] = hi
+        st[1] = lo
+        return _pcg_out(hi, lo)
+
+    @njit(**_jit)
+    def _pcg_fill(st, out):
+        """out[:] = the next out.size draws of stream st (``bit_generator.random_raw(n)``)."""
+        n = out.size
+        sh, sl, ih, il = st[0], st[1], st[2], st[3]
+        i = 0
+        if n >= 8:
+            zero = _U(0)
+            m2h, m2l = _muladd128(_MH, _ML, _MH, _ML, zero, zero)
+            m4h, m4l = _muladd128(m2h, m2l, m2h, m2l, zero, zero)
+            c2h, c2l = _muladd128(ih, il, _MH, _ML, ih, il)  # inc (M + 1)
+            p2h, p2l = _muladd128(m2h, m2l, zero, _U(1), zero, _U(1))  # M^2 + 1
+            c4h, c4l = _muladd128(c2h, c2l, p2h, p2l, zero, zero)  # inc (M^3 + M^2 + M + 1)
+            h0, l0 = _muladd128(sh, sl, _MH, _ML, ih, il)
+            h1, l1 = _muladd128(h0, l0, _MH, _ML, ih, il)
+            h2, l2 = _muladd128(h1, l1, _MH, _ML, ih, il)
+            h3, l3 = _muladd128(h2, l2, _MH, _ML, ih, il)
+            while True:
+                out[i] = _pcg_out(h0, l0)
+                out[i + 1] = _pcg_out(h1, l1)
+                out[i + 2] = _pcg_out(h2, l2)
+                out[i + 3] = _pcg_out(h3, l3)
+                i += 4
+                if i + 4 > n:
+                    break
+                h0, l0 = _muladd128(h0, l0, m4h, m4l, c4h, c4l)
+                h1, l1 = _muladd128(h1, l1, m4h, m4l, c4h, c4l)
+                h2, l2 = _muladd128(h2, l2, m4h, m4l, c4h, c4l)
+                h3, l3 = _muladd128(h3, l3, m4h, m4l, c4h, c4l)
+            sh, sl = h3, l3
+        while i < n:
+            sh, sl = _muladd128(sh, sl, _MH, _ML, ih, il)
+            out[i] = _pcg_out(sh, sl)
+            i += 1
+        st[0] = sh
+        st[1] = sl
+
+    @njit(inline="always", **_jit)
+    def _draw(st, buf, n, j):
+        """Draw j of a slot: from the block buf[:n] drawn ahead, then from the stream."""
+        if j < n:
+            return buf[j], j + 1
+        return _pcg_step(st), j + 1
+
+    @njit(inline="always", **_jit)
+    def _unit(st, buf, n, j):
+        r, j = _draw(st, buf, n, j)  # numpy's next_double: 53 bits
+        return np.float64(r >> _U(11)) * (1.0 / 9007199254740992.0), j
+
+    @njit(inline="always", **_jit)
+    def _first_try(r):
+        """The ziggurat's first try on draw r: (x, idx, rabs, accepted)."""
+        idx = r & _U(0xFF)
+        r >>= _U(8)
+        rabs = (r >> _U(1)) & _U(0x000FFFFFFFFFFFFF)
+        x = np.float64(np.int64(rabs)) * wi_double[idx]  # rabs < 2^52: exact as uint64 or int64
+        if r & _U(1):
+            x = -x
+        return x, idx, rabs, rabs < ki_double[idx]
+
+    @njit(**_jit)
+    def _normal_slow(st, buf, n, j, x, idx, rabs):
+        """The ziggurat's rare branches (numpy's random_standard_normal after a first miss)."""
+        while True:
+            if idx == 0:
+                while True:
+                    u, j = _unit(st, buf, n, j)
+                    xx = -ziggurat_nor_inv_r * np.log1p(-u)
+                    u, j = _unit(st, buf, n, j)
+                    yy = -np.log1p(-u)
+                    if yy + yy > xx * xx:
+                        if (rabs >> _U(8)) & _U(1):
+                            return -(ziggurat_nor_r + xx), j
+                        return ziggurat_nor_r + xx, j
+            else:
+                u, j = _unit(st, buf, n, j)
+                if (fi_double[idx - 1] - fi_double[idx]) * u + fi_double[idx] < np.exp(-0.5 * x * x):
+                    return x, j
+            r, j = _draw(st, buf, n, j)
+            x, idx, rabs, hit = _first_try(r)
+            if hit:
+                return x, j
+
+    _M52 = _U(0x000FFFFFFFFFFFFF)
+    _MAGIC = _U(0x4330000000000000)  # the bits of 2^52: (2^52 + k) - 2^52 = k exactly for k < 2^52
+
+    @njit(**_jit)
+    def _pcg_normals(st, buf, xs, miss, out):
+        """out[:] = the next n = out.size standard normals of stream st (numpy's
+        ``standard_normal(n)``); buf (uint64), xs (float64) and miss (int64): scratch of n.
+
+        Every normal takes at least one draw, so a block of n draws is used up whole. First the
+        ziggurat's first try on every draw of the block, in loops without branches or int-to-float
+        conversions (vector code; NaN marks a miss), which then list the misses; the hits between
+        two misses are copied as they are, and a miss runs the rare branches on the draws after
+        it; normals left past the block draw one by one from the stream."""
+        n = out.size
+        _pcg_fill(st, buf[:n])
+        bits = xs.view(np.uint64)
+        for j in range(n):
+            bits[j] = ((buf[j] >> _U(9)) & _M52) | _MAGIC
+        for j in range(n):
+            r = buf[j]
+            idx = r & _U(0xFF)
+            x = (xs[j] - 4503599627370496.0) * wi_double[idx]  # numpy's rabs * wi[idx]
+            x = -x if (r >> _U(8)) & _U(1) else x
+            xs[j] = x if ((r >> _U(9)) & _M52) < ki_double[idx] else np.nan
+        m = 0
+        for j in range(n):
+            miss[m] = j
+            m += xs[j] != xs[j]
+        i = 0  # the next normal
+        j = 0  # the next draw of the block
+        p = 0  # the next miss at or after j
+        while i < n:
+            if j >= n:  # past the block
+                x, idx, rabs, hit = _first_try(_pcg_step(st))
+                if hit:
+                    out[i] = x
+                else:
+                    out[i], j = _normal_slow(st, buf, n, n, x, idx, rabs)
+                i += 1
+                continue
+            while p < m and miss[p] < j:  # misses whose draws a rare branch used
+                p += 1
+            stop = miss[p] if p < m else n
+            ui, uj = _U(i), _U(j)  # unsigned: numba then needs no check for negative indices
+            for t in range(_U(stop - j)):
+                out[ui + t] = xs[uj + t]
+            i += stop - j
+            j = stop
+            if j < n:
+                x, idx, rabs, hit = _first_try(buf[j])
+                out[i], j = _normal_slow(st, buf, n, j + 1, x, idx, rabs)
+                i += 1
+
     @njit(**_jit)
     def _fill_normal(rng, out):
         flat = out.reshape(-1)
@@ -396,7 +592,7 @@ if AVAILABLE:
 
     # -- the game -------------------------------------------------------------------------
 
-    @njit(**_jit)
+    @njit(inline="always", **_jit)  # inlined by numba: a call would keep the loops scalar
     def _clip(v, bound):
         return bound if v > bound else (-bound if v < -bound else v)
 
@@ -535,8 +731,126 @@ if AVAILABLE:
             pointer = (pointer + rr_cap) % n
         return pointer
 
+    @njit(**_jit)
+    def _rule_scores_pcg(kind, age, sst, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc):
+        """:func:`_rule_scores` on the scheduler stream sst (PCG64 state, 4 uint64), its draws
+        taken _CHUNK at a time into raw_s (scratch of _CHUNK)."""
+        n = age.size
+        one = np.float32(1.0)
+        if kind == 0:  # table by type and AoI
+            for i in range(n):
+                sc[i] = table[toffset[i] + age[i]]
+        elif kind == 1:  # thresholds, randomised at the boundary
+            if randomised:
+                for lo in range(0, n, _CHUNK):
+                    hi = min(lo + _CHUNK, n)
+                    _pcg_fill(sst, raw_s[: hi - lo])
+                    for i in range(lo, hi):
+                        a, k = age[i], kappa[i]
+                        hit = (a > k) | ((a == k) & ((raw_s[i - lo] >> _U(11)) < eta_int[i]))
+                        sc[i] = one if hit else idle
+            else:
+                for i in range(n):
+                    sc[i] = one if age[i] >= kappa[i] else idle
+        elif kind == 2:  # uniform random
+            for lo in range(0, n, _CHUNK):
+                hi = min(lo + _CHUNK, n)
+                _pcg_fill(sst, raw_s[: hi - lo])
+                for i in range(lo, hi):
+                    sc[i] = np.float32((raw_s[i - lo] >> _U(40)) + _U(1)) * np.float32(2.0**-24)
+        else:  # round robin
+            for i in range(n):
+                sc[i] = one if (i - pointer) % n < rr_cap else -one
+            pointer = (pointer + rr_cap) % n
+        return pointer
+
     @njit(parallel=True, **_jit)
     def _scheduling_rollout(
+        streams,
+        age0,
+        kind,
+        table,
+        toffset,
+        kappa,
+        eta_int,
+        randomised,
+        idle,
+        rr_cap,
+        capacity,
+        age_bits,
+        threshold,
+        max_age,
+        flat_cost,
+        offset,
+        burn_in,
+        horizon,
+        total_cost,
+        total_attempts,
+        max_attempts,
+        saturated,
+    ):
+        R, N = age0.shape
+        for r in prange(R):
+            rr = np.int64(r)
+            # what a run changes is local (copied in, written back): runs side by side in
+            # memory would otherwise share cache lines between threads at every slot
+            cst = streams[rr, 0].copy()
+            sst = streams[rr, 1].copy()
+            age = age0[rr].copy()
+            age_next = np.empty_like(age)
+            sc = np.empty(N, np.float32)
+            sb = sc.view(np.uint32)
+            raw = np.empty(N, np.uint64)
+            raw_s = np.empty(N, np.uint64)
+            sent = np.empty(N, np.bool_)
+            delivered = np.empty(N, np.bool_)
+            cost_row = np.empty(N)
+            key = np.empty(N, np.uint64)
+            work = np.empty(2 * N, np.uint64)
+            counts = np.zeros(4, np.int64)
+            pointer = 0
+            tc, ta, mx, sat = 0.0, 0.0, 0, 0
+            for k in range(burn_in + horizon):
+                pointer = _rule_scores_pcg(
+                    kind, age, sst, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc
+                )
+                _pcg_fill(cst, raw)
+                c = _schedule_row(
+                    age,
+                    sc,
+                    sb,
+                    raw,
+                    capacity,
+                    age_bits,
+                    threshold,
+                    max_age,
+                    flat_cost,
+                    offset,
+                    True,
+                    age_next,
+                    sent,
+                    delivered,
+                    cost_row,
+                    key,
+                    work,
+                    counts,
+                )
+                age, age_next = age_next, age  # two buffers: the age loop above is vector code
+                if k >= burn_in:
+                    tc += c
+                    ta += counts[1]
+                mx = max(mx, counts[1])
+                sat += counts[3]
+            total_cost[rr] = tc
+            total_attempts[rr] = ta
+            max_attempts[rr] = mx
+            saturated[rr] = sat
+            age0[rr] = age
+            streams[rr, 0] = cst
+            streams[rr, 1] = sst
+
+    @njit(parallel=True, **_jit)
+    def _scheduling_rollout_bitgen(
         chan,
         sgens,
         age0,
@@ -566,7 +880,8 @@ if AVAILABLE:
             rr = np.int64(r)
             cbg = chan[rr].bit_generator
             sbg = sgens[rr].bit_generator
-            age = age0[rr]
+            age = age0[rr].copy()
+            age_next = np.empty_like(age)
             sc = np.empty(N, np.float32)
             sb = sc.view(np.uint32)
             raw = np.empty(N, np.uint64)
@@ -597,7 +912,7 @@ if AVAILABLE:
                     flat_cost,
                     offset,
                     True,
-                    age,
+                    age_next,
                     sent,
                     delivered,
                     cost_row,
@@ -605,6 +920,7 @@ if AVAILABLE:
                     work,
                     counts,
                 )
+                age, age_next = age_next, age  # two buffers: the age loop above is vector code
                 if k >= burn_in:
                     tc += c
                     ta += counts[1]
@@ -614,46 +930,237 @@ if AVAILABLE:
             total_attempts[rr] = ta
             max_attempts[rr] = mx
             saturated[rr] = sat
+            age0[rr] = age
 
     @njit(**_jit)
-    def _scalar_game_slot(X, Z, U, delivered, cost, rng, a, b, q, r, sw, g, off, zero, use_b, advance, bound, normals):
+    def _type_coefficients(a, b, qm, rm, sw, gain, type_start):
+        """Scalar types: a, b, q, r, sqrt(C_W) and the gain of each type, (types, 6) (agents are
+        ordered by type and share their type's coefficients)."""
+        n_types = type_start.size - 1
+        coef = np.zeros((n_types, 6))
+        for t in range(n_types):
+            i = type_start[t]
+            if i < type_start[t + 1]:
+                coef[t, 0], coef[t, 1], coef[t, 2] = a[i, 0, 0], b[i, 0, 0], qm[i, 0, 0]
+                coef[t, 3], coef[t, 4], coef[t, 5] = rm[i, 0, 0], sw[i, 0, 0], gain[t, 0, 0]
+        return coef
+
+    @njit(**_jit)
+    def _scalar_game_slot(X, Z, U, delivered, cost, coef, off, type_start, zero, use_b, advance, bound, normals):
         """The game's slot after the scheduling, for scalar types: decoder, control, noise, cost
-        and dynamics (each agent's arithmetic as the reference's). X, Z, U, off, normals: (N,).
-        The normals are drawn first, in agent order: a loop without calls compiles to vector code."""
+        and dynamics (each agent's arithmetic as the reference's). X, Z, U, delivered, cost and
+        normals (drawn before, in agent order): (N,); coef: :func:`_type_coefficients`; off:
+        this slot's control offset of each type. A loop over one type's agents holds its
+        coefficients as scalars: fewer arrays to stream, and vector code."""
         N = X.shape[0]
-        for i in range(N):
-            normals[i] = rng.standard_normal()
         mean = _row_sum(X) / N
-        for i in range(N):
-            x = X[i]
-            z = Z[i]
-            if advance:
-                z = z * a[i]
-                if use_b:
-                    z += U[i] * b[i]
-                z = _clip(z, bound)
-            z = x if delivered[i] else z
-            Z[i] = z
-            if zero:
-                u = 0.0
-            else:
-                u = z * g[i]
-                u += off[i]
-                u = -u
-            U[i] = u
-            w = normals[i] * sw[i]
-            d = x - mean
-            c = d * d
-            c *= q[i]
-            c += (u * u) * r[i]
-            cost[i] = c
-            x = x * a[i]
-            x += u * b[i]
-            x += w
-            X[i] = _clip(x, bound)
+        for t in range(type_start.size - 1):
+            a, b, q, r, sw, g = coef[t, 0], coef[t, 1], coef[t, 2], coef[t, 3], coef[t, 4], coef[t, 5]
+            o = off[t]
+            lo, hi = type_start[t], type_start[t + 1]
+            # one type's slices, indexed from 0: numba then needs no check for negative indices
+            Xt, Zt, Ut, dt, ct, nt = X[lo:hi], Z[lo:hi], U[lo:hi], delivered[lo:hi], cost[lo:hi], normals[lo:hi]
+            for i in range(hi - lo):
+                x = Xt[i]
+                z = Zt[i]
+                if advance:
+                    z = z * a
+                    if use_b:
+                        z += Ut[i] * b
+                    z = _clip(z, bound)
+                z = x if dt[i] else z
+                Zt[i] = z
+                if zero:
+                    u = 0.0
+                else:
+                    u = z * g
+                    u += o
+                    u = -u
+                Ut[i] = u
+                w = nt[i] * sw
+                d = x - mean
+                c = d * d
+                c *= q
+                c += (u * u) * r
+                ct[i] = c
+                x = x * a
+                x += u * b
+                x += w
+                Xt[i] = _clip(x, bound)
 
     @njit(parallel=True, **_jit)
     def _game_rollout(
+        streams,
+        X,
+        Z,
+        U,
+        age0,
+        kind,
+        table,
+        toffset,
+        kappa,
+        eta_int,
+        randomised,
+        idle,
+        rr_cap,
+        capacity,
+        age_bits,
+        threshold,
+        max_age,
+        a,
+        b,
+        qm,
+        rm,
+        sw,
+        terms_a,
+        terms_b,
+        terms_q,
+        terms_r,
+        terms_w,
+        scalar,
+        use_b,
+        bound,
+        ctl_zero,
+        gain,
+        offsets,
+        type_index,
+        type_start,
+        burn_in,
+        horizon,
+        by_type,
+        attempts,
+        deliveries,
+        max_attempts,
+    ):
+        R, N = age0.shape
+        n, m = X.shape[2], U.shape[2]
+        n_types = type_start.size - 1
+        no_cost = np.empty(1)
+        no_offset = np.zeros(N, np.int64)
+        coef = _type_coefficients(a, b, qm, rm, sw, gain, type_start) if scalar else np.zeros((n_types, 6))
+        last = offsets.shape[0] - 1  # the zero controller has no offsets
+        for r in prange(R):
+            rr = np.int64(r)
+            # what a run changes is local (copied in, written back): runs side by side in
+            # memory would otherwise share cache lines between threads at every slot
+            cst = streams[rr, 0].copy()
+            sst = streams[rr, 1].copy()
+            nst = streams[rr, 2].copy()
+            age, Xr, Zr, Ur = age0[rr].copy(), X[rr].copy(), Z[rr].copy(), U[rr].copy()
+            age_next = np.empty_like(age)
+            bt = np.zeros(n_types)
+            sc = np.empty(N, np.float32)
+            sb = sc.view(np.uint32)
+            raw = np.empty(N, np.uint64)
+            raw_s = np.empty(N, np.uint64)
+            sent = np.empty(N, np.bool_)
+            delivered = np.empty(N, np.bool_)
+            cost_row = np.empty(N)
+            key = np.empty(N, np.uint64)
+            work = np.empty(2 * N, np.uint64)
+            counts = np.zeros(4, np.int64)
+            w = np.empty((N, n))
+            z = np.empty(n)
+            normals = np.empty(N * n)
+            nbuf = np.empty(N * n, np.uint64)
+            nxs = np.empty(N * n)
+            nmiss = np.empty(N * n, np.int64)
+            pointer = 0
+            att, dlv, mx = 0.0, 0.0, 0
+            for k in range(burn_in + horizon):
+                pointer = _rule_scores_pcg(
+                    kind, age, sst, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc
+                )
+                _pcg_fill(cst, raw)
+                _schedule_row(
+                    age,
+                    sc,
+                    sb,
+                    raw,
+                    capacity,
+                    age_bits,
+                    threshold,
+                    max_age,
+                    no_cost,
+                    no_offset,
+                    False,
+                    age_next,
+                    sent,
+                    delivered,
+                    no_cost,
+                    key,
+                    work,
+                    counts,
+                )
+                age, age_next = age_next, age  # two buffers: the age loop above is vector code
+                if scalar:
+                    _pcg_normals(nst, nbuf, nxs, nmiss, normals)
+                    _scalar_game_slot(
+                        Xr.reshape(N),
+                        Zr.reshape(N),
+                        Ur.reshape(N),
+                        delivered,
+                        cost_row,
+                        coef,
+                        offsets[min(k, last), :, 0],
+                        type_start,
+                        ctl_zero,
+                        use_b,
+                        k > 0,
+                        bound,
+                        normals,
+                    )
+                else:
+                    _observe_run(Zr, Xr, Ur, delivered, a, b, terms_a, terms_b, scalar, use_b, k > 0, bound)
+                    # the controller: U_k from Z_k (U_{k-1} is no longer needed)
+                    for i in range(N):
+                        t = type_index[i]
+                        for j in range(m):
+                            if ctl_zero:
+                                Ur[i, j] = 0.0
+                            else:
+                                u = Zr[i, 0] * gain[t, 0, j]
+                                for p in range(1, n):
+                                    u += Zr[i, p] * gain[t, p, j]
+                                u += offsets[k, t, j]
+                                Ur[i, j] = -u
+                    # process noise W_k, in the order the reference draws its blocks
+                    _pcg_normals(nst, nbuf, nxs, nmiss, normals)
+                    for i in range(N):
+                        for p in range(n):
+                            z[p] = normals[i * n + p]
+                        if scalar:
+                            w[i, 0] = z[0] * sw[i, 0, 0]
+                        else:
+                            for p in range(n):
+                                v = 0.0
+                                for q in range(n):
+                                    if terms_w[p, q]:
+                                        v += sw[i, p, q] * z[q]
+                                w[i, p] = v
+                    _apply_run(Xr, Ur, w, cost_row, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
+                if k >= burn_in:
+                    for t in range(n_types):
+                        lo = type_start[t]
+                        bt[t] += 0.0 + _pairwise(cost_row, lo, type_start[t + 1] - lo)
+                    att += counts[1]
+                    dlv += counts[2]
+                mx = max(mx, counts[1])
+            attempts[rr] = att
+            deliveries[rr] = dlv
+            max_attempts[rr] = mx
+            age0[rr] = age
+            X[rr] = Xr
+            Z[rr] = Zr
+            U[rr] = Ur
+            for t in range(n_types):
+                by_type[rr, t] = bt[t]
+            streams[rr, 0] = cst
+            streams[rr, 1] = sst
+            streams[rr, 2] = nst
+
+    @njit(parallel=True, **_jit)
+    def _game_rollout_bitgen(
         chan,
         sgens,
         noise,
@@ -703,24 +1210,16 @@ if AVAILABLE:
         n_types = type_start.size - 1
         no_cost = np.empty(1)
         no_offset = np.zeros(N, np.int64)
-        # scalar types: per-agent coefficients as vectors
-        a1, b1, q1, r1, w1 = (
-            a[:, 0, 0].copy(),
-            b[:, 0, 0].copy(),
-            qm[:, 0, 0].copy(),
-            rm[:, 0, 0].copy(),
-            sw[:, 0, 0].copy(),
-        )
-        g1 = np.empty(N)
+        coef = _type_coefficients(a, b, qm, rm, sw, gain, type_start) if scalar else np.zeros((n_types, 6))
         last = offsets.shape[0] - 1  # the zero controller has no offsets
-        for i in range(N):
-            g1[i] = gain[type_index[i], 0, 0]
         for r in prange(R):
             rr = np.int64(r)
             cbg = chan[rr].bit_generator
             sbg = sgens[rr].bit_generator
             nrng = noise[rr]
-            age, Xr, Zr, Ur = age0[rr], X[rr], Z[rr], U[rr]
+            age, Xr, Zr, Ur = age0[rr].copy(), X[rr].copy(), Z[rr].copy(), U[rr].copy()
+            age_next = np.empty_like(age)
+            bt = np.zeros(n_types)
             sc = np.empty(N, np.float32)
             sb = sc.view(np.uint32)
             raw = np.empty(N, np.uint64)
@@ -734,7 +1233,6 @@ if AVAILABLE:
             w = np.empty((N, n))
             z = np.empty(n)
             normals = np.empty(N)
-            off_i = np.zeros(N)  # this slot's control offset, agent by agent
             pointer = 0
             att, dlv, mx = 0.0, 0.0, 0
             for k in range(burn_in + horizon):
@@ -755,7 +1253,7 @@ if AVAILABLE:
                     no_cost,
                     no_offset,
                     False,
-                    age,
+                    age_next,
                     sent,
                     delivered,
                     no_cost,
@@ -763,24 +1261,19 @@ if AVAILABLE:
                     work,
                     counts,
                 )
+                age, age_next = age_next, age  # two buffers: the age loop above is vector code
                 if scalar:
-                    kk = min(k, last)
                     for i in range(N):
-                        off_i[i] = offsets[kk, type_index[i], 0]
+                        normals[i] = nrng.standard_normal()
                     _scalar_game_slot(
                         Xr.reshape(N),
                         Zr.reshape(N),
                         Ur.reshape(N),
                         delivered,
                         cost_row,
-                        nrng,
-                        a1,
-                        b1,
-                        q1,
-                        r1,
-                        w1,
-                        g1,
-                        off_i,
+                        coef,
+                        offsets[min(k, last), :, 0],
+                        type_start,
                         ctl_zero,
                         use_b,
                         k > 0,
@@ -818,17 +1311,101 @@ if AVAILABLE:
                 if k >= burn_in:
                     for t in range(n_types):
                         lo = type_start[t]
-                        by_type[rr, t] += 0.0 + _pairwise(cost_row, lo, type_start[t + 1] - lo)
+                        bt[t] += 0.0 + _pairwise(cost_row, lo, type_start[t + 1] - lo)
                     att += counts[1]
                     dlv += counts[2]
                 mx = max(mx, counts[1])
             attempts[rr] = att
             deliveries[rr] = dlv
             max_attempts[rr] = mx
+            age0[rr] = age
+            X[rr] = Xr
+            Z[rr] = Zr
+            U[rr] = Ur
+            for t in range(n_types):
+                by_type[rr, t] = bt[t]
 
 
-def _pick(serial, parallel, work: int):
-    return parallel if work >= PARALLEL_MIN else serial
+def usable_cores() -> int:
+    """The cores this process may run on (its CPU affinity), capped by numba's thread pool."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, numba.config.NUMBA_NUM_THREADS))
+
+
+def threads_for(work: int, runs: int) -> int:
+    """How many threads a call of ``work`` agent-slots over ``runs`` runs uses."""
+    if runs < 2 or work < PARALLEL_MIN:
+        return 1
+    return min(usable_cores(), runs)
+
+
+@contextlib.contextmanager
+def _threads(threads: int):
+    """numba's threads for the parallel kernels called inside, each thread taking one run at a
+    time (dynamic chunks: a thread on a busy core takes fewer)."""
+    before = numba.get_num_threads()
+    chunk = numba.get_parallel_chunksize()
+    numba.set_num_threads(threads)
+    numba.set_parallel_chunksize(1)
+    try:
+        yield threads
+    finally:
+        numba.set_parallel_chunksize(chunk)
+        numba.set_num_threads(before)
+
+
+_GAIN: dict = {}  # rollout kernel -> its last measured gain (one run's time on one thread / on the threads)
+_LAST: dict = {}  # the last rollout: threads, measured gain
+
+
+def rollout_threads() -> dict:
+    """How the last rollout of this process ran: ``threads``, the numba threads over most of its
+    runs, and ``gain``, the gain of threads it measured or followed (None: not measured)."""
+    return dict(_LAST)
+
+
+def _run_measured(kernel, run, n_runs: int, run_work: int) -> None:
+    """``run(lo, hi)`` runs runs lo..hi-1 of a rollout on ``kernel`` (``run_work`` agent-slots
+    per run).
+
+    With :func:`threads_for` above one, a rollout long enough to time one run (PROBE_MIN) runs
+    one run alone, then the others on the threads, and keeps the gain: one run's time alone over
+    one run's time on the threads (their wake-up included). After a gain below GAIN_MIN the
+    next rollout of the kernel runs on one thread but for its last 2 runs per thread, which
+    measure again. A rollout too short to time follows the last gain of its kernel (threads
+    before any); the first call of a kernel, which compiles or loads it, is not kept. Runs are
+    independent (streams and state of their own): how they are spread cannot change a result.
+    """
+    threads = threads_for(n_runs * run_work, n_runs)
+    gain = _GAIN.get(kernel) if threads > 1 else None
+    if threads > 1 and run_work >= PROBE_MIN and n_runs >= 2 * threads + 1:
+        split = 1 if gain is None or gain >= GAIN_MIN else n_runs - 2 * threads
+        loaded = bool(getattr(kernel, "signatures", True))
+        with _threads(1):
+            t = time.perf_counter()
+            run(0, split)
+            alone = (time.perf_counter() - t) / split
+        with _threads(threads):
+            t = time.perf_counter()
+            run(split, n_runs)
+            on_threads = (time.perf_counter() - t) / (n_runs - split)
+        gain = alone / max(on_threads, 1e-9)
+        if loaded:
+            _GAIN[kernel] = gain
+        used = threads if split == 1 else 1
+    else:
+        used = 1 if gain is not None and gain < GAIN_MIN else threads
+        with _threads(used):
+            run(0, n_runs)
+    _LAST.clear()
+    _LAST.update(threads=used, gain=gain)
+
+
+def _pick(serial, parallel, work: int, runs: int):
+    return parallel if threads_for(work, runs) > 1 else serial
 
 
 def scheduling_slot(
@@ -852,7 +1429,7 @@ def scheduling_slot(
         work = (np.empty((R, N)), np.empty((R, N), np.uint64), np.empty((R, 2 * N), np.uint64))
         if scratch is not None:
             scratch[(R, N)] = work
-    kernel = _pick(_schedule_serial, _schedule_parallel, R * N)
+    kernel = _pick(_schedule_serial, _schedule_parallel, R * N, R)
     kernel(
         age,
         scores,
@@ -877,7 +1454,7 @@ def scheduling_slot(
 
 def consensus_observe(Z, X, U_prev, delivered, coefs, advance, bound):
     """Z_k = A Z_{k-1} + B U_{k-1} (if ``advance``), saturated; then Z = X where delivered."""
-    kernel = _pick(_observe_serial, _observe_parallel, Z.size)
+    kernel = _pick(_observe_serial, _observe_parallel, Z.size, Z.shape[0])
     kernel(
         Z,
         X,
@@ -897,7 +1474,7 @@ def consensus_observe(Z, X, U_prev, delivered, coefs, advance, bound):
 def consensus_apply(X, U, noise, coefs, bound):
     """Each agent's slot cost (R, N); X becomes X_{k+1} in place."""
     cost = np.empty(X.shape[:2])
-    kernel = _pick(_apply_serial, _apply_parallel, X.size)
+    kernel = _pick(_apply_serial, _apply_parallel, X.size, X.shape[0])
     kernel(
         X,
         U,
@@ -936,6 +1513,36 @@ def _rule_args(rule, n_agents: int) -> tuple:
     )
 
 
+_LOW64 = (1 << 64) - 1
+
+
+def _pcg_states(*generator_lists) -> np.ndarray | None:
+    """The PCG64 streams of k lists of R Generators as (R, k, 4) uint64 (state high, low, inc
+    high, low), for the kernels that step them inline; None if one is not a PCG64."""
+    n_runs = len(generator_lists[0])
+    out = np.empty((n_runs, len(generator_lists), 4), np.uint64)
+    for k, gens in enumerate(generator_lists):
+        for r, g in enumerate(gens):
+            bg = g.bit_generator
+            if type(bg) is not np.random.PCG64:
+                return None
+            st = bg.state["state"]
+            s, inc = st["state"], st["inc"]
+            out[r, k] = (s >> 64, s & _LOW64, inc >> 64, inc & _LOW64)
+    return out
+
+
+def _set_pcg_states(streams, *generator_lists) -> None:
+    """Write the streams the kernels advanced back into their Generators."""
+    for k, gens in enumerate(generator_lists):
+        for r, g in enumerate(gens):
+            bg = g.bit_generator
+            full = bg.state
+            hi, lo, inc_hi, inc_lo = (int(x) for x in streams[r, k])
+            full["state"] = {"state": (hi << 64) | lo, "inc": (inc_hi << 64) | inc_lo}
+            bg.state = full
+
+
 def _generators(gens) -> list:
     # a plain (reflected) list: a typed List would compile its methods in every process
     return list(gens)
@@ -951,24 +1558,44 @@ def scheduling_rollout(
     """
     R, N = age.shape
     out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64), np.zeros(R, np.int64))
-    with warnings.catch_warnings():  # numba's notice on list arguments
-        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
-        _scheduling_rollout(
-            _generators(channel_rngs),
-            _generators(scheduler_rngs),
-            age,
-            *_rule_args(rule, N),
-            -1 if capacity is None else int(capacity),
-            int(age_bits),
-            np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
-            int(max_age),
-            flat_cost,
-            offset,
-            int(burn_in),
-            int(horizon),
-            *out,
-        )
+    streams = _pcg_states(channel_rngs, scheduler_rngs)
+    per_run = (streams,) if streams is not None else (_generators(channel_rngs), _generators(scheduler_rngs))
+    kernel = _scheduling_rollout if streams is not None else _scheduling_rollout_bitgen
+    shared = (
+        *_rule_args(rule, N),
+        -1 if capacity is None else int(capacity),
+        int(age_bits),
+        np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
+        int(max_age),
+        flat_cost,
+        offset,
+        int(burn_in),
+        int(horizon),
+    )
+
+    def run(lo, hi):
+        kernel(*(x[lo:hi] for x in per_run), age[lo:hi], *shared, *(x[lo:hi] for x in out))
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)  # numba's notice on list arguments
+        _run_measured(kernel, run, R, N * (int(burn_in) + int(horizon)))
+    if streams is not None:
+        _set_pcg_states(streams, channel_rngs, scheduler_rngs)
     return out
+
+
+def _check_ordered_by_type(coefs, type_index, type_start) -> None:
+    """The game rollout reads a scalar type's coefficients once per type: agents must be
+    ordered by type and share their type's A, B, Q, R and C_W (as a Network's do)."""
+    counts = np.diff(type_start)
+    if not np.array_equal(type_index, np.repeat(np.arange(counts.size), counts)):
+        raise ValueError("game_rollout needs the agents ordered by type (type_index by type_start)")
+    if coefs["scalar"]:
+        first = np.minimum(type_start[:-1], max(type_index.size - 1, 0))
+        for name in ("A", "B", "Q", "R", "W"):
+            v = coefs[name][:, 0, 0]
+            if not np.array_equal(v, np.repeat(v[first], counts)):
+                raise ValueError(f"game_rollout needs one {name} per type, got several within a type")
 
 
 def game_rollout(
@@ -992,46 +1619,50 @@ def game_rollout(
     burn-in, and the most attempts in a slot.
     """
     R, N = state.age.shape
+    _check_ordered_by_type(coefs, type_index, type_start)
     by_type = np.zeros((R, type_start.size - 1))
     out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64))
-    with warnings.catch_warnings():  # numba's notice on list arguments
-        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
-        _game_rollout(
-            _generators(state.channel_rngs),
-            _generators(state.scheduler_rngs),
-            _generators(state.noise_rngs),
-            state.X,
-            state.Z,
-            state.U_prev,
-            state.age,
-            *_rule_args(rule, N),
-            -1 if capacity is None else int(capacity),
-            int(age_bits),
-            np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
-            int(max_age),
-            coefs["A"],
-            coefs["B"],
-            coefs["Q"],
-            coefs["R"],
-            coefs["W"],
-            coefs["terms_A"],
-            coefs["terms_B"],
-            coefs["terms_Q"],
-            coefs["terms_R"],
-            coefs["terms_W"],
-            coefs["scalar"],
-            coefs["use_B"],
-            float(bound),
-            feedback.kind == "zero",
-            np.ascontiguousarray(feedback.gain, dtype=np.float64),
-            np.ascontiguousarray(feedback.offsets, dtype=np.float64),
-            np.ascontiguousarray(type_index, dtype=np.int64),
-            np.ascontiguousarray(type_start, dtype=np.int64),
-            int(burn_in),
-            int(horizon),
-            by_type,
-            *out,
-        )
+    gens = (state.channel_rngs, state.scheduler_rngs, state.noise_rngs)
+    streams = _pcg_states(*gens)
+    per_run = (streams,) if streams is not None else tuple(_generators(g) for g in gens)
+    kernel = _game_rollout if streams is not None else _game_rollout_bitgen
+    shared = (
+        *_rule_args(rule, N),
+        -1 if capacity is None else int(capacity),
+        int(age_bits),
+        np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
+        int(max_age),
+        coefs["A"],
+        coefs["B"],
+        coefs["Q"],
+        coefs["R"],
+        coefs["W"],
+        coefs["terms_A"],
+        coefs["terms_B"],
+        coefs["terms_Q"],
+        coefs["terms_R"],
+        coefs["terms_W"],
+        coefs["scalar"],
+        coefs["use_B"],
+        float(bound),
+        feedback.kind == "zero",
+        np.ascontiguousarray(feedback.gain, dtype=np.float64),
+        np.ascontiguousarray(feedback.offsets, dtype=np.float64),
+        np.ascontiguousarray(type_index, dtype=np.int64),
+        np.ascontiguousarray(type_start, dtype=np.int64),
+        int(burn_in),
+        int(horizon),
+    )
+
+    def run(lo, hi):
+        state_rows = (state.X[lo:hi], state.Z[lo:hi], state.U_prev[lo:hi], state.age[lo:hi])
+        kernel(*(x[lo:hi] for x in per_run), *state_rows, *shared, by_type[lo:hi], *(x[lo:hi] for x in out))
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)  # numba's notice on list arguments
+        _run_measured(kernel, run, R, N * (int(burn_in) + int(horizon)))
+    if streams is not None:
+        _set_pcg_states(streams, *gens)
     return (by_type, *out)
 
 
@@ -1042,7 +1673,7 @@ def sum_like_numpy(a) -> float:
 
 def fill_standard_normal(generators, out) -> None:
     """``generators[r].standard_normal(out=out[r])`` for every run (same values, same states)."""
-    if len(generators) * out[0].size >= PARALLEL_MIN and len(generators) > 1:
+    if threads_for(len(generators) * out[0].size, len(generators)) > 1:
         with warnings.catch_warnings():  # numba's notice on list arguments (compile time only)
             warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
             _fill_normal_runs(list(generators), out)
