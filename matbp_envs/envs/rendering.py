@@ -1,4 +1,5 @@
-"""Numpy drawing for the envs' ``rgb_array`` frames: a colour palette and a 3x5 pixel font.
+"""Numpy drawing for the envs' ``rgb_array`` frames: a colour palette, a 3x5 pixel font and the
+frames of both envs (:class:`SchedulingFrame`, :class:`ConsensusFrame`).
 
 Frames are ``uint8`` arrays of shape (H, W, 3), drawn in place; nothing here needs a plotting
 library, so a frame costs a few array operations.
@@ -11,7 +12,7 @@ from functools import lru_cache
 import numpy as np
 
 from matbp_envs.model import check_int
-from matbp_envs.model.numerics import exp, log
+from matbp_envs.model.numerics import exp, log, log1p
 
 __all__ = [
     "BACKGROUND",
@@ -26,6 +27,8 @@ __all__ = [
     "draw_text",
     "font_text",
     "ConsensusFrame",
+    "SchedulingFrame",
+    "render_text",
     "show_frame",
 ]
 
@@ -235,6 +238,169 @@ class ConsensusFrame:
         if cost is not None:
             status += f"  COST {cost:.4g}"
         draw_text(img, q0, self.HEIGHT - 14, font_text(status), INK, 1)
+        return img
+
+
+def render_text(slot: int, horizon: int, network, age: np.ndarray, last: dict) -> str:
+    """The scheduling env's ``ansi`` summary of a slot (``last``: that slot's info, {} after a reset)."""
+    return (
+        f"slot {slot}/{horizon}  {network.describe()}\n"
+        f"AoI mean {age.mean():.2f} max {age.max()}  last slot: cost {last.get('cost', 0):.3f}, "
+        f"attempts {last.get('attempts', 0)}, deliveries {last.get('deliveries', 0)}\n"
+    )
+
+
+class SchedulingFrame:
+    """The ``rgb_array`` picture of a slot of ``network``: a uint8 array of shape ``shape``.
+
+    Top to bottom: the slot counter and the slot's attempts and deliveries; the AoI panel, one
+    bar per agent (agents in type order, a gap between types, the type's colour), of height
+    log(1 + tau) / log(1 + max_age) of the panel, with grid lines at 1, 10, 100, ... and max_age;
+    a strip in the type colours; a mark under every agent sent this slot (grey) and under every
+    agent delivered (green); the capacity bar, C segments filled for the attempts (grey) and the
+    deliveries (green); the legend of the type colours and the slot's mean cost. The layout
+    depends only on the network: agent i's bar covers the columns ``agent_x[i] : agent_x[i] +
+    bar_width``.
+    """
+
+    HEIGHT = 256
+    MIN_WIDTH = 640
+    SENT_COLOUR = (90, 90, 90)
+    DELIVERED_COLOUR = (0, 158, 115)
+    _SCALE = 2  # text scale: 6 x 10 pixel characters
+    _MARGIN = 8
+    _LEFT = 56  # the label column
+    _GAP = 6  # between types
+    _MAX_BAR = 24  # pixels per agent at most
+    panel_rows = (28, 178)
+    strip_rows = (179, 182)
+    sent_rows = (186, 196)
+    delivered_rows = (200, 210)
+    capacity_rows = (216, 228)
+    legend_rows = (236, 246)
+
+    def __init__(self, network, max_age: int, horizon: int):
+        n, c = network.n_agents, network.capacity
+        self.n_agents, self.capacity, self.max_age, self.horizon = n, c, int(max_age), int(horizon)
+        group = np.concatenate([[0], np.cumsum(np.diff(network.type_index) != 0)])
+        gaps = int(group[-1]) * self._GAP
+        room = self.MIN_WIDTH - self._LEFT - self._MARGIN - gaps
+        step = int(np.clip(room // n, 1, self._MAX_BAR))
+        width = max(self.MIN_WIDTH, -(-(self._LEFT + n * step + gaps + self._MARGIN) // 16) * 16)
+        self.shape = (self.HEIGHT, width, 3)
+        self.agent_x = self._LEFT + np.arange(n) * step + group * self._GAP
+        self.bar_width = step - 1 if step >= 3 else step  # a blank column between wide bars
+        # the bars' span of columns; owner n (an empty bar) for the blank columns between bars
+        self._span = (int(self.agent_x[0]), int(self.agent_x[-1]) + self.bar_width)
+        owner = np.full(self._span[1] - self._span[0], n)
+        for j in range(self.bar_width):
+            owner[self.agent_x - self._span[0] + j] = np.arange(n)
+        self._owner = owner
+        self._colour = np.vstack([type_colours(network.n_types)[network.type_index], np.array([PANEL], np.uint8)])[
+            owner
+        ]
+        self._owner3, self._colour3 = np.repeat(owner, 3), self._colour.reshape(-1)
+        top, bottom = self.panel_rows
+        self._height = np.rint((bottom - top) * log1p(np.arange(self.max_age + 1)) / log1p(self.max_age)).astype(
+            np.int64
+        )
+        self._depth = (bottom - 1 - np.arange(top, bottom))[:, None]  # pixel rows above the floor
+        self._plot = (self._LEFT, width - self._MARGIN)
+        x0, x1 = self._plot
+        # white columns cut the capacity bar into C segments, where each gets 6 pixels or more
+        self._segments = (
+            x0 + np.rint(np.arange(1, c) * (x1 - x0) / c).astype(np.int64)
+            if x1 - x0 >= 6 * c
+            else np.zeros(0, dtype=np.int64)
+        )
+        self._labels = [font_text(t.label) for t in network.types]
+        self._background = self._draw_background()
+
+    def _draw_background(self) -> np.ndarray:
+        n = self.n_agents
+        img = np.empty(self.shape, dtype=np.uint8)
+        img[:] = BACKGROUND
+        s, (top, bottom), (x0, x1) = self._SCALE, self.panel_rows, self._plot
+        img[top:bottom, x0:x1] = PANEL
+        labelled: list[int] = []
+        # max_age first, so that a power of ten just below it is the one left unlabelled
+        for tau in [self.max_age] + [10**e for e in range(len(str(self.max_age))) if 10**e < self.max_age]:
+            y = bottom - int(self._height[tau])
+            img[y, x0:x1] = GRID
+            label_y = int(np.clip(y - GLYPH_HEIGHT * s // 2, top, bottom - GLYPH_HEIGHT * s))
+            if all(abs(label_y - other) > GLYPH_HEIGHT * s for other in labelled):
+                draw_text(img, x0 - 4 - text_width(str(tau), s), label_y, str(tau), INK, s)
+                labelled.append(label_y)
+        draw_text(img, x0 + 6, top + 4, "AOI PER AGENT (LOG SCALE)", INK, s)
+        img[top : bottom + 1, x0 - 1] = INK
+        img[bottom, x0 - 1 : x1] = INK
+        bars = self._owner < n
+        img[self.strip_rows[0] : self.strip_rows[1], self._span[0] : self._span[1]][:, bars] = self._colour[bars]
+        for label, (r0, _) in (("SENT", self.sent_rows), ("DELIV", self.delivered_rows), ("CAP", self.capacity_rows)):
+            draw_text(img, self._MARGIN, r0, label, INK, s)
+        r0, r1 = self.capacity_rows
+        img[r0:r1, x0:x1] = PANEL
+        img[[r0 - 1, r1], x0 - 1 : x1 + 1] = INK
+        img[r0 - 1 : r1 + 1, [x0 - 1, x1]] = INK
+        img[r0:r1, self._segments] = BACKGROUND
+        x = self._LEFT
+        r0, r1 = self.legend_rows
+        for colour, label in zip(type_colours(len(self._labels)), self._labels):
+            img[r0:r1, x : x + r1 - r0] = colour
+            draw_text(img, x + r1 - r0 + 4, r0, label, INK, self._SCALE)
+            x += r1 - r0 + 16 + text_width(label, self._SCALE)
+        return img
+
+    def _mask(self, name: str, value) -> np.ndarray:
+        if value is None:
+            return np.zeros(self.n_agents, dtype=bool)
+        mask = np.asarray(value)
+        if mask.shape != (self.n_agents,) or mask.dtype != np.bool_:
+            raise ValueError(
+                f"{name} must be a boolean array of shape ({self.n_agents},), got {mask.dtype} {mask.shape}"
+            )
+        return mask
+
+    def draw(
+        self,
+        slot: int,
+        age: np.ndarray,
+        sent: np.ndarray | None = None,
+        delivered: np.ndarray | None = None,
+        cost: float | None = None,
+    ) -> np.ndarray:
+        """The frame for the ages ``age`` (N,) after ``slot`` slots.
+
+        ``sent`` / ``delivered``: boolean (N,) masks of the agents sent and delivered in the slot
+        (None: no marks, as right after a reset); ``cost``: the slot's mean cost (None: not shown).
+        """
+        age = np.asarray(age)
+        if age.shape != (self.n_agents,):
+            raise ValueError(f"age must have shape ({self.n_agents},), got {age.shape}")
+        img = self._background.copy()
+        s, (top, bottom), (x0, x1), (c0, c1) = self._SCALE, self.panel_rows, self._plot, self._span
+        height = np.zeros(self.n_agents + 1, dtype=np.int64)
+        height[:-1] = self._height[np.minimum(age, self.max_age)]
+        # on the (H, 3W) byte view the mask needs no broadcasting over RGB: several times faster
+        filled = self._depth < height[self._owner3]
+        np.copyto(img.reshape(self.HEIGHT, -1)[top:bottom, 3 * c0 : 3 * c1], self._colour3, where=filled)
+        sent, delivered = self._mask("sent", sent), self._mask("delivered", delivered)
+        for mask, (r0, r1), colour in (
+            (sent, self.sent_rows, self.SENT_COLOUR),
+            (delivered, self.delivered_rows, self.DELIVERED_COLOUR),
+        ):
+            img[r0:r1, c0:c1][:, np.append(mask, False)[self._owner]] = colour
+        attempts, deliveries = int(np.count_nonzero(sent)), int(np.count_nonzero(delivered))
+        r0, r1 = self.capacity_rows
+        for count, colour in ((attempts, self.SENT_COLOUR), (deliveries, self.DELIVERED_COLOUR)):
+            img[r0:r1, x0 : x0 + round((x1 - x0) * min(count, self.capacity) / self.capacity)] = colour
+        img[r0:r1, self._segments] = BACKGROUND
+        draw_text(img, self._MARGIN, 6, f"SLOT {int(slot)}/{self.horizon}", INK, s)
+        right = f"SENT {attempts}/{self.capacity}  DELIVERED {deliveries}"
+        draw_text(img, x1 - text_width(right, s), 6, right, INK, s)
+        if cost is not None:
+            text = font_text(f"COST {cost:.4g}")
+            draw_text(img, x1 - text_width(text, s), self.legend_rows[0], text, INK, s)
         return img
 
 

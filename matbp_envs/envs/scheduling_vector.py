@@ -24,7 +24,8 @@ from gymnasium.vector.utils import batch_space
 from matbp_envs.core.scheduling import check_scores
 from matbp_envs.core.streams import RawStream, channel_rng
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
-from matbp_envs.envs.scheduling_v0 import SchedulingEnv, SchedulingFrame, build_scheduling, render_text
+from matbp_envs.envs.rendering import SchedulingFrame, render_text
+from matbp_envs.envs.scheduling_v0 import SchedulingEnv, build_scheduling
 from matbp_envs.model import check_int, check_seed
 
 __all__ = ["SchedulingVectorEnv"]
