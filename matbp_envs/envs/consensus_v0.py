@@ -29,7 +29,6 @@ import operator
 from collections.abc import Sequence
 from typing import Any
 
-import gymnasium
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
@@ -38,7 +37,7 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
 from matbp_envs.core.consensus import ConsensusModel
 from matbp_envs.core.observations import ConsensusObservation
-from matbp_envs.envs.rendering import ConsensusFrame, show_frame
+from matbp_envs.envs.rendering import ConsensusFrame, show_frame, warn_no_render_mode
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
 from matbp_envs.model import (
     check_choice,
@@ -200,7 +199,9 @@ class ConsensusEnv(ParallelEnv):
     `step` raises `RuntimeError` until `reset` is called, as in `matbp/Scheduling-v0`
     (PettingZoo's `OrderEnforcingWrapper` in `env()` warns and drops such a step before it
     reaches the env). Before the first successful `reset`, `step` raises Gymnasium's
-    `ResetNeeded`, in the parallel and in the raw AEC env; the raw AEC env's `step` after every
+    `ResetNeeded` in the parallel env and in both AEC envs (`env()`'s is also the AssertionError
+    that PettingZoo's `OrderEnforcingWrapper` raises), as in `matbp/Scheduling-v0` and its vector
+    env; the raw AEC env's `step` after every
     agent has stepped out raises a `RuntimeError` saying the episode ended. A refused `reset` (a
     bad `seed` or `options`) changes nothing. The last observation is that of slot `horizon` (scheduled as usual, so
     the episode consumes `horizon + 1` scheduling slots). X and Z saturate at +-1e100 per
@@ -262,7 +263,9 @@ class ConsensusEnv(ParallelEnv):
     its decoder error |X - Z| (log scale), the type legend, the slot, the deliveries against C and
     the last slot's mean cost. `"human"` shows that frame in a matplotlib window at every `reset`
     and `step` (nothing where no display exists); `"ansi"` is a text summary of the type means and
-    the schedule.
+    the schedule. Without a render mode `render()` warns and returns None (Gymnasium's
+    convention), as `matbp/Scheduling-v0` does; before the first `reset`, `render()` and `state()`
+    raise `ResetNeeded`.
 
     ## Version History
 
@@ -369,7 +372,7 @@ class ConsensusEnv(ParallelEnv):
         its decoder's estimate Z (each clipped to +-z_max, as in the observation) and its AoI,
         float32 of shape (N * (2 n + 1),) in ``state_space``."""
         if self._state is None:
-            raise RuntimeError("call reset() before state()")
+            raise ResetNeeded("call reset() before state()")
         s = self._state
         out = np.empty((self.network.n_agents, 2 * self.n + 1), dtype=np.float32)
         np.clip(s.X[0], -self.z_max, self.z_max, out=out[:, : self.n], casting="unsafe")
@@ -491,11 +494,11 @@ class ConsensusEnv(ParallelEnv):
     # -- rendering ------------------------------------------------------------------------
 
     def render(self):
-        if self.render_mode is None:
-            gymnasium.logger.warn("You are calling render method without specifying any render mode.")
-            return None
         if self._state is None:
-            raise RuntimeError("call reset() before render()")
+            raise ResetNeeded("call reset() before render()")
+        if self.render_mode is None:
+            warn_no_render_mode("consensus_v0.parallel_env(...")
+            return None
         if self.render_mode == "ansi":
             return self._render_ansi()
         if self.render_mode == "human":
@@ -614,6 +617,35 @@ class _CheckedActions(wrappers.BaseWrapper):
         return str(self.env)
 
 
+class _OrderResetNeeded(ResetNeeded, AssertionError):
+    """``ResetNeeded``, and the AssertionError PettingZoo's ``OrderEnforcingWrapper`` raises."""
+
+
+class _OrderEnforcing(wrappers.OrderEnforcingWrapper):
+    """PettingZoo's order checks, with ``ResetNeeded`` for a step, render or state before reset
+    (a refused reset does not count as one)."""
+
+    def reset(self, seed=None, options=None):
+        check_reset_args(seed, options)
+        super().reset(seed=seed, options=options)
+
+    def _refuse_before_reset(self, what: str) -> None:
+        if not self._has_reset:
+            raise _OrderResetNeeded(f"call reset() before {what}()")
+
+    def step(self, action):
+        self._refuse_before_reset("step")
+        super().step(action)
+
+    def render(self):
+        self._refuse_before_reset("render")
+        return super().render()
+
+    def state(self):
+        self._refuse_before_reset("state")
+        return super().state()
+
+
 def raw_env(**kwargs) -> ConsensusAEC:
     """The AEC version: ``ConsensusAEC(parallel_env(**kwargs))``, PettingZoo's
     ``parallel_to_aec`` with each action checked as it is given."""
@@ -625,4 +657,4 @@ def env(**kwargs):
     each action checked as in :class:`ConsensusAEC` before them."""
     e = raw_env(**kwargs)
     e = wrappers.ClipOutOfBoundsWrapper(e)
-    return wrappers.OrderEnforcingWrapper(_CheckedActions(e))
+    return _OrderEnforcing(_CheckedActions(e))

@@ -10,6 +10,7 @@ from __future__ import annotations
 from functools import lru_cache
 
 import numpy as np
+from gymnasium import logger
 
 from matbp_envs.model import check_int
 from matbp_envs.model.numerics import exp, log, log1p
@@ -30,6 +31,7 @@ __all__ = [
     "SchedulingFrame",
     "render_text",
     "show_frame",
+    "warn_no_render_mode",
 ]
 
 BACKGROUND = (255, 255, 255)
@@ -402,6 +404,16 @@ class SchedulingFrame:
             text = font_text(f"COST {cost:.4g}")
             draw_text(img, x1 - text_width(text, s), self.legend_rows[0], text, INK, s)
         return img
+
+
+def warn_no_render_mode(make: str) -> None:
+    """What ``render()`` does in every env of the package when it was made without a render mode:
+    Gymnasium's warning (and the env returns None). ``make``: the call that makes the env, up to
+    its arguments."""
+    logger.warn(
+        "You are calling render method without specifying any render mode. You can specify the render_mode at "
+        f'initialization, e.g. {make}, render_mode="rgb_array")'
+    )
 
 
 def show_frame(frame: np.ndarray, title: str, state: dict) -> None:

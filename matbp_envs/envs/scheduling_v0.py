@@ -11,7 +11,7 @@ from gymnasium import spaces
 
 from matbp_envs.core.observations import SchedulingObservation
 from matbp_envs.core.scheduling import SchedulingModel, check_scores
-from matbp_envs.envs.rendering import SchedulingFrame, render_text
+from matbp_envs.envs.rendering import SchedulingFrame, render_text, warn_no_render_mode
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
 from matbp_envs.model import check_choice, check_int, resolve_network
 
@@ -121,7 +121,8 @@ class SchedulingEnv(gym.Env):
     `HumanRendering` (which needs pygame).
 
     `render_mode="ansi"`: a two-line text summary of the slot. With the default `None` nothing is
-    drawn and `render()` returns None.
+    drawn: `render()` warns and returns None (Gymnasium's convention), as `consensus_v0` does.
+    Before the first `reset`, `render()` raises `ResetNeeded` in every mode.
 
     ## Arguments
 
@@ -238,11 +239,14 @@ class SchedulingEnv(gym.Env):
         return self._observation(), -info["cost"], False, self._slot >= self.horizon, info
 
     def render(self):
+        if self._stream is None:
+            raise ResetNeeded("call reset() before render()")
+        if self.render_mode is None:
+            warn_no_render_mode('gym.make("matbp/Scheduling-v0", ...')
+            return None
         if self.render_mode == "ansi":
             return render_text(self._slot, self.horizon, self.network, self._age[0], self._last)
-        if self.render_mode == "rgb_array":
-            out = self._outcome
-            if out is None:
-                return self._frame.draw(self._slot, self._age[0])
-            return self._frame.draw(self._slot, self._age[0], out.sent[0], out.delivered[0], self._last["cost"])
-        return None
+        out = self._outcome  # rgb_array
+        if out is None:
+            return self._frame.draw(self._slot, self._age[0])
+        return self._frame.draw(self._slot, self._age[0], out.sent[0], out.delivered[0], self._last["cost"])

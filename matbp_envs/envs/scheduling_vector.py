@@ -23,8 +23,8 @@ from gymnasium.vector.utils import batch_space
 
 from matbp_envs.core.scheduling import check_scores
 from matbp_envs.core.streams import RawStream, channel_rng
+from matbp_envs.envs.rendering import SchedulingFrame, render_text, warn_no_render_mode
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
-from matbp_envs.envs.rendering import SchedulingFrame, render_text
 from matbp_envs.envs.scheduling_v0 import SchedulingEnv, build_scheduling
 from matbp_envs.model import check_int, check_seed
 
@@ -141,7 +141,8 @@ class SchedulingVectorEnv(VectorEnv):
     `render()` returns a tuple with one frame per sub-env, each what the single env's `render()`
     would give in the same state (`render_mode` "rgb_array" or "ansi", as for `SchedulingEnv`),
     so that `gymnasium.wrappers.vector.HumanRendering` tiles them. A sub-env that has just been
-    (auto)reset shows slot 0 without marks.
+    (auto)reset shows slot 0 without marks. Without a render mode `render()` warns and returns
+    None, and before the first `reset` it raises `ResetNeeded`, as the single env does.
 
     ## Arguments
 
@@ -387,6 +388,11 @@ class SchedulingVectorEnv(VectorEnv):
 
     def render(self) -> tuple[str, ...] | tuple[np.ndarray, ...] | None:
         """One frame per sub-env, what each single env's ``render()`` would give."""
+        if self._needs_reset:
+            raise ResetNeeded("call reset() before render()")
+        if self.render_mode is None:
+            warn_no_render_mode('gym.make_vec("matbp/Scheduling-v0", ..., vectorization_mode="vector_entry_point"')
+            return None
         if self.render_mode == "ansi":
             return tuple(
                 render_text(
@@ -398,16 +404,14 @@ class SchedulingVectorEnv(VectorEnv):
                 )
                 for j in range(self.num_envs)
             )
-        if self.render_mode == "rgb_array":
-            out = self._outcome
-            # slot 0: (auto)reset since the last step, so no marks, as after SchedulingEnv.reset
-            return tuple(
-                self._frame.draw(self._slot[j], self._age[j], out.sent[j], out.delivered[j], self._last["cost"][j])
-                if self._slot[j] > 0
-                else self._frame.draw(0, self._age[j])
-                for j in range(self.num_envs)
-            )
-        return None
+        out = self._outcome  # rgb_array
+        # slot 0: (auto)reset since the last step, so no marks, as after SchedulingEnv.reset
+        return tuple(
+            self._frame.draw(self._slot[j], self._age[j], out.sent[j], out.delivered[j], self._last["cost"][j])
+            if self._slot[j] > 0
+            else self._frame.draw(0, self._age[j])
+            for j in range(self.num_envs)
+        )
 
     def single_env(self, **overrides) -> SchedulingEnv:
         """A single :class:`SchedulingEnv` with the same network, horizon and AoI cap."""

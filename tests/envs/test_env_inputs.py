@@ -633,12 +633,15 @@ def _aec_cycle(aec):
         (lambda: consensus_v0.parallel_env(network=NET), lambda e: e.step({})),
         (lambda: consensus_v0.raw_env(network=NET), lambda e: e.step(np.zeros(1))),
         (lambda: consensus_v0.raw_env(network=NET), lambda e: e.step(None)),
+        (lambda: consensus_v0.env(network=NET), lambda e: e.step(np.zeros(1))),
+        (lambda: gym.make("matbp/Scheduling-v0", network=NET), lambda e: e.step(np.zeros(N, np.float32))),
+        (lambda: NormalizeScheduling(SchedulingEnv(network=NET)), lambda e: e.step(np.zeros(N, np.float32))),
     ],
-    ids=["scheduling", "vector", "consensus", "aec", "aec-none"],
+    ids=["scheduling", "vector", "consensus", "aec", "aec-none", "aec-wrapped", "made", "normalized"],
 )
 def test_every_env_refuses_a_step_before_reset(make, step):
     env = make()
-    with pytest.raises(gym.error.ResetNeeded, match="call reset"):
+    with pytest.raises(gym.error.ResetNeeded, match=r"reset\(\)"):
         step(env)
     with pytest.raises(TypeError, match="seed"):  # and a refused reset does not count as one
         env.reset(seed=1.5)

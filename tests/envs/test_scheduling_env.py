@@ -758,7 +758,8 @@ def test_render_mode_none_draws_nothing():
     env = make(n_agents=10, capacity=2)
     env.reset(seed=0)
     env.step(env.action_space.sample())
-    assert env.unwrapped.render() is None
+    with pytest.warns(UserWarning, match="without specifying any render mode"):
+        assert env.unwrapped.render() is None
 
 
 def test_frame_rejects_bad_inputs():
