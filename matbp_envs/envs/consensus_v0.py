@@ -37,6 +37,7 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
 from matbp_envs.core.consensus import ConsensusModel
 from matbp_envs.core.observations import ConsensusObservation
+from matbp_envs.envs.arguments import keyword_only_after_first
 from matbp_envs.envs.rendering import ConsensusFrame, show_frame, warn_no_render_mode
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
 from matbp_envs.model import (
@@ -209,9 +210,12 @@ class ConsensusEnv(ParallelEnv):
 
     ## Info
 
-    Per agent, for the slot of the returned observation: `sent`, `delivered` (this agent), and
-    the slot totals `slot`, `requests`, `attempts`, `deliveries`, `saturated` (AoIs at the cap),
-    `over_capacity` (more than C attempts in the slot: infeasible for the network).
+    Per agent: `cost`, the agent's cost of the step (minus its reward; 0.0 after `reset`, when no
+    step has been paid), as `info["cost"]` is the slot's cost in `matbp/Scheduling-v0`; and, for
+    the slot of the returned observation, `sent`, `delivered` (this agent) and the slot totals
+    `slot`, `requests`, `attempts`, `deliveries`, `saturated` (AoIs at the cap), `over_capacity`
+    (more than C attempts in the slot: infeasible for the network). `reset` and `step` give the
+    same keys.
 
     `scheduler="relaxed"` runs the relaxed problem, with C not enforced (`env.enforces_capacity`
     is False): its slots may carry more than C attempts, which `over_capacity` marks; a game
@@ -237,6 +241,7 @@ class ConsensusEnv(ParallelEnv):
     |                  |           | left out (`ValueError` otherwise)                          |
     | `horizon`        | 500       | steps per episode (truncation)                             |
     | `max_cycles`     | None      | PettingZoo's name for `horizon` (give one of the two)      |
+    | `max_age`        | None      | AoI cap (default as in `matbp/Scheduling-v0`)              |
     | `x0_mean`        | None      | initial mean: a scalar or one entry per type               |
     | `x0_std`         | None      | initial std (covariance std^2 I), scalar or per type       |
     | `x0_cov`         | None      | initial covariance, scalar or one n x n matrix per type    |
@@ -244,11 +249,15 @@ class ConsensusEnv(ParallelEnv):
     |                  |           | `scores(age, rngs) -> float32 (R, N)` (R = 1 here)         |
     | `u_max`          | 1e4       | action bound                                               |
     | `z_max`          | 1e5       | observation bound of Z                                     |
-    | `max_age`        | None      | AoI cap (default as in `matbp/Scheduling-v0`)              |
     | `z_prior`        | "mean"    | decoder prior before any packet: "mean" or "zero"          |
     | `render_mode`    | None      | "human" (a window), "ansi" (text) or "rgb_array" (frame)   |
     | `backend`        | None      | "numba" (compiled) or "numpy" (reference):                 |
     |                  |           | same bits; None: numba if installed                        |
+
+    The arguments are keyword-only after `n_agents` (`parallel_env`, `raw_env` and `env` take
+    keywords only), the ones shared with `matbp/Scheduling-v0` first and in its order, then the
+    game's; a call of `ConsensusEnv` that gives more positionally is read in the old order
+    (`ConsensusEnv.LEGACY_ORDER`) with a `DeprecationWarning`.
 
     ## State
 
@@ -271,6 +280,11 @@ class ConsensusEnv(ParallelEnv):
 
     * v0: initial version. Later additions that change no trajectory: `max_cycles`, `state()`,
       `render_mode="human"`, the numpy-drawn frame.
+    * v0, later (no trajectory changes): each agent's info has its `cost` (minus its reward);
+      the arguments after `n_agents` became keyword-only, in the order of `matbp/Scheduling-v0`
+      (`max_cycles` and `max_age` moved next to `horizon`; old positional calls still work, with
+      a `DeprecationWarning`); `render()` and `state()` before `reset` raise `ResetNeeded`, and
+      `env()`'s `step` too.
     """
 
     metadata = {
@@ -280,9 +294,35 @@ class ConsensusEnv(ParallelEnv):
         "render_fps": 4,
     }
 
+    # the order of the arguments before they became keyword-only (still read, with a warning)
+    LEGACY_ORDER = (
+        "n_agents",
+        "capacity",
+        "capacity_ratio",
+        "erasure_prob",
+        "agent_types",
+        "preset",
+        "counts",
+        "network",
+        "horizon",
+        "x0_mean",
+        "x0_std",
+        "x0_cov",
+        "scheduler",
+        "u_max",
+        "z_max",
+        "max_age",
+        "z_prior",
+        "render_mode",
+        "backend",
+        "max_cycles",
+    )
+
+    @keyword_only_after_first(LEGACY_ORDER)
     def __init__(
         self,
         n_agents: int | None = None,
+        *,
         capacity: int | None = None,
         capacity_ratio: float | None = None,
         erasure_prob: float | Sequence[float] | None = None,
@@ -291,17 +331,17 @@ class ConsensusEnv(ParallelEnv):
         counts=None,
         network=None,
         horizon: int | None = None,
+        max_cycles: int | None = None,
+        max_age: int | None = None,
         x0_mean=None,
         x0_std=None,
         x0_cov=None,
         scheduler: Any = "matbp",
         u_max: float = U_MAX,
         z_max: float = Z_MAX,
-        max_age: int | None = None,
         z_prior: str = "mean",
         render_mode: str | None = None,
         backend: str | None = None,
-        max_cycles: int | None = None,
     ):
         horizon = _resolve_horizon(horizon, max_cycles)
         network_kwargs = dict(
@@ -429,8 +469,9 @@ class ConsensusEnv(ParallelEnv):
         self._last_cost, self._last_u = cost, U[0]
         agents = self.agents
         truncated = self._state.k >= self.horizon
-        obs, infos = self._observations(), self._infos()
-        rew = dict(zip(agents, rewards.tolist()))
+        rewards = rewards.tolist()
+        obs, infos = self._observations(), self._infos([-r for r in rewards])
+        rew = dict(zip(agents, rewards))
         terminations = dict.fromkeys(agents, False)
         truncations = dict.fromkeys(agents, truncated)
         if truncated:
@@ -470,10 +511,12 @@ class ConsensusEnv(ParallelEnv):
         s = self._state
         return dict(zip(self.agents, self._obs(s.Z[0], s.age[0], s.k)))
 
-    def _infos(self) -> dict:
+    def _infos(self, costs: list[float] | None = None) -> dict:
+        """Per agent: ``costs`` (minus the rewards; None at reset: 0.0) and the schedule of slot k."""
         out, k = self._state.outcome, self._state.k
         attempts = int(out.attempts[0])
         base = {
+            "cost": 0.0,
             "sent": False,
             "delivered": False,
             "slot": k,
@@ -484,8 +527,11 @@ class ConsensusEnv(ParallelEnv):
             "over_capacity": attempts > self.network.capacity,
         }
         infos = {}
-        for a, s, d in zip(self.agents, out.sent[0].tolist(), out.delivered[0].tolist()):
+        if costs is None:
+            costs = [0.0] * len(self.agents)
+        for a, c, s, d in zip(self.agents, costs, out.sent[0].tolist(), out.delivered[0].tolist()):
             info = infos[a] = base.copy()  # a copy per agent (cheaper than a dict display)
+            info["cost"] = c
             if s:
                 info["sent"] = True
                 info["delivered"] = d

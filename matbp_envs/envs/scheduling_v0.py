@@ -11,11 +11,16 @@ from gymnasium import spaces
 
 from matbp_envs.core.observations import SchedulingObservation
 from matbp_envs.core.scheduling import SchedulingModel, check_scores
+from matbp_envs.envs.arguments import keyword_only_after_first
 from matbp_envs.envs.rendering import SchedulingFrame, render_text, warn_no_render_mode
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
 from matbp_envs.model import check_choice, check_int, resolve_network
 
-__all__ = ["SchedulingEnv", "SchedulingFrame", "build_scheduling", "render_text"]
+__all__ = ["SchedulingEnv", "SchedulingFrame", "build_scheduling", "render_text", "INFO_KEYS", "RESET_INFO"]
+
+# every info of the env, reset's and step's, has these keys; reset's are RESET_INFO's (no slot played)
+INFO_KEYS = ("cost", "requests", "attempts", "deliveries", "saturated", "slot")
+RESET_INFO = {"cost": 0.0, "requests": 0, "attempts": 0, "deliveries": 0, "saturated": 0, "slot": 0}
 
 
 def build_scheduling(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes, backend=None):
@@ -102,7 +107,10 @@ class SchedulingEnv(gym.Env):
 
     ## Info
 
-    `cost` (the slot's mean cost), `requests`, `attempts`, `deliveries`, `saturated`, `slot`.
+    `cost` (the slot's mean cost, minus the reward), `requests`, `attempts`, `deliveries`,
+    `saturated`, `slot`: the same keys after `reset` (no slot played yet: `cost` 0.0, the counts
+    and `slot` 0) as after a `step`. `consensus_v0` gives each agent the same keys (its own
+    `cost`), with the agent's `sent` and `delivered` and the slot's `over_capacity`.
 
     ## Rendering
 
@@ -140,33 +148,62 @@ class SchedulingEnv(gym.Env):
     | `agent_types`    | None       | sequence of `AgentType`                                 |
     | `preset`         | "paper"    | named type set, used when `agent_types` is None         |
     | `counts`         | None       | explicit agents per type                                |
-    | `horizon`        | 1000       | slots per episode (truncation)                          |
-    | `max_age`        | None       | AoI cap (see Episode End)                               |
     | `network`        | None       | a ready `Network`; `n_agents` to `counts` must then be  |
     |                  |            | left out (`ValueError` otherwise)                       |
+    | `horizon`        | 500        | slots per episode (truncation)                          |
+    | `max_age`        | None       | AoI cap (see Episode End)                               |
     | `render_mode`    | None       | "rgb_array", "ansi" or None (see Rendering)             |
     | `backend`        | None       | "numba" (compiled) or "numpy" (reference):              |
     |                  |            | same bits; None: numba if installed                     |
 
+    The arguments after `n_agents` are keyword-only, in the order of `consensus_v0` (which adds
+    its game's arguments); a call that gives more of them positionally is read in the old order
+    (`SchedulingEnv.LEGACY_ORDER`) with a `DeprecationWarning`.
+
     ## Version History
 
     * v0: initial version.
+    * v0, later: the default `horizon` became 500 (it was 1000), that of `consensus_v0`, the
+      horizon of the paper's game (T = 500) and of the evaluation harness; `gym.make` with no
+      `horizon` now truncates at slot 500 (pass `horizon=1000` for the old episodes; with an
+      explicit `horizon` nothing changed). The arguments after `n_agents` became keyword-only,
+      `network` moved next to the other network arguments (old positional calls still work, with
+      a `DeprecationWarning`); `reset`'s info has the step's keys; `render()` without a render
+      mode warns, and before `reset` it raises `ResetNeeded`.
     """
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
 
+    # the order of the arguments before they became keyword-only (still read, with a warning)
+    LEGACY_ORDER = (
+        "n_agents",
+        "capacity",
+        "capacity_ratio",
+        "erasure_prob",
+        "agent_types",
+        "preset",
+        "counts",
+        "horizon",
+        "max_age",
+        "network",
+        "render_mode",
+        "backend",
+    )
+
+    @keyword_only_after_first(LEGACY_ORDER)
     def __init__(
         self,
         n_agents: int | None = None,
+        *,
         capacity: int | None = None,
         capacity_ratio: float | None = None,
         erasure_prob: float | Sequence[float] | None = None,
         agent_types=None,
         preset: str | None = None,
         counts=None,
-        horizon: int = 1000,
-        max_age: int | None = None,
         network=None,
+        horizon: int = 500,
+        max_age: int | None = None,
         render_mode: str | None = None,
         backend: str | None = None,
     ):
@@ -213,7 +250,7 @@ class SchedulingEnv(gym.Env):
         self._slot = 0
         self._last = {}
         self._outcome = None
-        return self._observation(), {"slot": 0}
+        return self._observation(), dict(RESET_INFO)
 
     def step(self, action):
         if self._stream is None:

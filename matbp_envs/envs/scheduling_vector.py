@@ -23,14 +23,13 @@ from gymnasium.vector.utils import batch_space
 
 from matbp_envs.core.scheduling import check_scores
 from matbp_envs.core.streams import RawStream, channel_rng
+from matbp_envs.envs.arguments import keyword_only_after_first
 from matbp_envs.envs.rendering import SchedulingFrame, render_text, warn_no_render_mode
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
-from matbp_envs.envs.scheduling_v0 import SchedulingEnv, build_scheduling
+from matbp_envs.envs.scheduling_v0 import INFO_KEYS, RESET_INFO, SchedulingEnv, build_scheduling
 from matbp_envs.model import check_int, check_seed
 
 __all__ = ["SchedulingVectorEnv"]
-
-_STEP_INFO_KEYS = ("cost", "requests", "attempts", "deliveries", "saturated", "slot")
 
 
 def _step_info(out, slot: np.ndarray) -> dict[str, np.ndarray]:
@@ -45,10 +44,18 @@ def _step_info(out, slot: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
+def _reset_values(num_envs: int) -> dict[str, np.ndarray]:
+    """The single env's reset info, per sub-env (the values, before Gymnasium's masks)."""
+    return {
+        key: np.full(num_envs, RESET_INFO[key], dtype=np.float64 if isinstance(RESET_INFO[key], float) else np.int64)
+        for key in INFO_KEYS
+    }
+
+
 def _masked_info(step_info: dict[str, np.ndarray], mask: np.ndarray) -> dict[str, np.ndarray]:
     """Gymnasium's vector info of the sub-envs in ``mask``: ``key`` (0 elsewhere) and ``_key``."""
     info = {}
-    for key in _STEP_INFO_KEYS:
+    for key in INFO_KEYS:
         value = step_info[key].copy()
         value[~mask] = 0
         info[key], info[f"_{key}"] = value, mask.copy()
@@ -133,8 +140,9 @@ class SchedulingVectorEnv(VectorEnv):
 
     Gymnasium's vector convention (`key` plus boolean mask `_key`): `cost` (float64), `requests`,
     `attempts`, `deliveries`, `saturated`, `slot` (int64), exactly as `SyncVectorEnv` would batch
-    the single envs' infos. In the truncating step the top level carries the reset info
-    (`slot` = 0) and the step's info is in `final_info`.
+    the single envs' infos; the reset info has the same keys (`cost` 0.0, the counts and `slot`
+    0), as the single env's does. In the truncating step (`SAME_STEP`) the top level carries the
+    reset info and the step's info is in `final_info`.
 
     ## Rendering
 
@@ -146,24 +154,51 @@ class SchedulingVectorEnv(VectorEnv):
 
     ## Arguments
 
-    `num_envs` (K, default 1) plus every argument of :class:`SchedulingEnv` (`n_agents`,
-    `capacity`, `capacity_ratio`, `erasure_prob`, `agent_types`, `preset`, `counts`, `horizon`,
-    `max_age`, `network`, `render_mode`, `backend`). `max_episode_steps`, if given (e.g. by a registration
-    that sets it), truncates at min(`horizon`, `max_episode_steps`), as a `TimeLimit` around the
-    single env would.
+    `num_envs` (K, default 1) plus every argument of :class:`SchedulingEnv`, in its order and
+    keyword-only as there (`n_agents`, `capacity`, `capacity_ratio`, `erasure_prob`,
+    `agent_types`, `preset`, `counts`, `network`, `horizon`, `max_age`, `render_mode`,
+    `backend`), then `max_episode_steps` and `autoreset_mode`. `max_episode_steps`, if given
+    (e.g. by a registration that sets it), truncates at min(`horizon`, `max_episode_steps`), as a
+    `TimeLimit` around the single env would. A call that gives more than `num_envs` positionally
+    is read in the old order (`SchedulingVectorEnv.LEGACY_ORDER`) with a `DeprecationWarning`.
 
     ## Version History
 
     * v0: initial version. `autoreset_mode` added; the default became Gymnasium's `NEXT_STEP`
       (it was `SAME_STEP`: pass `autoreset_mode="SameStep"` for the old behaviour, as the SB3
       adapter does). Single-env trajectories are unchanged.
+    * v0, later: as in `SchedulingEnv`, the default `horizon` became 500 (it was 1000), the
+      arguments after `num_envs` keyword-only in the single env's order, the reset info has the
+      step's keys (in every autoreset mode, as `SyncVectorEnv` batches the single envs'), and
+      `render()` warns without a render mode and raises `ResetNeeded` before `reset`.
     """
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4, "autoreset_mode": AutoresetMode.NEXT_STEP}
 
+    # the order of the arguments before they became keyword-only (still read, with a warning)
+    LEGACY_ORDER = (
+        "num_envs",
+        "n_agents",
+        "capacity",
+        "capacity_ratio",
+        "erasure_prob",
+        "agent_types",
+        "preset",
+        "counts",
+        "horizon",
+        "max_age",
+        "network",
+        "render_mode",
+        "max_episode_steps",
+        "backend",
+        "autoreset_mode",
+    )
+
+    @keyword_only_after_first(LEGACY_ORDER)
     def __init__(
         self,
         num_envs: int = 1,
+        *,
         n_agents: int | None = None,
         capacity: int | None = None,
         capacity_ratio: float | None = None,
@@ -171,12 +206,12 @@ class SchedulingVectorEnv(VectorEnv):
         agent_types=None,
         preset: str | None = None,
         counts=None,
-        horizon: int = 1000,
-        max_age: int | None = None,
         network=None,
+        horizon: int = 500,
+        max_age: int | None = None,
         render_mode: str | None = None,
-        max_episode_steps: int | None = None,
         backend: str | None = None,
+        max_episode_steps: int | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
     ):
         num_envs = check_int("num_envs", num_envs, 1)
@@ -291,8 +326,7 @@ class SchedulingVectorEnv(VectorEnv):
         self._slot[mask] = 0
         self._ended = self._ended & ~mask
         self._needs_reset = False
-        info = {"slot": np.zeros(self.num_envs, dtype=np.int64), "_slot": mask.copy()}
-        return self._observation(self._age), info
+        return self._observation(self._age), _masked_info(_reset_values(self.num_envs), mask)
 
     def step(self, actions) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, Any]]:
         if self._needs_reset:
@@ -314,14 +348,12 @@ class SchedulingVectorEnv(VectorEnv):
         obs = self._observation(age)
         step_info = _step_info(out, slot)
         self._last = {key: value.copy() for key, value in step_info.items()}
-        if self.autoreset_mode == AutoresetMode.SAME_STEP:
-            keep = ~truncated
-            info = _masked_info(step_info, keep) if keep.any() else {}
-            if truncated.any():
-                self._autoreset(truncated, obs, age, slot, step_info, info)
+        if self.autoreset_mode == AutoresetMode.SAME_STEP and truncated.any():
+            info = self._autoreset(truncated, obs, age, slot, step_info)
         else:
             info = _masked_info(step_info, np.ones(self.num_envs, dtype=bool))
-            self._ended = truncated.copy()
+            if self.autoreset_mode != AutoresetMode.SAME_STEP:
+                self._ended = truncated.copy()
         self._age = age
         self._slot = slot
         return obs, rewards, np.zeros(self.num_envs, dtype=bool), truncated.copy(), info
@@ -336,26 +368,21 @@ class SchedulingVectorEnv(VectorEnv):
         truncated = np.zeros(self.num_envs, dtype=bool)
         self._stream.restart(reset)  # as the single env's reset() starts a new block
         age[reset], slot[reset] = 0, 0
-        info: dict[str, Any] = {}
+        step_info = _reset_values(self.num_envs)  # the reset sub-envs' info
         if live.any():
             new_age, out = self.model.step(self._age[live], scores[live], self._stream.subset(live))
             age[live] = new_age
             slot[live] += 1
             rewards[live] = -np.asarray(out.cost, dtype=np.float64)
             truncated[live] = slot[live] >= self._limit
-            step_info = {}
             for key, value in _step_info(out, slot[live]).items():
-                step_info[key] = np.zeros(self.num_envs, dtype=value.dtype)
                 step_info[key][live] = value
-            info = _masked_info(step_info, live)
             self._last = {key: value.copy() for key, value in step_info.items()}
             self._outcome = _expand_outcome(out, live, self.network.n_agents)
             self._ended = truncated.copy()
         else:
             self._last, self._outcome = {}, None
-        reset_slot = info.get("slot", np.zeros(self.num_envs, dtype=np.int64))
-        reset_slot[reset] = 0
-        info["slot"], info["_slot"] = reset_slot, reset | live
+        info = _masked_info(step_info, np.ones(self.num_envs, dtype=bool))
         self._age, self._slot = age, slot
         return self._observation(age), rewards, np.zeros(self.num_envs, dtype=bool), truncated, info
 
@@ -366,10 +393,15 @@ class SchedulingVectorEnv(VectorEnv):
         age: np.ndarray,
         slot: np.ndarray,
         step_info: dict[str, np.ndarray],
-        info: dict[str, Any],
-    ) -> None:
-        """Same-step autoreset of the truncated sub-envs, in place: ``final_obs``/``final_info``
-        keep the old episode's last step, ``obs``, ``age``, ``slot`` and ``info`` the reset."""
+    ) -> dict[str, Any]:
+        """Same-step autoreset of the truncated sub-envs, in place: ``obs``, ``age`` and ``slot``
+        become the reset's; returns the step's info, with the reset's info for those sub-envs and
+        ``final_obs``/``final_info`` keeping the old episode's last step."""
+        values = {key: value.copy() for key, value in step_info.items()}
+        reset_values = _reset_values(self.num_envs)
+        for key in INFO_KEYS:
+            values[key][truncated] = reset_values[key][truncated]
+        info: dict[str, Any] = _masked_info(values, np.ones(self.num_envs, dtype=bool))
         final_obs = np.full(self.num_envs, None, dtype=object)
         for j in np.flatnonzero(truncated):
             final_obs[j] = obs[j].copy()
@@ -382,9 +414,7 @@ class SchedulingVectorEnv(VectorEnv):
         slot[truncated] = 0
         self._stream.restart(truncated)
         obs[truncated] = self._obs(age[truncated])  # the reset observation
-        reset_slot = info.get("slot", np.zeros(self.num_envs, dtype=np.int64))
-        reset_slot[truncated] = 0
-        info["slot"], info["_slot"] = reset_slot, np.ones(self.num_envs, dtype=bool)
+        return info
 
     def render(self) -> tuple[str, ...] | tuple[np.ndarray, ...] | None:
         """One frame per sub-env, what each single env's ``render()`` would give."""

@@ -615,12 +615,15 @@ def test_env_rewards_are_minus_the_slot_cost():
         X = e.core_state.X[0].copy()
         actions = policy_actions(e, rng)
         U = np.stack([actions[a] for a in e.agents]).astype(np.float64)
-        _, rew, *_ = e.step(actions)
+        _, rew, _, _, infos = e.step(actions)
         expect = -direct_slot_cost(net, X, U)
         got = np.array([rew[a] for a in e.possible_agents])
         assert np.allclose(got, expect, rtol=1e-12, atol=0), (
             f"slot {e.core_state.k}: largest reward / direct ratio {np.max(got / expect)}"
         )
+        # info["cost"] is the agent's cost: minus its reward, as the docs say, and the direct sum
+        cost = np.array([infos[a]["cost"] for a in e.possible_agents])
+        assert np.array_equal(cost, -got) and np.allclose(cost, -expect, rtol=1e-12, atol=0)
 
 
 @pytest.mark.parametrize("kind", ["scalar", "vector"])

@@ -3,6 +3,7 @@ render without a mode, everything before reset, the info keys and `cost`, the ar
 
 from __future__ import annotations
 
+import inspect
 import warnings
 
 import gymnasium as gym
@@ -83,3 +84,135 @@ def test_the_wrapped_aec_env_refuses_as_pettingzoo_and_as_the_package_do():
                 call()
     env.reset(seed=0)
     _aec_cycle(env)
+
+
+COMMON_INFO = {"cost", "slot", "requests", "attempts", "deliveries", "saturated"}
+
+
+def test_both_envs_give_the_same_info_keys_at_reset_and_at_every_step():
+    env = SchedulingEnv(network=NET, horizon=3)
+    _, info = env.reset(seed=0)
+    assert info == {"cost": 0.0, "slot": 0, "requests": 0, "attempts": 0, "deliveries": 0, "saturated": 0}
+    assert set(info) == COMMON_INFO
+    for _ in range(3):
+        _, reward, _, _, info = env.step(np.linspace(-1, 1, N, dtype=np.float32))
+        assert set(info) == COMMON_INFO and info["cost"] == -reward >= 0
+    game = consensus_v0.parallel_env(network=NET, horizon=3)
+    _, infos = game.reset(seed=0)
+    game_keys = COMMON_INFO | {"sent", "delivered", "over_capacity"}
+    assert set(infos) == set(game.possible_agents)
+    assert all(set(i) == game_keys and i["cost"] == 0.0 and i["slot"] == 0 for i in infos.values())
+    rng = np.random.default_rng(0)
+    while game.agents:
+        actions = {a: rng.normal(size=1).astype(np.float32) for a in game.agents}
+        _, rewards, _, _, infos = game.step(actions)
+        assert all(set(infos[a]) == game_keys and infos[a]["cost"] == -rewards[a] >= 0 for a in rewards)
+
+
+@pytest.mark.parametrize("mode", ["NextStep", "SameStep", "Disabled"])
+def test_the_vector_env_infos_are_the_single_envs_batched(mode):
+    """SyncVectorEnv of single envs batches their infos (reset's included): the native one equals it."""
+    k, horizon = 3, 2
+    native = SchedulingVectorEnv(num_envs=k, network=NET, horizon=horizon, autoreset_mode=mode)
+    sync = gym.vector.SyncVectorEnv(
+        [lambda: SchedulingEnv(network=NET, horizon=horizon)] * k, autoreset_mode=gym.vector.AutoresetMode(mode)
+    )
+
+    def same(a, b):
+        assert a.keys() == b.keys()
+        for key in a:
+            if isinstance(a[key], dict):
+                same(a[key], b[key])
+            elif a[key].dtype == object:
+                assert all(np.array_equal(x, y) for x, y in zip(a[key], b[key]) if x is not None)
+            else:
+                assert a[key].dtype == b[key].dtype and np.array_equal(a[key], b[key]), key
+
+    same(native.reset(seed=4)[1], sync.reset(seed=4)[1])
+    assert set(native.reset(seed=4)[1]) == COMMON_INFO | {f"_{key}" for key in COMMON_INFO}
+    rng = np.random.default_rng(1)
+    for _ in range(2 * horizon + 1 if mode != "Disabled" else horizon):
+        a = rng.uniform(-1, 1, (k, N)).astype(np.float32)
+        got, want = native.step(a), sync.step(a)
+        for x, y in zip(got[:4], want[:4]):
+            assert np.array_equal(x, y)
+        same(got[4], want[4])
+
+
+SHARED = ("n_agents", "capacity", "capacity_ratio", "erasure_prob", "agent_types", "preset", "counts", "network")
+SHARED += ("horizon", "max_age", "render_mode", "backend")
+CONSTRUCTORS = {"scheduling": SchedulingEnv, "vector": SchedulingVectorEnv, "consensus": consensus_v0.ConsensusEnv}
+
+
+@pytest.mark.parametrize("name", CONSTRUCTORS)
+def test_the_shared_arguments_come_in_one_order_and_by_keyword_after_the_first(name):
+    params = list(inspect.signature(CONSTRUCTORS[name]).parameters.values())
+    names = [p.name for p in params]
+    assert [n for n in names if n in SHARED] == list(SHARED)
+    assert params[0].kind is inspect.Parameter.POSITIONAL_OR_KEYWORD
+    assert all(p.kind is inspect.Parameter.KEYWORD_ONLY for p in params[1:])
+    # the legacy order names every argument once, the first one first
+    legacy = CONSTRUCTORS[name].LEGACY_ORDER
+    assert sorted(legacy) == sorted(names) and legacy[0] == names[0]
+
+
+def test_the_two_envs_share_their_defaults():
+    shared = {}
+    for name, cls in CONSTRUCTORS.items():
+        for p in inspect.signature(cls).parameters.values():
+            if p.name in SHARED:
+                shared.setdefault(p.name, {})[name] = p.default
+    for key, defaults in shared.items():
+        if key == "horizon":  # the game's None: horizon or its alias max_cycles, 500 when neither
+            assert defaults["consensus"] is None and defaults["scheduling"] == defaults["vector"] == 500
+            assert consensus_v0.ConsensusEnv(network=NET).horizon == SchedulingEnv(network=NET).horizon == 500
+        else:
+            assert len(set(map(repr, defaults.values()))) == 1, (key, defaults)
+
+
+def _same_env(a, b):
+    assert a.network.describe() == b.network.describe() and a.network.capacity == b.network.capacity
+    assert a.horizon == b.horizon and a.max_age == b.max_age
+    assert a.render_mode == b.render_mode
+
+
+# old positional calls: (positional arguments, the same call with keywords after the first)
+OLD_CALLS = {
+    "scheduling": (
+        (N, 2, None, 0.3, None, None, None, 7, 40),
+        dict(capacity=2, erasure_prob=0.3, horizon=7, max_age=40),
+    ),
+    "vector": (
+        (2, N, 2, None, 0.3, None, None, None, 7, 40),
+        dict(n_agents=N, capacity=2, erasure_prob=0.3, horizon=7, max_age=40),
+    ),
+    "consensus": ((None, None, None, None, None, None, None, NET, 7), dict(network=NET, horizon=7)),
+}
+
+
+@pytest.mark.parametrize("name", CONSTRUCTORS)
+def test_old_positional_calls_still_work_with_a_deprecation_warning(name):
+    cls, (args, kwargs) = CONSTRUCTORS[name], OLD_CALLS[name]
+    with pytest.warns(DeprecationWarning, match="by keyword"):
+        old = cls(*args)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the first argument by position is no warning
+        new = cls(args[0], **kwargs)
+    _same_env(old, new)
+    with pytest.raises(TypeError, match="multiple values for argument 'capacity'"):
+        cls(*args[:3], capacity=2)
+    with pytest.raises(TypeError, match="at most"):
+        cls(*range(len(cls.LEGACY_ORDER) + 1))
+
+
+def test_an_old_positional_call_of_the_scheduling_env_gives_the_same_trajectory():
+    with pytest.warns(DeprecationWarning):
+        old = SchedulingEnv(N, 2, None, 0.3, None, None, None, 7)
+    new = SchedulingEnv(N, capacity=2, erasure_prob=0.3, horizon=7)
+    old.reset(seed=3)
+    new.reset(seed=3)
+    rng = np.random.default_rng(0)
+    for _ in range(7):
+        a = rng.uniform(-1, 1, N).astype(np.float32)
+        got, want = old.step(a), new.step(a)
+        assert np.array_equal(got[0], want[0]) and got[1:] == want[1:]

@@ -31,6 +31,9 @@ ROOT = Path(__file__).resolve().parents[2]
 NET = make_network(n_agents=10, capacity_ratio=0.25, erasure_prob=0.2)
 VEC_ID = "matbp/Scheduling-v0"
 
+# the reset info of a sub-env: no slot played yet
+NOTHING_PLAYED = {"cost": 0.0, "requests": 0, "attempts": 0, "deliveries": 0, "saturated": 0, "slot": 0}
+
 
 def _actions(rng, k, n):
     """Random scores with many exact ties (and non-requests), to exercise every tie-break path."""
@@ -412,7 +415,7 @@ def test_adapter_api_and_terminal_observation(sb3):
     obs = venv.reset()
     ref_obs, _ = ref.reset(seed=21)
     np.testing.assert_array_equal(obs, ref_obs)
-    assert venv.reset_infos == [{"slot": 0}] * k
+    assert venv.reset_infos == [NOTHING_PLAYED] * k
     rng = np.random.default_rng(0)
     for t in range(2 * horizon):
         a = _actions(rng, k, NET.n_agents)
@@ -429,7 +432,7 @@ def test_adapter_api_and_terminal_observation(sb3):
             assert "cost" in infos[j]
             if dones[j]:
                 np.testing.assert_array_equal(infos[j]["terminal_observation"], r_info["final_obs"][j])
-                assert infos[j]["slot"] == horizon and venv.reset_infos[j] == {"slot": 0}
+                assert infos[j]["slot"] == horizon and venv.reset_infos[j] == NOTHING_PLAYED
                 assert not np.array_equal(infos[j]["terminal_observation"], obs[j])
             else:
                 assert "terminal_observation" not in infos[j]
