@@ -50,8 +50,20 @@ from matbp_envs.model import (
 )
 from matbp_envs.policies.schedulers import as_scheduler
 
-__all__ = ["ConsensusEnv", "ConsensusAEC", "parallel_env", "env", "raw_env", "build_consensus", "U_MAX", "Z_MAX"]
+__all__ = [
+    "ConsensusEnv",
+    "ConsensusAEC",
+    "parallel_env",
+    "env",
+    "raw_env",
+    "build_consensus",
+    "U_MAX",
+    "Z_MAX",
+    "INFO_KEYS",
+]
 
+# an agent's info, after reset as after a step (the vector env batches them in this order)
+INFO_KEYS = ("cost", "sent", "delivered", "slot", "requests", "attempts", "deliveries", "saturated", "over_capacity")
 U_MAX = 1e4  # default action bound
 Z_MAX = 1e5  # default observation bound of Z (Z is clipped to it in the observation)
 REWARD_FLOOR = -1e300

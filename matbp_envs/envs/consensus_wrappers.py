@@ -5,8 +5,8 @@ The raw per-agent observation of :class:`~matbp_envs.envs.consensus_v0.Consensus
 ``Box(-u_max, u_max)`` with ``u_max`` = 1e4, while useful controls are a few units and Z a few tens.
 A neural policy needs Z scaled, the action rescaled, and a reward on a sane scale.
 :class:`ConsensusNormalization` holds the transforms (pure functions of arrays, JSON-serialisable,
-so a loaded policy sees exactly the observations it was trained on) and :class:`NormalizeConsensus`
-applies them to the parallel env. The fields are named as in
+so a loaded policy sees exactly the observations it was trained on); :class:`NormalizeConsensus`
+applies them to the parallel env and :class:`NormalizeConsensusVector` to its native vector env. The fields are named as in
 :class:`~matbp_envs.envs.scheduling_wrappers.SchedulingNormalization`
 (:mod:`matbp_envs.envs.normalization`); the parameter-sharing SB3 vector env is
 :func:`matbp_envs.integrations.sb3.make_consensus_vec_env`.
@@ -61,8 +61,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.vector import VectorWrapper
+from gymnasium.vector.utils import batch_space
 from pettingzoo import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
@@ -70,7 +73,14 @@ from matbp_envs.envs.normalization import AGE_MODES, REWARD_MODES, Normalization
 from matbp_envs.model import check_choice, check_int, check_real
 from matbp_envs.model.numerics import exp
 
-__all__ = ["ConsensusNormalization", "NormalizeConsensus", "AGE_MODES", "REWARD_MODES", "TIME_MODES"]
+__all__ = [
+    "ConsensusNormalization",
+    "NormalizeConsensus",
+    "NormalizeConsensusVector",
+    "AGE_MODES",
+    "REWARD_MODES",
+    "TIME_MODES",
+]
 
 TIME_MODES = ("decay", "horizon", "none")
 
@@ -272,9 +282,51 @@ class NormalizeConsensus(BaseParallelWrapper):
         U = self.normalization.action(a, idx)
         obs, rewards, terms, truncs, infos = self.env.step(dict(zip(agents, U)))
         norm_rewards = self.normalization.reward(np.fromiter(rewards.values(), float, len(rewards)))
-        for ag, r in zip(rewards, rewards.values()):
-            infos[ag]["cost"] = -r
         for ag, t in truncs.items():
             if t and not terms.get(ag, False):
                 infos[ag]["TimeLimit.truncated"] = True
         return (self._obs(obs), dict(zip(rewards, norm_rewards.tolist())), terms, truncs, infos)
+
+
+class NormalizeConsensusVector(VectorWrapper, gym.utils.RecordConstructorArgs):
+    """:class:`NormalizeConsensus` for :class:`~matbp_envs.envs.consensus_vector.ConsensusVectorEnv`:
+    the same transforms of the observations (``info["final_obs"]`` too), actions and rewards, on
+    the K N rows at once; ``info["cost"]`` stays the raw cost."""
+
+    def __init__(self, env, normalization: ConsensusNormalization | dict | None = None, **options):
+        base = env.unwrapped
+        if not all(hasattr(base, a) for a in ("network", "horizon", "num_copies", "n_agents", "z_max")):
+            raise TypeError(f"NormalizeConsensusVector wraps a ConsensusVectorEnv, got {type(base).__name__}")
+        normalization = resolve_normalization(ConsensusNormalization, env, normalization, options)
+        expected = (base.n, base.m, base.network.n_types)
+        got = (normalization.state_dim, normalization.control_dim, normalization.n_types)
+        if got != expected:
+            raise ValueError(f"the normalization is for (n, m, n_types) = {got}, the env has {expected}")
+        gym.utils.RecordConstructorArgs.__init__(self, normalization=normalization.as_dict())
+        VectorWrapper.__init__(self, env)
+        self.normalization = normalization
+        self.single_observation_space = normalization.observation_space(base.z_max)
+        self.single_action_space = normalization.action_space()
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._type_index = np.asarray(base.network.type_index)
+        self._shape = (base.num_copies, base.n_agents, base.m)
+
+    def _observation(self, obs: np.ndarray) -> np.ndarray:
+        return self.normalization.observation(obs, self.env.unwrapped.horizon)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._observation(obs), info
+
+    def step(self, actions):
+        a = np.asarray(actions)
+        if a.shape != self.action_space.shape:
+            raise ValueError(f"actions must have shape {self.action_space.shape}, got {a.shape}")
+        U = self.normalization.action(a.reshape(self._shape), self._type_index).reshape(a.shape)
+        obs, rewards, terminated, truncated, info = self.env.step(U)
+        if "final_obs" in info:
+            final = np.empty_like(info["final_obs"])
+            final[:] = list(self._observation(np.stack(info["final_obs"])))
+            info = dict(info, final_obs=final)
+        return self._observation(obs), self.normalization.reward(rewards), terminated, truncated, info

@@ -24,8 +24,12 @@ Per-env info: the step's info of the native env (``cost``, ``requests``, ``attem
 info plus ``terminal_observation``, and the reset info goes to ``reset_infos``, as in SB3's
 ``DummyVecEnv``.
 
-Consensus: parameter sharing through SuperSuit (``pettingzoo_env_to_vec_env_v1`` +
-``concat_vec_envs_v1``): every agent of every copy of the game is one SB3 sub-env.
+Consensus: parameter sharing, every agent of every copy of the game one SB3 sub-env, through
+SuperSuit (``pettingzoo_env_to_vec_env_v1`` + ``concat_vec_envs_v1``), or with ``native=True``
+through :class:`~matbp_envs.envs.consensus_vector.ConsensusVectorEnv` (the K copies as one batch
+of the core, behind :class:`~matbp_envs.envs.consensus_wrappers.NormalizeConsensusVector` and
+:class:`SB3VecEnvAdapter`): the same observations, rewards and dones as SuperSuit's for the same
+episode seeds, many times faster (``benchmarks/bench_consensus_vector.py``).
 """
 
 from __future__ import annotations
@@ -45,16 +49,31 @@ except ImportError as exc:  # pragma: no cover - exercised only without the trai
 
 from gymnasium.vector import AutoresetMode
 
-__all__ = ["SB3VecEnvAdapter", "SeedableVecEnv", "make_scheduling_vec_env", "make_consensus_vec_env"]
+__all__ = [
+    "SB3VecEnvAdapter",
+    "SeedableVecEnv",
+    "make_scheduling_vec_env",
+    "make_consensus_vec_env",
+    "GameVecEnvAdapter",
+]
 
 
 def _split_info(info: dict[str, Any], num_envs: int) -> list[dict[str, Any]]:
     """Gymnasium's dict of arrays (with ``_key`` masks) -> one dict per env."""
-    out: list[dict[str, Any]] = [{} for _ in range(num_envs)]
+    keys, columns, rest = [], [], []
     for key, value in info.items():
         if key.startswith("_") or key in ("final_obs", "final_info"):
             continue
         mask = info.get(f"_{key}", np.ones(num_envs, dtype=bool))
+        if isinstance(value, np.ndarray) and value.ndim == 1 and value.dtype.kind in "biuf" and mask.all():
+            keys.append(key)
+            columns.append(value.tolist())  # Python scalars, as item() gives, in one call
+        else:
+            rest.append((key, value, mask))
+    # one dict per env at once: the game's vector env has K N of them per step
+    out: list[dict[str, Any]] = [dict(zip(keys, row)) for row in zip(*columns)] if keys else []
+    out = out or [{} for _ in range(num_envs)]
+    for key, value, mask in rest:
         if isinstance(value, dict):
             for j, sub in enumerate(_split_info(value, num_envs)):
                 if mask[j]:
@@ -229,8 +248,28 @@ class SeedableVecEnv(VecEnvWrapper):
         return self.venv.step_wait()
 
 
+class GameVecEnvAdapter(SB3VecEnvAdapter):
+    """:class:`SB3VecEnvAdapter` over a :class:`~matbp_envs.envs.consensus_vector.ConsensusVectorEnv`
+    (possibly normalised), whose SB3 sub-envs are the agents: ``seed(s)`` seeds copy j of the game
+    with ``s + j``, as SuperSuit's concatenated env does (SB3's own would count the agents)."""
+
+    def seed(self, seed: int | None = None) -> list[int | None]:
+        if seed is None:
+            return [None] * self.num_envs
+        n_agents = self.venv.unwrapped.n_agents
+        copies = [int(seed) + j for j in range(self.venv.unwrapped.num_copies)]
+        self._seeds = copies
+        return [copies[i // n_agents] for i in range(self.num_envs)]
+
+
 def make_consensus_vec_env(
-    num_envs: int = 1, *, num_cpus: int = 0, seed: int | None = None, normalization=None, **env_kwargs
+    num_envs: int = 1,
+    *,
+    num_cpus: int = 0,
+    seed: int | None = None,
+    normalization=None,
+    native: bool = False,
+    **env_kwargs,
 ):
     """Parameter-sharing SB3 ``VecEnv`` over ``num_envs`` copies of ``consensus_v0``
     (``parallel_env(**env_kwargs)``) behind :class:`~matbp_envs.envs.consensus_wrappers.NormalizeConsensus`.
@@ -242,12 +281,37 @@ def make_consensus_vec_env(
     :class:`~matbp_envs.envs.consensus_wrappers.ConsensusNormalization`, a dict of its options, or
     None (defaults).
 
+    ``native=True``: the copies are one :class:`~matbp_envs.envs.consensus_vector.ConsensusVectorEnv`
+    (one batch of the core; ``num_cpus`` must then be 0) instead of SuperSuit's loop over
+    ``parallel_env`` copies: the same observations, rewards and dones for the same episode seeds.
+    Its per-agent info is the step's own (the final step's at a truncation, with
+    ``terminal_observation``), where SuperSuit overwrites it with the reset's. With ``seed``, copy
+    i's first episode is seeded ``seed + i``; SuperSuit's path resets twice, so its first episode
+    is the next seed drawn from that (same streams as the native path one episode later).
+
     Returns ``(vec_env, normalization)``.
     """
+    from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus
+
+    if native:
+        from matbp_envs.envs.consensus_vector import ConsensusVectorEnv
+        from matbp_envs.envs.consensus_wrappers import NormalizeConsensusVector
+
+        if num_cpus not in (0, 1):
+            raise ValueError(f"num_cpus must be 0 or 1 with native=True (one batch, one process), got {num_cpus!r}")
+        venv = ConsensusVectorEnv(num_envs, **env_kwargs)
+        if isinstance(normalization, ConsensusNormalization):
+            venv = NormalizeConsensusVector(venv, normalization)
+        else:
+            venv = NormalizeConsensusVector(venv, **_options("normalization", normalization))
+        vec = GameVecEnvAdapter(venv)
+        if seed is not None:
+            vec.seed(seed)
+        return vec, venv.normalization
+
     import supersuit as ss
 
     from matbp_envs.envs.consensus_v0 import parallel_env
-    from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus
 
     base = parallel_env(**env_kwargs)
     if isinstance(normalization, ConsensusNormalization):
