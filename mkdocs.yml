@@ -38,6 +38,7 @@ nav:
       - matbp/Scheduling-v0: envs/scheduling.md
       - The vector env: envs/scheduling-vector.md
       - consensus_v0: envs/consensus.md
+      - The game's vector env: envs/consensus-vector.md
   - Networks and policies: policies.md
   - RL how-to: rl.md
   - Command line: cli.md

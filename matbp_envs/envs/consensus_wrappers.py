@@ -196,6 +196,16 @@ class ConsensusNormalization(Normalization):
 # -- the wrappers --------------------------------------------------------------------------------
 
 
+def _normalization_for(base, env, normalization, options) -> ConsensusNormalization:
+    """The wrapper's transforms (given, or the defaults for ``env``), checked against the game ``base``."""
+    normalization = resolve_normalization(ConsensusNormalization, env, normalization, options)
+    expected = (base.n, base.m, base.network.n_types)
+    got = (normalization.state_dim, normalization.control_dim, normalization.n_types)
+    if got != expected:
+        raise ValueError(f"the normalization is for (n, m, n_types) = {got}, the env has {expected}")
+    return normalization
+
+
 class NormalizeConsensus(BaseParallelWrapper):
     """``consensus_v0`` behind :class:`ConsensusNormalization` (a PettingZoo parallel env).
 
@@ -225,11 +235,7 @@ class NormalizeConsensus(BaseParallelWrapper):
         base = env.unwrapped
         if not all(hasattr(base, a) for a in ("network", "horizon", "max_age", "z_max", "n", "m")):
             raise TypeError(f"NormalizeConsensus wraps a consensus_v0 env, got {type(base).__name__}")
-        normalization = resolve_normalization(ConsensusNormalization, env, normalization, options)
-        expected = (base.n, base.m, base.network.n_types)
-        got = (normalization.state_dim, normalization.control_dim, normalization.n_types)
-        if got != expected:
-            raise ValueError(f"the normalization is for (n, m, n_types) = {got}, the env has {expected}")
+        normalization = _normalization_for(base, env, normalization, options)
         self.normalization = normalization
         self.metadata = env.metadata
         self.possible_agents = list(env.possible_agents)
@@ -297,11 +303,7 @@ class NormalizeConsensusVector(VectorWrapper, gym.utils.RecordConstructorArgs):
         base = env.unwrapped
         if not all(hasattr(base, a) for a in ("network", "horizon", "num_copies", "n_agents", "z_max")):
             raise TypeError(f"NormalizeConsensusVector wraps a ConsensusVectorEnv, got {type(base).__name__}")
-        normalization = resolve_normalization(ConsensusNormalization, env, normalization, options)
-        expected = (base.n, base.m, base.network.n_types)
-        got = (normalization.state_dim, normalization.control_dim, normalization.n_types)
-        if got != expected:
-            raise ValueError(f"the normalization is for (n, m, n_types) = {got}, the env has {expected}")
+        normalization = _normalization_for(base, env, normalization, options)
         gym.utils.RecordConstructorArgs.__init__(self, normalization=normalization.as_dict())
         VectorWrapper.__init__(self, env)
         self.normalization = normalization

@@ -300,17 +300,18 @@ def make_consensus_vec_env(
     """
     from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus
 
+    def normalized(wrapper, env):
+        if isinstance(normalization, ConsensusNormalization):
+            return wrapper(env, normalization)
+        return wrapper(env, **_options("normalization", normalization))
+
     if native:
         from matbp_envs.envs.consensus_vector import ConsensusVectorEnv
         from matbp_envs.envs.consensus_wrappers import NormalizeConsensusVector
 
         if num_cpus not in (0, 1):
             raise ValueError(f"num_cpus must be 0 or 1 with native=True (one batch, one process), got {num_cpus!r}")
-        venv = ConsensusVectorEnv(num_envs, **env_kwargs)
-        if isinstance(normalization, ConsensusNormalization):
-            venv = NormalizeConsensusVector(venv, normalization)
-        else:
-            venv = NormalizeConsensusVector(venv, **_options("normalization", normalization))
+        venv = normalized(NormalizeConsensusVector, ConsensusVectorEnv(num_envs, **env_kwargs))
         vec = GameVecEnvAdapter(venv)
         if seed is not None:
             vec.seed(seed)
@@ -320,11 +321,7 @@ def make_consensus_vec_env(
 
     from matbp_envs.envs.consensus_v0 import parallel_env
 
-    base = parallel_env(**env_kwargs)
-    if isinstance(normalization, ConsensusNormalization):
-        env = NormalizeConsensus(base, normalization)
-    else:
-        env = NormalizeConsensus(base, **_options("normalization", normalization))
+    env = normalized(NormalizeConsensus, parallel_env(**env_kwargs))
     vec = ss.pettingzoo_env_to_vec_env_v1(env)
     vec = ss.concat_vec_envs_v1(vec, num_envs, num_cpus=num_cpus, base_class="stable_baselines3")
     vec = SeedableVecEnv(vec)

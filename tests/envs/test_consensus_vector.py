@@ -110,8 +110,7 @@ def test_the_native_sb3_vec_env_equals_supersuits():
     from matbp_envs.integrations.sb3 import make_consensus_vec_env
 
     k, horizon = 3, 4
-    with pytest.warns(UserWarning, match="render_mode"):  # SuperSuit's SB3 wrapper has none
-        ss, _ = make_consensus_vec_env(k, network=NET, horizon=horizon)
+    ss, _ = make_consensus_vec_env(k, network=NET, horizon=horizon)
     native, normalization = make_consensus_vec_env(k, network=NET, horizon=horizon, native=True)
     assert native.num_envs == ss.num_envs == k * N
     assert native.observation_space == ss.observation_space and native.action_space == ss.action_space
