@@ -29,7 +29,6 @@ import operator
 from collections.abc import Sequence
 from typing import Any
 
-import gymnasium
 import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
@@ -38,7 +37,8 @@ from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
 from matbp_envs.core.consensus import ConsensusModel
 from matbp_envs.core.observations import ConsensusObservation
-from matbp_envs.envs.rendering import ConsensusFrame, show_frame
+from matbp_envs.envs.arguments import keyword_only_after_first
+from matbp_envs.envs.rendering import ConsensusFrame, show_frame, warn_no_render_mode
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
 from matbp_envs.model import (
     check_choice,
@@ -50,8 +50,20 @@ from matbp_envs.model import (
 )
 from matbp_envs.policies.schedulers import as_scheduler
 
-__all__ = ["ConsensusEnv", "ConsensusAEC", "parallel_env", "env", "raw_env", "build_consensus", "U_MAX", "Z_MAX"]
+__all__ = [
+    "ConsensusEnv",
+    "ConsensusAEC",
+    "parallel_env",
+    "env",
+    "raw_env",
+    "build_consensus",
+    "U_MAX",
+    "Z_MAX",
+    "INFO_KEYS",
+]
 
+# an agent's info, after reset as after a step (the vector env batches them in this order)
+INFO_KEYS = ("cost", "sent", "delivered", "slot", "requests", "attempts", "deliveries", "saturated", "over_capacity")
 U_MAX = 1e4  # default action bound
 Z_MAX = 1e5  # default observation bound of Z (Z is clipped to it in the observation)
 REWARD_FLOOR = -1e300
@@ -200,7 +212,9 @@ class ConsensusEnv(ParallelEnv):
     `step` raises `RuntimeError` until `reset` is called, as in `matbp/Scheduling-v0`
     (PettingZoo's `OrderEnforcingWrapper` in `env()` warns and drops such a step before it
     reaches the env). Before the first successful `reset`, `step` raises Gymnasium's
-    `ResetNeeded`, in the parallel and in the raw AEC env; the raw AEC env's `step` after every
+    `ResetNeeded` in the parallel env and in both AEC envs (`env()`'s is also the AssertionError
+    that PettingZoo's `OrderEnforcingWrapper` raises), as in `matbp/Scheduling-v0` and its vector
+    env; the raw AEC env's `step` after every
     agent has stepped out raises a `RuntimeError` saying the episode ended. A refused `reset` (a
     bad `seed` or `options`) changes nothing. The last observation is that of slot `horizon` (scheduled as usual, so
     the episode consumes `horizon + 1` scheduling slots). X and Z saturate at +-1e100 per
@@ -208,9 +222,12 @@ class ConsensusEnv(ParallelEnv):
 
     ## Info
 
-    Per agent, for the slot of the returned observation: `sent`, `delivered` (this agent), and
-    the slot totals `slot`, `requests`, `attempts`, `deliveries`, `saturated` (AoIs at the cap),
-    `over_capacity` (more than C attempts in the slot: infeasible for the network).
+    Per agent: `cost`, the agent's cost of the step (minus its reward; 0.0 after `reset`, when no
+    step has been paid), as `info["cost"]` is the slot's cost in `matbp/Scheduling-v0`; and, for
+    the slot of the returned observation, `sent`, `delivered` (this agent) and the slot totals
+    `slot`, `requests`, `attempts`, `deliveries`, `saturated` (AoIs at the cap), `over_capacity`
+    (more than C attempts in the slot: infeasible for the network). `reset` and `step` give the
+    same keys.
 
     `scheduler="relaxed"` runs the relaxed problem, with C not enforced (`env.enforces_capacity`
     is False): its slots may carry more than C attempts, which `over_capacity` marks; a game
@@ -236,6 +253,7 @@ class ConsensusEnv(ParallelEnv):
     |                  |           | left out (`ValueError` otherwise)                          |
     | `horizon`        | 500       | steps per episode (truncation)                             |
     | `max_cycles`     | None      | PettingZoo's name for `horizon` (give one of the two)      |
+    | `max_age`        | None      | AoI cap (default as in `matbp/Scheduling-v0`)              |
     | `x0_mean`        | None      | initial mean: a scalar or one entry per type               |
     | `x0_std`         | None      | initial std (covariance std^2 I), scalar or per type       |
     | `x0_cov`         | None      | initial covariance, scalar or one n x n matrix per type    |
@@ -243,11 +261,15 @@ class ConsensusEnv(ParallelEnv):
     |                  |           | `scores(age, rngs) -> float32 (R, N)` (R = 1 here)         |
     | `u_max`          | 1e4       | action bound                                               |
     | `z_max`          | 1e5       | observation bound of Z                                     |
-    | `max_age`        | None      | AoI cap (default as in `matbp/Scheduling-v0`)              |
     | `z_prior`        | "mean"    | decoder prior before any packet: "mean" or "zero"          |
     | `render_mode`    | None      | "human" (a window), "ansi" (text) or "rgb_array" (frame)   |
     | `backend`        | None      | "numba" (compiled) or "numpy" (reference):                 |
     |                  |           | same bits; None: numba if installed                        |
+
+    The arguments are keyword-only after `n_agents` (`parallel_env`, `raw_env` and `env` take
+    keywords only), the ones shared with `matbp/Scheduling-v0` first and in its order, then the
+    game's; a call of `ConsensusEnv` that gives more positionally is read in the old order
+    (`ConsensusEnv.LEGACY_ORDER`) with a `DeprecationWarning`.
 
     ## State
 
@@ -262,12 +284,19 @@ class ConsensusEnv(ParallelEnv):
     its decoder error |X - Z| (log scale), the type legend, the slot, the deliveries against C and
     the last slot's mean cost. `"human"` shows that frame in a matplotlib window at every `reset`
     and `step` (nothing where no display exists); `"ansi"` is a text summary of the type means and
-    the schedule.
+    the schedule. Without a render mode `render()` warns and returns None (Gymnasium's
+    convention), as `matbp/Scheduling-v0` does; before the first `reset`, `render()` and `state()`
+    raise `ResetNeeded`.
 
     ## Version History
 
     * v0: initial version. Later additions that change no trajectory: `max_cycles`, `state()`,
       `render_mode="human"`, the numpy-drawn frame.
+    * v0, later (no trajectory changes): each agent's info has its `cost` (minus its reward);
+      the arguments after `n_agents` became keyword-only, in the order of `matbp/Scheduling-v0`
+      (`max_cycles` and `max_age` moved next to `horizon`; old positional calls still work, with
+      a `DeprecationWarning`); `render()` and `state()` before `reset` raise `ResetNeeded`, and
+      `env()`'s `step` too.
     """
 
     metadata = {
@@ -277,9 +306,35 @@ class ConsensusEnv(ParallelEnv):
         "render_fps": 4,
     }
 
+    # the order of the arguments before they became keyword-only (still read, with a warning)
+    LEGACY_ORDER = (
+        "n_agents",
+        "capacity",
+        "capacity_ratio",
+        "erasure_prob",
+        "agent_types",
+        "preset",
+        "counts",
+        "network",
+        "horizon",
+        "x0_mean",
+        "x0_std",
+        "x0_cov",
+        "scheduler",
+        "u_max",
+        "z_max",
+        "max_age",
+        "z_prior",
+        "render_mode",
+        "backend",
+        "max_cycles",
+    )
+
+    @keyword_only_after_first(LEGACY_ORDER)
     def __init__(
         self,
         n_agents: int | None = None,
+        *,
         capacity: int | None = None,
         capacity_ratio: float | None = None,
         erasure_prob: float | Sequence[float] | None = None,
@@ -288,17 +343,17 @@ class ConsensusEnv(ParallelEnv):
         counts=None,
         network=None,
         horizon: int | None = None,
+        max_cycles: int | None = None,
+        max_age: int | None = None,
         x0_mean=None,
         x0_std=None,
         x0_cov=None,
         scheduler: Any = "matbp",
         u_max: float = U_MAX,
         z_max: float = Z_MAX,
-        max_age: int | None = None,
         z_prior: str = "mean",
         render_mode: str | None = None,
         backend: str | None = None,
-        max_cycles: int | None = None,
     ):
         horizon = _resolve_horizon(horizon, max_cycles)
         network_kwargs = dict(
@@ -369,7 +424,7 @@ class ConsensusEnv(ParallelEnv):
         its decoder's estimate Z (each clipped to +-z_max, as in the observation) and its AoI,
         float32 of shape (N * (2 n + 1),) in ``state_space``."""
         if self._state is None:
-            raise RuntimeError("call reset() before state()")
+            raise ResetNeeded("call reset() before state()")
         s = self._state
         out = np.empty((self.network.n_agents, 2 * self.n + 1), dtype=np.float32)
         np.clip(s.X[0], -self.z_max, self.z_max, out=out[:, : self.n], casting="unsafe")
@@ -426,8 +481,9 @@ class ConsensusEnv(ParallelEnv):
         self._last_cost, self._last_u = cost, U[0]
         agents = self.agents
         truncated = self._state.k >= self.horizon
-        obs, infos = self._observations(), self._infos()
-        rew = dict(zip(agents, rewards.tolist()))
+        rewards = rewards.tolist()
+        obs, infos = self._observations(), self._infos([-r for r in rewards])
+        rew = dict(zip(agents, rewards))
         terminations = dict.fromkeys(agents, False)
         truncations = dict.fromkeys(agents, truncated)
         if truncated:
@@ -467,10 +523,12 @@ class ConsensusEnv(ParallelEnv):
         s = self._state
         return dict(zip(self.agents, self._obs(s.Z[0], s.age[0], s.k)))
 
-    def _infos(self) -> dict:
+    def _infos(self, costs: list[float] | None = None) -> dict:
+        """Per agent: ``costs`` (minus the rewards; None at reset: 0.0) and the schedule of slot k."""
         out, k = self._state.outcome, self._state.k
         attempts = int(out.attempts[0])
         base = {
+            "cost": 0.0,
             "sent": False,
             "delivered": False,
             "slot": k,
@@ -481,8 +539,11 @@ class ConsensusEnv(ParallelEnv):
             "over_capacity": attempts > self.network.capacity,
         }
         infos = {}
-        for a, s, d in zip(self.agents, out.sent[0].tolist(), out.delivered[0].tolist()):
+        if costs is None:
+            costs = [0.0] * len(self.agents)
+        for a, c, s, d in zip(self.agents, costs, out.sent[0].tolist(), out.delivered[0].tolist()):
             info = infos[a] = base.copy()  # a copy per agent (cheaper than a dict display)
+            info["cost"] = c
             if s:
                 info["sent"] = True
                 info["delivered"] = d
@@ -491,11 +552,11 @@ class ConsensusEnv(ParallelEnv):
     # -- rendering ------------------------------------------------------------------------
 
     def render(self):
-        if self.render_mode is None:
-            gymnasium.logger.warn("You are calling render method without specifying any render mode.")
-            return None
         if self._state is None:
-            raise RuntimeError("call reset() before render()")
+            raise ResetNeeded("call reset() before render()")
+        if self.render_mode is None:
+            warn_no_render_mode("consensus_v0.parallel_env(...")
+            return None
         if self.render_mode == "ansi":
             return self._render_ansi()
         if self.render_mode == "human":
@@ -614,6 +675,35 @@ class _CheckedActions(wrappers.BaseWrapper):
         return str(self.env)
 
 
+class _OrderResetNeeded(ResetNeeded, AssertionError):
+    """``ResetNeeded``, and the AssertionError PettingZoo's ``OrderEnforcingWrapper`` raises."""
+
+
+class _OrderEnforcing(wrappers.OrderEnforcingWrapper):
+    """PettingZoo's order checks, with ``ResetNeeded`` for a step, render or state before reset
+    (a refused reset does not count as one)."""
+
+    def reset(self, seed=None, options=None):
+        check_reset_args(seed, options)
+        super().reset(seed=seed, options=options)
+
+    def _refuse_before_reset(self, what: str) -> None:
+        if not self._has_reset:
+            raise _OrderResetNeeded(f"call reset() before {what}()")
+
+    def step(self, action):
+        self._refuse_before_reset("step")
+        super().step(action)
+
+    def render(self):
+        self._refuse_before_reset("render")
+        return super().render()
+
+    def state(self):
+        self._refuse_before_reset("state")
+        return super().state()
+
+
 def raw_env(**kwargs) -> ConsensusAEC:
     """The AEC version: ``ConsensusAEC(parallel_env(**kwargs))``, PettingZoo's
     ``parallel_to_aec`` with each action checked as it is given."""
@@ -625,4 +715,4 @@ def env(**kwargs):
     each action checked as in :class:`ConsensusAEC` before them."""
     e = raw_env(**kwargs)
     e = wrappers.ClipOutOfBoundsWrapper(e)
-    return wrappers.OrderEnforcingWrapper(_CheckedActions(e))
+    return _OrderEnforcing(_CheckedActions(e))
