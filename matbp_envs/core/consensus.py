@@ -643,7 +643,7 @@ class ConsensusModel:
             state,
             sch.capacity,
             sch.age_bits,
-            sch.erasure_thresholds,
+            sch.erasure_cuts,
             sch.max_age,
             self._dense,
             self.type_index,

@@ -228,7 +228,7 @@ if AVAILABLE:
         raw,
         capacity,
         age_bits,
-        threshold,
+        erasure_cut,
         max_age,
         flat_cost,
         offset,
@@ -295,7 +295,7 @@ if AVAILABLE:
             if with_cost:
                 cost_row[i] = flat_cost[offset[i] + a]
             s = sent[i]
-            d = s & ((raw[i] & _U(0xFFFFFFFF)) >= threshold[i])
+            d = s & ((raw[i] & _U(0xFFFFFFFF)) >= erasure_cut[i])
             delivered[i] = d
             attempts += s
             deliveries += d
@@ -318,7 +318,7 @@ if AVAILABLE:
         raw,
         capacity,
         age_bits,
-        threshold,
+        erasure_cut,
         max_age,
         flat_cost,
         offset,
@@ -340,7 +340,7 @@ if AVAILABLE:
                 raw[r],
                 capacity,
                 age_bits,
-                threshold,
+                erasure_cut,
                 max_age,
                 flat_cost,
                 offset,
@@ -362,7 +362,7 @@ if AVAILABLE:
         raw,
         capacity,
         age_bits,
-        threshold,
+        erasure_cut,
         max_age,
         flat_cost,
         offset,
@@ -384,7 +384,7 @@ if AVAILABLE:
                 raw[r],
                 capacity,
                 age_bits,
-                threshold,
+                erasure_cut,
                 max_age,
                 flat_cost,
                 offset,
@@ -778,7 +778,7 @@ if AVAILABLE:
         rr_cap,
         capacity,
         age_bits,
-        threshold,
+        erasure_cut,
         max_age,
         flat_cost,
         offset,
@@ -822,7 +822,7 @@ if AVAILABLE:
                     raw,
                     capacity,
                     age_bits,
-                    threshold,
+                    erasure_cut,
                     max_age,
                     flat_cost,
                     offset,
@@ -864,7 +864,7 @@ if AVAILABLE:
         rr_cap,
         capacity,
         age_bits,
-        threshold,
+        erasure_cut,
         max_age,
         flat_cost,
         offset,
@@ -907,7 +907,7 @@ if AVAILABLE:
                     raw,
                     capacity,
                     age_bits,
-                    threshold,
+                    erasure_cut,
                     max_age,
                     flat_cost,
                     offset,
@@ -1005,7 +1005,7 @@ if AVAILABLE:
         rr_cap,
         capacity,
         age_bits,
-        threshold,
+        erasure_cut,
         max_age,
         a,
         b,
@@ -1079,7 +1079,7 @@ if AVAILABLE:
                     raw,
                     capacity,
                     age_bits,
-                    threshold,
+                    erasure_cut,
                     max_age,
                     no_cost,
                     no_offset,
@@ -1178,7 +1178,7 @@ if AVAILABLE:
         rr_cap,
         capacity,
         age_bits,
-        threshold,
+        erasure_cut,
         max_age,
         a,
         b,
@@ -1248,7 +1248,7 @@ if AVAILABLE:
                     raw,
                     capacity,
                     age_bits,
-                    threshold,
+                    erasure_cut,
                     max_age,
                     no_cost,
                     no_offset,
@@ -1409,13 +1409,13 @@ def _pick(serial, parallel, work: int, runs: int):
 
 
 def scheduling_slot(
-    age, scores, raw, capacity, age_bits, threshold, max_age, flat_cost, offset, with_cost, scratch=None
+    age, scores, raw, capacity, age_bits, erasure_cut, max_age, flat_cost, offset, with_cost, scratch=None
 ):
     """The compiled :meth:`SchedulingModel.step <matbp_envs.core.scheduling.SchedulingModel.step>`
     body: returns (next_age, sent, delivered, costs or None, counts (R, 4)).
 
-    ``threshold``: the erasure threshold of every agent, uint64 (N,); ``scratch``: a dict that
-    keeps the work arrays between calls (None: fresh ones).
+    ``erasure_cut``: every agent's erasure cut, uint64 (N,) (erased iff the draw's low 32 bits
+    fall below it); ``scratch``: a dict that keeps the work arrays between calls (None: fresh ones).
     """
     R, N = age.shape
     scores = np.ascontiguousarray(scores, dtype=np.float32)
@@ -1437,7 +1437,7 @@ def scheduling_slot(
         raw,
         -1 if capacity is None else capacity,
         age_bits,
-        threshold,
+        erasure_cut,
         max_age,
         flat_cost,
         offset,
@@ -1549,7 +1549,18 @@ def _generators(gens) -> list:
 
 
 def scheduling_rollout(
-    rule, channel_rngs, scheduler_rngs, age, capacity, age_bits, threshold, max_age, flat_cost, offset, burn_in, horizon
+    rule,
+    channel_rngs,
+    scheduler_rngs,
+    age,
+    capacity,
+    age_bits,
+    erasure_cut,
+    max_age,
+    flat_cost,
+    offset,
+    burn_in,
+    horizon,
 ):
     """Every slot of every run in one call; ``age`` (R, N) advances in place.
 
@@ -1565,7 +1576,7 @@ def scheduling_rollout(
         *_rule_args(rule, N),
         -1 if capacity is None else int(capacity),
         int(age_bits),
-        np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
+        np.ascontiguousarray(np.broadcast_to(erasure_cut, (N,)), dtype=np.uint64),
         int(max_age),
         flat_cost,
         offset,
@@ -1604,7 +1615,7 @@ def game_rollout(
     state,
     capacity,
     age_bits,
-    threshold,
+    erasure_cut,
     max_age,
     coefs,
     type_index,
@@ -1630,7 +1641,7 @@ def game_rollout(
         *_rule_args(rule, N),
         -1 if capacity is None else int(capacity),
         int(age_bits),
-        np.ascontiguousarray(np.broadcast_to(threshold, (N,)), dtype=np.uint64),
+        np.ascontiguousarray(np.broadcast_to(erasure_cut, (N,)), dtype=np.uint64),
         int(max_age),
         coefs["A"],
         coefs["B"],

@@ -192,11 +192,7 @@ class SchedulingModel:
         self._scratch: dict = {}  # the compiled slot's work arrays, by batch shape
         # erased iff the low 32 bits of the agent's draw fall below its p * 2**32 (p to 2**-32);
         # one threshold per agent, from its type's link
-        self._erasure_threshold = np.round(network.agent_erasure_probs * 2.0**32).astype(np.uint64)
-        # the compiled slots take them as one contiguous (N,) array
-        self.erasure_thresholds = np.ascontiguousarray(
-            np.broadcast_to(self._erasure_threshold, (self.n_agents,)), dtype=np.uint64
-        )
+        self.erasure_cuts = np.ascontiguousarray(np.round(network.agent_erasure_probs * 2.0**32), dtype=np.uint64)
 
     def __getstate__(self):
         state = self.__dict__.copy()
@@ -227,7 +223,7 @@ class SchedulingModel:
             return self._compiled_step(age, scores, raw, with_cost)
         costs = self.slot_cost(age).mean(axis=1) if with_cost else None
         sent = select_attempts(scores, age, self.capacity, None, self.age_bits, raw)
-        erased = (raw & np.uint64(0xFFFFFFFF)) < self._erasure_threshold
+        erased = (raw & np.uint64(0xFFFFFFFF)) < self.erasure_cuts
         delivered = sent & ~erased
         next_age = np.minimum(age + 1, self.max_age)
         next_age *= ~delivered
@@ -337,7 +333,7 @@ class SchedulingModel:
             age,
             self.capacity,
             self.age_bits,
-            self.erasure_thresholds,
+            self.erasure_cuts,
             self.max_age,
             self._flat_cost,
             self._offset,
@@ -353,7 +349,7 @@ class SchedulingModel:
             raw,
             self.capacity,
             self.age_bits,
-            self.erasure_thresholds,
+            self.erasure_cuts,
             self.max_age,
             self._flat_cost,
             self._offset,

@@ -422,7 +422,7 @@ def test_selection_of_large_rows_matches_reference(n, cap_frac, levels, age_top,
         raw,
         model.capacity,
         model.age_bits,
-        model.erasure_thresholds,
+        model.erasure_cuts,
         model.max_age,
         model.cost_table.reshape(-1),
         model.type_index * (model.max_age + 1),
@@ -456,7 +456,7 @@ def test_runs_sharing_a_generator_step_slot_by_slot():
 def test_compiled_rollouts_with_a_link_per_type(monkeypatch, name):
     # one erasure probability per type: the kernels read a threshold per agent
     net = make_network(n_agents=60, capacity_ratio=0.3, erasure_prob=(0.05, 0.3, 0.6))
-    assert len(set(SchedulingModel(net).erasure_thresholds.tolist())) == 3
+    assert len(set(SchedulingModel(net).erasure_cuts.tolist())) == 3
     ref = simulate_scheduling(net, name, [1, 2], 60, backend="numpy")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)

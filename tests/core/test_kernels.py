@@ -52,7 +52,7 @@ def compiled_slot(model, age, scores, raw, with_cost=True, scratch=None, capacit
         raw,
         model.capacity if capacity == "model" else capacity,
         model.age_bits,
-        model.erasure_thresholds,
+        model.erasure_cuts,
         model.max_age,
         model.cost_table.reshape(-1),
         model.type_index * (model.max_age + 1),
@@ -70,7 +70,7 @@ def test_scheduling_slot_threads_from_parallel_min_agent_slots(monkeypatch, offs
     assert seen == [expected]
     sel = select_attempts(scores, age, model.capacity, None, model.age_bits, raw)
     assert np.array_equal(sent, sel)
-    erased = (raw & np.uint64(0xFFFFFFFF)) < model.erasure_thresholds
+    erased = (raw & np.uint64(0xFFFFFFFF)) < model.erasure_cuts
     assert np.array_equal(delivered, sel & ~erased)
     assert np.array_equal(next_age, np.where(delivered, 0, np.minimum(age + 1, model.max_age)))
     assert np.array_equal(costs, model.slot_cost(age).mean(axis=1))
@@ -243,7 +243,7 @@ def test_scheduling_rollout_sums_the_slots(name):
     model, cost, attempts, most, saturated = slot_by_slot_totals(net, name, seeds, burn_in, horizon, max_age=6)
     compiled = SchedulingModel(net, max_age=6, backend="numba")
     scheduler = make_scheduler(name, net, 6)
-    for threshold in (compiled.erasure_thresholds, int(compiled.erasure_thresholds[0])):  # one p: a scalar serves
+    for threshold in (compiled.erasure_cuts, int(compiled.erasure_cuts[0])):  # one p: a scalar serves
         age = compiled.initial_age(len(seeds))
         totals = kernels.scheduling_rollout(
             scheduler.score_rule(),

@@ -136,7 +136,7 @@ def test_one_slot_by_hand(core):
 
 
 @pytest.mark.parametrize("core", CORES)
-def test_a_draw_on_the_erasure_threshold_is_delivered(core):
+def test_a_draw_on_the_erasure_cut_is_delivered(core):
     for p, low in ((0.0, 0), (0.5, 1 << 31)):
         net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=2, erasure_prob=p)
         model = SchedulingModel(net, backend=core)
