@@ -119,7 +119,15 @@ def _cmd_evaluate_scheduling(args) -> int:
     names = args.policy_names
     seeds = list(range(args.seed, args.seed + args.seeds))
     bound, rows = evaluate_scheduling(
-        net, names, seeds, args.horizon, args.burn_in, workers=args.workers, backend=args.core, store=args.run_store
+        net,
+        names,
+        seeds,
+        args.horizon,
+        args.burn_in,
+        workers=args.workers,
+        backend=args.core,
+        store=args.run_store,
+        progress=show_progress(args),
     )
     paired = _paired_gaps(rows, args.paired_to, bound)
     if args.csv:
@@ -219,6 +227,7 @@ def _cmd_evaluate_consensus(args) -> int:
             workers=args.workers,
             backend=args.core,
             store=args.run_store,
+            progress=show_progress(args),
         )
     if args.csv:
         _write_csv(
@@ -446,7 +455,7 @@ def _cmd_reproduce(args) -> int:
         seeds=args.seeds,
         workers=args.workers,
         backend=args.backend,
-        progress=not args.no_progress,
+        progress=show_progress(args),
         core=args.core,
     )
     store = store_path(args.out, cfg)
@@ -458,6 +467,25 @@ def _cmd_reproduce(args) -> int:
 
     return run_interruptible(
         "matbp", work, f"the finished runs are kept in {store}: run the same command again to resume"
+    )
+
+
+def show_progress(args) -> bool:
+    """A progress bar on stderr: at a terminal, unless --quiet."""
+    try:
+        return not args.quiet and sys.stderr.isatty()
+    except (AttributeError, ValueError):  # stderr replaced or closed
+        return False
+
+
+def add_quiet_flag(p) -> None:
+    p.add_argument(
+        "-q",
+        "--quiet",
+        "--no-progress",
+        dest="quiet",
+        action="store_true",
+        help="no progress bar (there is none either when stderr is not a terminal)",
     )
 
 
@@ -515,6 +543,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="keep every run in this SQLite results store; a rerun computes only the runs it lacks",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
+    add_quiet_flag(p)
     p.set_defaults(func=_cmd_evaluate, check=_check_evaluate)
 
     p = sub.add_parser("nash", help="exploitability (epsilon-Nash) of the MFE policy against N")
@@ -558,7 +587,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="joblib backend; ray needs the ray extra and a running or local cluster",
     )
     add_core_flag(p)
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_quiet_flag(p)
     p.set_defaults(func=_cmd_reproduce, check=_check_reproduce)
     return parser
 

@@ -13,6 +13,7 @@ Imported only when a core runs with ``backend="numba"`` (:mod:`matbp_envs.core.b
 from __future__ import annotations
 
 import os
+import sys
 import warnings
 
 import numpy as np
@@ -38,6 +39,9 @@ __all__ = [
     "SCORE_KINDS",
     "scheduling_rollout",
     "game_rollout",
+    "COMPILE_NOTE",
+    "cold_cache",
+    "note_cold_cache",
 ]
 
 # The loop over runs goes to numba's threads from this many agent-slots per call, and only when
@@ -853,6 +857,7 @@ def scheduling_slot(
         if scratch is not None:
             scratch[(R, N)] = work
     kernel = _pick(_schedule_serial, _schedule_parallel, R * N)
+    note_cold_cache(kernel)
     kernel(
         age,
         scores,
@@ -878,6 +883,7 @@ def scheduling_slot(
 def consensus_observe(Z, X, U_prev, delivered, coefs, advance, bound):
     """Z_k = A Z_{k-1} + B U_{k-1} (if ``advance``), saturated; then Z = X where delivered."""
     kernel = _pick(_observe_serial, _observe_parallel, Z.size)
+    note_cold_cache(kernel)
     kernel(
         Z,
         X,
@@ -898,6 +904,7 @@ def consensus_apply(X, U, noise, coefs, bound):
     """Each agent's slot cost (R, N); X becomes X_{k+1} in place."""
     cost = np.empty(X.shape[:2])
     kernel = _pick(_apply_serial, _apply_parallel, X.size)
+    note_cold_cache(kernel)
     kernel(
         X,
         U,
@@ -951,6 +958,7 @@ def scheduling_rollout(
     """
     R, N = age.shape
     out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64), np.zeros(R, np.int64))
+    note_cold_cache(_scheduling_rollout)
     with warnings.catch_warnings():  # numba's notice on list arguments
         warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
         _scheduling_rollout(
@@ -994,6 +1002,7 @@ def game_rollout(
     R, N = state.age.shape
     by_type = np.zeros((R, type_start.size - 1))
     out = (np.zeros(R), np.zeros(R), np.zeros(R, np.int64))
+    note_cold_cache(_game_rollout)
     with warnings.catch_warnings():  # numba's notice on list arguments
         warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)
         _game_rollout(
@@ -1049,3 +1058,38 @@ def fill_standard_normal(generators, out) -> None:
     else:
         for g, o in zip(generators, out):
             _fill_normal(g, o)
+
+
+COMPILE_NOTE = (
+    "matbp-envs: compiling numba kernels that are not in the cache yet ({where}); this happens "
+    "once and takes about half a minute on an idle 2-core machine (longer on a busy one); later "
+    "processes load them in under a second"
+)
+
+_CHECKED: set = set()  # the dispatchers whose cache was looked at in this process
+_NOTED: list[bool] = []
+
+
+def cold_cache(kernel) -> str | None:
+    """The cache folder when ``kernel`` has no usable cached compile (a new install or changed
+    sources); None when it has one, when the cache is off or numba's internals moved."""
+    try:
+        index = getattr(kernel._cache, "_cache_file", None)  # absent: caching off (MATBP_NO_KERNEL_CACHE)
+        if index is None or kernel.overloads or index._load_index():
+            return None
+        return kernel._cache._cache_path
+    except Exception:  # no note rather than a failure
+        return None
+
+
+def note_cold_cache(kernel) -> None:
+    """One line on stderr, once per process, before a kernel compiles into an empty cache: the
+    compile takes tens of seconds, and without a word the process would look hung."""
+    if kernel in _CHECKED:
+        return
+    _CHECKED.add(kernel)
+    if not _NOTED:
+        where = cold_cache(kernel)
+        if where is not None:
+            _NOTED.append(True)
+            print(COMPILE_NOTE.format(where=where), file=sys.stderr, flush=True)

@@ -222,12 +222,32 @@ def scheduling_runs(
     ]
 
 
-def _sweep(tasks: list[Task], store: RunStore | None, workers: int) -> list[list[dict]]:
+PROGRESS_BATCHES = 20  # at most, per task, when a progress bar is shown
+PROGRESS_WIDTH = 1 << 15  # runs x agents per slot of a batch, at least: numpy's per-call cost stays small
+
+
+def progress_batches(n_seeds: int, n_agents: int, workers: int, progress: bool) -> int:
+    """Batches per task: one per worker, or with a progress bar more (so that it moves), each of
+    at least :data:`PROGRESS_WIDTH` agent-runs. Batching changes no result (each run draws from
+    its own seed)."""
+    if not progress:
+        return workers
+    per_batch = -(-PROGRESS_WIDTH // n_agents)
+    return max(workers, min(PROGRESS_BATCHES, -(-n_seeds // per_batch)))
+
+
+def _sweep(tasks: list[Task], store: RunStore | None, workers: int, progress: bool = False, chunks: int = 1):
     """The rows of every task, from ``store`` or (None) a store in memory for this call only."""
     if store is not None:
-        return run_sweep(tasks, store, workers, chunks=workers)
+        return run_sweep(tasks, store, workers, progress=progress, chunks=chunks)
     with RunStore(":memory:") as memory:
-        return run_sweep(tasks, memory, workers, chunks=workers)
+        return run_sweep(tasks, memory, workers, progress=progress, chunks=chunks)
+
+
+def _task_backend(backend: str | None, progress: bool, work: int) -> str | None:
+    """The core of a task split for a progress bar: chosen for the whole task's ``work``
+    (agent-slots), as it would be unsplit, not for each smaller batch."""
+    return resolve_backend(backend, work) if progress else backend
 
 
 def _seed_list(seeds) -> list[int]:
@@ -248,6 +268,7 @@ def evaluate_scheduling(
     backend: str | None = None,
     store: RunStore | None = None,
     command: str = "evaluate scheduling",
+    progress: bool = False,
 ):
     """Evaluate schedulers; returns (lower bound, list of :class:`PolicyResult`).
 
@@ -264,6 +285,7 @@ def evaluate_scheduling(
     bound = relaxed_solution(network).lower_bound
     keys = [policy_key(p, in_memory=store is None) for p in policies]
     resolved = [as_scheduler(p, network, max_age) for p in policies]
+    backend = _task_backend(backend, progress, len(seeds) * network.n_agents * (burn_in + horizon))
     tasks = [
         Task(
             run_config(command, network, horizon, burn_in, scheduler=key, max_age=max_age),
@@ -274,7 +296,9 @@ def evaluate_scheduling(
         )
         for key, policy in zip(keys, resolved)
     ]
-    per_policy = _sweep(tasks, store, workers)
+    per_policy = _sweep(
+        tasks, store, workers, progress, progress_batches(len(seeds), network.n_agents, workers, progress)
+    )
     rows = []
     for policy, runs in zip(resolved, per_policy):
         runs = SchedulingRuns(
@@ -408,11 +432,12 @@ def evaluate_consensus(
     backend: str | None = None,
     store: RunStore | None = None,
     command: str = "evaluate consensus",
+    progress: bool = False,
 ):
     """Evaluate one scheduler + controller; returns a :class:`ConsensusResult`.
 
-    ``workers`` > 1 splits the seeds over joblib worker processes (same results); ``store`` as
-    in :func:`evaluate_scheduling`.
+    ``workers`` > 1 splits the seeds over joblib worker processes (same results); ``store`` and
+    ``progress`` as in :func:`evaluate_scheduling`.
     """
     from matbp_envs.core.consensus import with_initial_state
     from matbp_envs.policies.controllers import make_controller
@@ -438,6 +463,7 @@ def evaluate_consensus(
         scheduler = as_scheduler(scheduler, network)
         if isinstance(controller, str):
             controller = make_controller(controller, started, burn_in + horizon)
+    backend = _task_backend(backend, progress, len(seeds) * network.n_agents * (burn_in + horizon))
     task = Task(
         config,
         seeds,
@@ -454,7 +480,9 @@ def evaluate_consensus(
         ),
         CONSENSUS_FIELDS,
     )
-    (runs,) = _sweep([task], store, workers)
+    (runs,) = _sweep(
+        [task], store, workers, progress, progress_batches(len(seeds), network.n_agents, workers, progress)
+    )
     cost = np.array([r["mean_cost"] for r in runs])
     attempts = np.array([r["attempts_per_slot"] for r in runs])
     return ConsensusResult(

@@ -11,6 +11,7 @@ own seed.
 from __future__ import annotations
 
 import contextlib
+import sys
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -22,6 +23,7 @@ from matbp_envs.evaluation.store import RunStore
 __all__ = ["Task", "run_sweep", "STORE_NAME"]
 
 STORE_NAME = "results.sqlite"  # the store of a sweep that writes its CSVs into a folder
+PROGRESS_DELAY = 2.0  # seconds before a progress bar shows: a shorter job finishes without one
 
 
 @dataclass(frozen=True)
@@ -54,7 +56,11 @@ def run_sweep(
     desc: str = "runs",
     chunks: int = 1,
 ) -> list[list[dict]]:
-    """Run what ``store`` lacks of ``tasks``; return, per task, the rows of its seeds in order."""
+    """Run what ``store`` lacks of ``tasks``; return, per task, the rows of its seeds in order.
+
+    ``progress``: a bar of the runs on stderr, shown once the sweep has lasted
+    :data:`PROGRESS_DELAY` seconds; it moves when a batch finishes (``chunks`` batches per task).
+    """
     from tqdm.auto import tqdm
 
     todo = [(t, batch) for t in tasks for batch in _batches(store.missing(t.config, t.seeds), chunks)]
@@ -62,7 +68,14 @@ def run_sweep(
     calls = [(t.fn, (), {**t.kwargs, "seeds": batch}) for t, batch in todo]
     with (
         tqdm(
-            total=total, initial=total - sum(len(b) for _, b in todo), disable=not progress, desc=desc, unit="run"
+            total=total,
+            initial=total - sum(len(b) for _, b in todo),
+            disable=not progress,
+            desc=desc,
+            unit="run",
+            delay=PROGRESS_DELAY,
+            file=sys.stderr,
+            dynamic_ncols=True,
         ) as bar,
         contextlib.closing(run_calls(calls, workers, backend)) as results,
     ):

@@ -384,3 +384,43 @@ def test_game_rollout_reads_thresholds_as_integers(monkeypatch):
         ages.append(state.age.copy())
     assert ages[0][0, 0] == 0  # the draw equals the threshold: delivered
     assert np.array_equal(ages[0], ages[1])
+
+
+NOTE_SCRIPT = """
+import sys
+sys.path.insert(0, sys.argv[1])
+from matbp_envs.core.kernels import note_cold_cache
+import tiny_kernel
+for kernel in (tiny_kernel.plus_one, tiny_kernel.plus_one, tiny_kernel.plus_two):
+    note_cold_cache(kernel)
+    assert kernel(1) > 1
+"""
+
+
+@pytest.mark.parametrize("cache", [True, False])
+def test_one_line_before_a_compile_into_an_empty_cache(tmp_path, cache):
+    """An empty cache: one line on stderr, once in the process, naming the cache; the same
+    kernels again from that cache in a new process: nothing. No cache at all: nothing."""
+    import subprocess
+    import sys
+
+    (tmp_path / "tiny_kernel.py").write_text(
+        "from numba import njit\n"
+        f"@njit(cache={cache})\ndef plus_one(x):\n    return x + 1\n"
+        f"@njit(cache={cache})\ndef plus_two(x):\n    return x + 2\n"
+    )
+    env = {**__import__("os").environ, "NUMBA_CACHE_DIR": str(tmp_path / "cache")}
+    runs = [
+        subprocess.run(
+            [sys.executable, "-c", NOTE_SCRIPT, str(tmp_path)], env=env, capture_output=True, text=True, timeout=300
+        )
+        for _ in range(2)
+    ]
+    assert [r.returncode for r in runs] == [0, 0], runs[0].stderr
+    if cache:
+        lines = runs[0].stderr.splitlines()
+        assert len(lines) == 1 and lines[0].startswith("matbp-envs: compiling numba kernels"), runs[0].stderr
+        assert str(tmp_path / "cache") in lines[0]
+    else:
+        assert runs[0].stderr == ""
+    assert runs[1].stderr == ""
