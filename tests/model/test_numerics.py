@@ -166,8 +166,21 @@ def test_psd_factor_reproduces_the_matrix_and_is_cholesky_when_definite():
 
 @pytest.mark.parametrize("df", [1, 2, 3, 4, 5, 7, 10, 31, 99, 256, 1000])
 @pytest.mark.parametrize("q", [0.6, 0.95, 0.975, 0.995])
-def test_student_t_quantile_against_scipy(q, df):
-    assert nm.student_t_quantile(q, df) == pytest.approx(scipy.stats.t.ppf(q, df), rel=5e-13)
+def test_student_t_quantile_inverts_scipys_cdf(q, df):
+    """x solves t.cdf(x) = q: the residual over the density is x's error. SciPy's cdf is
+    accurate to about 1e-16 in every version CI runs; its ppf was not before 1.16 (1.15's is off
+    by up to 4e-11)."""
+    x = nm.student_t_quantile(q, df)
+    error = abs(scipy.stats.t.cdf(x, df) - q) / scipy.stats.t.pdf(x, df)
+    assert error <= 5e-13 * abs(x)
+
+
+@pytest.mark.parametrize("q", [0.6, 0.9, 0.95, 0.975, 0.995])
+def test_student_t_quantile_closed_forms(q):
+    """df = 1 is Cauchy's tan(pi (q - 1/2)) (whose own rounding grows with x: 1e-13); df = 2 has
+    x = (2q - 1) / sqrt(2 q (1 - q))."""
+    assert nm.student_t_quantile(q, 1) == pytest.approx(math.tan(math.pi * (q - 0.5)), rel=1e-13)
+    assert nm.student_t_quantile(q, 2) == pytest.approx((2 * q - 1) / math.sqrt(2 * q * (1 - q)), rel=1e-14)
 
 
 def test_student_t_quantile_refuses_bad_arguments():
