@@ -266,8 +266,12 @@ class ConsensusEnv(ParallelEnv):
 
     ## Version History
 
-    * v0: initial version. Later additions that change no trajectory: `max_cycles`, `state()`,
-      `render_mode="human"`, the numpy-drawn frame.
+    * v0, matbp-envs 0.2.0: `max_cycles`, `state()` and `state_space`, `render_mode="human"` and
+      the numpy-drawn `rgb_array` frame; `erasure_prob` one p per type; `backend=`; `step` raises
+      `ResetNeeded` before the first `reset` (the raw AEC env too); a refused `reset` changes
+      nothing; `over_capacity` in the info. The dynamics are v0's; values may differ from 0.1.0
+      in their last bits (arithmetic that does not depend on the CPU).
+    * v0, matbp-envs 0.1.0: initial version.
     """
 
     metadata = {

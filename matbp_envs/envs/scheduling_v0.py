@@ -321,7 +321,13 @@ class SchedulingEnv(gym.Env):
 
     ## Version History
 
-    * v0: initial version.
+    * v0, matbp-envs 0.2.0: `erasure_prob` one p per type; `backend=`; `render_mode="rgb_array"`;
+      `step` raises `ResetNeeded` before the first `reset` and `RuntimeError` after truncation;
+      `reset` checks `seed` and `options` before it changes anything; actions that are not real
+      numbers are a `TypeError`; registered without Gymnasium's passive env checker. The dynamics
+      are v0's; costs may differ from 0.1.0 in their last bits (arithmetic that does not depend
+      on the CPU).
+    * v0, matbp-envs 0.1.0: initial version.
     """
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
