@@ -65,3 +65,19 @@ def test_the_env_pages_record_this_version(env):
     history = doc[doc.index("## Version History") :]
     assert f"matbp-envs {matbp_envs.__version__}:" in history
     assert "matbp-envs 0.1.0: initial version" in history
+
+
+def quickstart_commands() -> list[str]:
+    quick = (ROOT / "README.md").read_text().split("## Quickstart", 1)[1].split("\n## ", 1)[0]
+    return re.findall(r"```bash\n(.*?)\n```", quick, re.S)
+
+
+def test_ci_runs_the_quickstart_job_from_the_wheel_and_ends_with_the_test_command():
+    ci = (ROOT / ".ci" / "run").read_text()
+    first, second = quickstart_commands()
+    job = first.split("&&")[-1].strip()
+    assert job.startswith("matbp evaluate ")
+    assert f"venv/bin/{job}\n" in ci  # in the venv that holds the wheel alone
+    assert "matbp_envs-*.whl" in ci and "python -m build" in ci
+    last = [line for line in ci.splitlines() if line.strip() and not line.startswith("#")][-1]
+    assert last == second.split("&&")[-1].strip()
