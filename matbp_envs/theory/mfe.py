@@ -120,6 +120,13 @@ def _frozen(a: np.ndarray) -> np.ndarray:
     return a
 
 
+def _eigenvalues(m: np.ndarray) -> np.ndarray:
+    """``np.linalg.eigvals``, real when every eigenvalue is: numpy before 2.5 returns them so,
+    numpy 2.5 as complex with zero imaginary parts."""
+    ev = np.linalg.eigvals(m)
+    return ev.real if np.iscomplexobj(ev) and not ev.imag.any() else ev
+
+
 def dare_gains(A, B, Q, R, label: str = "") -> LQGains:
     """LQ gains for explicit matrices (used with the best response's weight (1-1/N)^2 Q).
 
@@ -134,7 +141,7 @@ def dare_gains(A, B, Q, R, label: str = "") -> LQGains:
     except np.linalg.LinAlgError:
         raise ValueError(f"{what}R must be positive definite, got {R.tolist()}") from None
     scale = max(1.0, float(np.abs(A).max()), float(np.abs(B).max()))
-    for lam in np.linalg.eigvals(A):
+    for lam in _eigenvalues(A):
         if abs(lam) >= 1.0 - 1e-12:
             pbh = np.hstack([A - lam * np.eye(n), B])
             sv = np.linalg.svd(pbh, compute_uv=False)
@@ -362,7 +369,7 @@ def stacked_form(types, weights=None) -> StackedForm:
     res = np.abs(matmul(Acl.T, G, F) - _qw(types, w) - G).max()
     if not np.isfinite(res) or res > 1e-8 * max(1.0, float(np.abs(G).max())):
         raise ValueError(f"the stacked MFE form is inaccurate (residual {res:.3g})")
-    ev = np.linalg.eigvals(F)
+    ev = _eigenvalues(F)
     ev = ev[np.argsort(-np.abs(ev))]
     return StackedForm(F=_frozen(F), G=_frozen(G), eigenvalues=ev)
 
