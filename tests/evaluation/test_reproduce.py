@@ -4,6 +4,7 @@ or an interrupted sweep resumed to the bytes of an uninterrupted one."""
 from __future__ import annotations
 
 import csv
+import importlib.util
 import io
 import sqlite3
 
@@ -13,6 +14,8 @@ import matbp_envs.evaluation.harness as harness
 from matbp_envs import make_network, relaxed_solution
 from matbp_envs.evaluation.reproduce import ReproduceConfig, reproduce, store_path
 from matbp_envs.evaluation.store import RunStore
+
+PLOTS = importlib.util.find_spec("matplotlib") is not None  # the PNGs need the plot extra
 
 QUICK = ReproduceConfig(quick=True, progress=False)
 NAME = "fig2-capacity"
@@ -116,7 +119,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_bytes(tmp_path, fresh, monkeyp
     with pytest.raises(KeyboardInterrupt):
         reproduce(NAME, str(tmp_path), QUICK)
     assert (tmp_path / f"{NAME}.csv").read_bytes() == before
-    assert sorted(p.name for p in tmp_path.iterdir()) == [f"{NAME}.csv", f"{NAME}.png", "results.sqlite"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == [f"{NAME}.csv", *[f"{NAME}.png"] * PLOTS, "results.sqlite"]
     with RunStore(store_path(str(tmp_path))) as store:
         assert len(store) == 3 * 3 + 5 * after
     calls.clear()
@@ -129,7 +132,7 @@ def test_an_interrupted_sweep_resumes_to_the_same_bytes(tmp_path, fresh, monkeyp
 def test_the_store_can_live_elsewhere(tmp_path, fresh):
     cfg = ReproduceConfig(quick=True, progress=False, store=str(tmp_path / "elsewhere.sqlite"))
     assert reproduce(NAME, str(tmp_path / "out"), cfg) == fresh[None][0]
-    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [f"{NAME}.csv", f"{NAME}.png"]
+    assert sorted(p.name for p in (tmp_path / "out").iterdir()) == [f"{NAME}.csv", *[f"{NAME}.png"] * PLOTS]
     with RunStore(tmp_path / "elsewhere.sqlite") as store:
         assert len(store) == 3 * 8
 
@@ -151,4 +154,6 @@ def test_heterogeneity_figure_tiny(tmp_path):
         assert float(r["lower_bound"]) == lb and int(r["capacity"]) == n // 4
         assert float(r["gap_to_lb"]) == pytest.approx(100 * (float(r["mean_cost"]) - lb) / lb, rel=1e-12)
         assert float(r["attempts_per_slot"]) <= n // 4
-    assert (tmp_path / "heterogeneity.png").stat().st_size > 0
+    assert (
+        (tmp_path / "heterogeneity.png").stat().st_size > 0 if PLOTS else not (tmp_path / "heterogeneity.png").exists()
+    )
