@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ast
 import importlib
+import importlib.util
 import subprocess
 import sys
 from pathlib import Path
@@ -146,4 +147,8 @@ def test_entry_point_strings_name_loaders_above_the_registry():
     for target in (SB3_SCHEDULER_LOADER, SB3_CONTROLLER_LOADER):
         module, name = target.split(":")
         assert _level(module) == LAYERS.index("integrations"), target
-        assert callable(getattr(importlib.import_module(module), name)), target
+        # a function of that module (read, not imported: the loaders need the train extra)
+        tree = ast.parse(Path(importlib.util.find_spec(module).origin).read_text())
+        assert name in {n.name for n in tree.body if isinstance(n, ast.FunctionDef)}, target
+        if importlib.util.find_spec("stable_baselines3") is not None:
+            assert callable(getattr(importlib.import_module(module), name)), target
