@@ -478,11 +478,11 @@ def show_progress(args) -> bool:
         return False
 
 
-def add_quiet_flag(p) -> None:
+def add_quiet_flag(p, *aliases: str) -> None:
     p.add_argument(
         "-q",
         "--quiet",
-        "--no-progress",
+        *aliases,
         dest="quiet",
         action="store_true",
         help="no progress bar (there is none either when stderr is not a terminal)",
@@ -587,7 +587,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="joblib backend; ray needs the ray extra and a running or local cluster",
     )
     add_core_flag(p)
-    add_quiet_flag(p)
+    add_quiet_flag(p, "--no-progress")  # its name before --quiet
     p.set_defaults(func=_cmd_reproduce, check=_check_reproduce)
     return parser
 

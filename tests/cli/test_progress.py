@@ -47,7 +47,7 @@ def test_evaluate_shows_a_bar_of_the_runs_at_a_terminal(monkeypatch, no_delay, c
     assert "lower bound" in capsys.readouterr().out  # the table is on stdout, the bar is not
 
 
-@pytest.mark.parametrize("flag", ["--quiet", "-q", "--no-progress"])
+@pytest.mark.parametrize("flag", ["--quiet", "-q"])
 def test_quiet_means_no_bar(monkeypatch, no_delay, capsys, flag):
     assert evaluate_stderr(monkeypatch, Terminal(), flag) == ""
 
