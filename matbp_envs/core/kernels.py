@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import time
 import warnings
 
@@ -44,6 +45,9 @@ __all__ = [
     "SCORE_KINDS",
     "scheduling_rollout",
     "game_rollout",
+    "COMPILE_NOTE",
+    "cold_cache",
+    "note_cold_cache",
 ]
 
 # The loop over runs goes to numba's threads when a call has at least PARALLEL_MIN agent-slots
@@ -1430,6 +1434,7 @@ def scheduling_slot(
         if scratch is not None:
             scratch[(R, N)] = work
     kernel = _pick(_schedule_serial, _schedule_parallel, R * N, R)
+    note_cold_cache(kernel)
     kernel(
         age,
         scores,
@@ -1455,6 +1460,7 @@ def scheduling_slot(
 def consensus_observe(Z, X, U_prev, delivered, coefs, advance, bound):
     """Z_k = A Z_{k-1} + B U_{k-1} (if ``advance``), saturated; then Z = X where delivered."""
     kernel = _pick(_observe_serial, _observe_parallel, Z.size, Z.shape[0])
+    note_cold_cache(kernel)
     kernel(
         Z,
         X,
@@ -1475,6 +1481,7 @@ def consensus_apply(X, U, noise, coefs, bound):
     """Each agent's slot cost (R, N); X becomes X_{k+1} in place."""
     cost = np.empty(X.shape[:2])
     kernel = _pick(_apply_serial, _apply_parallel, X.size, X.shape[0])
+    note_cold_cache(kernel)
     kernel(
         X,
         U,
@@ -1572,6 +1579,7 @@ def scheduling_rollout(
     streams = _pcg_states(channel_rngs, scheduler_rngs)
     per_run = (streams,) if streams is not None else (_generators(channel_rngs), _generators(scheduler_rngs))
     kernel = _scheduling_rollout if streams is not None else _scheduling_rollout_bitgen
+    note_cold_cache(kernel)
     shared = (
         *_rule_args(rule, N),
         -1 if capacity is None else int(capacity),
@@ -1637,6 +1645,7 @@ def game_rollout(
     streams = _pcg_states(*gens)
     per_run = (streams,) if streams is not None else tuple(_generators(g) for g in gens)
     kernel = _game_rollout if streams is not None else _game_rollout_bitgen
+    note_cold_cache(kernel)
     shared = (
         *_rule_args(rule, N),
         -1 if capacity is None else int(capacity),
@@ -1691,3 +1700,38 @@ def fill_standard_normal(generators, out) -> None:
     else:
         for g, o in zip(generators, out):
             _fill_normal(g, o)
+
+
+COMPILE_NOTE = (
+    "matbp-envs: compiling numba kernels that are not in the cache yet ({where}); this happens "
+    "once and takes about half a minute on an idle 2-core machine (longer on a busy one); later "
+    "processes load them in under a second"
+)
+
+_CHECKED: set = set()  # the dispatchers whose cache was looked at in this process
+_NOTED: list[bool] = []
+
+
+def cold_cache(kernel) -> str | None:
+    """The cache folder when ``kernel`` has no usable cached compile (a new install or changed
+    sources); None when it has one, when the cache is off or numba's internals moved."""
+    try:
+        index = getattr(kernel._cache, "_cache_file", None)  # absent: caching off (MATBP_NO_KERNEL_CACHE)
+        if index is None or kernel.overloads or index._load_index():
+            return None
+        return kernel._cache._cache_path
+    except Exception:  # no note rather than a failure
+        return None
+
+
+def note_cold_cache(kernel) -> None:
+    """One line on stderr, once per process, before a kernel compiles into an empty cache: the
+    compile takes tens of seconds, and without a word the process would look hung."""
+    if kernel in _CHECKED:
+        return
+    _CHECKED.add(kernel)
+    if not _NOTED:
+        where = cold_cache(kernel)
+        if where is not None:
+            _NOTED.append(True)
+            print(COMPILE_NOTE.format(where=where), file=sys.stderr, flush=True)

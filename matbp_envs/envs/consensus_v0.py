@@ -290,13 +290,15 @@ class ConsensusEnv(ParallelEnv):
 
     ## Version History
 
-    * v0: initial version. Later additions that change no trajectory: `max_cycles`, `state()`,
-      `render_mode="human"`, the numpy-drawn frame.
-    * v0, later (no trajectory changes): each agent's info has its `cost` (minus its reward);
-      the arguments after `n_agents` became keyword-only, in the order of `matbp/Scheduling-v0`
-      (`max_cycles` and `max_age` moved next to `horizon`; old positional calls still work, with
-      a `DeprecationWarning`); `render()` and `state()` before `reset` raise `ResetNeeded`, and
-      `env()`'s `step` too.
+    * v0, matbp-envs 0.2.0: `max_cycles`, `state()` and `state_space`, `render_mode="human"` and
+      the numpy-drawn `rgb_array` frame; `erasure_prob` one p per type; `backend=`; each agent's
+      info has its `cost` (minus its reward) and `over_capacity`; the arguments after `n_agents`
+      are keyword-only, in the order of `matbp/Scheduling-v0` (old positional calls still work,
+      with a `DeprecationWarning`); `step`, `render()` and `state()` raise `ResetNeeded` before
+      the first `reset` (the AEC envs too); a refused `reset` changes nothing. The dynamics are
+      v0's; values may differ from 0.1.0 in their last bits (arithmetic that does not depend on
+      the CPU).
+    * v0, matbp-envs 0.1.0: initial version.
     """
 
     metadata = {

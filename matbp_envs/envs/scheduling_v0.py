@@ -162,14 +162,19 @@ class SchedulingEnv(gym.Env):
 
     ## Version History
 
-    * v0: initial version.
-    * v0, later: the default `horizon` became 500 (it was 1000), that of `consensus_v0`, the
-      horizon of the paper's game (T = 500) and of the evaluation harness; `gym.make` with no
-      `horizon` now truncates at slot 500 (pass `horizon=1000` for the old episodes; with an
-      explicit `horizon` nothing changed). The arguments after `n_agents` became keyword-only,
-      `network` moved next to the other network arguments (old positional calls still work, with
-      a `DeprecationWarning`); `reset`'s info has the step's keys; `render()` without a render
-      mode warns, and before `reset` it raises `ResetNeeded`.
+    * v0, matbp-envs 0.2.0: the default `horizon` is 500 (it was 1000), that of `consensus_v0`,
+      the paper's game (T = 500) and the evaluation harness: `gym.make` with no `horizon`
+      truncates at slot 500 (pass `horizon=1000` for the old episodes; with an explicit
+      `horizon` nothing changed). `erasure_prob` one p per type; `backend=`;
+      `render_mode="rgb_array"`; the arguments after `n_agents` are keyword-only, `network` next
+      to the other network arguments (old positional calls still work, with a
+      `DeprecationWarning`); `reset`'s info has the step's keys; `render()` without a render mode
+      warns; `step` and `render()` raise `ResetNeeded` before the first `reset`, `step`
+      `RuntimeError` after truncation; `reset` checks `seed` and `options` before it changes
+      anything; actions that are not real numbers are a `TypeError`; registered without
+      Gymnasium's passive env checker. The dynamics are v0's; costs may differ from 0.1.0 in
+      their last bits (arithmetic that does not depend on the CPU).
+    * v0, matbp-envs 0.1.0: initial version.
     """
 
     metadata = {"render_modes": ["ansi", "rgb_array"], "render_fps": 4}
