@@ -15,6 +15,7 @@ every scheduler here is exactly an action of ``matbp/Scheduling-v0``, and the en
 | `greedy-cost` | increasing in c(tau): the C largest slot costs              |
 | `round-robin` | 1 for the next C agents in a fixed cyclic order             |
 | `random`      | uniform: C agents uniformly at random                       |
+| `optimal`     | the exact optimum of small networks (RVI, theory.optimal)   |
 | `sb3:PATH`    | a trained stable-baselines3 policy (``PATH.zip`` + ``PATH.json``) |
 
 ``sb3:PATH`` loads through :data:`SB3_SCHEDULER_LOADER`
@@ -33,10 +34,19 @@ from matbp_envs.model import Network
 from matbp_envs.model.numerics import log1p
 from matbp_envs.policies.entry_points import load_entry_point, sb3_path
 from matbp_envs.theory.aoi import cost
+from matbp_envs.theory.optimal import OptimalSolution, optimal_solution
 from matbp_envs.theory.relaxed import relaxed_solution
 from matbp_envs.theory.whittle import whittle_index
 
-__all__ = ["Scheduler", "SCHEDULERS", "SB3_SCHEDULER_LOADER", "make_scheduler", "as_scheduler", "monotone_score"]
+__all__ = [
+    "Scheduler",
+    "OptimalScheduler",
+    "SCHEDULERS",
+    "SB3_SCHEDULER_LOADER",
+    "make_scheduler",
+    "as_scheduler",
+    "monotone_score",
+]
 
 SB3_SCHEDULER_LOADER = "matbp_envs.integrations.sb3_scheduler:load_sb3_scheduler"
 
@@ -235,8 +245,87 @@ class Random(Scheduler):
         return ScoreRule("random")
 
 
+class OptimalScheduler(Scheduler):
+    """The optimal policy of (P1) for small networks, from
+    :func:`~matbp_envs.theory.optimal.optimal_solution` (docs/theory.md, "The exact optimum").
+
+    It runs the solution's policy pi+: the agents of each type are ranked by age (oldest first,
+    ties by index), ages above the solved cap M are seen at M, the state is looked up in the
+    policy table and the k_phi oldest of each type get score 1, the others -1 (exactly C
+    requests); where more than C agents are at M, the C oldest. Its average cost is within the
+    solution's ``bounds[0]`` and ``upper_bound`` for every env cap up to ``env_max_age``. A state
+    outside the table (none is reachable from the envs' start, every age 0) falls back to the C
+    largest slot costs.
+
+    Args:
+        network: the network (small: a network whose reduced chain has more than
+            ``theory.optimal.MAX_STATES`` states is refused with a ValueError saying so).
+        max_age: the AoI cap of the env it drives.
+        solution: a solved :class:`~matbp_envs.theory.optimal.OptimalSolution` for ``network``
+            (default: solved with the default cap and limits, once per network and process).
+    """
+
+    name = "optimal"
+    raw_stream_scores = True
+
+    def __init__(self, network: Network, max_age: int | None = None, solution: OptimalSolution | None = None):
+        super().__init__(network, max_age)
+        if solution is None:
+            solution = optimal_solution(network)
+        if not isinstance(solution, OptimalSolution):
+            raise TypeError(f"solution must be an OptimalSolution, got {solution!r}")
+        if solution.counts != tuple(network.counts) or solution.capacity != network.capacity:
+            raise ValueError(
+                f"solution is for counts {solution.counts} and C = {solution.capacity}, not for {network.describe()}"
+            )
+        self.solution = solution
+        starts = np.concatenate(([0], np.cumsum(network.counts)))
+        self._blocks = [(int(starts[i]), int(starts[i + 1])) for i in range(network.n_types)]
+        self._fallback = monotone_score(np.stack([cost(t, np.arange(self.max_age + 1)) for t in network.types]))
+
+    def scores(self, age, rngs):
+        age = np.asarray(age, dtype=np.int64)
+        rows, n = age.shape
+        sol = self.solution
+        orders, canon = [], np.empty_like(age)
+        for lo, hi in self._blocks:
+            order = np.argsort(-age[:, lo:hi], axis=1, kind="stable")  # oldest first, ties by index
+            orders.append(order)
+            canon[:, lo:hi] = np.minimum(np.take_along_axis(age[:, lo:hi], order, axis=1), sol.max_age)
+        idx, found = sol.lookup(canon)
+        action = sol.policy[idx]
+        take = sol.actions[np.maximum(action, 0)]  # (R, n_types)
+        out = np.empty(age.shape, dtype=np.float32)
+        for t, ((lo, hi), order) in enumerate(zip(self._blocks, orders)):
+            chosen = np.arange(hi - lo)[None, :] < take[:, t : t + 1]  # by rank
+            block = np.empty((rows, hi - lo), dtype=np.float32)
+            np.put_along_axis(block, order, np.where(chosen, np.float32(1.0), np.float32(-1.0)), axis=1)
+            out[:, lo:hi] = block
+        crowded = found & (action < 0)
+        if crowded.any():  # more than C at the cap: the C largest true ages
+            order = np.argsort(-age[crowded], axis=1, kind="stable")
+            block = np.empty((int(crowded.sum()), n), dtype=np.float32)
+            top = np.arange(n)[None, :] < self.network.capacity
+            np.put_along_axis(block, order, np.where(top, np.float32(1.0), np.float32(-1.0)), axis=1)
+            out[crowded] = block
+        if not found.all():
+            out[~found] = self._table_scores(self._fallback, np.minimum(age[~found], self.max_age))
+        return out
+
+
 SCHEDULERS: dict[str, Callable[..., Scheduler]] = {
-    cls.name: cls for cls in (MATBP, WorkConservingMATBP, Whittle, GreedyAge, GreedyCost, RoundRobin, Random, Relaxed)
+    cls.name: cls
+    for cls in (
+        MATBP,
+        WorkConservingMATBP,
+        Whittle,
+        GreedyAge,
+        GreedyCost,
+        RoundRobin,
+        Random,
+        Relaxed,
+        OptimalScheduler,
+    )
 }
 
 
