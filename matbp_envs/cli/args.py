@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import os
+import stat
 import tempfile
 from decimal import Decimal, InvalidOperation
 
@@ -17,6 +18,7 @@ from matbp_envs.model import PRESETS, Network, TypeSet, make_network, read_types
 
 __all__ = [
     "Parser",
+    "DefaultsHelpFormatter",
     "int_arg",
     "float_arg",
     "int_list_arg",
@@ -37,6 +39,7 @@ __all__ = [
     "check_slots",
     "check_output_file",
     "check_output_dir",
+    "check_output_paths",
     "MAX_AGENTS",
     "MAX_SEEDS",
     "MAX_SLOTS",
@@ -67,6 +70,18 @@ class Parser(argparse.ArgumentParser):
 
     def error(self, message: str):
         self.exit(2, f"{self.prog}: error: {' '.join(message.split())}\n")
+
+
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """``--help`` with every flag's default: "(default: X)" is appended unless the help already
+    says what the default is (a None default means what only the help can say, a switch's False
+    nothing)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text or action.default is None or action.default is False:
+            return text
+        return super()._get_help_string(action)
 
 
 def _show(value: int) -> str:
@@ -221,13 +236,15 @@ def add_types_flags(g) -> None:
         type=types_arg,
         metavar="FILE.toml",
         help="agent types from a TOML file of [[types]] tables (docs/cli.md; the paper preset: "
-        "matbp_envs/model/presets/paper.toml)",
+        "matbp_envs/model/presets/paper.toml; default: the --preset types)",
     )
     g.add_argument("--erasure", type=erasure_arg, help=ERASURE_HELP)
 
 
-def add_network_flags(p: argparse.ArgumentParser, n_agents: int = 100) -> None:
-    """--preset/--types --n-agents --capacity --capacity-ratio --erasure (checked again by make_network)."""
+def add_network_flags(p: argparse.ArgumentParser, n_agents: int = 100, capacity_ratio: float = 0.25) -> None:
+    """--preset/--types --n-agents --capacity --capacity-ratio --erasure (checked again by make_network);
+    ``n_agents`` and ``capacity_ratio`` are the defaults the help states (the caller applies alpha:
+    :func:`check_network_flags`)."""
     g = p.add_argument_group("network")
     add_types_flags(g)
     p.set_defaults(resolve_network=resolve_types_counts)
@@ -238,9 +255,11 @@ def add_network_flags(p: argparse.ArgumentParser, n_agents: int = 100) -> None:
         action=_Given,
         help="N (default: a --types file's counts, else %(default)s)",
     )
-    g.add_argument("--capacity", type=int_arg(1, MAX_AGENTS), help="C (default: round(0.25 N))")
+    g.add_argument("--capacity", type=int_arg(1, MAX_AGENTS), help="C (default: round(alpha N))")
     g.add_argument(
-        "--capacity-ratio", type=float_arg(0.0, 1.0, open_lo=True, open_hi=True), help="alpha with C = round(alpha N)"
+        "--capacity-ratio",
+        type=float_arg(0.0, 1.0, open_lo=True, open_hi=True),
+        help=f"alpha with C = round(alpha N) (default: {capacity_ratio} unless --capacity is given)",
     )
 
 
@@ -267,6 +286,11 @@ def resolve_types_counts(args) -> None:
         raise ValueError(
             f"--n-agents {args.n_agents}, but the --types file's counts {list(types.counts)} make "
             f"N = {types.n_agents}: leave --n-agents out, or give shares in the file"
+        )
+    if types.n_agents > MAX_AGENTS:
+        raise ValueError(
+            f"--types: the file's counts {list(types.counts)} make N = {types.n_agents}, above the "
+            f"limit of {MAX_AGENTS} agents"
         )
     args.n_agents = types.n_agents
 
@@ -346,6 +370,53 @@ def check_output_file(path: str, flag: str, make_dirs: bool = False) -> None:
     if not os.path.isdir(folder):
         raise ValueError(f"{flag} {path}: no directory {folder}")
     _check_writable(folder, flag, path)
+
+
+_KINDS = (
+    (stat.S_ISDIR, "a directory"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISFIFO, "a FIFO"),
+    (stat.S_ISSOCK, "a socket"),
+)
+
+
+def _not_regular(path: str) -> str | None:
+    """What the existing ``path`` is when it is not a regular file (None if it is, or is absent)."""
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return None
+    except OSError as exc:
+        return f"cannot be examined ({exc.strerror or exc})"
+    if stat.S_ISREG(mode):
+        return None
+    what = next((what for test, what in _KINDS if test(mode)), "something else")
+    return f"is {what}, not a regular file"
+
+
+def check_output_paths(outputs) -> None:
+    """ValueError unless every ``(flag, path)`` of ``outputs`` can be written as a regular file
+    and no two name the same file.
+
+    Paths are compared after resolving symlinks (a symlink to a regular file is written through,
+    so it counts as its target); an existing path that is not a regular file (a device, a
+    directory, a FIFO) is refused, since writing a file there would replace or bypass it.
+    """
+    seen: dict[str, tuple[str, str]] = {}
+    for flag, path in outputs:
+        if not path.strip():
+            raise ValueError(f"{flag} needs a file name, got {path!r}")
+        real = os.path.realpath(path)
+        what = _not_regular(real)
+        if what is not None:
+            shown = path if real == os.path.abspath(path) else f"{path} (-> {real})"
+            raise ValueError(f"{flag} {shown}: {what}")
+        if real in seen:
+            other_flag, other = seen[real]
+            raise ValueError(f"{flag} {path} and {other_flag} {other} are the same file ({real}): give another path")
+        seen[real] = (flag, path)
+        check_output_file(real, flag)
 
 
 def check_output_dir(path: str, flag: str, shown: str | None = None) -> None:
