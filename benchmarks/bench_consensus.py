@@ -132,7 +132,7 @@ def main(argv=None):
         "(best of 2); yardstick: MATB-P + MFE in the numpy loop",
         "scheduler",
     )
-    names = sorted(SCHEDULERS) if args.all_schedulers else ["matbp"]
+    names = sorted(set(SCHEDULERS) - {"optimal"}) if args.all_schedulers else ["matbp"]
     rows = {}
     for sched in names:
         rows[sched] = r = bench_core(sched, runs=args.runs, slots=args.slots)

@@ -85,7 +85,7 @@ def main(argv=None) -> None:
     net = make_network(args.n_agents, capacity_ratio=0.45, erasure_prob=0.2)
     seeds = list(range(args.runs))
     work = args.runs * args.n_agents * args.slots
-    names = list(SCHEDULERS) if args.all_schedulers else ["matbp", "whittle"]
+    names = [n for n in SCHEDULERS if n != "optimal"] if args.all_schedulers else ["matbp", "whittle"]
     print(
         f"numpy {np.__version__}, {os.cpu_count()} cores, core {args.core or 'default'}; R = {args.runs} runs x "
         f"N = {args.n_agents} agents x {args.slots} slots, alpha = 0.45, p = 0.2; best of {args.repeats}"

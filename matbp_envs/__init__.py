@@ -20,6 +20,8 @@ _EXPORTS = {
     "RelaxedSolution": "matbp_envs.theory.relaxed",
     "relaxed_solution": "matbp_envs.theory.relaxed",
     "whittle_index": "matbp_envs.theory.whittle",
+    "OptimalSolution": "matbp_envs.theory.optimal",
+    "optimal_solution": "matbp_envs.theory.optimal",
     "SCHEDULERS": "matbp_envs.policies.schedulers",
     "make_scheduler": "matbp_envs.policies.schedulers",
 }

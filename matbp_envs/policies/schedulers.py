@@ -254,8 +254,8 @@ class OptimalScheduler(Scheduler):
     policy table and the k_phi oldest of each type get score 1, the others -1 (exactly C
     requests); where more than C agents are at M, the C oldest. Its average cost is within the
     solution's ``bounds[0]`` and ``upper_bound`` for every env cap up to ``env_max_age``. A state
-    outside the table (none is reachable from the envs' start, every age 0) falls back to the C
-    largest slot costs.
+    outside the table (none is reachable from the envs' start, every age 0) gets the C largest
+    slot costs.
 
     Args:
         network: the network (small: a network whose reduced chain has more than
@@ -285,7 +285,7 @@ class OptimalScheduler(Scheduler):
 
     def scores(self, age, rngs):
         age = np.asarray(age, dtype=np.int64)
-        rows, n = age.shape
+        rows = age.shape[0]
         sol = self.solution
         orders, canon = [], np.empty_like(age)
         for lo, hi in self._blocks:
@@ -303,13 +303,17 @@ class OptimalScheduler(Scheduler):
             out[:, lo:hi] = block
         crowded = found & (action < 0)
         if crowded.any():  # more than C at the cap: the C largest true ages
-            order = np.argsort(-age[crowded], axis=1, kind="stable")
-            block = np.empty((int(crowded.sum()), n), dtype=np.float32)
-            top = np.arange(n)[None, :] < self.network.capacity
-            np.put_along_axis(block, order, np.where(top, np.float32(1.0), np.float32(-1.0)), axis=1)
-            out[crowded] = block
-        if not found.all():
-            out[~found] = self._table_scores(self._fallback, np.minimum(age[~found], self.max_age))
+            out[crowded] = self._top(-age[crowded])
+        if not found.all():  # not reachable from the start: the C largest slot costs
+            out[~found] = self._top(-self._table_scores(self._fallback, np.minimum(age[~found], self.max_age)))
+        return out
+
+    def _top(self, key: np.ndarray) -> np.ndarray:
+        # 1 for the C smallest keys (ties by index), -1 for the others
+        order = np.argsort(key, axis=1, kind="stable")
+        top = np.arange(key.shape[1])[None, :] < self.network.capacity
+        out = np.empty(key.shape, dtype=np.float32)
+        np.put_along_axis(out, order, np.where(top, np.float32(1.0), np.float32(-1.0)), axis=1)
         return out
 
 

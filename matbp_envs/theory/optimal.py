@@ -202,7 +202,7 @@ def excess_per_visit(agent_type, p: float, p_max: float, n_ahead: int, max_age: 
             tail_mass = tail_over = 0.0
         elif ratio < 1.0:  # past the mode
             tail_mass = last * ratio / (1.0 - ratio)  # bounds P(D > L)
-            tail_over = last * ((length - big_s) * ratio / (1.0 - ratio) + ratio / (1.0 - ratio) ** 2)
+            tail_over = last * ((length - big_s) * ratio / (1.0 - ratio) + ratio / ((1.0 - ratio) * (1.0 - ratio)))
         else:
             tail_mass = tail_over = np.inf
         surv = np.cumsum(pmf[::-1])[::-1]  # surv[d] = P(D >= d) up to L, without the tail

@@ -26,6 +26,10 @@ from matbp_envs.evaluation.harness import simulate_consensus, simulate_schedulin
 from matbp_envs.model import AgentType, make_network  # noqa: E402
 from matbp_envs.policies.controllers import make_controller  # noqa: E402
 from matbp_envs.policies.schedulers import SCHEDULERS, make_scheduler  # noqa: E402
+
+# every scheduler that runs at any N ('optimal' solves small networks, slot by slot:
+# tests/policies/test_optimal_scheduler.py)
+ANY_N = sorted(set(SCHEDULERS) - {"optimal"})
 from matbp_envs.theory.mfe import AssumptionWarning  # noqa: E402
 
 FIELDS = ("cost", "requests", "attempts", "deliveries", "saturated", "sent", "delivered")
@@ -62,7 +66,7 @@ def assert_same(a, b):
             assert np.asarray(u).dtype == np.asarray(v).dtype
 
 
-@pytest.mark.parametrize("name", sorted(SCHEDULERS) + ["trained"])
+@pytest.mark.parametrize("name", ANY_N + ["trained"])
 @pytest.mark.parametrize("ratio", [0.1, 0.8])  # over- and under-subscribed
 @pytest.mark.parametrize("p", [0.0, 0.3, (0.05, 0.3, 0.6)])  # and one p per type
 @pytest.mark.parametrize("seeds", [(3,), (0, 1, 2, 7)])  # R = 1 (the env) and R > 1
@@ -268,7 +272,7 @@ def _no_slot_loop(monkeypatch, cls, method):
 RUN_FIELDS = ("mean_cost", "attempts_per_slot", "run_max_attempts", "run_saturated")
 
 
-@pytest.mark.parametrize("name", sorted(SCHEDULERS))
+@pytest.mark.parametrize("name", ANY_N)
 @pytest.mark.parametrize("ratio", [0.1, 0.8])  # over- and under-subscribed
 @pytest.mark.parametrize("p", [0.0, 0.3])
 @pytest.mark.parametrize("seeds", [(3,), (0, 1, 2, 7)])  # R = 1 and R > 1
@@ -341,7 +345,7 @@ def assert_same_runs(a, b):
 
 
 @pytest.mark.parametrize("case", ["scalar", "matrix"])
-@pytest.mark.parametrize("scheduler", sorted(SCHEDULERS))
+@pytest.mark.parametrize("scheduler", ANY_N)
 @pytest.mark.parametrize("ratio", [0.1, 0.8])
 @pytest.mark.parametrize("p", [0.0, 0.2])
 @pytest.mark.parametrize("seeds", [(5,), (0, 1, 2)])

@@ -16,7 +16,7 @@ from matbp_envs.core.scheduling import SchedulingModel, select_attempts
 from matbp_envs.model import AgentType
 from matbp_envs.theory.aoi import default_max_age
 
-ALL = sorted(SCHEDULERS)
+ALL = sorted(set(SCHEDULERS) - {"optimal"})  # optimal: small networks only (test_optimal_scheduler.py)
 
 
 @pytest.fixture(scope="module")

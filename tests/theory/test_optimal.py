@@ -154,3 +154,88 @@ def test_validation():
         optimal_solution(net, max_age=6, max_iter=2)
     with pytest.raises(ValueError, match="reduced states"):
         optimal_solution(make_network(100, capacity=25))
+
+
+def brute_force_policy_cost(net, max_age, choose):
+    """Exact average cost of the stationary policy ``choose(ages) -> attempted agents`` on the
+    full joint chain capped at ``max_age``: its stationary law from (P^T - I) pi = 0, sum pi = 1,
+    over the states reachable from every age 0."""
+    n = net.n_agents
+    ps = net.agent_erasure_probs
+    tix = net.type_index
+    table = [cost(t, np.arange(max_age + 1)) for t in net.types]
+    start = (0,) * n
+    index, order, edges = {start: 0}, [start], []
+    for s in order:  # grows while it is read: a breadth-first search
+        att = choose(np.array(s))
+        for bits in itertools.product((0, 1), repeat=len(att)):
+            prob = 1.0
+            nxt = [min(t + 1, max_age) for t in s]
+            for b, i in zip(bits, att):
+                prob *= (1 - ps[i]) if b else ps[i]
+                if b:
+                    nxt[i] = 0
+            nxt = tuple(nxt)
+            if nxt not in index:
+                index[nxt] = len(order)
+                order.append(nxt)
+            edges.append((index[s], index[nxt], prob))
+    m = len(order)
+    p = np.zeros((m, m))
+    for i, j, w in edges:
+        p[i, j] += w
+    a = np.vstack([p.T - np.eye(m), np.ones(m)])
+    pi = np.linalg.lstsq(a, np.r_[np.zeros(m), 1.0], rcond=None)[0]
+    stage = np.array([sum(table[tix[i]][s[i]] for i in range(n)) / n for s in order])
+    return float(pi @ stage)
+
+
+def scheduler_choice(scheduler):
+    return lambda ages: np.flatnonzero(scheduler.scores(ages[None], None)[0] > 0)
+
+
+@pytest.mark.parametrize(
+    "kwargs", [dict(n_agents=3, capacity=1), dict(n_agents=3, capacity=1, erasure_prob=(0.1, 0.2, 0.4))]
+)
+def test_shipped_policy_within_bounds_on_larger_cap(kwargs):
+    # pi+ (what the scheduler runs) on the unreduced chain with a larger cap M' costs at most the
+    # upper bound; the optimum there (brute force) is at least the lower bound
+    from matbp_envs.policies.schedulers import OptimalScheduler
+
+    net = make_network(**kwargs)
+    m, m_env = 5, 9
+    sol = optimal_solution(net, max_age=m, env_max_age=m_env, tol=1e-11)
+    assert sol.truncation_bound > 1e-3  # a cap that matters
+    pi_plus = brute_force_policy_cost(net, m_env, scheduler_choice(OptimalScheduler(net, m_env, solution=sol)))
+    opt_lo, opt_hi = brute_force_gain(net, m_env)
+    assert sol.bounds[0] <= opt_lo + 1e-9
+    assert opt_hi - 1e-9 <= pi_plus <= sol.upper_bound + 1e-9
+    # the truncated policy on its own chain costs g_M
+    exact = brute_force_policy_cost(net, m, lambda ages: _truncated_choice(sol, net, ages))
+    assert exact == pytest.approx(sol.average_cost, rel=1e-9)
+
+
+def _truncated_choice(sol, net, ages):
+    blocks = np.concatenate(([0], np.cumsum(net.counts)))
+    order = [lo + np.argsort(-ages[lo:hi], kind="stable") for lo, hi in zip(blocks[:-1], blocks[1:])]
+    canon = np.concatenate([ages[o] for o in order])[None]
+    idx, found = sol.lookup(canon)
+    assert found[0]
+    take = sol.actions[sol.truncated_policy[idx[0]]]
+    return np.concatenate([o[:k] for o, k in zip(order, take)]).astype(int)
+
+
+def test_rvi_bracket_contains_the_gain():
+    # a loose tolerance stops early: the bracket is wide and still holds the (brute-force) gain
+    net = make_network(3, capacity=1, erasure_prob=(0.1, 0.2, 0.4))
+    lo, hi = brute_force_gain(net, 6)
+    loose = optimal_solution(net, max_age=6, tol=1e-3)
+    assert loose.bounds[1] - loose.bounds[0] > 1e-6
+    assert loose.bounds[0] <= lo and hi <= loose.bounds[1]
+
+
+def test_excess_per_visit_without_erasures():
+    # p = 0: D = K + 1 slots exactly, X = sum_{s<=K} (c(M + s) - c(M))
+    t = AgentType(A=1.0)
+    c = cost(t, np.arange(5, 12))
+    assert excess_per_visit(t, 0.0, 0.0, 3, 5, 40) == pytest.approx(float(np.sum(c[1:4] - c[0])), rel=1e-12)
