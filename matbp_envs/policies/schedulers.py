@@ -271,7 +271,10 @@ class OptimalScheduler(Scheduler):
     def __init__(self, network: Network, max_age: int | None = None, solution: OptimalSolution | None = None):
         super().__init__(network, max_age)
         if solution is None:
-            solution = optimal_solution(network)
+            try:
+                solution = optimal_solution(network)
+            except ValueError as exc:
+                raise ValueError(f"the optimal scheduler solves small networks only: {exc}") from None
         if not isinstance(solution, OptimalSolution):
             raise TypeError(f"solution must be an OptimalSolution, got {solution!r}")
         if solution.counts != tuple(network.counts) or solution.capacity != network.capacity:

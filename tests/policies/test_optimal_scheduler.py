@@ -24,7 +24,7 @@ def test_registered_and_exactly_c():
 
 
 def test_refuses_large_networks():
-    with pytest.raises(ValueError, match="reduced states, more than max_states"):
+    with pytest.raises(ValueError, match="solves small networks only: .* reduced states, more than max_states"):
         make_scheduler("optimal", make_network(40, capacity=10))
 
 
