@@ -27,6 +27,7 @@ import warnings
 from matbp_envs.evaluation.harness import evaluate_scheduling
 from matbp_envs.evaluation.stats import paired_gap
 from matbp_envs.model import make_network
+from matbp_envs.policies.schedulers import OptimalScheduler
 from matbp_envs.theory.optimal import optimal_solution
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -68,7 +69,9 @@ def main() -> None:
         )
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the models warn that they were trained at another N
-            bound, rows = evaluate_scheduling(net, policies, range(args.seeds), args.horizon, args.burn_in)
+            # the solved cap, not the name's default one (at N = 6 the default cap's chain is too large)
+            schedulers = [OptimalScheduler(net, solution=sol), *policies[1:]]
+            bound, rows = evaluate_scheduling(net, schedulers, range(args.seeds), args.horizon, args.burn_in)
         opt = sol.average_cost
         print(f"  {'policy':<24} {'cost':>10} {'OPT':>10} {'gap to OPT %':>16} {'paired gap %':>16}")
         print(f"  {'LB (relaxed)':<24} {bound:>10.4f} {opt:>10.4f} {100 * (bound - opt) / opt:>+9.2f}")
