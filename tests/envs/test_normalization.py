@@ -211,3 +211,50 @@ def test_consensus_v0_has_one_import_path():
         if p.suffix in (".py", ".md")
     ] + [root / "README.md"]
     assert [str(p) for p in files if other in p.read_text()] == []
+
+
+@pytest.mark.parametrize("mode", normalization.AGE_MODES)
+def test_normalize_age_gives_float32_for_integer_ages(mode):
+    tau = np.array([0, 3, 10, 40], dtype=np.int64)
+    out = normalization.normalize_age(tau, mode, 10)
+    assert out.dtype == np.float32, mode
+    expected = {"log": np.log1p([0, 3, 10, 10]) / np.log1p(10), "linear": [0, 0.3, 1, 1], "none": [0, 3, 10, 40]}[mode]
+    np.testing.assert_allclose(out, expected, rtol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["log", "linear"])
+def test_normalized_ages_stay_in_the_unit_interval(mode):
+    out = normalization.normalize_age(np.array([-3.0, 0.0, 5.0, 1e9], np.float32), mode, 5)
+    assert out.tolist() == [0.0, 0.0, 1.0, 1.0]
+
+
+def test_a_normalization_of_the_other_env_is_named_in_the_error():
+    from matbp_envs.envs.consensus_wrappers import NormalizeConsensus
+    from matbp_envs.envs.scheduling_wrappers import NormalizeScheduling
+
+    with pytest.raises(
+        TypeError, match="must be a SchedulingNormalization or its as_dict.., got ConsensusNormalization"
+    ):
+        NormalizeScheduling(SchedulingEnv(network=NET), consensus_norm())
+    with pytest.raises(
+        TypeError, match="must be a ConsensusNormalization or its as_dict.., got SchedulingNormalization"
+    ):
+        NormalizeConsensus(consensus_v0.parallel_env(network=NET), scheduling_norm())
+
+
+@pytest.mark.parametrize("mode", normalization.REWARD_MODES)
+def test_rewards_of_any_real_dtype_come_back_as_float64(mode):
+    for rewards in (np.array([-3, 0, -40]), np.array([-3.5, 0.0, -1e6], np.float32)):
+        out = normalization.normalize_reward(rewards, mode, 2.0, 10.0)
+        assert out.dtype == np.float64, (mode, rewards.dtype)
+        x = -rewards.astype(np.float64) / 2.0
+        expected = {"linear": [-g_direct(v, 10.0) for v in x], "log": -np.log1p(x), "none": rewards}[mode]
+        np.testing.assert_allclose(out, expected, rtol=1e-12)
+
+
+def test_soft_knee_is_float64():
+    for x in (np.array([1, 20]), np.array([1.5, 20.5], np.float32)):
+        for knee in (None, 4.0):
+            out = normalization.soft_knee(x, knee)
+            assert out.dtype == np.float64, (x.dtype, knee)
+            np.testing.assert_allclose(out, [g_direct(float(v), knee) for v in x], rtol=1e-12)

@@ -190,7 +190,9 @@ def test_next_step_reset_step_of_every_sub_env_at_once():
     assert np.all(obs[..., 0] == 0) and np.all(vec.age == 0)
     assert set(info) == {"slot", "_slot"}
     assert info["slot"].tolist() == [0, 0] and info["_slot"].tolist() == [True, True]
-    # and the episode after it runs normally: ages 1 after one step
+    # a masked reset right after it, and the episode runs normally: ages 1 after one step
+    obs, info = vec.reset(options={"reset_mask": np.array([False, True])})
+    assert info["_slot"].tolist() == [False, True] and np.all(obs[..., 0] == 0)
     obs, _, _, trunc, info = vec.step(never)
     assert not trunc.any() and info["slot"].tolist() == [1, 1] and np.all(obs[..., 0] == 1)
 

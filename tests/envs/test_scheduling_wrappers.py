@@ -148,7 +148,7 @@ def test_multibinary_requests_are_scores_one_and_minus_one():
     assert env.action([True, False, False, False, False, True]).tolist() == [1, -1, -1, -1, -1, 1]
     with pytest.raises(ValueError, match=r"action must have shape \(6,\), got \(5,\)"):
         env.action(np.ones(5))
-    with pytest.raises(ValueError, match="only 0 and 1"):
+    with pytest.raises(ValueError, match="^MultiBinary action must contain only 0 and 1$"):
         env.action(np.array([1, 0, 2, 0, 0, 0]))
     with pytest.raises(ValueError, match="only 0 and 1"):
         env.action(np.array([1, 0, 0.5, 0, 0, 0]))
