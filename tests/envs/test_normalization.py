@@ -258,3 +258,27 @@ def test_soft_knee_is_float64():
             out = normalization.soft_knee(x, knee)
             assert out.dtype == np.float64, (x.dtype, knee)
             np.testing.assert_allclose(out, [g_direct(float(v), knee) for v in x], rtol=1e-12)
+
+
+@pytest.mark.parametrize("cls", [SchedulingNormalization, ConsensusNormalization])
+def test_numpy_field_values_are_stored_as_python_numbers(cls):
+    """So that ``as_dict()`` is JSON-able whatever numbers the caller gave."""
+    extra = {} if cls is SchedulingNormalization else dict(state_dim=1, control_dim=1, n_types=3)
+    norm = cls(max_age=np.int64(7), cost_scale=np.float32(2.5), knee=np.int32(3), **extra)
+    assert type(norm.max_age) is int and type(norm.cost_scale) is float and type(norm.knee) is float
+    assert json.loads(json.dumps(norm.as_dict()))["knee"] == 3.0
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (dict(max_age=0), "max_age must be >= 1, got 0"),
+        (dict(age_mode="x"), "age_mode must be one of"),
+        (dict(reward_mode="x"), "reward_mode must be one of"),
+        (dict(cost_scale=0.0), r"cost_scale must be in \(0, "),
+        (dict(knee=-1.0), r"knee must be in \(0, "),
+    ],
+)
+def test_the_shared_fields_errors_name_the_field(bad, message):
+    with pytest.raises(ValueError, match=f"^{message}"):
+        SchedulingNormalization(**{"max_age": 5, **bad})
