@@ -207,3 +207,7 @@ def test_the_wrapper_passes_the_envs_attributes_and_bad_actions_through():
     # nothing changed: the first step is still slot 1
     _, _, _, _, infos = env.step({a: np.zeros(1, np.float32) for a in env.agents})
     assert infos["agent_0"]["slot"] == 1
+
+
+def test_the_aec_env_is_shown_as_the_game_behind_its_checks():
+    assert str(consensus_v0.env(network=NET)) == str(consensus_v0.raw_env(network=NET)) == "consensus_v0"

@@ -277,6 +277,7 @@ def test_numpy_field_values_are_stored_as_python_numbers(cls):
         (dict(reward_mode="x"), "reward_mode must be one of"),
         (dict(cost_scale=0.0), r"cost_scale must be in \(0, "),
         (dict(knee=-1.0), r"knee must be in \(0, "),
+        (dict(knee=0.0), r"knee must be in \(0, "),
     ],
 )
 def test_the_shared_fields_errors_name_the_field(bad, message):

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from gymnasium.vector import AutoresetMode
 
+from matbp_envs.envs.reset import ResetNeeded
 from matbp_envs.envs.scheduling_v0 import SchedulingEnv
 from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
 from matbp_envs.model import make_network
@@ -227,7 +228,11 @@ def test_disabled_mode_raises_only_while_some_sub_env_has_ended():
     _, _, _, trunc, _ = vec.step(zeros)
     assert trunc.tolist() == [True, False, True]
     age = vec.age
-    with pytest.raises(RuntimeError, match=r"sub-envs \[0, 2\] ended"):
+    with pytest.raises(
+        RuntimeError,
+        match=r"^sub-envs \[0, 2\] ended their episodes at the horizon; reset them "
+        r"\(reset\(options=\{'reset_mask': mask\}\)\) before stepping$",
+    ):
         vec.step(zeros)
     np.testing.assert_array_equal(vec.age, age)
     vec.reset(options={"reset_mask": np.array([True, False, True])})
@@ -247,6 +252,8 @@ def test_seeds_of_a_reset():
         vec.reset(seed=np.array([[1, 2, 3]]))
     with pytest.raises(ValueError, match="num_envs = 3 entries, got 2"):
         vec.reset(seed=[1, 2])
+    with pytest.raises(ValueError, match="^seed must be None or a non-negative integer, got -1$"):
+        vec.reset(seed=-1)
     fresh = SchedulingVectorEnv(num_envs=2, network=NET, horizon=5)
     fresh.reset()
     assert fresh.np_random_seeds == (None, None) and all(r is not None for r in fresh.channel_rngs)
@@ -270,6 +277,8 @@ def test_reset_mask_is_checked(mask, message):
 
 def test_the_first_reset_resets_every_sub_env():
     vec = SchedulingVectorEnv(num_envs=2, network=NET, horizon=5)
+    with pytest.raises(ResetNeeded, match=r"^call reset\(\) before step\(\)$"):
+        vec.step(np.zeros((2, NET.n_agents), np.float32))
     with pytest.raises(ValueError, match="first reset must reset every sub-env"):
         vec.reset(options={"reset_mask": np.array([True, False])})
     obs, info = vec.reset(options={"reset_mask": np.array([True, True])})
