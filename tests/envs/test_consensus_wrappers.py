@@ -192,7 +192,7 @@ def test_the_wrapper_passes_the_envs_attributes_and_bad_actions_through():
     env = NormalizeConsensus(consensus_v0.parallel_env(network=NET, render_mode="ansi", horizon=3))
     assert env.render_mode == "ansi" and env.metadata is env.env.metadata
     assert env.possible_agents == [f"agent_{i}" for i in range(NET.n_agents)]
-    with pytest.raises(TypeError, match="options must be a dict"):  # the env checks the options it is given
+    with pytest.raises(TypeError, match="^options must be a dict or None, got str$"):  # the env checks them
         env.reset(seed=0, options="fast")
     obs, _ = env.reset(seed=0, options={})
     assert env.agents == env.possible_agents and list(obs) == env.agents

@@ -265,7 +265,7 @@ def test_seeds_of_a_reset():
         (np.array([1, 0, 1]), "bool numpy array of shape"),
         ([True, False, True], "bool numpy array of shape"),
         (np.array([True, False]), "bool numpy array of shape"),
-        (np.zeros(3, dtype=bool), "at least one sub-env"),
+        (np.zeros(3, dtype=bool), "^options\\['reset_mask'\\] must select at least one sub-env$"),
     ],
 )
 def test_reset_mask_is_checked(mask, message):
@@ -279,7 +279,7 @@ def test_the_first_reset_resets_every_sub_env():
     vec = SchedulingVectorEnv(num_envs=2, network=NET, horizon=5)
     with pytest.raises(ResetNeeded, match=r"^call reset\(\) before step\(\)$"):
         vec.step(np.zeros((2, NET.n_agents), np.float32))
-    with pytest.raises(ValueError, match="first reset must reset every sub-env"):
+    with pytest.raises(ValueError, match="^the first reset must reset every sub-env$"):
         vec.reset(options={"reset_mask": np.array([True, False])})
     obs, info = vec.reset(options={"reset_mask": np.array([True, True])})
     assert info["_slot"].tolist() == [True, True]
@@ -291,3 +291,30 @@ def test_single_env_and_repr():
     assert single.network is NET and single.horizon == 7 and single.max_age == 50 and single.render_mode == "ansi"
     assert vec.single_env(horizon=3).horizon == 3
     assert repr(vec) == f"SchedulingVectorEnv(num_envs=2, {NET.describe()})"
+
+
+def test_constructor_defaults_and_checks():
+    vec = SchedulingVectorEnv(network=NET)
+    assert vec.num_envs == 1 and vec.horizon == 1000
+    with pytest.raises(ValueError, match="^num_envs must be >= 1, got 0$"):
+        SchedulingVectorEnv(num_envs=0, network=NET)
+    with pytest.raises(ValueError, match="^max_episode_steps must be >= 1, got 0$"):
+        SchedulingVectorEnv(network=NET, max_episode_steps=0)
+    with pytest.raises(ValueError, match="backend"):
+        SchedulingVectorEnv(network=NET, backend="fortran")
+    with pytest.raises(
+        ValueError,
+        match=r"^autoreset_mode must be one of AutoresetMode.NEXT_STEP \('NextStep'\), "
+        r"AutoresetMode.SAME_STEP \('SameStep'\), AutoresetMode.DISABLED \('Disabled'\), got 'x'$",
+    ):
+        SchedulingVectorEnv(network=NET, autoreset_mode="x")
+    one = SchedulingVectorEnv(num_envs=2, network=NET, max_episode_steps=1)
+    one.reset(seed=0)
+    assert one.step(np.zeros((2, NET.n_agents), np.float32))[3].all()
+
+
+def test_an_int_seed_seeds_the_vector_envs_own_generator():
+    a, b = (SchedulingVectorEnv(num_envs=2, network=NET) for _ in range(2))
+    a.reset(seed=8)
+    b.reset(seed=8)
+    assert a.np_random.integers(2**62) == b.np_random.integers(2**62)
