@@ -211,3 +211,75 @@ def test_consensus_v0_has_one_import_path():
         if p.suffix in (".py", ".md")
     ] + [root / "README.md"]
     assert [str(p) for p in files if other in p.read_text()] == []
+
+
+@pytest.mark.parametrize("mode", normalization.AGE_MODES)
+def test_normalize_age_gives_float32_for_integer_ages(mode):
+    tau = np.array([0, 3, 10, 40], dtype=np.int64)
+    out = normalization.normalize_age(tau, mode, 10)
+    assert out.dtype == np.float32, mode
+    expected = {"log": np.log1p([0, 3, 10, 10]) / np.log1p(10), "linear": [0, 0.3, 1, 1], "none": [0, 3, 10, 40]}[mode]
+    np.testing.assert_allclose(out, expected, rtol=1e-6)
+
+
+@pytest.mark.parametrize("mode", ["log", "linear"])
+def test_normalized_ages_stay_in_the_unit_interval(mode):
+    out = normalization.normalize_age(np.array([-3.0, 0.0, 5.0, 1e9], np.float32), mode, 5)
+    assert out.tolist() == [0.0, 0.0, 1.0, 1.0]
+
+
+def test_a_normalization_of_the_other_env_is_named_in_the_error():
+    from matbp_envs.envs.consensus_wrappers import NormalizeConsensus
+    from matbp_envs.envs.scheduling_wrappers import NormalizeScheduling
+
+    with pytest.raises(
+        TypeError, match="must be a SchedulingNormalization or its as_dict.., got ConsensusNormalization"
+    ):
+        NormalizeScheduling(SchedulingEnv(network=NET), consensus_norm())
+    with pytest.raises(
+        TypeError, match="must be a ConsensusNormalization or its as_dict.., got SchedulingNormalization"
+    ):
+        NormalizeConsensus(consensus_v0.parallel_env(network=NET), scheduling_norm())
+
+
+@pytest.mark.parametrize("mode", normalization.REWARD_MODES)
+def test_rewards_of_any_real_dtype_come_back_as_float64(mode):
+    for rewards in (np.array([-3, 0, -40]), np.array([-3.5, 0.0, -1e6], np.float32)):
+        out = normalization.normalize_reward(rewards, mode, 2.0, 10.0)
+        assert out.dtype == np.float64, (mode, rewards.dtype)
+        x = -rewards.astype(np.float64) / 2.0
+        expected = {"linear": [-g_direct(v, 10.0) for v in x], "log": -np.log1p(x), "none": rewards}[mode]
+        np.testing.assert_allclose(out, expected, rtol=1e-12)
+
+
+def test_soft_knee_is_float64():
+    for x in (np.array([1, 20]), np.array([1.5, 20.5], np.float32)):
+        for knee in (None, 4.0):
+            out = normalization.soft_knee(x, knee)
+            assert out.dtype == np.float64, (x.dtype, knee)
+            np.testing.assert_allclose(out, [g_direct(float(v), knee) for v in x], rtol=1e-12)
+
+
+@pytest.mark.parametrize("cls", [SchedulingNormalization, ConsensusNormalization])
+def test_numpy_field_values_are_stored_as_python_numbers(cls):
+    """So that ``as_dict()`` is JSON-able whatever numbers the caller gave."""
+    extra = {} if cls is SchedulingNormalization else dict(state_dim=1, control_dim=1, n_types=3)
+    norm = cls(max_age=np.int64(7), cost_scale=np.float32(2.5), knee=np.int32(3), **extra)
+    assert type(norm.max_age) is int and type(norm.cost_scale) is float and type(norm.knee) is float
+    assert json.loads(json.dumps(norm.as_dict()))["knee"] == 3.0
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (dict(max_age=0), "max_age must be >= 1, got 0"),
+        (dict(age_mode="x"), "age_mode must be one of"),
+        (dict(reward_mode="x"), "reward_mode must be one of"),
+        (dict(cost_scale=0.0), r"cost_scale must be in \(0, "),
+        (dict(knee=-1.0), r"knee must be in \(0, "),
+        (dict(knee=0.0), r"knee must be in \(0, "),
+    ],
+)
+def test_the_shared_fields_errors_name_the_field(bad, message):
+    with pytest.raises(ValueError, match=f"^{message}"):
+        SchedulingNormalization(**{"max_age": 5, **bad})
