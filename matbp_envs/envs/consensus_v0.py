@@ -705,6 +705,9 @@ class _OrderEnforcing(wrappers.OrderEnforcingWrapper):
         self._refuse_before_reset("state")
         return super().state()
 
+    def __str__(self) -> str:  # as PettingZoo's own order wrapper shows itself: the env's name
+        return str(self.env)
+
 
 def raw_env(**kwargs) -> ConsensusAEC:
     """The AEC version: ``ConsensusAEC(parallel_env(**kwargs))``, PettingZoo's

@@ -189,7 +189,10 @@ def test_next_step_reset_step_of_every_sub_env_at_once():
     obs, rew, term, trunc, info = vec.step(never)
     assert rew.tolist() == [0.0, 0.0] and not trunc.any() and not term.any()
     assert np.all(obs[..., 0] == 0) and np.all(vec.age == 0)
-    assert set(info) == {"slot", "_slot"}
+    # a reset step: every sub-env's info is its reset info (the step's keys, at their start values)
+    reset_info = {"cost": 0.0, "requests": 0, "attempts": 0, "deliveries": 0, "saturated": 0, "slot": 0}
+    assert set(info) == set(reset_info) | {"_" + k for k in reset_info}
+    assert all(info[k].tolist() == [v, v] and info["_" + k].all() for k, v in reset_info.items())
     assert info["slot"].tolist() == [0, 0] and info["_slot"].tolist() == [True, True]
     # a masked reset right after it, and the episode runs normally: ages 1 after one step
     obs, info = vec.reset(options={"reset_mask": np.array([False, True])})
@@ -211,7 +214,8 @@ def test_same_step_truncation_of_every_sub_env_at_once():
     last = [env.step(ones[j]) for j, env in enumerate(singles)]
     assert trunc.all() and np.all(obs[..., 0] == 0)
     assert info["slot"].tolist() == [0, 0] and info["_slot"].tolist() == [True, True]
-    assert "cost" not in info  # no sub-env goes on with the old episode
+    # every sub-env restarted: its info is its reset info, not the old episode's last slot
+    assert info["cost"].tolist() == [0.0, 0.0] and info["attempts"].tolist() == [0, 0]
     for j in range(2):
         np.testing.assert_array_equal(info["final_obs"][j], last[j][0])
         assert info["final_info"]["cost"][j] == last[j][4]["cost"]
@@ -295,7 +299,7 @@ def test_single_env_and_repr():
 
 def test_constructor_defaults_and_checks():
     vec = SchedulingVectorEnv(network=NET)
-    assert vec.num_envs == 1 and vec.horizon == 1000
+    assert vec.num_envs == 1 and vec.horizon == 500  # the game's and the paper's T
     with pytest.raises(ValueError, match="^num_envs must be >= 1, got 0$"):
         SchedulingVectorEnv(num_envs=0, network=NET)
     with pytest.raises(ValueError, match="^max_episode_steps must be >= 1, got 0$"):
