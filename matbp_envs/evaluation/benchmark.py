@@ -15,6 +15,7 @@ import hashlib
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -612,9 +613,68 @@ def _interval(entry: dict, stat: str) -> str:
     return f"{_pct(entry[stat])} [{fmt(low)}, {fmt(high)}]"
 
 
+_SEEDED = re.compile(r"^(?P<recipe>.+)_seed(?P<seed>\d+)(?P<ext>\.zip)?$")
+
+
+def seed_groups(results: list[tuple[str, dict]]) -> list[tuple[str, list[tuple[str, dict]]]]:
+    """The leaderboard's rows: ``(label, members)``. A policy named ``..._seedK`` (``K`` its training
+    seed, e.g. ``sb3:models/ppo_seed0.zip``) is one row with the others of its recipe (the name
+    without the seed) and kind, labelled ``..._seed{0,1,2}``, members in seed order; every other
+    policy (and a recipe of one seed) is a row of its own, labelled by its name. ValueError when
+    the members of a row ran different tasks."""
+    groups: dict = {}
+    for f, d in results:
+        m = _SEEDED.match(d["policy"])
+        key = (d["kind"], m["recipe"], m["ext"] or "") if m else (d["kind"], d["policy"], None)
+        groups.setdefault(key, []).append((int(m["seed"]) if m else 0, f, d))
+    rows = []
+    for (_, name, ext), members in groups.items():
+        members.sort(key=lambda m: m[0])
+        ran = {tuple(r["task"] for r in d["tasks"]) for _, _, d in members}
+        if len(ran) > 1:
+            files = ", ".join(f for _, f, _ in members)
+            raise ValueError(f"the training seeds of {name} ran different tasks: {files}")
+        label = members[0][2]["policy"]
+        if len(members) > 1:
+            label = f"{name}_seed{{{','.join(str(s) for s, _, _ in members)}}}{ext}"
+        rows.append((label, [(f, d) for _, f, d in members]))
+    return rows
+
+
+def _spread(values) -> str:
+    """The mean of ``values`` (percent) and their range: ``+1.000% (+0.900 to +1.100)``."""
+    return f"{_pct(float(np.mean(values)))} ({_pct(min(values))[:-1]} to {_pct(max(values))[:-1]})"
+
+
+def _cells(members: list[dict], names: list[str]) -> list[str]:
+    """A row's task cells: one record's gap and paired difference with their 95% half-widths, or
+    several training seeds' mean and range of each."""
+    cells = []
+    for n in names:
+        recs = [r for d in members for r in d["tasks"] if r["task"] == n]
+        if not recs:
+            cells.append("not run")
+            continue
+        if len(recs) == 1:
+            (r,) = recs
+            cell = f"{_pct(r['gap'], r['gap_ci95'])}<br>paired {_pct(r['paired_difference'], r['paired_ci95'])}"
+        else:
+            cell = f"{_spread([r['gap'] for r in recs])}<br>paired {_spread([r['paired_difference'] for r in recs])}"
+        cells.append(cell + ("" if all(r.get("feasible", True) for r in recs) else "<br>infeasible"))
+    return cells
+
+
+def _aggregate_cells(members: list[dict]) -> list[str]:
+    if len(members) == 1:
+        agg = members[0]["aggregate"]
+        return [_interval(agg["gap"], "iqm"), _interval(agg["paired_difference"], "iqm")]
+    return [_spread([d["aggregate"][m]["iqm"] for d in members]) for m in ("gap", "paired_difference")]
+
+
 def leaderboard(results: list[tuple[str, dict]], command: str) -> str:
     """The Markdown leaderboard of results records (``(file name, record)``), one table per
-    kind of task, rows sorted by the interquartile mean of the gap to the yardstick."""
+    kind of task, rows sorted by the interquartile mean of the gap to the yardstick; the files of
+    one recipe's training seeds (:func:`seed_groups`) are one row, their mean and range."""
     if not results:
         raise ValueError("a leaderboard needs at least one results file")
     suites = {d["suite"] for _, d in results}
@@ -649,42 +709,44 @@ def leaderboard(results: list[tuple[str, dict]], command: str) -> str:
         "How to submit a row and what verified means: [the protocol](benchmark-protocol.md).",
         "",
     ]
+    grouped = seed_groups(results)
+    if any(len(members) > 1 for _, members in grouped):
+        lines[-1:-1] = [
+            "A trained policy's row (`..._seed{0,1,2}`) gives, in each cell, the mean over its",
+            "training seeds (each model run on the same test seeds) and, in parentheses, the lowest",
+            "and highest seed's value; each seed's own row follows the table.",
+        ]
+    header = ["| policy | IQM gap [95% CI] | IQM paired [95% CI] | ", "|"]
+
+    def infeasible(members) -> bool:
+        return not all(r.get("feasible", True) for _, d in members for r in d["tasks"])
+
+    def row(label, members, names) -> str:
+        return f"| `{label}` | " + " | ".join(_aggregate_cells(members) + _cells(members, names)) + " |"
+
     for kind in KINDS:
-        rows = [(f, d) for f, d in results if d["kind"] == kind]
+        rows = [(label, members) for label, members in grouped if members[0][1]["kind"] == kind]
         if not rows:
             continue
         # a policy that exceeds C is listed, not ranked: last
-        rows.sort(
-            key=lambda fd: (not all(r.get("feasible", True) for r in fd[1]["tasks"]), fd[1]["aggregate"]["gap"]["iqm"])
-        )
+        rows.sort(key=lambda lm: (infeasible(lm[1]), float(np.mean([d["aggregate"]["gap"]["iqm"] for _, d in lm[1]]))))
         names = [t.name for t in suite.tasks if t.kind == kind]
         lines += [f"## {'Scheduling' if kind == 'scheduling' else 'The consensus game'}", ""]
         budget = ", ".join(f"{t.name} {t.runs} x {t.horizon}" for t in suite.select(None, kind, is_quick))
         lines += [f"Runs x slots per task: {budget}.", ""]
-        lines += ["| policy | IQM gap [95% CI] | IQM paired [95% CI] | " + " | ".join(names) + " |"]
-        lines += ["|" + "---|" * (len(names) + 3)]
-        for _, d in rows:
-            by_task = {r["task"]: r for r in d["tasks"]}
-            cells = []
-            for n in names:
-                r = by_task.get(n)
-                if r is None:
-                    cells.append("not run")
-                    continue
-                cell = f"{_pct(r['gap'], r['gap_ci95'])}<br>paired {_pct(r['paired_difference'], r['paired_ci95'])}"
-                cells.append(cell + ("" if r.get("feasible", True) else "<br>infeasible"))
-            agg = d["aggregate"]
-            lines.append(
-                f"| `{d['policy']}` | {_interval(agg['gap'], 'iqm')} | {_interval(agg['paired_difference'], 'iqm')} | "
-                + " | ".join(cells)
-                + " |"
-            )
+        table = [header[0] + " | ".join(names) + " |", header[1] + "---|" * (len(names) + 3)]
+        lines += table
+        lines += [row(label, [d for _, d in members], names) for label, members in rows]
+        seeded = [(label, members) for label, members in rows if len(members) > 1]
+        for label, members in seeded:
+            lines += ["", f"`{label}`, each training seed:", "", *table]
+            lines += [row(d["policy"], [d], names) for _, d in members]
         lines += [
             "",
             "| policy | results file | matbp-envs | git revision | core | CPU level |",
             "|---|---|---|---|---|---|",
         ]
-        for f, d in rows:
+        for f, d in (fd for _, members in rows for fd in members):
             pkg = d["package"]
             rev = (pkg.get("git_revision") or "n/a")[:12] + (" (modified)" if pkg.get("git_dirty") else "")
             lines.append(

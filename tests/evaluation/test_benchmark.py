@@ -336,3 +336,57 @@ def test_the_committed_results_verify(policy):
     report = bm.verify_results(data, samples=1, seed=11)
     assert report.ok, report.failures
     assert report.runs == 2 * len(data["tasks"])
+
+
+def _seeded(data: dict, seed: int, gaps: list[float]) -> dict:
+    """A copy of ``data`` as the results of a model trained with ``seed``, its task gaps ``gaps``."""
+    d = json.loads(json.dumps(data))
+    d["policy"] = f"sb3:models/ppo_seed{seed}.zip"
+    for r, g in zip(d["tasks"], gaps):
+        r["gap"], r["paired_difference"] = g, g - 1.0
+    d["aggregate"]["gap"]["iqm"] = float(stats.trim_mean(gaps, 0.25))
+    return d
+
+
+def _spread_cell(cell: str):
+    """(mean, low, high) of a cell ``+1.000% (+0.900 to +1.100)``."""
+    m = re.fullmatch(r"([+-][\d.]+)% \(([+-][\d.]+) to ([+-][\d.]+)\)", cell)
+    assert m, cell
+    return tuple(float(v) for v in m.groups())
+
+
+def test_the_training_seeds_of_a_recipe_are_one_row_their_mean_and_range(quick_results):
+    data = bm.read_results(quick_results[0])
+    n = len(data["tasks"])
+    gaps = np.random.default_rng(5).uniform(-1.0, 9.0, (3, n))
+    files = [(f"r/ppo_seed{s}.json", _seeded(data, s, list(gaps[i]))) for i, s in enumerate((2, 0, 1))]
+    page = bm.leaderboard([("r/greedy-cost.json", data), *files], "cmd")
+    label = "`sb3:models/ppo_seed{0,1,2}.zip`"
+    (row,) = [line for line in page.splitlines() if line.startswith(f"| {label} |")]
+    cells = row.strip("| ").split(" | ")
+    by_seed = gaps[[1, 2, 0]]  # the files of seeds 0, 1, 2
+    for j in range(n):
+        gap_cell, paired_cell = cells[3 + j].split("<br>paired ")
+        for cell, values in ((gap_cell, by_seed[:, j]), (paired_cell, by_seed[:, j] - 1.0)):
+            mean, low, high = _spread_cell(cell)
+            assert mean == pytest.approx(values.mean(), abs=5e-4)
+            assert (low, high) == pytest.approx((values.min(), values.max()), abs=5e-4)
+    mean, low, high = _spread_cell(cells[1])
+    iqms = [stats.trim_mean(g, 0.25) for g in by_seed]
+    assert (mean, low, high) == pytest.approx((np.mean(iqms), min(iqms), max(iqms)), abs=5e-4)
+    # each seed keeps its own row (in seed order) and its file
+    seed_rows = [line for line in page.splitlines() if re.match(r"\| `sb3:models/ppo_seed\d\.zip` \| [+-]", line)]
+    assert [r.split("`")[1] for r in seed_rows] == [f"sb3:models/ppo_seed{s}.zip" for s in (0, 1, 2)]
+    for f, _ in files:
+        assert f"]({f}) |" in page
+    assert page.count(f"| {label} |") == 1 and "`greedy-cost`" in page
+
+
+def test_a_recipe_whose_seeds_ran_different_tasks_is_refused(quick_results):
+    data = bm.read_results(quick_results[0])
+    a, b = _seeded(data, 0, [1.0] * len(data["tasks"])), _seeded(data, 1, [1.0] * len(data["tasks"]))
+    b["tasks"] = b["tasks"][:-1]
+    with pytest.raises(ValueError, match=r"training seeds of sb3:models/ppo ran different tasks: a.json, b.json"):
+        bm.leaderboard([("a.json", a), ("b.json", b)], "cmd")
+    single = bm.leaderboard([("a.json", a)], "cmd")  # one seed: an ordinary row with its intervals
+    assert "| `sb3:models/ppo_seed0.zip` | " in single and "each training seed" not in single
