@@ -366,26 +366,44 @@ def test_train_help_says_every_default(script):
     assert not re.search(r"default: (None|False|\[\])\)", text), text
 
 
-def test_the_leaderboard_is_that_of_the_committed_results_files():
+def test_the_leaderboard_is_that_of_the_committed_results_files(monkeypatch):
     from matbp_envs.evaluation import benchmark as bm
 
     folder = ROOT / "docs" / "benchmark" / "matbp-bench-v1"
     files = sorted(folder.glob("*.json"))
     results = [(str(f.relative_to(ROOT / "docs")), bm.read_results(f)) for f in files]
     command = "matbp benchmark --leaderboard docs/benchmark/matbp-bench-v1 --out docs/benchmark.md"
-    assert (ROOT / "docs" / "benchmark.md").read_text() == bm.leaderboard(results, command) + "\n"
+    page = (ROOT / "docs" / "benchmark.md").read_text()
+    assert page == bm.leaderboard(results, command) + "\n"
     # a row per built-in scheduler and controller, each on the suite's tasks of its kind (all of
-    # them, except a policy that applies to some only, whose other cells read "not run")
+    # them, except a policy that applies to some only, whose other cells read "not run"), and the
+    # trained models' rows (sb3:PATH), at least three training seeds per recipe
+    from matbp_envs.integrations.artifacts import read_artifact
     from matbp_envs.policies.controllers import CONTROLLERS
+    from matbp_envs.policies.entry_points import sb3_path
     from matbp_envs.policies.schedulers import SCHEDULERS
 
-    assert sorted(d["policy"] for _, d in results) == sorted([*SCHEDULERS, *CONTROLLERS])
+    builtin = [d["policy"] for _, d in results if sb3_path(d["policy"]) is None]
+    assert sorted(builtin) == sorted([*SCHEDULERS, *CONTROLLERS])
     suite = bm.load_suite("matbp-bench-v1")
+    first_test_seed = min(t.first_seed for t in suite.tasks)
+    monkeypatch.chdir(ROOT)  # an sb3 row's model path is relative to the repository
     for _, d in results:
         names = [r["task"] for r in d["tasks"]]
         assert names == [t.name for t in suite.tasks if t.kind == d["kind"] and t.name in names]
         assert not d["quick"] and d["package"]["git_dirty"] is False
         if d["policy"] in bm.REFERENCES.values() or d["policy"] in ("greedy-cost", "zero"):
             assert len(names) == sum(t.kind == d["kind"] for t in suite.tasks)
-        report = bm.verify_results(d, samples=0)  # every statistic follows from the costs
+        path = sb3_path(d["policy"])
+        if path is not None:  # a committed model, trained on seeds far below the test seeds
+            trained = read_artifact(path)["training"]["args"]
+            assert d["policy"].endswith(f"_seed{trained['seed']}.zip"), d["policy"]
+            assert trained["seed"] < first_test_seed and trained["eval_seed"] < first_test_seed
+            assert d["kind"] == ("scheduling" if read_artifact(path)["problem"] == "scheduling" else "game")
+        # every statistic follows from the costs, and an sb3 row's model files are those evaluated
+        report = bm.verify_results(d, samples=0)
         assert report.ok, (d["policy"], report.failures)
+    for label, members in bm.seed_groups(results):
+        if sb3_path(label) is not None:
+            assert len(members) >= 3, label
+            assert f"| `{label}` | " in page
