@@ -951,11 +951,16 @@ def test_every_gymnasium_vector_wrapper_runs_over_the_native_vector_env(name):
     env = _vector_wrappers()[name](
         gym.make_vec(VEC_ID, num_envs=3, vectorization_mode="vector_entry_point", network=NET, horizon=4)
     )
+    space = env.observation_space
+    if name == "NormalizeObservation" and space == env.env.observation_space:
+        # Gymnasium before 1.3 keeps the raw observation's Box over the normalised values (a
+        # wrapper's own space, not the env's): check the shape and finiteness only
+        space = gym.spaces.Box(-np.inf, np.inf, space.shape, space.dtype)
     obs, _ = env.reset(seed=0)
-    assert obs in env.observation_space
+    assert obs in space
     for _ in range(10):  # two truncations and their next-step resets
         obs, rew, term, trunc, info = env.step(env.action_space.sample())
-        assert obs in env.observation_space and np.all(np.isfinite(rew))
+        assert obs in space and np.all(np.isfinite(obs)) and np.all(np.isfinite(rew))
     env.close()
 
 
