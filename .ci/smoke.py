@@ -2,7 +2,8 @@
 
 Checks that the package imports from the venv, not from a clone, and that what ships with it
 works there: the version in its metadata, both envs, the shipped presets (``--preset`` and the
-preset's file given as ``--types``), a types file of the user's own, and the sdist's contents
+preset's file given as ``--types``), a types file of the user's own, the frozen benchmark suite
+(``--quick`` and ``--verify``), and the sdist's contents
 (its path is the first argument, if given).
 """
 
@@ -67,6 +68,13 @@ def main() -> None:
         assert out["network"].startswith("N=10") and "near" in out["network"], out["network"]
         assert all(math.isfinite(r["mean_cost"]) for r in out["results"])
     print(f"presets {presets}; bound, evaluate and a types file of two types ran")
+
+    with tempfile.TemporaryDirectory() as tmp:  # the frozen suite ships as package data
+        results = Path(tmp, "quick.json")
+        matbp("benchmark", "matbp-bench-v1", "--policy", "whittle", "--quick", "--out", str(results))
+        assert json.loads(results.read_text())["suite"] == "matbp-bench-v1"
+        matbp("benchmark", "--verify", str(results), "--samples", "1")
+    print("the frozen benchmark suite ran and verified from the installed package")
 
     if len(sys.argv) > 1:
         with tarfile.open(sys.argv[1]) as sdist:
