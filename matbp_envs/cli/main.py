@@ -43,6 +43,12 @@ def _fmt(x: float | None, spec: str = ".4g") -> str:
     return "n/a" if x is None else format(x, spec)
 
 
+def _pct(x: float | None) -> str:
+    """A percentage with two decimals, or three significant digits once it is 10^4 or more (a
+    diverging policy): the digits past those say nothing."""
+    return _fmt(x, ".2f" if x is None or abs(x) < 1e4 else ".3g")
+
+
 def _strict(value):
     """``value`` with every NaN or infinity (undefined: a slope through one N, a type with no
     agent) as None, so that the JSON printed is JSON."""
@@ -169,8 +175,8 @@ def _cmd_evaluate_scheduling(args) -> int:
     for r in rows:
         note = "" if r.feasible else "  infeasible: C not enforced"
         print(
-            f"{r.policy:>14} {r.cost.mean:>11.5g} {_fmt(r.cost.ci95):>9} {r.gap_to_bound:>9.2f}% "
-            f"{_fmt(r.gap_ci95, '.2f'):>7} {r.attempts_per_slot:>14.3f} {r.runs.saturated:>7}{note}"
+            f"{r.policy:>14} {r.cost.mean:>11.5g} {_fmt(r.cost.ci95):>9} {_pct(r.gap_to_bound):>9}% "
+            f"{_pct(r.gap_ci95):>7} {r.attempts_per_slot:>14.3f} {r.runs.saturated:>7}{note}"
         )
     if paired:
         print(f"paired to {args.paired_to} on the same seeds (mean cost difference in % of LB, 95% half-width):")
