@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import io
 import json
 import re
@@ -23,6 +24,9 @@ from matbp_envs.theory.relaxed import relaxed_solution
 
 ROOT = Path(__file__).resolve().parents[2]
 SUITE = "matbp-bench-v1"
+
+HAS_SB3 = importlib.util.find_spec("stable_baselines3") is not None
+NEEDS_SB3 = pytest.mark.skipif(not HAS_SB3, reason="needs stable-baselines3")
 
 
 def run(argv):
@@ -291,8 +295,10 @@ def test_a_user_factory_runs_through_the_same_harness(tmp_path, monkeypatch):
         (["benchmark", SUITE, "--policy", "whittle", "--tasks", "sched-N11"], "has no task 'sched-N11'"),
         (["benchmark", SUITE, "--policy", "whittle", "--tasks", "game-N100"], "is a game task, not a scheduling"),
         (["benchmark", SUITE, "--policy", "mfe", "--tasks", ","], "--tasks must name at least one task"),
-        (["benchmark", SUITE, "--policy", "sb3:"], "names no model"),
-        (["benchmark", SUITE, "--policy", "sb3:missing/model"], "no sidecar"),
+        # without stable-baselines3 installed, that is what an sb3: policy is told first
+        pytest.param(["benchmark", SUITE, "--policy", "sb3:"], "names no model", marks=NEEDS_SB3),
+        pytest.param(["benchmark", SUITE, "--policy", "sb3:missing/model"], "no sidecar", marks=NEEDS_SB3),
+        (["benchmark", SUITE, "--policy", "sb3:x.zip"], "needs stable-baselines3" if not HAS_SB3 else "no sidecar"),
         (["benchmark"], "give a SUITE with --policy"),
         (["benchmark", SUITE, "--policy", "whittle", "--verify", "r.json"], "not SUITE and --verify"),
         (["benchmark", "--verify", "r.json", "--quick"], "--quick applies to SUITE only"),
