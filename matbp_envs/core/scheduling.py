@@ -199,6 +199,14 @@ class SchedulingModel:
         state["_scratch"] = {}
         return state
 
+    @property
+    def erasure_thresholds(self) -> np.ndarray:
+        """Deprecated name of :attr:`erasure_cuts` (kept until the next minor version)."""
+        import warnings
+
+        warnings.warn("SchedulingModel.erasure_thresholds is erasure_cuts now", DeprecationWarning, stacklevel=2)
+        return self.erasure_cuts
+
     def initial_age(self, n_runs: int = 1) -> np.ndarray:
         return np.zeros((n_runs, self.n_agents), dtype=np.int64)
 

@@ -409,3 +409,11 @@ def test_select_attempts_refuses_a_capacity_below_one(capacity):
     age = np.zeros((1, 3), np.int64)
     with pytest.raises(ValueError, match=rf"^capacity must be None or at least 1, got {capacity}$"):
         select_attempts(scores, age, capacity, None, 10, np.zeros((1, 3), np.uint64))
+
+
+def test_the_old_name_of_the_erasure_cuts_still_reads_them_with_a_warning():
+    net = Network(types=(AgentType(A=0.5), AgentType(A=1.2)), counts=(2, 3), capacity=2, erasure_prob=(0.25, 0.5))
+    model = SchedulingModel(net, backend="numpy")
+    assert model.erasure_cuts.tolist() == [2**30] * 2 + [2**31] * 3  # p * 2**32, one per agent
+    with pytest.warns(DeprecationWarning, match="erasure_cuts"):
+        assert model.erasure_thresholds is model.erasure_cuts
