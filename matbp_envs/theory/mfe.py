@@ -321,6 +321,12 @@ def _qw(types, w) -> np.ndarray:
     return np.vstack([matmul(t.Q, Wm) for t in types])
 
 
+# what both ways of finding no stacked form conclude (the CLI rewrites its advice for its users)
+_NO_STACKED_FORM = (
+    "no decaying stationary stacked form exists for these types (use tail='truncate' for a finite horizon)"
+)
+
+
 def stacked_form(types, weights=None) -> StackedForm:
     """F and G of the infinite-horizon MFE by ordered QZ on E s_{k+1} = M s_k, s = (xbar, g).
 
@@ -341,8 +347,7 @@ def stacked_form(types, weights=None) -> StackedForm:
         _, _, alpha, beta, _, Zq = scipy.linalg.ordqz(M, E, sort="iuc", output="real")
     except ValueError:  # LAPACK cannot reorder when eigenvalues sit on or too near the unit circle
         raise ValueError(
-            "the MFE pencil's eigenvalues cannot be split at the unit circle (QZ reordering failed): no "
-            "decaying stationary stacked form exists for these types (use tail='truncate' for a finite horizon)"
+            f"the MFE pencil's eigenvalues cannot be split at the unit circle (QZ reordering failed): {_NO_STACKED_FORM}"
         ) from None
     with np.errstate(divide="ignore", invalid="ignore"):
         mod = np.where(np.abs(beta) > 0, np.abs(alpha) / np.abs(beta), np.inf)
@@ -351,8 +356,7 @@ def stacked_form(types, weights=None) -> StackedForm:
     if n_stable != d:
         raise ValueError(
             f"the MFE pencil has {n_stable} eigenvalues strictly inside the unit circle and {n_unit} "
-            f"on it, {d} needed: no decaying stationary stacked form exists for these types "
-            "(use tail='truncate' for a finite horizon)"
+            f"on it, {d} needed: {_NO_STACKED_FORM}"
         )
     if np.linalg.cond(Zq[:d, :d]) > 1e12:
         raise ValueError(
