@@ -71,16 +71,16 @@ def normalised(h):
     return (h - lo) / max(hi - lo, 1e-12)
 
 
-def scores_panel(ax, model_file, max_ages) -> None:
-    """The learned scores of every type against the Whittle index (and the prior's, if saved)."""
+def scores_panel(ax, model_file, meta, max_ages) -> None:
+    """The learned scores of every type against the Whittle index (and the prior's, if saved);
+    ``meta``: the model's sidecar."""
     import numpy as np
     from stable_baselines3 import PPO
 
     from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
     from matbp_envs.integrations.agentwise import is_agentwise, whittle_logits
-    from matbp_envs.integrations.artifacts import model_path, network_from_dict, read_artifact
+    from matbp_envs.integrations.artifacts import model_path, network_from_dict
 
-    meta = read_artifact(model_file, "scheduling")
     model = PPO.load(model_path(model_file), device="cpu")
     if not is_agentwise(model):
         raise SystemExit(f"learned_scores.py: error: {model_file} is not an agent-wise policy")
@@ -138,8 +138,8 @@ def main(argv=None) -> int:
 
     panels = 3 if args.consensus else 2
     fig, axes = plt.subplots(1, panels, figsize=(5.2 * panels, 4.0))
-    scores_panel(axes[0], args.model, args.max_age)
     meta = read_artifact(args.model, "scheduling")
+    scores_panel(axes[0], args.model, meta, args.max_age)
     ev = meta.get("evaluation", {})
     refs = [
         (r["policy"], 1 + r["gap_to_bound"] / 100)
