@@ -35,20 +35,11 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils import wrappers
 from pettingzoo.utils.conversions import parallel_to_aec_wrapper
 
-from matbp_envs.core.consensus import ConsensusModel
-from matbp_envs.core.observations import ConsensusObservation
 from matbp_envs.envs.arguments import keyword_only_after_first
 from matbp_envs.envs.rendering import ConsensusFrame, show_frame, warn_no_render_mode
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
-from matbp_envs.model import (
-    check_choice,
-    check_int,
-    check_real,
-    check_real_array,
-    holds_bool,
-    resolve_network,
-)
-from matbp_envs.policies.schedulers import as_scheduler
+from matbp_envs.envs.spec import U_MAX, Z_MAX, ConsensusSpec
+from matbp_envs.model import check_choice, check_int, check_real_array, holds_bool
 
 __all__ = [
     "ConsensusEnv",
@@ -56,7 +47,6 @@ __all__ = [
     "parallel_env",
     "env",
     "raw_env",
-    "build_consensus",
     "U_MAX",
     "Z_MAX",
     "INFO_KEYS",
@@ -64,55 +54,8 @@ __all__ = [
 
 # an agent's info, after reset as after a step (the vector env batches them in this order)
 INFO_KEYS = ("cost", "sent", "delivered", "slot", "requests", "attempts", "deliveries", "saturated", "over_capacity")
-U_MAX = 1e4  # default action bound
-Z_MAX = 1e5  # default observation bound of Z (Z is clipped to it in the observation)
 REWARD_FLOOR = -1e300
 _DTYPE = operator.attrgetter("dtype")
-
-
-def _check_bound(name: str, value) -> float:
-    v = check_real(name, value)
-    with np.errstate(over="ignore"):  # beyond float32: inf, refused below
-        v = float(np.float32(v))  # representable in float32, so clipped float32 values stay inside
-    if not (np.isfinite(v) and v > 0):
-        raise ValueError(f"{name} must be a positive finite float32 number, got {value!r}")
-    return v
-
-
-def build_consensus(
-    network, network_kwargs: dict, model_kwargs: dict, max_age, horizon, u_max, z_max, render_mode, render_modes
-):
-    """The game's network, core model, horizon, bounds, spaces and observation, as
-    :func:`~matbp_envs.envs.scheduling_v0.build_scheduling` gives them for the scheduling env.
-
-    ``model_kwargs``: the ``scheduler`` and the :class:`ConsensusModel` options (``x0_mean``,
-    ``x0_std``, ``x0_cov``, ``z_prior``, ``backend``). Returns ``(network, model, horizon, u_max, z_max,
-    action_space, observation_space, observation)``; one agent's spaces, shared by all.
-    """
-    check_choice("render_mode", render_mode, (None, *render_modes))
-    network = resolve_network(network, **network_kwargs)
-    horizon = check_int("horizon", horizon, 1)
-    u_max = _check_bound("u_max", u_max)
-    z_max = _check_bound("z_max", z_max)
-    options = dict(model_kwargs)
-    scheduler = as_scheduler(options.pop("scheduler"), network, max_age)
-    model = ConsensusModel(network, scheduler, max_age=max_age, **options)
-    network, n, m, k = model.network, model.n, model.m, model.network.n_types
-    low = np.zeros(n + 2 + k, dtype=np.float32)
-    high = np.ones(n + 2 + k, dtype=np.float32)
-    low[:n], high[:n], high[n] = -z_max, z_max, model.max_age
-    observation_space = spaces.Box(low, high, dtype=np.float32)
-    action_space = spaces.Box(-u_max, u_max, (m,), dtype=np.float32)
-    return (
-        network,
-        model,
-        horizon,
-        u_max,
-        z_max,
-        action_space,
-        observation_space,
-        ConsensusObservation(network, n, horizon, z_max),
-    )
 
 
 def _stack_real(values: list) -> np.ndarray | None:
@@ -330,6 +273,7 @@ class ConsensusEnv(ParallelEnv):
         "render_mode",
         "backend",
         "max_cycles",
+        "problem_spec",  # new, keyword-only
     )
 
     @keyword_only_after_first(LEGACY_ORDER)
@@ -356,9 +300,11 @@ class ConsensusEnv(ParallelEnv):
         z_prior: str = "mean",
         render_mode: str | None = None,
         backend: str | None = None,
+        problem_spec: ConsensusSpec | None = None,
     ):
         horizon = _resolve_horizon(horizon, max_cycles)
-        network_kwargs = dict(
+        spec = ConsensusSpec.of(
+            problem_spec,
             n_agents=n_agents,
             capacity=capacity,
             capacity_ratio=capacity_ratio,
@@ -366,23 +312,24 @@ class ConsensusEnv(ParallelEnv):
             agent_types=agent_types,
             preset=preset,
             counts=counts,
+            network=network,
+            horizon=horizon,
+            max_age=max_age,
+            backend=backend,
+            x0_mean=x0_mean,
+            x0_std=x0_std,
+            x0_cov=x0_cov,
+            scheduler=scheduler,
+            u_max=u_max,
+            z_max=z_max,
+            z_prior=z_prior,
         )
-        model_kwargs = dict(
-            scheduler=scheduler, x0_mean=x0_mean, x0_std=x0_std, x0_cov=x0_cov, z_prior=z_prior, backend=backend
-        )
-        (self.network, self.model, self.horizon, self.u_max, self.z_max, act_space, obs_space, self._obs) = (
-            build_consensus(
-                network,
-                network_kwargs,
-                model_kwargs,
-                max_age,
-                horizon,
-                u_max,
-                z_max,
-                render_mode,
-                self.metadata["render_modes"],
-            )
-        )
+        check_choice("render_mode", render_mode, (None, *self.metadata["render_modes"]))
+        self.problem_spec, self.network, self.horizon = spec, spec.network, spec.horizon
+        self.u_max, self.z_max = spec.u_max, spec.z_max
+        self.model = spec.model()
+        act_space, obs_space = spec.spaces()
+        self._obs = spec.observation()
         self.scheduler = self.model.scheduler
         self.render_mode = render_mode
         self.max_age = self.model.max_age
@@ -412,8 +359,9 @@ class ConsensusEnv(ParallelEnv):
 
     @max_cycles.setter
     def max_cycles(self, value: int) -> None:
-        self.horizon = check_int("max_cycles", value, 1)
-        self._obs = ConsensusObservation(self.network, self.n, self.horizon, self.z_max)
+        self.problem_spec = self.problem_spec.replace(horizon=check_int("max_cycles", value, 1))
+        self.horizon = self.problem_spec.horizon
+        self._obs = self.problem_spec.observation()
         self._frame = None
 
     # -- PettingZoo API -------------------------------------------------------------------

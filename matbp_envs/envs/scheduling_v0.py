@@ -7,40 +7,19 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 
-from matbp_envs.core.observations import SchedulingObservation
-from matbp_envs.core.scheduling import SchedulingModel, check_scores
+from matbp_envs.core.scheduling import check_scores
 from matbp_envs.envs.arguments import keyword_only_after_first
 from matbp_envs.envs.rendering import SchedulingFrame, render_text, warn_no_render_mode
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
-from matbp_envs.model import check_choice, check_int, resolve_network
+from matbp_envs.envs.spec import SchedulingSpec
+from matbp_envs.model import check_choice
 
-__all__ = ["SchedulingEnv", "SchedulingFrame", "build_scheduling", "render_text", "INFO_KEYS", "RESET_INFO"]
+__all__ = ["SchedulingEnv", "SchedulingFrame", "render_text", "INFO_KEYS", "RESET_INFO"]
 
 # every info of the env, reset's and step's, has these keys; reset's are RESET_INFO's (no slot played)
 INFO_KEYS = ("cost", "requests", "attempts", "deliveries", "saturated", "slot")
 RESET_INFO = {"cost": 0.0, "requests": 0, "attempts": 0, "deliveries": 0, "saturated": 0, "slot": 0}
-
-
-def build_scheduling(network, network_kwargs: dict, max_age, horizon, render_mode, render_modes, backend=None):
-    """What the single and the vector env share: network, core model, horizon, spaces, observation."""
-    network = resolve_network(network, **network_kwargs)
-    check_choice("render_mode", render_mode, (None, *render_modes))
-    model = SchedulingModel(network, max_age=max_age, backend=backend)
-    n, k = network.n_agents, network.n_types
-    action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
-    high = np.ones((n, 1 + k), dtype=np.float32)
-    high[:, 0] = model.max_age
-    observation_space = spaces.Box(np.zeros_like(high), high, dtype=np.float32)
-    return (
-        network,
-        model,
-        check_int("horizon", horizon, 1),
-        action_space,
-        observation_space,
-        SchedulingObservation(network),
-    )
 
 
 class SchedulingEnv(gym.Env):
@@ -155,6 +134,8 @@ class SchedulingEnv(gym.Env):
     | `render_mode`    | None       | "rgb_array", "ansi" or None (see Rendering)             |
     | `backend`        | None       | "numba" (compiled) or "numpy" (reference):              |
     |                  |            | same bits; None: numba if installed                     |
+    | `problem_spec`   | None       | a `SchedulingSpec` (`matbp_envs.envs.spec`) in place of |
+    |                  |            | the arguments above but `render_mode`                   |
 
     The arguments after `n_agents` are keyword-only, in the order of `consensus_v0` (which adds
     its game's arguments); a call that gives more of them positionally is read in the old order
@@ -162,6 +143,8 @@ class SchedulingEnv(gym.Env):
 
     ## Version History
 
+    * v0, matbp-envs 0.3.0: `problem_spec=` takes the problem's settings as one frozen
+      `SchedulingSpec` (`env.problem_spec` holds it either way). Results are unchanged.
     * v0, matbp-envs 0.2.0: the default `horizon` is 500 (it was 1000), that of `consensus_v0`,
       the paper's game (T = 500) and the evaluation harness: `gym.make` with no `horizon`
       truncates at slot 500 (pass `horizon=1000` for the old episodes; with an explicit
@@ -193,6 +176,7 @@ class SchedulingEnv(gym.Env):
         "network",
         "render_mode",
         "backend",
+        "problem_spec",  # new, keyword-only
     )
 
     @keyword_only_after_first(LEGACY_ORDER)
@@ -211,26 +195,27 @@ class SchedulingEnv(gym.Env):
         max_age: int | None = None,
         render_mode: str | None = None,
         backend: str | None = None,
+        problem_spec: SchedulingSpec | None = None,
     ):
-        (self.network, self.model, self.horizon, self.action_space, self.observation_space, self._obs) = (
-            build_scheduling(
-                network,
-                dict(
-                    n_agents=n_agents,
-                    capacity=capacity,
-                    capacity_ratio=capacity_ratio,
-                    erasure_prob=erasure_prob,
-                    agent_types=agent_types,
-                    preset=preset,
-                    counts=counts,
-                ),
-                max_age,
-                horizon,
-                render_mode,
-                self.metadata["render_modes"],
-                backend,
-            )
+        spec = SchedulingSpec.of(
+            problem_spec,
+            n_agents=n_agents,
+            capacity=capacity,
+            capacity_ratio=capacity_ratio,
+            erasure_prob=erasure_prob,
+            agent_types=agent_types,
+            preset=preset,
+            counts=counts,
+            network=network,
+            horizon=horizon,
+            max_age=max_age,
+            backend=backend,
         )
+        check_choice("render_mode", render_mode, (None, *self.metadata["render_modes"]))
+        self.problem_spec, self.network, self.horizon = spec, spec.network, spec.horizon
+        self.model = spec.model()
+        self.action_space, self.observation_space = spec.spaces()
+        self._obs = spec.observation()
         self.render_mode = render_mode
         self.max_age = self.model.max_age
         self._age = self.model.initial_age()

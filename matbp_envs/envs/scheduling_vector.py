@@ -26,8 +26,9 @@ from matbp_envs.core.streams import RawStream, channel_rng
 from matbp_envs.envs.arguments import keyword_only_after_first
 from matbp_envs.envs.rendering import SchedulingFrame, render_text, warn_no_render_mode
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
-from matbp_envs.envs.scheduling_v0 import INFO_KEYS, RESET_INFO, SchedulingEnv, build_scheduling
-from matbp_envs.model import check_int, check_seed
+from matbp_envs.envs.scheduling_v0 import INFO_KEYS, RESET_INFO, SchedulingEnv
+from matbp_envs.envs.spec import SchedulingSpec
+from matbp_envs.model import check_choice, check_int, check_seed
 
 __all__ = ["SchedulingVectorEnv"]
 
@@ -157,7 +158,9 @@ class SchedulingVectorEnv(VectorEnv):
     `num_envs` (K, default 1) plus every argument of :class:`SchedulingEnv`, in its order and
     keyword-only as there (`n_agents`, `capacity`, `capacity_ratio`, `erasure_prob`,
     `agent_types`, `preset`, `counts`, `network`, `horizon`, `max_age`, `render_mode`,
-    `backend`), then `max_episode_steps` and `autoreset_mode`. `max_episode_steps`, if given
+    `backend`), then `max_episode_steps`, `autoreset_mode` and `problem_spec` (a
+    :class:`~matbp_envs.envs.spec.SchedulingSpec` in place of the network arguments, `horizon`,
+    `max_age` and `backend`). `max_episode_steps`, if given
     (e.g. by a registration that sets it), truncates at min(`horizon`, `max_episode_steps`), as a
     `TimeLimit` around the single env would. A call that gives more than `num_envs` positionally
     is read in the old order (`SchedulingVectorEnv.LEGACY_ORDER`) with a `DeprecationWarning`.
@@ -192,6 +195,7 @@ class SchedulingVectorEnv(VectorEnv):
         "max_episode_steps",
         "backend",
         "autoreset_mode",
+        "problem_spec",  # new, keyword-only
     )
 
     @keyword_only_after_first(LEGACY_ORDER)
@@ -213,29 +217,30 @@ class SchedulingVectorEnv(VectorEnv):
         backend: str | None = None,
         max_episode_steps: int | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
+        problem_spec: SchedulingSpec | None = None,
     ):
         num_envs = check_int("num_envs", num_envs, 1)
         self.autoreset_mode = _check_autoreset_mode(autoreset_mode)
         self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}
-        (self.network, self.model, self.horizon, self.single_action_space, self.single_observation_space, self._obs) = (
-            build_scheduling(
-                network,
-                dict(
-                    n_agents=n_agents,
-                    capacity=capacity,
-                    capacity_ratio=capacity_ratio,
-                    erasure_prob=erasure_prob,
-                    agent_types=agent_types,
-                    preset=preset,
-                    counts=counts,
-                ),
-                max_age,
-                horizon,
-                render_mode,
-                self.metadata["render_modes"],
-                backend,
-            )
+        spec = SchedulingSpec.of(
+            problem_spec,
+            n_agents=n_agents,
+            capacity=capacity,
+            capacity_ratio=capacity_ratio,
+            erasure_prob=erasure_prob,
+            agent_types=agent_types,
+            preset=preset,
+            counts=counts,
+            network=network,
+            horizon=horizon,
+            max_age=max_age,
+            backend=backend,
         )
+        check_choice("render_mode", render_mode, (None, *self.metadata["render_modes"]))
+        self.problem_spec, self.network, self.horizon = spec, spec.network, spec.horizon
+        self.model = spec.model()
+        self.single_action_space, self.single_observation_space = spec.spaces()
+        self._obs = spec.observation()
         self.num_envs = int(num_envs)
         self._limit = (
             self.horizon

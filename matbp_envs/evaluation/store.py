@@ -40,6 +40,7 @@ from pathlib import Path
 import numpy as np
 
 from matbp_envs.model import Network
+from matbp_envs.model.network_json import network_key
 
 __all__ = [
     "RunStore",
@@ -100,25 +101,8 @@ def config_key(config: dict) -> str:
 
 
 def network_config(network: Network) -> dict:
-    """What a run depends on of ``network``: N, the types' dynamics and costs, C, p and x0."""
-    types = [
-        {
-            "name": t.name,
-            "share": float(t.share),
-            **{f: np.asarray(getattr(t, f)).tolist() for f in ("A", "B", "C_W", "Q", "R")},
-        }
-        for t in network.types
-    ]
-    x0 = [{"mean": t.x0_mean.tolist(), "cov": t.x0_cov.tolist()} for t in network.types]
-    return {
-        "n_agents": int(network.n_agents),
-        "counts": [int(c) for c in network.counts],
-        "types": types,
-        "capacity": int(network.capacity),
-        # one number (every type) as before; a list for per-type links
-        "erasure": list(network.erasure_prob) if isinstance(network.erasure_prob, tuple) else network.erasure_prob,
-        "x0": x0,
-    }
+    """What a run depends on of ``network`` (:func:`~matbp_envs.model.network_json.network_key`)."""
+    return network_key(network)
 
 
 def file_digest(path) -> str:

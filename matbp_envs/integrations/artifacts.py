@@ -44,8 +44,8 @@ from typing import Any
 
 import numpy as np
 
-from matbp_envs.model import AgentType, Network, check_choice, check_game_dims, check_int, check_real
-from matbp_envs.model.typefile import type_records
+from matbp_envs.model import Network, check_choice, check_game_dims, check_int, check_real
+from matbp_envs.model.network_json import NETWORK_KEYS, TYPE_FIELDS, network_from_dict, network_to_dict, same_network
 
 __all__ = [
     "ARTIFACT_FORMAT",
@@ -87,65 +87,6 @@ SIDECAR_KEYS = ("format", "problem", "algorithm", "env_id", "network", "env", "n
 # The entries that decide what the policy sees and how it is loaded (not training, evaluation,
 # versions: those describe the run and are rewritten after the final evaluation).
 FINGERPRINTED = ("problem", "algorithm", "env_id", "network", "env", "normalization")
-
-_TYPE_FIELDS = ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov")
-_NETWORK_KEYS = ("types", "counts", "capacity", "erasure_prob")
-
-
-def network_to_dict(network: Network) -> dict[str, Any]:
-    """A JSON-able description from which :func:`network_from_dict` rebuilds the network.
-
-    Each type is a ``[[types]]`` table of a types file (:func:`~matbp_envs.model.typefile.type_records`:
-    name, the matrices, erasure_prob) with its nominal ``share``; the agents per type are
-    ``counts``, and ``erasure_prob`` is the network's own (one number, or a list of one per type)."""
-    p = network.erasure_prob
-    return {
-        "types": [
-            {**{k: v for k, v in r.items() if k != "count"}, "share": float(t.share)}
-            for r, t in zip(type_records(network), network.types)
-        ],
-        "counts": [int(c) for c in network.counts],
-        "capacity": int(network.capacity),
-        "erasure_prob": list(p) if isinstance(p, tuple) else float(p),
-        "describe": network.describe(),
-    }
-
-
-def network_from_dict(data: dict[str, Any]) -> Network:
-    """The network of :func:`network_to_dict` (sidecars written before the per-type
-    ``erasure_prob`` load as well); a per-type ``erasure_prob`` or ``count`` that disagrees with
-    the network's is a ValueError."""
-    types = tuple(
-        AgentType(**{k: v for k, v in t.items() if k in _TYPE_FIELDS + ("share", "name")}) for t in data["types"]
-    )
-    network = Network(
-        types=types, counts=tuple(data["counts"]), capacity=data["capacity"], erasure_prob=data["erasure_prob"]
-    )
-    for i, (t, c, p) in enumerate(zip(data["types"], network.counts, network.erasure_probs)):
-        for field, value in (("count", c), ("erasure_prob", p)):
-            if field in t and t[field] != value:
-                raise ValueError(
-                    f"types[{i}] ({types[i].label}) has {field} {t[field]!r}, but the network's is {value!r}"
-                )
-    return network
-
-
-def same_network(a: dict[str, Any], b: dict[str, Any]) -> bool:
-    if (
-        a["counts"] != b["counts"]
-        or a["capacity"] != b["capacity"]
-        or len(a["types"]) != len(b["types"])
-        or not np.allclose(
-            np.broadcast_to(a["erasure_prob"], len(a["types"])), np.broadcast_to(b["erasure_prob"], len(b["types"]))
-        )
-    ):
-        return False
-    for ta, tb in zip(a["types"], b["types"]):
-        for f in _TYPE_FIELDS:
-            x, y = np.asarray(ta[f], dtype=float), np.asarray(tb[f], dtype=float)
-            if x.shape != y.shape or not np.allclose(x, y):
-                return False
-    return True
 
 
 def model_path(path) -> Path:
@@ -421,12 +362,12 @@ def check_sidecar(data, label: str = "sidecar") -> None:
             f"{label} names the algorithm {data['algorithm']!r}; the loaders take "
             f"{', '.join(ALGORITHMS)} (the stable-baselines3 algorithms for Box actions)"
         )
-    network = _entry(label, "network", data["network"], _NETWORK_KEYS, "a network")
+    network = _entry(label, "network", data["network"], NETWORK_KEYS, "a network")
     types = network["types"]
     if not isinstance(types, list) or not types:
         raise ValueError(f"{label}: network.types must be a non-empty list, got {_kind(types)}")
     for i, t in enumerate(types):
-        _entry(label, f"network.types[{i}]", t, _TYPE_FIELDS + ("share", "name"), "a type")
+        _entry(label, f"network.types[{i}]", t, TYPE_FIELDS + ("share", "name"), "a type")
     env = _entry(label, "env", data["env"], env_keys, f"the env of a {problem} artifact")
     norm_cls = _normalization_class(problem)
     norm = data["normalization"]
@@ -578,7 +519,7 @@ def trained_network(
         if any(
             np.shape(a[f]) != np.shape(b[f]) or not np.allclose(a[f], b[f])
             for a, b in zip(ours, trained["types"])
-            for f in _TYPE_FIELDS
+            for f in TYPE_FIELDS
         ):
             warnings.warn(
                 f"evaluating a {what} trained on {described} on other agent types: {network.describe()}", stacklevel=3

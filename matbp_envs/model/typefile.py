@@ -39,11 +39,11 @@ try:
 except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 
-__all__ = ["TypeSet", "TYPE_FIELDS", "read_types", "types_from_records", "type_records", "preset_file"]
+__all__ = ["TypeSet", "TYPE_FIELDS", "MATRIX_FIELDS", "read_types", "types_from_records", "type_records", "preset_file"]
 
 MAX_SPECTRAL_RADIUS = 1e150  # rho(A)^2 stays a finite float
-_MATRIX_FIELDS = ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov")
-TYPE_FIELDS = ("name",) + _MATRIX_FIELDS + ("share", "count", "erasure_prob")
+MATRIX_FIELDS = ("A", "B", "C_W", "Q", "R", "x0_mean", "x0_cov")
+TYPE_FIELDS = ("name",) + MATRIX_FIELDS + ("share", "count", "erasure_prob")
 
 
 @dataclass(frozen=True, eq=False)
@@ -116,7 +116,7 @@ def _one(source: str, i: int, record: dict) -> tuple[AgentType, int | None, floa
     if "share" in record and "count" in record:
         raise ValueError(f"{where}: give share or count, not both")
     fields = {}
-    for f in _MATRIX_FIELDS:
+    for f in MATRIX_FIELDS:
         if f in record:
             if holds_bool(record[f]) or isinstance(record[f], (str, dict)):
                 raise TypeError(f"{where}: field {f!r} must be a number or a list of numbers, got {record[f]!r}")
@@ -204,7 +204,7 @@ def type_records(network: Network) -> list[dict]:
     out = []
     for t, c, p in zip(network.types, network.counts, network.erasure_probs):
         d = {"name": t.name}
-        d.update({f: np.asarray(getattr(t, f)).tolist() for f in _MATRIX_FIELDS})
+        d.update({f: np.asarray(getattr(t, f)).tolist() for f in MATRIX_FIELDS})
         d.update(count=int(c), erasure_prob=float(p))
         out.append(d)
     return out

@@ -25,6 +25,7 @@ import matbp_envs  # noqa: F401  (registers matbp/Scheduling-v0)
 from matbp_envs.core.consensus import NOISE_BLOCK, STATE_BOUND, ConsensusModel, with_initial_state
 from matbp_envs.core.streams import channel_rng, noise_rng, run_streams, scheduler_rng
 from matbp_envs.envs import consensus_v0
+from matbp_envs.envs.spec import ConsensusSpec
 from matbp_envs.envs.rendering import type_colours
 from matbp_envs.model import AgentType, make_network
 from matbp_envs.policies.controllers import make_controller
@@ -837,21 +838,20 @@ def test_pickled_model_carries_no_scratch_buffers(backend):
     assert len(pickle.dumps(model)) == fresh  # the work arrays are not pickled
 
 
-def test_build_consensus_gives_the_spaces_the_observation_lives_in():
+def test_the_spec_gives_the_spaces_the_observation_lives_in():
     # two-dimensional types, so the bounds of Z (n = 2), the AoI and the one-hot are told apart
     net = make_network(n_agents=6, capacity=2, agent_types=two_d_types())
-    network, model, horizon, u_max, z_max, act, obs_space, obs = consensus_v0.build_consensus(
-        net, {}, {"scheduler": "matbp"}, 40, 7.0, 30, 2.5, None, ["ansi"]
-    )
-    assert network is model.network and horizon == 7 and model.max_age == 40
-    assert (u_max, z_max) == (30.0, 2.5) and act.shape == (1,) and act.high[0] == 30.0
-    n, k = 2, network.n_types
+    spec = ConsensusSpec(net, horizon=7.0, max_age=40, u_max=30, z_max=2.5)
+    model, (act, obs_space), obs = spec.model(), spec.spaces(), spec.observation()
+    assert spec.network is model.network and spec.horizon == 7 and model.max_age == 40
+    assert (spec.u_max, spec.z_max) == (30.0, 2.5) and act.shape == (1,) and act.high[0] == 30.0
+    n, k = 2, net.n_types
     assert obs_space.shape == (n + 2 + k,)
     np.testing.assert_array_equal(obs_space.low, [-2.5, -2.5, 0, 0] + [0] * k)
     np.testing.assert_array_equal(obs_space.high, [2.5, 2.5, 40, 1] + [1] * k)
     rng = np.random.default_rng(3)
-    for step in range(horizon + 1):
+    for step in range(spec.horizon + 1):
         rows = obs(rng.normal(0, 10, (6, n)), rng.integers(0, 41, 6), step)
         assert all(obs_space.contains(row) for row in rows)
-    with pytest.raises(ValueError, match=r"render_mode must be one of \[None, 'ansi'\], got 'rgb_array'"):
-        consensus_v0.build_consensus(net, {}, {"scheduler": "matbp"}, 40, 7, 30, 2.5, "rgb_array", ["ansi"])
+    with pytest.raises(ValueError, match=r"render_mode must be one of \[None, 'human', 'ansi', 'rgb_array'\], got 'x'"):
+        consensus_v0.parallel_env(problem_spec=spec, render_mode="x")
