@@ -216,7 +216,8 @@ def init_from(model, path, normalization) -> None:
 def make_env(args, network):
     """Copies of the game, normalised, every agent a row of one SB3 VecEnv; with the settings the
     sidecar records. Raises ValueError for bad normalisation options (checked by the wrapper)."""
-    from matbp_envs.envs.consensus_v0 import parallel_env
+    from matbp_envs.envs.spec import ConsensusSpec
+    from matbp_envs.integrations.artifacts import sidecar_env
     from matbp_envs.integrations.sb3 import make_consensus_vec_env
 
     env_kwargs = dict(network=network, horizon=args.horizon, scheduler=args.scheduler)
@@ -233,16 +234,7 @@ def make_env(args, network):
     venv, normalization = make_consensus_vec_env(
         args.num_envs, num_cpus=args.num_cpus, seed=args.seed, normalization=normalization, **env_kwargs
     )
-    probe = parallel_env(**env_kwargs)
-    env_config = {
-        "horizon": args.horizon,
-        "max_age": probe.max_age,
-        "z_max": probe.z_max,
-        "u_max": probe.u_max,
-        "scheduler": args.scheduler,
-        "z_prior": "mean",
-    }
-    return venv, normalization, env_config
+    return venv, normalization, sidecar_env(ConsensusSpec.from_kwargs(**env_kwargs))
 
 
 def make_model(args, venv):

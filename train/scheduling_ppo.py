@@ -430,12 +430,12 @@ def main(argv=None) -> int:
 
     import torch
 
-    from matbp_envs.integrations.artifacts import model_path, read_artifact, write_artifact
+    from matbp_envs.integrations.artifacts import model_path, read_artifact, sidecar_env, write_artifact
     from matbp_envs.theory.relaxed import relaxed_solution
 
     torch.set_num_threads(args.threads)
     venv, normalization, env = make_env(args, network)
-    env_config = {"horizon": args.horizon, "max_age": venv.max_age}
+    env_config = sidecar_env(venv.problem_spec)
     print(
         f"{network.describe()}; LB = {relaxed_solution(network).lower_bound:.5g}; {args.num_envs} envs x "
         f"horizon {args.horizon}; age {args.age_norm}, reward {args.reward_norm} (knee {args.reward_knee})",

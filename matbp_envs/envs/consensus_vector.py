@@ -89,7 +89,7 @@ class ConsensusVectorEnv(VectorEnv):
             raise ValueError(f"render_mode must be None for ConsensusVectorEnv, got {kwargs['render_mode']!r}")
         # a single env checks the arguments and builds the network and the core model
         game = ConsensusEnv(**kwargs)
-        self.network, self.model = game.network, game.model
+        self.problem_spec, self.network, self.model = game.problem_spec, game.network, game.model
         self.horizon, self.max_age, self.u_max, self.z_max = game.horizon, game.max_age, game.u_max, game.z_max
         self.n, self.m, self.render_mode = game.n, game.m, None
         self.n_agents = game.network.n_agents

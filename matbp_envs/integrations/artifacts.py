@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from matbp_envs.envs.spec import SPECS, ConsensusSpec, ProblemSpec
 from matbp_envs.model import Network, check_choice, check_game_dims, check_int, check_real
 from matbp_envs.model.network_json import NETWORK_KEYS, TYPE_FIELDS, network_from_dict, network_to_dict, same_network
 
@@ -67,6 +68,8 @@ __all__ = [
     "package_versions",
     "sb3_algorithm",
     "trained_network",
+    "sidecar_env",
+    "spec_from_sidecar",
 ]
 
 ARTIFACT_FORMAT = "matbp-sb3/1"
@@ -263,39 +266,50 @@ def save_policy(model, env, path, training: dict[str, Any] | None = None, evalua
     Returns the sidecar's path. The network, the horizon, the AoI cap and (for the game) the
     bounds, scheduler and prior are read off the env.
     """
-    from matbp_envs.envs.consensus_v0 import ConsensusEnv
 
     if not callable(getattr(model, "save", None)):
         raise TypeError(f"model must be a stable-baselines3 model (with .save), got {type(model).__name__}")
     algorithm = type(model).__name__
     _check_algorithm(algorithm)
     base, normalization = _training_env(model.get_env() if env is None else env)
-    if isinstance(base, ConsensusEnv):
-        if normalization is None:
-            raise ValueError(
-                "a consensus controller is trained behind NormalizeConsensus (make_consensus_vec_env "
-                "puts it there); env has none, so the controller's inputs cannot be rebuilt"
-            )
-        scheduler = getattr(base.scheduler, "name", "")
-        env_config = {
-            "horizon": base.horizon,
-            "max_age": base.max_age,
-            "z_max": base.z_max,
-            "u_max": base.u_max,
-            "z_prior": base.model.z_prior,
-        }
-        if scheduler:
-            env_config["scheduler"] = scheduler
-        problem = "consensus"
-    else:
-        env_config = {"horizon": base.horizon, "max_age": base.max_age}
-        problem = "scheduling"
+    spec = base.problem_spec
+    if isinstance(spec, ConsensusSpec) and normalization is None:
+        raise ValueError(
+            "a consensus controller is trained behind NormalizeConsensus (make_consensus_vec_env "
+            "puts it there); env has none, so the controller's inputs cannot be rebuilt"
+        )
     zip_path = model_path(path)
     zip_path.parent.mkdir(parents=True, exist_ok=True)
     model.save(str(zip_path))
     return write_artifact(
-        zip_path, problem, base.network, env_config, normalization, training, evaluation, algorithm=algorithm
+        zip_path,
+        spec.PROBLEM,
+        spec.network,
+        sidecar_env(spec),
+        normalization,
+        training,
+        evaluation,
+        algorithm=algorithm,
     )
+
+
+def sidecar_env(spec: ProblemSpec) -> dict[str, Any]:
+    """The ``env`` entry of a sidecar: the spec's fields but the network (an entry of its own) and
+    the core (which changes no result); a scheduler object is kept by its name, if it has one."""
+    data = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name not in ("network", "backend")}
+    if not isinstance(data.get("scheduler", ""), str):
+        name = getattr(data.pop("scheduler"), "name", "")
+        if name:
+            data["scheduler"] = name
+    return data
+
+
+def spec_from_sidecar(meta: dict[str, Any]) -> ProblemSpec:
+    """The spec a model was trained on, from its checked sidecar (:func:`read_artifact`); keys of
+    ``env`` that are no field of the spec are left out, fields a sidecar lacks take their defaults."""
+    cls = SPECS[meta["problem"]]
+    fields = {f.name for f in dataclasses.fields(cls)} - {"network"}
+    return cls.from_dict({"network": meta["network"], **{k: v for k, v in meta["env"].items() if k in fields}})
 
 
 def _kind(value) -> str:
@@ -458,10 +472,12 @@ def make_env_from_artifact(path, num_envs: int | None = None, **overrides):
     arguments (e.g. ``horizon``).
     """
     meta = read_artifact(path)
-    env = meta["env"]
-    kwargs = dict(network=network_from_dict(meta["network"]), horizon=env["horizon"], max_age=env["max_age"])
+    spec = spec_from_sidecar(meta)
+    fields = {f.name for f in dataclasses.fields(spec)}
+    spec = spec.replace(**{k: v for k, v in overrides.items() if k in fields})
+    kwargs = {k: v for k, v in overrides.items() if k not in fields}
     norm = meta["normalization"]
-    if meta["problem"] == "consensus":
+    if isinstance(spec, ConsensusSpec):
         from matbp_envs.envs.consensus_v0 import parallel_env
         from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus
 
@@ -470,14 +486,7 @@ def make_env_from_artifact(path, num_envs: int | None = None, **overrides):
                 f"num_envs must be None for a consensus artifact (one parallel env), "
                 f"got {num_envs!r}; see make_consensus_vec_env for vector envs"
             )
-        kwargs.update(
-            z_max=env["z_max"],
-            u_max=env["u_max"],
-            z_prior=env.get("z_prior", "mean"),
-            scheduler=env.get("scheduler", "matbp"),
-        )
-        kwargs.update(overrides)
-        return NormalizeConsensus(parallel_env(**kwargs), ConsensusNormalization.from_dict(norm))
+        return NormalizeConsensus(parallel_env(problem_spec=spec, **kwargs), ConsensusNormalization.from_dict(norm))
     from matbp_envs.envs.scheduling_v0 import SchedulingEnv
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
     from matbp_envs.envs.scheduling_wrappers import (
@@ -486,7 +495,7 @@ def make_env_from_artifact(path, num_envs: int | None = None, **overrides):
         SchedulingNormalization,
     )
 
-    kwargs.update(overrides)
+    kwargs["problem_spec"] = spec
     single = num_envs is None
     base = SchedulingEnv(**kwargs) if single else SchedulingVectorEnv(num_envs=num_envs, **kwargs)
     if norm is None:
