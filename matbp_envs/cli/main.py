@@ -119,19 +119,18 @@ def _cmd_bound(args) -> int:
 
 
 def _cmd_evaluate_scheduling(args) -> int:
+    from matbp_envs.envs.spec import SchedulingSpec
     from matbp_envs.evaluation.harness import evaluate_scheduling
 
-    net = network_from_args(args)
-    names = args.policy_names
+    spec = SchedulingSpec(network_from_args(args), horizon=args.horizon, backend=args.core)
+    net, names = spec.network, args.policy_names
     seeds = list(range(args.seed, args.seed + args.seeds))
     bound, rows = evaluate_scheduling(
-        net,
+        spec,
         names,
         seeds,
-        args.horizon,
-        args.burn_in,
+        burn_in=args.burn_in,
         workers=args.workers,
-        backend=args.core,
         store=args.run_store,
         progress=show_progress(args),
     )
@@ -212,26 +211,28 @@ def _float_list(text: str | None, name: str):
 def _cmd_evaluate_consensus(args) -> int:
     import warnings
 
+    from matbp_envs.envs.spec import ConsensusSpec
     from matbp_envs.evaluation.harness import evaluate_consensus
     from matbp_envs.theory.mfe import AssumptionWarning
 
-    net = network_from_args(args)
-    x0_mean = _float_list(args.x0_mean, "--x0-mean")
-    x0_std = _float_list(args.x0_std, "--x0-std")
+    spec = ConsensusSpec.from_kwargs(
+        network=network_from_args(args),
+        horizon=args.horizon,
+        scheduler=args.scheduler,
+        x0_mean=_float_list(args.x0_mean, "--x0-mean"),
+        x0_std=_float_list(args.x0_std, "--x0-std"),
+        backend=args.core,
+    )
+    net = spec.network
     seeds = list(range(args.seed, args.seed + args.seeds))
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always", AssumptionWarning)
         result = evaluate_consensus(
-            net,
-            args.scheduler,
-            args.controller,
-            seeds,
-            args.horizon,
-            args.burn_in,
-            x0_mean,
-            x0_std,
+            spec,
+            controller=args.controller,
+            seeds=seeds,
+            burn_in=args.burn_in,
             workers=args.workers,
-            backend=args.core,
             store=args.run_store,
             progress=show_progress(args),
         )

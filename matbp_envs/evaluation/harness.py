@@ -14,6 +14,7 @@ import numpy as np
 
 from matbp_envs.core.backend import resolve_backend
 from matbp_envs.core.scheduling import SchedulingModel, SchedulingRuns
+from matbp_envs.envs.spec import ConsensusSpec, SchedulingSpec
 from matbp_envs.evaluation.stats import Summary, summarise
 from matbp_envs.evaluation.store import RunStore, check_seeds, file_digest, network_config
 from matbp_envs.evaluation.sweep import Task, run_sweep
@@ -34,6 +35,7 @@ __all__ = [
     "consensus_runs",
     "policy_key",
     "run_config",
+    "problem_spec",
 ]
 
 
@@ -199,11 +201,29 @@ def _seed_list(seeds) -> list[int]:
     return seeds
 
 
+def problem_spec(cls, network, horizon, **settings):
+    """``network`` if it is a spec of ``cls`` (the other arguments then None), else the spec of
+    ``network`` and the settings (``horizon`` needed)."""
+    given = {k: v for k, v in settings.items() if v is not None}
+    if isinstance(network, cls):
+        if horizon is not None or given:
+            extra = ", ".join(f"{k}={v!r}" for k, v in ({"horizon": horizon} | given).items() if v is not None)
+            raise ValueError(f"a {cls.__name__} already fixes its settings; got also {extra}")
+        return network
+    if horizon is None:
+        raise TypeError(f"horizon is needed when network is a Network, not a {cls.__name__}")
+    return cls(network, horizon=horizon, **given)
+
+
+def _key_max_age(spec) -> int | None:
+    return None if spec.default_max_age else spec.max_age  # how stores have keyed the default cap
+
+
 def evaluate_scheduling(
-    network: Network,
+    network: Network | SchedulingSpec,
     policies: Sequence[Scheduler | str],
     seeds: Sequence[int],
-    horizon: int,
+    horizon: int | None = None,
     burn_in: int = 0,
     max_age: int | None = None,
     workers: int = 1,
@@ -214,6 +234,8 @@ def evaluate_scheduling(
 ):
     """Evaluate schedulers; returns (lower bound, list of :class:`PolicyResult`).
 
+    ``network``: a :class:`~matbp_envs.envs.spec.SchedulingSpec` (its horizon, AoI cap and core;
+    ``horizon``, ``max_age`` and ``backend`` then left out), or a network with ``horizon``.
     ``policies``: scheduler objects or names (reference names or ``sb3:PATH``, resolved once here).
     ``workers`` > 1 splits the seeds of every policy over joblib worker processes; the results
     are those of the serial run (each run draws only from its own seed). ``store``: keep the
@@ -221,7 +243,9 @@ def evaluate_scheduling(
     ``backend`` (as in :func:`simulate_scheduling`) is not part of a run's configuration, since
     both cores give the same bits.
     """
-    horizon, burn_in = _check_counts(horizon, burn_in)
+    spec = problem_spec(SchedulingSpec, network, horizon, max_age=max_age, backend=backend)
+    network, horizon, max_age, backend = spec.network, spec.horizon, spec.max_age, spec.backend
+    burn_in = check_int("burn_in", burn_in, 0)
     workers = check_int("workers", workers, 1)
     seeds = _seed_list(seeds)
     bound = relaxed_solution(network).lower_bound
@@ -230,7 +254,7 @@ def evaluate_scheduling(
     backend = _task_backend(backend, progress, len(seeds) * network.n_agents * (burn_in + horizon))
     tasks = [
         Task(
-            run_config(command, network, horizon, burn_in, scheduler=key, max_age=max_age),
+            run_config(command, network, horizon, burn_in, scheduler=key, max_age=_key_max_age(spec)),
             seeds,
             scheduling_runs,
             dict(network=network, scheduler=policy, horizon=horizon, burn_in=burn_in, max_age=max_age, backend=backend),
@@ -281,6 +305,7 @@ def simulate_consensus(
     x0_std=None,
     max_age: int | None = None,
     backend: str | None = None,
+    z_prior: str = "mean",
 ):
     """Run the consensus game for every seed (batched); returns a ConsensusRuns.
 
@@ -300,6 +325,7 @@ def simulate_consensus(
         x0_mean=x0_mean,
         x0_std=x0_std,
         max_age=max_age,
+        z_prior=z_prior,
         backend=backend,
     )
     if isinstance(controller, str):
@@ -346,9 +372,13 @@ def consensus_runs(
     x0_mean=None,
     x0_std=None,
     backend: str | None = None,
+    max_age: int | None = None,
+    z_prior: str = "mean",
 ) -> list[dict]:
     """:func:`simulate_consensus` as one row per seed (what a results store keeps of a run)."""
-    runs = simulate_consensus(network, scheduler, controller, seeds, horizon, burn_in, x0_mean, x0_std, backend=backend)
+    runs = simulate_consensus(
+        network, scheduler, controller, seeds, horizon, burn_in, x0_mean, x0_std, max_age, backend, z_prior
+    )
     return [
         {
             "seed": int(s),
@@ -362,11 +392,11 @@ def consensus_runs(
 
 
 def evaluate_consensus(
-    network: Network,
-    scheduler: str = "matbp",
+    network: Network | ConsensusSpec,
+    scheduler: str | None = None,
     controller="mfe",
     seeds: Sequence[int] = range(10),
-    horizon: int = 500,
+    horizon: int | None = None,
     burn_in: int = 0,
     x0_mean=None,
     x0_std=None,
@@ -378,18 +408,34 @@ def evaluate_consensus(
 ):
     """Evaluate one scheduler + controller; returns a :class:`ConsensusResult`.
 
+    ``network``: a :class:`~matbp_envs.envs.spec.ConsensusSpec` (its scheduler, horizon, initial
+    state, AoI cap, prior and core; those arguments then left out), or a network, with
+    ``scheduler`` (default ``"matbp"``), ``horizon`` (default 500) and the initial state.
     ``workers`` > 1 splits the seeds over joblib worker processes (same results); ``store`` and
     ``progress`` as in :func:`evaluate_scheduling`.
     """
-    from matbp_envs.core.consensus import with_initial_state
     from matbp_envs.policies.controllers import make_controller
 
-    horizon, burn_in = _check_counts(horizon, burn_in)
+    if isinstance(network, ConsensusSpec):
+        spec = problem_spec(
+            ConsensusSpec, network, horizon, scheduler=scheduler, x0_mean=x0_mean, x0_std=x0_std, backend=backend
+        )
+    else:
+        spec = ConsensusSpec.from_kwargs(
+            network=network,
+            horizon=500 if horizon is None else horizon,
+            scheduler=scheduler or "matbp",
+            x0_mean=x0_mean,
+            x0_std=x0_std,
+            backend=backend,
+        )
+    started, scheduler, horizon, backend = spec.network, spec.scheduler, spec.horizon, spec.backend
+    burn_in = check_int("burn_in", burn_in, 0)
     workers = check_int("workers", workers, 1)
     seeds = _seed_list(seeds)
     name = controller if isinstance(controller, str) else getattr(controller, "name", type(controller).__name__)
     scheduler_name = scheduler if isinstance(scheduler, str) else scheduler.name
-    started = with_initial_state(network, x0_mean=x0_mean, x0_std=x0_std)
+    prior = {} if spec.z_prior == "mean" else {"z_prior": spec.z_prior}  # the keys of stores before the prior
     config = run_config(
         command,
         started,
@@ -397,33 +443,34 @@ def evaluate_consensus(
         burn_in,
         scheduler=policy_key(scheduler, store is None),
         controller=policy_key(controller, store is None),
-        max_age=None,
+        max_age=_key_max_age(spec),
+        **prior,
     )
     # names resolve once here, not in every worker (an MFE solve, a model load), and only when
     # some run is missing
     if store is None or store.missing(config, seeds):
-        scheduler = as_scheduler(scheduler, network)
+        scheduler = as_scheduler(scheduler, started, spec.max_age)
         if isinstance(controller, str):
             controller = make_controller(controller, started, burn_in + horizon)
-    backend = _task_backend(backend, progress, len(seeds) * network.n_agents * (burn_in + horizon))
+    backend = _task_backend(backend, progress, len(seeds) * started.n_agents * (burn_in + horizon))
     task = Task(
         config,
         seeds,
         consensus_runs,
         dict(
-            network=network,
+            network=started,
             scheduler=scheduler,
             controller=controller,
             horizon=horizon,
             burn_in=burn_in,
-            x0_mean=x0_mean,
-            x0_std=x0_std,
             backend=backend,
+            max_age=spec.max_age,
+            z_prior=spec.z_prior,
         ),
         CONSENSUS_FIELDS,
     )
     (runs,) = _sweep(
-        [task], store, workers, progress, progress_batches(len(seeds), network.n_agents, workers, progress)
+        [task], store, workers, progress, progress_batches(len(seeds), started.n_agents, workers, progress)
     )
     cost = np.array([r["mean_cost"] for r in runs])
     attempts = np.array([r["attempts_per_slot"] for r in runs])
