@@ -24,7 +24,7 @@ try:
     import numba
     from llvmlite import ir
     from numba import njit, prange, types
-    from numba.extending import intrinsic
+    from numba.extending import intrinsic, overload
     from numba.np.random._constants import fi_double, ki_double, wi_double, ziggurat_nor_inv_r, ziggurat_nor_r
     from numba.np.random.generator_core import next_uint64
 except ImportError:  # the numpy reference serves
@@ -225,27 +225,16 @@ if AVAILABLE:
         return _select(v, k)
 
     @njit(**_jit)
-    def _schedule_row(
-        age,
-        scores,
-        sbits,
-        raw,
-        capacity,
-        age_bits,
-        erasure_cut,
-        max_age,
-        flat_cost,
-        offset,
-        with_cost,
-        next_age,
-        sent,
-        delivered,
-        cost_row,
-        key,
-        work,
-        counts,
-    ):
-        """One run's slot; counts = (requests, attempts, deliveries, saturated); work: 2N scratch."""
+    def _schedule_row(age, scores, sbits, raw, link, with_cost, out):
+        """One run's slot, the reference's :meth:`SchedulingModel.step`.
+
+        ``link``: (capacity (-1: not enforced), age_bits, erasure_cut (N,) uint64, max_age,
+        flat_cost, offset: the cost table flattened and each agent's offset in it); ``out``:
+        (next_age, sent, delivered, cost_row, key, work (2N scratch), counts = (requests,
+        attempts, deliveries, saturated)). Returns the slot's mean cost (0.0 without with_cost).
+        """
+        capacity, age_bits, erasure_cut, max_age, flat_cost, offset = link
+        next_age, sent, delivered, cost_row, key, work, counts = out
         n = age.size
         n_req = 0
         for i in range(n):
@@ -316,91 +305,21 @@ if AVAILABLE:
 
     @njit(**_jit)
     def _schedule_serial(
-        age,
-        scores,
-        sbits,
-        raw,
-        capacity,
-        age_bits,
-        erasure_cut,
-        max_age,
-        flat_cost,
-        offset,
-        with_cost,
-        next_age,
-        sent,
-        delivered,
-        costs,
-        counts,
-        cost_rows,
-        keys,
-        work,
+        age, scores, sbits, raw, link, with_cost, next_age, sent, delivered, costs, counts, cost_rows, keys, work
     ):
+        """R runs' slots (arrays (R, ...)) one after the other; ``link`` as in :func:`_schedule_row`."""
         for r in range(age.shape[0]):
-            costs[r] = _schedule_row(
-                age[r],
-                scores[r],
-                sbits[r],
-                raw[r],
-                capacity,
-                age_bits,
-                erasure_cut,
-                max_age,
-                flat_cost,
-                offset,
-                with_cost,
-                next_age[r],
-                sent[r],
-                delivered[r],
-                cost_rows[r],
-                keys[r],
-                work[r],
-                counts[r],
-            )
+            out = (next_age[r], sent[r], delivered[r], cost_rows[r], keys[r], work[r], counts[r])
+            costs[r] = _schedule_row(age[r], scores[r], sbits[r], raw[r], link, with_cost, out)
 
     @njit(parallel=True, **_jit)
     def _schedule_parallel(
-        age,
-        scores,
-        sbits,
-        raw,
-        capacity,
-        age_bits,
-        erasure_cut,
-        max_age,
-        flat_cost,
-        offset,
-        with_cost,
-        next_age,
-        sent,
-        delivered,
-        costs,
-        counts,
-        cost_rows,
-        keys,
-        work,
+        age, scores, sbits, raw, link, with_cost, next_age, sent, delivered, costs, counts, cost_rows, keys, work
     ):
+        """:func:`_schedule_serial` on numba's threads."""
         for r in prange(age.shape[0]):
-            costs[r] = _schedule_row(
-                age[r],
-                scores[r],
-                sbits[r],
-                raw[r],
-                capacity,
-                age_bits,
-                erasure_cut,
-                max_age,
-                flat_cost,
-                offset,
-                with_cost,
-                next_age[r],
-                sent[r],
-                delivered[r],
-                cost_rows[r],
-                keys[r],
-                work[r],
-                counts[r],
-            )
+            out = (next_age[r], sent[r], delivered[r], cost_rows[r], keys[r], work[r], counts[r])
+            costs[r] = _schedule_row(age[r], scores[r], sbits[r], raw[r], link, with_cost, out)
 
     # -- PCG64 inline: numpy's generator without a call per draw ---------------------------
     #
@@ -706,39 +625,57 @@ if AVAILABLE:
             _apply_run(X[r], U[r], noise[r], cost[r], a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
 
     # -- whole rollouts: every slot of every run in one call ----------------------------------
+    #
+    # A run's streams are either PCG64 states stepped inline (4 uint64 each, copied in and out of
+    # the Generators by the Python wrappers) or, for another bit generator, numpy's Generators as
+    # numba holds them. One body serves both: the draws go through _fill_raw and _fill_normals,
+    # which numba resolves by the stream's type when it compiles. Both give the draws of numpy's
+    # ``random_raw`` and ``standard_normal`` in the same order.
+
+    def _fill_raw(stream, out):
+        """out[:] = the next out.size raw draws of ``stream``."""
+
+    @overload(_fill_raw, jit_options=_jit)
+    def _fill_raw_impl(stream, out):
+        if isinstance(stream, types.Array):  # a PCG64 state
+
+            def fill(stream, out):
+                _pcg_fill(stream, out)
+
+        else:  # a bit generator
+
+            def fill(stream, out):
+                for i in range(out.size):
+                    out[i] = next_uint64(stream)
+
+        return fill
+
+    def _fill_normals(stream, scratch, out):
+        """out[:] = the next out.size standard normals of ``stream`` (scratch: three arrays of
+        out.size, uint64, float64 and int64, for the inline PCG64)."""
+
+    @overload(_fill_normals, jit_options=_jit)
+    def _fill_normals_impl(stream, scratch, out):
+        if isinstance(stream, types.Array):
+
+            def fill(stream, scratch, out):
+                _pcg_normals(stream, scratch[0], scratch[1], scratch[2], out)
+
+        else:  # a Generator
+
+            def fill(stream, scratch, out):
+                for i in range(out.size):
+                    out[i] = stream.standard_normal()
+
+        return fill
 
     @njit(**_jit)
-    def _rule_scores(kind, age, sbg, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc):
-        """One run's reference scores for one slot (kinds as in SCORE_KINDS); returns the
-        round-robin pointer of the next slot."""
-        n = age.size
-        one = np.float32(1.0)
-        if kind == 0:  # table by type and AoI
-            for i in range(n):
-                sc[i] = table[toffset[i] + age[i]]
-        elif kind == 1:  # thresholds, randomised at the boundary
-            if randomised:
-                for i in range(n):
-                    raw_s[i] = next_uint64(sbg)
-                for i in range(n):
-                    a, k = age[i], kappa[i]
-                    sc[i] = one if a > k or (a == k and (raw_s[i] >> _U(11)) < eta_int[i]) else idle
-            else:
-                for i in range(n):
-                    sc[i] = one if age[i] >= kappa[i] else idle
-        elif kind == 2:  # uniform random
-            for i in range(n):
-                sc[i] = np.float32((next_uint64(sbg) >> _U(40)) + _U(1)) * np.float32(2.0**-24)
-        else:  # round robin
-            for i in range(n):
-                sc[i] = one if (i - pointer) % n < rr_cap else -one
-            pointer = (pointer + rr_cap) % n
-        return pointer
-
-    @njit(**_jit)
-    def _rule_scores_pcg(kind, age, sst, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc):
-        """:func:`_rule_scores` on the scheduler stream sst (PCG64 state, 4 uint64), its draws
-        taken _CHUNK at a time into raw_s (scratch of _CHUNK)."""
+    def _rule_scores(rule, age, stream, raw_s, pointer, sc):
+        """One run's reference scores for one slot into sc; returns the round-robin pointer of
+        the next slot. ``rule``: (kind as in SCORE_KINDS, table, toffset, kappa, eta_int,
+        randomised, idle, rr_cap), see :class:`~matbp_envs.core.scheduling.ScoreRule`; the
+        randomised kinds draw from the scheduler's ``stream``, _CHUNK at a time into raw_s."""
+        kind, table, toffset, kappa, eta_int, randomised, idle, rr_cap = rule
         n = age.size
         one = np.float32(1.0)
         if kind == 0:  # table by type and AoI
@@ -748,7 +685,7 @@ if AVAILABLE:
             if randomised:
                 for lo in range(0, n, _CHUNK):
                     hi = min(lo + _CHUNK, n)
-                    _pcg_fill(sst, raw_s[: hi - lo])
+                    _fill_raw(stream, raw_s[: hi - lo])
                     for i in range(lo, hi):
                         a, k = age[i], kappa[i]
                         hit = (a > k) | ((a == k) & ((raw_s[i - lo] >> _U(11)) < eta_int[i]))
@@ -759,7 +696,7 @@ if AVAILABLE:
         elif kind == 2:  # uniform random
             for lo in range(0, n, _CHUNK):
                 hi = min(lo + _CHUNK, n)
-                _pcg_fill(sst, raw_s[: hi - lo])
+                _fill_raw(stream, raw_s[: hi - lo])
                 for i in range(lo, hi):
                     sc[i] = np.float32((raw_s[i - lo] >> _U(40)) + _U(1)) * np.float32(2.0**-24)
         else:  # round robin
@@ -768,172 +705,71 @@ if AVAILABLE:
             pointer = (pointer + rr_cap) % n
         return pointer
 
+    @njit(**_jit)
+    def _slot_scratch(age):
+        """One run's work arrays of a slot: (age_next, sent, delivered, cost_row, key, work, counts)."""
+        N = age.size
+        return (
+            np.empty_like(age),
+            np.empty(N, np.bool_),
+            np.empty(N, np.bool_),
+            np.empty(N),
+            np.empty(N, np.uint64),
+            np.empty(2 * N, np.uint64),
+            np.zeros(4, np.int64),
+        )
+
+    @njit(**_jit)
+    def _scheduling_run(cst, sst, age, rule, link, burn_in, horizon):
+        """One run of the scheduling problem from ``age`` (a copy the run may keep), channel
+        stream cst, scheduler stream sst; ``link`` as in :func:`_schedule_row`. Returns (the
+        final age, summed costs and attempts after the burn-in, most attempts, agent-slots at
+        the cap)."""
+        N = age.size
+        scratch = _slot_scratch(age)
+        age_next, counts = scratch[0], scratch[6]
+        sc = np.empty(N, np.float32)
+        sb = sc.view(np.uint32)
+        raw = np.empty(N, np.uint64)
+        raw_s = np.empty(min(N, _CHUNK), np.uint64)
+        pointer = 0
+        tc, ta, mx, sat = 0.0, 0.0, 0, 0
+        for k in range(burn_in + horizon):
+            pointer = _rule_scores(rule, age, sst, raw_s, pointer, sc)
+            _fill_raw(cst, raw)
+            c = _schedule_row(age, sc, sb, raw, link, True, (age_next,) + scratch[1:])
+            age, age_next = age_next, age  # two buffers: the age loop above is vector code
+            if k >= burn_in:
+                tc += c
+                ta += counts[1]
+            mx = max(mx, counts[1])
+            sat += counts[3]
+        return age, tc, ta, mx, sat
+
     @njit(parallel=True, **_jit)
-    def _scheduling_rollout(
-        streams,
-        age0,
-        kind,
-        table,
-        toffset,
-        kappa,
-        eta_int,
-        randomised,
-        idle,
-        rr_cap,
-        capacity,
-        age_bits,
-        erasure_cut,
-        max_age,
-        flat_cost,
-        offset,
-        burn_in,
-        horizon,
-        total_cost,
-        total_attempts,
-        max_attempts,
-        saturated,
-    ):
-        R, N = age0.shape
-        for r in prange(R):
+    def _scheduling_rollout(streams, age0, rule, link, burn_in, horizon, out):
+        """R runs on inline PCG64 streams (R, 2, 4): channel, scheduler; ``out``: (R,) arrays
+        of the summed costs, summed attempts, most attempts and agent-slots at the cap."""
+        for r in prange(age0.shape[0]):
             rr = np.int64(r)
             # what a run changes is local (copied in, written back): runs side by side in
             # memory would otherwise share cache lines between threads at every slot
             cst = streams[rr, 0].copy()
             sst = streams[rr, 1].copy()
-            age = age0[rr].copy()
-            age_next = np.empty_like(age)
-            sc = np.empty(N, np.float32)
-            sb = sc.view(np.uint32)
-            raw = np.empty(N, np.uint64)
-            raw_s = np.empty(N, np.uint64)
-            sent = np.empty(N, np.bool_)
-            delivered = np.empty(N, np.bool_)
-            cost_row = np.empty(N)
-            key = np.empty(N, np.uint64)
-            work = np.empty(2 * N, np.uint64)
-            counts = np.zeros(4, np.int64)
-            pointer = 0
-            tc, ta, mx, sat = 0.0, 0.0, 0, 0
-            for k in range(burn_in + horizon):
-                pointer = _rule_scores_pcg(
-                    kind, age, sst, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc
-                )
-                _pcg_fill(cst, raw)
-                c = _schedule_row(
-                    age,
-                    sc,
-                    sb,
-                    raw,
-                    capacity,
-                    age_bits,
-                    erasure_cut,
-                    max_age,
-                    flat_cost,
-                    offset,
-                    True,
-                    age_next,
-                    sent,
-                    delivered,
-                    cost_row,
-                    key,
-                    work,
-                    counts,
-                )
-                age, age_next = age_next, age  # two buffers: the age loop above is vector code
-                if k >= burn_in:
-                    tc += c
-                    ta += counts[1]
-                mx = max(mx, counts[1])
-                sat += counts[3]
-            total_cost[rr] = tc
-            total_attempts[rr] = ta
-            max_attempts[rr] = mx
-            saturated[rr] = sat
+            age, tc, ta, mx, sat = _scheduling_run(cst, sst, age0[rr].copy(), rule, link, burn_in, horizon)
+            out[0][rr], out[1][rr], out[2][rr], out[3][rr] = tc, ta, mx, sat
             age0[rr] = age
             streams[rr, 0] = cst
             streams[rr, 1] = sst
 
     @njit(parallel=True, **_jit)
-    def _scheduling_rollout_bitgen(
-        chan,
-        sgens,
-        age0,
-        kind,
-        table,
-        toffset,
-        kappa,
-        eta_int,
-        randomised,
-        idle,
-        rr_cap,
-        capacity,
-        age_bits,
-        erasure_cut,
-        max_age,
-        flat_cost,
-        offset,
-        burn_in,
-        horizon,
-        total_cost,
-        total_attempts,
-        max_attempts,
-        saturated,
-    ):
-        R, N = age0.shape
-        for r in prange(R):
+    def _scheduling_rollout_bitgen(chan, sgens, age0, rule, link, burn_in, horizon, out):
+        """:func:`_scheduling_rollout` on R channel and R scheduler Generators of another bit generator."""
+        for r in prange(age0.shape[0]):
             rr = np.int64(r)
-            cbg = chan[rr].bit_generator
-            sbg = sgens[rr].bit_generator
-            age = age0[rr].copy()
-            age_next = np.empty_like(age)
-            sc = np.empty(N, np.float32)
-            sb = sc.view(np.uint32)
-            raw = np.empty(N, np.uint64)
-            raw_s = np.empty(N, np.uint64)
-            sent = np.empty(N, np.bool_)
-            delivered = np.empty(N, np.bool_)
-            cost_row = np.empty(N)
-            key = np.empty(N, np.uint64)
-            work = np.empty(2 * N, np.uint64)
-            counts = np.zeros(4, np.int64)
-            pointer = 0
-            tc, ta, mx, sat = 0.0, 0.0, 0, 0
-            for k in range(burn_in + horizon):
-                pointer = _rule_scores(
-                    kind, age, sbg, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc
-                )
-                for i in range(N):
-                    raw[i] = next_uint64(cbg)
-                c = _schedule_row(
-                    age,
-                    sc,
-                    sb,
-                    raw,
-                    capacity,
-                    age_bits,
-                    erasure_cut,
-                    max_age,
-                    flat_cost,
-                    offset,
-                    True,
-                    age_next,
-                    sent,
-                    delivered,
-                    cost_row,
-                    key,
-                    work,
-                    counts,
-                )
-                age, age_next = age_next, age  # two buffers: the age loop above is vector code
-                if k >= burn_in:
-                    tc += c
-                    ta += counts[1]
-                mx = max(mx, counts[1])
-                sat += counts[3]
-            total_cost[rr] = tc
-            total_attempts[rr] = ta
-            max_attempts[rr] = mx
-            saturated[rr] = sat
+            cbg, sbg = chan[rr].bit_generator, sgens[rr].bit_generator
+            age, tc, ta, mx, sat = _scheduling_run(cbg, sbg, age0[rr].copy(), rule, link, burn_in, horizon)
+            out[0][rr], out[1][rr], out[2][rr], out[3][rr] = tc, ta, mx, sat
             age0[rr] = age
 
     @njit(**_jit)
@@ -992,342 +828,141 @@ if AVAILABLE:
                 x += w
                 Xt[i] = _clip(x, bound)
 
-    @njit(parallel=True, **_jit)
-    def _game_rollout(
-        streams,
-        X,
-        Z,
-        U,
-        age0,
-        kind,
-        table,
-        toffset,
-        kappa,
-        eta_int,
-        randomised,
-        idle,
-        rr_cap,
-        capacity,
-        age_bits,
-        erasure_cut,
-        max_age,
-        a,
-        b,
-        qm,
-        rm,
-        sw,
-        terms_a,
-        terms_b,
-        terms_q,
-        terms_r,
-        terms_w,
-        scalar,
-        use_b,
-        bound,
-        ctl_zero,
-        gain,
-        offsets,
-        type_index,
-        type_start,
-        burn_in,
-        horizon,
-        by_type,
-        attempts,
-        deliveries,
-        max_attempts,
-    ):
-        R, N = age0.shape
-        n, m = X.shape[2], U.shape[2]
+    @njit(**_jit)
+    def _game_run(run_streams, state, rule, link, dynamics, control, coef, by_type, burn_in, horizon):
+        """One run of the game: ``run_streams`` (channel, scheduler, noise), ``state`` (X, Z,
+        U_prev, age: this run's copies, advanced in place but for the age, returned), ``link``
+        as in :func:`_schedule_row`, ``dynamics`` (A, B, Q, R, sqrt C_W per agent, their terms
+        masks, scalar, use_B, bound), ``control`` (zero?, gain, offsets, type_index,
+        type_start), ``coef``: :func:`_type_coefficients` for scalar types. Adds the costs after
+        the burn-in to ``by_type``; returns (the final age, attempts and deliveries after the
+        burn-in, the most attempts)."""
+        cst, sst, nst = run_streams
+        Xr, Zr, Ur, age = state
+        a, b, qm, rm, sw, terms_a, terms_b, terms_q, terms_r, terms_w, scalar, use_b, bound = dynamics
+        ctl_zero, gain, offsets, type_index, type_start = control
+        N, n, m = Xr.shape[0], Xr.shape[1], Ur.shape[1]
         n_types = type_start.size - 1
-        no_cost = np.empty(1)
-        no_offset = np.zeros(N, np.int64)
-        coef = _type_coefficients(a, b, qm, rm, sw, gain, type_start) if scalar else np.zeros((n_types, 6))
         last = offsets.shape[0] - 1  # the zero controller has no offsets
-        for r in prange(R):
+        scratch = _slot_scratch(age)
+        age_next, cost_row, counts = scratch[0], scratch[3], scratch[6]
+        no_cost = np.empty(1)
+        sc = np.empty(N, np.float32)
+        sb = sc.view(np.uint32)
+        raw = np.empty(N, np.uint64)
+        raw_s = np.empty(min(N, _CHUNK), np.uint64)
+        w = np.empty((N, n))
+        z = np.empty(n)
+        normals = np.empty(N * n)
+        noise_scratch = (np.empty(N * n, np.uint64), np.empty(N * n), np.empty(N * n, np.int64))
+        pointer = 0
+        att, dlv, mx = 0.0, 0.0, 0
+        for k in range(burn_in + horizon):
+            pointer = _rule_scores(rule, age, sst, raw_s, pointer, sc)
+            _fill_raw(cst, raw)
+            delivered = scratch[2]
+            _schedule_row(age, sc, sb, raw, link, False, (age_next, scratch[1], delivered, no_cost) + scratch[4:])
+            age, age_next = age_next, age  # two buffers: the age loop above is vector code
+            _fill_normals(nst, noise_scratch, normals)
+            if scalar:
+                _scalar_game_slot(
+                    Xr.reshape(N),
+                    Zr.reshape(N),
+                    Ur.reshape(N),
+                    delivered,
+                    cost_row,
+                    coef,
+                    offsets[min(k, last), :, 0],
+                    type_start,
+                    ctl_zero,
+                    use_b,
+                    k > 0,
+                    bound,
+                    normals,
+                )
+            else:
+                _observe_run(Zr, Xr, Ur, delivered, a, b, terms_a, terms_b, scalar, use_b, k > 0, bound)
+                # the controller: U_k from Z_k (U_{k-1} is no longer needed)
+                for i in range(N):
+                    t = type_index[i]
+                    for j in range(m):
+                        if ctl_zero:
+                            Ur[i, j] = 0.0
+                        else:
+                            u = Zr[i, 0] * gain[t, 0, j]
+                            for p in range(1, n):
+                                u += Zr[i, p] * gain[t, p, j]
+                            u += offsets[k, t, j]
+                            Ur[i, j] = -u
+                # process noise W_k, in the order the reference draws its blocks
+                for i in range(N):
+                    for p in range(n):
+                        z[p] = normals[i * n + p]
+                    for p in range(n):
+                        v = 0.0
+                        for q in range(n):
+                            if terms_w[p, q]:
+                                v += sw[i, p, q] * z[q]
+                        w[i, p] = v
+                _apply_run(Xr, Ur, w, cost_row, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
+            if k >= burn_in:
+                for t in range(n_types):
+                    lo = type_start[t]
+                    by_type[t] += 0.0 + _pairwise(cost_row, lo, type_start[t + 1] - lo)
+                att += counts[1]
+                dlv += counts[2]
+            mx = max(mx, counts[1])
+        return age, att, dlv, mx
+
+    @njit(**_jit)
+    def _game_coefficients(dynamics, control):
+        a, b, qm, rm, sw, scalar = dynamics[0], dynamics[1], dynamics[2], dynamics[3], dynamics[4], dynamics[10]
+        gain, type_start = control[1], control[4]
+        if scalar:
+            return _type_coefficients(a, b, qm, rm, sw, gain, type_start)
+        return np.zeros((type_start.size - 1, 6))
+
+    @njit(parallel=True, **_jit)
+    def _game_rollout(streams, state, rule, link, dynamics, control, burn_in, horizon, out):
+        """R runs of the game on inline PCG64 streams (R, 3, 4): channel, scheduler, noise;
+        ``state``: (X, Z, U_prev, age) of the R runs, advanced in place; ``out``: the summed
+        costs by type (R, n_types), attempts and deliveries (R,) after the burn-in and the most
+        attempts (R,)."""
+        X, Z, U, age0 = state
+        coef = _game_coefficients(dynamics, control)
+        for r in prange(age0.shape[0]):
             rr = np.int64(r)
             # what a run changes is local (copied in, written back): runs side by side in
             # memory would otherwise share cache lines between threads at every slot
-            cst = streams[rr, 0].copy()
-            sst = streams[rr, 1].copy()
-            nst = streams[rr, 2].copy()
-            age, Xr, Zr, Ur = age0[rr].copy(), X[rr].copy(), Z[rr].copy(), U[rr].copy()
-            age_next = np.empty_like(age)
-            bt = np.zeros(n_types)
-            sc = np.empty(N, np.float32)
-            sb = sc.view(np.uint32)
-            raw = np.empty(N, np.uint64)
-            raw_s = np.empty(N, np.uint64)
-            sent = np.empty(N, np.bool_)
-            delivered = np.empty(N, np.bool_)
-            cost_row = np.empty(N)
-            key = np.empty(N, np.uint64)
-            work = np.empty(2 * N, np.uint64)
-            counts = np.zeros(4, np.int64)
-            w = np.empty((N, n))
-            z = np.empty(n)
-            normals = np.empty(N * n)
-            nbuf = np.empty(N * n, np.uint64)
-            nxs = np.empty(N * n)
-            nmiss = np.empty(N * n, np.int64)
-            pointer = 0
-            att, dlv, mx = 0.0, 0.0, 0
-            for k in range(burn_in + horizon):
-                pointer = _rule_scores_pcg(
-                    kind, age, sst, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc
-                )
-                _pcg_fill(cst, raw)
-                _schedule_row(
-                    age,
-                    sc,
-                    sb,
-                    raw,
-                    capacity,
-                    age_bits,
-                    erasure_cut,
-                    max_age,
-                    no_cost,
-                    no_offset,
-                    False,
-                    age_next,
-                    sent,
-                    delivered,
-                    no_cost,
-                    key,
-                    work,
-                    counts,
-                )
-                age, age_next = age_next, age  # two buffers: the age loop above is vector code
-                if scalar:
-                    _pcg_normals(nst, nbuf, nxs, nmiss, normals)
-                    _scalar_game_slot(
-                        Xr.reshape(N),
-                        Zr.reshape(N),
-                        Ur.reshape(N),
-                        delivered,
-                        cost_row,
-                        coef,
-                        offsets[min(k, last), :, 0],
-                        type_start,
-                        ctl_zero,
-                        use_b,
-                        k > 0,
-                        bound,
-                        normals,
-                    )
-                else:
-                    _observe_run(Zr, Xr, Ur, delivered, a, b, terms_a, terms_b, scalar, use_b, k > 0, bound)
-                    # the controller: U_k from Z_k (U_{k-1} is no longer needed)
-                    for i in range(N):
-                        t = type_index[i]
-                        for j in range(m):
-                            if ctl_zero:
-                                Ur[i, j] = 0.0
-                            else:
-                                u = Zr[i, 0] * gain[t, 0, j]
-                                for p in range(1, n):
-                                    u += Zr[i, p] * gain[t, p, j]
-                                u += offsets[k, t, j]
-                                Ur[i, j] = -u
-                    # process noise W_k, in the order the reference draws its blocks
-                    _pcg_normals(nst, nbuf, nxs, nmiss, normals)
-                    for i in range(N):
-                        for p in range(n):
-                            z[p] = normals[i * n + p]
-                        if scalar:
-                            w[i, 0] = z[0] * sw[i, 0, 0]
-                        else:
-                            for p in range(n):
-                                v = 0.0
-                                for q in range(n):
-                                    if terms_w[p, q]:
-                                        v += sw[i, p, q] * z[q]
-                                w[i, p] = v
-                    _apply_run(Xr, Ur, w, cost_row, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
-                if k >= burn_in:
-                    for t in range(n_types):
-                        lo = type_start[t]
-                        bt[t] += 0.0 + _pairwise(cost_row, lo, type_start[t + 1] - lo)
-                    att += counts[1]
-                    dlv += counts[2]
-                mx = max(mx, counts[1])
-            attempts[rr] = att
-            deliveries[rr] = dlv
-            max_attempts[rr] = mx
-            age0[rr] = age
-            X[rr] = Xr
-            Z[rr] = Zr
-            U[rr] = Ur
-            for t in range(n_types):
-                by_type[rr, t] = bt[t]
+            cst, sst, nst = streams[rr, 0].copy(), streams[rr, 1].copy(), streams[rr, 2].copy()
+            run_state = (X[rr].copy(), Z[rr].copy(), U[rr].copy(), age0[rr].copy())
+            bt = np.zeros(coef.shape[0])
+            age, att, dlv, mx = _game_run(
+                (cst, sst, nst), run_state, rule, link, dynamics, control, coef, bt, burn_in, horizon
+            )
+            out[0][rr] = bt
+            out[1][rr], out[2][rr], out[3][rr] = att, dlv, mx
+            age0[rr], X[rr], Z[rr], U[rr] = age, run_state[0], run_state[1], run_state[2]
             streams[rr, 0] = cst
             streams[rr, 1] = sst
             streams[rr, 2] = nst
 
     @njit(parallel=True, **_jit)
-    def _game_rollout_bitgen(
-        chan,
-        sgens,
-        noise,
-        X,
-        Z,
-        U,
-        age0,
-        kind,
-        table,
-        toffset,
-        kappa,
-        eta_int,
-        randomised,
-        idle,
-        rr_cap,
-        capacity,
-        age_bits,
-        erasure_cut,
-        max_age,
-        a,
-        b,
-        qm,
-        rm,
-        sw,
-        terms_a,
-        terms_b,
-        terms_q,
-        terms_r,
-        terms_w,
-        scalar,
-        use_b,
-        bound,
-        ctl_zero,
-        gain,
-        offsets,
-        type_index,
-        type_start,
-        burn_in,
-        horizon,
-        by_type,
-        attempts,
-        deliveries,
-        max_attempts,
-    ):
-        R, N = age0.shape
-        n, m = X.shape[2], U.shape[2]
-        n_types = type_start.size - 1
-        no_cost = np.empty(1)
-        no_offset = np.zeros(N, np.int64)
-        coef = _type_coefficients(a, b, qm, rm, sw, gain, type_start) if scalar else np.zeros((n_types, 6))
-        last = offsets.shape[0] - 1  # the zero controller has no offsets
-        for r in prange(R):
+    def _game_rollout_bitgen(chan, sgens, noise, state, rule, link, dynamics, control, burn_in, horizon, out):
+        """:func:`_game_rollout` on R channel, scheduler and noise Generators of another bit generator."""
+        X, Z, U, age0 = state
+        coef = _game_coefficients(dynamics, control)
+        for r in prange(age0.shape[0]):
             rr = np.int64(r)
-            cbg = chan[rr].bit_generator
-            sbg = sgens[rr].bit_generator
-            nrng = noise[rr]
-            age, Xr, Zr, Ur = age0[rr].copy(), X[rr].copy(), Z[rr].copy(), U[rr].copy()
-            age_next = np.empty_like(age)
-            bt = np.zeros(n_types)
-            sc = np.empty(N, np.float32)
-            sb = sc.view(np.uint32)
-            raw = np.empty(N, np.uint64)
-            raw_s = np.empty(N, np.uint64)
-            sent = np.empty(N, np.bool_)
-            delivered = np.empty(N, np.bool_)
-            cost_row = np.empty(N)
-            key = np.empty(N, np.uint64)
-            work = np.empty(2 * N, np.uint64)
-            counts = np.zeros(4, np.int64)
-            w = np.empty((N, n))
-            z = np.empty(n)
-            normals = np.empty(N)
-            pointer = 0
-            att, dlv, mx = 0.0, 0.0, 0
-            for k in range(burn_in + horizon):
-                pointer = _rule_scores(
-                    kind, age, sbg, raw_s, table, toffset, kappa, eta_int, randomised, idle, rr_cap, pointer, sc
-                )
-                for i in range(N):
-                    raw[i] = next_uint64(cbg)
-                _schedule_row(
-                    age,
-                    sc,
-                    sb,
-                    raw,
-                    capacity,
-                    age_bits,
-                    erasure_cut,
-                    max_age,
-                    no_cost,
-                    no_offset,
-                    False,
-                    age_next,
-                    sent,
-                    delivered,
-                    no_cost,
-                    key,
-                    work,
-                    counts,
-                )
-                age, age_next = age_next, age  # two buffers: the age loop above is vector code
-                if scalar:
-                    for i in range(N):
-                        normals[i] = nrng.standard_normal()
-                    _scalar_game_slot(
-                        Xr.reshape(N),
-                        Zr.reshape(N),
-                        Ur.reshape(N),
-                        delivered,
-                        cost_row,
-                        coef,
-                        offsets[min(k, last), :, 0],
-                        type_start,
-                        ctl_zero,
-                        use_b,
-                        k > 0,
-                        bound,
-                        normals,
-                    )
-                else:
-                    _observe_run(Zr, Xr, Ur, delivered, a, b, terms_a, terms_b, scalar, use_b, k > 0, bound)
-                    # the controller: U_k from Z_k (U_{k-1} is no longer needed)
-                    for i in range(N):
-                        t = type_index[i]
-                        for j in range(m):
-                            if ctl_zero:
-                                Ur[i, j] = 0.0
-                            else:
-                                u = Zr[i, 0] * gain[t, 0, j]
-                                for p in range(1, n):
-                                    u += Zr[i, p] * gain[t, p, j]
-                                u += offsets[k, t, j]
-                                Ur[i, j] = -u
-                    # process noise W_k, in the order the reference draws its blocks
-                    for i in range(N):
-                        for p in range(n):
-                            z[p] = nrng.standard_normal()
-                        if scalar:
-                            w[i, 0] = z[0] * sw[i, 0, 0]
-                        else:
-                            for p in range(n):
-                                v = 0.0
-                                for q in range(n):
-                                    if terms_w[p, q]:
-                                        v += sw[i, p, q] * z[q]
-                                w[i, p] = v
-                    _apply_run(Xr, Ur, w, cost_row, a, b, qm, rm, terms_a, terms_b, terms_q, terms_r, scalar, bound)
-                if k >= burn_in:
-                    for t in range(n_types):
-                        lo = type_start[t]
-                        bt[t] += 0.0 + _pairwise(cost_row, lo, type_start[t + 1] - lo)
-                    att += counts[1]
-                    dlv += counts[2]
-                mx = max(mx, counts[1])
-            attempts[rr] = att
-            deliveries[rr] = dlv
-            max_attempts[rr] = mx
-            age0[rr] = age
-            X[rr] = Xr
-            Z[rr] = Zr
-            U[rr] = Ur
-            for t in range(n_types):
-                by_type[rr, t] = bt[t]
+            run_streams = (chan[rr].bit_generator, sgens[rr].bit_generator, noise[rr])
+            run_state = (X[rr].copy(), Z[rr].copy(), U[rr].copy(), age0[rr].copy())
+            bt = np.zeros(coef.shape[0])
+            age, att, dlv, mx = _game_run(
+                run_streams, run_state, rule, link, dynamics, control, coef, bt, burn_in, horizon
+            )
+            out[0][rr] = bt
+            out[1][rr], out[2][rr], out[3][rr] = att, dlv, mx
+            age0[rr], X[rr], Z[rr], U[rr] = age, run_state[0], run_state[1], run_state[2]
 
 
 def usable_cores() -> int:
@@ -1435,25 +1070,8 @@ def scheduling_slot(
             scratch[(R, N)] = work
     kernel = _pick(_schedule_serial, _schedule_parallel, R * N, R)
     note_cold_cache(kernel)
-    kernel(
-        age,
-        scores,
-        scores.view(np.uint32),
-        raw,
-        -1 if capacity is None else capacity,
-        age_bits,
-        erasure_cut,
-        max_age,
-        flat_cost,
-        offset,
-        with_cost,
-        next_age,
-        sent,
-        delivered,
-        costs,
-        counts,
-        *work,
-    )
+    link = (-1 if capacity is None else capacity, age_bits, erasure_cut, max_age, flat_cost, offset)
+    kernel(age, scores, scores.view(np.uint32), raw, link, with_cost, next_age, sent, delivered, costs, counts, *work)
     return next_age, sent, delivered, (costs if with_cost else None), counts
 
 
@@ -1580,20 +1198,19 @@ def scheduling_rollout(
     per_run = (streams,) if streams is not None else (_generators(channel_rngs), _generators(scheduler_rngs))
     kernel = _scheduling_rollout if streams is not None else _scheduling_rollout_bitgen
     note_cold_cache(kernel)
-    shared = (
-        *_rule_args(rule, N),
+    rule = _rule_args(rule, N)
+    link = (
         -1 if capacity is None else int(capacity),
         int(age_bits),
         np.ascontiguousarray(np.broadcast_to(erasure_cut, (N,)), dtype=np.uint64),
         int(max_age),
         flat_cost,
         offset,
-        int(burn_in),
-        int(horizon),
     )
 
     def run(lo, hi):
-        kernel(*(x[lo:hi] for x in per_run), age[lo:hi], *shared, *(x[lo:hi] for x in out))
+        rows = tuple(x[lo:hi] for x in out)
+        kernel(*(x[lo:hi] for x in per_run), age[lo:hi], rule, link, int(burn_in), int(horizon), rows)
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)  # numba's notice on list arguments
@@ -1646,37 +1263,30 @@ def game_rollout(
     per_run = (streams,) if streams is not None else tuple(_generators(g) for g in gens)
     kernel = _game_rollout if streams is not None else _game_rollout_bitgen
     note_cold_cache(kernel)
-    shared = (
-        *_rule_args(rule, N),
+    rule = _rule_args(rule, N)
+    # the game's slot costs are the agents' own: the scheduling cost table is not read
+    link = (
         -1 if capacity is None else int(capacity),
         int(age_bits),
         np.ascontiguousarray(np.broadcast_to(erasure_cut, (N,)), dtype=np.uint64),
         int(max_age),
-        coefs["A"],
-        coefs["B"],
-        coefs["Q"],
-        coefs["R"],
-        coefs["W"],
-        coefs["terms_A"],
-        coefs["terms_B"],
-        coefs["terms_Q"],
-        coefs["terms_R"],
-        coefs["terms_W"],
-        coefs["scalar"],
-        coefs["use_B"],
-        float(bound),
+        np.empty(1),
+        np.zeros(N, np.int64),
+    )
+    dynamics = tuple(coefs[k] for k in ("A", "B", "Q", "R", "W", "terms_A", "terms_B", "terms_Q", "terms_R", "terms_W"))
+    dynamics += (coefs["scalar"], coefs["use_B"], float(bound))
+    control = (
         feedback.kind == "zero",
         np.ascontiguousarray(feedback.gain, dtype=np.float64),
         np.ascontiguousarray(feedback.offsets, dtype=np.float64),
         np.ascontiguousarray(type_index, dtype=np.int64),
         np.ascontiguousarray(type_start, dtype=np.int64),
-        int(burn_in),
-        int(horizon),
     )
 
     def run(lo, hi):
-        state_rows = (state.X[lo:hi], state.Z[lo:hi], state.U_prev[lo:hi], state.age[lo:hi])
-        kernel(*(x[lo:hi] for x in per_run), *state_rows, *shared, by_type[lo:hi], *(x[lo:hi] for x in out))
+        rows = (state.X[lo:hi], state.Z[lo:hi], state.U_prev[lo:hi], state.age[lo:hi])
+        results = (by_type[lo:hi], *(x[lo:hi] for x in out))
+        kernel(*(x[lo:hi] for x in per_run), rows, rule, link, dynamics, control, int(burn_in), int(horizon), results)
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", numba.NumbaPendingDeprecationWarning)  # numba's notice on list arguments
