@@ -32,18 +32,18 @@ from matbp_envs.cli.args import (
     TRAIN_SEED_MAX,
     DefaultsHelpFormatter,
     Parser,
+    add_consensus_normalization_flags,
     add_network_flags,
     add_training_output_flags,
     check_network_flags,
     check_seed_range,
     check_slots,
     check_training_output_flags,
+    consensus_normalization_from_args,
     float_arg,
-    float_list_arg,
     int_arg,
     int_list_arg,
     network_from_args,
-    optional_arg,
     require_modules,
     seed_arg,
 )
@@ -53,7 +53,6 @@ CAPACITY_RATIO = 0.45  # alpha when neither --capacity nor --capacity-ratio is g
 
 def parse_args(argv=None):
     """The flags, checked (one-line errors, exit status 2), and the network they give."""
-    from matbp_envs.envs.consensus_wrappers import AGE_MODES, TIME_MODES
 
     p = Parser(
         prog="consensus_ppo.py",
@@ -132,34 +131,7 @@ def parse_args(argv=None):
         "any N: the policy reads one agent's row; default: random initial weights)",
     )
 
-    g = p.add_argument_group("normalisation (matbp_envs.envs.consensus_wrappers)")
-    g.add_argument("--z-scale", type=float_arg(0.0, open_lo=True), default=10.0, help="Z is divided by it")
-    g.add_argument(
-        "--z-clip", type=optional_arg(float_arg(0.0, open_lo=True)), default=10.0, help="clip of Z / z_scale (or none)"
-    )
-    g.add_argument("--age-norm", choices=AGE_MODES, default="log", help="AoI transform")
-    g.add_argument("--time-feature", choices=TIME_MODES, default="decay", help="k / horizon transform")
-    g.add_argument(
-        "--time-scale",
-        type=float_arg(0.0, open_lo=True),
-        default=10.0,
-        help="slots of the 'decay' time feature exp(-k / time_scale)",
-    )
-    g.add_argument(
-        "--action-scale",
-        type=float_list_arg(0.0, open_lo=True),
-        default=[100.0],
-        help="U = a x scale, a in [-1, 1]: one value, or one per type (comma-separated)",
-    )
-    g.add_argument(
-        "--cost-scale", type=float_arg(0.0, open_lo=True), default=100.0, help="reward = -g(cost / cost_scale)"
-    )
-    g.add_argument(
-        "--reward-knee",
-        type=optional_arg(float_arg(0.0, open_lo=True)),
-        default=100.0,
-        help="knee of g in units of cost_scale (or none: exact rescaled cost)",
-    )
+    add_consensus_normalization_flags(p)
 
     add_training_output_flags(p, "runs/consensus_ppo/model", 200_000, "agent-steps")
 
@@ -221,16 +193,7 @@ def make_env(args, network):
     from matbp_envs.integrations.sb3 import make_consensus_vec_env
 
     env_kwargs = dict(network=network, horizon=args.horizon, scheduler=args.scheduler)
-    normalization = {
-        "z_scale": args.z_scale,
-        "z_clip": args.z_clip,
-        "age_mode": args.age_norm,
-        "time_mode": args.time_feature,
-        "time_scale": args.time_scale,
-        "action_scale": tuple(args.action_scale),
-        "cost_scale": args.cost_scale,
-        "knee": args.reward_knee,
-    }
+    normalization = consensus_normalization_from_args(args)
     venv, normalization = make_consensus_vec_env(
         args.num_envs, num_cpus=args.num_cpus, seed=args.seed, normalization=normalization, **env_kwargs
     )

@@ -41,14 +41,14 @@ from matbp_envs.cli.args import (
     TRAIN_SEED_MAX,
     DefaultsHelpFormatter,
     Parser,
+    add_consensus_normalization_flags,
     add_network_flags,
     check_network_flags,
     check_output_dir,
+    consensus_normalization_from_args,
     erasure_from_args,
     float_arg,
-    float_list_arg,
     int_arg,
-    optional_arg,
     require_modules,
     seed_arg,
 )
@@ -59,7 +59,6 @@ CAPACITY_RATIO = 0.45  # alpha when neither --capacity nor --capacity-ratio is g
 
 def parse_args(argv=None) -> argparse.Namespace:
     """The flags, checked (one-line errors, exit status 2) before Ray starts."""
-    from matbp_envs.envs.consensus_wrappers import TIME_MODES
 
     p = Parser(
         prog="consensus_rllib.py",
@@ -71,19 +70,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--scheduler", default="matbp", help="the BS's reference scheduler")
     g.add_argument("--horizon", type=int_arg(1, MAX_SLOTS), default=100, help="slots per episode")
 
-    g = p.add_argument_group("normalisation (matbp_envs.envs.consensus_wrappers)")
-    g.add_argument("--action-scale", type=float_list_arg(0.0, open_lo=True), default=[100.0], help="U = a x scale")
-    g.add_argument("--z-scale", type=float_arg(0.0, open_lo=True), default=10.0, help="Z is divided by it")
-    g.add_argument("--time-feature", choices=TIME_MODES, default="decay", help="k / horizon transform")
-    g.add_argument(
-        "--cost-scale", type=float_arg(0.0, open_lo=True), default=100.0, help="reward = -g(cost / cost_scale)"
-    )
-    g.add_argument(
-        "--reward-knee",
-        type=optional_arg(float_arg(0.0, open_lo=True)),
-        default=100.0,
-        help="knee of g in units of cost_scale (or none: exact rescaled cost)",
-    )
+    add_consensus_normalization_flags(p)
 
     g = p.add_argument_group("RLlib")
     g.add_argument("--iterations", type=int_arg(1), default=1, help="training iterations (algo.train() calls)")
@@ -143,13 +130,7 @@ def env_config(args) -> dict:
         net["capacity"] = args.capacity
     else:
         net["capacity_ratio"] = args.capacity_ratio
-    net["normalization"] = {
-        "action_scale": tuple(args.action_scale),
-        "z_scale": args.z_scale,
-        "time_mode": args.time_feature,
-        "cost_scale": args.cost_scale,
-        "knee": args.reward_knee,
-    }
+    net["normalization"] = consensus_normalization_from_args(args)
     return net
 
 

@@ -487,3 +487,52 @@ def check_training_output_flags(p: argparse.ArgumentParser, args) -> None:
                 check_output_dir(getattr(args, flag), "--" + flag.replace("_", "-"))
     except (ValueError, TypeError) as exc:
         p.error(str(exc))
+
+
+def add_consensus_normalization_flags(p: argparse.ArgumentParser) -> None:
+    """The game's transforms of observations, actions and rewards (the fields of
+    :class:`~matbp_envs.envs.consensus_wrappers.ConsensusNormalization`, with its defaults) as flags."""
+    from matbp_envs.envs.consensus_wrappers import AGE_MODES, TIME_MODES
+
+    g = p.add_argument_group("normalisation (matbp_envs.envs.consensus_wrappers)")
+    g.add_argument("--z-scale", type=float_arg(0.0, open_lo=True), default=10.0, help="Z is divided by it")
+    g.add_argument(
+        "--z-clip", type=optional_arg(float_arg(0.0, open_lo=True)), default=10.0, help="clip of Z / z_scale (or none)"
+    )
+    g.add_argument("--age-norm", choices=AGE_MODES, default="log", help="AoI transform")
+    g.add_argument("--time-feature", choices=TIME_MODES, default="decay", help="k / horizon transform")
+    g.add_argument(
+        "--time-scale",
+        type=float_arg(0.0, open_lo=True),
+        default=10.0,
+        help="slots of the 'decay' time feature exp(-k / time_scale)",
+    )
+    g.add_argument(
+        "--action-scale",
+        type=float_list_arg(0.0, open_lo=True),
+        default=[100.0],
+        help="U = a x scale, a in [-1, 1]: one value, or one per type (comma-separated)",
+    )
+    g.add_argument(
+        "--cost-scale", type=float_arg(0.0, open_lo=True), default=100.0, help="reward = -g(cost / cost_scale)"
+    )
+    g.add_argument(
+        "--reward-knee",
+        type=optional_arg(float_arg(0.0, open_lo=True)),
+        default=100.0,
+        help="knee of g in units of cost_scale (or none: exact rescaled cost)",
+    )
+
+
+def consensus_normalization_from_args(args) -> dict:
+    """The fields of a ConsensusNormalization from the flags of :func:`add_consensus_normalization_flags`."""
+    return {
+        "z_scale": args.z_scale,
+        "z_clip": args.z_clip,
+        "age_mode": args.age_norm,
+        "time_mode": args.time_feature,
+        "time_scale": args.time_scale,
+        "action_scale": tuple(args.action_scale),
+        "cost_scale": args.cost_scale,
+        "knee": args.reward_knee,
+    }
