@@ -27,6 +27,7 @@ __all__ = [
     "SchedulingRuns",
     "SlotOutcome",
     "ScoreRule",
+    "rule_scores",
     "SchedulingTotals",
     "select_attempts",
     "check_scores",
@@ -123,7 +124,8 @@ class ScoreRule:
     ``>> 11`` is below ``eta_int``, when ``randomised``; tau >= kappa otherwise; else ``idle``),
     ``"random"`` (``((raw >> 40) + 1) * 2**-24``) or ``"round-robin"`` (1 for the next
     ``capacity`` agents of a cyclic order starting at 0, else -1). Randomised kinds read one raw
-    draw per agent and slot from the scheduler's generator, as the scheduler does.
+    draw per agent and slot from the scheduler's generator. :func:`rule_scores` evaluates it in
+    numpy, the kernels in the compiled rollouts: the same bits.
     """
 
     kind: str
@@ -134,6 +136,42 @@ class ScoreRule:
     randomised: bool = False
     idle: float = -1.0
     capacity: int = 0
+
+
+def rule_scores(
+    rule: ScoreRule, age: np.ndarray, rngs=None, pointer: np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The scores of ``rule`` for ages of shape (R, N): float32 (R, N), and the pointer of the
+    next slot.
+
+    ``rngs``: one generator per run, or a RawStream of width N over them; the randomised kinds (a
+    randomised threshold, random) take one raw draw per agent from it, the others draw nothing
+    (``rngs`` may then be None). ``pointer``: for ``"round-robin"``, each run's start in the cyclic
+    order, shape (R,) (None: 0, a fresh start), returned advanced by ``capacity`` mod N; the other
+    kinds return it as given.
+    """
+    age = np.asarray(age)
+    n = age.shape[1]
+    if rule.kind == "table":
+        return np.asarray(rule.table, dtype=np.float32).reshape(-1)[rule.offset + age], pointer
+    if rule.kind == "threshold":
+        if rule.randomised:
+            raw = as_raw_stream(rngs, n).next()
+            request = (age > rule.kappa) | ((age == rule.kappa) & ((raw >> np.uint64(11)) < rule.eta_int))
+        else:
+            request = age >= rule.kappa
+        return np.where(request, np.float32(1.0), np.float32(rule.idle)), pointer
+    if rule.kind == "random":
+        raw = as_raw_stream(rngs, n).next()
+        # 24 random bits -> (0, 1] exactly representable in float32
+        return ((raw >> np.uint64(40)) + np.uint64(1)).astype(np.float32) * np.float32(2.0**-24), pointer
+    if rule.kind == "round-robin":
+        start = np.zeros(age.shape[0], dtype=np.int64) if pointer is None else np.asarray(pointer, dtype=np.int64)
+        if start.shape != age.shape[:1]:
+            raise ValueError(f"pointer must have shape ({age.shape[0]},), one per run, got {start.shape}")
+        turn = (np.arange(n) - start[:, None]) % n < rule.capacity
+        return np.where(turn, np.float32(1.0), np.float32(-1.0)), (start + rule.capacity) % n
+    raise ValueError(f"rule.kind must be 'table', 'threshold', 'random' or 'round-robin', got {rule.kind!r}")
 
 
 @dataclass(frozen=True)
