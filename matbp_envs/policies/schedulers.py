@@ -28,8 +28,7 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from matbp_envs.core.scheduling import ScoreRule, aoi_cap
-from matbp_envs.core.streams import as_raw_stream
+from matbp_envs.core.scheduling import ScoreRule, aoi_cap, rule_scores
 from matbp_envs.model import Network
 from matbp_envs.model.numerics import log1p
 from matbp_envs.policies.entry_points import load_entry_point, sb3_path
@@ -40,6 +39,7 @@ from matbp_envs.theory.whittle import whittle_index
 
 __all__ = [
     "Scheduler",
+    "RuleScheduler",
     "OptimalScheduler",
     "SCHEDULERS",
     "SB3_SCHEDULER_LOADER",
@@ -90,9 +90,8 @@ class Scheduler:
 
     def score_rule(self) -> ScoreRule | None:
         """The scores as data for the compiled rollouts (the same bits as :meth:`scores`), or
-        None: when the class that defines ``scores`` does not also describe it."""
-        owner = next(c for c in type(self).__mro__ if "scores" in c.__dict__)
-        return owner.__dict__["_score_rule"](self) if "_score_rule" in owner.__dict__ else None
+        None: this scheduler's scores are code (see :class:`RuleScheduler`)."""
+        return None
 
     def act(self, observation: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
         """The action for one ``matbp/Scheduling-v0`` observation (AoI in column 0)."""
@@ -100,18 +99,45 @@ class Scheduler:
         rng = np.random.default_rng() if rng is None else rng
         return self.scores(age, [rng])[0]
 
-    def _table_scores(self, table: np.ndarray, age: np.ndarray) -> np.ndarray:
-        return table.reshape(-1)[self._offset + age]
-
     def __repr__(self) -> str:
         return f"{type(self).__name__}({self.network.describe()})"
 
 
-class MATBP(Scheduler):
+class RuleScheduler(Scheduler):
+    """A scheduler whose scores are a :class:`~matbp_envs.core.scheduling.ScoreRule`, written
+    once (``_score_rule``): :meth:`scores` evaluates it with
+    :func:`~matbp_envs.core.scheduling.rule_scores`, the compiled rollouts in the kernels. A
+    subclass that overrides ``scores`` has no rule (:meth:`score_rule` is None) and runs slot by
+    slot. The round-robin pointer is the scheduler's state, one per run, restarted by
+    :meth:`reset`.
+    """
+
+    raw_stream_scores = True
+    _pointer = None
+
+    def _score_rule(self) -> ScoreRule:
+        raise NotImplementedError
+
+    def score_rule(self) -> ScoreRule | None:
+        """The rule that :meth:`scores` evaluates (None if a subclass computes its scores otherwise)."""
+        return self._score_rule() if type(self).scores is RuleScheduler.scores else None
+
+    def reset(self, n_runs: int = 1) -> None:
+        self._pointer = None
+
+    def scores(self, age, rngs):
+        age = np.asarray(age)
+        pointer = self._pointer
+        if pointer is not None and pointer.shape[0] != age.shape[0]:
+            pointer = None  # another batch of runs: a fresh start
+        out, self._pointer = rule_scores(self._score_rule(), age, rngs, pointer)
+        return out
+
+
+class MATBP(RuleScheduler):
     """MATB-P: the relaxed policy's requests; above C, the C oldest (idle capacity stays idle)."""
 
     name = "matbp"
-    raw_stream_scores = True
     idle_score = -1.0
 
     def __init__(self, network: Network, max_age: int | None = None):
@@ -122,16 +148,6 @@ class MATBP(Scheduler):
         self._randomised = bool(np.any(self.eta < 1.0))
         # attempt at the boundary iff a 53-bit uniform integer falls below eta * 2**53
         self._eta_int = np.round(self.eta * 2.0**53).astype(np.uint64)
-
-    def requests(self, age: np.ndarray, rngs) -> np.ndarray:
-        if self._randomised:
-            raw = as_raw_stream(rngs, age.shape[1]).next()
-            return (age > self.kappa) | ((age == self.kappa) & ((raw >> np.uint64(11)) < self._eta_int))
-        return age >= self.kappa
-
-    def scores(self, age, rngs):
-        request = self.requests(age, rngs).astype(np.float32)
-        return request * np.float32(1.0 - self.idle_score) + np.float32(self.idle_score)
 
     def _score_rule(self):
         return ScoreRule(
@@ -153,11 +169,10 @@ class Relaxed(MATBP):
     enforces_capacity = False
 
 
-class Whittle(Scheduler):
+class Whittle(RuleScheduler):
     """The C agents with the largest Whittle index W(tau_i) of their type (and its link's p)."""
 
     name = "whittle"
-    raw_stream_scores = True
 
     def __init__(self, network: Network, max_age: int | None = None):
         super().__init__(network, max_age)
@@ -170,21 +185,14 @@ class Whittle(Scheduler):
         )
         self._table = monotone_score(self.index)
 
-    def scores(self, age, rngs):
-        return self._table_scores(self._table, age)
-
     def _score_rule(self):
         return ScoreRule("table", table=self._table, offset=self._offset)
 
 
-class GreedyAge(Scheduler):
+class GreedyAge(RuleScheduler):
     """The C agents with the largest AoI."""
 
     name = "greedy-age"
-    raw_stream_scores = True
-
-    def scores(self, age, rngs):
-        return np.ones(age.shape, dtype=np.float32)
 
     def _score_rule(self):
         return ScoreRule(
@@ -192,54 +200,32 @@ class GreedyAge(Scheduler):
         )
 
 
-class GreedyCost(Scheduler):
+class GreedyCost(RuleScheduler):
     """The C agents with the largest slot cost c(tau) (myopic)."""
 
     name = "greedy-cost"
-    raw_stream_scores = True
 
     def __init__(self, network: Network, max_age: int | None = None):
         super().__init__(network, max_age)
         self._table = monotone_score(np.stack([cost(t, np.arange(self.max_age + 1)) for t in network.types]))
 
-    def scores(self, age, rngs):
-        return self._table_scores(self._table, age)
-
     def _score_rule(self):
         return ScoreRule("table", table=self._table, offset=self._offset)
 
 
-class RoundRobin(Scheduler):
+class RoundRobin(RuleScheduler):
     """C agents per slot in the fixed cyclic order 0, 1, ..., N-1, 0, ... (one pointer per run)."""
 
     name = "round-robin"
-    raw_stream_scores = True
-
-    def reset(self, n_runs: int = 1) -> None:
-        self._pointer = np.zeros((n_runs, 1), dtype=np.int64)
-
-    def scores(self, age, rngs):
-        if getattr(self, "_pointer", None) is None or self._pointer.shape[0] != age.shape[0]:
-            self.reset(age.shape[0])
-        n, c = age.shape[1], self.network.capacity
-        turn = (np.arange(n) - self._pointer) % n < c
-        self._pointer = (self._pointer + c) % n
-        return np.where(turn, np.float32(1.0), np.float32(-1.0))
 
     def _score_rule(self):  # the cyclic order from its start (a reset)
         return ScoreRule("round-robin", capacity=self.network.capacity)
 
 
-class Random(Scheduler):
+class Random(RuleScheduler):
     """C agents uniformly at random."""
 
     name = "random"
-    raw_stream_scores = True
-
-    def scores(self, age, rngs):
-        raw = as_raw_stream(rngs, age.shape[1]).next()
-        # 24 random bits -> (0, 1] exactly representable in float32
-        return ((raw >> np.uint64(40)) + np.uint64(1)).astype(np.float32) * np.float32(2.0**-24)
 
     def _score_rule(self):
         return ScoreRule("random")
@@ -284,7 +270,8 @@ class OptimalScheduler(Scheduler):
         self.solution = solution
         starts = np.concatenate(([0], np.cumsum(network.counts)))
         self._blocks = [(int(starts[i]), int(starts[i + 1])) for i in range(network.n_types)]
-        self._fallback = monotone_score(np.stack([cost(t, np.arange(self.max_age + 1)) for t in network.types]))
+        slot_costs = monotone_score(np.stack([cost(t, np.arange(self.max_age + 1)) for t in network.types]))
+        self._fallback = ScoreRule("table", table=slot_costs, offset=self._offset)
 
     def scores(self, age, rngs):
         age = np.asarray(age, dtype=np.int64)
@@ -308,7 +295,8 @@ class OptimalScheduler(Scheduler):
         if crowded.any():  # more than C at the cap: the C largest true ages
             out[crowded] = self._top(-age[crowded])
         if not found.all():  # not reachable from the start: the C largest slot costs
-            out[~found] = self._top(-self._table_scores(self._fallback, np.minimum(age[~found], self.max_age)))
+            fallback, _ = rule_scores(self._fallback, np.minimum(age[~found], self.max_age))
+            out[~found] = self._top(-fallback)
         return out
 
     def _top(self, key: np.ndarray) -> np.ndarray:
