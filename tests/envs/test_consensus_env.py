@@ -25,8 +25,8 @@ import matbp_envs  # noqa: F401  (registers matbp/Scheduling-v0)
 from matbp_envs.core.consensus import NOISE_BLOCK, STATE_BOUND, ConsensusModel, with_initial_state
 from matbp_envs.core.streams import channel_rng, noise_rng, run_streams, scheduler_rng
 from matbp_envs.envs import consensus_v0
-from matbp_envs.envs.spec import ConsensusSpec
 from matbp_envs.envs.rendering import type_colours
+from matbp_envs.envs.spec import ConsensusSpec
 from matbp_envs.model import AgentType, make_network
 from matbp_envs.policies.controllers import make_controller
 from matbp_envs.policies.schedulers import make_scheduler
