@@ -96,7 +96,7 @@ class ProblemSpec:
         given = {k: v for k, v in kwargs.items() if v is not None}
         if problem_spec is None:
             return cls.from_kwargs(**given)
-        if type(problem_spec) is not cls:
+        if not isinstance(problem_spec, cls):  # a variant of the problem is a subclass of its spec
             raise TypeError(f"problem_spec must be a {cls.__name__}, got {problem_spec!r}")
         extra = [k for k, v in given.items() if not (isinstance(v, (str, int, float)) and v == defaults.get(k))]
         if extra:

@@ -123,14 +123,17 @@ class RuleScheduler(Scheduler):
         return self._score_rule() if type(self).scores is RuleScheduler.scores else None
 
     def reset(self, n_runs: int = 1) -> None:
-        self._pointer = None
+        self.__dict__.pop("_pointer", None)  # back to the class's None: a stateless rule pickles as built
 
     def scores(self, age, rngs):
         age = np.asarray(age)
         pointer = self._pointer
         if pointer is not None and pointer.shape[0] != age.shape[0]:
             pointer = None  # another batch of runs: a fresh start
-        out, self._pointer = rule_scores(self._score_rule(), age, rngs, pointer)
+        rule = self._score_rule()
+        out, pointer = rule_scores(rule, age, rngs, pointer)
+        if rule.kind == "round-robin":  # the only rule with a state: the others keep none
+            self._pointer = pointer
         return out
 
 

@@ -3,10 +3,13 @@ every face (env, vector env, game, harness, sidecar) built from a spec as from i
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
+import gymnasium
 import numpy as np
 import pytest
+from gymnasium.utils.env_checker import check_env
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -175,3 +178,39 @@ def test_a_sidecar_holds_the_spec_it_was_trained_on(tmp_path):
     spec = SchedulingSpec(NET, horizon=13)
     write_artifact(tmp_path / "s.zip", "scheduling", spec.network, sidecar_env(spec), None)
     assert spec_from_sidecar(read_artifact(tmp_path / "s.zip")) == spec
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class AgeOnlySpec(SchedulingSpec):
+    """A variant of the problem whose agents' types are hidden: the observation is the AoI alone."""
+
+    def spaces(self):
+        action, _ = super().spaces()
+        high = np.full((self.network.n_agents, 1), self.max_age, np.float32)
+        return action, gymnasium.spaces.Box(np.zeros_like(high), high, dtype=np.float32)
+
+    def observation(self):
+        return lambda age: np.asarray(age, np.float32)[..., None]
+
+
+def test_a_variant_of_the_problem_is_a_subclass_of_its_spec():
+    spec = AgeOnlySpec(NET, horizon=5)
+    env = SchedulingEnv(problem_spec=spec)
+    check_env(env, skip_render_check=True)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (8, 1) and env.observation_space.contains(obs)
+    vec = SchedulingVectorEnv(3, problem_spec=spec)
+    obs, _ = vec.reset(seed=0)
+    assert obs.shape == (3, 8, 1) and vec.observation_space.contains(obs)
+    # the dynamics are the problem's: the costs are those of the env that shows the types
+    plain = SchedulingEnv(problem_spec=SchedulingSpec(NET, horizon=5))
+    plain.reset(seed=0)
+    action = np.linspace(-1, 1, 8, dtype=np.float32)
+    for _ in range(5):
+        assert env.step(action)[1] == plain.step(action)[1]
+    gymnasium.register("test/AgeOnlyScheduling-v0", entry_point=SchedulingEnv, kwargs={"problem_spec": spec})
+    try:
+        made = gymnasium.make("test/AgeOnlyScheduling-v0")
+        assert made.observation_space.shape == (8, 1) and made.unwrapped.problem_spec == spec
+    finally:
+        del gymnasium.registry["test/AgeOnlyScheduling-v0"]
