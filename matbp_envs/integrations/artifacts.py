@@ -40,11 +40,13 @@ import dataclasses
 import hashlib
 import json
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from matbp_envs.envs.spec import SPECS, ConsensusSpec, ProblemSpec
+from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
+from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
+from matbp_envs.envs.spec import ConsensusSpec, ProblemSpec, SchedulingSpec
 from matbp_envs.model import Network, check_choice, check_game_dims, check_int, check_real
 from matbp_envs.model.network_json import NETWORK_KEYS, TYPE_FIELDS, network_from_dict, network_to_dict, same_network
 
@@ -73,14 +75,41 @@ __all__ = [
 ]
 
 ARTIFACT_FORMAT = "matbp-sb3/1"
-# problem -> (env id, required env keys, what the model is, how the CLI takes it)
+
+
+class Problem(NamedTuple):
+    """What an artifact of a problem holds and how it is checked and loaded."""
+
+    env_id: str
+    env_keys: tuple[str, ...]  # the keys its sidecar's env entry must have
+    what: str  # what the model is
+    flag: str  # how the CLI takes it
+    spec: type  # its spec class
+    normalization: type  # its normalisation's class
+    needs_normalization: bool  # the model cannot be run without it
+    bounds: tuple[str, ...]  # env keys that are positive numbers
+
+
 PROBLEMS = {
-    "scheduling": ("matbp/Scheduling-v0", ("horizon", "max_age"), "scheduling policy", "--policies sb3:{path}"),
-    "consensus": (
+    "scheduling": Problem(
+        "matbp/Scheduling-v0",
+        ("horizon", "max_age"),
+        "scheduling policy",
+        "--policies sb3:{path}",
+        SchedulingSpec,
+        SchedulingNormalization,
+        False,
+        (),
+    ),
+    "consensus": Problem(
         "consensus_v0",
         ("horizon", "max_age", "z_max", "u_max"),
         "consensus controller",
         "--env consensus --controller sb3:{path}",
+        ConsensusSpec,
+        ConsensusNormalization,
+        True,
+        ("z_max", "u_max"),
     ),
 }
 
@@ -126,20 +155,10 @@ def _check_algorithm(algorithm) -> str:
     return check_choice("algorithm", algorithm, ALGORITHMS)
 
 
-def _normalization_class(problem: str):
-    from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
-    from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
-
-    return SchedulingNormalization if problem == "scheduling" else ConsensusNormalization
-
-
 def _check_normalization(problem: str, normalization) -> None:
-    cls = _normalization_class(problem)
-    if problem == "scheduling":
-        allowed, ok = f"a {cls.__name__} or None", normalization is None or isinstance(normalization, cls)
-    else:
-        allowed, ok = f"a {cls.__name__}", isinstance(normalization, cls)
-    if not ok:
+    cls, needed = PROBLEMS[problem].normalization, PROBLEMS[problem].needs_normalization
+    allowed = f"a {cls.__name__}" + ("" if needed else " or None")
+    if not (isinstance(normalization, cls) or (normalization is None and not needed)):
         raise TypeError(f"normalization of a {problem} artifact must be {allowed}, got {type(normalization).__name__}")
 
 
@@ -184,7 +203,8 @@ def write_artifact(
     The sidecar gets the :func:`fingerprint` of what it holds and passes :func:`check_sidecar`
     before it is written, atomically (a temporary file, then a rename); returns its path.
     """
-    env_id, keys, _, _ = PROBLEMS[_check_problem(problem)]
+    entry = PROBLEMS[_check_problem(problem)]
+    env_id, keys = entry.env_id, entry.env_keys
     _check_algorithm(algorithm)
     if not isinstance(network, Network):
         raise TypeError(f"network must be a Network, got {network!r}")
@@ -307,7 +327,7 @@ def sidecar_env(spec: ProblemSpec) -> dict[str, Any]:
 def spec_from_sidecar(meta: dict[str, Any]) -> ProblemSpec:
     """The spec a model was trained on, from its checked sidecar (:func:`read_artifact`); keys of
     ``env`` that are no field of the spec are left out, fields a sidecar lacks take their defaults."""
-    cls = SPECS[meta["problem"]]
+    cls = PROBLEMS[meta["problem"]].spec
     fields = {f.name for f in dataclasses.fields(cls)} - {"network"}
     return cls.from_dict({"network": meta["network"], **{k: v for k, v in meta["env"].items() if k in fields}})
 
@@ -368,7 +388,7 @@ def check_sidecar(data, label: str = "sidecar") -> None:
     problem = data["problem"]
     if not isinstance(problem, str) or problem not in PROBLEMS:
         raise ValueError(f"{label} has problem {problem!r}, expected one of {sorted(PROBLEMS)}")
-    env_id, env_keys, _, _ = PROBLEMS[problem]
+    env_id, env_keys = PROBLEMS[problem].env_id, PROBLEMS[problem].env_keys
     if data["env_id"] != env_id:
         raise ValueError(f"{label} has env_id {data['env_id']!r}; a {problem} artifact has {env_id!r}")
     if not isinstance(data["algorithm"], str) or data["algorithm"] not in ALGORITHMS:
@@ -383,9 +403,9 @@ def check_sidecar(data, label: str = "sidecar") -> None:
     for i, t in enumerate(types):
         _entry(label, f"network.types[{i}]", t, TYPE_FIELDS + ("share", "name"), "a type")
     env = _entry(label, "env", data["env"], env_keys, f"the env of a {problem} artifact")
-    norm_cls = _normalization_class(problem)
+    norm_cls = PROBLEMS[problem].normalization
     norm = data["normalization"]
-    if norm is None and problem == "consensus":
+    if norm is None and PROBLEMS[problem].needs_normalization:
         raise ValueError(f"{label}: normalization is null; a consensus artifact has a {norm_cls.__name__}")
     if norm is not None:
         _entry(
@@ -412,9 +432,8 @@ def _check_values(label: str, problem: str, network: dict, env: dict, norm_cls, 
     try:
         check_int("env.horizon", env["horizon"], 1)
         check_int("env.max_age", env["max_age"], 1)
-        if problem == "consensus":
-            for key in ("z_max", "u_max"):
-                check_real(f"env.{key}", env[key], 0.0, open_lo=True)
+        for key in PROBLEMS[problem].bounds:
+            check_real(f"env.{key}", env[key], 0.0, open_lo=True)
     except (ValueError, TypeError) as exc:
         raise ValueError(f"{label}: {exc}") from None
     if norm is None:
@@ -423,7 +442,7 @@ def _check_values(label: str, problem: str, network: dict, env: dict, norm_cls, 
         normalization = norm_cls.from_dict(norm)
     except (ValueError, TypeError) as exc:
         raise ValueError(f"{label}: normalization: {exc}") from None
-    if problem == "consensus":
+    if hasattr(normalization, "state_dim"):  # a game's: it fixes the network's dimensions
         try:
             n, m = check_game_dims(net)
         except ValueError as exc:
@@ -459,8 +478,10 @@ def read_artifact(path, problem: str | None = None) -> dict[str, Any]:
     check_sidecar(data, f"sidecar {side}")
     found = data["problem"]
     if problem is not None and found != problem:
-        _, _, what, flag = PROBLEMS[found]
-        raise ValueError(f"{model_path(path)} is a {what}, not a {PROBLEMS[problem][2]}; use " + flag.format(path=path))
+        what, flag = PROBLEMS[found].what, PROBLEMS[found].flag
+        raise ValueError(
+            f"{model_path(path)} is a {what}, not a {PROBLEMS[problem].what}; use " + flag.format(path=path)
+        )
     return data
 
 
@@ -479,7 +500,7 @@ def make_env_from_artifact(path, num_envs: int | None = None, **overrides):
     norm = meta["normalization"]
     if isinstance(spec, ConsensusSpec):
         from matbp_envs.envs.consensus_v0 import parallel_env
-        from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus
+        from matbp_envs.envs.consensus_wrappers import NormalizeConsensus
 
         if num_envs is not None:
             raise ValueError(
@@ -489,11 +510,7 @@ def make_env_from_artifact(path, num_envs: int | None = None, **overrides):
         return NormalizeConsensus(parallel_env(problem_spec=spec, **kwargs), ConsensusNormalization.from_dict(norm))
     from matbp_envs.envs.scheduling_v0 import SchedulingEnv
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
-    from matbp_envs.envs.scheduling_wrappers import (
-        NormalizeScheduling,
-        NormalizeSchedulingVector,
-        SchedulingNormalization,
-    )
+    from matbp_envs.envs.scheduling_wrappers import NormalizeScheduling, NormalizeSchedulingVector
 
     kwargs["problem_spec"] = spec
     single = num_envs is None
