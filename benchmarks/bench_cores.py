@@ -3,7 +3,7 @@
     python benchmarks/bench_cores.py [--runs 100] [--slots 500] [--skip reproduce,million,...]
                                      [--compile-time]
 
-Every figure is measured in this run, next to the numpy reference core (``backend="numpy"``)
+Every figure is measured in this run, next to the numpy reference core (``core="numpy"``)
 and the plain batched numpy loop of ``yardstick.py`` (MATB-P; for the game also the MFE control),
 so that a loaded machine depresses all three alike. First it prints the CPU (model name, numpy's
 x86-64 level X86_V2/V3/V4, the CPU numba compiles for: the host's, or ``NUMBA_CPU_NAME``) and the
@@ -119,7 +119,7 @@ def fig2_point(runs: int, slots: int, repeats: int) -> None:
     sched, ctl = make_scheduler("matbp", net), make_controller("mfe", net, slots)
     work = runs * net.n_agents * slots
     timing = {
-        b: best_timing(lambda b=b: simulate_consensus(net, sched, ctl, range(runs), slots, backend=b), repeats)
+        b: best_timing(lambda b=b: simulate_consensus(net, sched, ctl, range(runs), slots, core=b), repeats)
         for b in ("numba", "numpy")
     }
     threads = timing["numba"]
@@ -143,7 +143,7 @@ def scheduling(runs: int, slots: int, repeats: int) -> None:
     for name in ("matbp", "whittle"):
         sched = make_scheduler(name, net)
         timing = {
-            b: best_timing(lambda b=b, s=sched: simulate_scheduling(net, s, range(runs), slots, backend=b), repeats)
+            b: best_timing(lambda b=b, s=sched: simulate_scheduling(net, s, range(runs), slots, core=b), repeats)
             for b in ("numba", "numpy")
         }
         compiled = timing["numba"]
@@ -196,9 +196,9 @@ t = time.perf_counter()
 if core == "yardstick":
     yardstick.simulate(net, 10, slots, game=what == "game")
 elif what == "game":
-    simulate_consensus(net, sched, ctl, range(10), slots, backend=core)
+    simulate_consensus(net, sched, ctl, range(10), slots, core=core)
 else:
-    simulate_scheduling(net, sched, range(10), slots, backend=core)
+    simulate_scheduling(net, sched, range(10), slots, core=core)
 seconds = time.perf_counter() - t
 print(json.dumps({"ms_per_slot": 1e3 * seconds / slots, "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}))
 """
@@ -239,7 +239,7 @@ def env_steps(steps: int, repeats: int) -> None:
 
     rate = {}
     for backend in ("numba", "numpy"):
-        env = gym.make("matbp/Scheduling-v0", n_agents=100, capacity_ratio=0.25, horizon=10**9, backend=backend)
+        env = gym.make("matbp/Scheduling-v0", n_agents=100, capacity_ratio=0.25, horizon=10**9, core=backend)
         action = -np.ones(100, np.float32)
         action[np.linspace(0, 99, 40).astype(int)] = 1.0
         env.reset(seed=0)
@@ -268,12 +268,12 @@ from matbp_envs.evaluation.harness import simulate_consensus, simulate_schedulin
 from matbp_envs.model import make_network
 net = make_network(30, capacity_ratio=0.3, erasure_prob=0.2)
 t = time.perf_counter()
-simulate_scheduling(net, "matbp", [0, 1], 5, backend="numba")
-simulate_consensus(net, "matbp", "mfe", [0, 1], 5, backend="numba")
-env = gym.make("matbp/Scheduling-v0", n_agents=30, backend="numba")
+simulate_scheduling(net, "matbp", [0, 1], 5, core="numba")
+simulate_consensus(net, "matbp", "mfe", [0, 1], 5, core="numba")
+env = gym.make("matbp/Scheduling-v0", n_agents=30, core="numba")
 env.reset(seed=0)
 env.step(env.action_space.sample())
-e = consensus_v0.parallel_env(n_agents=30, capacity=7, backend="numba")
+e = consensus_v0.parallel_env(n_agents=30, capacity=7, core="numba")
 e.reset(seed=0)
 e.step({a: np.zeros(1, np.float32) for a in e.agents})
 print(time.perf_counter() - t)

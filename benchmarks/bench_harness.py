@@ -100,8 +100,8 @@ def main(argv=None) -> None:
 
         def core(name, game=game):
             if game:
-                return simulate_consensus(net, name, "mfe", seeds, args.slots, backend=args.core)
-            return simulate_scheduling(net, name, seeds, args.slots, backend=args.core)
+                return simulate_consensus(net, name, "mfe", seeds, args.slots, core=args.core)
+            return simulate_scheduling(net, name, seeds, args.slots, core=args.core)
 
         sticks = [yardstick.simulate(net, args.runs, args.slots, game=game, seed=s) for s in range(args.repeats)]
         stick = max(r for r, _ in sticks)

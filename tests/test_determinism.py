@@ -100,14 +100,14 @@ def simulation_cases(backend: str) -> dict[str, str]:
     out = {}
     for name, net in networks().items():
         for policy in ("matbp", "matbp-wc", "whittle", "greedy-cost", "greedy-age", "round-robin", "random", "relaxed"):
-            runs = simulate_scheduling(net, policy, [0, 1, 2], 300, 50, backend=backend)
+            runs = simulate_scheduling(net, policy, [0, 1, 2], 300, 50, core=backend)
             out[f"scheduling/{name}/{policy}"] = digest(runs.mean_cost, runs.attempts_per_slot)
     game = {"paper": make_network(90, capacity_ratio=0.45, erasure_prob=0.2), "two-d": networks()["two-d"]}
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)
         for name, net in game.items():
             for scheduler, controller in (("matbp", "mfe"), ("whittle", "mfe"), ("matbp", "zero")):
-                runs = simulate_consensus(net, scheduler, controller, [3, 4], 120, 20, backend=backend)
+                runs = simulate_consensus(net, scheduler, controller, [3, 4], 120, 20, core=backend)
                 out[f"consensus/{name}/{scheduler}+{controller}"] = digest(
                     runs.mean_cost, runs.mean_cost_by_type, runs.attempts_per_slot
                 )
@@ -124,7 +124,7 @@ def env_cases(backend: str) -> dict[str, str]:
 
     out = {}
     for p in (0.3, (0.1, 0.3, 0.5)):
-        env = gym.make("matbp/Scheduling-v0", n_agents=12, capacity=3, erasure_prob=p, backend=backend)
+        env = gym.make("matbp/Scheduling-v0", n_agents=12, capacity=3, erasure_prob=p, core=backend)
         obs, _ = env.reset(seed=5)
         rng = np.random.default_rng(1)
         frames = [obs]
@@ -133,7 +133,7 @@ def env_cases(backend: str) -> dict[str, str]:
             frames += [obs, [r, info["cost"]]]
         out[f"env/scheduling/p={p}"] = digest(*frames)
     venv = SchedulingVectorEnv(
-        num_envs=3, n_agents=12, capacity=3, erasure_prob=0.3, horizon=50, backend=backend, autoreset_mode="SameStep"
+        num_envs=3, n_agents=12, capacity=3, erasure_prob=0.3, horizon=50, core=backend, autoreset_mode="SameStep"
     )
     obs, _ = venv.reset(seed=7)
     rng = np.random.default_rng(2)
@@ -145,9 +145,7 @@ def env_cases(backend: str) -> dict[str, str]:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)
         for name, p in (("paper", 0.2), ("per-type", (0.1, 0.2, 0.4))):
-            game = consensus_v0.parallel_env(
-                n_agents=30, capacity_ratio=0.45, erasure_prob=p, horizon=60, backend=backend
-            )
+            game = consensus_v0.parallel_env(n_agents=30, capacity_ratio=0.45, erasure_prob=p, horizon=60, core=backend)
             observations, _ = game.reset(seed=3)
             mfe = make_controller("mfe", game.network, game.horizon)
             n, k, frames = game.n, 0, [np.stack(list(observations.values()))]

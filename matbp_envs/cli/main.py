@@ -122,7 +122,7 @@ def _cmd_evaluate_scheduling(args) -> int:
     from matbp_envs.envs.spec import SchedulingSpec
     from matbp_envs.evaluation.harness import evaluate_scheduling
 
-    spec = SchedulingSpec(network_from_args(args), horizon=args.horizon, backend=args.core)
+    spec = SchedulingSpec(network_from_args(args), horizon=args.horizon, core=args.core)
     net, names = spec.network, args.policy_names
     seeds = list(range(args.seed, args.seed + args.seeds))
     bound, rows = evaluate_scheduling(
@@ -221,7 +221,7 @@ def _cmd_evaluate_consensus(args) -> int:
         scheduler=args.scheduler,
         x0_mean=_float_list(args.x0_mean, "--x0-mean"),
         x0_std=_float_list(args.x0_std, "--x0-std"),
-        backend=args.core,
+        core=args.core,
     )
     net = spec.network
     seeds = list(range(args.seed, args.seed + args.seeds))
@@ -312,7 +312,7 @@ def check_core(core: str | None) -> None:
             resolve_backend(core)
         except ValueError as exc:
             flag = f"--core {core}" if core is not None else f"MATBP_CORE={os.environ['MATBP_CORE']}"
-            raise ValueError(f"{flag}: {exc}".replace("use backend='numpy'", "use --core numpy")) from None
+            raise ValueError(f"{flag}: {exc}".replace("use core='numpy'", "use --core numpy")) from None
 
 
 def _check_evaluate(args) -> None:
@@ -449,8 +449,8 @@ def _nash_params(args) -> dict:
 def _check_reproduce(args) -> None:
     check_output_dir(args.out, "--out")
     check_core(args.core)
-    if args.backend == "ray" and importlib.util.find_spec("ray") is None:
-        raise ValueError("--backend ray needs ray: pip install 'matbp-envs[ray]'")
+    if args.parallel_backend == "ray" and importlib.util.find_spec("ray") is None:
+        raise ValueError("--parallel-backend ray needs ray: pip install 'matbp-envs[ray]'")
 
 
 def _cmd_reproduce(args) -> int:
@@ -461,7 +461,7 @@ def _cmd_reproduce(args) -> int:
         quick=args.quick,
         seeds=args.seeds,
         workers=args.workers,
-        backend=args.backend,
+        parallel_backend=args.parallel_backend,
         progress=show_progress(args),
         core=args.core,
     )
@@ -777,10 +777,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", type=int_arg(2, MAX_SEEDS), help="runs per point")
     p.add_argument("--workers", type=int_arg(1, MAX_WORKERS), default=1, help="worker processes (joblib)")
     p.add_argument(
-        "--backend",
+        "--parallel-backend",
+        "--backend",  # its old name
+        dest="parallel_backend",
         default="loky",
         choices=("loky", "ray"),
-        help="joblib backend; ray needs the ray extra and a running or local cluster",
+        help="joblib's backend for --workers > 1; ray needs the ray extra and a running or local cluster "
+        "(--backend: the old name of this flag)",
     )
     add_core_flag(p)
     add_quiet_flag(p, "--no-progress")  # its name before --quiet

@@ -89,15 +89,15 @@ def default_backend(work: int | None = None) -> str:
     return "numba"
 
 
-def resolve_backend(backend: str | None, work: int | None = None) -> str:
-    """``backend`` checked: "numba" or "numpy"; None: :func:`default_backend` (of ``work``
-    agent-slots, if given). ValueError for "numba" without numba installed."""
-    if backend is None:
+def resolve_backend(core: str | None, work: int | None = None) -> str:
+    """The simulation core ``core`` checked: "numba" or "numpy"; None: :func:`default_backend`
+    (of ``work`` agent-slots, if given). ValueError for "numba" without numba installed."""
+    if core is None:
         return default_backend(work)
-    backend = check_choice("backend", backend, BACKENDS)
-    if backend == "numba" and not numba_available():
+    core = check_choice("core", core, BACKENDS)
+    if core == "numba" and not numba_available():
         problem = _numba_problem()
         if problem is None or importlib.util.find_spec("numba") is None:
-            raise ValueError("backend='numba' needs numba: pip install 'matbp-envs[fast]', or use backend='numpy'")
-        raise ValueError(f"backend='numba' cannot run: {problem}; use backend='numpy'")
-    return backend
+            raise ValueError("core='numba' needs numba: pip install 'matbp-envs[fast]', or use core='numpy'")
+        raise ValueError(f"core='numba' cannot run: {problem}; use core='numpy'")
+    return core

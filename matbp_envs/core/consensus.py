@@ -54,7 +54,16 @@ import numpy as np
 from matbp_envs.core.backend import resolve_backend
 from matbp_envs.core.scheduling import SchedulingModel, SlotOutcome, check_scores, distinct_generators
 from matbp_envs.core.streams import RawStream, run_streams
-from matbp_envs.model import Network, check_choice, check_game_dims, check_int, check_real_array, check_seed
+from matbp_envs.model import (
+    Network,
+    check_choice,
+    check_game_dims,
+    check_int,
+    check_real_array,
+    check_seed,
+    renamed_attribute,
+    renamed_keyword,
+)
 from matbp_envs.model.numerics import psd_factor
 
 __all__ = [
@@ -326,9 +335,7 @@ def _with_capacity_rule(scheduling: SchedulingModel, scheduler, enforce_capacity
         enforce_capacity = bool(getattr(scheduler, "enforces_capacity", True))
     if enforce_capacity:
         return scheduling
-    return SchedulingModel(
-        scheduling.network, max_age=scheduling.max_age, enforce_capacity=False, backend=scheduling.backend
-    )
+    return SchedulingModel(scheduling.network, max_age=scheduling.max_age, enforce_capacity=False, core=scheduling.core)
 
 
 class ConsensusModel:
@@ -348,10 +355,14 @@ class ConsensusModel:
         max_age: the AoI cap (default as the scheduling env chooses it).
         enforce_capacity: default: unless the scheduler says otherwise (``relaxed``).
         z_prior: ``"mean"`` (default) or ``"zero"``: the decoder's estimate before any packet.
-        backend: ``"numba"`` (compiled slots), ``"numpy"`` (the readable reference: the same
-            bits) or None: numba if installed (:func:`~matbp_envs.core.backend.default_backend`).
+        core: ``"numba"`` (compiled slots), ``"numpy"`` (the readable reference: the same
+            bits) or None: numba if installed (:func:`~matbp_envs.core.backend.default_backend`);
+            ``backend=`` is its old name.
     """
 
+    backend = renamed_attribute("backend", "core")
+
+    @renamed_keyword("backend", "core")
     def __init__(
         self,
         network: Network,
@@ -363,9 +374,9 @@ class ConsensusModel:
         max_age: int | None = None,
         enforce_capacity: bool | None = None,
         z_prior: str = "mean",
-        backend: str | None = None,
+        core: str | None = None,
     ):
-        self.backend = resolve_backend(backend)
+        self.core = resolve_backend(core)
         network = with_initial_state(network, x0_mean=x0_mean, x0_std=x0_std, x0_cov=x0_cov)
         self.n, self.m = check_game_dims(network)
         self.network = network
@@ -373,7 +384,7 @@ class ConsensusModel:
         self.n_agents = network.n_agents
         self.type_index = network.type_index
         self.type_slices = _type_slices(network.counts)
-        scheduling = SchedulingModel(network, max_age=max_age, backend=self.backend)
+        scheduling = SchedulingModel(network, max_age=max_age, core=self.core)
         self.scheduler = _scheduler_for(scheduler, network, scheduling.max_age)
         self._trusted_scores = bool(getattr(self.scheduler, "raw_stream_scores", False))
         self.scheduling = _with_capacity_rule(scheduling, self.scheduler, enforce_capacity)
@@ -492,7 +503,7 @@ class ConsensusModel:
         if scores is None:
             scores = self.scores(state)
         next_age, out = self.scheduling.step(state.age, scores, state.channel_stream, with_cost=False)
-        if self.backend == "numba":
+        if self.core == "numba":
             _kernels().consensus_observe(
                 state.Z, state.X, state.U_prev, out.delivered, self._dense, state.k > 0, STATE_BOUND
             )
@@ -537,7 +548,7 @@ class ConsensusModel:
         if slot == 0:
             self._draw_noise(state)
         X = state.X
-        if self.backend == "numba":
+        if self.core == "numba":
             cost = _kernels().consensus_apply(X, U, state.noise[:, slot], self._dense, STATE_BOUND)
             np.copyto(state.U_prev, U)
             state.k += 1
@@ -573,7 +584,7 @@ class ConsensusModel:
 
     def _draw_noise(self, state: ConsensusState) -> None:
         buf = state.noise
-        if self.backend == "numba":
+        if self.core == "numba":
             _kernels().fill_standard_normal(state.noise_rngs, buf)
         else:
             for i, rng in enumerate(state.noise_rngs):
@@ -628,7 +639,7 @@ class ConsensusModel:
     def _fused_rollout(self, state, controller, horizon, burn_in) -> ConsensusRuns | None:
         """The whole rollout in one compiled call, when the numba core runs a reference
         scheduler and a controller that describe themselves as data; else None."""
-        if self.backend != "numba" or not self._trusted_scores:
+        if self.core != "numba" or not self._trusted_scores:
             return None
         rule = getattr(self.scheduler, "score_rule", lambda: None)()
         feedback = getattr(controller, "linear_feedback", lambda n: None)(burn_in + horizon)

@@ -19,7 +19,7 @@ import numpy as np
 
 from matbp_envs.core.backend import resolve_backend
 from matbp_envs.core.streams import RawStream, as_raw_stream, channel_rng, scheduler_rng
-from matbp_envs.model import Network, check_int, check_real_array
+from matbp_envs.model import Network, check_int, check_real_array, renamed_attribute, renamed_keyword
 from matbp_envs.theory.aoi import COST_CEILING, cost, default_max_age
 
 __all__ = [
@@ -207,14 +207,16 @@ class SchedulingModel:
         network: the :class:`~matbp_envs.model.Network`.
         max_age: AoI cap (default: the largest tau <= 1000 with c(tau) <= 1e100 for every type).
         enforce_capacity: False runs the relaxed problem (any number of attempts per slot).
-        backend: ``"numba"`` (the compiled slot), ``"numpy"`` (the readable reference: the same
-            bits) or None: numba if installed (:func:`~matbp_envs.core.backend.default_backend`).
+        core: ``"numba"`` (the compiled slot), ``"numpy"`` (the readable reference: the same
+            bits) or None: numba if installed (:func:`~matbp_envs.core.backend.default_backend`);
+            ``backend=`` is its old name.
     """
 
+    @renamed_keyword("backend", "core")
     def __init__(
-        self, network: Network, max_age: int | None = None, enforce_capacity: bool = True, backend: str | None = None
+        self, network: Network, max_age: int | None = None, enforce_capacity: bool = True, core: str | None = None
     ):
-        self.backend = resolve_backend(backend)
+        self.core = resolve_backend(core)
         max_age = aoi_cap(network, max_age)
         table = np.stack([cost(t, np.arange(max_age + 1)) for t in network.types])
         self.network = network
@@ -245,6 +247,8 @@ class SchedulingModel:
         warnings.warn("SchedulingModel.erasure_thresholds is erasure_cuts now", DeprecationWarning, stacklevel=2)
         return self.erasure_cuts
 
+    backend = renamed_attribute("backend", "core")
+
     def initial_age(self, n_runs: int = 1) -> np.ndarray:
         return np.zeros((n_runs, self.n_agents), dtype=np.int64)
 
@@ -265,7 +269,7 @@ class SchedulingModel:
         """
         n = self.n_agents
         raw = as_raw_stream(rngs, n).next()
-        if self.backend == "numba":
+        if self.core == "numba":
             return self._compiled_step(age, scores, raw, with_cost)
         costs = self.slot_cost(age).mean(axis=1) if with_cost else None
         sent = select_attempts(scores, age, self.capacity, None, self.age_bits, raw)
@@ -314,7 +318,7 @@ class SchedulingModel:
             )
         scheduler.reset(seeds.size)
         name = scheduler.name or type(scheduler).__name__
-        rule = getattr(scheduler, "score_rule", lambda: None)() if self.backend == "numba" and on_slot is None else None
+        rule = getattr(scheduler, "score_rule", lambda: None)() if self.core == "numba" and on_slot is None else None
         channel = [channel_rng(int(s)) for s in seeds]
         if rule is not None:
             totals = self.rollout_rule(rule, channel, [scheduler_rng(int(s)) for s in seeds], horizon, burn_in)
@@ -364,8 +368,8 @@ class SchedulingModel:
         the runs' fresh channel and scheduler streams. Gives the bits of stepping :meth:`step`
         slot by slot with that scheduler; returns a :class:`SchedulingTotals`.
         """
-        if self.backend != "numba":
-            raise ValueError(f"rollout_rule runs on the numba core, this model's backend is {self.backend!r}")
+        if self.core != "numba":
+            raise ValueError(f"rollout_rule runs on the numba core, this model's core is {self.core!r}")
         if len(channel_rngs) != len(scheduler_rngs) or not distinct_generators(channel_rngs, scheduler_rngs):
             raise ValueError(
                 "channel_rngs and scheduler_rngs must hold one generator per run each, none shared "

@@ -39,7 +39,7 @@ from matbp_envs.envs.arguments import keyword_only_after_first
 from matbp_envs.envs.rendering import ConsensusFrame, show_frame, warn_no_render_mode
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
 from matbp_envs.envs.spec import U_MAX, Z_MAX, ConsensusSpec
-from matbp_envs.model import check_choice, check_int, check_real_array, holds_bool
+from matbp_envs.model import check_choice, check_int, check_real_array, holds_bool, renamed_keyword
 
 __all__ = [
     "ConsensusEnv",
@@ -206,8 +206,10 @@ class ConsensusEnv(ParallelEnv):
     | `z_max`          | 1e5       | observation bound of Z                                     |
     | `z_prior`        | "mean"    | decoder prior before any packet: "mean" or "zero"          |
     | `render_mode`    | None      | "human" (a window), "ansi" (text) or "rgb_array" (frame)   |
-    | `backend`        | None      | "numba" (compiled) or "numpy" (reference):                 |
+    | `core`           | None      | "numba" (compiled) or "numpy" (reference):                 |
     |                  |           | same bits; None: numba if installed                        |
+    | `problem_spec`   | None      | a `ConsensusSpec` (`matbp_envs.envs.spec`) in place of the |
+    |                  |           | arguments above but `render_mode`                          |
 
     The arguments are keyword-only after `n_agents` (`parallel_env`, `raw_env` and `env` take
     keywords only), the ones shared with `matbp/Scheduling-v0` first and in its order, then the
@@ -233,6 +235,9 @@ class ConsensusEnv(ParallelEnv):
 
     ## Version History
 
+    * v0, matbp-envs 0.3.0: `problem_spec=` takes the game's settings as one frozen
+      `ConsensusSpec` (`env.problem_spec` holds it either way); `backend=` is now `core=` (the old
+      name still works, with a `DeprecationWarning`). Results are unchanged.
     * v0, matbp-envs 0.2.0: `max_cycles`, `state()` and `state_space`, `render_mode="human"` and
       the numpy-drawn `rgb_array` frame; `erasure_prob` one p per type; `backend=`; each agent's
       info has its `cost` (minus its reward) and `over_capacity`; the arguments after `n_agents`
@@ -271,11 +276,12 @@ class ConsensusEnv(ParallelEnv):
         "max_age",
         "z_prior",
         "render_mode",
-        "backend",
+        "core",
         "max_cycles",
         "problem_spec",  # new, keyword-only
     )
 
+    @renamed_keyword("backend", "core")
     @keyword_only_after_first(LEGACY_ORDER)
     def __init__(
         self,
@@ -299,7 +305,7 @@ class ConsensusEnv(ParallelEnv):
         z_max: float = Z_MAX,
         z_prior: str = "mean",
         render_mode: str | None = None,
-        backend: str | None = None,
+        core: str | None = None,
         problem_spec: ConsensusSpec | None = None,
     ):
         horizon = _resolve_horizon(horizon, max_cycles)
@@ -315,7 +321,7 @@ class ConsensusEnv(ParallelEnv):
             network=network,
             horizon=horizon,
             max_age=max_age,
-            backend=backend,
+            core=core,
             x0_mean=x0_mean,
             x0_std=x0_std,
             x0_cov=x0_cov,

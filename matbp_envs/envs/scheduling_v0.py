@@ -13,7 +13,7 @@ from matbp_envs.envs.arguments import keyword_only_after_first
 from matbp_envs.envs.rendering import SchedulingFrame, render_text, warn_no_render_mode
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
 from matbp_envs.envs.spec import SchedulingSpec
-from matbp_envs.model import check_choice
+from matbp_envs.model import check_choice, renamed_keyword
 
 __all__ = ["SchedulingEnv", "SchedulingFrame", "render_text", "INFO_KEYS", "RESET_INFO"]
 
@@ -132,7 +132,7 @@ class SchedulingEnv(gym.Env):
     | `horizon`        | 500        | slots per episode (truncation)                          |
     | `max_age`        | None       | AoI cap (see Episode End)                               |
     | `render_mode`    | None       | "rgb_array", "ansi" or None (see Rendering)             |
-    | `backend`        | None       | "numba" (compiled) or "numpy" (reference):              |
+    | `core`           | None       | "numba" (compiled) or "numpy" (reference):              |
     |                  |            | same bits; None: numba if installed                     |
     | `problem_spec`   | None       | a `SchedulingSpec` (`matbp_envs.envs.spec`) in place of |
     |                  |            | the arguments above but `render_mode`                   |
@@ -144,7 +144,8 @@ class SchedulingEnv(gym.Env):
     ## Version History
 
     * v0, matbp-envs 0.3.0: `problem_spec=` takes the problem's settings as one frozen
-      `SchedulingSpec` (`env.problem_spec` holds it either way). Results are unchanged.
+      `SchedulingSpec` (`env.problem_spec` holds it either way); `backend=` is now `core=` (the
+      old name still works, with a `DeprecationWarning`). Results are unchanged.
     * v0, matbp-envs 0.2.0: the default `horizon` is 500 (it was 1000), that of `consensus_v0`,
       the paper's game (T = 500) and the evaluation harness: `gym.make` with no `horizon`
       truncates at slot 500 (pass `horizon=1000` for the old episodes; with an explicit
@@ -175,10 +176,11 @@ class SchedulingEnv(gym.Env):
         "max_age",
         "network",
         "render_mode",
-        "backend",
+        "core",
         "problem_spec",  # new, keyword-only
     )
 
+    @renamed_keyword("backend", "core")
     @keyword_only_after_first(LEGACY_ORDER)
     def __init__(
         self,
@@ -194,7 +196,7 @@ class SchedulingEnv(gym.Env):
         horizon: int = 500,
         max_age: int | None = None,
         render_mode: str | None = None,
-        backend: str | None = None,
+        core: str | None = None,
         problem_spec: SchedulingSpec | None = None,
     ):
         spec = SchedulingSpec.of(
@@ -209,7 +211,7 @@ class SchedulingEnv(gym.Env):
             network=network,
             horizon=horizon,
             max_age=max_age,
-            backend=backend,
+            core=core,
         )
         check_choice("render_mode", render_mode, (None, *self.metadata["render_modes"]))
         self.problem_spec, self.network, self.horizon = spec, spec.network, spec.horizon

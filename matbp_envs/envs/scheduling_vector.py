@@ -28,7 +28,7 @@ from matbp_envs.envs.rendering import SchedulingFrame, render_text, warn_no_rend
 from matbp_envs.envs.reset import ResetNeeded, check_reset_args
 from matbp_envs.envs.scheduling_v0 import INFO_KEYS, RESET_INFO, SchedulingEnv
 from matbp_envs.envs.spec import SchedulingSpec
-from matbp_envs.model import check_choice, check_int, check_seed
+from matbp_envs.model import check_choice, check_int, check_seed, renamed_keyword
 
 __all__ = ["SchedulingVectorEnv"]
 
@@ -158,9 +158,9 @@ class SchedulingVectorEnv(VectorEnv):
     `num_envs` (K, default 1) plus every argument of :class:`SchedulingEnv`, in its order and
     keyword-only as there (`n_agents`, `capacity`, `capacity_ratio`, `erasure_prob`,
     `agent_types`, `preset`, `counts`, `network`, `horizon`, `max_age`, `render_mode`,
-    `backend`), then `max_episode_steps`, `autoreset_mode` and `problem_spec` (a
+    `core`), then `max_episode_steps`, `autoreset_mode` and `problem_spec` (a
     :class:`~matbp_envs.envs.spec.SchedulingSpec` in place of the network arguments, `horizon`,
-    `max_age` and `backend`). `max_episode_steps`, if given
+    `max_age` and `core`). `max_episode_steps`, if given
     (e.g. by a registration that sets it), truncates at min(`horizon`, `max_episode_steps`), as a
     `TimeLimit` around the single env would. A call that gives more than `num_envs` positionally
     is read in the old order (`SchedulingVectorEnv.LEGACY_ORDER`) with a `DeprecationWarning`.
@@ -193,11 +193,12 @@ class SchedulingVectorEnv(VectorEnv):
         "network",
         "render_mode",
         "max_episode_steps",
-        "backend",
+        "core",
         "autoreset_mode",
         "problem_spec",  # new, keyword-only
     )
 
+    @renamed_keyword("backend", "core")
     @keyword_only_after_first(LEGACY_ORDER)
     def __init__(
         self,
@@ -214,7 +215,7 @@ class SchedulingVectorEnv(VectorEnv):
         horizon: int = 500,
         max_age: int | None = None,
         render_mode: str | None = None,
-        backend: str | None = None,
+        core: str | None = None,
         max_episode_steps: int | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
         problem_spec: SchedulingSpec | None = None,
@@ -234,7 +235,7 @@ class SchedulingVectorEnv(VectorEnv):
             network=network,
             horizon=horizon,
             max_age=max_age,
-            backend=backend,
+            core=core,
         )
         check_choice("render_mode", render_mode, (None, *self.metadata["render_modes"]))
         self.problem_spec, self.network, self.horizon = spec, spec.network, spec.horizon

@@ -7,11 +7,11 @@ one object. Each env keeps its keyword constructor as a thin front (``Scheduling
 
 | spec               | env                                         | what it fixes                        |
 |--------------------|---------------------------------------------|--------------------------------------|
-| `SchedulingSpec`   | `matbp/Scheduling-v0`, `SchedulingVectorEnv` | network, horizon, max_age, backend   |
+| `SchedulingSpec`   | `matbp/Scheduling-v0`, `SchedulingVectorEnv` | network, horizon, max_age, core      |
 | `ConsensusSpec`    | `consensus_v0`, `ConsensusVectorEnv`         | the above, scheduler, bounds, z_prior |
 
 ``spec.to_dict()`` is plain JSON (``to_json``/``from_json`` round-trip it); the network part is
-:func:`~matbp_envs.model.network_json.network_to_dict`. ``backend`` (which core runs) changes no
+:func:`~matbp_envs.model.network_json.network_to_dict`. ``core`` (which simulation core runs) changes no
 result and is left out of the JSON when not set.
 """
 
@@ -64,21 +64,21 @@ class ProblemSpec:
         horizon: slots per episode (truncation), an integer >= 1.
         max_age: the AoI cap; None resolves, once, to the largest tau <= 1000 with c(tau) <= 1e100
             for every type, and the spec then holds that number.
-        backend: the core, ``"numba"`` or ``"numpy"`` (the same bits); None: numba if it works.
+        core: the simulation core, ``"numba"`` or ``"numpy"`` (the same bits); None: numba if it works.
     """
 
     PROBLEM: ClassVar[str] = ""
     network: Network
     horizon: int = HORIZON
     max_age: int | None = None
-    backend: str | None = None
+    core: str | None = None
 
     def __post_init__(self):
         if not isinstance(self.network, Network):
             raise TypeError(f"network must be a Network (see make_network), got {self.network!r}")
         _set(self, "horizon", check_int("horizon", self.horizon, 1))
         _set(self, "max_age", aoi_cap(self.network, self.max_age))
-        check_choice("backend", self.backend, (None, *BACKENDS))
+        check_choice("core", self.core, (None, *BACKENDS))
 
     @classmethod
     def from_kwargs(cls, *, network: Network | None = None, **kwargs):
@@ -145,7 +145,7 @@ class ProblemSpec:
         out = {"problem": self.PROBLEM, "network": network_to_dict(self.network)}
         for f in dataclasses.fields(self):
             value = getattr(self, f.name)
-            if f.name != "network" and not (f.name == "backend" and value is None):
+            if f.name != "network" and not (f.name == "core" and value is None):
                 out[f.name] = value
         return out
 
@@ -178,9 +178,7 @@ class SchedulingSpec(ProblemSpec):
 
     def model(self, enforce_capacity: bool = True) -> SchedulingModel:
         """The batched core of this problem."""
-        return SchedulingModel(
-            self.network, max_age=self.max_age, enforce_capacity=enforce_capacity, backend=self.backend
-        )
+        return SchedulingModel(self.network, max_age=self.max_age, enforce_capacity=enforce_capacity, core=self.core)
 
     def spaces(self) -> tuple[spaces.Box, spaces.Box]:
         """(action space, observation space), new objects (each env seeds its own): one priority
@@ -247,7 +245,7 @@ class ConsensusSpec(ProblemSpec):
             max_age=self.max_age,
             enforce_capacity=enforce_capacity,
             z_prior=self.z_prior,
-            backend=self.backend,
+            core=self.core,
         )
 
     def spaces(self) -> tuple[spaces.Box, spaces.Box]:

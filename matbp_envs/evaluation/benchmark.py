@@ -370,7 +370,7 @@ def task_yardstick(task: BenchmarkTask, lower_bound: float) -> dict:
     return {"name": "lower_bound", "value": float(lower_bound)}
 
 
-def _run_task(task, given, workers, backend, store, command, seeds=None) -> dict:
+def _run_task(task, given, workers, core, store, command, seeds=None) -> dict:
     """The record of ``task`` (on ``seeds``, default the task's) for the harness's ``given``."""
     net = task.network()
     seeds = task.seeds if seeds is None else seeds
@@ -384,7 +384,7 @@ def _run_task(task, given, workers, backend, store, command, seeds=None) -> dict
             task.horizon,
             task.burn_in,
             workers=workers,
-            backend=backend,
+            core=core,
             store=store,
             command=command,
         )
@@ -395,7 +395,7 @@ def _run_task(task, given, workers, backend, store, command, seeds=None) -> dict
     else:
         from matbp_envs.theory.mfe import AssumptionWarning
 
-        kw = dict(workers=workers, backend=backend, store=store, command=command)
+        kw = dict(workers=workers, core=core, store=store, command=command)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", AssumptionWarning)  # the MFE is the yardstick, however it was found
             result = evaluate_consensus(net, task.scheduler, given, seeds, task.horizon, task.burn_in, **kw)
@@ -428,7 +428,7 @@ def run_benchmark(
     tasks=None,
     quick: bool = False,
     workers: int = 1,
-    backend: str | None = None,
+    core: str | None = None,
     store=None,
     progress=None,
 ) -> dict:
@@ -447,7 +447,7 @@ def run_benchmark(
             continue
         t0 = time.perf_counter()
         try:
-            record = _run_task(task, given, workers, backend, store, command)
+            record = _run_task(task, given, workers, core, store, command)
         except (ValueError, TypeError) as exc:
             raise ValueError(f"task {task.name} ({task.network().describe()}): {exc}") from None
         record["seconds"] = round(time.perf_counter() - t0, 2)
@@ -465,7 +465,7 @@ def run_benchmark(
         "policy_key": policy.key,
         "kind": records[0]["kind"] if len({r["kind"] for r in records}) == 1 else "mixed",
         "package": {"version": __version__, **_git_revision()},
-        "core": resolve_backend(backend),
+        "core": resolve_backend(core),
         "cpu_level": cpu_level(),
         "machine": {"python": platform.python_version(), "numpy": np.__version__, "cpus": os.cpu_count()},
         "workers": workers,
@@ -532,9 +532,7 @@ def _same(a, b) -> bool:
     return json.dumps(a, allow_nan=True) == json.dumps(b, allow_nan=True)
 
 
-def verify_results(
-    data: dict, samples: int = 2, seed: int | None = None, workers: int = 1, backend=None
-) -> VerifyReport:
+def verify_results(data: dict, samples: int = 2, seed: int | None = None, workers: int = 1, core=None) -> VerifyReport:
     """Check a results record: its tasks are the suite's, every statistic follows from its
     per-seed costs, and ``samples`` seeds of each task (drawn with ``seed``; None: at random),
     run again for the policy and the reference, give the recorded costs bit for bit."""
@@ -581,7 +579,7 @@ def verify_results(
             continue
         if picks:
             seeds = [task.first_seed + i for i in picks]
-            again = _run_task(task, given, workers, backend, None, command, seeds)
+            again = _run_task(task, given, workers, core, None, command, seeds)
             for key in ("lower_bound", "optimum", "yardstick") if task.kind == "scheduling" else ():
                 if not _same(again[key], rec.get(key)):
                     report.failures.append(f"{name}: {key} {again[key]!r}, recorded {rec.get(key)!r}")

@@ -18,7 +18,7 @@ from matbp_envs.envs.spec import ConsensusSpec, SchedulingSpec
 from matbp_envs.evaluation.stats import Summary, summarise
 from matbp_envs.evaluation.store import RunStore, check_seeds, file_digest, network_config
 from matbp_envs.evaluation.sweep import Task, run_sweep
-from matbp_envs.model import Network, check_int
+from matbp_envs.model import Network, check_int, renamed_keyword
 from matbp_envs.policies.entry_points import sb3_path
 from matbp_envs.policies.schedulers import Scheduler, as_scheduler
 from matbp_envs.theory.relaxed import relaxed_solution
@@ -48,6 +48,7 @@ def _check_counts(horizon, burn_in) -> tuple[int, int]:
     return check_int("horizon", horizon, 1), check_int("burn_in", burn_in, 0)
 
 
+@renamed_keyword("backend", "core")
 def simulate_scheduling(
     network: Network,
     scheduler: Scheduler | str,
@@ -55,11 +56,12 @@ def simulate_scheduling(
     horizon: int,
     burn_in: int = 0,
     max_age: int | None = None,
-    backend: str | None = None,
+    core: str | None = None,
 ) -> SchedulingRuns:
     """Run ``scheduler`` on ``network`` for every seed (one run each, all batched).
 
-    ``backend``: the core's, "numba" or "numpy" (the same results); None: numba if installed
+    ``core``: the simulation core, "numba" or "numpy" (the same results; ``backend=`` is its old
+    name); None: numba if installed
     (numpy for a small job while numba is not loaded: :func:`~matbp_envs.core.backend.default_backend`).
     """
     horizon, burn_in = _check_counts(horizon, burn_in)
@@ -67,8 +69,8 @@ def simulate_scheduling(
     if seeds.size == 0:
         raise ValueError("seeds must not be empty")
     scheduler = as_scheduler(scheduler, network, max_age)
-    backend = resolve_backend(backend, seeds.size * network.n_agents * (burn_in + horizon))
-    model = SchedulingModel(network, max_age=max_age, enforce_capacity=scheduler.enforces_capacity, backend=backend)
+    core = resolve_backend(core, seeds.size * network.n_agents * (burn_in + horizon))
+    model = SchedulingModel(network, max_age=max_age, enforce_capacity=scheduler.enforces_capacity, core=core)
     return model.rollout(scheduler, horizon, seeds, burn_in=burn_in)
 
 
@@ -141,6 +143,7 @@ def run_config(command: str, network: Network, horizon: int, burn_in: int, **pol
     }
 
 
+@renamed_keyword("backend", "core")
 def scheduling_runs(
     network: Network,
     scheduler,
@@ -148,10 +151,10 @@ def scheduling_runs(
     horizon: int,
     burn_in: int = 0,
     max_age: int | None = None,
-    backend: str | None = None,
+    core: str | None = None,
 ) -> list[dict]:
     """:func:`simulate_scheduling` as one row per seed (what a results store keeps of a run)."""
-    runs = simulate_scheduling(network, scheduler, seeds, horizon, burn_in, max_age, backend)
+    runs = simulate_scheduling(network, scheduler, seeds, horizon, burn_in, max_age, core)
     return [
         {
             "seed": int(s),
@@ -188,10 +191,10 @@ def _sweep(tasks: list[Task], store: RunStore | None, workers: int, progress: bo
         return run_sweep(tasks, memory, workers, progress=progress, chunks=chunks)
 
 
-def _task_backend(backend: str | None, progress: bool, work: int) -> str | None:
+def _task_core(core: str | None, progress: bool, work: int) -> str | None:
     """The core of a task split for a progress bar: chosen for the whole task's ``work``
     (agent-slots), as it would be unsplit, not for each smaller batch."""
-    return resolve_backend(backend, work) if progress else backend
+    return resolve_backend(core, work) if progress else core
 
 
 def _seed_list(seeds) -> list[int]:
@@ -219,6 +222,7 @@ def _key_max_age(spec) -> int | None:
     return None if spec.default_max_age else spec.max_age  # how stores have keyed the default cap
 
 
+@renamed_keyword("backend", "core")
 def evaluate_scheduling(
     network: Network | SchedulingSpec,
     policies: Sequence[Scheduler | str],
@@ -227,7 +231,7 @@ def evaluate_scheduling(
     burn_in: int = 0,
     max_age: int | None = None,
     workers: int = 1,
-    backend: str | None = None,
+    core: str | None = None,
     store: RunStore | None = None,
     command: str = "evaluate scheduling",
     progress: bool = False,
@@ -235,29 +239,29 @@ def evaluate_scheduling(
     """Evaluate schedulers; returns (lower bound, list of :class:`PolicyResult`).
 
     ``network``: a :class:`~matbp_envs.envs.spec.SchedulingSpec` (its horizon, AoI cap and core;
-    ``horizon``, ``max_age`` and ``backend`` then left out), or a network with ``horizon``.
+    ``horizon``, ``max_age`` and ``core`` then left out), or a network with ``horizon``.
     ``policies``: scheduler objects or names (reference names or ``sb3:PATH``, resolved once here).
     ``workers`` > 1 splits the seeds of every policy over joblib worker processes; the results
     are those of the serial run (each run draws only from its own seed). ``store``: keep the
     runs there (under ``command`` and the full configuration) and compute only those it lacks;
-    ``backend`` (as in :func:`simulate_scheduling`) is not part of a run's configuration, since
+    ``core`` (as in :func:`simulate_scheduling`) is not part of a run's configuration, since
     both cores give the same bits.
     """
-    spec = problem_spec(SchedulingSpec, network, horizon, max_age=max_age, backend=backend)
-    network, horizon, max_age, backend = spec.network, spec.horizon, spec.max_age, spec.backend
+    spec = problem_spec(SchedulingSpec, network, horizon, max_age=max_age, core=core)
+    network, horizon, max_age, core = spec.network, spec.horizon, spec.max_age, spec.core
     burn_in = check_int("burn_in", burn_in, 0)
     workers = check_int("workers", workers, 1)
     seeds = _seed_list(seeds)
     bound = relaxed_solution(network).lower_bound
     keys = [policy_key(p, in_memory=store is None) for p in policies]
     resolved = [as_scheduler(p, network, max_age) for p in policies]
-    backend = _task_backend(backend, progress, len(seeds) * network.n_agents * (burn_in + horizon))
+    core = _task_core(core, progress, len(seeds) * network.n_agents * (burn_in + horizon))
     tasks = [
         Task(
             run_config(command, network, horizon, burn_in, scheduler=key, max_age=_key_max_age(spec)),
             seeds,
             scheduling_runs,
-            dict(network=network, scheduler=policy, horizon=horizon, burn_in=burn_in, max_age=max_age, backend=backend),
+            dict(network=network, scheduler=policy, horizon=horizon, burn_in=burn_in, max_age=max_age, core=core),
             SCHEDULING_FIELDS,
         )
         for key, policy in zip(keys, resolved)
@@ -294,6 +298,7 @@ def evaluate_scheduling(
     return bound, rows
 
 
+@renamed_keyword("backend", "core")
 def simulate_consensus(
     network: Network,
     scheduler="matbp",
@@ -304,7 +309,7 @@ def simulate_consensus(
     x0_mean=None,
     x0_std=None,
     max_age: int | None = None,
-    backend: str | None = None,
+    core: str | None = None,
     z_prior: str = "mean",
 ):
     """Run the consensus game for every seed (batched); returns a ConsensusRuns.
@@ -318,7 +323,7 @@ def simulate_consensus(
 
     horizon, burn_in = _check_counts(horizon, burn_in)
     seeds = [int(s) for s in seeds]
-    backend = resolve_backend(backend, len(seeds) * network.n_agents * (burn_in + horizon))
+    core = resolve_backend(core, len(seeds) * network.n_agents * (burn_in + horizon))
     model = ConsensusModel(
         network,
         as_scheduler(scheduler, network, max_age),
@@ -326,7 +331,7 @@ def simulate_consensus(
         x0_std=x0_std,
         max_age=max_age,
         z_prior=z_prior,
-        backend=backend,
+        core=core,
     )
     if isinstance(controller, str):
         controller = make_controller(controller, model.network, burn_in + horizon)
@@ -362,6 +367,7 @@ class ConsensusResult:
         }
 
 
+@renamed_keyword("backend", "core")
 def consensus_runs(
     network: Network,
     scheduler,
@@ -371,13 +377,13 @@ def consensus_runs(
     burn_in: int = 0,
     x0_mean=None,
     x0_std=None,
-    backend: str | None = None,
+    core: str | None = None,
     max_age: int | None = None,
     z_prior: str = "mean",
 ) -> list[dict]:
     """:func:`simulate_consensus` as one row per seed (what a results store keeps of a run)."""
     runs = simulate_consensus(
-        network, scheduler, controller, seeds, horizon, burn_in, x0_mean, x0_std, max_age, backend, z_prior
+        network, scheduler, controller, seeds, horizon, burn_in, x0_mean, x0_std, max_age, core, z_prior
     )
     return [
         {
@@ -391,6 +397,7 @@ def consensus_runs(
     ]
 
 
+@renamed_keyword("backend", "core")
 def evaluate_consensus(
     network: Network | ConsensusSpec,
     scheduler: str | None = None,
@@ -401,7 +408,7 @@ def evaluate_consensus(
     x0_mean=None,
     x0_std=None,
     workers: int = 1,
-    backend: str | None = None,
+    core: str | None = None,
     store: RunStore | None = None,
     command: str = "evaluate consensus",
     progress: bool = False,
@@ -418,7 +425,7 @@ def evaluate_consensus(
 
     if isinstance(network, ConsensusSpec):
         spec = problem_spec(
-            ConsensusSpec, network, horizon, scheduler=scheduler, x0_mean=x0_mean, x0_std=x0_std, backend=backend
+            ConsensusSpec, network, horizon, scheduler=scheduler, x0_mean=x0_mean, x0_std=x0_std, core=core
         )
     else:
         spec = ConsensusSpec.from_kwargs(
@@ -427,9 +434,9 @@ def evaluate_consensus(
             scheduler=scheduler or "matbp",
             x0_mean=x0_mean,
             x0_std=x0_std,
-            backend=backend,
+            core=core,
         )
-    started, scheduler, horizon, backend = spec.network, spec.scheduler, spec.horizon, spec.backend
+    started, scheduler, horizon, core = spec.network, spec.scheduler, spec.horizon, spec.core
     burn_in = check_int("burn_in", burn_in, 0)
     workers = check_int("workers", workers, 1)
     seeds = _seed_list(seeds)
@@ -452,7 +459,7 @@ def evaluate_consensus(
         scheduler = as_scheduler(scheduler, started, spec.max_age)
         if isinstance(controller, str):
             controller = make_controller(controller, started, burn_in + horizon)
-    backend = _task_backend(backend, progress, len(seeds) * started.n_agents * (burn_in + horizon))
+    core = _task_core(core, progress, len(seeds) * started.n_agents * (burn_in + horizon))
     task = Task(
         config,
         seeds,
@@ -463,7 +470,7 @@ def evaluate_consensus(
             controller=controller,
             horizon=horizon,
             burn_in=burn_in,
-            backend=backend,
+            core=core,
             max_age=spec.max_age,
             z_prior=spec.z_prior,
         ),

@@ -98,34 +98,38 @@ def _sigint_ignored():
         signal.signal(signal.SIGINT, previous)
 
 
-def run_calls(calls: Sequence[Call], workers: int = 1, backend: str = "loky") -> Iterator[Any]:
+def run_calls(calls: Sequence[Call], workers: int = 1, parallel_backend: str = "loky") -> Iterator[Any]:
     """Results of ``fn(*args, **kwargs)`` for every ``(fn, args, kwargs)`` of ``calls``, in order.
 
     Streamed: each result is yielded as soon as it and those before it are done. One worker on
-    the default backend runs in this process; results never depend on ``workers`` as long as each
-    call draws only from its own seeds. The Ray backend has no generator output
+    joblib's default backend (``parallel_backend``) runs in this process; results never depend on
+    ``workers`` as long as each call draws only from its own seeds. The Ray backend has no generator output
     (``return_as="generator"`` raises), so it runs chunks of ``2 * workers`` calls. On any
     exception (KeyboardInterrupt included) the workers are ended before it propagates.
     """
-    if workers == 1 and backend == "loky":
+    if workers == 1 and parallel_backend == "loky":
         yield from (fn(*args, **kwargs) for fn, args, kwargs in calls)
         return
     from joblib import Parallel, delayed
 
     jobs = [delayed(fn)(*args, **kwargs) for fn, args, kwargs in calls]
     # worker processes of these backends are children of this one
-    init = dict(initializer=_init_worker, initargs=(os.getpid(),)) if backend in ("loky", "multiprocessing") else {}
-    if backend == "ray":
+    init = (
+        dict(initializer=_init_worker, initargs=(os.getpid(),))
+        if parallel_backend in ("loky", "multiprocessing")
+        else {}
+    )
+    if parallel_backend == "ray":
         from ray.util.joblib import register_ray
 
         register_ray()
         step = max(1, 2 * workers)
-        with Parallel(n_jobs=workers, backend=backend) as parallel:
+        with Parallel(n_jobs=workers, backend=parallel_backend) as parallel:
             for i in range(0, len(jobs), step):
                 yield from parallel(jobs[i : i + step])
         return
     with _sigint_ignored():  # the workers start here, inside joblib's first dispatch
-        results = Parallel(n_jobs=workers, backend=backend, return_as="generator", **init)(jobs)
+        results = Parallel(n_jobs=workers, backend=parallel_backend, return_as="generator", **init)(jobs)
     try:
         for r in results:  # noqa: UP028 (``yield from`` would hand a close to joblib before us)
             yield r
@@ -133,6 +137,6 @@ def run_calls(calls: Sequence[Call], workers: int = 1, backend: str = "loky") ->
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # joblib's note that the cancelled tasks were cancelled
             results.close()
-        if backend == "loky":
+        if parallel_backend == "loky":
             stop_workers()
         raise

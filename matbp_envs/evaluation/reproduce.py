@@ -28,7 +28,7 @@ from matbp_envs.evaluation.harness import run_config
 from matbp_envs.evaluation.stats import summarise
 from matbp_envs.evaluation.store import RunStore, atomic_write, write_csv
 from matbp_envs.evaluation.sweep import STORE_NAME, Task, run_sweep
-from matbp_envs.model import make_network
+from matbp_envs.model import make_network, renamed_attribute, renamed_keyword
 from matbp_envs.model.numerics import line_fit, log
 
 __all__ = ["FIGURES", "reproduce", "ReproduceConfig", "fit_decay", "store_path", "het_links"]
@@ -57,7 +57,7 @@ class ReproduceConfig:
     quick: bool = False
     seeds: int | None = None  # per point; default 10 (fig1) / 100 (fig2), quick: 3 / 8
     workers: int = 1
-    backend: str = "loky"
+    parallel_backend: str = "loky"  # joblib's, for workers > 1
     progress: bool = True
     store: str | None = None  # the results store; default OUT/results.sqlite
     core: str | None = None  # the simulation core, "numba" or "numpy" (None: the default)
@@ -67,10 +67,17 @@ class ReproduceConfig:
             raise ValueError(f"seeds must be an integer >= 2, got {self.seeds!r}")
         if not isinstance(self.workers, int) or self.workers < 1:
             raise ValueError(f"workers must be an integer >= 1, got {self.workers!r}")
-        if self.backend not in ("loky", "ray", "threading", "multiprocessing"):
-            raise ValueError(f"backend must be loky, ray, threading or multiprocessing, got {self.backend!r}")
+        if self.parallel_backend not in ("loky", "ray", "threading", "multiprocessing"):
+            raise ValueError(
+                f"parallel_backend must be loky, ray, threading or multiprocessing, got {self.parallel_backend!r}"
+            )
         if self.core is not None:
             resolve_backend(self.core)
+
+
+# the joblib backend's old name (before the simulation core was named core everywhere)
+ReproduceConfig.__init__ = renamed_keyword("backend", "parallel_backend")(ReproduceConfig.__init__)
+ReproduceConfig.backend = renamed_attribute("backend", "parallel_backend")
 
 
 def _fig1_task(
@@ -80,7 +87,7 @@ def _fig1_task(
     from matbp_envs.theory.relaxed import relaxed_solution
 
     net = make_network(n_agents, capacity_ratio=0.25, erasure_prob=0.2)
-    runs = simulate_scheduling(net, policy, seeds, horizon, burn_in, backend=core)
+    runs = simulate_scheduling(net, policy, seeds, horizon, burn_in, core=core)
     lb = relaxed_solution(net).lower_bound
     return [
         dict(
@@ -124,7 +131,7 @@ def _config(figure: str, network, horizon: int, burn_in: int, scheduler: str, co
 def _export(tasks: list[Task], out_dir: str, name: str, fields, cfg: ReproduceConfig) -> list[dict]:
     """Run what the store lacks, then write ``name.csv``: the tasks' runs in task and seed order."""
     with RunStore(store_path(out_dir, cfg)) as store:
-        per_task = run_sweep(tasks, store, cfg.workers, cfg.backend, cfg.progress, desc=name)
+        per_task = run_sweep(tasks, store, cfg.workers, cfg.parallel_backend, cfg.progress, desc=name)
     rows = [r for rows in per_task for r in rows]
     write_csv(os.path.join(out_dir, f"{name}.csv"), fields, rows)
     return rows
@@ -221,7 +228,7 @@ def _fig2_task(
     net = make_network(n_agents, capacity_ratio=alpha, erasure_prob=erasure)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)  # known to fail on this preset
-        runs = simulate_consensus(net, "matbp", "mfe", seeds, horizon, backend=core)
+        runs = simulate_consensus(net, "matbp", "mfe", seeds, horizon, core=core)
     return [
         dict(
             alpha=alpha,
@@ -323,7 +330,7 @@ def _het_task(
     from matbp_envs.theory.relaxed import relaxed_solution
 
     net = _het_network(n_agents, spread)
-    runs = simulate_scheduling(net, policy, seeds, horizon, burn_in, backend=core)
+    runs = simulate_scheduling(net, policy, seeds, horizon, burn_in, core=core)
     lb = relaxed_solution(net).lower_bound
     return [
         dict(

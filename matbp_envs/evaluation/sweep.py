@@ -51,7 +51,7 @@ def run_sweep(
     tasks: Sequence[Task],
     store: RunStore,
     workers: int = 1,
-    backend: str = "loky",
+    parallel_backend: str = "loky",
     progress: bool = False,
     desc: str = "runs",
     chunks: int = 1,
@@ -77,7 +77,7 @@ def run_sweep(
             file=sys.stderr,
             dynamic_ncols=True,
         ) as bar,
-        contextlib.closing(run_calls(calls, workers, backend)) as results,
+        contextlib.closing(run_calls(calls, workers, parallel_backend)) as results,
     ):
         for (task, batch), rows in zip(todo, results):
             got = [r.get("seed") for r in rows]

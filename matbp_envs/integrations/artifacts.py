@@ -316,7 +316,7 @@ def save_policy(model, env, path, training: dict[str, Any] | None = None, evalua
 def sidecar_env(spec: ProblemSpec) -> dict[str, Any]:
     """The ``env`` entry of a sidecar: the spec's fields but the network (an entry of its own) and
     the core (which changes no result); a scheduler object is kept by its name, if it has one."""
-    data = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name not in ("network", "backend")}
+    data = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name not in ("network", "core")}
     if not isinstance(data.get("scheduler", ""), str):
         name = getattr(data.pop("scheduler"), "name", "")
         if name:

@@ -19,6 +19,8 @@ from matbp_envs.model.validation import (
     check_real_array,
     check_seed,
     holds_bool,
+    renamed_attribute,
+    renamed_keyword,
 )
 
 __all__ = [
@@ -42,4 +44,6 @@ __all__ = [
     "check_real_array",
     "check_seed",
     "holds_bool",
+    "renamed_attribute",
+    "renamed_keyword",
 ]

@@ -2,8 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import math
 import numbers
+import warnings
 
 import numpy as np
 
@@ -15,6 +17,8 @@ __all__ = [
     "check_real_array",
     "check_seed",
     "holds_bool",
+    "renamed_keyword",
+    "renamed_attribute",
 ]
 
 
@@ -147,3 +151,40 @@ def check_seed(name: str, seed, allow_none: bool = True) -> int | None:
     if seed < 0:
         raise ValueError(f"{name} must be {allowed}, got {seed}")
     return int(seed)
+
+
+def renamed_keyword(old: str, new: str):
+    """Decorate a function (or an ``__init__``) whose keyword ``old`` became ``new``: ``old=`` still
+    works, with a ``DeprecationWarning``; both at once is a TypeError, as a repeated argument is."""
+
+    def decorate(func):
+        name = func.__qualname__.removesuffix(".__init__")
+
+        @functools.wraps(func)
+        def wrapper(*args, **kwargs):
+            if old in kwargs:
+                if new in kwargs:
+                    raise TypeError(f"{name}() got both {old}= and {new}=; {old}= is the old name of {new}=")
+                warnings.warn(
+                    f"{name}(): {old}= is now {new}= (the same setting); {old}= will be removed",
+                    DeprecationWarning,
+                    stacklevel=2,
+                )
+                kwargs[new] = kwargs.pop(old)
+            return func(*args, **kwargs)
+
+        return wrapper
+
+    return decorate
+
+
+def renamed_attribute(old: str, new: str) -> property:
+    """A read-only property ``old`` that gives ``new``, with a ``DeprecationWarning``."""
+
+    def get(self):
+        warnings.warn(
+            f"{type(self).__name__}.{old} is now .{new}; .{old} will be removed", DeprecationWarning, stacklevel=2
+        )
+        return getattr(self, new)
+
+    return property(get, doc=f"Deprecated: the old name of :attr:`{new}`.")

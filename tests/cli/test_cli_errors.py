@@ -318,7 +318,7 @@ def test_reproduce_ray_backend_without_ray_writes_nothing(tmp_path):
         code, out, err = run(
             ["reproduce", "fig1", "--quick", "--no-progress", "--backend", "ray", "--out", tmp_path / "out"]
         )
-    assert_one_line_error(code, out, err, "--backend ray needs ray", "pip install 'matbp-envs[ray]'")
+    assert_one_line_error(code, out, err, "--parallel-backend ray needs ray", "pip install 'matbp-envs[ray]'")
     assert not calls and not (tmp_path / "out").exists()
 
 

@@ -136,9 +136,7 @@ def sweep_batches(seeds, agents, workers, progress=True):
     mp.setattr(sweep, "PROGRESS_DELAY", 3600.0)
     try:
         net = make_network(n_agents=agents, capacity=agents // 4, erasure_prob=0.2)
-        evaluate_scheduling(
-            net, ["round-robin"], range(seeds), 1, 0, workers=workers, backend="numpy", progress=progress
-        )
+        evaluate_scheduling(net, ["round-robin"], range(seeds), 1, 0, workers=workers, core="numpy", progress=progress)
     finally:
         mp.undo()
     assert real is harness.scheduling_runs and sum(calls) == seeds

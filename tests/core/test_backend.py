@@ -21,7 +21,7 @@ def test_resolve_backend(monkeypatch):
         assert resolve_backend("numba") == "numba" and resolve_backend(None) == "numba"
     monkeypatch.setattr(backend_module, "numba_available", lambda: False)  # as without numba installed
     assert resolve_backend("numpy") == "numpy" and resolve_backend(None) == "numpy"
-    expected = "backend='numba' needs numba: pip install 'matbp-envs[fast]', or use backend='numpy'"
+    expected = "core='numba' needs numba: pip install 'matbp-envs[fast]', or use core='numpy'"
     with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
         resolve_backend("numba")
 
@@ -95,11 +95,11 @@ with warnings.catch_warnings(record=True) as caught:
         resolve_backend("numba")
     except ValueError as exc:
         print(exc)
-print(env.unwrapped.model.backend, game.model.backend)
+print(env.unwrapped.model.core, game.model.core)
 print(sum(issubclass(w.category, CoreWarning) for w in caught))
 """
     proc = broken_numba("-c", code)
     assert proc.returncode == 0, proc.stderr
     error, backends, warned = proc.stdout.splitlines()
-    assert error.startswith("backend='numba' cannot run") and "version clash" in error
+    assert error.startswith("core='numba' cannot run") and "version clash" in error
     assert backends == "numpy numpy" and warned == "1"

@@ -47,7 +47,7 @@ def scheduling_trajectory(network, scheduler, backend, seeds, slots):
     else:
         fn, enforce = scheduler.scores, scheduler.enforces_capacity
         scheduler.reset(len(seeds))
-    model = SchedulingModel(network, enforce_capacity=enforce, backend=backend)
+    model = SchedulingModel(network, enforce_capacity=enforce, core=backend)
     channel = model.channel_stream([channel_rng(s) for s in seeds])
     sched = RawStream([scheduler_rng(s) for s in seeds], network.n_agents)
     age = model.initial_age(len(seeds))
@@ -160,7 +160,7 @@ def matrix_network(p=0.2, capacity=9):
 
 
 def game_trajectory(network, scheduler, controller, backend, seeds, slots):
-    model = ConsensusModel(network, scheduler, backend=backend)
+    model = ConsensusModel(network, scheduler, core=backend)
     state = model.reset(seeds)
     if hasattr(controller, "reset"):
         controller.reset(len(seeds))
@@ -205,9 +205,7 @@ def test_game_saturation_and_zero_control_match():
 
 
 def test_vector_env_autoresets_match():
-    envs = {
-        b: SchedulingVectorEnv(num_envs=3, n_agents=30, capacity=6, horizon=7, backend=b) for b in ("numpy", "numba")
-    }
+    envs = {b: SchedulingVectorEnv(num_envs=3, n_agents=30, capacity=6, horizon=7, core=b) for b in ("numpy", "numba")}
     obs = {b: e.reset(seed=11)[0] for b, e in envs.items()}
     assert np.array_equal(obs["numpy"], obs["numba"])
     rng = np.random.default_rng(0)
@@ -219,7 +217,7 @@ def test_vector_env_autoresets_match():
 
 
 def test_consensus_env_matches():
-    envs = {b: parallel_env(n_agents=30, capacity=7, horizon=40, backend=b) for b in ("numpy", "numba")}
+    envs = {b: parallel_env(n_agents=30, capacity=7, horizon=40, core=b) for b in ("numpy", "numba")}
     for e in envs.values():
         e.reset(seed=4)
     rng = np.random.default_rng(2)
@@ -235,13 +233,13 @@ def test_consensus_env_matches():
 def test_backend_choice(monkeypatch):
     net = make_network(n_agents=10, capacity=2)
     monkeypatch.delenv("MATBP_CORE", raising=False)
-    assert SchedulingModel(net).backend == "numba"  # the compiled core is the default when installed
-    assert SchedulingModel(net, backend="numpy").backend == "numpy"
-    with pytest.raises(ValueError, match="backend must be one of"):
-        SchedulingModel(net, backend="cuda")
+    assert SchedulingModel(net).core == "numba"  # the compiled core is the default when installed
+    assert SchedulingModel(net, core="numpy").core == "numpy"
+    with pytest.raises(ValueError, match="core must be one of"):
+        SchedulingModel(net, core="cuda")
     monkeypatch.setenv("MATBP_CORE", "numpy")
-    assert SchedulingModel(net).backend == "numpy"
-    assert ConsensusModel(net, make_scheduler("matbp", net)).scheduling.backend == "numpy"
+    assert SchedulingModel(net).core == "numpy"
+    assert ConsensusModel(net, make_scheduler("matbp", net)).scheduling.core == "numpy"
     monkeypatch.setenv("MATBP_CORE", "fortran")
     with pytest.raises(ValueError, match="MATBP_CORE must be one of"):
         SchedulingModel(net)
@@ -252,9 +250,9 @@ def test_backend_choice(monkeypatch):
     assert backend_module.default_backend(backend_module.SMALL_WORK) == "numba"
     assert backend_module.default_backend() == "numba"
     monkeypatch.setattr(backend_module, "numba_available", lambda: False)  # as without numba installed
-    assert SchedulingModel(net).backend == "numpy"  # the silent fallback
+    assert SchedulingModel(net).core == "numpy"  # the silent fallback
     with pytest.raises(ValueError, match="needs numba"):
-        ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+        ConsensusModel(net, make_scheduler("matbp", net), core="numba")
 
 
 # -- whole compiled rollouts against the numpy reference's slot-by-slot loop ----------------------
@@ -278,10 +276,10 @@ RUN_FIELDS = ("mean_cost", "attempts_per_slot", "run_max_attempts", "run_saturat
 @pytest.mark.parametrize("seeds", [(3,), (0, 1, 2, 7)])  # R = 1 and R > 1
 def test_compiled_scheduling_rollout_matches(monkeypatch, name, ratio, p, seeds):
     net = make_network(n_agents=60, capacity_ratio=ratio, erasure_prob=p)
-    ref = simulate_scheduling(net, make_scheduler(name, net), list(seeds), 70, burn_in=9, backend="numpy")
+    ref = simulate_scheduling(net, make_scheduler(name, net), list(seeds), 70, burn_in=9, core="numpy")
     assert make_scheduler(name, net).score_rule() is not None  # every reference scheduler compiles
     _no_slot_loop(monkeypatch, SchedulingModel, "step")
-    fast = simulate_scheduling(net, make_scheduler(name, net), list(seeds), 70, burn_in=9, backend="numba")
+    fast = simulate_scheduling(net, make_scheduler(name, net), list(seeds), 70, burn_in=9, core="numba")
     for f in RUN_FIELDS:
         assert np.array_equal(getattr(ref, f), getattr(fast, f)), f
     assert (ref.max_attempts, ref.saturated) == (fast.max_attempts, fast.saturated)
@@ -294,7 +292,7 @@ def test_compiled_scheduling_rollout_at_a_small_age_cap(monkeypatch):
     for backend in ("numpy", "numba"):
         if backend == "numba":
             _no_slot_loop(monkeypatch, SchedulingModel, "step")
-        runs[backend] = simulate_scheduling(net, "greedy-age", [1, 2, 3], 60, max_age=3, backend=backend)
+        runs[backend] = simulate_scheduling(net, "greedy-age", [1, 2, 3], 60, max_age=3, core=backend)
     assert runs["numpy"].saturated > 0
     for f in RUN_FIELDS:
         assert np.array_equal(getattr(runs["numpy"], f), getattr(runs["numba"], f)), f
@@ -311,9 +309,9 @@ def test_a_subclass_that_changes_scores_runs_slot_by_slot():
     net = make_network(n_agents=40, capacity_ratio=0.2, erasure_prob=0.2)
     assert ShiftedMATBP(net).score_rule() is None
     assert SCHEDULERS["matbp-wc"](net).score_rule().idle == 0.5  # a subclass keeping its parent's scores
-    runs = [simulate_scheduling(net, ShiftedMATBP(net), [4, 5], 50, backend=b) for b in ("numpy", "numba")]
+    runs = [simulate_scheduling(net, ShiftedMATBP(net), [4, 5], 50, core=b) for b in ("numpy", "numba")]
     assert np.array_equal(runs[0].mean_cost, runs[1].mean_cost)
-    plain = simulate_scheduling(net, "matbp", [4, 5], 50, backend="numba")
+    plain = simulate_scheduling(net, "matbp", [4, 5], 50, core="numba")
     assert not np.array_equal(plain.mean_cost, runs[1].mean_cost)  # the subclass's scores did count
 
 
@@ -330,7 +328,7 @@ def game_rollouts(monkeypatch, network, scheduler, controller, seeds, slots, bur
     """The numpy reference's rollout and the compiled one (which must not step slot by slot)."""
     out = {}
     for backend in ("numpy", "numba"):
-        model = ConsensusModel(network, make_scheduler(scheduler, network), backend=backend)
+        model = ConsensusModel(network, make_scheduler(scheduler, network), core=backend)
         with monkeypatch.context() as m:
             if backend == "numba":
                 _no_slot_loop(m, ConsensusModel, "observe")
@@ -388,7 +386,7 @@ def test_compiled_game_rollout_refuses_a_horizon_beyond_the_equilibrium():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)
         ctl = make_controller("mfe", net, 20)
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numba")
     with pytest.raises(ValueError, match="beyond the equilibrium's horizon 20"):
         model.rollout(ctl, 22, [0])
 
@@ -397,9 +395,9 @@ def test_harness_consensus_compiled_matches(monkeypatch):
     net = make_network(n_agents=90, capacity_ratio=0.45, erasure_prob=0.2)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)
-        ref = simulate_consensus(net, "matbp", "mfe", range(6), 40, burn_in=3, backend="numpy")
+        ref = simulate_consensus(net, "matbp", "mfe", range(6), 40, burn_in=3, core="numpy")
         _no_slot_loop(monkeypatch, ConsensusModel, "observe")
-        fast = simulate_consensus(net, "matbp", "mfe", range(6), 40, burn_in=3, backend="numba")
+        fast = simulate_consensus(net, "matbp", "mfe", range(6), 40, burn_in=3, core="numba")
     assert_same_runs(ref, fast)
 
 
@@ -418,7 +416,7 @@ def test_selection_of_large_rows_matches_reference(n, cap_frac, levels, age_top,
     scores = (rng.integers(-1, levels + 1, (2, n)) / levels).astype(np.float32)
     age = rng.integers(0, age_top, (2, n))
     raw = rng.integers(0, 2**64 - 1, (2, n), dtype=np.uint64, endpoint=True)
-    model = SchedulingModel(make_network(n_agents=n, capacity=capacity, erasure_prob=0.25), backend="numpy")
+    model = SchedulingModel(make_network(n_agents=n, capacity=capacity, erasure_prob=0.25), core="numpy")
     ref = select_attempts(scores, age, model.capacity, None, model.age_bits, raw)
     _, sent, _, _, _ = kernels.scheduling_slot(
         age,
@@ -446,11 +444,11 @@ def test_runs_sharing_a_generator_step_slot_by_slot():
         return [(channel_rng(s), scheduler_rng(s), shared) for s in (1, 2)]
 
     runs = [
-        ConsensusModel(net, make_scheduler("matbp", net), backend=b).rollout(ctl, 20, streams=streams())
+        ConsensusModel(net, make_scheduler("matbp", net), core=b).rollout(ctl, 20, streams=streams())
         for b in ("numpy", "numba")
     ]
     assert_same_runs(*runs)
-    model = SchedulingModel(net, backend="numba")
+    model = SchedulingModel(net, core="numba")
     shared = [channel_rng(1)] * 2
     with pytest.raises(ValueError, match="none shared"):
         model.rollout_rule(make_scheduler("matbp", net).score_rule(), shared, [scheduler_rng(1), scheduler_rng(2)], 5)
@@ -461,13 +459,13 @@ def test_compiled_rollouts_with_a_link_per_type(monkeypatch, name):
     # one erasure probability per type: the kernels read a threshold per agent
     net = make_network(n_agents=60, capacity_ratio=0.3, erasure_prob=(0.05, 0.3, 0.6))
     assert len(set(SchedulingModel(net).erasure_cuts.tolist())) == 3
-    ref = simulate_scheduling(net, name, [1, 2], 60, backend="numpy")
+    ref = simulate_scheduling(net, name, [1, 2], 60, core="numpy")
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)
         ctl = make_controller("mfe", net, 40)
     ref_game, fast_game = game_rollouts(monkeypatch, net, name, ctl, [3, 4], 40)
     _no_slot_loop(monkeypatch, SchedulingModel, "step")
-    fast = simulate_scheduling(net, name, [1, 2], 60, backend="numba")
+    fast = simulate_scheduling(net, name, [1, 2], 60, core="numba")
     for f in RUN_FIELDS:
         assert np.array_equal(getattr(ref, f), getattr(fast, f)), f
     assert_same_runs(ref_game, fast_game)

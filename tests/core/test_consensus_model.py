@@ -127,7 +127,7 @@ def test_slots_follow_the_game_recursion(backend, kind):
     """X, Z, ages and costs against the recursion of the game written out per agent, with the
     noise drawn again from each run's noise stream and the deliveries the scheduler made."""
     net = {"vector": vector_network, "two-input": two_input_network}.get(kind, lambda: scalar_network(kind))()
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
+    model = ConsensusModel(net, make_scheduler("matbp", net), core=backend)
     A, B, Q, R, S_w, S_0 = (per_agent_matrix(net, f) for f in ("A", "B", "Q", "R", "C_W", "x0_cov"))
     N, n = net.n_agents, A.shape[1]
     x0_mean = np.stack([np.broadcast_to(t.x0_mean, (n,)) for t in net.types])[net.type_index]
@@ -166,7 +166,7 @@ def test_slots_follow_the_game_recursion(backend, kind):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_rollout_statistics_are_the_slot_averages_after_burn_in(backend):
     net = scalar_network("paper")  # a type of one agent: its mean is its own cost
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
+    model = ConsensusModel(net, make_scheduler("matbp", net), core=backend)
     seeds, horizon, burn_in = [3, 8, 21], 17, 6
     costs, outs = manual_trace(model, AgeFeedback(), seeds, burn_in + horizon)
     ctl = AgeFeedback()
@@ -195,7 +195,7 @@ def test_rollout_statistics_are_the_slot_averages_after_burn_in(backend):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_rollout_without_burn_in_averages_every_slot(backend):
     net = scalar_network("paper")
-    model = ConsensusModel(net, make_scheduler("greedy-age", net), backend=backend)
+    model = ConsensusModel(net, make_scheduler("greedy-age", net), core=backend)
     costs, _ = manual_trace(model, AgeFeedback(), [5, 6], 9)
     runs = model.rollout(AgeFeedback(), 9, [5, 6])
     assert runs.burn_in == 0
@@ -206,7 +206,7 @@ def test_rollout_without_burn_in_averages_every_slot(backend):
 
 def test_rollout_drives_a_plain_callable_with_the_observed_age():
     net = scalar_network("paper")
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     seen = []
 
     def control(z, age, k):
@@ -233,7 +233,7 @@ def test_rollout_drives_a_plain_callable_with_the_observed_age():
 )
 def test_rollout_rejects_bad_horizon_and_burn_in(kw, error, message):
     net = scalar_network("paper")
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     args = {"horizon": 5, "burn_in": 0} | kw
     with pytest.raises(error) as info:
         model.rollout(AgeFeedback(), args["horizon"], [0], burn_in=args["burn_in"])
@@ -242,7 +242,7 @@ def test_rollout_rejects_bad_horizon_and_burn_in(kw, error, message):
 
 def test_rollout_under_the_relaxed_scheduler_is_not_feasible():
     net = scalar_network("paper", capacity=2)
-    model = ConsensusModel(net, make_scheduler("relaxed", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("relaxed", net), core="numpy")
     runs = model.rollout(AgeFeedback(), 30, [1, 2])
     assert runs.capacity == 2 and not runs.enforces_capacity and not runs.feasible
 
@@ -260,7 +260,7 @@ def test_the_numpy_core_never_runs_the_compiled_rollout(monkeypatch):
 
         monkeypatch.setattr(kernels, "game_rollout", refuse)
     net = scalar_network("paper")
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     ctl = make_controller("zero", net, 10)
     runs = model.rollout(ctl, 10, [1, 2])
     costs, _ = manual_trace(model, ctl, [1, 2], 10)
@@ -282,9 +282,9 @@ def test_a_trusted_scheduler_without_a_rule_runs_slot_by_slot(monkeypatch):
 
     net = scalar_network("paper")
     ctl = make_controller("zero", net, 40)
-    ref = ConsensusModel(net, AgeScores(), backend="numpy").rollout(ctl, 40, [1, 2])
+    ref = ConsensusModel(net, AgeScores(), core="numpy").rollout(ctl, 40, [1, 2])
     monkeypatch.setattr(kernels, "game_rollout", refuse)
-    fast = ConsensusModel(net, AgeScores(), backend="numba").rollout(ctl, 40, [1, 2])
+    fast = ConsensusModel(net, AgeScores(), core="numba").rollout(ctl, 40, [1, 2])
     assert np.array_equal(ref.mean_cost_by_type, fast.mean_cost_by_type)
     assert np.array_equal(ref.run_max_attempts, fast.run_max_attempts)
 
@@ -308,9 +308,9 @@ def test_runs_sharing_any_generator_step_slot_by_slot(monkeypatch, shared):
             out.append((run["channel"], run["scheduler"], run["noise"]))
         return out
 
-    ref = ConsensusModel(net, make_scheduler("random", net), backend="numpy").rollout(ctl, 40, streams=streams())
+    ref = ConsensusModel(net, make_scheduler("random", net), core="numpy").rollout(ctl, 40, streams=streams())
     monkeypatch.setattr(kernels, "game_rollout", refuse)
-    fast = ConsensusModel(net, make_scheduler("random", net), backend="numba").rollout(ctl, 40, streams=streams())
+    fast = ConsensusModel(net, make_scheduler("random", net), core="numba").rollout(ctl, 40, streams=streams())
     assert np.array_equal(ref.mean_cost_by_type, fast.mean_cost_by_type)
     assert np.array_equal(ref.attempts_per_slot, fast.attempts_per_slot)
 
@@ -320,7 +320,7 @@ def test_runs_sharing_any_generator_step_slot_by_slot(monkeypatch, shared):
 
 def test_apply_without_the_check_takes_the_control_as_float64(monkeypatch):
     net = scalar_network("paper")
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     U = np.random.default_rng(0).normal(0.0, 3.0, (2, 13, 1)).astype(np.float32)
     checked, unchecked = model.reset(seeds=[0, 1]), model.reset(seeds=[0, 1])
     costs = []
@@ -335,7 +335,7 @@ def test_apply_without_the_check_takes_the_control_as_float64(monkeypatch):
 
 def test_check_control_shape_and_dtype():
     net = scalar_network("paper")
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     st = model.reset(seeds=[0, 1])
     with pytest.raises(ValueError) as info:
         model.check_control(st, np.zeros((2, 13)))
@@ -348,7 +348,7 @@ def test_check_control_shape_and_dtype():
 
 def test_work_arrays_follow_the_number_of_runs():
     net = scalar_network("paper")
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     ctl = AgeFeedback()
     alone = [model.rollout(ctl, 8, [s]).mean_cost[0] for s in (4, 5, 6)]
     together = model.rollout(ctl, 8, [4, 5, 6]).mean_cost  # after R = 1: the arrays grow
@@ -362,7 +362,7 @@ def test_work_arrays_follow_the_number_of_runs():
 
 def test_an_unpickled_model_runs_the_same_game():
     net = scalar_network("paper")
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     before = model.rollout(AgeFeedback(), 8, [1, 2]).mean_cost
     twin = pickle.loads(pickle.dumps(model))
     assert np.array_equal(twin.rollout(AgeFeedback(), 8, [1, 2]).mean_cost, before)
@@ -379,7 +379,7 @@ def bound_network(a, signs):
 def test_a_state_beyond_the_bound_on_one_side_is_clipped(backend, sign):
     # A = 2 doubles states at the bound (noise of variance 1 is below their ulp)
     net = bound_network(2.0, [sign])
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
+    model = ConsensusModel(net, make_scheduler("matbp", net), core=backend)
     st = model.reset(seeds=[0])
     for k in range(3):
         model.observe(st)
@@ -398,13 +398,13 @@ def test_the_clip_runs_only_for_states_beyond_the_bound(monkeypatch):
 
     # states at +-STATE_BOUND exactly, A = 1: within the bound, never clipped
     net = bound_network(1.0, [1.0, -1.0])
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     monkeypatch.setattr(np, "clip", counting_clip)
     model.rollout(make_controller("zero", net, 5), 5, [0])
     assert not calls
     # A = 1.5: beyond it from the first slot, the clip runs
     net = bound_network(1.5, [1.0, -1.0])
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     model.rollout(make_controller("zero", net, 5), 5, [0])
     assert calls
 
@@ -458,7 +458,7 @@ def test_bad_schedulers_are_refused_with_what_is_allowed():
 
 def test_bad_seeds_streams_and_slot_order_are_refused():
     net = scalar_network("paper")
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     cases = [
         ({}, ValueError, "give seeds or streams (one entry per run)"),
         ({"seeds": [1], "streams": [(1, 2, 3)]}, ValueError, "give seeds or streams (one entry per run)"),
@@ -492,13 +492,13 @@ def test_bad_seeds_streams_and_slot_order_are_refused():
 
 def test_user_scheduler_scores_are_checked_by_name():
     net = scalar_network("paper")
-    model = ConsensusModel(net, lambda age, rngs: np.zeros(age.shape[1]), backend="numpy")
+    model = ConsensusModel(net, lambda age, rngs: np.zeros(age.shape[1]), core="numpy")
     st = model.reset(seeds=[1])
     with pytest.raises(ValueError) as info:
         model.observe(st)
     assert str(info.value) == "scheduler scores must have shape (1, 13), got (13,)"
     seen = []
-    model = ConsensusModel(net, lambda age, rngs: seen.append(rngs) or np.zeros(age.shape), backend="numpy")
+    model = ConsensusModel(net, lambda age, rngs: seen.append(rngs) or np.zeros(age.shape), core="numpy")
     st = model.reset(seeds=[1, 2])
     model.observe(st)
     assert seen == [st.scheduler_rngs] and seen[0] is st.scheduler_rngs  # the runs' own generators
@@ -544,9 +544,9 @@ def test_the_capacity_rule_is_the_schedulers_unless_told():
         ("relaxed", None, False),
         ("relaxed", True, True),
     ]:
-        model = ConsensusModel(net, make_scheduler(sched, net), enforce_capacity=enforce, backend="numpy", max_age=7)
+        model = ConsensusModel(net, make_scheduler(sched, net), enforce_capacity=enforce, core="numpy", max_age=7)
         assert model.scheduling.enforce_capacity is expected
-        assert (model.scheduling.backend, model.max_age, model.scheduling.max_age) == ("numpy", 7, 7)
+        assert (model.scheduling.core, model.max_age, model.scheduling.max_age) == ("numpy", 7, 7)
         if sched == "greedy-age":
             runs = model.rollout(AgeFeedback(), 5, [1])
             assert runs.max_attempts == (net.capacity if expected else net.n_agents)
@@ -573,7 +573,7 @@ class CountingScheduler:
 def test_reset_starts_every_run_at_slot_zero(z_prior):
     net = scalar_network("paper")
     sched = CountingScheduler()
-    model = ConsensusModel(net, sched, backend="numpy", x0_mean=[1.0, -2.0, 3.0], z_prior=z_prior)
+    model = ConsensusModel(net, sched, core="numpy", x0_mean=[1.0, -2.0, 3.0], z_prior=z_prior)
     big = 2**70  # a seed of any size, exact
     st = model.reset(seeds=np.array([[5], [big]], dtype=object))
     assert st.seeds == (5, big) and sched.resets == [2]
@@ -594,7 +594,7 @@ def test_reset_starts_every_run_at_slot_zero(z_prior):
     assert st.noise_rngs[0] is gens[0][2] and sched.resets == [2, 1]
     np.testing.assert_allclose(st.X[0, :, 0], x0_sd * noise_rng(7).standard_normal((13, 1))[:, 0] + x0_mean)
     # a reference scheduler reads a raw stream of width N over the scheduler generators
-    model = ConsensusModel(net, make_scheduler("random", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("random", net), core="numpy")
     st = model.reset(seeds=[3])
     assert st.scheduler_stream is not None and st.scheduler_stream.width == 13
 
@@ -616,7 +616,7 @@ def counting(monkeypatch, module, name):
 def test_each_backend_runs_its_own_slot(monkeypatch, backend):
     """The numba core runs the compiled slot and noise kernels, the numpy core none of them."""
     net = scalar_network("paper")
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
+    model = ConsensusModel(net, make_scheduler("matbp", net), core=backend)
     ctl = AgeFeedback()
     names = ("consensus_observe", "consensus_apply", "fill_standard_normal")
     calls = {}
@@ -641,7 +641,7 @@ def test_each_backend_runs_its_own_slot(monkeypatch, backend):
 
 def test_agent_coefficients_are_floats_when_shared_and_zero_entries_are_skipped():
     net = two_input_network()  # A differs between the types, B is shared and has zeros
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     assert [b for b, _ in model.B.terms[0]] == [1] and [b for b, _ in model.B.terms[1]] == [0]
     assert model.B.terms[0][0][1] == 0.5 and isinstance(model.B.terms[0][0][1], float)
     c = model.A.terms[0][0][1]  # A[0, 0]: 0.9 for type 0, 1.1 for type 1
@@ -660,9 +660,9 @@ def test_the_compiled_rollout_runs_whole_and_gives_the_slot_by_slot_statistics(m
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)
         ctl = make_controller("mfe", net, 30)
-    ref = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    ref = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     costs, outs = manual_trace(ref, ctl, [3, 4], 30)
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numba")
     monkeypatch.setattr(ConsensusModel, "observe", refuse)  # not slot by slot
     runs = model.rollout(ctl, 24, [3, 4], burn_in=6)
     bounds = np.cumsum((0,) + net.counts)
@@ -681,7 +681,7 @@ def test_the_compiled_rollout_runs_whole_and_gives_the_slot_by_slot_statistics(m
 def test_states_stepped_in_turn_on_one_model_do_not_mix(kind):
     # the model's work arrays hold nothing of a state between calls
     net = scalar_network(kind)
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     ctl = AgeFeedback()
     alone = [manual_trace(model, ctl, [s], 12)[0] for s in (1, 2)]
     states = [model.reset(seeds=[s]) for s in (1, 2)]
@@ -694,7 +694,7 @@ def test_states_stepped_in_turn_on_one_model_do_not_mix(kind):
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_scalar_states_are_updated_in_place(backend):
     net = scalar_network("paper")
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
+    model = ConsensusModel(net, make_scheduler("matbp", net), core=backend)
     st = model.reset(seeds=[1, 2])
     X, Z = st.X, st.Z
     for k in range(3):

@@ -38,7 +38,7 @@ def record_calls(monkeypatch, *names):
 
 def slot_inputs(n_runs, n_agents, capacity, seed=0):
     rng = np.random.default_rng(seed)
-    model = SchedulingModel(make_network(n_agents=n_agents, capacity=capacity, erasure_prob=0.3), backend="numpy")
+    model = SchedulingModel(make_network(n_agents=n_agents, capacity=capacity, erasure_prob=0.3), core="numpy")
     age = rng.integers(0, 12, (n_runs, n_agents))
     scores = rng.uniform(-1, 1, (n_runs, n_agents)).astype(np.float32)
     raw = rng.integers(0, 2**64 - 1, (n_runs, n_agents), dtype=np.uint64, endpoint=True)
@@ -95,11 +95,11 @@ def test_game_slot_threads_from_parallel_min(monkeypatch, n_runs, parallel_min, 
     net = make_network(n_agents=20, capacity=4, erasure_prob=0.3)
     ctl = make_controller("zero", net, 5)
     seeds = list(range(n_runs))
-    ref = ConsensusModel(net, make_scheduler("greedy-age", net), backend="numpy")
+    ref = ConsensusModel(net, make_scheduler("greedy-age", net), core="numpy")
     ref_state = ref.reset(seeds)
     monkeypatch.setattr(kernels, "PARALLEL_MIN", parallel_min)
     seen = record_calls(monkeypatch, *GAME_KERNELS)
-    model = ConsensusModel(net, make_scheduler("greedy-age", net), backend="numba")
+    model = ConsensusModel(net, make_scheduler("greedy-age", net), core="numba")
     state = model.reset(seeds)
     for k in range(2):  # the noise block is drawn at slot 0 only
         cost, _ = model.step(state, ctl)
@@ -146,14 +146,14 @@ def test_rollouts_silence_numbas_list_notice(monkeypatch):
     monkeypatch.setattr(kernels, "PARALLEL_MIN", 1)  # the noise too is drawn by the threaded kernel
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        model = SchedulingModel(net, backend="numba")
+        model = SchedulingModel(net, core="numba")
         totals = model.rollout_rule(
             make_scheduler("matbp", net).score_rule(),
             [channel_rng(1), channel_rng(2)],
             [scheduler_rng(1), scheduler_rng(2)],
             12,
         )
-        game = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+        game = ConsensusModel(net, make_scheduler("matbp", net), core="numba")
         runs = game.rollout(ctl, 12, [1, 2])
         state = game.reset([1, 2])
         game.step(state, ctl)  # draws the noise block of two runs
@@ -173,11 +173,11 @@ def test_rollouts_let_other_warnings_through(monkeypatch):
 
         monkeypatch.setattr(kernels, name, wrapper)
     monkeypatch.setattr(kernels, "PARALLEL_MIN", 1)
-    model = SchedulingModel(net, backend="numba")
+    model = SchedulingModel(net, core="numba")
     rule = make_scheduler("matbp", net).score_rule()
     with pytest.warns(UserWarning, match="from _scheduling_rollout"):
         model.rollout_rule(rule, [channel_rng(1), channel_rng(2)], [scheduler_rng(1), scheduler_rng(2)], 12)
-    game = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+    game = ConsensusModel(net, make_scheduler("matbp", net), core="numba")
     with pytest.warns(UserWarning, match="from _game_rollout"):
         game.rollout(ctl, 12, [1, 2])
     state = game.reset([1, 2])
@@ -218,7 +218,7 @@ def slot_by_slot_totals(net, name, seeds, burn_in, horizon, max_age=None, bit_ge
     """The numpy reference stepped slot by slot: the sums a compiled scheduling rollout returns
     (on the runs' streams, or on Generators of ``bit_generator`` seeded s and 100 + s)."""
     scheduler = make_scheduler(name, net, max_age)
-    model = SchedulingModel(net, max_age=max_age, enforce_capacity=scheduler.enforces_capacity, backend="numpy")
+    model = SchedulingModel(net, max_age=max_age, enforce_capacity=scheduler.enforces_capacity, core="numpy")
     scheduler.reset(len(seeds))
     chan, gens = other_streams(seeds, bit_generator) if bit_generator else streams_of(seeds)
     channel = model.channel_stream(chan)
@@ -241,7 +241,7 @@ def test_scheduling_rollout_sums_the_slots(name):
     net = make_network(n_agents=40, capacity=5, erasure_prob=0.4)
     seeds, burn_in, horizon = [3, 4], 6, 30
     model, cost, attempts, most, saturated = slot_by_slot_totals(net, name, seeds, burn_in, horizon, max_age=6)
-    compiled = SchedulingModel(net, max_age=6, backend="numba")
+    compiled = SchedulingModel(net, max_age=6, core="numba")
     scheduler = make_scheduler(name, net, 6)
     for threshold in (compiled.erasure_cuts, int(compiled.erasure_cuts[0])):  # one p: a scalar serves
         age = compiled.initial_age(len(seeds))
@@ -287,7 +287,7 @@ def signed_zero_network():
 def test_decoder_keeps_the_references_signed_zeros():
     net = signed_zero_network()
     ctl = make_controller("zero", net, 5)
-    models = {b: ConsensusModel(net, make_scheduler("greedy-age", net), backend=b) for b in ("numpy", "numba")}
+    models = {b: ConsensusModel(net, make_scheduler("greedy-age", net), core=b) for b in ("numpy", "numba")}
     states = {b: m.reset([7]) for b, m in models.items()}
     negative_zeros = 0
     for _ in range(3):
@@ -318,12 +318,12 @@ def compiled_rollout_state(monkeypatch, model, controller, horizon, seeds, burn_
 def test_compiled_rollout_keeps_the_references_signed_zeros(monkeypatch):
     net = signed_zero_network()
     ctl = make_controller("zero", net, 5)
-    ref_model = ConsensusModel(net, make_scheduler("greedy-age", net), backend="numpy")
+    ref_model = ConsensusModel(net, make_scheduler("greedy-age", net), core="numpy")
     ref = ref_model.reset([7])
     for _ in range(2):  # Z_1 = A Z_0: -0.0 where undelivered
         ref_model.step(ref, ctl)
     assert np.signbit(ref.Z[ref.Z == 0]).any()
-    model = ConsensusModel(net, make_scheduler("greedy-age", net), backend="numba")
+    model = ConsensusModel(net, make_scheduler("greedy-age", net), core="numba")
     _, state = compiled_rollout_state(monkeypatch, model, ctl, 2, [7])
     assert np.array_equal(bits(state.Z), bits(ref.Z))
 
@@ -338,12 +338,12 @@ def test_game_rollout_leaves_the_slot_loops_state(monkeypatch, controller, inlin
         warnings.simplefilter("ignore", AssumptionWarning)
         ctl = make_controller(controller, net, 20)
     seeds, burn_in, horizon = [5, 6], 4, 16
-    ref_model = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy")
+    ref_model = ConsensusModel(net, make_scheduler("matbp", net), core="numpy")
     ref_runs = ref_model.rollout(ctl, horizon, seeds, burn_in=burn_in)
     ref_state = ref_model.reset(seeds)
     for _ in range(burn_in + horizon):
         ref_model.step(ref_state, ctl)
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+    model = ConsensusModel(net, make_scheduler("matbp", net), core="numba")
     runs, state = compiled_rollout_state(monkeypatch, model, ctl, horizon, seeds, burn_in)
     for name in ("X", "Z", "U_prev", "age"):  # bit for bit (signed zeros of the zero control too)
         assert np.array_equal(bits(getattr(state, name)), bits(getattr(ref_state, name))), name
@@ -356,7 +356,7 @@ def test_scheduling_rollout_reads_thresholds_as_integers():
     # a delivery compares the draw's low 32 bits with an integer threshold: a fractional one
     # acts as its integer part (agent 0 sends in slot 0 under round robin; its draw is the first)
     net = make_network(n_agents=10, capacity=3, erasure_prob=0.5)
-    model = SchedulingModel(net, backend="numba")
+    model = SchedulingModel(net, core="numba")
     rule = make_scheduler("round-robin", net).score_rule()
     low = int(channel_rng(3).bit_generator.random_raw()) & 0xFFFFFFFF
     ages = []
@@ -394,7 +394,7 @@ def test_game_rollout_reads_thresholds_as_integers(monkeypatch):
             return kernel(rule, feedback, state, capacity, age_bits, _threshold, *rest)
 
         monkeypatch.setattr(kernels, "game_rollout", with_threshold)
-        model = ConsensusModel(net, make_scheduler("round-robin", net), backend="numba")
+        model = ConsensusModel(net, make_scheduler("round-robin", net), core="numba")
         _, state = compiled_rollout_state(monkeypatch, model, ctl, 1, [3])
         ages.append(state.age.copy())
     assert ages[0][0, 0] == 0  # the draw equals the threshold: delivered
@@ -425,7 +425,7 @@ def test_rollouts_leave_the_generators_as_the_slot_loop_does():
     rule = make_scheduler("matbp", net).score_rule()
     fresh = [(channel_rng(s), scheduler_rng(s)) for s in (3, 4)]
     rolled = [(channel_rng(s), scheduler_rng(s)) for s in (3, 4)]
-    model = SchedulingModel(net, backend="numba")
+    model = SchedulingModel(net, core="numba")
     model.rollout_rule(rule, [c for c, _ in rolled], [s for _, s in rolled], 30, burn_in=5)
     for (c0, s0), (c1, s1) in zip(fresh, rolled):  # 35 slots of N draws from each stream
         c0.bit_generator.advance(35 * 40)
@@ -443,7 +443,7 @@ def test_rollouts_take_other_bit_generators(bit_generator):
         net, "matbp", seeds, burn_in, horizon, None, bit_generator
     )
     chan, gens = other_streams(seeds, bit_generator)
-    compiled = SchedulingModel(net, backend="numba")
+    compiled = SchedulingModel(net, core="numba")
     totals = compiled.rollout_rule(make_scheduler("matbp", net).score_rule(), chan, gens, horizon, burn_in)
     assert np.array_equal(totals.cost, cost) and np.array_equal(totals.attempts, attempts)
     assert np.array_equal(totals.max_attempts, most) and np.array_equal(totals.saturated, saturated)
@@ -518,14 +518,14 @@ def test_rollouts_measured_in_parts_keep_the_bits(monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", AssumptionWarning)
         ctl = make_controller("mfe", net, burn_in + horizon)
-    ref_runs = ConsensusModel(net, make_scheduler("matbp", net), backend="numpy").rollout(
+    ref_runs = ConsensusModel(net, make_scheduler("matbp", net), core="numpy").rollout(
         ctl, horizon, seeds, burn_in=burn_in
     )
-    game = ConsensusModel(net, make_scheduler("matbp", net), backend="numba")
+    game = ConsensusModel(net, make_scheduler("matbp", net), core="numba")
     for gain in (None, 0.5, 2.0):
         monkeypatch.setattr(kernels, "_GAIN", {} if gain is None else {kernels._scheduling_rollout: gain})
         chan, gens = streams_of(seeds)
-        totals = SchedulingModel(net, backend="numba").rollout_rule(
+        totals = SchedulingModel(net, core="numba").rollout_rule(
             make_scheduler("matbp", net).score_rule(), chan, gens, horizon, burn_in
         )
         assert np.array_equal(totals.cost, cost) and np.array_equal(totals.attempts, attempts)

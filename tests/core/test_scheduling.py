@@ -86,7 +86,7 @@ def test_the_numpy_core_runs_without_importing_numba(run_script, tmp_path):
         "from matbp_envs.core.scheduling import SchedulingModel\n"
         "from matbp_envs.core.streams import channel_rng\n"
         "from matbp_envs.model import make_network\n"
-        "model = SchedulingModel(make_network(n_agents=6, capacity=2), backend='numpy')\n"
+        "model = SchedulingModel(make_network(n_agents=6, capacity=2), core='numpy')\n"
         "age = model.initial_age(2)\n"
         "for _ in range(3):\n"
         "    age, _ = model.step(age, np.ones((2, 6), np.float32), [channel_rng(0), channel_rng(1)])\n"
@@ -112,7 +112,7 @@ class FixedDraws(RawStream):
 def test_one_slot_by_hand(core):
     t0, t1 = AgentType(A=1.0, C_W=2.0, name="a"), AgentType(A=0.5, name="b")
     net = Network(types=(t0, t1), counts=(3, 3), capacity=3, erasure_prob=0.25)
-    model = SchedulingModel(net, max_age=4, backend=core)
+    model = SchedulingModel(net, max_age=4, core=core)
     # erased iff the low 32 bits are below p 2**32 = 2**30; high bits only break ties
     cut = 1 << 30
     low = [cut - 1, cut, 0, (1 << 32) - 1, cut + 5, 7]
@@ -139,7 +139,7 @@ def test_one_slot_by_hand(core):
 def test_a_draw_on_the_erasure_cut_is_delivered(core):
     for p, low in ((0.0, 0), (0.5, 1 << 31)):
         net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=2, erasure_prob=p)
-        model = SchedulingModel(net, backend=core)
+        model = SchedulingModel(net, core=core)
         _, out = model.step(np.zeros((1, 3), dtype=np.int64), np.ones((1, 3), np.float32), FixedDraws([[low] * 3]))
         assert out.delivered.sum() == 2, p
 
@@ -154,7 +154,7 @@ def test_the_numba_backend_runs_the_compiled_slot(monkeypatch):
     net = Network(types=(AgentType(A=0.5),), counts=(4,), capacity=2, erasure_prob=0.1)
     for backend, expected in (("numba", 1), ("numpy", 0)):
         calls.clear()
-        model = SchedulingModel(net, backend=backend)
+        model = SchedulingModel(net, core=backend)
         model.step(model.initial_age(1), np.ones((1, 4), np.float32), [channel_rng(0)])
         assert len(calls) == expected, backend
 
@@ -170,7 +170,7 @@ def test_ties_read_every_random_bit_left_in_the_key(core):
     # max_age = 1 takes one age bit, so 64 - 30 - 1 = 33 top bits of the draw break ties: two
     # agents equal in score and age whose draws differ only in bit 31 are ordered by it
     net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=1, erasure_prob=0.0)
-    model = SchedulingModel(net, max_age=1, backend=core)
+    model = SchedulingModel(net, max_age=1, core=core)
     top = 12345 << 32
     for winner in (0, 1):
         raw = [[top + (winner == 0) * (1 << 31), top + (winner == 1) * (1 << 31), 0]]
@@ -233,7 +233,7 @@ def test_rows_below_capacity_send_their_requesters_only_when_others_overflow():
 def test_agents_tied_to_the_last_bit_go_by_index(max_age, core):
     # equal score, age and draw: nothing random is left, the lower index is sent
     net = Network(types=(AgentType(A=0.5),), counts=(4,), capacity=2, erasure_prob=0.0)
-    model = SchedulingModel(net, max_age=max_age, backend=core)
+    model = SchedulingModel(net, max_age=max_age, core=core)
     draws = FixedDraws([[0xDEADBEEF12345678] * 4])
     scores = np.array([[0.5, 0.5, 0.5, 0.5]], dtype=np.float32)
     _, out = model.step(np.zeros((1, 4), dtype=np.int64), scores, draws)
@@ -244,7 +244,7 @@ def slot_by_slot_totals(network, name, seeds, horizon, max_age):
     """The sums a rollout without burn-in returns, from the numpy core's step, slot by slot."""
     scheduler = make_scheduler(name, network)
     scheduler.reset(len(seeds))
-    model = SchedulingModel(network, max_age=max_age, backend="numpy")
+    model = SchedulingModel(network, max_age=max_age, core="numpy")
     channel = [channel_rng(s) for s in seeds]
     sched = RawStream([scheduler_rng(s) for s in seeds], network.n_agents)
     age = model.initial_age(len(seeds))
@@ -261,7 +261,7 @@ def test_a_rollout_counts_every_slot_by_default():
     # "random" requests for every agent from slot 0 on, so slot 0's C attempts count
     net = Network(types=(AgentType(A=0.5),), counts=(12,), capacity=3, erasure_prob=0.4)
     seeds = (5, 6)
-    model = SchedulingModel(net, max_age=6, backend="numba")
+    model = SchedulingModel(net, max_age=6, core="numba")
     rule = make_scheduler("random", net).score_rule()
     got = model.rollout_rule(rule, [channel_rng(s) for s in seeds], [scheduler_rng(s) for s in seeds], 15)
     cost, attempts, top, saturated = slot_by_slot_totals(net, "random", seeds, 15, max_age=6)
@@ -276,9 +276,9 @@ def test_a_rollout_names_its_core_and_its_generators():
     rule = make_scheduler("matbp", net).score_rule()
     expected = "rollout_rule runs on the numba core, this model's backend is 'numpy'"
     with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
-        SchedulingModel(net, backend="numpy").rollout_rule(rule, [channel_rng(1)], [scheduler_rng(1)], 5)
+        SchedulingModel(net, core="numpy").rollout_rule(rule, [channel_rng(1)], [scheduler_rng(1)], 5)
     pytest.importorskip("numba")
-    model = SchedulingModel(net, backend="numba")
+    model = SchedulingModel(net, core="numba")
     expected = (
         "channel_rngs and scheduler_rngs must hold one generator per run each, none shared "
         "(runs run apart, each drawing from its own)"
@@ -297,7 +297,7 @@ def test_the_rollout_of_any_scheduler_sums_the_slots_of_step(core, name):
         pytest.importorskip("numba")
     net = Network(types=(AgentType(A=0.5), AgentType(A=1.2)), counts=(5, 4), capacity=3, erasure_prob=(0.1, 0.4))
     seeds, horizon, burn_in = (3, 8), 9, 4
-    runs = SchedulingModel(net, max_age=7, backend=core).rollout(
+    runs = SchedulingModel(net, max_age=7, core=core).rollout(
         make_scheduler(name, net, max_age=7), horizon, seeds, burn_in=burn_in
     )
     # an independent loop: burn_in + horizon slots, the sums of the last horizon ones
@@ -312,7 +312,7 @@ def test_the_rollout_of_any_scheduler_sums_the_slots_of_step(core, name):
 
 def test_the_rollout_shows_every_slot_and_keeps_its_bits():
     net = Network(types=(AgentType(A=0.5),), counts=(6,), capacity=2, erasure_prob=0.3)
-    model = SchedulingModel(net, max_age=5, backend="numpy")
+    model = SchedulingModel(net, max_age=5, core="numpy")
     seen = []
     runs = model.rollout(
         make_scheduler("random", net, max_age=5), 6, [1, 2], on_slot=lambda k, a: seen.append((k, a.copy()))
@@ -346,7 +346,7 @@ def test_an_unpickled_model_keeps_its_compiled_work_arrays(monkeypatch):
     compiled = kernels.scheduling_slot
     monkeypatch.setattr(kernels, "scheduling_slot", lambda *a: seen.append(a[-1]) or compiled(*a))
     net = Network(types=(AgentType(A=0.5),), counts=(5,), capacity=2, erasure_prob=0.1)
-    model = SchedulingModel(net, backend="numba")
+    model = SchedulingModel(net, core="numba")
     model.step(model.initial_age(2), np.ones((2, 5), np.float32), [channel_rng(0), channel_rng(1)])
     copy = pickle.loads(pickle.dumps(model))
     for _ in range(2):
@@ -387,7 +387,7 @@ def test_each_tie_break_bit_of_the_draw_counts(max_age, core):
     # one of bits 32-63 (bit 31 too when max_age = 1 leaves 33 random bits in the key), and
     # bits below go by index (they are the erasure's)
     net = Network(types=(AgentType(A=0.5),), counts=(3,), capacity=1, erasure_prob=0.0)
-    model = SchedulingModel(net, max_age=max_age, backend=core)
+    model = SchedulingModel(net, max_age=max_age, core=core)
     lowest = 31 if max_age == 1 else 32
     base = 0x5A5A5A5A5A5A5A5A
     scores = np.array([[0.5, 0.5, 0.25]], dtype=np.float32)
@@ -399,7 +399,7 @@ def test_each_tie_break_bit_of_the_draw_counts(max_age, core):
 
 def test_one_run_of_zero_ages_by_default():
     net = Network(types=(CALM,), counts=(4,), capacity=1, erasure_prob=0.0)
-    age = SchedulingModel(net, backend="numpy").initial_age()
+    age = SchedulingModel(net, core="numpy").initial_age()
     assert age.shape == (1, 4) and age.dtype == np.int64 and not age.any()
 
 
@@ -413,7 +413,7 @@ def test_select_attempts_refuses_a_capacity_below_one(capacity):
 
 def test_the_old_name_of_the_erasure_cuts_still_reads_them_with_a_warning():
     net = Network(types=(AgentType(A=0.5), AgentType(A=1.2)), counts=(2, 3), capacity=2, erasure_prob=(0.25, 0.5))
-    model = SchedulingModel(net, backend="numpy")
+    model = SchedulingModel(net, core="numpy")
     assert model.erasure_cuts.tolist() == [2**30] * 2 + [2**31] * 3  # p * 2**32, one per agent
     with pytest.warns(DeprecationWarning, match="erasure_cuts"):
         assert model.erasure_thresholds is model.erasure_cuts

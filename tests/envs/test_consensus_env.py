@@ -827,7 +827,7 @@ def test_pickled_model_carries_no_scratch_buffers(backend):
     if backend == "numba":
         pytest.importorskip("numba")
     net = small_network(30)
-    model = ConsensusModel(net, make_scheduler("matbp", net), backend=backend)
+    model = ConsensusModel(net, make_scheduler("matbp", net), core=backend)
     fresh = len(pickle.dumps(model))
     st = model.reset(seeds=list(range(50)))
     for k in range(3):

@@ -140,7 +140,7 @@ def test_the_vector_env_infos_are_the_single_envs_batched(mode):
 
 
 SHARED = ("n_agents", "capacity", "capacity_ratio", "erasure_prob", "agent_types", "preset", "counts", "network")
-SHARED += ("horizon", "max_age", "render_mode", "backend")
+SHARED += ("horizon", "max_age", "render_mode", "core")
 CONSTRUCTORS = {"scheduling": SchedulingEnv, "vector": SchedulingVectorEnv, "consensus": consensus_v0.ConsensusEnv}
 
 

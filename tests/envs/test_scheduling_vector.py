@@ -304,8 +304,8 @@ def test_constructor_defaults_and_checks():
         SchedulingVectorEnv(num_envs=0, network=NET)
     with pytest.raises(ValueError, match="^max_episode_steps must be >= 1, got 0$"):
         SchedulingVectorEnv(network=NET, max_episode_steps=0)
-    with pytest.raises(ValueError, match="backend"):
-        SchedulingVectorEnv(network=NET, backend="fortran")
+    with pytest.raises(ValueError, match="core must be one of"):
+        SchedulingVectorEnv(network=NET, core="fortran")
     with pytest.raises(
         ValueError,
         match=r"^autoreset_mode must be one of AutoresetMode.NEXT_STEP \('NextStep'\), "

@@ -48,8 +48,8 @@ def test_bad_settings_are_refused_by_name():
         SchedulingSpec(NET, horizon=0)
     with pytest.raises(TypeError, match="network must be a Network"):
         SchedulingSpec("paper")
-    with pytest.raises(ValueError, match="backend must be one of"):
-        SchedulingSpec(NET, backend="gpu")
+    with pytest.raises(ValueError, match="core must be one of"):
+        SchedulingSpec(NET, core="gpu")
     with pytest.raises(ValueError, match="z_max must be a positive finite float32 number"):
         ConsensusSpec(NET, z_max=1e39)
     with pytest.raises(ValueError, match="z_prior must be one of"):

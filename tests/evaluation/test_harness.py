@@ -201,7 +201,9 @@ def test_ray_backend_smoke(tmp_path):
     ray = pytest.importorskip("ray", reason="ray is not installed (pip install 'matbp-envs[ray]')")
     ray.init(num_cpus=1, include_dashboard=False, ignore_reinit_error=True)
     try:
-        out = reproduce("fig1", str(tmp_path), ReproduceConfig(quick=True, backend="ray", workers=1, progress=False))
+        out = reproduce(
+            "fig1", str(tmp_path), ReproduceConfig(quick=True, parallel_backend="ray", workers=1, progress=False)
+        )
     finally:
         ray.shutdown()
     assert out == reproduce("fig1", str(tmp_path / "serial"), ReproduceConfig(quick=True, progress=False))
@@ -211,7 +213,7 @@ def test_bad_configuration_is_refused():
     with pytest.raises(ValueError, match="seeds"):
         ReproduceConfig(seeds=1)
     with pytest.raises(ValueError, match="backend"):
-        ReproduceConfig(backend="dask")
+        ReproduceConfig(parallel_backend="dask")
     with pytest.raises(ValueError, match="unknown figure"):
         reproduce("fig9", "unused")
     with pytest.raises(ValueError, match="horizon"):

@@ -73,7 +73,7 @@ def test_homogeneous_values_are_unchanged():
     }
     for name, costs in recorded.items():
         for backend in BACKENDS:
-            runs = simulate_scheduling(net, name, [0, 1, 2], 300, 50, backend=backend)
+            runs = simulate_scheduling(net, name, [0, 1, 2], 300, 50, core=backend)
             assert runs.mean_cost.tolist() == costs, (name, backend)
     W = whittle_index(net.types[2], 0.2, 50)
     assert hashlib.sha256(W.tobytes()).hexdigest() == "0b86cfd9da5b5e8e2e14c747e845a162dafe344c7616c29dda8e6253ee5ca433"
@@ -106,8 +106,8 @@ def test_equal_per_type_p_is_the_scalar_bit_for_bit(p):
         assert np.array_equal(getattr(a, f), getattr(b, f)), f
     for name in ("matbp", "matbp-wc", "whittle", "greedy-cost", "relaxed"):
         for backend in BACKENDS:
-            x = simulate_scheduling(one, name, [3, 4], 150, 10, backend=backend)
-            y = simulate_scheduling(per, name, [3, 4], 150, 10, backend=backend)
+            x = simulate_scheduling(one, name, [3, 4], 150, 10, core=backend)
+            y = simulate_scheduling(per, name, [3, 4], 150, 10, core=backend)
             assert np.array_equal(x.mean_cost, y.mean_cost) and np.array_equal(
                 x.attempts_per_slot, y.attempts_per_slot
             ), (name, backend)
@@ -226,7 +226,7 @@ def test_channel_erases_with_each_agents_p():
     types = [AgentType(A=0.5, share=1 / 3, name=f"t{i}") for i in range(3)]
     net = Network(types=tuple(types), counts=(20, 20, 20), capacity=5, erasure_prob=ps)
     for backend in BACKENDS:
-        model = SchedulingModel(net, enforce_capacity=False, backend=backend)
+        model = SchedulingModel(net, enforce_capacity=False, core=backend)
         ch = model.channel_stream([channel_rng(s) for s in range(4)])
         age = model.initial_age(4)
         got = np.zeros(60)
