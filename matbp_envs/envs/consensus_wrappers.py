@@ -70,6 +70,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from matbp_envs.envs.normalization import AGE_MODES, REWARD_MODES, Normalization, resolve_normalization
+from matbp_envs.envs.spec import ConsensusSpec
 from matbp_envs.model import check_choice, check_int, check_real
 from matbp_envs.model.numerics import exp
 
@@ -129,10 +130,14 @@ class ConsensusNormalization(Normalization):
 
     @classmethod
     def for_env(cls, env, **options) -> ConsensusNormalization:
-        """Transforms for a :class:`~matbp_envs.envs.consensus_v0.ConsensusEnv` (or a wrapper of one).
+        """Transforms for a :class:`~matbp_envs.envs.consensus_v0.ConsensusEnv` (or a wrapper of
+        one), or for the game's :class:`~matbp_envs.envs.spec.ConsensusSpec` itself.
 
         ``options`` are the other fields (their defaults above).
         """
+        if isinstance(env, ConsensusSpec):
+            n, m, k = env.state_dim, env.control_dim, env.network.n_types
+            return cls(state_dim=n, control_dim=m, n_types=k, max_age=env.max_age, **options)
         base = env.unwrapped
         if not all(hasattr(base, a) for a in ("network", "max_age", "n", "m")):
             raise TypeError(

@@ -50,6 +50,7 @@ from gymnasium.vector import AutoresetMode, VectorWrapper
 from gymnasium.vector.utils import batch_space
 
 from matbp_envs.envs.normalization import AGE_MODES, REWARD_MODES, Normalization, resolve_normalization
+from matbp_envs.envs.spec import SchedulingSpec
 from matbp_envs.model import Network
 
 __all__ = [
@@ -85,7 +86,8 @@ class SchedulingNormalization(Normalization):
     @classmethod
     def for_env(cls, env, **options) -> SchedulingNormalization:
         """Transforms for a scheduling env: the single env, the native vector env, a Sync/Async
-        vector env of single envs, or a wrapper of one of them.
+        vector env of single envs, a wrapper of one of them, or the problem's
+        :class:`~matbp_envs.envs.spec.SchedulingSpec` itself.
 
         ``options`` are the other fields; ``cost_scale`` defaults to the network's lower bound LB
         (to 1 for ``reward_mode="none"``, which does not use it).
@@ -115,6 +117,8 @@ class SchedulingNormalization(Normalization):
 
 
 def _scheduling_attributes(env) -> tuple[Network, int]:
+    if isinstance(env, SchedulingSpec):
+        return env.network, env.max_age
     base = env.unwrapped
     network = getattr(base, "network", None)
     max_age = getattr(base, "max_age", None)

@@ -214,3 +214,16 @@ def test_a_variant_of_the_problem_is_a_subclass_of_its_spec():
         assert made.observation_space.shape == (8, 1) and made.unwrapped.problem_spec == spec
     finally:
         del gymnasium.registry["test/AgeOnlyScheduling-v0"]
+
+
+def test_a_normalisation_is_made_from_the_spec_as_from_its_env():
+    from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
+    from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
+
+    spec = SchedulingSpec(NET, max_age=77)
+    assert SchedulingNormalization.for_env(spec) == SchedulingNormalization.for_env(SchedulingEnv(problem_spec=spec))
+    assert SchedulingNormalization.for_env(spec, knee=None).max_age == 77
+    game = ConsensusSpec(NET, max_age=50)
+    got = ConsensusNormalization.for_env(game, z_scale=3.0)
+    assert got == ConsensusNormalization.for_env(consensus_v0.parallel_env(problem_spec=game), z_scale=3.0)
+    assert (got.state_dim, got.control_dim, got.n_types, got.max_age) == (1, 1, 3, 50)
