@@ -309,27 +309,7 @@ class ConsensusEnv(ParallelEnv):
         problem_spec: ConsensusSpec | None = None,
     ):
         horizon = _resolve_horizon(horizon, max_cycles)
-        spec = ConsensusSpec.of(
-            problem_spec,
-            n_agents=n_agents,
-            capacity=capacity,
-            capacity_ratio=capacity_ratio,
-            erasure_prob=erasure_prob,
-            agent_types=agent_types,
-            preset=preset,
-            counts=counts,
-            network=network,
-            horizon=horizon,
-            max_age=max_age,
-            core=core,
-            x0_mean=x0_mean,
-            x0_std=x0_std,
-            x0_cov=x0_cov,
-            scheduler=scheduler,
-            u_max=u_max,
-            z_max=z_max,
-            z_prior=z_prior,
-        )
+        spec = ConsensusSpec.of(problem_spec, **ConsensusSpec.keywords(locals()))
         check_choice("render_mode", render_mode, (None, *self.metadata["render_modes"]))
         self.problem_spec, self.network, self.horizon = spec, spec.network, spec.horizon
         self.u_max, self.z_max = spec.u_max, spec.z_max

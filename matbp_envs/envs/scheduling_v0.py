@@ -199,20 +199,7 @@ class SchedulingEnv(gym.Env):
         core: str | None = None,
         problem_spec: SchedulingSpec | None = None,
     ):
-        spec = SchedulingSpec.of(
-            problem_spec,
-            n_agents=n_agents,
-            capacity=capacity,
-            capacity_ratio=capacity_ratio,
-            erasure_prob=erasure_prob,
-            agent_types=agent_types,
-            preset=preset,
-            counts=counts,
-            network=network,
-            horizon=horizon,
-            max_age=max_age,
-            core=core,
-        )
+        spec = SchedulingSpec.of(problem_spec, **SchedulingSpec.keywords(locals()))
         check_choice("render_mode", render_mode, (None, *self.metadata["render_modes"]))
         self.problem_spec, self.network, self.horizon = spec, spec.network, spec.horizon
         self.model = spec.model()

@@ -223,20 +223,7 @@ class SchedulingVectorEnv(VectorEnv):
         num_envs = check_int("num_envs", num_envs, 1)
         self.autoreset_mode = _check_autoreset_mode(autoreset_mode)
         self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}
-        spec = SchedulingSpec.of(
-            problem_spec,
-            n_agents=n_agents,
-            capacity=capacity,
-            capacity_ratio=capacity_ratio,
-            erasure_prob=erasure_prob,
-            agent_types=agent_types,
-            preset=preset,
-            counts=counts,
-            network=network,
-            horizon=horizon,
-            max_age=max_age,
-            core=core,
-        )
+        spec = SchedulingSpec.of(problem_spec, **SchedulingSpec.keywords(locals()))
         check_choice("render_mode", render_mode, (None, *self.metadata["render_modes"]))
         self.problem_spec, self.network, self.horizon = spec, spec.network, spec.horizon
         self.model = spec.model()

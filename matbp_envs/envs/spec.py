@@ -68,6 +68,7 @@ class ProblemSpec:
     """
 
     PROBLEM: ClassVar[str] = ""
+    INITIAL_STATE: ClassVar[tuple[str, ...]] = ()  # keywords of from_kwargs that set the network's x0
     network: Network
     horizon: int = HORIZON
     max_age: int | None = None
@@ -105,6 +106,12 @@ class ProblemSpec:
                 f"or the arguments, got also {', '.join(f'{k}={given[k]!r}' for k in extra)}"
             )
         return problem_spec
+
+    @classmethod
+    def keywords(cls, arguments: dict) -> dict:
+        """The entries of ``arguments`` (an env constructor's ``locals()``) that :meth:`of` takes."""
+        names = set(NETWORK_ARGUMENTS) | {f.name for f in dataclasses.fields(cls)} | set(cls.INITIAL_STATE)
+        return {k: v for k, v in arguments.items() if k in names}
 
     @classmethod
     def _settings(cls, kwargs: dict) -> dict:
@@ -209,6 +216,7 @@ class ConsensusSpec(ProblemSpec):
     """
 
     PROBLEM: ClassVar[str] = "consensus"
+    INITIAL_STATE: ClassVar[tuple[str, ...]] = ("x0_mean", "x0_std", "x0_cov")
     scheduler: Any = "matbp"
     u_max: float = U_MAX
     z_max: float = Z_MAX
