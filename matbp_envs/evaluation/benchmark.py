@@ -35,6 +35,7 @@ from matbp_envs.evaluation.stats import (
     summarise,
 )
 from matbp_envs.model import Network, make_network
+from matbp_envs.model.network_json import network_key
 from matbp_envs.policies.controllers import CONTROLLERS
 from matbp_envs.policies.entry_points import load_entry_point, sb3_path
 from matbp_envs.policies.schedulers import SCHEDULERS
@@ -57,6 +58,8 @@ __all__ = [
     "task_yardstick",
     "resolve_policy",
     "exact_optimum",
+    "shipped_optima",
+    "network_digest",
     "run_benchmark",
     "task_statistics",
     "aggregate",
@@ -89,9 +92,32 @@ _TASK_KEYS = {
 _REQUIRED = ("name", "kind", "n_agents", "capacity", "erasure_prob", "horizon", "burn_in", "runs", "first_seed")
 
 
+# The exact optima of the suites' small tasks are computed once (benchmarks/suite_optima.py, by
+# relative value iteration: matbp_envs.theory.optimal) and shipped beside the suites, keyed by the
+# network: a benchmark run reads them instead of solving again (a minute and 2 GB for N = 6).
+OPTIMA_FILE = "optima.json"
+OPTIMUM_STATES = 2_000_000  # the largest reduced chain solved for a task's optimum
+
+
+def network_digest(network: Network) -> str:
+    """SHA-256 of a network's canonical JSON (the results stores' key of it)."""
+    return hashlib.sha256(json.dumps(network_key(network), sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def shipped_optima() -> dict[str, dict]:
+    """The shipped optima by :func:`network_digest` (each: the optimum, its bracket and how it was solved)."""
+    path = resources.files("matbp_envs.evaluation").joinpath("suites", OPTIMA_FILE)
+    if not path.is_file():
+        return {}
+    return {entry["network_sha256"]: entry for entry in json.loads(path.read_text(encoding="utf-8"))["optima"]}
+
+
 def exact_optimum(network: Network) -> float | None:
-    """The optimal cost per agent and slot of a small task's network, or None: then LB is its yardstick."""
-    return None  # with matbp_envs.theory.optimal: return load_entry_point("matbp_envs.theory.optimal:optimal_solution")(network).cost
+    """The optimal cost per agent and slot of a small task's network under the hard capacity (the
+    midpoint of the RVI bracket on the capped chain; ``shipped_optima`` holds its bounds and the
+    truncation bound), or None when none is shipped: then LB is the task's yardstick."""
+    entry = shipped_optima().get(network_digest(network))
+    return None if entry is None else float(entry["optimum"])
 
 
 @dataclass(frozen=True)
@@ -698,8 +724,9 @@ def leaderboard(results: list[tuple[str, dict]], command: str) -> str:
     lines += [
         f"{suite.description}. Every policy runs on the test seeds of the suite beside its task's",
         "reference on the same seeds (whittle for scheduling, mfe for the game). Cells: the gap of",
-        "the mean cost to the task's yardstick (LB, the relaxed problem's lower bound, for",
-        "scheduling; the MFE controller's mean cost for the game) in percent, with its 95% half-width,",
+        "the mean cost to the task's yardstick (for scheduling the exact optimum OPT where the",
+        "network is small enough to compute it, the `exact-` tasks, else LB, the relaxed problem's",
+        "lower bound; the MFE controller's mean cost for the game) in percent, with its 95% half-width,",
         "then the paired difference to the reference in percent of the yardstick, with its 95%",
         "half-width. IQM: the interquartile mean over tasks, with a stratified bootstrap 95% interval.",
         "A policy that exceeds C somewhere (`relaxed`) is listed last, unranked: it is not a",

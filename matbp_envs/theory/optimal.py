@@ -71,7 +71,7 @@ import numpy as np
 from matbp_envs.model import Network, check_int, check_real
 from matbp_envs.theory.aoi import cost, default_max_age
 
-__all__ = ["OptimalSolution", "optimal_solution", "count_states", "excess_per_visit", "MAX_STATES"]
+__all__ = ["OptimalSolution", "optimal_solution", "count_states", "excess_per_visit", "fitting_cap", "MAX_STATES"]
 
 MAX_STATES = 400_000  # the default limit: memory ~ states x actions x 2^C successors
 
@@ -257,7 +257,8 @@ def optimal_solution(
 
     Args:
         network: the network (small: see ``max_states``).
-        max_age: the AoI cap M of the solved chain (default :func:`default_cap`).
+        max_age: the AoI cap M of the solved chain (default :func:`fitting_cap`: :func:`default_cap`,
+            or below it the largest cap whose chain has at most ``max_states`` states).
         tol: RVI stops when the span of the increment (lower and upper chains) is below ``tol``
             times max(1, the cost).
         max_states: refuse chains with more states (a ValueError says how many).
@@ -266,13 +267,24 @@ def optimal_solution(
     """
     _check_network(network)
     env_max_age = default_max_age(network.types) if env_max_age is None else check_int("env_max_age", env_max_age, 2)
-    max_age = default_cap(network) if max_age is None else check_int("max_age", max_age, 2)
+    max_states = check_int("max_states", max_states, 1)
+    max_age = fitting_cap(network, max_states) if max_age is None else check_int("max_age", max_age, 2)
     if max_age > env_max_age:
         raise ValueError(f"max_age = {max_age} exceeds env_max_age = {env_max_age}")
     tol = check_real("tol", tol, 0.0, open_lo=True)
-    max_states = check_int("max_states", max_states, 1)
     max_iter = check_int("max_iter", max_iter, 1)
     return _solve(network, max_age, tol, max_states, max_iter, env_max_age)
+
+
+def fitting_cap(network: Network, max_states: int = MAX_STATES) -> int:
+    """:func:`default_cap`, or the largest cap down to half of it whose reduced chain has at most
+    ``max_states`` states (a lower cap would mostly measure the truncation); :func:`default_cap`
+    if none has (the solver then refuses it, saying how many states it has)."""
+    top = default_cap(network)
+    for cap in range(top, max(2, top // 2) - 1, -1):
+        if count_states(network.counts, network.capacity, cap, limit=max_states) <= max_states:
+            return cap
+    return top
 
 
 def default_cap(network: Network) -> int:

@@ -189,7 +189,10 @@ def test_quick_runs_every_scheduling_task_and_prints_the_table(quick_results):
     assert data["suite_sha256"] == suite.sha256 and data["package"]["version"]
     assert data["core"] in ("numba", "numpy") and data["cpu_level"]
     for r in data["tasks"]:
-        assert f"{r['task']:>20}" in text and f"LB {r['lower_bound']:.5g}" in text
+        # the small tasks' yardstick is their exact optimum, the others' LB
+        label, value = ("OPT", r["optimum"]) if r["optimum"] is not None else ("LB", r["lower_bound"])
+        assert f"{r['task']:>20}" in text and f"{label} {value:.5g}" in text
+        assert (r["optimum"] is not None) == r["task"].startswith("exact-") and r["yardstick"]["value"] == value
     assert "IQM" in text and f"--verify {out}" in text
 
 
@@ -202,8 +205,11 @@ def test_the_recorded_costs_are_the_harness_runs_on_the_test_seeds(quick_results
         for policy, key in (("greedy-cost", "costs"), ("whittle", "reference_costs")):
             runs = simulate_scheduling(net, policy, seeds, task.horizon, task.burn_in)
             assert rec[key] == runs.mean_cost.tolist()
-        lb = relaxed_solution(net).lower_bound
-        assert rec["lower_bound"] == lb and rec["yardstick"] == {"name": "lower_bound", "value": lb}
+        assert rec["lower_bound"] == relaxed_solution(net).lower_bound
+        # the yardstick: the shipped exact optimum of a small task, LB otherwise
+        optimum = bm.shipped_optima().get(bm.network_digest(net))
+        name, lb = ("optimum", optimum["optimum"]) if optimum else ("lower_bound", rec["lower_bound"])
+        assert rec["yardstick"] == {"name": name, "value": lb}
         costs, ref = np.array(rec["costs"]), np.array(rec["reference_costs"])
         assert rec["gap"] == pytest.approx(100 * (costs.mean() - lb) / lb, rel=1e-12)
         assert rec["paired_difference"] == pytest.approx(100 * (costs - ref).mean() / lb, rel=1e-10, abs=1e-12)
@@ -324,13 +330,15 @@ def test_benchmark_errors_are_one_line_and_status_2(argv, pattern, tmp_path, mon
     assert sorted(p.name for p in tmp_path.iterdir()) == ["empty", "not-json.json", "other.json", "r.json"]
 
 
-def test_the_exact_tasks_take_lb_as_yardstick_until_the_optimum_is_wired(monkeypatch):
+def test_the_exact_tasks_take_their_optimum_as_yardstick_and_the_others_lb(monkeypatch):
     task = bm.load_suite(SUITE).select(["exact-N4"])[0]
-    assert task.optimum and bm.exact_optimum(task.network()) is None
+    optimum = bm.exact_optimum(task.network())
+    assert task.optimum and optimum is not None
     lb = relaxed_solution(task.network()).lower_bound
+    assert bm.task_yardstick(task, lb) == {"name": "optimum", "value": optimum}
+    monkeypatch.setattr(bm, "exact_optimum", lambda net: None)  # none shipped: LB
     assert bm.task_yardstick(task, lb) == {"name": "lower_bound", "value": lb}
     monkeypatch.setattr(bm, "exact_optimum", lambda net: 21.5)
-    assert bm.task_yardstick(task, lb) == {"name": "optimum", "value": 21.5}
     other = bm.load_suite(SUITE).select(["sched-N10"])[0]
     assert bm.task_yardstick(other, lb)["name"] == "lower_bound"  # a task without the field keeps LB
 
@@ -396,3 +404,25 @@ def test_a_recipe_whose_seeds_ran_different_tasks_is_refused(quick_results):
         bm.leaderboard([("a.json", a), ("b.json", b)], "cmd")
     single = bm.leaderboard([("a.json", a)], "cmd")  # one seed: an ordinary row with its intervals
     assert "| `sb3:models/ppo_seed0.zip` | " in single and "each training seed" not in single
+
+
+def test_the_shipped_optima_are_those_of_the_small_tasks_and_recompute():
+    from matbp_envs.evaluation.benchmark import OPTIMUM_STATES, exact_optimum, network_digest, shipped_optima
+    from matbp_envs.model import make_network
+    from matbp_envs.theory.optimal import optimal_solution
+
+    optima = shipped_optima()
+    small = [t for t in bm.load_suite("matbp-bench-v1").tasks if t.optimum]
+    assert {network_digest(t.network()) for t in small} == set(optima)
+    for task in small:
+        entry = optima[network_digest(task.network())]
+        assert entry["task"] == task.name and exact_optimum(task.network()) == entry["optimum"]
+        lo, hi = entry["bounds"]
+        # LB relaxes the capacity to an average: it is below the optimum
+        assert relaxed_solution(task.network()).lower_bound < lo <= entry["optimum"] <= hi <= entry["upper_bound"]
+        assert entry["truncation_bound"] < 1e-4 * entry["optimum"]
+    n4 = next(t for t in small if t.n_agents == 4)
+    sol = optimal_solution(n4.network(), max_states=OPTIMUM_STATES)
+    entry = optima[network_digest(n4.network())]
+    assert (sol.average_cost, list(sol.bounds), sol.max_age) == (entry["optimum"], entry["bounds"], entry["max_age"])
+    assert exact_optimum(make_network(5, capacity=1)) is None  # not shipped: LB is the yardstick

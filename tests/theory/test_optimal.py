@@ -239,3 +239,18 @@ def test_excess_per_visit_without_erasures():
     t = AgentType(A=1.0)
     c = cost(t, np.arange(5, 12))
     assert excess_per_visit(t, 0.0, 0.0, 3, 5, 40) == pytest.approx(float(np.sum(c[1:4] - c[0])), rel=1e-12)
+
+
+@pytest.mark.parametrize("limit", [400_000, 2_000_000])
+def test_the_default_cap_is_the_largest_that_fits_down_to_half_of_four_n_over_c(limit):
+    from matbp_envs.theory.optimal import default_cap, fitting_cap
+
+    small = make_network(4, capacity=1)
+    assert fitting_cap(small, limit) == default_cap(small) == 4 * 4 // 1 + 8
+    net = make_network(6, capacity=2)
+    cap = fitting_cap(net, limit)
+    assert 20 // 2 <= cap < default_cap(net) == 20
+    assert count_states(net.counts, 2, cap) <= limit < count_states(net.counts, 2, cap + 1)
+    # nothing fits: the default, which the solver refuses naming its size
+    big = make_network(40, capacity=10)
+    assert fitting_cap(big, limit) == default_cap(big)
