@@ -556,7 +556,7 @@ def _cmd_benchmark(args) -> int:
         base = os.path.dirname(os.path.abspath(out)) if out else os.getcwd()
         rel = [(os.path.relpath(os.path.abspath(f), base), d) for f, d in args.bench_all]
         command = "matbp benchmark --leaderboard " + args.leaderboard + (f" --out {out}" if out else "")
-        page = bm.leaderboard(rel, command) + "\n"
+        page = bm.leaderboard(rel, command, args.leaderboard.rstrip("/")) + "\n"
         if out is None:
             print(page, end="")
         else:

@@ -695,10 +695,11 @@ def _aggregate_cells(members: list[dict]) -> list[str]:
     return [_spread([d["aggregate"][m]["iqm"] for d in members]) for m in ("gap", "paired_difference")]
 
 
-def leaderboard(results: list[tuple[str, dict]], command: str) -> str:
+def leaderboard(results: list[tuple[str, dict]], command: str, folder: str = ".") -> str:
     """The Markdown leaderboard of results records (``(file name, record)``), one table per
     kind of task, rows sorted by the interquartile mean of the gap to the yardstick; the files of
-    one recipe's training seeds (:func:`seed_groups`) are one row, their mean and range."""
+    one recipe's training seeds (:func:`seed_groups`) are one row, their mean and range. Each
+    file is listed with the command that makes it (``folder``: where the files are)."""
     if not results:
         raise ValueError("a leaderboard needs at least one results file")
     suites = {d["suite"] for _, d in results}
@@ -768,15 +769,19 @@ def leaderboard(results: list[tuple[str, dict]], command: str) -> str:
             lines += [row(d["policy"], [d], names) for _, d in members]
         lines += [
             "",
-            "| policy | results file | matbp-envs | git revision | core | CPU level |",
-            "|---|---|---|---|---|---|",
+            "| policy | results file | command | matbp-envs | git revision | core | CPU level |",
+            "|---|---|---|---|---|---|---|",
         ]
+        every = [t.name for t in suite.select(None, kind, is_quick)]
         for f, d in (fd for _, members in rows for fd in members):
             pkg = d["package"]
             rev = (pkg.get("git_revision") or "n/a")[:12] + (" (modified)" if pkg.get("git_dirty") else "")
+            ran = [r["task"] for r in d["tasks"]]
+            make = f"matbp benchmark {suite_name} --policy {d['policy']}" + (" --quick" if is_quick else "")
+            make += ("" if ran == every else " --tasks " + ",".join(ran)) + f" --out {folder}/{Path(f).name}"
             lines.append(
-                f"| `{d['policy']}` | [{Path(f).name}]({f}) | {pkg.get('version')} | {rev} | {d['core']} | "
-                f"{d.get('cpu_level', 'n/a')} |"
+                f"| `{d['policy']}` | [{Path(f).name}]({f}) | `{make}` | {pkg.get('version')} | {rev} | "
+                f"{d['core']} | {d.get('cpu_level', 'n/a')} |"
             )
         lines.append("")
     return "\n".join(lines)
