@@ -374,7 +374,7 @@ def test_the_leaderboard_is_that_of_the_committed_results_files(monkeypatch):
     results = [(str(f.relative_to(ROOT / "docs")), bm.read_results(f)) for f in files]
     command = "matbp benchmark --leaderboard docs/benchmark/matbp-bench-v1 --out docs/benchmark.md"
     page = (ROOT / "docs" / "benchmark.md").read_text()
-    assert page == bm.leaderboard(results, command) + "\n"
+    assert page == bm.leaderboard(results, command, "docs/benchmark/matbp-bench-v1") + "\n"
     # a row per built-in scheduler and controller, each on the suite's tasks of its kind (all of
     # them, except a policy that applies to some only, whose other cells read "not run"), and the
     # trained models' rows (sb3:PATH), at least three training seeds per recipe
