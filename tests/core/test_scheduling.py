@@ -274,7 +274,7 @@ def test_a_rollout_counts_every_slot_by_default():
 def test_a_rollout_names_its_core_and_its_generators():
     net = Network(types=(AgentType(A=0.5),), counts=(6,), capacity=2, erasure_prob=0.1)
     rule = make_scheduler("matbp", net).score_rule()
-    expected = "rollout_rule runs on the numba core, this model's backend is 'numpy'"
+    expected = "rollout_rule runs on the numba core, this model's core is 'numpy'"
     with pytest.raises(ValueError, match=f"^{re.escape(expected)}$"):
         SchedulingModel(net, core="numpy").rollout_rule(rule, [channel_rng(1)], [scheduler_rng(1)], 5)
     pytest.importorskip("numba")
