@@ -1,0 +1,137 @@
+"""consensus_v0 through its public constructors: the ``ansi`` text, ``state()`` clipping and the
+errors' wording, each expectation worked out by hand from a state fixed by its arguments
+(``x0_std=0``: every X starts at its type's mean, and Z, the decoder's prior, with it)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from two_d_types import two_d_types
+
+from matbp_envs.envs import consensus_v0
+from matbp_envs.envs.reset import ResetNeeded
+from matbp_envs.model import AgentType, make_network
+
+pytestmark = pytest.mark.envs
+
+NET = make_network(n_agents=6, capacity=2, erasure_prob=0.3)
+TWO_D = make_network(n_agents=4, capacity=2, erasure_prob=0.2, agent_types=two_d_types())  # 2 x v1, 2 x v2
+
+
+def ansi_env(network, **kw):
+    return consensus_v0.parallel_env(network=network, horizon=3, render_mode="ansi", backend="numpy", x0_std=0.0, **kw)
+
+
+def reset_lines(env, n):
+    """The ``ansi`` text right after a reset (state dimension ``n``), with the AoI and the schedule
+    checked from the observations."""
+    obs, infos = env.reset(seed=0)
+    assert all(o[n] == 1 for o in obs.values())  # every AoI is 1 after a reset
+    assert all((i["requests"], i["attempts"], i["deliveries"]) == (0, 0, 0) for i in infos.values())
+    return env.render()
+
+
+SCHEDULE_0 = "slot 0 schedule: requests 0, attempts 0/2, deliveries 0; AoI mean 1.00, max 1\n"
+
+
+def test_ansi_text_after_a_reset():
+    text = reset_lines(ansi_env(TWO_D), 2)
+    # v1 starts at (1, -1), v2 at (-2, 0.5), two agents each: mu^N = (-0.5, -0.25); three decimals,
+    # a sign column in a vector with a negative entry, ", " between entries
+    assert text == (
+        f"consensus_v0  slot 0/3  {TWO_D.describe()}  scheduler matbp\n"
+        "mu^N = [-0.500, -0.250]\n"
+        "  type v1         mean X [ 1.000, -1.000]  mean Z [ 1.000, -1.000]\n"
+        "  type v2         mean X [-2.000,  0.500]  mean Z [-2.000,  0.500]\n" + SCHEDULE_0
+    )
+
+
+class Oldest:
+    """A scheduler object without a ``name``: the oldest packets first."""
+
+    def scores(self, age, rngs):
+        return np.asarray(age, np.float32)
+
+
+def test_ansi_names_a_scheduler_without_a_name_by_its_class():
+    first = reset_lines(ansi_env(TWO_D, scheduler=Oldest()), 2).splitlines()[0]
+    assert first == f"consensus_v0  slot 0/3  {TWO_D.describe()}  scheduler Oldest"
+
+
+def test_ansi_wraps_a_long_vector_at_60_characters():
+    # an 8-dimensional type at (-1, -1, -1, -1, -1, 1, 1, 1): entries 6 wide ("-1.000", " 1.000"), so a
+    # line "[e, e, ..., e," of j entries is 8 j long and 60 characters hold 7 of them
+    eye = np.eye(8)
+    v8 = AgentType(
+        A=0.9 * eye, B=np.full((8, 1), 0.1), C_W=eye, Q=eye, x0_mean=[-1.0] * 5 + [1.0] * 3, x0_cov=eye, name="v8"
+    )
+    net = make_network(n_agents=4, capacity=2, erasure_prob=0.2, agent_types=[v8])
+    vec = "[-1.000, -1.000, -1.000, -1.000, -1.000,  1.000,  1.000,\n  1.000]"
+    text = reset_lines(ansi_env(net), 8)
+    assert text == (
+        f"consensus_v0  slot 0/3  {net.describe()}  scheduler matbp\n"
+        f"mu^N = {vec}\n"
+        f"  type v8         mean X {vec}  mean Z {vec}\n" + SCHEDULE_0
+    )
+
+
+def test_ansi_leaves_out_a_type_without_agents():
+    net = make_network(n_agents=6, counts=(3, 0, 3), capacity=2, erasure_prob=0.2)
+    labels = [t.label for t in net.types]
+    text = reset_lines(ansi_env(net, x0_mean=(1.0, 2.0, -3.0)), 1)
+    assert text == (
+        f"consensus_v0  slot 0/3  {net.describe()}  scheduler matbp\n"
+        "mu^N = [-1.000]\n"
+        f"  type {labels[0]:<10} mean X [1.000]  mean Z [1.000]\n"
+        f"  type {labels[2]:<10} mean X [-3.000]  mean Z [-3.000]\n" + SCHEDULE_0
+    )
+
+
+def test_state_clips_x_and_z_to_z_max():
+    net = make_network(n_agents=6, counts=(3, 0, 3), capacity=2, erasure_prob=0.2)
+    env = consensus_v0.parallel_env(network=net, x0_mean=(10.0, 0.0, -10.0), x0_std=0.0, z_max=0.5, backend="numpy")
+    env.reset(seed=0)
+    # per agent X, Z (both at +-10, clipped to +-0.5) and the AoI (1)
+    expect = np.array([[0.5, 0.5, 1.0]] * 3 + [[-0.5, -0.5, 1.0]] * 3, np.float32).reshape(-1)
+    np.testing.assert_array_equal(env.state(), expect)
+
+
+def raised(exc_type, call) -> str:
+    with pytest.raises(exc_type) as excinfo:
+        call()
+    return str(excinfo.value)
+
+
+def test_calls_before_reset_name_what_was_called():
+    par = consensus_v0.parallel_env(network=NET, backend="numpy")
+    assert raised(ResetNeeded, par.state) == "call reset() before state()"
+    assert raised(ResetNeeded, par.render) == "call reset() before render()"
+    aec = consensus_v0.raw_env(network=NET, backend="numpy")
+    assert raised(ResetNeeded, lambda: aec.step(np.zeros(1))) == "call reset() before step()"
+    wrapped = consensus_v0.env(network=NET, backend="numpy")
+    assert raised(ResetNeeded, lambda: wrapped.step(np.zeros(1))) == "call reset() before step()"
+    assert raised(ResetNeeded, wrapped.render) == "call reset() before render()"
+    assert raised(ResetNeeded, wrapped.state) == "call reset() before state()"
+
+
+def test_a_refused_reset_of_the_wrapped_aec_env_is_no_reset():
+    wrapped = consensus_v0.env(network=NET, backend="numpy")
+    assert raised(TypeError, lambda: wrapped.reset(options=5)) == "options must be a dict or None, got int"
+    assert raised(ResetNeeded, lambda: wrapped.step(np.zeros(1))) == "call reset() before step()"
+
+
+def test_aec_errors_of_a_live_agent_and_of_an_ended_episode():
+    aec = consensus_v0.raw_env(network=NET, horizon=1, backend="numpy")
+    aec.reset(seed=0)
+    assert raised(TypeError, lambda: aec.step(None)) == (
+        "agent_0 is not done: its action must be a real array of shape (1,), "
+        "got None (None is for agents that are done)"
+    )
+    for _ in range(NET.n_agents):  # one slot: every agent acts once, then is truncated
+        aec.step(np.zeros(1))
+    while aec.agents:
+        aec.step(None)
+    assert raised(RuntimeError, lambda: aec.step(None)) == (
+        "the episode ended: it was truncated at slot 1 (the horizon) and every "
+        "agent has stepped out; call reset() to start a new one"
+    )
