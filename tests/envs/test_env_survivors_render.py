@@ -6,6 +6,7 @@ from __future__ import annotations
 import warnings
 
 import gymnasium as gym
+import numpy as np
 import pytest
 
 import matbp_envs  # noqa: F401  (registers matbp/Scheduling-v0)
@@ -48,3 +49,21 @@ def test_render_without_a_mode_warns_in_gymnasiums_words(make):
     env = MAKERS[make]()
     env.reset(seed=0)
     assert warning_texts(env.render) == [gymnasium_wording(make)]
+
+
+def test_scheduling_ansi_reports_the_slot_it_rendered():
+    env = gym.make("matbp/Scheduling-v0", network=NET, horizon=5, render_mode="ansi", backend="numpy")
+    env.reset(seed=1)
+    assert env.render() == (
+        f"slot 0/5  {NET.describe()}\nAoI mean 0.00 max 0  last slot: cost 0.000, attempts 0, deliveries 0\n"
+    )
+    seen = np.zeros(3, bool)
+    for k in range(1, 6):
+        obs, _, _, _, info = env.step(np.linspace(-1, 1, NET.n_agents, dtype=np.float32))
+        age = obs[:, 0]  # the raw AoI column
+        assert env.render() == (
+            f"slot {k}/5  {NET.describe()}\nAoI mean {age.mean():.2f} max {int(age.max())}  last slot: cost "
+            f"{info['cost']:.3f}, attempts {info['attempts']}, deliveries {info['deliveries']}\n"
+        )
+        seen |= [info["cost"] > 0.001, info["attempts"] > 0, info["deliveries"] > 0]
+    assert seen.all()  # each number was shown non-zero at least once

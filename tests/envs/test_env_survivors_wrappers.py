@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 import matbp_envs  # noqa: F401  (registers matbp/Scheduling-v0)
-from matbp_envs.envs.scheduling_wrappers import NormalizeSchedulingVector, SchedulingNormalization
+from matbp_envs.envs.scheduling_wrappers import NormalizeScheduling, NormalizeSchedulingVector, SchedulingNormalization
 from matbp_envs.model import make_network
 
 pytestmark = pytest.mark.envs
@@ -55,3 +55,40 @@ def test_reset_options_reach_the_env():
     obs, _ = wrapped.reset(options={"reset_mask": np.array([True, False])})
     assert (obs[0, :, 0] == 0).all()  # sub-env 0 reset: every AoI 0
     np.testing.assert_array_equal(obs[1], before[1])  # sub-env 1 left as it was
+
+
+def test_observation_is_float32_whatever_comes_in():
+    norm = SchedulingNormalization(max_age=9, age_mode="linear")
+    out = norm.observation(np.array([[3, 1, 0], [9, 0, 1]], dtype=np.int64))
+    assert out.dtype == np.float32
+    np.testing.assert_array_equal(out, np.array([[3 / 9, 1, 0], [1, 0, 1]], np.float32))
+
+
+def test_for_env_reads_a_sync_vector_env_of_one_env():
+    vec = gym.vector.SyncVectorEnv(
+        [lambda: gym.make("matbp/Scheduling-v0", network=NET, max_age=MAX_AGE, backend="numpy")]
+    )
+    norm = SchedulingNormalization.for_env(vec, reward_mode="none")
+    assert (norm.max_age, norm.cost_scale) == (MAX_AGE, 1.0)
+
+
+class NetworkOnly(gym.Env):
+    """An env with a network but no AoI cap: not a scheduling env."""
+
+    network = NET
+
+
+def test_for_env_refuses_an_env_without_max_age():
+    env = NetworkOnly()
+    with pytest.raises(TypeError) as excinfo:
+        SchedulingNormalization.for_env(env)
+    assert str(excinfo.value) == (
+        f"{env} is not a scheduling env (no network / max_age attributes); pass "
+        "normalization=SchedulingNormalization(...) explicitly"
+    )
+
+
+def test_the_single_env_wrapper_passes_reset_options_on():
+    env = NormalizeScheduling(gym.make("matbp/Scheduling-v0", network=NET, backend="numpy"), reward_mode="none")
+    with pytest.raises(TypeError, match="^options must be a dict or None, got int$"):
+        env.reset(options=5)
