@@ -11,6 +11,7 @@ import pytest
 
 from matbp_envs.envs.rendering import (
     BACKGROUND,
+    GRID,
     INK,
     PANEL,
     ConsensusFrame,
@@ -140,3 +141,111 @@ def test_scheduling_frame_names_a_bad_mask(name):
     with pytest.raises(ValueError) as excinfo:
         frame.draw(0, np.zeros(6, np.int64), **{name: np.zeros(5, bool)})
     assert str(excinfo.value) == f"{name} must be a boolean array of shape (6,), got bool (5,)"
+
+
+# -- the scheduling frame's layout: 640 columns for up to a few hundred agents; the plot spans
+# columns 56-631 (x0 = 56 after the label column, x1 = 640 - 8); the AoI panel rows 28-177 with the
+# floor at 178, the type strip rows 179-181, SENT / DELIV / CAP labels at rows 186 / 200 / 216, the
+# capacity bar rows 216-227 in a box, the legend at row 236. Agent bars: up to 24 columns per agent
+# (a blank one between bars of 3 or more), 6 more between types.
+
+
+def sched_frame(counts, capacity, max_age=50):
+    net = make_network(n_agents=sum(counts), counts=counts, capacity=capacity, erasure_prob=0.2)
+    frame = SchedulingFrame(net, max_age=max_age, horizon=9)
+    return net, frame, frame.draw(0, np.zeros(net.n_agents, np.int64))
+
+
+def test_scheduling_frame_bars_of_six_agents():
+    # 24 columns per agent (room 640 - 56 - 8 - 2 gaps of 6 = 564 for 6 agents), bars 23 wide
+    net, frame, img = sched_frame((2, 2, 2), 2)
+    assert frame.bar_width == 23
+    np.testing.assert_array_equal(frame.agent_x, [56, 80, 110, 134, 164, 188])
+    # the type strip: each bar's columns in its type's colour, the blank columns white
+    strip = slice(179, 182)
+    for i, x in enumerate(frame.agent_x):
+        assert is_colour(img, strip, slice(x, x + 23), C[net.type_index[i]]), i
+    for blank in (55, 79, 103, 109, 133, 157, 163, 187, 211):
+        assert is_colour(img, strip, blank, BACKGROUND), blank
+    assert is_colour(img, strip, slice(212, 640), BACKGROUND)
+
+
+def test_scheduling_frame_bar_width_where_the_room_is_short():
+    # 95 agents (47, 47, 1): 564 // 95 = 5 columns each (6 would need 570), bars 4 wide; the last
+    # agent after two gaps: 56 + 5 * 94 + 12
+    _, frame, _ = sched_frame((47, 47, 1), 2)
+    assert frame.bar_width == 4 and frame.agent_x[-1] == 538 and frame.agent_x[47] == 56 + 5 * 47 + 6
+    # 150 agents: 564 // 150 = 3 columns each, bars 2 wide (a blank column from 3 on)
+    _, frame, _ = sched_frame((50, 50, 50), 2)
+    assert frame.bar_width == 2 and frame.agent_x[-1] == 56 + 3 * 149 + 12
+
+
+def test_scheduling_frame_capacity_bar_segments():
+    # C = 2: one white column at 56 + 576 / 2 = 344 cuts the empty (grey) bar in two
+    _, _, img = sched_frame((2, 2, 2), 2)
+    cap = slice(216, 228)
+    assert is_colour(img, cap, 344, BACKGROUND)
+    assert is_colour(img, cap, slice(56, 344), PANEL) and is_colour(img, cap, slice(345, 632), PANEL)
+    # C = 96: 576 columns give each segment exactly 6, so the cuts are at 56 + 6 k
+    _, _, img = sched_frame((50, 50, 50), 96)
+    cuts = np.arange(62, 632, 6)
+    assert is_colour(img, cap, cuts, BACKGROUND)
+    assert is_colour(img, cap, np.setdiff1d(np.arange(56, 632), cuts), PANEL)
+    # C = 97: fewer than 6 columns a segment, so no cut at all
+    _, _, img = sched_frame((50, 50, 50), 97)
+    assert is_colour(img, cap, slice(56, 632), PANEL)
+
+
+def test_scheduling_frame_boxes_and_axes():
+    _, _, img = sched_frame((2, 2, 2), 2)
+    # the AoI axes: column 55 from row 28 to the floor, the floor row 178 from column 55 to 631
+    assert is_colour(img, slice(28, 179), 55, INK) and is_colour(img, 179, 55, BACKGROUND)
+    assert is_colour(img, 178, slice(55, 632), INK) and is_colour(img, 178, 54, BACKGROUND)
+    assert is_colour(img, slice(28, 179), 54, BACKGROUND)
+    # the capacity bar's box: rows 215 and 228, columns 55 and 632
+    for row in (215, 228):
+        assert is_colour(img, row, slice(55, 633), INK), row
+    assert is_colour(img, slice(215, 229), 55, INK) and is_colour(img, slice(215, 229), 632, INK)
+    assert is_colour(img, 214, slice(54, 634), BACKGROUND) and is_colour(img, 229, slice(54, 634), BACKGROUND)
+    assert is_colour(img, slice(216, 228), 54, BACKGROUND) and is_colour(img, slice(216, 228), 633, BACKGROUND)
+
+
+def test_scheduling_frame_texts():
+    net, frame, _ = sched_frame((2, 2, 2), 2)
+    img = frame.draw(0, np.zeros(6, np.int64), cost=12.5)
+    assert text_exact(img, 62, 32, "AOI PER AGENT (LOG SCALE)", 2)
+    for label, row in (("SENT", 186), ("DELIV", 200), ("CAP", 216)):
+        assert text_exact(img, 8, row, label, 2), label
+    # the legend: 10-pixel squares, each label 14 to the right, 16 before the next square
+    x = 56
+    for t, kind in enumerate(net.types):
+        label = font_text(kind.label)
+        assert is_colour(img, slice(236, 246), slice(x, x + 10), C[t]), t
+        assert text_exact(img, x + 14, 236, label, 2), label
+        x += 26 + text_width(label, 2)
+    assert text_exact(img, 632 - text_width("COST 12.5", 2), 236, "COST 12.5", 2)
+
+
+def test_scheduling_frame_aoi_grid_and_labels():
+    # max_age 50: lines at tau = 50, 1, 10, rows 178 - rint(150 ln(1 + tau) / ln 51) = 28, 152, 87;
+    # labels centred on them (5 rows up), kept inside the panel (row 28 at the top), right-aligned at 52
+    _, _, img = sched_frame((2, 2, 2), 2, max_age=50)
+    for row in (152, 87):
+        assert is_colour(img, row, slice(56, 632), GRID), row
+    for tau, y in ((50, 28), (1, 147), (10, 82)):
+        assert text_exact(img, 52 - text_width(str(tau), 2), y, str(tau), 2), tau
+
+
+def test_scheduling_frame_skips_a_label_too_close_to_another():
+    # max_age 105: 100 at row 178 - 148 = 30, its label (row 25, kept at 28) would cover 105's: only the line
+    _, _, img = sched_frame((2, 2, 2), 2, max_age=105)
+    assert is_colour(img, 30, slice(56, 632), GRID)
+    assert text_exact(img, 52 - text_width("105", 2), 28, "105", 2)
+    # max_age 165: 100's label would be at row 38, exactly 10 below 165's; labels need more than 10
+    _, _, img = sched_frame((2, 2, 2), 2, max_age=165)
+    assert text_exact(img, 52 - text_width("165", 2), 28, "165", 2)
+    assert not np.any(np.all(img[38:49, 20:53] == np.asarray(INK, np.uint8), axis=-1))
+    # max_age 12: 10's label 5 rows below 12's is left out too
+    _, _, img = sched_frame((2, 2, 2), 2, max_age=12)
+    assert text_exact(img, 52 - text_width("12", 2), 28, "12", 2)
+    assert not np.any(np.all(img[38:44, 20:53] == np.asarray(INK, np.uint8), axis=-1))

@@ -11,6 +11,8 @@ import pytest
 
 import matbp_envs  # noqa: F401  (registers matbp/Scheduling-v0)
 from matbp_envs.envs import consensus_v0
+from matbp_envs.envs.reset import ResetNeeded
+from matbp_envs.envs.scheduling_v0 import SchedulingEnv
 from matbp_envs.model import make_network
 
 pytestmark = pytest.mark.envs
@@ -67,3 +69,10 @@ def test_scheduling_ansi_reports_the_slot_it_rendered():
         )
         seen |= [info["cost"] > 0.001, info["attempts"] > 0, info["deliveries"] > 0]
     assert seen.all()  # each number was shown non-zero at least once
+
+
+def test_scheduling_render_before_reset_says_so():
+    env = SchedulingEnv(network=NET, render_mode="rgb_array", backend="numpy")
+    with pytest.raises(ResetNeeded) as excinfo:
+        env.render()
+    assert str(excinfo.value) == "call reset() before render()"

@@ -1,13 +1,18 @@
-"""The vector normalisation wrapper of the scheduling env: an explicit normalisation and the reset
-options reach the env (each expectation worked out from the raw vector env beside it)."""
+"""The normalisation wrappers: an explicit normalisation is the one applied and recorded, reset
+options reach the env, the spaces and the errors (each expectation worked out from the raw env
+beside it or by hand)."""
 
 from __future__ import annotations
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from gymnasium.vector.utils import batch_space
 
 import matbp_envs  # noqa: F401  (registers matbp/Scheduling-v0)
+from matbp_envs.envs import consensus_v0
+from matbp_envs.envs.consensus_vector import ConsensusVectorEnv
+from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensusVector
 from matbp_envs.envs.scheduling_wrappers import NormalizeScheduling, NormalizeSchedulingVector, SchedulingNormalization
 from matbp_envs.model import make_network
 
@@ -92,3 +97,46 @@ def test_the_single_env_wrapper_passes_reset_options_on():
     env = NormalizeScheduling(gym.make("matbp/Scheduling-v0", network=NET, backend="numpy"), reward_mode="none")
     with pytest.raises(TypeError, match="^options must be a dict or None, got int$"):
         env.reset(options=5)
+
+
+# -- the consensus game's vector wrapper: K = 2 copies of 6 agents, m = 1, so 12 sub-envs
+
+
+def consensus_vec():
+    return ConsensusVectorEnv(2, network=NET, horizon=4, backend="numpy")
+
+
+def test_consensus_vector_wrapper_refuses_another_env():
+    with pytest.raises(TypeError) as excinfo:
+        NormalizeConsensusVector(make_vec())
+    assert str(excinfo.value) == "NormalizeConsensusVector wraps a ConsensusVectorEnv, got SchedulingVectorEnv"
+
+
+def test_consensus_vector_wrapper_uses_and_records_the_normalization_given():
+    vec = consensus_vec()
+    norm = ConsensusNormalization.for_env(
+        consensus_v0.parallel_env(network=NET, backend="numpy"), z_scale=3.0, action_scale=2.0
+    )
+    wrapped = NormalizeConsensusVector(vec, normalization=norm)
+    assert wrapped.normalization == norm
+    assert ConsensusNormalization.from_dict(wrapped._saved_kwargs["normalization"]) == norm  # Gymnasium's record
+
+
+def test_consensus_vector_wrapper_spaces_are_the_normalized_ones_batched():
+    wrapped = NormalizeConsensusVector(consensus_vec())
+    assert wrapped.num_envs == 12
+    assert wrapped.observation_space == batch_space(wrapped.single_observation_space, 12)
+    assert wrapped.action_space == batch_space(wrapped.single_action_space, 12)
+    assert wrapped.action_space.shape == (12, 1) and wrapped.single_action_space != consensus_vec().single_action_space
+    obs, _ = wrapped.reset(seed=0)
+    assert wrapped.observation_space.contains(obs)
+
+
+def test_consensus_vector_wrapper_checks_actions_and_reset_options():
+    wrapped = NormalizeConsensusVector(consensus_vec())
+    with pytest.raises(TypeError, match="^options must be a dict or None, got int$"):
+        wrapped.reset(options=5)
+    wrapped.reset(seed=0)
+    with pytest.raises(ValueError) as excinfo:
+        wrapped.step(np.zeros((12,), np.float32))
+    assert str(excinfo.value) == "actions must have shape (12, 1), got (12,)"
