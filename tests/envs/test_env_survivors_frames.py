@@ -249,3 +249,34 @@ def test_scheduling_frame_skips_a_label_too_close_to_another():
     _, _, img = sched_frame((2, 2, 2), 2, max_age=12)
     assert text_exact(img, 52 - text_width("12", 2), 28, "12", 2)
     assert not np.any(np.all(img[38:44, 20:53] == np.asarray(INK, np.uint8), axis=-1))
+
+
+def test_scheduling_legend_squares_stand_apart_from_their_labels():
+    net, _, img = sched_frame((2, 2, 2), 2)
+    x = 56
+    for kind in net.types:
+        # 10 columns of colour, then 4 white ones before the label
+        assert is_colour(img, slice(236, 246), slice(x + 10, x + 14), BACKGROUND), kind.label
+        x += 26 + text_width(font_text(kind.label), 2)
+
+
+def test_text_width_counts_one_blank_column_between_glyphs():
+    # glyphs 3 wide with one blank column between them
+    assert text_width("") == 0 and text_width("A") == 3
+    assert text_width("AB") == 7 and text_width("AB", 2) == 14
+
+
+def test_draw_text_names_what_the_font_lacks():
+    img = np.zeros((10, 10, 3), np.uint8)
+    with pytest.raises(ValueError) as excinfo:
+        draw_text(img, 0, 0, "a+b", INK)
+    assert str(excinfo.value) == "text has characters the font lacks: ['+']; allowed are digits, A-Z and ' ./:=-%()'"
+
+
+# "AB" at scale 2 is 14 x 10 pixels: just past an edge of the 20 x 20 image (x or y = -20, 25) a
+# slice of it would be counted from the far edge
+@pytest.mark.parametrize("x, y", [(-100, 2), (-20, 2), (2, -15), (25, 2), (2, 25), (50, 50), (-20, -15)])
+def test_draw_text_entirely_outside_the_image_draws_nothing(x, y):
+    img = np.zeros((20, 20, 3), np.uint8)
+    draw_text(img, x, y, "AB", INK, 2)
+    assert not img.any()

@@ -8,11 +8,12 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from gymnasium.vector.utils import batch_space
+from pettingzoo import ParallelEnv
 
 import matbp_envs  # noqa: F401  (registers matbp/Scheduling-v0)
 from matbp_envs.envs import consensus_v0
 from matbp_envs.envs.consensus_vector import ConsensusVectorEnv
-from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensusVector
+from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus, NormalizeConsensusVector
 from matbp_envs.envs.scheduling_wrappers import NormalizeScheduling, NormalizeSchedulingVector, SchedulingNormalization
 from matbp_envs.model import make_network
 
@@ -140,3 +141,57 @@ def test_consensus_vector_wrapper_checks_actions_and_reset_options():
     with pytest.raises(ValueError) as excinfo:
         wrapped.step(np.zeros((12,), np.float32))
     assert str(excinfo.value) == "actions must have shape (12, 1), got (12,)"
+
+
+def test_consensus_normalization_names_the_bad_field():
+    base = dict(state_dim=1, control_dim=1, n_types=3, max_age=10)
+    for field, value, message in [
+        ("time_mode", "later", "time_mode must be one of ['decay', 'horizon', 'none'], got 'later'"),
+        ("z_clip", 0.0, "z_clip must be in (0, inf], got 0"),
+        ("action_scale", -1.0, "action_scale must be in (0, inf], got -1"),
+    ]:
+        with pytest.raises(ValueError) as excinfo:
+            ConsensusNormalization(**base, **{field: value})
+        assert str(excinfo.value) == message, field
+
+
+def test_consensus_normalization_for_env_refuses_another_env():
+    env = NetworkOnly()
+    with pytest.raises(TypeError) as excinfo:
+        ConsensusNormalization.for_env(env)
+    assert str(excinfo.value) == (
+        f"{env} is not a consensus env (no network / max_age / n / m attributes); "
+        "pass normalization=ConsensusNormalization(...) explicitly"
+    )
+
+
+def test_consensus_normalization_spaces():
+    norm = ConsensusNormalization(state_dim=2, control_dim=2, n_types=2, max_age=10, z_clip=None)
+    assert norm.action_space() == gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+    # without a clip, Z is bounded by the env's z_max (default 1e5) over z_scale (10)
+    space = norm.observation_space()
+    np.testing.assert_array_equal(space.high, np.array([1e4, 1e4, 1, 1, 1, 1], np.float32))
+    np.testing.assert_array_equal(space.low, np.array([-1e4, -1e4, 0, 0, 0, 0], np.float32))
+
+
+def test_consensus_normalization_observation_is_a_new_float32_array():
+    norm = ConsensusNormalization(state_dim=1, control_dim=1, n_types=1, max_age=9, age_mode="linear", time_mode="none")
+    raw = np.array([[25.0, 3.0, 0.5, 1.0]], np.float32)  # Z, AoI, k / horizon, one-hot
+    out = norm.observation(raw, horizon=4)
+    np.testing.assert_array_equal(raw, [[25.0, 3.0, 0.5, 1.0]])  # the input is left alone
+    np.testing.assert_array_equal(out, np.array([[2.5, 3 / 9, 0.0, 1.0]], np.float32))  # Z / 10, tau / 9
+    out64 = norm.observation(raw.astype(np.float64), horizon=4)
+    assert out64.dtype == np.float32 and np.array_equal(out64, out)
+
+
+class Bare(ParallelEnv):
+    """A PettingZoo parallel env that is not the game."""
+
+    metadata = {}
+    possible_agents = ["a"]
+
+
+def test_normalize_consensus_refuses_another_parallel_env():
+    with pytest.raises(TypeError) as excinfo:
+        NormalizeConsensus(Bare())
+    assert str(excinfo.value) == "NormalizeConsensus wraps a consensus_v0 env, got Bare"
