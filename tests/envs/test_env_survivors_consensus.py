@@ -135,3 +135,34 @@ def test_aec_errors_of_a_live_agent_and_of_an_ended_episode():
         "the episode ended: it was truncated at slot 1 (the horizon) and every "
         "agent has stepped out; call reset() to start a new one"
     )
+
+
+def zeros(agents):
+    return {a: np.zeros(1) for a in agents}
+
+
+def test_step_names_missing_and_unexpected_agents():
+    env = consensus_v0.parallel_env(network=NET, backend="numpy")
+    env.reset(seed=0)
+    agents = list(env.agents)
+    head = "actions must have exactly one entry per live agent; missing "
+    assert raised(ValueError, lambda: env.step([1])) == "actions must be a dict agent -> action, got list"
+    # as many entries as agents, one of them under a wrong name
+    swapped = zeros(agents[:5]) | {"ghost": np.zeros(1)}
+    assert raised(ValueError, lambda: env.step(swapped)) == head + "['agent_5'], unexpected ['ghost']"
+    # five missing are all listed; of six, the first five and "..."
+    five = ", ".join(f"'agent_{i}'" for i in range(1, 6))
+    assert raised(ValueError, lambda: env.step(zeros(agents[:1]))) == head + f"[{five}], unexpected []"
+    first_five = ", ".join(f"'agent_{i}'" for i in range(5))
+    assert raised(ValueError, lambda: env.step({})) == head + f"[{first_five}]..., unexpected []"
+
+
+def test_integer_actions_act_as_the_same_floats():
+    env_int, env_float = (consensus_v0.parallel_env(network=NET, backend="numpy") for _ in range(2))
+    env_int.reset(seed=3)
+    env_float.reset(seed=3)
+    for k in range(3):
+        out_int = env_int.step({a: np.array([k - 1]) for a in env_int.agents})
+        out_float = env_float.step({a: np.array([float(k - 1)]) for a in env_float.agents})
+        assert out_int[1] == out_float[1]  # the rewards
+        assert all(np.array_equal(out_int[0][a], out_float[0][a]) for a in out_int[0])

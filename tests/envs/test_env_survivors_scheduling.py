@@ -28,3 +28,9 @@ def test_step_before_reset_and_after_the_horizon():
     assert str(excinfo.value) == (
         "the episode ended: it was truncated at slot 2 (the horizon); call reset() to start a new one"
     )
+
+
+def test_a_bad_horizon_is_named():
+    with pytest.raises(ValueError) as excinfo:
+        SchedulingEnv(network=NET, horizon=0)
+    assert str(excinfo.value) == "horizon must be >= 1, got 0"
