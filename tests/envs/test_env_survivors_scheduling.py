@@ -32,5 +32,5 @@ def test_step_before_reset_and_after_the_horizon():
 
 def test_a_bad_horizon_is_named():
     with pytest.raises(ValueError) as excinfo:
-        SchedulingEnv(network=NET, horizon=0)
+        SchedulingEnv(network=NET, horizon=0, backend="numpy")
     assert str(excinfo.value) == "horizon must be >= 1, got 0"
