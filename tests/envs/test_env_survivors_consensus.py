@@ -4,6 +4,9 @@ errors' wording, each expectation worked out by hand from a state fixed by its a
 
 from __future__ import annotations
 
+import warnings
+
+import gymnasium as gym
 import numpy as np
 import pytest
 from two_d_types import two_d_types
@@ -166,3 +169,64 @@ def test_integer_actions_act_as_the_same_floats():
         out_float = env_float.step({a: np.array([float(k - 1)]) for a in env_float.agents})
         assert out_int[1] == out_float[1]  # the rewards
         assert all(np.array_equal(out_int[0][a], out_float[0][a]) for a in out_int[0])
+
+
+def test_rewards_are_floored_when_costs_overflow():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # numpy's overflow warnings on the way
+        # agents at +-1e151: costs of 1e302 and more, finite but below the floor of -1e300
+        env = consensus_v0.parallel_env(network=NET, x0_mean=(1e151, -1e151, 0.0), x0_std=0.0, backend="numpy")
+        env.reset(seed=0)
+        _, rew, *_ = env.step(zeros(env.agents))
+        assert [rew[f"agent_{i}"] for i in range(4)] == [-1e300] * 4
+        # 2-dimensional agents at +-(1e200, 1e200), Q with a negative off-diagonal entry: the cost
+        # d^T Q d sums inf (d_i^2) and -inf (d_1 d_2), which is NaN
+        q = [[1.0, -0.5], [-0.5, 1.0]]
+        v1, v2 = two_d_types()
+        types = [v1.replace(Q=q, x0_mean=[1e200, 1e200]), v2.replace(Q=q, x0_mean=[-1e200, -1e200])]
+        net = make_network(n_agents=4, capacity=2, erasure_prob=0.2, agent_types=types)
+        env = consensus_v0.parallel_env(network=net, x0_std=0.0, backend="numpy")
+        env.reset(seed=0)
+        _, rew, *_ = env.step(zeros(env.agents))
+        assert list(rew.values()) == [-1e300] * 4
+
+
+def test_bad_bounds_and_horizons_are_named():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # refused with its own error, no overflow warning first
+        assert raised(ValueError, lambda: consensus_v0.parallel_env(network=NET, u_max=1e300)) == (
+            "u_max must be a positive finite float32 number, got 1e+300"
+        )
+    assert raised(ValueError, lambda: consensus_v0.parallel_env(network=NET, horizon=0)) == (
+        "horizon must be >= 1, got 0"
+    )
+    assert raised(ValueError, lambda: consensus_v0.parallel_env(network=NET, horizon=3, max_cycles=4)) == (
+        "horizon=3 and max_cycles=4 name the same thing (steps per episode): give one of them"
+    )
+
+
+def test_action_space_is_u_max_on_each_control():
+    env = consensus_v0.parallel_env(network=NET, u_max=5.0, backend="numpy")
+    assert env.action_space("agent_0") == gym.spaces.Box(-5.0, 5.0, (1,), np.float32)
+    eye = np.eye(2)
+    two_controls = AgentType(A=0.9 * eye, B=eye, C_W=eye, Q=eye, R=eye, x0_cov=eye, name="u2")
+    net = make_network(n_agents=4, capacity=2, erasure_prob=0.2, agent_types=[two_controls])
+    env = consensus_v0.parallel_env(network=net, backend="numpy")
+    assert env.action_space("agent_0").shape == (2,)
+
+
+def test_step_errors_of_the_parallel_env():
+    env = consensus_v0.parallel_env(network=NET, horizon=1, backend="numpy")
+    assert raised(ResetNeeded, lambda: env.step({})) == "call reset() before step()"
+    env.reset(seed=0)
+    actions = zeros(env.agents)
+    actions["agent_2"] = np.array([np.nan])
+    assert raised(ValueError, lambda: env.step(actions)) == "actions must be finite; NaN or inf for ['agent_2']"
+    every = {a: np.array([np.inf]) for a in env.agents}
+    assert raised(ValueError, lambda: env.step(every)) == (
+        "actions must be finite; NaN or inf for ['agent_0', 'agent_1', 'agent_2', 'agent_3', 'agent_4']"
+    )
+    env.step(zeros(env.agents))  # the one slot: every agent is truncated
+    assert raised(RuntimeError, lambda: env.step({})) == (
+        "the episode ended: it was truncated at slot 1 (the horizon); call reset() to start a new one"
+    )
