@@ -193,9 +193,13 @@ class ConsensusNormalization(Normalization):
         """U = clip(a, -1, 1) * scale for actions (..., N, m) of agents of types ``type_index`` (N,).
 
         Returns float64; NaN stays NaN (the env rejects it), +-inf is clipped like any value.
+        Actions that are not real numbers (bool, complex, strings, objects) are a TypeError, as
+        in the env: a cast would drop an imaginary part or read True as 1 without a word.
         """
-        a = np.clip(np.asarray(a, dtype=np.float64), -1.0, 1.0)
-        return a * self.agent_scale(type_index)[:, None]
+        a = np.asarray(a)
+        if a.dtype.kind not in "iuf":
+            raise TypeError(f"actions must be real numbers, got an array of dtype {a.dtype}")
+        return np.clip(a.astype(np.float64), -1.0, 1.0) * self.agent_scale(type_index)[:, None]
 
 
 # -- the wrappers --------------------------------------------------------------------------------

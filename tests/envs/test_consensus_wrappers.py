@@ -211,3 +211,16 @@ def test_the_wrapper_passes_the_envs_attributes_and_bad_actions_through():
 
 def test_the_aec_env_is_shown_as_the_game_behind_its_checks():
     assert str(consensus_v0.env(network=NET)) == str(consensus_v0.raw_env(network=NET)) == "consensus_v0"
+
+
+@pytest.mark.parametrize("bad", [np.full((1, 1), 0.5 + 0.5j), np.ones((1, 1), bool), np.array([["0.5"]])])
+def test_the_action_transform_refuses_what_is_not_real(bad):
+    from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
+
+    norm = ConsensusNormalization(state_dim=1, control_dim=1, n_types=1, max_age=10)
+    with pytest.raises(TypeError, match=f"actions must be real numbers, got an array of dtype {bad.dtype}"):
+        norm.action(bad, np.zeros(1, np.int64))
+    # integers and floats of any width act as the same float64 values
+    want = norm.action(np.full((1, 1), 0.5), np.zeros(1, np.int64))
+    assert norm.action(np.full((1, 1), 0.5, np.float32), np.zeros(1, np.int64)).tolist() == want.tolist()
+    assert norm.action(np.ones((1, 1), np.int8), np.zeros(1, np.int64)).tolist() == [[100.0]]
