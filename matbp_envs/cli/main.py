@@ -627,7 +627,9 @@ def _verify(args, bm) -> int:
 
     data = args.bench_results
     t0 = time.perf_counter()
-    report = bm.verify_results(data, args.samples or 2, args.sample_seed, args.workers, args.core)
+    report = bm.verify_results(
+        data, 2 if args.samples is None else args.samples, args.sample_seed, args.workers, args.core
+    )
     for note in report.notes:
         print(f"note: {note}")
     print(
@@ -735,7 +737,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="the results file (default SUITE-POLICY.json), or the leaderboard page")
     p.add_argument("--store", metavar="PATH", help="keep every run in this results store (a rerun resumes)")
     p.add_argument("--verify", metavar="RESULTS.json", help="recompute a random subset of a results file's runs")
-    p.add_argument("--samples", type=int_arg(1, MAX_SEEDS), help="--verify: seeds recomputed per task (default 2)")
+    p.add_argument(
+        "--samples",
+        type=int_arg(0, MAX_SEEDS),
+        help="--verify: seeds recomputed per task (default 2; 0: the statistics only, in seconds)",
+    )
     p.add_argument("--sample-seed", type=seed_arg(), help="--verify: seed of the choice of seeds (default: random)")
     p.add_argument("--leaderboard", metavar="FOLDER", help="render the leaderboard of the results files in FOLDER")
     p.add_argument("--workers", type=int_arg(1, MAX_WORKERS), default=1, help="worker processes (joblib)")

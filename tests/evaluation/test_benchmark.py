@@ -426,3 +426,16 @@ def test_the_shipped_optima_are_those_of_the_small_tasks_and_recompute():
     entry = optima[network_digest(n4.network())]
     assert (sol.average_cost, list(sol.bounds), sol.max_age) == (entry["optimum"], entry["bounds"], entry["max_age"])
     assert exact_optimum(make_network(5, capacity=1)) is None  # not shipped: LB is the yardstick
+
+
+def test_verify_with_no_samples_checks_the_statistics_alone(quick_results, tmp_path):
+    out, _ = quick_results
+    code, text, err = run(["benchmark", "--verify", out, "--samples", 0])
+    assert code == 0, err
+    assert "0 runs recomputed" in text and "verified" in text
+    data = json.loads(out.read_text())
+    data["tasks"][0]["gap"] += 1.0  # a statistic that no longer follows from the costs
+    bad = tmp_path / "edited.json"
+    bad.write_text(json.dumps(data))
+    code, text, _ = run(["benchmark", "--verify", bad, "--samples", 0])
+    assert code == 1 and "gap do not follow from the recorded costs" in text and "0 runs recomputed" in text
