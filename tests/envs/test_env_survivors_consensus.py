@@ -22,7 +22,7 @@ TWO_D = make_network(n_agents=4, capacity=2, erasure_prob=0.2, agent_types=two_d
 
 
 def ansi_env(network, **kw):
-    return consensus_v0.parallel_env(network=network, horizon=3, render_mode="ansi", backend="numpy", x0_std=0.0, **kw)
+    return consensus_v0.parallel_env(network=network, horizon=3, render_mode="ansi", core="numpy", x0_std=0.0, **kw)
 
 
 def reset_lines(env, n):
@@ -92,7 +92,7 @@ def test_ansi_leaves_out_a_type_without_agents():
 
 def test_state_clips_x_and_z_to_z_max():
     net = make_network(n_agents=6, counts=(3, 0, 3), capacity=2, erasure_prob=0.2)
-    env = consensus_v0.parallel_env(network=net, x0_mean=(10.0, 0.0, -10.0), x0_std=0.0, z_max=0.5, backend="numpy")
+    env = consensus_v0.parallel_env(network=net, x0_mean=(10.0, 0.0, -10.0), x0_std=0.0, z_max=0.5, core="numpy")
     env.reset(seed=0)
     # per agent X, Z (both at +-10, clipped to +-0.5) and the AoI (1)
     expect = np.array([[0.5, 0.5, 1.0]] * 3 + [[-0.5, -0.5, 1.0]] * 3, np.float32).reshape(-1)
@@ -106,25 +106,25 @@ def raised(exc_type, call) -> str:
 
 
 def test_calls_before_reset_name_what_was_called():
-    par = consensus_v0.parallel_env(network=NET, backend="numpy")
+    par = consensus_v0.parallel_env(network=NET, core="numpy")
     assert raised(ResetNeeded, par.state) == "call reset() before state()"
     assert raised(ResetNeeded, par.render) == "call reset() before render()"
-    aec = consensus_v0.raw_env(network=NET, backend="numpy")
+    aec = consensus_v0.raw_env(network=NET, core="numpy")
     assert raised(ResetNeeded, lambda: aec.step(np.zeros(1))) == "call reset() before step()"
-    wrapped = consensus_v0.env(network=NET, backend="numpy")
+    wrapped = consensus_v0.env(network=NET, core="numpy")
     assert raised(ResetNeeded, lambda: wrapped.step(np.zeros(1))) == "call reset() before step()"
     assert raised(ResetNeeded, wrapped.render) == "call reset() before render()"
     assert raised(ResetNeeded, wrapped.state) == "call reset() before state()"
 
 
 def test_a_refused_reset_of_the_wrapped_aec_env_is_no_reset():
-    wrapped = consensus_v0.env(network=NET, backend="numpy")
+    wrapped = consensus_v0.env(network=NET, core="numpy")
     assert raised(TypeError, lambda: wrapped.reset(options=5)) == "options must be a dict or None, got int"
     assert raised(ResetNeeded, lambda: wrapped.step(np.zeros(1))) == "call reset() before step()"
 
 
 def test_aec_errors_of_a_live_agent_and_of_an_ended_episode():
-    aec = consensus_v0.raw_env(network=NET, horizon=1, backend="numpy")
+    aec = consensus_v0.raw_env(network=NET, horizon=1, core="numpy")
     aec.reset(seed=0)
     assert raised(TypeError, lambda: aec.step(None)) == (
         "agent_0 is not done: its action must be a real array of shape (1,), "
@@ -145,7 +145,7 @@ def zeros(agents):
 
 
 def test_step_names_missing_and_unexpected_agents():
-    env = consensus_v0.parallel_env(network=NET, backend="numpy")
+    env = consensus_v0.parallel_env(network=NET, core="numpy")
     env.reset(seed=0)
     agents = list(env.agents)
     head = "actions must have exactly one entry per live agent; missing "
@@ -161,7 +161,7 @@ def test_step_names_missing_and_unexpected_agents():
 
 
 def test_integer_actions_act_as_the_same_floats():
-    env_int, env_float = (consensus_v0.parallel_env(network=NET, backend="numpy") for _ in range(2))
+    env_int, env_float = (consensus_v0.parallel_env(network=NET, core="numpy") for _ in range(2))
     env_int.reset(seed=3)
     env_float.reset(seed=3)
     for k in range(3):
@@ -175,7 +175,7 @@ def test_rewards_are_floored_when_costs_overflow():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # numpy's overflow warnings on the way
         # agents at +-1e151: costs of 1e302 and more, finite but below the floor of -1e300
-        env = consensus_v0.parallel_env(network=NET, x0_mean=(1e151, -1e151, 0.0), x0_std=0.0, backend="numpy")
+        env = consensus_v0.parallel_env(network=NET, x0_mean=(1e151, -1e151, 0.0), x0_std=0.0, core="numpy")
         env.reset(seed=0)
         _, rew, *_ = env.step(zeros(env.agents))
         assert [rew[f"agent_{i}"] for i in range(4)] == [-1e300] * 4
@@ -185,7 +185,7 @@ def test_rewards_are_floored_when_costs_overflow():
         v1, v2 = two_d_types()
         types = [v1.replace(Q=q, x0_mean=[1e200, 1e200]), v2.replace(Q=q, x0_mean=[-1e200, -1e200])]
         net = make_network(n_agents=4, capacity=2, erasure_prob=0.2, agent_types=types)
-        env = consensus_v0.parallel_env(network=net, x0_std=0.0, backend="numpy")
+        env = consensus_v0.parallel_env(network=net, x0_std=0.0, core="numpy")
         env.reset(seed=0)
         _, rew, *_ = env.step(zeros(env.agents))
         assert list(rew.values()) == [-1e300] * 4
@@ -206,17 +206,17 @@ def test_bad_bounds_and_horizons_are_named():
 
 
 def test_action_space_is_u_max_on_each_control():
-    env = consensus_v0.parallel_env(network=NET, u_max=5.0, backend="numpy")
+    env = consensus_v0.parallel_env(network=NET, u_max=5.0, core="numpy")
     assert env.action_space("agent_0") == gym.spaces.Box(-5.0, 5.0, (1,), np.float32)
     eye = np.eye(2)
     two_controls = AgentType(A=0.9 * eye, B=eye, C_W=eye, Q=eye, R=eye, x0_cov=eye, name="u2")
     net = make_network(n_agents=4, capacity=2, erasure_prob=0.2, agent_types=[two_controls])
-    env = consensus_v0.parallel_env(network=net, backend="numpy")
+    env = consensus_v0.parallel_env(network=net, core="numpy")
     assert env.action_space("agent_0").shape == (2,)
 
 
 def test_step_errors_of_the_parallel_env():
-    env = consensus_v0.parallel_env(network=NET, horizon=1, backend="numpy")
+    env = consensus_v0.parallel_env(network=NET, horizon=1, core="numpy")
     assert raised(ResetNeeded, lambda: env.step({})) == "call reset() before step()"
     env.reset(seed=0)
     actions = zeros(env.agents)

@@ -38,11 +38,11 @@ def gymnasium_wording(make: str) -> str:
 
 
 MAKERS = {
-    'gym.make("matbp/Scheduling-v0", ...': lambda: gym.make("matbp/Scheduling-v0", network=NET, backend="numpy"),
+    'gym.make("matbp/Scheduling-v0", ...': lambda: gym.make("matbp/Scheduling-v0", network=NET, core="numpy"),
     'gym.make_vec("matbp/Scheduling-v0", ..., vectorization_mode="vector_entry_point"': lambda: gym.make_vec(
-        "matbp/Scheduling-v0", num_envs=2, vectorization_mode="vector_entry_point", network=NET, backend="numpy"
+        "matbp/Scheduling-v0", num_envs=2, vectorization_mode="vector_entry_point", network=NET, core="numpy"
     ),
-    "consensus_v0.parallel_env(...": lambda: consensus_v0.parallel_env(network=NET, backend="numpy"),
+    "consensus_v0.parallel_env(...": lambda: consensus_v0.parallel_env(network=NET, core="numpy"),
 }
 
 
@@ -54,7 +54,7 @@ def test_render_without_a_mode_warns_in_gymnasiums_words(make):
 
 
 def test_scheduling_ansi_reports_the_slot_it_rendered():
-    env = gym.make("matbp/Scheduling-v0", network=NET, horizon=5, render_mode="ansi", backend="numpy")
+    env = gym.make("matbp/Scheduling-v0", network=NET, horizon=5, render_mode="ansi", core="numpy")
     env.reset(seed=1)
     assert env.render() == (
         f"slot 0/5  {NET.describe()}\nAoI mean 0.00 max 0  last slot: cost 0.000, attempts 0, deliveries 0\n"
@@ -72,7 +72,7 @@ def test_scheduling_ansi_reports_the_slot_it_rendered():
 
 
 def test_scheduling_render_before_reset_says_so():
-    env = SchedulingEnv(network=NET, render_mode="rgb_array", backend="numpy")
+    env = SchedulingEnv(network=NET, render_mode="rgb_array", core="numpy")
     with pytest.raises(ResetNeeded) as excinfo:
         env.render()
     assert str(excinfo.value) == "call reset() before render()"

@@ -15,7 +15,7 @@ NET = make_network(n_agents=6, capacity=2, erasure_prob=0.3)
 
 
 def test_step_before_reset_and_after_the_horizon():
-    env = SchedulingEnv(network=NET, horizon=2, backend="numpy")
+    env = SchedulingEnv(network=NET, horizon=2, core="numpy")
     action = np.zeros(6, np.float32)
     with pytest.raises(ResetNeeded) as excinfo:
         env.step(action)
@@ -32,5 +32,5 @@ def test_step_before_reset_and_after_the_horizon():
 
 def test_a_bad_horizon_is_named():
     with pytest.raises(ValueError) as excinfo:
-        SchedulingEnv(network=NET, horizon=0, backend="numpy")
+        SchedulingEnv(network=NET, horizon=0, core="numpy")
     assert str(excinfo.value) == "horizon must be >= 1, got 0"

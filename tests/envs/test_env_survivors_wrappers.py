@@ -30,7 +30,7 @@ def make_vec():
         vectorization_mode="vector_entry_point",
         network=NET,
         max_age=MAX_AGE,
-        backend="numpy",
+        core="numpy",
     )
 
 
@@ -72,7 +72,7 @@ def test_observation_is_float32_whatever_comes_in():
 
 def test_for_env_reads_a_sync_vector_env_of_one_env():
     vec = gym.vector.SyncVectorEnv(
-        [lambda: gym.make("matbp/Scheduling-v0", network=NET, max_age=MAX_AGE, backend="numpy")]
+        [lambda: gym.make("matbp/Scheduling-v0", network=NET, max_age=MAX_AGE, core="numpy")]
     )
     norm = SchedulingNormalization.for_env(vec, reward_mode="none")
     assert (norm.max_age, norm.cost_scale) == (MAX_AGE, 1.0)
@@ -95,7 +95,7 @@ def test_for_env_refuses_an_env_without_max_age():
 
 
 def test_the_single_env_wrapper_passes_reset_options_on():
-    env = NormalizeScheduling(gym.make("matbp/Scheduling-v0", network=NET, backend="numpy"), reward_mode="none")
+    env = NormalizeScheduling(gym.make("matbp/Scheduling-v0", network=NET, core="numpy"), reward_mode="none")
     with pytest.raises(TypeError, match="^options must be a dict or None, got int$"):
         env.reset(options=5)
 
@@ -104,7 +104,7 @@ def test_the_single_env_wrapper_passes_reset_options_on():
 
 
 def consensus_vec():
-    return ConsensusVectorEnv(2, network=NET, horizon=4, backend="numpy")
+    return ConsensusVectorEnv(2, network=NET, horizon=4, core="numpy")
 
 
 def test_consensus_vector_wrapper_refuses_another_env():
@@ -116,7 +116,7 @@ def test_consensus_vector_wrapper_refuses_another_env():
 def test_consensus_vector_wrapper_uses_and_records_the_normalization_given():
     vec = consensus_vec()
     norm = ConsensusNormalization.for_env(
-        consensus_v0.parallel_env(network=NET, backend="numpy"), z_scale=3.0, action_scale=2.0
+        consensus_v0.parallel_env(network=NET, core="numpy"), z_scale=3.0, action_scale=2.0
     )
     wrapped = NormalizeConsensusVector(vec, normalization=norm)
     assert wrapped.normalization == norm

@@ -189,8 +189,8 @@ def test_without_matplotlib_the_error_says_what_to_install(monkeypatch):
 
 def test_consensus_human_mode_shows_its_frames_and_close_shuts_the_window(monkeypatch, fake_plt):
     set_screen(monkeypatch, display=":0")
-    env = consensus_v0.parallel_env(network=NET, horizon=3, render_mode="human", backend="numpy")
-    twin = consensus_v0.parallel_env(network=NET, horizon=3, render_mode="rgb_array", backend="numpy")
+    env = consensus_v0.parallel_env(network=NET, horizon=3, render_mode="human", core="numpy")
+    twin = consensus_v0.parallel_env(network=NET, horizon=3, render_mode="rgb_array", core="numpy")
     env.reset(seed=4)
     twin.reset(seed=4)
     assert fake_plt.names() == ["subplots", "set_axis_off", "imshow", "show", "draw_idle", "pause"]
