@@ -71,7 +71,7 @@ from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from matbp_envs.envs.normalization import AGE_MODES, REWARD_MODES, Normalization, resolve_normalization
 from matbp_envs.envs.spec import ConsensusSpec
-from matbp_envs.model import check_choice, check_int, check_real
+from matbp_envs.model import check_choice, check_int, check_real, holds_bool
 from matbp_envs.model.numerics import exp
 
 __all__ = [
@@ -284,8 +284,13 @@ class NormalizeConsensus(BaseParallelWrapper):
         agents = self.env.agents
         if not isinstance(actions, dict) or not agents or actions.keys() != set(agents):
             return self.env.step(actions)  # the env reports the error (state unchanged)
-        try:
-            a = np.array([actions[ag] for ag in agents], dtype=np.float64)
+        given = [actions[ag] for ag in agents]
+        if holds_bool(given):  # numpy would stack a bool among numbers as 0 or 1
+            raise TypeError("actions must be real numbers, got a bool")
+        try:  # no dtype: a cast would drop a complex action's imaginary part (the transform refuses it)
+            a = np.array(given)
+            if a.dtype.kind not in "iufc":
+                a = a.astype(np.float64)  # strings, objects: the error below
         except (TypeError, ValueError) as exc:
             raise ValueError(
                 f"every action must be a numeric array of shape ({self.normalization.control_dim},): {exc}"

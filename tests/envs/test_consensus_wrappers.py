@@ -224,3 +224,20 @@ def test_the_action_transform_refuses_what_is_not_real(bad):
     want = norm.action(np.full((1, 1), 0.5), np.zeros(1, np.int64))
     assert norm.action(np.full((1, 1), 0.5, np.float32), np.zeros(1, np.int64)).tolist() == want.tolist()
     assert norm.action(np.ones((1, 1), np.int8), np.zeros(1, np.int64)).tolist() == [[100.0]]
+
+
+@pytest.mark.parametrize("bad", [0.5 + 0.5j, True])
+def test_the_wrapped_game_refuses_actions_that_are_not_real_and_changes_nothing(bad):
+    from matbp_envs.envs import consensus_v0
+    from matbp_envs.envs.consensus_wrappers import NormalizeConsensus
+    from matbp_envs.model import make_network
+
+    env = NormalizeConsensus(consensus_v0.parallel_env(network=make_network(n_agents=6, capacity=2), horizon=4))
+    env.reset(seed=0)
+    before = env.unwrapped.state().copy()
+    actions = {ag: np.array([0.1]) for ag in env.agents}
+    actions[env.agents[2]] = np.array([bad])
+    with pytest.raises(TypeError, match="actions must be real numbers"):
+        env.step(actions)
+    assert np.array_equal(env.unwrapped.state(), before)
+    env.step({ag: np.array([0.1]) for ag in env.agents})  # the episode goes on from where it was
