@@ -1,6 +1,7 @@
-"""consensus_v0 through its public constructors: the ``ansi`` text, ``state()`` clipping and the
-errors' wording, each expectation worked out by hand from a state fixed by its arguments
-(``x0_std=0``: every X starts at its type's mean, and Z, the decoder's prior, with it)."""
+"""consensus_v0 through its public constructors: the ``ansi`` text, ``state()`` clipping, the
+reward floor of overflowing costs, the action space and the errors' wording, each expectation
+worked out by hand from a state fixed by its arguments (``x0_std=0``: every X starts at its type's
+mean, and Z, the decoder's prior, with it)."""
 
 from __future__ import annotations
 
