@@ -239,14 +239,8 @@ class SchedulingModel:
         state["_scratch"] = {}
         return state
 
-    @property
-    def erasure_thresholds(self) -> np.ndarray:
-        """Deprecated name of :attr:`erasure_cuts` (kept until the next minor version)."""
-        import warnings
-
-        warnings.warn("SchedulingModel.erasure_thresholds is erasure_cuts now", DeprecationWarning, stacklevel=2)
-        return self.erasure_cuts
-
+    # old names, kept until the next minor version
+    erasure_thresholds = renamed_attribute("erasure_thresholds", "erasure_cuts")
     backend = renamed_attribute("backend", "core")
 
     def initial_age(self, n_runs: int = 1) -> np.ndarray:

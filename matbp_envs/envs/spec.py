@@ -108,14 +108,19 @@ class ProblemSpec:
         return problem_spec
 
     @classmethod
+    def setting_names(cls) -> tuple[str, ...]:
+        """The fields but ``network``: what a spec fixes besides who is served."""
+        return tuple(f.name for f in dataclasses.fields(cls) if f.name != "network")
+
+    @classmethod
     def keywords(cls, arguments: dict) -> dict:
         """The entries of ``arguments`` (an env constructor's ``locals()``) that :meth:`of` takes."""
-        names = set(NETWORK_ARGUMENTS) | {f.name for f in dataclasses.fields(cls)} | set(cls.INITIAL_STATE)
+        names = {*NETWORK_ARGUMENTS, "network", *cls.setting_names(), *cls.INITIAL_STATE}
         return {k: v for k, v in arguments.items() if k in names}
 
     @classmethod
     def _settings(cls, kwargs: dict) -> dict:
-        fields = {f.name for f in dataclasses.fields(cls)} - {"network"}
+        fields = set(cls.setting_names())
         unknown = sorted(set(kwargs) - fields)
         if unknown:
             raise TypeError(
@@ -133,8 +138,7 @@ class ProblemSpec:
         if type(other) is not type(self):
             return NotImplemented
         mine, theirs = (
-            [network_to_dict(x.network)] + [getattr(x, f.name) for f in dataclasses.fields(x)[1:]]
-            for x in (self, other)
+            [network_to_dict(x.network)] + [getattr(x, name) for name in x.setting_names()] for x in (self, other)
         )
         return mine == theirs
 
@@ -150,10 +154,10 @@ class ProblemSpec:
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON: ``problem``, ``network`` (:func:`network_to_dict`) and the other fields."""
         out = {"problem": self.PROBLEM, "network": network_to_dict(self.network)}
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if f.name != "network" and not (f.name == "core" and value is None):
-                out[f.name] = value
+        for name in self.setting_names():
+            value = getattr(self, name)
+            if not (name == "core" and value is None):
+                out[name] = value
         return out
 
     @classmethod

@@ -35,7 +35,7 @@ from matbp_envs.evaluation.stats import (
     summarise,
 )
 from matbp_envs.model import Network, make_network
-from matbp_envs.model.network_json import network_key
+from matbp_envs.model.network_json import network_digest
 from matbp_envs.policies.controllers import CONTROLLERS
 from matbp_envs.policies.entry_points import load_entry_point, sb3_path
 from matbp_envs.policies.schedulers import SCHEDULERS
@@ -97,11 +97,6 @@ _REQUIRED = ("name", "kind", "n_agents", "capacity", "erasure_prob", "horizon", 
 # network: a benchmark run reads them instead of solving again (a minute and 2 GB for N = 6).
 OPTIMA_FILE = "optima.json"
 OPTIMUM_STATES = 2_000_000  # the largest reduced chain solved for a task's optimum
-
-
-def network_digest(network: Network) -> str:
-    """SHA-256 of a network's canonical JSON (the results stores' key of it)."""
-    return hashlib.sha256(json.dumps(network_key(network), sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def shipped_optima() -> dict[str, dict]:

@@ -37,18 +37,24 @@ values, fingerprint), and :func:`make_env_from_artifact` rebuilds the (wrapped) 
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 from pathlib import Path
 from typing import Any, NamedTuple
 
 import numpy as np
 
-from matbp_envs.envs.consensus_wrappers import ConsensusNormalization
-from matbp_envs.envs.scheduling_wrappers import SchedulingNormalization
+from matbp_envs.envs.consensus_wrappers import ConsensusNormalization, NormalizeConsensus
+from matbp_envs.envs.scheduling_wrappers import NormalizeScheduling, NormalizeSchedulingVector, SchedulingNormalization
 from matbp_envs.envs.spec import ConsensusSpec, ProblemSpec, SchedulingSpec
 from matbp_envs.model import Network, check_choice, check_game_dims, check_int, check_real
-from matbp_envs.model.network_json import NETWORK_KEYS, TYPE_FIELDS, network_from_dict, network_to_dict, same_network
+from matbp_envs.model.network_json import (
+    NETWORK_KEYS,
+    TYPE_FIELDS,
+    json_digest,
+    network_from_dict,
+    network_to_dict,
+    same_network,
+)
 
 __all__ = [
     "ARTIFACT_FORMAT",
@@ -173,10 +179,7 @@ def _jsonable(value):
 def fingerprint(data: dict[str, Any]) -> dict[str, str]:
     """The SHA-256 (hex) of each :data:`FINGERPRINTED` entry of a sidecar, over its canonical JSON
     (sorted keys, no spaces): layout and key order do not count, any change of a value does."""
-    return {
-        key: hashlib.sha256(json.dumps(data.get(key), sort_keys=True, separators=(",", ":")).encode()).hexdigest()
-        for key in FINGERPRINTED
-    }
+    return {key: json_digest(data.get(key)) for key in FINGERPRINTED}
 
 
 def write_artifact(
@@ -316,7 +319,7 @@ def save_policy(model, env, path, training: dict[str, Any] | None = None, evalua
 def sidecar_env(spec: ProblemSpec) -> dict[str, Any]:
     """The ``env`` entry of a sidecar: the spec's fields but the network (an entry of its own) and
     the core (which changes no result); a scheduler object is kept by its name, if it has one."""
-    data = {f.name: getattr(spec, f.name) for f in dataclasses.fields(spec) if f.name not in ("network", "core")}
+    data = {name: getattr(spec, name) for name in spec.setting_names() if name != "core"}
     if not isinstance(data.get("scheduler", ""), str):
         name = getattr(data.pop("scheduler"), "name", "")
         if name:
@@ -328,8 +331,8 @@ def spec_from_sidecar(meta: dict[str, Any]) -> ProblemSpec:
     """The spec a model was trained on, from its checked sidecar (:func:`read_artifact`); keys of
     ``env`` that are no field of the spec are left out, fields a sidecar lacks take their defaults."""
     cls = PROBLEMS[meta["problem"]].spec
-    fields = {f.name for f in dataclasses.fields(cls)} - {"network"}
-    return cls.from_dict({"network": meta["network"], **{k: v for k, v in meta["env"].items() if k in fields}})
+    names = cls.setting_names()
+    return cls.from_dict({"network": meta["network"], **{k: v for k, v in meta["env"].items() if k in names}})
 
 
 def _kind(value) -> str:
@@ -494,13 +497,12 @@ def make_env_from_artifact(path, num_envs: int | None = None, **overrides):
     """
     meta = read_artifact(path)
     spec = spec_from_sidecar(meta)
-    fields = {f.name for f in dataclasses.fields(spec)}
+    fields = {"network", *spec.setting_names()}
     spec = spec.replace(**{k: v for k, v in overrides.items() if k in fields})
     kwargs = {k: v for k, v in overrides.items() if k not in fields}
     norm = meta["normalization"]
     if isinstance(spec, ConsensusSpec):
         from matbp_envs.envs.consensus_v0 import parallel_env
-        from matbp_envs.envs.consensus_wrappers import NormalizeConsensus
 
         if num_envs is not None:
             raise ValueError(
@@ -510,7 +512,6 @@ def make_env_from_artifact(path, num_envs: int | None = None, **overrides):
         return NormalizeConsensus(parallel_env(problem_spec=spec, **kwargs), ConsensusNormalization.from_dict(norm))
     from matbp_envs.envs.scheduling_v0 import SchedulingEnv
     from matbp_envs.envs.scheduling_vector import SchedulingVectorEnv
-    from matbp_envs.envs.scheduling_wrappers import NormalizeScheduling, NormalizeSchedulingVector
 
     kwargs["problem_spec"] = spec
     single = num_envs is None

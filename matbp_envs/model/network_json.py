@@ -7,6 +7,8 @@ their runs by (kept as it is, so that stores written by earlier versions keep th
 
 from __future__ import annotations
 
+import hashlib
+import json
 from typing import Any
 
 import numpy as np
@@ -14,7 +16,16 @@ import numpy as np
 from matbp_envs.model.network import AgentType, Network
 from matbp_envs.model.typefile import MATRIX_FIELDS, type_records
 
-__all__ = ["network_to_dict", "network_from_dict", "network_key", "same_network", "TYPE_FIELDS", "NETWORK_KEYS"]
+__all__ = [
+    "network_to_dict",
+    "network_from_dict",
+    "network_key",
+    "network_digest",
+    "json_digest",
+    "same_network",
+    "TYPE_FIELDS",
+    "NETWORK_KEYS",
+]
 
 TYPE_FIELDS = MATRIX_FIELDS  # the fields of a type besides its name and share
 NETWORK_KEYS = ("types", "counts", "capacity", "erasure_prob")
@@ -72,6 +83,17 @@ def network_key(network: Network) -> dict[str, Any]:
         "erasure": data["erasure_prob"],
         "x0": [{"mean": t["x0_mean"], "cov": t["x0_cov"]} for t in data["types"]],
     }
+
+
+def json_digest(value) -> str:
+    """SHA-256 (hex) of ``value``'s canonical JSON (sorted keys, no spaces): layout and key order
+    do not count, any change of a value does."""
+    return hashlib.sha256(json.dumps(value, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def network_digest(network: Network) -> str:
+    """:func:`json_digest` of :func:`network_key`: a network's identity, as results stores key it."""
+    return json_digest(network_key(network))
 
 
 def same_network(a: dict[str, Any], b: dict[str, Any]) -> bool:
