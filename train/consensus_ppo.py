@@ -23,7 +23,6 @@ of the unstable type swamp the reward, and tanh policies saturate at large |Z|.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
@@ -44,6 +43,7 @@ from matbp_envs.cli.args import (
     int_arg,
     int_list_arg,
     network_from_args,
+    recorded_flags,
     require_modules,
     seed_arg,
 )
@@ -319,7 +319,7 @@ def main(argv=None) -> int:
         init_from(model, args.init, normalization)
 
     def save(path, training, **extra):  # checkpoints and the model, with their sidecars
-        training = {**training, "args": json.loads(json.dumps(vars(args), default=str))}
+        training = {**training, "args": recorded_flags(args)}
         return write_artifact(path, "consensus", network, env_config, normalization, training=training, **extra)
 
     training = train(args, model, lambda path, steps: save(path, {"num_timesteps": steps}))

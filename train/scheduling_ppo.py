@@ -29,7 +29,6 @@ policy again at other N (C = round(alpha N)). The model is saved as ``OUT.zip`` 
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
@@ -49,6 +48,7 @@ from matbp_envs.cli.args import (
     int_list_arg,
     network_from_args,
     optional_arg,
+    recorded_flags,
     require_modules,
     seed_arg,
 )
@@ -234,10 +234,6 @@ def parse_args(argv=None):
     return args, network
 
 
-def jsonable(args) -> dict:
-    return json.loads(json.dumps(vars(args), default=str))
-
-
 def resized(network, n_agents: int, alpha: float):
     """The trained network's population at another N (C = round(alpha N)): split by the types'
     shares, or by the counts where those shares are no split (a types file's type with count 0
@@ -349,7 +345,7 @@ def train(args, model, network, env_config, normalization):
     from matbp_envs.integrations.callbacks import training_callbacks
 
     def save(path, steps):
-        training = {"num_timesteps": steps, "args": jsonable(args)}
+        training = {"num_timesteps": steps, "args": recorded_flags(args)}
         write_artifact(path, "scheduling", network, env_config, normalization, training=training)
 
     rollout = args.n_steps * args.num_envs
@@ -455,7 +451,7 @@ def main(argv=None) -> int:
         "num_timesteps": int(model.num_timesteps),
         "wall_seconds": round(time.perf_counter() - t0, 2),
         "cpu_seconds": round(time.process_time() - c0, 2),
-        "args": jsonable(args),
+        "args": recorded_flags(args),
         "curve": {
             "steps": [h[0] for h in progress.history],
             "rollout_cost": [round(h[1], 6) for h in progress.history],

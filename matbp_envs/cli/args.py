@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import os
 import stat
 import tempfile
@@ -28,6 +29,7 @@ __all__ = [
     "erasure_arg",
     "types_arg",
     "resolve_types_counts",
+    "recorded_flags",
     "add_network_flags",
     "add_types_flags",
     "erasure_from_args",
@@ -295,6 +297,18 @@ def resolve_types_counts(args) -> None:
             f"limit of {MAX_AGENTS} agents"
         )
     args.n_agents = types.n_agents
+
+
+# what the parser adds to the namespace for its own checks, not flags
+_BOOKKEEPING = ("resolve_network", "n_agents_given")
+
+
+def recorded_flags(args) -> dict:
+    """A parsed command line as JSON, for a model's sidecar: every flag's value (numbers, strings
+    and lists as they are, anything else, a types file say, as its ``str``), without the parser's
+    own bookkeeping."""
+    flags = {k: v for k, v in vars(args).items() if k not in _BOOKKEEPING}
+    return json.loads(json.dumps(flags, default=str))
 
 
 def erasure_from_args(args, types) -> float | list[float]:
