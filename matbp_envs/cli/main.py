@@ -34,6 +34,7 @@ from matbp_envs.cli.args import (
     network_from_args,
     seed_arg,
 )
+from matbp_envs.evaluation.text import fixed
 from matbp_envs.model import PRESETS
 
 __all__ = ["main"]
@@ -41,12 +42,6 @@ __all__ = ["main"]
 
 def _fmt(x: float | None, spec: str = ".4g") -> str:
     return "n/a" if x is None else format(x, spec)
-
-
-def _pct(x: float | None) -> str:
-    """A percentage with two decimals, or three significant digits once it is 10^4 or more (a
-    diverging policy): the digits past those say nothing."""
-    return _fmt(x, ".2f" if x is None or abs(x) < 1e4 else ".3g")
 
 
 def _strict(value):
@@ -174,13 +169,13 @@ def _cmd_evaluate_scheduling(args) -> int:
     for r in rows:
         note = "" if r.feasible else "  infeasible: C not enforced"
         print(
-            f"{r.policy:>14} {r.cost.mean:>11.5g} {_fmt(r.cost.ci95):>9} {_pct(r.gap_to_bound):>9}% "
-            f"{_pct(r.gap_ci95):>7} {r.attempts_per_slot:>14.3f} {r.runs.saturated:>7}{note}"
+            f"{r.policy:>14} {r.cost.mean:>11.5g} {_fmt(r.cost.ci95):>9} {fixed(r.gap_to_bound):>9}% "
+            f"{fixed(r.gap_ci95):>7} {r.attempts_per_slot:>14.3f} {r.runs.saturated:>7}{note}"
         )
     if paired:
         print(f"paired to {args.paired_to} on the same seeds (mean cost difference in % of LB, 95% half-width):")
         for g in paired:
-            print(f"{g['policy']:>14} {g['gap']:>+9.3f}% {_fmt(g['ci95'], '.3f'):>7}")
+            print(f"{g['policy']:>14} {fixed(g['gap'], 3, signed=True):>9}% {fixed(g['ci95'], 3):>7}")
     return 0
 
 
@@ -604,8 +599,8 @@ def _benchmark_row(r: dict) -> None:
     note = "" if r["feasible"] else "  infeasible: C not enforced"
     print(
         f"{r['task']:>20} {len(r['costs']):>5} {r['mean']:>10.5g} {label + ' ' + format(y['value'], '.5g'):>10} "
-        f"{r['gap']:>+8.3f}% {_fmt(r['gap_ci95'], '.3f'):>7} {r['paired_difference']:>+8.3f}% "
-        f"{_fmt(r['paired_ci95'], '.3f'):>7} {r['seconds']:>8.1f}{note}",
+        f"{fixed(r['gap'], 3, signed=True):>8}% {fixed(r['gap_ci95'], 3):>7} "
+        f"{fixed(r['paired_difference'], 3, signed=True):>8}% {fixed(r['paired_ci95'], 3):>7} {r['seconds']:>8.1f}{note}",
         flush=True,
     )
 
@@ -615,8 +610,10 @@ def _benchmark_footer(data: dict) -> None:
     for metric, label in (("gap", "gap to the yardstick"), ("paired_difference", f"paired difference to {ref}")):
         a = data["aggregate"][metric]
         lo, hi = a["iqm_ci95"]
-        iqm = f"{a['iqm']:+.3f}%".replace("-0.000%", "+0.000%")
-        print(f"over {data['aggregate']['tasks']} tasks, {label}: IQM {iqm} [{lo:.3f}, {hi:.3f}] (95% bootstrap)")
+        iqm = fixed(a["iqm"], 3, signed=True)
+        print(
+            f"over {data['aggregate']['tasks']} tasks, {label}: IQM {iqm}% [{fixed(lo, 3)}, {fixed(hi, 3)}] (95% bootstrap)"
+        )
     print(
         f"{data['seconds']:.1f} s ({data['cpu_seconds']:.1f} CPU-s in this process), core {data['core']}, {data['cpu_level']}"
     )

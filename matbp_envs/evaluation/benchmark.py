@@ -34,6 +34,7 @@ from matbp_envs.evaluation.stats import (
     stratified_bootstrap,
     summarise,
 )
+from matbp_envs.evaluation.text import fixed
 from matbp_envs.model import Network, make_network
 from matbp_envs.model.network_json import network_digest
 from matbp_envs.policies.controllers import CONTROLLERS
@@ -622,14 +623,13 @@ def verify_results(data: dict, samples: int = 2, seed: int | None = None, worker
 def _pct(value, half=None) -> str:
     if value is None:
         return "n/a"
-    text = (f"{value:+.3f}%" if abs(value) < 1e4 else f"{value:+.3g}%").replace("-0.000%", "+0.000%")
-    return text if half is None else f"{text} ± {half:.3f}" if abs(half) < 1e4 else f"{text} ± {half:.3g}"
+    text = fixed(value, 3, signed=True) + "%"
+    return text if half is None else f"{text} ± {fixed(half, 3)}"
 
 
 def _interval(entry: dict, stat: str) -> str:
     low, high = entry[f"{stat}_ci95"]
-    fmt = (lambda v: f"{v:.3f}") if max(abs(low), abs(high)) < 1e4 else (lambda v: f"{v:.3g}")
-    return f"{_pct(entry[stat])} [{fmt(low)}, {fmt(high)}]"
+    return f"{_pct(entry[stat])} [{fixed(low, 3)}, {fixed(high, 3)}]"
 
 
 _SEEDED = re.compile(r"^(?P<recipe>.+)_seed(?P<seed>\d+)(?P<ext>\.zip)?$")

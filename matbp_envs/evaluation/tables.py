@@ -9,12 +9,13 @@ import numpy as np
 
 from matbp_envs.evaluation.harness import PolicyResult
 from matbp_envs.evaluation.records import p_text
+from matbp_envs.evaluation.text import fixed
 
 __all__ = ["format_controller_table", "format_scheduler_table", "gap_line", "markdown"]
 
 
-def _pct(x, spec: str = ".2f", big: str = ".3g") -> str:
-    return "n/a" if x is None else (format(x, spec) if abs(x) < 1e6 else format(x, big)) + "%"
+def _pct(x, decimals: int = 2, signed: bool = False) -> str:
+    return "n/a" if x is None else fixed(x, decimals, signed) + "%"
 
 
 def format_controller_table(rows: Sequence[dict]) -> str:
@@ -23,7 +24,7 @@ def format_controller_table(rows: Sequence[dict]) -> str:
     for r in rows:
         ci = "n/a" if r["ci95"] is None else f"{r['ci95']:.4g}"
         gci = r.get("gap_ci95")
-        gci = "n/a" if gci is None else (f"{gci:.2f}" if abs(gci) < 1e6 else f"{gci:.2g}")
+        gci = fixed(gci)
         lines.append(
             f"{r['controller'][:14]:>14} {r['mean_cost']:>12.6g} {ci:>10} {_pct(r['gap_to_mfe']):>11} {gci:>7}"
         )
@@ -42,8 +43,8 @@ def format_scheduler_table(bound: float, rows: Sequence[PolicyResult]) -> str:
 
 def gap_line(yardstick: str, name: str, gap: float, half: float | None, references: dict) -> str:
     """One line: the gap of ``name`` to the yardstick, with the references' gaps beside it."""
-    own = _pct(gap, "+.2f", "+.3g") + ("" if half is None else f" +- {_pct(half, '.2f', '.2g')}")
-    refs = ", ".join(f"{k} {_pct(v, '+.2f', '+.3g')}" for k, v in references.items())
+    own = _pct(gap, signed=True) + ("" if half is None else f" +- {_pct(half)}")
+    refs = ", ".join(f"{k} {_pct(v, signed=True)}" for k, v in references.items())
     return f"gap to {yardstick}: {name} {own}" + (f" ({refs} on the same seeds)" if refs else "")
 
 
