@@ -25,7 +25,7 @@ def test_recorded_flags_are_the_flags_and_nothing_else(argv):
 
 def test_recorded_flags_keep_a_types_file_as_its_text(tmp_path):
     f = tmp_path / "t.toml"
-    f.write_text('[[types]]\nA = 0.5\nB = 0.1\nC_W = 1.0\ncount = 3\n')
+    f.write_text("[[types]]\nA = 0.5\nB = 0.1\nC_W = 1.0\ncount = 3\n")
     p = Parser(prog="t")
     add_network_flags(p)
     args = p.parse_args(["--types", str(f)])

@@ -16,7 +16,7 @@ def test_fixed_reads_back_as_the_number(x, decimals, signed):
     text = fixed(x, decimals, signed)
     value = float(text)
     if abs(x) < 1e4:
-        assert re.fullmatch(r"[+-]?\d+" + (r"\.\d{%d}" % decimals if decimals else ""), text)
+        assert re.fullmatch(r"[+-]?\d+" + (rf"\.\d{{{decimals}}}" if decimals else ""), text)
         assert abs(value - x) <= 0.5 * 10.0**-decimals * (1 + 1e-9) + 1e-12
     else:  # three significant digits
         assert math.isclose(value, x, rel_tol=5e-3) and len(re.sub(r"e.*|[^0-9]", "", text)) <= 3
