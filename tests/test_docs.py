@@ -164,10 +164,30 @@ def test_the_index_lists_every_page():
     assert not unlisted, f"docs/index.md does not link {unlisted}"
 
 
+MD_NAME = re.compile(r"\b([\w-]+\.md)\b")
+UP_PATH = re.compile(r"(?:\.\./)+[\w./-]*")
+REPO_PAGES = {p.name for p in ROOT.rglob("*.md") if not {".venv", "site", ".git"} & set(p.relative_to(ROOT).parts)}
+
+
+def outside_citations(text: str, folder: Path) -> list[str]:
+    """What a page cites that the repository does not hold: a path up from the page's folder to
+    nothing in the repository, or a Markdown file that is none of its pages (an upper-case name
+    is a placeholder: PAGE.md)."""
+    targets = {m: (folder / m).resolve() for m in UP_PATH.findall(text)}
+    found = [m for m, t in targets.items() if ROOT not in t.parents or not t.exists()]
+    found += [n for n in MD_NAME.findall(text) if n not in REPO_PAGES and not n[:-3].isupper()]
+    return found
+
+
+def test_outside_citations_are_found():
+    text = "see ../../../outside/notes.md, ../outside/, design-notes.md, [a](../README.md) and write PAGE.md"
+    found = ["../../../outside/notes.md", "../outside/", "notes.md", "design-notes.md"]
+    assert outside_citations(text, ROOT / "docs") == found
+
+
 @pytest.mark.parametrize("page", PAGES, ids=PAGE_IDS)
 def test_pages_cite_only_what_the_repository_holds(page):
-    text = page.read_text()
-    assert not re.search(r"shared/|paper-notes|architecture\.md", text), page
+    assert not outside_citations(page.read_text(), page.parent), page
 
 
 def markdown_table(text: str, header: str) -> dict[str, list[str]]:
